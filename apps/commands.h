@@ -1,0 +1,26 @@
+// Each subcommand lives in its own cmd_*.cpp and registers itself on the app. A subcommand that
+// has not landed registers through add_pending(): one line saying so, exit 2.
+#pragma once
+
+#include <CLI/CLI.hpp>
+
+#include <string>
+
+namespace covar::cli {
+
+void add_pending(CLI::App& app, const std::string& name, const std::string& help,
+                 const std::string& issue);
+
+void add_train_command(CLI::App& app);   // cmd_train.cpp
+void add_worker_command(CLI::App& app);  // cmd_train.cpp
+void add_sweep_command(CLI::App& app);   // cmd_sweep.cpp
+void add_eval_command(CLI::App& app);    // cmd_eval.cpp (eval and sample)
+void add_sample_command(CLI::App& app);  // cmd_eval.cpp
+void add_data_command(CLI::App& app);    // cmd_data.cpp
+void add_config_command(CLI::App& app);  // cmd_config.cpp
+void add_ckpt_command(CLI::App& app);    // cmd_ckpt.cpp
+void add_plan_command(CLI::App& app);    // cmd_plan.cpp
+void add_bench_command(CLI::App& app);   // cmd_bench.cpp
+void add_report_command(CLI::App& app);  // cmd_report.cpp
+
+}  // namespace covar::cli

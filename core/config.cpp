@@ -1,0 +1,234 @@
+#include "core/config.h"
+
+#include <fmt/format.h>
+
+#include <algorithm>
+#include <limits>
+
+#include "core/error.h"
+
+namespace covar {
+
+ConfigNode::ConfigNode(const toml::table* table, std::string path, std::string file)
+    : table_(table), path_(std::move(path)), file_(std::move(file)) {}
+
+bool ConfigNode::has(std::string_view key) const { return node(key) != nullptr; }
+
+const toml::node* ConfigNode::node(std::string_view key) const {
+  return table_ ? table_->get(key) : nullptr;
+}
+
+std::string ConfigNode::full(std::string_view key) const {
+  if (path_.empty()) return std::string(key);
+  if (key.empty()) return path_;
+  return path_ + "." + std::string(key);
+}
+
+std::string ConfigNode::where(std::string_view key) const {
+  const toml::node* n = key.empty() ? static_cast<const toml::node*>(table_) : node(key);
+  std::string loc = file_;
+  if (n && n->source().begin.line > 0)
+    loc += fmt::format(":{}:{}", n->source().begin.line, n->source().begin.column);
+  if (key.empty() && path_.empty()) return loc + ": ";
+  return fmt::format("{}: key '{}': ", loc, full(key));
+}
+
+void ConfigNode::fail(std::string_view key, const std::string& message) const {
+  throw Error(where(key) + message);
+}
+
+namespace {
+
+const char* type_name(const toml::node& n) {
+  switch (n.type()) {
+    case toml::node_type::string: return "a string";
+    case toml::node_type::integer: return "an integer";
+    case toml::node_type::floating_point: return "a float";
+    case toml::node_type::boolean: return "a boolean";
+    case toml::node_type::array: return "an array";
+    case toml::node_type::table: return "a table";
+    default: return "a date or time";
+  }
+}
+
+template <class T>
+struct Reader;
+
+template <>
+struct Reader<bool> {
+  static constexpr const char* kWant = "a boolean";
+  static bool get(const toml::node& n, bool& out) {
+    if (auto v = n.value_exact<bool>()) return out = *v, true;
+    return false;
+  }
+};
+template <>
+struct Reader<std::string> {
+  static constexpr const char* kWant = "a string";
+  static bool get(const toml::node& n, std::string& out) {
+    if (auto v = n.value_exact<std::string>()) return out = *v, true;
+    return false;
+  }
+};
+template <class I>
+struct IntReader {
+  static constexpr const char* kWant = "an integer";
+  static bool get(const toml::node& n, I& out) {
+    auto v = n.value_exact<int64_t>();
+    if (!v) return false;
+    if (*v < static_cast<int64_t>(std::numeric_limits<I>::min()) ||
+        (*v > 0 && static_cast<uint64_t>(*v) > static_cast<uint64_t>(std::numeric_limits<I>::max())))
+      return false;
+    out = static_cast<I>(*v);
+    return true;
+  }
+};
+template <> struct Reader<int> : IntReader<int> {};
+template <> struct Reader<int64_t> : IntReader<int64_t> {};
+template <> struct Reader<uint64_t> : IntReader<uint64_t> {};
+template <class F>
+struct FloatReader {
+  static constexpr const char* kWant = "a number";
+  static bool get(const toml::node& n, F& out) {
+    if (auto v = n.value_exact<double>()) return out = static_cast<F>(*v), true;
+    if (auto v = n.value_exact<int64_t>()) return out = static_cast<F>(*v), true;
+    return false;
+  }
+};
+template <> struct Reader<double> : FloatReader<double> {};
+template <> struct Reader<float> : FloatReader<float> {};
+template <class E>
+struct Reader<std::vector<E>> {
+  static constexpr const char* kWant = "an array";
+  static bool get(const toml::node& n, std::vector<E>& out) {
+    const toml::array* a = n.as_array();
+    if (!a) return false;
+    std::vector<E> v(a->size());
+    for (size_t i = 0; i < a->size(); ++i)
+      if (!Reader<E>::get(*a->get(i), v[i])) return false;
+    out = std::move(v);
+    return true;
+  }
+};
+
+}  // namespace
+
+template <class T>
+bool ConfigNode::read(std::string_view key, T& out) const {
+  const toml::node* n = node(key);
+  if (!n) return false;
+  used_->insert(std::string(key));
+  if (!Reader<T>::get(*n, out))
+    fail(key, fmt::format("expected {}, got {}", Reader<T>::kWant, type_name(*n)));
+  return true;
+}
+
+template <class T>
+bool ConfigNode::read_in_range(std::string_view key, T& out, T lo, T hi) const {
+  T v = out;
+  if (!read(key, v)) return false;
+  if (v < lo || v > hi) fail(key, fmt::format("{} is out of range [{}, {}]", v, lo, hi));
+  out = v;
+  return true;
+}
+
+template <class T>
+void ConfigNode::require(std::string_view key, T& out) const {
+  if (!read(key, out)) throw Error(fmt::format("{}: missing required key '{}'", file_, full(key)));
+}
+
+bool ConfigNode::read_choice(std::string_view key, std::string& out,
+                             const std::vector<std::string>& choices) const {
+  std::string v = out;
+  if (!read(key, v)) return false;
+  if (std::find(choices.begin(), choices.end(), v) == choices.end()) {
+    std::string list;
+    for (const auto& c : choices) list += (list.empty() ? "" : ", ") + c;
+    const std::string near = nearest(v, choices);
+    fail(key, fmt::format("'{}' is not one of {}{}", v, list,
+                          near.empty() ? "" : fmt::format(" (did you mean '{}'?)", near)));
+  }
+  out = v;
+  return true;
+}
+
+ConfigNode ConfigNode::child(std::string_view key) const {
+  const toml::node* n = node(key);
+  used_->insert(std::string(key));
+  if (n && !n->is_table()) fail(key, fmt::format("expected a table, got {}", type_name(*n)));
+  return ConfigNode(n ? n->as_table() : nullptr, full(key), file_);
+}
+
+std::vector<ConfigNode> ConfigNode::children(std::string_view key) const {
+  std::vector<ConfigNode> out;
+  const toml::node* n = node(key);
+  used_->insert(std::string(key));
+  if (!n) return out;
+  const toml::array* a = n->as_array();
+  if (!a || !a->is_array_of_tables())
+    fail(key, fmt::format("expected an array of tables ([[{}]]), got {}", full(key), type_name(*n)));
+  for (size_t i = 0; i < a->size(); ++i)
+    out.emplace_back(a->get(i)->as_table(), fmt::format("{}[{}]", full(key), i), file_);
+  return out;
+}
+
+void ConfigNode::allow(std::string_view key) const { used_->insert(std::string(key)); }
+
+void ConfigNode::check_unknown() const {
+  if (!table_) return;
+  std::vector<std::string> known(used_->begin(), used_->end());
+  for (const auto& [k, v] : *table_) {
+    const std::string key(k.str());
+    if (used_->contains(key)) continue;
+    const std::string near = nearest(key, known);
+    std::string loc = file_;
+    if (k.source().begin.line > 0)
+      loc += fmt::format(":{}:{}", k.source().begin.line, k.source().begin.column);
+    throw Error(fmt::format("{}: unknown key '{}'{}", loc, full(key),
+                            near.empty() ? "" : fmt::format(" (did you mean '{}'?)", full(near))));
+  }
+}
+
+size_t edit_distance(std::string_view a, std::string_view b) {
+  std::vector<size_t> prev(b.size() + 1), cur(b.size() + 1);
+  for (size_t j = 0; j <= b.size(); ++j) prev[j] = j;
+  for (size_t i = 1; i <= a.size(); ++i) {
+    cur[0] = i;
+    for (size_t j = 1; j <= b.size(); ++j)
+      cur[j] = std::min({prev[j] + 1, cur[j - 1] + 1, prev[j - 1] + (a[i - 1] != b[j - 1])});
+    std::swap(prev, cur);
+  }
+  return prev[b.size()];
+}
+
+std::string nearest(std::string_view key, const std::vector<std::string>& candidates) {
+  std::string best;
+  size_t best_d = std::numeric_limits<size_t>::max();
+  for (const auto& c : candidates) {
+    const size_t d = edit_distance(key, c);
+    if (d < best_d) best_d = d, best = c;
+  }
+  // Close means at most a third of the key's letters differ (and at least one may).
+  return best_d <= std::max<size_t>(1, key.size() / 3) ? best : std::string();
+}
+
+#define COVAR_INSTANTIATE(T)                                                      \
+  template bool ConfigNode::read<T>(std::string_view, T&) const;                  \
+  template bool ConfigNode::read_in_range<T>(std::string_view, T&, T, T) const;   \
+  template void ConfigNode::require<T>(std::string_view, T&) const;
+COVAR_INSTANTIATE(int)
+COVAR_INSTANTIATE(int64_t)
+COVAR_INSTANTIATE(uint64_t)
+COVAR_INSTANTIATE(float)
+COVAR_INSTANTIATE(double)
+#undef COVAR_INSTANTIATE
+template bool ConfigNode::read<bool>(std::string_view, bool&) const;
+template bool ConfigNode::read<std::string>(std::string_view, std::string&) const;
+template void ConfigNode::require<std::string>(std::string_view, std::string&) const;
+template bool ConfigNode::read<std::vector<double>>(std::string_view, std::vector<double>&) const;
+template bool ConfigNode::read<std::vector<int>>(std::string_view, std::vector<int>&) const;
+template bool ConfigNode::read<std::vector<int64_t>>(std::string_view, std::vector<int64_t>&) const;
+template bool ConfigNode::read<std::vector<std::string>>(std::string_view,
+                                                         std::vector<std::string>&) const;
+
+}  // namespace covar

@@ -1,0 +1,78 @@
+// Reading TOML into each component's own config struct (STYLE: every component owns its config;
+// the run config only composes them). A component reads its fields from a ConfigNode:
+//
+//   void read_config(const ConfigNode& n, AdamWConfig& c) {
+//     n.read("lr", c.lr);                       // optional: keeps the in-class default
+//     n.read_in_range("beta1", c.beta1, 0.0, 1.0);
+//     n.check_unknown();                        // unknown key -> file:line:col + nearest key
+//   }
+//
+// Every error is one line: `FILE:LINE:COL: key 'optim.lr': expected a float, got a string`.
+#pragma once
+
+#include <toml++/toml.h>
+
+#include <cstdint>
+#include <memory>
+#include <set>
+#include <string>
+#include <string_view>
+#include <vector>
+
+namespace covar {
+
+class ConfigNode {
+ public:
+  ConfigNode() = default;
+  // table may be null (an absent section: every read keeps its default). path is the dotted
+  // prefix of this table ("" at the root); file names the source in messages.
+  ConfigNode(const toml::table* table, std::string path, std::string file);
+
+  bool present() const { return table_ != nullptr; }
+  bool has(std::string_view key) const;
+  const std::string& path() const { return path_; }
+  const std::string& file() const { return file_; }
+  const toml::table* table() const { return table_; }
+
+  // Reads key into out if present (type-checked); returns whether it was present.
+  // Supported: bool, int, int64_t, uint64_t, float, double, std::string, and std::vector of those.
+  template <class T>
+  bool read(std::string_view key, T& out) const;
+  template <class T>
+  bool read_in_range(std::string_view key, T& out, T lo, T hi) const;
+  // One of the given strings.
+  bool read_choice(std::string_view key, std::string& out,
+                   const std::vector<std::string>& choices) const;
+  // Required variants fail when the key is absent.
+  template <class T>
+  void require(std::string_view key, T& out) const;
+
+  // A sub-table (absent -> a node that is not present()). Marks the key as known.
+  ConfigNode child(std::string_view key) const;
+  // An array of tables ([[stages]]).
+  std::vector<ConfigNode> children(std::string_view key) const;
+
+  // Marks keys as known without reading them (read by someone else).
+  void allow(std::string_view key) const;
+  // Fails on the first key of this table that nothing read, naming the nearest known key.
+  void check_unknown() const;
+
+  // "FILE:LINE:COL: key 'a.b': " for a key of this table (or the table itself when key empty).
+  std::string where(std::string_view key) const;
+  [[noreturn]] void fail(std::string_view key, const std::string& message) const;
+
+ private:
+  const toml::node* node(std::string_view key) const;
+  std::string full(std::string_view key) const;
+
+  const toml::table* table_ = nullptr;
+  std::string path_, file_;
+  std::shared_ptr<std::set<std::string>> used_ = std::make_shared<std::set<std::string>>();
+};
+
+// Levenshtein distance, for "did you mean".
+size_t edit_distance(std::string_view a, std::string_view b);
+// The candidate nearest to key, or "" when nothing is close.
+std::string nearest(std::string_view key, const std::vector<std::string>& candidates);
+
+}  // namespace covar

@@ -1,0 +1,58 @@
+// The parameter arena: an ordered table of named tensors {name, shape, offset} and flat,
+// parallel buffers for parameters and gradients. Names are PyTorch-style
+// (`video.blocks.3.attn_spatial.qkv.weight`) and are the checkpoint keys.
+#pragma once
+
+#include <cstdint>
+#include <span>
+#include <string>
+#include <string_view>
+#include <unordered_map>
+#include <vector>
+
+namespace covar {
+
+struct TensorEntry {
+  std::string name;
+  std::vector<int64_t> shape;
+  size_t offset = 0;  // in elements, into the flat buffers
+  size_t numel = 0;
+};
+
+template <class T>
+class ParamArena {
+ public:
+  // Registers a tensor; only before allocate(). Returns its id (the index in entries()).
+  int add(std::string name, std::vector<int64_t> shape);
+  // Allocates the flat buffers (zeroed). Registration is closed afterwards.
+  void allocate();
+  bool allocated() const { return allocated_; }
+
+  T* param(int id) { return params_.data() + entries_[id].offset; }
+  const T* param(int id) const { return params_.data() + entries_[id].offset; }
+  T* grad(int id) { return grads_.data() + entries_[id].offset; }
+  const T* grad(int id) const { return grads_.data() + entries_[id].offset; }
+
+  std::span<T> params() { return params_; }
+  std::span<const T> params() const { return params_; }
+  std::span<T> grads() { return grads_; }
+  std::span<const T> grads() const { return grads_; }
+  void zero_grad();
+
+  const std::vector<TensorEntry>& entries() const { return entries_; }
+  const TensorEntry& entry(int id) const { return entries_[id]; }
+  int find(std::string_view name) const;  // -1 when absent
+  size_t size() const { return total_; }
+
+ private:
+  std::vector<TensorEntry> entries_;
+  std::unordered_map<std::string, int> by_name_;
+  std::vector<T> params_, grads_;
+  size_t total_ = 0;
+  bool allocated_ = false;
+};
+
+extern template class ParamArena<float>;
+extern template class ParamArena<double>;
+
+}  // namespace covar

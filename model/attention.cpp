@@ -1,0 +1,387 @@
+#include "model/attention.h"
+
+#include <cmath>
+#include <limits>
+
+#include "core/error.h"
+#include "core/parallel.h"
+
+namespace covar {
+
+// ---- scaled dot-product attention -------------------------------------------------------------
+
+template <class T>
+void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask,
+                  T* o, Buf<T>& probs) {
+  const int64_t G = s.q.groups(), nq = s.q.len, nk = s.kv.len;
+  const int NH = s.heads, D = s.head_dim;
+  COVAR_ASSERT(s.kv.groups() == G, "query and key groups differ");
+  probs.resize(G * NH * nq * nk);
+  const T scale = T(1) / std::sqrt(T(D));
+  parallel_for(static_cast<int>(G * NH), [&](int task) {
+    const int64_t g = task / NH, h = task % NH;
+    const auto Q = cmat(q + s.q.row(g, 0) * s.ldq + h * D, nq, D, s.q.token_stride * s.ldq);
+    const auto K = cmat(k + s.kv.row(g, 0) * s.ldk + h * D, nk, D, s.kv.token_stride * s.ldk);
+    const auto V = cmat(v + s.kv.row(g, 0) * s.ldv + h * D, nk, D, s.kv.token_stride * s.ldv);
+    auto P = mat(probs.data() + task * nq * nk, nq, nk);  // (nq, nk)
+    P.noalias() = Q * K.transpose();
+    const uint8_t* m = key_mask ? key_mask + g * nk : nullptr;
+    for (int64_t i = 0; i < nq; ++i) {
+      T* row = &P(i, 0);
+      T mx = -std::numeric_limits<T>::infinity();
+      for (int64_t j = 0; j < nk; ++j)
+        if (!m || m[j]) mx = std::max(mx, row[j] * scale);
+      if (mx == -std::numeric_limits<T>::infinity()) {
+        std::fill(row, row + nk, T(0));
+        continue;
+      }
+      T sum = 0;
+      for (int64_t j = 0; j < nk; ++j) {
+        row[j] = (!m || m[j]) ? std::exp(row[j] * scale - mx) : T(0);
+        sum += row[j];
+      }
+      const T inv = T(1) / sum;
+      for (int64_t j = 0; j < nk; ++j) row[j] *= inv;
+    }
+    auto O = mat(o + s.q.row(g, 0) * s.ldo + h * D, nq, D, s.q.token_stride * s.ldo);
+    O.noalias() = P * V;
+  });
+}
+
+template <class T>
+void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const Buf<T>& probs,
+                   const T* dout, T* dq, T* dk, T* dv) {
+  const int64_t G = s.q.groups(), nq = s.q.len, nk = s.kv.len;
+  const int NH = s.heads, D = s.head_dim;
+  const T scale = T(1) / std::sqrt(T(D));
+  parallel_for(static_cast<int>(G * NH), [&](int task) {
+    thread_local Buf<T> scratch;
+    scratch.resize(nq * nk);
+    const int64_t g = task / NH, h = task % NH;
+    const int64_t qs = s.q.token_stride, ks = s.kv.token_stride;
+    const auto Q = cmat(q + s.q.row(g, 0) * s.ldq + h * D, nq, D, qs * s.ldq);
+    const auto K = cmat(k + s.kv.row(g, 0) * s.ldk + h * D, nk, D, ks * s.ldk);
+    const auto V = cmat(v + s.kv.row(g, 0) * s.ldv + h * D, nk, D, ks * s.ldv);
+    const auto dO = cmat(dout + s.q.row(g, 0) * s.ldo + h * D, nq, D, qs * s.ldo);
+    const auto P = cmat(probs.data() + task * nq * nk, nq, nk);
+    auto dQ = mat(dq + s.q.row(g, 0) * s.ldq + h * D, nq, D, qs * s.ldq);
+    auto dK = mat(dk + s.kv.row(g, 0) * s.ldk + h * D, nk, D, ks * s.ldk);
+    auto dV = mat(dv + s.kv.row(g, 0) * s.ldv + h * D, nk, D, ks * s.ldv);
+    dV.noalias() += P.transpose() * dO;
+    auto dS = mat(scratch.data(), nq, nk);
+    dS.noalias() = dO * V.transpose();  // dP
+    for (int64_t i = 0; i < nq; ++i) {
+      T dot = 0;
+      for (int64_t j = 0; j < nk; ++j) dot += dS(i, j) * P(i, j);
+      for (int64_t j = 0; j < nk; ++j) dS(i, j) = P(i, j) * (dS(i, j) - dot) * scale;
+    }
+    dQ.noalias() += dS * K;
+    dK.noalias() += dS.transpose() * Q;
+  });
+}
+
+// ---- rotary -----------------------------------------------------------------------------------
+
+template <class T>
+void rope_apply(T* x, int64_t rows, int64_t ld, int heads, int head_dim, const int32_t* pos,
+                bool inverse, double theta) {
+  const int half = head_dim / 2;
+  for (int64_t r = 0; r < rows; ++r) {
+    for (int i = 0; i < half; ++i) {
+      const double a = double(pos[r]) * std::pow(theta, -2.0 * i / head_dim);
+      const T c = T(std::cos(a)), sn = T(inverse ? -std::sin(a) : std::sin(a));
+      for (int h = 0; h < heads; ++h) {
+        T* p = x + r * ld + int64_t(h) * head_dim + 2 * i;
+        const T x0 = p[0], x1 = p[1];
+        p[0] = x0 * c - x1 * sn;
+        p[1] = x0 * sn + x1 * c;
+      }
+    }
+  }
+}
+
+// ---- self-attention ---------------------------------------------------------------------------
+
+template <class T>
+void SelfAttention<T>::init(ParamArena<T>& a, const std::string& name, int d, int h, bool norm) {
+  COVAR_ASSERT(d % h == 0, "attention '{}': width {} not divisible by {} heads", name, d, h);
+  dim = d;
+  heads = h;
+  qk_norm = norm;
+  qkv.init(a, name + ".qkv", d, 3 * d);
+  if (norm) {
+    q_norm.init(a, name + ".q_norm", d / h);
+    k_norm.init(a, name + ".k_norm", d / h);
+  }
+  proj.init(a, name + ".proj", d, d);
+}
+
+namespace {
+template <class T>
+void zero(Buf<T>& b, size_t n) {
+  b.resize(n);
+  std::fill(b.begin(), b.end(), T(0));
+}
+
+}  // namespace
+
+template <class T>
+void SelfAttention<T>::forward(const T* x, T* y, int64_t rows, const TokenGroups& groups,
+                               const int32_t* pos) {
+  const int C = dim, D = dim / heads;
+  qkv_out.resize(rows * 3 * C);
+  T* qraw = qkv_out.data();
+  T* kraw = qraw + rows * C;
+  T* vraw = kraw + rows * C;
+  qkv.forward_slice(0, C, x, qraw, rows, C, C);
+  qkv.forward_slice(C, C, x, kraw, rows, C, C);
+  qkv.forward_slice(2 * C, C, x, vraw, rows, C, C);
+  qn.resize(rows * C);
+  kn.resize(rows * C);
+  if (qk_norm) {
+    q_rrms.resize(rows * heads);
+    k_rrms.resize(rows * heads);
+    q_norm.forward(qraw, qn.data(), q_rrms.data(), rows * heads);
+    k_norm.forward(kraw, kn.data(), k_rrms.data(), rows * heads);
+  } else {
+    std::copy(qraw, qraw + rows * C, qn.begin());
+    std::copy(kraw, kraw + rows * C, kn.begin());
+  }
+  if (pos) {
+    rope_apply(qn.data(), rows, C, heads, D, pos, false);
+    rope_apply(kn.data(), rows, C, heads, D, pos, false);
+  }
+  att.resize(rows * C);
+  const SdpaShape s{groups, groups, heads, D, C, C, C, C};
+  sdpa_forward(s, qn.data(), kn.data(), vraw, nullptr, att.data(), probs);
+  proj.forward(att.data(), y, rows);
+}
+
+template <class T>
+void SelfAttention<T>::backward(const T* x, const T* dy, T* dx, int64_t rows,
+                                const TokenGroups& groups, const int32_t* pos) {
+  const int C = dim, D = dim / heads;
+  thread_local Buf<T> datt, dqkv, dqn;
+  zero(datt, rows * C);
+  proj.backward(att.data(), dy, datt.data(), rows);
+  zero(dqkv, rows * 3 * C);
+  T* dq = dqkv.data();
+  T* dk = dq + rows * C;
+  T* dv = dk + rows * C;
+  const T* qraw = qkv_out.data();
+  const T* kraw = qraw + rows * C;
+  const T* vraw = kraw + rows * C;
+  const SdpaShape s{groups, groups, heads, D, C, C, C, C};
+  zero(dqn, rows * 2 * C);
+  T* dqn_ = dqn.data();
+  T* dkn_ = dqn_ + rows * C;
+  sdpa_backward(s, qn.data(), kn.data(), vraw, probs, datt.data(), dqn_, dkn_, dv);
+  if (pos) {
+    rope_apply(dqn_, rows, C, heads, D, pos, true);
+    rope_apply(dkn_, rows, C, heads, D, pos, true);
+  }
+  if (qk_norm) {
+    q_norm.backward(qraw, q_rrms.data(), dqn_, dq, rows * heads);
+    k_norm.backward(kraw, k_rrms.data(), dkn_, dk, rows * heads);
+  } else {
+    std::copy(dqn_, dqn_ + rows * C, dq);
+    std::copy(dkn_, dkn_ + rows * C, dk);
+  }
+  qkv.backward_slice(0, C, x, dq, dx, rows, C, C);
+  qkv.backward_slice(C, C, x, dk, dx, rows, C, C);
+  qkv.backward_slice(2 * C, C, x, dv, dx, rows, C, C);
+}
+
+// ---- cross-attention --------------------------------------------------------------------------
+
+template <class T>
+void CrossAttention<T>::init(ParamArena<T>& a, const std::string& name, int d, int cd, int h) {
+  COVAR_ASSERT(d % h == 0, "attention '{}': width {} not divisible by {} heads", name, d, h);
+  dim = d;
+  heads = h;
+  q.init(a, name + ".q_linear", d, d);
+  kv.init(a, name + ".kv_linear", cd, 2 * d);
+  proj.init(a, name + ".proj", d, d);
+}
+
+template <class T>
+void CrossAttention<T>::forward(const T* x, int64_t rows_q, const T* ctx, int64_t rows_c,
+                                const TokenGroups& qg, const TokenGroups& cg,
+                                const uint8_t* key_mask, T* y) {
+  const int C = dim, D = dim / heads;
+  qo.resize(rows_q * C);
+  q.forward(x, qo.data(), rows_q);
+  kvo.resize(rows_c * 2 * C);
+  kv.forward(ctx, kvo.data(), rows_c);  // [k | v] per row, ld 2C
+  att.resize(rows_q * C);
+  const SdpaShape s{qg, cg, heads, D, C, 2 * C, 2 * C, C};
+  sdpa_forward(s, qo.data(), kvo.data(), kvo.data() + C, key_mask, att.data(), probs);
+  proj.forward(att.data(), y, rows_q);
+}
+
+template <class T>
+void CrossAttention<T>::backward(const T* x, int64_t rows_q, const T* ctx, int64_t rows_c,
+                                 const TokenGroups& qg, const TokenGroups& cg, const T* dy, T* dx,
+                                 T* dctx) {
+  const int C = dim, D = dim / heads;
+  thread_local Buf<T> datt, dq, dkv;
+  zero(datt, rows_q * C);
+  proj.backward(att.data(), dy, datt.data(), rows_q);
+  zero(dq, rows_q * C);
+  zero(dkv, rows_c * 2 * C);
+  const SdpaShape s{qg, cg, heads, D, C, 2 * C, 2 * C, C};
+  sdpa_backward(s, qo.data(), kvo.data(), kvo.data() + C, probs, datt.data(), dq.data(), dkv.data(),
+                dkv.data() + C);
+  q.backward(x, dq.data(), dx, rows_q);
+  kv.backward(ctx, dkv.data(), dctx, rows_c);
+}
+
+// ---- joint (bridge) attention -----------------------------------------------------------------
+
+template <class T>
+void JointAttention<T>::init(ParamArena<T>& a, const std::string& name, const std::string& sa,
+                             const std::string& sb, int d, int h, bool norm) {
+  COVAR_ASSERT(d % h == 0, "attention '{}': width {} not divisible by {} heads", name, d, h);
+  dim = d;
+  heads = h;
+  qk_norm = norm;
+  qkv_a.init(a, name + ".qkv_" + sa, d, 3 * d);
+  qkv_b.init(a, name + ".qkv_" + sb, d, 3 * d);
+  if (norm) {
+    q_norm_a.init(a, name + ".q_norm_" + sa, d / h);
+    k_norm_a.init(a, name + ".k_norm_" + sa, d / h);
+    q_norm_b.init(a, name + ".q_norm_" + sb, d / h);
+    k_norm_b.init(a, name + ".k_norm_" + sb, d / h);
+  }
+  proj_a.init(a, name + ".proj_" + sa, d, d);
+  proj_b.init(a, name + ".proj_" + sb, d, d);
+}
+
+// Layout: qkv_ao = raw [q | k | v] of set A, each (B·na, C); qkv_bo the same for B.
+// qcat, kcat, vcat (B·(na+nb), C): sample b's A tokens then its B tokens.
+template <class T>
+void JointAttention<T>::forward(const T* xa, const T* xb, int batch, int na, int nb, T* ya, T* yb) {
+  const int C = dim, D = dim / heads;
+  const int64_t ra = int64_t(batch) * na, rb = int64_t(batch) * nb, n = na + nb;
+  qkv_ao.resize(ra * 3 * C);
+  qkv_bo.resize(rb * 3 * C);
+  for (int part = 0; part < 3; ++part) {
+    qkv_a.forward_slice(part * C, C, xa, qkv_ao.data() + part * ra * C, ra, C, C);
+    qkv_b.forward_slice(part * C, C, xb, qkv_bo.data() + part * rb * C, rb, C, C);
+  }
+  qcat.resize(batch * n * C);
+  kcat.resize(batch * n * C);
+  vcat.resize(batch * n * C);
+  const T* qa = qkv_ao.data();
+  const T* ka = qa + ra * C;
+  const T* va = ka + ra * C;
+  const T* qb = qkv_bo.data();
+  const T* kb = qb + rb * C;
+  const T* vb = kb + rb * C;
+  if (qk_norm) {
+    q_rrms_a.resize(ra * heads);
+    k_rrms_a.resize(ra * heads);
+    q_rrms_b.resize(rb * heads);
+    k_rrms_b.resize(rb * heads);
+  }
+  for (int b = 0; b < batch; ++b) {
+    const int64_t oa = int64_t(b) * na, ob = int64_t(b) * nb, oc = int64_t(b) * n;
+    if (qk_norm) {
+      q_norm_a.forward(qa + oa * C, qcat.data() + oc * C, q_rrms_a.data() + oa * heads, na * heads);
+      k_norm_a.forward(ka + oa * C, kcat.data() + oc * C, k_rrms_a.data() + oa * heads, na * heads);
+      q_norm_b.forward(qb + ob * C, qcat.data() + (oc + na) * C, q_rrms_b.data() + ob * heads,
+                       nb * heads);
+      k_norm_b.forward(kb + ob * C, kcat.data() + (oc + na) * C, k_rrms_b.data() + ob * heads,
+                       nb * heads);
+    } else {
+      std::copy(qa + oa * C, qa + (oa + na) * C, qcat.begin() + oc * C);
+      std::copy(ka + oa * C, ka + (oa + na) * C, kcat.begin() + oc * C);
+      std::copy(qb + ob * C, qb + (ob + nb) * C, qcat.begin() + (oc + na) * C);
+      std::copy(kb + ob * C, kb + (ob + nb) * C, kcat.begin() + (oc + na) * C);
+    }
+    std::copy(va + oa * C, va + (oa + na) * C, vcat.begin() + oc * C);
+    std::copy(vb + ob * C, vb + (ob + nb) * C, vcat.begin() + (oc + na) * C);
+  }
+  att.resize(batch * n * C);
+  const TokenGroups g = TokenGroups::contiguous(batch, n);
+  const SdpaShape s{g, g, heads, D, C, C, C, C};
+  sdpa_forward(s, qcat.data(), kcat.data(), vcat.data(), nullptr, att.data(), probs);
+  for (int b = 0; b < batch; ++b) {
+    const int64_t oc = int64_t(b) * n;
+    proj_a.forward(att.data() + oc * C, ya + int64_t(b) * na * C, na);
+    proj_b.forward(att.data() + (oc + na) * C, yb + int64_t(b) * nb * C, nb);
+  }
+}
+
+template <class T>
+void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, int nb, const T* dya,
+                                 const T* dyb, T* dxa, T* dxb) {
+  const int C = dim, D = dim / heads;
+  const int64_t ra = int64_t(batch) * na, rb = int64_t(batch) * nb, n = na + nb;
+  thread_local Buf<T> datt, dcat, dqkv_a, dqkv_b;
+  zero(datt, batch * n * C);
+  for (int b = 0; b < batch; ++b) {
+    const int64_t oc = int64_t(b) * n;
+    proj_a.backward(att.data() + oc * C, dya + int64_t(b) * na * C, datt.data() + oc * C, na);
+    proj_b.backward(att.data() + (oc + na) * C, dyb + int64_t(b) * nb * C,
+                    datt.data() + (oc + na) * C, nb);
+  }
+  zero(dcat, 3 * batch * n * C);
+  T* dq = dcat.data();
+  T* dk = dq + batch * n * C;
+  T* dv = dk + batch * n * C;
+  const TokenGroups g = TokenGroups::contiguous(batch, n);
+  const SdpaShape s{g, g, heads, D, C, C, C, C};
+  sdpa_backward(s, qcat.data(), kcat.data(), vcat.data(), probs, datt.data(), dq, dk, dv);
+  zero(dqkv_a, ra * 3 * C);
+  zero(dqkv_b, rb * 3 * C);
+  T* dqa = dqkv_a.data();
+  T* dka = dqa + ra * C;
+  T* dva = dka + ra * C;
+  T* dqb = dqkv_b.data();
+  T* dkb = dqb + rb * C;
+  T* dvb = dkb + rb * C;
+  const T* qa = qkv_ao.data();
+  const T* ka = qa + ra * C;
+  const T* qb = qkv_bo.data();
+  const T* kb = qb + rb * C;
+  for (int b = 0; b < batch; ++b) {
+    const int64_t oa = int64_t(b) * na, ob = int64_t(b) * nb, oc = int64_t(b) * n;
+    if (qk_norm) {
+      q_norm_a.backward(qa + oa * C, q_rrms_a.data() + oa * heads, dq + oc * C, dqa + oa * C,
+                        na * heads);
+      k_norm_a.backward(ka + oa * C, k_rrms_a.data() + oa * heads, dk + oc * C, dka + oa * C,
+                        na * heads);
+      q_norm_b.backward(qb + ob * C, q_rrms_b.data() + ob * heads, dq + (oc + na) * C,
+                        dqb + ob * C, nb * heads);
+      k_norm_b.backward(kb + ob * C, k_rrms_b.data() + ob * heads, dk + (oc + na) * C,
+                        dkb + ob * C, nb * heads);
+    } else {
+      std::copy(dq + oc * C, dq + (oc + na) * C, dqa + oa * C);
+      std::copy(dk + oc * C, dk + (oc + na) * C, dka + oa * C);
+      std::copy(dq + (oc + na) * C, dq + (oc + n) * C, dqb + ob * C);
+      std::copy(dk + (oc + na) * C, dk + (oc + n) * C, dkb + ob * C);
+    }
+    std::copy(dv + oc * C, dv + (oc + na) * C, dva + oa * C);
+    std::copy(dv + (oc + na) * C, dv + (oc + n) * C, dvb + ob * C);
+  }
+  for (int part = 0; part < 3; ++part) {
+    qkv_a.backward_slice(part * C, C, xa, dqkv_a.data() + part * ra * C, dxa, ra, C, C);
+    qkv_b.backward_slice(part * C, C, xb, dqkv_b.data() + part * rb * C, dxb, rb, C, C);
+  }
+}
+
+#define COVAR_INSTANTIATE(T)                                                                     \
+  template void sdpa_forward<T>(const SdpaShape&, const T*, const T*, const T*, const uint8_t*, \
+                                T*, Buf<T>&);                                                   \
+  template void sdpa_backward<T>(const SdpaShape&, const T*, const T*, const T*, const Buf<T>&, \
+                                 const T*, T*, T*, T*);                                         \
+  template void rope_apply<T>(T*, int64_t, int64_t, int, int, const int32_t*, bool, double);    \
+  template struct SelfAttention<T>;                                                             \
+  template struct CrossAttention<T>;                                                            \
+  template struct JointAttention<T>;
+COVAR_INSTANTIATE(float)
+COVAR_INSTANTIATE(double)
+#undef COVAR_INSTANTIATE
+
+}  // namespace covar

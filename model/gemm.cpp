@@ -1,0 +1,70 @@
+#include "model/gemm.h"
+
+#include "core/parallel.h"
+#include "model/tensor.h"
+
+namespace covar {
+namespace {
+
+constexpr int64_t kTileRows = 256;
+constexpr int64_t kTileCols = 256;
+
+template <class T>
+void product(bool ta, bool tb, int64_t m0, int64_t m, int64_t n0, int64_t n, int64_t K, const T* A,
+             int64_t lda, const T* B, int64_t ldb, T* C, int64_t ldc, bool acc) {
+  auto c = mat(C + m0 * ldc + n0, m, n, ldc);
+  // op(A) rows m0.. and op(B) columns n0.., taken as views of the stored matrices.
+  auto run = [&](const auto& a, const auto& b) {
+    if (acc) c.noalias() += a * b;
+    else c.noalias() = a * b;
+  };
+  if (!ta && !tb) run(cmat(A + m0 * lda, m, K, lda), cmat(B + n0, K, n, ldb));
+  else if (!ta && tb) run(cmat(A + m0 * lda, m, K, lda), cmat(B + n0 * ldb, n, K, ldb).transpose());
+  else if (ta && !tb) run(cmat(A + m0, K, m, lda).transpose(), cmat(B + n0, K, n, ldb));
+  else run(cmat(A + m0, K, m, lda).transpose(), cmat(B + n0 * ldb, n, K, ldb).transpose());
+}
+
+}  // namespace
+
+template <class T>
+void gemm_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda,
+                 const T* B, int64_t ldb, T* C, int64_t ldc, bool acc) {
+  if (M == 0 || N == 0) return;
+  if (K == 0) {
+    if (!acc) mat(C, M, N, ldc).setZero();
+    return;
+  }
+  product(ta, tb, 0, M, 0, N, K, A, lda, B, ldb, C, ldc, acc);
+}
+
+template <class T>
+void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B,
+          int64_t ldb, T* C, int64_t ldc, bool acc) {
+  if (M == 0 || N == 0) return;
+  if (K == 0) {
+    if (!acc) mat(C, M, N, ldc).setZero();
+    return;
+  }
+  const int64_t tm = (M + kTileRows - 1) / kTileRows, tn = (N + kTileCols - 1) / kTileCols;
+  if (tm * tn == 1) {
+    product(ta, tb, 0, M, 0, N, K, A, lda, B, ldb, C, ldc, acc);
+    return;
+  }
+  parallel_for(static_cast<int>(tm * tn), [&](int tile) {
+    const int64_t i = tile / tn, j = tile % tn;
+    const int64_t m0 = i * kTileRows, n0 = j * kTileCols;
+    product(ta, tb, m0, std::min(kTileRows, M - m0), n0, std::min(kTileCols, N - n0), K, A, lda, B,
+            ldb, C, ldc, acc);
+  });
+}
+
+template void gemm<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t, const float*,
+                          int64_t, float*, int64_t, bool);
+template void gemm<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t,
+                           const double*, int64_t, double*, int64_t, bool);
+template void gemm_serial<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t,
+                                 const float*, int64_t, float*, int64_t, bool);
+template void gemm_serial<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t,
+                                  const double*, int64_t, double*, int64_t, bool);
+
+}  // namespace covar

@@ -1,0 +1,28 @@
+// Matrix products for every GEMM-shaped piece of work. The output is cut into tiles whose
+// sizes depend only on (M, N, K); parallel_for spreads the tiles over threads and each tile is
+// one single-threaded Eigen product, so the result is bitwise the same for any thread count.
+#pragma once
+
+#include <cstdint>
+
+namespace covar {
+
+// C (M×N, ldc) = op(A) (M×K) · op(B) (K×N), or += when accumulate. Row-major storage:
+// A is M×K (lda) or, transposed, K×M (lda); B is K×N (ldb) or, transposed, N×K (ldb).
+template <class T>
+void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda,
+          const T* B, int64_t ldb, T* C, int64_t ldc, bool accumulate);
+
+// Contiguous shorthand: lda/ldb/ldc are the natural row lengths.
+template <class T>
+void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, const T* B, T* C,
+          bool accumulate) {
+  gemm(trans_a, trans_b, M, N, K, A, trans_a ? M : K, B, trans_b ? K : N, C, N, accumulate);
+}
+
+// The same product on the calling thread only (for callers that already run in parallel).
+template <class T>
+void gemm_serial(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A,
+                 int64_t lda, const T* B, int64_t ldb, T* C, int64_t ldc, bool accumulate);
+
+}  // namespace covar

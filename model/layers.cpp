@@ -1,0 +1,478 @@
+#include "model/layers.h"
+
+#include <cmath>
+#include <numbers>
+
+#include "core/error.h"
+#include "core/parallel.h"
+#include "model/gemm.h"
+
+namespace covar {
+namespace {
+
+// Row-parallel loops split rows into fixed chunks (a function of the row count only).
+constexpr int64_t kRowChunk = 64;
+template <class F>
+void for_row_chunks(int64_t rows, F&& body) {
+  const int64_t chunks = (rows + kRowChunk - 1) / kRowChunk;
+  parallel_for(static_cast<int>(chunks), [&](int c) {
+    const int64_t r0 = c * kRowChunk;
+    body(r0, std::min(rows, r0 + kRowChunk));
+  });
+}
+
+}  // namespace
+
+// ---- activations ------------------------------------------------------------------------------
+
+template <class T>
+void gelu_tanh_forward(const T* x, T* y, int64_t n) {
+  const T k = T(std::sqrt(2.0 / std::numbers::pi)), c = T(0.044715);
+  for (int64_t i = 0; i < n; ++i) {
+    const T v = x[i];
+    y[i] = T(0.5) * v * (T(1) + std::tanh(k * (v + c * v * v * v)));
+  }
+}
+
+template <class T>
+void gelu_tanh_backward(const T* x, const T* dy, T* dx, int64_t n) {
+  const T k = T(std::sqrt(2.0 / std::numbers::pi)), c = T(0.044715);
+  for (int64_t i = 0; i < n; ++i) {
+    const T v = x[i];
+    const T th = std::tanh(k * (v + c * v * v * v));
+    const T sech2 = T(1) - th * th;
+    dx[i] += dy[i] * (T(0.5) * (T(1) + th) + T(0.5) * v * sech2 * k * (T(1) + T(3) * c * v * v));
+  }
+}
+
+template <class T>
+void silu_forward(const T* x, T* y, int64_t n) {
+  for (int64_t i = 0; i < n; ++i) y[i] = x[i] / (T(1) + std::exp(-x[i]));
+}
+
+template <class T>
+void silu_backward(const T* x, const T* dy, T* dx, int64_t n) {
+  for (int64_t i = 0; i < n; ++i) {
+    const T s = T(1) / (T(1) + std::exp(-x[i]));
+    dx[i] += dy[i] * s * (T(1) + x[i] * (T(1) - s));
+  }
+}
+
+namespace {
+template <class T>
+T softplus(T v) {
+  return v > T(20) ? v : std::log1p(std::exp(v));
+}
+}  // namespace
+
+template <class T>
+void mish_forward(const T* x, T* y, int64_t n) {
+  for (int64_t i = 0; i < n; ++i) y[i] = x[i] * std::tanh(softplus(x[i]));
+}
+
+template <class T>
+void mish_backward(const T* x, const T* dy, T* dx, int64_t n) {
+  for (int64_t i = 0; i < n; ++i) {
+    const T v = x[i];
+    const T th = std::tanh(softplus(v));
+    const T sig = T(1) / (T(1) + std::exp(-v));
+    dx[i] += dy[i] * (th + v * (T(1) - th * th) * sig);
+  }
+}
+
+// ---- Linear -----------------------------------------------------------------------------------
+
+template <class T>
+void Linear<T>::init(ParamArena<T>& a, const std::string& name, int in_features, int out_features,
+                     bool with_bias) {
+  arena = &a;
+  in = in_features;
+  out = out_features;
+  weight = a.add(name + ".weight", {out, in});
+  bias = with_bias ? a.add(name + ".bias", {out}) : -1;
+}
+
+template <class T>
+void Linear<T>::forward(const T* x, T* y, int64_t rows, int64_t ldx, int64_t ldy) const {
+  forward_slice(0, out, x, y, rows, ldx < 0 ? in : ldx, ldy < 0 ? out : ldy);
+}
+
+template <class T>
+void Linear<T>::backward(const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx,
+                         int64_t ldy) const {
+  backward_slice(0, out, x, dy, dx, rows, ldx < 0 ? in : ldx, ldy < 0 ? out : ldy);
+}
+
+template <class T>
+void Linear<T>::forward_slice(int o0, int n, const T* x, T* y, int64_t rows, int64_t ldx,
+                              int64_t ldy) const {
+  // y (R, n) = x (R, in) · W[o0:o0+n]ᵀ
+  gemm<T>(false, true, rows, n, in, x, ldx, arena->param(weight) + int64_t(o0) * in, in, y, ldy,
+          false);
+  if (bias >= 0) {
+    const T* b = arena->param(bias) + o0;
+    for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
+      for (int64_t r = r0; r < r1; ++r)
+        for (int o = 0; o < n; ++o) y[r * ldy + o] += b[o];
+    });
+  }
+}
+
+template <class T>
+void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, int64_t rows,
+                               int64_t ldx, int64_t ldy) const {
+  // dW[o0:o0+n] (n, in) += dyᵀ (n, R) · x (R, in)
+  gemm<T>(true, false, n, in, rows, dy, ldy, x, ldx, arena->grad(weight) + int64_t(o0) * in, in,
+          true);
+  if (bias >= 0) {
+    T* db = arena->grad(bias) + o0;
+    for (int64_t r = 0; r < rows; ++r)
+      for (int o = 0; o < n; ++o) db[o] += dy[r * ldy + o];
+  }
+  // dx (R, in) += dy (R, n) · W[o0:o0+n] (n, in)
+  if (dx)
+    gemm<T>(false, false, rows, in, n, dy, ldy, arena->param(weight) + int64_t(o0) * in, in, dx,
+            ldx, true);
+}
+
+// ---- LayerNorm --------------------------------------------------------------------------------
+
+template <class T>
+void LayerNorm<T>::init(ParamArena<T>& a, const std::string& name, int d, bool affine, double e) {
+  arena = &a;
+  dim = d;
+  eps = T(e);
+  if (affine) {
+    weight = a.add(name + ".weight", {d});
+    bias = a.add(name + ".bias", {d});
+  }
+}
+
+template <class T>
+void LayerNorm<T>::forward(const T* x, T* y, T* mean, T* rstd, int64_t rows) const {
+  const T* w = weight >= 0 ? arena->param(weight) : nullptr;
+  const T* b = bias >= 0 ? arena->param(bias) : nullptr;
+  for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const T* xr = x + r * dim;
+      T* yr = y + r * dim;
+      T m = 0;
+      for (int c = 0; c < dim; ++c) m += xr[c];
+      m /= T(dim);
+      T v = 0;
+      for (int c = 0; c < dim; ++c) v += (xr[c] - m) * (xr[c] - m);
+      v /= T(dim);
+      const T s = T(1) / std::sqrt(v + eps);
+      mean[r] = m;
+      rstd[r] = s;
+      for (int c = 0; c < dim; ++c) {
+        const T n = (xr[c] - m) * s;
+        yr[c] = w ? n * w[c] + b[c] : n;
+      }
+    }
+  });
+}
+
+template <class T>
+void LayerNorm<T>::backward(const T* x, const T* mean, const T* rstd, const T* dy, T* dx,
+                            int64_t rows) const {
+  const T* w = weight >= 0 ? arena->param(weight) : nullptr;
+  if (w) {
+    T* dw = arena->grad(weight);
+    T* db = arena->grad(bias);
+    for (int64_t r = 0; r < rows; ++r)
+      for (int c = 0; c < dim; ++c) {
+        const T n = (x[r * dim + c] - mean[r]) * rstd[r];
+        dw[c] += dy[r * dim + c] * n;
+        db[c] += dy[r * dim + c];
+      }
+  }
+  if (!dx) return;
+  for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const T* xr = x + r * dim;
+      const T* dyr = dy + r * dim;
+      // dn = dy·w; dx = rstd · (dn − mean(dn) − n·mean(dn·n))
+      T sum_dn = 0, sum_dn_n = 0;
+      for (int c = 0; c < dim; ++c) {
+        const T dn = w ? dyr[c] * w[c] : dyr[c];
+        const T n = (xr[c] - mean[r]) * rstd[r];
+        sum_dn += dn;
+        sum_dn_n += dn * n;
+      }
+      sum_dn /= T(dim);
+      sum_dn_n /= T(dim);
+      for (int c = 0; c < dim; ++c) {
+        const T dn = w ? dyr[c] * w[c] : dyr[c];
+        const T n = (xr[c] - mean[r]) * rstd[r];
+        dx[r * dim + c] += rstd[r] * (dn - sum_dn - n * sum_dn_n);
+      }
+    }
+  });
+}
+
+// ---- RMSNorm ----------------------------------------------------------------------------------
+
+template <class T>
+void RMSNorm<T>::init(ParamArena<T>& a, const std::string& name, int d, double e) {
+  arena = &a;
+  dim = d;
+  eps = T(e);
+  weight = a.add(name + ".weight", {d});
+}
+
+template <class T>
+void RMSNorm<T>::forward(const T* x, T* y, T* rrms, int64_t rows) const {
+  const T* w = arena->param(weight);
+  for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const T* xr = x + r * dim;
+      T ms = 0;
+      for (int c = 0; c < dim; ++c) ms += xr[c] * xr[c];
+      const T s = T(1) / std::sqrt(ms / T(dim) + eps);
+      rrms[r] = s;
+      for (int c = 0; c < dim; ++c) y[r * dim + c] = xr[c] * s * w[c];
+    }
+  });
+}
+
+template <class T>
+void RMSNorm<T>::backward(const T* x, const T* rrms, const T* dy, T* dx, int64_t rows) const {
+  const T* w = arena->param(weight);
+  T* dw = arena->grad(weight);
+  for (int64_t r = 0; r < rows; ++r)
+    for (int c = 0; c < dim; ++c) dw[c] += dy[r * dim + c] * x[r * dim + c] * rrms[r];
+  if (!dx) return;
+  for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const T* xr = x + r * dim;
+      const T* dyr = dy + r * dim;
+      const T s = rrms[r];
+      T dot = 0;  // Σ dn·x with dn = dy·w
+      for (int c = 0; c < dim; ++c) dot += dyr[c] * w[c] * xr[c];
+      const T k = s * s * s * dot / T(dim);
+      for (int c = 0; c < dim; ++c) dx[r * dim + c] += dyr[c] * w[c] * s - xr[c] * k;
+    }
+  });
+}
+
+// ---- Embedding --------------------------------------------------------------------------------
+
+template <class T>
+void Embedding<T>::init(ParamArena<T>& a, const std::string& name, int v, int d) {
+  arena = &a;
+  vocab = v;
+  dim = d;
+  weight = a.add(name + ".weight", {v, d});
+}
+
+template <class T>
+void Embedding<T>::forward(const int32_t* ids, T* y, int64_t n) const {
+  const T* w = arena->param(weight);
+  for (int64_t i = 0; i < n; ++i) {
+    COVAR_ASSERT(ids[i] >= 0 && ids[i] < vocab, "token id {} outside vocabulary {}", ids[i], vocab);
+    std::copy(w + int64_t(ids[i]) * dim, w + int64_t(ids[i] + 1) * dim, y + i * dim);
+  }
+}
+
+template <class T>
+void Embedding<T>::backward(const int32_t* ids, const T* dy, int64_t n) const {
+  T* dw = arena->grad(weight);
+  for (int64_t i = 0; i < n; ++i)
+    for (int c = 0; c < dim; ++c) dw[int64_t(ids[i]) * dim + c] += dy[i * dim + c];
+}
+
+// ---- modulation -------------------------------------------------------------------------------
+
+template <class T>
+void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, const int32_t* mod_row,
+                      T* y, int64_t rows, int64_t C) {
+  for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const int64_t m = mod_row[r];
+      const T* sh = shift + m * ld;
+      const T* sc = scale + m * ld;
+      for (int64_t c = 0; c < C; ++c) y[r * C + c] = x[r * C + c] * (T(1) + sc[c]) + sh[c];
+    }
+  });
+}
+
+template <class T>
+void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mod_row, const T* dy,
+                       T* dx, T* dshift, T* dscale, int64_t rows, int64_t C) {
+  for (int64_t r = 0; r < rows; ++r) {
+    const int64_t m = mod_row[r];
+    const T* sc = scale + m * ld;
+    for (int64_t c = 0; c < C; ++c) {
+      const T g = dy[r * C + c];
+      if (dx) dx[r * C + c] += g * (T(1) + sc[c]);
+      if (dshift) dshift[m * ld + c] += g;
+      if (dscale) dscale[m * ld + c] += g * x[r * C + c];
+    }
+  }
+}
+
+template <class T>
+void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row, T* out,
+                            int64_t rows, int64_t C) {
+  for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const T* g = gate + int64_t(mod_row[r]) * ld;
+      for (int64_t c = 0; c < C; ++c) out[r * C + c] += g[c] * y[r * C + c];
+    }
+  });
+}
+
+template <class T>
+void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row,
+                             const T* dout, T* dy, T* dgate, int64_t rows, int64_t C) {
+  for (int64_t r = 0; r < rows; ++r) {
+    const int64_t m = mod_row[r];
+    const T* g = gate + m * ld;
+    for (int64_t c = 0; c < C; ++c) {
+      if (dy) dy[r * C + c] += g[c] * dout[r * C + c];
+      if (dgate) dgate[m * ld + c] += dout[r * C + c] * y[r * C + c];
+    }
+  }
+}
+
+// ---- timestep embedding -----------------------------------------------------------------------
+
+template <class T>
+void timestep_embedding_forward(const T* t, T* y, int64_t n, int dim, double max_period) {
+  const int half = dim / 2;
+  for (int64_t i = 0; i < n; ++i) {
+    for (int k = 0; k < half; ++k) {
+      const double f = std::exp(-std::log(max_period) * k / half);
+      const double a = double(t[i]) * f;
+      y[i * dim + k] = T(std::cos(a));
+      y[i * dim + half + k] = T(std::sin(a));
+    }
+    if (dim % 2) y[i * dim + dim - 1] = T(0);
+  }
+}
+
+template <class T>
+void timestep_embedding_backward(const T* t, const T* dy, T* dt, int64_t n, int dim,
+                                 double max_period) {
+  const int half = dim / 2;
+  for (int64_t i = 0; i < n; ++i) {
+    double g = 0;
+    for (int k = 0; k < half; ++k) {
+      const double f = std::exp(-std::log(max_period) * k / half);
+      const double a = double(t[i]) * f;
+      g += -std::sin(a) * f * double(dy[i * dim + k]) + std::cos(a) * f * double(dy[i * dim + half + k]);
+    }
+    dt[i] += T(g);
+  }
+}
+
+// ---- patchify ---------------------------------------------------------------------------------
+
+namespace {
+// Calls fn(video_index, token_index) for every element, in token order.
+template <class F>
+void for_each_patch_element(const PatchGrid& g, F&& fn) {
+  const int p = g.patch, gh = g.gh(), gw = g.gw(), S = g.tokens_per_frame(), P = g.patch_dim();
+  for (int64_t bf = 0; bf < int64_t(g.batch) * g.frames; ++bf)
+    for (int ty = 0; ty < gh; ++ty)
+      for (int tx = 0; tx < gw; ++tx) {
+        const int64_t tok = (bf * S + ty * gw + tx) * P;
+        for (int c = 0; c < g.channels; ++c)
+          for (int py = 0; py < p; ++py)
+            for (int px = 0; px < p; ++px) {
+              const int64_t v =
+                  ((bf * g.channels + c) * g.height + ty * p + py) * g.width + tx * p + px;
+              fn(v, tok + (c * p + py) * p + px);
+            }
+      }
+}
+}  // namespace
+
+template <class T>
+void patchify(const PatchGrid& g, const T* video, T* tokens) {
+  for_each_patch_element(g, [&](int64_t v, int64_t t) { tokens[t] = video[v]; });
+}
+template <class T>
+void unpatchify(const PatchGrid& g, const T* tokens, T* video) {
+  for_each_patch_element(g, [&](int64_t v, int64_t t) { video[v] = tokens[t]; });
+}
+template <class T>
+void patchify_backward(const PatchGrid& g, const T* dtokens, T* dvideo) {
+  for_each_patch_element(g, [&](int64_t v, int64_t t) { dvideo[v] += dtokens[t]; });
+}
+template <class T>
+void unpatchify_backward(const PatchGrid& g, const T* dvideo, T* dtokens) {
+  for_each_patch_element(g, [&](int64_t v, int64_t t) { dtokens[t] += dvideo[v]; });
+}
+
+// ---- masked MSE -------------------------------------------------------------------------------
+
+template <class T>
+double masked_mse_forward(const T* pred, const T* target, const T* mask, int64_t rows, int64_t D) {
+  double sum = 0, count = 0;
+  for (int64_t r = 0; r < rows; ++r) {
+    const double m = mask ? double(mask[r]) : 1.0;
+    if (m == 0) continue;
+    double s = 0;
+    for (int64_t d = 0; d < D; ++d) {
+      const double e = double(pred[r * D + d]) - double(target[r * D + d]);
+      s += e * e;
+    }
+    sum += m * s;
+    count += m;
+  }
+  return count > 0 ? sum / (count * double(D)) : 0.0;
+}
+
+template <class T>
+void masked_mse_backward(const T* pred, const T* target, const T* mask, int64_t rows, int64_t D,
+                         double dloss, T* dpred) {
+  double count = 0;
+  for (int64_t r = 0; r < rows; ++r) count += mask ? double(mask[r]) : 1.0;
+  if (count <= 0) return;
+  const double k = 2.0 * dloss / (count * double(D));
+  for (int64_t r = 0; r < rows; ++r) {
+    const double m = mask ? double(mask[r]) : 1.0;
+    if (m == 0) continue;
+    for (int64_t d = 0; d < D; ++d)
+      dpred[r * D + d] += T(k * m * (double(pred[r * D + d]) - double(target[r * D + d])));
+  }
+}
+
+// ---- instantiations ---------------------------------------------------------------------------
+
+#define COVAR_INSTANTIATE(T)                                                                      \
+  template void gelu_tanh_forward<T>(const T*, T*, int64_t);                                     \
+  template void gelu_tanh_backward<T>(const T*, const T*, T*, int64_t);                          \
+  template void silu_forward<T>(const T*, T*, int64_t);                                          \
+  template void silu_backward<T>(const T*, const T*, T*, int64_t);                               \
+  template void mish_forward<T>(const T*, T*, int64_t);                                          \
+  template void mish_backward<T>(const T*, const T*, T*, int64_t);                               \
+  template struct Linear<T>;                                                                     \
+  template struct LayerNorm<T>;                                                                  \
+  template struct RMSNorm<T>;                                                                    \
+  template struct Embedding<T>;                                                                  \
+  template void modulate_forward<T>(const T*, const T*, const T*, int64_t, const int32_t*, T*,  \
+                                    int64_t, int64_t);                                           \
+  template void modulate_backward<T>(const T*, const T*, int64_t, const int32_t*, const T*, T*, \
+                                     T*, T*, int64_t, int64_t);                                  \
+  template void gated_residual_forward<T>(const T*, const T*, int64_t, const int32_t*, T*,      \
+                                          int64_t, int64_t);                                     \
+  template void gated_residual_backward<T>(const T*, const T*, int64_t, const int32_t*,         \
+                                           const T*, T*, T*, int64_t, int64_t);                  \
+  template void timestep_embedding_forward<T>(const T*, T*, int64_t, int, double);              \
+  template void timestep_embedding_backward<T>(const T*, const T*, T*, int64_t, int, double);   \
+  template void patchify<T>(const PatchGrid&, const T*, T*);                                     \
+  template void unpatchify<T>(const PatchGrid&, const T*, T*);                                   \
+  template void patchify_backward<T>(const PatchGrid&, const T*, T*);                            \
+  template void unpatchify_backward<T>(const PatchGrid&, const T*, T*);                          \
+  template double masked_mse_forward<T>(const T*, const T*, const T*, int64_t, int64_t);        \
+  template void masked_mse_backward<T>(const T*, const T*, const T*, int64_t, int64_t, double,  \
+                                       T*);
+
+COVAR_INSTANTIATE(float)
+COVAR_INSTANTIATE(double)
+#undef COVAR_INSTANTIATE
+
+}  // namespace covar

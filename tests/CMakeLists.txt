@@ -1,0 +1,16 @@
+# One test binary per area; gtest_discover_tests registers every TEST with ctest.
+add_library(covar_testing STATIC testing/gradcheck.cpp)
+target_include_directories(covar_testing PUBLIC ${PROJECT_SOURCE_DIR} ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(covar_testing PUBLIC covar_model GTest::gtest)
+
+function(covar_test name)
+  add_executable(${name} ${ARGN})
+  target_link_libraries(${name} PRIVATE covar_testing GTest::gtest_main)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+endfunction()
+
+foreach(area core model data optim checkpoints comm worker trainer apps)
+  if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${area}/CMakeLists.txt)
+    add_subdirectory(${area})
+  endif()
+endforeach()

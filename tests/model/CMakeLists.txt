@@ -1,0 +1,1 @@
+covar_test(test_layers test_layers.cpp)
