@@ -1,0 +1,112 @@
+// AdamW with parameter groups, global-norm gradient clipping and non-finite step skipping.
+// Works on the flat buffers of a parameter arena: params, grads and the moments exp_avg and
+// exp_avg_sq share the arena's layout (entry offsets), so the update is one elementwise pass.
+//
+//   [optim]
+//   lr = 3e-4                 # base LR (the schedule multiplies it, a group's lr_mult too)
+//   betas = [0.9, 0.999]
+//   eps = 1e-8
+//   weight_decay = 0.01       # decoupled: p -= lr * wd * p (PyTorch AdamW)
+//   grad_clip = 1.0           # max global L2 norm of the trainable grads; 0 = off
+//   [[optim.groups]]          # first matching group wins; unmatched tensors: the default group
+//   pattern = "video.*"       # glob on the parameter name (optim/glob.h)
+//   lr_mult = 0.1
+//   weight_decay = 0.0        # optional; defaults to optim.weight_decay
+//   frozen = false            # never updated
+//   frozen_until_step = 0     # not updated while step < N (its first update is step N's)
+//
+// Determinism: the global norm is a serial sum in double in arena order, the update an
+// elementwise function of (p, g, m, v, scalars); the result depends on nothing else.
+#pragma once
+
+#include <cstdint>
+#include <optional>
+#include <span>
+#include <string>
+#include <vector>
+
+#include "model/arena.h"
+
+namespace covar {
+
+class ConfigNode;
+
+struct ParamGroupConfig {
+  std::string pattern;
+  double lr_mult = 1.0;
+  std::optional<double> weight_decay;  // absent: the optimizer's weight_decay
+  bool frozen = false;
+  int64_t frozen_until_step = 0;
+};
+
+struct OptimConfig {
+  double lr = 1e-4;
+  double beta1 = 0.9, beta2 = 0.999;
+  double eps = 1e-8;
+  double weight_decay = 0.01;
+  double grad_clip = 0.0;
+  std::vector<ParamGroupConfig> groups;
+};
+
+void read_config(const ConfigNode& n, OptimConfig& c);
+
+// What one step did.
+struct StepReport {
+  bool applied = false;     // false: skipped (non-finite gradient), nothing changed
+  double grad_norm = 0.0;   // global L2 norm of the trainable gradients before clipping
+  double clip_scale = 1.0;  // factor applied to the gradients (1 = not clipped)
+  double lr = 0.0;          // the base LR used (before group multipliers)
+};
+
+class AdamW {
+ public:
+  // entries: the arena's tensor table; size: the arena's flat size (with padding).
+  AdamW(OptimConfig config, const std::vector<TensorEntry>& entries, size_t size);
+  AdamW(OptimConfig config, const ParamArena<float>& arena)
+      : AdamW(std::move(config), arena.entries(), arena.size()) {}
+
+  // One update at global step `step` (updates already applied, 0-based) with base LR `lr`
+  // (config.lr times the schedule's factor). grads are read, never modified: clipping scales
+  // them inside the update. A NaN/Inf in any trainable gradient skips the whole step: params
+  // and moments stay as they were, skipped_steps() grows and a warning is logged.
+  StepReport step(std::span<float> params, std::span<const float> grads, double lr, int64_t step);
+  StepReport step(ParamArena<float>& arena, double lr, int64_t step) {
+    return this->step(arena.params(), arena.grads(), lr, step);
+  }
+
+  // Group index for each tensor (-1 = the default group), and whether it trains at `step`.
+  int group_of(size_t tensor) const { return group_[tensor]; }
+  bool trainable(size_t tensor, int64_t step) const;
+  // One line per group: pattern, lr_mult, weight_decay, frozen, number of tensors / params.
+  std::vector<std::string> describe() const;
+
+  // Saved state (checkpoints/): moments, per-tensor update counts (bias correction; a tensor
+  // frozen for N steps starts its own count at 0 like a PyTorch param without state) and the
+  // number of skipped steps.
+  std::span<float> exp_avg() { return m_; }
+  std::span<const float> exp_avg() const { return m_; }
+  std::span<float> exp_avg_sq() { return v_; }
+  std::span<const float> exp_avg_sq() const { return v_; }
+  std::vector<int64_t>& tensor_steps() { return tensor_steps_; }
+  const std::vector<int64_t>& tensor_steps() const { return tensor_steps_; }
+  int64_t skipped_steps() const { return skipped_; }
+  void set_skipped_steps(int64_t n) { skipped_ = n; }
+
+  const OptimConfig& config() const { return config_; }
+  const std::vector<TensorEntry>& entries() const { return entries_; }
+
+ private:
+  OptimConfig config_;
+  std::vector<TensorEntry> entries_;
+  std::vector<int> group_;  // per tensor
+  std::vector<float> m_, v_;  // same layout as params
+  std::vector<int64_t> tensor_steps_;
+  int64_t skipped_ = 0;
+};
+
+// Global L2 norm of grads over the given entries, as a serial sum of squares in double in entry
+// order (fixed order: bitwise reproducible). Non-finite when any element is NaN or Inf.
+double global_grad_norm(const std::vector<TensorEntry>& entries, std::span<const float> grads,
+                        const std::vector<bool>* include = nullptr);
+
+}  // namespace covar

@@ -1,0 +1,45 @@
+// Exponential moving average of the parameters (a flat buffer in the arena's layout).
+//
+//   [ema]
+//   enabled = true
+//   decay = 0.9999
+//   start_step = 0    # until the step counter passes start_step, the EMA copies the weights
+//
+// update(params, step) is called after an applied update with step = updates now applied
+// (1 after the first update): step <= start_step copies, later steps do
+// ema = decay * ema + (1 - decay) * params. A skipped (non-finite) step does not call it.
+#pragma once
+
+#include <cstdint>
+#include <span>
+#include <vector>
+
+namespace covar {
+
+class ConfigNode;
+
+struct EmaConfig {
+  bool enabled = true;
+  double decay = 0.9999;
+  int64_t start_step = 0;
+};
+
+void read_config(const ConfigNode& n, EmaConfig& c);
+
+class Ema {
+ public:
+  Ema(EmaConfig config, std::span<const float> params)
+      : config_(config), weights_(params.begin(), params.end()) {}
+
+  void update(std::span<const float> params, int64_t step);
+
+  std::span<float> weights() { return weights_; }
+  std::span<const float> weights() const { return weights_; }
+  const EmaConfig& config() const { return config_; }
+
+ private:
+  EmaConfig config_;
+  std::vector<float> weights_;
+};
+
+}  // namespace covar
