@@ -115,9 +115,9 @@ struct Reader<std::vector<E>> {
 
 template <class T>
 bool ConfigNode::read(std::string_view key, T& out) const {
+  used_->insert(std::string(key));  // known, present or not: "did you mean" draws on these
   const toml::node* n = node(key);
   if (!n) return false;
-  used_->insert(std::string(key));
   if (!Reader<T>::get(*n, out))
     fail(key, fmt::format("expected {}, got {}", Reader<T>::kWant, type_name(*n)));
   return true;
@@ -208,8 +208,8 @@ std::string nearest(std::string_view key, const std::vector<std::string>& candid
     const size_t d = edit_distance(key, c);
     if (d < best_d) best_d = d, best = c;
   }
-  // Close means at most a third of the key's letters differ (and at least one may).
-  return best_d <= std::max<size_t>(1, key.size() / 3) ? best : std::string();
+  // Close: at most two edits, or a third of the key for long keys (a swap is two edits).
+  return best_d <= std::max<size_t>(2, key.size() / 3) ? best : std::string();
 }
 
 #define COVAR_INSTANTIATE(T)                                                      \

@@ -1,1 +1,2 @@
 covar_test(test_layers test_layers.cpp)
+covar_test(test_determinism test_determinism.cpp)

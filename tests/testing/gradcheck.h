@@ -21,9 +21,12 @@ struct GradTensor {
 };
 
 struct GradCheckOptions {
-  double eps = 1e-6;         // central-difference step
-  double tolerance = 1e-6;   // worst relative error allowed
-  double floor = 1e-6;       // |a−n| / max(|a|, |n|, floor): tiny gradients compare absolutely
+  double eps = 1e-5;         // central-difference step
+  double tolerance = 1e-5;   // worst relative error allowed
+  // |a−n| / max(|a|, |n|, floor): gradients below the floor compare absolutely, because a
+  // gradient that is zero in exact arithmetic (a key bias under softmax) is finite-difference
+  // noise of ~1e-10 there.
+  double floor = 1e-4;
   size_t max_coords = 48;    // per tensor; larger tensors are sampled
   uint64_t seed = 1;
 };

@@ -1,0 +1,133 @@
+// Micro-benchmarks of the numerical core at the `bench` model's sizes (DESIGN §2: C=128,
+// 4 heads, F=8, 32×32 pixels, p=4 → 64 tokens per frame, T=16, B=8), each against the machine's
+// single-GEMM peak measured by the same harness. Arg = threads.
+//
+//   ./build/bench/bench_core --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
+#include <benchmark/benchmark.h>
+
+#include <vector>
+
+#include "core/parallel.h"
+#include "core/rng.h"
+#include "model/attention.h"
+#include "model/gemm.h"
+#include "model/layers.h"
+
+namespace covar {
+namespace {
+
+std::vector<float> randf(size_t n, uint64_t seed) {
+  const CounterRng rng(seed, RngStream::kTest, 0, 0, 0);
+  std::vector<float> v(n);
+  for (size_t i = 0; i < n; ++i) v[i] = float(2 * rng.uniform(i) - 1);
+  return v;
+}
+
+void report_flops(benchmark::State& state, double flops_per_iter) {
+  state.counters["GFLOP/s"] =
+      benchmark::Counter(flops_per_iter, benchmark::Counter::kIsIterationInvariantRate,
+                         benchmark::Counter::kIs1000);
+}
+
+// The peak: one large square SGEMM through Eigen directly (single product, Eigen's own
+// blocking), and the same through covar's tiled gemm.
+void BM_GemmPeakEigen(benchmark::State& state) {
+  const int n = 1024;
+  set_num_threads(1);
+  Eigen::setNbThreads(1);
+  MatR<float> A = MatR<float>::Random(n, n), B = MatR<float>::Random(n, n), C(n, n);
+  for (auto _ : state) {
+    C.noalias() = A * B;
+    benchmark::DoNotOptimize(C.data());
+  }
+  report_flops(state, 2.0 * n * n * n);
+}
+BENCHMARK(BM_GemmPeakEigen)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+void BM_GemmCovar(benchmark::State& state) {
+  const int n = int(state.range(1));
+  set_num_threads(int(state.range(0)));
+  const auto A = randf(size_t(n) * n, 1), B = randf(size_t(n) * n, 2);
+  std::vector<float> C(size_t(n) * n);
+  for (auto _ : state) {
+    gemm(false, false, n, n, n, A.data(), B.data(), C.data(), false);
+    benchmark::DoNotOptimize(C.data());
+  }
+  report_flops(state, 2.0 * n * n * n);
+  set_num_threads(1);
+}
+BENCHMARK(BM_GemmCovar)->Args({1, 1024})->Args({2, 1024})->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// Linear layers of a bench block: rows = B·F·S = 8·8·64 = 4096 tokens.
+// {threads, in, out}: qkv 128→384, MLP up 128→512, MLP down 512→128. Forward + backward.
+void BM_LinearBench(benchmark::State& state) {
+  set_num_threads(int(state.range(0)));
+  const int in = int(state.range(1)), out = int(state.range(2));
+  const int64_t rows = 4096;
+  ParamArena<float> a;
+  Linear<float> lin;
+  lin.init(a, "fc", in, out);
+  a.allocate();
+  const auto x = randf(rows * in, 3), dy = randf(rows * out, 4);
+  std::vector<float> y(rows * out), dx(rows * in);
+  for (auto _ : state) {
+    lin.forward(x.data(), y.data(), rows);
+    lin.backward(x.data(), dy.data(), dx.data(), rows);
+    benchmark::DoNotOptimize(dx.data());
+  }
+  report_flops(state, 3 * 2.0 * rows * in * out);
+  set_num_threads(1);
+}
+BENCHMARK(BM_LinearBench)
+    ->Args({1, 128, 384})->Args({2, 128, 384})
+    ->Args({1, 128, 512})->Args({2, 128, 512})
+    ->Args({1, 512, 128})->Args({2, 512, 128})
+    ->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// SDPA forward + backward at bench sizes, heads 4 × D 32. Arg {threads, kind}:
+// kind 0 spatial (64 groups of 64 tokens), 1 temporal (512 groups of 8 strided tokens),
+// 2 joint bridge attention (8 groups of 512 video + 16 action tokens).
+void BM_AttentionBench(benchmark::State& state) {
+  set_num_threads(int(state.range(0)));
+  const int kind = int(state.range(1));
+  const int B = 8, F = 8, S = 64, heads = 4, D = 32, C = heads * D;
+  SdpaShape s;
+  int64_t rows = 0;
+  if (kind == 0) {
+    s.q = s.kv = TokenGroups{B * F, 1, S, 0, 1, S};
+    rows = int64_t(B) * F * S;
+    state.SetLabel("spatial");
+  } else if (kind == 1) {
+    s.q = s.kv = TokenGroups{B, S, F * S, 1, S, F};
+    rows = int64_t(B) * F * S;
+    state.SetLabel("temporal");
+  } else {
+    s.q = s.kv = TokenGroups::contiguous(B, F * S + 16);
+    rows = int64_t(B) * (F * S + 16);
+    state.SetLabel("joint");
+  }
+  s.heads = heads;
+  s.head_dim = D;
+  s.ldq = s.ldk = s.ldv = s.ldo = C;
+  const auto q = randf(rows * C, 5), k = randf(rows * C, 6), v = randf(rows * C, 7),
+             dout = randf(rows * C, 8);
+  std::vector<float> o(rows * C), dq(rows * C), dk(rows * C), dv(rows * C);
+  Buf<float> probs;
+  for (auto _ : state) {
+    sdpa_forward(s, q.data(), k.data(), v.data(), nullptr, o.data(), probs);
+    sdpa_backward(s, q.data(), k.data(), v.data(), probs, dout.data(), dq.data(), dk.data(),
+                  dv.data());
+    benchmark::DoNotOptimize(dq.data());
+  }
+  const double per_group_head = double(s.q.len) * s.kv.len * D;
+  report_flops(state, (4.0 + 8.0) * per_group_head * heads * s.q.groups());
+  set_num_threads(1);
+}
+BENCHMARK(BM_AttentionBench)
+    ->Args({1, 0})->Args({2, 0})->Args({1, 1})->Args({2, 1})->Args({1, 2})->Args({2, 2})
+    ->Unit(benchmark::kMillisecond)->UseRealTime();
+
+}  // namespace
+}  // namespace covar
+
+BENCHMARK_MAIN();

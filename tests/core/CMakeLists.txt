@@ -1,0 +1,1 @@
+covar_test(test_core test_core.cpp)

@@ -1,0 +1,132 @@
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <cmath>
+#include <set>
+#include <vector>
+
+#include "core/config.h"
+#include "core/error.h"
+#include "core/parallel.h"
+#include "core/rng.h"
+
+namespace covar {
+namespace {
+
+TEST(Rng, PhiloxKnownAnswer) {
+  // Random123's known-answer vectors for Philox4x32-10.
+  const auto zero = philox4x32({0, 0, 0, 0}, {0, 0});
+  EXPECT_EQ(zero[0], 0x6627e8d5u);
+  EXPECT_EQ(zero[1], 0xe169c58du);
+  EXPECT_EQ(zero[2], 0xbc57ac4cu);
+  EXPECT_EQ(zero[3], 0x9b00dbd8u);
+  const auto pi =
+      philox4x32({0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344}, {0xa4093822, 0x299f31d0});
+  EXPECT_EQ(pi[0], 0xd16cfe09u);
+  EXPECT_EQ(pi[1], 0x94fdccebu);
+  EXPECT_EQ(pi[2], 0x5001e420u);
+  EXPECT_EQ(pi[3], 0x24126ea1u);
+}
+
+TEST(Rng, PureFunctionOfKey) {
+  const CounterRng a(7, RngStream::kNoise, 1, 100, 3), b(7, RngStream::kNoise, 1, 100, 3);
+  for (uint64_t i = 0; i < 100; ++i) EXPECT_EQ(a.draw(i), b.draw(i));
+  // Any change of seed, stream, stage, step or sample changes the sequence.
+  const CounterRng others[] = {{8, RngStream::kNoise, 1, 100, 3}, {7, RngStream::kTimestep, 1, 100, 3},
+                               {7, RngStream::kNoise, 2, 100, 3}, {7, RngStream::kNoise, 1, 101, 3},
+                               {7, RngStream::kNoise, 1, 100, 4}};
+  for (const auto& o : others) {
+    int same = 0;
+    for (uint64_t i = 0; i < 64; ++i) same += o.draw(i) == a.draw(i);
+    EXPECT_LT(same, 2);
+  }
+}
+
+TEST(Rng, UniformAndNormalMoments) {
+  const CounterRng r(1, RngStream::kTest, 0, 0, 0);
+  const int n = 200000;
+  double su = 0, sn = 0, sn2 = 0;
+  for (int i = 0; i < n; ++i) {
+    const double u = r.uniform(i);
+    ASSERT_GT(u, 0.0);
+    ASSERT_LT(u, 1.0);
+    su += u;
+    const double z = r.normal(i);
+    sn += z;
+    sn2 += z * z;
+  }
+  EXPECT_NEAR(su / n, 0.5, 0.005);
+  EXPECT_NEAR(sn / n, 0.0, 0.01);
+  EXPECT_NEAR(sn2 / n, 1.0, 0.015);
+}
+
+TEST(Parallel, EveryIndexOnceForAnyThreadCount) {
+  for (int threads : {1, 2, 3}) {
+    set_num_threads(threads);
+    std::vector<std::atomic<int>> hits(1000);
+    parallel_for(1000, [&](int i) { hits[i]++; });
+    for (auto& h : hits) EXPECT_EQ(h.load(), 1);
+    // Nested calls run inline and still cover everything.
+    std::atomic<int> total{0};
+    parallel_for(10, [&](int) { parallel_for(10, [&](int) { total++; }); });
+    EXPECT_EQ(total.load(), 100);
+  }
+  set_num_threads(1);
+  EXPECT_THROW(set_num_threads(0), Error);
+}
+
+toml::table parse(std::string_view text) { return toml::parse(text, std::string("test.toml")); }
+
+struct OptimConfig {
+  double lr = 1e-3;
+  int warmup = 0;
+  std::string kind = "cosine";
+};
+
+void read_config(const ConfigNode& n, OptimConfig& c) {
+  n.read_in_range("lr", c.lr, 0.0, 1.0);
+  n.read("warmup", c.warmup);
+  n.read_choice("kind", c.kind, {"constant", "cosine", "step"});
+  n.check_unknown();
+}
+
+TEST(Config, ReadsFieldsAndKeepsDefaults) {
+  const auto t = parse("[optim]\nlr = 0.01\n");
+  OptimConfig c;
+  read_config(ConfigNode(&t, "", "test.toml").child("optim"), c);
+  EXPECT_DOUBLE_EQ(c.lr, 0.01);
+  EXPECT_EQ(c.warmup, 0);
+  EXPECT_EQ(c.kind, "cosine");
+}
+
+std::string error_of(std::string_view text) {
+  const auto t = parse(text);
+  OptimConfig c;
+  try {
+    read_config(ConfigNode(&t, "", "test.toml").child("optim"), c);
+  } catch (const Error& e) {
+    return e.what();
+  }
+  return "";
+}
+
+TEST(Config, OneLineErrorsWithLocationAndNearestKey) {
+  EXPECT_EQ(error_of("[optim]\nlr = 0.01\nwarmpu = 3\n"),
+            "test.toml:3:1: unknown key 'optim.warmpu' (did you mean 'optim.warmup'?)");
+  EXPECT_EQ(error_of("[optim]\nwarmup = \"ten\"\n"),
+            "test.toml:2:10: key 'optim.warmup': expected an integer, got a string");
+  EXPECT_EQ(error_of("[optim]\nlr = 2.0\n"), "test.toml:2:6: key 'optim.lr': 2 is out of range [0, 1]");
+  EXPECT_EQ(error_of("[optim]\nkind = \"cosin\"\n"),
+            "test.toml:2:8: key 'optim.kind': 'cosin' is not one of constant, cosine, step (did "
+            "you mean 'cosine'?)");
+  EXPECT_EQ(error_of("[optim]\nbogus = 1\n"), "test.toml:2:1: unknown key 'optim.bogus'");
+}
+
+TEST(Config, EditDistance) {
+  EXPECT_EQ(edit_distance("kitten", "sitting"), 3u);
+  EXPECT_EQ(nearest("widht", {"width", "depth"}), "width");
+  EXPECT_EQ(nearest("zzzzz", {"width", "depth"}), "");
+}
+
+}  // namespace
+}  // namespace covar

@@ -1,0 +1,88 @@
+// Same inputs, same results, bit for bit: run to run with the same thread count, and across
+// thread counts (work is split by shape, never by threads).
+#include <gtest/gtest.h>
+
+#include <cstring>
+
+#include "core/parallel.h"
+#include "core/rng.h"
+#include "model/attention.h"
+#include "model/gemm.h"
+#include "model/layers.h"
+
+namespace covar {
+namespace {
+
+std::vector<float> randf(size_t n, uint64_t seed) {
+  const CounterRng rng(seed, RngStream::kTest, 0, 0, 0);
+  std::vector<float> v(n);
+  for (size_t i = 0; i < n; ++i) v[i] = float(2 * rng.uniform(i) - 1);
+  return v;
+}
+
+bool bitwise_equal(const std::vector<float>& a, const std::vector<float>& b) {
+  return a.size() == b.size() && std::memcmp(a.data(), b.data(), a.size() * sizeof(float)) == 0;
+}
+
+// Forward and backward through a joint attention and a linear layer at a size that is cut
+// into several tiles; returns outputs, input gradients and parameter gradients concatenated.
+std::vector<float> run_block(int threads) {
+  set_num_threads(threads);
+  ParamArena<float> a;
+  JointAttention<float> att;
+  Linear<float> fc;
+  const int C = 64, heads = 4, B = 3, na = 130, nb = 16;
+  att.init(a, "bridge", "video", "action", C, heads, true);
+  fc.init(a, "fc", C, 3 * C);
+  a.allocate();
+  const auto p = randf(a.size(), 1);
+  std::copy(p.begin(), p.end(), a.params().begin());
+  const auto xa = randf(size_t(B) * na * C, 2), xb = randf(size_t(B) * nb * C, 3);
+  std::vector<float> ya(xa.size()), yb(xb.size()), z(size_t(B) * na * 3 * C);
+  att.forward(xa.data(), xb.data(), B, na, nb, ya.data(), yb.data());
+  fc.forward(ya.data(), z.data(), int64_t(B) * na);
+  const auto dz = randf(z.size(), 4), dyb = randf(yb.size(), 5);
+  std::vector<float> dya(ya.size()), dxa(xa.size()), dxb(xb.size());
+  fc.backward(ya.data(), dz.data(), dya.data(), int64_t(B) * na);
+  att.backward(xa.data(), xb.data(), B, na, nb, dya.data(), dyb.data(), dxa.data(), dxb.data());
+  std::vector<float> out;
+  for (const auto* v : {&z, &yb, &dxa, &dxb}) out.insert(out.end(), v->begin(), v->end());
+  out.insert(out.end(), a.grads().begin(), a.grads().end());
+  set_num_threads(1);
+  return out;
+}
+
+TEST(Determinism, RunToRunSameThreads) {
+  const auto first = run_block(2), second = run_block(2);
+  EXPECT_TRUE(bitwise_equal(first, second));
+}
+
+TEST(Determinism, OneThreadEqualsTwoThreads) {
+  const auto one = run_block(1), two = run_block(2);
+  EXPECT_TRUE(bitwise_equal(one, two));
+}
+
+TEST(Determinism, TiledGemmIndependentOfThreads) {
+  const int M = 700, N = 530, K = 300;
+  const auto A = randf(size_t(M) * K, 6), B = randf(size_t(K) * N, 7);
+  std::vector<float> c1(size_t(M) * N), c2(c1.size()), c3(c1.size());
+  set_num_threads(1);
+  gemm(false, false, M, N, K, A.data(), B.data(), c1.data(), false);
+  set_num_threads(2);
+  gemm(false, false, M, N, K, A.data(), B.data(), c2.data(), false);
+  set_num_threads(3);
+  gemm(false, false, M, N, K, A.data(), B.data(), c3.data(), false);
+  set_num_threads(1);
+  EXPECT_TRUE(bitwise_equal(c1, c2));
+  EXPECT_TRUE(bitwise_equal(c1, c3));
+  // And the tiles really compute the product (spot check against a direct sum in double).
+  for (int i : {0, 311, 699})
+    for (int j : {0, 257, 529}) {
+      double s = 0;
+      for (int k = 0; k < K; ++k) s += double(A[size_t(i) * K + k]) * B[size_t(k) * N + j];
+      EXPECT_NEAR(c1[size_t(i) * N + j], s, 1e-3);
+    }
+}
+
+}  // namespace
+}  // namespace covar
