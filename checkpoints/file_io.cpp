@@ -1,0 +1,155 @@
+#include "checkpoints/file_io.h"
+
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+#include <xxhash.h>
+
+#include <cerrno>
+#include <cstdio>
+#include <cstring>
+
+#include "core/error.h"
+
+namespace covar {
+namespace fs = std::filesystem;
+
+namespace {
+
+std::string errno_text() { return std::strerror(errno); }
+
+class PosixSink : public FileSink {
+ public:
+  explicit PosixSink(fs::path path) : path_(std::move(path)) {
+    fd_ = ::open(path_.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+    if (fd_ < 0) fail("{}: cannot create: {}", path_.string(), errno_text());
+  }
+  ~PosixSink() override {
+    if (fd_ >= 0) ::close(fd_);
+  }
+  void write(const void* data, size_t n) override {
+    const char* p = static_cast<const char*>(data);
+    while (n > 0) {
+      const ssize_t w = ::write(fd_, p, std::min<size_t>(n, size_t(1) << 30));
+      if (w < 0 && errno == EINTR) continue;
+      if (w <= 0) fail("{}: write failed: {}", path_.string(), w < 0 ? errno_text() : "no progress");
+      p += w, n -= static_cast<size_t>(w);
+    }
+  }
+  void sync() override {
+    if (::fsync(fd_) != 0) fail("{}: fsync failed: {}", path_.string(), errno_text());
+  }
+  void close() override {
+    const int fd = fd_;
+    fd_ = -1;
+    if (fd >= 0 && ::close(fd) != 0) fail("{}: close failed: {}", path_.string(), errno_text());
+  }
+
+ private:
+  fs::path path_;
+  int fd_ = -1;
+};
+
+}  // namespace
+
+std::unique_ptr<FileSink> FileSystem::create(const fs::path& path) {
+  return std::make_unique<PosixSink>(path);
+}
+
+void FileSystem::make_dir(const fs::path& path) {
+  if (::mkdir(path.c_str(), 0755) != 0) fail("{}: cannot create directory: {}", path.string(), errno_text());
+}
+
+void FileSystem::sync_dir(const fs::path& path) {
+  const int fd = ::open(path.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (fd < 0) fail("{}: cannot open directory: {}", path.string(), errno_text());
+  const int rc = ::fsync(fd);
+  const int err = errno;
+  ::close(fd);
+  if (rc != 0) fail("{}: fsync of directory failed: {}", path.string(), std::strerror(err));
+}
+
+void FileSystem::rename(const fs::path& from, const fs::path& to) {
+  if (std::rename(from.c_str(), to.c_str()) != 0)
+    fail("cannot rename {} to {}: {}", from.string(), to.string(), errno_text());
+}
+
+FileSystem& default_file_system() {
+  static FileSystem fs;
+  return fs;
+}
+
+HashingSink::HashingSink(std::unique_ptr<FileSink> inner) : inner_(std::move(inner)) {
+  auto* s = XXH3_createState();
+  COVAR_ASSERT(s);
+  XXH3_64bits_reset(s);
+  state_ = s;
+}
+
+HashingSink::~HashingSink() { XXH3_freeState(static_cast<XXH3_state_t*>(state_)); }
+
+void HashingSink::write(const void* data, size_t n) {
+  inner_->write(data, n);
+  XXH3_64bits_update(static_cast<XXH3_state_t*>(state_), data, n);
+  size_ += n;
+}
+
+uint64_t HashingSink::hash() const { return XXH3_64bits_digest(static_cast<XXH3_state_t*>(state_)); }
+
+std::vector<uint8_t> read_file_bytes(const fs::path& path) {
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) fail("{}: cannot open: {}", path.string(), errno_text());
+  std::vector<uint8_t> out;
+  const off_t end = ::lseek(fd, 0, SEEK_END);
+  if (end > 0) out.reserve(static_cast<size_t>(end));
+  ::lseek(fd, 0, SEEK_SET);
+  size_t have = 0;
+  out.resize(end > 0 ? static_cast<size_t>(end) : 0);
+  for (;;) {
+    if (have == out.size()) out.resize(std::max<size_t>(out.size() * 2, 1 << 16));
+    const ssize_t r = ::read(fd, out.data() + have, out.size() - have);
+    if (r < 0 && errno == EINTR) continue;
+    if (r < 0) {
+      const int err = errno;
+      ::close(fd);
+      fail("{}: read failed: {}", path.string(), std::strerror(err));
+    }
+    if (r == 0) break;
+    have += static_cast<size_t>(r);
+  }
+  ::close(fd);
+  out.resize(have);
+  return out;
+}
+
+FileDigest digest_file(const fs::path& path) {
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) fail("{}: cannot open: {}", path.string(), errno_text());
+  XXH3_state_t* s = XXH3_createState();
+  XXH3_64bits_reset(s);
+  std::vector<char> buf(1 << 20);
+  FileDigest d;
+  for (;;) {
+    const ssize_t r = ::read(fd, buf.data(), buf.size());
+    if (r < 0 && errno == EINTR) continue;
+    if (r < 0) {
+      const int err = errno;
+      ::close(fd);
+      XXH3_freeState(s);
+      fail("{}: read failed: {}", path.string(), std::strerror(err));
+    }
+    if (r == 0) break;
+    XXH3_64bits_update(s, buf.data(), static_cast<size_t>(r));
+    d.size += static_cast<uint64_t>(r);
+  }
+  ::close(fd);
+  d.xxh3 = XXH3_64bits_digest(s);
+  XXH3_freeState(s);
+  return d;
+}
+
+uint64_t xxh3_64(const void* data, size_t n) { return XXH3_64bits(data, n); }
+
+std::string hex64(uint64_t v) { return fmt::format("{:016x}", v); }
+
+}  // namespace covar
