@@ -1,0 +1,93 @@
+#include <gtest/gtest.h>
+
+#include <map>
+#include <opencv2/core.hpp>
+
+#include "data/sim.h"
+
+namespace covar::data {
+namespace {
+
+// Acceptance: the scripted expert succeeds in >= 98% of 200 seeded episodes per task group.
+TEST(Sim, ExpertSucceedsPerTaskGroup) {
+  const Sim sim;
+  std::map<std::string, std::vector<const TaskSpec*>> groups;
+  for (const TaskSpec& t : all_tasks()) groups[group_name(t.group)].push_back(&t);
+  ASSERT_EQ(groups.size(), 5u);
+  for (const auto& [group, tasks] : groups) {
+    int ok = 0;
+    for (int e = 0; e < 200; ++e) {
+      const TaskSpec& task = *tasks[e % tasks.size()];
+      const Demo d = run_expert(sim, task, sim.reset(task, 1234, e, 0));
+      EXPECT_FALSE(Sim::success(task, d.states.front())) << task.name << " episode " << e;
+      ok += d.success;
+    }
+    EXPECT_GE(ok, 196) << group;
+    std::printf("expert %-8s %d/200\n", group.c_str(), ok);
+  }
+}
+
+TEST(Sim, ActionsStartWithInitialJointStateAndReplay) {
+  const Sim sim;
+  for (const TaskSpec& task : all_tasks()) {
+    const SimState start = sim.reset(task, 7, 3, 0);
+    const Demo d = run_expert(sim, task, start);
+    ASSERT_EQ(d.actions.size(), d.states.size());
+    for (int j = 0; j < sim.joints(); ++j) EXPECT_EQ(d.actions[0][j], start.q[j]);
+    // Replaying the actions from the start state reproduces the states exactly.
+    SimState s = start;
+    for (size_t t = 1; t < d.actions.size(); ++t) sim.step(s, d.actions[t]);
+    EXPECT_EQ(s.to_vector(), d.states.back().to_vector()) << task.name;
+    EXPECT_TRUE(Sim::success(task, s)) << task.name;
+  }
+}
+
+TEST(Sim, PureFunctionOfSeed) {
+  const Sim sim;
+  const TaskSpec& t = find_task("pick_red_block");
+  EXPECT_EQ(sim.reset(t, 5, 1, 0).to_vector(), sim.reset(t, 5, 1, 0).to_vector());
+  EXPECT_NE(sim.reset(t, 5, 1, 0).to_vector(), sim.reset(t, 6, 1, 0).to_vector());
+  EXPECT_NE(sim.reset(t, 5, 1, 0).to_vector(), sim.reset(t, 5, 2, 0).to_vector());
+  const SimState s = sim.reset(t, 5, 1, 0);
+  EXPECT_EQ(SimState::from_vector(s.to_vector(), 3).to_vector(), s.to_vector());
+}
+
+TEST(Sim, TasksHaveParaphrasesAndUnknownTaskFails) {
+  for (const TaskSpec& t : all_tasks()) {
+    EXPECT_GE(t.train_instructions.size() + t.eval_instructions.size(), 3u);
+    EXPECT_GE(t.eval_instructions.size(), 1u);
+  }
+  EXPECT_EQ(expand_tasks({"drawer"}).size(), 2u);
+  EXPECT_EQ(expand_tasks({"push"}).size(), 6u);
+  try {
+    find_task("open_drawr");
+    FAIL();
+  } catch (const std::exception& e) {
+    EXPECT_NE(std::string(e.what()).find("did you mean 'open_drawer'"), std::string::npos);
+  }
+}
+
+TEST(Sim, FiveJointArmStillWorks) {
+  SimConfig c;
+  c.joints = 5;
+  const Sim sim(c);
+  int ok = 0, n = 0;
+  for (const TaskSpec& task : all_tasks())
+    for (int e = 0; e < 4; ++e, ++n) ok += run_expert(sim, task, sim.reset(task, 9, e, 0)).success;
+  EXPECT_GE(ok, n - 1);
+}
+
+TEST(Sim, RendersAnyResolution) {
+  const Sim sim;
+  const SimState s = sim.reset(find_task("open_drawer"), 1, 0, 0);
+  for (auto [h, w] : {std::pair{64, 64}, {32, 48}, {200, 200}}) {
+    cv::Mat img;
+    sim.render(s, h, w, img);
+    EXPECT_EQ(img.rows, h);
+    EXPECT_EQ(img.cols, w);
+    EXPECT_EQ(img.type(), CV_8UC3);
+  }
+}
+
+}  // namespace
+}  // namespace covar::data
