@@ -1,0 +1,240 @@
+// covar's transport: the coordinator and worker ends of the DDS protocol (docs/protocol.md).
+// No DDS type appears here; comm/dds.h (internal) wraps the Cyclone C API.
+//
+// Threading: a CoordinatorLink or WorkerLink is used from one thread at a time (it is not
+// thread-safe; Cyclone's own threads do the network I/O). Calls that wait take a timeout and
+// block on a DDS waitset, never sleep. Sending calls block only while the reliable history is
+// full (a reader has not acknowledged), at most CommConfig::max_blocking_ms, then throw.
+//
+// Everything received is checked (run id, sender, step/version, shard, chunk index and count,
+// sizes, checksum); what fails is dropped and counted in counters().
+#pragma once
+
+#include <array>
+#include <chrono>
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <span>
+#include <string>
+#include <string_view>
+#include <vector>
+
+namespace covar {
+class ConfigNode;
+}
+
+namespace covar::comm {
+
+inline constexpr uint32_t kProtocolVersion = 1;
+inline constexpr size_t kLossSlots = 4;  // per-modality loss slots (the trainer names them)
+
+using Millis = std::chrono::milliseconds;
+
+struct CommConfig {
+  std::string run_id;      // [A-Za-z0-9_.-], 1..48 chars; names the partition, selects the domain
+  std::string join_token;  // workers must present it to be admitted
+  std::string dds_config;  // Cyclone XML file; empty: the built-in copy of configs/dds/loopback.xml
+  int lease_ms = 0;        // participant lease (failure detection); 0: as the XML says (1 s)
+  size_t chunk_bytes = size_t{1} << 20;  // bulk chunk size, 64 KiB..4 MiB, a multiple of 4
+  int max_blocking_ms = 10000;           // longest a write may block on a full reliable history
+  int domain_id = -1;                    // -1: derived from run_id (domain_for_run)
+  bool tune_malloc = true;  // process-wide mallopt so freed DDS buffers are reused, not re-faulted
+};
+// Reads the [dds] table: config, lease_ms, chunk_bytes, max_blocking_ms, domain_id, tune_malloc.
+void read_config(const ConfigNode& n, CommConfig& c);
+
+// Fails (covar::Error) with a one-line reason when run_id is not usable.
+void validate_run_id(std::string_view run_id);
+// The DDS domain of a run: 1 + FNV-1a(run_id) mod 100, so ports stay below the ephemeral range.
+uint32_t domain_for_run(std::string_view run_id);
+// The partition every topic of a run lives in: "covar.<run_id>".
+std::string partition_for_run(std::string_view run_id);
+// 32 hex digits from /dev/urandom.
+std::string make_join_token();
+// The XML a CommConfig resolves to (file or built-in, lease substituted).
+std::string resolve_dds_xml(const CommConfig& c);
+
+// Per-modality loss sums and counts of one shard; the coordinator adds them in shard order.
+struct LossStats {
+  std::array<double, kLossSlots> sum{};
+  std::array<double, kLossSlots> count{};
+  bool operator==(const LossStats&) const = default;
+};
+
+// What was dropped on receipt, by reason. A message counts once, under its first failed check.
+struct Counters {
+  uint64_t foreign_run = 0;     // run id is not ours
+  uint64_t unknown_sender = 0;  // not from an admitted worker (or not from its participant) /
+                                // not from our coordinator
+  uint64_t stale = 0;           // older step or parameter version than the current one
+  uint64_t future = 0;          // newer step than the one being collected
+  uint64_t duplicate = 0;       // a chunk or a shard already received
+  uint64_t unassigned = 0;      // a shard this worker was not assigned at this step
+  uint64_t malformed = 0;       // index out of range, wrong size, inconsistent header
+  uint64_t bad_checksum = 0;    // payload does not match its checksum
+  uint64_t joins_refused = 0;   // wrong token or protocol version
+  uint64_t total() const {
+    return foreign_run + unknown_sender + stale + future + duplicate + unassigned + malformed + bad_checksum;
+  }
+};
+
+enum class ControlKind : uint32_t { stop, shutdown, checkpoint };
+
+struct WorkerInfo {
+  uint32_t worker_id = 0;
+  std::string host;
+  int64_t pid = 0;
+  uint32_t threads = 0;
+};
+
+// A complete, verified shard gradient. grad points into the link's buffers and stays valid until
+// the next begin_step().
+struct ShardGradient {
+  uint64_t step = 0;
+  uint32_t shard = 0;
+  uint32_t worker_id = 0;
+  uint64_t param_version = 0;
+  std::span<const float> grad;
+  LossStats loss;
+};
+
+struct CoordinatorEvents {
+  std::vector<WorkerInfo> ready;      // workers that completed the ready handshake
+  std::vector<uint32_t> gone;         // workers lost (liveliness or clean exit)
+  std::vector<ShardGradient> shards;  // shards completed for the current step
+  bool empty() const { return ready.empty() && gone.empty() && shards.empty(); }
+};
+
+struct CoordinatorOptions {
+  size_t param_count = 0;   // floats in the parameter (and gradient) vector
+  uint32_t shard_count = 0; // micro-shards per step (S)
+  std::string config_text;  // sent to every admitted worker (JoinReply.config_text)
+};
+
+// The coordinator's end. Owns its DDS participant; gradient buffers (S × param_count floats)
+// are allocated and pre-faulted once, here.
+class CoordinatorLink {
+ public:
+  CoordinatorLink(const CommConfig& cfg, const CoordinatorOptions& opt);
+  ~CoordinatorLink();
+  CoordinatorLink(const CoordinatorLink&) = delete;
+  CoordinatorLink& operator=(const CoordinatorLink&) = delete;
+
+  // Processes joins, ready handshakes, liveliness and gradients until at least `min_workers`
+  // workers are ready or the timeout passes; returns the ready workers. Events are kept for the
+  // next poll().
+  std::vector<WorkerInfo> wait_for_workers(size_t min_workers, Millis timeout);
+  // Ready, live workers by id.
+  std::vector<WorkerInfo> workers() const;
+
+  // Sends parameter version `version` to every worker (chunked; blocks until handed to DDS).
+  // Publishing a version again is allowed (to bring a late worker up to date).
+  void publish_parameters(uint64_t version, std::span<const float> params);
+
+  // Starts collecting gradients for `step` (> every earlier step): forgets earlier partial and
+  // complete shards and all assignments. Spans from earlier polls become invalid.
+  void begin_step(uint64_t step);
+  // Assigns shards of the current step to a ready worker; only that worker's gradients for
+  // those shards are accepted. Assigning a shard again (to another worker, after one was lost)
+  // replaces the earlier assignment and discards its partial chunks (a complete shard stays).
+  // Returns false (and sends nothing) when the worker is not, or no longer, ready.
+  bool assign(uint32_t worker_id, uint32_t stage, uint64_t param_version, std::span<const uint32_t> shards);
+
+  // Waits up to timeout for something to happen, handles everything that arrived, returns the
+  // events (possibly empty on timeout). Returns as soon as there is at least one event.
+  CoordinatorEvents poll(Millis timeout);
+
+  // Control to every worker of the run.
+  void send_control(ControlKind kind, uint64_t step, std::string_view reason = {});
+
+  const Counters& counters() const;
+  uint32_t domain_id() const;
+  size_t chunk_floats() const;
+
+  struct Impl;
+  Impl& impl() { return *impl_; }  // for comm/inject.h (tests)
+
+ private:
+  std::unique_ptr<Impl> impl_;
+};
+
+struct WorkerOptions {
+  uint32_t threads = 1;
+  int32_t requested_id = -1;  // launcher-given id (covar train --workers N), -1: any
+};
+
+struct Admission {
+  uint32_t worker_id = 0;
+  size_t param_count = 0;
+  size_t chunk_floats = 0;
+  std::string config_text;
+};
+
+struct Assignment {
+  uint64_t step = 0;
+  uint32_t stage = 0;
+  uint64_t param_version = 0;
+  std::vector<uint32_t> shards;
+};
+
+struct Control {
+  ControlKind kind = ControlKind::stop;
+  uint64_t step = 0;
+  std::string reason;
+};
+
+struct WorkerEvent {
+  enum class Kind { none, assignment, control, coordinator_gone };
+  Kind kind = Kind::none;  // none: timed out
+  Assignment assignment;
+  Control control;
+};
+
+enum class ParamStatus {
+  complete,          // dest holds the requested version, bit for bit
+  superseded,        // a newer version arrived (and is being, or has been, assembled in dest)
+  timeout,
+  coordinator_gone,
+};
+
+// The worker's end. Owns its DDS participant.
+class WorkerLink {
+ public:
+  WorkerLink(const CommConfig& cfg, const WorkerOptions& opt);
+  ~WorkerLink();
+  WorkerLink(const WorkerLink&) = delete;
+  WorkerLink& operator=(const WorkerLink&) = delete;
+
+  // Finds the coordinator, sends Join (repeated until answered), then does the ready handshake.
+  // Throws covar::Error when refused (with the coordinator's reason) or on timeout.
+  Admission join(Millis timeout);
+
+  // The next assignment or control for this worker, or coordinator_gone (once), or none on
+  // timeout. Assignments of other workers are skipped silently.
+  WorkerEvent next(Millis timeout);
+
+  // Assembles parameter version `version` into dest (size = param_count). Pass the same buffer
+  // every time: a newer version that arrives while waiting is assembled into it and reported as
+  // superseded; asking again for that version then returns at once.
+  ParamStatus receive_parameters(uint64_t version, std::span<float> dest, Millis timeout);
+  // The newest version that is complete in the buffer last given, or -1.
+  int64_t parameters_version() const;
+
+  // Sends the gradient of one shard, chunked (blocks until handed to DDS; grad may be reused
+  // when it returns).
+  void send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
+                     const LossStats& loss);
+
+  bool coordinator_alive() const;
+  uint32_t worker_id() const;
+  const Counters& counters() const;
+
+  struct Impl;
+  Impl& impl() { return *impl_; }  // for comm/inject.h (tests)
+
+ private:
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace covar::comm

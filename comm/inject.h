@@ -1,0 +1,43 @@
+// Fault injection for tests: writes protocol messages with arbitrary (wrong) fields from an
+// existing link's participant, to check that receivers drop and count them. Not for production.
+#pragma once
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "comm/comm.h"
+
+namespace covar::comm::inject {
+
+struct GradChunkFields {
+  std::string run_id;
+  uint64_t step = 0;
+  uint32_t shard = 0;
+  uint32_t chunk = 0;
+  uint32_t chunk_count = 1;
+  uint32_t worker_id = 0;
+  uint64_t param_version = 0;
+  uint64_t total_floats = 0;
+  std::vector<float> payload;
+  bool corrupt_checksum = false;  // send a checksum that does not match the payload
+  LossStats loss;
+};
+void send_grad_chunk(WorkerLink& w, const GradChunkFields& f);
+
+struct ParamChunkFields {
+  std::string run_id;
+  uint64_t version = 0;
+  uint32_t chunk = 0;
+  uint32_t chunk_count = 1;
+  uint64_t total_floats = 0;
+  std::vector<float> payload;
+  bool corrupt_checksum = false;
+};
+void send_param_chunk(CoordinatorLink& c, const ParamChunkFields& f);
+
+// A Join with the given fields from w's participant (w need not have joined).
+void send_join(WorkerLink& w, const std::string& run_id, const std::string& token, uint32_t protocol_version,
+               uint64_t nonce);
+
+}  // namespace covar::comm::inject

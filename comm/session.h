@@ -1,0 +1,36 @@
+// What both ends of a run share: the run's domain and participant, its partition, its topics.
+// INTERNAL to comm/.
+#pragma once
+
+#include <chrono>
+#include <string>
+
+#include "comm/comm.h"
+#include "comm/dds.h"
+
+namespace covar::comm::detail {
+
+void tune_malloc_once();
+uint64_t checksum(const float* p, size_t n);
+inline size_t chunk_count_for(size_t total, size_t chunk_floats) {
+  return total == 0 ? 1 : (total + chunk_floats - 1) / chunk_floats;
+}
+
+struct Session {
+  explicit Session(const CommConfig& c);
+
+  CommConfig cfg;
+  uint32_t domain_id;
+  size_t chunk_floats;
+  dds::Domain domain;
+  dds::Entity publisher, subscriber;  // both in partition "covar.<run id>"
+  dds::Entity t_join, t_reply, t_ready, t_assign, t_params, t_grad, t_control;
+  dds::Qos qos;  // reliable, KEEP_ALL, max_blocking_time = cfg.max_blocking_ms
+
+  template <class T>
+  dds::Writer<T> writer(const dds::Entity& topic) { return dds::Writer<T>(publisher.get(), topic.get(), qos.get()); }
+  template <class T>
+  dds::Reader<T> reader(const dds::Entity& topic) { return dds::Reader<T>(subscriber.get(), topic.get(), qos.get()); }
+};
+
+}  // namespace covar::comm::detail

@@ -1,0 +1,104 @@
+// Run isolation and configuration: run id rules, domain and partition of a run, the DDS XML.
+#include <malloc.h>
+
+#include <cstdio>
+#include <fstream>
+#include <sstream>
+
+#include "comm/comm.h"
+#include "comm/session.h"
+#include "core/config.h"
+#include "core/error.h"
+
+namespace covar::comm {
+
+extern const char* const kLoopbackXml;  // generated from configs/dds/loopback.xml
+
+void read_config(const ConfigNode& n, CommConfig& c) {
+  n.read("config", c.dds_config);
+  n.read_in_range("lease_ms", c.lease_ms, 0, 600000);
+  uint64_t chunk = c.chunk_bytes;
+  if (n.read("chunk_bytes", chunk)) {
+    if (chunk < (64u << 10) || chunk > (4u << 20) || chunk % 4 != 0)
+      n.fail("chunk_bytes", "must be a multiple of 4 between 65536 and 4194304");
+    c.chunk_bytes = chunk;
+  }
+  n.read_in_range("max_blocking_ms", c.max_blocking_ms, 100, 600000);
+  n.read_in_range("domain_id", c.domain_id, -1, 230);
+  n.read("tune_malloc", c.tune_malloc);
+  n.check_unknown();
+}
+
+void validate_run_id(std::string_view run_id) {
+  if (run_id.empty() || run_id.size() > 48)
+    fail("run id '{}' must have 1 to 48 characters", run_id);
+  for (char ch : run_id) {
+    bool ok = (ch >= 'a' && ch <= 'z') || (ch >= 'A' && ch <= 'Z') || (ch >= '0' && ch <= '9') || ch == '_' ||
+              ch == '-' || ch == '.';
+    if (!ok) fail("run id '{}' may only contain letters, digits, '_', '-' and '.'", run_id);
+  }
+}
+
+uint32_t domain_for_run(std::string_view run_id) {
+  uint64_t h = 1469598103934665603ull;  // FNV-1a 64
+  for (unsigned char ch : run_id) {
+    h ^= ch;
+    h *= 1099511628211ull;
+  }
+  // Ports are 7410 + 250*domain + 2*index (+1); domain <= 100 keeps them below 32768.
+  return 1 + static_cast<uint32_t>(h % 100);
+}
+
+std::string partition_for_run(std::string_view run_id) { return "covar." + std::string(run_id); }
+
+std::string make_join_token() {
+  unsigned char b[16];
+  FILE* f = std::fopen("/dev/urandom", "rb");
+  if (!f || std::fread(b, 1, sizeof b, f) != sizeof b) {
+    if (f) std::fclose(f);
+    fail("cannot read /dev/urandom for a join token");
+  }
+  std::fclose(f);
+  std::string s;
+  for (unsigned char x : b) s += fmt::format("{:02x}", x);
+  return s;
+}
+
+std::string resolve_dds_xml(const CommConfig& c) {
+  std::string xml;
+  if (c.dds_config.empty()) {
+    xml = kLoopbackXml;
+  } else {
+    std::ifstream in(c.dds_config);
+    if (!in) fail("{}: cannot open DDS config (dds.config)", c.dds_config);
+    std::stringstream ss;
+    ss << in.rdbuf();
+    xml = ss.str();
+  }
+  if (c.lease_ms > 0) {
+    const std::string open = "<LeaseDuration>", close = "</LeaseDuration>";
+    auto a = xml.find(open);
+    auto b = a == std::string::npos ? a : xml.find(close, a);
+    if (b == std::string::npos)
+      fail("{}: dds.lease_ms is set but the DDS config has no <LeaseDuration> element",
+           c.dds_config.empty() ? "built-in loopback.xml" : c.dds_config);
+    xml.replace(a + open.size(), b - a - open.size(), fmt::format("{}ms", c.lease_ms));
+  }
+  return xml;
+}
+
+namespace detail {
+
+void tune_malloc_once() {
+  // DDS-NOTES: page faults dominate (~3.3 ms per fresh MiB). Keep MiB-sized blocks on the heap
+  // and never trim it, so serialisation buffers freed by one chunk are reused by the next.
+  static const bool done = [] {
+    mallopt(M_MMAP_THRESHOLD, 64 << 20);
+    mallopt(M_TRIM_THRESHOLD, 512 << 20);
+    return true;
+  }();
+  (void)done;
+}
+
+}  // namespace detail
+}  // namespace covar::comm

@@ -1,0 +1,355 @@
+// The worker's end of the protocol (docs/protocol.md).
+#include <unistd.h>
+
+#include <cstring>
+#include <random>
+
+#include "comm/links.h"
+#include "core/error.h"
+#include "core/log.h"
+
+namespace covar::comm {
+
+using detail::chunk_len;
+using Clock = dds::Clock;
+
+namespace {
+enum Attach : dds_attach_t { kReplyData = 1, kAssignData, kParamsData, kControlData, kStatus };
+
+uint64_t random_nonce() {
+  std::random_device rd;
+  uint64_t n = (uint64_t{rd()} << 32) ^ rd() ^ (static_cast<uint64_t>(getpid()) << 17);
+  return n ? n : 1;
+}
+
+std::string host_name() {
+  char buf[256] = {};
+  if (gethostname(buf, sizeof buf - 1) != 0) return "unknown";
+  return buf;
+}
+}  // namespace
+
+WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
+    : s(cfg),
+      opt(o),
+      nonce(random_nonce()),
+      join_w(s.writer<covar_wire_Join>(s.t_join)),
+      reply_r(s.reader<covar_wire_JoinReply>(s.t_reply)),
+      ready_w(s.writer<covar_wire_Ready>(s.t_ready)),
+      assign_r(s.reader<covar_wire_Assignment>(s.t_assign)),
+      params_r(s.reader<covar_wire_ParamChunk>(s.t_params)),
+      grad_w(s.writer<covar_wire_GradChunk>(s.t_grad)),
+      control_r(s.reader<covar_wire_Control>(s.t_control)),
+      ws(s.domain.participant()),
+      pscratch(detail::kMaxChunkFloats) {
+  ws.attach(reply_r.read_condition(), kReplyData);
+  ws.attach(assign_r.read_condition(), kAssignData);
+  ws.attach(params_r.read_condition(), kParamsData);
+  ws.attach(control_r.read_condition(), kControlData);
+  for (dds_entity_t e : {join_w.get(), reply_r.get(), ready_w.get(), assign_r.get(), params_r.get(), grad_w.get(),
+                         control_r.get()})
+    ws.attach(e, kStatus);
+}
+
+namespace {
+void clear_all(WorkerLink::Impl& m) {
+  for (dds_entity_t e : {m.join_w.get(), m.reply_r.get(), m.ready_w.get(), m.assign_r.get(), m.params_r.get(),
+                         m.grad_w.get(), m.control_r.get()})
+    detail::clear_status(e);
+}
+}  // namespace
+
+void WorkerLink::Impl::write_join() {
+  covar_wire_Join j{};
+  j.nonce = nonce;
+  dds::set_str(j.run_id, s.cfg.run_id);
+  dds::set_str(j.join_token, s.cfg.join_token);
+  j.protocol_version = kProtocolVersion;
+  dds::set_str(j.host, host_name());
+  j.pid = getpid();
+  j.threads = opt.threads;
+  j.requested_id = opt.requested_id;
+  join_w.write(j);
+}
+
+void WorkerLink::Impl::check_coordinator() {
+  if (!admitted || !coord_alive) return;
+  // Gone when its Control writer is no longer matched: at once on a clean exit, at lease expiry
+  // on a crash.
+  if (!control_r.matches_participant(coord)) {
+    coord_alive = false;
+    spdlog::warn("run {}: the coordinator is gone", s.cfg.run_id);
+  }
+}
+
+void WorkerLink::Impl::process_control_and_assignments() {
+  clear_all(*this);
+  dds_sample_info_t info;
+  {
+    detail::Scratch<covar_wire_Control> c;
+    while (control_r.take(c.s, info)) {
+      if (dds::get_str(c.s.run_id) != s.cfg.run_id) {
+        ++counters.foreign_run;
+        continue;
+      }
+      if (control_r.sender(info.publication_handle) != coord) {
+        ++counters.unknown_sender;
+        continue;
+      }
+      if (c.s.seq <= last_control_seq) {
+        ++counters.duplicate;
+        continue;
+      }
+      last_control_seq = c.s.seq;
+      WorkerEvent e;
+      e.kind = WorkerEvent::Kind::control;
+      e.control = Control{static_cast<ControlKind>(c.s.kind), c.s.step, std::string(dds::get_str(c.s.reason))};
+      pending.push_back(std::move(e));
+    }
+  }
+  {
+    detail::Scratch<covar_wire_Assignment> a;
+    while (assign_r.take(a.s, info)) {
+      if (dds::get_str(a.s.run_id) != s.cfg.run_id) {
+        ++counters.foreign_run;
+        continue;
+      }
+      if (a.s.worker_id != adm.worker_id) continue;  // another worker's
+      if (assign_r.sender(info.publication_handle) != coord) {
+        ++counters.unknown_sender;
+        continue;
+      }
+      if (any_step && a.s.step < last_step) {
+        ++counters.stale;
+        continue;
+      }
+      last_step = a.s.step;
+      any_step = true;
+      WorkerEvent e;
+      e.kind = WorkerEvent::Kind::assignment;
+      e.assignment.step = a.s.step;
+      e.assignment.stage = a.s.stage;
+      e.assignment.param_version = a.s.param_version;
+      e.assignment.shards.assign(a.s.shards._buffer, a.s.shards._buffer + a.s.shards._length);
+      pending.push_back(std::move(e));
+    }
+  }
+  check_coordinator();
+  if (admitted && !coord_alive && !coord_gone_reported) {
+    coord_gone_reported = true;
+    WorkerEvent e;
+    e.kind = WorkerEvent::Kind::coordinator_gone;
+    pending.push_back(std::move(e));
+  }
+}
+
+// Returns whether the chunk was used.
+bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c, const dds_sample_info_t& info) {
+  if (dds::get_str(c.run_id) != s.cfg.run_id) {
+    ++counters.foreign_run;
+    return false;
+  }
+  if (params_r.sender(info.publication_handle) != coord) {
+    ++counters.unknown_sender;
+    return false;
+  }
+  const size_t P = adm.param_count;
+  if (c.total_floats != P || c.chunk_count != chunks || c.chunk >= c.chunk_count ||
+      c.payload._length != chunk_len(c.chunk, P, s.chunk_floats)) {
+    ++counters.malformed;
+    return false;
+  }
+  if (detail::checksum(c.payload._buffer, c.payload._length) != c.checksum) {
+    ++counters.bad_checksum;
+    return false;
+  }
+  const auto v = static_cast<int64_t>(c.version);
+  if (v == complete_version) {
+    ++counters.duplicate;  // published again for a late worker; we have it
+    return false;
+  }
+  if (v < complete_version || v < asm_version) {
+    ++counters.stale;
+    return false;
+  }
+  if (v > asm_version) {  // a newer version: (re)start assembling it; dest no longer holds the old
+    asm_version = v;
+    complete_version = -1;
+    std::fill(have.begin(), have.end(), 0);
+    received = 0;
+  }
+  if (have[c.chunk]) {
+    ++counters.duplicate;
+    return false;
+  }
+  std::memcpy(dest + static_cast<size_t>(c.chunk) * s.chunk_floats, c.payload._buffer,
+              c.payload._length * sizeof(float));
+  have[c.chunk] = 1;
+  if (++received == chunks) {
+    complete_version = asm_version;
+    asm_version = -1;
+  }
+  return true;
+}
+
+// ---------------------------------------------------------------------------------------------
+
+WorkerLink::WorkerLink(const CommConfig& cfg, const WorkerOptions& opt) : impl_(std::make_unique<Impl>(cfg, opt)) {}
+WorkerLink::~WorkerLink() = default;
+
+Admission WorkerLink::join(Millis timeout) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(!m.admitted, "join() twice");
+  const auto deadline = Clock::now() + timeout;
+  const std::string& run = m.s.cfg.run_id;
+  auto timed_out = [&](const char* what) {
+    fail("run {}: {} within {} ms (is the coordinator running with this run id and DDS config? domain {})", run,
+         what, timeout.count(), m.s.domain_id);
+  };
+  // 1. A coordinator must be there to hear us.
+  while (!(m.join_w.matched_count() > 0 && m.reply_r.matched_count() > 0)) {
+    if (Clock::now() >= deadline) timed_out("no coordinator found");
+    m.ws.wait_until(deadline);
+    clear_all(m);
+  }
+  // 2. Join, repeated every second until answered (the coordinator answers repeats identically).
+  m.write_join();
+  auto resend = Clock::now() + std::chrono::seconds(1);
+  bool answered = false;
+  while (!answered) {
+    dds_sample_info_t info;
+    detail::Scratch<covar_wire_JoinReply> r;
+    while (m.reply_r.take(r.s, info)) {
+      if (r.s.nonce != m.nonce) continue;  // another worker's reply
+      if (dds::get_str(r.s.run_id) != run) {
+        ++m.counters.foreign_run;
+        continue;
+      }
+      if (!r.s.accepted)
+        fail("run {}: the coordinator refused this worker: {}", run, dds::get_str(r.s.reason));
+      m.coord = m.reply_r.sender(info.publication_handle);
+      if (m.coord.empty()) continue;
+      m.adm.worker_id = r.s.worker_id;
+      m.adm.param_count = r.s.param_count;
+      m.adm.chunk_floats = r.s.chunk_floats;
+      m.adm.config_text = r.s.config_text ? r.s.config_text : "";
+      if (r.s.chunk_floats != m.s.chunk_floats)
+        fail("run {}: the coordinator uses dds.chunk_bytes = {}, this worker {}; use the same DDS settings", run,
+             r.s.chunk_floats * 4, m.s.chunk_floats * 4);
+      answered = true;
+      break;
+    }
+    if (answered) break;
+    auto now = Clock::now();
+    if (now >= deadline) timed_out("no answer to Join");
+    if (now >= resend) {
+      m.write_join();
+      resend = now + std::chrono::seconds(1);
+    }
+    m.ws.wait_until(std::min(deadline, resend));
+    clear_all(m);
+  }
+  // 3. Ready handshake: every topic matched with the coordinator's participant, both ways as
+  //    far as we can see; the coordinator checks its side before it uses us.
+  auto matched = [&] {
+    return m.params_r.matches_participant(m.coord) && m.assign_r.matches_participant(m.coord) &&
+           m.control_r.matches_participant(m.coord) && m.grad_w.matches_participant(m.coord) &&
+           m.ready_w.matches_participant(m.coord);
+  };
+  while (!matched()) {
+    if (Clock::now() >= deadline) timed_out("the coordinator's topics did not match");
+    m.ws.wait_until(deadline);
+    clear_all(m);
+  }
+  covar_wire_Ready rd{};
+  rd.worker_id = m.adm.worker_id;
+  dds::set_str(rd.run_id, run);
+  rd.nonce = m.nonce;
+  m.ready_w.write(rd);
+  m.admitted = true;
+  m.coord_alive = true;
+  m.chunks = detail::chunk_count_for(m.adm.param_count, m.s.chunk_floats);
+  m.have.assign(m.chunks, 0);
+  spdlog::info("run {}: joined as worker {} (domain {})", run, m.adm.worker_id, m.s.domain_id);
+  return m.adm;
+}
+
+WorkerEvent WorkerLink::next(Millis timeout) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(m.admitted, "next() before join()");
+  const auto deadline = Clock::now() + timeout;
+  for (;;) {
+    m.process_control_and_assignments();
+    if (!m.pending.empty()) {
+      WorkerEvent e = std::move(m.pending.front());
+      m.pending.pop_front();
+      return e;
+    }
+    if (Clock::now() >= deadline) return {};
+    m.ws.wait_until(deadline);
+  }
+}
+
+ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> dest, Millis timeout) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(m.admitted, "receive_parameters() before join()");
+  COVAR_ASSERT(dest.size() == m.adm.param_count, "receive_parameters: {} floats, expected {}", dest.size(),
+               m.adm.param_count);
+  if (dest.data() != m.dest) {  // a different buffer: nothing of it is known
+    m.dest = dest.data();
+    m.asm_version = m.complete_version = -1;
+    std::fill(m.have.begin(), m.have.end(), 0);
+    m.received = 0;
+  }
+  const auto want = static_cast<int64_t>(version);
+  const auto deadline = Clock::now() + timeout;
+  dds_sample_info_t info;
+  for (;;) {
+    while (m.complete_version != want && m.asm_version <= want && m.params_r.take(m.pscratch.s, info))
+      m.process_param_chunk(m.pscratch.s, info);
+    if (m.complete_version == want) return ParamStatus::complete;
+    if (m.complete_version > want || m.asm_version > want) return ParamStatus::superseded;
+    m.check_coordinator();
+    if (!m.coord_alive) return ParamStatus::coordinator_gone;
+    if (Clock::now() >= deadline) return ParamStatus::timeout;
+    m.ws.wait_until(deadline);
+    clear_all(m);
+  }
+}
+
+int64_t WorkerLink::parameters_version() const { return impl_->complete_version; }
+
+void WorkerLink::send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
+                               const LossStats& loss) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(m.admitted, "send_gradient() before join()");
+  COVAR_ASSERT(grad.size() == m.adm.param_count, "send_gradient: {} floats, expected {}", grad.size(),
+               m.adm.param_count);
+  const size_t cf = m.s.chunk_floats;
+  covar_wire_GradChunk g{};
+  g.shard = shard;
+  dds::set_str(g.run_id, m.s.cfg.run_id);
+  g.step = step;
+  g.worker_id = m.adm.worker_id;
+  g.param_version = param_version;
+  g.chunk_count = static_cast<uint32_t>(m.chunks);
+  g.total_floats = grad.size();
+  std::copy(loss.sum.begin(), loss.sum.end(), g.loss_sum);
+  std::copy(loss.count.begin(), loss.count.end(), g.loss_count);
+  g.payload._release = false;
+  for (size_t i = 0; i < m.chunks; ++i) {
+    size_t n = chunk_len(i, grad.size(), cf);
+    const float* p = grad.data() + i * cf;
+    g.chunk = static_cast<uint32_t>(i);
+    g.checksum = detail::checksum(p, n);
+    g.payload._buffer = const_cast<float*>(p);  // serialised from the caller's memory
+    g.payload._length = g.payload._maximum = static_cast<uint32_t>(n);
+    m.grad_w.write(g);
+  }
+}
+
+bool WorkerLink::coordinator_alive() const { return impl_->coord_alive; }
+uint32_t WorkerLink::worker_id() const { return impl_->adm.worker_id; }
+const Counters& WorkerLink::counters() const { return impl_->counters; }
+
+}  // namespace covar::comm
