@@ -1,0 +1,300 @@
+// AdamW, groups, clipping, EMA and schedules against hand-computed values and definitions.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <limits>
+#include <toml++/toml.h>
+
+#include "core/config.h"
+#include "core/error.h"
+#include "optim/adamw.h"
+#include "optim/ema.h"
+#include "optim/glob.h"
+#include "optim/schedule.h"
+
+namespace covar {
+namespace {
+
+ParamArena<float> one_param(float value) {
+  ParamArena<float> a;
+  a.add("w", {1});
+  a.allocate();
+  a.params()[0] = value;
+  return a;
+}
+
+TEST(Glob, MatchesWholeNames) {
+  EXPECT_TRUE(glob_match("video.*", "video.blocks.3.attn.qkv.weight"));
+  EXPECT_TRUE(glob_match("*.bias", "action.head.bias"));
+  EXPECT_TRUE(glob_match("video.blocks.?.mlp.*", "video.blocks.3.mlp.fc1.weight"));
+  EXPECT_FALSE(glob_match("video.blocks.?.mlp.*", "video.blocks.12.mlp.fc1.weight"));
+  EXPECT_FALSE(glob_match("video", "video.x"));
+  EXPECT_FALSE(glob_match("*.bias", "bias.weight"));
+  EXPECT_TRUE(glob_match("*", ""));
+  EXPECT_TRUE(glob_match("a*b*c", "aXXbYYbc"));
+}
+
+TEST(AdamW, MatchesHandComputedSteps) {
+  // p0 = 1, lr 0.1, betas (0.9, 0.999), eps 1e-8, wd 0.01, grads 0.5, -1, 0.25. By hand:
+  //   t=1: p = 0.999 - 0.1 * 0.5 / (0.5 + 1e-8)                          = 0.899000002
+  //   t=2: m = -0.055, v = 0.00124975, m^ = -0.055/0.19, v^ = v/0.001999  -> 0.93471135424
+  //   t=3: m = -0.0245, v = 0.00131100025                                -> 0.94744570898
+  auto a = one_param(1.0f);
+  OptimConfig c;
+  c.lr = 0.1, c.weight_decay = 0.01, c.eps = 1e-8;
+  AdamW opt(c, a);
+  const float grads[] = {0.5f, -1.0f, 0.25f};
+  const double want_p[] = {0.899000002, 0.9347113542385653, 0.9474457089827375};
+  const double want_m[] = {0.05, -0.055, -0.0245};
+  const double want_v[] = {0.00025, 0.00124975, 0.00131100025};
+  for (int t = 0; t < 3; ++t) {
+    a.grads()[0] = grads[t];
+    const StepReport r = opt.step(a, c.lr, t);
+    EXPECT_TRUE(r.applied);
+    EXPECT_NEAR(a.params()[0], want_p[t], 1e-6) << "t=" << t + 1;
+    EXPECT_NEAR(opt.exp_avg()[0], want_m[t], 1e-8);
+    EXPECT_NEAR(opt.exp_avg_sq()[0], want_v[t], 1e-10);
+    EXPECT_EQ(opt.tensor_steps()[0], t + 1);
+  }
+}
+
+TEST(AdamW, EpsAndDecoupledWeightDecay) {
+  // Zero gradient: Adam's term is 0, so only the decoupled decay acts: p *= 1 - lr * wd.
+  auto a = one_param(2.0f);
+  OptimConfig c;
+  c.lr = 0.5, c.weight_decay = 0.1;
+  AdamW opt(c, a);
+  opt.step(a, c.lr, 0);
+  EXPECT_FLOAT_EQ(a.params()[0], 2.0f * (1.0f - 0.05f));
+  // Large eps: update = lr * m^ / (sqrt(v^) + eps) = 0.1 * 1 / (1 + 1) with g = 1.
+  auto b = one_param(0.0f);
+  OptimConfig d;
+  d.lr = 0.1, d.weight_decay = 0.0, d.eps = 1.0;
+  AdamW o2(d, b);
+  b.grads()[0] = 1.0f;
+  o2.step(b, d.lr, 0);
+  EXPECT_NEAR(b.params()[0], -0.05, 1e-7);
+}
+
+ParamArena<float> three_tensors() {
+  ParamArena<float> a;
+  a.add("video.a", {2});
+  a.add("video.b.bias", {2});
+  a.add("action.w", {2});
+  a.allocate();
+  for (auto& p : a.params()) p = 1.0f;
+  for (auto& g : a.grads()) g = 1.0f;
+  return a;
+}
+
+TEST(AdamW, GroupsFirstMatchWinsWithFreezingAndMultipliers) {
+  auto a = three_tensors();
+  OptimConfig c;
+  c.lr = 0.01, c.weight_decay = 0.0;
+  c.groups = {{.pattern = "*.bias", .lr_mult = 2.0},
+              {.pattern = "video.*", .lr_mult = 0.5, .frozen_until_step = 2},
+              {.pattern = "action.*", .frozen = true}};
+  AdamW opt(c, a);
+  EXPECT_EQ(opt.group_of(0), 1);
+  EXPECT_EQ(opt.group_of(1), 0);  // video.b.bias: "*.bias" comes first
+  EXPECT_EQ(opt.group_of(2), 2);
+  const float* va = a.param(0);
+  const float* vb = a.param(1);
+  const float* aw = a.param(2);
+  // With a constant gradient every Adam step moves by lr * lr_mult (bias-corrected m^/sqrt(v^) = 1).
+  for (int64_t s = 0; s < 4; ++s) opt.step(a, c.lr, s);
+  EXPECT_NEAR(vb[0], 1.0 - 4 * 0.02, 1e-6);
+  EXPECT_NEAR(va[0], 1.0 - 2 * 0.005, 1e-6);  // frozen at steps 0 and 1
+  EXPECT_EQ(aw[0], 1.0f);
+  EXPECT_EQ(opt.tensor_steps()[0], 2);  // its own count for bias correction
+  EXPECT_EQ(opt.tensor_steps()[2], 0);
+  EXPECT_EQ(opt.describe().size(), 4u);
+}
+
+TEST(AdamW, GlobalNormClippingByDefinition) {
+  ParamArena<float> a;
+  a.add("x", {2});
+  a.add("frozen", {1});
+  a.allocate();
+  a.grads()[0] = 3.0f, a.grads()[1] = 4.0f;
+  a.grads()[a.entry(1).offset] = 100.0f;  // frozen: not part of the norm
+  OptimConfig c;
+  c.lr = 0.1, c.weight_decay = 0.0, c.eps = 1.0, c.grad_clip = 1.0;
+  c.groups = {{.pattern = "frozen", .frozen = true}};
+  AdamW opt(c, a);
+  const StepReport r = opt.step(a, c.lr, 0);
+  EXPECT_DOUBLE_EQ(r.grad_norm, 5.0);
+  EXPECT_DOUBLE_EQ(r.clip_scale, 1.0 / (5.0 + 1e-6));
+  // Same as an unclipped step on the scaled gradient (eps = 1 makes Adam scale-sensitive).
+  ParamArena<float> b;
+  b.add("x", {2});
+  b.allocate();
+  b.grads()[0] = static_cast<float>(3.0 * r.clip_scale), b.grads()[1] = static_cast<float>(4.0 * r.clip_scale);
+  OptimConfig d = c;
+  d.grad_clip = 0, d.groups.clear();
+  AdamW ob(d, b);
+  const StepReport rb = ob.step(b, d.lr, 0);
+  EXPECT_DOUBLE_EQ(rb.clip_scale, 1.0);
+  EXPECT_NEAR(a.params()[0], b.params()[0], 1e-7);
+  EXPECT_NEAR(a.params()[1], b.params()[1], 1e-7);
+  // Below the threshold nothing is scaled.
+  a.grads()[0] = 0.3f, a.grads()[1] = 0.4f;
+  EXPECT_DOUBLE_EQ(opt.step(a, c.lr, 1).clip_scale, 1.0);
+}
+
+TEST(AdamW, NonFiniteGradientSkipsTheStep) {
+  auto a = three_tensors();
+  OptimConfig c;
+  AdamW opt(c, a);
+  opt.step(a, c.lr, 0);
+  const std::vector<float> p(a.params().begin(), a.params().end());
+  const std::vector<float> m(opt.exp_avg().begin(), opt.exp_avg().end());
+  for (float bad : {std::numeric_limits<float>::quiet_NaN(), std::numeric_limits<float>::infinity()}) {
+    a.grad(1)[1] = bad;
+    const StepReport r = opt.step(a, c.lr, 1);
+    EXPECT_FALSE(r.applied);
+    EXPECT_FALSE(std::isfinite(r.grad_norm));
+    EXPECT_EQ(std::vector<float>(a.params().begin(), a.params().end()), p);
+    EXPECT_EQ(std::vector<float>(opt.exp_avg().begin(), opt.exp_avg().end()), m);
+  }
+  EXPECT_EQ(opt.skipped_steps(), 2);
+  EXPECT_EQ(opt.tensor_steps()[0], 1);
+}
+
+TEST(AdamW, GradNormIsSerialDoubleSum) {
+  ParamArena<float> a;
+  a.add("x", {1000});
+  a.allocate();
+  double want = 0;
+  for (int i = 0; i < 1000; ++i) {
+    a.grads()[i] = 1.0f / static_cast<float>(i + 1);
+    want += static_cast<double>(a.grads()[i]) * a.grads()[i];
+  }
+  EXPECT_EQ(global_grad_norm(a.entries(), a.grads()), std::sqrt(want));
+}
+
+TEST(Ema, CopiesUntilStartThenAverages) {
+  EmaConfig c{.enabled = true, .decay = 0.5, .start_step = 1};
+  std::vector<float> p = {2.0f};
+  Ema e(c, p);
+  p[0] = 4.0f;
+  e.update(p, 1);  // step <= start_step: copy
+  EXPECT_EQ(e.weights()[0], 4.0f);
+  p[0] = 8.0f;
+  e.update(p, 2);
+  EXPECT_EQ(e.weights()[0], 6.0f);  // 0.5 * 4 + 0.5 * 8
+  p[0] = 0.0f;
+  e.update(p, 3);
+  EXPECT_EQ(e.weights()[0], 3.0f);
+}
+
+TEST(Schedule, HandComputedValues) {
+  ScheduleConfig c;
+  EXPECT_EQ(lr_factor(c, 0), 1.0);
+  EXPECT_EQ(lr_factor(c, 12345), 1.0);
+
+  c = {.kind = "linear_warmup", .warmup_steps = 4};
+  EXPECT_DOUBLE_EQ(lr_factor(c, 0), 0.25);
+  EXPECT_DOUBLE_EQ(lr_factor(c, 2), 0.75);
+  EXPECT_DOUBLE_EQ(lr_factor(c, 3), 1.0);
+  EXPECT_DOUBLE_EQ(lr_factor(c, 100), 1.0);
+
+  c = {.kind = "cosine", .total_steps = 100, .final_frac = 0.0};
+  EXPECT_DOUBLE_EQ(lr_factor(c, 0), 1.0);
+  EXPECT_NEAR(lr_factor(c, 50), 0.5, 1e-15);
+  EXPECT_NEAR(lr_factor(c, 25), 0.5 * (1 + std::cos(M_PI / 4)), 1e-15);
+  EXPECT_NEAR(lr_factor(c, 100), 0.0, 1e-15);
+
+  c = {.kind = "warmup_cosine", .warmup_steps = 10, .total_steps = 110, .final_frac = 0.1};
+  EXPECT_DOUBLE_EQ(lr_factor(c, 0), 0.1);
+  EXPECT_DOUBLE_EQ(lr_factor(c, 4), 0.5);
+  EXPECT_DOUBLE_EQ(lr_factor(c, 9), 1.0);
+  EXPECT_DOUBLE_EQ(lr_factor(c, 10), 1.0);
+  EXPECT_NEAR(lr_factor(c, 60), 0.55, 1e-15);
+  EXPECT_NEAR(lr_factor(c, 110), 0.1, 1e-15);
+  EXPECT_NEAR(lr_factor(c, 500), 0.1, 1e-15);  // stays at the floor
+
+  c = {.kind = "step", .step_size = 10, .gamma = 0.5};
+  EXPECT_EQ(lr_factor(c, 9), 1.0);
+  EXPECT_EQ(lr_factor(c, 10), 0.5);
+  EXPECT_EQ(lr_factor(c, 25), 0.25);
+
+  c = {.kind = "multistep", .milestones = {5, 8}, .gamma = 0.1};
+  EXPECT_EQ(lr_factor(c, 4), 1.0);
+  EXPECT_DOUBLE_EQ(lr_factor(c, 5), 0.1);
+  EXPECT_DOUBLE_EQ(lr_factor(c, 8), 0.010000000000000002);  // 0.1^2
+}
+
+// Parses TOML text into a root node; the table must outlive the node.
+struct Toml {
+  explicit Toml(std::string_view text) : table(toml::parse(text)) {}
+  ConfigNode root() const { return ConfigNode(&table, "", "test.toml"); }
+  toml::table table;
+};
+
+TEST(Config, ReadsOptimEmaSchedule) {
+  Toml t(R"(
+[optim]
+lr = 3e-4
+betas = [0.8, 0.95]
+eps = 1e-6
+weight_decay = 0.05
+grad_clip = 1.0
+[[optim.groups]]
+pattern = "video.*"
+lr_mult = 0.1
+frozen_until_step = 100
+[[optim.groups]]
+pattern = "*.bias"
+weight_decay = 0.0
+[ema]
+decay = 0.999
+start_step = 10
+[schedule]
+kind = "warmup_cosine"
+warmup_steps = 10
+total_steps = 1000
+final_frac = 0.1
+)");
+  const ConfigNode root = t.root();
+  OptimConfig o;
+  read_config(root.child("optim"), o);
+  EXPECT_DOUBLE_EQ(o.lr, 3e-4);
+  EXPECT_DOUBLE_EQ(o.beta1, 0.8);
+  EXPECT_DOUBLE_EQ(o.beta2, 0.95);
+  ASSERT_EQ(o.groups.size(), 2u);
+  EXPECT_EQ(o.groups[0].frozen_until_step, 100);
+  EXPECT_FALSE(o.groups[0].weight_decay.has_value());
+  EXPECT_EQ(o.groups[1].weight_decay.value(), 0.0);
+  EmaConfig e;
+  read_config(root.child("ema"), e);
+  EXPECT_DOUBLE_EQ(e.decay, 0.999);
+  EXPECT_EQ(e.start_step, 10);
+  ScheduleConfig s;
+  read_config(root.child("schedule"), s);
+  EXPECT_EQ(s.kind, "warmup_cosine");
+  EXPECT_EQ(s.total_steps, 1000);
+}
+
+TEST(Config, RejectsBadKeysAndValues) {
+  auto expect_error = [](std::string_view text, const std::string& part, auto read) {
+    Toml t(text);
+    try {
+      read(t.root());
+      ADD_FAILURE() << "no error for " << text;
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find(part), std::string::npos) << e.what();
+    }
+  };
+  auto optim = [](const ConfigNode& r) { OptimConfig c; read_config(r.child("optim"), c); };
+  auto sched = [](const ConfigNode& r) { ScheduleConfig c; read_config(r.child("schedule"), c); };
+  expect_error("[optim]\nlrr = 1.0\n", "did you mean 'optim.lr'", optim);
+  expect_error("[optim]\nbetas = [0.9]\n", "expected 2 values", optim);
+  expect_error("[optim]\nbetas = [0.9, 1.0]\n", "out of range", optim);
+  expect_error("[[optim.groups]]\nlr_mult = 2.0\n", "pattern", optim);
+  expect_error("[schedule]\nkind = \"cosin\"\n", "did you mean 'cosine'", sched);
+  expect_error("[schedule]\nkind = \"cosine\"\n", "total_steps", sched);
+}
+
+}  // namespace
+}  // namespace covar
