@@ -127,7 +127,7 @@ void zero(Buf<T>& b, size_t n) {
 
 template <class T>
 void SelfAttention<T>::forward(const T* x, T* y, int64_t rows, const TokenGroups& groups,
-                               const int32_t* pos) {
+                               const int32_t* pos, const uint8_t* key_mask) {
   const int C = dim, D = dim / heads;
   qkv_out.resize(rows * 3 * C);
   T* qraw = qkv_out.data();
@@ -153,7 +153,7 @@ void SelfAttention<T>::forward(const T* x, T* y, int64_t rows, const TokenGroups
   }
   att.resize(rows * C);
   const SdpaShape s{groups, groups, heads, D, C, C, C, C};
-  sdpa_forward(s, qn.data(), kn.data(), vraw, nullptr, att.data(), probs);
+  sdpa_forward(s, qn.data(), kn.data(), vraw, key_mask, att.data(), probs);
   proj.forward(att.data(), y, rows);
 }
 
@@ -240,13 +240,14 @@ void CrossAttention<T>::backward(const T* x, int64_t rows_q, const T* ctx, int64
 
 template <class T>
 void JointAttention<T>::init(ParamArena<T>& a, const std::string& name, const std::string& sa,
-                             const std::string& sb, int d, int h, bool norm) {
+                             const std::string& sb, int d, int db, int h, bool norm) {
   COVAR_ASSERT(d % h == 0, "attention '{}': width {} not divisible by {} heads", name, d, h);
   dim = d;
+  dim_b = db;
   heads = h;
   qk_norm = norm;
   qkv_a.init(a, name + ".qkv_" + sa, d, 3 * d);
-  qkv_b.init(a, name + ".qkv_" + sb, d, 3 * d);
+  qkv_b.init(a, name + ".qkv_" + sb, db, 3 * d);
   if (norm) {
     q_norm_a.init(a, name + ".q_norm_" + sa, d / h);
     k_norm_a.init(a, name + ".k_norm_" + sa, d / h);
@@ -254,7 +255,7 @@ void JointAttention<T>::init(ParamArena<T>& a, const std::string& name, const st
     k_norm_b.init(a, name + ".k_norm_" + sb, d / h);
   }
   proj_a.init(a, name + ".proj_" + sa, d, d);
-  proj_b.init(a, name + ".proj_" + sb, d, d);
+  proj_b.init(a, name + ".proj_" + sb, d, db);
 }
 
 // Layout: qkv_ao = raw [q | k | v] of set A, each (B·na, C); qkv_bo the same for B.
@@ -267,7 +268,7 @@ void JointAttention<T>::forward(const T* xa, const T* xb, int batch, int na, int
   qkv_bo.resize(rb * 3 * C);
   for (int part = 0; part < 3; ++part) {
     qkv_a.forward_slice(part * C, C, xa, qkv_ao.data() + part * ra * C, ra, C, C);
-    qkv_b.forward_slice(part * C, C, xb, qkv_bo.data() + part * rb * C, rb, C, C);
+    qkv_b.forward_slice(part * C, C, xb, qkv_bo.data() + part * rb * C, rb, dim_b, C);
   }
   qcat.resize(batch * n * C);
   kcat.resize(batch * n * C);
@@ -309,7 +310,7 @@ void JointAttention<T>::forward(const T* xa, const T* xb, int batch, int na, int
   for (int b = 0; b < batch; ++b) {
     const int64_t oc = int64_t(b) * n;
     proj_a.forward(att.data() + oc * C, ya + int64_t(b) * na * C, na);
-    proj_b.forward(att.data() + (oc + na) * C, yb + int64_t(b) * nb * C, nb);
+    proj_b.forward(att.data() + (oc + na) * C, yb + int64_t(b) * nb * dim_b, nb);
   }
 }
 
@@ -323,7 +324,7 @@ void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, in
   for (int b = 0; b < batch; ++b) {
     const int64_t oc = int64_t(b) * n;
     proj_a.backward(att.data() + oc * C, dya + int64_t(b) * na * C, datt.data() + oc * C, na);
-    proj_b.backward(att.data() + (oc + na) * C, dyb + int64_t(b) * nb * C,
+    proj_b.backward(att.data() + (oc + na) * C, dyb + int64_t(b) * nb * dim_b,
                     datt.data() + (oc + na) * C, nb);
   }
   zero(dcat, 3 * batch * n * C);
@@ -367,7 +368,7 @@ void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, in
   }
   for (int part = 0; part < 3; ++part) {
     qkv_a.backward_slice(part * C, C, xa, dqkv_a.data() + part * ra * C, dxa, ra, C, C);
-    qkv_b.backward_slice(part * C, C, xb, dqkv_b.data() + part * rb * C, dxb, rb, C, C);
+    qkv_b.backward_slice(part * C, C, xb, dqkv_b.data() + part * rb * C, dxb, rb, dim_b, C);
   }
 }
 

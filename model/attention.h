@@ -61,8 +61,10 @@ struct SelfAttention {
   bool qk_norm = true;
 
   void init(ParamArena<T>& a, const std::string& name, int dim, int heads, bool qk_norm);
-  // x, y (rows, C). pos (rows) for rotary or null. y is overwritten.
-  void forward(const T* x, T* y, int64_t rows, const TokenGroups& groups, const int32_t* pos);
+  // x, y (rows, C). pos (rows) for rotary or null; key_mask (groups, len) or null. y is
+  // overwritten.
+  void forward(const T* x, T* y, int64_t rows, const TokenGroups& groups, const int32_t* pos,
+               const uint8_t* key_mask = nullptr);
   void backward(const T* x, const T* dy, T* dx, int64_t rows, const TokenGroups& groups,
                 const int32_t* pos);
 
@@ -88,17 +90,18 @@ struct CrossAttention {
 };
 
 // Joint attention over two token sets with separate projections (Bridge Attention). Per sample
-// b: set A has na tokens (rows b·na …), set B has nb; attention runs over their concatenation
-// [A_b; B_b]; outputs split back and pass through each set's own output projection.
+// b: set A has na tokens (rows b·na …) of width dim, set B has nb tokens of width dim_b;
+// both project to the attention width dim; attention runs over their concatenation [A_b; B_b];
+// outputs split back and pass through each set's own output projection (back to its width).
 template <class T>
 struct JointAttention {
   Linear<T> qkv_a, qkv_b, proj_a, proj_b;
   RMSNorm<T> q_norm_a, k_norm_a, q_norm_b, k_norm_b;
-  int dim = 0, heads = 1;
+  int dim = 0, dim_b = 0, heads = 1;
   bool qk_norm = true;
 
   void init(ParamArena<T>& a, const std::string& name, const std::string& suffix_a,
-            const std::string& suffix_b, int dim, int heads, bool qk_norm);
+            const std::string& suffix_b, int dim, int dim_b, int heads, bool qk_norm);
   void forward(const T* xa, const T* xb, int batch, int na, int nb, T* ya, T* yb);
   void backward(const T* xa, const T* xb, int batch, int na, int nb, const T* dya, const T* dyb,
                 T* dxa, T* dxb);

@@ -32,7 +32,7 @@ std::vector<float> run_block(int threads) {
   JointAttention<float> att;
   Linear<float> fc;
   const int C = 64, heads = 4, B = 3, na = 130, nb = 16;
-  att.init(a, "bridge", "video", "action", C, heads, true);
+  att.init(a, "bridge", "video", "action", C, C, heads, true);
   fc.init(a, "fc", C, 3 * C);
   a.allocate();
   const auto p = randf(a.size(), 1);

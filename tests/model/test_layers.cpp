@@ -419,11 +419,11 @@ TEST(GradCheck, CrossAttentionMasked) {
 TEST(GradCheck, JointAttention) {
   ParamArena<double> a;
   JointAttention<double> att;
-  const int C = 8, heads = 2, B = 2, na = 4, nb = 3;
-  att.init(a, "bridge", "video", "action", C, heads, true);
+  const int C = 8, Cb = 6, heads = 2, B = 2, na = 4, nb = 3;
+  att.init(a, "bridge", "video", "action", C, Cb, heads, true);
   a.allocate();
   auto tensors = arena_tensors(a, 46);
-  V xa = random_values(B * na * C, 47), dxa(xa.size()), xb = random_values(B * nb * C, 48),
+  V xa = random_values(B * na * C, 47), dxa(xa.size()), xb = random_values(B * nb * Cb, 48),
     dxb(xb.size()), ya(xa.size()), yb(xb.size());
   const V wa = random_values(ya.size(), 49), wb = random_values(yb.size(), 50);
   tensors.push_back({"x_video", xa.data(), dxa.data(), xa.size()});

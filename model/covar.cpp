@@ -1,0 +1,757 @@
+#include "model/covar.h"
+
+#include <cmath>
+#include <numbers>
+
+#include "core/error.h"
+#include "core/rng.h"
+
+namespace covar {
+
+// ---- config -----------------------------------------------------------------------------------
+
+void ModelConfig::validate() const {
+  auto need = [](bool ok, const char* key, const std::string& why) {
+    if (!ok) fail("model config: key '{}': {}", key, why);
+  };
+  need(height % patch == 0 && width % patch == 0, "model.patch",
+       fmt::format("{} does not divide the {}x{} grid", patch, height, width));
+  need(hidden % heads == 0, "model.heads", fmt::format("{} does not divide hidden {}", heads, hidden));
+  need((hidden / heads) % 2 == 0, "model.heads", "head width must be even (rotary pairs)");
+  need(action_hidden % action_heads == 0, "model.action_heads",
+       fmt::format("{} does not divide action_hidden {}", action_heads, action_hidden));
+  need(hidden % action_heads == 0 || coupling != "cross", "model.action_heads",
+       "must divide hidden for coupling = cross");
+  need(coupling != "self" || action_hidden == hidden, "model.coupling",
+       "'self' shares one Q/K/V, so action_hidden must equal hidden");
+  need(text.width % text.heads == 0, "model.text.heads", "must divide model.text.width");
+  need(frames >= 2, "model.frames", "needs the condition frame and at least one generated frame");
+  need(action_steps >= 2, "model.action_steps", "needs a0 and at least one generated step");
+  if (with_action && action_head == "unet") {
+    const int halvings = int(unet.dims.size()) - 1;
+    need(action_steps % (1 << halvings) == 0, "model.unet.dims",
+         fmt::format("{} levels need action_steps divisible by {}", unet.dims.size(), 1 << halvings));
+    for (int d : unet.dims)
+      need(d % std::min(unet.groups, d) == 0, "model.unet.groups", "must divide every UNet width");
+  }
+}
+
+void read_config(const ConfigNode& n, ModelConfig& c) {
+  n.read_in_range("frames", c.frames, 2, 4096);
+  n.read_in_range("channels", c.channels, 1, 64);
+  n.read_in_range("height", c.height, 1, 8192);
+  n.read_in_range("width", c.width, 1, 8192);
+  n.read_in_range("patch", c.patch, 1, 64);
+  n.read("latent_input", c.latent_input);
+  n.read_in_range("hidden", c.hidden, 2, 16384);
+  n.read_in_range("depth", c.depth, 1, 256);
+  n.read_in_range("heads", c.heads, 1, 256);
+  n.read_in_range("mlp_ratio", c.mlp_ratio, 0.25, 16.0);
+  n.read("qk_norm", c.qk_norm);
+  n.read_in_range("rope_theta", c.rope_theta, 1.0, 1e9);
+  n.read("with_action", c.with_action);
+  n.read_in_range("action_steps", c.action_steps, 2, 4096);
+  n.read_in_range("action_dim", c.action_dim, 1, 256);
+  n.read_in_range("action_hidden", c.action_hidden, 2, 16384);
+  n.read_in_range("action_heads", c.action_heads, 1, 256);
+  n.read_choice("coupling", c.coupling, {"bridge", "self", "cross", "none"});
+  n.read_choice("action_head", c.action_head, {"unet", "resnet"});
+  n.read_in_range("resnet_blocks", c.resnet_blocks, 1, 64);
+  n.read_in_range("freq_dim", c.freq_dim, 2, 4096);
+  const ConfigNode u = n.child("unet");
+  u.read("dims", c.unet.dims);
+  u.read_in_range("kernel", c.unet.kernel, 1, 15);
+  u.read_in_range("groups", c.unet.groups, 1, 256);
+  u.check_unknown();
+  if (c.unet.dims.empty()) u.fail("dims", "needs at least one level");
+  const ConfigNode t = n.child("text");
+  t.read_choice("encoder", c.text.encoder, {"learned", "precomputed"});
+  t.read_in_range("tokens", c.text.tokens, 1, 4096);
+  t.read_in_range("width", c.text.width, 2, 16384);
+  t.read_in_range("depth", c.text.depth, 0, 64);
+  t.read_in_range("heads", c.text.heads, 1, 256);
+  t.read_in_range("vocab_size", c.text.vocab_size, 3, 1 << 20);
+  t.read_in_range("mlp_ratio", c.text.mlp_ratio, 0.25, 16.0);
+  t.check_unknown();
+  n.check_unknown();
+  c.validate();
+}
+
+std::string component_of(const std::string& name) {
+  auto starts = [&](const char* p) { return name.rfind(p, 0) == 0; };
+  if (starts("text.")) return "text";
+  if (starts("video.")) return "video";
+  if (starts("bridge.")) return "coupling";
+  if (starts("head.")) return "head";
+  if (starts("refine.")) return "refine";
+  return "action";
+}
+
+// ---- implementation ---------------------------------------------------------------------------
+
+namespace {
+
+template <class T>
+void add_into(Buf<T>& dst, const T* src, int64_t n) {
+  for (int64_t i = 0; i < n; ++i) dst[i] += src[i];
+}
+
+// Fixed 2D sin-cos position embedding (S, C) over the patch grid (not a parameter).
+template <class T>
+Buf<T> spatial_pos_embed(int gh, int gw, int C) {
+  Buf<T> pe(int64_t(gh) * gw * C, T(0));
+  const int quarter = C / 4;
+  for (int y = 0; y < gh; ++y)
+    for (int x = 0; x < gw; ++x) {
+      T* row = pe.data() + (int64_t(y) * gw + x) * C;
+      for (int k = 0; k < quarter; ++k) {
+        const double f = std::pow(10000.0, -double(k) / quarter);
+        row[k] = T(std::sin(y * f));
+        row[quarter + k] = T(std::cos(y * f));
+        row[2 * quarter + k] = T(std::sin(x * f));
+        row[3 * quarter + k] = T(std::cos(x * f));
+      }
+    }
+  return pe;
+}
+
+}  // namespace
+
+template <class T>
+struct CovarModel<T>::Impl {
+  // One video block: spatial and temporal self-attention (sharing the msa modulation),
+  // cross-attention to text, MLP.
+  struct VideoBlock {
+    ModTable<T> table;
+    ModulatedNorm<T> n_spatial, n_temporal, n_mlp;
+    SelfAttention<T> attn_spatial, attn_temporal;
+    CrossAttention<T> cross_attn;
+    Mlp<T> mlp;
+    Buf<T> y_spatial, y_temporal, x_cross, y_cross, y_mlp;
+  };
+  struct ActionBlock {
+    ModTable<T> table;
+    ModulatedNorm<T> n_attn, n_mlp;
+    SelfAttention<T> attn;  // coupling "none" only
+    CrossAttention<T> cross_attn;
+    Mlp<T> mlp;
+    Buf<T> y_attn, x_cross, y_cross, y_mlp;
+  };
+  struct Coupling {
+    ModulatedNorm<T> n_video;  // video-side input, modulated by the video block's msa
+    JointAttention<T> joint;   // bridge
+    SelfAttention<T> shared;   // self
+    CrossAttention<T> video_from_action, action_from_video;  // cross
+    int gate_video = -1;       // (C), zero at init: the pretrained video path is unchanged
+    Buf<T> yv, ya, cat_in, cat_out;
+  };
+
+  const ModelConfig& cfg;
+  ParamArena<T>& arena;
+  TextEncoder<T> text;
+  // video
+  Linear<T> x_embedder;
+  Buf<T> pos_embed;
+  TimestepEmbedder<T> t_embedder;
+  Linear<T> t_block;
+  std::vector<VideoBlock> vblocks;
+  ModTable<T> v_final_table;
+  ModulatedNorm<T> v_final_norm;
+  Linear<T> v_final_linear;
+  // action
+  Linear<T> a_fc1, a_fc2, image_embedder;
+  int a_pos = -1;
+  TimestepEmbedder<T> a_t_embedder;
+  Linear<T> a_t_block;
+  std::vector<ActionBlock> ablocks;
+  std::vector<Coupling> couplings;
+  ModTable<T> a_final_table;
+  ModulatedNorm<T> a_final_norm;
+  UNet1d<T> unet;
+  ResNetHead<T> resnet;
+
+  // activations of the last forward
+  int B = 0;
+  std::vector<int32_t> v_mod_row, a_mod_row, zero_row, frame_pos;
+  Buf<T> tokens_in, xv, t2, temb2, temb2_act, tmod2, tt_final, dtmod2, dtemb2, dtt_final;
+  Buf<T> actions_in, a_pre, a_act, xa, atemb2, atemb2_act, atmod2, att_final, datmod2, datemb2,
+      datt_final;
+  Buf<T> ctx_a;                // coupling none: [text; image tokens] per sample
+  std::vector<uint8_t> mask_a;
+  Buf<T> image_tokens;         // (B, S, Ct)
+  Buf<T> head_in, head_out;    // (B, C_a, T) / (B, L, T) for the UNet; (B·T, ·) for ResNet
+
+  Impl(const ModelConfig& c, ParamArena<T>& a) : cfg(c), arena(a) {}
+
+  int S() const { return cfg.tokens_per_frame(); }
+  int64_t video_rows() const { return int64_t(B) * cfg.frames * S(); }
+  int64_t action_rows() const { return int64_t(B) * cfg.action_steps; }
+  TokenGroups spatial() const { return {int64_t(B) * cfg.frames, 1, S(), 0, 1, S()}; }
+  TokenGroups temporal() const {
+    return {B, S(), int64_t(cfg.frames) * S(), 1, S(), cfg.frames};
+  }
+
+  void build() {
+    const int C = cfg.hidden, Ca = cfg.action_hidden, Ct = cfg.text.width, P = cfg.patch_dim();
+    text.init(arena, "text", cfg.text);
+    x_embedder.init(arena, "video.x_embedder.proj", P, C);
+    pos_embed = spatial_pos_embed<T>(cfg.height / cfg.patch, cfg.width / cfg.patch, C);
+    t_embedder.init(arena, "video.t_embedder", C, cfg.freq_dim);
+    t_block.init(arena, "video.t_block.1", C, 6 * C);
+    vblocks.resize(cfg.depth);
+    for (int i = 0; i < cfg.depth; ++i) {
+      auto& b = vblocks[i];
+      const std::string p = "video.blocks." + std::to_string(i);
+      b.table.init(arena, p + ".scale_shift_table", 6, C);
+      b.n_spatial.init(C);
+      b.n_temporal.init(C);
+      b.n_mlp.init(C);
+      b.attn_spatial.init(arena, p + ".attn_spatial", C, cfg.heads, cfg.qk_norm);
+      b.attn_temporal.init(arena, p + ".attn_temporal", C, cfg.heads, cfg.qk_norm);
+      b.cross_attn.init(arena, p + ".cross_attn", C, Ct, cfg.heads);
+      b.mlp.init(arena, p + ".mlp", C, int(C * cfg.mlp_ratio), C);
+    }
+    v_final_table.init(arena, "video.final_layer.scale_shift_table", 2, C);
+    v_final_norm.init(C);
+    v_final_linear.init(arena, "video.final_layer.linear", C, P);
+    if (!cfg.with_action) return;
+
+    a_fc1.init(arena, "action.encoder.fc1", cfg.action_dim, Ca);
+    a_fc2.init(arena, "action.encoder.fc2", Ca, Ca);
+    a_pos = arena.add("action.pos_embed", {cfg.action_steps, Ca});
+    a_t_embedder.init(arena, "action.t_embedder", Ca, cfg.freq_dim);
+    a_t_block.init(arena, "action.t_block.1", Ca, 6 * Ca);
+    if (cfg.coupling == "none") image_embedder.init(arena, "action.image_embedder", P, Ct);
+    ablocks.resize(cfg.depth);
+    couplings.resize(cfg.coupling == "none" ? 0 : cfg.depth);
+    for (int i = 0; i < cfg.depth; ++i) {
+      auto& b = ablocks[i];
+      const std::string p = "action.blocks." + std::to_string(i);
+      b.table.init(arena, p + ".scale_shift_table", 6, Ca);
+      b.n_attn.init(Ca);
+      b.n_mlp.init(Ca);
+      if (cfg.coupling == "none") b.attn.init(arena, p + ".attn", Ca, cfg.action_heads, cfg.qk_norm);
+      b.cross_attn.init(arena, p + ".cross_attn", Ca, Ct, cfg.action_heads);
+      b.mlp.init(arena, p + ".mlp", Ca, int(Ca * cfg.mlp_ratio), Ca);
+      if (cfg.coupling == "none") continue;
+      auto& c = couplings[i];
+      const std::string q = "bridge." + std::to_string(i);
+      c.n_video.init(C);
+      if (cfg.coupling == "bridge")
+        c.joint.init(arena, q, "video", "action", C, Ca, cfg.heads, cfg.qk_norm);
+      else if (cfg.coupling == "self")
+        c.shared.init(arena, q + ".attn", C, cfg.heads, cfg.qk_norm);
+      else {
+        c.video_from_action.init(arena, q + ".video_from_action", C, Ca, cfg.heads);
+        c.action_from_video.init(arena, q + ".action_from_video", Ca, C, cfg.action_heads);
+      }
+      c.gate_video = arena.add(q + ".gate_video", {C});
+    }
+    a_final_table.init(arena, "action.final_layer.scale_shift_table", 2, Ca);
+    a_final_norm.init(Ca);
+    if (cfg.action_head == "unet")
+      unet.init(arena, "head.unet", Ca, cfg.action_dim, Ca, cfg.unet);
+    else
+      resnet.init(arena, "head.resnet", Ca, cfg.action_dim, cfg.resnet_blocks);
+  }
+
+  // The timestep path: temb2 (2B, C) for [t; 0], tmod2 (2B, 6C) = Linear(SiLU(temb2)).
+  void timestep_forward(TimestepEmbedder<T>& emb, Linear<T>& blk, const T* t, Buf<T>& temb,
+                        Buf<T>& temb_act, Buf<T>& tmod) {
+    const int C = emb.fc2.out;
+    Buf<T> tt(2 * B, T(0));
+    std::copy(t, t + B, tt.begin());
+    temb.resize(int64_t(2) * B * C);
+    emb.forward(tt.data(), temb.data(), 2 * B);
+    temb_act.resize(temb.size());
+    silu_forward(temb.data(), temb_act.data(), int64_t(temb.size()));
+    tmod.resize(int64_t(2) * B * 6 * C);
+    blk.forward(temb_act.data(), tmod.data(), 2 * B);
+  }
+  void timestep_backward(TimestepEmbedder<T>& emb, Linear<T>& blk, Buf<T>& temb, Buf<T>& temb_act,
+                         const Buf<T>& dtmod, Buf<T>& dtemb) {
+    Buf<T> dact(temb.size(), T(0));
+    blk.backward(temb_act.data(), dtmod.data(), dact.data(), 2 * B);
+    silu_backward(temb.data(), dact.data(), dtemb.data(), int64_t(temb.size()));
+    emb.backward(dtemb.data(), 2 * B);
+  }
+
+  // ---- video block pieces ----
+  void video_self_forward(VideoBlock& b, const int32_t* mod_row) {
+    const int64_t R = video_rows(), ld = b.table.ld();
+    b.n_spatial.forward(xv.data(), R, b.table.part(0), b.table.part(1), ld, mod_row);
+    b.y_spatial.resize(R * cfg.hidden);
+    b.attn_spatial.forward(b.n_spatial.h.data(), b.y_spatial.data(), R, spatial(), nullptr);
+    gated_residual_forward(b.y_spatial.data(), b.table.part(2), ld, mod_row, xv.data(), R, cfg.hidden);
+    b.n_temporal.forward(xv.data(), R, b.table.part(0), b.table.part(1), ld, mod_row);
+    b.y_temporal.resize(R * cfg.hidden);
+    b.attn_temporal.forward(b.n_temporal.h.data(), b.y_temporal.data(), R, temporal(),
+                            frame_pos.data());
+    gated_residual_forward(b.y_temporal.data(), b.table.part(2), ld, mod_row, xv.data(), R,
+                           cfg.hidden);
+  }
+  void video_self_backward(VideoBlock& b, Buf<T>& dx, const int32_t* mod_row) {
+    const int64_t R = video_rows(), ld = b.table.ld(), C = cfg.hidden;
+    Buf<T> dy(R * C, T(0)), dh(R * C, T(0));
+    gated_residual_backward(b.y_temporal.data(), b.table.part(2), ld, mod_row, dx.data(), dy.data(),
+                            b.table.dpart(2), R, C);
+    b.attn_temporal.backward(b.n_temporal.h.data(), dy.data(), dh.data(), R, temporal(),
+                             frame_pos.data());
+    b.n_temporal.backward(dh.data(), dx.data(), b.table.part(1), b.table.dpart(0), b.table.dpart(1),
+                          ld, mod_row, R);
+    std::fill(dy.begin(), dy.end(), T(0));
+    std::fill(dh.begin(), dh.end(), T(0));
+    gated_residual_backward(b.y_spatial.data(), b.table.part(2), ld, mod_row, dx.data(), dy.data(),
+                            b.table.dpart(2), R, C);
+    b.attn_spatial.backward(b.n_spatial.h.data(), dy.data(), dh.data(), R, spatial(), nullptr);
+    b.n_spatial.backward(dh.data(), dx.data(), b.table.part(1), b.table.dpart(0), b.table.dpart(1),
+                         ld, mod_row, R);
+  }
+  void video_rest_forward(VideoBlock& b, const int32_t* mod_row) {
+    const int64_t R = video_rows(), ld = b.table.ld(), C = cfg.hidden, Lt = cfg.text.tokens;
+    b.x_cross = xv;
+    b.y_cross.resize(R * C);
+    b.cross_attn.forward(b.x_cross.data(), R, text.out.data(), B * Lt,
+                         TokenGroups::contiguous(B, cfg.video_tokens()),
+                         TokenGroups::contiguous(B, Lt), text.mask.data(), b.y_cross.data());
+    add_into(xv, b.y_cross.data(), R * C);
+    b.n_mlp.forward(xv.data(), R, b.table.part(3), b.table.part(4), ld, mod_row);
+    b.y_mlp.resize(R * C);
+    b.mlp.forward(b.n_mlp.h.data(), b.y_mlp.data(), R);
+    gated_residual_forward(b.y_mlp.data(), b.table.part(5), ld, mod_row, xv.data(), R, C);
+  }
+  void video_rest_backward(VideoBlock& b, Buf<T>& dx, Buf<T>& dctx, const int32_t* mod_row) {
+    const int64_t R = video_rows(), ld = b.table.ld(), C = cfg.hidden, Lt = cfg.text.tokens;
+    Buf<T> dy(R * C, T(0)), dh(R * C, T(0));
+    gated_residual_backward(b.y_mlp.data(), b.table.part(5), ld, mod_row, dx.data(), dy.data(),
+                            b.table.dpart(5), R, C);
+    b.mlp.backward(b.n_mlp.h.data(), dy.data(), dh.data(), R);
+    b.n_mlp.backward(dh.data(), dx.data(), b.table.part(4), b.table.dpart(3), b.table.dpart(4), ld,
+                     mod_row, R);
+    const Buf<T> dcross = dx;
+    b.cross_attn.backward(b.x_cross.data(), R, text.out.data(), B * Lt,
+                          TokenGroups::contiguous(B, cfg.video_tokens()),
+                          TokenGroups::contiguous(B, Lt), dcross.data(), dx.data(), dctx.data());
+  }
+
+  // ---- action block pieces ----
+  void action_rest_forward(ActionBlock& b, const int32_t* mod_row) {
+    const int64_t R = action_rows(), ld = b.table.ld(), C = cfg.action_hidden;
+    b.x_cross = xa;
+    b.y_cross.resize(R * C);
+    const int64_t nctx = cfg.coupling == "none" ? cfg.text.tokens + S() : cfg.text.tokens;
+    const T* ctx = cfg.coupling == "none" ? ctx_a.data() : text.out.data();
+    const uint8_t* mask = cfg.coupling == "none" ? mask_a.data() : text.mask.data();
+    b.cross_attn.forward(b.x_cross.data(), R, ctx, B * nctx,
+                         TokenGroups::contiguous(B, cfg.action_steps), TokenGroups::contiguous(B, nctx),
+                         mask, b.y_cross.data());
+    add_into(xa, b.y_cross.data(), R * C);
+    b.n_mlp.forward(xa.data(), R, b.table.part(3), b.table.part(4), ld, mod_row);
+    b.y_mlp.resize(R * C);
+    b.mlp.forward(b.n_mlp.h.data(), b.y_mlp.data(), R);
+    gated_residual_forward(b.y_mlp.data(), b.table.part(5), ld, mod_row, xa.data(), R, C);
+  }
+  void action_rest_backward(ActionBlock& b, Buf<T>& dx, Buf<T>& dctx, const int32_t* mod_row) {
+    const int64_t R = action_rows(), ld = b.table.ld(), C = cfg.action_hidden;
+    Buf<T> dy(R * C, T(0)), dh(R * C, T(0));
+    gated_residual_backward(b.y_mlp.data(), b.table.part(5), ld, mod_row, dx.data(), dy.data(),
+                            b.table.dpart(5), R, C);
+    b.mlp.backward(b.n_mlp.h.data(), dy.data(), dh.data(), R);
+    b.n_mlp.backward(dh.data(), dx.data(), b.table.part(4), b.table.dpart(3), b.table.dpart(4), ld,
+                     mod_row, R);
+    const int64_t nctx = cfg.coupling == "none" ? cfg.text.tokens + S() : cfg.text.tokens;
+    const T* ctx = cfg.coupling == "none" ? ctx_a.data() : text.out.data();
+    const Buf<T> dcross = dx;
+    b.cross_attn.backward(b.x_cross.data(), R, ctx, B * nctx,
+                          TokenGroups::contiguous(B, cfg.action_steps),
+                          TokenGroups::contiguous(B, nctx), dcross.data(), dx.data(), dctx.data());
+  }
+
+  // ---- coupling: video block i ↔ action block i ----
+  void couple_forward(int i) {
+    auto& vb = vblocks[i];
+    auto& ab = ablocks[i];
+    const int64_t Rv = video_rows(), Ra = action_rows(), C = cfg.hidden, Ca = cfg.action_hidden;
+    ab.n_attn.forward(xa.data(), Ra, ab.table.part(0), ab.table.part(1), ab.table.ld(), a_mod_row.data());
+    ab.y_attn.resize(Ra * Ca);
+    if (cfg.coupling == "none") {
+      ab.attn.forward(ab.n_attn.h.data(), ab.y_attn.data(), Ra,
+                      TokenGroups::contiguous(B, cfg.action_steps), nullptr);
+    } else {
+      auto& c = couplings[i];
+      c.n_video.forward(xv.data(), Rv, vb.table.part(0), vb.table.part(1), vb.table.ld(),
+                        v_mod_row.data());
+      c.yv.resize(Rv * C);
+      const int nv = cfg.video_tokens(), na = cfg.action_steps;
+      if (cfg.coupling == "bridge") {
+        c.joint.forward(c.n_video.h.data(), ab.n_attn.h.data(), B, nv, na, c.yv.data(),
+                        ab.y_attn.data());
+      } else if (cfg.coupling == "self") {
+        const int64_t n = nv + na;
+        c.cat_in.resize(int64_t(B) * n * C);
+        c.cat_out.resize(int64_t(B) * n * C);
+        for (int b = 0; b < B; ++b) {
+          std::copy_n(c.n_video.h.data() + int64_t(b) * nv * C, int64_t(nv) * C,
+                      c.cat_in.data() + int64_t(b) * n * C);
+          std::copy_n(ab.n_attn.h.data() + int64_t(b) * na * C, int64_t(na) * C,
+                      c.cat_in.data() + (int64_t(b) * n + nv) * C);
+        }
+        c.shared.forward(c.cat_in.data(), c.cat_out.data(), int64_t(B) * n,
+                         TokenGroups::contiguous(B, n), nullptr);
+        for (int b = 0; b < B; ++b) {
+          std::copy_n(c.cat_out.data() + int64_t(b) * n * C, int64_t(nv) * C,
+                      c.yv.data() + int64_t(b) * nv * C);
+          std::copy_n(c.cat_out.data() + (int64_t(b) * n + nv) * C, int64_t(na) * C,
+                      ab.y_attn.data() + int64_t(b) * na * C);
+        }
+      } else {
+        c.video_from_action.forward(c.n_video.h.data(), Rv, ab.n_attn.h.data(), Ra,
+                                    TokenGroups::contiguous(B, nv), TokenGroups::contiguous(B, na),
+                                    nullptr, c.yv.data());
+        c.action_from_video.forward(ab.n_attn.h.data(), Ra, c.n_video.h.data(), Rv,
+                                    TokenGroups::contiguous(B, na), TokenGroups::contiguous(B, nv),
+                                    nullptr, ab.y_attn.data());
+      }
+      gated_residual_forward(c.yv.data(), arena.param(c.gate_video), 0, zero_row.data(), xv.data(),
+                             Rv, C);
+    }
+    gated_residual_forward(ab.y_attn.data(), ab.table.part(2), ab.table.ld(), a_mod_row.data(),
+                           xa.data(), Ra, Ca);
+  }
+
+  void couple_backward(int i, Buf<T>& dxv, Buf<T>& dxa) {
+    auto& vb = vblocks[i];
+    auto& ab = ablocks[i];
+    const int64_t Rv = video_rows(), Ra = action_rows(), C = cfg.hidden, Ca = cfg.action_hidden;
+    Buf<T> dya(Ra * Ca, T(0)), dha(Ra * Ca, T(0));
+    gated_residual_backward(ab.y_attn.data(), ab.table.part(2), ab.table.ld(), a_mod_row.data(),
+                            dxa.data(), dya.data(), ab.table.dpart(2), Ra, Ca);
+    if (cfg.coupling == "none") {
+      ab.attn.backward(ab.n_attn.h.data(), dya.data(), dha.data(), Ra,
+                       TokenGroups::contiguous(B, cfg.action_steps), nullptr);
+    } else {
+      auto& c = couplings[i];
+      Buf<T> dyv(Rv * C, T(0)), dhv(Rv * C, T(0));
+      gated_residual_backward(c.yv.data(), arena.param(c.gate_video), 0, zero_row.data(), dxv.data(),
+                              dyv.data(), arena.grad(c.gate_video), Rv, C);
+      const int nv = cfg.video_tokens(), na = cfg.action_steps;
+      if (cfg.coupling == "bridge") {
+        c.joint.backward(c.n_video.h.data(), ab.n_attn.h.data(), B, nv, na, dyv.data(), dya.data(),
+                         dhv.data(), dha.data());
+      } else if (cfg.coupling == "self") {
+        const int64_t n = nv + na;
+        Buf<T> dout(int64_t(B) * n * C), din(int64_t(B) * n * C, T(0));
+        for (int b = 0; b < B; ++b) {
+          std::copy_n(dyv.data() + int64_t(b) * nv * C, int64_t(nv) * C, dout.data() + int64_t(b) * n * C);
+          std::copy_n(dya.data() + int64_t(b) * na * C, int64_t(na) * C,
+                      dout.data() + (int64_t(b) * n + nv) * C);
+        }
+        c.shared.backward(c.cat_in.data(), dout.data(), din.data(), int64_t(B) * n,
+                          TokenGroups::contiguous(B, n), nullptr);
+        for (int b = 0; b < B; ++b) {
+          for (int64_t k = 0; k < int64_t(nv) * C; ++k)
+            dhv[int64_t(b) * nv * C + k] += din[int64_t(b) * n * C + k];
+          for (int64_t k = 0; k < int64_t(na) * C; ++k)
+            dha[int64_t(b) * na * C + k] += din[(int64_t(b) * n + nv) * C + k];
+        }
+      } else {
+        c.video_from_action.backward(c.n_video.h.data(), Rv, ab.n_attn.h.data(), Ra,
+                                     TokenGroups::contiguous(B, nv), TokenGroups::contiguous(B, na),
+                                     dyv.data(), dhv.data(), dha.data());
+        c.action_from_video.backward(ab.n_attn.h.data(), Ra, c.n_video.h.data(), Rv,
+                                     TokenGroups::contiguous(B, na), TokenGroups::contiguous(B, nv),
+                                     dya.data(), dha.data(), dhv.data());
+      }
+      c.n_video.backward(dhv.data(), dxv.data(), vb.table.part(1), vb.table.dpart(0),
+                         vb.table.dpart(1), vb.table.ld(), v_mod_row.data(), Rv);
+    }
+    ab.n_attn.backward(dha.data(), dxa.data(), ab.table.part(1), ab.table.dpart(0),
+                       ab.table.dpart(1), ab.table.ld(), a_mod_row.data(), Ra);
+  }
+
+  // Final adaLN: shift/scale = table (2, C) + temb (Open-Sora's T2IFinalLayer adds the timestep
+  // embedding itself, not the block modulation). tt (2B, 2C) = [temb | temb].
+  static void duplicate(const Buf<T>& temb, int64_t rows2, int C, Buf<T>& tt) {
+    tt.resize(rows2 * 2 * C);
+    for (int64_t r = 0; r < rows2; ++r) {
+      std::copy_n(temb.data() + r * C, C, tt.data() + r * 2 * C);
+      std::copy_n(temb.data() + r * C, C, tt.data() + r * 2 * C + C);
+    }
+  }
+  static void fold(const Buf<T>& dtt, int64_t rows2, int C, Buf<T>& dtemb) {
+    for (int64_t r = 0; r < rows2; ++r)
+      for (int c = 0; c < C; ++c) dtemb[r * C + c] += dtt[r * 2 * C + c] + dtt[r * 2 * C + C + c];
+  }
+};
+
+template <class T>
+CovarModel<T>::CovarModel(const ModelConfig& cfg) : cfg_(cfg) {
+  cfg_.validate();
+  impl_ = std::make_unique<Impl>(cfg_, arena_);
+  impl_->build();
+  arena_.allocate();
+}
+
+template <class T>
+CovarModel<T>::~CovarModel() = default;
+
+namespace {
+uint64_t fnv1a(const std::string& s) {
+  uint64_t h = 0xcbf29ce484222325ull;
+  for (unsigned char c : s) h = (h ^ c) * 0x100000001b3ull;
+  return h;
+}
+bool ends_with(const std::string& s, const char* suffix) {
+  const size_t n = std::char_traits<char>::length(suffix);
+  return s.size() >= n && s.compare(s.size() - n, n, suffix) == 0;
+}
+}  // namespace
+
+template <class T>
+void CovarModel<T>::init_parameters(uint64_t seed) {
+  for (int id = 0; id < int(arena_.entries().size()); ++id) {
+    const auto& e = arena_.entry(id);
+    T* p = arena_.param(id);
+    const CounterRng rng(seed, RngStream::kInit, 0, 0, fnv1a(e.name));
+    const std::string& n = e.name;
+    auto fill = [&](auto f) {
+      for (size_t i = 0; i < e.numel; ++i) p[i] = T(f(i));
+    };
+    if (ends_with(n, ".bias") || ends_with(n, "gate_video") || ends_with(n, "cross_attn.proj.weight") ||
+        ends_with(n, "final_layer.linear.weight")) {
+      fill([](size_t) { return 0.0; });  // Open-Sora zero-inits cross-attn outputs and the final layer
+    } else if (n.find("norm") != std::string::npos && ends_with(n, ".weight")) {
+      fill([](size_t) { return 1.0; });
+    } else if (ends_with(n, "scale_shift_table")) {
+      const double s = 1.0 / std::sqrt(double(e.shape.back()));
+      fill([&](size_t i) { return rng.normal(i) * s; });
+    } else if (n.find("embedding") != std::string::npos || n.find("pos_embed") != std::string::npos ||
+               n.find("t_embedder") != std::string::npos || n.find("t_block") != std::string::npos) {
+      fill([&](size_t i) { return rng.normal(i) * 0.02; });
+    } else {
+      // Xavier-uniform over (fan_out, fan_in·kernel), as nn.init.xavier_uniform_.
+      int64_t fan_out = e.shape[0], fan_in = e.shape.size() > 1 ? e.shape[1] : 1;
+      for (size_t d = 2; d < e.shape.size(); ++d) fan_in *= e.shape[d], fan_out *= e.shape[d];
+      const double bound = std::sqrt(6.0 / double(fan_in + fan_out));
+      fill([&](size_t i) { return (2 * rng.uniform(i) - 1) * bound; });
+    }
+  }
+}
+
+template <class T>
+void CovarModel<T>::forward(const ModelInput<T>& in) {
+  Impl& m = *impl_;
+  const ModelConfig& c = cfg_;
+  m.B = in.batch;
+  const int B = in.batch, F = c.frames, S = c.tokens_per_frame(), P = c.patch_dim();
+  const int C = c.hidden, Lt = c.text.tokens;
+  const int64_t Rv = m.video_rows();
+
+  // modulation rows: condition tokens (frame 0, action row 0) use the timestep-0 rows B..2B-1
+  m.v_mod_row.resize(Rv);
+  m.frame_pos.resize(Rv);
+  m.zero_row.assign(std::max<int64_t>(Rv, m.action_rows()), 0);
+  for (int64_t r = 0; r < Rv; ++r) {
+    const int b = int(r / (int64_t(F) * S)), f = int((r / S) % F);
+    m.v_mod_row[r] = f == 0 ? B + b : b;
+    m.frame_pos[r] = f;
+  }
+
+  m.text.forward(in.text_ids, in.text_mask, in.text_drop, B, in.text_precomputed);
+
+  // video embedding
+  m.tokens_in.assign(in.video, in.video + Rv * P);
+  m.xv.resize(Rv * C);
+  m.x_embedder.forward(m.tokens_in.data(), m.xv.data(), Rv);
+  for (int64_t r = 0; r < Rv; ++r)
+    for (int k = 0; k < C; ++k) m.xv[r * C + k] += m.pos_embed[(r % S) * C + k];
+  m.timestep_forward(m.t_embedder, m.t_block, in.t, m.temb2, m.temb2_act, m.tmod2);
+  for (auto& b : m.vblocks) b.table.forward(m.tmod2.data(), 2 * B);
+
+  if (c.with_action) {
+    const int T_ = c.action_steps, L = c.action_dim, Ca = c.action_hidden;
+    const int64_t Ra = m.action_rows();
+    m.a_mod_row.resize(Ra);
+    for (int64_t r = 0; r < Ra; ++r) m.a_mod_row[r] = (r % T_) == 0 ? B + int(r / T_) : int(r / T_);
+    m.actions_in.assign(in.actions, in.actions + Ra * L);
+    m.a_pre.resize(Ra * Ca);
+    m.a_act.resize(Ra * Ca);
+    m.xa.resize(Ra * Ca);
+    m.a_fc1.forward(m.actions_in.data(), m.a_pre.data(), Ra);
+    silu_forward(m.a_pre.data(), m.a_act.data(), Ra * Ca);
+    m.a_fc2.forward(m.a_act.data(), m.xa.data(), Ra);
+    const T* pos = m.arena.param(m.a_pos);
+    for (int64_t r = 0; r < Ra; ++r)
+      for (int k = 0; k < Ca; ++k) m.xa[r * Ca + k] += pos[(r % T_) * Ca + k];
+    m.timestep_forward(m.a_t_embedder, m.a_t_block, in.t, m.atemb2, m.atemb2_act, m.atmod2);
+    for (auto& b : m.ablocks) b.table.forward(m.atmod2.data(), 2 * B);
+    if (c.coupling == "none") {
+      // The action stream alone sees the initial image as extra context tokens.
+      const int Ct = c.text.width;
+      Buf<T> first(int64_t(B) * S * P);
+      for (int b = 0; b < B; ++b)
+        std::copy_n(m.tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P,
+                    first.data() + int64_t(b) * S * P);
+      m.image_tokens.resize(int64_t(B) * S * Ct);
+      m.image_embedder.forward(first.data(), m.image_tokens.data(), int64_t(B) * S);
+      const int64_t n = Lt + S;
+      m.ctx_a.resize(int64_t(B) * n * Ct);
+      m.mask_a.assign(int64_t(B) * n, 1);
+      for (int b = 0; b < B; ++b) {
+        std::copy_n(m.text.out.data() + int64_t(b) * Lt * Ct, int64_t(Lt) * Ct,
+                    m.ctx_a.data() + int64_t(b) * n * Ct);
+        std::copy_n(m.image_tokens.data() + int64_t(b) * S * Ct, int64_t(S) * Ct,
+                    m.ctx_a.data() + (int64_t(b) * n + Lt) * Ct);
+        std::copy_n(m.text.mask.data() + int64_t(b) * Lt, Lt, m.mask_a.data() + int64_t(b) * n);
+      }
+    }
+  }
+
+  for (int i = 0; i < c.depth; ++i) {
+    m.video_self_forward(m.vblocks[i], m.v_mod_row.data());
+    if (c.with_action) m.couple_forward(i);
+    m.video_rest_forward(m.vblocks[i], m.v_mod_row.data());
+    if (c.with_action) m.action_rest_forward(m.ablocks[i], m.a_mod_row.data());
+  }
+
+  // video final layer
+  Impl::duplicate(m.temb2, 2 * B, C, m.tt_final);
+  m.v_final_table.forward(m.tt_final.data(), 2 * B);
+  m.v_final_norm.forward(m.xv.data(), Rv, m.v_final_table.part(0), m.v_final_table.part(1),
+                         m.v_final_table.ld(), m.v_mod_row.data());
+  video_pred_.resize(Rv * P);
+  m.v_final_linear.forward(m.v_final_norm.h.data(), video_pred_.data(), Rv);
+
+  if (c.with_action) {
+    const int T_ = c.action_steps, L = c.action_dim, Ca = c.action_hidden;
+    const int64_t Ra = m.action_rows();
+    Impl::duplicate(m.atemb2, 2 * B, Ca, m.att_final);
+    m.a_final_table.forward(m.att_final.data(), 2 * B);
+    m.a_final_norm.forward(m.xa.data(), Ra, m.a_final_table.part(0), m.a_final_table.part(1),
+                           m.a_final_table.ld(), m.a_mod_row.data());
+    action_pred_.resize(Ra * L);
+    const T* h = m.a_final_norm.h.data();
+    if (c.action_head == "unet") {
+      // (B, T, C_a) -> (B, C_a, T); FiLM from the sample's timestep embedding (rows 0..B-1).
+      m.head_in.resize(Ra * Ca);
+      for (int b = 0; b < B; ++b)
+        for (int t = 0; t < T_; ++t)
+          for (int k = 0; k < Ca; ++k)
+            m.head_in[(int64_t(b) * Ca + k) * T_ + t] = h[(int64_t(b) * T_ + t) * Ca + k];
+      m.unet.forward(m.head_in.data(), m.atemb2.data(), B, T_);
+      for (int b = 0; b < B; ++b)
+        for (int t = 0; t < T_; ++t)
+          for (int l = 0; l < L; ++l)
+            action_pred_[(int64_t(b) * T_ + t) * L + l] = m.unet.y[(int64_t(b) * L + l) * T_ + t];
+    } else {
+      m.resnet.forward(h, action_pred_.data(), Ra);
+    }
+  } else {
+    action_pred_.clear();
+  }
+}
+
+template <class T>
+void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
+  Impl& m = *impl_;
+  const ModelConfig& c = cfg_;
+  const int B = m.B, P = c.patch_dim(), C = c.hidden, Lt = c.text.tokens, Ct = c.text.width;
+  const int64_t Rv = m.video_rows();
+
+  m.dtmod2.assign(m.tmod2.size(), T(0));
+  m.dtemb2.assign(m.temb2.size(), T(0));
+  Buf<T> dctx(int64_t(B) * Lt * Ct, T(0));
+
+  // video final layer
+  Buf<T> dxv(Rv * C, T(0));
+  {
+    Buf<T> dh(Rv * C, T(0));
+    m.v_final_linear.backward(m.v_final_norm.h.data(), dvideo, dh.data(), Rv);
+    m.v_final_norm.backward(dh.data(), dxv.data(), m.v_final_table.part(1), m.v_final_table.dpart(0),
+                            m.v_final_table.dpart(1), m.v_final_table.ld(), m.v_mod_row.data(), Rv);
+    m.dtt_final.assign(m.tt_final.size(), T(0));
+    m.v_final_table.backward(m.dtt_final.data(), 2 * B);
+    Impl::fold(m.dtt_final, 2 * B, C, m.dtemb2);
+  }
+
+  Buf<T> dxa;
+  Buf<T> dctx_a;
+  if (c.with_action) {
+    const int T_ = c.action_steps, L = c.action_dim, Ca = c.action_hidden;
+    const int64_t Ra = m.action_rows();
+    m.datmod2.assign(m.atmod2.size(), T(0));
+    m.datemb2.assign(m.atemb2.size(), T(0));
+    dxa.assign(Ra * Ca, T(0));
+    Buf<T> dh(Ra * Ca, T(0));
+    if (dactions) {
+      if (c.action_head == "unet") {
+        Buf<T> dy(Ra * L), dhead(Ra * Ca, T(0));
+        for (int b = 0; b < B; ++b)
+          for (int t = 0; t < T_; ++t)
+            for (int l = 0; l < L; ++l)
+              dy[(int64_t(b) * L + l) * T_ + t] = dactions[(int64_t(b) * T_ + t) * L + l];
+        // FiLM conditions on rows 0..B-1 of the timestep embedding
+        m.unet.backward(dy.data(), dhead.data(), m.datemb2.data(), B, T_);
+        for (int b = 0; b < B; ++b)
+          for (int t = 0; t < T_; ++t)
+            for (int k = 0; k < Ca; ++k)
+              dh[(int64_t(b) * T_ + t) * Ca + k] += dhead[(int64_t(b) * Ca + k) * T_ + t];
+      } else {
+        m.resnet.backward(dactions, dh.data(), Ra);
+      }
+    }
+    m.a_final_norm.backward(dh.data(), dxa.data(), m.a_final_table.part(1), m.a_final_table.dpart(0),
+                            m.a_final_table.dpart(1), m.a_final_table.ld(), m.a_mod_row.data(), Ra);
+    m.datt_final.assign(m.att_final.size(), T(0));
+    m.a_final_table.backward(m.datt_final.data(), 2 * B);
+    Impl::fold(m.datt_final, 2 * B, Ca, m.datemb2);
+    if (c.coupling == "none") dctx_a.assign(m.ctx_a.size(), T(0));
+  }
+
+  for (int i = c.depth - 1; i >= 0; --i) {
+    if (c.with_action)
+      m.action_rest_backward(m.ablocks[i], dxa, c.coupling == "none" ? dctx_a : dctx,
+                             m.a_mod_row.data());
+    m.video_rest_backward(m.vblocks[i], dxv, dctx, m.v_mod_row.data());
+    if (c.with_action) m.couple_backward(i, dxv, dxa);
+    m.video_self_backward(m.vblocks[i], dxv, m.v_mod_row.data());
+  }
+
+  if (c.with_action) {
+    const int T_ = c.action_steps, Ca = c.action_hidden;
+    const int64_t Ra = m.action_rows();
+    for (auto& b : m.ablocks) b.table.backward(m.datmod2.data(), 2 * B);
+    m.timestep_backward(m.a_t_embedder, m.a_t_block, m.atemb2, m.atemb2_act, m.datmod2, m.datemb2);
+    T* dpos = m.arena.grad(m.a_pos);
+    for (int64_t r = 0; r < Ra; ++r)
+      for (int k = 0; k < Ca; ++k) dpos[(r % T_) * Ca + k] += dxa[r * Ca + k];
+    Buf<T> dact(Ra * Ca, T(0)), dpre(Ra * Ca, T(0));
+    m.a_fc2.backward(m.a_act.data(), dxa.data(), dact.data(), Ra);
+    silu_backward(m.a_pre.data(), dact.data(), dpre.data(), Ra * Ca);
+    m.a_fc1.backward(m.actions_in.data(), dpre.data(), nullptr, Ra);
+    if (c.coupling == "none") {
+      const int S = c.tokens_per_frame(), F = c.frames;
+      const int64_t n = Lt + S;
+      Buf<T> dimg(int64_t(B) * S * Ct), first(int64_t(B) * S * P);
+      for (int b = 0; b < B; ++b) {
+        for (int64_t k = 0; k < int64_t(Lt) * Ct; ++k)
+          dctx[int64_t(b) * Lt * Ct + k] += dctx_a[int64_t(b) * n * Ct + k];
+        std::copy_n(dctx_a.data() + (int64_t(b) * n + Lt) * Ct, int64_t(S) * Ct,
+                    dimg.data() + int64_t(b) * S * Ct);
+        std::copy_n(m.tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P,
+                    first.data() + int64_t(b) * S * P);
+      }
+      m.image_embedder.backward(first.data(), dimg.data(), nullptr, int64_t(B) * S);
+    }
+  }
+
+  for (auto& b : m.vblocks) b.table.backward(m.dtmod2.data(), 2 * B);
+  m.timestep_backward(m.t_embedder, m.t_block, m.temb2, m.temb2_act, m.dtmod2, m.dtemb2);
+  m.x_embedder.backward(m.tokens_in.data(), dxv.data(), nullptr, Rv);
+  m.text.backward(dctx.data(), B);
+}
+
+template class CovarModel<float>;
+template class CovarModel<double>;
+
+}  // namespace covar

@@ -1,0 +1,110 @@
+// The CoVAR model (paper §3): a video DiT in Open-Sora's STDiT style, a parallel action DiT, the
+// coupling between them (Bridge Attention or an ablation), an action head (1D UNet or ResNet),
+// and text conditioning. One class, templated on the scalar so the whole model can be checked
+// by finite differences in double; training runs in float.
+//
+// Tokens: video (B, F, S, P) with S = (H/p)(W/p) patches per frame of P = channels·p·p values;
+// actions (B, T, L). The first frame and the first action row are the clean conditions
+// (observation v0, joint state a0): they are modulated with the timestep-0 embedding and the
+// loss ignores them.
+#pragma once
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "core/config.h"
+#include "model/attention.h"
+#include "model/blocks.h"
+#include "model/heads.h"
+#include "model/text.h"
+
+namespace covar {
+
+struct ModelConfig {
+  // video stream
+  int frames = 8;        // F
+  int channels = 3;      // pixel channels, or latent channels with latent_input
+  int height = 32;       // H (pixels or latent grid)
+  int width = 32;        // W
+  int patch = 4;         // p
+  bool latent_input = false;
+  int hidden = 128;      // C
+  int depth = 4;         // block pairs
+  int heads = 4;
+  double mlp_ratio = 4.0;
+  bool qk_norm = true;
+  double rope_theta = 10000.0;
+  // action stream
+  bool with_action = true;  // false: the video DiT alone (video_pretrain)
+  int action_steps = 16;    // T
+  int action_dim = 7;       // L
+  int action_hidden = 128;  // C_a
+  int action_heads = 4;
+  std::string coupling = "bridge";    // bridge | self | cross | none
+  std::string action_head = "unet";   // unet | resnet
+  UNetConfig unet;
+  int resnet_blocks = 2;
+  // conditioning
+  TextConfig text;
+  int freq_dim = 256;  // sinusoidal timestep features
+
+  int tokens_per_frame() const { return (height / patch) * (width / patch); }
+  int patch_dim() const { return channels * patch * patch; }
+  int video_tokens() const { return frames * tokens_per_frame(); }
+  void validate() const;  // throws covar::Error naming the key
+};
+
+void read_config(const ConfigNode& node, ModelConfig& cfg);
+
+// One forward pass's inputs (B samples).
+template <class T>
+struct ModelInput {
+  int batch = 0;
+  const T* video = nullptr;        // (B, F, S, P): frame 0 clean, others noised
+  const T* actions = nullptr;      // (B, T, L): row 0 clean (ignored when !with_action)
+  const T* t = nullptr;            // (B) rectified-flow time in [0, 1]
+  const int32_t* text_ids = nullptr;   // (B, Lt)
+  const uint8_t* text_mask = nullptr;  // (B, Lt)
+  const uint8_t* text_drop = nullptr;  // (B): 1 = null text (CFG)
+  const T* text_precomputed = nullptr; // (B, Lt, Ct) with text.encoder = "precomputed"
+};
+
+template <class T>
+class CovarModel {
+ public:
+  explicit CovarModel(const ModelConfig& cfg);
+  ~CovarModel();
+  CovarModel(const CovarModel&) = delete;
+  CovarModel& operator=(const CovarModel&) = delete;
+
+  const ModelConfig& config() const { return cfg_; }
+  ParamArena<T>& arena() { return arena_; }
+  const ParamArena<T>& arena() const { return arena_; }
+  // Deterministic initialisation (Open-Sora's choices): a function of seed and each name.
+  void init_parameters(uint64_t seed);
+
+  // Velocity predictions, filled by forward: video (B, F, S, P), actions (B, T, L).
+  void forward(const ModelInput<T>& in);
+  const Buf<T>& video_pred() const { return video_pred_; }
+  const Buf<T>& action_pred() const { return action_pred_; }
+  // Accumulates parameter gradients from the predictions' gradients (dactions may be null).
+  void backward(const T* dvideo, const T* dactions);
+
+  struct Impl;
+
+ private:
+  ModelConfig cfg_;
+  ParamArena<T> arena_;
+  std::unique_ptr<Impl> impl_;
+  Buf<T> video_pred_, action_pred_;
+};
+
+extern template class CovarModel<float>;
+extern template class CovarModel<double>;
+
+// The component a parameter belongs to, from its name: "text", "video", "action", "coupling",
+// "head", "refine".
+std::string component_of(const std::string& name);
+
+}  // namespace covar

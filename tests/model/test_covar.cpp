@@ -1,0 +1,110 @@
+// Whole-model finite-difference gradient checks at tiny size for every coupling × head, with
+// fixed inputs, timesteps and text (one sample with CFG-dropped text, one with padding), over
+// every parameter tensor (sampled coordinates).
+#include <gtest/gtest.h>
+
+#include <set>
+
+#include "model/covar.h"
+#include "testing/gradcheck.h"
+#include "tiny_config.h"
+
+namespace covar {
+namespace {
+
+using testing::GradTensor;
+using testing::random_values;
+
+struct Case {
+  std::string coupling, head;
+};
+
+class WholeModelGrad : public ::testing::TestWithParam<Case> {};
+
+TEST_P(WholeModelGrad, EveryParameterTensor) {
+  const auto [coupling, head] = GetParam();
+  const ModelConfig cfg = testing::tiny_model(coupling, head);
+  CovarModel<double> model(cfg);
+  auto& a = model.arena();
+  testing::fill_random(a.params().data(), a.size(), 7, 0.4);
+  const int B = 2, Lt = cfg.text.tokens;
+  const size_t nv = size_t(B) * cfg.video_tokens() * cfg.patch_dim();
+  const size_t na = size_t(B) * cfg.action_steps * cfg.action_dim;
+  const auto video = random_values(nv, 8), actions = random_values(na, 9);
+  const std::vector<double> t = {0.3, 0.8};
+  const std::vector<int32_t> ids = {2, 5, 7, 0, 3, 9, 4, 1};
+  const std::vector<uint8_t> mask = {1, 1, 1, 0, 1, 1, 1, 1}, drop = {0, 1};
+  const auto wv = random_values(nv, 10), wa = random_values(na, 11);
+
+  ModelInput<double> in;
+  in.batch = B;
+  in.video = video.data();
+  in.actions = actions.data();
+  in.t = t.data();
+  in.text_ids = ids.data();
+  in.text_mask = mask.data();
+  in.text_drop = drop.data();
+  (void)Lt;
+
+  std::vector<GradTensor> tensors;
+  for (int i = 0; i < int(a.entries().size()); ++i)
+    tensors.push_back({a.entry(i).name, a.param(i), a.grad(i), a.entry(i).numel});
+  testing::GradCheckOptions opts;
+  opts.max_coords = 6;
+  opts.tolerance = 1e-5;
+  auto r = testing::check_gradients(
+      "model_" + coupling + "_" + head, tensors,
+      [&] {
+        model.forward(in);
+        return testing::dot(model.video_pred(), wv) + testing::dot(model.action_pred(), wa);
+      },
+      [&] { model.backward(wv.data(), wa.data()); }, opts);
+  EXPECT_GRADIENTS_OK(r);
+  // Every component of the model was covered.
+  std::set<std::string> components;
+  for (const auto& e : a.entries()) components.insert(component_of(e.name));
+  EXPECT_TRUE(components.contains("text"));
+  EXPECT_TRUE(components.contains("video"));
+  EXPECT_TRUE(components.contains("action"));
+  EXPECT_TRUE(components.contains("head"));
+  EXPECT_EQ(components.contains("coupling"), coupling != "none");
+}
+
+INSTANTIATE_TEST_SUITE_P(AllVariants, WholeModelGrad,
+                         ::testing::Values(Case{"bridge", "unet"}, Case{"bridge", "resnet"},
+                                           Case{"self", "unet"}, Case{"self", "resnet"},
+                                           Case{"cross", "unet"}, Case{"cross", "resnet"},
+                                           Case{"none", "unet"}, Case{"none", "resnet"}),
+                         [](const auto& info) { return info.param.coupling + "_" + info.param.head; });
+
+TEST(WholeModelGradVideoOnly, EveryParameterTensor) {
+  ModelConfig cfg = testing::tiny_model("bridge", "unet");
+  cfg.with_action = false;
+  CovarModel<double> model(cfg);
+  auto& a = model.arena();
+  testing::fill_random(a.params().data(), a.size(), 17, 0.4);
+  const int B = 2;
+  const size_t nv = size_t(B) * cfg.video_tokens() * cfg.patch_dim();
+  const auto video = random_values(nv, 18), wv = random_values(nv, 19);
+  const std::vector<double> t = {0.1, 0.6};
+  const std::vector<int32_t> ids = {2, 5, 0, 0, 3, 9, 4, 1};
+  const std::vector<uint8_t> mask = {1, 1, 0, 0, 1, 1, 1, 1}, drop = {0, 0};
+  ModelInput<double> in{B, video.data(), nullptr, t.data(), ids.data(), mask.data(), drop.data()};
+  std::vector<GradTensor> tensors;
+  for (int i = 0; i < int(a.entries().size()); ++i)
+    tensors.push_back({a.entry(i).name, a.param(i), a.grad(i), a.entry(i).numel});
+  testing::GradCheckOptions opts;
+  opts.max_coords = 6;
+  auto r = testing::check_gradients(
+      "model_video_only", tensors,
+      [&] {
+        model.forward(in);
+        return testing::dot(model.video_pred(), wv);
+      },
+      [&] { model.backward(wv.data(), nullptr); }, opts);
+  EXPECT_GRADIENTS_OK(r);
+  for (const auto& e : a.entries()) EXPECT_TRUE(e.name.rfind("video.", 0) == 0 || e.name.rfind("text.", 0) == 0) << e.name;
+}
+
+}  // namespace
+}  // namespace covar
