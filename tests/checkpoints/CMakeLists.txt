@@ -1,0 +1,2 @@
+covar_test(test_safetensors test_safetensors.cpp)
+target_link_libraries(test_safetensors PRIVATE covar_checkpoints)
