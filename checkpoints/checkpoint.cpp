@@ -408,6 +408,8 @@ TrainState load_checkpoint(const fs::path& dir, const LoadTargets& targets) {
   const json& files = (*state)["files"];
   // Each file is read once: checksum of the bytes in memory, then parsed.
   auto open = [&](const char* name) {
+    std::error_code ec;
+    if (!fs::exists(dir / name, ec)) fail("{}: not a valid checkpoint: {} is missing", dir.string(), name);
     auto bytes = read_file_bytes(dir / name);
     const std::string p = check_digest(dir / name, files[name], bytes.data(), bytes.size());
     if (!p.empty()) fail("{}: not a valid checkpoint: {}", dir.string(), p);

@@ -1,2 +1,4 @@
 covar_test(test_safetensors test_safetensors.cpp)
 target_link_libraries(test_safetensors PRIVATE covar_checkpoints)
+covar_test(test_checkpoint test_checkpoint.cpp)
+target_link_libraries(test_checkpoint PRIVATE covar_checkpoints)
