@@ -273,11 +273,11 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
   }
 }
 
-void CoordinatorLink::Impl::write_param_chunk(uint64_t version, uint32_t chunk, uint32_t count, uint64_t total,
-                                              const float* p, size_t n, uint64_t sum) {
+void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk,
+                                              uint32_t count, uint64_t total, const float* p, size_t n, uint64_t sum) {
   covar_wire_ParamChunk m{};
   m.chunk = chunk;
-  dds::set_str(m.run_id, s.cfg.run_id);
+  dds::set_str(m.run_id, run_id);
   m.version = version;
   m.chunk_count = count;
   m.total_floats = total;
@@ -319,7 +319,7 @@ void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float
   for (size_t i = 0; i < m.chunks; ++i) {
     size_t n = chunk_len(i, params.size(), cf);
     const float* p = params.data() + i * cf;
-    m.write_param_chunk(version, static_cast<uint32_t>(i), static_cast<uint32_t>(m.chunks), params.size(), p, n,
+    m.write_param_chunk(m.s.cfg.run_id, version, static_cast<uint32_t>(i), static_cast<uint32_t>(m.chunks), params.size(), p, n,
                         detail::checksum(p, n));
   }
 }

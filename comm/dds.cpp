@@ -1,5 +1,8 @@
 #include "comm/dds.h"
 
+#include <map>
+#include <mutex>
+
 #include "core/error.h"
 
 namespace covar::comm::dds {
@@ -38,17 +41,53 @@ Guid to_guid(const dds_guid_t& g) {
   return r;
 }
 
-Domain::Domain(uint32_t domain_id, const std::string& xml) {
-  domain_ = Entity(check(dds_create_domain(domain_id, xml.c_str()), "create_domain"));
-  participant_ = Entity(check(dds_create_participant(domain_id, nullptr, nullptr), "create_participant"));
-  dds_guid_t g;
-  check(dds_get_guid(participant_.get(), &g), "get_guid");
-  guid_ = to_guid(g);
+namespace {
+// Cyclone allows one domain object per id per process; links of one process (the in-process
+// trainer, tests) share it, with the same XML.
+struct DomainRef {
+  Entity domain;
+  std::string xml;
+  int refs = 0;
+};
+std::mutex domains_mutex;
+std::map<uint32_t, DomainRef>& domains() {
+  static std::map<uint32_t, DomainRef> m;
+  return m;
+}
+}  // namespace
+
+Domain::Domain(uint32_t domain_id, const std::string& xml) : id_(domain_id) {
+  {
+    std::lock_guard lock(domains_mutex);
+    DomainRef& d = domains()[domain_id];
+    if (d.refs == 0) {
+      d.domain = Entity(check(dds_create_domain(domain_id, xml.c_str()), "create_domain"));
+      d.xml = xml;
+    } else if (d.xml != xml) {
+      fail("DDS domain {} is already in use in this process with a different configuration", domain_id);
+    }
+    ++d.refs;
+  }
+  try {
+    participant_ = Entity(check(dds_create_participant(domain_id, nullptr, nullptr), "create_participant"));
+    dds_guid_t g;
+    check(dds_get_guid(participant_.get(), &g), "get_guid");
+    guid_ = to_guid(g);
+  } catch (...) {
+    release();
+    throw;
+  }
+}
+
+void Domain::release() {
+  std::lock_guard lock(domains_mutex);
+  auto it = domains().find(id_);
+  if (it != domains().end() && --it->second.refs == 0) domains().erase(it);
 }
 
 Domain::~Domain() {
   participant_.reset();
-  domain_.reset();
+  release();
 }
 
 WriterBase::WriterBase(dds_entity_t publisher, dds_entity_t topic, const dds_qos_t* qos) {

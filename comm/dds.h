@@ -66,7 +66,7 @@ struct Guid {
 Guid to_guid(const dds_guid_t& g);
 
 // A domain created from covar's own XML (dds_create_domain ignores CYCLONEDDS_URI) and one
-// participant in it.
+// participant in it. Links of one process on the same domain id share the domain object.
 class Domain {
  public:
   Domain(uint32_t domain_id, const std::string& xml);
@@ -77,7 +77,8 @@ class Domain {
   const Guid& guid() const { return guid_; }
 
  private:
-  Entity domain_;  // deleted last: it owns the participant
+  void release();
+  uint32_t id_;
   Entity participant_;
   Guid guid_;
 };

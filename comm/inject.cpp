@@ -24,7 +24,7 @@ void send_grad_chunk(WorkerLink& w, const GradChunkFields& f) {
 }
 
 void send_param_chunk(CoordinatorLink& c, const ParamChunkFields& f) {
-  c.impl().write_param_chunk(f.version, f.chunk, f.chunk_count, f.total_floats, f.payload.data(), f.payload.size(),
+  c.impl().write_param_chunk(f.run_id, f.version, f.chunk, f.chunk_count, f.total_floats, f.payload.data(), f.payload.size(),
                              detail::checksum(f.payload.data(), f.payload.size()) ^ (f.corrupt_checksum ? 1u : 0u));
 }
 

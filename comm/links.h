@@ -75,7 +75,7 @@ struct CoordinatorLink::Impl {
   void check_liveliness();
   void flush_replies(dds::Clock::time_point now);
   void check_ready();
-  void write_param_chunk(uint64_t version, uint32_t chunk, uint32_t count, uint64_t total, const float* p,
+  void write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count, uint64_t total, const float* p,
                          size_t n, uint64_t sum);
 
   detail::Session s;

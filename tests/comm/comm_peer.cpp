@@ -1,0 +1,192 @@
+// A child process for the comm tests: a worker (or a small coordinator) of a run.
+//
+//   comm_peer MODE RUN_ID TOKEN [key=value ...]
+//
+// Modes:
+//   join         join, then wait for stop (exit 0) or coordinator gone (4); refused: exit 3
+//   worker       join; per assignment receive parameters, send gradient(shard) = params + shard
+//   hang         join, then only wait (the test kills it)
+//   coordinator  a 3-step run with one worker; exits 0 if every gradient is right and nothing
+//                was dropped
+// Options: lease_ms=N chunk_bytes=N domain=N inject=1 (worker: also sends bad chunks) params=N
+//          shards=N
+// Exit codes: 0 ok, 2 usage, 3 refused, 4 coordinator gone, 5 timeout, 6 wrong data/counters.
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <map>
+#include <string>
+#include <vector>
+
+#include "comm/comm.h"
+#include "comm/inject.h"
+#include "core/error.h"
+#include "core/log.h"
+
+using namespace covar;
+using namespace covar::comm;
+
+namespace {
+
+std::map<std::string, std::string> opts;
+long opt(const char* k, long def) {
+  auto it = opts.find(k);
+  return it == opts.end() ? def : std::strtol(it->second.c_str(), nullptr, 10);
+}
+
+const Millis kWait{30000};
+
+LossStats loss_for(uint32_t shard) {
+  LossStats l;
+  l.sum = {shard + 0.5, 2.0 * shard, 0, 0};
+  l.count = {1, 2, 0, 0};
+  return l;
+}
+
+void fill_grad(std::span<const float> params, uint32_t shard, std::vector<float>& g) {
+  for (size_t i = 0; i < params.size(); ++i) g[i] = params[i] + static_cast<float>(shard);
+}
+
+// Every kind of bad gradient chunk, once, around the real gradient of `shard` at `step`.
+void inject_bad(WorkerLink& w, const CommConfig& cfg, const Admission& adm, uint64_t step, uint32_t shard,
+                uint64_t version, const std::vector<float>& g) {
+  inject::GradChunkFields f;
+  f.run_id = cfg.run_id;
+  f.step = step;
+  f.shard = shard;
+  f.chunk = 0;
+  f.chunk_count = static_cast<uint32_t>((adm.param_count + adm.chunk_floats - 1) / adm.chunk_floats);
+  f.worker_id = adm.worker_id;
+  f.param_version = version;
+  f.total_floats = adm.param_count;
+  f.payload.assign(g.begin(), g.begin() + static_cast<ptrdiff_t>(std::min(adm.chunk_floats, g.size())));
+  f.loss = loss_for(shard);
+  auto send = [&](auto mutate) {
+    inject::GradChunkFields b = f;
+    mutate(b);
+    inject::send_grad_chunk(w, b);
+  };
+  send([](auto& b) { b.run_id = "someone-else"; });            // foreign_run
+  send([](auto& b) { b.step -= 1; });                          // stale
+  send([](auto& b) { b.step += 1; });                          // future
+  send([](auto& b) { b.worker_id += 100; });                   // unknown_sender
+  send([](auto& b) { b.corrupt_checksum = true; });            // bad_checksum
+  send([](auto& b) { b.chunk = b.chunk_count; });              // malformed (index)
+  send([](auto& b) { b.payload.pop_back(); });                 // malformed (size)
+  send([](auto& b) { b.shard = b.shard + 1; });                // unassigned (shard+1 is not ours)
+}
+
+int run_worker(const std::string& mode, const CommConfig& cfg) {
+  WorkerLink w(cfg, WorkerOptions{1, static_cast<int32_t>(opt("id", -1))});
+  Admission adm;
+  try {
+    adm = w.join(kWait);
+  } catch (const Error& e) {
+    std::fprintf(stderr, "comm_peer: %s\n", e.what());
+    return std::strstr(e.what(), "refused") ? 3 : 5;
+  }
+  std::printf("admitted %u\n", adm.worker_id);
+  std::fflush(stdout);
+  std::vector<float> params(adm.param_count), grad(adm.param_count);
+  bool injected = false;
+  for (;;) {
+    WorkerEvent e = w.next(mode == "hang" ? Millis(600000) : kWait);
+    switch (e.kind) {
+      case WorkerEvent::Kind::none:
+        return 5;
+      case WorkerEvent::Kind::coordinator_gone:
+        return 4;
+      case WorkerEvent::Kind::control:
+        if (w.counters().total() != 0) return 6;
+        return 0;
+      case WorkerEvent::Kind::assignment: {
+        const Assignment& a = e.assignment;
+        ParamStatus st = w.receive_parameters(a.param_version, params, kWait);
+        if (st == ParamStatus::coordinator_gone) return 4;
+        if (st != ParamStatus::complete) return 5;
+        for (uint32_t sh : a.shards) {
+          fill_grad(params, sh, grad);
+          bool inj = opt("inject", 0) && !injected;
+          if (inj) inject_bad(w, cfg, adm, a.step, sh, a.param_version, grad);
+          w.send_gradient(a.step, sh, a.param_version, grad, loss_for(sh));
+          if (inj) {  // a second copy of the whole shard: every chunk is a duplicate
+            w.send_gradient(a.step, sh, a.param_version, grad, loss_for(sh));
+            injected = true;
+          }
+        }
+        break;
+      }
+    }
+  }
+}
+
+int run_coordinator(const CommConfig& cfg) {
+  const size_t P = static_cast<size_t>(opt("params", 300000));
+  const uint32_t S = static_cast<uint32_t>(opt("shards", 3));
+  CoordinatorLink c(cfg, CoordinatorOptions{P, S, "model = \"tiny\"\n"});
+  auto ws = c.wait_for_workers(1, kWait);
+  if (ws.empty()) return 5;
+  std::vector<float> params(P), expect(P);
+  for (uint64_t step = 1; step <= 3; ++step) {
+    for (size_t i = 0; i < P; ++i) params[i] = static_cast<float>((i * 7 + step * 13) % 1000) * 0.001f;
+    c.publish_parameters(step, params);
+    c.begin_step(step);
+    std::vector<uint32_t> all(S);
+    for (uint32_t s = 0; s < S; ++s) all[s] = s;
+    if (!c.assign(ws[0].worker_id, 0, step, all)) return 6;
+    uint32_t done = 0;
+    auto deadline = std::chrono::steady_clock::now() + kWait;
+    while (done < S) {
+      if (std::chrono::steady_clock::now() > deadline) return 5;
+      auto ev = c.poll(Millis(1000));
+      if (!ev.gone.empty()) return 4;
+      for (auto& sg : ev.shards) {
+        fill_grad(params, sg.shard, expect);
+        if (std::memcmp(expect.data(), sg.grad.data(), P * sizeof(float)) != 0) return 6;
+        if (!(sg.loss == loss_for(sg.shard))) return 6;
+        ++done;
+      }
+    }
+  }
+  c.send_control(ControlKind::stop, 3);
+  if (c.counters().total() != 0 || c.counters().joins_refused != 0) {
+    std::fprintf(stderr, "comm_peer coordinator: %lu messages dropped\n", (unsigned long)c.counters().total());
+    return 6;
+  }
+  // Stay until the worker has left, so it sees the stop, not the coordinator going away.
+  auto deadline = std::chrono::steady_clock::now() + kWait;
+  while (!c.workers().empty() && std::chrono::steady_clock::now() < deadline) c.poll(Millis(1000));
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  if (argc < 4) {
+    std::fprintf(stderr, "usage: comm_peer MODE RUN_ID TOKEN [key=value ...]\n");
+    return 2;
+  }
+  std::string mode = argv[1];
+  for (int i = 4; i < argc; ++i) {
+    std::string kv = argv[i];
+    auto eq = kv.find('=');
+    if (eq == std::string::npos) return 2;
+    opts[kv.substr(0, eq)] = kv.substr(eq + 1);
+  }
+  init_logging("comm_peer", "", false);
+  spdlog::set_level(spdlog::level::warn);
+  CommConfig cfg;
+  cfg.run_id = argv[2];
+  cfg.join_token = argv[3];
+  cfg.lease_ms = static_cast<int>(opt("lease_ms", 0));
+  cfg.chunk_bytes = static_cast<size_t>(opt("chunk_bytes", 1 << 20));
+  cfg.domain_id = static_cast<int>(opt("domain", -1));
+  try {
+    if (mode == "coordinator") return run_coordinator(cfg);
+    if (mode == "join" || mode == "worker" || mode == "hang") return run_worker(mode, cfg);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "comm_peer: %s\n", e.what());
+    return 7;
+  }
+  return 2;
+}

@@ -1,0 +1,366 @@
+// The transport: join, parameters and gradients across processes, dropped messages, liveliness,
+// isolation of concurrent runs, loopback-only traffic.
+#include <arpa/inet.h>
+#include <gtest/gtest.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
+
+#include <cstdlib>
+#include <cstring>
+#include <random>
+#include <thread>
+
+#include "children.h"
+#include "comm/comm.h"
+#include "comm/inject.h"
+#include "core/error.h"
+
+using namespace covar;
+using namespace covar::comm;
+using covar::testing::Child;
+using covar::testing::Children;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+
+const std::string kPeer = COMM_PEER_EXE;
+const Millis kWait{20000};  // generous: a loaded 2-core machine
+
+std::string run_name(const char* tag) {
+  return fmt::format("t-{}-{}-{}", tag, getpid(), std::random_device{}() % 100000);
+}
+
+CommConfig config(const std::string& run) {
+  CommConfig c;
+  c.run_id = run;
+  c.join_token = "token-" + run;
+  return c;
+}
+
+LossStats loss_for(uint32_t shard) {  // as comm_peer computes it
+  LossStats l;
+  l.sum = {shard + 0.5, 2.0 * shard, 0, 0};
+  l.count = {1, 2, 0, 0};
+  return l;
+}
+
+std::vector<float> random_params(size_t n, uint32_t seed) {
+  std::mt19937 g(seed);
+  std::uniform_real_distribution<float> d(0.001f, 1.0f);  // no -0.0: params + 0.0f is bitwise params
+  std::vector<float> v(n);
+  for (auto& x : v) x = d(g) * ((g() & 1) ? 1.0f : -1.0f);
+  return v;
+}
+
+// Polls until `n` shards of the current step completed; returns them by shard index.
+std::vector<ShardGradient> collect(CoordinatorLink& c, uint32_t n, std::vector<uint32_t>* gone = nullptr) {
+  std::vector<ShardGradient> got;
+  auto deadline = Clock::now() + kWait;
+  while (got.size() < n && Clock::now() < deadline) {
+    auto ev = c.poll(Millis(500));
+    for (auto& s : ev.shards) got.push_back(s);
+    if (gone) gone->insert(gone->end(), ev.gone.begin(), ev.gone.end());
+  }
+  std::sort(got.begin(), got.end(), [](auto& a, auto& b) { return a.shard < b.shard; });
+  return got;
+}
+
+class Comm : public ::testing::Test {
+ protected:
+  void TearDown() override { kids.kill_all(); }
+  Children kids;
+};
+
+}  // namespace
+
+TEST(CommSetup, RunIdDomainPartition) {
+  EXPECT_NO_THROW(validate_run_id("run-1_a.b"));
+  EXPECT_THROW(validate_run_id(""), Error);
+  EXPECT_THROW(validate_run_id("a b"), Error);
+  EXPECT_THROW(validate_run_id("x*"), Error);
+  EXPECT_THROW(validate_run_id(std::string(49, 'a')), Error);
+  for (const char* r : {"a", "b", "demo", "run-000001"}) {
+    uint32_t d = domain_for_run(r);
+    EXPECT_GE(d, 1u);
+    EXPECT_LE(d, 100u);
+    EXPECT_EQ(d, domain_for_run(r));
+    // highest port of the domain (index 23, user unicast) stays below the ephemeral range
+    EXPECT_LT(7411 + 250 * d + 2 * 23, 32768u);
+  }
+  EXPECT_EQ(partition_for_run("demo"), "covar.demo");
+  EXPECT_EQ(make_join_token().size(), 32u);
+  EXPECT_NE(make_join_token(), make_join_token());
+}
+
+TEST(CommSetup, XmlIsLoopbackAndLeaseIsSubstituted) {
+  CommConfig c = config("xml");
+  std::string xml = resolve_dds_xml(c);
+  EXPECT_NE(xml.find("<NetworkInterface name=\"lo\" multicast=\"false\"/>"), std::string::npos);
+  EXPECT_NE(xml.find("<AllowMulticast>false</AllowMulticast>"), std::string::npos);
+  EXPECT_NE(xml.find("<Peer Address=\"127.0.0.1\"/>"), std::string::npos);
+  EXPECT_NE(xml.find("<LeaseDuration>1s</LeaseDuration>"), std::string::npos);
+  c.lease_ms = 2500;
+  EXPECT_NE(resolve_dds_xml(c).find("<LeaseDuration>2500ms</LeaseDuration>"), std::string::npos);
+  c.dds_config = "/nonexistent/dds.xml";
+  EXPECT_THROW(resolve_dds_xml(c), Error);
+}
+
+TEST_F(Comm, JoinRightTokenAdmittedWrongTokenRefused) {
+  std::string run = run_name("join");
+  CommConfig cfg = config(run);
+  CoordinatorLink c(cfg, CoordinatorOptions{1000, 1, "x = 1\n"});
+  Child* good = kids.spawn(kPeer, {"join", run, cfg.join_token});
+  Child* bad = kids.spawn(kPeer, {"join", run, "not-the-token"});
+  auto ws = c.wait_for_workers(1, kWait);
+  ASSERT_EQ(ws.size(), 1u);
+  // Joins are answered while the coordinator is inside poll(): keep polling until refused.
+  auto deadline = Clock::now() + kWait;
+  while (c.counters().joins_refused == 0 && Clock::now() < deadline) c.poll(Millis(200));
+  while (Children::wait(bad, Millis(0)) < 0 && Clock::now() < deadline) c.poll(Millis(200));
+  EXPECT_EQ(Children::wait(bad, kWait), 3);  // refused
+  // the refusal was counted once, however often the worker repeated its Join
+  EXPECT_EQ(c.counters().joins_refused, 1u);
+  EXPECT_EQ(c.workers().size(), 1u);
+  c.send_control(ControlKind::stop, 0, "done");
+  EXPECT_EQ(Children::wait(good, kWait), 0);
+  // its clean exit is seen as the worker leaving
+  std::vector<uint32_t> gone;
+  deadline = Clock::now() + kWait;
+  while (gone.empty() && Clock::now() < deadline) {
+    auto ev = c.poll(Millis(500));
+    gone.insert(gone.end(), ev.gone.begin(), ev.gone.end());
+  }
+  EXPECT_EQ(gone, std::vector<uint32_t>{ws[0].worker_id});
+  EXPECT_EQ(c.counters().total(), 0u);
+}
+
+TEST_F(Comm, JoinWithOtherProtocolVersionOrRunRefused) {
+  std::string run = run_name("proto");
+  CommConfig cfg = config(run);
+  CoordinatorLink c(cfg, CoordinatorOptions{10, 1, ""});
+  WorkerLink w(cfg, WorkerOptions{});
+  // w's participant sends Joins it crafts; wait until the coordinator has matched its writer
+  inject::send_join(w, run, cfg.join_token, kProtocolVersion + 1, 42);   // refused: version
+  inject::send_join(w, "another-run", cfg.join_token, kProtocolVersion, 43);  // dropped: foreign
+  auto deadline = Clock::now() + kWait;
+  while ((c.counters().joins_refused < 1 || c.counters().foreign_run < 1) && Clock::now() < deadline) {
+    c.poll(Millis(200));
+    if (c.counters().joins_refused == 0) inject::send_join(w, run, cfg.join_token, kProtocolVersion + 1, 42);
+    if (c.counters().foreign_run == 0) inject::send_join(w, "another-run", cfg.join_token, kProtocolVersion, 43);
+  }
+  EXPECT_EQ(c.counters().joins_refused, 1u);
+  EXPECT_GE(c.counters().foreign_run, 1u);
+  EXPECT_TRUE(c.workers().empty());
+}
+
+TEST_F(Comm, ParametersAndGradientsRoundTripBitwise) {
+  // 8 MB of parameters in 1 MiB chunks, out to a worker process and back as two shard gradients.
+  std::string run = run_name("bits");
+  CommConfig cfg = config(run);
+  const size_t P = 2 * 1024 * 1024 + 123;  // not a multiple of the chunk: a short last chunk
+  const uint32_t S = 2;
+  CoordinatorLink c(cfg, CoordinatorOptions{P, S, ""});
+  Child* w = kids.spawn(kPeer, {"worker", run, cfg.join_token});
+  auto ws = c.wait_for_workers(1, kWait);
+  ASSERT_EQ(ws.size(), 1u);
+  for (uint64_t step = 1; step <= 2; ++step) {
+    std::vector<float> params = random_params(P, static_cast<uint32_t>(step));
+    c.publish_parameters(step, params);
+    c.begin_step(step);
+    std::vector<uint32_t> shards{0, 1};
+    ASSERT_TRUE(c.assign(ws[0].worker_id, 0, step, shards));
+    auto got = collect(c, S);
+    ASSERT_EQ(got.size(), S);
+    for (uint32_t s = 0; s < S; ++s) {
+      EXPECT_EQ(got[s].shard, s);
+      EXPECT_EQ(got[s].step, step);
+      EXPECT_EQ(got[s].worker_id, ws[0].worker_id);
+      EXPECT_EQ(got[s].loss, loss_for(s));
+      ASSERT_EQ(got[s].grad.size(), P);
+      std::vector<float> expect(P);
+      for (size_t i = 0; i < P; ++i) expect[i] = params[i] + static_cast<float>(s);
+      EXPECT_EQ(std::memcmp(expect.data(), got[s].grad.data(), P * sizeof(float)), 0) << "shard " << s;
+    }
+  }
+  c.send_control(ControlKind::stop, 2);
+  EXPECT_EQ(Children::wait(w, kWait), 0);  // 0: the worker also dropped nothing
+  EXPECT_EQ(c.counters().total(), 0u);
+}
+
+TEST_F(Comm, BadGradientChunksAreDroppedAndCounted) {
+  std::string run = run_name("inject");
+  CommConfig cfg = config(run);
+  cfg.chunk_bytes = 64 << 10;
+  const size_t P = 40000;  // 3 chunks of 16384 floats
+  const uint32_t S = 4;
+  CoordinatorLink c(cfg, CoordinatorOptions{P, S, ""});
+  Child* w = kids.spawn(kPeer, {"worker", run, cfg.join_token, "inject=1", "chunk_bytes=65536"});
+  auto ws = c.wait_for_workers(1, kWait);
+  ASSERT_EQ(ws.size(), 1u);
+  std::vector<float> params = random_params(P, 7);
+  c.publish_parameters(5, params);
+  c.begin_step(5);
+  std::vector<uint32_t> shards{0, 2};  // shard 1 is nobody's: the injected "shard+1" chunk is unassigned
+  ASSERT_TRUE(c.assign(ws[0].worker_id, 0, 5, shards));
+  auto got = collect(c, 2);
+  ASSERT_EQ(got.size(), 2u);
+  for (auto& g : got) {
+    std::vector<float> expect(P);
+    for (size_t i = 0; i < P; ++i) expect[i] = params[i] + static_cast<float>(g.shard);
+    EXPECT_EQ(std::memcmp(expect.data(), g.grad.data(), P * sizeof(float)), 0);
+    EXPECT_EQ(g.loss, loss_for(g.shard));
+  }
+  // The injected chunks (all before the real gradient of shard 0, the duplicate copy after it)
+  // arrive in order on one writer; wait for the last of them.
+  auto deadline = Clock::now() + kWait;
+  while (c.counters().duplicate < 3 && Clock::now() < deadline) c.poll(Millis(200));
+  const Counters& k = c.counters();
+  EXPECT_EQ(k.foreign_run, 1u);
+  EXPECT_EQ(k.stale, 1u);
+  EXPECT_EQ(k.future, 1u);
+  EXPECT_EQ(k.unknown_sender, 1u);
+  EXPECT_EQ(k.bad_checksum, 1u);
+  EXPECT_EQ(k.malformed, 2u);
+  EXPECT_EQ(k.unassigned, 1u);
+  EXPECT_EQ(k.duplicate, 3u);  // the second copy of shard 0: its 3 chunks
+  c.send_control(ControlKind::stop, 5);
+  EXPECT_EQ(Children::wait(w, kWait), 0);
+}
+
+TEST_F(Comm, WorkerDropsBadParameterChunks) {
+  // Both ends in this process (the worker on a thread): the coordinator injects bad chunks.
+  std::string run = run_name("pbad");
+  CommConfig cfg = config(run);
+  cfg.chunk_bytes = 64 << 10;
+  const size_t P = 20000;  // 2 chunks
+  CoordinatorLink c(cfg, CoordinatorOptions{P, 1, "cfg"});
+  WorkerLink w(cfg, WorkerOptions{});
+  Admission adm;
+  std::thread t([&] { adm = w.join(kWait); });
+  auto ws = c.wait_for_workers(1, kWait);
+  t.join();
+  ASSERT_EQ(ws.size(), 1u);
+  EXPECT_EQ(adm.config_text, "cfg");
+  EXPECT_EQ(adm.param_count, P);
+  std::vector<float> v1 = random_params(P, 1), v2 = random_params(P, 2), dest(P);
+  c.publish_parameters(1, v1);
+  ASSERT_EQ(w.receive_parameters(1, dest, kWait), ParamStatus::complete);
+  EXPECT_EQ(std::memcmp(dest.data(), v1.data(), P * 4), 0);
+
+  inject::ParamChunkFields f;
+  f.run_id = run;
+  f.version = 2;
+  f.chunk = 0;
+  f.chunk_count = 2;
+  f.total_floats = P;
+  f.payload.assign(v2.begin(), v2.begin() + 16384);
+  auto send = [&](auto mutate) {
+    inject::ParamChunkFields b = f;
+    mutate(b);
+    inject::send_param_chunk(c, b);
+  };
+  send([](auto& b) { b.run_id = "other"; });             // foreign_run
+  send([](auto& b) { b.version = 0; });                  // stale
+  send([](auto& b) { b.corrupt_checksum = true; });      // bad_checksum
+  send([](auto& b) { b.chunk_count = 3; });              // malformed
+  send([](auto& b) { b.payload.resize(100); });          // malformed
+  c.publish_parameters(1, v1);                           // 2 duplicates (already complete)
+  c.publish_parameters(2, v2);
+  ASSERT_EQ(w.receive_parameters(2, dest, kWait), ParamStatus::complete);
+  EXPECT_EQ(std::memcmp(dest.data(), v2.data(), P * 4), 0);
+  // a newer version while waiting for an old one: superseded, then served from the buffer
+  std::vector<float> v4 = random_params(P, 4);
+  c.publish_parameters(4, v4);
+  EXPECT_EQ(w.receive_parameters(3, dest, kWait), ParamStatus::superseded);
+  EXPECT_EQ(w.receive_parameters(4, dest, kWait), ParamStatus::complete);
+  EXPECT_EQ(std::memcmp(dest.data(), v4.data(), P * 4), 0);
+  const Counters& k = w.counters();
+  EXPECT_EQ(k.foreign_run, 1u);
+  EXPECT_EQ(k.bad_checksum, 1u);
+  EXPECT_EQ(k.malformed, 2u);
+  // The version-0 chunk is stale; the two republished v1 chunks are duplicates, or stale when
+  // taken after a v2 chunk of another key (samples are returned instance by instance).
+  EXPECT_GE(k.stale, 1u);
+  EXPECT_EQ(k.stale + k.duplicate, 3u);
+  EXPECT_EQ(w.receive_parameters(5, dest, Millis(50)), ParamStatus::timeout);
+}
+
+TEST_F(Comm, SigkilledWorkerIsDetectedByLiveliness) {
+  std::string run = run_name("kill");
+  CommConfig cfg = config(run);
+  cfg.lease_ms = 1000;
+  CoordinatorLink c(cfg, CoordinatorOptions{1000, 2, ""});
+  Child* a = kids.spawn(kPeer, {"hang", run, cfg.join_token, "lease_ms=1000"});
+  Child* b = kids.spawn(kPeer, {"worker", run, cfg.join_token, "lease_ms=1000"});
+  auto ws = c.wait_for_workers(2, kWait);
+  ASSERT_EQ(ws.size(), 2u);
+  // Which id is the hanging one: the worker that never answers an assignment. Use pids.
+  uint32_t victim = ws[0].pid == a->pid ? ws[0].worker_id : ws[1].worker_id;
+  uint32_t survivor = victim == ws[0].worker_id ? ws[1].worker_id : ws[0].worker_id;
+  ASSERT_EQ(kill(a->pid, SIGKILL), 0);
+  auto t0 = Clock::now();
+  EXPECT_EQ(Children::wait(a, kWait), 128 + SIGKILL);
+  std::vector<uint32_t> gone;
+  while (gone.empty() && Clock::now() - t0 < kWait) {
+    auto ev = c.poll(Millis(500));
+    gone.insert(gone.end(), ev.gone.begin(), ev.gone.end());
+  }
+  double secs = std::chrono::duration<double>(Clock::now() - t0).count();
+  ASSERT_EQ(gone, std::vector<uint32_t>{victim});
+  RecordProperty("detect_seconds", std::to_string(secs));
+  std::printf("SIGKILLed worker detected after %.2f s (lease 1 s)\n", secs);
+  ASSERT_EQ(c.workers().size(), 1u);
+  EXPECT_EQ(c.workers()[0].worker_id, survivor);
+  // Its shards go to the survivor: the step completes.
+  std::vector<float> params = random_params(1000, 3);
+  c.publish_parameters(1, params);
+  c.begin_step(1);
+  std::vector<uint32_t> sh{0, 1};
+  EXPECT_FALSE(c.assign(victim, 0, 1, sh));
+  ASSERT_TRUE(c.assign(survivor, 0, 1, sh));
+  EXPECT_EQ(collect(c, 2).size(), 2u);
+  c.send_control(ControlKind::stop, 1);
+  EXPECT_EQ(Children::wait(b, kWait), 0);
+}
+
+TEST_F(Comm, WorkerExitsWhenCoordinatorIsGone) {
+  std::string run = run_name("orphan");
+  CommConfig cfg = config(run);
+  Child* w = nullptr;
+  {
+    CoordinatorLink c(cfg, CoordinatorOptions{100, 1, ""});
+    w = kids.spawn(kPeer, {"hang", run, cfg.join_token});
+    ASSERT_EQ(c.wait_for_workers(1, kWait).size(), 1u);
+  }  // the coordinator leaves (a clean exit here; a crash is seen at lease expiry)
+  EXPECT_EQ(Children::wait(w, kWait), 4);
+}
+
+TEST_F(Comm, ConcurrentRunsAreIsolated) {
+  // Two runs at once, forced onto the same DDS domain (a hash collision): only the partition and
+  // the run id keep them apart. Each coordinator checks its gradients bitwise and that nothing
+  // was dropped (no foreign message even reached it); each worker that it dropped nothing.
+  std::string ra = run_name("isoa"), rb = run_name("isob");
+  std::string dom = "domain=" + std::to_string(domain_for_run(ra));
+  std::vector<Child*> cs;
+  for (const auto& r : {ra, rb}) {
+    cs.push_back(kids.spawn(kPeer, {"coordinator", r, "tok", dom}));
+    cs.push_back(kids.spawn(kPeer, {"worker", r, "tok", dom}));
+  }
+  // and a third run on its own derived domain, in this process, at the same time
+  std::string rc = run_name("isoc");
+  CommConfig cfg = config(rc);
+  CoordinatorLink c(cfg, CoordinatorOptions{1000, 1, ""});
+  Child* wc = kids.spawn(kPeer, {"worker", rc, cfg.join_token});
+  auto ws = c.wait_for_workers(1, kWait);
+  ASSERT_EQ(ws.size(), 1u);
+  std::vector<float> params = random_params(1000, 9);
+  c.publish_parameters(1, params);
+  c.begin_step(1);
+  std::vector<uint32_t> sh{0};
+  ASSERT_TRUE(c.assign(ws[0].worker_id, 0, 1, sh));
+  ASSERT_EQ(collect(c, 1).size(), 1u);
+  c.send_control(ControlKind::stop, 1);
+  EXPECT_EQ(Children::wait(wc, kWait), 0);
+  for (Child* ch : cs) EXPECT_EQ(Children::wait(ch, kWait), 0) << "pid " << ch->pid;
+  EXPECT_EQ(c.counters().total(), 0u);
+}
