@@ -1,3 +1,5 @@
 covar_test(test_layers test_layers.cpp)
 covar_test(test_determinism test_determinism.cpp)
 covar_test(test_covar test_covar.cpp)
+covar_test(test_flow test_flow.cpp)
+target_link_libraries(test_flow PRIVATE covar_optim)
