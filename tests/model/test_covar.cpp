@@ -108,3 +108,56 @@ TEST(WholeModelGradVideoOnly, EveryParameterTensor) {
 
 }  // namespace
 }  // namespace covar
+
+#include "model/refine.h"
+
+namespace covar {
+namespace {
+
+TEST(RefineModelGrad, EveryParameterTensorAndInputs) {
+  const ModelConfig mcfg = testing::tiny_model("bridge", "unet");
+  RefineConfig rc;
+  rc.hidden = 12;
+  rc.depth = 2;
+  rc.heads = 2;
+  RefineModel<double> model(rc, mcfg);
+  auto& a = model.arena();
+  testing::fill_random(a.params().data(), a.size(), 71, 0.4);
+  const int B = 2;
+  auto coarse = random_values(size_t(B) * mcfg.action_steps * mcfg.action_dim, 72);
+  auto image = random_values(size_t(B) * mcfg.tokens_per_frame() * mcfg.patch_dim(), 73);
+  std::vector<double> dcoarse(coarse.size()), dimage(image.size());
+  const std::vector<int32_t> ids = {2, 5, 7, 0, 3, 9, 4, 1};
+  const std::vector<uint8_t> mask = {1, 1, 1, 0, 1, 1, 1, 1};
+  const auto w = random_values(coarse.size(), 74);
+  std::vector<GradTensor> tensors;
+  for (int i = 0; i < int(a.entries().size()); ++i)
+    tensors.push_back({a.entry(i).name, a.param(i), a.grad(i), a.entry(i).numel});
+  testing::GradCheckOptions opts;
+  opts.max_coords = 8;
+  auto r = testing::check_gradients(
+      "refine_model", tensors,
+      [&] {
+        model.forward(B, coarse.data(), image.data(), ids.data(), mask.data());
+        return testing::dot(model.refined(), w);
+      },
+      [&] { model.backward(w.data()); }, opts);
+  EXPECT_GRADIENTS_OK(r);
+  for (const auto& e : a.entries()) EXPECT_EQ(component_of(e.name), "refine") << e.name;
+}
+
+TEST(RefineModel, StartsAsTheIdentityOnCoarseActions) {
+  const ModelConfig mcfg = testing::tiny_model("bridge", "unet");
+  RefineModel<float> model(RefineConfig{}, mcfg);
+  model.init_parameters(5);
+  const int B = 1;
+  std::vector<float> coarse(size_t(mcfg.action_steps) * mcfg.action_dim), image(size_t(mcfg.tokens_per_frame()) * mcfg.patch_dim(), 0.3f);
+  for (size_t i = 0; i < coarse.size(); ++i) coarse[i] = 0.1f * float(i);
+  const std::vector<int32_t> ids = {2, 3, 0, 0};
+  const std::vector<uint8_t> mask = {1, 1, 0, 0};
+  model.forward(B, coarse.data(), image.data(), ids.data(), mask.data());
+  EXPECT_EQ(std::vector<float>(model.refined().begin(), model.refined().end()), coarse);
+}
+
+}  // namespace
+}  // namespace covar
