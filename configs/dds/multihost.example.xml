@@ -9,8 +9,8 @@
 
   1. NetworkInterface: the interface (name or address) that faces the other hosts.
   2. Peers: every host of the run, by address. Unicast discovery only; no multicast.
-  3. MaxMessageSize/FragmentSize: must fit the link's MTU (1500-byte Ethernet: the values here).
-     Large samples are then split into many fragments; raise socket buffers accordingly.
+  3. MaxMessageSize/FragmentSize: fragments must fit the link's MTU. The values here are
+     Cyclone's own defaults for Ethernet (1344-byte fragments; datagrams of several fragments).
 
   Security: the join token is checked by covar but travels in clear text and DDS Security is not
   enabled. Use this only on a trusted network (or inside a VPN/tunnel). Open UDP ports
@@ -24,8 +24,8 @@
         <NetworkInterface name="eth0" multicast="false"/>
       </Interfaces>
       <AllowMulticast>false</AllowMulticast>
-      <!-- (3) MTU-sized datagrams for 1500-byte Ethernet -->
-      <MaxMessageSize>1400B</MaxMessageSize>
+      <!-- (3) fragments that fit a 1500-byte Ethernet MTU -->
+      <MaxMessageSize>14720B</MaxMessageSize>
       <FragmentSize>1344B</FragmentSize>
     </General>
     <Discovery>

@@ -9,7 +9,7 @@
 //   coordinator  a 3-step run with one worker; exits 0 if every gradient is right and nothing
 //                was dropped
 // Options: lease_ms=N chunk_bytes=N domain=N inject=1 (worker: also sends bad chunks) params=N
-//          shards=N
+//          shards=N bench=1 (worker: returns the parameters as the gradient, for comm_bench)
 // Exit codes: 0 ok, 2 usage, 3 refused, 4 coordinator gone, 5 timeout, 6 wrong data/counters.
 #include <cstdio>
 #include <cstdlib>
@@ -105,6 +105,10 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
         if (st == ParamStatus::coordinator_gone) return 4;
         if (st != ParamStatus::complete) return 5;
         for (uint32_t sh : a.shards) {
+          if (opt("bench", 0)) {  // transfer benchmark: the parameters go back untouched
+            w.send_gradient(a.step, sh, a.param_version, params, loss_for(sh));
+            continue;
+          }
           fill_grad(params, sh, grad);
           bool inj = opt("inject", 0) && !injected;
           if (inj) inject_bad(w, cfg, adm, a.step, sh, a.param_version, grad);
