@@ -8,6 +8,12 @@ find_library(CHOLMOD_LIBRARY cholmod REQUIRED)
 add_library(covar_data
   sim.cpp
   libero.cpp
+  dataset.cpp
+  generate.cpp
+  numpy_io.cpp
+  calvin.cpp
+  clip.cpp
+  preview.cpp
 )
 target_include_directories(covar_data PUBLIC ${PROJECT_SOURCE_DIR})
 target_include_directories(covar_data PRIVATE ${HDF5_C_INCLUDE_DIRS} ${HDF5_INCLUDE_DIRS}

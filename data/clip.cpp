@@ -1,0 +1,191 @@
+#include "data/clip.h"
+
+#include <opencv2/imgproc.hpp>
+#include <xxhash.h>
+
+#include <algorithm>
+#include <cmath>
+#include <numeric>
+
+#include "core/config.h"
+#include "core/error.h"
+#include "core/rng.h"
+#include "data/sim.h"
+
+namespace covar::data {
+
+void read_config(const ConfigNode& n, ClipConfig& c) {
+  n.read_in_range("frames", c.frames, 1, 256);
+  n.read_in_range("frame_stride", c.frame_stride, 1, 64);
+  n.read_in_range("action_steps", c.action_steps, 1, 1024);
+  n.read_in_range("action_stride", c.action_stride, 1, 64);
+  int res = 0;
+  if (n.read_in_range("resolution", res, 4, 1024)) c.height = c.width = res;
+  n.read_in_range("height", c.height, 4, 1024);
+  n.read_in_range("width", c.width, 4, 1024);
+  n.read_choice("normalize", c.normalize, {"minmax", "meanstd", "none"});
+  n.read_in_range("val_fraction", c.val_fraction, 0.0, 0.9);
+  n.read("split_seed", c.split_seed);
+  n.read_choice("start", c.start, {"random", "episode_start"});
+  if (n.read("tasks", c.tasks)) {
+    try {
+      expand_tasks(c.tasks);
+    } catch (const Error& e) {
+      n.fail("tasks", e.what());
+    }
+  }
+  n.check_unknown();
+}
+
+ActionNormalizer::ActionNormalizer(const ActionStats& s, const std::string& m) : mode(m) {
+  const size_t l = s.mean.size();
+  offset.assign(l, 0.0);
+  scale.assign(l, 1.0);
+  for (size_t d = 0; d < l; ++d) {
+    if (mode == "minmax") {
+      offset[d] = 0.5 * (s.min[d] + s.max[d]);
+      scale[d] = std::max(0.5 * (s.max[d] - s.min[d]), 1e-6);
+    } else if (mode == "meanstd") {
+      offset[d] = s.mean[d];
+      scale[d] = std::max(s.std[d], 1e-6);
+    } else {
+      COVAR_ASSERT(mode == "none", "normalize mode {}", mode);
+    }
+  }
+}
+
+void ActionNormalizer::normalize(const float* raw, float* out, int64_t rows) const {
+  const int l = dims();
+  for (int64_t r = 0; r < rows; ++r)
+    for (int d = 0; d < l; ++d)
+      out[r * l + d] = static_cast<float>((raw[r * l + d] - offset[d]) / scale[d]);
+}
+
+void ActionNormalizer::denormalize(const float* norm, float* out, int64_t rows) const {
+  const int l = dims();
+  for (int64_t r = 0; r < rows; ++r)
+    for (int d = 0; d < l; ++d)
+      out[r * l + d] = static_cast<float>(norm[r * l + d] * scale[d] + offset[d]);
+}
+
+std::vector<bool> validation_mask(const Dataset& ds, const ClipConfig& cfg) {
+  const size_t n = ds.episodes.size();
+  std::vector<std::pair<double, size_t>> keyed;
+  for (size_t i = 0; i < n; ++i) {
+    const std::string& id = ds.episodes[i].id;
+    const CounterRng rng(cfg.split_seed, RngStream::kSplit, 1, 0, XXH64(id.data(), id.size(), 0));
+    keyed.emplace_back(rng.uniform(0), i);
+  }
+  std::sort(keyed.begin(), keyed.end());
+  size_t nval = static_cast<size_t>(std::ceil(cfg.val_fraction * static_cast<double>(n) - 1e-9));
+  if (cfg.val_fraction > 0 && n >= 2) nval = std::max<size_t>(nval, 1);
+  nval = std::min(nval, n > 0 ? n - 1 : 0);
+  std::vector<bool> mask(n, false);
+  for (size_t k = 0; k < nval; ++k) mask[keyed[k].second] = true;
+  return mask;
+}
+
+ClipSampler::ClipSampler(const Dataset& ds, const ClipConfig& cfg, Split split)
+    : ds_(ds), cfg_(cfg), norm_(ds.stats, cfg.normalize) {
+  const std::vector<bool> val = validation_mask(ds, cfg);
+  const std::vector<std::string> tasks = cfg.tasks.empty() ? std::vector<std::string>{} : expand_tasks(cfg.tasks);
+  for (size_t i = 0; i < ds.episodes.size(); ++i) {
+    if (split == Split::kTrain && val[i]) continue;
+    if (split == Split::kVal && !val[i]) continue;
+    if (!cfg.tasks.empty()) {
+      const Episode& e = ds.episodes[i];
+      bool keep = std::find(tasks.begin(), tasks.end(), e.task) != tasks.end() ||
+                  std::find(cfg.tasks.begin(), cfg.tasks.end(), e.task_group) != cfg.tasks.end();
+      if (!keep) continue;
+    }
+    episodes_.push_back(static_cast<int>(i));
+  }
+  if (episodes_.empty())
+    fail("{}: key '/': no {} episodes (of {}; val_fraction {}{})", ds.path,
+         split == Split::kTrain ? "training" : split == Split::kVal ? "validation" : "", ds.episodes.size(),
+         cfg.val_fraction, cfg.tasks.empty() ? "" : ", task filter");
+  if (norm_.dims() != ds.action_dim)
+    fail("{}: key 'action_stats': {} dims, the episodes have {}", ds.path, norm_.dims(), ds.action_dim);
+}
+
+int ClipSampler::span() const {
+  return std::max((cfg_.frames - 1) * cfg_.frame_stride, (cfg_.action_steps - 1) * cfg_.action_stride) + 1;
+}
+
+Clip ClipSampler::sample(uint64_t seed, uint32_t stage, uint64_t step, uint64_t index) const {
+  const CounterRng rng(seed, RngStream::kClip, stage, step, index);
+  const int e = episodes_[rng.below(0, episodes_.size())];
+  const int n = ds_.episodes[e].frames;
+  int t0 = 0;
+  if (cfg_.start == "random" && n > span()) t0 = static_cast<int>(rng.below(1, static_cast<uint64_t>(n - span() + 1)));
+  return clip_at(e, t0);
+}
+
+Clip ClipSampler::clip_at(int e, int t0) const {
+  const Episode& ep = ds_.episodes.at(e);
+  COVAR_ASSERT(t0 >= 0 && t0 < ep.frames, "clip start {} outside episode of {} frames", t0, ep.frames);
+  if (ep.rgb.empty()) fail("{}: episode '{}' was opened without images", ep.file, ep.id);
+  Clip c;
+  c.frames = cfg_.frames;
+  c.height = cfg_.height;
+  c.width = cfg_.width;
+  c.action_steps = cfg_.action_steps;
+  c.action_dim = ep.action_dim;
+  c.episode = e;
+  c.start = t0;
+  c.episode_id = ep.id;
+  c.task = ep.task;
+  c.task_group = ep.task_group;
+  c.instruction = ep.instruction;
+  const int last = ep.frames - 1;
+
+  const size_t plane = static_cast<size_t>(c.height) * c.width;
+  c.video.resize(static_cast<size_t>(c.frames) * 3 * plane);  // (F, 3, H, W)
+  cv::Mat resized;
+  const bool same = ep.height == c.height && ep.width == c.width;
+  const int interp = (c.height <= ep.height && c.width <= ep.width) ? cv::INTER_AREA : cv::INTER_LINEAR;
+  for (int f = 0; f < c.frames; ++f) {
+    const int t = std::min(t0 + f * cfg_.frame_stride, last);
+    c.frame_index.push_back(t);
+    const cv::Mat src(ep.height, ep.width, CV_8UC3, const_cast<uint8_t*>(ep.frame(t)));
+    if (!same) cv::resize(src, resized, cv::Size(c.width, c.height), 0, 0, interp);
+    const cv::Mat& img = same ? src : resized;
+    float* out = c.video.data() + static_cast<size_t>(f) * 3 * plane;
+    for (int y = 0; y < c.height; ++y) {
+      const uint8_t* row = img.ptr<uint8_t>(y);
+      for (int x = 0; x < c.width; ++x)
+        for (int ch = 0; ch < 3; ++ch)
+          out[ch * plane + static_cast<size_t>(y) * c.width + x] = row[3 * x + ch] * (2.0f / 255.0f) - 1.0f;
+    }
+  }
+  const int l = c.action_dim;
+  c.raw_actions.resize(static_cast<size_t>(c.action_steps) * l);  // (T, L)
+  for (int k = 0; k < c.action_steps; ++k) {
+    const int t = std::min(t0 + k * cfg_.action_stride, last);
+    c.action_index.push_back(t);
+    std::copy(ep.action(t), ep.action(t) + l, c.raw_actions.begin() + static_cast<size_t>(k) * l);
+  }
+  c.actions.resize(c.raw_actions.size());
+  norm_.normalize(c.raw_actions.data(), c.actions.data(), c.action_steps);
+  if (!ep.states.empty())
+    c.init_state.assign(ep.states.begin() + static_cast<size_t>(t0) * ep.state_dim,
+                        ep.states.begin() + static_cast<size_t>(t0 + 1) * ep.state_dim);
+  return c;
+}
+
+Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage, uint64_t step,
+                 uint64_t index, Split split) {
+  return ClipSampler(ds, cfg, split).sample(seed, stage, step, index);
+}
+
+ShardRange shard_range(int64_t global_batch, int shards, int shard) {
+  COVAR_ASSERT(shards >= 1 && shard >= 0 && shard < shards, "shard {} of {}", shard, shards);
+  COVAR_ASSERT(global_batch >= 0, "global batch {}", global_batch);
+  const int64_t base = global_batch / shards, extra = global_batch % shards;
+  ShardRange r;
+  r.begin = shard * base + std::min<int64_t>(shard, extra);
+  r.end = r.begin + base + (shard < extra ? 1 : 0);
+  return r;
+}
+
+}  // namespace covar::data

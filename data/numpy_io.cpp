@@ -1,0 +1,994 @@
+#include "data/numpy_io.h"
+
+#include <zlib.h>
+
+#include <bit>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+
+#include "core/error.h"
+
+namespace covar::data {
+
+// ---------------------------------------------------------------------------------------------
+// Files
+
+Bytes read_file(const std::string& path) {
+  if (!std::filesystem::exists(path)) fail("{}: no such file", path);
+  std::ifstream f(path, std::ios::binary);
+  if (!f) fail("{}: cannot open", path);
+  return Bytes(std::istreambuf_iterator<char>(f), std::istreambuf_iterator<char>());
+}
+
+void write_file(const std::string& path, const Bytes& bytes) {
+  std::ofstream f(path, std::ios::binary | std::ios::trunc);
+  f.write(reinterpret_cast<const char*>(bytes.data()), static_cast<std::streamsize>(bytes.size()));
+  if (!f) fail("{}: cannot write", path);
+}
+
+namespace {
+
+template <class T>
+T load_le(const uint8_t* p) {
+  T v;
+  std::memcpy(&v, p, sizeof(T));
+  return v;
+}
+template <class T>
+void put_le(Bytes& b, T v) {
+  const size_t n = b.size();
+  b.resize(n + sizeof(T));
+  std::memcpy(b.data() + n, &v, sizeof(T));
+}
+
+}  // namespace
+
+// ---------------------------------------------------------------------------------------------
+// npy
+
+int64_t NpyArray::numel() const {
+  int64_t n = 1;
+  for (int64_t d : shape) n *= d;
+  return n;
+}
+
+int NpyArray::item_size() const {
+  if (is_object() || descr.size() < 3) return 0;
+  try {
+    return std::stoi(descr.substr(2));
+  } catch (...) {
+    return 0;
+  }
+}
+
+namespace {
+
+// The header is a Python dict literal: {'descr': '<f4', 'fortran_order': False, 'shape': (3, 4), }
+struct HeaderParser {
+  const std::string& h;
+  const std::string& where;
+  size_t i = 0;
+  void ws() {
+    while (i < h.size() && (h[i] == ' ' || h[i] == '\n' || h[i] == '\t')) ++i;
+  }
+  [[noreturn]] void bad(const std::string& what) { fail("{}: malformed npy header ({}): {}", where, what, h); }
+  void expect(char c) {
+    ws();
+    if (i >= h.size() || h[i] != c) bad(fmt::format("expected '{}'", c));
+    ++i;
+  }
+  std::string str() {
+    ws();
+    if (i >= h.size() || (h[i] != '\'' && h[i] != '"')) bad("expected a string");
+    const char q = h[i++];
+    const size_t j = h.find(q, i);
+    if (j == std::string::npos) bad("unterminated string");
+    std::string s = h.substr(i, j - i);
+    i = j + 1;
+    return s;
+  }
+};
+
+}  // namespace
+
+NpyArray parse_npy(const Bytes& b, const std::string& where) {
+  static const uint8_t magic[6] = {0x93, 'N', 'U', 'M', 'P', 'Y'};
+  if (b.size() < 10 || std::memcmp(b.data(), magic, 6) != 0) fail("{}: not an npy array (bad magic)", where);
+  const int major = b[6];
+  size_t hlen = 0, off = 0;
+  if (major == 1) {
+    hlen = load_le<uint16_t>(&b[8]);
+    off = 10;
+  } else if (major == 2 || major == 3) {
+    if (b.size() < 12) fail("{}: truncated npy header", where);
+    hlen = load_le<uint32_t>(&b[8]);
+    off = 12;
+  } else {
+    fail("{}: unsupported npy format version {}", where, major);
+  }
+  if (off + hlen > b.size()) fail("{}: truncated npy header", where);
+  const std::string h(reinterpret_cast<const char*>(&b[off]), hlen);
+  NpyArray a;
+  HeaderParser p{h, where};
+  p.expect('{');
+  bool have_descr = false, have_shape = false;
+  while (true) {
+    p.ws();
+    if (p.i < h.size() && h[p.i] == '}') break;
+    const std::string key = p.str();
+    p.expect(':');
+    p.ws();
+    if (key == "descr") {
+      a.descr = p.str();
+      have_descr = true;
+    } else if (key == "fortran_order") {
+      if (h.compare(p.i, 4, "True") == 0) {
+        a.fortran_order = true;
+        p.i += 4;
+      } else if (h.compare(p.i, 5, "False") == 0) {
+        p.i += 5;
+      } else {
+        p.bad("fortran_order");
+      }
+    } else if (key == "shape") {
+      p.expect('(');
+      while (true) {
+        p.ws();
+        if (p.i < h.size() && h[p.i] == ')') {
+          ++p.i;
+          break;
+        }
+        size_t used = 0;
+        int64_t v = 0;
+        try {
+          v = std::stoll(h.substr(p.i), &used);
+        } catch (...) {
+          p.bad("shape");
+        }
+        if (v < 0) p.bad("negative dimension");
+        a.shape.push_back(v);
+        p.i += used;
+        p.ws();
+        if (p.i < h.size() && h[p.i] == ',') ++p.i;
+      }
+      have_shape = true;
+    } else {
+      p.bad("unknown key " + key);
+    }
+    p.ws();
+    if (p.i < h.size() && h[p.i] == ',') ++p.i;
+  }
+  if (!have_descr || !have_shape) p.bad("missing descr or shape");
+  if (a.fortran_order && a.shape.size() > 1) fail("{}: fortran-order arrays are not supported", where);
+  const size_t data_off = off + hlen;
+  a.data.assign(b.begin() + static_cast<std::ptrdiff_t>(data_off), b.end());
+  if (!a.is_object()) {
+    if (a.descr.size() < 3 || (a.descr[0] != '<' && a.descr[0] != '|' && a.descr[0] != '='))
+      fail("{}: unsupported dtype '{}' (little-endian numeric or object arrays only)", where, a.descr);
+    const size_t need = static_cast<size_t>(a.numel()) * a.item_size();
+    if (a.item_size() == 0) fail("{}: unsupported dtype '{}'", where, a.descr);
+    if (a.data.size() < need)
+      fail("{}: truncated npy data: {} bytes, shape needs {}", where, a.data.size(), need);
+    a.data.resize(need);
+  }
+  return a;
+}
+
+NpyArray read_npy_file(const std::string& path) { return parse_npy(read_file(path), path); }
+
+Bytes make_npy(const NpyArray& a) {
+  // numpy separates with ", ": "(3, 4)" and "(3,)".
+  std::string pretty = "(";
+  for (size_t i = 0; i < a.shape.size(); ++i) pretty += (i ? ", " : "") + std::to_string(a.shape[i]);
+  pretty += a.shape.size() == 1 ? ",)" : ")";
+  std::string h = fmt::format("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", a.descr, pretty);
+  // Pad with spaces so the data starts at a multiple of 64, newline-terminated (numpy >= 1.x).
+  const size_t total = 10 + h.size() + 1;
+  h += std::string((64 - total % 64) % 64, ' ') + "\n";
+  Bytes out = {0x93, 'N', 'U', 'M', 'P', 'Y', 1, 0};
+  put_le<uint16_t>(out, static_cast<uint16_t>(h.size()));
+  out.insert(out.end(), h.begin(), h.end());
+  out.insert(out.end(), a.data.begin(), a.data.end());
+  return out;
+}
+
+std::vector<double> npy_to_double(const NpyArray& a, const std::string& where) {
+  const int64_t n = a.numel();
+  std::vector<double> out(n);
+  const char kind = a.descr.size() >= 2 ? a.descr[1] : '?';
+  const int size = a.item_size();
+  const uint8_t* p = a.data.data();
+  for (int64_t k = 0; k < n; ++k, p += size) {
+    double v = 0;
+    if (kind == 'f' && size == 4) v = load_le<float>(p);
+    else if (kind == 'f' && size == 8) v = load_le<double>(p);
+    else if (kind == 'i' && size == 1) v = load_le<int8_t>(p);
+    else if (kind == 'i' && size == 2) v = load_le<int16_t>(p);
+    else if (kind == 'i' && size == 4) v = load_le<int32_t>(p);
+    else if (kind == 'i' && size == 8) v = static_cast<double>(load_le<int64_t>(p));
+    else if ((kind == 'u' || kind == 'b') && size == 1) v = *p;
+    else if (kind == 'u' && size == 2) v = load_le<uint16_t>(p);
+    else if (kind == 'u' && size == 4) v = load_le<uint32_t>(p);
+    else if (kind == 'u' && size == 8) v = static_cast<double>(load_le<uint64_t>(p));
+    else fail("{}: expected a numeric array, got dtype '{}'", where, a.descr);
+    out[k] = v;
+  }
+  return out;
+}
+
+// ---------------------------------------------------------------------------------------------
+// zip
+
+namespace {
+
+Bytes inflate_raw(const uint8_t* src, size_t n, size_t out_size, const std::string& where) {
+  Bytes out(out_size);
+  z_stream zs{};
+  if (inflateInit2(&zs, -MAX_WBITS) != Z_OK) fail("{}: zlib init failed", where);
+  zs.next_in = const_cast<uint8_t*>(src);
+  zs.avail_in = static_cast<uInt>(n);
+  zs.next_out = out.data();
+  zs.avail_out = static_cast<uInt>(out.size());
+  const int rc = inflate(&zs, Z_FINISH);
+  const size_t produced = zs.total_out;
+  inflateEnd(&zs);
+  if (rc != Z_STREAM_END || produced != out_size) fail("{}: corrupt deflate data", where);
+  return out;
+}
+
+Bytes deflate_raw(const Bytes& in) {
+  z_stream zs{};
+  deflateInit2(&zs, 6, Z_DEFLATED, -MAX_WBITS, 8, Z_DEFAULT_STRATEGY);
+  Bytes out(deflateBound(&zs, in.size()) + 16);
+  zs.next_in = const_cast<uint8_t*>(in.data());
+  zs.avail_in = static_cast<uInt>(in.size());
+  zs.next_out = out.data();
+  zs.avail_out = static_cast<uInt>(out.size());
+  deflate(&zs, Z_FINISH);
+  out.resize(zs.total_out);
+  deflateEnd(&zs);
+  return out;
+}
+
+}  // namespace
+
+std::map<std::string, Bytes> read_zip(const std::string& path) {
+  const Bytes b = read_file(path);
+  auto need = [&](size_t off, size_t n) {
+    if (off + n > b.size() || off + n < off) fail("{}: truncated or corrupt zip archive", path);
+  };
+  // End of central directory: the last signature within the final 64 KiB + 22 bytes.
+  if (b.size() < 22) fail("{}: not a zip archive (too short)", path);
+  size_t eocd = std::string::npos;
+  for (size_t i = b.size() - 22 + 1; i-- > 0 && b.size() - i <= 65557;) {
+    if (load_le<uint32_t>(&b[i]) == 0x06054b50) {
+      eocd = i;
+      break;
+    }
+  }
+  if (eocd == std::string::npos) fail("{}: not a zip archive (no end of central directory)", path);
+  uint64_t entries = load_le<uint16_t>(&b[eocd + 10]);
+  uint64_t cd_off = load_le<uint32_t>(&b[eocd + 16]);
+  if ((entries == 0xFFFF || cd_off == 0xFFFFFFFF) && eocd >= 20 &&
+      load_le<uint32_t>(&b[eocd - 20]) == 0x07064b50) {
+    const uint64_t z64 = load_le<uint64_t>(&b[eocd - 20 + 8]);
+    need(z64, 56);
+    if (load_le<uint32_t>(&b[z64]) != 0x06064b50) fail("{}: corrupt zip64 directory", path);
+    entries = load_le<uint64_t>(&b[z64 + 32]);
+    cd_off = load_le<uint64_t>(&b[z64 + 48]);
+  }
+  std::map<std::string, Bytes> out;
+  size_t p = cd_off;
+  for (uint64_t e = 0; e < entries; ++e) {
+    need(p, 46);
+    if (load_le<uint32_t>(&b[p]) != 0x02014b50) fail("{}: corrupt zip central directory", path);
+    const uint16_t method = load_le<uint16_t>(&b[p + 10]);
+    const uint32_t crc = load_le<uint32_t>(&b[p + 16]);
+    uint64_t csize = load_le<uint32_t>(&b[p + 20]);
+    uint64_t usize = load_le<uint32_t>(&b[p + 24]);
+    const uint16_t nlen = load_le<uint16_t>(&b[p + 28]), xlen = load_le<uint16_t>(&b[p + 30]),
+                   clen = load_le<uint16_t>(&b[p + 32]);
+    uint64_t loff = load_le<uint32_t>(&b[p + 42]);
+    need(p + 46, nlen + xlen);
+    const std::string name(reinterpret_cast<const char*>(&b[p + 46]), nlen);
+    // zip64 extra: the 0xFFFFFFFF fields, in order usize, csize, offset.
+    for (size_t x = p + 46 + nlen; x + 4 <= p + 46 + nlen + xlen;) {
+      const uint16_t id = load_le<uint16_t>(&b[x]), sz = load_le<uint16_t>(&b[x + 2]);
+      if (id == 0x0001) {
+        size_t q = x + 4;
+        if (usize == 0xFFFFFFFF) { usize = load_le<uint64_t>(&b[q]); q += 8; }
+        if (csize == 0xFFFFFFFF) { csize = load_le<uint64_t>(&b[q]); q += 8; }
+        if (loff == 0xFFFFFFFF) { loff = load_le<uint64_t>(&b[q]); q += 8; }
+      }
+      x += 4 + sz;
+    }
+    need(loff, 30);
+    if (load_le<uint32_t>(&b[loff]) != 0x04034b50) fail("{}: member '{}': corrupt local header", path, name);
+    const size_t data = loff + 30 + load_le<uint16_t>(&b[loff + 26]) + load_le<uint16_t>(&b[loff + 28]);
+    need(data, csize);
+    const std::string where = fmt::format("{}: member '{}'", path, name);
+    Bytes content;
+    if (method == 0) {
+      if (csize != usize) fail("{}: stored size mismatch", where);
+      content.assign(b.begin() + static_cast<std::ptrdiff_t>(data), b.begin() + static_cast<std::ptrdiff_t>(data + csize));
+    } else if (method == 8) {
+      content = inflate_raw(&b[data], csize, usize, where);
+    } else {
+      fail("{}: unsupported zip compression method {}", where, method);
+    }
+    if (crc32(0, content.data(), static_cast<uInt>(content.size())) != crc) fail("{}: CRC mismatch (corrupt)", where);
+    out[name] = std::move(content);
+    p += 46 + nlen + xlen + clen;
+  }
+  return out;
+}
+
+Bytes make_zip(const std::vector<std::pair<std::string, Bytes>>& members, bool deflate) {
+  Bytes out, cd;
+  for (const auto& [name, content] : members) {
+    const uint32_t crc = crc32(0, content.data(), static_cast<uInt>(content.size()));
+    const Bytes comp = deflate ? deflate_raw(content) : content;
+    const uint32_t offset = static_cast<uint32_t>(out.size());
+    const uint16_t method = deflate ? 8 : 0;
+    // Local header with zip64 sizes (numpy opens members with force_zip64=True).
+    put_le<uint32_t>(out, 0x04034b50);
+    put_le<uint16_t>(out, 45);
+    put_le<uint16_t>(out, 0);
+    put_le<uint16_t>(out, method);
+    put_le<uint16_t>(out, 0);  // time
+    put_le<uint16_t>(out, 0x21);  // date 1980-01-01
+    put_le<uint32_t>(out, crc);
+    put_le<uint32_t>(out, 0xFFFFFFFF);
+    put_le<uint32_t>(out, 0xFFFFFFFF);
+    put_le<uint16_t>(out, static_cast<uint16_t>(name.size()));
+    put_le<uint16_t>(out, 20);
+    out.insert(out.end(), name.begin(), name.end());
+    put_le<uint16_t>(out, 0x0001);
+    put_le<uint16_t>(out, 16);
+    put_le<uint64_t>(out, content.size());
+    put_le<uint64_t>(out, comp.size());
+    out.insert(out.end(), comp.begin(), comp.end());
+    // Central directory entry (plain 32-bit sizes).
+    put_le<uint32_t>(cd, 0x02014b50);
+    put_le<uint16_t>(cd, 45);
+    put_le<uint16_t>(cd, 45);
+    put_le<uint16_t>(cd, 0);
+    put_le<uint16_t>(cd, method);
+    put_le<uint16_t>(cd, 0);
+    put_le<uint16_t>(cd, 0x21);
+    put_le<uint32_t>(cd, crc);
+    put_le<uint32_t>(cd, static_cast<uint32_t>(comp.size()));
+    put_le<uint32_t>(cd, static_cast<uint32_t>(content.size()));
+    put_le<uint16_t>(cd, static_cast<uint16_t>(name.size()));
+    put_le<uint16_t>(cd, 0);
+    put_le<uint16_t>(cd, 0);
+    put_le<uint16_t>(cd, 0);
+    put_le<uint16_t>(cd, 0);
+    put_le<uint32_t>(cd, 0x01800000);  // external attributes: -rw-------
+    put_le<uint32_t>(cd, offset);
+    cd.insert(cd.end(), name.begin(), name.end());
+  }
+  const uint32_t cd_off = static_cast<uint32_t>(out.size());
+  out.insert(out.end(), cd.begin(), cd.end());
+  put_le<uint32_t>(out, 0x06054b50);
+  put_le<uint16_t>(out, 0);
+  put_le<uint16_t>(out, 0);
+  put_le<uint16_t>(out, static_cast<uint16_t>(members.size()));
+  put_le<uint16_t>(out, static_cast<uint16_t>(members.size()));
+  put_le<uint32_t>(out, static_cast<uint32_t>(cd.size()));
+  put_le<uint32_t>(out, cd_off);
+  put_le<uint16_t>(out, 0);
+  return out;
+}
+
+std::map<std::string, NpyArray> read_npz(const std::string& path) {
+  std::map<std::string, NpyArray> out;
+  for (auto& [name, bytes] : read_zip(path)) {
+    std::string key = name;
+    if (key.size() > 4 && key.ends_with(".npy")) key.resize(key.size() - 4);
+    out[key] = parse_npy(bytes, fmt::format("{}: key '{}'", path, key));
+  }
+  return out;
+}
+
+void write_npz(const std::string& path, const std::vector<std::pair<std::string, NpyArray>>& arrays,
+               bool deflate) {
+  std::vector<std::pair<std::string, Bytes>> members;
+  for (const auto& [name, a] : arrays) members.emplace_back(name + ".npy", make_npy(a));
+  write_file(path, make_zip(members, deflate));
+}
+
+// ---------------------------------------------------------------------------------------------
+// pickle
+
+PyRef PyObj::get(const std::string& key) const {
+  if (kind != Kind::kDict) return nullptr;
+  for (const auto& [k, v] : dict)
+    if (k && k->kind == Kind::kStr && k->s == key) return v;
+  return nullptr;
+}
+
+const char* PyObj::kind_name() const {
+  switch (kind) {
+    case Kind::kNone: return "None";
+    case Kind::kBool: return "bool";
+    case Kind::kInt: return "int";
+    case Kind::kFloat: return "float";
+    case Kind::kStr: return "str";
+    case Kind::kBytes: return "bytes";
+    case Kind::kList: return "list";
+    case Kind::kTuple: return "tuple";
+    case Kind::kDict: return "dict";
+    case Kind::kNdArray: return "ndarray";
+    case Kind::kDtype: return "dtype";
+    case Kind::kGlobal: return "global";
+    case Kind::kObject: return "object";
+  }
+  return "?";
+}
+
+namespace {
+PyRef make(PyObj::Kind k) {
+  auto p = std::make_shared<PyObj>();
+  p->kind = k;
+  return p;
+}
+}  // namespace
+
+PyRef py_none() { return make(PyObj::Kind::kNone); }
+PyRef py_int(int64_t v) {
+  auto p = make(PyObj::Kind::kInt);
+  p->i = v;
+  return p;
+}
+PyRef py_float(double v) {
+  auto p = make(PyObj::Kind::kFloat);
+  p->f = v;
+  return p;
+}
+PyRef py_str(std::string v) {
+  auto p = make(PyObj::Kind::kStr);
+  p->s = std::move(v);
+  return p;
+}
+PyRef py_list(std::vector<PyRef> v) {
+  auto p = make(PyObj::Kind::kList);
+  p->items = std::move(v);
+  return p;
+}
+PyRef py_tuple(std::vector<PyRef> v) {
+  auto p = make(PyObj::Kind::kTuple);
+  p->items = std::move(v);
+  return p;
+}
+PyRef py_dict(std::vector<std::pair<PyRef, PyRef>> v) {
+  auto p = make(PyObj::Kind::kDict);
+  p->dict = std::move(v);
+  return p;
+}
+PyRef py_ndarray(NpyArray a) {
+  auto p = make(PyObj::Kind::kNdArray);
+  p->array = std::move(a);
+  return p;
+}
+PyRef py_object_array0(PyRef item) {
+  auto p = make(PyObj::Kind::kNdArray);
+  p->array.descr = "|O";
+  p->items = {std::move(item)};
+  return p;
+}
+
+namespace {
+
+bool is_global(const PyRef& o, const char* a, const char* b = nullptr) {
+  return o && o->kind == PyObj::Kind::kGlobal && (o->s == a || (b && o->s == b));
+}
+
+class Unpickler {
+ public:
+  Unpickler(const Bytes& b, const std::string& where) : b_(b), where_(where) {}
+
+  PyRef run() {
+    while (true) {
+      const uint8_t op = byte();
+      switch (op) {
+        case 0x80: byte(); break;                   // PROTO
+        case 0x95: take(8); break;                  // FRAME
+        case '.': return pop();                     // STOP
+        case '(': marks_.push_back(stack_.size()); break;
+        case '0': pop(); break;
+        case '1': pop_mark(); break;
+        case '2': push(top()); break;
+        case 'N': push(py_none()); break;
+        case 0x88: push_bool(true); break;
+        case 0x89: push_bool(false); break;
+        case 'J': push(py_int(load_le<int32_t>(take(4)))); break;
+        case 'K': push(py_int(byte())); break;
+        case 'M': push(py_int(load_le<uint16_t>(take(2)))); break;
+        case 0x8a: push(py_int(long_bytes(byte()))); break;
+        case 0x8b: push(py_int(long_bytes(load_le<uint32_t>(take(4))))); break;
+        case 'I': {
+          const std::string l = line();
+          if (l == "01" || l == "00") push_bool(l == "01");
+          else push(py_int(parse_int(l)));
+          break;
+        }
+        case 'L': {
+          std::string l = line();
+          if (!l.empty() && l.back() == 'L') l.pop_back();
+          push(py_int(parse_int(l)));
+          break;
+        }
+        case 'F': push(py_float(std::stod(line()))); break;
+        case 'G': {
+          uint64_t v = 0;
+          const uint8_t* p = take(8);
+          for (int k = 0; k < 8; ++k) v = (v << 8) | p[k];
+          push(py_float(std::bit_cast<double>(v)));
+          break;
+        }
+        case 'X': push(py_str(chars(load_le<uint32_t>(take(4))))); break;
+        case 0x8c: push(py_str(chars(byte()))); break;
+        case 0x8d: push(py_str(chars(load_le<uint64_t>(take(8))))); break;
+        case 'V': push(py_str(line())); break;
+        case 'B': push_bytes(chars(load_le<uint32_t>(take(4)))); break;
+        case 'C': push_bytes(chars(byte())); break;
+        case 0x8e: push_bytes(chars(load_le<uint64_t>(take(8)))); break;
+        case 0x96: push_bytes(chars(load_le<uint64_t>(take(8)))); break;  // BYTEARRAY8
+        case 'T': push_bytes(chars(load_le<uint32_t>(take(4)))); break;   // BINSTRING (py2 str)
+        case 'U': push_bytes(chars(byte())); break;
+        case ']': push(py_list({})); break;
+        case ')': push(py_tuple({})); break;
+        case '}': push(py_dict({})); break;
+        case 0x8f: push(py_list({})); break;  // EMPTY_SET, as a list
+        case 'l': push(py_list(pop_mark())); break;
+        case 't': push(py_tuple(pop_mark())); break;
+        case 0x91: push(py_list(pop_mark())); break;  // FROZENSET
+        case 0x85: { auto a = pop(); push(py_tuple({a})); break; }
+        case 0x86: { auto b2 = pop(), a = pop(); push(py_tuple({a, b2})); break; }
+        case 0x87: { auto c = pop(), b2 = pop(), a = pop(); push(py_tuple({a, b2, c})); break; }
+        case 'a': { auto v = pop(); container(top(), PyObj::Kind::kList)->items.push_back(v); break; }
+        case 'e':
+        case 0x90: {  // APPENDS, ADDITEMS
+          auto items = pop_mark();
+          auto& dst = container(top(), PyObj::Kind::kList)->items;
+          dst.insert(dst.end(), items.begin(), items.end());
+          break;
+        }
+        case 'd': {
+          auto items = pop_mark();
+          auto d = py_dict({});
+          for (size_t k = 0; k + 1 < items.size(); k += 2) d->dict.emplace_back(items[k], items[k + 1]);
+          push(d);
+          break;
+        }
+        case 's': {
+          auto v = pop(), k = pop();
+          container(top(), PyObj::Kind::kDict)->dict.emplace_back(k, v);
+          break;
+        }
+        case 'u': {
+          auto items = pop_mark();
+          auto d = container(top(), PyObj::Kind::kDict);
+          if (items.size() % 2) bad("odd SETITEMS");
+          for (size_t k = 0; k < items.size(); k += 2) d->dict.emplace_back(items[k], items[k + 1]);
+          break;
+        }
+        case 'c': {
+          const std::string mod = line(), name = line();
+          push_global(mod, name);
+          break;
+        }
+        case 0x93: {
+          auto name = pop(), mod = pop();
+          if (name->kind != PyObj::Kind::kStr || mod->kind != PyObj::Kind::kStr) bad("STACK_GLOBAL args");
+          push_global(mod->s, name->s);
+          break;
+        }
+        case 'R': {
+          auto args = pop(), fn = pop();
+          push(reduce(fn, args));
+          break;
+        }
+        case 0x81: {  // NEWOBJ
+          auto args = pop(), cls = pop();
+          push(reduce(cls, args));
+          break;
+        }
+        case 0x92: {  // NEWOBJ_EX
+          pop();
+          auto args = pop(), cls = pop();
+          push(reduce(cls, args));
+          break;
+        }
+        case 'b': {
+          auto state = pop();
+          build(top(), state);
+          break;
+        }
+        case 'p': memo_[parse_int(line())] = top(); break;
+        case 'q': memo_[byte()] = top(); break;
+        case 'r': memo_[load_le<uint32_t>(take(4))] = top(); break;
+        case 0x94: memo_[memo_.size()] = top(); break;
+        case 'g': push(memo(parse_int(line()))); break;
+        case 'h': push(memo(byte())); break;
+        case 'j': push(memo(load_le<uint32_t>(take(4)))); break;
+        default: bad(fmt::format("unsupported pickle opcode 0x{:02x} at byte {}", op, pos_ - 1));
+      }
+    }
+  }
+
+ private:
+  [[noreturn]] void bad(const std::string& what) { fail("{}: bad pickle: {}", where_, what); }
+  uint8_t byte() { return *take(1); }
+  const uint8_t* take(uint64_t n) {
+    if (pos_ + n > b_.size()) bad("truncated stream");
+    const uint8_t* p = &b_[pos_];
+    pos_ += n;
+    return p;
+  }
+  std::string chars(uint64_t n) {
+    const uint8_t* p = take(n);
+    return std::string(reinterpret_cast<const char*>(p), n);
+  }
+  std::string line() {
+    const size_t start = pos_;
+    while (pos_ < b_.size() && b_[pos_] != '\n') ++pos_;
+    if (pos_ >= b_.size()) bad("truncated stream");
+    std::string s(reinterpret_cast<const char*>(&b_[start]), pos_ - start);
+    ++pos_;
+    return s;
+  }
+  int64_t parse_int(const std::string& s) {
+    try {
+      return std::stoll(s);
+    } catch (...) {
+      bad("bad integer literal");
+    }
+  }
+  int64_t long_bytes(uint64_t n) {
+    if (n > 8) bad("integer wider than 64 bits");
+    const uint8_t* p = take(n);
+    uint64_t v = 0;
+    for (uint64_t k = 0; k < n; ++k) v |= static_cast<uint64_t>(p[k]) << (8 * k);
+    if (n > 0 && n < 8 && (p[n - 1] & 0x80)) v |= ~uint64_t{0} << (8 * n);
+    return static_cast<int64_t>(v);
+  }
+  void push(PyRef o) { stack_.push_back(std::move(o)); }
+  void push_bool(bool v) {
+    auto p = make(PyObj::Kind::kBool);
+    p->b = v;
+    push(p);
+  }
+  void push_bytes(std::string s) {
+    auto p = make(PyObj::Kind::kBytes);
+    p->s = std::move(s);
+    push(p);
+  }
+  void push_global(const std::string& mod, const std::string& name) {
+    auto p = make(PyObj::Kind::kGlobal);
+    p->s = mod + "." + name;
+    push(p);
+  }
+  PyRef pop() {
+    if (stack_.empty() || (!marks_.empty() && stack_.size() <= marks_.back())) bad("stack underflow");
+    PyRef o = stack_.back();
+    stack_.pop_back();
+    return o;
+  }
+  PyRef top() {
+    if (stack_.empty()) bad("stack underflow");
+    return stack_.back();
+  }
+  std::vector<PyRef> pop_mark() {
+    if (marks_.empty()) bad("no MARK");
+    const size_t m = marks_.back();
+    marks_.pop_back();
+    std::vector<PyRef> items(stack_.begin() + static_cast<std::ptrdiff_t>(m), stack_.end());
+    stack_.resize(m);
+    return items;
+  }
+  PyRef memo(uint64_t k) {
+    auto it = memo_.find(k);
+    if (it == memo_.end()) bad("memo key missing");
+    return it->second;
+  }
+  PyRef container(const PyRef& o, PyObj::Kind k) {
+    if (o->kind != k && !(k == PyObj::Kind::kList && o->kind == PyObj::Kind::kObject))
+      bad(fmt::format("expected a {} on the stack, got {}", k == PyObj::Kind::kList ? "list" : "dict", o->kind_name()));
+    return o;
+  }
+
+  PyRef reduce(const PyRef& fn, const PyRef& args) {
+    const auto& a = args->items;
+    if (is_global(fn, "numpy.core.multiarray._reconstruct", "numpy._core.multiarray._reconstruct")) {
+      return make(PyObj::Kind::kNdArray);
+    }
+    if (is_global(fn, "numpy.dtype")) {
+      if (a.empty() || a[0]->kind != PyObj::Kind::kStr) bad("dtype without a name");
+      auto d = make(PyObj::Kind::kDtype);
+      d->s = a[0]->s;
+      d->array.descr = "<";  // byte order from BUILD; default little-endian
+      return d;
+    }
+    if (is_global(fn, "_codecs.encode")) {  // protocol 2 bytes: encode(str, 'latin1')
+      if (a.empty() || a[0]->kind != PyObj::Kind::kStr) bad("_codecs.encode args");
+      std::string out;
+      const std::string& s = a[0]->s;
+      for (size_t k = 0; k < s.size(); ++k) {  // UTF-8 code points < 256 back to latin-1 bytes
+        const unsigned char c = s[k];
+        if (c < 0x80) out += static_cast<char>(c);
+        else if ((c & 0xE0) == 0xC0 && k + 1 < s.size()) {
+          out += static_cast<char>(((c & 0x1F) << 6) | (s[k + 1] & 0x3F));
+          ++k;
+        } else bad("non-latin-1 bytes");
+      }
+      auto p = make(PyObj::Kind::kBytes);
+      p->s = out;
+      return p;
+    }
+    if (is_global(fn, "numpy.core.multiarray.scalar", "numpy._core.multiarray.scalar")) {
+      if (a.size() < 2 || a[0]->kind != PyObj::Kind::kDtype || a[1]->kind != PyObj::Kind::kBytes)
+        bad("numpy scalar args");
+      NpyArray arr;
+      arr.descr = "<" + a[0]->s;
+      const std::string& raw = a[1]->s;
+      arr.data.assign(raw.begin(), raw.end());
+      if (arr.item_size() == 0 || static_cast<size_t>(arr.item_size()) != arr.data.size()) bad("numpy scalar size");
+      const double v = npy_to_double(arr, where_)[0];
+      if (a[0]->s[0] == 'f') return py_float(v);
+      return py_int(static_cast<int64_t>(v));
+    }
+    auto o = make(PyObj::Kind::kObject);
+    o->s = fn->kind == PyObj::Kind::kGlobal ? fn->s : "?";
+    o->items = a;
+    return o;
+  }
+
+  void build(const PyRef& obj, const PyRef& state) {
+    if (obj->kind == PyObj::Kind::kDtype) {
+      if (state->kind == PyObj::Kind::kTuple && state->items.size() > 1 &&
+          state->items[1]->kind == PyObj::Kind::kStr)
+        obj->array.descr = state->items[1]->s;
+      return;
+    }
+    if (obj->kind == PyObj::Kind::kNdArray) {
+      // (version, shape, dtype, is_fortran, data)
+      const auto& st = state->items;
+      if (state->kind != PyObj::Kind::kTuple || st.size() < 5) bad("ndarray state");
+      for (const PyRef& d : st[1]->items) {
+        if (d->kind != PyObj::Kind::kInt) bad("ndarray shape");
+        obj->array.shape.push_back(d->i);
+      }
+      if (st[2]->kind != PyObj::Kind::kDtype) bad("ndarray dtype");
+      const std::string& name = st[2]->s;  // "f4", "O8", "i8", "U5", ...
+      std::string order = st[2]->array.descr;
+      if (order == "=") order = "<";
+      if (st[3]->kind == PyObj::Kind::kBool && st[3]->b && obj->array.shape.size() > 1)
+        bad("fortran-order ndarray");
+      if (!name.empty() && name[0] == 'O') {
+        obj->array.descr = "|O";
+        if (st[4]->kind != PyObj::Kind::kList) bad("object ndarray without a list");
+        obj->items = st[4]->items;
+      } else {
+        obj->array.descr = (order == "|" ? "|" : order) + name;
+        if (st[4]->kind != PyObj::Kind::kBytes) bad("numeric ndarray without raw bytes");
+        obj->array.data.assign(st[4]->s.begin(), st[4]->s.end());
+        if (order == ">") bad("big-endian ndarray");
+      }
+      return;
+    }
+    // Other objects keep their state for inspection.
+    obj->dict.emplace_back(py_str("__state__"), state);
+  }
+
+  const Bytes& b_;
+  const std::string& where_;
+  size_t pos_ = 0;
+  std::vector<PyRef> stack_;
+  std::vector<size_t> marks_;
+  std::map<uint64_t, PyRef> memo_;
+};
+
+// ---- writer
+
+class Pickler {
+ public:
+  Bytes out;
+  void op(uint8_t c) { out.push_back(c); }
+  void str(const std::string& s) {
+    op('X');
+    put_le<uint32_t>(out, static_cast<uint32_t>(s.size()));
+    out.insert(out.end(), s.begin(), s.end());
+    memoize();
+  }
+  void bytes(const std::string& s) {
+    op('B');
+    put_le<uint32_t>(out, static_cast<uint32_t>(s.size()));
+    out.insert(out.end(), s.begin(), s.end());
+    memoize();
+  }
+  void global(const std::string& mod, const std::string& name) {
+    op('c');
+    out.insert(out.end(), mod.begin(), mod.end());
+    op('\n');
+    out.insert(out.end(), name.begin(), name.end());
+    op('\n');
+    memoize();
+  }
+  void integer(int64_t v) {
+    if (v >= 0 && v < 256) {
+      op('K');
+      op(static_cast<uint8_t>(v));
+    } else if (v >= INT32_MIN && v <= INT32_MAX) {
+      op('J');
+      put_le<int32_t>(out, static_cast<int32_t>(v));
+    } else {
+      op(0x8a);
+      op(8);
+      put_le<int64_t>(out, v);
+    }
+  }
+  void memoize() {
+    // BINPUT / LONG_BINPUT, like CPython's pickler.
+    if (next_memo_ < 256) {
+      op('q');
+      op(static_cast<uint8_t>(next_memo_));
+    } else {
+      op('r');
+      put_le<uint32_t>(out, next_memo_);
+    }
+    ++next_memo_;
+  }
+  void dtype(const std::string& name, const std::string& order) {
+    global("numpy", "dtype");
+    str(name);
+    op(0x89);  // False
+    op(0x88);  // True
+    op(0x87);
+    memoize();
+    op('R');
+    memoize();
+    op('(');
+    integer(3);
+    str(order);
+    op('N');
+    op('N');
+    op('N');
+    integer(-1);
+    integer(-1);
+    integer(name[0] == 'O' ? 63 : 0);
+    op('t');
+    memoize();
+    op('b');
+  }
+  void value(const PyRef& o) {
+    switch (o->kind) {
+      case PyObj::Kind::kNone: op('N'); break;
+      case PyObj::Kind::kBool: op(o->b ? 0x88 : 0x89); break;
+      case PyObj::Kind::kInt: integer(o->i); break;
+      case PyObj::Kind::kFloat: {
+        op('G');
+        const uint64_t v = std::bit_cast<uint64_t>(o->f);
+        for (int k = 7; k >= 0; --k) op(static_cast<uint8_t>(v >> (8 * k)));
+        break;
+      }
+      case PyObj::Kind::kStr: str(o->s); break;
+      case PyObj::Kind::kBytes: bytes(o->s); break;
+      case PyObj::Kind::kList:
+        op(']');
+        memoize();
+        if (!o->items.empty()) {
+          op('(');
+          for (const PyRef& i : o->items) value(i);
+          op('e');
+        }
+        break;
+      case PyObj::Kind::kTuple:
+        if (o->items.empty()) {
+          op(')');
+          break;
+        }
+        op('(');
+        for (const PyRef& i : o->items) value(i);
+        op('t');
+        memoize();
+        break;
+      case PyObj::Kind::kDict:
+        op('}');
+        memoize();
+        if (!o->dict.empty()) {
+          op('(');
+          for (const auto& [k, v] : o->dict) {
+            value(k);
+            value(v);
+          }
+          op('u');
+        }
+        break;
+      case PyObj::Kind::kNdArray: ndarray(o); break;
+      default: COVAR_ASSERT(false, "cannot pickle a {}", o->kind_name());
+    }
+  }
+  void ndarray(const PyRef& o) {
+    const NpyArray& a = o->array;
+    global("numpy.core.multiarray", "_reconstruct");
+    global("numpy", "ndarray");
+    integer(0);
+    op(0x85);
+    memoize();
+    op('C');
+    op(1);
+    op('b');
+    memoize();
+    op(0x87);
+    memoize();
+    op('R');
+    memoize();
+    op('(');
+    integer(1);
+    if (a.shape.empty()) {
+      op(')');
+    } else {
+      op('(');
+      for (int64_t d : a.shape) integer(d);
+      op('t');
+      memoize();
+    }
+    if (a.is_object()) {
+      dtype("O8", "|");
+      op(0x89);
+      op(']');
+      memoize();
+      op('(');
+      for (const PyRef& i : o->items) value(i);
+      op('e');
+    } else {
+      dtype(a.descr.substr(1), a.descr.substr(0, 1));
+      op(0x89);
+      bytes(std::string(a.data.begin(), a.data.end()));
+    }
+    op('t');
+    memoize();
+    op('b');
+  }
+
+ private:
+  uint32_t next_memo_ = 0;
+};
+
+}  // namespace
+
+PyRef unpickle(const Bytes& stream, const std::string& where) { return Unpickler(stream, where).run(); }
+
+Bytes pickle(const PyRef& obj) {
+  Pickler p;
+  p.op(0x80);
+  p.op(3);
+  p.value(obj);
+  p.op('.');
+  return p.out;
+}
+
+PyRef read_npy_object(const std::string& path) {
+  const NpyArray a = read_npy_file(path);
+  if (!a.is_object()) fail("{}: expected a pickled object array, got dtype '{}'", path, a.descr);
+  if (a.numel() != 1) fail("{}: expected a single pickled object (shape ()), got {} elements", path, a.numel());
+  const PyRef o = unpickle(a.data, path);
+  if (o->kind == PyObj::Kind::kNdArray && o->array.is_object()) {
+    if (o->items.size() != 1) fail("{}: bad pickle: object array holds {} items, expected 1", path, o->items.size());
+    return o->items[0];
+  }
+  return o;
+}
+
+void write_npy_object(const std::string& path, const PyRef& item) {
+  NpyArray a;
+  a.descr = "|O";
+  const Bytes p = pickle(py_object_array0(item));
+  a.data = p;
+  write_file(path, make_npy(a));
+}
+
+}  // namespace covar::data
