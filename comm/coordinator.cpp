@@ -73,10 +73,11 @@ void CoordinatorLink::Impl::process(Clock::time_point now) {
     detail::Scratch<covar_wire_Ready> r;
     while (ready_r.take(r.s, info)) on_ready(r.s, info);
   }
+  // Gradients first: what a worker sent before it left is still good.
+  while (grad_r.take(gscratch.s, info)) on_grad(gscratch.s, info);
   check_liveliness();
   flush_replies(now);
   check_ready();
-  while (grad_r.take(gscratch.s, info)) on_grad(gscratch.s, info);
 }
 
 void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_info_t& info, Clock::time_point now) {
