@@ -99,14 +99,13 @@ uint64_t HashingSink::hash() const { return XXH3_64bits_digest(static_cast<XXH3_
 std::vector<uint8_t> read_file_bytes(const fs::path& path) {
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
   if (fd < 0) fail("{}: cannot open: {}", path.string(), errno_text());
-  std::vector<uint8_t> out;
-  const off_t end = ::lseek(fd, 0, SEEK_END);
-  if (end > 0) out.reserve(static_cast<size_t>(end));
-  ::lseek(fd, 0, SEEK_SET);
+  struct stat sb {};
+  const size_t expect = ::fstat(fd, &sb) == 0 && sb.st_size > 0 ? static_cast<size_t>(sb.st_size) : 0;
+  // Sized from fstat plus one spare byte, so a file that grew is still read to its end.
+  std::vector<uint8_t> out(expect + 1);
   size_t have = 0;
-  out.resize(end > 0 ? static_cast<size_t>(end) : 0);
   for (;;) {
-    if (have == out.size()) out.resize(std::max<size_t>(out.size() * 2, 1 << 16));
+    if (have == out.size()) out.resize(out.size() * 2);
     const ssize_t r = ::read(fd, out.data() + have, out.size() - have);
     if (r < 0 && errno == EINTR) continue;
     if (r < 0) {
