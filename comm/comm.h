@@ -225,6 +225,14 @@ class WorkerLink {
   // when it returns).
   void send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
                      const LossStats& loss);
+  // Sends only chunks [chunk_begin, chunk_end) of the shard's gradient (grad is still the whole
+  // vector), so a backward pass can ship ranges of the arena as soon as they are final, overlapping
+  // transfer with compute. loss must be final (it is known after the forward pass) and the same for
+  // every call of a shard. Chunk i covers floats [i*chunk_floats, min(P, (i+1)*chunk_floats)).
+  void send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
+                            const LossStats& loss, size_t chunk_begin, size_t chunk_end);
+  size_t chunk_count() const;   // chunks per parameter/gradient vector (after join)
+  size_t chunk_floats() const;
 
   bool coordinator_alive() const;
   uint32_t worker_id() const;

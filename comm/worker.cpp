@@ -321,7 +321,18 @@ int64_t WorkerLink::parameters_version() const { return impl_->complete_version;
 
 void WorkerLink::send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
                                const LossStats& loss) {
+  send_gradient_chunks(step, shard, param_version, grad, loss, 0, impl_->chunks);
+}
+
+size_t WorkerLink::chunk_count() const { return impl_->chunks; }
+size_t WorkerLink::chunk_floats() const { return impl_->s.chunk_floats; }
+
+void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version,
+                                      std::span<const float> grad, const LossStats& loss, size_t chunk_begin,
+                                      size_t chunk_end) {
   Impl& m = *impl_;
+  COVAR_ASSERT(chunk_begin <= chunk_end && chunk_end <= m.chunks, "chunks [{}, {}) of {}", chunk_begin, chunk_end,
+               m.chunks);
   COVAR_ASSERT(m.admitted, "send_gradient() before join()");
   COVAR_ASSERT(grad.size() == m.adm.param_count, "send_gradient: {} floats, expected {}", grad.size(),
                m.adm.param_count);
@@ -337,7 +348,7 @@ void WorkerLink::send_gradient(uint64_t step, uint32_t shard, uint64_t param_ver
   std::copy(loss.sum.begin(), loss.sum.end(), g.loss_sum);
   std::copy(loss.count.begin(), loss.count.end(), g.loss_count);
   g.payload._release = false;
-  for (size_t i = 0; i < m.chunks; ++i) {
+  for (size_t i = chunk_begin; i < chunk_end; ++i) {
     size_t n = chunk_len(i, grad.size(), cf);
     const float* p = grad.data() + i * cf;
     g.chunk = static_cast<uint32_t>(i);

@@ -13,6 +13,7 @@
 #include "children.h"
 #include "comm/comm.h"
 #include "comm/inject.h"
+#include "core/config.h"
 #include "core/error.h"
 
 using namespace covar;
@@ -362,5 +363,45 @@ TEST_F(Comm, ConcurrentRunsAreIsolated) {
   c.send_control(ControlKind::stop, 1);
   EXPECT_EQ(Children::wait(wc, kWait), 0);
   for (Child* ch : cs) EXPECT_EQ(Children::wait(ch, kWait), 0) << "pid " << ch->pid;
+  EXPECT_EQ(c.counters().total(), 0u);
+}
+
+TEST(CommSetup, ReadsTheDdsTable) {
+  auto tbl = toml::parse("[dds]\nconfig = \"/x.xml\"\nlease_ms = 3000\nchunk_bytes = 2097152\n");
+  CommConfig c;
+  read_config(ConfigNode(tbl["dds"].as_table(), "dds", "test.toml"), c);
+  EXPECT_EQ(c.dds_config, "/x.xml");
+  EXPECT_EQ(c.lease_ms, 3000);
+  EXPECT_EQ(c.chunk_bytes, 2097152u);
+  auto bad = toml::parse("[dds]\nchunk_bytes = 100\n");
+  EXPECT_THROW(read_config(ConfigNode(bad["dds"].as_table(), "dds", "test.toml"), c), Error);
+  auto unknown = toml::parse("[dds]\nlease = 3\n");
+  EXPECT_THROW(read_config(ConfigNode(unknown["dds"].as_table(), "dds", "test.toml"), c), Error);
+}
+
+TEST_F(Comm, GradientChunksStreamedOutOfOrder) {
+  // A backward pass finishes the arena from the end: ship the last chunks first.
+  std::string run = run_name("stream");
+  CommConfig cfg = config(run);
+  cfg.chunk_bytes = 64 << 10;
+  const size_t P = 70000;  // 5 chunks
+  CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
+  WorkerLink w(cfg, WorkerOptions{});
+  std::thread t([&] { w.join(kWait); });
+  auto ws = c.wait_for_workers(1, kWait);
+  t.join();
+  ASSERT_EQ(ws.size(), 1u);
+  ASSERT_EQ(w.chunk_count(), 5u);
+  c.begin_step(1);
+  std::vector<uint32_t> sh{0};
+  ASSERT_TRUE(c.assign(ws[0].worker_id, 0, 1, sh));
+  std::vector<float> g = random_params(P, 11);
+  LossStats loss = loss_for(0);
+  for (size_t end = 5; end > 0; end -= std::min<size_t>(end, 2))
+    w.send_gradient_chunks(1, 0, 1, g, loss, end - std::min<size_t>(end, 2), end);
+  auto got = collect(c, 1);
+  ASSERT_EQ(got.size(), 1u);
+  EXPECT_EQ(std::memcmp(got[0].grad.data(), g.data(), P * 4), 0);
+  EXPECT_EQ(got[0].loss, loss);
   EXPECT_EQ(c.counters().total(), 0u);
 }
