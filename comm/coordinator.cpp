@@ -27,9 +27,11 @@ bool same_token(std::string_view a, std::string_view b) {
 
 namespace detail {
 void clear_status(dds_entity_t e) {
-  uint32_t st = 0;
-  dds_take_status(e, &st, DDS_SUBSCRIPTION_MATCHED_STATUS | DDS_LIVELINESS_CHANGED_STATUS |
-                              DDS_PUBLICATION_MATCHED_STATUS);
+  // Only the statuses enabled on this entity: a mask naming a status the entity does not have
+  // (a writer status on a reader) is rejected and would clear nothing, leaving the waitset hot.
+  uint32_t mask = 0, st = 0;
+  dds::check(dds_get_status_mask(e, &mask), "get_status_mask");
+  if (mask) dds::check(dds_take_status(e, &st, mask), "take_status");
 }
 }  // namespace detail
 

@@ -122,7 +122,11 @@ struct WorkerLink::Impl {
   dds::Reader<covar_wire_ParamChunk> params_r;
   dds::Writer<covar_wire_GradChunk> grad_w;
   dds::Reader<covar_wire_Control> control_r;
-  dds::WaitSet ws;
+  // Separate waitsets, so that data one call does not take (parameters while waiting for an
+  // assignment) cannot keep another call's wait triggered.
+  dds::WaitSet ws_join;    // replies, and every endpoint's matched status
+  dds::WaitSet ws_next;    // assignments, control, control reader status
+  dds::WaitSet ws_params;  // parameter chunks, parameter reader status
 
   bool admitted = false;
   Admission adm;

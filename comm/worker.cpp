@@ -40,15 +40,19 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
       params_r(s.reader<covar_wire_ParamChunk>(s.t_params)),
       grad_w(s.writer<covar_wire_GradChunk>(s.t_grad)),
       control_r(s.reader<covar_wire_Control>(s.t_control)),
-      ws(s.domain.participant()),
+      ws_join(s.domain.participant()),
+      ws_next(s.domain.participant()),
+      ws_params(s.domain.participant()),
       pscratch(detail::kMaxChunkFloats) {
-  ws.attach(reply_r.read_condition(), kReplyData);
-  ws.attach(assign_r.read_condition(), kAssignData);
-  ws.attach(params_r.read_condition(), kParamsData);
-  ws.attach(control_r.read_condition(), kControlData);
+  ws_join.attach(reply_r.read_condition(), kReplyData);
   for (dds_entity_t e : {join_w.get(), reply_r.get(), ready_w.get(), assign_r.get(), params_r.get(), grad_w.get(),
                          control_r.get()})
-    ws.attach(e, kStatus);
+    ws_join.attach(e, kStatus);  // an entity may be attached to several waitsets
+  ws_next.attach(assign_r.read_condition(), kAssignData);
+  ws_next.attach(control_r.read_condition(), kControlData);
+  ws_next.attach(control_r.get(), kStatus);
+  ws_params.attach(params_r.read_condition(), kParamsData);
+  ws_params.attach(params_r.get(), kStatus);
 }
 
 namespace {
@@ -209,7 +213,7 @@ Admission WorkerLink::join(Millis timeout) {
   // 1. A coordinator must be there to hear us.
   while (!(m.join_w.matched_count() > 0 && m.reply_r.matched_count() > 0)) {
     if (Clock::now() >= deadline) timed_out("no coordinator found");
-    m.ws.wait_until(deadline);
+    m.ws_join.wait_until(deadline);
     clear_all(m);
   }
   // 2. Join, repeated every second until answered (the coordinator answers repeats identically).
@@ -246,7 +250,7 @@ Admission WorkerLink::join(Millis timeout) {
       m.write_join();
       resend = now + std::chrono::seconds(1);
     }
-    m.ws.wait_until(std::min(deadline, resend));
+    m.ws_join.wait_until(std::min(deadline, resend));
     clear_all(m);
   }
   // 3. Ready handshake: every topic matched with the coordinator's participant, both ways as
@@ -258,7 +262,7 @@ Admission WorkerLink::join(Millis timeout) {
   };
   while (!matched()) {
     if (Clock::now() >= deadline) timed_out("the coordinator's topics did not match");
-    m.ws.wait_until(deadline);
+    m.ws_join.wait_until(deadline);
     clear_all(m);
   }
   covar_wire_Ready rd{};
@@ -286,7 +290,7 @@ WorkerEvent WorkerLink::next(Millis timeout) {
       return e;
     }
     if (Clock::now() >= deadline) return {};
-    m.ws.wait_until(deadline);
+    m.ws_next.wait_until(deadline);
   }
 }
 
@@ -312,7 +316,7 @@ ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> de
     m.check_coordinator();
     if (!m.coord_alive) return ParamStatus::coordinator_gone;
     if (Clock::now() >= deadline) return ParamStatus::timeout;
-    m.ws.wait_until(deadline);
+    m.ws_params.wait_until(deadline);
     clear_all(m);
   }
 }

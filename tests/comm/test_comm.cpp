@@ -405,3 +405,42 @@ TEST_F(Comm, GradientChunksStreamedOutOfOrder) {
   EXPECT_EQ(got[0].loss, loss);
   EXPECT_EQ(c.counters().total(), 0u);
 }
+
+namespace {
+// CPU seconds (user + system) a process has used, from /proc/PID/stat.
+double cpu_seconds(pid_t pid) {
+  FILE* f = std::fopen(fmt::format("/proc/{}/stat", pid).c_str(), "r");
+  if (!f) return -1;
+  char buf[4096];
+  size_t n = std::fread(buf, 1, sizeof buf - 1, f);
+  std::fclose(f);
+  buf[n] = 0;
+  const char* p = std::strrchr(buf, ')');  // fields after the command name
+  unsigned long utime = 0, stime = 0;
+  if (!p || std::sscanf(p + 2, "%*c %*d %*d %*d %*d %*d %*u %*u %*u %*u %*u %lu %lu", &utime, &stime) != 2) return -1;
+  return double(utime + stime) / double(sysconf(_SC_CLK_TCK));
+}
+}  // namespace
+
+TEST_F(Comm, IdleEndsBlockInsteadOfSpinning) {
+  // Parameters the worker has not asked for (it waits for an assignment) must not keep its
+  // wait awake; nor may an idle coordinator spin in poll().
+  std::string run = run_name("idle");
+  CommConfig cfg = config(run);
+  CoordinatorLink c(cfg, CoordinatorOptions{100000, 1, ""});
+  Child* w = kids.spawn(kPeer, {"hang", run, cfg.join_token});
+  ASSERT_EQ(c.wait_for_workers(1, kWait).size(), 1u);
+  std::vector<float> p = random_params(100000, 5);
+  c.publish_parameters(1, p);
+  c.poll(Millis(0));  // hand out the pending ready event
+  double w0 = cpu_seconds(w->pid), s0 = cpu_seconds(getpid());
+  auto t0 = Clock::now();
+  c.poll(Millis(1500));  // the measuring window: nothing happens in it
+  double wall = std::chrono::duration<double>(Clock::now() - t0).count();
+  double wcpu = cpu_seconds(w->pid) - w0, scpu = cpu_seconds(getpid()) - s0;
+  std::printf("idle window %.2f s: worker used %.3f s CPU, coordinator %.3f s\n", wall, wcpu, scpu);
+  EXPECT_LT(wcpu, 0.25 * wall);
+  EXPECT_LT(scpu, 0.25 * wall);
+  c.send_control(ControlKind::stop, 0);
+  EXPECT_EQ(Children::wait(w, kWait), 0);
+}
