@@ -214,9 +214,14 @@ class WorkerLink {
   // timeout. Assignments of other workers are skipped silently.
   WorkerEvent next(Millis timeout);
 
-  // Assembles parameter version `version` into dest (size = param_count). Pass the same buffer
-  // every time: a newer version that arrives while waiting is assembled into it and reported as
-  // superseded; asking again for that version then returns at once.
+  // The worker's parameter buffer (size = param_count), given once right after join(): from
+  // then on next() also drains arriving parameter chunks into it, so a worker that gets no
+  // shards for a while does not pile up every published version in its DDS reader. Chunks are
+  // only written into it while the worker is inside next() or receive_parameters().
+  void attach_parameters(std::span<float> dest);
+  // Assembles parameter version `version` into dest (size = param_count; attaches it). Pass the
+  // same buffer every time: a newer version that arrives while waiting is assembled into it and
+  // reported as superseded; asking again for that version then returns at once.
   ParamStatus receive_parameters(uint64_t version, std::span<float> dest, Millis timeout);
   // The newest version that is complete in the buffer last given, or -1.
   int64_t parameters_version() const;

@@ -108,6 +108,8 @@ struct WorkerLink::Impl {
   Impl(const CommConfig& cfg, const WorkerOptions& opt);
 
   void process_control_and_assignments();
+  void drain_params();  // into dest, if attached
+  void attach(float* d);
   void check_coordinator();
   bool process_param_chunk(const covar_wire_ParamChunk& c, const dds_sample_info_t& info);
   void write_join();
@@ -129,6 +131,7 @@ struct WorkerLink::Impl {
   dds::WaitSet ws_params;  // parameter chunks, parameter reader status
 
   bool admitted = false;
+  bool params_in_next = false;  // ws_next also wakes on parameter chunks (once a buffer is attached)
   Admission adm;
   dds::Guid coord;
   bool coord_alive = false;

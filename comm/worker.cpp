@@ -138,6 +138,12 @@ void WorkerLink::Impl::process_control_and_assignments() {
       pending.push_back(std::move(e));
     }
   }
+  {
+    detail::Scratch<covar_wire_JoinReply> r;  // replies to other workers' joins
+    while (reply_r.take(r.s, info)) {
+    }
+  }
+  drain_params();
   check_coordinator();
   if (admitted && !coord_alive && !coord_gone_reported) {
     coord_gone_reported = true;
@@ -145,6 +151,24 @@ void WorkerLink::Impl::process_control_and_assignments() {
     e.kind = WorkerEvent::Kind::coordinator_gone;
     pending.push_back(std::move(e));
   }
+}
+
+void WorkerLink::Impl::drain_params() {
+  if (!dest) return;
+  dds_sample_info_t info;
+  while (params_r.take(pscratch.s, info)) process_param_chunk(pscratch.s, info);
+}
+
+void WorkerLink::Impl::attach(float* d) {
+  if (!params_in_next) {
+    ws_next.attach(params_r.read_condition(), kParamsData);
+    params_in_next = true;
+  }
+  if (d == dest) return;
+  dest = d;  // a different buffer: nothing of it is known
+  asm_version = complete_version = -1;
+  std::fill(have.begin(), have.end(), 0);
+  received = 0;
 }
 
 // Returns whether the chunk was used.
@@ -299,12 +323,7 @@ ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> de
   COVAR_ASSERT(m.admitted, "receive_parameters() before join()");
   COVAR_ASSERT(dest.size() == m.adm.param_count, "receive_parameters: {} floats, expected {}", dest.size(),
                m.adm.param_count);
-  if (dest.data() != m.dest) {  // a different buffer: nothing of it is known
-    m.dest = dest.data();
-    m.asm_version = m.complete_version = -1;
-    std::fill(m.have.begin(), m.have.end(), 0);
-    m.received = 0;
-  }
+  m.attach(dest.data());
   const auto want = static_cast<int64_t>(version);
   const auto deadline = Clock::now() + timeout;
   dds_sample_info_t info;
@@ -319,6 +338,14 @@ ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> de
     m.ws_params.wait_until(deadline);
     clear_all(m);
   }
+}
+
+void WorkerLink::attach_parameters(std::span<float> dest) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(m.admitted, "attach_parameters() before join()");
+  COVAR_ASSERT(dest.size() == m.adm.param_count, "attach_parameters: {} floats, expected {}", dest.size(),
+               m.adm.param_count);
+  m.attach(dest.data());
 }
 
 int64_t WorkerLink::parameters_version() const { return impl_->complete_version; }

@@ -88,6 +88,7 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
   std::printf("admitted %u\n", adm.worker_id);
   std::fflush(stdout);
   std::vector<float> params(adm.param_count), grad(adm.param_count);
+  w.attach_parameters(params);
   bool injected = false;
   for (;;) {
     WorkerEvent e = w.next(mode == "hang" ? Millis(600000) : kWait);

@@ -444,3 +444,29 @@ TEST_F(Comm, IdleEndsBlockInsteadOfSpinning) {
   c.send_control(ControlKind::stop, 0);
   EXPECT_EQ(Children::wait(w, kWait), 0);
 }
+
+TEST_F(Comm, IdleWorkerKeepsUpWithParameters) {
+  // Worker B gets no shard for three steps (it drains the parameters meanwhile), then one.
+  std::string run = run_name("keepup");
+  CommConfig cfg = config(run);
+  const size_t P = 300000;
+  CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
+  Child* a = kids.spawn(kPeer, {"worker", run, cfg.join_token, "id=0"});
+  Child* b = kids.spawn(kPeer, {"worker", run, cfg.join_token, "id=1"});
+  ASSERT_EQ(c.wait_for_workers(2, kWait).size(), 2u);
+  std::vector<uint32_t> sh{0};
+  for (uint64_t step = 1; step <= 4; ++step) {
+    std::vector<float> params = random_params(P, static_cast<uint32_t>(100 + step));
+    c.begin_step(step);
+    ASSERT_TRUE(c.assign(step < 4 ? 0 : 1, 0, step, sh));
+    c.publish_parameters(step, params);
+    auto got = collect(c, 1);
+    ASSERT_EQ(got.size(), 1u);
+    EXPECT_EQ(got[0].worker_id, step < 4 ? 0u : 1u);
+    EXPECT_EQ(std::memcmp(got[0].grad.data(), params.data(), P * 4), 0) << "step " << step;
+  }
+  c.send_control(ControlKind::stop, 4);
+  EXPECT_EQ(Children::wait(a, kWait), 0);
+  EXPECT_EQ(Children::wait(b, kWait), 0);  // 0: nothing dropped on B either
+  EXPECT_EQ(c.counters().total(), 0u);
+}
