@@ -14,6 +14,9 @@ add_library(covar_data
   calvin.cpp
   clip.cpp
   preview.cpp
+  spline.cpp
+  rollout.cpp
+  embeddings.cpp
 )
 target_include_directories(covar_data PUBLIC ${PROJECT_SOURCE_DIR})
 target_include_directories(covar_data PRIVATE ${HDF5_C_INCLUDE_DIRS} ${HDF5_INCLUDE_DIRS}

@@ -1,0 +1,96 @@
+#include <gtest/gtest.h>
+
+#include <cmath>
+
+#include "data/rollout.h"
+#include "data/spline.h"
+
+namespace covar::data {
+namespace {
+
+double cubic(double s, int d) { return d == 0 ? 0.3 - 0.5 * s + 0.2 * s * s - 0.01 * s * s * s : 2.0 + 0.7 * s * s * s; }
+
+// Acceptance: exact on cubic data (for any smoothing weight: cubics are the penalty's null space).
+TEST(Spline, ExactOnCubicData) {
+  const int n = 12, factor = 4;
+  std::vector<double> y(n * 2);
+  for (int i = 0; i < n; ++i)
+    for (int d = 0; d < 2; ++d) y[i * 2 + d] = cubic(i, d);
+  double scale = 0;
+  for (double v : y) scale = std::max(scale, std::abs(v));
+  for (double lambda : {1e-6, 1e-2, 1.0}) {
+    SmoothingSpline sp(lambda);
+    const std::vector<double> z = sp.resample(y.data(), n, 2, factor);
+    ASSERT_EQ(z.size(), static_cast<size_t>(((n - 1) * factor + 1) * 2));
+    for (int t = 0; t <= (n - 1) * factor; ++t)
+      for (int d = 0; d < 2; ++d)
+        ASSERT_NEAR(z[t * 2 + d], cubic(static_cast<double>(t) / factor, d), 1e-12 * scale * 1e3) << "lambda " << lambda << " t " << t;
+  }
+}
+
+// Acceptance: a reused (symbolic) factorisation gives the same result as a fresh one.
+TEST(Spline, ReusedFactorisationEqualsFresh) {
+  const int n = 9, factor = 3;
+  std::vector<double> y1(n * 3), y2(n * 3);
+  for (int i = 0; i < n * 3; ++i) {
+    y1[i] = std::sin(0.7 * i);
+    y2[i] = std::cos(1.3 * i) + 0.1 * i;
+  }
+  SmoothingSpline reused(1e-3);
+  reused.resample(y1.data(), n, 3, factor);
+  reused.set_lambda(0.05);
+  const std::vector<double> a = reused.resample(y2.data(), n, 3, factor);
+  EXPECT_EQ(reused.symbolic_analyses(), 1);
+  SmoothingSpline fresh(0.05);
+  const std::vector<double> b = fresh.resample(y2.data(), n, 3, factor);
+  EXPECT_EQ(a, b);  // bitwise
+  reused.resample(y2.data(), n + 1, 3, factor);  // another size: one more analysis
+  EXPECT_EQ(reused.symbolic_analyses(), 2);
+}
+
+TEST(Spline, SmallWeightInterpolatesLargeWeightSmooths) {
+  const int n = 20, factor = 2;
+  std::vector<double> y(n);
+  for (int i = 0; i < n; ++i) y[i] = (i % 2 ? 1.0 : -1.0) + 0.1 * i;
+  SmoothingSpline tight(1e-9), loose(10.0);
+  const auto zt = tight.resample(y.data(), n, 1, factor), zl = loose.resample(y.data(), n, 1, factor);
+  for (int i = 0; i < n; ++i) EXPECT_NEAR(zt[i * factor], y[i], 1e-3);
+  auto rough = [](const std::vector<double>& z) {
+    double s = 0;
+    for (size_t k = 0; k + 4 < z.size(); ++k) s += std::pow(z[k] - 4 * z[k + 1] + 6 * z[k + 2] - 4 * z[k + 3] + z[k + 4], 2);
+    return s;
+  };
+  EXPECT_LT(rough(zl), 0.01 * rough(zt));
+}
+
+TEST(Rollout, ExpertActionsSucceedAtControlRateAndThroughTheSpline) {
+  const Sim sim;
+  SmoothingSpline spline;
+  int ok_spline = 0;
+  for (const TaskSpec& task : all_tasks()) {
+    const SimState init = sim.reset(task, 21, 0, 0);
+    const Demo d = run_expert(sim, task, init);
+    ASSERT_TRUE(d.success);
+    std::vector<float> a;
+    for (const auto& row : d.actions)
+      for (double v : row) a.push_back(static_cast<float>(v));
+    const int rows = static_cast<int>(d.actions.size());
+    const RolloutResult r = rollout(sim, task, init, a.data(), rows, 1);
+    EXPECT_TRUE(r.success) << task.name;
+    EXPECT_EQ(r.frames, rows - 1);
+    // Every second frame, brought back to the control rate by the spline.
+    std::vector<float> sub;
+    int sub_rows = 0;
+    for (int t = 0; t < rows + 1; t += 2, ++sub_rows) {
+      const int src = std::min(t, rows - 1);
+      sub.insert(sub.end(), a.begin() + src * 4, a.begin() + src * 4 + 4);
+    }
+    const RolloutResult rs = rollout(sim, task, init, sub.data(), sub_rows, 2, &spline, 4);
+    ok_spline += rs.success;
+  }
+  EXPECT_GE(ok_spline, 13) << "of " << all_tasks().size();
+  std::printf("spline rollouts at half rate: %d/%zu succeed\n", ok_spline, all_tasks().size());
+}
+
+}  // namespace
+}  // namespace covar::data
