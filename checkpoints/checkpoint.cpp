@@ -272,6 +272,7 @@ fs::path CheckpointManager::save(const ParamArena<float>& model, const Ema* ema,
       write_st(kOptim, t, "optimizer");
     }
     json sj = state_to_json(state);
+    if (optimizer) sj["skipped_steps"] = optimizer->skipped_steps();  // the optimizer counts them
     sj["format"] = kFormat;
     sj["files"] = files;
     const Written sw = write_text(*fs_, tmp / kState, sj.dump(2) + "\n");

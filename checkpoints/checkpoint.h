@@ -59,7 +59,7 @@ struct TrainState {
   nlohmann::json rng = nlohmann::json::object();             // RNG counters beyond the seed
   nlohmann::json data_cursor = nlohmann::json::object();
   nlohmann::json schedule = nlohmann::json::object();
-  int64_t skipped_steps = 0;                                  // non-finite steps (AdamW)
+  int64_t skipped_steps = 0;  // non-finite steps; save() takes it from the AdamW when given one
   std::string config_hash;
   nlohmann::json metrics = nlohmann::json::object();         // name -> number
   nlohmann::json extra = nlohmann::json::object();           // e.g. action normalisation stats

@@ -309,11 +309,13 @@ TEST(Checkpoint, RetentionKeepsLastEveryAndBest) {
   EXPECT_EQ(left, (std::vector<int64_t>{20, 30, 60, 70, 80}));
   // max mode keeps the highest instead; the latest valid survives even if newer ones are broken.
   CheckpointManager max(d / "checkpoints", CheckpointConfig{.keep_last = 1, .best_metric = "loss", .best_mode = "max"});
-  fs::remove(d / "checkpoints/step-00000080/DONE");
+  std::string b = testing::slurp(d / "checkpoints/step-00000080/model.safetensors");
+  b[b.size() - 3] ^= 0x40;  // 80 is complete but corrupt: 70 is the latest valid
+  testing::spit(d / "checkpoints/step-00000080/model.safetensors", b);
   max.apply_retention();
   left.clear();
   for (const auto& st : max.scan(false)) left.push_back(st.step);
-  EXPECT_EQ(left, (std::vector<int64_t>{70, 80}));  // 80 torn (left alone); 70 is latest valid and best
+  EXPECT_EQ(left, (std::vector<int64_t>{70, 80}));  // 80: newest and best (max); 70: latest valid
 }
 
 TEST(Checkpoint, FreshStartWithCheckpointsNamesResume) {
@@ -443,7 +445,7 @@ TEST(InitFrom, FromARunDirectoryModelOrEma) {
   EXPECT_EQ(weights_hash(fresh.arena), weights_hash(m.arena.entries(), m.ema->weights()));
 }
 
-TEST(Config, ReadsCheckpointAndInit) {
+TEST(CheckpointConfigs, ReadsCheckpointAndInit) {
   toml::table t = toml::parse(R"(
 [checkpoint]
 every = 500

@@ -232,7 +232,7 @@ struct Toml {
   toml::table table;
 };
 
-TEST(Config, ReadsOptimEmaSchedule) {
+TEST(OptimConfig, ReadsOptimEmaSchedule) {
   Toml t(R"(
 [optim]
 lr = 3e-4
@@ -276,7 +276,7 @@ final_frac = 0.1
   EXPECT_EQ(s.total_steps, 1000);
 }
 
-TEST(Config, RejectsBadKeysAndValues) {
+TEST(OptimConfig, RejectsBadKeysAndValues) {
   auto expect_error = [](std::string_view text, const std::string& part, auto read) {
     Toml t(text);
     try {
