@@ -470,3 +470,36 @@ TEST_F(Comm, IdleWorkerKeepsUpWithParameters) {
   EXPECT_EQ(Children::wait(b, kWait), 0);  // 0: nothing dropped on B either
   EXPECT_EQ(c.counters().total(), 0u);
 }
+
+TEST_F(Comm, PublishingSurvivesAWorkerKilledBeforeIt) {
+  // A dead but not yet expired reader stops acknowledging: the reliable writer blocks until its
+  // lease expires and it is dropped, then the transfer completes for the others.
+  std::string run = run_name("midkill");
+  CommConfig cfg = config(run);
+  cfg.lease_ms = 1000;
+  const size_t P = 8 * 1024 * 1024;  // 32 MB
+  CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
+  Child* victim = kids.spawn(kPeer, {"hang", run, cfg.join_token, "lease_ms=1000", "id=0"});
+  Child* b = kids.spawn(kPeer, {"worker", run, cfg.join_token, "lease_ms=1000", "id=1"});
+  ASSERT_EQ(c.wait_for_workers(2, kWait).size(), 2u);
+  c.poll(Millis(0));
+  ASSERT_EQ(kill(victim->pid, SIGKILL), 0);
+  EXPECT_EQ(Children::wait(victim, kWait), 128 + SIGKILL);
+  std::vector<float> params = random_params(P, 21);
+  c.begin_step(1);
+  std::vector<uint32_t> sh{0};
+  ASSERT_TRUE(c.assign(1, 0, 1, sh));
+  EXPECT_NO_THROW(c.publish_parameters(1, params));
+  std::vector<uint32_t> gone;
+  auto got = collect(c, 1, &gone);
+  ASSERT_EQ(got.size(), 1u);
+  EXPECT_EQ(std::memcmp(got[0].grad.data(), params.data(), P * 4), 0);
+  auto deadline = Clock::now() + kWait;
+  while (gone.empty() && Clock::now() < deadline) {
+    auto ev = c.poll(Millis(500));
+    gone.insert(gone.end(), ev.gone.begin(), ev.gone.end());
+  }
+  EXPECT_EQ(gone, std::vector<uint32_t>{0});
+  c.send_control(ControlKind::stop, 1);
+  EXPECT_EQ(Children::wait(b, kWait), 0);
+}
