@@ -86,11 +86,21 @@ int main(int argc, char** argv) {
     fs::remove_all(p);  // outside the timings: retention's deletes are not part of a save's cost here
   }
   fs::remove_all(dir);
+  // One AdamW step (clip on) over the same arena, for scale.
+  std::vector<double> step_s;
+  for (size_t i = 0; i < arena.size(); ++i) arena.grads()[i] = 1e-3f * static_cast<float>(i % 17);
+  AdamW clipped(OptimConfig{.grad_clip = 1.0}, arena);
+  for (int r = 0; r < runs; ++r) {
+    const double t0 = now();
+    clipped.step(arena, 1e-4, r);
+    step_s.push_back(now() - t0);
+  }
   const double mb = static_cast<double>(bytes) / 1e6;
   std::printf("arena: %zu tensors, %zu params (%.1f MB F32); checkpoint: %.1f MB in %zu files; %d runs, medians\n",
               arena.entries().size(), numel, numel * 4 / 1e6, mb, file_sizes.size(), runs);
   std::printf("save (write+hash+fsync+rename):  %7.1f MB/s  (%.3f s)\n", mb / median(save_s), median(save_s));
   std::printf("load (read+verify+parse+copy):   %7.1f MB/s  (%.3f s, page cache warm)\n", mb / median(load_s), median(load_s));
   std::printf("disk (write()+fsync same bytes): %7.1f MB/s  (%.3f s)\n", mb / median(disk_s), median(disk_s));
+  std::printf("AdamW step (norm + clip + update, 1 thread): %.1f ms\n", 1e3 * median(step_s));
   return 0;
 }
