@@ -97,7 +97,7 @@ TEST(CommLoopback, ParticipantAdvertisesAndSendsOnlyLoopback) {
   setenv("CYCLONEDDS_URI", "file:///nonexistent/covar-must-not-read-this.xml", 1);
   CommConfig cfg;
   cfg.run_id = run;
-  cfg.join_token = "t";
+  cfg.join_token = std::string(8, 't');  // (a literal here trips a GCC 12 -Wrestrict false positive)
   CoordinatorLink link(cfg, CoordinatorOptions{10, 1, ""});
   unsetenv("CYCLONEDDS_URI");
   ASSERT_EQ(link.domain_id(), domain);
