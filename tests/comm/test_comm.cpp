@@ -503,3 +503,45 @@ TEST_F(Comm, PublishingSurvivesAWorkerKilledBeforeIt) {
   c.send_control(ControlKind::stop, 1);
   EXPECT_EQ(Children::wait(b, kWait), 0);
 }
+
+namespace {
+double rss_mb(pid_t pid) {
+  FILE* f = std::fopen(fmt::format("/proc/{}/status", pid).c_str(), "r");
+  if (!f) return -1;
+  char line[256];
+  double kb = -1;
+  while (std::fgets(line, sizeof line, f))
+    if (std::sscanf(line, "VmRSS: %lf kB", &kb) == 1) break;
+  std::fclose(f);
+  return kb / 1024.0;
+}
+}  // namespace
+
+TEST_F(Comm, NoPerStepMemoryGrowth) {
+  // 30 steps of 8 MB out and 8 MB back: after warm-up neither end's RSS may grow by more than a
+  // fraction of one step's traffic (bounded keys; reused buffers).
+  std::string run = run_name("rss");
+  CommConfig cfg = config(run);
+  const size_t P = 2 * 1024 * 1024;
+  CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
+  Child* w = kids.spawn(kPeer, {"worker", run, cfg.join_token, "bench=1"});
+  auto ws = c.wait_for_workers(1, kWait);
+  ASSERT_EQ(ws.size(), 1u);
+  std::vector<float> params = random_params(P, 1);
+  std::vector<uint32_t> sh{0};
+  double c0 = 0, w0 = 0;
+  for (uint64_t step = 1; step <= 30; ++step) {
+    params[step] += 1.0f;
+    c.begin_step(step);
+    ASSERT_TRUE(c.assign(ws[0].worker_id, 0, step, sh));
+    c.publish_parameters(step, params);
+    ASSERT_EQ(collect(c, 1).size(), 1u);
+    if (step == 5) c0 = rss_mb(getpid()), w0 = rss_mb(w->pid);
+  }
+  double dc = rss_mb(getpid()) - c0, dw = rss_mb(w->pid) - w0;
+  std::printf("RSS growth over steps 5..30: coordinator %.1f MB, worker %.1f MB\n", dc, dw);
+  EXPECT_LT(dc, 6.0);
+  EXPECT_LT(dw, 6.0);
+  c.send_control(ControlKind::stop, 30);
+  EXPECT_EQ(Children::wait(w, kWait), 0);
+}
