@@ -1,9 +1,78 @@
+// covar plan CONFIG [--workers N]: parameters per component, FLOPs per training sample,
+// activation and state memory, and with workers the traffic per step and a projected step time.
+#include <fmt/format.h>
+
 #include "apps/commands.h"
+#include "trainer/run_config.h"
+#include "model/plan.h"
 
 namespace covar::cli {
 
 void add_plan_command(CLI::App& app) {
-  add_pending(app, "plan", "Parameters, FLOPs, memory and traffic per step of a config", "3");
+  auto* cmd = app.add_subcommand("plan", "Parameters, FLOPs, memory and traffic per step of a config");
+  struct Opts {
+    std::string config;
+    std::vector<std::string> overrides;
+    int workers = 0;
+    double gflops = 100.0;
+    double bandwidth_gbs = 1.0;
+  };
+  auto o = std::make_shared<Opts>();
+  cmd->add_option("config", o->config, "Run or model config (TOML)")->required();
+  cmd->add_option("overrides", o->overrides, "key=value overrides");
+  cmd->add_option("--workers", o->workers, "Workers, for traffic and projected step time");
+  cmd->add_option("--gflops", o->gflops, "Sustained GFLOP/s per worker for the projection")
+      ->capture_default_str();
+  cmd->add_option("--bandwidth", o->bandwidth_gbs, "Coordinator link, GB/s, for the projection")
+      ->capture_default_str();
+  cmd->callback([o] {
+    const RunConfig rc = load_run_config(o->config, o->overrides, false);
+    const ModelConfig& m = rc.model;
+    const ModelPlan p = plan_model(m, &rc.refine);
+    auto human = [](double v, const char* unit) {
+      const char* pre[] = {"", "K", "M", "G", "T", "P"};
+      int i = 0;
+      while (v >= 1000 && i < 5) v /= 1000, ++i;
+      return fmt::format("{:.3g} {}{}", v, pre[i], unit);
+    };
+    fmt::print("config: {}\n", o->config);
+    fmt::print("model: F={} {}x{}x{} p={} tokens/frame={} C={} depth={} heads={} | T={} L={} "
+               "C_a={} coupling={} head={} | text {} x {} ({})\n",
+               m.frames, m.channels, m.height, m.width, m.patch, m.tokens_per_frame(), m.hidden,
+               m.depth, m.heads, m.action_steps, m.action_dim, m.action_hidden, m.coupling,
+               m.action_head, m.text.tokens, m.text.width, m.text.encoder);
+    fmt::print("\nparameters\n");
+    for (const auto& [k, v] : p.params) fmt::print("  {:<10} {:>15L}  ({})\n", k, v, human(double(v), ""));
+    fmt::print("  {:<10} {:>15L}  ({})\n", "total", p.total_params, human(double(p.total_params), ""));
+    int64_t fresh = 0;
+    for (const auto& [k, v] : p.params)
+      if (k == "action" || k == "coupling" || k == "head") fresh += v;
+    fmt::print("  new modules (action + coupling + head): {}\n", human(double(fresh), ""));
+    fmt::print("\nper training sample (forward + backward, matrix products)\n");
+    fmt::print("  co-generation model  {}  (forward {})\n", human(p.train_flops_per_sample, "FLOP"),
+               human(p.forward_flops_per_sample, "FLOP"));
+    fmt::print("  refinement model     {}\n", human(p.refine_train_flops_per_sample, "FLOP"));
+    fmt::print("  activations (est.)   {}\n", human(p.activation_bytes_per_sample, "B"));
+    fmt::print("\nstate: params + grads + AdamW moments + EMA = {}\n", human(p.state_bytes, "B"));
+    const int B = rc.train.global_batch, S = rc.train.shards;
+    fmt::print("step: global batch {} in {} shards: {} per step\n", B, S,
+               human(p.train_flops_per_sample * B, "FLOP"));
+    if (o->workers > 0) {
+      const int N = o->workers;
+      // co-training moves the co-generation model (the refinement model is far smaller)
+      const double pbytes = 4.0 * double(p.total_params - (p.params.contains("refine") ? p.params.at("refine") : 0));
+      const double per_worker_down = pbytes, per_worker_up = pbytes * double(S) / N;
+      const double coord = pbytes * (N + S);
+      fmt::print("\ntraffic per step with {} workers (parameters out, one gradient per shard back)\n", N);
+      fmt::print("  per worker: {} in, {} out\n", human(per_worker_down, "B"), human(per_worker_up, "B"));
+      fmt::print("  coordinator: {} total\n", human(coord, "B"));
+      const double compute = p.train_flops_per_sample * B / (N * o->gflops * 1e9);
+      const double transfer = coord / (o->bandwidth_gbs * 1e9);
+      fmt::print("  projected step: compute {:.3f} s at {} GFLOP/s per worker + transfer {:.3f} s at "
+                 "{} GB/s = {:.3f} s\n",
+                 compute, o->gflops, transfer, o->bandwidth_gbs, compute + transfer);
+    }
+  });
 }
 
 }  // namespace covar::cli

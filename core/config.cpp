@@ -26,7 +26,8 @@ std::string ConfigNode::full(std::string_view key) const {
 
 std::string ConfigNode::where(std::string_view key) const {
   const toml::node* n = key.empty() ? static_cast<const toml::node*>(table_) : node(key);
-  std::string loc = file_;
+  // A node keeps its own source: a base file's or an override's, not the top file's.
+  std::string loc = n && n->source().path ? *n->source().path : file_;
   if (n && n->source().begin.line > 0)
     loc += fmt::format(":{}:{}", n->source().begin.line, n->source().begin.column);
   if (key.empty() && path_.empty()) return loc + ": ";
@@ -181,7 +182,7 @@ void ConfigNode::check_unknown() const {
     const std::string key(k.str());
     if (used_->contains(key)) continue;
     const std::string near = nearest(key, known);
-    std::string loc = file_;
+    std::string loc = k.source().path ? *k.source().path : file_;
     if (k.source().begin.line > 0)
       loc += fmt::format(":{}:{}", k.source().begin.line, k.source().begin.column);
     throw Error(fmt::format("{}: unknown key '{}'{}", loc, full(key),

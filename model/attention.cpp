@@ -5,6 +5,7 @@
 
 #include "core/error.h"
 #include "core/parallel.h"
+#include "model/gemm.h"
 
 namespace covar {
 
@@ -17,6 +18,7 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
   const int NH = s.heads, D = s.head_dim;
   COVAR_ASSERT(s.kv.groups() == G, "query and key groups differ");
   probs.resize(G * NH * nq * nk);
+  add_flops(uint64_t(4 * G * NH * nq * nk * D));  // Q·Kᵀ and P·V
   const T scale = T(1) / std::sqrt(T(D));
   parallel_for(static_cast<int>(G * NH), [&](int task) {
     const int64_t g = task / NH, h = task % NH;
@@ -54,6 +56,7 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
   const int64_t G = s.q.groups(), nq = s.q.len, nk = s.kv.len;
   const int NH = s.heads, D = s.head_dim;
   const T scale = T(1) / std::sqrt(T(D));
+  add_flops(uint64_t(8 * G * NH * nq * nk * D));  // dV, dP, dQ, dK
   parallel_for(static_cast<int>(G * NH), [&](int task) {
     thread_local Buf<T> scratch;
     scratch.resize(nq * nk);

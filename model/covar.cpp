@@ -72,6 +72,7 @@ void read_config(const ConfigNode& n, ModelConfig& c) {
   t.read_in_range("heads", c.text.heads, 1, 256);
   t.read_in_range("vocab_size", c.text.vocab_size, 3, 1 << 20);
   t.read_in_range("mlp_ratio", c.text.mlp_ratio, 0.25, 16.0);
+  t.read_in_range("input_width", c.text.input_width, 0, 1 << 16);
   t.check_unknown();
   n.check_unknown();
   c.validate();
@@ -485,11 +486,11 @@ struct CovarModel<T>::Impl {
 };
 
 template <class T>
-CovarModel<T>::CovarModel(const ModelConfig& cfg) : cfg_(cfg) {
+CovarModel<T>::CovarModel(const ModelConfig& cfg, bool allocate) : cfg_(cfg) {
   cfg_.validate();
   impl_ = std::make_unique<Impl>(cfg_, arena_);
   impl_->build();
-  arena_.allocate();
+  if (allocate) arena_.allocate();
 }
 
 template <class T>

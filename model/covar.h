@@ -73,7 +73,8 @@ struct ModelInput {
 template <class T>
 class CovarModel {
  public:
-  explicit CovarModel(const ModelConfig& cfg);
+  // allocate = false registers the parameter table only (for counting a paper-size model).
+  explicit CovarModel(const ModelConfig& cfg, bool allocate = true);
   ~CovarModel();
   CovarModel(const CovarModel&) = delete;
   CovarModel& operator=(const CovarModel&) = delete;

@@ -1,10 +1,14 @@
 #include "model/gemm.h"
 
+#include <atomic>
+
 #include "core/parallel.h"
 #include "model/tensor.h"
 
 namespace covar {
 namespace {
+
+std::atomic<uint64_t> g_flops{0};
 
 constexpr int64_t kTileRows = 256;
 constexpr int64_t kTileCols = 256;
@@ -26,6 +30,10 @@ void product(bool ta, bool tb, int64_t m0, int64_t m, int64_t n0, int64_t n, int
 
 }  // namespace
 
+void reset_flop_count() { g_flops.store(0, std::memory_order_relaxed); }
+uint64_t flop_count() { return g_flops.load(std::memory_order_relaxed); }
+void add_flops(uint64_t n) { g_flops.fetch_add(n, std::memory_order_relaxed); }
+
 template <class T>
 void gemm_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda,
                  const T* B, int64_t ldb, T* C, int64_t ldc, bool acc) {
@@ -34,6 +42,7 @@ void gemm_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, 
     if (!acc) mat(C, M, N, ldc).setZero();
     return;
   }
+  add_flops(uint64_t(2 * M * N * K));
   product(ta, tb, 0, M, 0, N, K, A, lda, B, ldb, C, ldc, acc);
 }
 
@@ -45,6 +54,7 @@ void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t
     if (!acc) mat(C, M, N, ldc).setZero();
     return;
   }
+  add_flops(uint64_t(2 * M * N * K));
   const int64_t tm = (M + kTileRows - 1) / kTileRows, tn = (N + kTileCols - 1) / kTileCols;
   if (tm * tn == 1) {
     product(ta, tb, 0, M, 0, N, K, A, lda, B, ldb, C, ldc, acc);

@@ -25,4 +25,10 @@ template <class T>
 void gemm_serial(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A,
                  int64_t lda, const T* B, int64_t ldb, T* C, int64_t ldc, bool accumulate);
 
+// Multiply-add FLOPs (2·M·N·K per product) of every gemm and attention product since the last
+// reset, for checking `covar plan`'s analytic counts. Counting costs one relaxed atomic add.
+void reset_flop_count();
+uint64_t flop_count();
+void add_flops(uint64_t n);
+
 }  // namespace covar

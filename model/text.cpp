@@ -63,6 +63,8 @@ void TextEncoder<T>::init(ParamArena<T>& a, const std::string& name, const TextC
       layers[i].mlp.init(a, p + ".mlp", C, int(C * c.mlp_ratio), C);
     }
     norm_final.init(a, name + ".norm_final", C, true);
+  } else if (c.input_width > 0) {
+    y_proj.init(a, name + ".y_proj", c.input_width, C, C);
   }
   null_embedding = a.add(name + ".null_embedding", {c.tokens, C});
 }
@@ -100,7 +102,12 @@ void TextEncoder<T>::forward(const int32_t* ids_in, const uint8_t* mask_in, cons
     norm_final.forward(x.data(), out.data(), mean.data(), rstd.data(), rows);
   } else {
     COVAR_ASSERT(precomputed, "precomputed text embeddings missing");
-    std::copy(precomputed, precomputed + rows * C, out.begin());
+    if (cfg.input_width > 0) {
+      pre_in.assign(precomputed, precomputed + rows * cfg.input_width);
+      y_proj.forward(pre_in.data(), out.data(), rows);
+    } else {
+      std::copy(precomputed, precomputed + rows * C, out.begin());
+    }
   }
   const T* null = arena->param(null_embedding);
   for (int b = 0; b < B; ++b)
@@ -123,7 +130,10 @@ void TextEncoder<T>::backward(const T* dout, int B) {
         g[int64_t(b) * Lt * C + i] = T(0);
       }
     }
-  if (cfg.encoder != "learned") return;
+  if (cfg.encoder != "learned") {
+    if (cfg.input_width > 0) y_proj.backward(pre_in.data(), g.data(), nullptr, rows);
+    return;
+  }
   Buf<T> dx(rows * C, T(0));
   norm_final.backward(x.data(), mean.data(), rstd.data(), g.data(), dx.data(), rows);
   const auto groups = TokenGroups::contiguous(B, Lt);

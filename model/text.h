@@ -40,6 +40,9 @@ struct TextConfig {
   int heads = 4;
   int vocab_size = 512;             // embedding rows (tokenizer capacity)
   double mlp_ratio = 4.0;
+  // precomputed only: the embeddings' own width (e.g. 4096 for T5-XXL), projected to `width` by
+  // Open-Sora's caption MLP (y_proj: Linear → GELU → Linear). 0 = already `width` wide.
+  int input_width = 0;
 };
 
 template <class T>
@@ -56,6 +59,8 @@ struct TextEncoder {
   int pos = -1, null_embedding = -1;
   std::vector<Layer> layers;
   LayerNorm<T> norm_final;
+  Mlp<T> y_proj;  // precomputed with input_width > 0
+  Buf<T> pre_in;
   Buf<T> x, mean, rstd, out;  // out (B, Lt, Ct): the context
   std::vector<uint8_t> mask;  // (B, Lt)
   std::vector<int32_t> ids;
@@ -63,7 +68,8 @@ struct TextEncoder {
 
   void init(ParamArena<T>& a, const std::string& name, const TextConfig& cfg);
   // ids, mask (B, Lt); drop (B): 1 = use the null embedding (all tokens valid).
-  // precomputed (B, Lt, Ct) replaces the learned encoder when cfg.encoder == "precomputed".
+  // precomputed (B, Lt, input_width or Ct) replaces the learned encoder when
+  // cfg.encoder == "precomputed".
   void forward(const int32_t* ids, const uint8_t* mask, const uint8_t* drop, int B,
                const T* precomputed = nullptr);
   void backward(const T* dout, int B);

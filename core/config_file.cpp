@@ -1,0 +1,100 @@
+#include "core/config_file.h"
+
+#include <fmt/format.h>
+
+#include <filesystem>
+#include <set>
+#include <sstream>
+
+#include "core/error.h"
+
+namespace covar {
+namespace fs = std::filesystem;
+
+namespace {
+
+void merge_into(toml::table& dst, const toml::table& src) {
+  for (const auto& [k, v] : src) {
+    toml::node* d = dst.get(k.str());
+    if (d && d->is_table() && v.is_table()) merge_into(*d->as_table(), *v.as_table());
+    else dst.insert_or_assign(k, v);
+  }
+}
+
+toml::table load_chain(const fs::path& path, std::set<std::string>& seen) {
+  std::error_code ec;
+  const fs::path canon = fs::weakly_canonical(path, ec);
+  if (!fs::exists(path)) throw Error(fmt::format("{}: config file not found", path.string()));
+  if (!seen.insert(canon.string()).second)
+    throw Error(fmt::format("{}: 'base' chain includes this file twice (a cycle)", path.string()));
+  toml::table t;
+  try {
+    t = toml::parse_file(path.string());
+  } catch (const toml::parse_error& e) {
+    throw Error(fmt::format("{}:{}:{}: {}", path.string(), e.source().begin.line,
+                            e.source().begin.column, e.description()));
+  }
+  if (const toml::node* b = t.get("base")) {
+    const auto base = b->value<std::string>();
+    if (!base)
+      throw Error(fmt::format("{}:{}:{}: key 'base': expected a string (a path)", path.string(),
+                              b->source().begin.line, b->source().begin.column));
+    toml::table merged = load_chain(path.parent_path() / *base, seen);
+    t.erase("base");
+    merge_into(merged, t);
+    return merged;
+  }
+  return t;
+}
+
+}  // namespace
+
+void apply_override(toml::table& root, const std::string& a) {
+  const size_t eq = a.find('=');
+  if (eq == std::string::npos || eq == 0)
+    throw Error(fmt::format("override '{}': expected key=value (e.g. train.steps=100)", a));
+  const std::string key = a.substr(0, eq), text = a.substr(eq + 1);
+  toml::table parsed;
+  try {
+    parsed = toml::parse("v = " + text, std::string("override"));
+  } catch (const toml::parse_error&) {
+    // A bare word is a string: coupling=self
+    parsed = toml::table{{"v", text}};
+  }
+  toml::table* cur = &root;
+  size_t start = 0;
+  for (;;) {
+    const size_t dot = key.find('.', start);
+    const std::string part = key.substr(start, dot == std::string::npos ? std::string::npos : dot - start);
+    if (part.empty()) throw Error(fmt::format("override '{}': empty key part", a));
+    if (dot == std::string::npos) {
+      cur->insert_or_assign(part, *parsed.get("v"));
+      return;
+    }
+    toml::node* n = cur->get(part);
+    if (!n) {
+      cur->insert(part, toml::table{});
+      n = cur->get(part);
+    }
+    if (!n->is_table())
+      throw Error(fmt::format("override '{}': '{}' is not a table", a, key.substr(0, dot)));
+    cur = n->as_table();
+    start = dot + 1;
+  }
+}
+
+toml::table load_config_file(const std::string& path, const std::vector<std::string>& overrides) {
+  std::set<std::string> seen;
+  toml::table t = load_chain(path, seen);
+  for (const auto& o : overrides) apply_override(t, o);
+  return t;
+}
+
+std::string to_toml_string(const toml::table& t) {
+  std::ostringstream s;
+  s << toml::toml_formatter(t, toml::format_flags::indentation | toml::format_flags::allow_literal_strings);
+  s << "\n";
+  return s.str();
+}
+
+}  // namespace covar

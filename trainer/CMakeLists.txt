@@ -1,0 +1,2 @@
+add_library(covar_trainer run_config.cpp)
+target_link_libraries(covar_trainer PUBLIC covar_model covar_optim)

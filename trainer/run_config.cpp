@@ -1,0 +1,91 @@
+#include "trainer/run_config.h"
+
+#include "core/config_file.h"
+#include "core/error.h"
+
+namespace covar {
+
+void read_config(const ConfigNode& n, DataConfig& c) {
+  n.read("path", c.path);
+  n.read_in_range("episodes", c.episodes, 1, 1000000);
+  n.read("seed", c.seed);
+  n.read("tasks", c.tasks);
+  n.read_in_range("frame_stride", c.frame_stride, 1, 1000);
+  n.read_in_range("val_fraction", c.val_fraction, 0.0, 0.9);
+  n.check_unknown();
+}
+
+void read_config(const ConfigNode& n, TrainConfig& c) {
+  n.read_in_range("global_batch", c.global_batch, 1, 1 << 20);
+  n.read_in_range("shards", c.shards, 1, 4096);
+  n.read_in_range("min_workers", c.min_workers, 0, 1024);
+  n.read_in_range("log_every", c.log_every, 1, 1 << 30);
+  n.read_in_range("checkpoint_every", c.checkpoint_every, 0, 1 << 30);
+  n.read_in_range("keep_last", c.keep_last, 1, 1 << 20);
+  n.read_in_range("keep_every", c.keep_every, 0, 1 << 30);
+  n.read_in_range("eval_every", c.eval_every, 0, 1 << 30);
+  n.read_in_range("eval_episodes", c.eval_episodes, 0, 100000);
+  n.read_in_range("sample_every", c.sample_every, 0, 1 << 30);
+  n.read_in_range("sample_episodes", c.sample_episodes, 0, 1000);
+  n.read_in_range("refine_episodes", c.refine_episodes, 1, 1000000);
+  n.read_in_range("lease_seconds", c.lease_seconds, 0.1, 600.0);
+  n.read("checkpoint_on_interrupt", c.checkpoint_on_interrupt);
+  n.check_unknown();
+  if (c.global_batch % c.shards != 0)
+    n.fail("shards", fmt::format("{} shards do not split global_batch {} evenly", c.shards, c.global_batch));
+}
+
+int64_t RunConfig::total_steps() const {
+  int64_t s = 0;
+  for (const auto& st : stages) s += st.steps;
+  return s;
+}
+
+int64_t RunConfig::stage_start(size_t i) const {
+  int64_t s = 0;
+  for (size_t k = 0; k < i && k < stages.size(); ++k) s += stages[k].steps;
+  return s;
+}
+
+RunConfig parse_run_config(const toml::table& t, const std::string& source, bool require_stages) {
+  RunConfig rc;
+  rc.resolved = t;
+  const ConfigNode root(&rc.resolved, "", source);
+  root.read("name", rc.name);
+  root.read("seed", rc.seed);
+  read_config(root.child("model"), rc.model);
+  read_config(root.child("flow"), rc.flow);
+  read_config(root.child("sample"), rc.sample);
+  read_config(root.child("refine"), rc.refine);
+  read_config(root.child("data"), rc.data);
+  read_config(root.child("train"), rc.train);
+  read_config(root.child("ema"), rc.ema);
+  const std::vector<std::string> kinds = {"video_pretrain", "cotrain", "refine"};
+  size_t order = 0;
+  for (const ConfigNode& s : root.children("stages")) {
+    StageConfig st;
+    s.require("name", st.name);
+    s.read_choice("name", st.name, kinds);
+    s.read_in_range("steps", st.steps, int64_t(0), int64_t(1) << 40);
+    read_config(s.child("optim"), st.optim);
+    read_config(s.child("schedule"), st.schedule);
+    s.check_unknown();
+    // Stages run in the paper's order; any may be left out (start later with init.from).
+    size_t k = std::find(kinds.begin(), kinds.end(), st.name) - kinds.begin();
+    if (k < order) s.fail("name", fmt::format("stage '{}' must come before the stages above it "
+                                              "(order: video_pretrain, cotrain, refine)", st.name));
+    order = k + 1;
+    rc.stages.push_back(std::move(st));
+  }
+  if (rc.stages.empty() && require_stages) throw Error(fmt::format("{}: no [[stages]]: a run needs at least one", source));
+  root.allow("init");  // read by the trainer (init.from)
+  root.check_unknown();
+  return rc;
+}
+
+RunConfig load_run_config(const std::string& path, const std::vector<std::string>& overrides,
+                          bool require_stages) {
+  return parse_run_config(load_config_file(path, overrides), path, require_stages);
+}
+
+}  // namespace covar

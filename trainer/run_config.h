@@ -1,0 +1,89 @@
+// The run config: one TOML file (with `base` inheritance and key=value overrides) composing each
+// component's own config. Strict: an unknown key anywhere is an error naming file, line and the
+// nearest valid key.
+//
+//   name = "demo"          seed = 1
+//   [model]   …  (model/covar.h)      [flow] …   (model/flow.h)   [sample] … (model/flow.h)
+//   [refine]  …  (model/refine.h)     [data] …   (below)          [train] …  (below)
+//   [ema]     …  (optim/ema.h)
+//   [[stages]]  name = "video_pretrain" | "cotrain" | "refine", steps = N,
+//               [stages.optim] (optim/adamw.h), [stages.schedule] (optim/schedule.h)
+#pragma once
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include <toml++/toml.h>
+
+#include "model/covar.h"
+#include "model/flow.h"
+#include "model/refine.h"
+#include "optim/adamw.h"
+#include "optim/ema.h"
+#include "optim/schedule.h"
+
+namespace covar {
+
+struct DataConfig {
+  std::string path;          // dataset directory; "" = generate the simulator's into the run dir
+  int episodes = 40;         // per task group when generating
+  uint64_t seed = 1;         // simulator seed when generating
+  std::vector<std::string> tasks;  // task groups to generate; empty = all
+  int frame_stride = 2;      // clip frames are `stride` simulator frames apart
+  double val_fraction = 0.1; // episodes held out for validation and evaluation
+};
+void read_config(const ConfigNode& n, DataConfig& c);
+
+struct TrainConfig {
+  int global_batch = 8;     // samples per optimizer step
+  int shards = 4;           // micro-shards per step (fixed by config, never by the worker count)
+  int min_workers = 1;      // the coordinator waits for this many before step 0
+  int log_every = 1;
+  int checkpoint_every = 50;   // and at the end of every stage
+  int keep_last = 3;
+  int keep_every = 0;
+  int eval_every = 0;          // 0 = at the end only
+  int eval_episodes = 4;       // per task group
+  int sample_every = 0;        // 0 = at the end of each generative stage
+  int sample_episodes = 2;
+  int refine_episodes = 16;    // training episodes whose coarse actions the refine stage samples
+  double lease_seconds = 1.0;  // worker liveliness lease
+  bool checkpoint_on_interrupt = true;
+};
+void read_config(const ConfigNode& n, TrainConfig& c);
+
+struct StageConfig {
+  std::string name;   // video_pretrain | cotrain | refine
+  int64_t steps = 0;
+  OptimConfig optim;
+  ScheduleConfig schedule;
+};
+
+struct RunConfig {
+  std::string name = "run";
+  uint64_t seed = 1;
+  ModelConfig model;
+  FlowConfig flow;
+  SampleConfig sample;
+  RefineConfig refine;
+  DataConfig data;
+  TrainConfig train;
+  EmaConfig ema;
+  std::vector<StageConfig> stages;
+  toml::table resolved;  // the merged table, written to runs/NAME/config.toml
+
+  int64_t total_steps() const;
+  // Global step at which stage i starts.
+  int64_t stage_start(size_t i) const;
+};
+
+// Loads, merges and validates. Throws covar::Error with a one-line message.
+// require_stages = false accepts a model-only file (for `covar plan configs/model/paper.toml`).
+RunConfig load_run_config(const std::string& path, const std::vector<std::string>& overrides = {},
+                          bool require_stages = true);
+// From an already merged table (a worker receives the coordinator's resolved config).
+RunConfig parse_run_config(const toml::table& t, const std::string& source,
+                           bool require_stages = true);
+
+}  // namespace covar
