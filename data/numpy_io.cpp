@@ -256,10 +256,10 @@ Bytes deflate_raw(const Bytes& in) {
 std::map<std::string, Bytes> read_zip(const std::string& path) {
   const Bytes b = read_file(path);
   auto need = [&](size_t off, size_t n) {
-    if (off + n > b.size() || off + n < off) fail("{}: truncated or corrupt zip archive", path);
+    if (off + n > b.size() || off + n < off) fail("{}: key '/': truncated or corrupt zip archive", path);
   };
   // End of central directory: the last signature within the final 64 KiB + 22 bytes.
-  if (b.size() < 22) fail("{}: not a zip archive (too short)", path);
+  if (b.size() < 22) fail("{}: key '/': not a zip archive (too short)", path);
   size_t eocd = std::string::npos;
   for (size_t i = b.size() - 22 + 1; i-- > 0 && b.size() - i <= 65557;) {
     if (load_le<uint32_t>(&b[i]) == 0x06054b50) {
@@ -267,14 +267,14 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
       break;
     }
   }
-  if (eocd == std::string::npos) fail("{}: not a zip archive (no end of central directory)", path);
+  if (eocd == std::string::npos) fail("{}: key '/': not a zip archive (no end of central directory)", path);
   uint64_t entries = load_le<uint16_t>(&b[eocd + 10]);
   uint64_t cd_off = load_le<uint32_t>(&b[eocd + 16]);
   if ((entries == 0xFFFF || cd_off == 0xFFFFFFFF) && eocd >= 20 &&
       load_le<uint32_t>(&b[eocd - 20]) == 0x07064b50) {
     const uint64_t z64 = load_le<uint64_t>(&b[eocd - 20 + 8]);
     need(z64, 56);
-    if (load_le<uint32_t>(&b[z64]) != 0x06064b50) fail("{}: corrupt zip64 directory", path);
+    if (load_le<uint32_t>(&b[z64]) != 0x06064b50) fail("{}: key '/': corrupt zip64 directory", path);
     entries = load_le<uint64_t>(&b[z64 + 32]);
     cd_off = load_le<uint64_t>(&b[z64 + 48]);
   }
@@ -282,7 +282,7 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
   size_t p = cd_off;
   for (uint64_t e = 0; e < entries; ++e) {
     need(p, 46);
-    if (load_le<uint32_t>(&b[p]) != 0x02014b50) fail("{}: corrupt zip central directory", path);
+    if (load_le<uint32_t>(&b[p]) != 0x02014b50) fail("{}: key '/': corrupt zip central directory", path);
     const uint16_t method = load_le<uint16_t>(&b[p + 10]);
     const uint32_t crc = load_le<uint32_t>(&b[p + 16]);
     uint64_t csize = load_le<uint32_t>(&b[p + 20]);
@@ -304,10 +304,10 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
       x += 4 + sz;
     }
     need(loff, 30);
-    if (load_le<uint32_t>(&b[loff]) != 0x04034b50) fail("{}: member '{}': corrupt local header", path, name);
+    if (load_le<uint32_t>(&b[loff]) != 0x04034b50) fail("{}: key '{}': corrupt zip local header", path, name);
     const size_t data = loff + 30 + load_le<uint16_t>(&b[loff + 26]) + load_le<uint16_t>(&b[loff + 28]);
     need(data, csize);
-    const std::string where = fmt::format("{}: member '{}'", path, name);
+    const std::string where = fmt::format("{}: key '{}'", path, name);
     Bytes content;
     if (method == 0) {
       if (csize != usize) fail("{}: stored size mismatch", where);

@@ -233,7 +233,7 @@ std::vector<Case> cases() {
          fs::resize_file(dir + "/episode_0000010.npz", 100);
          return dir;
        },
-       {"episode_0000010.npz"}},
+       {"episode_0000010.npz", "key '/'", "not a zip archive"}},
       {"calvin frame file missing",
        [&](const TempDir& d) {
          const std::string dir = calvin(d, "c");
@@ -267,6 +267,7 @@ TEST(BadInput, EveryCaseIsOneLineNamingFileAndKey) {
       ADD_FAILURE() << c.name << ": no error";
     } catch (const Error& e) {
       const std::string msg = e.what();
+      std::printf("  %-30s %s\n", c.name.c_str(), msg.c_str());
       EXPECT_EQ(msg.find('\n'), std::string::npos) << c.name << ": " << msg;
       for (const std::string& s : c.expect) EXPECT_NE(msg.find(s), std::string::npos) << c.name << ": " << msg;
     }

@@ -6,6 +6,7 @@
 #include <fstream>
 #include <set>
 
+#include "core/config.h"
 #include "core/error.h"
 #include "data/calvin.h"
 #include "data/clip.h"
@@ -198,6 +199,33 @@ TEST_F(Generated, SamplingIsPureAndSplitsAreDisjoint) {
   const ClipSampler light(ds, cfg, Split::kAll);
   EXPECT_EQ(light.episodes().size(), 3u);
   for (int e : light.episodes()) EXPECT_EQ(ds.episodes[e].task_group, "light");
+}
+
+TEST(ClipConfig, ReadsFromToml) {
+  const toml::table t = toml::parse(R"(
+frames = 4
+frame_stride = 1
+action_steps = 8
+resolution = 16
+normalize = "meanstd"
+tasks = ["drawer", "pick_red_block"]
+)");
+  ClipConfig c;
+  read_config(ConfigNode(&t, "data.clip", "run.toml"), c);
+  EXPECT_EQ(c.frames, 4);
+  EXPECT_EQ(c.height, 16);
+  EXPECT_EQ(c.width, 16);
+  EXPECT_EQ(c.normalize, "meanstd");
+  EXPECT_EQ(c.tasks.size(), 2u);
+  const toml::table bad = toml::parse("frame = 4\n");
+  try {
+    read_config(ConfigNode(&bad, "data.clip", "run.toml"), c);
+    FAIL();
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("frames"), std::string::npos) << e.what();
+  }
+  const toml::table bad_task = toml::parse("tasks = [\"opn_drawer\"]\n");
+  EXPECT_THROW(read_config(ConfigNode(&bad_task, "data.clip", "run.toml"), c), Error);
 }
 
 TEST(Shards, RangesCoverTheBatchWhateverTheShardCount) {
