@@ -109,3 +109,13 @@ void parallel_for(int n, const std::function<void(int)>& fn) {
 }
 
 }  // namespace covar
+
+#include <malloc.h>
+
+namespace covar {
+void tune_allocator() {
+  mallopt(M_MMAP_THRESHOLD, 1 << 30);
+  mallopt(M_TRIM_THRESHOLD, -1);
+  mallopt(M_TOP_PAD, 64 << 20);
+}
+}  // namespace covar

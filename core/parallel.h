@@ -15,3 +15,10 @@ int num_threads();
 void parallel_for(int n, const std::function<void(int)>& fn);
 
 }  // namespace covar
+
+namespace covar {
+// Keeps freed memory in the process (no mmap for large blocks, no trimming): on these VMs a
+// fresh page costs ≈3.3 ms per MiB to fault in, and per-step buffers would pay it every step
+// (PERF-NOTES). Call once at process start.
+void tune_allocator();
+}  // namespace covar

@@ -1,0 +1,91 @@
+// The `bench` model (configs/model/bench.toml) end to end: a training step's forward + backward
+// at B=8 and 30-step sampling at B=1, on 1 and 2 threads. GFLOP/s use `covar plan`'s count.
+//
+//   ./build/bench/bench_model --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
+#include <benchmark/benchmark.h>
+
+#include "core/parallel.h"
+#include "core/rng.h"
+#include "model/flow.h"
+#include "model/plan.h"
+#include "trainer/run_config.h"
+
+#ifndef COVAR_SOURCE_DIR
+#define COVAR_SOURCE_DIR "."
+#endif
+
+namespace covar {
+namespace {
+
+const ModelConfig& bench_config() {
+  static const ModelConfig cfg =
+      load_run_config(COVAR_SOURCE_DIR "/configs/model/bench.toml", {}, false).model;
+  return cfg;
+}
+
+struct Inputs {
+  std::vector<std::vector<float>> video, actions;
+  std::vector<std::vector<int32_t>> ids;
+  std::vector<std::vector<uint8_t>> mask;
+  std::vector<FlowSample> samples;
+  Inputs(const ModelConfig& m, int B) {
+    for (int b = 0; b < B; ++b) {
+      const CounterRng r(b, RngStream::kTest, 0, 0, 0);
+      video.emplace_back(size_t(m.video_tokens()) * m.patch_dim());
+      for (size_t i = 0; i < video[b].size(); ++i) video[b][i] = float(2 * r.uniform(i) - 1);
+      actions.emplace_back(size_t(m.action_steps) * m.action_dim, 0.1f);
+      ids.emplace_back(m.text.tokens, 2);
+      mask.emplace_back(m.text.tokens, 1);
+    }
+    for (int b = 0; b < B; ++b)
+      samples.push_back({video[b].data(), actions[b].data(), ids[b].data(), mask[b].data(), nullptr,
+                         uint64_t(b)});
+  }
+};
+
+void BM_TrainStep(benchmark::State& state) {
+  tune_allocator();
+  set_num_threads(int(state.range(0)));
+  const ModelConfig& m = bench_config();
+  const int B = 8;
+  CovarModel<float> model(m);
+  model.init_parameters(1);
+  Inputs in(m, B);
+  FlowConfig flow;
+  uint64_t step = 0;
+  for (int warm = 0; warm < 2; ++warm) {  // first touch of every activation buffer
+    model.arena().zero_grad();
+    flow_train_shard(model, flow, in.samples, B, 1, 1, step++);
+  }
+  for (auto _ : state) {
+    model.arena().zero_grad();
+    flow_train_shard(model, flow, in.samples, B, 1, 1, step++);
+  }
+  const double flops = plan_model(m, nullptr).train_flops_per_sample * B;
+  state.counters["samples/s"] = benchmark::Counter(B, benchmark::Counter::kIsIterationInvariantRate);
+  state.counters["GFLOP/s"] = benchmark::Counter(flops / 1e9, benchmark::Counter::kIsIterationInvariantRate);
+  set_num_threads(1);
+}
+BENCHMARK(BM_TrainStep)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(3.0);
+
+void BM_Sample30(benchmark::State& state) {
+  tune_allocator();
+  set_num_threads(int(state.range(0)));
+  const ModelConfig& m = bench_config();
+  CovarModel<float> model(m);
+  model.init_parameters(1);
+  Inputs in(m, 1);
+  FlowConfig flow;
+  SampleConfig sc;
+  sc.steps = 30;
+  const SampleRequest req{in.video[0].data(), in.actions[0].data(), in.ids[0].data(), in.mask[0].data(), nullptr, 1};
+  benchmark::DoNotOptimize(flow_sample(model, flow, sc, {req}));  // warm-up
+  for (auto _ : state) benchmark::DoNotOptimize(flow_sample(model, flow, sc, {req}));
+  set_num_threads(1);
+}
+BENCHMARK(BM_Sample30)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(2.0);
+
+}  // namespace
+}  // namespace covar
+
+BENCHMARK_MAIN();
