@@ -161,7 +161,7 @@ class CoordinatorLink {
 
 struct WorkerOptions {
   uint32_t threads = 1;
-  int32_t requested_id = -1;  // launcher-given id (covar train --workers N), -1: any
+  int32_t requested_id = -1;  // preferred id (covar train --workers N); taken: the lowest free one
 };
 
 struct Admission {

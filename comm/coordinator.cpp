@@ -110,14 +110,14 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
     reason = fmt::format("protocol version {} is not the coordinator's {}", j.protocol_version, kProtocolVersion);
   else if (!same_token(dds::get_str(j.join_token), s.cfg.join_token))
     reason = "wrong join token";
+  // The requested id is a preference: a worker restarted under its old id may arrive before
+  // its predecessor's lease has expired. (Results do not depend on ids: shards are reduced in
+  // shard order.)
   uint32_t id = 0;
-  if (reason.empty()) {
-    if (j.requested_id >= 0) {
-      id = static_cast<uint32_t>(j.requested_id);
-      if (workers.count(id)) reason = fmt::format("worker id {} is already in use", id);
-    } else {
-      while (workers.count(id)) ++id;
-    }
+  if (j.requested_id >= 0 && !workers.count(static_cast<uint32_t>(j.requested_id))) {
+    id = static_cast<uint32_t>(j.requested_id);
+  } else {
+    while (workers.count(id)) ++id;
   }
   if (!reason.empty()) {
     if (refused_nonces.insert(j.nonce).second) {

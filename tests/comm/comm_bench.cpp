@@ -1,6 +1,6 @@
 // Transfer benchmark of the chunked protocol between two processes (not a test):
 //
-//   comm_bench [MB=64] [reps=7] [chunk_bytes=1048576]
+//   comm_bench [MB=64] [reps=7] [chunk_bytes=1048576] [dds.xml]
 //
 // Starts `comm_peer worker ... bench=1` (which returns the parameters it receives as the
 // gradient of its shard, untouched) and measures, median over reps:
@@ -53,16 +53,17 @@ struct Run {
   }
 };
 
-void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label) {
+void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const std::string& xml) {
   const size_t P = bytes / 4;
   CommConfig cfg;
   cfg.run_id = "bench-" + std::to_string(getpid()) + "-" + std::to_string(bytes);
   cfg.join_token = "bench";
   cfg.chunk_bytes = chunk_bytes;
+  cfg.dds_config = xml;
   CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
   covar::testing::Children kids;
   auto* w = kids.spawn(COMM_PEER_EXE, {"worker", cfg.run_id, cfg.join_token, "bench=1",
-                                       "chunk_bytes=" + std::to_string(chunk_bytes)});
+                                       "chunk_bytes=" + std::to_string(chunk_bytes), "dds=" + xml});
   auto ws = c.wait_for_workers(1, Millis(20000));
   if (ws.empty()) std::exit(2);
   Run r{c, ws[0].worker_id};
@@ -99,6 +100,7 @@ int main(int argc, char** argv) {
   size_t mb = argc > 1 ? std::strtoul(argv[1], nullptr, 10) : 64;
   int reps = argc > 2 ? std::atoi(argv[2]) : 7;
   size_t chunk = argc > 3 ? std::strtoul(argv[3], nullptr, 10) : (1u << 20);
-  bench(mb << 20, reps, chunk, "bulk");
-  bench(1024, 201, chunk, "latency");
+  std::string xml = argc > 4 ? argv[4] : "";
+  bench(mb << 20, reps, chunk, "bulk", xml);
+  bench(1024, 201, chunk, "latency", xml);
 }
