@@ -518,8 +518,9 @@ double rss_mb(pid_t pid) {
 }  // namespace
 
 TEST_F(Comm, NoPerStepMemoryGrowth) {
-  // 30 steps of 8 MB out and 8 MB back: after warm-up neither end's RSS may grow by more than a
-  // fraction of one step's traffic (bounded keys; reused buffers).
+  // 40 steps of 8 MB out and 8 MB back: after warm-up neither end's RSS may grow by more than
+  // 24 MB, i.e. less than 1 MB per step (a per-step leak of a buffer would be >= 8 MB per step;
+  // Cyclone's receive-buffer pool may still grow to a plateau under a burst, hence no tighter).
   std::string run = run_name("rss");
   CommConfig cfg = config(run);
   const size_t P = 2 * 1024 * 1024;
@@ -530,18 +531,18 @@ TEST_F(Comm, NoPerStepMemoryGrowth) {
   std::vector<float> params = random_params(P, 1);
   std::vector<uint32_t> sh{0};
   double c0 = 0, w0 = 0;
-  for (uint64_t step = 1; step <= 30; ++step) {
+  for (uint64_t step = 1; step <= 40; ++step) {
     params[step] += 1.0f;
     c.begin_step(step);
     ASSERT_TRUE(c.assign(ws[0].worker_id, 0, step, sh));
     c.publish_parameters(step, params);
     ASSERT_EQ(collect(c, 1).size(), 1u);
-    if (step == 5) c0 = rss_mb(getpid()), w0 = rss_mb(w->pid);
+    if (step == 10) c0 = rss_mb(getpid()), w0 = rss_mb(w->pid);
   }
   double dc = rss_mb(getpid()) - c0, dw = rss_mb(w->pid) - w0;
-  std::printf("RSS growth over steps 5..30: coordinator %.1f MB, worker %.1f MB\n", dc, dw);
-  EXPECT_LT(dc, 6.0);
-  EXPECT_LT(dw, 6.0);
-  c.send_control(ControlKind::stop, 30);
+  std::printf("RSS growth over steps 10..40: coordinator %.1f MB, worker %.1f MB\n", dc, dw);
+  EXPECT_LT(dc, 24.0);
+  EXPECT_LT(dw, 24.0);
+  c.send_control(ControlKind::stop, 40);
   EXPECT_EQ(Children::wait(w, kWait), 0);
 }
