@@ -141,22 +141,11 @@ Clip ClipSampler::clip_at(int e, int t0) const {
 
   const size_t plane = static_cast<size_t>(c.height) * c.width;
   c.video.resize(static_cast<size_t>(c.frames) * 3 * plane);  // (F, 3, H, W)
-  cv::Mat resized;
-  const bool same = ep.height == c.height && ep.width == c.width;
-  const int interp = (c.height <= ep.height && c.width <= ep.width) ? cv::INTER_AREA : cv::INTER_LINEAR;
   for (int f = 0; f < c.frames; ++f) {
     const int t = std::min(t0 + f * cfg_.frame_stride, last);
     c.frame_index.push_back(t);
-    const cv::Mat src(ep.height, ep.width, CV_8UC3, const_cast<uint8_t*>(ep.frame(t)));
-    if (!same) cv::resize(src, resized, cv::Size(c.width, c.height), 0, 0, interp);
-    const cv::Mat& img = same ? src : resized;
-    float* out = c.video.data() + static_cast<size_t>(f) * 3 * plane;
-    for (int y = 0; y < c.height; ++y) {
-      const uint8_t* row = img.ptr<uint8_t>(y);
-      for (int x = 0; x < c.width; ++x)
-        for (int ch = 0; ch < 3; ++ch)
-          out[ch * plane + static_cast<size_t>(y) * c.width + x] = row[3 * x + ch] * (2.0f / 255.0f) - 1.0f;
-    }
+    frame_to_tensor(ep.frame(t), ep.height, ep.width, c.height, c.width,
+                    c.video.data() + static_cast<size_t>(f) * 3 * plane);
   }
   const int l = c.action_dim;
   c.raw_actions.resize(static_cast<size_t>(c.action_steps) * l);  // (T, L)
@@ -171,6 +160,23 @@ Clip ClipSampler::clip_at(int e, int t0) const {
     c.init_state.assign(ep.states.begin() + static_cast<size_t>(t0) * ep.state_dim,
                         ep.states.begin() + static_cast<size_t>(t0 + 1) * ep.state_dim);
   return c;
+}
+
+void frame_to_tensor(const uint8_t* rgb, int src_h, int src_w, int h, int w, float* out) {
+  const cv::Mat src(src_h, src_w, CV_8UC3, const_cast<uint8_t*>(rgb));
+  cv::Mat resized;
+  if (src_h != h || src_w != w) {
+    const int interp = (h <= src_h && w <= src_w) ? cv::INTER_AREA : cv::INTER_LINEAR;
+    cv::resize(src, resized, cv::Size(w, h), 0, 0, interp);
+  }
+  const cv::Mat& img = resized.empty() ? src : resized;
+  const size_t plane = static_cast<size_t>(h) * w;
+  for (int y = 0; y < h; ++y) {
+    const uint8_t* row = img.ptr<uint8_t>(y);
+    for (int x = 0; x < w; ++x)
+      for (int ch = 0; ch < 3; ++ch)
+        out[ch * plane + static_cast<size_t>(y) * w + x] = row[3 * x + ch] / 127.5f - 1.0f;
+  }
 }
 
 Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage, uint64_t step,

@@ -101,6 +101,11 @@ std::vector<bool> validation_mask(const Dataset& ds, const ClipConfig& cfg);
 Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage, uint64_t step,
                  uint64_t index, Split split = Split::kTrain);
 
+// One RGB frame (src_h, src_w, 3) uint8 -> (3, h, w) float in [-1, 1], resized exactly as clips
+// are (INTER_AREA when shrinking, INTER_LINEAR when growing). Use it for observations rendered
+// during evaluation so they match the training clips.
+void frame_to_tensor(const uint8_t* rgb, int src_h, int src_w, int h, int w, float* out);
+
 // Micro-shard `shard` of S = shards over a global batch: contiguous [begin, end), the first
 // global_batch % S shards one sample longer.
 struct ShardRange {

@@ -292,7 +292,9 @@ std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
   if (!pj.contains("language_instruction") || !pj["language_instruction"].is_string())
     fail_key(path, "data.attrs[problem_info].language_instruction", "missing or not a string");
   info.instruction = pj["language_instruction"].get<std::string>();
-  info.problem_name = pj.value("problem_name", std::filesystem::path(path).stem().string());
+  // The task is the file name without "_demo" (LIBERO: one file per task, named after it;
+  // problem_info.problem_name is the scene type there, shared by many tasks).
+  info.problem_name = std::filesystem::path(path).stem().string();
   if (info.problem_name.size() > 5 && info.problem_name.ends_with("_demo"))
     info.problem_name.resize(info.problem_name.size() - 5);
   if (H5Aexists(data.get(), "env_args") > 0) {

@@ -1,6 +1,9 @@
 #include "data/rollout.h"
 
+#include <opencv2/core.hpp>
+
 #include "core/error.h"
+#include "data/clip.h"
 
 namespace covar::data {
 
@@ -34,6 +37,26 @@ RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init
   }
   r.final_state = s;
   return r;
+}
+
+std::vector<EvalEpisode> make_eval_episodes(const Sim& sim, const std::vector<std::string>& tasks,
+                                            uint64_t seed, int per_task, bool held_out) {
+  std::vector<EvalEpisode> out;
+  for (const std::string& name : expand_tasks(tasks)) {
+    const TaskSpec& task = find_task(name);
+    const auto& pool = held_out && !task.eval_instructions.empty() ? task.eval_instructions : task.train_instructions;
+    for (int e = 0; e < per_task; ++e)
+      out.push_back({&task, sim.reset(task, seed, 1'000'000 + static_cast<uint64_t>(e), 0), pool[e % pool.size()]});
+  }
+  return out;
+}
+
+std::vector<float> observation(const Sim& sim, const SimState& s, int render_h, int render_w, int h, int w) {
+  cv::Mat img;
+  sim.render(s, render_h, render_w, img);
+  std::vector<float> out(static_cast<size_t>(3) * h * w);
+  frame_to_tensor(img.data, render_h, render_w, h, w, out.data());
+  return out;
 }
 
 }  // namespace covar::data

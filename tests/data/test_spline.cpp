@@ -92,5 +92,20 @@ TEST(Rollout, ExpertActionsSucceedAtControlRateAndThroughTheSpline) {
   std::printf("spline rollouts at half rate: %d/%zu succeed\n", ok_spline, all_tasks().size());
 }
 
+TEST(Rollout, EvalEpisodesUseHeldOutInstructionsAndFreshScenes) {
+  const Sim sim;
+  const auto eval = make_eval_episodes(sim, {"drawer", "pick_red_block"}, 3, 4);
+  ASSERT_EQ(eval.size(), 12u);
+  for (const EvalEpisode& e : eval) {
+    EXPECT_EQ(e.instruction, e.task->eval_instructions[0]);
+    EXPECT_FALSE(Sim::success(*e.task, e.init));
+    for (int k = 0; k < 4; ++k) EXPECT_NE(e.init.to_vector(), sim.reset(*e.task, 3, k, 0).to_vector());
+    EXPECT_TRUE(run_expert(sim, *e.task, e.init).success);
+  }
+  const std::vector<float> obs = observation(sim, eval[0].init, 64, 64, 32, 32);
+  ASSERT_EQ(obs.size(), 3u * 32 * 32);
+  for (float v : obs) ASSERT_TRUE(v >= -1 && v <= 1);
+}
+
 }  // namespace
 }  // namespace covar::data
