@@ -49,7 +49,7 @@ int main(int argc, char** argv) {
   size_t numel = 0;
   for (const auto& e : arena.entries()) numel += e.numel;
 
-  std::vector<double> save_s, load_s, disk_s;
+  std::vector<double> save_s, load_s, cold_s, disk_s;
   uint64_t bytes = 0;
   std::vector<uint64_t> file_sizes;
   for (int r = 0; r < runs; ++r) {
@@ -65,6 +65,15 @@ int main(int argc, char** argv) {
     t0 = now();
     load_checkpoint(p, {&arena, &ema, &opt});
     load_s.push_back(now() - t0);
+    // Again with this checkpoint's pages dropped from the page cache (only these files).
+    for (const auto& e : fs::directory_iterator(p)) {
+      const int fd = ::open(e.path().c_str(), O_RDONLY);
+      ::posix_fadvise(fd, 0, 0, POSIX_FADV_DONTNEED);
+      ::close(fd);
+    }
+    t0 = now();
+    load_checkpoint(p, {&arena, &ema, &opt});
+    cold_s.push_back(now() - t0);
 
     // The disk, the same way: same file sizes, write() + fsync each, fsync the directory.
     const fs::path raw = dir / "raw";
@@ -100,6 +109,7 @@ int main(int argc, char** argv) {
               arena.entries().size(), numel, numel * 4 / 1e6, mb, file_sizes.size(), runs);
   std::printf("save (write+hash+fsync+rename):  %7.1f MB/s  (%.3f s)\n", mb / median(save_s), median(save_s));
   std::printf("load (read+verify+parse+copy):   %7.1f MB/s  (%.3f s, page cache warm)\n", mb / median(load_s), median(load_s));
+  std::printf("load, files dropped from cache:    %7.1f MB/s  (%.3f s)\n", mb / median(cold_s), median(cold_s));
   std::printf("disk (write()+fsync same bytes): %7.1f MB/s  (%.3f s)\n", mb / median(disk_s), median(disk_s));
   std::printf("AdamW step (norm + clip + update, 1 thread): %.1f ms\n", 1e3 * median(step_s));
   return 0;
