@@ -107,7 +107,8 @@ struct CoordinatorEvents {
 };
 
 struct CoordinatorOptions {
-  size_t param_count = 0;   // floats in the parameter (and gradient) vector
+  size_t param_count = 0;   // capacity: floats of the largest parameter or gradient vector of the
+                            // run (stages may differ; each step says its size, see begin_step)
   uint32_t shard_count = 0; // micro-shards per step (S)
   std::string config_text;  // sent to every admitted worker (JoinReply.config_text)
 };
@@ -128,13 +129,15 @@ class CoordinatorLink {
   // Ready, live workers by id.
   std::vector<WorkerInfo> workers() const;
 
-  // Sends parameter version `version` to every worker (chunked; blocks until handed to DDS).
-  // Publishing a version again is allowed (to bring a late worker up to date).
+  // Sends parameter version `version` (params.size() <= param_count floats) to every worker
+  // (chunked; blocks until handed to DDS). Publishing a version again is allowed (to bring a
+  // late worker up to date).
   void publish_parameters(uint64_t version, std::span<const float> params);
 
-  // Starts collecting gradients for `step` (> every earlier step): forgets earlier partial and
-  // complete shards and all assignments. Spans from earlier polls become invalid.
-  void begin_step(uint64_t step);
+  // Starts collecting gradients for `step` (> every earlier step), each of `grad_floats` floats
+  // (0: param_count; at most param_count): forgets earlier partial and complete shards and all
+  // assignments. Spans from earlier polls become invalid.
+  void begin_step(uint64_t step, size_t grad_floats = 0);
   // Assigns shards of the current step to a ready worker; only that worker's gradients for
   // those shards are accepted. Assigning a shard again (to another worker, after one was lost)
   // replaces the earlier assignment and discards its partial chunks (a complete shard stays).
@@ -166,7 +169,7 @@ struct WorkerOptions {
 
 struct Admission {
   uint32_t worker_id = 0;
-  size_t param_count = 0;
+  size_t param_count = 0;  // capacity: the largest vector of the run (CoordinatorOptions::param_count)
   size_t chunk_floats = 0;
   std::string config_text;
 };
@@ -214,20 +217,22 @@ class WorkerLink {
   // timeout. Assignments of other workers are skipped silently.
   WorkerEvent next(Millis timeout);
 
-  // The worker's parameter buffer (size = param_count), given once right after join(): from
+  // The worker's parameter buffer (size = Admission::param_count), given once after join(): from
   // then on next() also drains arriving parameter chunks into it, so a worker that gets no
   // shards for a while does not pile up every published version in its DDS reader. Chunks are
   // only written into it while the worker is inside next() or receive_parameters().
   void attach_parameters(std::span<float> dest);
-  // Assembles parameter version `version` into dest (size = param_count; attaches it). Pass the
+  // Assembles parameter version `version` into dest (size = Admission::param_count; attaches
+  // it); the version's own size, parameters_floats(), may be smaller (stages differ). Pass the
   // same buffer every time: a newer version that arrives while waiting is assembled into it and
   // reported as superseded; asking again for that version then returns at once.
   ParamStatus receive_parameters(uint64_t version, std::span<float> dest, Millis timeout);
-  // The newest version that is complete in the buffer last given, or -1.
+  // The newest version that is complete in the attached buffer (-1: none), and its floats.
   int64_t parameters_version() const;
+  size_t parameters_floats() const;
 
-  // Sends the gradient of one shard, chunked (blocks until handed to DDS; grad may be reused
-  // when it returns).
+  // Sends the gradient of one shard (grad.size() = the step's size, see begin_step), chunked
+  // (blocks until handed to DDS; grad may be reused when it returns).
   void send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
                      const LossStats& loss);
   // Sends only chunks [chunk_begin, chunk_end) of the shard's gradient (grad is still the whole
@@ -236,7 +241,7 @@ class WorkerLink {
   // every call of a shard. Chunk i covers floats [i*chunk_floats, min(P, (i+1)*chunk_floats)).
   void send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
                             const LossStats& loss, size_t chunk_begin, size_t chunk_end);
-  size_t chunk_count() const;   // chunks per parameter/gradient vector (after join)
+  size_t chunk_count(size_t floats) const;  // chunks of a vector of that many floats
   size_t chunk_floats() const;
 
   bool coordinator_alive() const;

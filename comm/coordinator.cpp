@@ -50,8 +50,10 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
       gscratch(detail::kMaxChunkFloats) {
   if (cfg.join_token.empty()) fail("run {}: the coordinator needs a join token", cfg.run_id);
   COVAR_ASSERT(o.shard_count > 0, "shard_count must be positive");
-  if (chunks > 65535) fail("run {}: {} parameters need {} chunks of {} bytes; raise dds.chunk_bytes", cfg.run_id,
+  if (chunks > 65535) fail("run {}: {} floats need {} chunks of {} bytes; raise dds.chunk_bytes", cfg.run_id,
                            o.param_count, chunks, cfg.chunk_bytes);
+  step_floats = o.param_count;
+  step_chunks = chunks;
   ws.attach(join_r.read_condition(), kJoinData);
   ws.attach(ready_r.read_condition(), kReadyData);
   ws.attach(grad_r.read_condition(), kGradData);
@@ -229,8 +231,8 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
     ++counters.stale;
     return;
   }
-  const size_t P = opt.param_count;
-  if (g.shard >= opt.shard_count || g.chunk_count != chunks || g.chunk >= g.chunk_count || g.total_floats != P ||
+  const size_t P = step_floats;
+  if (g.shard >= opt.shard_count || g.chunk_count != step_chunks || g.chunk >= g.chunk_count || g.total_floats != P ||
       g.payload._length != chunk_len(g.chunk, P, s.chunk_floats)) {
     ++counters.malformed;
     return;
@@ -265,13 +267,14 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
     ++counters.malformed;
     return;
   }
-  float* dst = grads.data() + static_cast<size_t>(g.shard) * P + static_cast<size_t>(g.chunk) * s.chunk_floats;
+  const size_t cap = opt.param_count;
+  float* dst = grads.data() + static_cast<size_t>(g.shard) * cap + static_cast<size_t>(g.chunk) * s.chunk_floats;
   std::memcpy(dst, g.payload._buffer, g.payload._length * sizeof(float));
   st.have[g.chunk] = 1;
-  if (++st.received == chunks) {
+  if (++st.received == step_chunks) {
     st.complete = true;
     events.shards.push_back(ShardGradient{step, g.shard, g.worker_id, st.version,
-                                          std::span<const float>(grads.data() + static_cast<size_t>(g.shard) * P, P),
+                                          std::span<const float>(grads.data() + static_cast<size_t>(g.shard) * cap, P),
                                           st.loss});
   }
 }
@@ -316,20 +319,25 @@ std::vector<WorkerInfo> CoordinatorLink::workers() const {
 
 void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float> params) {
   Impl& m = *impl_;
-  COVAR_ASSERT(params.size() == m.opt.param_count, "publish_parameters: {} floats, expected {}", params.size(),
+  COVAR_ASSERT(params.size() <= m.opt.param_count, "publish_parameters: {} floats, capacity {}", params.size(),
                m.opt.param_count);
   const size_t cf = m.s.chunk_floats;
-  for (size_t i = 0; i < m.chunks; ++i) {
+  const size_t n_chunks = detail::chunk_count_for(params.size(), cf);
+  for (size_t i = 0; i < n_chunks; ++i) {
     size_t n = chunk_len(i, params.size(), cf);
     const float* p = params.data() + i * cf;
-    m.write_param_chunk(m.s.cfg.run_id, version, static_cast<uint32_t>(i), static_cast<uint32_t>(m.chunks), params.size(), p, n,
+    m.write_param_chunk(m.s.cfg.run_id, version, static_cast<uint32_t>(i), static_cast<uint32_t>(n_chunks), params.size(), p, n,
                         detail::checksum(p, n));
   }
 }
 
-void CoordinatorLink::begin_step(uint64_t step) {
+void CoordinatorLink::begin_step(uint64_t step, size_t grad_floats) {
   Impl& m = *impl_;
   COVAR_ASSERT(!m.step_started || step > m.step, "begin_step({}) after step {}", step, m.step);
+  if (grad_floats == 0) grad_floats = m.opt.param_count;
+  COVAR_ASSERT(grad_floats <= m.opt.param_count, "begin_step: {} floats, capacity {}", grad_floats, m.opt.param_count);
+  m.step_floats = grad_floats;
+  m.step_chunks = detail::chunk_count_for(grad_floats, m.s.chunk_floats);
   m.step = step;
   m.step_started = true;
   for (auto& st : m.shards) {

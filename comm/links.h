@@ -80,7 +80,7 @@ struct CoordinatorLink::Impl {
 
   detail::Session s;
   CoordinatorOptions opt;
-  size_t chunks;  // per parameter/gradient vector
+  size_t chunks;  // per vector of the full capacity (opt.param_count)
   dds::Reader<covar_wire_Join> join_r;
   dds::Writer<covar_wire_JoinReply> reply_w;
   dds::Reader<covar_wire_Ready> ready_r;
@@ -94,6 +94,8 @@ struct CoordinatorLink::Impl {
   std::vector<ShardState> shards;
   uint64_t step = 0;
   bool step_started = false;
+  size_t step_floats = 0;  // gradient floats expected at this step (<= opt.param_count)
+  size_t step_chunks = 0;
   std::map<uint32_t, WorkerRec> workers;
   std::map<uint64_t, uint32_t> by_nonce;
   std::set<uint64_t> refused_nonces;
@@ -147,7 +149,9 @@ struct WorkerLink::Impl {
   int64_t complete_version = -1;  // version complete in dest, -1: none
   std::vector<uint8_t> have;
   size_t received = 0;
-  size_t chunks = 0;
+  size_t chunks = 0;           // of a full-capacity vector
+  uint64_t asm_floats = 0;     // floats of the version being assembled
+  uint64_t complete_floats = 0;  // floats of the complete version
   detail::Scratch<covar_wire_ParamChunk> pscratch;
   Counters counters;
 };

@@ -181,8 +181,8 @@ bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c, const
     ++counters.unknown_sender;
     return false;
   }
-  const size_t P = adm.param_count;
-  if (c.total_floats != P || c.chunk_count != chunks || c.chunk >= c.chunk_count ||
+  const uint64_t P = c.total_floats;
+  if (P > adm.param_count || c.chunk_count != detail::chunk_count_for(P, s.chunk_floats) || c.chunk >= c.chunk_count ||
       c.payload._length != chunk_len(c.chunk, P, s.chunk_floats)) {
     ++counters.malformed;
     return false;
@@ -202,9 +202,13 @@ bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c, const
   }
   if (v > asm_version) {  // a newer version: (re)start assembling it; dest no longer holds the old
     asm_version = v;
+    asm_floats = P;
     complete_version = -1;
     std::fill(have.begin(), have.end(), 0);
     received = 0;
+  } else if (P != asm_floats) {  // chunks of one version disagree on its size
+    ++counters.malformed;
+    return false;
   }
   if (have[c.chunk]) {
     ++counters.duplicate;
@@ -213,8 +217,9 @@ bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c, const
   std::memcpy(dest + static_cast<size_t>(c.chunk) * s.chunk_floats, c.payload._buffer,
               c.payload._length * sizeof(float));
   have[c.chunk] = 1;
-  if (++received == chunks) {
+  if (++received == c.chunk_count) {
     complete_version = asm_version;
+    complete_floats = asm_floats;
     asm_version = -1;
   }
   return true;
@@ -321,8 +326,8 @@ WorkerEvent WorkerLink::next(Millis timeout) {
 ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> dest, Millis timeout) {
   Impl& m = *impl_;
   COVAR_ASSERT(m.admitted, "receive_parameters() before join()");
-  COVAR_ASSERT(dest.size() == m.adm.param_count, "receive_parameters: {} floats, expected {}", dest.size(),
-               m.adm.param_count);
+  COVAR_ASSERT(dest.size() == m.adm.param_count, "receive_parameters: a buffer of {} floats, expected {}",
+               dest.size(), m.adm.param_count);
   m.attach(dest.data());
   const auto want = static_cast<int64_t>(version);
   const auto deadline = Clock::now() + timeout;
@@ -349,23 +354,25 @@ void WorkerLink::attach_parameters(std::span<float> dest) {
 }
 
 int64_t WorkerLink::parameters_version() const { return impl_->complete_version; }
+size_t WorkerLink::parameters_floats() const { return impl_->complete_version < 0 ? 0 : impl_->complete_floats; }
 
 void WorkerLink::send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
                                const LossStats& loss) {
-  send_gradient_chunks(step, shard, param_version, grad, loss, 0, impl_->chunks);
+  send_gradient_chunks(step, shard, param_version, grad, loss, 0, chunk_count(grad.size()));
 }
 
-size_t WorkerLink::chunk_count() const { return impl_->chunks; }
+size_t WorkerLink::chunk_count(size_t floats) const { return detail::chunk_count_for(floats, impl_->s.chunk_floats); }
 size_t WorkerLink::chunk_floats() const { return impl_->s.chunk_floats; }
 
 void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version,
                                       std::span<const float> grad, const LossStats& loss, size_t chunk_begin,
                                       size_t chunk_end) {
   Impl& m = *impl_;
-  COVAR_ASSERT(chunk_begin <= chunk_end && chunk_end <= m.chunks, "chunks [{}, {}) of {}", chunk_begin, chunk_end,
-               m.chunks);
+  const size_t n_chunks = chunk_count(grad.size());
+  COVAR_ASSERT(chunk_begin <= chunk_end && chunk_end <= n_chunks, "chunks [{}, {}) of {}", chunk_begin, chunk_end,
+               n_chunks);
   COVAR_ASSERT(m.admitted, "send_gradient() before join()");
-  COVAR_ASSERT(grad.size() == m.adm.param_count, "send_gradient: {} floats, expected {}", grad.size(),
+  COVAR_ASSERT(grad.size() <= m.adm.param_count, "send_gradient: {} floats, capacity {}", grad.size(),
                m.adm.param_count);
   const size_t cf = m.s.chunk_floats;
   covar_wire_GradChunk g{};
@@ -374,7 +381,7 @@ void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t pa
   g.step = step;
   g.worker_id = m.adm.worker_id;
   g.param_version = param_version;
-  g.chunk_count = static_cast<uint32_t>(m.chunks);
+  g.chunk_count = static_cast<uint32_t>(n_chunks);
   g.total_floats = grad.size();
   std::copy(loss.sum.begin(), loss.sum.end(), g.loss_sum);
   std::copy(loss.count.begin(), loss.count.end(), g.loss_count);

@@ -106,17 +106,21 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
         ParamStatus st = w.receive_parameters(a.param_version, params, kWait);
         if (st == ParamStatus::coordinator_gone) return 4;
         if (st != ParamStatus::complete) return 5;
+        // this version's size (stages differ); the gradient has the same size here
+        const size_t n = w.parameters_floats();
+        std::span<const float> p(params.data(), n);
+        std::span<float> g(grad.data(), n);
         for (uint32_t sh : a.shards) {
           if (opt("bench", 0)) {  // transfer benchmark: the parameters go back untouched
-            w.send_gradient(a.step, sh, a.param_version, params, loss_for(sh));
+            w.send_gradient(a.step, sh, a.param_version, p, loss_for(sh));
             continue;
           }
-          fill_grad(params, sh, grad);
+          fill_grad(p, sh, grad);
           bool inj = opt("inject", 0) && !injected;
           if (inj) inject_bad(w, cfg, adm, a.step, sh, a.param_version, grad);
-          w.send_gradient(a.step, sh, a.param_version, grad, loss_for(sh));
+          w.send_gradient(a.step, sh, a.param_version, g, loss_for(sh));
           if (inj) {  // a second copy of the whole shard: every chunk is a duplicate
-            w.send_gradient(a.step, sh, a.param_version, grad, loss_for(sh));
+            w.send_gradient(a.step, sh, a.param_version, g, loss_for(sh));
             injected = true;
           }
         }

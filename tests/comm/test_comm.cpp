@@ -391,7 +391,7 @@ TEST_F(Comm, GradientChunksStreamedOutOfOrder) {
   auto ws = c.wait_for_workers(1, kWait);
   t.join();
   ASSERT_EQ(ws.size(), 1u);
-  ASSERT_EQ(w.chunk_count(), 5u);
+  ASSERT_EQ(w.chunk_count(P), 5u);
   c.begin_step(1);
   std::vector<uint32_t> sh{0};
   ASSERT_TRUE(c.assign(ws[0].worker_id, 0, 1, sh));
@@ -545,4 +545,36 @@ TEST_F(Comm, NoPerStepMemoryGrowth) {
   EXPECT_LT(dw, 24.0);
   c.send_control(ControlKind::stop, 40);
   EXPECT_EQ(Children::wait(w, kWait), 0);
+}
+
+TEST_F(Comm, VectorSizeChangesBetweenSteps) {
+  // Stages train different parameter vectors: the capacity is the largest, each step its own.
+  std::string run = run_name("sizes");
+  CommConfig cfg = config(run);
+  cfg.chunk_bytes = 64 << 10;
+  const size_t cap = 100000;
+  CoordinatorLink c(cfg, CoordinatorOptions{cap, 2, ""});
+  Child* w = kids.spawn(kPeer, {"worker", run, cfg.join_token, "chunk_bytes=65536"});
+  auto ws = c.wait_for_workers(1, kWait);
+  ASSERT_EQ(ws.size(), 1u);
+  std::vector<uint32_t> sh{0, 1};
+  const size_t sizes[] = {cap, 30000, 16384, 1, cap};
+  for (uint64_t step = 1; step <= 5; ++step) {
+    const size_t n = sizes[step - 1];
+    std::vector<float> params = random_params(n, static_cast<uint32_t>(step));
+    c.begin_step(step, n);
+    ASSERT_TRUE(c.assign(ws[0].worker_id, 0, step, sh));
+    c.publish_parameters(step, params);
+    auto got = collect(c, 2);
+    ASSERT_EQ(got.size(), 2u) << "step " << step;
+    for (auto& g : got) {
+      ASSERT_EQ(g.grad.size(), n);
+      std::vector<float> expect(n);
+      for (size_t i = 0; i < n; ++i) expect[i] = params[i] + static_cast<float>(g.shard);
+      EXPECT_EQ(std::memcmp(expect.data(), g.grad.data(), n * 4), 0) << "step " << step;
+    }
+  }
+  c.send_control(ControlKind::stop, 5);
+  EXPECT_EQ(Children::wait(w, kWait), 0);
+  EXPECT_EQ(c.counters().total(), 0u);
 }
