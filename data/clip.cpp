@@ -121,6 +121,28 @@ Clip ClipSampler::sample(uint64_t seed, uint32_t stage, uint64_t step, uint64_t 
   return clip_at(e, t0);
 }
 
+ClipBatch ClipSampler::batch(uint64_t seed, uint32_t stage, uint64_t step, const ShardRange& r) const {
+  ClipBatch b;
+  b.size = r.size();
+  b.frames = cfg_.frames;
+  b.height = cfg_.height;
+  b.width = cfg_.width;
+  b.action_steps = cfg_.action_steps;
+  b.action_dim = ds_.action_dim;
+  for (int64_t i = r.begin; i < r.end; ++i) {
+    Clip c = sample(seed, stage, step, static_cast<uint64_t>(i));
+    b.video.insert(b.video.end(), c.video.begin(), c.video.end());
+    b.actions.insert(b.actions.end(), c.actions.begin(), c.actions.end());
+    b.raw_actions.insert(b.raw_actions.end(), c.raw_actions.begin(), c.raw_actions.end());
+    b.instructions.push_back(c.instruction);
+    c.video.clear();
+    c.actions.clear();
+    c.raw_actions.clear();
+    b.clips.push_back(std::move(c));
+  }
+  return b;
+}
+
 Clip ClipSampler::clip_at(int e, int t0) const {
   const Episode& ep = ds_.episodes.at(e);
   COVAR_ASSERT(t0 >= 0 && t0 < ep.frames, "clip start {} outside episode of {} frames", t0, ep.frames);

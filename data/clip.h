@@ -73,11 +73,32 @@ struct Clip {
   std::vector<double> init_state;  // (D) simulator state at t0; empty for non-simulator data
 };
 
+// Micro-shard `shard` of S = shards over a global batch: contiguous [begin, end), the first
+// global_batch % S shards one sample longer.
+struct ShardRange {
+  int64_t begin = 0, end = 0;
+  int64_t size() const { return end - begin; }
+};
+ShardRange shard_range(int64_t global_batch, int shards, int shard);
+
+// A shard's clips stacked (sample b = global index range.begin + b).
+struct ClipBatch {
+  int64_t size = 0;
+  int frames = 0, height = 0, width = 0, action_steps = 0, action_dim = 0;
+  std::vector<float> video;        // (B, F, 3, H, W)
+  std::vector<float> actions;      // (B, T, L) normalised
+  std::vector<float> raw_actions;  // (B, T, L)
+  std::vector<std::string> instructions;  // (B)
+  std::vector<Clip> clips;         // (B) metadata (video/actions moved out: empty)
+};
+
 class ClipSampler {
  public:
   ClipSampler(const Dataset& ds, const ClipConfig& cfg, Split split = Split::kTrain);
 
   Clip sample(uint64_t seed, uint32_t stage, uint64_t step, uint64_t index) const;
+  // The samples [r.begin, r.end) of global batch `step`, stacked.
+  ClipBatch batch(uint64_t seed, uint32_t stage, uint64_t step, const ShardRange& r) const;
   // A fixed clip (evaluation, preview).
   Clip clip_at(int episode, int start) const;
 
@@ -106,12 +127,5 @@ Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32
 // during evaluation so they match the training clips.
 void frame_to_tensor(const uint8_t* rgb, int src_h, int src_w, int h, int w, float* out);
 
-// Micro-shard `shard` of S = shards over a global batch: contiguous [begin, end), the first
-// global_batch % S shards one sample longer.
-struct ShardRange {
-  int64_t begin = 0, end = 0;
-  int64_t size() const { return end - begin; }
-};
-ShardRange shard_range(int64_t global_batch, int shards, int shard);
 
 }  // namespace covar::data

@@ -194,6 +194,16 @@ TEST_F(Generated, SamplingIsPureAndSplitsAreDisjoint) {
     seen.insert({a.episode, a.start});
   }
   EXPECT_GT(seen.size(), 10u);  // different indices draw different clips
+  // Shards of a global batch stack the same clips whatever the shard count.
+  const int64_t batch = 10;
+  std::vector<float> one = train.batch(5, 0, 12, shard_range(batch, 1, 0)).video, joined;
+  for (int s = 0; s < 3; ++s) {
+    const ClipBatch b = train.batch(5, 0, 12, shard_range(batch, 3, s));
+    EXPECT_EQ(b.size, shard_range(batch, 3, s).size());
+    joined.insert(joined.end(), b.video.begin(), b.video.end());
+  }
+  EXPECT_EQ(one, joined);
+  EXPECT_EQ(one.size(), static_cast<size_t>(batch) * 8 * 3 * 32 * 32);
   // The task filter accepts group names.
   cfg.tasks = {"light"};
   const ClipSampler light(ds, cfg, Split::kAll);
