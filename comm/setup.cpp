@@ -75,13 +75,37 @@ std::string resolve_dds_xml(const CommConfig& c) {
     ss << in.rdbuf();
     xml = ss.str();
   }
+  // Cyclone applies a <Domain> element only to a matching domain id and silently falls back to
+  // its defaults (every interface, multicast) otherwise: insist that ours is covered.
+  const std::string where = c.dds_config.empty() ? "built-in loopback.xml" : c.dds_config;
+  const uint32_t domain = c.domain_id >= 0 ? static_cast<uint32_t>(c.domain_id) : domain_for_run(c.run_id);
+  std::string bare;  // without comments
+  for (size_t at = 0; at < xml.size();) {
+    size_t open = xml.find("<!--", at);
+    bare.append(xml, at, open == std::string::npos ? std::string::npos : open - at);
+    if (open == std::string::npos) break;
+    size_t close = xml.find("-->", open);
+    at = close == std::string::npos ? xml.size() : close + 3;
+  }
+  bool covered = false;
+  for (size_t at = bare.find("<Domain"); at != std::string::npos; at = bare.find("<Domain", at + 1)) {
+    size_t end = bare.find('>', at);
+    std::string tag = bare.substr(at, end == std::string::npos ? std::string::npos : end - at);
+    if (tag.size() > 7 && tag[7] != ' ' && tag[7] != '\t' && tag[7] != '\n') continue;  // <DomainX...
+    size_t id = tag.find("Id=\"");
+    std::string v = id == std::string::npos ? "any" : tag.substr(id + 4, tag.find('"', id + 4) - id - 4);
+    if (v == "any" || v == std::to_string(domain)) covered = true;
+  }
+  if (!covered)
+    fail("{}: no <Domain Id=\"any\"> (nor Id=\"{}\") element; covar picks the domain from the run id, and "
+         "Cyclone would use its defaults (all interfaces, multicast) for it",
+         where, domain);
   if (c.lease_ms > 0) {
     const std::string open = "<LeaseDuration>", close = "</LeaseDuration>";
     auto a = xml.find(open);
     auto b = a == std::string::npos ? a : xml.find(close, a);
     if (b == std::string::npos)
-      fail("{}: dds.lease_ms is set but the DDS config has no <LeaseDuration> element",
-           c.dds_config.empty() ? "built-in loopback.xml" : c.dds_config);
+      fail("{}: dds.lease_ms is set but the DDS config has no <LeaseDuration> element", where);
     xml.replace(a + open.size(), b - a - open.size(), fmt::format("{}ms", c.lease_ms));
   }
   return xml;

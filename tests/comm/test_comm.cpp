@@ -104,6 +104,22 @@ TEST(CommSetup, XmlIsLoopbackAndLeaseIsSubstituted) {
   EXPECT_NE(resolve_dds_xml(c).find("<LeaseDuration>2500ms</LeaseDuration>"), std::string::npos);
   c.dds_config = "/nonexistent/dds.xml";
   EXPECT_THROW(resolve_dds_xml(c), Error);
+  // A config for another domain id would leave ours on Cyclone's defaults: refused.
+  std::string path = ::testing::TempDir() + "/covar-domain0.xml";
+  {
+    std::string x = xml;
+    x.replace(x.find("<Domain Id=\"any\">"), 17, "<Domain Id=\"0\">");
+    FILE* f = std::fopen(path.c_str(), "w");
+    std::fputs(x.c_str(), f);
+    std::fclose(f);
+  }
+  c.dds_config = path;
+  c.lease_ms = 0;
+  c.domain_id = 7;
+  EXPECT_THROW(resolve_dds_xml(c), Error);
+  c.domain_id = 0;
+  EXPECT_NO_THROW(resolve_dds_xml(c));
+  std::remove(path.c_str());
 }
 
 TEST_F(Comm, JoinRightTokenAdmittedWrongTokenRefused) {
