@@ -52,17 +52,17 @@ void read_config(const ConfigNode& n, CheckpointConfig& c);
 // Everything in state.json that is not a file checksum. The trainer fills what it owns; the
 // JSON members are opaque here (data cursor, RNG counters, schedule, action stats, ...).
 struct TrainState {
-  int64_t step = 0;                                          // optimizer steps taken
+  int64_t step = 0;  // optimizer steps taken
   std::string stage;
-  int64_t stage_step = 0;                                     // steps taken in this stage
+  int64_t stage_step = 0;  // steps taken in this stage
   uint64_t seed = 0;
-  nlohmann::json rng = nlohmann::json::object();             // RNG counters beyond the seed
+  nlohmann::json rng = nlohmann::json::object();  // RNG counters beyond the seed
   nlohmann::json data_cursor = nlohmann::json::object();
   nlohmann::json schedule = nlohmann::json::object();
   int64_t skipped_steps = 0;  // non-finite steps; save() takes it from the AdamW when given one
   std::string config_hash;
-  nlohmann::json metrics = nlohmann::json::object();         // name -> number
-  nlohmann::json extra = nlohmann::json::object();           // e.g. action normalisation stats
+  nlohmann::json metrics = nlohmann::json::object();  // name -> number
+  nlohmann::json extra = nlohmann::json::object();    // e.g. action normalisation stats
 };
 
 nlohmann::json state_to_json(const TrainState& s);
@@ -105,8 +105,9 @@ class CheckpointManager {
                              const TrainState& state);
   // save(), honouring config.on_failure: "continue" logs one line and returns nullopt, "stop"
   // rethrows.
-  std::optional<std::filesystem::path> save_or_report(const ParamArena<float>& model, const Ema* ema,
-                                                      const AdamW* optimizer, const TrainState& state);
+  std::optional<std::filesystem::path> save_or_report(const ParamArena<float>& model,
+                                                      const Ema* ema, const AdamW* optimizer,
+                                                      const TrainState& state);
 
   // Every step-* directory, ascending by step. verify = full checksum check of each.
   std::vector<CheckpointStatus> scan(bool verify) const;

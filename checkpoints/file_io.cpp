@@ -16,7 +16,9 @@ namespace fs = std::filesystem;
 
 namespace {
 
-std::string errno_text() { return std::strerror(errno); }
+std::string errno_text() {
+  return std::strerror(errno);
+}
 
 class PosixSink : public FileSink {
  public:
@@ -32,7 +34,8 @@ class PosixSink : public FileSink {
     while (n > 0) {
       const ssize_t w = ::write(fd_, p, std::min<size_t>(n, size_t(1) << 30));
       if (w < 0 && errno == EINTR) continue;
-      if (w <= 0) fail("{}: write failed: {}", path_.string(), w < 0 ? errno_text() : "no progress");
+      if (w <= 0)
+        fail("{}: write failed: {}", path_.string(), w < 0 ? errno_text() : "no progress");
       p += w, n -= static_cast<size_t>(w);
     }
   }
@@ -57,7 +60,8 @@ std::unique_ptr<FileSink> FileSystem::create(const fs::path& path) {
 }
 
 void FileSystem::make_dir(const fs::path& path) {
-  if (::mkdir(path.c_str(), 0755) != 0) fail("{}: cannot create directory: {}", path.string(), errno_text());
+  if (::mkdir(path.c_str(), 0755) != 0)
+    fail("{}: cannot create directory: {}", path.string(), errno_text());
 }
 
 void FileSystem::sync_dir(const fs::path& path) {
@@ -86,7 +90,9 @@ HashingSink::HashingSink(std::unique_ptr<FileSink> inner) : inner_(std::move(inn
   state_ = s;
 }
 
-HashingSink::~HashingSink() { XXH3_freeState(static_cast<XXH3_state_t*>(state_)); }
+HashingSink::~HashingSink() {
+  XXH3_freeState(static_cast<XXH3_state_t*>(state_));
+}
 
 void HashingSink::write(const void* data, size_t n) {
   inner_->write(data, n);
@@ -94,13 +100,16 @@ void HashingSink::write(const void* data, size_t n) {
   size_ += n;
 }
 
-uint64_t HashingSink::hash() const { return XXH3_64bits_digest(static_cast<XXH3_state_t*>(state_)); }
+uint64_t HashingSink::hash() const {
+  return XXH3_64bits_digest(static_cast<XXH3_state_t*>(state_));
+}
 
 std::vector<uint8_t> read_file_bytes(const fs::path& path) {
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
   if (fd < 0) fail("{}: cannot open: {}", path.string(), errno_text());
   struct stat sb {};
-  const size_t expect = ::fstat(fd, &sb) == 0 && sb.st_size > 0 ? static_cast<size_t>(sb.st_size) : 0;
+  const size_t expect =
+      ::fstat(fd, &sb) == 0 && sb.st_size > 0 ? static_cast<size_t>(sb.st_size) : 0;
   // Sized from fstat plus one spare byte, so a file that grew is still read to its end.
   std::vector<uint8_t> out(expect + 1);
   size_t have = 0;
@@ -147,8 +156,12 @@ FileDigest digest_file(const fs::path& path) {
   return d;
 }
 
-uint64_t xxh3_64(const void* data, size_t n) { return XXH3_64bits(data, n); }
+uint64_t xxh3_64(const void* data, size_t n) {
+  return XXH3_64bits(data, n);
+}
 
-std::string hex64(uint64_t v) { return fmt::format("{:016x}", v); }
+std::string hex64(uint64_t v) {
+  return fmt::format("{:016x}", v);
+}
 
 }  // namespace covar

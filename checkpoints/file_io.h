@@ -15,7 +15,7 @@ class FileSink {
  public:
   virtual ~FileSink() = default;
   virtual void write(const void* data, size_t n) = 0;
-  virtual void sync() = 0;   // fsync
+  virtual void sync() = 0;  // fsync
   virtual void close() = 0;
 };
 

@@ -41,9 +41,9 @@ void read_config(const ConfigNode& n, InitFromConfig& c);
 std::string apply_rename(const std::vector<RenameRule>& rules, const std::string& name);
 
 struct InitReport {
-  std::string source;                 // the file read
-  size_t loaded = 0;                  // tensors copied
-  std::vector<std::string> kept;      // target tensors left as initialised (allow-listed)
+  std::string source;                   // the file read
+  size_t loaded = 0;                    // tensors copied
+  std::vector<std::string> kept;        // target tensors left as initialised (allow-listed)
   std::vector<std::string> unexpected;  // source tensors (mapped names) the model does not have
 };
 

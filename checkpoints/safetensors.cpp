@@ -22,10 +22,10 @@ struct DTypeInfo {
   size_t size;
 };
 constexpr DTypeInfo kDTypes[] = {
-    {DType::F64, "F64", 8},  {DType::F32, "F32", 4}, {DType::F16, "F16", 2},
+    {DType::F64, "F64", 8},   {DType::F32, "F32", 4}, {DType::F16, "F16", 2},
     {DType::BF16, "BF16", 2}, {DType::I64, "I64", 8}, {DType::I32, "I32", 4},
-    {DType::I16, "I16", 2},  {DType::I8, "I8", 1},   {DType::U64, "U64", 8},
-    {DType::U32, "U32", 4},  {DType::U16, "U16", 2}, {DType::U8, "U8", 1},
+    {DType::I16, "I16", 2},   {DType::I8, "I8", 1},   {DType::U64, "U64", 8},
+    {DType::U32, "U32", 4},   {DType::U16, "U16", 2}, {DType::U8, "U8", 1},
     {DType::BOOL, "BOOL", 1},
 };
 
@@ -63,7 +63,8 @@ float half_to_float(uint16_t h) {
       bits = sign;
     } else {  // subnormal: normalise
       int e = -1;
-      do ++e, mant <<= 1; while (!(mant & 0x400u));
+      do ++e, mant <<= 1;
+      while (!(mant & 0x400u));
       bits = sign | ((127 - 15 - e) << 23) | ((mant & 0x3ffu) << 13);
     }
   } else {
@@ -72,7 +73,9 @@ float half_to_float(uint16_t h) {
   return std::bit_cast<float>(bits);
 }
 
-float bf16_to_float(uint16_t h) { return std::bit_cast<float>(static_cast<uint32_t>(h) << 16); }
+float bf16_to_float(uint16_t h) {
+  return std::bit_cast<float>(static_cast<uint32_t>(h) << 16);
+}
 
 std::string safetensors_header(const std::vector<TensorData>& tensors,
                                const std::map<std::string, std::string>& metadata) {
@@ -126,14 +129,18 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
   f.bytes_ = std::move(bytes);
   const std::string& file = f.name_;
   const size_t size = f.bytes_.size();
-  if (size < 8) fail("{}: not a safetensors file: {} bytes, shorter than the 8-byte header length", file, size);
+  if (size < 8)
+    fail("{}: not a safetensors file: {} bytes, shorter than the 8-byte header length", file, size);
   uint64_t n = 0;
   for (int i = 0; i < 8; ++i) n |= static_cast<uint64_t>(f.bytes_[i]) << (8 * i);
   if (n > kMaxSafetensorsHeader)
-    fail("{}: safetensors header length {} exceeds the {} byte limit", file, n, kMaxSafetensorsHeader);
+    fail("{}: safetensors header length {} exceeds the {} byte limit", file, n,
+         kMaxSafetensorsHeader);
   if (n > size - 8)
-    fail("{}: safetensors header length {} is larger than the file ({} bytes after the length; truncated?)",
-         file, n, size - 8);
+    fail(
+        "{}: safetensors header length {} is larger than the file ({} bytes after the length; "
+        "truncated?)",
+        file, n, size - 8);
   if (n < 2) fail("{}: safetensors header of {} bytes is not a JSON object", file, n);
   f.data_start_ = 8 + n;
   const char* hb = reinterpret_cast<const char*>(f.bytes_.data() + 8);
@@ -144,9 +151,12 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
   std::string duplicate;
   auto cb = [&](int, nlohmann::json::parse_event_t ev, nlohmann::json& parsed) {
     using E = nlohmann::json::parse_event_t;
-    if (ev == E::object_start) keys.emplace_back();
-    else if (ev == E::object_end) keys.pop_back();
-    else if (ev == E::key && !keys.back().insert(parsed.get<std::string>()).second && duplicate.empty())
+    if (ev == E::object_start)
+      keys.emplace_back();
+    else if (ev == E::object_end)
+      keys.pop_back();
+    else if (ev == E::key && !keys.back().insert(parsed.get<std::string>()).second &&
+             duplicate.empty())
       duplicate = parsed.get<std::string>();
     return true;
   };
@@ -167,7 +177,8 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
       if (!v.is_object()) fail("{}: __metadata__ is not an object", file);
       for (auto m = v.begin(); m != v.end(); ++m) {
         if (!m.value().is_string())
-          fail("{}: __metadata__ value of '{}' is not a string (safetensors allows strings only)", file, m.key());
+          fail("{}: __metadata__ value of '{}' is not a string (safetensors allows strings only)",
+               file, m.key());
         f.metadata_[m.key()] = m.value().get<std::string>();
       }
       continue;
@@ -186,7 +197,8 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
       fail("{}: tensor '{}': missing or non-array shape", file, key);
     size_t numel = 1;
     for (const auto& d : v["shape"]) {
-      if (!d.is_number_unsigned()) fail("{}: tensor '{}': shape entry {} is not a non-negative integer", file, key, d.dump());
+      if (!d.is_number_unsigned())
+        fail("{}: tensor '{}': shape entry {} is not a non-negative integer", file, key, d.dump());
       const uint64_t dim = d.get<uint64_t>();
       if (dim > static_cast<uint64_t>(INT64_MAX) || __builtin_mul_overflow(numel, dim, &numel))
         fail("{}: tensor '{}': shape {} overflows", file, key, v["shape"].dump());
@@ -194,17 +206,21 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
     }
     t.numel = numel;
     const auto& off = v.contains("data_offsets") ? v["data_offsets"] : nlohmann::json();
-    if (!off.is_array() || off.size() != 2 || !off[0].is_number_unsigned() || !off[1].is_number_unsigned())
+    if (!off.is_array() || off.size() != 2 || !off[0].is_number_unsigned() ||
+        !off[1].is_number_unsigned())
       fail("{}: tensor '{}': data_offsets must be two non-negative integers", file, key);
     const uint64_t b = off[0].get<uint64_t>(), e = off[1].get<uint64_t>();
-    if (b > e) fail("{}: tensor '{}': data_offsets [{}, {}] end before they begin", file, key, b, e);
+    if (b > e)
+      fail("{}: tensor '{}': data_offsets [{}, {}] end before they begin", file, key, b, e);
     if (e > data_size)
-      fail("{}: tensor '{}': data_offsets [{}, {}] run past the end of the data ({} bytes; truncated?)",
-           file, key, b, e, data_size);
+      fail(
+          "{}: tensor '{}': data_offsets [{}, {}] run past the end of the data ({} bytes; "
+          "truncated?)",
+          file, key, b, e, data_size);
     size_t want = 0;
     if (__builtin_mul_overflow(numel, dtype_size(t.dtype), &want) || want != e - b)
-      fail("{}: tensor '{}': shape {} of {} needs {} bytes, data_offsets [{}, {}] hold {}", file, key,
-           shape_str(t.shape), ds, numel * dtype_size(t.dtype), b, e, e - b);
+      fail("{}: tensor '{}': shape {} of {} needs {} bytes, data_offsets [{}, {}] hold {}", file,
+           key, shape_str(t.shape), ds, numel * dtype_size(t.dtype), b, e, e - b);
     t.begin = b, t.end = e;
     f.tensors_.push_back(std::move(t));
   }
@@ -217,8 +233,12 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
   });
   size_t pos = 0;
   for (const Tensor* t : by_offset) {
-    if (t->begin > pos) fail("{}: tensor '{}': gap of {} bytes before its data_offsets [{}, {}]", file, t->name, t->begin - pos, t->begin, t->end);
-    if (t->begin < pos) fail("{}: tensor '{}': data_offsets [{}, {}] overlap the previous tensor (which ends at {})", file, t->name, t->begin, t->end, pos);
+    if (t->begin > pos)
+      fail("{}: tensor '{}': gap of {} bytes before its data_offsets [{}, {}]", file, t->name,
+           t->begin - pos, t->begin, t->end);
+    if (t->begin < pos)
+      fail("{}: tensor '{}': data_offsets [{}, {}] overlap the previous tensor (which ends at {})",
+           file, t->name, t->begin, t->end, pos);
     pos = t->end;
   }
   if (pos != data_size)
@@ -249,23 +269,48 @@ S load_le(const uint8_t* p) {
 }  // namespace
 
 void SafetensorsFile::to_float(const Tensor& t, std::span<float> out) const {
-  COVAR_ASSERT(out.size() == t.numel, "tensor '{}': {} floats for {} elements", t.name, out.size(), t.numel);
+  COVAR_ASSERT(out.size() == t.numel, "tensor '{}': {} floats for {} elements", t.name, out.size(),
+               t.numel);
   const uint8_t* p = bytes_.data() + data_start_ + t.begin;
   const size_t n = t.numel;
   switch (t.dtype) {
-    case DType::F32: std::memcpy(out.data(), p, n * 4); return;
-    case DType::F64: for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<double>(p + 8 * i)); return;
-    case DType::F16: for (size_t i = 0; i < n; ++i) out[i] = half_to_float(load_le<uint16_t>(p + 2 * i)); return;
-    case DType::BF16: for (size_t i = 0; i < n; ++i) out[i] = bf16_to_float(load_le<uint16_t>(p + 2 * i)); return;
-    case DType::I64: for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<int64_t>(p + 8 * i)); return;
-    case DType::I32: for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<int32_t>(p + 4 * i)); return;
-    case DType::I16: for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<int16_t>(p + 2 * i)); return;
-    case DType::I8: for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(static_cast<int8_t>(p[i])); return;
-    case DType::U64: for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<uint64_t>(p + 8 * i)); return;
-    case DType::U32: for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<uint32_t>(p + 4 * i)); return;
-    case DType::U16: for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<uint16_t>(p + 2 * i)); return;
+    case DType::F32:
+      std::memcpy(out.data(), p, n * 4);
+      return;
+    case DType::F64:
+      for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<double>(p + 8 * i));
+      return;
+    case DType::F16:
+      for (size_t i = 0; i < n; ++i) out[i] = half_to_float(load_le<uint16_t>(p + 2 * i));
+      return;
+    case DType::BF16:
+      for (size_t i = 0; i < n; ++i) out[i] = bf16_to_float(load_le<uint16_t>(p + 2 * i));
+      return;
+    case DType::I64:
+      for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<int64_t>(p + 8 * i));
+      return;
+    case DType::I32:
+      for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<int32_t>(p + 4 * i));
+      return;
+    case DType::I16:
+      for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<int16_t>(p + 2 * i));
+      return;
+    case DType::I8:
+      for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(static_cast<int8_t>(p[i]));
+      return;
+    case DType::U64:
+      for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<uint64_t>(p + 8 * i));
+      return;
+    case DType::U32:
+      for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<uint32_t>(p + 4 * i));
+      return;
+    case DType::U16:
+      for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<uint16_t>(p + 2 * i));
+      return;
     case DType::U8:
-    case DType::BOOL: for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(p[i]); return;
+    case DType::BOOL:
+      for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(p[i]);
+      return;
   }
 }
 
@@ -280,10 +325,18 @@ std::vector<int64_t> SafetensorsFile::to_int64(const Tensor& t) const {
   std::vector<int64_t> out(t.numel);
   for (size_t i = 0; i < t.numel; ++i) {
     switch (t.dtype) {
-      case DType::I64: out[i] = load_le<int64_t>(p + 8 * i); break;
-      case DType::I32: out[i] = load_le<int32_t>(p + 4 * i); break;
-      case DType::U8: out[i] = p[i]; break;
-      default: fail("{}: tensor '{}': expected an integer dtype, got {}", name_, t.name, dtype_name(t.dtype));
+      case DType::I64:
+        out[i] = load_le<int64_t>(p + 8 * i);
+        break;
+      case DType::I32:
+        out[i] = load_le<int32_t>(p + 4 * i);
+        break;
+      case DType::U8:
+        out[i] = p[i];
+        break;
+      default:
+        fail("{}: tensor '{}': expected an integer dtype, got {}", name_, t.name,
+             dtype_name(t.dtype));
     }
   }
   return out;

@@ -38,8 +38,12 @@ void read_config(const ConfigNode& n, OptimConfig& c) {
 }
 
 AdamW::AdamW(OptimConfig config, const std::vector<TensorEntry>& entries, size_t size)
-    : config_(std::move(config)), entries_(entries), group_(entries.size(), -1),
-      m_(size, 0.0f), v_(size, 0.0f), tensor_steps_(entries.size(), 0) {
+    : config_(std::move(config)),
+      entries_(entries),
+      group_(entries.size(), -1),
+      m_(size, 0.0f),
+      v_(size, 0.0f),
+      tensor_steps_(entries.size(), 0) {
   std::vector<size_t> hits(config_.groups.size(), 0);
   for (size_t i = 0; i < entries_.size(); ++i) {
     COVAR_ASSERT(entries_[i].offset + entries_[i].numel <= size);
@@ -52,8 +56,10 @@ AdamW::AdamW(OptimConfig config, const std::vector<TensorEntry>& entries, size_t
   }
   for (size_t g = 0; g < hits.size(); ++g)
     if (hits[g] == 0)
-      spdlog::warn("optim.groups[{}]: pattern '{}' matches no parameter (or only ones an earlier "
-                   "group took)", g, config_.groups[g].pattern);
+      spdlog::warn(
+          "optim.groups[{}]: pattern '{}' matches no parameter (or only ones an earlier "
+          "group took)",
+          g, config_.groups[g].pattern);
 }
 
 bool AdamW::trainable(size_t tensor, int64_t step) const {
@@ -75,13 +81,12 @@ std::vector<std::string> AdamW::describe() const {
       continue;
     }
     const ParamGroupConfig& pg = config_.groups[g];
-    out.push_back(fmt::format("'{}': lr_mult {} weight_decay {}{}{} ({} tensors, {} params)",
-                              pg.pattern, pg.lr_mult, pg.weight_decay.value_or(config_.weight_decay),
-                              pg.frozen ? " frozen" : "",
-                              pg.frozen_until_step > 0
-                                  ? fmt::format(" frozen_until_step {}", pg.frozen_until_step)
-                                  : std::string(),
-                              tensors, params));
+    out.push_back(fmt::format(
+        "'{}': lr_mult {} weight_decay {}{}{} ({} tensors, {} params)", pg.pattern, pg.lr_mult,
+        pg.weight_decay.value_or(config_.weight_decay), pg.frozen ? " frozen" : "",
+        pg.frozen_until_step > 0 ? fmt::format(" frozen_until_step {}", pg.frozen_until_step)
+                                 : std::string(),
+        tensors, params));
   }
   return out;
 }
@@ -111,8 +116,8 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   r.grad_norm = global_grad_norm(entries_, grads, &train);
   if (!std::isfinite(r.grad_norm)) {
     ++skipped_;
-    spdlog::warn("step {}: non-finite gradient (norm {}), update skipped ({} skipped so far)",
-                 step, r.grad_norm, skipped_);
+    spdlog::warn("step {}: non-finite gradient (norm {}), update skipped ({} skipped so far)", step,
+                 r.grad_norm, skipped_);
     return r;
   }
   if (config_.grad_clip > 0.0 && r.grad_norm > config_.grad_clip)

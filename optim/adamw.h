@@ -98,7 +98,7 @@ class AdamW {
  private:
   OptimConfig config_;
   std::vector<TensorEntry> entries_;
-  std::vector<int> group_;  // per tensor
+  std::vector<int> group_;    // per tensor
   std::vector<float> m_, v_;  // same layout as params
   std::vector<int64_t> tensor_steps_;
   int64_t skipped_ = 0;

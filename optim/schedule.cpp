@@ -46,8 +46,8 @@ double lr_factor(const ScheduleConfig& c, int64_t step) {
     return std::pow(c.gamma, static_cast<double>((step - c.warmup_steps) / c.step_size));
   }
   if (c.kind == "multistep") {
-    const auto n = std::upper_bound(c.milestones.begin(), c.milestones.end(), step) -
-                   c.milestones.begin();
+    const auto n =
+        std::upper_bound(c.milestones.begin(), c.milestones.end(), step) - c.milestones.begin();
     return std::pow(c.gamma, static_cast<double>(n));
   }
   COVAR_ASSERT(false, "unknown schedule kind '{}'", c.kind);

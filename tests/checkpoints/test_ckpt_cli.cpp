@@ -24,10 +24,13 @@ TEST(CkptInspect, PrintsStateTensorsAndWeightsHash) {
   CheckpointManager(d / "run/checkpoints").save(a, nullptr, nullptr, st);
   const std::string hash = "weights_hash: " + hex64(weights_hash(a)) + "\n";
 
-  for (const std::string path : {(d / "run/checkpoints/step-00001000").string(), (d / "run").string(),
-                                 (d / "run/checkpoints/step-00001000/model.safetensors").string()}) {
+  for (const std::string path :
+       {(d / "run/checkpoints/step-00001000").string(), (d / "run").string(),
+        (d / "run/checkpoints/step-00001000/model.safetensors").string()}) {
     SCOPED_TRACE(path);
-    ASSERT_EQ(testing::run_process({COVAR_PATH, "ckpt", "inspect", path}, (d / "out").string(), (d / "err").string()), 0)
+    ASSERT_EQ(testing::run_process({COVAR_PATH, "ckpt", "inspect", path}, (d / "out").string(),
+                                   (d / "err").string()),
+              0)
         << slurp(d / "err");
     const std::string out = slurp(d / "out");
     EXPECT_NE(out.find(hash), std::string::npos) << out;
@@ -40,8 +43,8 @@ TEST(CkptInspect, PrintsStateTensorsAndWeightsHash) {
     }
   }
   std::filesystem::remove(d / "run/checkpoints/step-00001000/DONE");
-  EXPECT_EQ(testing::run_process({COVAR_PATH, "ckpt", "inspect", (d / "run").string()}, (d / "out").string(),
-                                 (d / "err").string()),
+  EXPECT_EQ(testing::run_process({COVAR_PATH, "ckpt", "inspect", (d / "run").string()},
+                                 (d / "out").string(), (d / "err").string()),
             1);
   const std::string err = slurp(d / "err");
   EXPECT_NE(err.find("no valid checkpoint"), std::string::npos) << err;

@@ -65,8 +65,9 @@ TEST(Safetensors, RoundTripAndExactLayout) {
   EXPECT_EQ((8 + n) % 8, 0u);
   const std::string header(reinterpret_cast<const char*>(s.bytes.data() + 8), n);
   EXPECT_EQ(header.front(), '{');
-  EXPECT_EQ(header.find("\"layer.weight\":{\"dtype\":\"F32\",\"shape\":[2,3],\"data_offsets\":[0,24]}"),
-            header.find("\"layer.weight\""));
+  EXPECT_EQ(
+      header.find("\"layer.weight\":{\"dtype\":\"F32\",\"shape\":[2,3],\"data_offsets\":[0,24]}"),
+      header.find("\"layer.weight\""));
   EXPECT_EQ(s.bytes.size(), 8 + n + 24 + 24 + 3 + 8);
   // First tensor's bytes sit right after the header, little-endian.
   EXPECT_EQ(std::memcmp(s.bytes.data() + 8 + n, w.data(), 24), 0);
@@ -93,7 +94,8 @@ TEST(Safetensors, ConvertsHalfAndBFloat16) {
       raw(R"({"h":{"dtype":"F16","shape":[4],"data_offsets":[0,8]},"b":{"dtype":"BF16","shape":[3],"data_offsets":[8,14]}})",
           data),
       "mem");
-  EXPECT_EQ(f.to_float(*f.find("h")), (std::vector<float>{1.0f, -2.0f, 65504.0f, std::ldexp(1.0f, -24)}));
+  EXPECT_EQ(f.to_float(*f.find("h")),
+            (std::vector<float>{1.0f, -2.0f, 65504.0f, std::ldexp(1.0f, -24)}));
   EXPECT_EQ(f.to_float(*f.find("b")), (std::vector<float>{1.0f, -0.5f, 3.140625f}));
 }
 
@@ -105,7 +107,8 @@ TEST(Safetensors, ReadsFromDiskAndHashesLikeTheArena) {
   a.allocate();
   for (size_t i = 0; i < a.size(); ++i) a.params()[i] = 0.25f * static_cast<float>(i);
   std::vector<TensorData> t;
-  for (const auto& e : a.entries()) t.push_back({e.name, DType::F32, e.shape, a.param(a.find(e.name)), e.numel * 4});
+  for (const auto& e : a.entries())
+    t.push_back({e.name, DType::F32, e.shape, a.param(a.find(e.name)), e.numel * 4});
   {
     auto sink = default_file_system().create(d / "w.safetensors");
     write_safetensors(*sink, t);
@@ -126,7 +129,8 @@ TEST(Safetensors, PythonReadsTheBytes) {
   const uint16_t hb[] = {0x3c00};
   {
     auto sink = default_file_system().create(d / "x.safetensors");
-    write_safetensors(*sink, {{"w", DType::F32, {2, 2}, w.data(), 16}, {"h", DType::F16, {1}, hb, 2}},
+    write_safetensors(*sink,
+                      {{"w", DType::F32, {2, 2}, w.data(), 16}, {"h", DType::F16, {1}, hb, 2}},
                       {{"format", "pt"}});
     sink->close();
   }
@@ -150,13 +154,17 @@ for name, t in sorted(h.items(), key=lambda kv: kv[1]['data_offsets']):
 assert 8 + n + pos == len(b)
 assert struct.unpack('<4f', b[8 + n + h['w']['data_offsets'][0]:][:16]) == (1.0, 2.0, 3.0, 4.0)
 )");
-  EXPECT_EQ(testing::run_process({"/usr/bin/python3", (d / "check.py").string(), (d / "x.safetensors").string()}), 0);
+  EXPECT_EQ(testing::run_process(
+                {"/usr/bin/python3", (d / "check.py").string(), (d / "x.safetensors").string()}),
+            0);
 }
 
 constexpr const char* kOne = R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})";
 const std::string kEight(8, '\0');
 
-TEST(SafetensorsViolations, ShorterThanTheLength) { expect_rejected({1, 2, 3}, "shorter than the 8-byte"); }
+TEST(SafetensorsViolations, ShorterThanTheLength) {
+  expect_rejected({1, 2, 3}, "shorter than the 8-byte");
+}
 TEST(SafetensorsViolations, HeaderLargerThanFile) {
   expect_rejected(raw(kOne, kEight, true, 4096), "larger than the file");
 }
@@ -164,30 +172,38 @@ TEST(SafetensorsViolations, HeaderLargerThanCap) {
   expect_rejected(raw(kOne, kEight, true, 200'000'000), "exceeds the 100000000 byte limit");
 }
 TEST(SafetensorsViolations, InvalidJson) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]})", kEight), "not valid JSON");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]})", kEight),
+                  "not valid JSON");
 }
-TEST(SafetensorsViolations, NotAnObject) { expect_rejected(raw("[1,2]", ""), "does not start with"); }
+TEST(SafetensorsViolations, NotAnObject) {
+  expect_rejected(raw("[1,2]", ""), "does not start with");
+}
 TEST(SafetensorsViolations, DuplicateTensor) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"a":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})",
-                      kEight),
-                  "key 'a' twice");
+  expect_rejected(
+      raw(R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"a":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})",
+          kEight),
+      "key 'a' twice");
 }
 TEST(SafetensorsViolations, DuplicateField) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","dtype":"F16","shape":[2],"data_offsets":[0,8]}})", kEight),
-                  "key 'dtype' twice");
+  expect_rejected(
+      raw(R"({"a":{"dtype":"F32","dtype":"F16","shape":[2],"data_offsets":[0,8]}})", kEight),
+      "key 'dtype' twice");
 }
 TEST(SafetensorsViolations, Gap) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"b":{"dtype":"F32","shape":[1],"data_offsets":[8,12]}})",
-                      std::string(12, '\0')),
-                  "tensor 'b': gap of 4 bytes");
+  expect_rejected(
+      raw(R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"b":{"dtype":"F32","shape":[1],"data_offsets":[8,12]}})",
+          std::string(12, '\0')),
+      "tensor 'b': gap of 4 bytes");
 }
 TEST(SafetensorsViolations, GapAtStart) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})", kEight), "tensor 'a': gap");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})", kEight),
+                  "tensor 'a': gap");
 }
 TEST(SafetensorsViolations, Overlap) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"b":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})",
-                      kEight),
-                  "overlap");
+  expect_rejected(
+      raw(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"b":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})",
+          kEight),
+      "overlap");
 }
 TEST(SafetensorsViolations, SizeMismatch) {
   expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[3],"data_offsets":[0,8]}})", kEight),
@@ -198,8 +214,10 @@ TEST(SafetensorsViolations, UnknownDtype) {
                   "tensor 'a': unknown dtype 'F8_E9'");
 }
 TEST(SafetensorsViolations, NonStringMetadata) {
-  expect_rejected(raw(R"({"__metadata__":{"epoch":3},"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})", kEight),
-                  "__metadata__ value of 'epoch' is not a string");
+  expect_rejected(
+      raw(R"({"__metadata__":{"epoch":3},"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})",
+          kEight),
+      "__metadata__ value of 'epoch' is not a string");
 }
 TEST(SafetensorsViolations, TrailingGarbage) {
   expect_rejected(raw(kOne, kEight + "xx"), "2 bytes of trailing data");
@@ -208,15 +226,20 @@ TEST(SafetensorsViolations, TruncatedData) {
   expect_rejected(raw(kOne, "abc"), "tensor 'a': data_offsets [0, 8] run past the end");
 }
 TEST(SafetensorsViolations, NegativeOrFractionalShape) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[-2],"data_offsets":[0,8]}})", kEight), "not a non-negative integer");
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2.0],"data_offsets":[0,8]}})", kEight), "not a non-negative integer");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[-2],"data_offsets":[0,8]}})", kEight),
+                  "not a non-negative integer");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2.0],"data_offsets":[0,8]}})", kEight),
+                  "not a non-negative integer");
 }
 TEST(SafetensorsViolations, ReversedOffsets) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[0],"data_offsets":[8,0]}})", kEight), "end before they begin");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[0],"data_offsets":[8,0]}})", kEight),
+                  "end before they begin");
 }
 TEST(SafetensorsViolations, MissingOrUnknownField) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","data_offsets":[0,8]}})", kEight), "tensor 'a': missing or non-array shape");
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8],"x":1}})", kEight), "unknown field 'x'");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","data_offsets":[0,8]}})", kEight),
+                  "tensor 'a': missing or non-array shape");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8],"x":1}})", kEight),
+                  "unknown field 'x'");
 }
 
 }  // namespace

@@ -1,9 +1,9 @@
 // AdamW, groups, clipping, EMA and schedules against hand-computed values and definitions.
 #include <gtest/gtest.h>
 
+#include <toml++/toml.h>
 #include <cmath>
 #include <limits>
-#include <toml++/toml.h>
 
 #include "core/config.h"
 #include "core/error.h"
@@ -101,7 +101,8 @@ TEST(AdamW, GroupsFirstMatchWinsWithFreezingAndMultipliers) {
   const float* va = a.param(0);
   const float* vb = a.param(1);
   const float* aw = a.param(2);
-  // With a constant gradient every Adam step moves by lr * lr_mult (bias-corrected m^/sqrt(v^) = 1).
+  // With a constant gradient every Adam step moves by lr * lr_mult (bias-corrected m^/sqrt(v^) =
+  // 1).
   for (int64_t s = 0; s < 4; ++s) opt.step(a, c.lr, s);
   EXPECT_NEAR(vb[0], 1.0 - 4 * 0.02, 1e-6);
   EXPECT_NEAR(va[0], 1.0 - 2 * 0.005, 1e-6);  // frozen at steps 0 and 1
@@ -129,7 +130,8 @@ TEST(AdamW, GlobalNormClippingByDefinition) {
   ParamArena<float> b;
   b.add("x", {2});
   b.allocate();
-  b.grads()[0] = static_cast<float>(3.0 * r.clip_scale), b.grads()[1] = static_cast<float>(4.0 * r.clip_scale);
+  b.grads()[0] = static_cast<float>(3.0 * r.clip_scale),
+  b.grads()[1] = static_cast<float>(4.0 * r.clip_scale);
   OptimConfig d = c;
   d.grad_clip = 0, d.groups.clear();
   AdamW ob(d, b);
@@ -149,7 +151,8 @@ TEST(AdamW, NonFiniteGradientSkipsTheStep) {
   opt.step(a, c.lr, 0);
   const std::vector<float> p(a.params().begin(), a.params().end());
   const std::vector<float> m(opt.exp_avg().begin(), opt.exp_avg().end());
-  for (float bad : {std::numeric_limits<float>::quiet_NaN(), std::numeric_limits<float>::infinity()}) {
+  for (float bad :
+       {std::numeric_limits<float>::quiet_NaN(), std::numeric_limits<float>::infinity()}) {
     a.grad(1)[1] = bad;
     const StepReport r = opt.step(a, c.lr, 1);
     EXPECT_FALSE(r.applied);
@@ -286,8 +289,14 @@ TEST(OptimConfig, RejectsBadKeysAndValues) {
       EXPECT_NE(std::string(e.what()).find(part), std::string::npos) << e.what();
     }
   };
-  auto optim = [](const ConfigNode& r) { OptimConfig c; read_config(r.child("optim"), c); };
-  auto sched = [](const ConfigNode& r) { ScheduleConfig c; read_config(r.child("schedule"), c); };
+  auto optim = [](const ConfigNode& r) {
+    OptimConfig c;
+    read_config(r.child("optim"), c);
+  };
+  auto sched = [](const ConfigNode& r) {
+    ScheduleConfig c;
+    read_config(r.child("schedule"), c);
+  };
   expect_error("[optim]\nlrr = 1.0\n", "did you mean 'optim.lr'", optim);
   expect_error("[optim]\nbetas = [0.9]\n", "expected 2 values", optim);
   expect_error("[optim]\nbetas = [0.9, 1.0]\n", "out of range", optim);
