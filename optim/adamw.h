@@ -65,7 +65,9 @@ class AdamW {
   AdamW(OptimConfig config, const ParamArena<float>& arena)
       : AdamW(std::move(config), arena.entries(), arena.size()) {}
 
-  // One update at global step `step` (updates already applied, 0-based) with base LR `lr`
+  // One update at step `step` (updates already applied, 0-based, on the same counter the
+  // schedule uses: the trainer passes the step within the stage, so frozen_until_step counts
+  // from the start of the stage) with base LR `lr`
   // (config.lr times the schedule's factor). grads are read, never modified: clipping scales
   // them inside the update. A NaN/Inf in any trainable gradient skips the whole step: params
   // and moments stay as they were, skipped_steps() grows and a warning is logged.
