@@ -28,7 +28,10 @@ class Children {
   ~Children() { kill_all(); }
 
   // Starts `exe args...`; the child dies with us (PR_SET_PDEATHSIG) should the test crash.
-  Child* spawn(const std::string& exe, const std::vector<std::string>& args) {
+  // With stdout_fd, the child's stdout goes to a pipe whose read end is stored there.
+  Child* spawn(const std::string& exe, const std::vector<std::string>& args, int* stdout_fd = nullptr) {
+    int pfd[2] = {-1, -1};
+    if (stdout_fd && pipe(pfd) != 0) ADD_FAILURE() << "pipe failed";
     std::vector<std::string> all{exe};
     all.insert(all.end(), args.begin(), args.end());
     std::vector<char*> argv;
@@ -39,10 +42,19 @@ class Children {
     if (pid == 0) {
       prctl(PR_SET_PDEATHSIG, SIGKILL);
       if (getppid() != parent) _exit(127);
+      if (stdout_fd) {
+        dup2(pfd[1], 1);
+        close(pfd[0]);
+        close(pfd[1]);
+      }
       execv(exe.c_str(), argv.data());
       _exit(127);
     }
     EXPECT_GT(pid, 0) << "fork failed";
+    if (stdout_fd) {
+      close(pfd[1]);
+      *stdout_fd = pfd[0];
+    }
     auto c = std::make_unique<Child>();
     c->pid = pid;
     c->pidfd = static_cast<int>(syscall(SYS_pidfd_open, pid, 0));
@@ -66,6 +78,24 @@ class Children {
     if (WIFEXITED(c->status)) return WEXITSTATUS(c->status);
     if (WIFSIGNALED(c->status)) return 128 + WTERMSIG(c->status);
     return -1;
+  }
+
+  // Reads fd until a line starting with `prefix` arrived (true) or timeout/EOF (false).
+  static bool wait_line(int fd, const std::string& prefix, std::chrono::milliseconds timeout) {
+    std::string buf;
+    auto deadline = std::chrono::steady_clock::now() + timeout;
+    for (;;) {
+      for (size_t at = 0, nl; (nl = buf.find('\n', at)) != std::string::npos; at = nl + 1)
+        if (buf.compare(at, prefix.size(), prefix) == 0) return true;
+      auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+      if (left.count() <= 0) return false;
+      pollfd p{fd, POLLIN, 0};
+      if (poll(&p, 1, static_cast<int>(left.count())) <= 0) return false;
+      char tmp[512];
+      ssize_t n = read(fd, tmp, sizeof tmp);
+      if (n <= 0) return false;
+      buf.append(tmp, static_cast<size_t>(n));
+    }
   }
 
   static void kill_and_reap(Child* c) {

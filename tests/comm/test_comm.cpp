@@ -594,3 +594,17 @@ TEST_F(Comm, VectorSizeChangesBetweenSteps) {
   EXPECT_EQ(Children::wait(w, kWait), 0);
   EXPECT_EQ(c.counters().total(), 0u);
 }
+
+TEST_F(Comm, WorkerExitsWhenCoordinatorIsKilled) {
+  // The coordinator is a child too, SIGKILLed once the worker is in: the worker notices when the
+  // coordinator's lease (1 s) expires and exits by itself.
+  std::string run = run_name("coordkill");
+  int out = -1;
+  Child* coord = kids.spawn(kPeer, {"coordinator", run, "tok", "lease_ms=1000"});
+  Child* w = kids.spawn(kPeer, {"hang", run, "tok", "lease_ms=1000"}, &out);
+  ASSERT_TRUE(Children::wait_line(out, "admitted", kWait));
+  close(out);
+  ASSERT_EQ(kill(coord->pid, SIGKILL), 0);
+  EXPECT_EQ(Children::wait(coord, kWait), 128 + SIGKILL);
+  EXPECT_EQ(Children::wait(w, kWait), 4);  // 4: coordinator gone
+}
