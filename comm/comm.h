@@ -75,7 +75,8 @@ struct Counters {
   uint64_t bad_checksum = 0;    // payload does not match its checksum
   uint64_t joins_refused = 0;   // wrong token or protocol version
   uint64_t total() const {
-    return foreign_run + unknown_sender + stale + future + duplicate + unassigned + malformed + bad_checksum;
+    return foreign_run + unknown_sender + stale + future + duplicate + unassigned + malformed +
+           bad_checksum;
   }
 };
 
@@ -107,10 +108,10 @@ struct CoordinatorEvents {
 };
 
 struct CoordinatorOptions {
-  size_t param_count = 0;   // capacity: floats of the largest parameter or gradient vector of the
-                            // run (stages may differ; each step says its size, see begin_step)
-  uint32_t shard_count = 0; // micro-shards per step (S)
-  std::string config_text;  // sent to every admitted worker (JoinReply.config_text)
+  size_t param_count = 0;    // capacity: floats of the largest parameter or gradient vector of the
+                             // run (stages may differ; each step says its size, see begin_step)
+  uint32_t shard_count = 0;  // micro-shards per step (S)
+  std::string config_text;   // sent to every admitted worker (JoinReply.config_text)
 };
 
 // The coordinator's end. Owns its DDS participant; gradient buffers (S × param_count floats)
@@ -142,7 +143,8 @@ class CoordinatorLink {
   // those shards are accepted. Assigning a shard again (to another worker, after one was lost)
   // replaces the earlier assignment and discards its partial chunks (a complete shard stays).
   // Returns false (and sends nothing) when the worker is not, or no longer, ready.
-  bool assign(uint32_t worker_id, uint32_t stage, uint64_t param_version, std::span<const uint32_t> shards);
+  bool assign(uint32_t worker_id, uint32_t stage, uint64_t param_version,
+              std::span<const uint32_t> shards);
 
   // Waits up to timeout for something to happen, handles everything that arrived, returns the
   // events (possibly empty on timeout). Returns as soon as there is at least one event.
@@ -169,7 +171,8 @@ struct WorkerOptions {
 
 struct Admission {
   uint32_t worker_id = 0;
-  size_t param_count = 0;  // capacity: the largest vector of the run (CoordinatorOptions::param_count)
+  size_t param_count =
+      0;  // capacity: the largest vector of the run (CoordinatorOptions::param_count)
   size_t chunk_floats = 0;
   std::string config_text;
 };
@@ -195,8 +198,8 @@ struct WorkerEvent {
 };
 
 enum class ParamStatus {
-  complete,          // dest holds the requested version, bit for bit
-  superseded,        // a newer version arrived (and is being, or has been, assembled in dest)
+  complete,    // dest holds the requested version, bit for bit
+  superseded,  // a newer version arrived (and is being, or has been, assembled in dest)
   timeout,
   coordinator_gone,
 };
@@ -233,14 +236,15 @@ class WorkerLink {
 
   // Sends the gradient of one shard (grad.size() = the step's size, see begin_step), chunked
   // (blocks until handed to DDS; grad may be reused when it returns).
-  void send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
-                     const LossStats& loss);
+  void send_gradient(uint64_t step, uint32_t shard, uint64_t param_version,
+                     std::span<const float> grad, const LossStats& loss);
   // Sends only chunks [chunk_begin, chunk_end) of the shard's gradient (grad is still the whole
   // vector), so a backward pass can ship ranges of the arena as soon as they are final, overlapping
   // transfer with compute. loss must be final (it is known after the forward pass) and the same for
   // every call of a shard. Chunk i covers floats [i*chunk_floats, min(P, (i+1)*chunk_floats)).
-  void send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
-                            const LossStats& loss, size_t chunk_begin, size_t chunk_end);
+  void send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version,
+                            std::span<const float> grad, const LossStats& loss, size_t chunk_begin,
+                            size_t chunk_end);
   size_t chunk_count(size_t floats) const;  // chunks of a vector of that many floats
   size_t chunk_floats() const;
 

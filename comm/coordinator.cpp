@@ -50,14 +50,16 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
       gscratch(detail::kMaxChunkFloats) {
   if (cfg.join_token.empty()) fail("run {}: the coordinator needs a join token", cfg.run_id);
   COVAR_ASSERT(o.shard_count > 0, "shard_count must be positive");
-  if (chunks > 65535) fail("run {}: {} floats need {} chunks of {} bytes; raise dds.chunk_bytes", cfg.run_id,
-                           o.param_count, chunks, cfg.chunk_bytes);
+  if (chunks > 65535)
+    fail("run {}: {} floats need {} chunks of {} bytes; raise dds.chunk_bytes", cfg.run_id,
+         o.param_count, chunks, cfg.chunk_bytes);
   step_floats = o.param_count;
   step_chunks = chunks;
   ws.attach(join_r.read_condition(), kJoinData);
   ws.attach(ready_r.read_condition(), kReadyData);
   ws.attach(grad_r.read_condition(), kGradData);
-  for (dds_entity_t e : {join_r.get(), reply_w.get(), assign_w.get(), params_w.get(), control_w.get()})
+  for (dds_entity_t e :
+       {join_r.get(), reply_w.get(), assign_w.get(), params_w.get(), control_w.get()})
     ws.attach(e, kStatus);
   // Allocated and pre-faulted once: no per-step heap growth on the receive path.
   grads.assign(o.param_count * o.shard_count, 0.0f);
@@ -66,7 +68,8 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
 }
 
 void CoordinatorLink::Impl::process(Clock::time_point now) {
-  for (dds_entity_t e : {join_r.get(), reply_w.get(), assign_w.get(), params_w.get(), control_w.get()})
+  for (dds_entity_t e :
+       {join_r.get(), reply_w.get(), assign_w.get(), params_w.get(), control_w.get()})
     detail::clear_status(e);
   dds_sample_info_t info;
   {
@@ -84,7 +87,8 @@ void CoordinatorLink::Impl::process(Clock::time_point now) {
   check_ready();
 }
 
-void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_info_t& info, Clock::time_point now) {
+void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_info_t& info,
+                                    Clock::time_point now) {
   if (dds::get_str(j.run_id) != s.cfg.run_id) {
     ++counters.foreign_run;
     return;
@@ -109,7 +113,8 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
   }
   std::string reason;
   if (j.protocol_version != kProtocolVersion)
-    reason = fmt::format("protocol version {} is not the coordinator's {}", j.protocol_version, kProtocolVersion);
+    reason = fmt::format("protocol version {} is not the coordinator's {}", j.protocol_version,
+                         kProtocolVersion);
   else if (!same_token(dds::get_str(j.join_token), s.cfg.join_token))
     reason = "wrong join token";
   // The requested id is a preference: a worker restarted under its old id may arrive before
@@ -124,7 +129,8 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
   if (!reason.empty()) {
     if (refused_nonces.insert(j.nonce).second) {
       ++counters.joins_refused;
-      spdlog::warn("run {}: refused worker {} pid {}: {}", s.cfg.run_id, dds::get_str(j.host), j.pid, reason);
+      spdlog::warn("run {}: refused worker {} pid {}: {}", s.cfg.run_id, dds::get_str(j.host),
+                   j.pid, reason);
     }
     pr.msg.accepted = false;
     dds::set_str(pr.msg.reason, reason);
@@ -141,8 +147,8 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
   pr.msg.accepted = true;
   pr.msg.worker_id = id;
   replies.push_back(pr);
-  spdlog::info("run {}: admitted worker {} ({} pid {}, {} threads)", s.cfg.run_id, id, w.info.host, w.info.pid,
-               w.info.threads);
+  spdlog::info("run {}: admitted worker {} ({} pid {}, {} threads)", s.cfg.run_id, id, w.info.host,
+               w.info.pid, w.info.threads);
 }
 
 void CoordinatorLink::Impl::flush_replies(Clock::time_point now) {
@@ -171,7 +177,8 @@ void CoordinatorLink::Impl::on_ready(const covar_wire_Ready& r, const dds_sample
     return;
   }
   auto it = workers.find(r.worker_id);
-  if (it == workers.end() || it->second.nonce != r.nonce || ready_r.sender(info.publication_handle) != it->second.guid) {
+  if (it == workers.end() || it->second.nonce != r.nonce ||
+      ready_r.sender(info.publication_handle) != it->second.guid) {
     ++counters.unknown_sender;
     return;
   }
@@ -202,8 +209,8 @@ void CoordinatorLink::Impl::check_liveliness() {
       ++it;
       continue;
     }
-    spdlog::warn("run {}: worker {} ({} pid {}) is gone", s.cfg.run_id, it->first, it->second.info.host,
-                 it->second.info.pid);
+    spdlog::warn("run {}: worker {} ({} pid {}) is gone", s.cfg.run_id, it->first,
+                 it->second.info.host, it->second.info.pid);
     if (it->second.state == State::ready) events.gone.push_back(it->first);
     join_r.forget(it->second.join_pub);
     for (auto& st : shards)
@@ -219,7 +226,8 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
     return;
   }
   auto w = workers.find(g.worker_id);
-  if (w == workers.end() || w->second.state != State::ready || grad_r.sender(info.publication_handle) != w->second.guid) {
+  if (w == workers.end() || w->second.state != State::ready ||
+      grad_r.sender(info.publication_handle) != w->second.guid) {
     ++counters.unknown_sender;
     return;
   }
@@ -232,8 +240,8 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
     return;
   }
   const size_t P = step_floats;
-  if (g.shard >= opt.shard_count || g.chunk_count != step_chunks || g.chunk >= g.chunk_count || g.total_floats != P ||
-      g.payload._length != chunk_len(g.chunk, P, s.chunk_floats)) {
+  if (g.shard >= opt.shard_count || g.chunk_count != step_chunks || g.chunk >= g.chunk_count ||
+      g.total_floats != P || g.payload._length != chunk_len(g.chunk, P, s.chunk_floats)) {
     ++counters.malformed;
     return;
   }
@@ -268,19 +276,21 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
     return;
   }
   const size_t cap = opt.param_count;
-  float* dst = grads.data() + static_cast<size_t>(g.shard) * cap + static_cast<size_t>(g.chunk) * s.chunk_floats;
+  float* dst = grads.data() + static_cast<size_t>(g.shard) * cap +
+               static_cast<size_t>(g.chunk) * s.chunk_floats;
   std::memcpy(dst, g.payload._buffer, g.payload._length * sizeof(float));
   st.have[g.chunk] = 1;
   if (++st.received == step_chunks) {
     st.complete = true;
-    events.shards.push_back(ShardGradient{step, g.shard, g.worker_id, st.version,
-                                          std::span<const float>(grads.data() + static_cast<size_t>(g.shard) * cap, P),
-                                          st.loss});
+    events.shards.push_back(ShardGradient{
+        step, g.shard, g.worker_id, st.version,
+        std::span<const float>(grads.data() + static_cast<size_t>(g.shard) * cap, P), st.loss});
   }
 }
 
-void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk,
-                                              uint32_t count, uint64_t total, const float* p, size_t n, uint64_t sum) {
+void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t version,
+                                              uint32_t chunk, uint32_t count, uint64_t total,
+                                              const float* p, size_t n, uint64_t sum) {
   covar_wire_ParamChunk m{};
   m.chunk = chunk;
   dds::set_str(m.run_id, run_id);
@@ -288,7 +298,8 @@ void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t 
   m.chunk_count = count;
   m.total_floats = total;
   m.checksum = sum;
-  m.payload._buffer = const_cast<float*>(p);  // serialised from the caller's memory, not copied first
+  m.payload._buffer =
+      const_cast<float*>(p);  // serialised from the caller's memory, not copied first
   m.payload._length = m.payload._maximum = static_cast<uint32_t>(n);
   m.payload._release = false;
   params_w.write(m);
@@ -319,14 +330,15 @@ std::vector<WorkerInfo> CoordinatorLink::workers() const {
 
 void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float> params) {
   Impl& m = *impl_;
-  COVAR_ASSERT(params.size() <= m.opt.param_count, "publish_parameters: {} floats, capacity {}", params.size(),
-               m.opt.param_count);
+  COVAR_ASSERT(params.size() <= m.opt.param_count, "publish_parameters: {} floats, capacity {}",
+               params.size(), m.opt.param_count);
   const size_t cf = m.s.chunk_floats;
   const size_t n_chunks = detail::chunk_count_for(params.size(), cf);
   for (size_t i = 0; i < n_chunks; ++i) {
     size_t n = chunk_len(i, params.size(), cf);
     const float* p = params.data() + i * cf;
-    m.write_param_chunk(m.s.cfg.run_id, version, static_cast<uint32_t>(i), static_cast<uint32_t>(n_chunks), params.size(), p, n,
+    m.write_param_chunk(m.s.cfg.run_id, version, static_cast<uint32_t>(i),
+                        static_cast<uint32_t>(n_chunks), params.size(), p, n,
                         detail::checksum(p, n));
   }
 }
@@ -335,7 +347,8 @@ void CoordinatorLink::begin_step(uint64_t step, size_t grad_floats) {
   Impl& m = *impl_;
   COVAR_ASSERT(!m.step_started || step > m.step, "begin_step({}) after step {}", step, m.step);
   if (grad_floats == 0) grad_floats = m.opt.param_count;
-  COVAR_ASSERT(grad_floats <= m.opt.param_count, "begin_step: {} floats, capacity {}", grad_floats, m.opt.param_count);
+  COVAR_ASSERT(grad_floats <= m.opt.param_count, "begin_step: {} floats, capacity {}", grad_floats,
+               m.opt.param_count);
   m.step_floats = grad_floats;
   m.step_chunks = detail::chunk_count_for(grad_floats, m.s.chunk_floats);
   m.step = step;
@@ -406,8 +419,14 @@ void CoordinatorLink::send_control(ControlKind kind, uint64_t step, std::string_
   m.control_w.write(c);
 }
 
-const Counters& CoordinatorLink::counters() const { return impl_->counters; }
-uint32_t CoordinatorLink::domain_id() const { return impl_->s.domain_id; }
-size_t CoordinatorLink::chunk_floats() const { return impl_->s.chunk_floats; }
+const Counters& CoordinatorLink::counters() const {
+  return impl_->counters;
+}
+uint32_t CoordinatorLink::domain_id() const {
+  return impl_->s.domain_id;
+}
+size_t CoordinatorLink::chunk_floats() const {
+  return impl_->s.chunk_floats;
+}
 
 }  // namespace covar::comm

@@ -85,9 +85,9 @@ class Domain {
 
 template <class T>
 struct TopicTraits;
-#define COVAR_DDS_TOPIC(T)                                                  \
-  template <>                                                               \
-  struct TopicTraits<covar_wire_##T> {                                      \
+#define COVAR_DDS_TOPIC(T)                                                         \
+  template <>                                                                      \
+  struct TopicTraits<covar_wire_##T> {                                             \
     static const dds_topic_descriptor_t* desc() { return &covar_wire_##T##_desc; } \
   }
 COVAR_DDS_TOPIC(Join);

@@ -16,7 +16,8 @@ void send_grad_chunk(WorkerLink& w, const GradChunkFields& f) {
   g.total_floats = f.total_floats;
   std::copy(f.loss.sum.begin(), f.loss.sum.end(), g.loss_sum);
   std::copy(f.loss.count.begin(), f.loss.count.end(), g.loss_count);
-  g.checksum = detail::checksum(f.payload.data(), f.payload.size()) ^ (f.corrupt_checksum ? 1u : 0u);
+  g.checksum =
+      detail::checksum(f.payload.data(), f.payload.size()) ^ (f.corrupt_checksum ? 1u : 0u);
   g.payload._buffer = const_cast<float*>(f.payload.data());
   g.payload._length = g.payload._maximum = static_cast<uint32_t>(f.payload.size());
   g.payload._release = false;
@@ -24,12 +25,14 @@ void send_grad_chunk(WorkerLink& w, const GradChunkFields& f) {
 }
 
 void send_param_chunk(CoordinatorLink& c, const ParamChunkFields& f) {
-  c.impl().write_param_chunk(f.run_id, f.version, f.chunk, f.chunk_count, f.total_floats, f.payload.data(), f.payload.size(),
-                             detail::checksum(f.payload.data(), f.payload.size()) ^ (f.corrupt_checksum ? 1u : 0u));
+  c.impl().write_param_chunk(
+      f.run_id, f.version, f.chunk, f.chunk_count, f.total_floats, f.payload.data(),
+      f.payload.size(),
+      detail::checksum(f.payload.data(), f.payload.size()) ^ (f.corrupt_checksum ? 1u : 0u));
 }
 
-void send_join(WorkerLink& w, const std::string& run_id, const std::string& token, uint32_t protocol_version,
-               uint64_t nonce) {
+void send_join(WorkerLink& w, const std::string& run_id, const std::string& token,
+               uint32_t protocol_version, uint64_t nonce) {
   covar_wire_Join j{};
   j.nonce = nonce;
   dds::set_str(j.run_id, run_id);

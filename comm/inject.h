@@ -37,7 +37,7 @@ struct ParamChunkFields {
 void send_param_chunk(CoordinatorLink& c, const ParamChunkFields& f);
 
 // A Join with the given fields from w's participant (w need not have joined).
-void send_join(WorkerLink& w, const std::string& run_id, const std::string& token, uint32_t protocol_version,
-               uint64_t nonce);
+void send_join(WorkerLink& w, const std::string& run_id, const std::string& token,
+               uint32_t protocol_version, uint64_t nonce);
 
 }  // namespace covar::comm::inject

@@ -50,8 +50,8 @@ struct CoordinatorLink::Impl {
   struct WorkerRec {
     WorkerInfo info;
     uint64_t nonce = 0;
-    dds::Guid guid;                       // its participant
-    dds_instance_handle_t join_pub = 0;   // its Join writer: matched while the worker lives
+    dds::Guid guid;                      // its participant
+    dds_instance_handle_t join_pub = 0;  // its Join writer: matched while the worker lives
     State state = State::admitted;
   };
   struct PendingReply {
@@ -75,8 +75,8 @@ struct CoordinatorLink::Impl {
   void check_liveliness();
   void flush_replies(dds::Clock::time_point now);
   void check_ready();
-  void write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count, uint64_t total, const float* p,
-                         size_t n, uint64_t sum);
+  void write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count,
+                         uint64_t total, const float* p, size_t n, uint64_t sum);
 
   detail::Session s;
   CoordinatorOptions opt;
@@ -133,7 +133,8 @@ struct WorkerLink::Impl {
   dds::WaitSet ws_params;  // parameter chunks, parameter reader status
 
   bool admitted = false;
-  bool params_in_next = false;  // ws_next also wakes on parameter chunks (once a buffer is attached)
+  bool params_in_next =
+      false;  // ws_next also wakes on parameter chunks (once a buffer is attached)
   Admission adm;
   dds::Guid coord;
   bool coord_alive = false;
@@ -149,8 +150,8 @@ struct WorkerLink::Impl {
   int64_t complete_version = -1;  // version complete in dest, -1: none
   std::vector<uint8_t> have;
   size_t received = 0;
-  size_t chunks = 0;           // of a full-capacity vector
-  uint64_t asm_floats = 0;     // floats of the version being assembled
+  size_t chunks = 0;             // of a full-capacity vector
+  uint64_t asm_floats = 0;       // floats of the version being assembled
   uint64_t complete_floats = 0;  // floats of the complete version
   detail::Scratch<covar_wire_ParamChunk> pscratch;
   Counters counters;

@@ -28,9 +28,13 @@ struct Session {
   dds::Qos qos;  // reliable, KEEP_ALL, max_blocking_time = cfg.max_blocking_ms
 
   template <class T>
-  dds::Writer<T> writer(const dds::Entity& topic) { return dds::Writer<T>(publisher.get(), topic.get(), qos.get()); }
+  dds::Writer<T> writer(const dds::Entity& topic) {
+    return dds::Writer<T>(publisher.get(), topic.get(), qos.get());
+  }
   template <class T>
-  dds::Reader<T> reader(const dds::Entity& topic) { return dds::Reader<T>(subscriber.get(), topic.get(), qos.get()); }
+  dds::Reader<T> reader(const dds::Entity& topic) {
+    return dds::Reader<T>(subscriber.get(), topic.get(), qos.get());
+  }
 };
 
 }  // namespace covar::comm::detail

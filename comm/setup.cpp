@@ -33,8 +33,8 @@ void validate_run_id(std::string_view run_id) {
   if (run_id.empty() || run_id.size() > 48)
     fail("run id '{}' must have 1 to 48 characters", run_id);
   for (char ch : run_id) {
-    bool ok = (ch >= 'a' && ch <= 'z') || (ch >= 'A' && ch <= 'Z') || (ch >= '0' && ch <= '9') || ch == '_' ||
-              ch == '-' || ch == '.';
+    bool ok = (ch >= 'a' && ch <= 'z') || (ch >= 'A' && ch <= 'Z') || (ch >= '0' && ch <= '9') ||
+              ch == '_' || ch == '-' || ch == '.';
     if (!ok) fail("run id '{}' may only contain letters, digits, '_', '-' and '.'", run_id);
   }
 }
@@ -49,7 +49,9 @@ uint32_t domain_for_run(std::string_view run_id) {
   return 1 + static_cast<uint32_t>(h % 100);
 }
 
-std::string partition_for_run(std::string_view run_id) { return "covar." + std::string(run_id); }
+std::string partition_for_run(std::string_view run_id) {
+  return "covar." + std::string(run_id);
+}
 
 std::string make_join_token() {
   unsigned char b[16];
@@ -78,7 +80,8 @@ std::string resolve_dds_xml(const CommConfig& c) {
   // Cyclone applies a <Domain> element only to a matching domain id and silently falls back to
   // its defaults (every interface, multicast) otherwise: insist that ours is covered.
   const std::string where = c.dds_config.empty() ? "built-in loopback.xml" : c.dds_config;
-  const uint32_t domain = c.domain_id >= 0 ? static_cast<uint32_t>(c.domain_id) : domain_for_run(c.run_id);
+  const uint32_t domain =
+      c.domain_id >= 0 ? static_cast<uint32_t>(c.domain_id) : domain_for_run(c.run_id);
   std::string bare;  // without comments
   for (size_t at = 0; at < xml.size();) {
     size_t open = xml.find("<!--", at);
@@ -88,18 +91,23 @@ std::string resolve_dds_xml(const CommConfig& c) {
     at = close == std::string::npos ? xml.size() : close + 3;
   }
   bool covered = false;
-  for (size_t at = bare.find("<Domain"); at != std::string::npos; at = bare.find("<Domain", at + 1)) {
+  for (size_t at = bare.find("<Domain"); at != std::string::npos;
+       at = bare.find("<Domain", at + 1)) {
     size_t end = bare.find('>', at);
     std::string tag = bare.substr(at, end == std::string::npos ? std::string::npos : end - at);
-    if (tag.size() > 7 && tag[7] != ' ' && tag[7] != '\t' && tag[7] != '\n') continue;  // <DomainX...
+    if (tag.size() > 7 && tag[7] != ' ' && tag[7] != '\t' && tag[7] != '\n')
+      continue;  // <DomainX...
     size_t id = tag.find("Id=\"");
-    std::string v = id == std::string::npos ? "any" : tag.substr(id + 4, tag.find('"', id + 4) - id - 4);
+    std::string v =
+        id == std::string::npos ? "any" : tag.substr(id + 4, tag.find('"', id + 4) - id - 4);
     if (v == "any" || v == std::to_string(domain)) covered = true;
   }
   if (!covered)
-    fail("{}: no <Domain Id=\"any\"> (nor Id=\"{}\") element; covar picks the domain from the run id, and "
-         "Cyclone would use its defaults (all interfaces, multicast) for it",
-         where, domain);
+    fail(
+        "{}: no <Domain Id=\"any\"> (nor Id=\"{}\") element; covar picks the domain from the run "
+        "id, and "
+        "Cyclone would use its defaults (all interfaces, multicast) for it",
+        where, domain);
   if (c.lease_ms > 0) {
     const std::string open = "<LeaseDuration>", close = "</LeaseDuration>";
     auto a = xml.find(open);

@@ -45,8 +45,8 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
       ws_params(s.domain.participant()),
       pscratch(detail::kMaxChunkFloats) {
   ws_join.attach(reply_r.read_condition(), kReplyData);
-  for (dds_entity_t e : {join_w.get(), reply_r.get(), ready_w.get(), assign_r.get(), params_r.get(), grad_w.get(),
-                         control_r.get()})
+  for (dds_entity_t e : {join_w.get(), reply_r.get(), ready_w.get(), assign_r.get(), params_r.get(),
+                         grad_w.get(), control_r.get()})
     ws_join.attach(e, kStatus);  // an entity may be attached to several waitsets
   ws_next.attach(assign_r.read_condition(), kAssignData);
   ws_next.attach(control_r.read_condition(), kControlData);
@@ -57,8 +57,8 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
 
 namespace {
 void clear_all(WorkerLink::Impl& m) {
-  for (dds_entity_t e : {m.join_w.get(), m.reply_r.get(), m.ready_w.get(), m.assign_r.get(), m.params_r.get(),
-                         m.grad_w.get(), m.control_r.get()})
+  for (dds_entity_t e : {m.join_w.get(), m.reply_r.get(), m.ready_w.get(), m.assign_r.get(),
+                         m.params_r.get(), m.grad_w.get(), m.control_r.get()})
     detail::clear_status(e);
 }
 }  // namespace
@@ -107,7 +107,8 @@ void WorkerLink::Impl::process_control_and_assignments() {
       last_control_seq = c.s.seq;
       WorkerEvent e;
       e.kind = WorkerEvent::Kind::control;
-      e.control = Control{static_cast<ControlKind>(c.s.kind), c.s.step, std::string(dds::get_str(c.s.reason))};
+      e.control = Control{static_cast<ControlKind>(c.s.kind), c.s.step,
+                          std::string(dds::get_str(c.s.reason))};
       pending.push_back(std::move(e));
     }
   }
@@ -172,7 +173,8 @@ void WorkerLink::Impl::attach(float* d) {
 }
 
 // Returns whether the chunk was used.
-bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c, const dds_sample_info_t& info) {
+bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c,
+                                           const dds_sample_info_t& info) {
   if (dds::get_str(c.run_id) != s.cfg.run_id) {
     ++counters.foreign_run;
     return false;
@@ -182,8 +184,8 @@ bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c, const
     return false;
   }
   const uint64_t P = c.total_floats;
-  if (P > adm.param_count || c.chunk_count != detail::chunk_count_for(P, s.chunk_floats) || c.chunk >= c.chunk_count ||
-      c.payload._length != chunk_len(c.chunk, P, s.chunk_floats)) {
+  if (P > adm.param_count || c.chunk_count != detail::chunk_count_for(P, s.chunk_floats) ||
+      c.chunk >= c.chunk_count || c.payload._length != chunk_len(c.chunk, P, s.chunk_floats)) {
     ++counters.malformed;
     return false;
   }
@@ -227,7 +229,8 @@ bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c, const
 
 // ---------------------------------------------------------------------------------------------
 
-WorkerLink::WorkerLink(const CommConfig& cfg, const WorkerOptions& opt) : impl_(std::make_unique<Impl>(cfg, opt)) {}
+WorkerLink::WorkerLink(const CommConfig& cfg, const WorkerOptions& opt)
+    : impl_(std::make_unique<Impl>(cfg, opt)) {}
 WorkerLink::~WorkerLink() = default;
 
 Admission WorkerLink::join(Millis timeout) {
@@ -236,8 +239,10 @@ Admission WorkerLink::join(Millis timeout) {
   const auto deadline = Clock::now() + timeout;
   const std::string& run = m.s.cfg.run_id;
   auto timed_out = [&](const char* what) {
-    fail("run {}: {} within {} ms (is the coordinator running with this run id and DDS config? domain {})", run,
-         what, timeout.count(), m.s.domain_id);
+    fail(
+        "run {}: {} within {} ms (is the coordinator running with this run id and DDS config? "
+        "domain {})",
+        run, what, timeout.count(), m.s.domain_id);
   };
   // 1. A coordinator must be there to hear us.
   while (!(m.join_w.matched_count() > 0 && m.reply_r.matched_count() > 0)) {
@@ -267,8 +272,10 @@ Admission WorkerLink::join(Millis timeout) {
       m.adm.chunk_floats = r.s.chunk_floats;
       m.adm.config_text = r.s.config_text ? r.s.config_text : "";
       if (r.s.chunk_floats != m.s.chunk_floats)
-        fail("run {}: the coordinator uses dds.chunk_bytes = {}, this worker {}; use the same DDS settings", run,
-             r.s.chunk_floats * 4, m.s.chunk_floats * 4);
+        fail(
+            "run {}: the coordinator uses dds.chunk_bytes = {}, this worker {}; use the same DDS "
+            "settings",
+            run, r.s.chunk_floats * 4, m.s.chunk_floats * 4);
       answered = true;
       break;
     }
@@ -323,17 +330,20 @@ WorkerEvent WorkerLink::next(Millis timeout) {
   }
 }
 
-ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> dest, Millis timeout) {
+ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> dest,
+                                           Millis timeout) {
   Impl& m = *impl_;
   COVAR_ASSERT(m.admitted, "receive_parameters() before join()");
-  COVAR_ASSERT(dest.size() == m.adm.param_count, "receive_parameters: a buffer of {} floats, expected {}",
-               dest.size(), m.adm.param_count);
+  COVAR_ASSERT(dest.size() == m.adm.param_count,
+               "receive_parameters: a buffer of {} floats, expected {}", dest.size(),
+               m.adm.param_count);
   m.attach(dest.data());
   const auto want = static_cast<int64_t>(version);
   const auto deadline = Clock::now() + timeout;
   dds_sample_info_t info;
   for (;;) {
-    while (m.complete_version != want && m.asm_version <= want && m.params_r.take(m.pscratch.s, info))
+    while (m.complete_version != want && m.asm_version <= want &&
+           m.params_r.take(m.pscratch.s, info))
       m.process_param_chunk(m.pscratch.s, info);
     if (m.complete_version == want) return ParamStatus::complete;
     if (m.complete_version > want || m.asm_version > want) return ParamStatus::superseded;
@@ -348,32 +358,40 @@ ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> de
 void WorkerLink::attach_parameters(std::span<float> dest) {
   Impl& m = *impl_;
   COVAR_ASSERT(m.admitted, "attach_parameters() before join()");
-  COVAR_ASSERT(dest.size() == m.adm.param_count, "attach_parameters: {} floats, expected {}", dest.size(),
-               m.adm.param_count);
+  COVAR_ASSERT(dest.size() == m.adm.param_count, "attach_parameters: {} floats, expected {}",
+               dest.size(), m.adm.param_count);
   m.attach(dest.data());
 }
 
-int64_t WorkerLink::parameters_version() const { return impl_->complete_version; }
-size_t WorkerLink::parameters_floats() const { return impl_->complete_version < 0 ? 0 : impl_->complete_floats; }
+int64_t WorkerLink::parameters_version() const {
+  return impl_->complete_version;
+}
+size_t WorkerLink::parameters_floats() const {
+  return impl_->complete_version < 0 ? 0 : impl_->complete_floats;
+}
 
-void WorkerLink::send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
-                               const LossStats& loss) {
+void WorkerLink::send_gradient(uint64_t step, uint32_t shard, uint64_t param_version,
+                               std::span<const float> grad, const LossStats& loss) {
   send_gradient_chunks(step, shard, param_version, grad, loss, 0, chunk_count(grad.size()));
 }
 
-size_t WorkerLink::chunk_count(size_t floats) const { return detail::chunk_count_for(floats, impl_->s.chunk_floats); }
-size_t WorkerLink::chunk_floats() const { return impl_->s.chunk_floats; }
+size_t WorkerLink::chunk_count(size_t floats) const {
+  return detail::chunk_count_for(floats, impl_->s.chunk_floats);
+}
+size_t WorkerLink::chunk_floats() const {
+  return impl_->s.chunk_floats;
+}
 
 void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version,
-                                      std::span<const float> grad, const LossStats& loss, size_t chunk_begin,
-                                      size_t chunk_end) {
+                                      std::span<const float> grad, const LossStats& loss,
+                                      size_t chunk_begin, size_t chunk_end) {
   Impl& m = *impl_;
   const size_t n_chunks = chunk_count(grad.size());
-  COVAR_ASSERT(chunk_begin <= chunk_end && chunk_end <= n_chunks, "chunks [{}, {}) of {}", chunk_begin, chunk_end,
-               n_chunks);
+  COVAR_ASSERT(chunk_begin <= chunk_end && chunk_end <= n_chunks, "chunks [{}, {}) of {}",
+               chunk_begin, chunk_end, n_chunks);
   COVAR_ASSERT(m.admitted, "send_gradient() before join()");
-  COVAR_ASSERT(grad.size() <= m.adm.param_count, "send_gradient: {} floats, capacity {}", grad.size(),
-               m.adm.param_count);
+  COVAR_ASSERT(grad.size() <= m.adm.param_count, "send_gradient: {} floats, capacity {}",
+               grad.size(), m.adm.param_count);
   const size_t cf = m.s.chunk_floats;
   covar_wire_GradChunk g{};
   g.shard = shard;
@@ -397,8 +415,14 @@ void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t pa
   }
 }
 
-bool WorkerLink::coordinator_alive() const { return impl_->coord_alive; }
-uint32_t WorkerLink::worker_id() const { return impl_->adm.worker_id; }
-const Counters& WorkerLink::counters() const { return impl_->counters; }
+bool WorkerLink::coordinator_alive() const {
+  return impl_->coord_alive;
+}
+uint32_t WorkerLink::worker_id() const {
+  return impl_->adm.worker_id;
+}
+const Counters& WorkerLink::counters() const {
+  return impl_->counters;
+}
 
 }  // namespace covar::comm

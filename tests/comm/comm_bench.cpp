@@ -81,9 +81,10 @@ void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const 
   double mb = bytes / 1e6;
   if (bytes >= (1 << 20)) {
     std::printf("%s: %.1f MB, chunks %zu KiB, %d reps\n", label, mb, chunk_bytes >> 10, reps);
-    std::printf("  gradient one-way  median %.1f ms  -> %.0f MB/s\n", median(one_way) * 1e3, mb / median(one_way));
-    std::printf("  params+grad round median %.1f ms  -> %.0f MB/s (2 x %.1f MB moved)\n", median(round) * 1e3,
-                2 * mb / median(round), mb);
+    std::printf("  gradient one-way  median %.1f ms  -> %.0f MB/s\n", median(one_way) * 1e3,
+                mb / median(one_way));
+    std::printf("  params+grad round median %.1f ms  -> %.0f MB/s (2 x %.1f MB moved)\n",
+                median(round) * 1e3, 2 * mb / median(round), mb);
     std::printf("  of which publish_parameters returned after median %.1f ms\n", median(pub) * 1e3);
   } else {
     std::printf("%s: %zu B round trip median %.3f ms, one-way ~%.3f ms (%d reps)\n", label, bytes,

@@ -47,14 +47,16 @@ LossStats loss_for(uint32_t shard) {  // as comm_peer computes it
 
 std::vector<float> random_params(size_t n, uint32_t seed) {
   std::mt19937 g(seed);
-  std::uniform_real_distribution<float> d(0.001f, 1.0f);  // no -0.0: params + 0.0f is bitwise params
+  std::uniform_real_distribution<float> d(0.001f,
+                                          1.0f);  // no -0.0: params + 0.0f is bitwise params
   std::vector<float> v(n);
   for (auto& x : v) x = d(g) * ((g() & 1) ? 1.0f : -1.0f);
   return v;
 }
 
 // Polls until `n` shards of the current step completed; returns them by shard index.
-std::vector<ShardGradient> collect(CoordinatorLink& c, uint32_t n, std::vector<uint32_t>* gone = nullptr) {
+std::vector<ShardGradient> collect(CoordinatorLink& c, uint32_t n,
+                                   std::vector<uint32_t>* gone = nullptr) {
   std::vector<ShardGradient> got;
   auto deadline = Clock::now() + kWait;
   while (got.size() < n && Clock::now() < deadline) {
@@ -157,13 +159,16 @@ TEST_F(Comm, JoinWithOtherProtocolVersionOrRunRefused) {
   CoordinatorLink c(cfg, CoordinatorOptions{10, 1, ""});
   WorkerLink w(cfg, WorkerOptions{});
   // w's participant sends Joins it crafts; wait until the coordinator has matched its writer
-  inject::send_join(w, run, cfg.join_token, kProtocolVersion + 1, 42);   // refused: version
+  inject::send_join(w, run, cfg.join_token, kProtocolVersion + 1, 42);        // refused: version
   inject::send_join(w, "another-run", cfg.join_token, kProtocolVersion, 43);  // dropped: foreign
   auto deadline = Clock::now() + kWait;
-  while ((c.counters().joins_refused < 1 || c.counters().foreign_run < 1) && Clock::now() < deadline) {
+  while ((c.counters().joins_refused < 1 || c.counters().foreign_run < 1) &&
+         Clock::now() < deadline) {
     c.poll(Millis(200));
-    if (c.counters().joins_refused == 0) inject::send_join(w, run, cfg.join_token, kProtocolVersion + 1, 42);
-    if (c.counters().foreign_run == 0) inject::send_join(w, "another-run", cfg.join_token, kProtocolVersion, 43);
+    if (c.counters().joins_refused == 0)
+      inject::send_join(w, run, cfg.join_token, kProtocolVersion + 1, 42);
+    if (c.counters().foreign_run == 0)
+      inject::send_join(w, "another-run", cfg.join_token, kProtocolVersion, 43);
   }
   EXPECT_EQ(c.counters().joins_refused, 1u);
   EXPECT_GE(c.counters().foreign_run, 1u);
@@ -196,7 +201,8 @@ TEST_F(Comm, ParametersAndGradientsRoundTripBitwise) {
       ASSERT_EQ(got[s].grad.size(), P);
       std::vector<float> expect(P);
       for (size_t i = 0; i < P; ++i) expect[i] = params[i] + static_cast<float>(s);
-      EXPECT_EQ(std::memcmp(expect.data(), got[s].grad.data(), P * sizeof(float)), 0) << "shard " << s;
+      EXPECT_EQ(std::memcmp(expect.data(), got[s].grad.data(), P * sizeof(float)), 0)
+          << "shard " << s;
     }
   }
   c.send_control(ControlKind::stop, 2);
@@ -217,7 +223,8 @@ TEST_F(Comm, BadGradientChunksAreDroppedAndCounted) {
   std::vector<float> params = random_params(P, 7);
   c.publish_parameters(5, params);
   c.begin_step(5);
-  std::vector<uint32_t> shards{0, 2};  // shard 1 is nobody's: the injected "shard+1" chunk is unassigned
+  std::vector<uint32_t> shards{
+      0, 2};  // shard 1 is nobody's: the injected "shard+1" chunk is unassigned
   ASSERT_TRUE(c.assign(ws[0].worker_id, 0, 5, shards));
   auto got = collect(c, 2);
   ASSERT_EQ(got.size(), 2u);
@@ -276,12 +283,12 @@ TEST_F(Comm, WorkerDropsBadParameterChunks) {
     mutate(b);
     inject::send_param_chunk(c, b);
   };
-  send([](auto& b) { b.run_id = "other"; });             // foreign_run
-  send([](auto& b) { b.version = 0; });                  // stale
-  send([](auto& b) { b.corrupt_checksum = true; });      // bad_checksum
-  send([](auto& b) { b.chunk_count = 3; });              // malformed
-  send([](auto& b) { b.payload.resize(100); });          // malformed
-  c.publish_parameters(1, v1);                           // 2 duplicates (already complete)
+  send([](auto& b) { b.run_id = "other"; });         // foreign_run
+  send([](auto& b) { b.version = 0; });              // stale
+  send([](auto& b) { b.corrupt_checksum = true; });  // bad_checksum
+  send([](auto& b) { b.chunk_count = 3; });          // malformed
+  send([](auto& b) { b.payload.resize(100); });      // malformed
+  c.publish_parameters(1, v1);                       // 2 duplicates (already complete)
   c.publish_parameters(2, v2);
   ASSERT_EQ(w.receive_parameters(2, dest, kWait), ParamStatus::complete);
   EXPECT_EQ(std::memcmp(dest.data(), v2.data(), P * 4), 0);
@@ -433,7 +440,9 @@ double cpu_seconds(pid_t pid) {
   buf[n] = 0;
   const char* p = std::strrchr(buf, ')');  // fields after the command name
   unsigned long utime = 0, stime = 0;
-  if (!p || std::sscanf(p + 2, "%*c %*d %*d %*d %*d %*d %*u %*u %*u %*u %*u %lu %lu", &utime, &stime) != 2) return -1;
+  if (!p || std::sscanf(p + 2, "%*c %*d %*d %*d %*d %*d %*u %*u %*u %*u %*u %lu %lu", &utime,
+                        &stime) != 2)
+    return -1;
   return double(utime + stime) / double(sysconf(_SC_CLK_TCK));
 }
 }  // namespace
