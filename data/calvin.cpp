@@ -17,7 +17,8 @@ std::string frame_file(const fs::path& dir, int64_t id) {
   return (dir / fmt::format("episode_{:07d}.npz", id)).string();
 }
 
-const NpyArray& member(const std::map<std::string, NpyArray>& m, const std::string& file, const std::string& key) {
+const NpyArray& member(const std::map<std::string, NpyArray>& m, const std::string& file,
+                       const std::string& key) {
   auto it = m.find(key);
   if (it == m.end()) fail("{}: key '{}': missing", file, key);
   return it->second;
@@ -35,7 +36,8 @@ std::vector<std::string> str_list(const PyRef& o, const std::string& file, const
     fail("{}: key '{}': expected a list, got {}", file, key, o->kind_name());
   std::vector<std::string> out;
   for (const PyRef& i : o->items) {
-    if (i->kind != PyObj::Kind::kStr) fail("{}: key '{}': expected strings, got {}", file, key, i->kind_name());
+    if (i->kind != PyObj::Kind::kStr)
+      fail("{}: key '{}': expected strings, got {}", file, key, i->kind_name());
     out.push_back(i->s);
   }
   return out;
@@ -43,14 +45,17 @@ std::vector<std::string> str_list(const PyRef& o, const std::string& file, const
 
 }  // namespace
 
-std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string& action_key, bool load_images) {
+std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string& action_key,
+                                     bool load_images) {
   const fs::path dir(dir_s);
   const std::string ids_file = (dir / "ep_start_end_ids.npy").string();
   const NpyArray ids_arr = read_npy_file(ids_file);
   if (ids_arr.shape.size() != 2 || ids_arr.shape[1] != 2)
-    fail("{}: key 'ep_start_end_ids': expected shape (K, 2), got {}", ids_file, shape_str(ids_arr.shape));
+    fail("{}: key 'ep_start_end_ids': expected shape (K, 2), got {}", ids_file,
+         shape_str(ids_arr.shape));
   if (ids_arr.descr.size() < 2 || (ids_arr.descr[1] != 'i' && ids_arr.descr[1] != 'u'))
-    fail("{}: key 'ep_start_end_ids': expected an integer dtype, got '{}'", ids_file, ids_arr.descr);
+    fail("{}: key 'ep_start_end_ids': expected an integer dtype, got '{}'", ids_file,
+         ids_arr.descr);
   const std::vector<double> ids = npy_to_double(ids_arr, ids_file);
   if (ids.empty()) fail("{}: key 'ep_start_end_ids': empty dataset (no episodes)", ids_file);
 
@@ -63,23 +68,27 @@ std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string
   if (fs::exists(ann_path)) {
     const std::string af = ann_path.string();
     const PyRef root = read_npy_object(af);
-    if (root->kind != PyObj::Kind::kDict) fail("{}: key '/': expected a pickled dict, got {}", af, root->kind_name());
+    if (root->kind != PyObj::Kind::kDict)
+      fail("{}: key '/': expected a pickled dict, got {}", af, root->kind_name());
     const PyRef lang = root->get("language");
     const PyRef info = root->get("info");
-    if (!lang || lang->kind != PyObj::Kind::kDict) fail("{}: key 'language': missing or not a dict", af);
-    if (!info || info->kind != PyObj::Kind::kDict) fail("{}: key 'info': missing or not a dict", af);
+    if (!lang || lang->kind != PyObj::Kind::kDict)
+      fail("{}: key 'language': missing or not a dict", af);
+    if (!info || info->kind != PyObj::Kind::kDict)
+      fail("{}: key 'info': missing or not a dict", af);
     const std::vector<std::string> ann = str_list(lang->get("ann"), af, "language.ann");
     const std::vector<std::string> task = str_list(lang->get("task"), af, "language.task");
     const PyRef indx = info->get("indx");
     if (!indx || (indx->kind != PyObj::Kind::kList && indx->kind != PyObj::Kind::kTuple))
       fail("{}: key 'info.indx': missing or not a list", af);
     if (ann.size() != indx->items.size() || task.size() != indx->items.size())
-      fail("{}: key 'info.indx': {} windows but {} 'language.ann' and {} 'language.task' entries", af,
-           indx->items.size(), ann.size(), task.size());
+      fail("{}: key 'info.indx': {} windows but {} 'language.ann' and {} 'language.task' entries",
+           af, indx->items.size(), ann.size(), task.size());
     for (size_t k = 0; k < ann.size(); ++k) {
       const PyRef w = indx->items[k];
-      if ((w->kind != PyObj::Kind::kTuple && w->kind != PyObj::Kind::kList) || w->items.size() != 2 ||
-          w->items[0]->kind != PyObj::Kind::kInt || w->items[1]->kind != PyObj::Kind::kInt)
+      if ((w->kind != PyObj::Kind::kTuple && w->kind != PyObj::Kind::kList) ||
+          w->items.size() != 2 || w->items[0]->kind != PyObj::Kind::kInt ||
+          w->items[1]->kind != PyObj::Kind::kInt)
         fail("{}: key 'info.indx[{}]': expected a (start, end) pair of ints", af, k);
       windows.push_back({w->items[0]->i, w->items[1]->i, ann[k], task[k]});
     }
@@ -93,7 +102,8 @@ std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string
   for (size_t w = 0; w < windows.size(); ++w) {
     const Window& win = windows[w];
     if (win.end < win.start)
-      fail("{}: key 'ep_start_end_ids': window {} has end {} before start {}", ids_file, w, win.end, win.start);
+      fail("{}: key 'ep_start_end_ids': window {} has end {} before start {}", ids_file, w, win.end,
+           win.start);
     Episode ep;
     ep.id = fmt::format("calvin/{:07d}-{:07d}", win.start, win.end);
     ep.file = dir_s;
@@ -107,7 +117,8 @@ std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string
       const NpyArray& rgb = member(m, f, "rgb_static");
       const NpyArray& act = member(m, f, action_key);
       member(m, f, "robot_obs");
-      if (rgb.descr != "|u1") fail("{}: key 'rgb_static': expected uint8, got dtype '{}'", f, rgb.descr);
+      if (rgb.descr != "|u1")
+        fail("{}: key 'rgb_static': expected uint8, got dtype '{}'", f, rgb.descr);
       if (rgb.shape.size() != 3 || rgb.shape[2] != 3)
         fail("{}: key 'rgb_static': expected shape (H, W, 3), got {}", f, shape_str(rgb.shape));
       if (act.shape.size() != 1 || act.shape[0] < 1)
@@ -122,18 +133,20 @@ std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string
         fail("{}: key 'rgb_static': shape {} differs from the episode's first frame ({}, {}, 3)", f,
              shape_str(rgb.shape), ep.height, ep.width);
       } else if (act.shape[0] != ep.action_dim) {
-        fail("{}: key '{}': {} dims, the episode's first frame has {}", f, action_key, act.shape[0], ep.action_dim);
+        fail("{}: key '{}': {} dims, the episode's first frame has {}", f, action_key, act.shape[0],
+             ep.action_dim);
       }
       if (load_images) ep.rgb.insert(ep.rgb.end(), rgb.data.begin(), rgb.data.end());
-      for (double v : npy_to_double(act, f + ": key '" + action_key + "'")) ep.actions.push_back(static_cast<float>(v));
+      for (double v : npy_to_double(act, f + ": key '" + action_key + "'"))
+        ep.actions.push_back(static_cast<float>(v));
     }
     out.push_back(std::move(ep));
   }
   return out;
 }
 
-void write_calvin_fixture(const std::string& dir_s, const std::vector<Episode>& episodes, int first_id,
-                          bool annotate, bool deflate) {
+void write_calvin_fixture(const std::string& dir_s, const std::vector<Episode>& episodes,
+                          int first_id, bool annotate, bool deflate) {
   const fs::path dir(dir_s);
   fs::create_directories(dir);
   std::vector<int64_t> ids;
@@ -160,8 +173,11 @@ void write_calvin_fixture(const std::string& dir_s, const std::vector<Episode>& 
       std::vector<double> robot_obs(15, 0.0);
       for (int d = 0; d < std::min(ep.action_dim, 15); ++d) robot_obs[d] = a[d];
       write_npz(frame_file(dir, id),
-                {{"actions", f64(a)}, {"rel_actions", f64(rel)}, {"robot_obs", f64(robot_obs)},
-                 {"scene_obs", f64(std::vector<double>(24, 0.0))}, {"rgb_static", rgb}},
+                {{"actions", f64(a)},
+                 {"rel_actions", f64(rel)},
+                 {"robot_obs", f64(robot_obs)},
+                 {"scene_obs", f64(std::vector<double>(24, 0.0))},
+                 {"rgb_static", rgb}},
                 deflate);
     }
     ids.push_back(start);
@@ -187,10 +203,12 @@ void write_calvin_fixture(const std::string& dir_s, const std::vector<Episode>& 
     for (size_t k = 0; k < ev.size(); ++k) ev[k] = 0.25f * static_cast<float>(k);
     emb.data.resize(ev.size() * 4);
     std::memcpy(emb.data.data(), ev.data(), emb.data.size());
-    const PyRef root = py_dict(
-        {{py_str("language"),
-          py_dict({{py_str("ann"), py_list(ann)}, {py_str("task"), py_list(task)}, {py_str("emb"), py_ndarray(emb)}})},
-         {py_str("info"), py_dict({{py_str("episodes"), py_list({})}, {py_str("indx"), py_list(indx)}})}});
+    const PyRef root =
+        py_dict({{py_str("language"), py_dict({{py_str("ann"), py_list(ann)},
+                                               {py_str("task"), py_list(task)},
+                                               {py_str("emb"), py_ndarray(emb)}})},
+                 {py_str("info"),
+                  py_dict({{py_str("episodes"), py_list({})}, {py_str("indx"), py_list(indx)}})}});
     write_npy_object((dir / "lang_annotations" / "auto_lang_ann.npy").string(), root);
   }
 }

@@ -1,7 +1,7 @@
 #include "data/clip.h"
 
-#include <opencv2/imgproc.hpp>
 #include <xxhash.h>
+#include <opencv2/imgproc.hpp>
 
 #include <algorithm>
 #include <cmath>
@@ -86,9 +86,10 @@ std::vector<bool> validation_mask(const Dataset& ds, const ClipConfig& cfg) {
 }
 
 ClipSampler::ClipSampler(const Dataset& ds, const ClipConfig& cfg, Split split)
-    : ds_(ds), cfg_(cfg), norm_(ds.stats, cfg.normalize) {
+    : ds_(ds), cfg_(cfg), split_(split), norm_(ds.stats, cfg.normalize) {
   const std::vector<bool> val = validation_mask(ds, cfg);
-  const std::vector<std::string> tasks = cfg.tasks.empty() ? std::vector<std::string>{} : expand_tasks(cfg.tasks);
+  const std::vector<std::string> tasks =
+      cfg.tasks.empty() ? std::vector<std::string>{} : expand_tasks(cfg.tasks);
   for (size_t i = 0; i < ds.episodes.size(); ++i) {
     if (split == Split::kTrain && val[i]) continue;
     if (split == Split::kVal && !val[i]) continue;
@@ -100,28 +101,35 @@ ClipSampler::ClipSampler(const Dataset& ds, const ClipConfig& cfg, Split split)
     }
     episodes_.push_back(static_cast<int>(i));
   }
-  if (episodes_.empty())
-    fail("{}: key '/': no {} episodes (of {}; val_fraction {}{})", ds.path,
-         split == Split::kTrain ? "training" : split == Split::kVal ? "validation" : "", ds.episodes.size(),
-         cfg.val_fraction, cfg.tasks.empty() ? "" : ", task filter");
   if (norm_.dims() != ds.action_dim)
-    fail("{}: key 'action_stats': {} dims, the episodes have {}", ds.path, norm_.dims(), ds.action_dim);
+    fail("{}: key 'action_stats': {} dims, the episodes have {}", ds.path, norm_.dims(),
+         ds.action_dim);
 }
 
 int ClipSampler::span() const {
-  return std::max((cfg_.frames - 1) * cfg_.frame_stride, (cfg_.action_steps - 1) * cfg_.action_stride) + 1;
+  return std::max((cfg_.frames - 1) * cfg_.frame_stride,
+                  (cfg_.action_steps - 1) * cfg_.action_stride) +
+         1;
 }
 
 Clip ClipSampler::sample(uint64_t seed, uint32_t stage, uint64_t step, uint64_t index) const {
+  if (episodes_.empty())
+    fail("{}: key '/': no {} episodes to sample (of {}; val_fraction {}{})", ds_.path,
+         split_ == Split::kTrain ? "training"
+         : split_ == Split::kVal ? "validation"
+                                 : "",
+         ds_.episodes.size(), cfg_.val_fraction, cfg_.tasks.empty() ? "" : ", task filter");
   const CounterRng rng(seed, RngStream::kClip, stage, step, index);
   const int e = episodes_[rng.below(0, episodes_.size())];
   const int n = ds_.episodes[e].frames;
   int t0 = 0;
-  if (cfg_.start == "random" && n > span()) t0 = static_cast<int>(rng.below(1, static_cast<uint64_t>(n - span() + 1)));
+  if (cfg_.start == "random" && n > span())
+    t0 = static_cast<int>(rng.below(1, static_cast<uint64_t>(n - span() + 1)));
   return clip_at(e, t0);
 }
 
-ClipBatch ClipSampler::batch(uint64_t seed, uint32_t stage, uint64_t step, const ShardRange& r) const {
+ClipBatch ClipSampler::batch(uint64_t seed, uint32_t stage, uint64_t step,
+                             const ShardRange& r) const {
   ClipBatch b;
   b.size = r.size();
   b.frames = cfg_.frames;
@@ -145,7 +153,8 @@ ClipBatch ClipSampler::batch(uint64_t seed, uint32_t stage, uint64_t step, const
 
 Clip ClipSampler::clip_at(int e, int t0) const {
   const Episode& ep = ds_.episodes.at(e);
-  COVAR_ASSERT(t0 >= 0 && t0 < ep.frames, "clip start {} outside episode of {} frames", t0, ep.frames);
+  COVAR_ASSERT(t0 >= 0 && t0 < ep.frames, "clip start {} outside episode of {} frames", t0,
+               ep.frames);
   if (ep.rgb.empty()) fail("{}: episode '{}' was opened without images", ep.file, ep.id);
   Clip c;
   c.frames = cfg_.frames;
@@ -201,8 +210,8 @@ void frame_to_tensor(const uint8_t* rgb, int src_h, int src_w, int h, int w, flo
   }
 }
 
-Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage, uint64_t step,
-                 uint64_t index, Split split) {
+Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage,
+                 uint64_t step, uint64_t index, Split split) {
   return ClipSampler(ds, cfg, split).sample(seed, stage, step, index);
 }
 

@@ -55,7 +55,7 @@ struct ActionNormalizer {
 
   ActionNormalizer() = default;
   ActionNormalizer(const ActionStats& stats, const std::string& mode);
-  void normalize(const float* raw, float* out, int64_t rows) const;    // (rows, L)
+  void normalize(const float* raw, float* out, int64_t rows) const;     // (rows, L)
   void denormalize(const float* norm, float* out, int64_t rows) const;  // (rows, L)
   int dims() const { return static_cast<int>(offset.size()); }
 };
@@ -85,13 +85,15 @@ ShardRange shard_range(int64_t global_batch, int shards, int shard);
 struct ClipBatch {
   int64_t size = 0;
   int frames = 0, height = 0, width = 0, action_steps = 0, action_dim = 0;
-  std::vector<float> video;        // (B, F, 3, H, W)
-  std::vector<float> actions;      // (B, T, L) normalised
-  std::vector<float> raw_actions;  // (B, T, L)
+  std::vector<float> video;               // (B, F, 3, H, W)
+  std::vector<float> actions;             // (B, T, L) normalised
+  std::vector<float> raw_actions;         // (B, T, L)
   std::vector<std::string> instructions;  // (B)
-  std::vector<Clip> clips;         // (B) metadata (video/actions moved out: empty)
+  std::vector<Clip> clips;                // (B) metadata (video/actions moved out: empty)
 };
 
+// The episodes of one split. An empty split (e.g. val_fraction = 0) is allowed; sample() on it
+// fails with one line. sample() and clip_at() are const and thread-safe.
 class ClipSampler {
  public:
   ClipSampler(const Dataset& ds, const ClipConfig& cfg, Split split = Split::kTrain);
@@ -110,6 +112,7 @@ class ClipSampler {
  private:
   const Dataset& ds_;
   ClipConfig cfg_;
+  Split split_;
   std::vector<int> episodes_;
   ActionNormalizer norm_;
 };
@@ -119,13 +122,12 @@ class ClipSampler {
 std::vector<bool> validation_mask(const Dataset& ds, const ClipConfig& cfg);
 
 // One-call form of ClipSampler::sample (builds the episode list each call).
-Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage, uint64_t step,
-                 uint64_t index, Split split = Split::kTrain);
+Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage,
+                 uint64_t step, uint64_t index, Split split = Split::kTrain);
 
 // One RGB frame (src_h, src_w, 3) uint8 -> (3, h, w) float in [-1, 1], resized exactly as clips
 // are (INTER_AREA when shrinking, INTER_LINEAR when growing). Use it for observations rendered
 // during evaluation so they match the training clips.
 void frame_to_tensor(const uint8_t* rgb, int src_h, int src_w, int h, int w, float* out);
-
 
 }  // namespace covar::data

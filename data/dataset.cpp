@@ -28,7 +28,8 @@ ActionStats ActionStats::from_json(const nlohmann::json& j, const std::string& f
     const auto& a = j[key];
     if (!a.is_array()) fail("{}: key 'action_stats.{}': expected an array of numbers", file, key);
     if (dims > 0 && static_cast<int>(a.size()) != dims)
-      fail("{}: key 'action_stats.{}': expected {} values (action dims), got {}", file, key, dims, a.size());
+      fail("{}: key 'action_stats.{}': expected {} values (action dims), got {}", file, key, dims,
+           a.size());
     for (const auto& v : a) {
       if (!v.is_number()) fail("{}: key 'action_stats.{}': expected numbers", file, key);
       out.push_back(v.get<double>());
@@ -86,8 +87,8 @@ nlohmann::json read_manifest(const fs::path& file) {
   if (!j["format_version"].is_number_integer())
     fail("{}: key 'format_version': expected an integer", file.string());
   if (j["format_version"].get<int>() != kManifestVersion)
-    fail("{}: key 'format_version': version {} is not supported (this build reads {})", file.string(),
-         j["format_version"].get<int>(), kManifestVersion);
+    fail("{}: key 'format_version': version {} is not supported (this build reads {})",
+         file.string(), j["format_version"].get<int>(), kManifestVersion);
   if (!j.contains("tasks") || !j["tasks"].is_array())
     fail("{}: key 'tasks': missing or not an array", file.string());
   return j;
@@ -98,8 +99,8 @@ void check_consistent(Dataset& ds) {
   ds.action_dim = ds.episodes[0].action_dim;
   for (const Episode& e : ds.episodes) {
     if (e.action_dim != ds.action_dim)
-      fail("{}: key '{}/actions': {} action dims, other episodes have {}", e.file, e.id, e.action_dim,
-           ds.action_dim);
+      fail("{}: key '{}/actions': {} action dims, other episodes have {}", e.file, e.id,
+           e.action_dim, ds.action_dim);
     if (e.frames < 1) fail("{}: key '{}': no frames", e.file, e.id);
   }
 }
@@ -117,7 +118,8 @@ Dataset open_dataset(const std::string& path, const DatasetOptions& opt) {
     const std::string mfs = mf.string();
     ds.manifest = read_manifest(mf);
     ds.format = "libero";
-    if (ds.manifest.contains("sim") && ds.manifest["sim"].is_object() && ds.manifest["sim"].contains("joints"))
+    if (ds.manifest.contains("sim") && ds.manifest["sim"].is_object() &&
+        ds.manifest["sim"].contains("joints"))
       ds.sim_joints = ds.manifest["sim"]["joints"].get<int>();
     const auto& tasks = ds.manifest["tasks"];
     if (tasks.empty()) fail("{}: key 'tasks': empty dataset (no tasks)", mfs);
@@ -126,7 +128,8 @@ Dataset open_dataset(const std::string& path, const DatasetOptions& opt) {
       const std::string key = fmt::format("tasks[{}]", i);
       if (!t.is_object()) fail("{}: key '{}': expected an object", mfs, key);
       for (const char* k : {"name", "file"})
-        if (!t.contains(k) || !t[k].is_string()) fail("{}: key '{}.{}': missing or not a string", mfs, key, k);
+        if (!t.contains(k) || !t[k].is_string())
+          fail("{}: key '{}.{}': missing or not a string", mfs, key, k);
       const std::string name = t["name"];
       if (ds.sim_joints > 0) {
         try {
@@ -160,10 +163,13 @@ Dataset open_dataset(const std::string& path, const DatasetOptions& opt) {
   std::vector<fs::path> files;
   if (fs::is_directory(p)) {
     for (const auto& e : fs::directory_iterator(p))
-      if (e.path().extension() == ".hdf5" || e.path().extension() == ".h5") files.push_back(e.path());
+      if (e.path().extension() == ".hdf5" || e.path().extension() == ".h5")
+        files.push_back(e.path());
     std::sort(files.begin(), files.end());
     if (files.empty())
-      fail("{}: key '/': empty dataset (no manifest.json, no *.hdf5 files, no ep_start_end_ids.npy)", path);
+      fail(
+          "{}: key '/': empty dataset (no manifest.json, no *.hdf5 files, no ep_start_end_ids.npy)",
+          path);
   } else {
     files.push_back(p);
   }
@@ -183,9 +189,10 @@ std::string describe(const Dataset& ds) {
   std::string s;
   s += fmt::format("path:        {}\n", ds.path);
   s += fmt::format("format:      {}{}\n", ds.format,
-                   ds.manifest.is_null() ? "" : fmt::format(" (manifest v{}, seed {})",
-                                                            ds.manifest.value("format_version", 0),
-                                                            ds.manifest.value("seed", uint64_t{0})));
+                   ds.manifest.is_null() ? ""
+                                         : fmt::format(" (manifest v{}, seed {})",
+                                                       ds.manifest.value("format_version", 0),
+                                                       ds.manifest.value("seed", uint64_t{0})));
   s += fmt::format("episodes:    {}\n", ds.episodes.size());
   s += fmt::format("frames:      {}\n", ds.total_frames());
   if (!ds.episodes.empty()) {
@@ -197,8 +204,9 @@ std::string describe(const Dataset& ds) {
     s += fmt::format("episode len: {}..{}\n", lo, hi);
     s += fmt::format("resolution:  {}x{}\n", ds.episodes[0].height, ds.episodes[0].width);
   }
-  s += fmt::format("action dims: {}{}\n", ds.action_dim,
-                   ds.sim_joints > 0 ? fmt::format(" ({} joints + gripper, absolute)", ds.sim_joints) : "");
+  s += fmt::format(
+      "action dims: {}{}\n", ds.action_dim,
+      ds.sim_joints > 0 ? fmt::format(" ({} joints + gripper, absolute)", ds.sim_joints) : "");
   std::map<std::string, std::pair<int, int64_t>> tasks;
   std::map<std::string, std::string> groups;
   for (const Episode& e : ds.episodes) {

@@ -37,24 +37,26 @@ struct Episode {
   std::vector<float> actions;  // (N, L) raw (unnormalised); actions[0] is the initial state a0
   std::vector<double> states;  // (N, D) simulator states, empty for non-simulator data
 
-  const uint8_t* frame(int t) const { return rgb.data() + static_cast<size_t>(t) * height * width * 3; }
+  const uint8_t* frame(int t) const {
+    return rgb.data() + static_cast<size_t>(t) * height * width * 3;
+  }
   const float* action(int t) const { return actions.data() + static_cast<size_t>(t) * action_dim; }
 };
 
 struct Dataset {
   std::string path;
-  std::string format;        // "libero" | "calvin"
+  std::string format;  // "libero" | "calvin"
   std::vector<Episode> episodes;
-  ActionStats stats;         // from manifest.json when present, else computed on load
+  ActionStats stats;  // from manifest.json when present, else computed on load
   int action_dim = 0;
-  int sim_joints = 0;        // > 0 when the episodes come from the embedded simulator
-  nlohmann::json manifest;   // null when the data has none
+  int sim_joints = 0;       // > 0 when the episodes come from the embedded simulator
+  nlohmann::json manifest;  // null when the data has none
 
   int64_t total_frames() const;
 };
 
 struct DatasetOptions {
-  bool load_images = true;              // false: metadata, actions and states only (inspect)
+  bool load_images = true;                    // false: metadata, actions and states only (inspect)
   std::string calvin_action_key = "actions";  // CALVIN: "actions" (absolute) or "rel_actions"
 };
 

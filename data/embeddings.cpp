@@ -33,32 +33,45 @@ std::map<std::string, FloatTensor> read_safetensors(const std::string& path) {
   uint64_t hlen = 0;
   std::memcpy(&hlen, b.data(), 8);
   if (hlen > b.size() - 8) fail("{}: key '/': header length {} exceeds the file", path, hlen);
-  const nlohmann::json h = nlohmann::json::parse(b.begin() + 8, b.begin() + 8 + static_cast<std::ptrdiff_t>(hlen), nullptr, false);
+  const nlohmann::json h = nlohmann::json::parse(
+      b.begin() + 8, b.begin() + 8 + static_cast<std::ptrdiff_t>(hlen), nullptr, false);
   if (h.is_discarded() || !h.is_object()) fail("{}: key '/': header is not a JSON object", path);
   const size_t base = 8 + hlen;
   std::map<std::string, FloatTensor> out;
   for (const auto& [name, info] : h.items()) {
     if (name == "__metadata__") continue;
-    if (!info.is_object() || !info.contains("dtype") || !info.contains("shape") || !info.contains("data_offsets"))
+    if (!info.is_object() || !info.contains("dtype") || !info.contains("shape") ||
+        !info.contains("data_offsets"))
       fail("{}: key '{}': needs dtype, shape and data_offsets", path, name);
     const std::string dtype = info["dtype"].get<std::string>();
     FloatTensor t;
     for (const auto& d : info["shape"]) t.shape.push_back(d.get<int64_t>());
-    const uint64_t begin = info["data_offsets"][0].get<uint64_t>(), end = info["data_offsets"][1].get<uint64_t>();
-    const int size = dtype == "F32" ? 4 : dtype == "F64" ? 8 : (dtype == "F16" || dtype == "BF16") ? 2 : 0;
-    if (size == 0) fail("{}: key '{}': expected a float dtype (F32, F16, BF16, F64), got {}", path, name, dtype);
-    if (end < begin || base + end > b.size()) fail("{}: key '{}': data_offsets outside the file (truncated?)", path, name);
+    const uint64_t begin = info["data_offsets"][0].get<uint64_t>(),
+                   end = info["data_offsets"][1].get<uint64_t>();
+    const int size = dtype == "F32"                        ? 4
+                     : dtype == "F64"                      ? 8
+                     : (dtype == "F16" || dtype == "BF16") ? 2
+                                                           : 0;
+    if (size == 0)
+      fail("{}: key '{}': expected a float dtype (F32, F16, BF16, F64), got {}", path, name, dtype);
+    if (end < begin || base + end > b.size())
+      fail("{}: key '{}': data_offsets outside the file (truncated?)", path, name);
     if (static_cast<uint64_t>(t.numel()) * size != end - begin)
       fail("{}: key '{}': {} bytes for shape of {} elements", path, name, end - begin, t.numel());
     t.data.resize(t.numel());
     const uint8_t* p = b.data() + base + begin;
     for (int64_t i = 0; i < t.numel(); ++i) {
-      if (dtype == "F32") std::memcpy(&t.data[i], p + 4 * i, 4);
-      else if (dtype == "F64") { double v; std::memcpy(&v, p + 8 * i, 8); t.data[i] = static_cast<float>(v); }
-      else {
+      if (dtype == "F32")
+        std::memcpy(&t.data[i], p + 4 * i, 4);
+      else if (dtype == "F64") {
+        double v;
+        std::memcpy(&v, p + 8 * i, 8);
+        t.data[i] = static_cast<float>(v);
+      } else {
         uint16_t v;
         std::memcpy(&v, p + 2 * i, 2);
-        t.data[i] = dtype == "F16" ? half_to_float(v) : std::bit_cast<float>(static_cast<uint32_t>(v) << 16);
+        t.data[i] = dtype == "F16" ? half_to_float(v)
+                                   : std::bit_cast<float>(static_cast<uint32_t>(v) << 16);
       }
     }
     out[name] = std::move(t);
@@ -109,7 +122,9 @@ FloatTensor VideoLatents::for_clip(const Clip& clip) const {
   out.shape = src.shape;
   out.shape[0] = static_cast<int64_t>(clip.frame_index.size());
   for (int t : clip.frame_index) {
-    if (t >= src.shape[0]) fail("{}: key '{}': {} latent frames, the clip needs frame {}", path_, clip.episode_id, src.shape[0], t);
+    if (t >= src.shape[0])
+      fail("{}: key '{}': {} latent frames, the clip needs frame {}", path_, clip.episode_id,
+           src.shape[0], t);
     out.data.insert(out.data.end(), src.data.begin() + t * per, src.data.begin() + (t + 1) * per);
   }
   return out;

@@ -1,7 +1,7 @@
 #include "data/generate.h"
 
-#include <opencv2/core.hpp>
 #include <unistd.h>
+#include <opencv2/core.hpp>
 
 #include <cstring>
 #include <filesystem>
@@ -66,15 +66,17 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
     fail("data generate: --resolution must be in [8, 1024], got {}x{}", opt.height, opt.width);
   const fs::path out(opt.out);
   if (fs::exists(out)) fail("{}: already exists; remove it or choose another --out", opt.out);
-  const std::vector<std::string> names =
-      expand_tasks(opt.tasks.empty() ? std::vector<std::string>{"drawer", "cabinet", "light", "pick", "push"}
-                                     : opt.tasks);
+  const std::vector<std::string> names = expand_tasks(
+      opt.tasks.empty() ? std::vector<std::string>{"drawer", "cabinet", "light", "pick", "push"}
+                        : opt.tasks);
   const Sim sim(opt.sim);
   const fs::path tmp = out.string() + fmt::format(".tmp-{}-{}", ::getpid(), opt.seed);
   std::error_code ec;
   fs::remove_all(tmp, ec);
-  if (out.has_parent_path() && !out.parent_path().empty()) fs::create_directories(out.parent_path(), ec);
-  if (!fs::create_directories(tmp, ec) || ec) fail("{}: cannot create directory: {}", tmp.string(), ec.message());
+  if (out.has_parent_path() && !out.parent_path().empty())
+    fs::create_directories(out.parent_path(), ec);
+  if (!fs::create_directories(tmp, ec) || ec)
+    fail("{}: cannot create directory: {}", tmp.string(), ec.message());
 
   GenerateReport report;
   try {
@@ -83,8 +85,8 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
     for (size_t ti = 0; ti < names.size(); ++ti) {
       const TaskSpec& task = find_task(names[ti]);
       const std::string file = task.name + "_demo.hdf5";
-      LiberoWriter writer((tmp / file).string(),
-                          {task.name, task.train_instructions[0], group_name(task.group), sim.joints()});
+      LiberoWriter writer((tmp / file).string(), {task.name, task.train_instructions[0],
+                                                  group_name(task.group), sim.joints()});
       int64_t task_frames = 0;
       for (int e = 0; e < opt.episodes; ++e) {
         Demo demo;
@@ -119,7 +121,9 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
         task_frames += ep.frames;
         report.frames += ep.frames;
         ++report.episodes;
-        if (progress) progress(static_cast<int>(ti), static_cast<int>(names.size()), e + 1, opt.episodes, task.name);
+        if (progress)
+          progress(static_cast<int>(ti), static_cast<int>(names.size()), e + 1, opt.episodes,
+                   task.name);
       }
       writer.close();
       tasks.push_back({{"name", task.name},
@@ -140,10 +144,14 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
         {"total_frames", report.frames},
         {"expert_failures", report.expert_failures},
         {"resolution", {opt.height, opt.width}},
-        {"sim", {{"joints", sim.joints()}, {"reach", opt.sim.reach}, {"substeps", opt.sim.substeps},
-                 {"max_frames", opt.sim.max_frames}}},
+        {"sim",
+         {{"joints", sim.joints()},
+          {"reach", opt.sim.reach},
+          {"substeps", opt.sim.substeps},
+          {"max_frames", opt.sim.max_frames}}},
         {"action_dim", sim.action_dim()},
-        {"action_layout", "absolute joint positions (rad) then gripper (0 open .. 1 closed), one row per frame"},
+        {"action_layout",
+         "absolute joint positions (rad) then gripper (0 open .. 1 closed), one row per frame"},
         {"state_dim", state_dim(sim.joints())},
         {"tasks", tasks},
         {"action_stats", acc.stats().to_json()},

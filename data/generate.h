@@ -15,13 +15,13 @@ namespace covar::data {
 inline constexpr int kManifestVersion = 1;
 
 struct GenerateOptions {
-  std::string out;                  // the dataset directory (must not exist)
-  int episodes = 20;                // per task
+  std::string out;    // the dataset directory (must not exist)
+  int episodes = 20;  // per task
   uint64_t seed = 0;
-  std::vector<std::string> tasks;   // task or group names; empty = all 15 tasks
+  std::vector<std::string> tasks;  // task or group names; empty = all 15 tasks
   int height = 64, width = 64;
   SimConfig sim;
-  int max_attempts = 10;            // scenes tried per episode until the expert succeeds
+  int max_attempts = 10;  // scenes tried per episode until the expert succeeds
 };
 
 struct GenerateReport {

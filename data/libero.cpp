@@ -45,7 +45,8 @@ class H5 {
   herr_t (*close_)(hid_t) = nullptr;
 };
 
-[[noreturn]] void fail_key(const std::string& file, const std::string& key, const std::string& msg) {
+[[noreturn]] void fail_key(const std::string& file, const std::string& key,
+                           const std::string& msg) {
   fail("{}: key '{}': {}", file, key, msg);
 }
 
@@ -58,7 +59,8 @@ void write_string_attr(hid_t obj, const char* name, const std::string& value) {
   H5 space(H5Screate(H5S_SCALAR), H5Sclose);
   H5 attr(H5Acreate2(obj, name, type.get(), space.get(), H5P_DEFAULT, H5P_DEFAULT), H5Aclose);
   const char* p = value.c_str();
-  if (!attr.ok() || H5Awrite(attr.get(), type.get(), &p) < 0) fail("cannot write attribute {}", name);
+  if (!attr.ok() || H5Awrite(attr.get(), type.get(), &p) < 0)
+    fail("cannot write attribute {}", name);
 }
 
 void write_int_attr(hid_t obj, const char* name, int64_t value) {
@@ -94,7 +96,8 @@ std::string read_string_attr(const std::string& file, hid_t obj, const char* nam
   H5 type(H5Aget_type(attr.get()), H5Tclose);
   if (H5Tget_class(type.get()) != H5T_STRING) fail_key(file, key, "expected a string attribute");
   H5 space(H5Aget_space(attr.get()), H5Sclose);
-  if (H5Sget_simple_extent_npoints(space.get()) != 1) fail_key(file, key, "expected a scalar string");
+  if (H5Sget_simple_extent_npoints(space.get()) != 1)
+    fail_key(file, key, "expected a scalar string");
   if (H5Tis_variable_str(type.get()) > 0) {
     H5 mem(H5Tcopy(H5T_C_S1), H5Tclose);
     H5Tset_size(mem.get(), H5T_VARIABLE);
@@ -124,11 +127,16 @@ struct DsInfo {
 
 const char* class_name(H5T_class_t c) {
   switch (c) {
-    case H5T_INTEGER: return "integer";
-    case H5T_FLOAT: return "float";
-    case H5T_STRING: return "string";
-    case H5T_COMPOUND: return "compound";
-    default: return "other";
+    case H5T_INTEGER:
+      return "integer";
+    case H5T_FLOAT:
+      return "float";
+    case H5T_STRING:
+      return "string";
+    case H5T_COMPOUND:
+      return "compound";
+    default:
+      return "other";
   }
 }
 
@@ -169,12 +177,16 @@ std::vector<double> read_float_matrix(const std::string& file, hid_t root, const
                                       int64_t rows, int64_t* cols_out) {
   DsInfo d = open_ds(file, root, key);
   if (d.cls != H5T_FLOAT)
-    fail_key(file, key, fmt::format("expected a float dataset, got {}{}", class_name(d.cls), d.size * 8));
-  if (d.dims.size() != 2) fail_key(file, key, fmt::format("expected shape (N, L), got {}", shape_str(d.dims)));
+    fail_key(file, key,
+             fmt::format("expected a float dataset, got {}{}", class_name(d.cls), d.size * 8));
+  if (d.dims.size() != 2)
+    fail_key(file, key, fmt::format("expected shape (N, L), got {}", shape_str(d.dims)));
   if (rows >= 0 && static_cast<int64_t>(d.dims[0]) != rows)
-    fail_key(file, key, fmt::format("frame/action count mismatch: {} rows, expected {}", d.dims[0], rows));
+    fail_key(file, key,
+             fmt::format("frame/action count mismatch: {} rows, expected {}", d.dims[0], rows));
   std::vector<double> out(d.dims[0] * d.dims[1]);
-  if (!out.empty() && H5Dread(d.ds.get(), H5T_NATIVE_DOUBLE, H5S_ALL, H5S_ALL, H5P_DEFAULT, out.data()) < 0)
+  if (!out.empty() &&
+      H5Dread(d.ds.get(), H5T_NATIVE_DOUBLE, H5S_ALL, H5S_ALL, H5P_DEFAULT, out.data()) < 0)
     fail_key(file, key, "read failed (truncated or corrupt file)");
   *cols_out = static_cast<int64_t>(d.dims[1]);
   return out;
@@ -213,14 +225,16 @@ LiberoWriter::LiberoWriter(const std::string& path, const LiberoTaskInfo& info)
   impl_->path = path;
   impl_->file = H5(H5Fcreate(path.c_str(), H5F_ACC_TRUNC, H5P_DEFAULT, H5P_DEFAULT), H5Fclose);
   if (!impl_->file.ok()) fail("{}: cannot create HDF5 file", path);
-  impl_->data = H5(H5Gcreate2(impl_->file.get(), "data", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT), H5Gclose);
+  impl_->data =
+      H5(H5Gcreate2(impl_->file.get(), "data", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT), H5Gclose);
   const nlohmann::json problem = {{"problem_name", info.problem_name},
                                   {"domain_name", "covar_tabletop"},
                                   {"language_instruction", info.instruction}};
   write_string_attr(impl_->data.get(), "problem_info", problem.dump());
-  const nlohmann::json env = {{"env_name", "covar_tabletop"},
-                              {"type", 1},
-                              {"env_kwargs", {{"joints", info.joints}, {"task_group", info.task_group}}}};
+  const nlohmann::json env = {
+      {"env_name", "covar_tabletop"},
+      {"type", 1},
+      {"env_kwargs", {{"joints", info.joints}, {"task_group", info.task_group}}}};
   write_string_attr(impl_->data.get(), "env_args", env.dump());
 }
 
@@ -236,7 +250,8 @@ void LiberoWriter::add_demo(const Episode& ep, int joints) {
   write_string_attr(g.get(), "language_instruction", ep.instruction);
 
   std::vector<double> actions(ep.actions.begin(), ep.actions.end());
-  write_dataset(m.path, g.get(), "actions", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE, {n, l}, actions.data());
+  write_dataset(m.path, g.get(), "actions", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE, {n, l},
+                actions.data());
   // Upside down, like LIBERO's agentview images.
   std::vector<uint8_t> flipped(ep.rgb.size());
   const size_t row = w * 3;
@@ -252,7 +267,8 @@ void LiberoWriter::add_demo(const Episode& ep, int joints) {
   }
   write_dataset(m.path, obs.get(), "joint_states", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE,
                 {n, static_cast<hsize_t>(joints)}, q.data());
-  write_dataset(m.path, obs.get(), "gripper_states", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE, {n, 1}, grip.data());
+  write_dataset(m.path, obs.get(), "gripper_states", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE, {n, 1},
+                grip.data());
   write_dataset(m.path, g.get(), "states", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE,
                 {n, static_cast<hsize_t>(ep.state_dim)}, ep.states.data());
   std::vector<uint8_t> rewards(n, 0), dones(n, 0);
@@ -273,7 +289,8 @@ void LiberoWriter::close() {
 
 // ---------------------------------------------------------------------------------------------
 
-std::vector<Episode> read_libero_file(const std::string& path, bool load_images, LiberoTaskInfo* info_out) {
+std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
+                                      LiberoTaskInfo* info_out) {
   silence_hdf5_errors();
   if (!std::filesystem::exists(path)) fail("{}: no such file", path);
   if (H5Fis_hdf5(path.c_str()) <= 0)
@@ -285,7 +302,8 @@ std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
   if (!data.ok()) fail_key(path, "data", "not a group");
 
   LiberoTaskInfo info;
-  const std::string pi = read_string_attr(path, data.get(), "problem_info", "data.attrs[problem_info]");
+  const std::string pi =
+      read_string_attr(path, data.get(), "problem_info", "data.attrs[problem_info]");
   nlohmann::json pj = nlohmann::json::parse(pi, nullptr, false);
   if (pj.is_discarded() || !pj.is_object())
     fail_key(path, "data.attrs[problem_info]", "not a JSON object");
@@ -302,8 +320,10 @@ std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
         read_string_attr(path, data.get(), "env_args", "data.attrs[env_args]"), nullptr, false);
     if (env.is_object() && env.contains("env_kwargs") && env["env_kwargs"].is_object()) {
       const auto& kw = env["env_kwargs"];
-      if (kw.contains("joints") && kw["joints"].is_number_integer()) info.joints = kw["joints"].get<int>();
-      if (kw.contains("task_group") && kw["task_group"].is_string()) info.task_group = kw["task_group"];
+      if (kw.contains("joints") && kw["joints"].is_number_integer())
+        info.joints = kw["joints"].get<int>();
+      if (kw.contains("task_group") && kw["task_group"].is_string())
+        info.task_group = kw["task_group"];
     }
   }
   if (info.task_group.empty()) info.task_group = group_of_task_name(info.problem_name);
@@ -342,12 +362,14 @@ std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
     const std::string ikey = "data/" + name + "/obs/agentview_rgb";
     DsInfo img = open_ds(path, file.get(), ikey);
     if (img.cls != H5T_INTEGER || img.size != 1 || img.sign != H5T_SGN_NONE)
-      fail_key(path, ikey, fmt::format("expected uint8 images, got {}{}", class_name(img.cls), img.size * 8));
+      fail_key(path, ikey,
+               fmt::format("expected uint8 images, got {}{}", class_name(img.cls), img.size * 8));
     if (img.dims.size() != 4 || img.dims[3] != 3)
       fail_key(path, ikey, fmt::format("expected shape (N, H, W, 3), got {}", shape_str(img.dims)));
     if (static_cast<int64_t>(img.dims[0]) != n)
-      fail_key(path, ikey, fmt::format("frame/action count mismatch: {} frames, {} actions in '{}'",
-                                       img.dims[0], n, akey));
+      fail_key(path, ikey,
+               fmt::format("frame/action count mismatch: {} frames, {} actions in '{}'",
+                           img.dims[0], n, akey));
     ep.height = static_cast<int>(img.dims[1]);
     ep.width = static_cast<int>(img.dims[2]);
     if (load_images) {
@@ -358,7 +380,8 @@ std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
       const size_t row = static_cast<size_t>(ep.width) * 3;
       for (int64_t t = 0; t < n; ++t)
         for (int r = 0; r < ep.height; ++r)
-          std::memcpy(&ep.rgb[(t * ep.height + r) * row], &raw[(t * ep.height + (ep.height - 1 - r)) * row], row);
+          std::memcpy(&ep.rgb[(t * ep.height + r) * row],
+                      &raw[(t * ep.height + (ep.height - 1 - r)) * row], row);
     }
     const std::string skey = "data/" + name + "/states";
     if (info.joints > 0 && exists(file.get(), skey)) {

@@ -21,10 +21,10 @@ namespace covar::data {
 void silence_hdf5_errors();
 
 struct LiberoTaskInfo {
-  std::string problem_name;   // task name (written to problem_info; read back from the file name)
-  std::string instruction;    // problem_info.language_instruction
+  std::string problem_name;  // task name (written to problem_info; read back from the file name)
+  std::string instruction;   // problem_info.language_instruction
   std::string task_group;
-  int joints = 0;             // env_args: arm joints (0 = not the simulator)
+  int joints = 0;  // env_args: arm joints (0 = not the simulator)
 };
 
 class LiberoWriter {

@@ -72,7 +72,9 @@ struct HeaderParser {
   void ws() {
     while (i < h.size() && (h[i] == ' ' || h[i] == '\n' || h[i] == '\t')) ++i;
   }
-  [[noreturn]] void bad(const std::string& what) { fail("{}: malformed npy header ({}): {}", where, what, h); }
+  [[noreturn]] void bad(const std::string& what) {
+    fail("{}: malformed npy header ({}): {}", where, what, h);
+  }
   void expect(char c) {
     ws();
     if (i >= h.size() || h[i] != c) bad(fmt::format("expected '{}'", c));
@@ -94,7 +96,8 @@ struct HeaderParser {
 
 NpyArray parse_npy(const Bytes& b, const std::string& where) {
   static const uint8_t magic[6] = {0x93, 'N', 'U', 'M', 'P', 'Y'};
-  if (b.size() < 10 || std::memcmp(b.data(), magic, 6) != 0) fail("{}: not an npy array (bad magic)", where);
+  if (b.size() < 10 || std::memcmp(b.data(), magic, 6) != 0)
+    fail("{}: not an npy array (bad magic)", where);
   const int major = b[6];
   size_t hlen = 0, off = 0;
   if (major == 1) {
@@ -160,12 +163,14 @@ NpyArray parse_npy(const Bytes& b, const std::string& where) {
     if (p.i < h.size() && h[p.i] == ',') ++p.i;
   }
   if (!have_descr || !have_shape) p.bad("missing descr or shape");
-  if (a.fortran_order && a.shape.size() > 1) fail("{}: fortran-order arrays are not supported", where);
+  if (a.fortran_order && a.shape.size() > 1)
+    fail("{}: fortran-order arrays are not supported", where);
   const size_t data_off = off + hlen;
   a.data.assign(b.begin() + static_cast<std::ptrdiff_t>(data_off), b.end());
   if (!a.is_object()) {
     if (a.descr.size() < 3 || (a.descr[0] != '<' && a.descr[0] != '|' && a.descr[0] != '='))
-      fail("{}: unsupported dtype '{}' (little-endian numeric or object arrays only)", where, a.descr);
+      fail("{}: unsupported dtype '{}' (little-endian numeric or object arrays only)", where,
+           a.descr);
     const size_t need = static_cast<size_t>(a.numel()) * a.item_size();
     if (a.item_size() == 0) fail("{}: unsupported dtype '{}'", where, a.descr);
     if (a.data.size() < need)
@@ -175,14 +180,18 @@ NpyArray parse_npy(const Bytes& b, const std::string& where) {
   return a;
 }
 
-NpyArray read_npy_file(const std::string& path) { return parse_npy(read_file(path), path); }
+NpyArray read_npy_file(const std::string& path) {
+  return parse_npy(read_file(path), path);
+}
 
 Bytes make_npy(const NpyArray& a) {
   // numpy separates with ", ": "(3, 4)" and "(3,)".
   std::string pretty = "(";
-  for (size_t i = 0; i < a.shape.size(); ++i) pretty += (i ? ", " : "") + std::to_string(a.shape[i]);
+  for (size_t i = 0; i < a.shape.size(); ++i)
+    pretty += (i ? ", " : "") + std::to_string(a.shape[i]);
   pretty += a.shape.size() == 1 ? ",)" : ")";
-  std::string h = fmt::format("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", a.descr, pretty);
+  std::string h =
+      fmt::format("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", a.descr, pretty);
   // Pad with spaces so the data starts at a multiple of 64, newline-terminated (numpy >= 1.x).
   const size_t total = 10 + h.size() + 1;
   h += std::string((64 - total % 64) % 64, ' ') + "\n";
@@ -201,17 +210,28 @@ std::vector<double> npy_to_double(const NpyArray& a, const std::string& where) {
   const uint8_t* p = a.data.data();
   for (int64_t k = 0; k < n; ++k, p += size) {
     double v = 0;
-    if (kind == 'f' && size == 4) v = load_le<float>(p);
-    else if (kind == 'f' && size == 8) v = load_le<double>(p);
-    else if (kind == 'i' && size == 1) v = load_le<int8_t>(p);
-    else if (kind == 'i' && size == 2) v = load_le<int16_t>(p);
-    else if (kind == 'i' && size == 4) v = load_le<int32_t>(p);
-    else if (kind == 'i' && size == 8) v = static_cast<double>(load_le<int64_t>(p));
-    else if ((kind == 'u' || kind == 'b') && size == 1) v = *p;
-    else if (kind == 'u' && size == 2) v = load_le<uint16_t>(p);
-    else if (kind == 'u' && size == 4) v = load_le<uint32_t>(p);
-    else if (kind == 'u' && size == 8) v = static_cast<double>(load_le<uint64_t>(p));
-    else fail("{}: expected a numeric array, got dtype '{}'", where, a.descr);
+    if (kind == 'f' && size == 4)
+      v = load_le<float>(p);
+    else if (kind == 'f' && size == 8)
+      v = load_le<double>(p);
+    else if (kind == 'i' && size == 1)
+      v = load_le<int8_t>(p);
+    else if (kind == 'i' && size == 2)
+      v = load_le<int16_t>(p);
+    else if (kind == 'i' && size == 4)
+      v = load_le<int32_t>(p);
+    else if (kind == 'i' && size == 8)
+      v = static_cast<double>(load_le<int64_t>(p));
+    else if ((kind == 'u' || kind == 'b') && size == 1)
+      v = *p;
+    else if (kind == 'u' && size == 2)
+      v = load_le<uint16_t>(p);
+    else if (kind == 'u' && size == 4)
+      v = load_le<uint32_t>(p);
+    else if (kind == 'u' && size == 8)
+      v = static_cast<double>(load_le<uint64_t>(p));
+    else
+      fail("{}: expected a numeric array, got dtype '{}'", where, a.descr);
     out[k] = v;
   }
   return out;
@@ -256,7 +276,8 @@ Bytes deflate_raw(const Bytes& in) {
 std::map<std::string, Bytes> read_zip(const std::string& path) {
   const Bytes b = read_file(path);
   auto need = [&](size_t off, size_t n) {
-    if (off + n > b.size() || off + n < off) fail("{}: key '/': truncated or corrupt zip archive", path);
+    if (off + n > b.size() || off + n < off)
+      fail("{}: key '/': truncated or corrupt zip archive", path);
   };
   // End of central directory: the last signature within the final 64 KiB + 22 bytes.
   if (b.size() < 22) fail("{}: key '/': not a zip archive (too short)", path);
@@ -267,14 +288,16 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
       break;
     }
   }
-  if (eocd == std::string::npos) fail("{}: key '/': not a zip archive (no end of central directory)", path);
+  if (eocd == std::string::npos)
+    fail("{}: key '/': not a zip archive (no end of central directory)", path);
   uint64_t entries = load_le<uint16_t>(&b[eocd + 10]);
   uint64_t cd_off = load_le<uint32_t>(&b[eocd + 16]);
   if ((entries == 0xFFFF || cd_off == 0xFFFFFFFF) && eocd >= 20 &&
       load_le<uint32_t>(&b[eocd - 20]) == 0x07064b50) {
     const uint64_t z64 = load_le<uint64_t>(&b[eocd - 20 + 8]);
     need(z64, 56);
-    if (load_le<uint32_t>(&b[z64]) != 0x06064b50) fail("{}: key '/': corrupt zip64 directory", path);
+    if (load_le<uint32_t>(&b[z64]) != 0x06064b50)
+      fail("{}: key '/': corrupt zip64 directory", path);
     entries = load_le<uint64_t>(&b[z64 + 32]);
     cd_off = load_le<uint64_t>(&b[z64 + 48]);
   }
@@ -282,7 +305,8 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
   size_t p = cd_off;
   for (uint64_t e = 0; e < entries; ++e) {
     need(p, 46);
-    if (load_le<uint32_t>(&b[p]) != 0x02014b50) fail("{}: key '/': corrupt zip central directory", path);
+    if (load_le<uint32_t>(&b[p]) != 0x02014b50)
+      fail("{}: key '/': corrupt zip central directory", path);
     const uint16_t method = load_le<uint16_t>(&b[p + 10]);
     const uint32_t crc = load_le<uint32_t>(&b[p + 16]);
     uint64_t csize = load_le<uint32_t>(&b[p + 20]);
@@ -297,27 +321,40 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
       const uint16_t id = load_le<uint16_t>(&b[x]), sz = load_le<uint16_t>(&b[x + 2]);
       if (id == 0x0001) {
         size_t q = x + 4;
-        if (usize == 0xFFFFFFFF) { usize = load_le<uint64_t>(&b[q]); q += 8; }
-        if (csize == 0xFFFFFFFF) { csize = load_le<uint64_t>(&b[q]); q += 8; }
-        if (loff == 0xFFFFFFFF) { loff = load_le<uint64_t>(&b[q]); q += 8; }
+        if (usize == 0xFFFFFFFF) {
+          usize = load_le<uint64_t>(&b[q]);
+          q += 8;
+        }
+        if (csize == 0xFFFFFFFF) {
+          csize = load_le<uint64_t>(&b[q]);
+          q += 8;
+        }
+        if (loff == 0xFFFFFFFF) {
+          loff = load_le<uint64_t>(&b[q]);
+          q += 8;
+        }
       }
       x += 4 + sz;
     }
     need(loff, 30);
-    if (load_le<uint32_t>(&b[loff]) != 0x04034b50) fail("{}: key '{}': corrupt zip local header", path, name);
-    const size_t data = loff + 30 + load_le<uint16_t>(&b[loff + 26]) + load_le<uint16_t>(&b[loff + 28]);
+    if (load_le<uint32_t>(&b[loff]) != 0x04034b50)
+      fail("{}: key '{}': corrupt zip local header", path, name);
+    const size_t data =
+        loff + 30 + load_le<uint16_t>(&b[loff + 26]) + load_le<uint16_t>(&b[loff + 28]);
     need(data, csize);
     const std::string where = fmt::format("{}: key '{}'", path, name);
     Bytes content;
     if (method == 0) {
       if (csize != usize) fail("{}: stored size mismatch", where);
-      content.assign(b.begin() + static_cast<std::ptrdiff_t>(data), b.begin() + static_cast<std::ptrdiff_t>(data + csize));
+      content.assign(b.begin() + static_cast<std::ptrdiff_t>(data),
+                     b.begin() + static_cast<std::ptrdiff_t>(data + csize));
     } else if (method == 8) {
       content = inflate_raw(&b[data], csize, usize, where);
     } else {
       fail("{}: unsupported zip compression method {}", where, method);
     }
-    if (crc32(0, content.data(), static_cast<uInt>(content.size())) != crc) fail("{}: CRC mismatch (corrupt)", where);
+    if (crc32(0, content.data(), static_cast<uInt>(content.size())) != crc)
+      fail("{}: CRC mismatch (corrupt)", where);
     out[name] = std::move(content);
     p += 46 + nlen + xlen + clen;
   }
@@ -336,7 +373,7 @@ Bytes make_zip(const std::vector<std::pair<std::string, Bytes>>& members, bool d
     put_le<uint16_t>(out, 45);
     put_le<uint16_t>(out, 0);
     put_le<uint16_t>(out, method);
-    put_le<uint16_t>(out, 0);  // time
+    put_le<uint16_t>(out, 0);     // time
     put_le<uint16_t>(out, 0x21);  // date 1980-01-01
     put_le<uint32_t>(out, crc);
     put_le<uint32_t>(out, 0xFFFFFFFF);
@@ -411,19 +448,32 @@ PyRef PyObj::get(const std::string& key) const {
 
 const char* PyObj::kind_name() const {
   switch (kind) {
-    case Kind::kNone: return "None";
-    case Kind::kBool: return "bool";
-    case Kind::kInt: return "int";
-    case Kind::kFloat: return "float";
-    case Kind::kStr: return "str";
-    case Kind::kBytes: return "bytes";
-    case Kind::kList: return "list";
-    case Kind::kTuple: return "tuple";
-    case Kind::kDict: return "dict";
-    case Kind::kNdArray: return "ndarray";
-    case Kind::kDtype: return "dtype";
-    case Kind::kGlobal: return "global";
-    case Kind::kObject: return "object";
+    case Kind::kNone:
+      return "None";
+    case Kind::kBool:
+      return "bool";
+    case Kind::kInt:
+      return "int";
+    case Kind::kFloat:
+      return "float";
+    case Kind::kStr:
+      return "str";
+    case Kind::kBytes:
+      return "bytes";
+    case Kind::kList:
+      return "list";
+    case Kind::kTuple:
+      return "tuple";
+    case Kind::kDict:
+      return "dict";
+    case Kind::kNdArray:
+      return "ndarray";
+    case Kind::kDtype:
+      return "dtype";
+    case Kind::kGlobal:
+      return "global";
+    case Kind::kObject:
+      return "object";
   }
   return "?";
 }
@@ -436,7 +486,9 @@ PyRef make(PyObj::Kind k) {
 }
 }  // namespace
 
-PyRef py_none() { return make(PyObj::Kind::kNone); }
+PyRef py_none() {
+  return make(PyObj::Kind::kNone);
+}
 PyRef py_int(int64_t v) {
   auto p = make(PyObj::Kind::kInt);
   p->i = v;
@@ -493,25 +545,56 @@ class Unpickler {
     while (true) {
       const uint8_t op = byte();
       switch (op) {
-        case 0x80: byte(); break;                   // PROTO
-        case 0x95: take(8); break;                  // FRAME
-        case '.': return pop();                     // STOP
-        case '(': marks_.push_back(stack_.size()); break;
-        case '0': pop(); break;
-        case '1': pop_mark(); break;
-        case '2': push(top()); break;
-        case 'N': push(py_none()); break;
-        case 0x88: push_bool(true); break;
-        case 0x89: push_bool(false); break;
-        case 'J': push(py_int(load_le<int32_t>(take(4)))); break;
-        case 'K': push(py_int(byte())); break;
-        case 'M': push(py_int(load_le<uint16_t>(take(2)))); break;
-        case 0x8a: push(py_int(long_bytes(byte()))); break;
-        case 0x8b: push(py_int(long_bytes(load_le<uint32_t>(take(4))))); break;
+        case 0x80:
+          byte();
+          break;  // PROTO
+        case 0x95:
+          take(8);
+          break;  // FRAME
+        case '.':
+          return pop();  // STOP
+        case '(':
+          marks_.push_back(stack_.size());
+          break;
+        case '0':
+          pop();
+          break;
+        case '1':
+          pop_mark();
+          break;
+        case '2':
+          push(top());
+          break;
+        case 'N':
+          push(py_none());
+          break;
+        case 0x88:
+          push_bool(true);
+          break;
+        case 0x89:
+          push_bool(false);
+          break;
+        case 'J':
+          push(py_int(load_le<int32_t>(take(4))));
+          break;
+        case 'K':
+          push(py_int(byte()));
+          break;
+        case 'M':
+          push(py_int(load_le<uint16_t>(take(2))));
+          break;
+        case 0x8a:
+          push(py_int(long_bytes(byte())));
+          break;
+        case 0x8b:
+          push(py_int(long_bytes(load_le<uint32_t>(take(4)))));
+          break;
         case 'I': {
           const std::string l = line();
-          if (l == "01" || l == "00") push_bool(l == "01");
-          else push(py_int(parse_int(l)));
+          if (l == "01" || l == "00")
+            push_bool(l == "01");
+          else
+            push(py_int(parse_int(l)));
           break;
         }
         case 'L': {
@@ -520,7 +603,9 @@ class Unpickler {
           push(py_int(parse_int(l)));
           break;
         }
-        case 'F': push(py_float(std::stod(line()))); break;
+        case 'F':
+          push(py_float(std::stod(line())));
+          break;
         case 'G': {
           uint64_t v = 0;
           const uint8_t* p = take(8);
@@ -528,27 +613,77 @@ class Unpickler {
           push(py_float(std::bit_cast<double>(v)));
           break;
         }
-        case 'X': push(py_str(chars(load_le<uint32_t>(take(4))))); break;
-        case 0x8c: push(py_str(chars(byte()))); break;
-        case 0x8d: push(py_str(chars(load_le<uint64_t>(take(8))))); break;
-        case 'V': push(py_str(line())); break;
-        case 'B': push_bytes(chars(load_le<uint32_t>(take(4)))); break;
-        case 'C': push_bytes(chars(byte())); break;
-        case 0x8e: push_bytes(chars(load_le<uint64_t>(take(8)))); break;
-        case 0x96: push_bytes(chars(load_le<uint64_t>(take(8)))); break;  // BYTEARRAY8
-        case 'T': push_bytes(chars(load_le<uint32_t>(take(4)))); break;   // BINSTRING (py2 str)
-        case 'U': push_bytes(chars(byte())); break;
-        case ']': push(py_list({})); break;
-        case ')': push(py_tuple({})); break;
-        case '}': push(py_dict({})); break;
-        case 0x8f: push(py_list({})); break;  // EMPTY_SET, as a list
-        case 'l': push(py_list(pop_mark())); break;
-        case 't': push(py_tuple(pop_mark())); break;
-        case 0x91: push(py_list(pop_mark())); break;  // FROZENSET
-        case 0x85: { auto a = pop(); push(py_tuple({a})); break; }
-        case 0x86: { auto b2 = pop(), a = pop(); push(py_tuple({a, b2})); break; }
-        case 0x87: { auto c = pop(), b2 = pop(), a = pop(); push(py_tuple({a, b2, c})); break; }
-        case 'a': { auto v = pop(); container(top(), PyObj::Kind::kList)->items.push_back(v); break; }
+        case 'X':
+          push(py_str(chars(load_le<uint32_t>(take(4)))));
+          break;
+        case 0x8c:
+          push(py_str(chars(byte())));
+          break;
+        case 0x8d:
+          push(py_str(chars(load_le<uint64_t>(take(8)))));
+          break;
+        case 'V':
+          push(py_str(line()));
+          break;
+        case 'B':
+          push_bytes(chars(load_le<uint32_t>(take(4))));
+          break;
+        case 'C':
+          push_bytes(chars(byte()));
+          break;
+        case 0x8e:
+          push_bytes(chars(load_le<uint64_t>(take(8))));
+          break;
+        case 0x96:
+          push_bytes(chars(load_le<uint64_t>(take(8))));
+          break;  // BYTEARRAY8
+        case 'T':
+          push_bytes(chars(load_le<uint32_t>(take(4))));
+          break;  // BINSTRING (py2 str)
+        case 'U':
+          push_bytes(chars(byte()));
+          break;
+        case ']':
+          push(py_list({}));
+          break;
+        case ')':
+          push(py_tuple({}));
+          break;
+        case '}':
+          push(py_dict({}));
+          break;
+        case 0x8f:
+          push(py_list({}));
+          break;  // EMPTY_SET, as a list
+        case 'l':
+          push(py_list(pop_mark()));
+          break;
+        case 't':
+          push(py_tuple(pop_mark()));
+          break;
+        case 0x91:
+          push(py_list(pop_mark()));
+          break;  // FROZENSET
+        case 0x85: {
+          auto a = pop();
+          push(py_tuple({a}));
+          break;
+        }
+        case 0x86: {
+          auto b2 = pop(), a = pop();
+          push(py_tuple({a, b2}));
+          break;
+        }
+        case 0x87: {
+          auto c = pop(), b2 = pop(), a = pop();
+          push(py_tuple({a, b2, c}));
+          break;
+        }
+        case 'a': {
+          auto v = pop();
+          container(top(), PyObj::Kind::kList)->items.push_back(v);
+          break;
+        }
         case 'e':
         case 0x90: {  // APPENDS, ADDITEMS
           auto items = pop_mark();
@@ -559,7 +694,8 @@ class Unpickler {
         case 'd': {
           auto items = pop_mark();
           auto d = py_dict({});
-          for (size_t k = 0; k + 1 < items.size(); k += 2) d->dict.emplace_back(items[k], items[k + 1]);
+          for (size_t k = 0; k + 1 < items.size(); k += 2)
+            d->dict.emplace_back(items[k], items[k + 1]);
           push(d);
           break;
         }
@@ -582,7 +718,8 @@ class Unpickler {
         }
         case 0x93: {
           auto name = pop(), mod = pop();
-          if (name->kind != PyObj::Kind::kStr || mod->kind != PyObj::Kind::kStr) bad("STACK_GLOBAL args");
+          if (name->kind != PyObj::Kind::kStr || mod->kind != PyObj::Kind::kStr)
+            bad("STACK_GLOBAL args");
           push_global(mod->s, name->s);
           break;
         }
@@ -607,14 +744,29 @@ class Unpickler {
           build(top(), state);
           break;
         }
-        case 'p': memo_[parse_int(line())] = top(); break;
-        case 'q': memo_[byte()] = top(); break;
-        case 'r': memo_[load_le<uint32_t>(take(4))] = top(); break;
-        case 0x94: memo_[memo_.size()] = top(); break;
-        case 'g': push(memo(parse_int(line()))); break;
-        case 'h': push(memo(byte())); break;
-        case 'j': push(memo(load_le<uint32_t>(take(4)))); break;
-        default: bad(fmt::format("unsupported pickle opcode 0x{:02x} at byte {}", op, pos_ - 1));
+        case 'p':
+          memo_[parse_int(line())] = top();
+          break;
+        case 'q':
+          memo_[byte()] = top();
+          break;
+        case 'r':
+          memo_[load_le<uint32_t>(take(4))] = top();
+          break;
+        case 0x94:
+          memo_[memo_.size()] = top();
+          break;
+        case 'g':
+          push(memo(parse_int(line())));
+          break;
+        case 'h':
+          push(memo(byte()));
+          break;
+        case 'j':
+          push(memo(load_le<uint32_t>(take(4))));
+          break;
+        default:
+          bad(fmt::format("unsupported pickle opcode 0x{:02x} at byte {}", op, pos_ - 1));
       }
     }
   }
@@ -672,7 +824,8 @@ class Unpickler {
     push(p);
   }
   PyRef pop() {
-    if (stack_.empty() || (!marks_.empty() && stack_.size() <= marks_.back())) bad("stack underflow");
+    if (stack_.empty() || (!marks_.empty() && stack_.size() <= marks_.back()))
+      bad("stack underflow");
     PyRef o = stack_.back();
     stack_.pop_back();
     return o;
@@ -696,13 +849,15 @@ class Unpickler {
   }
   PyRef container(const PyRef& o, PyObj::Kind k) {
     if (o->kind != k && !(k == PyObj::Kind::kList && o->kind == PyObj::Kind::kObject))
-      bad(fmt::format("expected a {} on the stack, got {}", k == PyObj::Kind::kList ? "list" : "dict", o->kind_name()));
+      bad(fmt::format("expected a {} on the stack, got {}",
+                      k == PyObj::Kind::kList ? "list" : "dict", o->kind_name()));
     return o;
   }
 
   PyRef reduce(const PyRef& fn, const PyRef& args) {
     const auto& a = args->items;
-    if (is_global(fn, "numpy.core.multiarray._reconstruct", "numpy._core.multiarray._reconstruct")) {
+    if (is_global(fn, "numpy.core.multiarray._reconstruct",
+                  "numpy._core.multiarray._reconstruct")) {
       return make(PyObj::Kind::kNdArray);
     }
     if (is_global(fn, "numpy.dtype")) {
@@ -718,11 +873,13 @@ class Unpickler {
       const std::string& s = a[0]->s;
       for (size_t k = 0; k < s.size(); ++k) {  // UTF-8 code points < 256 back to latin-1 bytes
         const unsigned char c = s[k];
-        if (c < 0x80) out += static_cast<char>(c);
+        if (c < 0x80)
+          out += static_cast<char>(c);
         else if ((c & 0xE0) == 0xC0 && k + 1 < s.size()) {
           out += static_cast<char>(((c & 0x1F) << 6) | (s[k + 1] & 0x3F));
           ++k;
-        } else bad("non-latin-1 bytes");
+        } else
+          bad("non-latin-1 bytes");
       }
       auto p = make(PyObj::Kind::kBytes);
       p->s = out;
@@ -735,7 +892,8 @@ class Unpickler {
       arr.descr = "<" + a[0]->s;
       const std::string& raw = a[1]->s;
       arr.data.assign(raw.begin(), raw.end());
-      if (arr.item_size() == 0 || static_cast<size_t>(arr.item_size()) != arr.data.size()) bad("numpy scalar size");
+      if (arr.item_size() == 0 || static_cast<size_t>(arr.item_size()) != arr.data.size())
+        bad("numpy scalar size");
       const double v = npy_to_double(arr, where_)[0];
       if (a[0]->s[0] == 'f') return py_float(v);
       return py_int(static_cast<int64_t>(v));
@@ -865,17 +1023,27 @@ class Pickler {
   }
   void value(const PyRef& o) {
     switch (o->kind) {
-      case PyObj::Kind::kNone: op('N'); break;
-      case PyObj::Kind::kBool: op(o->b ? 0x88 : 0x89); break;
-      case PyObj::Kind::kInt: integer(o->i); break;
+      case PyObj::Kind::kNone:
+        op('N');
+        break;
+      case PyObj::Kind::kBool:
+        op(o->b ? 0x88 : 0x89);
+        break;
+      case PyObj::Kind::kInt:
+        integer(o->i);
+        break;
       case PyObj::Kind::kFloat: {
         op('G');
         const uint64_t v = std::bit_cast<uint64_t>(o->f);
         for (int k = 7; k >= 0; --k) op(static_cast<uint8_t>(v >> (8 * k)));
         break;
       }
-      case PyObj::Kind::kStr: str(o->s); break;
-      case PyObj::Kind::kBytes: bytes(o->s); break;
+      case PyObj::Kind::kStr:
+        str(o->s);
+        break;
+      case PyObj::Kind::kBytes:
+        bytes(o->s);
+        break;
       case PyObj::Kind::kList:
         op(']');
         memoize();
@@ -907,8 +1075,11 @@ class Pickler {
           op('u');
         }
         break;
-      case PyObj::Kind::kNdArray: ndarray(o); break;
-      default: COVAR_ASSERT(false, "cannot pickle a {}", o->kind_name());
+      case PyObj::Kind::kNdArray:
+        ndarray(o);
+        break;
+      default:
+        COVAR_ASSERT(false, "cannot pickle a {}", o->kind_name());
     }
   }
   void ndarray(const PyRef& o) {
@@ -960,7 +1131,9 @@ class Pickler {
 
 }  // namespace
 
-PyRef unpickle(const Bytes& stream, const std::string& where) { return Unpickler(stream, where).run(); }
+PyRef unpickle(const Bytes& stream, const std::string& where) {
+  return Unpickler(stream, where).run();
+}
 
 Bytes pickle(const PyRef& obj) {
   Pickler p;
@@ -974,10 +1147,12 @@ Bytes pickle(const PyRef& obj) {
 PyRef read_npy_object(const std::string& path) {
   const NpyArray a = read_npy_file(path);
   if (!a.is_object()) fail("{}: expected a pickled object array, got dtype '{}'", path, a.descr);
-  if (a.numel() != 1) fail("{}: expected a single pickled object (shape ()), got {} elements", path, a.numel());
+  if (a.numel() != 1)
+    fail("{}: expected a single pickled object (shape ()), got {} elements", path, a.numel());
   const PyRef o = unpickle(a.data, path);
   if (o->kind == PyObj::Kind::kNdArray && o->array.is_object()) {
-    if (o->items.size() != 1) fail("{}: bad pickle: object array holds {} items, expected 1", path, o->items.size());
+    if (o->items.size() != 1)
+      fail("{}: bad pickle: object array holds {} items, expected 1", path, o->items.size());
     return o->items[0];
   }
   return o;

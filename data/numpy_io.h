@@ -18,10 +18,10 @@ namespace covar::data {
 using Bytes = std::vector<uint8_t>;
 
 struct NpyArray {
-  std::string descr;            // numpy dtype string: "<f4", "<f8", "|u1", "<i8", "|O", ...
-  std::vector<int64_t> shape;   // () for a scalar
+  std::string descr;           // numpy dtype string: "<f4", "<f8", "|u1", "<i8", "|O", ...
+  std::vector<int64_t> shape;  // () for a scalar
   bool fortran_order = false;
-  Bytes data;                   // raw little-endian elements (object arrays: the pickle stream)
+  Bytes data;  // raw little-endian elements (object arrays: the pickle stream)
 
   int64_t numel() const;
   bool is_object() const { return descr == "|O" || descr == "O"; }
@@ -58,8 +58,21 @@ struct PyObj;
 using PyRef = std::shared_ptr<PyObj>;
 
 struct PyObj {
-  enum class Kind { kNone, kBool, kInt, kFloat, kStr, kBytes, kList, kTuple, kDict, kNdArray, kDtype,
-                    kGlobal, kObject };
+  enum class Kind {
+    kNone,
+    kBool,
+    kInt,
+    kFloat,
+    kStr,
+    kBytes,
+    kList,
+    kTuple,
+    kDict,
+    kNdArray,
+    kDtype,
+    kGlobal,
+    kObject
+  };
   Kind kind = Kind::kNone;
   bool b = false;
   int64_t i = 0;
@@ -81,8 +94,8 @@ PyRef py_str(std::string v);
 PyRef py_list(std::vector<PyRef> v);
 PyRef py_tuple(std::vector<PyRef> v);
 PyRef py_dict(std::vector<std::pair<PyRef, PyRef>> v);
-PyRef py_ndarray(NpyArray a);               // numeric ndarray
-PyRef py_object_array0(PyRef item);         // 0-d object array holding item (what np.save(dict) makes)
+PyRef py_ndarray(NpyArray a);        // numeric ndarray
+PyRef py_object_array0(PyRef item);  // 0-d object array holding item (what np.save(dict) makes)
 
 // Runs the pickle stream; fails naming where on an unsupported opcode or a malformed stream.
 PyRef unpickle(const Bytes& stream, const std::string& where);

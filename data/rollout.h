@@ -12,9 +12,9 @@ namespace covar::data {
 
 struct RolloutResult {
   bool success = false;
-  int success_frame = -1;         // first control frame at which the predicate held
-  int frames = 0;                 // control frames executed
-  std::vector<double> controls;   // (frames + 1, L) the control-rate actions, row 0 = a0
+  int success_frame = -1;        // first control frame at which the predicate held
+  int frames = 0;                // control frames executed
+  std::vector<double> controls;  // (frames + 1, L) the control-rate actions, row 0 = a0
   SimState final_state;
 };
 
@@ -22,8 +22,9 @@ struct RolloutResult {
 // control frames apart, row 0 = a0 at the initial state. They are brought to the control rate by
 // the smoothing spline (linear when rows < 4), then executed frame by frame; hold_frames more
 // frames repeat the last action. spline may be null (a local one is used).
-RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init, const float* actions,
-                      int rows, int action_stride, SmoothingSpline* spline = nullptr, int hold_frames = 0);
+RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init,
+                      const float* actions, int rows, int action_stride,
+                      SmoothingSpline* spline = nullptr, int hold_frames = 0);
 
 // Evaluation scenes: per task, `per_task` initial states that never coincide with generated
 // training scenes (episode numbers from 1'000'000 on), each with an instruction: the held-out
@@ -38,6 +39,7 @@ std::vector<EvalEpisode> make_eval_episodes(const Sim& sim, const std::vector<st
 
 // The observation the policy sees: the state rendered at the dataset's resolution, then brought
 // to the model's (3, h, w) in [-1, 1] exactly as clips are.
-std::vector<float> observation(const Sim& sim, const SimState& s, int render_h, int render_w, int h, int w);
+std::vector<float> observation(const Sim& sim, const SimState& s, int render_h, int render_w, int h,
+                               int w);
 
 }  // namespace covar::data

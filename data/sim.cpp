@@ -25,13 +25,23 @@ void read_config(const ConfigNode& n, SimConfig& c) {
 
 namespace {
 
-double dist(Vec2 a, Vec2 b) { return std::hypot(a.x - b.x, a.y - b.y); }
-double clampd(double v, double lo, double hi) { return std::min(hi, std::max(lo, v)); }
+double dist(Vec2 a, Vec2 b) {
+  return std::hypot(a.x - b.x, a.y - b.y);
+}
+double clampd(double v, double lo, double hi) {
+  return std::min(hi, std::max(lo, v));
+}
 
-Vec2 drawer_handle(double d) { return {(kDrawerX0 + kDrawerX1) / 2, kDrawerFront - d - 0.015}; }
-Vec2 door_handle(double s) { return {kCabinetX0 + kDoorWidth / 2 + s, kDoorY - 0.015}; }
+Vec2 drawer_handle(double d) {
+  return {(kDrawerX0 + kDrawerX1) / 2, kDrawerFront - d - 0.015};
+}
+Vec2 door_handle(double s) {
+  return {kCabinetX0 + kDoorWidth / 2 + s, kDoorY - 0.015};
+}
 
-double sign_of(double v) { return v < 0 ? -1.0 : 1.0; }
+double sign_of(double v) {
+  return v < 0 ? -1.0 : 1.0;
+}
 
 // Moves square b (half size kBlockHalf) out of the disc (c, r).
 void push_square_by_disc(Vec2 c, double r, Vec2& b) {
@@ -39,7 +49,10 @@ void push_square_by_disc(Vec2 c, double r, Vec2& b) {
   const double dx = c.x - b.x, dy = c.y - b.y;
   if (std::abs(dx) <= h && std::abs(dy) <= h) {  // centre inside: least penetration axis
     const double px = h + r - std::abs(dx), py = h + r - std::abs(dy);
-    if (px < py) b.x -= sign_of(dx) * px; else b.y -= sign_of(dy) * py;
+    if (px < py)
+      b.x -= sign_of(dx) * px;
+    else
+      b.y -= sign_of(dy) * py;
     return;
   }
   const double ex = dx - clampd(dx, -h, h), ey = dy - clampd(dy, -h, h);
@@ -108,11 +121,16 @@ SimState SimState::from_vector(const std::vector<double>& v, int joints) {
 
 const char* group_name(TaskGroup g) {
   switch (g) {
-    case TaskGroup::kDrawer: return "drawer";
-    case TaskGroup::kCabinet: return "cabinet";
-    case TaskGroup::kLight: return "light";
-    case TaskGroup::kPick: return "pick";
-    case TaskGroup::kPush: return "push";
+    case TaskGroup::kDrawer:
+      return "drawer";
+    case TaskGroup::kCabinet:
+      return "cabinet";
+    case TaskGroup::kLight:
+      return "light";
+    case TaskGroup::kPick:
+      return "pick";
+    case TaskGroup::kPush:
+      return "push";
   }
   return "?";
 }
@@ -120,31 +138,53 @@ const char* group_name(TaskGroup g) {
 const std::vector<TaskSpec>& all_tasks() {
   static const std::vector<TaskSpec> tasks = [] {
     std::vector<TaskSpec> t;
-    t.push_back({"open_drawer", TaskGroup::kDrawer, -1, +1,
+    t.push_back({"open_drawer",
+                 TaskGroup::kDrawer,
+                 -1,
+                 +1,
                  {"open the drawer", "pull the drawer open", "slide the drawer out"},
                  {"grab the handle and open the drawer"}});
-    t.push_back({"close_drawer", TaskGroup::kDrawer, -1, -1,
+    t.push_back({"close_drawer",
+                 TaskGroup::kDrawer,
+                 -1,
+                 -1,
                  {"close the drawer", "push the drawer shut", "slide the drawer in"},
                  {"shut the drawer"}});
-    t.push_back({"slide_door_left", TaskGroup::kCabinet, -1, -1,
+    t.push_back({"slide_door_left",
+                 TaskGroup::kCabinet,
+                 -1,
+                 -1,
                  {"slide the door to the left", "move the cabinet door left",
                   "push the sliding door leftwards"},
                  {"shift the cabinet door to the left side"}});
-    t.push_back({"slide_door_right", TaskGroup::kCabinet, -1, +1,
+    t.push_back({"slide_door_right",
+                 TaskGroup::kCabinet,
+                 -1,
+                 +1,
                  {"slide the door to the right", "move the cabinet door right",
                   "push the sliding door rightwards"},
                  {"shift the cabinet door to the right side"}});
-    t.push_back({"turn_on_light", TaskGroup::kLight, -1, +1,
-                 {"turn on the light", "switch the light on", "press the button to turn on the light"},
-                 {"make the lamp light up"}});
-    t.push_back({"turn_off_light", TaskGroup::kLight, -1, -1,
-                 {"turn off the light", "switch the light off",
-                  "press the button to turn off the light"},
-                 {"make the lamp go dark"}});
+    t.push_back(
+        {"turn_on_light",
+         TaskGroup::kLight,
+         -1,
+         +1,
+         {"turn on the light", "switch the light on", "press the button to turn on the light"},
+         {"make the lamp light up"}});
+    t.push_back(
+        {"turn_off_light",
+         TaskGroup::kLight,
+         -1,
+         -1,
+         {"turn off the light", "switch the light off", "press the button to turn off the light"},
+         {"make the lamp go dark"}});
     const char* colours[3] = {"red", "green", "blue"};
     for (int b = 0; b < 3; ++b) {
       const std::string c = colours[b];
-      t.push_back({"pick_" + c + "_block", TaskGroup::kPick, b, 0,
+      t.push_back({"pick_" + c + "_block",
+                   TaskGroup::kPick,
+                   b,
+                   0,
                    {"pick up the " + c + " block and place it on the pad",
                     "put the " + c + " block on the pad", "move the " + c + " block onto the pad"},
                    {"place the " + c + " cube on the white pad"}});
@@ -153,11 +193,14 @@ const std::vector<TaskSpec>& all_tasks() {
       const std::string c = colours[b];
       for (int dir : {-1, +1}) {
         const std::string side = dir < 0 ? "left" : "right";
-        t.push_back({"push_" + c + "_block_" + side, TaskGroup::kPush, b, dir,
-                     {"push the " + c + " block to the " + side,
-                      "slide the " + c + " block " + side,
-                      "shove the " + c + " block towards the " + side + " side"},
-                     {"nudge the " + c + " cube " + side + "wards"}});
+        t.push_back(
+            {"push_" + c + "_block_" + side,
+             TaskGroup::kPush,
+             b,
+             dir,
+             {"push the " + c + " block to the " + side, "slide the " + c + " block " + side,
+              "shove the " + c + " block towards the " + side + " side"},
+             {"nudge the " + c + " cube " + side + "wards"}});
       }
     }
     return t;
@@ -238,7 +281,8 @@ std::vector<Vec2> Sim::fk_points(const std::vector<double>& q) const {
   double angle = 0;
   for (int j = 0; j < cfg_.joints; ++j) {
     angle += q[j];
-    p.push_back({p.back().x + links_[j] * std::cos(angle), p.back().y + links_[j] * std::sin(angle)});
+    p.push_back(
+        {p.back().x + links_[j] * std::cos(angle), p.back().y + links_[j] * std::sin(angle)});
   }
   return p;
 }
@@ -258,7 +302,8 @@ std::vector<double> Sim::ik(Vec2 target, const std::vector<double>& q_start) con
       jac(1, j) = ee.x - p[j].x;
     }
     const double damping = 0.02;
-    const Eigen::Matrix2d jjt = jac * jac.transpose() + damping * damping * Eigen::Matrix2d::Identity();
+    const Eigen::Matrix2d jjt =
+        jac * jac.transpose() + damping * damping * Eigen::Matrix2d::Identity();
     const Eigen::MatrixXd pinv = jac.transpose() * jjt.inverse();  // (n, 2)
     Eigen::VectorXd toward_rest(n);
     for (int j = 0; j < n; ++j) toward_rest(j) = 0.05 * (rest[j] - q[j]);
@@ -290,8 +335,10 @@ SimState Sim::reset(const TaskSpec& task, uint64_t seed, uint64_t episode, uint3
   s.drawer = u(0, kDrawerMax);
   s.door = u(0, kDoorMax);
   s.light = u(0, 1) < 0.5;
-  if (task.group == TaskGroup::kDrawer) s.drawer = task.direction > 0 ? u(0, 0.03) : u(0.12, kDrawerMax);
-  if (task.group == TaskGroup::kCabinet) s.door = task.direction < 0 ? u(0.12, kDoorMax) : u(0, 0.04);
+  if (task.group == TaskGroup::kDrawer)
+    s.drawer = task.direction > 0 ? u(0, 0.03) : u(0.12, kDrawerMax);
+  if (task.group == TaskGroup::kCabinet)
+    s.door = task.direction < 0 ? u(0.12, kDoorMax) : u(0, 0.04);
   if (task.group == TaskGroup::kLight) s.light = task.direction < 0;
 
   // Blocks: well apart, in the middle of the table; for a push, nothing in the target's path.
@@ -369,7 +416,8 @@ void Sim::substep(SimState& s, const std::vector<double>& q, double g_prev, doub
 
   const int held = static_cast<int>(s.held);
   if (held >= 0 && held < 3) {
-    s.blocks[held] = {clampd(ee.x, kBlockHalf, 1 - kBlockHalf), clampd(ee.y, kBlockHalf, 1 - kBlockHalf)};
+    s.blocks[held] = {clampd(ee.x, kBlockHalf, 1 - kBlockHalf),
+                      clampd(ee.y, kBlockHalf, 1 - kBlockHalf)};
   } else if (s.held == Held::kDrawer) {
     s.drawer = clampd(kDrawerFront - 0.015 - ee.y, 0, kDrawerMax);
     if (dist(ee, drawer_handle(s.drawer)) > 0.06) s.held = Held::kNone;  // slipped off
@@ -394,9 +442,12 @@ void Sim::substep(SimState& s, const std::vector<double>& q, double g_prev, doub
 
 bool Sim::success(const TaskSpec& task, const SimState& s) {
   switch (task.group) {
-    case TaskGroup::kDrawer: return task.direction > 0 ? s.drawer > 0.11 : s.drawer < 0.03;
-    case TaskGroup::kCabinet: return task.direction < 0 ? s.door < 0.03 : s.door > 0.14;
-    case TaskGroup::kLight: return s.light == (task.direction > 0);
+    case TaskGroup::kDrawer:
+      return task.direction > 0 ? s.drawer > 0.11 : s.drawer < 0.03;
+    case TaskGroup::kCabinet:
+      return task.direction < 0 ? s.door < 0.03 : s.door > 0.14;
+    case TaskGroup::kLight:
+      return s.light == (task.direction > 0);
     case TaskGroup::kPick: {
       const Vec2 b = s.blocks[task.block];
       return static_cast<int>(s.held) != task.block && std::abs(b.x - kPad.x) < kPadHalf &&
@@ -404,7 +455,8 @@ bool Sim::success(const TaskSpec& task, const SimState& s) {
     }
     case TaskGroup::kPush: {
       const Vec2 b = s.blocks[task.block];
-      return static_cast<int>(s.held) != task.block && (task.direction < 0 ? b.x < 0.25 : b.x > 0.75);
+      return static_cast<int>(s.held) != task.block &&
+             (task.direction < 0 ? b.x < 0.25 : b.x > 0.75);
     }
   }
   return false;
@@ -436,7 +488,8 @@ void Sim::render(const SimState& s, int height, int width, cv::Mat& out) const {
   rect(kPad.x - kPadHalf, kPad.y - kPadHalf, kPad.x + kPadHalf, kPad.y + kPadHalf, {245, 245, 240});
   // Drawer: housing at the far edge, the drawer box sliding towards the arm.
   rect(kDrawerX0 - 0.01, kDrawerFront, kDrawerX1 + 0.01, 0.99, {110, 70, 40});
-  rect(kDrawerX0, kDrawerFront - s.drawer, kDrawerX1, kDrawerFront - s.drawer + 0.18, {165, 115, 70});
+  rect(kDrawerX0, kDrawerFront - s.drawer, kDrawerX1, kDrawerFront - s.drawer + 0.18,
+       {165, 115, 70});
   rect(kDrawerX0 + 0.02, kDrawerFront - s.drawer + 0.02, kDrawerX1 - 0.02,
        std::min(kDrawerFront - 0.0, kDrawerFront - s.drawer + 0.16), {130, 90, 55});
   circle(drawer_handle(s.drawer), 0.018, {50, 35, 20});
@@ -489,7 +542,9 @@ class ExpertRun {
     record();
   }
 
-  bool out_of_time() const { return static_cast<int>(demo_.states.size()) >= sim_.config().max_frames; }
+  bool out_of_time() const {
+    return static_cast<int>(demo_.states.size()) >= sim_.config().max_frames;
+  }
   const SimState& state() const { return s_; }
   Vec2 ee() const { return sim_.fk(s_.q); }
 

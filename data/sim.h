@@ -34,10 +34,10 @@ class ConfigNode;
 namespace covar::data {
 
 struct SimConfig {
-  int joints = 3;             // revolute joints of the planar arm
-  double reach = 0.9;         // sum of the link lengths (table units)
-  int substeps = 4;           // physics substeps per frame (minimum; more for large moves)
-  int max_frames = 160;       // expert episode cap
+  int joints = 3;        // revolute joints of the planar arm
+  double reach = 0.9;    // sum of the link lengths (table units)
+  int substeps = 4;      // physics substeps per frame (minimum; more for large moves)
+  int max_frames = 160;  // expert episode cap
 };
 void read_config(const ConfigNode& n, SimConfig& c);
 
@@ -48,15 +48,15 @@ struct Vec2 {
 // Fixed layout (table units).
 namespace layout {
 inline constexpr double kBaseX = 0.5, kBaseY = 0.0;
-inline constexpr double kBlockHalf = 0.03;     // blocks are squares, contact as discs of this radius
-inline constexpr double kFistRadius = 0.025;   // closed gripper disc
-inline constexpr double kGraspRadius = 0.035;  // block / handle capture distance
+inline constexpr double kBlockHalf = 0.03;    // blocks are squares, contact as discs of this radius
+inline constexpr double kFistRadius = 0.025;  // closed gripper disc
+inline constexpr double kGraspRadius = 0.035;                // block / handle capture distance
 inline constexpr double kDrawerX0 = 0.16, kDrawerX1 = 0.40;  // drawer body x range
-inline constexpr double kDrawerFront = 0.78;   // front face y when closed
-inline constexpr double kDrawerMax = 0.16;     // full opening
-inline constexpr double kDoorY = 0.72;         // cabinet front (door handle) y
+inline constexpr double kDrawerFront = 0.78;                 // front face y when closed
+inline constexpr double kDrawerMax = 0.16;                   // full opening
+inline constexpr double kDoorY = 0.72;                       // cabinet front (door handle) y
 inline constexpr double kCabinetX0 = 0.56, kCabinetX1 = 0.90;
-inline constexpr double kDoorWidth = 0.17;     // door panel width; slides over [0, kDoorMax]
+inline constexpr double kDoorWidth = 0.17;  // door panel width; slides over [0, kDoorMax]
 inline constexpr double kDoorMax = 0.17;
 inline constexpr Vec2 kButton{0.80, 0.15};
 inline constexpr double kButtonRadius = 0.04;
@@ -71,28 +71,30 @@ enum class Held : int { kNone = -1, kBlock0 = 0, kBlock1 = 1, kBlock2 = 2, kDraw
 // `data/demo_N/states`). Layout: [q (J), gripper, held, blocks x0 y0 x1 y1 x2 y2, drawer, door,
 // light], D = J + 11.
 struct SimState {
-  std::vector<double> q;        // (J) joint positions (rad)
-  double gripper = 0;           // 0 open .. 1 closed
+  std::vector<double> q;  // (J) joint positions (rad)
+  double gripper = 0;     // 0 open .. 1 closed
   Held held = Held::kNone;
-  std::array<Vec2, 3> blocks;   // red, green, blue
-  double drawer = 0;            // opening in [0, kDrawerMax]
-  double door = 0;              // door offset in [0, kDoorMax] (0 = left, covers the left half)
+  std::array<Vec2, 3> blocks;  // red, green, blue
+  double drawer = 0;           // opening in [0, kDrawerMax]
+  double door = 0;             // door offset in [0, kDoorMax] (0 = left, covers the left half)
   bool light = false;
 
   std::vector<double> to_vector() const;
   static SimState from_vector(const std::vector<double>& v, int joints);
 };
-inline int state_dim(int joints) { return joints + 11; }
+inline int state_dim(int joints) {
+  return joints + 11;
+}
 
 // Task groups and tasks.
 enum class TaskGroup { kDrawer, kCabinet, kLight, kPick, kPush };
 const char* group_name(TaskGroup g);
 
 struct TaskSpec {
-  std::string name;      // "open_drawer", "push_red_block_left", ...
+  std::string name;  // "open_drawer", "push_red_block_left", ...
   TaskGroup group;
-  int block = -1;        // pick / push: which block
-  int direction = 0;     // drawer: +1 open / -1 close; cabinet, push: -1 left / +1 right; light: +1 on
+  int block = -1;     // pick / push: which block
+  int direction = 0;  // drawer: +1 open / -1 close; cabinet, push: -1 left / +1 right; light: +1 on
   std::vector<std::string> train_instructions;  // paraphrases used in demos
   std::vector<std::string> eval_instructions;   // held out for evaluation
 };
@@ -152,8 +154,8 @@ inline Vec2 world_to_pixel(Vec2 p, int height, int width) {
 // A demo: frames 0..N-1 with actions[t] = the arm's (q, gripper) at frame t (so actions[0] is
 // the initial joint state a0) and states[t] the full state at frame t.
 struct Demo {
-  std::vector<SimState> states;                // (N)
-  std::vector<std::vector<double>> actions;    // (N, J+1)
+  std::vector<SimState> states;              // (N)
+  std::vector<std::vector<double>> actions;  // (N, J+1)
   bool success = false;
 };
 

@@ -25,7 +25,8 @@ class SmoothingSpline {
   SmoothingSpline(const SmoothingSpline&) = delete;
   SmoothingSpline& operator=(const SmoothingSpline&) = delete;
 
-  // y: (n, dims) row-major at coarse times 0, factor, 2·factor, ...; returns ((n-1)·factor+1, dims).
+  // y: (n, dims) row-major at coarse times 0, factor, 2·factor, ...; returns ((n-1)·factor+1,
+  // dims).
   std::vector<double> resample(const double* y, int n, int dims, int factor);
 
   double lambda() const { return lambda_; }

@@ -51,17 +51,20 @@ void write_h5(const std::string& path, const H5Spec& s) {
       hid_t sp = H5Screate_simple(2, d, nullptr);
       std::vector<double> a(20, 0.5);
       std::vector<int32_t> ai(20, 1);
-      hid_t ds = H5Dcreate2(g, "actions", s.actions_int ? H5T_STD_I32LE : H5T_IEEE_F64LE, sp, H5P_DEFAULT,
-                            H5P_DEFAULT, H5P_DEFAULT);
-      if (s.actions_int) H5Dwrite(ds, H5T_NATIVE_INT32, H5S_ALL, H5S_ALL, H5P_DEFAULT, ai.data());
-      else H5Dwrite(ds, H5T_NATIVE_DOUBLE, H5S_ALL, H5S_ALL, H5P_DEFAULT, a.data());
+      hid_t ds = H5Dcreate2(g, "actions", s.actions_int ? H5T_STD_I32LE : H5T_IEEE_F64LE, sp,
+                            H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
+      if (s.actions_int)
+        H5Dwrite(ds, H5T_NATIVE_INT32, H5S_ALL, H5S_ALL, H5P_DEFAULT, ai.data());
+      else
+        H5Dwrite(ds, H5T_NATIVE_DOUBLE, H5S_ALL, H5S_ALL, H5P_DEFAULT, a.data());
       H5Dclose(ds);
       H5Sclose(sp);
     }
     hsize_t d[4] = {s.extra_frame ? 6u : 5u, 8, 8, 3};
     hid_t sp = H5Screate_simple(s.rgb_rank3 ? 3 : 4, d, nullptr);
     std::vector<uint8_t> img(6 * 8 * 8 * 3, 100);
-    hid_t ds = H5Dcreate2(obs, "agentview_rgb", H5T_STD_U8LE, sp, H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
+    hid_t ds =
+        H5Dcreate2(obs, "agentview_rgb", H5T_STD_U8LE, sp, H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
     H5Dwrite(ds, H5T_NATIVE_UINT8, H5S_ALL, H5S_ALL, H5P_DEFAULT, img.data());
     H5Dclose(ds);
     H5Sclose(sp);
@@ -79,7 +82,7 @@ void write_text(const std::string& path, const std::string& text) {
 struct Case {
   std::string name;
   std::function<std::string(const TempDir&)> make;  // builds the input, returns the path to open
-  std::vector<std::string> expect;                   // substrings of the one-line message
+  std::vector<std::string> expect;                  // substrings of the one-line message
 };
 
 std::vector<Case> cases() {
@@ -96,7 +99,9 @@ std::vector<Case> cases() {
     return d / name;
   };
   return {
-      {"missing file", [](const TempDir& d) { return d / "nope.hdf5"; }, {"nope.hdf5", "no such file"}},
+      {"missing file",
+       [](const TempDir& d) { return d / "nope.hdf5"; },
+       {"nope.hdf5", "no such file"}},
       {"missing key",
        [](const TempDir& d) {
          H5Spec s;
@@ -120,7 +125,8 @@ std::vector<Case> cases() {
          write_h5(d / "f.hdf5", s);
          return d / "f.hdf5";
        },
-       {"f.hdf5", "key 'data/demo_0/obs/agentview_rgb'", "expected shape (N, H, W, 3), got (5, 8, 8)"}},
+       {"f.hdf5", "key 'data/demo_0/obs/agentview_rgb'",
+        "expected shape (N, H, W, 3), got (5, 8, 8)"}},
       {"truncated HDF5",
        [](const TempDir& d) {
          GenerateOptions o = testing_util::small_options(d / "g");
@@ -147,7 +153,8 @@ std::vector<Case> cases() {
          write_h5(d / "f.hdf5", s);
          return d / "f.hdf5";
        },
-       {"f.hdf5", "key 'data/demo_0/obs/agentview_rgb'", "frame/action count mismatch: 6 frames, 5 actions"}},
+       {"f.hdf5", "key 'data/demo_0/obs/agentview_rgb'",
+        "frame/action count mismatch: 6 frames, 5 actions"}},
       {"missing problem_info",
        [](const TempDir& d) {
          H5Spec s;
@@ -205,13 +212,15 @@ std::vector<Case> cases() {
       {"npz missing key",
        [&](const TempDir& d) {
          const std::string dir = calvin(d, "c");
-         write_npz(dir + "/episode_0000011.npz", {{"actions", parse_npy(make_npy([] {
-                                                                      NpyArray a;
-                                                                      a.descr = "<f8";
-                                                                      a.shape = {7};
-                                                                      a.data.assign(56, 0);
-                                                                      return a;
-                                                                    }()), "x")}},
+         write_npz(dir + "/episode_0000011.npz",
+                   {{"actions", parse_npy(make_npy([] {
+                                            NpyArray a;
+                                            a.descr = "<f8";
+                                            a.shape = {7};
+                                            a.data.assign(56, 0);
+                                            return a;
+                                          }()),
+                                          "x")}},
                    false);
          return dir;
        },
@@ -269,7 +278,8 @@ TEST(BadInput, EveryCaseIsOneLineNamingFileAndKey) {
       const std::string msg = e.what();
       std::printf("  %-30s %s\n", c.name.c_str(), msg.c_str());
       EXPECT_EQ(msg.find('\n'), std::string::npos) << c.name << ": " << msg;
-      for (const std::string& s : c.expect) EXPECT_NE(msg.find(s), std::string::npos) << c.name << ": " << msg;
+      for (const std::string& s : c.expect)
+        EXPECT_NE(msg.find(s), std::string::npos) << c.name << ": " << msg;
     }
   }
 }
@@ -278,7 +288,8 @@ TEST(BadInput, EveryCaseIsOneLineNamingFileAndKey) {
 // Runs `covar data inspect PATH`, returns (exit code, stderr).
 std::pair<int, std::string> run_inspect(const std::string& path, const TempDir& dir) {
   const std::string err = dir / "stderr.txt";
-  const std::string cmd = std::string(COVAR_BINARY) + " data inspect '" + path + "' >/dev/null 2>'" + err + "'";
+  const std::string cmd =
+      std::string(COVAR_BINARY) + " data inspect '" + path + "' >/dev/null 2>'" + err + "'";
   const int status = std::system(cmd.c_str());
   std::ifstream in(err);
   std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
@@ -288,7 +299,8 @@ std::pair<int, std::string> run_inspect(const std::string& path, const TempDir& 
 TEST(BadInput, BinaryExitsNonZeroWithOneLine) {
   if (!fs::exists(COVAR_BINARY)) GTEST_SKIP() << "covar binary not built";
   const auto table = cases();
-  for (size_t k : {size_t{2}, size_t{4}, size_t{9}, size_t{11}}) {  // dtype, truncated, manifest, pickle
+  for (size_t k :
+       {size_t{2}, size_t{4}, size_t{9}, size_t{11}}) {  // dtype, truncated, manifest, pickle
     TempDir dir("bin_" + std::to_string(k));
     const auto [code, err] = run_inspect(table[k].make(dir), dir);
     EXPECT_NE(code, 0) << table[k].name;

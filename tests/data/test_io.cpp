@@ -156,7 +156,8 @@ TEST_F(Generated, ClipLayoutAlignmentAndNormalisation) {
     ASSERT_EQ(c.video.size(), 4u * 3 * 16 * 16);
     ASSERT_EQ(c.actions.size(), 10u * 4);
     for (float v : c.video) ASSERT_TRUE(v >= -1.0f && v <= 1.0f);
-    for (int f = 0; f < 4; ++f) EXPECT_EQ(c.frame_index[f], std::min(c.start + 3 * f, ep.frames - 1));
+    for (int f = 0; f < 4; ++f)
+      EXPECT_EQ(c.frame_index[f], std::min(c.start + 3 * f, ep.frames - 1));
     for (int k = 0; k < 10; ++k) EXPECT_EQ(c.action_index[k], std::min(c.start + k, ep.frames - 1));
     // Row 0 is the joint state a0 at the first video frame; the init state is that frame's state.
     for (int j = 0; j < 3; ++j) {
@@ -181,7 +182,8 @@ TEST_F(Generated, SamplingIsPureAndSplitsAreDisjoint) {
   ClipConfig cfg;
   cfg.val_fraction = 0.3;
   const ClipSampler train(ds, cfg, Split::kTrain), val(ds, cfg, Split::kVal);
-  std::set<int> tr(train.episodes().begin(), train.episodes().end()), va(val.episodes().begin(), val.episodes().end());
+  std::set<int> tr(train.episodes().begin(), train.episodes().end()),
+      va(val.episodes().begin(), val.episodes().end());
   EXPECT_EQ(va.size(), 3u);  // ceil(0.3 * 9)
   EXPECT_EQ(tr.size() + va.size(), ds.episodes.size());
   for (int e : va) EXPECT_EQ(tr.count(e), 0u);
@@ -208,6 +210,11 @@ TEST_F(Generated, SamplingIsPureAndSplitsAreDisjoint) {
   cfg.tasks = {"light"};
   const ClipSampler light(ds, cfg, Split::kAll);
   EXPECT_EQ(light.episodes().size(), 3u);
+  // An empty split constructs; sampling it is a one-line error.
+  cfg.val_fraction = 0;
+  const ClipSampler none(ds, cfg, Split::kVal);
+  EXPECT_TRUE(none.episodes().empty());
+  EXPECT_THROW(none.sample(1, 0, 0, 0), Error);
   for (int e : light.episodes()) EXPECT_EQ(ds.episodes[e].task_group, "light");
 }
 
@@ -303,7 +310,8 @@ TEST_F(Generated, PreviewWritesPngAndMp4) {
   const Episode& ep = ds.episodes[1];
   const auto path = action_path(ep.actions.data(), ep.frames, 4, 3, ds.stats, 40, 40);
   const Sim sim;
-  const Vec2 p0 = world_to_pixel(sim.fk({ep.action(0)[0], ep.action(0)[1], ep.action(0)[2]}), 40, 40);
+  const Vec2 p0 =
+      world_to_pixel(sim.fk({ep.action(0)[0], ep.action(0)[1], ep.action(0)[2]}), 40, 40);
   EXPECT_NEAR(path[0].x, p0.x, 1e-3);
   EXPECT_NEAR(path[0].y, p0.y, 1e-3);
 }
@@ -322,7 +330,8 @@ TEST(Numpy, NpyAndPickleRoundTrip) {
   EXPECT_EQ(r.shape, a.shape);
   EXPECT_EQ(npy_to_double(r, "x")[5], 6.5);
   const PyRef obj = py_dict({{py_str("ann"), py_list({py_str("open"), py_str("close")})},
-                             {py_str("indx"), py_list({py_tuple({py_int(5), py_int(70000)}), py_tuple({py_int(-3), py_int(1LL << 40)})})},
+                             {py_str("indx"), py_list({py_tuple({py_int(5), py_int(70000)}),
+                                                       py_tuple({py_int(-3), py_int(1LL << 40)})})},
                              {py_str("x"), py_float(0.25)}});
   write_npy_object(dir / "o.npy", obj);
   const PyRef back = read_npy_object(dir / "o.npy");
@@ -336,14 +345,14 @@ TEST(Numpy, NpyAndPickleRoundTrip) {
 
 TEST(Numpy, ReadsCPythonPickleBytes) {
   // pickle.dumps({'a': [1, 2]}, protocol=2) from CPython.
-  const Bytes p2 = {0x80, 0x02, '}', 'q', 0x00, 'X', 0x01, 0x00, 0x00, 0x00, 'a', 'q', 0x01, ']', 'q',
-                    0x02, '(', 'K', 0x01, 'K', 0x02, 'e', 's', '.'};
+  const Bytes p2 = {0x80, 0x02, '}', 'q',  0x00, 'X', 0x01, 0x00, 0x00, 0x00, 'a', 'q',
+                    0x01, ']',  'q', 0x02, '(',  'K', 0x01, 'K',  0x02, 'e',  's', '.'};
   const PyRef o = unpickle(p2, "p2");
   ASSERT_EQ(o->kind, PyObj::Kind::kDict);
   EXPECT_EQ(o->get("a")->items[1]->i, 2);
   // pickle.dumps({'t': ('x', 300)}, protocol=4) from CPython (FRAME, SHORT_BINUNICODE, MEMOIZE).
-  const Bytes p4 = {0x80, 0x04, 0x95, 0x12, 0, 0, 0, 0, 0, 0, 0, '}', 0x94, 0x8c, 0x01, 't', 0x94,
-                    0x8c, 0x01, 'x', 0x94, 'M', ',', 0x01, 0x86, 0x94, 's', '.'};
+  const Bytes p4 = {0x80, 0x04, 0x95, 0x12, 0,    0,   0,    0,   0,   0,    0,    '}',  0x94, 0x8c,
+                    0x01, 't',  0x94, 0x8c, 0x01, 'x', 0x94, 'M', ',', 0x01, 0x86, 0x94, 's',  '.'};
   const PyRef q = unpickle(p4, "p4");
   EXPECT_EQ(q->get("t")->items[0]->s, "x");
   EXPECT_EQ(q->get("t")->items[1]->i, 300);

@@ -8,7 +8,9 @@
 namespace covar::data {
 namespace {
 
-double cubic(double s, int d) { return d == 0 ? 0.3 - 0.5 * s + 0.2 * s * s - 0.01 * s * s * s : 2.0 + 0.7 * s * s * s; }
+double cubic(double s, int d) {
+  return d == 0 ? 0.3 - 0.5 * s + 0.2 * s * s - 0.01 * s * s * s : 2.0 + 0.7 * s * s * s;
+}
 
 // Acceptance: exact on cubic data (for any smoothing weight: cubics are the penalty's null space).
 TEST(Spline, ExactOnCubicData) {
@@ -24,7 +26,8 @@ TEST(Spline, ExactOnCubicData) {
     ASSERT_EQ(z.size(), static_cast<size_t>(((n - 1) * factor + 1) * 2));
     for (int t = 0; t <= (n - 1) * factor; ++t)
       for (int d = 0; d < 2; ++d)
-        ASSERT_NEAR(z[t * 2 + d], cubic(static_cast<double>(t) / factor, d), 1e-12 * scale * 1e3) << "lambda " << lambda << " t " << t;
+        ASSERT_NEAR(z[t * 2 + d], cubic(static_cast<double>(t) / factor, d), 1e-12 * scale * 1e3)
+            << "lambda " << lambda << " t " << t;
   }
 }
 
@@ -43,7 +46,7 @@ TEST(Spline, ReusedFactorisationEqualsFresh) {
   EXPECT_EQ(reused.symbolic_analyses(), 1);
   SmoothingSpline fresh(0.05);
   const std::vector<double> b = fresh.resample(y2.data(), n, 3, factor);
-  EXPECT_EQ(a, b);  // bitwise
+  EXPECT_EQ(a, b);                               // bitwise
   reused.resample(y2.data(), n + 1, 3, factor);  // another size: one more analysis
   EXPECT_EQ(reused.symbolic_analyses(), 2);
 }
@@ -53,11 +56,13 @@ TEST(Spline, SmallWeightInterpolatesLargeWeightSmooths) {
   std::vector<double> y(n);
   for (int i = 0; i < n; ++i) y[i] = (i % 2 ? 1.0 : -1.0) + 0.1 * i;
   SmoothingSpline tight(1e-9), loose(10.0);
-  const auto zt = tight.resample(y.data(), n, 1, factor), zl = loose.resample(y.data(), n, 1, factor);
+  const auto zt = tight.resample(y.data(), n, 1, factor),
+             zl = loose.resample(y.data(), n, 1, factor);
   for (int i = 0; i < n; ++i) EXPECT_NEAR(zt[i * factor], y[i], 1e-3);
   auto rough = [](const std::vector<double>& z) {
     double s = 0;
-    for (size_t k = 0; k + 4 < z.size(); ++k) s += std::pow(z[k] - 4 * z[k + 1] + 6 * z[k + 2] - 4 * z[k + 3] + z[k + 4], 2);
+    for (size_t k = 0; k + 4 < z.size(); ++k)
+      s += std::pow(z[k] - 4 * z[k + 1] + 6 * z[k + 2] - 4 * z[k + 3] + z[k + 4], 2);
     return s;
   };
   EXPECT_LT(rough(zl), 0.01 * rough(zt));
@@ -99,7 +104,8 @@ TEST(Rollout, EvalEpisodesUseHeldOutInstructionsAndFreshScenes) {
   for (const EvalEpisode& e : eval) {
     EXPECT_EQ(e.instruction, e.task->eval_instructions[0]);
     EXPECT_FALSE(Sim::success(*e.task, e.init));
-    for (int k = 0; k < 4; ++k) EXPECT_NE(e.init.to_vector(), sim.reset(*e.task, 3, k, 0).to_vector());
+    for (int k = 0; k < 4; ++k)
+      EXPECT_NE(e.init.to_vector(), sim.reset(*e.task, 3, k, 0).to_vector());
     EXPECT_TRUE(run_expert(sim, *e.task, e.init).success);
   }
   const std::vector<float> obs = observation(sim, eval[0].init, 64, 64, 32, 32);
