@@ -35,11 +35,11 @@ struct Run {
   uint64_t step = 0;
   double publish_s = 0;
   // One step; returns seconds from start to the shard being complete here.
-  double step_once(std::vector<float>* params, uint64_t version) {
+  double step_once(std::vector<float>* params, uint64_t version, bool params_only = false) {
     auto t0 = Clock::now();
     // Assignment first: the worker then drains parameter chunks while they arrive.
-    c.begin_step(++step);
-    uint32_t sh = 0;
+    c.begin_step(++step, params_only ? 1 : 0);
+    uint32_t sh = params_only ? 1 : 0;  // comm_peer bench: shard 1 answers with one float
     if (!c.assign(worker, 0, version, std::span<const uint32_t>(&sh, 1))) std::exit(3);
     if (params) c.publish_parameters(version, *params);
     publish_s = std::chrono::duration<double>(Clock::now() - t0).count();
@@ -60,7 +60,7 @@ void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const 
   cfg.join_token = "bench";
   cfg.chunk_bytes = chunk_bytes;
   cfg.dds_config = xml;
-  CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
+  CoordinatorLink c(cfg, CoordinatorOptions{P, 2, ""});
   covar::testing::Children kids;
   auto* w = kids.spawn(COMM_PEER_EXE, {"worker", cfg.run_id, cfg.join_token, "bench=1",
                                        "chunk_bytes=" + std::to_string(chunk_bytes), "dds=" + xml});
@@ -73,7 +73,8 @@ void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const 
   r.step_once(&params, ++version);
   std::vector<double> one_way, round;
   for (int i = 0; i < reps; ++i) one_way.push_back(r.step_once(nullptr, version));
-  std::vector<double> pub;
+  std::vector<double> pub, params_way;
+  for (int i = 0; i < reps; ++i) params_way.push_back(r.step_once(&params, ++version, true));
   for (int i = 0; i < reps; ++i) {
     round.push_back(r.step_once(&params, ++version));
     pub.push_back(r.publish_s);
@@ -83,6 +84,8 @@ void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const 
     std::printf("%s: %.1f MB, chunks %zu KiB, %d reps\n", label, mb, chunk_bytes >> 10, reps);
     std::printf("  gradient one-way  median %.1f ms  -> %.0f MB/s\n", median(one_way) * 1e3,
                 mb / median(one_way));
+    std::printf("  params one-way    median %.1f ms  -> %.0f MB/s\n", median(params_way) * 1e3,
+                mb / median(params_way));
     std::printf("  params+grad round median %.1f ms  -> %.0f MB/s (2 x %.1f MB moved)\n",
                 median(round) * 1e3, 2 * mb / median(round), mb);
     std::printf("  of which publish_parameters returned after median %.1f ms\n", median(pub) * 1e3);

@@ -114,7 +114,8 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
         std::span<float> g(grad.data(), n);
         for (uint32_t sh : a.shards) {
           if (opt("bench", 0)) {  // transfer benchmark: the parameters go back untouched
-            w.send_gradient(a.step, sh, a.param_version, p, loss_for(sh));
+            // shard 1: only the first float (measures the parameter direction alone)
+            w.send_gradient(a.step, sh, a.param_version, sh == 1 ? p.first(1) : p, loss_for(sh));
             continue;
           }
           fill_grad(p, sh, grad);
