@@ -1,6 +1,6 @@
 // Transfer benchmark of the chunked protocol between two processes (not a test):
 //
-//   comm_bench [MB=64] [reps=7] [chunk_bytes=1048576] [dds.xml]
+//   comm_bench [MB=64] [reps=7] [chunk_bytes=1048576] [dds.xml] [tune_malloc=1]
 //
 // Starts `comm_peer worker ... bench=1` (which returns the parameters it receives as the
 // gradient of its shard, untouched) and measures, median over reps:
@@ -53,17 +53,20 @@ struct Run {
   }
 };
 
-void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const std::string& xml) {
+void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const std::string& xml,
+           bool tune) {
   const size_t P = bytes / 4;
   CommConfig cfg;
   cfg.run_id = "bench-" + std::to_string(getpid()) + "-" + std::to_string(bytes);
   cfg.join_token = "bench";
   cfg.chunk_bytes = chunk_bytes;
   cfg.dds_config = xml;
+  cfg.tune_malloc = tune;
   CoordinatorLink c(cfg, CoordinatorOptions{P, 2, ""});
   covar::testing::Children kids;
   auto* w = kids.spawn(COMM_PEER_EXE, {"worker", cfg.run_id, cfg.join_token, "bench=1",
-                                       "chunk_bytes=" + std::to_string(chunk_bytes), "dds=" + xml});
+                                       "chunk_bytes=" + std::to_string(chunk_bytes), "dds=" + xml,
+                                       std::string("tune_malloc=") + (tune ? "1" : "0")});
   auto ws = c.wait_for_workers(1, Millis(20000));
   if (ws.empty()) std::exit(2);
   Run r{c, ws[0].worker_id};
@@ -105,6 +108,7 @@ int main(int argc, char** argv) {
   int reps = argc > 2 ? std::atoi(argv[2]) : 7;
   size_t chunk = argc > 3 ? std::strtoul(argv[3], nullptr, 10) : (1u << 20);
   std::string xml = argc > 4 ? argv[4] : "";
-  bench(mb << 20, reps, chunk, "bulk", xml);
-  bench(1024, 201, chunk, "latency", xml);
+  bool tune = argc > 5 ? std::atoi(argv[5]) != 0 : true;
+  bench(mb << 20, reps, chunk, "bulk", xml, tune);
+  bench(1024, 201, chunk, "latency", xml, tune);
 }

@@ -10,7 +10,7 @@
 //                was dropped
 // Options: lease_ms=N chunk_bytes=N domain=N inject=1 (worker: also sends bad chunks) params=N
 //          shards=N bench=1 (worker: returns the parameters as the gradient, for comm_bench)
-//          dds=FILE (DDS XML)
+//          dds=FILE (DDS XML) tune_malloc=0
 // Exit codes: 0 ok, 2 usage, 3 refused, 4 coordinator gone, 5 timeout, 6 wrong data/counters.
 #include <cstdio>
 #include <cstdlib>
@@ -197,6 +197,7 @@ int main(int argc, char** argv) {
   cfg.chunk_bytes = static_cast<size_t>(opt("chunk_bytes", 1 << 20));
   cfg.domain_id = static_cast<int>(opt("domain", -1));
   if (opts.count("dds")) cfg.dds_config = opts["dds"];
+  cfg.tune_malloc = opt("tune_malloc", 1) != 0;
   try {
     if (mode == "coordinator") return run_coordinator(cfg);
     if (mode == "join" || mode == "worker" || mode == "hang") return run_worker(mode, cfg);
