@@ -77,8 +77,8 @@ std::string resolve_dds_xml(const CommConfig& c) {
     ss << in.rdbuf();
     xml = ss.str();
   }
-  // Cyclone applies a <Domain> element only to a matching domain id and silently falls back to
-  // its defaults (every interface, multicast) otherwise: insist that ours is covered.
+  // Cyclone applies a <Domain> element only to a matching domain id; for ours it would fall back
+  // to defaults (every interface, multicast). Not tried, on purpose: insist that ours is covered.
   const std::string where = c.dds_config.empty() ? "built-in loopback.xml" : c.dds_config;
   const uint32_t domain =
       c.domain_id >= 0 ? static_cast<uint32_t>(c.domain_id) : domain_for_run(c.run_id);
