@@ -31,6 +31,27 @@ void send_param_chunk(CoordinatorLink& c, const ParamChunkFields& f) {
       detail::checksum(f.payload.data(), f.payload.size()) ^ (f.corrupt_checksum ? 1u : 0u));
 }
 
+void send_assignment(CoordinatorLink& c, const std::string& run_id, uint32_t worker_id,
+                     uint64_t step, uint64_t param_version, const std::vector<uint32_t>& shards) {
+  covar_wire_Assignment a{};
+  a.worker_id = worker_id;
+  dds::set_str(a.run_id, run_id);
+  a.step = step;
+  a.param_version = param_version;
+  a.shards._buffer = const_cast<uint32_t*>(shards.data());
+  a.shards._length = a.shards._maximum = static_cast<uint32_t>(shards.size());
+  a.shards._release = false;
+  c.impl().assign_w.write(a);
+}
+
+void send_control(CoordinatorLink& c, const std::string& run_id, uint64_t seq, ControlKind kind) {
+  covar_wire_Control m{};
+  dds::set_str(m.run_id, run_id);
+  m.seq = seq;
+  m.kind = static_cast<covar_wire_ControlKind>(kind);
+  c.impl().control_w.write(m);
+}
+
 void send_join(WorkerLink& w, const std::string& run_id, const std::string& token,
                uint32_t protocol_version, uint64_t nonce) {
   covar_wire_Join j{};

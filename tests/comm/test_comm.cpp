@@ -617,3 +617,47 @@ TEST_F(Comm, WorkerExitsWhenCoordinatorIsKilled) {
   EXPECT_EQ(Children::wait(coord, kWait), 128 + SIGKILL);
   EXPECT_EQ(Children::wait(w, kWait), 4);  // 4: coordinator gone
 }
+
+TEST_F(Comm, WorkerDropsBadAssignmentsAndControls) {
+  std::string run = run_name("wctl");
+  CommConfig cfg = config(run);
+  CoordinatorLink c(cfg, CoordinatorOptions{100, 2, ""});
+  WorkerLink w(cfg, WorkerOptions{});
+  std::thread t([&] { w.join(kWait); });
+  auto ws = c.wait_for_workers(1, kWait);
+  t.join();
+  ASSERT_EQ(ws.size(), 1u);
+  const uint32_t id = ws[0].worker_id;
+  c.begin_step(5);
+  std::vector<uint32_t> sh{0};
+  ASSERT_TRUE(c.assign(id, 0, 5, sh));
+  inject::send_assignment(c, "other-run", id, 6, 6, {1});  // foreign_run
+  inject::send_assignment(c, run, id + 1, 6, 6, {1});      // another worker's: skipped silently
+  inject::send_assignment(c, run, id, 4, 4, {1});          // stale (step 4 < 5)
+  inject::send_control(c, "other-run", 100, ControlKind::stop);  // foreign_run
+  c.send_control(ControlKind::checkpoint, 5, "ckpt");            // seq 1
+  inject::send_control(c, run, 1, ControlKind::stop);            // duplicate seq
+  // Exactly one good control and one good assignment come out (the two topics are not ordered
+  // with respect to each other).
+  int controls = 0, assignments = 0;
+  for (int i = 0; i < 2; ++i) {
+    WorkerEvent e = w.next(kWait);
+    if (e.kind == WorkerEvent::Kind::control) {
+      ++controls;
+      EXPECT_EQ(e.control.kind, ControlKind::checkpoint);
+      EXPECT_EQ(e.control.reason, "ckpt");
+    } else if (e.kind == WorkerEvent::Kind::assignment) {
+      ++assignments;
+      EXPECT_EQ(e.assignment.step, 5u);
+      EXPECT_EQ(e.assignment.shards, sh);
+    }
+  }
+  EXPECT_EQ(controls, 1);
+  EXPECT_EQ(assignments, 1);
+  EXPECT_EQ(w.next(Millis(300)).kind, WorkerEvent::Kind::none);
+  const Counters& k = w.counters();
+  EXPECT_EQ(k.foreign_run, 2u);
+  EXPECT_EQ(k.stale, 1u);
+  EXPECT_EQ(k.duplicate, 1u);
+  EXPECT_EQ(k.unknown_sender, 0u);
+}
