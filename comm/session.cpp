@@ -1,6 +1,12 @@
 #include "comm/session.h"
 
+// Inlined, so it is compiled with covar's -march flags (AVX2/AVX-512) rather than the
+// distribution library's baseline build; the hash value is the same either way.
+#define XXH_INLINE_ALL
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wuninitialized"  // GCC 12 false positive in its AVX-512 headers
 #include <xxhash.h>
+#pragma GCC diagnostic pop
 
 #include "core/error.h"
 #include "core/log.h"
