@@ -47,8 +47,8 @@ void add_data_command(CLI::App& app) {
   gen->callback([g] {
     g->opt.height = g->opt.width = g->resolution;
     g->opt.sim.joints = g->joints;
-    if (g->joints < 2 || g->joints > 8)
-      fail("data generate: --joints must be in [2, 8], got {}", g->joints);
+    if (g->joints < 3 || g->joints > 8)
+      fail("data generate: --joints must be in [3, 8], got {}", g->joints);
     const bool tty = ::isatty(2);
     int last_task = -1;
     const auto report =

@@ -1,13 +1,59 @@
+// covar train CONFIG [--workers N] [--threads T] [--run-dir DIR] [--resume [PATH]]
+//             [--stop-at-step N] [key=value ...]
+// covar worker --join RUN_DIR_OR_ID [--threads T]
+#include <unistd.h>
+
+#include <climits>
+
 #include "apps/commands.h"
+#include "trainer/trainer.h"
+#include "worker/worker.h"
 
 namespace covar::cli {
 
+namespace {
+std::string self_exe() {
+  char buf[PATH_MAX];
+  const ssize_t n = ::readlink("/proc/self/exe", buf, sizeof buf - 1);
+  return n > 0 ? std::string(buf, size_t(n)) : std::string("covar");
+}
+}  // namespace
+
 void add_train_command(CLI::App& app) {
-  add_pending(app, "train", "Train a config: coordinator plus N local workers", "6/7");
+  auto* cmd = app.add_subcommand("train", "Train a config: coordinator plus N local workers");
+  auto o = std::make_shared<TrainOptions>();
+  auto resume = std::make_shared<std::string>();
+  cmd->add_option("config", o->config, "Run config (TOML)")->required();
+  cmd->add_option("overrides", o->overrides, "key=value overrides (e.g. train.global_batch=16)");
+  cmd->add_option("--workers", o->workers, "Local worker processes (0 = compute in this process)")
+      ->capture_default_str();
+  cmd->add_option("--threads", o->threads, "Threads per worker")->capture_default_str();
+  cmd->add_option("--run-dir", o->run_dir, "Run directory (default runs/<name>)");
+  auto* r = cmd->add_option("--resume", *resume, "Resume from the latest valid checkpoint, or from PATH")
+                ->expected(0, 1);
+  cmd->add_option("--stop-at-step", o->stop_at_step, "Stop (checkpointed) once N steps are done");
+  cmd->add_flag("--no-eval", o->skip_eval, "Skip sampling and evaluation hooks");
+  cmd->callback([o, resume, r] {
+    o->resume = r->count() > 0;
+    o->resume_path = *resume;
+    o->self_exe = self_exe();
+    const int code = train(*o);
+    if (code != 0) std::exit(code);
+  });
 }
 
 void add_worker_command(CLI::App& app) {
-  add_pending(app, "worker", "Join a running training run as a worker", "6");
+  auto* cmd = app.add_subcommand("worker", "Join a running training run as a worker");
+  auto o = std::make_shared<WorkerProcessOptions>();
+  cmd->add_option("--join", o->join, "The run directory (holds join.json) or the join.json file")->required();
+  cmd->add_option("--threads", o->threads, "Compute threads")->capture_default_str();
+  cmd->add_option("--worker-id", o->worker_id, "Preferred worker id");
+  cmd->add_option("--dds-config", o->dds_config, "Cyclone DDS XML for multi-host use (default: loopback)");
+  cmd->add_option("--join-timeout", o->join_timeout_s, "Seconds to wait for the coordinator")->capture_default_str();
+  cmd->callback([o] {
+    const int code = run_worker(*o);
+    if (code != 0) std::exit(code);
+  });
 }
 
 }  // namespace covar::cli

@@ -7,11 +7,13 @@ namespace covar {
 
 void read_config(const ConfigNode& n, DataConfig& c) {
   n.read("path", c.path);
-  n.read_in_range("episodes", c.episodes, 1, 1000000);
-  n.read("seed", c.seed);
-  n.read("tasks", c.tasks);
-  n.read_in_range("frame_stride", c.frame_stride, 1, 1000);
-  n.read_in_range("val_fraction", c.val_fraction, 0.0, 0.9);
+  const ConfigNode g = n.child("generate");
+  g.read_in_range("episodes", c.episodes, 1, 1000000);
+  g.read("seed", c.seed);
+  g.read("tasks", c.tasks);
+  g.read_in_range("resolution", c.resolution, 8, 1024);
+  g.check_unknown();
+  n.allow("clip");  // data/clip.h reads it (worker/job.cpp)
   n.check_unknown();
 }
 
@@ -20,9 +22,6 @@ void read_config(const ConfigNode& n, TrainConfig& c) {
   n.read_in_range("shards", c.shards, 1, 4096);
   n.read_in_range("min_workers", c.min_workers, 0, 1024);
   n.read_in_range("log_every", c.log_every, 1, 1 << 30);
-  n.read_in_range("checkpoint_every", c.checkpoint_every, 0, 1 << 30);
-  n.read_in_range("keep_last", c.keep_last, 1, 1 << 20);
-  n.read_in_range("keep_every", c.keep_every, 0, 1 << 30);
   n.read_in_range("eval_every", c.eval_every, 0, 1 << 30);
   n.read_in_range("eval_episodes", c.eval_episodes, 0, 100000);
   n.read_in_range("sample_every", c.sample_every, 0, 1 << 30);
@@ -60,6 +59,13 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
   read_config(root.child("data"), rc.data);
   read_config(root.child("train"), rc.train);
   read_config(root.child("ema"), rc.ema);
+  read_config(root.child("checkpoint"), rc.checkpoint);
+  read_config(root.child("init"), rc.init);
+  read_config(root.child("dds"), rc.dds);
+  {
+    const ConfigNode d = root.child("data");
+    read_clip_config(d, rc.model, rc.job.clip);  // validates [data.clip] strictly
+  }
   const std::vector<std::string> kinds = {"video_pretrain", "cotrain", "refine"};
   size_t order = 0;
   for (const ConfigNode& s : root.children("stages")) {
@@ -78,8 +84,8 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
     rc.stages.push_back(std::move(st));
   }
   if (rc.stages.empty() && require_stages) throw Error(fmt::format("{}: no [[stages]]: a run needs at least one", source));
-  root.allow("init");  // read by the trainer (init.from)
   root.check_unknown();
+  rc.job = read_job_config(rc.resolved, source);
   return rc;
 }
 

@@ -18,20 +18,25 @@
 
 #include "model/covar.h"
 #include "model/flow.h"
+#include "checkpoints/checkpoint.h"
+#include "checkpoints/init_from.h"
 #include "model/refine.h"
+#include "worker/job.h"
 #include "optim/adamw.h"
 #include "optim/ema.h"
 #include "optim/schedule.h"
 
 namespace covar {
 
+// [data]: path = a dataset (generated dir, LIBERO .hdf5 dir, CALVIN split); "" = the embedded
+// simulator's demos, generated into RUN/data on first use from [data.generate]. [data.clip] is
+// data/clip.h's ClipConfig (its shape follows [model]).
 struct DataConfig {
-  std::string path;          // dataset directory; "" = generate the simulator's into the run dir
-  int episodes = 40;         // per task group when generating
-  uint64_t seed = 1;         // simulator seed when generating
-  std::vector<std::string> tasks;  // task groups to generate; empty = all
-  int frame_stride = 2;      // clip frames are `stride` simulator frames apart
-  double val_fraction = 0.1; // episodes held out for validation and evaluation
+  std::string path;
+  int episodes = 10;               // [data.generate] per task
+  uint64_t seed = 1;
+  std::vector<std::string> tasks;  // tasks or task groups; empty = all
+  int resolution = 64;             // rendered resolution of the generated demos
 };
 void read_config(const ConfigNode& n, DataConfig& c);
 
@@ -40,9 +45,6 @@ struct TrainConfig {
   int shards = 4;           // micro-shards per step (fixed by config, never by the worker count)
   int min_workers = 1;      // the coordinator waits for this many before step 0
   int log_every = 1;
-  int checkpoint_every = 50;   // and at the end of every stage
-  int keep_last = 3;
-  int keep_every = 0;
   int eval_every = 0;          // 0 = at the end only
   int eval_episodes = 4;       // per task group
   int sample_every = 0;        // 0 = at the end of each generative stage
@@ -70,7 +72,11 @@ struct RunConfig {
   DataConfig data;
   TrainConfig train;
   EmaConfig ema;
+  CheckpointConfig checkpoint;
+  InitFromConfig init;
+  comm::CommConfig dds;  // [dds]: DDS XML, lease, chunk size (run id and token are the trainer's)
   std::vector<StageConfig> stages;
+  JobConfig job;  // what workers need, read from the same table
   toml::table resolved;  // the merged table, written to runs/NAME/config.toml
 
   int64_t total_steps() const;

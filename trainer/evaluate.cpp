@@ -1,0 +1,361 @@
+#include "trainer/evaluate.h"
+
+#include <fmt/format.h>
+#include <spdlog/spdlog.h>
+
+#include <cmath>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
+
+#include "checkpoints/checkpoint.h"
+#include "checkpoints/init_from.h"
+#include "core/error.h"
+#include "core/rng.h"
+#include "data/preview.h"
+#include "data/rollout.h"
+#include "model/layers.h"
+
+namespace covar {
+namespace fs = std::filesystem;
+
+nlohmann::json EvalResult::to_json() const {
+  nlohmann::json j = {{"step", step}, {"stage", stage}, {"video_clips", video_clips},
+                      {"psnr", psnr}, {"ssim", ssim}, {"action_mse", action_mse}, {"action_l1", action_l1},
+                      {"action_mse_raw", action_mse_raw}, {"action_l1_raw", action_l1_raw}};
+  auto table = [](const std::map<std::string, SuccessCount>& m) {
+    nlohmann::json t = nlohmann::json::object();
+    int s = 0, n = 0;
+    for (const auto& [g, c] : m) {
+      t[g] = {{"successes", c.successes}, {"trials", c.trials}, {"rate", c.rate()}};
+      s += c.successes, n += c.trials;
+    }
+    t["all"] = {{"successes", s}, {"trials", n}, {"rate", n ? double(s) / n : 0.0}};
+    return t;
+  };
+  j["success"] = table(success);
+  if (!success_refined.empty()) j["success_refined"] = table(success_refined);
+  return j;
+}
+
+std::string EvalResult::markdown() const {
+  std::string s = fmt::format("## Evaluation at step {} ({})\n\n", step, stage);
+  s += "| task group | success |" + std::string(success_refined.empty() ? "" : " with refinement |") + "\n";
+  s += "|---|---|" + std::string(success_refined.empty() ? "" : "---|") + "\n";
+  int a = 0, n = 0, ar = 0, nr = 0;
+  for (const auto& [g, c] : success) {
+    s += fmt::format("| {} | {:.2f} ({}/{}) |", g, c.rate(), c.successes, c.trials);
+    a += c.successes, n += c.trials;
+    if (!success_refined.empty()) {
+      const SuccessCount& r = success_refined.at(g);
+      s += fmt::format(" {:.2f} ({}/{}) |", r.rate(), r.successes, r.trials);
+      ar += r.successes, nr += r.trials;
+    }
+    s += "\n";
+  }
+  s += fmt::format("| **all** | **{:.2f}** ({}/{}) |", n ? double(a) / n : 0.0, a, n);
+  if (!success_refined.empty()) s += fmt::format(" **{:.2f}** ({}/{}) |", nr ? double(ar) / nr : 0.0, ar, nr);
+  s += "\n\n";
+  s += fmt::format("| video PSNR | video SSIM | action MSE | action L1 | action MSE (raw) | action L1 (raw) |\n"
+                   "|---|---|---|---|---|---|\n| {:.2f} dB | {:.3f} | {:.4f} | {:.4f} | {:.5f} | {:.4f} |\n"
+                   "\n({} validation clips; success over fresh scenes with held-out instructions)\n",
+                   psnr, ssim, action_mse, action_l1, action_mse_raw, action_l1_raw, video_clips);
+  return s;
+}
+
+namespace {
+
+// (F, 3, H, W) in [-1, 1] -> one frame as an 8-bit RGB image.
+cv::Mat frame_image(const std::vector<float>& video, int f, int H, int W) {
+  cv::Mat img(H, W, CV_8UC3);
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x)
+      for (int c = 0; c < 3; ++c) {
+        const float v = video[((size_t(f) * 3 + c) * H + y) * W + x];
+        img.at<cv::Vec3b>(y, x)[c] = cv::saturate_cast<uint8_t>((v + 1.0f) * 127.5f);
+      }
+  return img;
+}
+
+// SSIM (Wang et al. 2004) on [0, 1] images with an 11×11 Gaussian window, σ = 1.5.
+double ssim_channel(const cv::Mat& a, const cv::Mat& b) {
+  const double C1 = 0.01 * 0.01, C2 = 0.03 * 0.03;
+  cv::Mat mu_a, mu_b, aa, bb, ab;
+  cv::GaussianBlur(a, mu_a, cv::Size(11, 11), 1.5);
+  cv::GaussianBlur(b, mu_b, cv::Size(11, 11), 1.5);
+  cv::GaussianBlur(a.mul(a), aa, cv::Size(11, 11), 1.5);
+  cv::GaussianBlur(b.mul(b), bb, cv::Size(11, 11), 1.5);
+  cv::GaussianBlur(a.mul(b), ab, cv::Size(11, 11), 1.5);
+  const cv::Mat va = aa - mu_a.mul(mu_a), vb = bb - mu_b.mul(mu_b), cov = ab - mu_a.mul(mu_b);
+  const cv::Mat num = (2 * mu_a.mul(mu_b) + C1).mul(2 * cov + C2);
+  const cv::Mat den = (mu_a.mul(mu_a) + mu_b.mul(mu_b) + C1).mul(va + vb + C2);
+  cv::Mat q;
+  cv::divide(num, den, q);
+  return cv::mean(q)[0];
+}
+
+// Frames 1..F-1 of two clips: PSNR (dB, data range 1) and mean SSIM over frames and channels.
+std::pair<double, double> video_metrics(const std::vector<float>& gen, const std::vector<float>& gt, int F, int H, int W) {
+  double se = 0, ssim = 0;
+  int64_t n = 0;
+  for (int f = 1; f < F; ++f)
+    for (int c = 0; c < 3; ++c) {
+      cv::Mat a(H, W, CV_64F), b(H, W, CV_64F);
+      for (int y = 0; y < H; ++y)
+        for (int x = 0; x < W; ++x) {
+          const size_t i = ((size_t(f) * 3 + c) * H + y) * W + x;
+          a.at<double>(y, x) = std::clamp((gen[i] + 1.0) / 2.0, 0.0, 1.0);
+          b.at<double>(y, x) = (gt[i] + 1.0) / 2.0;
+          se += (a.at<double>(y, x) - b.at<double>(y, x)) * (a.at<double>(y, x) - b.at<double>(y, x));
+          ++n;
+        }
+      ssim += ssim_channel(a, b);
+    }
+  const double mse = se / double(n);
+  return {10.0 * std::log10(1.0 / std::max(mse, 1e-12)), ssim / double((F - 1) * 3)};
+}
+
+struct Generated {
+  std::vector<float> video;    // (F, 3, H, W)
+  std::vector<float> actions;  // (T, L) normalised
+};
+
+// One batch of sampling requests from observations, states and instructions.
+std::vector<Generated> generate(JobRunner& runner, CovarModel<float>& model,
+                                const std::vector<std::vector<float>>& first_frames,  // (3, H, W)
+                                const std::vector<std::vector<float>>& a0,            // (L) normalised
+                                const std::vector<std::string>& texts, uint64_t seed) {
+  const ModelConfig& m = runner.config().model;
+  const int Lt = m.text.tokens;
+  std::vector<std::vector<float>> tok;
+  std::vector<std::vector<int32_t>> ids;
+  std::vector<std::vector<uint8_t>> masks;
+  std::vector<SampleRequest> reqs;
+  for (size_t i = 0; i < first_frames.size(); ++i) {
+    tok.emplace_back(size_t(m.tokens_per_frame()) * m.patch_dim());
+    patchify(PatchGrid{1, 1, m.channels, m.height, m.width, m.patch}, first_frames[i].data(), tok.back().data());
+    ids.emplace_back(Lt);
+    masks.emplace_back(Lt);
+    runner.encode(texts[i], ids.back().data(), masks.back().data());
+  }
+  for (size_t i = 0; i < first_frames.size(); ++i)
+    reqs.push_back({tok[i].data(), a0[i].data(), ids[i].data(), masks[i].data(), nullptr,
+                    CounterRng(seed, RngStream::kSampler, 9, 0, i).draw(0)});
+  const auto res = flow_sample(model, runner.config().flow, runner.config().sample, reqs);
+  std::vector<Generated> out;
+  for (const auto& r : res) {
+    Generated g;
+    g.video.resize(size_t(m.frames) * m.channels * m.height * m.width);
+    unpatchify(PatchGrid{1, m.frames, m.channels, m.height, m.width, m.patch}, r.video.data(), g.video.data());
+    g.actions = r.actions;
+    out.push_back(std::move(g));
+  }
+  return out;
+}
+
+std::vector<float> refine_actions(JobRunner& runner, RefineModel<float>& refine, const std::vector<float>& first_frame,
+                                  const std::vector<float>& coarse, const std::string& text) {
+  const ModelConfig& m = runner.config().model;
+  std::vector<float> tok(size_t(m.tokens_per_frame()) * m.patch_dim());
+  patchify(PatchGrid{1, 1, m.channels, m.height, m.width, m.patch}, first_frame.data(), tok.data());
+  std::vector<int32_t> ids(m.text.tokens);
+  std::vector<uint8_t> mask(m.text.tokens);
+  runner.encode(text, ids.data(), mask.data());
+  refine.forward(1, coarse.data(), tok.data(), ids.data(), mask.data());
+  return std::vector<float>(refine.refined().begin(), refine.refined().end());
+}
+
+}  // namespace
+
+EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<float>* refine, const EvalSettings& st) {
+  const ModelConfig& m = runner.config().model;
+  const data::Dataset& ds = runner.dataset();
+  const int T = m.action_steps, L = m.action_dim, F = m.frames, H = m.height, W = m.width;
+  EvalResult r;
+  // Video and action metrics on validation clips (episode start).
+  data::ClipSampler val(ds, runner.config().clip, data::Split::kVal);
+  const auto& veps = val.episodes().empty() ? runner.train_sampler().episodes() : val.episodes();
+  const data::ClipSampler& src = val.episodes().empty() ? runner.train_sampler() : val;
+  std::vector<data::Clip> clips;
+  for (int i = 0; i < std::min<int>(st.clips, int(veps.size())); ++i)
+    clips.push_back(src.clip_at(veps[size_t(int64_t(i) * veps.size() / std::min<int>(st.clips, int(veps.size())))], 0));
+  if (!clips.empty()) {
+    std::vector<std::vector<float>> ff, a0;
+    std::vector<std::string> texts;
+    for (const auto& c : clips) {
+      ff.emplace_back(c.video.begin(), c.video.begin() + size_t(3) * H * W);
+      a0.emplace_back(c.actions.begin(), c.actions.begin() + L);
+      texts.push_back(c.instruction);
+    }
+    const auto gen = generate(runner, model, ff, a0, texts, st.seed);
+    double psnr = 0, ssim = 0, mse = 0, l1 = 0, mse_raw = 0, l1_raw = 0;
+    const auto& norm = runner.train_sampler().normalizer();
+    for (size_t i = 0; i < clips.size(); ++i) {
+      const auto [p, s] = video_metrics(gen[i].video, clips[i].video, F, H, W);
+      psnr += p, ssim += s;
+      std::vector<float> raw(size_t(T) * L);
+      norm.denormalize(gen[i].actions.data(), raw.data(), T);
+      for (int t = 1; t < T; ++t)
+        for (int l = 0; l < L; ++l) {
+          const size_t k = size_t(t) * L + l;
+          const double e = gen[i].actions[k] - clips[i].actions[k], er = raw[k] - clips[i].raw_actions[k];
+          mse += e * e, l1 += std::abs(e), mse_raw += er * er, l1_raw += std::abs(er);
+        }
+    }
+    const double n = double(clips.size()), na = n * (T - 1) * L;
+    r.video_clips = int(clips.size());
+    r.psnr = psnr / n, r.ssim = ssim / n;
+    r.action_mse = mse / na, r.action_l1 = l1 / na, r.action_mse_raw = mse_raw / na, r.action_l1_raw = l1_raw / na;
+  }
+  // Rollout success on fresh scenes, by task group.
+  if (ds.sim_joints > 0 && st.episodes_per_task > 0) {
+    const data::Sim sim(data::SimConfig{ds.sim_joints});
+    std::vector<std::string> tasks;
+    for (const auto& t : data::all_tasks()) tasks.push_back(t.name);
+    if (!runner.config().clip.tasks.empty()) tasks = data::expand_tasks(runner.config().clip.tasks);
+    const auto eps = data::make_eval_episodes(sim, tasks, st.seed, st.episodes_per_task, true);
+    const int rh = ds.episodes.empty() ? H : ds.episodes[0].height, rw = ds.episodes.empty() ? W : ds.episodes[0].width;
+    std::vector<std::vector<float>> ff, a0;
+    std::vector<std::string> texts;
+    const auto& norm = runner.train_sampler().normalizer();
+    for (const auto& e : eps) {
+      ff.push_back(data::observation(sim, e.init, rh, rw, H, W));
+      std::vector<float> raw(L), nrm(L);
+      for (int j = 0; j < ds.sim_joints; ++j) raw[j] = float(e.init.q[j]);
+      raw[L - 1] = float(e.init.gripper);
+      norm.normalize(raw.data(), nrm.data(), 1);
+      a0.push_back(nrm);
+      texts.push_back(e.instruction);
+    }
+    const auto gen = generate(runner, model, ff, a0, texts, st.seed + 1);
+    data::SmoothingSpline* spline = nullptr;
+    const int stride = runner.config().clip.action_stride;
+    for (size_t i = 0; i < eps.size(); ++i) {
+      const std::string group = data::group_name(eps[i].task->group);
+      auto score = [&](const std::vector<float>& actions, std::map<std::string, SuccessCount>& table) {
+        std::vector<float> raw(size_t(T) * L);
+        norm.denormalize(actions.data(), raw.data(), T);
+        const auto res = data::rollout(sim, *eps[i].task, eps[i].init, raw.data(), T, stride, spline, stride * 4);
+        table[group].trials++;
+        table[group].successes += res.success ? 1 : 0;
+      };
+      score(gen[i].actions, r.success);
+      if (refine) score(refine_actions(runner, *refine, ff[i], gen[i].actions, texts[i]), r.success_refined);
+    }
+  }
+  return r;
+}
+
+void write_eval(const RunDir& dir, const EvalResult& r) {
+  const std::string base = fmt::format("step-{:08d}", r.step);
+  write_file_atomic(dir.eval() / (base + ".json"), r.to_json().dump(2) + "\n");
+  write_file_atomic(dir.eval() / (base + ".md"), r.markdown());
+  write_file_atomic(dir.eval() / "latest.json", r.to_json().dump(2) + "\n");
+  write_file_atomic(dir.eval() / "latest.md", r.markdown());
+}
+
+void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& model, int64_t step, int episodes) {
+  const ModelConfig& m = runner.config().model;
+  const data::Dataset& ds = runner.dataset();
+  const int F = m.frames, H = m.height, W = m.width, T = m.action_steps, L = m.action_dim;
+  data::ClipSampler val(ds, runner.config().clip, data::Split::kVal);
+  const data::ClipSampler& src = val.episodes().empty() ? runner.train_sampler() : val;
+  const int n = std::min<int>(episodes, int(src.episodes().size()));
+  std::vector<data::Clip> clips;
+  std::vector<std::vector<float>> ff, a0;
+  std::vector<std::string> texts;
+  for (int i = 0; i < n; ++i) {
+    clips.push_back(src.clip_at(src.episodes()[size_t(i)], 0));
+    ff.emplace_back(clips.back().video.begin(), clips.back().video.begin() + size_t(3) * H * W);
+    a0.emplace_back(clips.back().actions.begin(), clips.back().actions.begin() + L);
+    texts.push_back(clips.back().instruction);
+  }
+  if (clips.empty()) return;
+  const auto gen = generate(runner, model, ff, a0, texts, 7);
+  const auto& norm = runner.train_sampler().normalizer();
+  const int tile = std::max(96, H * 2);
+  for (int i = 0; i < n; ++i) {
+    std::vector<float> raw(size_t(T) * L);
+    norm.denormalize(gen[i].actions.data(), raw.data(), T);
+    const auto gen_path = data::action_path(raw.data(), T, L, ds.sim_joints, ds.stats, tile, tile);
+    const auto gt_path = data::action_path(clips[i].raw_actions.data(), T, L, ds.sim_joints, ds.stats, tile, tile);
+    // Row 0: ground truth frames; row 1: generated frames; both with both trajectories
+    // (generated blue, ground truth red; OpenCV images here are RGB).
+    cv::Mat sheet(2 * tile, F * tile, CV_8UC3, cv::Scalar(255, 255, 255));
+    std::vector<cv::Mat> video_frames;
+    for (int f = 0; f < F; ++f) {
+      for (int row = 0; row < 2; ++row) {
+        cv::Mat img = frame_image(row == 0 ? clips[i].video : gen[i].video, f, H, W), big;
+        cv::resize(img, big, cv::Size(tile, tile), 0, 0, cv::INTER_NEAREST);
+        const int cur = std::min(T - 1, int(int64_t(f) * (T - 1) / std::max(1, F - 1)));
+        data::draw_path(big, gt_path, cv::Scalar(220, 30, 30), cur);
+        data::draw_path(big, gen_path, cv::Scalar(30, 60, 230), cur);
+        big.copyTo(sheet(cv::Rect(f * tile, row * tile, tile, tile)));
+        if (row == 1) video_frames.push_back(big);
+      }
+    }
+    const std::string base = (dir.samples() / fmt::format("step-{:08d}-{}", step, i)).string();
+    cv::Mat bgr;
+    cv::cvtColor(sheet, bgr, cv::COLOR_RGB2BGR);
+    cv::imwrite(base + ".png", bgr);
+    cv::VideoWriter vw(base + ".mp4", cv::VideoWriter::fourcc('m', 'p', '4', 'v'), 4.0, cv::Size(tile, tile));
+    if (vw.isOpened())
+      for (auto& fr : video_frames) {
+        cv::cvtColor(fr, bgr, cv::COLOR_RGB2BGR);
+        vw.write(bgr);
+      }
+    write_file_atomic(base + ".txt", clips[i].instruction + "\n");
+  }
+}
+
+CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, JobRunner& runner) {
+  CovarModel<float>& model = runner.model(StageKind::kCotrain);
+  const fs::path src = fs::exists(dir.stages() / "cotrain") ? resolve_checkpoint(dir.stages() / "cotrain")
+                                                             : fs::path(rc.init.from);
+  if (src.empty()) fail("{}: no co-trained weights (stages/cotrain) and no init.from", dir.root.string());
+  InitFromConfig ic;
+  ic.from = src.string();
+  init_from(ic, model.arena());
+  return model;
+}
+
+namespace {
+void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>& model,
+                    RefineModel<float>* refine, int64_t step, const std::string& stage) {
+  EvalSettings es;
+  es.clips = rc.train.sample_episodes > 0 ? std::max(2, rc.train.sample_episodes) : 2;
+  es.episodes_per_task = rc.train.eval_episodes;
+  es.seed = rc.seed;
+  EvalResult r = evaluate(runner, model, refine, es);
+  r.step = step;
+  r.stage = stage;
+  write_eval(dir, r);
+  std::fprintf(stderr, "\n%s\n", r.markdown().c_str());
+}
+}  // namespace
+
+void EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
+                                RefineModel<float>* refine, const std::vector<float>&, int64_t step,
+                                const std::string& stage) {
+  if (model) {
+    CovarModel<float>& eval_model = runner.model(StageKind::kCotrain);
+    std::copy(model->arena().params().begin(), model->arena().params().end(), eval_model.arena().params().begin());
+    eval_and_write(rc, dir, runner, eval_model, nullptr, step, stage);
+  } else if (refine) {
+    eval_and_write(rc, dir, runner, load_cotrain_weights(rc, dir, runner), refine, step, stage);
+  }
+}
+
+void EvalHooks::after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
+                            RefineModel<float>* refine, const std::vector<float>& coarse, int64_t step,
+                            const std::string& stage) {
+  if (stage == "video_pretrain") return;
+  if (model && rc.train.sample_episodes > 0) {
+    CovarModel<float>& eval_model = runner.model(StageKind::kCotrain);
+    std::copy(model->arena().params().begin(), model->arena().params().end(), eval_model.arena().params().begin());
+    write_samples(dir, runner, eval_model, step, rc.train.sample_episodes);
+  }
+  during_training(rc, dir, runner, model, refine, coarse, step, stage);
+}
+
+}  // namespace covar

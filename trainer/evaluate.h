@@ -1,0 +1,70 @@
+// Evaluation and samples (DESIGN §7, the paper's tables):
+//  - video: PSNR and SSIM of generated frames 1..F-1 against ground truth on validation clips;
+//  - actions: MSE and L1 of generated actions (rows 1..T-1) on the same clips, normalised and raw;
+//  - success: fresh simulator scenes per task group with held-out instructions; the generated
+//    actions (raw, brought to the control rate by the smoothing spline) are executed and scored
+//    by the task's predicate, with and without the refinement model.
+// Results go to RUN/eval/step-XXXXXXXX.json and .md (and eval/latest.*); samples — generated
+// frames beside ground truth with the action trajectory drawn over them, generated blue, ground
+// truth red — to RUN/samples/step-XXXXXXXX-<episode>.png and .mp4.
+#pragma once
+
+#include <map>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "trainer/run_config.h"
+#include "trainer/run_dir.h"
+#include "worker/job.h"
+
+namespace covar {
+
+struct SuccessCount {
+  int successes = 0, trials = 0;
+  double rate() const { return trials ? double(successes) / trials : 0.0; }
+};
+
+struct EvalResult {
+  int64_t step = 0;
+  std::string stage;
+  int video_clips = 0;
+  double psnr = 0, ssim = 0;
+  double action_mse = 0, action_l1 = 0, action_mse_raw = 0, action_l1_raw = 0;
+  std::map<std::string, SuccessCount> success;          // by task group, generated actions
+  std::map<std::string, SuccessCount> success_refined;  // with the refinement model
+  nlohmann::json to_json() const;
+  std::string markdown() const;
+};
+
+struct EvalSettings {
+  int clips = 4;             // validation clips for video and action metrics
+  int episodes_per_task = 2; // simulator scenes per task for success
+  uint64_t seed = 1;
+};
+
+// Evaluates the co-generation model (weights already in `model`), and the refinement model
+// when given (its coarse actions are the co-generation model's).
+EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<float>* refine,
+                    const EvalSettings& settings);
+void write_eval(const RunDir& dir, const EvalResult& r);
+
+// Sample strips of `episodes` validation clips (PNG and MP4).
+void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& model, int64_t step, int episodes);
+
+// What the trainer calls. cotrain/refine stages only; the co-generation weights of a refine
+// stage come from RUN/stages/cotrain (or init.from).
+struct EvalHooks {
+  static void during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+                              CovarModel<float>* model, RefineModel<float>* refine,
+                              const std::vector<float>& coarse, int64_t step, const std::string& stage);
+  static void after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
+                          RefineModel<float>* refine, const std::vector<float>& coarse, int64_t step,
+                          const std::string& stage);
+};
+
+// Loads RUN/stages/cotrain (or a checkpoint) into the runner's co-generation model.
+CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, JobRunner& runner);
+
+}  // namespace covar

@@ -1,0 +1,51 @@
+// The run directory (DESIGN §7):
+//   RUN/config.toml     the fully resolved config
+//   RUN/metrics.jsonl   one JSON object per logged step; on resume, lines past the checkpoint's
+//                       step are dropped, never duplicated
+//   RUN/checkpoints/    step-XXXXXXXX/ … and latest
+//   RUN/stages/NAME/    the final weights of each finished stage (a checkpoint directory)
+//   RUN/samples/        generated clips with trajectory overlays
+//   RUN/eval/           success-rate and video-metric tables
+//   RUN/logs/           coordinator and worker logs
+//   RUN/data/           the generated simulator dataset (when [data] path is empty)
+//   RUN/join.json       run id and join token for `covar worker --join RUN` (mode 0600)
+#pragma once
+
+#include <nlohmann/json.hpp>
+
+#include <cstdint>
+#include <filesystem>
+#include <fstream>
+#include <string>
+
+namespace covar {
+
+struct RunDir {
+  std::filesystem::path root;
+  std::filesystem::path config() const { return root / "config.toml"; }
+  std::filesystem::path metrics() const { return root / "metrics.jsonl"; }
+  std::filesystem::path checkpoints() const { return root / "checkpoints"; }
+  std::filesystem::path stages() const { return root / "stages"; }
+  std::filesystem::path samples() const { return root / "samples"; }
+  std::filesystem::path eval() const { return root / "eval"; }
+  std::filesystem::path logs() const { return root / "logs"; }
+  std::filesystem::path data() const { return root / "data"; }
+  std::filesystem::path join() const { return root / "join.json"; }
+  void create() const;  // the sub-directories
+};
+
+// Writes text to path atomically (temporary file, fsync, rename).
+void write_file_atomic(const std::filesystem::path& path, const std::string& text);
+
+// Appends one JSON object per line; opening drops every line whose "step" is above keep_step
+// (the resumed checkpoint's step), so a resumed run never duplicates steps.
+class MetricsLog {
+ public:
+  MetricsLog(const std::filesystem::path& path, int64_t keep_step);
+  void append(const nlohmann::json& record);
+
+ private:
+  std::ofstream out_;
+};
+
+}  // namespace covar

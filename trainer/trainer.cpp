@@ -1,0 +1,533 @@
+#include "trainer/trainer.h"
+
+#include <fcntl.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/wait.h>
+#include <unistd.h>
+#include <xxhash.h>
+
+#include <spdlog/spdlog.h>
+
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <map>
+#include <optional>
+#include <thread>
+
+#include "checkpoints/checkpoint.h"
+#include "checkpoints/weights_hash.h"
+#include "core/config_file.h"
+#include "core/error.h"
+#include "core/log.h"
+#include "core/parallel.h"
+#include "data/generate.h"
+#include "trainer/evaluate.h"
+#include "trainer/run_config.h"
+#include "trainer/run_dir.h"
+#include "worker/worker.h"
+
+extern char** environ;
+
+namespace covar {
+namespace fs = std::filesystem;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+
+std::atomic<int> g_signal{0};
+void on_signal(int sig) { g_signal.store(sig); }
+
+std::string hex64(uint64_t v) { return fmt::format("{:016x}", v); }
+
+// ---- progress -----------------------------------------------------------------------------------
+
+class Progress {
+ public:
+  Progress(bool enabled, int64_t total, int64_t from)
+      : enabled_(enabled), tty_(::isatty(STDERR_FILENO)), total_(total), from_(from), start_(Clock::now()),
+        last_(start_) {}
+  void update(const std::string& stage, int64_t step, double loss, double lv, double la, double sps) {
+    if (!enabled_) return;
+    const auto now = Clock::now();
+    const double elapsed = std::chrono::duration<double>(now - start_).count();
+    const int64_t done = step - from_;
+    const double eta = done > 0 ? elapsed / done * double(total_ - step) : 0;
+    const std::string line =
+        fmt::format("[{}] step {}/{}  loss {:.4f} (video {:.4f} action {:.4f})  {:.2f} samples/s  ETA {}",
+                    stage, step, total_, loss, lv, la, sps, format_eta(eta));
+    if (tty_) {
+      std::fprintf(stderr, "\r%s\x1b[K", line.c_str());
+    } else if (std::chrono::duration<double>(now - last_).count() >= 5.0 || step == total_) {
+      std::fprintf(stderr, "%s\n", line.c_str());
+      last_ = now;
+    }
+    std::fflush(stderr);
+  }
+  void message(const std::string& text) {
+    if (tty_ && enabled_) std::fprintf(stderr, "\r\x1b[K");
+    std::fprintf(stderr, "%s\n", text.c_str());
+    std::fflush(stderr);
+  }
+  static std::string format_eta(double s) {
+    if (!std::isfinite(s) || s < 0) return "?";
+    const int64_t t = int64_t(s + 0.5);
+    return t >= 3600 ? fmt::format("{}h{:02}m", t / 3600, t / 60 % 60) : fmt::format("{}m{:02}s", t / 60, t % 60);
+  }
+
+ private:
+  bool enabled_, tty_;
+  int64_t total_, from_;
+  Clock::time_point start_, last_;
+};
+
+// ---- local worker processes ---------------------------------------------------------------------
+
+class LocalWorkers {
+ public:
+  void start(const std::string& exe, const RunDir& dir, int n, int threads) {
+    for (int i = 0; i < n; ++i) {
+      const std::string out = (dir.logs() / fmt::format("worker-{}.out", i)).string();
+      std::vector<std::string> args = {exe, "worker", "--join", dir.root.string(), "--threads",
+                                       std::to_string(threads), "--worker-id", std::to_string(i)};
+      std::vector<char*> argv;
+      for (auto& a : args) argv.push_back(a.data());
+      argv.push_back(nullptr);
+      posix_spawn_file_actions_t fa;
+      posix_spawn_file_actions_init(&fa);
+      posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, out.c_str(), O_WRONLY | O_CREAT | O_APPEND, 0644);
+      posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
+      posix_spawn_file_actions_addopen(&fa, STDIN_FILENO, "/dev/null", O_RDONLY, 0);
+      pid_t pid = 0;
+      const int rc = posix_spawn(&pid, exe.c_str(), &fa, nullptr, argv.data(), environ);
+      posix_spawn_file_actions_destroy(&fa);
+      if (rc != 0) fail("cannot start worker {} ({}): {}", i, exe, std::strerror(rc));
+      pids_.push_back(pid);
+    }
+  }
+  // Waits for every child (they exit on the shutdown control or when the coordinator is gone);
+  // a child still running after the grace period is killed. Every child is reaped by its PID.
+  void stop(double grace_seconds) {
+    const auto deadline = Clock::now() + std::chrono::duration<double>(grace_seconds);
+    for (pid_t pid : pids_) {
+      int status = 0;
+      for (;;) {
+        const pid_t r = ::waitpid(pid, &status, WNOHANG);
+        if (r == pid || r < 0) break;
+        if (Clock::now() >= deadline) {
+          ::kill(pid, SIGKILL);
+          ::waitpid(pid, &status, 0);
+          break;
+        }
+        std::this_thread::sleep_for(std::chrono::milliseconds(20));  // bounded wait for exit, not synchronisation
+      }
+    }
+    pids_.clear();
+  }
+  ~LocalWorkers() { stop(0.0); }
+
+ private:
+  std::vector<pid_t> pids_;
+};
+
+// ---- the coordinator ----------------------------------------------------------------------------
+
+struct StageModel {
+  StageKind kind;
+  std::unique_ptr<CovarModel<float>> covar;
+  std::unique_ptr<RefineModel<float>> refine;
+  ParamArena<float>& arena() { return covar ? covar->arena() : refine->arena(); }
+};
+
+class Coordinator {
+ public:
+  Coordinator(const TrainOptions& opt, RunConfig rc) : opt_(opt), rc_(std::move(rc)) {}
+  int run();
+
+ private:
+  void prepare_run_dir();
+  void prepare_data();
+  StageModel make_model(StageKind k) const;
+  void init_stage(size_t si, StageModel& m);
+  void load_weights_by_name(const fs::path& ckpt, ParamArena<float>& into, const std::vector<std::string>& prefixes);
+  // One distributed or in-process round: every shard of link step `ls` at `pub`. Calls
+  // on_shard(shard, span) in shard order once all are in.
+  void run_shards(uint64_t ls, StageKind k, std::span<const float> pub,
+                  const std::function<void(uint32_t, std::span<const float>, const comm::LossStats&)>& on_shard);
+  void make_coarse_table(int64_t s);
+  TrainState state_for(const StageModel& m, size_t si, int64_t stage_step, const nlohmann::json& metrics) const;
+  void save_checkpoint(StageModel& m, AdamW& opt, Ema* ema, size_t si, int64_t stage_step,
+                       const nlohmann::json& metrics);
+  void shutdown_workers();
+
+  TrainOptions opt_;
+  RunConfig rc_;
+  RunDir dir_;
+  std::string config_text_, config_hash_;
+  std::unique_ptr<data::Dataset> ds_;
+  std::unique_ptr<JobRunner> runner_;
+  std::unique_ptr<comm::CoordinatorLink> link_;
+  LocalWorkers children_;
+  std::unique_ptr<MetricsLog> metrics_;
+  std::unique_ptr<CheckpointManager> ckpt_;
+  std::vector<float> coarse_;  // refine stage: coarse actions of the refine episodes
+  std::vector<float> shard_buf_, pub_;
+  size_t p_max_ = 0;
+  int64_t step_ = 0;  // optimizer updates applied in the run
+  std::optional<fs::path> resume_from_;
+  TrainState resumed_;
+  std::unique_ptr<Progress> progress_;
+};
+
+void Coordinator::prepare_run_dir() {
+  dir_.root = opt_.run_dir.empty() ? fs::path("runs") / rc_.name : fs::path(opt_.run_dir);
+  if (opt_.resume) {
+    if (!opt_.resume_path.empty()) {
+      resume_from_ = resolve_checkpoint(opt_.resume_path);
+    } else {
+      CheckpointManager probe(dir_.checkpoints());
+      resume_from_ = probe.find_latest_valid();
+      if (!resume_from_) fail("{}: --resume: no valid checkpoint to resume from", dir_.checkpoints().string());
+    }
+    resumed_ = read_checkpoint_state(*resume_from_);
+    if (resumed_.config_hash != config_hash_)
+      spdlog::warn("resuming {} with a config that differs from the checkpoint's (hash {} vs {})",
+                   resume_from_->string(), config_hash_, resumed_.config_hash);
+  } else {
+    ensure_fresh_start(dir_.root);
+  }
+  dir_.create();
+  write_file_atomic(dir_.config(), config_text_);
+}
+
+void Coordinator::prepare_data() {
+  std::string path = rc_.data.path;
+  if (path.empty()) {
+    path = dir_.data().string();
+    if (!fs::exists(dir_.data() / "manifest.json")) {
+      data::GenerateOptions g;
+      g.out = path;
+      g.episodes = rc_.data.episodes;
+      g.seed = rc_.data.seed;
+      g.tasks = rc_.data.tasks;
+      g.height = g.width = rc_.data.resolution;
+      progress_->message(fmt::format("generating simulator demos into {} ...", path));
+      const auto rep = data::generate_dataset(g, [&](int t, int nt, int e, int ne, const std::string& task) {
+        if (e == ne) progress_->message(fmt::format("  task {}/{} {}: {} episodes", t + 1, nt, task, ne));
+      });
+      progress_->message(fmt::format("generated {} episodes, {} frames", rep.episodes, rep.frames));
+    }
+  }
+  path = fs::absolute(path).string();
+  ds_ = std::make_unique<data::Dataset>(data::open_dataset(path));
+  // Workers read the dataset from the same absolute path.
+  if (!rc_.resolved.contains("data")) rc_.resolved.insert("data", toml::table{});
+  rc_.resolved["data"].as_table()->insert_or_assign("path", path);
+  rc_.job.data_path = path;
+  config_text_ = to_toml_string(rc_.resolved);
+  runner_ = std::make_unique<JobRunner>(rc_.job, *ds_);
+}
+
+StageModel Coordinator::make_model(StageKind k) const {
+  StageModel m{k, nullptr, nullptr};
+  if (k == StageKind::kRefine) m.refine = std::make_unique<RefineModel<float>>(rc_.refine, rc_.model);
+  else m.covar = std::make_unique<CovarModel<float>>(rc_.job.model_for(k));
+  return m;
+}
+
+void Coordinator::load_weights_by_name(const fs::path& ckpt, ParamArena<float>& into,
+                                       const std::vector<std::string>& prefixes) {
+  InitFromConfig ic;
+  ic.from = ckpt.string();
+  ic.strict = true;
+  // Everything the source does not have is new here (the action branch, coupling, head).
+  for (const auto& e : into.entries()) {
+    bool keep = false;
+    for (const auto& p : prefixes) keep |= e.name.rfind(p, 0) == 0;
+    if (!keep) ic.allow_missing.push_back(e.name);
+  }
+  const InitReport r = init_from(ic, into);
+  progress_->message(fmt::format("initialised {} tensors from {}", r.loaded, r.source));
+}
+
+void Coordinator::init_stage(size_t si, StageModel& m) {
+  const StageKind k = m.kind;
+  if (m.covar) m.covar->init_parameters(rc_.seed + 1000 * uint64_t(k));
+  else m.refine->init_parameters(rc_.seed + 1000 * uint64_t(k));
+  const bool first = si == 0;
+  if (k == StageKind::kCotrain && !first && rc_.stages[si - 1].name == "video_pretrain") {
+    // The video DiT (and text encoder) start from the pretrain stage's final weights.
+    load_weights_by_name(resolve_checkpoint(dir_.stages() / "video_pretrain"), m.arena(), {"video.", "text."});
+  } else if (first && !rc_.init.from.empty() && k != StageKind::kRefine) {
+    const InitReport r = init_from(rc_.init, m.arena());
+    progress_->message(fmt::format("init.from: {} tensors from {}", r.loaded, r.source));
+  }
+}
+
+void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pub,
+                             const std::function<void(uint32_t, std::span<const float>, const comm::LossStats&)>& on_shard) {
+  const uint32_t S = uint32_t(rc_.train.shards);
+  if (!link_) {
+    shard_buf_.resize(p_max_);
+    for (uint32_t s = 0; s < S; ++s) {
+      comm::LossStats loss;
+      if (is_prep(ls)) runner_->sample_coarse(s, pub, shard_buf_);
+      else loss = runner_->train_shard(k, global_step_of(ls), s, pub, shard_buf_);
+      on_shard(s, shard_buf_, loss);
+    }
+    return;
+  }
+  link_->publish_parameters(ls, pub);
+  link_->begin_step(ls);
+  std::map<uint32_t, uint32_t> owner;  // shard -> worker
+  std::vector<std::optional<comm::ShardGradient>> done(S);
+  auto assign_all = [&](const std::vector<uint32_t>& shards) {
+    auto ws = link_->workers();
+    while (ws.empty()) {
+      progress_->message("no live workers: waiting for one to join (`covar worker --join " + dir_.root.string() + "`)");
+      ws = link_->wait_for_workers(1, comm::Millis(60000));
+      if (g_signal.load()) return;
+      if (ws.empty()) fail("no worker joined within 60 s: giving up at step {}", global_step_of(ls));
+      link_->publish_parameters(ls, pub);
+    }
+    std::map<uint32_t, std::vector<uint32_t>> per;
+    for (size_t i = 0; i < shards.size(); ++i) per[ws[i % ws.size()].worker_id].push_back(shards[i]);
+    for (auto& [w, list] : per) {
+      if (!link_->assign(w, uint32_t(k), ls, list)) continue;  // gone meanwhile: picked up by the gone event
+      for (uint32_t s : list) owner[s] = w;
+    }
+  };
+  std::vector<uint32_t> all(S);
+  for (uint32_t s = 0; s < S; ++s) all[s] = s;
+  assign_all(all);
+  size_t remaining = S;
+  while (remaining > 0) {
+    if (g_signal.load()) return;
+    const comm::CoordinatorEvents ev = link_->poll(comm::Millis(500));
+    for (const auto& g : ev.shards)
+      if (g.shard < S && !done[g.shard]) {
+        done[g.shard] = g;
+        --remaining;
+      }
+    if (!ev.ready.empty()) link_->publish_parameters(ls, pub);  // a late joiner gets this version too
+    std::vector<uint32_t> lost;
+    for (uint32_t w : ev.gone) {
+      progress_->message(fmt::format("worker {} is gone: its shards of step {} are redone elsewhere", w, global_step_of(ls)));
+      for (auto& [s, o] : owner)
+        if (o == w && !done[s]) lost.push_back(s);
+    }
+    // Shards whose worker was never able to take them are reassigned too.
+    for (uint32_t s = 0; s < S; ++s)
+      if (!done[s] && !owner.contains(s) && std::find(lost.begin(), lost.end(), s) == lost.end()) lost.push_back(s);
+    if (!lost.empty()) {
+      for (uint32_t s : lost) owner.erase(s);
+      assign_all(lost);
+    }
+  }
+  for (uint32_t s = 0; s < S; ++s) on_shard(s, done[s]->grad, done[s]->loss);
+}
+
+void Coordinator::make_coarse_table(int64_t s) {
+  const size_t per = size_t(rc_.model.action_steps) * rc_.model.action_dim;
+  coarse_.assign(runner_->coarse_table_floats(), 0.0f);
+  StageModel cot = make_model(StageKind::kCotrain);
+  InitFromConfig ic = rc_.init;  // a run that starts at refine: init.from names the co-trained model
+  if (fs::exists(dir_.stages() / "cotrain")) ic = InitFromConfig{resolve_checkpoint(dir_.stages() / "cotrain").string()};
+  if (ic.from.empty())
+    fail("stage 'refine' samples coarse actions from a co-trained model: run 'cotrain' first or set init.from");
+  init_from(ic, cot.arena());
+  progress_->message(fmt::format("refine: sampling coarse actions of {} training episodes ({} steps each) ...",
+                                 runner_->refine_episodes().size(), rc_.sample.steps));
+  pub_.assign(p_max_, 0.0f);
+  std::copy(cot.arena().params().begin(), cot.arena().params().end(), pub_.begin());
+  run_shards(link_step_prep(s), StageKind::kCotrain, pub_, [&](uint32_t shard, std::span<const float> out, const comm::LossStats&) {
+    const auto [b, e] = runner_->coarse_chunk(shard);
+    std::copy_n(out.begin(), size_t(e - b) * per, coarse_.begin() + size_t(b) * per);
+  });
+}
+
+TrainState Coordinator::state_for(const StageModel& m, size_t si, int64_t stage_step, const nlohmann::json& metrics) const {
+  TrainState st;
+  st.step = step_;
+  st.stage = rc_.stages[si].name;
+  st.stage_step = stage_step;
+  st.seed = rc_.seed;
+  st.data_cursor = {{"step", step_}, {"note", "clips, noise and timesteps are functions of (seed, stage, step, sample)"}};
+  st.schedule = {{"stage_step", stage_step}, {"kind", rc_.stages[si].schedule.kind}};
+  st.config_hash = config_hash_;
+  st.metrics = metrics;
+  st.extra["action_stats"] = ds_->stats.to_json();
+  st.extra["vocabulary"] = runner_->tokenizer().words();
+  if (m.kind == StageKind::kRefine) st.extra["coarse_actions"] = coarse_;
+  return st;
+}
+
+void Coordinator::save_checkpoint(StageModel& m, AdamW& opt, Ema* ema, size_t si, int64_t stage_step,
+                                  const nlohmann::json& metrics) {
+  TrainState st = state_for(m, si, stage_step, metrics);
+  st.skipped_steps = opt.skipped_steps();
+  ckpt_->save_or_report(m.arena(), ema, &opt, st);
+}
+
+void Coordinator::shutdown_workers() {
+  if (link_) link_->send_control(comm::ControlKind::shutdown, uint64_t(step_), "training finished");
+  children_.stop(15.0);
+  link_.reset();
+}
+
+int Coordinator::run() {
+  config_text_ = to_toml_string(rc_.resolved);
+  config_hash_ = hex64(XXH3_64bits(config_text_.data(), config_text_.size()));
+  progress_ = std::make_unique<Progress>(opt_.progress, rc_.total_steps(), 0);
+  prepare_run_dir();
+  init_logging("coordinator", (dir_.logs() / "coordinator.log").string());
+  spdlog::info("run {} in {}", rc_.name, dir_.root.string());
+  prepare_data();
+  write_file_atomic(dir_.config(), config_text_);
+  set_num_threads(opt_.threads);
+  tune_allocator();
+  ckpt_ = std::make_unique<CheckpointManager>(dir_.checkpoints(), rc_.checkpoint);
+  p_max_ = runner_->max_param_count();
+
+  // Where to start.
+  size_t si = 0;
+  int64_t stage_step = 0;
+  if (resume_from_) {
+    step_ = resumed_.step;
+    const auto it = std::find_if(rc_.stages.begin(), rc_.stages.end(), [&](const auto& s) { return s.name == resumed_.stage; });
+    if (it == rc_.stages.end()) fail("{}: stage '{}' is not in this config", resume_from_->string(), resumed_.stage);
+    si = size_t(it - rc_.stages.begin());
+    stage_step = resumed_.stage_step;
+    if (resumed_.extra.contains("coarse_actions")) coarse_ = resumed_.extra["coarse_actions"].get<std::vector<float>>();
+  }
+  metrics_ = std::make_unique<MetricsLog>(dir_.metrics(), step_);
+  progress_ = std::make_unique<Progress>(opt_.progress, rc_.total_steps(), step_);
+
+  // Transport and workers.
+  if (opt_.workers > 0) {
+    comm::CommConfig cc = rc_.dds;
+    cc.run_id = fmt::format("{}-{}", rc_.name, comm::make_join_token().substr(0, 8));
+    for (char& c : cc.run_id)
+      if (!std::isalnum(static_cast<unsigned char>(c)) && c != '-' && c != '_' && c != '.') c = '_';
+    if (cc.run_id.size() > 48) cc.run_id = cc.run_id.substr(cc.run_id.size() - 48);
+    cc.join_token = comm::make_join_token();
+    if (cc.lease_ms == 0) cc.lease_ms = int(rc_.train.lease_seconds * 1000);
+    link_ = std::make_unique<comm::CoordinatorLink>(cc, comm::CoordinatorOptions{p_max_, uint32_t(rc_.train.shards), config_text_});
+    write_join_file(dir_.join().string(), JoinInfo{cc.run_id, cc.join_token, cc.dds_config, cc.lease_ms, cc.chunk_bytes});
+    children_.start(opt_.self_exe, dir_, opt_.workers, opt_.threads);
+    const size_t want = size_t(std::max(1, std::min(rc_.train.min_workers, opt_.workers)));
+    progress_->message(fmt::format("waiting for {} worker(s) ...", want));
+    const auto ws = link_->wait_for_workers(want, comm::Millis(120000));
+    if (ws.size() < want) fail("only {} of {} workers joined within 120 s (see {})", ws.size(), want, dir_.logs().string());
+  }
+
+  struct sigaction sa {};
+  sa.sa_handler = on_signal;
+  sigaction(SIGINT, &sa, nullptr);
+  sigaction(SIGTERM, &sa, nullptr);
+
+  int exit_code = 0;
+  for (; si < rc_.stages.size(); ++si, stage_step = 0) {
+    const StageConfig& sc = rc_.stages[si];
+    const StageKind k = stage_kind(sc.name);
+    StageModel m = make_model(k);
+    AdamW opt(sc.optim, m.arena());
+    std::unique_ptr<Ema> ema;
+    const bool resumed_here = resume_from_ && resumed_.stage == sc.name;
+    if (resumed_here) {
+      ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, m.arena().params()) : nullptr;
+      load_checkpoint(*resume_from_, LoadTargets{&m.arena(), ema.get(), &opt});
+      progress_->message(fmt::format("resumed {} at step {} ({} {}/{})", resume_from_->string(), step_, sc.name,
+                                     stage_step, sc.steps));
+      resume_from_.reset();
+    } else {
+      init_stage(si, m);
+      ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, m.arena().params()) : nullptr;
+      if (k == StageKind::kRefine) make_coarse_table(step_);
+    }
+    progress_->message(fmt::format("stage {} ({}): {} steps, {} parameters", si, sc.name, sc.steps, m.arena().size()));
+    const size_t P = m.arena().size();
+    std::vector<float> total(P);
+    nlohmann::json last_metrics = nlohmann::json::object();
+    while (stage_step < sc.steps) {
+      if (g_signal.load()) break;
+      if (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step) break;
+      const auto t0 = Clock::now();
+      pub_.assign(p_max_, 0.0f);
+      std::copy(m.arena().params().begin(), m.arena().params().end(), pub_.begin());
+      if (k == StageKind::kRefine) std::copy(coarse_.begin(), coarse_.end(), pub_.begin() + P);
+      std::fill(total.begin(), total.end(), 0.0f);
+      comm::LossStats loss;
+      run_shards(link_step_train(step_), k, pub_, [&](uint32_t, std::span<const float> g, const comm::LossStats& l) {
+        for (size_t i = 0; i < P; ++i) total[i] += g[i];  // shard order: bitwise the same for any worker count
+        for (size_t j = 0; j < comm::kLossSlots; ++j) loss.sum[j] += l.sum[j], loss.count[j] += l.count[j];
+      });
+      if (g_signal.load()) break;
+      std::copy(total.begin(), total.end(), m.arena().grads().begin());
+      const double lr = sc.optim.lr * lr_factor(sc.schedule, stage_step);
+      const StepReport rep = opt.step(m.arena(), lr, stage_step);
+      ++step_;
+      ++stage_step;
+      if (rep.applied && ema) ema->update(m.arena().params(), step_);
+      const double dt = std::chrono::duration<double>(Clock::now() - t0).count();
+      auto avg = [&](size_t j) { return loss.count[j] > 0 ? loss.sum[j] / loss.count[j] : 0.0; };
+      const double sps = rc_.train.global_batch / std::max(dt, 1e-9);
+      last_metrics = {{"loss", avg(kLossTotal)}};
+      if (k != StageKind::kRefine) last_metrics["loss_video"] = avg(kLossVideo);
+      if (k == StageKind::kCotrain) last_metrics["loss_action"] = avg(kLossAction);
+      if (k == StageKind::kRefine) last_metrics["loss_refine"] = avg(kLossRefine);
+      if (step_ % rc_.train.log_every == 0 || stage_step == sc.steps) {
+        nlohmann::json rec = {{"step", step_}, {"stage", sc.name}, {"stage_step", stage_step},
+                              {"lr", lr}, {"grad_norm", rep.grad_norm}, {"skipped", !rep.applied},
+                              {"skipped_steps", opt.skipped_steps()}, {"samples_per_s", sps}, {"step_seconds", dt}};
+        rec.update(last_metrics);
+        metrics_->append(rec);
+      }
+      progress_->update(sc.name, step_, avg(kLossTotal), avg(kLossVideo), avg(kLossAction), sps);
+      const bool end = stage_step == sc.steps;
+      if ((rc_.checkpoint.every > 0 && step_ % rc_.checkpoint.every == 0) || end ||
+          (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step))
+        save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
+      if (!opt_.skip_eval && k != StageKind::kVideoPretrain && rc_.train.eval_every > 0 &&
+          stage_step % rc_.train.eval_every == 0 && !end) {
+        // scheduled evaluation inside a stage: see trainer/evaluate.h
+        EvalHooks::during_training(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), coarse_, step_, sc.name);
+      }
+    }
+    if (g_signal.load()) {
+      progress_->message(fmt::format("interrupted at step {}", step_));
+      if (rc_.train.checkpoint_on_interrupt) save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
+      exit_code = 130;
+      break;
+    }
+    if (stage_step < sc.steps) {  // --stop-at-step
+      progress_->message(fmt::format("stopped at step {} (checkpointed); continue with --resume", step_));
+      break;
+    }
+    // The stage's final weights (EMA when enabled), kept apart from retention.
+    {
+      CheckpointConfig keep;
+      keep.keep_last = 1;
+      CheckpointManager final_ckpt(dir_.stages() / sc.name, keep);
+      TrainState st = state_for(m, si, stage_step, last_metrics);
+      final_ckpt.save(m.arena(), ema.get(), nullptr, st);
+    }
+    if (!opt_.skip_eval) EvalHooks::after_stage(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), coarse_, step_, sc.name);
+    progress_->message(fmt::format("stage {} done at step {}: weights_hash {}", sc.name, step_, hex64(weights_hash(m.arena()))));
+  }
+  shutdown_workers();
+  return exit_code;
+}
+
+}  // namespace
+
+int train(const TrainOptions& opt) {
+  RunConfig rc = load_run_config(opt.config, opt.overrides);
+  Coordinator c(opt, std::move(rc));
+  return c.run();
+}
+
+}  // namespace covar

@@ -1,0 +1,32 @@
+// The coordinator (`covar train`): resolves the config and run directory, makes the data,
+// launches local workers (or computes in-process with --workers 0), then runs the stages —
+// video_pretrain → cotrain → refine — step by step: publish parameters, assign the step's
+// micro-shards, collect one gradient per shard, reduce them in shard order, apply AdamW and
+// the LR schedule, update the EMA, log, checkpoint, sample and evaluate on schedule.
+#pragma once
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace covar {
+
+struct TrainOptions {
+  std::string config;
+  std::vector<std::string> overrides;
+  int workers = 2;          // local worker processes; 0 = compute in this process (no DDS)
+  int threads = 1;          // per worker (and the coordinator's own compute with --workers 0)
+  std::string run_dir;      // default runs/<name>
+  bool resume = false;
+  std::string resume_path;  // a checkpoint; empty = the latest valid one
+  int64_t stop_at_step = -1;  // stop (checkpointed) once this many steps are done
+  std::string self_exe;     // the covar binary local workers run
+  bool progress = true;
+  bool skip_eval = false;   // no sampling or evaluation hooks (tests of the step loop)
+};
+
+// Runs training; returns the process exit code (0 done or stopped at --stop-at-step,
+// 130 interrupted). User errors throw covar::Error.
+int train(const TrainOptions& opt);
+
+}  // namespace covar

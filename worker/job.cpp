@@ -1,0 +1,245 @@
+#include "worker/job.h"
+
+#include <algorithm>
+
+#include "core/error.h"
+#include "core/rng.h"
+#include "model/layers.h"
+
+namespace covar {
+
+StageKind stage_kind(const std::string& name) {
+  if (name == "video_pretrain") return StageKind::kVideoPretrain;
+  if (name == "cotrain") return StageKind::kCotrain;
+  if (name == "refine") return StageKind::kRefine;
+  fail("unknown stage '{}' (video_pretrain, cotrain or refine)", name);
+}
+
+const char* stage_name(StageKind k) {
+  switch (k) {
+    case StageKind::kVideoPretrain: return "video_pretrain";
+    case StageKind::kCotrain: return "cotrain";
+    case StageKind::kRefine: return "refine";
+  }
+  return "?";
+}
+
+ModelConfig JobConfig::model_for(StageKind k) const {
+  ModelConfig m = model;
+  m.with_action = k != StageKind::kVideoPretrain;
+  return m;
+}
+
+void read_clip_config(const ConfigNode& data_node, const ModelConfig& m, data::ClipConfig& clip) {
+  const ConfigNode c = data_node.child("clip");
+  read_config(c, clip);
+  // The clip's shape is the model's: a differing value in [data.clip] is an error, not a choice.
+  auto same = [&](const char* key, int got, int want) {
+    if (c.has(key) && got != want)
+      c.fail(key, fmt::format("{} differs from the model's {} (leave it out: it follows [model])", got, want));
+  };
+  same("frames", clip.frames, m.frames);
+  same("action_steps", clip.action_steps, m.action_steps);
+  same("height", clip.height, m.height);
+  same("width", clip.width, m.width);
+  if (c.has("resolution") && (clip.height != m.height || clip.width != m.width))
+    c.fail("resolution", "differs from the model's height/width (leave it out)");
+  clip.frames = m.frames;
+  clip.action_steps = m.action_steps;
+  clip.height = m.height;
+  clip.width = m.width;
+}
+
+JobConfig read_job_config(const toml::table& root_table, const std::string& source) {
+  JobConfig j;
+  const ConfigNode root(&root_table, "", source);
+  root.read("seed", j.seed);
+  read_config(root.child("model"), j.model);
+  read_config(root.child("flow"), j.flow);
+  read_config(root.child("sample"), j.sample);
+  read_config(root.child("refine"), j.refine);
+  const ConfigNode d = root.child("data");
+  d.read("path", j.data_path);
+  read_clip_config(d, j.model, j.clip);
+  const ConfigNode t = root.child("train");
+  t.read("global_batch", j.global_batch);
+  t.read("shards", j.shards);
+  t.read("refine_episodes", j.refine_episodes);
+  for (const ConfigNode& s : root.children("stages")) {
+    std::string name;
+    s.require("name", name);
+    j.stages.push_back(stage_kind(name));
+  }
+  return j;
+}
+
+JobRunner::JobRunner(JobConfig cfg, const data::Dataset& ds) : cfg_(std::move(cfg)), ds_(ds) {
+  std::vector<std::string> instructions;
+  for (const auto& e : ds_.episodes) instructions.push_back(e.instruction);
+  tokenizer_ = Tokenizer(instructions, cfg_.model.text.vocab_size);
+  if (ds_.action_dim != cfg_.model.action_dim)
+    fail("{}: actions have {} dims but model.action_dim is {}", ds_.path, ds_.action_dim,
+         cfg_.model.action_dim);
+  train_ = std::make_unique<data::ClipSampler>(ds_, cfg_.clip, data::Split::kTrain);
+  if (train_->episodes().empty()) fail("{}: no training episodes (after the validation split)", ds_.path);
+  const auto& eps = train_->episodes();
+  const int n = int(eps.size()), E = std::min<int>(cfg_.refine_episodes, n);
+  for (int i = 0; i < E; ++i) refine_eps_.push_back(eps[size_t(int64_t(i) * n / E)]);
+  for (int e : refine_eps_) refine_clips_.push_back(train_->clip_at(e, 0));
+}
+
+JobRunner::~JobRunner() = default;
+
+CovarModel<float>& JobRunner::model(StageKind k) {
+  auto& slot = k == StageKind::kVideoPretrain ? video_model_ : cotrain_model_;
+  if (!slot) slot = std::make_unique<CovarModel<float>>(cfg_.model_for(k == StageKind::kRefine ? StageKind::kCotrain : k));
+  return *slot;
+}
+
+RefineModel<float>& JobRunner::refine_model() {
+  if (!refine_model_) refine_model_ = std::make_unique<RefineModel<float>>(cfg_.refine, cfg_.model);
+  return *refine_model_;
+}
+
+size_t JobRunner::coarse_table_floats() const {
+  return refine_eps_.size() * size_t(cfg_.model.action_steps) * cfg_.model.action_dim;
+}
+
+size_t JobRunner::model_param_count(StageKind k) const {
+  auto& self = const_cast<JobRunner&>(*this);
+  return k == StageKind::kRefine ? self.refine_model().arena().size() : self.model(k).arena().size();
+}
+
+size_t JobRunner::param_count(StageKind k) const {
+  return model_param_count(k) + (k == StageKind::kRefine ? coarse_table_floats() : 0);
+}
+
+size_t JobRunner::max_param_count() const {
+  size_t p = 0;
+  for (StageKind k : cfg_.stages) {
+    p = std::max(p, param_count(k));
+    if (k == StageKind::kRefine) p = std::max(p, param_count(StageKind::kCotrain));  // prep job
+  }
+  return p;
+}
+
+void JobRunner::encode(const std::string& text, int32_t* ids, uint8_t* mask) const {
+  tokenizer_.encode(text, cfg_.model.text.tokens, ids, mask);
+}
+
+std::vector<float> JobRunner::clip_tokens(const data::Clip& c) const {
+  const ModelConfig& m = cfg_.model;
+  std::vector<float> tokens(size_t(m.video_tokens()) * m.patch_dim());
+  patchify(PatchGrid{1, m.frames, m.channels, m.height, m.width, m.patch}, c.video.data(), tokens.data());
+  return tokens;
+}
+
+std::vector<float> JobRunner::first_frame_tokens(const data::Clip& c) const {
+  const ModelConfig& m = cfg_.model;
+  std::vector<float> tokens(size_t(m.tokens_per_frame()) * m.patch_dim());
+  patchify(PatchGrid{1, 1, m.channels, m.height, m.width, m.patch}, c.video.data(), tokens.data());
+  return tokens;
+}
+
+namespace {
+// Copies params into an arena (the vector's prefix) and clears its gradients.
+void load_params(ParamArena<float>& a, std::span<const float> params) {
+  COVAR_ASSERT(params.size() >= a.size(), "parameter vector shorter than the model");
+  std::copy_n(params.begin(), a.size(), a.params().begin());
+  a.zero_grad();
+}
+}  // namespace
+
+comm::LossStats JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard,
+                                       std::span<const float> params, std::span<float> grad) {
+  const data::ShardRange r = data::shard_range(cfg_.global_batch, cfg_.shards, int(shard));
+  const uint32_t stage = uint32_t(k);
+  const int Lt = cfg_.model.text.tokens;
+  comm::LossStats st;
+  std::fill(grad.begin(), grad.end(), 0.0f);
+  if (k == StageKind::kRefine) {
+    RefineModel<float>& rm = refine_model();
+    load_params(rm.arena(), params);
+    const float* table = params.data() + rm.arena().size();
+    const size_t per = size_t(cfg_.model.action_steps) * cfg_.model.action_dim;
+    std::vector<std::vector<float>> frames;
+    std::vector<std::vector<int32_t>> ids;
+    std::vector<std::vector<uint8_t>> masks;
+    std::vector<RefineSample> samples;
+    for (int64_t i = r.begin; i < r.end; ++i) {
+      const int pair = int(CounterRng(cfg_.seed, RngStream::kClip, stage, uint64_t(step), uint64_t(i))
+                               .below(0, refine_clips_.size()));
+      const data::Clip& c = refine_clips_[pair];
+      frames.push_back(first_frame_tokens(c));
+      ids.emplace_back(Lt);
+      masks.emplace_back(Lt);
+      encode(c.instruction, ids.back().data(), masks.back().data());
+      samples.push_back({table + pair * per, c.actions.data(), frames.back().data(), ids.back().data(),
+                         masks.back().data()});
+    }
+    const double sum = refine_train_shard(rm, samples, cfg_.global_batch);
+    std::copy(rm.arena().grads().begin(), rm.arena().grads().end(), grad.begin());
+    st.sum[kLossRefine] = sum;
+    st.sum[kLossTotal] = sum;
+    st.count[kLossRefine] = st.count[kLossTotal] = double(r.size());
+    return st;
+  }
+  CovarModel<float>& m = model(k);
+  load_params(m.arena(), params);
+  std::vector<data::Clip> clips;
+  std::vector<std::vector<float>> tokens;
+  std::vector<std::vector<int32_t>> ids;
+  std::vector<std::vector<uint8_t>> masks;
+  for (int64_t i = r.begin; i < r.end; ++i) {
+    clips.push_back(train_->sample(cfg_.seed, stage, uint64_t(step), uint64_t(i)));
+    tokens.push_back(clip_tokens(clips.back()));
+    ids.emplace_back(Lt);
+    masks.emplace_back(Lt);
+    encode(clips.back().instruction, ids.back().data(), masks.back().data());
+  }
+  std::vector<FlowSample> samples;
+  for (size_t b = 0; b < clips.size(); ++b)
+    samples.push_back({tokens[b].data(), k == StageKind::kCotrain ? clips[b].actions.data() : nullptr,
+                       ids[b].data(), masks[b].data(), nullptr, uint64_t(r.begin) + b});
+  const LossStats ls = flow_train_shard(m, cfg_.flow, samples, cfg_.global_batch, cfg_.seed, stage, uint64_t(step));
+  std::copy(m.arena().grads().begin(), m.arena().grads().end(), grad.begin());
+  st.sum[kLossVideo] = ls.video_sum;
+  st.sum[kLossAction] = ls.action_sum;
+  st.sum[kLossTotal] = ls.loss_sum;
+  st.count[kLossVideo] = st.count[kLossTotal] = double(ls.samples);
+  st.count[kLossAction] = k == StageKind::kCotrain ? double(ls.samples) : 0.0;
+  return st;
+}
+
+std::pair<int, int> JobRunner::coarse_chunk(uint32_t shard) const {
+  const data::ShardRange r = data::shard_range(int64_t(refine_eps_.size()), cfg_.shards, int(shard));
+  return {int(r.begin), int(r.end)};
+}
+
+int JobRunner::sample_coarse(uint32_t shard, std::span<const float> cotrain_params, std::span<float> out) {
+  CovarModel<float>& m = model(StageKind::kCotrain);
+  load_params(m.arena(), cotrain_params);
+  const auto [b, e] = coarse_chunk(shard);
+  const int Lt = cfg_.model.text.tokens;
+  const size_t per = size_t(cfg_.model.action_steps) * cfg_.model.action_dim;
+  std::vector<std::vector<float>> frames;
+  std::vector<std::vector<int32_t>> ids;
+  std::vector<std::vector<uint8_t>> masks;
+  std::vector<SampleRequest> reqs;
+  for (int i = b; i < e; ++i) {
+    const data::Clip& c = refine_clips_[i];
+    frames.push_back(first_frame_tokens(c));
+    ids.emplace_back(Lt);
+    masks.emplace_back(Lt);
+    encode(c.instruction, ids.back().data(), masks.back().data());
+    const uint64_t seed = CounterRng(cfg_.seed, RngStream::kSampler, uint32_t(StageKind::kRefine), 0, uint64_t(i)).draw(0);
+    reqs.push_back({frames.back().data(), c.actions.data(), ids.back().data(), masks.back().data(), nullptr, seed});
+  }
+  std::fill(out.begin(), out.end(), 0.0f);
+  if (reqs.empty()) return 0;
+  const auto res = flow_sample(m, cfg_.flow, cfg_.sample, reqs);
+  for (size_t i = 0; i < res.size(); ++i) std::copy(res[i].actions.begin(), res[i].actions.end(), out.begin() + i * per);
+  return int(res.size());
+}
+
+}  // namespace covar

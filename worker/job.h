@@ -1,0 +1,109 @@
+// What every process of a run needs to compute its share of a step: the job config (the parts
+// of the run config that decide a shard's gradient) and the JobRunner that computes shard
+// gradients and refinement-stage sampling jobs. Workers and the in-process coordinator run the
+// same code, so a shard's result does not depend on where it was computed.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <span>
+#include <string>
+#include <vector>
+
+#include <toml++/toml.h>
+
+#include "comm/comm.h"
+#include "data/clip.h"
+#include "data/dataset.h"
+#include "model/covar.h"
+#include "model/flow.h"
+#include "model/refine.h"
+#include "model/text.h"
+
+namespace covar {
+
+enum class StageKind : uint32_t { kVideoPretrain = 0, kCotrain = 1, kRefine = 2 };
+StageKind stage_kind(const std::string& name);
+const char* stage_name(StageKind k);
+
+struct JobConfig {
+  uint64_t seed = 1;
+  ModelConfig model;  // the co-generation model; video_pretrain trains it with with_action = false
+  FlowConfig flow;
+  SampleConfig sample;
+  RefineConfig refine;
+  data::ClipConfig clip;  // frames, action steps and resolution follow the model
+  std::string data_path;
+  int global_batch = 8;
+  int shards = 4;
+  int refine_episodes = 16;
+  std::vector<StageKind> stages;
+
+  ModelConfig model_for(StageKind k) const;
+};
+
+// Reads the job's sections of a resolved run config. The coordinator validates the whole file
+// strictly; a worker reads only these parts of what it receives.
+JobConfig read_job_config(const toml::table& root, const std::string& source);
+void read_clip_config(const ConfigNode& data_node, const ModelConfig& model, data::ClipConfig& clip);
+
+// The link's step ids: a training step of global step s is 2s+1; the refinement stage's
+// coarse-action sampling job that precedes global step s is 2s. Both strictly increase.
+inline uint64_t link_step_train(int64_t s) { return 2 * uint64_t(s) + 1; }
+inline uint64_t link_step_prep(int64_t s) { return 2 * uint64_t(s); }
+inline bool is_prep(uint64_t link_step) { return link_step % 2 == 0; }
+inline int64_t global_step_of(uint64_t link_step) { return int64_t(link_step / 2); }
+
+// Loss slots of comm::LossStats.
+enum LossSlot : size_t { kLossVideo = 0, kLossAction = 1, kLossTotal = 2, kLossRefine = 3 };
+
+class JobRunner {
+ public:
+  JobRunner(JobConfig cfg, const data::Dataset& ds);
+  ~JobRunner();
+
+  const JobConfig& config() const { return cfg_; }
+  const data::Dataset& dataset() const { return ds_; }
+  const Tokenizer& tokenizer() const { return tokenizer_; }
+  const data::ClipSampler& train_sampler() const { return *train_; }
+
+  // Floats in the parameter vector of a stage (refine: the refinement model, then the table of
+  // coarse actions it trains on).
+  size_t param_count(StageKind k) const;
+  size_t model_param_count(StageKind k) const;
+  size_t max_param_count() const;
+  size_t coarse_table_floats() const;  // refine_episodes × T × L
+
+  // The gradient of one shard of a training step at `params`, written to grad (param_count).
+  comm::LossStats train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
+                              std::span<float> grad);
+  // The refinement stage's sampling job: coarse actions (T × L each, normalised) of the refine
+  // episodes in chunk `shard` of `shards`, sampled from the co-trained model at cotrain_params.
+  // Written to out[0 .. n·T·L). Returns the number of episodes.
+  int sample_coarse(uint32_t shard, std::span<const float> cotrain_params, std::span<float> out);
+  // Chunk of the refine episodes a prep shard covers.
+  std::pair<int, int> coarse_chunk(uint32_t shard) const;
+  const std::vector<int>& refine_episodes() const { return refine_eps_; }
+
+  // Model instances (built on first use), e.g. for evaluation with the coordinator's weights.
+  CovarModel<float>& model(StageKind k);
+  RefineModel<float>& refine_model();
+
+  // Text ids and mask (Lt each) of an instruction.
+  void encode(const std::string& text, int32_t* ids, uint8_t* mask) const;
+  // Frame 0 of a clip as patch tokens (S, P).
+  std::vector<float> first_frame_tokens(const data::Clip& c) const;
+  std::vector<float> clip_tokens(const data::Clip& c) const;  // (F, S, P)
+
+ private:
+  JobConfig cfg_;
+  const data::Dataset& ds_;
+  Tokenizer tokenizer_;
+  std::unique_ptr<data::ClipSampler> train_;
+  std::unique_ptr<CovarModel<float>> video_model_, cotrain_model_;
+  std::unique_ptr<RefineModel<float>> refine_model_;
+  std::vector<int> refine_eps_;
+  std::vector<data::Clip> refine_clips_;
+};
+
+}  // namespace covar

@@ -1,0 +1,119 @@
+#include "worker/worker.h"
+
+#include <nlohmann/json.hpp>
+#include <spdlog/spdlog.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <filesystem>
+#include <fstream>
+
+#include "core/error.h"
+#include "core/log.h"
+#include "core/parallel.h"
+#include "worker/job.h"
+
+namespace covar {
+namespace fs = std::filesystem;
+
+void write_join_file(const std::string& path, const JoinInfo& j) {
+  const nlohmann::json o = {{"run_id", j.run_id}, {"join_token", j.join_token}, {"dds_config", j.dds_config},
+                            {"lease_ms", j.lease_ms}, {"chunk_bytes", j.chunk_bytes}};
+  const std::string tmp = path + ".tmp";
+  {
+    std::ofstream f(tmp, std::ios::trunc);
+    if (!f) fail("{}: cannot write", tmp);
+    f << o.dump(2) << "\n";
+  }
+  ::chmod(tmp.c_str(), 0600);  // the join token admits workers
+  fs::rename(tmp, path);
+}
+
+JoinInfo read_join_file(const std::string& path_in) {
+  fs::path p = path_in;
+  if (fs::is_directory(p)) p /= "join.json";
+  std::ifstream f(p);
+  if (!f) fail("{}: no join file (is the run's coordinator running? `covar worker --join RUN_DIR`)", p.string());
+  nlohmann::json o;
+  try {
+    o = nlohmann::json::parse(f);
+  } catch (const std::exception& e) {
+    fail("{}: not valid JSON ({})", p.string(), e.what());
+  }
+  JoinInfo j;
+  try {
+    j.run_id = o.at("run_id").get<std::string>();
+    j.join_token = o.at("join_token").get<std::string>();
+    j.dds_config = o.value("dds_config", std::string());
+    j.lease_ms = o.value("lease_ms", 1000);
+    j.chunk_bytes = o.value("chunk_bytes", size_t{1} << 20);
+  } catch (const std::exception& e) {
+    fail("{}: {}", p.string(), e.what());
+  }
+  return j;
+}
+
+comm::CommConfig comm_config(const JoinInfo& j) {
+  comm::CommConfig c;
+  c.run_id = j.run_id;
+  c.join_token = j.join_token;
+  c.dds_config = j.dds_config;
+  c.lease_ms = j.lease_ms;
+  c.chunk_bytes = j.chunk_bytes;
+  return c;
+}
+
+int run_worker(const WorkerProcessOptions& opt) {
+  JoinInfo info = read_join_file(opt.join);
+  if (!opt.dds_config.empty()) info.dds_config = opt.dds_config;
+  const fs::path run_dir = fs::is_directory(opt.join) ? fs::path(opt.join) : fs::path(opt.join).parent_path();
+  const std::string tag = opt.worker_id >= 0 ? fmt::format("worker-{}", opt.worker_id)
+                                             : fmt::format("worker-pid{}", ::getpid());
+  std::error_code ec;
+  fs::create_directories(run_dir / "logs", ec);
+  init_logging(tag, ec ? "" : (run_dir / "logs" / (tag + ".log")).string());
+  tune_allocator();
+  set_num_threads(opt.threads);
+
+  comm::WorkerLink link(comm_config(info), comm::WorkerOptions{uint32_t(opt.threads), opt.worker_id});
+  const comm::Admission adm = link.join(comm::Millis(int64_t(opt.join_timeout_s) * 1000));
+  spdlog::info("admitted as worker {} ({} parameters, {} threads)", adm.worker_id, adm.param_count, opt.threads);
+  const toml::table cfg_table = toml::parse(adm.config_text, std::string("coordinator config"));
+  const JobConfig job = read_job_config(cfg_table, "coordinator config");
+  const data::Dataset ds = data::open_dataset(job.data_path);
+  JobRunner runner(job, ds);
+  if (runner.max_param_count() != adm.param_count)
+    fail("worker builds {} parameters but the coordinator sends {}: different covar versions?",
+         runner.max_param_count(), adm.param_count);
+  std::vector<float> params(adm.param_count), grad(adm.param_count);
+  link.attach_parameters(params);
+
+  for (;;) {
+    const comm::WorkerEvent ev = link.next(comm::Millis(1000));
+    if (ev.kind == comm::WorkerEvent::Kind::none) continue;
+    if (ev.kind == comm::WorkerEvent::Kind::coordinator_gone) {
+      spdlog::info("coordinator gone: exiting");
+      return 0;
+    }
+    if (ev.kind == comm::WorkerEvent::Kind::control) {
+      spdlog::info("control {} at step {}: exiting", int(ev.control.kind), ev.control.step);
+      return 0;
+    }
+    const comm::Assignment& a = ev.assignment;
+    const comm::ParamStatus ps = link.receive_parameters(a.param_version, params, comm::Millis(120000));
+    if (ps == comm::ParamStatus::coordinator_gone) return 0;
+    if (ps != comm::ParamStatus::complete) {
+      spdlog::warn("parameters v{} not complete ({}): skipping assignment of step {}", a.param_version,
+                   ps == comm::ParamStatus::superseded ? "superseded" : "timeout", a.step);
+      continue;
+    }
+    for (uint32_t shard : a.shards) {
+      comm::LossStats loss;
+      if (is_prep(a.step)) runner.sample_coarse(shard, params, grad);
+      else loss = runner.train_shard(StageKind(a.stage), global_step_of(a.step), shard, params, grad);
+      link.send_gradient(a.step, shard, a.param_version, grad, loss);
+    }
+  }
+}
+
+}  // namespace covar
