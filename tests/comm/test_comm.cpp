@@ -661,3 +661,36 @@ TEST_F(Comm, WorkerDropsBadAssignmentsAndControls) {
   EXPECT_EQ(k.duplicate, 1u);
   EXPECT_EQ(k.unknown_sender, 0u);
 }
+
+TEST_F(Comm, ReassignedShardDiscardsPartialChunksOfTheFirstWorker) {
+  std::string run = run_name("reassign");
+  CommConfig cfg = config(run);
+  cfg.chunk_bytes = 64 << 10;
+  const size_t P = 40000;  // 3 chunks
+  CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
+  WorkerLink a(cfg, WorkerOptions{1, 0}), b(cfg, WorkerOptions{1, 1});
+  std::thread ta([&] { a.join(kWait); }), tb([&] { b.join(kWait); });
+  auto ws = c.wait_for_workers(2, kWait);
+  ta.join();
+  tb.join();
+  ASSERT_EQ(ws.size(), 2u);
+  std::vector<float> ga = random_params(P, 1), gb = random_params(P, 2);  // different on purpose
+  c.begin_step(1);
+  std::vector<uint32_t> sh{0};
+  ASSERT_TRUE(c.assign(0, 0, 1, sh));
+  a.send_gradient_chunks(1, 0, 1, ga, loss_for(0), 0, 1);  // A gets one chunk in, then stalls
+  c.poll(Millis(200));  // most likely takes A's chunk in as partial (no event: incomplete)
+  ASSERT_TRUE(c.assign(1, 0, 1, sh));                      // the trainer gives the shard to B
+  a.send_gradient_chunks(1, 0, 1, ga, loss_for(0), 1, 3);  // A's late rest: not A's any more
+  b.send_gradient(1, 0, 1, gb, loss_for(0));
+  auto got = collect(c, 1);
+  ASSERT_EQ(got.size(), 1u);
+  EXPECT_EQ(got[0].worker_id, 1u);
+  EXPECT_EQ(std::memcmp(got[0].grad.data(), gb.data(), P * 4), 0);  // none of A's chunks in it
+  auto deadline = Clock::now() + kWait;
+  while (c.counters().unassigned < 2 && Clock::now() < deadline) c.poll(Millis(100));
+  // A's 2 late chunks, plus its first one if it arrived only after the reassignment
+  EXPECT_GE(c.counters().unassigned, 2u);
+  EXPECT_LE(c.counters().unassigned, 3u);
+  EXPECT_EQ(c.counters().total(), c.counters().unassigned);
+}
