@@ -16,7 +16,7 @@ namespace covar::data {
 using namespace layout;
 
 void read_config(const ConfigNode& n, SimConfig& c) {
-  n.read_in_range("joints", c.joints, 2, 8);
+  n.read_in_range("joints", c.joints, 3, 8);  // 2 links cannot reach the button
   n.read_in_range("reach", c.reach, 0.5, 1.2);
   n.read_in_range("substeps", c.substeps, 1, 64);
   n.read_in_range("max_frames", c.max_frames, 16, 4096);
@@ -259,7 +259,7 @@ std::string group_of_task_name(const std::string& n) {
 // Arm
 
 Sim::Sim(SimConfig cfg) : cfg_(cfg) {
-  COVAR_ASSERT(cfg_.joints >= 2, "at least 2 joints");
+  if (cfg_.joints < 3 || cfg_.joints > 8) fail("sim.joints must be in [3, 8], got {}", cfg_.joints);
   const int n = cfg_.joints;
   // Link lengths proportional to n, n-1, ..., 1: a long upper arm, a short wrist.
   const double total = n * (n + 1) / 2.0;

@@ -34,7 +34,7 @@ class ConfigNode;
 namespace covar::data {
 
 struct SimConfig {
-  int joints = 3;        // revolute joints of the planar arm
+  int joints = 3;        // revolute joints of the planar arm, 3..8 (6 gives L = 7)
   double reach = 0.9;    // sum of the link lengths (table units)
   int substeps = 4;      // physics substeps per frame (minimum; more for large moves)
   int max_frames = 160;  // expert episode cap

@@ -67,9 +67,9 @@ TEST(Sim, TasksHaveParaphrasesAndUnknownTaskFails) {
   }
 }
 
-TEST(Sim, FiveJointArmStillWorks) {
+TEST(Sim, SixJointArmStillWorks) {
   SimConfig c;
-  c.joints = 5;
+  c.joints = 6;  // L = 7, the bench model's action dims
   const Sim sim(c);
   int ok = 0, n = 0;
   for (const TaskSpec& task : all_tasks())
