@@ -201,12 +201,19 @@ void frame_to_tensor(const uint8_t* rgb, int src_h, int src_w, int h, int w, flo
     cv::resize(src, resized, cv::Size(w, h), 0, 0, interp);
   }
   const cv::Mat& img = resized.empty() ? src : resized;
+  COVAR_ASSERT(img.isContinuous(), "frame buffers are continuous");
+  // v·(2/255) − 1, clamped so 255 maps to exactly 1 (with FMA contraction the product
+  // overshoots by one ulp). A flat loop per channel plane vectorises; a lookup table does not.
   const size_t plane = static_cast<size_t>(h) * w;
-  for (int y = 0; y < h; ++y) {
-    const uint8_t* row = img.ptr<uint8_t>(y);
-    for (int x = 0; x < w; ++x)
-      for (int ch = 0; ch < 3; ++ch)
-        out[ch * plane + static_cast<size_t>(y) * w + x] = row[3 * x + ch] / 127.5f - 1.0f;
+  const uint8_t* px = img.ptr<uint8_t>(0);
+  float* o0 = out;
+  float* o1 = out + plane;
+  float* o2 = out + 2 * plane;
+  constexpr float k = 2.0f / 255.0f;
+  for (size_t i = 0; i < plane; ++i) {
+    o0[i] = std::min(px[3 * i] * k - 1.0f, 1.0f);
+    o1[i] = std::min(px[3 * i + 1] * k - 1.0f, 1.0f);
+    o2[i] = std::min(px[3 * i + 2] * k - 1.0f, 1.0f);
   }
 }
 

@@ -174,7 +174,8 @@ TEST_F(Generated, ClipLayoutAlignmentAndNormalisation) {
   cfg.height = cfg.width = 40;
   const Clip c = ClipSampler(ds, cfg).clip_at(2, 1);
   const Episode& ep = ds.episodes[2];
-  EXPECT_FLOAT_EQ(c.video[1 * 1600 + 5 * 40 + 7], ep.frame(1)[(5 * 40 + 7) * 3 + 1] / 127.5f - 1);
+  EXPECT_FLOAT_EQ(c.video[1 * 1600 + 5 * 40 + 7],
+                  std::min(ep.frame(1)[(5 * 40 + 7) * 3 + 1] * (2.0f / 255.0f) - 1.0f, 1.0f));
 }
 
 TEST_F(Generated, SamplingIsPureAndSplitsAreDisjoint) {
