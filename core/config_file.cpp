@@ -13,11 +13,13 @@ namespace fs = std::filesystem;
 
 namespace {
 
-void merge_into(toml::table& dst, const toml::table& src) {
-  for (const auto& [k, v] : src) {
+// Moves (never copies) nodes: toml++ keeps a node's source position only when it is moved, and
+// error messages need it.
+void merge_into(toml::table& dst, toml::table& src) {
+  for (auto&& [k, v] : src) {
     toml::node* d = dst.get(k.str());
     if (d && d->is_table() && v.is_table()) merge_into(*d->as_table(), *v.as_table());
-    else dst.insert_or_assign(k, v);
+    else dst.insert_or_assign(k, std::move(v));
   }
 }
 
@@ -68,7 +70,7 @@ void apply_override(toml::table& root, const std::string& a) {
     const std::string part = key.substr(start, dot == std::string::npos ? std::string::npos : dot - start);
     if (part.empty()) throw Error(fmt::format("override '{}': empty key part", a));
     if (dot == std::string::npos) {
-      cur->insert_or_assign(part, *parsed.get("v"));
+      cur->insert_or_assign(part, std::move(*parsed.get("v")));
       return;
     }
     toml::node* n = cur->get(part);

@@ -48,8 +48,8 @@ int64_t RunConfig::stage_start(size_t i) const {
 
 RunConfig parse_run_config(const toml::table& t, const std::string& source, bool require_stages) {
   RunConfig rc;
-  rc.resolved = t;
-  const ConfigNode root(&rc.resolved, "", source);
+  rc.resolved = t;  // a copy (toml++ copies drop source positions: messages read from t)
+  const ConfigNode root(&t, "", source);
   root.read("name", rc.name);
   root.read("seed", rc.seed);
   read_config(root.child("model"), rc.model);
@@ -85,7 +85,7 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
   }
   if (rc.stages.empty() && require_stages) throw Error(fmt::format("{}: no [[stages]]: a run needs at least one", source));
   root.check_unknown();
-  rc.job = read_job_config(rc.resolved, source);
+  rc.job = read_job_config(t, source);
   return rc;
 }
 

@@ -303,6 +303,10 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   std::vector<uint32_t> all(S);
   for (uint32_t s = 0; s < S; ++s) all[s] = s;
   assign_all(all);
+  // Fault injection for the tests: COVAR_FAULT_KILL_COORDINATOR=STEP kills the coordinator in
+  // the middle of global step STEP (parameters published, shards assigned).
+  if (const char* f = std::getenv("COVAR_FAULT_KILL_COORDINATOR"); f && !is_prep(ls) && global_step_of(ls) == std::atoll(f))
+    ::raise(SIGKILL);
   size_t remaining = S;
   while (remaining > 0) {
     if (g_signal.load()) return;
@@ -373,7 +377,14 @@ void Coordinator::save_checkpoint(StageModel& m, AdamW& opt, Ema* ema, size_t si
 }
 
 void Coordinator::shutdown_workers() {
-  if (link_) link_->send_control(comm::ControlKind::shutdown, uint64_t(step_), "training finished");
+  if (link_) {
+    const comm::Counters& c = link_->counters();
+    spdlog::info("dropped messages: foreign_run {} unknown_sender {} stale {} future {} duplicate {} unassigned {} "
+                 "malformed {} bad_checksum {} joins_refused {}",
+                 c.foreign_run, c.unknown_sender, c.stale, c.future, c.duplicate, c.unassigned, c.malformed,
+                 c.bad_checksum, c.joins_refused);
+    link_->send_control(comm::ControlKind::shutdown, uint64_t(step_), "training finished");
+  }
   children_.stop(15.0);
   link_.reset();
 }
@@ -418,10 +429,12 @@ int Coordinator::run() {
     link_ = std::make_unique<comm::CoordinatorLink>(cc, comm::CoordinatorOptions{p_max_, uint32_t(rc_.train.shards), config_text_});
     write_join_file(dir_.join().string(), JoinInfo{cc.run_id, cc.join_token, cc.dds_config, cc.lease_ms, cc.chunk_bytes});
     children_.start(opt_.self_exe, dir_, opt_.workers, opt_.threads);
-    const size_t want = size_t(std::max(1, std::min(rc_.train.min_workers, opt_.workers)));
+    // The local workers, or more when [train] min_workers asks for workers joining from elsewhere.
+    const size_t want = size_t(std::max({1, rc_.train.min_workers, opt_.workers}));
     progress_->message(fmt::format("waiting for {} worker(s) ...", want));
     const auto ws = link_->wait_for_workers(want, comm::Millis(120000));
     if (ws.size() < want) fail("only {} of {} workers joined within 120 s (see {})", ws.size(), want, dir_.logs().string());
+    spdlog::info("{} workers ready", ws.size());
   }
 
   struct sigaction sa {};

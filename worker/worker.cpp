@@ -2,6 +2,7 @@
 
 #include <nlohmann/json.hpp>
 #include <spdlog/spdlog.h>
+#include <signal.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -11,6 +12,7 @@
 #include "core/error.h"
 #include "core/log.h"
 #include "core/parallel.h"
+#include "comm/inject.h"
 #include "worker/job.h"
 
 namespace covar {
@@ -63,6 +65,32 @@ comm::CommConfig comm_config(const JoinInfo& j) {
   return c;
 }
 
+namespace {
+void send_bad_messages(comm::WorkerLink& link, const std::string& run_id, const comm::Assignment& a,
+                       uint32_t shard, const comm::Admission& adm, bool after) {
+  comm::inject::GradChunkFields f;
+  f.run_id = run_id;
+  f.step = a.step;
+  f.shard = shard;
+  f.worker_id = adm.worker_id;
+  f.param_version = a.param_version;
+  f.total_floats = adm.param_count;
+  f.chunk_count = uint32_t((adm.param_count + adm.chunk_floats - 1) / adm.chunk_floats);
+  f.payload.assign(std::min(adm.param_count, adm.chunk_floats), 1e3f);
+  if (after) {  // a second copy of chunk 0 of a shard already complete
+    comm::inject::send_grad_chunk(link, f);
+    return;
+  }
+  comm::inject::GradChunkFields stale = f, foreign = f, corrupt = f;
+  stale.step = a.step >= 2 ? a.step - 2 : a.step + 1000;  // an old step (or, at the start, a future one)
+  foreign.run_id = "another-run";
+  corrupt.corrupt_checksum = true;
+  comm::inject::send_grad_chunk(link, stale);
+  comm::inject::send_grad_chunk(link, foreign);
+  comm::inject::send_grad_chunk(link, corrupt);
+}
+}  // namespace
+
 int run_worker(const WorkerProcessOptions& opt) {
   JoinInfo info = read_join_file(opt.join);
   if (!opt.dds_config.empty()) info.dds_config = opt.dds_config;
@@ -87,6 +115,17 @@ int run_worker(const WorkerProcessOptions& opt) {
          runner.max_param_count(), adm.param_count);
   std::vector<float> params(adm.param_count), grad(adm.param_count);
   link.attach_parameters(params);
+  // Fault injection for the tests: COVAR_FAULT_KILL_WORKER=ID:STEP makes worker ID SIGKILL
+  // itself in the middle of global step STEP (after computing, before sending).
+  int64_t die_at = -1;
+  if (const char* f = std::getenv("COVAR_FAULT_KILL_WORKER")) {
+    unsigned id = 0;
+    long long step = -1;
+    if (std::sscanf(f, "%u:%lld", &id, &step) == 2 && id == adm.worker_id) die_at = step;
+  }
+  // COVAR_FAULT_INJECT=1: around every real gradient, also send a stale, a foreign-run, a
+  // corrupt and (after it) a duplicate chunk, all with garbage payloads the coordinator must drop.
+  const bool inject_bad = std::getenv("COVAR_FAULT_INJECT") != nullptr;
 
   for (;;) {
     const comm::WorkerEvent ev = link.next(comm::Millis(1000));
@@ -111,7 +150,10 @@ int run_worker(const WorkerProcessOptions& opt) {
       comm::LossStats loss;
       if (is_prep(a.step)) runner.sample_coarse(shard, params, grad);
       else loss = runner.train_shard(StageKind(a.stage), global_step_of(a.step), shard, params, grad);
+      if (!is_prep(a.step) && global_step_of(a.step) == die_at) ::raise(SIGKILL);
+      if (inject_bad) send_bad_messages(link, info.run_id, a, shard, adm, false);
       link.send_gradient(a.step, shard, a.param_version, grad, loss);
+      if (inject_bad) send_bad_messages(link, info.run_id, a, shard, adm, true);
     }
   }
 }

@@ -1,0 +1,330 @@
+// End-to-end tests through the `covar` binary on the tiny config: the three-stage pipeline with
+// two workers, bitwise invariance of the weights across worker counts, a SIGKILLed worker, a
+// killed-and-resumed coordinator, injected stale/duplicate/foreign/corrupt messages, concurrent
+// runs, and resume in the middle of a stage and at a stage boundary. Every process started is
+// reaped by its PID; orphans of a killed coordinator come to this process (child subreaper).
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+#include <fcntl.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/prctl.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <regex>
+#include <set>
+#include <sstream>
+#include <thread>
+
+extern char** environ;
+
+namespace {
+namespace fs = std::filesystem;
+using Clock = std::chrono::steady_clock;
+
+const std::string kCovar = COVAR_BINARY;
+const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
+
+fs::path temp_dir(const std::string& name) {
+  const fs::path p = fs::temp_directory_path() / ("covar-test-" + name + "-" + std::to_string(::getpid()));
+  fs::remove_all(p);
+  fs::create_directories(p);
+  return p;
+}
+
+struct Proc {
+  pid_t pid = -1;
+  fs::path out;
+};
+
+Proc spawn(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env_add = {}) {
+  std::vector<std::string> env;
+  for (char** e = environ; *e; ++e) env.emplace_back(*e);
+  env.insert(env.end(), env_add.begin(), env_add.end());
+  std::vector<char*> argv, envp;
+  std::vector<std::string> a = {kCovar};
+  a.insert(a.end(), args.begin(), args.end());
+  for (auto& s : a) argv.push_back(s.data());
+  argv.push_back(nullptr);
+  for (auto& s : env) envp.push_back(s.data());
+  envp.push_back(nullptr);
+  posix_spawn_file_actions_t fa;
+  posix_spawn_file_actions_init(&fa);
+  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
+  Proc p{-1, out};
+  EXPECT_EQ(posix_spawn(&p.pid, kCovar.c_str(), &fa, nullptr, argv.data(), envp.data()), 0);
+  posix_spawn_file_actions_destroy(&fa);
+  return p;
+}
+
+// Waits for the process by its PID; kills it after the timeout. Returns the exit code, or
+// 128 + signal.
+int wait_for(const Proc& p, double timeout_s = 180) {
+  const auto deadline = Clock::now() + std::chrono::duration<double>(timeout_s);
+  int status = 0;
+  for (;;) {
+    const pid_t r = ::waitpid(p.pid, &status, WNOHANG);
+    if (r == p.pid) break;
+    if (Clock::now() > deadline) {
+      ::kill(p.pid, SIGKILL);
+      ::waitpid(p.pid, &status, 0);
+      ADD_FAILURE() << "covar did not finish in " << timeout_s << " s";
+      break;
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));  // polling a child's exit
+  }
+  return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+}
+
+std::string read(const fs::path& p) {
+  std::ifstream f(p);
+  std::stringstream s;
+  s << f.rdbuf();
+  return s.str();
+}
+
+int run(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env = {}) {
+  return wait_for(spawn(args, out, env));
+}
+
+std::string weights_hash(const fs::path& path, const fs::path& scratch) {
+  const fs::path out = scratch / "inspect.txt";
+  EXPECT_EQ(run({"ckpt", "inspect", path.string()}, out), 0) << read(out);
+  std::smatch m;
+  const std::string text = read(out);
+  const std::regex re("weights_hash: ([0-9a-f]+)");
+  return std::regex_search(text, m, re) ? m[1].str() : "";
+}
+
+// The final hashes of a run: the co-trained model and the refinement model.
+std::pair<std::string, std::string> final_hashes(const fs::path& run_dir) {
+  return {weights_hash(run_dir / "stages" / "cotrain", run_dir), weights_hash(run_dir / "stages" / "refine", run_dir)};
+}
+
+// Every process this test started or inherited is gone.
+std::vector<pid_t> children() {
+  std::vector<pid_t> out;
+  for (const auto& e : fs::directory_iterator("/proc")) {
+    const std::string name = e.path().filename();
+    if (name.find_first_not_of("0123456789") != std::string::npos) continue;
+    std::ifstream f(e.path() / "stat");
+    std::string stat;
+    std::getline(f, stat);
+    const size_t rp = stat.rfind(')');
+    if (rp == std::string::npos) continue;
+    std::istringstream rest(stat.substr(rp + 2));
+    char state;
+    int ppid;
+    rest >> state >> ppid;
+    if (ppid == ::getpid()) out.push_back(std::stoi(name));
+  }
+  return out;
+}
+
+class Pipeline : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() { ::prctl(PR_SET_CHILD_SUBREAPER, 1); }
+  void TearDown() override {
+    // Orphaned workers of a killed coordinator exit when its lease expires; reap them by PID.
+    const auto deadline = Clock::now() + std::chrono::seconds(20);
+    for (pid_t pid : children()) {
+      int status = 0;
+      while (::waitpid(pid, &status, WNOHANG) == 0) {
+        if (Clock::now() > deadline) {
+          ::kill(pid, SIGKILL);
+          ::waitpid(pid, &status, 0);
+          ADD_FAILURE() << "process " << pid << " was left behind";
+          break;
+        }
+        std::this_thread::sleep_for(std::chrono::milliseconds(20));
+      }
+    }
+    EXPECT_TRUE(children().empty());
+  }
+};
+
+TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
+  const fs::path dir = temp_dir("e2e");
+  const fs::path run_dir = dir / "run";
+  const auto t0 = Clock::now();
+  ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string()}, dir / "out.txt"), 0)
+      << read(dir / "out.txt");
+  const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
+  EXPECT_LT(seconds, 120.0);
+  for (const char* p : {"config.toml", "metrics.jsonl", "checkpoints", "samples", "eval/latest.json", "eval/latest.md",
+                        "logs/coordinator.log", "logs/worker-0.log", "logs/worker-1.log", "stages/video_pretrain",
+                        "stages/cotrain", "stages/refine", "data/manifest.json"})
+    EXPECT_TRUE(fs::exists(run_dir / p)) << p;
+  // metrics: one line per step 1..10, stages in order
+  std::vector<int64_t> steps;
+  std::vector<std::string> stages;
+  std::ifstream m(run_dir / "metrics.jsonl");
+  for (std::string line; std::getline(m, line);) {
+    const auto j = nlohmann::json::parse(line);
+    steps.push_back(j["step"]);
+    if (stages.empty() || stages.back() != j["stage"]) stages.push_back(j["stage"]);
+    EXPECT_TRUE(std::isfinite(j["loss"].get<double>()));
+  }
+  EXPECT_EQ(steps, (std::vector<int64_t>{1, 2, 3, 4, 5, 6, 7, 8, 9, 10}));
+  EXPECT_EQ(stages, (std::vector<std::string>{"video_pretrain", "cotrain", "refine"}));
+  // eval produced numbers: video metrics and a success table over every task group, with refinement
+  const auto ev = nlohmann::json::parse(read(run_dir / "eval" / "latest.json"));
+  EXPECT_EQ(ev["stage"], "refine");
+  EXPECT_TRUE(std::isfinite(ev["psnr"].get<double>()));
+  EXPECT_GT(ev["psnr"].get<double>(), 0.0);
+  EXPECT_TRUE(std::isfinite(ev["action_mse"].get<double>()));
+  for (const char* g : {"drawer", "cabinet", "light", "pick", "push"}) {
+    EXPECT_GT(ev["success"][g]["trials"].get<int>(), 0) << g;
+    EXPECT_GT(ev["success_refined"][g]["trials"].get<int>(), 0) << g;
+  }
+  // samples: PNG and MP4 of the co-trained model
+  int png = 0, mp4 = 0;
+  for (const auto& e : fs::directory_iterator(run_dir / "samples")) {
+    png += e.path().extension() == ".png";
+    mp4 += e.path().extension() == ".mp4" && fs::file_size(e.path()) > 0;
+  }
+  EXPECT_GE(png, 1);
+  EXPECT_GE(mp4, 1);
+  EXPECT_NE(read(dir / "out.txt").find("with refinement"), std::string::npos);
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, WeightsBitwiseEqualForZeroOneTwoThreeWorkers) {
+  const fs::path dir = temp_dir("invariance");
+  std::set<std::pair<std::string, std::string>> hashes;
+  for (int w : {0, 1, 2, 3}) {
+    const fs::path run_dir = dir / ("w" + std::to_string(w));
+    ASSERT_EQ(run({"train", kTiny, "--workers", std::to_string(w), "--run-dir", run_dir.string(), "--no-eval"},
+                  dir / "out.txt"), 0) << read(dir / "out.txt");
+    const auto h = final_hashes(run_dir);
+    EXPECT_EQ(h.first.size(), 16u);
+    hashes.insert(h);
+  }
+  EXPECT_EQ(hashes.size(), 1u);
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, ThreadsPerWorkerDoNotChangeTheWeights) {
+  const fs::path dir = temp_dir("threads");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--threads", "1", "--run-dir", (dir / "t1").string(), "--no-eval"},
+                dir / "out.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "1", "--threads", "2", "--run-dir", (dir / "t2").string(), "--no-eval"},
+                dir / "out.txt"), 0) << read(dir / "out.txt");
+  EXPECT_EQ(final_hashes(dir / "t1"), final_hashes(dir / "t2"));
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, SigkilledWorkerChangesNothing) {
+  const fs::path dir = temp_dir("kill-worker");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "out.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", (dir / "killed").string(), "--no-eval"},
+                dir / "out2.txt", {"COVAR_FAULT_KILL_WORKER=0:5"}), 0) << read(dir / "out2.txt");
+  EXPECT_NE(read(dir / "out2.txt").find("worker 0 is gone"), std::string::npos) << read(dir / "out2.txt");
+  EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(dir / "killed"));
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, KilledCoordinatorResumesToTheSameWeights) {
+  const fs::path dir = temp_dir("kill-coordinator");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "out.txt"), 0);
+  const fs::path run_dir = dir / "killed";
+  // Killed in the middle of step 8 (after the step-6 checkpoint of `every = 3`... and 7, the stage end).
+  EXPECT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval"}, dir / "out2.txt",
+                {"COVAR_FAULT_KILL_COORDINATOR=8"}),
+            128 + SIGKILL);
+  // Its workers notice the coordinator is gone and exit by themselves (reaped in TearDown).
+  ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--resume", "--no-eval"},
+                dir / "out3.txt"), 0) << read(dir / "out3.txt");
+  EXPECT_NE(read(dir / "out3.txt").find("resumed"), std::string::npos);
+  EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(run_dir));
+  // metrics.jsonl has each step once
+  std::set<int64_t> seen;
+  std::ifstream m(run_dir / "metrics.jsonl");
+  for (std::string line; std::getline(m, line);) EXPECT_TRUE(seen.insert(nlohmann::json::parse(line)["step"].get<int64_t>()).second);
+  EXPECT_EQ(seen.size(), 10u);
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, InjectedStaleDuplicateForeignCorruptMessagesChangeNothing) {
+  const fs::path dir = temp_dir("inject");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "out.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", (dir / "inj").string(), "--no-eval"}, dir / "out2.txt",
+                {"COVAR_FAULT_INJECT=1"}), 0) << read(dir / "out2.txt");
+  EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(dir / "inj"));
+  // The coordinator dropped and counted them.
+  const std::string log = read(dir / "inj" / "logs" / "coordinator.log");
+  std::smatch mm;
+  ASSERT_TRUE(std::regex_search(log, mm, std::regex("foreign_run (\\d+) .* stale (\\d+) .* duplicate (\\d+) .* bad_checksum (\\d+)")))
+      << log;
+  for (int i = 1; i <= 4; ++i) EXPECT_GT(std::stoi(mm[i].str()), 0) << i;
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, TwoConcurrentRunsDoNotSeeEachOther) {
+  const fs::path dir = temp_dir("concurrent");
+  const Proc a = spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "a").string(), "--no-eval"}, dir / "a.txt");
+  const Proc b = spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "b").string(), "--no-eval",
+                        "seed=2"}, dir / "b.txt");
+  ASSERT_EQ(wait_for(a), 0) << read(dir / "a.txt");
+  ASSERT_EQ(wait_for(b), 0) << read(dir / "b.txt");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "r.txt"), 0);
+  EXPECT_EQ(final_hashes(dir / "a"), final_hashes(dir / "ref"));
+  EXPECT_NE(final_hashes(dir / "b"), final_hashes(dir / "ref"));  // a different seed: a different run
+  for (const char* r : {"a", "b"}) {
+    const std::string log = read(dir / r / "logs" / "coordinator.log");
+    EXPECT_NE(log.find("foreign_run 0 "), std::string::npos) << log;
+  }
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, ResumeInTheMiddleOfAStageAndAtAStageBoundary) {
+  const fs::path dir = temp_dir("resume");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"), 0);
+  for (const char* stop : {"5", "7"}) {  // 5: inside cotrain; 7: cotrain's last step
+    const fs::path run_dir = dir / (std::string("stop") + stop);
+    ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--stop-at-step", stop, "--no-eval"},
+                  dir / "o1.txt"), 0) << read(dir / "o1.txt");
+    EXPECT_NE(read(dir / "o1.txt").find("stopped at step"), std::string::npos);
+    // A fresh start in a run directory with checkpoints is refused, naming --resume.
+    EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval"}, dir / "o2.txt"), 1);
+    EXPECT_NE(read(dir / "o2.txt").find("--resume"), std::string::npos) << read(dir / "o2.txt");
+    ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--resume", "--no-eval"}, dir / "o3.txt"), 0)
+        << read(dir / "o3.txt");
+    EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(run_dir)) << "stopped at " << stop;
+  }
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, WorkerWithTheWrongTokenIsRefused) {
+  const fs::path dir = temp_dir("token");
+  // A coordinator that starts one worker and waits for a second one from elsewhere.
+  const fs::path run_dir = dir / "run";
+  const Proc coord = spawn({"train", kTiny, "--workers", "1", "--run-dir", run_dir.string(), "--no-eval",
+                            "train.min_workers=2"}, dir / "c.txt");
+  // Wait for its join file, then present a forged token.
+  const auto deadline = Clock::now() + std::chrono::seconds(60);
+  while (!fs::exists(run_dir / "join.json") && Clock::now() < deadline)
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));  // polling for a file
+  ASSERT_TRUE(fs::exists(run_dir / "join.json"));
+  auto j = nlohmann::json::parse(read(run_dir / "join.json"));
+  j["join_token"] = "0123456789abcdef0123456789abcdef";
+  const fs::path forged = dir / "forged.json";
+  std::ofstream(forged) << j.dump();
+  const int rc = run({"worker", "--join", forged.string(), "--join-timeout", "20"}, dir / "w.txt");
+  EXPECT_NE(rc, 0);
+  EXPECT_NE(read(dir / "w.txt").find("refused"), std::string::npos) << read(dir / "w.txt");
+  // The real token is admitted: the second worker joins from "another terminal" and the run ends.
+  const Proc worker = spawn({"worker", "--join", run_dir.string()}, dir / "w2.txt");
+  EXPECT_EQ(wait_for(coord), 0) << read(dir / "c.txt");
+  EXPECT_EQ(wait_for(worker), 0) << read(dir / "w2.txt");
+  const std::string log = read(run_dir / "logs" / "coordinator.log");
+  EXPECT_EQ(log.find("joins_refused 0"), std::string::npos) << log;
+  fs::remove_all(dir);
+}
+
+}  // namespace

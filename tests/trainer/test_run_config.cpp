@@ -1,0 +1,102 @@
+// The run config: base inheritance, overrides, and a table of bad configs, each with its
+// one-line message naming file, line and column (and the nearest valid key where there is one).
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <fstream>
+
+#include "core/error.h"
+#include "trainer/run_config.h"
+
+namespace covar {
+namespace {
+namespace fs = std::filesystem;
+
+const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
+
+fs::path write(const std::string& name, const std::string& text) {
+  const fs::path dir = fs::temp_directory_path() / ("covar-cfg-" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  const fs::path p = dir / name;
+  std::ofstream(p) << text;
+  return p;
+}
+
+std::string error_of(const fs::path& p, const std::vector<std::string>& overrides = {}) {
+  try {
+    load_run_config(p.string(), overrides);
+  } catch (const Error& e) {
+    return e.what();
+  }
+  return "(no error)";
+}
+
+TEST(RunConfig, BaseInheritanceAndOverrides) {
+  const RunConfig rc = load_run_config(
+      kTiny, {"model.hidden=64", "model.action_hidden=64", "train.global_batch=8", "model.coupling=self"});
+  EXPECT_EQ(rc.model.hidden, 64);          // override
+  EXPECT_EQ(rc.model.depth, 2);            // from configs/model/tiny.toml through base
+  EXPECT_EQ(rc.model.coupling, "self");    // a bare word is a string
+  EXPECT_EQ(rc.train.global_batch, 8);
+  EXPECT_EQ(rc.stages.size(), 3u);
+  EXPECT_EQ(rc.total_steps(), 10);
+  EXPECT_EQ(rc.stage_start(2), 7);
+  EXPECT_EQ(rc.job.clip.frames, rc.model.frames);  // the clip follows the model
+}
+
+struct BadCase {
+  const char* name;
+  const char* toml;
+  const char* message;  // expected substring, after the file name
+};
+
+class BadConfig : public ::testing::TestWithParam<BadCase> {};
+
+TEST_P(BadConfig, OneLineNamingWhereAndWhat) {
+  const BadCase& c = GetParam();
+  const std::string base = "base = \"" + kTiny + "\"\n";
+  const fs::path p = write(std::string(c.name) + ".toml", base + c.toml);
+  const std::string err = error_of(p);
+  EXPECT_NE(err.find(c.message), std::string::npos) << "got: " << err;
+  EXPECT_EQ(err.find('\n'), std::string::npos) << err;
+}
+
+INSTANTIATE_TEST_SUITE_P(
+    Table, BadConfig,
+    ::testing::Values(
+        BadCase{"unknown_top", "bogus = 1\n", ".toml:2:1: unknown key 'bogus'"},
+        BadCase{"unknown_nested", "[model]\nhiden = 3\n", ":3:1: unknown key 'model.hiden' (did you mean 'model.hidden'?)"},
+        BadCase{"wrong_type", "[model]\nhidden = \"big\"\n", ":3:10: key 'model.hidden': expected an integer, got a string"},
+        BadCase{"out_of_range", "[model]\nheads = 0\n", ":3:9: key 'model.heads': 0 is out of range [1, 256]"},
+        BadCase{"bad_choice", "[model]\ncoupling = \"brige\"\n",
+                ":3:12: key 'model.coupling': 'brige' is not one of bridge, self, cross, none (did you mean 'bridge'?)"},
+        BadCase{"duplicate_key", "[train]\nshards = 2\nshards = 4\n", ".toml:4:10: Error while parsing key-value pair: cannot redefine existing integer 'shards'"},
+        BadCase{"shards_split", "[train]\nglobal_batch = 6\nshards = 4\n",
+                "key 'train.shards': 4 shards do not split global_batch 6 evenly"},
+        BadCase{"stage_name", "[[stages]]\nname = \"pretrain\"\nsteps = 1\n",
+                "'pretrain' is not one of video_pretrain, cotrain, refine"},
+        BadCase{"stage_order", "[[stages]]\nname = \"cotrain\"\nsteps = 1\n[[stages]]\nname = \"video_pretrain\"\nsteps = 1\n",
+                "stage 'video_pretrain' must come before the stages above it"},
+        BadCase{"patch", "[model]\npatch = 5\n", "key 'model.patch': 5 does not divide the 16x16 grid"},
+        BadCase{"clip_frames", "[data.clip]\nframes = 9\n", "key 'data.clip.frames': 9 differs from the model's 4"},
+        BadCase{"optim_type", "[[stages]]\nname = \"refine\"\nsteps = 1\n[stages.optim]\nlr = \"fast\"\n",
+                "key 'stages[0].optim.lr': expected a number, got a string"},
+        BadCase{"unknown_stage_key", "[[stages]]\nname = \"refine\"\nstep = 1\n",
+                "unknown key 'stages[0].step' (did you mean 'stages[0].steps'?)"},
+        BadCase{"schedule_kind", "[[stages]]\nname = \"refine\"\nsteps = 1\n[stages.schedule]\nkind = \"cosin\"\n",
+                "(did you mean 'cosine'?)"}),
+    [](const auto& info) { return std::string(info.param.name); });
+
+TEST(RunConfig, MissingBaseCycleAndOverrideErrors) {
+  EXPECT_NE(error_of(write("missing_base.toml", "base = \"nope.toml\"\n")).find("nope.toml: config file not found"),
+            std::string::npos);
+  write("cycle_b.toml", "base = \"cycle_a.toml\"\n");
+  EXPECT_NE(error_of(write("cycle_a.toml", "base = \"cycle_b.toml\"\n")).find("a cycle"), std::string::npos);
+  EXPECT_NE(error_of(kTiny, {"model.hidden=abc"}).find("key 'model.hidden': expected an integer, got a string"),
+            std::string::npos);
+  EXPECT_NE(error_of(kTiny, {"model.hidden"}).find("expected key=value"), std::string::npos);
+  EXPECT_NE(error_of(write("no_stages.toml", "[model]\nhidden = 8\n")).find("no [[stages]]"), std::string::npos);
+}
+
+}  // namespace
+}  // namespace covar
