@@ -47,6 +47,7 @@ TEST(Spline, ReusedFactorisationEqualsFresh) {
   SmoothingSpline fresh(0.05);
   const std::vector<double> b = fresh.resample(y2.data(), n, 3, factor);
   EXPECT_EQ(a, b);                               // bitwise
+  y2.resize((n + 1) * 3, 0.5);
   reused.resample(y2.data(), n + 1, 3, factor);  // another size: one more analysis
   EXPECT_EQ(reused.symbolic_analyses(), 2);
 }
