@@ -254,57 +254,83 @@ void write_eval(const RunDir& dir, const EvalResult& r) {
   write_file_atomic(dir.eval() / "latest.md", r.markdown());
 }
 
-void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& model, int64_t step, int episodes) {
+SampledClip sample_clip(JobRunner& runner, CovarModel<float>& model, RefineModel<float>* refine,
+                        const data::Clip& start, const std::string& instruction, uint64_t seed) {
+  const ModelConfig& m = runner.config().model;
+  const int H = m.height, W = m.width, T = m.action_steps, L = m.action_dim;
+  const std::vector<float> ff(start.video.begin(), start.video.begin() + size_t(3) * H * W);
+  const std::vector<float> a0(start.actions.begin(), start.actions.begin() + L);
+  auto gen = generate(runner, model, {ff}, {a0}, {instruction}, seed);
+  SampledClip s;
+  s.video = std::move(gen[0].video);
+  s.actions = std::move(gen[0].actions);
+  s.instruction = instruction;
+  const auto& norm = runner.train_sampler().normalizer();
+  s.raw_actions.resize(size_t(T) * L);
+  norm.denormalize(s.actions.data(), s.raw_actions.data(), T);
+  if (refine) {
+    s.refined = refine_actions(runner, *refine, ff, s.actions, instruction);
+    s.refined_raw.resize(size_t(T) * L);
+    norm.denormalize(s.refined.data(), s.refined_raw.data(), T);
+  }
+  return s;
+}
+
+void write_sampled_clip(const fs::path& base_path, JobRunner& runner, const data::Clip& gt, const SampledClip& s) {
   const ModelConfig& m = runner.config().model;
   const data::Dataset& ds = runner.dataset();
   const int F = m.frames, H = m.height, W = m.width, T = m.action_steps, L = m.action_dim;
-  data::ClipSampler val(ds, runner.config().clip, data::Split::kVal);
+  const int tile = std::max(96, H * 2);
+  const auto gen_path = data::action_path(s.raw_actions.data(), T, L, ds.sim_joints, ds.stats, tile, tile);
+  const auto gt_path = data::action_path(gt.raw_actions.data(), T, L, ds.sim_joints, ds.stats, tile, tile);
+  // Row 0: ground-truth frames; row 1: generated frames; both with both trajectories
+  // (generated blue, ground truth red; the images here are RGB).
+  cv::Mat sheet(2 * tile, F * tile, CV_8UC3, cv::Scalar(255, 255, 255));
+  std::vector<cv::Mat> video_frames;
+  for (int f = 0; f < F; ++f)
+    for (int row = 0; row < 2; ++row) {
+      cv::Mat img = frame_image(row == 0 ? gt.video : s.video, f, H, W), big;
+      cv::resize(img, big, cv::Size(tile, tile), 0, 0, cv::INTER_NEAREST);
+      const int cur = std::min(T - 1, int(int64_t(f) * (T - 1) / std::max(1, F - 1)));
+      data::draw_path(big, gt_path, cv::Scalar(220, 30, 30), cur);
+      data::draw_path(big, gen_path, cv::Scalar(30, 60, 230), cur);
+      big.copyTo(sheet(cv::Rect(f * tile, row * tile, tile, tile)));
+      if (row == 1) video_frames.push_back(big);
+    }
+  const std::string base = base_path.string();
+  cv::Mat bgr;
+  cv::cvtColor(sheet, bgr, cv::COLOR_RGB2BGR);
+  if (!cv::imwrite(base + ".png", bgr)) fail("{}.png: cannot write", base);
+  cv::VideoWriter vw(base + ".mp4", cv::VideoWriter::fourcc('m', 'p', '4', 'v'), 4.0, cv::Size(tile, tile));
+  if (vw.isOpened())
+    for (auto& fr : video_frames) {
+      cv::cvtColor(fr, bgr, cv::COLOR_RGB2BGR);
+      vw.write(bgr);
+    }
+  std::string csv = "row";
+  for (int l = 0; l < L; ++l) csv += fmt::format(",a{}", l);
+  if (!s.refined_raw.empty())
+    for (int l = 0; l < L; ++l) csv += fmt::format(",refined_a{}", l);
+  csv += "\n";
+  for (int t = 0; t < T; ++t) {
+    csv += std::to_string(t);
+    for (int l = 0; l < L; ++l) csv += fmt::format(",{:.6f}", s.raw_actions[size_t(t) * L + l]);
+    if (!s.refined_raw.empty())
+      for (int l = 0; l < L; ++l) csv += fmt::format(",{:.6f}", s.refined_raw[size_t(t) * L + l]);
+    csv += "\n";
+  }
+  write_file_atomic(base + ".csv", csv);
+  write_file_atomic(base + ".txt", s.instruction + "\n");
+}
+
+void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& model, int64_t step, int episodes) {
+  data::ClipSampler val(runner.dataset(), runner.config().clip, data::Split::kVal);
   const data::ClipSampler& src = val.episodes().empty() ? runner.train_sampler() : val;
   const int n = std::min<int>(episodes, int(src.episodes().size()));
-  std::vector<data::Clip> clips;
-  std::vector<std::vector<float>> ff, a0;
-  std::vector<std::string> texts;
   for (int i = 0; i < n; ++i) {
-    clips.push_back(src.clip_at(src.episodes()[size_t(i)], 0));
-    ff.emplace_back(clips.back().video.begin(), clips.back().video.begin() + size_t(3) * H * W);
-    a0.emplace_back(clips.back().actions.begin(), clips.back().actions.begin() + L);
-    texts.push_back(clips.back().instruction);
-  }
-  if (clips.empty()) return;
-  const auto gen = generate(runner, model, ff, a0, texts, 7);
-  const auto& norm = runner.train_sampler().normalizer();
-  const int tile = std::max(96, H * 2);
-  for (int i = 0; i < n; ++i) {
-    std::vector<float> raw(size_t(T) * L);
-    norm.denormalize(gen[i].actions.data(), raw.data(), T);
-    const auto gen_path = data::action_path(raw.data(), T, L, ds.sim_joints, ds.stats, tile, tile);
-    const auto gt_path = data::action_path(clips[i].raw_actions.data(), T, L, ds.sim_joints, ds.stats, tile, tile);
-    // Row 0: ground truth frames; row 1: generated frames; both with both trajectories
-    // (generated blue, ground truth red; OpenCV images here are RGB).
-    cv::Mat sheet(2 * tile, F * tile, CV_8UC3, cv::Scalar(255, 255, 255));
-    std::vector<cv::Mat> video_frames;
-    for (int f = 0; f < F; ++f) {
-      for (int row = 0; row < 2; ++row) {
-        cv::Mat img = frame_image(row == 0 ? clips[i].video : gen[i].video, f, H, W), big;
-        cv::resize(img, big, cv::Size(tile, tile), 0, 0, cv::INTER_NEAREST);
-        const int cur = std::min(T - 1, int(int64_t(f) * (T - 1) / std::max(1, F - 1)));
-        data::draw_path(big, gt_path, cv::Scalar(220, 30, 30), cur);
-        data::draw_path(big, gen_path, cv::Scalar(30, 60, 230), cur);
-        big.copyTo(sheet(cv::Rect(f * tile, row * tile, tile, tile)));
-        if (row == 1) video_frames.push_back(big);
-      }
-    }
-    const std::string base = (dir.samples() / fmt::format("step-{:08d}-{}", step, i)).string();
-    cv::Mat bgr;
-    cv::cvtColor(sheet, bgr, cv::COLOR_RGB2BGR);
-    cv::imwrite(base + ".png", bgr);
-    cv::VideoWriter vw(base + ".mp4", cv::VideoWriter::fourcc('m', 'p', '4', 'v'), 4.0, cv::Size(tile, tile));
-    if (vw.isOpened())
-      for (auto& fr : video_frames) {
-        cv::cvtColor(fr, bgr, cv::COLOR_RGB2BGR);
-        vw.write(bgr);
-      }
-    write_file_atomic(base + ".txt", clips[i].instruction + "\n");
+    const data::Clip clip = src.clip_at(src.episodes()[size_t(i)], 0);
+    const SampledClip s = sample_clip(runner, model, nullptr, clip, clip.instruction, 7 + uint64_t(i));
+    write_sampled_clip(dir.samples() / fmt::format("step-{:08d}-{}", step, i), runner, clip, s);
   }
 }
 
@@ -356,6 +382,47 @@ void EvalHooks::after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& r
     write_samples(dir, runner, eval_model, step, rc.train.sample_episodes);
   }
   during_training(rc, dir, runner, model, refine, coarse, step, stage);
+}
+
+}  // namespace covar
+
+namespace covar {
+
+OpenedRun open_run(const std::string& path_in) {
+  OpenedRun r;
+  fs::path p = path_in;
+  std::optional<fs::path> ckpt;
+  if (fs::exists(p / "state.json")) {  // a checkpoint directory: RUN/checkpoints/step-X or RUN/stages/S/step-X
+    ckpt = p;
+    p = p.parent_path().parent_path();
+    if (p.filename() == "stages") p = p.parent_path();
+  }
+  r.dir.root = p;
+  if (!fs::exists(r.dir.config())) fail("{}: not a run directory (no config.toml)", p.string());
+  r.config = load_run_config(r.dir.config().string());
+  r.dataset = std::make_unique<data::Dataset>(data::open_dataset(r.config.job.data_path));
+  r.runner = std::make_unique<JobRunner>(r.config.job, *r.dataset);
+  CovarModel<float>& model = r.runner->model(StageKind::kCotrain);
+  TrainState st;
+  if (ckpt) st = read_checkpoint_state(*ckpt);
+  if (ckpt && st.stage == "cotrain") {
+    load_checkpoint(*ckpt, LoadTargets{&model.arena(), nullptr, nullptr});
+  } else {
+    load_cotrain_weights(r.config, r.dir, *r.runner);
+  }
+  r.cotrain = &model;
+  const bool has_refine = fs::exists(r.dir.stages() / "refine") || (ckpt && st.stage == "refine");
+  if (has_refine) {
+    r.refine = std::make_unique<RefineModel<float>>(r.config.refine, r.config.model);
+    const fs::path src = ckpt && st.stage == "refine" ? *ckpt : resolve_checkpoint(r.dir.stages() / "refine");
+    const TrainState rs = load_checkpoint(src, LoadTargets{&r.refine->arena(), nullptr, nullptr});
+    if (!ckpt) st = rs;
+  } else if (!ckpt) {
+    st = read_checkpoint_state(resolve_checkpoint(r.dir.stages() / "cotrain"));
+  }
+  r.step = st.step;
+  r.stage = st.stage;
+  return r;
 }
 
 }  // namespace covar

@@ -19,6 +19,8 @@
 #include "trainer/run_dir.h"
 #include "worker/job.h"
 
+#include <memory>
+
 namespace covar {
 
 struct SuccessCount {
@@ -50,6 +52,20 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
                     const EvalSettings& settings);
 void write_eval(const RunDir& dir, const EvalResult& r);
 
+// One generated clip from a clip's first frame and joint state with any instruction.
+struct SampledClip {
+  std::vector<float> video;                   // (F, 3, H, W) in [-1, 1]
+  std::vector<float> actions, raw_actions;    // (T, L) normalised / raw
+  std::vector<float> refined, refined_raw;    // with the refinement model (when given)
+  std::string instruction;
+};
+SampledClip sample_clip(JobRunner& runner, CovarModel<float>& model, RefineModel<float>* refine,
+                        const data::Clip& start, const std::string& instruction, uint64_t seed);
+// base.png (ground truth over generated frames, trajectories drawn: generated blue, ground
+// truth red), base.mp4 (generated frames), base.csv (raw actions), base.txt (instruction).
+void write_sampled_clip(const std::filesystem::path& base, JobRunner& runner, const data::Clip& gt,
+                        const SampledClip& s);
+
 // Sample strips of `episodes` validation clips (PNG and MP4).
 void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& model, int64_t step, int episodes);
 
@@ -66,5 +82,23 @@ struct EvalHooks {
 
 // Loads RUN/stages/cotrain (or a checkpoint) into the runner's co-generation model.
 CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, JobRunner& runner);
+
+}  // namespace covar
+
+namespace covar {
+
+// A finished (or running) run opened for evaluation or sampling: RUN_DIR, or a checkpoint
+// directory inside RUN_DIR/checkpoints (its weights are used for the stage it belongs to).
+struct OpenedRun {
+  RunConfig config;
+  RunDir dir;
+  std::unique_ptr<data::Dataset> dataset;
+  std::unique_ptr<JobRunner> runner;
+  CovarModel<float>* cotrain = nullptr;         // the co-generation weights (runner's model)
+  std::unique_ptr<RefineModel<float>> refine;   // when the run has a refinement stage done
+  int64_t step = 0;
+  std::string stage;
+};
+OpenedRun open_run(const std::string& run_or_checkpoint);
 
 }  // namespace covar

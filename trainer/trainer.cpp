@@ -89,10 +89,35 @@ class Progress {
 class LocalWorkers {
  public:
   void start(const std::string& exe, const RunDir& dir, int n, int threads) {
-    for (int i = 0; i < n; ++i) {
-      const std::string out = (dir.logs() / fmt::format("worker-{}.out", i)).string();
-      std::vector<std::string> args = {exe, "worker", "--join", dir.root.string(), "--threads",
-                                       std::to_string(threads), "--worker-id", std::to_string(i)};
+    exe_ = exe;
+    dir_ = dir;
+    threads_ = threads;
+    for (int i = 0; i < n; ++i) pids_.push_back(spawn(i));
+  }
+  // Local workers that exited (crashed, killed) are started again, at most `budget` times in
+  // all; returns how many were restarted.
+  int restart_dead() {
+    int n = 0;
+    for (size_t i = 0; i < pids_.size(); ++i) {
+      int status = 0;
+      if (pids_[i] <= 0 || ::waitpid(pids_[i], &status, WNOHANG) != pids_[i]) continue;
+      pids_[i] = -1;  // reaped
+      if (restarts_ < kRestartBudget) {
+        pids_[i] = spawn(int(i));
+        ++restarts_, ++n;
+      }
+    }
+    return n;
+  }
+
+ private:
+  static constexpr int kRestartBudget = 8;
+  pid_t spawn(int i) {
+    {
+      const std::string exe = exe_;
+      const std::string out = (dir_.logs() / fmt::format("worker-{}.out", i)).string();
+      std::vector<std::string> args = {exe, "worker", "--join", dir_.root.string(), "--threads",
+                                       std::to_string(threads_), "--worker-id", std::to_string(i)};
       std::vector<char*> argv;
       for (auto& a : args) argv.push_back(a.data());
       argv.push_back(nullptr);
@@ -105,14 +130,17 @@ class LocalWorkers {
       const int rc = posix_spawn(&pid, exe.c_str(), &fa, nullptr, argv.data(), environ);
       posix_spawn_file_actions_destroy(&fa);
       if (rc != 0) fail("cannot start worker {} ({}): {}", i, exe, std::strerror(rc));
-      pids_.push_back(pid);
+      return pid;
     }
   }
+
+ public:
   // Waits for every child (they exit on the shutdown control or when the coordinator is gone);
   // a child still running after the grace period is killed. Every child is reaped by its PID.
   void stop(double grace_seconds) {
     const auto deadline = Clock::now() + std::chrono::duration<double>(grace_seconds);
     for (pid_t pid : pids_) {
+      if (pid <= 0) continue;
       int status = 0;
       for (;;) {
         const pid_t r = ::waitpid(pid, &status, WNOHANG);
@@ -131,6 +159,10 @@ class LocalWorkers {
 
  private:
   std::vector<pid_t> pids_;
+  std::string exe_;
+  RunDir dir_;
+  int threads_ = 1;
+  int restarts_ = 0;
 };
 
 // ---- the coordinator ----------------------------------------------------------------------------
@@ -287,6 +319,8 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   auto assign_all = [&](const std::vector<uint32_t>& shards) {
     auto ws = link_->workers();
     while (ws.empty()) {
+      if (const int n = children_.restart_dead())
+        progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
       progress_->message("no live workers: waiting for one to join (`covar worker --join " + dir_.root.string() + "`)");
       ws = link_->wait_for_workers(1, comm::Millis(60000));
       if (g_signal.load()) return;
@@ -318,6 +352,9 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
       }
     if (!ev.ready.empty()) link_->publish_parameters(ls, pub);  // a late joiner gets this version too
     std::vector<uint32_t> lost;
+    if (!ev.gone.empty())
+      if (const int n = children_.restart_dead())
+        progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
     for (uint32_t w : ev.gone) {
       progress_->message(fmt::format("worker {} is gone: its shards of step {} are redone elsewhere", w, global_step_of(ls)));
       for (auto& [s, o] : owner)

@@ -150,7 +150,14 @@ int run_worker(const WorkerProcessOptions& opt) {
       comm::LossStats loss;
       if (is_prep(a.step)) runner.sample_coarse(shard, params, grad);
       else loss = runner.train_shard(StageKind(a.stage), global_step_of(a.step), shard, params, grad);
-      if (!is_prep(a.step) && global_step_of(a.step) == die_at) ::raise(SIGKILL);
+      if (!is_prep(a.step) && global_step_of(a.step) == die_at) {
+        // Once per run: a restarted worker inherits the environment but finds the marker.
+        const fs::path marker = run_dir / "logs" / "fault-kill-worker.fired";
+        if (!fs::exists(marker)) {
+          std::ofstream(marker) << ::getpid() << "\n";
+          ::raise(SIGKILL);
+        }
+      }
       if (inject_bad) send_bad_messages(link, info.run_id, a, shard, adm, false);
       link.send_gradient(a.step, shard, a.param_version, grad, loss);
       if (inject_bad) send_bad_messages(link, info.run_id, a, shard, adm, true);
