@@ -16,6 +16,7 @@
 #include <filesystem>
 #include <map>
 #include <optional>
+#include <set>
 #include <thread>
 
 #include "checkpoints/checkpoint.h"
@@ -137,8 +138,12 @@ class LocalWorkers {
  public:
   // Waits for every child (they exit on the shutdown control or when the coordinator is gone);
   // a child still running after the grace period is killed. Every child is reaped by its PID.
-  void stop(double grace_seconds) {
+  // admitted: the PIDs the coordinator knows as ready workers; any other child (one still
+  // joining, e.g. just restarted) cannot hear the shutdown control and gets SIGTERM at once.
+  void stop(double grace_seconds, const std::set<int64_t>& admitted = {}) {
     const auto deadline = Clock::now() + std::chrono::duration<double>(grace_seconds);
+    for (pid_t pid : pids_)
+      if (pid > 0 && !admitted.contains(pid)) ::kill(pid, SIGTERM);
     for (pid_t pid : pids_) {
       if (pid <= 0) continue;
       int status = 0;
@@ -422,7 +427,10 @@ void Coordinator::shutdown_workers() {
                  c.bad_checksum, c.joins_refused);
     link_->send_control(comm::ControlKind::shutdown, uint64_t(step_), "training finished");
   }
-  children_.stop(15.0);
+  std::set<int64_t> admitted;
+  if (link_)
+    for (const auto& w : link_->workers()) admitted.insert(w.pid);
+  children_.stop(15.0, admitted);
   link_.reset();
 }
 
