@@ -1,0 +1,483 @@
+#include "report/report.h"
+
+#include <fmt/format.h>
+#include <nlohmann/json.hpp>
+#include <toml++/toml.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <ctime>
+#include <fstream>
+#include <limits>
+#include <optional>
+#include <set>
+
+#include "core/error.h"
+#include "report/run_data.h"
+#include "report/svg.h"
+
+namespace covar {
+
+namespace fs = std::filesystem;
+using nlohmann::json;
+
+namespace report {
+
+namespace {
+
+constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
+
+const char* kStyle = R"(
+body{font:14px/1.4 system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;color:#1d2330;background:#f6f7f9}
+main{max-width:1600px;margin:0 auto;padding:12px 24px 48px}
+h1{font-size:22px;margin:8px 0 2px}h2{font-size:17px;margin:24px 0 8px;border-bottom:1px solid #d5d9e0;padding-bottom:4px}
+.summary{color:#4a5263;margin:0 0 8px}
+.charts{display:grid;grid-template-columns:repeat(auto-fill,minmax(520px,1fr));gap:12px}
+figure.chart{margin:0;background:#fff;border:1px solid #dde1e7;border-radius:6px;padding:8px}
+figure.chart figcaption{font-weight:600;margin:0 0 4px}
+figure.chart svg{width:100%;height:auto;display:block}
+.plot-area{fill:#fff;stroke:#c9ced6}.grid{stroke:#eceef2}.tick{font-size:11px;fill:#6a7283}
+.axis-label{font-size:12px;fill:#4a5263}.empty{fill:#98a0ad;font-size:14px}
+.curve{fill:none;stroke-width:1.6;stroke-linejoin:round}.curve.smooth{display:none;stroke-width:2.2}
+#smooth-toggle:checked~main .curve.smooth{display:inline}#smooth-toggle:checked~main .curve.raw{opacity:.3}
+.stage-boundary line{stroke:#7a8294;stroke-dasharray:4 3}.stage-boundary text{font-size:11px;fill:#4a5263}
+.resume-marker line{stroke:#d9480f;stroke-width:1.5;stroke-dasharray:2 2}.resume-marker text{font-size:11px;fill:#d9480f}
+.point{fill:#1c7ed6;stroke:#fff;stroke-width:1}.scatter a:hover .point{fill:#d9480f}
+.legend{font-size:12px;color:#4a5263;margin-top:4px}.legend .key{margin-right:14px;white-space:nowrap}
+.legend i{display:inline-block;width:12px;height:3px;vertical-align:middle;margin-right:4px}
+table{border-collapse:collapse;background:#fff;font-size:13px;margin-bottom:8px}
+th,td{border:1px solid #dde1e7;padding:3px 8px;text-align:right;font-variant-numeric:tabular-nums}
+th{background:#eef1f5}td.text,th.text{text-align:left}
+.samples{display:flex;flex-wrap:wrap;gap:12px}.sample{margin:0;background:#fff;border:1px solid #dde1e7;padding:6px;border-radius:6px}
+.sample img{image-rendering:pixelated;display:block;max-width:100%;min-width:256px}
+pre#config{background:#fff;border:1px solid #dde1e7;padding:8px;overflow:auto;max-height:480px;font-size:12px}
+.toggle{position:sticky;top:0;display:block;background:#f6f7f9e6;padding:6px 24px;border-bottom:1px solid #dde1e7;z-index:1}
+#smooth-toggle{position:absolute;left:6px;top:9px}
+)";
+
+const char* kColors[] = {"#1d2330", "#1c7ed6", "#e8590c", "#2f9e44", "#ae3ec9", "#f08c00"};
+
+std::string generated_at() {
+  const std::time_t t = std::time(nullptr);
+  char buf[64];
+  std::strftime(buf, sizeof buf, "%Y-%m-%d %H:%M:%S UTC", std::gmtime(&t));
+  return buf;
+}
+
+std::string head(const std::string& title) {
+  return fmt::format(
+      "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+      "<meta name=\"viewport\" content=\"width=device-width,initial-scale=1\">"
+      "<meta name=\"generator\" content=\"covar report\"><title>{}</title><style>{}</style></head>\n",
+      escape_html(title), kStyle);
+}
+
+double number_or_nan(const json& r, const std::string& key) {
+  const auto it = r.find(key);
+  if (it == r.end()) return kNaN;
+  if (it->is_number()) return it->get<double>();
+  if (it->is_boolean()) return it->get<bool>() ? 1 : 0;
+  return kNaN;
+}
+
+std::string repr(const json& v) { return v.is_null() ? "" : v.dump(); }
+
+Series series_of(const RunData& d, const std::string& key, const std::string& label, int color) {
+  Series s{key, label, kColors[color % 6], {}, {}, ""};
+  for (const auto& row : d.metrics) {
+    s.x.push_back(double(row.step));
+    s.y.push_back(number_or_nan(row.record, key));
+    if (row.record.contains(key)) s.last_repr = repr(row.record[key]);
+  }
+  return s;
+}
+
+std::vector<Marker> markers_of(const RunData& d) {
+  std::vector<Marker> m;
+  std::string stage;
+  for (const auto& row : d.metrics) {
+    const std::string s = row.record.value("stage", std::string());
+    if (!stage.empty() && s != stage) m.push_back({double(row.step) - 0.5, row.step, s, "stage-boundary"});
+    stage = s;
+  }
+  for (const auto& r : d.resumes)
+    m.push_back({double(r.step) + 0.5, r.step, fmt::format("resumed at step {}", r.step), "resume-marker"});
+  return m;
+}
+
+bool all_positive(const std::vector<Series>& ss) {
+  bool any = false;
+  for (const auto& s : ss)
+    for (double v : s.y)
+      if (std::isfinite(v)) {
+        if (v <= 0) return false;
+        any = true;
+      }
+  return any;
+}
+
+std::string cell(const json& e, const std::string& key) {
+  const double v = number_or_nan(e, key);
+  return std::isfinite(v) ? fmt::format("<td title=\"{}\">{}</td>", num(v), num4(v)) : "<td>–</td>";
+}
+
+std::string rate_cell(const json& success, const std::string& group) {
+  if (!success.is_object() || !success.contains(group)) return "<td>–</td>";
+  const json& g = success[group];
+  const double rate = number_or_nan(g, "rate");
+  return fmt::format("<td data-rate=\"{}\">{:.1f}% <small>({}/{})</small></td>", num(rate), rate * 100,
+                     g.value("successes", 0), g.value("trials", 0));
+}
+
+std::string eval_tables(const RunData& d) {
+  if (d.evals.empty()) return "<p id=\"eval-none\">No evaluation yet.</p>\n";
+  std::string o =
+      "<table id=\"eval-table\"><thead><tr><th>step</th><th class=\"text\">stage</th><th>PSNR (dB)</th><th>SSIM</th>"
+      "<th>action MSE</th><th>action L1</th><th>action MSE raw</th><th>action L1 raw</th><th>video clips</th>"
+      "<th>success</th><th>success refined</th></tr></thead><tbody>\n";
+  for (const auto& e : d.evals) {
+    o += fmt::format("<tr class=\"eval-row\" data-step=\"{}\"><td>{}</td><td class=\"text\">{}</td>", e.value("step", 0),
+                     e.value("step", 0), escape_html(e.value("stage", std::string())));
+    for (const char* k : {"psnr", "ssim", "action_mse", "action_l1", "action_mse_raw", "action_l1_raw", "video_clips"})
+      o += cell(e, k);
+    o += rate_cell(e.value("success", json::object()), "all");
+    o += rate_cell(e.value("success_refined", json::object()), "all");
+    o += "</tr>\n";
+  }
+  o += "</tbody></table>\n";
+
+  std::vector<std::string> groups;  // task groups in first-seen order, "all" last
+  for (const auto& e : d.evals)
+    for (const char* k : {"success", "success_refined"})
+      if (e.contains(k) && e[k].is_object())
+        for (const auto& [g, v] : e[k].items())
+          if (g != "all" && std::find(groups.begin(), groups.end(), g) == groups.end()) groups.push_back(g);
+  groups.push_back("all");
+  o += "<table id=\"success-table\"><thead><tr><th>step</th><th class=\"text\">policy</th>";
+  for (const auto& g : groups) o += fmt::format("<th>{}</th>", escape_html(g));
+  o += "</tr></thead><tbody>\n";
+  for (const auto& e : d.evals)
+    for (const auto& [k, label] : {std::pair{"success", "coarse actions"}, std::pair{"success_refined", "refined"}}) {
+      if (!e.contains(k)) continue;
+      o += fmt::format("<tr class=\"success-row\" data-kind=\"{}\" data-step=\"{}\"><td>{}</td><td class=\"text\">{}</td>", k,
+                       e.value("step", 0), e.value("step", 0), label);
+      for (const auto& g : groups) o += rate_cell(e[k], g);
+      o += "</tr>\n";
+    }
+  o += "</tbody></table>\n";
+  return o;
+}
+
+std::string samples_section(const RunData& d, const fs::path& out_dir) {
+  if (d.samples.empty()) return "<p id=\"samples-none\">No samples yet.</p>\n";
+  std::string o = fmt::format(
+      "<p class=\"summary\">Step {}: ground truth (top row) over generated frames (bottom row); trajectories "
+      "generated <span style=\"color:#1c7ed6\">blue</span>, ground truth <span style=\"color:#e03131\">red</span>.</p>"
+      "<div class=\"samples\" id=\"samples-latest\" data-step=\"{}\">\n",
+      d.samples_step, d.samples_step);
+  int k = 0;
+  for (const auto& s : d.samples) {
+    std::string instr = s.instruction;
+    while (!instr.empty() && (instr.back() == '\n' || instr.back() == '\r')) instr.pop_back();
+    o += fmt::format("<figure class=\"sample\" data-file=\"{}\"><img alt=\"{}\" src=\"data:image/png;base64,{}\">",
+                     escape_html(s.png.filename().string()), escape_html(instr), base64(read_text(s.png)));
+    o += fmt::format("<figcaption>{}", escape_html(instr.empty() ? s.png.filename().string() : instr));
+    if (!s.mp4.empty())
+      o += fmt::format(" · <a class=\"clip\" href=\"{}\">clip</a>",
+                       escape_html(fs::relative(fs::absolute(s.mp4), out_dir).generic_string()));
+    o += "</figcaption></figure>\n";
+    ++k;
+  }
+  return o + "</div>\n";
+}
+
+}  // namespace
+
+std::string base64(const std::string& in) {
+  static const char* t = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+  std::string o;
+  o.reserve((in.size() + 2) / 3 * 4);
+  size_t i = 0;
+  for (; i + 2 < in.size(); i += 3) {
+    const uint32_t v = uint32_t(uint8_t(in[i])) << 16 | uint32_t(uint8_t(in[i + 1])) << 8 | uint8_t(in[i + 2]);
+    o += t[v >> 18], o += t[(v >> 12) & 63], o += t[(v >> 6) & 63], o += t[v & 63];
+  }
+  if (i + 1 == in.size()) {
+    const uint32_t v = uint32_t(uint8_t(in[i])) << 16;
+    o += t[v >> 18], o += t[(v >> 12) & 63], o += "==";
+  } else if (i + 2 == in.size()) {
+    const uint32_t v = uint32_t(uint8_t(in[i])) << 16 | uint32_t(uint8_t(in[i + 1])) << 8;
+    o += t[v >> 18], o += t[(v >> 12) & 63], o += t[(v >> 6) & 63], o += '=';
+  }
+  return o;
+}
+
+std::string render_run_page(const RunData& d, const fs::path& out_dir) {
+  const int64_t last_step = d.metrics.empty() ? 0 : d.metrics.back().step;
+  const std::string stage = d.metrics.empty() ? "" : d.metrics.back().record.value("stage", std::string());
+  std::string o = head("covar report: " + d.name);
+  o += "<body class=\"run-report\">\n<input type=\"checkbox\" id=\"smooth-toggle\">"
+       "<label class=\"toggle\" for=\"smooth-toggle\">smooth the curves (EMA, weight 0.8; raw curves stay, faded)</label>\n<main>\n";
+  o += fmt::format("<h1 id=\"run-name\">{}</h1>\n", escape_html(d.name));
+  o += fmt::format(
+      "<p class=\"summary\" id=\"run-summary\" data-last-step=\"{}\" data-planned-steps=\"{}\" data-finished=\"{}\">"
+      "step {}{} · stage {} · {} · {} resume{} · {} evaluation{} · page written {}</p>\n",
+      last_step, d.planned_steps, d.finished ? "true" : "false", last_step,
+      d.planned_steps > 0 ? fmt::format(" of {}", d.planned_steps) : "", escape_html(stage.empty() ? "–" : stage),
+      d.finished ? "finished" : "in progress (or stopped)", d.resumes.size(), d.resumes.size() == 1 ? "" : "s",
+      d.evals.size(), d.evals.size() == 1 ? "" : "s", generated_at());
+  if (!d.resumes.empty()) {
+    o += "<ul id=\"resumes\">";
+    for (const auto& r : d.resumes)
+      o += fmt::format("<li class=\"resume\" data-step=\"{}\">resumed at step {}: <code>{}</code></li>", r.step, r.step,
+                       escape_html(r.line));
+    o += "</ul>\n";
+  }
+
+  // The last metrics line, as a table: the numbers exactly as metrics.jsonl has them.
+  if (!d.metrics.empty()) {
+    o += "<table id=\"latest-metrics\"><thead><tr>";
+    const json& last = d.metrics.back().record;
+    for (const auto& [k, v] : last.items()) o += fmt::format("<th>{}</th>", escape_html(k));
+    o += "</tr></thead><tbody><tr>";
+    for (const auto& [k, v] : last.items())
+      o += fmt::format("<td data-key=\"{}\">{}</td>", escape_html(k), escape_html(v.is_string() ? v.get<std::string>() : v.dump()));
+    o += "</tr></tbody></table>\n";
+  }
+
+  const auto markers = markers_of(d);
+  auto chart = [&](const std::string& id, const std::string& title, const std::string& y_label,
+                   std::vector<Series> series, bool log_if_positive) {
+    LineChart c{id, title, y_label, std::move(series), markers, false, true};
+    c.log_y = log_if_positive && all_positive(c.series);
+    if (c.log_y) c.y_label += " (log)";
+    return render(c);
+  };
+  o += "<h2>Losses</h2>\n<div class=\"charts\">\n";
+  o += chart("chart-loss", "Loss by modality", "loss",
+             {series_of(d, "loss", "total", 0), series_of(d, "loss_video", "video", 1),
+              series_of(d, "loss_action", "action", 2), series_of(d, "loss_refine", "refinement", 3)},
+             true);
+  o += chart("chart-loss-video", "Video loss", "loss", {series_of(d, "loss_video", "video", 1)}, false);
+  o += chart("chart-loss-action", "Action loss", "loss", {series_of(d, "loss_action", "action", 2)}, false);
+  o += chart("chart-loss-refine", "Refinement loss", "loss", {series_of(d, "loss_refine", "refinement", 3)}, false);
+  o += "</div>\n<h2>Optimisation</h2>\n<div class=\"charts\">\n";
+  o += chart("chart-lr", "Learning rate", "lr", {series_of(d, "lr", "lr", 1)}, false);
+  o += chart("chart-grad-norm", "Gradient norm (before clipping)", "grad norm", {series_of(d, "grad_norm", "grad norm", 4)}, true);
+  o += chart("chart-skipped", "Skipped steps (non-finite gradients)", "count",
+             {series_of(d, "skipped_steps", "skipped so far", 2), series_of(d, "skipped", "skipped at this step", 5)}, false);
+  o += chart("chart-throughput", "Throughput", "samples/s", {series_of(d, "samples_per_s", "samples/s", 3)}, false);
+  o += "</div>\n<h2>Evaluations</h2>\n" + eval_tables(d);
+  o += "<h2>Latest samples</h2>\n" + samples_section(d, out_dir);
+  o += "<h2>Resolved config</h2>\n";
+  o += d.config_text.empty() ? "<p id=\"config-none\">No config.toml.</p>\n"
+                             : "<pre id=\"config\">" + escape_html(d.config_text) + "</pre>\n";
+  o += "</main></body></html>\n";
+  return o;
+}
+
+}  // namespace report
+
+namespace {
+
+void write_atomic(const fs::path& out, const std::string& text) {
+  const fs::path dir = out.parent_path().empty() ? fs::path(".") : out.parent_path();
+  if (!fs::is_directory(dir)) fail("{}: the output directory does not exist", dir.string());
+  const fs::path tmp = dir / fmt::format(".{}.tmp-{}", out.filename().string(), ::getpid());
+  {
+    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
+    f << text;
+    f.flush();
+    if (!f) {
+      std::error_code ec;
+      fs::remove(tmp, ec);
+      fail("{}: cannot write", tmp.string());
+    }
+  }
+  std::error_code ec;
+  fs::rename(tmp, out, ec);
+  if (ec) {
+    fs::remove(tmp, ec);
+    fail("{}: cannot write ({})", out.string(), ec.message());
+  }
+}
+
+struct Trial {
+  int64_t index = 0;
+  json params;
+  std::optional<double> objective;
+  std::string status, error, run_dir;
+  double seconds = std::numeric_limits<double>::quiet_NaN();
+  fs::path run_path;
+  std::string link, no_report;
+};
+
+}  // namespace
+
+bool is_sweep_dir(const fs::path& dir) { return fs::is_regular_file(dir / "trials.jsonl"); }
+
+void write_run_report(const fs::path& run_dir, const fs::path& out) {
+  const report::RunData d = report::load_run(run_dir);
+  write_atomic(out, report::render_run_page(d, fs::absolute(out).parent_path()));
+}
+
+void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
+  using namespace report;
+  if (!fs::is_directory(sweep_dir)) fail("{}: no such sweep directory", sweep_dir.string());
+  const fs::path jsonl = sweep_dir / "trials.jsonl";
+  if (!fs::is_regular_file(jsonl)) fail("{}: not found (is {} a sweep directory?)", jsonl.string(), sweep_dir.string());
+  std::string mode = "minimize", objective = "objective", name = fs::absolute(sweep_dir).lexically_normal().filename().string();
+  if (fs::is_regular_file(sweep_dir / "sweep.toml")) {
+    try {
+      const toml::table t = toml::parse_file((sweep_dir / "sweep.toml").string());
+      mode = t["mode"].value_or(mode);
+      objective = t["objective"].value_or(objective);
+      name = t["name"].value_or(name);
+    } catch (const toml::parse_error& e) {
+      fail("{}:{}: {}", (sweep_dir / "sweep.toml").string(), e.source().begin.line, e.description());
+    }
+  }
+  const bool maximize = mode == "maximize" || mode == "max";
+
+  std::vector<Trial> trials;
+  std::vector<std::string> keys;
+  const std::string text = read_text(jsonl);
+  size_t pos = 0;
+  int line_no = 0;
+  while (pos < text.size()) {
+    const size_t nl = text.find('\n', pos);
+    ++line_no;
+    if (nl == std::string::npos) break;  // being appended
+    const std::string line = text.substr(pos, nl - pos);
+    pos = nl + 1;
+    if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+    json j;
+    try {
+      j = json::parse(line);
+    } catch (const json::exception& e) {
+      fail("{}:{}: malformed JSON line ({})", jsonl.string(), line_no, e.what());
+    }
+    if (!j.is_object() || !j.contains("trial") || !j["trial"].is_number_integer() || !j.contains("params") ||
+        !j["params"].is_object())
+      fail("{}:{}: a trial line needs an integer \"trial\" and a \"params\" object", jsonl.string(), line_no);
+    Trial t;
+    t.index = j["trial"].get<int64_t>();
+    t.params = j["params"];
+    if (j.contains("objective") && j["objective"].is_number()) t.objective = j["objective"].get<double>();
+    t.status = j.value("status", std::string());
+    t.error = j.value("error", std::string());
+    t.run_dir = j.value("run_dir", std::string());
+    if (j.contains("seconds") && j["seconds"].is_number()) t.seconds = j["seconds"].get<double>();
+    for (const auto& [k, v] : t.params.items())
+      if (std::find(keys.begin(), keys.end(), k) == keys.end()) keys.push_back(k);
+    trials.push_back(std::move(t));
+  }
+
+  // Ranked as summary.csv is: done by objective (best first, ties by index), pruned, failed.
+  auto group = [](const Trial& t) { return t.objective ? 0 : t.status == "pruned" ? 1 : t.status == "failed" ? 2 : 3; };
+  std::stable_sort(trials.begin(), trials.end(), [&](const Trial& a, const Trial& b) {
+    if (group(a) != group(b)) return group(a) < group(b);
+    if (a.objective && b.objective && *a.objective != *b.objective)
+      return maximize ? *a.objective > *b.objective : *a.objective < *b.objective;
+    return a.index < b.index;
+  });
+
+  const fs::path out_dir = fs::absolute(out).parent_path();
+  for (auto& t : trials) {
+    if (t.run_dir.empty()) {
+      t.no_report = "no run_dir";
+      continue;
+    }
+    t.run_path = fs::path(t.run_dir).is_absolute() ? fs::path(t.run_dir) : sweep_dir / t.run_dir;
+    try {
+      const fs::path page = t.run_path / "report.html";
+      write_run_report(t.run_path, page);
+      t.link = fs::relative(fs::absolute(page), out_dir).generic_string();
+    } catch (const Error& e) {
+      t.no_report = e.what();
+    }
+  }
+
+  std::string o = report::head("covar sweep: " + name);
+  o += "<body class=\"sweep-report\"><main>\n";
+  o += fmt::format("<h1 id=\"sweep-name\">{}</h1>\n", escape_html(name));
+  size_t done = 0;
+  for (const auto& t : trials) done += t.objective ? 1 : 0;
+  o += fmt::format("<p class=\"summary\" id=\"sweep-summary\" data-trials=\"{}\">{} trials, {} with an objective · {} ({}) · page written {}</p>\n",
+                   trials.size(), trials.size(), done, escape_html(objective), maximize ? "maximize" : "minimize",
+                   report::generated_at());
+  o += "<h2>Trials, best first</h2>\n<table id=\"trials-table\"><thead><tr><th>rank</th><th>trial</th><th class=\"text\">status</th>";
+  o += fmt::format("<th>{}</th>", escape_html(objective));
+  for (const auto& k : keys) o += fmt::format("<th class=\"param\">{}</th>", escape_html(k));
+  o += "<th>seconds</th><th class=\"text\">report</th></tr></thead><tbody>\n";
+  int rank = 0;
+  for (const auto& t : trials) {
+    ++rank;
+    o += fmt::format("<tr class=\"trial\" data-trial=\"{}\" data-rank=\"{}\"><td>{}</td><td>{}</td><td class=\"text\">{}</td>",
+                     t.index, rank, rank, t.index, escape_html(t.status));
+    o += t.objective ? fmt::format("<td class=\"objective\" title=\"{}\">{}</td>", num(*t.objective), num(*t.objective))
+                     : "<td class=\"objective\">–</td>";
+    for (const auto& k : keys)
+      o += t.params.contains(k) ? fmt::format("<td>{}</td>", escape_html(t.params[k].is_string() ? t.params[k].get<std::string>() : t.params[k].dump()))
+                                : "<td>–</td>";
+    o += std::isfinite(t.seconds) ? fmt::format("<td>{:.1f}</td>", t.seconds) : "<td>–</td>";
+    if (!t.link.empty())
+      o += fmt::format("<td class=\"text\"><a class=\"trial-report\" href=\"{}\">{}</a></td>", escape_html(t.link),
+                       escape_html(t.run_dir));
+    else
+      o += fmt::format("<td class=\"text no-report\">{}{}</td>", escape_html(t.run_dir),
+                       t.error.empty() ? "" : " · " + escape_html(t.error));
+    o += "</tr>\n";
+  }
+  o += "</tbody></table>\n<h2>Objective against each swept parameter</h2>\n<div class=\"charts\">\n";
+  for (size_t i = 0; i < keys.size(); ++i) {
+    ScatterChart c;
+    c.id = fmt::format("chart-param-{}", i);
+    c.title = keys[i];
+    c.x_label = keys[i];
+    c.y_label = objective;
+    bool numeric = true;
+    double lo = std::numeric_limits<double>::infinity(), hi = 0;
+    for (const auto& t : trials)
+      if (t.params.contains(keys[i])) {
+        const json& v = t.params[keys[i]];
+        if (!v.is_number()) numeric = false;
+        else lo = std::min(lo, v.get<double>()), hi = std::max(hi, v.get<double>());
+      }
+    if (!numeric)
+      for (const auto& t : trials)
+        if (t.params.contains(keys[i])) {
+          const json& v = t.params[keys[i]];
+          const std::string s = v.is_string() ? v.get<std::string>() : v.dump();
+          if (std::find(c.categories.begin(), c.categories.end(), s) == c.categories.end()) c.categories.push_back(s);
+        }
+    c.log_x = numeric && lo > 0 && hi / lo >= 10;
+    for (const auto& t : trials) {
+      if (!t.objective || !t.params.contains(keys[i])) continue;
+      const json& v = t.params[keys[i]];
+      const std::string vs = v.is_string() ? v.get<std::string>() : v.dump();
+      const double x = numeric ? v.get<double>()
+                               : double(std::find(c.categories.begin(), c.categories.end(), vs) - c.categories.begin());
+      c.points.push_back({x, *t.objective, fmt::format("trial {}: {} = {}, {} = {}", t.index, keys[i], vs, objective, num(*t.objective)), t.link});
+    }
+    std::string svg = render(c);
+    // data-param names the swept key for tests and readers.
+    svg.insert(svg.find('>'), fmt::format(" data-param=\"{}\"", escape_html(keys[i])));
+    o += svg;
+  }
+  o += "</div>\n</main></body></html>\n";
+  write_atomic(out, o);
+}
+
+fs::path write_report(const fs::path& dir, const fs::path& out) {
+  const fs::path target = out.empty() ? dir / "report.html" : out;
+  if (is_sweep_dir(dir))
+    write_sweep_report(dir, target);
+  else
+    write_run_report(dir, target);
+  return target;
+}
+
+}  // namespace covar

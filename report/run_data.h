@@ -1,0 +1,53 @@
+// What a run page shows, read from a run directory (DESIGN §7, trainer/run_dir.h). Reading is
+// safe while the run is still writing: a last metrics line without its newline is a line being
+// written and is left for the next refresh; any other bad line is an error naming file and line.
+#pragma once
+
+#include <nlohmann/json.hpp>
+
+#include <cstdint>
+#include <filesystem>
+#include <map>
+#include <string>
+#include <vector>
+
+namespace covar::report {
+
+struct MetricsRow {
+  int64_t step = 0;
+  nlohmann::json record;  // the whole line
+};
+
+struct Resume {
+  int64_t step = 0;       // the checkpoint's step the run continued from
+  std::string line;       // the coordinator log line
+};
+
+struct Sample {
+  std::filesystem::path png, mp4;
+  std::string instruction;
+};
+
+struct RunData {
+  std::filesystem::path root;
+  std::string name;                  // config `name`, else the directory name
+  std::string config_text;           // config.toml as written (empty if absent)
+  int64_t planned_steps = 0;         // sum of [[stages]] steps (0 if unknown)
+  std::vector<std::pair<std::string, int64_t>> stages;  // planned: name, steps
+  std::vector<MetricsRow> metrics;   // sorted by step, one row per step
+  std::vector<Resume> resumes;
+  std::vector<nlohmann::json> evals;  // eval/step-*.json sorted by step
+  int64_t samples_step = -1;          // the latest step with sample pictures
+  std::vector<Sample> samples;        // its samples, by episode
+  bool finished = false;              // every planned stage has its stages/<name>/
+};
+
+// Throws covar::Error: missing directory, no metrics.jsonl, a malformed line (file:line).
+RunData load_run(const std::filesystem::path& run_dir);
+
+// "resumed from .../step-00000005 (step 5)" or "resumed ... at step 5" lines of a coordinator log.
+std::vector<Resume> parse_resumes(const std::string& log_text);
+
+std::string read_text(const std::filesystem::path& p);
+
+}  // namespace covar::report
