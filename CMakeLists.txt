@@ -50,7 +50,7 @@ pkg_check_modules(TOMLPP REQUIRED IMPORTED_TARGET tomlplusplus)
 pkg_check_modules(XXHASH REQUIRED IMPORTED_TARGET libxxhash)
 
 # Folders in dependency order (DESIGN §1): each one that exists adds its own library.
-foreach(dir core model data optim checkpoints comm worker report trainer apps)
+foreach(dir core model data optim checkpoints comm worker report trainer sweep apps)
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${dir}/CMakeLists.txt)
     add_subdirectory(${dir})
   endif()

@@ -1,0 +1,333 @@
+// `covar sweep` end to end on tiny runs: the 3-trial sweep of configs/sweeps/tiny.toml; the same
+// sweep SIGKILLed in the middle of a trial (a fault hook in the driver) and resumed ends with the
+// same summary.csv; a multi-process trial (workers = 1) whose orphaned coordinator is stopped,
+// then resumed from its checkpoint; NLopt resumed by replaying its recorded trials; median
+// pruning. Every process is reaped by its PID; orphans come to this process (child subreaper).
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+#include <fcntl.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/prctl.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <thread>
+
+extern char** environ;
+
+namespace {
+namespace fs = std::filesystem;
+using Clock = std::chrono::steady_clock;
+
+const std::string kCovar = COVAR_BINARY;
+const std::string kSource = COVAR_SOURCE_DIR;
+const std::string kTinySweep = kSource + "/configs/sweeps/tiny.toml";
+
+std::string read(const fs::path& p) {
+  std::ifstream f(p);
+  std::stringstream s;
+  s << f.rdbuf();
+  return s.str();
+}
+
+pid_t spawn(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env_add = {}) {
+  std::vector<std::string> env;
+  for (char** e = environ; *e; ++e) env.emplace_back(*e);
+  env.insert(env.end(), env_add.begin(), env_add.end());
+  std::vector<std::string> a = {kCovar};
+  a.insert(a.end(), args.begin(), args.end());
+  std::vector<char*> argv, envp;
+  for (auto& s : a) argv.push_back(s.data());
+  argv.push_back(nullptr);
+  for (auto& s : env) envp.push_back(s.data());
+  envp.push_back(nullptr);
+  posix_spawn_file_actions_t fa;
+  posix_spawn_file_actions_init(&fa);
+  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
+  pid_t pid = -1;
+  EXPECT_EQ(posix_spawn(&pid, kCovar.c_str(), &fa, nullptr, argv.data(), envp.data()), 0);
+  posix_spawn_file_actions_destroy(&fa);
+  return pid;
+}
+
+// Waits for pid (a child or an adopted orphan); kills it after the timeout. Exit code or 128+signal.
+int wait_pid(pid_t pid, double timeout_s = 150) {
+  const auto deadline = Clock::now() + std::chrono::duration<double>(timeout_s);
+  int status = 0;
+  for (;;) {
+    const pid_t r = ::waitpid(pid, &status, WNOHANG);
+    if (r == pid) break;
+    if (r < 0) return -1;
+    if (Clock::now() > deadline) {
+      ::kill(pid, SIGKILL);
+      ::waitpid(pid, &status, 0);
+      ADD_FAILURE() << "process " << pid << " did not finish in " << timeout_s << " s";
+      break;
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));  // polling a child's exit
+  }
+  return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+}
+
+int run(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env = {}) {
+  return wait_pid(spawn(args, out, env));
+}
+
+std::vector<pid_t> children() {
+  std::vector<pid_t> out;
+  for (const auto& e : fs::directory_iterator("/proc")) {
+    const std::string name = e.path().filename();
+    if (name.find_first_not_of("0123456789") != std::string::npos) continue;
+    std::ifstream f(e.path() / "stat");
+    std::string stat;
+    std::getline(f, stat);
+    const size_t rp = stat.rfind(')');
+    if (rp == std::string::npos) continue;
+    std::istringstream rest(stat.substr(rp + 2));
+    char state;
+    int ppid;
+    rest >> state >> ppid;
+    if (ppid == ::getpid()) out.push_back(std::stoi(name));
+  }
+  return out;
+}
+
+std::vector<nlohmann::json> jsonl(const fs::path& p) {
+  std::vector<nlohmann::json> out;
+  std::ifstream in(p);
+  std::string line;
+  while (std::getline(in, line))
+    if (!line.empty()) out.push_back(nlohmann::json::parse(line));
+  return out;
+}
+
+// The PID of the trial the fault hook left running (SWEEP/trial-*.pid).
+pid_t orphan_pid(const fs::path& sweep_dir) {
+  for (const auto& e : fs::directory_iterator(sweep_dir))
+    if (e.path().extension() == ".pid") return std::stoi(read(e.path()));
+  return -1;
+}
+
+class Sweep : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() { ::prctl(PR_SET_CHILD_SUBREAPER, 1); }
+  void SetUp() override {
+    dir_ = fs::temp_directory_path() /
+           ("covar-test-sweep-" + std::string(::testing::UnitTest::GetInstance()->current_test_info()->name()) + "-" +
+            std::to_string(::getpid()));
+    fs::remove_all(dir_);
+    fs::create_directories(dir_);
+  }
+  void TearDown() override {
+    // Orphaned workers of a stopped coordinator exit when its lease expires; reap them by PID.
+    const auto deadline = Clock::now() + std::chrono::seconds(20);
+    for (pid_t pid : children()) {
+      int status = 0;
+      while (::waitpid(pid, &status, WNOHANG) == 0) {
+        if (Clock::now() > deadline) {
+          ::kill(pid, SIGKILL);
+          ::waitpid(pid, &status, 0);
+          ADD_FAILURE() << "process " << pid << " was left behind";
+          break;
+        }
+        std::this_thread::sleep_for(std::chrono::milliseconds(20));
+      }
+    }
+    EXPECT_TRUE(children().empty());
+    if (!HasFailure()) fs::remove_all(dir_);
+  }
+  // A sweep file in the test dir whose base is configs/tiny.toml.
+  std::string sweep_file(const std::string& name, const std::string& body) {
+    const fs::path p = dir_ / (name + ".toml");
+    std::ofstream(p) << "base_config = \"" << kSource << "/configs/tiny.toml\"\n" << body;
+    return p.string();
+  }
+  fs::path dir_;
+};
+
+TEST_F(Sweep, TinyKilledInTheMiddleOfATrialAndResumedEndsWithTheSameSummary) {
+  const fs::path a = dir_ / "a", b = dir_ / "b";
+  const auto t0 = Clock::now();
+  ASSERT_EQ(run({"sweep", kTinySweep, "--run-dir", a.string()}, dir_ / "a.txt"), 0) << read(dir_ / "a.txt");
+  const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
+  std::printf("3-trial tiny sweep: %.1f s\n", seconds);
+  const auto trials = jsonl(a / "trials.jsonl");
+  ASSERT_EQ(trials.size(), 3u);
+  for (const auto& t : trials) {
+    EXPECT_EQ(t["status"], "done") << t.dump();
+    EXPECT_TRUE(t["objective"].is_number()) << t.dump();
+    EXPECT_TRUE(fs::exists(a / t["run_dir"].get<std::string>() / "eval" / "latest.json"));
+    EXPECT_EQ(t["run_dir"].get<std::string>().rfind("trial-00" + std::to_string(t["trial"].get<int>()) + "-", 0), 0u);
+  }
+  EXPECT_EQ(trials[0]["params"]["stages.cotrain.optim.lr"], 3e-4);
+  EXPECT_EQ(trials[2]["params"]["stages.cotrain.optim.lr"], 3e-3);
+  const std::string summary = read(a / "summary.csv");
+  std::printf("%s", summary.c_str());
+  EXPECT_EQ(std::count(summary.begin(), summary.end(), '\n'), 4) << summary;
+  EXPECT_EQ(summary.rfind("rank,trial,status,objective,stages.cotrain.optim.lr,run_dir\n1,", 0), 0u) << summary;
+  // best.toml is a config `covar train` accepts, with the best trial's learning rate.
+  ASSERT_TRUE(fs::exists(a / "best.toml"));
+  ASSERT_EQ(run({"config", "show", (a / "best.toml").string()}, dir_ / "show.txt"), 0) << read(dir_ / "show.txt");
+  // Re-running a finished sweep launches nothing and rewrites the same summary.
+  ASSERT_EQ(run({"sweep", kTinySweep, "--run-dir", a.string()}, dir_ / "a2.txt"), 0) << read(dir_ / "a2.txt");
+  EXPECT_NE(read(dir_ / "a2.txt").find("3 of 3 trials already recorded"), std::string::npos) << read(dir_ / "a2.txt");
+  EXPECT_EQ(read(a / "summary.csv"), summary);
+
+  // SIGKILL the sweep right after it launches trial 1; the trial carries on as an orphan of
+  // this process and runs to its end, unrecorded.
+  EXPECT_EQ(run({"sweep", kTinySweep, "--run-dir", b.string()}, dir_ / "b1.txt",
+                {"COVAR_SWEEP_FAULT_KILL_AFTER_TRIALS=1"}),
+            128 + SIGKILL)
+      << read(dir_ / "b1.txt");
+  EXPECT_EQ(jsonl(b / "trials.jsonl").size(), 1u);
+  const pid_t orphan = orphan_pid(b);
+  ASSERT_GT(orphan, 0);
+  EXPECT_EQ(wait_pid(orphan), 0);
+  ASSERT_EQ(run({"sweep", kTinySweep, "--run-dir", b.string(), "--resume"}, dir_ / "b2.txt"), 0)
+      << read(dir_ / "b2.txt");
+  EXPECT_NE(read(dir_ / "b2.txt").find("1 of 3 trials already recorded"), std::string::npos);
+  EXPECT_EQ(read(b / "summary.csv"), summary);
+  EXPECT_EQ(read(b / "best.toml"), read(a / "best.toml"));
+}
+
+TEST_F(Sweep, MultiProcessTrialStoppedMidRunResumesFromItsCheckpoint) {
+  // Two trials of one worker process each; the sweep is SIGKILLed during trial 1 and its
+  // orphaned coordinator gets SIGTERM (it checkpoints, stops its worker, exits 130). The resumed
+  // sweep continues trial 1 from that checkpoint. Results match a sweep run at workers = 0:
+  // the weights are bitwise the same for any worker count.
+  const std::string body =
+      "method = \"random\"\ntrials = 2\nseed = 5\nobjective = \"metric:loss\"\nmetric_window = 2\neval = false\n"
+      "[[params]]\nkey = \"stages.*.optim.lr\"\ntype = \"log_uniform\"\nlow = 3e-4\nhigh = 3e-3\n";
+  const std::string s0 = sweep_file("w0", body + "workers = 0\n"), s1 = sweep_file("w1", body + "workers = 1\n");
+  ASSERT_EQ(run({"sweep", s0, "--run-dir", (dir_ / "w0").string()}, dir_ / "w0.txt"), 0) << read(dir_ / "w0.txt");
+  EXPECT_EQ(run({"sweep", s1, "--run-dir", (dir_ / "w1").string()}, dir_ / "w1a.txt",
+                {"COVAR_SWEEP_FAULT_KILL_AFTER_TRIALS=1"}),
+            128 + SIGKILL)
+      << read(dir_ / "w1a.txt");
+  const pid_t orphan = orphan_pid(dir_ / "w1");
+  ASSERT_GT(orphan, 0);
+  // Let it reach a checkpoint (every 3 steps) so the resume has one to continue from.
+  const auto deadline = Clock::now() + std::chrono::seconds(60);
+  auto has_step = [&] {
+    std::error_code ec;
+    for (const auto& t : fs::directory_iterator(dir_ / "w1", ec))
+      if (t.is_directory() && t.path().filename().string().rfind("trial-001-", 0) == 0)
+        for (const auto& e : fs::directory_iterator(t.path() / "checkpoints", ec))
+          if (e.path().filename().string().rfind("step-", 0) == 0) return true;
+    return false;
+  };
+  while (!has_step() && Clock::now() < deadline) {
+    int status;
+    if (::waitpid(orphan, &status, WNOHANG) == orphan) FAIL() << "the trial ended before its first checkpoint";
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));  // polling for a file the child writes
+  }
+  ::kill(orphan, SIGTERM);
+  const int rc = wait_pid(orphan);
+  EXPECT_TRUE(rc == 130 || rc == 0) << rc;
+  ASSERT_EQ(run({"sweep", s1, "--run-dir", (dir_ / "w1").string()}, dir_ / "w1b.txt"), 0) << read(dir_ / "w1b.txt");
+  const auto t0 = jsonl(dir_ / "w0" / "trials.jsonl"), t1 = jsonl(dir_ / "w1" / "trials.jsonl");
+  ASSERT_EQ(t0.size(), 2u);
+  ASSERT_EQ(t1.size(), 2u);
+  for (size_t i = 0; i < 2; ++i) {
+    EXPECT_EQ(t1[i]["status"], "done");
+    EXPECT_EQ(t1[i]["params"], t0[i]["params"]);
+    EXPECT_EQ(t1[i]["objective"], t0[i]["objective"]) << "trial " << i;
+  }
+  EXPECT_EQ(read(dir_ / "w1" / "summary.csv"), read(dir_ / "w0" / "summary.csv"));
+  EXPECT_TRUE(fs::exists(dir_ / "w1" / t1[1]["run_dir"].get<std::string>() / "logs" / "worker-0.log"));
+}
+
+TEST_F(Sweep, NloptKilledAndResumedReplaysItsRecordedTrials) {
+  const std::string s = sweep_file(
+      "nl",
+      "method = \"nlopt\"\nalgorithm = \"LN_SBPLX\"\ntrials = 4\nobjective = \"metric:loss\"\neval = false\n"
+      "workers = 0\n"
+      "[[params]]\nkey = \"stages.cotrain.optim.lr\"\ntype = \"log_uniform\"\nlow = 1e-4\nhigh = 1e-2\n"
+      "[[params]]\nkey = \"stages.cotrain.schedule.warmup_steps\"\ntype = \"int\"\nlow = 0\nhigh = 2\n");
+  ASSERT_EQ(run({"sweep", s, "--run-dir", (dir_ / "a").string()}, dir_ / "a.txt"), 0) << read(dir_ / "a.txt");
+  EXPECT_EQ(run({"sweep", s, "--run-dir", (dir_ / "b").string()}, dir_ / "b1.txt",
+                {"COVAR_SWEEP_FAULT_KILL_AFTER_TRIALS=2"}),
+            128 + SIGKILL)
+      << read(dir_ / "b1.txt");
+  const pid_t orphan = orphan_pid(dir_ / "b");
+  ASSERT_GT(orphan, 0);
+  ::kill(orphan, SIGKILL);  // the harshest case: the trial dies with the sweep
+  EXPECT_EQ(wait_pid(orphan), 128 + SIGKILL);
+  ASSERT_EQ(run({"sweep", s, "--run-dir", (dir_ / "b").string(), "--resume"}, dir_ / "b2.txt"), 0)
+      << read(dir_ / "b2.txt");
+  const auto ta = jsonl(dir_ / "a" / "trials.jsonl"), tb = jsonl(dir_ / "b" / "trials.jsonl");
+  ASSERT_EQ(ta.size(), tb.size());
+  ASSERT_GE(ta.size(), 3u);
+  for (size_t i = 0; i < ta.size(); ++i) {
+    EXPECT_EQ(ta[i]["params"], tb[i]["params"]) << i;
+    EXPECT_EQ(ta[i]["objective"], tb[i]["objective"]) << i;
+    const double lr = ta[i]["params"]["stages.cotrain.optim.lr"].get<double>();
+    EXPECT_GE(lr, 1e-4);
+    EXPECT_LE(lr, 1e-2);
+    EXPECT_TRUE(ta[i]["params"]["stages.cotrain.schedule.warmup_steps"].is_number_integer());
+  }
+  EXPECT_EQ(read(dir_ / "a" / "summary.csv"), read(dir_ / "b" / "summary.csv"));
+  // The first point is the centre of the search box: lr = 1e-3 (the log-space centre), warmup 1.
+  EXPECT_NEAR(ta[0]["params"]["stages.cotrain.optim.lr"].get<double>(), 1e-3, 1e-12);
+  EXPECT_EQ(ta[0]["params"]["stages.cotrain.schedule.warmup_steps"], 1);
+}
+
+TEST_F(Sweep, MedianPruningStopsTrialsWorseThanTheMedianAndFailuresAreRecorded) {
+  // Four learning rates, pruned at step 4 against the median of the finished trials.
+  const std::string s = sweep_file(
+      "pr",
+      "method = \"grid\"\nobjective = \"metric:loss\"\neval = false\nworkers = 0\n"
+      "[[params]]\nkey = \"stages.*.optim.lr\"\ntype = \"choice\"\nvalues = [1e-3, 3e-3, 1e-5, 1e-6]\n"
+      "[prune]\nat_steps = [4]\nmin_trials = 2\n");
+  ASSERT_EQ(run({"sweep", s, "--run-dir", (dir_ / "p").string()}, dir_ / "p.txt"), 0) << read(dir_ / "p.txt");
+  const auto t = jsonl(dir_ / "p" / "trials.jsonl");
+  ASSERT_EQ(t.size(), 4u) << read(dir_ / "p.txt");
+  EXPECT_EQ(t[0]["status"], "done");
+  EXPECT_EQ(t[1]["status"], "done");
+  std::vector<double> done_at4;  // of the trials finished before each one (run one by one)
+  for (size_t i = 0; i < 4; ++i) {
+    const double v = t[i]["intermediate"]["4"].get<double>();
+    std::vector<double> d = done_at4;
+    std::sort(d.begin(), d.end());
+    const bool prune = d.size() >= 2 && v > (d.size() % 2 ? d[d.size() / 2] : 0.5 * (d[d.size() / 2 - 1] + d[d.size() / 2]));
+    EXPECT_EQ(t[i]["status"], prune ? "pruned" : "done") << t[i].dump();
+    if (prune) {
+      EXPECT_TRUE(t[i]["objective"].is_null());
+    } else {
+      done_at4.push_back(v);
+    }
+  }
+  const std::string summary = read(dir_ / "p" / "summary.csv");
+  EXPECT_NE(summary.find(",pruned,"), std::string::npos) << summary;
+}
+
+TEST_F(Sweep, BadSweepFileAndBadTrialConfigFailWithOneLine) {
+  const std::string bad = sweep_file("bad", "method = \"random\"\ntrials = 2\nobjective = \"metric:loss\"\n"
+                                            "[[params]]\nkey = \"train.global_bach\"\ntype = \"int\"\nlow = 2\nhigh = 4\n");
+  EXPECT_EQ(run({"sweep", bad, "--run-dir", (dir_ / "bad").string()}, dir_ / "bad.txt"), 1);
+  const std::string out = read(dir_ / "bad.txt");
+  EXPECT_NE(out.find("global_batch"), std::string::npos) << out;  // nearest key, from the run config check
+  EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
+  EXPECT_EQ(run({"sweep", kTinySweep, "--resume", "--run-dir", (dir_ / "none").string()}, dir_ / "none.txt"), 1);
+  EXPECT_NE(read(dir_ / "none.txt").find("no sweep to resume"), std::string::npos) << read(dir_ / "none.txt");
+  // A trial that fails at run time (its dataset does not exist) is recorded with its error.
+  const std::string f = sweep_file("fail", "method = \"grid\"\nobjective = \"metric:loss\"\neval = false\n"
+                                           "[[params]]\nkey = \"data.path\"\ntype = \"choice\"\n"
+                                           "values = [\"/nonexistent/covar-data\"]\n");
+  EXPECT_EQ(run({"sweep", f, "--run-dir", (dir_ / "fail").string()}, dir_ / "fail.txt"), 1) << read(dir_ / "fail.txt");
+  const auto t = jsonl(dir_ / "fail" / "trials.jsonl");
+  ASSERT_EQ(t.size(), 1u) << read(dir_ / "fail.txt");
+  EXPECT_EQ(t[0]["status"], "failed");
+  EXPECT_TRUE(t[0]["objective"].is_null());
+  EXPECT_NE(t[0]["error"].get<std::string>().find("nonexistent"), std::string::npos) << t[0].dump();
+  EXPECT_NE(read(dir_ / "fail.txt").find("no trial finished"), std::string::npos) << read(dir_ / "fail.txt");
+}
+
+}  // namespace
