@@ -1,0 +1,8 @@
+# covar report (issue 10): the page of a tiny run in headless Chromium, a resumed run's curves,
+# bad input, the sweep page; plus unit tests of the pieces.
+covar_test(test_report test_report.cpp)
+target_link_libraries(test_report PRIVATE covar_report nlohmann_json::nlohmann_json)
+target_compile_definitions(test_report PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
+                                               COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+                                               COVAR_CHROMIUM="/usr/bin/chromium")
+add_dependencies(test_report covar)

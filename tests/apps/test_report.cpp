@@ -1,0 +1,383 @@
+// covar report through the binary on real tiny runs: the page loads in headless Chromium with no
+// outside resources and shows the run's numbers; a stopped-and-resumed run has one point per
+// step on every curve and a resume marker; bad input fails with one line naming file and line
+// and leaves the old page; the sweep page ranks a fixture trials.jsonl and links trial pages.
+// Every child is reaped by its PID (Chromium's helpers too: this process is their subreaper).
+#include <fmt/format.h>
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+#include <fcntl.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/prctl.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <set>
+#include <sstream>
+#include <thread>
+
+#include "report/report.h"
+#include "report/run_data.h"
+#include "report/svg.h"
+
+extern char** environ;
+
+namespace {
+namespace fs = std::filesystem;
+using Clock = std::chrono::steady_clock;
+using nlohmann::json;
+
+const std::string kCovar = COVAR_BINARY;
+const std::string kChromium = COVAR_CHROMIUM;
+const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
+
+fs::path temp_dir(const std::string& name) {
+  const fs::path p = fs::temp_directory_path() / ("covar-test-report-" + name + "-" + std::to_string(::getpid()));
+  fs::remove_all(p);
+  fs::create_directories(p);
+  return p;
+}
+
+std::string read(const fs::path& p) {
+  std::ifstream f(p, std::ios::binary);
+  std::stringstream s;
+  s << f.rdbuf();
+  return s.str();
+}
+
+// Runs exe with args, stdout and stderr to out; waits by PID (kill after the timeout).
+int run_exe(const std::string& exe, const std::vector<std::string>& args, const fs::path& out, double timeout_s = 120) {
+  std::vector<std::string> a = {exe};
+  a.insert(a.end(), args.begin(), args.end());
+  std::vector<char*> argv;
+  for (auto& s : a) argv.push_back(s.data());
+  argv.push_back(nullptr);
+  posix_spawn_file_actions_t fa;
+  posix_spawn_file_actions_init(&fa);
+  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
+  pid_t pid = -1;
+  const int rc = posix_spawn(&pid, exe.c_str(), &fa, nullptr, argv.data(), environ);
+  posix_spawn_file_actions_destroy(&fa);
+  if (rc != 0) {
+    ADD_FAILURE() << "cannot start " << exe;
+    return -1;
+  }
+  const auto deadline = Clock::now() + std::chrono::duration<double>(timeout_s);
+  int status = 0;
+  for (;;) {
+    if (::waitpid(pid, &status, WNOHANG) == pid) break;
+    if (Clock::now() > deadline) {
+      ::kill(pid, SIGKILL);
+      ::waitpid(pid, &status, 0);
+      ADD_FAILURE() << exe << " did not finish in " << timeout_s << " s";
+      break;
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));  // polling a child's exit
+  }
+  return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+}
+
+int covar(const std::vector<std::string>& args, const fs::path& out) { return run_exe(kCovar, args, out); }
+
+std::vector<pid_t> children() {
+  std::vector<pid_t> out;
+  for (const auto& e : fs::directory_iterator("/proc")) {
+    const std::string name = e.path().filename();
+    if (name.find_first_not_of("0123456789") != std::string::npos) continue;
+    std::ifstream f(e.path() / "stat");
+    std::string stat;
+    std::getline(f, stat);
+    const size_t rp = stat.rfind(')');
+    if (rp == std::string::npos) continue;
+    std::istringstream rest(stat.substr(rp + 2));
+    char state;
+    int ppid;
+    rest >> state >> ppid;
+    if (ppid == ::getpid()) out.push_back(std::stoi(name));
+  }
+  return out;
+}
+
+std::vector<json> metrics_lines(const fs::path& run) {
+  std::vector<json> out;
+  std::ifstream f(run / "metrics.jsonl");
+  for (std::string line; std::getline(f, line);)
+    if (!line.empty()) out.push_back(json::parse(line));
+  return out;
+}
+
+struct Curve {
+  std::string cls, series;
+  int points = 0;
+  std::vector<double> xs;  // from the path
+};
+
+// The value of attribute name in the tag text (empty if absent). No std::regex: it recurses per
+// character and overflows the stack on a base64 image.
+std::string attr(const std::string& tag, const std::string& name) {
+  const size_t a = tag.find(" " + name + "=\"");
+  if (a == std::string::npos) return "";
+  const size_t b = a + name.size() + 3;
+  return tag.substr(b, tag.find('"', b) - b);
+}
+
+// Every <path class="curve ..."> of one chart (id) or of the page (id empty).
+std::vector<Curve> curves(const std::string& html, const std::string& chart_id = "") {
+  std::string scope = html;
+  if (!chart_id.empty()) {
+    const size_t a = html.find("id=\"" + chart_id + "\"");
+    if (a == std::string::npos) return {};
+    scope = html.substr(a, html.find("</figure>", a) - a);
+  }
+  std::vector<Curve> out;
+  for (size_t p = scope.find("<path class=\"curve "); p != std::string::npos; p = scope.find("<path class=\"curve ", p + 1)) {
+    const std::string tag = scope.substr(p, scope.find('>', p) - p);
+    Curve c{attr(tag, "class"), attr(tag, "data-series"), std::stoi(attr(tag, "data-points")), {}};
+    std::istringstream d(attr(tag, "d"));
+    std::string cmd;
+    double y;
+    while (d >> cmd) {
+      c.xs.push_back(std::stod(cmd.substr(1)));
+      d >> y;
+    }
+    out.push_back(c);
+  }
+  return out;
+}
+
+void expect_self_contained(const std::string& html) {
+  EXPECT_EQ(html.find("src=\"http"), std::string::npos);
+  EXPECT_EQ(html.find("href=\"http"), std::string::npos);
+  EXPECT_EQ(html.find("url("), std::string::npos);
+  EXPECT_EQ(html.find("<link"), std::string::npos);
+  EXPECT_EQ(html.find("<script"), std::string::npos);
+  EXPECT_EQ(html.find("@import"), std::string::npos);
+  for (size_t p = html.find(" src=\""); p != std::string::npos; p = html.find(" src=\"", p + 1))
+    EXPECT_EQ(html.compare(p + 6, 22, "data:image/png;base64,"), 0) << html.substr(p, 60);
+}
+
+class Report : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() { ::prctl(PR_SET_CHILD_SUBREAPER, 1); }
+  void TearDown() override {
+    const auto deadline = Clock::now() + std::chrono::seconds(20);
+    for (pid_t pid : children()) {
+      int status = 0;
+      while (::waitpid(pid, &status, WNOHANG) == 0) {
+        if (Clock::now() > deadline) {
+          ::kill(pid, SIGKILL);
+          ::waitpid(pid, &status, 0);
+          ADD_FAILURE() << "process " << pid << " was left behind";
+          break;
+        }
+        std::this_thread::sleep_for(std::chrono::milliseconds(10));
+      }
+    }
+    EXPECT_TRUE(children().empty());
+    if (!dir_.empty()) fs::remove_all(dir_);
+  }
+  fs::path dir_;
+};
+
+std::vector<std::string> chromium_args(const fs::path& profile) {
+  return {"--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+          "--disable-background-networking", "--disable-component-update", "--disable-sync",
+          "--user-data-dir=" + profile.string()};
+}
+
+TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
+  dir_ = temp_dir("chromium");
+  const fs::path run = dir_ / "run";
+  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", run.string()}, dir_ / "train.txt"), 0)
+      << read(dir_ / "train.txt");
+  ASSERT_EQ(covar({"report", run.string()}, dir_ / "report.txt"), 0) << read(dir_ / "report.txt");
+  const fs::path page = run / "report.html";
+  ASSERT_TRUE(fs::is_regular_file(page));
+  const std::string html = read(page);
+  expect_self_contained(html);
+
+  // The run's numbers: the last metrics line exactly as written, every eval step, the config.
+  const auto lines = metrics_lines(run);
+  ASSERT_EQ(lines.size(), 10u);
+  const std::string last_loss = lines.back()["loss"].dump();
+  EXPECT_NE(html.find("data-series=\"loss\" data-points=\"10\""), std::string::npos);
+  EXPECT_NE(html.find("data-last=\"" + last_loss + "\""), std::string::npos) << last_loss;
+  EXPECT_NE(html.find("<td data-key=\"loss\">" + last_loss + "</td>"), std::string::npos);
+  for (const char* id : {"chart-loss", "chart-loss-video", "chart-loss-action", "chart-loss-refine", "chart-lr",
+                         "chart-grad-norm", "chart-skipped", "chart-throughput", "eval-table", "success-table",
+                         "samples-latest", "config"})
+    EXPECT_NE(html.find(std::string("id=\"") + id + "\""), std::string::npos) << id;
+  for (const auto& e : fs::directory_iterator(run / "eval")) {
+    if (e.path().extension() != ".json" || e.path().filename() == "latest.json") continue;
+    const json j = json::parse(read(e.path()));
+    EXPECT_NE(html.find(fmt::format("class=\"eval-row\" data-step=\"{}\"", j["step"].get<int>())), std::string::npos);
+    EXPECT_NE(html.find(fmt::format("title=\"{}\"", covar::report::num(j["psnr"].get<double>()))), std::string::npos);
+  }
+  EXPECT_NE(html.find("class=\"stage-boundary\" data-step=\"4\""), std::string::npos);   // cotrain starts
+  EXPECT_NE(html.find("class=\"stage-boundary\" data-step=\"8\""), std::string::npos);   // refine starts
+  EXPECT_EQ(html.find("class=\"resume-marker\""), std::string::npos);
+
+  // Headless Chromium: the screenshot and the DOM after loading.
+  const fs::path profile = dir_ / "profile", shot = dir_ / "shot.png";
+  auto args = chromium_args(profile);
+  args.push_back("--screenshot=" + shot.string());
+  args.push_back("--window-size=1280,2400");
+  args.push_back("file://" + page.string());
+  ASSERT_EQ(run_exe(kChromium, args, dir_ / "chromium.txt", 60), 0) << read(dir_ / "chromium.txt");
+  ASSERT_TRUE(fs::is_regular_file(shot)) << read(dir_ / "chromium.txt");
+  EXPECT_GT(fs::file_size(shot), 20000u);
+  EXPECT_EQ(read(shot).substr(1, 3), "PNG");
+
+  fs::remove_all(profile);
+  args = chromium_args(profile);
+  args.push_back("--dump-dom");
+  args.push_back("file://" + page.string());
+  ASSERT_EQ(run_exe(kChromium, args, dir_ / "dom.html", 60), 0);
+  const std::string dom = read(dir_ / "dom.html");
+  for (const char* id : {"chart-loss", "chart-lr", "chart-grad-norm", "chart-throughput", "eval-table"})
+    EXPECT_NE(dom.find(std::string("id=\"") + id + "\""), std::string::npos) << id;
+  EXPECT_NE(dom.find("class=\"curve raw\""), std::string::npos);
+  EXPECT_NE(dom.find(last_loss), std::string::npos);
+}
+
+TEST_F(Report, ResumedRunHasOnePointPerStepAndAResumeMarker) {
+  dir_ = temp_dir("resume");
+  const fs::path run = dir_ / "run";
+  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", run.string(), "--stop-at-step", "5"}, dir_ / "a.txt"), 0)
+      << read(dir_ / "a.txt");
+  ASSERT_EQ(covar({"report", run.string(), "--out", (dir_ / "partial.html").string()}, dir_ / "r1.txt"), 0)
+      << read(dir_ / "r1.txt");
+  EXPECT_NE(read(dir_ / "partial.html").find("data-series=\"loss\" data-points=\"5\""), std::string::npos);
+  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", run.string(), "--resume"}, dir_ / "b.txt"), 0)
+      << read(dir_ / "b.txt");
+  const fs::path page = dir_ / "resumed.html";
+  ASSERT_EQ(covar({"report", run.string(), "--out", page.string()}, dir_ / "r2.txt"), 0) << read(dir_ / "r2.txt");
+  const std::string html = read(page);
+
+  const auto lines = metrics_lines(run);
+  std::map<std::string, int> with_key;  // metric -> lines that have it
+  for (const auto& l : lines)
+    for (const auto& [k, v] : l.items()) ++with_key[k];
+  const auto cs = curves(html);
+  ASSERT_GE(cs.size(), 8u);
+  for (const auto& c : cs) {
+    // One point per step: as many points as lines with the key, all drawn, x strictly rising.
+    EXPECT_EQ(c.points, with_key[c.series]) << c.series;
+    EXPECT_EQ(int(c.xs.size()), c.points) << c.series;
+    for (size_t i = 1; i < c.xs.size(); ++i) EXPECT_LT(c.xs[i - 1], c.xs[i]) << c.series << " point " << i;
+  }
+  for (const char* chart : {"chart-loss", "chart-lr", "chart-grad-norm", "chart-throughput", "chart-skipped"})
+    for (const auto& c : curves(html, chart)) {
+      if (c.series == "loss" || c.series == "lr" || c.series == "grad_norm" || c.series == "samples_per_s" ||
+          c.series == "skipped_steps") {
+        EXPECT_EQ(c.points, 10) << chart << " " << c.series;
+      }
+    }
+  EXPECT_NE(html.find("class=\"resume-marker\" data-step=\"5\""), std::string::npos);
+  EXPECT_NE(html.find("<li class=\"resume\" data-step=\"5\">"), std::string::npos);
+  expect_self_contained(html);
+}
+
+TEST_F(Report, BadInputFailsWithOneLineAndLeavesTheOldPage) {
+  dir_ = temp_dir("bad");
+  const fs::path out = dir_ / "out.txt";
+  EXPECT_EQ(covar({"report", (dir_ / "missing").string()}, out), 1);
+  EXPECT_NE(read(out).find((dir_ / "missing").string() + ": no such run directory"), std::string::npos) << read(out);
+
+  const fs::path run = dir_ / "run";
+  fs::create_directories(run);
+  EXPECT_EQ(covar({"report", run.string()}, out), 1);
+  EXPECT_NE(read(out).find((run / "metrics.jsonl").string()), std::string::npos) << read(out);
+  EXPECT_FALSE(fs::exists(run / "report.html"));
+
+  const json ok = {{"step", 1}, {"stage", "video_pretrain"}, {"loss", 1.5}, {"loss_video", 1.5}, {"lr", 1e-3}};
+  std::ofstream(run / "metrics.jsonl") << ok.dump() << "\n{\"step\": 2, \"loss\": \n";
+  std::ofstream(run / "report.html") << "old page";
+  EXPECT_EQ(covar({"report", run.string()}, out), 1);
+  const std::string msg = read(out);
+  EXPECT_NE(msg.find((run / "metrics.jsonl").string() + ":2: malformed JSON line"), std::string::npos) << msg;
+  EXPECT_EQ(std::count(msg.begin(), msg.end(), '\n'), 1) << msg;
+  EXPECT_EQ(read(run / "report.html"), "old page");
+  for (const auto& e : fs::directory_iterator(run)) EXPECT_EQ(e.path().filename().string().find(".tmp"), std::string::npos);
+
+  std::ofstream(run / "metrics.jsonl") << ok.dump() << "\n" << json{{"loss", 2}}.dump() << "\n";
+  EXPECT_EQ(covar({"report", run.string()}, out), 1);
+  EXPECT_NE(read(out).find("metrics.jsonl:2: a metrics line needs an integer \"step\""), std::string::npos) << read(out);
+
+  // A run in progress: a last line still being written (no newline) is left for the next refresh.
+  std::ofstream(run / "metrics.jsonl") << ok.dump() << "\n{\"step\": 2, \"lo";
+  EXPECT_EQ(covar({"report", run.string()}, out), 0) << read(out);
+  const std::string html = read(run / "report.html");
+  EXPECT_NE(html.find("data-series=\"loss\" data-points=\"1\""), std::string::npos);
+  EXPECT_NE(html.find("id=\"eval-none\""), std::string::npos);
+  EXPECT_NE(html.find("id=\"samples-none\""), std::string::npos);
+}
+
+TEST_F(Report, SweepPageRanksTrialsAndLinksTheirPages) {
+  dir_ = temp_dir("sweep");
+  const fs::path sweep = dir_ / "sweep";
+  fs::create_directories(sweep);
+  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", (sweep / "trial-000-aaaaaaaa").string()}, dir_ / "t.txt"), 0)
+      << read(dir_ / "t.txt");
+  fs::copy(sweep / "trial-000-aaaaaaaa", sweep / "trial-002-cccccccc", fs::copy_options::recursive);
+  std::ofstream(sweep / "sweep.toml") << "base_config = \"../tiny.toml\"\nobjective = \"eval:action_mse\"\nmode = \"minimize\"\n";
+  const std::string k = "stages.cotrain.optim.lr";
+  std::ofstream f(sweep / "trials.jsonl");
+  f << json{{"trial", 0}, {"params", {{k, 3e-4}, {"train.optim", "adamw"}}}, {"objective", 1.75}, {"status", "done"},
+            {"error", ""}, {"run_dir", "trial-000-aaaaaaaa"}, {"seconds", 2.1}}.dump() << "\n"
+    << json{{"trial", 1}, {"params", {{k, 1e-3}, {"train.optim", "sgd"}}}, {"objective", nullptr}, {"status", "failed"},
+            {"error", "diverged"}, {"run_dir", "trial-001-bbbbbbbb"}}.dump() << "\n"
+    << json{{"trial", 2}, {"params", {{k, 3e-3}, {"train.optim", "adamw"}}}, {"objective", 1.25}, {"status", "done"},
+            {"error", ""}, {"run_dir", (sweep / "trial-002-cccccccc").string()}, {"seconds", 2.0}}.dump() << "\n"
+    << json{{"trial", 3}, {"params", {{k, 2e-3}, {"train.optim", "sgd"}}}, {"objective", nullptr}, {"status", "pruned"},
+            {"error", ""}, {"run_dir", "trial-003-dddddddd"}}.dump() << "\n";
+  f.close();
+  std::ofstream(sweep / "summary.csv") << "rank,trial,status,objective\n";
+
+  ASSERT_EQ(covar({"report", sweep.string()}, dir_ / "r.txt"), 0) << read(dir_ / "r.txt");
+  const std::string html = read(sweep / "report.html");
+  expect_self_contained(html);
+  // Best first (minimize): 2, 0, then pruned 3, then failed 1.
+  std::vector<int> order;
+  const std::string row = "<tr class=\"trial\" data-trial=\"";
+  for (size_t p = html.find(row); p != std::string::npos; p = html.find(row, p + 1))
+    order.push_back(std::stoi(html.substr(p + row.size(), 8)));
+  EXPECT_EQ(order, (std::vector<int>{2, 0, 3, 1}));
+  EXPECT_NE(html.find("id=\"trials-table\""), std::string::npos);
+  EXPECT_NE(html.find("diverged"), std::string::npos);
+  EXPECT_NE(html.find("id=\"chart-param-0\" data-param=\"" + k + "\""), std::string::npos);
+  EXPECT_NE(html.find("id=\"chart-param-1\" data-param=\"train.optim\""), std::string::npos);
+  EXPECT_NE(html.find("data-points=\"2\""), std::string::npos);
+  for (const char* t : {"trial-000-aaaaaaaa", "trial-002-cccccccc"}) {
+    EXPECT_NE(html.find(std::string("class=\"trial-report\" href=\"") + t + "/report.html\""), std::string::npos) << t;
+    ASSERT_TRUE(fs::is_regular_file(sweep / t / "report.html")) << t;
+    EXPECT_NE(read(sweep / t / "report.html").find("id=\"chart-loss\""), std::string::npos);
+  }
+}
+
+TEST(ReportUnits, ResumeLinesBase64AndSmoothing) {
+  const auto r = covar::report::parse_resumes(
+      "x info: resumed from /r/checkpoints/step-00000005 (step 5)\nx info: checkpoint saved\n"
+      "resumed /r/checkpoints/step-00000012 at step 12 (cotrain 5/9)\n");
+  ASSERT_EQ(r.size(), 2u);
+  EXPECT_EQ(r[0].step, 5);
+  EXPECT_EQ(r[1].step, 12);
+  EXPECT_EQ(covar::report::base64(""), "");
+  EXPECT_EQ(covar::report::base64("f"), "Zg==");
+  EXPECT_EQ(covar::report::base64("fo"), "Zm8=");
+  EXPECT_EQ(covar::report::base64("foobar"), "Zm9vYmFy");
+  const auto s = covar::report::ema({1, 1, std::nan(""), 3, 3}, 0.8);
+  EXPECT_DOUBLE_EQ(s[0], 1);
+  EXPECT_DOUBLE_EQ(s[1], 1);
+  EXPECT_TRUE(std::isnan(s[2]));
+  EXPECT_DOUBLE_EQ(s[3], 3);  // restarts after a gap, debiased
+  EXPECT_EQ(covar::report::escape_html("<a href=\"x\">&'"), "&lt;a href=&quot;x&quot;&gt;&amp;&#39;");
+  EXPECT_EQ(covar::report::num(0.001), "0.001");
+}
+
+}  // namespace
