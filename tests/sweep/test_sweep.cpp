@@ -202,10 +202,11 @@ TEST_F(Sweep, MultiProcessTrialStoppedMidRunResumesFromItsCheckpoint) {
   // orphaned coordinator gets SIGTERM (it checkpoints, stops its worker, exits 130). The resumed
   // sweep continues trial 1 from that checkpoint. Results match a sweep run at workers = 0:
   // the weights are bitwise the same for any worker count.
-  const std::string body =
-      "method = \"random\"\ntrials = 2\nseed = 5\nobjective = \"metric:loss\"\nmetric_window = 2\neval = false\n"
-      "[[params]]\nkey = \"stages.*.optim.lr\"\ntype = \"log_uniform\"\nlow = 3e-4\nhigh = 3e-3\n";
-  const std::string s0 = sweep_file("w0", body + "workers = 0\n"), s1 = sweep_file("w1", body + "workers = 1\n");
+  const std::string head =
+      "method = \"random\"\ntrials = 2\nseed = 5\nobjective = \"metric:loss\"\nmetric_window = 2\neval = false\n";
+  const std::string params = "[[params]]\nkey = \"stages.*.optim.lr\"\ntype = \"log_uniform\"\nlow = 3e-4\nhigh = 3e-3\n";
+  const std::string s0 = sweep_file("w0", head + "workers = 0\n" + params),
+                    s1 = sweep_file("w1", head + "workers = 1\n" + params);
   ASSERT_EQ(run({"sweep", s0, "--run-dir", (dir_ / "w0").string()}, dir_ / "w0.txt"), 0) << read(dir_ / "w0.txt");
   EXPECT_EQ(run({"sweep", s1, "--run-dir", (dir_ / "w1").string()}, dir_ / "w1a.txt",
                 {"COVAR_SWEEP_FAULT_KILL_AFTER_TRIALS=1"}),
@@ -313,8 +314,11 @@ TEST_F(Sweep, BadSweepFileAndBadTrialConfigFailWithOneLine) {
                                             "[[params]]\nkey = \"train.global_bach\"\ntype = \"int\"\nlow = 2\nhigh = 4\n");
   EXPECT_EQ(run({"sweep", bad, "--run-dir", (dir_ / "bad").string()}, dir_ / "bad.txt"), 1);
   const std::string out = read(dir_ / "bad.txt");
-  EXPECT_NE(out.find("global_batch"), std::string::npos) << out;  // nearest key, from the run config check
-  EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
+  const size_t at = out.find("covar: ");
+  ASSERT_NE(at, std::string::npos) << out;
+  const std::string error = out.substr(at, out.find('\n', at) - at);  // the one-line error
+  EXPECT_NE(error.find("did you mean 'train.global_batch'"), std::string::npos) << out;  // the run config check
+  EXPECT_EQ(out.find_first_not_of('\n', out.find('\n', at)), std::string::npos) << out;
   EXPECT_EQ(run({"sweep", kTinySweep, "--resume", "--run-dir", (dir_ / "none").string()}, dir_ / "none.txt"), 1);
   EXPECT_NE(read(dir_ / "none.txt").find("no sweep to resume"), std::string::npos) << read(dir_ / "none.txt");
   // A trial that fails at run time (its dataset does not exist) is recorded with its error.
