@@ -41,7 +41,10 @@ struct RefineModel<T>::Impl {
 
   void build() {
     const int C = cfg.hidden;
+    // The refinement model always encodes the instruction itself (learned, from token ids).
     TextConfig tc = m.text;
+    tc.encoder = "learned";
+    tc.input_width = 0;
     text.init(arena, "refine.text", tc);
     action_embed.init(arena, "refine.action_embed", m.action_dim, C);
     image_embed.init(arena, "refine.image_embed", m.patch_dim(), C);

@@ -127,7 +127,7 @@ std::vector<Generated> generate(JobRunner& runner, CovarModel<float>& model,
                                 const std::vector<std::string>& texts, uint64_t seed) {
   const ModelConfig& m = runner.config().model;
   const int Lt = m.text.tokens;
-  std::vector<std::vector<float>> tok;
+  std::vector<std::vector<float>> tok, pre;
   std::vector<std::vector<int32_t>> ids;
   std::vector<std::vector<uint8_t>> masks;
   std::vector<SampleRequest> reqs;
@@ -137,9 +137,10 @@ std::vector<Generated> generate(JobRunner& runner, CovarModel<float>& model,
     ids.emplace_back(Lt);
     masks.emplace_back(Lt);
     runner.encode(texts[i], ids.back().data(), masks.back().data());
+    pre.push_back(runner.precomputed_text(texts[i], masks.back().data()));
   }
   for (size_t i = 0; i < first_frames.size(); ++i)
-    reqs.push_back({tok[i].data(), a0[i].data(), ids[i].data(), masks[i].data(), nullptr,
+    reqs.push_back({tok[i].data(), a0[i].data(), ids[i].data(), masks[i].data(), pre[i].empty() ? nullptr : pre[i].data(),
                     CounterRng(seed, RngStream::kSampler, 9, 0, i).draw(0)});
   const auto res = flow_sample(model, runner.config().flow, runner.config().sample, reqs);
   std::vector<Generated> out;

@@ -7,6 +7,7 @@ namespace covar {
 
 void read_config(const ConfigNode& n, DataConfig& c) {
   n.read("path", c.path);
+  n.read("text_embeddings", c.text_embeddings);
   const ConfigNode g = n.child("generate");
   g.read_in_range("episodes", c.episodes, 1, 1000000);
   g.read("seed", c.seed);

@@ -33,6 +33,7 @@ namespace covar {
 // data/clip.h's ClipConfig (its shape follows [model]).
 struct DataConfig {
   std::string path;
+  std::string text_embeddings;  // with model.text.encoder = "precomputed" (data/embeddings.h)
   int episodes = 10;               // [data.generate] per task
   uint64_t seed = 1;
   std::vector<std::string> tasks;  // tasks or task groups; empty = all

@@ -263,6 +263,10 @@ void Coordinator::prepare_data() {
   // Workers read the dataset from the same absolute path.
   if (!rc_.resolved.contains("data")) rc_.resolved.insert("data", toml::table{});
   rc_.resolved["data"].as_table()->insert_or_assign("path", path);
+  if (!rc_.data.text_embeddings.empty()) {
+    rc_.job.text_embeddings = fs::absolute(rc_.data.text_embeddings).string();
+    rc_.resolved["data"].as_table()->insert_or_assign("text_embeddings", rc_.job.text_embeddings);
+  }
   rc_.job.data_path = path;
   config_text_ = to_toml_string(rc_.resolved);
   runner_ = std::make_unique<JobRunner>(rc_.job, *ds_);

@@ -60,6 +60,7 @@ JobConfig read_job_config(const toml::table& root_table, const std::string& sour
   read_config(root.child("refine"), j.refine);
   const ConfigNode d = root.child("data");
   d.read("path", j.data_path);
+  d.read("text_embeddings", j.text_embeddings);
   read_clip_config(d, j.model, j.clip);
   const ConfigNode t = root.child("train");
   t.read("global_batch", j.global_batch);
@@ -86,6 +87,27 @@ JobRunner::JobRunner(JobConfig cfg, const data::Dataset& ds) : cfg_(std::move(cf
   const int n = int(eps.size()), E = std::min<int>(cfg_.refine_episodes, n);
   for (int i = 0; i < E; ++i) refine_eps_.push_back(eps[size_t(int64_t(i) * n / E)]);
   for (int e : refine_eps_) refine_clips_.push_back(train_->clip_at(e, 0));
+  if (cfg_.model.text.encoder == "precomputed") {
+    if (cfg_.text_embeddings.empty())
+      fail("model.text.encoder = \"precomputed\" needs [data] text_embeddings = \"FILE.safetensors\"");
+    text_emb_ = std::make_unique<data::TextEmbeddings>(cfg_.text_embeddings);
+    for (const auto& e : ds_.episodes) text_emb_->get(e.instruction);  // fails naming the missing one
+  }
+}
+
+std::vector<float> JobRunner::precomputed_text(const std::string& text, uint8_t* mask) const {
+  if (!text_emb_) return {};
+  const TextConfig& t = cfg_.model.text;
+  const int width = t.input_width > 0 ? t.input_width : t.width, Lt = t.tokens;
+  const data::FloatTensor& e = text_emb_->get(text);
+  if (e.shape.size() != 2 || e.shape[1] != width)
+    fail("{}: embedding of '{}' is {} wide, model.text expects {}", cfg_.text_embeddings, text,
+         e.shape.size() == 2 ? e.shape[1] : -1, width);
+  std::vector<float> out(size_t(Lt) * width, 0.0f);
+  const int n = int(std::min<int64_t>(Lt, e.shape[0]));
+  std::copy_n(e.data.begin(), size_t(n) * width, out.begin());
+  for (int i = 0; i < Lt; ++i) mask[i] = i < std::max(n, 1) ? 1 : 0;
+  return out;
 }
 
 JobRunner::~JobRunner() = default;
@@ -187,7 +209,7 @@ comm::LossStats JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard
   CovarModel<float>& m = model(k);
   load_params(m.arena(), params);
   std::vector<data::Clip> clips;
-  std::vector<std::vector<float>> tokens;
+  std::vector<std::vector<float>> tokens, pre;
   std::vector<std::vector<int32_t>> ids;
   std::vector<std::vector<uint8_t>> masks;
   for (int64_t i = r.begin; i < r.end; ++i) {
@@ -196,11 +218,13 @@ comm::LossStats JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard
     ids.emplace_back(Lt);
     masks.emplace_back(Lt);
     encode(clips.back().instruction, ids.back().data(), masks.back().data());
+    pre.push_back(precomputed_text(clips.back().instruction, masks.back().data()));
   }
   std::vector<FlowSample> samples;
   for (size_t b = 0; b < clips.size(); ++b)
     samples.push_back({tokens[b].data(), k == StageKind::kCotrain ? clips[b].actions.data() : nullptr,
-                       ids[b].data(), masks[b].data(), nullptr, uint64_t(r.begin) + b});
+                       ids[b].data(), masks[b].data(), pre[b].empty() ? nullptr : pre[b].data(),
+                       uint64_t(r.begin) + b});
   const LossStats ls = flow_train_shard(m, cfg_.flow, samples, cfg_.global_batch, cfg_.seed, stage, uint64_t(step));
   std::copy(m.arena().grads().begin(), m.arena().grads().end(), grad.begin());
   st.sum[kLossVideo] = ls.video_sum;
@@ -222,7 +246,7 @@ int JobRunner::sample_coarse(uint32_t shard, std::span<const float> cotrain_para
   const auto [b, e] = coarse_chunk(shard);
   const int Lt = cfg_.model.text.tokens;
   const size_t per = size_t(cfg_.model.action_steps) * cfg_.model.action_dim;
-  std::vector<std::vector<float>> frames;
+  std::vector<std::vector<float>> frames, pre;
   std::vector<std::vector<int32_t>> ids;
   std::vector<std::vector<uint8_t>> masks;
   std::vector<SampleRequest> reqs;
@@ -232,8 +256,13 @@ int JobRunner::sample_coarse(uint32_t shard, std::span<const float> cotrain_para
     ids.emplace_back(Lt);
     masks.emplace_back(Lt);
     encode(c.instruction, ids.back().data(), masks.back().data());
+    pre.push_back(precomputed_text(c.instruction, masks.back().data()));
+  }
+  for (int i = b; i < e; ++i) {
+    const size_t k = size_t(i - b);
     const uint64_t seed = CounterRng(cfg_.seed, RngStream::kSampler, uint32_t(StageKind::kRefine), 0, uint64_t(i)).draw(0);
-    reqs.push_back({frames.back().data(), c.actions.data(), ids.back().data(), masks.back().data(), nullptr, seed});
+    reqs.push_back({frames[k].data(), refine_clips_[i].actions.data(), ids[k].data(), masks[k].data(),
+                    pre[k].empty() ? nullptr : pre[k].data(), seed});
   }
   std::fill(out.begin(), out.end(), 0.0f);
   if (reqs.empty()) return 0;

@@ -15,6 +15,7 @@
 #include "comm/comm.h"
 #include "data/clip.h"
 #include "data/dataset.h"
+#include "data/embeddings.h"
 #include "model/covar.h"
 #include "model/flow.h"
 #include "model/refine.h"
@@ -34,6 +35,7 @@ struct JobConfig {
   RefineConfig refine;
   data::ClipConfig clip;  // frames, action steps and resolution follow the model
   std::string data_path;
+  std::string text_embeddings;  // [data] text_embeddings: safetensors keyed by instruction
   int global_batch = 8;
   int shards = 4;
   int refine_episodes = 16;
@@ -91,6 +93,9 @@ class JobRunner {
 
   // Text ids and mask (Lt each) of an instruction.
   void encode(const std::string& text, int32_t* ids, uint8_t* mask) const;
+  // With model.text.encoder = "precomputed": the instruction's embedding rows (Lt, input width
+  // or width; zero padded) and its mask. Empty when the encoder is learned.
+  std::vector<float> precomputed_text(const std::string& text, uint8_t* mask) const;
   // Frame 0 of a clip as patch tokens (S, P).
   std::vector<float> first_frame_tokens(const data::Clip& c) const;
   std::vector<float> clip_tokens(const data::Clip& c) const;  // (F, S, P)
@@ -100,6 +105,7 @@ class JobRunner {
   const data::Dataset& ds_;
   Tokenizer tokenizer_;
   std::unique_ptr<data::ClipSampler> train_;
+  std::unique_ptr<data::TextEmbeddings> text_emb_;
   std::unique_ptr<CovarModel<float>> video_model_, cotrain_model_;
   std::unique_ptr<RefineModel<float>> refine_model_;
   std::vector<int> refine_eps_;

@@ -20,6 +20,9 @@
 #include <sstream>
 #include <thread>
 
+#include "data/embeddings.h"
+#include "data/sim.h"
+
 extern char** environ;
 
 namespace {
@@ -324,6 +327,43 @@ TEST_F(Pipeline, WorkerWithTheWrongTokenIsRefused) {
   EXPECT_EQ(wait_for(worker), 0) << read(dir / "w2.txt");
   const std::string log = read(run_dir / "logs" / "coordinator.log");
   EXPECT_EQ(log.find("joins_refused 0"), std::string::npos) << log;
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, PrecomputedTextEmbeddingsKeyedByInstruction) {
+  const fs::path dir = temp_dir("embeddings");
+  // One (tokens, 24) embedding per instruction the simulator uses, training and held-out.
+  std::map<std::string, covar::data::FloatTensor> emb;
+  int k = 0;
+  for (const auto& t : covar::data::all_tasks())
+    for (const auto* list : {&t.train_instructions, &t.eval_instructions})
+      for (const auto& s : *list) {
+        covar::data::FloatTensor f;
+        const int n = 3 + k % 4;
+        f.shape = {n, 24};
+        for (int i = 0; i < n * 24; ++i) f.data.push_back(float(std::sin(0.37 * (k * 31 + i))));
+        emb[s] = f;
+        ++k;
+      }
+  covar::data::write_safetensors((dir / "text.safetensors").string(), emb);
+  const std::vector<std::string> over = {"model.text.encoder=precomputed", "model.text.input_width=24",
+                                         "data.text_embeddings=" + (dir / "text.safetensors").string()};
+  auto args = [&](const std::string& w, const std::string& run) {
+    std::vector<std::string> a = {"train", kTiny, "--workers", w, "--run-dir", (dir / run).string()};
+    a.insert(a.end(), over.begin(), over.end());
+    return a;
+  };
+  ASSERT_EQ(run(args("0", "w0"), dir / "o0.txt"), 0) << read(dir / "o0.txt");
+  auto with_no_eval = args("2", "w2");
+  with_no_eval.push_back("--no-eval");
+  ASSERT_EQ(run(with_no_eval, dir / "o2.txt"), 0) << read(dir / "o2.txt");
+  EXPECT_EQ(final_hashes(dir / "w0"), final_hashes(dir / "w2"));
+  const auto ev = nlohmann::json::parse(read(dir / "w0" / "eval" / "latest.json"));
+  EXPECT_GT(ev["success"]["all"]["trials"].get<int>(), 0);
+  // Without the file: one line naming the key.
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "bad").string(), over[0], over[1]},
+                dir / "o3.txt"), 1);
+  EXPECT_NE(read(dir / "o3.txt").find("text_embeddings"), std::string::npos) << read(dir / "o3.txt");
   fs::remove_all(dir);
 }
 
