@@ -266,9 +266,12 @@ double read_objective(const SweepConfig& c, const fs::path& run_dir, int64_t upt
       continue;  // a torn last line of a killed run
     }
     if (upto >= 0 && j.value("step", int64_t{0}) > upto) continue;
+    if (!c.metric_stage.empty() && j.value("stage", std::string()) != c.metric_stage) continue;
     if (j.contains(field) && j[field].is_number()) vals.push_back(j[field].get<double>());
   }
-  if (vals.empty()) fail("objective '{}': no '{}' values in {}", c.objective, field, p.string());
+  if (vals.empty())
+    fail("objective '{}': no '{}' values{} in {}", c.objective, field,
+         c.metric_stage.empty() ? "" : " of stage " + c.metric_stage, p.string());
   const size_t k = std::min<size_t>(vals.size(), static_cast<size_t>(c.metric_window));
   double s = 0;
   for (size_t i = vals.size() - k; i < vals.size(); ++i) s += vals[i];

@@ -34,6 +34,7 @@ struct SweepConfig {
   std::string objective;         // eval:FIELD.PATH | metric:FIELD
   std::string mode = "minimize";  // minimize | maximize
   int metric_window = 1;         // metric: the mean of the last this many logged values
+  std::string metric_stage;      // metric: only lines of this stage ("" = any)
   int workers = 0;               // `covar train --workers`
   int threads = 1;               // `covar train --threads`
   bool eval = true;              // false passes --no-eval (objective must be a metric:)

@@ -117,6 +117,7 @@ SweepConfig load_sweep_config(const std::string& path) {
                                     "(e.g. metric:loss)", c.objective));
   n.read_choice("mode", c.mode, {"minimize", "maximize"});
   n.read_in_range("metric_window", c.metric_window, 1, 1000000);
+  n.read_choice("metric_stage", c.metric_stage, {"", "video_pretrain", "cotrain", "refine"});
   n.read_in_range("workers", c.workers, 0, 256);
   n.read_in_range("threads", c.threads, 1, 1024);
   n.read("eval", c.eval);

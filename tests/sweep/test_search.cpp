@@ -112,6 +112,8 @@ struct Case {
   double tol;
 };
 
+void PrintTo(const Case& c, std::ostream* os) { *os << c.algorithm; }
+
 class NloptFinds : public ::testing::TestWithParam<Case> {};
 
 TEST_P(NloptFinds, ShiftedQuadraticMinimumWithinBudget) {
