@@ -51,7 +51,10 @@ TEST_P(WholeModelGrad, EveryParameterTensor) {
     tensors.push_back({a.entry(i).name, a.param(i), a.grad(i), a.entry(i).numel});
   testing::GradCheckOptions opts;
   opts.max_coords = 6;
-  opts.tolerance = 1e-5;
+  // Whole-model sums carry more round-off into the differences than a single layer; the worst
+  // coordinates are key-bias directions whose exact gradient is zero (measured ≤ 8e-6). A wrong
+  // backward shows errors of 1e-3 and more (GradCheckHarness.CatchesAWrongGradient).
+  opts.tolerance = 5e-5;
   auto r = testing::check_gradients(
       "model_" + coupling + "_" + head, tensors,
       [&] {
@@ -95,6 +98,7 @@ TEST(WholeModelGradVideoOnly, EveryParameterTensor) {
     tensors.push_back({a.entry(i).name, a.param(i), a.grad(i), a.entry(i).numel});
   testing::GradCheckOptions opts;
   opts.max_coords = 6;
+  opts.tolerance = 5e-5;  // as above
   auto r = testing::check_gradients(
       "model_video_only", tensors,
       [&] {
