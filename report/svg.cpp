@@ -12,7 +12,7 @@ namespace covar::report {
 namespace {
 
 constexpr double kW = 760, kH = 280;                    // viewBox
-constexpr double kLeft = 64, kRight = 16, kTop = 30, kBottom = 40;
+constexpr double kLeft = 64, kRight = 30, kTop = 30, kBottom = 40;
 constexpr size_t kMaxDrawn = 4000;                      // points per drawn path (docs/report.md)
 
 struct Axis {
@@ -62,6 +62,14 @@ std::vector<double> ticks(const Axis& a) {
     for (double e = std::floor(std::log10(a.lo)); e <= std::ceil(std::log10(a.hi)); ++e) {
       const double v = std::pow(10, e);
       if (v >= a.lo && v <= a.hi) t.push_back(v);
+    }
+    if (t.size() < 3) {  // less than two decades: 1-2-5 within each
+      t.clear();
+      for (double e = std::floor(std::log10(a.lo)); e <= std::ceil(std::log10(a.hi)); ++e)
+        for (double m : {1.0, 2.0, 5.0}) {
+          const double v = m * std::pow(10, e);
+          if (v >= a.lo && v <= a.hi) t.push_back(v);
+        }
     }
     if (t.size() < 2) t = {a.lo, a.hi};
     return t;
@@ -175,8 +183,10 @@ std::string render(const LineChart& c) {
       x_lo = std::min(x_lo, s.x[i]), x_hi = std::max(x_hi, s.x[i]);
       y_lo = std::min(y_lo, s.y[i]), y_hi = std::max(y_hi, s.y[i]);
     }
-  for (const auto& m : c.markers) x_lo = std::min(x_lo, m.x), x_hi = std::max(x_hi, m.x);
   const bool empty = !std::isfinite(y_lo);
+  // The x range is the data's; markers outside it (another stage's boundary) are not drawn.
+  if (empty)
+    for (const auto& m : c.markers) x_lo = std::min(x_lo, m.x), x_hi = std::max(x_hi, m.x);
   const Axis x = make_axis(x_lo, x_hi, false, kLeft, kW - kRight, false);
   const Axis y = make_axis(y_lo, y_hi, c.log_y && !empty, kH - kBottom, kTop, true);
 
@@ -187,6 +197,7 @@ std::string render(const LineChart& c) {
   frame(o, x, y, "step", c.y_label, true);
   if (empty) o += fmt::format(R"(<text class="empty" x="{}" y="{}" text-anchor="middle">no data yet</text>)", kW / 2, kH / 2);
   for (const auto& m : c.markers) {
+    if (m.x < x.lo || m.x > x.hi) continue;
     const double px = x.map(m.x);
     o += fmt::format(R"(<g class="{}" data-step="{}"><line x1="{:.1f}" x2="{:.1f}" y1="{}" y2="{}"/>)", m.cls,
                      m.step, px, px, kTop, kH - kBottom);
