@@ -15,6 +15,7 @@
 #include "data/preview.h"
 #include "data/rollout.h"
 #include "model/layers.h"
+#include "report/report.h"
 
 namespace covar {
 namespace fs = std::filesystem;
@@ -358,6 +359,12 @@ void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, C
   r.stage = stage;
   write_eval(dir, r);
   std::fprintf(stderr, "\n%s\n", r.markdown().c_str());
+  // The run's page, refreshed at every evaluation (a failure here never stops training).
+  try {
+    write_run_report(dir.root, dir.root / "report.html");
+  } catch (const std::exception& ex) {
+    spdlog::warn("report.html not refreshed: {}", ex.what());
+  }
 }
 }  // namespace
 
