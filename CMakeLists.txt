@@ -21,6 +21,9 @@ target_compile_options(covar_flags INTERFACE -Wall -Wextra -Wpedantic -Wno-unuse
 # GCC 12 reports false "maybe uninitialized" warnings inside its own AVX-512 intrinsic headers.
 if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
   target_compile_options(covar_flags INTERFACE -Wno-maybe-uninitialized)
+  # Config structs have in-class defaults; initialising only their first fields ({lr, betas})
+  # is deliberate and well defined, so -Wextra's missing-field-initializers is only noise here.
+  target_compile_options(covar_flags INTERFACE -Wno-missing-field-initializers)
 endif()
 if(COVAR_WERROR)
   target_compile_options(covar_flags INTERFACE -Werror)
