@@ -2,12 +2,40 @@
 
 #include <cmath>
 #include <limits>
+#include <type_traits>
 
 #include "core/error.h"
 #include "core/parallel.h"
 #include "model/gemm.h"
+#include "model/vecmath.h"
 
 namespace covar {
+
+namespace {
+// Row softmax of scale·row over the keys mask allows (all when null); a row with no valid key
+// becomes zeros. Float through the packet form (model/vecmath.h).
+template <class T>
+void softmax_row(T* row, int64_t nk, T scale, const uint8_t* m) {
+  if constexpr (std::is_same_v<T, float>) {
+    vm::softmax_row(row, nk, scale, m);
+  } else {
+    T mx = -std::numeric_limits<T>::infinity();
+    for (int64_t j = 0; j < nk; ++j)
+      if (!m || m[j]) mx = std::max(mx, row[j] * scale);
+    if (mx == -std::numeric_limits<T>::infinity()) {
+      std::fill(row, row + nk, T(0));
+      return;
+    }
+    T sum = 0;
+    for (int64_t j = 0; j < nk; ++j) {
+      row[j] = (!m || m[j]) ? std::exp(row[j] * scale - mx) : T(0);
+      sum += row[j];
+    }
+    const T inv = T(1) / sum;
+    for (int64_t j = 0; j < nk; ++j) row[j] *= inv;
+  }
+}
+}  // namespace
 
 // ---- scaled dot-product attention -------------------------------------------------------------
 
@@ -28,23 +56,7 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
     auto P = mat(probs.data() + task * nq * nk, nq, nk);  // (nq, nk)
     P.noalias() = Q * K.transpose();
     const uint8_t* m = key_mask ? key_mask + g * nk : nullptr;
-    for (int64_t i = 0; i < nq; ++i) {
-      T* row = &P(i, 0);
-      T mx = -std::numeric_limits<T>::infinity();
-      for (int64_t j = 0; j < nk; ++j)
-        if (!m || m[j]) mx = std::max(mx, row[j] * scale);
-      if (mx == -std::numeric_limits<T>::infinity()) {
-        std::fill(row, row + nk, T(0));
-        continue;
-      }
-      T sum = 0;
-      for (int64_t j = 0; j < nk; ++j) {
-        row[j] = (!m || m[j]) ? std::exp(row[j] * scale - mx) : T(0);
-        sum += row[j];
-      }
-      const T inv = T(1) / sum;
-      for (int64_t j = 0; j < nk; ++j) row[j] *= inv;
-    }
+    for (int64_t i = 0; i < nq; ++i) softmax_row(&P(i, 0), nk, scale, m);
     auto O = mat(o + s.q.row(g, 0) * s.ldo + h * D, nq, D, s.q.token_stride * s.ldo);
     O.noalias() = P * V;
   });

@@ -2,10 +2,12 @@
 
 #include <cmath>
 #include <numbers>
+#include <type_traits>
 
 #include "core/error.h"
 #include "core/parallel.h"
 #include "model/gemm.h"
+#include "model/vecmath.h"
 
 namespace covar {
 namespace {
@@ -24,37 +26,85 @@ void for_row_chunks(int64_t rows, F&& body) {
 }  // namespace
 
 // ---- activations ------------------------------------------------------------------------------
+// Float runs the packet forms of model/vecmath.h over fixed chunks in parallel (elementwise, so
+// the split cannot change a result); double keeps libm for the gradient checks.
+
+namespace {
+constexpr int64_t kElemChunk = 16384;
+template <class F>
+void for_elem_chunks(int64_t n, F&& body) {
+  const int64_t chunks = (n + kElemChunk - 1) / kElemChunk;
+  if (chunks <= 1) {
+    body(0, n);
+    return;
+  }
+  parallel_for(static_cast<int>(chunks), [&](int c) {
+    const int64_t i0 = c * kElemChunk;
+    body(i0, std::min(n, i0 + kElemChunk));
+  });
+}
+// y = f(x) (forward) or dx += g(x, dy) (backward), float through packets.
+template <class F>
+void vec_forward(const float* x, float* y, int64_t n, F&& f) {
+  for_elem_chunks(n, [&](int64_t i0, int64_t i1) {
+    vm::map3(i1 - i0, x + i0, nullptr, nullptr, y + i0, [&](vm::Pf a, vm::Pf, vm::Pf) { return f(a); });
+  });
+}
+template <class F>
+void vec_backward(const float* x, const float* dy, float* dx, int64_t n, F&& g) {
+  for_elem_chunks(n, [&](int64_t i0, int64_t i1) {
+    vm::map3(i1 - i0, x + i0, dy + i0, dx + i0, dx + i0,
+             [&](vm::Pf a, vm::Pf d, vm::Pf acc) { return vm::add(acc, g(a, d)); });
+  });
+}
+}  // namespace
 
 template <class T>
 void gelu_tanh_forward(const T* x, T* y, int64_t n) {
-  const T k = T(std::sqrt(2.0 / std::numbers::pi)), c = T(0.044715);
-  for (int64_t i = 0; i < n; ++i) {
-    const T v = x[i];
-    y[i] = T(0.5) * v * (T(1) + std::tanh(k * (v + c * v * v * v)));
+  if constexpr (std::is_same_v<T, float>) {
+    vec_forward(x, y, n, [](vm::Pf v) { return vm::gelu(v); });
+  } else {
+    const T k = T(std::sqrt(2.0 / std::numbers::pi)), c = T(0.044715);
+    for (int64_t i = 0; i < n; ++i) {
+      const T v = x[i];
+      y[i] = T(0.5) * v * (T(1) + std::tanh(k * (v + c * v * v * v)));
+    }
   }
 }
 
 template <class T>
 void gelu_tanh_backward(const T* x, const T* dy, T* dx, int64_t n) {
-  const T k = T(std::sqrt(2.0 / std::numbers::pi)), c = T(0.044715);
-  for (int64_t i = 0; i < n; ++i) {
-    const T v = x[i];
-    const T th = std::tanh(k * (v + c * v * v * v));
-    const T sech2 = T(1) - th * th;
-    dx[i] += dy[i] * (T(0.5) * (T(1) + th) + T(0.5) * v * sech2 * k * (T(1) + T(3) * c * v * v));
+  if constexpr (std::is_same_v<T, float>) {
+    vec_backward(x, dy, dx, n, [](vm::Pf v, vm::Pf d) { return vm::gelu_grad(v, d); });
+  } else {
+    const T k = T(std::sqrt(2.0 / std::numbers::pi)), c = T(0.044715);
+    for (int64_t i = 0; i < n; ++i) {
+      const T v = x[i];
+      const T th = std::tanh(k * (v + c * v * v * v));
+      const T sech2 = T(1) - th * th;
+      dx[i] += dy[i] * (T(0.5) * (T(1) + th) + T(0.5) * v * sech2 * k * (T(1) + T(3) * c * v * v));
+    }
   }
 }
 
 template <class T>
 void silu_forward(const T* x, T* y, int64_t n) {
-  for (int64_t i = 0; i < n; ++i) y[i] = x[i] / (T(1) + std::exp(-x[i]));
+  if constexpr (std::is_same_v<T, float>) {
+    vec_forward(x, y, n, [](vm::Pf v) { return vm::silu(v); });
+  } else {
+    for (int64_t i = 0; i < n; ++i) y[i] = x[i] / (T(1) + std::exp(-x[i]));
+  }
 }
 
 template <class T>
 void silu_backward(const T* x, const T* dy, T* dx, int64_t n) {
-  for (int64_t i = 0; i < n; ++i) {
-    const T s = T(1) / (T(1) + std::exp(-x[i]));
-    dx[i] += dy[i] * s * (T(1) + x[i] * (T(1) - s));
+  if constexpr (std::is_same_v<T, float>) {
+    vec_backward(x, dy, dx, n, [](vm::Pf v, vm::Pf d) { return vm::silu_grad(v, d); });
+  } else {
+    for (int64_t i = 0; i < n; ++i) {
+      const T s = T(1) / (T(1) + std::exp(-x[i]));
+      dx[i] += dy[i] * s * (T(1) + x[i] * (T(1) - s));
+    }
   }
 }
 
@@ -67,16 +117,24 @@ T softplus(T v) {
 
 template <class T>
 void mish_forward(const T* x, T* y, int64_t n) {
-  for (int64_t i = 0; i < n; ++i) y[i] = x[i] * std::tanh(softplus(x[i]));
+  if constexpr (std::is_same_v<T, float>) {
+    vec_forward(x, y, n, [](vm::Pf v) { return vm::mish(v); });
+  } else {
+    for (int64_t i = 0; i < n; ++i) y[i] = x[i] * std::tanh(softplus(x[i]));
+  }
 }
 
 template <class T>
 void mish_backward(const T* x, const T* dy, T* dx, int64_t n) {
-  for (int64_t i = 0; i < n; ++i) {
-    const T v = x[i];
-    const T th = std::tanh(softplus(v));
-    const T sig = T(1) / (T(1) + std::exp(-v));
-    dx[i] += dy[i] * (th + v * (T(1) - th * th) * sig);
+  if constexpr (std::is_same_v<T, float>) {
+    vec_backward(x, dy, dx, n, [](vm::Pf v, vm::Pf d) { return vm::mish_grad(v, d); });
+  } else {
+    for (int64_t i = 0; i < n; ++i) {
+      const T v = x[i];
+      const T th = std::tanh(softplus(v));
+      const T sig = T(1) / (T(1) + std::exp(-v));
+      dx[i] += dy[i] * (th + v * (T(1) - th * th) * sig);
+    }
   }
 }
 
