@@ -3,6 +3,7 @@
 //
 //   ./build/bench/bench_model --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
 #include <benchmark/benchmark.h>
+#include <sys/resource.h>
 
 #include "core/parallel.h"
 #include "core/rng.h"
@@ -16,6 +17,12 @@
 
 namespace covar {
 namespace {
+
+long minor_faults() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return u.ru_minflt;
+}
 
 const ModelConfig& bench_config() {
   static const ModelConfig cfg =
@@ -57,10 +64,12 @@ void BM_TrainStep(benchmark::State& state) {
     model.arena().zero_grad();
     flow_train_shard(model, flow, in.samples, B, 1, 1, step++);
   }
+  const long f0 = minor_faults();
   for (auto _ : state) {
     model.arena().zero_grad();
     flow_train_shard(model, flow, in.samples, B, 1, 1, step++);
   }
+  state.counters["faults/step"] = double(minor_faults() - f0) / double(state.iterations());
   const double flops = plan_model(m, nullptr).train_flops_per_sample * B;
   state.counters["samples/s"] = benchmark::Counter(B, benchmark::Counter::kIsIterationInvariantRate);
   state.counters["GFLOP/s"] = benchmark::Counter(flops / 1e9, benchmark::Counter::kIsIterationInvariantRate);

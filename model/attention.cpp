@@ -39,6 +39,95 @@ void softmax_row(T* row, int64_t nk, T scale, const uint8_t* m) {
 
 // ---- scaled dot-product attention -------------------------------------------------------------
 
+// Queries are taken in blocks of kQueryBlock rows, so a block's scores (kQueryBlock × nk) stay in
+// cache from Q·Kᵀ through softmax to P·V (and, backward, through dP and the softmax gradient);
+// probs keeps the normalised scores for the backward pass. Block sizes depend on the shape only.
+// Groups with at most kSmallLen keys and queries (temporal attention over frames) use direct
+// loops: a GEMM call per 8×8 product costs more than its arithmetic.
+constexpr int64_t kQueryBlock = 64;
+constexpr int64_t kSmallLen = 16;
+
+namespace {
+
+template <class T>
+T dot(const T* a, const T* b, int64_t n) {
+  if constexpr (std::is_same_v<T, float>) {
+    return vm::dot(a, b, n);
+  } else {
+    T s = 0;
+    for (int64_t i = 0; i < n; ++i) s += a[i] * b[i];
+    return s;
+  }
+}
+
+// dS = P ∘ (dP − rowsum(dP ∘ P)) · scale, in place over dP (rows × nk, contiguous).
+template <class T>
+void softmax_backward_rows(const T* P, T* dS, int64_t rows, int64_t nk, T scale) {
+  for (int64_t i = 0; i < rows; ++i) {
+    const T* p = P + i * nk;
+    T* d = dS + i * nk;
+    const T dt = dot(d, p, nk);
+    for (int64_t j = 0; j < nk; ++j) d[j] = p[j] * (d[j] - dt) * scale;
+  }
+}
+
+// Strided head slices: row i of a (len × D) matrix at base + i·ld.
+template <class T>
+struct Rows {
+  T* base;
+  int64_t ld;
+  T* operator[](int64_t i) const { return base + i * ld; }
+};
+
+template <class T>
+void small_forward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<T> O, T* P, int64_t nq,
+                   int64_t nk, int D, T scale, const uint8_t* m) {
+  for (int64_t i = 0; i < nq; ++i) {
+    T* p = P + i * nk;
+    for (int64_t j = 0; j < nk; ++j) p[j] = dot(Q[i], K[j], D);
+    softmax_row(p, nk, scale, m);
+    T* o = O[i];
+    std::fill(o, o + D, T(0));
+    for (int64_t j = 0; j < nk; ++j) {
+      const T w = p[j];
+      const T* vj = V[j];
+      for (int d = 0; d < D; ++d) o[d] += w * vj[d];
+    }
+  }
+}
+
+template <class T>
+void small_backward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<const T> dO, const T* P,
+                    Rows<T> dQ, Rows<T> dK, Rows<T> dV, int64_t nq, int64_t nk, int D, T scale) {
+  T dS[kSmallLen * kSmallLen];
+  for (int64_t i = 0; i < nq; ++i)
+    for (int64_t j = 0; j < nk; ++j) dS[i * nk + j] = dot(dO[i], V[j], D);
+  softmax_backward_rows(P, dS, nq, nk, scale);
+  for (int64_t j = 0; j < nk; ++j) {
+    T* dv = dV[j];
+    T* dk = dK[j];
+    for (int64_t i = 0; i < nq; ++i) {
+      const T p = P[i * nk + j], ds = dS[i * nk + j];
+      const T* doi = dO[i];
+      const T* qi = Q[i];
+      for (int d = 0; d < D; ++d) {
+        dv[d] += p * doi[d];
+        dk[d] += ds * qi[d];
+      }
+    }
+  }
+  for (int64_t i = 0; i < nq; ++i) {
+    T* dq = dQ[i];
+    for (int64_t j = 0; j < nk; ++j) {
+      const T ds = dS[i * nk + j];
+      const T* kj = K[j];
+      for (int d = 0; d < D; ++d) dq[d] += ds * kj[d];
+    }
+  }
+}
+
+}  // namespace
+
 template <class T>
 void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask,
                   T* o, Buf<T>& probs) {
@@ -48,17 +137,29 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
   probs.resize(G * NH * nq * nk);
   add_flops(uint64_t(4 * G * NH * nq * nk * D));  // Q·Kᵀ and P·V
   const T scale = T(1) / std::sqrt(T(D));
+  const int64_t qs = s.q.token_stride, ks = s.kv.token_stride;
   parallel_for(static_cast<int>(G * NH), [&](int task) {
     const int64_t g = task / NH, h = task % NH;
-    const auto Q = cmat(q + s.q.row(g, 0) * s.ldq + h * D, nq, D, s.q.token_stride * s.ldq);
-    const auto K = cmat(k + s.kv.row(g, 0) * s.ldk + h * D, nk, D, s.kv.token_stride * s.ldk);
-    const auto V = cmat(v + s.kv.row(g, 0) * s.ldv + h * D, nk, D, s.kv.token_stride * s.ldv);
-    auto P = mat(probs.data() + task * nq * nk, nq, nk);  // (nq, nk)
-    P.noalias() = Q * K.transpose();
+    const T* qg = q + s.q.row(g, 0) * s.ldq + h * D;
+    const T* kg = k + s.kv.row(g, 0) * s.ldk + h * D;
+    const T* vg = v + s.kv.row(g, 0) * s.ldv + h * D;
+    T* og = o + s.q.row(g, 0) * s.ldo + h * D;
+    T* pg = probs.data() + task * nq * nk;
     const uint8_t* m = key_mask ? key_mask + g * nk : nullptr;
-    for (int64_t i = 0; i < nq; ++i) softmax_row(&P(i, 0), nk, scale, m);
-    auto O = mat(o + s.q.row(g, 0) * s.ldo + h * D, nq, D, s.q.token_stride * s.ldo);
-    O.noalias() = P * V;
+    if (nq <= kSmallLen && nk <= kSmallLen) {
+      small_forward<T>({qg, qs * s.ldq}, {kg, ks * s.ldk}, {vg, ks * s.ldv}, {og, qs * s.ldo}, pg,
+                       nq, nk, D, scale, m);
+      return;
+    }
+    const auto K = cmat(kg, nk, D, ks * s.ldk);
+    const auto V = cmat(vg, nk, D, ks * s.ldv);
+    for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
+      const int64_t r = std::min(kQueryBlock, nq - i0);
+      auto P = mat(pg + i0 * nk, r, nk);
+      P.noalias() = cmat(qg + i0 * qs * s.ldq, r, D, qs * s.ldq) * K.transpose();
+      for (int64_t i = 0; i < r; ++i) softmax_row(&P(i, 0), nk, scale, m);
+      mat(og + i0 * qs * s.ldo, r, D, qs * s.ldo).noalias() = P * V;
+    }
   });
 }
 
@@ -69,29 +170,40 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
   const int NH = s.heads, D = s.head_dim;
   const T scale = T(1) / std::sqrt(T(D));
   add_flops(uint64_t(8 * G * NH * nq * nk * D));  // dV, dP, dQ, dK
+  const int64_t qs = s.q.token_stride, ks = s.kv.token_stride;
   parallel_for(static_cast<int>(G * NH), [&](int task) {
-    thread_local Buf<T> scratch;
-    scratch.resize(nq * nk);
     const int64_t g = task / NH, h = task % NH;
-    const int64_t qs = s.q.token_stride, ks = s.kv.token_stride;
-    const auto Q = cmat(q + s.q.row(g, 0) * s.ldq + h * D, nq, D, qs * s.ldq);
-    const auto K = cmat(k + s.kv.row(g, 0) * s.ldk + h * D, nk, D, ks * s.ldk);
-    const auto V = cmat(v + s.kv.row(g, 0) * s.ldv + h * D, nk, D, ks * s.ldv);
-    const auto dO = cmat(dout + s.q.row(g, 0) * s.ldo + h * D, nq, D, qs * s.ldo);
-    const auto P = cmat(probs.data() + task * nq * nk, nq, nk);
-    auto dQ = mat(dq + s.q.row(g, 0) * s.ldq + h * D, nq, D, qs * s.ldq);
-    auto dK = mat(dk + s.kv.row(g, 0) * s.ldk + h * D, nk, D, ks * s.ldk);
-    auto dV = mat(dv + s.kv.row(g, 0) * s.ldv + h * D, nk, D, ks * s.ldv);
-    dV.noalias() += P.transpose() * dO;
-    auto dS = mat(scratch.data(), nq, nk);
-    dS.noalias() = dO * V.transpose();  // dP
-    for (int64_t i = 0; i < nq; ++i) {
-      T dot = 0;
-      for (int64_t j = 0; j < nk; ++j) dot += dS(i, j) * P(i, j);
-      for (int64_t j = 0; j < nk; ++j) dS(i, j) = P(i, j) * (dS(i, j) - dot) * scale;
+    const T* qg = q + s.q.row(g, 0) * s.ldq + h * D;
+    const T* kg = k + s.kv.row(g, 0) * s.ldk + h * D;
+    const T* vg = v + s.kv.row(g, 0) * s.ldv + h * D;
+    const T* dog = dout + s.q.row(g, 0) * s.ldo + h * D;
+    T* dqg = dq + s.q.row(g, 0) * s.ldq + h * D;
+    T* dkg = dk + s.kv.row(g, 0) * s.ldk + h * D;
+    T* dvg = dv + s.kv.row(g, 0) * s.ldv + h * D;
+    const T* pg = probs.data() + task * nq * nk;
+    if (nq <= kSmallLen && nk <= kSmallLen) {
+      small_backward<T>({qg, qs * s.ldq}, {kg, ks * s.ldk}, {vg, ks * s.ldv}, {dog, qs * s.ldo}, pg,
+                        {dqg, qs * s.ldq}, {dkg, ks * s.ldk}, {dvg, ks * s.ldv}, nq, nk, D, scale);
+      return;
     }
-    dQ.noalias() += dS * K;
-    dK.noalias() += dS.transpose() * Q;
+    thread_local Buf<T> scratch;
+    scratch.resize(kQueryBlock * nk);
+    const auto K = cmat(kg, nk, D, ks * s.ldk);
+    const auto V = cmat(vg, nk, D, ks * s.ldv);
+    auto dK = mat(dkg, nk, D, ks * s.ldk);
+    auto dV = mat(dvg, nk, D, ks * s.ldv);
+    for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
+      const int64_t r = std::min(kQueryBlock, nq - i0);
+      const auto P = cmat(pg + i0 * nk, r, nk);
+      const auto Q = cmat(qg + i0 * qs * s.ldq, r, D, qs * s.ldq);
+      const auto dO = cmat(dog + i0 * qs * s.ldo, r, D, qs * s.ldo);
+      dV.noalias() += P.transpose() * dO;
+      auto dS = mat(scratch.data(), r, nk);
+      dS.noalias() = dO * V.transpose();  // dP
+      softmax_backward_rows(P.data(), dS.data(), r, nk, scale);
+      mat(dqg + i0 * qs * s.ldq, r, D, qs * s.ldq).noalias() += dS * K;
+      dK.noalias() += dS.transpose() * Q;
+    }
   });
 }
 

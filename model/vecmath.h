@@ -95,6 +95,20 @@ inline Pf mish_grad(Pf x, Pf dy) {
   return mul(dy, madd(mul(x, sub(set1(1.f), mul(th, th))), sig, th));
 }
 
+// Σ a[i]·b[i] in a fixed order: packet lanes, then the lanes summed.
+inline float dot(const float* a, const float* b, int64_t n) {
+  Pf acc = set1(0.f);
+  int64_t i = 0;
+  for (; i + kLanes <= n; i += kLanes) acc = madd(load(a + i), load(b + i), acc);
+  if (i < n) {
+    alignas(64) float ta[kLanes] = {}, tb[kLanes] = {};
+    std::copy(a + i, a + n, ta);
+    std::copy(b + i, b + n, tb);
+    acc = madd(load(ta), load(tb), acc);
+  }
+  return Eigen::internal::predux(acc);
+}
+
 // In-place softmax of row[0..n) scaled by `scale`, keys with mask[j] == 0 excluded (probability 0);
 // a row with no valid key becomes zeros. Returns false for that case.
 inline bool softmax_row(float* row, int64_t n, float scale, const uint8_t* mask) {
