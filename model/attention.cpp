@@ -3,6 +3,7 @@
 #include <cmath>
 #include <limits>
 #include <type_traits>
+#include <vector>
 
 #include "core/error.h"
 #include "core/parallel.h"
@@ -213,15 +214,34 @@ template <class T>
 void rope_apply(T* x, int64_t rows, int64_t ld, int heads, int head_dim, const int32_t* pos,
                 bool inverse, double theta) {
   const int half = head_dim / 2;
+  // cos/sin per (position value, pair), computed once per call: positions are few (frames).
+  int32_t max_pos = 0;
   for (int64_t r = 0; r < rows; ++r) {
+    COVAR_ASSERT(pos[r] >= 0, "rotary position {} is negative", pos[r]);
+    max_pos = std::max(max_pos, pos[r]);
+  }
+  thread_local std::vector<T> table;  // (max_pos + 1, half, 2)
+  table.resize(size_t(max_pos + 1) * half * 2);
+  thread_local std::vector<uint8_t> used;
+  used.assign(size_t(max_pos) + 1, 0);
+  for (int64_t r = 0; r < rows; ++r) used[size_t(pos[r])] = 1;
+  for (int32_t p = 0; p <= max_pos; ++p) {
+    if (!used[size_t(p)]) continue;
     for (int i = 0; i < half; ++i) {
-      const double a = double(pos[r]) * std::pow(theta, -2.0 * i / head_dim);
-      const T c = T(std::cos(a)), sn = T(inverse ? -std::sin(a) : std::sin(a));
-      for (int h = 0; h < heads; ++h) {
-        T* p = x + r * ld + int64_t(h) * head_dim + 2 * i;
-        const T x0 = p[0], x1 = p[1];
-        p[0] = x0 * c - x1 * sn;
-        p[1] = x0 * sn + x1 * c;
+      const double a = double(p) * std::pow(theta, -2.0 * i / head_dim);
+      table[(size_t(p) * half + i) * 2] = T(std::cos(a));
+      table[(size_t(p) * half + i) * 2 + 1] = T(inverse ? -std::sin(a) : std::sin(a));
+    }
+  }
+  for (int64_t r = 0; r < rows; ++r) {
+    const T* cs = table.data() + size_t(pos[r]) * half * 2;
+    for (int h = 0; h < heads; ++h) {
+      T* p = x + r * ld + int64_t(h) * head_dim;
+      for (int i = 0; i < half; ++i) {
+        const T c = cs[2 * i], sn = cs[2 * i + 1];
+        const T x0 = p[2 * i], x1 = p[2 * i + 1];
+        p[2 * i] = x0 * c - x1 * sn;
+        p[2 * i + 1] = x0 * sn + x1 * c;
       }
     }
   }

@@ -1,5 +1,6 @@
 #include "model/gemm.h"
 
+#include <algorithm>
 #include <atomic>
 
 #include "core/parallel.h"
@@ -12,6 +13,11 @@ std::atomic<uint64_t> g_flops{0};
 
 constexpr int64_t kTileRows = 256;
 constexpr int64_t kTileCols = 256;
+// Products with a small output and a long inner dimension (weight gradients: K = rows of the
+// batch) are also split along K into fixed chunks, whose partial products are summed in chunk
+// order, so that threads have work and the result still depends on the shape only.
+constexpr int64_t kSplitMaxTiles = 3;
+constexpr int64_t kSplitK = 1024;
 
 template <class T>
 void product(bool ta, bool tb, int64_t m0, int64_t m, int64_t n0, int64_t n, int64_t K, const T* A,
@@ -56,15 +62,48 @@ void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t
   }
   add_flops(uint64_t(2 * M * N * K));
   const int64_t tm = (M + kTileRows - 1) / kTileRows, tn = (N + kTileCols - 1) / kTileCols;
-  if (tm * tn == 1) {
+  const int64_t tiles = tm * tn, kchunks = (K + kSplitK - 1) / kSplitK;
+  auto tile_of = [&](int64_t tile, auto&& run) {
+    const int64_t i = tile / tn, j = tile % tn;
+    const int64_t m0 = i * kTileRows, n0 = j * kTileCols;
+    run(m0, std::min(kTileRows, M - m0), n0, std::min(kTileCols, N - n0));
+  };
+  if (tiles <= kSplitMaxTiles && kchunks >= 2) {
+    thread_local Buf<T> scratch;  // (kchunks, M, N); tasks on other threads see it through `partial`
+    scratch.resize(size_t(kchunks * M * N));
+    T* const partial = scratch.data();
+    parallel_for(static_cast<int>(tiles * kchunks), [&](int task) {
+      const int64_t kc = task % kchunks, k0 = kc * kSplitK, kn = std::min(kSplitK, K - k0);
+      // op(A) columns k0.. and op(B) rows k0..
+      const T* a = ta ? A + k0 * lda : A + k0;
+      const T* b = tb ? B + k0 : B + k0 * ldb;
+      tile_of(task / kchunks, [&](int64_t m0, int64_t m, int64_t n0, int64_t n) {
+        product(ta, tb, m0, m, n0, n, kn, a, lda, b, ldb, partial + kc * M * N, N, false);
+      });
+    });
+    const int64_t row_chunks = (M + 31) / 32;
+    parallel_for(static_cast<int>(row_chunks), [&](int rc) {
+      const int64_t r0 = rc * 32, r1 = std::min(M, r0 + 32);
+      for (int64_t r = r0; r < r1; ++r) {
+        T* c = C + r * ldc;
+        const T* p0 = partial + r * N;
+        for (int64_t x = 0; x < N; ++x) {
+          T sum = p0[x];
+          for (int64_t kc = 1; kc < kchunks; ++kc) sum += p0[kc * M * N + x];
+          c[x] = acc ? c[x] + sum : sum;
+        }
+      }
+    });
+    return;
+  }
+  if (tiles == 1) {
     product(ta, tb, 0, M, 0, N, K, A, lda, B, ldb, C, ldc, acc);
     return;
   }
-  parallel_for(static_cast<int>(tm * tn), [&](int tile) {
-    const int64_t i = tile / tn, j = tile % tn;
-    const int64_t m0 = i * kTileRows, n0 = j * kTileCols;
-    product(ta, tb, m0, std::min(kTileRows, M - m0), n0, std::min(kTileCols, N - n0), K, A, lda, B,
-            ldb, C, ldc, acc);
+  parallel_for(static_cast<int>(tiles), [&](int tile) {
+    tile_of(tile, [&](int64_t m0, int64_t m, int64_t n0, int64_t n) {
+      product(ta, tb, m0, m, n0, n, K, A, lda, B, ldb, C, ldc, acc);
+    });
   });
 }
 

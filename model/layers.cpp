@@ -23,6 +23,19 @@ void for_row_chunks(int64_t rows, F&& body) {
   });
 }
 
+// Column-parallel loops for sums over rows (parameter gradients): each piece owns kColBlock
+// columns and runs over all rows in order, so every sum has the serial order whatever the
+// thread count.
+constexpr int64_t kColBlock = 16;
+template <class F>
+void for_col_blocks(int64_t cols, F&& body) {
+  const int64_t blocks = (cols + kColBlock - 1) / kColBlock;
+  parallel_for(static_cast<int>(blocks), [&](int b) {
+    const int64_t c0 = b * kColBlock;
+    body(c0, std::min(cols, c0 + kColBlock));
+  });
+}
+
 }  // namespace
 
 // ---- activations ------------------------------------------------------------------------------
@@ -184,8 +197,10 @@ void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, in
           true);
   if (bias >= 0) {
     T* db = arena->grad(bias) + o0;
-    for (int64_t r = 0; r < rows; ++r)
-      for (int o = 0; o < n; ++o) db[o] += dy[r * ldy + o];
+    for_col_blocks(n, [&](int64_t c0, int64_t c1) {
+      for (int64_t r = 0; r < rows; ++r)
+        for (int64_t o = c0; o < c1; ++o) db[o] += dy[r * ldy + o];
+    });
   }
   // dx (R, in) += dy (R, n) · W[o0:o0+n] (n, in)
   if (dx)
@@ -238,12 +253,14 @@ void LayerNorm<T>::backward(const T* x, const T* mean, const T* rstd, const T* d
   if (w) {
     T* dw = arena->grad(weight);
     T* db = arena->grad(bias);
-    for (int64_t r = 0; r < rows; ++r)
-      for (int c = 0; c < dim; ++c) {
-        const T n = (x[r * dim + c] - mean[r]) * rstd[r];
-        dw[c] += dy[r * dim + c] * n;
-        db[c] += dy[r * dim + c];
-      }
+    for_col_blocks(dim, [&](int64_t c0, int64_t c1) {
+      for (int64_t r = 0; r < rows; ++r)
+        for (int64_t c = c0; c < c1; ++c) {
+          const T n = (x[r * dim + c] - mean[r]) * rstd[r];
+          dw[c] += dy[r * dim + c] * n;
+          db[c] += dy[r * dim + c];
+        }
+    });
   }
   if (!dx) return;
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
@@ -298,8 +315,10 @@ template <class T>
 void RMSNorm<T>::backward(const T* x, const T* rrms, const T* dy, T* dx, int64_t rows) const {
   const T* w = arena->param(weight);
   T* dw = arena->grad(weight);
-  for (int64_t r = 0; r < rows; ++r)
-    for (int c = 0; c < dim; ++c) dw[c] += dy[r * dim + c] * x[r * dim + c] * rrms[r];
+  for_col_blocks(dim, [&](int64_t c0, int64_t c1) {
+    for (int64_t r = 0; r < rows; ++r)
+      for (int64_t c = c0; c < c1; ++c) dw[c] += dy[r * dim + c] * x[r * dim + c] * rrms[r];
+  });
   if (!dx) return;
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
     for (int64_t r = r0; r < r1; ++r) {
@@ -358,16 +377,18 @@ void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, co
 template <class T>
 void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mod_row, const T* dy,
                        T* dx, T* dshift, T* dscale, int64_t rows, int64_t C) {
-  for (int64_t r = 0; r < rows; ++r) {
-    const int64_t m = mod_row[r];
-    const T* sc = scale + m * ld;
-    for (int64_t c = 0; c < C; ++c) {
-      const T g = dy[r * C + c];
-      if (dx) dx[r * C + c] += g * (T(1) + sc[c]);
-      if (dshift) dshift[m * ld + c] += g;
-      if (dscale) dscale[m * ld + c] += g * x[r * C + c];
+  for_col_blocks(C, [&](int64_t c0, int64_t c1) {
+    for (int64_t r = 0; r < rows; ++r) {
+      const int64_t m = mod_row[r];
+      const T* sc = scale + m * ld;
+      for (int64_t c = c0; c < c1; ++c) {
+        const T g = dy[r * C + c];
+        if (dx) dx[r * C + c] += g * (T(1) + sc[c]);
+        if (dshift) dshift[m * ld + c] += g;
+        if (dscale) dscale[m * ld + c] += g * x[r * C + c];
+      }
     }
-  }
+  });
 }
 
 template <class T>
@@ -384,14 +405,16 @@ void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t
 template <class T>
 void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row,
                              const T* dout, T* dy, T* dgate, int64_t rows, int64_t C) {
-  for (int64_t r = 0; r < rows; ++r) {
-    const int64_t m = mod_row[r];
-    const T* g = gate + m * ld;
-    for (int64_t c = 0; c < C; ++c) {
-      if (dy) dy[r * C + c] += g[c] * dout[r * C + c];
-      if (dgate) dgate[m * ld + c] += dout[r * C + c] * y[r * C + c];
+  for_col_blocks(C, [&](int64_t c0, int64_t c1) {
+    for (int64_t r = 0; r < rows; ++r) {
+      const int64_t m = mod_row[r];
+      const T* g = gate + m * ld;
+      for (int64_t c = c0; c < c1; ++c) {
+        if (dy) dy[r * C + c] += g[c] * dout[r * C + c];
+        if (dgate) dgate[m * ld + c] += dout[r * C + c] * y[r * C + c];
+      }
     }
-  }
+  });
 }
 
 // ---- timestep embedding -----------------------------------------------------------------------

@@ -84,5 +84,37 @@ TEST(Determinism, TiledGemmIndependentOfThreads) {
     }
 }
 
+// A weight-gradient shape: small output, long inner dimension, so the product is split along K
+// into chunks summed in chunk order. Every transpose combination, with and without accumulate.
+TEST(Determinism, SplitKGemmIndependentOfThreadsAndCorrect) {
+  const int M = 96, N = 130, K = 3000;  // 1 tile, 3 K-chunks
+  const auto A = randf(size_t(M) * K, 8), B = randf(size_t(K) * N, 9), C0 = randf(size_t(M) * N, 10);
+  for (int ta = 0; ta < 2; ++ta)
+    for (int tb = 0; tb < 2; ++tb)
+      for (int acc = 0; acc < 2; ++acc) {
+        SCOPED_TRACE(testing::Message() << "ta=" << ta << " tb=" << tb << " acc=" << acc);
+        // op(A)(i,k) and op(B)(k,j) from the same values, stored transposed when asked.
+        std::vector<float> As(A.size()), Bs(B.size());
+        for (int i = 0; i < M; ++i)
+          for (int k = 0; k < K; ++k) As[ta ? size_t(k) * M + i : size_t(i) * K + k] = A[size_t(i) * K + k];
+        for (int k = 0; k < K; ++k)
+          for (int j = 0; j < N; ++j) Bs[tb ? size_t(j) * K + k : size_t(k) * N + j] = B[size_t(k) * N + j];
+        std::vector<std::vector<float>> c(3, C0);
+        for (int t = 1; t <= 3; ++t) {
+          set_num_threads(t);
+          gemm(ta, tb, M, N, K, As.data(), Bs.data(), c[t - 1].data(), acc);
+        }
+        set_num_threads(1);
+        EXPECT_TRUE(bitwise_equal(c[0], c[1]));
+        EXPECT_TRUE(bitwise_equal(c[0], c[2]));
+        for (int i : {0, 50, 95})
+          for (int j : {0, 77, 129}) {
+            double s = acc ? C0[size_t(i) * N + j] : 0.0;
+            for (int k = 0; k < K; ++k) s += double(A[size_t(i) * K + k]) * B[size_t(k) * N + j];
+            EXPECT_NEAR(c[0][size_t(i) * N + j], s, 2e-3);
+          }
+      }
+}
+
 }  // namespace
 }  // namespace covar
