@@ -26,7 +26,7 @@ class ConfigNode;
 
 namespace covar::comm {
 
-inline constexpr uint32_t kProtocolVersion = 1;
+inline constexpr uint32_t kProtocolVersion = 2;  // docs/protocol.md, "Versioning"
 inline constexpr size_t kLossSlots = 4;  // per-modality loss slots (the trainer names them)
 
 using Millis = std::chrono::milliseconds;
@@ -56,9 +56,12 @@ std::string make_join_token();
 std::string resolve_dds_xml(const CommConfig& c);
 
 // Per-modality loss sums and counts of one shard; the coordinator adds them in shard order.
+// compute_seconds: the sender's wall time computing the shard, for the trainer's step timing
+// (travels with the statistics in every chunk; never part of a result).
 struct LossStats {
   std::array<double, kLossSlots> sum{};
   std::array<double, kLossSlots> count{};
+  double compute_seconds = 0.0;
   bool operator==(const LossStats&) const = default;
 };
 

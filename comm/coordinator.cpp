@@ -269,6 +269,7 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
   LossStats loss;
   std::copy(std::begin(g.loss_sum), std::end(g.loss_sum), loss.sum.begin());
   std::copy(std::begin(g.loss_count), std::end(g.loss_count), loss.count.begin());
+  loss.compute_seconds = g.compute_seconds;
   if (st.received == 0) {
     st.loss = loss;
   } else if (!(st.loss == loss)) {

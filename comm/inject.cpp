@@ -16,6 +16,7 @@ void send_grad_chunk(WorkerLink& w, const GradChunkFields& f) {
   g.total_floats = f.total_floats;
   std::copy(f.loss.sum.begin(), f.loss.sum.end(), g.loss_sum);
   std::copy(f.loss.count.begin(), f.loss.count.end(), g.loss_count);
+  g.compute_seconds = f.loss.compute_seconds;
   g.checksum =
       detail::checksum(f.payload.data(), f.payload.size()) ^ (f.corrupt_checksum ? 1u : 0u);
   g.payload._buffer = const_cast<float*>(f.payload.data());

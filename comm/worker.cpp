@@ -403,6 +403,7 @@ void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t pa
   g.total_floats = grad.size();
   std::copy(loss.sum.begin(), loss.sum.end(), g.loss_sum);
   std::copy(loss.count.begin(), loss.count.end(), g.loss_count);
+  g.compute_seconds = loss.compute_seconds;
   g.payload._release = false;
   for (size_t i = chunk_begin; i < chunk_end; ++i) {
     size_t n = chunk_len(i, grad.size(), cf);

@@ -9,6 +9,7 @@
 
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cmath>
@@ -191,7 +192,9 @@ class Coordinator {
   void init_stage(size_t si, StageModel& m);
   void load_weights_by_name(const fs::path& ckpt, ParamArena<float>& into, const std::vector<std::string>& prefixes);
   // One distributed or in-process round: every shard of link step `ls` at `pub`. Calls
-  // on_shard(shard, span) in shard order once all are in.
+  // on_shard(shard, span) in shard order once all are in. Sets compute_s_ (shard computation on
+  // the critical path: the largest per-worker sum of reported shard compute times; in-process,
+  // the shards' computation) and aggregate_s_ (the time spent in on_shard).
   void run_shards(uint64_t ls, StageKind k, std::span<const float> pub,
                   const std::function<void(uint32_t, std::span<const float>, const comm::LossStats&)>& on_shard);
   void make_coarse_table(int64_t s);
@@ -214,6 +217,7 @@ class Coordinator {
   std::vector<float> shard_buf_, pub_;
   size_t p_max_ = 0;
   int64_t step_ = 0;  // optimizer updates applied in the run
+  double compute_s_ = 0, aggregate_s_ = 0;  // of the last run_shards (docs/training.md, "Step timing")
   std::optional<fs::path> resume_from_;
   TrainState resumed_;
   std::unique_ptr<Progress> progress_;
@@ -311,13 +315,19 @@ void Coordinator::init_stage(size_t si, StageModel& m) {
 void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pub,
                              const std::function<void(uint32_t, std::span<const float>, const comm::LossStats&)>& on_shard) {
   const uint32_t S = uint32_t(rc_.train.shards);
+  auto seconds_since = [](Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); };
+  compute_s_ = aggregate_s_ = 0;
   if (!link_) {
     shard_buf_.resize(p_max_);
     for (uint32_t s = 0; s < S; ++s) {
       comm::LossStats loss;
+      const auto tc = Clock::now();
       if (is_prep(ls)) runner_->sample_coarse(s, pub, shard_buf_);
       else loss = runner_->train_shard(k, global_step_of(ls), s, pub, shard_buf_);
+      compute_s_ += seconds_since(tc);
+      const auto ta = Clock::now();
       on_shard(s, shard_buf_, loss);
+      aggregate_s_ += seconds_since(ta);
     }
     return;
   }
@@ -377,7 +387,14 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
       assign_all(lost);
     }
   }
+  // Compute on the critical path: each worker computes its shards one after another, the
+  // workers in parallel; only the accepted copy of a shard counts.
+  std::map<uint32_t, double> per_worker;
+  for (uint32_t s = 0; s < S; ++s) per_worker[done[s]->worker_id] += done[s]->loss.compute_seconds;
+  for (const auto& [w, t] : per_worker) compute_s_ = std::max(compute_s_, t);
+  const auto ta = Clock::now();
   for (uint32_t s = 0; s < S; ++s) on_shard(s, done[s]->grad, done[s]->loss);
+  aggregate_s_ = seconds_since(ta);
 }
 
 void Coordinator::make_coarse_table(int64_t s) {
@@ -528,13 +545,22 @@ int Coordinator::run() {
         for (size_t j = 0; j < comm::kLossSlots; ++j) loss.sum[j] += l.sum[j], loss.count[j] += l.count[j];
       });
       if (g_signal.load()) break;
+      const auto t_copy = Clock::now();
       std::copy(total.begin(), total.end(), m.arena().grads().begin());
+      const auto t_opt = Clock::now();
       const double lr = sc.optim.lr * lr_factor(sc.schedule, stage_step);
       const StepReport rep = opt.step(m.arena(), lr, stage_step);
       ++step_;
       ++stage_step;
       if (rep.applied && ema) ema->update(m.arena().params(), step_);
-      const double dt = std::chrono::duration<double>(Clock::now() - t0).count();
+      const auto t1 = Clock::now();
+      const double dt = std::chrono::duration<double>(t1 - t0).count();
+      // The step's wall time split four ways (docs/training.md, "Step timing"); they add up to dt.
+      const double t_optimizer = std::chrono::duration<double>(t1 - t_opt).count();
+      double t_aggregate = aggregate_s_ + std::chrono::duration<double>(t_opt - t_copy).count();
+      const double t_compute = std::clamp(compute_s_, 0.0, std::max(0.0, dt - t_aggregate - t_optimizer));
+      double t_transfer = std::max(0.0, dt - t_compute - t_aggregate - t_optimizer);
+      if (!link_) t_aggregate += t_transfer, t_transfer = 0;  // in-process: nothing moves; the rest is bookkeeping
       auto avg = [&](size_t j) { return loss.count[j] > 0 ? loss.sum[j] / loss.count[j] : 0.0; };
       const double sps = rc_.train.global_batch / std::max(dt, 1e-9);
       last_metrics = {{"loss", avg(kLossTotal)}};
@@ -544,7 +570,9 @@ int Coordinator::run() {
       if (step_ % rc_.train.log_every == 0 || stage_step == sc.steps) {
         nlohmann::json rec = {{"step", step_}, {"stage", sc.name}, {"stage_step", stage_step},
                               {"lr", lr}, {"grad_norm", rep.grad_norm}, {"skipped", !rep.applied},
-                              {"skipped_steps", opt.skipped_steps()}, {"samples_per_s", sps}, {"step_seconds", dt}};
+                              {"skipped_steps", opt.skipped_steps()}, {"samples_per_s", sps}, {"step_seconds", dt},
+                              {"time_compute_s", t_compute}, {"time_transfer_s", t_transfer},
+                              {"time_aggregate_s", t_aggregate}, {"time_optimizer_s", t_optimizer}};
         rec.update(last_metrics);
         metrics_->append(rec);
       }

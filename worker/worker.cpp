@@ -6,6 +6,7 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <chrono>
 #include <filesystem>
 #include <fstream>
 
@@ -148,8 +149,10 @@ int run_worker(const WorkerProcessOptions& opt) {
     }
     for (uint32_t shard : a.shards) {
       comm::LossStats loss;
+      const auto t0 = std::chrono::steady_clock::now();
       if (is_prep(a.step)) runner.sample_coarse(shard, params, grad);
       else loss = runner.train_shard(StageKind(a.stage), global_step_of(a.step), shard, params, grad);
+      loss.compute_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
       if (!is_prep(a.step) && global_step_of(a.step) == die_at) {
         // Once per run: a restarted worker inherits the environment but finds the marker.
         const fs::path marker = run_dir / "logs" / "fault-kill-worker.fired";

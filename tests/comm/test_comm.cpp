@@ -42,6 +42,7 @@ LossStats loss_for(uint32_t shard) {  // as comm_peer computes it
   LossStats l;
   l.sum = {shard + 0.5, 2.0 * shard, 0, 0};
   l.count = {1, 2, 0, 0};
+  l.compute_seconds = 0.25 + shard;  // travels with the statistics (protocol version 2)
   return l;
 }
 

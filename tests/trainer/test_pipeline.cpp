@@ -129,6 +129,31 @@ std::vector<pid_t> children() {
   return out;
 }
 
+// Every logged step of metrics.jsonl splits its wall time into compute, transfer, aggregate and
+// optimizer (docs/training.md, "Step timing"): all present, >= 0, adding up to step_seconds.
+// In-process runs (no workers) transfer nothing.
+void expect_step_timing(const fs::path& run_dir, bool in_process) {
+  std::ifstream m(run_dir / "metrics.jsonl");
+  int lines = 0;
+  for (std::string line; std::getline(m, line); ++lines) {
+    const auto j = nlohmann::json::parse(line);
+    double sum = 0;
+    for (const char* f : {"time_compute_s", "time_transfer_s", "time_aggregate_s", "time_optimizer_s"}) {
+      ASSERT_TRUE(j.contains(f) && j[f].is_number()) << f << " in " << line;
+      EXPECT_GE(j[f].get<double>(), 0.0) << f << " in " << line;
+      sum += j[f].get<double>();
+    }
+    const double wall = j["step_seconds"].get<double>();
+    EXPECT_GT(wall, 0.0) << line;
+    EXPECT_NEAR(sum, wall, 1e-6 * wall) << line;
+    EXPECT_GT(j["time_compute_s"].get<double>(), 0.0) << line;
+    if (in_process) {
+      EXPECT_EQ(j["time_transfer_s"].get<double>(), 0.0) << line;
+    }
+  }
+  EXPECT_GT(lines, 0);
+}
+
 class Pipeline : public ::testing::Test {
  protected:
   static void SetUpTestSuite() { ::prctl(PR_SET_CHILD_SUBREAPER, 1); }
@@ -174,6 +199,7 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
     EXPECT_TRUE(std::isfinite(j["loss"].get<double>()));
   }
   EXPECT_EQ(steps, (std::vector<int64_t>{1, 2, 3, 4, 5, 6, 7, 8, 9, 10}));
+  expect_step_timing(run_dir, false);
   EXPECT_EQ(stages, (std::vector<std::string>{"video_pretrain", "cotrain", "refine"}));
   // eval produced numbers: video metrics and a success table over every task group, with refinement
   const auto ev = nlohmann::json::parse(read(run_dir / "eval" / "latest.json"));
@@ -206,6 +232,7 @@ TEST_F(Pipeline, WeightsBitwiseEqualForZeroOneTwoThreeWorkers) {
                   dir / "out.txt"), 0) << read(dir / "out.txt");
     const auto h = final_hashes(run_dir);
     EXPECT_EQ(h.first.size(), 16u);
+    expect_step_timing(run_dir, w == 0);
     hashes.insert(h);
   }
   EXPECT_EQ(hashes.size(), 1u);
