@@ -6,9 +6,16 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <array>
 #include <chrono>
+#include <condition_variable>
+#include <deque>
+#include <exception>
 #include <filesystem>
 #include <fstream>
+#include <functional>
+#include <mutex>
+#include <thread>
 
 #include "core/error.h"
 #include "core/log.h"
@@ -90,6 +97,106 @@ void send_bad_messages(comm::WorkerLink& link, const std::string& run_id, const 
   comm::inject::send_grad_chunk(link, foreign);
   comm::inject::send_grad_chunk(link, corrupt);
 }
+
+// Sends shard gradients from its own thread, so that a worker with several shards in one
+// assignment computes shard k+1 while shard k's gradient goes out (docs/protocol.md, "Overlap").
+// Two gradient buffers, allocated (and so pre-faulted) once and reused for the whole session:
+// acquire() hands the main thread the next one once its previous send has finished, submit()
+// passes it to the sender, drain() waits until every submitted gradient is handed to DDS.
+// The WorkerLink is used by one thread at a time: the sender only between submit() and the end
+// of that send, the main thread only after drain() (it does not touch the link while computing).
+// A send's exception (a write that timed out) is rethrown in the main thread by the next
+// acquire() or drain().
+class GradientSender {
+ public:
+  struct Job {
+    uint64_t step = 0;
+    uint32_t shard = 0;
+    uint64_t param_version = 0;
+    comm::LossStats loss;
+  };
+  using SendFn = std::function<void(const Job&, std::span<const float>)>;
+
+  GradientSender(size_t floats, SendFn send) : send_(std::move(send)) {
+    for (auto& b : bufs_) b.assign(floats, 0.0f);
+    thread_ = std::thread([this] { loop(); });
+  }
+  ~GradientSender() {
+    {
+      std::lock_guard lk(mu_);
+      stop_ = true;
+      queue_.clear();  // unsent gradients (the main thread is unwinding): dropped
+    }
+    cv_.notify_all();
+    thread_.join();  // a send in progress finishes (at most dds.max_blocking_ms)
+  }
+  GradientSender(const GradientSender&) = delete;
+  GradientSender& operator=(const GradientSender&) = delete;
+
+  // The buffer to compute the next shard into; waits until its previous send has finished.
+  std::span<float> acquire() {
+    std::unique_lock lk(mu_);
+    cv_.wait(lk, [&] { return !busy_[next_] || error_; });
+    rethrow_locked();
+    return bufs_[next_];
+  }
+  // Sends the buffer acquire() returned, in submission order.
+  void submit(const Job& job) {
+    {
+      std::lock_guard lk(mu_);
+      busy_[next_] = true;
+      queue_.push_back({next_, job});
+      next_ ^= 1;
+    }
+    cv_.notify_all();
+  }
+  // Waits until every submitted gradient has been sent.
+  void drain() {
+    std::unique_lock lk(mu_);
+    cv_.wait(lk, [&] { return (queue_.empty() && !busy_[0] && !busy_[1]) || error_; });
+    rethrow_locked();
+  }
+
+ private:
+  void rethrow_locked() {
+    if (error_) std::rethrow_exception(std::exchange(error_, nullptr));
+  }
+  void loop() {
+    std::unique_lock lk(mu_);
+    for (;;) {
+      cv_.wait(lk, [&] { return stop_ || !queue_.empty(); });
+      if (stop_) return;
+      const auto [b, job] = queue_.front();
+      queue_.pop_front();
+      lk.unlock();
+      std::exception_ptr err;
+      try {
+        send_(job, bufs_[b]);
+      } catch (...) {
+        err = std::current_exception();
+      }
+      lk.lock();
+      busy_[b] = false;
+      if (err) {
+        error_ = err;
+        for (const auto& q : queue_) busy_[q.first] = false;  // the rest is not sent
+        queue_.clear();
+      }
+      cv_.notify_all();
+    }
+  }
+
+  SendFn send_;
+  std::array<std::vector<float>, 2> bufs_;
+  std::array<bool, 2> busy_{false, false};  // submitted and not yet sent
+  size_t next_ = 0;                         // the buffer acquire() returns
+  std::deque<std::pair<size_t, Job>> queue_;
+  std::exception_ptr error_;
+  bool stop_ = false;
+  std::mutex mu_;
+  std::condition_variable cv_;
+  std::thread thread_;
+};
 }  // namespace
 
 int run_worker(const WorkerProcessOptions& opt) {
@@ -114,7 +221,7 @@ int run_worker(const WorkerProcessOptions& opt) {
   if (runner.max_param_count() != adm.param_count)
     fail("worker builds {} parameters but the coordinator sends {}: different covar versions?",
          runner.max_param_count(), adm.param_count);
-  std::vector<float> params(adm.param_count), grad(adm.param_count);
+  std::vector<float> params(adm.param_count);
   link.attach_parameters(params);
   // Fault injection for the tests: COVAR_FAULT_KILL_WORKER=ID:STEP makes worker ID SIGKILL
   // itself in the middle of global step STEP (after computing, before sending).
@@ -127,6 +234,14 @@ int run_worker(const WorkerProcessOptions& opt) {
   // COVAR_FAULT_INJECT=1: around every real gradient, also send a stale, a foreign-run, a
   // corrupt and (after it) a duplicate chunk, all with garbage payloads the coordinator must drop.
   const bool inject_bad = std::getenv("COVAR_FAULT_INJECT") != nullptr;
+  // Declared after the link: destroyed (its thread joined) before it.
+  GradientSender sender(adm.param_count, [&](const GradientSender::Job& j, std::span<const float> grad) {
+    comm::Assignment a;
+    a.step = j.step, a.param_version = j.param_version;
+    if (inject_bad) send_bad_messages(link, info.run_id, a, j.shard, adm, false);
+    link.send_gradient(j.step, j.shard, j.param_version, grad, j.loss);
+    if (inject_bad) send_bad_messages(link, info.run_id, a, j.shard, adm, true);
+  });
 
   for (;;) {
     const comm::WorkerEvent ev = link.next(comm::Millis(1000));
@@ -148,6 +263,7 @@ int run_worker(const WorkerProcessOptions& opt) {
       continue;
     }
     for (uint32_t shard : a.shards) {
+      const std::span<float> grad = sender.acquire();  // free once its previous send is done
       comm::LossStats loss;
       const auto t0 = std::chrono::steady_clock::now();
       if (is_prep(a.step)) runner.sample_coarse(shard, params, grad);
@@ -161,10 +277,9 @@ int run_worker(const WorkerProcessOptions& opt) {
           ::raise(SIGKILL);
         }
       }
-      if (inject_bad) send_bad_messages(link, info.run_id, a, shard, adm, false);
-      link.send_gradient(a.step, shard, a.param_version, grad, loss);
-      if (inject_bad) send_bad_messages(link, info.run_id, a, shard, adm, true);
+      sender.submit({a.step, shard, a.param_version, loss});  // sent while the next shard computes
     }
+    sender.drain();  // the link is the main thread's again
   }
 }
 
