@@ -1,9 +1,388 @@
+// covar bench [CONFIG] [--threads T] [--batch B] [--workers N]: one command that measures, in one
+// run, this machine's float32 GEMM peak (covar's tiled GEMM, same threads), the training step
+// of CONFIG's model (forward + backward + AdamW at batch B on synthetic inputs, median of
+// --steps timed steps after warm-up) with samples/s, GFLOP/s from `covar plan`'s FLOP count and
+// the share of the GEMM peak, 30-step sampling latency at B=1, peak resident memory, C++ heap
+// allocations and page faults per step, and with --workers N the distributed step of a real
+// `covar train` run split into compute / transfer / aggregation / optimizer.
+// Output: a table on stdout and, with --json FILE, the same figures as JSON.
+#include <fcntl.h>
+#include <spawn.h>
+#include <sys/resource.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+
+#include <fmt/format.h>
+
 #include "apps/commands.h"
+#include "core/error.h"
+#include "core/parallel.h"
+#include "core/rng.h"
+#include "model/flow.h"
+#include "model/gemm.h"
+#include "model/plan.h"
+#include "optim/adamw.h"
+#include "trainer/run_config.h"
+
+extern char** environ;
+
+// C++ heap allocations of the whole process (apps/alloc_count.cpp replaces operator new).
+namespace covar {
+uint64_t cxx_allocations();
+}
 
 namespace covar::cli {
+namespace {
+
+namespace fs = std::filesystem;
+using Clock = std::chrono::steady_clock;
+
+double seconds_since(Clock::time_point t0) {
+  return std::chrono::duration<double>(Clock::now() - t0).count();
+}
+
+struct Stats {
+  double min = 0, median = 0, max = 0;
+  int n = 0;
+};
+Stats stats_of(std::vector<double> v) {
+  Stats s;
+  if (v.empty()) return s;
+  std::sort(v.begin(), v.end());
+  s.n = int(v.size());
+  s.min = v.front();
+  s.max = v.back();
+  s.median = v.size() % 2 ? v[v.size() / 2] : 0.5 * (v[v.size() / 2 - 1] + v[v.size() / 2]);
+  return s;
+}
+nlohmann::json to_json(const Stats& s) {
+  return {{"min", s.min}, {"median", s.median}, {"max", s.max}, {"n", s.n}};
+}
+
+long minor_faults() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return u.ru_minflt;
+}
+double peak_rss_mib() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return double(u.ru_maxrss) / 1024.0;  // KiB on Linux
+}
+
+// Single-GEMM peak: n×n×n float products through covar's gemm (the model's path).
+Stats gemm_peak(int n, int runs) {
+  std::vector<float> a(size_t(n) * n), b(a.size()), c(a.size());
+  const CounterRng r(1, RngStream::kTest, 0, 0, 0);
+  for (size_t i = 0; i < a.size(); ++i) a[i] = float(r.uniform(i) - 0.5), b[i] = float(r.uniform(i + a.size()) - 0.5);
+  gemm(false, false, n, n, n, a.data(), b.data(), c.data(), false);  // warm-up
+  std::vector<double> gf;
+  for (int i = 0; i < runs; ++i) {
+    const auto t0 = Clock::now();
+    gemm(false, false, n, n, n, a.data(), b.data(), c.data(), false);
+    gf.push_back(2.0 * n * n * double(n) / seconds_since(t0) / 1e9);
+  }
+  return stats_of(gf);
+}
+
+// Synthetic inputs of the model's shapes (the speed does not depend on their values).
+struct Inputs {
+  std::vector<std::vector<float>> video, actions, text;
+  std::vector<std::vector<int32_t>> ids;
+  std::vector<std::vector<uint8_t>> mask;
+  std::vector<FlowSample> samples;
+  Inputs(const ModelConfig& m, int B) {
+    for (int b = 0; b < B; ++b) {
+      const CounterRng r(b, RngStream::kTest, 0, 0, 0);
+      video.emplace_back(size_t(m.video_tokens()) * m.patch_dim());
+      for (size_t i = 0; i < video[b].size(); ++i) video[b][i] = float(2 * r.uniform(i) - 1);
+      actions.emplace_back(size_t(m.action_steps) * m.action_dim, 0.1f);
+      ids.emplace_back(m.text.tokens, 2);
+      mask.emplace_back(m.text.tokens, 1);
+      text.emplace_back(m.text.encoder == "precomputed" ? size_t(m.text.tokens) * m.text.input_width : 0, 0.f);
+    }
+    for (int b = 0; b < B; ++b)
+      samples.push_back({video[b].data(), m.with_action ? actions[b].data() : nullptr, ids[b].data(),
+                         mask[b].data(), text[b].empty() ? nullptr : text[b].data(), uint64_t(b)});
+  }
+};
+
+struct TrainResult {
+  Stats step_s;
+  double allocs_per_step = 0, faults_per_step = 0;
+};
+
+TrainResult bench_train(const RunConfig& rc, int B, int steps, int warmup) {
+  CovarModel<float> model(rc.model);
+  model.init_parameters(1);
+  Inputs in(rc.model, B);
+  OptimConfig oc;
+  oc.lr = 1e-4;
+  AdamW opt(oc, model.arena());
+  uint64_t step = 0;
+  auto one = [&] {
+    model.arena().zero_grad();
+    flow_train_shard(model, rc.flow, in.samples, B, 1, 1, step);
+    opt.step(model.arena(), oc.lr, int64_t(step));
+    ++step;
+  };
+  for (int i = 0; i < warmup; ++i) one();
+  std::vector<double> t;
+  const uint64_t news0 = cxx_allocations();
+  const long f0 = minor_faults();
+  for (int i = 0; i < steps; ++i) {
+    const auto t0 = Clock::now();
+    one();
+    t.push_back(seconds_since(t0));
+  }
+  TrainResult r;
+  r.allocs_per_step = double(cxx_allocations() - news0) / steps;
+  r.faults_per_step = double(minor_faults() - f0) / steps;
+  r.step_s = stats_of(t);
+  return r;
+}
+
+Stats bench_sample(const RunConfig& rc, int steps, int runs) {
+  CovarModel<float> model(rc.model);
+  model.init_parameters(1);
+  Inputs in(rc.model, 1);
+  SampleConfig sc = rc.sample;
+  sc.steps = steps;
+  const SampleRequest req{in.video[0].data(), rc.model.with_action ? in.actions[0].data() : nullptr,
+                          in.ids[0].data(), in.mask[0].data(),
+                          in.text[0].empty() ? nullptr : in.text[0].data(), 1};
+  (void)flow_sample(model, rc.flow, sc, {req});  // warm-up
+  std::vector<double> t;
+  for (int i = 0; i < runs; ++i) {
+    const auto t0 = Clock::now();
+    (void)flow_sample(model, rc.flow, sc, {req});
+    t.push_back(seconds_since(t0));
+  }
+  return stats_of(t);
+}
+
+// --workers N: a real `covar train` of CONFIG with N local workers, its per-step timing split
+// read back from metrics.jsonl (steps after the first `skip` are counted).
+struct DistResult {
+  Stats step_s, compute_s, transfer_s, aggregate_s, optimizer_s;
+  bool split = false;
+  int steps = 0;
+};
+
+DistResult bench_distributed(const std::string& config, const std::vector<std::string>& overrides,
+                             int workers, int threads, int skip) {
+  char tmpl[] = "/tmp/covar-bench-XXXXXX";
+  if (!::mkdtemp(tmpl)) fail("covar bench: cannot create a temporary directory under /tmp");
+  const fs::path dir = fs::path(tmpl);
+  const fs::path run = dir / "run", log = dir / "train.log";
+  std::vector<std::string> args = {fs::read_symlink("/proc/self/exe").string(), "train", config,
+                                   "--workers", std::to_string(workers), "--threads",
+                                   std::to_string(threads), "--run-dir", run.string()};
+  for (const auto& o : overrides) args.push_back(o);
+  std::vector<char*> argv;
+  for (auto& s : args) argv.push_back(s.data());
+  argv.push_back(nullptr);
+  posix_spawn_file_actions_t fa;
+  posix_spawn_file_actions_init(&fa);
+  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
+  posix_spawn_file_actions_addopen(&fa, STDIN_FILENO, "/dev/null", O_RDONLY, 0);
+  pid_t pid = -1;
+  const int err = posix_spawn(&pid, argv[0], &fa, nullptr, argv.data(), environ);
+  posix_spawn_file_actions_destroy(&fa);
+  if (err != 0) fail("covar bench: cannot start {}: {}", argv[0], std::strerror(err));
+  int status = 0;
+  while (::waitpid(pid, &status, 0) < 0 && errno == EINTR) {
+  }
+  auto cleanup = [&] {
+    std::error_code ec;
+    fs::remove_all(dir, ec);
+  };
+  if (!WIFEXITED(status) || WEXITSTATUS(status) != 0) {
+    std::string last, line;
+    std::ifstream f(log);
+    while (std::getline(f, line))
+      if (!line.empty()) last = line;
+    cleanup();
+    fail("covar bench: the --workers run of {} failed: {}", config, last);
+  }
+  std::vector<double> step, comp, xfer, agg, opt;
+  bool split = true;
+  std::ifstream m(run / "metrics.jsonl");
+  std::string line;
+  while (std::getline(m, line)) {
+    const auto j = nlohmann::json::parse(line, nullptr, false);
+    if (j.is_discarded() || !j.contains("step_seconds") || !j.contains("step")) continue;
+    if (j["step"].get<int64_t>() <= skip) continue;
+    step.push_back(j["step_seconds"].get<double>());
+    if (j.contains("time_compute_s") && j.contains("time_transfer_s") &&
+        j.contains("time_aggregate_s") && j.contains("time_optimizer_s")) {
+      comp.push_back(j["time_compute_s"].get<double>());
+      xfer.push_back(j["time_transfer_s"].get<double>());
+      agg.push_back(j["time_aggregate_s"].get<double>());
+      opt.push_back(j["time_optimizer_s"].get<double>());
+    } else {
+      split = false;
+    }
+  }
+  cleanup();
+  if (step.empty()) fail("covar bench: the --workers run of {} logged no step after step {}", config, skip);
+  DistResult r;
+  r.steps = int(step.size());
+  r.step_s = stats_of(step);
+  r.split = split;
+  if (split) {
+    r.compute_s = stats_of(comp);
+    r.transfer_s = stats_of(xfer);
+    r.aggregate_s = stats_of(agg);
+    r.optimizer_s = stats_of(opt);
+  }
+  return r;
+}
+
+std::string default_config() {
+  if (fs::exists("configs/bench.toml")) return "configs/bench.toml";
+#ifdef COVAR_SOURCE_DIR
+  const fs::path p = fs::path(COVAR_SOURCE_DIR) / "configs" / "bench.toml";
+  if (fs::exists(p)) return p.string();
+#endif
+  return "configs/bench.toml";
+}
+
+}  // namespace
 
 void add_bench_command(CLI::App& app) {
-  add_pending(app, "bench", "Measure GEMM peak, training step and sampling speed", "9");
+  auto* cmd = app.add_subcommand("bench", "Measure GEMM peak, training step and sampling speed");
+  struct Opts {
+    std::string config;
+    std::vector<std::string> overrides;
+    int threads = 1, batch = 8, steps = 10, warmup = 3, sample_steps = 30, sample_runs = 5;
+    int workers = 0, gemm_n = 1024;
+    std::string json;
+    bool skip_sample = false;
+  };
+  auto o = std::make_shared<Opts>();
+  cmd->add_option("config", o->config, "Run or model config (default configs/bench.toml)");
+  cmd->add_option("overrides", o->overrides, "key=value overrides");
+  cmd->add_option("--threads", o->threads, "Threads for every measurement")->capture_default_str();
+  cmd->add_option("--batch", o->batch, "Training batch")->capture_default_str()->check(CLI::Range(1, 4096));
+  cmd->add_option("--steps", o->steps, "Timed training steps (at least 10)")
+      ->capture_default_str()->check(CLI::Range(10, 100000));
+  cmd->add_option("--warmup", o->warmup, "Untimed steps first")->capture_default_str()->check(CLI::Range(1, 1000));
+  cmd->add_option("--sample-steps", o->sample_steps, "Euler steps of the sampling measurement")
+      ->capture_default_str()->check(CLI::Range(1, 10000));
+  cmd->add_option("--sample-runs", o->sample_runs, "Timed sampling runs")->capture_default_str()->check(CLI::Range(1, 1000));
+  cmd->add_flag("--skip-sample", o->skip_sample, "Do not measure sampling");
+  cmd->add_option("--gemm-size", o->gemm_n, "n of the n×n×n GEMM peak")->capture_default_str()->check(CLI::Range(64, 8192));
+  cmd->add_option("--workers", o->workers,
+                  "Also time a distributed `covar train` of CONFIG with N local workers")
+      ->check(CLI::Range(0, 64));
+  cmd->add_option("--json", o->json, "Write the figures as JSON to this file ('-' = stdout)");
+  cmd->callback([o] {
+    if (o->config.empty()) o->config = default_config();
+    tune_allocator();
+    set_num_threads(o->threads);
+    const RunConfig rc = load_run_config(o->config, o->overrides, false);
+    const ModelPlan plan = plan_model(rc.model, nullptr);
+    const int B = o->batch;
+
+    const Stats peak = gemm_peak(o->gemm_n, 7);
+    const TrainResult tr = bench_train(rc, B, o->steps, o->warmup);
+    const double flops_step = plan.train_flops_per_sample * B;
+    const double gflops = flops_step / tr.step_s.median / 1e9;
+    Stats sample;
+    if (!o->skip_sample) sample = bench_sample(rc, o->sample_steps, o->sample_runs);
+    const double rss = peak_rss_mib();
+    DistResult dist;
+    if (o->workers > 0) {
+      std::vector<std::string> ov = o->overrides;
+      ov.push_back(fmt::format("train.global_batch={}", B));
+      // The simulator's actions have 4 dims (configs/bench.toml).
+      if (rc.model.with_action && rc.model.action_dim != 4) ov.push_back("model.action_dim=4");
+      dist = bench_distributed(o->config, ov, o->workers, o->threads, 2);
+    }
+
+    fmt::print("covar bench: {} (B={}, {} thread{})\n", o->config, B, o->threads, o->threads > 1 ? "s" : "");
+    fmt::print("  {:<34} {:>10} {:>10} {:>10}\n", "", "min", "median", "max");
+    auto row = [](const char* what, const Stats& s, double k, const char* unit) {
+      fmt::print("  {:<34} {:>10.4g} {:>10.4g} {:>10.4g}  {}\n", what, s.min * k, s.median * k, s.max * k, unit);
+    };
+    row(fmt::format("GEMM peak {}³", o->gemm_n).c_str(), peak, 1.0, "GFLOP/s");
+    row(fmt::format("train step ({} steps)", tr.step_s.n).c_str(), tr.step_s, 1e3, "ms");
+    fmt::print("  {:<34} {:>10.4g} samples/s, {:.4g} GFLOP/s = {:.0f}% of the GEMM peak\n",
+               "  at the median", B / tr.step_s.median, gflops, 100.0 * gflops / peak.median);
+    fmt::print("  {:<34} {:>10.4g} GFLOP (plan), {:.3g} C++ allocations, {:.3g} page faults\n",
+               "  per step", flops_step / 1e9, tr.allocs_per_step, tr.faults_per_step);
+    if (!o->skip_sample)
+      row(fmt::format("sampling {} steps, B=1 ({} runs)", o->sample_steps, sample.n).c_str(), sample, 1e3, "ms");
+    fmt::print("  {:<34} {:>10.1f} MiB\n", "peak resident memory", rss);
+    if (o->workers > 0) {
+      fmt::print("  distributed: {} workers x {} thread{}, {} steps of `covar train` (after step 2)\n",
+                 o->workers, o->threads, o->threads > 1 ? "s" : "", dist.steps);
+      row("  step", dist.step_s, 1e3, "ms");
+      fmt::print("  {:<34} {:>10.4g} samples/s\n", "  at the median", B / dist.step_s.median);
+      if (dist.split) {
+        row("  compute", dist.compute_s, 1e3, "ms");
+        row("  transfer", dist.transfer_s, 1e3, "ms");
+        row("  aggregation", dist.aggregate_s, 1e3, "ms");
+        row("  optimizer", dist.optimizer_s, 1e3, "ms");
+        fmt::print("  {:<34} {:>10.1f} %\n", "  transfer + aggregation share",
+                   100.0 * (dist.transfer_s.median + dist.aggregate_s.median) / dist.step_s.median);
+      } else {
+        fmt::print("  (this covar train does not record the compute/transfer split)\n");
+      }
+    }
+
+    if (!o->json.empty()) {
+      nlohmann::json j = {
+          {"config", o->config},
+          {"threads", o->threads},
+          {"batch", B},
+          {"params", plan.total_params},
+          {"gemm_peak_gflops", to_json(peak)},
+          {"gemm_size", o->gemm_n},
+          {"train_step_s", to_json(tr.step_s)},
+          {"samples_per_s", B / tr.step_s.median},
+          {"train_flops_per_step", flops_step},
+          {"gflops", gflops},
+          {"peak_share", gflops / peak.median},
+          {"allocations_per_step", tr.allocs_per_step},
+          {"page_faults_per_step", tr.faults_per_step},
+          {"peak_rss_mib", rss},
+      };
+      if (!o->skip_sample) j["sample_s"] = to_json(sample), j["sample_steps"] = o->sample_steps;
+      if (o->workers > 0) {
+        nlohmann::json d = {{"workers", o->workers}, {"steps", dist.steps}, {"step_s", to_json(dist.step_s)},
+                            {"samples_per_s", B / dist.step_s.median}};
+        if (dist.split) {
+          d["compute_s"] = to_json(dist.compute_s);
+          d["transfer_s"] = to_json(dist.transfer_s);
+          d["aggregate_s"] = to_json(dist.aggregate_s);
+          d["optimizer_s"] = to_json(dist.optimizer_s);
+        }
+        j["distributed"] = d;
+      }
+      if (o->json == "-") {
+        fmt::print("{}\n", j.dump(2));
+      } else {
+        const std::string tmp = o->json + ".tmp";
+        {
+          std::ofstream f(tmp);
+          f << j.dump(2) << "\n";
+          if (!f) fail("covar bench: cannot write {}", o->json);
+        }
+        fs::rename(tmp, o->json);
+      }
+    }
+  });
 }
 
 }  // namespace covar::cli

@@ -26,7 +26,7 @@ class Pool {
     for (auto& t : threads_) t.join();
   }
 
-  void run(int n, const std::function<void(int)>& fn) {
+  void run(int n, TaskRef fn) {
     {
       std::lock_guard lock(mu_);
       fn_ = &fn;
@@ -67,7 +67,7 @@ class Pool {
   std::vector<std::thread> threads_;
   std::mutex mu_;
   std::condition_variable wake_, done_;
-  const std::function<void(int)>* fn_ = nullptr;
+  const TaskRef* fn_ = nullptr;
   int n_ = 0;
   std::atomic<int> next_{0};
   int pending_ = 0;
@@ -91,20 +91,20 @@ void set_num_threads(int n) {
 
 int num_threads() { return g_threads; }
 
-void parallel_for(int n, const std::function<void(int)>& fn) {
+void parallel_for(int n, TaskRef fn) {
   if (n <= 0) return;
   if (!g_pool || n == 1 || t_inside) {
     for (int i = 0; i < n; ++i) fn(i);
     return;
   }
   t_inside = true;
-  const std::function<void(int)> guarded = [&](int i) {
+  auto guarded = [&](int i) {
     const bool outer = t_inside;
     t_inside = true;
     fn(i);
     t_inside = outer;
   };
-  g_pool->run(n, guarded);
+  g_pool->run(n, TaskRef(guarded));
   t_inside = false;
 }
 

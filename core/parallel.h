@@ -4,7 +4,8 @@
 // computed the same way whoever runs it: results are bitwise independent of threads.
 #pragma once
 
-#include <functional>
+#include <type_traits>
+#include <utility>
 
 namespace covar {
 
@@ -12,7 +13,20 @@ namespace covar {
 void set_num_threads(int n);
 int num_threads();
 
-void parallel_for(int n, const std::function<void(int)>& fn);
+// A non-owning reference to a callable `void(int)`: no allocation, one indirect call per task.
+class TaskRef {
+ public:
+  template <class F, class = std::enable_if_t<!std::is_same_v<std::decay_t<F>, TaskRef>>>
+  TaskRef(F&& f) : obj_(const_cast<void*>(static_cast<const void*>(&f))),  // NOLINT: implicit
+                   call_([](void* o, int i) { (*static_cast<std::remove_reference_t<F>*>(o))(i); }) {}
+  void operator()(int i) const { call_(obj_, i); }
+
+ private:
+  void* obj_;
+  void (*call_)(void*, int);
+};
+
+void parallel_for(int n, TaskRef fn);
 
 }  // namespace covar
 

@@ -1,5 +1,6 @@
 #include "model/covar.h"
 
+#include <array>
 #include <cmath>
 #include <numbers>
 
@@ -182,6 +183,23 @@ struct CovarModel<T>::Impl {
   Buf<T> image_tokens;         // (B, S, Ct)
   Buf<T> head_in, head_out;    // (B, C_a, T) / (B, L, T) for the UNet; (B·T, ·) for ResNet
 
+  // Backward scratch, one persistent buffer per use: zeroed at each use, allocated only when a
+  // batch size is first seen (no heap allocation in the step loop after warm-up).
+  enum Slot {
+    kDctx, kDxv, kDxa, kDctxA, kFinalDh, kFinalDhA, kHeadDy, kHeadDh, kActDact, kActDpre,
+    kImgD, kImgFirst, kPieceDy, kPieceDh, kCrossDx, kDya, kDha, kDyv, kDhv, kCatOut, kCatIn,
+    kTembTt, kTembDact, kSlots
+  };
+  std::array<Buf<T>, kSlots> scratch;
+  Buf<T>& zeroed(Slot s, int64_t n) {
+    scratch[s].assign(size_t(n), T(0));
+    return scratch[s];
+  }
+  Buf<T>& sized(Slot s, int64_t n) {
+    scratch[s].resize(size_t(n));
+    return scratch[s];
+  }
+
   Impl(const ModelConfig& c, ParamArena<T>& a) : cfg(c), arena(a) {}
 
   int S() const { return cfg.tokens_per_frame(); }
@@ -260,7 +278,7 @@ struct CovarModel<T>::Impl {
   void timestep_forward(TimestepEmbedder<T>& emb, Linear<T>& blk, const T* t, Buf<T>& temb,
                         Buf<T>& temb_act, Buf<T>& tmod) {
     const int C = emb.fc2.out;
-    Buf<T> tt(2 * B, T(0));
+    Buf<T>& tt = zeroed(kTembTt, 2 * B);
     std::copy(t, t + B, tt.begin());
     temb.resize(int64_t(2) * B * C);
     emb.forward(tt.data(), temb.data(), 2 * B);
@@ -271,7 +289,7 @@ struct CovarModel<T>::Impl {
   }
   void timestep_backward(TimestepEmbedder<T>& emb, Linear<T>& blk, Buf<T>& temb, Buf<T>& temb_act,
                          const Buf<T>& dtmod, Buf<T>& dtemb) {
-    Buf<T> dact(temb.size(), T(0));
+    Buf<T>& dact = zeroed(kTembDact, int64_t(temb.size()));
     blk.backward(temb_act.data(), dtmod.data(), dact.data(), 2 * B);
     silu_backward(temb.data(), dact.data(), dtemb.data(), int64_t(temb.size()));
     emb.backward(dtemb.data(), 2 * B);
@@ -293,7 +311,8 @@ struct CovarModel<T>::Impl {
   }
   void video_self_backward(VideoBlock& b, Buf<T>& dx, const int32_t* mod_row) {
     const int64_t R = video_rows(), ld = b.table.ld(), C = cfg.hidden;
-    Buf<T> dy(R * C, T(0)), dh(R * C, T(0));
+    Buf<T>& dy = zeroed(kPieceDy, R * C);
+    Buf<T>& dh = zeroed(kPieceDh, R * C);
     gated_residual_backward(b.y_temporal.data(), b.table.part(2), ld, mod_row, dx.data(), dy.data(),
                             b.table.dpart(2), R, C);
     b.attn_temporal.backward(b.n_temporal.h.data(), dy.data(), dh.data(), R, temporal(),
@@ -323,13 +342,15 @@ struct CovarModel<T>::Impl {
   }
   void video_rest_backward(VideoBlock& b, Buf<T>& dx, Buf<T>& dctx, const int32_t* mod_row) {
     const int64_t R = video_rows(), ld = b.table.ld(), C = cfg.hidden, Lt = cfg.text.tokens;
-    Buf<T> dy(R * C, T(0)), dh(R * C, T(0));
+    Buf<T>& dy = zeroed(kPieceDy, R * C);
+    Buf<T>& dh = zeroed(kPieceDh, R * C);
     gated_residual_backward(b.y_mlp.data(), b.table.part(5), ld, mod_row, dx.data(), dy.data(),
                             b.table.dpart(5), R, C);
     b.mlp.backward(b.n_mlp.h.data(), dy.data(), dh.data(), R);
     b.n_mlp.backward(dh.data(), dx.data(), b.table.part(4), b.table.dpart(3), b.table.dpart(4), ld,
                      mod_row, R);
-    const Buf<T> dcross = dx;
+    Buf<T>& dcross = sized(kCrossDx, int64_t(dx.size()));
+    std::copy(dx.begin(), dx.end(), dcross.begin());
     b.cross_attn.backward(b.x_cross.data(), R, text.out.data(), B * Lt,
                           TokenGroups::contiguous(B, cfg.video_tokens()),
                           TokenGroups::contiguous(B, Lt), dcross.data(), dx.data(), dctx.data());
@@ -354,7 +375,8 @@ struct CovarModel<T>::Impl {
   }
   void action_rest_backward(ActionBlock& b, Buf<T>& dx, Buf<T>& dctx, const int32_t* mod_row) {
     const int64_t R = action_rows(), ld = b.table.ld(), C = cfg.action_hidden;
-    Buf<T> dy(R * C, T(0)), dh(R * C, T(0));
+    Buf<T>& dy = zeroed(kPieceDy, R * C);
+    Buf<T>& dh = zeroed(kPieceDh, R * C);
     gated_residual_backward(b.y_mlp.data(), b.table.part(5), ld, mod_row, dx.data(), dy.data(),
                             b.table.dpart(5), R, C);
     b.mlp.backward(b.n_mlp.h.data(), dy.data(), dh.data(), R);
@@ -362,7 +384,8 @@ struct CovarModel<T>::Impl {
                      mod_row, R);
     const int64_t nctx = cfg.coupling == "none" ? cfg.text.tokens + S() : cfg.text.tokens;
     const T* ctx = cfg.coupling == "none" ? ctx_a.data() : text.out.data();
-    const Buf<T> dcross = dx;
+    Buf<T>& dcross = sized(kCrossDx, int64_t(dx.size()));
+    std::copy(dx.begin(), dx.end(), dcross.begin());
     b.cross_attn.backward(b.x_cross.data(), R, ctx, B * nctx,
                           TokenGroups::contiguous(B, cfg.action_steps),
                           TokenGroups::contiguous(B, nctx), dcross.data(), dx.data(), dctx.data());
@@ -424,7 +447,8 @@ struct CovarModel<T>::Impl {
     auto& vb = vblocks[i];
     auto& ab = ablocks[i];
     const int64_t Rv = video_rows(), Ra = action_rows(), C = cfg.hidden, Ca = cfg.action_hidden;
-    Buf<T> dya(Ra * Ca, T(0)), dha(Ra * Ca, T(0));
+    Buf<T>& dya = zeroed(kDya, Ra * Ca);
+    Buf<T>& dha = zeroed(kDha, Ra * Ca);
     gated_residual_backward(ab.y_attn.data(), ab.table.part(2), ab.table.ld(), a_mod_row.data(),
                             dxa.data(), dya.data(), ab.table.dpart(2), Ra, Ca);
     if (cfg.coupling == "none") {
@@ -432,7 +456,8 @@ struct CovarModel<T>::Impl {
                        TokenGroups::contiguous(B, cfg.action_steps), nullptr);
     } else {
       auto& c = couplings[i];
-      Buf<T> dyv(Rv * C, T(0)), dhv(Rv * C, T(0));
+      Buf<T>& dyv = zeroed(kDyv, Rv * C);
+      Buf<T>& dhv = zeroed(kDhv, Rv * C);
       gated_residual_backward(c.yv.data(), arena.param(c.gate_video), 0, zero_row.data(), dxv.data(),
                               dyv.data(), arena.grad(c.gate_video), Rv, C);
       const int nv = cfg.video_tokens(), na = cfg.action_steps;
@@ -441,7 +466,8 @@ struct CovarModel<T>::Impl {
                          dhv.data(), dha.data());
       } else if (cfg.coupling == "self") {
         const int64_t n = nv + na;
-        Buf<T> dout(int64_t(B) * n * C), din(int64_t(B) * n * C, T(0));
+        Buf<T>& dout = sized(kCatOut, int64_t(B) * n * C);
+        Buf<T>& din = zeroed(kCatIn, int64_t(B) * n * C);
         for (int b = 0; b < B; ++b) {
           std::copy_n(dyv.data() + int64_t(b) * nv * C, int64_t(nv) * C, dout.data() + int64_t(b) * n * C);
           std::copy_n(dya.data() + int64_t(b) * na * C, int64_t(na) * C,
@@ -661,12 +687,12 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
 
   m.dtmod2.assign(m.tmod2.size(), T(0));
   m.dtemb2.assign(m.temb2.size(), T(0));
-  Buf<T> dctx(int64_t(B) * Lt * Ct, T(0));
+  Buf<T>& dctx = m.zeroed(Impl::kDctx, int64_t(B) * Lt * Ct);
 
   // video final layer
-  Buf<T> dxv(Rv * C, T(0));
+  Buf<T>& dxv = m.zeroed(Impl::kDxv, Rv * C);
   {
-    Buf<T> dh(Rv * C, T(0));
+    Buf<T>& dh = m.zeroed(Impl::kFinalDh, Rv * C);
     m.v_final_linear.backward(m.v_final_norm.h.data(), dvideo, dh.data(), Rv);
     m.v_final_norm.backward(dh.data(), dxv.data(), m.v_final_table.part(1), m.v_final_table.dpart(0),
                             m.v_final_table.dpart(1), m.v_final_table.ld(), m.v_mod_row.data(), Rv);
@@ -675,18 +701,19 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
     Impl::fold(m.dtt_final, 2 * B, C, m.dtemb2);
   }
 
-  Buf<T> dxa;
-  Buf<T> dctx_a;
+  Buf<T>& dxa = m.sized(Impl::kDxa, 0);
+  Buf<T>& dctx_a = m.sized(Impl::kDctxA, 0);
   if (c.with_action) {
     const int T_ = c.action_steps, L = c.action_dim, Ca = c.action_hidden;
     const int64_t Ra = m.action_rows();
     m.datmod2.assign(m.atmod2.size(), T(0));
     m.datemb2.assign(m.atemb2.size(), T(0));
     dxa.assign(Ra * Ca, T(0));
-    Buf<T> dh(Ra * Ca, T(0));
+    Buf<T>& dh = m.zeroed(Impl::kFinalDhA, Ra * Ca);
     if (dactions) {
       if (c.action_head == "unet") {
-        Buf<T> dy(Ra * L), dhead(Ra * Ca, T(0));
+        Buf<T>& dy = m.sized(Impl::kHeadDy, Ra * L);
+        Buf<T>& dhead = m.zeroed(Impl::kHeadDh, Ra * Ca);
         for (int b = 0; b < B; ++b)
           for (int t = 0; t < T_; ++t)
             for (int l = 0; l < L; ++l)
@@ -726,14 +753,16 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
     T* dpos = m.arena.grad(m.a_pos);
     for (int64_t r = 0; r < Ra; ++r)
       for (int k = 0; k < Ca; ++k) dpos[(r % T_) * Ca + k] += dxa[r * Ca + k];
-    Buf<T> dact(Ra * Ca, T(0)), dpre(Ra * Ca, T(0));
+    Buf<T>& dact = m.zeroed(Impl::kActDact, Ra * Ca);
+    Buf<T>& dpre = m.zeroed(Impl::kActDpre, Ra * Ca);
     m.a_fc2.backward(m.a_act.data(), dxa.data(), dact.data(), Ra);
     silu_backward(m.a_pre.data(), dact.data(), dpre.data(), Ra * Ca);
     m.a_fc1.backward(m.actions_in.data(), dpre.data(), nullptr, Ra);
     if (c.coupling == "none") {
       const int S = c.tokens_per_frame(), F = c.frames;
       const int64_t n = Lt + S;
-      Buf<T> dimg(int64_t(B) * S * Ct), first(int64_t(B) * S * P);
+      Buf<T>& dimg = m.sized(Impl::kImgD, int64_t(B) * S * Ct);
+      Buf<T>& first = m.sized(Impl::kImgFirst, int64_t(B) * S * P);
       for (int b = 0; b < B; ++b) {
         for (int64_t k = 0; k < int64_t(Lt) * Ct; ++k)
           dctx[int64_t(b) * Lt * Ct + k] += dctx_a[int64_t(b) * n * Ct + k];

@@ -3,6 +3,7 @@
 #include <cmath>
 
 #include "core/error.h"
+#include "core/parallel.h"
 #include "core/rng.h"
 #include "model/layers.h"
 
@@ -58,12 +59,25 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
   const int Tn = m.action_steps, L = m.action_dim, Lt = m.text.tokens, Ct = m.text.width;
   const int64_t nv = int64_t(F) * S * P, na = int64_t(Tn) * L;
   const bool act = m.with_action;
-  Buf<T> xt(B * nv), target(B * nv), at(act ? B * na : 0), atarget(act ? B * na : 0), t(B);
-  Buf<T> vmask(int64_t(B) * F * S), amask(act ? int64_t(B) * Tn : 0);
-  std::vector<int32_t> ids(int64_t(B) * Lt);
-  std::vector<uint8_t> mask(int64_t(B) * Lt), drop(B);
-  Buf<T> pre(m.text.encoder == "precomputed" ? int64_t(B) * Lt * Ct : 0);
-  for (int b = 0; b < B; ++b) {
+  // Inputs and targets, kept across calls (no allocation per step once the shard size is seen).
+  // (References, not the thread_locals themselves, are what the parallel tasks below must see.)
+  struct Work {
+    Buf<T> xt, target, at, atarget, t, vmask, amask, pre, dv, da;
+    std::vector<int32_t> ids;
+    std::vector<uint8_t> mask, drop;
+  };
+  thread_local Work work;
+  Buf<T> &xt = work.xt, &target = work.target, &at = work.at, &atarget = work.atarget, &t = work.t;
+  Buf<T> &vmask = work.vmask, &amask = work.amask, &pre = work.pre, &dv = work.dv, &da = work.da;
+  std::vector<int32_t>& ids = work.ids;
+  std::vector<uint8_t> &mask = work.mask, &drop = work.drop;
+  xt.resize(B * nv), target.resize(B * nv), t.resize(B);
+  at.resize(act ? B * na : 0), atarget.resize(act ? B * na : 0);
+  vmask.resize(int64_t(B) * F * S), amask.resize(act ? int64_t(B) * Tn : 0);
+  ids.resize(int64_t(B) * Lt), mask.resize(int64_t(B) * Lt), drop.resize(B);
+  pre.resize(m.text.encoder == "precomputed" ? int64_t(B) * Lt * Ct : 0);
+  // Samples in parallel: each writes only its own rows, from draws keyed by its index.
+  parallel_for(B, [&](int b) {
     const FlowSample& s = samples[b];
     const double tb = sample_timestep(flow, m, seed, stage, step, s.index);
     t[b] = T(tb);
@@ -90,7 +104,7 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
               flow.text_dropout;
     if (!pre.empty())
       for (int64_t i = 0; i < int64_t(Lt) * Ct; ++i) pre[int64_t(b) * Lt * Ct + i] = T(s.text_precomputed[i]);
-  }
+  });
   ModelInput<T> in{B, xt.data(), act ? at.data() : nullptr, t.data(), ids.data(), mask.data(),
                    drop.data(), pre.empty() ? nullptr : pre.data()};
   model.forward(in);
@@ -112,7 +126,7 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
   if (!do_backward) return st;
   // d(global mean loss)/d(shard mean) = B / global_batch
   const double scale = double(B) / double(global_batch);
-  Buf<T> dv(B * nv, T(0)), da(act ? B * na : 0, T(0));
+  dv.assign(B * nv, T(0)), da.assign(act ? B * na : 0, T(0));
   masked_mse_backward(model.video_pred().data(), target.data(), vmask.data(), int64_t(B) * F * S, P,
                       flow.video_weight * scale, dv.data());
   if (act)
