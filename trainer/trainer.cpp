@@ -516,6 +516,7 @@ int Coordinator::run() {
     AdamW opt(sc.optim, m.arena());
     std::unique_ptr<Ema> ema;
     const bool resumed_here = resume_from_ && resumed_.stage == sc.name;
+    bool state_complete = true;  // false: interrupted before the stage's state was complete
     if (resumed_here) {
       ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, m.arena().params()) : nullptr;
       load_checkpoint(*resume_from_, LoadTargets{&m.arena(), ema.get(), &opt});
@@ -525,7 +526,10 @@ int Coordinator::run() {
     } else {
       init_stage(si, m);
       ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, m.arena().params()) : nullptr;
-      if (k == StageKind::kRefine) make_coarse_table(step_);
+      if (k == StageKind::kRefine) {
+        make_coarse_table(step_);
+        state_complete = !g_signal.load();  // interrupted: the coarse-action table is partial
+      }
     }
     progress_->message(fmt::format("stage {} ({}): {} steps, {} parameters", si, sc.name, sc.steps, m.arena().size()));
     const size_t P = m.arena().size();
@@ -588,8 +592,17 @@ int Coordinator::run() {
       }
     }
     if (g_signal.load()) {
-      progress_->message(fmt::format("interrupted at step {}", step_));
-      if (rc_.train.checkpoint_on_interrupt) save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
+      if (!rc_.train.checkpoint_on_interrupt) {
+        progress_->message(fmt::format("interrupted at step {} (train.checkpoint_on_interrupt = false: no checkpoint written)", step_));
+      } else if (!state_complete) {
+        // Nothing of this stage to keep; the previous stage's end (same step) was checkpointed.
+        progress_->message(fmt::format("interrupted at step {} during the {} stage's sampling job: not checkpointed "
+                                       "(the latest checkpoint is the previous stage's end); continue with --resume",
+                                       step_, sc.name));
+      } else {
+        save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
+        progress_->message(fmt::format("interrupted at step {} (checkpointed); continue with --resume", step_));
+      }
       exit_code = 130;
       break;
     }

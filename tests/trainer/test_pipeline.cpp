@@ -1,7 +1,8 @@
 // End-to-end tests through the `covar` binary on the tiny config: the three-stage pipeline with
 // two workers, bitwise invariance of the weights across worker counts, a SIGKILLed worker, a
-// killed-and-resumed coordinator, injected stale/duplicate/foreign/corrupt messages, concurrent
-// runs, and resume in the middle of a stage and at a stage boundary. Every process started is
+// killed-and-resumed coordinator, SIGINT on the coordinator (checkpoint, workers stopped, resume),
+// injected stale/duplicate/foreign/corrupt messages, concurrent runs, resume in the middle of a
+// stage and at a stage boundary, and the per-step timing split in metrics.jsonl. Every process started is
 // reaped by its PID; orphans of a killed coordinator come to this process (child subreaper).
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
@@ -84,6 +85,12 @@ int wait_for(const Proc& p, double timeout_s = 180) {
   return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
 }
 
+std::string fmt_step(int64_t step) {  // a checkpoint directory name: step-00000007
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "step-%08lld", static_cast<long long>(step));
+  return buf;
+}
+
 std::string read(const fs::path& p) {
   std::ifstream f(p);
   std::stringstream s;
@@ -109,8 +116,9 @@ std::pair<std::string, std::string> final_hashes(const fs::path& run_dir) {
   return {weights_hash(run_dir / "stages" / "cotrain", run_dir), weights_hash(run_dir / "stages" / "refine", run_dir)};
 }
 
-// Every process this test started or inherited is gone.
-std::vector<pid_t> children() {
+// The children of `parent` (default: this process, i.e. every process this test started or
+// inherited as subreaper).
+std::vector<pid_t> children(pid_t parent = ::getpid()) {
   std::vector<pid_t> out;
   for (const auto& e : fs::directory_iterator("/proc")) {
     const std::string name = e.path().filename();
@@ -124,7 +132,46 @@ std::vector<pid_t> children() {
     char state;
     int ppid;
     rest >> state >> ppid;
-    if (ppid == ::getpid()) out.push_back(std::stoi(name));
+    if (ppid == parent) out.push_back(std::stoi(name));
+  }
+  return out;
+}
+
+// The highest step in RUN/metrics.jsonl (0: none yet). A last line without its newline is still
+// being written and does not count.
+int64_t last_logged_step(const fs::path& run_dir) {
+  std::ifstream m(run_dir / "metrics.jsonl");
+  int64_t last = 0;
+  for (std::string line; std::getline(m, line);) {
+    if (m.eof()) break;
+    const auto j = nlohmann::json::parse(line, nullptr, false);
+    if (!j.is_discarded() && j.contains("step")) last = std::max(last, j["step"].get<int64_t>());
+  }
+  return last;
+}
+
+// Polls RUN/metrics.jsonl until it shows `step` (true); false when the process exited first (it
+// stays unreaped for wait_for) or at the deadline.
+bool wait_for_logged_step(const Proc& p, const fs::path& run_dir, int64_t step, double timeout_s = 120) {
+  const auto deadline = Clock::now() + std::chrono::duration<double>(timeout_s);
+  for (;;) {
+    if (last_logged_step(run_dir) >= step) return true;
+    siginfo_t si{};
+    if (::waitid(P_PID, p.pid, &si, WEXITED | WNOHANG | WNOWAIT) == 0 && si.si_pid == p.pid) return false;
+    if (Clock::now() > deadline) return false;
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));  // polling a file
+  }
+}
+
+// Steps of the step-XXXXXXXX directories under RUN/checkpoints.
+std::set<int64_t> checkpoint_steps(const fs::path& run_dir) {
+  std::set<int64_t> out;
+  const std::regex re("step-(\\d{8})");
+  std::smatch m;
+  if (!fs::exists(run_dir / "checkpoints")) return out;
+  for (const auto& e : fs::directory_iterator(run_dir / "checkpoints")) {
+    const std::string n = e.path().filename().string();
+    if (!e.is_symlink() && std::regex_match(n, m, re)) out.insert(std::stoll(m[1].str()));
   }
   return out;
 }
@@ -277,6 +324,75 @@ TEST_F(Pipeline, KilledCoordinatorResumesToTheSameWeights) {
   std::ifstream m(run_dir / "metrics.jsonl");
   for (std::string line; std::getline(m, line);) EXPECT_TRUE(seen.insert(nlohmann::json::parse(line)["step"].get<int64_t>()).second);
   EXPECT_EQ(seen.size(), 10u);
+  fs::remove_all(dir);
+}
+
+// Starts tiny with two workers, sends SIGINT to the coordinator (only) once metrics.jsonl shows
+// step `at`, and waits for it: exit 130, and each of its worker processes (its children while it
+// ran) gone, reaped by the coordinator itself. Returns the step it says it stopped at.
+int64_t interrupt_tiny(const fs::path& run_dir, const fs::path& out, int64_t at,
+                       const std::vector<std::string>& extra = {}) {
+  std::vector<std::string> args = {"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval"};
+  args.insert(args.end(), extra.begin(), extra.end());
+  const Proc coord = spawn(args, out);
+  const bool seen = wait_for_logged_step(coord, run_dir, at);
+  EXPECT_TRUE(seen) << "step " << at << " never logged: " << read(out);
+  const std::vector<pid_t> workers = children(coord.pid);
+  EXPECT_EQ(workers.size(), 2u);
+  if (seen) {
+    EXPECT_EQ(::kill(coord.pid, SIGINT), 0);
+  }
+  EXPECT_EQ(wait_for(coord), 130) << read(out);
+  // The coordinator stopped and reaped its workers before it exited: none is left running, none
+  // became ours (a zombie or an orphan would still be in /proc).
+  for (pid_t w : workers) EXPECT_FALSE(fs::exists(fs::path("/proc") / std::to_string(w))) << "worker " << w;
+  std::smatch m;
+  const std::string text = read(out);
+  if (!std::regex_search(text, m, std::regex("interrupted at step (\\d+)"))) {
+    ADD_FAILURE() << "no 'interrupted at step' in: " << text;
+    return -1;
+  }
+  return std::stoll(m[1].str());
+}
+
+TEST_F(Pipeline, SigintCheckpointsStopsTheWorkersAndResumesToTheSameWeights) {
+  const fs::path dir = temp_dir("sigint");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"), 0);
+  const fs::path run_dir = dir / "run";
+  const int64_t at = interrupt_tiny(run_dir, dir / "o1.txt", 2);
+  ASSERT_GE(at, 2) << read(dir / "o1.txt");
+  ASSERT_LT(at, 10) << "the run ended before the interrupt";
+  EXPECT_EQ(last_logged_step(run_dir), at);
+  // A complete checkpoint of the step it stopped at, readable by `covar ckpt inspect`.
+  const fs::path ckpt = run_dir / "checkpoints" / fmt_step(at);
+  EXPECT_TRUE(fs::exists(ckpt / "DONE")) << ckpt;
+  const fs::path inspect = dir / "inspect.txt";
+  EXPECT_EQ(run({"ckpt", "inspect", ckpt.string()}, inspect), 0) << read(inspect);
+  EXPECT_NE(read(inspect).find("step: " + std::to_string(at) + "\n"), std::string::npos) << read(inspect);
+  // --resume (new workers) runs to the end with the weights of an uninterrupted run.
+  ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--resume", "--no-eval"},
+                dir / "o2.txt"), 0) << read(dir / "o2.txt");
+  EXPECT_NE(read(dir / "o2.txt").find("resumed"), std::string::npos);
+  EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(run_dir)) << "interrupted at step " << at;
+  std::set<int64_t> seen;
+  std::ifstream m(run_dir / "metrics.jsonl");
+  for (std::string line; std::getline(m, line);) EXPECT_TRUE(seen.insert(nlohmann::json::parse(line)["step"].get<int64_t>()).second);
+  EXPECT_EQ(seen.size(), 10u);
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, SigintWithoutCheckpointOnInterruptWritesNoCheckpoint) {
+  const fs::path dir = temp_dir("sigint-nockpt");
+  const fs::path run_dir = dir / "run";
+  // Periodic checkpoints off: the only ones are the stage ends (steps 3, 7, 10).
+  const int64_t at = interrupt_tiny(run_dir, dir / "o.txt", 2, {"train.checkpoint_on_interrupt=false", "checkpoint.every=0"});
+  ASSERT_GE(at, 2) << read(dir / "o.txt");
+  ASSERT_LT(at, 10) << "the run ended before the interrupt";
+  EXPECT_NE(read(dir / "o.txt").find("no checkpoint written"), std::string::npos) << read(dir / "o.txt");
+  std::set<int64_t> expected;
+  for (int64_t s : {3, 7})
+    if (s <= at) expected.insert(s);
+  EXPECT_EQ(checkpoint_steps(run_dir), expected) << "interrupted at step " << at;
   fs::remove_all(dir);
 }
 
