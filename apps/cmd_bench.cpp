@@ -179,8 +179,8 @@ struct DistResult {
 
 DistResult bench_distributed(const std::string& config, const std::vector<std::string>& overrides,
                              int workers, int threads, int skip) {
-  char tmpl[] = "/tmp/covar-bench-XXXXXX";
-  if (!::mkdtemp(tmpl)) fail("covar bench: cannot create a temporary directory under /tmp");
+  std::string tmpl = (fs::temp_directory_path() / "covar-bench-XXXXXX").string();  // $TMPDIR or /tmp
+  if (!::mkdtemp(tmpl.data())) fail("covar bench: cannot create a temporary directory {}", tmpl);
   const fs::path dir = fs::path(tmpl);
   const fs::path run = dir / "run", log = dir / "train.log";
   std::vector<std::string> args = {fs::read_symlink("/proc/self/exe").string(), "train", config,

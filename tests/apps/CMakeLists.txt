@@ -6,3 +6,10 @@ target_compile_definitions(test_report PRIVATE COVAR_BINARY="$<TARGET_FILE:covar
                                                COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
                                                COVAR_CHROMIUM="/usr/bin/chromium")
 add_dependencies(test_report covar)
+
+# covar bench (issue 9): figures consistent with each other and the plan, the --workers split.
+covar_test(test_bench test_bench.cpp)
+target_link_libraries(test_bench PRIVATE covar_trainer covar_model nlohmann_json::nlohmann_json)
+target_compile_definitions(test_bench PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
+                                              COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+add_dependencies(test_bench covar)

@@ -1,0 +1,180 @@
+// covar bench (issue 9): the figures it prints are the figures it measured, consistent with each
+// other and with `covar plan`'s FLOP count; --workers adds a real distributed run's split;
+// bad input is one clear line and a non-zero exit. Speed itself is not asserted here.
+#include <fcntl.h>
+#include <spawn.h>
+#include <sys/prctl.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <gtest/gtest.h>
+
+#include "model/plan.h"
+#include "trainer/run_config.h"
+
+extern char** environ;
+
+namespace {
+
+namespace fs = std::filesystem;
+using nlohmann::json;
+
+const std::string kCovar = COVAR_BINARY;
+const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
+
+std::string read(const fs::path& p) {
+  std::ifstream f(p);
+  std::stringstream s;
+  s << f.rdbuf();
+  return s.str();
+}
+
+// Runs covar with args (stdout and stderr to out) and waits for it by PID.
+int covar(const std::vector<std::string>& args, const fs::path& out) {
+  std::vector<std::string> a = {kCovar};
+  a.insert(a.end(), args.begin(), args.end());
+  std::vector<char*> argv;
+  for (auto& s : a) argv.push_back(s.data());
+  argv.push_back(nullptr);
+  posix_spawn_file_actions_t fa;
+  posix_spawn_file_actions_init(&fa);
+  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
+  pid_t pid = -1;
+  const int rc = posix_spawn(&pid, kCovar.c_str(), &fa, nullptr, argv.data(), environ);
+  posix_spawn_file_actions_destroy(&fa);
+  if (rc != 0) return -1;
+  int status = 0;
+  while (::waitpid(pid, &status, 0) < 0 && errno == EINTR) {
+  }
+  return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+}
+
+// Processes whose parent is this test (orphaned grandchildren are reparented here).
+int live_children() {
+  int n = 0;
+  for (const auto& e : fs::directory_iterator("/proc")) {
+    const std::string name = e.path().filename();
+    if (name.find_first_not_of("0123456789") != std::string::npos) continue;
+    const std::string stat = read(e.path() / "stat");
+    const size_t rp = stat.rfind(')');
+    if (rp == std::string::npos) continue;
+    std::istringstream rest(stat.substr(rp + 2));
+    char state;
+    int ppid;
+    rest >> state >> ppid;
+    if (ppid == ::getpid()) ++n;
+  }
+  return n;
+}
+
+class Bench : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    ::prctl(PR_SET_CHILD_SUBREAPER, 1);
+    dir_ = fs::temp_directory_path() / ("covar-test-bench-" + std::to_string(::getpid()) + "-" +
+                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
+    fs::remove_all(dir_);
+    fs::create_directories(dir_);
+  }
+  void TearDown() override {
+    // Reap anything left (a failing test must not leave zombies either), then require none.
+    while (::waitpid(-1, nullptr, WNOHANG) > 0) {
+    }
+    EXPECT_EQ(live_children(), 0);
+    fs::remove_all(dir_);
+  }
+  fs::path dir_;
+};
+
+void expect_stats(const json& s, int n) {
+  ASSERT_TRUE(s.is_object()) << s;
+  EXPECT_EQ(s["n"].get<int>(), n);
+  EXPECT_GT(s["min"].get<double>(), 0.0);
+  EXPECT_LE(s["min"].get<double>(), s["median"].get<double>());
+  EXPECT_LE(s["median"].get<double>(), s["max"].get<double>());
+}
+
+TEST_F(Bench, TinyFiguresAreConsistentWithEachOtherAndWithThePlan) {
+  const fs::path out = dir_ / "bench.json";
+  ASSERT_EQ(covar({"bench", kTiny, "--batch", "4", "--steps", "10", "--sample-steps", "3", "--sample-runs", "2",
+                   "--gemm-size", "256", "--json", out.string()},
+                  dir_ / "log.txt"),
+            0)
+      << read(dir_ / "log.txt");
+  const std::string log = read(dir_ / "log.txt");
+  for (const char* line : {"GEMM peak 256³", "train step (10 steps)", "sampling 3 steps, B=1 (2 runs)",
+                           "peak resident memory"})
+    EXPECT_NE(log.find(line), std::string::npos) << line << "\n" << log;
+  const json j = json::parse(read(out));
+  EXPECT_EQ(j["batch"].get<int>(), 4);
+  EXPECT_EQ(j["threads"].get<int>(), 1);
+  expect_stats(j["gemm_peak_gflops"], 7);
+  expect_stats(j["train_step_s"], 10);
+  expect_stats(j["sample_s"], 2);
+  // The FLOP count is the plan's, per sample times the batch.
+  const covar::RunConfig rc = covar::load_run_config(kTiny, {}, false);
+  const covar::ModelPlan plan = covar::plan_model(rc.model, nullptr);
+  EXPECT_DOUBLE_EQ(j["train_flops_per_step"].get<double>(), plan.train_flops_per_sample * 4);
+  EXPECT_EQ(j["params"].get<int64_t>(), plan.total_params);
+  const double median = j["train_step_s"]["median"].get<double>();
+  EXPECT_NEAR(j["samples_per_s"].get<double>(), 4 / median, 1e-9 * (4 / median));
+  const double gflops = j["gflops"].get<double>();
+  EXPECT_NEAR(gflops, plan.train_flops_per_sample * 4 / median / 1e9, 1e-9 * gflops);
+  EXPECT_NEAR(j["peak_share"].get<double>(), gflops / j["gemm_peak_gflops"]["median"].get<double>(), 1e-12);
+  EXPECT_GT(j["peak_rss_mib"].get<double>(), 1.0);
+  EXPECT_GE(j["allocations_per_step"].get<double>(), 0.0);
+  EXPECT_GE(j["page_faults_per_step"].get<double>(), 0.0);
+  EXPECT_FALSE(j.contains("distributed"));
+}
+
+TEST_F(Bench, WorkersAddTheSplitOfARealDistributedRun) {
+  const fs::path out = dir_ / "bench.json", tmp = dir_ / "tmp";
+  fs::create_directories(tmp);
+  ::setenv("TMPDIR", tmp.c_str(), 1);  // where the bench puts its temporary run
+  ASSERT_EQ(covar({"bench", kTiny, "--batch", "4", "--steps", "10", "--skip-sample", "--gemm-size", "128",
+                   "--workers", "2", "--json", out.string()},
+                  dir_ / "log.txt"),
+            0)
+      << read(dir_ / "log.txt");
+  const json j = json::parse(read(out));
+  EXPECT_FALSE(j.contains("sample_s"));
+  ASSERT_TRUE(j.contains("distributed")) << j;
+  const json& d = j["distributed"];
+  EXPECT_EQ(d["workers"].get<int>(), 2);
+  const int steps = d["steps"].get<int>();
+  EXPECT_EQ(steps, 8);  // tiny: 10 logged steps, the first 2 left out
+  expect_stats(d["step_s"], steps);
+  for (const char* k : {"compute_s", "transfer_s", "aggregate_s", "optimizer_s"}) {
+    ASSERT_TRUE(d.contains(k)) << k;
+    EXPECT_EQ(d[k]["n"].get<int>(), steps) << k;
+    EXPECT_GE(d[k]["min"].get<double>(), 0.0) << k;
+    EXPECT_LE(d[k]["median"].get<double>(), d["step_s"]["max"].get<double>()) << k;
+  }
+  EXPECT_GT(d["compute_s"]["median"].get<double>(), 0.0);
+  EXPECT_NEAR(d["samples_per_s"].get<double>(), 4 / d["step_s"]["median"].get<double>(), 1e-9 * d["samples_per_s"].get<double>());
+  // The temporary run directory is gone.
+  ::unsetenv("TMPDIR");
+  EXPECT_TRUE(fs::is_empty(tmp));
+}
+
+TEST_F(Bench, BadInputIsOneClearLineAndNonZero) {
+  const fs::path missing = dir_ / "nope.toml";
+  EXPECT_NE(covar({"bench", missing.string(), "--json", (dir_ / "x.json").string()}, dir_ / "a.txt"), 0);
+  const std::string a = read(dir_ / "a.txt");
+  EXPECT_NE(a.find("nope.toml"), std::string::npos) << a;
+  EXPECT_FALSE(fs::exists(dir_ / "x.json"));
+  EXPECT_NE(covar({"bench", kTiny, "--steps", "5"}, dir_ / "b.txt"), 0);  // fewer than 10 timed steps
+  EXPECT_NE(read(dir_ / "b.txt").find("--steps"), std::string::npos) << read(dir_ / "b.txt");
+  EXPECT_NE(covar({"bench", kTiny, "--steps", "10", "--skip-sample", "model.depht=2"}, dir_ / "c.txt"), 0);
+  EXPECT_NE(read(dir_ / "c.txt").find("depht"), std::string::npos) << read(dir_ / "c.txt");
+}
+
+}  // namespace
