@@ -23,17 +23,32 @@ void for_row_chunks(int64_t rows, F&& body) {
   });
 }
 
-// Column-parallel loops for sums over rows (parameter gradients): each piece owns kColBlock
-// columns and runs over all rows in order, so every sum has the serial order whatever the
-// thread count.
-constexpr int64_t kColBlock = 16;
-template <class F>
-void for_col_blocks(int64_t cols, F&& body) {
-  const int64_t blocks = (cols + kColBlock - 1) / kColBlock;
-  parallel_for(static_cast<int>(blocks), [&](int b) {
-    const int64_t c0 = b * kColBlock;
-    body(c0, std::min(cols, c0 + kColBlock));
+// Sums over rows (parameter gradients), deterministic and parallel: rows are cut into fixed
+// chunks of kSumRows; body(r0, r1, part) adds its rows, in order, into its own zeroed partial of
+// `width` values; the partials are then added up in chunk order. Returns the totals (width
+// values, valid until the next call on this thread). The order depends on the shape only.
+constexpr int64_t kSumRows = 256;
+template <class T, class F>
+const T* chunked_row_sum(int64_t rows, int64_t width, F&& body) {
+  const int64_t chunks = std::max<int64_t>(1, (rows + kSumRows - 1) / kSumRows);
+  thread_local Buf<T> scratch;  // (chunks + 1, width): partials, then the totals
+  scratch.assign(size_t((chunks + 1) * width), T(0));
+  T* const part = scratch.data();  // tasks on other threads must use this, not `scratch`
+  parallel_for(static_cast<int>(chunks), [&](int c) {
+    const int64_t r0 = c * kSumRows;
+    body(r0, std::min(rows, r0 + kSumRows), part + c * width);
   });
+  T* total = part + chunks * width;
+  for (int64_t c = 0; c < chunks; ++c)
+    for (int64_t i = 0; i < width; ++i) total[i] += part[c * width + i];
+  return total;
+}
+
+// Rows of the modulation table a row-to-table map refers to: max + 1.
+inline int64_t table_rows(const int32_t* mod_row, int64_t rows) {
+  int32_t m = 0;
+  for (int64_t r = 0; r < rows; ++r) m = std::max(m, mod_row[r]);
+  return int64_t(m) + 1;
 }
 
 }  // namespace
@@ -197,10 +212,11 @@ void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, in
           true);
   if (bias >= 0) {
     T* db = arena->grad(bias) + o0;
-    for_col_blocks(n, [&](int64_t c0, int64_t c1) {
-      for (int64_t r = 0; r < rows; ++r)
-        for (int64_t o = c0; o < c1; ++o) db[o] += dy[r * ldy + o];
+    const T* sum = chunked_row_sum<T>(rows, n, [&](int64_t r0, int64_t r1, T* part) {
+      for (int64_t r = r0; r < r1; ++r)
+        for (int o = 0; o < n; ++o) part[o] += dy[r * ldy + o];
     });
+    for (int o = 0; o < n; ++o) db[o] += sum[o];
   }
   // dx (R, in) += dy (R, n) · W[o0:o0+n] (n, in)
   if (dx)
@@ -253,14 +269,15 @@ void LayerNorm<T>::backward(const T* x, const T* mean, const T* rstd, const T* d
   if (w) {
     T* dw = arena->grad(weight);
     T* db = arena->grad(bias);
-    for_col_blocks(dim, [&](int64_t c0, int64_t c1) {
-      for (int64_t r = 0; r < rows; ++r)
-        for (int64_t c = c0; c < c1; ++c) {
+    const T* sum = chunked_row_sum<T>(rows, 2 * dim, [&](int64_t r0, int64_t r1, T* part) {
+      for (int64_t r = r0; r < r1; ++r)
+        for (int c = 0; c < dim; ++c) {
           const T n = (x[r * dim + c] - mean[r]) * rstd[r];
-          dw[c] += dy[r * dim + c] * n;
-          db[c] += dy[r * dim + c];
+          part[c] += dy[r * dim + c] * n;
+          part[dim + c] += dy[r * dim + c];
         }
     });
+    for (int c = 0; c < dim; ++c) dw[c] += sum[c], db[c] += sum[dim + c];
   }
   if (!dx) return;
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
@@ -315,10 +332,11 @@ template <class T>
 void RMSNorm<T>::backward(const T* x, const T* rrms, const T* dy, T* dx, int64_t rows) const {
   const T* w = arena->param(weight);
   T* dw = arena->grad(weight);
-  for_col_blocks(dim, [&](int64_t c0, int64_t c1) {
-    for (int64_t r = 0; r < rows; ++r)
-      for (int64_t c = c0; c < c1; ++c) dw[c] += dy[r * dim + c] * x[r * dim + c] * rrms[r];
+  const T* sum = chunked_row_sum<T>(rows, dim, [&](int64_t r0, int64_t r1, T* part) {
+    for (int64_t r = r0; r < r1; ++r)
+      for (int c = 0; c < dim; ++c) part[c] += dy[r * dim + c] * x[r * dim + c] * rrms[r];
   });
+  for (int c = 0; c < dim; ++c) dw[c] += sum[c];
   if (!dx) return;
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
     for (int64_t r = r0; r < r1; ++r) {
@@ -377,18 +395,26 @@ void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, co
 template <class T>
 void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mod_row, const T* dy,
                        T* dx, T* dshift, T* dscale, int64_t rows, int64_t C) {
-  for_col_blocks(C, [&](int64_t c0, int64_t c1) {
-    for (int64_t r = 0; r < rows; ++r) {
+  // partial (table row m, [dshift | dscale]) per chunk; dx is elementwise.
+  const int64_t M = table_rows(mod_row, rows);
+  const T* sum = chunked_row_sum<T>(rows, M * 2 * C, [&](int64_t r0, int64_t r1, T* part) {
+    for (int64_t r = r0; r < r1; ++r) {
       const int64_t m = mod_row[r];
       const T* sc = scale + m * ld;
-      for (int64_t c = c0; c < c1; ++c) {
+      T* ps = part + m * 2 * C;
+      for (int64_t c = 0; c < C; ++c) {
         const T g = dy[r * C + c];
         if (dx) dx[r * C + c] += g * (T(1) + sc[c]);
-        if (dshift) dshift[m * ld + c] += g;
-        if (dscale) dscale[m * ld + c] += g * x[r * C + c];
+        ps[c] += g;
+        ps[C + c] += g * x[r * C + c];
       }
     }
   });
+  for (int64_t m = 0; m < M; ++m)
+    for (int64_t c = 0; c < C; ++c) {
+      if (dshift) dshift[m * ld + c] += sum[m * 2 * C + c];
+      if (dscale) dscale[m * ld + c] += sum[m * 2 * C + C + c];
+    }
 }
 
 template <class T>
@@ -405,16 +431,21 @@ void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t
 template <class T>
 void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row,
                              const T* dout, T* dy, T* dgate, int64_t rows, int64_t C) {
-  for_col_blocks(C, [&](int64_t c0, int64_t c1) {
-    for (int64_t r = 0; r < rows; ++r) {
+  const int64_t M = table_rows(mod_row, rows);
+  const T* sum = chunked_row_sum<T>(rows, M * C, [&](int64_t r0, int64_t r1, T* part) {
+    for (int64_t r = r0; r < r1; ++r) {
       const int64_t m = mod_row[r];
       const T* g = gate + m * ld;
-      for (int64_t c = c0; c < c1; ++c) {
+      T* pg = part + m * C;
+      for (int64_t c = 0; c < C; ++c) {
         if (dy) dy[r * C + c] += g[c] * dout[r * C + c];
-        if (dgate) dgate[m * ld + c] += dout[r * C + c] * y[r * C + c];
+        pg[c] += dout[r * C + c] * y[r * C + c];
       }
     }
   });
+  if (dgate)
+    for (int64_t m = 0; m < M; ++m)
+      for (int64_t c = 0; c < C; ++c) dgate[m * ld + c] += sum[m * C + c];
 }
 
 // ---- timestep embedding -----------------------------------------------------------------------
