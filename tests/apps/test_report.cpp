@@ -6,11 +6,7 @@
 #include <fmt/format.h>
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
-#include <fcntl.h>
 #include <signal.h>
-#include <spawn.h>
-#include <sys/prctl.h>
-#include <sys/wait.h>
 #include <unistd.h>
 
 #include <chrono>
@@ -23,8 +19,7 @@
 #include "report/report.h"
 #include "report/run_data.h"
 #include "report/svg.h"
-
-extern char** environ;
+#include "testing/process.h"
 
 namespace {
 namespace fs = std::filesystem;
@@ -42,66 +37,15 @@ fs::path temp_dir(const std::string& name) {
   return p;
 }
 
-std::string read(const fs::path& p) {
-  std::ifstream f(p, std::ios::binary);
-  std::stringstream s;
-  s << f.rdbuf();
-  return s.str();
-}
+std::string read(const fs::path& p) { return covar::testing::read_file(p); }
 
 // Runs exe with args, stdout and stderr to out; waits by PID (kill after the timeout).
 int run_exe(const std::string& exe, const std::vector<std::string>& args, const fs::path& out, double timeout_s = 120) {
-  std::vector<std::string> a = {exe};
-  a.insert(a.end(), args.begin(), args.end());
-  std::vector<char*> argv;
-  for (auto& s : a) argv.push_back(s.data());
-  argv.push_back(nullptr);
-  posix_spawn_file_actions_t fa;
-  posix_spawn_file_actions_init(&fa);
-  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
-  pid_t pid = -1;
-  const int rc = posix_spawn(&pid, exe.c_str(), &fa, nullptr, argv.data(), environ);
-  posix_spawn_file_actions_destroy(&fa);
-  if (rc != 0) {
-    ADD_FAILURE() << "cannot start " << exe;
-    return -1;
-  }
-  const auto deadline = Clock::now() + std::chrono::duration<double>(timeout_s);
-  int status = 0;
-  for (;;) {
-    if (::waitpid(pid, &status, WNOHANG) == pid) break;
-    if (Clock::now() > deadline) {
-      ::kill(pid, SIGKILL);
-      ::waitpid(pid, &status, 0);
-      ADD_FAILURE() << exe << " did not finish in " << timeout_s << " s";
-      break;
-    }
-    std::this_thread::sleep_for(std::chrono::milliseconds(10));  // polling a child's exit
-  }
-  return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+  const pid_t pid = covar::testing::spawn_process(exe, args, out);
+  return pid < 0 ? -1 : covar::testing::wait_process(pid, timeout_s, exe);
 }
 
 int covar(const std::vector<std::string>& args, const fs::path& out) { return run_exe(kCovar, args, out); }
-
-std::vector<pid_t> children() {
-  std::vector<pid_t> out;
-  for (const auto& e : fs::directory_iterator("/proc")) {
-    const std::string name = e.path().filename();
-    if (name.find_first_not_of("0123456789") != std::string::npos) continue;
-    std::ifstream f(e.path() / "stat");
-    std::string stat;
-    std::getline(f, stat);
-    const size_t rp = stat.rfind(')');
-    if (rp == std::string::npos) continue;
-    std::istringstream rest(stat.substr(rp + 2));
-    char state;
-    int ppid;
-    rest >> state >> ppid;
-    if (ppid == ::getpid()) out.push_back(std::stoi(name));
-  }
-  return out;
-}
 
 std::vector<json> metrics_lines(const fs::path& run) {
   std::vector<json> out;
@@ -163,22 +107,9 @@ void expect_self_contained(const std::string& html) {
 
 class Report : public ::testing::Test {
  protected:
-  static void SetUpTestSuite() { ::prctl(PR_SET_CHILD_SUBREAPER, 1); }
+  static void SetUpTestSuite() { covar::testing::become_subreaper(); }
   void TearDown() override {
-    const auto deadline = Clock::now() + std::chrono::seconds(20);
-    for (pid_t pid : children()) {
-      int status = 0;
-      while (::waitpid(pid, &status, WNOHANG) == 0) {
-        if (Clock::now() > deadline) {
-          ::kill(pid, SIGKILL);
-          ::waitpid(pid, &status, 0);
-          ADD_FAILURE() << "process " << pid << " was left behind";
-          break;
-        }
-        std::this_thread::sleep_for(std::chrono::milliseconds(10));
-      }
-    }
-    EXPECT_TRUE(children().empty());
+    covar::testing::reap_children();
     if (!dir_.empty()) fs::remove_all(dir_);
   }
   fs::path dir_;

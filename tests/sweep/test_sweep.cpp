@@ -5,10 +5,7 @@
 // pruning. Every process is reaped by its PID; orphans come to this process (child subreaper).
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
-#include <fcntl.h>
 #include <signal.h>
-#include <spawn.h>
-#include <sys/prctl.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -19,7 +16,7 @@
 #include <sstream>
 #include <thread>
 
-extern char** environ;
+#include "testing/process.h"
 
 namespace {
 namespace fs = std::filesystem;
@@ -29,74 +26,17 @@ const std::string kCovar = COVAR_BINARY;
 const std::string kSource = COVAR_SOURCE_DIR;
 const std::string kTinySweep = kSource + "/configs/sweeps/tiny.toml";
 
-std::string read(const fs::path& p) {
-  std::ifstream f(p);
-  std::stringstream s;
-  s << f.rdbuf();
-  return s.str();
-}
+std::string read(const fs::path& p) { return covar::testing::read_file(p); }
 
 pid_t spawn(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env_add = {}) {
-  std::vector<std::string> env;
-  for (char** e = environ; *e; ++e) env.emplace_back(*e);
-  env.insert(env.end(), env_add.begin(), env_add.end());
-  std::vector<std::string> a = {kCovar};
-  a.insert(a.end(), args.begin(), args.end());
-  std::vector<char*> argv, envp;
-  for (auto& s : a) argv.push_back(s.data());
-  argv.push_back(nullptr);
-  for (auto& s : env) envp.push_back(s.data());
-  envp.push_back(nullptr);
-  posix_spawn_file_actions_t fa;
-  posix_spawn_file_actions_init(&fa);
-  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
-  pid_t pid = -1;
-  EXPECT_EQ(posix_spawn(&pid, kCovar.c_str(), &fa, nullptr, argv.data(), envp.data()), 0);
-  posix_spawn_file_actions_destroy(&fa);
-  return pid;
+  return covar::testing::spawn_process(kCovar, args, out, env_add);
 }
 
 // Waits for pid (a child or an adopted orphan); kills it after the timeout. Exit code or 128+signal.
-int wait_pid(pid_t pid, double timeout_s = 150) {
-  const auto deadline = Clock::now() + std::chrono::duration<double>(timeout_s);
-  int status = 0;
-  for (;;) {
-    const pid_t r = ::waitpid(pid, &status, WNOHANG);
-    if (r == pid) break;
-    if (r < 0) return -1;
-    if (Clock::now() > deadline) {
-      ::kill(pid, SIGKILL);
-      ::waitpid(pid, &status, 0);
-      ADD_FAILURE() << "process " << pid << " did not finish in " << timeout_s << " s";
-      break;
-    }
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));  // polling a child's exit
-  }
-  return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
-}
+int wait_pid(pid_t pid, double timeout_s = 150) { return covar::testing::wait_process(pid, timeout_s); }
 
 int run(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env = {}) {
   return wait_pid(spawn(args, out, env));
-}
-
-std::vector<pid_t> children() {
-  std::vector<pid_t> out;
-  for (const auto& e : fs::directory_iterator("/proc")) {
-    const std::string name = e.path().filename();
-    if (name.find_first_not_of("0123456789") != std::string::npos) continue;
-    std::ifstream f(e.path() / "stat");
-    std::string stat;
-    std::getline(f, stat);
-    const size_t rp = stat.rfind(')');
-    if (rp == std::string::npos) continue;
-    std::istringstream rest(stat.substr(rp + 2));
-    char state;
-    int ppid;
-    rest >> state >> ppid;
-    if (ppid == ::getpid()) out.push_back(std::stoi(name));
-  }
-  return out;
 }
 
 std::vector<nlohmann::json> jsonl(const fs::path& p) {
@@ -117,7 +57,7 @@ pid_t orphan_pid(const fs::path& sweep_dir) {
 
 class Sweep : public ::testing::Test {
  protected:
-  static void SetUpTestSuite() { ::prctl(PR_SET_CHILD_SUBREAPER, 1); }
+  static void SetUpTestSuite() { covar::testing::become_subreaper(); }
   void SetUp() override {
     dir_ = fs::temp_directory_path() /
            ("covar-test-sweep-" + std::string(::testing::UnitTest::GetInstance()->current_test_info()->name()) + "-" +
@@ -127,20 +67,7 @@ class Sweep : public ::testing::Test {
   }
   void TearDown() override {
     // Orphaned workers of a stopped coordinator exit when its lease expires; reap them by PID.
-    const auto deadline = Clock::now() + std::chrono::seconds(20);
-    for (pid_t pid : children()) {
-      int status = 0;
-      while (::waitpid(pid, &status, WNOHANG) == 0) {
-        if (Clock::now() > deadline) {
-          ::kill(pid, SIGKILL);
-          ::waitpid(pid, &status, 0);
-          ADD_FAILURE() << "process " << pid << " was left behind";
-          break;
-        }
-        std::this_thread::sleep_for(std::chrono::milliseconds(20));
-      }
-    }
-    EXPECT_TRUE(children().empty());
+    covar::testing::reap_children();
     if (!HasFailure()) fs::remove_all(dir_);
   }
   // A sweep file in the test dir whose base is configs/tiny.toml.

@@ -2,16 +2,12 @@
 // two workers, bitwise invariance of the weights across worker counts, a SIGKILLed worker, a
 // killed-and-resumed coordinator, SIGINT on the coordinator (checkpoint, workers stopped, resume),
 // injected stale/duplicate/foreign/corrupt messages, concurrent runs, resume in the middle of a
-// stage and at a stage boundary, and the per-step timing split in metrics.jsonl. Every process started is
-// reaped by its PID; orphans of a killed coordinator come to this process (child subreaper).
+// stage and at a stage boundary, and the per-step timing split in metrics.jsonl. Every process
+// started is reaped by its PID; orphans of a killed coordinator come to this process (child
+// subreaper; tests/testing/process.h).
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
-#include <fcntl.h>
 #include <signal.h>
-#include <spawn.h>
-#include <sys/prctl.h>
-#include <sys/wait.h>
-#include <unistd.h>
 
 #include <chrono>
 #include <filesystem>
@@ -23,8 +19,7 @@
 
 #include "data/embeddings.h"
 #include "data/sim.h"
-
-extern char** environ;
+#include "testing/process.h"
 
 namespace {
 namespace fs = std::filesystem;
@@ -46,44 +41,12 @@ struct Proc {
 };
 
 Proc spawn(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env_add = {}) {
-  std::vector<std::string> env;
-  for (char** e = environ; *e; ++e) env.emplace_back(*e);
-  env.insert(env.end(), env_add.begin(), env_add.end());
-  std::vector<char*> argv, envp;
-  std::vector<std::string> a = {kCovar};
-  a.insert(a.end(), args.begin(), args.end());
-  for (auto& s : a) argv.push_back(s.data());
-  argv.push_back(nullptr);
-  for (auto& s : env) envp.push_back(s.data());
-  envp.push_back(nullptr);
-  posix_spawn_file_actions_t fa;
-  posix_spawn_file_actions_init(&fa);
-  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
-  Proc p{-1, out};
-  EXPECT_EQ(posix_spawn(&p.pid, kCovar.c_str(), &fa, nullptr, argv.data(), envp.data()), 0);
-  posix_spawn_file_actions_destroy(&fa);
-  return p;
+  return Proc{covar::testing::spawn_process(kCovar, args, out, env_add), out};
 }
 
 // Waits for the process by its PID; kills it after the timeout. Returns the exit code, or
 // 128 + signal.
-int wait_for(const Proc& p, double timeout_s = 180) {
-  const auto deadline = Clock::now() + std::chrono::duration<double>(timeout_s);
-  int status = 0;
-  for (;;) {
-    const pid_t r = ::waitpid(p.pid, &status, WNOHANG);
-    if (r == p.pid) break;
-    if (Clock::now() > deadline) {
-      ::kill(p.pid, SIGKILL);
-      ::waitpid(p.pid, &status, 0);
-      ADD_FAILURE() << "covar did not finish in " << timeout_s << " s";
-      break;
-    }
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));  // polling a child's exit
-  }
-  return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
-}
+int wait_for(const Proc& p, double timeout_s = 180) { return covar::testing::wait_process(p.pid, timeout_s, "covar"); }
 
 std::string fmt_step(int64_t step) {  // a checkpoint directory name: step-00000007
   char buf[32];
@@ -91,12 +54,7 @@ std::string fmt_step(int64_t step) {  // a checkpoint directory name: step-00000
   return buf;
 }
 
-std::string read(const fs::path& p) {
-  std::ifstream f(p);
-  std::stringstream s;
-  s << f.rdbuf();
-  return s.str();
-}
+std::string read(const fs::path& p) { return covar::testing::read_file(p); }
 
 int run(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env = {}) {
   return wait_for(spawn(args, out, env));
@@ -118,24 +76,7 @@ std::pair<std::string, std::string> final_hashes(const fs::path& run_dir) {
 
 // The children of `parent` (default: this process, i.e. every process this test started or
 // inherited as subreaper).
-std::vector<pid_t> children(pid_t parent = ::getpid()) {
-  std::vector<pid_t> out;
-  for (const auto& e : fs::directory_iterator("/proc")) {
-    const std::string name = e.path().filename();
-    if (name.find_first_not_of("0123456789") != std::string::npos) continue;
-    std::ifstream f(e.path() / "stat");
-    std::string stat;
-    std::getline(f, stat);
-    const size_t rp = stat.rfind(')');
-    if (rp == std::string::npos) continue;
-    std::istringstream rest(stat.substr(rp + 2));
-    char state;
-    int ppid;
-    rest >> state >> ppid;
-    if (ppid == parent) out.push_back(std::stoi(name));
-  }
-  return out;
-}
+std::vector<pid_t> children(pid_t parent = ::getpid()) { return covar::testing::child_pids(parent); }
 
 // The highest step in RUN/metrics.jsonl (0: none yet). A last line without its newline is still
 // being written and does not count.
@@ -156,8 +97,7 @@ bool wait_for_logged_step(const Proc& p, const fs::path& run_dir, int64_t step, 
   const auto deadline = Clock::now() + std::chrono::duration<double>(timeout_s);
   for (;;) {
     if (last_logged_step(run_dir) >= step) return true;
-    siginfo_t si{};
-    if (::waitid(P_PID, p.pid, &si, WEXITED | WNOHANG | WNOWAIT) == 0 && si.si_pid == p.pid) return false;
+    if (covar::testing::has_exited(p.pid)) return false;
     if (Clock::now() > deadline) return false;
     std::this_thread::sleep_for(std::chrono::milliseconds(5));  // polling a file
   }
@@ -203,24 +143,9 @@ void expect_step_timing(const fs::path& run_dir, bool in_process) {
 
 class Pipeline : public ::testing::Test {
  protected:
-  static void SetUpTestSuite() { ::prctl(PR_SET_CHILD_SUBREAPER, 1); }
-  void TearDown() override {
-    // Orphaned workers of a killed coordinator exit when its lease expires; reap them by PID.
-    const auto deadline = Clock::now() + std::chrono::seconds(20);
-    for (pid_t pid : children()) {
-      int status = 0;
-      while (::waitpid(pid, &status, WNOHANG) == 0) {
-        if (Clock::now() > deadline) {
-          ::kill(pid, SIGKILL);
-          ::waitpid(pid, &status, 0);
-          ADD_FAILURE() << "process " << pid << " was left behind";
-          break;
-        }
-        std::this_thread::sleep_for(std::chrono::milliseconds(20));
-      }
-    }
-    EXPECT_TRUE(children().empty());
-  }
+  static void SetUpTestSuite() { covar::testing::become_subreaper(); }
+  // Orphaned workers of a killed coordinator exit when its lease expires; reap them by PID.
+  void TearDown() override { covar::testing::reap_children(); }
 };
 
 TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
