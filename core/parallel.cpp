@@ -1,6 +1,7 @@
 #include "core/parallel.h"
 
 #include <atomic>
+#include <chrono>
 #include <condition_variable>
 #include <memory>
 #include <mutex>
@@ -12,9 +13,33 @@
 namespace covar {
 namespace {
 
+// Helpers wait for work spinning for up to kSpin, then sleeping on a condition variable; the
+// caller waits for their completion the same way. A step runs hundreds of parallel_for calls of
+// 10–100 µs each, and a futex wake-up on these VMs costs about as much as one, so a short
+// bounded spin is what lets a second thread help; after kSpin without work nothing spins, so
+// idle pools never compete with other processes for long.
+constexpr auto kSpin = std::chrono::microseconds(100);
+
+inline void cpu_relax() {
+#if defined(__x86_64__) || defined(__i386__)
+  __builtin_ia32_pause();
+#endif
+}
+
+// Spins until done() or kSpin has passed; returns done().
+template <class F>
+bool spin_until(F&& done) {
+  const auto until = std::chrono::steady_clock::now() + kSpin;
+  for (int i = 0;; ++i) {
+    if (done()) return true;
+    cpu_relax();
+    if ((i & 63) == 63 && std::chrono::steady_clock::now() > until) return done();
+  }
+}
+
 class Pool {
  public:
-  explicit Pool(int helpers) {
+  explicit Pool(int helpers) : helpers_(helpers) {
     for (int i = 0; i < helpers; ++i) threads_.emplace_back([this] { loop(); });
   }
   ~Pool() {
@@ -27,18 +52,21 @@ class Pool {
   }
 
   void run(int n, TaskRef fn) {
+    fn_ = &fn;
+    n_ = n;
+    next_.store(0, std::memory_order_relaxed);
+    pending_.store(helpers_, std::memory_order_relaxed);
     {
-      std::lock_guard lock(mu_);
-      fn_ = &fn;
-      n_ = n;
-      next_.store(0);
-      pending_ = static_cast<int>(threads_.size());
-      ++generation_;
+      std::lock_guard lock(mu_);  // a helper about to sleep sees the new generation
+      generation_.fetch_add(1, std::memory_order_release);
     }
     wake_.notify_all();
     work();
-    std::unique_lock lock(mu_);
-    done_.wait(lock, [this] { return pending_ == 0; });
+    auto finished = [this] { return pending_.load(std::memory_order_acquire) == 0; };
+    if (!spin_until(finished)) {
+      std::unique_lock lock(mu_);
+      done_.wait(lock, finished);
+    }
     fn_ = nullptr;
   }
 
@@ -49,29 +77,30 @@ class Pool {
   void loop() {
     uint64_t seen = 0;
     for (;;) {
-      {
+      auto fresh = [&] { return generation_.load(std::memory_order_acquire) != seen; };
+      if (!spin_until(fresh)) {
         std::unique_lock lock(mu_);
-        wake_.wait(lock, [&] { return quit_ || generation_ != seen; });
+        wake_.wait(lock, [&] { return quit_ || fresh(); });
         if (quit_) return;
-        seen = generation_;
       }
+      seen = generation_.load(std::memory_order_acquire);
       work();
-      {
-        std::lock_guard lock(mu_);
-        --pending_;
+      if (pending_.fetch_sub(1, std::memory_order_acq_rel) == 1) {
+        std::lock_guard lock(mu_);  // the caller may be about to sleep on done_
+        done_.notify_one();
       }
-      done_.notify_one();
     }
   }
 
+  const int helpers_;
   std::vector<std::thread> threads_;
   std::mutex mu_;
   std::condition_variable wake_, done_;
   const TaskRef* fn_ = nullptr;
   int n_ = 0;
   std::atomic<int> next_{0};
-  int pending_ = 0;
-  uint64_t generation_ = 0;
+  std::atomic<int> pending_{0};
+  std::atomic<uint64_t> generation_{0};
   bool quit_ = false;
 };
 
