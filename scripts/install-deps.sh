@@ -16,8 +16,10 @@ packages=(
   libtomlplusplus-dev libcli11-dev libspdlog-dev libfmt-dev nlohmann-json3-dev
   # tests and benchmarks
   libgtest-dev libgmock-dev libbenchmark-dev
-  # run report test (headless browser) and the PyTorch baseline of the benchmark
-  chromium python3-torch python3-numpy
+  # run report test (headless browser) and the PyTorch baseline of the benchmark; Debian's torch
+  # calls whatever libblas.so.3 is, and the reference BLAS runs ~3 GFLOP/s: OpenBLAS takes over
+  # that alternative (covar's own products are Eigen's and do not use it)
+  chromium python3-torch python3-numpy libopenblas0-openmp
 )
 
 missing=()
