@@ -6,8 +6,6 @@
 // allocations and page faults per step, and with --workers N the distributed step of a real
 // `covar train` run split into compute / transfer / aggregation / optimizer.
 // Output: a table on stdout and, with --json FILE, the same figures as JSON.
-#include <fcntl.h>
-#include <spawn.h>
 #include <sys/resource.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -26,13 +24,13 @@
 #include "core/error.h"
 #include "core/parallel.h"
 #include "core/rng.h"
+#include "core/spawn.h"
 #include "model/flow.h"
 #include "model/gemm.h"
 #include "model/plan.h"
+#include "model/synthetic.h"
 #include "optim/adamw.h"
 #include "trainer/run_config.h"
-
-extern char** environ;
 
 // C++ heap allocations of the whole process (apps/alloc_count.cpp replaces operator new).
 namespace covar {
@@ -93,28 +91,6 @@ Stats gemm_peak(int n, int runs) {
   return stats_of(gf);
 }
 
-// Synthetic inputs of the model's shapes (the speed does not depend on their values).
-struct Inputs {
-  std::vector<std::vector<float>> video, actions, text;
-  std::vector<std::vector<int32_t>> ids;
-  std::vector<std::vector<uint8_t>> mask;
-  std::vector<FlowSample> samples;
-  Inputs(const ModelConfig& m, int B) {
-    for (int b = 0; b < B; ++b) {
-      const CounterRng r(b, RngStream::kTest, 0, 0, 0);
-      video.emplace_back(size_t(m.video_tokens()) * m.patch_dim());
-      for (size_t i = 0; i < video[b].size(); ++i) video[b][i] = float(2 * r.uniform(i) - 1);
-      actions.emplace_back(size_t(m.action_steps) * m.action_dim, 0.1f);
-      ids.emplace_back(m.text.tokens, 2);
-      mask.emplace_back(m.text.tokens, 1);
-      text.emplace_back(m.text.encoder == "precomputed" ? size_t(m.text.tokens) * m.text.input_width : 0, 0.f);
-    }
-    for (int b = 0; b < B; ++b)
-      samples.push_back({video[b].data(), m.with_action ? actions[b].data() : nullptr, ids[b].data(),
-                         mask[b].data(), text[b].empty() ? nullptr : text[b].data(), uint64_t(b)});
-  }
-};
-
 struct TrainResult {
   Stats step_s;
   double allocs_per_step = 0, faults_per_step = 0;
@@ -123,7 +99,7 @@ struct TrainResult {
 TrainResult bench_train(const RunConfig& rc, int B, int steps, int warmup) {
   CovarModel<float> model(rc.model);
   model.init_parameters(1);
-  Inputs in(rc.model, B);
+  SyntheticBatch in(rc.model, B);
   OptimConfig oc;
   oc.lr = 1e-4;
   AdamW opt(oc, model.arena());
@@ -153,12 +129,10 @@ TrainResult bench_train(const RunConfig& rc, int B, int steps, int warmup) {
 Stats bench_sample(const RunConfig& rc, int steps, int runs) {
   CovarModel<float> model(rc.model);
   model.init_parameters(1);
-  Inputs in(rc.model, 1);
+  const SyntheticBatch in(rc.model, 1);
   SampleConfig sc = rc.sample;
   sc.steps = steps;
-  const SampleRequest req{in.video[0].data(), rc.model.with_action ? in.actions[0].data() : nullptr,
-                          in.ids[0].data(), in.mask[0].data(),
-                          in.text[0].empty() ? nullptr : in.text[0].data(), 1};
+  const SampleRequest req = in.request(1);
   (void)flow_sample(model, rc.flow, sc, {req});  // warm-up
   std::vector<double> t;
   for (int i = 0; i < runs; ++i) {
@@ -187,18 +161,9 @@ DistResult bench_distributed(const std::string& config, const std::vector<std::s
                                    "--workers", std::to_string(workers), "--threads",
                                    std::to_string(threads), "--run-dir", run.string()};
   for (const auto& o : overrides) args.push_back(o);
-  std::vector<char*> argv;
-  for (auto& s : args) argv.push_back(s.data());
-  argv.push_back(nullptr);
-  posix_spawn_file_actions_t fa;
-  posix_spawn_file_actions_init(&fa);
-  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
-  posix_spawn_file_actions_addopen(&fa, STDIN_FILENO, "/dev/null", O_RDONLY, 0);
-  pid_t pid = -1;
-  const int err = posix_spawn(&pid, argv[0], &fa, nullptr, argv.data(), environ);
-  posix_spawn_file_actions_destroy(&fa);
-  if (err != 0) fail("covar bench: cannot start {}: {}", argv[0], std::strerror(err));
+  std::string err;
+  const pid_t pid = spawn_logged(args, log, false, &err);
+  if (pid < 0) fail("covar bench: cannot start {}: {}", args[0], err);
   int status = 0;
   while (::waitpid(pid, &status, 0) < 0 && errno == EINTR) {
   }

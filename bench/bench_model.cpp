@@ -9,6 +9,7 @@
 #include "core/rng.h"
 #include "model/flow.h"
 #include "model/plan.h"
+#include "model/synthetic.h"
 #include "trainer/run_config.h"
 
 #ifndef COVAR_SOURCE_DIR
@@ -30,26 +31,6 @@ const ModelConfig& bench_config() {
   return cfg;
 }
 
-struct Inputs {
-  std::vector<std::vector<float>> video, actions;
-  std::vector<std::vector<int32_t>> ids;
-  std::vector<std::vector<uint8_t>> mask;
-  std::vector<FlowSample> samples;
-  Inputs(const ModelConfig& m, int B) {
-    for (int b = 0; b < B; ++b) {
-      const CounterRng r(b, RngStream::kTest, 0, 0, 0);
-      video.emplace_back(size_t(m.video_tokens()) * m.patch_dim());
-      for (size_t i = 0; i < video[b].size(); ++i) video[b][i] = float(2 * r.uniform(i) - 1);
-      actions.emplace_back(size_t(m.action_steps) * m.action_dim, 0.1f);
-      ids.emplace_back(m.text.tokens, 2);
-      mask.emplace_back(m.text.tokens, 1);
-    }
-    for (int b = 0; b < B; ++b)
-      samples.push_back({video[b].data(), actions[b].data(), ids[b].data(), mask[b].data(), nullptr,
-                         uint64_t(b)});
-  }
-};
-
 void BM_TrainStep(benchmark::State& state) {
   tune_allocator();
   set_num_threads(int(state.range(0)));
@@ -57,7 +38,7 @@ void BM_TrainStep(benchmark::State& state) {
   const int B = 8;
   CovarModel<float> model(m);
   model.init_parameters(1);
-  Inputs in(m, B);
+  SyntheticBatch in(m, B);
   FlowConfig flow;
   uint64_t step = 0;
   for (int warm = 0; warm < 2; ++warm) {  // first touch of every activation buffer
@@ -83,11 +64,11 @@ void BM_Sample30(benchmark::State& state) {
   const ModelConfig& m = bench_config();
   CovarModel<float> model(m);
   model.init_parameters(1);
-  Inputs in(m, 1);
+  const SyntheticBatch in(m, 1);
   FlowConfig flow;
   SampleConfig sc;
   sc.steps = 30;
-  const SampleRequest req{in.video[0].data(), in.actions[0].data(), in.ids[0].data(), in.mask[0].data(), nullptr, 1};
+  const SampleRequest req = in.request(1);
   benchmark::DoNotOptimize(flow_sample(model, flow, sc, {req}));  // warm-up
   for (auto _ : state) benchmark::DoNotOptimize(flow_sample(model, flow, sc, {req}));
   set_num_threads(1);

@@ -30,6 +30,7 @@
 
 #include "core/config_file.h"
 #include "core/error.h"
+#include "core/spawn.h"
 #include "trainer/run_config.h"
 
 extern char** environ;
@@ -183,19 +184,9 @@ std::string last_line(const fs::path& log) {
 std::atomic<int> g_launched{0};
 
 Launch run_child(const std::vector<std::string>& args, const fs::path& log, const fs::path& pid_file) {
-  std::vector<char*> argv;
-  std::vector<std::string> a = args;
-  for (auto& s : a) argv.push_back(s.data());
-  argv.push_back(nullptr);
-  posix_spawn_file_actions_t fa;
-  posix_spawn_file_actions_init(&fa);
-  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, log.c_str(), O_WRONLY | O_CREAT | O_APPEND, 0644);
-  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
-  posix_spawn_file_actions_addopen(&fa, STDIN_FILENO, "/dev/null", O_RDONLY, 0);
-  pid_t pid = -1;
-  const int err = posix_spawn(&pid, a[0].c_str(), &fa, nullptr, argv.data(), environ);
-  posix_spawn_file_actions_destroy(&fa);
-  if (err != 0) return {-1, fmt::format("cannot start {}: {}", a[0], std::strerror(err))};
+  std::string err;
+  const pid_t pid = spawn_logged(args, log, true, &err);
+  if (pid < 0) return {-1, fmt::format("cannot start {}: {}", args[0], err)};
   track_child(pid, true);
   { std::ofstream(pid_file) << pid << "\n"; }
   if (g_interrupted.load()) ::kill(pid, SIGTERM);

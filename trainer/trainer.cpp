@@ -26,6 +26,7 @@
 #include "core/error.h"
 #include "core/log.h"
 #include "core/parallel.h"
+#include "core/spawn.h"
 #include "data/generate.h"
 #include "trainer/evaluate.h"
 #include "trainer/run_config.h"
@@ -115,25 +116,13 @@ class LocalWorkers {
  private:
   static constexpr int kRestartBudget = 8;
   pid_t spawn(int i) {
-    {
-      const std::string exe = exe_;
-      const std::string out = (dir_.logs() / fmt::format("worker-{}.out", i)).string();
-      std::vector<std::string> args = {exe, "worker", "--join", dir_.root.string(), "--threads",
-                                       std::to_string(threads_), "--worker-id", std::to_string(i)};
-      std::vector<char*> argv;
-      for (auto& a : args) argv.push_back(a.data());
-      argv.push_back(nullptr);
-      posix_spawn_file_actions_t fa;
-      posix_spawn_file_actions_init(&fa);
-      posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, out.c_str(), O_WRONLY | O_CREAT | O_APPEND, 0644);
-      posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
-      posix_spawn_file_actions_addopen(&fa, STDIN_FILENO, "/dev/null", O_RDONLY, 0);
-      pid_t pid = 0;
-      const int rc = posix_spawn(&pid, exe.c_str(), &fa, nullptr, argv.data(), environ);
-      posix_spawn_file_actions_destroy(&fa);
-      if (rc != 0) fail("cannot start worker {} ({}): {}", i, exe, std::strerror(rc));
-      return pid;
-    }
+    const std::string out = (dir_.logs() / fmt::format("worker-{}.out", i)).string();
+    const std::vector<std::string> args = {exe_, "worker", "--join", dir_.root.string(), "--threads",
+                                           std::to_string(threads_), "--worker-id", std::to_string(i)};
+    std::string err;
+    const pid_t pid = spawn_logged(args, out, true, &err);
+    if (pid < 0) fail("cannot start worker {} ({}): {}", i, exe_, err);
+    return pid;
   }
 
  public:

@@ -1,94 +1,45 @@
 // covar bench (issue 9): the figures it prints are the figures it measured, consistent with each
 // other and with `covar plan`'s FLOP count; --workers adds a real distributed run's split;
 // bad input is one clear line and a non-zero exit. Speed itself is not asserted here.
-#include <fcntl.h>
-#include <spawn.h>
-#include <sys/prctl.h>
-#include <sys/wait.h>
-#include <unistd.h>
-
 #include <filesystem>
-#include <fstream>
 #include <nlohmann/json.hpp>
-#include <sstream>
 #include <string>
 #include <vector>
 
 #include <gtest/gtest.h>
 
 #include "model/plan.h"
+#include "testing/process.h"
 #include "trainer/run_config.h"
-
-extern char** environ;
 
 namespace {
 
 namespace fs = std::filesystem;
 using nlohmann::json;
+using covar::testing::read_file;
 
 const std::string kCovar = COVAR_BINARY;
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
-std::string read(const fs::path& p) {
-  std::ifstream f(p);
-  std::stringstream s;
-  s << f.rdbuf();
-  return s.str();
-}
+std::string read(const fs::path& p) { return read_file(p); }
 
 // Runs covar with args (stdout and stderr to out) and waits for it by PID.
 int covar(const std::vector<std::string>& args, const fs::path& out) {
-  std::vector<std::string> a = {kCovar};
-  a.insert(a.end(), args.begin(), args.end());
-  std::vector<char*> argv;
-  for (auto& s : a) argv.push_back(s.data());
-  argv.push_back(nullptr);
-  posix_spawn_file_actions_t fa;
-  posix_spawn_file_actions_init(&fa);
-  posix_spawn_file_actions_addopen(&fa, STDOUT_FILENO, out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
-  pid_t pid = -1;
-  const int rc = posix_spawn(&pid, kCovar.c_str(), &fa, nullptr, argv.data(), environ);
-  posix_spawn_file_actions_destroy(&fa);
-  if (rc != 0) return -1;
-  int status = 0;
-  while (::waitpid(pid, &status, 0) < 0 && errno == EINTR) {
-  }
-  return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
-}
-
-// Processes whose parent is this test (orphaned grandchildren are reparented here).
-int live_children() {
-  int n = 0;
-  for (const auto& e : fs::directory_iterator("/proc")) {
-    const std::string name = e.path().filename();
-    if (name.find_first_not_of("0123456789") != std::string::npos) continue;
-    const std::string stat = read(e.path() / "stat");
-    const size_t rp = stat.rfind(')');
-    if (rp == std::string::npos) continue;
-    std::istringstream rest(stat.substr(rp + 2));
-    char state;
-    int ppid;
-    rest >> state >> ppid;
-    if (ppid == ::getpid()) ++n;
-  }
-  return n;
+  const pid_t pid = covar::testing::spawn_process(kCovar, args, out);
+  return pid < 0 ? -1 : covar::testing::wait_process(pid, 300, "covar bench");
 }
 
 class Bench : public ::testing::Test {
  protected:
   void SetUp() override {
-    ::prctl(PR_SET_CHILD_SUBREAPER, 1);
+    covar::testing::become_subreaper();  // the bench's `covar train` workers would come here
     dir_ = fs::temp_directory_path() / ("covar-test-bench-" + std::to_string(::getpid()) + "-" +
                                         ::testing::UnitTest::GetInstance()->current_test_info()->name());
     fs::remove_all(dir_);
     fs::create_directories(dir_);
   }
   void TearDown() override {
-    // Reap anything left (a failing test must not leave zombies either), then require none.
-    while (::waitpid(-1, nullptr, WNOHANG) > 0) {
-    }
-    EXPECT_EQ(live_children(), 0);
+    covar::testing::reap_children();  // expects none left
     fs::remove_all(dir_);
   }
   fs::path dir_;
