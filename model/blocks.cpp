@@ -39,7 +39,8 @@ void TimestepEmbedder<T>::init(ParamArena<T>& a, const std::string& name, int di
 template <class T>
 void TimestepEmbedder<T>::forward(const T* t, T* y, int64_t n) {
   freq.resize(n * freq_dim);
-  Buf<T> scaled(t, t + n);
+  thread_local Buf<T> scaled;  // per-thread scratch: no allocation per step
+  scaled.assign(t, t + n);
   for (auto& v : scaled) v *= T(1000);
   timestep_embedding_forward(scaled.data(), freq.data(), n, freq_dim);
   pre.resize(n * fc1.out);
@@ -51,7 +52,8 @@ void TimestepEmbedder<T>::forward(const T* t, T* y, int64_t n) {
 
 template <class T>
 void TimestepEmbedder<T>::backward(const T* dy, int64_t n) {
-  Buf<T> dact(n * fc1.out, T(0)), dpre(n * fc1.out, T(0));
+  thread_local Buf<T> dact, dpre;  // per-thread scratch (calls do not nest)
+  dact.assign(n * fc1.out, T(0)), dpre.assign(n * fc1.out, T(0));
   fc2.backward(act.data(), dy, dact.data(), n);
   silu_backward(pre.data(), dact.data(), dpre.data(), n * fc1.out);
   fc1.backward(freq.data(), dpre.data(), nullptr, n);

@@ -70,7 +70,8 @@ template <class T>
 void Conv1d<T>::backward(const T* x, const T* dy, T* dx, int B, int tin, Buf<T>& cols) const {
   const int tout = out_len(tin);
   const int64_t ck = int64_t(cin) * kernel;
-  Buf<T> dcols(dx ? ck * tout : 0);
+  thread_local Buf<T> dcols;  // per-thread scratch (calls do not nest)
+  dcols.resize(dx ? ck * tout : 0);
   cols.resize(ck * tout);
   const T* w = arena->param(weight);
   T* dw = arena->grad(weight);

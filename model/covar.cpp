@@ -615,7 +615,7 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
     if (c.coupling == "none") {
       // The action stream alone sees the initial image as extra context tokens.
       const int Ct = c.text.width;
-      Buf<T> first(int64_t(B) * S * P);
+      Buf<T>& first = m.sized(Impl::kImgFirst, int64_t(B) * S * P);
       for (int b = 0; b < B; ++b)
         std::copy_n(m.tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P,
                     first.data() + int64_t(b) * S * P);

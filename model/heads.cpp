@@ -30,7 +30,9 @@ void Conv1dBlock<T>::forward(const T* x_in, int B, int len) {
 template <class T>
 void Conv1dBlock<T>::backward(const T* dy, T* dx, int B, int len) {
   const int64_t n = int64_t(B) * conv.cout * len;
-  Buf<T> dg(n, T(0)), dc(n, T(0));
+  // Scratch kept per thread across calls (calls do not nest): no allocation per step.
+  thread_local Buf<T> dg, dc;
+  dg.assign(n, T(0)), dc.assign(n, T(0));
   mish_backward(g.data(), dy, dg.data(), n);
   norm.backward(c.data(), mean.data(), rstd.data(), dg.data(), dc.data(), B, len);
   conv.backward(x.data(), dc.data(), dx, B, len, cols);
@@ -86,7 +88,8 @@ void ResBlock1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
   if (residual) residual->backward(x.data(), dy, dx, B, len, cols);
   else
     for (int64_t i = 0; i < n; ++i) dx[i] += dy[i];
-  Buf<T> dh(n, T(0)), dy1(n, T(0)), dfilm(int64_t(B) * 2 * cout, T(0));
+  thread_local Buf<T> dh, dy1, dfilm, dact;  // per-thread scratch (calls do not nest)
+  dh.assign(n, T(0)), dy1.assign(n, T(0)), dfilm.assign(int64_t(B) * 2 * cout, T(0));
   block2.backward(dy, dh.data(), B, len);
   for (int b = 0; b < B; ++b)
     for (int c = 0; c < cout; ++c) {
@@ -102,7 +105,7 @@ void ResBlock1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
       dfilm[int64_t(b) * 2 * cout + cout + c] += db;
     }
   block1.backward(dy1.data(), dx, B, len);
-  Buf<T> dact(int64_t(B) * cond.in, T(0));
+  dact.assign(int64_t(B) * cond.in, T(0));
   cond.backward(cond_act.data(), dfilm.data(), dact.data(), B);
   mish_backward(cond_x.data(), dact.data(), dcond, int64_t(B) * cond.in);
 }
@@ -198,24 +201,27 @@ void UNet1d<T>::forward(const T* x, const T* cond, int B, int len) {
 template <class T>
 void UNet1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
   const int levels = int(cfg.dims.size());
-  std::vector<int> lens(levels);
+  thread_local std::vector<int> lens;  // per-thread scratch, as every buffer below
+  lens.assign(levels, 0);
   lens[0] = len;
   for (int i = 1; i < levels; ++i) lens[i] = downsample[i - 1].out_len(lens[i - 1]);
-  Buf<T> g(int64_t(B) * cfg.dims[0] * len, T(0));
+  thread_local Buf<T> g, gin, d1, d0, dcat, dm, dlevel, dprev;
+  thread_local std::vector<Buf<T>> dskip;
+  g.assign(int64_t(B) * cfg.dims[0] * len, T(0));
   final_conv.backward(final_block.y.data(), dy, g.data(), B, len, cols);
-  Buf<T> gin(int64_t(B) * cfg.dims[0] * len, T(0));
+  gin.assign(int64_t(B) * cfg.dims[0] * len, T(0));
   final_block.backward(g.data(), gin.data(), B, len);
-  std::vector<Buf<T>> dskip(levels);
+  dskip.resize(levels);
   for (int i = 0; i < levels; ++i) dskip[i].assign(int64_t(B) * cfg.dims[i] * lens[i], T(0));
   // up path, reversed
   for (int j = levels - 2; j >= 0; --j) {
     const int dim_out = cfg.dims[levels - 1 - j], dim_in = cfg.dims[levels - 2 - j];
     const int L = lens[levels - 1 - j];
-    Buf<T> d1(int64_t(B) * dim_in * L, T(0));
+    d1.assign(int64_t(B) * dim_in * L, T(0));
     upsample[j].backward(up[2 * j + 1].y.data(), gin.data(), d1.data(), B, L, cols);
-    Buf<T> d0(int64_t(B) * dim_in * L, T(0));
+    d0.assign(int64_t(B) * dim_in * L, T(0));
     up[2 * j + 1].backward(d1.data(), d0.data(), dcond, B, L);
-    Buf<T> dcat(int64_t(B) * 2 * dim_out * L, T(0));
+    dcat.assign(int64_t(B) * 2 * dim_out * L, T(0));
     up[2 * j].backward(d0.data(), dcat.data(), dcond, B, L);
     gin.assign(int64_t(B) * dim_out * L, T(0));
     Buf<T>& ds = dskip[levels - 1 - j];
@@ -229,24 +235,27 @@ void UNet1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
   // mid
   {
     const int L = lens[levels - 1], d = cfg.dims[levels - 1];
-    Buf<T> d0(int64_t(B) * d * L, T(0)), dm(int64_t(B) * d * L, T(0));
+    d0.assign(int64_t(B) * d * L, T(0)), dm.assign(int64_t(B) * d * L, T(0));
     mid[1].backward(gin.data(), d0.data(), dcond, B, L);
     mid[0].backward(d0.data(), dm.data(), dcond, B, L);
-    gin = std::move(dm);
+    std::swap(gin, dm);  // (swap, not move: both keep their capacity)
   }
   // down path, reversed
   for (int i = levels - 1; i >= 0; --i) {
     const int L = lens[i], d = cfg.dims[i];
-    Buf<T> dlevel(int64_t(B) * d * L, T(0));
+    dlevel.assign(int64_t(B) * d * L, T(0));
     if (i + 1 < levels) downsample[i].backward(skip[i].data(), gin.data(), dlevel.data(), B, L, cols);
-    else dlevel = gin;
+    else {
+      COVAR_ASSERT(gin.size() == dlevel.size(), "UNet backward: level sizes disagree");
+      std::copy(gin.begin(), gin.end(), dlevel.begin());
+    }
     for (size_t k = 0; k < dlevel.size(); ++k) dlevel[k] += dskip[i][k];
-    Buf<T> d0(int64_t(B) * d * L, T(0));
+    d0.assign(int64_t(B) * d * L, T(0));
     down[2 * i + 1].backward(dlevel.data(), d0.data(), dcond, B, L);
     const int cprev = i == 0 ? cin : cfg.dims[i - 1];
-    Buf<T> dprev(int64_t(B) * cprev * L, T(0));
+    dprev.assign(int64_t(B) * cprev * L, T(0));
     down[2 * i].backward(d0.data(), dprev.data(), dcond, B, L);
-    gin = std::move(dprev);
+    std::swap(gin, dprev);
   }
   if (dx)
     for (size_t k = 0; k < gin.size(); ++k) dx[k] += gin[k];
@@ -271,7 +280,8 @@ template <class T>
 void ResNetHead<T>::forward(const T* x, T* y, int64_t rows) {
   const int C = out.in;
   h.assign(x, x + rows * C);
-  Buf<T> d(rows * C);
+  thread_local Buf<T> d;  // per-thread scratch: no allocation per step
+  d.resize(rows * C);
   for (auto& b : blocks) {
     b.x = h;
     b.mean.resize(rows);
@@ -291,11 +301,12 @@ void ResNetHead<T>::forward(const T* x, T* y, int64_t rows) {
 template <class T>
 void ResNetHead<T>::backward(const T* dy, T* dx, int64_t rows) {
   const int C = out.in;
-  Buf<T> g(rows * C, T(0));
+  thread_local Buf<T> g, dact, dpre, dn;  // per-thread scratch (calls do not nest)
+  g.assign(rows * C, T(0));
   out.backward(h.data(), dy, g.data(), rows);
   for (int i = int(blocks.size()) - 1; i >= 0; --i) {
     auto& b = blocks[i];
-    Buf<T> dact(rows * C, T(0)), dpre(rows * C, T(0)), dn(rows * C, T(0));
+    dact.assign(rows * C, T(0)), dpre.assign(rows * C, T(0)), dn.assign(rows * C, T(0));
     b.fc2.backward(b.act.data(), g.data(), dact.data(), rows);
     silu_backward(b.pre.data(), dact.data(), dpre.data(), rows * C);
     b.fc1.backward(b.n.data(), dpre.data(), dn.data(), rows);

@@ -85,7 +85,8 @@ void TextEncoder<T>::forward(const int32_t* ids_in, const uint8_t* mask_in, cons
     for (int64_t r = 0; r < rows; ++r)
       for (int c = 0; c < C; ++c) x[r * C + c] += p[(r % Lt) * C + c];
     const auto groups = TokenGroups::contiguous(B, Lt);
-    Buf<T> tmp(rows * C);
+    thread_local Buf<T> tmp;  // per-thread scratch: no allocation per step
+    tmp.resize(rows * C);
     for (auto& L : layers) {
       L.x1 = x;
       L.m1.resize(rows), L.r1.resize(rows), L.n1.resize(rows * C);
@@ -121,7 +122,8 @@ template <class T>
 void TextEncoder<T>::backward(const T* dout, int B) {
   const int Lt = cfg.tokens, C = cfg.width;
   const int64_t rows = int64_t(B) * Lt;
-  Buf<T> g(dout, dout + rows * C);
+  thread_local Buf<T> g, dx, dn;  // per-thread scratch (calls do not nest)
+  g.assign(dout, dout + rows * C);
   T* dnull = arena->grad(null_embedding);
   for (int b = 0; b < B; ++b)
     if (dropped[b]) {
@@ -134,12 +136,12 @@ void TextEncoder<T>::backward(const T* dout, int B) {
     if (cfg.input_width > 0) y_proj.backward(pre_in.data(), g.data(), nullptr, rows);
     return;
   }
-  Buf<T> dx(rows * C, T(0));
+  dx.assign(rows * C, T(0));
   norm_final.backward(x.data(), mean.data(), rstd.data(), g.data(), dx.data(), rows);
   const auto groups = TokenGroups::contiguous(B, Lt);
   for (int i = int(layers.size()) - 1; i >= 0; --i) {
     auto& L = layers[i];
-    Buf<T> dn(rows * C, T(0));
+    dn.assign(rows * C, T(0));
     L.mlp.backward(L.n2.data(), dx.data(), dn.data(), rows);
     L.norm2.backward(L.x2.data(), L.m2.data(), L.r2.data(), dn.data(), dx.data(), rows);
     std::fill(dn.begin(), dn.end(), T(0));

@@ -109,7 +109,8 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
                grads.size(), m_.size());
   StepReport r;
   r.lr = lr;
-  std::vector<bool> train(entries_.size());
+  std::vector<bool>& train = train_;  // kept: no allocation per step
+  train.assign(entries_.size(), false);
   for (size_t i = 0; i < entries_.size(); ++i) train[i] = trainable(i, step);
 
   // A sum of float squares in double cannot overflow, so it is non-finite iff a grad is.

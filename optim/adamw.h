@@ -101,6 +101,7 @@ class AdamW {
   OptimConfig config_;
   std::vector<TensorEntry> entries_;
   std::vector<int> group_;    // per tensor
+  std::vector<bool> train_;   // per tensor: trains at the current step (step()'s scratch)
   std::vector<float> m_, v_;  // same layout as params
   std::vector<int64_t> tensor_steps_;
   int64_t skipped_ = 0;
