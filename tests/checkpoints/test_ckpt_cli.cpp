@@ -24,7 +24,7 @@ TEST(CkptInspect, PrintsStateTensorsAndWeightsHash) {
   CheckpointManager(d / "run/checkpoints").save(a, nullptr, nullptr, st);
   const std::string hash = "weights_hash: " + hex64(weights_hash(a)) + "\n";
 
-  for (const std::string path :
+  for (const std::string& path :
        {(d / "run/checkpoints/step-00001000").string(), (d / "run").string(),
         (d / "run/checkpoints/step-00001000/model.safetensors").string()}) {
     SCOPED_TRACE(path);

@@ -19,10 +19,10 @@ std::vector<uint8_t> raw(std::string header, const std::string& data, bool pad =
                          uint64_t force_len = 0) {
   if (pad) header.append((8 - header.size() % 8) % 8, ' ');
   const uint64_t n = force_len ? force_len : header.size();
-  std::vector<uint8_t> out(8);
+  std::vector<uint8_t> out(8 + header.size() + data.size());
   for (int i = 0; i < 8; ++i) out[i] = static_cast<uint8_t>(n >> (8 * i));
-  out.insert(out.end(), header.begin(), header.end());
-  out.insert(out.end(), data.begin(), data.end());
+  std::copy(header.begin(), header.end(), out.begin() + 8);
+  std::copy(data.begin(), data.end(), out.begin() + 8 + std::ptrdiff_t(header.size()));
   return out;
 }
 

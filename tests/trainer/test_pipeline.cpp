@@ -199,7 +199,7 @@ TEST_F(Pipeline, WeightsBitwiseEqualForZeroOneTwoThreeWorkers) {
   const fs::path dir = temp_dir("invariance");
   std::set<std::pair<std::string, std::string>> hashes;
   for (int w : {0, 1, 2, 3}) {
-    const fs::path run_dir = dir / ("w" + std::to_string(w));
+    const fs::path run_dir = dir / (std::string("w") + char('0' + w));
     ASSERT_EQ(run({"train", kTiny, "--workers", std::to_string(w), "--run-dir", run_dir.string(), "--no-eval"},
                   dir / "out.txt"), 0) << read(dir / "out.txt");
     const auto h = final_hashes(run_dir);
