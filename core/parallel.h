@@ -4,6 +4,7 @@
 // computed the same way whoever runs it: results are bitwise independent of threads.
 #pragma once
 
+#include <cstdint>
 #include <type_traits>
 #include <utility>
 
@@ -27,6 +28,21 @@ class TaskRef {
 };
 
 void parallel_for(int n, TaskRef fn);
+
+// body(i0, i1) over [0, n) cut into pieces of `chunk` (the last shorter): the pieces depend on
+// n and chunk only. One piece runs inline.
+template <class F>
+void parallel_for_chunks(int64_t n, int64_t chunk, F&& body) {
+  const int64_t pieces = (n + chunk - 1) / chunk;
+  if (pieces <= 1) {
+    if (n > 0) body(int64_t(0), n);
+    return;
+  }
+  parallel_for(static_cast<int>(pieces), [&](int p) {
+    const int64_t i0 = p * chunk;
+    body(i0, i0 + chunk < n ? i0 + chunk : n);
+  });
+}
 
 }  // namespace covar
 

@@ -81,9 +81,7 @@ void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t
         product(ta, tb, m0, m, n0, n, kn, a, lda, b, ldb, partial + kc * M * N, N, false);
       });
     });
-    const int64_t row_chunks = (M + 31) / 32;
-    parallel_for(static_cast<int>(row_chunks), [&](int rc) {
-      const int64_t r0 = rc * 32, r1 = std::min(M, r0 + 32);
+    parallel_for_chunks(M, 32, [&](int64_t r0, int64_t r1) {
       for (int64_t r = r0; r < r1; ++r) {
         T* c = C + r * ldc;
         const T* p0 = partial + r * N;

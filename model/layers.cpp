@@ -16,11 +16,7 @@ namespace {
 constexpr int64_t kRowChunk = 64;
 template <class F>
 void for_row_chunks(int64_t rows, F&& body) {
-  const int64_t chunks = (rows + kRowChunk - 1) / kRowChunk;
-  parallel_for(static_cast<int>(chunks), [&](int c) {
-    const int64_t r0 = c * kRowChunk;
-    body(r0, std::min(rows, r0 + kRowChunk));
-  });
+  parallel_for_chunks(rows, kRowChunk, body);
 }
 
 // Sums over rows (parameter gradients), deterministic and parallel: rows are cut into fixed
@@ -34,10 +30,7 @@ const T* chunked_row_sum(int64_t rows, int64_t width, F&& body) {
   thread_local Buf<T> scratch;  // (chunks + 1, width): partials, then the totals
   scratch.assign(size_t((chunks + 1) * width), T(0));
   T* const part = scratch.data();  // tasks on other threads must use this, not `scratch`
-  parallel_for(static_cast<int>(chunks), [&](int c) {
-    const int64_t r0 = c * kSumRows;
-    body(r0, std::min(rows, r0 + kSumRows), part + c * width);
-  });
+  parallel_for_chunks(rows, kSumRows, [&](int64_t r0, int64_t r1) { body(r0, r1, part + r0 / kSumRows * width); });
   T* total = part + chunks * width;
   for (int64_t c = 0; c < chunks; ++c)
     for (int64_t i = 0; i < width; ++i) total[i] += part[c * width + i];
@@ -61,15 +54,7 @@ namespace {
 constexpr int64_t kElemChunk = 16384;
 template <class F>
 void for_elem_chunks(int64_t n, F&& body) {
-  const int64_t chunks = (n + kElemChunk - 1) / kElemChunk;
-  if (chunks <= 1) {
-    body(0, n);
-    return;
-  }
-  parallel_for(static_cast<int>(chunks), [&](int c) {
-    const int64_t i0 = c * kElemChunk;
-    body(i0, std::min(n, i0 + kElemChunk));
-  });
+  parallel_for_chunks(n, kElemChunk, body);
 }
 // y = f(x) (forward) or dx += g(x, dy) (backward), float through packets.
 template <class F>
