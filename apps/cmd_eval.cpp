@@ -1,4 +1,5 @@
-// covar eval RUN_DIR|CHECKPOINT [--episodes N]
+// covar eval RUN_DIR|CHECKPOINT [--episodes N] [--replan-every K] [--phrasings SET]
+// covar eval --oracle RUN_DIR|CONFIG [--episodes N] [--replan-every K]
 // covar sample RUN_DIR|CHECKPOINT --instruction TEXT [--episode K] [--seed S] [--out DIR]
 //              [--control-rate HZ]
 #include <fmt/format.h>
@@ -7,13 +8,45 @@
 #include <filesystem>
 #include <fstream>
 
+#include <unistd.h>
+
 #include "apps/commands.h"
 #include "core/error.h"
+#include "data/generate.h"
 #include "data/rollout.h"
 #include "trainer/evaluate.h"
 
 namespace covar::cli {
 namespace fs = std::filesystem;
+
+namespace {
+
+// The dataset a config trains on, for its action statistics: data.path, or the simulator demos
+// the config would generate, made in a temporary directory that is removed afterwards.
+data::Dataset dataset_of_config(const RunConfig& rc) {
+  data::DatasetOptions o;
+  o.load_images = false;
+  if (!rc.data.path.empty()) return data::open_dataset(rc.data.path, o);
+  const fs::path tmp = fs::temp_directory_path() / fmt::format("covar-oracle-{}", ::getpid());
+  struct Cleanup {
+    fs::path p;
+    ~Cleanup() {
+      std::error_code ec;
+      fs::remove_all(p, ec);
+    }
+  } cleanup{tmp};
+  data::GenerateOptions g;
+  g.out = (tmp / "data").string();
+  g.episodes = rc.data.episodes;
+  g.seed = rc.data.seed;
+  g.tasks = rc.data.tasks;
+  g.height = g.width = rc.data.resolution;
+  fs::create_directories(tmp);
+  data::generate_dataset(g);
+  return data::open_dataset(g.out, o);
+}
+
+}  // namespace
 
 void add_eval_command(CLI::App& app) {
   auto* cmd = app.add_subcommand("eval", "Evaluate a run or checkpoint (video metrics, action error, success)");
@@ -21,18 +54,47 @@ void add_eval_command(CLI::App& app) {
     std::string path;
     int episodes = -1;
     int clips = 4;
+    int replan_every = -1;
+    std::string phrasings;
+    bool oracle = false;
   };
   auto o = std::make_shared<Opts>();
-  cmd->add_option("run", o->path, "Run directory or checkpoint directory")->required();
+  cmd->add_option("run", o->path, "Run directory or checkpoint directory (with --oracle: or a config file)")->required();
   cmd->add_option("--episodes", o->episodes, "Fresh simulator scenes per task (default: the run's train.eval_episodes)");
   cmd->add_option("--clips", o->clips, "Validation clips for video and action metrics")->capture_default_str();
+  cmd->add_option("--replan-every", o->replan_every, "Closed loop: control frames per plan, 0 = open loop (default: eval.replan_every)");
+  cmd->add_option("--phrasings", o->phrasings, "both | train | held_out (default: eval.phrasings)")
+      ->check(CLI::IsMember({"both", "train", "held_out"}));
+  cmd->add_flag("--oracle", o->oracle,
+                "Score the scripted expert's actions through the same action path (the ceiling a model can reach)");
   cmd->callback([o] {
+    auto settings = [&](const RunConfig& rc) {
+      EvalSettings es;
+      es.clips = o->clips;
+      es.episodes_per_task = o->episodes >= 0 ? o->episodes : rc.train.eval_episodes;
+      es.seed = rc.seed;
+      es.eval = rc.eval;
+      if (o->replan_every >= 0) es.eval.replan_every = o->replan_every;
+      if (!o->phrasings.empty()) es.eval.phrasings = o->phrasings;
+      return es;
+    };
+    if (o->oracle) {
+      const bool is_config = fs::is_regular_file(o->path);
+      if (is_config) {
+        const RunConfig rc = load_run_config(o->path);
+        const data::Dataset ds = dataset_of_config(rc);
+        const data::ActionNormalizer norm(ds.stats, rc.job.clip.normalize);
+        std::fputs(evaluate_oracle(rc, norm, ds.sim_joints, settings(rc)).markdown().c_str(), stdout);
+      } else {
+        OpenedRun run = open_run(o->path);
+        const EvalResult r = evaluate_oracle(run.config, run.runner->train_sampler().normalizer(),
+                                             run.dataset->sim_joints, settings(run.config));
+        std::fputs(r.markdown().c_str(), stdout);
+      }
+      return;
+    }
     OpenedRun run = open_run(o->path);
-    EvalSettings es;
-    es.clips = o->clips;
-    es.episodes_per_task = o->episodes >= 0 ? o->episodes : run.config.train.eval_episodes;
-    es.seed = run.config.seed;
-    EvalResult r = evaluate(*run.runner, *run.cotrain, run.refine.get(), es);
+    EvalResult r = evaluate(*run.runner, *run.cotrain, run.refine.get(), settings(run.config));
     r.step = run.step;
     r.stage = run.stage;
     write_eval(run.dir, r);
@@ -77,8 +139,10 @@ void add_sample_command(CLI::App& app) {
       const data::Sim sim(data::SimConfig{run.dataset->sim_joints});
       const data::SimState init = data::SimState::from_vector(clip.init_state, run.dataset->sim_joints);
       const auto& acts = s.refined.empty() ? s.raw_actions : s.refined_raw;
-      const data::RolloutResult rr = data::rollout(sim, data::find_task(clip.task), init, acts.data(),
-                                                   m.action_steps, run.config.job.clip.action_stride);
+      data::ExecConfig exec;
+      exec.action_stride = run.config.job.clip.action_stride;
+      exec.binary_gripper = run.config.eval.binary_gripper;
+      const data::RolloutResult rr = data::rollout(sim, data::find_task(clip.task), init, acts.data(), m.action_steps, exec);
       std::ofstream f(out / "actions_control.csv");
       f << "time_s";
       for (int l = 0; l < m.action_dim; ++l) f << ",a" << l;

@@ -10,6 +10,7 @@
 #include "core/config.h"
 #include "core/error.h"
 #include "core/rng.h"
+#include "data/rollout.h"
 #include "data/sim.h"
 
 namespace covar::data {
@@ -122,9 +123,9 @@ Clip ClipSampler::sample(uint64_t seed, uint32_t stage, uint64_t step, uint64_t 
   const CounterRng rng(seed, RngStream::kClip, stage, step, index);
   const int e = episodes_[rng.below(0, episodes_.size())];
   const int n = ds_.episodes[e].frames;
-  int t0 = 0;
-  if (cfg_.start == "random" && n > span())
-    t0 = static_cast<int>(rng.below(1, static_cast<uint64_t>(n - span() + 1)));
+  // "random": any frame of the episode (past its end the clip holds the final frame and action),
+  // so a closed-loop policy sees every state a rollout passes through.
+  const int t0 = cfg_.start == "random" ? static_cast<int>(rng.below(1, static_cast<uint64_t>(n))) : 0;
   return clip_at(e, t0);
 }
 
@@ -180,11 +181,8 @@ Clip ClipSampler::clip_at(int e, int t0) const {
   }
   const int l = c.action_dim;
   c.raw_actions.resize(static_cast<size_t>(c.action_steps) * l);  // (T, L)
-  for (int k = 0; k < c.action_steps; ++k) {
-    const int t = std::min(t0 + k * cfg_.action_stride, last);
-    c.action_index.push_back(t);
-    std::copy(ep.action(t), ep.action(t) + l, c.raw_actions.begin() + static_cast<size_t>(k) * l);
-  }
+  for (int k = 0; k < c.action_steps; ++k) c.action_index.push_back(std::min(t0 + k * cfg_.action_stride, last));
+  clip_action_rows(ep.actions.data(), ep.frames, l, t0, c.action_steps, cfg_.action_stride, c.raw_actions.data());
   c.actions.resize(c.raw_actions.size());
   norm_.normalize(c.raw_actions.data(), c.actions.data(), c.action_steps);
   if (!ep.states.empty())

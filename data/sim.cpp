@@ -143,41 +143,41 @@ const std::vector<TaskSpec>& all_tasks() {
                  -1,
                  +1,
                  {"open the drawer", "pull the drawer open", "slide the drawer out"},
-                 {"grab the handle and open the drawer"}});
+                 {"pull open the drawer"}});
     t.push_back({"close_drawer",
                  TaskGroup::kDrawer,
                  -1,
                  -1,
                  {"close the drawer", "push the drawer shut", "slide the drawer in"},
-                 {"shut the drawer"}});
+                 {"push the drawer in"}});
     t.push_back({"slide_door_left",
                  TaskGroup::kCabinet,
                  -1,
                  -1,
                  {"slide the door to the left", "move the cabinet door left",
                   "push the sliding door leftwards"},
-                 {"shift the cabinet door to the left side"}});
+                 {"slide the cabinet door left"}});
     t.push_back({"slide_door_right",
                  TaskGroup::kCabinet,
                  -1,
                  +1,
                  {"slide the door to the right", "move the cabinet door right",
                   "push the sliding door rightwards"},
-                 {"shift the cabinet door to the right side"}});
+                 {"slide the cabinet door right"}});
     t.push_back(
         {"turn_on_light",
          TaskGroup::kLight,
          -1,
          +1,
          {"turn on the light", "switch the light on", "press the button to turn on the light"},
-         {"make the lamp light up"}});
+         {"switch on the light"}});
     t.push_back(
         {"turn_off_light",
          TaskGroup::kLight,
          -1,
          -1,
          {"turn off the light", "switch the light off", "press the button to turn off the light"},
-         {"make the lamp go dark"}});
+         {"switch off the light"}});
     const char* colours[3] = {"red", "green", "blue"};
     for (int b = 0; b < 3; ++b) {
       const std::string c = colours[b];
@@ -187,7 +187,7 @@ const std::vector<TaskSpec>& all_tasks() {
                    0,
                    {"pick up the " + c + " block and place it on the pad",
                     "put the " + c + " block on the pad", "move the " + c + " block onto the pad"},
-                   {"place the " + c + " cube on the white pad"}});
+                   {"place the " + c + " block on the pad"}});
     }
     for (int b = 0; b < 3; ++b) {
       const std::string c = colours[b];
@@ -200,7 +200,7 @@ const std::vector<TaskSpec>& all_tasks() {
              dir,
              {"push the " + c + " block to the " + side, "slide the " + c + " block " + side,
               "shove the " + c + " block towards the " + side + " side"},
-             {"nudge the " + c + " cube " + side + "wards"}});
+             {"shove the " + c + " block to the " + side}});
       }
     }
     return t;

@@ -96,7 +96,10 @@ struct TaskSpec {
   int block = -1;     // pick / push: which block
   int direction = 0;  // drawer: +1 open / -1 close; cabinet, push: -1 left / +1 right; light: +1 on
   std::vector<std::string> train_instructions;  // paraphrases used in demos
-  std::vector<std::string> eval_instructions;   // held out for evaluation
+  // Held out for evaluation: new orders and combinations of words that all occur in the training
+  // phrasings (the word-level text encoder, learned from the demos, cannot read a word it never
+  // saw; tested in tests/data/test_sim.cpp).
+  std::vector<std::string> eval_instructions;
 };
 // All 15 tasks, in a fixed order (their index is stable).
 const std::vector<TaskSpec>& all_tasks();

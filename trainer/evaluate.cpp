@@ -4,6 +4,7 @@
 #include <spdlog/spdlog.h>
 
 #include <cmath>
+#include <set>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <opencv2/videoio.hpp>
@@ -20,47 +21,69 @@
 namespace covar {
 namespace fs = std::filesystem;
 
+SuccessCount total(const SuccessTable& t) {
+  SuccessCount all;
+  for (const auto& [g, c] : t) all.successes += c.successes, all.trials += c.trials;
+  return all;
+}
+
 nlohmann::json EvalResult::to_json() const {
   nlohmann::json j = {{"step", step}, {"stage", stage}, {"video_clips", video_clips},
                       {"psnr", psnr}, {"ssim", ssim}, {"action_mse", action_mse}, {"action_l1", action_l1},
-                      {"action_mse_raw", action_mse_raw}, {"action_l1_raw", action_l1_raw}};
-  auto table = [](const std::map<std::string, SuccessCount>& m) {
+                      {"action_mse_raw", action_mse_raw}, {"action_l1_raw", action_l1_raw}, {"mode", mode}};
+  if (oracle) j["oracle"] = true;
+  auto table = [](const SuccessTable& m) {
     nlohmann::json t = nlohmann::json::object();
-    int s = 0, n = 0;
-    for (const auto& [g, c] : m) {
-      t[g] = {{"successes", c.successes}, {"trials", c.trials}, {"rate", c.rate()}};
-      s += c.successes, n += c.trials;
-    }
-    t["all"] = {{"successes", s}, {"trials", n}, {"rate", n ? double(s) / n : 0.0}};
+    for (const auto& [g, c] : m) t[g] = {{"successes", c.successes}, {"trials", c.trials}, {"rate", c.rate()}};
+    const SuccessCount a = total(m);
+    t["all"] = {{"successes", a.successes}, {"trials", a.trials}, {"rate", a.rate()}};
     return t;
   };
-  j["success"] = table(success);
-  if (!success_refined.empty()) j["success_refined"] = table(success_refined);
+  auto sets = [&](const std::map<std::string, SuccessTable>& by_set) {
+    nlohmann::json o = nlohmann::json::object();
+    for (const auto& [set, t] : by_set) o[set] = table(t);
+    return o;
+  };
+  j["success"] = sets(success);
+  if (!success_refined.empty()) j["success_refined"] = sets(success_refined);
   return j;
 }
 
 std::string EvalResult::markdown() const {
-  std::string s = fmt::format("## Evaluation at step {} ({})\n\n", step, stage);
-  s += "| task group | success |" + std::string(success_refined.empty() ? "" : " with refinement |") + "\n";
-  s += "|---|---|" + std::string(success_refined.empty() ? "" : "---|") + "\n";
-  int a = 0, n = 0, ar = 0, nr = 0;
-  for (const auto& [g, c] : success) {
-    s += fmt::format("| {} | {:.2f} ({}/{}) |", g, c.rate(), c.successes, c.trials);
-    a += c.successes, n += c.trials;
-    if (!success_refined.empty()) {
-      const SuccessCount& r = success_refined.at(g);
-      s += fmt::format(" {:.2f} ({}/{}) |", r.rate(), r.successes, r.trials);
-      ar += r.successes, nr += r.trials;
-    }
+  std::string s = oracle ? fmt::format("## Oracle: the expert's actions through the action path ({})\n\n", mode)
+                         : fmt::format("## Evaluation at step {} ({}, {})\n\n", step, stage, mode);
+  // Columns: each phrasing set, then each again with refinement.
+  std::vector<std::pair<std::string, const SuccessTable*>> cols;
+  auto label = [](const std::string& set) { return set == kPhrasingTrain ? std::string("training phrasings") : std::string("held-out phrasings"); };
+  for (const char* set : {kPhrasingTrain, kPhrasingHeldOut})
+    if (success.count(set)) cols.emplace_back(label(set), &success.at(set));
+  for (const char* set : {kPhrasingTrain, kPhrasingHeldOut})
+    if (success_refined.count(set)) cols.emplace_back(label(set) + ", refined", &success_refined.at(set));
+  std::set<std::string> groups;
+  for (const auto& c : cols)
+    for (const auto& [g, n] : *c.second) groups.insert(g);
+  s += "| task group |";
+  for (const auto& c : cols) s += " " + c.first + " |";
+  s += "\n|---|";
+  for (size_t i = 0; i < cols.size(); ++i) s += "---|";
+  s += "\n";
+  auto cell = [](const SuccessCount& c) { return fmt::format(" {:.2f} ({}/{}) |", c.rate(), c.successes, c.trials); };
+  for (const std::string& g : groups) {
+    s += "| " + g + " |";
+    for (const auto& c : cols) s += c.second->count(g) ? cell(c.second->at(g)) : std::string(" – |");
     s += "\n";
   }
-  s += fmt::format("| **all** | **{:.2f}** ({}/{}) |", n ? double(a) / n : 0.0, a, n);
-  if (!success_refined.empty()) s += fmt::format(" **{:.2f}** ({}/{}) |", nr ? double(ar) / nr : 0.0, ar, nr);
+  s += "| **all** |";
+  for (const auto& c : cols) {
+    const SuccessCount a = total(*c.second);
+    s += fmt::format(" **{:.2f}** ({}/{}) |", a.rate(), a.successes, a.trials);
+  }
   s += "\n\n";
-  s += fmt::format("| video PSNR | video SSIM | action MSE | action L1 | action MSE (raw) | action L1 (raw) |\n"
-                   "|---|---|---|---|---|---|\n| {:.2f} dB | {:.3f} | {:.4f} | {:.4f} | {:.5f} | {:.4f} |\n"
-                   "\n({} validation clips; success over fresh scenes with held-out instructions)\n",
-                   psnr, ssim, action_mse, action_l1, action_mse_raw, action_l1_raw, video_clips);
+  if (!oracle)
+    s += fmt::format("| video PSNR | video SSIM | action MSE | action L1 | action MSE (raw) | action L1 (raw) |\n"
+                     "|---|---|---|---|---|---|\n| {:.2f} dB | {:.3f} | {:.4f} | {:.4f} | {:.5f} | {:.4f} |\n"
+                     "\n({} validation clips; success over fresh scenes, each with a training and a held-out phrasing)\n",
+                     psnr, ssim, action_mse, action_l1, action_mse_raw, action_l1_raw, video_clips);
   return s;
 }
 
@@ -121,11 +144,64 @@ struct Generated {
   std::vector<float> actions;  // (T, L) normalised
 };
 
+// The sampling seeds of requests 0..n-1 of round `round` (a closed-loop episode's k-th plan).
+std::vector<uint64_t> sample_seeds(uint64_t seed, int round, size_t n) {
+  std::vector<uint64_t> s(n);
+  for (size_t i = 0; i < n; ++i) s[i] = CounterRng(seed, RngStream::kSampler, 9, uint64_t(round), i).draw(0);
+  return s;
+}
+
+std::string mode_text(const EvalConfig& e) {
+  return e.replan_every > 0 ? fmt::format("closed loop, replanning every {} frames", e.replan_every) : "open loop";
+}
+
+data::ExecConfig exec_config(const EvalConfig& e, int action_stride) {
+  data::ExecConfig x;
+  x.action_stride = action_stride;
+  x.replan_every = e.replan_every;
+  x.max_frames = e.max_frames;
+  x.hold_frames = e.hold_frames >= 0 ? e.hold_frames : action_stride * 4;
+  x.binary_gripper = e.binary_gripper;
+  return x;
+}
+
+// Evaluation scenes: per task `per_task` fresh scenes, the same scenes once per phrasing set.
+struct EvalScenes {
+  std::vector<data::EvalEpisode> episodes;
+  std::vector<std::string> set;  // (episodes) its phrasing set
+};
+EvalScenes eval_scenes(const data::Sim& sim, const std::vector<std::string>& tasks, uint64_t seed, int per_task,
+                       const std::string& phrasings) {
+  EvalScenes sc;
+  for (const char* set : {kPhrasingTrain, kPhrasingHeldOut}) {
+    if (phrasings != "both" && phrasings != set) continue;
+    for (auto& e : data::make_eval_episodes(sim, tasks, seed, per_task, std::string(set) == kPhrasingHeldOut)) {
+      sc.episodes.push_back(std::move(e));
+      sc.set.push_back(set);
+    }
+  }
+  return sc;
+}
+
+void tally(const EvalScenes& sc, const std::vector<data::RolloutResult>& res, std::map<std::string, SuccessTable>& out) {
+  for (size_t i = 0; i < res.size(); ++i) {
+    SuccessCount& c = out[sc.set[i]][data::group_name(sc.episodes[i].task->group)];
+    c.trials++;
+    c.successes += res[i].success ? 1 : 0;
+  }
+}
+
+std::vector<std::string> eval_tasks(const data::ClipConfig& clip) {
+  std::vector<std::string> tasks;
+  for (const auto& t : data::all_tasks()) tasks.push_back(t.name);
+  return clip.tasks.empty() ? tasks : data::expand_tasks(clip.tasks);
+}
+
 // One batch of sampling requests from observations, states and instructions.
 std::vector<Generated> generate(JobRunner& runner, CovarModel<float>& model,
                                 const std::vector<std::vector<float>>& first_frames,  // (3, H, W)
                                 const std::vector<std::vector<float>>& a0,            // (L) normalised
-                                const std::vector<std::string>& texts, uint64_t seed) {
+                                const std::vector<std::string>& texts, const std::vector<uint64_t>& seeds) {
   const ModelConfig& m = runner.config().model;
   const int Lt = m.text.tokens;
   std::vector<std::vector<float>> tok, pre;
@@ -142,7 +218,7 @@ std::vector<Generated> generate(JobRunner& runner, CovarModel<float>& model,
   }
   for (size_t i = 0; i < first_frames.size(); ++i)
     reqs.push_back({tok[i].data(), a0[i].data(), ids[i].data(), masks[i].data(), pre[i].empty() ? nullptr : pre[i].data(),
-                    CounterRng(seed, RngStream::kSampler, 9, 0, i).draw(0)});
+                    seeds[i]});
   const auto res = flow_sample(model, runner.config().flow, runner.config().sample, reqs);
   std::vector<Generated> out;
   for (const auto& r : res) {
@@ -189,7 +265,7 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
       a0.emplace_back(c.actions.begin(), c.actions.begin() + L);
       texts.push_back(c.instruction);
     }
-    const auto gen = generate(runner, model, ff, a0, texts, st.seed);
+    const auto gen = generate(runner, model, ff, a0, texts, sample_seeds(st.seed, 0, clips.size()));
     double psnr = 0, ssim = 0, mse = 0, l1 = 0, mse_raw = 0, l1_raw = 0;
     const auto& norm = runner.train_sampler().normalizer();
     for (size_t i = 0; i < clips.size(); ++i) {
@@ -209,42 +285,75 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
     r.psnr = psnr / n, r.ssim = ssim / n;
     r.action_mse = mse / na, r.action_l1 = l1 / na, r.action_mse_raw = mse_raw / na, r.action_l1_raw = l1_raw / na;
   }
-  // Rollout success on fresh scenes, by task group.
+  // Rollout success on fresh scenes, by phrasing set and task group.
+  r.mode = mode_text(st.eval);
   if (ds.sim_joints > 0 && st.episodes_per_task > 0) {
     const data::Sim sim(data::SimConfig{ds.sim_joints});
-    std::vector<std::string> tasks;
-    for (const auto& t : data::all_tasks()) tasks.push_back(t.name);
-    if (!runner.config().clip.tasks.empty()) tasks = data::expand_tasks(runner.config().clip.tasks);
-    const auto eps = data::make_eval_episodes(sim, tasks, st.seed, st.episodes_per_task, true);
+    const EvalScenes sc = eval_scenes(sim, eval_tasks(runner.config().clip), st.seed, st.episodes_per_task, st.eval.phrasings);
     const int rh = ds.episodes.empty() ? H : ds.episodes[0].height, rw = ds.episodes.empty() ? W : ds.episodes[0].width;
-    std::vector<std::vector<float>> ff, a0;
-    std::vector<std::string> texts;
     const auto& norm = runner.train_sampler().normalizer();
-    for (const auto& e : eps) {
-      ff.push_back(data::observation(sim, e.init, rh, rw, H, W));
-      std::vector<float> raw(L), nrm(L);
-      for (int j = 0; j < ds.sim_joints; ++j) raw[j] = float(e.init.q[j]);
-      raw[L - 1] = float(e.init.gripper);
-      norm.normalize(raw.data(), nrm.data(), 1);
-      a0.push_back(nrm);
-      texts.push_back(e.instruction);
-    }
-    const auto gen = generate(runner, model, ff, a0, texts, st.seed + 1);
-    data::SmoothingSpline* spline = nullptr;
-    const int stride = runner.config().clip.action_stride;
-    for (size_t i = 0; i < eps.size(); ++i) {
-      const std::string group = data::group_name(eps[i].task->group);
-      auto score = [&](const std::vector<float>& actions, std::map<std::string, SuccessCount>& table) {
-        std::vector<float> raw(size_t(T) * L);
-        norm.denormalize(actions.data(), raw.data(), T);
-        const auto res = data::rollout(sim, *eps[i].task, eps[i].init, raw.data(), T, stride, spline, stride * 4);
-        table[group].trials++;
-        table[group].successes += res.success ? 1 : 0;
+    auto planner = [&](bool refined) -> data::Planner {
+      return [&, refined](int round, const std::vector<int>& which, const std::vector<data::SimState>& states,
+                          std::vector<std::vector<float>>& plans) {
+        constexpr size_t kChunk = 32;  // requests generated together
+        const std::vector<uint64_t> all_seeds = sample_seeds(st.seed + 1, round, sc.episodes.size());
+        for (size_t c0 = 0; c0 < which.size(); c0 += kChunk) {
+          const size_t c1 = std::min(which.size(), c0 + kChunk);
+          std::vector<std::vector<float>> ff, a0;
+          std::vector<std::string> texts;
+          std::vector<uint64_t> seeds;
+          for (size_t j = c0; j < c1; ++j) {
+            ff.push_back(data::observation(sim, states[j], rh, rw, H, W));
+            std::vector<float> raw(L), nrm(L);
+            for (int q = 0; q < ds.sim_joints; ++q) raw[q] = float(states[j].q[q]);
+            raw[L - 1] = float(states[j].gripper);
+            norm.normalize(raw.data(), nrm.data(), 1);
+            a0.push_back(nrm);
+            texts.push_back(sc.episodes[size_t(which[j])].instruction);
+            seeds.push_back(all_seeds[size_t(which[j])]);
+          }
+          const auto gen = generate(runner, model, ff, a0, texts, seeds);
+          for (size_t j = c0; j < c1; ++j) {
+            const std::vector<float> acts =
+                refined ? refine_actions(runner, *refine, ff[j - c0], gen[j - c0].actions, texts[j - c0]) : gen[j - c0].actions;
+            plans[j].resize(size_t(T) * L);
+            norm.denormalize(acts.data(), plans[j].data(), T);
+          }
+        }
       };
-      score(gen[i].actions, r.success);
-      if (refine) score(refine_actions(runner, *refine, ff[i], gen[i].actions, texts[i]), r.success_refined);
-    }
+    };
+    const data::ExecConfig exec = exec_config(st.eval, runner.config().clip.action_stride);
+    tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(false)), r.success);
+    if (refine) tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(true)), r.success_refined);
   }
+  return r;
+}
+
+EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, int sim_joints, const EvalSettings& st) {
+  if (sim_joints <= 0) fail("the oracle needs simulator data (the dataset has no simulator states)");
+  const data::ClipConfig& clip = rc.job.clip;
+  const int T = clip.action_steps, L = sim_joints + 1;
+  if (norm.dims() != L) fail("the oracle: {} action dims in the normaliser, the simulator has {}", norm.dims(), L);
+  const data::Sim sim(data::SimConfig{sim_joints});
+  EvalResult r;
+  r.oracle = true;
+  r.mode = mode_text(st.eval);
+  const EvalScenes sc = eval_scenes(sim, eval_tasks(clip), st.seed, st.episodes_per_task, st.eval.phrasings);
+  const data::Planner expert = [&](int, const std::vector<int>& which, const std::vector<data::SimState>& states,
+                                   std::vector<std::vector<float>>& plans) {
+    for (size_t j = 0; j < which.size(); ++j) {
+      const data::Demo d = data::run_expert(sim, *sc.episodes[size_t(which[j])].task, states[j]);
+      std::vector<float> frames;
+      for (const auto& row : d.actions)
+        for (double v : row) frames.push_back(float(v));
+      std::vector<float> raw(size_t(T) * L), nrm(raw.size());
+      data::clip_action_rows(frames.data(), int(d.actions.size()), L, 0, T, clip.action_stride, raw.data());
+      norm.normalize(raw.data(), nrm.data(), T);
+      plans[j].resize(raw.size());
+      norm.denormalize(nrm.data(), plans[j].data(), T);
+    }
+  };
+  tally(sc, data::run_episodes(sim, sc.episodes, T, exec_config(st.eval, clip.action_stride), expert), r.success);
   return r;
 }
 
@@ -262,7 +371,7 @@ SampledClip sample_clip(JobRunner& runner, CovarModel<float>& model, RefineModel
   const int H = m.height, W = m.width, T = m.action_steps, L = m.action_dim;
   const std::vector<float> ff(start.video.begin(), start.video.begin() + size_t(3) * H * W);
   const std::vector<float> a0(start.actions.begin(), start.actions.begin() + L);
-  auto gen = generate(runner, model, {ff}, {a0}, {instruction}, seed);
+  auto gen = generate(runner, model, {ff}, {a0}, {instruction}, sample_seeds(seed, 0, 1));
   SampledClip s;
   s.video = std::move(gen[0].video);
   s.actions = std::move(gen[0].actions);
@@ -354,6 +463,7 @@ void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, C
   es.clips = rc.train.sample_episodes > 0 ? std::max(2, rc.train.sample_episodes) : 2;
   es.episodes_per_task = rc.train.eval_episodes;
   es.seed = rc.seed;
+  es.eval = rc.eval;
   EvalResult r = evaluate(runner, model, refine, es);
   r.step = step;
   r.stage = stage;

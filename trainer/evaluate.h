@@ -1,9 +1,11 @@
 // Evaluation and samples (DESIGN §7, the paper's tables):
 //  - video: PSNR and SSIM of generated frames 1..F-1 against ground truth on validation clips;
 //  - actions: MSE and L1 of generated actions (rows 1..T-1) on the same clips, normalised and raw;
-//  - success: fresh simulator scenes per task group with held-out instructions; the generated
-//    actions (raw, brought to the control rate by the smoothing spline) are executed and scored
-//    by the task's predicate, with and without the refinement model.
+//  - success: fresh simulator scenes per task, each scored twice, once with a training phrasing
+//    of its instruction and once with a held-out paraphrase ([eval] phrasings); generated plans
+//    are executed open or closed loop ([eval] replan_every, data/rollout.h) and scored by the
+//    task's predicate, with and without the refinement model. The oracle scores the expert's own
+//    actions through exactly the same path (clip rows, normalisation and back, execution).
 // Results go to RUN/eval/step-XXXXXXXX.json and .md (and eval/latest.*); samples — generated
 // frames beside ground truth with the action trajectory drawn over them, generated blue, ground
 // truth red — to RUN/samples/step-XXXXXXXX-<episode>.png and .mp4.
@@ -28,14 +30,24 @@ struct SuccessCount {
   double rate() const { return trials ? double(successes) / trials : 0.0; }
 };
 
+// Success by task group ("drawer", ...), counts over the scenes of one phrasing set.
+using SuccessTable = std::map<std::string, SuccessCount>;
+SuccessCount total(const SuccessTable& t);
+
+// The phrasing sets success is reported for, in report order.
+inline constexpr const char* kPhrasingTrain = "train";
+inline constexpr const char* kPhrasingHeldOut = "held_out";
+
 struct EvalResult {
   int64_t step = 0;
   std::string stage;
   int video_clips = 0;
   double psnr = 0, ssim = 0;
   double action_mse = 0, action_l1 = 0, action_mse_raw = 0, action_l1_raw = 0;
-  std::map<std::string, SuccessCount> success;          // by task group, generated actions
-  std::map<std::string, SuccessCount> success_refined;  // with the refinement model
+  std::string mode;    // "open loop" | "closed loop, replanning every K frames"
+  bool oracle = false; // the expert's actions, not a model's
+  // By phrasing set ("train", "held_out"): generated actions, and with the refinement model.
+  std::map<std::string, SuccessTable> success, success_refined;
   nlohmann::json to_json() const;
   std::string markdown() const;
 };
@@ -44,6 +56,7 @@ struct EvalSettings {
   int clips = 4;             // validation clips for video and action metrics
   int episodes_per_task = 2; // simulator scenes per task for success
   uint64_t seed = 1;
+  EvalConfig eval;           // phrasings and execution
 };
 
 // Evaluates the co-generation model (weights already in `model`), and the refinement model
@@ -51,6 +64,12 @@ struct EvalSettings {
 EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<float>* refine,
                     const EvalSettings& settings);
 void write_eval(const RunDir& dir, const EvalResult& r);
+
+// The action path's ceiling: the scripted expert's actions from each evaluation scene (closed
+// loop: from each state a plan starts at) taken as a clip takes them — rows at action_stride,
+// normalised with `norm` and back — and executed exactly as generated plans are.
+EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, int sim_joints,
+                           const EvalSettings& settings);
 
 // One generated clip from a clip's first frame and joint state with any instruction.
 struct SampledClip {

@@ -35,6 +35,15 @@ void read_config(const ConfigNode& n, TrainConfig& c) {
     n.fail("shards", fmt::format("{} shards do not split global_batch {} evenly", c.shards, c.global_batch));
 }
 
+void read_config(const ConfigNode& n, EvalConfig& c) {
+  n.read_choice("phrasings", c.phrasings, {"both", "train", "held_out"});
+  n.read_in_range("replan_every", c.replan_every, 0, 1 << 20);
+  n.read_in_range("max_frames", c.max_frames, 1, 1 << 20);
+  n.read_in_range("hold_frames", c.hold_frames, -1, 1 << 20);
+  n.read("binary_gripper", c.binary_gripper);
+  n.check_unknown();
+}
+
 int64_t RunConfig::total_steps() const {
   int64_t s = 0;
   for (const auto& st : stages) s += st.steps;
@@ -59,6 +68,7 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
   read_config(root.child("refine"), rc.refine);
   read_config(root.child("data"), rc.data);
   read_config(root.child("train"), rc.train);
+  read_config(root.child("eval"), rc.eval);
   read_config(root.child("ema"), rc.ema);
   read_config(root.child("checkpoint"), rc.checkpoint);
   read_config(root.child("init"), rc.init);

@@ -5,7 +5,7 @@
 //   name = "demo"          seed = 1
 //   [model]   …  (model/covar.h)      [flow] …   (model/flow.h)   [sample] … (model/flow.h)
 //   [refine]  …  (model/refine.h)     [data] …   (below)          [train] …  (below)
-//   [ema]     …  (optim/ema.h)
+//   [ema]     …  (optim/ema.h)       [eval] …   (below)
 //   [[stages]]  name = "video_pretrain" | "cotrain" | "refine", steps = N,
 //               [stages.optim] (optim/adamw.h), [stages.schedule] (optim/schedule.h)
 #pragma once
@@ -56,6 +56,16 @@ struct TrainConfig {
 };
 void read_config(const ConfigNode& n, TrainConfig& c);
 
+// [eval]: how rollout success is measured (docs/training.md, "Evaluation").
+struct EvalConfig {
+  std::string phrasings = "both";  // both | train | held_out: which instruction sets are scored
+  int replan_every = 0;            // closed loop: control frames executed per plan; 0 = open loop
+  int max_frames = 160;            // closed loop: control frames per episode
+  int hold_frames = -1;            // open loop: frames the last row is held (-1: 4 rows' worth)
+  bool binary_gripper = true;      // the gripper as a 0/1 command (data/rollout.h)
+};
+void read_config(const ConfigNode& n, EvalConfig& c);
+
 struct StageConfig {
   std::string name;   // video_pretrain | cotrain | refine
   int64_t steps = 0;
@@ -72,6 +82,7 @@ struct RunConfig {
   RefineConfig refine;
   DataConfig data;
   TrainConfig train;
+  EvalConfig eval;
   EmaConfig ema;
   CheckpointConfig checkpoint;
   InitFromConfig init;

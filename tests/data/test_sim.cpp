@@ -1,5 +1,9 @@
 #include <gtest/gtest.h>
 
+#include <algorithm>
+#include <set>
+#include <sstream>
+
 #include <map>
 #include <opencv2/core.hpp>
 
@@ -57,6 +61,22 @@ TEST(Sim, TasksHaveParaphrasesAndUnknownTaskFails) {
     EXPECT_GE(t.train_instructions.size() + t.eval_instructions.size(), 3u);
     EXPECT_GE(t.eval_instructions.size(), 1u);
   }
+  // Held-out phrasings are new orders and combinations of training words (docs/datasets.md).
+  std::set<std::string> vocab;
+  auto words = [](const std::string& s) {
+    std::vector<std::string> w;
+    std::istringstream in(s);
+    for (std::string x; in >> x;) w.push_back(x);
+    return w;
+  };
+  for (const TaskSpec& t : all_tasks())
+    for (const auto& s : t.train_instructions)
+      for (const auto& w : words(s)) vocab.insert(w);
+  for (const TaskSpec& t : all_tasks())
+    for (const auto& s : t.eval_instructions) {
+      EXPECT_EQ(std::count(t.train_instructions.begin(), t.train_instructions.end(), s), 0) << s;
+      for (const auto& w : words(s)) EXPECT_TRUE(vocab.count(w)) << "'" << w << "' of '" << s << "' never occurs in training";
+    }
   EXPECT_EQ(expand_tasks({"drawer"}).size(), 2u);
   EXPECT_EQ(expand_tasks({"push"}).size(), 6u);
   try {

@@ -81,7 +81,9 @@ TEST(Rollout, ExpertActionsSucceedAtControlRateAndThroughTheSpline) {
     for (const auto& row : d.actions)
       for (double v : row) a.push_back(static_cast<float>(v));
     const int rows = static_cast<int>(d.actions.size());
-    const RolloutResult r = rollout(sim, task, init, a.data(), rows, 1);
+    ExecConfig exact;
+    exact.binary_gripper = false;
+    const RolloutResult r = rollout(sim, task, init, a.data(), rows, exact);
     EXPECT_TRUE(r.success) << task.name;
     EXPECT_EQ(r.frames, rows - 1);
     // Every second frame, brought back to the control rate by the spline.
@@ -91,7 +93,10 @@ TEST(Rollout, ExpertActionsSucceedAtControlRateAndThroughTheSpline) {
       const int src = std::min(t, rows - 1);
       sub.insert(sub.end(), a.begin() + src * 4, a.begin() + src * 4 + 4);
     }
-    const RolloutResult rs = rollout(sim, task, init, sub.data(), sub_rows, 2, &spline, 4);
+    ExecConfig half;
+    half.action_stride = 2;
+    half.hold_frames = 4;
+    const RolloutResult rs = rollout(sim, task, init, sub.data(), sub_rows, half, &spline);
     ok_spline += rs.success;
   }
   EXPECT_GE(ok_spline, 13) << "of " << all_tasks().size();

@@ -179,10 +179,12 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
   EXPECT_TRUE(std::isfinite(ev["psnr"].get<double>()));
   EXPECT_GT(ev["psnr"].get<double>(), 0.0);
   EXPECT_TRUE(std::isfinite(ev["action_mse"].get<double>()));
-  for (const char* g : {"drawer", "cabinet", "light", "pick", "push"}) {
-    EXPECT_GT(ev["success"][g]["trials"].get<int>(), 0) << g;
-    EXPECT_GT(ev["success_refined"][g]["trials"].get<int>(), 0) << g;
-  }
+  for (const char* set : {"train", "held_out"})
+    for (const char* g : {"drawer", "cabinet", "light", "pick", "push"}) {
+      EXPECT_GT(ev["success"][set][g]["trials"].get<int>(), 0) << set << " " << g;
+      EXPECT_GT(ev["success_refined"][set][g]["trials"].get<int>(), 0) << set << " " << g;
+    }
+  EXPECT_EQ(ev["success"]["train"]["all"]["trials"], ev["success"]["held_out"]["all"]["trials"]);
   // samples: PNG and MP4 of the co-trained model
   int png = 0, mp4 = 0;
   for (const auto& e : fs::directory_iterator(run_dir / "samples")) {
@@ -427,7 +429,7 @@ TEST_F(Pipeline, PrecomputedTextEmbeddingsKeyedByInstruction) {
   ASSERT_EQ(run(with_no_eval, dir / "o2.txt"), 0) << read(dir / "o2.txt");
   EXPECT_EQ(final_hashes(dir / "w0"), final_hashes(dir / "w2"));
   const auto ev = nlohmann::json::parse(read(dir / "w0" / "eval" / "latest.json"));
-  EXPECT_GT(ev["success"]["all"]["trials"].get<int>(), 0);
+  EXPECT_GT(ev["success"]["train"]["all"]["trials"].get<int>(), 0);
   // Without the file: one line naming the key.
   EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "bad").string(), over[0], over[1]},
                 dir / "o3.txt"), 1);
