@@ -57,6 +57,7 @@ void add_eval_command(CLI::App& app) {
     int replan_every = -1;
     std::string phrasings;
     bool oracle = false;
+    std::vector<std::string> overrides;
   };
   auto o = std::make_shared<Opts>();
   cmd->add_option("run", o->path, "Run directory or checkpoint directory (with --oracle: or a config file)")->required();
@@ -65,6 +66,7 @@ void add_eval_command(CLI::App& app) {
   cmd->add_option("--replan-every", o->replan_every, "Closed loop: control frames per plan, 0 = open loop (default: eval.replan_every)");
   cmd->add_option("--phrasings", o->phrasings, "both | train | held_out (default: eval.phrasings)")
       ->check(CLI::IsMember({"both", "train", "held_out"}));
+  cmd->add_option("overrides", o->overrides, "With --oracle CONFIG: key=value overrides of the config");
   cmd->add_flag("--oracle", o->oracle,
                 "Score the scripted expert's actions through the same action path (the ceiling a model can reach)");
   cmd->callback([o] {
@@ -78,10 +80,12 @@ void add_eval_command(CLI::App& app) {
       if (!o->phrasings.empty()) es.eval.phrasings = o->phrasings;
       return es;
     };
+    if (!o->overrides.empty() && !(o->oracle && fs::is_regular_file(o->path)))
+      fail("key=value overrides are for --oracle CONFIG (a run is evaluated with its own config)");
     if (o->oracle) {
       const bool is_config = fs::is_regular_file(o->path);
       if (is_config) {
-        const RunConfig rc = load_run_config(o->path);
+        const RunConfig rc = load_run_config(o->path, o->overrides);
         const data::Dataset ds = dataset_of_config(rc);
         const data::ActionNormalizer norm(ds.stats, rc.job.clip.normalize);
         std::fputs(evaluate_oracle(rc, norm, ds.sim_joints, settings(rc)).markdown().c_str(), stdout);

@@ -6,8 +6,8 @@
 // so video frame 0 is the observation v0 and action row 0 is the arm state a0 at that same frame
 // (actions[t] of an episode is the absolute joint state + gripper at frame t). Indices past the
 // episode's last frame repeat the last frame / action (the arm holds still after a demo ends).
-// t0 is uniform over [0, N - span] with span = max((F-1)·frame_stride, (T-1)·action_stride) + 1
-// (0 when the episode is shorter), or 0 with start = "episode_start".
+// t0 is uniform over [0, N - 1] with start = "random" (clips past the end are padded), or 0 with
+// start = "episode_start".
 //
 // Which episode and t0 a sample gets is a pure function of (seed, stage, step, index) through
 // CounterRng(seed, kClip, stage, step, index); `index` is the sample's position in the GLOBAL

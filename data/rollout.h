@@ -77,7 +77,9 @@ std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEp
 
 // The rows a clip takes from a per-frame action sequence (N, L): rows k = 0..T-1 at frames
 // t0 + k·stride, past the end the last frame (the arm holds still). The one subsampling used by
-// clips (data/clip.cpp) and by the oracle, so both see the same targets.
+// clips (data/clip.cpp) and by the oracle, so both see the same targets. The expert's gripper
+// presses last 3 frames at >= 0.5, so strides up to 3 keep every one; at stride 4 a quarter of
+// them fall between rows (docs/training.md, "Executing a plan").
 void clip_action_rows(const float* frames, int n, int l, int t0, int rows, int stride, float* out);
 
 // The observation the policy sees: the state rendered at the dataset's resolution, then brought

@@ -339,15 +339,26 @@ EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& no
   r.oracle = true;
   r.mode = mode_text(st.eval);
   const EvalScenes sc = eval_scenes(sim, eval_tasks(clip), st.seed, st.episodes_per_task, st.eval.phrasings);
-  const data::Planner expert = [&](int, const std::vector<int>& which, const std::vector<data::SimState>& states,
+  // Each episode's demo from its initial state; a plan made after `round` rounds of closed loop
+  // starts at the demo frame that many control frames in, as a training clip starting there would
+  // (the scripted expert is not reactive: rerun from a mid-task state it starts the task over).
+  std::vector<std::vector<float>> demos(sc.episodes.size());
+  std::vector<int> demo_frames(sc.episodes.size());
+  for (size_t i = 0; i < sc.episodes.size(); ++i) {
+    const data::Demo d = data::run_expert(sim, *sc.episodes[i].task, sc.episodes[i].init);
+    for (const auto& row : d.actions)
+      for (double v : row) demos[i].push_back(float(v));
+    demo_frames[i] = int(d.actions.size());
+  }
+  const data::Planner expert = [&](int round, const std::vector<int>& which, const std::vector<data::SimState>& states,
                                    std::vector<std::vector<float>>& plans) {
     for (size_t j = 0; j < which.size(); ++j) {
-      const data::Demo d = data::run_expert(sim, *sc.episodes[size_t(which[j])].task, states[j]);
-      std::vector<float> frames;
-      for (const auto& row : d.actions)
-        for (double v : row) frames.push_back(float(v));
+      const size_t i = size_t(which[j]);
+      const int t0 = std::min(demo_frames[i] - 1, round * st.eval.replan_every);
       std::vector<float> raw(size_t(T) * L), nrm(raw.size());
-      data::clip_action_rows(frames.data(), int(d.actions.size()), L, 0, T, clip.action_stride, raw.data());
+      data::clip_action_rows(demos[i].data(), demo_frames[i], L, t0, T, clip.action_stride, raw.data());
+      for (int q = 0; q < sim_joints; ++q) raw[q] = float(states[j].q[q]);  // row 0 = a0, the state
+      raw[L - 1] = float(states[j].gripper);
       norm.normalize(raw.data(), nrm.data(), T);
       plans[j].resize(raw.size());
       norm.denormalize(nrm.data(), plans[j].data(), T);
