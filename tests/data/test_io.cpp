@@ -178,6 +178,44 @@ TEST_F(Generated, ClipLayoutAlignmentAndNormalisation) {
                   std::min(ep.frame(1)[(5 * 40 + 7) * 3 + 1] * (2.0f / 255.0f) - 1.0f, 1.0f));
 }
 
+// A clip may start anywhere (start = "random"); past the episode's end it is padded with the
+// final frame and the final action (docs/datasets.md, "Clips").
+TEST_F(Generated, ClipNearTheEndIsPaddedWithTheFinalState) {
+  const Dataset ds = open_dataset(opt_.out);
+  ClipConfig cfg;
+  cfg.frames = 4;
+  cfg.frame_stride = 3;
+  cfg.action_steps = 8;
+  cfg.action_stride = 2;
+  cfg.height = cfg.width = 16;
+  cfg.val_fraction = 0;
+  const ClipSampler s(ds, cfg, Split::kTrain);
+  const Episode& ep = ds.episodes[1];
+  const int n = ep.frames, l = ep.action_dim;
+  const Clip c = s.clip_at(1, n - 2);
+  const Clip last = s.clip_at(1, n - 1);
+  for (int k = 0; k < 8; ++k) {
+    const int t = std::min(n - 2 + 2 * k, n - 1);
+    EXPECT_EQ(c.action_index[k], t);
+    for (int d = 0; d < l; ++d) EXPECT_EQ(c.raw_actions[size_t(k) * l + d], ep.action(t)[d]) << k;
+  }
+  for (int k = 1; k < 8; ++k)
+    for (int d = 0; d < l; ++d) EXPECT_EQ(c.raw_actions[size_t(k) * l + d], ep.action(n - 1)[d]);
+  const size_t frame = size_t(3) * 16 * 16;
+  for (int f = 1; f < 4; ++f) {
+    EXPECT_EQ(c.frame_index[f], n - 1);
+    EXPECT_TRUE(std::equal(c.video.begin() + f * frame, c.video.begin() + (f + 1) * frame, last.video.begin()));
+  }
+  // Random starts reach every frame of an episode, the last ones included.
+  std::set<int> starts;
+  for (uint64_t i = 0; i < 4000; ++i) {
+    const Clip r = s.sample(5, 1, i / 8, i % 8);
+    if (r.episode == 1) starts.insert(r.start);
+  }
+  EXPECT_EQ(int(starts.size()), n);
+  EXPECT_EQ(*starts.rbegin(), n - 1);
+}
+
 TEST_F(Generated, SamplingIsPureAndSplitsAreDisjoint) {
   const Dataset ds = open_dataset(opt_.out);
   ClipConfig cfg;

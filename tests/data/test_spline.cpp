@@ -120,4 +120,94 @@ TEST(Rollout, EvalEpisodesUseHeldOutInstructionsAndFreshScenes) {
 }
 
 }  // namespace
+
+// Closed loop: K control frames of each plan, then a new plan from the state they reached.
+TEST(Rollout, ClosedLoopReplansFromTheNewState) {
+  const Sim sim;
+  const auto eps = make_eval_episodes(sim, {"pick_red_block", "open_drawer"}, 5, 1, false);
+  ASSERT_EQ(eps.size(), 2u);
+  const int rows = 8, l = sim.action_dim(), K = 5;
+  ExecConfig exec;
+  exec.action_stride = 2;
+  exec.replan_every = K;
+  exec.max_frames = 23;  // 5 + 5 + 5 + 5 + 3
+  // A plan that drifts every joint from the state it is given, so each plan depends on its state.
+  auto plan_from = [&](const SimState& s, int round) {
+    std::vector<float> p(size_t(rows) * l);
+    for (int k = 0; k < rows; ++k) {
+      for (int j = 0; j < sim.joints(); ++j) p[size_t(k) * l + j] = float(s.q[j] + 0.01 * k * (j + 1 + round));
+      p[size_t(k) * l + l - 1] = float(s.gripper);
+    }
+    return p;
+  };
+  std::vector<std::vector<SimState>> seen(eps.size());
+  std::vector<std::vector<int>> rounds(eps.size());
+  const Planner planner = [&](int round, const std::vector<int>& which, const std::vector<SimState>& states,
+                              std::vector<std::vector<float>>& plans) {
+    for (size_t j = 0; j < which.size(); ++j) {
+      seen[size_t(which[j])].push_back(states[j]);
+      rounds[size_t(which[j])].push_back(round);
+      plans[j] = plan_from(states[j], round);
+    }
+  };
+  const auto res = run_episodes(sim, eps, rows, exec, planner);
+  for (size_t i = 0; i < eps.size(); ++i) {
+    ASSERT_EQ(res[i].plans, 5) << i;
+    EXPECT_EQ(res[i].frames, 23);
+    EXPECT_EQ(rounds[i], (std::vector<int>{0, 1, 2, 3, 4}));
+    // Replay independently: each plan must have been made from the state its predecessor's first
+    // K frames reached (not from the initial state, not from the end of the previous plan).
+    SimState s = eps[i].init;
+    SmoothingSpline spline;
+    for (int r = 0; r < 5; ++r) {
+      EXPECT_EQ(seen[i][size_t(r)].to_vector(), s.to_vector()) << "plan " << r << " of episode " << i;
+      const std::vector<float> p = plan_from(s, r);
+      const std::vector<double> c = plan_to_controls(p.data(), rows, l, exec, spline);
+      const int todo = std::min(K, 23 - r * K);
+      for (int t = 1; t <= todo; ++t) sim.step(s, std::vector<double>(c.begin() + t * l, c.begin() + (t + 1) * l));
+    }
+    EXPECT_EQ(res[i].final_state.to_vector(), s.to_vector());
+    EXPECT_NE(seen[i][1].to_vector(), seen[i][0].to_vector());
+  }
+  // Open loop: one plan, executed whole, then held.
+  exec.replan_every = 0;
+  exec.hold_frames = 3;
+  for (auto& v : seen) v.clear();
+  const auto open = run_episodes(sim, eps, rows, exec, planner);
+  for (size_t i = 0; i < eps.size(); ++i) {
+    EXPECT_EQ(open[i].plans, 1);
+    EXPECT_EQ(open[i].frames, (rows - 1) * 2 + 3);
+    EXPECT_EQ(seen[i].size(), 1u);
+  }
+}
+
+// A closed-loop episode stops once its task succeeds; the others go on.
+TEST(Rollout, ClosedLoopStopsAtSuccessAndTheGripperIsABinaryCommand) {
+  const Sim sim;
+  const auto eps = make_eval_episodes(sim, {"turn_on_light"}, 2, 1, false);
+  const Demo demo = run_expert(sim, *eps[0].task, eps[0].init);
+  ASSERT_TRUE(demo.success);
+  const int rows = 8, l = sim.action_dim(), stride = 2;
+  ExecConfig exec;
+  exec.action_stride = stride;
+  exec.replan_every = 4;
+  exec.max_frames = 200;
+  std::vector<float> frames;
+  for (const auto& row : demo.actions)
+    for (double v : row) frames.push_back(float(v));
+  const Planner expert = [&](int round, const std::vector<int>&, const std::vector<SimState>&,
+                             std::vector<std::vector<float>>& plans) {
+    plans[0].resize(size_t(rows) * l);
+    const int t0 = std::min(int(demo.actions.size()) - 1, round * exec.replan_every);
+    clip_action_rows(frames.data(), int(demo.actions.size()), l, t0, rows, stride, plans[0].data());
+  };
+  const auto res = run_episodes(sim, eps, rows, exec, expert);
+  ASSERT_TRUE(res[0].success);
+  EXPECT_EQ(res[0].frames, res[0].success_frame);  // stopped at the success
+  EXPECT_LT(res[0].frames, 200);
+  for (size_t r = 1; r < res[0].controls.size() / size_t(l); ++r) {
+    const double g = res[0].controls[r * l + l - 1];
+    EXPECT_TRUE(g == 0.0 || g == 1.0) << g;
+  }
+}
 }  // namespace covar::data

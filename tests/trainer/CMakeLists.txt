@@ -6,3 +6,8 @@ add_dependencies(test_pipeline covar)
 covar_test(test_run_config test_run_config.cpp)
 target_link_libraries(test_run_config PRIVATE covar_trainer)
 target_compile_definitions(test_run_config PRIVATE COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+covar_test(test_eval test_eval.cpp)
+target_link_libraries(test_eval PRIVATE nlohmann_json::nlohmann_json)
+target_compile_definitions(test_eval PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
+                                             COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+add_dependencies(test_eval covar)
