@@ -27,7 +27,7 @@ void read_config(const ConfigNode& n, TrainConfig& c) {
   n.read_in_range("eval_episodes", c.eval_episodes, 0, 100000);
   n.read_in_range("sample_every", c.sample_every, 0, 1 << 30);
   n.read_in_range("sample_episodes", c.sample_episodes, 0, 1000);
-  n.read_in_range("refine_episodes", c.refine_episodes, 1, 1000000);
+  n.read_in_range("refine_clips", c.refine_clips, 1, 1000000);
   n.read_in_range("lease_seconds", c.lease_seconds, 0.1, 600.0);
   n.read("checkpoint_on_interrupt", c.checkpoint_on_interrupt);
   n.check_unknown();

@@ -50,7 +50,7 @@ struct TrainConfig {
   int eval_episodes = 4;       // per task group
   int sample_every = 0;        // 0 = at the end of each generative stage
   int sample_episodes = 2;
-  int refine_episodes = 16;    // training episodes whose coarse actions the refine stage samples
+  int refine_clips = 16;       // (coarse, ground truth) pairs the refine stage samples and trains on
   double lease_seconds = 1.0;  // worker liveliness lease
   bool checkpoint_on_interrupt = true;
 };

@@ -395,8 +395,8 @@ void Coordinator::make_coarse_table(int64_t s) {
   if (ic.from.empty())
     fail("stage 'refine' samples coarse actions from a co-trained model: run 'cotrain' first or set init.from");
   init_from(ic, cot.arena());
-  progress_->message(fmt::format("refine: sampling coarse actions of {} training episodes ({} steps each) ...",
-                                 runner_->refine_episodes().size(), rc_.sample.steps));
+  progress_->message(fmt::format("refine: sampling coarse actions of {} training clips ({} steps each) ...",
+                                 runner_->refine_pairs(), rc_.sample.steps));
   pub_.assign(p_max_, 0.0f);
   std::copy(cot.arena().params().begin(), cot.arena().params().end(), pub_.begin());
   run_shards(link_step_prep(s), StageKind::kCotrain, pub_, [&](uint32_t shard, std::span<const float> out, const comm::LossStats&) {

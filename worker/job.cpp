@@ -65,7 +65,7 @@ JobConfig read_job_config(const toml::table& root_table, const std::string& sour
   const ConfigNode t = root.child("train");
   t.read("global_batch", j.global_batch);
   t.read("shards", j.shards);
-  t.read("refine_episodes", j.refine_episodes);
+  t.read("refine_clips", j.refine_clips);
   for (const ConfigNode& s : root.children("stages")) {
     std::string name;
     s.require("name", name);
@@ -83,10 +83,11 @@ JobRunner::JobRunner(JobConfig cfg, const data::Dataset& ds) : cfg_(std::move(cf
          cfg_.model.action_dim);
   train_ = std::make_unique<data::ClipSampler>(ds_, cfg_.clip, data::Split::kTrain);
   if (train_->episodes().empty()) fail("{}: no training episodes (after the validation split)", ds_.path);
-  const auto& eps = train_->episodes();
-  const int n = int(eps.size()), E = std::min<int>(cfg_.refine_episodes, n);
-  for (int i = 0; i < E; ++i) refine_eps_.push_back(eps[size_t(int64_t(i) * n / E)]);
-  for (int e : refine_eps_) refine_clips_.push_back(train_->clip_at(e, 0));
+  // The refinement stage's (coarse, ground truth) pairs: refine_clips training clips drawn as
+  // training clips are (any episode; any start with start = "random"), under the refine stage's
+  // own key, each later sampled once with its own seed.
+  for (int i = 0; i < cfg_.refine_clips; ++i)
+    refine_clips_.push_back(train_->sample(cfg_.seed, uint32_t(StageKind::kRefine), 0, uint64_t(i)));
   if (cfg_.model.text.encoder == "precomputed") {
     if (cfg_.text_embeddings.empty())
       fail("model.text.encoder = \"precomputed\" needs [data] text_embeddings = \"FILE.safetensors\"");
@@ -124,7 +125,7 @@ RefineModel<float>& JobRunner::refine_model() {
 }
 
 size_t JobRunner::coarse_table_floats() const {
-  return refine_eps_.size() * size_t(cfg_.model.action_steps) * cfg_.model.action_dim;
+  return refine_clips_.size() * size_t(cfg_.model.action_steps) * cfg_.model.action_dim;
 }
 
 size_t JobRunner::model_param_count(StageKind k) const {
@@ -236,7 +237,7 @@ comm::LossStats JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard
 }
 
 std::pair<int, int> JobRunner::coarse_chunk(uint32_t shard) const {
-  const data::ShardRange r = data::shard_range(int64_t(refine_eps_.size()), cfg_.shards, int(shard));
+  const data::ShardRange r = data::shard_range(int64_t(refine_clips_.size()), cfg_.shards, int(shard));
   return {int(r.begin), int(r.end)};
 }
 

@@ -38,7 +38,7 @@ struct JobConfig {
   std::string text_embeddings;  // [data] text_embeddings: safetensors keyed by instruction
   int global_batch = 8;
   int shards = 4;
-  int refine_episodes = 16;
+  int refine_clips = 16;
   std::vector<StageKind> stages;
 
   ModelConfig model_for(StageKind k) const;
@@ -74,7 +74,7 @@ class JobRunner {
   size_t param_count(StageKind k) const;
   size_t model_param_count(StageKind k) const;
   size_t max_param_count() const;
-  size_t coarse_table_floats() const;  // refine_episodes × T × L
+  size_t coarse_table_floats() const;  // refine_clips × T × L
 
   // The gradient of one shard of a training step at `params`, written to grad (param_count).
   comm::LossStats train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
@@ -85,7 +85,7 @@ class JobRunner {
   int sample_coarse(uint32_t shard, std::span<const float> cotrain_params, std::span<float> out);
   // Chunk of the refine episodes a prep shard covers.
   std::pair<int, int> coarse_chunk(uint32_t shard) const;
-  const std::vector<int>& refine_episodes() const { return refine_eps_; }
+  size_t refine_pairs() const { return refine_clips_.size(); }
 
   // Model instances (built on first use), e.g. for evaluation with the coordinator's weights.
   CovarModel<float>& model(StageKind k);
@@ -108,7 +108,6 @@ class JobRunner {
   std::unique_ptr<data::TextEmbeddings> text_emb_;
   std::unique_ptr<CovarModel<float>> video_model_, cotrain_model_;
   std::unique_ptr<RefineModel<float>> refine_model_;
-  std::vector<int> refine_eps_;
   std::vector<data::Clip> refine_clips_;
 };
 
