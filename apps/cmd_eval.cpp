@@ -35,7 +35,7 @@ void add_eval_command(CLI::App& app) {
     EvalResult r = evaluate(*run.runner, *run.cotrain, run.refine.get(), es);
     r.step = run.step;
     r.stage = run.stage;
-    write_eval(run.dir, r);
+    write_eval(run.dir, r, run.weights);
     std::fputs(r.markdown().c_str(), stdout);
     std::printf("\nwritten: %s\n", (run.dir.eval() / fmt::format("step-{:08d}.json", r.step)).c_str());
   });

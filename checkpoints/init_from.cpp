@@ -34,6 +34,15 @@ std::string apply_rename(const std::vector<RenameRule>& rules, const std::string
   return name;
 }
 
+InitFromConfig inference_weights(const fs::path& from, bool prefer_ema) {
+  InitFromConfig c;
+  const fs::path dir = resolve_checkpoint(from);  // verified once, here
+  std::error_code ec;
+  c.weights = prefer_ema && fs::exists(dir / "ema.safetensors", ec) ? "ema" : "model";
+  c.from = (dir / (c.weights + ".safetensors")).string();
+  return c;
+}
+
 InitReport init_from(const InitFromConfig& c, ParamArena<float>& model) {
   COVAR_ASSERT(!c.from.empty());
   fs::path file = c.from;

@@ -14,6 +14,7 @@
 // frozen = true (or frozen_until_step = N, or lr_mult).
 #pragma once
 
+#include <filesystem>
 #include <string>
 #include <vector>
 
@@ -46,6 +47,12 @@ struct InitReport {
   std::vector<std::string> kept;        // target tensors left as initialised (allow-listed)
   std::vector<std::string> unexpected;  // source tensors (mapped names) the model does not have
 };
+
+// An init.from config (strict, no renames) for the weights a consumer of a trained model takes
+// from `from` (a step, checkpoints or run directory): its EMA (ema.safetensors) when `prefer_ema`
+// and the resolved checkpoint has one, else model.safetensors. `from` names that file (the
+// checkpoint is verified here) and `weights` says which it is.
+InitFromConfig inference_weights(const std::filesystem::path& from, bool prefer_ema);
 
 // Loads into model.params(). Errors name the tensor with expected and actual shape. Unexpected
 // source tensors are listed in one warning line.

@@ -11,6 +11,7 @@ void read_config(const ConfigNode& n, EmaConfig& c) {
   n.read("enabled", c.enabled);
   n.read_in_range("decay", c.decay, 0.0, 1.0);
   n.read_in_range<int64_t>("start_step", c.start_step, 0, INT64_MAX);
+  n.read("use_for_inference", c.use_for_inference);
   n.check_unknown();
 }
 

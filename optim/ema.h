@@ -4,6 +4,8 @@
 //   enabled = true
 //   decay = 0.9999
 //   start_step = 0    # until the step counter passes start_step, the EMA copies the weights
+//   use_for_inference = true   # evaluation, sampling, the refine stage's coarse actions and the
+//                              # next stage's initialisation take the EMA weights (false: the raw ones)
 //
 // update(params, step) is called after an applied update with step = updates now applied
 // (1 after the first update): step <= start_step copies, later steps do
@@ -22,6 +24,10 @@ struct EmaConfig {
   bool enabled = true;
   double decay = 0.9999;
   int64_t start_step = 0;
+  bool use_for_inference = true;
+  // Every consumer of a trained model (evaluation, sampling, coarse actions, the next stage's
+  // initialisation) takes the EMA weights.
+  bool for_inference() const { return enabled && use_for_inference; }
 };
 
 void read_config(const ConfigNode& n, EmaConfig& c);

@@ -10,11 +10,13 @@
 
 #include "checkpoints/checkpoint.h"
 #include "checkpoints/init_from.h"
+#include "checkpoints/weights_hash.h"
 #include "core/error.h"
 #include "core/rng.h"
 #include "data/preview.h"
 #include "data/rollout.h"
 #include "model/layers.h"
+#include "optim/ema.h"
 #include "report/report.h"
 
 namespace covar {
@@ -336,20 +338,46 @@ void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& mode
   }
 }
 
-CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, JobRunner& runner) {
+nlohmann::json EvaluatedWeights::to_json() const {
+  nlohmann::json j = {{"weights", weights}, {"weights_hash", fmt::format("{:016x}", hash)}};
+  if (!refine_weights.empty()) {
+    j["refine_weights"] = refine_weights;
+    j["refine_weights_hash"] = fmt::format("{:016x}", refine_hash);
+  }
+  return j;
+}
+
+void write_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& w) {
+  nlohmann::json j = r.to_json();
+  j.update(w.to_json());
+  const std::string md = r.markdown() + fmt::format("Weights: {} (weights_hash {})\n", w.weights, j["weights_hash"].get<std::string>());
+  const std::string base = fmt::format("step-{:08d}", r.step);
+  write_file_atomic(dir.eval() / (base + ".json"), j.dump(2) + "\n");
+  write_file_atomic(dir.eval() / (base + ".md"), md);
+  write_file_atomic(dir.eval() / "latest.json", j.dump(2) + "\n");
+  write_file_atomic(dir.eval() / "latest.md", md);
+}
+
+CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+                                        std::string* weights) {
   CovarModel<float>& model = runner.model(StageKind::kCotrain);
-  const fs::path src = fs::exists(dir.stages() / "cotrain") ? resolve_checkpoint(dir.stages() / "cotrain")
-                                                             : fs::path(rc.init.from);
-  if (src.empty()) fail("{}: no co-trained weights (stages/cotrain) and no init.from", dir.root.string());
   InitFromConfig ic;
-  ic.from = src.string();
+  if (fs::exists(dir.stages() / "cotrain")) {
+    ic = inference_weights(dir.stages() / "cotrain", rc.ema.for_inference());
+  } else if (!rc.init.from.empty()) {
+    ic.from = rc.init.from;  // a run that starts at refine: init.weights says which file
+    ic.weights = rc.init.weights;
+  } else {
+    fail("{}: no co-trained weights (stages/cotrain) and no init.from", dir.root.string());
+  }
   init_from(ic, model.arena());
+  if (weights) *weights = ic.weights;
   return model;
 }
 
 namespace {
 void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>& model,
-                    RefineModel<float>* refine, int64_t step, const std::string& stage) {
+                    RefineModel<float>* refine, const EvaluatedWeights& w, int64_t step, const std::string& stage) {
   EvalSettings es;
   es.clips = rc.train.sample_episodes > 0 ? std::max(2, rc.train.sample_episodes) : 2;
   es.episodes_per_task = rc.train.eval_episodes;
@@ -357,7 +385,7 @@ void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, C
   EvalResult r = evaluate(runner, model, refine, es);
   r.step = step;
   r.stage = stage;
-  write_eval(dir, r);
+  write_eval(dir, r, w);
   std::fprintf(stderr, "\n%s\n", r.markdown().c_str());
   // The run's page, refreshed at every evaluation (a failure here never stops training).
   try {
@@ -366,30 +394,58 @@ void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, C
     spdlog::warn("report.html not refreshed: {}", ex.what());
   }
 }
+
+// The stage's weights an evaluation takes: the EMA shadow when there is one and
+// ema.use_for_inference says so, else the raw weights.
+std::span<const float> inference_params(const RunConfig& rc, const ParamArena<float>& trained, const Ema* ema,
+                                        std::string& which) {
+  const bool use_ema = ema && rc.ema.use_for_inference;
+  which = use_ema ? "ema" : "model";
+  return use_ema ? ema->weights() : trained.params();
+}
+
+// The runner's co-generation model holding the co-training stage's inference weights.
+CovarModel<float>& cotrain_eval_model(const RunConfig& rc, JobRunner& runner, const CovarModel<float>& trained,
+                                      const Ema* ema, EvaluatedWeights& w) {
+  CovarModel<float>& eval_model = runner.model(StageKind::kCotrain);
+  const auto p = inference_params(rc, trained.arena(), ema, w.weights);
+  COVAR_ASSERT(p.size() == eval_model.arena().size());
+  std::copy(p.begin(), p.end(), eval_model.arena().params().begin());
+  w.hash = weights_hash(eval_model.arena());
+  return eval_model;
+}
 }  // namespace
 
 void EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
-                                RefineModel<float>* refine, const std::vector<float>&, int64_t step,
+                                RefineModel<float>* refine, const Ema* ema, const std::vector<float>&, int64_t step,
                                 const std::string& stage) {
+  EvaluatedWeights w;
   if (model) {
-    CovarModel<float>& eval_model = runner.model(StageKind::kCotrain);
-    std::copy(model->arena().params().begin(), model->arena().params().end(), eval_model.arena().params().begin());
-    eval_and_write(rc, dir, runner, eval_model, nullptr, step, stage);
+    CovarModel<float>& eval_model = cotrain_eval_model(rc, runner, *model, ema, w);
+    eval_and_write(rc, dir, runner, eval_model, nullptr, w, step, stage);
   } else if (refine) {
-    eval_and_write(rc, dir, runner, load_cotrain_weights(rc, dir, runner), refine, step, stage);
+    CovarModel<float>& cotrain = load_cotrain_weights(rc, dir, runner, &w.weights);
+    w.hash = weights_hash(cotrain.arena());
+    // The runner's refinement model is reloaded from the published parameters at every shard,
+    // so it can hold the evaluated weights meanwhile.
+    RefineModel<float>& eval_refine = runner.refine_model();
+    const auto p = inference_params(rc, refine->arena(), ema, w.refine_weights);
+    COVAR_ASSERT(p.size() == eval_refine.arena().size());
+    std::copy(p.begin(), p.end(), eval_refine.arena().params().begin());
+    w.refine_hash = weights_hash(eval_refine.arena());
+    eval_and_write(rc, dir, runner, cotrain, &eval_refine, w, step, stage);
   }
 }
 
 void EvalHooks::after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
-                            RefineModel<float>* refine, const std::vector<float>& coarse, int64_t step,
+                            RefineModel<float>* refine, const Ema* ema, const std::vector<float>& coarse, int64_t step,
                             const std::string& stage) {
   if (stage == "video_pretrain") return;
   if (model && rc.train.sample_episodes > 0) {
-    CovarModel<float>& eval_model = runner.model(StageKind::kCotrain);
-    std::copy(model->arena().params().begin(), model->arena().params().end(), eval_model.arena().params().begin());
-    write_samples(dir, runner, eval_model, step, rc.train.sample_episodes);
+    EvaluatedWeights w;
+    write_samples(dir, runner, cotrain_eval_model(rc, runner, *model, ema, w), step, rc.train.sample_episodes);
   }
-  during_training(rc, dir, runner, model, refine, coarse, step, stage);
+  during_training(rc, dir, runner, model, refine, ema, coarse, step, stage);
 }
 
 }  // namespace covar
@@ -411,20 +467,27 @@ OpenedRun open_run(const std::string& path_in) {
   r.dataset = std::make_unique<data::Dataset>(data::open_dataset(r.config.job.data_path));
   r.runner = std::make_unique<JobRunner>(r.config.job, *r.dataset);
   CovarModel<float>& model = r.runner->model(StageKind::kCotrain);
+  const bool ema = r.config.ema.for_inference();
   TrainState st;
   if (ckpt) st = read_checkpoint_state(*ckpt);
   if (ckpt && st.stage == "cotrain") {
-    load_checkpoint(*ckpt, LoadTargets{&model.arena(), nullptr, nullptr});
+    const InitFromConfig ic = inference_weights(*ckpt, ema);
+    init_from(ic, model.arena());
+    r.weights.weights = ic.weights;
   } else {
-    load_cotrain_weights(r.config, r.dir, *r.runner);
+    load_cotrain_weights(r.config, r.dir, *r.runner, &r.weights.weights);
   }
+  r.weights.hash = weights_hash(model.arena());
   r.cotrain = &model;
   const bool has_refine = fs::exists(r.dir.stages() / "refine") || (ckpt && st.stage == "refine");
   if (has_refine) {
     r.refine = std::make_unique<RefineModel<float>>(r.config.refine, r.config.model);
     const fs::path src = ckpt && st.stage == "refine" ? *ckpt : resolve_checkpoint(r.dir.stages() / "refine");
-    const TrainState rs = load_checkpoint(src, LoadTargets{&r.refine->arena(), nullptr, nullptr});
-    if (!ckpt) st = rs;
+    const InitFromConfig ic = inference_weights(src, ema);
+    init_from(ic, r.refine->arena());
+    r.weights.refine_weights = ic.weights;
+    r.weights.refine_hash = weights_hash(r.refine->arena());
+    if (!ckpt) st = read_checkpoint_state(src);
   } else if (!ckpt) {
     st = read_checkpoint_state(resolve_checkpoint(r.dir.stages() / "cotrain"));
   }

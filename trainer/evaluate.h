@@ -69,26 +69,51 @@ void write_sampled_clip(const std::filesystem::path& base, JobRunner& runner, co
 // Sample strips of `episodes` validation clips (PNG and MP4).
 void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& model, int64_t step, int episodes);
 
+class Ema;
+
+// The weights an evaluation used, written into eval/step-*.json beside its metrics: "weights"
+// ("ema" | "model": which of the stage's weights) and "weights_hash" (hex,
+// checkpoints/weights_hash.h) of the co-generation weights evaluated; "refine_weights" and
+// "refine_weights_hash" of the refinement model's when there is one. The hash equals what
+// `covar ckpt inspect` prints for the file they came from (weights_hash for model.safetensors,
+// ema_weights_hash for ema.safetensors).
+struct EvaluatedWeights {
+  std::string weights = "model";
+  uint64_t hash = 0;
+  std::string refine_weights;  // empty: no refinement model
+  uint64_t refine_hash = 0;
+  nlohmann::json to_json() const;
+};
+// write_eval with the evaluated weights in the JSON and a line in the Markdown.
+void write_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& w);
+
 // What the trainer calls. cotrain/refine stages only; the co-generation weights of a refine
-// stage come from RUN/stages/cotrain (or init.from).
+// stage come from RUN/stages/cotrain (or init.from). `ema` is the stage's EMA (null when
+// disabled): with ema.use_for_inference (default) the evaluation and the samples take its
+// weights instead of the raw ones (optim/ema.h).
 struct EvalHooks {
   static void during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
-                              CovarModel<float>* model, RefineModel<float>* refine,
+                              CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
                               const std::vector<float>& coarse, int64_t step, const std::string& stage);
   static void after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
-                          RefineModel<float>* refine, const std::vector<float>& coarse, int64_t step,
-                          const std::string& stage);
+                          RefineModel<float>* refine, const Ema* ema, const std::vector<float>& coarse,
+                          int64_t step, const std::string& stage);
 };
 
-// Loads RUN/stages/cotrain (or a checkpoint) into the runner's co-generation model.
-CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, JobRunner& runner);
+// Loads RUN/stages/cotrain (its ema.safetensors when ema.for_inference() and the checkpoint has
+// one), or else init.from (the file init.weights names), into the runner's co-generation model.
+// `weights` (optional) receives which file was loaded: "ema" | "model".
+CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+                                        std::string* weights = nullptr);
 
 }  // namespace covar
 
 namespace covar {
 
 // A finished (or running) run opened for evaluation or sampling: RUN_DIR, or a checkpoint
-// directory inside RUN_DIR/checkpoints (its weights are used for the stage it belongs to).
+// directory inside RUN_DIR/checkpoints (its weights are used for the stage it belongs to). With
+// ema.use_for_inference (default) and EMA enabled, a checkpoint's ema.safetensors is loaded
+// instead of its model.safetensors when it has one (both models).
 struct OpenedRun {
   RunConfig config;
   RunDir dir;
@@ -98,6 +123,7 @@ struct OpenedRun {
   std::unique_ptr<RefineModel<float>> refine;   // when the run has a refinement stage done
   int64_t step = 0;
   std::string stage;
+  EvaluatedWeights weights;                     // what was loaded, for write_eval
 };
 OpenedRun open_run(const std::string& run_or_checkpoint);
 

@@ -179,6 +179,8 @@ class Coordinator {
   void prepare_data();
   StageModel make_model(StageKind k) const;
   void init_stage(size_t si, StageModel& m);
+  // The inference weights (EMA per ema.use_for_inference) of checkpoint `ckpt`, tensors whose
+  // names start with one of `prefixes`.
   void load_weights_by_name(const fs::path& ckpt, ParamArena<float>& into, const std::vector<std::string>& prefixes);
   // One distributed or in-process round: every shard of link step `ls` at `pub`. Calls
   // on_shard(shard, span) in shard order once all are in. Sets compute_s_ (shard computation on
@@ -274,9 +276,7 @@ StageModel Coordinator::make_model(StageKind k) const {
 
 void Coordinator::load_weights_by_name(const fs::path& ckpt, ParamArena<float>& into,
                                        const std::vector<std::string>& prefixes) {
-  InitFromConfig ic;
-  ic.from = ckpt.string();
-  ic.strict = true;
+  InitFromConfig ic = inference_weights(ckpt, rc_.ema.for_inference());
   // Everything the source does not have is new here (the action branch, coupling, head).
   for (const auto& e : into.entries()) {
     bool keep = false;
@@ -293,8 +293,9 @@ void Coordinator::init_stage(size_t si, StageModel& m) {
   else m.refine->init_parameters(rc_.seed + 1000 * uint64_t(k));
   const bool first = si == 0;
   if (k == StageKind::kCotrain && !first && rc_.stages[si - 1].name == "video_pretrain") {
-    // The video DiT (and text encoder) start from the pretrain stage's final weights.
-    load_weights_by_name(resolve_checkpoint(dir_.stages() / "video_pretrain"), m.arena(), {"video.", "text."});
+    // The video DiT (and text encoder) start from the pretrain stage's final weights (its EMA
+    // with ema.use_for_inference).
+    load_weights_by_name(dir_.stages() / "video_pretrain", m.arena(), {"video.", "text."});
   } else if (first && !rc_.init.from.empty() && k != StageKind::kRefine) {
     const InitReport r = init_from(rc_.init, m.arena());
     progress_->message(fmt::format("init.from: {} tensors from {}", r.loaded, r.source));
@@ -391,12 +392,13 @@ void Coordinator::make_coarse_table(int64_t s) {
   coarse_.assign(runner_->coarse_table_floats(), 0.0f);
   StageModel cot = make_model(StageKind::kCotrain);
   InitFromConfig ic = rc_.init;  // a run that starts at refine: init.from names the co-trained model
-  if (fs::exists(dir_.stages() / "cotrain")) ic = InitFromConfig{resolve_checkpoint(dir_.stages() / "cotrain").string()};
+  if (fs::exists(dir_.stages() / "cotrain"))  // the co-training stage's EMA with ema.use_for_inference
+    ic = inference_weights(dir_.stages() / "cotrain", rc_.ema.for_inference());
   if (ic.from.empty())
     fail("stage 'refine' samples coarse actions from a co-trained model: run 'cotrain' first or set init.from");
   init_from(ic, cot.arena());
-  progress_->message(fmt::format("refine: sampling coarse actions of {} training episodes ({} steps each) ...",
-                                 runner_->refine_episodes().size(), rc_.sample.steps));
+  progress_->message(fmt::format("refine: sampling coarse actions of {} training episodes ({} steps each, {} weights) ...",
+                                 runner_->refine_episodes().size(), rc_.sample.steps, ic.weights));
   pub_.assign(p_max_, 0.0f);
   std::copy(cot.arena().params().begin(), cot.arena().params().end(), pub_.begin());
   run_shards(link_step_prep(s), StageKind::kCotrain, pub_, [&](uint32_t shard, std::span<const float> out, const comm::LossStats&) {
@@ -577,7 +579,8 @@ int Coordinator::run() {
       if (!opt_.skip_eval && k != StageKind::kVideoPretrain && rc_.train.eval_every > 0 &&
           stage_step % rc_.train.eval_every == 0 && !end) {
         // scheduled evaluation inside a stage: see trainer/evaluate.h
-        EvalHooks::during_training(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), coarse_, step_, sc.name);
+        EvalHooks::during_training(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_, step_,
+                                   sc.name);
       }
     }
     if (g_signal.load()) {
@@ -607,7 +610,8 @@ int Coordinator::run() {
       TrainState st = state_for(m, si, stage_step, last_metrics);
       final_ckpt.save(m.arena(), ema.get(), nullptr, st);
     }
-    if (!opt_.skip_eval) EvalHooks::after_stage(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), coarse_, step_, sc.name);
+    if (!opt_.skip_eval)
+      EvalHooks::after_stage(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_, step_, sc.name);
     progress_->message(fmt::format("stage {} done at step {}: weights_hash {}", sc.name, step_, hex64(weights_hash(m.arena()))));
   }
   shutdown_workers();

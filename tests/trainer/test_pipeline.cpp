@@ -1,5 +1,5 @@
 // End-to-end tests through the `covar` binary on the tiny config: the three-stage pipeline with
-// two workers, bitwise invariance of the weights across worker counts, a SIGKILLed worker, a
+// two workers, the EMA weights being the ones evaluated, sampled from and initialised from, bitwise invariance of the weights across worker counts, a SIGKILLed worker, a
 // killed-and-resumed coordinator, SIGINT on the coordinator (checkpoint, workers stopped, resume),
 // injected stale/duplicate/foreign/corrupt messages, concurrent runs, resume in the middle of a
 // stage and at a stage boundary, and the per-step timing split in metrics.jsonl. Every process
@@ -67,6 +67,18 @@ std::string weights_hash(const fs::path& path, const fs::path& scratch) {
   const std::string text = read(out);
   const std::regex re("weights_hash: ([0-9a-f]+)");
   return std::regex_search(text, m, re) ? m[1].str() : "";
+}
+
+// `covar ckpt inspect` of a checkpoint: {weights_hash, ema_weights_hash} (the latter empty
+// without ema.safetensors).
+std::pair<std::string, std::string> inspect_hashes(const fs::path& ckpt, const fs::path& scratch) {
+  const fs::path out = scratch / "inspect.txt";
+  EXPECT_EQ(run({"ckpt", "inspect", ckpt.string()}, out), 0) << read(out);
+  const std::string text = read(out);
+  std::smatch raw, ema;
+  std::regex_search(text, raw, std::regex("\nweights_hash: ([0-9a-f]{16})"));
+  std::regex_search(text, ema, std::regex("\nema_weights_hash: ([0-9a-f]{16})"));
+  return {raw.empty() ? "" : raw[1].str(), ema.empty() ? "" : ema[1].str()};
 }
 
 // The final hashes of a run: the co-trained model and the refinement model.
@@ -432,6 +444,73 @@ TEST_F(Pipeline, PrecomputedTextEmbeddingsKeyedByInstruction) {
   EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "bad").string(), over[0], over[1]},
                 dir / "o3.txt"), 1);
   EXPECT_NE(read(dir / "o3.txt").find("text_embeddings"), std::string::npos) << read(dir / "o3.txt");
+  fs::remove_all(dir);
+}
+
+// With EMA on (tiny: decay 0.9, so EMA != raw weights), every evaluation — scheduled inside a
+// stage, at a stage's end, and `covar eval` of a run or of a mid-stage checkpoint — evaluates the
+// EMA weights: the weights_hash it writes into eval/step-*.json equals the checkpoint's
+// ema_weights_hash and differs from its raw weights_hash. The next stage starts from the EMA and
+// the refine stage's coarse actions come from it. ema.use_for_inference = false: the raw weights
+// everywhere.
+TEST_F(Pipeline, EvaluationSamplingAndInitialisationUseTheEmaWeights) {
+  const fs::path dir = temp_dir("ema-inference");
+  for (const bool use_ema : {true, false}) {
+    const fs::path run_dir = dir / (use_ema ? "ema" : "raw");
+    // Scheduled evaluations at stage step 2 of cotrain (step 5) and of refine (step 9); every step
+    // checkpointed and kept, so each evaluated step has its checkpoint to compare with.
+    std::vector<std::string> args = {"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(),
+                                     "train.eval_every=2", "checkpoint.every=1", "checkpoint.keep_last=0"};
+    if (!use_ema) args.push_back("ema.use_for_inference=false");
+    ASSERT_EQ(run(args, dir / "train.txt"), 0) << read(dir / "train.txt");
+    const std::string out = read(dir / "train.txt");
+    const std::string file = use_ema ? "ema.safetensors" : "model.safetensors";
+    const std::string which = use_ema ? "ema" : "model";
+    EXPECT_NE(out.find("video_pretrain/" + fmt_step(3) + "/" + file), std::string::npos) << out;
+    EXPECT_NE(out.find("steps each, " + which + " weights"), std::string::npos) << out;
+    auto eval_json = [&](int64_t step) {
+      return nlohmann::json::parse(read(run_dir / "eval" / (fmt_step(step) + ".json")));
+    };
+    // `got` (an eval JSON's hash) is the checkpoint's EMA hash (use_ema) or its raw one, not the other.
+    auto expect_evaluated = [&](const nlohmann::json& got_json, const fs::path& ckpt, const std::string& what) {
+      ASSERT_TRUE(got_json.is_string()) << what << ": no hash in the eval JSON";
+      const std::string got = got_json.get<std::string>();
+      const auto [raw, ema] = inspect_hashes(ckpt, dir);
+      ASSERT_EQ(raw.size(), 16u) << ckpt;
+      ASSERT_EQ(ema.size(), 16u) << ckpt;
+      ASSERT_NE(raw, ema) << ckpt << ": EMA equals the raw weights, the test cannot tell them apart";
+      EXPECT_EQ(got, use_ema ? ema : raw) << what << " vs " << ckpt;
+      EXPECT_NE(got, use_ema ? raw : ema) << what << " vs " << ckpt;
+    };
+    // Inside cotrain (step 5): the live EMA shadow.
+    const auto e5 = eval_json(5);
+    EXPECT_EQ(e5["stage"], "cotrain");
+    EXPECT_EQ(e5["weights"], which);
+    expect_evaluated(e5["weights_hash"], run_dir / "checkpoints" / fmt_step(5), "eval step 5");
+    // cotrain's end (step 7), and inside refine (step 9): the co-trained model from stages/cotrain.
+    const fs::path cotrain_final = run_dir / "stages" / "cotrain" / fmt_step(7);
+    expect_evaluated(eval_json(7)["weights_hash"], cotrain_final, "eval step 7");
+    const auto e9 = eval_json(9);
+    EXPECT_EQ(e9["refine_weights"], which);
+    expect_evaluated(e9["weights_hash"], cotrain_final, "eval step 9");
+    expect_evaluated(e9["refine_weights_hash"], run_dir / "checkpoints" / fmt_step(9), "eval step 9 (refine)");
+    // refine's end (step 10).
+    const auto e10 = eval_json(10);
+    expect_evaluated(e10["weights_hash"], cotrain_final, "eval step 10");
+    expect_evaluated(e10["refine_weights_hash"], run_dir / "stages" / "refine" / fmt_step(10), "eval step 10 (refine)");
+    // `covar eval` of a mid-stage checkpoint rewrites eval/step-00000005.json from that checkpoint.
+    fs::remove(run_dir / "eval" / (fmt_step(5) + ".json"));
+    ASSERT_EQ(run({"eval", (run_dir / "checkpoints" / fmt_step(5)).string(), "--episodes", "0", "--clips", "1"},
+                  dir / "eval.txt"), 0) << read(dir / "eval.txt");
+    expect_evaluated(eval_json(5)["weights_hash"], run_dir / "checkpoints" / fmt_step(5), "covar eval step-5");
+    // `covar eval RUN`: both final models.
+    fs::remove(run_dir / "eval" / (fmt_step(10) + ".json"));
+    ASSERT_EQ(run({"eval", run_dir.string(), "--episodes", "0", "--clips", "1"}, dir / "eval.txt"), 0)
+        << read(dir / "eval.txt");
+    const auto r10 = eval_json(10);
+    expect_evaluated(r10["weights_hash"], cotrain_final, "covar eval RUN");
+    expect_evaluated(r10["refine_weights_hash"], run_dir / "stages" / "refine" / fmt_step(10), "covar eval RUN (refine)");
+  }
   fs::remove_all(dir);
 }
 
