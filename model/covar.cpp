@@ -181,6 +181,7 @@ struct CovarModel<T>::Impl {
   Buf<T> ctx_a;                // coupling none: [text; image tokens] per sample
   std::vector<uint8_t> mask_a;
   Buf<T> image_tokens;         // (B, S, Ct)
+  Buf<T> image_pos_embed;      // (S, Ct) coupling none: fixed 2D sin-cos over the patch grid
   Buf<T> head_in, head_out;    // (B, C_a, T) / (B, L, T) for the UNet; (B·T, ·) for ResNet
 
   // Backward scratch, one persistent buffer per use: zeroed at each use, allocated only when a
@@ -240,7 +241,14 @@ struct CovarModel<T>::Impl {
     a_pos = arena.add("action.pos_embed", {cfg.action_steps, Ca});
     a_t_embedder.init(arena, "action.t_embedder", Ca, cfg.freq_dim);
     a_t_block.init(arena, "action.t_block.1", Ca, 6 * Ca);
-    if (cfg.coupling == "none") image_embedder.init(arena, "action.image_embedder", P, Ct);
+    if (cfg.coupling == "none") {
+      image_embedder.init(arena, "action.image_embedder", P, Ct);
+      // Without position information the cross-attention over the image tokens would be
+      // permutation-invariant over patches and could not locate anything. The same fixed 2D
+      // sin-cos grid the video stream adds to its patch tokens, at the context width: no new
+      // parameter (the variant's tensors stay as they were), nothing to learn from few demos.
+      image_pos_embed = spatial_pos_embed<T>(cfg.height / cfg.patch, cfg.width / cfg.patch, Ct);
+    }
     ablocks.resize(cfg.depth);
     couplings.resize(cfg.coupling == "none" ? 0 : cfg.depth);
     for (int i = 0; i < cfg.depth; ++i) {
@@ -621,6 +629,8 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
                     first.data() + int64_t(b) * S * P);
       m.image_tokens.resize(int64_t(B) * S * Ct);
       m.image_embedder.forward(first.data(), m.image_tokens.data(), int64_t(B) * S);
+      for (int64_t r = 0; r < int64_t(B) * S; ++r)  // a constant: nothing to add in backward
+        for (int k = 0; k < Ct; ++k) m.image_tokens[r * Ct + k] += m.image_pos_embed[(r % S) * Ct + k];
       const int64_t n = Lt + S;
       m.ctx_a.resize(int64_t(B) * n * Ct);
       m.mask_a.assign(int64_t(B) * n, 1);

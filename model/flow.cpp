@@ -59,6 +59,10 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
   const int Tn = m.action_steps, L = m.action_dim, Lt = m.text.tokens, Ct = m.text.width;
   const int64_t nv = int64_t(F) * S * P, na = int64_t(Tn) * L;
   const bool act = m.with_action;
+  // The action-only ablation (coupling none, the paper's "w/o video") has no video model: the
+  // video stream still runs and its loss is reported, but it is not trained, so the text encoder
+  // the action stream reads learns from the action loss alone (docs/training.md, "Ablations").
+  const double video_weight = act && m.coupling == "none" ? 0.0 : flow.video_weight;
   // Inputs and targets, kept across calls (no allocation per step once the shard size is seen).
   // (References, not the thread_locals themselves, are what the parallel tasks below must see.)
   struct Work {
@@ -122,13 +126,13 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
                             int64_t(B) * Tn, L);
     st.action_sum = la * B;
   }
-  st.loss_sum = (flow.video_weight * lv + (act ? flow.action_weight * la : 0.0)) * B;
+  st.loss_sum = (video_weight * lv + (act ? flow.action_weight * la : 0.0)) * B;
   if (!do_backward) return st;
   // d(global mean loss)/d(shard mean) = B / global_batch
   const double scale = double(B) / double(global_batch);
   dv.assign(B * nv, T(0)), da.assign(act ? B * na : 0, T(0));
   masked_mse_backward(model.video_pred().data(), target.data(), vmask.data(), int64_t(B) * F * S, P,
-                      flow.video_weight * scale, dv.data());
+                      video_weight * scale, dv.data());
   if (act)
     masked_mse_backward(model.action_pred().data(), atarget.data(), amask.data(), int64_t(B) * Tn, L,
                         flow.action_weight * scale, da.data());

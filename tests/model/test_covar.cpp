@@ -3,6 +3,8 @@
 // every parameter tensor (sampled coordinates).
 #include <gtest/gtest.h>
 
+#include <algorithm>
+#include <cmath>
 #include <set>
 
 #include "model/covar.h"
@@ -79,6 +81,45 @@ INSTANTIATE_TEST_SUITE_P(AllVariants, WholeModelGrad,
                                            Case{"cross", "unet"}, Case{"cross", "resnet"},
                                            Case{"none", "unet"}, Case{"none", "resnet"}),
                          [](const auto& info) { return info.param.coupling + "_" + info.param.head; });
+
+// The action-only variant locates things in its initial image: swapping two patches of frame 0
+// changes its actions (without position information on the image tokens, its cross-attention
+// over them is permutation-invariant and the actions would not change). The control: the same
+// input gives the same actions, bit for bit.
+TEST(ActionOnlyVariant, ActionsChangeWhenTwoImagePatchesSwap) {
+  for (const char* head : {"unet", "resnet"}) {
+    const ModelConfig cfg = testing::tiny_model("none", head);
+    CovarModel<double> model(cfg);
+    // Random weights (the initialisation zeroes the cross-attention outputs, which would hide
+    // the image altogether).
+    testing::fill_random(model.arena().params().data(), model.arena().size(), 21, 0.4);
+    const int B = 1, S = cfg.tokens_per_frame(), P = cfg.patch_dim();
+    const auto video = random_values(size_t(B) * cfg.video_tokens() * P, 22);
+    const auto actions = random_values(size_t(B) * cfg.action_steps * cfg.action_dim, 23);
+    const std::vector<double> t = {0.5};
+    const std::vector<int32_t> ids = {2, 5, 7, 0};
+    const std::vector<uint8_t> mask = {1, 1, 1, 0}, drop = {0};
+    auto act = [&](const std::vector<double>& v) {
+      ModelInput<double> in{B, v.data(), actions.data(), t.data(), ids.data(), mask.data(), drop.data()};
+      model.forward(in);
+      return std::vector<double>(model.action_pred().begin(), model.action_pred().end());
+    };
+    const auto base = act(video);
+    EXPECT_EQ(act(video), base) << head;  // control: unchanged input, bitwise the same output
+    auto swapped = video;
+    const int p0 = 0, p1 = S - 1;  // two patches of frame 0 (top-left, bottom-right)
+    ASSERT_GE(S, 2);
+    for (int k = 0; k < P; ++k) std::swap(swapped[size_t(p0) * P + k], swapped[size_t(p1) * P + k]);
+    const auto moved = act(swapped);
+    double diff = 0, scale = 0;
+    for (size_t i = 0; i < base.size(); ++i) {
+      diff = std::max(diff, std::abs(moved[i] - base[i]));
+      scale = std::max(scale, std::abs(base[i]));
+    }
+    // Reordering alone moves a permutation-invariant sum by round-off (~1e-16 relative here).
+    EXPECT_GT(diff, 1e-6 * scale) << head << ": actions do not depend on where the patches are";
+  }
+}
 
 TEST(WholeModelGradVideoOnly, EveryParameterTensor) {
   ModelConfig cfg = testing::tiny_model("bridge", "unet");

@@ -89,6 +89,45 @@ TEST(Flow, LossGradientMatchesFiniteDifferences) {
   EXPECT_GRADIENTS_OK(r);
 }
 
+// The action-only ablation ("w/o video") trains no video model: the video loss is reported but
+// does not reach any parameter, so the text encoder learns from the action loss alone; the
+// co-generation variants do train the video stream.
+TEST(Flow, ActionOnlyVariantTrainsNoVideoStream) {
+  for (const char* coupling : {"none", "bridge"}) {
+    const ModelConfig cfg = testing::tiny_model(coupling, "unet");
+    CovarModel<double> model(cfg);
+    testing::fill_random(model.arena().params().data(), model.arena().size(), 5, 0.4);
+    TinyBatch batch(cfg, 2, 400);
+    FlowConfig flow;
+    flow.text_dropout = 0.0;
+    auto& a = model.arena();
+    a.zero_grad();
+    const LossStats st = flow_train_shard(model, flow, batch.samples, 2, 5, 1, 3);
+    EXPECT_GT(st.video_sum, 0.0) << coupling;  // reported either way
+    double video_grad = 0, text_grad = 0;
+    for (int i = 0; i < int(a.entries().size()); ++i) {
+      double g = 0;
+      for (size_t k = 0; k < a.entry(i).numel; ++k) g += std::abs(a.grad(i)[k]);
+      const std::string component = component_of(a.entry(i).name);
+      if (component == "video") video_grad += g;
+      if (component == "text") text_grad += g;
+    }
+    EXPECT_GT(text_grad, 0.0) << coupling;
+    if (std::string(coupling) == "none") {
+      EXPECT_EQ(video_grad, 0.0);
+      EXPECT_DOUBLE_EQ(st.loss_sum, flow.action_weight * st.action_sum);
+      // The text gradient is the action loss's alone: the same with the video weight at zero.
+      const std::vector<double> g_none(a.grads().begin(), a.grads().end());
+      flow.video_weight = 0.0;
+      a.zero_grad();
+      flow_train_shard(model, flow, batch.samples, 2, 5, 1, 3);
+      EXPECT_EQ(g_none, std::vector<double>(a.grads().begin(), a.grads().end()));
+    } else {
+      EXPECT_GT(video_grad, 0.0);
+    }
+  }
+}
+
 // Shards of a batch add up to the whole batch's gradient (the reduction the coordinator does).
 TEST(Flow, ShardGradientsSumToTheBatchGradient) {
   const ModelConfig cfg = testing::tiny_model("bridge", "unet");
