@@ -630,7 +630,8 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
       m.image_tokens.resize(int64_t(B) * S * Ct);
       m.image_embedder.forward(first.data(), m.image_tokens.data(), int64_t(B) * S);
       for (int64_t r = 0; r < int64_t(B) * S; ++r)  // a constant: nothing to add in backward
-        for (int k = 0; k < Ct; ++k) m.image_tokens[r * Ct + k] += m.image_pos_embed[(r % S) * Ct + k];
+        for (int k = 0; k < Ct; ++k)
+          m.image_tokens[r * Ct + k] += m.image_pos_embed[(r % S) * Ct + k];
       const int64_t n = Lt + S;
       m.ctx_a.resize(int64_t(B) * n * Ct);
       m.mask_a.assign(int64_t(B) * n, 1);

@@ -4,8 +4,9 @@
 //   enabled = true
 //   decay = 0.9999
 //   start_step = 0    # until the step counter passes start_step, the EMA copies the weights
-//   use_for_inference = true   # evaluation, sampling, the refine stage's coarse actions and the
-//                              # next stage's initialisation take the EMA weights (false: the raw ones)
+//   use_for_inference = true   # evaluation, sampling, the refine stage's coarse actions and
+//                              # the next stage's initialisation take the EMA weights
+//                              # (false: the raw weights)
 //
 // update(params, step) is called after an applied update with step = updates now applied
 // (1 after the first update): step <= start_step copies, later steps do

@@ -350,7 +350,8 @@ nlohmann::json EvaluatedWeights::to_json() const {
 void write_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& w) {
   nlohmann::json j = r.to_json();
   j.update(w.to_json());
-  const std::string md = r.markdown() + fmt::format("Weights: {} (weights_hash {})\n", w.weights, j["weights_hash"].get<std::string>());
+  const std::string md = r.markdown() + fmt::format("Weights: {} (weights_hash {})\n", w.weights,
+                                                    j["weights_hash"].get<std::string>());
   const std::string base = fmt::format("step-{:08d}", r.step);
   write_file_atomic(dir.eval() / (base + ".json"), j.dump(2) + "\n");
   write_file_atomic(dir.eval() / (base + ".md"), md);
@@ -376,8 +377,9 @@ CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, 
 }
 
 namespace {
-void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>& model,
-                    RefineModel<float>* refine, const EvaluatedWeights& w, int64_t step, const std::string& stage) {
+void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+                    CovarModel<float>& model, RefineModel<float>* refine, const EvaluatedWeights& w,
+                    int64_t step, const std::string& stage) {
   EvalSettings es;
   es.clips = rc.train.sample_episodes > 0 ? std::max(2, rc.train.sample_episodes) : 2;
   es.episodes_per_task = rc.train.eval_episodes;
@@ -397,16 +399,17 @@ void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, C
 
 // The stage's weights an evaluation takes: the EMA shadow when there is one and
 // ema.use_for_inference says so, else the raw weights.
-std::span<const float> inference_params(const RunConfig& rc, const ParamArena<float>& trained, const Ema* ema,
-                                        std::string& which) {
+std::span<const float> inference_params(const RunConfig& rc, const ParamArena<float>& trained,
+                                        const Ema* ema, std::string& which) {
   const bool use_ema = ema && rc.ema.use_for_inference;
   which = use_ema ? "ema" : "model";
   return use_ema ? ema->weights() : trained.params();
 }
 
 // The runner's co-generation model holding the co-training stage's inference weights.
-CovarModel<float>& cotrain_eval_model(const RunConfig& rc, JobRunner& runner, const CovarModel<float>& trained,
-                                      const Ema* ema, EvaluatedWeights& w) {
+CovarModel<float>& cotrain_eval_model(const RunConfig& rc, JobRunner& runner,
+                                      const CovarModel<float>& trained, const Ema* ema,
+                                      EvaluatedWeights& w) {
   CovarModel<float>& eval_model = runner.model(StageKind::kCotrain);
   const auto p = inference_params(rc, trained.arena(), ema, w.weights);
   COVAR_ASSERT(p.size() == eval_model.arena().size());
@@ -416,8 +419,9 @@ CovarModel<float>& cotrain_eval_model(const RunConfig& rc, JobRunner& runner, co
 }
 }  // namespace
 
-void EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
-                                RefineModel<float>* refine, const Ema* ema, const std::vector<float>&, int64_t step,
+void EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+                                CovarModel<float>* model, RefineModel<float>* refine,
+                                const Ema* ema, const std::vector<float>&, int64_t step,
                                 const std::string& stage) {
   EvaluatedWeights w;
   if (model) {
@@ -437,13 +441,15 @@ void EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunne
   }
 }
 
-void EvalHooks::after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
-                            RefineModel<float>* refine, const Ema* ema, const std::vector<float>& coarse, int64_t step,
+void EvalHooks::after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+                            CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
+                            const std::vector<float>& coarse, int64_t step,
                             const std::string& stage) {
   if (stage == "video_pretrain") return;
   if (model && rc.train.sample_episodes > 0) {
     EvaluatedWeights w;
-    write_samples(dir, runner, cotrain_eval_model(rc, runner, *model, ema, w), step, rc.train.sample_episodes);
+    write_samples(dir, runner, cotrain_eval_model(rc, runner, *model, ema, w), step,
+                  rc.train.sample_episodes);
   }
   during_training(rc, dir, runner, model, refine, ema, coarse, step, stage);
 }

@@ -94,10 +94,11 @@ void write_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& 
 struct EvalHooks {
   static void during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
                               CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
-                              const std::vector<float>& coarse, int64_t step, const std::string& stage);
-  static void after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
-                          RefineModel<float>* refine, const Ema* ema, const std::vector<float>& coarse,
-                          int64_t step, const std::string& stage);
+                              const std::vector<float>& coarse, int64_t step,
+                              const std::string& stage);
+  static void after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+                          CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
+                          const std::vector<float>& coarse, int64_t step, const std::string& stage);
 };
 
 // Loads RUN/stages/cotrain (its ema.safetensors when ema.for_inference() and the checkpoint has
@@ -123,7 +124,7 @@ struct OpenedRun {
   std::unique_ptr<RefineModel<float>> refine;   // when the run has a refinement stage done
   int64_t step = 0;
   std::string stage;
-  EvaluatedWeights weights;                     // what was loaded, for write_eval
+  EvaluatedWeights weights;  // what was loaded, for write_eval
 };
 OpenedRun open_run(const std::string& run_or_checkpoint);
 

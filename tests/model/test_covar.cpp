@@ -100,7 +100,8 @@ TEST(ActionOnlyVariant, ActionsChangeWhenTwoImagePatchesSwap) {
     const std::vector<int32_t> ids = {2, 5, 7, 0};
     const std::vector<uint8_t> mask = {1, 1, 1, 0}, drop = {0};
     auto act = [&](const std::vector<double>& v) {
-      ModelInput<double> in{B, v.data(), actions.data(), t.data(), ids.data(), mask.data(), drop.data()};
+      ModelInput<double> in{B,          v.data(),    actions.data(), t.data(),
+                            ids.data(), mask.data(), drop.data()};
       model.forward(in);
       return std::vector<double>(model.action_pred().begin(), model.action_pred().end());
     };

@@ -1,10 +1,10 @@
 // End-to-end tests through the `covar` binary on the tiny config: the three-stage pipeline with
-// two workers, the EMA weights being the ones evaluated, sampled from and initialised from, bitwise invariance of the weights across worker counts, a SIGKILLed worker, a
+// two workers, bitwise invariance of the weights across worker counts, a SIGKILLed worker, a
 // killed-and-resumed coordinator, SIGINT on the coordinator (checkpoint, workers stopped, resume),
 // injected stale/duplicate/foreign/corrupt messages, concurrent runs, resume in the middle of a
-// stage and at a stage boundary, and the per-step timing split in metrics.jsonl. Every process
-// started is reaped by its PID; orphans of a killed coordinator come to this process (child
-// subreaper; tests/testing/process.h).
+// stage and at a stage boundary, the per-step timing split in metrics.jsonl, and the EMA weights
+// being the ones evaluated. Every process started is reaped by its PID; orphans of a killed
+// coordinator come to this process (child subreaper; tests/testing/process.h).
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 #include <signal.h>
@@ -471,14 +471,16 @@ TEST_F(Pipeline, EvaluationSamplingAndInitialisationUseTheEmaWeights) {
     auto eval_json = [&](int64_t step) {
       return nlohmann::json::parse(read(run_dir / "eval" / (fmt_step(step) + ".json")));
     };
-    // `got` (an eval JSON's hash) is the checkpoint's EMA hash (use_ema) or its raw one, not the other.
-    auto expect_evaluated = [&](const nlohmann::json& got_json, const fs::path& ckpt, const std::string& what) {
+    // `got` (an eval JSON's hash) is the checkpoint's EMA hash (use_ema) or its raw one, not
+    // the other.
+    auto expect_evaluated = [&](const nlohmann::json& got_json, const fs::path& ckpt,
+                                const std::string& what) {
       ASSERT_TRUE(got_json.is_string()) << what << ": no hash in the eval JSON";
       const std::string got = got_json.get<std::string>();
       const auto [raw, ema] = inspect_hashes(ckpt, dir);
       ASSERT_EQ(raw.size(), 16u) << ckpt;
       ASSERT_EQ(ema.size(), 16u) << ckpt;
-      ASSERT_NE(raw, ema) << ckpt << ": EMA equals the raw weights, the test cannot tell them apart";
+      ASSERT_NE(raw, ema) << ckpt << ": EMA equals the raw weights: the test cannot tell them apart";
       EXPECT_EQ(got, use_ema ? ema : raw) << what << " vs " << ckpt;
       EXPECT_NE(got, use_ema ? raw : ema) << what << " vs " << ckpt;
     };
@@ -493,23 +495,26 @@ TEST_F(Pipeline, EvaluationSamplingAndInitialisationUseTheEmaWeights) {
     const auto e9 = eval_json(9);
     EXPECT_EQ(e9["refine_weights"], which);
     expect_evaluated(e9["weights_hash"], cotrain_final, "eval step 9");
-    expect_evaluated(e9["refine_weights_hash"], run_dir / "checkpoints" / fmt_step(9), "eval step 9 (refine)");
+    expect_evaluated(e9["refine_weights_hash"], run_dir / "checkpoints" / fmt_step(9),
+                     "eval step 9 (refine)");
     // refine's end (step 10).
     const auto e10 = eval_json(10);
     expect_evaluated(e10["weights_hash"], cotrain_final, "eval step 10");
-    expect_evaluated(e10["refine_weights_hash"], run_dir / "stages" / "refine" / fmt_step(10), "eval step 10 (refine)");
+    const fs::path refine_final = run_dir / "stages" / "refine" / fmt_step(10);
+    expect_evaluated(e10["refine_weights_hash"], refine_final, "eval step 10 (refine)");
     // `covar eval` of a mid-stage checkpoint rewrites eval/step-00000005.json from that checkpoint.
     fs::remove(run_dir / "eval" / (fmt_step(5) + ".json"));
     ASSERT_EQ(run({"eval", (run_dir / "checkpoints" / fmt_step(5)).string(), "--episodes", "0", "--clips", "1"},
                   dir / "eval.txt"), 0) << read(dir / "eval.txt");
-    expect_evaluated(eval_json(5)["weights_hash"], run_dir / "checkpoints" / fmt_step(5), "covar eval step-5");
+    expect_evaluated(eval_json(5)["weights_hash"], run_dir / "checkpoints" / fmt_step(5),
+                     "covar eval step-5");
     // `covar eval RUN`: both final models.
     fs::remove(run_dir / "eval" / (fmt_step(10) + ".json"));
     ASSERT_EQ(run({"eval", run_dir.string(), "--episodes", "0", "--clips", "1"}, dir / "eval.txt"), 0)
         << read(dir / "eval.txt");
     const auto r10 = eval_json(10);
     expect_evaluated(r10["weights_hash"], cotrain_final, "covar eval RUN");
-    expect_evaluated(r10["refine_weights_hash"], run_dir / "stages" / "refine" / fmt_step(10), "covar eval RUN (refine)");
+    expect_evaluated(r10["refine_weights_hash"], refine_final, "covar eval RUN (refine)");
   }
   fs::remove_all(dir);
 }
