@@ -1,4 +1,4 @@
-// covar sweep SWEEP_CONFIG [--parallel P] [--resume] [--run-dir DIR]   (docs/sweeps.md)
+// covar sweep SWEEP_CONFIG [--parallel P] [--resume] [--run-dir DIR] [--dry-run]   (docs/sweeps.md)
 #include <unistd.h>
 
 #include <climits>
@@ -18,6 +18,7 @@ void add_sweep_command(CLI::App& app) {
       ->check(CLI::Range(1, 1024));
   cmd->add_flag("--resume", o->resume, "Continue the sweep in its directory (re-running does the same)");
   cmd->add_option("--run-dir", o->run_dir, "Sweep directory (default runs/<name>)");
+  cmd->add_flag("--dry-run", o->dry_run, "List the trials (each config checked) and run nothing");
   cmd->callback([o] {
     char buf[PATH_MAX];
     const ssize_t n = ::readlink("/proc/self/exe", buf, sizeof buf - 1);

@@ -17,6 +17,7 @@
 #include "core/error.h"
 #include "report/run_data.h"
 #include "report/svg.h"
+#include "report/variants.h"
 
 namespace covar {
 
@@ -84,14 +85,59 @@ double number_or_nan(const json& r, const std::string& key) {
 
 std::string repr(const json& v) { return v.is_null() ? "" : v.dump(); }
 
-Series series_of(const RunData& d, const std::string& key, const std::string& label, int color) {
+Series series_of(const std::vector<MetricsRow>& rows, const std::string& key, const std::string& label, int color) {
   Series s{key, label, kColors[color % 6], {}, {}, ""};
-  for (const auto& row : d.metrics) {
+  for (const auto& row : rows) {
     s.x.push_back(double(row.step));
     s.y.push_back(number_or_nan(row.record, key));
     if (row.record.contains(key)) s.last_repr = repr(row.record[key]);
   }
   return s;
+}
+
+Series series_of(const RunData& d, const std::string& key, const std::string& label, int color) {
+  return series_of(d.metrics, key, label, color);
+}
+
+// The phrasing sets of an eval JSON's success tables, in report order, with their labels.
+constexpr std::pair<const char*, const char*> kPhrasingSets[] = {{"train", "training phrasings"},
+                                                                 {"held_out", "held-out phrasings"}};
+constexpr std::pair<const char*, const char*> kSuccessKinds[] = {{"success", "coarse actions"},
+                                                                 {"success_refined", "refined"}};
+
+// Rollout success from the evaluation lines of metrics.jsonl: overall rate per phrasing set
+// (and refined), and per task group of one phrasing set. Rates, so the y axis is [0, 1].
+std::vector<std::string> success_charts(const RunData& d, const std::vector<Marker>& markers) {
+  auto chart = [&](const std::string& id, const std::string& title, std::vector<Series> series) {
+    LineChart c{id, title, "success rate", std::move(series), markers, false, false};
+    c.y_min = 0, c.y_max = 1;
+    c.dots = true;  // a few evaluations: points, not just a line
+    if (!d.metrics.empty()) c.x_min = double(d.metrics.front().step), c.x_max = double(d.metrics.back().step);
+    return render(c);
+  };
+  std::vector<Series> overall;
+  int color = 1;
+  for (const auto& [kind, kind_label] : kSuccessKinds)
+    for (const auto& [set, set_label] : kPhrasingSets)
+      overall.push_back(series_of(d.eval_lines, fmt::format("{}_{}", kind, set),
+                                  std::string(kind) == "success" ? set_label : fmt::format("refined, {}", set_label),
+                                  color++));
+  // Per group: training phrasings when evaluated, else held-out ones.
+  std::string set = "train", set_label = "training phrasings";
+  const bool any_train = std::any_of(d.eval_lines.begin(), d.eval_lines.end(),
+                                     [](const MetricsRow& r) { return r.record.contains("success_train"); });
+  if (!any_train) set = "held_out", set_label = "held-out phrasings";
+  const std::string prefix = "success_" + set + "/";
+  std::vector<std::string> groups;
+  for (const auto& row : d.eval_lines)
+    for (const auto& [k, v] : row.record.items())
+      if (k.rfind(prefix, 0) == 0 && std::find(groups.begin(), groups.end(), k.substr(prefix.size())) == groups.end())
+        groups.push_back(k.substr(prefix.size()));
+  std::sort(groups.begin(), groups.end());
+  std::vector<Series> by_group;
+  for (size_t i = 0; i < groups.size(); ++i) by_group.push_back(series_of(d.eval_lines, prefix + groups[i], groups[i], int(i)));
+  return {chart("chart-success", "Rollout success (fresh scenes)", std::move(overall)),
+          chart("chart-success-groups", fmt::format("Success by task group ({})", set_label), std::move(by_group))};
 }
 
 std::vector<Marker> markers_of(const RunData& d) {
@@ -131,41 +177,63 @@ std::string rate_cell(const json& success, const std::string& group) {
                      g.value("successes", 0), g.value("trials", 0));
 }
 
+// An eval JSON's success table of one kind ("success", "success_refined") and phrasing set
+// ("train", "held_out"): group -> {successes, trials, rate}; null when absent.
+const json* success_table(const json& e, const std::string& kind, const std::string& set) {
+  const auto k = e.find(kind);
+  if (k == e.end() || !k->is_object()) return nullptr;
+  const auto t = k->find(set);
+  return t != k->end() && t->is_object() ? &*t : nullptr;
+}
+
 std::string eval_tables(const RunData& d) {
   if (d.evals.empty()) return "<p id=\"eval-none\">No evaluation yet.</p>\n";
   std::string o =
-      "<table id=\"eval-table\"><thead><tr><th>step</th><th class=\"text\">stage</th><th>PSNR (dB)</th><th>SSIM</th>"
-      "<th>action MSE</th><th>action L1</th><th>action MSE raw</th><th>action L1 raw</th><th>video clips</th>"
-      "<th>success</th><th>success refined</th></tr></thead><tbody>\n";
+      "<table id=\"eval-table\"><thead><tr><th>step</th><th class=\"text\">stage</th><th class=\"text\">execution</th>"
+      "<th>PSNR (dB)</th><th>SSIM</th><th>action MSE</th><th>action L1</th><th>action MSE raw</th><th>action L1 raw</th>"
+      "<th>video clips</th>";
+  for (const auto& [kind, kind_label] : kSuccessKinds)
+    for (const auto& [set, set_label] : kPhrasingSets)
+      o += fmt::format("<th data-kind=\"{}\" data-set=\"{}\">{}{}</th>", kind, set,
+                       std::string(kind) == "success" ? "success, " : "refined, ", set_label);
+  o += "</tr></thead><tbody>\n";
   for (const auto& e : d.evals) {
-    o += fmt::format("<tr class=\"eval-row\" data-step=\"{}\"><td>{}</td><td class=\"text\">{}</td>", e.value("step", 0),
-                     e.value("step", 0), escape_html(e.value("stage", std::string())));
+    o += fmt::format("<tr class=\"eval-row\" data-step=\"{}\"><td>{}</td><td class=\"text\">{}</td><td class=\"text\">{}</td>",
+                     e.value("step", 0), e.value("step", 0), escape_html(e.value("stage", std::string())),
+                     escape_html(e.value("mode", std::string("–"))));
     for (const char* k : {"psnr", "ssim", "action_mse", "action_l1", "action_mse_raw", "action_l1_raw", "video_clips"})
       o += cell(e, k);
-    o += rate_cell(e.value("success", json::object()), "all");
-    o += rate_cell(e.value("success_refined", json::object()), "all");
+    for (const auto& [kind, kind_label] : kSuccessKinds)
+      for (const auto& [set, set_label] : kPhrasingSets) {
+        const json* t = success_table(e, kind, set);
+        o += t ? rate_cell(*t, "all") : "<td>–</td>";
+      }
     o += "</tr>\n";
   }
   o += "</tbody></table>\n";
 
   std::vector<std::string> groups;  // task groups in first-seen order, "all" last
   for (const auto& e : d.evals)
-    for (const char* k : {"success", "success_refined"})
-      if (e.contains(k) && e[k].is_object())
-        for (const auto& [g, v] : e[k].items())
-          if (g != "all" && std::find(groups.begin(), groups.end(), g) == groups.end()) groups.push_back(g);
+    for (const auto& [kind, kind_label] : kSuccessKinds)
+      for (const auto& [set, set_label] : kPhrasingSets)
+        if (const json* t = success_table(e, kind, set))
+          for (const auto& [g, v] : t->items())
+            if (g != "all" && std::find(groups.begin(), groups.end(), g) == groups.end()) groups.push_back(g);
   groups.push_back("all");
-  o += "<table id=\"success-table\"><thead><tr><th>step</th><th class=\"text\">policy</th>";
+  o += "<table id=\"success-table\"><thead><tr><th>step</th><th class=\"text\">policy</th><th class=\"text\">phrasings</th>";
   for (const auto& g : groups) o += fmt::format("<th>{}</th>", escape_html(g));
   o += "</tr></thead><tbody>\n";
   for (const auto& e : d.evals)
-    for (const auto& [k, label] : {std::pair{"success", "coarse actions"}, std::pair{"success_refined", "refined"}}) {
-      if (!e.contains(k)) continue;
-      o += fmt::format("<tr class=\"success-row\" data-kind=\"{}\" data-step=\"{}\"><td>{}</td><td class=\"text\">{}</td>", k,
-                       e.value("step", 0), e.value("step", 0), label);
-      for (const auto& g : groups) o += rate_cell(e[k], g);
-      o += "</tr>\n";
-    }
+    for (const auto& [kind, kind_label] : kSuccessKinds)
+      for (const auto& [set, set_label] : kPhrasingSets) {
+        const json* t = success_table(e, kind, set);
+        if (!t) continue;
+        o += fmt::format("<tr class=\"success-row\" data-kind=\"{}\" data-set=\"{}\" data-step=\"{}\"><td>{}</td>"
+                         "<td class=\"text\">{}</td><td class=\"text\">{}</td>",
+                         kind, set, e.value("step", 0), e.value("step", 0), kind_label, set_label);
+        for (const auto& g : groups) o += rate_cell(*t, g);
+        o += "</tr>\n";
+      }
   o += "</tbody></table>\n";
   return o;
 }
@@ -255,11 +323,12 @@ std::string render_run_page(const RunData& d, const fs::path& out_dir) {
     if (c.log_y) c.y_label += " (log)";
     return render(c);
   };
-  o += "<h2>Losses</h2>\n<div class=\"charts\">\n";
+  o += "<h2>Losses and success</h2>\n<div class=\"charts\">\n";
   o += chart("chart-loss", "Loss by modality", "loss",
              {series_of(d, "loss", "total", 0), series_of(d, "loss_video", "video", 1),
               series_of(d, "loss_action", "action", 2), series_of(d, "loss_refine", "refinement", 3)},
              true);
+  for (const auto& c : success_charts(d, markers)) o += c;
   o += chart("chart-loss-video", "Video loss", "loss", {series_of(d, "loss_video", "video", 1)}, false);
   o += chart("chart-loss-action", "Action loss", "loss", {series_of(d, "loss_action", "action", 2)}, false);
   o += chart("chart-loss-refine", "Refinement loss", "loss", {series_of(d, "loss_refine", "refinement", 3)}, false);
@@ -304,9 +373,70 @@ void write_atomic(const fs::path& out, const std::string& text) {
   }
 }
 
+// "62.5 ± 4.1%" with the exact numbers as data attributes; "–" when not measured.
+std::string stat_cell(const report::MeanSd& m, const std::string& column, const std::string& group) {
+  using report::num;
+  if (m.n == 0) return fmt::format("<td class=\"stat\" data-column=\"{}\" data-group=\"{}\" data-n=\"0\">–</td>", column, group);
+  const std::string sd = std::isfinite(m.sd) ? fmt::format("{:.1f}", 100 * m.sd) : "–";
+  return fmt::format("<td class=\"stat\" data-column=\"{}\" data-group=\"{}\" data-n=\"{}\" data-mean=\"{}\" data-sd=\"{}\" "
+                     "title=\"n = {}\">{:.1f} ± {}%</td>",
+                     column, group, m.n, num(m.mean), std::isfinite(m.sd) ? num(m.sd) : "", m.n, 100 * m.mean, sd);
+}
+
+// Success by variant (report/variants.h): the overall table, then one table per column by group.
+std::string variants_section(const report::VariantSummary& vs) {
+  using report::escape_html;
+  std::string o = fmt::format("<h2>Success by variant: mean ± sd over <code>{}</code></h2>\n", escape_html(vs.replicate_key));
+  if (!vs.has_success()) return o + "<p id=\"variants-none\">No finished trial has success rates (eval/latest.json) yet.</p>\n";
+  o += fmt::format("<p class=\"summary\">Trials grouped by every swept key except <code>{}</code>; each cell is the mean ± "
+                   "sample standard deviation (n − 1) over the group's finished trials of the success rate in their final "
+                   "<code>eval/latest.json</code>.</p>\n",
+                   escape_html(vs.replicate_key));
+  auto stat = [](const report::VariantStats& v, const std::string& col, const std::string& g) {
+    const auto c = v.success.find(col);
+    if (c == v.success.end()) return report::MeanSd{};
+    const auto s = c->second.find(g);
+    return s == c->second.end() ? report::MeanSd{} : s->second;
+  };
+  o += fmt::format("<table id=\"variants-table\"><thead><tr><th class=\"text\">variant</th><th class=\"text\">{}</th>"
+                   "<th>n</th><th>{}</th>",
+                   escape_html(vs.replicate_key), escape_html(vs.objective));
+  for (const auto& col : vs.columns)
+    o += fmt::format("<th data-column=\"{}\">{}</th>", col, escape_html(report::column_label(col)));
+  o += "</tr></thead><tbody>\n";
+  for (const auto& v : vs.variants) {
+    std::string reps;
+    for (const auto& r : v.replicates) reps += (reps.empty() ? "" : ", ") + (r.is_string() ? r.get<std::string>() : r.dump());
+    o += fmt::format("<tr class=\"variant\" data-variant=\"{}\"><td class=\"text\">{}</td><td class=\"text\">{}</td><td>{}</td>",
+                     escape_html(v.label), escape_html(v.label), escape_html(reps), int(v.trials.size()) - v.without_eval);
+    const auto& ob = v.objective;
+    o += ob.n == 0 ? std::string("<td class=\"objective\">–</td>")
+                   : fmt::format("<td class=\"objective\" data-mean=\"{}\">{} ± {}</td>", report::num(ob.mean),
+                                 report::num4(ob.mean), std::isfinite(ob.sd) ? report::num4(ob.sd) : "–");
+    for (const auto& col : vs.columns) o += stat_cell(stat(v, col, "all"), col, "all");
+    o += "</tr>\n";
+  }
+  o += "</tbody></table>\n";
+  for (const auto& col : vs.columns) {
+    o += fmt::format("<h3>{}, by task group</h3>\n<table class=\"variant-groups\" data-column=\"{}\"><thead><tr>"
+                     "<th class=\"text\">variant</th>",
+                     escape_html(report::column_label(col)), col);
+    for (const auto& g : vs.groups) o += fmt::format("<th>{}</th>", escape_html(g));
+    o += "</tr></thead><tbody>\n";
+    for (const auto& v : vs.variants) {
+      o += fmt::format("<tr class=\"variant\" data-variant=\"{}\"><td class=\"text\">{}</td>", escape_html(v.label),
+                       escape_html(v.label));
+      for (const auto& g : vs.groups) o += stat_cell(stat(v, col, g), col, g);
+      o += "</tr>\n";
+    }
+    o += "</tbody></table>\n";
+  }
+  return o;
+}
+
 struct Trial {
   int64_t index = 0;
-  json params;
+  nlohmann::ordered_json params;
   std::optional<double> objective;
   std::string status, error, run_dir;
   double seconds = std::numeric_limits<double>::quiet_NaN();
@@ -329,12 +459,14 @@ void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
   const fs::path jsonl = sweep_dir / "trials.jsonl";
   if (!fs::is_regular_file(jsonl)) fail("{}: not found (is {} a sweep directory?)", jsonl.string(), sweep_dir.string());
   std::string mode = "minimize", objective = "objective", name = fs::absolute(sweep_dir).lexically_normal().filename().string();
+  std::string replicate_key = "seed";
   if (fs::is_regular_file(sweep_dir / "sweep.toml")) {
     try {
       const toml::table t = toml::parse_file((sweep_dir / "sweep.toml").string());
       mode = t["mode"].value_or(mode);
       objective = t["objective"].value_or(objective);
       name = t["name"].value_or(name);
+      replicate_key = t["replicate_key"].value_or(replicate_key);
     } catch (const toml::parse_error& e) {
       fail("{}:{}: {}", (sweep_dir / "sweep.toml").string(), e.source().begin.line, e.description());
     }
@@ -364,7 +496,7 @@ void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
       fail("{}:{}: a trial line needs an integer \"trial\" and a \"params\" object", jsonl.string(), line_no);
     Trial t;
     t.index = j["trial"].get<int64_t>();
-    t.params = j["params"];
+    t.params = nlohmann::ordered_json::parse(line)["params"];  // in sweep order
     if (j.contains("objective") && j["objective"].is_number()) t.objective = j["objective"].get<double>();
     t.status = j.value("status", std::string());
     t.error = j.value("error", std::string());
@@ -408,6 +540,10 @@ void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
   o += fmt::format("<p class=\"summary\" id=\"sweep-summary\" data-trials=\"{}\">{} trials, {} with an objective · {} ({}) · page written {}</p>\n",
                    trials.size(), trials.size(), done, escape_html(objective), maximize ? "maximize" : "minimize",
                    report::generated_at());
+  std::vector<report::TrialRef> refs;
+  for (const auto& t : trials)
+    if (!t.run_path.empty()) refs.push_back({t.index, t.params, t.status, t.objective, t.run_path});
+  o += variants_section(report::summarize_variants(refs, replicate_key, objective));
   o += "<h2>Trials, best first</h2>\n<table id=\"trials-table\"><thead><tr><th>rank</th><th>trial</th><th class=\"text\">status</th>";
   o += fmt::format("<th>{}</th>", escape_html(objective));
   for (const auto& k : keys) o += fmt::format("<th class=\"param\">{}</th>", escape_html(k));
@@ -442,21 +578,21 @@ void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
     double lo = std::numeric_limits<double>::infinity(), hi = 0;
     for (const auto& t : trials)
       if (t.params.contains(keys[i])) {
-        const json& v = t.params[keys[i]];
+        const auto& v = t.params[keys[i]];
         if (!v.is_number()) numeric = false;
         else lo = std::min(lo, v.get<double>()), hi = std::max(hi, v.get<double>());
       }
     if (!numeric)
       for (const auto& t : trials)
         if (t.params.contains(keys[i])) {
-          const json& v = t.params[keys[i]];
+          const auto& v = t.params[keys[i]];
           const std::string s = v.is_string() ? v.get<std::string>() : v.dump();
           if (std::find(c.categories.begin(), c.categories.end(), s) == c.categories.end()) c.categories.push_back(s);
         }
     c.log_x = numeric && lo > 0 && hi / lo >= 10;
     for (const auto& t : trials) {
       if (!t.objective || !t.params.contains(keys[i])) continue;
-      const json& v = t.params[keys[i]];
+      const auto& v = t.params[keys[i]];
       const std::string vs = v.is_string() ? v.get<std::string>() : v.dump();
       const double x = numeric ? v.get<double>()
                                : double(std::find(c.categories.begin(), c.categories.end(), vs) - c.categories.begin());

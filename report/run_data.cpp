@@ -6,6 +6,7 @@
 #include <fstream>
 #include <regex>
 #include <sstream>
+#include <tuple>
 
 #include "core/error.h"
 
@@ -34,9 +35,10 @@ bool step_of(const std::string& name, int64_t& step, int& episode, std::string& 
   return true;
 }
 
-std::vector<MetricsRow> load_metrics(const fs::path& path) {
+// Training-step lines and evaluation lines ("eval": true) of metrics.jsonl, each sorted by step.
+std::pair<std::vector<MetricsRow>, std::vector<MetricsRow>> load_metrics(const fs::path& path) {
   const std::string text = read_text(path);
-  std::map<int64_t, nlohmann::json> by_step;  // a repeated step keeps its last line
+  std::map<int64_t, nlohmann::json> by_step, evals;  // a repeated step keeps its last line
   size_t pos = 0;
   int line_no = 0;
   while (pos < text.size()) {
@@ -55,12 +57,17 @@ std::vector<MetricsRow> load_metrics(const fs::path& path) {
     if (!j.is_object() || !j.contains("step") || !j["step"].is_number_integer())
       fail("{}:{}: a metrics line needs an integer \"step\"", path.string(), line_no);
     const int64_t step = j["step"].get<int64_t>();
-    by_step[step] = std::move(j);
+    const auto e = j.find("eval");
+    const bool is_eval = e != j.end() && e->is_boolean() && e->get<bool>();
+    (is_eval ? evals : by_step)[step] = std::move(j);
   }
-  std::vector<MetricsRow> rows;
-  rows.reserve(by_step.size());
-  for (auto& [step, j] : by_step) rows.push_back({step, std::move(j)});
-  return rows;
+  auto rows_of = [](std::map<int64_t, nlohmann::json>& m) {
+    std::vector<MetricsRow> rows;
+    rows.reserve(m.size());
+    for (auto& [step, j] : m) rows.push_back({step, std::move(j)});
+    return rows;
+  };
+  return {rows_of(by_step), rows_of(evals)};
 }
 
 }  // namespace
@@ -87,7 +94,7 @@ RunData load_run(const fs::path& run_dir) {
   d.root = run_dir;
   d.name = fs::absolute(run_dir).lexically_normal().filename().string();
   if (d.name.empty()) d.name = fs::absolute(run_dir).parent_path().filename().string();
-  d.metrics = load_metrics(metrics);
+  std::tie(d.metrics, d.eval_lines) = load_metrics(metrics);
 
   const fs::path config = run_dir / "config.toml";
   if (fs::is_regular_file(config)) {

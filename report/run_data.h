@@ -34,7 +34,8 @@ struct RunData {
   std::string config_text;           // config.toml as written (empty if absent)
   int64_t planned_steps = 0;         // sum of [[stages]] steps (0 if unknown)
   std::vector<std::pair<std::string, int64_t>> stages;  // planned: name, steps
-  std::vector<MetricsRow> metrics;   // sorted by step, one row per step
+  std::vector<MetricsRow> metrics;   // sorted by step, one row per step (training steps)
+  std::vector<MetricsRow> eval_lines;  // metrics.jsonl lines with "eval": true (success), by step
   std::vector<Resume> resumes;
   std::vector<nlohmann::json> evals;  // eval/step-*.json sorted by step
   int64_t samples_step = -1;          // the latest step with sample pictures

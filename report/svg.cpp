@@ -184,11 +184,15 @@ std::string render(const LineChart& c) {
       y_lo = std::min(y_lo, s.y[i]), y_hi = std::max(y_hi, s.y[i]);
     }
   const bool empty = !std::isfinite(y_lo);
+  if (!empty && std::isfinite(c.x_min) && std::isfinite(c.x_max))
+    x_lo = std::min(x_lo, c.x_min), x_hi = std::max(x_hi, c.x_max);
   // The x range is the data's; markers outside it (another stage's boundary) are not drawn.
   if (empty)
     for (const auto& m : c.markers) x_lo = std::min(x_lo, m.x), x_hi = std::max(x_hi, m.x);
   const Axis x = make_axis(x_lo, x_hi, false, kLeft, kW - kRight, false);
-  const Axis y = make_axis(y_lo, y_hi, c.log_y && !empty, kH - kBottom, kTop, true);
+  const bool fixed_y = std::isfinite(c.y_min) && std::isfinite(c.y_max) && c.y_min < c.y_max;
+  const Axis y = fixed_y ? make_axis(c.y_min, c.y_max, false, kH - kBottom, kTop, true)
+                         : make_axis(y_lo, y_hi, c.log_y && !empty, kH - kBottom, kTop, true);
 
   std::string o = fmt::format(R"(<figure class="chart" id="{}"><figcaption>{}</figcaption>)", c.id,
                               escape_html(c.title));
@@ -220,6 +224,11 @@ std::string render(const LineChart& c) {
       o += fmt::format(R"(<path class="curve smooth" data-series="{}" data-points="{}" data-drawn="{}" stroke="{}" d="{}"/>)",
                        s.key, n, drawn_s, s.color, ds);
     }
+    if (c.dots)
+      for (size_t i = 0; i < s.x.size(); ++i)
+        if (std::isfinite(s.y[i]) && !(y.log && s.y[i] <= 0))
+          o += fmt::format(R"(<circle class="dot" data-series="{}" cx="{:.1f}" cy="{:.1f}" r="3" fill="{}"><title>{} at step {}: {}</title></circle>)",
+                           s.key, x.map(s.x[i]), y.map(s.y[i]), s.color, escape_html(s.label), num(s.x[i]), num4(s.y[i]));
   }
   o += "</svg><div class=\"legend\">";
   for (const auto& s : c.series) {

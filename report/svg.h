@@ -3,6 +3,7 @@
 // markup with stable ids and classes that tests and CSS rely on.
 #pragma once
 
+#include <limits>
 #include <string>
 #include <vector>
 
@@ -32,6 +33,11 @@ struct LineChart {
   std::vector<Marker> markers;
   bool log_y = false;
   bool smoothed = true;  // also draw an EMA series (class "curve smooth"), shown by the toggle
+  // A fixed y range when both are finite (rates: [0, 1]); otherwise the data's.
+  double y_min = std::numeric_limits<double>::quiet_NaN(), y_max = std::numeric_limits<double>::quiet_NaN();
+  // The x range covers at least [x_min, x_max] when finite (a chart of evaluations spans the run).
+  double x_min = std::numeric_limits<double>::quiet_NaN(), x_max = std::numeric_limits<double>::quiet_NaN();
+  bool dots = false;  // a dot (circle.dot) at every point: series with few points (evaluations)
 };
 
 struct ScatterPoint {

@@ -31,6 +31,7 @@
 #include "core/config_file.h"
 #include "core/error.h"
 #include "core/spawn.h"
+#include "report/variants.h"
 #include "trainer/run_config.h"
 
 extern char** environ;
@@ -129,16 +130,16 @@ nlohmann::ordered_json TrialRecord::to_json() const {
   return j;
 }
 
-TrialRecord TrialRecord::from_json(const nlohmann::json& j) {
+TrialRecord TrialRecord::from_json(const nlohmann::ordered_json& j) {
   TrialRecord r;
   r.trial = j.at("trial").get<int>();
-  r.params = Point::parse(j.at("params").dump());
+  r.params = j.at("params");
   if (!j.at("objective").is_null()) r.objective = j.at("objective").get<double>();
   r.status = j.at("status").get<std::string>();
   r.error = j.value("error", "");
   r.run_dir = j.value("run_dir", "");
   r.seconds = j.value("seconds", 0.0);
-  if (j.contains("intermediate")) r.intermediate = nlohmann::ordered_json::parse(j.at("intermediate").dump());
+  if (j.contains("intermediate")) r.intermediate = j.at("intermediate");
   return r;
 }
 
@@ -269,6 +270,21 @@ double read_objective(const SweepConfig& c, const fs::path& run_dir, int64_t upt
   return s / static_cast<double>(k);
 }
 
+// A trial's run config: the base (with the sweep's overrides), its variant's keys, its params.
+toml::table trial_config(const SweepConfig& c, const toml::table& base, int trial, const Point& params) {
+  toml::table t = base;
+  for (const auto& [k, v] : params.items()) {
+    if (k != kVariantKey || c.variants.empty()) {
+      set_config_key(t, k, v);
+      continue;
+    }
+    const auto it = std::find_if(c.variants.begin(), c.variants.end(), [&](const Variant& x) { return x.name == v; });
+    if (it == c.variants.end()) fail("{}: trial {}: no variant {} in the sweep file", c.file, trial, v.dump());
+    for (const auto& [key, value] : it->set) set_config_key(t, key, value);
+  }
+  return t;
+}
+
 // ---------------------------------------------------------------------------------------------
 
 class Driver {
@@ -306,8 +322,7 @@ class Driver {
 
 Driver::Prepared Driver::prepare(int trial, const Point& params) {
   Prepared p{trial, params, trial_name(trial, params), {}, {}};
-  toml::table t = base_;
-  for (const auto& [k, v] : params.items()) set_config_key(t, k, v);
+  const toml::table t = trial_config(c_, base_, trial, params);
   fs::create_directories(dir_ / "configs");
   p.config = dir_ / "configs" / (p.name + ".toml");
   {
@@ -542,19 +557,33 @@ void Driver::write_outputs() {
     return a->trial < b->trial;
   });
   std::ostringstream csv;
+  std::vector<std::string> keys;  // the params' columns: the variant, then each swept key
+  if (!c_.variants.empty()) keys.push_back(kVariantKey);
+  for (const auto& p : c_.params) keys.push_back(p.key);
   csv << "rank,trial,status,objective";
-  for (const auto& p : c_.params) csv << "," << csv_field(p.key);
+  for (const auto& k : keys) csv << "," << csv_field(k);
   csv << ",run_dir\n";
   int rank = 0;
   for (const TrialRecord* r : rs) {
     csv << ++rank << "," << r->trial << "," << r->status << ","
         << (r->objective ? fmt::format("{}", *r->objective) : std::string());
-    for (const auto& p : c_.params) csv << "," << csv_field(value_text(r->params[p.key]));
+    for (const auto& k : keys) csv << "," << csv_field(value_text(r->params[k]));
     csv << "," << csv_field(r->run_dir) << "\n";
   }
   { std::ofstream(dir_ / "summary.csv.tmp") << csv.str(); }
   fs::rename(dir_ / "summary.csv.tmp", dir_ / "summary.csv");
   fmt::print("\n{}", csv.str());
+  // Success by variant, mean ± sd over the replicate key (report/variants.h).
+  std::vector<report::TrialRef> refs;
+  for (const auto& [i, r] : records_) refs.push_back({r.trial, r.params, r.status, r.objective, dir_ / r.run_dir});
+  const report::VariantSummary vs = report::summarize_variants(refs, c_.replicate_key, c_.objective);
+  if (vs.has_success()) {
+    { std::ofstream(dir_ / "variants.md.tmp") << vs.markdown(); }
+    fs::rename(dir_ / "variants.md.tmp", dir_ / "variants.md");
+    { std::ofstream(dir_ / "variants.json.tmp") << vs.to_json().dump(2) << "\n"; }
+    fs::rename(dir_ / "variants.json.tmp", dir_ / "variants.json");
+    fmt::print("\n{}", vs.markdown());
+  }
   if (rs.empty() || rank_of(rs[0]) != 0) {
     no_best_ = true;
     return;
@@ -599,7 +628,7 @@ int Driver::run() {
     while (std::getline(in, line)) {
       if (line.empty()) continue;
       try {
-        TrialRecord r = TrialRecord::from_json(nlohmann::json::parse(line));
+        TrialRecord r = TrialRecord::from_json(nlohmann::ordered_json::parse(line));
         records_[r.trial] = std::move(r);
       } catch (const std::exception&) {
         // A line torn by a kill: that trial runs again.
@@ -640,14 +669,7 @@ int Driver::run() {
   if (c_.method == "nlopt") {
     rc = run_nlopt();
   } else {
-    std::vector<Point> points;
-    if (c_.method == "grid") {
-      points = grid_points(c_.params);
-      if (c_.trials > 0 && static_cast<size_t>(c_.trials) < points.size()) points.resize(c_.trials);
-    } else {
-      for (int i = 0; i < c_.trials; ++i) points.push_back(random_point(c_.params, c_.seed, i));
-    }
-    rc = run_listed(points);
+    rc = run_listed(listed_points(c_));
   }
   jsonl_.close();
   write_outputs();
@@ -660,8 +682,74 @@ int Driver::run() {
 
 }  // namespace
 
+namespace {
+
+// --dry-run: every listed trial's config built and checked by load_run_config, then listed.
+int dry_run(const SweepConfig& c) {
+  toml::table base;
+  try {
+    base = load_config_file(c.base_config, c.overrides);
+  } catch (const Error& e) {
+    fail("{}: base_config: {}", c.file, e.what());
+  }
+  const fs::path tmp = fs::temp_directory_path() / fmt::format("covar-sweep-dry-run-{}.toml", ::getpid());
+  auto check = [&](const toml::table& t, const std::string& what) {
+    { std::ofstream(tmp) << to_toml_string(t); }
+    try {
+      (void)load_run_config(tmp.string());
+    } catch (const Error& e) {
+      std::error_code ec;
+      fs::remove(tmp, ec);
+      fail("{}: {}: {}", c.file, what, e.what());
+    }
+  };
+  const std::vector<Point> points = listed_points(c);
+  fmt::print("sweep {} ({}), base config {}\n", c.name, c.method == "nlopt" ? "nlopt " + c.algorithm : c.method,
+             c.base_config);
+  for (int i = 0; i < static_cast<int>(points.size()); ++i) {
+    check(trial_config(c, base, i, points[i]), fmt::format("trial {} {}", i, points[i].dump()));
+    fmt::print("{}  {}\n", trial_name(i, points[i]), points[i].dump());
+  }
+  if (c.method == "nlopt") {
+    check(base, "base config");
+    fmt::print("nlopt: the points come from the search, at most {} trials\n", c.trials);
+  } else {
+    fmt::print("{} trials{}, configs checked; objective {} ({}), replicate key {}\n", points.size(),
+               c.variants.empty() ? "" : fmt::format(" ({} variants)", c.variants.size()), c.objective, c.mode,
+               c.replicate_key);
+  }
+  std::error_code ec;
+  fs::remove(tmp, ec);
+  return 0;
+}
+
+}  // namespace
+
+std::vector<Point> listed_points(const SweepConfig& c) {
+  std::vector<Point> points;
+  if (c.method == "grid") {
+    std::vector<Point> grid = c.params.empty() ? std::vector<Point>{Point::object()} : grid_points(c.params);
+    if (c.variants.empty()) {
+      points = std::move(grid);
+    } else {
+      for (const auto& v : c.variants)
+        for (const auto& g : grid) {
+          Point pt = Point::object();
+          pt[kVariantKey] = v.name;
+          for (const auto& [k, x] : g.items()) pt[k] = x;
+          points.push_back(std::move(pt));
+        }
+    }
+    if (c.trials > 0 && static_cast<size_t>(c.trials) < points.size()) points.resize(c.trials);
+  } else if (c.method == "random") {
+    for (int i = 0; i < c.trials; ++i) points.push_back(random_point(c.params, c.seed, i));
+  }
+  return points;
+}
+
 int run_sweep(const SweepOptions& options) {
   SweepConfig c = load_sweep_config(options.sweep_file);
+  if (options.dry_run) return dry_run(c);
   Driver d(std::move(c), options);
   return d.run();
 }

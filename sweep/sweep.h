@@ -22,12 +22,25 @@ struct PruneConfig {
   int min_trials = 2;             // done trials needed at a step before anything is pruned
 };
 
+// [[variants]]: a named set of config keys, e.g. name = "resnet",
+// set = { model.coupling = "bridge", model.action_head = "resnet" }. The variants are one more
+// grid dimension, the slowest, recorded in each trial's params as "variant" = NAME.
+struct Variant {
+  std::string name;
+  std::vector<std::pair<std::string, nlohmann::json>> set;  // dotted key -> value, in file order
+};
+inline constexpr const char* kVariantKey = "variant";
+
 struct SweepConfig {
   std::string file;         // the sweep file as given
   std::string name;         // default: the file's stem
   std::string base_config;  // resolved against the sweep file's folder
   std::vector<std::string> overrides;  // fixed key=value for every trial
   std::vector<Param> params;
+  std::vector<Variant> variants;  // grid only
+  // Trials that differ only in this swept key are replicates of one variant: variants.md and
+  // the sweep page show mean ± sd over them (docs/sweeps.md, "Variants and replicates").
+  std::string replicate_key = "seed";
   std::string method = "grid";  // grid | random | nlopt
   std::string algorithm = "LN_SBPLX";
   int trials = 0;                // budget; 0 with grid = every combination
@@ -60,7 +73,8 @@ struct TrialRecord {
   double seconds = 0;
   nlohmann::ordered_json intermediate = nlohmann::ordered_json::object();  // "step": value
   nlohmann::ordered_json to_json() const;
-  static TrialRecord from_json(const nlohmann::json& j);
+  // Ordered: params keep the sweep's key order (the recorded params are compared as text).
+  static TrialRecord from_json(const nlohmann::ordered_json& j);
 };
 
 struct SweepOptions {
@@ -68,11 +82,16 @@ struct SweepOptions {
   std::string run_dir;  // "" = runs/NAME
   int parallel = 1;
   bool resume = false;
+  bool dry_run = false;  // list the trials (configs checked), run nothing, write nothing
   std::string covar_binary;  // the binary that runs `covar train` (this one)
 };
 
 // Runs (or continues) a sweep. Returns the exit code: 0 finished, 130 interrupted.
 int run_sweep(const SweepOptions& options);
+
+// The grid and random trials' params in trial order (empty for nlopt, whose points come from
+// the search): the variants (slowest) times the grid, capped at `trials`.
+std::vector<Point> listed_points(const SweepConfig& c);
 
 // "trial-007-1a2b3c4d"
 std::string trial_name(int trial, const Point& params);

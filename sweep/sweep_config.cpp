@@ -75,6 +75,35 @@ Param read_param(const ConfigNode& n, const std::string& method) {
   return p;
 }
 
+// A variant's `set` table, flattened to dotted keys: { model.coupling = "x" } and
+// { "model.coupling" = "x" } are the same key.
+void flatten_set(const ConfigNode& n, const toml::table& t, const std::string& prefix,
+                 std::vector<std::pair<std::string, nlohmann::json>>& out) {
+  for (const auto& [k, v] : t) {
+    const std::string key = prefix.empty() ? std::string(k.str()) : prefix + "." + std::string(k.str());
+    if (const toml::table* sub = v.as_table()) {
+      flatten_set(n, *sub, key, out);
+      continue;
+    }
+    out.emplace_back(key, scalar_to_json(n, "set", v));
+  }
+}
+
+Variant read_variant(const ConfigNode& n) {
+  Variant v;
+  n.require("name", v.name);
+  if (v.name.empty()) n.fail("name", "expected a non-empty variant name");
+  const ConfigNode set = n.child("set");
+  if (!set.present() || set.table()->empty())
+    n.fail("set", "a variant needs set = { key = value, ... } (e.g. set = { model.coupling = \"self\" })");
+  flatten_set(n, *set.table(), "", v.set);
+  for (const auto& [k, val] : v.set)
+    if (k.front() == '.' || k.back() == '.' || k.find("..") != std::string::npos)
+      n.fail("set", fmt::format("'{}' is not a dotted config key", k));
+  n.check_unknown();
+  return v;
+}
+
 }  // namespace
 
 SweepConfig load_sweep_config(const std::string& path) {
@@ -113,7 +142,7 @@ SweepConfig load_sweep_config(const std::string& path) {
   n.require("objective", c.objective);
   const bool is_eval = c.objective.rfind("eval:", 0) == 0, is_metric = c.objective.rfind("metric:", 0) == 0;
   if ((!is_eval && !is_metric) || c.objective.find(':') + 1 == c.objective.size())
-    n.fail("objective", fmt::format("'{}': expected eval:FIELD (e.g. eval:success.all.rate) or metric:FIELD "
+    n.fail("objective", fmt::format("'{}': expected eval:FIELD (e.g. eval:success.train.all.rate) or metric:FIELD "
                                     "(e.g. metric:loss)", c.objective));
   n.read_choice("mode", c.mode, {"minimize", "maximize"});
   n.read_in_range("metric_window", c.metric_window, 1, 1000000);
@@ -129,13 +158,29 @@ SweepConfig load_sweep_config(const std::string& path) {
     c.failure_penalty = penalty;
   }
   const auto ps = n.children("params");
-  if (ps.empty()) n.fail("params", "a sweep needs at least one [[params]] table");
   for (const auto& p : ps) {
     c.params.push_back(read_param(p, c.method));
     if (c.method == "nlopt" && c.params.back().type == ParamType::kChoice)
       p.fail("type", "method 'nlopt' searches uniform, log_uniform and int params, not choice");
     for (size_t i = 0; i + 1 < c.params.size(); ++i)
       if (c.params[i].key == c.params.back().key) p.fail("key", fmt::format("'{}' is swept twice", c.params.back().key));
+  }
+  for (const auto& v : n.children("variants")) {
+    if (c.method != "grid") v.fail("name", fmt::format("[[variants]] need method = \"grid\" (got '{}')", c.method));
+    c.variants.push_back(read_variant(v));
+    for (size_t i = 0; i + 1 < c.variants.size(); ++i)
+      if (c.variants[i].name == c.variants.back().name)
+        v.fail("name", fmt::format("variant '{}' is given twice", c.variants.back().name));
+  }
+  if (c.params.empty() && c.variants.empty()) n.fail("params", "a sweep needs at least one [[params]] table (or [[variants]])");
+  if (!c.variants.empty())
+    for (size_t i = 0; i < c.params.size(); ++i)
+      if (c.params[i].key == kVariantKey)
+        ps[i].fail("key", fmt::format("'{}' names the [[variants]] of this sweep; it cannot be a [[params]] key", kVariantKey));
+  if (n.read("replicate_key", c.replicate_key)) {
+    bool swept = false;
+    for (const auto& p : c.params) swept |= p.key == c.replicate_key;
+    if (!swept) n.fail("replicate_key", fmt::format("'{}' is not a [[params]] key of this sweep", c.replicate_key));
   }
   if (c.method == "nlopt" && c.algorithm == "LN_BOBYQA" && c.params.size() < 2)
     n.fail("algorithm", "LN_BOBYQA needs at least 2 params; use LN_SBPLX for one");

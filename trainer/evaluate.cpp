@@ -1,7 +1,6 @@
 #include "trainer/evaluate.h"
 
 #include <fmt/format.h>
-#include <spdlog/spdlog.h>
 
 #include <cmath>
 #include <set>
@@ -16,7 +15,6 @@
 #include "data/preview.h"
 #include "data/rollout.h"
 #include "model/layers.h"
-#include "report/report.h"
 
 namespace covar {
 namespace fs = std::filesystem;
@@ -46,6 +44,19 @@ nlohmann::json EvalResult::to_json() const {
   };
   j["success"] = sets(success);
   if (!success_refined.empty()) j["success_refined"] = sets(success_refined);
+  return j;
+}
+
+nlohmann::json EvalResult::metrics_line() const {
+  nlohmann::json j = {{"step", step}, {"stage", stage}, {"eval", true}};
+  auto add = [&](const std::string& prefix, const std::map<std::string, SuccessTable>& by_set) {
+    for (const auto& [set, t] : by_set) {
+      j[prefix + "_" + set] = total(t).rate();
+      for (const auto& [g, c] : t) j[prefix + "_" + set + "/" + g] = c.rate();
+    }
+  };
+  add("success", success);
+  add("success_refined", success_refined);
   return j;
 }
 
@@ -457,7 +468,7 @@ CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, 
 }
 
 namespace {
-void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>& model,
+EvalResult eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>& model,
                     RefineModel<float>* refine, int64_t step, const std::string& stage) {
   EvalSettings es;
   es.clips = rc.train.sample_episodes > 0 ? std::max(2, rc.train.sample_episodes) : 2;
@@ -469,37 +480,33 @@ void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, C
   r.stage = stage;
   write_eval(dir, r);
   std::fprintf(stderr, "\n%s\n", r.markdown().c_str());
-  // The run's page, refreshed at every evaluation (a failure here never stops training).
-  try {
-    write_run_report(dir.root, dir.root / "report.html");
-  } catch (const std::exception& ex) {
-    spdlog::warn("report.html not refreshed: {}", ex.what());
-  }
+  return r;  // the trainer logs it and refreshes report.html
 }
 }  // namespace
 
-void EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
-                                RefineModel<float>* refine, const std::vector<float>&, int64_t step,
-                                const std::string& stage) {
+std::optional<EvalResult> EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+                                                     CovarModel<float>* model, RefineModel<float>* refine,
+                                                     const std::vector<float>&, int64_t step, const std::string& stage) {
   if (model) {
     CovarModel<float>& eval_model = runner.model(StageKind::kCotrain);
     std::copy(model->arena().params().begin(), model->arena().params().end(), eval_model.arena().params().begin());
-    eval_and_write(rc, dir, runner, eval_model, nullptr, step, stage);
+    return eval_and_write(rc, dir, runner, eval_model, nullptr, step, stage);
   } else if (refine) {
-    eval_and_write(rc, dir, runner, load_cotrain_weights(rc, dir, runner), refine, step, stage);
+    return eval_and_write(rc, dir, runner, load_cotrain_weights(rc, dir, runner), refine, step, stage);
   }
+  return std::nullopt;
 }
 
-void EvalHooks::after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
-                            RefineModel<float>* refine, const std::vector<float>& coarse, int64_t step,
-                            const std::string& stage) {
-  if (stage == "video_pretrain") return;
+std::optional<EvalResult> EvalHooks::after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+                                                 CovarModel<float>* model, RefineModel<float>* refine,
+                                                 const std::vector<float>& coarse, int64_t step, const std::string& stage) {
+  if (stage == "video_pretrain") return std::nullopt;
   if (model && rc.train.sample_episodes > 0) {
     CovarModel<float>& eval_model = runner.model(StageKind::kCotrain);
     std::copy(model->arena().params().begin(), model->arena().params().end(), eval_model.arena().params().begin());
     write_samples(dir, runner, eval_model, step, rc.train.sample_episodes);
   }
-  during_training(rc, dir, runner, model, refine, coarse, step, stage);
+  return during_training(rc, dir, runner, model, refine, coarse, step, stage);
 }
 
 }  // namespace covar

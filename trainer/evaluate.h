@@ -12,6 +12,7 @@
 #pragma once
 
 #include <map>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -50,6 +51,10 @@ struct EvalResult {
   std::map<std::string, SuccessTable> success, success_refined;
   nlohmann::json to_json() const;
   std::string markdown() const;
+  // The metrics.jsonl line of this evaluation (docs/training.md, "Success in metrics.jsonl"):
+  // {"step", "stage", "eval": true, "success_train", "success_held_out",
+  //  "success_refined_train", ..., "success_train/<group>", ...}, rates in [0, 1].
+  nlohmann::json metrics_line() const;
 };
 
 struct EvalSettings {
@@ -89,12 +94,14 @@ void write_sampled_clip(const std::filesystem::path& base, JobRunner& runner, co
 void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& model, int64_t step, int episodes);
 
 // What the trainer calls. cotrain/refine stages only; the co-generation weights of a refine
-// stage come from RUN/stages/cotrain (or init.from).
+// stage come from RUN/stages/cotrain (or init.from). They return the evaluation they wrote
+// (nothing when there was none); the trainer logs it in metrics.jsonl, then refreshes
+// report.html.
 struct EvalHooks {
-  static void during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+  static std::optional<EvalResult> during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
                               CovarModel<float>* model, RefineModel<float>* refine,
                               const std::vector<float>& coarse, int64_t step, const std::string& stage);
-  static void after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
+  static std::optional<EvalResult> after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>* model,
                           RefineModel<float>* refine, const std::vector<float>& coarse, int64_t step,
                           const std::string& stage);
 };

@@ -45,7 +45,9 @@ MetricsLog::MetricsLog(const fs::path& path, int64_t keep_step) {
       if (line.empty()) continue;
       try {
         const auto j = nlohmann::json::parse(line);
-        if (j.value("step", int64_t(0)) <= keep_step) kept.push_back(line);
+        if (j.value("step", int64_t(0)) > keep_step) continue;
+        kept.push_back(line);
+        if (j.value("eval", false)) evals_.emplace(j.value("step", int64_t(0)), j.value("stage", std::string()));
       } catch (const std::exception&) {
         // a torn last line from a killed process: dropped
       }
@@ -61,6 +63,12 @@ MetricsLog::MetricsLog(const fs::path& path, int64_t keep_step) {
 void MetricsLog::append(const nlohmann::json& record) {
   out_ << record.dump() << "\n";
   out_.flush();
+}
+
+bool MetricsLog::append_eval(const nlohmann::json& record) {
+  if (!evals_.emplace(record.value("step", int64_t(0)), record.value("stage", std::string())).second) return false;
+  append(record);
+  return true;
 }
 
 }  // namespace covar

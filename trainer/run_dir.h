@@ -1,7 +1,8 @@
 // The run directory (DESIGN §7):
 //   RUN/config.toml     the fully resolved config
-//   RUN/metrics.jsonl   one JSON object per logged step; on resume, lines past the checkpoint's
-//                       step are dropped, never duplicated
+//   RUN/metrics.jsonl   one JSON object per logged step, and one per evaluation ("eval": true,
+//                       after its step's line); on resume, lines past the checkpoint's step are
+//                       dropped, never duplicated
 //   RUN/checkpoints/    step-XXXXXXXX/ … and latest
 //   RUN/stages/NAME/    the final weights of each finished stage (a checkpoint directory)
 //   RUN/samples/        generated clips with trajectory overlays
@@ -16,7 +17,9 @@
 #include <cstdint>
 #include <filesystem>
 #include <fstream>
+#include <set>
 #include <string>
+#include <utility>
 
 namespace covar {
 
@@ -38,14 +41,19 @@ struct RunDir {
 void write_file_atomic(const std::filesystem::path& path, const std::string& text);
 
 // Appends one JSON object per line; opening drops every line whose "step" is above keep_step
-// (the resumed checkpoint's step), so a resumed run never duplicates steps.
+// (the resumed checkpoint's step), so a resumed run never duplicates steps. Evaluation lines
+// ("eval": true) at or below keep_step are kept; the end-of-stage evaluation a resume from that
+// stage's last checkpoint runs again (same weights, same numbers) is not appended a second time.
 class MetricsLog {
  public:
   MetricsLog(const std::filesystem::path& path, int64_t keep_step);
   void append(const nlohmann::json& record);
+  // An evaluation's line; false (nothing written) when that step and stage already have one.
+  bool append_eval(const nlohmann::json& record);
 
  private:
   std::ofstream out_;
+  std::set<std::pair<int64_t, std::string>> evals_;  // (step, stage) of the evaluation lines
 };
 
 }  // namespace covar

@@ -28,6 +28,7 @@
 #include "core/parallel.h"
 #include "core/spawn.h"
 #include "data/generate.h"
+#include "report/report.h"
 #include "trainer/evaluate.h"
 #include "trainer/run_config.h"
 #include "trainer/run_dir.h"
@@ -191,6 +192,8 @@ class Coordinator {
   void save_checkpoint(StageModel& m, AdamW& opt, Ema* ema, size_t si, int64_t stage_step,
                        const nlohmann::json& metrics);
   void shutdown_workers();
+  // An evaluation's line in metrics.jsonl, then report.html refreshed (it draws that line).
+  void log_eval(const std::optional<EvalResult>& r);
 
   TrainOptions opt_;
   RunConfig rc_;
@@ -444,6 +447,17 @@ void Coordinator::shutdown_workers() {
   link_.reset();
 }
 
+void Coordinator::log_eval(const std::optional<EvalResult>& r) {
+  if (!r) return;
+  metrics_->append_eval(r->metrics_line());
+  // The run's page, refreshed at every evaluation (a failure here never stops training).
+  try {
+    write_run_report(dir_.root, dir_.root / "report.html");
+  } catch (const std::exception& ex) {
+    spdlog::warn("report.html not refreshed: {}", ex.what());
+  }
+}
+
 int Coordinator::run() {
   config_text_ = to_toml_string(rc_.resolved);
   config_hash_ = hex64(XXH3_64bits(config_text_.data(), config_text_.size()));
@@ -571,14 +585,14 @@ int Coordinator::run() {
       }
       progress_->update(sc.name, step_, avg(kLossTotal), avg(kLossVideo), avg(kLossAction), sps);
       const bool end = stage_step == sc.steps;
+      // A scheduled evaluation inside a stage (trainer/evaluate.h), before the step's checkpoint:
+      // a run resumed from that checkpoint has the evaluation's metrics line and never repeats it.
+      if (!opt_.skip_eval && k != StageKind::kVideoPretrain && rc_.train.eval_every > 0 &&
+          stage_step % rc_.train.eval_every == 0 && !end)
+        log_eval(EvalHooks::during_training(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), coarse_, step_, sc.name));
       if ((rc_.checkpoint.every > 0 && step_ % rc_.checkpoint.every == 0) || end ||
           (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step))
         save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
-      if (!opt_.skip_eval && k != StageKind::kVideoPretrain && rc_.train.eval_every > 0 &&
-          stage_step % rc_.train.eval_every == 0 && !end) {
-        // scheduled evaluation inside a stage: see trainer/evaluate.h
-        EvalHooks::during_training(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), coarse_, step_, sc.name);
-      }
     }
     if (g_signal.load()) {
       if (!rc_.train.checkpoint_on_interrupt) {
@@ -607,7 +621,9 @@ int Coordinator::run() {
       TrainState st = state_for(m, si, stage_step, last_metrics);
       final_ckpt.save(m.arena(), ema.get(), nullptr, st);
     }
-    if (!opt_.skip_eval) EvalHooks::after_stage(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), coarse_, step_, sc.name);
+    // Re-run when resuming from this stage's last checkpoint; its metrics line is then kept once.
+    if (!opt_.skip_eval)
+      log_eval(EvalHooks::after_stage(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), coarse_, step_, sc.name));
     progress_->message(fmt::format("stage {} done at step {}: weights_hash {}", sc.name, step_, hex64(weights_hash(m.arena()))));
   }
   shutdown_workers();

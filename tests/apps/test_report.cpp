@@ -19,6 +19,7 @@
 #include "report/report.h"
 #include "report/run_data.h"
 #include "report/svg.h"
+#include "report/variants.h"
 #include "testing/process.h"
 
 namespace {
@@ -47,11 +48,15 @@ int run_exe(const std::string& exe, const std::vector<std::string>& args, const 
 
 int covar(const std::vector<std::string>& args, const fs::path& out) { return run_exe(kCovar, args, out); }
 
-std::vector<json> metrics_lines(const fs::path& run) {
+// The training-step lines of metrics.jsonl, or (evals) its evaluation lines ("eval": true).
+std::vector<json> metrics_lines(const fs::path& run, bool evals = false) {
   std::vector<json> out;
   std::ifstream f(run / "metrics.jsonl");
   for (std::string line; std::getline(f, line);)
-    if (!line.empty()) out.push_back(json::parse(line));
+    if (!line.empty()) {
+      json j = json::parse(line);
+      if (j.value("eval", false) == evals) out.push_back(std::move(j));
+    }
   return out;
 }
 
@@ -139,7 +144,7 @@ TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
   EXPECT_NE(html.find("data-series=\"loss\" data-points=\"10\""), std::string::npos);
   EXPECT_NE(html.find("data-last=\"" + last_loss + "\""), std::string::npos) << last_loss;
   EXPECT_NE(html.find("<td data-key=\"loss\">" + last_loss + "</td>"), std::string::npos);
-  for (const char* id : {"chart-loss", "chart-loss-video", "chart-loss-action", "chart-loss-refine", "chart-lr",
+  for (const char* id : {"chart-loss", "chart-success", "chart-success-groups", "chart-loss-video", "chart-loss-action", "chart-loss-refine", "chart-lr",
                          "chart-grad-norm", "chart-skipped", "chart-throughput", "eval-table", "success-table",
                          "samples-latest", "config"})
     EXPECT_NE(html.find(std::string("id=\"") + id + "\""), std::string::npos) << id;
@@ -149,6 +154,49 @@ TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
     EXPECT_NE(html.find(fmt::format("class=\"eval-row\" data-step=\"{}\"", j["step"].get<int>())), std::string::npos);
     EXPECT_NE(html.find(fmt::format("title=\"{}\"", covar::report::num(j["psnr"].get<double>()))), std::string::npos);
   }
+  // Success curves next to the losses, from the evaluation lines of metrics.jsonl (the stage
+  // ends: step 7, cotrain; step 10, refine, which also has the refined rates).
+  const auto evals = metrics_lines(run, true);
+  ASSERT_EQ(evals.size(), 2u);
+  const auto success = curves(html, "chart-success");
+  std::map<std::string, Curve> by_series;
+  for (const auto& c : success) by_series[c.series] = c;
+  EXPECT_EQ(success.size(), 4u);  // raw curves only: a handful of points is not smoothed
+  for (const auto& [key, points] : std::vector<std::pair<std::string, int>>{
+           {"success_train", 2}, {"success_held_out", 2}, {"success_refined_train", 1}, {"success_refined_held_out", 1}}) {
+    ASSERT_TRUE(by_series.count(key)) << key;
+    EXPECT_EQ(by_series[key].points, points) << key;
+    EXPECT_EQ(by_series[key].cls, "curve raw") << key;
+    const double last = evals.back()[key].get<double>();
+    EXPECT_GE(last, 0.0);
+    EXPECT_LE(last, 1.0);
+    EXPECT_NE(html.find(fmt::format("data-series=\"{}\" data-points=\"{}\" data-drawn=\"{}\" data-last=\"{}\"", key,
+                                    points, points, evals.back()[key].dump())),
+              std::string::npos)
+        << key;
+  }
+  {  // one dot per evaluation, on the chart's [0, 1] axis
+    const size_t a = html.find("id=\"chart-success\"");
+    const std::string chart = html.substr(a, html.find("</figure>", a) - a);
+    size_t dots = 0;
+    for (size_t p = chart.find("<circle class=\"dot\""); p != std::string::npos; p = chart.find("<circle class=\"dot\"", p + 1)) ++dots;
+    EXPECT_EQ(dots, 6u);
+  }
+  std::set<std::string> group_series;
+  for (const auto& c : curves(html, "chart-success-groups")) group_series.insert(c.series);
+  EXPECT_EQ(group_series, (std::set<std::string>{"success_train/cabinet", "success_train/drawer", "success_train/light",
+                                                 "success_train/pick", "success_train/push"}));
+  // The eval tables: both phrasing sets, coarse and refined.
+  for (const char* set : {"train", "held_out"}) {
+    EXPECT_NE(html.find(fmt::format("class=\"success-row\" data-kind=\"success\" data-set=\"{}\" data-step=\"7\"", set)),
+              std::string::npos) << set;
+    EXPECT_NE(html.find(fmt::format("class=\"success-row\" data-kind=\"success_refined\" data-set=\"{}\" data-step=\"10\"", set)),
+              std::string::npos) << set;
+    EXPECT_NE(html.find(fmt::format("<th data-kind=\"success\" data-set=\"{}\">", set)), std::string::npos) << set;
+  }
+  const json ev10 = json::parse(read(run / "eval" / "step-00000010.json"));
+  EXPECT_NE(html.find(fmt::format("<td data-rate=\"{}\">", covar::report::num(ev10["success"]["held_out"]["all"]["rate"].get<double>()))),
+            std::string::npos);
   EXPECT_NE(html.find("class=\"stage-boundary\" data-step=\"4\""), std::string::npos);   // cotrain starts
   EXPECT_NE(html.find("class=\"stage-boundary\" data-step=\"8\""), std::string::npos);   // refine starts
   EXPECT_EQ(html.find("class=\"resume-marker\""), std::string::npos);
@@ -170,8 +218,10 @@ TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
   args.push_back("file://" + page.string());
   ASSERT_EQ(run_exe(kChromium, args, dir_ / "dom.html", 60), 0);
   const std::string dom = read(dir_ / "dom.html");
-  for (const char* id : {"chart-loss", "chart-lr", "chart-grad-norm", "chart-throughput", "eval-table"})
+  for (const char* id : {"chart-loss", "chart-success", "chart-success-groups", "chart-lr", "chart-grad-norm",
+                         "chart-throughput", "eval-table"})
     EXPECT_NE(dom.find(std::string("id=\"") + id + "\""), std::string::npos) << id;
+  EXPECT_NE(dom.find("data-series=\"success_held_out\""), std::string::npos);
   EXPECT_NE(dom.find("class=\"curve raw\""), std::string::npos);
   EXPECT_NE(dom.find(last_loss), std::string::npos);
 }
@@ -190,10 +240,11 @@ TEST_F(Report, ResumedRunHasOnePointPerStepAndAResumeMarker) {
   ASSERT_EQ(covar({"report", run.string(), "--out", page.string()}, dir_ / "r2.txt"), 0) << read(dir_ / "r2.txt");
   const std::string html = read(page);
 
-  const auto lines = metrics_lines(run);
-  std::map<std::string, int> with_key;  // metric -> lines that have it
-  for (const auto& l : lines)
-    for (const auto& [k, v] : l.items()) ++with_key[k];
+  std::map<std::string, int> with_key;  // metric -> lines that have it (step lines and evaluation lines)
+  for (bool evals : {false, true})
+    for (const auto& l : metrics_lines(run, evals))
+      for (const auto& [k, v] : l.items()) ++with_key[k];
+  EXPECT_EQ(with_key["success_train"], 2);  // the stage ends, 7 and 10, each once
   const auto cs = curves(html);
   ASSERT_GE(cs.size(), 8u);
   for (const auto& c : cs) {
@@ -284,11 +335,93 @@ TEST_F(Report, SweepPageRanksTrialsAndLinksTheirPages) {
   EXPECT_NE(html.find("id=\"chart-param-0\" data-param=\"" + k + "\""), std::string::npos);
   EXPECT_NE(html.find("id=\"chart-param-1\" data-param=\"train.optim\""), std::string::npos);
   EXPECT_NE(html.find("data-points=\"2\""), std::string::npos);
+  // Success by variant: no replicate key (seed) is swept here, so each done trial is its own
+  // variant; failed and pruned trials are left out.
+  const size_t vt = html.find("id=\"variants-table\"");
+  ASSERT_NE(vt, std::string::npos);
+  const std::string vtable = html.substr(vt, html.find("</table>", vt) - vt);
+  size_t rows = 0;
+  for (size_t p = vtable.find("<tr class=\"variant\""); p != std::string::npos; p = vtable.find("<tr class=\"variant\"", p + 1)) ++rows;
+  EXPECT_EQ(rows, 2u) << vtable;
+  const json ev = json::parse(read(sweep / "trial-000-aaaaaaaa" / "eval" / "latest.json"));
+  EXPECT_NE(vtable.find(fmt::format("data-column=\"success.held_out\" data-group=\"all\" data-n=\"1\" data-mean=\"{}\" data-sd=\"\"",
+                                    covar::report::num(ev["success"]["held_out"]["all"]["rate"].get<double>()))),
+            std::string::npos) << vtable;
+  EXPECT_NE(html.find("class=\"variant-groups\" data-column=\"success_refined.train\""), std::string::npos);
   for (const char* t : {"trial-000-aaaaaaaa", "trial-002-cccccccc"}) {
     EXPECT_NE(html.find(std::string("class=\"trial-report\" href=\"") + t + "/report.html\""), std::string::npos) << t;
     ASSERT_TRUE(fs::is_regular_file(sweep / t / "report.html")) << t;
     EXPECT_NE(read(sweep / t / "report.html").find("id=\"chart-loss\""), std::string::npos);
   }
+}
+
+// Fixture trials with known rates: the grouping (every swept key but the replicate key), which
+// trials count (done ones; a done trial without eval/latest.json is counted apart), and the
+// numbers (mean and sample standard deviation).
+TEST(ReportUnits, VariantSummaryIsMeanAndSdOverReplicates) {
+  const fs::path d = temp_dir("variants");
+  auto run = [&](const std::string& name, double train, double held, double pick, double refined) {
+    const fs::path r = d / name;
+    fs::create_directories(r / "eval");
+    json e = {{"step", 10},
+              {"success", {{"train", {{"pick", {{"successes", int(pick * 4)}, {"trials", 4}, {"rate", pick}}},
+                                       {"all", {{"successes", 0}, {"trials", 8}, {"rate", train}}}}},
+                           {"held_out", {{"all", {{"successes", 0}, {"trials", 8}, {"rate", held}}}}}}}};
+    if (refined >= 0) e["success_refined"] = {{"train", {{"all", {{"successes", 0}, {"trials", 8}, {"rate", refined}}}}}};
+    std::ofstream(r / "eval" / "latest.json") << e.dump(2);
+    return r;
+  };
+  using covar::report::TrialRef;
+  using oj = nlohmann::ordered_json;
+  std::vector<TrialRef> trials = {
+      {0, oj{{"variant", "a"}, {"seed", 1}}, "done", 0.5, run("t0", 0.5, 0.1, 1.0, 0.9)},
+      {1, oj{{"variant", "a"}, {"seed", 2}}, "done", 0.25, run("t1", 0.25, 0.3, 0.0, -1)},
+      {2, oj{{"variant", "b"}, {"seed", 1}}, "done", 0.75, run("t2", 0.75, 0.5, 0.5, -1)},
+      {3, oj{{"variant", "b"}, {"seed", 2}}, "done", std::nullopt, d / "t3-no-eval"},
+      {4, oj{{"variant", "b"}, {"seed", 3}}, "failed", std::nullopt, run("t4", 1.0, 1.0, 1.0, 1.0)},
+  };
+  const auto vs = covar::report::summarize_variants(trials, "seed", "eval:success.train.all.rate");
+  EXPECT_EQ(vs.columns, (std::vector<std::string>{"success.train", "success.held_out", "success_refined.train"}));
+  EXPECT_EQ(vs.groups, (std::vector<std::string>{"pick", "all"}));
+  ASSERT_EQ(vs.variants.size(), 2u);
+  const auto& a = vs.variants[0];
+  EXPECT_EQ(a.label, "a");
+  EXPECT_EQ(a.trials, (std::vector<int64_t>{0, 1}));
+  EXPECT_EQ(a.replicates, (std::vector<oj>{1, 2}));
+  EXPECT_EQ(a.without_eval, 0);
+  const auto& ta = a.success.at("success.train").at("all");
+  EXPECT_EQ(ta.n, 2);
+  EXPECT_DOUBLE_EQ(ta.mean, 0.375);
+  EXPECT_DOUBLE_EQ(ta.sd, std::sqrt(2 * 0.125 * 0.125));  // sample sd, n - 1 = 1
+  EXPECT_DOUBLE_EQ(a.success.at("success.held_out").at("all").mean, 0.2);
+  EXPECT_DOUBLE_EQ(a.success.at("success.held_out").at("all").sd, std::sqrt(0.02));
+  EXPECT_DOUBLE_EQ(a.success.at("success.train").at("pick").sd, std::sqrt(0.5));
+  const auto& ra = a.success.at("success_refined.train").at("all");
+  EXPECT_EQ(ra.n, 1);
+  EXPECT_DOUBLE_EQ(ra.mean, 0.9);
+  EXPECT_TRUE(std::isnan(ra.sd));
+  EXPECT_DOUBLE_EQ(a.objective.mean, 0.375);
+  const auto& b = vs.variants[1];
+  EXPECT_EQ(b.label, "b");
+  EXPECT_EQ(b.trials, (std::vector<int64_t>{2, 3}));  // the failed trial 4 is left out
+  EXPECT_EQ(b.without_eval, 1);
+  EXPECT_EQ(b.success.at("success.train").at("all").n, 1);
+  EXPECT_DOUBLE_EQ(b.success.at("success.train").at("all").mean, 0.75);
+  EXPECT_EQ(b.success.count("success_refined.train"), 0u);
+  const std::string md = vs.markdown();
+  EXPECT_NE(md.find("| a | 1, 2 | 2 | 0.375 ± 0.18 | 37.5 ± 17.7 | 20.0 ± 14.1 | 90.0 ± – |"), std::string::npos) << md;
+  EXPECT_NE(md.find("| b | 1, 2 | 1 (+1 without eval) | 0.75 ± – | 75.0 ± – | 50.0 ± – | – |"), std::string::npos) << md;
+  EXPECT_NE(md.find("| a | 2 | 50.0 ± 70.7 | 37.5 ± 17.7 |"), std::string::npos) << md;  // training, by group
+  const auto j = vs.to_json();
+  EXPECT_EQ(j["replicate_key"], "seed");
+  EXPECT_TRUE(j["variants"][0]["success"]["success_refined.train"]["all"]["sd"].is_null());
+  EXPECT_EQ(j["variants"][0]["success"]["success.train"]["all"]["values"], (oj{0.5, 0.25}));
+  // Grouping by every other swept key: two keys give "k=v, k=v" labels.
+  const auto two = covar::report::summarize_variants(
+      {{0, oj{{"lr", 0.001}, {"seed", 1}, {"head", "unet"}}, "done", 1.0, d / "t0"}}, "seed");
+  ASSERT_EQ(two.variants.size(), 1u);
+  EXPECT_EQ(two.variants[0].label, "lr=0.001, head=unet");
+  fs::remove_all(d);
 }
 
 TEST(ReportUnits, ResumeLinesBase64AndSmoothing) {

@@ -13,6 +13,7 @@
 #include <chrono>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <sstream>
 #include <thread>
 
@@ -259,6 +260,130 @@ TEST_F(Sweep, BadSweepFileAndBadTrialConfigFailWithOneLine) {
   EXPECT_TRUE(t[0]["objective"].is_null());
   EXPECT_NE(t[0]["error"].get<std::string>().find("nonexistent"), std::string::npos) << t[0].dump();
   EXPECT_NE(read(dir_ / "fail.txt").find("no trial finished"), std::string::npos) << read(dir_ / "fail.txt");
+}
+
+TEST_F(Sweep, VariantsTimesSeedsGiveMeanAndSdPerVariant) {
+  // 2 variants x 2 seeds of tiny, two at a time; variants.json must hold, per variant, the mean
+  // and sample sd over its two seeds of every success rate in the trials' eval/latest.json.
+  const std::string s = sweep_file(
+      "vs",
+      "method = \"grid\"\nobjective = \"eval:success.train.all.rate\"\nmode = \"maximize\"\nworkers = 0\n"
+      "replicate_key = \"seed\"\n"
+      "[[variants]]\nname = \"bridge\"\nset = { model.coupling = \"bridge\" }\n"
+      "[[variants]]\nname = \"cross\"\n[variants.set]\n\"model.coupling\" = \"cross\"\n"
+      "[[params]]\nkey = \"seed\"\ntype = \"choice\"\nvalues = [1, 2]\n");
+  const fs::path sd = dir_ / "vs";
+  ASSERT_EQ(run({"sweep", s, "--run-dir", sd.string(), "--parallel", "2"}, dir_ / "vs.txt"), 0) << read(dir_ / "vs.txt");
+  const auto trials = jsonl(sd / "trials.jsonl");
+  ASSERT_EQ(trials.size(), 4u);
+  std::map<int, nlohmann::json> by_trial;
+  for (const auto& t : trials) by_trial[t["trial"].get<int>()] = t;
+  const std::vector<std::pair<std::string, int>> expect = {{"bridge", 1}, {"bridge", 2}, {"cross", 1}, {"cross", 2}};
+  for (int i = 0; i < 4; ++i) {
+    const auto& t = by_trial.at(i);
+    EXPECT_EQ(t["status"], "done") << t.dump();
+    EXPECT_EQ(t["params"]["variant"], expect[size_t(i)].first);
+    EXPECT_EQ(t["params"]["seed"], expect[size_t(i)].second);
+    // The trial's config has the variant's key and the seed.
+    const std::string cfg = read(sd / "configs" / (t["run_dir"].get<std::string>() + ".toml"));
+    EXPECT_NE(cfg.find("coupling = '" + expect[size_t(i)].first + "'"), std::string::npos) << cfg;
+    EXPECT_NE(cfg.find("\nseed = " + std::to_string(expect[size_t(i)].second) + "\n"), std::string::npos) << cfg;
+  }
+  EXPECT_TRUE(fs::exists(sd / "variants.md"));
+  // Tiny runs barely succeed, so give each trial's eval/latest.json distinct rates (a function
+  // of trial and cell) and re-run the finished sweep, which launches nothing and summarises the
+  // files again: the numbers below are then checked on rates that differ between seeds.
+  for (int i = 0; i < 4; ++i) {
+    const fs::path p = sd / by_trial.at(i)["run_dir"].get<std::string>() / "eval" / "latest.json";
+    auto ev = nlohmann::json::parse(read(p));
+    int k = 0;
+    for (const char* kind : {"success", "success_refined"})
+      for (auto& [set, table] : ev[kind].items())
+        for (auto& [g, c] : table.items()) c["rate"] = double((i * 5 + k++) % 7) / 6.0;
+    std::ofstream(p) << ev.dump(2);
+  }
+  ASSERT_EQ(run({"sweep", s, "--run-dir", sd.string()}, dir_ / "vs2.txt"), 0) << read(dir_ / "vs2.txt");
+  EXPECT_NE(read(dir_ / "vs2.txt").find("4 of 4 trials already recorded"), std::string::npos) << read(dir_ / "vs2.txt");
+  int spread = 0;  // cells whose two seeds differ
+  const auto vs = nlohmann::json::parse(read(sd / "variants.json"));
+  EXPECT_EQ(vs["replicate_key"], "seed");
+  ASSERT_EQ(vs["variants"].size(), 2u);
+  const std::vector<std::string> columns = {"success.train", "success.held_out", "success_refined.train",
+                                            "success_refined.held_out"};
+  EXPECT_EQ(vs["columns"], columns);
+  EXPECT_EQ(vs["groups"], (std::vector<std::string>{"cabinet", "drawer", "light", "pick", "push", "all"}));
+  for (int v = 0; v < 2; ++v) {
+    const auto& row = vs["variants"][size_t(v)];
+    EXPECT_EQ(row["label"], v == 0 ? "bridge" : "cross");
+    EXPECT_EQ(row["trials"], (std::vector<int>{2 * v, 2 * v + 1}));
+    EXPECT_EQ(row["replicates"], (std::vector<int>{1, 2}));
+    std::vector<nlohmann::json> evals;
+    for (int k = 0; k < 2; ++k)
+      evals.push_back(nlohmann::json::parse(
+          read(sd / by_trial.at(2 * v + k)["run_dir"].get<std::string>() / "eval" / "latest.json")));
+    for (const auto& col : columns) {
+      const std::string kind = col.substr(0, col.find('.')), set = col.substr(col.find('.') + 1);
+      for (const auto& g : vs["groups"]) {
+        const double a = evals[0][kind][set][g.get<std::string>()]["rate"].get<double>(),
+                     b = evals[1][kind][set][g.get<std::string>()]["rate"].get<double>();
+        const auto& st = row["success"][col][g.get<std::string>()];
+        ASSERT_TRUE(st.is_object()) << col << " " << g;
+        EXPECT_EQ(st["n"], 2);
+        EXPECT_EQ(st["values"], (std::vector<double>{a, b})) << col << " " << g;
+        EXPECT_DOUBLE_EQ(st["mean"].get<double>(), (a + b) / 2) << col << " " << g;
+        EXPECT_NEAR(st["sd"].get<double>(), std::abs(a - b) / std::sqrt(2.0), 1e-12) << col << " " << g;  // sample sd of two
+        spread += a != b;
+      }
+    }
+    EXPECT_DOUBLE_EQ(row["objective"]["mean"].get<double>(),
+                     (by_trial.at(2 * v)["objective"].get<double>() + by_trial.at(2 * v + 1)["objective"].get<double>()) / 2);
+  }
+  EXPECT_GT(spread, 20);
+  const std::string md = read(sd / "variants.md");
+  EXPECT_NE(md.find("# Success by variant: mean ± sd over `seed`"), std::string::npos) << md;
+  EXPECT_NE(md.find("| bridge | 1, 2 | 2 | "), std::string::npos) << md;
+  EXPECT_NE(md.find("| cross | 1, 2 | 2 | "), std::string::npos) << md;
+  EXPECT_NE(md.find("## held-out phrasings, by task group (%)"), std::string::npos) << md;
+  // The sweep page shows the same table.
+  ASSERT_EQ(run({"report", sd.string()}, dir_ / "report.txt"), 0) << read(dir_ / "report.txt");
+  const std::string html = read(sd / "report.html");
+  for (const char* v : {"bridge", "cross"})
+    EXPECT_NE(html.find(std::string("<tr class=\"variant\" data-variant=\"") + v + "\">"), std::string::npos) << v;
+  EXPECT_NE(html.find("id=\"variants-table\""), std::string::npos);
+}
+
+TEST_F(Sweep, AblationsSweepListsFifteenTrialsOnADryRun) {
+  const fs::path out = dir_ / "abl.txt", rd = dir_ / "abl";
+  ASSERT_EQ(run({"sweep", kSource + "/configs/sweeps/ablations.toml", "--dry-run", "--run-dir", rd.string()}, out), 0)
+      << read(out);
+  const std::string text = read(out);
+  std::vector<std::string> trials;
+  std::istringstream in(text);
+  for (std::string line; std::getline(in, line);)
+    if (line.rfind("trial-", 0) == 0) trials.push_back(line.substr(line.find("  ") + 2));
+  ASSERT_EQ(trials.size(), 15u) << text;
+  int k = 0;
+  for (const char* v : {"bridge", "self", "cross", "none", "resnet"})
+    for (int seed : {1, 2, 3}) {
+      EXPECT_EQ(trials[size_t(k)], nlohmann::ordered_json({{"variant", v}, {"seed", seed}}).dump()) << k;
+      ++k;
+    }
+  EXPECT_NE(text.find("15 trials (5 variants), configs checked"), std::string::npos) << text;
+  EXPECT_FALSE(fs::exists(rd));  // a dry run writes nothing
+  // Misuse of variants and of the replicate key: one line naming file and key.
+  const std::string bad = sweep_file("badv", "method = \"random\"\ntrials = 2\nobjective = \"metric:loss\"\n"
+                                             "[[variants]]\nname = \"a\"\nset = { model.coupling = \"self\" }\n"
+                                             "[[params]]\nkey = \"seed\"\ntype = \"int\"\nlow = 1\nhigh = 3\n");
+  EXPECT_EQ(run({"sweep", bad, "--dry-run"}, dir_ / "badv.txt"), 1);
+  EXPECT_NE(read(dir_ / "badv.txt").find("[[variants]] need method = \"grid\""), std::string::npos) << read(dir_ / "badv.txt");
+  const std::string rep = sweep_file("badr", "method = \"grid\"\nobjective = \"metric:loss\"\nreplicate_key = \"sed\"\n"
+                                             "[[params]]\nkey = \"seed\"\ntype = \"choice\"\nvalues = [1, 2]\n");
+  EXPECT_EQ(run({"sweep", rep, "--dry-run"}, dir_ / "badr.txt"), 1);
+  EXPECT_NE(read(dir_ / "badr.txt").find("replicate_key"), std::string::npos) << read(dir_ / "badr.txt");
+  const std::string key = sweep_file("badk", "method = \"grid\"\nobjective = \"metric:loss\"\n"
+                                             "[[variants]]\nname = \"a\"\nset = { model.coupling = \"sideways\" }\n");
+  EXPECT_EQ(run({"sweep", key, "--dry-run"}, dir_ / "badk.txt"), 1);
+  EXPECT_NE(read(dir_ / "badk.txt").find("coupling"), std::string::npos) << read(dir_ / "badk.txt");
 }
 
 }  // namespace

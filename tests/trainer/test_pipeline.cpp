@@ -116,14 +116,28 @@ std::set<int64_t> checkpoint_steps(const fs::path& run_dir) {
   return out;
 }
 
+// An evaluation's line in metrics.jsonl ("eval": true), written after its step's line.
+bool is_eval_line(const nlohmann::json& j) { return j.value("eval", false); }
+
+// The lines of RUN/metrics.jsonl in file order.
+std::vector<nlohmann::json> metrics_lines(const fs::path& run_dir) {
+  std::vector<nlohmann::json> out;
+  std::ifstream m(run_dir / "metrics.jsonl");
+  for (std::string line; std::getline(m, line);)
+    if (!line.empty()) out.push_back(nlohmann::json::parse(line));
+  return out;
+}
+
 // Every logged step of metrics.jsonl splits its wall time into compute, transfer, aggregate and
 // optimizer (docs/training.md, "Step timing"): all present, >= 0, adding up to step_seconds.
 // In-process runs (no workers) transfer nothing.
 void expect_step_timing(const fs::path& run_dir, bool in_process) {
   std::ifstream m(run_dir / "metrics.jsonl");
   int lines = 0;
-  for (std::string line; std::getline(m, line); ++lines) {
+  for (std::string line; std::getline(m, line);) {
     const auto j = nlohmann::json::parse(line);
+    if (is_eval_line(j)) continue;
+    ++lines;
     double sum = 0;
     for (const char* f : {"time_compute_s", "time_transfer_s", "time_aggregate_s", "time_optimizer_s"}) {
       ASSERT_TRUE(j.contains(f) && j[f].is_number()) << f << " in " << line;
@@ -160,17 +174,20 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
                         "logs/coordinator.log", "logs/worker-0.log", "logs/worker-1.log", "stages/video_pretrain",
                         "stages/cotrain", "stages/refine", "data/manifest.json"})
     EXPECT_TRUE(fs::exists(run_dir / p)) << p;
-  // metrics: one line per step 1..10, stages in order
-  std::vector<int64_t> steps;
+  // metrics: one line per step 1..10, stages in order, and one per evaluation (the stage ends)
+  std::vector<int64_t> steps, eval_steps;
   std::vector<std::string> stages;
-  std::ifstream m(run_dir / "metrics.jsonl");
-  for (std::string line; std::getline(m, line);) {
-    const auto j = nlohmann::json::parse(line);
+  for (const auto& j : metrics_lines(run_dir)) {
+    if (is_eval_line(j)) {
+      eval_steps.push_back(j["step"]);
+      continue;
+    }
     steps.push_back(j["step"]);
     if (stages.empty() || stages.back() != j["stage"]) stages.push_back(j["stage"]);
     EXPECT_TRUE(std::isfinite(j["loss"].get<double>()));
   }
   EXPECT_EQ(steps, (std::vector<int64_t>{1, 2, 3, 4, 5, 6, 7, 8, 9, 10}));
+  EXPECT_EQ(eval_steps, (std::vector<int64_t>{7, 10}));
   expect_step_timing(run_dir, false);
   EXPECT_EQ(stages, (std::vector<std::string>{"video_pretrain", "cotrain", "refine"}));
   // eval produced numbers: video metrics and a success table over every task group, with refinement
@@ -248,8 +265,11 @@ TEST_F(Pipeline, KilledCoordinatorResumesToTheSameWeights) {
   EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(run_dir));
   // metrics.jsonl has each step once
   std::set<int64_t> seen;
-  std::ifstream m(run_dir / "metrics.jsonl");
-  for (std::string line; std::getline(m, line);) EXPECT_TRUE(seen.insert(nlohmann::json::parse(line)["step"].get<int64_t>()).second);
+  for (const auto& j : metrics_lines(run_dir)) {
+    if (!is_eval_line(j)) {
+      EXPECT_TRUE(seen.insert(j["step"].get<int64_t>()).second);
+    }
+  }
   EXPECT_EQ(seen.size(), 10u);
   fs::remove_all(dir);
 }
@@ -302,8 +322,11 @@ TEST_F(Pipeline, SigintCheckpointsStopsTheWorkersAndResumesToTheSameWeights) {
   EXPECT_NE(read(dir / "o2.txt").find("resumed"), std::string::npos);
   EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(run_dir)) << "interrupted at step " << at;
   std::set<int64_t> seen;
-  std::ifstream m(run_dir / "metrics.jsonl");
-  for (std::string line; std::getline(m, line);) EXPECT_TRUE(seen.insert(nlohmann::json::parse(line)["step"].get<int64_t>()).second);
+  for (const auto& j : metrics_lines(run_dir)) {
+    if (!is_eval_line(j)) {
+      EXPECT_TRUE(seen.insert(j["step"].get<int64_t>()).second);
+    }
+  }
   EXPECT_EQ(seen.size(), 10u);
   fs::remove_all(dir);
 }
@@ -434,6 +457,116 @@ TEST_F(Pipeline, PrecomputedTextEmbeddingsKeyedByInstruction) {
   EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "bad").string(), over[0], over[1]},
                 dir / "o3.txt"), 1);
   EXPECT_NE(read(dir / "o3.txt").find("text_embeddings"), std::string::npos) << read(dir / "o3.txt");
+  fs::remove_all(dir);
+}
+
+// The eval lines of metrics.jsonl (file order) of a tiny run evaluated every 2 stage steps:
+// cotrain steps 4..7 (evaluations at 5 and at the stage end 7), refine 8..10 (9, end 10).
+std::vector<nlohmann::json> eval_lines(const fs::path& run_dir) {
+  std::vector<nlohmann::json> out;
+  for (const auto& j : metrics_lines(run_dir))
+    if (is_eval_line(j)) out.push_back(j);
+  return out;
+}
+const std::vector<std::string> kEvalEvery = {"train.eval_every=2", "checkpoint.every=0"};
+
+TEST_F(Pipeline, SuccessIsLoggedInMetricsAtEveryEvaluation) {
+  const fs::path dir = temp_dir("success-metrics");
+  const fs::path run_dir = dir / "run";
+  std::vector<std::string> args = {"train", kTiny, "--workers", "0", "--run-dir", run_dir.string()};
+  args.insert(args.end(), kEvalEvery.begin(), kEvalEvery.end());
+  ASSERT_EQ(run(args, dir / "out.txt"), 0) << read(dir / "out.txt");
+  const auto lines = metrics_lines(run_dir);
+  std::vector<int64_t> eval_steps;
+  for (size_t i = 0; i < lines.size(); ++i) {
+    const auto& j = lines[i];
+    if (!is_eval_line(j)) continue;
+    const int64_t step = j["step"].get<int64_t>();
+    eval_steps.push_back(step);
+    // Right after its step's line, same stage.
+    ASSERT_GT(i, 0u);
+    EXPECT_EQ(lines[i - 1]["step"], step);
+    EXPECT_FALSE(is_eval_line(lines[i - 1]));
+    EXPECT_EQ(j["stage"], lines[i - 1]["stage"]);
+    // The same numbers as eval/step-N.json: overall and per task group, both phrasing sets,
+    // refined only in the refine stage.
+    char name[32];
+    std::snprintf(name, sizeof name, "step-%08lld.json", static_cast<long long>(step));
+    const auto ev = nlohmann::json::parse(read(run_dir / "eval" / name));
+    EXPECT_EQ(ev["step"], step);
+    const bool refine = j["stage"] == "refine";
+    EXPECT_EQ(ev.contains("success_refined"), refine) << step;
+    int keys = 0;
+    for (const char* kind : {"success", "success_refined"}) {
+      if (std::string(kind) == "success_refined" && !refine) {
+        EXPECT_FALSE(j.contains("success_refined_train")) << j.dump();
+        continue;
+      }
+      for (const char* set : {"train", "held_out"}) {
+        const std::string key = std::string(kind) + "_" + set;
+        ASSERT_TRUE(j.contains(key)) << key << " in " << j.dump();
+        const double rate = j[key].get<double>();
+        EXPECT_GE(rate, 0.0);
+        EXPECT_LE(rate, 1.0);
+        EXPECT_EQ(rate, ev[kind][set]["all"]["rate"].get<double>()) << key << " at " << step;
+        ++keys;
+        for (const char* g : {"drawer", "cabinet", "light", "pick", "push"}) {
+          ASSERT_TRUE(j.contains(key + "/" + g)) << key << "/" << g;
+          EXPECT_EQ(j[key + "/" + g].get<double>(), ev[kind][set][g]["rate"].get<double>()) << key << "/" << g;
+          ++keys;
+        }
+      }
+    }
+    EXPECT_EQ(int(j.size()), 3 + keys) << j.dump();  // step, stage, eval and the rates
+  }
+  EXPECT_EQ(eval_steps, (std::vector<int64_t>{5, 7, 9, 10}));
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, ResumeKeepsEvaluationLinesUpToTheCheckpointAndNeverRepeatsThem) {
+  const fs::path dir = temp_dir("success-resume");
+  auto args = [&](const fs::path& run_dir, const std::string& workers, std::vector<std::string> extra) {
+    std::vector<std::string> a = {"train", kTiny, "--workers", workers, "--run-dir", run_dir.string()};
+    a.insert(a.end(), kEvalEvery.begin(), kEvalEvery.end());
+    a.insert(a.end(), extra.begin(), extra.end());
+    return a;
+  };
+  ASSERT_EQ(run(args(dir / "ref", "0", {}), dir / "ref.txt"), 0) << read(dir / "ref.txt");
+  const auto ref = eval_lines(dir / "ref");
+  ASSERT_EQ(ref.size(), 4u);
+  // Checkpoints only at the stage ends (3, 7, 10); killed in the middle of the last step (9
+  // updates applied), after the evaluation at 9: the latest checkpoint is step 7.
+  const fs::path run_dir = dir / "killed";
+  ASSERT_EQ(run(args(run_dir, "1", {}), dir / "k.txt", {"COVAR_FAULT_KILL_COORDINATOR=9"}), 128 + SIGKILL)
+      << read(dir / "k.txt");
+  std::vector<int64_t> before;
+  for (const auto& j : eval_lines(run_dir)) before.push_back(j["step"]);
+  ASSERT_EQ(before, (std::vector<int64_t>{5, 7, 9}));
+  EXPECT_EQ(checkpoint_steps(run_dir), (std::set<int64_t>{3, 7}));
+  // Resumed from step 7 and stopped there: the line at 9 is dropped, 5 and 7 are kept, and the
+  // end-of-cotrain evaluation the resume runs again is not logged a second time.
+  ASSERT_EQ(run(args(run_dir, "0", {"--resume", "--stop-at-step", "7"}), dir / "r1.txt"), 0) << read(dir / "r1.txt");
+  EXPECT_NE(read(dir / "r1.txt").find("resumed"), std::string::npos) << read(dir / "r1.txt");
+  auto evals = eval_lines(run_dir);
+  ASSERT_EQ(evals.size(), 2u);
+  EXPECT_EQ(evals[0], ref[0]);
+  EXPECT_EQ(evals[1], ref[1]);
+  EXPECT_EQ(last_logged_step(run_dir), 7);
+  // To the end: every evaluation once, with the uninterrupted run's numbers, each right after
+  // its step's line.
+  ASSERT_EQ(run(args(run_dir, "0", {"--resume"}), dir / "r2.txt"), 0) << read(dir / "r2.txt");
+  EXPECT_EQ(eval_lines(run_dir), ref);
+  std::vector<int64_t> steps;
+  const auto lines = metrics_lines(run_dir);
+  for (size_t i = 0; i < lines.size(); ++i) {
+    if (!is_eval_line(lines[i])) {
+      steps.push_back(lines[i]["step"]);
+    } else {
+      ASSERT_GT(i, 0u);
+      EXPECT_EQ(lines[i - 1]["step"], lines[i]["step"]);
+    }
+  }
+  EXPECT_EQ(steps, (std::vector<int64_t>{1, 2, 3, 4, 5, 6, 7, 8, 9, 10}));
   fs::remove_all(dir);
 }
 
