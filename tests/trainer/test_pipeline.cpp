@@ -210,7 +210,8 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
   }
   EXPECT_GE(png, 1);
   EXPECT_GE(mp4, 1);
-  EXPECT_NE(read(dir / "out.txt").find("with refinement"), std::string::npos);
+  // The printed table has the refined columns (trainer/evaluate.cpp, EvalResult::markdown).
+  EXPECT_NE(read(dir / "out.txt").find("training phrasings, refined"), std::string::npos) << read(dir / "out.txt");
   fs::remove_all(dir);
 }
 
