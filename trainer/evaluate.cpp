@@ -1,7 +1,6 @@
 #include "trainer/evaluate.h"
 
 #include <fmt/format.h>
-#include <spdlog/spdlog.h>
 
 #include <cmath>
 #include <set>
@@ -18,7 +17,6 @@
 #include "data/rollout.h"
 #include "model/layers.h"
 #include "optim/ema.h"
-#include "report/report.h"
 
 namespace covar {
 namespace fs = std::filesystem;
@@ -48,6 +46,19 @@ nlohmann::json EvalResult::to_json() const {
   };
   j["success"] = sets(success);
   if (!success_refined.empty()) j["success_refined"] = sets(success_refined);
+  return j;
+}
+
+nlohmann::json EvalResult::metrics_line() const {
+  nlohmann::json j = {{"step", step}, {"stage", stage}, {"eval", true}};
+  auto add = [&](const std::string& prefix, const std::map<std::string, SuccessTable>& by_set) {
+    for (const auto& [set, t] : by_set) {
+      j[prefix + "_" + set] = total(t).rate();
+      for (const auto& [g, c] : t) j[prefix + "_" + set + "/" + g] = c.rate();
+    }
+  };
+  add("success", success);
+  add("success_refined", success_refined);
   return j;
 }
 
@@ -489,9 +500,9 @@ CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, 
 }
 
 namespace {
-void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
-                    CovarModel<float>& model, RefineModel<float>* refine, const EvaluatedWeights& w,
-                    int64_t step, const std::string& stage) {
+EvalResult eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+                          CovarModel<float>& model, RefineModel<float>* refine, const EvaluatedWeights& w,
+                          int64_t step, const std::string& stage) {
   EvalSettings es;
   es.clips = rc.train.sample_episodes > 0 ? std::max(2, rc.train.sample_episodes) : 2;
   es.episodes_per_task = rc.train.eval_episodes;
@@ -502,12 +513,7 @@ void eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
   r.stage = stage;
   write_eval(dir, r, w);
   std::fprintf(stderr, "\n%s\n", r.markdown().c_str());
-  // The run's page, refreshed at every evaluation (a failure here never stops training).
-  try {
-    write_run_report(dir.root, dir.root / "report.html");
-  } catch (const std::exception& ex) {
-    spdlog::warn("report.html not refreshed: {}", ex.what());
-  }
+  return r;  // the trainer logs it and refreshes report.html
 }
 
 // The stage's weights an evaluation takes: the EMA shadow when there is one and
@@ -532,14 +538,14 @@ CovarModel<float>& cotrain_eval_model(const RunConfig& rc, JobRunner& runner,
 }
 }  // namespace
 
-void EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+std::optional<EvalResult> EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
                                 CovarModel<float>* model, RefineModel<float>* refine,
                                 const Ema* ema, const std::vector<float>&, int64_t step,
                                 const std::string& stage) {
   EvaluatedWeights w;
   if (model) {
     CovarModel<float>& eval_model = cotrain_eval_model(rc, runner, *model, ema, w);
-    eval_and_write(rc, dir, runner, eval_model, nullptr, w, step, stage);
+    return eval_and_write(rc, dir, runner, eval_model, nullptr, w, step, stage);
   } else if (refine) {
     CovarModel<float>& cotrain = load_cotrain_weights(rc, dir, runner, &w.weights);
     w.hash = weights_hash(cotrain.arena());
@@ -550,21 +556,22 @@ void EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunne
     COVAR_ASSERT(p.size() == eval_refine.arena().size());
     std::copy(p.begin(), p.end(), eval_refine.arena().params().begin());
     w.refine_hash = weights_hash(eval_refine.arena());
-    eval_and_write(rc, dir, runner, cotrain, &eval_refine, w, step, stage);
+    return eval_and_write(rc, dir, runner, cotrain, &eval_refine, w, step, stage);
   }
+  return std::nullopt;
 }
 
-void EvalHooks::after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+std::optional<EvalResult> EvalHooks::after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
                             CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
                             const std::vector<float>& coarse, int64_t step,
                             const std::string& stage) {
-  if (stage == "video_pretrain") return;
+  if (stage == "video_pretrain") return std::nullopt;
   if (model && rc.train.sample_episodes > 0) {
     EvaluatedWeights w;
     write_samples(dir, runner, cotrain_eval_model(rc, runner, *model, ema, w), step,
                   rc.train.sample_episodes);
   }
-  during_training(rc, dir, runner, model, refine, ema, coarse, step, stage);
+  return during_training(rc, dir, runner, model, refine, ema, coarse, step, stage);
 }
 
 }  // namespace covar

@@ -12,6 +12,7 @@
 #pragma once
 
 #include <map>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -50,6 +51,10 @@ struct EvalResult {
   std::map<std::string, SuccessTable> success, success_refined;
   nlohmann::json to_json() const;
   std::string markdown() const;
+  // The metrics.jsonl line of this evaluation (docs/training.md, "Success in metrics.jsonl"):
+  // {"step", "stage", "eval": true, "success_train", "success_held_out",
+  //  "success_refined_train", ..., "success_train/<group>", ...}, rates in [0, 1].
+  nlohmann::json metrics_line() const;
 };
 
 struct EvalSettings {
@@ -108,13 +113,14 @@ void write_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& 
 // What the trainer calls. cotrain/refine stages only; the co-generation weights of a refine
 // stage come from RUN/stages/cotrain (or init.from). `ema` is the stage's EMA (null when
 // disabled): with ema.use_for_inference (default) the evaluation and the samples take its
-// weights instead of the raw ones (optim/ema.h).
+// weights instead of the raw ones (optim/ema.h). They return the evaluation they wrote (nothing
+// when there was none); the trainer logs it in metrics.jsonl, then refreshes report.html.
 struct EvalHooks {
-  static void during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+  static std::optional<EvalResult> during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
                               CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
                               const std::vector<float>& coarse, int64_t step,
                               const std::string& stage);
-  static void after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
+  static std::optional<EvalResult> after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
                           CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
                           const std::vector<float>& coarse, int64_t step, const std::string& stage);
 };
