@@ -87,8 +87,8 @@ void add_eval_command(CLI::App& app) {
       if (is_config) {
         const RunConfig rc = load_run_config(o->path, o->overrides);
         const data::Dataset ds = dataset_of_config(rc);
-        const data::ActionNormalizer norm(ds.stats, rc.job.clip.normalize);
-        std::fputs(evaluate_oracle(rc, norm, ds.sim_joints, settings(rc)).markdown().c_str(), stdout);
+        const data::ClipSampler all(ds, rc.job.clip, data::Split::kAll);
+        std::fputs(evaluate_oracle(rc, all.normalizer(), ds.sim_joints, settings(rc)).markdown().c_str(), stdout);
       } else {
         OpenedRun run = open_run(o->path);
         const EvalResult r = evaluate_oracle(run.config, run.runner->train_sampler().normalizer(),

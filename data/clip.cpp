@@ -28,6 +28,7 @@ void read_config(const ConfigNode& n, ClipConfig& c) {
   n.read_in_range("val_fraction", c.val_fraction, 0.0, 0.9);
   n.read("split_seed", c.split_seed);
   n.read_choice("start", c.start, {"random", "episode_start"});
+  n.read_choice("actions", c.actions, {"absolute", "delta"});
   if (n.read("tasks", c.tasks)) {
     try {
       expand_tasks(c.tasks);
@@ -58,16 +59,55 @@ ActionNormalizer::ActionNormalizer(const ActionStats& s, const std::string& m) :
 void ActionNormalizer::normalize(const float* raw, float* out, int64_t rows) const {
   const int l = dims();
   for (int64_t r = 0; r < rows; ++r)
-    for (int d = 0; d < l; ++d)
-      out[r * l + d] = static_cast<float>((raw[r * l + d] - offset[d]) / scale[d]);
+    for (int d = 0; d < l; ++d) {
+      const size_t i = static_cast<size_t>(r * l + d);
+      if (r > 0 && r < delta_rows && d < l - 1)
+        out[i] = static_cast<float>((double(raw[i]) - raw[d] - delta_offset[i]) / delta_scale[i]);
+      else
+        out[i] = static_cast<float>((raw[i] - offset[d]) / scale[d]);
+    }
 }
 
 void ActionNormalizer::denormalize(const float* norm, float* out, int64_t rows) const {
   const int l = dims();
   for (int64_t r = 0; r < rows; ++r)
-    for (int d = 0; d < l; ++d)
-      out[r * l + d] = static_cast<float>(norm[r * l + d] * scale[d] + offset[d]);
+    for (int d = 0; d < l; ++d) {
+      const size_t i = static_cast<size_t>(r * l + d);
+      if (r > 0 && r < delta_rows && d < l - 1)
+        out[i] = static_cast<float>(double(out[d]) + norm[i] * delta_scale[i] + delta_offset[i]);
+      else
+        out[i] = static_cast<float>(norm[i] * scale[d] + offset[d]);
+    }
 }
+
+namespace {
+
+// Min-max statistics of a_{t0 + k·stride} - a_{t0} (clamped to the episode) per (row k, dim) over
+// every start t0 of every episode: deterministic, the same for every split's sampler.
+void delta_stats(const Dataset& ds, const ClipConfig& cfg, ActionNormalizer& n) {
+  const int l = ds.action_dim, T = cfg.action_steps;
+  std::vector<double> lo(size_t(T) * l, 0.0), hi(size_t(T) * l, 0.0);
+  for (const Episode& ep : ds.episodes)
+    for (int t0 = 0; t0 < ep.frames; ++t0)
+      for (int k = 1; k < T; ++k) {
+        const int t = std::min(t0 + k * cfg.action_stride, ep.frames - 1);
+        for (int d = 0; d < l - 1; ++d) {
+          const double v = double(ep.action(t)[d]) - ep.action(t0)[d];
+          const size_t i = size_t(k) * l + d;
+          lo[i] = std::min(lo[i], v);
+          hi[i] = std::max(hi[i], v);
+        }
+      }
+  n.delta_rows = T;
+  n.delta_offset.assign(size_t(T) * l, 0.0);
+  n.delta_scale.assign(size_t(T) * l, 1.0);
+  for (size_t i = 0; i < lo.size(); ++i) {
+    n.delta_offset[i] = 0.5 * (lo[i] + hi[i]);
+    n.delta_scale[i] = std::max(0.5 * (hi[i] - lo[i]), 1e-3);
+  }
+}
+
+}  // namespace
 
 std::vector<bool> validation_mask(const Dataset& ds, const ClipConfig& cfg) {
   const size_t n = ds.episodes.size();
@@ -102,6 +142,7 @@ ClipSampler::ClipSampler(const Dataset& ds, const ClipConfig& cfg, Split split)
     }
     episodes_.push_back(static_cast<int>(i));
   }
+  if (cfg.actions == "delta" && ds.action_dim >= 2) delta_stats(ds, cfg, norm_);
   if (norm_.dims() != ds.action_dim)
     fail("{}: key 'action_stats': {} dims, the episodes have {}", ds.path, norm_.dims(),
          ds.action_dim);

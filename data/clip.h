@@ -42,16 +42,26 @@ struct ClipConfig {
   double val_fraction = 0.1;         // episodes held out for validation
   uint64_t split_seed = 0;           // which episodes are validation (independent of the run seed)
   std::string start = "random";      // "random" | "episode_start"
+  std::string actions = "absolute";  // "absolute" | "delta": rows k >= 1 relative to row 0 (below)
   std::vector<std::string> tasks;    // only these tasks or task groups (empty = all)
 };
 void read_config(const ConfigNode& n, ClipConfig& c);
 
 enum class Split { kTrain, kVal, kAll };
 
-// Per-dimension normalisation from dataset statistics (stored in checkpoints later).
+// Per-dimension normalisation from dataset statistics (stored in checkpoints later). It works on
+// clip-shaped arrays: rows 0..rows-1 of a clip, row 0 = a0.
+//  - absolute: every row (raw - offset) / scale per dimension;
+//  - delta (ClipConfig::actions = "delta"): row 0 and the last dimension (the gripper) as
+//    absolute; rows k >= 1 of the other dims as a_k - a_0, min-max normalised per (row, dim)
+//    over every clip start of the dataset, so the few frames a closed-loop policy executes are
+//    resolved as finely as the whole plan (a joint error of 0.1 normalised units is then a tenth
+//    of the motion at that row, not a tenth of the joint's range).
 struct ActionNormalizer {
   std::string mode = "minmax";
   std::vector<double> offset, scale;  // normalised = (raw - offset) / scale
+  std::vector<double> delta_offset, delta_scale;  // (delta_rows, L) for delta actions; empty: absolute
+  int delta_rows = 0;
 
   ActionNormalizer() = default;
   ActionNormalizer(const ActionStats& stats, const std::string& mode);

@@ -32,6 +32,9 @@ nlohmann::json EvalResult::to_json() const {
                       {"psnr", psnr}, {"ssim", ssim}, {"action_mse", action_mse}, {"action_l1", action_l1},
                       {"action_mse_raw", action_mse_raw}, {"action_l1_raw", action_l1_raw}, {"mode", mode}};
   if (oracle) j["oracle"] = true;
+  if (refined_error)
+    j["action_error_refined"] = {{"mse", refined_error->mse}, {"l1", refined_error->l1},
+                                 {"mse_raw", refined_error->mse_raw}, {"l1_raw", refined_error->l1_raw}};
   auto table = [](const SuccessTable& m) {
     nlohmann::json t = nlohmann::json::object();
     for (const auto& [g, c] : m) t[g] = {{"successes", c.successes}, {"trials", c.trials}, {"rate", c.rate()}};
@@ -97,6 +100,9 @@ std::string EvalResult::markdown() const {
                      "|---|---|---|---|---|---|\n| {:.2f} dB | {:.3f} | {:.4f} | {:.4f} | {:.5f} | {:.4f} |\n"
                      "\n({} validation clips; success over fresh scenes, each with a training and a held-out phrasing)\n",
                      psnr, ssim, action_mse, action_l1, action_mse_raw, action_l1_raw, video_clips);
+  if (!oracle && refined_error)
+    s += fmt::format("\nRefined actions on the same clips: MSE {:.4f}, L1 {:.4f}, MSE (raw) {:.5f}, L1 (raw) {:.4f}\n",
+                     refined_error->mse, refined_error->l1, refined_error->mse_raw, refined_error->l1_raw);
   return s;
 }
 
@@ -279,24 +285,32 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
       texts.push_back(c.instruction);
     }
     const auto gen = generate(runner, model, ff, a0, texts, sample_seeds(st.seed, 0, clips.size()));
-    double psnr = 0, ssim = 0, mse = 0, l1 = 0, mse_raw = 0, l1_raw = 0;
+    double psnr = 0, ssim = 0;
+    ActionError coarse, refined;
     const auto& norm = runner.train_sampler().normalizer();
-    for (size_t i = 0; i < clips.size(); ++i) {
-      const auto [p, s] = video_metrics(gen[i].video, clips[i].video, F, H, W);
-      psnr += p, ssim += s;
+    auto add = [&](ActionError& acc, const std::vector<float>& acts, const data::Clip& c) {
       std::vector<float> raw(size_t(T) * L);
-      norm.denormalize(gen[i].actions.data(), raw.data(), T);
+      norm.denormalize(acts.data(), raw.data(), T);
       for (int t = 1; t < T; ++t)
         for (int l = 0; l < L; ++l) {
           const size_t k = size_t(t) * L + l;
-          const double e = gen[i].actions[k] - clips[i].actions[k], er = raw[k] - clips[i].raw_actions[k];
-          mse += e * e, l1 += std::abs(e), mse_raw += er * er, l1_raw += std::abs(er);
+          const double e = acts[k] - c.actions[k], er = raw[k] - c.raw_actions[k];
+          acc.mse += e * e, acc.l1 += std::abs(e), acc.mse_raw += er * er, acc.l1_raw += std::abs(er);
         }
+    };
+    for (size_t i = 0; i < clips.size(); ++i) {
+      const auto [p, s] = video_metrics(gen[i].video, clips[i].video, F, H, W);
+      psnr += p, ssim += s;
+      add(coarse, gen[i].actions, clips[i]);
+      if (refine) add(refined, refine_actions(runner, *refine, ff[i], gen[i].actions, texts[i]), clips[i]);
     }
     const double n = double(clips.size()), na = n * (T - 1) * L;
     r.video_clips = int(clips.size());
     r.psnr = psnr / n, r.ssim = ssim / n;
-    r.action_mse = mse / na, r.action_l1 = l1 / na, r.action_mse_raw = mse_raw / na, r.action_l1_raw = l1_raw / na;
+    r.action_mse = coarse.mse / na, r.action_l1 = coarse.l1 / na;
+    r.action_mse_raw = coarse.mse_raw / na, r.action_l1_raw = coarse.l1_raw / na;
+    if (refine)
+      r.refined_error = ActionError{refined.mse / na, refined.l1 / na, refined.mse_raw / na, refined.l1_raw / na};
   }
   // Rollout success on fresh scenes, by phrasing set and task group.
   r.mode = mode_text(st.eval);

@@ -39,12 +39,18 @@ SuccessCount total(const SuccessTable& t);
 inline constexpr const char* kPhrasingTrain = "train";
 inline constexpr const char* kPhrasingHeldOut = "held_out";
 
+// Error of generated rows 1..T-1 against the clip's, normalised and raw (means over values).
+struct ActionError {
+  double mse = 0, l1 = 0, mse_raw = 0, l1_raw = 0;
+};
+
 struct EvalResult {
   int64_t step = 0;
   std::string stage;
   int video_clips = 0;
   double psnr = 0, ssim = 0;
   double action_mse = 0, action_l1 = 0, action_mse_raw = 0, action_l1_raw = 0;
+  std::optional<ActionError> refined_error;  // the same on the same clips, refined actions
   std::string mode;    // "open loop" | "closed loop, replanning every K frames"
   bool oracle = false; // the expert's actions, not a model's
   // By phrasing set ("train", "held_out"): generated actions, and with the refinement model.

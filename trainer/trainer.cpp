@@ -561,7 +561,7 @@ int Coordinator::run() {
       const StepReport rep = opt.step(m.arena(), lr, stage_step);
       ++step_;
       ++stage_step;
-      if (rep.applied && ema) ema->update(m.arena().params(), step_);
+      if (rep.applied && ema) ema->update(m.arena().params(), step_, stage_step);
       const auto t1 = Clock::now();
       const double dt = std::chrono::duration<double>(t1 - t0).count();
       // The step's wall time split four ways (docs/training.md, "Step timing"); they add up to dt.

@@ -68,7 +68,7 @@ struct Model {
       for (size_t i = 0; i < arena.size(); ++i)
         arena.grads()[i] = std::sin(0.1f * static_cast<float>(i + s));
       opt->step(arena, 1e-2, s);
-      ema->update(arena.params(), s + 1);
+      ema->update(arena.params(), s + 1, s + 1);
     }
   }
   TrainState state(int64_t step, double loss = 1.0) const {

@@ -113,7 +113,7 @@ int run(int argc, char** argv) {
     if (step == 7) toy.arena.grad(toy.w2)[3] = NAN;  // a poisoned batch: the step is skipped
     const double lr = oc.lr * lr_factor(sched, step);
     const StepReport r = opt.step(toy.arena, lr, step);
-    if (r.applied) ema.update(toy.arena.params(), step + 1);
+    if (r.applied) ema.update(toy.arena.params(), step + 1, step + 1);
     std::fprintf(log, "%lld %a %a %a\n", static_cast<long long>(step + 1), loss, r.grad_norm, lr);
     const int64_t done = step + 1;
     if (done % 10 == 0 || done == stop) {

@@ -178,6 +178,41 @@ TEST_F(Generated, ClipLayoutAlignmentAndNormalisation) {
                   std::min(ep.frame(1)[(5 * 40 + 7) * 3 + 1] * (2.0f / 255.0f) - 1.0f, 1.0f));
 }
 
+// actions = "delta": rows k >= 1 of the joints are a_k - a_0, normalised per (row, dim), into
+// [-1, 1], and the round trip gives the raw actions back; the gripper and row 0 stay absolute.
+TEST_F(Generated, DeltaActionsAreRelativeToTheFirstRowAndRoundTrip) {
+  const Dataset ds = open_dataset(opt_.out);
+  ClipConfig cfg;
+  cfg.frames = 2;
+  cfg.action_steps = 8;
+  cfg.action_stride = 2;
+  cfg.height = cfg.width = 16;
+  cfg.val_fraction = 0;
+  cfg.actions = "delta";
+  const ClipSampler s(ds, cfg, Split::kTrain);
+  cfg.actions = "absolute";
+  const ClipSampler abs(ds, cfg, Split::kTrain);
+  const ActionNormalizer& n = s.normalizer();
+  ASSERT_EQ(n.delta_rows, 8);
+  const int l = ds.action_dim;
+  for (uint64_t i = 0; i < 50; ++i) {
+    const Clip c = s.sample(3, 1, 2, i), a = abs.sample(3, 1, 2, i);
+    ASSERT_EQ(c.raw_actions, a.raw_actions);
+    for (int d = 0; d < l; ++d) EXPECT_EQ(c.actions[d], a.actions[d]);           // row 0 absolute
+    for (int k = 1; k < 8; ++k) EXPECT_EQ(c.actions[k * l + l - 1], a.actions[k * l + l - 1]);  // gripper
+    for (float v : c.actions) ASSERT_TRUE(v >= -1.0001f && v <= 1.0001f);
+    std::vector<float> back(c.actions.size());
+    n.denormalize(c.actions.data(), back.data(), 8);
+    for (size_t k = 0; k < back.size(); ++k) EXPECT_NEAR(back[k], c.raw_actions[k], 1e-5);
+    // Moving every row's joints by the same amount moves row 0 only.
+    std::vector<float> moved = c.raw_actions, out(moved.size());
+    for (int k = 0; k < 8; ++k) moved[k * l] += 0.25f;
+    n.normalize(moved.data(), out.data(), 8);
+    EXPECT_NE(out[0], c.actions[0]);
+    for (int k = 1; k < 8; ++k) EXPECT_NEAR(out[k * l], c.actions[k * l], 1e-5) << k;
+  }
+}
+
 // A clip may start anywhere (start = "random"); past the episode's end it is padded with the
 // final frame and the final action (docs/datasets.md, "Clips").
 TEST_F(Generated, ClipNearTheEndIsPaddedWithTheFinalState) {

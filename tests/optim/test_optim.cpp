@@ -177,18 +177,35 @@ TEST(AdamW, GradNormIsSerialDoubleSum) {
 }
 
 TEST(Ema, CopiesUntilStartThenAverages) {
-  EmaConfig c{.enabled = true, .decay = 0.5, .start_step = 1};
+  EmaConfig c{.enabled = true, .decay = 0.5, .start_step = 1, .warmup = false};
   std::vector<float> p = {2.0f};
   Ema e(c, p);
   p[0] = 4.0f;
-  e.update(p, 1);  // step <= start_step: copy
+  e.update(p, 1, 1);  // step <= start_step: copy
   EXPECT_EQ(e.weights()[0], 4.0f);
   p[0] = 8.0f;
-  e.update(p, 2);
+  e.update(p, 2, 2);
   EXPECT_EQ(e.weights()[0], 6.0f);  // 0.5 * 4 + 0.5 * 8
   p[0] = 0.0f;
-  e.update(p, 3);
+  e.update(p, 3, 3);
   EXPECT_EQ(e.weights()[0], 3.0f);
+}
+
+TEST(Ema, WarmupCapsTheDecayEarlyInAStage) {
+  EmaConfig c{.enabled = true, .decay = 0.999, .start_step = 0, .warmup = true};
+  std::vector<float> p = {0.0f};
+  Ema e(c, p);
+  p[0] = 1.0f;
+  e.update(p, 51, 1);  // d = 2/11 at the stage's first update, whatever the run's step
+  EXPECT_FLOAT_EQ(e.weights()[0], float(9.0 / 11.0));
+  // After 300 updates towards 1 the warmed-up EMA is within 4% of the weights; without warm-up
+  // it would still hold 0.999^300 = 74% of its start.
+  for (int k = 2; k <= 300; ++k) e.update(p, 50 + k, k);
+  EXPECT_GT(e.weights()[0], 0.96f);
+  c.warmup = false;
+  Ema slow(c, std::vector<float>{0.0f});
+  for (int k = 1; k <= 300; ++k) slow.update(p, 50 + k, k);
+  EXPECT_LT(slow.weights()[0], 0.3f);
 }
 
 TEST(Schedule, HandComputedValues) {
