@@ -31,12 +31,7 @@ const std::string kCovar = COVAR_BINARY;
 const std::string kChromium = COVAR_CHROMIUM;
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
-fs::path temp_dir(const std::string& name) {
-  const fs::path p = fs::temp_directory_path() / ("covar-test-report-" + name + "-" + std::to_string(::getpid()));
-  fs::remove_all(p);
-  fs::create_directories(p);
-  return p;
-}
+fs::path temp_dir(const std::string& name) { return covar::testing::temp_dir("report-" + name); }
 
 std::string read(const fs::path& p) { return covar::testing::read_file(p); }
 

@@ -142,4 +142,13 @@ inline std::string read_file(const std::filesystem::path& p) {
   return s.str();
 }
 
+// An empty scratch directory covar-test-<name>-<pid> under the system's temporary directory.
+inline std::filesystem::path temp_dir(const std::string& name) {
+  const std::filesystem::path p =
+      std::filesystem::temp_directory_path() / ("covar-test-" + name + "-" + std::to_string(::getpid()));
+  std::filesystem::remove_all(p);
+  std::filesystem::create_directories(p);
+  return p;
+}
+
 }  // namespace covar::testing

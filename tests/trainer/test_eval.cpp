@@ -18,12 +18,7 @@ namespace fs = std::filesystem;
 const std::string kCovar = COVAR_BINARY;
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
-fs::path temp_dir(const std::string& name) {
-  const fs::path p = fs::temp_directory_path() / ("covar-test-" + name + "-" + std::to_string(::getpid()));
-  fs::remove_all(p);
-  fs::create_directories(p);
-  return p;
-}
+using covar::testing::temp_dir;
 
 int run(const std::vector<std::string>& args, const fs::path& out) {
   return covar::testing::wait_process(covar::testing::spawn_process(kCovar, args, out, {}), 180, "covar");

@@ -28,12 +28,7 @@ using Clock = std::chrono::steady_clock;
 const std::string kCovar = COVAR_BINARY;
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
-fs::path temp_dir(const std::string& name) {
-  const fs::path p = fs::temp_directory_path() / ("covar-test-" + name + "-" + std::to_string(::getpid()));
-  fs::remove_all(p);
-  fs::create_directories(p);
-  return p;
-}
+using covar::testing::temp_dir;
 
 struct Proc {
   pid_t pid = -1;
