@@ -58,22 +58,6 @@ std::vector<double> state_command(const SimState& s) {
 
 }  // namespace
 
-RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init, const float* plan,
-                      int rows, const ExecConfig& exec, SmoothingSpline* spline) {
-  const int l = sim.action_dim();
-  SmoothingSpline local;
-  std::vector<double> controls = plan_to_controls(plan, rows, l, exec, spline ? *spline : local);
-  const std::vector<double> last(controls.end() - l, controls.end());
-  for (int k = 0; k < exec.hold_frames; ++k) controls.insert(controls.end(), last.begin(), last.end());
-  RolloutResult r;
-  r.plans = 1;
-  r.controls.assign(controls.begin(), controls.begin() + l);
-  SimState s = init;
-  execute(sim, task, s, controls, 1, static_cast<int>(controls.size() / l), r, false);
-  r.final_state = s;
-  return r;
-}
-
 std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEpisode>& episodes,
                                         int rows, const ExecConfig& exec, const Planner& plan) {
   const int l = sim.action_dim();
@@ -120,6 +104,17 @@ std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEp
   }
   for (size_t i = 0; i < n; ++i) out[i].final_state = states[i];
   return out;
+}
+
+RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init, const float* plan,
+                      int rows, const ExecConfig& exec) {
+  ExecConfig open = exec;
+  open.replan_every = 0;
+  const Planner fixed = [&](int, const std::vector<int>&, const std::vector<SimState>&,
+                            std::vector<std::vector<float>>& plans) {
+    plans[0].assign(plan, plan + static_cast<size_t>(rows) * sim.action_dim());
+  };
+  return run_episodes(sim, {EvalEpisode{&task, init, ""}}, rows, open, fixed)[0];
 }
 
 void clip_action_rows(const float* frames, int n, int l, int t0, int rows, int stride, float* out) {

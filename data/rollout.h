@@ -47,10 +47,6 @@ struct RolloutResult {
   SimState final_state;
 };
 
-// One open-loop plan from init (spline may be null: a local one is used).
-RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init,
-                      const float* plan, int rows, const ExecConfig& exec,
-                      SmoothingSpline* spline = nullptr);
 
 // Evaluation scenes: per task, `per_task` initial states that never coincide with generated
 // training scenes (episode numbers from 1'000'000 on), each with an instruction: the held-out
@@ -74,6 +70,10 @@ using Planner = std::function<void(int round, const std::vector<int>& episodes,
 // together, in episode order. Deterministic given a deterministic planner.
 std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEpisode>& episodes,
                                         int rows, const ExecConfig& exec, const Planner& plan);
+
+// One given plan executed open loop from init (run_episodes with that plan).
+RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init,
+                      const float* plan, int rows, const ExecConfig& exec);
 
 // The rows a clip takes from a per-frame action sequence (N, L): rows k = 0..T-1 at frames
 // t0 + k·stride, past the end the last frame (the arm holds still). The one subsampling used by

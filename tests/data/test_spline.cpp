@@ -71,7 +71,6 @@ TEST(Spline, SmallWeightInterpolatesLargeWeightSmooths) {
 
 TEST(Rollout, ExpertActionsSucceedAtControlRateAndThroughTheSpline) {
   const Sim sim;
-  SmoothingSpline spline;
   int ok_spline = 0;
   for (const TaskSpec& task : all_tasks()) {
     const SimState init = sim.reset(task, 21, 0, 0);
@@ -96,7 +95,7 @@ TEST(Rollout, ExpertActionsSucceedAtControlRateAndThroughTheSpline) {
     ExecConfig half;
     half.action_stride = 2;
     half.hold_frames = 4;
-    const RolloutResult rs = rollout(sim, task, init, sub.data(), sub_rows, half, &spline);
+    const RolloutResult rs = rollout(sim, task, init, sub.data(), sub_rows, half);
     ok_spline += rs.success;
   }
   EXPECT_GE(ok_spline, 13) << "of " << all_tasks().size();
