@@ -44,6 +44,10 @@ void add_data_command(CLI::App& app) {
   gen->add_option("--resolution", g->resolution, "Image height and width in pixels")
       ->capture_default_str();
   gen->add_option("--joints", g->joints, "Arm joints")->capture_default_str();
+  gen->add_option("--action-space", g->opt.sim.action_space,
+                  "joint: (q, gripper) | ee: end effector (x, y, gripper), solved by IK")
+      ->check(CLI::IsMember({"joint", "ee"}))
+      ->capture_default_str();
   gen->callback([g] {
     g->opt.height = g->opt.width = g->resolution;
     g->opt.sim.joints = g->joints;

@@ -41,6 +41,7 @@ data::Dataset dataset_of_config(const RunConfig& rc) {
   g.seed = rc.data.seed;
   g.tasks = rc.data.tasks;
   g.height = g.width = rc.data.resolution;
+  g.sim.action_space = rc.data.action_space;
   fs::create_directories(tmp);
   data::generate_dataset(g);
   return data::open_dataset(g.out, o);
@@ -88,11 +89,11 @@ void add_eval_command(CLI::App& app) {
         const RunConfig rc = load_run_config(o->path, o->overrides);
         const data::Dataset ds = dataset_of_config(rc);
         const data::ClipSampler all(ds, rc.job.clip, data::Split::kAll);
-        std::fputs(evaluate_oracle(rc, all.normalizer(), ds.sim_joints, settings(rc)).markdown().c_str(), stdout);
+        std::fputs(evaluate_oracle(rc, all.normalizer(), ds, settings(rc)).markdown().c_str(), stdout);
       } else {
         OpenedRun run = open_run(o->path);
         const EvalResult r = evaluate_oracle(run.config, run.runner->train_sampler().normalizer(),
-                                             run.dataset->sim_joints, settings(run.config));
+                                             *run.dataset, settings(run.config));
         std::fputs(r.markdown().c_str(), stdout);
       }
       return;
@@ -140,7 +141,7 @@ void add_sample_command(CLI::App& app) {
     const SampledClip s = sample_clip(jr, *run.cotrain, run.refine.get(), clip, o->instruction, o->seed);
     write_sampled_clip(out / "clip", jr, clip, s);
     if (o->control_rate > 0 && run.dataset->sim_joints > 0 && !clip.init_state.empty()) {
-      const data::Sim sim(data::SimConfig{run.dataset->sim_joints});
+      const data::Sim sim(run.dataset->sim_config());
       const data::SimState init = data::SimState::from_vector(clip.init_state, run.dataset->sim_joints);
       const auto& acts = s.refined.empty() ? s.raw_actions : s.refined_raw;
       data::ExecConfig exec;

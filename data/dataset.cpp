@@ -103,9 +103,19 @@ void check_consistent(Dataset& ds) {
            e.action_dim, ds.action_dim);
     if (e.frames < 1) fail("{}: key '{}': no frames", e.file, e.id);
   }
+  if (ds.sim_joints > 0 && ds.action_dim != 3 && ds.action_dim != ds.sim_joints + 1)
+    fail("{}: key 'actions': {} action dims fit neither {} joints + gripper nor x, y + gripper",
+         ds.episodes[0].file, ds.action_dim, ds.sim_joints);
 }
 
 }  // namespace
+
+SimConfig Dataset::sim_config() const {
+  SimConfig c;
+  c.joints = sim_joints;
+  c.action_space = action_dim == 3 ? "ee" : "joint";
+  return c;
+}
 
 Dataset open_dataset(const std::string& path, const DatasetOptions& opt) {
   Dataset ds;
@@ -206,7 +216,10 @@ std::string describe(const Dataset& ds) {
   }
   s += fmt::format(
       "action dims: {}{}\n", ds.action_dim,
-      ds.sim_joints > 0 ? fmt::format(" ({} joints + gripper, absolute)", ds.sim_joints) : "");
+      ds.sim_joints <= 0 ? std::string()
+      : ds.sim_config().action_space == "ee"
+          ? fmt::format(" (end effector x, y + gripper, absolute; {} joints)", ds.sim_joints)
+          : fmt::format(" ({} joints + gripper, absolute)", ds.sim_joints));
   std::map<std::string, std::pair<int, int64_t>> tasks;
   std::map<std::string, std::string> groups;
   for (const Episode& e : ds.episodes) {

@@ -10,6 +10,8 @@
 
 #include <nlohmann/json.hpp>
 
+#include "data/sim.h"
+
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -51,6 +53,10 @@ struct Dataset {
   int action_dim = 0;
   int sim_joints = 0;       // > 0 when the episodes come from the embedded simulator
   nlohmann::json manifest;  // null when the data has none
+
+  // The simulator that made the episodes (sim_joints > 0): its joints, and its action space,
+  // "ee" when an action is (x, y, gripper) (action_dim 3; joint actions have J + 1 >= 4).
+  SimConfig sim_config() const;
 
   int64_t total_frames() const;
 };

@@ -11,21 +11,24 @@
 
 namespace covar::data {
 
-std::vector<cv::Point2f> action_path(const float* actions, int rows, int l, int joints,
-                                     const ActionStats& stats, int height, int width) {
+std::vector<cv::Point2f> action_path(const float* actions, int rows, int l, const Dataset& ds,
+                                     int height, int width) {
   std::vector<cv::Point2f> out;
-  if (joints > 0 && l >= joints) {
-    SimConfig c;
-    c.joints = joints;
-    const Sim sim(c);
-    std::vector<double> q(joints);
+  if (ds.sim_joints > 0) {
+    const Sim sim(ds.sim_config());
+    std::vector<double> q(sim.joints());
     for (int r = 0; r < rows; ++r) {
-      for (int j = 0; j < joints; ++j) q[j] = actions[r * l + j];
-      const Vec2 p = world_to_pixel(sim.fk(q), height, width);
+      Vec2 e{actions[r * l], actions[r * l + 1]};
+      if (!sim.ee_actions()) {
+        for (int j = 0; j < sim.joints(); ++j) q[j] = actions[r * l + j];
+        e = sim.fk(q);
+      }
+      const Vec2 p = world_to_pixel(e, height, width);
       out.emplace_back(static_cast<float>(p.x), static_cast<float>(p.y));
     }
     return out;
   }
+  const ActionStats& stats = ds.stats;
   if (l < 2 || stats.min.size() < 2) return out;
   auto unit = [&](int d, float v) {
     const double range = std::max(stats.max[d] - stats.min[d], 1e-9);
@@ -55,7 +58,7 @@ cv::Mat frame_with_path(const Dataset& ds, const Episode& ep, int t, int tile) {
   cv::Mat big;
   cv::resize(src, big, cv::Size(w, tile), 0, 0, cv::INTER_NEAREST);
   const auto path =
-      action_path(ep.actions.data(), ep.frames, ep.action_dim, ds.sim_joints, ds.stats, tile, w);
+      action_path(ep.actions.data(), ep.frames, ep.action_dim, ds, tile, w);
   draw_path(big, path, {255, 0, 255}, t);
   return big;
 }

@@ -14,10 +14,11 @@
 namespace covar::data {
 
 // End-effector path in image coordinates (pixels, for an image of height×width) of actions
-// (rows, L). Simulator data (joints > 0): forward kinematics of the joint columns. Other data:
-// action dims 0 and 1 mapped by the dataset's min/max onto the image.
-std::vector<cv::Point2f> action_path(const float* actions, int rows, int action_dim, int joints,
-                                     const ActionStats& stats, int height, int width);
+// (rows, L). Simulator data (ds.sim_joints > 0): the (x, y) columns of end-effector actions, or
+// forward kinematics of joint ones. Other data: action dims 0 and 1 mapped by the dataset's
+// min/max onto the image.
+std::vector<cv::Point2f> action_path(const float* actions, int rows, int action_dim,
+                                     const Dataset& ds, int height, int width);
 
 // Draws a polyline with a dot at each point; the current frame's point ringed.
 void draw_path(cv::Mat& rgb, const std::vector<cv::Point2f>& path, const cv::Scalar& colour,

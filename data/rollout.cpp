@@ -50,12 +50,6 @@ void execute(const Sim& sim, const TaskSpec& task, SimState& s, const std::vecto
   }
 }
 
-std::vector<double> state_command(const SimState& s) {
-  std::vector<double> a = s.q;
-  a.push_back(s.gripper);
-  return a;
-}
-
 }  // namespace
 
 std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEpisode>& episodes,
@@ -67,7 +61,7 @@ std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEp
   std::vector<SimState> states(n);
   for (size_t i = 0; i < n; ++i) {
     states[i] = episodes[i].init;
-    out[i].controls = state_command(states[i]);
+    out[i].controls = sim.action_of(states[i]);
   }
   SmoothingSpline spline;
   std::vector<std::vector<float>> plans;

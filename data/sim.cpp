@@ -20,6 +20,7 @@ void read_config(const ConfigNode& n, SimConfig& c) {
   n.read_in_range("reach", c.reach, 0.5, 1.2);
   n.read_in_range("substeps", c.substeps, 1, 64);
   n.read_in_range("max_frames", c.max_frames, 16, 4096);
+  n.read_choice("action_space", c.action_space, {"joint", "ee"});
   n.check_unknown();
 }
 
@@ -301,14 +302,26 @@ std::vector<double> Sim::ik(Vec2 target, const std::vector<double>& q_start) con
       jac(0, j) = -(ee.y - p[j].y);
       jac(1, j) = ee.x - p[j].x;
     }
-    const double damping = 0.02;
-    const Eigen::Matrix2d jjt =
-        jac * jac.transpose() + damping * damping * Eigen::Matrix2d::Identity();
-    const Eigen::MatrixXd pinv = jac.transpose() * jjt.inverse();  // (n, 2)
-    Eigen::VectorXd toward_rest(n);
-    for (int j = 0; j < n; ++j) toward_rest(j) = 0.05 * (rest[j] - q[j]);
-    const Eigen::VectorXd dq =
-        pinv * e + (Eigen::MatrixXd::Identity(n, n) - pinv * jac) * toward_rest;
+    // A joint at a limit that the step would push further out is taken out of the Jacobian and
+    // the step solved again, so the other joints take up the motion (otherwise the clamp eats
+    // the step and the arm stalls short of a reachable target).
+    Eigen::VectorXd dq;
+    for (int pass = 0; pass < 2; ++pass) {
+      const double damping = 0.02;
+      const Eigen::Matrix2d jjt =
+          jac * jac.transpose() + damping * damping * Eigen::Matrix2d::Identity();
+      const Eigen::MatrixXd pinv = jac.transpose() * jjt.inverse();  // (n, 2)
+      Eigen::VectorXd toward_rest(n);
+      for (int j = 0; j < n; ++j) toward_rest(j) = jac.col(j).isZero() ? 0.0 : 0.05 * (rest[j] - q[j]);
+      dq = pinv * e + (Eigen::MatrixXd::Identity(n, n) - pinv * jac) * toward_rest;
+      bool blocked = false;
+      for (int j = 0; j < n; ++j)
+        if ((q[j] + dq(j) > hi_[j] || q[j] + dq(j) < lo_[j]) && !jac.col(j).isZero()) {
+          jac.col(j).setZero();
+          blocked = true;
+        }
+      if (!blocked) break;
+    }
     for (int j = 0; j < n; ++j) q[j] = clampd(q[j] + dq(j), lo_[j], hi_[j]);
   }
   return q;
@@ -367,12 +380,36 @@ SimState Sim::reset(const TaskSpec& task, uint64_t seed, uint64_t episode, uint3
 // ---------------------------------------------------------------------------------------------
 // Physics
 
+std::vector<double> Sim::action_of(const SimState& s) const {
+  std::vector<double> a;
+  if (ee_actions()) {
+    const Vec2 e = fk(s.q);
+    a = {e.x, e.y};
+  } else {
+    a = s.q;
+  }
+  a.push_back(s.gripper);
+  return a;
+}
+
 void Sim::step(SimState& s, const std::vector<double>& action) const {
   COVAR_ASSERT(static_cast<int>(action.size()) == action_dim(), "action size {} != {}",
                action.size(), action_dim());
+  const double g = action.back();
+  if (ee_actions()) {
+    const bool finite = std::isfinite(action[0]) && std::isfinite(action[1]);
+    step_joints(s, finite ? ik({action[0], action[1]}, s.q) : s.q, g);
+  } else {
+    step_joints(s, std::vector<double>(action.begin(), action.end() - 1), g);
+  }
+}
+
+void Sim::step_joints(SimState& s, const std::vector<double>& q_target, double gripper) const {
+  COVAR_ASSERT(static_cast<int>(q_target.size()) == cfg_.joints, "joint targets {} != {}",
+               q_target.size(), cfg_.joints);
   std::vector<double> target(cfg_.joints);
-  for (int j = 0; j < cfg_.joints; ++j) target[j] = clampd(action[j], lo_[j], hi_[j]);
-  const double g_target = clampd(std::isfinite(action.back()) ? action.back() : 0.0, 0.0, 1.0);
+  for (int j = 0; j < cfg_.joints; ++j) target[j] = clampd(q_target[j], lo_[j], hi_[j]);
+  const double g_target = clampd(std::isfinite(gripper) ? gripper : 0.0, 0.0, 1.0);
   const std::vector<double> q0 = s.q;
   const double g0 = s.gripper;
   const double move = dist(fk(q0), fk(target));
@@ -558,10 +595,9 @@ class ExpertRun {
         dx *= speed / d;
         dy *= speed / d;
       }
-      std::vector<double> a = sim_.ik({e.x + dx, e.y + dy}, s_.q);
+      const std::vector<double> a = sim_.ik({e.x + dx, e.y + dy}, s_.q);
       const Vec2 reached = sim_.fk(a);
-      a.push_back(s_.gripper);
-      sim_.step(s_, a);
+      sim_.step_joints(s_, a, s_.gripper);
       record();
       if (dist(reached, e) < 1e-5) return;  // unreachable: stuck
     }
@@ -569,17 +605,13 @@ class ExpertRun {
   void gripper_to(double g, int frames = 3) {
     const double g0 = s_.gripper;
     for (int k = 1; k <= frames && !out_of_time(); ++k) {
-      std::vector<double> a = s_.q;
-      a.push_back(g0 + (g - g0) * k / frames);
-      sim_.step(s_, a);
+      sim_.step_joints(s_, s_.q, g0 + (g - g0) * k / frames);
       record();
     }
   }
   void hold(int frames) {
     for (int k = 0; k < frames && !out_of_time(); ++k) {
-      std::vector<double> a = s_.q;
-      a.push_back(s_.gripper);
-      sim_.step(s_, a);
+      sim_.step_joints(s_, s_.q, s_.gripper);
       record();
     }
   }
@@ -591,9 +623,7 @@ class ExpertRun {
  private:
   void record() {
     demo_.states.push_back(s_);
-    std::vector<double> a = s_.q;
-    a.push_back(s_.gripper);
-    demo_.actions.push_back(std::move(a));
+    demo_.actions.push_back(sim_.action_of(s_));
   }
 
   const Sim& sim_;

@@ -38,6 +38,12 @@ struct SimConfig {
   double reach = 0.9;    // sum of the link lengths (table units)
   int substeps = 4;      // physics substeps per frame (minimum; more for large moves)
   int max_frames = 160;  // expert episode cap
+  // What an action commands (docs/datasets.md, "Action spaces"), as robosuite's joint-position
+  // and operational-space position controllers do:
+  //  - "joint": (q (J), gripper), absolute joint positions;
+  //  - "ee": (x, y, gripper), the end effector's absolute table position, reached by IK from the
+  //    current joints (Sim::ik). L = 3 whatever J is.
+  std::string action_space = "joint";
 };
 void read_config(const ConfigNode& n, SimConfig& c);
 
@@ -115,7 +121,11 @@ class Sim {
   explicit Sim(SimConfig cfg = {});
   const SimConfig& config() const { return cfg_; }
   int joints() const { return cfg_.joints; }
-  int action_dim() const { return cfg_.joints + 1; }
+  int action_dim() const { return ee_actions() ? 3 : cfg_.joints + 1; }
+  bool ee_actions() const { return cfg_.action_space == "ee"; }
+  // The action that holds the arm where it is: (q, gripper) or (fk(q), gripper). Row 0 of a
+  // clip (a0) is this at the clip's first frame.
+  std::vector<double> action_of(const SimState& s) const;
 
   // Link lengths and limits.
   const std::vector<double>& links() const { return links_; }
@@ -134,8 +144,11 @@ class Sim {
   // attempt).
   SimState reset(const TaskSpec& task, uint64_t seed, uint64_t episode, uint32_t attempt) const;
 
-  // One control frame: the arm moves to action = (q (J), gripper) with contact substeps.
+  // One control frame: the arm moves to the action (config().action_space) with contact
+  // substeps; an "ee" action is first solved to joint targets by ik() from s.q.
   void step(SimState& s, const std::vector<double>& action) const;
+  // The same with joint targets (J) and a gripper command, whatever the action space.
+  void step_joints(SimState& s, const std::vector<double>& q_target, double gripper) const;
 
   static bool success(const TaskSpec& task, const SimState& s);
 
@@ -154,11 +167,12 @@ inline Vec2 world_to_pixel(Vec2 p, int height, int width) {
   return {p.x * width, (1.0 - p.y) * height};
 }
 
-// A demo: frames 0..N-1 with actions[t] = the arm's (q, gripper) at frame t (so actions[0] is
-// the initial joint state a0) and states[t] the full state at frame t.
+// A demo: frames 0..N-1 with actions[t] = sim.action_of(states[t]), the arm's (q, gripper) or
+// (end effector, gripper) at frame t (so actions[0] is the initial arm state a0), and states[t]
+// the full state at frame t.
 struct Demo {
   std::vector<SimState> states;              // (N)
-  std::vector<std::vector<double>> actions;  // (N, J+1)
+  std::vector<std::vector<double>> actions;  // (N, L)
   bool success = false;
 };
 

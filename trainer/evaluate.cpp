@@ -315,7 +315,7 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
   // Rollout success on fresh scenes, by phrasing set and task group.
   r.mode = mode_text(st.eval);
   if (ds.sim_joints > 0 && st.episodes_per_task > 0) {
-    const data::Sim sim(data::SimConfig{ds.sim_joints});
+    const data::Sim sim(ds.sim_config());
     const EvalScenes sc = eval_scenes(sim, eval_tasks(runner.config().clip), st.seed, st.episodes_per_task, st.eval.phrasings);
     const int rh = ds.episodes.empty() ? H : ds.episodes[0].height, rw = ds.episodes.empty() ? W : ds.episodes[0].width;
     const auto& norm = runner.train_sampler().normalizer();
@@ -331,9 +331,8 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
           std::vector<uint64_t> seeds;
           for (size_t j = c0; j < c1; ++j) {
             ff.push_back(data::observation(sim, states[j], rh, rw, H, W));
-            std::vector<float> raw(L), nrm(L);
-            for (int q = 0; q < ds.sim_joints; ++q) raw[q] = float(states[j].q[q]);
-            raw[L - 1] = float(states[j].gripper);
+            const std::vector<double> held = sim.action_of(states[j]);  // row 0 = a0, the state
+            std::vector<float> raw(held.begin(), held.end()), nrm(L);
             norm.normalize(raw.data(), nrm.data(), 1);
             a0.push_back(nrm);
             texts.push_back(sc.episodes[size_t(which[j])].instruction);
@@ -356,12 +355,12 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
   return r;
 }
 
-EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, int sim_joints, const EvalSettings& st) {
-  if (sim_joints <= 0) fail("the oracle needs simulator data (the dataset has no simulator states)");
+EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, const data::Dataset& ds, const EvalSettings& st) {
+  if (ds.sim_joints <= 0) fail("the oracle needs simulator data (the dataset has no simulator states)");
   const data::ClipConfig& clip = rc.job.clip;
-  const int T = clip.action_steps, L = sim_joints + 1;
+  const data::Sim sim(ds.sim_config());
+  const int T = clip.action_steps, L = sim.action_dim();
   if (norm.dims() != L) fail("the oracle: {} action dims in the normaliser, the simulator has {}", norm.dims(), L);
-  const data::Sim sim(data::SimConfig{sim_joints});
   EvalResult r;
   r.oracle = true;
   r.mode = mode_text(st.eval);
@@ -384,8 +383,8 @@ EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& no
       const int t0 = std::min(demo_frames[i] - 1, round * st.eval.replan_every);
       std::vector<float> raw(size_t(T) * L), nrm(raw.size());
       data::clip_action_rows(demos[i].data(), demo_frames[i], L, t0, T, clip.action_stride, raw.data());
-      for (int q = 0; q < sim_joints; ++q) raw[q] = float(states[j].q[q]);  // row 0 = a0, the state
-      raw[L - 1] = float(states[j].gripper);
+      const std::vector<double> held = sim.action_of(states[j]);  // row 0 = a0, the state
+      std::copy(held.begin(), held.end(), raw.begin());
       norm.normalize(raw.data(), nrm.data(), T);
       plans[j].resize(raw.size());
       norm.denormalize(nrm.data(), plans[j].data(), T);
@@ -422,8 +421,8 @@ void write_sampled_clip(const fs::path& base_path, JobRunner& runner, const data
   const data::Dataset& ds = runner.dataset();
   const int F = m.frames, H = m.height, W = m.width, T = m.action_steps, L = m.action_dim;
   const int tile = std::max(96, H * 2);
-  const auto gen_path = data::action_path(s.raw_actions.data(), T, L, ds.sim_joints, ds.stats, tile, tile);
-  const auto gt_path = data::action_path(gt.raw_actions.data(), T, L, ds.sim_joints, ds.stats, tile, tile);
+  const auto gen_path = data::action_path(s.raw_actions.data(), T, L, ds, tile, tile);
+  const auto gt_path = data::action_path(gt.raw_actions.data(), T, L, ds, tile, tile);
   // Row 0: ground-truth frames; row 1: generated frames; both with both trajectories
   // (generated blue, ground truth red; the images here are RGB).
   cv::Mat sheet(2 * tile, F * tile, CV_8UC3, cv::Scalar(255, 255, 255));

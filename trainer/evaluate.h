@@ -78,7 +78,7 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
 // The action path's ceiling: the scripted expert's actions from each evaluation scene (closed
 // loop: from each state a plan starts at) taken as a clip takes them — rows at action_stride,
 // normalised with `norm` and back — and executed exactly as generated plans are.
-EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, int sim_joints,
+EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, const data::Dataset& ds,
                            const EvalSettings& settings);
 
 // One generated clip from a clip's first frame and joint state with any instruction.

@@ -13,6 +13,7 @@ void read_config(const ConfigNode& n, DataConfig& c) {
   g.read("seed", c.seed);
   g.read("tasks", c.tasks);
   g.read_in_range("resolution", c.resolution, 8, 1024);
+  g.read_choice("action_space", c.action_space, {"joint", "ee"});
   g.check_unknown();
   n.allow("clip");  // data/clip.h reads it (worker/job.cpp)
   n.check_unknown();

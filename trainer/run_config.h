@@ -38,6 +38,7 @@ struct DataConfig {
   uint64_t seed = 1;
   std::vector<std::string> tasks;  // tasks or task groups; empty = all
   int resolution = 64;             // rendered resolution of the generated demos
+  std::string action_space = "joint";  // "joint" | "ee" (data/sim.h SimConfig::action_space)
 };
 void read_config(const ConfigNode& n, DataConfig& c);
 

@@ -123,6 +123,38 @@ TEST_F(Generated, GenerationIsAPureFunctionOfTheSeed) {
   }
 }
 
+// An end-effector dataset ([data.generate] action_space = "ee") stores (x, y, gripper) rows that
+// are the end effector's position at each frame; it reads back as such, the manifest says so, and
+// the drawn action path is those positions.
+TEST_F(Generated, EndEffectorDatasetStoresTheEndEffectorPath) {
+  TempDir other("generated_ee");
+  GenerateOptions o = opt_;
+  o.out = other / "sim";
+  o.tasks = {"push_red_block_left"};
+  o.sim.action_space = "ee";
+  generate_dataset(o);
+  const Dataset ds = open_dataset(o.out);
+  EXPECT_EQ(ds.action_dim, 3);
+  EXPECT_EQ(ds.manifest["sim"]["action_space"], "ee");
+  EXPECT_EQ(ds.sim_config().action_space, "ee");
+  EXPECT_NE(describe(ds).find("end effector x, y + gripper"), std::string::npos);
+  const Sim sim(ds.sim_config());
+  const Episode& ep = ds.episodes[0];
+  std::vector<double> q(3);
+  for (int t = 0; t < ep.frames; ++t) {
+    for (int j = 0; j < 3; ++j) q[j] = ep.states[size_t(t) * ep.state_dim + j];
+    const Vec2 e = sim.fk(q);
+    ASSERT_EQ(ep.action(t)[0], static_cast<float>(e.x)) << t;
+    ASSERT_EQ(ep.action(t)[1], static_cast<float>(e.y)) << t;
+  }
+  const auto path = action_path(ep.actions.data(), ep.frames, 3, ds, 40, 40);
+  const Vec2 p = world_to_pixel({ep.action(5)[0], ep.action(5)[1]}, 40, 40);
+  EXPECT_FLOAT_EQ(path[5].x, static_cast<float>(p.x));
+  EXPECT_FLOAT_EQ(path[5].y, static_cast<float>(p.y));
+  // The joint-space dataset of the same scenes is a different, 4-dim one.
+  EXPECT_EQ(open_dataset(opt_.out + "/push_red_block_left_demo.hdf5").sim_config().action_space, "joint");
+}
+
 TEST(Generate, FailureLeavesNothingBehind) {
   TempDir dir("atomic");
   GenerateOptions o = testing_util::small_options(dir / "sim");
@@ -382,7 +414,7 @@ TEST_F(Generated, PreviewWritesPngAndMp4) {
   EXPECT_EQ(sheet.cols, 256);
   // The path starts at the forward kinematics of a0.
   const Episode& ep = ds.episodes[1];
-  const auto path = action_path(ep.actions.data(), ep.frames, 4, 3, ds.stats, 40, 40);
+  const auto path = action_path(ep.actions.data(), ep.frames, 4, ds, 40, 40);
   const Sim sim;
   const Vec2 p0 =
       world_to_pixel(sim.fk({ep.action(0)[0], ep.action(0)[1], ep.action(0)[2]}), 40, 40);

@@ -46,6 +46,33 @@ TEST(Sim, ActionsStartWithInitialJointStateAndReplay) {
   }
 }
 
+// End-effector actions (SimConfig::action_space = "ee"): (x, y, gripper), a0 = fk(q0); executed
+// by IK from the current joints, the demo's actions replay to success on every task, ending
+// where the expert ended. The expert itself moves the same way in both spaces.
+TEST(Sim, EndEffectorActionsStartAtTheEndEffectorAndReplay) {
+  SimConfig c;
+  c.action_space = "ee";
+  const Sim sim(c), joint_sim;
+  ASSERT_EQ(sim.action_dim(), 3);
+  for (const TaskSpec& task : all_tasks()) {
+    const SimState start = sim.reset(task, 7, 3, 0);
+    const Demo d = run_expert(sim, task, start);
+    const Demo dj = run_expert(joint_sim, task, start);
+    EXPECT_EQ(d.states.back().to_vector(), dj.states.back().to_vector()) << task.name;
+    ASSERT_EQ(d.actions[0].size(), 3u);
+    const Vec2 e0 = sim.fk(start.q);
+    EXPECT_EQ(d.actions[0][0], e0.x);
+    EXPECT_EQ(d.actions[0][1], e0.y);
+    EXPECT_EQ(d.actions[0][2], start.gripper);
+    SimState s = start;
+    for (size_t t = 1; t < d.actions.size(); ++t) sim.step(s, d.actions[t]);
+    EXPECT_TRUE(Sim::success(task, s)) << task.name;
+    const Vec2 got = sim.fk(s.q), want = sim.fk(d.states.back().q);
+    EXPECT_NEAR(got.x, want.x, 1e-3) << task.name;
+    EXPECT_NEAR(got.y, want.y, 1e-3) << task.name;
+  }
+}
+
 TEST(Sim, PureFunctionOfSeed) {
   const Sim sim;
   const TaskSpec& t = find_task("pick_red_block");

@@ -49,6 +49,12 @@ TEST_F(Eval, OracleTableOnTheTinyConfig) {
   for (const char* g : {"| drawer |", "| cabinet |", "| light |", "| pick |", "| push |"}) EXPECT_EQ(count(t, g), 1) << g;
   EXPECT_EQ(count(t, "| 1.00 (2/2) | 1.00 (2/2) |"), 3) << t;  // drawer, cabinet, light: 2 tasks each
   EXPECT_NE(t.find("| **all** | **1.00** (15/15) | **1.00** (15/15) |"), std::string::npos) << t;
+  // End-effector actions through the same path: every scene too.
+  ASSERT_EQ(run({"eval", "--oracle", kTiny, "--episodes", "1", "data.clip.action_stride=2", "eval.replan_every=4",
+                 "data.generate.action_space=ee", "model.action_dim=3"},
+                dir / "oe.txt"), 0) << read(dir / "oe.txt");
+  EXPECT_NE(read(dir / "oe.txt").find("| **all** | **1.00** (15/15) | **1.00** (15/15) |"), std::string::npos)
+      << read(dir / "oe.txt");
   // The tiny config's own path (stride 6, open loop) is coarser: the oracle shows what it costs,
   // and the table has the same rows.
   ASSERT_EQ(run({"eval", "--oracle", kTiny, "--episodes", "1", "--phrasings", "train"}, dir / "o2.txt"), 0)
