@@ -152,7 +152,9 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
           {"action_space", opt.sim.action_space}}},
         {"action_dim", sim.action_dim()},
         {"action_layout",
-         "absolute joint positions (rad) then gripper (0 open .. 1 closed), one row per frame"},
+         sim.ee_actions()
+             ? "absolute end-effector x, y (table units) then gripper (0 open .. 1 closed), one row per frame"
+             : "absolute joint positions (rad) then gripper (0 open .. 1 closed), one row per frame"},
         {"state_dim", state_dim(sim.joints())},
         {"tasks", tasks},
         {"action_stats", acc.stats().to_json()},

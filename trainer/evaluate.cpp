@@ -202,11 +202,25 @@ EvalScenes eval_scenes(const data::Sim& sim, const std::vector<std::string>& tas
   return sc;
 }
 
-void tally(const EvalScenes& sc, const std::vector<data::RolloutResult>& res, std::map<std::string, SuccessTable>& out) {
+void tally(const EvalScenes& sc, const std::vector<data::RolloutResult>& res, bool refined, EvalResult& r) {
+  auto& out = refined ? r.success_refined : r.success;
   for (size_t i = 0; i < res.size(); ++i) {
-    SuccessCount& c = out[sc.set[i]][data::group_name(sc.episodes[i].task->group)];
+    const data::EvalEpisode& ep = sc.episodes[i];
+    SuccessCount& c = out[sc.set[i]][data::group_name(ep.task->group)];
     c.trials++;
     c.successes += res[i].success ? 1 : 0;
+    r.episodes.push_back({{"set", sc.set[i]},
+                          {"refined", refined},
+                          {"task", ep.task->name},
+                          {"group", data::group_name(ep.task->group)},
+                          {"instruction", ep.instruction},
+                          {"success", res[i].success},
+                          {"success_frame", res[i].success_frame},
+                          {"frames", res[i].frames},
+                          {"plans", res[i].plans},
+                          {"init_state", ep.init.to_vector()},
+                          {"final_state", res[i].final_state.to_vector()},
+                          {"controls", res[i].controls}});
   }
 }
 
@@ -349,8 +363,8 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
       };
     };
     const data::ExecConfig exec = exec_config(st.eval, runner.config().clip.action_stride);
-    tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(false)), r.success);
-    if (refine) tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(true)), r.success_refined);
+    tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(false)), false, r);
+    if (refine) tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(true)), true, r);
   }
   return r;
 }
@@ -390,7 +404,7 @@ EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& no
       norm.denormalize(nrm.data(), plans[j].data(), T);
     }
   };
-  tally(sc, data::run_episodes(sim, sc.episodes, T, exec_config(st.eval, clip.action_stride), expert), r.success);
+  tally(sc, data::run_episodes(sim, sc.episodes, T, exec_config(st.eval, clip.action_stride), expert), false, r);
   return r;
 }
 
@@ -491,6 +505,11 @@ void write_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& 
   const std::string base = fmt::format("step-{:08d}", r.step);
   write_file_atomic(dir.eval() / (base + ".json"), j.dump(2) + "\n");
   write_file_atomic(dir.eval() / (base + ".md"), md);
+  if (!r.episodes.empty()) {
+    std::string lines;
+    for (const nlohmann::json& e : r.episodes) lines += e.dump() + "\n";
+    write_file_atomic(dir.eval() / (base + "-episodes.jsonl"), lines);
+  }
   write_file_atomic(dir.eval() / "latest.json", j.dump(2) + "\n");
   write_file_atomic(dir.eval() / "latest.md", md);
 }

@@ -55,6 +55,11 @@ struct EvalResult {
   bool oracle = false; // the expert's actions, not a model's
   // By phrasing set ("train", "held_out"): generated actions, and with the refinement model.
   std::map<std::string, SuccessTable> success, success_refined;
+  // One record per scored rollout (RUN/eval/step-XXXXXXXX-episodes.jsonl, docs/training.md):
+  // {"set", "refined", "task", "group", "instruction", "success", "success_frame", "frames",
+  //  "plans", "init_state", "final_state", "controls"} (states as SimState::to_vector(), controls
+  // (frames + 1, L) the executed commands, row 0 = a0).
+  std::vector<nlohmann::json> episodes;
   nlohmann::json to_json() const;
   std::string markdown() const;
   // The metrics.jsonl line of this evaluation (docs/training.md, "Success in metrics.jsonl"):

@@ -2,6 +2,9 @@
 // action path), both phrasing sets in one table, and closed-loop evaluation that is the same for
 // any worker count. Every process is reaped by its PID (tests/testing/process.h).
 #include <gtest/gtest.h>
+
+#include <fstream>
+#include <map>
 #include <nlohmann/json.hpp>
 #include <unistd.h>
 
@@ -92,6 +95,28 @@ TEST_F(Eval, ClosedLoopEvaluationIsTheSameForAnyWorkerCount) {
   const std::string md = read(dir / "w0" / "eval" / "latest.md");
   EXPECT_EQ(count(md, "| task group | training phrasings | held-out phrasings | training phrasings, refined | "
                       "held-out phrasings, refined |"), 1) << md;
+  // Per-rollout records beside the table: one per scene, phrasing set and model, adding up to it;
+  // each executed closed loop from its scene's initial state, at most max_frames frames.
+  const int64_t step = a["step"].get<int64_t>();
+  char name[64];
+  std::snprintf(name, sizeof name, "step-%08lld-episodes.jsonl", static_cast<long long>(step));
+  std::ifstream in(dir / "w0" / "eval" / name);
+  ASSERT_TRUE(in) << "no episodes file";
+  std::map<std::string, int> ok;
+  int lines = 0;
+  for (std::string line; std::getline(in, line); ++lines) {
+    const auto e = nlohmann::json::parse(line);
+    const std::string key = e["set"].get<std::string>() + (e["refined"].get<bool>() ? "+refined" : "");
+    ok[key] += e["success"].get<bool>();
+    EXPECT_LE(e["frames"].get<int>(), 24);
+    EXPECT_GE(e["plans"].get<int>(), 1);
+    const size_t L = 4;
+    EXPECT_EQ(e["controls"].size(), (e["frames"].get<size_t>() + 1) * L);
+    EXPECT_EQ(e["controls"][0], e["init_state"][0]);  // row 0 = a0: the scene's first joint
+  }
+  EXPECT_EQ(lines, 60);  // 15 scenes x 2 phrasing sets x (model, refined)
+  EXPECT_EQ(ok["train"], a["success"]["train"]["all"]["successes"].get<int>());
+  EXPECT_EQ(ok["held_out+refined"], a["success_refined"]["held_out"]["all"]["successes"].get<int>());
   fs::remove_all(dir);
 }
 
