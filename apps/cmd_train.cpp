@@ -3,6 +3,8 @@
 // covar worker --join RUN_DIR_OR_ID [--threads T]
 #include <unistd.h>
 
+#include <algorithm>
+#include <cctype>
 #include <climits>
 
 #include "apps/commands.h"
@@ -16,6 +18,16 @@ std::string self_exe() {
   char buf[PATH_MAX];
   const ssize_t n = ::readlink("/proc/self/exe", buf, sizeof buf - 1);
   return n > 0 ? std::string(buf, size_t(n)) : std::string("covar");
+}
+
+// key=value with a dotted key (letters, digits, '_', '.', '[', ']'): an override. A checkpoint
+// path with '=' in it can still be given as ./PATH.
+bool looks_like_override(const std::string& arg) {
+  const size_t eq = arg.find('=');
+  if (eq == std::string::npos || eq == 0) return false;
+  return std::all_of(arg.begin(), arg.begin() + eq, [](char c) {
+    return std::isalnum(static_cast<unsigned char>(c)) || c == '_' || c == '.' || c == '[' || c == ']';
+  });
 }
 }  // namespace
 
@@ -36,6 +48,11 @@ void add_train_command(CLI::App& app) {
   cmd->callback([o, resume, r] {
     o->resume = r->count() > 0;
     o->resume_path = *resume;
+    // `--resume key=value` is a plain --resume followed by an override, not a path.
+    if (looks_like_override(o->resume_path)) {
+      o->overrides.push_back(o->resume_path);
+      o->resume_path.clear();
+    }
     o->self_exe = self_exe();
     const int code = train(*o);
     if (code != 0) std::exit(code);

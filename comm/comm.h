@@ -13,6 +13,7 @@
 #pragma once
 
 #include <array>
+#include <cstring>
 #include <chrono>
 #include <cstddef>
 #include <cstdint>
@@ -65,6 +66,12 @@ struct LossStats {
   std::array<double, kLossSlots> count{};
   double compute_seconds = 0.0;
   bool operator==(const LossStats&) const = default;
+  // Bit for bit: a NaN loss is the same loss in every chunk of a shard (operator== says no).
+  bool same_bits(const LossStats& o) const {
+    return std::memcmp(sum.data(), o.sum.data(), sizeof sum) == 0 &&
+           std::memcmp(count.data(), o.count.data(), sizeof count) == 0 &&
+           std::memcmp(&compute_seconds, &o.compute_seconds, sizeof compute_seconds) == 0;
+  }
 };
 
 // What was dropped on receipt, by reason. A message counts once, under its first failed check.

@@ -272,7 +272,7 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
   loss.compute_seconds = g.compute_seconds;
   if (st.received == 0) {
     st.loss = loss;
-  } else if (!(st.loss == loss)) {
+  } else if (!st.loss.same_bits(loss)) {
     ++counters.malformed;
     return;
   }

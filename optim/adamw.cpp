@@ -1,6 +1,9 @@
 #include "optim/adamw.h"
 
+#include <algorithm>
+#include <bit>
 #include <cmath>
+#include <cstdint>
 
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
@@ -124,6 +127,10 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   if (config_.grad_clip > 0.0 && r.grad_norm > config_.grad_clip)
     r.clip_scale = config_.grad_clip / (r.grad_norm + 1e-6);  // as torch.nn.utils.clip_grad_norm_
 
+  undo_p_.assign(params.begin(), params.end());
+  undo_m_.assign(m_.begin(), m_.end());
+  undo_v_.assign(v_.begin(), v_.end());
+  undo_steps_ = tensor_steps_;
   const double b1 = config_.beta1, b2 = config_.beta2, eps = config_.eps;
   for (size_t i = 0; i < entries_.size(); ++i) {
     if (!train[i]) continue;
@@ -151,8 +158,25 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
       p[j] = static_cast<float>(pj - step_size * mj / (std::sqrt(vj) * inv_sqrt_bc2 + eps));
     }
   }
+  if (!all_finite(params) || !all_finite(m_) || !all_finite(v_)) {
+    std::copy(undo_p_.begin(), undo_p_.end(), params.begin());
+    m_.swap(undo_m_);
+    v_.swap(undo_v_);
+    tensor_steps_.swap(undo_steps_);
+    ++skipped_;
+    r.nonfinite_update = true;
+    spdlog::warn("step {}: the update made a weight or moment non-finite (lr {}), update skipped ({} skipped so far)",
+                 step, lr, skipped_);
+    return r;
+  }
   r.applied = true;
   return r;
+}
+
+bool all_finite(std::span<const float> x) {
+  uint32_t bad = 0;
+  for (const float v : x) bad |= uint32_t((std::bit_cast<uint32_t>(v) & 0x7f800000u) == 0x7f800000u);
+  return bad == 0;
 }
 
 }  // namespace covar

@@ -52,7 +52,8 @@ void read_config(const ConfigNode& n, OptimConfig& c);
 
 // What one step did.
 struct StepReport {
-  bool applied = false;     // false: skipped (non-finite gradient), nothing changed
+  bool applied = false;     // false: skipped (non-finite gradient or update), nothing changed
+  bool nonfinite_update = false;  // skipped because an updated weight or moment was not finite
   double grad_norm = 0.0;   // global L2 norm of the trainable gradients before clipping
   double clip_scale = 1.0;  // factor applied to the gradients (1 = not clipped)
   double lr = 0.0;          // the base LR used (before group multipliers)
@@ -69,8 +70,9 @@ class AdamW {
   // schedule uses: the trainer passes the step within the stage, so frozen_until_step counts
   // from the start of the stage) with base LR `lr`
   // (config.lr times the schedule's factor). grads are read, never modified: clipping scales
-  // them inside the update. A NaN/Inf in any trainable gradient skips the whole step: params
-  // and moments stay as they were, skipped_steps() grows and a warning is logged.
+  // them inside the update. A NaN/Inf in any trainable gradient, or an update that would make
+  // a weight or a moment NaN/Inf (overflow), skips the whole step: params, moments and update
+  // counts stay as they were (bitwise), skipped_steps() grows and a warning is logged.
   StepReport step(std::span<float> params, std::span<const float> grads, double lr, int64_t step);
   StepReport step(ParamArena<float>& arena, double lr, int64_t step) {
     return this->step(arena.params(), arena.grads(), lr, step);
@@ -93,6 +95,9 @@ class AdamW {
   const std::vector<int64_t>& tensor_steps() const { return tensor_steps_; }
   int64_t skipped_steps() const { return skipped_; }
   void set_skipped_steps(int64_t n) { skipped_ = n; }
+  // A step skipped by the caller (e.g. a non-finite loss with finite gradients): counted like
+  // the optimizer's own skips.
+  void count_skipped() { ++skipped_; }
 
   const OptimConfig& config() const { return config_; }
   const std::vector<TensorEntry>& entries() const { return entries_; }
@@ -105,7 +110,14 @@ class AdamW {
   std::vector<float> m_, v_;  // same layout as params
   std::vector<int64_t> tensor_steps_;
   int64_t skipped_ = 0;
+  // The state before the current step, restored when its update is not finite.
+  std::vector<float> undo_p_, undo_m_, undo_v_;
+  std::vector<int64_t> undo_steps_;
 };
+
+// Whether every value is finite (no NaN, no +-Inf): an exponent test on the bits, so it
+// vectorizes and does not depend on floating-point flags.
+bool all_finite(std::span<const float> x);
 
 // Global L2 norm of grads over the given entries, as a serial sum of squares in double in entry
 // order (fixed order: bitwise reproducible). Non-finite when any element is NaN or Inf.

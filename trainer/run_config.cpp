@@ -31,6 +31,11 @@ void read_config(const ConfigNode& n, TrainConfig& c) {
   n.read_in_range("refine_clips", c.refine_clips, 1, 1000000);
   n.read_in_range("lease_seconds", c.lease_seconds, 0.1, 600.0);
   n.read("checkpoint_on_interrupt", c.checkpoint_on_interrupt);
+  n.read_in_range("max_nonfinite_steps", c.max_nonfinite_steps, 1, 1 << 30);
+  n.read("inject_nonfinite_steps", c.inject_nonfinite_steps);
+  for (int64_t s : c.inject_nonfinite_steps)
+    if (s < 1) n.fail("inject_nonfinite_steps", fmt::format("{} is not a step (steps count from 1)", s));
+  n.read_in_range("inject_nonfinite_shard", c.inject_nonfinite_shard, 0, c.shards - 1);
   n.check_unknown();
   if (c.global_batch % c.shards != 0)
     n.fail("shards", fmt::format("{} shards do not split global_batch {} evenly", c.shards, c.global_batch));

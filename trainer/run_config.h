@@ -54,6 +54,11 @@ struct TrainConfig {
   int refine_clips = 16;       // (coarse, ground truth) pairs the refine stage samples and trains on
   double lease_seconds = 1.0;  // worker liveliness lease
   bool checkpoint_on_interrupt = true;
+  // This many consecutive steps skipped as non-finite (loss, gradient or updated weights) stop
+  // the run with a checkpoint of the last good step and a non-zero exit.
+  int max_nonfinite_steps = 10;
+  std::vector<int64_t> inject_nonfinite_steps;  // fault injection for the tests (worker/job.h)
+  int inject_nonfinite_shard = 0;
 };
 void read_config(const ConfigNode& n, TrainConfig& c);
 

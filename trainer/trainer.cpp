@@ -15,6 +15,7 @@
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
+#include <limits>
 #include <map>
 #include <optional>
 #include <set>
@@ -23,6 +24,7 @@
 #include "checkpoints/checkpoint.h"
 #include "checkpoints/weights_hash.h"
 #include "core/config_file.h"
+#include "core/dir_lock.h"
 #include "core/error.h"
 #include "core/log.h"
 #include "core/parallel.h"
@@ -200,6 +202,7 @@ class Coordinator {
   TrainOptions opt_;
   RunConfig rc_;
   RunDir dir_;
+  DirLock lock_;  // RUN/lock, held for the run's life
   std::string config_text_, config_hash_;
   std::unique_ptr<data::Dataset> ds_;
   std::unique_ptr<JobRunner> runner_;
@@ -219,6 +222,8 @@ class Coordinator {
 
 void Coordinator::prepare_run_dir() {
   dir_.root = opt_.run_dir.empty() ? fs::path("runs") / rc_.name : fs::path(opt_.run_dir);
+  // Before anything is read or written: a second coordinator on this directory stops here.
+  lock_ = DirLock::acquire(dir_.root, "run directory");
   if (opt_.resume) {
     if (!opt_.resume_path.empty()) {
       resume_from_ = resolve_checkpoint(opt_.resume_path);
@@ -235,7 +240,9 @@ void Coordinator::prepare_run_dir() {
     ensure_fresh_start(dir_.root);
   }
   dir_.create();
-  write_file_atomic(dir_.config(), config_text_);
+  // A resume writes the config only once its checkpoint has loaded (run()): one that fails
+  // changes nothing.
+  if (!opt_.resume) write_file_atomic(dir_.config(), config_text_);
 }
 
 void Coordinator::prepare_data() {
@@ -468,16 +475,17 @@ int Coordinator::run() {
   prepare_run_dir();
   init_logging("coordinator", (dir_.logs() / "coordinator.log").string());
   spdlog::info("run {} in {}", rc_.name, dir_.root.string());
-  prepare_data();
-  write_file_atomic(dir_.config(), config_text_);
-  set_num_threads(opt_.threads);
-  tune_allocator();
-  ckpt_ = std::make_unique<CheckpointManager>(dir_.checkpoints(), rc_.checkpoint);
-  p_max_ = runner_->max_param_count();
 
-  // Where to start.
+  // Where to start. A resumed stage's model, EMA and optimizer are loaded here, before the run
+  // directory changes (config, metrics): a resume that fails changes nothing.
   size_t si = 0;
   int64_t stage_step = 0;
+  struct Resumed {
+    StageModel m;
+    std::unique_ptr<AdamW> opt;
+    std::unique_ptr<Ema> ema;
+  };
+  std::optional<Resumed> loaded;
   if (resume_from_) {
     step_ = resumed_.step;
     const auto it = std::find_if(rc_.stages.begin(), rc_.stages.end(), [&](const auto& s) { return s.name == resumed_.stage; });
@@ -485,7 +493,18 @@ int Coordinator::run() {
     si = size_t(it - rc_.stages.begin());
     stage_step = resumed_.stage_step;
     if (resumed_.extra.contains("coarse_actions")) coarse_ = resumed_.extra["coarse_actions"].get<std::vector<float>>();
+    Resumed r{make_model(stage_kind(it->name)), nullptr, nullptr};
+    r.opt = std::make_unique<AdamW>(it->optim, r.m.arena());
+    r.ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, r.m.arena().params()) : nullptr;
+    load_checkpoint(*resume_from_, LoadTargets{&r.m.arena(), r.ema.get(), r.opt.get()});
+    loaded = std::move(r);
   }
+  prepare_data();
+  write_file_atomic(dir_.config(), config_text_);
+  set_num_threads(opt_.threads);
+  tune_allocator();
+  ckpt_ = std::make_unique<CheckpointManager>(dir_.checkpoints(), rc_.checkpoint);
+  p_max_ = runner_->max_param_count();
   metrics_ = std::make_unique<MetricsLog>(dir_.metrics(), step_);
   progress_ = std::make_unique<Progress>(opt_.progress, rc_.total_steps(), step_);
 
@@ -518,14 +537,14 @@ int Coordinator::run() {
   for (; si < rc_.stages.size(); ++si, stage_step = 0) {
     const StageConfig& sc = rc_.stages[si];
     const StageKind k = stage_kind(sc.name);
-    StageModel m = make_model(k);
-    AdamW opt(sc.optim, m.arena());
-    std::unique_ptr<Ema> ema;
     const bool resumed_here = resume_from_ && resumed_.stage == sc.name;
+    StageModel m = resumed_here ? std::move(loaded->m) : make_model(k);
+    AdamW opt = resumed_here ? std::move(*loaded->opt) : AdamW(sc.optim, m.arena());
+    std::unique_ptr<Ema> ema;
     bool state_complete = true;  // false: interrupted before the stage's state was complete
     if (resumed_here) {
-      ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, m.arena().params()) : nullptr;
-      load_checkpoint(*resume_from_, LoadTargets{&m.arena(), ema.get(), &opt});
+      ema = std::move(loaded->ema);
+      loaded.reset();
       progress_->message(fmt::format("resumed {} at step {} ({} {}/{})", resume_from_->string(), step_, sc.name,
                                      stage_step, sc.steps));
       resume_from_.reset();
@@ -541,6 +560,12 @@ int Coordinator::run() {
     const size_t P = m.arena().size();
     std::vector<float> total(P);
     nlohmann::json last_metrics = nlohmann::json::object();
+    struct BadShard {
+      uint32_t shard;
+      bool loss, grad;
+    };
+    std::vector<BadShard> bad_shards;
+    int64_t nonfinite_run = 0;  // consecutive steps skipped as non-finite, up to this one
     while (stage_step < sc.steps) {
       if (g_signal.load()) break;
       if (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step) break;
@@ -550,16 +575,45 @@ int Coordinator::run() {
       if (k == StageKind::kRefine) std::copy(coarse_.begin(), coarse_.end(), pub_.begin() + P);
       std::fill(total.begin(), total.end(), 0.0f);
       comm::LossStats loss;
-      run_shards(link_step_train(step_), k, pub_, [&](uint32_t, std::span<const float> g, const comm::LossStats& l) {
+      bad_shards.clear();
+      run_shards(link_step_train(step_), k, pub_, [&](uint32_t s, std::span<const float> g, const comm::LossStats& l) {
         for (size_t i = 0; i < P; ++i) total[i] += g[i];  // shard order: bitwise the same for any worker count
         for (size_t j = 0; j < comm::kLossSlots; ++j) loss.sum[j] += l.sum[j], loss.count[j] += l.count[j];
+        const bool loss_ok = std::all_of(l.sum.begin(), l.sum.end(), [](double v) { return std::isfinite(v); });
+        const bool grad_ok = all_finite(g.first(P));
+        if (!loss_ok || !grad_ok) bad_shards.push_back({s, !loss_ok, !grad_ok});
       });
       if (g_signal.load()) break;
       const auto t_copy = Clock::now();
       std::copy(total.begin(), total.end(), m.arena().grads().begin());
       const auto t_opt = Clock::now();
       const double lr = sc.optim.lr * lr_factor(sc.schedule, stage_step);
-      const StepReport rep = opt.step(m.arena(), lr, stage_step);
+      // A non-finite loss, gradient or update skips the step the same way whatever computed it
+      // (in-process or any number of workers): the shards' results are identical bit for bit.
+      StepReport rep;
+      if (bad_shards.empty()) {
+        rep = opt.step(m.arena(), lr, stage_step);
+      } else {
+        opt.count_skipped();
+        rep.lr = lr;
+        rep.grad_norm = std::numeric_limits<double>::quiet_NaN();
+      }
+      nonfinite_run = rep.applied ? 0 : nonfinite_run + 1;
+      if (!rep.applied) {
+        std::string what;
+        for (const BadShard& b : bad_shards) {
+          const data::ShardRange r = data::shard_range(rc_.train.global_batch, rc_.train.shards, int(b.shard));
+          what += fmt::format("{}shard {} (samples {}..{} of the batch): {}", what.empty() ? "" : "; ", b.shard,
+                              r.begin, r.end - 1,
+                              b.loss && b.grad ? "loss and gradient" : b.loss ? "loss" : "gradient");
+        }
+        if (what.empty())
+          what = rep.nonfinite_update ? "the update (a weight or moment overflowed)" : "the summed gradient (overflow)";
+        const std::string msg = fmt::format("step {}: non-finite {}: update not applied ({} in a row, {} skipped in all)",
+                                            step_ + 1, what, nonfinite_run, opt.skipped_steps());
+        spdlog::info("{}", msg);  // the log file; the terminal gets it once, below
+        progress_->message(msg);
+      }
       ++step_;
       ++stage_step;
       if (rep.applied && ema) ema->update(m.arena().params(), step_, stage_step);
@@ -577,14 +631,32 @@ int Coordinator::run() {
       if (k != StageKind::kRefine) last_metrics["loss_video"] = avg(kLossVideo);
       if (k == StageKind::kCotrain) last_metrics["loss_action"] = avg(kLossAction);
       if (k == StageKind::kRefine) last_metrics["loss_refine"] = avg(kLossRefine);
-      if (step_ % rc_.train.log_every == 0 || stage_step == sc.steps) {
+      if (step_ % rc_.train.log_every == 0 || stage_step == sc.steps || !rep.applied) {
         nlohmann::json rec = {{"step", step_}, {"stage", sc.name}, {"stage_step", stage_step},
                               {"lr", lr}, {"grad_norm", rep.grad_norm}, {"skipped", !rep.applied},
                               {"skipped_steps", opt.skipped_steps()}, {"samples_per_s", sps}, {"step_seconds", dt},
                               {"time_compute_s", t_compute}, {"time_transfer_s", t_transfer},
                               {"time_aggregate_s", t_aggregate}, {"time_optimizer_s", t_optimizer}};
+        if (!bad_shards.empty()) {
+          rec["nonfinite_shards"] = nlohmann::json::array();
+          for (const BadShard& b : bad_shards) rec["nonfinite_shards"].push_back(b.shard);
+        }
         rec.update(last_metrics);
         metrics_->append(rec);
+      }
+      if (nonfinite_run >= rc_.train.max_nonfinite_steps) {
+        // Skipped steps change nothing, so the state now is the last good step's: saved under
+        // that step (and its skip count), as if it had been checkpointed then.
+        const int64_t good = step_ - nonfinite_run;
+        step_ = good;
+        stage_step -= nonfinite_run;
+        opt.set_skipped_steps(opt.skipped_steps() - nonfinite_run);
+        if (!fs::exists(dir_.checkpoints() / step_dir_name(good) / "DONE"))  // e.g. the stage's start
+          save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
+        shutdown_workers();
+        fail("{} consecutive non-finite steps (train.max_nonfinite_steps = {}): stopped; the last good step {} is "
+             "checkpointed in {}",
+             nonfinite_run, rc_.train.max_nonfinite_steps, good, dir_.checkpoints().string());
       }
       progress_->update(sc.name, step_, avg(kLossTotal), avg(kLossVideo), avg(kLossAction), sps);
       const bool end = stage_step == sc.steps;
@@ -593,7 +665,8 @@ int Coordinator::run() {
       if (!opt_.skip_eval && k != StageKind::kVideoPretrain && rc_.train.eval_every > 0 &&
           stage_step % rc_.train.eval_every == 0 && !end)
         log_eval(EvalHooks::during_training(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_, step_, sc.name));
-      if ((rc_.checkpoint.every > 0 && step_ % rc_.checkpoint.every == 0) || end ||
+      // No periodic checkpoint inside a run of skipped steps: "latest" stays the last good one.
+      if ((rc_.checkpoint.every > 0 && step_ % rc_.checkpoint.every == 0 && nonfinite_run == 0) || end ||
           (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step))
         save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
     }
@@ -616,6 +689,11 @@ int Coordinator::run() {
       progress_->message(fmt::format("stopped at step {} (checkpointed); continue with --resume", step_));
       break;
     }
+    // Never "done" with non-finite weights (skipped updates keep them finite; this guards the
+    // weights a stage starts from, e.g. init.from).
+    if (!all_finite(m.arena().params()) || (ema && !all_finite(ema->weights())))
+      fail("stage {} ended at step {} with non-finite weights{}: not saved as the stage's result", sc.name, step_,
+           ema && !all_finite(ema->weights()) ? " (EMA)" : "");
     // The stage's final weights (EMA when enabled), kept apart from retention.
     {
       CheckpointConfig keep;

@@ -1,6 +1,7 @@
 #include "worker/job.h"
 
 #include <algorithm>
+#include <limits>
 
 #include "core/error.h"
 #include "core/rng.h"
@@ -66,6 +67,8 @@ JobConfig read_job_config(const toml::table& root_table, const std::string& sour
   t.read("global_batch", j.global_batch);
   t.read("shards", j.shards);
   t.read("refine_clips", j.refine_clips);
+  t.read("inject_nonfinite_steps", j.inject_nonfinite_steps);
+  t.read("inject_nonfinite_shard", j.inject_nonfinite_shard);
   for (const ConfigNode& s : root.children("stages")) {
     std::string name;
     s.require("name", name);
@@ -175,6 +178,20 @@ void load_params(ParamArena<float>& a, std::span<const float> params) {
 
 comm::LossStats JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard,
                                        std::span<const float> params, std::span<float> grad) {
+  comm::LossStats st = compute_shard(k, step, shard, params, grad);
+  const auto& inj = cfg_.inject_nonfinite_steps;
+  if (int(shard) == cfg_.inject_nonfinite_shard && std::find(inj.begin(), inj.end(), step + 1) != inj.end()) {
+    const double nan = std::numeric_limits<double>::quiet_NaN();
+    st.sum[kLossTotal] = nan;
+    if (k == StageKind::kRefine) st.sum[kLossRefine] = nan;
+    else st.sum[kLossVideo] = nan;
+    if (!grad.empty()) grad[0] = std::numeric_limits<float>::quiet_NaN();
+  }
+  return st;
+}
+
+comm::LossStats JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard,
+                                         std::span<const float> params, std::span<float> grad) {
   const data::ShardRange r = data::shard_range(cfg_.global_batch, cfg_.shards, int(shard));
   const uint32_t stage = uint32_t(k);
   const int Lt = cfg_.model.text.tokens;

@@ -40,6 +40,11 @@ struct JobConfig {
   int shards = 4;
   int refine_clips = 16;
   std::vector<StageKind> stages;
+  // Fault injection for the tests (train.inject_nonfinite_steps, docs/training.md): the shard
+  // train.inject_nonfinite_shard of these global steps (as metrics.jsonl numbers them: the
+  // update that makes step S) returns a NaN loss and a NaN gradient.
+  std::vector<int64_t> inject_nonfinite_steps;
+  int inject_nonfinite_shard = 0;
 
   ModelConfig model_for(StageKind k) const;
 };
@@ -109,6 +114,9 @@ class JobRunner {
   std::unique_ptr<CovarModel<float>> video_model_, cotrain_model_;
   std::unique_ptr<RefineModel<float>> refine_model_;
   std::vector<data::Clip> refine_clips_;
+
+  comm::LossStats compute_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
+                                std::span<float> grad);
 };
 
 }  // namespace covar

@@ -122,6 +122,17 @@ TEST(Config, OneLineErrorsWithLocationAndNearestKey) {
   EXPECT_EQ(error_of("[optim]\nbogus = 1\n"), "test.toml:2:1: unknown key 'optim.bogus'");
 }
 
+TEST(Config, RangedReadsRejectNanAndInfinities) {
+  EXPECT_EQ(error_of("[optim]\nlr = nan\n"),
+            "test.toml:2:6: key 'optim.lr': nan is not a finite number (range [0, 1])");
+  EXPECT_EQ(error_of("[optim]\nlr = -nan\n"),
+            "test.toml:2:6: key 'optim.lr': nan is not a finite number (range [0, 1])");
+  EXPECT_EQ(error_of("[optim]\nlr = inf\n"),
+            "test.toml:2:6: key 'optim.lr': inf is not a finite number (range [0, 1])");
+  EXPECT_EQ(error_of("[optim]\nlr = -inf\n"),
+            "test.toml:2:6: key 'optim.lr': -inf is not a finite number (range [0, 1])");
+}
+
 TEST(Config, EditDistance) {
   EXPECT_EQ(edit_distance("kitten", "sitting"), 3u);
   EXPECT_EQ(nearest("widht", {"width", "depth"}), "width");

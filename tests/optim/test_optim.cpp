@@ -164,6 +164,41 @@ TEST(AdamW, NonFiniteGradientSkipsTheStep) {
   EXPECT_EQ(opt.tensor_steps()[0], 1);
 }
 
+TEST(AdamW, NonFiniteUpdateIsRolledBack) {
+  // The second tensor overflows to +Inf; the first was already updated and must be restored.
+  ParamArena<float> a;
+  a.add("a", {2});
+  a.add("b", {1});
+  a.allocate();
+  a.params()[0] = 1.0f, a.params()[1] = -2.0f;
+  a.params()[a.entries()[1].offset] = 3.4e38f;
+  OptimConfig c;
+  c.weight_decay = 0.0;
+  AdamW opt(c, a);
+  std::fill(a.grads().begin(), a.grads().end(), -1.0f);
+  const std::vector<float> p(a.params().begin(), a.params().end());
+  const StepReport r = opt.step(a, 1e37, 0);
+  EXPECT_FALSE(r.applied);
+  EXPECT_TRUE(r.nonfinite_update);
+  EXPECT_TRUE(std::isfinite(r.grad_norm));
+  EXPECT_EQ(std::vector<float>(a.params().begin(), a.params().end()), p);
+  for (float m : opt.exp_avg()) EXPECT_EQ(m, 0.0f);
+  for (float v : opt.exp_avg_sq()) EXPECT_EQ(v, 0.0f);
+  EXPECT_EQ(opt.tensor_steps(), std::vector<int64_t>({0, 0}));
+  EXPECT_EQ(opt.skipped_steps(), 1);
+  EXPECT_TRUE(opt.step(a, 1e-3, 0).applied);  // a sane LR afterwards updates as usual
+}
+
+TEST(AdamW, AllFinite) {
+  std::vector<float> x = {0.0f, -0.0f, 1e-45f, 3.4e38f, -3.4e38f};
+  EXPECT_TRUE(all_finite(x));
+  for (float bad : {std::numeric_limits<float>::quiet_NaN(), -std::numeric_limits<float>::quiet_NaN(),
+                    std::numeric_limits<float>::infinity(), -std::numeric_limits<float>::infinity()}) {
+    x[2] = bad;
+    EXPECT_FALSE(all_finite(x));
+  }
+}
+
 TEST(AdamW, GradNormIsSerialDoubleSum) {
   ParamArena<float> a;
   a.add("x", {1000});

@@ -83,6 +83,13 @@ INSTANTIATE_TEST_SUITE_P(
                 "key 'stages[0].optim.lr': expected a number, got a string"},
         BadCase{"unknown_stage_key", "[[stages]]\nname = \"refine\"\nstep = 1\n",
                 "unknown key 'stages[0].step' (did you mean 'stages[0].steps'?)"},
+        BadCase{"lr_nan", "[[stages]]\nname = \"refine\"\nsteps = 1\n[stages.optim]\nlr = nan\n",
+                "key 'stages[0].optim.lr': nan is not a finite number"},
+        BadCase{"ema_decay_nan", "[ema]\ndecay = nan\n", "key 'ema.decay': nan is not a finite number"},
+        BadCase{"text_dropout_nan", "[flow]\ntext_dropout = nan\n", "key 'flow.text_dropout': nan is not a finite number"},
+        BadCase{"val_fraction_nan", "[data.clip]\nval_fraction = nan\n",
+                "key 'data.clip.val_fraction': nan is not a finite number"},
+        BadCase{"lease_inf", "[train]\nlease_seconds = inf\n", "key 'train.lease_seconds': inf is not a finite number"},
         BadCase{"schedule_kind", "[[stages]]\nname = \"refine\"\nsteps = 1\n[stages.schedule]\nkind = \"cosin\"\n",
                 "(did you mean 'cosine'?)"}),
     [](const auto& info) { return std::string(info.param.name); });
@@ -95,6 +102,8 @@ TEST(RunConfig, MissingBaseCycleAndOverrideErrors) {
   EXPECT_NE(error_of(kTiny, {"model.hidden=abc"}).find("key 'model.hidden': expected an integer, got a string"),
             std::string::npos);
   EXPECT_NE(error_of(kTiny, {"model.hidden"}).find("expected key=value"), std::string::npos);
+  EXPECT_NE(error_of(kTiny, {"ema.decay=nan"}).find("key 'ema.decay': nan is not a finite number"), std::string::npos);
+  EXPECT_NE(error_of(kTiny, {"flow.text_dropout=-inf"}).find("is not a finite number"), std::string::npos);
   EXPECT_NE(error_of(write("no_stages.toml", "[model]\nhidden = 8\n")).find("no [[stages]]"), std::string::npos);
 }
 
