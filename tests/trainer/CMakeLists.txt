@@ -11,3 +11,8 @@ target_link_libraries(test_eval PRIVATE nlohmann_json::nlohmann_json)
 target_compile_definitions(test_eval PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
                                              COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 add_dependencies(test_eval covar)
+covar_test(test_faults test_faults.cpp)
+target_link_libraries(test_faults PRIVATE nlohmann_json::nlohmann_json)
+target_compile_definitions(test_faults PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
+                                               COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+add_dependencies(test_faults covar)

@@ -1,0 +1,223 @@
+// Faults through the `covar` binary on the tiny config (issue 15): non-finite steps handled the
+// same with 0 and 2 workers (skipped, counted, logged; a run of them stops the run with the last
+// good step checkpointed), a failed resume that changes nothing, `--resume key=value`, and one
+// owner per run directory (a second coordinator is refused naming the holder; a dead holder's
+// lock is taken over). Every process started is reaped by its PID (tests/testing/process.h).
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+#include <signal.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <regex>
+#include <set>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "testing/process.h"
+
+namespace {
+namespace fs = std::filesystem;
+using Clock = std::chrono::steady_clock;
+using covar::testing::read_file;
+using covar::testing::temp_dir;
+
+const std::string kCovar = COVAR_BINARY;
+const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
+
+pid_t spawn(const std::vector<std::string>& args, const fs::path& out) {
+  return covar::testing::spawn_process(kCovar, args, out);
+}
+int wait_for(pid_t pid, double timeout_s = 180) { return covar::testing::wait_process(pid, timeout_s, "covar"); }
+int run(const std::vector<std::string>& args, const fs::path& out) { return wait_for(spawn(args, out)); }
+
+std::string weights_hash(const fs::path& ckpt, const fs::path& scratch) {
+  const fs::path out = scratch / "inspect.txt";
+  EXPECT_EQ(run({"ckpt", "inspect", ckpt.string()}, out), 0) << read_file(out);
+  std::smatch m;
+  const std::string text = read_file(out);
+  return std::regex_search(text, m, std::regex("\nweights_hash: ([0-9a-f]{16})")) ? m[1].str() : "";
+}
+
+std::pair<std::string, std::string> final_hashes(const fs::path& run_dir) {
+  return {weights_hash(run_dir / "stages" / "cotrain", run_dir), weights_hash(run_dir / "stages" / "refine", run_dir)};
+}
+
+std::vector<nlohmann::json> metrics_lines(const fs::path& run_dir) {
+  std::vector<nlohmann::json> out;
+  std::ifstream m(run_dir / "metrics.jsonl");
+  for (std::string line; std::getline(m, line);)
+    if (!line.empty()) out.push_back(nlohmann::json::parse(line));
+  return out;
+}
+
+std::set<int64_t> skipped_steps(const fs::path& run_dir) {
+  std::set<int64_t> out;
+  for (const auto& j : metrics_lines(run_dir))
+    if (j.value("skipped", false)) out.insert(j["step"].get<int64_t>());
+  return out;
+}
+
+std::set<std::string> checkpoint_names(const fs::path& run_dir) {
+  std::set<std::string> out;
+  for (const auto& e : fs::directory_iterator(run_dir / "checkpoints"))
+    if (!e.is_symlink()) out.insert(e.path().filename().string());
+  return out;
+}
+
+// The last non-empty line of a process's output.
+std::string last_line(const fs::path& out) {
+  std::ifstream f(out);
+  std::string line, last;
+  while (std::getline(f, line))
+    if (!line.empty()) last = line;
+  return last;
+}
+
+class Faults : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() { covar::testing::become_subreaper(); }
+  void TearDown() override { covar::testing::reap_children(); }
+};
+
+// Shard 1 of steps 2 and 5 returns a NaN loss and gradient: both steps are skipped, counted and
+// logged with the shard, the run carries on and ends with the same weights for 0 and 2 workers.
+TEST_F(Faults, NonFiniteStepsAreSkippedTheSameWithZeroAndTwoWorkers) {
+  const fs::path dir = temp_dir("nonfinite-skip");
+  std::set<std::pair<std::string, std::string>> hashes;
+  for (int w : {0, 2}) {
+    const fs::path run_dir = dir / ("w" + std::to_string(w));
+    const fs::path out = dir / ("out" + std::to_string(w) + ".txt");
+    ASSERT_EQ(run({"train", kTiny, "--workers", std::to_string(w), "--run-dir", run_dir.string(), "--no-eval",
+                   "train.inject_nonfinite_steps=[2, 5]", "train.inject_nonfinite_shard=1"}, out), 0)
+        << read_file(out);
+    EXPECT_EQ(skipped_steps(run_dir), (std::set<int64_t>{2, 5})) << "workers " << w;
+    for (const auto& j : metrics_lines(run_dir))
+      if (j.value("skipped", false)) {
+        EXPECT_EQ(j["nonfinite_shards"], nlohmann::json::array({1})) << j.dump();
+        EXPECT_EQ(j["skipped_steps"], 1) << j.dump();  // one per stage (each stage has its optimizer)
+      }
+    const std::string text = read_file(out);
+    EXPECT_NE(text.find("step 2: non-finite shard 1 (samples 1..1 of the batch): loss and gradient: update not applied"),
+              std::string::npos) << text;
+    EXPECT_NE(text.find("stage refine done at step 10"), std::string::npos) << text;
+    hashes.insert(final_hashes(run_dir));
+  }
+  EXPECT_EQ(hashes.size(), 1u);
+  fs::remove_all(dir);
+}
+
+// Steps 5, 6 and 7 non-finite with train.max_nonfinite_steps = 3: the run stops with a one-line
+// reason and exit 1, the last good step (4) is checkpointed with the weights an uninterrupted run
+// has there, the same for 0 and 2 workers, and `--resume` without the fault finishes the run with
+// the reference weights.
+TEST_F(Faults, ConsecutiveNonFiniteStepsStopWithTheLastGoodStepCheckpointed) {
+  const fs::path dir = temp_dir("nonfinite-stop");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref4").string(), "--no-eval", "--stop-at-step", "4"},
+                dir / "ref4.txt"), 0);
+  const std::string ref4 = weights_hash(dir / "ref4" / "checkpoints" / "step-00000004", dir);
+  for (int w : {0, 2}) {
+    const fs::path run_dir = dir / ("w" + std::to_string(w));
+    const fs::path out = dir / ("out" + std::to_string(w) + ".txt");
+    EXPECT_EQ(run({"train", kTiny, "--workers", std::to_string(w), "--run-dir", run_dir.string(), "--no-eval",
+                   "train.inject_nonfinite_steps=[5, 6, 7]", "train.max_nonfinite_steps=3"}, out), 1)
+        << read_file(out);
+    EXPECT_EQ(last_line(out),
+              "covar: 3 consecutive non-finite steps (train.max_nonfinite_steps = 3): stopped; the last good step 4 is "
+              "checkpointed in " + (run_dir / "checkpoints").string());
+    EXPECT_EQ(skipped_steps(run_dir), (std::set<int64_t>{5, 6, 7}));
+    // No periodic checkpoint (every 3: step 6) inside the run of skipped steps; never "done".
+    EXPECT_EQ(checkpoint_names(run_dir), (std::set<std::string>{"step-00000003", "step-00000004"}));
+    EXPECT_FALSE(fs::exists(run_dir / "stages" / "cotrain"));
+    EXPECT_EQ(weights_hash(run_dir / "checkpoints" / "step-00000004", dir), ref4) << "workers " << w;
+  }
+  const fs::path out = dir / "resume.txt";
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "w0").string(), "--resume", "--no-eval"}, out), 0)
+      << read_file(out);
+  EXPECT_EQ(final_hashes(dir / "w0"), final_hashes(dir / "ref"));
+  fs::remove_all(dir);
+}
+
+// A resume that fails (the stage's final weights have no optimizer state) changes nothing in
+// the run directory: metrics.jsonl keeps its steps past the requested one, config.toml stays.
+// `--resume key=value` is a plain --resume and an override, not a checkpoint path.
+TEST_F(Faults, FailedResumeChangesNothingAndResumeDoesNotSwallowAnOverride) {
+  const fs::path dir = temp_dir("failed-resume");
+  const fs::path run_dir = dir / "run";
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "8"},
+                dir / "o1.txt"), 0) << read_file(dir / "o1.txt");
+  const std::string metrics = read_file(run_dir / "metrics.jsonl"), config = read_file(run_dir / "config.toml");
+  ASSERT_NE(metrics.find("\"step\":8"), std::string::npos);
+  const fs::path out = dir / "o2.txt";
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--resume",
+                 (run_dir / "stages" / "cotrain").string(), "train.log_every=2"}, out), 1) << read_file(out);
+  EXPECT_NE(last_line(out).find("optimizer"), std::string::npos) << read_file(out);
+  EXPECT_EQ(read_file(run_dir / "metrics.jsonl"), metrics);
+  EXPECT_EQ(read_file(run_dir / "config.toml"), config);
+
+  // The override after --resume is read as one: a bad value is its error, a good one applies.
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--resume", "model.hidden=abc"}, out), 1);
+  EXPECT_NE(last_line(out).find("key 'model.hidden': expected an integer"), std::string::npos) << read_file(out);
+  EXPECT_EQ(read_file(run_dir / "metrics.jsonl"), metrics);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--resume",
+                 "train.log_every=2"}, out), 0) << read_file(out);
+  EXPECT_NE(read_file(run_dir / "config.toml").find("log_every = 2"), std::string::npos);
+  EXPECT_NE(read_file(out).find("resumed " + (run_dir / "checkpoints" / "step-00000008").string()), std::string::npos)
+      << read_file(out);
+  fs::remove_all(dir);
+}
+
+// A coordinator holds RUN/lock for its life: a second `covar train` on the directory gets one
+// line naming the holder's PID and host, exits 1 and changes nothing; once the holder is killed
+// (its flock goes with it) a new start takes the directory over.
+TEST_F(Faults, SecondCoordinatorOnARunDirectoryIsRefused) {
+  const fs::path dir = temp_dir("lock");
+  const fs::path run_dir = dir / "run";
+  // Held alive deterministically: one local worker, two required (train.min_workers).
+  const pid_t first = spawn({"train", kTiny, "--workers", "1", "--run-dir", run_dir.string(), "--no-eval",
+                             "train.min_workers=2"}, dir / "first.txt");
+  ASSERT_GT(first, 0);
+  const auto deadline = Clock::now() + std::chrono::seconds(120);
+  while (read_file(dir / "first.txt").find("waiting for 2 worker(s)") == std::string::npos) {
+    ASSERT_FALSE(covar::testing::has_exited(first)) << read_file(dir / "first.txt");
+    ASSERT_LT(Clock::now(), deadline) << read_file(dir / "first.txt");
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));  // polling a file
+  }
+  const std::string lock = read_file(run_dir / "lock"), config = read_file(run_dir / "config.toml");
+  char host[256] = {};
+  ::gethostname(host, sizeof host - 1);
+  EXPECT_EQ(lock, "pid " + std::to_string(first) + " on host " + host + "\n");
+
+  for (const std::vector<std::string>& extra : {std::vector<std::string>{}, std::vector<std::string>{"--resume"}}) {
+    std::vector<std::string> args = {"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval"};
+    args.insert(args.end(), extra.begin(), extra.end());
+    EXPECT_EQ(run(args, dir / "second.txt"), 1) << read_file(dir / "second.txt");
+    EXPECT_EQ(read_file(dir / "second.txt"),
+              "covar: run directory " + run_dir.string() + " is in use by another covar process (pid " +
+                  std::to_string(first) + " on host " + host +
+                  "): wait for it to finish or stop it, or choose another directory\n");
+    EXPECT_EQ(read_file(run_dir / "lock"), lock);
+    EXPECT_EQ(read_file(run_dir / "config.toml"), config);
+  }
+
+  // Kill the holder and its worker, each reaped by its PID.
+  const std::vector<pid_t> workers = covar::testing::child_pids(first);
+  ::kill(first, SIGKILL);
+  EXPECT_EQ(wait_for(first, 30), 128 + SIGKILL);
+  for (pid_t w : workers) {
+    ::kill(w, SIGKILL);
+    covar::testing::wait_process(w, 30, "worker");
+  }
+  const fs::path out = dir / "third.txt";
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval"}, out), 0) << read_file(out);
+  EXPECT_NE(read_file(out).find("stage refine done at step 10"), std::string::npos);
+  EXPECT_EQ(read_file(run_dir / "lock").rfind("pid ", 0), 0u);
+  EXPECT_NE(read_file(run_dir / "lock"), lock);
+  fs::remove_all(dir);
+}
+
+}  // namespace
