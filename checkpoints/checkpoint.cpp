@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <ctime>
 #include <functional>
 #include <map>
 #include <set>
@@ -427,6 +428,37 @@ void CheckpointManager::apply_retention(std::optional<int64_t> protect) {
     else
       spdlog::info("retention: deleted {}", s.dir.string());
   }
+}
+
+std::optional<fs::path> CheckpointManager::abandon_after(int64_t step) {
+  std::vector<CheckpointStatus> later;
+  for (auto& s : scan(false))
+    if (s.step > step) later.push_back(std::move(s));
+  if (later.empty()) return std::nullopt;
+  const std::time_t now = std::time(nullptr);
+  std::tm tm{};
+  ::gmtime_r(&now, &tm);
+  char stamp[32];
+  std::strftime(stamp, sizeof stamp, "%Y%m%dT%H%M%SZ", &tm);
+  fs::path aside = dir_ / (std::string("abandoned-") + stamp);
+  for (int i = 2; fs::exists(aside); ++i) aside = dir_ / fmt::format("abandoned-{}-{}", stamp, i);
+  std::error_code ec;
+  fs::create_directory(aside, ec);
+  if (ec) fail("{}: cannot create ({})", aside.string(), ec.message());
+  for (const auto& s : later) {
+    fs_->rename(s.dir, aside / s.dir.filename());
+    spdlog::info("timeline: moved {} to {}", s.dir.string(), aside.string());
+  }
+  fs_->sync_dir(aside);
+  // `latest` names the head again (when the head is one of ours; else the next save sets it).
+  if (fs::exists(dir_ / step_dir_name(step))) {
+    const fs::path link_tmp = dir_ / (".latest." + std::to_string(::getpid()));
+    fs::remove(link_tmp, ec);
+    fs::create_directory_symlink(step_dir_name(step), link_tmp, ec);
+    if (!ec) fs_->rename(link_tmp, dir_ / "latest");
+  }
+  fs_->sync_dir(dir_);
+  return aside;
 }
 
 TrainState read_checkpoint_state(const fs::path& step_dir) {

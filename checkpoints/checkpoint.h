@@ -116,6 +116,11 @@ class CheckpointManager {
   // Deletes complete checkpoints outside keep_last / keep_every / best; never the latest valid
   // one (`protect`, or found by full verification when not given) or the best.
   void apply_retention(std::optional<int64_t> protect = std::nullopt);
+  // Timelines: makes `step` the head after a resume to an older checkpoint. Every step-*
+  // directory above it (the abandoned timeline) is moved, never deleted, into
+  // abandoned-<UTC time>/ here, which scan() and retention do not see. Returns that directory,
+  // or nullopt when there was nothing later.
+  std::optional<std::filesystem::path> abandon_after(int64_t step);
 
   const std::filesystem::path& dir() const { return dir_; }
   const CheckpointConfig& config() const { return config_; }

@@ -29,6 +29,7 @@
 #include <thread>
 
 #include "core/config_file.h"
+#include "core/dir_lock.h"
 #include "core/error.h"
 #include "core/spawn.h"
 #include "report/variants.h"
@@ -318,6 +319,7 @@ class Driver {
   std::map<int, TrialRecord> records_;
   std::ofstream jsonl_;
   bool no_best_ = false;
+  DirLock lock_;  // SWEEP/lock, held for the sweep's life
 };
 
 Driver::Prepared Driver::prepare(int trial, const Point& params) {
@@ -621,7 +623,8 @@ int Driver::run() {
   } catch (const Error& e) {
     fail("{}: base_config: {}", c_.file, e.what());
   }
-  fs::create_directories(dir_);
+  // One sweep per directory (each trial's `covar train` locks its own run directory too).
+  lock_ = DirLock::acquire(dir_, "sweep directory");
   if (!fs::exists(state)) std::ofstream(state) << text.str();
   if (std::ifstream in{jsonl}) {
     std::string line;

@@ -504,6 +504,12 @@ int Coordinator::run() {
   set_num_threads(opt_.threads);
   tune_allocator();
   ckpt_ = std::make_unique<CheckpointManager>(dir_.checkpoints(), rc_.checkpoint);
+  // --resume PATH to an older checkpoint makes it the head: the later ones (the abandoned
+  // timeline) are moved aside, out of retention's and a later plain --resume's sight.
+  if (resume_from_ && !opt_.resume_path.empty())
+    if (const auto aside = ckpt_->abandon_after(step_))
+      progress_->message(fmt::format("resuming at step {}: the later checkpoints (an abandoned timeline) are kept in {}",
+                                     step_, aside->string()));
   p_max_ = runner_->max_param_count();
   metrics_ = std::make_unique<MetricsLog>(dir_.metrics(), step_);
   progress_ = std::make_unique<Progress>(opt_.progress, rc_.total_steps(), step_);

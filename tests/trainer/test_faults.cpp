@@ -2,7 +2,7 @@
 // same with 0 and 2 workers (skipped, counted, logged; a run of them stops the run with the last
 // good step checkpointed), a failed resume that changes nothing, `--resume key=value`, and one
 // owner per run directory (a second coordinator is refused naming the holder; a dead holder's
-// lock is taken over). Every process started is reaped by its PID (tests/testing/process.h).
+// lock is taken over), and timelines (a resume to an older checkpoint moves the later ones aside). Every process started is reaped by its PID (tests/testing/process.h).
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 #include <signal.h>
@@ -217,6 +217,38 @@ TEST_F(Faults, SecondCoordinatorOnARunDirectoryIsRefused) {
   EXPECT_NE(read_file(out).find("stage refine done at step 10"), std::string::npos);
   EXPECT_EQ(read_file(run_dir / "lock").rfind("pid ", 0), 0u);
   EXPECT_NE(read_file(run_dir / "lock"), lock);
+  fs::remove_all(dir);
+}
+
+// Timelines: stopped at 9 (checkpoints 7 and 9, keep_last = 2), resumed from 7 and stopped at
+// 8. Step 9 belongs to the abandoned timeline: it is moved, intact, to
+// checkpoints/abandoned-<time>/, retention keeps the new timeline's 7 and 8, a plain --resume
+// continues from 8 (not 9), and the run ends with the reference weights.
+TEST_F(Faults, ResumeToAnOlderCheckpointMovesTheAbandonedTimelineAside) {
+  const fs::path dir = temp_dir("timeline");
+  const fs::path run_dir = dir / "run", ckpts = run_dir / "checkpoints";
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "9"},
+                dir / "o1.txt"), 0) << read_file(dir / "o1.txt");
+  ASSERT_EQ(checkpoint_names(run_dir), (std::set<std::string>{"step-00000007", "step-00000009"}));
+  const std::string old9 = weights_hash(ckpts / "step-00000009", dir);
+  const fs::path out = dir / "o2.txt";
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--resume",
+                 (ckpts / "step-00000007").string(), "--stop-at-step", "8"}, out), 0) << read_file(out);
+  std::set<std::string> names = checkpoint_names(run_dir);
+  ASSERT_EQ(names.size(), 3u) << read_file(out);
+  const std::string aside = *names.begin();  // "abandoned-..." sorts before "step-..."
+  ASSERT_EQ(aside.rfind("abandoned-", 0), 0u) << aside;
+  EXPECT_NE(read_file(out).find("are kept in " + (ckpts / aside).string()), std::string::npos) << read_file(out);
+  names.erase(aside);
+  EXPECT_EQ(names, (std::set<std::string>{"step-00000007", "step-00000008"}));
+  EXPECT_EQ(fs::read_symlink(ckpts / "latest"), "step-00000008");
+  EXPECT_EQ(weights_hash(ckpts / aside / "step-00000009", dir), old9);  // moved, intact, still loadable
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--resume"}, out), 0)
+      << read_file(out);
+  EXPECT_NE(read_file(out).find("resumed " + (ckpts / "step-00000008").string()), std::string::npos) << read_file(out);
+  EXPECT_TRUE(fs::exists(ckpts / aside / "step-00000009" / "DONE"));
+  EXPECT_EQ(final_hashes(run_dir), final_hashes(dir / "ref"));
   fs::remove_all(dir);
 }
 
