@@ -222,6 +222,8 @@ class Coordinator {
 
 void Coordinator::prepare_run_dir() {
   dir_.root = opt_.run_dir.empty() ? fs::path("runs") / rc_.name : fs::path(opt_.run_dir);
+  if (opt_.resume && opt_.resume_path.empty() && !fs::is_directory(dir_.root))
+    fail("{}: --resume: no such run directory", dir_.root.string());
   // Before anything is read or written: a second coordinator on this directory stops here.
   lock_ = DirLock::acquire(dir_.root, "run directory");
   if (opt_.resume) {
