@@ -1,11 +1,16 @@
 #include <gtest/gtest.h>
 
+#include <unistd.h>
+
 #include <atomic>
 #include <cmath>
+#include <filesystem>
+#include <fstream>
 #include <set>
 #include <vector>
 
 #include "core/config.h"
+#include "core/dir_lock.h"
 #include "core/error.h"
 #include "core/parallel.h"
 #include "core/rng.h"
@@ -131,6 +136,41 @@ TEST(Config, RangedReadsRejectNanAndInfinities) {
             "test.toml:2:6: key 'optim.lr': inf is not a finite number (range [0, 1])");
   EXPECT_EQ(error_of("[optim]\nlr = -inf\n"),
             "test.toml:2:6: key 'optim.lr': -inf is not a finite number (range [0, 1])");
+}
+
+TEST(DirLock, OneHolderNamedInTheErrorAndTakenOverOnceReleased) {
+  const std::filesystem::path dir =
+      std::filesystem::temp_directory_path() / ("covar-lock-" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  char host[256] = {};
+  ::gethostname(host, sizeof host - 1);
+  const std::string holder = "pid " + std::to_string(::getpid()) + " on host " + host;
+  {
+    DirLock a = DirLock::acquire(dir / "run", "run directory");
+    EXPECT_TRUE(a.held());
+    std::ifstream f(dir / "run" / "lock");
+    std::string line;
+    std::getline(f, line);
+    EXPECT_EQ(line, holder);
+    // flock is per open file: a second acquire, even in this process, is refused.
+    try {
+      DirLock b = DirLock::acquire(dir / "run", "run directory");
+      ADD_FAILURE() << "second acquire succeeded";
+    } catch (const Error& e) {
+      EXPECT_EQ(std::string(e.what()), "run directory " + (dir / "run").string() +
+                                           " is in use by another covar process (" + holder +
+                                           "): wait for it to finish or stop it, or choose another directory");
+    }
+  }
+  // Released (as when the holder dies): the lock file of the old holder is taken over.
+  std::ofstream(dir / "run" / "lock") << "pid 999999 on host elsewhere\n";
+  DirLock c = DirLock::acquire(dir / "run", "run directory");
+  EXPECT_TRUE(c.held());
+  std::ifstream f(dir / "run" / "lock");
+  std::string line;
+  std::getline(f, line);
+  EXPECT_EQ(line, holder);
+  std::filesystem::remove_all(dir);
 }
 
 TEST(Config, EditDistance) {

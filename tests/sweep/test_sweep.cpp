@@ -17,6 +17,7 @@
 #include <sstream>
 #include <thread>
 
+#include "core/dir_lock.h"
 #include "testing/process.h"
 
 namespace {
@@ -260,6 +261,20 @@ TEST_F(Sweep, BadSweepFileAndBadTrialConfigFailWithOneLine) {
   EXPECT_TRUE(t[0]["objective"].is_null());
   EXPECT_NE(t[0]["error"].get<std::string>().find("nonexistent"), std::string::npos) << t[0].dump();
   EXPECT_NE(read(dir_ / "fail.txt").find("no trial finished"), std::string::npos) << read(dir_ / "fail.txt");
+}
+
+// One sweep per directory: while another process holds SWEEP/lock (here this test, standing in
+// for a running sweep), `covar sweep` on it exits 1 naming the holder and writes nothing.
+TEST_F(Sweep, ASweepDirectoryInUseIsRefused) {
+  const fs::path d = dir_ / "held";
+  covar::DirLock held = covar::DirLock::acquire(d, "sweep directory");
+  EXPECT_EQ(run({"sweep", kTinySweep, "--run-dir", d.string()}, dir_ / "held.txt"), 1) << read(dir_ / "held.txt");
+  const std::string out = read(dir_ / "held.txt");
+  EXPECT_NE(out.find("covar: sweep directory " + d.string() + " is in use by another covar process (pid " +
+                     std::to_string(::getpid()) + " on host "),
+            std::string::npos) << out;
+  EXPECT_FALSE(fs::exists(d / "sweep.toml"));
+  EXPECT_FALSE(fs::exists(d / "trials.jsonl"));
 }
 
 TEST_F(Sweep, VariantsTimesSeedsGiveMeanAndSdPerVariant) {
