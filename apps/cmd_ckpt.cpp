@@ -1,10 +1,13 @@
 // covar ckpt inspect PATH: a checkpoint directory, a run's checkpoints/ or run directory (its
 // latest valid checkpoint), or a .safetensors file. Prints step, stage, metrics, every tensor
-// (name, shape, dtype) and `weights_hash: <hex>` (checkpoints/weights_hash.h).
+// (name, shape, dtype) and `weights_hash: <hex>` (checkpoints/weights_hash.h); for a run or its
+// checkpoints/, the timelines (the head's step directories and each abandoned-<time>/'s).
+#include <algorithm>
 #include <cstdio>
 #include <filesystem>
 
 #include <fmt/format.h>
+#include <fmt/ranges.h>
 #include <nlohmann/json.hpp>
 
 #include "apps/commands.h"
@@ -58,6 +61,25 @@ void inspect(const fs::path& path) {
     fmt::print("ema_weights_hash: {}\n",
                hex64(weights_hash(SafetensorsFile::read(dir / "ema.safetensors"))));
   fmt::print("weights_hash: {}\n", hex64(weights_hash(model)));
+  // A run's (or checkpoints/) timelines: the head's step directories, then each abandoned one's.
+  const fs::path ckpts = fs::is_directory(path / "checkpoints", ec) ? path / "checkpoints" : path;
+  if (ckpts == dir.parent_path()) {
+    auto steps_in = [](const fs::path& d) {
+      std::vector<std::string> names;
+      std::error_code e;
+      for (const auto& x : fs::directory_iterator(d, e))
+        if (!x.is_symlink(e) && x.is_directory(e) && parse_step_dir_name(x.path().filename().string()))
+          names.push_back(x.path().filename().string());
+      std::sort(names.begin(), names.end());
+      return fmt::format("{}", fmt::join(names, " "));
+    };
+    std::vector<fs::path> aside;
+    for (const auto& x : fs::directory_iterator(ckpts, ec))
+      if (x.is_directory(ec) && x.path().filename().string().rfind("abandoned-", 0) == 0) aside.push_back(x.path());
+    std::sort(aside.begin(), aside.end());
+    fmt::print("timeline head: {}\n", steps_in(ckpts));
+    for (const auto& a : aside) fmt::print("timeline {}: {}\n", a.filename().string(), steps_in(a));
+  }
 }
 
 }  // namespace

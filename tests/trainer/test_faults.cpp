@@ -244,6 +244,10 @@ TEST_F(Faults, ResumeToAnOlderCheckpointMovesTheAbandonedTimelineAside) {
   EXPECT_EQ(names, (std::set<std::string>{"step-00000007", "step-00000008"}));
   EXPECT_EQ(fs::read_symlink(ckpts / "latest"), "step-00000008");
   EXPECT_EQ(weights_hash(ckpts / aside / "step-00000009", dir), old9);  // moved, intact, still loadable
+  ASSERT_EQ(run({"ckpt", "inspect", run_dir.string()}, dir / "inspect.txt"), 0);
+  EXPECT_NE(read_file(dir / "inspect.txt").find("\ntimeline head: step-00000007 step-00000008\ntimeline " + aside +
+                                                ": step-00000009\n"),
+            std::string::npos) << read_file(dir / "inspect.txt");
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--resume"}, out), 0)
       << read_file(out);
   EXPECT_NE(read_file(out).find("resumed " + (ckpts / "step-00000008").string()), std::string::npos) << read_file(out);
