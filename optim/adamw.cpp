@@ -14,6 +14,11 @@
 
 namespace covar {
 
+namespace {
+// 1 for NaN and +-Inf (all-ones exponent), else 0: branch-free, so loops using it vectorize.
+inline uint32_t exponent_all_ones(float x) { return uint32_t((std::bit_cast<uint32_t>(x) & 0x7f800000u) == 0x7f800000u); }
+}  // namespace
+
 void read_config(const ConfigNode& n, OptimConfig& c) {
   n.read_in_range("lr", c.lr, 0.0, 1e3);
   std::vector<double> betas;
@@ -127,11 +132,21 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   if (config_.grad_clip > 0.0 && r.grad_norm > config_.grad_clip)
     r.clip_scale = config_.grad_clip / (r.grad_norm + 1e-6);  // as torch.nn.utils.clip_grad_norm_
 
-  undo_p_.assign(params.begin(), params.end());
-  undo_m_.assign(m_.begin(), m_.end());
-  undo_v_.assign(v_.begin(), v_.end());
+  // What the update may change (trainable tensors), kept to undo a non-finite update.
+  undo_p_.resize(m_.size()), undo_m_.resize(m_.size()), undo_v_.resize(m_.size());
+  auto save_or_restore = [&](bool restore) {
+    for (size_t i = 0; i < entries_.size(); ++i) {
+      if (!train[i]) continue;
+      const size_t o = entries_[i].offset, n = entries_[i].numel;
+      for (auto [live, kept] : {std::pair{params.data(), undo_p_.data()}, std::pair{m_.data(), undo_m_.data()},
+                                std::pair{v_.data(), undo_v_.data()}})
+        restore ? std::copy_n(kept + o, n, live + o) : std::copy_n(live + o, n, kept + o);
+    }
+  };
+  save_or_restore(false);
   undo_steps_ = tensor_steps_;
   const double b1 = config_.beta1, b2 = config_.beta2, eps = config_.eps;
+  uint32_t nonfinite = 0;  // an updated weight or moment is NaN/Inf
   for (size_t i = 0; i < entries_.size(); ++i) {
     if (!train[i]) continue;
     const int gi = group_[i];
@@ -156,12 +171,11 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
       // PyTorch: p *= 1 - lr*wd; p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps)
       const double pj = static_cast<double>(p[j]) * decay;
       p[j] = static_cast<float>(pj - step_size * mj / (std::sqrt(vj) * inv_sqrt_bc2 + eps));
+      nonfinite |= exponent_all_ones(m[j]) | exponent_all_ones(v[j]) | exponent_all_ones(p[j]);
     }
   }
-  if (!all_finite(params) || !all_finite(m_) || !all_finite(v_)) {
-    std::copy(undo_p_.begin(), undo_p_.end(), params.begin());
-    m_.swap(undo_m_);
-    v_.swap(undo_v_);
+  if (nonfinite) {
+    save_or_restore(true);
     tensor_steps_.swap(undo_steps_);
     ++skipped_;
     r.nonfinite_update = true;
@@ -175,7 +189,7 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
 
 bool all_finite(std::span<const float> x) {
   uint32_t bad = 0;
-  for (const float v : x) bad |= uint32_t((std::bit_cast<uint32_t>(v) & 0x7f800000u) == 0x7f800000u);
+  for (const float v : x) bad |= exponent_all_ones(v);
   return bad == 0;
 }
 

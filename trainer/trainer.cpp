@@ -11,6 +11,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <bit>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -585,10 +586,16 @@ int Coordinator::run() {
       comm::LossStats loss;
       bad_shards.clear();
       run_shards(link_step_train(step_), k, pub_, [&](uint32_t s, std::span<const float> g, const comm::LossStats& l) {
-        for (size_t i = 0; i < P; ++i) total[i] += g[i];  // shard order: bitwise the same for any worker count
+        // Shard order: bitwise the same for any worker count. The exponent test (NaN/Inf) rides
+        // along in the same vectorized pass.
+        uint32_t nonfinite = 0;
+        for (size_t i = 0; i < P; ++i) {
+          total[i] += g[i];
+          nonfinite |= uint32_t((std::bit_cast<uint32_t>(g[i]) & 0x7f800000u) == 0x7f800000u);
+        }
         for (size_t j = 0; j < comm::kLossSlots; ++j) loss.sum[j] += l.sum[j], loss.count[j] += l.count[j];
         const bool loss_ok = std::all_of(l.sum.begin(), l.sum.end(), [](double v) { return std::isfinite(v); });
-        const bool grad_ok = all_finite(g.first(P));
+        const bool grad_ok = nonfinite == 0;
         if (!loss_ok || !grad_ok) bad_shards.push_back({s, !loss_ok, !grad_ok});
       });
       if (g_signal.load()) break;
