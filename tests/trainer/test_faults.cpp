@@ -84,11 +84,12 @@ class Faults : public ::testing::Test {
 };
 
 // Shard 1 of steps 2 and 5 returns a NaN loss and gradient: both steps are skipped, counted and
-// logged with the shard, the run carries on and ends with the same weights for 0 and 2 workers.
-TEST_F(Faults, NonFiniteStepsAreSkippedTheSameWithZeroAndTwoWorkers) {
+// logged with the shard, the run carries on and ends with the same weights for 0, 1 and 2
+// workers.
+TEST_F(Faults, NonFiniteStepsAreSkippedTheSameWithZeroOneAndTwoWorkers) {
   const fs::path dir = temp_dir("nonfinite-skip");
   std::set<std::pair<std::string, std::string>> hashes;
-  for (int w : {0, 2}) {
+  for (int w : {0, 1, 2}) {
     const fs::path run_dir = dir / ("w" + std::to_string(w));
     const fs::path out = dir / ("out" + std::to_string(w) + ".txt");
     ASSERT_EQ(run({"train", kTiny, "--workers", std::to_string(w), "--run-dir", run_dir.string(), "--no-eval",
