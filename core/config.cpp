@@ -131,7 +131,8 @@ bool ConfigNode::read_in_range(std::string_view key, T& out, T lo, T hi) const {
   T v = out;
   if (!read(key, v)) return false;
   if constexpr (std::is_floating_point_v<T>)
-    if (!std::isfinite(v)) fail(key, fmt::format("{} is not a finite number (range [{}, {}])", v, lo, hi));
+    if (!std::isfinite(v))
+      fail(key, fmt::format("{} is not a finite number (range [{}, {}])", v, lo, hi));
   if (!(v >= lo && v <= hi)) fail(key, fmt::format("{} is out of range [{}, {}]", v, lo, hi));
   out = v;
   return true;

@@ -42,15 +42,17 @@ DirLock DirLock::acquire(const fs::path& dir, const std::string& what) {
     const ssize_t n = ::pread(l.fd_, buf, sizeof buf - 1, 0);
     std::string holder = n > 0 ? std::string(buf, size_t(n)) : std::string();
     while (!holder.empty() && (holder.back() == '\n' || holder.back() == ' ')) holder.pop_back();
-    fail("{} {} is in use by another covar process ({}): wait for it to finish or stop it, or choose another "
-         "directory",
-         what, dir.string(), holder.empty() ? "holder unknown" : holder);
+    fail(
+        "{} {} is in use by another covar process ({}): wait for it to finish or stop it, "
+        "or choose another directory",
+        what, dir.string(), holder.empty() ? "holder unknown" : holder);
   }
   char host[256] = {};
   ::gethostname(host, sizeof host - 1);
   const std::string text = "pid " + std::to_string(::getpid()) + " on host " + host + "\n";
   // The holder's line, for the message above; the lock itself is the flock, not the content.
-  if (::ftruncate(l.fd_, 0) != 0 || ::pwrite(l.fd_, text.data(), text.size(), 0) != ssize_t(text.size()))
+  if (::ftruncate(l.fd_, 0) != 0 ||
+      ::pwrite(l.fd_, text.data(), text.size(), 0) != ssize_t(text.size()))
     fail("{}: cannot write the lock file ({})", l.path_.string(), std::strerror(errno));
   return l;
 }

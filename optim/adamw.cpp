@@ -16,7 +16,9 @@ namespace covar {
 
 namespace {
 // 1 for NaN and +-Inf (all-ones exponent), else 0: branch-free, so loops using it vectorize.
-inline uint32_t exponent_all_ones(float x) { return uint32_t((std::bit_cast<uint32_t>(x) & 0x7f800000u) == 0x7f800000u); }
+inline uint32_t exponent_all_ones(float x) {
+  return uint32_t((std::bit_cast<uint32_t>(x) & 0x7f800000u) == 0x7f800000u);
+}
 }  // namespace
 
 void read_config(const ConfigNode& n, OptimConfig& c) {
@@ -138,7 +140,8 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
     for (size_t i = 0; i < entries_.size(); ++i) {
       if (!train[i]) continue;
       const size_t o = entries_[i].offset, n = entries_[i].numel;
-      for (auto [live, kept] : {std::pair{params.data(), undo_p_.data()}, std::pair{m_.data(), undo_m_.data()},
+      for (auto [live, kept] : {std::pair{params.data(), undo_p_.data()},
+                                std::pair{m_.data(), undo_m_.data()},
                                 std::pair{v_.data(), undo_v_.data()}})
         restore ? std::copy_n(kept + o, n, live + o) : std::copy_n(live + o, n, kept + o);
     }
@@ -179,7 +182,8 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
     tensor_steps_.swap(undo_steps_);
     ++skipped_;
     r.nonfinite_update = true;
-    spdlog::warn("step {}: the update made a weight or moment non-finite (lr {}), update skipped ({} skipped so far)",
+    spdlog::warn("step {}: the update made a weight or moment non-finite (lr {}), update skipped "
+                 "({} skipped so far)",
                  step, lr, skipped_);
     return r;
   }

@@ -2,7 +2,8 @@
 // same with 0 and 2 workers (skipped, counted, logged; a run of them stops the run with the last
 // good step checkpointed), a failed resume that changes nothing, `--resume key=value`, and one
 // owner per run directory (a second coordinator is refused naming the holder; a dead holder's
-// lock is taken over), and timelines (a resume to an older checkpoint moves the later ones aside). Every process started is reaped by its PID (tests/testing/process.h).
+// lock is taken over), and timelines (a resume to an older checkpoint moves the later ones
+// aside). Every process started is reaped by its PID (tests/testing/process.h).
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 #include <signal.h>
