@@ -1,6 +1,9 @@
 #include "optim/adamw.h"
 
+#include <algorithm>
+#include <bit>
 #include <cmath>
+#include <cstdint>
 
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
@@ -10,6 +13,13 @@
 #include "optim/glob.h"
 
 namespace covar {
+
+namespace {
+// 1 for NaN and +-Inf (all-ones exponent), else 0: branch-free, so loops using it vectorize.
+inline uint32_t exponent_all_ones(float x) {
+  return uint32_t((std::bit_cast<uint32_t>(x) & 0x7f800000u) == 0x7f800000u);
+}
+}  // namespace
 
 void read_config(const ConfigNode& n, OptimConfig& c) {
   n.read_in_range("lr", c.lr, 0.0, 1e3);
@@ -124,7 +134,22 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   if (config_.grad_clip > 0.0 && r.grad_norm > config_.grad_clip)
     r.clip_scale = config_.grad_clip / (r.grad_norm + 1e-6);  // as torch.nn.utils.clip_grad_norm_
 
+  // What the update may change (trainable tensors), kept to undo a non-finite update.
+  undo_p_.resize(m_.size()), undo_m_.resize(m_.size()), undo_v_.resize(m_.size());
+  auto save_or_restore = [&](bool restore) {
+    for (size_t i = 0; i < entries_.size(); ++i) {
+      if (!train[i]) continue;
+      const size_t o = entries_[i].offset, n = entries_[i].numel;
+      for (auto [live, kept] : {std::pair{params.data(), undo_p_.data()},
+                                std::pair{m_.data(), undo_m_.data()},
+                                std::pair{v_.data(), undo_v_.data()}})
+        restore ? std::copy_n(kept + o, n, live + o) : std::copy_n(live + o, n, kept + o);
+    }
+  };
+  save_or_restore(false);
+  undo_steps_ = tensor_steps_;
   const double b1 = config_.beta1, b2 = config_.beta2, eps = config_.eps;
+  uint32_t nonfinite = 0;  // an updated weight or moment is NaN/Inf
   for (size_t i = 0; i < entries_.size(); ++i) {
     if (!train[i]) continue;
     const int gi = group_[i];
@@ -149,10 +174,27 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
       // PyTorch: p *= 1 - lr*wd; p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps)
       const double pj = static_cast<double>(p[j]) * decay;
       p[j] = static_cast<float>(pj - step_size * mj / (std::sqrt(vj) * inv_sqrt_bc2 + eps));
+      nonfinite |= exponent_all_ones(m[j]) | exponent_all_ones(v[j]) | exponent_all_ones(p[j]);
     }
+  }
+  if (nonfinite) {
+    save_or_restore(true);
+    tensor_steps_.swap(undo_steps_);
+    ++skipped_;
+    r.nonfinite_update = true;
+    spdlog::warn("step {}: the update made a weight or moment non-finite (lr {}), update skipped "
+                 "({} skipped so far)",
+                 step, lr, skipped_);
+    return r;
   }
   r.applied = true;
   return r;
+}
+
+bool all_finite(std::span<const float> x) {
+  uint32_t bad = 0;
+  for (const float v : x) bad |= exponent_all_ones(v);
+  return bad == 0;
 }
 
 }  // namespace covar
