@@ -618,7 +618,7 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
     const T* pos = m.arena.param(m.a_pos);
     for (int64_t r = 0; r < Ra; ++r)
       for (int k = 0; k < Ca; ++k) m.xa[r * Ca + k] += pos[(r % T_) * Ca + k];
-    m.timestep_forward(m.a_t_embedder, m.a_t_block, in.t, m.atemb2, m.atemb2_act, m.atmod2);
+    m.timestep_forward(m.a_t_embedder, m.a_t_block, in.t_action ? in.t_action : in.t, m.atemb2, m.atemb2_act, m.atmod2);
     for (auto& b : m.ablocks) b.table.forward(m.atmod2.data(), 2 * B);
     if (c.coupling == "none") {
       // The action stream alone sees the initial image as extra context tokens.

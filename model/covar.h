@@ -68,6 +68,7 @@ struct ModelInput {
   const uint8_t* text_mask = nullptr;  // (B, Lt)
   const uint8_t* text_drop = nullptr;  // (B): 1 = null text (CFG)
   const T* text_precomputed = nullptr; // (B, Lt, Ct) with text.encoder = "precomputed"
+  const T* t_action = nullptr;         // (B) the actions' own time; null = t
 };
 
 template <class T>

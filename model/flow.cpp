@@ -20,6 +20,7 @@ void read_config(const ConfigNode& n, FlowConfig& c) {
   n.read_in_range("video_weight", c.video_weight, 0.0, 1e6);
   n.read_in_range("action_weight", c.action_weight, 0.0, 1e6);
   n.read_in_range("text_dropout", c.text_dropout, 0.0, 1.0);
+  n.read_choice("action_timestep", c.action_timestep, {"shared", "independent"});
   n.check_unknown();
 }
 
@@ -39,11 +40,11 @@ double shift_ratio(const FlowConfig& f, const ModelConfig& m) {
 double shift_timestep(double t, double r) { return r * t / (1.0 + (r - 1.0) * t); }
 
 double sample_timestep(const FlowConfig& f, const ModelConfig& m, uint64_t seed, uint32_t stage,
-                       uint64_t step, uint64_t sample) {
+                       uint64_t step, uint64_t sample, int draw) {
   const CounterRng rng(seed, RngStream::kTimestep, stage, step, sample);
   double t = f.timestep_sampling == "uniform"
-                 ? rng.uniform(0)
-                 : 1.0 / (1.0 + std::exp(-(f.logit_mean + f.logit_std * rng.normal(0))));
+                 ? rng.uniform(draw)
+                 : 1.0 / (1.0 + std::exp(-(f.logit_mean + f.logit_std * rng.normal(draw))));
   return shift_timestep(t, shift_ratio(f, m));
 }
 
@@ -66,16 +67,18 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
   // Inputs and targets, kept across calls (no allocation per step once the shard size is seen).
   // (References, not the thread_locals themselves, are what the parallel tasks below must see.)
   struct Work {
-    Buf<T> xt, target, at, atarget, t, vmask, amask, pre, dv, da;
+    Buf<T> xt, target, at, atarget, t, ta, vmask, amask, pre, dv, da;
     std::vector<int32_t> ids;
     std::vector<uint8_t> mask, drop;
   };
   thread_local Work work;
   Buf<T> &xt = work.xt, &target = work.target, &at = work.at, &atarget = work.atarget, &t = work.t;
+  Buf<T>& ta = work.ta;
+  const bool own_action_time = act && flow.action_timestep == "independent";
   Buf<T> &vmask = work.vmask, &amask = work.amask, &pre = work.pre, &dv = work.dv, &da = work.da;
   std::vector<int32_t>& ids = work.ids;
   std::vector<uint8_t> &mask = work.mask, &drop = work.drop;
-  xt.resize(B * nv), target.resize(B * nv), t.resize(B);
+  xt.resize(B * nv), target.resize(B * nv), t.resize(B), ta.resize(own_action_time ? B : 0);
   at.resize(act ? B * na : 0), atarget.resize(act ? B * na : 0);
   vmask.resize(int64_t(B) * F * S), amask.resize(act ? int64_t(B) * Tn : 0);
   ids.resize(int64_t(B) * Lt), mask.resize(int64_t(B) * Lt), drop.resize(B);
@@ -94,10 +97,12 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
     }
     for (int64_t r = 0; r < int64_t(F) * S; ++r) vmask[int64_t(b) * F * S + r] = T(r >= S ? 1 : 0);
     if (act) {
+      const double tab = own_action_time ? sample_timestep(flow, m, seed, stage, step, s.index, 1) : tb;
+      if (own_action_time) ta[b] = T(tab);
       for (int64_t i = 0; i < na; ++i) {
         const double x0 = s.actions[i], x1 = noise.normal(nv + i);
         const bool cond = i < L;  // a0
-        at[b * na + i] = T(cond ? x0 : tb * x1 + (1 - tb) * x0);
+        at[b * na + i] = T(cond ? x0 : tab * x1 + (1 - tab) * x0);
         atarget[b * na + i] = T(x1 - x0);
       }
       for (int r = 0; r < Tn; ++r) amask[int64_t(b) * Tn + r] = T(r >= 1 ? 1 : 0);
@@ -111,6 +116,7 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
   });
   ModelInput<T> in{B, xt.data(), act ? at.data() : nullptr, t.data(), ids.data(), mask.data(),
                    drop.data(), pre.empty() ? nullptr : pre.data()};
+  if (own_action_time) in.t_action = ta.data();
   model.forward(in);
 
   // Per-sample losses, summed; the shard's mean over samples equals masked MSE over all its

@@ -27,6 +27,11 @@ struct FlowConfig {
   double shift_scale = 1.0;
   double video_weight = 1.0, action_weight = 1.0;
   double text_dropout = 0.1;  // probability of the null text (CFG training)
+  // "shared": video and actions are noised to the same t (one rectified flow over both);
+  // "independent": the actions get their own t, drawn the same way (docs/training.md), so the
+  // action stream also learns from samples whose video is noisier than its actions and cannot
+  // read the future from the noised frames. Sampling runs both on one schedule either way.
+  std::string action_timestep = "shared";
 };
 
 void read_config(const ConfigNode& node, FlowConfig& cfg);
@@ -34,8 +39,9 @@ void read_config(const ConfigNode& node, FlowConfig& cfg);
 double shift_ratio(const FlowConfig& f, const ModelConfig& m);
 double shift_timestep(double t, double ratio);
 // The training timestep of one sample.
+// draw 0 is the sample's (video) time; draw 1 its action time with action_timestep = "independent".
 double sample_timestep(const FlowConfig& f, const ModelConfig& m, uint64_t seed, uint32_t stage,
-                       uint64_t step, uint64_t sample);
+                       uint64_t step, uint64_t sample, int draw = 0);
 
 // One clean training sample, already tokenised.
 struct FlowSample {
