@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 
 #include <algorithm>
+#include <cctype>
 #include <limits>
 
 #include "core/error.h"
@@ -149,6 +150,25 @@ bool ConfigNode::read_choice(std::string_view key, std::string& out,
     fail(key, fmt::format("'{}' is not one of {}{}", v, list,
                           near.empty() ? "" : fmt::format(" (did you mean '{}'?)", near)));
   }
+  out = v;
+  return true;
+}
+
+std::string path_component_problem(std::string_view name) {
+  if (name.empty()) return "expected a non-empty name";
+  if (name == "." || name == "..") return fmt::format("'{}' is not a directory name", name);
+  if (name.size() > 255) return "longer than 255 characters";
+  for (const char c : name)
+    if (!std::isalnum(static_cast<unsigned char>(c)) && c != '.' && c != '_' && c != '-')
+      return fmt::format("'{}' must be one path component of letters, digits, '.', '_' and '-'",
+                         name);
+  return "";
+}
+
+bool ConfigNode::read_path_component(std::string_view key, std::string& out) const {
+  std::string v = out;
+  if (!read(key, v)) return false;
+  if (const std::string why = path_component_problem(v); !why.empty()) fail(key, why);
   out = v;
   return true;
 }

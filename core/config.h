@@ -43,6 +43,9 @@ class ConfigNode {
   // One of the given strings.
   bool read_choice(std::string_view key, std::string& out,
                    const std::vector<std::string>& choices) const;
+  // A name used as one path component (a run or sweep directory): non-empty, at most 255
+  // characters of [A-Za-z0-9._-], not "." or "..".
+  bool read_path_component(std::string_view key, std::string& out) const;
   // Required variants fail when the key is absent.
   template <class T>
   void require(std::string_view key, T& out) const;
@@ -69,6 +72,9 @@ class ConfigNode {
   std::string path_, file_;
   std::shared_ptr<std::set<std::string>> used_ = std::make_shared<std::set<std::string>>();
 };
+
+// Why name is not a safe single path component (see read_path_component), or "" when it is.
+std::string path_component_problem(std::string_view name);
 
 // Levenshtein distance, for "did you mean".
 size_t edit_distance(std::string_view a, std::string_view b);

@@ -1,5 +1,7 @@
 #include "data/calvin.h"
 
+#include "data/dataset.h"
+
 #include <cstring>
 #include <filesystem>
 
@@ -49,7 +51,7 @@ std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string
                                      bool load_images) {
   const fs::path dir(dir_s);
   const std::string ids_file = (dir / "ep_start_end_ids.npy").string();
-  const NpyArray ids_arr = read_npy_file(ids_file);
+  const NpyArray ids_arr = parse_npy(read_file(ids_file), ids_file + ": key 'ep_start_end_ids'");
   if (ids_arr.shape.size() != 2 || ids_arr.shape[1] != 2)
     fail("{}: key 'ep_start_end_ids': expected shape (K, 2), got {}", ids_file,
          shape_str(ids_arr.shape));
@@ -65,8 +67,10 @@ std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string
   };
   std::vector<Window> windows;
   const fs::path ann_path = dir / "lang_annotations" / "auto_lang_ann.npy";
+  std::string src = ids_file + ": key 'ep_start_end_ids'";  // where the windows come from
   if (fs::exists(ann_path)) {
     const std::string af = ann_path.string();
+    src = af + ": key 'info.indx'";
     const PyRef root = read_npy_object(af);
     if (root->kind != PyObj::Kind::kDict)
       fail("{}: key '/': expected a pickled dict, got {}", af, root->kind_name());
@@ -101,9 +105,12 @@ std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string
   std::vector<Episode> out;
   for (size_t w = 0; w < windows.size(); ++w) {
     const Window& win = windows[w];
+    if (win.start < 0) fail("{}: window {} starts at negative frame {}", src, w, win.start);
     if (win.end < win.start)
-      fail("{}: key 'ep_start_end_ids': window {} has end {} before start {}", ids_file, w, win.end,
-           win.start);
+      fail("{}: window {} has end {} before start {}", src, w, win.end, win.start);
+    if (win.end - win.start >= kMaxEpisodeFrames)
+      fail("{}: window {} spans {} frames (at most {} are read)", src, w, win.end - win.start,
+           kMaxEpisodeFrames);
     Episode ep;
     ep.id = fmt::format("calvin/{:07d}-{:07d}", win.start, win.end);
     ep.file = dir_s;
@@ -121,8 +128,13 @@ std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string
         fail("{}: key 'rgb_static': expected uint8, got dtype '{}'", f, rgb.descr);
       if (rgb.shape.size() != 3 || rgb.shape[2] != 3)
         fail("{}: key 'rgb_static': expected shape (H, W, 3), got {}", f, shape_str(rgb.shape));
-      if (act.shape.size() != 1 || act.shape[0] < 1)
-        fail("{}: key '{}': expected shape (L,), got {}", f, action_key, shape_str(act.shape));
+      if (rgb.shape[0] < 1 || rgb.shape[1] < 1 || rgb.shape[0] > kMaxImageSide ||
+          rgb.shape[1] > kMaxImageSide)
+        fail("{}: key 'rgb_static': image size {}x{} outside 1..{}", f, rgb.shape[0],
+             rgb.shape[1], kMaxImageSide);
+      if (act.shape.size() != 1 || act.shape[0] < 1 || act.shape[0] > kMaxActionDims)
+        fail("{}: key '{}': expected shape (L,) with 1 <= L <= {}, got {}", f, action_key,
+             kMaxActionDims, shape_str(act.shape));
       if (act.descr.size() < 2 || act.descr[1] != 'f')
         fail("{}: key '{}': expected a float dtype, got '{}'", f, action_key, act.descr);
       if (id == win.start) {

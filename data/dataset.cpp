@@ -148,7 +148,13 @@ Dataset open_dataset(const std::string& path, const DatasetOptions& opt) {
           fail("{}: key '{}.name': {}", mfs, key, e.what());
         }
       }
-      const fs::path file = p / t["file"].get<std::string>();
+      // Confined to the dataset: a relative path that never climbs out of it.
+      const fs::path rel = fs::path(t["file"].get<std::string>()).lexically_normal();
+      if (rel.empty() || rel.is_absolute() || rel.has_root_name() || *rel.begin() == ".." ||
+          rel == ".")
+        fail("{}: key '{}.file': '{}' is not a file inside the dataset directory", mfs, key,
+             t["file"].get<std::string>());
+      const fs::path file = p / rel;
       if (!fs::exists(file)) fail("{}: key '{}.file': {} does not exist", mfs, key, file.string());
       LiberoTaskInfo info;
       std::vector<Episode> eps = read_libero_file(file.string(), opt.load_images, &info);

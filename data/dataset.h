@@ -28,6 +28,13 @@ struct ActionStats {
   static ActionStats from_json(const nlohmann::json& j, const std::string& file, int dims);
 };
 
+// Limits on untrusted input (docs/datasets.md): dimensions past these are refused before
+// anything is allocated.
+inline constexpr int64_t kMaxImageSide = 16384;                // H and W
+inline constexpr int64_t kMaxActionDims = 4096;                // L (and D)
+inline constexpr int64_t kMaxEpisodeFrames = 1 << 24;          // N of one episode or window
+inline constexpr uint64_t kMaxDatasetBytes = uint64_t{1} << 32;  // one HDF5 dataset read
+
 struct Episode {
   std::string id;           // "open_drawer/demo_3", "calvin/0000358-0000421"
   std::string file;         // where it came from (for messages)

@@ -43,21 +43,31 @@ std::map<std::string, FloatTensor> read_safetensors(const std::string& path) {
     if (!info.is_object() || !info.contains("dtype") || !info.contains("shape") ||
         !info.contains("data_offsets"))
       fail("{}: key '{}': needs dtype, shape and data_offsets", path, name);
+    const auto& offsets = info["data_offsets"];
+    if (!info["dtype"].is_string() || !info["shape"].is_array() || !offsets.is_array() ||
+        offsets.size() != 2 || !offsets[0].is_number_unsigned() || !offsets[1].is_number_unsigned())
+      fail("{}: key '{}': expected a string dtype, an array shape and two data_offsets", path,
+           name);
     const std::string dtype = info["dtype"].get<std::string>();
     FloatTensor t;
-    for (const auto& d : info["shape"]) t.shape.push_back(d.get<int64_t>());
-    const uint64_t begin = info["data_offsets"][0].get<uint64_t>(),
-                   end = info["data_offsets"][1].get<uint64_t>();
+    for (const auto& d : info["shape"]) {
+      if (!d.is_number_integer()) fail("{}: key '{}': shape holds a non-integer", path, name);
+      t.shape.push_back(d.get<int64_t>());
+    }
+    const std::string where = fmt::format("{}: key '{}'", path, name);
+    const int64_t numel = checked_numel(t.shape, where);
+    const uint64_t begin = offsets[0].get<uint64_t>(), end = offsets[1].get<uint64_t>();
     const int size = dtype == "F32"                        ? 4
                      : dtype == "F64"                      ? 8
                      : (dtype == "F16" || dtype == "BF16") ? 2
                                                            : 0;
     if (size == 0)
       fail("{}: key '{}': expected a float dtype (F32, F16, BF16, F64), got {}", path, name, dtype);
-    if (end < begin || base + end > b.size())
+    if (end < begin || end > b.size() - base)
       fail("{}: key '{}': data_offsets outside the file (truncated?)", path, name);
-    if (static_cast<uint64_t>(t.numel()) * size != end - begin)
-      fail("{}: key '{}': {} bytes for shape of {} elements", path, name, end - begin, t.numel());
+    if (checked_mul(static_cast<uint64_t>(numel), size, UINT64_MAX, where, "data size") !=
+        end - begin)
+      fail("{}: key '{}': {} bytes for shape of {} elements", path, name, end - begin, numel);
     t.data.resize(t.numel());
     const uint8_t* p = b.data() + base + begin;
     for (int64_t i = 0; i < t.numel(); ++i) {

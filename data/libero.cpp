@@ -8,6 +8,7 @@
 #include <mutex>
 
 #include "core/error.h"
+#include "data/dataset.h"
 #include "data/sim.h"
 
 namespace covar::data {
@@ -173,6 +174,28 @@ std::string shape_str(const std::vector<hsize_t>& dims) {
   return s + (dims.size() == 1 ? ",)" : ")");
 }
 
+// The element count of dims when elements of elem_bytes fit in kMaxDatasetBytes; fails naming
+// the key otherwise (a file's dims are untrusted: checked before anything is allocated).
+size_t checked_elements(const std::string& file, const std::string& key,
+                        const std::vector<hsize_t>& dims, size_t elem_bytes) {
+  uint64_t bytes = elem_bytes;
+  for (hsize_t d : dims)
+    if (__builtin_mul_overflow(bytes, d, &bytes) || bytes > kMaxDatasetBytes)
+      fail_key(file, key,
+               fmt::format("shape {} exceeds the limit of {} bytes per dataset", shape_str(dims),
+                           kMaxDatasetBytes));
+  return static_cast<size_t>(bytes / elem_bytes);
+}
+
+// Reads the whole dataset into buf, through a memory dataspace of exactly dims (the dims the
+// buffer was sized from), so HDF5 never writes past it.
+void read_exact(const std::string& file, const std::string& key, const DsInfo& d, hid_t mem_type,
+                void* buf) {
+  H5 mem(H5Screate_simple(static_cast<int>(d.dims.size()), d.dims.data(), nullptr), H5Sclose);
+  if (!mem.ok() || H5Dread(d.ds.get(), mem_type, mem.get(), H5S_ALL, H5P_DEFAULT, buf) < 0)
+    fail_key(file, key, "read failed (truncated or corrupt file)");
+}
+
 std::vector<double> read_float_matrix(const std::string& file, hid_t root, const std::string& key,
                                       int64_t rows, int64_t* cols_out) {
   DsInfo d = open_ds(file, root, key);
@@ -184,10 +207,12 @@ std::vector<double> read_float_matrix(const std::string& file, hid_t root, const
   if (rows >= 0 && static_cast<int64_t>(d.dims[0]) != rows)
     fail_key(file, key,
              fmt::format("frame/action count mismatch: {} rows, expected {}", d.dims[0], rows));
-  std::vector<double> out(d.dims[0] * d.dims[1]);
-  if (!out.empty() &&
-      H5Dread(d.ds.get(), H5T_NATIVE_DOUBLE, H5S_ALL, H5S_ALL, H5P_DEFAULT, out.data()) < 0)
-    fail_key(file, key, "read failed (truncated or corrupt file)");
+  if (d.dims[1] > static_cast<hsize_t>(kMaxActionDims))
+    fail_key(file, key, fmt::format("{} columns (at most {} are read)", d.dims[1], kMaxActionDims));
+  if (d.dims[0] > static_cast<hsize_t>(kMaxEpisodeFrames))
+    fail_key(file, key, fmt::format("{} rows (at most {} are read)", d.dims[0], kMaxEpisodeFrames));
+  std::vector<double> out(checked_elements(file, key, d.dims, sizeof(double)));
+  if (!out.empty()) read_exact(file, key, d, H5T_NATIVE_DOUBLE, out.data());
   *cols_out = static_cast<int64_t>(d.dims[1]);
   return out;
 }
@@ -370,12 +395,17 @@ std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
       fail_key(path, ikey,
                fmt::format("frame/action count mismatch: {} frames, {} actions in '{}'",
                            img.dims[0], n, akey));
+    if (img.dims[1] < 1 || img.dims[2] < 1 || img.dims[1] > static_cast<hsize_t>(kMaxImageSide) ||
+        img.dims[2] > static_cast<hsize_t>(kMaxImageSide))
+      fail_key(path, ikey,
+               fmt::format("image size {}x{} outside 1..{}", img.dims[1], img.dims[2],
+                           kMaxImageSide));
+    const size_t img_bytes = checked_elements(path, ikey, img.dims, 1);
     ep.height = static_cast<int>(img.dims[1]);
     ep.width = static_cast<int>(img.dims[2]);
     if (load_images) {
-      std::vector<uint8_t> raw(static_cast<size_t>(n) * ep.height * ep.width * 3);
-      if (H5Dread(img.ds.get(), H5T_NATIVE_UINT8, H5S_ALL, H5S_ALL, H5P_DEFAULT, raw.data()) < 0)
-        fail_key(path, ikey, "read failed (truncated or corrupt file)");
+      std::vector<uint8_t> raw(img_bytes);
+      read_exact(path, ikey, img, H5T_NATIVE_UINT8, raw.data());
       ep.rgb.resize(raw.size());
       const size_t row = static_cast<size_t>(ep.width) * 3;
       for (int64_t t = 0; t < n; ++t)

@@ -2,6 +2,7 @@
 
 #include <zlib.h>
 
+#include <algorithm>
 #include <bit>
 #include <cstring>
 #include <filesystem>
@@ -49,14 +50,40 @@ void put_le(Bytes& b, T v) {
 
 int64_t NpyArray::numel() const {
   int64_t n = 1;
-  for (int64_t d : shape) n *= d;
+  for (int64_t d : shape) {
+    COVAR_ASSERT(d >= 0 && !__builtin_mul_overflow(n, d, &n), "unchecked npy shape");
+  }
   return n;
+}
+
+int64_t checked_numel(const std::vector<int64_t>& shape, const std::string& where) {
+  if (shape.size() > kMaxNpyDims)
+    fail("{}: {} dimensions (at most {} are read)", where, shape.size(), kMaxNpyDims);
+  int64_t n = 1;
+  for (int64_t d : shape) {
+    if (d < 0) fail("{}: negative dimension {}", where, d);
+    if (__builtin_mul_overflow(n, d, &n))
+      fail("{}: shape has more elements than fit in 64 bits", where);
+  }
+  return n;
+}
+
+uint64_t checked_mul(uint64_t a, uint64_t b, uint64_t limit, const std::string& where,
+                     const char* what) {
+  uint64_t r = 0;
+  if (__builtin_mul_overflow(a, b, &r))
+    fail("{}: {} of {} x {} does not fit in 64 bits", where, what, a, b);
+  if (r > limit) fail("{}: {} of {} x {} exceeds the limit of {}", where, what, a, b, limit);
+  return r;
 }
 
 int NpyArray::item_size() const {
   if (is_object() || descr.size() < 3) return 0;
   try {
-    return std::stoi(descr.substr(2));
+    size_t used = 0;
+    const int n = std::stoi(descr.substr(2), &used);
+    if (used != descr.size() - 2 || n <= 0 || n > (1 << 20)) return 0;
+    return descr[1] == 'U' ? 4 * n : n;  // numpy's 'U' counts UCS-4 characters
   } catch (...) {
     return 0;
   }
@@ -150,6 +177,7 @@ NpyArray parse_npy(const Bytes& b, const std::string& where) {
           p.bad("shape");
         }
         if (v < 0) p.bad("negative dimension");
+        if (a.shape.size() == kMaxNpyDims) p.bad("too many dimensions");
         a.shape.push_back(v);
         p.i += used;
         p.ws();
@@ -165,18 +193,23 @@ NpyArray parse_npy(const Bytes& b, const std::string& where) {
   if (!have_descr || !have_shape) p.bad("missing descr or shape");
   if (a.fortran_order && a.shape.size() > 1)
     fail("{}: fortran-order arrays are not supported", where);
+  const int64_t numel = checked_numel(a.shape, where);
   const size_t data_off = off + hlen;
-  a.data.assign(b.begin() + static_cast<std::ptrdiff_t>(data_off), b.end());
+  const size_t have = b.size() - data_off;
+  size_t need = have;
   if (!a.is_object()) {
     if (a.descr.size() < 3 || (a.descr[0] != '<' && a.descr[0] != '|' && a.descr[0] != '='))
       fail("{}: unsupported dtype '{}' (little-endian numeric or object arrays only)", where,
            a.descr);
-    const size_t need = static_cast<size_t>(a.numel()) * a.item_size();
     if (a.item_size() == 0) fail("{}: unsupported dtype '{}'", where, a.descr);
-    if (a.data.size() < need)
-      fail("{}: truncated npy data: {} bytes, shape needs {}", where, a.data.size(), need);
-    a.data.resize(need);
+    // Checked before copying: the data must be in the file.
+    need = checked_mul(static_cast<uint64_t>(numel), static_cast<uint64_t>(a.item_size()),
+                       UINT64_MAX, where, "data size");
+    if (have < need)
+      fail("{}: truncated npy data: {} bytes, shape needs {}", where, have, need);
   }
+  a.data.assign(b.begin() + static_cast<std::ptrdiff_t>(data_off),
+                b.begin() + static_cast<std::ptrdiff_t>(data_off + need));
   return a;
 }
 
@@ -203,10 +236,14 @@ Bytes make_npy(const NpyArray& a) {
 }
 
 std::vector<double> npy_to_double(const NpyArray& a, const std::string& where) {
-  const int64_t n = a.numel();
-  std::vector<double> out(n);
+  const int64_t n = checked_numel(a.shape, where);
   const char kind = a.descr.size() >= 2 ? a.descr[1] : '?';
   const int size = a.item_size();
+  if (size == 0) fail("{}: expected a numeric array, got dtype '{}'", where, a.descr);
+  if (a.data.size() / static_cast<size_t>(size) < static_cast<uint64_t>(n))
+    fail("{}: {} bytes of data, shape needs {} elements of {} bytes", where, a.data.size(), n,
+         size);
+  std::vector<double> out(n);
   const uint8_t* p = a.data.data();
   for (int64_t k = 0; k < n; ++k, p += size) {
     double v = 0;
@@ -242,19 +279,48 @@ std::vector<double> npy_to_double(const NpyArray& a, const std::string& where) {
 
 namespace {
 
+// Inflates into a buffer that grows with what the stream actually produces, never past the
+// declared size (already bounded by kMaxZipMemberBytes): a small file that claims gigabytes costs
+// only what it decompresses to. zlib counts in 32 bits, so input and output go in pieces.
 Bytes inflate_raw(const uint8_t* src, size_t n, size_t out_size, const std::string& where) {
-  Bytes out(out_size);
+  const size_t cap = out_size + 1;  // one byte of slack to see a stream that runs past the size
+  Bytes out(std::min<size_t>(cap, size_t{1} << 20));
   z_stream zs{};
   if (inflateInit2(&zs, -MAX_WBITS) != Z_OK) fail("{}: zlib init failed", where);
-  zs.next_in = const_cast<uint8_t*>(src);
-  zs.avail_in = static_cast<uInt>(n);
-  zs.next_out = out.data();
-  zs.avail_out = static_cast<uInt>(out.size());
-  const int rc = inflate(&zs, Z_FINISH);
-  const size_t produced = zs.total_out;
-  inflateEnd(&zs);
-  if (rc != Z_STREAM_END || produced != out_size) fail("{}: corrupt deflate data", where);
+  struct End {
+    z_stream* zs;
+    ~End() { inflateEnd(zs); }
+  } end{&zs};
+  constexpr size_t kPiece = size_t{1} << 30;
+  size_t in_used = 0, produced = 0;
+  int rc = Z_OK;
+  while (rc != Z_STREAM_END) {
+    if (produced == out.size()) {
+      if (out.size() == cap) break;  // more than declared
+      out.resize(std::min(cap, 2 * out.size()));
+    }
+    const size_t in_piece = std::min(n - in_used, kPiece);
+    const size_t out_piece = std::min(out.size() - produced, kPiece);
+    zs.next_in = const_cast<uint8_t*>(src + in_used);
+    zs.avail_in = static_cast<uInt>(in_piece);
+    zs.next_out = out.data() + produced;
+    zs.avail_out = static_cast<uInt>(out_piece);
+    rc = inflate(&zs, Z_NO_FLUSH);
+    in_used += in_piece - zs.avail_in;
+    produced += out_piece - zs.avail_out;
+    if (rc == Z_BUF_ERROR && in_used == n) break;  // input exhausted before the end
+    if (rc != Z_OK && rc != Z_STREAM_END && rc != Z_BUF_ERROR) break;
+  }
+  if (rc != Z_STREAM_END)
+    fail("{}: corrupt deflate data (or more than the declared {} bytes)", where, out_size);
+  if (produced != out_size)
+    fail("{}: corrupt deflate data: {} bytes, the archive declares {}", where, produced, out_size);
+  out.resize(produced);
   return out;
+}
+
+uint32_t crc32_of(const Bytes& b) {
+  return static_cast<uint32_t>(crc32_z(0, b.data(), b.size()));
 }
 
 Bytes deflate_raw(const Bytes& in) {
@@ -302,6 +368,7 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
     cd_off = load_le<uint64_t>(&b[z64 + 48]);
   }
   std::map<std::string, Bytes> out;
+  uint64_t total = 0;
   size_t p = cd_off;
   for (uint64_t e = 0; e < entries; ++e) {
     need(p, 46);
@@ -316,23 +383,23 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
     uint64_t loff = load_le<uint32_t>(&b[p + 42]);
     need(p + 46, nlen + xlen);
     const std::string name(reinterpret_cast<const char*>(&b[p + 46]), nlen);
-    // zip64 extra: the 0xFFFFFFFF fields, in order usize, csize, offset.
-    for (size_t x = p + 46 + nlen; x + 4 <= p + 46 + nlen + xlen;) {
+    // zip64 extra: the 0xFFFFFFFF fields, in order usize, csize, offset, each only if the
+    // field's declared size holds it.
+    const size_t xend = p + 46 + nlen + xlen;
+    for (size_t x = p + 46 + nlen; x + 4 <= xend;) {
       const uint16_t id = load_le<uint16_t>(&b[x]), sz = load_le<uint16_t>(&b[x + 2]);
+      if (x + 4 + sz > xend) fail("{}: key '{}': corrupt zip extra field", path, name);
       if (id == 0x0001) {
         size_t q = x + 4;
-        if (usize == 0xFFFFFFFF) {
-          usize = load_le<uint64_t>(&b[q]);
+        auto take64 = [&](uint64_t& v) {
+          if (v != 0xFFFFFFFF) return;
+          if (q + 8 > x + 4 + sz) fail("{}: key '{}': truncated zip64 extra field", path, name);
+          v = load_le<uint64_t>(&b[q]);
           q += 8;
-        }
-        if (csize == 0xFFFFFFFF) {
-          csize = load_le<uint64_t>(&b[q]);
-          q += 8;
-        }
-        if (loff == 0xFFFFFFFF) {
-          loff = load_le<uint64_t>(&b[q]);
-          q += 8;
-        }
+        };
+        take64(usize);
+        take64(csize);
+        take64(loff);
       }
       x += 4 + sz;
     }
@@ -343,6 +410,12 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
         loff + 30 + load_le<uint16_t>(&b[loff + 26]) + load_le<uint16_t>(&b[loff + 28]);
     need(data, csize);
     const std::string where = fmt::format("{}: key '{}'", path, name);
+    if (usize > kMaxZipMemberBytes)
+      fail("{}: declared size {} bytes exceeds the limit of {}", where, usize, kMaxZipMemberBytes);
+    total += usize;
+    if (total > kMaxZipTotalBytes)
+      fail("{}: the archive's members exceed the limit of {} bytes in all", where,
+           kMaxZipTotalBytes);
     Bytes content;
     if (method == 0) {
       if (csize != usize) fail("{}: stored size mismatch", where);
@@ -353,8 +426,7 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
     } else {
       fail("{}: unsupported zip compression method {}", where, method);
     }
-    if (crc32(0, content.data(), static_cast<uInt>(content.size())) != crc)
-      fail("{}: CRC mismatch (corrupt)", where);
+    if (crc32_of(content) != crc) fail("{}: CRC mismatch (corrupt)", where);
     out[name] = std::move(content);
     p += 46 + nlen + xlen + clen;
   }
@@ -604,7 +676,7 @@ class Unpickler {
           break;
         }
         case 'F':
-          push(py_float(std::stod(line())));
+          push(py_float(parse_float(line())));
           break;
         case 'G': {
           uint64_t v = 0;
@@ -656,59 +728,72 @@ class Unpickler {
           push(py_list({}));
           break;  // EMPTY_SET, as a list
         case 'l':
-          push(py_list(pop_mark()));
+          push(holding(py_list({}), pop_mark()));
           break;
         case 't':
-          push(py_tuple(pop_mark()));
+          push(holding(py_tuple({}), pop_mark()));
           break;
         case 0x91:
-          push(py_list(pop_mark()));
+          push(holding(py_list({}), pop_mark()));
           break;  // FROZENSET
         case 0x85: {
           auto a = pop();
-          push(py_tuple({a}));
+          push(holding(py_tuple({}), {a}));
           break;
         }
         case 0x86: {
           auto b2 = pop(), a = pop();
-          push(py_tuple({a, b2}));
+          push(holding(py_tuple({}), {a, b2}));
           break;
         }
         case 0x87: {
           auto c = pop(), b2 = pop(), a = pop();
-          push(py_tuple({a, b2, c}));
+          push(holding(py_tuple({}), {a, b2, c}));
           break;
         }
         case 'a': {
           auto v = pop();
-          container(top(), PyObj::Kind::kList)->items.push_back(v);
+          const PyRef dst = container(top(), PyObj::Kind::kList);
+          adopt(*dst, v);
+          dst->items.push_back(v);
           break;
         }
         case 'e':
         case 0x90: {  // APPENDS, ADDITEMS
           auto items = pop_mark();
-          auto& dst = container(top(), PyObj::Kind::kList)->items;
-          dst.insert(dst.end(), items.begin(), items.end());
+          const PyRef dst = container(top(), PyObj::Kind::kList);
+          for (const PyRef& i : items) adopt(*dst, i);
+          dst->items.insert(dst->items.end(), items.begin(), items.end());
           break;
         }
         case 'd': {
           auto items = pop_mark();
           auto d = py_dict({});
-          for (size_t k = 0; k + 1 < items.size(); k += 2)
+          for (size_t k = 0; k + 1 < items.size(); k += 2) {
+            adopt(*d, items[k]);
+            adopt(*d, items[k + 1]);
             d->dict.emplace_back(items[k], items[k + 1]);
+          }
           push(d);
           break;
         }
         case 's': {
           auto v = pop(), k = pop();
-          container(top(), PyObj::Kind::kDict)->dict.emplace_back(k, v);
+          const PyRef d = container(top(), PyObj::Kind::kDict);
+          adopt(*d, k);
+          adopt(*d, v);
+          d->dict.emplace_back(k, v);
           break;
         }
         case 'u': {
           auto items = pop_mark();
           auto d = container(top(), PyObj::Kind::kDict);
           if (items.size() % 2) bad("odd SETITEMS");
-          for (size_t k = 0; k < items.size(); k += 2) d->dict.emplace_back(items[k], items[k + 1]);
+          for (size_t k = 0; k < items.size(); k += 2) {
+            adopt(*d, items[k]);
+            adopt(*d, items[k + 1]);
+            d->dict.emplace_back(items[k], items[k + 1]);
+          }
           break;
         }
         case 'c': {
@@ -792,6 +877,13 @@ class Unpickler {
     ++pos_;
     return s;
   }
+  double parse_float(const std::string& s) {
+    try {
+      return std::stod(s);
+    } catch (...) {
+      bad("bad float literal");
+    }
+  }
   int64_t parse_int(const std::string& s) {
     try {
       return std::stoll(s);
@@ -847,6 +939,27 @@ class Unpickler {
     if (it == memo_.end()) bad("memo key missing");
     return it->second;
   }
+  // Nesting. Containers are built bottom-up, and CPython's pickler fills each one before its
+  // parent takes it, so a container's height (levels below it) is final once it is inside
+  // another, and one that is inside another is never modified again. Refusing such a
+  // modification and self-insertion rules out cycles (which shared_ptr would leak), and the
+  // height bound keeps the recursive destruction of the result shallow.
+  void adopt(PyObj& parent, const PyRef& kid) {
+    if (parent.contained)
+      bad("a container is modified after it was put into another (recursive structures are "
+          "not supported)");
+    if (kid.get() == &parent) bad("a container holds itself (recursive structures are not supported)");
+    kid->contained = true;
+    parent.height = std::max(parent.height, kid->height + 1);
+    if (parent.height > kMaxPickleDepth)
+      bad(fmt::format("containers nested deeper than {} levels", kMaxPickleDepth));
+  }
+  PyRef holding(PyRef c, std::vector<PyRef> items) {
+    for (const PyRef& i : items) adopt(*c, i);
+    c->items = std::move(items);
+    return c;
+  }
+
   PyRef container(const PyRef& o, PyObj::Kind k) {
     if (o->kind != k && !(k == PyObj::Kind::kList && o->kind == PyObj::Kind::kObject))
       bad(fmt::format("expected a {} on the stack, got {}",
@@ -886,7 +999,8 @@ class Unpickler {
       return p;
     }
     if (is_global(fn, "numpy.core.multiarray.scalar", "numpy._core.multiarray.scalar")) {
-      if (a.size() < 2 || a[0]->kind != PyObj::Kind::kDtype || a[1]->kind != PyObj::Kind::kBytes)
+      if (a.size() < 2 || a[0]->kind != PyObj::Kind::kDtype || a[0]->s.empty() ||
+          a[1]->kind != PyObj::Kind::kBytes)
         bad("numpy scalar args");
       NpyArray arr;
       arr.descr = "<" + a[0]->s;
@@ -900,8 +1014,7 @@ class Unpickler {
     }
     auto o = make(PyObj::Kind::kObject);
     o->s = fn->kind == PyObj::Kind::kGlobal ? fn->s : "?";
-    o->items = a;
-    return o;
+    return holding(o, a);
   }
 
   void build(const PyRef& obj, const PyRef& state) {
@@ -915,10 +1028,17 @@ class Unpickler {
       // (version, shape, dtype, is_fortran, data)
       const auto& st = state->items;
       if (state->kind != PyObj::Kind::kTuple || st.size() < 5) bad("ndarray state");
+      if (obj->contained || !obj->array.shape.empty() || !obj->items.empty() ||
+          !obj->array.data.empty())
+        bad("ndarray state set twice");
+      if (st[1]->kind != PyObj::Kind::kTuple && st[1]->kind != PyObj::Kind::kList)
+        bad("ndarray shape");
       for (const PyRef& d : st[1]->items) {
         if (d->kind != PyObj::Kind::kInt) bad("ndarray shape");
         obj->array.shape.push_back(d->i);
       }
+      const std::string what = where_ + ": bad pickle: ndarray";
+      const int64_t numel = checked_numel(obj->array.shape, what);
       if (st[2]->kind != PyObj::Kind::kDtype) bad("ndarray dtype");
       const std::string& name = st[2]->s;  // "f4", "O8", "i8", "U5", ...
       std::string order = st[2]->array.descr;
@@ -928,17 +1048,31 @@ class Unpickler {
       if (!name.empty() && name[0] == 'O') {
         obj->array.descr = "|O";
         if (st[4]->kind != PyObj::Kind::kList) bad("object ndarray without a list");
-        obj->items = st[4]->items;
+        if (st[4]->items.size() != static_cast<uint64_t>(numel))
+          bad(fmt::format("object ndarray of {} elements holds {} items", numel,
+                          st[4]->items.size()));
+        holding(obj, st[4]->items);
       } else {
         obj->array.descr = (order == "|" ? "|" : order) + name;
         if (st[4]->kind != PyObj::Kind::kBytes) bad("numeric ndarray without raw bytes");
-        obj->array.data.assign(st[4]->s.begin(), st[4]->s.end());
         if (order == ">") bad("big-endian ndarray");
+        const int size = obj->array.item_size();
+        if (size == 0) bad(fmt::format("ndarray of unsupported dtype '{}'", name));
+        const uint64_t need = checked_mul(static_cast<uint64_t>(numel),
+                                          static_cast<uint64_t>(size), UINT64_MAX, what,
+                                          "data size");
+        if (st[4]->s.size() != need)
+          bad(fmt::format("ndarray data is {} bytes, its shape and dtype '{}' need {}",
+                          st[4]->s.size(), name, need));
+        obj->array.data.assign(st[4]->s.begin(), st[4]->s.end());
       }
       return;
     }
     // Other objects keep their state for inspection.
-    obj->dict.emplace_back(py_str("__state__"), state);
+    auto key = py_str("__state__");
+    adopt(*obj, key);
+    adopt(*obj, state);
+    obj->dict.emplace_back(key, state);
   }
 
   const Bytes& b_;

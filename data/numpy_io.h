@@ -4,6 +4,8 @@
 //  - the subset of Python pickle that np.save uses for an object array holding dicts, lists,
 //    tuples, strings, numbers and nested numeric ndarrays.
 // Every error names the file (and member/key) in one line. The writers exist for test fixtures.
+// The files are untrusted (downloaded): every size read from one is overflow-checked and bounded
+// before anything is allocated (docs/datasets.md, "Limits on untrusted input").
 #pragma once
 
 #include <cstdint>
@@ -17,13 +19,26 @@ namespace covar::data {
 
 using Bytes = std::vector<uint8_t>;
 
+// Limits on untrusted input.
+inline constexpr uint64_t kMaxZipMemberBytes = uint64_t{1} << 32;  // one member, decompressed
+inline constexpr uint64_t kMaxZipTotalBytes = uint64_t{1} << 34;   // all members of one archive
+inline constexpr size_t kMaxNpyDims = 32;                          // numpy's own limit is 64
+inline constexpr int kMaxPickleDepth = 1000;                       // nested containers
+
+// The element count of shape; fails naming where on a negative dimension, too many dimensions
+// or a product that does not fit in 63 bits.
+int64_t checked_numel(const std::vector<int64_t>& shape, const std::string& where);
+// a * b, failing naming where when it exceeds limit (or 64 bits).
+uint64_t checked_mul(uint64_t a, uint64_t b, uint64_t limit, const std::string& where,
+                     const char* what);
+
 struct NpyArray {
   std::string descr;           // numpy dtype string: "<f4", "<f8", "|u1", "<i8", "|O", ...
   std::vector<int64_t> shape;  // () for a scalar
   bool fortran_order = false;
   Bytes data;  // raw little-endian elements (object arrays: the pickle stream)
 
-  int64_t numel() const;
+  int64_t numel() const;  // shapes from files are checked (checked_numel) when parsed
   bool is_object() const { return descr == "|O" || descr == "O"; }
   // Element size from descr (0 for object arrays).
   int item_size() const;
@@ -81,6 +96,9 @@ struct PyObj {
   std::vector<PyRef> items;                   // list, tuple
   std::vector<std::pair<PyRef, PyRef>> dict;  // dict, in insertion order
   NpyArray array;                             // ndarray (numeric: raw data; object: items)
+  // unpickle's bookkeeping: containers nested below this one, and whether it is inside another.
+  int height = 0;
+  bool contained = false;
 
   // Dict lookup by string key (null when absent or not a dict).
   PyRef get(const std::string& key) const;

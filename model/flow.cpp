@@ -56,7 +56,8 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
   const ModelConfig& m = model.config();
   const int B = int(samples.size());
   const int S = m.tokens_per_frame(), P = m.patch_dim(), F = m.frames;
-  const int Tn = m.action_steps, L = m.action_dim, Lt = m.text.tokens, Ct = m.text.width;
+  const int Tn = m.action_steps, L = m.action_dim, Lt = m.text.tokens;
+  const int Ct = m.text.precomputed_width();  // precomputed text rows (input_width or width)
   const int64_t nv = int64_t(F) * S * P, na = int64_t(Tn) * L;
   const bool act = m.with_action;
   // The action-only ablation (coupling none, the paper's "w/o video") has no video model: the
@@ -158,7 +159,8 @@ std::vector<SampleResult> flow_sample(CovarModel<float>& model, const FlowConfig
   const ModelConfig& m = model.config();
   const int B = int(reqs.size());
   const int S = m.tokens_per_frame(), P = m.patch_dim(), F = m.frames;
-  const int Tn = m.action_steps, L = m.action_dim, Lt = m.text.tokens, Ct = m.text.width;
+  const int Tn = m.action_steps, L = m.action_dim, Lt = m.text.tokens;
+  const int Ct = m.text.precomputed_width();  // precomputed text rows (input_width or width)
   const int64_t nv = int64_t(F) * S * P, na = int64_t(Tn) * L;
   const bool act = m.with_action;
   Buf<float> x(B * nv), a(act ? B * na : 0), t(B);

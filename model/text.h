@@ -43,6 +43,8 @@ struct TextConfig {
   // precomputed only: the embeddings' own width (e.g. 4096 for T5-XXL), projected to `width` by
   // Open-Sora's caption MLP (y_proj: Linear → GELU → Linear). 0 = already `width` wide.
   int input_width = 0;
+  // Width of one precomputed embedding row: what the file holds and the model reads.
+  int precomputed_width() const { return input_width > 0 ? input_width : width; }
 };
 
 template <class T>

@@ -119,8 +119,9 @@ SweepConfig load_sweep_config(const std::string& path) {
   SweepConfig c;
   c.file = path;
   c.name = fs::path(path).stem().string();
-  n.read("name", c.name);
-  if (c.name.empty() || c.name.find('/') != std::string::npos) n.fail("name", "expected a plain directory name");
+  n.read_path_component("name", c.name);  // runs/NAME
+  if (const std::string why = path_component_problem(c.name); !why.empty())
+    n.fail("name", fmt::format("{} (the sweep is named after its file when name is not set)", why));
   n.require("base_config", c.base_config);
   const fs::path base = fs::path(path).parent_path() / c.base_config;
   if (!fs::exists(base)) n.fail("base_config", fmt::format("'{}' does not exist", base.string()));

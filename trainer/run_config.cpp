@@ -61,7 +61,7 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
   RunConfig rc;
   rc.resolved = t;  // a copy (toml++ copies drop source positions: messages read from t)
   const ConfigNode root(&t, "", source);
-  root.read("name", rc.name);
+  root.read_path_component("name", rc.name);  // runs/NAME
   root.read("seed", rc.seed);
   read_config(root.child("model"), rc.model);
   read_config(root.child("flow"), rc.flow);

@@ -74,6 +74,23 @@ JobConfig read_job_config(const toml::table& root_table, const std::string& sour
   return j;
 }
 
+namespace {
+
+// A precomputed text embedding is (rows, width) floats with rows >= 1 (more than
+// model.text.tokens rows are cut, fewer are masked); anything else is one line, never a short read.
+void check_embedding(const data::FloatTensor& e, const std::string& file, const std::string& text,
+                     int width) {
+  if (e.shape.size() != 2 || e.shape[0] < 1 || e.shape[1] != width ||
+      e.data.size() != size_t(e.shape[0]) * size_t(width)) {
+    std::string shape;
+    for (int64_t d : e.shape) shape += (shape.empty() ? "" : ", ") + std::to_string(d);
+    fail("{}: key '{}': embedding of shape ({}) with {} floats, model.text expects (rows >= 1, {})",
+         file, text, shape, e.data.size(), width);
+  }
+}
+
+}  // namespace
+
 JobRunner::JobRunner(JobConfig cfg, const data::Dataset& ds) : cfg_(std::move(cfg)), ds_(ds) {
   std::vector<std::string> instructions;
   for (const auto& e : ds_.episodes) instructions.push_back(e.instruction);
@@ -92,18 +109,20 @@ JobRunner::JobRunner(JobConfig cfg, const data::Dataset& ds) : cfg_(std::move(cf
     if (cfg_.text_embeddings.empty())
       fail("model.text.encoder = \"precomputed\" needs [data] text_embeddings = \"FILE.safetensors\"");
     text_emb_ = std::make_unique<data::TextEmbeddings>(cfg_.text_embeddings);
-    for (const auto& e : ds_.episodes) text_emb_->get(e.instruction);  // fails naming the missing one
+    // At load, not at first use: every episode's embedding present and (rows, width) with
+    // 1 <= rows (more than model.text.tokens rows are cut, fewer are masked).
+    for (const auto& e : ds_.episodes)
+      check_embedding(text_emb_->get(e.instruction), cfg_.text_embeddings, e.instruction,
+                      cfg_.model.text.precomputed_width());  // get() fails naming a missing one
   }
 }
 
 std::vector<float> JobRunner::precomputed_text(const std::string& text, uint8_t* mask) const {
   if (!text_emb_) return {};
   const TextConfig& t = cfg_.model.text;
-  const int width = t.input_width > 0 ? t.input_width : t.width, Lt = t.tokens;
+  const int width = t.precomputed_width(), Lt = t.tokens;
   const data::FloatTensor& e = text_emb_->get(text);
-  if (e.shape.size() != 2 || e.shape[1] != width)
-    fail("{}: embedding of '{}' is {} wide, model.text expects {}", cfg_.text_embeddings, text,
-         e.shape.size() == 2 ? e.shape[1] : -1, width);
+  check_embedding(e, cfg_.text_embeddings, text, width);
   std::vector<float> out(size_t(Lt) * width, 0.0f);
   const int n = int(std::min<int64_t>(Lt, e.shape[0]));
   std::copy_n(e.data.begin(), size_t(n) * width, out.begin());

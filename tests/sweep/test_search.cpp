@@ -225,6 +225,11 @@ TEST(SweepFile, BadFilesFailWithOneLine) {
       {head + "eval = false\nmethod = \"random\"\ntrials = 2\n" + lr, "needs the evaluation"},
       {head + "method = \"random\"\ntrials = 2\n" + lr + "[prune]\nat_steps = [3]\n", "pruning compares"},
       {head + "method = \"random\"\ntrials = 2\n", "at least one [[params]]"},
+      // Issue 16: the sweep's directory is runs/NAME: one safe path component.
+      {head + "name = \"../../tmp/x\"\nmethod = \"random\"\ntrials = 2\n" + lr,
+       "key 'name': '../../tmp/x' must be one path component"},
+      {head + "name = \"..\"\nmethod = \"random\"\ntrials = 2\n" + lr, "key 'name': '..' is not a directory name"},
+      {head + "name = \"a b\"\nmethod = \"random\"\ntrials = 2\n" + lr, "key 'name': 'a b' must be one path component"},
   };
   for (const auto& [text, expect] : cases) {
     const fs::path f = dir / "s.toml";

@@ -83,6 +83,12 @@ INSTANTIATE_TEST_SUITE_P(
                 "key 'stages[0].optim.lr': expected a number, got a string"},
         BadCase{"unknown_stage_key", "[[stages]]\nname = \"refine\"\nstep = 1\n",
                 "unknown key 'stages[0].step' (did you mean 'stages[0].steps'?)"},
+        // Issue 16: the run directory is runs/NAME, so the name is one safe path component.
+        BadCase{"run_name_escapes", "name = \"../..\"\n",
+                ":2:8: key 'name': '../..' must be one path component of letters, digits, '.', '_' and '-'"},
+        BadCase{"run_name_dotdot", "name = \"..\"\n", "key 'name': '..' is not a directory name"},
+        BadCase{"run_name_empty", "name = \"\"\n", "key 'name': expected a non-empty name"},
+        BadCase{"run_name_absolute", "name = \"/etc\"\n", "key 'name': '/etc' must be one path component"},
         BadCase{"schedule_kind", "[[stages]]\nname = \"refine\"\nsteps = 1\n[stages.schedule]\nkind = \"cosin\"\n",
                 "(did you mean 'cosine'?)"}),
     [](const auto& info) { return std::string(info.param.name); });
@@ -95,6 +101,9 @@ TEST(RunConfig, MissingBaseCycleAndOverrideErrors) {
   EXPECT_NE(error_of(kTiny, {"model.hidden=abc"}).find("key 'model.hidden': expected an integer, got a string"),
             std::string::npos);
   EXPECT_NE(error_of(kTiny, {"model.hidden"}).find("expected key=value"), std::string::npos);
+  EXPECT_NE(error_of(kTiny, {"name=../escaped"}).find("key 'name': '../escaped' must be one path component"),
+            std::string::npos);
+  EXPECT_EQ(load_run_config(kTiny, {"name=run-2.b_c"}).name, "run-2.b_c");
   EXPECT_NE(error_of(write("no_stages.toml", "[model]\nhidden = 8\n")).find("no [[stages]]"), std::string::npos);
 }
 
