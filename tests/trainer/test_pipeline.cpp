@@ -468,6 +468,36 @@ TEST_F(Pipeline, PrecomputedTextEmbeddingsKeyedByInstruction) {
   fs::remove_all(dir);
 }
 
+// Issue 16: an embedding whose rows are not model.text.input_width wide (here 16 floats short of
+// 24 per row) is one line at load naming the file and the instruction, never a short read.
+TEST_F(Pipeline, PrecomputedTextEmbeddingOfTheWrongShapeIsOneLineAtLoad) {
+  const fs::path dir = temp_dir("embeddings-bad");
+  std::map<std::string, covar::data::FloatTensor> emb;
+  for (const auto& t : covar::data::all_tasks())
+    for (const auto* list : {&t.train_instructions, &t.eval_instructions})
+      for (const auto& s : *list) {
+        covar::data::FloatTensor f;
+        f.shape = {3, 8};
+        f.data.assign(24, 0.5f);
+        emb[s] = f;
+      }
+  const fs::path file = dir / "text.safetensors";
+  covar::data::write_safetensors(file.string(), emb);
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "r").string(),
+                 "model.text.encoder=precomputed", "model.text.input_width=24",
+                 "data.text_embeddings=" + file.string()},
+                dir / "o.txt"),
+            1);
+  const std::string out = read(dir / "o.txt");
+  EXPECT_NE(out.find(file.string() + ": key '"), std::string::npos) << out;
+  EXPECT_NE(out.find("embedding of shape (3, 8) with 24 floats, model.text expects (rows >= 1, 24)"),
+            std::string::npos)
+      << out;
+  EXPECT_TRUE(!fs::exists(dir / "r" / "checkpoints") || fs::is_empty(dir / "r" / "checkpoints"))
+      << "a run that failed at load left a checkpoint";
+  fs::remove_all(dir);
+}
+
 // With EMA on (tiny: decay 0.9, so EMA != raw weights), every evaluation — scheduled inside a
 // stage, at a stage's end, and `covar eval` of a run or of a mid-stage checkpoint — evaluates the
 // EMA weights: the weights_hash it writes into eval/step-*.json equals the checkpoint's
