@@ -98,8 +98,14 @@ std::vector<Episode> read_calvin_dir(const std::string& dir_s, const std::string
     }
     if (windows.empty()) fail("{}: key 'info.indx': empty dataset (no annotations)", af);
   } else {
-    for (size_t k = 0; k + 1 < ids.size(); k += 2)
+    for (size_t k = 0; k + 1 < ids.size(); k += 2) {
+      // Doubles from any integer dtype: range-checked before the cast back to int64.
+      for (size_t j : {k, k + 1})
+        if (!(ids[j] >= 0 && ids[j] <= 1e15))
+          fail("{}: key 'ep_start_end_ids': window {} has frame id {} outside 0..1e15", ids_file,
+               k / 2, ids[j]);
       windows.push_back({static_cast<int64_t>(ids[k]), static_cast<int64_t>(ids[k + 1]), "", ""});
+    }
   }
 
   std::vector<Episode> out;

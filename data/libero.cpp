@@ -110,6 +110,8 @@ std::string read_string_attr(const std::string& file, hid_t obj, const char* nam
     return s;
   }
   const size_t n = H5Tget_size(type.get());
+  if (n > (size_t{1} << 24))
+    fail_key(file, key, fmt::format("a string attribute of {} bytes (at most 16 MiB are read)", n));
   std::string s(n, '\0');
   H5 mem(H5Tcopy(H5T_C_S1), H5Tclose);
   H5Tset_size(mem.get(), n);

@@ -21,7 +21,7 @@ using Bytes = std::vector<uint8_t>;
 
 // Limits on untrusted input.
 inline constexpr uint64_t kMaxZipMemberBytes = uint64_t{1} << 32;  // one member, decompressed
-inline constexpr uint64_t kMaxZipTotalBytes = uint64_t{1} << 34;   // all members of one archive
+inline constexpr uint64_t kMaxZipTotalBytes = uint64_t{1} << 32;   // all members of one archive
 inline constexpr size_t kMaxNpyDims = 32;                          // numpy's own limit is 64
 inline constexpr int kMaxPickleDepth = 1000;                       // nested containers
 

@@ -188,6 +188,11 @@ TEST(HostileInput, CalvinWindowsOutsideTheFrameRangeAreRefused) {
   write_file(c + "/ep_start_end_ids.npy", make_npy(a));
   EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "ep_start_end_ids.npy",
                        "key 'ep_start_end_ids'", "window 0 spans 1099511627776 frames");
+  const int64_t negative[2] = {-5, 2};
+  std::memcpy(a.data.data(), negative, 16);
+  write_file(c + "/ep_start_end_ids.npy", make_npy(a));
+  EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "ep_start_end_ids.npy",
+                       "key 'ep_start_end_ids'", "window 0 has frame id -5 outside 0..1e15");
 }
 
 // A pickle stream of MARK × n then LIST × n: a list nested n deep (2 bytes per level).
