@@ -68,7 +68,9 @@ struct TinyBatch {
   }
 };
 
-TEST(Flow, LossGradientMatchesFiniteDifferences) {
+class FlowGrad : public ::testing::TestWithParam<std::string> {};
+
+TEST_P(FlowGrad, LossGradientMatchesFiniteDifferences) {
   const ModelConfig cfg = testing::tiny_model("bridge", "unet");
   CovarModel<double> model(cfg);
   testing::fill_random(model.arena().params().data(), model.arena().size(), 3, 0.4);
@@ -76,6 +78,7 @@ TEST(Flow, LossGradientMatchesFiniteDifferences) {
   FlowConfig flow;
   flow.text_dropout = 0.5;
   flow.action_weight = 2.0;
+  flow.action_timestep = GetParam();
   auto& a = model.arena();
   std::vector<testing::GradTensor> tensors;
   for (int i = 0; i < int(a.entries().size()); i += 7)  // every 7th tensor: the loss path, not the model
@@ -87,6 +90,35 @@ TEST(Flow, LossGradientMatchesFiniteDifferences) {
       [&] { return flow_train_shard(model, flow, batch.samples, 2, 5, 1, 9, false).loss_sum / 2; },
       [&] { flow_train_shard(model, flow, batch.samples, 2, 5, 1, 9, true); }, opts);
   EXPECT_GRADIENTS_OK(r);
+}
+INSTANTIATE_TEST_SUITE_P(ActionTimestep, FlowGrad, ::testing::Values("shared", "independent"));
+
+// flow.action_timestep = "independent": each sample's actions are noised to their own time (draw
+// 1 of the sample's timestep stream), its video to draw 0. Without coupling the video stream does
+// not see the actions, so its loss is unchanged while the action loss is not; the draws are
+// different numbers in (0, 1) and a pure function of the sample.
+TEST(Flow, IndependentActionTimeNoisesOnlyTheActionsDifferently) {
+  const ModelConfig cfg = testing::tiny_model("none", "unet");
+  int differ = 0;
+  for (uint64_t i = 0; i < 64; ++i) {
+    const double tv = sample_timestep(FlowConfig{}, cfg, 5, 1, 3, i, 0);
+    const double ta = sample_timestep(FlowConfig{}, cfg, 5, 1, 3, i, 1);
+    EXPECT_GT(ta, 0.0);
+    EXPECT_LT(ta, 1.0);
+    EXPECT_EQ(ta, sample_timestep(FlowConfig{}, cfg, 5, 1, 3, i, 1));
+    differ += tv != ta;
+  }
+  EXPECT_EQ(differ, 64);
+  CovarModel<double> model(cfg);
+  testing::fill_random(model.arena().params().data(), model.arena().size(), 5, 0.4);
+  TinyBatch batch(cfg, 2, 400);
+  FlowConfig shared, own;
+  shared.text_dropout = own.text_dropout = 0.0;
+  own.action_timestep = "independent";
+  const LossStats a = flow_train_shard(model, shared, batch.samples, 2, 5, 1, 3, false);
+  const LossStats b = flow_train_shard(model, own, batch.samples, 2, 5, 1, 3, false);
+  EXPECT_EQ(a.video_sum, b.video_sum);
+  EXPECT_NE(a.action_sum, b.action_sum);
 }
 
 // The action-only ablation ("w/o video") trains no video model: the video loss is reported but
