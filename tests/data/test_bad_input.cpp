@@ -32,17 +32,7 @@ void write_h5(const std::string& path, const H5Spec& s) {
   silence_hdf5_errors();
   hid_t f = H5Fcreate(path.c_str(), H5F_ACC_TRUNC, H5P_DEFAULT, H5P_DEFAULT);
   hid_t data = H5Gcreate2(f, "data", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
-  if (s.problem_info) {
-    hid_t t = H5Tcopy(H5T_C_S1);
-    const std::string v = R"({"language_instruction": "open the drawer"})";
-    H5Tset_size(t, v.size());
-    hid_t sp = H5Screate(H5S_SCALAR);
-    hid_t a = H5Acreate2(data, "problem_info", t, sp, H5P_DEFAULT, H5P_DEFAULT);
-    H5Awrite(a, t, v.c_str());
-    H5Aclose(a);
-    H5Sclose(sp);
-    H5Tclose(t);
-  }
+  if (s.problem_info) testing_util::write_problem_info(data);
   if (s.demos) {
     hid_t g = H5Gcreate2(data, "demo_0", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
     hid_t obs = H5Gcreate2(g, "obs", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);

@@ -46,17 +46,7 @@ void write_libero_with_image_dims(const std::string& path, const std::vector<hsi
   silence_hdf5_errors();
   hid_t f = H5Fcreate(path.c_str(), H5F_ACC_TRUNC, H5P_DEFAULT, H5P_DEFAULT);
   hid_t data = H5Gcreate2(f, "data", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
-  {
-    hid_t t = H5Tcopy(H5T_C_S1);
-    const std::string v = R"({"language_instruction": "open the drawer"})";
-    H5Tset_size(t, v.size());
-    hid_t sp = H5Screate(H5S_SCALAR);
-    hid_t a = H5Acreate2(data, "problem_info", t, sp, H5P_DEFAULT, H5P_DEFAULT);
-    H5Awrite(a, t, v.c_str());
-    H5Aclose(a);
-    H5Sclose(sp);
-    H5Tclose(t);
-  }
+  testing_util::write_problem_info(data);
   hid_t g = H5Gcreate2(data, "demo_0", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
   hid_t obs = H5Gcreate2(g, "obs", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
   {
