@@ -8,9 +8,23 @@
 #include <filesystem>
 #include <string>
 
+#include "data/dataset.h"
 #include "data/generate.h"
 
 namespace covar::data::testing_util {
+
+// One 3-frame CALVIN-shaped episode of 4×4 images (7 action dims), for hand-made CALVIN splits.
+inline Episode tiny_calvin_episode() {
+  Episode ep;
+  ep.frames = 3;
+  ep.height = ep.width = 4;
+  ep.action_dim = 7;
+  ep.rgb.assign(3 * 4 * 4 * 3, 7);
+  ep.actions.assign(21, 0.5f);
+  ep.instruction = "open the drawer";
+  ep.task = "open_drawer";
+  return ep;
+}
 
 // LIBERO's `problem_info` attribute (a JSON string) on an HDF5 group, as hand-made fixtures need.
 inline void write_problem_info(hid_t group,

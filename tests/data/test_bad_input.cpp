@@ -77,14 +77,7 @@ struct Case {
 
 std::vector<Case> cases() {
   auto calvin = [](const TempDir& d, const std::string& name) {
-    Episode ep;
-    ep.frames = 3;
-    ep.height = ep.width = 4;
-    ep.action_dim = 7;
-    ep.rgb.assign(3 * 4 * 4 * 3, 7);
-    ep.actions.assign(21, 0.5f);
-    ep.instruction = "open the drawer";
-    ep.task = "open_drawer";
+    const Episode ep = testing_util::tiny_calvin_episode();
     write_calvin_fixture(d / name, {ep}, 10, true, true);
     return d / name;
   };

@@ -110,14 +110,7 @@ TEST(HostileInput, LiberoDatasetPastTheByteLimitIsRefusedBeforeReading) {
 
 // A CALVIN split like the simulator's, one 3-frame episode of 4×4 images at ids 10..12.
 std::string calvin_dir(const TempDir& d) {
-  Episode ep;
-  ep.frames = 3;
-  ep.height = ep.width = 4;
-  ep.action_dim = 7;
-  ep.rgb.assign(3 * 4 * 4 * 3, 7);
-  ep.actions.assign(21, 0.5f);
-  ep.instruction = "open the drawer";
-  ep.task = "open_drawer";
+  const Episode ep = testing_util::tiny_calvin_episode();
   write_calvin_fixture(d / "c", {ep}, 10, true, true);
   EXPECT_EQ(read_calvin_dir(d / "c", "actions", true).size(), 1u);  // sound before it is crafted
   return d / "c";
