@@ -45,6 +45,8 @@ void add_train_command(CLI::App& app) {
                 ->expected(0, 1);
   cmd->add_option("--stop-at-step", o->stop_at_step, "Stop (checkpointed) once N steps are done");
   cmd->add_flag("--no-eval", o->skip_eval, "Skip sampling and evaluation hooks");
+  cmd->add_flag("--accept-config-change", o->accept_config_change,
+                "With --resume: continue although keys that change the training differ (recorded in config-changes.jsonl)");
   cmd->callback([o, resume, r] {
     o->resume = r->count() > 0;
     o->resume_path = *resume;

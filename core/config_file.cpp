@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 
 #include <filesystem>
+#include <map>
 #include <set>
 #include <sstream>
 
@@ -90,6 +91,41 @@ toml::table load_config_file(const std::string& path, const std::vector<std::str
   toml::table t = load_chain(path, seen);
   for (const auto& o : overrides) apply_override(t, o);
   return t;
+}
+
+namespace {
+void flatten(const toml::node& n, const std::string& key, std::map<std::string, std::string>& out) {
+  if (const toml::table* t = n.as_table()) {
+    for (const auto& [k, v] : *t) flatten(v, key.empty() ? std::string(k.str()) : key + "." + std::string(k.str()), out);
+  } else if (const toml::array* a = n.as_array(); a && !a->empty() && a->is_array_of_tables()) {
+    for (size_t i = 0; i < a->size(); ++i) flatten(*a->get(i), fmt::format("{}[{}]", key, i), out);
+  } else {
+    std::ostringstream s;
+    s << toml::toml_formatter(toml::table{{"v", n}}, toml::format_flags::none);
+    out[key] = s.str();
+  }
+}
+}  // namespace
+
+std::vector<std::string> config_differences(const toml::table& a, const toml::table& b,
+                                            const std::vector<std::string>& ignore) {
+  std::map<std::string, std::string> fa, fb;
+  flatten(a, "", fa);
+  flatten(b, "", fb);
+  auto ignored = [&](const std::string& k) {
+    for (const auto& p : ignore)
+      if (k == p || (k.rfind(p, 0) == 0 && (k[p.size()] == '.' || p.back() == '.'))) return true;
+    return false;
+  };
+  std::set<std::string> keys;
+  for (const auto& [k, v] : fa)
+    if (!fb.contains(k) || fb.at(k) != v) keys.insert(k);
+  for (const auto& [k, v] : fb)
+    if (!fa.contains(k)) keys.insert(k);
+  std::vector<std::string> out;
+  for (const auto& k : keys)
+    if (!ignored(k)) out.push_back(k);
+  return out;
 }
 
 std::string to_toml_string(const toml::table& t) {

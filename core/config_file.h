@@ -20,4 +20,9 @@ void apply_override(toml::table& root, const std::string& assignment);
 // The resolved config as TOML text (what `covar config show` prints and runs/NAME/config.toml holds).
 std::string to_toml_string(const toml::table& t);
 
+// Dotted keys (`train.shards`, `stages[1].optim.lr`) whose values differ between two configs,
+// including keys present in one only; sorted. Keys under any of `ignore` (prefixes) are skipped.
+std::vector<std::string> config_differences(const toml::table& a, const toml::table& b,
+                                            const std::vector<std::string>& ignore = {});
+
 }  // namespace covar

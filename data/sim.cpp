@@ -572,6 +572,8 @@ void Sim::render(const SimState& s, int height, int width, cv::Mat& out) const {
 
 namespace {
 
+constexpr int kSettleFrames = 4;
+
 class ExpertRun {
  public:
   ExpertRun(const Sim& sim, const TaskSpec& task, const SimState& start)
@@ -601,6 +603,12 @@ class ExpertRun {
       record();
       if (dist(reached, e) < 1e-5) return;  // unreachable: stuck
     }
+  }
+  // Arrive, settle, then close: a short pause before every grasp, as a teleoperator makes. A
+  // policy that predicts the closing frame a little early still closes on the target.
+  void grasp() {
+    hold(kSettleFrames);
+    gripper_to(1.0);
   }
   void gripper_to(double g, int frames = 3) {
     const double g0 = s_.gripper;
@@ -640,7 +648,7 @@ Demo run_expert(const Sim& sim, const TaskSpec& task, const SimState& start) {
   switch (task.group) {
     case TaskGroup::kDrawer: {
       r.move_to(drawer_handle(r.state().drawer));
-      r.gripper_to(1.0);
+      r.grasp();
       const double goal = task.direction > 0 ? 0.145 : 0.0;
       r.move_to(drawer_handle(goal), 0.02);
       r.gripper_to(0.0);
@@ -648,7 +656,7 @@ Demo run_expert(const Sim& sim, const TaskSpec& task, const SimState& start) {
     }
     case TaskGroup::kCabinet: {
       r.move_to(door_handle(r.state().door));
-      r.gripper_to(1.0);
+      r.grasp();
       const double goal = task.direction < 0 ? 0.0 : kDoorMax;
       r.move_to(door_handle(goal), 0.02);
       r.gripper_to(0.0);
@@ -656,13 +664,13 @@ Demo run_expert(const Sim& sim, const TaskSpec& task, const SimState& start) {
     }
     case TaskGroup::kLight: {
       r.move_to(kButton);
-      r.gripper_to(1.0);
+      r.grasp();
       r.gripper_to(0.0);
       break;
     }
     case TaskGroup::kPick: {
       r.move_to(r.state().blocks[task.block]);
-      r.gripper_to(1.0);
+      r.grasp();
       r.move_to(kPad);
       r.gripper_to(0.0);
       break;
@@ -671,7 +679,7 @@ Demo run_expert(const Sim& sim, const TaskSpec& task, const SimState& start) {
       const Vec2 b = r.state().blocks[task.block];
       const double contact = kFistRadius + kBlockHalf;
       r.move_to({b.x - task.direction * (contact + 0.035), b.y});
-      r.gripper_to(1.0);
+      r.grasp();
       const double block_goal = task.direction < 0 ? 0.21 : 0.79;
       r.move_to({block_goal - task.direction * contact, b.y}, 0.02);
       r.gripper_to(0.0);

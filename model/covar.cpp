@@ -6,6 +6,7 @@
 
 #include "core/error.h"
 #include "core/rng.h"
+#include "model/keypoints.h"
 
 namespace covar {
 
@@ -58,6 +59,8 @@ void read_config(const ConfigNode& n, ModelConfig& c) {
   n.read_choice("coupling", c.coupling, {"bridge", "self", "cross", "none"});
   n.read_choice("action_head", c.action_head, {"unet", "resnet"});
   n.read_in_range("resnet_blocks", c.resnet_blocks, 1, 64);
+  n.read_in_range("keypoints", c.keypoints, 0, 1024);
+  n.read_in_range("keypoint_hidden", c.keypoint_hidden, 1, 4096);
   n.read_in_range("freq_dim", c.freq_dim, 2, 4096);
   const ConfigNode u = n.child("unet");
   u.read("dims", c.unet.dims);
@@ -162,6 +165,10 @@ struct CovarModel<T>::Impl {
   Linear<T> v_final_linear;
   // action
   Linear<T> a_fc1, a_fc2, image_embedder;
+  Keypoints<T> keypoints;  // cfg.keypoints > 0
+  Linear<T> kp_proj;       // (2K) -> C_a, added to every action token of the sample
+  Buf<T> kp_frame, kp_emb; // (B, C, H, W) frame 0; (B, C_a)
+  Buf<T> head_cond;        // (B, C_a) the UNet's FiLM condition with keypoints
   int a_pos = -1;
   TimestepEmbedder<T> a_t_embedder;
   Linear<T> a_t_block;
@@ -189,7 +196,7 @@ struct CovarModel<T>::Impl {
   enum Slot {
     kDctx, kDxv, kDxa, kDctxA, kFinalDh, kFinalDhA, kHeadDy, kHeadDh, kActDact, kActDpre,
     kImgD, kImgFirst, kPieceDy, kPieceDh, kCrossDx, kDya, kDha, kDyv, kDhv, kCatOut, kCatIn,
-    kTembTt, kTembDact, kSlots
+    kTembTt, kTembDact, kKpEmbD, kKpOutD, kHeadCondD, kSlots
   };
   std::array<Buf<T>, kSlots> scratch;
   Buf<T>& zeroed(Slot s, int64_t n) {
@@ -239,6 +246,11 @@ struct CovarModel<T>::Impl {
     a_fc1.init(arena, "action.encoder.fc1", cfg.action_dim, Ca);
     a_fc2.init(arena, "action.encoder.fc2", Ca, Ca);
     a_pos = arena.add("action.pos_embed", {cfg.action_steps, Ca});
+    if (cfg.keypoints > 0) {
+      keypoints.init(arena, "action.keypoints", cfg.channels, cfg.height, cfg.width, cfg.keypoint_hidden,
+                     cfg.keypoints);
+      kp_proj.init(arena, "action.keypoints.proj", keypoints.out_dim(), Ca);
+    }
     a_t_embedder.init(arena, "action.t_embedder", Ca, cfg.freq_dim);
     a_t_block.init(arena, "action.t_block.1", Ca, 6 * Ca);
     if (cfg.coupling == "none") {
@@ -557,6 +569,10 @@ void CovarModel<T>::init_parameters(uint64_t seed) {
       fill([](size_t) { return 0.0; });  // Open-Sora zero-inits cross-attn outputs and the final layer
     } else if (n.find("norm") != std::string::npos && ends_with(n, ".weight")) {
       fill([](size_t) { return 1.0; });
+    } else if (ends_with(n, "keypoints.log_scale")) {
+      // A sharp softmax from the start: each random feature map already picks out the pixels
+      // it responds to most (saturated block colours), so its keypoint moves with them.
+      fill([](size_t) { return std::log(10.0); });
     } else if (ends_with(n, "scale_shift_table")) {
       const double s = 1.0 / std::sqrt(double(e.shape.back()));
       fill([&](size_t i) { return rng.normal(i) * s; });
@@ -618,6 +634,18 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
     const T* pos = m.arena.param(m.a_pos);
     for (int64_t r = 0; r < Ra; ++r)
       for (int k = 0; k < Ca; ++k) m.xa[r * Ca + k] += pos[(r % T_) * Ca + k];
+    if (c.keypoints > 0) {
+      const PatchGrid one{1, 1, c.channels, c.height, c.width, c.patch};
+      const int64_t frame = int64_t(c.channels) * c.height * c.width;
+      m.kp_frame.resize(size_t(B * frame));
+      for (int b = 0; b < B; ++b)
+        unpatchify(one, m.tokens_in.data() + int64_t(b) * F * S * P, m.kp_frame.data() + b * frame);
+      m.keypoints.forward(m.kp_frame.data(), B);
+      m.kp_emb.resize(size_t(B) * Ca);
+      m.kp_proj.forward(m.keypoints.out.data(), m.kp_emb.data(), B);
+      for (int64_t r = 0; r < Ra; ++r)
+        for (int k = 0; k < Ca; ++k) m.xa[r * Ca + k] += m.kp_emb[(r / T_) * Ca + k];
+    }
     m.timestep_forward(m.a_t_embedder, m.a_t_block, in.t_action ? in.t_action : in.t, m.atemb2, m.atemb2_act, m.atmod2);
     for (auto& b : m.ablocks) b.table.forward(m.atmod2.data(), 2 * B);
     if (c.coupling == "none") {
@@ -676,7 +704,13 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
         for (int t = 0; t < T_; ++t)
           for (int k = 0; k < Ca; ++k)
             m.head_in[(int64_t(b) * Ca + k) * T_ + t] = h[(int64_t(b) * T_ + t) * Ca + k];
-      m.unet.forward(m.head_in.data(), m.atemb2.data(), B, T_);
+      const T* cond = m.atemb2.data();
+      if (c.keypoints > 0) {  // Diffusion Policy's global condition: timestep and observation
+        m.head_cond.assign(m.atemb2.begin(), m.atemb2.begin() + int64_t(B) * Ca);
+        add_into(m.head_cond, m.kp_emb.data(), int64_t(B) * Ca);
+        cond = m.head_cond.data();
+      }
+      m.unet.forward(m.head_in.data(), cond, B, T_);
       for (int b = 0; b < B; ++b)
         for (int t = 0; t < T_; ++t)
           for (int l = 0; l < L; ++l)
@@ -730,7 +764,9 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
             for (int l = 0; l < L; ++l)
               dy[(int64_t(b) * L + l) * T_ + t] = dactions[(int64_t(b) * T_ + t) * L + l];
         // FiLM conditions on rows 0..B-1 of the timestep embedding
-        m.unet.backward(dy.data(), dhead.data(), m.datemb2.data(), B, T_);
+        Buf<T>& dcond = m.zeroed(Impl::kHeadCondD, int64_t(B) * Ca);
+        m.unet.backward(dy.data(), dhead.data(), dcond.data(), B, T_);
+        add_into(m.datemb2, dcond.data(), int64_t(B) * Ca);
         for (int b = 0; b < B; ++b)
           for (int t = 0; t < T_; ++t)
             for (int k = 0; k < Ca; ++k)
@@ -764,6 +800,15 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
     T* dpos = m.arena.grad(m.a_pos);
     for (int64_t r = 0; r < Ra; ++r)
       for (int k = 0; k < Ca; ++k) dpos[(r % T_) * Ca + k] += dxa[r * Ca + k];
+    if (c.keypoints > 0) {
+      Buf<T>& demb = m.zeroed(Impl::kKpEmbD, int64_t(B) * Ca);
+      if (c.action_head == "unet") add_into(demb, m.scratch[Impl::kHeadCondD].data(), int64_t(B) * Ca);
+      for (int64_t r = 0; r < Ra; ++r)
+        for (int k = 0; k < Ca; ++k) demb[(r / T_) * Ca + k] += dxa[r * Ca + k];
+      Buf<T>& dkp = m.zeroed(Impl::kKpOutD, int64_t(B) * m.keypoints.out_dim());
+      m.kp_proj.backward(m.keypoints.out.data(), demb.data(), dkp.data(), B);
+      m.keypoints.backward(dkp.data(), B);
+    }
     Buf<T>& dact = m.zeroed(Impl::kActDact, Ra * Ca);
     Buf<T>& dpre = m.zeroed(Impl::kActDpre, Ra * Ca);
     m.a_fc2.backward(m.a_act.data(), dxa.data(), dact.data(), Ra);

@@ -45,6 +45,10 @@ struct ModelConfig {
   std::string action_head = "unet";   // unet | resnet
   UNetConfig unet;
   int resnet_blocks = 2;
+  // Spatial-softmax keypoints of the condition frame added to every action token (0 = none):
+  // K expected (x, y) image positions from a 3×3 conv of keypoint_hidden maps (model/keypoints.h).
+  int keypoints = 0;
+  int keypoint_hidden = 32;
   // conditioning
   TextConfig text;
   int freq_dim = 256;  // sinusoidal timestep features

@@ -135,6 +135,12 @@ Count count_model(const ModelConfig& m) {
     for (int i = 0; i < m.resnet_blocks; ++i) c.mlp(Ta, Ca, Ca);
     c.lin(Ta, Ca, L);
   }
+  if (m.keypoints > 0) {  // per-pixel 3×3 conv and feature maps (pixels need no gradient)
+    const double pixels = double(m.height) * m.width;
+    c.lin(pixels, m.channels * 9.0, m.keypoint_hidden, false);
+    c.lin(pixels, m.keypoint_hidden, m.keypoints);
+    c.lin(1, 2.0 * m.keypoints, Ca, false);
+  }
   return c;
 }
 

@@ -7,6 +7,7 @@
 #include <unistd.h>
 #include <xxhash.h>
 
+#include <fmt/ranges.h>
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
@@ -16,6 +17,7 @@
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
 #include <limits>
 #include <map>
 #include <optional>
@@ -218,6 +220,8 @@ class Coordinator {
   double compute_s_ = 0, aggregate_s_ = 0;  // of the last run_shards (docs/training.md, "Step timing")
   std::optional<fs::path> resume_from_;
   TrainState resumed_;
+  std::vector<std::string> accepted_changes_;  // --accept-config-change: recorded once loaded
+  void check_config_change();
   std::unique_ptr<Progress> progress_;
 };
 
@@ -236,9 +240,7 @@ void Coordinator::prepare_run_dir() {
       if (!resume_from_) fail("{}: --resume: no valid checkpoint to resume from", dir_.checkpoints().string());
     }
     resumed_ = read_checkpoint_state(*resume_from_);
-    if (resumed_.config_hash != config_hash_)
-      spdlog::warn("resuming {} with a config that differs from the checkpoint's (hash {} vs {})",
-                   resume_from_->string(), config_hash_, resumed_.config_hash);
+    if (resumed_.config_hash != config_hash_) check_config_change();
   } else {
     ensure_fresh_start(dir_.root);
   }
@@ -246,6 +248,53 @@ void Coordinator::prepare_run_dir() {
   // A resume writes the config only once its checkpoint has loaded (run()): one that fails
   // changes nothing.
   if (!opt_.resume) write_file_atomic(dir_.config(), config_text_);
+}
+
+// Keys a resume may change freely: they decide what is logged, evaluated, sampled and kept,
+// never a weight (every random draw is a function of seed, stage, step and sample).
+const std::vector<std::string> kResumeSafeKeys = {
+    "name", "train.log_every", "train.eval_every", "train.eval_episodes", "train.sample_every",
+    "train.sample_episodes", "train.lease_seconds", "train.min_workers", "train.checkpoint_on_interrupt",
+    "train.max_nonfinite_steps", "eval", "sample", "checkpoint"};
+
+void Coordinator::check_config_change() {
+  // The config the checkpoint was trained under: the run directory's config.toml (rewritten at
+  // every start), else that of the run the checkpoint belongs to.
+  fs::path prev = dir_.config();
+  if (!fs::exists(prev)) prev = resume_from_->parent_path().parent_path() / "config.toml";
+  std::vector<std::string> changed;
+  if (!fs::exists(prev)) {
+    changed.push_back(fmt::format("(unknown: no config.toml beside {}; config hash {} vs {})",
+                                  resume_from_->string(), resumed_.config_hash, config_hash_));
+  } else {
+    toml::table before;
+    try {
+      before = toml::parse_file(prev.string());
+    } catch (const toml::parse_error& e) {
+      fail("{}: --resume: cannot read the run's config: {}", prev.string(), e.description());
+    }
+    // The data paths as prepare_data() writes them (absolute).
+    toml::table now = rc_.resolved;
+    if (!now.contains("data")) now.insert("data", toml::table{});
+    now["data"].as_table()->insert_or_assign(
+        "path", fs::absolute(rc_.data.path.empty() ? dir_.data() : fs::path(rc_.data.path)).string());
+    if (!rc_.data.text_embeddings.empty())
+      now["data"].as_table()->insert_or_assign("text_embeddings", fs::absolute(rc_.data.text_embeddings).string());
+    const auto all = config_differences(before, now);
+    const auto risky = config_differences(before, now, kResumeSafeKeys);
+    if (all.size() > risky.size())
+      spdlog::info("resuming with changed settings that do not affect training: {}",
+                   fmt::join(config_differences(before, now, risky), ", "));
+    changed = risky;
+  }
+  if (changed.empty()) return;
+  if (!opt_.accept_config_change)
+    fail("{}: --resume: the config differs from the run's in {} (changes the training); resume with "
+         "the run's config, or pass --accept-config-change",
+         prev.string(), fmt::join(changed, ", "));
+  spdlog::warn("resuming with a changed config (--accept-config-change): {}; the run no longer matches "
+               "a run from scratch with either config", fmt::join(changed, ", "));
+  accepted_changes_ = changed;
 }
 
 void Coordinator::prepare_data() {
@@ -504,6 +553,14 @@ int Coordinator::run() {
   }
   prepare_data();
   write_file_atomic(dir_.config(), config_text_);
+  if (!accepted_changes_.empty()) {
+    // The run's record of it (the report and `ckpt inspect` readers need nothing else).
+    std::ofstream log(dir_.root / "config-changes.jsonl", std::ios::app);
+    log << nlohmann::json{{"step", step_}, {"checkpoint", resume_from_->string()}, {"keys", accepted_changes_}}.dump()
+        << "\n";
+    log.flush();
+    if (!log) fail("{}: cannot record the accepted config change", (dir_.root / "config-changes.jsonl").string());
+  }
   set_num_threads(opt_.threads);
   tune_allocator();
   ckpt_ = std::make_unique<CheckpointManager>(dir_.checkpoints(), rc_.checkpoint);

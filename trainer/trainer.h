@@ -23,6 +23,7 @@ struct TrainOptions {
   std::string self_exe;     // the covar binary local workers run
   bool progress = true;
   bool skip_eval = false;   // no sampling or evaluation hooks (tests of the step loop)
+  bool accept_config_change = false;  // --resume with keys that change the trajectory
 };
 
 // Runs training; returns the process exit code (0 done or stopped at --stop-at-step,

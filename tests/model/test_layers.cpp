@@ -8,6 +8,7 @@
 
 #include "model/attention.h"
 #include "model/conv1d.h"
+#include "model/keypoints.h"
 #include "model/layers.h"
 #include "testing/gradcheck.h"
 
@@ -208,6 +209,49 @@ TEST(GradCheck, ConvTranspose1dUpsample) {
       },
       [&] { up.backward(x.data(), w.data(), dx.data(), B, tin, cols); });
   EXPECT_GRADIENTS_OK(r);
+}
+
+TEST(GradCheck, SpatialSoftmaxKeypoints) {
+  ParamArena<double> a;
+  Keypoints<double> kp;
+  kp.init(a, "kp", 2, 5, 4, 6, 3);
+  a.allocate();
+  auto tensors = arena_tensors(a, 31);
+  const int B = 2;
+  const V frame = random_values(size_t(B) * 2 * 5 * 4, 32, 1.5);
+  const V w = random_values(size_t(B) * kp.out_dim(), 33);
+  auto r = check_gradients(
+      "keypoints", tensors,
+      [&] {
+        kp.forward(frame.data(), B);
+        return testing::dot(V(kp.out.begin(), kp.out.end()), w);
+      },
+      [&] { kp.backward(w.data(), B); });
+  EXPECT_GRADIENTS_OK(r);
+}
+
+// One bright pixel and a feature that responds to brightness: with a sharp enough softmax the
+// keypoint sits on that pixel's centre, in [-1, 1] image coordinates (x along the width).
+TEST(Forward, KeypointFindsTheBrightPixel) {
+  ParamArena<double> a;
+  Keypoints<double> kp;
+  const int H = 6, W = 8;
+  kp.init(a, "kp", 1, H, W, 1, 1);
+  a.allocate();
+  a.param(kp.conv.weight)[4] = 1.0;  // the centre tap of the 3×3 neighbourhood
+  a.param(kp.features.weight)[0] = 1.0;
+  a.param(kp.log_scale)[0] = std::log(40.0);
+  V frame(size_t(H) * W, 0.0);
+  const int y = 4, x = 1;
+  frame[size_t(y) * W + x] = 1.0;
+  kp.forward(frame.data(), 1);
+  EXPECT_NEAR(kp.out[0], 2.0 * (x + 0.5) / W - 1.0, 1e-6);
+  EXPECT_NEAR(kp.out[1], 2.0 * (y + 0.5) / H - 1.0, 1e-6);
+  // A uniform frame gives the image centre.
+  std::fill(frame.begin(), frame.end(), 0.3);
+  kp.forward(frame.data(), 1);
+  EXPECT_NEAR(kp.out[0], 0.0, 1e-12);
+  EXPECT_NEAR(kp.out[1], 0.0, 1e-12);
 }
 
 TEST(GradCheck, Embedding) {

@@ -173,6 +173,37 @@ TEST_F(Faults, FailedResumeChangesNothingAndResumeDoesNotSwallowAnOverride) {
   fs::remove_all(dir);
 }
 
+// Resuming with a config whose training keys changed is refused with the keys named and nothing
+// changed on disk; logging/evaluation keys pass; --accept-config-change resumes and records it.
+TEST_F(Faults, ResumeWithAChangedConfigIsRefusedUnlessAccepted) {
+  const fs::path dir = temp_dir("changed-config");
+  const fs::path run_dir = dir / "run";
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "6"},
+                dir / "o1.txt"), 0) << read_file(dir / "o1.txt");
+  const std::string metrics = read_file(run_dir / "metrics.jsonl"), config = read_file(run_dir / "config.toml");
+  const fs::path out = dir / "o2.txt";
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "7",
+                 "--resume", "seed=99", "train.shards=1", "train.log_every=3"}, out), 1) << read_file(out);
+  const std::string refused = last_line(out);
+  EXPECT_NE(refused.find("config.toml: --resume: the config differs from the run's in seed, train.shards"),
+            std::string::npos) << read_file(out);
+  EXPECT_EQ(refused.find("log_every"), std::string::npos) << refused;  // a safe key is not listed
+  EXPECT_NE(refused.find("--accept-config-change"), std::string::npos) << refused;
+  EXPECT_EQ(read_file(run_dir / "metrics.jsonl"), metrics);
+  EXPECT_EQ(read_file(run_dir / "config.toml"), config);
+  EXPECT_FALSE(fs::exists(run_dir / "config-changes.jsonl"));
+  // Safe keys alone resume.
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "7",
+                 "--resume", "train.log_every=3", "checkpoint.every=100"}, out), 0) << read_file(out);
+  EXPECT_FALSE(fs::exists(run_dir / "config-changes.jsonl"));
+  // Accepted: resumes, and the run records which keys changed.
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "8",
+                 "--resume", "--accept-config-change", "train.log_every=3", "seed=99"}, out), 0) << read_file(out);
+  const std::string record = read_file(run_dir / "config-changes.jsonl");
+  EXPECT_NE(record.find("\"keys\":[\"seed\"]"), std::string::npos) << record;
+  fs::remove_all(dir);
+}
+
 // A coordinator holds RUN/lock for its life: a second `covar train` on the directory gets one
 // line naming the holder's PID and host, exits 1 and changes nothing; once the holder is killed
 // (its flock goes with it) a new start takes the directory over.
