@@ -21,6 +21,9 @@ void read_config(const ConfigNode& n, FlowConfig& c) {
   n.read_in_range("action_weight", c.action_weight, 0.0, 1e6);
   n.read_in_range("text_dropout", c.text_dropout, 0.0, 1.0);
   n.read_choice("action_timestep", c.action_timestep, {"shared", "independent"});
+  n.read_choice("action_timestep_sampling", c.action_timestep_sampling, {"video", "uniform", "beta"});
+  if (c.action_timestep_sampling != "video" && c.action_timestep != "independent")
+    n.fail("action_timestep_sampling", "needs action_timestep = \"independent\" (shared times are the video's)");
   n.check_unknown();
 }
 
@@ -42,6 +45,8 @@ double shift_timestep(double t, double r) { return r * t / (1.0 + (r - 1.0) * t)
 double sample_timestep(const FlowConfig& f, const ModelConfig& m, uint64_t seed, uint32_t stage,
                        uint64_t step, uint64_t sample, int draw) {
   const CounterRng rng(seed, RngStream::kTimestep, stage, step, sample);
+  if (draw == 1 && f.action_timestep_sampling == "uniform") return rng.uniform(draw);
+  if (draw == 1 && f.action_timestep_sampling == "beta") return std::pow(rng.uniform(draw), 2.0 / 3.0);  // CDF t^1.5
   double t = f.timestep_sampling == "uniform"
                  ? rng.uniform(draw)
                  : 1.0 / (1.0 + std::exp(-(f.logit_mean + f.logit_std * rng.normal(draw))));

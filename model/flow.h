@@ -32,6 +32,11 @@ struct FlowConfig {
   // action stream also learns from samples whose video is noisier than its actions and cannot
   // read the future from the noised frames. Sampling runs both on one schedule either way.
   std::string action_timestep = "shared";
+  // With "independent": how the action time is drawn. "video": as the video's (timestep_sampling,
+  // shift); "uniform": U(0, 1); "beta": π0's, t ~ Beta(1.5, 1) (density ∝ √t), weighted towards
+  // noise, unshifted. A policy learns what it conditions on at high noise; the video's shifted
+  // logit-normal almost never draws t > 0.9 at small token grids (docs/training.md).
+  std::string action_timestep_sampling = "video";
 };
 
 void read_config(const ConfigNode& node, FlowConfig& cfg);

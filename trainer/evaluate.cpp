@@ -32,6 +32,7 @@ nlohmann::json EvalResult::to_json() const {
                       {"psnr", psnr}, {"ssim", ssim}, {"action_mse", action_mse}, {"action_l1", action_l1},
                       {"action_mse_raw", action_mse_raw}, {"action_l1_raw", action_l1_raw}, {"mode", mode}};
   if (oracle) j["oracle"] = true;
+  if (image_sensitivity) j["image_sensitivity"] = *image_sensitivity;
   if (refined_error)
     j["action_error_refined"] = {{"mse", refined_error->mse}, {"l1", refined_error->l1},
                                  {"mse_raw", refined_error->mse_raw}, {"l1_raw", refined_error->l1_raw}};
@@ -62,6 +63,7 @@ nlohmann::json EvalResult::metrics_line() const {
   };
   add("success", success);
   add("success_refined", success_refined);
+  if (image_sensitivity) j["image_sensitivity"] = *image_sensitivity;
   return j;
 }
 
@@ -100,6 +102,9 @@ std::string EvalResult::markdown() const {
                      "|---|---|---|---|---|---|\n| {:.2f} dB | {:.3f} | {:.4f} | {:.4f} | {:.5f} | {:.4f} |\n"
                      "\n({} validation clips; success over fresh scenes, each with a training and a held-out phrasing)\n",
                      psnr, ssim, action_mse, action_l1, action_mse_raw, action_l1_raw, video_clips);
+  if (!oracle && image_sensitivity)
+    s += fmt::format("\nImage sensitivity {:.2f} (action change when the condition frame is another clip's, over the "
+                     "demonstrations' own difference; 0 = the image is ignored)\n", *image_sensitivity);
   if (!oracle && refined_error)
     s += fmt::format("\nRefined actions on the same clips: MSE {:.4f}, L1 {:.4f}, MSE (raw) {:.5f}, L1 (raw) {:.4f}\n",
                      refined_error->mse, refined_error->l1, refined_error->mse_raw, refined_error->l1_raw);
@@ -299,6 +304,18 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
       texts.push_back(c.instruction);
     }
     const auto gen = generate(runner, model, ff, a0, texts, sample_seeds(st.seed, 0, clips.size()));
+    if (clips.size() >= 2) {
+      std::vector<std::vector<float>> swapped(ff.size());
+      for (size_t i = 0; i < ff.size(); ++i) swapped[i] = ff[(i + 1) % ff.size()];
+      const auto other = generate(runner, model, swapped, a0, texts, sample_seeds(st.seed, 0, clips.size()));
+      double moved = 0, differ = 0;
+      for (size_t i = 0; i < clips.size(); ++i)
+        for (size_t k = size_t(L); k < gen[i].actions.size(); ++k) {
+          moved += std::abs(gen[i].actions[k] - other[i].actions[k]);
+          differ += std::abs(clips[i].actions[k] - clips[(i + 1) % clips.size()].actions[k]);
+        }
+      if (differ > 0) r.image_sensitivity = moved / differ;
+    }
     double psnr = 0, ssim = 0;
     ActionError coarse, refined;
     const auto& norm = runner.train_sampler().normalizer();

@@ -51,6 +51,11 @@ struct EvalResult {
   double psnr = 0, ssim = 0;
   double action_mse = 0, action_l1 = 0, action_mse_raw = 0, action_l1_raw = 0;
   std::optional<ActionError> refined_error;  // the same on the same clips, refined actions
+  // Does the policy read its image? Mean |a(v0) − a(v0')| over the generated rows when each
+  // clip's condition frame is swapped for the next clip's (same seed, state and text), divided
+  // by the mean |a_true − a_true'| between those clips: ~0 ignores the image, ~1 reacts as much
+  // as the demonstrations differ. Absent with fewer than 2 clips.
+  std::optional<double> image_sensitivity;
   std::string mode;    // "open loop" | "closed loop, replanning every K frames"
   bool oracle = false; // the expert's actions, not a model's
   // By phrasing set ("train", "held_out"): generated actions, and with the refinement model.

@@ -10,6 +10,7 @@
 //   RUN/logs/           coordinator and worker logs
 //   RUN/data/           the generated simulator dataset (when [data] path is empty)
 //   RUN/join.json       run id and join token for `covar worker --join RUN` (mode 0600)
+//   RUN/config-changes.jsonl  keys a `--resume --accept-config-change` changed (docs/checkpoints.md §6)
 #pragma once
 
 #include <nlohmann/json.hpp>

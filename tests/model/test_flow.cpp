@@ -46,6 +46,38 @@ TEST(Flow, TimestepShiftFromTheRealGrid) {
   EXPECT_DOUBLE_EQ(sample_timestep(f, m, 1, 0, 0, 5), CounterRng(1, RngStream::kTimestep, 0, 0, 5).uniform(0));
 }
 
+// The action time's own distribution (action_timestep = "independent"): "beta" is π0's
+// Beta(1.5, 1), weighted towards noise and unshifted; the video's time (draw 0) is unchanged.
+// The benchmark's video time (shifted logit-normal at 64 tokens, 4 frames) almost never
+// exceeds 0.9; the beta draw does so 1 − 0.9^1.5 ≈ 14.6% of the time.
+TEST(Flow, ActionTimeSamplingBetaWeightsTowardsNoise) {
+  ModelConfig m;
+  m.frames = 4;
+  m.height = m.width = 32;
+  m.patch = 4;
+  FlowConfig f;
+  f.action_timestep = "independent";
+  f.action_timestep_sampling = "beta";
+  const int n = 20000;
+  double mean = 0, high = 0, video_high = 0;
+  for (int i = 0; i < n; ++i) {
+    const double ta = sample_timestep(f, m, 3, 1, 7, i, 1);
+    ASSERT_GE(ta, 0.0);
+    ASSERT_LE(ta, 1.0);
+    mean += ta / n;
+    high += ta > 0.9 ? 1.0 / n : 0.0;
+    video_high += sample_timestep(f, m, 3, 1, 7, i, 0) > 0.9 ? 1.0 / n : 0.0;
+  }
+  EXPECT_NEAR(mean, 0.6, 0.01);  // Beta(1.5, 1)
+  EXPECT_NEAR(high, 1 - std::pow(0.9, 1.5), 0.01);
+  EXPECT_LT(video_high, 0.01);
+  FlowConfig video = f;
+  video.action_timestep_sampling = "video";
+  EXPECT_EQ(sample_timestep(f, m, 3, 1, 7, 11, 0), sample_timestep(video, m, 3, 1, 7, 11, 0));
+  f.action_timestep_sampling = "uniform";
+  EXPECT_DOUBLE_EQ(sample_timestep(f, m, 3, 1, 7, 11, 1), CounterRng(3, RngStream::kTimestep, 1, 7, 11).uniform(1));
+}
+
 // Inputs for a tiny model: B samples of clean tokens, actions and text.
 struct TinyBatch {
   std::vector<std::vector<float>> video, actions;

@@ -3,6 +3,7 @@
 // any worker count. Every process is reaped by its PID (tests/testing/process.h).
 #include <gtest/gtest.h>
 
+#include <cmath>
 #include <fstream>
 #include <map>
 #include <nlohmann/json.hpp>
@@ -92,6 +93,12 @@ TEST_F(Eval, ClosedLoopEvaluationIsTheSameForAnyWorkerCount) {
   EXPECT_EQ(a["success"], b["success"]);
   EXPECT_EQ(a["success_refined"], b["success_refined"]);
   EXPECT_EQ(a["success"]["train"]["all"]["trials"], 15);
+  // The image-sensitivity probe ran on the validation clips: the same for both worker counts, and
+  // positive (even the tiny model's actions move when its condition frame is another clip's).
+  ASSERT_TRUE(a.contains("image_sensitivity")) << a.dump();
+  EXPECT_EQ(a["image_sensitivity"], b["image_sensitivity"]);
+  EXPECT_GT(a["image_sensitivity"].get<double>(), 0.0);
+  EXPECT_TRUE(std::isfinite(a["image_sensitivity"].get<double>()));
   const std::string md = read(dir / "w0" / "eval" / "latest.md");
   EXPECT_EQ(count(md, "| task group | training phrasings | held-out phrasings | training phrasings, refined | "
                       "held-out phrasings, refined |"), 1) << md;
