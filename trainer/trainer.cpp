@@ -251,11 +251,13 @@ void Coordinator::prepare_run_dir() {
 }
 
 // Keys a resume may change freely: they decide what is logged, evaluated, sampled and kept,
-// never a weight (every random draw is a function of seed, stage, step and sample).
+// never a weight (every random draw is a function of seed, stage, step and sample); and the
+// fault-injection keys, whose removal is how a run stopped by an injected fault is resumed.
 const std::vector<std::string> kResumeSafeKeys = {
     "name", "train.log_every", "train.eval_every", "train.eval_episodes", "train.sample_every",
     "train.sample_episodes", "train.lease_seconds", "train.min_workers", "train.checkpoint_on_interrupt",
-    "train.max_nonfinite_steps", "eval", "sample", "checkpoint"};
+    "train.max_nonfinite_steps", "train.inject_nonfinite_steps", "train.inject_nonfinite_shard", "eval", "sample",
+    "checkpoint"};
 
 void Coordinator::check_config_change() {
   // The config the checkpoint was trained under: the run directory's config.toml (rewritten at
