@@ -22,6 +22,9 @@ pid_t spawn_logged(const std::vector<std::string>& args, const std::filesystem::
                                    O_WRONLY | O_CREAT | (append ? O_APPEND : O_TRUNC), 0644);
   posix_spawn_file_actions_adddup2(&fa, STDOUT_FILENO, STDERR_FILENO);
   posix_spawn_file_actions_addopen(&fa, STDIN_FILENO, "/dev/null", O_RDONLY, 0);
+  // Nothing else is inherited: not the coordinator's DDS sockets (Cyclone opens them without
+  // close-on-exec), nor any other descriptor a library left open (glibc ≥ 2.34).
+  posix_spawn_file_actions_addclosefrom_np(&fa, 3);
   pid_t pid = -1;
   const int rc = posix_spawn(&pid, argv[0], &fa, nullptr, argv.data(), environ);
   posix_spawn_file_actions_destroy(&fa);

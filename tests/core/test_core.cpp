@@ -1,5 +1,7 @@
 #include <gtest/gtest.h>
 
+#include <fcntl.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <atomic>
@@ -14,6 +16,7 @@
 #include "core/error.h"
 #include "core/parallel.h"
 #include "core/rng.h"
+#include "core/spawn.h"
 
 namespace covar {
 namespace {
@@ -171,6 +174,29 @@ TEST(DirLock, OneHolderNamedInTheErrorAndTakenOverOnceReleased) {
   std::getline(f, line);
   EXPECT_EQ(line, holder);
   std::filesystem::remove_all(dir);
+}
+
+// A spawned child inherits only stdin, stdout and stderr: a descriptor the parent opened without
+// close-on-exec (as Cyclone DDS opens its sockets) is closed in the child. The control: a shell
+// reports its own stdout as open.
+TEST(Spawn, ChildrenInheritOnlyTheStandardDescriptors) {
+  const int fd = ::open("/dev/null", O_RDONLY);  // deliberately without O_CLOEXEC
+  ASSERT_GE(fd, 3);
+  const std::filesystem::path log = std::filesystem::temp_directory_path() /
+                                    ("covar-spawn-" + std::to_string(::getpid()) + ".txt");
+  const std::string script = "for n in 1 " + std::to_string(fd) +
+                             "; do if [ -e /proc/$$/fd/$n ]; then echo $n open; else echo $n closed; fi; done";
+  std::string error;
+  const pid_t pid = spawn_logged({"/bin/sh", "-c", script}, log, false, &error);
+  ASSERT_GT(pid, 0) << error;
+  int status = 0;
+  ASSERT_EQ(::waitpid(pid, &status, 0), pid);
+  EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 0);
+  std::ifstream in(log);
+  const std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  EXPECT_EQ(text, "1 open\n" + std::to_string(fd) + " closed\n");
+  ::close(fd);
+  std::filesystem::remove(log);
 }
 
 TEST(Config, EditDistance) {
