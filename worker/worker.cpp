@@ -1,6 +1,7 @@
 #include "worker/worker.h"
 
 #include <nlohmann/json.hpp>
+#include <fmt/format.h>
 #include <spdlog/spdlog.h>
 #include <signal.h>
 #include <sys/stat.h>
@@ -247,8 +248,10 @@ int run_worker(const WorkerProcessOptions& opt) {
     const comm::WorkerEvent ev = link.next(comm::Millis(1000));
     if (ev.kind == comm::WorkerEvent::Kind::none) continue;
     if (ev.kind == comm::WorkerEvent::Kind::coordinator_gone) {
-      spdlog::info("coordinator gone: exiting");
-      return 0;
+      // Not a shutdown: the coordinator died or lost us. Say so, and fail (exit 3).
+      spdlog::error("run {}: the coordinator is gone without a shutdown: exiting", info.run_id);
+      fmt::print(stderr, "covar worker: run {}: the coordinator is gone without a shutdown\n", info.run_id);
+      return kExitCoordinatorGone;
     }
     if (ev.kind == comm::WorkerEvent::Kind::control) {
       spdlog::info("control {} at step {}: exiting", int(ev.control.kind), ev.control.step);
@@ -256,7 +259,11 @@ int run_worker(const WorkerProcessOptions& opt) {
     }
     const comm::Assignment& a = ev.assignment;
     const comm::ParamStatus ps = link.receive_parameters(a.param_version, params, comm::Millis(120000));
-    if (ps == comm::ParamStatus::coordinator_gone) return 0;
+    if (ps == comm::ParamStatus::coordinator_gone) {
+      spdlog::error("run {}: the coordinator is gone while sending parameters: exiting", info.run_id);
+      fmt::print(stderr, "covar worker: run {}: the coordinator is gone without a shutdown\n", info.run_id);
+      return kExitCoordinatorGone;
+    }
     if (ps != comm::ParamStatus::complete) {
       spdlog::warn("parameters v{} not complete ({}): skipping assignment of step {}", a.param_version,
                    ps == comm::ParamStatus::superseded ? "superseded" : "timeout", a.step);

@@ -27,7 +27,9 @@ void write_join_file(const std::string& path, const JoinInfo& info);
 JoinInfo read_join_file(const std::string& path);
 comm::CommConfig comm_config(const JoinInfo& info);
 
-// Returns the process exit code: 0 after a stop/shutdown or when the coordinator is gone.
+// Returns the process exit code: 0 after a stop/shutdown from the coordinator;
+// kExitCoordinatorGone when the coordinator went away without one (killed, or lost to us).
+inline constexpr int kExitCoordinatorGone = 3;
 int run_worker(const WorkerProcessOptions& opt);
 
 }  // namespace covar

@@ -266,7 +266,20 @@ TEST_F(Pipeline, KilledCoordinatorResumesToTheSameWeights) {
   EXPECT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval"}, dir / "out2.txt",
                 {"COVAR_FAULT_KILL_COORDINATOR=8"}),
             128 + SIGKILL);
-  // Its workers notice the coordinator is gone and exit by themselves (reaped in TearDown).
+  // Its workers (orphans now, reparented to this subreaper) notice that the coordinator is gone
+  // without a shutdown, say so and exit 3, each reaped here by PID.
+  const std::vector<pid_t> orphans = covar::testing::child_pids();
+  EXPECT_EQ(orphans.size(), 2u);
+  for (pid_t pid : orphans) {
+    int status = 0;
+    const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(30);
+    while (::waitpid(pid, &status, WNOHANG) == 0 && std::chrono::steady_clock::now() < deadline)
+      std::this_thread::sleep_for(std::chrono::milliseconds(10));  // polling a child's exit
+    EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 3) << "worker " << pid << " status " << status;
+  }
+  for (const char* log : {"worker-0.out", "worker-1.out"})
+    EXPECT_NE(read(run_dir / "logs" / log).find("the coordinator is gone without a shutdown"), std::string::npos)
+        << read(run_dir / "logs" / log);
   ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--resume", "--no-eval"},
                 dir / "out3.txt"), 0) << read(dir / "out3.txt");
   EXPECT_NE(read(dir / "out3.txt").find("resumed"), std::string::npos);
