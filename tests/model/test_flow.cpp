@@ -5,6 +5,8 @@
 #include <cmath>
 #include <cstring>
 
+#include "core/config.h"
+#include "core/error.h"
 #include "core/rng.h"
 #include "model/flow.h"
 #include "optim/adamw.h"
@@ -76,6 +78,18 @@ TEST(Flow, ActionTimeSamplingBetaWeightsTowardsNoise) {
   EXPECT_EQ(sample_timestep(f, m, 3, 1, 7, 11, 0), sample_timestep(video, m, 3, 1, 7, 11, 0));
   f.action_timestep_sampling = "uniform";
   EXPECT_DOUBLE_EQ(sample_timestep(f, m, 3, 1, 7, 11, 1), CounterRng(3, RngStream::kTimestep, 1, 7, 11).uniform(1));
+  // A distribution of its own needs an action time of its own: with shared times, refused.
+  toml::table t = toml::parse("action_timestep_sampling = \"beta\"");
+  FlowConfig shared;
+  try {
+    read_config(ConfigNode(&t, "flow", "x.toml"), shared);
+    ADD_FAILURE() << "accepted action_timestep_sampling with shared times";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("flow.action_timestep_sampling"), std::string::npos) << e.what();
+  }
+  toml::table ok = toml::parse("action_timestep = \"independent\"\naction_timestep_sampling = \"beta\"");
+  read_config(ConfigNode(&ok, "flow", "x.toml"), shared);
+  EXPECT_EQ(shared.action_timestep_sampling, "beta");
 }
 
 // Inputs for a tiny model: B samples of clean tokens, actions and text.
