@@ -144,15 +144,29 @@ TEST_F(Faults, ConsecutiveNonFiniteStepsStopWithTheLastGoodStepCheckpointed) {
   fs::remove_all(dir);
 }
 
+// The tiny run stopped (checkpointed) at `step` in DIR/run, with its metrics.jsonl and
+// config.toml as they were then (what a refused or failed resume must leave unchanged).
+struct StoppedRun {
+  fs::path dir;
+  std::string metrics, config;
+};
+StoppedRun stopped_tiny_run(const fs::path& dir, int step) {
+  StoppedRun r{dir / "run", "", ""};
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", r.dir.string(), "--no-eval", "--stop-at-step",
+                 std::to_string(step)}, dir / "o1.txt"), 0) << read_file(dir / "o1.txt");
+  r.metrics = read_file(r.dir / "metrics.jsonl");
+  r.config = read_file(r.dir / "config.toml");
+  return r;
+}
+
 // A resume that fails (the stage's final weights have no optimizer state) changes nothing in
 // the run directory: metrics.jsonl keeps its steps past the requested one, config.toml stays.
 // `--resume key=value` is a plain --resume and an override, not a checkpoint path.
 TEST_F(Faults, FailedResumeChangesNothingAndResumeDoesNotSwallowAnOverride) {
   const fs::path dir = temp_dir("failed-resume");
-  const fs::path run_dir = dir / "run";
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "8"},
-                dir / "o1.txt"), 0) << read_file(dir / "o1.txt");
-  const std::string metrics = read_file(run_dir / "metrics.jsonl"), config = read_file(run_dir / "config.toml");
+  const StoppedRun stopped = stopped_tiny_run(dir, 8);
+  const fs::path& run_dir = stopped.dir;
+  const std::string &metrics = stopped.metrics, &config = stopped.config;
   ASSERT_NE(metrics.find("\"step\":8"), std::string::npos);
   const fs::path out = dir / "o2.txt";
   EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--resume",
@@ -177,10 +191,9 @@ TEST_F(Faults, FailedResumeChangesNothingAndResumeDoesNotSwallowAnOverride) {
 // changed on disk; logging/evaluation keys pass; --accept-config-change resumes and records it.
 TEST_F(Faults, ResumeWithAChangedConfigIsRefusedUnlessAccepted) {
   const fs::path dir = temp_dir("changed-config");
-  const fs::path run_dir = dir / "run";
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "6"},
-                dir / "o1.txt"), 0) << read_file(dir / "o1.txt");
-  const std::string metrics = read_file(run_dir / "metrics.jsonl"), config = read_file(run_dir / "config.toml");
+  const StoppedRun stopped = stopped_tiny_run(dir, 6);
+  const fs::path& run_dir = stopped.dir;
+  const std::string &metrics = stopped.metrics, &config = stopped.config;
   const fs::path out = dir / "o2.txt";
   EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "7",
                  "--resume", "seed=99", "train.shards=1", "train.log_every=3"}, out), 1) << read_file(out);
