@@ -30,6 +30,7 @@ void read_config(const ConfigNode& n, TrainConfig& c) {
   n.read_in_range("sample_episodes", c.sample_episodes, 0, 1000);
   n.read_in_range("refine_clips", c.refine_clips, 1, 1000000);
   n.read_in_range("lease_seconds", c.lease_seconds, 0.1, 600.0);
+  n.read_in_range("shard_deadline_seconds", c.shard_deadline_seconds, 0.0, 1e6);
   n.read("checkpoint_on_interrupt", c.checkpoint_on_interrupt);
   n.read_in_range("max_nonfinite_steps", c.max_nonfinite_steps, 1, 1 << 30);
   n.read("inject_nonfinite_steps", c.inject_nonfinite_steps);

@@ -53,6 +53,10 @@ struct TrainConfig {
   int sample_episodes = 2;
   int refine_clips = 16;       // (coarse, ground truth) pairs the refine stage samples and trains on
   double lease_seconds = 1.0;  // worker liveliness lease
+  // A shard not returned within this many seconds of its assignment marks its worker stalled
+  // (alive to DDS, not computing): its shards are redone elsewhere and it gets no more work; a
+  // local one is killed and restarted. 0 = automatic: max(30 s, 20 × the median shard time).
+  double shard_deadline_seconds = 0.0;
   bool checkpoint_on_interrupt = true;
   // This many consecutive steps skipped as non-finite (loss, gradient or updated weights) stop
   // the run with a checkpoint of the last good step and a non-zero exit.

@@ -11,6 +11,7 @@
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
+#include <array>
 #include <atomic>
 #include <bit>
 #include <chrono>
@@ -102,6 +103,12 @@ class LocalWorkers {
     dir_ = dir;
     threads_ = threads;
     for (int i = 0; i < n; ++i) pids_.push_back(spawn(i));
+  }
+  // SIGKILLs pid if it is one of these workers (a stalled one); restart_dead() reaps it.
+  bool kill_if_ours(pid_t pid) {
+    for (pid_t p : pids_)
+      if (p > 0 && p == pid) return ::kill(p, SIGKILL) == 0;
+    return false;
   }
   // Local workers that exited (crashed, killed) are started again, at most `budget` times in
   // all; returns how many were restarted.
@@ -218,6 +225,10 @@ class Coordinator {
   size_t p_max_ = 0;
   int64_t step_ = 0;  // optimizer updates applied in the run
   double compute_s_ = 0, aggregate_s_ = 0;  // of the last run_shards (docs/training.md, "Step timing")
+  std::set<uint32_t> stalled_;        // workers evicted for missing a shard deadline (until they rejoin)
+  // Recent shard compute times (s) for the automatic deadline: [0] training, [1] sampling shards.
+  std::array<std::vector<double>, 2> shard_times_;
+  double shard_deadline(bool prep) const;
   std::optional<fs::path> resume_from_;
   TrainState resumed_;
   std::vector<std::string> accepted_changes_;  // --accept-config-change: recorded once loaded
@@ -255,7 +266,8 @@ void Coordinator::prepare_run_dir() {
 // fault-injection keys, whose removal is how a run stopped by an injected fault is resumed.
 const std::vector<std::string> kResumeSafeKeys = {
     "name", "train.log_every", "train.eval_every", "train.eval_episodes", "train.sample_every",
-    "train.sample_episodes", "train.lease_seconds", "train.min_workers", "train.checkpoint_on_interrupt",
+    "train.sample_episodes", "train.lease_seconds", "train.shard_deadline_seconds", "train.min_workers",
+    "train.checkpoint_on_interrupt",
     "train.max_nonfinite_steps", "train.inject_nonfinite_steps", "train.inject_nonfinite_shard", "eval", "sample",
     "checkpoint"};
 
@@ -389,14 +401,21 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   link_->publish_parameters(ls, pub);
   link_->begin_step(ls);
   std::map<uint32_t, uint32_t> owner;  // shard -> worker
+  std::map<uint32_t, Clock::time_point> assigned_at;  // shard -> when it was last assigned
   std::vector<std::optional<comm::ShardGradient>> done(S);
-  auto assign_all = [&](const std::vector<uint32_t>& shards) {
+  auto usable = [&] {
     auto ws = link_->workers();
+    std::erase_if(ws, [&](const comm::WorkerInfo& w) { return stalled_.contains(w.worker_id); });
+    return ws;
+  };
+  auto assign_all = [&](const std::vector<uint32_t>& shards) {
+    auto ws = usable();
     while (ws.empty()) {
       if (const int n = children_.restart_dead())
         progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
       progress_->message("no live workers: waiting for one to join (`covar worker --join " + dir_.root.string() + "`)");
-      ws = link_->wait_for_workers(1, comm::Millis(60000));
+      link_->wait_for_workers(stalled_.size() + 1, comm::Millis(60000));
+      ws = usable();
       if (g_signal.load()) return;
       if (ws.empty()) fail("no worker joined within 60 s: giving up at step {}", global_step_of(ls));
       link_->publish_parameters(ls, pub);
@@ -405,7 +424,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     for (size_t i = 0; i < shards.size(); ++i) per[ws[i % ws.size()].worker_id].push_back(shards[i]);
     for (auto& [w, list] : per) {
       if (!link_->assign(w, uint32_t(k), ls, list)) continue;  // gone meanwhile: picked up by the gone event
-      for (uint32_t s : list) owner[s] = w;
+      for (uint32_t s : list) owner[s] = w, assigned_at[s] = Clock::now();
     }
   };
   std::vector<uint32_t> all(S);
@@ -425,6 +444,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
         --remaining;
       }
     if (!ev.ready.empty()) link_->publish_parameters(ls, pub);  // a late joiner gets this version too
+    for (const auto& w : ev.ready) stalled_.erase(w.worker_id);  // rejoined (a restarted local worker, say)
     std::vector<uint32_t> lost;
     if (!ev.gone.empty())
       if (const int n = children_.restart_dead())
@@ -434,6 +454,26 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
       for (auto& [s, o] : owner)
         if (o == w && !done[s]) lost.push_back(s);
     }
+    // A worker alive to DDS but past a shard's deadline is stalled: evicted, its shards redone
+    // elsewhere; a local one is killed (and restarted by restart_dead()). Whichever copy of a
+    // shard arrives first is taken: both are bitwise the same.
+    const double deadline = shard_deadline(is_prep(ls));
+    std::set<uint32_t> late;
+    for (const auto& [s, o] : owner)
+      if (!done[s] && !stalled_.contains(o) && seconds_since(assigned_at[s]) > deadline) late.insert(o);
+    for (uint32_t w : late) {
+      progress_->message(fmt::format("worker {} has not returned a shard of step {} within {:.0f} s: stalled, its "
+                                     "shards are redone elsewhere", w, global_step_of(ls), deadline));
+      stalled_.insert(w);
+      for (const auto& info : link_->workers())
+        if (info.worker_id == w && children_.kill_if_ours(pid_t(info.pid)))
+          progress_->message(fmt::format("killed stalled local worker {} (pid {}); it is restarted", w, info.pid));
+      for (auto& [s, o] : owner)
+        if (o == w && !done[s]) lost.push_back(s);
+    }
+    if (!late.empty())
+      if (const int n = children_.restart_dead())
+        progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
     // Shards whose worker was never able to take them are reassigned too.
     for (uint32_t s = 0; s < S; ++s)
       if (!done[s] && !owner.contains(s) && std::find(lost.begin(), lost.end(), s) == lost.end()) lost.push_back(s);
@@ -446,10 +486,22 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   // workers in parallel; only the accepted copy of a shard counts.
   std::map<uint32_t, double> per_worker;
   for (uint32_t s = 0; s < S; ++s) per_worker[done[s]->worker_id] += done[s]->loss.compute_seconds;
+  auto& times = shard_times_[is_prep(ls) ? 1 : 0];
+  for (uint32_t s = 0; s < S; ++s) times.push_back(done[s]->loss.compute_seconds);
+  if (times.size() > 256) times.erase(times.begin(), times.end() - 256);
   for (const auto& [w, t] : per_worker) compute_s_ = std::max(compute_s_, t);
   const auto ta = Clock::now();
   for (uint32_t s = 0; s < S; ++s) on_shard(s, done[s]->grad, done[s]->loss);
   aggregate_s_ = seconds_since(ta);
+}
+
+double Coordinator::shard_deadline(bool prep) const {
+  if (rc_.train.shard_deadline_seconds > 0) return rc_.train.shard_deadline_seconds;
+  const auto& times = shard_times_[prep ? 1 : 0];
+  if (times.empty()) return 600.0;  // nothing measured yet of this kind (the first step warms up)
+  std::vector<double> t = times;
+  std::nth_element(t.begin(), t.begin() + t.size() / 2, t.end());
+  return std::max(30.0, 20.0 * t[t.size() / 2]);
 }
 
 void Coordinator::make_coarse_table(int64_t s) {

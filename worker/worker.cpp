@@ -232,6 +232,14 @@ int run_worker(const WorkerProcessOptions& opt) {
     long long step = -1;
     if (std::sscanf(f, "%u:%lld", &id, &step) == 2 && id == adm.worker_id) die_at = step;
   }
+  // COVAR_FAULT_STALL_WORKER=ID:STEP: worker ID stops computing at global step STEP (once per
+  // run) while its DDS threads keep its lease alive: a stuck kernel, as the coordinator sees it.
+  int64_t stall_at = -1;
+  if (const char* f = std::getenv("COVAR_FAULT_STALL_WORKER")) {
+    unsigned id = 0;
+    long long step = -1;
+    if (std::sscanf(f, "%u:%lld", &id, &step) == 2 && id == adm.worker_id) stall_at = step;
+  }
   // COVAR_FAULT_INJECT=1: around every real gradient, also send a stale, a foreign-run, a
   // corrupt and (after it) a duplicate chunk, all with garbage payloads the coordinator must drop.
   const bool inject_bad = std::getenv("COVAR_FAULT_INJECT") != nullptr;
@@ -272,6 +280,13 @@ int run_worker(const WorkerProcessOptions& opt) {
     for (uint32_t shard : a.shards) {
       const std::span<float> grad = sender.acquire();  // free once its previous send is done
       comm::LossStats loss;
+      if (!is_prep(a.step) && global_step_of(a.step) == stall_at) {
+        const fs::path marker = run_dir / "logs" / "fault-stall-worker.fired";
+        if (!fs::exists(marker)) {
+          std::ofstream(marker) << ::getpid() << "\n";
+          for (;;) ::pause();  // until a signal ends the process
+        }
+      }
       const auto t0 = std::chrono::steady_clock::now();
       if (is_prep(a.step)) runner.sample_coarse(shard, params, grad);
       else loss = runner.train_shard(StageKind(a.stage), global_step_of(a.step), shard, params, grad);

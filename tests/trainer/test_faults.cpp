@@ -29,8 +29,8 @@ using covar::testing::temp_dir;
 const std::string kCovar = COVAR_BINARY;
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
-pid_t spawn(const std::vector<std::string>& args, const fs::path& out) {
-  return covar::testing::spawn_process(kCovar, args, out);
+pid_t spawn(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env = {}) {
+  return covar::testing::spawn_process(kCovar, args, out, env);
 }
 int wait_for(pid_t pid, double timeout_s = 180) { return covar::testing::wait_process(pid, timeout_s, "covar"); }
 int run(const std::vector<std::string>& args, const fs::path& out) { return wait_for(spawn(args, out)); }
@@ -141,6 +141,25 @@ TEST_F(Faults, ConsecutiveNonFiniteStepsStopWithTheLastGoodStepCheckpointed) {
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "w0").string(), "--resume", "--no-eval"}, out), 0)
       << read_file(out);
   EXPECT_EQ(final_hashes(dir / "w0"), final_hashes(dir / "ref"));
+  fs::remove_all(dir);
+}
+
+// A worker that stops computing while DDS keeps its lease alive (COVAR_FAULT_STALL_WORKER: it
+// blocks in the middle of step 5) is caught by the shard deadline: its shards are redone by the
+// other worker, the stalled process is killed and restarted, and the run ends with the weights of
+// a run without the fault.
+TEST_F(Faults, StalledWorkerIsEvictedByTheShardDeadline) {
+  const fs::path dir = temp_dir("stall");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"), 0);
+  const fs::path out = dir / "stall.txt";
+  ASSERT_EQ(wait_for(spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "s").string(), "--no-eval",
+                            "train.shard_deadline_seconds=2"}, out, {"COVAR_FAULT_STALL_WORKER=0:5"})), 0)
+      << read_file(out);
+  EXPECT_TRUE(fs::exists(dir / "s" / "logs" / "fault-stall-worker.fired"));  // the fault happened
+  EXPECT_NE(read_file(out).find("worker 0 has not returned a shard of step 5 within 2 s: stalled"), std::string::npos)
+      << read_file(out);
+  EXPECT_NE(read_file(out).find("killed stalled local worker 0"), std::string::npos) << read_file(out);
+  EXPECT_EQ(final_hashes(dir / "s"), final_hashes(dir / "ref"));
   fs::remove_all(dir);
 }
 
