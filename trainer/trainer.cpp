@@ -408,16 +408,25 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     std::erase_if(ws, [&](const comm::WorkerInfo& w) { return stalled_.contains(w.worker_id); });
     return ws;
   };
+  // train.min_workers is a floor for the whole run: below it, no shard is assigned and the run
+  // waits (60 s at a time) for workers to join or restart.
+  const size_t floor = size_t(std::max(1, rc_.train.min_workers));
   auto assign_all = [&](const std::vector<uint32_t>& shards) {
     auto ws = usable();
-    while (ws.empty()) {
+    while (ws.size() < floor) {
       if (const int n = children_.restart_dead())
         progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
-      progress_->message("no live workers: waiting for one to join (`covar worker --join " + dir_.root.string() + "`)");
-      link_->wait_for_workers(stalled_.size() + 1, comm::Millis(60000));
+      const std::string join = "`covar worker --join " + dir_.root.string() + "`";
+      progress_->message(ws.empty() ? "no live workers: waiting for one to join (" + join + ")"
+                                    : fmt::format("{} of train.min_workers = {} workers: waiting for more to join ({})",
+                                                  ws.size(), floor, join));
+      link_->wait_for_workers(stalled_.size() + floor, comm::Millis(60000));
       ws = usable();
       if (g_signal.load()) return;
       if (ws.empty()) fail("no worker joined within 60 s: giving up at step {}", global_step_of(ls));
+      if (ws.size() < floor)
+        fail("only {} of train.min_workers = {} workers for 60 s: giving up at step {}", ws.size(), floor,
+             global_step_of(ls));
       link_->publish_parameters(ls, pub);
     }
     std::map<uint32_t, std::vector<uint32_t>> per;

@@ -163,6 +163,22 @@ TEST_F(Faults, StalledWorkerIsEvictedByTheShardDeadline) {
   fs::remove_all(dir);
 }
 
+// train.min_workers is a floor for the whole run: with 2 required and worker 0 killed in step 5,
+// the run waits, saying so, until the restarted worker has joined, and ends with the reference
+// weights.
+TEST_F(Faults, MinWorkersIsAFloorForTheWholeRun) {
+  const fs::path dir = temp_dir("min-workers");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"), 0);
+  const fs::path out = dir / "floor.txt";
+  ASSERT_EQ(wait_for(spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "f").string(), "--no-eval",
+                            "train.min_workers=2"}, out, {"COVAR_FAULT_KILL_WORKER=0:5"})), 0)
+      << read_file(out);
+  EXPECT_NE(read_file(out).find("1 of train.min_workers = 2 workers: waiting for more to join"), std::string::npos)
+      << read_file(out);
+  EXPECT_EQ(final_hashes(dir / "f"), final_hashes(dir / "ref"));
+  fs::remove_all(dir);
+}
+
 // The tiny run stopped (checkpointed) at `step` in DIR/run, with its metrics.jsonl and
 // config.toml as they were then (what a refused or failed resume must leave unchanged).
 struct StoppedRun {
