@@ -139,7 +139,7 @@ Count count_model(const ModelConfig& m) {
     const double pixels = double(m.height) * m.width;
     c.lin(pixels, m.channels * 9.0, m.keypoint_hidden, false);
     c.lin(pixels, m.keypoint_hidden, m.keypoints);
-    c.lin(1, 2.0 * m.keypoints, Ca, false);
+    c.lin(1, 2.0 * m.keypoints, Ca);  // the projection into the action tokens
   }
   return c;
 }
