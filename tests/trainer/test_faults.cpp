@@ -144,22 +144,33 @@ TEST_F(Faults, ConsecutiveNonFiniteStepsStopWithTheLastGoodStepCheckpointed) {
   fs::remove_all(dir);
 }
 
+// The tiny run's final weights without a fault (--workers 0, in DIR/ref): what a faulted run must end with.
+std::pair<std::string, std::string> reference_hashes(const fs::path& dir) {
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"), 0)
+      << read_file(dir / "ref.txt");
+  return final_hashes(dir / "ref");
+}
+// The tiny run with 2 local workers, one key=value override and one fault hook (KEY=VALUE in its
+// environment); its exit code.
+int faulted_tiny_run(const fs::path& run_dir, const std::string& override_kv, const std::string& fault, const fs::path& out) {
+  return wait_for(spawn({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval", override_kv}, out, {fault}));
+}
+
 // A worker that stops computing while DDS keeps its lease alive (COVAR_FAULT_STALL_WORKER: it
 // blocks in the middle of step 5) is caught by the shard deadline: its shards are redone by the
 // other worker, the stalled process is killed and restarted, and the run ends with the weights of
 // a run without the fault.
 TEST_F(Faults, StalledWorkerIsEvictedByTheShardDeadline) {
   const fs::path dir = temp_dir("stall");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"), 0);
+  const auto ref = reference_hashes(dir);
   const fs::path out = dir / "stall.txt";
-  ASSERT_EQ(wait_for(spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "s").string(), "--no-eval",
-                            "train.shard_deadline_seconds=2"}, out, {"COVAR_FAULT_STALL_WORKER=0:5"})), 0)
+  ASSERT_EQ(faulted_tiny_run(dir / "s", "train.shard_deadline_seconds=2", "COVAR_FAULT_STALL_WORKER=0:5", out), 0)
       << read_file(out);
   EXPECT_TRUE(fs::exists(dir / "s" / "logs" / "fault-stall-worker.fired"));  // the fault happened
   EXPECT_NE(read_file(out).find("worker 0 has not returned a shard of step 5 within 2 s: stalled"), std::string::npos)
       << read_file(out);
   EXPECT_NE(read_file(out).find("killed stalled local worker 0"), std::string::npos) << read_file(out);
-  EXPECT_EQ(final_hashes(dir / "s"), final_hashes(dir / "ref"));
+  EXPECT_EQ(final_hashes(dir / "s"), ref);
   fs::remove_all(dir);
 }
 
@@ -168,14 +179,12 @@ TEST_F(Faults, StalledWorkerIsEvictedByTheShardDeadline) {
 // weights.
 TEST_F(Faults, MinWorkersIsAFloorForTheWholeRun) {
   const fs::path dir = temp_dir("min-workers");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"), 0);
+  const auto ref = reference_hashes(dir);
   const fs::path out = dir / "floor.txt";
-  ASSERT_EQ(wait_for(spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "f").string(), "--no-eval",
-                            "train.min_workers=2"}, out, {"COVAR_FAULT_KILL_WORKER=0:5"})), 0)
-      << read_file(out);
+  ASSERT_EQ(faulted_tiny_run(dir / "f", "train.min_workers=2", "COVAR_FAULT_KILL_WORKER=0:5", out), 0) << read_file(out);
   EXPECT_NE(read_file(out).find("1 of train.min_workers = 2 workers: waiting for more to join"), std::string::npos)
       << read_file(out);
-  EXPECT_EQ(final_hashes(dir / "f"), final_hashes(dir / "ref"));
+  EXPECT_EQ(final_hashes(dir / "f"), ref);
   fs::remove_all(dir);
 }
 
