@@ -22,6 +22,7 @@
 
 #include "apps/commands.h"
 #include "core/error.h"
+#include "core/file_io.h"
 #include "core/parallel.h"
 #include "core/rng.h"
 #include "core/spawn.h"
@@ -338,13 +339,7 @@ void add_bench_command(CLI::App& app) {
       if (o->json == "-") {
         fmt::print("{}\n", j.dump(2));
       } else {
-        const std::string tmp = o->json + ".tmp";
-        {
-          std::ofstream f(tmp);
-          f << j.dump(2) << "\n";
-          if (!f) fail("covar bench: cannot write {}", o->json);
-        }
-        fs::rename(tmp, o->json);
+        write_file_atomic(o->json, j.dump(2) + "\n");
       }
     }
   });

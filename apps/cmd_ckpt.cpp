@@ -12,7 +12,7 @@
 
 #include "apps/commands.h"
 #include "checkpoints/checkpoint.h"
-#include "checkpoints/file_io.h"
+#include "core/file_io.h"
 #include "checkpoints/safetensors.h"
 #include "checkpoints/weights_hash.h"
 #include "core/error.h"

@@ -12,6 +12,7 @@
 
 #include "apps/commands.h"
 #include "core/error.h"
+#include "core/file_io.h"
 #include "data/generate.h"
 #include "data/rollout.h"
 #include "trainer/evaluate.h"
@@ -148,16 +149,16 @@ void add_sample_command(CLI::App& app) {
       exec.action_stride = run.config.job.clip.action_stride;
       exec.binary_gripper = run.config.eval.binary_gripper;
       const data::RolloutResult rr = data::rollout(sim, data::find_task(clip.task), init, acts.data(), m.action_steps, exec);
-      std::ofstream f(out / "actions_control.csv");
-      f << "time_s";
-      for (int l = 0; l < m.action_dim; ++l) f << ",a" << l;
-      f << "\n";
+      std::string csv = "time_s";
+      for (int l = 0; l < m.action_dim; ++l) csv += fmt::format(",a{}", l);
+      csv += "\n";
       const int L = m.action_dim;
       for (size_t r = 0; r < rr.controls.size() / size_t(L); ++r) {
-        f << fmt::format("{:.4f}", double(r) / o->control_rate);
-        for (int l = 0; l < L; ++l) f << "," << rr.controls[r * L + l];
-        f << "\n";
+        csv += fmt::format("{:.4f}", double(r) / o->control_rate);
+        for (int l = 0; l < L; ++l) csv += fmt::format(",{}", rr.controls[r * L + l]);
+        csv += "\n";
       }
+      write_file_atomic(out / "actions_control.csv", csv);
     }
     std::printf("wrote %s (clip.png, clip.mp4, clip.csv%s)\n", out.c_str(),
                 o->control_rate > 0 ? ", actions_control.csv" : "");

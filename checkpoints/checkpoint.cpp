@@ -11,7 +11,7 @@
 
 #include <spdlog/spdlog.h>
 
-#include "checkpoints/file_io.h"
+#include "core/file_io.h"
 #include "checkpoints/safetensors.h"
 #include "core/config.h"
 #include "core/error.h"

@@ -7,7 +7,7 @@
 #include <cstring>
 #include <set>
 
-#include "checkpoints/file_io.h"
+#include "core/file_io.h"
 #include "core/error.h"
 
 namespace covar {

@@ -8,6 +8,7 @@
 #include <fstream>
 
 #include "core/error.h"
+#include "core/file_io.h"
 #include "core/rng.h"
 #include "data/dataset.h"
 #include "data/libero.h"
@@ -159,11 +160,7 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
         {"tasks", tasks},
         {"action_stats", acc.stats().to_json()},
     };
-    {
-      std::ofstream f(tmp / "manifest.json");
-      f << manifest.dump(2) << "\n";
-      if (!f) fail("{}: cannot write", (tmp / "manifest.json").string());
-    }
+    write_file_atomic(tmp / "manifest.json", manifest.dump(2) + "\n");
     fs::rename(tmp, out, ec);
     if (ec) fail("{}: cannot rename to {}: {}", tmp.string(), opt.out, ec.message());
   } catch (...) {

@@ -8,6 +8,7 @@
 #include <filesystem>
 
 #include "core/error.h"
+#include "core/file_io.h"
 
 namespace covar::data {
 
@@ -88,12 +89,18 @@ cv::Mat preview_sheet(const Dataset& ds, int k, int tiles, int tile) {
   return sheet;
 }
 
+void write_png(const std::filesystem::path& path, const cv::Mat& bgr) {
+  std::vector<uint8_t> png;
+  if (!cv::imencode(".png", bgr, png)) fail("{}: cannot encode the PNG", path.string());
+  write_file_atomic(path, std::string_view(reinterpret_cast<const char*>(png.data()), png.size()));
+}
+
 void write_preview(const Dataset& ds, int k, const std::string& out) {
   const std::string ext = std::filesystem::path(out).extension().string();
   if (ext == ".png") {
     cv::Mat bgr;
     cv::cvtColor(preview_sheet(ds, k), bgr, cv::COLOR_RGB2BGR);
-    if (!cv::imwrite(out, bgr)) fail("{}: cannot write PNG", out);
+    write_png(out, bgr);
     return;
   }
   if (ext != ".mp4") fail("{}: --out must end in .png or .mp4", out);

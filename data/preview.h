@@ -5,6 +5,7 @@
 
 #include <opencv2/core.hpp>
 
+#include <filesystem>
 #include <string>
 #include <vector>
 
@@ -26,6 +27,9 @@ void draw_path(cv::Mat& rgb, const std::vector<cv::Point2f>& path, const cv::Sca
 
 // A contact sheet of up to `tiles` frames of episode k (RGB), each scaled to `tile` pixels high,
 // with the whole episode's action path drawn.
+// Encodes a BGR image as PNG and writes it with write_file_atomic (core/file_io.h).
+void write_png(const std::filesystem::path& path, const cv::Mat& bgr);
+
 cv::Mat preview_sheet(const Dataset& ds, int k, int tiles = 8, int tile = 160);
 
 // Writes FILE.png (the sheet) or FILE.mp4 (every frame with the path, mp4v codec).

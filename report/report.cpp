@@ -15,6 +15,7 @@
 #include <set>
 
 #include "core/error.h"
+#include "core/file_io.h"
 #include "report/run_data.h"
 #include "report/svg.h"
 #include "report/variants.h"
@@ -354,23 +355,7 @@ namespace {
 void write_atomic(const fs::path& out, const std::string& text) {
   const fs::path dir = out.parent_path().empty() ? fs::path(".") : out.parent_path();
   if (!fs::is_directory(dir)) fail("{}: the output directory does not exist", dir.string());
-  const fs::path tmp = dir / fmt::format(".{}.tmp-{}", out.filename().string(), ::getpid());
-  {
-    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
-    f << text;
-    f.flush();
-    if (!f) {
-      std::error_code ec;
-      fs::remove(tmp, ec);
-      fail("{}: cannot write", tmp.string());
-    }
-  }
-  std::error_code ec;
-  fs::rename(tmp, out, ec);
-  if (ec) {
-    fs::remove(tmp, ec);
-    fail("{}: cannot write ({})", out.string(), ec.message());
-  }
+  write_file_atomic(out, text);
 }
 
 // "62.5 ± 4.1%" with the exact numbers as data attributes; "–" when not measured.

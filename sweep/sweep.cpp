@@ -31,6 +31,7 @@
 #include "core/config_file.h"
 #include "core/dir_lock.h"
 #include "core/error.h"
+#include "core/file_io.h"
 #include "core/spawn.h"
 #include "report/variants.h"
 #include "trainer/run_config.h"
@@ -190,7 +191,7 @@ Launch run_child(const std::vector<std::string>& args, const fs::path& log, cons
   const pid_t pid = spawn_logged(args, log, true, &err);
   if (pid < 0) return {-1, fmt::format("cannot start {}: {}", args[0], err)};
   track_child(pid, true);
-  { std::ofstream(pid_file) << pid << "\n"; }
+  write_file_atomic(pid_file, fmt::format("{}\n", pid));
   if (g_interrupted.load()) ::kill(pid, SIGTERM);
   // Fault hook for the tests: SIGKILL the sweep after launching this many + 1 trials, leaving
   // the trial orphaned in the middle of its run.
@@ -317,7 +318,7 @@ class Driver {
   toml::table base_;
   std::mutex mu_;  // records_, the trials.jsonl stream
   std::map<int, TrialRecord> records_;
-  std::ofstream jsonl_;
+  AppendFile jsonl_;
   bool no_best_ = false;
   DirLock lock_;  // SWEEP/lock, held for the sweep's life
 };
@@ -327,10 +328,7 @@ Driver::Prepared Driver::prepare(int trial, const Point& params) {
   const toml::table t = trial_config(c_, base_, trial, params);
   fs::create_directories(dir_ / "configs");
   p.config = dir_ / "configs" / (p.name + ".toml");
-  {
-    std::ofstream out(p.config);
-    out << "# " << p.name << " of sweep '" << c_.name << "': " << params.dump() << "\n" << to_toml_string(t);
-  }
+  write_file_atomic(p.config, fmt::format("# {} of sweep '{}': {}\n{}", p.name, c_.name, params.dump(), to_toml_string(t)));
   try {
     (void)load_run_config(p.config.string());
   } catch (const Error& e) {
@@ -406,8 +404,7 @@ TrialRecord Driver::run_trial(const Prepared& p) {
 void Driver::record(const TrialRecord& r) {
   std::lock_guard<std::mutex> lock(mu_);
   records_[r.trial] = r;
-  jsonl_ << r.to_json().dump() << "\n";
-  jsonl_.flush();
+  jsonl_.line(r.to_json().dump());
   fmt::print("trial {} {}{}  {}  ({:.1f} s){}\n", r.trial, r.status,
              r.objective ? fmt::format(" {}={}", c_.objective, *r.objective) : "", r.params.dump(), r.seconds,
              r.error.empty() ? "" : "  " + r.error);
@@ -572,18 +569,15 @@ void Driver::write_outputs() {
     for (const auto& k : keys) csv << "," << csv_field(value_text(r->params[k]));
     csv << "," << csv_field(r->run_dir) << "\n";
   }
-  { std::ofstream(dir_ / "summary.csv.tmp") << csv.str(); }
-  fs::rename(dir_ / "summary.csv.tmp", dir_ / "summary.csv");
+  write_file_atomic(dir_ / "summary.csv", csv.str());
   fmt::print("\n{}", csv.str());
   // Success by variant, mean ± sd over the replicate key (report/variants.h).
   std::vector<report::TrialRef> refs;
   for (const auto& [i, r] : records_) refs.push_back({r.trial, r.params, r.status, r.objective, dir_ / r.run_dir});
   const report::VariantSummary vs = report::summarize_variants(refs, c_.replicate_key, c_.objective);
   if (vs.has_success()) {
-    { std::ofstream(dir_ / "variants.md.tmp") << vs.markdown(); }
-    fs::rename(dir_ / "variants.md.tmp", dir_ / "variants.md");
-    { std::ofstream(dir_ / "variants.json.tmp") << vs.to_json().dump(2) << "\n"; }
-    fs::rename(dir_ / "variants.json.tmp", dir_ / "variants.json");
+    write_file_atomic(dir_ / "variants.md", vs.markdown());
+    write_file_atomic(dir_ / "variants.json", vs.to_json().dump(2) + "\n");
     fmt::print("\n{}", vs.markdown());
   }
   if (rs.empty() || rank_of(rs[0]) != 0) {
@@ -595,10 +589,8 @@ void Driver::write_outputs() {
     std::ifstream in(cfg);
     std::stringstream text;
     text << in.rdbuf();
-    std::ofstream(dir_ / "best.toml.tmp") << "# best of sweep '" << c_.name << "': " << rs[0]->run_dir << ", "
-                                         << c_.objective << " = " << *rs[0]->objective << "\n"
-                                         << text.str();
-    fs::rename(dir_ / "best.toml.tmp", dir_ / "best.toml");
+    write_file_atomic(dir_ / "best.toml", fmt::format("# best of sweep '{}': {}, {} = {}\n{}", c_.name, rs[0]->run_dir,
+                                                     c_.objective, *rs[0]->objective, text.str()));
     fmt::print("best: {} ({} = {}), config {}\n", rs[0]->run_dir, c_.objective, *rs[0]->objective,
                (dir_ / "best.toml").string());
   }
@@ -625,7 +617,7 @@ int Driver::run() {
   }
   // One sweep per directory (each trial's `covar train` locks its own run directory too).
   lock_ = DirLock::acquire(dir_, "sweep directory");
-  if (!fs::exists(state)) std::ofstream(state) << text.str();
+  if (!fs::exists(state)) write_file_atomic(state, text.str());
   if (std::ifstream in{jsonl}) {
     std::string line;
     while (std::getline(in, line)) {
@@ -640,11 +632,11 @@ int Driver::run() {
   }
   // Rewrite the records (dropping a torn line) so appends start on a fresh line.
   {
-    std::ofstream out(dir_ / "trials.jsonl.tmp");
-    for (const auto& [i, r] : records_) out << r.to_json().dump() << "\n";
+    std::string lines;
+    for (const auto& [i, r] : records_) lines += r.to_json().dump() + "\n";
+    write_file_atomic(jsonl, lines);
   }
-  fs::rename(dir_ / "trials.jsonl.tmp", jsonl);
-  jsonl_.open(jsonl, std::ios::app);
+  jsonl_ = AppendFile(jsonl);
 
   struct sigaction sa {};
   sa.sa_handler = on_signal;
@@ -674,7 +666,7 @@ int Driver::run() {
   } else {
     rc = run_listed(listed_points(c_));
   }
-  jsonl_.close();
+  jsonl_ = AppendFile();
   write_outputs();
   if (rc == 130) fmt::print(stderr, "sweep interrupted; run `covar sweep {} --resume{}` to continue\n", c_.file,
                             o_.run_dir.empty() ? "" : " --run-dir " + o_.run_dir);
@@ -697,7 +689,7 @@ int dry_run(const SweepConfig& c) {
   }
   const fs::path tmp = fs::temp_directory_path() / fmt::format("covar-sweep-dry-run-{}.toml", ::getpid());
   auto check = [&](const toml::table& t, const std::string& what) {
-    { std::ofstream(tmp) << to_toml_string(t); }
+    write_file_atomic(tmp, to_toml_string(t));
     try {
       (void)load_run_config(tmp.string());
     } catch (const Error& e) {

@@ -471,7 +471,7 @@ void write_sampled_clip(const fs::path& base_path, JobRunner& runner, const data
   const std::string base = base_path.string();
   cv::Mat bgr;
   cv::cvtColor(sheet, bgr, cv::COLOR_RGB2BGR);
-  if (!cv::imwrite(base + ".png", bgr)) fail("{}.png: cannot write", base);
+  data::write_png(base + ".png", bgr);
   cv::VideoWriter vw(base + ".mp4", cv::VideoWriter::fourcc('m', 'p', '4', 'v'), 4.0, cv::Size(tile, tile));
   if (vw.isOpened())
     for (auto& fr : video_frames) {

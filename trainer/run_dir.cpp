@@ -3,6 +3,7 @@
 #include <fcntl.h>
 #include <unistd.h>
 
+#include <fstream>
 #include <sstream>
 #include <vector>
 
@@ -17,24 +18,6 @@ void RunDir::create() const {
     fs::create_directories(d, ec);
     if (ec) fail("{}: cannot create directory ({})", d.string(), ec.message());
   }
-}
-
-void write_file_atomic(const fs::path& path, const std::string& text) {
-  const fs::path tmp = path.string() + ".tmp";
-  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  if (fd < 0) fail("{}: cannot write", tmp.string());
-  size_t done = 0;
-  while (done < text.size()) {
-    const ssize_t n = ::write(fd, text.data() + done, text.size() - done);
-    if (n <= 0) {
-      ::close(fd);
-      fail("{}: write failed", tmp.string());
-    }
-    done += size_t(n);
-  }
-  ::fsync(fd);
-  ::close(fd);
-  fs::rename(tmp, path);
 }
 
 MetricsLog::MetricsLog(const fs::path& path, int64_t keep_step) {
@@ -56,13 +39,11 @@ MetricsLog::MetricsLog(const fs::path& path, int64_t keep_step) {
   std::string text;
   for (const auto& l : kept) text += l + "\n";
   write_file_atomic(path, text);
-  out_.open(path, std::ios::app);
-  if (!out_) fail("{}: cannot append", path.string());
+  out_ = AppendFile(path);
 }
 
 void MetricsLog::append(const nlohmann::json& record) {
-  out_ << record.dump() << "\n";
-  out_.flush();
+  out_.line(record.dump());
 }
 
 bool MetricsLog::append_eval(const nlohmann::json& record) {

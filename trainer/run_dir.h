@@ -17,10 +17,11 @@
 
 #include <cstdint>
 #include <filesystem>
-#include <fstream>
 #include <set>
 #include <string>
 #include <utility>
+
+#include "core/file_io.h"
 
 namespace covar {
 
@@ -38,9 +39,6 @@ struct RunDir {
   void create() const;  // the sub-directories
 };
 
-// Writes text to path atomically (temporary file, fsync, rename).
-void write_file_atomic(const std::filesystem::path& path, const std::string& text);
-
 // Appends one JSON object per line; opening drops every line whose "step" is above keep_step
 // (the resumed checkpoint's step), so a resumed run never duplicates steps. Evaluation lines
 // ("eval": true) at or below keep_step are kept; the end-of-stage evaluation a resume from that
@@ -53,7 +51,7 @@ class MetricsLog {
   bool append_eval(const nlohmann::json& record);
 
  private:
-  std::ofstream out_;
+  AppendFile out_;
   std::set<std::pair<int64_t, std::string>> evals_;  // (step, stage) of the evaluation lines
 };
 

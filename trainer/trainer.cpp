@@ -30,6 +30,7 @@
 #include "core/config_file.h"
 #include "core/dir_lock.h"
 #include "core/error.h"
+#include "core/file_io.h"
 #include "core/log.h"
 #include "core/parallel.h"
 #include "core/spawn.h"
@@ -50,8 +51,6 @@ namespace {
 
 std::atomic<int> g_signal{0};
 void on_signal(int sig) { g_signal.store(sig); }
-
-std::string hex64(uint64_t v) { return fmt::format("{:016x}", v); }
 
 // ---- progress -----------------------------------------------------------------------------------
 
@@ -248,7 +247,9 @@ void Coordinator::prepare_run_dir() {
     } else {
       CheckpointManager probe(dir_.checkpoints());
       resume_from_ = probe.find_latest_valid();
-      if (!resume_from_) fail("{}: --resume: no valid checkpoint to resume from", dir_.checkpoints().string());
+      if (!resume_from_)
+        fail("{}: --resume: no valid checkpoint to resume from{}", dir_.checkpoints().string(),
+             probe.scan(false).empty() ? " (none was saved: start the run again without --resume)" : "");
     }
     resumed_ = read_checkpoint_state(*resume_from_);
     if (resumed_.config_hash != config_hash_) check_config_change();
@@ -618,11 +619,9 @@ int Coordinator::run() {
   write_file_atomic(dir_.config(), config_text_);
   if (!accepted_changes_.empty()) {
     // The run's record of it (the report and `ckpt inspect` readers need nothing else).
-    std::ofstream log(dir_.root / "config-changes.jsonl", std::ios::app);
-    log << nlohmann::json{{"step", step_}, {"checkpoint", resume_from_->string()}, {"keys", accepted_changes_}}.dump()
-        << "\n";
-    log.flush();
-    if (!log) fail("{}: cannot record the accepted config change", (dir_.root / "config-changes.jsonl").string());
+    AppendFile log(dir_.root / "config-changes.jsonl");
+    log.line(nlohmann::json{{"step", step_}, {"checkpoint", resume_from_->string()}, {"keys", accepted_changes_}}.dump());
+    log.sync();
   }
   set_num_threads(opt_.threads);
   tune_allocator();

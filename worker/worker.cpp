@@ -19,6 +19,7 @@
 #include <thread>
 
 #include "core/error.h"
+#include "core/file_io.h"
 #include "core/log.h"
 #include "core/parallel.h"
 #include "comm/inject.h"
@@ -30,14 +31,7 @@ namespace fs = std::filesystem;
 void write_join_file(const std::string& path, const JoinInfo& j) {
   const nlohmann::json o = {{"run_id", j.run_id}, {"join_token", j.join_token}, {"dds_config", j.dds_config},
                             {"lease_ms", j.lease_ms}, {"chunk_bytes", j.chunk_bytes}};
-  const std::string tmp = path + ".tmp";
-  {
-    std::ofstream f(tmp, std::ios::trunc);
-    if (!f) fail("{}: cannot write", tmp);
-    f << o.dump(2) << "\n";
-  }
-  ::chmod(tmp.c_str(), 0600);  // the join token admits workers
-  fs::rename(tmp, path);
+  write_file_atomic(path, o.dump(2) + "\n", 0600);  // the join token admits workers: never readable by others
 }
 
 JoinInfo read_join_file(const std::string& path_in) {
@@ -283,7 +277,7 @@ int run_worker(const WorkerProcessOptions& opt) {
       if (!is_prep(a.step) && global_step_of(a.step) == stall_at) {
         const fs::path marker = run_dir / "logs" / "fault-stall-worker.fired";
         if (!fs::exists(marker)) {
-          std::ofstream(marker) << ::getpid() << "\n";
+          write_file_atomic(marker, fmt::format("{}\n", ::getpid()));
           for (;;) ::pause();  // until a signal ends the process
         }
       }
@@ -295,7 +289,7 @@ int run_worker(const WorkerProcessOptions& opt) {
         // Once per run: a restarted worker inherits the environment but finds the marker.
         const fs::path marker = run_dir / "logs" / "fault-kill-worker.fired";
         if (!fs::exists(marker)) {
-          std::ofstream(marker) << ::getpid() << "\n";
+          write_file_atomic(marker, fmt::format("{}\n", ::getpid()));
           ::raise(SIGKILL);
         }
       }

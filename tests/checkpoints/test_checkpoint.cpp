@@ -9,7 +9,8 @@
 #include <algorithm>
 
 #include "checkpoints/checkpoint.h"
-#include "checkpoints/file_io.h"
+#include "core/file_io.h"
+#include "testing/faulty_fs.h"
 #include "checkpoints/init_from.h"
 #include "checkpoints/safetensors.h"
 #include "checkpoints/weights_hash.h"
@@ -126,51 +127,7 @@ TEST(Checkpoint, SaveLoadRestoresEverything) {
   EXPECT_EQ(weights_hash(b.arena), weights_hash(a.arena));
 }
 
-// Records the file-system calls in order; optionally fails writes after `budget` bytes or a rename.
-class FaultyFileSystem : public FileSystem {
- public:
-  size_t budget = SIZE_MAX;
-  bool fail_rename = false;
-  std::vector<std::string> log;
-
-  std::unique_ptr<FileSink> create(const fs::path& p) override {
-    log.push_back("create " + p.filename().string());
-    return std::make_unique<Sink>(FileSystem::create(p), this, p.string());
-  }
-  void sync_dir(const fs::path& p) override {
-    log.push_back("sync_dir " + p.filename().string());
-    FileSystem::sync_dir(p);
-  }
-  void rename(const fs::path& a, const fs::path& b) override {
-    log.push_back("rename " + a.filename().string() + " " + b.filename().string());
-    if (fail_rename && a.filename().string().starts_with(".tmp-"))
-      fail("cannot rename {}: injected fault", a.string());
-    FileSystem::rename(a, b);
-  }
-
- private:
-  struct Sink : FileSink {
-    Sink(std::unique_ptr<FileSink> in, FaultyFileSystem* fs, std::string path)
-        : in(std::move(in)), fs(fs), path(std::move(path)) {}
-    void write(const void* d, size_t n) override {
-      if (n > fs->budget) {
-        in->write(d, fs->budget);  // a partial write, then the device is full
-        fs->budget = 0;
-        fail("{}: write failed: No space left on device (injected)", path);
-      }
-      fs->budget -= n;
-      in->write(d, n);
-    }
-    void sync() override {
-      fs->log.push_back("fsync " + fs::path(path).filename().string());
-      in->sync();
-    }
-    void close() override { in->close(); }
-    std::unique_ptr<FileSink> in;
-    FaultyFileSystem* fs;
-    std::string path;
-  };
-};
+using covar::testing::FaultyFileSystem;
 
 TEST(Checkpoint, WritesEveryFileSyncedThenDoneThenRenames) {
   TempDir d;

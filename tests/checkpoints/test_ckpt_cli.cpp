@@ -2,7 +2,7 @@
 #include <gtest/gtest.h>
 
 #include "checkpoints/checkpoint.h"
-#include "checkpoints/file_io.h"
+#include "core/file_io.h"
 #include "checkpoints/weights_hash.h"
 #include "tests/checkpoints/test_util.h"
 

@@ -4,7 +4,7 @@
 
 #include <cstdlib>
 
-#include "checkpoints/file_io.h"
+#include "core/file_io.h"
 #include "checkpoints/safetensors.h"
 #include "checkpoints/weights_hash.h"
 #include "tests/checkpoints/test_util.h"

@@ -3,7 +3,7 @@
 
 #include <cstring>
 
-#include "checkpoints/file_io.h"
+#include "core/file_io.h"
 #include "checkpoints/safetensors.h"
 #include "checkpoints/weights_hash.h"
 #include "core/error.h"

@@ -1,9 +1,11 @@
 #include <gtest/gtest.h>
 
 #include <fcntl.h>
+#include <sys/mount.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <filesystem>
@@ -14,9 +16,11 @@
 #include "core/config.h"
 #include "core/dir_lock.h"
 #include "core/error.h"
+#include "core/file_io.h"
 #include "core/parallel.h"
 #include "core/rng.h"
 #include "core/spawn.h"
+#include "testing/faulty_fs.h"
 
 namespace covar {
 namespace {
@@ -197,6 +201,119 @@ TEST(Spawn, ChildrenInheritOnlyTheStandardDescriptors) {
   EXPECT_EQ(text, "1 open\n" + std::to_string(fd) + " closed\n");
   ::close(fd);
   std::filesystem::remove(log);
+}
+
+namespace fsn = std::filesystem;
+
+std::string slurp(const fsn::path& p) {
+  std::ifstream f(p, std::ios::binary);
+  return std::string(std::istreambuf_iterator<char>(f), std::istreambuf_iterator<char>());
+}
+
+std::vector<std::string> dir_names(const fsn::path& d) {
+  std::vector<std::string> out;
+  for (const auto& e : fsn::directory_iterator(d)) out.push_back(e.path().filename().string());
+  std::sort(out.begin(), out.end());
+  return out;
+}
+
+struct ScratchDir {
+  fsn::path path = fsn::temp_directory_path() / ("covar-fileio-" + std::to_string(::getpid()));
+  ScratchDir() { fsn::remove_all(path), fsn::create_directories(path); }
+  ~ScratchDir() { fsn::remove_all(path); }
+};
+
+TEST(FileIo, AtomicWriteSyncsThenRenamesThenSyncsTheDirectory) {
+  ScratchDir d;
+  testing::FaultyFileSystem f;
+  write_file_atomic(d.path / "a.txt", "one\n", 0644, f);
+  ASSERT_EQ(f.log.size(), 4u);
+  EXPECT_TRUE(f.log[0].starts_with("create .a.txt.tmp-")) << f.log[0];
+  EXPECT_TRUE(f.log[1].starts_with("fsync .a.txt.tmp-")) << f.log[1];
+  EXPECT_TRUE(f.log[2].starts_with("rename .a.txt.tmp-") && f.log[2].ends_with(" a.txt")) << f.log[2];
+  EXPECT_EQ(f.log[3], "sync_dir " + d.path.filename().string());
+  EXPECT_EQ(slurp(d.path / "a.txt"), "one\n");
+  write_file_atomic(d.path / "a.txt", "two\n", 0644, f);
+  EXPECT_EQ(slurp(d.path / "a.txt"), "two\n");
+  EXPECT_EQ(dir_names(d.path), std::vector<std::string>{"a.txt"});
+}
+
+TEST(FileIo, AFullDiskKeepsThePreviousFileAndNamesIt) {
+  ScratchDir d;
+  write_file_atomic(d.path / "m.json", "old contents\n");
+  testing::FaultyFileSystem f;
+  f.budget = 5;  // the device fills after 5 bytes
+  try {
+    write_file_atomic(d.path / "m.json", "new contents that do not fit\n", 0644, f);
+    FAIL() << "no error";
+  } catch (const Error& e) {
+    EXPECT_EQ(std::string(e.what()), (d.path / "m.json").string() + ": write failed: No space left on device (injected)");
+  }
+  EXPECT_EQ(slurp(d.path / "m.json"), "old contents\n");
+  EXPECT_EQ(dir_names(d.path), std::vector<std::string>{"m.json"});  // the temporary is removed
+  // A failed rename leaves the same.
+  f.budget = SIZE_MAX, f.fail_rename = true;
+  EXPECT_THROW(write_file_atomic(d.path / "m.json", "x", 0644, f), Error);
+  EXPECT_EQ(slurp(d.path / "m.json"), "old contents\n");
+  EXPECT_EQ(dir_names(d.path), std::vector<std::string>{"m.json"});
+}
+
+TEST(FileIo, AtomicWriteCreatesWithTheModeAndReplacesALinkNotItsTarget) {
+  ScratchDir d;
+  ::umask(022);
+  write_file_atomic(d.path / "secret.json", "token\n", 0600);
+  EXPECT_EQ(fsn::status(d.path / "secret.json").permissions() & fsn::perms::all,
+            fsn::perms::owner_read | fsn::perms::owner_write);
+  // A link planted at the destination is replaced; what it pointed at is untouched.
+  write_file_atomic(d.path / "victim", "keep\n");
+  fsn::create_symlink(d.path / "victim", d.path / "join.json");
+  write_file_atomic(d.path / "join.json", "mine\n", 0600);
+  EXPECT_FALSE(fsn::is_symlink(d.path / "join.json"));
+  EXPECT_EQ(slurp(d.path / "join.json"), "mine\n");
+  EXPECT_EQ(slurp(d.path / "victim"), "keep\n");
+}
+
+TEST(FileIo, AppendFileWritesWholeLinesAndNamesTheFileWhenFull) {
+  ScratchDir d;
+  {
+    AppendFile a(d.path / "metrics.jsonl");
+    a.line("{\"step\": 1}");
+    EXPECT_EQ(slurp(d.path / "metrics.jsonl"), "{\"step\": 1}\n");  // in the file on return
+  }
+  testing::FaultyFileSystem f;
+  AppendFile a(d.path / "metrics.jsonl", f);
+  a.line("{\"step\": 2}");
+  f.budget = 4;
+  try {
+    a.line("{\"step\": 3}");
+    FAIL() << "no error";
+  } catch (const Error& e) {
+    EXPECT_EQ(std::string(e.what()), (d.path / "metrics.jsonl").string() + ": write failed: No space left on device (injected)");
+  }
+  EXPECT_EQ(slurp(d.path / "metrics.jsonl"), "{\"step\": 1}\n{\"step\": 2}\n{\"st");  // a torn last line
+}
+
+TEST(FileIo, ReadOnlyDirectoryIsAOneLineErrorNamingTheFile) {
+  ScratchDir d;
+  const fsn::path ro = d.path / "ro";
+  fsn::create_directories(ro);
+  // As root (CI), a read-only tmpfs; otherwise a directory without write permission.
+  const bool mounted = ::geteuid() == 0 && ::mount("tmpfs", ro.c_str(), "tmpfs", MS_RDONLY, "size=64k") == 0;
+  if (!mounted) {
+    if (::geteuid() == 0) GTEST_SKIP() << "root without CAP_SYS_ADMIN: cannot mount a read-only tmpfs";
+    fsn::permissions(ro, fsn::perms::owner_read | fsn::perms::owner_exec);
+  }
+  std::string what;
+  try {
+    write_file_atomic(ro / "config.toml", "x");
+  } catch (const Error& e) {
+    what = e.what();
+  }
+  if (mounted) ::umount(ro.c_str());
+  else fsn::permissions(ro, fsn::perms::owner_all);
+  const std::string reason = mounted ? "Read-only file system" : "Permission denied";
+  EXPECT_EQ(what, (ro / "config.toml").string() + ": cannot create: " + reason);
+  EXPECT_FALSE(fsn::exists(ro / "config.toml"));
 }
 
 TEST(Config, EditDistance) {

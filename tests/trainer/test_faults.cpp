@@ -2,14 +2,17 @@
 // same with 0 and 2 workers (skipped, counted, logged; a run of them stops the run with the last
 // good step checkpointed), a failed resume that changes nothing, `--resume key=value`, and one
 // owner per run directory (a second coordinator is refused naming the holder; a dead holder's
-// lock is taken over), and timelines (a resume to an older checkpoint moves the later ones
-// aside). Every process started is reaped by its PID (tests/testing/process.h).
+// lock is taken over), timelines (a resume to an older checkpoint moves the later ones
+// aside), and a full disk (a small tmpfs). Every process started is reaped by its PID (tests/testing/process.h).
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 #include <signal.h>
+#include <sys/mount.h>
 #include <unistd.h>
 
+#include <cerrno>
 #include <chrono>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <regex>
@@ -343,6 +346,48 @@ TEST_F(Faults, ResumeToAnOlderCheckpointMovesTheAbandonedTimelineAside) {
   EXPECT_NE(read_file(out).find("resumed " + (ckpts / "step-00000008").string()), std::string::npos) << read_file(out);
   EXPECT_TRUE(fs::exists(ckpts / aside / "step-00000009" / "DONE"));
   EXPECT_EQ(final_hashes(run_dir), final_hashes(dir / "ref"));
+  fs::remove_all(dir);
+}
+
+// A full disk anywhere in a run (a small tmpfs, as root): the run stops with one line naming the
+// file and the device's "No space left on device", leaves no temporary behind, keeps the last
+// good checkpoint loadable, and once there is room, `--resume` (or, when nothing was saved yet, a
+// fresh start) ends with the reference weights. The three sizes run out before the first
+// checkpoint, in the end-of-stage save of stage 0, and in a later step checkpoint.
+TEST_F(Faults, DiskFullStopsCleanlyAndResumesToTheReferenceWeights) {
+  if (::geteuid() != 0) GTEST_SKIP() << "needs root to mount a tmpfs (CI runs as root)";
+  const fs::path dir = temp_dir("disk-full");
+  const auto ref = reference_hashes(dir);
+  const std::string data = "data.path=" + (dir / "ref" / "data").string();
+  for (const char* size : {"300k", "1200k", "2400k"}) {
+    SCOPED_TRACE(size);
+    const fs::path mnt = dir / (std::string("mnt-") + size);
+    fs::create_directories(mnt);
+    ASSERT_EQ(::mount("tmpfs", mnt.c_str(), "tmpfs", 0, (std::string("size=") + size).c_str()), 0)
+        << "mount tmpfs: " << std::strerror(errno);
+    struct Unmount {
+      fs::path p;
+      ~Unmount() { ::umount2(p.c_str(), MNT_DETACH); }
+    } unmount{mnt};
+    const fs::path run_dir = mnt / "run", out = dir / (std::string("full-") + size + ".txt");
+    const int rc = run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval", data}, out);
+    const std::string last = last_line(out);
+    EXPECT_EQ(rc, 1) << read_file(out);
+    EXPECT_TRUE(last.starts_with("covar: ") && last.find(run_dir.string()) != std::string::npos &&
+                last.ends_with("No space left on device (previous checkpoints are intact)"))
+        << last;
+    for (const auto& e : fs::recursive_directory_iterator(run_dir))
+      EXPECT_EQ(e.path().filename().string().find(".tmp"), std::string::npos) << e.path();
+    const bool saved = !checkpoint_names(run_dir).empty();
+    EXPECT_EQ(saved, std::string(size) != "300k");
+    // Room again: the same command continues from the last good checkpoint.
+    ASSERT_EQ(::mount("tmpfs", mnt.c_str(), "tmpfs", MS_REMOUNT, "size=64m"), 0) << std::strerror(errno);
+    std::vector<std::string> again{"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval", data};
+    if (saved) again.push_back("--resume");
+    const int rc2 = run(again, out);
+    ASSERT_EQ(rc2, 0) << read_file(out);
+    EXPECT_EQ(final_hashes(run_dir), ref);
+  }
   fs::remove_all(dir);
 }
 

@@ -1,10 +1,11 @@
-#include "checkpoints/file_io.h"
+#include "core/file_io.h"
 
 #include <fcntl.h>
 #include <sys/stat.h>
 #include <unistd.h>
 #include <xxhash.h>
 
+#include <atomic>
 #include <cerrno>
 #include <cstdio>
 #include <cstring>
@@ -22,8 +23,10 @@ std::string errno_text() {
 
 class PosixSink : public FileSink {
  public:
-  explicit PosixSink(fs::path path) : path_(std::move(path)) {
-    fd_ = ::open(path_.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+  PosixSink(fs::path path, OpenMode mode) : path_(std::move(path)) {
+    int flags = O_WRONLY | O_CREAT | O_CLOEXEC | O_NOFOLLOW;
+    flags |= mode.kind == OpenMode::kAppend ? O_APPEND : mode.kind == OpenMode::kExclusive ? O_EXCL : O_TRUNC;
+    fd_ = ::open(path_.c_str(), flags, mode.permissions);
     if (fd_ < 0) fail("{}: cannot create: {}", path_.string(), errno_text());
   }
   ~PosixSink() override {
@@ -55,8 +58,8 @@ class PosixSink : public FileSink {
 
 }  // namespace
 
-std::unique_ptr<FileSink> FileSystem::create(const fs::path& path) {
-  return std::make_unique<PosixSink>(path);
+std::unique_ptr<FileSink> FileSystem::create(const fs::path& path, OpenMode mode) {
+  return std::make_unique<PosixSink>(path, mode);
 }
 
 void FileSystem::make_dir(const fs::path& path) {
@@ -78,9 +81,48 @@ void FileSystem::rename(const fs::path& from, const fs::path& to) {
     fail("cannot rename {} to {}: {}", from.string(), to.string(), errno_text());
 }
 
+void FileSystem::remove(const fs::path& path) noexcept {
+  ::unlink(path.c_str());
+}
+
 FileSystem& default_file_system() {
   static FileSystem fs;
   return fs;
+}
+
+void write_file_atomic(const fs::path& path, std::string_view bytes, unsigned permissions, FileSystem& fsys) {
+  static std::atomic<uint64_t> counter{0};
+  const fs::path dir = path.has_parent_path() ? path.parent_path() : fs::path(".");
+  const fs::path tmp = dir / fmt::format(".{}.tmp-{}-{}", path.filename().string(), ::getpid(), counter++);
+  try {
+    auto sink = fsys.create(tmp, {OpenMode::kExclusive, permissions});
+    sink->write(bytes.data(), bytes.size());
+    sink->sync();
+    sink->close();
+    fsys.rename(tmp, path);
+  } catch (const Error& e) {
+    fsys.remove(tmp);
+    // The temporary's name in the message is replaced by the file the user knows.
+    std::string what = e.what();
+    if (const auto at = what.find(tmp.string()); at != std::string::npos) what.replace(at, tmp.string().size(), path.string());
+    fail("{}", what);
+  }
+  fsys.sync_dir(dir);
+}
+
+AppendFile::AppendFile(const fs::path& path, FileSystem& fsys)
+    : path_(path), sink_(fsys.create(path, {OpenMode::kAppend, 0644})) {}
+
+void AppendFile::line(std::string_view text) {
+  COVAR_ASSERT(sink_, "AppendFile used before it was opened");
+  buf_.assign(text);
+  buf_ += '\n';
+  sink_->write(buf_.data(), buf_.size());
+}
+
+void AppendFile::sync() {
+  COVAR_ASSERT(sink_, "AppendFile used before it was opened");
+  sink_->sync();
 }
 
 HashingSink::HashingSink(std::unique_ptr<FileSink> inner) : inner_(std::move(inner)) {
