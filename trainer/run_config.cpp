@@ -81,6 +81,17 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
   read_config(root.child("init"), rc.init);
   read_config(root.child("dds"), rc.dds);
   {
+    // A stopped worker must be declared gone (its lease expires) before a write to it gives up,
+    // or the coordinator's write times out first and the run aborts.
+    const int lease_ms = rc.dds.lease_ms > 0 ? rc.dds.lease_ms : int(std::lround(rc.train.lease_seconds * 1000));
+    if (rc.dds.max_blocking_ms < 2 * lease_ms)
+      root.child("dds").fail("max_blocking_ms",
+                             fmt::format("{} ms is less than twice the worker lease ({} ms, from {}): a write to a "
+                                         "stopped worker would time out before its lease expires",
+                                         rc.dds.max_blocking_ms, lease_ms,
+                                         rc.dds.lease_ms > 0 ? "dds.lease_ms" : "train.lease_seconds"));
+  }
+  {
     const ConfigNode d = root.child("data");
     read_clip_config(d, rc.model, rc.job.clip);  // validates [data.clip] strictly
   }

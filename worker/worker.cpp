@@ -5,6 +5,7 @@
 #include <spdlog/spdlog.h>
 #include <signal.h>
 #include <sys/stat.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <array>
@@ -194,6 +195,24 @@ class GradientSender {
 };
 }  // namespace
 
+namespace {
+// The COVAR_FAULT_STOP_WORKER hook: a child process continues this one after `ms`.
+void stop_for(int ms) {
+  const pid_t self = ::getpid();
+  const pid_t waker = ::fork();
+  if (waker == 0) {  // async-signal-safe calls only
+    const timespec ts{ms / 1000, long(ms % 1000) * 1000000L};
+    ::nanosleep(&ts, nullptr);
+    ::kill(self, SIGCONT);
+    ::_exit(0);
+  }
+  if (waker > 0) {
+    ::raise(SIGSTOP);
+    ::waitpid(waker, nullptr, 0);
+  }
+}
+}  // namespace
+
 int run_worker(const WorkerProcessOptions& opt) {
   JoinInfo info = read_join_file(opt.join);
   if (!opt.dds_config.empty()) info.dds_config = opt.dds_config;
@@ -206,8 +225,9 @@ int run_worker(const WorkerProcessOptions& opt) {
   tune_allocator();
   set_num_threads(opt.threads);
 
-  comm::WorkerLink link(comm_config(info), comm::WorkerOptions{uint32_t(opt.threads), opt.worker_id});
-  const comm::Admission adm = link.join(comm::Millis(int64_t(opt.join_timeout_s) * 1000));
+  const comm::CommConfig cc = comm_config(info);
+  auto link = std::make_unique<comm::WorkerLink>(cc, comm::WorkerOptions{uint32_t(opt.threads), opt.worker_id});
+  const comm::Admission adm = link->join(comm::Millis(int64_t(opt.join_timeout_s) * 1000));
   spdlog::info("admitted as worker {} ({} parameters, {} threads)", adm.worker_id, adm.param_count, opt.threads);
   const toml::table cfg_table = toml::parse(adm.config_text, std::string("coordinator config"));
   const JobConfig job = read_job_config(cfg_table, "coordinator config");
@@ -217,7 +237,7 @@ int run_worker(const WorkerProcessOptions& opt) {
     fail("worker builds {} parameters but the coordinator sends {}: different covar versions?",
          runner.max_param_count(), adm.param_count);
   std::vector<float> params(adm.param_count);
-  link.attach_parameters(params);
+  link->attach_parameters(params);
   // Fault injection for the tests: COVAR_FAULT_KILL_WORKER=ID:STEP makes worker ID SIGKILL
   // itself in the middle of global step STEP (after computing, before sending).
   int64_t die_at = -1;
@@ -234,6 +254,16 @@ int run_worker(const WorkerProcessOptions& opt) {
     long long step = -1;
     if (std::sscanf(f, "%u:%lld", &id, &step) == 2 && id == adm.worker_id) stall_at = step;
   }
+  // COVAR_FAULT_STOP_WORKER=ID:STEP:MS: worker ID stops itself (SIGSTOP, every thread, DDS's too)
+  // at global step STEP for MS milliseconds (once per run), then continues: a suspended laptop
+  // or VM, past its lease.
+  int64_t stop_at = -1;
+  int stop_ms = 0;
+  if (const char* f = std::getenv("COVAR_FAULT_STOP_WORKER")) {
+    unsigned id = 0;
+    long long step = -1;
+    if (std::sscanf(f, "%u:%lld:%d", &id, &step, &stop_ms) == 3 && id == adm.worker_id) stop_at = step;
+  }
   // COVAR_FAULT_INJECT=1: around every real gradient, also send a stale, a foreign-run, a
   // corrupt and (after it) a duplicate chunk, all with garbage payloads the coordinator must drop.
   const bool inject_bad = std::getenv("COVAR_FAULT_INJECT") != nullptr;
@@ -241,30 +271,52 @@ int run_worker(const WorkerProcessOptions& opt) {
   GradientSender sender(adm.param_count, [&](const GradientSender::Job& j, std::span<const float> grad) {
     comm::Assignment a;
     a.step = j.step, a.param_version = j.param_version;
-    if (inject_bad) send_bad_messages(link, info.run_id, a, j.shard, adm, false);
-    link.send_gradient(j.step, j.shard, j.param_version, grad, j.loss);
-    if (inject_bad) send_bad_messages(link, info.run_id, a, j.shard, adm, true);
+    if (inject_bad) send_bad_messages(*link, info.run_id, a, j.shard, adm, false);
+    link->send_gradient(j.step, j.shard, j.param_version, grad, j.loss);
+    if (inject_bad) send_bad_messages(*link, info.run_id, a, j.shard, adm, true);
   });
+  // The coordinator is not heard from: it died, or this process was stopped (SIGSTOP, a
+  // suspended VM) past its lease and the coordinator dropped it. A new link joins again, as a
+  // new worker, if the same run answers within the grace time; otherwise exit 3.
+  const auto rejoin = [&](const char* when) {
+    const int grace_ms = std::max(3000, 3 * std::max(cc.lease_ms, 1000));
+    spdlog::warn("run {}: the coordinator is gone {}: joining again (up to {} ms)", info.run_id, when, grace_ms);
+    sender.drain();
+    link.reset();
+    link = std::make_unique<comm::WorkerLink>(cc, comm::WorkerOptions{uint32_t(opt.threads), opt.worker_id});
+    try {
+      const comm::Admission again = link->join(comm::Millis(grace_ms));
+      if (again.param_count != adm.param_count || again.config_text != adm.config_text)
+        fail("run {}: joined again but the coordinator's parameters or config differ from the first admission",
+             info.run_id);
+      spdlog::info("run {}: joined again as worker {}", info.run_id, again.worker_id);
+      fmt::print(stderr, "covar worker: run {}: lost the coordinator {}, joined again as worker {}\n", info.run_id,
+                 when, again.worker_id);
+    } catch (const Error& e) {
+      spdlog::error("run {}: the coordinator is gone without a shutdown ({}): exiting", info.run_id, e.what());
+      fmt::print(stderr, "covar worker: run {}: the coordinator is gone without a shutdown\n", info.run_id);
+      return false;
+    }
+    link->attach_parameters(params);
+    return true;
+  };
 
   for (;;) {
-    const comm::WorkerEvent ev = link.next(comm::Millis(1000));
+    const comm::WorkerEvent ev = link->next(comm::Millis(1000));
     if (ev.kind == comm::WorkerEvent::Kind::none) continue;
     if (ev.kind == comm::WorkerEvent::Kind::coordinator_gone) {
-      // Not a shutdown: the coordinator died or lost us. Say so, and fail (exit 3).
-      spdlog::error("run {}: the coordinator is gone without a shutdown: exiting", info.run_id);
-      fmt::print(stderr, "covar worker: run {}: the coordinator is gone without a shutdown\n", info.run_id);
-      return kExitCoordinatorGone;
+      if (!rejoin("between steps")) return kExitCoordinatorGone;
+      continue;
     }
     if (ev.kind == comm::WorkerEvent::Kind::control) {
       spdlog::info("control {} at step {}: exiting", int(ev.control.kind), ev.control.step);
       return 0;
     }
     const comm::Assignment& a = ev.assignment;
-    const comm::ParamStatus ps = link.receive_parameters(a.param_version, params, comm::Millis(120000));
+    const comm::ParamStatus ps = link->receive_parameters(a.param_version, params, comm::Millis(120000));
     if (ps == comm::ParamStatus::coordinator_gone) {
-      spdlog::error("run {}: the coordinator is gone while sending parameters: exiting", info.run_id);
-      fmt::print(stderr, "covar worker: run {}: the coordinator is gone without a shutdown\n", info.run_id);
-      return kExitCoordinatorGone;
+      if (!rejoin("while sending parameters")) return kExitCoordinatorGone;
+      continue;
     }
     if (ps != comm::ParamStatus::complete) {
       spdlog::warn("parameters v{} not complete ({}): skipping assignment of step {}", a.param_version,
@@ -279,6 +331,13 @@ int run_worker(const WorkerProcessOptions& opt) {
         if (!fs::exists(marker)) {
           write_file_atomic(marker, fmt::format("{}\n", ::getpid()));
           for (;;) ::pause();  // until a signal ends the process
+        }
+      }
+      if (!is_prep(a.step) && global_step_of(a.step) == stop_at) {
+        const fs::path marker = run_dir / "logs" / "fault-stop-worker.fired";
+        if (!fs::exists(marker)) {
+          write_file_atomic(marker, fmt::format("{}\n", ::getpid()));
+          stop_for(stop_ms);
         }
       }
       const auto t0 = std::chrono::steady_clock::now();

@@ -191,6 +191,24 @@ TEST_F(Faults, MinWorkersIsAFloorForTheWholeRun) {
   fs::remove_all(dir);
 }
 
+// A worker stopped past its lease (COVAR_FAULT_STOP_WORKER: SIGSTOP of every thread, DDS's
+// too, for 3 s in step 5) is dropped by the coordinator; once continued it finds the coordinator
+// gone from its side, joins again as a new worker, and the run (which waits for it: min_workers
+// = 2) ends with the reference weights.
+TEST_F(Faults, StoppedThenContinuedWorkerJoinsAgain) {
+  const fs::path dir = temp_dir("stop-cont");
+  const auto ref = reference_hashes(dir);
+  const fs::path out = dir / "stop.txt";
+  ASSERT_EQ(faulted_tiny_run(dir / "s", "train.min_workers=2", "COVAR_FAULT_STOP_WORKER=0:5:3000", out), 0)
+      << read_file(out);
+  EXPECT_TRUE(fs::exists(dir / "s" / "logs" / "fault-stop-worker.fired"));  // the fault happened
+  EXPECT_NE(read_file(out).find("worker 0 is gone"), std::string::npos) << read_file(out);
+  const std::string wlog = read_file(dir / "s" / "logs" / "worker-0.out");
+  EXPECT_NE(wlog.find("lost the coordinator between steps, joined again as worker"), std::string::npos) << wlog;
+  EXPECT_EQ(final_hashes(dir / "s"), ref);
+  fs::remove_all(dir);
+}
+
 // The tiny run stopped (checkpointed) at `step` in DIR/run, with its metrics.jsonl and
 // config.toml as they were then (what a refused or failed resume must leave unchanged).
 struct StoppedRun {

@@ -90,6 +90,12 @@ INSTANTIATE_TEST_SUITE_P(
         BadCase{"val_fraction_nan", "[data.clip]\nval_fraction = nan\n",
                 "key 'data.clip.val_fraction': nan is not a finite number"},
         BadCase{"lease_inf", "[train]\nlease_seconds = inf\n", "key 'train.lease_seconds': inf is not a finite number"},
+        // A write to a stopped worker must not time out before the worker's lease expires.
+        BadCase{"lease_vs_blocking", "[train]\nlease_seconds = 6.0\n",
+                "key 'dds.max_blocking_ms': 10000 ms is less than twice the worker lease (6000 ms, from "
+                "train.lease_seconds): a write to a stopped worker would time out before its lease expires"},
+        BadCase{"dds_lease_vs_blocking", "[dds]\nlease_ms = 4000\nmax_blocking_ms = 5000\n",
+                ":4:19: key 'dds.max_blocking_ms': 5000 ms is less than twice the worker lease (4000 ms, from dds.lease_ms)"},
         // Issue 16: the run directory is runs/NAME, so the name is one safe path component.
         BadCase{"run_name_escapes", "name = \"../..\"\n",
                 ":2:8: key 'name': '../..' must be one path component of letters, digits, '.', '_' and '-'"},
