@@ -4,11 +4,13 @@
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
 #include <signal.h>
+#include <spawn.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
 #include <array>
+#include <atomic>
 #include <chrono>
 #include <condition_variable>
 #include <deque>
@@ -196,22 +198,44 @@ class GradientSender {
 }  // namespace
 
 namespace {
-// The COVAR_FAULT_STOP_WORKER hook: a child process continues this one after `ms`.
+// The COVAR_FAULT_STOP_WORKER hook: a shell continues this process after `ms` (posix_spawn, not
+// fork: no atfork handler runs in a multi-threaded process).
 void stop_for(int ms) {
-  const pid_t self = ::getpid();
-  const pid_t waker = ::fork();
-  if (waker == 0) {  // async-signal-safe calls only
-    const timespec ts{ms / 1000, long(ms % 1000) * 1000000L};
-    ::nanosleep(&ts, nullptr);
-    ::kill(self, SIGCONT);
-    ::_exit(0);
-  }
-  if (waker > 0) {
-    ::raise(SIGSTOP);
-    ::waitpid(waker, nullptr, 0);
-  }
+  const std::string script = fmt::format("sleep {:.3f}; kill -CONT {}", ms / 1000.0, ::getpid());
+  const char* argv[] = {"/bin/sh", "-c", script.c_str(), nullptr};
+  pid_t waker = -1;
+  if (::posix_spawn(&waker, "/bin/sh", nullptr, nullptr, const_cast<char* const*>(argv), environ) != 0) return;
+  ::raise(SIGSTOP);
+  ::waitpid(waker, nullptr, 0);
 }
 }  // namespace
+
+// Notices that this whole process was frozen (SIGSTOP, a paused VM) for longer than its lease:
+// the coordinator has then dropped it, even when this side's DDS, catching up on buffered
+// packets, never sees the coordinator's lease expire. A thread that wakes every 100 ms and
+// compares the clock.
+class FreezeWatch {
+ public:
+  explicit FreezeWatch(std::chrono::milliseconds lease)
+      : thread_([this, lease] {
+          auto last = std::chrono::steady_clock::now();
+          while (!stop_.load()) {
+            std::this_thread::sleep_for(std::chrono::milliseconds(100));  // a watchdog's period
+            const auto now = std::chrono::steady_clock::now();
+            if (now - last > lease) frozen_.store(true);
+            last = now;
+          }
+        }) {}
+  ~FreezeWatch() {
+    stop_.store(true);
+    thread_.join();
+  }
+  bool take() { return frozen_.exchange(false); }
+
+ private:
+  std::atomic<bool> stop_{false}, frozen_{false};
+  std::thread thread_;
+};
 
 int run_worker(const WorkerProcessOptions& opt) {
   JoinInfo info = read_join_file(opt.join);
@@ -226,6 +250,7 @@ int run_worker(const WorkerProcessOptions& opt) {
   set_num_threads(opt.threads);
 
   const comm::CommConfig cc = comm_config(info);
+  const int lease_ms = cc.lease_ms > 0 ? cc.lease_ms : 1000;  // 0: the XML's, 1 s
   auto link = std::make_unique<comm::WorkerLink>(cc, comm::WorkerOptions{uint32_t(opt.threads), opt.worker_id});
   const comm::Admission adm = link->join(comm::Millis(int64_t(opt.join_timeout_s) * 1000));
   spdlog::info("admitted as worker {} ({} parameters, {} threads)", adm.worker_id, adm.param_count, opt.threads);
@@ -279,8 +304,8 @@ int run_worker(const WorkerProcessOptions& opt) {
   // suspended VM) past its lease and the coordinator dropped it. A new link joins again, as a
   // new worker, if the same run answers within the grace time; otherwise exit 3.
   const auto rejoin = [&](const char* when) {
-    const int grace_ms = std::max(3000, 3 * std::max(cc.lease_ms, 1000));
-    spdlog::warn("run {}: the coordinator is gone {}: joining again (up to {} ms)", info.run_id, when, grace_ms);
+    const int grace_ms = std::max(3000, 3 * lease_ms);
+    spdlog::warn("run {}: lost the coordinator {}: joining again (up to {} ms)", info.run_id, when, grace_ms);
     sender.drain();
     link.reset();
     link = std::make_unique<comm::WorkerLink>(cc, comm::WorkerOptions{uint32_t(opt.threads), opt.worker_id});
@@ -301,8 +326,13 @@ int run_worker(const WorkerProcessOptions& opt) {
     return true;
   };
 
+  FreezeWatch freeze{std::chrono::milliseconds(lease_ms)};
   for (;;) {
     const comm::WorkerEvent ev = link->next(comm::Millis(1000));
+    if (freeze.take()) {  // whatever the event: the coordinator no longer counts this worker
+      if (!rejoin("while this process was frozen past its lease")) return kExitCoordinatorGone;
+      continue;
+    }
     if (ev.kind == comm::WorkerEvent::Kind::none) continue;
     if (ev.kind == comm::WorkerEvent::Kind::coordinator_gone) {
       if (!rejoin("between steps")) return kExitCoordinatorGone;

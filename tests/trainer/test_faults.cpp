@@ -192,8 +192,8 @@ TEST_F(Faults, MinWorkersIsAFloorForTheWholeRun) {
 }
 
 // A worker stopped past its lease (COVAR_FAULT_STOP_WORKER: SIGSTOP of every thread, DDS's
-// too, for 3 s in step 5) is dropped by the coordinator; once continued it finds the coordinator
-// gone from its side, joins again as a new worker, and the run (which waits for it: min_workers
+// too, for 3 s in step 5) is dropped by the coordinator; once continued it knows it was frozen
+// past its lease (or finds the coordinator gone from its side), joins again as a new worker, and the run (which waits for it: min_workers
 // = 2) ends with the reference weights.
 TEST_F(Faults, StoppedThenContinuedWorkerJoinsAgain) {
   const fs::path dir = temp_dir("stop-cont");
@@ -204,7 +204,7 @@ TEST_F(Faults, StoppedThenContinuedWorkerJoinsAgain) {
   EXPECT_TRUE(fs::exists(dir / "s" / "logs" / "fault-stop-worker.fired"));  // the fault happened
   EXPECT_NE(read_file(out).find("worker 0 is gone"), std::string::npos) << read_file(out);
   const std::string wlog = read_file(dir / "s" / "logs" / "worker-0.out");
-  EXPECT_NE(wlog.find("lost the coordinator between steps, joined again as worker"), std::string::npos) << wlog;
+  EXPECT_NE(wlog.find(", joined again as worker"), std::string::npos) << wlog;
   EXPECT_EQ(final_hashes(dir / "s"), ref);
   fs::remove_all(dir);
 }
