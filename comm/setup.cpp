@@ -9,6 +9,7 @@
 #include "comm/session.h"
 #include "core/config.h"
 #include "core/error.h"
+#include "core/rng.h"
 
 namespace covar::comm {
 
@@ -40,11 +41,7 @@ void validate_run_id(std::string_view run_id) {
 }
 
 uint32_t domain_for_run(std::string_view run_id) {
-  uint64_t h = 1469598103934665603ull;  // FNV-1a 64
-  for (unsigned char ch : run_id) {
-    h ^= ch;
-    h *= 1099511628211ull;
-  }
+  const uint64_t h = fnv1a64(run_id);
   // Ports are 7410 + 250*domain + 2*index (+1); domain <= 100 keeps them below 32768.
   return 1 + static_cast<uint32_t>(h % 100);
 }

@@ -6,6 +6,7 @@
 #include <array>
 #include <cmath>
 #include <cstdint>
+#include <string_view>
 
 namespace covar {
 
@@ -45,5 +46,12 @@ class CounterRng {
   std::array<uint32_t, 2> key_;  // from (seed, stream, stage)
   uint32_t step_, sample_, high_;  // counter words besides the block index
 };
+
+// FNV-1a, 64 bits: a stable small hash of a name (a parameter's init stream, a run's DDS domain).
+constexpr uint64_t fnv1a64(std::string_view s) {
+  uint64_t h = 0xcbf29ce484222325ull;
+  for (const char c : s) h = (h ^ static_cast<unsigned char>(c)) * 0x100000001b3ull;
+  return h;
+}
 
 }  // namespace covar

@@ -543,11 +543,6 @@ template <class T>
 CovarModel<T>::~CovarModel() = default;
 
 namespace {
-uint64_t fnv1a(const std::string& s) {
-  uint64_t h = 0xcbf29ce484222325ull;
-  for (unsigned char c : s) h = (h ^ c) * 0x100000001b3ull;
-  return h;
-}
 bool ends_with(const std::string& s, const char* suffix) {
   const size_t n = std::char_traits<char>::length(suffix);
   return s.size() >= n && s.compare(s.size() - n, n, suffix) == 0;
@@ -559,7 +554,7 @@ void CovarModel<T>::init_parameters(uint64_t seed) {
   for (int id = 0; id < int(arena_.entries().size()); ++id) {
     const auto& e = arena_.entry(id);
     T* p = arena_.param(id);
-    const CounterRng rng(seed, RngStream::kInit, 0, 0, fnv1a(e.name));
+    const CounterRng rng(seed, RngStream::kInit, 0, 0, fnv1a64(e.name));
     const std::string& n = e.name;
     auto fill = [&](auto f) {
       for (size_t i = 0; i < e.numel; ++i) p[i] = T(f(i));

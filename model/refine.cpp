@@ -81,9 +81,7 @@ void RefineModel<T>::init_parameters(uint64_t seed) {
   for (int id = 0; id < int(arena_.entries().size()); ++id) {
     const auto& e = arena_.entry(id);
     T* p = arena_.param(id);
-    uint64_t h = 0xcbf29ce484222325ull;
-    for (unsigned char c : e.name) h = (h ^ c) * 0x100000001b3ull;
-    const CounterRng rng(seed, RngStream::kInit, 1, 0, h);
+    const CounterRng rng(seed, RngStream::kInit, 1, 0, fnv1a64(e.name));
     const bool bias = e.name.size() > 5 && e.name.compare(e.name.size() - 5, 5, ".bias") == 0;
     const bool norm = e.name.find("norm") != std::string::npos;
     for (size_t i = 0; i < e.numel; ++i) {

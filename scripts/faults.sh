@@ -36,7 +36,8 @@ fi
 [ -x "$covar" ] || { echo "faults.sh: no covar binary at $covar (build first: bash scripts/build.sh)" >&2; exit 2; }
 [ -f "$config" ] || { echo "faults.sh: $config: no such config" >&2; exit 2; }
 config="$(realpath "$config")"
-out="${out:-$(mktemp -d /tmp/covar-faults.XXXXXX)}"
+own_out=0
+[ -n "$out" ] || { out="$(mktemp -d /tmp/covar-faults.XXXXXX)"; own_out=1; }
 mkdir -p "$out"
 out="$(realpath "$out")"
 RANDOM=$seed
@@ -148,13 +149,12 @@ if [ "$(id -u)" = 0 ] && mkdir -p "$out/full" && mount -t tmpfs -o size=2400k tm
   rc=$?
   msg="$(tail -1 "$out/full.log")"
   mount -o remount,size=256m "$out/full"
-  if ls "$out/full/run/checkpoints" | grep -q '^step-'; then resume=(--resume); else resume=(); fi
-  train "$out/full/run" "$out/full-resume.log" --workers 2 "${resume[@]+"${resume[@]}"}"
+  train "$out/full/run" "$out/full-resume.log" --workers 2 --resume
   rc2=$?
   h="$(final_hash "$out/full-resume.log")"
   leftovers="$(find "$out/full/run" -name '*.tmp*' | wc -l)"
   umount "$out/full" && mounts=()
-  row "disk full (2400 KiB tmpfs), then room and ${resume[*]:-a fresh start}" 1 \
+  row "disk full (2400 KiB tmpfs), then room and --resume" 1 \
     "exit $rc, \`${msg:0:90}…\`; then exit $rc2; temporaries left: $leftovers" "$([ "$h" = "$ref" ] && echo yes || echo no)" \
     "$([ $rc = 1 ] && [[ "$msg" == *"No space left on device"* ]] && [ $rc2 = 0 ] && [ "$h" = "$ref" ] && echo 1 || echo 0)"
 else
@@ -176,4 +176,6 @@ echo
 echo "| fault | runs | outcome | weights equal to the reference |"
 echo "|---|---|---|---|"
 printf '%s\n' "${rows[@]}"
+# A temporary directory of our own is removed when every row passed (kept to look at otherwise).
+if [ $failed = 0 ] && [ $own_out = 1 ]; then rm -rf "$out"; fi
 exit $failed

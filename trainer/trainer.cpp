@@ -247,13 +247,21 @@ void Coordinator::prepare_run_dir() {
     } else {
       CheckpointManager probe(dir_.checkpoints());
       resume_from_ = probe.find_latest_valid();
-      if (!resume_from_)
-        fail("{}: --resume: no valid checkpoint to resume from{}", dir_.checkpoints().string(),
-             probe.scan(false).empty() ? " (none was saved: start the run again without --resume)" : "");
+      if (!resume_from_ && !probe.scan(false).empty())
+        fail("{}: --resume: no valid checkpoint to resume from", dir_.checkpoints().string());
     }
+  }
+  if (resume_from_) {
     resumed_ = read_checkpoint_state(*resume_from_);
     if (resumed_.config_hash != config_hash_) check_config_change();
   } else {
+    // Nothing was ever saved (the run stopped before its first checkpoint): --resume starts
+    // from step 0, as PyTorch trainers' "resume from the last checkpoint if there is one" does.
+    if (opt_.resume) {
+      progress_->message(fmt::format("--resume: no checkpoint was saved in {}: starting from step 0",
+                                     dir_.checkpoints().string()));
+      opt_.resume = false;
+    }
     ensure_fresh_start(dir_.root);
   }
   dir_.create();

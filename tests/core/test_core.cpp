@@ -40,6 +40,12 @@ TEST(Rng, PhiloxKnownAnswer) {
   EXPECT_EQ(pi[3], 0x24126ea1u);
 }
 
+TEST(Rng, Fnv1a64KnownAnswers) {
+  static_assert(fnv1a64("") == 0xcbf29ce484222325ull);
+  EXPECT_EQ(fnv1a64("a"), 0xaf63dc4c8601ec8cull);
+  EXPECT_EQ(fnv1a64("foobar"), 0x85944171f73967e8ull);
+}
+
 TEST(Rng, PureFunctionOfKey) {
   const CounterRng a(7, RngStream::kNoise, 1, 100, 3), b(7, RngStream::kNoise, 1, 100, 3);
   for (uint64_t i = 0; i < 100; ++i) EXPECT_EQ(a.draw(i), b.draw(i));

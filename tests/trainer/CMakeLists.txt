@@ -16,3 +16,7 @@ target_link_libraries(test_faults PRIVATE nlohmann_json::nlohmann_json)
 target_compile_definitions(test_faults PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
                                                COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 add_dependencies(test_faults covar)
+# The fault matrix's short form (scripts/faults.sh --short: one run per row on configs/tiny.toml);
+# fails when any row's outcome is not the expected one.
+add_test(NAME Faults.MatrixShortForm COMMAND bash ${PROJECT_SOURCE_DIR}/scripts/faults.sh --short)
+set_tests_properties(Faults.MatrixShortForm PROPERTIES ENVIRONMENT "COVAR=$<TARGET_FILE:covar>" TIMEOUT 300)

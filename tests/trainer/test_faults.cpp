@@ -369,8 +369,8 @@ TEST_F(Faults, ResumeToAnOlderCheckpointMovesTheAbandonedTimelineAside) {
 
 // A full disk anywhere in a run (a small tmpfs, as root): the run stops with one line naming the
 // file and the device's "No space left on device", leaves no temporary behind, keeps the last
-// good checkpoint loadable, and once there is room, `--resume` (or, when nothing was saved yet, a
-// fresh start) ends with the reference weights. The three sizes run out before the first
+// good checkpoint loadable, and once there is room, `--resume` ends with the reference weights
+// (when nothing was saved yet, it says so and starts from step 0). The three sizes run out before the first
 // checkpoint, in the end-of-stage save of stage 0, and in a later step checkpoint.
 TEST_F(Faults, DiskFullStopsCleanlyAndResumesToTheReferenceWeights) {
   if (::geteuid() != 0) GTEST_SKIP() << "needs root to mount a tmpfs (CI runs as root)";
@@ -400,10 +400,9 @@ TEST_F(Faults, DiskFullStopsCleanlyAndResumesToTheReferenceWeights) {
     EXPECT_EQ(saved, std::string(size) != "300k");
     // Room again: the same command continues from the last good checkpoint.
     ASSERT_EQ(::mount("tmpfs", mnt.c_str(), "tmpfs", MS_REMOUNT, "size=64m"), 0) << std::strerror(errno);
-    std::vector<std::string> again{"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval", data};
-    if (saved) again.push_back("--resume");
-    const int rc2 = run(again, out);
-    ASSERT_EQ(rc2, 0) << read_file(out);
+    ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval", data, "--resume"}, out), 0)
+        << read_file(out);
+    EXPECT_EQ(read_file(out).find("--resume: no checkpoint was saved in") != std::string::npos, !saved) << read_file(out);
     EXPECT_EQ(final_hashes(run_dir), ref);
   }
   fs::remove_all(dir);
