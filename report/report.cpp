@@ -492,13 +492,9 @@ void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
     trials.push_back(std::move(t));
   }
 
-  // Ranked as summary.csv is: done by objective (best first, ties by index), pruned, failed.
-  auto group = [](const Trial& t) { return t.objective ? 0 : t.status == "pruned" ? 1 : t.status == "failed" ? 2 : 3; };
+  // Ranked as summary.csv is (report::ranks_before).
   std::stable_sort(trials.begin(), trials.end(), [&](const Trial& a, const Trial& b) {
-    if (group(a) != group(b)) return group(a) < group(b);
-    if (a.objective && b.objective && *a.objective != *b.objective)
-      return maximize ? *a.objective > *b.objective : *a.objective < *b.objective;
-    return a.index < b.index;
+    return ranks_before({a.status, a.objective, a.index}, {b.status, b.objective, b.index}, maximize);
   });
 
   const fs::path out_dir = fs::absolute(out).parent_path();

@@ -45,6 +45,14 @@ std::string percent_cell(const MeanSd& s) {
 
 }  // namespace
 
+bool ranks_before(const TrialRank& a, const TrialRank& b, bool maximize) {
+  auto group = [](const TrialRank& t) { return t.status == "done" && t.objective ? 0 : t.status == "pruned" ? 1 : 2; };
+  if (group(a) != group(b)) return group(a) < group(b);
+  if (group(a) == 0 && *a.objective != *b.objective)
+    return maximize ? *a.objective > *b.objective : *a.objective < *b.objective;
+  return a.index < b.index;
+}
+
 MeanSd mean_sd(const std::vector<double>& values) {
   MeanSd s;
   s.values = values;

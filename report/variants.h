@@ -26,6 +26,16 @@ struct TrialRef {
   std::filesystem::path run_dir;      // its eval/latest.json is read
 };
 
+// The one order of a sweep's trials (summary.csv, best.toml, the sweep page): done trials with
+// an objective, best first (`maximize` or not; ties by index), then pruned ones, then the rest
+// (failed, running), each group by index. True when a ranks before b.
+struct TrialRank {
+  const std::string& status;
+  const std::optional<double>& objective;
+  int64_t index;
+};
+bool ranks_before(const TrialRank& a, const TrialRank& b, bool maximize);
+
 struct MeanSd {
   int n = 0;
   double mean = std::numeric_limits<double>::quiet_NaN();

@@ -548,12 +548,9 @@ std::string value_text(const nlohmann::ordered_json& v) {
 void Driver::write_outputs() {
   std::vector<const TrialRecord*> rs;
   for (const auto& [i, r] : records_) rs.push_back(&r);
-  auto rank_of = [](const TrialRecord* r) { return r->status == "done" ? 0 : r->status == "pruned" ? 1 : 2; };
   std::stable_sort(rs.begin(), rs.end(), [&](const TrialRecord* a, const TrialRecord* b) {
-    if (rank_of(a) != rank_of(b)) return rank_of(a) < rank_of(b);
-    if (rank_of(a) == 0 && internal(*a->objective) != internal(*b->objective))
-      return internal(*a->objective) < internal(*b->objective);
-    return a->trial < b->trial;
+    return report::ranks_before({a->status, a->objective, a->trial}, {b->status, b->objective, b->trial},
+                                c_.mode == "maximize");
   });
   std::ostringstream csv;
   std::vector<std::string> keys;  // the params' columns: the variant, then each swept key
@@ -580,7 +577,7 @@ void Driver::write_outputs() {
     write_file_atomic(dir_ / "variants.json", vs.to_json().dump(2) + "\n");
     fmt::print("\n{}", vs.markdown());
   }
-  if (rs.empty() || rank_of(rs[0]) != 0) {
+  if (rs.empty() || rs[0]->status != "done" || !rs[0]->objective) {
     no_best_ = true;
     return;
   }

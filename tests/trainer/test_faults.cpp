@@ -154,9 +154,17 @@ std::pair<std::string, std::string> reference_hashes(const fs::path& dir) {
   return final_hashes(dir / "ref");
 }
 // The tiny run with 2 local workers, one key=value override and one fault hook (KEY=VALUE in its
-// environment); its exit code.
-int faulted_tiny_run(const fs::path& run_dir, const std::string& override_kv, const std::string& fault, const fs::path& out) {
-  return wait_for(spawn({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval", override_kv}, out, {fault}));
+// environment) in DIR/f, checked to exit 0 with the weights of a run without the fault (DIR/ref);
+// returns its output.
+std::string faulted_run_ends_as_reference(const fs::path& dir, const std::string& override_kv, const std::string& fault) {
+  const auto ref = reference_hashes(dir);
+  const fs::path out = dir / "faulted.txt";
+  EXPECT_EQ(wait_for(spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "f").string(), "--no-eval", override_kv},
+                           out, {fault})),
+            0)
+      << read_file(out);
+  EXPECT_EQ(final_hashes(dir / "f"), ref);
+  return read_file(out);
 }
 
 // A worker that stops computing while DDS keeps its lease alive (COVAR_FAULT_STALL_WORKER: it
@@ -165,15 +173,10 @@ int faulted_tiny_run(const fs::path& run_dir, const std::string& override_kv, co
 // a run without the fault.
 TEST_F(Faults, StalledWorkerIsEvictedByTheShardDeadline) {
   const fs::path dir = temp_dir("stall");
-  const auto ref = reference_hashes(dir);
-  const fs::path out = dir / "stall.txt";
-  ASSERT_EQ(faulted_tiny_run(dir / "s", "train.shard_deadline_seconds=2", "COVAR_FAULT_STALL_WORKER=0:5", out), 0)
-      << read_file(out);
-  EXPECT_TRUE(fs::exists(dir / "s" / "logs" / "fault-stall-worker.fired"));  // the fault happened
-  EXPECT_NE(read_file(out).find("worker 0 has not returned a shard of step 5 within 2 s: stalled"), std::string::npos)
-      << read_file(out);
-  EXPECT_NE(read_file(out).find("killed stalled local worker 0"), std::string::npos) << read_file(out);
-  EXPECT_EQ(final_hashes(dir / "s"), ref);
+  const std::string out = faulted_run_ends_as_reference(dir, "train.shard_deadline_seconds=2", "COVAR_FAULT_STALL_WORKER=0:5");
+  EXPECT_TRUE(fs::exists(dir / "f" / "logs" / "fault-stall-worker.fired"));  // the fault happened
+  EXPECT_NE(out.find("worker 0 has not returned a shard of step 5 within 2 s: stalled"), std::string::npos) << out;
+  EXPECT_NE(out.find("killed stalled local worker 0"), std::string::npos) << out;
   fs::remove_all(dir);
 }
 
@@ -182,30 +185,22 @@ TEST_F(Faults, StalledWorkerIsEvictedByTheShardDeadline) {
 // weights.
 TEST_F(Faults, MinWorkersIsAFloorForTheWholeRun) {
   const fs::path dir = temp_dir("min-workers");
-  const auto ref = reference_hashes(dir);
-  const fs::path out = dir / "floor.txt";
-  ASSERT_EQ(faulted_tiny_run(dir / "f", "train.min_workers=2", "COVAR_FAULT_KILL_WORKER=0:5", out), 0) << read_file(out);
-  EXPECT_NE(read_file(out).find("1 of train.min_workers = 2 workers: waiting for more to join"), std::string::npos)
-      << read_file(out);
-  EXPECT_EQ(final_hashes(dir / "f"), ref);
+  const std::string out = faulted_run_ends_as_reference(dir, "train.min_workers=2", "COVAR_FAULT_KILL_WORKER=0:5");
+  EXPECT_NE(out.find("1 of train.min_workers = 2 workers: waiting for more to join"), std::string::npos) << out;
   fs::remove_all(dir);
 }
 
-// A worker stopped past its lease (COVAR_FAULT_STOP_WORKER: SIGSTOP of every thread, DDS's
-// too, for 3 s in step 5) is dropped by the coordinator; once continued it knows it was frozen
-// past its lease (or finds the coordinator gone from its side), joins again as a new worker, and the run (which waits for it: min_workers
-// = 2) ends with the reference weights.
+// A worker stopped past its lease (COVAR_FAULT_STOP_WORKER: SIGSTOP of every thread, DDS's too,
+// for 3 s in step 5) is dropped by the coordinator; once continued it knows it was frozen past
+// its lease (or finds the coordinator gone from its side), joins again as a new worker, and the
+// run (which waits for it: min_workers = 2) ends with the reference weights.
 TEST_F(Faults, StoppedThenContinuedWorkerJoinsAgain) {
   const fs::path dir = temp_dir("stop-cont");
-  const auto ref = reference_hashes(dir);
-  const fs::path out = dir / "stop.txt";
-  ASSERT_EQ(faulted_tiny_run(dir / "s", "train.min_workers=2", "COVAR_FAULT_STOP_WORKER=0:5:3000", out), 0)
-      << read_file(out);
-  EXPECT_TRUE(fs::exists(dir / "s" / "logs" / "fault-stop-worker.fired"));  // the fault happened
-  EXPECT_NE(read_file(out).find("worker 0 is gone"), std::string::npos) << read_file(out);
-  const std::string wlog = read_file(dir / "s" / "logs" / "worker-0.out");
+  const std::string out = faulted_run_ends_as_reference(dir, "train.min_workers=2", "COVAR_FAULT_STOP_WORKER=0:5:3000");
+  EXPECT_TRUE(fs::exists(dir / "f" / "logs" / "fault-stop-worker.fired"));  // the fault happened
+  EXPECT_NE(out.find("worker 0 is gone"), std::string::npos) << out;
+  const std::string wlog = read_file(dir / "f" / "logs" / "worker-0.out");
   EXPECT_NE(wlog.find(", joined again as worker"), std::string::npos) << wlog;
-  EXPECT_EQ(final_hashes(dir / "s"), ref);
   fs::remove_all(dir);
 }
 
