@@ -305,14 +305,18 @@ std::string render_run_page(const RunData& d, const fs::path& out_dir) {
     o += "</ul>\n";
   }
 
-  // The last metrics line, as a table: the numbers exactly as metrics.jsonl has them.
+  // The last metrics line, as a table for people: reals to 4 significant digits (the exact value
+  // as metrics.jsonl has it in the cell's title), booleans as yes / no.
   if (!d.metrics.empty()) {
     o += "<table id=\"latest-metrics\"><thead><tr>";
     const json& last = d.metrics.back().record;
     for (const auto& [k, v] : last.items()) o += fmt::format("<th>{}</th>", escape_html(k));
     o += "</tr></thead><tbody><tr>";
-    for (const auto& [k, v] : last.items())
-      o += fmt::format("<td data-key=\"{}\">{}</td>", escape_html(k), escape_html(v.is_string() ? v.get<std::string>() : v.dump()));
+    for (const auto& [k, v] : last.items()) {
+      const std::string exact = v.is_string() ? v.get<std::string>() : v.dump();
+      const std::string shown = v.is_number_float() ? num4(v.get<double>()) : v.is_boolean() ? (v.get<bool>() ? "yes" : "no") : exact;
+      o += fmt::format("<td data-key=\"{}\" title=\"{}\">{}</td>", escape_html(k), escape_html(exact), escape_html(shown));
+    }
     o += "</tr></tbody></table>\n";
   }
 
@@ -336,8 +340,9 @@ std::string render_run_page(const RunData& d, const fs::path& out_dir) {
   o += "</div>\n<h2>Optimisation</h2>\n<div class=\"charts\">\n";
   o += chart("chart-lr", "Learning rate", "lr", {series_of(d, "lr", "lr", 1)}, false);
   o += chart("chart-grad-norm", "Gradient norm (before clipping)", "grad norm", {series_of(d, "grad_norm", "grad norm", 4)}, true);
+  // A count, not the per-step boolean (a 0/1 curve says less than the count's steps do).
   o += chart("chart-skipped", "Skipped steps (non-finite gradients)", "count",
-             {series_of(d, "skipped_steps", "skipped so far", 2), series_of(d, "skipped", "skipped at this step", 5)}, false);
+             {series_of(d, "skipped_steps", "skipped so far", 2)}, false);
   o += chart("chart-throughput", "Throughput", "samples/s", {series_of(d, "samples_per_s", "samples/s", 3)}, false);
   o += "</div>\n<h2>Evaluations</h2>\n" + eval_tables(d);
   o += "<h2>Latest samples</h2>\n" + samples_section(d, out_dir);

@@ -233,8 +233,11 @@ std::string render(const LineChart& c) {
   o += "</svg><div class=\"legend\">";
   for (const auto& s : c.series) {
     if (std::none_of(s.y.begin(), s.y.end(), [](double v) { return std::isfinite(v); })) continue;
-    o += fmt::format(R"(<span class="key"><i style="background:{}"></i>{} <b>{}</b></span>)", s.color,
-                     escape_html(s.label), escape_html(s.last_repr));
+    double last = std::numeric_limits<double>::quiet_NaN();  // the last finite value, for people
+    for (double v : s.y)
+      if (std::isfinite(v)) last = v;
+    o += fmt::format(R"(<span class="key"><i style="background:{}"></i>{} <b title="{}">{}</b></span>)", s.color,
+                     escape_html(s.label), escape_html(s.last_repr), num4(last));
   }
   o += "</div></figure>\n";
   return o;

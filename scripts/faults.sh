@@ -94,7 +94,7 @@ ok=0 steps=()
 for i in $(seq 1 $coord_kills); do
   s=$((2 + RANDOM % (total - 2)))
   steps+=("$s")
-  COVAR_FAULT_KILL_COORDINATOR=$s train "$out/kc$i" "$out/kc$i.log" --workers 2
+  { COVAR_FAULT_KILL_COORDINATOR=$s train "$out/kc$i" "$out/kc$i.log" --workers 2; } 2>/dev/null  # no "Killed" notice
   rc=$?
   wait_orphans "$out/kc$i"
   if [ $rc = 137 ] && train "$out/kc$i" "$out/kc$i-resume.log" --workers 2 --resume &&

@@ -138,7 +138,18 @@ TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
   const std::string last_loss = lines.back()["loss"].dump();
   EXPECT_NE(html.find("data-series=\"loss\" data-points=\"10\""), std::string::npos);
   EXPECT_NE(html.find("data-last=\"" + last_loss + "\""), std::string::npos) << last_loss;
-  EXPECT_NE(html.find("<td data-key=\"loss\">" + last_loss + "</td>"), std::string::npos);
+  // The latest-metrics table is for people: 4 significant digits shown, the exact value its title;
+  // a boolean as yes / no; and the skipped-steps chart draws the count, not the per-step boolean.
+  EXPECT_NE(html.find("<td data-key=\"loss\" title=\"" + last_loss + "\">" +
+                      fmt::format("{:.4g}", lines.back()["loss"].get<double>()) + "</td>"),
+            std::string::npos)
+      << last_loss;
+  EXPECT_GT(last_loss.size(), 6u);  // so the rounding above shows fewer digits than the file has
+  if (lines.back().contains("skipped"))
+    EXPECT_NE(html.find(std::string("<td data-key=\"skipped\" title=\"") + lines.back()["skipped"].dump() + "\">" +
+                        (lines.back()["skipped"].get<bool>() ? "yes" : "no") + "</td>"),
+              std::string::npos);
+  for (const auto& c : curves(html, "chart-skipped")) EXPECT_EQ(c.series, "skipped_steps");
   for (const char* id : {"chart-loss", "chart-success", "chart-success-groups", "chart-loss-video", "chart-loss-action", "chart-loss-refine", "chart-lr",
                          "chart-grad-norm", "chart-skipped", "chart-throughput", "eval-table", "success-table",
                          "samples-latest", "config"})
