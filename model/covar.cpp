@@ -61,6 +61,8 @@ void read_config(const ConfigNode& n, ModelConfig& c) {
   n.read_in_range("resnet_blocks", c.resnet_blocks, 1, 64);
   n.read_in_range("keypoints", c.keypoints, 0, 1024);
   n.read_in_range("keypoint_hidden", c.keypoint_hidden, 1, 4096);
+  n.read("keypoint_film", c.keypoint_film);
+  if (c.keypoint_film && c.keypoints == 0) n.fail("keypoint_film", "needs model.keypoints > 0");
   n.read_in_range("freq_dim", c.freq_dim, 2, 4096);
   const ConfigNode u = n.child("unet");
   u.read("dims", c.unet.dims);
@@ -169,6 +171,7 @@ struct CovarModel<T>::Impl {
   Linear<T> kp_proj;       // (2K) -> C_a, added to every action token of the sample
   Buf<T> kp_frame, kp_emb; // (B, C, H, W) frame 0; (B, C_a)
   Buf<T> head_cond;        // (B, C_a) the UNet's FiLM condition with keypoints
+  Buf<T> kp_text;          // (B, Ct) keypoint_film: the instruction, mean of the context's valid tokens
   int a_pos = -1;
   TimestepEmbedder<T> a_t_embedder;
   Linear<T> a_t_block;
@@ -248,7 +251,7 @@ struct CovarModel<T>::Impl {
     a_pos = arena.add("action.pos_embed", {cfg.action_steps, Ca});
     if (cfg.keypoints > 0) {
       keypoints.init(arena, "action.keypoints", cfg.channels, cfg.height, cfg.width, cfg.keypoint_hidden,
-                     cfg.keypoints);
+                     cfg.keypoints, cfg.keypoint_film ? Ct : 0);
       kp_proj.init(arena, "action.keypoints.proj", keypoints.out_dim(), Ca);
     }
     a_t_embedder.init(arena, "action.t_embedder", Ca, cfg.freq_dim);
@@ -560,8 +563,9 @@ void CovarModel<T>::init_parameters(uint64_t seed) {
       for (size_t i = 0; i < e.numel; ++i) p[i] = T(f(i));
     };
     if (ends_with(n, ".bias") || ends_with(n, "gate_video") || ends_with(n, "cross_attn.proj.weight") ||
-        ends_with(n, "final_layer.linear.weight")) {
-      fill([](size_t) { return 0.0; });  // Open-Sora zero-inits cross-attn outputs and the final layer
+        ends_with(n, "final_layer.linear.weight") || ends_with(n, "keypoints.film.weight")) {
+      // Open-Sora zero-inits cross-attn outputs and the final layer; a FiLM starts as the identity.
+      fill([](size_t) { return 0.0; });
     } else if (n.find("norm") != std::string::npos && ends_with(n, ".weight")) {
       fill([](size_t) { return 1.0; });
     } else if (ends_with(n, "keypoints.log_scale")) {
@@ -635,7 +639,20 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
       m.kp_frame.resize(size_t(B * frame));
       for (int b = 0; b < B; ++b)
         unpatchify(one, m.tokens_in.data() + int64_t(b) * F * S * P, m.kp_frame.data() + b * frame);
-      m.keypoints.forward(m.kp_frame.data(), B);
+      if (c.keypoint_film) {
+        const int Ct = c.text.width;
+        m.kp_text.assign(size_t(B) * Ct, T(0));
+        for (int b = 0; b < B; ++b) {
+          int n = 0;
+          for (int t = 0; t < Lt; ++t) {
+            if (!m.text.mask[size_t(b) * Lt + t]) continue;
+            ++n;
+            for (int k = 0; k < Ct; ++k) m.kp_text[size_t(b) * Ct + k] += m.text.out[(size_t(b) * Lt + t) * Ct + k];
+          }
+          for (int k = 0; k < Ct; ++k) m.kp_text[size_t(b) * Ct + k] /= T(std::max(n, 1));
+        }
+      }
+      m.keypoints.forward(m.kp_frame.data(), B, c.keypoint_film ? m.kp_text.data() : nullptr);
       m.kp_emb.resize(size_t(B) * Ca);
       m.kp_proj.forward(m.keypoints.out.data(), m.kp_emb.data(), B);
       for (int64_t r = 0; r < Ra; ++r)
@@ -803,6 +820,17 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
       Buf<T>& dkp = m.zeroed(Impl::kKpOutD, int64_t(B) * m.keypoints.out_dim());
       m.kp_proj.backward(m.keypoints.out.data(), demb.data(), dkp.data(), B);
       m.keypoints.backward(dkp.data(), B);
+      if (c.keypoint_film) {  // the mean's backward, into the context's valid tokens
+        for (int b = 0; b < B; ++b) {
+          int n = 0;
+          for (int t = 0; t < Lt; ++t) n += m.text.mask[size_t(b) * Lt + t] ? 1 : 0;
+          for (int t = 0; t < Lt; ++t) {
+            if (!m.text.mask[size_t(b) * Lt + t]) continue;
+            for (int k = 0; k < Ct; ++k)
+              dctx[(int64_t(b) * Lt + t) * Ct + k] += m.keypoints.dtext[size_t(b) * Ct + k] / T(std::max(n, 1));
+          }
+        }
+      }
     }
     Buf<T>& dact = m.zeroed(Impl::kActDact, Ra * Ca);
     Buf<T>& dpre = m.zeroed(Impl::kActDpre, Ra * Ca);

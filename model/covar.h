@@ -49,6 +49,9 @@ struct ModelConfig {
   // K expected (x, y) image positions from a 3×3 conv of keypoint_hidden maps (model/keypoints.h).
   int keypoints = 0;
   int keypoint_hidden = 32;
+  // The keypoint features FiLM-modulated by the pooled instruction (model/keypoints.h): the maps
+  // can follow the block the instruction names.
+  bool keypoint_film = false;
   // conditioning
   TextConfig text;
   int freq_dim = 256;  // sinusoidal timestep features

@@ -15,15 +15,16 @@ T coord(int i, int n) {
 
 template <class T>
 void Keypoints<T>::init(ParamArena<T>& a, const std::string& name, int c, int h, int w, int hid,
-                        int kk) {
-  channels = c, height = h, width = w, hidden = hid, k = kk;
+                        int kk, int tw) {
+  channels = c, height = h, width = w, hidden = hid, k = kk, text_width = tw;
   conv.init(a, name + ".conv", c * 9, hid);
   features.init(a, name + ".features", hid, kk);
+  if (tw > 0) film.init(a, name + ".film", tw, 2 * hid);
   log_scale = a.add(name + ".log_scale", {kk});
 }
 
 template <class T>
-void Keypoints<T>::forward(const T* frame, int B) {
+void Keypoints<T>::forward(const T* frame, int B, const T* text) {
   const int C = channels, H = height, W = width, K = k;
   const int64_t N = int64_t(H) * W, R = int64_t(B) * N, ncol = int64_t(C) * 9;
   cols.assign(size_t(R * ncol), T(0));
@@ -45,6 +46,17 @@ void Keypoints<T>::forward(const T* frame, int B) {
   act.resize(pre.size());
   conv.forward(cols.data(), pre.data(), R);
   gelu_tanh_forward(pre.data(), act.data(), R * hidden);
+  if (text_width > 0) {
+    text_in.assign(text, text + int64_t(B) * text_width);
+    gb.resize(size_t(B) * 2 * hidden);
+    film.forward(text_in.data(), gb.data(), B);
+    gelu = act;
+    for (int64_t r = 0; r < R; ++r) {
+      const T* g = gb.data() + (r / N) * 2 * hidden;
+      T* x = act.data() + r * hidden;
+      for (int h = 0; h < hidden; ++h) x[h] = x[h] * (T(1) + g[h]) + g[hidden + h];
+    }
+  }
   raw.resize(size_t(R * K));
   features.forward(act.data(), raw.data(), R);
   prob.resize(raw.size());
@@ -93,6 +105,22 @@ void Keypoints<T>::backward(const T* dout, int B) {
     }
   dact.assign(size_t(R * hidden), T(0));
   features.backward(act.data(), draw.data(), dact.data(), R);
+  if (text_width > 0) {
+    dgb.assign(size_t(B) * 2 * hidden, T(0));
+    for (int64_t r = 0; r < R; ++r) {
+      const T* g = gb.data() + (r / N) * 2 * hidden;
+      T* dg = dgb.data() + (r / N) * 2 * hidden;
+      const T* x = gelu.data() + r * hidden;
+      T* dx = dact.data() + r * hidden;
+      for (int h = 0; h < hidden; ++h) {
+        dg[h] += dx[h] * x[h];
+        dg[hidden + h] += dx[h];
+        dx[h] *= T(1) + g[h];
+      }
+    }
+    dtext.assign(size_t(B) * text_width, T(0));
+    film.backward(text_in.data(), dgb.data(), dtext.data(), B);
+  }
   dpre.assign(dact.size(), T(0));
   gelu_tanh_backward(pre.data(), dact.data(), dpre.data(), R * hidden);
   conv.backward(cols.data(), dpre.data(), nullptr, R);

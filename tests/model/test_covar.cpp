@@ -20,19 +20,22 @@ using testing::random_values;
 struct Case {
   std::string coupling, head;
   int keypoints = 0;
+  bool film = false;  // model.keypoint_film
 };
 
 class WholeModelGrad : public ::testing::TestWithParam<Case> {};
 
 TEST_P(WholeModelGrad, EveryParameterTensor) {
-  const auto [coupling, head, keypoints] = GetParam();
+  const auto [coupling, head, keypoints, film] = GetParam();
   ModelConfig cfg = testing::tiny_model(coupling, head);
   cfg.keypoints = keypoints;
+  cfg.keypoint_film = film;
   cfg.keypoint_hidden = 5;
   CovarModel<double> model(cfg);
   auto& a = model.arena();
   testing::fill_random(a.params().data(), a.size(), 7, 0.4);
   if (keypoints > 0) EXPECT_GE(a.find("action.keypoints.log_scale"), 0);
+  EXPECT_EQ(a.find("action.keypoints.film.weight") >= 0, film);
   const int B = 2, Lt = cfg.text.tokens;
   const size_t nv = size_t(B) * cfg.video_tokens() * cfg.patch_dim();
   const size_t na = size_t(B) * cfg.action_steps * cfg.action_dim;
@@ -84,10 +87,10 @@ INSTANTIATE_TEST_SUITE_P(AllVariants, WholeModelGrad,
                                            Case{"self", "unet"}, Case{"self", "resnet"},
                                            Case{"cross", "unet"}, Case{"cross", "resnet"},
                                            Case{"none", "unet"}, Case{"none", "resnet"},
-                                           Case{"bridge", "unet", 3}),
+                                           Case{"bridge", "unet", 3}, Case{"bridge", "unet", 3, true}),
                          [](const auto& info) {
                            return info.param.coupling + "_" + info.param.head +
-                                  (info.param.keypoints > 0 ? "_keypoints" : "");
+                                  (info.param.keypoints > 0 ? "_keypoints" : "") + (info.param.film ? "_film" : "");
                          });
 
 // The action-only variant locates things in its initial image: swapping two patches of frame 0

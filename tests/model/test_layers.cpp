@@ -230,6 +230,33 @@ TEST(GradCheck, SpatialSoftmaxKeypoints) {
   EXPECT_GRADIENTS_OK(r);
 }
 
+// The same with the hidden features FiLM-modulated by a text vector (model.keypoint_film): the
+// gradients of the FiLM weights and of the text input.
+TEST(GradCheck, SpatialSoftmaxKeypointsWithTextFilm) {
+  ParamArena<double> a;
+  Keypoints<double> kp;
+  kp.init(a, "kp", 2, 5, 4, 6, 3, 7);
+  a.allocate();
+  auto tensors = arena_tensors(a, 34);
+  const int B = 2;
+  const V frame = random_values(size_t(B) * 2 * 5 * 4, 35, 1.5);
+  V text = random_values(size_t(B) * 7, 36);
+  const V w = random_values(size_t(B) * kp.out_dim(), 37);
+  V dtext(text.size(), 0.0);
+  tensors.push_back({"text", text.data(), dtext.data(), text.size()});
+  auto r = check_gradients(
+      "keypoints_film", tensors,
+      [&] {
+        kp.forward(frame.data(), B, text.data());
+        return testing::dot(V(kp.out.begin(), kp.out.end()), w);
+      },
+      [&] {
+        kp.backward(w.data(), B);
+        for (size_t i = 0; i < dtext.size(); ++i) dtext[i] += kp.dtext[i];
+      });
+  EXPECT_GRADIENTS_OK(r);
+}
+
 // One bright pixel and a feature that responds to brightness: with a sharp enough softmax the
 // keypoint sits on that pixel's centre, in [-1, 1] image coordinates (x along the width).
 TEST(Forward, KeypointFindsTheBrightPixel) {
