@@ -528,10 +528,12 @@ TrainState load_checkpoint(const fs::path& dir, const LoadTargets& targets) {
   return s;
 }
 
-fs::path resolve_checkpoint(const fs::path& path) {
+fs::path resolve_checkpoint(const fs::path& path_in) {
   std::error_code ec;
-  if (!fs::exists(path, ec))
-    fail("{}: no such checkpoint, checkpoints or run directory", path.string());
+  if (!fs::exists(path_in, ec))
+    fail("{}: no such checkpoint, checkpoints or run directory", path_in.string());
+  // `checkpoints/latest` (a symlink to step-N) is the step directory it names.
+  const fs::path path = fs::is_symlink(path_in, ec) ? path_in.parent_path() / fs::read_symlink(path_in, ec) : path_in;
   if (parse_step_dir_name(path.filename().string()) || fs::exists(path / kDone, ec) ||
       fs::exists(path / kState, ec)) {
     const CheckpointStatus st = verify_checkpoint(path);

@@ -106,6 +106,8 @@ TEST(Checkpoint, SaveLoadRestoresEverything) {
     EXPECT_TRUE(fs::exists(dir / f)) << f;
   EXPECT_EQ(fs::read_symlink(d / "checkpoints" / "latest"), "step-00000005");
   EXPECT_TRUE(verify_checkpoint(dir).valid);
+  // `checkpoints/latest` names the step directory it points at (covar sample RUN/checkpoints/latest).
+  EXPECT_EQ(resolve_checkpoint(d / "checkpoints" / "latest"), dir);
 
   const auto opt_file = SafetensorsFile::read(dir / "optimizer.safetensors");
   EXPECT_NE(opt_file.find("exp_avg.action.head.weight"), nullptr);
