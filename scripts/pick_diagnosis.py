@@ -5,8 +5,10 @@
 
 Reads the per-rollout records `covar eval` writes, takes the pick rollouts of the co-generation
 model (not the refined ones), finds the first executed command that closes the gripper, and
-reports how many close nearest the target block (chance: 1 in 3), the median distance from the
-closing point to the target, and that of closing at the centre of the blocks' scene range.
+reports how many close nearest the target block (chance: 1 in 3), which block they close nearest
+against the one the instruction names (a confusion matrix: rows instructed red, green, blue;
+uniform rows mean the colour word is not read), the median distance from the closing point to
+the target, and that of closing at the centre of the blocks' scene range.
 Joint actions are taken through the simulator's forward kinematics (data/sim.cpp); end-effector
 actions (L = 3) are the point itself. Standard library only.
 """
@@ -41,6 +43,7 @@ def main():
     links = [a.reach * (n - j) / (n * (n + 1) / 2) for j in range(n)]
     nearest = total = 0
     dist = []
+    confusion = [[0, 0, 0] for _ in range(3)]
     with open(a.episodes) as f:
         for line in f:
             e = json.loads(line)
@@ -55,7 +58,9 @@ def main():
             close = next((k for k in range(1, len(rows)) if rows[k][-1] >= 0.5 > rows[k - 1][-1]), len(rows) - 1)
             p = end_effector(rows[close], links)
             d = [math.hypot(p[0] - b[0], p[1] - b[1]) for b in blocks]
-            nearest += min(range(3), key=lambda i: d[i]) == target
+            closest = min(range(3), key=lambda i: d[i])
+            nearest += closest == target
+            confusion[target][closest] += 1
             dist.append(d[target])
             total += 1
     if not total:
@@ -67,6 +72,9 @@ def main():
     centre_median = statistics.median(math.hypot(x - centre[0], y - centre[1]) for x, y in grid)
     print(f"pick rollouts: {total}")
     print(f"closing point nearest the target block: {nearest}/{total} (chance {total / 3:.0f})")
+    print("instructed -> nearest at the close (red, green, blue):")
+    for name, row in zip(COLOURS, confusion):
+        print(f"  {name:5s} {row}")
     print(f"median distance closing point - target: {statistics.median(dist):.3f} "
           f"(grasp radius 0.035; closing at the centre of the scene range: {centre_median:.3f})")
 
