@@ -62,6 +62,7 @@ void read_config(const ConfigNode& n, ModelConfig& c) {
   n.read_in_range("keypoints", c.keypoints, 0, 1024);
   n.read_in_range("keypoint_hidden", c.keypoint_hidden, 1, 4096);
   n.read("keypoint_film", c.keypoint_film);
+  n.read_choice("cross_attn_init", c.cross_attn_init, {"zero", "xavier"});
   if (c.keypoint_film && c.keypoints == 0) n.fail("keypoint_film", "needs model.keypoints > 0");
   n.read_in_range("freq_dim", c.freq_dim, 2, 4096);
   const ConfigNode u = n.child("unet");
@@ -562,7 +563,8 @@ void CovarModel<T>::init_parameters(uint64_t seed) {
     auto fill = [&](auto f) {
       for (size_t i = 0; i < e.numel; ++i) p[i] = T(f(i));
     };
-    if (ends_with(n, ".bias") || ends_with(n, "gate_video") || ends_with(n, "cross_attn.proj.weight") ||
+    const bool zero_cross = cfg_.cross_attn_init == "zero" && ends_with(n, "cross_attn.proj.weight");
+    if (ends_with(n, ".bias") || ends_with(n, "gate_video") || zero_cross ||
         ends_with(n, "final_layer.linear.weight") || ends_with(n, "keypoints.film.weight")) {
       // Open-Sora zero-inits cross-attn outputs and the final layer; a FiLM starts as the identity.
       fill([](size_t) { return 0.0; });

@@ -52,6 +52,9 @@ struct ModelConfig {
   // The keypoint features FiLM-modulated by the pooled instruction (model/keypoints.h): the maps
   // can follow the block the instruction names.
   bool keypoint_film = false;
+  // Initialisation of every cross-attention's output projection: "zero" (Open-Sora: the text
+  // path opens as training finds it) or "xavier" (open from the start).
+  std::string cross_attn_init = "zero";
   // conditioning
   TextConfig text;
   int freq_dim = 256;  // sinusoidal timestep features

@@ -203,6 +203,31 @@ TEST(RefineModelGrad, EveryParameterTensorAndInputs) {
   for (const auto& e : a.entries()) EXPECT_EQ(component_of(e.name), "refine") << e.name;
 }
 
+// model.cross_attn_init: "zero" (Open-Sora) starts every text cross-attention closed (output
+// projection zero), "xavier" open; keypoint_film always starts as the identity.
+TEST(CovarModel, CrossAttentionInitIsZeroOrOpen) {
+  for (const char* init : {"zero", "xavier"}) {
+    ModelConfig cfg = testing::tiny_model("bridge", "unet");
+    cfg.keypoints = 2;
+    cfg.keypoint_film = true;
+    cfg.cross_attn_init = init;
+    CovarModel<float> model(cfg);
+    model.init_parameters(3);
+    auto& a = model.arena();
+    int crosses = 0;
+    for (int i = 0; i < int(a.entries().size()); ++i) {
+      const auto& e = a.entry(i);
+      const bool cross = e.name.ends_with("cross_attn.proj.weight"), film = e.name.ends_with("keypoints.film.weight");
+      if (!cross && !film) continue;
+      crosses += cross;
+      double sq = 0;
+      for (size_t k = 0; k < e.numel; ++k) sq += double(a.param(i)[k]) * a.param(i)[k];
+      EXPECT_EQ(sq == 0.0, film || std::string(init) == "zero") << init << " " << e.name;
+    }
+    EXPECT_GE(crosses, 2) << "video and action blocks each have a text cross-attention";
+  }
+}
+
 TEST(RefineModel, StartsAsTheIdentityOnCoarseActions) {
   const ModelConfig mcfg = testing::tiny_model("bridge", "unet");
   RefineModel<float> model(RefineConfig{}, mcfg);
