@@ -1,5 +1,4 @@
-// Each subcommand lives in its own cmd_*.cpp and registers itself on the app. A subcommand that
-// has not landed registers through add_pending(): one line saying so, exit 2.
+// Each subcommand lives in its own cmd_*.cpp and registers itself on the app.
 #pragma once
 
 #include <CLI/CLI.hpp>
@@ -7,9 +6,6 @@
 #include <string>
 
 namespace covar::cli {
-
-void add_pending(CLI::App& app, const std::string& name, const std::string& help,
-                 const std::string& issue);
 
 void add_train_command(CLI::App& app);   // cmd_train.cpp
 void add_worker_command(CLI::App& app);  // cmd_train.cpp

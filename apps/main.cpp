@@ -6,21 +6,6 @@
 #include "apps/commands.h"
 #include "core/error.h"
 
-namespace covar::cli {
-
-void add_pending(CLI::App& app, const std::string& name, const std::string& help,
-                 const std::string& issue) {
-  auto* cmd = app.add_subcommand(name, help + " [not built yet]");
-  cmd->allow_extras();
-  cmd->callback([name, issue] {
-    std::fprintf(stderr, "covar %s: not built yet (tracked in issue %s)\n", name.c_str(),
-                 issue.c_str());
-    std::exit(2);
-  });
-}
-
-}  // namespace covar::cli
-
 int main(int argc, char** argv) {
   using namespace covar::cli;
   CLI::App app{"covar: video-action co-generation (CoVAR) training on CPU workers over Cyclone DDS"};

@@ -52,6 +52,55 @@ toml::table load_chain(const fs::path& path, std::set<std::string>& seen) {
 
 }  // namespace
 
+namespace {
+void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, const toml::node& value,
+            const std::string& what) {
+  const std::string& part = parts[i];
+  if (part.empty()) throw Error(fmt::format("{}: empty key part", what));
+  if (i + 1 == parts.size()) {
+    t.insert_or_assign(part, value);
+    return;
+  }
+  toml::node* n = t.get(part);
+  if (n && n->is_array_of_tables()) {  // [[stages]]: the next part selects entries
+    toml::array& arr = *n->as_array();
+    const std::string& sel = parts[i + 1];
+    if (i + 2 == parts.size()) throw Error(fmt::format("{}: '{}' names an entry of [[{}]], not a key", what, sel, part));
+    bool any = false;
+    for (size_t k = 0; k < arr.size(); ++k) {
+      toml::table& e = *arr.get(k)->as_table();
+      const auto name = e["name"].value<std::string>();
+      if (sel == "*" || sel == std::to_string(k) || (name && *name == sel)) {
+        set_in(e, parts, i + 2, value, what);
+        any = true;
+      }
+    }
+    if (!any) throw Error(fmt::format("{}: no entry '{}' in [[{}]] (use a stage name, an index or *)", what, sel, part));
+    return;
+  }
+  if (!n) {
+    t.insert(part, toml::table{});
+    n = t.get(part);
+  }
+  if (!n->is_table()) throw Error(fmt::format("{}: '{}' is not a table", what, part));
+  set_in(*n->as_table(), parts, i + 1, value, what);
+}
+}  // namespace
+
+std::vector<std::string> split_dotted_key(const std::string& key) {
+  std::vector<std::string> parts;
+  for (size_t start = 0;;) {
+    const size_t dot = key.find('.', start);
+    parts.push_back(key.substr(start, dot == std::string::npos ? std::string::npos : dot - start));
+    if (dot == std::string::npos) return parts;
+    start = dot + 1;
+  }
+}
+
+void set_dotted_key(toml::table& root, const std::string& key, const toml::node& value, const std::string& what) {
+  set_in(root, split_dotted_key(key), 0, value, what);
+}
+
 void apply_override(toml::table& root, const std::string& a) {
   const size_t eq = a.find('=');
   if (eq == std::string::npos || eq == 0)
@@ -64,26 +113,7 @@ void apply_override(toml::table& root, const std::string& a) {
     // A bare word is a string: coupling=self
     parsed = toml::table{{"v", text}};
   }
-  toml::table* cur = &root;
-  size_t start = 0;
-  for (;;) {
-    const size_t dot = key.find('.', start);
-    const std::string part = key.substr(start, dot == std::string::npos ? std::string::npos : dot - start);
-    if (part.empty()) throw Error(fmt::format("override '{}': empty key part", a));
-    if (dot == std::string::npos) {
-      cur->insert_or_assign(part, std::move(*parsed.get("v")));
-      return;
-    }
-    toml::node* n = cur->get(part);
-    if (!n) {
-      cur->insert(part, toml::table{});
-      n = cur->get(part);
-    }
-    if (!n->is_table())
-      throw Error(fmt::format("override '{}': '{}' is not a table", a, key.substr(0, dot)));
-    cur = n->as_table();
-    start = dot + 1;
-  }
+  set_dotted_key(root, key, *parsed.get("v"), fmt::format("override '{}'", a));
 }
 
 toml::table load_config_file(const std::string& path, const std::vector<std::string>& overrides) {

@@ -14,7 +14,15 @@ namespace covar {
 
 toml::table load_config_file(const std::string& path, const std::vector<std::string>& overrides = {});
 
-// Sets a dotted key in a table (creating tables on the way) from `key=value` text.
+// "a.b.c" -> {"a", "b", "c"} (empty parts kept: callers name them in their errors).
+std::vector<std::string> split_dotted_key(const std::string& key);
+
+// Sets a dotted key (creating tables on the way). In an array of tables (`[[stages]]`) the part
+// after its name selects entries: a `name`, an index or `*` (every entry), so
+// `stages.cotrain.optim.lr` is the cotrain stage's learning rate. Errors start with `what`.
+void set_dotted_key(toml::table& root, const std::string& key, const toml::node& value, const std::string& what);
+
+// Sets a dotted key from `key=value` text (set_dotted_key; a bare word is a string).
 void apply_override(toml::table& root, const std::string& assignment);
 
 // The resolved config as TOML text (what `covar config show` prints and runs/NAME/config.toml holds).

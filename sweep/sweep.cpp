@@ -47,67 +47,20 @@ using Clock = std::chrono::steady_clock;
 
 namespace {
 
-void assign(toml::table& t, const std::string& k, const nlohmann::json& v) {
-  if (v.is_boolean()) {
-    t.insert_or_assign(k, v.get<bool>());
-  } else if (v.is_number_integer()) {
-    t.insert_or_assign(k, v.get<int64_t>());
-  } else if (v.is_number()) {
-    t.insert_or_assign(k, v.get<double>());
-  } else if (v.is_string()) {
-    t.insert_or_assign(k, v.get<std::string>());
-  } else {
-    fail("unsupported param value {}", v.dump());
-  }
-}
-
-std::vector<std::string> split_key(const std::string& key) {
-  std::vector<std::string> parts;
-  size_t start = 0;
-  for (;;) {
-    const size_t dot = key.find('.', start);
-    parts.push_back(key.substr(start, dot == std::string::npos ? std::string::npos : dot - start));
-    if (dot == std::string::npos) return parts;
-    start = dot + 1;
-  }
-}
-
-void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, const std::string& key,
-            const nlohmann::json& value) {
-  const std::string& part = parts[i];
-  if (i + 1 == parts.size()) {
-    assign(t, part, value);
-    return;
-  }
-  toml::node* n = t.get(part);
-  if (n && n->is_array_of_tables()) {
-    toml::array& a = *n->as_array();
-    const std::string& sel = parts[i + 1];
-    if (i + 2 == parts.size()) fail("param '{}': '{}' names an entry of [[{}]], not a key", key, sel, part);
-    bool any = false;
-    for (size_t k = 0; k < a.size(); ++k) {
-      toml::table& e = *a.get(k)->as_table();
-      const auto name = e["name"].value<std::string>();
-      if (sel == "*" || sel == std::to_string(k) || (name && *name == sel)) {
-        set_in(e, parts, i + 2, key, value);
-        any = true;
-      }
-    }
-    if (!any) fail("param '{}': no entry '{}' in [[{}]] (use a stage name, an index or *)", key, sel, part);
-    return;
-  }
-  if (!n) {
-    t.insert(part, toml::table{});
-    n = t.get(part);
-  }
-  if (!n->is_table()) fail("param '{}': '{}' is not a table", key, part);
-  set_in(*n->as_table(), parts, i + 1, key, value);
+// A swept value as a TOML value.
+toml::table as_toml(const nlohmann::json& v) {
+  if (v.is_boolean()) return toml::table{{"v", v.get<bool>()}};
+  if (v.is_number_integer()) return toml::table{{"v", v.get<int64_t>()}};
+  if (v.is_number()) return toml::table{{"v", v.get<double>()}};
+  if (v.is_string()) return toml::table{{"v", v.get<std::string>()}};
+  fail("unsupported param value {}", v.dump());
 }
 
 }  // namespace
 
 void set_config_key(toml::table& root, const std::string& key, const nlohmann::json& value) {
-  set_in(root, split_key(key), 0, key, value);
+  const toml::table v = as_toml(value);
+  set_dotted_key(root, key, *v.get("v"), fmt::format("param '{}'", key));
 }
 
 std::string trial_name(int trial, const Point& params) {
@@ -238,7 +191,7 @@ double read_objective(const SweepConfig& c, const fs::path& run_dir, int64_t upt
       fail("objective '{}': {} is not JSON ({})", c.objective, p.string(), e.what());
     }
     const nlohmann::json* cur = &j;
-    for (const auto& part : split_key(field)) {
+    for (const auto& part : split_dotted_key(field)) {
       if (!cur->is_object() || !cur->contains(part))
         fail("objective '{}': no field '{}' in {}", c.objective, field, p.string());
       cur = &(*cur)[part];

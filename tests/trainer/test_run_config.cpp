@@ -106,6 +106,22 @@ INSTANTIATE_TEST_SUITE_P(
                 "(did you mean 'cosine'?)"}),
     [](const auto& info) { return std::string(info.param.name); });
 
+// An override reaches a stage by name, index or `*` (the same setter as a sweep's params).
+TEST(RunConfig, OverridesReachStagesByNameIndexOrAll) {
+  const RunConfig by_name = load_run_config(kTiny, {"stages.cotrain.optim.lr=5e-4"});
+  EXPECT_EQ(by_name.stages[1].optim.lr, 5e-4);
+  EXPECT_EQ(by_name.stages[0].optim.lr, 1e-3);  // the others keep theirs
+  EXPECT_EQ(by_name.stages[2].optim.lr, 1e-3);
+  EXPECT_EQ(load_run_config(kTiny, {"stages.2.steps=7"}).stages[2].steps, 7);
+  const RunConfig all = load_run_config(kTiny, {"stages.*.steps=2"});
+  for (const auto& st : all.stages) EXPECT_EQ(st.steps, 2) << st.name;
+  EXPECT_NE(error_of(kTiny, {"stages.pretrain.steps=1"})
+                .find("override 'stages.pretrain.steps=1': no entry 'pretrain' in [[stages]] (use a stage name, an index or *)"),
+            std::string::npos);
+  EXPECT_NE(error_of(kTiny, {"stages.cotrain=1"}).find("'cotrain' names an entry of [[stages]], not a key"),
+            std::string::npos);
+}
+
 TEST(RunConfig, MissingBaseCycleAndOverrideErrors) {
   EXPECT_NE(error_of(write("missing_base.toml", "base = \"nope.toml\"\n")).find("nope.toml: config file not found"),
             std::string::npos);
