@@ -195,9 +195,7 @@ class GradientSender {
   std::condition_variable cv_;
   std::thread thread_;
 };
-}  // namespace
 
-namespace {
 // The COVAR_FAULT_STOP_WORKER hook: a shell continues this process after `ms` (posix_spawn, not
 // fork: no atfork handler runs in a multi-threaded process).
 void stop_for(int ms) {
@@ -208,7 +206,22 @@ void stop_for(int ms) {
   ::raise(SIGSTOP);
   ::waitpid(waker, nullptr, 0);
 }
-}  // namespace
+
+// A fault hook of the tests, NAME=ID:STEP[:MS] in the environment: its step (and milliseconds)
+// when it names this worker, else step -1.
+struct FaultHook {
+  int64_t step = -1;
+  int ms = 0;
+};
+FaultHook fault_hook(const char* name, uint32_t worker_id) {
+  FaultHook h;
+  unsigned id = 0;
+  long long step = -1;
+  int ms = 0;
+  if (const char* f = std::getenv(name); f && std::sscanf(f, "%u:%lld:%d", &id, &step, &ms) >= 2 && id == worker_id)
+    h.step = step, h.ms = ms;
+  return h;
+}
 
 // Notices that this whole process was frozen (SIGSTOP, a paused VM) for longer than its lease:
 // the coordinator has then dropped it, even when this side's DDS, catching up on buffered
@@ -236,6 +249,7 @@ class FreezeWatch {
   std::atomic<bool> stop_{false}, frozen_{false};
   std::thread thread_;
 };
+}  // namespace
 
 int run_worker(const WorkerProcessOptions& opt) {
   JoinInfo info = read_join_file(opt.join);
@@ -265,30 +279,14 @@ int run_worker(const WorkerProcessOptions& opt) {
   link->attach_parameters(params);
   // Fault injection for the tests: COVAR_FAULT_KILL_WORKER=ID:STEP makes worker ID SIGKILL
   // itself in the middle of global step STEP (after computing, before sending).
-  int64_t die_at = -1;
-  if (const char* f = std::getenv("COVAR_FAULT_KILL_WORKER")) {
-    unsigned id = 0;
-    long long step = -1;
-    if (std::sscanf(f, "%u:%lld", &id, &step) == 2 && id == adm.worker_id) die_at = step;
-  }
+  const int64_t die_at = fault_hook("COVAR_FAULT_KILL_WORKER", adm.worker_id).step;
   // COVAR_FAULT_STALL_WORKER=ID:STEP: worker ID stops computing at global step STEP (once per
   // run) while its DDS threads keep its lease alive: a stuck kernel, as the coordinator sees it.
-  int64_t stall_at = -1;
-  if (const char* f = std::getenv("COVAR_FAULT_STALL_WORKER")) {
-    unsigned id = 0;
-    long long step = -1;
-    if (std::sscanf(f, "%u:%lld", &id, &step) == 2 && id == adm.worker_id) stall_at = step;
-  }
+  const int64_t stall_at = fault_hook("COVAR_FAULT_STALL_WORKER", adm.worker_id).step;
   // COVAR_FAULT_STOP_WORKER=ID:STEP:MS: worker ID stops itself (SIGSTOP, every thread, DDS's too)
   // at global step STEP for MS milliseconds (once per run), then continues: a suspended laptop
   // or VM, past its lease.
-  int64_t stop_at = -1;
-  int stop_ms = 0;
-  if (const char* f = std::getenv("COVAR_FAULT_STOP_WORKER")) {
-    unsigned id = 0;
-    long long step = -1;
-    if (std::sscanf(f, "%u:%lld:%d", &id, &step, &stop_ms) == 3 && id == adm.worker_id) stop_at = step;
-  }
+  const FaultHook stop_hook = fault_hook("COVAR_FAULT_STOP_WORKER", adm.worker_id);
   // COVAR_FAULT_INJECT=1: around every real gradient, also send a stale, a foreign-run, a
   // corrupt and (after it) a duplicate chunk, all with garbage payloads the coordinator must drop.
   const bool inject_bad = std::getenv("COVAR_FAULT_INJECT") != nullptr;
@@ -363,11 +361,11 @@ int run_worker(const WorkerProcessOptions& opt) {
           for (;;) ::pause();  // until a signal ends the process
         }
       }
-      if (!is_prep(a.step) && global_step_of(a.step) == stop_at) {
+      if (!is_prep(a.step) && global_step_of(a.step) == stop_hook.step) {
         const fs::path marker = run_dir / "logs" / "fault-stop-worker.fired";
         if (!fs::exists(marker)) {
           write_file_atomic(marker, fmt::format("{}\n", ::getpid()));
-          stop_for(stop_ms);
+          stop_for(stop_hook.ms);
         }
       }
       const auto t0 = std::chrono::steady_clock::now();
