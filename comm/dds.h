@@ -175,7 +175,7 @@ class WaitSet {
 template <size_t N>
 void set_str(char (&dst)[N], std::string_view s) {
   size_t n = std::min(s.size(), N - 1);
-  std::memcpy(dst, s.data(), n);
+  if (n > 0) std::memcpy(dst, s.data(), n);  // an empty view may have a null data()
   dst[n] = '\0';
 }
 template <size_t N>
