@@ -173,6 +173,7 @@ struct CovarModel<T>::Impl {
   Buf<T> kp_frame, kp_emb; // (B, C, H, W) frame 0; (B, C_a)
   Buf<T> head_cond;        // (B, C_a) the UNet's FiLM condition with keypoints
   Buf<T> kp_text;          // (B, Ct) keypoint_film: the instruction, mean of the context's valid tokens
+  std::vector<int> kp_text_n;  // (B) how many valid tokens each mean is over (at least 1)
   int a_pos = -1;
   TimestepEmbedder<T> a_t_embedder;
   Linear<T> a_t_block;
@@ -644,14 +645,15 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
       if (c.keypoint_film) {
         const int Ct = c.text.width;
         m.kp_text.assign(size_t(B) * Ct, T(0));
+        m.kp_text_n.assign(B, 0);
         for (int b = 0; b < B; ++b) {
-          int n = 0;
           for (int t = 0; t < Lt; ++t) {
             if (!m.text.mask[size_t(b) * Lt + t]) continue;
-            ++n;
+            ++m.kp_text_n[b];
             for (int k = 0; k < Ct; ++k) m.kp_text[size_t(b) * Ct + k] += m.text.out[(size_t(b) * Lt + t) * Ct + k];
           }
-          for (int k = 0; k < Ct; ++k) m.kp_text[size_t(b) * Ct + k] /= T(std::max(n, 1));
+          m.kp_text_n[b] = std::max(m.kp_text_n[b], 1);
+          for (int k = 0; k < Ct; ++k) m.kp_text[size_t(b) * Ct + k] /= T(m.kp_text_n[b]);
         }
       }
       m.keypoints.forward(m.kp_frame.data(), B, c.keypoint_film ? m.kp_text.data() : nullptr);
@@ -823,15 +825,12 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
       m.kp_proj.backward(m.keypoints.out.data(), demb.data(), dkp.data(), B);
       m.keypoints.backward(dkp.data(), B);
       if (c.keypoint_film) {  // the mean's backward, into the context's valid tokens
-        for (int b = 0; b < B; ++b) {
-          int n = 0;
-          for (int t = 0; t < Lt; ++t) n += m.text.mask[size_t(b) * Lt + t] ? 1 : 0;
+        for (int b = 0; b < B; ++b)
           for (int t = 0; t < Lt; ++t) {
             if (!m.text.mask[size_t(b) * Lt + t]) continue;
             for (int k = 0; k < Ct; ++k)
-              dctx[(int64_t(b) * Lt + t) * Ct + k] += m.keypoints.dtext[size_t(b) * Ct + k] / T(std::max(n, 1));
+              dctx[(int64_t(b) * Lt + t) * Ct + k] += m.keypoints.dtext[size_t(b) * Ct + k] / T(m.kp_text_n[b]);
           }
-        }
       }
     }
     Buf<T>& dact = m.zeroed(Impl::kActDact, Ra * Ca);
