@@ -48,6 +48,11 @@ void add_data_command(CLI::App& app) {
                   "joint: (q, gripper) | ee: end effector (x, y, gripper), solved by IK")
       ->check(CLI::IsMember({"joint", "ee"}))
       ->capture_default_str();
+  gen->add_option("--scenes", g->opt.sim.scenes,
+                  "shared: episode k of every task starts from the same scene where the task allows | "
+                  "per_task: every task draws its own")
+      ->check(CLI::IsMember({"shared", "per_task"}))
+      ->capture_default_str();
   gen->callback([g] {
     g->opt.height = g->opt.width = g->resolution;
     g->opt.sim.joints = g->joints;

@@ -43,6 +43,7 @@ data::Dataset dataset_of_config(const RunConfig& rc) {
   g.tasks = rc.data.tasks;
   g.height = g.width = rc.data.resolution;
   g.sim.action_space = rc.data.action_space;
+  g.sim.scenes = rc.data.scenes;
   fs::create_directories(tmp);
   data::generate_dataset(g);
   return data::open_dataset(g.out, o);

@@ -114,6 +114,7 @@ SimConfig Dataset::sim_config() const {
   SimConfig c;
   c.joints = sim_joints;
   c.action_space = action_dim == 3 ? "ee" : "joint";
+  c.scenes = sim_scenes;
   return c;
 }
 
@@ -131,6 +132,12 @@ Dataset open_dataset(const std::string& path, const DatasetOptions& opt) {
     if (ds.manifest.contains("sim") && ds.manifest["sim"].is_object() &&
         ds.manifest["sim"].contains("joints"))
       ds.sim_joints = ds.manifest["sim"]["joints"].get<int>();
+    if (ds.manifest.contains("sim") && ds.manifest["sim"].is_object() && ds.manifest["sim"].contains("scenes")) {
+      const auto& sc = ds.manifest["sim"]["scenes"];
+      if (!sc.is_string() || (sc != "shared" && sc != "per_task"))
+        fail("{}: key 'sim.scenes': expected \"shared\" or \"per_task\"", mfs);
+      ds.sim_scenes = sc.get<std::string>();
+    }
     const auto& tasks = ds.manifest["tasks"];
     if (tasks.empty()) fail("{}: key 'tasks': empty dataset (no tasks)", mfs);
     for (size_t i = 0; i < tasks.size(); ++i) {

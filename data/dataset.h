@@ -59,10 +59,12 @@ struct Dataset {
   ActionStats stats;  // from manifest.json when present, else computed on load
   int action_dim = 0;
   int sim_joints = 0;       // > 0 when the episodes come from the embedded simulator
+  std::string sim_scenes = "per_task";  // manifest sim.scenes; older datasets have none
   nlohmann::json manifest;  // null when the data has none
 
   // The simulator that made the episodes (sim_joints > 0): its joints, and its action space,
-  // "ee" when an action is (x, y, gripper) (action_dim 3; joint actions have J + 1 >= 4).
+  // "ee" when an action is (x, y, gripper) (action_dim 3; joint actions have J + 1 >= 4), and
+  // how its scenes were drawn (evaluation scenes are drawn the same way).
   SimConfig sim_config() const;
 
   int64_t total_frames() const;

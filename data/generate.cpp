@@ -150,7 +150,8 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
           {"reach", opt.sim.reach},
           {"substeps", opt.sim.substeps},
           {"max_frames", opt.sim.max_frames},
-          {"action_space", opt.sim.action_space}}},
+          {"action_space", opt.sim.action_space},
+          {"scenes", opt.sim.scenes}}},
         {"action_dim", sim.action_dim()},
         {"action_layout",
          sim.ee_actions()

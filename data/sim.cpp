@@ -21,6 +21,7 @@ void read_config(const ConfigNode& n, SimConfig& c) {
   n.read_in_range("substeps", c.substeps, 1, 64);
   n.read_in_range("max_frames", c.max_frames, 16, 4096);
   n.read_choice("action_space", c.action_space, {"joint", "ee"});
+  n.read_choice("scenes", c.scenes, {"shared", "per_task"});
   n.check_unknown();
 }
 
@@ -331,14 +332,22 @@ std::vector<double> Sim::ik(Vec2 target, const std::vector<double>& q_start) con
 // Scenes
 
 SimState Sim::reset(const TaskSpec& task, uint64_t seed, uint64_t episode, uint32_t attempt) const {
-  // stage = task index keeps tasks' scenes apart; step = attempt (the generator retries an
-  // episode whose expert failed with attempt + 1).
+  // stage = task index keeps tasks' scenes apart (scenes = "per_task"), or 0 for every task
+  // (scenes = "shared"); step = attempt (the generator retries an episode whose expert failed
+  // with attempt + 1).
   uint32_t task_index = 0;
   for (size_t i = 0; i < all_tasks().size(); ++i)
     if (all_tasks()[i].name == task.name) task_index = static_cast<uint32_t>(i);
-  const CounterRng rng(seed, RngStream::kSim, task_index, attempt, episode);
+  const bool shared = cfg_.scenes == "shared";
+  const CounterRng rng(seed, RngStream::kSim, shared ? 0 : task_index, attempt, episode);
   uint64_t k = 0;
   auto u = [&](double lo, double hi) { return lo + (hi - lo) * rng.uniform(k++); };
+  // A task's own precondition comes from draws past the shared ones (shared scenes), so that
+  // it does not shift the blocks' draws of the tasks that keep them.
+  uint64_t k_own = 1u << 20;
+  auto own = [&](double lo, double hi) {
+    return shared ? lo + (hi - lo) * rng.uniform(k_own++) : u(lo, hi);
+  };
 
   SimState s;
   s.q = rest_pose();
@@ -349,9 +358,9 @@ SimState Sim::reset(const TaskSpec& task, uint64_t seed, uint64_t episode, uint3
   s.door = u(0, kDoorMax);
   s.light = u(0, 1) < 0.5;
   if (task.group == TaskGroup::kDrawer)
-    s.drawer = task.direction > 0 ? u(0, 0.03) : u(0.12, kDrawerMax);
+    s.drawer = task.direction > 0 ? own(0, 0.03) : own(0.12, kDrawerMax);
   if (task.group == TaskGroup::kCabinet)
-    s.door = task.direction < 0 ? u(0.12, kDoorMax) : u(0, 0.04);
+    s.door = task.direction < 0 ? own(0.12, kDoorMax) : own(0, 0.04);
   if (task.group == TaskGroup::kLight) s.light = task.direction < 0;
 
   // Blocks: well apart, in the middle of the table; for a push, nothing in the target's path.

@@ -62,6 +62,7 @@ void read_config(const ConfigNode& n, ModelConfig& c) {
   n.read_in_range("keypoints", c.keypoints, 0, 1024);
   n.read_in_range("keypoint_hidden", c.keypoint_hidden, 1, 4096);
   n.read("keypoint_film", c.keypoint_film);
+  n.read("pooled_text", c.pooled_text);
   n.read_choice("cross_attn_init", c.cross_attn_init, {"zero", "xavier"});
   if (c.keypoint_film && c.keypoints == 0) n.fail("keypoint_film", "needs model.keypoints > 0");
   n.read_in_range("freq_dim", c.freq_dim, 2, 4096);
@@ -172,8 +173,11 @@ struct CovarModel<T>::Impl {
   Linear<T> kp_proj;       // (2K) -> C_a, added to every action token of the sample
   Buf<T> kp_frame, kp_emb; // (B, C, H, W) frame 0; (B, C_a)
   Buf<T> head_cond;        // (B, C_a) the UNet's FiLM condition with keypoints
-  Buf<T> kp_text;          // (B, Ct) keypoint_film: the instruction, mean of the context's valid tokens
-  std::vector<int> kp_text_n;  // (B) how many valid tokens each mean is over (at least 1)
+  // keypoint_film or pooled_text: the instruction, the mean of the context's valid tokens
+  Buf<T> pooled;               // (B, Ct)
+  std::vector<int> pooled_n;   // (B) how many valid tokens each mean is over (at least 1)
+  Linear<T> pool_v, pool_a;    // pooled_text: Ct -> C, Ct -> C_a into the timestep embeddings
+  Buf<T> pool_v_out, pool_a_out;  // (B, C), (B, C_a)
   int a_pos = -1;
   TimestepEmbedder<T> a_t_embedder;
   Linear<T> a_t_block;
@@ -201,7 +205,7 @@ struct CovarModel<T>::Impl {
   enum Slot {
     kDctx, kDxv, kDxa, kDctxA, kFinalDh, kFinalDhA, kHeadDy, kHeadDh, kActDact, kActDpre,
     kImgD, kImgFirst, kPieceDy, kPieceDh, kCrossDx, kDya, kDha, kDyv, kDhv, kCatOut, kCatIn,
-    kTembTt, kTembDact, kKpEmbD, kKpOutD, kHeadCondD, kSlots
+    kTembTt, kTembDact, kKpEmbD, kKpOutD, kHeadCondD, kPooledD, kPoolSum, kSlots
   };
   std::array<Buf<T>, kSlots> scratch;
   Buf<T>& zeroed(Slot s, int64_t n) {
@@ -230,6 +234,7 @@ struct CovarModel<T>::Impl {
     pos_embed = spatial_pos_embed<T>(cfg.height / cfg.patch, cfg.width / cfg.patch, C);
     t_embedder.init(arena, "video.t_embedder", C, cfg.freq_dim);
     t_block.init(arena, "video.t_block.1", C, 6 * C);
+    if (cfg.pooled_text) pool_v.init(arena, "video.text_pool", Ct, C);
     vblocks.resize(cfg.depth);
     for (int i = 0; i < cfg.depth; ++i) {
       auto& b = vblocks[i];
@@ -258,6 +263,7 @@ struct CovarModel<T>::Impl {
     }
     a_t_embedder.init(arena, "action.t_embedder", Ca, cfg.freq_dim);
     a_t_block.init(arena, "action.t_block.1", Ca, 6 * Ca);
+    if (cfg.pooled_text) pool_a.init(arena, "action.text_pool", Ct, Ca);
     if (cfg.coupling == "none") {
       image_embedder.init(arena, "action.image_embedder", P, Ct);
       // Without position information the cross-attention over the image tokens would be
@@ -300,13 +306,17 @@ struct CovarModel<T>::Impl {
   }
 
   // The timestep path: temb2 (2B, C) for [t; 0], tmod2 (2B, 6C) = Linear(SiLU(temb2)).
+  // extra (B, C), when given, is added to both rows of each sample (the pooled instruction).
   void timestep_forward(TimestepEmbedder<T>& emb, Linear<T>& blk, const T* t, Buf<T>& temb,
-                        Buf<T>& temb_act, Buf<T>& tmod) {
+                        Buf<T>& temb_act, Buf<T>& tmod, const T* extra = nullptr) {
     const int C = emb.fc2.out;
     Buf<T>& tt = zeroed(kTembTt, 2 * B);
     std::copy(t, t + B, tt.begin());
     temb.resize(int64_t(2) * B * C);
     emb.forward(tt.data(), temb.data(), 2 * B);
+    if (extra)
+      for (int64_t r = 0; r < 2 * B; ++r)
+        for (int k = 0; k < C; ++k) temb[r * C + k] += extra[(r % B) * C + k];
     temb_act.resize(temb.size());
     silu_forward(temb.data(), temb_act.data(), int64_t(temb.size()));
     tmod.resize(int64_t(2) * B * 6 * C);
@@ -318,6 +328,15 @@ struct CovarModel<T>::Impl {
     blk.backward(temb_act.data(), dtmod.data(), dact.data(), 2 * B);
     silu_backward(temb.data(), dact.data(), dtemb.data(), int64_t(temb.size()));
     emb.backward(dtemb.data(), 2 * B);
+  }
+  // The backward of timestep_forward's `extra` through `proj` (pooled instruction -> C):
+  // dtemb (2B, C) complete; both rows of each sample feed the one projection.
+  void pooled_backward(const Linear<T>& proj, const Buf<T>& dtemb, Buf<T>& dpooled) {
+    const int C = proj.out;
+    Buf<T>& sum = sized(kPoolSum, int64_t(B) * C);
+    for (int64_t r = 0; r < B; ++r)
+      for (int k = 0; k < C; ++k) sum[r * C + k] = dtemb[r * C + k] + dtemb[(r + B) * C + k];
+    proj.backward(pooled.data(), sum.data(), dpooled.data(), B);
   }
 
   // ---- video block pieces ----
@@ -566,7 +585,8 @@ void CovarModel<T>::init_parameters(uint64_t seed) {
     };
     const bool zero_cross = cfg_.cross_attn_init == "zero" && ends_with(n, "cross_attn.proj.weight");
     if (ends_with(n, ".bias") || ends_with(n, "gate_video") || zero_cross ||
-        ends_with(n, "final_layer.linear.weight") || ends_with(n, "keypoints.film.weight")) {
+        ends_with(n, "final_layer.linear.weight") || ends_with(n, "keypoints.film.weight") ||
+        ends_with(n, "text_pool.weight")) {
       // Open-Sora zero-inits cross-attn outputs and the final layer; a FiLM starts as the identity.
       fill([](size_t) { return 0.0; });
     } else if (n.find("norm") != std::string::npos && ends_with(n, ".weight")) {
@@ -611,6 +631,26 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
   }
 
   m.text.forward(in.text_ids, in.text_mask, in.text_drop, B, in.text_precomputed);
+  if (c.keypoint_film || c.pooled_text) {
+    const int Ct = c.text.width;
+    m.pooled.assign(size_t(B) * Ct, T(0));
+    m.pooled_n.assign(B, 0);
+    for (int b = 0; b < B; ++b) {
+      for (int t = 0; t < Lt; ++t) {
+        if (!m.text.mask[size_t(b) * Lt + t]) continue;
+        ++m.pooled_n[b];
+        for (int k = 0; k < Ct; ++k) m.pooled[size_t(b) * Ct + k] += m.text.out[(size_t(b) * Lt + t) * Ct + k];
+      }
+      m.pooled_n[b] = std::max(m.pooled_n[b], 1);
+      for (int k = 0; k < Ct; ++k) m.pooled[size_t(b) * Ct + k] /= T(m.pooled_n[b]);
+    }
+  }
+  const T* extra_v = nullptr;
+  if (c.pooled_text) {
+    m.pool_v_out.resize(size_t(B) * C);
+    m.pool_v.forward(m.pooled.data(), m.pool_v_out.data(), B);
+    extra_v = m.pool_v_out.data();
+  }
 
   // video embedding
   m.tokens_in.assign(in.video, in.video + Rv * P);
@@ -618,7 +658,7 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
   m.x_embedder.forward(m.tokens_in.data(), m.xv.data(), Rv);
   for (int64_t r = 0; r < Rv; ++r)
     for (int k = 0; k < C; ++k) m.xv[r * C + k] += m.pos_embed[(r % S) * C + k];
-  m.timestep_forward(m.t_embedder, m.t_block, in.t, m.temb2, m.temb2_act, m.tmod2);
+  m.timestep_forward(m.t_embedder, m.t_block, in.t, m.temb2, m.temb2_act, m.tmod2, extra_v);
   for (auto& b : m.vblocks) b.table.forward(m.tmod2.data(), 2 * B);
 
   if (c.with_action) {
@@ -642,27 +682,20 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
       m.kp_frame.resize(size_t(B * frame));
       for (int b = 0; b < B; ++b)
         unpatchify(one, m.tokens_in.data() + int64_t(b) * F * S * P, m.kp_frame.data() + b * frame);
-      if (c.keypoint_film) {
-        const int Ct = c.text.width;
-        m.kp_text.assign(size_t(B) * Ct, T(0));
-        m.kp_text_n.assign(B, 0);
-        for (int b = 0; b < B; ++b) {
-          for (int t = 0; t < Lt; ++t) {
-            if (!m.text.mask[size_t(b) * Lt + t]) continue;
-            ++m.kp_text_n[b];
-            for (int k = 0; k < Ct; ++k) m.kp_text[size_t(b) * Ct + k] += m.text.out[(size_t(b) * Lt + t) * Ct + k];
-          }
-          m.kp_text_n[b] = std::max(m.kp_text_n[b], 1);
-          for (int k = 0; k < Ct; ++k) m.kp_text[size_t(b) * Ct + k] /= T(m.kp_text_n[b]);
-        }
-      }
-      m.keypoints.forward(m.kp_frame.data(), B, c.keypoint_film ? m.kp_text.data() : nullptr);
+      m.keypoints.forward(m.kp_frame.data(), B, c.keypoint_film ? m.pooled.data() : nullptr);
       m.kp_emb.resize(size_t(B) * Ca);
       m.kp_proj.forward(m.keypoints.out.data(), m.kp_emb.data(), B);
       for (int64_t r = 0; r < Ra; ++r)
         for (int k = 0; k < Ca; ++k) m.xa[r * Ca + k] += m.kp_emb[(r / T_) * Ca + k];
     }
-    m.timestep_forward(m.a_t_embedder, m.a_t_block, in.t_action ? in.t_action : in.t, m.atemb2, m.atemb2_act, m.atmod2);
+    const T* extra_a = nullptr;
+    if (c.pooled_text) {
+      m.pool_a_out.resize(size_t(B) * Ca);
+      m.pool_a.forward(m.pooled.data(), m.pool_a_out.data(), B);
+      extra_a = m.pool_a_out.data();
+    }
+    m.timestep_forward(m.a_t_embedder, m.a_t_block, in.t_action ? in.t_action : in.t, m.atemb2,
+                       m.atemb2_act, m.atmod2, extra_a);
     for (auto& b : m.ablocks) b.table.forward(m.atmod2.data(), 2 * B);
     if (c.coupling == "none") {
       // The action stream alone sees the initial image as extra context tokens.
@@ -749,6 +782,7 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
   m.dtmod2.assign(m.tmod2.size(), T(0));
   m.dtemb2.assign(m.temb2.size(), T(0));
   Buf<T>& dctx = m.zeroed(Impl::kDctx, int64_t(B) * Lt * Ct);
+  Buf<T>& dpooled = m.zeroed(Impl::kPooledD, (c.keypoint_film || c.pooled_text) ? int64_t(B) * Ct : 0);
 
   // video final layer
   Buf<T>& dxv = m.zeroed(Impl::kDxv, Rv * C);
@@ -813,6 +847,7 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
     const int64_t Ra = m.action_rows();
     for (auto& b : m.ablocks) b.table.backward(m.datmod2.data(), 2 * B);
     m.timestep_backward(m.a_t_embedder, m.a_t_block, m.atemb2, m.atemb2_act, m.datmod2, m.datemb2);
+    if (c.pooled_text) m.pooled_backward(m.pool_a, m.datemb2, dpooled);
     T* dpos = m.arena.grad(m.a_pos);
     for (int64_t r = 0; r < Ra; ++r)
       for (int k = 0; k < Ca; ++k) dpos[(r % T_) * Ca + k] += dxa[r * Ca + k];
@@ -824,14 +859,7 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
       Buf<T>& dkp = m.zeroed(Impl::kKpOutD, int64_t(B) * m.keypoints.out_dim());
       m.kp_proj.backward(m.keypoints.out.data(), demb.data(), dkp.data(), B);
       m.keypoints.backward(dkp.data(), B);
-      if (c.keypoint_film) {  // the mean's backward, into the context's valid tokens
-        for (int b = 0; b < B; ++b)
-          for (int t = 0; t < Lt; ++t) {
-            if (!m.text.mask[size_t(b) * Lt + t]) continue;
-            for (int k = 0; k < Ct; ++k)
-              dctx[(int64_t(b) * Lt + t) * Ct + k] += m.keypoints.dtext[size_t(b) * Ct + k] / T(m.kp_text_n[b]);
-          }
-      }
+      if (c.keypoint_film) add_into(dpooled, m.keypoints.dtext.data(), int64_t(B) * Ct);
     }
     Buf<T>& dact = m.zeroed(Impl::kActDact, Ra * Ca);
     Buf<T>& dpre = m.zeroed(Impl::kActDpre, Ra * Ca);
@@ -857,6 +885,15 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
 
   for (auto& b : m.vblocks) b.table.backward(m.dtmod2.data(), 2 * B);
   m.timestep_backward(m.t_embedder, m.t_block, m.temb2, m.temb2_act, m.dtmod2, m.dtemb2);
+  if (c.pooled_text) m.pooled_backward(m.pool_v, m.dtemb2, dpooled);
+  if (c.keypoint_film || c.pooled_text) {  // the mean's backward, into the context's valid tokens
+    for (int b = 0; b < B; ++b)
+      for (int t = 0; t < Lt; ++t) {
+        if (!m.text.mask[size_t(b) * Lt + t]) continue;
+        for (int k = 0; k < Ct; ++k)
+          dctx[(int64_t(b) * Lt + t) * Ct + k] += dpooled[size_t(b) * Ct + k] / T(m.pooled_n[b]);
+      }
+  }
   m.x_embedder.backward(m.tokens_in.data(), dxv.data(), nullptr, Rv);
   m.text.backward(dctx.data(), B);
 }

@@ -52,6 +52,11 @@ struct ModelConfig {
   // The keypoint features FiLM-modulated by the pooled instruction (model/keypoints.h): the maps
   // can follow the block the instruction names.
   bool keypoint_film = false;
+  // The pooled instruction (mean of the context's valid tokens) projected into the timestep
+  // embedding of both streams, as SD3 and Flux add their pooled text vector: every adaLN
+  // modulation, the final layers and the UNet's FiLM then see the instruction, not only the
+  // cross-attentions. The projections start at zero.
+  bool pooled_text = false;
   // Initialisation of every cross-attention's output projection: "zero" (Open-Sora: the text
   // path opens as training finds it) or "xavier" (open from the start).
   std::string cross_attn_init = "zero";

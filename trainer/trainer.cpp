@@ -332,6 +332,7 @@ void Coordinator::prepare_data() {
       g.tasks = rc_.data.tasks;
       g.height = g.width = rc_.data.resolution;
       g.sim.action_space = rc_.data.action_space;
+      g.sim.scenes = rc_.data.scenes;
       progress_->message(fmt::format("generating simulator demos into {} ...", path));
       const auto rep = data::generate_dataset(g, [&](int t, int nt, int e, int ne, const std::string& task) {
         if (e == ne) progress_->message(fmt::format("  task {}/{} {}: {} episodes", t + 1, nt, task, ne));

@@ -83,6 +83,41 @@ TEST(Sim, PureFunctionOfSeed) {
   EXPECT_EQ(SimState::from_vector(s.to_vector(), 3).to_vector(), s.to_vector());
 }
 
+// scenes = "shared" (the default): episode k of every task starts from one scene, except for what
+// the task itself requires (a closed drawer to open, a clear path for a push); "per_task": each
+// task its own. With shared scenes the three picks of an episode differ only in the target.
+TEST(Sim, SharedScenesGiveEveryTaskOfAnEpisodeTheSameLayout) {
+  const Sim shared;
+  SimConfig pc;
+  pc.scenes = "per_task";
+  const Sim per_task(pc);
+  auto blocks = [](const SimState& s) {
+    std::vector<double> v;
+    for (const Vec2& b : s.blocks) v.insert(v.end(), {b.x, b.y});
+    return v;
+  };
+  const TaskSpec &red = find_task("pick_red_block"), &blue = find_task("pick_blue_block");
+  const TaskSpec &open = find_task("open_drawer"), &close = find_task("close_drawer");
+  const TaskSpec& on = find_task("turn_on_light");
+  int push_shared = 0;
+  for (uint64_t e = 0; e < 20; ++e) {
+    const SimState r = shared.reset(red, 9, e, 0), b = shared.reset(blue, 9, e, 0);
+    EXPECT_EQ(r.to_vector(), b.to_vector()) << "episode " << e;
+    const SimState o = shared.reset(open, 9, e, 0), c = shared.reset(close, 9, e, 0);
+    EXPECT_EQ(blocks(o), blocks(r)) << "episode " << e;
+    EXPECT_EQ(o.q, r.q) << "episode " << e;
+    EXPECT_LE(o.drawer, 0.03) << "open_drawer starts closed";
+    EXPECT_GE(c.drawer, 0.12) << "close_drawer starts open";
+    EXPECT_EQ(shared.reset(on, 9, e, 0).light, false) << "turn_on_light starts dark";
+    push_shared += blocks(shared.reset(find_task("push_red_block_left"), 9, e, 0)) == blocks(r);
+    // Per-task scenes differ between tasks (and shared scenes still differ between episodes).
+    EXPECT_NE(blocks(per_task.reset(red, 9, e, 0)), blocks(per_task.reset(blue, 9, e, 0)));
+    EXPECT_NE(blocks(r), blocks(shared.reset(red, 9, e + 1, 0)));
+  }
+  // A push keeps the shared layout whenever the target's path is clear in it.
+  EXPECT_GT(push_shared, 0);
+}
+
 TEST(Sim, TasksHaveParaphrasesAndUnknownTaskFails) {
   for (const TaskSpec& t : all_tasks()) {
     EXPECT_GE(t.train_instructions.size() + t.eval_instructions.size(), 3u);

@@ -21,21 +21,26 @@ struct Case {
   std::string coupling, head;
   int keypoints = 0;
   bool film = false;  // model.keypoint_film
+  bool pooled = false;  // model.pooled_text
 };
 
 class WholeModelGrad : public ::testing::TestWithParam<Case> {};
 
 TEST_P(WholeModelGrad, EveryParameterTensor) {
-  const auto [coupling, head, keypoints, film] = GetParam();
+  const auto [coupling, head, keypoints, film, pooled] = GetParam();
   ModelConfig cfg = testing::tiny_model(coupling, head);
   cfg.keypoints = keypoints;
   cfg.keypoint_film = film;
+  cfg.pooled_text = pooled;
   cfg.keypoint_hidden = 5;
   CovarModel<double> model(cfg);
   auto& a = model.arena();
   testing::fill_random(a.params().data(), a.size(), 7, 0.4);
-  if (keypoints > 0) EXPECT_GE(a.find("action.keypoints.log_scale"), 0);
+  if (keypoints > 0) {
+    EXPECT_GE(a.find("action.keypoints.log_scale"), 0);
+  }
   EXPECT_EQ(a.find("action.keypoints.film.weight") >= 0, film);
+  EXPECT_EQ(a.find("video.text_pool.weight") >= 0 && a.find("action.text_pool.weight") >= 0, pooled);
   const int B = 2, Lt = cfg.text.tokens;
   const size_t nv = size_t(B) * cfg.video_tokens() * cfg.patch_dim();
   const size_t na = size_t(B) * cfg.action_steps * cfg.action_dim;
@@ -87,10 +92,13 @@ INSTANTIATE_TEST_SUITE_P(AllVariants, WholeModelGrad,
                                            Case{"self", "unet"}, Case{"self", "resnet"},
                                            Case{"cross", "unet"}, Case{"cross", "resnet"},
                                            Case{"none", "unet"}, Case{"none", "resnet"},
-                                           Case{"bridge", "unet", 3}, Case{"bridge", "unet", 3, true}),
+                                           Case{"bridge", "unet", 3}, Case{"bridge", "unet", 3, true},
+                                           Case{"bridge", "unet", 0, false, true},
+                                           Case{"none", "resnet", 3, true, true}),
                          [](const auto& info) {
                            return info.param.coupling + "_" + info.param.head +
-                                  (info.param.keypoints > 0 ? "_keypoints" : "") + (info.param.film ? "_film" : "");
+                                  (info.param.keypoints > 0 ? "_keypoints" : "") + (info.param.film ? "_film" : "") +
+                                  (info.param.pooled ? "_pooled" : "");
                          });
 
 // The action-only variant locates things in its initial image: swapping two patches of frame 0
@@ -204,12 +212,14 @@ TEST(RefineModelGrad, EveryParameterTensorAndInputs) {
 }
 
 // model.cross_attn_init: "zero" (Open-Sora) starts every text cross-attention closed (output
-// projection zero), "xavier" open; keypoint_film always starts as the identity.
+// projection zero), "xavier" open; keypoint_film always starts as the identity, and
+// pooled_text's projections at zero.
 TEST(CovarModel, CrossAttentionInitIsZeroOrOpen) {
   for (const char* init : {"zero", "xavier"}) {
     ModelConfig cfg = testing::tiny_model("bridge", "unet");
     cfg.keypoints = 2;
     cfg.keypoint_film = true;
+    cfg.pooled_text = true;
     cfg.cross_attn_init = init;
     CovarModel<float> model(cfg);
     model.init_parameters(3);
@@ -217,7 +227,8 @@ TEST(CovarModel, CrossAttentionInitIsZeroOrOpen) {
     int crosses = 0;
     for (int i = 0; i < int(a.entries().size()); ++i) {
       const auto& e = a.entry(i);
-      const bool cross = e.name.ends_with("cross_attn.proj.weight"), film = e.name.ends_with("keypoints.film.weight");
+      const bool cross = e.name.ends_with("cross_attn.proj.weight"),
+                 film = e.name.ends_with("keypoints.film.weight") || e.name.ends_with("text_pool.weight");
       if (!cross && !film) continue;
       crosses += cross;
       double sq = 0;
