@@ -80,6 +80,7 @@ void read_config(const ConfigNode& n, ModelConfig& c) {
   t.read_in_range("heads", c.text.heads, 1, 256);
   t.read_in_range("vocab_size", c.text.vocab_size, 3, 1 << 20);
   t.read_in_range("mlp_ratio", c.text.mlp_ratio, 0.25, 16.0);
+  t.read_in_range("embedding_std", c.text.embedding_std, 0.0, 100.0);
   t.read_in_range("input_width", c.text.input_width, 0, 1 << 16);
   t.check_unknown();
   n.check_unknown();
@@ -598,6 +599,8 @@ void CovarModel<T>::init_parameters(uint64_t seed) {
     } else if (ends_with(n, "scale_shift_table")) {
       const double s = 1.0 / std::sqrt(double(e.shape.back()));
       fill([&](size_t i) { return rng.normal(i) * s; });
+    } else if (n == "text.token_embedding.weight") {
+      fill([&](size_t i) { return rng.normal(i) * cfg_.text.embedding_std; });
     } else if (n.find("embedding") != std::string::npos || n.find("pos_embed") != std::string::npos ||
                n.find("t_embedder") != std::string::npos || n.find("t_block") != std::string::npos) {
       fill([&](size_t i) { return rng.normal(i) * 0.02; });

@@ -39,6 +39,10 @@ struct TextConfig {
   int depth = 2;
   int heads = 4;
   int vocab_size = 512;             // embedding rows (tokenizer capacity)
+  // Standard deviation of the token embedding's initialisation: 0.02 as GPT-2's, or 1 as
+  // PyTorch's nn.Embedding, whose words then stand out against the position embedding (0.02)
+  // from the first step (docs/benchmark.md, "Which block").
+  double embedding_std = 0.02;
   double mlp_ratio = 4.0;
   // precomputed only: the embeddings' own width (e.g. 4096 for T5-XXL), projected to `width` by
   // Open-Sora's caption MLP (y_proj: Linear → GELU → Linear). 0 = already `width` wide.

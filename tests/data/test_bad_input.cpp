@@ -159,6 +159,19 @@ std::vector<Case> cases() {
          return d / "g";
        },
        {"manifest.json", "key 'tasks[0].name'", "unknown task 'open_drawr'"}},
+      {"bad manifest (sim.scenes)",
+       [](const TempDir& d) {
+         GenerateOptions o = testing_util::small_options(d / "g");
+         o.tasks = {"open_drawer"};
+         o.episodes = 1;
+         generate_dataset(o);
+         std::ifstream in(d / "g/manifest.json");
+         nlohmann::json m = nlohmann::json::parse(in);
+         m["sim"]["scenes"] = "mixed";
+         write_text(d / "g/manifest.json", m.dump());
+         return d / "g";
+       },
+       {"manifest.json", "key 'sim.scenes'", "\"shared\" or \"per_task\""}},
       {"bad manifest (not JSON)",
        [](const TempDir& d) {
          fs::create_directories(d / "m");

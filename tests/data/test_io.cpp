@@ -155,6 +155,33 @@ TEST_F(Generated, EndEffectorDatasetStoresTheEndEffectorPath) {
   EXPECT_EQ(open_dataset(opt_.out + "/push_red_block_left_demo.hdf5").sim_config().action_space, "joint");
 }
 
+// The manifest records how scenes were drawn (sim.scenes); the reader passes it on to the
+// simulator that evaluation builds from the dataset, and a manifest without it (every dataset
+// made before the key) reads as per_task.
+TEST_F(Generated, ManifestRecordsTheScenesAndOlderManifestsReadAsPerTask) {
+  const Dataset ds = open_dataset(opt_.out);
+  EXPECT_EQ(ds.manifest["sim"]["scenes"], "shared");
+  EXPECT_EQ(ds.sim_config().scenes, "shared");
+  // Shared scenes: episode 0 of open_drawer and of turn_on_light start with the same blocks.
+  const auto& a = ds.episodes[0];
+  const auto& b = ds.episodes[3];
+  ASSERT_EQ(a.task, "open_drawer");
+  ASSERT_EQ(b.task, "turn_on_light");
+  const int j = ds.sim_joints;
+  for (int k = 0; k < 6; ++k) EXPECT_EQ(a.states[size_t(j + 2 + k)], b.states[size_t(j + 2 + k)]) << k;
+
+  TempDir other("generated_old");
+  std::filesystem::copy(opt_.out, other / "sim", std::filesystem::copy_options::recursive);
+  nlohmann::json m;
+  {
+    std::ifstream in(other / "sim/manifest.json");
+    m = nlohmann::json::parse(in);
+  }
+  m["sim"].erase("scenes");
+  std::ofstream(other / "sim/manifest.json") << m.dump();
+  EXPECT_EQ(open_dataset(other / "sim").sim_config().scenes, "per_task");
+}
+
 TEST(Generate, FailureLeavesNothingBehind) {
   TempDir dir("atomic");
   GenerateOptions o = testing_util::small_options(dir / "sim");
