@@ -169,6 +169,23 @@ class Pipeline : public ::testing::Test {
   void TearDown() override { covar::testing::reap_children(); }
 };
 
+// `covar config show` names where data.path and init.from point, resolved from the current
+// directory, and whether anything is there.
+TEST(ConfigShow, ResolvesTheDataAndInitPaths) {
+  const fs::path dir = temp_dir("config_show");
+  fs::create_directories(dir / "ds");
+  const fs::path out = dir / "show.txt";
+  ASSERT_EQ(run({"config", "show", kTiny, "data.path=" + (dir / "x" / ".." / "ds").string(),
+                 "init.from=" + (dir / "nothing").string()},
+                out),
+            0)
+      << read(out);
+  const std::string text = read(out);
+  EXPECT_NE(text.find("# data.path resolves to " + (dir / "ds").string() + " (a directory)"), std::string::npos) << text;
+  EXPECT_NE(text.find("# init.from resolves to " + (dir / "nothing").string() + " (missing)"), std::string::npos) << text;
+  fs::remove_all(dir);
+}
+
 TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
   const fs::path dir = temp_dir("e2e");
   const fs::path run_dir = dir / "run";
