@@ -2,6 +2,8 @@
 
 #include <fmt/format.h>
 
+#include <algorithm>
+
 #include <cmath>
 #include <set>
 #include <opencv2/imgcodecs.hpp>
@@ -33,6 +35,7 @@ nlohmann::json EvalResult::to_json() const {
                       {"action_mse_raw", action_mse_raw}, {"action_l1_raw", action_l1_raw}, {"mode", mode}};
   if (oracle) j["oracle"] = true;
   if (image_sensitivity) j["image_sensitivity"] = *image_sensitivity;
+  if (instruction_sensitivity) j["instruction_sensitivity"] = *instruction_sensitivity;
   if (refined_error)
     j["action_error_refined"] = {{"mse", refined_error->mse}, {"l1", refined_error->l1},
                                  {"mse_raw", refined_error->mse_raw}, {"l1_raw", refined_error->l1_raw}};
@@ -64,6 +67,7 @@ nlohmann::json EvalResult::metrics_line() const {
   add("success", success);
   add("success_refined", success_refined);
   if (image_sensitivity) j["image_sensitivity"] = *image_sensitivity;
+  if (instruction_sensitivity) j["instruction_sensitivity"] = *instruction_sensitivity;
   return j;
 }
 
@@ -105,6 +109,9 @@ std::string EvalResult::markdown() const {
   if (!oracle && image_sensitivity)
     s += fmt::format("\nImage sensitivity {:.2f} (action change when the condition frame is another clip's, over the "
                      "demonstrations' own difference; 0 = the image is ignored)\n", *image_sensitivity);
+  if (!oracle && instruction_sensitivity)
+    s += fmt::format("\nInstruction sensitivity {:.2f} (the same with another clip's instruction; 0 = the instruction "
+                     "is ignored)\n", *instruction_sensitivity);
   if (!oracle && refined_error)
     s += fmt::format("\nRefined actions on the same clips: MSE {:.4f}, L1 {:.4f}, MSE (raw) {:.5f}, L1 (raw) {:.4f}\n",
                      refined_error->mse, refined_error->l1, refined_error->mse_raw, refined_error->l1_raw);
@@ -315,6 +322,25 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
           differ += std::abs(clips[i].actions[k] - clips[(i + 1) % clips.size()].actions[k]);
         }
       if (differ > 0) r.image_sensitivity = moved / differ;
+      // Each clip with the instruction of the next clip that has a different one.
+      std::vector<std::string> told(texts.size());
+      std::vector<size_t> partner(texts.size(), texts.size());
+      for (size_t i = 0; i < texts.size(); ++i)
+        for (size_t d = 1; d < texts.size() && partner[i] == texts.size(); ++d)
+          if (texts[(i + d) % texts.size()] != texts[i]) partner[i] = (i + d) % texts.size();
+      for (size_t i = 0; i < texts.size(); ++i) told[i] = partner[i] < texts.size() ? texts[partner[i]] : texts[i];
+      if (std::any_of(partner.begin(), partner.end(), [&](size_t p) { return p < texts.size(); })) {
+        const auto retold = generate(runner, model, ff, a0, told, sample_seeds(st.seed, 0, clips.size()));
+        double tmoved = 0, tdiffer = 0;
+        for (size_t i = 0; i < clips.size(); ++i) {
+          if (partner[i] == texts.size()) continue;
+          for (size_t k = size_t(L); k < gen[i].actions.size(); ++k) {
+            tmoved += std::abs(gen[i].actions[k] - retold[i].actions[k]);
+            tdiffer += std::abs(clips[i].actions[k] - clips[partner[i]].actions[k]);
+          }
+        }
+        if (tdiffer > 0) r.instruction_sensitivity = tmoved / tdiffer;
+      }
     }
     double psnr = 0, ssim = 0;
     ActionError coarse, refined;

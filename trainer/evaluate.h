@@ -56,6 +56,9 @@ struct EvalResult {
   // by the mean |a_true − a_true'| between those clips: ~0 ignores the image, ~1 reacts as much
   // as the demonstrations differ. Absent with fewer than 2 clips.
   std::optional<double> image_sensitivity;
+  // The same with the instruction of the next clip whose instruction differs (frame, state and
+  // seed kept): 0 = the policy ignores what it is told (docs/training.md, "Evaluation").
+  std::optional<double> instruction_sensitivity;
   std::string mode;    // "open loop" | "closed loop, replanning every K frames"
   bool oracle = false; // the expert's actions, not a model's
   // By phrasing set ("train", "held_out"): generated actions, and with the refinement model.

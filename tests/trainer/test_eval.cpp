@@ -99,6 +99,11 @@ TEST_F(Eval, ClosedLoopEvaluationIsTheSameForAnyWorkerCount) {
   EXPECT_EQ(a["image_sensitivity"], b["image_sensitivity"]);
   EXPECT_GT(a["image_sensitivity"].get<double>(), 0.0);
   EXPECT_TRUE(std::isfinite(a["image_sensitivity"].get<double>()));
+  // And the instruction probe: the same for both, finite, and not negative.
+  ASSERT_TRUE(a.contains("instruction_sensitivity")) << a.dump();
+  EXPECT_EQ(a["instruction_sensitivity"], b["instruction_sensitivity"]);
+  EXPECT_GE(a["instruction_sensitivity"].get<double>(), 0.0);
+  EXPECT_TRUE(std::isfinite(a["instruction_sensitivity"].get<double>()));
   const std::string md = read(dir / "w0" / "eval" / "latest.md");
   EXPECT_EQ(count(md, "| task group | training phrasings | held-out phrasings | training phrasings, refined | "
                       "held-out phrasings, refined |"), 1) << md;

@@ -659,7 +659,9 @@ TEST_F(Pipeline, SuccessIsLoggedInMetricsAtEveryEvaluation) {
     }
     ASSERT_TRUE(j.contains("image_sensitivity")) << j.dump();
     EXPECT_EQ(j["image_sensitivity"], ev["image_sensitivity"]);
-    EXPECT_EQ(int(j.size()), 4 + keys) << j.dump();  // step, stage, eval, image_sensitivity and the rates
+    ASSERT_TRUE(j.contains("instruction_sensitivity")) << j.dump();
+    EXPECT_EQ(j["instruction_sensitivity"], ev["instruction_sensitivity"]);
+    EXPECT_EQ(int(j.size()), 5 + keys) << j.dump();  // step, stage, eval, both sensitivities and the rates
   }
   EXPECT_EQ(eval_steps, (std::vector<int64_t>{5, 7, 9, 10}));
   fs::remove_all(dir);
