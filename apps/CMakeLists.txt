@@ -1,4 +1,4 @@
-add_executable(covar main.cpp cmd_train.cpp cmd_sweep.cpp cmd_eval.cpp cmd_data.cpp cmd_config.cpp
+add_executable(covar main.cpp cmd_train.cpp cmd_sweep.cpp cmd_eval.cpp cmd_export.cpp cmd_data.cpp cmd_config.cpp
                cmd_ckpt.cpp cmd_plan.cpp cmd_bench.cpp cmd_report.cpp alloc_count.cpp)
 target_include_directories(covar PRIVATE ${PROJECT_SOURCE_DIR})
 # `covar bench` finds configs/bench.toml here when run outside the source tree.

@@ -12,6 +12,7 @@ void add_worker_command(CLI::App& app);  // cmd_train.cpp
 void add_sweep_command(CLI::App& app);   // cmd_sweep.cpp
 void add_eval_command(CLI::App& app);    // cmd_eval.cpp (eval and sample)
 void add_sample_command(CLI::App& app);  // cmd_eval.cpp
+void add_export_command(CLI::App& app);  // cmd_export.cpp
 void add_data_command(CLI::App& app);    // cmd_data.cpp
 void add_config_command(CLI::App& app);  // cmd_config.cpp
 void add_ckpt_command(CLI::App& app);    // cmd_ckpt.cpp

@@ -17,6 +17,7 @@ int main(int argc, char** argv) {
   add_sweep_command(app);
   add_eval_command(app);
   add_sample_command(app);
+  add_export_command(app);
   add_data_command(app);
   add_config_command(app);
   add_ckpt_command(app);

@@ -97,7 +97,7 @@ std::string EvalResult::markdown() const {
     s += fmt::format(" **{:.2f}** ({}/{}) |", a.rate(), a.successes, a.trials);
   }
   s += "\n\n";
-  if (!oracle)
+  if (!oracle && video_clips > 0)
     s += fmt::format("| video PSNR | video SSIM | action MSE | action L1 | action MSE (raw) | action L1 (raw) |\n"
                      "|---|---|---|---|---|---|\n| {:.2f} dB | {:.3f} | {:.4f} | {:.4f} | {:.5f} | {:.4f} |\n"
                      "\n({} validation clips; success over fresh scenes, each with a training and a held-out phrasing)\n",
@@ -189,24 +189,6 @@ data::ExecConfig exec_config(const EvalConfig& e, int action_stride) {
   return x;
 }
 
-// Evaluation scenes: per task `per_task` fresh scenes, the same scenes once per phrasing set.
-struct EvalScenes {
-  std::vector<data::EvalEpisode> episodes;
-  std::vector<std::string> set;  // (episodes) its phrasing set
-};
-EvalScenes eval_scenes(const data::Sim& sim, const std::vector<std::string>& tasks, uint64_t seed, int per_task,
-                       const std::string& phrasings) {
-  EvalScenes sc;
-  for (const char* set : {kPhrasingTrain, kPhrasingHeldOut}) {
-    if (phrasings != "both" && phrasings != set) continue;
-    for (auto& e : data::make_eval_episodes(sim, tasks, seed, per_task, std::string(set) == kPhrasingHeldOut)) {
-      sc.episodes.push_back(std::move(e));
-      sc.set.push_back(set);
-    }
-  }
-  return sc;
-}
-
 void tally(const EvalScenes& sc, const std::vector<data::RolloutResult>& res, bool refined, EvalResult& r) {
   auto& out = refined ? r.success_refined : r.success;
   for (size_t i = 0; i < res.size(); ++i) {
@@ -236,11 +218,11 @@ std::vector<std::string> eval_tasks(const data::ClipConfig& clip) {
 }
 
 // One batch of sampling requests from observations, states and instructions.
-std::vector<Generated> generate(JobRunner& runner, CovarModel<float>& model,
+std::vector<Generated> generate(const SamplingContext& ctx, CovarModel<float>& model,
                                 const std::vector<std::vector<float>>& first_frames,  // (3, H, W)
                                 const std::vector<std::vector<float>>& a0,            // (L) normalised
                                 const std::vector<std::string>& texts, const std::vector<uint64_t>& seeds) {
-  const ModelConfig& m = runner.config().model;
+  const ModelConfig& m = ctx.job.model;
   const int Lt = m.text.tokens;
   std::vector<std::vector<float>> tok, pre;
   std::vector<std::vector<int32_t>> ids;
@@ -251,13 +233,12 @@ std::vector<Generated> generate(JobRunner& runner, CovarModel<float>& model,
     patchify(PatchGrid{1, 1, m.channels, m.height, m.width, m.patch}, first_frames[i].data(), tok.back().data());
     ids.emplace_back(Lt);
     masks.emplace_back(Lt);
-    runner.encode(texts[i], ids.back().data(), masks.back().data());
-    pre.push_back(runner.precomputed_text(texts[i], masks.back().data()));
+    pre.push_back(ctx.encode(texts[i], ids.back().data(), masks.back().data()));
   }
   for (size_t i = 0; i < first_frames.size(); ++i)
     reqs.push_back({tok[i].data(), a0[i].data(), ids[i].data(), masks[i].data(), pre[i].empty() ? nullptr : pre[i].data(),
                     seeds[i]});
-  const auto res = flow_sample(model, runner.config().flow, runner.config().sample, reqs);
+  const auto res = flow_sample(model, ctx.job.flow, ctx.job.sample, reqs);
   std::vector<Generated> out;
   for (const auto& r : res) {
     Generated g;
@@ -269,14 +250,15 @@ std::vector<Generated> generate(JobRunner& runner, CovarModel<float>& model,
   return out;
 }
 
-std::vector<float> refine_actions(JobRunner& runner, RefineModel<float>& refine, const std::vector<float>& first_frame,
-                                  const std::vector<float>& coarse, const std::string& text) {
-  const ModelConfig& m = runner.config().model;
+std::vector<float> refine_actions(const SamplingContext& ctx, RefineModel<float>& refine,
+                                  const std::vector<float>& first_frame, const std::vector<float>& coarse,
+                                  const std::string& text) {
+  const ModelConfig& m = ctx.job.model;
   std::vector<float> tok(size_t(m.tokens_per_frame()) * m.patch_dim());
   patchify(PatchGrid{1, 1, m.channels, m.height, m.width, m.patch}, first_frame.data(), tok.data());
   std::vector<int32_t> ids(m.text.tokens);
   std::vector<uint8_t> mask(m.text.tokens);
-  runner.encode(text, ids.data(), mask.data());
+  ctx.tokenizer.encode(text, m.text.tokens, ids.data(), mask.data());
   refine.forward(1, coarse.data(), tok.data(), ids.data(), mask.data());
   return std::vector<float>(refine.refined().begin(), refine.refined().end());
 }
@@ -284,6 +266,7 @@ std::vector<float> refine_actions(JobRunner& runner, RefineModel<float>& refine,
 }  // namespace
 
 EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<float>* refine, const EvalSettings& st) {
+  const SamplingContext ctx = sampling_context(runner);
   const ModelConfig& m = runner.config().model;
   const data::Dataset& ds = runner.dataset();
   const int T = m.action_steps, L = m.action_dim, F = m.frames, H = m.height, W = m.width;
@@ -303,11 +286,11 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
       a0.emplace_back(c.actions.begin(), c.actions.begin() + L);
       texts.push_back(c.instruction);
     }
-    const auto gen = generate(runner, model, ff, a0, texts, sample_seeds(st.seed, 0, clips.size()));
+    const auto gen = generate(ctx, model, ff, a0, texts, sample_seeds(st.seed, 0, clips.size()));
     if (clips.size() >= 2) {
       std::vector<std::vector<float>> swapped(ff.size());
       for (size_t i = 0; i < ff.size(); ++i) swapped[i] = ff[(i + 1) % ff.size()];
-      const auto other = generate(runner, model, swapped, a0, texts, sample_seeds(st.seed, 0, clips.size()));
+      const auto other = generate(ctx, model, swapped, a0, texts, sample_seeds(st.seed, 0, clips.size()));
       double moved = 0, differ = 0;
       for (size_t i = 0; i < clips.size(); ++i)
         for (size_t k = size_t(L); k < gen[i].actions.size(); ++k) {
@@ -333,7 +316,7 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
       const auto [p, s] = video_metrics(gen[i].video, clips[i].video, F, H, W);
       psnr += p, ssim += s;
       add(coarse, gen[i].actions, clips[i]);
-      if (refine) add(refined, refine_actions(runner, *refine, ff[i], gen[i].actions, texts[i]), clips[i]);
+      if (refine) add(refined, refine_actions(ctx, *refine, ff[i], gen[i].actions, texts[i]), clips[i]);
     }
     const double n = double(clips.size()), na = n * (T - 1) * L;
     r.video_clips = int(clips.size());
@@ -345,45 +328,75 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
   }
   // Rollout success on fresh scenes, by phrasing set and task group.
   r.mode = mode_text(st.eval);
-  if (ds.sim_joints > 0 && st.episodes_per_task > 0) {
-    const data::Sim sim(ds.sim_config());
-    const EvalScenes sc = eval_scenes(sim, eval_tasks(runner.config().clip), st.seed, st.episodes_per_task, st.eval.phrasings);
-    const int rh = ds.episodes.empty() ? H : ds.episodes[0].height, rw = ds.episodes.empty() ? W : ds.episodes[0].width;
-    const auto& norm = runner.train_sampler().normalizer();
-    auto planner = [&](bool refined) -> data::Planner {
-      return [&, refined](int round, const std::vector<int>& which, const std::vector<data::SimState>& states,
-                          std::vector<std::vector<float>>& plans) {
-        constexpr size_t kChunk = 32;  // requests generated together
-        const std::vector<uint64_t> all_seeds = sample_seeds(st.seed + 1, round, sc.episodes.size());
-        for (size_t c0 = 0; c0 < which.size(); c0 += kChunk) {
-          const size_t c1 = std::min(which.size(), c0 + kChunk);
-          std::vector<std::vector<float>> ff, a0;
-          std::vector<std::string> texts;
-          std::vector<uint64_t> seeds;
-          for (size_t j = c0; j < c1; ++j) {
-            ff.push_back(data::observation(sim, states[j], rh, rw, H, W));
-            const std::vector<double> held = sim.action_of(states[j]);  // row 0 = a0, the state
-            std::vector<float> raw(held.begin(), held.end()), nrm(L);
-            norm.normalize(raw.data(), nrm.data(), 1);
-            a0.push_back(nrm);
-            texts.push_back(sc.episodes[size_t(which[j])].instruction);
-            seeds.push_back(all_seeds[size_t(which[j])]);
-          }
-          const auto gen = generate(runner, model, ff, a0, texts, seeds);
-          for (size_t j = c0; j < c1; ++j) {
-            const std::vector<float> acts =
-                refined ? refine_actions(runner, *refine, ff[j - c0], gen[j - c0].actions, texts[j - c0]) : gen[j - c0].actions;
-            plans[j].resize(size_t(T) * L);
-            norm.denormalize(acts.data(), plans[j].data(), T);
-          }
-        }
-      };
-    };
-    const data::ExecConfig exec = exec_config(st.eval, runner.config().clip.action_stride);
-    tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(false)), false, r);
-    if (refine) tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(true)), true, r);
-  }
+  if (ds.sim_joints > 0) evaluate_rollouts(ctx, model, refine, sim_setup(ds, runner.config().clip), st, r);
   return r;
+}
+
+SimSetup sim_setup(const data::Dataset& ds, const data::ClipConfig& clip) {
+  COVAR_ASSERT(ds.sim_joints > 0, "sim_setup of non-simulator data");
+  SimSetup s;
+  s.sim = ds.sim_config();
+  s.render_height = ds.episodes.empty() ? clip.height : ds.episodes[0].height;
+  s.render_width = ds.episodes.empty() ? clip.width : ds.episodes[0].width;
+  s.tasks = data::expand_tasks(eval_tasks(clip));
+  return s;
+}
+
+EvalScenes eval_scenes(const data::Sim& sim, const std::vector<std::string>& tasks, uint64_t seed, int per_task,
+                       const std::string& phrasings) {
+  EvalScenes sc;
+  for (const char* set : {kPhrasingTrain, kPhrasingHeldOut}) {
+    if (phrasings != "both" && phrasings != set) continue;
+    for (auto& e : data::make_eval_episodes(sim, tasks, seed, per_task, std::string(set) == kPhrasingHeldOut)) {
+      sc.episodes.push_back(std::move(e));
+      sc.set.push_back(set);
+    }
+  }
+  return sc;
+}
+
+void evaluate_rollouts(const SamplingContext& ctx, CovarModel<float>& model, RefineModel<float>* refine,
+                       const SimSetup& setup, const EvalSettings& st, EvalResult& r) {
+  const ModelConfig& m = ctx.job.model;
+  const int T = m.action_steps, L = m.action_dim, H = m.height, W = m.width;
+  r.mode = mode_text(st.eval);
+  if (st.episodes_per_task <= 0) return;
+  const data::Sim sim(setup.sim);
+  const EvalScenes sc = eval_scenes(sim, setup.tasks, st.seed, st.episodes_per_task, st.eval.phrasings);
+  const int rh = setup.render_height, rw = setup.render_width;
+  const auto& norm = ctx.norm;
+  auto planner = [&](bool refined) -> data::Planner {
+    return [&, refined](int round, const std::vector<int>& which, const std::vector<data::SimState>& states,
+                        std::vector<std::vector<float>>& plans) {
+      constexpr size_t kChunk = 32;  // requests generated together
+      const std::vector<uint64_t> all_seeds = sample_seeds(st.seed + 1, round, sc.episodes.size());
+      for (size_t c0 = 0; c0 < which.size(); c0 += kChunk) {
+        const size_t c1 = std::min(which.size(), c0 + kChunk);
+        std::vector<std::vector<float>> ff, a0;
+        std::vector<std::string> texts;
+        std::vector<uint64_t> seeds;
+        for (size_t j = c0; j < c1; ++j) {
+          ff.push_back(data::observation(sim, states[j], rh, rw, H, W));
+          const std::vector<double> held = sim.action_of(states[j]);  // row 0 = a0, the state
+          std::vector<float> raw(held.begin(), held.end()), nrm(L);
+          norm.normalize(raw.data(), nrm.data(), 1);
+          a0.push_back(nrm);
+          texts.push_back(sc.episodes[size_t(which[j])].instruction);
+          seeds.push_back(all_seeds[size_t(which[j])]);
+        }
+        const auto gen = generate(ctx, model, ff, a0, texts, seeds);
+        for (size_t j = c0; j < c1; ++j) {
+          const std::vector<float> acts =
+              refined ? refine_actions(ctx, *refine, ff[j - c0], gen[j - c0].actions, texts[j - c0]) : gen[j - c0].actions;
+          plans[j].resize(size_t(T) * L);
+          norm.denormalize(acts.data(), plans[j].data(), T);
+        }
+      }
+    };
+  };
+  const data::ExecConfig exec = exec_config(st.eval, ctx.job.clip.action_stride);
+  tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(false)), false, r);
+  if (refine) tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(true)), true, r);
 }
 
 EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, const data::Dataset& ds, const EvalSettings& st) {
@@ -425,41 +438,63 @@ EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& no
   return r;
 }
 
-SampledClip sample_clip(JobRunner& runner, CovarModel<float>& model, RefineModel<float>* refine,
-                        const data::Clip& start, const std::string& instruction, uint64_t seed) {
-  const ModelConfig& m = runner.config().model;
-  const int H = m.height, W = m.width, T = m.action_steps, L = m.action_dim;
-  const std::vector<float> ff(start.video.begin(), start.video.begin() + size_t(3) * H * W);
-  const std::vector<float> a0(start.actions.begin(), start.actions.begin() + L);
-  auto gen = generate(runner, model, {ff}, {a0}, {instruction}, sample_seeds(seed, 0, 1));
+SamplingContext sampling_context(const JobRunner& runner) {
+  return {runner.config(), runner.tokenizer(), runner.train_sampler().normalizer(), runner.text_embeddings(),
+          runner.config().text_embeddings};
+}
+
+std::vector<float> SamplingContext::encode(const std::string& text, int32_t* ids, uint8_t* mask) const {
+  tokenizer.encode(text, job.model.text.tokens, ids, mask);
+  if (!text_embeddings) return {};
+  return precomputed_text(*text_embeddings, text_embeddings_file, job.model.text, text, mask);
+}
+
+SampledClip sample_actions(const SamplingContext& ctx, CovarModel<float>& model, RefineModel<float>* refine,
+                           const std::vector<float>& ff, const std::vector<float>& a0, const std::string& instruction,
+                           uint64_t seed) {
+  const ModelConfig& m = ctx.job.model;
+  const int T = m.action_steps, L = m.action_dim;
+  COVAR_ASSERT(ff.size() == size_t(3) * m.height * m.width && a0.size() == size_t(L));
+  auto gen = generate(ctx, model, {ff}, {a0}, {instruction}, sample_seeds(seed, 0, 1));
   SampledClip s;
   s.video = std::move(gen[0].video);
   s.actions = std::move(gen[0].actions);
   s.instruction = instruction;
-  const auto& norm = runner.train_sampler().normalizer();
   s.raw_actions.resize(size_t(T) * L);
-  norm.denormalize(s.actions.data(), s.raw_actions.data(), T);
+  ctx.norm.denormalize(s.actions.data(), s.raw_actions.data(), T);
   if (refine) {
-    s.refined = refine_actions(runner, *refine, ff, s.actions, instruction);
+    s.refined = refine_actions(ctx, *refine, ff, s.actions, instruction);
     s.refined_raw.resize(size_t(T) * L);
-    norm.denormalize(s.refined.data(), s.refined_raw.data(), T);
+    ctx.norm.denormalize(s.refined.data(), s.refined_raw.data(), T);
   }
   return s;
 }
 
-void write_sampled_clip(const fs::path& base_path, JobRunner& runner, const data::Clip& gt, const SampledClip& s) {
-  const ModelConfig& m = runner.config().model;
-  const data::Dataset& ds = runner.dataset();
+SampledClip sample_clip(const SamplingContext& ctx, CovarModel<float>& model, RefineModel<float>* refine,
+                        const data::Clip& start, const std::string& instruction, uint64_t seed) {
+  const ModelConfig& m = ctx.job.model;
+  const std::vector<float> ff(start.video.begin(), start.video.begin() + size_t(3) * m.height * m.width);
+  const std::vector<float> a0(start.actions.begin(), start.actions.begin() + m.action_dim);
+  return sample_actions(ctx, model, refine, ff, a0, instruction, seed);
+}
+
+void write_sampled_clip(const fs::path& base_path, const ModelConfig& m, const data::Dataset& ds,
+                        const data::Clip& gt, const SampledClip& s) {
   const int F = m.frames, H = m.height, W = m.width, T = m.action_steps, L = m.action_dim;
   const int tile = std::max(96, H * 2);
   const auto gen_path = data::action_path(s.raw_actions.data(), T, L, ds, tile, tile);
-  const auto gt_path = data::action_path(gt.raw_actions.data(), T, L, ds, tile, tile);
+  // A start without ground truth (a scene or an image) has one frame and no raw actions.
+  const bool has_gt = gt.raw_actions.size() == size_t(T) * L;
+  const int gt_frames = int(gt.video.size() / (size_t(3) * H * W));
+  const auto gt_path = has_gt ? data::action_path(gt.raw_actions.data(), T, L, ds, tile, tile)
+                              : std::vector<cv::Point2f>{};
   // Row 0: ground-truth frames; row 1: generated frames; both with both trajectories
   // (generated blue, ground truth red; the images here are RGB).
   cv::Mat sheet(2 * tile, F * tile, CV_8UC3, cv::Scalar(255, 255, 255));
   std::vector<cv::Mat> video_frames;
   for (int f = 0; f < F; ++f)
     for (int row = 0; row < 2; ++row) {
+      if (row == 0 && f >= gt_frames) continue;
       cv::Mat img = frame_image(row == 0 ? gt.video : s.video, f, H, W), big;
       cv::resize(img, big, cv::Size(tile, tile), 0, 0, cv::INTER_NEAREST);
       const int cur = std::min(T - 1, int(int64_t(f) * (T - 1) / std::max(1, F - 1)));
@@ -500,8 +535,9 @@ void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& mode
   const int n = std::min<int>(episodes, int(src.episodes().size()));
   for (int i = 0; i < n; ++i) {
     const data::Clip clip = src.clip_at(src.episodes()[size_t(i)], 0);
-    const SampledClip s = sample_clip(runner, model, nullptr, clip, clip.instruction, 7 + uint64_t(i));
-    write_sampled_clip(dir.samples() / fmt::format("step-{:08d}-{}", step, i), runner, clip, s);
+    const SampledClip s = sample_clip(sampling_context(runner), model, nullptr, clip, clip.instruction, 7 + uint64_t(i));
+    write_sampled_clip(dir.samples() / fmt::format("step-{:08d}-{}", step, i), runner.config().model,
+                       runner.dataset(), clip, s);
   }
 }
 

@@ -18,6 +18,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "data/rollout.h"
 #include "trainer/run_config.h"
 #include "trainer/run_dir.h"
 #include "worker/job.h"
@@ -91,19 +92,69 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
 EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, const data::Dataset& ds,
                            const EvalSettings& settings);
 
-// One generated clip from a clip's first frame and joint state with any instruction.
+// What sampling needs besides the weights: the job's model, flow and sample settings (and clip
+// strides), the tokenizer, the action normaliser and, with model.text.encoder = "precomputed",
+// the text embeddings. A run's come from its JobRunner (built over the dataset); a policy
+// bundle's from its own files (trainer/bundle.h), so sampling needs no dataset.
+struct SamplingContext {
+  const JobConfig& job;
+  const Tokenizer& tokenizer;
+  const data::ActionNormalizer& norm;
+  const data::TextEmbeddings* text_embeddings = nullptr;
+  std::string text_embeddings_file;  // for messages
+
+  // Text ids and mask (Lt each); with precomputed embeddings their rows (else empty), the mask
+  // then theirs.
+  std::vector<float> encode(const std::string& text, int32_t* ids, uint8_t* mask) const;
+};
+SamplingContext sampling_context(const JobRunner& runner);
+
+// One generated clip from a first frame and joint state with any instruction.
 struct SampledClip {
   std::vector<float> video;                   // (F, 3, H, W) in [-1, 1]
   std::vector<float> actions, raw_actions;    // (T, L) normalised / raw
   std::vector<float> refined, refined_raw;    // with the refinement model (when given)
   std::string instruction;
 };
-SampledClip sample_clip(JobRunner& runner, CovarModel<float>& model, RefineModel<float>* refine,
+// first_frame (3, H, W) in [-1, 1] at the model's resolution; a0 (L) the joint state,
+// normalised. The sampling seed of request 0 of round 0 of `seed`, as every sample takes.
+SampledClip sample_actions(const SamplingContext& ctx, CovarModel<float>& model, RefineModel<float>* refine,
+                           const std::vector<float>& first_frame, const std::vector<float>& a0,
+                           const std::string& instruction, uint64_t seed);
+// From a clip's first frame and its (normalised) row 0.
+SampledClip sample_clip(const SamplingContext& ctx, CovarModel<float>& model, RefineModel<float>* refine,
                         const data::Clip& start, const std::string& instruction, uint64_t seed);
 // base.png (ground truth over generated frames, trajectories drawn: generated blue, ground
 // truth red), base.mp4 (generated frames), base.csv (raw actions), base.txt (instruction).
-void write_sampled_clip(const std::filesystem::path& base, JobRunner& runner, const data::Clip& gt,
-                        const SampledClip& s);
+// `gt` may be a start without ground truth (one frame, no raw actions: a scene or an image):
+// the top row then shows that frame alone. `layout` draws the paths (data/preview.h: the
+// dataset, or a bundle's metadata-only one).
+void write_sampled_clip(const std::filesystem::path& base, const ModelConfig& m, const data::Dataset& layout,
+                        const data::Clip& gt, const SampledClip& s);
+
+// The simulator a success evaluation rolls out in: its config, the resolution observations are
+// rendered at before being brought to the model's (the dataset's own), and the tasks scored.
+struct SimSetup {
+  data::SimConfig sim;
+  int render_height = 0, render_width = 0;
+  std::vector<std::string> tasks;  // expanded task names (clip.tasks, or every task)
+};
+// Of simulator data (ds.sim_joints > 0).
+SimSetup sim_setup(const data::Dataset& ds, const data::ClipConfig& clip);
+
+// Evaluation scenes: per task `per_task` fresh scenes, the same scenes once per phrasing set
+// ("both": the training phrasings first, then the held-out ones).
+struct EvalScenes {
+  std::vector<data::EvalEpisode> episodes;
+  std::vector<std::string> set;  // (episodes) its phrasing set
+};
+EvalScenes eval_scenes(const data::Sim& sim, const std::vector<std::string>& tasks, uint64_t seed, int per_task,
+                       const std::string& phrasings);
+
+// The success part of evaluate() (mode, success tables, episode records) from a sampling
+// context: what a bundle is evaluated with, with no dataset.
+void evaluate_rollouts(const SamplingContext& ctx, CovarModel<float>& model, RefineModel<float>* refine,
+                       const SimSetup& setup, const EvalSettings& settings, EvalResult& r);
 
 // Sample strips of `episodes` validation clips (PNG and MP4).
 void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& model, int64_t step, int episodes);

@@ -120,17 +120,21 @@ JobRunner::JobRunner(JobConfig cfg, const data::Dataset& ds) : cfg_(std::move(cf
   }
 }
 
-std::vector<float> JobRunner::precomputed_text(const std::string& text, uint8_t* mask) const {
-  if (!text_emb_) return {};
-  const TextConfig& t = cfg_.model.text;
+std::vector<float> precomputed_text(const data::TextEmbeddings& emb, const std::string& file,
+                                    const TextConfig& t, const std::string& text, uint8_t* mask) {
   const int width = t.precomputed_width(), Lt = t.tokens;
-  const data::FloatTensor& e = text_emb_->get(text);
-  check_embedding(e, cfg_.text_embeddings, text, width);
+  const data::FloatTensor& e = emb.get(text);
+  check_embedding(e, file, text, width);
   std::vector<float> out(size_t(Lt) * width, 0.0f);
   const int n = int(std::min<int64_t>(Lt, e.shape[0]));
   std::copy_n(e.data.begin(), size_t(n) * width, out.begin());
   for (int i = 0; i < Lt; ++i) mask[i] = i < std::max(n, 1) ? 1 : 0;
   return out;
+}
+
+std::vector<float> JobRunner::precomputed_text(const std::string& text, uint8_t* mask) const {
+  if (!text_emb_) return {};
+  return covar::precomputed_text(*text_emb_, cfg_.text_embeddings, cfg_.model.text, text, mask);
 }
 
 JobRunner::~JobRunner() = default;

@@ -54,6 +54,12 @@ struct JobConfig {
 JobConfig read_job_config(const toml::table& root, const std::string& source);
 void read_clip_config(const ConfigNode& data_node, const ModelConfig& model, data::ClipConfig& clip);
 
+// An instruction's precomputed embedding rows (Lt = t.tokens, t.precomputed_width(); zero
+// padded, more rows cut) and its mask (Lt). Fails naming `file` and the instruction when the
+// embedding is absent or of the wrong shape.
+std::vector<float> precomputed_text(const data::TextEmbeddings& emb, const std::string& file,
+                                    const TextConfig& t, const std::string& text, uint8_t* mask);
+
 // The link's step ids: a training step of global step s is 2s+1; the refinement stage's
 // coarse-action sampling job that precedes global step s is 2s. Both strictly increase.
 inline uint64_t link_step_train(int64_t s) { return 2 * uint64_t(s) + 1; }
@@ -101,6 +107,7 @@ class JobRunner {
   // With model.text.encoder = "precomputed": the instruction's embedding rows (Lt, input width
   // or width; zero padded) and its mask. Empty when the encoder is learned.
   std::vector<float> precomputed_text(const std::string& text, uint8_t* mask) const;
+  const data::TextEmbeddings* text_embeddings() const { return text_emb_.get(); }
   // Frame 0 of a clip as patch tokens (S, P).
   std::vector<float> first_frame_tokens(const data::Clip& c) const;
   std::vector<float> clip_tokens(const data::Clip& c) const;  // (F, S, P)
