@@ -13,3 +13,11 @@ target_link_libraries(test_bench PRIVATE covar_trainer covar_model nlohmann_json
 target_compile_definitions(test_bench PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
                                               COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 add_dependencies(test_bench covar)
+
+# covar export (issue 19): a bundle of a tiny run samples and evaluates as the run, bitwise,
+# without the dataset; bad bundles and starts; a failed export leaves nothing.
+covar_test(test_export test_export.cpp)
+target_link_libraries(test_export PRIVATE covar_trainer nlohmann_json::nlohmann_json)
+target_compile_definitions(test_export PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
+                                               COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+add_dependencies(test_export covar)
