@@ -52,12 +52,44 @@ find_package(PkgConfig REQUIRED)
 pkg_check_modules(TOMLPP REQUIRED IMPORTED_TARGET tomlplusplus)
 pkg_check_modules(XXHASH REQUIRED IMPORTED_TARGET libxxhash)
 
+# The Python module (python/, docs/python.md), built for Debian's /usr/bin/python3 unless
+# Python_EXECUTABLE names another; ON when pybind11 and that Python's headers are found. Its
+# libraries are then compiled position-independent (they are linked into a shared object);
+# -fno-semantic-interposition keeps the code what -fPIE, the default, makes of it.
+if(NOT DEFINED Python_EXECUTABLE AND EXISTS /usr/bin/python3)
+  set(Python_EXECUTABLE /usr/bin/python3 CACHE FILEPATH "The Python the covar module is built for")
+endif()
+find_package(Python COMPONENTS Interpreter Development.Module QUIET)
+if(Python_FOUND)
+  set(PYBIND11_FINDPYTHON ON)
+  find_package(pybind11 CONFIG QUIET)
+endif()
+if(pybind11_FOUND)
+  set(covar_python_default ON)
+else()
+  set(covar_python_default OFF)
+endif()
+option(COVAR_PYTHON "Build the covar Python module (pybind11)" ${covar_python_default})
+if(COVAR_PYTHON)
+  if(NOT pybind11_FOUND)
+    message(FATAL_ERROR "COVAR_PYTHON=ON needs pybind11 and Python 3 headers (apt-get install pybind11-dev python3-dev)")
+  endif()
+  set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+  if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
+    target_compile_options(covar_flags INTERFACE -fno-semantic-interposition)
+  endif()
+endif()
+
 # Folders in dependency order (DESIGN §1): each one that exists adds its own library.
 foreach(dir core model data optim checkpoints comm worker report trainer sweep apps)
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${dir}/CMakeLists.txt)
     add_subdirectory(${dir})
   endif()
 endforeach()
+
+if(COVAR_PYTHON)
+  add_subdirectory(python)
+endif()
 
 if(COVAR_BUILD_TESTS)
   enable_testing()

@@ -16,6 +16,8 @@ packages=(
   libtomlplusplus-dev libcli11-dev libspdlog-dev libfmt-dev nlohmann-json3-dev
   # tests and benchmarks
   libgtest-dev libgmock-dev libbenchmark-dev
+  # the Python module (python/, docs/python.md) and its test, run by /usr/bin/python3
+  pybind11-dev python3-dev python3-numpy
   # run report test (headless browser) and the PyTorch baseline of the benchmark; Debian's torch
   # calls whatever libblas.so.3 is, and the reference BLAS runs ~3 GFLOP/s: OpenBLAS takes over
   # that alternative (covar's own products are Eigen's and do not use it)

@@ -9,7 +9,7 @@ function(covar_test name)
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 endfunction()
 
-foreach(area core model data optim checkpoints comm worker trainer sweep apps)
+foreach(area core model data optim checkpoints comm worker trainer sweep apps python)
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${area}/CMakeLists.txt)
     add_subdirectory(${area})
   endif()
