@@ -9,7 +9,8 @@
 namespace covar::cli {
 
 void add_export_command(CLI::App& app) {
-  auto* cmd = app.add_subcommand("export", "Write a policy bundle: what inference needs, no dataset");
+  auto* cmd =
+      app.add_subcommand("export", "Write a policy bundle: what inference needs, no dataset");
   struct Opts {
     std::string path, out;
   };

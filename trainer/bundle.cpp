@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 
 #include <algorithm>
+#include <charconv>
 #include <sstream>
 
 #include <unistd.h>
@@ -30,7 +31,9 @@ constexpr const char* kTextEmbeddings = "text_embeddings.safetensors";
 class StringSink : public FileSink {
  public:
   std::string bytes;
-  void write(const void* data, size_t n) override { bytes.append(static_cast<const char*>(data), n); }
+  void write(const void* data, size_t n) override {
+    bytes.append(static_cast<const char*>(data), n);
+  }
   void sync() override {}
   void close() override {}
 };
@@ -38,7 +41,8 @@ class StringSink : public FileSink {
 std::string arena_safetensors(const ParamArena<float>& a, const std::string& content) {
   std::vector<TensorData> t;
   for (const auto& e : a.entries())
-    t.push_back({e.name, DType::F32, e.shape, a.params().data() + e.offset, e.numel * sizeof(float)});
+    t.push_back(
+        {e.name, DType::F32, e.shape, a.params().data() + e.offset, e.numel * sizeof(float)});
   StringSink s;
   write_safetensors(s, t, {{"format", "pt"}, {"covar.content", content}});
   return std::move(s.bytes);
@@ -51,7 +55,8 @@ toml::table inference_config(const RunConfig& rc) {
   auto copy = [](toml::table& to, const char* key, const toml::node* n) {
     if (n) n->visit([&](const auto& v) { to.insert(key, v); });
   };
-  for (const char* key : {"name", "seed", "model", "flow", "sample", "refine", "eval"}) copy(t, key, r.get(key));
+  for (const char* key : {"name", "seed", "model", "flow", "sample", "refine", "eval"})
+    copy(t, key, r.get(key));
   toml::table data;
   if (const toml::table* d = r["data"].as_table()) copy(data, "clip", d->get("clip"));
   if (rc.model.text.encoder == "precomputed") data.insert("text_embeddings", kTextEmbeddings);
@@ -63,13 +68,21 @@ toml::table inference_config(const RunConfig& rc) {
 }
 
 json sim_json(const data::SimConfig& s) {
-  return {{"joints", s.joints},     {"reach", s.reach},           {"substeps", s.substeps},
-          {"max_frames", s.max_frames}, {"action_space", s.action_space}, {"scenes", s.scenes}};
+  return {{"joints", s.joints},
+          {"reach", s.reach},
+          {"substeps", s.substeps},
+          {"max_frames", s.max_frames},
+          {"action_space", s.action_space},
+          {"scenes", s.scenes}};
 }
 
 json normalizer_json(const data::ActionNormalizer& n) {
-  return {{"mode", n.mode},           {"offset", n.offset},           {"scale", n.scale},
-          {"delta_rows", n.delta_rows}, {"delta_offset", n.delta_offset}, {"delta_scale", n.delta_scale}};
+  return {{"mode", n.mode},
+          {"offset", n.offset},
+          {"scale", n.scale},
+          {"delta_rows", n.delta_rows},
+          {"delta_offset", n.delta_offset},
+          {"delta_scale", n.delta_scale}};
 }
 
 // policy.json: everything inference needs that is neither weights nor config.
@@ -79,26 +92,40 @@ json policy_json(OpenedRun& run) {
   const data::Dataset& ds = *run.dataset;
   const data::ClipConfig& clip = rc.job.clip;
   json j;
-  j["tokenizer"] = {{"pad", Tokenizer::kPad}, {"unk", Tokenizer::kUnk}, {"words", run.runner->tokenizer().words()}};
+  j["tokenizer"] = {{"pad", Tokenizer::kPad},
+                    {"unk", Tokenizer::kUnk},
+                    {"words", run.runner->tokenizer().words()}};
   j["normalizer"] = normalizer_json(run.runner->train_sampler().normalizer());
   j["action_stats"] = ds.stats.to_json();
   const int rh = ds.episodes.empty() ? m.height : ds.episodes[0].height;
   const int rw = ds.episodes.empty() ? m.width : ds.episodes[0].width;
-  j["image"] = {{"height", m.height}, {"width", m.width}, {"channels", m.channels},
-                {"source_height", rh}, {"source_width", rw},
-                {"input", "RGB uint8 (height, width, 3), upright; resized as training clips were to the "
-                          "model's (3, height, width) in [-1, 1]"}};
-  j["actions"] = {{"steps", m.action_steps}, {"dims", m.action_dim},
-                  {"action_stride", clip.action_stride}, {"frame_stride", clip.frame_stride},
-                  {"frames", m.frames}, {"mode", clip.actions},
-                  {"space", ds.sim_joints > 0 ? ds.sim_config().action_space : std::string("dataset")},
-                  {"row0", "the joint state a0 the plan starts from"}};
-  j["dataset"] = {{"format", ds.format}, {"sim_joints", ds.sim_joints}, {"sim_scenes", ds.sim_scenes}};
+  j["image"] = {{"height", m.height},
+                {"width", m.width},
+                {"channels", m.channels},
+                {"source_height", rh},
+                {"source_width", rw},
+                {"input",
+                 "RGB uint8 (height, width, 3), upright; resized as training clips were to the "
+                 "model's (3, height, width) in [-1, 1]"}};
+  j["actions"] = {
+      {"steps", m.action_steps},
+      {"dims", m.action_dim},
+      {"action_stride", clip.action_stride},
+      {"frame_stride", clip.frame_stride},
+      {"frames", m.frames},
+      {"mode", clip.actions},
+      {"space", ds.sim_joints > 0 ? ds.sim_config().action_space : std::string("dataset")},
+      {"row0", "the joint state a0 the plan starts from"}};
+  j["dataset"] = {
+      {"format", ds.format}, {"sim_joints", ds.sim_joints}, {"sim_scenes", ds.sim_scenes}};
   if (ds.sim_joints > 0) {
     const SimSetup s = sim_setup(ds, clip);
     j["sim"] = sim_json(s.sim);
-    j["eval"] = {{"seed", rc.seed}, {"episodes_per_task", rc.train.eval_episodes}, {"tasks", s.tasks},
-                 {"render_height", s.render_height}, {"render_width", s.render_width}};
+    j["eval"] = {{"seed", rc.seed},
+                 {"episodes_per_task", rc.train.eval_episodes},
+                 {"tasks", s.tasks},
+                 {"render_height", s.render_height},
+                 {"render_width", s.render_width}};
   } else {
     j["sim"] = nullptr;
   }
@@ -142,7 +169,8 @@ json verify_manifest(const fs::path& dir) {
     fail("{}: key 'format': not \"{}\"", mf.string(), kBundleFormat);
   const int version = r.get<int>(m, "version", "version");
   if (version != kBundleVersion)
-    fail("{}: key 'version': {} (this covar reads version {})", mf.string(), version, kBundleVersion);
+    fail("{}: key 'version': {} (this covar reads version {})", mf.string(), version,
+         kBundleVersion);
   const json& files = r.at(m, "files", "files");
   if (!files.is_object()) fail("{}: key 'files': expected an object", mf.string());
   for (const char* need : {kConfig, kPolicy, kModel})
@@ -156,14 +184,16 @@ json verify_manifest(const fs::path& dir) {
     const std::string xxh3 = r.get<std::string>(want, "xxh3", "files." + name + ".xxh3");
     const FileDigest d = digest_file(p);
     if (d.size != size || hex64(d.xxh3) != xxh3)
-      fail("{}: {} bytes with xxh3 {}, manifest.json says {} bytes with xxh3 {} (the bundle is damaged)",
-           p.string(), d.size, hex64(d.xxh3), size, xxh3);
+      fail(
+          "{}: {} bytes with xxh3 {}, manifest.json says {} bytes with xxh3 {} (the bundle is "
+          "damaged)",
+          p.string(), d.size, hex64(d.xxh3), size, xxh3);
   }
   return m;
 }
 
-std::vector<double> doubles(const JsonReader& r, const json& obj, const std::string& key, const std::string& path,
-                            size_t want) {
+std::vector<double> doubles(const JsonReader& r, const json& obj, const std::string& key,
+                            const std::string& path, size_t want) {
   const auto v = r.get<std::vector<double>>(obj, key, path);
   if (v.size() != want) fail("{}: key '{}': {} values, expected {}", r.file, path, v.size(), want);
   return v;
@@ -186,28 +216,30 @@ ExportSummary export_bundle(const std::string& src, const fs::path& out_in, File
   const fs::path out = fs::absolute(out_in).lexically_normal();
   std::error_code ec;
   if (fs::exists(fs::symlink_status(out, ec)))
-    fail("{}: already exists (export writes a new directory: remove it or choose another --out)", out.string());
+    fail("{}: already exists (export writes a new directory: remove it or choose another --out)",
+         out.string());
   const fs::path parent = out.parent_path();
-  if (!fs::is_directory(parent, ec)) fail("{}: no such directory (the parent of --out)", parent.string());
+  if (!fs::is_directory(parent, ec))
+    fail("{}: no such directory (the parent of --out)", parent.string());
 
   OpenedRun run = open_run(src);
   std::vector<std::pair<std::string, std::string>> files;  // written in this order, manifest last
   const toml::table cfg = inference_config(run.config);
-  files.emplace_back(kConfig, "# covar policy bundle: the inference sections of the run's resolved config\n" +
-                                  to_toml_string(cfg));
+  files.emplace_back(
+      kConfig, "# covar policy bundle: the inference sections of the run's resolved config\n" +
+                   to_toml_string(cfg));
   files.emplace_back(kPolicy, policy_json(run).dump(2) + "\n");
   files.emplace_back(kModel, arena_safetensors(run.cotrain->arena(), run.weights.weights));
-  if (run.refine) files.emplace_back(kRefine, arena_safetensors(run.refine->arena(), run.weights.refine_weights));
+  if (run.refine)
+    files.emplace_back(kRefine, arena_safetensors(run.refine->arena(), run.weights.refine_weights));
   if (run.config.model.text.encoder == "precomputed") {
     const std::vector<uint8_t> b = read_file_bytes(run.config.job.text_embeddings);
     files.emplace_back(kTextEmbeddings, std::string(b.begin(), b.end()));
   }
-  json manifest = {{"format", kBundleFormat},
-                   {"version", kBundleVersion},
-                   {"name", run.config.name},
-                   {"step", run.step},
-                   {"stage", run.stage},
-                   {"source", fs::absolute(src).lexically_normal().string()}};
+  json manifest = {
+      {"format", kBundleFormat}, {"version", kBundleVersion},
+      {"name", run.config.name}, {"step", run.step},
+      {"stage", run.stage},      {"source", fs::absolute(src).lexically_normal().string()}};
   manifest.update(run.weights.to_json());
   json listed = json::object();
   ExportSummary summary{{}, run.step, run.stage, run.weights};
@@ -224,7 +256,8 @@ ExportSummary export_bundle(const std::string& src, const fs::path& out_in, File
     fsys.make_dir(tmp);
     for (const auto& [name, bytes] : files) write_file_atomic(tmp / name, bytes, 0644, fsys);
     fsys.sync_dir(tmp);
-    if (fs::exists(fs::symlink_status(out, ec))) fail("{}: appeared during the export", out.string());
+    if (fs::exists(fs::symlink_status(out, ec)))
+      fail("{}: appeared during the export", out.string());
     fsys.rename(tmp, out);
     fsys.sync_dir(parent);
   } catch (const Error& e) {
@@ -276,15 +309,22 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
   p->step_ = mr.get<int64_t>(manifest, "step", "step");
   p->stage_ = mr.get<std::string>(manifest, "stage", "stage");
   p->weights_.weights = mr.get<std::string>(manifest, "weights", "weights");
-  p->weights_.hash = std::stoull(mr.get<std::string>(manifest, "weights_hash", "weights_hash"), nullptr, 16);
+  {
+    const std::string h = mr.get<std::string>(manifest, "weights_hash", "weights_hash");
+    const auto [end, ec] = std::from_chars(h.data(), h.data() + h.size(), p->weights_.hash, 16);
+    if (ec != std::errc() || end != h.data() + h.size() || h.size() != 16)
+      fail("{}: key 'weights_hash': '{}' is not 16 hex digits", mr.file, h);
+  }
 
   const json& tok = r.at(j, "tokenizer", "tokenizer");
   auto words = r.get<std::vector<std::string>>(tok, "words", "tokenizer.words");
-  if (!std::is_sorted(words.begin(), words.end()) || std::adjacent_find(words.begin(), words.end()) != words.end())
-    fail("{}: key 'tokenizer.words': not sorted and unique (ids follow the sorted words)", pj.string());
+  if (!std::is_sorted(words.begin(), words.end()) ||
+      std::adjacent_find(words.begin(), words.end()) != words.end())
+    fail("{}: key 'tokenizer.words': not sorted and unique (ids follow the sorted words)",
+         pj.string());
   if (int(words.size()) + 2 > m.text.vocab_size)
-    fail("{}: key 'tokenizer.words': {} words do not fit model.text.vocab_size {}", pj.string(), words.size(),
-         m.text.vocab_size);
+    fail("{}: key 'tokenizer.words': {} words do not fit model.text.vocab_size {}", pj.string(),
+         words.size(), m.text.vocab_size);
   p->tokenizer_ = Tokenizer(std::move(words));
 
   const json& nj = r.at(j, "normalizer", "normalizer");
@@ -295,7 +335,8 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
   n.delta_rows = r.get<int>(nj, "delta_rows", "normalizer.delta_rows");
   if (n.delta_rows < 0 || n.delta_rows > m.action_steps)
     fail("{}: key 'normalizer.delta_rows': {} (0..{})", pj.string(), n.delta_rows, m.action_steps);
-  n.delta_offset = doubles(r, nj, "delta_offset", "normalizer.delta_offset", size_t(n.delta_rows) * L);
+  n.delta_offset =
+      doubles(r, nj, "delta_offset", "normalizer.delta_offset", size_t(n.delta_rows) * L);
   n.delta_scale = doubles(r, nj, "delta_scale", "normalizer.delta_scale", size_t(n.delta_rows) * L);
   p->norm_ = &p->bundle_norm_;
 
@@ -309,7 +350,8 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
   lay.sim_scenes = r.get<std::string>(dj, "sim_scenes", "dataset.sim_scenes");
   p->layout_ = &lay;
   const json& img = r.at(j, "image", "image");
-  if (r.get<int>(img, "height", "image.height") != m.height || r.get<int>(img, "width", "image.width") != m.width)
+  if (r.get<int>(img, "height", "image.height") != m.height ||
+      r.get<int>(img, "width", "image.width") != m.width)
     fail("{}: key 'image': {}x{} differs from config.toml's model {}x{}", pj.string(),
          img.value("height", 0), img.value("width", 0), m.height, m.width);
 
@@ -331,10 +373,12 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
         s.render_width > data::kMaxImageSide)
       fail("{}: key 'eval.render_height': {}x{} is not an image size", pj.string(), s.render_height,
            s.render_width);
-    if (s.sim.joints < 3 || s.sim.joints > 8) fail("{}: key 'sim.joints': {} (3..8)", pj.string(), s.sim.joints);
+    if (s.sim.joints < 3 || s.sim.joints > 8)
+      fail("{}: key 'sim.joints': {} (3..8)", pj.string(), s.sim.joints);
     const int sim_l = s.sim.action_space == "ee" ? 3 : s.sim.joints + 1;
     if (sim_l != L)
-      fail("{}: key 'sim': the simulator's actions have {} dims, model.action_dim is {}", pj.string(), sim_l, L);
+      fail("{}: key 'sim': the simulator's actions have {} dims, model.action_dim is {}",
+           pj.string(), sim_l, L);
     p->sim_ = std::move(s);
   }
 
@@ -349,8 +393,8 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
   init_from(ic, p->bundle_cotrain_->arena());
   p->cotrain_ = p->bundle_cotrain_.get();
   if (weights_hash(p->cotrain_->arena()) != p->weights_.hash)
-    fail("{}: weights_hash {} differs from manifest.json's {}", ic.from, hex64(weights_hash(p->cotrain_->arena())),
-         hex64(p->weights_.hash));
+    fail("{}: weights_hash {} differs from manifest.json's {}", ic.from,
+         hex64(weights_hash(p->cotrain_->arena())), hex64(p->weights_.hash));
   if (fs::exists(dir / kRefine)) {
     p->bundle_refine_ = std::make_unique<RefineModel<float>>(rc.refine, rc.model);
     ic.from = (dir / kRefine).string();
@@ -373,7 +417,9 @@ int Policy::scene_count() const {
 }
 
 data::EvalEpisode Policy::scene(int k) const {
-  if (!sim_) fail("{}: no simulator (the policy was not trained on simulator data): no scenes", path_.string());
+  if (!sim_)
+    fail("{}: no simulator (the policy was not trained on simulator data): no scenes",
+         path_.string());
   const data::Sim sim(sim_->sim);
   EvalScenes sc = eval_scenes(sim, sim_->tasks, config_.seed, config_.train.eval_episodes, "both");
   if (k < 0 || k >= int(sc.episodes.size()))
@@ -385,7 +431,8 @@ data::EvalEpisode Policy::scene(int k) const {
 std::vector<float> Policy::normalised_state(const std::vector<float>& raw) const {
   const int L = config_.model.action_dim;
   if (int(raw.size()) != L)
-    fail("joint state of {} values: the policy's actions have {} dims (model.action_dim)", raw.size(), L);
+    fail("joint state of {} values: the policy's actions have {} dims (model.action_dim)",
+         raw.size(), L);
   std::vector<float> out(static_cast<size_t>(L), 0.0f);
   norm_->normalize(raw.data(), out.data(), 1);
   return out;
