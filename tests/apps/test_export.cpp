@@ -6,7 +6,9 @@
 
 #include <nlohmann/json.hpp>
 
+#include <cmath>
 #include <filesystem>
+#include <map>
 #include <fstream>
 #include <set>
 #include <sstream>
@@ -15,6 +17,8 @@
 
 #include "core/error.h"
 #include "core/file_io.h"
+#include "data/embeddings.h"
+#include "data/sim.h"
 #include "testing/faulty_fs.h"
 #include "testing/process.h"
 #include "trainer/bundle.h"
@@ -262,6 +266,54 @@ TEST_F(Export, BadInputIsOneLine) {
       << read(d / "or.txt");
   EXPECT_NE(read(d / "or.txt").find("| **all** | **"), std::string::npos) << read(d / "or.txt");
   EXPECT_TRUE(leftovers(d).empty());
+}
+
+// With model.text.encoder = "precomputed" the embeddings travel in the bundle: sampling needs
+// neither the dataset nor the run's embeddings file.
+TEST_F(Export, PrecomputedTextEmbeddingsTravelWithTheBundle) {
+  const fs::path d = dir_ / "text";
+  fs::create_directories(d);
+  std::map<std::string, covar::data::FloatTensor> emb;  // (3..6, 24) per instruction
+  int k = 0;
+  for (const auto& t : covar::data::all_tasks())
+    for (const auto* list : {&t.train_instructions, &t.eval_instructions})
+      for (const auto& s : *list) {
+        covar::data::FloatTensor f;
+        const int n = 3 + k % 4;
+        f.shape = {n, 24};
+        for (int i = 0; i < n * 24; ++i) f.data.push_back(float(std::sin(0.37 * (k * 31 + i))));
+        emb[s] = f;
+        ++k;
+      }
+  covar::data::write_safetensors((d / "text.safetensors").string(), emb);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (d / "run").string(),
+                 "model.text.encoder=precomputed", "model.text.input_width=24",
+                 "data.text_embeddings=" + (d / "text.safetensors").string()},
+                d / "train.txt"),
+            0)
+      << read(d / "train.txt");
+  ASSERT_EQ(run({"export", (d / "run").string(), "--out", (d / "bundle").string()}, d / "x.txt"), 0)
+      << read(d / "x.txt");
+  EXPECT_EQ(read(d / "bundle" / "text_embeddings.safetensors"), read(d / "text.safetensors"));
+  const std::vector<std::string> a = {"--scene", "17", "--seed", "3"};
+  auto sample = [&](const std::string& src, const std::string& out) {
+    std::vector<std::string> v = {"sample", (d / src).string(), "--out", (d / out).string()};
+    v.insert(v.end(), a.begin(), a.end());
+    return run(v, d / (out + ".txt"));
+  };
+  ASSERT_EQ(sample("run", "s_run"), 0) << read(d / "s_run.txt");
+  fs::remove(d / "text.safetensors");
+  fs::remove_all(d / "run" / "data");
+  ASSERT_EQ(sample("bundle", "s_b"), 0) << read(d / "s_b.txt");
+  EXPECT_EQ(read(d / "s_b" / "actions.npy"), read(d / "s_run" / "actions.npy"));
+  EXPECT_EQ(read(d / "s_b" / "actions_refined.npy"), read(d / "s_run" / "actions_refined.npy"));
+  // An instruction the file has no embedding for is one line naming the bundle's file.
+  EXPECT_NE(run({"sample", (d / "bundle").string(), "--scene", "0", "--instruction", "dance", "--out",
+                 (d / "o").string()},
+                d / "o.txt"),
+            0);
+  EXPECT_NE(last_line(d / "o.txt").find("text_embeddings.safetensors"), std::string::npos)
+      << read(d / "o.txt");
 }
 
 // A write that fails part-way (a full disk) leaves neither the bundle nor its temporary.
