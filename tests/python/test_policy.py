@@ -195,12 +195,15 @@ class PolicyTest(unittest.TestCase):
     def test_docs_example_runs(self):
         # docs/python.md's example, as shipped: one line per scene and a total.
         example = os.path.join(os.environ["COVAR_SOURCE_DIR"], "python", "examples", "rollout.py")
-        p = subprocess.run([sys.executable, example, self.bundle, "3"], stdout=subprocess.PIPE,
-                           stderr=subprocess.STDOUT, text=True, timeout=240)
+        p = subprocess.run([sys.executable, example, self.bundle, "0", "16", "29", "--max-frames", "24"],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=240)
         self.assertEqual(p.returncode, 0, p.stdout)
         lines = [l for l in p.stdout.splitlines() if not l.startswith("[")]  # log lines start with a time
-        self.assertRegex(lines[0], r"step 10 \(refine\), ema weights [0-9a-f]{16}, plans of 8 x 4")
-        self.assertEqual([l.split(":")[0] for l in lines[1:4]], ["scene 0", "scene 1", "scene 2"])
+        self.assertRegex(lines[0], r"step 10 \(refine\), ema weights [0-9a-f]{16}, plans of 8 x 4, 6 control")
+        self.assertRegex(lines[1], r'^scene  0: open_drawer +"open the drawer": (success|no success) after')
+        self.assertRegex(lines[2], r'^scene 16: close_drawer +"')
+        self.assertRegex(lines[3], r'^scene 29: push_blue_block_right +".*": (success|no success) after '
+                                   r'([0-9]|1[0-9]|2[0-4]) frames, [1-4] plans$')
         self.assertRegex(lines[-1], r"^[0-3]/3 successes$")
 
 
