@@ -21,7 +21,7 @@ packages=(
   # run report test (headless browser) and the PyTorch baseline of the benchmark; Debian's torch
   # calls whatever libblas.so.3 is, and the reference BLAS runs ~3 GFLOP/s: OpenBLAS takes over
   # that alternative (covar's own products are Eigen's and do not use it)
-  chromium python3-torch python3-numpy libopenblas0-openmp
+  chromium python3-torch libopenblas0-openmp
 )
 
 missing=()
