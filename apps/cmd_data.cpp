@@ -51,7 +51,7 @@ void add_data_command(CLI::App& app) {
   gen->add_option("--scenes", g->opt.sim.scenes,
                   "shared: episode k of every task starts from the same scene where the task allows | "
                   "per_task: every task draws its own")
-      ->check(CLI::IsMember({"shared", "per_task"}))
+      ->check(CLI::IsMember({"per_task", "shared"}))
       ->capture_default_str();
   gen->callback([g] {
     g->opt.height = g->opt.width = g->resolution;

@@ -21,7 +21,7 @@ void read_config(const ConfigNode& n, SimConfig& c) {
   n.read_in_range("substeps", c.substeps, 1, 64);
   n.read_in_range("max_frames", c.max_frames, 16, 4096);
   n.read_choice("action_space", c.action_space, {"joint", "ee"});
-  n.read_choice("scenes", c.scenes, {"shared", "per_task"});
+  n.read_choice("scenes", c.scenes, {"per_task", "shared"});
   n.check_unknown();
 }
 

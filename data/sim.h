@@ -45,13 +45,13 @@ struct SimConfig {
   //    current joints (Sim::ik). L = 3 whatever J is.
   std::string action_space = "joint";
   // How episodes' initial scenes are drawn (docs/datasets.md, "Scenes"):
+  //  - "per_task" (default): every task draws its own scenes;
   //  - "shared": episode k of every task starts from the same scene where the task allows it
   //    (the arm, the blocks, the drawer, door and light; a task's own precondition, such as a
   //    closed drawer for "open the drawer", and a push's clear path are then drawn for it), so
   //    a layout is demonstrated with every block as the target, as LIBERO-Goal shows one scene
-  //    with several goals, and only the instruction tells the demos apart;
-  //  - "per_task": every task draws its own scenes (datasets made before this key).
-  std::string scenes = "shared";
+  //    with several goals, and only the instruction tells the demos apart.
+  std::string scenes = "per_task";
 };
 void read_config(const ConfigNode& n, SimConfig& c);
 

@@ -313,7 +313,7 @@ EvalResult evaluate(JobRunner& runner, CovarModel<float>& model, RefineModel<flo
           if (texts[(i + d) % texts.size()] != texts[i]) partner[i] = (i + d) % texts.size();
       for (size_t i = 0; i < texts.size(); ++i) told[i] = partner[i] < texts.size() ? texts[partner[i]] : texts[i];
       if (std::any_of(partner.begin(), partner.end(), [&](size_t p) { return p < texts.size(); })) {
-        const auto retold = generate(runner, model, ff, a0, told, sample_seeds(st.seed, 0, clips.size()));
+        const auto retold = generate(ctx, model, ff, a0, told, sample_seeds(st.seed, 0, clips.size()));
         double tmoved = 0, tdiffer = 0;
         for (size_t i = 0; i < clips.size(); ++i) {
           if (partner[i] == texts.size()) continue;

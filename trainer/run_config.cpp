@@ -14,7 +14,7 @@ void read_config(const ConfigNode& n, DataConfig& c) {
   g.read("tasks", c.tasks);
   g.read_in_range("resolution", c.resolution, 8, 1024);
   g.read_choice("action_space", c.action_space, {"joint", "ee"});
-  g.read_choice("scenes", c.scenes, {"shared", "per_task"});
+  g.read_choice("scenes", c.scenes, {"per_task", "shared"});
   g.check_unknown();
   n.allow("clip");  // data/clip.h reads it (worker/job.cpp)
   n.check_unknown();

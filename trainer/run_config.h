@@ -39,7 +39,7 @@ struct DataConfig {
   std::vector<std::string> tasks;  // tasks or task groups; empty = all
   int resolution = 64;             // rendered resolution of the generated demos
   std::string action_space = "joint";  // "joint" | "ee" (data/sim.h SimConfig::action_space)
-  std::string scenes = "shared";       // "shared" | "per_task" (data/sim.h SimConfig::scenes)
+  std::string scenes = "per_task";     // "per_task" | "shared" (data/sim.h SimConfig::scenes)
 };
 void read_config(const ConfigNode& n, DataConfig& c);
 

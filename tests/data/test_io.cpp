@@ -159,7 +159,13 @@ TEST_F(Generated, EndEffectorDatasetStoresTheEndEffectorPath) {
 // simulator that evaluation builds from the dataset, and a manifest without it (every dataset
 // made before the key) reads as per_task.
 TEST_F(Generated, ManifestRecordsTheScenesAndOlderManifestsReadAsPerTask) {
-  const Dataset ds = open_dataset(opt_.out);
+  EXPECT_EQ(open_dataset(opt_.out).manifest["sim"]["scenes"], "per_task");  // the default
+  TempDir shared_dir("generated_shared");
+  GenerateOptions o = opt_;
+  o.out = shared_dir / "sim";
+  o.sim.scenes = "shared";
+  generate_dataset(o);
+  const Dataset ds = open_dataset(o.out);
   EXPECT_EQ(ds.manifest["sim"]["scenes"], "shared");
   EXPECT_EQ(ds.sim_config().scenes, "shared");
   // Shared scenes: episode 0 of open_drawer and of turn_on_light start with the same blocks.
@@ -171,7 +177,7 @@ TEST_F(Generated, ManifestRecordsTheScenesAndOlderManifestsReadAsPerTask) {
   for (int k = 0; k < 6; ++k) EXPECT_EQ(a.states[size_t(j + 2 + k)], b.states[size_t(j + 2 + k)]) << k;
 
   TempDir other("generated_old");
-  std::filesystem::copy(opt_.out, other / "sim", std::filesystem::copy_options::recursive);
+  std::filesystem::copy(o.out, other / "sim", std::filesystem::copy_options::recursive);
   nlohmann::json m;
   {
     std::ifstream in(other / "sim/manifest.json");

@@ -83,14 +83,14 @@ TEST(Sim, PureFunctionOfSeed) {
   EXPECT_EQ(SimState::from_vector(s.to_vector(), 3).to_vector(), s.to_vector());
 }
 
-// scenes = "shared" (the default): episode k of every task starts from one scene, except for what
-// the task itself requires (a closed drawer to open, a clear path for a push); "per_task": each
-// task its own. With shared scenes the three picks of an episode differ only in the target.
+// scenes = "shared": episode k of every task starts from one scene, except for what the task
+// itself requires (a closed drawer to open, a clear path for a push); "per_task" (the default):
+// each task its own. With shared scenes the three picks of an episode differ only in the target.
 TEST(Sim, SharedScenesGiveEveryTaskOfAnEpisodeTheSameLayout) {
-  const Sim shared;
-  SimConfig pc;
-  pc.scenes = "per_task";
-  const Sim per_task(pc);
+  SimConfig sc;
+  sc.scenes = "shared";
+  const Sim shared(sc);
+  const Sim per_task;
   auto blocks = [](const SimState& s) {
     std::vector<double> v;
     for (const Vec2& b : s.blocks) v.insert(v.end(), {b.x, b.y});
