@@ -69,6 +69,19 @@ void write_text(const std::string& path, const std::string& text) {
   std::ofstream(path) << text;
 }
 
+// A one-task simulator dataset in d/g whose manifest.json `edit` then changes; returns d/g.
+std::string generated_with_manifest(const TempDir& d, const std::function<void(nlohmann::json&)>& edit) {
+  GenerateOptions o = testing_util::small_options(d / "g");
+  o.tasks = {"open_drawer"};
+  o.episodes = 1;
+  generate_dataset(o);
+  std::ifstream in(d / "g/manifest.json");
+  nlohmann::json m = nlohmann::json::parse(in);
+  edit(m);
+  write_text(d / "g/manifest.json", m.dump());
+  return d / "g";
+}
+
 struct Case {
   std::string name;
   std::function<std::string(const TempDir&)> make;  // builds the input, returns the path to open
@@ -148,28 +161,12 @@ std::vector<Case> cases() {
        {"f.hdf5", "key 'data.attrs[problem_info]'", "missing attribute"}},
       {"unknown task",
        [](const TempDir& d) {
-         GenerateOptions o = testing_util::small_options(d / "g");
-         o.tasks = {"open_drawer"};
-         o.episodes = 1;
-         generate_dataset(o);
-         std::ifstream in(d / "g/manifest.json");
-         nlohmann::json m = nlohmann::json::parse(in);
-         m["tasks"][0]["name"] = "open_drawr";
-         write_text(d / "g/manifest.json", m.dump());
-         return d / "g";
+         return generated_with_manifest(d, [](nlohmann::json& m) { m["tasks"][0]["name"] = "open_drawr"; });
        },
        {"manifest.json", "key 'tasks[0].name'", "unknown task 'open_drawr'"}},
       {"bad manifest (sim.scenes)",
        [](const TempDir& d) {
-         GenerateOptions o = testing_util::small_options(d / "g");
-         o.tasks = {"open_drawer"};
-         o.episodes = 1;
-         generate_dataset(o);
-         std::ifstream in(d / "g/manifest.json");
-         nlohmann::json m = nlohmann::json::parse(in);
-         m["sim"]["scenes"] = "mixed";
-         write_text(d / "g/manifest.json", m.dump());
-         return d / "g";
+         return generated_with_manifest(d, [](nlohmann::json& m) { m["sim"]["scenes"] = "mixed"; });
        },
        {"manifest.json", "key 'sim.scenes'", "\"shared\" or \"per_task\""}},
       {"bad manifest (not JSON)",
