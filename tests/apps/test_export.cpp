@@ -21,6 +21,7 @@
 #include "data/sim.h"
 #include "testing/faulty_fs.h"
 #include "testing/process.h"
+#include "testing/text_embeddings.h"
 #include "trainer/bundle.h"
 
 namespace {
@@ -273,19 +274,8 @@ TEST_F(Export, BadInputIsOneLine) {
 TEST_F(Export, PrecomputedTextEmbeddingsTravelWithTheBundle) {
   const fs::path d = dir_ / "text";
   fs::create_directories(d);
-  std::map<std::string, covar::data::FloatTensor> emb;  // (3..6, 24) per instruction
-  int k = 0;
-  for (const auto& t : covar::data::all_tasks())
-    for (const auto* list : {&t.train_instructions, &t.eval_instructions})
-      for (const auto& s : *list) {
-        covar::data::FloatTensor f;
-        const int n = 3 + k % 4;
-        f.shape = {n, 24};
-        for (int i = 0; i < n * 24; ++i) f.data.push_back(float(std::sin(0.37 * (k * 31 + i))));
-        emb[s] = f;
-        ++k;
-      }
-  covar::data::write_safetensors((d / "text.safetensors").string(), emb);
+  // One (3..6, 24) embedding per instruction the simulator uses, training and held-out.
+  covar::testing::write_sim_text_embeddings((d / "text.safetensors").string(), 24);
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (d / "run").string(),
                  "model.text.encoder=precomputed", "model.text.input_width=24",
                  "data.text_embeddings=" + (d / "text.safetensors").string()},

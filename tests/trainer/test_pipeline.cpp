@@ -20,6 +20,7 @@
 #include "data/embeddings.h"
 #include "data/sim.h"
 #include "testing/process.h"
+#include "testing/text_embeddings.h"
 
 namespace {
 namespace fs = std::filesystem;
@@ -463,20 +464,8 @@ TEST_F(Pipeline, WorkerWithTheWrongTokenIsRefused) {
 
 TEST_F(Pipeline, PrecomputedTextEmbeddingsKeyedByInstruction) {
   const fs::path dir = temp_dir("embeddings");
-  // One (tokens, 24) embedding per instruction the simulator uses, training and held-out.
-  std::map<std::string, covar::data::FloatTensor> emb;
-  int k = 0;
-  for (const auto& t : covar::data::all_tasks())
-    for (const auto* list : {&t.train_instructions, &t.eval_instructions})
-      for (const auto& s : *list) {
-        covar::data::FloatTensor f;
-        const int n = 3 + k % 4;
-        f.shape = {n, 24};
-        for (int i = 0; i < n * 24; ++i) f.data.push_back(float(std::sin(0.37 * (k * 31 + i))));
-        emb[s] = f;
-        ++k;
-      }
-  covar::data::write_safetensors((dir / "text.safetensors").string(), emb);
+  // One (3..6, 24) embedding per instruction the simulator uses, training and held-out.
+  covar::testing::write_sim_text_embeddings((dir / "text.safetensors").string(), 24);
   const std::vector<std::string> over = {"model.text.encoder=precomputed", "model.text.input_width=24",
                                          "data.text_embeddings=" + (dir / "text.safetensors").string()};
   auto args = [&](const std::string& w, const std::string& run) {
