@@ -1,6 +1,7 @@
 #include "core/config.h"
 
 #include <fmt/format.h>
+#include <fmt/ranges.h>
 
 #include <algorithm>
 #include <cctype>
@@ -8,6 +9,7 @@
 #include <limits>
 #include <type_traits>
 
+#include "core/config_file.h"
 #include "core/error.h"
 
 namespace covar {
@@ -31,7 +33,7 @@ std::string ConfigNode::where(std::string_view key) const {
   const toml::node* n = key.empty() ? static_cast<const toml::node*>(table_) : node(key);
   // A node keeps its own source: a base file's or an override's, not the top file's.
   std::string loc = n && n->source().path ? *n->source().path : file_;
-  if (n && n->source().begin.line > 0)
+  if (n && n->source().begin.line > 0 && loc != "override")
     loc += fmt::format(":{}:{}", n->source().begin.line, n->source().begin.column);
   if (key.empty() && path_.empty()) return loc + ": ";
   return fmt::format("{}: key '{}': ", loc, full(key));
@@ -115,22 +117,71 @@ struct Reader<std::vector<E>> {
   }
 };
 
+// A value as the TOML node it would be written as (a float by its shortest decimal form, so
+// 0.1f is written 0.1), and its type's name.
+template <class T>
+struct ToToml {
+  static toml::table of(const T& v) {
+    if constexpr (std::is_same_v<T, bool> || std::is_same_v<T, std::string>) {
+      return toml::table{{"v", v}};
+    } else if constexpr (std::is_same_v<T, float>) {
+      return toml::table{{"v", std::strtod(fmt::format("{}", v).c_str(), nullptr)}};
+    } else if constexpr (std::is_floating_point_v<T>) {
+      return toml::table{{"v", double(v)}};
+    } else {
+      return toml::table{{"v", static_cast<int64_t>(v)}};
+    }
+  }
+  static std::string type() {
+    if constexpr (std::is_same_v<T, bool>) return "boolean";
+    else if constexpr (std::is_same_v<T, std::string>) return "string";
+    else if constexpr (std::is_floating_point_v<T>) return "float";
+    else return "integer";
+  }
+};
+template <class E>
+struct ToToml<std::vector<E>> {
+  static toml::table of(const std::vector<E>& v) {
+    toml::array a;
+    for (const E& e : v) a.push_back(*ToToml<E>::of(e).get("v"));
+    return toml::table{{"v", std::move(a)}};
+  }
+  static std::string type() { return "array of " + ToToml<E>::type() + "s"; }
+};
+
 }  // namespace
+
+template <class T>
+void ConfigNode::record(std::string_view key, const T& value, std::string range) const {
+  ConfigKey& k = (*log_)[full(key)];
+  k.type = ToToml<T>::type();
+  k.value = ToToml<T>::of(value);
+  if (!range.empty()) k.range = std::move(range);
+  k.source = "default", k.origin.clear();
+  if (const toml::node* n = node(key)) {
+    const auto& src = n->source().path;
+    if (src && *src == "override") k.source = "command line";
+    else if (!src || *src == file_) k.source = "file", k.origin = file_;
+    else k.source = "base", k.origin = *src;
+  }
+}
 
 template <class T>
 bool ConfigNode::read(std::string_view key, T& out) const {
   used_->insert(std::string(key));  // known, present or not: "did you mean" draws on these
   const toml::node* n = node(key);
-  if (!n) return false;
-  if (!Reader<T>::get(*n, out))
+  if (n && !Reader<T>::get(*n, out))
     fail(key, fmt::format("expected {}, got {}", Reader<T>::kWant, type_name(*n)));
-  return true;
+  record(key, out);
+  return n != nullptr;
 }
 
 template <class T>
 bool ConfigNode::read_in_range(std::string_view key, T& out, T lo, T hi) const {
   T v = out;
-  if (!read(key, v)) return false;
+  const bool present = read(key, v);
+  (*log_)[full(key)].range = fmt::format("in [{}, {}]", lo, hi);
+  if (!present) return false;
   if constexpr (std::is_floating_point_v<T>)
     if (!std::isfinite(v))
       fail(key, fmt::format("{} is not a finite number (range [{}, {}])", v, lo, hi));
@@ -138,6 +189,7 @@ bool ConfigNode::read_in_range(std::string_view key, T& out, T lo, T hi) const {
   out = v;
   return true;
 }
+
 
 template <class T>
 void ConfigNode::require(std::string_view key, T& out) const {
@@ -147,7 +199,9 @@ void ConfigNode::require(std::string_view key, T& out) const {
 bool ConfigNode::read_choice(std::string_view key, std::string& out,
                              const std::vector<std::string>& choices) const {
   std::string v = out;
-  if (!read(key, v)) return false;
+  const bool present = read(key, v);
+  (*log_)[full(key)].range = fmt::format("one of {{{}}}", fmt::join(choices, ", "));
+  if (!present) return false;
   if (std::find(choices.begin(), choices.end(), v) == choices.end()) {
     std::string list;
     for (const auto& c : choices) list += (list.empty() ? "" : ", ") + c;
@@ -172,7 +226,9 @@ std::string path_component_problem(std::string_view name) {
 
 bool ConfigNode::read_path_component(std::string_view key, std::string& out) const {
   std::string v = out;
-  if (!read(key, v)) return false;
+  const bool present = read(key, v);
+  (*log_)[full(key)].range = "(one path component)";
+  if (!present) return false;
   if (const std::string why = path_component_problem(v); !why.empty()) fail(key, why);
   out = v;
   return true;
@@ -182,7 +238,16 @@ ConfigNode ConfigNode::child(std::string_view key) const {
   const toml::node* n = node(key);
   used_->insert(std::string(key));
   if (n && !n->is_table()) fail(key, fmt::format("expected a table, got {}", type_name(*n)));
-  return ConfigNode(n ? n->as_table() : nullptr, full(key), file_);
+  return with_log(ConfigNode(n ? n->as_table() : nullptr, full(key), file_));
+}
+
+ConfigNode ConfigNode::with_log(ConfigNode child) const {
+  child.log_ = log_;
+  return child;
+}
+
+void ConfigNode::no_default(std::string_view key, std::string_view meaning) const {
+  (*log_)[full(key)].unset = std::string(meaning);
 }
 
 std::vector<ConfigNode> ConfigNode::children(std::string_view key) const {
@@ -194,7 +259,7 @@ std::vector<ConfigNode> ConfigNode::children(std::string_view key) const {
   if (!a || !a->is_array_of_tables())
     fail(key, fmt::format("expected an array of tables ([[{}]]), got {}", full(key), type_name(*n)));
   for (size_t i = 0; i < a->size(); ++i)
-    out.emplace_back(a->get(i)->as_table(), fmt::format("{}[{}]", full(key), i), file_);
+    out.push_back(with_log(ConfigNode(a->get(i)->as_table(), fmt::format("{}[{}]", full(key), i), file_)));
   return out;
 }
 
@@ -236,6 +301,27 @@ std::string nearest(std::string_view key, const std::vector<std::string>& candid
   }
   // Close: at most two edits, or a third of the key for long keys (a swap is two edits).
   return best_d <= std::max<size_t>(2, key.size() / 3) ? best : std::string();
+}
+
+void fill_defaults(toml::table& t, const ConfigLog& log) {
+  for (const auto& [key, k] : log) {
+    if (k.source != "default" || !k.unset.empty()) continue;
+    toml::table* cur = &t;
+    const std::vector<std::string> parts = split_dotted_key(key);
+    for (size_t i = 0; cur && i + 1 < parts.size(); ++i) {
+      const std::string& p = parts[i];
+      if (const size_t br = p.find('['); br != std::string::npos) {  // stages[1]
+        toml::node* n = cur->get(p.substr(0, br));
+        toml::array* a = n ? n->as_array() : nullptr;
+        const size_t idx = std::stoul(p.substr(br + 1));
+        cur = a && idx < a->size() ? a->get(idx)->as_table() : nullptr;
+      } else {
+        if (!cur->contains(p)) cur->insert(p, toml::table{});
+        cur = (*cur)[p].as_table();
+      }
+    }
+    if (cur && !cur->contains(parts.back())) cur->insert(parts.back(), *k.value.get("v"));
+  }
 }
 
 #define COVAR_INSTANTIATE(T)                                                      \

@@ -13,6 +13,7 @@
 #include <toml++/toml.h>
 
 #include <cstdint>
+#include <map>
 #include <memory>
 #include <set>
 #include <string>
@@ -20,6 +21,20 @@
 #include <vector>
 
 namespace covar {
+
+// One key a reader asked for, with the value it ended with (the file's, or the default it kept):
+// what `covar config show --defaults` lists, and what fills a run's config.toml with its
+// defaults (fill_defaults), so a changed default cannot silently change a resumed run.
+struct ConfigKey {
+  std::string type;     // boolean, integer, float, string, array
+  std::string range;    // "in [lo, hi]", "one of {a, b, c}", or ""
+  std::string source;   // default | file | base | command line
+  std::string origin;   // the file (file, base), or "" (default, command line)
+  std::string unset;   // non-empty: the key has no default of its own; what leaving it out means
+  toml::table value;    // {"v": value}
+};
+// Dotted key (`model.hidden`, `stages[1].optim.lr`) -> what was read.
+using ConfigLog = std::map<std::string, ConfigKey>;
 
 class ConfigNode {
  public:
@@ -57,6 +72,11 @@ class ConfigNode {
 
   // Marks keys as known without reading them (read by someone else).
   void allow(std::string_view key) const;
+  // Marks a key just read as having no default of its own (absent, its value comes from
+  // `meaning`, e.g. "follows [model]"): listed as such, and never filled into a run's config.toml.
+  void no_default(std::string_view key, std::string_view meaning) const;
+  // Every key read through this node, its children and its parent so far.
+  const ConfigLog& log() const { return *log_; }
   // Fails on the first key of this table that nothing read, naming the nearest known key.
   void check_unknown() const;
 
@@ -68,10 +88,20 @@ class ConfigNode {
   const toml::node* node(std::string_view key) const;
   std::string full(std::string_view key) const;
 
+  template <class T>
+  void record(std::string_view key, const T& value, std::string range = "") const;
+  ConfigNode with_log(ConfigNode child) const;
+
   const toml::table* table_ = nullptr;
   std::string path_, file_;
   std::shared_ptr<std::set<std::string>> used_ = std::make_shared<std::set<std::string>>();
+  std::shared_ptr<ConfigLog> log_ = std::make_shared<ConfigLog>();
 };
+
+// Inserts every key of `log` that `t` lacks with the default it was read with (keys marked
+// derived are left out): the run config a run writes, whose meaning no longer depends on the
+// build's defaults.
+void fill_defaults(toml::table& t, const ConfigLog& log);
 
 // Why name is not a safe single path component (see read_path_component), or "" when it is.
 std::string path_component_problem(std::string_view name);

@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 
 #include <filesystem>
+#include <functional>
 #include <map>
 #include <set>
 #include <sstream>
@@ -53,12 +54,26 @@ toml::table load_chain(const fs::path& path, std::set<std::string>& seen) {
 }  // namespace
 
 namespace {
-void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, const toml::node& value,
+
+// text as a TOML basic string.
+std::string toml_quoted(const std::string& text) {
+  std::ostringstream s;
+  s << toml::toml_formatter(toml::table{{"v", text}}, toml::format_flags::none);
+  std::string q = s.str();  // v = "..."
+  q = q.substr(q.find('=') + 2);
+  while (!q.empty() && q.back() == '\n') q.pop_back();
+  return q;
+}
+
+// put(table, key) sets the value at the leaf (once per selected [[stages]] entry).
+using Put = std::function<void(toml::table&, const std::string&)>;
+
+void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, const Put& put,
             const std::string& what) {
   const std::string& part = parts[i];
   if (part.empty()) throw Error(fmt::format("{}: empty key part", what));
   if (i + 1 == parts.size()) {
-    t.insert_or_assign(part, value);
+    put(t, part);
     return;
   }
   toml::node* n = t.get(part);
@@ -71,7 +86,7 @@ void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, con
       toml::table& e = *arr.get(k)->as_table();
       const auto name = e["name"].value<std::string>();
       if (sel == "*" || sel == std::to_string(k) || (name && *name == sel)) {
-        set_in(e, parts, i + 2, value, what);
+        set_in(e, parts, i + 2, put, what);
         any = true;
       }
     }
@@ -83,7 +98,7 @@ void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, con
     n = t.get(part);
   }
   if (!n->is_table()) throw Error(fmt::format("{}: '{}' is not a table", what, part));
-  set_in(*n->as_table(), parts, i + 1, value, what);
+  set_in(*n->as_table(), parts, i + 1, put, what);
 }
 }  // namespace
 
@@ -98,7 +113,8 @@ std::vector<std::string> split_dotted_key(const std::string& key) {
 }
 
 void set_dotted_key(toml::table& root, const std::string& key, const toml::node& value, const std::string& what) {
-  set_in(root, split_dotted_key(key), 0, value, what);
+  set_in(root, split_dotted_key(key), 0, [&](toml::table& t, const std::string& k) { t.insert_or_assign(k, value); },
+         what);
 }
 
 void apply_override(toml::table& root, const std::string& a) {
@@ -106,14 +122,19 @@ void apply_override(toml::table& root, const std::string& a) {
   if (eq == std::string::npos || eq == 0)
     throw Error(fmt::format("override '{}': expected key=value (e.g. train.steps=100)", a));
   const std::string key = a.substr(0, eq), text = a.substr(eq + 1);
-  toml::table parsed;
-  try {
-    parsed = toml::parse("v = " + text, std::string("override"));
-  } catch (const toml::parse_error&) {
-    // A bare word is a string: coupling=self
-    parsed = toml::table{{"v", text}};
-  }
-  set_dotted_key(root, key, *parsed.get("v"), fmt::format("override '{}'", a));
+  // Parsed afresh for every place it goes and moved there, so the node keeps its source
+  // ("override"): errors and `config show --defaults` name the command line (a copy would not).
+  auto put = [&](toml::table& t, const std::string& k) {
+    toml::table parsed;
+    try {
+      parsed = toml::parse("v = " + text, std::string("override"));
+    } catch (const toml::parse_error&) {
+      // A bare word is a string: coupling=self
+      parsed = toml::parse("v = " + toml_quoted(text), std::string("override"));
+    }
+    parsed.get("v")->visit([&](auto&& v) { t.insert_or_assign(k, std::move(v)); });
+  };
+  set_in(root, split_dotted_key(key), 0, put, fmt::format("override '{}'", a));
 }
 
 toml::table load_config_file(const std::string& path, const std::vector<std::string>& overrides) {

@@ -24,6 +24,7 @@ void read_config(const ConfigNode& n, ClipConfig& c) {
   if (n.read_in_range("resolution", res, 4, 1024)) c.height = c.width = res;
   n.read_in_range("height", c.height, 4, 1024);
   n.read_in_range("width", c.width, 4, 1024);
+  for (const char* k : {"frames", "action_steps", "resolution", "height", "width"}) n.no_default(k, "follows [model]");
   n.read_choice("normalize", c.normalize, {"minmax", "meanstd", "none"});
   n.read_in_range("val_fraction", c.val_fraction, 0.0, 0.9);
   n.read("split_seed", c.split_seed);

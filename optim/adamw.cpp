@@ -23,7 +23,7 @@ inline uint32_t exponent_all_ones(float x) {
 
 void read_config(const ConfigNode& n, OptimConfig& c) {
   n.read_in_range("lr", c.lr, 0.0, 1e3);
-  std::vector<double> betas;
+  std::vector<double> betas = {c.beta1, c.beta2};
   if (n.read("betas", betas)) {
     if (betas.size() != 2) n.fail("betas", fmt::format("expected 2 values, got {}", betas.size()));
     for (double b : betas)

@@ -16,6 +16,7 @@ void read_config(const ConfigNode& n, ScheduleConfig& c) {
   n.read_in_range<int64_t>("total_steps", c.total_steps, 0, INT64_MAX);
   n.read_in_range("final_frac", c.final_frac, 0.0, 1.0);
   n.read_in_range<int64_t>("step_size", c.step_size, 1, INT64_MAX);
+  n.no_default("step_size", "required by kind = \"step\"");
   n.read("milestones", c.milestones);
   n.read_in_range("gamma", c.gamma, 0.0, 1e9);
   n.check_unknown();

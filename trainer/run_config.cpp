@@ -27,7 +27,6 @@ void read_config(const ConfigNode& n, TrainConfig& c) {
   n.read_in_range("log_every", c.log_every, 1, 1 << 30);
   n.read_in_range("eval_every", c.eval_every, 0, 1 << 30);
   n.read_in_range("eval_episodes", c.eval_episodes, 0, 100000);
-  n.read_in_range("sample_every", c.sample_every, 0, 1 << 30);
   n.read_in_range("sample_episodes", c.sample_episodes, 0, 1000);
   n.read_in_range("refine_clips", c.refine_clips, 1, 1000000);
   n.read_in_range("lease_seconds", c.lease_seconds, 0.1, 600.0);
@@ -116,6 +115,8 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
   if (rc.stages.empty() && require_stages) throw Error(fmt::format("{}: no [[stages]]: a run needs at least one", source));
   root.check_unknown();
   rc.job = read_job_config(t, source);
+  rc.keys = root.log();
+  fill_defaults(rc.resolved, rc.keys);  // config.toml and the workers' config: defaults included
   return rc;
 }
 

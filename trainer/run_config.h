@@ -16,6 +16,8 @@
 
 #include <toml++/toml.h>
 
+#include "core/config.h"
+
 #include "model/covar.h"
 #include "model/flow.h"
 #include "checkpoints/checkpoint.h"
@@ -50,7 +52,6 @@ struct TrainConfig {
   int log_every = 1;
   int eval_every = 0;          // 0 = at the end only
   int eval_episodes = 4;       // per task group
-  int sample_every = 0;        // 0 = at the end of each generative stage
   int sample_episodes = 2;
   int refine_clips = 16;       // (coarse, ground truth) pairs the refine stage samples and trains on
   double lease_seconds = 1.0;  // worker liveliness lease
@@ -100,7 +101,10 @@ struct RunConfig {
   comm::CommConfig dds;  // [dds]: DDS XML, lease, chunk size (run id and token are the trainer's)
   std::vector<StageConfig> stages;
   JobConfig job;  // what workers need, read from the same table
-  toml::table resolved;  // the merged table, written to runs/NAME/config.toml
+  // The merged table with every default filled in (fill_defaults): written to
+  // runs/NAME/config.toml and sent to the workers, so it means the same under another build.
+  toml::table resolved;
+  ConfigLog keys;  // every key read: type, range, value, where it came from (config show --defaults)
 
   int64_t total_steps() const;
   // Global step at which stage i starts.

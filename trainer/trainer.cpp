@@ -274,7 +274,7 @@ void Coordinator::prepare_run_dir() {
 // never a weight (every random draw is a function of seed, stage, step and sample); and the
 // fault-injection keys, whose removal is how a run stopped by an injected fault is resumed.
 const std::vector<std::string> kResumeSafeKeys = {
-    "name", "train.log_every", "train.eval_every", "train.eval_episodes", "train.sample_every",
+    "name", "train.log_every", "train.eval_every", "train.eval_episodes",
     "train.sample_episodes", "train.lease_seconds", "train.shard_deadline_seconds", "train.min_workers",
     "train.checkpoint_on_interrupt",
     "train.max_nonfinite_steps", "train.inject_nonfinite_steps", "train.inject_nonfinite_shard", "eval", "sample",
@@ -295,6 +295,12 @@ void Coordinator::check_config_change() {
       before = toml::parse_file(prev.string());
     } catch (const toml::parse_error& e) {
       fail("{}: --resume: cannot read the run's config: {}", prev.string(), e.description());
+    }
+    // A config.toml written before defaults were filled in is read with this build's defaults.
+    try {
+      before = parse_run_config(before, prev.string()).resolved;
+    } catch (const Error&) {
+      // Not a valid run config for this build: compared as written, so the difference shows.
     }
     // The data paths as prepare_data() writes them (absolute).
     toml::table now = rc_.resolved;

@@ -277,6 +277,27 @@ TEST_F(Faults, ResumeWithAChangedConfigIsRefusedUnlessAccepted) {
   fs::remove_all(dir);
 }
 
+// config.toml holds every default, so a default that differs between the build that trained and
+// the one that resumes is a changed key like any other. Simulated: the recorded default edited,
+// and a safe key changed so that the config hash differs, as a different default would make it.
+TEST_F(Faults, ResumeUnderADifferentDefaultIsRefused) {
+  const fs::path dir = temp_dir("changed-default");
+  const StoppedRun stopped = stopped_tiny_run(dir, 6);
+  ASSERT_EQ(read_file(kTiny).find("logit_std"), std::string::npos);  // a default in this config
+  const size_t at = stopped.config.find("\nlogit_std = ");
+  ASSERT_NE(at, std::string::npos) << stopped.config;
+  std::string edited = stopped.config;
+  const size_t end = edited.find('\n', at + 1);
+  edited.replace(at, end - at, "\nlogit_std = 0.5");
+  { std::ofstream(stopped.dir / "config.toml") << edited; }
+  const fs::path out = dir / "o2.txt";
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", stopped.dir.string(), "--no-eval", "--stop-at-step",
+                 "7", "--resume", "train.log_every=3"}, out), 1) << read_file(out);
+  EXPECT_NE(last_line(out).find("differs from the run's in flow.logit_std"), std::string::npos) << read_file(out);
+  EXPECT_EQ(read_file(stopped.dir / "metrics.jsonl"), stopped.metrics);
+  fs::remove_all(dir);
+}
+
 // A coordinator holds RUN/lock for its life: a second `covar train` on the directory gets one
 // line naming the holder's PID and host, exits 1 and changes nothing; once the holder is killed
 // (its flock goes with it) a new start takes the directory over.

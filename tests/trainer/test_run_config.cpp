@@ -4,7 +4,10 @@
 
 #include <filesystem>
 #include <fstream>
+#include <set>
+#include <sstream>
 
+#include "core/config_file.h"
 #include "core/error.h"
 #include "trainer/run_config.h"
 
@@ -136,6 +139,123 @@ TEST(RunConfig, MissingBaseCycleAndOverrideErrors) {
             std::string::npos);
   EXPECT_EQ(load_run_config(kTiny, {"name=run-2.b_c"}).name, "run-2.b_c");
   EXPECT_NE(error_of(write("no_stages.toml", "[model]\nhidden = 8\n")).find("no [[stages]]"), std::string::npos);
+}
+
+
+// Every shipped run config (what a user starts from).
+std::vector<std::string> shipped_run_configs() {
+  std::vector<std::string> out;
+  for (const auto& e : fs::recursive_directory_iterator(fs::path(COVAR_SOURCE_DIR) / "configs")) {
+    const std::string rel = fs::relative(e.path(), fs::path(COVAR_SOURCE_DIR) / "configs").string();
+    if (e.path().extension() == ".toml" && rel.rfind("model/", 0) != 0 && rel.rfind("sweeps/", 0) != 0)
+      out.push_back(e.path().string());
+  }
+  std::sort(out.begin(), out.end());
+  return out;
+}
+
+std::string value_text(const ConfigKey& k) { return to_toml_string(k.value); }
+
+// Whether a dotted key of the log (`stages[1].optim.lr`) is in a table.
+bool has_key(const toml::table& t, const std::string& key) {
+  const toml::table* cur = &t;
+  const auto parts = split_dotted_key(key);
+  for (size_t i = 0; i < parts.size(); ++i) {
+    std::string p = parts[i];
+    size_t index = 0;
+    const bool indexed = p.find('[') != std::string::npos;
+    if (indexed) index = std::stoul(p.substr(p.find('[') + 1)), p.resize(p.find('['));
+    const toml::node* n = cur->get(p);
+    if (!n) return false;
+    if (indexed) {
+      const toml::array* a = n->as_array();
+      n = a && index < a->size() ? a->get(index) : nullptr;
+    }
+    if (i + 1 == parts.size()) return n != nullptr;
+    cur = n ? n->as_table() : nullptr;
+    if (!cur) return false;
+  }
+  return false;
+}
+
+// The key log says where each value came from, with its type and range; keys that follow
+// another section have no default of their own.
+TEST(RunConfig, EveryKeyKnowsItsTypeRangeAndSource) {
+  const RunConfig rc = load_run_config(kTiny, {"model.hidden=64"});
+  const ConfigLog& k = rc.keys;
+  ASSERT_TRUE(k.contains("model.hidden") && k.contains("model.depth") && k.contains("name"));
+  EXPECT_EQ(k.at("model.hidden").source, "command line");
+  EXPECT_EQ(value_text(k.at("model.hidden")), "v = 64\n");
+  EXPECT_EQ(k.at("model.depth").source, "base");
+  EXPECT_EQ(fs::path(k.at("model.depth").origin).filename(), "tiny.toml");
+  EXPECT_NE(k.at("model.depth").origin.find("model"), std::string::npos);
+  EXPECT_EQ(k.at("name").source, "file");
+  EXPECT_EQ(k.at("name").origin, kTiny);
+  ASSERT_TRUE(k.contains("ema.start_step"));
+  EXPECT_EQ(k.at("ema.start_step").source, "default");
+  EXPECT_EQ(k.at("ema.decay").type, "float");
+  EXPECT_EQ(k.at("ema.decay").range, "in [0, 1]");
+  EXPECT_EQ(k.at("model.coupling").range, "one of {bridge, self, cross, none}");
+  EXPECT_EQ(k.at("data.clip.frames").unset, "follows [model]");
+  ASSERT_TRUE(k.contains("stages[1].optim.lr"));
+  EXPECT_EQ(k.at("stages[1].optim.lr").type, "float");
+  EXPECT_EQ(k.at("stages[1].optim.betas").type, "array of floats");
+  const toml::array* betas = k.at("stages[1].optim.betas").value.get("v")->as_array();
+  ASSERT_TRUE(betas && betas->size() == 2);
+  EXPECT_EQ(betas->get(0)->value<double>(), 0.9);
+  EXPECT_EQ(betas->get(1)->value<double>(), 0.999);
+}
+
+// A run's resolved config holds every default, reads back to the same values (what a worker and a
+// resumed run do), and filling it again changes nothing; derived keys stay out.
+TEST(RunConfig, ResolvedConfigHoldsEveryDefaultAndReadsBackTheSame) {
+  const auto configs = shipped_run_configs();
+  ASSERT_GE(configs.size(), 8u);
+  for (const std::string& path : configs) {
+    SCOPED_TRACE(path);
+    const RunConfig rc = load_run_config(path);
+    const std::string text = to_toml_string(rc.resolved);
+    for (const auto& [key, k] : rc.keys) {
+      if (k.source != "default") continue;
+      EXPECT_EQ(has_key(rc.resolved, key), k.unset.empty()) << key;
+    }
+    const toml::table reread = toml::parse(text, std::string("config.toml"));
+    const RunConfig again = parse_run_config(reread, "config.toml");
+    EXPECT_EQ(to_toml_string(again.resolved), text);
+    ASSERT_EQ(again.keys.size(), rc.keys.size());
+    for (const auto& [key, k] : rc.keys) {
+      ASSERT_TRUE(again.keys.contains(key)) << key;
+      EXPECT_EQ(value_text(again.keys.at(key)), value_text(k)) << key;
+    }
+  }
+}
+
+// docs/configs.md names every key a reader takes, in its section's row.
+TEST(ConfigDocs, EveryKeyIsInConfigsMd) {
+  std::ifstream in(fs::path(COVAR_SOURCE_DIR) / "docs" / "configs.md");
+  std::vector<std::string> lines;
+  for (std::string l; std::getline(in, l);) lines.push_back(l);
+  ASSERT_FALSE(lines.empty());
+  auto row_of = [&](const std::string& marker) -> const std::string* {
+    for (const auto& l : lines)
+      if (l.rfind("| " + marker, 0) == 0) return &l;
+    return nullptr;
+  };
+  std::set<std::string> keys;
+  for (const std::string& path : shipped_run_configs())
+    for (const auto& [key, k] : load_run_config(path).keys) keys.insert(key);
+  ASSERT_GE(keys.size(), 100u);
+  for (const std::string& key : keys) {
+    const auto parts = split_dotted_key(key);
+    std::string leaf = parts.back();
+    if (const size_t br = leaf.find('['); br != std::string::npos) leaf.resize(br);
+    std::string marker = "top level";
+    if (parts.size() > 1) marker = parts[0].rfind("stages[", 0) == 0 ? "`[[stages]]`" : "`[" + parts[0] + "]`";
+    const std::string* row = row_of(marker);
+    ASSERT_NE(row, nullptr) << "docs/configs.md has no row for " << marker << " (key " << key << ")";
+    EXPECT_NE(row->find("`" + leaf + "`"), std::string::npos)
+        << "docs/configs.md: key '" << key << "' is not in the " << marker << " row";
+  }
 }
 
 }  // namespace
