@@ -8,8 +8,9 @@
 // block on a DDS waitset, never sleep. Sending calls block only while the reliable history is
 // full (a reader has not acknowledged), at most CommConfig::max_blocking_ms, then throw.
 //
-// Everything received is checked (run id, sender, step/version, shard, chunk index and count,
-// sizes, checksum); what fails is dropped and counted in counters().
+// Everything is sealed (encrypted and authenticated, comm/crypto.h) with keys derived from the run
+// secret; everything received is opened and checked (run id, sender, seal, replay, step/version,
+// shard, chunk index and count, sizes, checksum); what fails is dropped and counted in counters().
 #pragma once
 
 #include <array>
@@ -29,14 +30,15 @@ class ConfigNode;
 
 namespace covar::comm {
 
-inline constexpr uint32_t kProtocolVersion = 2;  // docs/protocol.md, "Versioning"
+inline constexpr uint32_t kProtocolVersion = 3;  // docs/protocol.md, "Versioning"
 inline constexpr size_t kLossSlots = 4;  // per-modality loss slots (the trainer names them)
 
 using Millis = std::chrono::milliseconds;
 
 struct CommConfig {
   std::string run_id;      // [A-Za-z0-9_.-], 1..48 chars; names the partition, selects the domain
-  std::string join_token;  // workers must present it to be admitted
+  std::string join_token;  // the run secret: never sent; every message is sealed with keys derived
+                           // from it and the run id, and a worker proves it to join (comm/crypto.h)
   std::string dds_config;  // Cyclone XML file; empty: the built-in copy of configs/dds/loopback.xml
   int lease_ms = 0;        // participant lease (failure detection); 0: as the XML says (1 s)
   size_t chunk_bytes = size_t{1} << 20;  // bulk chunk size, 64 KiB..4 MiB, a multiple of 4
@@ -85,10 +87,14 @@ struct Counters {
   uint64_t unassigned = 0;      // a shard this worker was not assigned at this step
   uint64_t malformed = 0;       // index out of range, wrong size, inconsistent header
   uint64_t bad_checksum = 0;    // payload does not match its checksum
-  uint64_t joins_refused = 0;   // wrong token or protocol version
+  uint64_t bad_seal = 0;        // does not open: sealed under another secret, forged, tampered
+                                // with, or written again by a participant that did not seal it
+  uint64_t replayed = 0;        // opens, but its sequence number is not above the last one seen
+                                // from that sender on that DDS instance
+  uint64_t joins_refused = 0;   // a Join that does not open (wrong secret) or another version
   uint64_t total() const {
     return foreign_run + unknown_sender + stale + future + duplicate + unassigned + malformed +
-           bad_checksum;
+           bad_checksum + bad_seal + replayed;
   }
 };
 

@@ -14,15 +14,7 @@ using Clock = dds::Clock;
 namespace {
 enum Attach : dds_attach_t { kJoinData = 1, kReadyData, kGradData, kStatus };
 
-// Constant-time comparison, so response timing does not leak how much of a token matched.
-bool same_token(std::string_view a, std::string_view b) {
-  unsigned diff = a.size() != b.size();
-  for (size_t i = 0; i < std::max(a.size(), b.size()); ++i) {
-    unsigned char x = i < a.size() ? a[i] : 0, y = i < b.size() ? b[i] : 0;
-    diff |= x ^ y;
-  }
-  return diff == 0;
-}
+constexpr size_t kMaxRefusedNonces = 4096;  // a flood of bad Joins cannot grow the set further
 }  // namespace
 
 namespace detail {
@@ -38,6 +30,7 @@ void clear_status(dds_entity_t e) {
 CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
     : s(cfg),
       opt(o),
+      keys(crypto::derive_run_keys(cfg.run_id, cfg.join_token)),
       chunks(detail::chunk_count_for(o.param_count, s.chunk_floats)),
       join_r(s.reader<covar_wire_Join>(s.t_join)),
       reply_w(s.writer<covar_wire_JoinReply>(s.t_reply)),
@@ -47,8 +40,17 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
       grad_r(s.reader<covar_wire_GradChunk>(s.t_grad)),
       control_w(s.writer<covar_wire_Control>(s.t_control)),
       ws(s.domain.participant()),
-      gscratch(detail::kMaxChunkFloats) {
-  if (cfg.join_token.empty()) fail("run {}: the coordinator needs a join token", cfg.run_id);
+      join_o(keys[crypto::Topic::join]),
+      ready_o(keys[crypto::Topic::ready]),
+      grad_o(keys[crypto::Topic::grad]),
+      reply_s(keys[crypto::Topic::reply], s.domain.guid()),
+      assign_s(keys[crypto::Topic::assign], s.domain.guid()),
+      params_s(keys[crypto::Topic::params], s.domain.guid()),
+      control_s(keys[crypto::Topic::control], s.domain.guid()),
+      gscratch(detail::kMaxSealedChunk) {
+  if (cfg.join_token.empty()) fail("run {}: the coordinator needs a run secret (join token)", cfg.run_id);
+  spdlog::info("run {}: traffic sealed with {}", cfg.run_id,
+               crypto::cipher_name(crypto::preferred_cipher()));
   COVAR_ASSERT(o.shard_count > 0, "shard_count must be positive");
   if (chunks > 65535)
     fail("run {}: {} floats need {} chunks of {} bytes; raise dds.chunk_bytes", cfg.run_id,
@@ -63,6 +65,7 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
     ws.attach(e, kStatus);
   // Allocated and pre-faulted once: no per-step heap growth on the receive path.
   grads.assign(o.param_count * o.shard_count, 0.0f);
+  send_buf.assign(detail::kMaxSealedChunk, 0);
   shards.resize(o.shard_count);
   for (auto& st : shards) st.have.assign(chunks, 0);
 }
@@ -87,6 +90,23 @@ void CoordinatorLink::Impl::process(Clock::time_point now) {
   check_ready();
 }
 
+void CoordinatorLink::Impl::refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason,
+                                   std::string_view host, int64_t pid, Clock::time_point now) {
+  if (refused_nonces.size() >= kMaxRefusedNonces) {
+    ++counters.joins_refused;  // counted, no longer answered
+    return;
+  }
+  if (!refused_nonces.insert(nonce).second) return;  // answered once per nonce
+  ++counters.joins_refused;
+  spdlog::warn("run {}: refused a worker ({} pid {}): {}", s.cfg.run_id, host, pid, reason);
+  PendingReply pr;
+  pr.nonce = nonce;
+  pr.refusal = reason;
+  pr.to = to;
+  pr.deadline = now + std::chrono::seconds(10);
+  replies.push_back(std::move(pr));
+}
+
 void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_info_t& info,
                                     Clock::time_point now) {
   if (dds::get_str(j.run_id) != s.cfg.run_id) {
@@ -95,60 +115,72 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
   }
   dds::Guid from = join_r.sender(info.publication_handle);
   if (from.empty()) return;  // its writer is already gone
+  if (j.protocol_version != kProtocolVersion) {
+    refuse(j.nonce, from,
+           fmt::format("protocol version {} is not the coordinator's {}", j.protocol_version,
+                       kProtocolVersion),
+           "?", 0, now);
+    return;
+  }
+  auto ad = crypto::Ad(crypto::Topic::join).str(s.cfg.run_id).u64(j.nonce).u32(j.protocol_version);
+  std::span<const uint8_t> plain;
+  uint64_t seq = 0;
+  auto sealed = detail::sealed_bytes(const_cast<covar_wire_Join&>(j).sealed);
+  if (!join_o.open(sealed, ad.bytes(), from, plain, seq)) {
+    // Only a holder of the run secret seals a Join that opens here, and only for its own
+    // participant. The refusal is in clear: the worker cannot authenticate it.
+    refuse(j.nonce, from, "the Join does not open: wrong run secret (join token)", "?", 0, now);
+    return;
+  }
+  if (!join_o.fresh(from, j.nonce, seq)) {
+    ++counters.replayed;
+    return;
+  }
+  crypto::BodyReader r(plain);
+  std::string host = r.str(128);
+  const auto pid = r.get<int64_t>();
+  const auto threads = r.get<uint32_t>();
+  const auto requested = r.get<int32_t>();
+  if (!r.done()) {
+    ++counters.malformed;
+    return;
+  }
+  auto known = by_nonce.find(j.nonce);
+  uint32_t id = 0;
+  if (known != by_nonce.end()) {  // a repeated Join: answer again, identically
+    id = known->second;
+    if (workers.at(id).guid != from) {
+      ++counters.unknown_sender;
+      return;
+    }
+  } else {
+    // The requested id is a preference: a worker restarted under its old id may arrive before
+    // its predecessor's lease has expired. (Results do not depend on ids: shards are reduced in
+    // shard order.)
+    if (requested >= 0 && !workers.count(static_cast<uint32_t>(requested))) {
+      id = static_cast<uint32_t>(requested);
+    } else {
+      while (workers.count(id)) ++id;
+    }
+    WorkerRec w;
+    w.info = WorkerInfo{id, host, pid, threads};
+    w.nonce = j.nonce;
+    w.guid = from;
+    w.join_pub = info.publication_handle;
+    w.challenge = crypto::random_u64();
+    workers.emplace(id, w);
+    by_nonce.emplace(j.nonce, id);
+    spdlog::info("run {}: admitted worker {} ({} pid {}, {} threads)", s.cfg.run_id, id,
+                 w.info.host, w.info.pid, w.info.threads);
+  }
   PendingReply pr;
+  pr.nonce = j.nonce;
   pr.to = from;
   pr.deadline = now + std::chrono::seconds(10);
-  pr.msg.nonce = j.nonce;
-  dds::set_str(pr.msg.run_id, s.cfg.run_id);
-  pr.msg.protocol_version = kProtocolVersion;
-  pr.msg.param_count = opt.param_count;
-  pr.msg.chunk_floats = static_cast<uint32_t>(s.chunk_floats);
-
-  auto known = by_nonce.find(j.nonce);
-  if (known != by_nonce.end()) {  // a repeated Join: answer again, identically
-    pr.msg.accepted = true;
-    pr.msg.worker_id = known->second;
-    replies.push_back(pr);
-    return;
-  }
-  std::string reason;
-  if (j.protocol_version != kProtocolVersion)
-    reason = fmt::format("protocol version {} is not the coordinator's {}", j.protocol_version,
-                         kProtocolVersion);
-  else if (!same_token(dds::get_str(j.join_token), s.cfg.join_token))
-    reason = "wrong join token";
-  // The requested id is a preference: a worker restarted under its old id may arrive before
-  // its predecessor's lease has expired. (Results do not depend on ids: shards are reduced in
-  // shard order.)
-  uint32_t id = 0;
-  if (j.requested_id >= 0 && !workers.count(static_cast<uint32_t>(j.requested_id))) {
-    id = static_cast<uint32_t>(j.requested_id);
-  } else {
-    while (workers.count(id)) ++id;
-  }
-  if (!reason.empty()) {
-    if (refused_nonces.insert(j.nonce).second) {
-      ++counters.joins_refused;
-      spdlog::warn("run {}: refused worker {} pid {}: {}", s.cfg.run_id, dds::get_str(j.host),
-                   j.pid, reason);
-    }
-    pr.msg.accepted = false;
-    dds::set_str(pr.msg.reason, reason);
-    replies.push_back(pr);
-    return;
-  }
-  WorkerRec w;
-  w.info = WorkerInfo{id, std::string(dds::get_str(j.host)), j.pid, j.threads};
-  w.nonce = j.nonce;
-  w.guid = from;
-  w.join_pub = info.publication_handle;
-  workers.emplace(id, w);
-  by_nonce.emplace(j.nonce, id);
-  pr.msg.accepted = true;
-  pr.msg.worker_id = id;
-  replies.push_back(pr);
-  spdlog::info("run {}: admitted worker {} ({} pid {}, {} threads)", s.cfg.run_id, id, w.info.host,
-               w.info.pid, w.info.threads);
+  crypto::BodyWriter b(pr.body);
+  b.put(id).put(uint64_t{opt.param_count}).put(static_cast<uint32_t>(s.chunk_floats));
+  b.put(workers.at(id).challenge).str(opt.config_text);
+  replies.push_back(std::move(pr));
 }
 
 void CoordinatorLink::Impl::flush_replies(Clock::time_point now) {
@@ -157,10 +189,24 @@ void CoordinatorLink::Impl::flush_replies(Clock::time_point now) {
     bool sent = false;
     // A volatile writer delivers only to readers it has already matched: wait for the worker's.
     if (reply_w.matches_participant(pr.to)) {
-      pr.msg.config_text = const_cast<char*>(opt.config_text.c_str());
-      reply_w.write(pr.msg);
-      reply_w.unregister(&pr.msg);  // one instance per nonce: do not keep them
-      pr.msg.config_text = nullptr;
+      covar_wire_JoinReply m{};
+      m.nonce = pr.nonce;
+      dds::set_str(m.run_id, s.cfg.run_id);
+      m.protocol_version = kProtocolVersion;
+      dds::set_str(m.refusal, pr.refusal);
+      std::vector<uint8_t> sealed;
+      if (pr.refusal.empty()) {
+        // The AEAD tag over the worker's nonce is the coordinator's proof of the secret.
+        auto ad = crypto::Ad(crypto::Topic::reply)
+                      .str(s.cfg.run_id)
+                      .u64(pr.nonce)
+                      .u32(kProtocolVersion)
+                      .str(pr.refusal);
+        reply_s.seal(pr.body, ad.bytes(), sealed);
+      }
+      detail::set_sealed(m.sealed, sealed);
+      reply_w.write(m);
+      reply_w.unregister(&m);  // one instance per nonce: do not keep them
       sent = true;
     }
     if (sent || now > pr.deadline) {
@@ -177,8 +223,28 @@ void CoordinatorLink::Impl::on_ready(const covar_wire_Ready& r, const dds_sample
     return;
   }
   auto it = workers.find(r.worker_id);
-  if (it == workers.end() || it->second.nonce != r.nonce ||
-      ready_r.sender(info.publication_handle) != it->second.guid) {
+  const dds::Guid from = ready_r.sender(info.publication_handle);
+  if (it == workers.end() || from != it->second.guid) {
+    ++counters.unknown_sender;
+    return;
+  }
+  auto ad = crypto::Ad(crypto::Topic::ready).str(s.cfg.run_id).u32(r.worker_id);
+  std::span<const uint8_t> plain;
+  uint64_t seq = 0;
+  if (!ready_o.open(detail::sealed_bytes(const_cast<covar_wire_Ready&>(r).sealed), ad.bytes(), from,
+                    plain, seq)) {
+    ++counters.bad_seal;
+    return;
+  }
+  if (!ready_o.fresh(from, r.worker_id, seq)) {
+    ++counters.replayed;
+    return;
+  }
+  crypto::BodyReader b(plain);
+  const auto nonce = b.get<uint64_t>();
+  const auto challenge = b.get<uint64_t>();
+  // The echo of our challenge is the worker's proof: fresh, and only readable with the secret.
+  if (!b.done() || nonce != it->second.nonce || challenge != it->second.challenge) {
     ++counters.unknown_sender;
     return;
   }
@@ -225,27 +291,63 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
     ++counters.foreign_run;
     return;
   }
-  auto w = workers.find(g.worker_id);
-  if (w == workers.end() || w->second.state != State::ready ||
-      grad_r.sender(info.publication_handle) != w->second.guid) {
+  // Only a ready worker's participant is worth opening for.
+  const dds::Guid from = grad_r.sender(info.publication_handle);
+  auto w = workers.end();
+  for (auto it = workers.begin(); it != workers.end(); ++it)
+    if (it->second.guid == from && it->second.state == State::ready) w = it;
+  if (from.empty() || w == workers.end()) {
     ++counters.unknown_sender;
     return;
   }
-  if (!step_started || g.step > step) {
+  auto ad = crypto::Ad(crypto::Topic::grad).str(s.cfg.run_id).u32(g.shard).u32(g.chunk);
+  std::span<const uint8_t> plain;
+  uint64_t seq = 0;
+  if (!grad_o.open(detail::sealed_bytes(const_cast<covar_wire_GradChunk&>(g).sealed), ad.bytes(),
+                   from, plain, seq)) {
+    ++counters.bad_seal;
+    return;
+  }
+  if (!grad_o.fresh(from, (uint64_t{g.shard} << 32) | g.chunk, seq)) {
+    ++counters.replayed;
+    return;
+  }
+  crypto::BodyReader r(plain);
+  const auto step_of = r.get<uint64_t>();
+  const auto worker_id = r.get<uint32_t>();
+  const auto param_version = r.get<uint64_t>();
+  const auto chunk_count = r.get<uint32_t>();
+  const auto total_floats = r.get<uint64_t>();
+  const auto sum = r.get<uint64_t>();
+  LossStats loss;
+  for (double& x : loss.sum) x = r.get<double>();
+  for (double& x : loss.count) x = r.get<double>();
+  loss.compute_seconds = r.get<double>();
+  const std::span<const uint8_t> payload = r.rest();
+  if (!r.ok() || payload.size() % sizeof(float) != 0) {
+    ++counters.malformed;
+    return;
+  }
+  const size_t n_floats = payload.size() / sizeof(float);
+  if (worker_id != w->first) {
+    ++counters.unknown_sender;
+    return;
+  }
+  if (!step_started || step_of > step) {
     ++counters.future;
     return;
   }
-  if (g.step < step) {
+  if (step_of < step) {
     ++counters.stale;
     return;
   }
   const size_t P = step_floats;
-  if (g.shard >= opt.shard_count || g.chunk_count != step_chunks || g.chunk >= g.chunk_count ||
-      g.total_floats != P || g.payload._length != chunk_len(g.chunk, P, s.chunk_floats)) {
+  if (g.shard >= opt.shard_count || chunk_count != step_chunks || g.chunk >= chunk_count ||
+      total_floats != P || n_floats != chunk_len(g.chunk, P, s.chunk_floats)) {
     ++counters.malformed;
     return;
   }
-  if (detail::checksum(g.payload._buffer, g.payload._length) != g.checksum) {
+  if (detail::checksum_bytes(payload.data(), payload.size()) != sum) {
     ++counters.bad_checksum;
     return;
   }
@@ -254,22 +356,18 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
     ++counters.duplicate;
     return;
   }
-  if (st.worker != static_cast<int64_t>(g.worker_id)) {
+  if (st.worker != static_cast<int64_t>(worker_id)) {
     ++counters.unassigned;
     return;
   }
-  if (g.param_version != st.version) {
-    ++(g.param_version < st.version ? counters.stale : counters.malformed);
+  if (param_version != st.version) {
+    ++(param_version < st.version ? counters.stale : counters.malformed);
     return;
   }
   if (st.have[g.chunk]) {
     ++counters.duplicate;
     return;
   }
-  LossStats loss;
-  std::copy(std::begin(g.loss_sum), std::end(g.loss_sum), loss.sum.begin());
-  std::copy(std::begin(g.loss_count), std::end(g.loss_count), loss.count.begin());
-  loss.compute_seconds = g.compute_seconds;
   if (st.received == 0) {
     st.loss = loss;
   } else if (!st.loss.same_bits(loss)) {
@@ -279,12 +377,12 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
   const size_t cap = opt.param_count;
   float* dst = grads.data() + static_cast<size_t>(g.shard) * cap +
                static_cast<size_t>(g.chunk) * s.chunk_floats;
-  std::memcpy(dst, g.payload._buffer, g.payload._length * sizeof(float));
+  std::memcpy(dst, payload.data(), payload.size());
   st.have[g.chunk] = 1;
   if (++st.received == step_chunks) {
     st.complete = true;
     events.shards.push_back(ShardGradient{
-        step, g.shard, g.worker_id, st.version,
+        step, g.shard, worker_id, st.version,
         std::span<const float>(grads.data() + static_cast<size_t>(g.shard) * cap, P), st.loss});
   }
 }
@@ -295,15 +393,43 @@ void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t 
   covar_wire_ParamChunk m{};
   m.chunk = chunk;
   dds::set_str(m.run_id, run_id);
-  m.version = version;
-  m.chunk_count = count;
-  m.total_floats = total;
-  m.checksum = sum;
-  m.payload._buffer =
-      const_cast<float*>(p);  // serialised from the caller's memory, not copied first
-  m.payload._length = m.payload._maximum = static_cast<uint32_t>(n);
-  m.payload._release = false;
+  // The body goes straight into the send buffer and is sealed there: one copy of the floats.
+  COVAR_ASSERT(n <= detail::kMaxChunkFloats, "chunk of {} floats", n);
+  uint8_t* body = send_buf.data() + crypto::kHeaderBytes;
+  detail::Packer b(body);
+  b.put(version).put(count).put(total).put(sum).bytes(p, n * sizeof(float));
+  auto ad = crypto::Ad(crypto::Topic::params).str(run_id).u32(chunk);
+  const size_t len = params_s.seal_in_place(send_buf.data(), size_t(b.end() - body), ad.bytes());
+  detail::set_sealed(m.sealed, send_buf.data(), len);
   params_w.write(m);
+}
+
+void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t worker_id,
+                                             uint64_t step_of, uint32_t stage,
+                                             uint64_t param_version,
+                                             std::span<const uint32_t> list) {
+  covar_wire_Assignment a{};
+  a.worker_id = worker_id;
+  dds::set_str(a.run_id, run_id);
+  std::vector<uint8_t> body, sealed;
+  crypto::BodyWriter b(body);
+  b.put(step_of).put(stage).put(param_version).put(static_cast<uint32_t>(list.size()));
+  b.bytes(list.data(), list.size() * sizeof(uint32_t));
+  assign_s.seal(body, crypto::Ad(crypto::Topic::assign).str(run_id).u32(worker_id).bytes(), sealed);
+  detail::set_sealed(a.sealed, sealed);
+  assign_w.write(a);
+}
+
+void CoordinatorLink::Impl::write_control(std::string_view run_id, uint64_t seq, uint32_t kind,
+                                          uint64_t step_of, std::string_view reason) {
+  covar_wire_Control c{};
+  dds::set_str(c.run_id, run_id);
+  std::vector<uint8_t> body, sealed;
+  crypto::BodyWriter b(body);
+  b.put(seq).put(kind).put(step_of).str(reason.substr(0, 256));
+  control_s.seal(body, crypto::Ad(crypto::Topic::control).str(run_id).bytes(), sealed);
+  detail::set_sealed(c.sealed, sealed);
+  control_w.write(c);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -382,16 +508,7 @@ bool CoordinatorLink::assign(uint32_t worker_id, uint32_t stage, uint64_t param_
     st.received = 0;
     list.push_back(sh);
   }
-  covar_wire_Assignment a{};
-  a.worker_id = worker_id;
-  dds::set_str(a.run_id, m.s.cfg.run_id);
-  a.step = m.step;
-  a.stage = stage;
-  a.param_version = param_version;
-  a.shards._buffer = list.data();
-  a.shards._length = a.shards._maximum = static_cast<uint32_t>(list.size());
-  a.shards._release = false;
-  m.assign_w.write(a);
+  m.write_assignment(m.s.cfg.run_id, worker_id, m.step, stage, param_version, list);
   return true;
 }
 
@@ -411,13 +528,7 @@ CoordinatorEvents CoordinatorLink::poll(Millis timeout) {
 
 void CoordinatorLink::send_control(ControlKind kind, uint64_t step, std::string_view reason) {
   Impl& m = *impl_;
-  covar_wire_Control c{};
-  dds::set_str(c.run_id, m.s.cfg.run_id);
-  c.seq = ++m.control_seq;
-  c.kind = static_cast<covar_wire_ControlKind>(kind);
-  c.step = step;
-  dds::set_str(c.reason, reason);
-  m.control_w.write(c);
+  m.write_control(m.s.cfg.run_id, ++m.control_seq, static_cast<uint32_t>(kind), step, reason);
 }
 
 const Counters& CoordinatorLink::counters() const {

@@ -61,6 +61,7 @@ class Qos {
 struct Guid {
   std::array<uint8_t, 16> v{};
   bool operator==(const Guid&) const = default;
+  auto operator<=>(const Guid&) const = default;
   bool empty() const { return *this == Guid{}; }
 };
 Guid to_guid(const dds_guid_t& g);

@@ -1,5 +1,7 @@
 // Fault injection for tests: writes protocol messages with arbitrary (wrong) fields from an
-// existing link's participant, to check that receivers drop and count them. Not for production.
+// existing link's participant, sealed with that link's keys (a member that misbehaves), to check
+// that receivers drop and count them. Not for production. The outsider, who does not know the
+// secret, is comm/hostile.h.
 #pragma once
 
 #include <cstdint>
@@ -41,8 +43,13 @@ void send_assignment(CoordinatorLink& c, const std::string& run_id, uint32_t wor
                      uint64_t step, uint64_t param_version, const std::vector<uint32_t>& shards);
 void send_control(CoordinatorLink& c, const std::string& run_id, uint64_t seq, ControlKind kind);
 
-// A Join with the given fields from w's participant (w need not have joined).
+// A Join with the given fields from w's participant (w need not have joined), sealed under the
+// keys of (run_id, token).
 void send_join(WorkerLink& w, const std::string& run_id, const std::string& token,
                uint32_t protocol_version, uint64_t nonce);
+
+// Writes the last gradient chunk w sent again, byte for byte, from w's own participant (what a
+// peer that spoofs w's RTPS identity could do): the coordinator counts it as replayed.
+void replay_last_grad_chunk(WorkerLink& w);
 
 }  // namespace covar::comm::inject

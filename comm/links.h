@@ -7,29 +7,74 @@
 #include <vector>
 
 #include "comm/comm.h"
+#include "comm/crypto.h"
 #include "comm/session.h"
 
 namespace covar::comm::detail {
 
-// A sample of generated type T whose heap parts are owned here and freed once; a sequence
-// payload gets `cap` floats up front (pre-faulted), which Cyclone fills in place on take.
+// A sample of generated type T whose heap parts are owned here and freed once; the sealed
+// sequence gets `cap` bytes up front (pre-faulted), which Cyclone fills in place on take.
 template <class T>
 struct Scratch {
   T s{};
   Scratch() = default;
   explicit Scratch(size_t cap) {
-    s.payload._buffer = static_cast<float*>(dds_alloc(cap * sizeof(float)));
-    std::memset(s.payload._buffer, 0, cap * sizeof(float));
-    s.payload._maximum = static_cast<uint32_t>(cap);
-    s.payload._length = 0;
-    s.payload._release = true;
+    s.sealed._buffer = static_cast<uint8_t*>(dds_alloc(cap));
+    std::memset(s.sealed._buffer, 0, cap);
+    s.sealed._maximum = static_cast<uint32_t>(cap);
+    s.sealed._length = 0;
+    s.sealed._release = true;
   }
   ~Scratch() { dds_sample_free(&s, dds::TopicTraits<T>::desc(), DDS_FREE_CONTENTS); }
   Scratch(const Scratch&) = delete;
   Scratch& operator=(const Scratch&) = delete;
 };
 
-inline constexpr size_t kMaxChunkFloats = 1u << 20;  // the IDL bound of the payload sequences
+inline constexpr size_t kMaxChunkFloats = 1u << 20;  // floats in the largest chunk (4 MiB)
+// The IDL bound of the bulk `sealed` sequences: the largest chunk, its sealed header, the AEAD's
+// overhead.
+inline constexpr size_t kMaxSealedChunk = 4194560;
+// The fields of a gradient chunk's sealed body before its floats (docs/protocol.md); a parameter
+// chunk's are fewer.
+inline constexpr size_t kGradHeaderBytes = 8 + 4 + 8 + 4 + 8 + 8 + 8 * 4 + 8 * 4 + 8;
+static_assert(kMaxSealedChunk >= kMaxChunkFloats * 4 + kGradHeaderBytes + crypto::kOverhead);
+
+// The sealed bytes of a sample, as a span the Opener decrypts in place.
+template <class Seq>
+std::span<uint8_t> sealed_bytes(Seq& q) {
+  return {q._buffer, q._length};
+}
+// Points a sample's sealed sequence at `b` (serialised from there on write; not owned).
+template <class Seq>
+void set_sealed(Seq& q, uint8_t* p, size_t n) {
+  q._buffer = p;
+  q._length = q._maximum = static_cast<uint32_t>(n);
+  q._release = false;
+}
+template <class Seq>
+void set_sealed(Seq& q, std::vector<uint8_t>& b) {
+  set_sealed(q, b.data(), b.size());
+}
+// Writes fixed-size fields and byte ranges into a pre-sized buffer (the bulk send path).
+class Packer {
+ public:
+  explicit Packer(uint8_t* at) : p_(at) {}
+  template <class T>
+  Packer& put(const T& v) {
+    std::memcpy(p_, &v, sizeof v);
+    p_ += sizeof v;
+    return *this;
+  }
+  Packer& bytes(const void* src, size_t n) {
+    if (n) std::memcpy(p_, src, n);
+    p_ += n;
+    return *this;
+  }
+  uint8_t* end() const { return p_; }
+
+ private:
+  uint8_t* p_;
+};
 
 // Floats in chunk i of a vector of `total` floats.
 inline size_t chunk_len(size_t i, size_t total, size_t cf) {
@@ -52,10 +97,13 @@ struct CoordinatorLink::Impl {
     uint64_t nonce = 0;
     dds::Guid guid;                      // its participant
     dds_instance_handle_t join_pub = 0;  // its Join writer: matched while the worker lives
+    uint64_t challenge = 0;              // ours, in its JoinReply; its Ready must echo it
     State state = State::admitted;
   };
   struct PendingReply {
-    covar_wire_JoinReply msg{};
+    uint64_t nonce = 0;
+    std::string refusal;        // non-empty: a clear refusal
+    std::vector<uint8_t> body;  // admitted: the body to seal when it is written
     dds::Guid to;
     dds::Clock::time_point deadline;
   };
@@ -77,9 +125,16 @@ struct CoordinatorLink::Impl {
   void check_ready();
   void write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count,
                          uint64_t total, const float* p, size_t n, uint64_t sum);
+  void write_assignment(std::string_view run_id, uint32_t worker_id, uint64_t step, uint32_t stage,
+                        uint64_t param_version, std::span<const uint32_t> shards);
+  void write_control(std::string_view run_id, uint64_t seq, uint32_t kind, uint64_t step,
+                     std::string_view reason);
+  void refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason, std::string_view host,
+              int64_t pid, dds::Clock::time_point now);
 
   detail::Session s;
   CoordinatorOptions opt;
+  crypto::RunKeys keys;
   size_t chunks;  // per vector of the full capacity (opt.param_count)
   dds::Reader<covar_wire_Join> join_r;
   dds::Writer<covar_wire_JoinReply> reply_w;
@@ -89,6 +144,9 @@ struct CoordinatorLink::Impl {
   dds::Reader<covar_wire_GradChunk> grad_r;
   dds::Writer<covar_wire_Control> control_w;
   dds::WaitSet ws;
+  crypto::Opener join_o, ready_o, grad_o;
+  crypto::Sealer reply_s, assign_s, params_s, control_s;
+  std::vector<uint8_t> send_buf;  // a sealed parameter chunk, allocated and pre-faulted once
 
   std::vector<float> grads;  // (S, P): shard s at [s*P, (s+1)*P)
   std::vector<ShardState> shards;
@@ -113,11 +171,23 @@ struct WorkerLink::Impl {
   void drain_params();  // into dest, if attached
   void attach(float* d);
   void check_coordinator();
-  bool process_param_chunk(const covar_wire_ParamChunk& c, const dds_sample_info_t& info);
+  bool process_param_chunk(covar_wire_ParamChunk& c, const dds_sample_info_t& info);
   void write_join();
+  struct GradHeader {  // the sealed fields of a gradient chunk before its floats
+    uint64_t step;
+    uint32_t worker_id;
+    uint64_t param_version;
+    uint32_t chunk_count;
+    uint64_t total_floats;
+    uint64_t checksum;
+    LossStats loss;
+  };
+  void write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p,
+                        size_t n, std::string_view run_id);
 
   detail::Session s;
   WorkerOptions opt;
+  crypto::RunKeys keys;
   uint64_t nonce;
   dds::Writer<covar_wire_Join> join_w;
   dds::Reader<covar_wire_JoinReply> reply_r;
@@ -131,6 +201,12 @@ struct WorkerLink::Impl {
   dds::WaitSet ws_join;    // replies, and every endpoint's matched status
   dds::WaitSet ws_next;    // assignments, control, control reader status
   dds::WaitSet ws_params;  // parameter chunks, parameter reader status
+  crypto::Opener reply_o, assign_o, params_o, control_o;
+  crypto::Sealer join_s, ready_s, grad_s;
+  std::vector<uint8_t> send_buf;  // a sealed gradient chunk, allocated and pre-faulted once
+  uint64_t challenge = 0;         // the coordinator's, from the JoinReply; echoed in Ready
+  uint32_t last_grad_shard = 0, last_grad_chunk = 0;  // of send_buf (comm/inject.h replays it)
+  size_t last_grad_sealed = 0;                        // its sealed length
 
   bool admitted = false;
   bool params_in_next =

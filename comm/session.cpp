@@ -17,6 +17,10 @@ uint64_t checksum(const float* p, size_t n) {
   return XXH3_64bits(p, n * sizeof(float));
 }
 
+uint64_t checksum_bytes(const void* p, size_t bytes) {
+  return XXH3_64bits(p, bytes);
+}
+
 namespace {
 
 uint32_t pick_domain(const CommConfig& c) {

@@ -12,6 +12,7 @@ namespace covar::comm::detail {
 
 void tune_malloc_once();
 uint64_t checksum(const float* p, size_t n);
+uint64_t checksum_bytes(const void* p, size_t bytes);  // the same hash, of bytes (may be unaligned)
 inline size_t chunk_count_for(size_t total, size_t chunk_floats) {
   return total == 0 ? 1 : (total + chunk_floats - 1) / chunk_floats;
 }

@@ -16,11 +16,10 @@ using Clock = dds::Clock;
 namespace {
 enum Attach : dds_attach_t { kReplyData = 1, kAssignData, kParamsData, kControlData, kStatus };
 
-uint64_t random_nonce() {
-  std::random_device rd;
-  uint64_t n = (uint64_t{rd()} << 32) ^ rd() ^ (static_cast<uint64_t>(getpid()) << 17);
-  return n ? n : 1;
-}
+// A clear refusal cannot be authenticated (the coordinator could not open our Join, so it has no
+// key in common with us); anyone could send one. Give up on it only when no sealed reply came
+// for this long after it.
+constexpr auto kRefusalGrace = std::chrono::seconds(5);
 
 std::string host_name() {
   char buf[256] = {};
@@ -32,7 +31,8 @@ std::string host_name() {
 WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
     : s(cfg),
       opt(o),
-      nonce(random_nonce()),
+      keys(crypto::derive_run_keys(cfg.run_id, cfg.join_token)),
+      nonce(crypto::random_u64()),
       join_w(s.writer<covar_wire_Join>(s.t_join)),
       reply_r(s.reader<covar_wire_JoinReply>(s.t_reply)),
       ready_w(s.writer<covar_wire_Ready>(s.t_ready)),
@@ -43,7 +43,15 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
       ws_join(s.domain.participant()),
       ws_next(s.domain.participant()),
       ws_params(s.domain.participant()),
-      pscratch(detail::kMaxChunkFloats) {
+      reply_o(keys[crypto::Topic::reply]),
+      assign_o(keys[crypto::Topic::assign]),
+      params_o(keys[crypto::Topic::params]),
+      control_o(keys[crypto::Topic::control]),
+      join_s(keys[crypto::Topic::join], s.domain.guid()),
+      ready_s(keys[crypto::Topic::ready], s.domain.guid()),
+      grad_s(keys[crypto::Topic::grad], s.domain.guid()),
+      send_buf(detail::kMaxSealedChunk, 0),
+      pscratch(detail::kMaxSealedChunk) {
   ws_join.attach(reply_r.read_condition(), kReplyData);
   for (dds_entity_t e : {join_w.get(), reply_r.get(), ready_w.get(), assign_r.get(), params_r.get(),
                          grad_w.get(), control_r.get()})
@@ -67,12 +75,13 @@ void WorkerLink::Impl::write_join() {
   covar_wire_Join j{};
   j.nonce = nonce;
   dds::set_str(j.run_id, s.cfg.run_id);
-  dds::set_str(j.join_token, s.cfg.join_token);
   j.protocol_version = kProtocolVersion;
-  dds::set_str(j.host, host_name());
-  j.pid = getpid();
-  j.threads = opt.threads;
-  j.requested_id = opt.requested_id;
+  std::vector<uint8_t> body, sealed;
+  crypto::BodyWriter b(body);
+  b.str(host_name().substr(0, 128)).put(int64_t{getpid()}).put(opt.threads).put(opt.requested_id);
+  auto ad = crypto::Ad(crypto::Topic::join).str(s.cfg.run_id).u64(nonce).u32(kProtocolVersion);
+  join_s.seal(body, ad.bytes(), sealed);
+  detail::set_sealed(j.sealed, sealed);
   join_w.write(j);
 }
 
@@ -100,15 +109,35 @@ void WorkerLink::Impl::process_control_and_assignments() {
         ++counters.unknown_sender;
         continue;
       }
-      if (c.s.seq <= last_control_seq) {
+      std::span<const uint8_t> plain;
+      uint64_t seq = 0;
+      if (!control_o.open(detail::sealed_bytes(c.s.sealed),
+                          crypto::Ad(crypto::Topic::control).str(s.cfg.run_id).bytes(), coord, plain,
+                          seq)) {
+        ++counters.bad_seal;
+        continue;
+      }
+      if (!control_o.fresh(coord, 0, seq)) {
+        ++counters.replayed;
+        continue;
+      }
+      crypto::BodyReader r(plain);
+      const auto cseq = r.get<uint64_t>();
+      const auto kind = r.get<uint32_t>();
+      const auto step = r.get<uint64_t>();
+      std::string reason = r.str(256);
+      if (!r.done() || kind > static_cast<uint32_t>(ControlKind::checkpoint)) {
+        ++counters.malformed;
+        continue;
+      }
+      if (cseq <= last_control_seq) {
         ++counters.duplicate;
         continue;
       }
-      last_control_seq = c.s.seq;
+      last_control_seq = cseq;
       WorkerEvent e;
       e.kind = WorkerEvent::Kind::control;
-      e.control = Control{static_cast<ControlKind>(c.s.kind), c.s.step,
-                          std::string(dds::get_str(c.s.reason))};
+      e.control = Control{static_cast<ControlKind>(kind), step, std::move(reason)};
       pending.push_back(std::move(e));
     }
   }
@@ -119,23 +148,43 @@ void WorkerLink::Impl::process_control_and_assignments() {
         ++counters.foreign_run;
         continue;
       }
-      if (a.s.worker_id != adm.worker_id) continue;  // another worker's
+      if (a.s.worker_id != adm.worker_id) continue;  // another worker's (not opened)
       if (assign_r.sender(info.publication_handle) != coord) {
         ++counters.unknown_sender;
         continue;
       }
-      if (any_step && a.s.step < last_step) {
+      std::span<const uint8_t> plain;
+      uint64_t seq = 0;
+      if (!assign_o.open(detail::sealed_bytes(a.s.sealed),
+                         crypto::Ad(crypto::Topic::assign).str(s.cfg.run_id).u32(a.s.worker_id).bytes(),
+                         coord, plain, seq)) {
+        ++counters.bad_seal;
+        continue;
+      }
+      if (!assign_o.fresh(coord, a.s.worker_id, seq)) {
+        ++counters.replayed;
+        continue;
+      }
+      crypto::BodyReader r(plain);
+      WorkerEvent e;
+      e.kind = WorkerEvent::Kind::assignment;
+      e.assignment.step = r.get<uint64_t>();
+      e.assignment.stage = r.get<uint32_t>();
+      e.assignment.param_version = r.get<uint64_t>();
+      const auto n = r.get<uint32_t>();
+      const std::span<const uint8_t> list = r.rest();
+      if (!r.ok() || list.size() != size_t{n} * sizeof(uint32_t)) {
+        ++counters.malformed;
+        continue;
+      }
+      if (any_step && e.assignment.step < last_step) {
         ++counters.stale;
         continue;
       }
-      last_step = a.s.step;
+      last_step = e.assignment.step;
       any_step = true;
-      WorkerEvent e;
-      e.kind = WorkerEvent::Kind::assignment;
-      e.assignment.step = a.s.step;
-      e.assignment.stage = a.s.stage;
-      e.assignment.param_version = a.s.param_version;
-      e.assignment.shards.assign(a.s.shards._buffer, a.s.shards._buffer + a.s.shards._length);
+      e.assignment.shards.resize(n);
+      if (n > 0) std::memcpy(e.assignment.shards.data(), list.data(), list.size());
       pending.push_back(std::move(e));
     }
   }
@@ -173,7 +222,7 @@ void WorkerLink::Impl::attach(float* d) {
 }
 
 // Returns whether the chunk was used.
-bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c,
+bool WorkerLink::Impl::process_param_chunk(covar_wire_ParamChunk& c,
                                            const dds_sample_info_t& info) {
   if (dds::get_str(c.run_id) != s.cfg.run_id) {
     ++counters.foreign_run;
@@ -183,17 +232,34 @@ bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c,
     ++counters.unknown_sender;
     return false;
   }
-  const uint64_t P = c.total_floats;
-  if (P > adm.param_count || c.chunk_count != detail::chunk_count_for(P, s.chunk_floats) ||
-      c.chunk >= c.chunk_count || c.payload._length != chunk_len(c.chunk, P, s.chunk_floats)) {
+  std::span<const uint8_t> plain;
+  uint64_t seq = 0;
+  if (!params_o.open(detail::sealed_bytes(c.sealed),
+                     crypto::Ad(crypto::Topic::params).str(s.cfg.run_id).u32(c.chunk).bytes(), coord,
+                     plain, seq)) {
+    ++counters.bad_seal;
+    return false;
+  }
+  if (!params_o.fresh(coord, c.chunk, seq)) {
+    ++counters.replayed;
+    return false;
+  }
+  crypto::BodyReader r(plain);
+  const auto version = r.get<uint64_t>();
+  const auto chunk_count = r.get<uint32_t>();
+  const auto P = r.get<uint64_t>();
+  const auto sum = r.get<uint64_t>();
+  const std::span<const uint8_t> payload = r.rest();
+  if (!r.ok() || P > adm.param_count || chunk_count != detail::chunk_count_for(P, s.chunk_floats) ||
+      c.chunk >= chunk_count || payload.size() != chunk_len(c.chunk, P, s.chunk_floats) * 4) {
     ++counters.malformed;
     return false;
   }
-  if (detail::checksum(c.payload._buffer, c.payload._length) != c.checksum) {
+  if (detail::checksum_bytes(payload.data(), payload.size()) != sum) {
     ++counters.bad_checksum;
     return false;
   }
-  const auto v = static_cast<int64_t>(c.version);
+  const auto v = static_cast<int64_t>(version);
   if (v == complete_version) {
     ++counters.duplicate;  // published again for a late worker; we have it
     return false;
@@ -216,10 +282,9 @@ bool WorkerLink::Impl::process_param_chunk(const covar_wire_ParamChunk& c,
     ++counters.duplicate;
     return false;
   }
-  std::memcpy(dest + static_cast<size_t>(c.chunk) * s.chunk_floats, c.payload._buffer,
-              c.payload._length * sizeof(float));
+  std::memcpy(dest + static_cast<size_t>(c.chunk) * s.chunk_floats, payload.data(), payload.size());
   have[c.chunk] = 1;
-  if (++received == c.chunk_count) {
+  if (++received == chunk_count) {
     complete_version = asm_version;
     complete_floats = asm_floats;
     asm_version = -1;
@@ -251,8 +316,11 @@ Admission WorkerLink::join(Millis timeout) {
     clear_all(m);
   }
   // 2. Join, repeated every second until answered (the coordinator answers repeats identically).
+  //    Only a reply sealed by a holder of the run secret, for our nonce, is an answer.
   m.write_join();
   auto resend = Clock::now() + std::chrono::seconds(1);
+  std::string refusal;                   // the last clear refusal (unauthenticated)
+  Clock::time_point refused_at{};
   bool answered = false;
   while (!answered) {
     dds_sample_info_t info;
@@ -263,30 +331,63 @@ Admission WorkerLink::join(Millis timeout) {
         ++m.counters.foreign_run;
         continue;
       }
-      if (!r.s.accepted)
-        fail("run {}: the coordinator refused this worker: {}", run, dds::get_str(r.s.reason));
-      m.coord = m.reply_r.sender(info.publication_handle);
-      if (m.coord.empty()) continue;
-      m.adm.worker_id = r.s.worker_id;
-      m.adm.param_count = r.s.param_count;
-      m.adm.chunk_floats = r.s.chunk_floats;
-      m.adm.config_text = r.s.config_text ? r.s.config_text : "";
-      if (r.s.chunk_floats != m.s.chunk_floats)
+      if (r.s.refusal[0] != '\0') {
+        if (refusal.empty()) refused_at = Clock::now();
+        refusal = dds::get_str(r.s.refusal);
+        continue;
+      }
+      const dds::Guid from = m.reply_r.sender(info.publication_handle);
+      auto ad = crypto::Ad(crypto::Topic::reply)
+                    .str(run)
+                    .u64(r.s.nonce)
+                    .u32(r.s.protocol_version)
+                    .str("");
+      std::span<const uint8_t> plain;
+      uint64_t seq = 0;
+      if (from.empty() || !m.reply_o.open(detail::sealed_bytes(r.s.sealed), ad.bytes(), from, plain, seq)) {
+        ++m.counters.bad_seal;  // forged: not from a holder of the secret
+        continue;
+      }
+      crypto::BodyReader b(plain);
+      const auto id = b.get<uint32_t>();
+      const auto param_count = b.get<uint64_t>();
+      const auto chunk_floats = b.get<uint32_t>();
+      const auto challenge = b.get<uint64_t>();
+      std::string config_text = b.str(plain.size());
+      if (!b.done() || r.s.protocol_version != kProtocolVersion) {
+        ++m.counters.malformed;
+        continue;
+      }
+      m.coord = from;
+      m.challenge = challenge;
+      m.adm.worker_id = id;
+      m.adm.param_count = param_count;
+      m.adm.chunk_floats = chunk_floats;
+      m.adm.config_text = std::move(config_text);
+      if (chunk_floats != m.s.chunk_floats)
         fail(
             "run {}: the coordinator uses dds.chunk_bytes = {}, this worker {}; use the same DDS "
             "settings",
-            run, r.s.chunk_floats * 4, m.s.chunk_floats * 4);
+            run, chunk_floats * 4, m.s.chunk_floats * 4);
       answered = true;
       break;
     }
     if (answered) break;
     auto now = Clock::now();
-    if (now >= deadline) timed_out("no answer to Join");
+    if (!refusal.empty() && now >= refused_at + kRefusalGrace)
+      fail("run {}: the coordinator refused this worker: {} (a clear refusal; no sealed reply came)",
+           run, refusal);
+    if (now >= deadline) {
+      if (!refusal.empty()) fail("run {}: the coordinator refused this worker: {}", run, refusal);
+      timed_out("no answer to Join");
+    }
     if (now >= resend) {
       m.write_join();
       resend = now + std::chrono::seconds(1);
     }
-    m.ws_join.wait_until(std::min(deadline, resend));
+    auto wake = std::min(deadline, resend);
+    if (!refusal.empty()) wake = std::min(wake, refused_at + kRefusalGrace);
+    m.ws_join.wait_until(wake);
     clear_all(m);
   }
   // 3. Ready handshake: every topic matched with the coordinator's participant, both ways as
@@ -304,8 +405,14 @@ Admission WorkerLink::join(Millis timeout) {
   covar_wire_Ready rd{};
   rd.worker_id = m.adm.worker_id;
   dds::set_str(rd.run_id, run);
-  rd.nonce = m.nonce;
-  m.ready_w.write(rd);
+  {
+    // Our proof: the coordinator's challenge, which only a holder of the secret could read.
+    std::vector<uint8_t> body, sealed;
+    crypto::BodyWriter(body).put(m.nonce).put(m.challenge);
+    m.ready_s.seal(body, crypto::Ad(crypto::Topic::ready).str(run).u32(rd.worker_id).bytes(), sealed);
+    detail::set_sealed(rd.sealed, sealed);
+    m.ready_w.write(rd);
+  }
   m.admitted = true;
   m.coord_alive = true;
   m.chunks = detail::chunk_count_for(m.adm.param_count, m.s.chunk_floats);
@@ -393,27 +500,37 @@ void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t pa
   COVAR_ASSERT(grad.size() <= m.adm.param_count, "send_gradient: {} floats, capacity {}",
                grad.size(), m.adm.param_count);
   const size_t cf = m.s.chunk_floats;
-  covar_wire_GradChunk g{};
-  g.shard = shard;
-  dds::set_str(g.run_id, m.s.cfg.run_id);
-  g.step = step;
-  g.worker_id = m.adm.worker_id;
-  g.param_version = param_version;
-  g.chunk_count = static_cast<uint32_t>(n_chunks);
-  g.total_floats = grad.size();
-  std::copy(loss.sum.begin(), loss.sum.end(), g.loss_sum);
-  std::copy(loss.count.begin(), loss.count.end(), g.loss_count);
-  g.compute_seconds = loss.compute_seconds;
-  g.payload._release = false;
   for (size_t i = chunk_begin; i < chunk_end; ++i) {
     size_t n = chunk_len(i, grad.size(), cf);
     const float* p = grad.data() + i * cf;
-    g.chunk = static_cast<uint32_t>(i);
-    g.checksum = detail::checksum(p, n);
-    g.payload._buffer = const_cast<float*>(p);  // serialised from the caller's memory
-    g.payload._length = g.payload._maximum = static_cast<uint32_t>(n);
-    m.grad_w.write(g);
+    m.write_grad_chunk(Impl::GradHeader{step, m.adm.worker_id, param_version, static_cast<uint32_t>(n_chunks),
+                                  grad.size(), detail::checksum(p, n), loss},
+                       shard, static_cast<uint32_t>(i), p, n, m.s.cfg.run_id);
   }
+}
+
+void WorkerLink::Impl::write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk,
+                                        const float* p, size_t n, std::string_view run_id) {
+  covar_wire_GradChunk g{};
+  g.shard = shard;
+  g.chunk = chunk;
+  dds::set_str(g.run_id, run_id);
+  // The body goes straight into the send buffer and is sealed there: one copy of the floats.
+  COVAR_ASSERT(n <= detail::kMaxChunkFloats, "chunk of {} floats", n);
+  uint8_t* body = send_buf.data() + crypto::kHeaderBytes;
+  detail::Packer b(body);
+  b.put(h.step).put(h.worker_id).put(h.param_version).put(h.chunk_count).put(h.total_floats);
+  b.put(h.checksum);
+  for (double x : h.loss.sum) b.put(x);
+  for (double x : h.loss.count) b.put(x);
+  b.put(h.loss.compute_seconds).bytes(p, n * sizeof(float));
+  auto ad = crypto::Ad(crypto::Topic::grad).str(run_id).u32(shard).u32(chunk);
+  const size_t len = grad_s.seal_in_place(send_buf.data(), size_t(b.end() - body), ad.bytes());
+  detail::set_sealed(g.sealed, send_buf.data(), len);
+  last_grad_shard = shard;
+  last_grad_chunk = chunk;
+  last_grad_sealed = len;
+  grad_w.write(g);
 }
 
 bool WorkerLink::coordinator_alive() const {
