@@ -12,7 +12,7 @@ add_custom_command(
   DEPENDS ${loopback_xml} ${CMAKE_CURRENT_SOURCE_DIR}/embed_xml.cmake
   COMMENT "Embedding configs/dds/loopback.xml")
 
-add_library(covar_comm crypto.cpp dds.cpp session.cpp setup.cpp coordinator.cpp worker.cpp inject.cpp ${loopback_cpp})
+add_library(covar_comm crypto.cpp dds.cpp session.cpp setup.cpp coordinator.cpp worker.cpp inject.cpp hostile.cpp ${loopback_cpp})
 target_link_libraries(covar_comm
   PUBLIC covar_core
   PRIVATE covar_protocol CycloneDDS::ddsc PkgConfig::XXHASH PkgConfig::SODIUM)

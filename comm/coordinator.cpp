@@ -2,6 +2,8 @@
 #include <algorithm>
 #include <cstring>
 
+#include <fmt/ranges.h>
+
 #include "comm/links.h"
 #include "core/error.h"
 #include "core/log.h"
@@ -88,6 +90,29 @@ void CoordinatorLink::Impl::process(Clock::time_point now) {
   check_liveliness();
   flush_replies(now);
   check_ready();
+}
+
+template <class T>
+void CoordinatorLink::Impl::write(dds::Writer<T>& w, const T& m, const char* topic) {
+  try {
+    w.write(m);
+  } catch (const Error& e) {
+    std::vector<std::string> strangers;
+    for (const dds::Guid& g : w.matched_participants()) {
+      bool member = g == s.domain.guid();
+      for (const auto& [id, rec] : workers) member = member || rec.guid == g;
+      if (!member) {
+        std::string hex;
+        for (uint8_t b : g.v) hex += fmt::format("{:02x}", b);
+        if (std::find(strangers.begin(), strangers.end(), hex) == strangers.end())
+          strangers.push_back(hex);
+      }
+    }
+    if (strangers.empty()) throw;
+    fail("{} (topic {}); readers of participants that are not workers of this run are matched: "
+         "{} (a process on this host that stalls the run?)",
+         e.what(), topic, fmt::join(strangers, ", "));
+  }
 }
 
 void CoordinatorLink::Impl::refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason,
@@ -205,7 +230,7 @@ void CoordinatorLink::Impl::flush_replies(Clock::time_point now) {
         reply_s.seal(pr.body, ad.bytes(), sealed);
       }
       detail::set_sealed(m.sealed, sealed);
-      reply_w.write(m);
+      write(reply_w, m, "covar_join_reply");
       reply_w.unregister(&m);  // one instance per nonce: do not keep them
       sent = true;
     }
@@ -401,7 +426,7 @@ void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t 
   auto ad = crypto::Ad(crypto::Topic::params).str(run_id).u32(chunk);
   const size_t len = params_s.seal_in_place(send_buf.data(), size_t(b.end() - body), ad.bytes());
   detail::set_sealed(m.sealed, send_buf.data(), len);
-  params_w.write(m);
+  write(params_w, m, "covar_params");
 }
 
 void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t worker_id,
@@ -417,7 +442,7 @@ void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t w
   b.bytes(list.data(), list.size() * sizeof(uint32_t));
   assign_s.seal(body, crypto::Ad(crypto::Topic::assign).str(run_id).u32(worker_id).bytes(), sealed);
   detail::set_sealed(a.sealed, sealed);
-  assign_w.write(a);
+  write(assign_w, a, "covar_assignment");
 }
 
 void CoordinatorLink::Impl::write_control(std::string_view run_id, uint64_t seq, uint32_t kind,
@@ -429,7 +454,7 @@ void CoordinatorLink::Impl::write_control(std::string_view run_id, uint64_t seq,
   b.put(seq).put(kind).put(step_of).str(reason.substr(0, 256));
   control_s.seal(body, crypto::Ad(crypto::Topic::control).str(run_id).bytes(), sealed);
   detail::set_sealed(c.sealed, sealed);
-  control_w.write(c);
+  write(control_w, c, "covar_control");
 }
 
 // ---------------------------------------------------------------------------------------------

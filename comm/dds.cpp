@@ -104,6 +104,12 @@ uint32_t WriterBase::matched_count() const {
 }
 
 bool WriterBase::matches_participant(const Guid& p) const {
+  for (const Guid& g : matched_participants())
+    if (g == p) return true;
+  return false;
+}
+
+std::vector<Guid> WriterBase::matched_participants() const {
   std::vector<dds_instance_handle_t> hs(64);
   dds_return_t n = check(dds_get_matched_subscriptions(w_.get(), hs.data(), hs.size()),
                          "get_matched_subscriptions");
@@ -113,14 +119,14 @@ bool WriterBase::matches_participant(const Guid& p) const {
               "get_matched_subscriptions");
     n = std::min<dds_return_t>(n, static_cast<dds_return_t>(hs.size()));
   }
+  std::vector<Guid> r;
   for (dds_return_t i = 0; i < n; ++i) {
     dds_builtintopic_endpoint_t* ep = dds_get_matched_subscription_data(w_.get(), hs[i]);
     if (!ep) continue;
-    bool same = to_guid(ep->participant_key) == p;
+    r.push_back(to_guid(ep->participant_key));
     dds_builtintopic_free_endpoint(ep);
-    if (same) return true;
   }
-  return false;
+  return r;
 }
 
 void WriterBase::unregister(const void* sample) {

@@ -109,6 +109,8 @@ class WriterBase {
   uint32_t matched_count() const;
   // Whether a reader of participant p is matched with this writer (the writer will deliver to it).
   bool matches_participant(const Guid& p) const;
+  // The participants of every matched reader.
+  std::vector<Guid> matched_participants() const;
   void unregister(const void* sample);
 
  protected:

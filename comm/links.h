@@ -129,6 +129,10 @@ struct CoordinatorLink::Impl {
                         uint64_t param_version, std::span<const uint32_t> shards);
   void write_control(std::string_view run_id, uint64_t seq, uint32_t kind, uint64_t step,
                      std::string_view reason);
+  // Writes, and when the write fails (a reader did not acknowledge within max_blocking_ms) says
+  // which matched readers belong to no worker of the run: an outsider can stall a writer.
+  template <class T>
+  void write(dds::Writer<T>& w, const T& m, const char* topic);
   void refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason, std::string_view host,
               int64_t pid, dds::Clock::time_point now);
 

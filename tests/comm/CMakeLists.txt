@@ -2,7 +2,7 @@
 add_executable(comm_peer comm_peer.cpp)
 target_link_libraries(comm_peer PRIVATE covar_comm)
 
-covar_test(test_comm test_comm.cpp test_loopback.cpp)
+covar_test(test_comm test_comm.cpp test_loopback.cpp test_hostile.cpp)
 target_link_libraries(test_comm PRIVATE covar_comm)
 target_compile_definitions(test_comm PRIVATE COMM_PEER_EXE="$<TARGET_FILE:comm_peer>")
 add_dependencies(test_comm comm_peer)

@@ -8,9 +8,16 @@
 //   hang         join, then only wait (the test kills it)
 //   coordinator  a 3-step run with one worker; exits 0 if every gradient is right and nothing
 //                was dropped
+//   hostile      an outsider with TOKEN as its guess at the secret (comm/hostile.h): forges
+//                replies to the first Join it sees, then tries to join, eavesdrops a parameter
+//                chunk (to the file capture=PATH), captures, injects and replays a gradient
+//                chunk; prints a line per attempt, then idles until killed
+//   stall        an outsider whose readers of the coordinator's topics never acknowledge
 // Options: lease_ms=N chunk_bytes=N domain=N inject=1 (worker: also sends bad chunks) params=N
 //          shards=N bench=1 (worker: returns the parameters as the gradient, for comm_bench)
-//          dds=FILE (DDS XML) tune_malloc=0
+//          dds=FILE (DDS XML) tune_malloc=0 max_blocking_ms=N
+//          forged=1 (worker: expects forged replies to its Join, counted as bad_seal, and
+//          nothing else dropped)
 // Exit codes: 0 ok, 2 usage, 3 refused, 4 coordinator gone, 5 timeout, 6 wrong data/counters.
 #include <cstdio>
 #include <cstdlib>
@@ -20,6 +27,7 @@
 #include <vector>
 
 #include "comm/comm.h"
+#include "comm/hostile.h"
 #include "comm/inject.h"
 #include "core/error.h"
 #include "core/log.h"
@@ -102,6 +110,12 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
       case WorkerEvent::Kind::coordinator_gone:
         return 4;
       case WorkerEvent::Kind::control:
+        if (opt("forged", 0)) {
+          const Counters& k = w.counters();
+          std::printf("worker counters: bad_seal %lu, total %lu\n", (unsigned long)k.bad_seal,
+                      (unsigned long)k.total());
+          return k.bad_seal >= 1 && k.total() == k.bad_seal ? 0 : 6;
+        }
         if (w.counters().total() != 0) return 6;
         return 0;
       case WorkerEvent::Kind::assignment: {
@@ -175,6 +189,49 @@ int run_coordinator(const CommConfig& cfg) {
   return 0;
 }
 
+void say(const std::string& line) {
+  std::printf("%s\n", line.c_str());
+  std::fflush(stdout);
+}
+
+int run_hostile(const CommConfig& cfg) {
+  hostile::Peer h(cfg);
+  say("hostile up");
+  // 1. A worker that joins now sees this peer before any coordinator: forge it a welcome.
+  say(fmt::format("forged {}", h.forge_join_replies(kWait, 1)));
+  // 2. Join with a guessed secret.
+  auto deadline = std::chrono::steady_clock::now() + kWait;
+  while (!h.sees_coordinator() && std::chrono::steady_clock::now() < deadline)
+    h.capture_param_chunk(Millis(50));
+  say("join: " + h.join(Millis(5000)));
+  // 3. Eavesdrop on the parameters.
+  bool opened = true;
+  std::vector<uint8_t> p = h.capture_param_chunk(kWait, &opened);
+  if (opts.count("capture")) {
+    FILE* f = std::fopen(opts["capture"].c_str(), "wb");
+    if (f) {
+      std::fwrite(p.data(), 1, p.size(), f);
+      std::fclose(f);
+    }
+  }
+  say(fmt::format("params captured {} bytes, opened {}", p.size(), opened ? 1 : 0));
+  // 4. Gradients: capture one, inject one of its own, replay the captured one.
+  const bool got = h.capture_grad_chunk(kWait);
+  say(fmt::format("grad captured {}", got ? 1 : 0));
+  h.inject_grad_chunk(0, 0, 16);
+  say("grad injected");
+  if (got) h.replay_grad_chunk();
+  say("grad replayed");
+  for (;;) h.capture_param_chunk(Millis(60000));  // keeps its readers drained until killed
+}
+
+int run_stall(const CommConfig& cfg) {
+  hostile::Peer h(cfg);
+  h.stall_readers();
+  say("stalling");
+  for (;;) h.capture_param_chunk(Millis(60000));
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -199,8 +256,11 @@ int main(int argc, char** argv) {
   cfg.domain_id = static_cast<int>(opt("domain", -1));
   if (opts.count("dds")) cfg.dds_config = opts["dds"];
   cfg.tune_malloc = opt("tune_malloc", 1) != 0;
+  cfg.max_blocking_ms = static_cast<int>(opt("max_blocking_ms", cfg.max_blocking_ms));
   try {
     if (mode == "coordinator") return run_coordinator(cfg);
+    if (mode == "hostile") return run_hostile(cfg);
+    if (mode == "stall") return run_stall(cfg);
     if (mode == "join" || mode == "worker" || mode == "hang") return run_worker(mode, cfg);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "comm_peer: %s\n", e.what());

@@ -17,6 +17,7 @@
 #include "core/dir_lock.h"
 #include "core/error.h"
 #include "core/file_io.h"
+#include "core/log.h"
 #include "core/parallel.h"
 #include "core/rng.h"
 #include "core/spawn.h"
@@ -277,6 +278,29 @@ TEST(FileIo, AtomicWriteCreatesWithTheModeAndReplacesALinkNotItsTarget) {
   EXPECT_FALSE(fsn::is_symlink(d.path / "join.json"));
   EXPECT_EQ(slurp(d.path / "join.json"), "mine\n");
   EXPECT_EQ(slurp(d.path / "victim"), "keep\n");
+}
+
+TEST(FileIo, LogsAreCreatedPrivateAndNeverThroughALink) {
+  ScratchDir d;
+  ::umask(022);
+  const auto mode = [](const fsn::path& p) { return fsn::status(p).permissions() & fsn::perms::all; };
+  const auto private_mode = fsn::perms::owner_read | fsn::perms::owner_write;
+  init_logging("test", (d.path / "a.log").string());
+  spdlog::info("the run's domain and partition");
+  EXPECT_EQ(mode(d.path / "a.log"), private_mode);
+  // A log left world-readable by an older covar is narrowed when it is opened again.
+  write_file_atomic(d.path / "b.log", "old\n", 0644);
+  init_logging("test", (d.path / "b.log").string());
+  EXPECT_EQ(mode(d.path / "b.log"), private_mode);
+  EXPECT_EQ(slurp(d.path / "b.log").substr(0, 4), "old\n");  // appended to, not truncated
+  // A link planted at the log's path is refused; its target is untouched.
+  write_file_atomic(d.path / "victim", "keep\n", 0644);
+  fsn::create_symlink(d.path / "victim", d.path / "c.log");
+  EXPECT_THROW(init_logging("test", (d.path / "c.log").string()), Error);
+  EXPECT_EQ(slurp(d.path / "victim"), "keep\n");
+  EXPECT_EQ(mode(d.path / "victim"), fsn::perms::owner_read | fsn::perms::owner_write |
+                                         fsn::perms::group_read | fsn::perms::others_read);
+  init_logging("test_core", "");
 }
 
 TEST(FileIo, AppendFileWritesWholeLinesAndNamesTheFileWhenFull) {
