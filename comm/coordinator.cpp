@@ -20,6 +20,21 @@ constexpr size_t kMaxRefusedNonces = 4096;  // a flood of bad Joins cannot grow 
 }  // namespace
 
 namespace detail {
+void count_sealed_drop(uint64_t& counter, std::string_view run_id, const char* what) {
+  ++counter;
+  uint64_t p = 1;
+  while (p < counter && p <= UINT64_MAX / 10) p *= 10;
+  if (p == counter) spdlog::warn("run {}: {} message(s) dropped so far: {}", run_id, counter, what);
+}
+
+std::string describe(const Counters& c) {
+  return fmt::format(
+      "foreign_run {} unknown_sender {} stale {} future {} duplicate {} unassigned {} malformed {} "
+      "bad_checksum {} bad_seal {} replayed {} joins_refused {}",
+      c.foreign_run, c.unknown_sender, c.stale, c.future, c.duplicate, c.unassigned, c.malformed,
+      c.bad_checksum, c.bad_seal, c.replayed, c.joins_refused);
+}
+
 void clear_status(dds_entity_t e) {
   // Only the statuses enabled on this entity: a mask naming a status the entity does not have
   // (a writer status on a reader) is rejected and would clear nothing, leaving the waitset hot.
@@ -116,14 +131,15 @@ void CoordinatorLink::Impl::write(dds::Writer<T>& w, const T& m, const char* top
 }
 
 void CoordinatorLink::Impl::refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason,
-                                   std::string_view host, int64_t pid, Clock::time_point now) {
+                                   Clock::time_point now) {
   if (refused_nonces.size() >= kMaxRefusedNonces) {
     ++counters.joins_refused;  // counted, no longer answered
     return;
   }
   if (!refused_nonces.insert(nonce).second) return;  // answered once per nonce
   ++counters.joins_refused;
-  spdlog::warn("run {}: refused a worker ({} pid {}): {}", s.cfg.run_id, host, pid, reason);
+  // Who asked is unknown: its host and pid are in the sealed part.
+  spdlog::warn("run {}: refused a Join (nonce {:016x}): {}", s.cfg.run_id, nonce, reason);
   PendingReply pr;
   pr.nonce = nonce;
   pr.refusal = reason;
@@ -144,7 +160,7 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
     refuse(j.nonce, from,
            fmt::format("protocol version {} is not the coordinator's {}", j.protocol_version,
                        kProtocolVersion),
-           "?", 0, now);
+           now);
     return;
   }
   auto ad = crypto::Ad(crypto::Topic::join).str(s.cfg.run_id).u64(j.nonce).u32(j.protocol_version);
@@ -154,11 +170,11 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
   if (!join_o.open(sealed, ad.bytes(), from, plain, seq)) {
     // Only a holder of the run secret seals a Join that opens here, and only for its own
     // participant. The refusal is in clear: the worker cannot authenticate it.
-    refuse(j.nonce, from, "the Join does not open: wrong run secret (join token)", "?", 0, now);
+    refuse(j.nonce, from, "the Join does not open: wrong run secret (join token)", now);
     return;
   }
   if (!join_o.fresh(from, j.nonce, seq)) {
-    ++counters.replayed;
+    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
     return;
   }
   crypto::BodyReader r(plain);
@@ -258,11 +274,11 @@ void CoordinatorLink::Impl::on_ready(const covar_wire_Ready& r, const dds_sample
   uint64_t seq = 0;
   if (!ready_o.open(detail::sealed_bytes(const_cast<covar_wire_Ready&>(r).sealed), ad.bytes(), from,
                     plain, seq)) {
-    ++counters.bad_seal;
+    detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
     return;
   }
   if (!ready_o.fresh(from, r.worker_id, seq)) {
-    ++counters.replayed;
+    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
     return;
   }
   crypto::BodyReader b(plain);
@@ -330,11 +346,11 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
   uint64_t seq = 0;
   if (!grad_o.open(detail::sealed_bytes(const_cast<covar_wire_GradChunk&>(g).sealed), ad.bytes(),
                    from, plain, seq)) {
-    ++counters.bad_seal;
+    detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
     return;
   }
   if (!grad_o.fresh(from, (uint64_t{g.shard} << 32) | g.chunk, seq)) {
-    ++counters.replayed;
+    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
     return;
   }
   crypto::BodyReader r(plain);
@@ -461,7 +477,10 @@ void CoordinatorLink::Impl::write_control(std::string_view run_id, uint64_t seq,
 
 CoordinatorLink::CoordinatorLink(const CommConfig& cfg, const CoordinatorOptions& opt)
     : impl_(std::make_unique<Impl>(cfg, opt)) {}
-CoordinatorLink::~CoordinatorLink() = default;
+CoordinatorLink::~CoordinatorLink() {
+  spdlog::info("run {}: coordinator link closed; dropped messages: {}", impl_->s.cfg.run_id,
+               detail::describe(impl_->counters));
+}
 
 std::vector<WorkerInfo> CoordinatorLink::wait_for_workers(size_t min_workers, Millis timeout) {
   auto deadline = Clock::now() + timeout;

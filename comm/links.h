@@ -84,6 +84,12 @@ inline size_t chunk_len(size_t i, size_t total, size_t cf) {
 
 void clear_status(dds_entity_t e);
 
+// Counts a dropped message that fails its seal or the replay rule, and logs the 1st, 10th,
+// 100th, ... of each kind (a hostile peer must not fill the log).
+void count_sealed_drop(uint64_t& counter, std::string_view run_id, const char* what);
+// One line with every counter (logged when a link closes).
+std::string describe(const Counters& c);
+
 }  // namespace covar::comm::detail
 
 namespace covar::comm {
@@ -133,8 +139,8 @@ struct CoordinatorLink::Impl {
   // which matched readers belong to no worker of the run: an outsider can stall a writer.
   template <class T>
   void write(dds::Writer<T>& w, const T& m, const char* topic);
-  void refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason, std::string_view host,
-              int64_t pid, dds::Clock::time_point now);
+  void refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason,
+              dds::Clock::time_point now);
 
   detail::Session s;
   CoordinatorOptions opt;

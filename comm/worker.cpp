@@ -114,11 +114,11 @@ void WorkerLink::Impl::process_control_and_assignments() {
       if (!control_o.open(detail::sealed_bytes(c.s.sealed),
                           crypto::Ad(crypto::Topic::control).str(s.cfg.run_id).bytes(), coord, plain,
                           seq)) {
-        ++counters.bad_seal;
+        detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
         continue;
       }
       if (!control_o.fresh(coord, 0, seq)) {
-        ++counters.replayed;
+        detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
         continue;
       }
       crypto::BodyReader r(plain);
@@ -158,11 +158,11 @@ void WorkerLink::Impl::process_control_and_assignments() {
       if (!assign_o.open(detail::sealed_bytes(a.s.sealed),
                          crypto::Ad(crypto::Topic::assign).str(s.cfg.run_id).u32(a.s.worker_id).bytes(),
                          coord, plain, seq)) {
-        ++counters.bad_seal;
+        detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
         continue;
       }
       if (!assign_o.fresh(coord, a.s.worker_id, seq)) {
-        ++counters.replayed;
+        detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
         continue;
       }
       crypto::BodyReader r(plain);
@@ -237,11 +237,11 @@ bool WorkerLink::Impl::process_param_chunk(covar_wire_ParamChunk& c,
   if (!params_o.open(detail::sealed_bytes(c.sealed),
                      crypto::Ad(crypto::Topic::params).str(s.cfg.run_id).u32(c.chunk).bytes(), coord,
                      plain, seq)) {
-    ++counters.bad_seal;
+    detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
     return false;
   }
   if (!params_o.fresh(coord, c.chunk, seq)) {
-    ++counters.replayed;
+    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
     return false;
   }
   crypto::BodyReader r(plain);
@@ -296,7 +296,10 @@ bool WorkerLink::Impl::process_param_chunk(covar_wire_ParamChunk& c,
 
 WorkerLink::WorkerLink(const CommConfig& cfg, const WorkerOptions& opt)
     : impl_(std::make_unique<Impl>(cfg, opt)) {}
-WorkerLink::~WorkerLink() = default;
+WorkerLink::~WorkerLink() {
+  spdlog::info("run {}: worker link closed; dropped messages: {}", impl_->s.cfg.run_id,
+               detail::describe(impl_->counters));
+}
 
 Admission WorkerLink::join(Millis timeout) {
   Impl& m = *impl_;
@@ -345,7 +348,7 @@ Admission WorkerLink::join(Millis timeout) {
       std::span<const uint8_t> plain;
       uint64_t seq = 0;
       if (from.empty() || !m.reply_o.open(detail::sealed_bytes(r.s.sealed), ad.bytes(), from, plain, seq)) {
-        ++m.counters.bad_seal;  // forged: not from a holder of the secret
+        detail::count_sealed_drop(m.counters.bad_seal, m.s.cfg.run_id, "does not open (bad_seal)");  // forged: not from a holder of the secret
         continue;
       }
       crypto::BodyReader b(plain);
