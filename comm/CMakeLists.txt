@@ -15,4 +15,4 @@ add_custom_command(
 add_library(covar_comm crypto.cpp dds.cpp session.cpp setup.cpp coordinator.cpp worker.cpp inject.cpp hostile.cpp ${loopback_cpp})
 target_link_libraries(covar_comm
   PUBLIC covar_core
-  PRIVATE covar_protocol CycloneDDS::ddsc PkgConfig::XXHASH PkgConfig::SODIUM)
+  PRIVATE covar_protocol CycloneDDS::ddsc PkgConfig::XXHASH PkgConfig::SODIUM PkgConfig::LIBCRYPTO)

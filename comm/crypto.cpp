@@ -1,5 +1,6 @@
 #include "comm/crypto.h"
 
+#include <openssl/evp.h>
 #include <sodium.h>
 
 #include "core/error.h"
@@ -15,6 +16,43 @@ void nonce_for(Cipher c, uint64_t seq, uint8_t* nonce) {
                                           : crypto_aead_xchacha20poly1305_ietf_NPUBBYTES;
   std::memset(nonce, 0, n);
   std::memcpy(nonce, &seq, 8);
+}
+
+// AES-256-GCM through OpenSSL's EVP: the same construction as libsodium's
+// crypto_aead_aes256gcm (96-bit nonce, 128-bit tag), but with the VAES/VPCLMULQDQ code paths
+// libsodium 1.0.18 lacks: 2-3x the throughput on this machine (docs/protocol.md, "Cost"). Used only
+// where libsodium also reports AES-NI, so AES never runs in software (table lookups).
+struct EvpCtx {
+  EVP_CIPHER_CTX* c = EVP_CIPHER_CTX_new();
+  ~EvpCtx() { EVP_CIPHER_CTX_free(c); }
+};
+EVP_CIPHER_CTX* evp() {
+  thread_local EvpCtx ctx;
+  COVAR_ASSERT(ctx.c, "EVP_CIPHER_CTX_new failed");
+  return ctx.c;
+}
+
+void aes_gcm_seal(uint8_t* m, size_t n, uint8_t* tag, std::span<const uint8_t> ad,
+                  const uint8_t* nonce, const Key& key) {
+  EVP_CIPHER_CTX* c = evp();
+  int len = 0;
+  bool ok = EVP_EncryptInit_ex(c, EVP_aes_256_gcm(), nullptr, key.data(), nonce) == 1 &&
+            EVP_EncryptUpdate(c, nullptr, &len, ad.data(), static_cast<int>(ad.size())) == 1 &&
+            (n == 0 || EVP_EncryptUpdate(c, m, &len, m, static_cast<int>(n)) == 1) &&
+            EVP_EncryptFinal_ex(c, m + n, &len) == 1 &&
+            EVP_CIPHER_CTX_ctrl(c, EVP_CTRL_GCM_GET_TAG, 16, tag) == 1;
+  COVAR_ASSERT(ok, "AES-256-GCM encryption failed (OpenSSL)");
+}
+
+bool aes_gcm_open(uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad,
+                  const uint8_t* nonce, const Key& key) {
+  EVP_CIPHER_CTX* c = evp();
+  int len = 0;
+  return EVP_DecryptInit_ex(c, EVP_aes_256_gcm(), nullptr, key.data(), nonce) == 1 &&
+         EVP_DecryptUpdate(c, nullptr, &len, ad.data(), static_cast<int>(ad.size())) == 1 &&
+         (n == 0 || EVP_DecryptUpdate(c, m, &len, m, static_cast<int>(n)) == 1) &&
+         EVP_CIPHER_CTX_ctrl(c, EVP_CTRL_GCM_SET_TAG, 16, const_cast<uint8_t*>(tag)) == 1 &&
+         EVP_DecryptFinal_ex(c, m + n, &len) == 1;
 }
 
 Key session_key(const Key& topic_key, Cipher c, const uint8_t* guid, const uint8_t* salt) {
@@ -83,12 +121,7 @@ size_t Sealer::seal_in_place(uint8_t* out, size_t n, std::span<const uint8_t> ad
   nonce_for(cipher_, seq_, nonce);
   uint8_t* m = h + kHeaderBytes;
   uint8_t* tag = m + n;
-  if (cipher_ == Cipher::aes256gcm)
-    crypto_aead_aes256gcm_encrypt_detached(m, tag, nullptr, m, n, full.data(), full.size(), nullptr,
-                                           nonce, key_.data());
-  else
-    crypto_aead_xchacha20poly1305_ietf_encrypt_detached(m, tag, nullptr, m, n, full.data(),
-                                                        full.size(), nullptr, nonce, key_.data());
+  aead_seal(cipher_, m, n, tag, full, nonce, key_);
   ++seq_;
   return n + kOverhead;
 }
@@ -122,13 +155,7 @@ bool Opener::open(std::span<uint8_t> sealed, std::span<const uint8_t> ad, const 
   const size_t n = sealed.size() - kOverhead;
   uint8_t* m = h + kHeaderBytes;
   const uint8_t* tag = m + n;
-  const int rc =
-      c == Cipher::aes256gcm
-          ? crypto_aead_aes256gcm_decrypt_detached(m, nullptr, m, n, tag, full.data(), full.size(),
-                                                   nonce, k.data())
-          : crypto_aead_xchacha20poly1305_ietf_decrypt_detached(m, nullptr, m, n, tag, full.data(),
-                                                                full.size(), nonce, k.data());
-  if (rc != 0) return false;
+  if (!aead_open(c, m, n, tag, full, nonce, k)) return false;
   if (known == keys_.end()) {
     if (keys_.size() >= 4096) keys_.clear();  // only members' keys get here; bounded anyway
     keys_.emplace(id, k);
@@ -142,6 +169,22 @@ bool Opener::fresh(const dds::Guid& sender, uint64_t instance, uint64_t seq) {
   if (seq <= last) return false;
   last = seq;
   return true;
+}
+
+void aead_seal(Cipher c, uint8_t* m, size_t n, uint8_t* tag, std::span<const uint8_t> ad,
+               const uint8_t* nonce, const Key& key) {
+  if (c == Cipher::aes256gcm)
+    aes_gcm_seal(m, n, tag, ad, nonce, key);
+  else
+    crypto_aead_xchacha20poly1305_ietf_encrypt_detached(m, tag, nullptr, m, n, ad.data(), ad.size(),
+                                                        nullptr, nonce, key.data());
+}
+
+bool aead_open(Cipher c, uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad,
+               const uint8_t* nonce, const Key& key) {
+  if (c == Cipher::aes256gcm) return aes_gcm_open(m, n, tag, ad, nonce, key);
+  return crypto_aead_xchacha20poly1305_ietf_decrypt_detached(m, nullptr, m, n, tag, ad.data(),
+                                                             ad.size(), nonce, key.data()) == 0;
 }
 
 bool equal(std::span<const uint8_t> a, std::span<const uint8_t> b) {

@@ -11,8 +11,9 @@
 // AEAD nonce is seq (zero-padded to 12 or 24 bytes): the sender's counter, never reused under
 // one key, since every key is fresh (salt) and seq only grows. The AEAD's associated data is the
 // blob's header and the message's clear fields. Cipher: AES-256-GCM where the CPU has AES-NI
-// (crypto_aead_aes256gcm_is_available), else XChaCha20-Poly1305; a receiver opens either
-// (AES-GCM only where its own CPU has it).
+// (crypto_aead_aes256gcm_is_available; computed by OpenSSL's EVP, which uses VAES where the CPU
+// has it), else XChaCha20-Poly1305 (libsodium); a receiver opens either (AES-GCM only where its
+// own CPU has AES-NI).
 //
 // Replays: a receiver keeps, per sender participant and DDS instance key, the highest seq it has
 // opened; a message with a seq not above it is a replay (DDS delivers one writer's samples of one
@@ -184,6 +185,14 @@ class Opener {
   std::map<std::array<uint8_t, 33>, Key> keys_;  // (cipher, GUID, salt) -> session key, opened ones
   std::map<std::pair<dds::Guid, uint64_t>, uint64_t> last_seq_;
 };
+
+// The AEAD itself, in place (m: n bytes of plaintext/ciphertext, then its 16-byte tag written or
+// checked). nonce: 12 bytes (AES-256-GCM) or 24 (XChaCha20-Poly1305). Exposed for the tests that
+// pin it to the standard construction.
+void aead_seal(Cipher c, uint8_t* m, size_t n, uint8_t* tag, std::span<const uint8_t> ad,
+               const uint8_t* nonce, const Key& key);
+bool aead_open(Cipher c, uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad,
+               const uint8_t* nonce, const Key& key);
 
 // Constant-time comparison of equal-length byte strings.
 bool equal(std::span<const uint8_t> a, std::span<const uint8_t> b);

@@ -8,8 +8,9 @@ packages=(
   build-essential cmake ninja-build pkg-config git
   # numerics and formats
   libeigen3-dev libsuitesparse-dev libnlopt-cxx-dev libnlopt-dev libhdf5-dev zlib1g-dev libxxhash-dev
-  # run traffic encryption and authentication (comm/crypto.h)
-  libsodium-dev
+  # run traffic encryption and authentication (comm/crypto.h): libsodium, and OpenSSL's
+  # libcrypto for AES-256-GCM with VAES
+  libsodium-dev libssl-dev
   # images and video (imgproc, imgcodecs, videoio with the FFmpeg backend)
   libopencv-dev
   # transport: Cyclone DDS C API and idlc

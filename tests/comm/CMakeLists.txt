@@ -12,3 +12,9 @@ add_executable(comm_bench comm_bench.cpp)
 target_link_libraries(comm_bench PRIVATE covar_comm GTest::gtest)
 target_compile_definitions(comm_bench PRIVATE COMM_PEER_EXE="$<TARGET_FILE:comm_peer>")
 add_dependencies(comm_bench comm_peer)
+
+# The sealing internals (comm/crypto.h): the generated protocol header only on the include path.
+find_package(CycloneDDS REQUIRED)
+covar_test(test_crypto test_crypto.cpp)
+target_include_directories(test_crypto PRIVATE $<TARGET_PROPERTY:covar_protocol,INTERFACE_INCLUDE_DIRECTORIES>)
+target_link_libraries(test_crypto PRIVATE covar_comm CycloneDDS::ddsc PkgConfig::SODIUM)
