@@ -66,8 +66,9 @@ void BM_Sodium(benchmark::State& st) {
       crypto_aead_aes256gcm_encrypt_detached(m.data(), tag.data(), nullptr, m.data(), n, nullptr, 0,
                                              nullptr, nonce.data(), key.data());
     else
-      crypto_aead_xchacha20poly1305_ietf_encrypt_detached(m.data(), tag.data(), nullptr, m.data(), n,
-                                                          nullptr, 0, nullptr, nonce.data(), key.data());
+      crypto_aead_xchacha20poly1305_ietf_encrypt_detached(m.data(), tag.data(), nullptr, m.data(),
+                                                          n, nullptr, 0, nullptr, nonce.data(),
+                                                          key.data());
     benchmark::ClobberMemory();
   }
   st.SetBytesProcessed(int64_t(st.iterations()) * int64_t(n));

@@ -65,7 +65,8 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
       params_s(keys[crypto::Topic::params], s.domain.guid()),
       control_s(keys[crypto::Topic::control], s.domain.guid()),
       gscratch(detail::kMaxSealedChunk) {
-  if (cfg.join_token.empty()) fail("run {}: the coordinator needs a run secret (join token)", cfg.run_id);
+  if (cfg.join_token.empty())
+    fail("run {}: the coordinator needs a run secret (join token)", cfg.run_id);
   spdlog::info("run {}: traffic sealed with {}", cfg.run_id,
                crypto::cipher_name(crypto::preferred_cipher()));
   COVAR_ASSERT(o.shard_count > 0, "shard_count must be positive");
@@ -124,9 +125,10 @@ void CoordinatorLink::Impl::write(dds::Writer<T>& w, const T& m, const char* top
       }
     }
     if (strangers.empty()) throw;
-    fail("{} (topic {}); readers of participants that are not workers of this run are matched: "
-         "{} (a process on this host that stalls the run?)",
-         e.what(), topic, fmt::join(strangers, ", "));
+    fail(
+        "{} (topic {}); readers of participants that are not workers of this run are matched: "
+        "{} (a process on this host that stalls the run?)",
+        e.what(), topic, fmt::join(strangers, ", "));
   }
 }
 

@@ -88,7 +88,8 @@ RunKeys derive_run_keys(std::string_view run_id, std::string_view secret) {
   uint8_t master[crypto_kdf_KEYBYTES];
   crypto_generichash(master, sizeof master, m.data(), m.size(), nullptr, 0);
   RunKeys k;
-  for (uint8_t t = static_cast<uint8_t>(Topic::join); t <= static_cast<uint8_t>(Topic::control); ++t)
+  for (uint8_t t = static_cast<uint8_t>(Topic::join); t <= static_cast<uint8_t>(Topic::control);
+       ++t)
     crypto_kdf_derive_from_key(k.topic[t].data(), k.topic[t].size(), t, kKdfContext, master);
   sodium_memzero(master, sizeof master);
   sodium_memzero(m.data(), m.size());
@@ -144,8 +145,8 @@ bool Opener::open(std::span<uint8_t> sealed, std::span<const uint8_t> ad, const 
   std::memcpy(id.data() + 1, sender.v.data(), 16);
   std::memcpy(id.data() + 17, h + 1, kSaltBytes);
   auto known = keys_.find(id);
-  const Key k = known != keys_.end() ? known->second
-                                     : session_key(topic_key_, c, sender.v.data(), h + 1);
+  const Key k =
+      known != keys_.end() ? known->second : session_key(topic_key_, c, sender.v.data(), h + 1);
   std::memcpy(&seq, h + 1 + kSaltBytes, 8);
   thread_local std::vector<uint8_t> full;
   full.assign(h, h + kHeaderBytes);
@@ -185,10 +186,6 @@ bool aead_open(Cipher c, uint8_t* m, size_t n, const uint8_t* tag, std::span<con
   if (c == Cipher::aes256gcm) return aes_gcm_open(m, n, tag, ad, nonce, key);
   return crypto_aead_xchacha20poly1305_ietf_decrypt_detached(m, nullptr, m, n, tag, ad.data(),
                                                              ad.size(), nonce, key.data()) == 0;
-}
-
-bool equal(std::span<const uint8_t> a, std::span<const uint8_t> b) {
-  return a.size() == b.size() && sodium_memcmp(a.data(), b.data(), a.size()) == 0;
 }
 
 uint64_t random_u64() {

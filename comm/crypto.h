@@ -1,4 +1,4 @@
-// Run traffic encryption and authentication (libsodium). INTERNAL to comm/.
+// Run traffic encryption and authentication (libsodium; AES-256-GCM through OpenSSL). INTERNAL.
 //
 // Keys. master = BLAKE2b-256("covar-run-secret-v3" ‖ len ‖ run_id ‖ len ‖ secret); one key per
 // topic, K_topic = crypto_kdf_derive_from_key(master, topic id, "covarrun"); one key per sender and
@@ -194,8 +194,6 @@ void aead_seal(Cipher c, uint8_t* m, size_t n, uint8_t* tag, std::span<const uin
 bool aead_open(Cipher c, uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad,
                const uint8_t* nonce, const Key& key);
 
-// Constant-time comparison of equal-length byte strings.
-bool equal(std::span<const uint8_t> a, std::span<const uint8_t> b);
 // 8 random bytes (a nonce or challenge), never 0.
 uint64_t random_u64();
 

@@ -12,10 +12,9 @@ void send_grad_chunk(WorkerLink& w, const GradChunkFields& f) {
   LossStats loss = f.loss;
   const uint64_t sum =
       detail::checksum(f.payload.data(), f.payload.size()) ^ (f.corrupt_checksum ? 1u : 0u);
-  w.impl().write_grad_chunk(
-      WorkerLink::Impl::GradHeader{f.step, f.worker_id, f.param_version, f.chunk_count,
-                                   f.total_floats, sum, loss},
-      f.shard, f.chunk, f.payload.data(), f.payload.size(), f.run_id);
+  w.impl().write_grad_chunk(WorkerLink::Impl::GradHeader{f.step, f.worker_id, f.param_version,
+                                                         f.chunk_count, f.total_floats, sum, loss},
+                            f.shard, f.chunk, f.payload.data(), f.payload.size(), f.run_id);
 }
 
 void send_param_chunk(CoordinatorLink& c, const ParamChunkFields& f) {
@@ -38,7 +37,8 @@ void send_join(WorkerLink& w, const std::string& run_id, const std::string& toke
                uint32_t protocol_version, uint64_t nonce) {
   WorkerLink::Impl& m = w.impl();
   // Sealed under the keys of (run_id, token), for w's participant.
-  crypto::Sealer sealer(crypto::derive_run_keys(run_id, token)[crypto::Topic::join], m.s.domain.guid());
+  crypto::Sealer sealer(crypto::derive_run_keys(run_id, token)[crypto::Topic::join],
+                        m.s.domain.guid());
   covar_wire_Join j{};
   j.nonce = nonce;
   dds::set_str(j.run_id, run_id);

@@ -2,7 +2,6 @@
 #include <unistd.h>
 
 #include <cstring>
-#include <random>
 
 #include "comm/links.h"
 #include "core/error.h"
@@ -112,8 +111,8 @@ void WorkerLink::Impl::process_control_and_assignments() {
       std::span<const uint8_t> plain;
       uint64_t seq = 0;
       if (!control_o.open(detail::sealed_bytes(c.s.sealed),
-                          crypto::Ad(crypto::Topic::control).str(s.cfg.run_id).bytes(), coord, plain,
-                          seq)) {
+                          crypto::Ad(crypto::Topic::control).str(s.cfg.run_id).bytes(), coord,
+                          plain, seq)) {
         detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
         continue;
       }
@@ -155,9 +154,10 @@ void WorkerLink::Impl::process_control_and_assignments() {
       }
       std::span<const uint8_t> plain;
       uint64_t seq = 0;
-      if (!assign_o.open(detail::sealed_bytes(a.s.sealed),
-                         crypto::Ad(crypto::Topic::assign).str(s.cfg.run_id).u32(a.s.worker_id).bytes(),
-                         coord, plain, seq)) {
+      if (!assign_o.open(
+              detail::sealed_bytes(a.s.sealed),
+              crypto::Ad(crypto::Topic::assign).str(s.cfg.run_id).u32(a.s.worker_id).bytes(), coord,
+              plain, seq)) {
         detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
         continue;
       }
@@ -235,8 +235,8 @@ bool WorkerLink::Impl::process_param_chunk(covar_wire_ParamChunk& c,
   std::span<const uint8_t> plain;
   uint64_t seq = 0;
   if (!params_o.open(detail::sealed_bytes(c.sealed),
-                     crypto::Ad(crypto::Topic::params).str(s.cfg.run_id).u32(c.chunk).bytes(), coord,
-                     plain, seq)) {
+                     crypto::Ad(crypto::Topic::params).str(s.cfg.run_id).u32(c.chunk).bytes(),
+                     coord, plain, seq)) {
     detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
     return false;
   }
@@ -322,7 +322,7 @@ Admission WorkerLink::join(Millis timeout) {
   //    Only a reply sealed by a holder of the run secret, for our nonce, is an answer.
   m.write_join();
   auto resend = Clock::now() + std::chrono::seconds(1);
-  std::string refusal;                   // the last clear refusal (unauthenticated)
+  std::string refusal;  // the last clear refusal (unauthenticated)
   Clock::time_point refused_at{};
   bool answered = false;
   while (!answered) {
@@ -347,8 +347,10 @@ Admission WorkerLink::join(Millis timeout) {
                     .str("");
       std::span<const uint8_t> plain;
       uint64_t seq = 0;
-      if (from.empty() || !m.reply_o.open(detail::sealed_bytes(r.s.sealed), ad.bytes(), from, plain, seq)) {
-        detail::count_sealed_drop(m.counters.bad_seal, m.s.cfg.run_id, "does not open (bad_seal)");  // forged: not from a holder of the secret
+      if (from.empty() ||
+          !m.reply_o.open(detail::sealed_bytes(r.s.sealed), ad.bytes(), from, plain, seq)) {
+        // forged: not from a holder of the secret, or not for this Join
+        detail::count_sealed_drop(m.counters.bad_seal, run, "JoinReply does not open (bad_seal)");
         continue;
       }
       crypto::BodyReader b(plain);
@@ -378,8 +380,9 @@ Admission WorkerLink::join(Millis timeout) {
     if (answered) break;
     auto now = Clock::now();
     if (!refusal.empty() && now >= refused_at + kRefusalGrace)
-      fail("run {}: the coordinator refused this worker: {} (a clear refusal; no sealed reply came)",
-           run, refusal);
+      fail(
+          "run {}: the coordinator refused this worker: {} (a clear refusal; no sealed reply came)",
+          run, refusal);
     if (now >= deadline) {
       if (!refusal.empty()) fail("run {}: the coordinator refused this worker: {}", run, refusal);
       timed_out("no answer to Join");
@@ -412,7 +415,8 @@ Admission WorkerLink::join(Millis timeout) {
     // Our proof: the coordinator's challenge, which only a holder of the secret could read.
     std::vector<uint8_t> body, sealed;
     crypto::BodyWriter(body).put(m.nonce).put(m.challenge);
-    m.ready_s.seal(body, crypto::Ad(crypto::Topic::ready).str(run).u32(rd.worker_id).bytes(), sealed);
+    m.ready_s.seal(body, crypto::Ad(crypto::Topic::ready).str(run).u32(rd.worker_id).bytes(),
+                   sealed);
     detail::set_sealed(rd.sealed, sealed);
     m.ready_w.write(rd);
   }
@@ -506,9 +510,10 @@ void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t pa
   for (size_t i = chunk_begin; i < chunk_end; ++i) {
     size_t n = chunk_len(i, grad.size(), cf);
     const float* p = grad.data() + i * cf;
-    m.write_grad_chunk(Impl::GradHeader{step, m.adm.worker_id, param_version, static_cast<uint32_t>(n_chunks),
-                                  grad.size(), detail::checksum(p, n), loss},
-                       shard, static_cast<uint32_t>(i), p, n, m.s.cfg.run_id);
+    m.write_grad_chunk(
+        Impl::GradHeader{step, m.adm.worker_id, param_version, static_cast<uint32_t>(n_chunks),
+                         grad.size(), detail::checksum(p, n), loss},
+        shard, static_cast<uint32_t>(i), p, n, m.s.cfg.run_id);
   }
 }
 

@@ -17,7 +17,8 @@
 //          shards=N bench=1 (worker: returns the parameters as the gradient, for comm_bench)
 //          dds=FILE (DDS XML) tune_malloc=0 max_blocking_ms=N
 //          forged=1 (worker: expects forged replies to its Join, counted as bad_seal, and
-//          nothing else dropped)
+//          nothing else dropped) forge=0 (hostile: skip the forged replies) exit=1 (hostile:
+//          exit 0 after the replay instead of idling)
 // Exit codes: 0 ok, 2 usage, 3 refused, 4 coordinator gone, 5 timeout, 6 wrong data/counters.
 #include <cstdio>
 #include <cstdlib>
@@ -198,7 +199,7 @@ int run_hostile(const CommConfig& cfg) {
   hostile::Peer h(cfg);
   say("hostile up");
   // 1. A worker that joins now sees this peer before any coordinator: forge it a welcome.
-  say(fmt::format("forged {}", h.forge_join_replies(kWait, 1)));
+  if (opt("forge", 1)) say(fmt::format("forged {}", h.forge_join_replies(kWait, 1)));
   // 2. Join with a guessed secret.
   auto deadline = std::chrono::steady_clock::now() + kWait;
   while (!h.sees_coordinator() && std::chrono::steady_clock::now() < deadline)
@@ -222,6 +223,7 @@ int run_hostile(const CommConfig& cfg) {
   say("grad injected");
   if (got) h.replay_grad_chunk();
   say("grad replayed");
+  if (opt("exit", 0)) return 0;
   for (;;) h.capture_param_chunk(Millis(60000));  // keeps its readers drained until killed
 }
 

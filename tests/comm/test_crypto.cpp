@@ -35,23 +35,27 @@ TEST(Crypto, AesGcmIsTheStandardConstructionBothWays) {
     // ours (OpenSSL EVP) vs libsodium on the same inputs: same ciphertext and tag
     std::vector<uint8_t> ours = plain, theirs(n), tag(16), their_tag(16);
     crypto::aead_seal(crypto::Cipher::aes256gcm, ours.data(), n, tag.data(), ad, nonce.data(), key);
-    crypto_aead_aes256gcm_encrypt_detached(theirs.data(), their_tag.data(), nullptr, plain.data(), n,
-                                           ad.data(), ad.size(), nullptr, nonce.data(), key.data());
+    crypto_aead_aes256gcm_encrypt_detached(theirs.data(), their_tag.data(), nullptr, plain.data(),
+                                           n, ad.data(), ad.size(), nullptr, nonce.data(),
+                                           key.data());
     EXPECT_EQ(ours, theirs) << n;
     EXPECT_EQ(tag, their_tag) << n;
     // libsodium opens ours; we open libsodium's
     std::vector<uint8_t> back(n);
-    EXPECT_EQ(crypto_aead_aes256gcm_decrypt_detached(back.data(), nullptr, ours.data(), n, tag.data(),
-                                                     ad.data(), ad.size(), nonce.data(), key.data()),
-              0);
+    EXPECT_EQ(
+        crypto_aead_aes256gcm_decrypt_detached(back.data(), nullptr, ours.data(), n, tag.data(),
+                                               ad.data(), ad.size(), nonce.data(), key.data()),
+        0);
     EXPECT_EQ(back, plain);
     EXPECT_TRUE(crypto::aead_open(crypto::Cipher::aes256gcm, theirs.data(), n, their_tag.data(), ad,
                                   nonce.data(), key));
     EXPECT_EQ(theirs, plain);
     // a flipped bit anywhere fails
     std::vector<uint8_t> bad = ours;
-    if (n > 0) bad[n / 2] ^= 1;
-    else tag[0] ^= 1;
+    if (n > 0)
+      bad[n / 2] ^= 1;
+    else
+      tag[0] ^= 1;
     EXPECT_FALSE(crypto::aead_open(crypto::Cipher::aes256gcm, bad.data(), n, tag.data(), ad,
                                    nonce.data(), key));
   }
@@ -66,7 +70,8 @@ TEST(Crypto, OpensOnlyForTheRightSecretRunAssociatedDataAndSender) {
   sealer.seal(plain, ad.bytes(), sealed);
   ASSERT_EQ(sealed.size(), plain.size() + crypto::kOverhead);
   // The plaintext is nowhere in the sealed bytes.
-  EXPECT_EQ(std::search(sealed.begin(), sealed.end(), plain.begin(), plain.begin() + 16), sealed.end());
+  EXPECT_EQ(std::search(sealed.begin(), sealed.end(), plain.begin(), plain.begin() + 16),
+            sealed.end());
   auto try_open = [&](const crypto::RunKeys& k, crypto::Topic t, const crypto::Ad& a,
                       const dds::Guid& from) {
     crypto::Opener o(k[t]);
@@ -77,8 +82,10 @@ TEST(Crypto, OpensOnlyForTheRightSecretRunAssociatedDataAndSender) {
     return ok && std::equal(out.begin(), out.end(), plain.begin(), plain.end()) && seq == 1;
   };
   EXPECT_TRUE(try_open(keys, crypto::Topic::grad, ad, guid(7)));
-  EXPECT_FALSE(try_open(crypto::derive_run_keys("run-a", "secret-2"), crypto::Topic::grad, ad, guid(7)));
-  EXPECT_FALSE(try_open(crypto::derive_run_keys("run-b", "secret-1"), crypto::Topic::grad, ad, guid(7)));
+  EXPECT_FALSE(
+      try_open(crypto::derive_run_keys("run-a", "secret-2"), crypto::Topic::grad, ad, guid(7)));
+  EXPECT_FALSE(
+      try_open(crypto::derive_run_keys("run-b", "secret-1"), crypto::Topic::grad, ad, guid(7)));
   EXPECT_FALSE(try_open(keys, crypto::Topic::params, ad, guid(7)));  // another topic's key
   EXPECT_FALSE(try_open(keys, crypto::Topic::grad,
                         crypto::Ad(crypto::Topic::grad).str("run-a").u32(3).u32(2), guid(7)));

@@ -96,7 +96,8 @@ std::vector<float> peer_gradient(const std::vector<float>& params, uint32_t shar
 }
 
 uint64_t weights_hash(const std::vector<float>& p) {
-  return fnv1a64(std::string_view(reinterpret_cast<const char*>(p.data()), p.size() * sizeof(float)));
+  return fnv1a64(
+      std::string_view(reinterpret_cast<const char*>(p.data()), p.size() * sizeof(float)));
 }
 
 class Hostile : public ::testing::Test {
@@ -128,7 +129,8 @@ TEST_F(Hostile, OutsiderCannotForgeJoinReadInjectOrReplay) {
   // The outsider is there first; worker 0 starts before the coordinator, so its first Join
   // reaches only the outsider, which answers with a forged welcome and a forged refusal.
   int hfd = -1, afd = -1;
-  Child* h = kids.spawn(kPeer, args({"hostile", run, "a-guess-at-the-secret", "capture=" + capture}), &hfd);
+  Child* h = kids.spawn(
+      kPeer, args({"hostile", run, "a-guess-at-the-secret", "capture=" + capture}), &hfd);
   Lines hl(hfd);
   ASSERT_TRUE(hl.wait("hostile up", kWait)) << hl.text();
   Child* a = kids.spawn(kPeer, args({"worker", run, cfg.join_token, "id=0", "forged=1"}), &afd);
@@ -153,7 +155,8 @@ TEST_F(Hostile, OutsiderCannotForgeJoinReadInjectOrReplay) {
       ASSERT_TRUE(c.assign(ws[s % 2].worker_id, 0, step, one));
     }
     c.publish_parameters(step, params);
-    slowest_call_s = std::max(slowest_call_s, std::chrono::duration<double>(Clock::now() - t0).count());
+    slowest_call_s =
+        std::max(slowest_call_s, std::chrono::duration<double>(Clock::now() - t0).count());
     published.push_back(params);
     std::vector<std::vector<float>> grads(S);
     uint32_t done = 0;
@@ -259,10 +262,12 @@ TEST_F(Hostile, StalledOutsiderReaderFailsAWriteWithinTheBoundAndIsNamed) {
   const size_t P = 200000;  // 13 chunks: more than the writer may keep unacknowledged
   CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
   int hfd = -1;
-  Child* h = kids.spawn(kPeer, {"stall", run, "a-guess", "lease_ms=1000", "chunk_bytes=65536"}, &hfd);
+  Child* h =
+      kids.spawn(kPeer, {"stall", run, "a-guess", "lease_ms=1000", "chunk_bytes=65536"}, &hfd);
   Lines hl(hfd);
   ASSERT_TRUE(hl.wait("stalling", kWait)) << hl.text();
-  Child* w = kids.spawn(kPeer, {"worker", run, cfg.join_token, "lease_ms=1000", "chunk_bytes=65536"});
+  Child* w =
+      kids.spawn(kPeer, {"worker", run, cfg.join_token, "lease_ms=1000", "chunk_bytes=65536"});
   ASSERT_EQ(c.wait_for_workers(1, kWait).size(), 1u);
   const std::vector<float> params = start_params(P);
   const auto t0 = Clock::now();

@@ -283,7 +283,9 @@ TEST(FileIo, AtomicWriteCreatesWithTheModeAndReplacesALinkNotItsTarget) {
 TEST(FileIo, LogsAreCreatedPrivateAndNeverThroughALink) {
   ScratchDir d;
   ::umask(022);
-  const auto mode = [](const fsn::path& p) { return fsn::status(p).permissions() & fsn::perms::all; };
+  const auto mode = [](const fsn::path& p) {
+    return fsn::status(p).permissions() & fsn::perms::all;
+  };
   const auto private_mode = fsn::perms::owner_read | fsn::perms::owner_write;
   init_logging("test", (d.path / "a.log").string());
   spdlog::info("the run's domain and partition");

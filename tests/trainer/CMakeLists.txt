@@ -1,8 +1,9 @@
 covar_test(test_pipeline test_pipeline.cpp)
 target_link_libraries(test_pipeline PRIVATE nlohmann_json::nlohmann_json covar_data)
 target_compile_definitions(test_pipeline PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
-                                                 COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
-add_dependencies(test_pipeline covar)
+                                                 COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+                                                 COMM_PEER_EXE="$<TARGET_FILE:comm_peer>")
+add_dependencies(test_pipeline covar comm_peer)
 covar_test(test_run_config test_run_config.cpp)
 target_link_libraries(test_run_config PRIVATE covar_trainer)
 target_compile_definitions(test_run_config PRIVATE COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")

@@ -19,6 +19,7 @@
 
 #include "data/embeddings.h"
 #include "data/sim.h"
+#include "comm/children.h"
 #include "testing/process.h"
 #include "testing/text_embeddings.h"
 
@@ -459,6 +460,50 @@ TEST_F(Pipeline, WorkerWithTheWrongTokenIsRefused) {
   EXPECT_EQ(wait_for(worker), 0) << read(dir / "w2.txt");
   const std::string log = read(run_dir / "logs" / "coordinator.log");
   EXPECT_EQ(log.find("joins_refused 0"), std::string::npos) << log;
+  fs::remove_all(dir);
+}
+
+TEST_F(Pipeline, OutsiderOnTheHostChangesNothing) {
+  // Issue 16: while a real run trains, a process that knows the run id (so its domain and
+  // partition) but not the secret tries to join, reads a parameter chunk, injects a gradient and
+  // replays a captured one (tests/comm/comm_peer.cpp, mode hostile). The weights are the clean
+  // run's; the coordinator's counters show the refused join and the two dropped gradients.
+  const fs::path dir = temp_dir("outsider");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"), 0);
+  const fs::path run_dir = dir / "run";
+  // Two local workers and a third from "another terminal": the run waits for it, so the outsider
+  // is in place before the first step.
+  const Proc coord = spawn({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval",
+                            "train.min_workers=3"}, dir / "c.txt");
+  const auto deadline = Clock::now() + std::chrono::seconds(60);
+  while (!fs::exists(run_dir / "join.json") && Clock::now() < deadline)
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));  // polling for a file
+  ASSERT_TRUE(fs::exists(run_dir / "join.json"));
+  EXPECT_EQ(fs::status(run_dir / "join.json").permissions() & fs::perms::all,
+            fs::perms::owner_read | fs::perms::owner_write);
+  const auto j = nlohmann::json::parse(read(run_dir / "join.json"));
+  covar::testing::Children kids;
+  int hfd = -1;
+  covar::testing::Child* h = kids.spawn(COMM_PEER_EXE,
+                                        {"hostile", j.at("run_id").get<std::string>(), "0123456789abcdef0123456789abcdef",
+                                         "lease_ms=" + std::to_string(j.at("lease_ms").get<int>()), "forge=0", "exit=1"},
+                                        &hfd);
+  ASSERT_TRUE(covar::testing::Children::wait_line(hfd, "join: ", std::chrono::seconds(60)));
+  const Proc third = spawn({"worker", "--join", run_dir.string()}, dir / "w.txt");
+  ASSERT_TRUE(covar::testing::Children::wait_line(hfd, "grad replayed", std::chrono::seconds(120)));
+  EXPECT_EQ(covar::testing::Children::wait(h, std::chrono::seconds(30)), 0);
+  ::close(hfd);
+  EXPECT_EQ(wait_for(coord), 0) << read(dir / "c.txt");
+  EXPECT_EQ(wait_for(third), 0) << read(dir / "w.txt");
+  EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(run_dir));
+  const std::string log = read(run_dir / "logs" / "coordinator.log");
+  EXPECT_NE(log.find("unknown_sender 2 stale 0 future 0 duplicate 0 unassigned 0 malformed 0 bad_checksum 0 "
+                     "bad_seal 0 replayed 0 joins_refused 1"),
+            std::string::npos)
+      << log;
+  for (const char* f : {"coordinator.log", "worker-0.log", "worker-1.log"})
+    EXPECT_EQ(fs::status(run_dir / "logs" / f).permissions() & fs::perms::all,
+              fs::perms::owner_read | fs::perms::owner_write) << f;
   fs::remove_all(dir);
 }
 
