@@ -15,6 +15,9 @@ option(COVAR_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitize
 option(COVAR_WERROR "Treat warnings as errors" OFF)
 option(COVAR_BUILD_TESTS "Build the GoogleTest suite" ON)
 option(COVAR_BUILD_BENCH "Build the Google Benchmark micro-benchmarks" ON)
+# libFuzzer targets for the readers of untrusted files (fuzz/, docs/fuzzing.md): clang only, in
+# a build directory of their own (scripts/fuzz.sh). Builds just the libraries the targets need.
+option(COVAR_FUZZ "Build the libFuzzer targets (clang; ASan+UBSan)" OFF)
 
 add_library(covar_flags INTERFACE)
 target_compile_options(covar_flags INTERFACE -Wall -Wextra -Wpedantic -Wno-unused-parameter)
@@ -37,6 +40,19 @@ endif()
 if(COVAR_SANITIZE)
   target_compile_options(covar_flags INTERFACE -fsanitize=address,undefined -fno-omit-frame-pointer)
   target_link_options(covar_flags INTERFACE -fsanitize=address,undefined)
+endif()
+if(COVAR_FUZZ)
+  if(NOT CMAKE_CXX_COMPILER_ID STREQUAL "Clang")
+    message(FATAL_ERROR "COVAR_FUZZ=ON needs clang (CC=clang CXX=clang++; scripts/fuzz.sh does this)")
+  endif()
+  # Libraries get the coverage instrumentation; only the targets link libFuzzer's main. UB aborts
+  # (no recovery), so libFuzzer sees it as a crash and keeps the input.
+  target_compile_options(covar_flags INTERFACE -fsanitize=fuzzer-no-link,address,undefined
+                         -fno-sanitize-recover=all -fno-omit-frame-pointer -g)
+  target_link_options(covar_flags INTERFACE -fsanitize=address,undefined)
+  set(COVAR_BUILD_TESTS OFF CACHE BOOL "" FORCE)
+  set(COVAR_BUILD_BENCH OFF CACHE BOOL "" FORCE)
+  set(COVAR_PYTHON OFF CACHE BOOL "" FORCE)
 endif()
 # Eigen must not start its own OpenMP pool: covar splits work itself, by fixed tiles, so that
 # results do not depend on the thread count (DESIGN §4).
@@ -80,8 +96,13 @@ if(COVAR_PYTHON)
   endif()
 endif()
 
-# Folders in dependency order (DESIGN §1): each one that exists adds its own library.
-foreach(dir core model data optim checkpoints comm worker report trainer sweep apps)
+# Folders in dependency order (DESIGN §1): each one that exists adds its own library. The fuzz
+# targets need only core and data (they compile checkpoints/safetensors.cpp themselves).
+set(covar_dirs core model data optim checkpoints comm worker report trainer sweep apps)
+if(COVAR_FUZZ)
+  set(covar_dirs core data)
+endif()
+foreach(dir ${covar_dirs})
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${dir}/CMakeLists.txt)
     add_subdirectory(${dir})
   endif()
@@ -89,6 +110,11 @@ endforeach()
 
 if(COVAR_PYTHON)
   add_subdirectory(python)
+endif()
+
+if(COVAR_FUZZ)
+  enable_testing()
+  add_subdirectory(fuzz)
 endif()
 
 if(COVAR_BUILD_TESTS)

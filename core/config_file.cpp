@@ -160,7 +160,9 @@ std::vector<std::string> config_differences(const toml::table& a, const toml::ta
 
 std::string to_toml_string(const toml::table& t) {
   std::ostringstream s;
-  s << toml::toml_formatter(t, toml::format_flags::indentation | toml::format_flags::allow_literal_strings);
+  // Basic strings ("..." with escapes) only: toml++ 3.3 writes a string holding a line break as
+  // a one-line literal ('a<newline>b'), which no TOML parser reads back (found by fuzz/config).
+  s << toml::toml_formatter(t, toml::format_flags::indentation);
   s << "\n";
   return s.str();
 }

@@ -316,14 +316,11 @@ void LiberoWriter::close() {
 
 // ---------------------------------------------------------------------------------------------
 
-std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
-                                      LiberoTaskInfo* info_out) {
-  silence_hdf5_errors();
-  if (!std::filesystem::exists(path)) fail("{}: no such file", path);
-  if (H5Fis_hdf5(path.c_str()) <= 0)
-    fail_key(path, "/", "not a readable HDF5 file (truncated or corrupt)");
-  H5 file(H5Fopen(path.c_str(), H5F_ACC_RDONLY, H5P_DEFAULT), H5Fclose);
-  if (!file.ok()) fail_key(path, "/", "cannot open HDF5 file (truncated or corrupt)");
+namespace {
+
+// Everything after opening: the file's path names it in messages and gives the task name.
+std::vector<Episode> read_libero(const H5& file, const std::string& path, bool load_images,
+                                 LiberoTaskInfo* info_out) {
   if (H5Lexists(file.get(), "data", H5P_DEFAULT) <= 0) fail_key(path, "data", "missing group");
   H5 data(H5Gopen2(file.get(), "data", H5P_DEFAULT), H5Gclose);
   if (!data.ok()) fail_key(path, "data", "not a group");
@@ -425,6 +422,32 @@ std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
   }
   if (info_out) *info_out = info;
   return out;
+}
+
+}  // namespace
+
+std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
+                                      LiberoTaskInfo* info_out) {
+  silence_hdf5_errors();
+  if (!std::filesystem::exists(path)) fail("{}: no such file", path);
+  if (H5Fis_hdf5(path.c_str()) <= 0)
+    fail_key(path, "/", "not a readable HDF5 file (truncated or corrupt)");
+  H5 file(H5Fopen(path.c_str(), H5F_ACC_RDONLY, H5P_DEFAULT), H5Fclose);
+  if (!file.ok()) fail_key(path, "/", "cannot open HDF5 file (truncated or corrupt)");
+  return read_libero(file, path, load_images, info_out);
+}
+
+std::vector<Episode> read_libero_image(std::span<const uint8_t> image, const std::string& name,
+                                       bool load_images, LiberoTaskInfo* info_out) {
+  silence_hdf5_errors();
+  // The core driver without a backing store opens a copy of the image, never a file.
+  H5 fapl(H5Pcreate(H5P_FILE_ACCESS), H5Pclose);
+  if (!fapl.ok() || H5Pset_fapl_core(fapl.get(), 1 << 16, false) < 0 ||
+      H5Pset_file_image(fapl.get(), const_cast<uint8_t*>(image.data()), image.size()) < 0)
+    fail_key(name, "/", "cannot open HDF5 file image");
+  H5 file(H5Fopen(name.c_str(), H5F_ACC_RDONLY, fapl.get()), H5Fclose);
+  if (!file.ok()) fail_key(name, "/", "cannot open HDF5 file (truncated or corrupt)");
+  return read_libero(file, name, load_images, info_out);
 }
 
 }  // namespace covar::data

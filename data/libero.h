@@ -9,7 +9,9 @@
 //   data/demo_N/rewards, dones (N) uint8
 #pragma once
 
+#include <cstdint>
 #include <memory>
+#include <span>
 #include <string>
 #include <vector>
 
@@ -47,5 +49,8 @@ class LiberoWriter {
 // Reads every demo of one file (demos ordered by N). Images are flipped back upright.
 std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
                                       LiberoTaskInfo* info = nullptr);
+// The same on a file image in memory (HDF5's core driver); `name` stands for the path.
+std::vector<Episode> read_libero_image(std::span<const uint8_t> image, const std::string& name,
+                                       bool load_images, LiberoTaskInfo* info = nullptr);
 
 }  // namespace covar::data

@@ -338,8 +338,9 @@ Bytes deflate_raw(const Bytes& in) {
 
 }  // namespace
 
-std::map<std::string, Bytes> read_zip(const std::string& path) {
-  const Bytes b = read_file(path);
+std::map<std::string, Bytes> read_zip(const std::string& path) { return parse_zip(read_file(path), path); }
+
+std::map<std::string, Bytes> parse_zip(const Bytes& b, const std::string& path) {
   auto need = [&](size_t off, size_t n) {
     if (off + n > b.size() || off + n < off)
       fail("{}: key '/': truncated or corrupt zip archive", path);
@@ -491,8 +492,12 @@ Bytes make_zip(const std::vector<std::pair<std::string, Bytes>>& members, bool d
 }
 
 std::map<std::string, NpyArray> read_npz(const std::string& path) {
+  return parse_npz(read_file(path), path);
+}
+
+std::map<std::string, NpyArray> parse_npz(const Bytes& zip, const std::string& path) {
   std::map<std::string, NpyArray> out;
-  for (auto& [name, bytes] : read_zip(path)) {
+  for (auto& [name, bytes] : parse_zip(zip, path)) {
     std::string key = name;
     if (key.size() > 4 && key.ends_with(".npy")) key.resize(key.size() - 4);
     out[key] = parse_npy(bytes, fmt::format("{}: key '{}'", path, key));

@@ -58,12 +58,15 @@ std::vector<double> npy_to_double(const NpyArray& a, const std::string& where);
 
 // Member name -> contents, every member decompressed and CRC-checked.
 std::map<std::string, Bytes> read_zip(const std::string& path);
+// The same on an archive already in memory; messages name `path`.
+std::map<std::string, Bytes> parse_zip(const Bytes& zip, const std::string& path);
 // deflate: ZIP_DEFLATED (np.savez_compressed) instead of ZIP_STORED (np.savez). Local headers
 // carry zip64 size extras like numpy's (force_zip64).
 Bytes make_zip(const std::vector<std::pair<std::string, Bytes>>& members, bool deflate);
 
 // An .npz as a map of arrays ("actions" for member "actions.npy").
 std::map<std::string, NpyArray> read_npz(const std::string& path);
+std::map<std::string, NpyArray> parse_npz(const Bytes& zip, const std::string& path);
 void write_npz(const std::string& path, const std::vector<std::pair<std::string, NpyArray>>& arrays,
                bool deflate);
 

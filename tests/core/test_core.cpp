@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "core/config.h"
+#include "core/config_file.h"
 #include "core/dir_lock.h"
 #include "core/error.h"
 #include "core/file_io.h"
@@ -320,6 +321,21 @@ TEST(FileIo, ReadOnlyDirectoryIsAOneLineErrorNamingTheFile) {
   const std::string reason = mounted ? "Read-only file system" : "Permission denied";
   EXPECT_EQ(what, (ro / "config.toml").string() + ": cannot create: " + reason);
   EXPECT_FALSE(fsn::exists(ro / "config.toml"));
+}
+
+// What `covar config show` prints and runs/NAME/config.toml holds loads again to the same
+// values, whatever the strings hold (fuzz/regressions/config/: a line break was written as a
+// one-line literal string that no parser reads).
+TEST(ConfigFile, ShownConfigLoadsAgainToTheSameValues) {
+  const toml::table t{{"a", "line\nbreak"},       {"b", "it's \"quoted\"\t\\"},
+                      {"c", "\nleading break"},   {"d", "'''"},
+                      {"e", "\x01\x7f\r"},         {"f", toml::table{{"g", "\u00e9\n"}}}};
+  const std::string shown = to_toml_string(t);
+  toml::table again;
+  ASSERT_NO_THROW(again = toml::parse(shown)) << shown;
+  EXPECT_TRUE(config_differences(t, again).empty()) << shown;
+  EXPECT_EQ(again["a"].value<std::string>(), "line\nbreak");
+  EXPECT_EQ(again["c"].value<std::string>(), "\nleading break");
 }
 
 TEST(Config, EditDistance) {

@@ -301,7 +301,7 @@ TEST_F(Sweep, VariantsTimesSeedsGiveMeanAndSdPerVariant) {
     EXPECT_EQ(t["params"]["seed"], expect[size_t(i)].second);
     // The trial's config has the variant's key and the seed.
     const std::string cfg = read(sd / "configs" / (t["run_dir"].get<std::string>() + ".toml"));
-    EXPECT_NE(cfg.find("coupling = '" + expect[size_t(i)].first + "'"), std::string::npos) << cfg;
+    EXPECT_NE(cfg.find("coupling = \"" + expect[size_t(i)].first + "\""), std::string::npos) << cfg;
     EXPECT_NE(cfg.find("\nseed = " + std::to_string(expect[size_t(i)].second) + "\n"), std::string::npos) << cfg;
   }
   EXPECT_TRUE(fs::exists(sd / "variants.md"));
