@@ -275,7 +275,7 @@ void SafetensorsFile::to_float(const Tensor& t, std::span<float> out) const {
   const size_t n = t.numel;
   switch (t.dtype) {
     case DType::F32:
-      std::memcpy(out.data(), p, n * 4);
+      if (n) std::memcpy(out.data(), p, n * 4);  // an empty tensor's out.data() may be null
       return;
     case DType::F64:
       for (size_t i = 0; i < n; ++i) out[i] = static_cast<float>(load_le<double>(p + 8 * i));

@@ -6,6 +6,7 @@
 #include <map>
 #include <set>
 #include <sstream>
+#include <string_view>
 
 #include "core/error.h"
 
@@ -101,10 +102,47 @@ void set_dotted_key(toml::table& root, const std::string& key, const toml::node&
   set_in(root, split_dotted_key(key), 0, value, what);
 }
 
+namespace {
+// Whether s is UTF-8 a TOML document can hold: no stray or missing continuation bytes, overlong
+// forms, surrogates or code points past U+10FFFF.
+bool is_valid_utf8(std::string_view s) {
+  static constexpr uint32_t kMin[] = {0, 0x80, 0x800, 0x10000};
+  for (size_t i = 0; i < s.size();) {
+    const auto c = static_cast<unsigned char>(s[i]);
+    size_t n = 0;  // continuation bytes
+    uint32_t cp = 0;
+    if (c < 0x80) {
+      ++i;
+      continue;
+    } else if ((c >> 5) == 0x6) {
+      n = 1, cp = c & 0x1F;
+    } else if ((c >> 4) == 0xE) {
+      n = 2, cp = c & 0x0F;
+    } else if ((c >> 3) == 0x1E) {
+      n = 3, cp = c & 0x07;
+    } else {
+      return false;
+    }
+    if (s.size() - i <= n) return false;
+    for (size_t k = 1; k <= n; ++k) {
+      const auto b = static_cast<unsigned char>(s[i + k]);
+      if ((b & 0xC0) != 0x80) return false;
+      cp = (cp << 6) | (b & 0x3F);
+    }
+    if (cp < kMin[n] || cp > 0x10FFFF || (cp >= 0xD800 && cp <= 0xDFFF)) return false;
+    i += n + 1;
+  }
+  return true;
+}
+}  // namespace
+
 void apply_override(toml::table& root, const std::string& a) {
   const size_t eq = a.find('=');
   if (eq == std::string::npos || eq == 0)
     throw Error(fmt::format("override '{}': expected key=value (e.g. train.steps=100)", a));
+  // The key and a bare-word value are taken as they are, not parsed: text that is not UTF-8
+  // would be written to config.toml as other characters (found by fuzz/config).
+  if (!is_valid_utf8(a)) throw Error(fmt::format("override '{}': not valid UTF-8 text", a));
   const std::string key = a.substr(0, eq), text = a.substr(eq + 1);
   toml::table parsed;
   try {

@@ -41,16 +41,13 @@ inline std::vector<std::string> split_at_nul(const uint8_t* data, size_t size, s
 }
 
 // A directory of this process's own on tmpfs, for the one reader that needs a path (a config's
-// `base` is resolved relative to the file). Created once, reused for every input.
+// `base` is resolved relative to the file). Created once, reused for every input; libFuzzer
+// does not always run atexit handlers, so scripts/fuzz.sh removes it.
 inline const std::filesystem::path& scratch_dir() {
   static const std::filesystem::path dir = [] {
     std::filesystem::path d = std::filesystem::path("/dev/shm") /
                               ("covar-fuzz-" + std::to_string(::getpid()));
     std::filesystem::create_directories(d);
-    std::atexit([] {
-      std::error_code ec;
-      std::filesystem::remove_all(scratch_dir(), ec);
-    });
     return d;
   }();
   return dir;

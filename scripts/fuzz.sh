@@ -34,7 +34,10 @@ for t in "${targets[@]}"; do
   before=$(ls "$crashes" | wc -l)
   rc=0
   "build-fuzz/fuzz/fuzz_$t" -max_total_time="$seconds" -rss_limit_mb=2048 -timeout=25 \
-    -print_final_stats=1 -artifact_prefix="$crashes/" "${dirs[@]}" >"$log" 2>&1 || rc=$?
+    -print_final_stats=1 -artifact_prefix="$crashes/" "${dirs[@]}" >"$log" 2>&1 &
+  pid=$!
+  wait "$pid" || rc=$?
+  rm -rf "/dev/shm/covar-fuzz-$pid"  # fuzz/fuzz.h: scratch_dir()
   runs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -1)
   [[ -n $runs ]] || runs=$(sed -n 's/^Done \([0-9]*\) runs.*/\1/p' "$log" | tail -1)
   found=$(($(ls "$crashes" | wc -l) - before))

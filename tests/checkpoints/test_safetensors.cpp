@@ -159,6 +159,17 @@ assert struct.unpack('<4f', b[8 + n + h['w']['data_offsets'][0]:][:16]) == (1.0,
             0);
 }
 
+// An empty F32 tensor converts to an empty vector (fuzz/regressions/safetensors/: its copy was a
+// memcpy from a null pointer, undefined behaviour even for 0 bytes).
+TEST(Safetensors, EmptyTensorsConvert) {
+  const SafetensorsFile f = SafetensorsFile::parse(
+      raw(R"({"e":{"dtype":"F32","shape":[0,4],"data_offsets":[0,0]},)"
+          R"("i":{"dtype":"I64","shape":[0],"data_offsets":[0,0]}})", ""),
+      "empty.safetensors");
+  EXPECT_TRUE(f.to_float(*f.find("e")).empty());
+  EXPECT_TRUE(f.to_int64(*f.find("i")).empty());
+}
+
 constexpr const char* kOne = R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})";
 const std::string kEight(8, '\0');
 

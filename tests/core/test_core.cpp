@@ -338,6 +338,24 @@ TEST(ConfigFile, ShownConfigLoadsAgainToTheSameValues) {
   EXPECT_EQ(again["c"].value<std::string>(), "\nleading break");
 }
 
+// An override that is not UTF-8 is refused: its key (taken as it is, not parsed) was written to
+// config.toml as other characters (fuzz/regressions/config/override_key_invalid_utf8).
+TEST(ConfigFile, OverrideThatIsNotUtf8IsRefused) {
+  for (const std::string bad : {"stage\xff.lr=1", "name=caf\xc3", "a=\xed\xa0\x80", "a=\xc0\xaf"}) {
+    toml::table t;
+    try {
+      apply_override(t, bad);
+      ADD_FAILURE() << "accepted: " << bad;
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find("not valid UTF-8"), std::string::npos) << e.what();
+    }
+  }
+  toml::table t;
+  apply_override(t, "stages.caf\xc3\xa9.name=\xe2\x82\xac\xf0\x9f\x99\x82");  // é, €, an emoji
+  const toml::table again = toml::parse(to_toml_string(t));
+  EXPECT_TRUE(config_differences(t, again).empty()) << to_toml_string(t);
+}
+
 TEST(Config, EditDistance) {
   EXPECT_EQ(edit_distance("kitten", "sitting"), 3u);
   EXPECT_EQ(nearest("widht", {"width", "depth"}), "width");
