@@ -28,7 +28,10 @@ float half_to_float(uint16_t h) {
 }  // namespace
 
 std::map<std::string, FloatTensor> read_safetensors(const std::string& path) {
-  const Bytes b = read_file(path);
+  return parse_safetensors(read_file(path), path);
+}
+
+std::map<std::string, FloatTensor> parse_safetensors(const Bytes& b, const std::string& path) {
   if (b.size() < 8) fail("{}: key '/': truncated safetensors file", path);
   uint64_t hlen = 0;
   std::memcpy(&hlen, b.data(), 8);

@@ -82,6 +82,16 @@ void safetensors_corpus() {
       raw_safetensors(R"({"a": {"dtype": "F32", "shape": [4611686018427387904, 4], "data_offsets": [0, 0]}})"));
   put("safetensors", "crafted_shape_string",
       raw_safetensors(R"({"a": {"dtype": "F32", "shape": ["x"], "data_offsets": [0, 0]}})"));
+
+  // Precomputed text embeddings (data/embeddings.h): float tensors named by instruction.
+  put("embeddings", "text_embeddings",
+      safetensors({{"open the drawer", DType::F32, {2, 3}, f, 24},
+                   {"push the block", DType::F16, {1, 3}, h, 6},
+                   {"turn on the light", DType::BF16, {3, 1}, h, 6},
+                   {"episode/demo_0", DType::F64, {0, 2}, f, 0}},
+                  {{"model", "t5-small"}}));
+  put("embeddings", "crafted_shape_overflow",
+      raw_safetensors(R"({"a": {"dtype": "F32", "shape": [4611686018427387904, 4], "data_offsets": [0, 0]}})"));
 }
 
 // ---- config (file text, then NUL-separated overrides)
