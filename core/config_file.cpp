@@ -2,6 +2,7 @@
 
 #include <fmt/format.h>
 
+#include <algorithm>
 #include <filesystem>
 #include <map>
 #include <set>
@@ -54,10 +55,22 @@ toml::table load_chain(const fs::path& path, std::set<std::string>& seen) {
 }  // namespace
 
 namespace {
+bool is_bare_key(std::string_view k) {
+  return !k.empty() && std::all_of(k.begin(), k.end(), [](char c) {
+    return (c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9') || c == '_' ||
+           c == '-';
+  });
+}
+
 void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, const toml::node& value,
             const std::string& what) {
   const std::string& part = parts[i];
   if (part.empty()) throw Error(fmt::format("{}: empty key part", what));
+  // A key this creates must be a bare key: toml++ 3.3 prints some others (a tab) unquoted,
+  // which makes config.toml unreadable (found by fuzz/config). Every covar key is bare.
+  if (!is_bare_key(part) && !t.contains(part))
+    throw Error(fmt::format("{}: key '{}' is not a bare TOML key (letters, digits, '_', '-')", what,
+                            part));
   if (i + 1 == parts.size()) {
     t.insert_or_assign(part, value);
     return;

@@ -351,7 +351,29 @@ TEST(ConfigFile, OverrideThatIsNotUtf8IsRefused) {
     }
   }
   toml::table t;
-  apply_override(t, "stages.caf\xc3\xa9.name=\xe2\x82\xac\xf0\x9f\x99\x82");  // é, €, an emoji
+  apply_override(t, "model.name=caf\xc3\xa9\xe2\x82\xac\xf0\x9f\x99\x82");  // é, €, an emoji
+  const toml::table again = toml::parse(to_toml_string(t));
+  EXPECT_TRUE(config_differences(t, again).empty()) << to_toml_string(t);
+}
+
+// A key an override creates is a bare key (fuzz/regressions/config/override_key_tab: a tab was
+// printed unquoted, and config.toml did not parse); existing keys are matched as they are.
+TEST(ConfigFile, OverrideCreatesOnlyBareKeys) {
+  for (const std::string bad : {"\t=1", "a b=1", "train.st\teps=1", "x.\"q\"=1", "caf\xc3\xa9=1"}) {
+    toml::table t{{"train", toml::table{}}};
+    try {
+      apply_override(t, bad);
+      ADD_FAILURE() << "accepted: " << bad;
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find("is not a bare TOML key"), std::string::npos) << e.what();
+    }
+  }
+  toml::table t = toml::parse("[\"odd key\"]\nx = 1\n[[stages]]\nname = \"co train\"\n");
+  apply_override(t, "odd key.x=2");
+  apply_override(t, "stages.co train.optim-2.lr_x=3");
+  apply_override(t, "stages.*.steps=4");
+  EXPECT_EQ(t["odd key"]["x"].value<int64_t>(), 2);
+  EXPECT_EQ(t["stages"][0]["optim-2"]["lr_x"].value<int64_t>(), 3);
   const toml::table again = toml::parse(to_toml_string(t));
   EXPECT_TRUE(config_differences(t, again).empty()) << to_toml_string(t);
 }
