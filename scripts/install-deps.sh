@@ -14,8 +14,8 @@ packages=(
   cyclonedds-dev cyclonedds-tools
   # config, CLI, logging, JSON
   libtomlplusplus-dev libcli11-dev libspdlog-dev libfmt-dev nlohmann-json3-dev
-  # tests and benchmarks
-  libgtest-dev libgmock-dev libbenchmark-dev
+  # tests and benchmarks; clang and its runtimes for the libFuzzer targets (scripts/fuzz.sh)
+  libgtest-dev libgmock-dev libbenchmark-dev clang libclang-rt-14-dev
   # the Python module (python/, docs/python.md) and its test, run by /usr/bin/python3
   pybind11-dev python3-dev python3-numpy
   # run report test (headless browser) and the PyTorch baseline of the benchmark; Debian's torch
