@@ -26,6 +26,23 @@ void merge_into(toml::table& dst, toml::table& src) {
   }
 }
 
+// toml++ 3.3 prints a key holding a tab, a line break or a single quote bare, so the config
+// covar writes (config show, runs/NAME/config.toml) would not load again (found by fuzz/config).
+// No covar key needs them: refused where they are read.
+void check_keys(const toml::node& n, const fs::path& path) {
+  if (const toml::table* t = n.as_table()) {
+    for (auto&& [k, v] : *t) {
+      if (k.str().find_first_of("\t\n'") != std::string_view::npos)
+        throw Error(fmt::format("{}:{}:{}: a key holding a tab, a line break or a single quote is "
+                                "not supported",
+                                path.string(), k.source().begin.line, k.source().begin.column));
+      check_keys(v, path);
+    }
+  } else if (const toml::array* a = n.as_array()) {
+    for (const toml::node& e : *a) check_keys(e, path);
+  }
+}
+
 toml::table load_chain(const fs::path& path, std::set<std::string>& seen) {
   std::error_code ec;
   const fs::path canon = fs::weakly_canonical(path, ec);
@@ -39,6 +56,7 @@ toml::table load_chain(const fs::path& path, std::set<std::string>& seen) {
     throw Error(fmt::format("{}:{}:{}: {}", path.string(), e.source().begin.line,
                             e.source().begin.column, e.description()));
   }
+  check_keys(t, path);
   if (const toml::node* b = t.get("base")) {
     const auto base = b->value<std::string>();
     if (!base)

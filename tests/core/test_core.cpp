@@ -378,6 +378,26 @@ TEST(ConfigFile, OverrideCreatesOnlyBareKeys) {
   EXPECT_TRUE(config_differences(t, again).empty()) << to_toml_string(t);
 }
 
+// A config file's keys are what the written config can hold: toml++ prints a key with a tab,
+// a line break or a single quote bare, so such keys are refused where the file is read.
+TEST(ConfigFile, KeysTheWrittenConfigCannotHoldAreRefused) {
+  const auto dir = std::filesystem::temp_directory_path() / ("covar_keys_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  for (const std::string text : {"\"a\\tb\" = 1\n", "[x]\n\"it's\" = 1\n", "y = [{ \"l\\nm\" = 2 }]\n"}) {
+    std::ofstream(dir / "k.toml") << text;
+    try {
+      load_config_file((dir / "k.toml").string());
+      ADD_FAILURE() << "accepted: " << text;
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find("k.toml:"), std::string::npos) << e.what();
+      EXPECT_NE(std::string(e.what()).find("a key holding a tab"), std::string::npos) << e.what();
+    }
+  }
+  std::ofstream(dir / "k.toml") << "[init.name_map]\n\"video.blocks.0\" = \"a b\"\n";
+  EXPECT_EQ(load_config_file((dir / "k.toml").string())["init"]["name_map"]["video.blocks.0"].value<std::string>(), "a b");
+  std::filesystem::remove_all(dir);
+}
+
 TEST(Config, EditDistance) {
   EXPECT_EQ(edit_distance("kitten", "sitting"), 3u);
   EXPECT_EQ(nearest("widht", {"width", "depth"}), "width");
