@@ -864,7 +864,7 @@ class Unpickler {
   [[noreturn]] void bad(const std::string& what) { fail("{}: bad pickle: {}", where_, what); }
   uint8_t byte() { return *take(1); }
   const uint8_t* take(uint64_t n) {
-    if (pos_ + n > b_.size()) bad("truncated stream");
+    if (n > b_.size() - pos_) bad("truncated stream");  // pos_ + n could wrap (BINBYTES8)
     const uint8_t* p = &b_[pos_];
     pos_ += n;
     return p;

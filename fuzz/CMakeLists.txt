@@ -13,6 +13,7 @@ function(covar_fuzz_target name)
   set(work ${CMAKE_CURRENT_BINARY_DIR}/work/${name})
   add_test(NAME Fuzz.${name}
            COMMAND ${CMAKE_COMMAND} -E env ASAN_OPTIONS=detect_leaks=1
+                   LSAN_OPTIONS=suppressions=${CMAKE_CURRENT_SOURCE_DIR}/lsan.supp
                    $<TARGET_FILE:fuzz_${name}> -max_total_time=${covar_fuzz_seconds}
                    -rss_limit_mb=2048 -timeout=25 ${work} ${CMAKE_CURRENT_SOURCE_DIR}/corpus/${name})
   set_tests_properties(Fuzz.${name} PROPERTIES TIMEOUT 300)
@@ -27,7 +28,8 @@ foreach(t npy npz pickle embeddings)
   target_link_libraries(fuzz_${t} PRIVATE covar_data)
 endforeach()
 covar_fuzz_target(libero)
-target_link_libraries(fuzz_libero PRIVATE covar_data)
+target_link_libraries(fuzz_libero PRIVATE covar_data ${HDF5_C_LIBRARIES} ${HDF5_LIBRARIES})
+target_include_directories(fuzz_libero PRIVATE ${HDF5_C_INCLUDE_DIRS} ${HDF5_INCLUDE_DIRS})
 
 # Writes the seed corpora (fuzz/make_corpus.cpp); not a fuzz target.
 add_executable(fuzz_make_corpus make_corpus.cpp ${PROJECT_SOURCE_DIR}/checkpoints/safetensors.cpp)

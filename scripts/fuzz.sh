@@ -22,6 +22,7 @@ cmake --build build-fuzz -j "$(nproc)"
 
 export ASAN_OPTIONS=detect_leaks=1:abort_on_error=0:symbolize=1
 export UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1
+export LSAN_OPTIONS=suppressions=$PWD/fuzz/lsan.supp:print_suppressions=0  # HDF5's own leaks
 failed=0
 summary=()
 for t in "${targets[@]}"; do

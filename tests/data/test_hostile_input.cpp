@@ -242,6 +242,19 @@ TEST(HostileInput, PickledNdarrayDataMustMatchItsShape) {
   EXPECT_EQ(unpickle(pickle(py_ndarray(a)), "ok.pkl")->array.data.size(), 8u);
 }
 
+TEST(HostileInput, PickleLengthThatWrapsThePositionIsRefused) {
+  // BINBYTES8 of 2^64 - 1 bytes (fuzz/regressions/pickle/binbytes8_length_wraps): the bounds
+  // check added the length to the position, wrapped, passed, and std::string was asked for
+  // 2^64 - 1 bytes (std::length_error escaped: an abort).
+  Bytes b = {0x80, 0x04, 0x8e};
+  b.insert(b.end(), 8, 0xFF);
+  b.push_back('.');
+  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(b, "wrap.pkl"); }), "wrap.pkl", "bad pickle",
+                       "truncated stream");
+  b[2] = 'B';  // BINBYTES with 2^32 - 1: truncated too
+  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(b, "wrap4.pkl"); }), "wrap4.pkl", "truncated stream");
+}
+
 // ---- zip
 
 void put16(Bytes& b, uint16_t v) {
