@@ -257,6 +257,14 @@ void libero_corpus() {
   write_libero_with_image_dims((tmp / "wide.hdf5").string(), {5, 16, hsize_t{1} << 31, 3});
   put("libero", "crafted_wide_2e31", slurp(tmp / "wide.hdf5"));
   fs::remove_all(tmp);
+
+  // libero_layout takes choices, not a file: a few deterministic byte strings to start from.
+  uint64_t x = 16;
+  for (int k = 0; k < 4; ++k) {
+    Bytes b(64 << k);
+    for (auto& c : b) c = static_cast<uint8_t>((x = x * 6364136223846793005u + 1442695040888963407u) >> 56);
+    put("libero_layout", "choices_" + std::to_string(b.size()), b);
+  }
 }
 
 }  // namespace
