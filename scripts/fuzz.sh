@@ -32,7 +32,9 @@ for t in "${targets[@]}"; do
   mkdir -p "$work" "$crashes"
   dirs=("$work" "fuzz/corpus/$t")
   [[ -d fuzz/regressions/$t ]] && dirs+=("fuzz/regressions/$t")
-  before=$(ls "$crashes" | wc -l)
+  # libFuzzer's crash-, leak-, timeout- and oom- inputs (not slow-unit-: those only took > 10 s).
+  count() { find "$crashes" -maxdepth 1 \( -name 'crash-*' -o -name 'leak-*' -o -name 'timeout-*' -o -name 'oom-*' \) | wc -l; }
+  before=$(count)
   rc=0
   "build-fuzz/fuzz/fuzz_$t" -max_total_time="$seconds" -rss_limit_mb=2048 -timeout=25 \
     -print_final_stats=1 -artifact_prefix="$crashes/" "${dirs[@]}" >"$log" 2>&1 &
@@ -41,7 +43,7 @@ for t in "${targets[@]}"; do
   rm -rf "/dev/shm/covar-fuzz-$pid"  # fuzz/fuzz.h: scratch_dir()
   runs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -1)
   [[ -n $runs ]] || runs=$(sed -n 's/^Done \([0-9]*\) runs.*/\1/p' "$log" | tail -1)
-  found=$(($(ls "$crashes" | wc -l) - before))
+  found=$(($(count) - before))
   if [[ $rc -ne 0 ]]; then
     failed=1
     [[ $found -gt 0 ]] || found=1  # a crash libFuzzer could not save (e.g. while loading the corpus)
