@@ -46,7 +46,11 @@ void check_keys(const toml::node& n, const fs::path& path) {
 toml::table load_chain(const fs::path& path, std::set<std::string>& seen) {
   std::error_code ec;
   const fs::path canon = fs::weakly_canonical(path, ec);
-  if (!fs::exists(path)) throw Error(fmt::format("{}: config file not found", path.string()));
+  // The error_code form: a name too long for the file system is an answer, not an exception
+  // (std::filesystem_error escaped main(); found by fuzz/config).
+  if (!fs::exists(path, ec))
+    throw Error(fmt::format("{}: config file not found{}", path.string(),
+                            ec ? " (" + ec.message() + ")" : std::string()));
   if (!seen.insert(canon.string()).second)
     throw Error(fmt::format("{}: 'base' chain includes this file twice (a cycle)", path.string()));
   toml::table t;

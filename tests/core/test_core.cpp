@@ -398,6 +398,21 @@ TEST(ConfigFile, KeysTheWrittenConfigCannotHoldAreRefused) {
   std::filesystem::remove_all(dir);
 }
 
+// A `base` whose name is too long for the file system is a one-line error
+// (fuzz/regressions/config/base_name_too_long: std::filesystem_error escaped and aborted).
+TEST(ConfigFile, BaseNameTooLongIsAnError) {
+  const auto dir = std::filesystem::temp_directory_path() / ("covar_long_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  std::ofstream(dir / "run.toml") << "base = \"/" << std::string(300, 'x') << "/" << std::string(5000, 'y') << "\"\n";
+  try {
+    load_config_file((dir / "run.toml").string());
+    ADD_FAILURE() << "accepted";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("config file not found"), std::string::npos) << e.what();
+  }
+  std::filesystem::remove_all(dir);
+}
+
 TEST(Config, EditDistance) {
   EXPECT_EQ(edit_distance("kitten", "sitting"), 3u);
   EXPECT_EQ(nearest("widht", {"width", "depth"}), "width");
