@@ -2,11 +2,13 @@
 
 #include <fmt/format.h>
 
+#include <algorithm>
 #include <filesystem>
 #include <functional>
 #include <map>
 #include <set>
 #include <sstream>
+#include <string_view>
 
 #include "core/error.h"
 
@@ -25,10 +27,31 @@ void merge_into(toml::table& dst, toml::table& src) {
   }
 }
 
+// toml++ 3.3 prints a key holding a tab, a line break or a single quote bare, so the config
+// covar writes (config show, runs/NAME/config.toml) would not load again (found by fuzz/config).
+// No covar key needs them: refused where they are read.
+void check_keys(const toml::node& n, const fs::path& path) {
+  if (const toml::table* t = n.as_table()) {
+    for (auto&& [k, v] : *t) {
+      if (k.str().find_first_of("\t\n'") != std::string_view::npos)
+        throw Error(fmt::format("{}:{}:{}: a key holding a tab, a line break or a single quote is "
+                                "not supported",
+                                path.string(), k.source().begin.line, k.source().begin.column));
+      check_keys(v, path);
+    }
+  } else if (const toml::array* a = n.as_array()) {
+    for (const toml::node& e : *a) check_keys(e, path);
+  }
+}
+
 toml::table load_chain(const fs::path& path, std::set<std::string>& seen) {
   std::error_code ec;
   const fs::path canon = fs::weakly_canonical(path, ec);
-  if (!fs::exists(path)) throw Error(fmt::format("{}: config file not found", path.string()));
+  // The error_code form: a name too long for the file system is an answer, not an exception
+  // (std::filesystem_error escaped main(); found by fuzz/config).
+  if (!fs::exists(path, ec))
+    throw Error(fmt::format("{}: config file not found{}", path.string(),
+                            ec ? " (" + ec.message() + ")" : std::string()));
   if (!seen.insert(canon.string()).second)
     throw Error(fmt::format("{}: 'base' chain includes this file twice (a cycle)", path.string()));
   toml::table t;
@@ -38,6 +61,7 @@ toml::table load_chain(const fs::path& path, std::set<std::string>& seen) {
     throw Error(fmt::format("{}:{}:{}: {}", path.string(), e.source().begin.line,
                             e.source().begin.column, e.description()));
   }
+  check_keys(t, path);
   if (const toml::node* b = t.get("base")) {
     const auto base = b->value<std::string>();
     if (!base)
@@ -65,6 +89,13 @@ std::string toml_quoted(const std::string& text) {
   return q;
 }
 
+bool is_bare_key(std::string_view k) {
+  return !k.empty() && std::all_of(k.begin(), k.end(), [](char c) {
+    return (c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9') || c == '_' ||
+           c == '-';
+  });
+}
+
 // put(table, key) sets the value at the leaf (once per selected [[stages]] entry).
 using Put = std::function<void(toml::table&, const std::string&)>;
 
@@ -72,6 +103,11 @@ void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, con
             const std::string& what) {
   const std::string& part = parts[i];
   if (part.empty()) throw Error(fmt::format("{}: empty key part", what));
+  // A key this creates must be a bare key: toml++ 3.3 prints some others (a tab) unquoted,
+  // which makes config.toml unreadable (found by fuzz/config). Every covar key is bare.
+  if (!is_bare_key(part) && !t.contains(part))
+    throw Error(fmt::format("{}: key '{}' is not a bare TOML key (letters, digits, '_', '-')", what,
+                            part));
   if (i + 1 == parts.size()) {
     put(t, part);
     return;
@@ -117,10 +153,47 @@ void set_dotted_key(toml::table& root, const std::string& key, const toml::node&
          what);
 }
 
+namespace {
+// Whether s is UTF-8 a TOML document can hold: no stray or missing continuation bytes, overlong
+// forms, surrogates or code points past U+10FFFF.
+bool is_valid_utf8(std::string_view s) {
+  static constexpr uint32_t kMin[] = {0, 0x80, 0x800, 0x10000};
+  for (size_t i = 0; i < s.size();) {
+    const auto c = static_cast<unsigned char>(s[i]);
+    size_t n = 0;  // continuation bytes
+    uint32_t cp = 0;
+    if (c < 0x80) {
+      ++i;
+      continue;
+    } else if ((c >> 5) == 0x6) {
+      n = 1, cp = c & 0x1F;
+    } else if ((c >> 4) == 0xE) {
+      n = 2, cp = c & 0x0F;
+    } else if ((c >> 3) == 0x1E) {
+      n = 3, cp = c & 0x07;
+    } else {
+      return false;
+    }
+    if (s.size() - i <= n) return false;
+    for (size_t k = 1; k <= n; ++k) {
+      const auto b = static_cast<unsigned char>(s[i + k]);
+      if ((b & 0xC0) != 0x80) return false;
+      cp = (cp << 6) | (b & 0x3F);
+    }
+    if (cp < kMin[n] || cp > 0x10FFFF || (cp >= 0xD800 && cp <= 0xDFFF)) return false;
+    i += n + 1;
+  }
+  return true;
+}
+}  // namespace
+
 void apply_override(toml::table& root, const std::string& a) {
   const size_t eq = a.find('=');
   if (eq == std::string::npos || eq == 0)
     throw Error(fmt::format("override '{}': expected key=value (e.g. train.steps=100)", a));
+  // The key and a bare-word value are taken as they are, not parsed: text that is not UTF-8
+  // would be written to config.toml as other characters (found by fuzz/config).
+  if (!is_valid_utf8(a)) throw Error(fmt::format("override '{}': not valid UTF-8 text", a));
   const std::string key = a.substr(0, eq), text = a.substr(eq + 1);
   // Parsed afresh for every place it goes and moved there, so the node keeps its source
   // ("override"): errors and `config show --defaults` name the command line (a copy would not).
@@ -181,7 +254,9 @@ std::vector<std::string> config_differences(const toml::table& a, const toml::ta
 
 std::string to_toml_string(const toml::table& t) {
   std::ostringstream s;
-  s << toml::toml_formatter(t, toml::format_flags::indentation | toml::format_flags::allow_literal_strings);
+  // Basic strings ("..." with escapes) only: toml++ 3.3 writes a string holding a line break as
+  // a one-line literal ('a<newline>b'), which no TOML parser reads back (found by fuzz/config).
+  s << toml::toml_formatter(t, toml::format_flags::indentation);
   s << "\n";
   return s.str();
 }

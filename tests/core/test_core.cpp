@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "core/config.h"
+#include "core/config_file.h"
 #include "core/dir_lock.h"
 #include "core/error.h"
 #include "core/file_io.h"
@@ -346,6 +347,96 @@ TEST(FileIo, ReadOnlyDirectoryIsAOneLineErrorNamingTheFile) {
   const std::string reason = mounted ? "Read-only file system" : "Permission denied";
   EXPECT_EQ(what, (ro / "config.toml").string() + ": cannot create: " + reason);
   EXPECT_FALSE(fsn::exists(ro / "config.toml"));
+}
+
+// What `covar config show` prints and runs/NAME/config.toml holds loads again to the same
+// values, whatever the strings hold (fuzz/regressions/config/: a line break was written as a
+// one-line literal string that no parser reads).
+TEST(ConfigFile, ShownConfigLoadsAgainToTheSameValues) {
+  const toml::table t{{"a", "line\nbreak"},       {"b", "it's \"quoted\"\t\\"},
+                      {"c", "\nleading break"},   {"d", "'''"},
+                      {"e", "\x01\x7f\r"},         {"f", toml::table{{"g", "\u00e9\n"}}}};
+  const std::string shown = to_toml_string(t);
+  toml::table again;
+  ASSERT_NO_THROW(again = toml::parse(shown)) << shown;
+  EXPECT_TRUE(config_differences(t, again).empty()) << shown;
+  EXPECT_EQ(again["a"].value<std::string>(), "line\nbreak");
+  EXPECT_EQ(again["c"].value<std::string>(), "\nleading break");
+}
+
+// An override that is not UTF-8 is refused: its key (taken as it is, not parsed) was written to
+// config.toml as other characters (fuzz/regressions/config/override_key_invalid_utf8).
+TEST(ConfigFile, OverrideThatIsNotUtf8IsRefused) {
+  for (const std::string bad : {"stage\xff.lr=1", "name=caf\xc3", "a=\xed\xa0\x80", "a=\xc0\xaf"}) {
+    toml::table t;
+    try {
+      apply_override(t, bad);
+      ADD_FAILURE() << "accepted: " << bad;
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find("not valid UTF-8"), std::string::npos) << e.what();
+    }
+  }
+  toml::table t;
+  apply_override(t, "model.name=caf\xc3\xa9\xe2\x82\xac\xf0\x9f\x99\x82");  // é, €, an emoji
+  const toml::table again = toml::parse(to_toml_string(t));
+  EXPECT_TRUE(config_differences(t, again).empty()) << to_toml_string(t);
+}
+
+// A key an override creates is a bare key (fuzz/regressions/config/override_key_tab: a tab was
+// printed unquoted, and config.toml did not parse); existing keys are matched as they are.
+TEST(ConfigFile, OverrideCreatesOnlyBareKeys) {
+  for (const std::string bad : {"\t=1", "a b=1", "train.st\teps=1", "x.\"q\"=1", "caf\xc3\xa9=1"}) {
+    toml::table t{{"train", toml::table{}}};
+    try {
+      apply_override(t, bad);
+      ADD_FAILURE() << "accepted: " << bad;
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find("is not a bare TOML key"), std::string::npos) << e.what();
+    }
+  }
+  toml::table t = toml::parse("[\"odd key\"]\nx = 1\n[[stages]]\nname = \"co train\"\n");
+  apply_override(t, "odd key.x=2");
+  apply_override(t, "stages.co train.optim-2.lr_x=3");
+  apply_override(t, "stages.*.steps=4");
+  EXPECT_EQ(t["odd key"]["x"].value<int64_t>(), 2);
+  EXPECT_EQ(t["stages"][0]["optim-2"]["lr_x"].value<int64_t>(), 3);
+  const toml::table again = toml::parse(to_toml_string(t));
+  EXPECT_TRUE(config_differences(t, again).empty()) << to_toml_string(t);
+}
+
+// A config file's keys are what the written config can hold: toml++ prints a key with a tab,
+// a line break or a single quote bare, so such keys are refused where the file is read.
+TEST(ConfigFile, KeysTheWrittenConfigCannotHoldAreRefused) {
+  const auto dir = std::filesystem::temp_directory_path() / ("covar_keys_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  for (const std::string text : {"\"a\\tb\" = 1\n", "[x]\n\"it's\" = 1\n", "y = [{ \"l\\nm\" = 2 }]\n"}) {
+    std::ofstream(dir / "k.toml") << text;
+    try {
+      load_config_file((dir / "k.toml").string());
+      ADD_FAILURE() << "accepted: " << text;
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find("k.toml:"), std::string::npos) << e.what();
+      EXPECT_NE(std::string(e.what()).find("a key holding a tab"), std::string::npos) << e.what();
+    }
+  }
+  std::ofstream(dir / "k.toml") << "[init.name_map]\n\"video.blocks.0\" = \"a b\"\n";
+  EXPECT_EQ(load_config_file((dir / "k.toml").string())["init"]["name_map"]["video.blocks.0"].value<std::string>(), "a b");
+  std::filesystem::remove_all(dir);
+}
+
+// A `base` whose name is too long for the file system is a one-line error
+// (fuzz/regressions/config/base_name_too_long: std::filesystem_error escaped and aborted).
+TEST(ConfigFile, BaseNameTooLongIsAnError) {
+  const auto dir = std::filesystem::temp_directory_path() / ("covar_long_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  std::ofstream(dir / "run.toml") << "base = \"/" << std::string(300, 'x') << "/" << std::string(5000, 'y') << "\"\n";
+  try {
+    load_config_file((dir / "run.toml").string());
+    ADD_FAILURE() << "accepted";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("config file not found"), std::string::npos) << e.what();
+  }
+  std::filesystem::remove_all(dir);
 }
 
 TEST(Config, EditDistance) {
