@@ -226,28 +226,47 @@ void flatten(const toml::node& n, const std::string& key, std::map<std::string, 
   } else {
     std::ostringstream s;
     s << toml::toml_formatter(toml::table{{"v", n}}, toml::format_flags::none);
-    out[key] = s.str();
+    std::string text = s.str();
+    if (text.rfind("v = ", 0) == 0) text.erase(0, 4);
+    out[key] = text;
   }
 }
 }  // namespace
 
+std::map<std::string, std::string> flatten_config(const toml::table& t) {
+  std::map<std::string, std::string> out;
+  flatten(t, "", out);
+  return out;
+}
+
+std::vector<std::string> differing_keys(const std::vector<std::map<std::string, std::string>>& configs) {
+  std::set<std::string> all;
+  for (const auto& c : configs)
+    for (const auto& [k, v] : c) all.insert(k);
+  std::vector<std::string> out;
+  for (const auto& k : all) {
+    const std::string* first = nullptr;  // a key absent from one config differs from any value
+    bool differs = false;
+    for (size_t i = 0; i < configs.size() && !differs; ++i) {
+      const auto it = configs[i].find(k);
+      const std::string* v = it == configs[i].end() ? nullptr : &it->second;
+      if (i == 0) first = v;
+      else differs = (v == nullptr) != (first == nullptr) || (v && *v != *first);
+    }
+    if (differs) out.push_back(k);
+  }
+  return out;
+}
+
 std::vector<std::string> config_differences(const toml::table& a, const toml::table& b,
                                             const std::vector<std::string>& ignore) {
-  std::map<std::string, std::string> fa, fb;
-  flatten(a, "", fa);
-  flatten(b, "", fb);
   auto ignored = [&](const std::string& k) {
     for (const auto& p : ignore)
       if (k == p || (k.rfind(p, 0) == 0 && (k[p.size()] == '.' || p.back() == '.'))) return true;
     return false;
   };
-  std::set<std::string> keys;
-  for (const auto& [k, v] : fa)
-    if (!fb.contains(k) || fb.at(k) != v) keys.insert(k);
-  for (const auto& [k, v] : fb)
-    if (!fa.contains(k)) keys.insert(k);
   std::vector<std::string> out;
-  for (const auto& k : keys)
+  for (const auto& k : differing_keys({flatten_config(a), flatten_config(b)}))
     if (!ignored(k)) out.push_back(k);
   return out;
 }

@@ -7,6 +7,7 @@
 
 #include <toml++/toml.h>
 
+#include <map>
 #include <string>
 #include <vector>
 
@@ -27,6 +28,14 @@ void apply_override(toml::table& root, const std::string& assignment);
 
 // The resolved config as TOML text (what `covar config show` prints and runs/NAME/config.toml holds).
 std::string to_toml_string(const toml::table& t);
+
+// Every leaf of a config: dotted key (`train.shards`, `stages[1].optim.lr`) -> its value as TOML
+// text (`4`, `'adamw'`, `[1, 2]`).
+std::map<std::string, std::string> flatten_config(const toml::table& t);
+
+// The keys whose values are not the same in all of several flattened configs (a key absent from
+// some counts as differing); sorted. config_differences and the run comparison page use it.
+std::vector<std::string> differing_keys(const std::vector<std::map<std::string, std::string>>& configs);
 
 // Dotted keys (`train.shards`, `stages[1].optim.lr`) whose values differ between two configs,
 // including keys present in one only; sorted. Keys under any of `ignore` (prefixes) are skipped.

@@ -14,6 +14,7 @@ add_library(covar_data
   calvin.cpp
   clip.cpp
   preview.cpp
+  video.cpp
   spline.cpp
   rollout.cpp
   embeddings.cpp

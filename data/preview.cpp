@@ -9,6 +9,7 @@
 
 #include "core/error.h"
 #include "core/file_io.h"
+#include "data/video.h"
 
 namespace covar::data {
 
@@ -107,7 +108,7 @@ void write_preview(const Dataset& ds, int k, const std::string& out) {
   const Episode& ep = episode_or_fail(ds, k);
   const int tile = 256;
   cv::Mat first = frame_with_path(ds, ep, 0, tile);
-  cv::VideoWriter vw(out, cv::VideoWriter::fourcc('m', 'p', '4', 'v'), 10.0, first.size());
+  cv::VideoWriter vw = open_mp4(out, 10.0, first.size());
   if (!vw.isOpened()) fail("{}: cannot open an mp4 writer (OpenCV built without FFmpeg?)", out);
   cv::Mat bgr;
   for (int t = 0; t < ep.frames; ++t) {

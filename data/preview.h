@@ -32,7 +32,7 @@ void write_png(const std::filesystem::path& path, const cv::Mat& bgr);
 
 cv::Mat preview_sheet(const Dataset& ds, int k, int tiles = 8, int tile = 160);
 
-// Writes FILE.png (the sheet) or FILE.mp4 (every frame with the path, mp4v codec).
+// Writes FILE.png (the sheet) or FILE.mp4 (every frame with the path, H.264: data/video.h).
 void write_preview(const Dataset& ds, int k, const std::string& out);
 
 }  // namespace covar::data

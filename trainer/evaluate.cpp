@@ -17,6 +17,7 @@
 #include "core/rng.h"
 #include "data/preview.h"
 #include "data/rollout.h"
+#include "data/video.h"
 #include "model/layers.h"
 #include "optim/ema.h"
 
@@ -533,7 +534,8 @@ void write_sampled_clip(const fs::path& base_path, const ModelConfig& m, const d
   cv::Mat bgr;
   cv::cvtColor(sheet, bgr, cv::COLOR_RGB2BGR);
   data::write_png(base + ".png", bgr);
-  cv::VideoWriter vw(base + ".mp4", cv::VideoWriter::fourcc('m', 'p', '4', 'v'), 4.0, cv::Size(tile, tile));
+  // H.264, so the run report can show it (data/video.h; a fallback or a failure logs one line).
+  cv::VideoWriter vw = data::open_mp4(base + ".mp4", 4.0, cv::Size(tile, tile));
   if (vw.isOpened())
     for (auto& fr : video_frames) {
       cv::cvtColor(fr, bgr, cv::COLOR_RGB2BGR);
