@@ -1,6 +1,7 @@
 #include "report/report.h"
 
 #include <fmt/format.h>
+#include <fmt/ranges.h>
 #include <nlohmann/json.hpp>
 #include <toml++/toml.h>
 #include <unistd.h>
@@ -13,9 +14,12 @@
 #include <limits>
 #include <optional>
 #include <set>
+#include <iterator>
 
+#include "core/config_file.h"
 #include "core/error.h"
 #include "core/file_io.h"
+#include "report/compare.h"
 #include "report/run_data.h"
 #include "report/svg.h"
 #include "report/variants.h"
@@ -53,10 +57,13 @@ table{border-collapse:collapse;background:#fff;font-size:13px;margin-bottom:8px}
 th,td{border:1px solid #dde1e7;padding:3px 8px;text-align:right;font-variant-numeric:tabular-nums}
 th{background:#eef1f5}td.text,th.text{text-align:left}
 .samples{display:flex;flex-wrap:wrap;gap:12px}.sample{margin:0;background:#fff;border:1px solid #dde1e7;padding:6px;border-radius:6px}
+.sample .media{display:flex;flex-wrap:wrap;gap:8px;align-items:flex-start}
 .sample img{image-rendering:pixelated;display:block;max-width:100%;min-width:256px}
+.sample video{image-rendering:pixelated;display:block;width:192px;height:192px;background:#000}
 pre#config{background:#fff;border:1px solid #dde1e7;padding:8px;overflow:auto;max-height:480px;font-size:12px}
 .toggle{position:sticky;top:0;display:block;background:#f6f7f9e6;padding:6px 24px;border-bottom:1px solid #dde1e7;z-index:1}
 #smooth-toggle{position:absolute;left:6px;top:9px}
+i.swatch{display:inline-block;width:10px;height:10px;border-radius:2px;margin-right:6px;vertical-align:baseline}
 )";
 
 const char* kColors[] = {"#1d2330", "#1c7ed6", "#e8590c", "#2f9e44", "#ae3ec9", "#f08c00"};
@@ -239,25 +246,37 @@ std::string eval_tables(const RunData& d) {
   return o;
 }
 
+// A clip larger than this is linked, not embedded (a page stays a page, not a video archive).
+constexpr size_t kMaxEmbeddedVideo = size_t(16) << 20;
+
 std::string samples_section(const RunData& d, const fs::path& out_dir) {
   if (d.samples.empty()) return "<p id=\"samples-none\">No samples yet.</p>\n";
   std::string o = fmt::format(
-      "<p class=\"summary\">Step {}: ground truth (top row) over generated frames (bottom row); trajectories "
-      "generated <span style=\"color:#1c7ed6\">blue</span>, ground truth <span style=\"color:#e03131\">red</span>.</p>"
+      "<p class=\"summary\">Step {}: ground truth (top row) over generated frames (bottom row), and the generated "
+      "frames as a video; trajectories generated <span style=\"color:#1c7ed6\">blue</span>, ground truth "
+      "<span style=\"color:#e03131\">red</span>.</p>"
       "<div class=\"samples\" id=\"samples-latest\" data-step=\"{}\">\n",
       d.samples_step, d.samples_step);
-  int k = 0;
   for (const auto& s : d.samples) {
     std::string instr = s.instruction;
     while (!instr.empty() && (instr.back() == '\n' || instr.back() == '\r')) instr.pop_back();
-    o += fmt::format("<figure class=\"sample\" data-file=\"{}\"><img alt=\"{}\" src=\"data:image/png;base64,{}\">",
+    o += fmt::format("<figure class=\"sample\" data-file=\"{}\"><div class=\"media\"><img alt=\"{}\" src=\"data:image/png;base64,{}\">",
                      escape_html(s.png.filename().string()), escape_html(instr), base64(read_text(s.png)));
-    o += fmt::format("<figcaption>{}", escape_html(instr.empty() ? s.png.filename().string() : instr));
+    // Browsers play H.264 only; an mp4v clip (a build without libx264, or an older run) is linked.
+    std::string clip_note;
+    if (!s.mp4.empty() && s.mp4_codec == "avc1" && fs::file_size(s.mp4) <= kMaxEmbeddedVideo)
+      o += fmt::format("<video class=\"clip\" data-file=\"{}\" data-codec=\"{}\" controls loop muted playsinline "
+                       "preload=\"auto\" src=\"data:video/mp4;base64,{}\"></video>",
+                       escape_html(s.mp4.filename().string()), s.mp4_codec, base64(read_text(s.mp4)));
+    else if (!s.mp4.empty())
+      clip_note = s.mp4_codec == "avc1" ? " (too large to embed)"
+                                        : fmt::format(" ({}, which browsers do not play)",
+                                                      escape_html(s.mp4_codec.empty() ? "not a complete MP4" : s.mp4_codec));
+    o += fmt::format("</div><figcaption>{}", escape_html(instr.empty() ? s.png.filename().string() : instr));
     if (!s.mp4.empty())
-      o += fmt::format(" · <a class=\"clip\" href=\"{}\">clip</a>",
-                       escape_html(fs::relative(fs::absolute(s.mp4), out_dir).generic_string()));
+      o += fmt::format(" · <a class=\"clip\" href=\"{}\">clip</a>{}",
+                       escape_html(fs::relative(fs::absolute(s.mp4), out_dir).generic_string()), clip_note);
     o += "</figcaption></figure>\n";
-    ++k;
   }
   return o + "</div>\n";
 }
@@ -352,6 +371,152 @@ std::string render_run_page(const RunData& d, const fs::path& out_dir) {
   o += "</main></body></html>\n";
   return o;
 }
+
+namespace {
+
+// One colour per run on the comparison page (Tableau 10).
+const char* kRunColors[] = {"#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",
+                            "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"};
+
+std::string render_compare_page(const std::vector<RunData>& runs, const std::vector<json>& latest,
+                                const std::vector<std::string>& names, const ConfigDiff& diff,
+                                const fs::path& out_dir) {
+  COVAR_ASSERT(runs.size() == latest.size() && runs.size() == names.size());
+  auto color = [](size_t r) { return kRunColors[r % std::size(kRunColors)]; };
+  std::string o = head(fmt::format("covar report: {} runs compared", runs.size()));
+  o += "<body class=\"compare-report\">\n<input type=\"checkbox\" id=\"smooth-toggle\">"
+       "<label class=\"toggle\" for=\"smooth-toggle\">smooth the curves (EMA, weight 0.8; raw curves stay, faded)</label>\n<main>\n";
+  o += fmt::format("<h1 id=\"compare-name\">{} runs compared</h1>\n", runs.size());
+  o += fmt::format("<p class=\"summary\" id=\"compare-summary\" data-runs=\"{}\" data-differing-keys=\"{}\">"
+                   "Config keys in which the runs differ: {} · page written {}</p>\n",
+                   runs.size(), diff.keys.size(),
+                   diff.keys.empty() ? std::string("none") : escape_html(fmt::format("{}", fmt::join(diff.keys, ", "))),
+                   generated_at());
+
+  // The runs: name, colour, where, how far, and their values of the differing keys.
+  o += "<table id=\"runs-table\"><thead><tr><th class=\"text\">run</th><th class=\"text\">directory</th>"
+       "<th>last step</th><th>planned</th><th class=\"text\">finished</th><th>last loss</th><th>evaluated at</th>"
+       "<th>PSNR (dB)</th><th>action MSE</th>";
+  for (const auto& k : diff.keys) o += fmt::format("<th class=\"config-key\" data-key=\"{}\">{}</th>", escape_html(k), escape_html(k));
+  o += "</tr></thead><tbody>\n";
+  for (size_t r = 0; r < runs.size(); ++r) {
+    const RunData& d = runs[r];
+    const fs::path page = d.root / "report.html";
+    const std::string dir = fs::is_regular_file(page)
+                                ? fmt::format("<a class=\"run-report\" href=\"{}\">{}</a>",
+                                              escape_html(fs::relative(fs::absolute(page), out_dir).generic_string()),
+                                              escape_html(d.root.generic_string()))
+                                : escape_html(d.root.generic_string());
+    const json* last = d.metrics.empty() ? nullptr : &d.metrics.back().record;
+    o += fmt::format("<tr class=\"run\" data-run=\"{}\"><td class=\"text\"><i class=\"swatch\" style=\"background:{}\"></i>{}</td>"
+                     "<td class=\"text\">{}</td><td>{}</td><td>{}</td><td class=\"text\">{}</td>{}",
+                     escape_html(names[r]), color(r), escape_html(names[r]), dir, d.metrics.empty() ? 0 : d.metrics.back().step,
+                     d.planned_steps > 0 ? std::to_string(d.planned_steps) : "–", d.finished ? "yes" : "no",
+                     last ? cell(*last, "loss") : "<td>–</td>");
+    o += latest[r].is_object() ? fmt::format("<td>{}</td>", latest[r].value("step", 0)) + cell(latest[r], "psnr") +
+                                     cell(latest[r], "action_mse")
+                               : "<td>–</td><td>–</td><td>–</td>";
+    for (size_t k = 0; k < diff.keys.size(); ++k)
+      o += fmt::format("<td class=\"config-value text\" data-key=\"{}\">{}</td>", escape_html(diff.keys[k]),
+                       escape_html(diff.values[r][k]));
+    o += "</tr>\n";
+  }
+  o += "</tbody></table>\n";
+
+  // One series per run of one metric, in the run's colour, labelled by name and differing keys.
+  auto per_run = [&](const std::string& key, bool evals) {
+    std::vector<Series> ss;
+    for (size_t r = 0; r < runs.size(); ++r) {
+      Series s = series_of(evals ? runs[r].eval_lines : runs[r].metrics, key, run_label(names[r], diff, r), 0);
+      s.color = color(r);
+      s.run = names[r];
+      ss.push_back(std::move(s));
+    }
+    return ss;
+  };
+  auto chart = [&](const std::string& id, const std::string& title, const std::string& y_label, const std::string& key,
+                   bool log_if_positive) {
+    LineChart c{id, title, y_label, per_run(key, false), {}, false, true};
+    c.log_y = log_if_positive && all_positive(c.series);
+    if (c.log_y) c.y_label += " (log)";
+    return render(c);
+  };
+  double x_lo = kNaN, x_hi = kNaN;  // success charts span every run's steps
+  for (const auto& d : runs)
+    if (!d.metrics.empty()) {
+      x_lo = std::isnan(x_lo) ? double(d.metrics.front().step) : std::min(x_lo, double(d.metrics.front().step));
+      x_hi = std::isnan(x_hi) ? double(d.metrics.back().step) : std::max(x_hi, double(d.metrics.back().step));
+    }
+  auto success_chart = [&](const std::string& id, const std::string& title, const std::string& key) {
+    LineChart c{id, title, "success rate", per_run(key, true), {}, false, false};
+    c.y_min = 0, c.y_max = 1, c.x_min = x_lo, c.x_max = x_hi;
+    c.dots = true;
+    return render(c);
+  };
+  o += "<h2>Losses and success</h2>\n<div class=\"charts\">\n";
+  o += chart("chart-loss", "Total loss", "loss", "loss", true);
+  for (const auto& [kind, kind_label] : kSuccessKinds)
+    for (const auto& [set, set_label] : kPhrasingSets) {
+      const std::string key = fmt::format("{}_{}", kind, set);
+      const bool any = std::any_of(runs.begin(), runs.end(), [&](const RunData& d) {
+        return std::any_of(d.eval_lines.begin(), d.eval_lines.end(), [&](const MetricsRow& m) { return m.record.contains(key); });
+      });
+      if (!any && std::string(kind) == "success_refined") continue;  // no run has refinement
+      o += success_chart(fmt::format("chart-{}", key), fmt::format("Rollout success, {}{}",
+                                                                   std::string(kind) == "success" ? "" : "refined, ", set_label),
+                         key);
+    }
+  o += chart("chart-loss-video", "Video loss", "loss", "loss_video", false);
+  o += chart("chart-loss-action", "Action loss", "loss", "loss_action", false);
+  o += chart("chart-lr", "Learning rate", "lr", "lr", false);
+  o += "</div>\n";
+
+  // Final evaluations (eval/latest.json): success per task group, per policy and phrasing set.
+  std::vector<std::string> groups;  // task groups in first-seen order, "all" last
+  for (const auto& e : latest)
+    if (e.is_object())
+      for (const auto& [kind, kind_label] : kSuccessKinds)
+        for (const auto& [set, set_label] : kPhrasingSets)
+          if (const json* t = success_table(e, kind, set))
+            for (const auto& [g, v] : t->items())
+              if (g != "all" && std::find(groups.begin(), groups.end(), g) == groups.end()) groups.push_back(g);
+  groups.push_back("all");
+  o += "<h2>Final evaluations (<code>eval/latest.json</code>)</h2>\n<table id=\"final-eval\"><thead><tr>"
+       "<th class=\"text\">run</th><th>step</th><th class=\"text\">policy</th><th class=\"text\">phrasings</th>";
+  for (const auto& g : groups) o += fmt::format("<th>{}</th>", escape_html(g));
+  o += "</tr></thead><tbody>\n";
+  for (size_t r = 0; r < runs.size(); ++r) {
+    const json& e = latest[r];
+    if (!e.is_object()) {
+      o += fmt::format("<tr class=\"final-eval-none\" data-run=\"{}\"><td class=\"text\">{}</td><td colspan=\"{}\" "
+                       "class=\"text\">no evaluation yet</td></tr>\n",
+                       escape_html(names[r]), escape_html(names[r]), groups.size() + 3);
+      continue;
+    }
+    bool any = false;
+    for (const auto& [kind, kind_label] : kSuccessKinds)
+      for (const auto& [set, set_label] : kPhrasingSets) {
+        const json* t = success_table(e, kind, set);
+        if (!t) continue;
+        any = true;
+        o += fmt::format("<tr class=\"final-eval\" data-run=\"{}\" data-kind=\"{}\" data-set=\"{}\"><td class=\"text\">"
+                         "<i class=\"swatch\" style=\"background:{}\"></i>{}</td><td>{}</td><td class=\"text\">{}</td>"
+                         "<td class=\"text\">{}</td>",
+                         escape_html(names[r]), kind, set, color(r), escape_html(names[r]), e.value("step", 0), kind_label,
+                         set_label);
+        for (const auto& g : groups) o += rate_cell(*t, g);
+        o += "</tr>\n";
+      }
+    if (!any)
+      o += fmt::format("<tr class=\"final-eval\" data-run=\"{}\"><td class=\"text\">{}</td><td>{}</td><td colspan=\"{}\" "
+                       "class=\"text\">no success rates (no rollouts in this evaluation)</td></tr>\n",
+                       escape_html(names[r]), escape_html(names[r]), e.value("step", 0), groups.size() + 2);
+  }
+  o += "</tbody></table>\n</main></body></html>\n";
+  return o;
+}
+
+}  // namespace
 
 }  // namespace report
 
@@ -591,6 +756,45 @@ void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
   }
   o += "</div>\n</main></body></html>\n";
   write_atomic(out, o);
+}
+
+void write_compare_report(const std::vector<fs::path>& run_dirs, const fs::path& out) {
+  using namespace report;
+  COVAR_ASSERT(!run_dirs.empty());
+  std::vector<RunData> runs;
+  std::vector<json> latest;
+  std::vector<std::map<std::string, std::string>> configs;
+  for (const auto& dir : run_dirs) {
+    if (is_sweep_dir(dir))
+      fail("{}: a sweep directory; compare its trials' run directories, or report the sweep alone", dir.string());
+    runs.push_back(load_run(dir));
+    const fs::path config = dir / "config.toml";
+    // load_run has parsed it already (and named the line of a syntax error).
+    configs.push_back(runs.back().config_text.empty() ? std::map<std::string, std::string>{}
+                                                      : flatten_config(toml::parse(runs.back().config_text, config.string())));
+    const fs::path l = dir / "eval" / "latest.json";
+    json e = nullptr;
+    if (fs::is_regular_file(l)) {
+      try {
+        e = json::parse(read_text(l));
+      } catch (const json::exception& ex) {
+        fail("{}: malformed JSON ({})", l.string(), ex.what());
+      }
+      if (!e.is_object()) fail("{}: not a JSON object", l.string());
+    }
+    latest.push_back(std::move(e));
+  }
+  const ConfigDiff diff = diff_run_configs(std::move(configs), run_dirs);
+  write_atomic(out, render_compare_page(runs, latest, run_names(run_dirs), diff, fs::absolute(out).parent_path()));
+}
+
+fs::path write_report(const std::vector<fs::path>& dirs, const fs::path& out) {
+  if (dirs.size() == 1) return write_report(dirs[0], out);
+  if (dirs.empty()) fail("covar report: name a run directory, a sweep directory, or several run directories");
+  if (out.empty())
+    fail("covar report: comparing {} runs needs --out FILE.html (no one run directory is the place for it)", dirs.size());
+  write_compare_report(dirs, out);
+  return out;
 }
 
 fs::path write_report(const fs::path& dir, const fs::path& out) {

@@ -72,6 +72,16 @@ std::pair<std::vector<MetricsRow>, std::vector<MetricsRow>> load_metrics(const f
 
 }  // namespace
 
+std::string mp4_codec(const std::string& bytes) {
+  // stsd: size, "stsd", version and flags, entry count, then the first entry: size, fourcc.
+  const size_t at = bytes.find("stsd");
+  if (at == std::string::npos || at < 4 || at + 20 > bytes.size()) return "";
+  const std::string fourcc = bytes.substr(at + 16, 4);
+  for (char c : fourcc)
+    if (c < 0x20 || c > 0x7e) return "";
+  return fourcc;
+}
+
 std::vector<Resume> parse_resumes(const std::string& log_text) {
   static const std::regex re(R"(resumed\b.*?(?:\(step (\d+)\)|at step (\d+)))");
   std::vector<Resume> out;
@@ -148,7 +158,10 @@ RunData load_run(const fs::path& run_dir) {
     for (auto it = samples.rbegin(); it != samples.rend(); ++it) {
       std::vector<Sample> with_png;
       for (auto& [ep, s] : it->second)
-        if (!s.png.empty()) with_png.push_back(s);
+        if (!s.png.empty()) {
+          if (!s.mp4.empty()) s.mp4_codec = mp4_codec(read_text(s.mp4));
+          with_png.push_back(s);
+        }
       if (with_png.empty()) continue;
       d.samples_step = it->first;
       d.samples = std::move(with_png);

@@ -26,6 +26,7 @@ struct Resume {
 struct Sample {
   std::filesystem::path png, mp4;
   std::string instruction;
+  std::string mp4_codec;  // the clip's codec (mp4_codec below): "avc1" is H.264, which browsers play
 };
 
 struct RunData {
@@ -50,5 +51,9 @@ RunData load_run(const std::filesystem::path& run_dir);
 std::vector<Resume> parse_resumes(const std::string& log_text);
 
 std::string read_text(const std::filesystem::path& p);
+
+// The codec of an MP4 file's first sample description (the fourcc in its `stsd` box: "avc1" for
+// H.264, "mp4v" for MPEG-4 part 2), or "" when it has none (not an MP4, or still being written).
+std::string mp4_codec(const std::string& bytes);
 
 }  // namespace covar::report

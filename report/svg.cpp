@@ -209,26 +209,27 @@ std::string render(const LineChart& c) {
                      m.cls == "resume-marker" ? kH - kBottom - 6 : kTop + 12, escape_html(m.label), escape_html(m.label));
   }
   for (const auto& s : c.series) {
+    const std::string run_attr = s.run.empty() ? "" : fmt::format(" data-run=\"{}\"", escape_html(s.run));
     size_t n = 0;
     for (double v : s.y) n += std::isfinite(v) ? 1 : 0;
     if (n == 0) continue;
     std::string d;
     const size_t drawn = path_of(s.x, s.y, x, y, d);
     o += fmt::format(
-        R"(<path class="curve raw" data-series="{}" data-points="{}" data-drawn="{}" data-last="{}" stroke="{}" d="{}"><title>{} (last {})</title></path>)",
-        s.key, n, drawn, escape_html(s.last_repr), s.color, d, escape_html(s.label), escape_html(s.last_repr));
+        R"(<path class="curve raw" data-series="{}"{} data-points="{}" data-drawn="{}" data-last="{}" stroke="{}" d="{}"><title>{} (last {})</title></path>)",
+        s.key, run_attr, n, drawn, escape_html(s.last_repr), s.color, d, escape_html(s.label), escape_html(s.last_repr));
     if (c.smoothed && n > 2) {
       std::string ds;
       const auto sm = ema(s.y, 0.8);
       const size_t drawn_s = path_of(s.x, sm, x, y, ds);
-      o += fmt::format(R"(<path class="curve smooth" data-series="{}" data-points="{}" data-drawn="{}" stroke="{}" d="{}"/>)",
-                       s.key, n, drawn_s, s.color, ds);
+      o += fmt::format(R"(<path class="curve smooth" data-series="{}"{} data-points="{}" data-drawn="{}" stroke="{}" d="{}"/>)",
+                       s.key, run_attr, n, drawn_s, s.color, ds);
     }
     if (c.dots)
       for (size_t i = 0; i < s.x.size(); ++i)
         if (std::isfinite(s.y[i]) && !(y.log && s.y[i] <= 0))
-          o += fmt::format(R"(<circle class="dot" data-series="{}" cx="{:.1f}" cy="{:.1f}" r="3" fill="{}"><title>{} at step {}: {}</title></circle>)",
-                           s.key, x.map(s.x[i]), y.map(s.y[i]), s.color, escape_html(s.label), num(s.x[i]), num4(s.y[i]));
+          o += fmt::format(R"(<circle class="dot" data-series="{}"{} cx="{:.1f}" cy="{:.1f}" r="3" fill="{}"><title>{} at step {}: {}</title></circle>)",
+                           s.key, run_attr, x.map(s.x[i]), y.map(s.y[i]), s.color, escape_html(s.label), num(s.x[i]), num4(s.y[i]));
   }
   o += "</svg><div class=\"legend\">";
   for (const auto& s : c.series) {
@@ -236,7 +237,8 @@ std::string render(const LineChart& c) {
     double last = std::numeric_limits<double>::quiet_NaN();  // the last finite value, for people
     for (double v : s.y)
       if (std::isfinite(v)) last = v;
-    o += fmt::format(R"(<span class="key"><i style="background:{}"></i>{} <b title="{}">{}</b></span>)", s.color,
+    o += fmt::format(R"(<span class="key"{}><i style="background:{}"></i>{} <b title="{}">{}</b></span>)",
+                     s.run.empty() ? "" : fmt::format(" data-run=\"{}\"", escape_html(s.run)), s.color,
                      escape_html(s.label), escape_html(s.last_repr), num4(last));
   }
   o += "</div></figure>\n";

@@ -16,6 +16,7 @@ struct Series {
   std::string color;
   std::vector<double> x, y;
   std::string last_repr;  // the last value exactly as metrics.jsonl spells it (data-last)
+  std::string run;        // data-run on the curve and its legend entry when set (the comparison page)
 };
 
 struct Marker {

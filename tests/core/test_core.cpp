@@ -439,6 +439,30 @@ TEST(ConfigFile, BaseNameTooLongIsAnError) {
   std::filesystem::remove_all(dir);
 }
 
+// One differing-keys helper for the resume check and the run comparison page: a key whose value
+// is not the same everywhere, or that some configs lack; arrays of tables by index.
+TEST(ConfigFile, FlattenAndDifferingKeysOverSeveralConfigs) {
+  const toml::table a = toml::parse("seed = 1\nname = 'a'\n[model]\npatch = 8\nkind = 'x'\n[[stages]]\nname = 's'\nsteps = 3\n");
+  const auto fa = flatten_config(a);
+  EXPECT_EQ(fa.at("seed"), "1");
+  EXPECT_EQ(fa.at("model.kind"), "'x'");
+  EXPECT_EQ(fa.at("stages[0].steps"), "3");
+  auto fb = fa, fc = fa;
+  fb["seed"] = "2";
+  fc["model.patch"] = "4";
+  fc.erase("model.kind");
+  EXPECT_TRUE(differing_keys({fa, fa, fa}).empty());
+  EXPECT_EQ(differing_keys({fa, fb}), (std::vector<std::string>{"seed"}));
+  // b and c differ from a in different keys, and c lacks one: every such key, sorted.
+  EXPECT_EQ(differing_keys({fa, fb, fc}), (std::vector<std::string>{"model.kind", "model.patch", "seed"}));
+  EXPECT_EQ(differing_keys({fb, fa, fa}), (std::vector<std::string>{"seed"}));  // the odd one first
+  EXPECT_EQ(differing_keys({fa}), std::vector<std::string>{});
+  toml::table b = a;
+  b.insert_or_assign("seed", 2);
+  EXPECT_EQ(config_differences(a, b), (std::vector<std::string>{"seed"}));
+  EXPECT_TRUE(config_differences(a, b, {"seed"}).empty());
+}
+
 TEST(Config, EditDistance) {
   EXPECT_EQ(edit_distance("kitten", "sitting"), 3u);
   EXPECT_EQ(nearest("widht", {"width", "depth"}), "width");

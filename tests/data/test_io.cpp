@@ -1,10 +1,15 @@
 #include <gtest/gtest.h>
+#include <spdlog/sinks/ostream_sink.h>
+#include <spdlog/spdlog.h>
 #include <hdf5.h>
 #include <opencv2/core.hpp>
 
+#include <algorithm>
 #include <filesystem>
+#include <iterator>
 #include <fstream>
 #include <set>
+#include <sstream>
 
 #include "core/config.h"
 #include "core/error.h"
@@ -16,6 +21,7 @@
 #include "data/libero.h"
 #include "data/numpy_io.h"
 #include "data/preview.h"
+#include "data/video.h"
 #include "fixtures.h"
 
 namespace covar::data {
@@ -522,6 +528,48 @@ TEST(Embeddings, SafetensorsTextEmbeddingsAndLatents) {
   const FloatTensor f = VideoLatents(dir / "lat.safetensors").for_clip(c);
   EXPECT_EQ(f.shape, (std::vector<int64_t>{3, 1, 1, 2}));
   EXPECT_EQ(f.data, (std::vector<float>{0, 1, 20, 21, 20, 21}));
+}
+
+// Writes 8 frames with the codecs given, the warnings logged to a string; returns the file's bytes.
+std::string write_clip(const std::filesystem::path& path, const std::vector<std::string>& fourccs, std::string& used,
+                       std::string& log) {
+  std::ostringstream sink_text;
+  auto previous = spdlog::default_logger();
+  auto logger = std::make_shared<spdlog::logger>("video-test", std::make_shared<spdlog::sinks::ostream_sink_mt>(sink_text));
+  logger->set_pattern("%l %v");
+  spdlog::set_default_logger(logger);
+  cv::VideoWriter vw = open_mp4(path, 4.0, cv::Size(96, 96), fourccs, &used);
+  for (int f = 0; vw.isOpened() && f < 8; ++f) vw.write(cv::Mat(96, 96, CV_8UC3, cv::Scalar(30 * f, 100, 200)));
+  vw.release();
+  spdlog::set_default_logger(previous);
+  log = sink_text.str();
+  std::ifstream in(path, std::ios::binary);
+  return std::string(std::istreambuf_iterator<char>(in), {});
+}
+
+// Sample clips are H.264, which browsers play (the run report embeds them); when the first codec
+// cannot be opened the writer falls back to the next and says so in one warning, never silently.
+TEST(Video, H264ByDefaultAndAFallbackIsOneWarning) {
+  TempDir dir("video");
+  std::string used, log;
+  const std::string h264 = write_clip(dir / "a.mp4", kMp4Codecs, used, log);
+  EXPECT_EQ(used, "avc1") << "this OpenCV/FFmpeg build cannot write H.264: " << log;
+  EXPECT_TRUE(log.empty()) << log;
+  EXPECT_NE(h264.find("avc1"), std::string::npos);  // the sample description's fourcc
+  EXPECT_GT(h264.size(), 500u);
+
+  const std::string fallback = write_clip(dir / "b.mp4", {"zzzz", "mp4v"}, used, log);
+  EXPECT_EQ(used, "mp4v");
+  EXPECT_EQ(std::count(log.begin(), log.end(), '\n'), 1) << log;
+  EXPECT_EQ(log.rfind("warning ", 0), 0u) << log;
+  for (const char* part : {"b.mp4", "'mp4v'", "'zzzz'", "browsers play only H.264"})
+    EXPECT_NE(log.find(part), std::string::npos) << part << " in " << log;
+  EXPECT_NE(fallback.find("mp4v"), std::string::npos);
+
+  write_clip(dir / "c.mp4", {"zzzz"}, used, log);
+  EXPECT_EQ(used, "");
+  EXPECT_EQ(std::count(log.begin(), log.end(), '\n'), 1) << log;
+  EXPECT_NE(log.find("not written"), std::string::npos) << log;
 }
 
 }  // namespace
