@@ -1,11 +1,26 @@
 #include "report/compare.h"
 
+#include <charconv>
+
 #include "core/config_file.h"
 #include "core/error.h"
+#include "report/svg.h"
 
 namespace covar::report {
 
 namespace fs = std::filesystem;
+
+namespace {
+// config.toml spells reals with 17 significant digits (0.00050000000000000001); people read the
+// shortest text that is the same double (0.0005).
+std::string shortest(const std::string& v) {
+  if (v.find_first_of(".eE") == std::string::npos || v.find_first_not_of("0123456789+-.eE") != std::string::npos) return v;
+  double d = 0;
+  const auto r = std::from_chars(v.data(), v.data() + v.size(), d);
+  if (r.ec != std::errc() || r.ptr != v.data() + v.size()) return v;
+  return num(d);
+}
+}  // namespace
 
 ConfigDiff diff_run_configs(std::vector<std::map<std::string, std::string>> configs, const std::vector<fs::path>& roots) {
   COVAR_ASSERT(configs.size() == roots.size());
@@ -27,7 +42,7 @@ ConfigDiff diff_run_configs(std::vector<std::map<std::string, std::string>> conf
     std::vector<std::string> vals;
     for (const auto& k : d.keys) {
       const auto it = c.find(k);
-      vals.push_back(it == c.end() ? "unset" : it->second);
+      vals.push_back(it == c.end() ? "unset" : shortest(it->second));
     }
     d.values.push_back(std::move(vals));
   }

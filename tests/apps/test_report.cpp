@@ -16,6 +16,7 @@
 #include <sstream>
 #include <thread>
 
+#include "report/compare.h"
 #include "report/report.h"
 #include "report/run_data.h"
 #include "report/svg.h"
@@ -102,7 +103,26 @@ void expect_self_contained(const std::string& html) {
   EXPECT_EQ(html.find("<script"), std::string::npos);
   EXPECT_EQ(html.find("@import"), std::string::npos);
   for (size_t p = html.find(" src=\""); p != std::string::npos; p = html.find(" src=\"", p + 1))
-    EXPECT_EQ(html.compare(p + 6, 22, "data:image/png;base64,"), 0) << html.substr(p, 60);
+    EXPECT_TRUE(html.compare(p + 6, 22, "data:image/png;base64,") == 0 || html.compare(p + 6, 22, "data:video/mp4;base64,") == 0)
+        << html.substr(p, 60);
+}
+
+// Every start tag `<tag ...>` in html whose text contains `with`.
+std::vector<std::string> tags(const std::string& html, const std::string& tag, const std::string& with = "") {
+  std::vector<std::string> out;
+  for (size_t p = html.find("<" + tag + " "); p != std::string::npos; p = html.find("<" + tag + " ", p + 1)) {
+    const std::string t = html.substr(p, html.find('>', p) - p);
+    if (t.find(with) != std::string::npos) out.push_back(t);
+  }
+  return out;
+}
+
+// The text of the element with id, up to the next '<' (empty if absent).
+std::string element_text(const std::string& html, const std::string& id) {
+  const size_t a = html.find("id=\"" + id + "\"");
+  if (a == std::string::npos) return "";
+  const size_t b = html.find('>', a) + 1;
+  return html.substr(b, html.find('<', b) - b);
 }
 
 class Report : public ::testing::Test {
@@ -230,6 +250,52 @@ TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
   EXPECT_NE(dom.find("data-series=\"success_held_out\""), std::string::npos);
   EXPECT_NE(dom.find("class=\"curve raw\""), std::string::npos);
   EXPECT_NE(dom.find(last_loss), std::string::npos);
+
+  // The sample clips are H.264 and play in the browser: a test-only copy of the page with a
+  // script that writes each video's state into the DOM once its metadata has loaded (the page
+  // itself has no scripts); virtual time lets Chromium finish loading before it dumps the DOM.
+  const auto latest = tags(html, "div", "id=\"samples-latest\"");
+  ASSERT_EQ(latest.size(), 1u);
+  const std::string latest_prefix = fmt::format("step-{:08d}-", std::stoi(attr(latest[0], "data-step")));
+  int clips = 0;
+  for (const auto& e : fs::directory_iterator(run / "samples"))
+    if (e.path().extension() == ".mp4") {
+      EXPECT_EQ(covar::report::mp4_codec(read(e.path())), "avc1") << e.path();
+      clips += e.path().filename().string().rfind(latest_prefix, 0) == 0;
+    }
+  const auto videos = tags(html, "video", "class=\"clip\"");
+  ASSERT_GE(clips, 1);
+  EXPECT_EQ(int(videos.size()), clips);
+  for (const auto& v : videos) EXPECT_NE(v.find("data-codec=\"avc1\" controls"), std::string::npos) << v.substr(0, 200);
+  std::string harness = html;
+  harness.insert(harness.rfind("</body>"), R"(<pre id="video-probe">none</pre><script>
+const vs = Array.from(document.querySelectorAll('video.clip'));
+const show = () => { document.getElementById('video-probe').textContent =
+  vs.map(v => [v.readyState, v.duration, v.error ? v.error.code : 0, v.videoWidth].join(' ')).join(';'); };
+vs.forEach(v => ['loadedmetadata', 'loadeddata', 'error'].forEach(e => v.addEventListener(e, show)));
+show();
+</script>)");
+  std::ofstream(dir_ / "harness.html") << harness;
+  fs::remove_all(profile);
+  args = chromium_args(profile);
+  for (const char* a : {"--autoplay-policy=no-user-gesture-required", "--virtual-time-budget=10000", "--dump-dom"}) args.push_back(a);
+  args.push_back("file://" + (dir_ / "harness.html").string());
+  ASSERT_EQ(run_exe(kChromium, args, dir_ / "harness-dom.html", 60), 0) << read(dir_ / "harness-dom.html");
+  const std::string probe = element_text(read(dir_ / "harness-dom.html"), "video-probe");
+  std::istringstream in(probe);
+  int n = 0;
+  for (std::string one; std::getline(in, one, ';'); ++n) {
+    int ready = 0, error = -1, width = 0;
+    double duration = 0;
+    std::istringstream f(one);
+    f >> ready >> duration >> error >> width;
+    EXPECT_GE(ready, 1) << probe;  // HAVE_METADATA or better
+    EXPECT_EQ(error, 0) << probe;
+    EXPECT_GT(duration, 0) << probe;
+    EXPECT_NEAR(duration, 4 / 4.0, 0.3) << probe;  // 4 frames at 4 frames per second
+    EXPECT_EQ(width, 96) << probe;
+  }
+  EXPECT_EQ(n, clips) << probe;
 }
 
 TEST_F(Report, ResumedRunHasOnePointPerStepAndAResumeMarker) {
@@ -359,6 +425,167 @@ TEST_F(Report, SweepPageRanksTrialsAndLinksTheirPages) {
     ASSERT_TRUE(fs::is_regular_file(sweep / t / "report.html")) << t;
     EXPECT_NE(read(sweep / t / "report.html").find("id=\"chart-loss\""), std::string::npos);
   }
+}
+
+// Every start tag of class cls (e.g. `tr class="final-eval"`) with data-run="run".
+size_t count_run(const std::string& html, const std::string& start, const std::string& run) {
+  size_t n = 0;
+  const std::string needle = start + " data-run=\"" + run + "\"";
+  for (size_t p = html.find(needle); p != std::string::npos; p = html.find(needle, p + 1)) ++n;
+  return n;
+}
+
+// Two tiny runs that differ in the seed and the co-training learning rate, side by side: the
+// curves of both overlaid with a legend naming each run and its values of the keys that differ
+// (and no others: each run's own data directory does not count), their final evaluations in one
+// table, and the page loading in headless Chromium with both runs' legend entries and rows.
+TEST_F(Report, TwoRunsSideBySideLoadInChromium) {
+  dir_ = temp_dir("compare");
+  const fs::path a = dir_ / "a", b = dir_ / "b", page = dir_ / "cmp.html";
+  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", a.string()}, dir_ / "a.txt"), 0) << read(dir_ / "a.txt");
+  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", b.string(), "seed=2", "stages.cotrain.optim.lr=0.0005"},
+                  dir_ / "b.txt"),
+            0)
+      << read(dir_ / "b.txt");
+  ASSERT_EQ(covar({"report", a.string(), b.string(), "--out", page.string()}, dir_ / "r.txt"), 0) << read(dir_ / "r.txt");
+  EXPECT_EQ(read(dir_ / "r.txt"), page.string() + "\n");
+  const std::string html = read(page);
+  expect_self_contained(html);
+
+  // The legend: the run's name and its values of exactly the keys that differ.
+  std::vector<std::string> keys;
+  for (const auto& t : tags(html, "th", "class=\"config-key\"")) keys.push_back(attr(t, "data-key"));
+  EXPECT_EQ(keys, (std::vector<std::string>{"seed", "stages[1].optim.lr"}));
+  const std::string label_a = "a: seed=1, stages[1].optim.lr=0.001";
+  EXPECT_NE(html.find("<span class=\"key\" data-run=\"a\"><i style=\"background:#1f77b4\"></i>" + label_a + " <b"),
+            std::string::npos);
+  EXPECT_NE(html.find("b: seed=2, stages[1].optim.lr=0.0005"), std::string::npos);
+
+  for (const auto& [run, dir] : std::vector<std::pair<std::string, fs::path>>{{"a", a}, {"b", b}}) {
+    const auto lines = metrics_lines(dir);
+    const auto evals = metrics_lines(dir, true);
+    for (const char* chart : {"chart-loss", "chart-lr", "chart-success_train", "chart-success_held_out",
+                              "chart-success_refined_train", "chart-success_refined_held_out", "chart-loss-video",
+                              "chart-loss-action"}) {
+      const size_t at = html.find(std::string("id=\"") + chart + "\"");
+      ASSERT_NE(at, std::string::npos) << chart;
+      const std::string fig = html.substr(at, html.find("</figure>", at) - at);
+      EXPECT_EQ(count_run(fig, "<span class=\"key\"", run), 1u) << chart << " " << run;  // one legend entry
+      EXPECT_NE(fig.find("data-run=\"" + run + "\" data-points="), std::string::npos) << chart << " " << run;
+    }
+    EXPECT_NE(html.find(fmt::format("data-series=\"loss\" data-run=\"{}\" data-points=\"{}\" data-drawn=\"{}\" data-last=\"{}\"",
+                                    run, lines.size(), lines.size(), lines.back()["loss"].dump())),
+              std::string::npos) << run;
+    EXPECT_NE(html.find(fmt::format("data-series=\"lr\" data-run=\"{}\" data-points=\"{}\"", run, lines.size())),
+              std::string::npos) << run;
+    EXPECT_NE(html.find(fmt::format("data-series=\"success_train\" data-run=\"{}\" data-points=\"{}\" data-drawn=\"{}\" data-last=\"{}\"",
+                                    run, evals.size(), evals.size(), evals.back()["success_train"].dump())),
+              std::string::npos) << run;
+    // Final evaluations: each policy and phrasing set of eval/latest.json, with its overall rate.
+    const json ev = json::parse(read(dir / "eval" / "latest.json"));
+    EXPECT_EQ(count_run(html, "<tr class=\"run\"", run), 1u);
+    for (const char* kind : {"success", "success_refined"})
+      for (const char* set : {"train", "held_out"}) {
+        const std::string row = fmt::format("<tr class=\"final-eval\" data-run=\"{}\" data-kind=\"{}\" data-set=\"{}\">", run, kind, set);
+        const size_t at = html.find(row);
+        ASSERT_NE(at, std::string::npos) << row;
+        const std::string tr = html.substr(at, html.find("</tr>", at) - at);
+        EXPECT_NE(tr.find(fmt::format("<td data-rate=\"{}\">", covar::report::num(ev[kind][set]["all"]["rate"].get<double>()))),
+                  std::string::npos) << tr;
+        EXPECT_NE(tr.find(fmt::format("<td>{}</td>", ev["step"].get<int>())), std::string::npos) << tr;
+      }
+  }
+
+  // Headless Chromium: the page loads, with both runs' legend entries and table rows.
+  const fs::path profile = dir_ / "profile";
+  auto args = chromium_args(profile);
+  args.push_back("--dump-dom");
+  args.push_back("file://" + page.string());
+  ASSERT_EQ(run_exe(kChromium, args, dir_ / "dom.html", 60), 0) << read(dir_ / "dom.html");
+  const std::string dom = read(dir_ / "dom.html");
+  EXPECT_NE(dom.find("id=\"chart-loss\""), std::string::npos);
+  for (const char* run : {"a", "b"}) {
+    EXPECT_EQ(count_run(dom, "<span class=\"key\"", run), 8u) << run;  // one per chart
+    EXPECT_EQ(count_run(dom, "<tr class=\"run\"", run), 1u) << run;
+    EXPECT_EQ(count_run(dom, "<tr class=\"final-eval\"", run), 4u) << run;
+  }
+  EXPECT_NE(dom.find(label_a), std::string::npos);
+}
+
+// Comparing runs reads every run before writing: a missing directory, a malformed metrics line
+// or eval/latest.json is one line naming the file (and line), exit 1, and no page (an old one
+// stays). Several runs need --out; a sweep directory is not a run.
+TEST_F(Report, ComparingBadRunsWritesNothing) {
+  dir_ = temp_dir("compare-bad");
+  const json line = {{"step", 1}, {"stage", "video_pretrain"}, {"loss", 1.5}, {"lr", 1e-3}};
+  auto make_run = [&](const std::string& name, const std::string& metrics, const std::string& config) {
+    fs::create_directories(dir_ / name);
+    std::ofstream(dir_ / name / "metrics.jsonl") << metrics;
+    std::ofstream(dir_ / name / "config.toml") << config;
+    return (dir_ / name).string();
+  };
+  const std::string good = make_run("good", line.dump() + "\n", "name = 'g'\nseed = 1\n");
+  const std::string other = make_run("other", line.dump() + "\n", "name = 'g'\nseed = 3\n");
+  const std::string bad = make_run("bad", line.dump() + "\n{\"step\": 2,\n", "seed = 1\n");
+  const fs::path out = dir_ / "out.txt", page = dir_ / "cmp.html";
+  auto one_line = [&](const std::string& what) {
+    const std::string msg = read(out);
+    EXPECT_NE(msg.find(what), std::string::npos) << msg;
+    EXPECT_EQ(std::count(msg.begin(), msg.end(), '\n'), 1) << msg;
+  };
+  EXPECT_EQ(covar({"report", good, (dir_ / "missing").string(), "--out", page.string()}, out), 1);
+  one_line((dir_ / "missing").string() + ": no such run directory");
+  EXPECT_FALSE(fs::exists(page));
+  std::ofstream(page) << "old page";
+  EXPECT_EQ(covar({"report", good, bad, "--out", page.string()}, out), 1);
+  one_line(bad + "/metrics.jsonl:2: malformed JSON line");
+  fs::create_directories(dir_ / "other" / "eval");
+  std::ofstream(dir_ / "other" / "eval" / "latest.json") << "{\"step\": 1, ";
+  EXPECT_EQ(covar({"report", good, other, "--out", page.string()}, out), 1);
+  one_line(other + "/eval/latest.json: malformed JSON");
+  EXPECT_EQ(covar({"report", good, other}, out), 1);
+  one_line("needs --out FILE.html");
+  fs::create_directories(dir_ / "sweep");
+  std::ofstream(dir_ / "sweep" / "trials.jsonl") << "";
+  EXPECT_EQ(covar({"report", good, (dir_ / "sweep").string(), "--out", page.string()}, out), 1);
+  one_line((dir_ / "sweep").string() + ": a sweep directory");
+  EXPECT_EQ(read(page), "old page");
+  for (const auto& e : fs::directory_iterator(dir_)) EXPECT_EQ(e.path().filename().string().find(".tmp"), std::string::npos);
+
+  // Runs without evaluations compare too; the legend is each name and its seed.
+  fs::remove(dir_ / "other" / "eval" / "latest.json");
+  EXPECT_EQ(covar({"report", good, other, "--out", page.string()}, out), 0) << read(out);
+  const std::string html = read(page);
+  EXPECT_NE(html.find("good: seed=1"), std::string::npos);
+  EXPECT_NE(html.find("other: seed=3"), std::string::npos);
+  EXPECT_EQ(count_run(html, "<tr class=\"final-eval-none\"", "good"), 1u);
+  EXPECT_NE(html.find("data-series=\"loss\" data-run=\"other\" data-points=\"1\""), std::string::npos);
+}
+
+// The legend's keys: those whose values differ (or that some run lacks), not `name`, and not a
+// path inside each run's own directory; names from the directories, the path where two clash.
+TEST(ReportUnits, RunConfigDiffAndLabels) {
+  using covar::report::diff_run_configs;
+  using M = std::map<std::string, std::string>;
+  const M a = {{"name", "'x'"}, {"seed", "1"}, {"model.patch", "8"}, {"data.path", "'/r/a/data'"}, {"data.cache", "'/shared'"}};
+  M b = a;
+  b["name"] = "'y'", b["seed"] = "2", b["data.path"] = "'/r/b/data'", b["train.extra"] = "true";
+  b["lr"] = "0.00050000000000000001";  // as config.toml spells 5e-4
+  auto d = diff_run_configs({a, b}, {"/r/a", "/r/b"});
+  EXPECT_EQ(d.keys, (std::vector<std::string>{"lr", "seed", "train.extra"}));
+  EXPECT_EQ(d.values, (std::vector<std::vector<std::string>>{{"unset", "1", "unset"}, {"0.0005", "2", "true"}}));
+  EXPECT_EQ(covar::report::run_label("a", d, 0), "a: lr=unset, seed=1, train.extra=unset");
+  EXPECT_EQ(covar::report::run_label("b", d, 1), "b: lr=0.0005, seed=2, train.extra=true");
+  // A path outside the run's directory tells runs apart; a path equal to another run's does not.
+  b = a;
+  b["data.path"] = "'/r/a/data'";
+  d = diff_run_configs({a, b}, {"/r/a", "/r/b"});
+  EXPECT_EQ(d.keys, (std::vector<std::string>{"data.path"}));
+  EXPECT_EQ(d.values, (std::vector<std::vector<std::string>>{{"'RUN/data'"}, {"'/r/a/data'"}}));
+  d = diff_run_configs({a, a}, {"/r/a", "/r/a"});
+  EXPECT_TRUE(d.keys.empty());
+  EXPECT_EQ(covar::report::run_label("a", d, 0), "a");
+  EXPECT_EQ(covar::report::run_names({"x/a", "y/a", "z/b", "c/"}), (std::vector<std::string>{"x/a", "y/a", "b", "c"}));
 }
 
 // Fixture trials with known rates: the grouping (every swept key but the replicate key), which
