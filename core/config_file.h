@@ -30,7 +30,7 @@ void apply_override(toml::table& root, const std::string& assignment);
 std::string to_toml_string(const toml::table& t);
 
 // Every leaf of a config: dotted key (`train.shards`, `stages[1].optim.lr`) -> its value as TOML
-// text (`4`, `'adamw'`, `[1, 2]`).
+// text (`4`, `"adamw"`, `[1, 2]`).
 std::map<std::string, std::string> flatten_config(const toml::table& t);
 
 // The keys whose values are not the same in all of several flattened configs (a key absent from

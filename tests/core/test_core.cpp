@@ -445,7 +445,7 @@ TEST(ConfigFile, FlattenAndDifferingKeysOverSeveralConfigs) {
   const toml::table a = toml::parse("seed = 1\nname = 'a'\n[model]\npatch = 8\nkind = 'x'\n[[stages]]\nname = 's'\nsteps = 3\n");
   const auto fa = flatten_config(a);
   EXPECT_EQ(fa.at("seed"), "1");
-  EXPECT_EQ(fa.at("model.kind"), "'x'");
+  EXPECT_EQ(fa.at("model.kind"), "\"x\"");  // basic strings, as config.toml has them
   EXPECT_EQ(fa.at("stages[0].steps"), "3");
   auto fb = fa, fc = fa;
   fb["seed"] = "2";
