@@ -1,10 +1,11 @@
 #include "report/compare.h"
 
+#include <fmt/format.h>
+
 #include <charconv>
 
 #include "core/config_file.h"
 #include "core/error.h"
-#include "report/svg.h"
 
 namespace covar::report {
 
@@ -18,7 +19,7 @@ std::string shortest(const std::string& v) {
   double d = 0;
   const auto r = std::from_chars(v.data(), v.data() + v.size(), d);
   if (r.ec != std::errc() || r.ptr != v.data() + v.size()) return v;
-  return num(d);
+  return fmt::format("{}", d);  // shortest round trip, fixed where that is no longer (0.0005, 1e-05)
 }
 }  // namespace
 
