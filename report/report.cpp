@@ -790,9 +790,9 @@ void write_compare_report(const std::vector<fs::path>& run_dirs, const fs::path&
 
 fs::path write_report(const std::vector<fs::path>& dirs, const fs::path& out) {
   if (dirs.size() == 1) return write_report(dirs[0], out);
-  if (dirs.empty()) fail("covar report: name a run directory, a sweep directory, or several run directories");
+  if (dirs.empty()) fail("name a run directory, a sweep directory, or several run directories");
   if (out.empty())
-    fail("covar report: comparing {} runs needs --out FILE.html (no one run directory is the place for it)", dirs.size());
+    fail("comparing {} runs needs --out FILE.html (no one run directory is the place for it)", dirs.size());
   write_compare_report(dirs, out);
   return out;
 }
