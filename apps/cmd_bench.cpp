@@ -216,6 +216,13 @@ DistResult bench_distributed(const std::string& config, const std::vector<std::s
 
 std::string default_config() {
   if (fs::exists("configs/bench.toml")) return "configs/bench.toml";
+  // Installed: <prefix>/bin/covar beside <prefix>/share/covar/configs (cmake/install.cmake).
+  std::error_code ec;
+  const fs::path exe = fs::read_symlink("/proc/self/exe", ec);
+  if (!ec) {
+    const fs::path installed = exe.parent_path().parent_path() / "share" / "covar" / "configs" / "bench.toml";
+    if (fs::exists(installed, ec)) return installed.string();
+  }
 #ifdef COVAR_SOURCE_DIR
   const fs::path p = fs::path(COVAR_SOURCE_DIR) / "configs" / "bench.toml";
   if (fs::exists(p)) return p.string();
@@ -236,8 +243,8 @@ void add_bench_command(CLI::App& app) {
     bool skip_sample = false;
   };
   auto o = std::make_shared<Opts>();
-  cmd->add_option("config", o->config, "Run or model config (default configs/bench.toml)");
-  cmd->add_option("overrides", o->overrides, "key=value overrides");
+  config_arg(cmd->add_option("config", o->config, "Run or model config (default configs/bench.toml)"));
+  overrides_arg(cmd->add_option("overrides", o->overrides, "key=value overrides"));
   cmd->add_option("--threads", o->threads, "Threads for every measurement")->capture_default_str();
   cmd->add_option("--batch", o->batch, "Training batch")->capture_default_str()->check(CLI::Range(1, 4096));
   cmd->add_option("--steps", o->steps, "Timed training steps (at least 10)")

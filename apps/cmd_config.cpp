@@ -48,8 +48,8 @@ void add_config_command(CLI::App& app) {
   auto* show = cmd->add_subcommand("show", "Print the fully resolved config (base files, overrides)");
   auto path = std::make_shared<std::string>();
   auto overrides = std::make_shared<std::vector<std::string>>();
-  show->add_option("config", *path, "Run config (TOML)")->required();
-  show->add_option("overrides", *overrides, "key=value overrides");
+  config_arg(show->add_option("config", *path, "Run config (TOML)"))->required();
+  overrides_arg(show->add_option("overrides", *overrides, "key=value overrides"));
   auto defaults = std::make_shared<bool>(false);
   show->add_flag("--defaults", *defaults,
                  "List every key with its value, type, range and source (file, base, command line, default)");

@@ -79,7 +79,7 @@ void add_eval_command(CLI::App& app) {
   cmd->add_option("--replan-every", o->replan_every, "Closed loop: control frames per plan, 0 = open loop (default: eval.replan_every)");
   cmd->add_option("--phrasings", o->phrasings, "both | train | held_out (default: eval.phrasings)")
       ->check(CLI::IsMember({"both", "train", "held_out"}));
-  cmd->add_option("overrides", o->overrides, "With --oracle CONFIG: key=value overrides of the config");
+  overrides_arg(cmd->add_option("overrides", o->overrides, "With --oracle CONFIG: key=value overrides of the config"));
   cmd->add_flag("--oracle", o->oracle,
                 "Score the scripted expert's actions through the same action path (the ceiling a model can reach)");
   cmd->callback([o] {

@@ -18,8 +18,8 @@ void add_plan_command(CLI::App& app) {
     double bandwidth_gbs = 1.0;
   };
   auto o = std::make_shared<Opts>();
-  cmd->add_option("config", o->config, "Run or model config (TOML)")->required();
-  cmd->add_option("overrides", o->overrides, "key=value overrides");
+  config_arg(cmd->add_option("config", o->config, "Run or model config (TOML)"))->required();
+  overrides_arg(cmd->add_option("overrides", o->overrides, "key=value overrides"));
   cmd->add_option("--workers", o->workers, "Workers, for traffic and projected step time");
   cmd->add_option("--gflops", o->gflops, "Sustained GFLOP/s per worker for the projection")
       ->capture_default_str();

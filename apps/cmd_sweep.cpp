@@ -12,7 +12,7 @@ namespace covar::cli {
 void add_sweep_command(CLI::App& app) {
   auto* cmd = app.add_subcommand("sweep", "Run a hyperparameter sweep from a sweep config (grid, random, NLopt)");
   auto o = std::make_shared<sweep::SweepOptions>();
-  cmd->add_option("sweep_config", o->sweep_file, "Sweep file (TOML, docs/sweeps.md)")->required();
+  config_arg(cmd->add_option("sweep_config", o->sweep_file, "Sweep file (TOML, docs/sweeps.md)"))->required();
   cmd->add_option("--parallel", o->parallel, "Trials at once (grid and random; capped by the cores)")
       ->capture_default_str()
       ->check(CLI::Range(1, 1024));

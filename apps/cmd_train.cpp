@@ -35,8 +35,8 @@ void add_train_command(CLI::App& app) {
   auto* cmd = app.add_subcommand("train", "Train a config: coordinator plus N local workers");
   auto o = std::make_shared<TrainOptions>();
   auto resume = std::make_shared<std::string>();
-  cmd->add_option("config", o->config, "Run config (TOML)")->required();
-  cmd->add_option("overrides", o->overrides, "key=value overrides (e.g. train.global_batch=16)");
+  config_arg(cmd->add_option("config", o->config, "Run config (TOML)"))->required();
+  overrides_arg(cmd->add_option("overrides", o->overrides, "key=value overrides (e.g. train.global_batch=16)"));
   cmd->add_option("--workers", o->workers, "Local worker processes (0 = compute in this process)")
       ->capture_default_str();
   cmd->add_option("--threads", o->threads, "Threads per worker")->capture_default_str();

@@ -24,6 +24,7 @@ int main(int argc, char** argv) {
   add_plan_command(app);
   add_bench_command(app);
   add_report_command(app);
+  add_completion_command(app);
 
   try {
     app.parse(argc, argv);

@@ -18,7 +18,7 @@ add_library(covar_data
   rollout.cpp
   embeddings.cpp
 )
-target_include_directories(covar_data PUBLIC ${PROJECT_SOURCE_DIR})
+target_include_directories(covar_data PUBLIC $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}>)
 target_include_directories(covar_data PRIVATE ${HDF5_C_INCLUDE_DIRS} ${HDF5_INCLUDE_DIRS}
                            ${CHOLMOD_INCLUDE_DIR})
 target_include_directories(covar_data SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})

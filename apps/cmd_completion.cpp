@@ -1,0 +1,18 @@
+// covar completion bash: prints the bash completion script (apps/completion.h).
+#include <cstdio>
+
+#include "apps/commands.h"
+#include "apps/completion.h"
+
+namespace covar::cli {
+
+void add_completion_command(CLI::App& app) {
+  auto* cmd = app.add_subcommand(
+      "completion", "Print the shell completion script: covar completion bash > ~/.local/share/bash-completion/completions/covar");
+  auto shell = std::make_shared<std::string>();
+  cmd->add_option("shell", *shell, "The shell")->required()->check(CLI::IsMember({"bash"}));
+  // The root app outlives parsing (main owns it), so the callback may walk it.
+  cmd->callback([&app] { std::fputs(bash_completion(app, "covar").c_str(), stdout); });
+}
+
+}  // namespace covar::cli
