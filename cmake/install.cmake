@@ -34,7 +34,7 @@ set(covar_cmake_dir ${CMAKE_INSTALL_LIBDIR}/cmake/covar)
 install(EXPORT covarTargets NAMESPACE covar:: DESTINATION ${covar_cmake_dir})
 configure_package_config_file(${CMAKE_CURRENT_LIST_DIR}/covarConfig.cmake.in
                               ${PROJECT_BINARY_DIR}/covarConfig.cmake
-                              INSTALL_DESTINATION ${covar_cmake_dir})
+                              INSTALL_DESTINATION ${covar_cmake_dir} PATH_VARS CMAKE_INSTALL_DATADIR)
 write_basic_package_version_file(${PROJECT_BINARY_DIR}/covarConfigVersion.cmake
                                  COMPATIBILITY SameMinorVersion)
 install(FILES ${PROJECT_BINARY_DIR}/covarConfig.cmake ${PROJECT_BINARY_DIR}/covarConfigVersion.cmake

@@ -14,3 +14,10 @@ foreach(area core model data optim checkpoints comm worker trainer sweep apps py
     add_subdirectory(${area})
   endif()
 endforeach()
+
+# The install rules and find_package(covar) (issue 19): install into a temporary prefix, then
+# configure, build and run the project in consumer/ against it.
+add_test(NAME Install.ConsumerProject
+         COMMAND /bin/bash ${CMAKE_CURRENT_SOURCE_DIR}/consumer/test_install.sh ${PROJECT_BINARY_DIR}
+                 ${PROJECT_SOURCE_DIR})
+set_tests_properties(Install.ConsumerProject PROPERTIES TIMEOUT 300)

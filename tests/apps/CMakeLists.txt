@@ -21,3 +21,9 @@ target_link_libraries(test_export PRIVATE covar_trainer nlohmann_json::nlohmann_
 target_compile_definitions(test_export PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
                                                COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 add_dependencies(test_export covar)
+
+# covar completion bash (issue 19): `covar tr<TAB>` is train, flags per subcommand, *.toml for
+# config arguments; the generated file the install rules ship is the binary's output.
+add_test(NAME Completion.Bash COMMAND /bin/bash ${CMAKE_CURRENT_SOURCE_DIR}/test_completion.sh
+         $<TARGET_FILE:covar> ${PROJECT_BINARY_DIR}/apps/covar.bash)
+set_tests_properties(Completion.Bash PROPERTIES TIMEOUT 60)
