@@ -12,7 +12,7 @@ shift || true
 targets=("$@")
 [[ ${#targets[@]} -gt 0 ]] || targets=(safetensors embeddings config npy npz pickle libero libero_layout)
 
-bash scripts/install-deps.sh  # clang and libclang-rt-14-dev among them (idempotent)
+bash scripts/install-deps.sh --fuzz  # clang and libclang-rt-14-dev (idempotent)
 launcher=()
 if command -v ccache >/dev/null; then
   launcher=(-DCMAKE_CXX_COMPILER_LAUNCHER=ccache -DCMAKE_C_COMPILER_LAUNCHER=ccache)

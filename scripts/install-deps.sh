@@ -1,9 +1,16 @@
 #!/usr/bin/env bash
-# Installs every Debian 12 package covar builds, tests or benchmarks with.
-# Idempotent: when all packages are present it changes nothing and runs no apt-get.
+# Installs the Debian 12 packages covar needs, by what you want to do (docs/building.md):
+#   scripts/install-deps.sh            training: build covar and run it (scripts/demo.sh uses this)
+#   scripts/install-deps.sh --python   + the Python module (pybind11, python/, docs/python.md)
+#   scripts/install-deps.sh --test     + the test suite and the benchmarks: GoogleTest, Google
+#                                        Benchmark, headless Chromium, the Python module, PyTorch
+#                                        for bench/torch_baseline.py (scripts/test.sh uses this)
+#   scripts/install-deps.sh --fuzz     + clang and its libFuzzer runtime (scripts/fuzz.sh)
+#   scripts/install-deps.sh --all      all of the above
+# Flags combine. Idempotent: when all asked-for packages are present it runs no apt-get.
 set -euo pipefail
 
-packages=(
+training=(
   # toolchain
   build-essential cmake ninja-build pkg-config git
   # numerics and formats
@@ -17,15 +24,37 @@ packages=(
   cyclonedds-dev cyclonedds-tools
   # config, CLI, logging, JSON
   libtomlplusplus-dev libcli11-dev libspdlog-dev libfmt-dev nlohmann-json3-dev
-  # tests and benchmarks; clang and its runtimes for the libFuzzer targets (scripts/fuzz.sh)
-  libgtest-dev libgmock-dev libbenchmark-dev clang libclang-rt-14-dev
+)
+python=(
   # the Python module (python/, docs/python.md) and its test, run by /usr/bin/python3
   pybind11-dev python3-dev python3-numpy
-  # run report test (headless browser) and the PyTorch baseline of the benchmark; Debian's torch
-  # calls whatever libblas.so.3 is, and the reference BLAS runs ~3 GFLOP/s: OpenBLAS takes over
-  # that alternative (covar's own products are Eigen's and do not use it)
-  chromium python3-torch libopenblas0-openmp
 )
+testing=(
+  # the GoogleTest suite and the Google Benchmark programs in bench/
+  libgtest-dev libgmock-dev libbenchmark-dev
+  # the report tests load the pages in headless Chromium
+  chromium
+  # the PyTorch baseline of the benchmark; Debian's torch calls whatever libblas.so.3 is, and the
+  # reference BLAS runs ~3 GFLOP/s: OpenBLAS takes over that alternative (covar's own products
+  # are Eigen's and do not use it)
+  python3-torch libopenblas0-openmp
+)
+fuzzing=(
+  # clang and its runtimes for the libFuzzer targets (scripts/fuzz.sh, docs/fuzzing.md)
+  clang libclang-rt-14-dev
+)
+
+packages=("${training[@]}")
+for arg in "$@"; do
+  case $arg in
+    --python) packages+=("${python[@]}") ;;
+    --test) packages+=("${python[@]}" "${testing[@]}") ;;
+    --fuzz) packages+=("${fuzzing[@]}") ;;
+    --all) packages+=("${python[@]}" "${testing[@]}" "${fuzzing[@]}") ;;
+    *) echo "install-deps: unknown flag $arg (--python, --test, --fuzz, --all)" >&2; exit 2 ;;
+  esac
+done
+mapfile -t packages < <(printf '%s\n' "${packages[@]}" | sort -u)
 
 missing=()
 for p in "${packages[@]}"; do

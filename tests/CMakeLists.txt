@@ -16,8 +16,12 @@ foreach(area core model data optim checkpoints comm worker trainer sweep apps py
 endforeach()
 
 # The install rules and find_package(covar) (issue 19): install into a temporary prefix, then
-# configure, build and run the project in consumer/ against it.
+# configure, build and run the project in install/consumer/ against it. And a training-only
+# machine (no test packages) configures, with AUTO parts off and saying so.
 add_test(NAME Install.ConsumerProject
-         COMMAND /bin/bash ${CMAKE_CURRENT_SOURCE_DIR}/consumer/test_install.sh ${PROJECT_BINARY_DIR}
+         COMMAND /bin/bash ${CMAKE_CURRENT_SOURCE_DIR}/install/test_install.sh ${PROJECT_BINARY_DIR}
                  ${PROJECT_SOURCE_DIR})
 set_tests_properties(Install.ConsumerProject PROPERTIES TIMEOUT 300)
+add_test(NAME Install.TrainingOnlyConfigure
+         COMMAND /bin/bash ${CMAKE_CURRENT_SOURCE_DIR}/install/test_training_only.sh ${PROJECT_SOURCE_DIR})
+set_tests_properties(Install.TrainingOnlyConfigure PROPERTIES TIMEOUT 300)

@@ -1,6 +1,6 @@
 #!/bin/bash
 # The install rules and the exported package (issue 19 item 6): `cmake --install` of this build
-# into a temporary prefix, then tests/consumer/ configured with find_package(covar), built and
+# into a temporary prefix, then tests/install/consumer/ configured with find_package(covar), built and
 # run against it; and the installed completion script and configs are where they should be.
 #   test_install.sh BUILD_DIR SOURCE_DIR
 set -euo pipefail
@@ -20,7 +20,7 @@ done
 generator=()
 command -v ninja >/dev/null && generator=(-G Ninja)
 # Only the prefix: the consumer must find covar (and covar its dependencies) from there alone.
-cmake -S "$src/tests/consumer" -B "$tmp/consumer" "${generator[@]}" -DCMAKE_BUILD_TYPE=Release \
+cmake -S "$src/tests/install/consumer" -B "$tmp/consumer" "${generator[@]}" -DCMAKE_BUILD_TYPE=Release \
   -DCMAKE_PREFIX_PATH="$prefix" >"$tmp/configure.log" 2>&1 || { cat "$tmp/configure.log"; exit 1; }
 cmake --build "$tmp/consumer" >"$tmp/build.log" 2>&1 || { cat "$tmp/build.log"; exit 1; }
 "$tmp/consumer/consumer"

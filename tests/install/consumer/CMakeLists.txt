@@ -1,6 +1,6 @@
-# A project that uses an installed covar (README "Installing"), built by tests/consumer/test_install.sh
+# A project that uses an installed covar (README "Installing"), built by tests/install/test_install.sh
 # against a temporary prefix:
-#   cmake -S tests/consumer -B build-consumer -DCMAKE_PREFIX_PATH=<prefix>
+#   cmake -S tests/install/consumer -B build-consumer -DCMAKE_PREFIX_PATH=<prefix>
 cmake_minimum_required(VERSION 3.25)
 project(covar_consumer LANGUAGES C CXX)
 set(CMAKE_CXX_STANDARD 20)
