@@ -7,8 +7,7 @@
 namespace covar::cli {
 
 void add_completion_command(CLI::App& app) {
-  auto* cmd = app.add_subcommand(
-      "completion", "Print the shell completion script: covar completion bash > ~/.local/share/bash-completion/completions/covar");
+  auto* cmd = app.add_subcommand("completion", "Print the bash completion script (docs/building.md)");
   auto shell = std::make_shared<std::string>();
   cmd->add_option("shell", *shell, "The shell")->required()->check(CLI::IsMember({"bash"}));
   // The root app outlives parsing (main owns it), so the callback may walk it.
