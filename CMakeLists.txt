@@ -85,7 +85,8 @@ pkg_check_modules(LIBCRYPTO REQUIRED IMPORTED_TARGET libcrypto)
 # covar_part(VAR FOUND WHAT HINT): VAR_ENABLED from an ON/OFF/AUTO option whose part needs the
 # packages that set FOUND. AUTO says what it skips and how to get it; ON without them is an error.
 macro(covar_part var found what hint)
-  if("${${var}}" STREQUAL "AUTO")
+  string(TOUPPER "${${var}}" covar_part_value)
+  if(covar_part_value STREQUAL "AUTO")
     if(${found})
       set(${var}_ENABLED ON)
     else()
