@@ -16,6 +16,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <nlohmann/json.hpp>
 
 #include <fmt/format.h>
@@ -33,9 +34,12 @@
 #include "optim/adamw.h"
 #include "trainer/run_config.h"
 
-// C++ heap allocations of the whole process (apps/alloc_count.cpp replaces operator new).
+// C++ heap allocations of the whole process: apps/alloc_count.cpp replaces operator new in the
+// covar-bench binary only, which `covar bench` runs (apps/main.cpp); training processes and
+// workers never carry the counter. Weak: in covar itself the symbol is absent (null), and the
+// bench reports the allocations as not counted.
 namespace covar {
-uint64_t cxx_allocations();
+[[gnu::weak]] uint64_t cxx_allocations();
 }
 
 namespace covar::cli {
@@ -113,7 +117,8 @@ TrainResult bench_train(const RunConfig& rc, int B, int steps, int warmup) {
   };
   for (int i = 0; i < warmup; ++i) one();
   std::vector<double> t;
-  const uint64_t news0 = cxx_allocations();
+  const bool counted = &cxx_allocations != nullptr;
+  const uint64_t news0 = counted ? cxx_allocations() : 0;
   const long f0 = minor_faults();
   for (int i = 0; i < steps; ++i) {
     const auto t0 = Clock::now();
@@ -121,7 +126,8 @@ TrainResult bench_train(const RunConfig& rc, int B, int steps, int warmup) {
     t.push_back(seconds_since(t0));
   }
   TrainResult r;
-  r.allocs_per_step = double(cxx_allocations() - news0) / steps;
+  r.allocs_per_step = counted ? double(cxx_allocations() - news0) / steps
+                              : std::numeric_limits<double>::quiet_NaN();
   r.faults_per_step = double(minor_faults() - f0) / steps;
   r.step_s = stats_of(t);
   return r;

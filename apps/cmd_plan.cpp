@@ -39,8 +39,9 @@ void add_plan_command(CLI::App& app) {
     fmt::print("model: F={} {}x{}x{} p={} tokens/frame={} C={} depth={} heads={} | T={} L={} "
                "C_a={} coupling={} head={} | text {} x {} ({})\n",
                m.frames, m.channels, m.height, m.width, m.patch, m.tokens_per_frame(), m.hidden,
-               m.depth, m.heads, m.action_steps, m.action_dim, m.action_hidden, m.coupling,
-               m.action_head, m.text.tokens, m.text.width, m.text.encoder);
+               m.depth, m.heads, m.action_steps, m.action_dim, m.action_hidden,
+               kind_name(m.coupling, kCouplingNames), kind_name(m.action_head, kActionHeadNames),
+               m.text.tokens, m.text.width, kind_name(m.text.encoder, kTextSourceNames));
     fmt::print("\nparameters\n");
     for (const auto& [k, v] : p.params) fmt::print("  {:<10} {:>15L}  ({})\n", k, v, human(double(v), ""));
     fmt::print("  {:<10} {:>15L}  ({})\n", "total", p.total_params, human(double(p.total_params), ""));

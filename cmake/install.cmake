@@ -18,6 +18,8 @@ foreach(lib ${covar_libraries})
 endforeach()
 if(TARGET covar)
   list(APPEND covar_export_targets covar)
+  # What `covar bench` runs (apps/CMakeLists.txt); next to covar, not exported.
+  install(TARGETS covar-bench RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 endif()
 install(TARGETS ${covar_export_targets} EXPORT covarTargets
         ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR}

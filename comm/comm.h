@@ -25,6 +25,8 @@
 #include <string_view>
 #include <vector>
 
+#include "core/loss.h"
+
 namespace covar {
 class ConfigNode;
 }
@@ -32,7 +34,6 @@ class ConfigNode;
 namespace covar::comm {
 
 inline constexpr uint32_t kProtocolVersion = 3;  // docs/protocol.md, "Versioning"
-inline constexpr size_t kLossSlots = 4;  // per-modality loss slots (the trainer names them)
 
 using Millis = std::chrono::milliseconds;
 
@@ -61,21 +62,7 @@ std::string make_join_token();
 // The XML a CommConfig resolves to (file or built-in, lease substituted).
 std::string resolve_dds_xml(const CommConfig& c);
 
-// Per-modality loss sums and counts of one shard; the coordinator adds them in shard order.
-// compute_seconds: the sender's wall time computing the shard, for the trainer's step timing
-// (travels with the statistics in every chunk; never part of a result).
-struct LossStats {
-  std::array<double, kLossSlots> sum{};
-  std::array<double, kLossSlots> count{};
-  double compute_seconds = 0.0;
-  bool operator==(const LossStats&) const = default;
-  // Bit for bit: a NaN loss is the same loss in every chunk of a shard (operator== says no).
-  bool same_bits(const LossStats& o) const {
-    return std::memcmp(sum.data(), o.sum.data(), sizeof sum) == 0 &&
-           std::memcmp(count.data(), o.count.data(), sizeof count) == 0 &&
-           std::memcmp(&compute_seconds, &o.compute_seconds, sizeof compute_seconds) == 0;
-  }
-};
+using covar::ShardLoss;  // core/loss.h: what a shard reports, model to trainer
 
 // What was dropped on receipt, by reason. A message counts once, under its first failed check.
 struct Counters {
@@ -116,7 +103,7 @@ struct ShardGradient {
   uint32_t worker_id = 0;
   uint64_t param_version = 0;
   std::span<const float> grad;
-  LossStats loss;
+  ShardLoss loss;
 };
 
 struct CoordinatorEvents {
@@ -256,13 +243,13 @@ class WorkerLink {
   // Sends the gradient of one shard (grad.size() = the step's size, see begin_step), chunked
   // (blocks until handed to DDS; grad may be reused when it returns).
   void send_gradient(uint64_t step, uint32_t shard, uint64_t param_version,
-                     std::span<const float> grad, const LossStats& loss);
+                     std::span<const float> grad, const ShardLoss& loss);
   // Sends only chunks [chunk_begin, chunk_end) of the shard's gradient (grad is still the whole
   // vector), so a backward pass can ship ranges of the arena as soon as they are final, overlapping
   // transfer with compute. loss must be final (it is known after the forward pass) and the same for
   // every call of a shard. Chunk i covers floats [i*chunk_floats, min(P, (i+1)*chunk_floats)).
   void send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version,
-                            std::span<const float> grad, const LossStats& loss, size_t chunk_begin,
+                            std::span<const float> grad, const ShardLoss& loss, size_t chunk_begin,
                             size_t chunk_end);
   size_t chunk_count(size_t floats) const;  // chunks of a vector of that many floats
   size_t chunk_floats() const;

@@ -362,7 +362,7 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
   const auto chunk_count = r.get<uint32_t>();
   const auto total_floats = r.get<uint64_t>();
   const auto sum = r.get<uint64_t>();
-  LossStats loss;
+  ShardLoss loss;
   for (double& x : loss.sum) x = r.get<double>();
   for (double& x : loss.count) x = r.get<double>();
   loss.compute_seconds = r.get<double>();

@@ -9,7 +9,7 @@ namespace covar::comm::inject {
 // past the seal and the checks after it are what is tested; hostile.cpp has the outsider.
 
 void send_grad_chunk(WorkerLink& w, const GradChunkFields& f) {
-  LossStats loss = f.loss;
+  ShardLoss loss = f.loss;
   const uint64_t sum =
       detail::checksum(f.payload.data(), f.payload.size()) ^ (f.corrupt_checksum ? 1u : 0u);
   w.impl().write_grad_chunk(WorkerLink::Impl::GradHeader{f.step, f.worker_id, f.param_version,

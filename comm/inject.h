@@ -23,7 +23,7 @@ struct GradChunkFields {
   uint64_t total_floats = 0;
   std::vector<float> payload;
   bool corrupt_checksum = false;  // send a checksum that does not match the payload
-  LossStats loss;
+  ShardLoss loss;
 };
 void send_grad_chunk(WorkerLink& w, const GradChunkFields& f);
 

@@ -119,7 +119,7 @@ struct CoordinatorLink::Impl {
     std::vector<uint8_t> have;
     size_t received = 0;
     bool complete = false;
-    LossStats loss;
+    ShardLoss loss;
   };
 
   void process(dds::Clock::time_point now);
@@ -190,7 +190,7 @@ struct WorkerLink::Impl {
     uint32_t chunk_count;
     uint64_t total_floats;
     uint64_t checksum;
-    LossStats loss;
+    ShardLoss loss;
   };
   void write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p,
                         size_t n, std::string_view run_id);

@@ -485,7 +485,7 @@ size_t WorkerLink::parameters_floats() const {
 }
 
 void WorkerLink::send_gradient(uint64_t step, uint32_t shard, uint64_t param_version,
-                               std::span<const float> grad, const LossStats& loss) {
+                               std::span<const float> grad, const ShardLoss& loss) {
   send_gradient_chunks(step, shard, param_version, grad, loss, 0, chunk_count(grad.size()));
 }
 
@@ -497,7 +497,7 @@ size_t WorkerLink::chunk_floats() const {
 }
 
 void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version,
-                                      std::span<const float> grad, const LossStats& loss,
+                                      std::span<const float> grad, const ShardLoss& loss,
                                       size_t chunk_begin, size_t chunk_end) {
   Impl& m = *impl_;
   const size_t n_chunks = chunk_count(grad.size());

@@ -213,6 +213,10 @@ bool ConfigNode::read_choice(std::string_view key, std::string& out,
   return true;
 }
 
+void throw_not_a_kind(std::string_view name, const std::vector<std::string>& names) {
+  throw Error(fmt::format("'{}' is not one of {}", name, fmt::join(names, ", ")));
+}
+
 std::string path_component_problem(std::string_view name) {
   if (name.empty()) return "expected a non-empty name";
   if (name == "." || name == "..") return fmt::format("'{}' is not a directory name", name);

@@ -12,6 +12,8 @@
 
 #include <toml++/toml.h>
 
+#include <array>
+#include <cstddef>
 #include <cstdint>
 #include <map>
 #include <memory>
@@ -58,6 +60,17 @@ class ConfigNode {
   // One of the given strings.
   bool read_choice(std::string_view key, std::string& out,
                    const std::vector<std::string>& choices) const;
+  // A kind: one of a fixed set of names, kept as an enum whose values are 0..N-1 in the order of
+  // `names`, so it is read once and no step compares strings (kinds.h of each component lists
+  // the names). Same errors and log entry as read_choice.
+  template <class E, size_t N>
+  bool read_kind(std::string_view key, E& out, const std::array<const char*, N>& names) const {
+    std::string v = names[static_cast<size_t>(out)];
+    const bool present = read_choice(key, v, std::vector<std::string>(names.begin(), names.end()));
+    for (size_t i = 0; i < N; ++i)
+      if (v == names[i]) out = static_cast<E>(i);
+    return present;
+  }
   // A name used as one path component (a run or sweep directory): non-empty, at most 255
   // characters of [A-Za-z0-9._-], not "." or "..".
   bool read_path_component(std::string_view key, std::string& out) const;
@@ -102,6 +115,21 @@ class ConfigNode {
 // derived are left out): the run config a run writes, whose meaning no longer depends on the
 // build's defaults.
 void fill_defaults(toml::table& t, const ConfigLog& log);
+
+// The name of a kind (ConfigNode::read_kind): kind_name(Coupling::kBridge, kCouplingNames) = "bridge".
+template <class E, size_t N>
+const char* kind_name(E e, const std::array<const char*, N>& names) {
+  return names[static_cast<size_t>(e)];
+}
+
+[[noreturn]] void throw_not_a_kind(std::string_view name, const std::vector<std::string>& names);
+// The kind a name stands for; throws covar::Error ("'x' is not one of a, b") for another name.
+template <class E, size_t N>
+E kind_of(std::string_view name, const std::array<const char*, N>& names) {
+  for (size_t i = 0; i < N; ++i)
+    if (name == names[i]) return static_cast<E>(i);
+  throw_not_a_kind(name, std::vector<std::string>(names.begin(), names.end()));
+}
 
 // Why name is not a safe single path component (see read_path_component), or "" when it is.
 std::string path_component_problem(std::string_view name);

@@ -18,10 +18,4 @@ namespace covar::data {
 std::vector<Episode> read_calvin_dir(const std::string& dir, const std::string& action_key,
                                      bool load_images);
 
-// Test fixtures in exactly that layout: episode e's frames get ids first_id + (running index);
-// each episode is one recording and (when annotate) one annotation window with its
-// instruction and task. deflate chooses np.savez_compressed over np.savez.
-void write_calvin_fixture(const std::string& dir, const std::vector<Episode>& episodes,
-                          int first_id, bool annotate, bool deflate);
-
 }  // namespace covar::data

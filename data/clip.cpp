@@ -25,11 +25,11 @@ void read_config(const ConfigNode& n, ClipConfig& c) {
   n.read_in_range("height", c.height, 4, 1024);
   n.read_in_range("width", c.width, 4, 1024);
   for (const char* k : {"frames", "action_steps", "resolution", "height", "width"}) n.no_default(k, "follows [model]");
-  n.read_choice("normalize", c.normalize, {"minmax", "meanstd", "none"});
+  n.read_kind("normalize", c.normalize, kActionNormNames);
   n.read_in_range("val_fraction", c.val_fraction, 0.0, 0.9);
   n.read("split_seed", c.split_seed);
-  n.read_choice("start", c.start, {"random", "episode_start"});
-  n.read_choice("actions", c.actions, {"absolute", "delta"});
+  n.read_kind("start", c.start, kClipStartNames);
+  n.read_kind("actions", c.actions, kClipActionsNames);
   if (n.read("tasks", c.tasks)) {
     try {
       expand_tasks(c.tasks);
@@ -40,19 +40,17 @@ void read_config(const ConfigNode& n, ClipConfig& c) {
   n.check_unknown();
 }
 
-ActionNormalizer::ActionNormalizer(const ActionStats& s, const std::string& m) : mode(m) {
+ActionNormalizer::ActionNormalizer(const ActionStats& s, ActionNorm m) : mode(kind_name(m, kActionNormNames)) {
   const size_t l = s.mean.size();
   offset.assign(l, 0.0);
   scale.assign(l, 1.0);
   for (size_t d = 0; d < l; ++d) {
-    if (mode == "minmax") {
+    if (m == ActionNorm::kMinmax) {
       offset[d] = 0.5 * (s.min[d] + s.max[d]);
       scale[d] = std::max(0.5 * (s.max[d] - s.min[d]), 1e-6);
-    } else if (mode == "meanstd") {
+    } else if (m == ActionNorm::kMeanstd) {
       offset[d] = s.mean[d];
       scale[d] = std::max(s.std[d], 1e-6);
-    } else {
-      COVAR_ASSERT(mode == "none", "normalize mode {}", mode);
     }
   }
 }
@@ -143,7 +141,7 @@ ClipSampler::ClipSampler(const Dataset& ds, const ClipConfig& cfg, Split split)
     }
     episodes_.push_back(static_cast<int>(i));
   }
-  if (cfg.actions == "delta" && ds.action_dim >= 2) delta_stats(ds, cfg, norm_);
+  if (cfg.actions == ClipActions::kDelta && ds.action_dim >= 2) delta_stats(ds, cfg, norm_);
   if (norm_.dims() != ds.action_dim)
     fail("{}: key 'action_stats': {} dims, the episodes have {}", ds.path, norm_.dims(),
          ds.action_dim);
@@ -167,7 +165,7 @@ Clip ClipSampler::sample(uint64_t seed, uint32_t stage, uint64_t step, uint64_t 
   const int n = ds_.episodes[e].frames;
   // "random": any frame of the episode (past its end the clip holds the final frame and action),
   // so a closed-loop policy sees every state a rollout passes through.
-  const int t0 = cfg_.start == "random" ? static_cast<int>(rng.below(1, static_cast<uint64_t>(n))) : 0;
+  const int t0 = cfg_.start == ClipStart::kRandom ? static_cast<int>(rng.below(1, static_cast<uint64_t>(n))) : 0;
   return clip_at(e, t0);
 }
 

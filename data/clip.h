@@ -20,6 +20,7 @@
 //   for (int64_t i = r.begin; i < r.end; ++i) Clip c = train.sample(seed, stage, step, i);
 #pragma once
 
+#include <array>
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -32,17 +33,25 @@ class ConfigNode;
 
 namespace covar::data {
 
+// Kinds of the [data.clip] keys below (ConfigNode::read_kind).
+enum class ActionNorm { kMinmax, kMeanstd, kNone };
+inline constexpr std::array<const char*, 3> kActionNormNames{"minmax", "meanstd", "none"};
+enum class ClipStart { kRandom, kEpisodeStart };
+inline constexpr std::array<const char*, 2> kClipStartNames{"random", "episode_start"};
+enum class ClipActions { kAbsolute, kDelta };
+inline constexpr std::array<const char*, 2> kClipActionsNames{"absolute", "delta"};
+
 struct ClipConfig {
   int frames = 8;                    // F
   int frame_stride = 2;              // episode frames between video frames
   int action_steps = 16;             // T
   int action_stride = 1;             // episode frames between action rows
   int height = 32, width = 32;       // model resolution (`resolution = R` sets both)
-  std::string normalize = "minmax";  // "minmax" -> [-1, 1] | "meanstd" -> z-score | "none"
+  ActionNorm normalize = ActionNorm::kMinmax;  // minmax -> [-1, 1] | meanstd -> z-score | none
   double val_fraction = 0.1;         // episodes held out for validation
   uint64_t split_seed = 0;           // which episodes are validation (independent of the run seed)
-  std::string start = "random";      // "random" | "episode_start"
-  std::string actions = "absolute";  // "absolute" | "delta": rows k >= 1 relative to row 0 (below)
+  ClipStart start = ClipStart::kRandom;             // random | episode_start
+  ClipActions actions = ClipActions::kAbsolute;  // absolute | delta: rows k >= 1 relative to row 0 (below)
   std::vector<std::string> tasks;    // only these tasks or task groups (empty = all)
 };
 void read_config(const ConfigNode& n, ClipConfig& c);
@@ -58,13 +67,13 @@ enum class Split { kTrain, kVal, kAll };
 //    resolved as finely as the whole plan (a joint error of 0.1 normalised units is then a tenth
 //    of the motion at that row, not a tenth of the joint's range).
 struct ActionNormalizer {
-  std::string mode = "minmax";
+  std::string mode = "minmax";  // kActionNormNames: as the bundle names it
   std::vector<double> offset, scale;  // normalised = (raw - offset) / scale
   std::vector<double> delta_offset, delta_scale;  // (delta_rows, L) for delta actions; empty: absolute
   int delta_rows = 0;
 
   ActionNormalizer() = default;
-  ActionNormalizer(const ActionStats& stats, const std::string& mode);
+  ActionNormalizer(const ActionStats& stats, ActionNorm mode);
   void normalize(const float* raw, float* out, int64_t rows) const;     // (rows, L)
   void denormalize(const float* norm, float* out, int64_t rows) const;  // (rows, L)
   int dims() const { return static_cast<int>(offset.size()); }

@@ -43,30 +43,23 @@ ActionStats ActionStats::from_json(const nlohmann::json& j, const std::string& f
   return s;
 }
 
-ActionStats compute_action_stats(const std::vector<Episode>& episodes) {
+ActionStats ActionStatsAccumulator::stats() const {
   ActionStats s;
-  if (episodes.empty()) return s;
-  const int l = episodes[0].action_dim;
-  std::vector<double> mean(l, 0), m2(l, 0), mn(l, 1e300), mx(l, -1e300);
-  int64_t n = 0;
-  for (const Episode& ep : episodes)
-    for (int t = 0; t < ep.frames; ++t) {
-      ++n;
-      for (int d = 0; d < l; ++d) {
-        const double v = ep.action(t)[d];
-        const double delta = v - mean[d];
-        mean[d] += delta / n;
-        m2[d] += delta * (v - mean[d]);
-        mn[d] = std::min(mn[d], v);
-        mx[d] = std::max(mx[d], v);
-      }
-    }
-  s.mean = mean;
-  s.min = mn;
-  s.max = mx;
-  s.count = n;
-  for (double v : m2) s.std.push_back(n > 1 ? std::sqrt(v / (n - 1)) : 0.0);
+  s.mean = mean_;
+  s.min = min_;
+  s.max = max_;
+  s.count = n_;
+  for (double v : m2_) s.std.push_back(n_ > 1 ? std::sqrt(v / double(n_ - 1)) : 0.0);
   return s;
+}
+
+ActionStats compute_action_stats(const std::vector<Episode>& episodes) {
+  if (episodes.empty()) return {};
+  const size_t l = size_t(episodes[0].action_dim);
+  ActionStatsAccumulator acc;
+  for (const Episode& ep : episodes)
+    for (int t = 0; t < ep.frames; ++t) acc.add(ep.action(t), l);
+  return acc.stats();
 }
 
 int64_t Dataset::total_frames() const {

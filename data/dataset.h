@@ -12,6 +12,7 @@
 
 #include "data/sim.h"
 
+#include <algorithm>
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -26,6 +27,35 @@ struct ActionStats {
   nlohmann::json to_json() const;
   // Fails naming file and key on a malformed object.
   static ActionStats from_json(const nlohmann::json& j, const std::string& file, int dims);
+};
+
+// Welford accumulation per dimension, in double: the one way action statistics are computed (a
+// dataset on load, the generator while it writes).
+class ActionStatsAccumulator {
+ public:
+  template <class T>
+  void add(const T* a, size_t dims) {
+    if (mean_.empty()) {
+      mean_.assign(dims, 0);
+      m2_.assign(dims, 0);
+      min_.assign(dims, 1e300);
+      max_.assign(dims, -1e300);
+    }
+    ++n_;
+    for (size_t d = 0; d < dims; ++d) {
+      const double v = a[d];
+      const double delta = v - mean_[d];
+      mean_[d] += delta / n_;
+      m2_[d] += delta * (v - mean_[d]);
+      min_[d] = std::min(min_[d], v);
+      max_[d] = std::max(max_[d], v);
+    }
+  }
+  ActionStats stats() const;
+
+ private:
+  std::vector<double> mean_, m2_, min_, max_;
+  int64_t n_ = 0;
 };
 
 // Limits on untrusted input (docs/datasets.md): dimensions past these are refused before

@@ -25,41 +25,6 @@ const std::string& demo_instruction(const TaskSpec& task, uint64_t seed, uint64_
   return task.train_instructions[rng.below(0, task.train_instructions.size())];
 }
 
-namespace {
-
-// Welford accumulation per dimension.
-struct StatsAccumulator {
-  std::vector<double> mean, m2, min, max;
-  int64_t n = 0;
-  void add(const std::vector<double>& a) {
-    if (mean.empty()) {
-      mean.assign(a.size(), 0);
-      m2.assign(a.size(), 0);
-      min.assign(a.size(), 1e300);
-      max.assign(a.size(), -1e300);
-    }
-    ++n;
-    for (size_t d = 0; d < a.size(); ++d) {
-      const double delta = a[d] - mean[d];
-      mean[d] += delta / n;
-      m2[d] += delta * (a[d] - mean[d]);
-      min[d] = std::min(min[d], a[d]);
-      max[d] = std::max(max[d], a[d]);
-    }
-  }
-  ActionStats stats() const {
-    ActionStats s;
-    s.mean = mean;
-    s.min = min;
-    s.max = max;
-    s.count = n;
-    for (double v : m2) s.std.push_back(n > 1 ? std::sqrt(v / (n - 1)) : 0.0);
-    return s;
-  }
-};
-
-}  // namespace
-
 GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgress& progress) {
   if (opt.out.empty()) fail("data generate: --out is required");
   if (opt.episodes < 1) fail("data generate: --episodes must be at least 1, got {}", opt.episodes);
@@ -81,7 +46,7 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
 
   GenerateReport report;
   try {
-    StatsAccumulator acc;
+    ActionStatsAccumulator acc;
     nlohmann::json tasks = nlohmann::json::array();
     for (size_t ti = 0; ti < names.size(); ++ti) {
       const TaskSpec& task = find_task(names[ti]);
@@ -116,7 +81,7 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
           for (double v : demo.actions[t]) ep.actions.push_back(static_cast<float>(v));
           const std::vector<double> sv = demo.states[t].to_vector();
           ep.states.insert(ep.states.end(), sv.begin(), sv.end());
-          acc.add(demo.actions[t]);
+          acc.add(demo.actions[t].data(), demo.actions[t].size());
         }
         writer.add_demo(ep, sim.joints());
         task_frames += ep.frames;

@@ -322,19 +322,6 @@ uint32_t crc32_of(const Bytes& b) {
   return static_cast<uint32_t>(crc32_z(0, b.data(), b.size()));
 }
 
-Bytes deflate_raw(const Bytes& in) {
-  z_stream zs{};
-  deflateInit2(&zs, 6, Z_DEFLATED, -MAX_WBITS, 8, Z_DEFAULT_STRATEGY);
-  Bytes out(deflateBound(&zs, in.size()) + 16);
-  zs.next_in = const_cast<uint8_t*>(in.data());
-  zs.avail_in = static_cast<uInt>(in.size());
-  zs.next_out = out.data();
-  zs.avail_out = static_cast<uInt>(out.size());
-  deflate(&zs, Z_FINISH);
-  out.resize(zs.total_out);
-  deflateEnd(&zs);
-  return out;
-}
 
 }  // namespace
 
@@ -433,63 +420,6 @@ std::map<std::string, Bytes> parse_zip(const Bytes& b, const std::string& path) 
   return out;
 }
 
-Bytes make_zip(const std::vector<std::pair<std::string, Bytes>>& members, bool deflate) {
-  Bytes out, cd;
-  for (const auto& [name, content] : members) {
-    const uint32_t crc = crc32(0, content.data(), static_cast<uInt>(content.size()));
-    const Bytes comp = deflate ? deflate_raw(content) : content;
-    const uint32_t offset = static_cast<uint32_t>(out.size());
-    const uint16_t method = deflate ? 8 : 0;
-    // Local header with zip64 sizes (numpy opens members with force_zip64=True).
-    put_le<uint32_t>(out, 0x04034b50);
-    put_le<uint16_t>(out, 45);
-    put_le<uint16_t>(out, 0);
-    put_le<uint16_t>(out, method);
-    put_le<uint16_t>(out, 0);     // time
-    put_le<uint16_t>(out, 0x21);  // date 1980-01-01
-    put_le<uint32_t>(out, crc);
-    put_le<uint32_t>(out, 0xFFFFFFFF);
-    put_le<uint32_t>(out, 0xFFFFFFFF);
-    put_le<uint16_t>(out, static_cast<uint16_t>(name.size()));
-    put_le<uint16_t>(out, 20);
-    out.insert(out.end(), name.begin(), name.end());
-    put_le<uint16_t>(out, 0x0001);
-    put_le<uint16_t>(out, 16);
-    put_le<uint64_t>(out, content.size());
-    put_le<uint64_t>(out, comp.size());
-    out.insert(out.end(), comp.begin(), comp.end());
-    // Central directory entry (plain 32-bit sizes).
-    put_le<uint32_t>(cd, 0x02014b50);
-    put_le<uint16_t>(cd, 45);
-    put_le<uint16_t>(cd, 45);
-    put_le<uint16_t>(cd, 0);
-    put_le<uint16_t>(cd, method);
-    put_le<uint16_t>(cd, 0);
-    put_le<uint16_t>(cd, 0x21);
-    put_le<uint32_t>(cd, crc);
-    put_le<uint32_t>(cd, static_cast<uint32_t>(comp.size()));
-    put_le<uint32_t>(cd, static_cast<uint32_t>(content.size()));
-    put_le<uint16_t>(cd, static_cast<uint16_t>(name.size()));
-    put_le<uint16_t>(cd, 0);
-    put_le<uint16_t>(cd, 0);
-    put_le<uint16_t>(cd, 0);
-    put_le<uint16_t>(cd, 0);
-    put_le<uint32_t>(cd, 0x01800000);  // external attributes: -rw-------
-    put_le<uint32_t>(cd, offset);
-    cd.insert(cd.end(), name.begin(), name.end());
-  }
-  const uint32_t cd_off = static_cast<uint32_t>(out.size());
-  out.insert(out.end(), cd.begin(), cd.end());
-  put_le<uint32_t>(out, 0x06054b50);
-  put_le<uint16_t>(out, 0);
-  put_le<uint16_t>(out, 0);
-  put_le<uint16_t>(out, static_cast<uint16_t>(members.size()));
-  put_le<uint16_t>(out, static_cast<uint16_t>(members.size()));
-  put_le<uint32_t>(out, static_cast<uint32_t>(cd.size()));
-  put_le<uint32_t>(out, cd_off);
-  put_le<uint16_t>(out, 0);
-  return out;
-}
 
 std::map<std::string, NpyArray> read_npz(const std::string& path) {
   return parse_npz(read_file(path), path);
@@ -505,12 +435,6 @@ std::map<std::string, NpyArray> parse_npz(const Bytes& zip, const std::string& p
   return out;
 }
 
-void write_npz(const std::string& path, const std::vector<std::pair<std::string, NpyArray>>& arrays,
-               bool deflate) {
-  std::vector<std::pair<std::string, Bytes>> members;
-  for (const auto& [name, a] : arrays) members.emplace_back(name + ".npy", make_npy(a));
-  write_file(path, make_zip(members, deflate));
-}
 
 // ---------------------------------------------------------------------------------------------
 // pickle
@@ -1087,185 +1011,6 @@ class Unpickler {
   std::map<uint64_t, PyRef> memo_;
 };
 
-// ---- writer
-
-class Pickler {
- public:
-  Bytes out;
-  void op(uint8_t c) { out.push_back(c); }
-  void str(const std::string& s) {
-    op('X');
-    put_le<uint32_t>(out, static_cast<uint32_t>(s.size()));
-    out.insert(out.end(), s.begin(), s.end());
-    memoize();
-  }
-  void bytes(const std::string& s) {
-    op('B');
-    put_le<uint32_t>(out, static_cast<uint32_t>(s.size()));
-    out.insert(out.end(), s.begin(), s.end());
-    memoize();
-  }
-  void global(const std::string& mod, const std::string& name) {
-    op('c');
-    out.insert(out.end(), mod.begin(), mod.end());
-    op('\n');
-    out.insert(out.end(), name.begin(), name.end());
-    op('\n');
-    memoize();
-  }
-  void integer(int64_t v) {
-    if (v >= 0 && v < 256) {
-      op('K');
-      op(static_cast<uint8_t>(v));
-    } else if (v >= INT32_MIN && v <= INT32_MAX) {
-      op('J');
-      put_le<int32_t>(out, static_cast<int32_t>(v));
-    } else {
-      op(0x8a);
-      op(8);
-      put_le<int64_t>(out, v);
-    }
-  }
-  void memoize() {
-    // BINPUT / LONG_BINPUT, like CPython's pickler.
-    if (next_memo_ < 256) {
-      op('q');
-      op(static_cast<uint8_t>(next_memo_));
-    } else {
-      op('r');
-      put_le<uint32_t>(out, next_memo_);
-    }
-    ++next_memo_;
-  }
-  void dtype(const std::string& name, const std::string& order) {
-    global("numpy", "dtype");
-    str(name);
-    op(0x89);  // False
-    op(0x88);  // True
-    op(0x87);
-    memoize();
-    op('R');
-    memoize();
-    op('(');
-    integer(3);
-    str(order);
-    op('N');
-    op('N');
-    op('N');
-    integer(-1);
-    integer(-1);
-    integer(name[0] == 'O' ? 63 : 0);
-    op('t');
-    memoize();
-    op('b');
-  }
-  void value(const PyRef& o) {
-    switch (o->kind) {
-      case PyObj::Kind::kNone:
-        op('N');
-        break;
-      case PyObj::Kind::kBool:
-        op(o->b ? 0x88 : 0x89);
-        break;
-      case PyObj::Kind::kInt:
-        integer(o->i);
-        break;
-      case PyObj::Kind::kFloat: {
-        op('G');
-        const uint64_t v = std::bit_cast<uint64_t>(o->f);
-        for (int k = 7; k >= 0; --k) op(static_cast<uint8_t>(v >> (8 * k)));
-        break;
-      }
-      case PyObj::Kind::kStr:
-        str(o->s);
-        break;
-      case PyObj::Kind::kBytes:
-        bytes(o->s);
-        break;
-      case PyObj::Kind::kList:
-        op(']');
-        memoize();
-        if (!o->items.empty()) {
-          op('(');
-          for (const PyRef& i : o->items) value(i);
-          op('e');
-        }
-        break;
-      case PyObj::Kind::kTuple:
-        if (o->items.empty()) {
-          op(')');
-          break;
-        }
-        op('(');
-        for (const PyRef& i : o->items) value(i);
-        op('t');
-        memoize();
-        break;
-      case PyObj::Kind::kDict:
-        op('}');
-        memoize();
-        if (!o->dict.empty()) {
-          op('(');
-          for (const auto& [k, v] : o->dict) {
-            value(k);
-            value(v);
-          }
-          op('u');
-        }
-        break;
-      case PyObj::Kind::kNdArray:
-        ndarray(o);
-        break;
-      default:
-        COVAR_ASSERT(false, "cannot pickle a {}", o->kind_name());
-    }
-  }
-  void ndarray(const PyRef& o) {
-    const NpyArray& a = o->array;
-    global("numpy.core.multiarray", "_reconstruct");
-    global("numpy", "ndarray");
-    integer(0);
-    op(0x85);
-    memoize();
-    op('C');
-    op(1);
-    op('b');
-    memoize();
-    op(0x87);
-    memoize();
-    op('R');
-    memoize();
-    op('(');
-    integer(1);
-    if (a.shape.empty()) {
-      op(')');
-    } else {
-      op('(');
-      for (int64_t d : a.shape) integer(d);
-      op('t');
-      memoize();
-    }
-    if (a.is_object()) {
-      dtype("O8", "|");
-      op(0x89);
-      op(']');
-      memoize();
-      op('(');
-      for (const PyRef& i : o->items) value(i);
-      op('e');
-    } else {
-      dtype(a.descr.substr(1), a.descr.substr(0, 1));
-      op(0x89);
-      bytes(std::string(a.data.begin(), a.data.end()));
-    }
-    op('t');
-    memoize();
-    op('b');
-  }
-
- private:
-  uint32_t next_memo_ = 0;
-};
 
 }  // namespace
 
@@ -1273,14 +1018,6 @@ PyRef unpickle(const Bytes& stream, const std::string& where) {
   return Unpickler(stream, where).run();
 }
 
-Bytes pickle(const PyRef& obj) {
-  Pickler p;
-  p.op(0x80);
-  p.op(3);
-  p.value(obj);
-  p.op('.');
-  return p.out;
-}
 
 PyRef read_npy_object(const std::string& path) {
   const NpyArray a = read_npy_file(path);
@@ -1296,12 +1033,5 @@ PyRef read_npy_object(const std::string& path) {
   return o;
 }
 
-void write_npy_object(const std::string& path, const PyRef& item) {
-  NpyArray a;
-  a.descr = "|O";
-  const Bytes p = pickle(py_object_array0(item));
-  a.data = p;
-  write_file(path, make_npy(a));
-}
 
 }  // namespace covar::data

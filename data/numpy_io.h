@@ -60,15 +60,10 @@ std::vector<double> npy_to_double(const NpyArray& a, const std::string& where);
 std::map<std::string, Bytes> read_zip(const std::string& path);
 // The same on an archive already in memory; messages name `path`.
 std::map<std::string, Bytes> parse_zip(const Bytes& zip, const std::string& path);
-// deflate: ZIP_DEFLATED (np.savez_compressed) instead of ZIP_STORED (np.savez). Local headers
-// carry zip64 size extras like numpy's (force_zip64).
-Bytes make_zip(const std::vector<std::pair<std::string, Bytes>>& members, bool deflate);
 
 // An .npz as a map of arrays ("actions" for member "actions.npy").
 std::map<std::string, NpyArray> read_npz(const std::string& path);
 std::map<std::string, NpyArray> parse_npz(const Bytes& zip, const std::string& path);
-void write_npz(const std::string& path, const std::vector<std::pair<std::string, NpyArray>>& arrays,
-               bool deflate);
 
 // ---- pickle subset
 
@@ -120,11 +115,8 @@ PyRef py_object_array0(PyRef item);  // 0-d object array holding item (what np.s
 
 // Runs the pickle stream; fails naming where on an unsupported opcode or a malformed stream.
 PyRef unpickle(const Bytes& stream, const std::string& where);
-// Protocol 3, as numpy's np.save(allow_pickle) writes it.
-Bytes pickle(const PyRef& obj);
 
 // np.load(path, allow_pickle=True).item() for a 0-d object array file.
 PyRef read_npy_object(const std::string& path);
-void write_npy_object(const std::string& path, const PyRef& item);
 
 }  // namespace covar::data

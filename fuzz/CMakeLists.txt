@@ -34,8 +34,12 @@ foreach(t libero libero_layout)
 endforeach()
 
 # Writes the seed corpora (fuzz/make_corpus.cpp); not a fuzz target.
-add_executable(fuzz_make_corpus make_corpus.cpp ${PROJECT_SOURCE_DIR}/checkpoints/safetensors.cpp)
-target_link_libraries(fuzz_make_corpus PRIVATE covar_data nlohmann_json::nlohmann_json
+# The writers of the formats read are test-only code (tests/testing/fixture_writers.h).
+add_executable(fuzz_make_corpus make_corpus.cpp ${PROJECT_SOURCE_DIR}/checkpoints/safetensors.cpp
+               ${PROJECT_SOURCE_DIR}/tests/testing/fixture_writers.cpp)
+target_include_directories(fuzz_make_corpus PRIVATE ${PROJECT_SOURCE_DIR}/tests)
+find_package(ZLIB REQUIRED)
+target_link_libraries(fuzz_make_corpus PRIVATE covar_data nlohmann_json::nlohmann_json ZLIB::ZLIB
                       ${HDF5_C_LIBRARIES} ${HDF5_LIBRARIES})
 target_compile_definitions(fuzz_make_corpus PRIVATE COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 target_include_directories(fuzz_make_corpus PRIVATE ${HDF5_C_INCLUDE_DIRS} ${HDF5_INCLUDE_DIRS})

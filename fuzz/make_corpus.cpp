@@ -11,6 +11,7 @@
 #include "core/error.h"
 #include "data/libero.h"
 #include "data/numpy_io.h"
+#include "testing/fixture_writers.h"
 
 namespace {
 

@@ -22,14 +22,14 @@ void ModelConfig::validate() const {
   need((hidden / heads) % 2 == 0, "model.heads", "head width must be even (rotary pairs)");
   need(action_hidden % action_heads == 0, "model.action_heads",
        fmt::format("{} does not divide action_hidden {}", action_heads, action_hidden));
-  need(hidden % action_heads == 0 || coupling != "cross", "model.action_heads",
+  need(hidden % action_heads == 0 || coupling != Coupling::kCross, "model.action_heads",
        "must divide hidden for coupling = cross");
-  need(coupling != "self" || action_hidden == hidden, "model.coupling",
+  need(coupling != Coupling::kSelf || action_hidden == hidden, "model.coupling",
        "'self' shares one Q/K/V, so action_hidden must equal hidden");
   need(text.width % text.heads == 0, "model.text.heads", "must divide model.text.width");
   need(frames >= 2, "model.frames", "needs the condition frame and at least one generated frame");
   need(action_steps >= 2, "model.action_steps", "needs a0 and at least one generated step");
-  if (with_action && action_head == "unet") {
+  if (with_action && action_head == ActionHead::kUnet) {
     const int halvings = int(unet.dims.size()) - 1;
     need(action_steps % (1 << halvings) == 0, "model.unet.dims",
          fmt::format("{} levels need action_steps divisible by {}", unet.dims.size(), 1 << halvings));
@@ -56,14 +56,14 @@ void read_config(const ConfigNode& n, ModelConfig& c) {
   n.read_in_range("action_dim", c.action_dim, 1, 256);
   n.read_in_range("action_hidden", c.action_hidden, 2, 16384);
   n.read_in_range("action_heads", c.action_heads, 1, 256);
-  n.read_choice("coupling", c.coupling, {"bridge", "self", "cross", "none"});
-  n.read_choice("action_head", c.action_head, {"unet", "resnet"});
+  n.read_kind("coupling", c.coupling, kCouplingNames);
+  n.read_kind("action_head", c.action_head, kActionHeadNames);
   n.read_in_range("resnet_blocks", c.resnet_blocks, 1, 64);
   n.read_in_range("keypoints", c.keypoints, 0, 1024);
   n.read_in_range("keypoint_hidden", c.keypoint_hidden, 1, 4096);
   n.read("keypoint_film", c.keypoint_film);
   n.read("pooled_text", c.pooled_text);
-  n.read_choice("cross_attn_init", c.cross_attn_init, {"zero", "xavier"});
+  n.read_kind("cross_attn_init", c.cross_attn_init, kCrossAttnInitNames);
   if (c.keypoint_film && c.keypoints == 0) n.fail("keypoint_film", "needs model.keypoints > 0");
   n.read_in_range("freq_dim", c.freq_dim, 2, 4096);
   const ConfigNode u = n.child("unet");
@@ -73,7 +73,7 @@ void read_config(const ConfigNode& n, ModelConfig& c) {
   u.check_unknown();
   if (c.unet.dims.empty()) u.fail("dims", "needs at least one level");
   const ConfigNode t = n.child("text");
-  t.read_choice("encoder", c.text.encoder, {"learned", "precomputed"});
+  t.read_kind("encoder", c.text.encoder, kTextSourceNames);
   t.read_in_range("tokens", c.text.tokens, 1, 4096);
   t.read_in_range("width", c.text.width, 2, 16384);
   t.read_in_range("depth", c.text.depth, 0, 64);
@@ -147,7 +147,7 @@ struct CovarModel<T>::Impl {
     Mlp<T> mlp;
     Buf<T> y_attn, x_cross, y_cross, y_mlp;
   };
-  struct Coupling {
+  struct CouplingBlock {
     ModulatedNorm<T> n_video;  // video-side input, modulated by the video block's msa
     JointAttention<T> joint;   // bridge
     SelfAttention<T> shared;   // self
@@ -183,7 +183,7 @@ struct CovarModel<T>::Impl {
   TimestepEmbedder<T> a_t_embedder;
   Linear<T> a_t_block;
   std::vector<ActionBlock> ablocks;
-  std::vector<Coupling> couplings;
+  std::vector<CouplingBlock> couplings;
   ModTable<T> a_final_table;
   ModulatedNorm<T> a_final_norm;
   UNet1d<T> unet;
@@ -265,7 +265,7 @@ struct CovarModel<T>::Impl {
     a_t_embedder.init(arena, "action.t_embedder", Ca, cfg.freq_dim);
     a_t_block.init(arena, "action.t_block.1", Ca, 6 * Ca);
     if (cfg.pooled_text) pool_a.init(arena, "action.text_pool", Ct, Ca);
-    if (cfg.coupling == "none") {
+    if (cfg.coupling == Coupling::kNone) {
       image_embedder.init(arena, "action.image_embedder", P, Ct);
       // Without position information the cross-attention over the image tokens would be
       // permutation-invariant over patches and could not locate anything. The same fixed 2D
@@ -274,23 +274,23 @@ struct CovarModel<T>::Impl {
       image_pos_embed = spatial_pos_embed<T>(cfg.height / cfg.patch, cfg.width / cfg.patch, Ct);
     }
     ablocks.resize(cfg.depth);
-    couplings.resize(cfg.coupling == "none" ? 0 : cfg.depth);
+    couplings.resize(cfg.coupling == Coupling::kNone ? 0 : cfg.depth);
     for (int i = 0; i < cfg.depth; ++i) {
       auto& b = ablocks[i];
       const std::string p = "action.blocks." + std::to_string(i);
       b.table.init(arena, p + ".scale_shift_table", 6, Ca);
       b.n_attn.init(Ca);
       b.n_mlp.init(Ca);
-      if (cfg.coupling == "none") b.attn.init(arena, p + ".attn", Ca, cfg.action_heads, cfg.qk_norm);
+      if (cfg.coupling == Coupling::kNone) b.attn.init(arena, p + ".attn", Ca, cfg.action_heads, cfg.qk_norm);
       b.cross_attn.init(arena, p + ".cross_attn", Ca, Ct, cfg.action_heads);
       b.mlp.init(arena, p + ".mlp", Ca, int(Ca * cfg.mlp_ratio), Ca);
-      if (cfg.coupling == "none") continue;
+      if (cfg.coupling == Coupling::kNone) continue;
       auto& c = couplings[i];
       const std::string q = "bridge." + std::to_string(i);
       c.n_video.init(C);
-      if (cfg.coupling == "bridge")
+      if (cfg.coupling == Coupling::kBridge)
         c.joint.init(arena, q, "video", "action", C, Ca, cfg.heads, cfg.qk_norm);
-      else if (cfg.coupling == "self")
+      else if (cfg.coupling == Coupling::kSelf)
         c.shared.init(arena, q + ".attn", C, cfg.heads, cfg.qk_norm);
       else {
         c.video_from_action.init(arena, q + ".video_from_action", C, Ca, cfg.heads);
@@ -300,7 +300,7 @@ struct CovarModel<T>::Impl {
     }
     a_final_table.init(arena, "action.final_layer.scale_shift_table", 2, Ca);
     a_final_norm.init(Ca);
-    if (cfg.action_head == "unet")
+    if (cfg.action_head == ActionHead::kUnet)
       unet.init(arena, "head.unet", Ca, cfg.action_dim, Ca, cfg.unet);
     else
       resnet.init(arena, "head.resnet", Ca, cfg.action_dim, cfg.resnet_blocks);
@@ -406,9 +406,9 @@ struct CovarModel<T>::Impl {
     const int64_t R = action_rows(), ld = b.table.ld(), C = cfg.action_hidden;
     b.x_cross = xa;
     b.y_cross.resize(R * C);
-    const int64_t nctx = cfg.coupling == "none" ? cfg.text.tokens + S() : cfg.text.tokens;
-    const T* ctx = cfg.coupling == "none" ? ctx_a.data() : text.out.data();
-    const uint8_t* mask = cfg.coupling == "none" ? mask_a.data() : text.mask.data();
+    const int64_t nctx = cfg.coupling == Coupling::kNone ? cfg.text.tokens + S() : cfg.text.tokens;
+    const T* ctx = cfg.coupling == Coupling::kNone ? ctx_a.data() : text.out.data();
+    const uint8_t* mask = cfg.coupling == Coupling::kNone ? mask_a.data() : text.mask.data();
     b.cross_attn.forward(b.x_cross.data(), R, ctx, B * nctx,
                          TokenGroups::contiguous(B, cfg.action_steps), TokenGroups::contiguous(B, nctx),
                          mask, b.y_cross.data());
@@ -427,8 +427,8 @@ struct CovarModel<T>::Impl {
     b.mlp.backward(b.n_mlp.h.data(), dy.data(), dh.data(), R);
     b.n_mlp.backward(dh.data(), dx.data(), b.table.part(4), b.table.dpart(3), b.table.dpart(4), ld,
                      mod_row, R);
-    const int64_t nctx = cfg.coupling == "none" ? cfg.text.tokens + S() : cfg.text.tokens;
-    const T* ctx = cfg.coupling == "none" ? ctx_a.data() : text.out.data();
+    const int64_t nctx = cfg.coupling == Coupling::kNone ? cfg.text.tokens + S() : cfg.text.tokens;
+    const T* ctx = cfg.coupling == Coupling::kNone ? ctx_a.data() : text.out.data();
     Buf<T>& dcross = sized(kCrossDx, int64_t(dx.size()));
     std::copy(dx.begin(), dx.end(), dcross.begin());
     b.cross_attn.backward(b.x_cross.data(), R, ctx, B * nctx,
@@ -443,7 +443,7 @@ struct CovarModel<T>::Impl {
     const int64_t Rv = video_rows(), Ra = action_rows(), C = cfg.hidden, Ca = cfg.action_hidden;
     ab.n_attn.forward(xa.data(), Ra, ab.table.part(0), ab.table.part(1), ab.table.ld(), a_mod_row.data());
     ab.y_attn.resize(Ra * Ca);
-    if (cfg.coupling == "none") {
+    if (cfg.coupling == Coupling::kNone) {
       ab.attn.forward(ab.n_attn.h.data(), ab.y_attn.data(), Ra,
                       TokenGroups::contiguous(B, cfg.action_steps), nullptr);
     } else {
@@ -452,10 +452,10 @@ struct CovarModel<T>::Impl {
                         v_mod_row.data());
       c.yv.resize(Rv * C);
       const int nv = cfg.video_tokens(), na = cfg.action_steps;
-      if (cfg.coupling == "bridge") {
+      if (cfg.coupling == Coupling::kBridge) {
         c.joint.forward(c.n_video.h.data(), ab.n_attn.h.data(), B, nv, na, c.yv.data(),
                         ab.y_attn.data());
-      } else if (cfg.coupling == "self") {
+      } else if (cfg.coupling == Coupling::kSelf) {
         const int64_t n = nv + na;
         c.cat_in.resize(int64_t(B) * n * C);
         c.cat_out.resize(int64_t(B) * n * C);
@@ -496,7 +496,7 @@ struct CovarModel<T>::Impl {
     Buf<T>& dha = zeroed(kDha, Ra * Ca);
     gated_residual_backward(ab.y_attn.data(), ab.table.part(2), ab.table.ld(), a_mod_row.data(),
                             dxa.data(), dya.data(), ab.table.dpart(2), Ra, Ca);
-    if (cfg.coupling == "none") {
+    if (cfg.coupling == Coupling::kNone) {
       ab.attn.backward(ab.n_attn.h.data(), dya.data(), dha.data(), Ra,
                        TokenGroups::contiguous(B, cfg.action_steps), nullptr);
     } else {
@@ -506,10 +506,10 @@ struct CovarModel<T>::Impl {
       gated_residual_backward(c.yv.data(), arena.param(c.gate_video), 0, zero_row.data(), dxv.data(),
                               dyv.data(), arena.grad(c.gate_video), Rv, C);
       const int nv = cfg.video_tokens(), na = cfg.action_steps;
-      if (cfg.coupling == "bridge") {
+      if (cfg.coupling == Coupling::kBridge) {
         c.joint.backward(c.n_video.h.data(), ab.n_attn.h.data(), B, nv, na, dyv.data(), dya.data(),
                          dhv.data(), dha.data());
-      } else if (cfg.coupling == "self") {
+      } else if (cfg.coupling == Coupling::kSelf) {
         const int64_t n = nv + na;
         Buf<T>& dout = sized(kCatOut, int64_t(B) * n * C);
         Buf<T>& din = zeroed(kCatIn, int64_t(B) * n * C);
@@ -584,7 +584,7 @@ void CovarModel<T>::init_parameters(uint64_t seed) {
     auto fill = [&](auto f) {
       for (size_t i = 0; i < e.numel; ++i) p[i] = T(f(i));
     };
-    const bool zero_cross = cfg_.cross_attn_init == "zero" && ends_with(n, "cross_attn.proj.weight");
+    const bool zero_cross = cfg_.cross_attn_init == CrossAttnInit::kZero && ends_with(n, "cross_attn.proj.weight");
     if (ends_with(n, ".bias") || ends_with(n, "gate_video") || zero_cross ||
         ends_with(n, "final_layer.linear.weight") || ends_with(n, "keypoints.film.weight") ||
         ends_with(n, "text_pool.weight")) {
@@ -700,7 +700,7 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
     m.timestep_forward(m.a_t_embedder, m.a_t_block, in.t_action ? in.t_action : in.t, m.atemb2,
                        m.atemb2_act, m.atmod2, extra_a);
     for (auto& b : m.ablocks) b.table.forward(m.atmod2.data(), 2 * B);
-    if (c.coupling == "none") {
+    if (c.coupling == Coupling::kNone) {
       // The action stream alone sees the initial image as extra context tokens.
       const int Ct = c.text.width;
       Buf<T>& first = m.sized(Impl::kImgFirst, int64_t(B) * S * P);
@@ -749,7 +749,7 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
                            m.a_final_table.ld(), m.a_mod_row.data());
     action_pred_.resize(Ra * L);
     const T* h = m.a_final_norm.h.data();
-    if (c.action_head == "unet") {
+    if (c.action_head == ActionHead::kUnet) {
       // (B, T, C_a) -> (B, C_a, T); FiLM from the sample's timestep embedding (rows 0..B-1).
       m.head_in.resize(Ra * Ca);
       for (int b = 0; b < B; ++b)
@@ -809,7 +809,7 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
     dxa.assign(Ra * Ca, T(0));
     Buf<T>& dh = m.zeroed(Impl::kFinalDhA, Ra * Ca);
     if (dactions) {
-      if (c.action_head == "unet") {
+      if (c.action_head == ActionHead::kUnet) {
         Buf<T>& dy = m.sized(Impl::kHeadDy, Ra * L);
         Buf<T>& dhead = m.zeroed(Impl::kHeadDh, Ra * Ca);
         for (int b = 0; b < B; ++b)
@@ -833,12 +833,12 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
     m.datt_final.assign(m.att_final.size(), T(0));
     m.a_final_table.backward(m.datt_final.data(), 2 * B);
     Impl::fold(m.datt_final, 2 * B, Ca, m.datemb2);
-    if (c.coupling == "none") dctx_a.assign(m.ctx_a.size(), T(0));
+    if (c.coupling == Coupling::kNone) dctx_a.assign(m.ctx_a.size(), T(0));
   }
 
   for (int i = c.depth - 1; i >= 0; --i) {
     if (c.with_action)
-      m.action_rest_backward(m.ablocks[i], dxa, c.coupling == "none" ? dctx_a : dctx,
+      m.action_rest_backward(m.ablocks[i], dxa, c.coupling == Coupling::kNone ? dctx_a : dctx,
                              m.a_mod_row.data());
     m.video_rest_backward(m.vblocks[i], dxv, dctx, m.v_mod_row.data());
     if (c.with_action) m.couple_backward(i, dxv, dxa);
@@ -856,7 +856,7 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
       for (int k = 0; k < Ca; ++k) dpos[(r % T_) * Ca + k] += dxa[r * Ca + k];
     if (c.keypoints > 0) {
       Buf<T>& demb = m.zeroed(Impl::kKpEmbD, int64_t(B) * Ca);
-      if (c.action_head == "unet") add_into(demb, m.scratch[Impl::kHeadCondD].data(), int64_t(B) * Ca);
+      if (c.action_head == ActionHead::kUnet) add_into(demb, m.scratch[Impl::kHeadCondD].data(), int64_t(B) * Ca);
       for (int64_t r = 0; r < Ra; ++r)
         for (int k = 0; k < Ca; ++k) demb[(r / T_) * Ca + k] += dxa[r * Ca + k];
       Buf<T>& dkp = m.zeroed(Impl::kKpOutD, int64_t(B) * m.keypoints.out_dim());
@@ -869,7 +869,7 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
     m.a_fc2.backward(m.a_act.data(), dxa.data(), dact.data(), Ra);
     silu_backward(m.a_pre.data(), dact.data(), dpre.data(), Ra * Ca);
     m.a_fc1.backward(m.actions_in.data(), dpre.data(), nullptr, Ra);
-    if (c.coupling == "none") {
+    if (c.coupling == Coupling::kNone) {
       const int S = c.tokens_per_frame(), F = c.frames;
       const int64_t n = Lt + S;
       Buf<T>& dimg = m.sized(Impl::kImgD, int64_t(B) * S * Ct);

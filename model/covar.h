@@ -9,6 +9,7 @@
 // loss ignores them.
 #pragma once
 
+#include <array>
 #include <memory>
 #include <string>
 #include <vector>
@@ -20,6 +21,15 @@
 #include "model/text.h"
 
 namespace covar {
+
+// The coupling between the streams (paper §3.2 and its ablations, docs/training.md) and the
+// action head; kinds read once (ConfigNode::read_kind), in the order of their names.
+enum class Coupling { kBridge, kSelf, kCross, kNone };
+inline constexpr std::array<const char*, 4> kCouplingNames{"bridge", "self", "cross", "none"};
+enum class ActionHead { kUnet, kResnet };
+inline constexpr std::array<const char*, 2> kActionHeadNames{"unet", "resnet"};
+enum class CrossAttnInit { kZero, kXavier };
+inline constexpr std::array<const char*, 2> kCrossAttnInitNames{"zero", "xavier"};
 
 struct ModelConfig {
   // video stream
@@ -41,8 +51,8 @@ struct ModelConfig {
   int action_dim = 7;       // L
   int action_hidden = 128;  // C_a
   int action_heads = 4;
-  std::string coupling = "bridge";    // bridge | self | cross | none
-  std::string action_head = "unet";   // unet | resnet
+  Coupling coupling = Coupling::kBridge;
+  ActionHead action_head = ActionHead::kUnet;
   UNetConfig unet;
   int resnet_blocks = 2;
   // Spatial-softmax keypoints of the condition frame added to every action token (0 = none):
@@ -59,7 +69,7 @@ struct ModelConfig {
   bool pooled_text = false;
   // Initialisation of every cross-attention's output projection: "zero" (Open-Sora: the text
   // path opens as training finds it) or "xavier" (open from the start).
-  std::string cross_attn_init = "zero";
+  CrossAttnInit cross_attn_init = CrossAttnInit::kZero;
   // conditioning
   TextConfig text;
   int freq_dim = 256;  // sinusoidal timestep features

@@ -10,7 +10,7 @@
 namespace covar {
 
 void read_config(const ConfigNode& n, FlowConfig& c) {
-  n.read_choice("timestep_sampling", c.timestep_sampling, {"uniform", "logit_normal"});
+  n.read_kind("timestep_sampling", c.timestep_sampling, kTimestepSamplingNames);
   n.read("logit_mean", c.logit_mean);
   n.read_in_range("logit_std", c.logit_std, 1e-3, 100.0);
   n.read("shift", c.shift);
@@ -20,9 +20,9 @@ void read_config(const ConfigNode& n, FlowConfig& c) {
   n.read_in_range("video_weight", c.video_weight, 0.0, 1e6);
   n.read_in_range("action_weight", c.action_weight, 0.0, 1e6);
   n.read_in_range("text_dropout", c.text_dropout, 0.0, 1.0);
-  n.read_choice("action_timestep", c.action_timestep, {"shared", "independent"});
-  n.read_choice("action_timestep_sampling", c.action_timestep_sampling, {"video", "uniform", "beta"});
-  if (c.action_timestep_sampling != "video" && c.action_timestep != "independent")
+  n.read_kind("action_timestep", c.action_timestep, kActionTimestepNames);
+  n.read_kind("action_timestep_sampling", c.action_timestep_sampling, kActionTimestepSamplingNames);
+  if (c.action_timestep_sampling != ActionTimestepSampling::kVideo && c.action_timestep != ActionTimestep::kIndependent)
     n.fail("action_timestep_sampling", "needs action_timestep = \"independent\" (shared times are the video's)");
   n.check_unknown();
 }
@@ -45,9 +45,9 @@ double shift_timestep(double t, double r) { return r * t / (1.0 + (r - 1.0) * t)
 double sample_timestep(const FlowConfig& f, const ModelConfig& m, uint64_t seed, uint32_t stage,
                        uint64_t step, uint64_t sample, int draw) {
   const CounterRng rng(seed, RngStream::kTimestep, stage, step, sample);
-  if (draw == 1 && f.action_timestep_sampling == "uniform") return rng.uniform(draw);
-  if (draw == 1 && f.action_timestep_sampling == "beta") return std::pow(rng.uniform(draw), 2.0 / 3.0);  // CDF t^1.5
-  double t = f.timestep_sampling == "uniform"
+  if (draw == 1 && f.action_timestep_sampling == ActionTimestepSampling::kUniform) return rng.uniform(draw);
+  if (draw == 1 && f.action_timestep_sampling == ActionTimestepSampling::kBeta) return std::pow(rng.uniform(draw), 2.0 / 3.0);  // CDF t^1.5
+  double t = f.timestep_sampling == TimestepSampling::kUniform
                  ? rng.uniform(draw)
                  : 1.0 / (1.0 + std::exp(-(f.logit_mean + f.logit_std * rng.normal(draw))));
   return shift_timestep(t, shift_ratio(f, m));
@@ -56,7 +56,7 @@ double sample_timestep(const FlowConfig& f, const ModelConfig& m, uint64_t seed,
 namespace {
 
 template <class T>
-LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
+ShardLoss train_shard(CovarModel<T>& model, const FlowConfig& flow,
                       const std::vector<FlowSample>& samples, int global_batch, uint64_t seed,
                       uint32_t stage, uint64_t step, bool do_backward) {
   const ModelConfig& m = model.config();
@@ -69,7 +69,7 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
   // The action-only ablation (coupling none, the paper's "w/o video") has no video model: the
   // video stream still runs and its loss is reported, but it is not trained, so the text encoder
   // the action stream reads learns from the action loss alone (docs/training.md, "Ablations").
-  const double video_weight = act && m.coupling == "none" ? 0.0 : flow.video_weight;
+  const double video_weight = act && m.coupling == Coupling::kNone ? 0.0 : flow.video_weight;
   // Inputs and targets, kept across calls (no allocation per step once the shard size is seen).
   // (References, not the thread_locals themselves, are what the parallel tasks below must see.)
   struct Work {
@@ -80,7 +80,7 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
   thread_local Work work;
   Buf<T> &xt = work.xt, &target = work.target, &at = work.at, &atarget = work.atarget, &t = work.t;
   Buf<T>& ta = work.ta;
-  const bool own_action_time = act && flow.action_timestep == "independent";
+  const bool own_action_time = act && flow.action_timestep == ActionTimestep::kIndependent;
   Buf<T> &vmask = work.vmask, &amask = work.amask, &pre = work.pre, &dv = work.dv, &da = work.da;
   std::vector<int32_t>& ids = work.ids;
   std::vector<uint8_t> &mask = work.mask, &drop = work.drop;
@@ -88,7 +88,7 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
   at.resize(act ? B * na : 0), atarget.resize(act ? B * na : 0);
   vmask.resize(int64_t(B) * F * S), amask.resize(act ? int64_t(B) * Tn : 0);
   ids.resize(int64_t(B) * Lt), mask.resize(int64_t(B) * Lt), drop.resize(B);
-  pre.resize(m.text.encoder == "precomputed" ? int64_t(B) * Lt * Ct : 0);
+  pre.resize(m.text.encoder == TextSource::kPrecomputed ? int64_t(B) * Lt * Ct : 0);
   // Samples in parallel: each writes only its own rows, from draws keyed by its index.
   parallel_for(B, [&](int b) {
     const FlowSample& s = samples[b];
@@ -127,18 +127,19 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
 
   // Per-sample losses, summed; the shard's mean over samples equals masked MSE over all its
   // rows because every sample has the same mask count.
-  LossStats st;
-  st.samples = B;
+  ShardLoss st;
+  st.count[ShardLoss::kVideo] = st.count[ShardLoss::kTotal] = double(B);
   const double lv = masked_mse_forward(model.video_pred().data(), target.data(), vmask.data(),
                                        int64_t(B) * F * S, P);
-  st.video_sum = lv * B;
+  st.sum[ShardLoss::kVideo] = lv * B;
   double la = 0;
   if (act) {
     la = masked_mse_forward(model.action_pred().data(), atarget.data(), amask.data(),
                             int64_t(B) * Tn, L);
-    st.action_sum = la * B;
+    st.sum[ShardLoss::kAction] = la * B;
+    st.count[ShardLoss::kAction] = double(B);
   }
-  st.loss_sum = (video_weight * lv + (act ? flow.action_weight * la : 0.0)) * B;
+  st.sum[ShardLoss::kTotal] = (video_weight * lv + (act ? flow.action_weight * la : 0.0)) * B;
   if (!do_backward) return st;
   // d(global mean loss)/d(shard mean) = B / global_batch
   const double scale = double(B) / double(global_batch);
@@ -154,12 +155,12 @@ LossStats train_shard(CovarModel<T>& model, const FlowConfig& flow,
 
 }  // namespace
 
-LossStats flow_train_shard(CovarModel<float>& model, const FlowConfig& flow,
+ShardLoss flow_train_shard(CovarModel<float>& model, const FlowConfig& flow,
                            const std::vector<FlowSample>& samples, int global_batch, uint64_t seed,
                            uint32_t stage, uint64_t step, bool backward) {
   return train_shard(model, flow, samples, global_batch, seed, stage, step, backward);
 }
-LossStats flow_train_shard(CovarModel<double>& model, const FlowConfig& flow,
+ShardLoss flow_train_shard(CovarModel<double>& model, const FlowConfig& flow,
                            const std::vector<FlowSample>& samples, int global_batch, uint64_t seed,
                            uint32_t stage, uint64_t step, bool backward) {
   return train_shard(model, flow, samples, global_batch, seed, stage, step, backward);
@@ -177,7 +178,7 @@ std::vector<SampleResult> flow_sample(CovarModel<float>& model, const FlowConfig
   Buf<float> x(B * nv), a(act ? B * na : 0), t(B);
   std::vector<int32_t> ids(int64_t(B) * Lt);
   std::vector<uint8_t> mask(int64_t(B) * Lt), cond(B, 0), uncond(B, 1);
-  Buf<float> pre(m.text.encoder == "precomputed" ? int64_t(B) * Lt * Ct : 0);
+  Buf<float> pre(m.text.encoder == TextSource::kPrecomputed ? int64_t(B) * Lt * Ct : 0);
   for (int b = 0; b < B; ++b) {
     const auto& r = reqs[b];
     const CounterRng noise(r.seed, RngStream::kSampler, 0, 0, 0);

@@ -10,12 +10,20 @@
 #include <vector>
 
 #include "core/config.h"
+#include "core/loss.h"
 #include "model/covar.h"
 
 namespace covar {
 
+enum class TimestepSampling { kUniform, kLogitNormal };
+inline constexpr std::array<const char*, 2> kTimestepSamplingNames{"uniform", "logit_normal"};
+enum class ActionTimestep { kShared, kIndependent };
+inline constexpr std::array<const char*, 2> kActionTimestepNames{"shared", "independent"};
+enum class ActionTimestepSampling { kVideo, kUniform, kBeta };
+inline constexpr std::array<const char*, 3> kActionTimestepSamplingNames{"video", "uniform", "beta"};
+
 struct FlowConfig {
-  std::string timestep_sampling = "logit_normal";  // uniform | logit_normal
+  TimestepSampling timestep_sampling = TimestepSampling::kLogitNormal;
   double logit_mean = 0.0, logit_std = 1.0;
   // Open-Sora's resolution/length shift t' = r·t / (1 + (r−1)·t), with
   // r = sqrt(S / shift_base_tokens) · sqrt(F / shift_base_frames) · shift_scale computed from the
@@ -31,12 +39,12 @@ struct FlowConfig {
   // "independent": the actions get their own t, drawn the same way (docs/training.md), so the
   // action stream also learns from samples whose video is noisier than its actions and cannot
   // read the future from the noised frames. Sampling runs both on one schedule either way.
-  std::string action_timestep = "shared";
+  ActionTimestep action_timestep = ActionTimestep::kShared;
   // With "independent": how the action time is drawn. "video": as the video's (timestep_sampling,
   // shift); "uniform": U(0, 1); "beta": π0's, t ~ Beta(1.5, 1) (density ∝ √t), weighted towards
   // noise, unshifted. A policy learns what it conditions on at high noise; the video's shifted
   // logit-normal almost never draws t > 0.9 at small token grids (docs/training.md).
-  std::string action_timestep_sampling = "video";
+  ActionTimestepSampling action_timestep_sampling = ActionTimestepSampling::kVideo;
 };
 
 void read_config(const ConfigNode& node, FlowConfig& cfg);
@@ -58,21 +66,17 @@ struct FlowSample {
   uint64_t index = 0;              // global sample index within the step (the RNG key)
 };
 
-struct LossStats {
-  double video_sum = 0, action_sum = 0;  // Σ over samples of each sample's masked MSE
-  double loss_sum = 0;                   // Σ of weighted per-sample losses
-  int64_t samples = 0;
-};
 
 // Forward and backward for a shard of samples of one step. Gradients ACCUMULATE into the
 // model's arena, scaled so that summing the shards of a step gives the gradient of the global
-// mean loss (divide by global_batch). Returns the shard's loss sums.
-LossStats flow_train_shard(CovarModel<float>& model, const FlowConfig& flow,
+// mean loss (divide by global_batch). Returns the shard's loss sums: kVideo, kTotal, and kAction
+// for a model with actions, each over the shard's samples.
+ShardLoss flow_train_shard(CovarModel<float>& model, const FlowConfig& flow,
                            const std::vector<FlowSample>& samples, int global_batch, uint64_t seed,
                            uint32_t stage, uint64_t step, bool backward = true);
 
 // The same in double for gradient checks.
-LossStats flow_train_shard(CovarModel<double>& model, const FlowConfig& flow,
+ShardLoss flow_train_shard(CovarModel<double>& model, const FlowConfig& flow,
                            const std::vector<FlowSample>& samples, int global_batch, uint64_t seed,
                            uint32_t stage, uint64_t step, bool backward = true);
 

@@ -43,7 +43,7 @@ struct Count {
 };
 
 void count_text(Count& c, const TextConfig& t) {
-  if (t.encoder != "learned") {
+  if (t.encoder != TextSource::kLearned) {
     if (t.input_width > 0) c.mlp(t.tokens, t.input_width, t.width);  // y_proj, no input gradient
     if (t.input_width > 0) c.bwd -= 2.0 * t.tokens * t.input_width * t.width;
     return;
@@ -83,19 +83,19 @@ Count count_model(const ModelConfig& m) {
   c.lin(Ta, L, Ca, false);
   c.lin(Ta, Ca, Ca);
   c.timestep(Ca, m.freq_dim);
-  const bool none = m.coupling == "none";
+  const bool none = m.coupling == Coupling::kNone;
   const double nctx = none ? Lt + S : Lt;
   if (none) c.lin(S, P, Ct, false);
   for (int i = 0; i < m.depth; ++i) {
     if (none) {
       c.self_attn(Ta, Ca, 1, Ta);
-    } else if (m.coupling == "bridge") {
+    } else if (m.coupling == Coupling::kBridge) {
       c.lin(N, C, 3 * C);
       c.lin(Ta, Ca, 3 * C);
       c.att(1, N + Ta, N + Ta, C);
       c.lin(N, C, C);
       c.lin(Ta, C, Ca);
-    } else if (m.coupling == "self") {
+    } else if (m.coupling == Coupling::kSelf) {
       c.self_attn(N + Ta, C, 1, N + Ta);
     } else {
       c.cross_attn(N, C, Ta, Ca, N, Ta, 1);
@@ -104,7 +104,7 @@ Count count_model(const ModelConfig& m) {
     c.cross_attn(Ta, Ca, nctx, Ct, Ta, nctx, 1);
     c.mlp(Ta, Ca, ahid);
   }
-  if (m.action_head == "unet") {
+  if (m.action_head == ActionHead::kUnet) {
     const auto& u = m.unet;
     const int levels = int(u.dims.size());
     double len = Ta, prev = Ca;
@@ -172,7 +172,7 @@ double activation_floats(const ModelConfig& m) {
   if (m.with_action) {
     const double Ta = m.action_steps, Ca = m.action_hidden, ahid = Ca * m.mlp_ratio;
     double ab = 10 * Ta * Ca + 5 * Ta * Ca + 4 * Ta * Ca + 2 * Ta * ahid;
-    if (m.coupling != "none") ab += 3 * N * C + 6 * (N + Ta) * C + H * (N + Ta) * (N + Ta);
+    if (m.coupling != Coupling::kNone) ab += 3 * N * C + 6 * (N + Ta) * C + H * (N + Ta) * (N + Ta);
     total += m.depth * ab;
   }
   return total;

@@ -43,7 +43,7 @@ struct RefineModel<T>::Impl {
     const int C = cfg.hidden;
     // The refinement model always encodes the instruction itself (learned, from token ids).
     TextConfig tc = m.text;
-    tc.encoder = "learned";
+    tc.encoder = TextSource::kLearned;
     tc.input_width = 0;
     text.init(arena, "refine.text", tc);
     action_embed.init(arena, "refine.action_embed", m.action_dim, C);

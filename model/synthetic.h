@@ -25,7 +25,7 @@ struct SyntheticBatch {
       actions.emplace_back(size_t(m.action_steps) * m.action_dim, 0.1f);
       ids.emplace_back(m.text.tokens, 2);
       mask.emplace_back(m.text.tokens, 1);
-      text.emplace_back(m.text.encoder == "precomputed" ? size_t(m.text.tokens) * m.text.precomputed_width() : 0, 0.f);
+      text.emplace_back(m.text.encoder == TextSource::kPrecomputed ? size_t(m.text.tokens) * m.text.precomputed_width() : 0, 0.f);
     }
     for (int b = 0; b < B; ++b)
       samples.push_back({video[b].data(), m.with_action ? actions[b].data() : nullptr, ids[b].data(),

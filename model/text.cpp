@@ -51,7 +51,7 @@ void TextEncoder<T>::init(ParamArena<T>& a, const std::string& name, const TextC
   cfg = c;
   arena = &a;
   const int C = c.width;
-  if (c.encoder == "learned") {
+  if (c.encoder == TextSource::kLearned) {
     tokens.init(a, name + ".token_embedding", c.vocab_size, C);
     pos = a.add(name + ".pos_embedding", {c.tokens, C});
     layers.resize(c.depth);
@@ -78,7 +78,7 @@ void TextEncoder<T>::forward(const int32_t* ids_in, const uint8_t* mask_in, cons
   ids.assign(ids_in, ids_in + rows);
   dropped.assign(drop, drop + B);
   out.resize(rows * C);
-  if (cfg.encoder == "learned") {
+  if (cfg.encoder == TextSource::kLearned) {
     x.resize(rows * C);
     tokens.forward(ids.data(), x.data(), rows);
     const T* p = arena->param(pos);
@@ -132,7 +132,7 @@ void TextEncoder<T>::backward(const T* dout, int B) {
         g[int64_t(b) * Lt * C + i] = T(0);
       }
     }
-  if (cfg.encoder != "learned") {
+  if (cfg.encoder != TextSource::kLearned) {
     if (cfg.input_width > 0) y_proj.backward(pre_in.data(), g.data(), nullptr, rows);
     return;
   }

@@ -4,6 +4,7 @@
 // classifier-free guidance.
 #pragma once
 
+#include <array>
 #include <string>
 #include <vector>
 
@@ -32,8 +33,11 @@ class Tokenizer {
   std::vector<std::string> words_;
 };
 
+enum class TextSource { kLearned, kPrecomputed };
+inline constexpr std::array<const char*, 2> kTextSourceNames{"learned", "precomputed"};
+
 struct TextConfig {
-  std::string encoder = "learned";  // learned | precomputed
+  TextSource encoder = TextSource::kLearned;
   int tokens = 16;                  // max instruction length (context tokens)
   int width = 64;                   // context width Ct
   int depth = 2;

@@ -13,6 +13,7 @@
 // makes checkpoint step-00000001 uses lr_factor(c, 0).
 #pragma once
 
+#include <array>
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -21,8 +22,12 @@ namespace covar {
 
 class ConfigNode;
 
+enum class ScheduleKind { kConstant, kLinearWarmup, kCosine, kStep, kMultistep, kWarmupCosine };
+inline constexpr std::array<const char*, 6> kScheduleKindNames{"constant", "linear_warmup", "cosine",
+                                                                 "step",     "multistep",     "warmup_cosine"};
+
 struct ScheduleConfig {
-  std::string kind = "constant";
+  ScheduleKind kind = ScheduleKind::kConstant;
   int64_t warmup_steps = 0;
   int64_t total_steps = 0;
   double final_frac = 0.0;

@@ -1,7 +1,8 @@
 # One test binary per area; gtest_discover_tests registers every TEST with ctest.
-add_library(covar_testing STATIC testing/gradcheck.cpp)
+find_package(ZLIB REQUIRED)
+add_library(covar_testing STATIC testing/gradcheck.cpp testing/fixture_writers.cpp)
 target_include_directories(covar_testing PUBLIC ${PROJECT_SOURCE_DIR} ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(covar_testing PUBLIC covar_model GTest::gtest)
+target_link_libraries(covar_testing PUBLIC covar_model covar_data GTest::gtest PRIVATE ZLIB::ZLIB)
 
 function(covar_test name)
   add_executable(${name} ${ARGN})

@@ -59,7 +59,7 @@ toml::table inference_config(const RunConfig& rc) {
     copy(t, key, r.get(key));
   toml::table data;
   if (const toml::table* d = r["data"].as_table()) copy(data, "clip", d->get("clip"));
-  if (rc.model.text.encoder == "precomputed") data.insert("text_embeddings", kTextEmbeddings);
+  if (rc.model.text.encoder == TextSource::kPrecomputed) data.insert("text_embeddings", kTextEmbeddings);
   if (!data.empty()) t.insert("data", std::move(data));
   toml::table train;
   train.insert("eval_episodes", rc.train.eval_episodes);
@@ -113,7 +113,7 @@ json policy_json(OpenedRun& run) {
       {"action_stride", clip.action_stride},
       {"frame_stride", clip.frame_stride},
       {"frames", m.frames},
-      {"mode", clip.actions},
+      {"mode", kind_name(clip.actions, data::kClipActionsNames)},
       {"space", ds.sim_joints > 0 ? ds.sim_config().action_space : std::string("dataset")},
       {"row0", "the joint state a0 the plan starts from"}};
   j["dataset"] = {
@@ -232,7 +232,7 @@ ExportSummary export_bundle(const std::string& src, const fs::path& out_in, File
   files.emplace_back(kModel, arena_safetensors(run.cotrain->arena(), run.weights.weights));
   if (run.refine)
     files.emplace_back(kRefine, arena_safetensors(run.refine->arena(), run.weights.refine_weights));
-  if (run.config.model.text.encoder == "precomputed") {
+  if (run.config.model.text.encoder == TextSource::kPrecomputed) {
     const std::vector<uint8_t> b = read_file_bytes(run.config.job.text_embeddings);
     files.emplace_back(kTextEmbeddings, std::string(b.begin(), b.end()));
   }
@@ -382,7 +382,7 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
     p->sim_ = std::move(s);
   }
 
-  if (m.text.encoder == "precomputed") {
+  if (m.text.encoder == TextSource::kPrecomputed) {
     rc.job.text_embeddings = (dir / kTextEmbeddings).string();
     p->text_ = std::make_unique<data::TextEmbeddings>(rc.job.text_embeddings);
   }

@@ -199,7 +199,7 @@ class Coordinator {
   // the critical path: the largest per-worker sum of reported shard compute times; in-process,
   // the shards' computation) and aggregate_s_ (the time spent in on_shard).
   void run_shards(uint64_t ls, StageKind k, std::span<const float> pub,
-                  const std::function<void(uint32_t, std::span<const float>, const comm::LossStats&)>& on_shard);
+                  const std::function<void(uint32_t, std::span<const float>, const ShardLoss&)>& on_shard);
   void make_coarse_table(int64_t s);
   TrainState state_for(const StageModel& m, size_t si, int64_t stage_step, const nlohmann::json& metrics) const;
   void save_checkpoint(StageModel& m, AdamW& opt, Ema* ema, size_t si, int64_t stage_step,
@@ -396,14 +396,14 @@ void Coordinator::init_stage(size_t si, StageModel& m) {
 }
 
 void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pub,
-                             const std::function<void(uint32_t, std::span<const float>, const comm::LossStats&)>& on_shard) {
+                             const std::function<void(uint32_t, std::span<const float>, const ShardLoss&)>& on_shard) {
   const uint32_t S = uint32_t(rc_.train.shards);
   auto seconds_since = [](Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); };
   compute_s_ = aggregate_s_ = 0;
   if (!link_) {
     shard_buf_.resize(p_max_);
     for (uint32_t s = 0; s < S; ++s) {
-      comm::LossStats loss;
+      ShardLoss loss;
       const auto tc = Clock::now();
       if (is_prep(ls)) runner_->sample_coarse(s, pub, shard_buf_);
       else loss = runner_->train_shard(k, global_step_of(ls), s, pub, shard_buf_);
@@ -543,7 +543,7 @@ void Coordinator::make_coarse_table(int64_t s) {
                                  runner_->refine_pairs(), rc_.sample.steps, ic.weights));
   pub_.assign(p_max_, 0.0f);
   std::copy(cot.arena().params().begin(), cot.arena().params().end(), pub_.begin());
-  run_shards(link_step_prep(s), StageKind::kCotrain, pub_, [&](uint32_t shard, std::span<const float> out, const comm::LossStats&) {
+  run_shards(link_step_prep(s), StageKind::kCotrain, pub_, [&](uint32_t shard, std::span<const float> out, const ShardLoss&) {
     const auto [b, e] = runner_->coarse_chunk(shard);
     std::copy_n(out.begin(), size_t(e - b) * per, coarse_.begin() + size_t(b) * per);
   });
@@ -556,7 +556,7 @@ TrainState Coordinator::state_for(const StageModel& m, size_t si, int64_t stage_
   st.stage_step = stage_step;
   st.seed = rc_.seed;
   st.data_cursor = {{"step", step_}, {"note", "clips, noise and timesteps are functions of (seed, stage, step, sample)"}};
-  st.schedule = {{"stage_step", stage_step}, {"kind", rc_.stages[si].schedule.kind}};
+  st.schedule = {{"stage_step", stage_step}, {"kind", kind_name(rc_.stages[si].schedule.kind, kScheduleKindNames)}};
   st.config_hash = config_hash_;
   st.metrics = metrics;
   st.extra["action_stats"] = ds_->stats.to_json();
@@ -717,9 +717,9 @@ int Coordinator::run() {
       std::copy(m.arena().params().begin(), m.arena().params().end(), pub_.begin());
       if (k == StageKind::kRefine) std::copy(coarse_.begin(), coarse_.end(), pub_.begin() + P);
       std::fill(total.begin(), total.end(), 0.0f);
-      comm::LossStats loss;
+      ShardLoss loss;
       bad_shards.clear();
-      run_shards(link_step_train(step_), k, pub_, [&](uint32_t s, std::span<const float> g, const comm::LossStats& l) {
+      run_shards(link_step_train(step_), k, pub_, [&](uint32_t s, std::span<const float> g, const ShardLoss& l) {
         // Shard order: bitwise the same for any worker count. The exponent test (NaN/Inf) rides
         // along in the same vectorized pass.
         uint32_t nonfinite = 0;
@@ -727,7 +727,7 @@ int Coordinator::run() {
           total[i] += g[i];
           nonfinite |= uint32_t((std::bit_cast<uint32_t>(g[i]) & 0x7f800000u) == 0x7f800000u);
         }
-        for (size_t j = 0; j < comm::kLossSlots; ++j) loss.sum[j] += l.sum[j], loss.count[j] += l.count[j];
+        loss.add(l);
         const bool loss_ok = std::all_of(l.sum.begin(), l.sum.end(), [](double v) { return std::isfinite(v); });
         const bool grad_ok = nonfinite == 0;
         if (!loss_ok || !grad_ok) bad_shards.push_back({s, !loss_ok, !grad_ok});
@@ -774,12 +774,11 @@ int Coordinator::run() {
       const double t_compute = std::clamp(compute_s_, 0.0, std::max(0.0, dt - t_aggregate - t_optimizer));
       double t_transfer = std::max(0.0, dt - t_compute - t_aggregate - t_optimizer);
       if (!link_) t_aggregate += t_transfer, t_transfer = 0;  // in-process: nothing moves; the rest is bookkeeping
-      auto avg = [&](size_t j) { return loss.count[j] > 0 ? loss.sum[j] / loss.count[j] : 0.0; };
       const double sps = rc_.train.global_batch / std::max(dt, 1e-9);
-      last_metrics = {{"loss", avg(kLossTotal)}};
-      if (k != StageKind::kRefine) last_metrics["loss_video"] = avg(kLossVideo);
-      if (k == StageKind::kCotrain) last_metrics["loss_action"] = avg(kLossAction);
-      if (k == StageKind::kRefine) last_metrics["loss_refine"] = avg(kLossRefine);
+      last_metrics = {{"loss", loss.mean(ShardLoss::kTotal)}};
+      if (k != StageKind::kRefine) last_metrics["loss_video"] = loss.mean(ShardLoss::kVideo);
+      if (k == StageKind::kCotrain) last_metrics["loss_action"] = loss.mean(ShardLoss::kAction);
+      if (k == StageKind::kRefine) last_metrics["loss_refine"] = loss.mean(ShardLoss::kRefine);
       if (step_ % rc_.train.log_every == 0 || stage_step == sc.steps || !rep.applied) {
         nlohmann::json rec = {{"step", step_}, {"stage", sc.name}, {"stage_step", stage_step},
                               {"lr", lr}, {"grad_norm", rep.grad_norm}, {"skipped", !rep.applied},
@@ -807,7 +806,7 @@ int Coordinator::run() {
              "checkpointed in {}",
              nonfinite_run, rc_.train.max_nonfinite_steps, good, dir_.checkpoints().string());
       }
-      progress_->update(sc.name, step_, avg(kLossTotal), avg(kLossVideo), avg(kLossAction), sps);
+      progress_->update(sc.name, step_, loss.mean(ShardLoss::kTotal), loss.mean(ShardLoss::kVideo), loss.mean(ShardLoss::kAction), sps);
       const bool end = stage_step == sc.steps;
       // A scheduled evaluation inside a stage (trainer/evaluate.h), before the step's checkpoint:
       // a run resumed from that checkpoint has the evaluation's metrics line and never repeats it.

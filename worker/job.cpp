@@ -108,7 +108,7 @@ JobRunner::JobRunner(JobConfig cfg, const data::Dataset& ds) : cfg_(std::move(cf
   // own key, each later sampled once with its own seed.
   for (int i = 0; i < cfg_.refine_clips; ++i)
     refine_clips_.push_back(train_->sample(cfg_.seed, uint32_t(StageKind::kRefine), 0, uint64_t(i)));
-  if (cfg_.model.text.encoder == "precomputed") {
+  if (cfg_.model.text.encoder == TextSource::kPrecomputed) {
     if (cfg_.text_embeddings.empty())
       fail("model.text.encoder = \"precomputed\" needs [data] text_embeddings = \"FILE.safetensors\"");
     text_emb_ = std::make_unique<data::TextEmbeddings>(cfg_.text_embeddings);
@@ -199,26 +199,26 @@ void load_params(ParamArena<float>& a, std::span<const float> params) {
 }
 }  // namespace
 
-comm::LossStats JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard,
+ShardLoss JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard,
                                        std::span<const float> params, std::span<float> grad) {
-  comm::LossStats st = compute_shard(k, step, shard, params, grad);
+  ShardLoss st = compute_shard(k, step, shard, params, grad);
   const auto& inj = cfg_.inject_nonfinite_steps;
   if (int(shard) == cfg_.inject_nonfinite_shard && std::find(inj.begin(), inj.end(), step + 1) != inj.end()) {
     const double nan = std::numeric_limits<double>::quiet_NaN();
-    st.sum[kLossTotal] = nan;
-    if (k == StageKind::kRefine) st.sum[kLossRefine] = nan;
-    else st.sum[kLossVideo] = nan;
+    st.sum[ShardLoss::kTotal] = nan;
+    if (k == StageKind::kRefine) st.sum[ShardLoss::kRefine] = nan;
+    else st.sum[ShardLoss::kVideo] = nan;
     if (!grad.empty()) grad[0] = std::numeric_limits<float>::quiet_NaN();
   }
   return st;
 }
 
-comm::LossStats JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard,
+ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard,
                                          std::span<const float> params, std::span<float> grad) {
   const data::ShardRange r = data::shard_range(cfg_.global_batch, cfg_.shards, int(shard));
   const uint32_t stage = uint32_t(k);
   const int Lt = cfg_.model.text.tokens;
-  comm::LossStats st;
+  ShardLoss st;
   std::fill(grad.begin(), grad.end(), 0.0f);
   if (k == StageKind::kRefine) {
     RefineModel<float>& rm = refine_model();
@@ -242,9 +242,9 @@ comm::LossStats JobRunner::compute_shard(StageKind k, int64_t step, uint32_t sha
     }
     const double sum = refine_train_shard(rm, samples, cfg_.global_batch);
     std::copy(rm.arena().grads().begin(), rm.arena().grads().end(), grad.begin());
-    st.sum[kLossRefine] = sum;
-    st.sum[kLossTotal] = sum;
-    st.count[kLossRefine] = st.count[kLossTotal] = double(r.size());
+    st.sum[ShardLoss::kRefine] = sum;
+    st.sum[ShardLoss::kTotal] = sum;
+    st.count[ShardLoss::kRefine] = st.count[ShardLoss::kTotal] = double(r.size());
     return st;
   }
   CovarModel<float>& m = model(k);
@@ -266,13 +266,8 @@ comm::LossStats JobRunner::compute_shard(StageKind k, int64_t step, uint32_t sha
     samples.push_back({tokens[b].data(), k == StageKind::kCotrain ? clips[b].actions.data() : nullptr,
                        ids[b].data(), masks[b].data(), pre[b].empty() ? nullptr : pre[b].data(),
                        uint64_t(r.begin) + b});
-  const LossStats ls = flow_train_shard(m, cfg_.flow, samples, cfg_.global_batch, cfg_.seed, stage, uint64_t(step));
+  st = flow_train_shard(m, cfg_.flow, samples, cfg_.global_batch, cfg_.seed, stage, uint64_t(step));
   std::copy(m.arena().grads().begin(), m.arena().grads().end(), grad.begin());
-  st.sum[kLossVideo] = ls.video_sum;
-  st.sum[kLossAction] = ls.action_sum;
-  st.sum[kLossTotal] = ls.loss_sum;
-  st.count[kLossVideo] = st.count[kLossTotal] = double(ls.samples);
-  st.count[kLossAction] = k == StageKind::kCotrain ? double(ls.samples) : 0.0;
   return st;
 }
 

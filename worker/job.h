@@ -67,8 +67,6 @@ inline uint64_t link_step_prep(int64_t s) { return 2 * uint64_t(s); }
 inline bool is_prep(uint64_t link_step) { return link_step % 2 == 0; }
 inline int64_t global_step_of(uint64_t link_step) { return int64_t(link_step / 2); }
 
-// Loss slots of comm::LossStats.
-enum LossSlot : size_t { kLossVideo = 0, kLossAction = 1, kLossTotal = 2, kLossRefine = 3 };
 
 class JobRunner {
  public:
@@ -88,7 +86,7 @@ class JobRunner {
   size_t coarse_table_floats() const;  // refine_clips × T × L
 
   // The gradient of one shard of a training step at `params`, written to grad (param_count).
-  comm::LossStats train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
+  ShardLoss train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
                               std::span<float> grad);
   // The refinement stage's sampling job: coarse actions (T × L each, normalised) of the refine
   // episodes in chunk `shard` of `shards`, sampled from the co-trained model at cotrain_params.
@@ -122,7 +120,7 @@ class JobRunner {
   std::unique_ptr<RefineModel<float>> refine_model_;
   std::vector<data::Clip> refine_clips_;
 
-  comm::LossStats compute_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
+  ShardLoss compute_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
                                 std::span<float> grad);
 };
 

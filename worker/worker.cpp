@@ -111,7 +111,7 @@ class GradientSender {
     uint64_t step = 0;
     uint32_t shard = 0;
     uint64_t param_version = 0;
-    comm::LossStats loss;
+    ShardLoss loss;
   };
   using SendFn = std::function<void(const Job&, std::span<const float>)>;
 
@@ -353,7 +353,7 @@ int run_worker(const WorkerProcessOptions& opt) {
     }
     for (uint32_t shard : a.shards) {
       const std::span<float> grad = sender.acquire();  // free once its previous send is done
-      comm::LossStats loss;
+      ShardLoss loss;
       if (!is_prep(a.step) && global_step_of(a.step) == stall_at) {
         const fs::path marker = run_dir / "logs" / "fault-stall-worker.fired";
         if (!fs::exists(marker)) {

@@ -1,6 +1,7 @@
 // covar bench (issue 9): the figures it prints are the figures it measured, consistent with each
 // other and with `covar plan`'s FLOP count; --workers adds a real distributed run's split;
 // bad input is one clear line and a non-zero exit. Speed itself is not asserted here.
+#include <cstdio>
 #include <filesystem>
 #include <nlohmann/json.hpp>
 #include <string>
@@ -81,7 +82,10 @@ TEST_F(Bench, TinyFiguresAreConsistentWithEachOtherAndWithThePlan) {
   EXPECT_NEAR(gflops, plan.train_flops_per_sample * 4 / median / 1e9, 1e-9 * gflops);
   EXPECT_NEAR(j["peak_share"].get<double>(), gflops / j["gemm_peak_gflops"]["median"].get<double>(), 1e-12);
   EXPECT_GT(j["peak_rss_mib"].get<double>(), 1.0);
+  // The timed steps reuse their buffers: a handful of allocations in 10 steps at most (counted
+  // by covar-bench's operator new, which `covar bench` runs).
   EXPECT_GE(j["allocations_per_step"].get<double>(), 0.0);
+  EXPECT_LT(j["allocations_per_step"].get<double>(), 2.0);
   EXPECT_GE(j["page_faults_per_step"].get<double>(), 0.0);
   EXPECT_FALSE(j.contains("distributed"));
 }
@@ -129,3 +133,23 @@ TEST_F(Bench, BadInputIsOneClearLineAndNonZero) {
 }
 
 }  // namespace
+
+// The allocation counter replaces the global operator new; it is linked into covar-bench only,
+// so a training or worker process (the covar binary) allocates through the C++ runtime's own.
+TEST(BenchBinary, OnlyCovarBenchCarriesTheAllocationCounter) {
+  auto defines_counter = [](const std::string& binary) {
+    const std::string cmd = "nm --defined-only -C '" + binary + "' 2>&1";
+    FILE* p = ::popen(cmd.c_str(), "r");
+    EXPECT_NE(p, nullptr);
+    std::string out;
+    char buf[4096];
+    while (size_t n = std::fread(buf, 1, sizeof buf, p)) out.append(buf, n);
+    EXPECT_EQ(::pclose(p), 0) << out.substr(0, 200);
+    EXPECT_GT(out.size(), 1000u);  // a real symbol table
+    return out.find("covar::cxx_allocations()") != std::string::npos;
+  };
+  const std::string covar_bin = COVAR_BINARY;
+  const std::string bench_bin = covar_bin.substr(0, covar_bin.rfind('/') + 1) + "covar-bench";
+  EXPECT_FALSE(defines_counter(covar_bin));
+  EXPECT_TRUE(defines_counter(bench_bin));
+}

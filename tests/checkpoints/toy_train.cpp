@@ -14,6 +14,7 @@
 
 #include "checkpoints/checkpoint.h"
 #include "checkpoints/weights_hash.h"
+#include "core/config.h"
 #include "core/error.h"
 #include "core/log.h"
 #include "core/rng.h"
@@ -93,7 +94,7 @@ int run(int argc, char** argv) {
   AdamW opt(oc, toy.arena);
   Ema ema(EmaConfig{.decay = 0.9, .start_step = 3}, toy.arena.params());
   const ScheduleConfig sched{
-      .kind = "warmup_cosine", .warmup_steps = 5, .total_steps = total, .final_frac = 0.1};
+      .kind = covar::ScheduleKind::kWarmupCosine, .warmup_steps = 5, .total_steps = total, .final_frac = 0.1};
   CheckpointManager mgr(run_dir / "checkpoints", CheckpointConfig{.keep_last = 2});
 
   int64_t start = 0;
@@ -120,7 +121,7 @@ int run(int argc, char** argv) {
       TrainState st;
       st.step = done, st.stage = "toy", st.stage_step = done, st.seed = kSeed;
       st.data_cursor = {{"next_step", done}};
-      st.schedule = {{"kind", sched.kind}, {"lr", lr}};
+      st.schedule = {{"kind", covar::kind_name(sched.kind, covar::kScheduleKindNames)}, {"lr", lr}};
       st.skipped_steps = opt.skipped_steps();
       st.metrics = {{"loss", loss}};
       mgr.save(toy.arena, &ema, &opt, st);

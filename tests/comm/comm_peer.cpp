@@ -46,8 +46,8 @@ long opt(const char* k, long def) {
 
 const Millis kWait{30000};
 
-LossStats loss_for(uint32_t shard) {
-  LossStats l;
+ShardLoss loss_for(uint32_t shard) {
+  ShardLoss l;
   l.sum = {shard + 0.5, 2.0 * shard, 0, 0};
   l.count = {1, 2, 0, 0};
   l.compute_seconds = 0.25 + shard;  // travels with the statistics (protocol version 2)

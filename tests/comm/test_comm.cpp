@@ -38,8 +38,8 @@ CommConfig config(const std::string& run) {
   return c;
 }
 
-LossStats loss_for(uint32_t shard) {  // as comm_peer computes it
-  LossStats l;
+ShardLoss loss_for(uint32_t shard) {  // as comm_peer computes it
+  ShardLoss l;
   l.sum = {shard + 0.5, 2.0 * shard, 0, 0};
   l.count = {1, 2, 0, 0};
   l.compute_seconds = 0.25 + shard;  // travels with the statistics (protocol version 2)
@@ -420,7 +420,7 @@ TEST_F(Comm, GradientChunksStreamedOutOfOrder) {
   std::vector<uint32_t> sh{0};
   ASSERT_TRUE(c.assign(ws[0].worker_id, 0, 1, sh));
   std::vector<float> g = random_params(P, 11);
-  LossStats loss = loss_for(0);
+  ShardLoss loss = loss_for(0);
   for (size_t end = 5; end > 0; end -= std::min<size_t>(end, 2))
     w.send_gradient_chunks(1, 0, 1, g, loss, end - std::min<size_t>(end, 2), end);
   auto got = collect(c, 1);

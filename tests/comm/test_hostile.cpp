@@ -236,9 +236,9 @@ TEST_F(Hostile, MembersMessageWrittenAgainIsAReplay) {
   const std::vector<uint32_t> sh{0, 1};
   ASSERT_TRUE(c.assign(ws[0].worker_id, 0, 1, sh));
   std::vector<float> g = start_params(P);
-  w.send_gradient(1, 0, 1, g, LossStats{});
+  w.send_gradient(1, 0, 1, g, ShardLoss{});
   inject::replay_last_grad_chunk(w);  // chunk 1 of shard 0, again
-  w.send_gradient(1, 1, 1, g, LossStats{});
+  w.send_gradient(1, 1, 1, g, ShardLoss{});
   uint32_t done = 0;
   const auto deadline = Clock::now() + kWait;
   while ((done < 2 || c.counters().replayed < 1) && Clock::now() < deadline)

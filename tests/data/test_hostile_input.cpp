@@ -16,6 +16,7 @@
 #include "data/libero.h"
 #include "data/numpy_io.h"
 #include "fixtures.h"
+#include "testing/fixture_writers.h"
 
 namespace covar::data {
 namespace {

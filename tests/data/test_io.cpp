@@ -23,6 +23,7 @@
 #include "data/preview.h"
 #include "data/video.h"
 #include "fixtures.h"
+#include "testing/fixture_writers.h"
 
 namespace covar::data {
 namespace {
@@ -259,9 +260,9 @@ TEST_F(Generated, DeltaActionsAreRelativeToTheFirstRowAndRoundTrip) {
   cfg.action_stride = 2;
   cfg.height = cfg.width = 16;
   cfg.val_fraction = 0;
-  cfg.actions = "delta";
+  cfg.actions = ClipActions::kDelta;
   const ClipSampler s(ds, cfg, Split::kTrain);
-  cfg.actions = "absolute";
+  cfg.actions = ClipActions::kAbsolute;
   const ClipSampler abs(ds, cfg, Split::kTrain);
   const ActionNormalizer& n = s.normalizer();
   ASSERT_EQ(n.delta_rows, 8);
@@ -377,7 +378,7 @@ tasks = ["drawer", "pick_red_block"]
   EXPECT_EQ(c.frames, 4);
   EXPECT_EQ(c.height, 16);
   EXPECT_EQ(c.width, 16);
-  EXPECT_EQ(c.normalize, "meanstd");
+  EXPECT_EQ(c.normalize, ActionNorm::kMeanstd);
   EXPECT_EQ(c.tasks.size(), 2u);
   const toml::table bad = toml::parse("frame = 4\n");
   try {

@@ -220,7 +220,7 @@ TEST(CovarModel, CrossAttentionInitIsZeroOrOpen) {
     cfg.keypoints = 2;
     cfg.keypoint_film = true;
     cfg.pooled_text = true;
-    cfg.cross_attn_init = init;
+    cfg.cross_attn_init = kind_of<CrossAttnInit>(init, kCrossAttnInitNames);
     CovarModel<float> model(cfg);
     model.init_parameters(3);
     auto& a = model.arena();

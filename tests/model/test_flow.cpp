@@ -44,7 +44,7 @@ TEST(Flow, TimestepShiftFromTheRealGrid) {
   }
   EXPECT_GT(mean, 0.25);
   f.shift = false;
-  f.timestep_sampling = "uniform";
+  f.timestep_sampling = TimestepSampling::kUniform;
   EXPECT_DOUBLE_EQ(sample_timestep(f, m, 1, 0, 0, 5), CounterRng(1, RngStream::kTimestep, 0, 0, 5).uniform(0));
 }
 
@@ -58,8 +58,8 @@ TEST(Flow, ActionTimeSamplingBetaWeightsTowardsNoise) {
   m.height = m.width = 32;
   m.patch = 4;
   FlowConfig f;
-  f.action_timestep = "independent";
-  f.action_timestep_sampling = "beta";
+  f.action_timestep = ActionTimestep::kIndependent;
+  f.action_timestep_sampling = ActionTimestepSampling::kBeta;
   const int n = 20000;
   double mean = 0, high = 0, video_high = 0;
   for (int i = 0; i < n; ++i) {
@@ -74,9 +74,9 @@ TEST(Flow, ActionTimeSamplingBetaWeightsTowardsNoise) {
   EXPECT_NEAR(high, 1 - std::pow(0.9, 1.5), 0.01);
   EXPECT_LT(video_high, 0.01);
   FlowConfig video = f;
-  video.action_timestep_sampling = "video";
+  video.action_timestep_sampling = ActionTimestepSampling::kVideo;
   EXPECT_EQ(sample_timestep(f, m, 3, 1, 7, 11, 0), sample_timestep(video, m, 3, 1, 7, 11, 0));
-  f.action_timestep_sampling = "uniform";
+  f.action_timestep_sampling = ActionTimestepSampling::kUniform;
   EXPECT_DOUBLE_EQ(sample_timestep(f, m, 3, 1, 7, 11, 1), CounterRng(3, RngStream::kTimestep, 1, 7, 11).uniform(1));
   // A distribution of its own needs an action time of its own: with shared times, refused.
   toml::table t = toml::parse("action_timestep_sampling = \"beta\"");
@@ -89,7 +89,7 @@ TEST(Flow, ActionTimeSamplingBetaWeightsTowardsNoise) {
   }
   toml::table ok = toml::parse("action_timestep = \"independent\"\naction_timestep_sampling = \"beta\"");
   read_config(ConfigNode(&ok, "flow", "x.toml"), shared);
-  EXPECT_EQ(shared.action_timestep_sampling, "beta");
+  EXPECT_EQ(shared.action_timestep_sampling, ActionTimestepSampling::kBeta);
 }
 
 // Inputs for a tiny model: B samples of clean tokens, actions and text.
@@ -124,7 +124,7 @@ TEST_P(FlowGrad, LossGradientMatchesFiniteDifferences) {
   FlowConfig flow;
   flow.text_dropout = 0.5;
   flow.action_weight = 2.0;
-  flow.action_timestep = GetParam();
+  flow.action_timestep = kind_of<ActionTimestep>(GetParam(), kActionTimestepNames);
   auto& a = model.arena();
   std::vector<testing::GradTensor> tensors;
   for (int i = 0; i < int(a.entries().size()); i += 7)  // every 7th tensor: the loss path, not the model
@@ -133,7 +133,7 @@ TEST_P(FlowGrad, LossGradientMatchesFiniteDifferences) {
   opts.max_coords = 4;
   auto r = testing::check_gradients(
       "flow_loss", tensors,
-      [&] { return flow_train_shard(model, flow, batch.samples, 2, 5, 1, 9, false).loss_sum / 2; },
+      [&] { return flow_train_shard(model, flow, batch.samples, 2, 5, 1, 9, false).sum[ShardLoss::kTotal] / 2; },
       [&] { flow_train_shard(model, flow, batch.samples, 2, 5, 1, 9, true); }, opts);
   EXPECT_GRADIENTS_OK(r);
 }
@@ -160,11 +160,11 @@ TEST(Flow, IndependentActionTimeNoisesOnlyTheActionsDifferently) {
   TinyBatch batch(cfg, 2, 400);
   FlowConfig shared, own;
   shared.text_dropout = own.text_dropout = 0.0;
-  own.action_timestep = "independent";
-  const LossStats a = flow_train_shard(model, shared, batch.samples, 2, 5, 1, 3, false);
-  const LossStats b = flow_train_shard(model, own, batch.samples, 2, 5, 1, 3, false);
-  EXPECT_EQ(a.video_sum, b.video_sum);
-  EXPECT_NE(a.action_sum, b.action_sum);
+  own.action_timestep = ActionTimestep::kIndependent;
+  const ShardLoss a = flow_train_shard(model, shared, batch.samples, 2, 5, 1, 3, false);
+  const ShardLoss b = flow_train_shard(model, own, batch.samples, 2, 5, 1, 3, false);
+  EXPECT_EQ(a.sum[ShardLoss::kVideo], b.sum[ShardLoss::kVideo]);
+  EXPECT_NE(a.sum[ShardLoss::kAction], b.sum[ShardLoss::kAction]);
 }
 
 // The action-only ablation ("w/o video") trains no video model: the video loss is reported but
@@ -180,8 +180,8 @@ TEST(Flow, ActionOnlyVariantTrainsNoVideoStream) {
     flow.text_dropout = 0.0;
     auto& a = model.arena();
     a.zero_grad();
-    const LossStats st = flow_train_shard(model, flow, batch.samples, 2, 5, 1, 3);
-    EXPECT_GT(st.video_sum, 0.0) << coupling;  // reported either way
+    const ShardLoss st = flow_train_shard(model, flow, batch.samples, 2, 5, 1, 3);
+    EXPECT_GT(st.sum[ShardLoss::kVideo], 0.0) << coupling;  // reported either way
     double video_grad = 0, text_grad = 0;
     for (int i = 0; i < int(a.entries().size()); ++i) {
       double g = 0;
@@ -193,7 +193,7 @@ TEST(Flow, ActionOnlyVariantTrainsNoVideoStream) {
     EXPECT_GT(text_grad, 0.0) << coupling;
     if (std::string(coupling) == "none") {
       EXPECT_EQ(video_grad, 0.0);
-      EXPECT_DOUBLE_EQ(st.loss_sum, flow.action_weight * st.action_sum);
+      EXPECT_DOUBLE_EQ(st.sum[ShardLoss::kTotal], flow.action_weight * st.sum[ShardLoss::kAction]);
       // The text gradient is the action loss's alone: the same with the video weight at zero.
       const std::vector<double> g_none(a.grads().begin(), a.grads().end());
       flow.video_weight = 0.0;
@@ -221,9 +221,9 @@ TEST(Flow, ShardGradientsSumToTheBatchGradient) {
   double loss = 0;
   for (int s = 0; s < 2; ++s) {
     std::vector<FlowSample> shard(batch.samples.begin() + 2 * s, batch.samples.begin() + 2 * s + 2);
-    loss += flow_train_shard(model, flow, shard, 4, 5, 1, 3).loss_sum;
+    loss += flow_train_shard(model, flow, shard, 4, 5, 1, 3).sum[ShardLoss::kTotal];
   }
-  EXPECT_NEAR(loss, whole.loss_sum, 1e-9 * std::abs(whole.loss_sum));
+  EXPECT_NEAR(loss, whole.sum[ShardLoss::kTotal], 1e-9 * std::abs(whole.sum[ShardLoss::kTotal]));
   const auto g = model.arena().grads();
   double max_err = 0;
   for (size_t i = 0; i < g.size(); ++i) max_err = std::max(max_err, std::abs(g[i] - g_whole[i]));
@@ -360,8 +360,8 @@ TEST(Overfit, TinyModelMemorisesTwoClips) {
     double s = 0, sa = 0;
     for (int k = 0; k < 8; ++k) {  // average over several noise draws
       const auto st = flow_train_shard(model, flow, batch.samples, 2, 1, 0, 100000 + step * 8 + k, false);
-      s += st.loss_sum / 2;
-      sa += st.action_sum / 2;
+      s += st.sum[ShardLoss::kTotal] / 2;
+      sa += st.sum[ShardLoss::kAction] / 2;
     }
     std::printf("overfit: loss %.4f (action %.4f)\n", s / 8, sa / 8);
     return s / 8;

@@ -21,8 +21,8 @@ inline ModelConfig tiny_model(const std::string& coupling, const std::string& he
   c.action_dim = 3;
   c.action_hidden = coupling == "self" ? 16 : 12;
   c.action_heads = 2;
-  c.coupling = coupling;
-  c.action_head = head;
+  c.coupling = kind_of<Coupling>(coupling, kCouplingNames);
+  c.action_head = kind_of<ActionHead>(head, kActionHeadNames);
   c.unet.dims = {8, 12};
   c.unet.kernel = 3;
   c.unet.groups = 4;

@@ -248,19 +248,19 @@ TEST(Schedule, HandComputedValues) {
   EXPECT_EQ(lr_factor(c, 0), 1.0);
   EXPECT_EQ(lr_factor(c, 12345), 1.0);
 
-  c = {.kind = "linear_warmup", .warmup_steps = 4};
+  c = {.kind = ScheduleKind::kLinearWarmup, .warmup_steps = 4};
   EXPECT_DOUBLE_EQ(lr_factor(c, 0), 0.25);
   EXPECT_DOUBLE_EQ(lr_factor(c, 2), 0.75);
   EXPECT_DOUBLE_EQ(lr_factor(c, 3), 1.0);
   EXPECT_DOUBLE_EQ(lr_factor(c, 100), 1.0);
 
-  c = {.kind = "cosine", .total_steps = 100, .final_frac = 0.0};
+  c = {.kind = ScheduleKind::kCosine, .total_steps = 100, .final_frac = 0.0};
   EXPECT_DOUBLE_EQ(lr_factor(c, 0), 1.0);
   EXPECT_NEAR(lr_factor(c, 50), 0.5, 1e-15);
   EXPECT_NEAR(lr_factor(c, 25), 0.5 * (1 + std::cos(M_PI / 4)), 1e-15);
   EXPECT_NEAR(lr_factor(c, 100), 0.0, 1e-15);
 
-  c = {.kind = "warmup_cosine", .warmup_steps = 10, .total_steps = 110, .final_frac = 0.1};
+  c = {.kind = ScheduleKind::kWarmupCosine, .warmup_steps = 10, .total_steps = 110, .final_frac = 0.1};
   EXPECT_DOUBLE_EQ(lr_factor(c, 0), 0.1);
   EXPECT_DOUBLE_EQ(lr_factor(c, 4), 0.5);
   EXPECT_DOUBLE_EQ(lr_factor(c, 9), 1.0);
@@ -269,12 +269,12 @@ TEST(Schedule, HandComputedValues) {
   EXPECT_NEAR(lr_factor(c, 110), 0.1, 1e-15);
   EXPECT_NEAR(lr_factor(c, 500), 0.1, 1e-15);  // stays at the floor
 
-  c = {.kind = "step", .step_size = 10, .gamma = 0.5};
+  c = {.kind = ScheduleKind::kStep, .step_size = 10, .gamma = 0.5};
   EXPECT_EQ(lr_factor(c, 9), 1.0);
   EXPECT_EQ(lr_factor(c, 10), 0.5);
   EXPECT_EQ(lr_factor(c, 25), 0.25);
 
-  c = {.kind = "multistep", .milestones = {5, 8}, .gamma = 0.1};
+  c = {.kind = ScheduleKind::kMultistep, .milestones = {5, 8}, .gamma = 0.1};
   EXPECT_EQ(lr_factor(c, 4), 1.0);
   EXPECT_DOUBLE_EQ(lr_factor(c, 5), 0.1);
   EXPECT_DOUBLE_EQ(lr_factor(c, 8), 0.010000000000000002);  // 0.1^2
@@ -327,7 +327,7 @@ final_frac = 0.1
   EXPECT_EQ(e.start_step, 10);
   ScheduleConfig s;
   read_config(root.child("schedule"), s);
-  EXPECT_EQ(s.kind, "warmup_cosine");
+  EXPECT_EQ(s.kind, ScheduleKind::kWarmupCosine);
   EXPECT_EQ(s.total_steps, 1000);
 }
 

@@ -39,7 +39,7 @@ TEST(RunConfig, BaseInheritanceAndOverrides) {
       kTiny, {"model.hidden=64", "model.action_hidden=64", "train.global_batch=8", "model.coupling=self"});
   EXPECT_EQ(rc.model.hidden, 64);          // override
   EXPECT_EQ(rc.model.depth, 2);            // from configs/model/tiny.toml through base
-  EXPECT_EQ(rc.model.coupling, "self");    // a bare word is a string
+  EXPECT_EQ(rc.model.coupling, Coupling::kSelf);  // a bare word is a string
   EXPECT_EQ(rc.train.global_batch, 8);
   EXPECT_EQ(rc.stages.size(), 3u);
   EXPECT_EQ(rc.total_steps(), 10);
