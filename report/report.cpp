@@ -194,6 +194,21 @@ const json* success_table(const json& e, const std::string& kind, const std::str
   return t != k->end() && t->is_object() ? &*t : nullptr;
 }
 
+// The task groups of the success tables in evals (an entry that is not an object has none), in
+// first-seen order, then "all".
+std::vector<std::string> success_groups(const std::vector<json>& evals) {
+  std::vector<std::string> groups;
+  for (const auto& e : evals)
+    if (e.is_object())
+      for (const auto& [kind, kind_label] : kSuccessKinds)
+        for (const auto& [set, set_label] : kPhrasingSets)
+          if (const json* t = success_table(e, kind, set))
+            for (const auto& [g, v] : t->items())
+              if (g != "all" && std::find(groups.begin(), groups.end(), g) == groups.end()) groups.push_back(g);
+  groups.push_back("all");
+  return groups;
+}
+
 std::string eval_tables(const RunData& d) {
   if (d.evals.empty()) return "<p id=\"eval-none\">No evaluation yet.</p>\n";
   std::string o =
@@ -220,14 +235,7 @@ std::string eval_tables(const RunData& d) {
   }
   o += "</tbody></table>\n";
 
-  std::vector<std::string> groups;  // task groups in first-seen order, "all" last
-  for (const auto& e : d.evals)
-    for (const auto& [kind, kind_label] : kSuccessKinds)
-      for (const auto& [set, set_label] : kPhrasingSets)
-        if (const json* t = success_table(e, kind, set))
-          for (const auto& [g, v] : t->items())
-            if (g != "all" && std::find(groups.begin(), groups.end(), g) == groups.end()) groups.push_back(g);
-  groups.push_back("all");
+  const std::vector<std::string> groups = success_groups(d.evals);
   o += "<table id=\"success-table\"><thead><tr><th>step</th><th class=\"text\">policy</th><th class=\"text\">phrasings</th>";
   for (const auto& g : groups) o += fmt::format("<th>{}</th>", escape_html(g));
   o += "</tr></thead><tbody>\n";
@@ -472,15 +480,7 @@ std::string render_compare_page(const std::vector<RunData>& runs, const std::vec
   o += "</div>\n";
 
   // Final evaluations (eval/latest.json): success per task group, per policy and phrasing set.
-  std::vector<std::string> groups;  // task groups in first-seen order, "all" last
-  for (const auto& e : latest)
-    if (e.is_object())
-      for (const auto& [kind, kind_label] : kSuccessKinds)
-        for (const auto& [set, set_label] : kPhrasingSets)
-          if (const json* t = success_table(e, kind, set))
-            for (const auto& [g, v] : t->items())
-              if (g != "all" && std::find(groups.begin(), groups.end(), g) == groups.end()) groups.push_back(g);
-  groups.push_back("all");
+  const std::vector<std::string> groups = success_groups(latest);
   o += "<h2>Final evaluations (<code>eval/latest.json</code>)</h2>\n<table id=\"final-eval\"><thead><tr>"
        "<th class=\"text\">run</th><th>step</th><th class=\"text\">policy</th><th class=\"text\">phrasings</th>";
   for (const auto& g : groups) o += fmt::format("<th>{}</th>", escape_html(g));
