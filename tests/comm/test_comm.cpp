@@ -11,6 +11,7 @@
 #include <thread>
 
 #include "children.h"
+#include "comm_testing.h"
 #include "comm/comm.h"
 #include "comm/inject.h"
 #include "core/config.h"
@@ -24,12 +25,9 @@ using Clock = std::chrono::steady_clock;
 
 namespace {
 
-const std::string kPeer = COMM_PEER_EXE;
-const Millis kWait{20000};  // generous: a loaded 2-core machine
-
-std::string run_name(const char* tag) {
-  return fmt::format("t-{}-{}-{}", tag, getpid(), std::random_device{}() % 100000);
-}
+using covar::testing::kPeer;
+using covar::testing::kWait;
+std::string run_name(const char* tag) { return covar::testing::run_name("t", tag); }
 
 CommConfig config(const std::string& run) {
   CommConfig c;

@@ -15,6 +15,7 @@
 #include <thread>
 
 #include "children.h"
+#include "comm_testing.h"
 #include "comm/comm.h"
 #include "comm/inject.h"
 #include "core/error.h"
@@ -28,12 +29,9 @@ using Clock = std::chrono::steady_clock;
 
 namespace {
 
-const std::string kPeer = COMM_PEER_EXE;
-const Millis kWait{20000};
-
-std::string run_name(const char* tag) {
-  return fmt::format("h-{}-{}-{}", tag, getpid(), std::random_device{}() % 100000);
-}
+using covar::testing::kPeer;
+using covar::testing::kWait;
+std::string run_name(const char* tag) { return covar::testing::run_name("h", tag); }
 
 // The lines a child prints, read without blocking the caller for longer than asked.
 class Lines {
