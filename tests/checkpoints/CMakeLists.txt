@@ -15,6 +15,3 @@ if(TARGET covar)
   target_compile_definitions(test_ckpt_cli PRIVATE COVAR_PATH="$<TARGET_FILE:covar>")
   add_dependencies(test_ckpt_cli covar)
 endif()
-# Not a test: checkpoint save/load MB/s against the disk (see docs/checkpoints.md).
-add_executable(ckpt_bench ckpt_bench.cpp)
-target_link_libraries(ckpt_bench PRIVATE covar_checkpoints)

@@ -7,11 +7,6 @@ target_link_libraries(test_comm PRIVATE covar_comm)
 target_compile_definitions(test_comm PRIVATE COMM_PEER_EXE="$<TARGET_FILE:comm_peer>")
 add_dependencies(test_comm comm_peer)
 
-# Transfer benchmark (not a test): comm_bench [MB] [reps] [chunk_bytes]
-add_executable(comm_bench comm_bench.cpp)
-target_link_libraries(comm_bench PRIVATE covar_comm GTest::gtest)
-target_compile_definitions(comm_bench PRIVATE COMM_PEER_EXE="$<TARGET_FILE:comm_peer>")
-add_dependencies(comm_bench comm_peer)
 
 # The sealing internals (comm/crypto.h): the generated protocol header only on the include path.
 find_package(CycloneDDS REQUIRED)

@@ -1,6 +1,6 @@
 #!/bin/sh
 # Chunked-transfer throughput of covar's protocol against Cyclone's ddsperf, back to back, on
-# loopback with covar's XML. Usage: tests/comm/bench_vs_ddsperf.sh BUILD_DIR [MB] [reps]
+# loopback with covar's XML. Usage: bench/bench_vs_ddsperf.sh BUILD_DIR [MB] [reps]
 # Every process started here is waited for by its PID; ddsperf stops itself (-D).
 set -eu
 build=${1:?build dir}
@@ -10,7 +10,7 @@ here=$(cd "$(dirname "$0")/../.." && pwd)
 export CYCLONEDDS_URI="file://$here/configs/dds/loopback.xml"   # ddsperf only: covar ignores it
 out=$(mktemp -d)
 echo "load: $(cut -d' ' -f1-3 /proc/loadavg)"
-"$build/tests/comm/comm_bench" "$mb" "$reps" 2>/dev/null | grep -v '^admitted'
+"$build/bench/comm_bench" "$mb" "$reps" 2>/dev/null | grep -v '^admitted'
 # ddsperf, 1 MiB samples, reliable keep-all, 8 s; domain 99 (no covar run id uses it here)
 ddsperf -D 10 -i 99 -k all sub >"$out/sub" 2>&1 & sub=$!
 ddsperf -D 8 -i 99 -k all pub size 1MiB >"$out/pub" 2>&1 & pub=$!
