@@ -1,10 +1,26 @@
+# The build fingerprint (apps/build_info.h): the commit header is rewritten at every build when the
+# commit changed, so only build_info.cpp recompiles and the binaries relink.
+set(build_commit_h ${CMAKE_CURRENT_BINARY_DIR}/generated/build_commit.h)
+add_custom_target(covar_build_commit
+  COMMAND ${CMAKE_COMMAND} -DSRC=${PROJECT_SOURCE_DIR} -DOUT=${build_commit_h} -P ${PROJECT_SOURCE_DIR}/cmake/build_commit.cmake
+  BYPRODUCTS ${build_commit_h}
+  COMMENT "Checking the source commit for the build fingerprint")
+string(TOUPPER "${CMAKE_BUILD_TYPE}" build_type_uc)
+string(STRIP "${CMAKE_CXX_FLAGS} ${CMAKE_CXX_FLAGS_${build_type_uc}}" cxx_flags)
+set(covar_build_flags "${CMAKE_BUILD_TYPE} native=${COVAR_NATIVE} sanitize=${COVAR_SANITIZE} ${cxx_flags}")
+add_library(covar_build_info STATIC build_info.cpp)
+add_dependencies(covar_build_info covar_build_commit)
+target_include_directories(covar_build_info PRIVATE ${CMAKE_CURRENT_BINARY_DIR}/generated ${PROJECT_SOURCE_DIR})
+target_compile_definitions(covar_build_info PRIVATE COVAR_VERSION="${PROJECT_VERSION}" COVAR_BUILD_FLAGS="${covar_build_flags}")
+target_link_libraries(covar_build_info PRIVATE covar_flags fmt::fmt Eigen3::Eigen)
+
 # Every subcommand, compiled once for the two binaries below.
 add_library(covar_cli OBJECT cmd_train.cpp cmd_sweep.cpp cmd_eval.cpp cmd_export.cpp cmd_data.cpp cmd_config.cpp
             cmd_ckpt.cpp cmd_plan.cpp cmd_bench.cpp cmd_report.cpp cmd_completion.cpp completion.cpp)
 target_include_directories(covar_cli PUBLIC ${PROJECT_SOURCE_DIR})
 # `covar bench` finds configs/bench.toml here when run outside the source tree.
 target_compile_definitions(covar_cli PRIVATE COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
-target_link_libraries(covar_cli PUBLIC covar_core CLI11::CLI11)
+target_link_libraries(covar_cli PUBLIC covar_core covar_build_info CLI11::CLI11)
 # Every library that has landed (DESIGN §1: apps sits on top of everything).
 foreach(lib covar_model covar_data covar_optim covar_checkpoints covar_comm covar_worker covar_trainer covar_sweep covar_report)
   if(TARGET ${lib})

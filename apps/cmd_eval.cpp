@@ -46,14 +46,8 @@ data::Dataset dataset_of_config(const RunConfig& rc) {
       fs::remove_all(p, ec);
     }
   } cleanup{tmp};
-  data::GenerateOptions g;
+  data::GenerateOptions g = rc.data.generate;
   g.out = (tmp / "data").string();
-  g.episodes = rc.data.episodes;
-  g.seed = rc.data.seed;
-  g.tasks = rc.data.tasks;
-  g.height = g.width = rc.data.resolution;
-  g.sim.action_space = rc.data.action_space;
-  g.sim.scenes = rc.data.scenes;
   fs::create_directories(tmp);
   data::generate_dataset(g);
   return data::open_dataset(g.out, o);

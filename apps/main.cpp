@@ -9,6 +9,7 @@
 #include <cstring>
 #include <string>
 
+#include "apps/build_info.h"
 #include "apps/commands.h"
 #include "core/error.h"
 
@@ -39,7 +40,7 @@ int main(int argc, char** argv) {
 #endif
   CLI::App app{"covar: video-action co-generation (CoVAR) training on CPU workers over Cyclone DDS"};
   app.require_subcommand(1);
-  app.set_version_flag("--version", "covar 0.1.0");
+  app.set_version_flag("--version", covar::cli::build_summary());
 
   add_train_command(app);
   add_worker_command(app);

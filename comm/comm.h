@@ -33,7 +33,7 @@ class ConfigNode;
 
 namespace covar::comm {
 
-inline constexpr uint32_t kProtocolVersion = 3;  // docs/protocol.md, "Versioning"
+inline constexpr uint32_t kProtocolVersion = 4;  // docs/protocol.md, "Versioning"
 
 using Millis = std::chrono::milliseconds;
 
@@ -47,8 +47,14 @@ struct CommConfig {
   int max_blocking_ms = 10000;           // longest a write may block on a full reliable history
   int domain_id = -1;                    // -1: derived from run_id (domain_for_run)
   bool tune_malloc = true;  // process-wide mallopt so freed DDS buffers are reused, not re-faulted
+  // Across hosts (docs/multihost.md; comm/netplan.h makes the XML). Both empty: loopback.
+  std::string listen;       // coordinator: dds.listen, the interface (name or IPv4 address) to use
+  std::string coordinator;  // worker: the coordinator's address (the join file's); the interface
+                            // is the one this host routes to it by
+  std::vector<std::string> interfaces;  // dds.interfaces: what a dds.config XML may send on besides lo
 };
-// Reads the [dds] table: config, lease_ms, chunk_bytes, max_blocking_ms, domain_id, tune_malloc.
+// Reads the [dds] table: config, lease_ms, chunk_bytes, max_blocking_ms, domain_id, tune_malloc,
+// listen, interfaces.
 void read_config(const ConfigNode& n, CommConfig& c);
 
 // Fails (covar::Error) with a one-line reason when run_id is not usable.
@@ -59,8 +65,13 @@ uint32_t domain_for_run(std::string_view run_id);
 std::string partition_for_run(std::string_view run_id);
 // 32 hex digits from /dev/urandom.
 std::string make_join_token();
-// The XML a CommConfig resolves to (file or built-in, lease substituted).
+// The XML a CommConfig resolves to: dds.config (checked: comm/netplan.h), else one made for
+// `listen` or `coordinator` when they are not loopback, else the built-in loopback.xml; with the
+// lease substituted. Fails with one line naming the file or the interface.
 std::string resolve_dds_xml(const CommConfig& c);
+// Where the traffic of that config goes, for messages: "loopback", "veth1 10.77.0.2 (MTU 1500)
+// towards 10.77.0.1", "dds.config FILE".
+std::string describe_network(const CommConfig& c);
 
 using covar::ShardLoss;  // core/loss.h: what a shard reports, model to trainer
 
@@ -106,11 +117,18 @@ struct ShardGradient {
   ShardLoss loss;
 };
 
+// A worker admitted although its build fingerprint differs (CoordinatorOptions::accept_build_mismatch).
+struct BuildMismatch {
+  WorkerInfo worker;
+  std::string difference;  // core/fingerprint.h's line, ours first
+};
+
 struct CoordinatorEvents {
   std::vector<WorkerInfo> ready;      // workers that completed the ready handshake
   std::vector<uint32_t> gone;         // workers lost (liveliness or clean exit)
   std::vector<ShardGradient> shards;  // shards completed for the current step
-  bool empty() const { return ready.empty() && gone.empty() && shards.empty(); }
+  std::vector<BuildMismatch> mismatched;  // admitted with another build (once per worker)
+  bool empty() const { return ready.empty() && gone.empty() && shards.empty() && mismatched.empty(); }
 };
 
 struct CoordinatorOptions {
@@ -118,6 +136,11 @@ struct CoordinatorOptions {
                              // run (stages may differ; each step says its size, see begin_step)
   uint32_t shard_count = 0;  // micro-shards per step (S)
   std::string config_text;   // sent to every admitted worker (JoinReply.config_text)
+  std::string data_spec;     // sent with it: how a worker finds and verifies the dataset (worker/)
+  // core/fingerprint.h: a Join whose build differs is refused (sealed: the worker trusts the
+  // reason), unless accept_build_mismatch, which admits it and reports it in the events.
+  std::string build_fingerprint;
+  bool accept_build_mismatch = false;
 };
 
 // The coordinator's end. Owns its DDS participant; gradient buffers (S × param_count floats)
@@ -173,6 +196,7 @@ class CoordinatorLink {
 struct WorkerOptions {
   uint32_t threads = 1;
   int32_t requested_id = -1;  // preferred id (covar train --workers N); taken: the lowest free one
+  std::string build_fingerprint;  // sent in Join (core/fingerprint.h)
 };
 
 struct Admission {
@@ -181,6 +205,7 @@ struct Admission {
       0;  // capacity: the largest vector of the run (CoordinatorOptions::param_count)
   size_t chunk_floats = 0;
   std::string config_text;
+  std::string data_spec;  // CoordinatorOptions::data_spec
 };
 
 struct Assignment {
@@ -256,6 +281,7 @@ class WorkerLink {
 
   bool coordinator_alive() const;
   uint32_t worker_id() const;
+  uint32_t domain_id() const;
   const Counters& counters() const;
 
   struct Impl;

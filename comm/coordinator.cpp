@@ -6,6 +6,7 @@
 
 #include "comm/links.h"
 #include "core/error.h"
+#include "core/fingerprint.h"
 #include "core/log.h"
 
 namespace covar::comm {
@@ -133,7 +134,7 @@ void CoordinatorLink::Impl::write(dds::Writer<T>& w, const T& m, const char* top
 }
 
 void CoordinatorLink::Impl::refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason,
-                                   Clock::time_point now) {
+                                   Clock::time_point now, bool authenticated) {
   if (refused_nonces.size() >= kMaxRefusedNonces) {
     ++counters.joins_refused;  // counted, no longer answered
     return;
@@ -144,7 +145,11 @@ void CoordinatorLink::Impl::refuse(uint64_t nonce, const dds::Guid& to, const st
   spdlog::warn("run {}: refused a Join (nonce {:016x}): {}", s.cfg.run_id, nonce, reason);
   PendingReply pr;
   pr.nonce = nonce;
-  pr.refusal = reason;
+  // The IDL bounds the clear field to 255 bytes; a sealed refusal carries the whole reason in its
+  // body.
+  pr.refusal = reason.size() <= 255 ? reason : reason.substr(0, 252) + "...";
+  pr.authenticated = authenticated;
+  if (authenticated) pr.body.assign(reason.begin(), reason.end());
   pr.to = to;
   pr.deadline = now + std::chrono::seconds(10);
   replies.push_back(std::move(pr));
@@ -184,8 +189,17 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
   const auto pid = r.get<int64_t>();
   const auto threads = r.get<uint32_t>();
   const auto requested = r.get<int32_t>();
+  const std::string fingerprint = r.str(2048);
   if (!r.done()) {
     ++counters.malformed;
+    return;
+  }
+  const std::string build_diff = fingerprint_difference(opt.build_fingerprint, fingerprint);
+  if (!build_diff.empty() && !opt.accept_build_mismatch) {
+    refuse(j.nonce, from,
+           "another build (the bitwise guarantee needs the same one; covar train "
+           "--accept-build-mismatch admits it): " + build_diff,
+           now, /*authenticated=*/true);
     return;
   }
   auto known = by_nonce.find(j.nonce);
@@ -215,6 +229,11 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
     by_nonce.emplace(j.nonce, id);
     spdlog::info("run {}: admitted worker {} ({} pid {}, {} threads)", s.cfg.run_id, id,
                  w.info.host, w.info.pid, w.info.threads);
+    if (!build_diff.empty()) {
+      spdlog::warn("run {}: worker {} runs another build, admitted (--accept-build-mismatch): {}",
+                   s.cfg.run_id, id, build_diff);
+      events.mismatched.push_back({w.info, build_diff});
+    }
   }
   PendingReply pr;
   pr.nonce = j.nonce;
@@ -222,7 +241,7 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
   pr.deadline = now + std::chrono::seconds(10);
   crypto::BodyWriter b(pr.body);
   b.put(id).put(uint64_t{opt.param_count}).put(static_cast<uint32_t>(s.chunk_floats));
-  b.put(workers.at(id).challenge).str(opt.config_text);
+  b.put(workers.at(id).challenge).str(opt.data_spec).str(opt.config_text);
   replies.push_back(std::move(pr));
 }
 
@@ -238,7 +257,7 @@ void CoordinatorLink::Impl::flush_replies(Clock::time_point now) {
       m.protocol_version = kProtocolVersion;
       dds::set_str(m.refusal, pr.refusal);
       std::vector<uint8_t> sealed;
-      if (pr.refusal.empty()) {
+      if (pr.refusal.empty() || pr.authenticated) {
         // The AEAD tag over the worker's nonce is the coordinator's proof of the secret.
         auto ad = crypto::Ad(crypto::Topic::reply)
                       .str(s.cfg.run_id)

@@ -108,7 +108,8 @@ struct CoordinatorLink::Impl {
   };
   struct PendingReply {
     uint64_t nonce = 0;
-    std::string refusal;        // non-empty: a clear refusal
+    std::string refusal;        // non-empty: a refusal (clear, or sealed when `authenticated`)
+    bool authenticated = false;  // the Join opened: seal the refusal, so the worker trusts it
     std::vector<uint8_t> body;  // admitted: the body to seal when it is written
     dds::Guid to;
     dds::Clock::time_point deadline;
@@ -139,8 +140,10 @@ struct CoordinatorLink::Impl {
   // which matched readers belong to no worker of the run: an outsider can stall a writer.
   template <class T>
   void write(dds::Writer<T>& w, const T& m, const char* topic);
+  // authenticated: the Join opened (a holder of the secret with another build); the refusal is
+  // sealed, so the worker can trust it and stop at once.
   void refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason,
-              dds::Clock::time_point now);
+              dds::Clock::time_point now, bool authenticated = false);
 
   detail::Session s;
   CoordinatorOptions opt;

@@ -3,9 +3,11 @@
 
 #include <cstdio>
 #include <fstream>
+#include <optional>
 #include <sstream>
 
 #include "comm/comm.h"
+#include "comm/netplan.h"
 #include "comm/session.h"
 #include "core/config.h"
 #include "core/error.h"
@@ -27,6 +29,10 @@ void read_config(const ConfigNode& n, CommConfig& c) {
   n.read_in_range("max_blocking_ms", c.max_blocking_ms, 100, 600000);
   n.read_in_range("domain_id", c.domain_id, -1, 230);
   n.read("tune_malloc", c.tune_malloc);
+  n.read("listen", c.listen);
+  n.read("interfaces", c.interfaces);
+  if (!c.listen.empty() && !c.dds_config.empty())
+    n.fail("listen", "give either dds.listen (covar makes the DDS XML) or dds.config (your own), not both");
   n.check_unknown();
 }
 
@@ -63,57 +69,64 @@ std::string make_join_token() {
   return s;
 }
 
+namespace {
+// The interface a made-up XML uses, or nullopt for the built-in loopback.
+std::optional<NetInterface> chosen_interface(const CommConfig& c) {
+  if (!c.listen.empty()) {
+    NetInterface i = find_interface(c.listen);
+    if (i.loopback) return std::nullopt;
+    return i;
+  }
+  if (!c.coordinator.empty()) {
+    NetInterface i = interface_towards(c.coordinator);
+    if (i.loopback) return std::nullopt;
+    return i;
+  }
+  return std::nullopt;
+}
+
+void substitute_lease(std::string& xml, int lease_ms, const std::string& where) {
+  if (lease_ms <= 0) return;
+  const std::string open = "<LeaseDuration>", close = "</LeaseDuration>";
+  auto a = xml.find(open);
+  auto b = a == std::string::npos ? a : xml.find(close, a);
+  if (b == std::string::npos)
+    fail("{}: dds.lease_ms is set but the DDS config has no <LeaseDuration> element", where);
+  xml.replace(a + open.size(), b - a - open.size(), fmt::format("{}ms", lease_ms));
+}
+}  // namespace
+
 std::string resolve_dds_xml(const CommConfig& c) {
-  std::string xml;
-  if (c.dds_config.empty()) {
-    xml = kLoopbackXml;
-  } else {
+  const uint32_t domain =
+      c.domain_id >= 0 ? static_cast<uint32_t>(c.domain_id) : domain_for_run(c.run_id);
+  if (!c.dds_config.empty()) {
     std::ifstream in(c.dds_config);
     if (!in) fail("{}: cannot open DDS config (dds.config)", c.dds_config);
     std::stringstream ss;
     ss << in.rdbuf();
-    xml = ss.str();
+    std::string xml = ss.str();
+    check_user_xml(xml, c.dds_config, domain, c.interfaces);
+    substitute_lease(xml, c.lease_ms, c.dds_config);
+    return xml;
   }
-  // Cyclone applies a <Domain> element only to a matching domain id; for ours it would fall back
-  // to defaults (every interface, multicast). Not tried, on purpose: insist that ours is covered.
-  const std::string where = c.dds_config.empty() ? "built-in loopback.xml" : c.dds_config;
-  const uint32_t domain =
-      c.domain_id >= 0 ? static_cast<uint32_t>(c.domain_id) : domain_for_run(c.run_id);
-  std::string bare;  // without comments
-  for (size_t at = 0; at < xml.size();) {
-    size_t open = xml.find("<!--", at);
-    bare.append(xml, at, open == std::string::npos ? std::string::npos : open - at);
-    if (open == std::string::npos) break;
-    size_t close = xml.find("-->", open);
-    at = close == std::string::npos ? xml.size() : close + 3;
+  if (const auto iface = chosen_interface(c)) {
+    // The coordinator lists itself (its local workers find it the same way as remote ones);
+    // a worker lists the coordinator. Each learns the others from their discovery messages.
+    const std::string peer = c.coordinator.empty() ? iface->address : c.coordinator;
+    return network_xml(*iface, {peer}, c.lease_ms);
   }
-  bool covered = false;
-  for (size_t at = bare.find("<Domain"); at != std::string::npos;
-       at = bare.find("<Domain", at + 1)) {
-    size_t end = bare.find('>', at);
-    std::string tag = bare.substr(at, end == std::string::npos ? std::string::npos : end - at);
-    if (tag.size() > 7 && tag[7] != ' ' && tag[7] != '\t' && tag[7] != '\n')
-      continue;  // <DomainX...
-    size_t id = tag.find("Id=\"");
-    std::string v =
-        id == std::string::npos ? "any" : tag.substr(id + 4, tag.find('"', id + 4) - id - 4);
-    if (v == "any" || v == std::to_string(domain)) covered = true;
-  }
-  if (!covered)
-    fail(
-        "{}: no <Domain Id=\"any\"> (nor Id=\"{}\") element; covar picks the domain from the run "
-        "id, and "
-        "Cyclone would use its defaults (all interfaces, multicast) for it",
-        where, domain);
-  if (c.lease_ms > 0) {
-    const std::string open = "<LeaseDuration>", close = "</LeaseDuration>";
-    auto a = xml.find(open);
-    auto b = a == std::string::npos ? a : xml.find(close, a);
-    if (b == std::string::npos)
-      fail("{}: dds.lease_ms is set but the DDS config has no <LeaseDuration> element", where);
-    xml.replace(a + open.size(), b - a - open.size(), fmt::format("{}ms", c.lease_ms));
-  }
+  std::string xml = kLoopbackXml;
+  check_user_xml(xml, "built-in loopback.xml", domain, {});
+  substitute_lease(xml, c.lease_ms, "built-in loopback.xml");
   return xml;
+}
+
+std::string describe_network(const CommConfig& c) {
+  if (!c.dds_config.empty()) return "dds.config " + c.dds_config;
+  const auto iface = chosen_interface(c);
+  if (!iface) return "loopback";
+  return fmt::format("{} {} (MTU {}){}", iface->name, iface->address, iface->mtu,
+                     c.coordinator.empty() ? "" : " towards " + c.coordinator);
 }
 
 namespace detail {

@@ -78,6 +78,7 @@ void WorkerLink::Impl::write_join() {
   std::vector<uint8_t> body, sealed;
   crypto::BodyWriter b(body);
   b.str(host_name().substr(0, 128)).put(int64_t{getpid()}).put(opt.threads).put(opt.requested_id);
+  b.str(opt.build_fingerprint.substr(0, 2048));
   auto ad = crypto::Ad(crypto::Topic::join).str(s.cfg.run_id).u64(nonce).u32(kProtocolVersion);
   join_s.seal(body, ad.bytes(), sealed);
   detail::set_sealed(j.sealed, sealed);
@@ -334,21 +335,29 @@ Admission WorkerLink::join(Millis timeout) {
         ++m.counters.foreign_run;
         continue;
       }
-      if (r.s.refusal[0] != '\0') {
-        if (refusal.empty()) refused_at = Clock::now();
-        refusal = dds::get_str(r.s.refusal);
-        continue;
-      }
       const dds::Guid from = m.reply_r.sender(info.publication_handle);
+      const std::string why(dds::get_str(r.s.refusal));
       auto ad = crypto::Ad(crypto::Topic::reply)
                     .str(run)
                     .u64(r.s.nonce)
                     .u32(r.s.protocol_version)
-                    .str("");
+                    .str(why);
       std::span<const uint8_t> plain;
       uint64_t seq = 0;
-      if (from.empty() ||
-          !m.reply_o.open(detail::sealed_bytes(r.s.sealed), ad.bytes(), from, plain, seq)) {
+      const bool opens =
+          !from.empty() && r.s.sealed._length > 0 &&
+          m.reply_o.open(detail::sealed_bytes(r.s.sealed), ad.bytes(), from, plain, seq);
+      if (!why.empty()) {
+        // Sealed: the coordinator itself refuses (another build); believed at once. Clear: could
+        // be anyone's, so believed only if no admission comes within the grace time.
+        if (opens)
+          fail("run {}: the coordinator refused this worker: {}", run,
+               plain.empty() ? why : std::string(plain.begin(), plain.end()));
+        if (refusal.empty()) refused_at = Clock::now();
+        refusal = why;
+        continue;
+      }
+      if (!opens) {
         // forged: not from a holder of the secret, or not for this Join
         detail::count_sealed_drop(m.counters.bad_seal, run, "JoinReply does not open (bad_seal)");
         continue;
@@ -358,6 +367,7 @@ Admission WorkerLink::join(Millis timeout) {
       const auto param_count = b.get<uint64_t>();
       const auto chunk_floats = b.get<uint32_t>();
       const auto challenge = b.get<uint64_t>();
+      std::string data_spec = b.str(plain.size());
       std::string config_text = b.str(plain.size());
       if (!b.done() || r.s.protocol_version != kProtocolVersion) {
         ++m.counters.malformed;
@@ -369,6 +379,7 @@ Admission WorkerLink::join(Millis timeout) {
       m.adm.param_count = param_count;
       m.adm.chunk_floats = chunk_floats;
       m.adm.config_text = std::move(config_text);
+      m.adm.data_spec = std::move(data_spec);
       if (chunk_floats != m.s.chunk_floats)
         fail(
             "run {}: the coordinator uses dds.chunk_bytes = {}, this worker {}; use the same DDS "
@@ -546,6 +557,9 @@ bool WorkerLink::coordinator_alive() const {
 }
 uint32_t WorkerLink::worker_id() const {
   return impl_->adm.worker_id;
+}
+uint32_t WorkerLink::domain_id() const {
+  return impl_->s.domain_id;
 }
 const Counters& WorkerLink::counters() const {
   return impl_->counters;

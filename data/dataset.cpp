@@ -6,6 +6,8 @@
 #include <fstream>
 #include <map>
 
+#include <xxhash.h>
+
 #include "core/error.h"
 #include "data/calvin.h"
 #include "data/generate.h"
@@ -244,6 +246,37 @@ std::string describe(const Dataset& ds) {
     s += fmt::format("  {:>4} {:>10.4f} {:>10.4f} {:>10.4f} {:>10.4f}\n", d, ds.stats.mean[d],
                      ds.stats.std[d], ds.stats.min[d], ds.stats.max[d]);
   return s;
+}
+
+uint64_t content_hash(const Dataset& ds) {
+  XXH3_state_t* st = XXH3_createState();
+  COVAR_ASSERT(st);
+  XXH3_64bits_reset(st);
+  auto bytes = [&](const void* p, size_t n) { XXH3_64bits_update(st, p, n); };
+  auto str = [&](const std::string& s) {
+    const uint64_t n = s.size();
+    bytes(&n, sizeof n);
+    bytes(s.data(), s.size());
+  };
+  str(ds.format);
+  const int32_t dims[2] = {ds.action_dim, ds.sim_joints};
+  bytes(dims, sizeof dims);
+  const uint64_t count = ds.episodes.size();
+  bytes(&count, sizeof count);
+  for (const Episode& e : ds.episodes) {
+    str(e.id);
+    str(e.task);
+    str(e.task_group);
+    str(e.instruction);
+    const int32_t sz[5] = {e.frames, e.height, e.width, e.action_dim, e.state_dim};
+    bytes(sz, sizeof sz);
+    bytes(e.rgb.data(), e.rgb.size());
+    bytes(e.actions.data(), e.actions.size() * sizeof(float));
+    bytes(e.states.data(), e.states.size() * sizeof(double));
+  }
+  const uint64_t h = XXH3_64bits_digest(st);
+  XXH3_freeState(st);
+  return h;
 }
 
 }  // namespace covar::data

@@ -113,6 +113,12 @@ Dataset open_dataset(const std::string& path, const DatasetOptions& opt = {});
 // Statistics over all frames of the episodes (Welford, in double).
 ActionStats compute_action_stats(const std::vector<Episode>& episodes);
 
+// XXH3-64 of what training reads from a dataset: every episode's id, task, instruction, sizes,
+// frames, actions and states, in order. Independent of file layout and HDF5 metadata (times), so
+// a dataset generated again from the same settings by the same build hashes the same: how a
+// remote worker checks that it trains on the coordinator's data (docs/multihost.md).
+uint64_t content_hash(const Dataset& ds);
+
 // A human-readable summary (`covar data inspect`).
 std::string describe(const Dataset& ds);
 

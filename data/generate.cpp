@@ -7,6 +7,7 @@
 #include <filesystem>
 #include <fstream>
 
+#include "core/config.h"
 #include "core/error.h"
 #include "core/file_io.h"
 #include "core/rng.h"
@@ -23,6 +24,17 @@ const std::string& demo_instruction(const TaskSpec& task, uint64_t seed, uint64_
     if (all_tasks()[i].name == task.name) index = static_cast<uint32_t>(i);
   const CounterRng rng(seed, RngStream::kSplit, index, 0, episode);
   return task.train_instructions[rng.below(0, task.train_instructions.size())];
+}
+
+void read_config(const ConfigNode& n, GenerateOptions& g) {
+  n.read_in_range("episodes", g.episodes, 1, 1000000);
+  n.read("seed", g.seed);
+  n.read("tasks", g.tasks);
+  int resolution = g.height;
+  if (n.read_in_range("resolution", resolution, 8, 1024)) g.height = g.width = resolution;
+  n.read_choice("action_space", g.sim.action_space, {"joint", "ee"});
+  n.read_choice("scenes", g.sim.scenes, {"per_task", "shared"});
+  n.check_unknown();
 }
 
 GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgress& progress) {

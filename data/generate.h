@@ -10,6 +10,10 @@
 
 #include "data/sim.h"
 
+namespace covar {
+class ConfigNode;
+}
+
 namespace covar::data {
 
 inline constexpr int kManifestVersion = 1;
@@ -23,6 +27,11 @@ struct GenerateOptions {
   SimConfig sim;
   int max_attempts = 10;  // scenes tried per episode until the expert succeeds
 };
+
+// Reads a [data.generate] table (episodes, seed, tasks, resolution, action_space, scenes) into g,
+// keeping g's values for absent keys. The run config (trainer/) and a remote worker that
+// regenerates the coordinator's data (worker/) read it here, the same way.
+void read_config(const ConfigNode& generate, GenerateOptions& g);
 
 struct GenerateReport {
   int64_t episodes = 0, frames = 0, expert_failures = 0;

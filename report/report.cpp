@@ -40,6 +40,7 @@ body{font:14px/1.4 system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0
 main{max-width:1600px;margin:0 auto;padding:12px 24px 48px}
 h1{font-size:22px;margin:8px 0 2px}h2{font-size:17px;margin:24px 0 8px;border-bottom:1px solid #d5d9e0;padding-bottom:4px}
 .summary{color:#4a5263;margin:0 0 8px}
+.warning{background:#fff4e0;border-left:4px solid #d98b00;padding:4px 12px;margin:8px 0}
 .charts{display:grid;grid-template-columns:repeat(auto-fill,minmax(520px,1fr));gap:12px}
 figure.chart{margin:0;background:#fff;border:1px solid #dde1e7;border-radius:6px;padding:8px}
 figure.chart figcaption{font-weight:600;margin:0 0 4px}
@@ -324,6 +325,12 @@ std::string render_run_page(const RunData& d, const fs::path& out_dir) {
       d.planned_steps > 0 ? fmt::format(" of {}", d.planned_steps) : "", escape_html(stage.empty() ? "–" : stage),
       d.finished ? "finished" : "in progress (or stopped)", d.resumes.size(), d.resumes.size() == 1 ? "" : "s",
       d.evals.size(), d.evals.size() == 1 ? "" : "s", generated_at());
+  if (!d.build_mismatches.empty()) {
+    o += "<div class=\"warning\" id=\"build-mismatches\"><p>Workers of another build were admitted "
+         "(<code>--accept-build-mismatch</code>): these results are not guaranteed bit for bit.</p><ul>";
+    for (const auto& m : d.build_mismatches) o += "<li>" + escape_html(m) + "</li>";
+    o += "</ul></div>\n";
+  }
   if (!d.resumes.empty()) {
     o += "<ul id=\"resumes\">";
     for (const auto& r : d.resumes)

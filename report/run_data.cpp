@@ -1,5 +1,6 @@
 #include "report/run_data.h"
 
+#include <fmt/format.h>
 #include <toml++/toml.h>
 
 #include <algorithm>
@@ -129,6 +130,16 @@ RunData load_run(const fs::path& run_dir) {
 
   const fs::path log = run_dir / "logs" / "coordinator.log";
   if (fs::is_regular_file(log)) d.resumes = parse_resumes(read_text(log));
+  if (const fs::path mm = run_dir / "build-mismatches.jsonl"; fs::is_regular_file(mm)) {
+    std::istringstream in(read_text(mm));
+    for (std::string line; std::getline(in, line);) {
+      const auto j = nlohmann::json::parse(line, nullptr, false);
+      if (j.is_discarded() || !j.is_object()) continue;  // a line being written
+      d.build_mismatches.push_back(fmt::format("worker {} ({}) at step {}: {}", j.value("worker", -1),
+                                               j.value("host", std::string("?")), j.value("step", int64_t{-1}),
+                                               j.value("difference", std::string())));
+    }
+  }
 
   int64_t step;
   int episode;

@@ -42,6 +42,9 @@ struct RunData {
   int64_t samples_step = -1;          // the latest step with sample pictures
   std::vector<Sample> samples;        // its samples, by episode
   bool finished = false;              // every planned stage has its stages/<name>/
+  // RUN/build-mismatches.jsonl: workers admitted with another build (--accept-build-mismatch),
+  // one line each ("worker 2 (host): commit a vs b"); the bitwise guarantee is void.
+  std::vector<std::string> build_mismatches;
 };
 
 // Throws covar::Error: missing directory, no metrics.jsonl, a malformed line (file:line).

@@ -20,8 +20,8 @@ training=(
   libsodium-dev libssl-dev
   # images and video (imgproc, imgcodecs, videoio with the FFmpeg backend)
   libopencv-dev
-  # transport: Cyclone DDS C API and idlc
-  cyclonedds-dev cyclonedds-tools
+  # transport: Cyclone DDS C API and idlc; expat reads a user's DDS XML to check it (comm/netplan.h)
+  cyclonedds-dev cyclonedds-tools libexpat1-dev
   # config, CLI, logging, JSON
   libtomlplusplus-dev libcli11-dev libspdlog-dev libfmt-dev nlohmann-json3-dev
 )

@@ -8,14 +8,7 @@ namespace covar {
 void read_config(const ConfigNode& n, DataConfig& c) {
   n.read("path", c.path);
   n.read("text_embeddings", c.text_embeddings);
-  const ConfigNode g = n.child("generate");
-  g.read_in_range("episodes", c.episodes, 1, 1000000);
-  g.read("seed", c.seed);
-  g.read("tasks", c.tasks);
-  g.read_in_range("resolution", c.resolution, 8, 1024);
-  g.read_choice("action_space", c.action_space, {"joint", "ee"});
-  g.read_choice("scenes", c.scenes, {"per_task", "shared"});
-  g.check_unknown();
+  data::read_config(n.child("generate"), c.generate);
   n.allow("clip");  // data/clip.h reads it (worker/job.cpp)
   n.check_unknown();
 }

@@ -18,6 +18,7 @@
 
 #include "core/config.h"
 
+#include "data/generate.h"
 #include "model/covar.h"
 #include "model/flow.h"
 #include "checkpoints/checkpoint.h"
@@ -36,12 +37,9 @@ namespace covar {
 struct DataConfig {
   std::string path;
   std::string text_embeddings;  // with model.text.encoder = "precomputed" (data/embeddings.h)
-  int episodes = 10;               // [data.generate] per task
-  uint64_t seed = 1;
-  std::vector<std::string> tasks;  // tasks or task groups; empty = all
-  int resolution = 64;             // rendered resolution of the generated demos
-  std::string action_space = "joint";  // "joint" | "ee" (data/sim.h SimConfig::action_space)
-  std::string scenes = "per_task";     // "per_task" | "shared" (data/sim.h SimConfig::scenes)
+  // [data.generate] (data/generate.h; `out` is set where it is generated): 10 episodes per task,
+  // seed 1, every task, 64×64, joint actions, per-task scenes unless the config says otherwise.
+  data::GenerateOptions generate{.out = "", .episodes = 10, .seed = 1};
 };
 void read_config(const ConfigNode& n, DataConfig& c);
 

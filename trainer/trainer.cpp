@@ -39,6 +39,7 @@
 #include "trainer/evaluate.h"
 #include "trainer/run_config.h"
 #include "trainer/run_dir.h"
+#include "comm/netplan.h"
 #include "worker/worker.h"
 
 extern char** environ;
@@ -225,6 +226,10 @@ class Coordinator {
   int64_t step_ = 0;  // optimizer updates applied in the run
   double compute_s_ = 0, aggregate_s_ = 0;  // of the last run_shards (docs/training.md, "Step timing")
   std::set<uint32_t> stalled_;        // workers evicted for missing a shard deadline (until they rejoin)
+  DataSpec data_spec_;                // how workers find and verify the dataset (worker/worker.h)
+  // Workers admitted with another build (--accept-build-mismatch): appended to
+  // RUN/build-mismatches.jsonl, which the report shows (the bitwise guarantee is void).
+  void record_build_mismatches(const std::vector<comm::BuildMismatch>& m);
   // Recent shard compute times (s) for the automatic deadline: [0] training, [1] sampling shards.
   std::array<std::vector<double>, 2> shard_times_;
   double shard_deadline(bool prep) const;
@@ -278,7 +283,7 @@ const std::vector<std::string> kResumeSafeKeys = {
     "train.sample_episodes", "train.lease_seconds", "train.shard_deadline_seconds", "train.min_workers",
     "train.checkpoint_on_interrupt",
     "train.max_nonfinite_steps", "train.inject_nonfinite_steps", "train.inject_nonfinite_shard", "eval", "sample",
-    "checkpoint"};
+    "checkpoint", "dds"};
 
 void Coordinator::check_config_change() {
   // The config the checkpoint was trained under: the run directory's config.toml (rewritten at
@@ -331,14 +336,8 @@ void Coordinator::prepare_data() {
   if (path.empty()) {
     path = dir_.data().string();
     if (!fs::exists(dir_.data() / "manifest.json")) {
-      data::GenerateOptions g;
+      data::GenerateOptions g = rc_.data.generate;
       g.out = path;
-      g.episodes = rc_.data.episodes;
-      g.seed = rc_.data.seed;
-      g.tasks = rc_.data.tasks;
-      g.height = g.width = rc_.data.resolution;
-      g.sim.action_space = rc_.data.action_space;
-      g.sim.scenes = rc_.data.scenes;
       progress_->message(fmt::format("generating simulator demos into {} ...", path));
       const auto rep = data::generate_dataset(g, [&](int t, int nt, int e, int ne, const std::string& task) {
         if (e == ne) progress_->message(fmt::format("  task {}/{} {}: {} episodes", t + 1, nt, task, ne));
@@ -356,6 +355,7 @@ void Coordinator::prepare_data() {
     rc_.resolved["data"].as_table()->insert_or_assign("text_embeddings", rc_.job.text_embeddings);
   }
   rc_.job.data_path = path;
+  data_spec_ = DataSpec{rc_.data.path.empty() ? "generated" : "files", path, hex64(data::content_hash(*ds_))};
   config_text_ = to_toml_string(rc_.resolved);
   runner_ = std::make_unique<JobRunner>(rc_.job, *ds_);
 }
@@ -468,6 +468,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
         done[g.shard] = g;
         --remaining;
       }
+    record_build_mismatches(ev.mismatched);
     if (!ev.ready.empty()) link_->publish_parameters(ls, pub);  // a late joiner gets this version too
     for (const auto& w : ev.ready) stalled_.erase(w.worker_id);  // rejoined (a restarted local worker, say)
     std::vector<uint32_t> lost;
@@ -599,6 +600,23 @@ void Coordinator::log_eval(const std::optional<EvalResult>& r) {
   }
 }
 
+void Coordinator::record_build_mismatches(const std::vector<comm::BuildMismatch>& m) {
+  if (m.empty()) return;
+  AppendFile log(dir_.root / "build-mismatches.jsonl");
+  for (const auto& b : m) {
+    log.line(nlohmann::json{{"step", step_},
+                            {"worker", b.worker.worker_id},
+                            {"host", b.worker.host},
+                            {"pid", b.worker.pid},
+                            {"difference", b.difference}}
+                 .dump());
+    progress_->message(fmt::format("worker {} ({}) runs another build, admitted by --accept-build-mismatch: {}; "
+                                   "results are no longer guaranteed bit for bit",
+                                   b.worker.worker_id, b.worker.host, b.difference));
+  }
+  log.sync();
+}
+
 int Coordinator::run() {
   config_text_ = to_toml_string(rc_.resolved);
   config_hash_ = hex64(XXH3_64bits(config_text_.data(), config_text_.size()));
@@ -651,8 +669,8 @@ int Coordinator::run() {
   metrics_ = std::make_unique<MetricsLog>(dir_.metrics(), step_);
   progress_ = std::make_unique<Progress>(opt_.progress, rc_.total_steps(), step_);
 
-  // Transport and workers.
-  if (opt_.workers > 0) {
+  // Transport and workers: local ones, and with dds.listen, workers from other hosts.
+  if (opt_.workers > 0 || !rc_.dds.listen.empty()) {
     comm::CommConfig cc = rc_.dds;
     cc.run_id = fmt::format("{}-{}", rc_.name, comm::make_join_token().substr(0, 8));
     for (char& c : cc.run_id)
@@ -660,8 +678,32 @@ int Coordinator::run() {
     if (cc.run_id.size() > 48) cc.run_id = cc.run_id.substr(cc.run_id.size() - 48);
     cc.join_token = comm::make_join_token();
     if (cc.lease_ms == 0) cc.lease_ms = int(rc_.train.lease_seconds * 1000);
-    link_ = std::make_unique<comm::CoordinatorLink>(cc, comm::CoordinatorOptions{p_max_, uint32_t(rc_.train.shards), config_text_});
-    write_join_file(dir_.join().string(), JoinInfo{cc.run_id, cc.join_token, cc.dds_config, cc.lease_ms, cc.chunk_bytes});
+    JoinInfo join;
+    join.run_id = cc.run_id;
+    join.join_token = cc.join_token;
+    join.domain_id = cc.domain_id >= 0 ? cc.domain_id : int(comm::domain_for_run(cc.run_id));
+    if (!cc.listen.empty()) {
+      const comm::NetInterface at = comm::find_interface(cc.listen);
+      if (!at.loopback) join.coordinator = at.address;
+    }
+    join.dds_config = cc.dds_config.empty() ? "" : fs::absolute(cc.dds_config).string();
+    join.lease_ms = cc.lease_ms;
+    join.chunk_bytes = cc.chunk_bytes;
+    join.max_blocking_ms = cc.max_blocking_ms;
+    join.data = data_spec_;
+    join.config_text = config_text_;
+    join.build = opt_.build_fingerprint;
+    comm::CoordinatorOptions co{p_max_, uint32_t(rc_.train.shards), config_text_};
+    co.data_spec = data_spec_.to_json();
+    co.build_fingerprint = opt_.build_fingerprint;
+    co.accept_build_mismatch = opt_.accept_build_mismatch;
+    link_ = std::make_unique<comm::CoordinatorLink>(cc, co);
+    write_join_file(dir_.join().string(), join);
+    spdlog::info("run {}: DDS domain {}, {}; join file {}", cc.run_id, join.domain_id, comm::describe_network(cc),
+                 dir_.join().string());
+    if (!join.coordinator.empty())
+      progress_->message(fmt::format("listening on {} for workers: `covar worker --join {}` (copy it to each host)",
+                                     comm::describe_network(cc), dir_.join().string()));
     children_.start(opt_.self_exe, dir_, opt_.workers, opt_.threads);
     // The local workers, or more when [train] min_workers asks for workers joining from elsewhere.
     const size_t want = size_t(std::max({1, rc_.train.min_workers, opt_.workers}));

@@ -24,6 +24,8 @@ struct TrainOptions {
   bool progress = true;
   bool skip_eval = false;   // no sampling or evaluation hooks (tests of the step loop)
   bool accept_config_change = false;  // --resume with keys that change the trajectory
+  std::string build_fingerprint;      // this binary's (apps/build_info.h); workers must match it
+  bool accept_build_mismatch = false; // admit workers of another build (recorded; bitwise guarantee void)
 };
 
 // Runs training; returns the process exit code (0 done or stopped at --stop-at-step,

@@ -21,19 +21,51 @@
 #include <mutex>
 #include <thread>
 
+#include "core/config.h"
 #include "core/error.h"
 #include "core/file_io.h"
 #include "core/log.h"
 #include "core/parallel.h"
 #include "comm/inject.h"
+#include "data/dataset.h"
+#include "data/generate.h"
 #include "worker/job.h"
 
 namespace covar {
 namespace fs = std::filesystem;
 
+std::string DataSpec::to_json() const {
+  return nlohmann::json{{"source", source}, {"path", path}, {"hash", hash}}.dump();
+}
+
+DataSpec DataSpec::from_json(const std::string& text, const std::string& where) {
+  DataSpec d;
+  try {
+    const auto o = nlohmann::json::parse(text);
+    d.source = o.at("source").get<std::string>();
+    d.path = o.at("path").get<std::string>();
+    d.hash = o.at("hash").get<std::string>();
+  } catch (const std::exception& e) {
+    fail("{}: the data description is not valid ({})", where, e.what());
+  }
+  if (d.source != "generated" && d.source != "files")
+    fail("{}: data source '{}' is neither 'generated' nor 'files'", where, d.source);
+  return d;
+}
+
 void write_join_file(const std::string& path, const JoinInfo& j) {
-  const nlohmann::json o = {{"run_id", j.run_id}, {"join_token", j.join_token}, {"dds_config", j.dds_config},
-                            {"lease_ms", j.lease_ms}, {"chunk_bytes", j.chunk_bytes}};
+  const nlohmann::json o = {{"format", "covar-join/2"},
+                            {"run_id", j.run_id},
+                            {"join_token", j.join_token},
+                            {"domain_id", j.domain_id},
+                            {"coordinator", j.coordinator},
+                            {"dds_config", j.dds_config},
+                            {"lease_ms", j.lease_ms},
+                            {"chunk_bytes", j.chunk_bytes},
+                            {"max_blocking_ms", j.max_blocking_ms},
+                            {"data", nlohmann::json::parse(j.data.to_json())},
+                            {"build", j.build},
+                            {"config", j.config_text}};
   write_file_atomic(path, o.dump(2) + "\n", 0600);  // the join token admits workers: never readable by others
 }
 
@@ -49,14 +81,31 @@ JoinInfo read_join_file(const std::string& path_in) {
     fail("{}: not valid JSON ({})", p.string(), e.what());
   }
   JoinInfo j;
+  std::string key;
   try {
-    j.run_id = o.at("run_id").get<std::string>();
-    j.join_token = o.at("join_token").get<std::string>();
-    j.dds_config = o.value("dds_config", std::string());
-    j.lease_ms = o.value("lease_ms", 1000);
-    j.chunk_bytes = o.value("chunk_bytes", size_t{1} << 20);
+    if (o.value("format", std::string()) != "covar-join/2")
+      fail("{}: key 'format': '{}' is not covar-join/2 (a join file of another covar version)", p.string(),
+           o.value("format", std::string("(none)")));
+    auto get = [&](const char* k, auto& v) {
+      key = k;
+      v = o.at(k).get<std::decay_t<decltype(v)>>();
+    };
+    get("run_id", j.run_id);
+    get("join_token", j.join_token);
+    get("domain_id", j.domain_id);
+    get("coordinator", j.coordinator);
+    get("dds_config", j.dds_config);
+    get("lease_ms", j.lease_ms);
+    get("chunk_bytes", j.chunk_bytes);
+    get("max_blocking_ms", j.max_blocking_ms);
+    get("build", j.build);
+    get("config", j.config_text);
+    key = "data";
+    j.data = DataSpec::from_json(o.at("data").dump(), p.string());
+  } catch (const Error&) {
+    throw;
   } catch (const std::exception& e) {
-    fail("{}: {}", p.string(), e.what());
+    fail("{}: key '{}': {}", p.string(), key, e.what());
   }
   return j;
 }
@@ -65,11 +114,56 @@ comm::CommConfig comm_config(const JoinInfo& j) {
   comm::CommConfig c;
   c.run_id = j.run_id;
   c.join_token = j.join_token;
+  c.domain_id = j.domain_id;
+  c.coordinator = j.coordinator;
   c.dds_config = j.dds_config;
   c.lease_ms = j.lease_ms;
   c.chunk_bytes = j.chunk_bytes;
+  c.max_blocking_ms = j.max_blocking_ms;
   return c;
 }
+
+namespace {
+// This host's copy of the run's dataset, checked against the coordinator's content hash: at
+// --data PATH when given, else at the coordinator's path; a simulator dataset found at neither
+// is generated from the run's [data.generate] (at --data PATH, else beside the join file).
+struct WorkerData {
+  data::Dataset ds;
+  std::string how;  // for the "joined" line
+};
+WorkerData prepare_data(const JoinInfo& info, const std::string& data_opt, const fs::path& join_dir) {
+  const DataSpec& spec = info.data;
+  fs::path at = data_opt.empty() ? fs::path(spec.path) : fs::path(data_opt);
+  std::string how;
+  if (!fs::exists(at)) {
+    if (spec.source != "generated")
+      fail("run {}: dataset not found at {} ({}); copy it to this host and give --data PATH", info.run_id,
+           at.string(), data_opt.empty() ? "the coordinator's path" : "--data");
+    if (data_opt.empty()) at = join_dir / "data";
+    if (!fs::exists(at / "manifest.json")) {
+      data::GenerateOptions g;
+      const toml::table cfg = toml::parse(info.config_text, std::string("join file config"));
+      const ConfigNode root(&cfg, "", "join file config");
+      data::read_config(root.child("data").child("generate"), g);
+      g.out = at.string();
+      fmt::print(stderr, "covar worker: generating the run's simulator data into {} ...\n", at.string());
+      data::generate_dataset(g);
+      how = "generated here";
+    } else {
+      how = "generated here earlier";
+    }
+  } else {
+    how = data_opt.empty() ? "at the coordinator's path" : "given by --data";
+  }
+  WorkerData w{data::open_dataset(fs::absolute(at).string()), ""};
+  const std::string h = hex64(data::content_hash(w.ds));
+  if (h != spec.hash)
+    fail("run {}: the dataset at {} is not the coordinator's (content hash {}, the coordinator's {})", info.run_id,
+         at.string(), h, spec.hash);
+  w.how = fmt::format("{} ({}, content hash {})", fs::absolute(at).string(), how, h);
+  return w;
+}
+}  // namespace
 
 namespace {
 void send_bad_messages(comm::WorkerLink& link, const std::string& run_id, const comm::Assignment& a,
@@ -263,14 +357,23 @@ int run_worker(const WorkerProcessOptions& opt) {
   tune_allocator();
   set_num_threads(opt.threads);
 
+  // The data first: a worker that cannot train on the coordinator's dataset does not join.
+  const WorkerData wd = prepare_data(info, opt.data, run_dir);
+  const data::Dataset& ds = wd.ds;
   const comm::CommConfig cc = comm_config(info);
+  const std::string where = comm::describe_network(cc);
   const int lease_ms = cc.lease_ms > 0 ? cc.lease_ms : 1000;  // 0: the XML's, 1 s
-  auto link = std::make_unique<comm::WorkerLink>(cc, comm::WorkerOptions{uint32_t(opt.threads), opt.worker_id});
+  const comm::WorkerOptions wo{uint32_t(opt.threads), opt.worker_id, opt.build_fingerprint};
+  auto link = std::make_unique<comm::WorkerLink>(cc, wo);
   const comm::Admission adm = link->join(comm::Millis(int64_t(opt.join_timeout_s) * 1000));
   spdlog::info("admitted as worker {} ({} parameters, {} threads)", adm.worker_id, adm.param_count, opt.threads);
+  if (DataSpec::from_json(adm.data_spec, "the coordinator's admission").hash != info.data.hash)
+    fail("run {}: the coordinator's dataset is not the one its join file names (a stale join file?)", info.run_id);
+  fmt::print(stderr, "covar worker: joined run {} as worker {} (DDS domain {}, {}); data {}\n", info.run_id,
+             adm.worker_id, link->domain_id(), where, wd.how);
   const toml::table cfg_table = toml::parse(adm.config_text, std::string("coordinator config"));
-  const JobConfig job = read_job_config(cfg_table, "coordinator config");
-  const data::Dataset ds = data::open_dataset(job.data_path);
+  JobConfig job = read_job_config(cfg_table, "coordinator config");
+  job.data_path = ds.path;
   JobRunner runner(job, ds);
   if (runner.max_param_count() != adm.param_count)
     fail("worker builds {} parameters but the coordinator sends {}: different covar versions?",
@@ -306,7 +409,7 @@ int run_worker(const WorkerProcessOptions& opt) {
     spdlog::warn("run {}: lost the coordinator {}: joining again (up to {} ms)", info.run_id, when, grace_ms);
     sender.drain();
     link.reset();
-    link = std::make_unique<comm::WorkerLink>(cc, comm::WorkerOptions{uint32_t(opt.threads), opt.worker_id});
+    link = std::make_unique<comm::WorkerLink>(cc, wo);
     try {
       const comm::Admission again = link->join(comm::Millis(grace_ms));
       if (again.param_count != adm.param_count || again.config_text != adm.config_text)

@@ -1,20 +1,26 @@
 <?xml version="1.0" encoding="UTF-8"?>
 <!--
-  EXAMPLE ONLY: a covar run across hosts. Not used by default nor by any test.
+  EXAMPLE ONLY: a hand-written Cyclone config for a run across hosts. Not used by default.
 
-  Copy it, edit the three marked places, and give it to every process of the run:
-    covar train CONFIG.toml dds.config=/path/to/multihost.xml ...
-    covar worker --join RUN_ID dds.config=/path/to/multihost.xml
-  (every process of a run must use the same file: same domain rules, same peers).
+  Most runs across hosts need no XML at all: give `covar train` the listen option with the
+  interface, and `covar worker` the join option with a copy of RUN/join.json on the other hosts;
+  covar makes the DDS config itself (docs/multihost.md has the commands: an XML comment cannot
+  hold a double dash).
+
+  This file is for what that does not cover (several interfaces, fixed peers, other Cyclone
+  settings). Copy it, edit the three marked places, and give it to every process of the run:
+      coordinator: [dds] config = "/path/multihost.xml" and interfaces = ["eth0"] in the run
+                   config (covar refuses a config that sends on interfaces the run does not name)
+      workers:     `covar worker` with the join option (a copy of join.json) and the dds-config
+                   option (/path/multihost.xml)
 
   1. NetworkInterface: the interface (name or address) that faces the other hosts.
   2. Peers: every host of the run, by address. Unicast discovery only; no multicast.
   3. MaxMessageSize/FragmentSize: fragments must fit the link's MTU. The values here are
      Cyclone's own defaults for Ethernet (1344-byte fragments; datagrams of several fragments).
 
-  Security: the join token is checked by covar but travels in clear text and DDS Security is not
-  enabled. Use this only on a trusted network (or inside a VPN/tunnel). Open UDP ports
-  7410..7460 + 250*domain on the firewall, for the domain the run id maps to (covar logs it).
+  Every message is sealed with keys from the run secret (docs/protocol.md, "Sealing"). Open UDP
+  ports 7410 + 250*domain up to + 2*23 + 1 on the firewall, for the run's domain (in join.json).
 -->
 <CycloneDDS xmlns="https://cdds.io/config">
   <Domain Id="any">

@@ -2,9 +2,9 @@
 add_executable(comm_peer comm_peer.cpp)
 target_link_libraries(comm_peer PRIVATE covar_comm)
 
-covar_test(test_comm test_comm.cpp test_loopback.cpp test_hostile.cpp)
+covar_test(test_comm test_comm.cpp test_loopback.cpp test_hostile.cpp test_netplan.cpp)
 target_link_libraries(test_comm PRIVATE covar_comm)
-target_compile_definitions(test_comm PRIVATE COMM_PEER_EXE="$<TARGET_FILE:comm_peer>")
+target_compile_definitions(test_comm PRIVATE COMM_PEER_EXE="$<TARGET_FILE:comm_peer>" COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 add_dependencies(test_comm comm_peer)
 
 

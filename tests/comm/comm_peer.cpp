@@ -15,10 +15,12 @@
 //   stall        an outsider whose readers of the coordinator's topics never acknowledge
 // Options: lease_ms=N chunk_bytes=N domain=N inject=1 (worker: also sends bad chunks) params=N
 //          shards=N bench=1 (worker: returns the parameters as the gradient, for comm_bench)
-//          dds=FILE (DDS XML) tune_malloc=0 max_blocking_ms=N
+//          dds=FILE (DDS XML) coordinator=ADDR (its address on another host) tune_malloc=0
+//          max_blocking_ms=N
 //          forged=1 (worker: expects forged replies to its Join, counted as bad_seal, and
 //          nothing else dropped) forge=0 (hostile: skip the forged replies) exit=1 (hostile:
-//          exit 0 after the replay instead of idling)
+//          exit 0 after the replay instead of idling) grad_wait_ms=N (hostile: how long to wait
+//          for a worker's gradient to capture)
 // Exit codes: 0 ok, 2 usage, 3 refused, 4 coordinator gone, 5 timeout, 6 wrong data/counters.
 #include <cstdio>
 #include <cstdlib>
@@ -217,7 +219,7 @@ int run_hostile(const CommConfig& cfg) {
   }
   say(fmt::format("params captured {} bytes, opened {}", p.size(), opened ? 1 : 0));
   // 4. Gradients: capture one, inject one of its own, replay the captured one.
-  const bool got = h.capture_grad_chunk(kWait);
+  const bool got = h.capture_grad_chunk(Millis(opt("grad_wait_ms", kWait.count())));
   say(fmt::format("grad captured {}", got ? 1 : 0));
   h.inject_grad_chunk(0, 0, 16);
   say("grad injected");
@@ -257,6 +259,7 @@ int main(int argc, char** argv) {
   cfg.chunk_bytes = static_cast<size_t>(opt("chunk_bytes", 1 << 20));
   cfg.domain_id = static_cast<int>(opt("domain", -1));
   if (opts.count("dds")) cfg.dds_config = opts["dds"];
+  if (opts.count("coordinator")) cfg.coordinator = opts["coordinator"];  // across hosts (netns tests)
   cfg.tune_malloc = opt("tune_malloc", 1) != 0;
   cfg.max_blocking_ms = static_cast<int>(opt("max_blocking_ms", cfg.max_blocking_ms));
   try {
