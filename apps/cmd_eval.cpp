@@ -124,9 +124,10 @@ void add_eval_command(CLI::App& app) {
     EvalResult r = evaluate(*run.runner, *run.cotrain, run.refine.get(), settings(run.config));
     r.step = run.step;
     r.stage = run.stage;
-    write_eval(run.dir, r, run.weights);
+    // Beside the run's own evaluations, never over them (those are what training measured).
+    const fs::path written = write_manual_eval(run.dir, r, run.weights);
     std::fputs(r.markdown().c_str(), stdout);
-    std::printf("\nwritten: %s\n", (run.dir.eval() / fmt::format("step-{:08d}.json", r.step)).c_str());
+    std::printf("\nwritten: %s\n", written.c_str());
   });
 }
 

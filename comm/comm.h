@@ -97,6 +97,14 @@ struct Counters {
   }
 };
 
+// Bulk traffic through a coordinator's link, counted as the floats' bytes (the sealed headers and
+// DDS framing add ~100 bytes per chunk): what parameter publications wrote (once per write, whatever
+// the number of readers) and what accepted gradient chunks carried.
+struct Traffic {
+  uint64_t param_bytes_out = 0;
+  uint64_t grad_bytes_in = 0;
+};
+
 enum class ControlKind : uint32_t { stop, shutdown, checkpoint };
 
 struct WorkerInfo {
@@ -183,6 +191,7 @@ class CoordinatorLink {
   void send_control(ControlKind kind, uint64_t step, std::string_view reason = {});
 
   const Counters& counters() const;
+  const Traffic& traffic() const;
   uint32_t domain_id() const;
   size_t chunk_floats() const;
 

@@ -440,6 +440,7 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sam
   float* dst = grads.data() + static_cast<size_t>(g.shard) * cap +
                static_cast<size_t>(g.chunk) * s.chunk_floats;
   std::memcpy(dst, payload.data(), payload.size());
+  traffic.grad_bytes_in += payload.size();
   st.have[g.chunk] = 1;
   if (++st.received == step_chunks) {
     st.complete = true;
@@ -532,6 +533,7 @@ void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float
     m.write_param_chunk(m.s.cfg.run_id, version, static_cast<uint32_t>(i),
                         static_cast<uint32_t>(n_chunks), params.size(), p, n,
                         detail::checksum(p, n));
+    m.traffic.param_bytes_out += n * sizeof(float);
   }
 }
 
@@ -596,6 +598,9 @@ void CoordinatorLink::send_control(ControlKind kind, uint64_t step, std::string_
   m.write_control(m.s.cfg.run_id, ++m.control_seq, static_cast<uint32_t>(kind), step, reason);
 }
 
+const Traffic& CoordinatorLink::traffic() const {
+  return impl_->traffic;
+}
 const Counters& CoordinatorLink::counters() const {
   return impl_->counters;
 }

@@ -1,7 +1,7 @@
 // Fault injection for tests: writes protocol messages with arbitrary (wrong) fields from an
 // existing link's participant, sealed with that link's keys (a member that misbehaves), to check
 // that receivers drop and count them. Not for production. The outsider, who does not know the
-// secret, is comm/hostile.h.
+// secret, is tests/comm/hostile.h (test-only).
 #pragma once
 
 #include <cstdint>

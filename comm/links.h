@@ -173,6 +173,7 @@ struct CoordinatorLink::Impl {
   std::vector<PendingReply> replies;
   CoordinatorEvents events;
   Counters counters;
+  Traffic traffic;
   uint64_t control_seq = 0;
   detail::Scratch<covar_wire_GradChunk> gscratch;
 };

@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 
 #include <algorithm>
+#include <ctime>
 
 #include <cmath>
 #include <set>
@@ -578,21 +579,44 @@ nlohmann::json EvaluatedWeights::to_json() const {
   return j;
 }
 
-void write_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& w) {
+namespace {
+// base.json, base.md and base-episodes.jsonl in `into`; returns the JSON and Markdown texts.
+std::pair<std::string, std::string> write_eval_files(const fs::path& into, const std::string& base,
+                                                     const EvalResult& r, const EvaluatedWeights& w) {
   nlohmann::json j = r.to_json();
   j.update(w.to_json());
   const std::string md = r.markdown() + fmt::format("Weights: {} (weights_hash {})\n", w.weights,
                                                     j["weights_hash"].get<std::string>());
-  const std::string base = fmt::format("step-{:08d}", r.step);
-  write_file_atomic(dir.eval() / (base + ".json"), j.dump(2) + "\n");
-  write_file_atomic(dir.eval() / (base + ".md"), md);
+  write_file_atomic(into / (base + ".json"), j.dump(2) + "\n");
+  write_file_atomic(into / (base + ".md"), md);
   if (!r.episodes.empty()) {
     std::string lines;
     for (const nlohmann::json& e : r.episodes) lines += e.dump() + "\n";
-    write_file_atomic(dir.eval() / (base + "-episodes.jsonl"), lines);
+    write_file_atomic(into / (base + "-episodes.jsonl"), lines);
   }
-  write_file_atomic(dir.eval() / "latest.json", j.dump(2) + "\n");
+  return {j.dump(2) + "\n", md};
+}
+}  // namespace
+
+void write_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& w) {
+  const auto [json, md] = write_eval_files(dir.eval(), fmt::format("step-{:08d}", r.step), r, w);
+  write_file_atomic(dir.eval() / "latest.json", json);
   write_file_atomic(dir.eval() / "latest.md", md);
+}
+
+fs::path write_manual_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& w) {
+  const fs::path into = dir.eval() / "manual";
+  fs::create_directories(into);
+  const std::time_t now = std::time(nullptr);
+  std::tm t{};
+  gmtime_r(&now, &t);
+  char stamp[32];
+  std::strftime(stamp, sizeof stamp, "%Y%m%dT%H%M%SZ", &t);
+  std::string base = fmt::format("{}-step-{:08d}", stamp, r.step);
+  for (int k = 2; fs::exists(into / (base + ".json")); ++k)  // two in the same second
+    base = fmt::format("{}-step-{:08d}-{}", stamp, r.step, k);
+  write_eval_files(into, base, r, w);
+  return into / (base + ".json");
 }
 
 CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, JobRunner& runner,

@@ -177,8 +177,13 @@ struct EvaluatedWeights {
   uint64_t refine_hash = 0;
   nlohmann::json to_json() const;
 };
-// write_eval with the evaluated weights in the JSON and a line in the Markdown.
+// write_eval with the evaluated weights in the JSON and a line in the Markdown: RUN/eval/step-N.*
+// and latest.*, the run's own record (what the report draws).
 void write_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& w);
+// An evaluation made afterwards (`covar eval RUN`, perhaps with other settings): RUN/eval/manual/
+// <UTC time>-step-N.{json,md}, so the run's own evaluations are never overwritten. Returns the
+// JSON file's path.
+std::filesystem::path write_manual_eval(const RunDir& dir, const EvalResult& r, const EvaluatedWeights& w);
 
 // What the trainer calls. cotrain/refine stages only; the co-generation weights of a refine
 // stage come from RUN/stages/cotrain (or init.from). `ema` is the stage's EMA (null when

@@ -414,8 +414,10 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     }
     return;
   }
-  link_->publish_parameters(ls, pub);
-  link_->begin_step(ls);
+  // Only what this job needs goes out, and only its result comes back (issue 18 item 5).
+  const std::span<const float> out = pub.first(runner_->published_floats(k, is_prep(ls)));
+  link_->publish_parameters(ls, out);
+  link_->begin_step(ls, runner_->result_floats(k, is_prep(ls)));
   std::map<uint32_t, uint32_t> owner;  // shard -> worker
   std::map<uint32_t, Clock::time_point> assigned_at;  // shard -> when it was last assigned
   std::vector<std::optional<comm::ShardGradient>> done(S);
@@ -443,7 +445,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
       if (ws.size() < floor)
         fail("only {} of train.min_workers = {} workers for 60 s: giving up at step {}", ws.size(), floor,
              global_step_of(ls));
-      link_->publish_parameters(ls, pub);
+      link_->publish_parameters(ls, out);
     }
     std::map<uint32_t, std::vector<uint32_t>> per;
     for (size_t i = 0; i < shards.size(); ++i) per[ws[i % ws.size()].worker_id].push_back(shards[i]);
@@ -469,7 +471,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
         --remaining;
       }
     record_build_mismatches(ev.mismatched);
-    if (!ev.ready.empty()) link_->publish_parameters(ls, pub);  // a late joiner gets this version too
+    if (!ev.ready.empty()) link_->publish_parameters(ls, out);  // a late joiner gets this version too
     for (const auto& w : ev.ready) stalled_.erase(w.worker_id);  // rejoined (a restarted local worker, say)
     std::vector<uint32_t> lost;
     if (!ev.gone.empty())
@@ -586,6 +588,12 @@ void Coordinator::shutdown_workers() {
   if (link_)
     for (const auto& w : link_->workers()) admitted.insert(w.pid);
   children_.stop(15.0, admitted);
+  if (link_) {
+    // A worker on another host hears the shutdown only while this participant lives: wait until
+    // every ready worker has left (a clean exit is seen at once), at most 10 s.
+    const auto until = Clock::now() + std::chrono::seconds(10);
+    while (!link_->workers().empty() && Clock::now() < until) (void)link_->poll(comm::Millis(200));
+  }
   link_.reset();
 }
 
@@ -711,6 +719,9 @@ int Coordinator::run() {
     const auto ws = link_->wait_for_workers(want, comm::Millis(120000));
     if (ws.size() < want) fail("only {} of {} workers joined within 120 s (see {})", ws.size(), want, dir_.logs().string());
     spdlog::info("{} workers ready", ws.size());
+    // The joins so far come back from the next poll as events; the first publication reaches these
+    // workers anyway, so take them now rather than publish step 1's parameters twice.
+    record_build_mismatches(link_->poll(comm::Millis(0)).mismatched);
   }
 
   struct sigaction sa {};
@@ -755,6 +766,7 @@ int Coordinator::run() {
       if (g_signal.load()) break;
       if (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step) break;
       const auto t0 = Clock::now();
+      const comm::Traffic tr0 = link_ ? link_->traffic() : comm::Traffic{};
       pub_.assign(p_max_, 0.0f);
       std::copy(m.arena().params().begin(), m.arena().params().end(), pub_.begin());
       if (k == StageKind::kRefine) std::copy(coarse_.begin(), coarse_.end(), pub_.begin() + P);
@@ -827,6 +839,11 @@ int Coordinator::run() {
                               {"skipped_steps", opt.skipped_steps()}, {"samples_per_s", sps}, {"step_seconds", dt},
                               {"time_compute_s", t_compute}, {"time_transfer_s", t_transfer},
                               {"time_aggregate_s", t_aggregate}, {"time_optimizer_s", t_optimizer}};
+        if (link_) {  // this step's bulk bytes (docs/training.md, "Step timing")
+          const comm::Traffic& tr = link_->traffic();
+          rec["bytes_params_out"] = tr.param_bytes_out - tr0.param_bytes_out;
+          rec["bytes_grads_in"] = tr.grad_bytes_in - tr0.grad_bytes_in;
+        }
         if (!bad_shards.empty()) {
           rec["nonfinite_shards"] = nlohmann::json::array();
           for (const BadShard& b : bad_shards) rec["nonfinite_shards"].push_back(b.shard);

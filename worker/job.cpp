@@ -271,6 +271,21 @@ ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard,
   return st;
 }
 
+size_t JobRunner::published_floats(StageKind k, bool prep) const {
+  return prep ? model_param_count(StageKind::kCotrain) : param_count(k);
+}
+
+size_t JobRunner::result_floats(StageKind k, bool prep) const {
+  if (!prep) return model_param_count(k);
+  const size_t per = size_t(cfg_.model.action_steps) * cfg_.model.action_dim;
+  size_t most = 1;  // never an empty vector
+  for (uint32_t s = 0; s < uint32_t(cfg_.shards); ++s) {
+    const auto [b, e] = coarse_chunk(s);
+    most = std::max(most, size_t(e - b) * per);
+  }
+  return most;
+}
+
 std::pair<int, int> JobRunner::coarse_chunk(uint32_t shard) const {
   const data::ShardRange r = data::shard_range(int64_t(refine_clips_.size()), cfg_.shards, int(shard));
   return {int(r.begin), int(r.end)};

@@ -84,6 +84,12 @@ class JobRunner {
   size_t model_param_count(StageKind k) const;
   size_t max_param_count() const;
   size_t coarse_table_floats() const;  // refine_clips × T × L
+  // What one job of a step moves, so that traffic follows the stage (docs/protocol.md, "Vector
+  // sizes"): the floats published to the workers, and the floats each shard returns. A training
+  // step of stage k: param_count(k) out, model_param_count(k) back. The refine stage's sampling
+  // job (prep): the co-trained model out, the largest shard's coarse actions back.
+  size_t published_floats(StageKind k, bool prep) const;
+  size_t result_floats(StageKind k, bool prep) const;
 
   // The gradient of one shard of a training step at `params`, written to grad (param_count).
   ShardLoss train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,

@@ -167,16 +167,16 @@ WorkerData prepare_data(const JoinInfo& info, const std::string& data_opt, const
 
 namespace {
 void send_bad_messages(comm::WorkerLink& link, const std::string& run_id, const comm::Assignment& a,
-                       uint32_t shard, const comm::Admission& adm, bool after) {
+                       uint32_t shard, const comm::Admission& adm, size_t floats, bool after) {
   comm::inject::GradChunkFields f;
   f.run_id = run_id;
   f.step = a.step;
   f.shard = shard;
   f.worker_id = adm.worker_id;
   f.param_version = a.param_version;
-  f.total_floats = adm.param_count;
-  f.chunk_count = uint32_t((adm.param_count + adm.chunk_floats - 1) / adm.chunk_floats);
-  f.payload.assign(std::min(adm.param_count, adm.chunk_floats), 1e3f);
+  f.total_floats = floats;
+  f.chunk_count = uint32_t((floats + adm.chunk_floats - 1) / adm.chunk_floats);
+  f.payload.assign(std::min(floats, adm.chunk_floats), 1e3f);
   if (after) {  // a second copy of chunk 0 of a shard already complete
     comm::inject::send_grad_chunk(link, f);
     return;
@@ -206,6 +206,7 @@ class GradientSender {
     uint32_t shard = 0;
     uint64_t param_version = 0;
     ShardLoss loss;
+    size_t floats = 0;  // of the buffer: the job's result (JobRunner::result_floats)
   };
   using SendFn = std::function<void(const Job&, std::span<const float>)>;
 
@@ -397,9 +398,9 @@ int run_worker(const WorkerProcessOptions& opt) {
   GradientSender sender(adm.param_count, [&](const GradientSender::Job& j, std::span<const float> grad) {
     comm::Assignment a;
     a.step = j.step, a.param_version = j.param_version;
-    if (inject_bad) send_bad_messages(*link, info.run_id, a, j.shard, adm, false);
-    link->send_gradient(j.step, j.shard, j.param_version, grad, j.loss);
-    if (inject_bad) send_bad_messages(*link, info.run_id, a, j.shard, adm, true);
+    if (inject_bad) send_bad_messages(*link, info.run_id, a, j.shard, adm, j.floats, false);
+    link->send_gradient(j.step, j.shard, j.param_version, grad.first(j.floats), j.loss);
+    if (inject_bad) send_bad_messages(*link, info.run_id, a, j.shard, adm, j.floats, true);
   });
   // The coordinator is not heard from: it died, or this process was stopped (SIGSTOP, a
   // suspended VM) past its lease and the coordinator dropped it. A new link joins again, as a
@@ -483,7 +484,8 @@ int run_worker(const WorkerProcessOptions& opt) {
           ::raise(SIGKILL);
         }
       }
-      sender.submit({a.step, shard, a.param_version, loss});  // sent while the next shard computes
+      // sent while the next shard computes
+      sender.submit({a.step, shard, a.param_version, loss, runner.result_floats(StageKind(a.stage), is_prep(a.step))});
     }
     sender.drain();  // the link is the main thread's again
   }

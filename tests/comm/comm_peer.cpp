@@ -8,7 +8,7 @@
 //   hang         join, then only wait (the test kills it)
 //   coordinator  a 3-step run with one worker; exits 0 if every gradient is right and nothing
 //                was dropped
-//   hostile      an outsider with TOKEN as its guess at the secret (comm/hostile.h): forges
+//   hostile      an outsider with TOKEN as its guess at the secret (tests/comm/hostile.h): forges
 //                replies to the first Join it sees, then tries to join, eavesdrops a parameter
 //                chunk (to the file capture=PATH), captures, injects and replays a gradient
 //                chunk; prints a line per attempt, then idles until killed

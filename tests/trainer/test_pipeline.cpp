@@ -12,6 +12,7 @@
 #include <chrono>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <regex>
 #include <set>
 #include <sstream>
@@ -216,6 +217,28 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
   EXPECT_EQ(eval_steps, (std::vector<int64_t>{7, 10}));
   expect_step_timing(run_dir, false);
   EXPECT_EQ(stages, (std::vector<std::string>{"video_pretrain", "cotrain", "refine"}));
+  // Traffic follows the stage (issue 18 item 5): a step publishes its stage's parameters (refine:
+  // and the coarse-action table) and takes back one gradient of its stage's model per shard (4),
+  // never the largest stage's vector.
+  std::map<std::string, int64_t> P;  // "stage 1 (cotrain): 4 steps, 190836 parameters"
+  const std::string out = read(dir / "out.txt");
+  const std::regex stage_line(R"(\((\w+)\): \d+ steps, (\d+) parameters)");
+  for (std::sregex_iterator it(out.begin(), out.end(), stage_line), end; it != end; ++it)
+    P[(*it)[1].str()] = std::stoll((*it)[2].str());
+  ASSERT_EQ(P.size(), 3u) << out;
+  ASSERT_LT(P["video_pretrain"], P["cotrain"]);
+  for (const auto& j : metrics_lines(run_dir)) {
+    if (is_eval_line(j)) continue;
+    const std::string st = j["stage"];
+    const int64_t out_b = j["bytes_params_out"], in_b = j["bytes_grads_in"];
+    EXPECT_EQ(in_b, 4 * 4 * P[st]) << st;
+    if (st == "refine") {
+      EXPECT_GT(out_b, 4 * P[st]);  // the coarse-action table rides along
+      EXPECT_LT(out_b, 4 * P["cotrain"]);
+    } else {
+      EXPECT_EQ(out_b, 4 * P[st]) << st;
+    }
+  }
   // eval produced numbers: video metrics and a success table over every task group, with refinement
   const auto ev = nlohmann::json::parse(read(run_dir / "eval" / "latest.json"));
   EXPECT_EQ(ev["stage"], "refine");
@@ -617,17 +640,28 @@ TEST_F(Pipeline, EvaluationSamplingAndInitialisationUseTheEmaWeights) {
     expect_evaluated(e10["weights_hash"], cotrain_final, "eval step 10");
     const fs::path refine_final = run_dir / "stages" / "refine" / fmt_step(10);
     expect_evaluated(e10["refine_weights_hash"], refine_final, "eval step 10 (refine)");
-    // `covar eval` of a mid-stage checkpoint rewrites eval/step-00000005.json from that checkpoint.
-    fs::remove(run_dir / "eval" / (fmt_step(5) + ".json"));
+    // `covar eval` of a mid-stage checkpoint, and of the run: written beside the run's own
+    // evaluations (eval/manual/<time>-step-N.json, named on the "written:" line), which stay.
+    auto written = [&](const fs::path& out) {
+      std::smatch m;
+      const std::string text = read(out);
+      EXPECT_TRUE(std::regex_search(text, m, std::regex("written: (\\S+)"))) << text;
+      const fs::path p = m.empty() ? fs::path() : fs::path(m[1].str());
+      EXPECT_EQ(p.parent_path(), run_dir / "eval" / "manual");
+      return nlohmann::json::parse(read(p));
+    };
+    const std::string own5 = read(run_dir / "eval" / (fmt_step(5) + ".json"));
+    const std::string own_latest = read(run_dir / "eval" / "latest.json");
     ASSERT_EQ(run({"eval", (run_dir / "checkpoints" / fmt_step(5)).string(), "--episodes", "0", "--clips", "1"},
                   dir / "eval.txt"), 0) << read(dir / "eval.txt");
-    expect_evaluated(eval_json(5)["weights_hash"], run_dir / "checkpoints" / fmt_step(5),
+    expect_evaluated(written(dir / "eval.txt")["weights_hash"], run_dir / "checkpoints" / fmt_step(5),
                      "covar eval step-5");
     // `covar eval RUN`: both final models.
-    fs::remove(run_dir / "eval" / (fmt_step(10) + ".json"));
-    ASSERT_EQ(run({"eval", run_dir.string(), "--episodes", "0", "--clips", "1"}, dir / "eval.txt"), 0)
-        << read(dir / "eval.txt");
-    const auto r10 = eval_json(10);
+    ASSERT_EQ(run({"eval", run_dir.string(), "--episodes", "0", "--clips", "1"}, dir / "eval2.txt"), 0)
+        << read(dir / "eval2.txt");
+    const auto r10 = written(dir / "eval2.txt");
+    EXPECT_EQ(read(run_dir / "eval" / (fmt_step(5) + ".json")), own5);
+    EXPECT_EQ(read(run_dir / "eval" / "latest.json"), own_latest);
     expect_evaluated(r10["weights_hash"], cotrain_final, "covar eval RUN");
     expect_evaluated(r10["refine_weights_hash"], refine_final, "covar eval RUN (refine)");
   }

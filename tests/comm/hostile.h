@@ -1,5 +1,6 @@
-// An outsider, for the hostile-peer tests: a DDS participant in a run's domain and partition
-// (both follow from the run id, which a local user can learn) that does not know the run secret.
+// An outsider, for the hostile-peer tests (test-only: the covar_comm_hostile library of tests/comm,
+// never linked into covar): a DDS participant in a run's domain and partition (both follow from
+// the run id, which a local user can learn) that does not know the run secret.
 // It tries what docs/protocol.md "Threat model" lists; every attempt must fail. Not for
 // production.
 #pragma once
