@@ -5,9 +5,9 @@
 // thread-safe; Cyclone's own threads do the network I/O). It may be handed from one thread to
 // another with proper synchronisation: the worker process sends gradients from a sender thread
 // while its main thread computes, and uses the link itself only once the sender is idle. Calls that
-// wait take a timeout and block on a DDS waitset, never sleep. Sending calls block only while the
-// reliable history is full (a reader has not acknowledged), at most CommConfig::max_blocking_ms,
-// then throw.
+// wait take a timeout and block on a DDS waitset, never sleep. Sending calls do not wait for
+// acknowledgements (KEEP_LAST writers, comm/session.h); a write DDS cannot take within
+// CommConfig::max_blocking_ms throws.
 //
 // Everything is sealed (encrypted and authenticated, comm/crypto.h) with keys derived from the run
 // secret; everything received is opened and checked (run id, sender, seal, replay, step/version,

@@ -35,6 +35,11 @@ void Qos::reliable_keep_all(dds_qos_t* q, std::chrono::milliseconds max_blocking
   dds_qset_liveliness(q, DDS_LIVELINESS_AUTOMATIC, DDS_INFINITY);
 }
 
+void Qos::reliable_keep_last(dds_qos_t* q, int depth, std::chrono::milliseconds max_blocking) {
+  reliable_keep_all(q, max_blocking);
+  dds_qset_history(q, DDS_HISTORY_KEEP_LAST, depth);
+}
+
 Guid to_guid(const dds_guid_t& g) {
   Guid r;
   std::memcpy(r.v.data(), g.v, 16);

@@ -53,6 +53,10 @@ class Qos {
   // Reliable, KEEP_ALL, volatile: what every covar topic uses (DDS-NOTES: keep-last lost samples
   // under load; the default 100 ms max_blocking_time makes bulk writes time out).
   static void reliable_keep_all(dds_qos_t* q, std::chrono::milliseconds max_blocking);
+  // Reliable, KEEP_LAST(depth), volatile: covar's writers. Cyclone's writer history then holds at
+  // most `depth` samples per instance, acknowledged or not (dds_whc.c prunes the oldest), so a
+  // reader that never acknowledges cannot make the history, and so a write, wait for it.
+  static void reliable_keep_last(dds_qos_t* q, int depth, std::chrono::milliseconds max_blocking);
 
  private:
   dds_qos_t* q_;

@@ -136,8 +136,9 @@ struct CoordinatorLink::Impl {
                         uint64_t param_version, std::span<const uint32_t> shards);
   void write_control(std::string_view run_id, uint64_t seq, uint32_t kind, uint64_t step,
                      std::string_view reason);
-  // Writes, and when the write fails (a reader did not acknowledge within max_blocking_ms) says
-  // which matched readers belong to no worker of the run: an outsider can stall a writer.
+  // Writes; a write that fails (it cannot hand the sample to DDS within max_blocking_ms) says which
+  // matched readers belong to no worker of the run. Writers are KEEP_LAST, so a reader that never
+  // acknowledges does not hold one up (comm/session.h).
   template <class T>
   void write(dds::Writer<T>& w, const T& m, const char* topic);
   // authenticated: the Join opened (a holder of the secret with another build); the refusal is

@@ -45,6 +45,8 @@ Session::Session(const CommConfig& c)
       domain(domain_id, resolve_dds_xml(c)) {
   if (cfg.tune_malloc) tune_malloc_once();
   dds::Qos::reliable_keep_all(qos.get(), std::chrono::milliseconds(cfg.max_blocking_ms));
+  dds::Qos::reliable_keep_last(wqos_bulk.get(), kBulkDepth, std::chrono::milliseconds(cfg.max_blocking_ms));
+  dds::Qos::reliable_keep_last(wqos_small.get(), kSmallDepth, std::chrono::milliseconds(cfg.max_blocking_ms));
   // Second line of isolation (the first is the domain): every endpoint lives in the run's
   // partition, so a run whose id hashes to the same domain still never matches ours.
   dds::Qos part;

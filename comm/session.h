@@ -4,6 +4,7 @@
 
 #include <chrono>
 #include <string>
+#include <type_traits>
 
 #include "comm/comm.h"
 #include "comm/dds.h"
@@ -26,11 +27,17 @@ struct Session {
   dds::Domain domain;
   dds::Entity publisher, subscriber;  // both in partition "covar.<run id>"
   dds::Entity t_join, t_reply, t_ready, t_assign, t_params, t_grad, t_control;
-  dds::Qos qos;  // reliable, KEEP_ALL, max_blocking_time = cfg.max_blocking_ms
+  dds::Qos qos;  // reliable, KEEP_ALL, max_blocking_time = cfg.max_blocking_ms: readers, topics
+  // Writers: KEEP_LAST, so that no reader can hold a write up by not acknowledging (docs/protocol.md,
+  // "Topics"). Depth: every protocol instance is written at most a few times before its reader has
+  // it (a chunk once per step; an assignment a few times per step; control rarely).
+  static constexpr int kBulkDepth = 4, kSmallDepth = 32;
+  dds::Qos wqos_bulk, wqos_small;
 
   template <class T>
   dds::Writer<T> writer(const dds::Entity& topic) {
-    return dds::Writer<T>(publisher.get(), topic.get(), qos.get());
+    constexpr bool bulk = std::is_same_v<T, covar_wire_ParamChunk> || std::is_same_v<T, covar_wire_GradChunk>;
+    return dds::Writer<T>(publisher.get(), topic.get(), (bulk ? wqos_bulk : wqos_small).get());
   }
   template <class T>
   dds::Reader<T> reader(const dds::Entity& topic) {

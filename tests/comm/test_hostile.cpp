@@ -246,10 +246,13 @@ TEST_F(Hostile, MembersMessageWrittenAgainIsAReplay) {
   EXPECT_EQ(c.counters().total(), 1u);
 }
 
-TEST_F(Hostile, StalledOutsiderReaderFailsAWriteWithinTheBoundAndIsNamed) {
-  // What is left (docs/protocol.md "Threat model"): readers that never acknowledge (KEEP_ALL,
-  // max_samples 1) stop a reliable writer. The write fails after max_blocking_ms, not later, and
-  // the error says that readers which are no workers of the run are matched.
+TEST_F(Hostile, StalledOutsiderReaderHoldsNoWriteUpAndTheWorkerGetsEveryVersion) {
+  // An outsider whose readers never acknowledge (KEEP_ALL, max_samples 1) used to stop a reliable
+  // KEEP_ALL writer for max_blocking_ms and then the run. covar's writers are KEEP_LAST now
+  // (comm/session.h): Cyclone keeps at most `depth` samples per instance, acknowledged or not, and
+  // never throttles such a writer, so the stalled reader only misses data. Here 20 versions of 13
+  // chunks each are published with the stall in place: no write waits for it, and the honest
+  // worker still computes on the newest version, bit for bit.
   const std::string run = run_name("stall");
   CommConfig cfg;
   cfg.run_id = run;
@@ -257,7 +260,7 @@ TEST_F(Hostile, StalledOutsiderReaderFailsAWriteWithinTheBoundAndIsNamed) {
   cfg.lease_ms = 1000;
   cfg.max_blocking_ms = 2000;
   cfg.chunk_bytes = 64 << 10;
-  const size_t P = 200000;  // 13 chunks: more than the writer may keep unacknowledged
+  const size_t P = 200000;  // 13 chunks: more than a throttled writer may keep unacknowledged
   CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
   int hfd = -1;
   Child* h =
@@ -266,20 +269,26 @@ TEST_F(Hostile, StalledOutsiderReaderFailsAWriteWithinTheBoundAndIsNamed) {
   ASSERT_TRUE(hl.wait("stalling", kWait)) << hl.text();
   Child* w =
       kids.spawn(kPeer, {"worker", run, cfg.join_token, "lease_ms=1000", "chunk_bytes=65536"});
-  ASSERT_EQ(c.wait_for_workers(1, kWait).size(), 1u);
-  const std::vector<float> params = start_params(P);
+  const auto ws = c.wait_for_workers(1, kWait);
+  ASSERT_EQ(ws.size(), 1u);
+  std::vector<float> params = start_params(P);
   const auto t0 = Clock::now();
-  std::string error;
-  try {
-    for (uint64_t v = 1; v <= 20; ++v) c.publish_parameters(v, params);
-  } catch (const Error& e) {
-    error = e.what();
+  for (uint64_t v = 1; v <= 20; ++v) {
+    params[0] = float(v);  // each version differs
+    c.publish_parameters(v, params);
   }
   const double secs = std::chrono::duration<double>(Clock::now() - t0).count();
-  std::printf("stalled write failed after %.2f s: %s\n", secs, error.c_str());
-  ASSERT_FALSE(error.empty()) << "the stall did not stop the writer: DDS changed? update the docs";
-  EXPECT_LT(secs, 2.0 * cfg.max_blocking_ms / 1000.0);
-  EXPECT_NE(error.find("not workers of this run"), std::string::npos) << error;
+  std::printf("20 publications with a stalled reader took %.3f s\n", secs);
+  EXPECT_LT(secs, cfg.max_blocking_ms / 1000.0);  // a blocked write would take the whole bound
+  // The worker computes shard 0 of step 1 on version 20: its gradient is params + 0.
+  c.begin_step(1);
+  const std::vector<uint32_t> one{0};
+  ASSERT_TRUE(c.assign(ws[0].worker_id, 0, 20, one));
+  std::vector<float> got;
+  const auto deadline = Clock::now() + kWait;
+  while (got.empty() && Clock::now() < deadline)
+    for (auto& sg : c.poll(Millis(100)).shards) got.assign(sg.grad.begin(), sg.grad.end());
+  EXPECT_EQ(got, peer_gradient(params, 0));
   Children::kill_and_reap(h);
   Children::kill_and_reap(w);
 }

@@ -489,7 +489,7 @@ TEST_F(Pipeline, WorkerWithTheWrongTokenIsRefused) {
 TEST_F(Pipeline, OutsiderOnTheHostChangesNothing) {
   // Issue 16: while a real run trains, a process that knows the run id (so its domain and
   // partition) but not the secret tries to join, reads a parameter chunk, injects a gradient and
-  // replays a captured one (tests/comm/comm_peer.cpp, mode hostile). The weights are the clean
+  // replays a captured one (tests/comm/comm_peer.cpp, mode hostile), and another stalls as a reader. The weights are the clean
   // run's; the coordinator's counters show the refused join and the two dropped gradients.
   const fs::path dir = temp_dir("outsider");
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"), 0);
@@ -512,12 +512,23 @@ TEST_F(Pipeline, OutsiderOnTheHostChangesNothing) {
                                          "lease_ms=" + std::to_string(j.at("lease_ms").get<int>()), "forge=0", "exit=1"},
                                         &hfd);
   ASSERT_TRUE(covar::testing::Children::wait_line(hfd, "join: ", std::chrono::seconds(60)));
+  // A second outsider whose readers of every coordinator topic never acknowledge: it holds no
+  // write up (KEEP_LAST writers), so the run still finishes with the clean weights.
+  int sfd = -1;
+  covar::testing::Child* stall = kids.spawn(
+      COMM_PEER_EXE,
+      {"stall", j.at("run_id").get<std::string>(), "0123456789abcdef0123456789abcdef",
+       "lease_ms=" + std::to_string(j.at("lease_ms").get<int>())},
+      &sfd);
+  ASSERT_TRUE(covar::testing::Children::wait_line(sfd, "stalling", std::chrono::seconds(60)));
   const Proc third = spawn({"worker", "--join", run_dir.string()}, dir / "w.txt");
   ASSERT_TRUE(covar::testing::Children::wait_line(hfd, "grad replayed", std::chrono::seconds(120)));
   EXPECT_EQ(covar::testing::Children::wait(h, std::chrono::seconds(30)), 0);
   ::close(hfd);
   EXPECT_EQ(wait_for(coord), 0) << read(dir / "c.txt");
   EXPECT_EQ(wait_for(third), 0) << read(dir / "w.txt");
+  covar::testing::Children::kill_and_reap(stall);
+  ::close(sfd);
   EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(run_dir));
   const std::string log = read(run_dir / "logs" / "coordinator.log");
   EXPECT_NE(log.find("unknown_sender 2 stale 0 future 0 duplicate 0 unassigned 0 malformed 0 bad_checksum 0 "
