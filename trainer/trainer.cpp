@@ -104,6 +104,7 @@ class LocalWorkers {
     threads_ = threads;
     for (int i = 0; i < n; ++i) pids_.push_back(spawn(i));
   }
+  bool ours(int64_t pid) const { return std::find(pids_.begin(), pids_.end(), pid_t(pid)) != pids_.end(); }
   // SIGKILLs pid if it is one of these workers (a stalled one); restart_dead() reaps it.
   bool kill_if_ours(pid_t pid) {
     for (pid_t p : pids_)
@@ -590,9 +591,14 @@ void Coordinator::shutdown_workers() {
   children_.stop(15.0, admitted);
   if (link_) {
     // A worker on another host hears the shutdown only while this participant lives: wait until
-    // every ready worker has left (a clean exit is seen at once), at most 10 s.
+    // every one has left (a clean exit is seen at once), at most 10 s. Local ones are reaped above.
+    const auto remote_left = [&] {
+      for (const auto& w : link_->workers())
+        if (!children_.ours(w.pid)) return false;
+      return true;
+    };
     const auto until = Clock::now() + std::chrono::seconds(10);
-    while (!link_->workers().empty() && Clock::now() < until) (void)link_->poll(comm::Millis(200));
+    while (!remote_left() && Clock::now() < until) (void)link_->poll(comm::Millis(200));
   }
   link_.reset();
 }
