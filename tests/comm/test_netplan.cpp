@@ -10,19 +10,13 @@
 #include "comm/comm.h"
 #include "comm/netplan.h"
 #include "core/error.h"
+#include "testing/error_of.h"
 
 namespace {
 using namespace covar::comm;
 using covar::Error;
 
-std::string message_of(const std::function<void()>& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "";
-}
+using covar::testing::error_of;
 
 std::string read(const std::string& p) {
   std::ifstream f(p);
@@ -48,10 +42,10 @@ TEST(NetPlan, LoopbackIsFoundByNameAndByAddressAndIsTheRouteToItself) {
   EXPECT_GT(lo.mtu, 0);
   EXPECT_EQ(find_interface("127.0.0.1").name, "lo");
   EXPECT_EQ(interface_towards("127.0.0.1").name, "lo");
-  const std::string m = message_of([] { find_interface("covar-no-such-if"); });
+  const std::string m = error_of([] { find_interface("covar-no-such-if"); });
   EXPECT_NE(m.find("no network interface or IPv4 address 'covar-no-such-if'"), std::string::npos) << m;
   EXPECT_NE(m.find("lo 127.0.0.1"), std::string::npos) << m;  // it lists what there is
-  EXPECT_NE(message_of([] { interface_towards("not-an-address"); }).find("not an IPv4 address"), std::string::npos);
+  EXPECT_NE(error_of([] { interface_towards("not-an-address"); }).find("not an IPv4 address"), std::string::npos);
 }
 
 TEST(NetPlan, MadeXmlSendsOnOneInterfaceWithoutMulticastAndPassesTheUserChecks) {
@@ -93,7 +87,7 @@ TEST(NetPlan, UserXmlThatCouldSendElsewhereIsRefusedWithOneLine) {
       {with(kOk, "</General>", ""), "not valid XML"},
   };
   for (const auto& c : cases) {
-    const std::string m = message_of([&] { check_user_xml(c.xml, "user.xml", d, {"eth7"}); });
+    const std::string m = error_of([&] { check_user_xml(c.xml, "user.xml", d, {"eth7"}); });
     EXPECT_NE(m.find("user.xml"), std::string::npos) << m;
     EXPECT_NE(m.find(c.says), std::string::npos) << "expected '" << c.says << "' in: " << m;
     EXPECT_EQ(m.find('\n'), std::string::npos) << m;
@@ -108,7 +102,7 @@ TEST(NetPlan, ShippedConfigsPassTheirOwnChecks) {
   // The multi-host example sends on eth0: accepted only where the run names it.
   const std::string multi = read(dir + "multihost.example.xml");
   EXPECT_NO_THROW(check_user_xml(multi, "multihost.example.xml", 1, {"eth0"}));
-  EXPECT_NE(message_of([&] { check_user_xml(multi, "multihost.example.xml", 1, {}); }).find("'eth0'"),
+  EXPECT_NE(error_of([&] { check_user_xml(multi, "multihost.example.xml", 1, {}); }).find("'eth0'"),
             std::string::npos);
 }
 

@@ -17,6 +17,7 @@
 #include "data/numpy_io.h"
 #include "fixtures.h"
 #include "testing/fixture_writers.h"
+#include "testing/error_of.h"
 
 namespace covar::data {
 namespace {
@@ -24,15 +25,7 @@ namespace {
 namespace fs = std::filesystem;
 using testing_util::TempDir;
 
-// The error message of f(), or "(no error)".
-std::string error_of(const std::function<void()>& f) {
-  try {
-    f();
-  } catch (const Error& e) {
-    return e.what();
-  }
-  return "(no error)";
-}
+using covar::testing::error_of;
 
 #define EXPECT_ONE_LINE_WITH(msg, ...)                                       \
   do {                                                                       \
