@@ -131,28 +131,34 @@ class PolicyTest(unittest.TestCase):
     def test_gil_released_and_threads_take_turns(self):
         _, info, image, state = self.scene3()
         want = self.policy.act(image, state, info["instruction"], seed=5).tobytes()
-        # With a switch interval longer than the test, this thread gets the GIL back while the
-        # other is inside act() only if act() releases it; without that, it waits until the other
-        # thread has finished all its calls and set `done`.
-        done, started, results = [False], threading.Event(), []
+        # With a switch interval longer than the test, the worker below keeps the GIL from one
+        # act() to the next: this thread runs (and stops it) only if act() releases the GIL. It
+        # calls act() until told to stop, at most `cap` times; without the release it reaches the
+        # cap. No timing: under any load this thread gets in during one of the calls.
+        cap, stop, calls, started = 200, [False], [0], threading.Event()
 
         def worker():
             started.set()
-            for _ in range(3):
-                results.append(self.policy.act(image, state, info["instruction"], seed=5).tobytes())
-            done[0] = True
+            while not stop[0] and calls[0] < cap:
+                got = self.policy.act(image, state, info["instruction"], seed=5).tobytes()
+                if calls[0] < 3:
+                    results.append(got)
+                calls[0] += 1
 
+        results = []
         old = sys.getswitchinterval()
         sys.setswitchinterval(100.0)
         try:
             t = threading.Thread(target=worker)
             t.start()
             started.wait()
-            ran_during_act = not done[0]
+            stop[0] = True
             t.join()
         finally:
             sys.setswitchinterval(old)
-        self.assertTrue(ran_during_act)
+        self.assertLess(calls[0], cap)
+        while len(results) < 3:  # the worker may have been stopped before its third call
+            results.append(self.policy.act(image, state, info["instruction"], seed=5).tobytes())
         # Two threads at once: each call gives what a lone call gives.
         threads = [threading.Thread(target=lambda: results.append(
             self.policy.act(image, state, info["instruction"], seed=5).tobytes())) for _ in range(2)]
