@@ -692,10 +692,15 @@ int Coordinator::run() {
     if (cc.run_id.size() > 48) cc.run_id = cc.run_id.substr(cc.run_id.size() - 48);
     cc.join_token = comm::make_join_token();
     if (cc.lease_ms == 0) cc.lease_ms = int(rc_.train.lease_seconds * 1000);
+    comm::CoordinatorOptions co{p_max_, uint32_t(rc_.train.shards), config_text_};
+    co.data_spec = data_spec_.to_json();
+    co.build_fingerprint = opt_.build_fingerprint;
+    co.accept_build_mismatch = opt_.accept_build_mismatch;
+    link_ = std::make_unique<comm::CoordinatorLink>(cc, co);
     JoinInfo join;
     join.run_id = cc.run_id;
     join.join_token = cc.join_token;
-    join.domain_id = cc.domain_id >= 0 ? cc.domain_id : int(comm::domain_for_run(cc.run_id));
+    join.domain_id = int(link_->domain_id());
     if (!cc.listen.empty()) {
       const comm::NetInterface at = comm::find_interface(cc.listen);
       if (!at.loopback) join.coordinator = at.address;
@@ -707,17 +712,12 @@ int Coordinator::run() {
     join.data = data_spec_;
     join.config_text = config_text_;
     join.build = opt_.build_fingerprint;
-    comm::CoordinatorOptions co{p_max_, uint32_t(rc_.train.shards), config_text_};
-    co.data_spec = data_spec_.to_json();
-    co.build_fingerprint = opt_.build_fingerprint;
-    co.accept_build_mismatch = opt_.accept_build_mismatch;
-    link_ = std::make_unique<comm::CoordinatorLink>(cc, co);
     write_join_file(dir_.join().string(), join);
-    spdlog::info("run {}: DDS domain {}, {}; join file {}", cc.run_id, join.domain_id, comm::describe_network(cc),
-                 dir_.join().string());
+    const std::string where = comm::describe_network(cc);
+    spdlog::info("run {}: DDS domain {}, {}; join file {}", cc.run_id, join.domain_id, where, dir_.join().string());
     if (!join.coordinator.empty())
       progress_->message(fmt::format("listening on {} for workers: `covar worker --join {}` (copy it to each host)",
-                                     comm::describe_network(cc), dir_.join().string()));
+                                     where, dir_.join().string()));
     children_.start(opt_.self_exe, dir_, opt_.workers, opt_.threads);
     // The local workers, or more when [train] min_workers asks for workers joining from elsewhere.
     const size_t want = size_t(std::max({1, rc_.train.min_workers, opt_.workers}));
