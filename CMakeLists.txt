@@ -128,10 +128,10 @@ if(COVAR_PYTHON_ENABLED)
 endif()
 
 # Folders in dependency order (DESIGN §1): each one that exists adds its own library. The fuzz
-# targets need only core and data (they compile checkpoints/safetensors.cpp themselves).
+# targets need only core, data and comm (they compile checkpoints/safetensors.cpp themselves).
 set(covar_dirs core model data optim checkpoints comm worker report trainer sweep apps)
 if(COVAR_FUZZ)
-  set(covar_dirs core data)
+  set(covar_dirs core data comm)
 endif()
 foreach(dir ${covar_dirs})
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${dir}/CMakeLists.txt)

@@ -96,14 +96,15 @@ void CoordinatorLink::Impl::process(Clock::time_point now) {
   dds_sample_info_t info;
   {
     detail::Scratch<covar_wire_Join> j;
-    while (join_r.take(j.s, info)) on_join(j.s, info, now);
+    while (join_r.take(j.s, info))
+      on_join(j.s, join_r.sender(info.publication_handle), info.publication_handle, now);
   }
   {
     detail::Scratch<covar_wire_Ready> r;
-    while (ready_r.take(r.s, info)) on_ready(r.s, info);
+    while (ready_r.take(r.s, info)) on_ready(r.s, ready_r.sender(info.publication_handle));
   }
   // Gradients first: what a worker sent before it left is still good.
-  while (grad_r.take(gscratch.s, info)) on_grad(gscratch.s, info);
+  while (grad_r.take(gscratch.s, info)) on_grad(gscratch.s, grad_r.sender(info.publication_handle));
   check_liveliness();
   flush_replies(now);
   check_ready();
@@ -155,13 +156,12 @@ void CoordinatorLink::Impl::refuse(uint64_t nonce, const dds::Guid& to, const st
   replies.push_back(std::move(pr));
 }
 
-void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_info_t& info,
-                                    Clock::time_point now) {
+void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds::Guid& from,
+                                    dds_instance_handle_t join_pub, Clock::time_point now) {
   if (dds::get_str(j.run_id) != s.cfg.run_id) {
     ++counters.foreign_run;
     return;
   }
-  dds::Guid from = join_r.sender(info.publication_handle);
   if (from.empty()) return;  // its writer is already gone
   if (j.protocol_version != kProtocolVersion) {
     refuse(j.nonce, from,
@@ -223,7 +223,7 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds_sample_i
     w.info = WorkerInfo{id, host, pid, threads};
     w.nonce = j.nonce;
     w.guid = from;
-    w.join_pub = info.publication_handle;
+    w.join_pub = join_pub;
     w.challenge = crypto::random_u64();
     workers.emplace(id, w);
     by_nonce.emplace(j.nonce, id);
@@ -279,13 +279,12 @@ void CoordinatorLink::Impl::flush_replies(Clock::time_point now) {
   }
 }
 
-void CoordinatorLink::Impl::on_ready(const covar_wire_Ready& r, const dds_sample_info_t& info) {
+void CoordinatorLink::Impl::on_ready(const covar_wire_Ready& r, const dds::Guid& from) {
   if (dds::get_str(r.run_id) != s.cfg.run_id) {
     ++counters.foreign_run;
     return;
   }
   auto it = workers.find(r.worker_id);
-  const dds::Guid from = ready_r.sender(info.publication_handle);
   if (it == workers.end() || from != it->second.guid) {
     ++counters.unknown_sender;
     return;
@@ -348,13 +347,12 @@ void CoordinatorLink::Impl::check_liveliness() {
   }
 }
 
-void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds_sample_info_t& info) {
+void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Guid& from) {
   if (dds::get_str(g.run_id) != s.cfg.run_id) {
     ++counters.foreign_run;
     return;
   }
   // Only a ready worker's participant is worth opening for.
-  const dds::Guid from = grad_r.sender(info.publication_handle);
   auto w = workers.end();
   for (auto it = workers.begin(); it != workers.end(); ++it)
     if (it->second.guid == from && it->second.state == State::ready) w = it;

@@ -57,16 +57,20 @@ struct RunKeys {
 RunKeys derive_run_keys(std::string_view run_id, std::string_view secret);
 
 // GCC 12 warns falsely (-Wstringop-overflow, -Wrestrict) on small appends to a vector once inlined.
+#if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wstringop-overflow"
 #pragma GCC diagnostic ignored "-Wrestrict"
+#endif
 inline void append(std::vector<uint8_t>& b, const void* p, size_t n) {
   if (n == 0) return;
   const size_t at = b.size();
   b.resize(at + n);
   std::memcpy(b.data() + at, p, n);
 }
+#if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC diagnostic pop
+#endif
 
 // Associated data: the clear fields of a message, in a fixed order.
 class Ad {

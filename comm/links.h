@@ -124,9 +124,12 @@ struct CoordinatorLink::Impl {
   };
 
   void process(dds::Clock::time_point now);
-  void on_join(const covar_wire_Join& j, const dds_sample_info_t& info, dds::Clock::time_point now);
-  void on_ready(const covar_wire_Ready& r, const dds_sample_info_t& info);
-  void on_grad(const covar_wire_GradChunk& g, const dds_sample_info_t& info);
+  // The handlers of received samples: `from` is the participant DDS says wrote it (empty: its
+  // writer is gone). They touch no DDS entity, so fuzz/messages.cpp calls them directly.
+  void on_join(const covar_wire_Join& j, const dds::Guid& from, dds_instance_handle_t join_pub,
+               dds::Clock::time_point now);
+  void on_ready(const covar_wire_Ready& r, const dds::Guid& from);
+  void on_grad(const covar_wire_GradChunk& g, const dds::Guid& from);
   void check_liveliness();
   void flush_replies(dds::Clock::time_point now);
   void check_ready();
@@ -186,7 +189,20 @@ struct WorkerLink::Impl {
   void drain_params();  // into dest, if attached
   void attach(float* d);
   void check_coordinator();
-  bool process_param_chunk(covar_wire_ParamChunk& c, const dds_sample_info_t& info);
+  // The handlers of received samples: `from` is the participant DDS says wrote it (empty: its
+  // writer is gone). They touch no DDS entity, so fuzz/messages.cpp calls them directly.
+  bool on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid& from);  // whether it was used
+  void on_control(covar_wire_Control& c, const dds::Guid& from);
+  void on_assignment(covar_wire_Assignment& a, const dds::Guid& from);
+  // A JoinReply while joining: ignored (another worker's, forged, malformed), a clear refusal
+  // (believed only if no admission follows), or the admission (coord, challenge, adm set). A
+  // sealed refusal, or a coordinator with other chunk settings, fails (covar::Error).
+  enum class Reply { ignored, clear_refusal, admitted };
+  struct ReplyOutcome {
+    Reply kind = Reply::ignored;
+    std::string refusal;
+  };
+  ReplyOutcome on_reply(covar_wire_JoinReply& r, const dds::Guid& from);
   void write_join();
   struct GradHeader {  // the sealed fields of a gradient chunk before its floats
     uint64_t step;

@@ -95,99 +95,102 @@ void WorkerLink::Impl::check_coordinator() {
   }
 }
 
+void WorkerLink::Impl::on_control(covar_wire_Control& c, const dds::Guid& from) {
+  if (dds::get_str(c.run_id) != s.cfg.run_id) {
+    ++counters.foreign_run;
+    return;
+  }
+  if (from.empty() || from != coord) {
+    ++counters.unknown_sender;
+    return;
+  }
+  std::span<const uint8_t> plain;
+  uint64_t seq = 0;
+  if (!control_o.open(detail::sealed_bytes(c.sealed),
+                      crypto::Ad(crypto::Topic::control).str(s.cfg.run_id).bytes(), coord, plain,
+                      seq)) {
+    detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
+    return;
+  }
+  if (!control_o.fresh(coord, 0, seq)) {
+    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
+    return;
+  }
+  crypto::BodyReader r(plain);
+  const auto cseq = r.get<uint64_t>();
+  const auto kind = r.get<uint32_t>();
+  const auto step = r.get<uint64_t>();
+  std::string reason = r.str(256);
+  if (!r.done() || kind > static_cast<uint32_t>(ControlKind::checkpoint)) {
+    ++counters.malformed;
+    return;
+  }
+  if (cseq <= last_control_seq) {
+    ++counters.duplicate;
+    return;
+  }
+  last_control_seq = cseq;
+  WorkerEvent e;
+  e.kind = WorkerEvent::Kind::control;
+  e.control = Control{static_cast<ControlKind>(kind), step, std::move(reason)};
+  pending.push_back(std::move(e));
+}
+
+void WorkerLink::Impl::on_assignment(covar_wire_Assignment& a, const dds::Guid& from) {
+  if (dds::get_str(a.run_id) != s.cfg.run_id) {
+    ++counters.foreign_run;
+    return;
+  }
+  if (a.worker_id != adm.worker_id) return;  // another worker's (not opened)
+  if (from.empty() || from != coord) {
+    ++counters.unknown_sender;
+    return;
+  }
+  std::span<const uint8_t> plain;
+  uint64_t seq = 0;
+  if (!assign_o.open(detail::sealed_bytes(a.sealed),
+                     crypto::Ad(crypto::Topic::assign).str(s.cfg.run_id).u32(a.worker_id).bytes(),
+                     coord, plain, seq)) {
+    detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
+    return;
+  }
+  if (!assign_o.fresh(coord, a.worker_id, seq)) {
+    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
+    return;
+  }
+  crypto::BodyReader r(plain);
+  WorkerEvent e;
+  e.kind = WorkerEvent::Kind::assignment;
+  e.assignment.step = r.get<uint64_t>();
+  e.assignment.stage = r.get<uint32_t>();
+  e.assignment.param_version = r.get<uint64_t>();
+  const auto n = r.get<uint32_t>();
+  const std::span<const uint8_t> list = r.rest();
+  if (!r.ok() || list.size() != size_t{n} * sizeof(uint32_t)) {
+    ++counters.malformed;
+    return;
+  }
+  if (any_step && e.assignment.step < last_step) {
+    ++counters.stale;
+    return;
+  }
+  last_step = e.assignment.step;
+  any_step = true;
+  e.assignment.shards.resize(n);
+  if (n > 0) std::memcpy(e.assignment.shards.data(), list.data(), list.size());
+  pending.push_back(std::move(e));
+}
+
 void WorkerLink::Impl::process_control_and_assignments() {
   clear_all(*this);
   dds_sample_info_t info;
   {
     detail::Scratch<covar_wire_Control> c;
-    while (control_r.take(c.s, info)) {
-      if (dds::get_str(c.s.run_id) != s.cfg.run_id) {
-        ++counters.foreign_run;
-        continue;
-      }
-      if (control_r.sender(info.publication_handle) != coord) {
-        ++counters.unknown_sender;
-        continue;
-      }
-      std::span<const uint8_t> plain;
-      uint64_t seq = 0;
-      if (!control_o.open(detail::sealed_bytes(c.s.sealed),
-                          crypto::Ad(crypto::Topic::control).str(s.cfg.run_id).bytes(), coord,
-                          plain, seq)) {
-        detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
-        continue;
-      }
-      if (!control_o.fresh(coord, 0, seq)) {
-        detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
-        continue;
-      }
-      crypto::BodyReader r(plain);
-      const auto cseq = r.get<uint64_t>();
-      const auto kind = r.get<uint32_t>();
-      const auto step = r.get<uint64_t>();
-      std::string reason = r.str(256);
-      if (!r.done() || kind > static_cast<uint32_t>(ControlKind::checkpoint)) {
-        ++counters.malformed;
-        continue;
-      }
-      if (cseq <= last_control_seq) {
-        ++counters.duplicate;
-        continue;
-      }
-      last_control_seq = cseq;
-      WorkerEvent e;
-      e.kind = WorkerEvent::Kind::control;
-      e.control = Control{static_cast<ControlKind>(kind), step, std::move(reason)};
-      pending.push_back(std::move(e));
-    }
+    while (control_r.take(c.s, info)) on_control(c.s, control_r.sender(info.publication_handle));
   }
   {
     detail::Scratch<covar_wire_Assignment> a;
-    while (assign_r.take(a.s, info)) {
-      if (dds::get_str(a.s.run_id) != s.cfg.run_id) {
-        ++counters.foreign_run;
-        continue;
-      }
-      if (a.s.worker_id != adm.worker_id) continue;  // another worker's (not opened)
-      if (assign_r.sender(info.publication_handle) != coord) {
-        ++counters.unknown_sender;
-        continue;
-      }
-      std::span<const uint8_t> plain;
-      uint64_t seq = 0;
-      if (!assign_o.open(
-              detail::sealed_bytes(a.s.sealed),
-              crypto::Ad(crypto::Topic::assign).str(s.cfg.run_id).u32(a.s.worker_id).bytes(), coord,
-              plain, seq)) {
-        detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
-        continue;
-      }
-      if (!assign_o.fresh(coord, a.s.worker_id, seq)) {
-        detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
-        continue;
-      }
-      crypto::BodyReader r(plain);
-      WorkerEvent e;
-      e.kind = WorkerEvent::Kind::assignment;
-      e.assignment.step = r.get<uint64_t>();
-      e.assignment.stage = r.get<uint32_t>();
-      e.assignment.param_version = r.get<uint64_t>();
-      const auto n = r.get<uint32_t>();
-      const std::span<const uint8_t> list = r.rest();
-      if (!r.ok() || list.size() != size_t{n} * sizeof(uint32_t)) {
-        ++counters.malformed;
-        continue;
-      }
-      if (any_step && e.assignment.step < last_step) {
-        ++counters.stale;
-        continue;
-      }
-      last_step = e.assignment.step;
-      any_step = true;
-      e.assignment.shards.resize(n);
-      if (n > 0) std::memcpy(e.assignment.shards.data(), list.data(), list.size());
-      pending.push_back(std::move(e));
-    }
+    while (assign_r.take(a.s, info)) on_assignment(a.s, assign_r.sender(info.publication_handle));
   }
   {
     detail::Scratch<covar_wire_JoinReply> r;  // replies to other workers' joins
@@ -207,7 +210,8 @@ void WorkerLink::Impl::process_control_and_assignments() {
 void WorkerLink::Impl::drain_params() {
   if (!dest) return;
   dds_sample_info_t info;
-  while (params_r.take(pscratch.s, info)) process_param_chunk(pscratch.s, info);
+  while (params_r.take(pscratch.s, info))
+    on_param_chunk(pscratch.s, params_r.sender(info.publication_handle));
 }
 
 void WorkerLink::Impl::attach(float* d) {
@@ -223,13 +227,12 @@ void WorkerLink::Impl::attach(float* d) {
 }
 
 // Returns whether the chunk was used.
-bool WorkerLink::Impl::process_param_chunk(covar_wire_ParamChunk& c,
-                                           const dds_sample_info_t& info) {
+bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid& from) {
   if (dds::get_str(c.run_id) != s.cfg.run_id) {
     ++counters.foreign_run;
     return false;
   }
-  if (params_r.sender(info.publication_handle) != coord) {
+  if (from.empty() || from != coord) {
     ++counters.unknown_sender;
     return false;
   }
@@ -293,6 +296,58 @@ bool WorkerLink::Impl::process_param_chunk(covar_wire_ParamChunk& c,
   return true;
 }
 
+WorkerLink::Impl::ReplyOutcome WorkerLink::Impl::on_reply(covar_wire_JoinReply& r,
+                                                          const dds::Guid& from) {
+  const std::string& run = s.cfg.run_id;
+  if (r.nonce != nonce) return {};  // another worker's reply
+  if (dds::get_str(r.run_id) != run) {
+    ++counters.foreign_run;
+    return {};
+  }
+  const std::string why(dds::get_str(r.refusal));
+  auto ad = crypto::Ad(crypto::Topic::reply).str(run).u64(r.nonce).u32(r.protocol_version).str(why);
+  std::span<const uint8_t> plain;
+  uint64_t seq = 0;
+  const bool opens = !from.empty() && r.sealed._length > 0 &&
+                     reply_o.open(detail::sealed_bytes(r.sealed), ad.bytes(), from, plain, seq);
+  if (!why.empty()) {
+    // Sealed: the coordinator itself refuses (another build); believed at once. Clear: could be
+    // anyone's, so believed only if no admission comes within the grace time.
+    if (opens)
+      fail("run {}: the coordinator refused this worker: {}", run,
+           plain.empty() ? why : std::string(plain.begin(), plain.end()));
+    return {Reply::clear_refusal, why};
+  }
+  if (!opens) {
+    // forged: not from a holder of the secret, or not for this Join
+    detail::count_sealed_drop(counters.bad_seal, run, "JoinReply does not open (bad_seal)");
+    return {};
+  }
+  crypto::BodyReader b(plain);
+  const auto id = b.get<uint32_t>();
+  const auto param_count = b.get<uint64_t>();
+  const auto chunk_floats = b.get<uint32_t>();
+  const auto their_challenge = b.get<uint64_t>();
+  std::string data_spec = b.str(plain.size());
+  std::string config_text = b.str(plain.size());
+  // 2^34 floats (64 GiB) bounds what the chunk bookkeeping allocates for any reply.
+  if (!b.done() || r.protocol_version != kProtocolVersion || param_count > (uint64_t{1} << 34)) {
+    ++counters.malformed;
+    return {};
+  }
+  if (chunk_floats != s.chunk_floats)
+    fail("run {}: the coordinator uses dds.chunk_bytes = {}, this worker {}; use the same DDS settings",
+         run, uint64_t{chunk_floats} * 4, s.chunk_floats * 4);
+  coord = from;
+  challenge = their_challenge;
+  adm.worker_id = id;
+  adm.param_count = param_count;
+  adm.chunk_floats = chunk_floats;
+  adm.config_text = std::move(config_text);
+  adm.data_spec = std::move(data_spec);
+  return {Reply::admitted, {}};
+}
+
 // ---------------------------------------------------------------------------------------------
 
 WorkerLink::WorkerLink(const CommConfig& cfg, const WorkerOptions& opt)
@@ -329,64 +384,13 @@ Admission WorkerLink::join(Millis timeout) {
   while (!answered) {
     dds_sample_info_t info;
     detail::Scratch<covar_wire_JoinReply> r;
-    while (m.reply_r.take(r.s, info)) {
-      if (r.s.nonce != m.nonce) continue;  // another worker's reply
-      if (dds::get_str(r.s.run_id) != run) {
-        ++m.counters.foreign_run;
-        continue;
-      }
-      const dds::Guid from = m.reply_r.sender(info.publication_handle);
-      const std::string why(dds::get_str(r.s.refusal));
-      auto ad = crypto::Ad(crypto::Topic::reply)
-                    .str(run)
-                    .u64(r.s.nonce)
-                    .u32(r.s.protocol_version)
-                    .str(why);
-      std::span<const uint8_t> plain;
-      uint64_t seq = 0;
-      const bool opens =
-          !from.empty() && r.s.sealed._length > 0 &&
-          m.reply_o.open(detail::sealed_bytes(r.s.sealed), ad.bytes(), from, plain, seq);
-      if (!why.empty()) {
-        // Sealed: the coordinator itself refuses (another build); believed at once. Clear: could
-        // be anyone's, so believed only if no admission comes within the grace time.
-        if (opens)
-          fail("run {}: the coordinator refused this worker: {}", run,
-               plain.empty() ? why : std::string(plain.begin(), plain.end()));
+    while (!answered && m.reply_r.take(r.s, info)) {
+      const auto got = m.on_reply(r.s, m.reply_r.sender(info.publication_handle));
+      if (got.kind == Impl::Reply::clear_refusal) {
         if (refusal.empty()) refused_at = Clock::now();
-        refusal = why;
-        continue;
+        refusal = got.refusal;
       }
-      if (!opens) {
-        // forged: not from a holder of the secret, or not for this Join
-        detail::count_sealed_drop(m.counters.bad_seal, run, "JoinReply does not open (bad_seal)");
-        continue;
-      }
-      crypto::BodyReader b(plain);
-      const auto id = b.get<uint32_t>();
-      const auto param_count = b.get<uint64_t>();
-      const auto chunk_floats = b.get<uint32_t>();
-      const auto challenge = b.get<uint64_t>();
-      std::string data_spec = b.str(plain.size());
-      std::string config_text = b.str(plain.size());
-      if (!b.done() || r.s.protocol_version != kProtocolVersion) {
-        ++m.counters.malformed;
-        continue;
-      }
-      m.coord = from;
-      m.challenge = challenge;
-      m.adm.worker_id = id;
-      m.adm.param_count = param_count;
-      m.adm.chunk_floats = chunk_floats;
-      m.adm.config_text = std::move(config_text);
-      m.adm.data_spec = std::move(data_spec);
-      if (chunk_floats != m.s.chunk_floats)
-        fail(
-            "run {}: the coordinator uses dds.chunk_bytes = {}, this worker {}; use the same DDS "
-            "settings",
-            run, chunk_floats * 4, m.s.chunk_floats * 4);
-      answered = true;
-      break;
+      answered = got.kind == Impl::Reply::admitted;
     }
     if (answered) break;
     auto now = Clock::now();
@@ -469,7 +473,7 @@ ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> de
   for (;;) {
     while (m.complete_version != want && m.asm_version <= want &&
            m.params_r.take(m.pscratch.s, info))
-      m.process_param_chunk(m.pscratch.s, info);
+      m.on_param_chunk(m.pscratch.s, m.params_r.sender(info.publication_handle));
     if (m.complete_version == want) return ParamStatus::complete;
     if (m.complete_version > want || m.asm_version > want) return ParamStatus::superseded;
     m.check_coordinator();

@@ -32,6 +32,10 @@ foreach(t libero libero_layout)
   target_link_libraries(fuzz_${t} PRIVATE covar_data ${HDF5_C_LIBRARIES} ${HDF5_LIBRARIES})
   target_include_directories(fuzz_${t} PRIVATE ${HDF5_C_INCLUDE_DIRS} ${HDF5_INCLUDE_DIRS})
 endforeach()
+# The coordinator's and the worker's message handlers (comm/links.h).
+find_package(CycloneDDS REQUIRED)
+covar_fuzz_target(messages)
+target_link_libraries(fuzz_messages PRIVATE covar_comm covar_protocol CycloneDDS::ddsc)
 
 # Writes the seed corpora (fuzz/make_corpus.cpp); not a fuzz target.
 # The writers of the formats read are test-only code (tests/testing/fixture_writers.h).

@@ -10,7 +10,7 @@ cd "$(dirname "$0")/.."
 seconds=${1:-60}
 shift || true
 targets=("$@")
-[[ ${#targets[@]} -gt 0 ]] || targets=(safetensors embeddings config npy npz pickle libero libero_layout)
+[[ ${#targets[@]} -gt 0 ]] || targets=(safetensors embeddings config npy npz pickle libero libero_layout messages)
 
 bash scripts/install-deps.sh --fuzz  # clang and libclang-rt-14-dev (idempotent)
 launcher=()
