@@ -16,11 +16,11 @@ target_link_libraries(covar_build_info PRIVATE covar_flags fmt::fmt Eigen3::Eige
 
 # Every subcommand, compiled once for the two binaries below.
 add_library(covar_cli OBJECT cmd_train.cpp cmd_sweep.cpp cmd_eval.cpp cmd_export.cpp cmd_data.cpp cmd_config.cpp
-            cmd_ckpt.cpp cmd_plan.cpp cmd_bench.cpp cmd_report.cpp cmd_completion.cpp completion.cpp)
+            cmd_ckpt.cpp cmd_plan.cpp cmd_bench.cpp peaks.cpp cmd_report.cpp cmd_completion.cpp completion.cpp)
 target_include_directories(covar_cli PUBLIC ${PROJECT_SOURCE_DIR})
 # `covar bench` finds configs/bench.toml here when run outside the source tree.
 target_compile_definitions(covar_cli PRIVATE COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
-target_link_libraries(covar_cli PUBLIC covar_core covar_build_info CLI11::CLI11)
+target_link_libraries(covar_cli PUBLIC covar_core covar_build_info CLI11::CLI11 ${CMAKE_DL_LIBS})
 # Every library that has landed (DESIGN §1: apps sits on top of everything).
 foreach(lib covar_model covar_data covar_optim covar_checkpoints covar_comm covar_worker covar_trainer covar_sweep covar_report)
   if(TARGET ${lib})

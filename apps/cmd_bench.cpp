@@ -1,8 +1,9 @@
 // covar bench [CONFIG] [--threads T] [--batch B] [--workers N]: one command that measures, in one
-// run, this machine's float32 GEMM peak (covar's tiled GEMM, same threads), the training step
+// run, this machine's float32 GEMM peak (covar's tiled GEMM, same threads), the best library
+// SGEMM at the same size and the FMA peak (apps/peaks.h), the training step
 // of CONFIG's model (forward + backward + AdamW at batch B on synthetic inputs, median of
 // --steps timed steps after warm-up) with samples/s, GFLOP/s from `covar plan`'s FLOP count and
-// the share of the GEMM peak, 30-step sampling latency at B=1, peak resident memory, C++ heap
+// the share of each of the three peaks, 30-step sampling latency at B=1, peak resident memory, C++ heap
 // allocations and page faults per step, and with --workers N the distributed step of a real
 // `covar train` run split into compute / transfer / aggregation / optimizer.
 // Output: a table on stdout and, with --json FILE, the same figures as JSON.
@@ -22,6 +23,7 @@
 #include <fmt/format.h>
 
 #include "apps/commands.h"
+#include "apps/peaks.h"
 #include "core/error.h"
 #include "core/file_io.h"
 #include "core/parallel.h"
@@ -280,6 +282,10 @@ void add_bench_command(CLI::App& app) {
     Stats sample;
     if (!o->skip_sample) sample = bench_sample(rc, o->sample_steps, o->sample_runs);
     const double rss = peak_rss_mib();
+    // The limits, after the model's measurements (the library runs in child processes).
+    const Stats fma = stats_of(fma_peak_gflops(o->threads, 7));
+    const LibrarySgemm lib = library_sgemm_peak(o->gemm_n, o->threads, 7);
+    const Stats libs = stats_of(lib.gflops);
     DistResult dist;
     if (o->workers > 0) {
       std::vector<std::string> ov = o->overrides;
@@ -294,10 +300,19 @@ void add_bench_command(CLI::App& app) {
     auto row = [](const char* what, const Stats& s, double k, const char* unit) {
       fmt::print("  {:<34} {:>10.4g} {:>10.4g} {:>10.4g}  {}\n", what, s.min * k, s.median * k, s.max * k, unit);
     };
-    row(fmt::format("GEMM peak {}³", o->gemm_n).c_str(), peak, 1.0, "GFLOP/s");
+    row(fmt::format("GEMM peak {}³ (covar)", o->gemm_n).c_str(), peak, 1.0, "GFLOP/s");
+    if (libs.n > 0)
+      row(fmt::format("library SGEMM {}³", o->gemm_n).c_str(), libs, 1.0,
+          fmt::format("GFLOP/s {}", fs::path(lib.library).parent_path().filename().string()).c_str());
+    else
+      fmt::print("  {:<34} {:>10}  {}\n", fmt::format("library SGEMM {}³", o->gemm_n), "-", lib.note);
+    row(fmt::format("FMA peak ({})", fma_isa()).c_str(), fma, 1.0, "GFLOP/s");
     row(fmt::format("train step ({} steps)", tr.step_s.n).c_str(), tr.step_s, 1e3, "ms");
-    fmt::print("  {:<34} {:>10.4g} samples/s, {:.4g} GFLOP/s = {:.0f}% of the GEMM peak\n",
-               "  at the median", B / tr.step_s.median, gflops, 100.0 * gflops / peak.median);
+    fmt::print("  {:<34} {:>10.4g} samples/s, {:.4g} GFLOP/s\n", "  at the median", B / tr.step_s.median, gflops);
+    fmt::print("  {:<34} {:>10.0f}% of covar's GEMM peak, {} of the library SGEMM, {:.0f}% of the FMA peak\n",
+               "  share", 100.0 * gflops / peak.median,
+               libs.n > 0 ? fmt::format("{:.0f}%", 100.0 * gflops / libs.median) : std::string("-"),
+               100.0 * gflops / fma.median);
     fmt::print("  {:<34} {:>10.4g} GFLOP (plan), {:.3g} C++ allocations, {:.3g} page faults\n",
                "  per step", flops_step / 1e9, tr.allocs_per_step, tr.faults_per_step);
     if (!o->skip_sample)
@@ -333,6 +348,14 @@ void add_bench_command(CLI::App& app) {
           {"train_flops_per_step", flops_step},
           {"gflops", gflops},
           {"peak_share", gflops / peak.median},
+          {"fma_peak_gflops", to_json(fma)},
+          {"fma_isa", fma_isa()},
+          {"library_sgemm_gflops", libs.n > 0 ? to_json(libs) : nlohmann::json()},
+          {"library_sgemm", lib.library},
+          {"library_sgemm_note", lib.note},
+          {"shares", {{"gemm", gflops / peak.median},
+                      {"library_sgemm", libs.n > 0 ? nlohmann::json(gflops / libs.median) : nlohmann::json()},
+                      {"fma", gflops / fma.median}}},
           {"allocations_per_step", tr.allocs_per_step},
           {"page_faults_per_step", tr.faults_per_step},
           {"peak_rss_mib", rss},

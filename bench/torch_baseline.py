@@ -22,9 +22,22 @@ Run it with Debian's Python, the only one that has torch here:
 
   /usr/bin/python3 bench/torch_baseline.py --threads 1 [--json FILE]
 
-The script re-executes itself (before importing torch) with OMP_NUM_THREADS=T,
-OMP_WAIT_POLICY=passive, OPENBLAS_NUM_THREADS=T and glibc.malloc.hugetlb=1 (PERF-NOTES), and
-with an OpenBLAS in front of the reference BLAS when one is found (see --blas-dir).
+PyTorch is measured at its best, as a user who tunes it would run it (issue 17 item 1). With
+--settings best (the default) the script first tries every combination of
+  * the OpenBLAS builds installed (openblas-openmp: one libgomp pool shared with PyTorch;
+    openblas-pthread: its own pool), each loaded as a pair (libblas and liblapack from the same
+    directory, via LD_LIBRARY_PATH; a mixed pair is reported);
+  * OMP_WAIT_POLICY active, passive and unset;
+  * OPENBLAS_CORETYPE as this environment sets it, and unset (OpenBLAS then picks the kernel for
+    this CPU; the environment's Haswell override halves SGEMM on AVX-512 machines);
+in a short probe each (--probe-steps training steps, 2 sampling runs, one child process per
+combination), prints them all, and then measures the fastest combination for training and the
+fastest for sampling with the full --steps and --sample-runs. --settings fixed measures the one
+combination given by --wait-policy, --coretype and --blas-dir.
+
+Each measurement re-executes the script (before importing torch) with OMP_NUM_THREADS=T,
+OPENBLAS_NUM_THREADS=T, the wait policy, the core type, the BLAS directory and glibc's
+malloc tunables (--malloc; PERF-NOTES).
 """
 
 import argparse
@@ -86,6 +99,16 @@ def parse_args(argv):
                    help="directory with an OpenBLAS libblas.so.3 to load instead of the system's "
                         "(default: the first of %s that exists, when the system libblas is the "
                         "reference BLAS)" % ", ".join(OPENBLAS_DIRS))
+    p.add_argument("--settings", choices=["best", "fixed"], default="best",
+                   help="best (default): try every OpenBLAS build x wait policy x core type and "
+                        "measure the fastest; fixed: the one given by the next three options")
+    p.add_argument("--wait-policy", choices=["active", "passive", "unset"], default="active",
+                   help="OMP_WAIT_POLICY with --settings fixed (default %(default)s)")
+    p.add_argument("--coretype", choices=["env", "native"], default="native",
+                   help="OPENBLAS_CORETYPE with --settings fixed: env keeps this environment's, "
+                        "native unsets it (default %(default)s)")
+    p.add_argument("--probe-steps", type=int, default=4,
+                   help="timed training steps of each combination's probe (default %(default)s)")
     p.add_argument("--check-names", metavar="SAFETENSORS",
                    help="compare parameter names and shapes with a covar model.safetensors "
                         "(built from --config, e.g. that run's config.toml) and exit")
@@ -102,19 +125,28 @@ def reference_blas_selected():
     return os.path.basename(os.path.dirname(real)) == "blas"  # Debian's netlib libblas3
 
 
+def installed_openblas():
+    return [d for d in OPENBLAS_DIRS
+            if all(os.path.exists(os.path.join(d, f)) for f in ("libblas.so.3", "liblapack.so.3"))]
+
+
 def wanted_env(args):
     env = dict(os.environ)
     t = str(args.threads)
     env["OMP_NUM_THREADS"] = t
-    env["OMP_WAIT_POLICY"] = "passive"
+    env.pop("OMP_WAIT_POLICY", None)
+    if args.wait_policy != "unset":
+        env["OMP_WAIT_POLICY"] = args.wait_policy
+    if args.coretype == "native":
+        env.pop("OPENBLAS_CORETYPE", None)
     env["OPENBLAS_NUM_THREADS"] = t  # the pthread build's own pool; the OpenMP build follows OMP
     tun = env.get("GLIBC_TUNABLES", "")
     add = [kv for kv in MALLOC_TUNINGS[args.malloc] if kv.split("=")[0] not in tun]
     if add:
         env["GLIBC_TUNABLES"] = ":".join(([tun] if tun else []) + add)
     blas = args.blas_dir
-    if blas is None and reference_blas_selected():
-        blas = next((d for d in OPENBLAS_DIRS if os.path.exists(os.path.join(d, "libblas.so.3"))), None)
+    if blas is None:
+        blas = next(iter(installed_openblas()), None)
     if blas:
         blas = os.path.abspath(blas)
         paths = [x for x in env.get("LD_LIBRARY_PATH", "").split(":") if x]
@@ -853,9 +885,114 @@ def stats_ms(xs):
     return {"min": min(xs) * 1e3, "median": statistics.median(xs) * 1e3, "max": max(xs) * 1e3}
 
 
+def strip_options(argv, names):
+    """argv without the given options (and their values)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        name = a.split("=")[0]
+        if name in names:
+            skip = "=" not in a
+            continue
+        out.append(a)
+    return out
+
+
+def run_child(argv, extra):
+    import tempfile
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+        path = f.name
+    try:
+        cmd = [sys.executable, os.path.abspath(__file__)] + argv + extra + ["--json", path]
+        env = dict(os.environ)
+        env.pop(REEXEC_MARK, None)
+        r = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        if r.returncode != 0:
+            sys.exit(f"torch_baseline: {' '.join(extra)} failed:\n{r.stdout[-2000:]}")
+        with open(path) as f:
+            return json.load(f), r.stdout
+    finally:
+        os.unlink(path)
+
+
+def search_best(args, argv):
+    """--settings best: every OpenBLAS build x wait policy x core type, probed briefly; then the
+    fastest measured in full (training and sampling may each have their own winner)."""
+    base = strip_options(argv, {"--settings", "--wait-policy", "--coretype", "--blas-dir", "--json",
+                                "--steps", "--warmup", "--sample-runs"})
+    builds = installed_openblas() or [None]
+    coretypes = ["env", "native"] if os.environ.get("OPENBLAS_CORETYPE") else ["native"]
+    cands = []
+    for b in builds:
+        for w in ("active", "passive", "unset"):
+            for c in coretypes:
+                cands.append({"blas_dir": b, "wait_policy": w, "coretype": c})
+
+    def flags(c):
+        f = ["--settings", "fixed", "--wait-policy", c["wait_policy"], "--coretype", c["coretype"]]
+        return f + (["--blas-dir", c["blas_dir"]] if c["blas_dir"] else [])
+
+    def label(c):
+        b = os.path.basename(c["blas_dir"]) if c["blas_dir"] else "system BLAS"
+        core = os.environ.get("OPENBLAS_CORETYPE") if c["coretype"] == "env" else "native"
+        return f"{b}, OMP_WAIT_POLICY={c['wait_policy']}, OPENBLAS_CORETYPE={core}"
+
+    print(f"probing {len(cands)} settings ({args.threads} thread(s), {args.probe_steps} training steps and 2 "
+          f"sampling runs each):")
+    probes = []
+    for c in cands:
+        extra = flags(c) + ["--steps", str(args.probe_steps), "--warmup", "2", "--sample-runs", "2"]
+        res, _ = run_child(base, extra)
+        probes.append((c, res))
+        tr = res.get("train_ms", {}).get("median")
+        sm = res.get("sample30_ms", {}).get("median")
+        print(f"  {label(c):<70} train {tr if tr is None else f'{tr:8.1f}'} ms  "
+              f"sample {sm if sm is None else f'{sm:8.1f}'} ms", flush=True)
+    result = {}
+    best_train = best_sample = None
+    if not args.skip_train:
+        best_train = min(probes, key=lambda p: p[1]["train_ms"]["median"])[0]
+    if not args.skip_sample:
+        best_sample = min(probes, key=lambda p: p[1]["sample30_ms"]["median"])[0]
+    full = ["--steps", str(args.steps), "--warmup", str(args.warmup), "--sample-runs", str(args.sample_runs)]
+    if best_train is not None:
+        same = best_sample == best_train
+        res, out = run_child(base + ([] if same else ["--skip-sample"]), flags(best_train) + full)
+        print(out)
+        result = res
+        result["settings"] = dict(best_train, label=label(best_train))
+    if best_sample is not None and best_sample != best_train:
+        res, out = run_child(base + ["--skip-train"], flags(best_sample) + full)
+        print(out)
+        for k in ("sample30_ms", "sample_steps", "cfg"):
+            result[k] = res[k]
+        if not result.get("settings"):
+            result.update({k: v for k, v in res.items() if k not in result})
+    if best_sample is not None:
+        result["sample_settings"] = dict(best_sample, label=label(best_sample))
+    result["probes"] = [dict(c, label=label(c), train_ms=r.get("train_ms"), sample30_ms=r.get("sample30_ms"))
+                        for c, r in probes]
+    print("best for training: " + (label(best_train) if best_train else "-"))
+    print("best for sampling: " + (label(best_sample) if best_sample else "-"))
+    if "train_ms" in result:
+        print(f"training step median {result['train_ms']['median']:.1f} ms, {result['samples_per_s']:.2f} samples/s")
+    if "sample30_ms" in result:
+        print(f"sampling median {result['sample30_ms']['median']:.1f} ms")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+            f.write("\n")
+        print(f"wrote {args.json}")
+
+
 def main():
     argv = sys.argv[1:]
     args = parse_args(argv)
+    if args.settings == "best" and os.environ.get(REEXEC_MARK) != "1" and not (args.check_names or args.count_flops):
+        search_best(args, argv)
+        return
     maybe_reexec(args, argv)
 
     import torch  # noqa: E402  (after the environment is in place)
@@ -943,6 +1080,11 @@ def main():
     blas_name = next((os.path.basename(b) for b in blas if "openblas" in b),
                      ", ".join(os.path.basename(b) for b in blas) or "unknown")
     print(f"BLAS: {', '.join(blas) or 'unknown'}")
+    lapack = sorted({ln.split()[-1] for ln in open("/proc/self/maps") if "liblapack" in ln.split()[-1]})
+    dirs = {os.path.dirname(x) for x in blas + lapack if "openblas" in x or "liblapack" in x}
+    if len(dirs) > 1:
+        print(f"WARNING: BLAS and LAPACK come from different builds ({', '.join(sorted(dirs))}): "
+              "PERF-NOTES saw this slow the step 3x", file=sys.stderr)
     if not any("openblas" in b for b in blas):
         print("WARNING: PyTorch is not using OpenBLAS (the reference BLAS runs ~3 GFLOP/s here): "
               "install libopenblas0-openmp or pass --blas-dir; these figures are not a fair baseline",
@@ -951,7 +1093,7 @@ def main():
           f"GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES')} OPENBLAS_CORETYPE={os.environ.get('OPENBLAS_CORETYPE')} "
           f"flush_denormal={flush_denormal} load average {os.getloadavg()[0]:.2f}")
 
-    result = {"threads": args.threads, "batch": args.batch, "params": n_params,
+    result = {"threads": args.threads, "batch": args.batch, "params": n_params, "blas_dirs": sorted(dirs),
               "torch_version": torch.__version__, "blas": blas_name,
               "train_flops_per_sample": flops_per_sample, "forward_flops_per_sample": fwd_flops_port,
               "loadavg_start": os.getloadavg()[0],

@@ -81,6 +81,29 @@ TEST_F(Bench, TinyFiguresAreConsistentWithEachOtherAndWithThePlan) {
   const double gflops = j["gflops"].get<double>();
   EXPECT_NEAR(gflops, plan.train_flops_per_sample * 4 / median / 1e9, 1e-9 * gflops);
   EXPECT_NEAR(j["peak_share"].get<double>(), gflops / j["gemm_peak_gflops"]["median"].get<double>(), 1e-12);
+  // The three limits and the step's share of each (issue 17 item 3).
+  expect_stats(j["fma_peak_gflops"], 7);
+  const double fma = j["fma_peak_gflops"]["median"].get<double>();
+  EXPECT_NEAR(j["shares"]["fma"].get<double>(), gflops / fma, 1e-12);
+  EXPECT_NEAR(j["shares"]["gemm"].get<double>(), j["peak_share"].get<double>(), 1e-12);
+  // No product runs faster than the FMA units: covar's GEMM and the step stay below it (10%
+  // for the noise of separate measurements).
+  EXPECT_LT(j["gemm_peak_gflops"]["median"].get<double>(), 1.1 * fma);
+  EXPECT_LT(gflops, fma);
+  const std::string isa = j["fma_isa"].get<std::string>();
+  EXPECT_TRUE(isa == "AVX-512" || isa == "AVX2+FMA" || isa == "scalar") << isa;
+  if (j["library_sgemm_gflops"].is_null()) {
+    EXPECT_TRUE(j["shares"]["library_sgemm"].is_null());
+    EXPECT_FALSE(j["library_sgemm_note"].get<std::string>().empty());
+  } else {
+    expect_stats(j["library_sgemm_gflops"], 7);
+    const double lib = j["library_sgemm_gflops"]["median"].get<double>();
+    EXPECT_NEAR(j["shares"]["library_sgemm"].get<double>(), gflops / lib, 1e-12);
+    EXPECT_LT(lib, 1.1 * fma);
+    EXPECT_TRUE(fs::exists(j["library_sgemm"].get<std::string>()));
+    EXPECT_NE(log.find("library SGEMM 256³"), std::string::npos) << log;
+  }
+  EXPECT_NE(log.find("FMA peak ("), std::string::npos) << log;
   EXPECT_GT(j["peak_rss_mib"].get<double>(), 1.0);
   // The timed steps reuse their buffers: a handful of allocations in 10 steps at most (counted
   // by covar-bench's operator new, which `covar bench` runs).
