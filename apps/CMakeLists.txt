@@ -11,7 +11,8 @@ set(covar_build_flags "${CMAKE_BUILD_TYPE} native=${COVAR_NATIVE} sanitize=${COV
 add_library(covar_build_info STATIC build_info.cpp)
 add_dependencies(covar_build_info covar_build_commit)
 target_include_directories(covar_build_info PRIVATE ${CMAKE_CURRENT_BINARY_DIR}/generated ${PROJECT_SOURCE_DIR})
-target_compile_definitions(covar_build_info PRIVATE COVAR_VERSION="${PROJECT_VERSION}" COVAR_BUILD_FLAGS="${covar_build_flags}")
+target_compile_definitions(covar_build_info PRIVATE COVAR_VERSION="${PROJECT_VERSION}" COVAR_BUILD_FLAGS="${covar_build_flags}"
+                           COVAR_GEMM_KERNELS="${COVAR_GEMM_KERNELS}")
 target_link_libraries(covar_build_info PRIVATE covar_flags fmt::fmt Eigen3::Eigen)
 
 # Every subcommand, compiled once for the two binaries below.

@@ -62,14 +62,15 @@ std::string compiler() {
 }  // namespace
 
 std::string build_fingerprint() {
-  return fmt::format("version={}\ncommit={}\ncompiler={}\nflags={}\nisa={}\neigen={}.{}.{}\n", COVAR_VERSION,
+  return fmt::format("version={}\ncommit={}\ncompiler={}\nflags={}\nisa={}\neigen={}.{}.{}\ngemm={}\n", COVAR_VERSION,
                      COVAR_COMMIT, compiler(), COVAR_BUILD_FLAGS, isa(), EIGEN_WORLD_VERSION, EIGEN_MAJOR_VERSION,
-                     EIGEN_MINOR_VERSION);
+                     EIGEN_MINOR_VERSION, COVAR_GEMM_KERNELS);
 }
 
 std::string build_summary() {
-  return fmt::format("covar {} (commit {}; {}; {}; {}; Eigen {}.{}.{})", COVAR_VERSION, COVAR_COMMIT, compiler(),
-                     COVAR_BUILD_FLAGS, isa(), EIGEN_WORLD_VERSION, EIGEN_MAJOR_VERSION, EIGEN_MINOR_VERSION);
+  return fmt::format("covar {} (commit {}; {}; {}; {}; Eigen {}.{}.{}; GEMM kernels {})", COVAR_VERSION, COVAR_COMMIT,
+                     compiler(), COVAR_BUILD_FLAGS, isa(), EIGEN_WORLD_VERSION, EIGEN_MAJOR_VERSION, EIGEN_MINOR_VERSION,
+                     COVAR_GEMM_KERNELS);
 }
 
 }  // namespace covar::cli

@@ -249,6 +249,7 @@ void add_bench_command(CLI::App& app) {
     int workers = 0, gemm_n = 1024;
     std::string json;
     bool skip_sample = false;
+    std::vector<int> sgemm_probe;  // N THREADS RUNS
   };
   auto o = std::make_shared<Opts>();
   config_arg(cmd->add_option("config", o->config, "Run or model config (default configs/bench.toml)"));
@@ -267,7 +268,15 @@ void add_bench_command(CLI::App& app) {
                   "Also time a distributed `covar train` of CONFIG with N local workers")
       ->check(CLI::Range(0, 64));
   cmd->add_option("--json", o->json, "Write the figures as JSON to this file ('-' = stdout)");
+  cmd->add_option("--sgemm-probe", o->sgemm_probe, "(internal: the library SGEMM measurement's child)")
+      ->expected(3)
+      ->group("");
   cmd->callback([o] {
+    if (!o->sgemm_probe.empty()) {
+      const int rc = sgemm_probe(o->sgemm_probe[0], o->sgemm_probe[1], o->sgemm_probe[2]);
+      if (rc != 0) std::exit(rc);
+      return;
+    }
     if (o->config.empty()) o->config = default_config();
     tune_allocator();
     set_num_threads(o->threads);
@@ -283,7 +292,7 @@ void add_bench_command(CLI::App& app) {
     if (!o->skip_sample) sample = bench_sample(rc, o->sample_steps, o->sample_runs);
     const double rss = peak_rss_mib();
     // The limits, after the model's measurements (the library runs in child processes).
-    const Stats fma = stats_of(fma_peak_gflops(o->threads, 7));
+    const Stats fma = stats_of(fma_peak_gflops(o->threads, 21));
     const LibrarySgemm lib = library_sgemm_peak(o->gemm_n, o->threads, 7);
     const Stats libs = stats_of(lib.gflops);
     DistResult dist;
@@ -306,13 +315,13 @@ void add_bench_command(CLI::App& app) {
           fmt::format("GFLOP/s {}", fs::path(lib.library).parent_path().filename().string()).c_str());
     else
       fmt::print("  {:<34} {:>10}  {}\n", fmt::format("library SGEMM {}³", o->gemm_n), "-", lib.note);
-    row(fmt::format("FMA peak ({})", fma_isa()).c_str(), fma, 1.0, "GFLOP/s");
+    row(fmt::format("FMA peak ({})", fma_isa()).c_str(), fma, 1.0, "GFLOP/s (the max is the peak)");
     row(fmt::format("train step ({} steps)", tr.step_s.n).c_str(), tr.step_s, 1e3, "ms");
     fmt::print("  {:<34} {:>10.4g} samples/s, {:.4g} GFLOP/s\n", "  at the median", B / tr.step_s.median, gflops);
     fmt::print("  {:<34} {:>10.0f}% of covar's GEMM peak, {} of the library SGEMM, {:.0f}% of the FMA peak\n",
                "  share", 100.0 * gflops / peak.median,
                libs.n > 0 ? fmt::format("{:.0f}%", 100.0 * gflops / libs.median) : std::string("-"),
-               100.0 * gflops / fma.median);
+               100.0 * gflops / fma.max);
     fmt::print("  {:<34} {:>10.4g} GFLOP (plan), {:.3g} C++ allocations, {:.3g} page faults\n",
                "  per step", flops_step / 1e9, tr.allocs_per_step, tr.faults_per_step);
     if (!o->skip_sample)
@@ -355,7 +364,7 @@ void add_bench_command(CLI::App& app) {
           {"library_sgemm_note", lib.note},
           {"shares", {{"gemm", gflops / peak.median},
                       {"library_sgemm", libs.n > 0 ? nlohmann::json(gflops / libs.median) : nlohmann::json()},
-                      {"fma", gflops / fma.median}}},
+                      {"fma", gflops / fma.max}}},
           {"allocations_per_step", tr.allocs_per_step},
           {"page_faults_per_step", tr.faults_per_step},
           {"peak_rss_mib", rss},

@@ -1,6 +1,7 @@
 #include "apps/peaks.h"
 
 #include <dlfcn.h>
+#include <spawn.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -8,7 +9,9 @@
 #include <array>
 #include <chrono>
 #include <cstdlib>
+#include <cstdio>
 #include <cstring>
+#include <string_view>
 #include <filesystem>
 #include <thread>
 #include <cmath>
@@ -71,62 +74,64 @@ double fma_loop(long iters, float* sink) {
 }
 #endif
 
-// The library's calls, as the CBLAS interface declares them.
+// The library's call, as the CBLAS interface declares it.
 using SgemmFn = void (*)(int order, int ta, int tb, int m, int n, int k, float alpha, const float* a, int lda,
                          const float* b, int ldb, float beta, float* c, int ldc);
-using SetThreadsFn = void (*)(int);
 constexpr int kRowMajor = 101, kNoTrans = 111;
 
-// In a child: loads `so`, runs the SGEMMs and writes the GFLOP/s figures to `fd`.
-[[noreturn]] void measure_in_child(const std::string& so, int n, int threads, int runs, int fd) {
-  unsetenv("OPENBLAS_CORETYPE");  // the kernel for this CPU
-  const std::string t = std::to_string(threads);
-  setenv("OPENBLAS_NUM_THREADS", t.c_str(), 1);
-  setenv("OMP_NUM_THREADS", t.c_str(), 1);
-  void* h = dlopen(so.c_str(), RTLD_NOW | RTLD_LOCAL);
-  auto sgemm = h ? reinterpret_cast<SgemmFn>(dlsym(h, "cblas_sgemm")) : nullptr;
-  if (!sgemm) _exit(2);
-  if (auto set = reinterpret_cast<SetThreadsFn>(dlsym(h, "openblas_set_num_threads"))) set(threads);
-  std::vector<float> a(size_t(n) * n), b(a.size()), c(a.size());
-  for (size_t i = 0; i < a.size(); ++i) a[i] = float(i % 17) * 0.01f, b[i] = float(i % 13) * 0.01f;
-  auto once = [&] { sgemm(kRowMajor, kNoTrans, kNoTrans, n, n, n, 1.0f, a.data(), n, b.data(), n, 0.0f, c.data(), n); };
-  once();
-  std::vector<double> g;
-  for (int r = 0; r < runs; ++r) {
-    const auto t0 = Clock::now();
-    once();
-    g.push_back(2.0 * n * n * double(n) / std::chrono::duration<double>(Clock::now() - t0).count() / 1e9);
-  }
-  const ssize_t bytes = ssize_t(g.size() * sizeof(double));
-  _exit(write(fd, g.data(), size_t(bytes)) == bytes ? 0 : 3);
-}
-
-std::vector<double> measure(const std::string& so, int n, int threads, int runs) {
+// Runs `covar bench --sgemm-probe` with the OpenBLAS of `dir` first on the library path and
+// OPENBLAS_CORETYPE unset: covar loads OpenBLAS at start-up (OpenCV's LAPACK), and the library
+// reads its core type and thread settings then, so each build is measured in a process of its
+// own. Returns the figures, and the library the probe found loaded.
+std::vector<double> measure(const std::string& dir, int n, int threads, int runs, std::string& loaded) {
   int p[2];
   if (pipe(p) != 0) return {};
-  const pid_t pid = fork();
-  if (pid < 0) {
-    close(p[0]), close(p[1]);
-    return {};
+  std::vector<std::string> env;
+  for (char** e = environ; *e; ++e) {
+    const std::string_view kv(*e);
+    if (kv.starts_with("OPENBLAS_CORETYPE=") || kv.starts_with("LD_LIBRARY_PATH=") ||
+        kv.starts_with("OPENBLAS_NUM_THREADS=") || kv.starts_with("OMP_NUM_THREADS="))
+      continue;
+    env.emplace_back(kv);
   }
-  if (pid == 0) {
-    close(p[0]);
-    measure_in_child(so, n, threads, runs, p[1]);
-  }
+  const char* ld = std::getenv("LD_LIBRARY_PATH");
+  env.push_back("LD_LIBRARY_PATH=" + dir + (ld && *ld ? std::string(":") + ld : std::string()));
+  env.push_back("OPENBLAS_NUM_THREADS=" + std::to_string(threads));
+  env.push_back("OMP_NUM_THREADS=" + std::to_string(threads));
+  const std::vector<std::string> args = {"covar", "bench", "--sgemm-probe", std::to_string(n), std::to_string(threads),
+                                         std::to_string(runs)};
+  std::vector<char*> argv, envp;
+  for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
+  argv.push_back(nullptr);
+  for (const auto& e : env) envp.push_back(const_cast<char*>(e.c_str()));
+  envp.push_back(nullptr);
+  posix_spawn_file_actions_t fa;
+  posix_spawn_file_actions_init(&fa);
+  posix_spawn_file_actions_adddup2(&fa, p[1], STDOUT_FILENO);
+  posix_spawn_file_actions_addclose(&fa, p[0]);
+  pid_t pid = -1;
+  const int rc = posix_spawn(&pid, "/proc/self/exe", &fa, nullptr, argv.data(), envp.data());
+  posix_spawn_file_actions_destroy(&fa);
   close(p[1]);
-  std::vector<double> g(static_cast<size_t>(runs));
-  size_t got = 0;
-  const size_t want = g.size() * sizeof(double);
-  while (got < want) {
-    const ssize_t r = read(p[0], reinterpret_cast<char*>(g.data()) + got, want - got);
-    if (r <= 0) break;
-    got += size_t(r);
-  }
+  std::string out;
+  char buf[4096];
+  for (ssize_t r; rc == 0 && (r = read(p[0], buf, sizeof buf)) > 0;) out.append(buf, size_t(r));
   close(p[0]);
+  if (rc != 0) return {};
   int status = 0;
   waitpid(pid, &status, 0);
-  if (got != want || !WIFEXITED(status) || WEXITSTATUS(status) != 0) return {};
-  return g;
+  if (!WIFEXITED(status) || WEXITSTATUS(status) != 0) return {};
+  // "library PATH" then one GFLOP/s figure per line
+  std::vector<double> g;
+  size_t at = 0;
+  while (at < out.size()) {
+    const size_t nl = out.find('\n', at);
+    const std::string line = out.substr(at, nl == std::string::npos ? std::string::npos : nl - at);
+    at = nl == std::string::npos ? out.size() : nl + 1;
+    if (line.starts_with("library ")) loaded = line.substr(8);
+    else if (!line.empty()) g.push_back(std::strtod(line.c_str(), nullptr));
+  }
+  return int(g.size()) == runs ? g : std::vector<double>{};
 }
 
 double median(std::vector<double> v) {
@@ -141,7 +146,7 @@ const char* fma_isa() {
 }
 
 std::vector<double> fma_peak_gflops(int threads, int runs) {
-  constexpr long kIters = 20'000'000;  // ≈ 0.1 s per thread at AVX-512 rates
+  constexpr long kIters = 2'000'000;  // ≈ 4 ms per thread at AVX-512 rates: short enough to run undisturbed
   std::vector<double> out;
   std::vector<float> sink(size_t(threads) * 16, 0.0f);  // a cache line per thread
   for (int r = 0; r <= runs; ++r) {  // run 0 warms the clocks up
@@ -168,14 +173,18 @@ LibrarySgemm library_sgemm_peak(int n, int threads, int runs) {
   std::vector<std::string> tried;
   for (const char* dir : {"/usr/lib/x86_64-linux-gnu/openblas-pthread", "/usr/lib/x86_64-linux-gnu/openblas-openmp",
                           "/usr/lib/aarch64-linux-gnu/openblas-pthread", "/usr/lib/aarch64-linux-gnu/openblas-openmp"}) {
-    const std::string so = std::string(dir) + "/libopenblas.so.0";
-    if (!std::filesystem::exists(so)) continue;
-    std::vector<double> g = measure(so, n, threads, runs);
-    tried.push_back(fmt::format("{} {}", std::filesystem::path(dir).filename().string(),
-                                g.empty() ? std::string("failed") : fmt::format("{:.4g} GFLOP/s", median(g))));
+    if (!std::filesystem::exists(std::string(dir) + "/libopenblas.so.0")) continue;
+    std::string loaded;
+    std::vector<double> g = measure(dir, n, threads, runs, loaded);
+    const std::string name = std::filesystem::path(dir).filename().string();
+    if (!g.empty() && !loaded.starts_with(dir)) {  // another OpenBLAS came first: not this build's figure
+      tried.push_back(fmt::format("{}: {} was loaded instead", name, loaded));
+      continue;
+    }
+    tried.push_back(fmt::format("{} {}", name, g.empty() ? std::string("failed") : fmt::format("{:.4g} GFLOP/s", median(g))));
     if (!g.empty() && (best.gflops.empty() || median(g) > median(best.gflops))) {
       best.gflops = std::move(g);
-      best.library = so;
+      best.library = loaded;
     }
   }
   if (tried.empty())
@@ -183,6 +192,40 @@ LibrarySgemm library_sgemm_peak(int n, int threads, int runs) {
   else
     best.note = fmt::format("OPENBLAS_CORETYPE unset; tried {}", fmt::join(tried, ", "));
   return best;
+}
+
+int sgemm_probe(int n, int threads, int runs) {
+  // The OpenBLAS this process loaded at start-up (covar links it through OpenCV's LAPACK).
+  std::string lib;
+  if (FILE* f = std::fopen("/proc/self/maps", "r")) {
+    char line[4096];
+    while (std::fgets(line, sizeof line, f))
+      if (const char* p = std::strstr(line, "/libopenblas")) {
+        const char* start = std::strchr(line, '/');
+        lib.assign(start, std::strcspn(start, "\n"));
+        (void)p;
+        break;
+      }
+    std::fclose(f);
+  }
+  auto sgemm = reinterpret_cast<SgemmFn>(dlsym(RTLD_DEFAULT, "cblas_sgemm"));
+  if (lib.empty() || !sgemm) {
+    void* h = lib.empty() ? dlopen("libopenblas.so.0", RTLD_NOW | RTLD_GLOBAL) : nullptr;
+    if (h) sgemm = reinterpret_cast<SgemmFn>(dlsym(h, "cblas_sgemm")), lib = "libopenblas.so.0";
+  }
+  if (!sgemm) return 2;
+  if (auto set = reinterpret_cast<void (*)(int)>(dlsym(RTLD_DEFAULT, "openblas_set_num_threads"))) set(threads);
+  std::vector<float> a(size_t(n) * n), b(a.size()), c(a.size());
+  for (size_t i = 0; i < a.size(); ++i) a[i] = float(i % 17) * 0.01f, b[i] = float(i % 13) * 0.01f;
+  auto once = [&] { sgemm(kRowMajor, kNoTrans, kNoTrans, n, n, n, 1.0f, a.data(), n, b.data(), n, 0.0f, c.data(), n); };
+  once();
+  std::printf("library %s\n", lib.c_str());
+  for (int r = 0; r < runs; ++r) {
+    const auto t0 = Clock::now();
+    once();
+    std::printf("%.6g\n", 2.0 * n * n * double(n) / std::chrono::duration<double>(Clock::now() - t0).count() / 1e9);
+  }
+  return std::fflush(stdout) == 0 ? 0 : 3;
 }
 
 }  // namespace covar::cli

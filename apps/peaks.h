@@ -24,5 +24,8 @@ struct LibrarySgemm {
 // library reads OPENBLAS_CORETYPE and its thread settings when it loads), with `threads`
 // threads.
 LibrarySgemm library_sgemm_peak(int n, int threads, int runs);
+// The child's side (`covar bench --sgemm-probe N T RUNS`, hidden): prints "library PATH" and one
+// GFLOP/s figure per run; returns the exit status.
+int sgemm_probe(int n, int threads, int runs);
 
 }  // namespace covar::cli

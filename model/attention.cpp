@@ -152,14 +152,13 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
                        nq, nk, D, scale, m);
       return;
     }
-    const auto K = cmat(kg, nk, D, ks * s.ldk);
-    const auto V = cmat(vg, nk, D, ks * s.ldv);
+    const int64_t ldk = ks * s.ldk, ldv = ks * s.ldv, ldq = qs * s.ldq, ldo = qs * s.ldo;
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
-      auto P = mat(pg + i0 * nk, r, nk);
-      P.noalias() = cmat(qg + i0 * qs * s.ldq, r, D, qs * s.ldq) * K.transpose();
-      for (int64_t i = 0; i < r; ++i) softmax_row(&P(i, 0), nk, scale, m);
-      mat(og + i0 * qs * s.ldo, r, D, qs * s.ldo).noalias() = P * V;
+      T* P = pg + i0 * nk;
+      product_serial(false, true, r, nk, D, qg + i0 * ldq, ldq, kg, ldk, P, nk, false);  // Q·Kᵀ
+      for (int64_t i = 0; i < r; ++i) softmax_row(P + i * nk, nk, scale, m);
+      product_serial(false, false, r, D, nk, P, nk, vg, ldv, og + i0 * ldo, ldo, false);  // P·V
     }
   });
 }
@@ -189,21 +188,18 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
     }
     thread_local Buf<T> scratch;
     scratch.resize(kQueryBlock * nk);
-    const auto K = cmat(kg, nk, D, ks * s.ldk);
-    const auto V = cmat(vg, nk, D, ks * s.ldv);
-    auto dK = mat(dkg, nk, D, ks * s.ldk);
-    auto dV = mat(dvg, nk, D, ks * s.ldv);
+    const int64_t ldk = ks * s.ldk, ldv = ks * s.ldv, ldq = qs * s.ldq, ldo = qs * s.ldo;
+    T* dS = scratch.data();
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
-      const auto P = cmat(pg + i0 * nk, r, nk);
-      const auto Q = cmat(qg + i0 * qs * s.ldq, r, D, qs * s.ldq);
-      const auto dO = cmat(dog + i0 * qs * s.ldo, r, D, qs * s.ldo);
-      dV.noalias() += P.transpose() * dO;
-      auto dS = mat(scratch.data(), r, nk);
-      dS.noalias() = dO * V.transpose();  // dP
-      softmax_backward_rows(P.data(), dS.data(), r, nk, scale);
-      mat(dqg + i0 * qs * s.ldq, r, D, qs * s.ldq).noalias() += dS * K;
-      dK.noalias() += dS.transpose() * Q;
+      const T* P = pg + i0 * nk;
+      const T* Q = qg + i0 * ldq;
+      const T* dO = dog + i0 * ldo;
+      product_serial(true, false, nk, D, r, P, nk, dO, ldo, dvg, ldv, true);       // dV += Pᵀ·dO
+      product_serial(false, true, r, nk, D, dO, ldo, vg, ldv, dS, nk, false);      // dP = dO·Vᵀ
+      softmax_backward_rows(P, dS, r, nk, scale);
+      product_serial(false, false, r, D, nk, dS, nk, kg, ldk, dqg + i0 * ldq, ldq, true);  // dQ += dS·K
+      product_serial(true, false, nk, D, r, dS, nk, Q, ldq, dkg, ldk, true);       // dK += dSᵀ·Q
     }
   });
 }

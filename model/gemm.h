@@ -1,6 +1,7 @@
 // Matrix products for every GEMM-shaped piece of work. The output is cut into tiles whose
 // sizes depend only on (M, N, K); parallel_for spreads the tiles over threads and each tile is
-// one single-threaded Eigen product, so the result is bitwise the same for any thread count.
+// one single-threaded product (libxsmm's JIT kernels for float where the build has them, else
+// Eigen), so the result is bitwise the same for any thread count.
 #pragma once
 
 #include <cstdint>
@@ -24,6 +25,12 @@ void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* 
 template <class T>
 void gemm_serial(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A,
                  int64_t lda, const T* B, int64_t ldb, T* C, int64_t ldc, bool accumulate);
+
+// gemm_serial without adding to the FLOP count (for callers that count their products
+// themselves, as attention does).
+template <class T>
+void product_serial(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A,
+                    int64_t lda, const T* B, int64_t ldb, T* C, int64_t ldc, bool accumulate);
 
 // Multiply-add FLOPs (2·M·N·K per product) of every gemm and attention product since the last
 // reset, for checking `covar plan`'s analytic counts. Counting costs one relaxed atomic add.

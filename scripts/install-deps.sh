@@ -15,6 +15,8 @@ training=(
   build-essential cmake ninja-build pkg-config git
   # numerics and formats
   libeigen3-dev libsuitesparse-dev libnlopt-cxx-dev libnlopt-dev libhdf5-dev zlib1g-dev libxxhash-dev
+  # JIT kernels for the float GEMM tiles (model/gemm.cpp; docs/performance.md, "GEMM kernels")
+  libxsmm-dev
   # run traffic encryption and authentication (comm/crypto.h): libsodium, and OpenSSL's
   # libcrypto for AES-256-GCM with VAES
   libsodium-dev libssl-dev
@@ -35,9 +37,9 @@ testing=(
   # the report tests load the pages in headless Chromium
   chromium
   # the PyTorch baseline of the benchmark; Debian's torch calls whatever libblas.so.3 is, and the
-  # reference BLAS runs ~3 GFLOP/s: OpenBLAS takes over that alternative (covar's own products
-  # are Eigen's and do not use it)
-  python3-torch libopenblas0-openmp
+  # reference BLAS runs ~3 GFLOP/s: both OpenBLAS builds, which bench/torch_baseline.py tries in
+  # turn (and `covar bench` measures as the library SGEMM); covar's own products do not use them
+  python3-torch libopenblas0-openmp libopenblas0-pthread
 )
 fuzzing=(
   # clang and its runtimes for the libFuzzer targets (scripts/fuzz.sh, docs/fuzzing.md)

@@ -82,8 +82,9 @@ TEST_F(Bench, TinyFiguresAreConsistentWithEachOtherAndWithThePlan) {
   EXPECT_NEAR(gflops, plan.train_flops_per_sample * 4 / median / 1e9, 1e-9 * gflops);
   EXPECT_NEAR(j["peak_share"].get<double>(), gflops / j["gemm_peak_gflops"]["median"].get<double>(), 1e-12);
   // The three limits and the step's share of each (issue 17 item 3).
-  expect_stats(j["fma_peak_gflops"], 7);
-  const double fma = j["fma_peak_gflops"]["median"].get<double>();
+  expect_stats(j["fma_peak_gflops"], 21);
+  // The FMA peak is the fastest run (a disturbed run is only slower).
+  const double fma = j["fma_peak_gflops"]["max"].get<double>();
   EXPECT_NEAR(j["shares"]["fma"].get<double>(), gflops / fma, 1e-12);
   EXPECT_NEAR(j["shares"]["gemm"].get<double>(), j["peak_share"].get<double>(), 1e-12);
   // No product runs faster than the FMA units: covar's GEMM and the step stay below it (10%
