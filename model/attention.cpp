@@ -153,10 +153,15 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
       return;
     }
     const int64_t ldk = ks * s.ldk, ldv = ks * s.ldv, ldq = qs * s.ldq, ldo = qs * s.ldo;
+    // Kᵀ (D × nk) once for all query blocks: the products are then untransposed (the form the
+    // float kernels take, model/gemm.cpp). Grows only; this task's until it returns.
+    thread_local Buf<T> kt;
+    if (kt.size() < size_t(D * nk)) kt.resize(size_t(D * nk));
+    mat(kt.data(), D, nk, nk) = cmat(kg, nk, D, ldk).transpose();
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
       T* P = pg + i0 * nk;
-      product_serial(false, true, r, nk, D, qg + i0 * ldq, ldq, kg, ldk, P, nk, false);  // Q·Kᵀ
+      product_serial(false, false, r, nk, D, qg + i0 * ldq, ldq, kt.data(), nk, P, nk, false);  // Q·Kᵀ
       for (int64_t i = 0; i < r; ++i) softmax_row(P + i * nk, nk, scale, m);
       product_serial(false, false, r, D, nk, P, nk, vg, ldv, og + i0 * ldo, ldo, false);  // P·V
     }
@@ -186,17 +191,19 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
                         {dqg, qs * s.ldq}, {dkg, ks * s.ldk}, {dvg, ks * s.ldv}, nq, nk, D, scale);
       return;
     }
-    thread_local Buf<T> scratch;
-    scratch.resize(kQueryBlock * nk);
+    thread_local Buf<T> scratch, vt;  // dP of a query block; Vᵀ (D × nk), as Kᵀ in the forward
+    if (scratch.size() < size_t(kQueryBlock * nk)) scratch.resize(size_t(kQueryBlock * nk));
+    if (vt.size() < size_t(D * nk)) vt.resize(size_t(D * nk));
     const int64_t ldk = ks * s.ldk, ldv = ks * s.ldv, ldq = qs * s.ldq, ldo = qs * s.ldo;
     T* dS = scratch.data();
+    mat(vt.data(), D, nk, nk) = cmat(vg, nk, D, ldv).transpose();
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
       const T* P = pg + i0 * nk;
       const T* Q = qg + i0 * ldq;
       const T* dO = dog + i0 * ldo;
       product_serial(true, false, nk, D, r, P, nk, dO, ldo, dvg, ldv, true);       // dV += Pᵀ·dO
-      product_serial(false, true, r, nk, D, dO, ldo, vg, ldv, dS, nk, false);      // dP = dO·Vᵀ
+      product_serial(false, false, r, nk, D, dO, ldo, vt.data(), nk, dS, nk, false);  // dP = dO·Vᵀ
       softmax_backward_rows(P, dS, r, nk, scale);
       product_serial(false, false, r, D, nk, dS, nk, kg, ldk, dqg + i0 * ldq, ldq, true);  // dQ += dS·K
       product_serial(true, false, nk, D, r, dS, nk, Q, ldq, dkg, ldk, true);       // dK += dSᵀ·Q

@@ -106,7 +106,7 @@ void untranspose_b(bool& tb, int64_t N, int64_t K, const T*& B, int64_t& ldb, Bu
   if constexpr (std::is_same_v<T, float>) {
     if (!tb) return;
     init_libxsmm();
-    into.resize(size_t(N * K));
+    if (into.size() < size_t(N * K)) into.resize(size_t(N * K));  // grows only: no refill per call
     mat(into.data(), K, N, N) = cmat(B, N, K, ldb).transpose();
     B = into.data();
     ldb = N;
