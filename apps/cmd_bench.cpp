@@ -281,6 +281,7 @@ void add_bench_command(CLI::App& app) {
     tune_allocator();
     set_num_threads(o->threads);
     const RunConfig rc = load_run_config(o->config, o->overrides, false);
+    set_gemm_precision(rc.train.precision);  // train.precision=bf16 measures the bf16 products
     const ModelPlan plan = plan_model(rc.model, nullptr);
     const int B = o->batch;
 
@@ -304,7 +305,8 @@ void add_bench_command(CLI::App& app) {
       dist = bench_distributed(o->config, ov, o->workers, o->threads, 2);
     }
 
-    fmt::print("covar bench: {} (B={}, {} thread{})\n", o->config, B, o->threads, o->threads > 1 ? "s" : "");
+    fmt::print("covar bench: {} (B={}, {} thread{}, {} products)\n", o->config, B, o->threads, o->threads > 1 ? "s" : "",
+               kind_name(rc.train.precision, kGemmPrecisionNames));
     fmt::print("  {:<34} {:>10} {:>10} {:>10}\n", "", "min", "median", "max");
     auto row = [](const char* what, const Stats& s, double k, const char* unit) {
       fmt::print("  {:<34} {:>10.4g} {:>10.4g} {:>10.4g}  {}\n", what, s.min * k, s.median * k, s.max * k, unit);
@@ -348,6 +350,7 @@ void add_bench_command(CLI::App& app) {
       nlohmann::json j = {
           {"config", o->config},
           {"threads", o->threads},
+          {"precision", kind_name(rc.train.precision, kGemmPrecisionNames)},
           {"batch", B},
           {"params", plan.total_params},
           {"gemm_peak_gflops", to_json(peak)},

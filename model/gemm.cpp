@@ -2,12 +2,18 @@
 
 #include <algorithm>
 #include <atomic>
+#include <cstring>
 #include <mutex>
+
+#if defined(__AVX512BF16__)
+#include <immintrin.h>
+#endif
 
 #if COVAR_HAVE_LIBXSMM
 #include <libxsmm.h>
 #endif
 
+#include "core/error.h"
 #include "core/parallel.h"
 #include "model/tensor.h"
 
@@ -15,21 +21,27 @@ namespace covar {
 namespace {
 
 std::atomic<uint64_t> g_flops{0};
+std::atomic<int> g_precision{0};  // GemmPrecision
 
 #if COVAR_HAVE_LIBXSMM
 // float tiles go through libxsmm's JIT kernels (docs/performance.md, "GEMM kernels"). Its target
 // is pinned to the instruction set this build was compiled for, not the CPU it runs on, so that
 // one build computes the same bits on every CPU that runs it (a worker on an AMX machine and one
 // on an older AVX-512 machine agree).
+// bf16 products need the AVX512-BF16 kernels ("cpx"); float products keep the build's target.
+const char* xsmm_target(GemmPrecision p) {
+#if defined(__AVX512F__)
+  return p == GemmPrecision::kBf16 ? "cpx" : "skx";
+#else
+  return p == GemmPrecision::kBf16 ? "cpx" : "hsw";
+#endif
+}
+
 void init_libxsmm() {
   static std::once_flag once;
   std::call_once(once, [] {
     libxsmm_init();
-#if defined(__AVX512F__)
-    libxsmm_set_target_arch("skx");
-#else
-    libxsmm_set_target_arch("hsw");
-#endif
+    libxsmm_set_target_arch(xsmm_target(GemmPrecision(g_precision.load())));
   });
 }
 
@@ -65,6 +77,166 @@ bool xsmm_tile(bool ta, int64_t m, int64_t n, int64_t K, const float* A, int64_t
     (k0 == 0 ? f : k0 + kb >= K ? f_last : f_acc)(b, a, C);
   }
   return true;
+}
+
+// ---- bf16 products -------------------------------------------------------------------------
+// op(A) is rounded into a row-major M×Kp bf16 copy and op(B) into VNNI panels (libxsmm's
+// layout for AVX512-BF16: for each pair of rows k, k+1 of op(B), the two values of a column side
+// by side), one panel per 256-column tile: [Kp/2][nt][2]. Kp is K rounded up to even (a zero
+// row pads it). The kernels (libxsmm's bsmm, VNNI_A) accumulate in float.
+
+#if defined(__AVX512BF16__)
+// n floats to bfloat16 (the CPU's round-to-nearest-even conversion, VCVTNEPS2BF16; a tail through
+// masked loads, so that every element of a product is rounded the same way).
+void round_row(const float* src, int64_t n, uint16_t* dst) {
+  int64_t j = 0;
+  for (; j + 16 <= n; j += 16)
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(dst + j), (__m256i)_mm512_cvtneps_pbh(_mm512_loadu_ps(src + j)));
+  if (j < n) {
+    const __mmask16 m = __mmask16((1u << (n - j)) - 1);
+    alignas(32) uint16_t t[16];
+    _mm256_store_si256(reinterpret_cast<__m256i*>(t), (__m256i)_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(m, src + j)));
+    std::memcpy(dst + j, t, size_t(n - j) * 2);
+  }
+}
+
+// Rows r0 and r1 (null: zeros) of n floats into n bfloat16 pairs (r0[j], r1[j]).
+void pack_pair(const float* r0, const float* r1, int64_t n, uint16_t* dst) {
+  auto cvt = [](const float* p, __mmask16 m) {
+    return p ? (__m256i)_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(m, p)) : _mm256_setzero_si256();
+  };
+  for (int64_t j = 0; j < n; j += 16) {
+    const int64_t c = std::min<int64_t>(16, n - j);
+    const __mmask16 m = __mmask16(c == 16 ? 0xffffu : (1u << c) - 1);
+    const __m256i a = cvt(r0 + j, m), b = cvt(r1 ? r1 + j : nullptr, m);
+    const __m256i lo = _mm256_unpacklo_epi16(a, b), hi = _mm256_unpackhi_epi16(a, b);
+    alignas(32) uint16_t t[32];
+    _mm256_store_si256(reinterpret_cast<__m256i*>(t), _mm256_permute2x128_si256(lo, hi, 0x20));
+    _mm256_store_si256(reinterpret_cast<__m256i*>(t + 16), _mm256_permute2x128_si256(lo, hi, 0x31));
+    std::memcpy(dst + 2 * j, t, size_t(2 * c) * 2);
+  }
+}
+#endif
+
+#if defined(__AVX512BF16__)
+// r[0..15] (16 rows of 16 lanes) transposed in registers: r[i] becomes column i. Only moves bits.
+inline void transpose16(__m512 r[16]) {
+  __m512 t[16];
+  for (int i = 0; i < 16; i += 2) {
+    t[i] = _mm512_unpacklo_ps(r[i], r[i + 1]);
+    t[i + 1] = _mm512_unpackhi_ps(r[i], r[i + 1]);
+  }
+  auto lo = [](__m512 a, __m512 b) { return _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(a), _mm512_castps_pd(b))); };
+  auto hi = [](__m512 a, __m512 b) { return _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(a), _mm512_castps_pd(b))); };
+  for (int i = 0; i < 16; i += 4) {
+    r[i] = lo(t[i], t[i + 2]);
+    r[i + 1] = hi(t[i], t[i + 2]);
+    r[i + 2] = lo(t[i + 1], t[i + 3]);
+    r[i + 3] = hi(t[i + 1], t[i + 3]);
+  }
+  for (int h = 0; h < 16; h += 8)
+    for (int i = 0; i < 4; ++i) {
+      t[h + i] = _mm512_shuffle_f32x4(r[h + i], r[h + i + 4], 0x88);
+      t[h + i + 4] = _mm512_shuffle_f32x4(r[h + i], r[h + i + 4], 0xdd);
+    }
+  for (int i = 0; i < 8; ++i) {
+    r[i] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0x88);
+    r[i + 8] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0xdd);
+  }
+}
+
+// out (c×ld_out, c ≤ 16 rows of a 16-column block) = blockᵀ of the r×c block at src (ld lds),
+// r, c ≤ 16, missing lanes zero: row j of out gets column j of the block.
+inline void load_transposed(const float* src, int64_t r, int64_t c, int64_t lds, __m512 v[16]) {
+  const __mmask16 m = __mmask16(c >= 16 ? 0xffffu : (1u << c) - 1);
+  for (int i = 0; i < 16; ++i) v[i] = i < r ? _mm512_maskz_loadu_ps(m, src + i * lds) : _mm512_setzero_ps();
+  transpose16(v);
+}
+#endif
+
+struct Bf16Operands {
+  Buf<uint16_t> a, b, bt;  // op(A) rounded, op(B)'s panels, a transposed B's rows rounded
+};
+
+// op(A) rows [r0, r1) into a (row-major, ld Kp, the pad column zero). A transposed A (stored
+// K×M) is read in 16×16 blocks transposed in registers.
+void round_a(bool ta, int64_t r0, int64_t r1, int64_t K, int64_t Kp, const float* A, int64_t lda, uint16_t* a) {
+#if defined(__AVX512BF16__)
+  if (!ta) {
+    for (int64_t i = r0; i < r1; ++i) {
+      uint16_t* row = a + i * Kp;
+      round_row(A + i * lda, K, row);
+      if (Kp > K) row[K] = 0;
+    }
+    return;
+  }
+  for (int64_t i0 = r0; i0 < r1; i0 += 16)
+    for (int64_t k0 = 0; k0 < Kp; k0 += 16) {
+      const int64_t ni = std::min<int64_t>(16, r1 - i0), nk = std::min<int64_t>(16, Kp - k0);
+      __m512 v[16];
+      load_transposed(A + k0 * lda + i0, std::max<int64_t>(0, std::min<int64_t>(16, K - k0)), ni, lda, v);
+      for (int64_t i = 0; i < ni; ++i) {
+        alignas(32) uint16_t t[16];
+        _mm256_store_si256(reinterpret_cast<__m256i*>(t), (__m256i)_mm512_cvtneps_pbh(v[i]));
+        std::memcpy(a + (i0 + i) * Kp + k0, t, size_t(nk) * 2);
+      }
+    }
+#else
+  (void)ta, (void)r0, (void)r1, (void)K, (void)Kp, (void)A, (void)lda, (void)a;
+#endif
+}
+
+// Columns [n0, n0 + nt) of op(B) into their VNNI panel ([Kp/2][nt][2]). For a transposed B
+// (stored N×K) a pair is two neighbours of a stored row: each row is rounded into `tmp` (nt rows
+// of Kp/2 pairs), whose 32-bit pairs are then transposed in 16×16 blocks.
+void pack_b(bool tb, int64_t n0, int64_t nt, int64_t K, int64_t Kp, const float* B, int64_t ldb, uint16_t* tmp,
+            uint16_t* panel) {
+#if defined(__AVX512BF16__)
+  if (!tb) {
+    for (int64_t k2 = 0; k2 < Kp / 2; ++k2)
+      pack_pair(B + 2 * k2 * ldb + n0, 2 * k2 + 1 < K ? B + (2 * k2 + 1) * ldb + n0 : nullptr, nt, panel + k2 * nt * 2);
+    return;
+  }
+  const int64_t P = Kp / 2;  // pairs per row
+  for (int64_t j = 0; j < nt; ++j) {
+    uint16_t* row = tmp + j * Kp;
+    round_row(B + (n0 + j) * ldb, K, row);
+    if (Kp > K) row[K] = 0;
+  }
+  const float* pairs = reinterpret_cast<const float*>(tmp);  // (nt × P) 32-bit pairs, moved as bits
+  float* out = reinterpret_cast<float*>(panel);                // (P × nt)
+  for (int64_t j0 = 0; j0 < nt; j0 += 16)
+    for (int64_t p0 = 0; p0 < P; p0 += 16) {
+      const int64_t nj = std::min<int64_t>(16, nt - j0), np = std::min<int64_t>(16, P - p0);
+      __m512 v[16];
+      load_transposed(pairs + j0 * P + p0, nj, np, P, v);
+      const __mmask16 m = __mmask16(nj >= 16 ? 0xffffu : (1u << nj) - 1);
+      for (int64_t p = 0; p < np; ++p) _mm512_mask_storeu_ps(out + (p0 + p) * nt + j0, m, v[p]);
+    }
+#else
+  (void)tb, (void)n0, (void)nt, (void)K, (void)Kp, (void)B, (void)ldb, (void)tmp, (void)panel;
+#endif
+}
+
+// One tile: C[m0.., n0..] (mt×nt) = a rows m0.. · panel, inner dimension [k_begin, k_end) of Kp
+// (even bounds), in blocks of 256 past 512 as the float tiles. acc: C += instead of =.
+void bf16_tile(int64_t mt, int64_t nt, int64_t Kp, int64_t k_begin, int64_t k_end, const uint16_t* a_rows,
+               const uint16_t* panel, float* C, int64_t ldc, bool acc) {
+  const int64_t K = k_end - k_begin;
+  const int64_t kb = K > 512 ? 256 : K;
+  const float alpha = 1.0f, zero = 0.0f, one = 1.0f;
+  const int flags = LIBXSMM_GEMM_FLAG_VNNI_A;
+  const libxsmm_blasint xlda = libxsmm_blasint(nt), xldb = libxsmm_blasint(Kp), xldc = libxsmm_blasint(ldc);
+  for (int64_t k0 = k_begin; k0 < k_end; k0 += kb) {
+    const int64_t kn = std::min(kb, k_end - k0);
+    const bool add = acc || k0 > k_begin;
+    const libxsmm_bsmmfunction f =
+        libxsmm_bsmmdispatch(libxsmm_blasint(nt), libxsmm_blasint(mt), libxsmm_blasint(kn), &xlda, &xldb, &xldc, &alpha,
+                             add ? &one : &zero, &flags, nullptr);
+    COVAR_ASSERT(f != nullptr, "libxsmm has no bf16 kernel for {}x{}x{}", nt, mt, kn);
+    f(reinterpret_cast<const libxsmm_bfloat16*>(panel + (k0 / 2) * nt * 2),
+      reinterpret_cast<const libxsmm_bfloat16*>(a_rows + k0), C);
+  }
 }
 #endif
 
@@ -117,7 +289,104 @@ void untranspose_b(bool& tb, int64_t N, int64_t K, const T*& B, int64_t& ldb, Bu
 #endif
 }
 
+#if COVAR_HAVE_LIBXSMM
+// The bf16 form of gemm (parallel: the same tiles and K chunks as the float one) and of
+// product_serial (serial: one thread, whole product).
+void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A, int64_t lda, const float* B,
+               int64_t ldb, float* C, int64_t ldc, bool acc, bool serial) {
+  const int64_t Kp = K + (K & 1);
+  const int64_t tm = (M + kTileRows - 1) / kTileRows, tn = (N + kTileCols - 1) / kTileCols;
+  thread_local Bf16Operands ops;  // read by this call's tasks until it returns; calls do not nest
+  if (ops.a.size() < size_t(M * Kp)) ops.a.resize(size_t(M * Kp));
+  if (ops.b.size() < size_t(N * Kp)) ops.b.resize(size_t(N * Kp));
+  if (tb && ops.bt.size() < size_t(N * Kp)) ops.bt.resize(size_t(N * Kp));
+  uint16_t* const a = ops.a.data();
+  uint16_t* const b = ops.b.data();
+  uint16_t* const bt = ops.bt.data();
+  auto panel = [&](int64_t j) { return b + j * kTileCols * Kp; };
+  auto nt_of = [&](int64_t j) { return std::min(kTileCols, N - j * kTileCols); };
+  auto mt_of = [&](int64_t i) { return std::min(kTileRows, M - i * kTileRows); };
+  if (serial) {
+    round_a(ta, 0, M, K, Kp, A, lda, a);
+    for (int64_t j = 0; j < tn; ++j) pack_b(tb, j * kTileCols, nt_of(j), K, Kp, B, ldb, bt + j * kTileCols * Kp, panel(j));
+    for (int64_t i = 0; i < tm; ++i)
+      for (int64_t j = 0; j < tn; ++j)
+        bf16_tile(mt_of(i), nt_of(j), Kp, 0, Kp, a + i * kTileRows * Kp, panel(j),
+                  C + i * kTileRows * ldc + j * kTileCols, ldc, acc);
+    return;
+  }
+  parallel_for(static_cast<int>(tm + tn), [&](int t) {
+    if (t < tm) round_a(ta, t * kTileRows, t * kTileRows + mt_of(t), K, Kp, A, lda, a);
+    else pack_b(tb, (t - tm) * kTileCols, nt_of(t - tm), K, Kp, B, ldb, bt + (t - tm) * kTileCols * Kp, panel(t - tm));
+  });
+  const int64_t tiles = tm * tn, kchunks = (Kp + kSplitK - 1) / kSplitK;
+  if (tiles <= kSplitMaxTiles && kchunks >= 2) {  // as the float gemm: K chunks summed in order
+    thread_local Buf<float> scratch;
+    if (scratch.size() < size_t(kchunks * M * N)) scratch.resize(size_t(kchunks * M * N));
+    float* const partial = scratch.data();
+    parallel_for(static_cast<int>(tiles * kchunks), [&](int task) {
+      const int64_t kc = task % kchunks, tile = task / kchunks, i = tile / tn, j = tile % tn;
+      const int64_t k0 = kc * kSplitK, k1 = std::min(Kp, k0 + kSplitK);
+      bf16_tile(mt_of(i), nt_of(j), Kp, k0, k1, a + i * kTileRows * Kp, panel(j),
+                partial + kc * M * N + i * kTileRows * N + j * kTileCols, N, false);
+    });
+    parallel_for_chunks(M, 32, [&](int64_t r0, int64_t r1) {
+      for (int64_t r = r0; r < r1; ++r) {
+        float* c = C + r * ldc;
+        const float* p0 = partial + r * N;
+        for (int64_t x = 0; x < N; ++x) {
+          float sum = p0[x];
+          for (int64_t kc = 1; kc < kchunks; ++kc) sum += p0[kc * M * N + x];
+          c[x] = acc ? c[x] + sum : sum;
+        }
+      }
+    });
+    return;
+  }
+  parallel_for(static_cast<int>(tiles), [&](int tile) {
+    const int64_t i = tile / tn, j = tile % tn;
+    bf16_tile(mt_of(i), nt_of(j), Kp, 0, Kp, a + i * kTileRows * Kp, panel(j),
+              C + i * kTileRows * ldc + j * kTileCols, ldc, acc);
+  });
+}
+#endif
+
+bool bf16_now() {
+#if COVAR_HAVE_LIBXSMM
+  return g_precision.load(std::memory_order_relaxed) == int(GemmPrecision::kBf16);
+#else
+  return false;
+#endif
+}
+
 }  // namespace
+
+std::string bf16_unavailable() {
+#if COVAR_HAVE_LIBXSMM && !defined(__AVX512BF16__)
+  return "train.precision = \"bf16\" needs covar compiled for AVX512-BF16 (-march=native on such a CPU); this "
+         "build is not (use \"fp32\")";
+#elif COVAR_HAVE_LIBXSMM
+  __builtin_cpu_init();
+  if (!__builtin_cpu_supports("avx512bf16"))
+    return "train.precision = \"bf16\" needs a CPU with AVX512-BF16 (or AMX); this one has neither (use \"fp32\")";
+  return {};
+#else
+  return "train.precision = \"bf16\" needs covar built with libxsmm (libxsmm-dev, -DCOVAR_LIBXSMM=ON, a native "
+         "build); this build uses Eigen's kernels (use \"fp32\")";
+#endif
+}
+
+void set_gemm_precision(GemmPrecision p) {
+  if (p == GemmPrecision::kBf16)
+    if (const std::string why = bf16_unavailable(); !why.empty()) fail("{}", why);
+  g_precision.store(int(p));
+#if COVAR_HAVE_LIBXSMM
+  init_libxsmm();
+  libxsmm_set_target_arch(xsmm_target(p));
+#endif
+}
+
+GemmPrecision gemm_precision() { return GemmPrecision(g_precision.load()); }
 
 void reset_flop_count() { g_flops.store(0, std::memory_order_relaxed); }
 uint64_t flop_count() { return g_flops.load(std::memory_order_relaxed); }
@@ -131,6 +400,10 @@ void product_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* 
     if (!acc) mat(C, M, N, ldc).setZero();
     return;
   }
+#if COVAR_HAVE_LIBXSMM
+  if constexpr (std::is_same_v<T, float>)
+    if (bf16_now()) return gemm_bf16(ta, tb, M, N, K, A, lda, B, ldb, C, ldc, acc, /*serial=*/true);
+#endif
   thread_local Buf<T> bt;  // this call's B transposed (untranspose_b); calls do not nest
   untranspose_b(tb, N, K, B, ldb, bt);
   product(ta, tb, 0, M, 0, N, K, A, lda, B, ldb, C, ldc, acc);
@@ -152,6 +425,10 @@ void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t
     return;
   }
   add_flops(uint64_t(2 * M * N * K));
+#if COVAR_HAVE_LIBXSMM
+  if constexpr (std::is_same_v<T, float>)
+    if (bf16_now()) return gemm_bf16(ta, tb, M, N, K, A, lda, B, ldb, C, ldc, acc, /*serial=*/false);
+#endif
   // Read by the tasks on other threads through B until parallel_for returns; calls do not nest.
   thread_local Buf<T> bt;
   untranspose_b(tb, N, K, B, ldb, bt);

@@ -4,9 +4,24 @@
 // Eigen), so the result is bitwise the same for any thread count.
 #pragma once
 
+#include <array>
 #include <cstdint>
+#include <string>
 
 namespace covar {
+
+// The precision of float products (train.precision). bf16: both operands rounded to bfloat16
+// (nearest even), products accumulated in float, the result float (mixed precision: weights,
+// gradients, optimizer and loss stay float). Needs a CPU with AVX512-BF16 and a build with
+// libxsmm; the same tiles as fp32, so results are bitwise the same for any thread count.
+enum class GemmPrecision { kFp32 = 0, kBf16 = 1 };
+inline constexpr std::array<const char*, 2> kGemmPrecisionNames = {"fp32", "bf16"};
+// Process-wide, set before the first product of a run (trainer, worker, bench). Throws
+// covar::Error with one line when bf16 cannot run here (bf16_unavailable()).
+void set_gemm_precision(GemmPrecision p);
+GemmPrecision gemm_precision();
+// Empty when bf16 products can run in this process, else why not (one line).
+std::string bf16_unavailable();
 
 // C (M×N, ldc) = op(A) (M×K) · op(B) (K×N), or += when accumulate. Row-major storage:
 // A is M×K (lda) or, transposed, K×M (lda); B is K×N (ldb) or, transposed, N×K (ldb).

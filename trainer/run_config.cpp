@@ -26,6 +26,8 @@ void read_config(const ConfigNode& n, TrainConfig& c) {
   n.read_in_range("shard_deadline_seconds", c.shard_deadline_seconds, 0.0, 1e6);
   n.read("checkpoint_on_interrupt", c.checkpoint_on_interrupt);
   n.read_in_range("max_nonfinite_steps", c.max_nonfinite_steps, 1, 1 << 30);
+  if (n.read_kind("precision", c.precision, kGemmPrecisionNames) && c.precision == GemmPrecision::kBf16)
+    if (const std::string why = bf16_unavailable(); !why.empty()) n.fail("precision", why);
   n.read("inject_nonfinite_steps", c.inject_nonfinite_steps);
   for (int64_t s : c.inject_nonfinite_steps)
     if (s < 1) n.fail("inject_nonfinite_steps", fmt::format("{} is not a step (steps count from 1)", s));

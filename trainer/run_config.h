@@ -17,6 +17,7 @@
 #include <toml++/toml.h>
 
 #include "core/config.h"
+#include "model/gemm.h"
 
 #include "data/generate.h"
 #include "model/covar.h"
@@ -61,6 +62,9 @@ struct TrainConfig {
   // This many consecutive steps skipped as non-finite (loss, gradient or updated weights) stop
   // the run with a checkpoint of the last good step and a non-zero exit.
   int max_nonfinite_steps = 10;
+  // Float products in "fp32" or "bf16" (model/gemm.h: bfloat16 operands, float accumulation;
+  // AVX512-BF16 CPUs). Weights, gradients, optimizer and loss stay float.
+  GemmPrecision precision = GemmPrecision::kFp32;
   std::vector<int64_t> inject_nonfinite_steps;  // fault injection for the tests (worker/job.h)
   int inject_nonfinite_shard = 0;
 };

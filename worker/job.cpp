@@ -69,6 +69,7 @@ JobConfig read_job_config(const toml::table& root_table, const std::string& sour
   t.read("refine_clips", j.refine_clips);
   t.read("inject_nonfinite_steps", j.inject_nonfinite_steps);
   t.read("inject_nonfinite_shard", j.inject_nonfinite_shard);
+  t.read_kind("precision", j.precision, kGemmPrecisionNames);
   for (const ConfigNode& s : root.children("stages")) {
     std::string name;
     s.require("name", name);
@@ -95,6 +96,7 @@ void check_embedding(const data::FloatTensor& e, const std::string& file, const 
 }  // namespace
 
 JobRunner::JobRunner(JobConfig cfg, const data::Dataset& ds) : cfg_(std::move(cfg)), ds_(ds) {
+  set_gemm_precision(cfg_.precision);  // before any product; one line where bf16 cannot run
   std::vector<std::string> instructions;
   for (const auto& e : ds_.episodes) instructions.push_back(e.instruction);
   tokenizer_ = Tokenizer(instructions, cfg_.model.text.vocab_size);

@@ -18,6 +18,7 @@
 #include "data/embeddings.h"
 #include "model/covar.h"
 #include "model/flow.h"
+#include "model/gemm.h"
 #include "model/refine.h"
 #include "model/text.h"
 
@@ -45,6 +46,8 @@ struct JobConfig {
   // update that makes step S) returns a NaN loss and a NaN gradient.
   std::vector<int64_t> inject_nonfinite_steps;
   int inject_nonfinite_shard = 0;
+  // train.precision: of the float products (model/gemm.h); set process-wide by the JobRunner.
+  GemmPrecision precision = GemmPrecision::kFp32;
 
   ModelConfig model_for(StageKind k) const;
 };

@@ -2,7 +2,9 @@
 // thread counts (work is split by shape, never by threads).
 #include <gtest/gtest.h>
 
+#include <cmath>
 #include <cstring>
+#include <string>
 
 #include "core/parallel.h"
 #include "core/rng.h"
@@ -114,6 +116,62 @@ TEST(Determinism, SplitKGemmIndependentOfThreadsAndCorrect) {
             EXPECT_NEAR(c[0][size_t(i) * N + j], s, 2e-3);
           }
       }
+}
+
+// bf16 products (train.precision = "bf16"): every operand rounded to bfloat16 (nearest even),
+// accumulated in float. Checked against a double product of the rounded operands, at shapes with
+// several tiles, an odd K, a split K, transposes and accumulation; bitwise the same for 1, 2 and
+// 3 threads. Skipped with the reason where this CPU or build cannot run them.
+float round_bf16(float x) {
+  uint32_t u;
+  std::memcpy(&u, &x, 4);
+  u += 0x7fffu + ((u >> 16) & 1u);
+  u &= 0xffff0000u;
+  std::memcpy(&x, &u, 4);
+  return x;
+}
+
+TEST(Determinism, Bf16GemmIndependentOfThreadsAndCorrect) {
+  if (const std::string why = bf16_unavailable(); !why.empty()) GTEST_SKIP() << why;
+  struct Shape {
+    int M, N, K;
+  };
+  for (const Shape sh : {Shape{300, 270, 67}, Shape{96, 130, 3001}, Shape{17, 5, 3}}) {
+    const int M = sh.M, N = sh.N, K = sh.K;
+    const auto A = randf(size_t(M) * K, 11), B = randf(size_t(K) * N, 12), C0 = randf(size_t(M) * N, 13);
+    for (int ta = 0; ta < 2; ++ta)
+      for (int tb = 0; tb < 2; ++tb)
+        for (int acc = 0; acc < 2; ++acc) {
+          SCOPED_TRACE(testing::Message() << M << "x" << N << "x" << K << " ta=" << ta << " tb=" << tb << " acc=" << acc);
+          std::vector<float> As(A.size()), Bs(B.size());
+          for (int i = 0; i < M; ++i)
+            for (int k = 0; k < K; ++k) As[ta ? size_t(k) * M + i : size_t(i) * K + k] = A[size_t(i) * K + k];
+          for (int k = 0; k < K; ++k)
+            for (int j = 0; j < N; ++j) Bs[tb ? size_t(j) * K + k : size_t(k) * N + j] = B[size_t(k) * N + j];
+          std::vector<std::vector<float>> c(4, C0);
+          set_gemm_precision(GemmPrecision::kBf16);
+          for (int t = 1; t <= 3; ++t) {
+            set_num_threads(t);
+            gemm(ta, tb, M, N, K, As.data(), Bs.data(), c[t - 1].data(), acc);
+          }
+          set_num_threads(1);
+          gemm_serial(ta, tb, M, N, K, As.data(), ta ? M : K, Bs.data(), tb ? K : N, c[3].data(), N, acc);
+          set_gemm_precision(GemmPrecision::kFp32);
+          EXPECT_TRUE(bitwise_equal(c[0], c[1]));
+          EXPECT_TRUE(bitwise_equal(c[0], c[2]));
+          double worst = 0;
+          for (int i = 0; i < M; i += 7)
+            for (int j = 0; j < N; j += 5) {
+              double s = acc ? C0[size_t(i) * N + j] : 0.0;
+              for (int k = 0; k < K; ++k)
+                s += double(round_bf16(A[size_t(i) * K + k])) * round_bf16(B[size_t(k) * N + j]);
+              // float accumulation of K products of magnitude <= 1
+              worst = std::max(worst, std::abs(c[0][size_t(i) * N + j] - s));
+              EXPECT_NEAR(c[3][size_t(i) * N + j], s, 1e-6 * K + 1e-6);
+            }
+          EXPECT_LT(worst, 1e-6 * K + 1e-6);
+        }
+  }
 }
 
 }  // namespace

@@ -9,6 +9,7 @@
 #include "core/error.h"
 #include "core/rng.h"
 #include "model/flow.h"
+#include "model/gemm.h"
 #include "optim/adamw.h"
 #include "testing/gradcheck.h"
 #include "tiny_config.h"
@@ -327,8 +328,10 @@ TEST(Sampling, BitwiseRepeatablePerSeedAndCfgScaleOneIsConditional) {
 }
 
 // Overfit two clips: the loss falls 10×, and sampling gives back their actions. The clips are
-// smooth like real ones (a moving blob, a joint trajectory), not white noise.
-TEST(Overfit, TinyModelMemorisesTwoClips) {
+// smooth like real ones (a moving blob, a joint trajectory), not white noise. With bf16 products
+// (train.precision = "bf16") the same bounds hold.
+void overfit_two_clips(GemmPrecision precision) {
+  set_gemm_precision(precision);
   ModelConfig cfg = testing::tiny_model("bridge", "unet");
   cfg.unet.dims = {32, 32};  // a UNet narrower than the features it decodes learns far slower
   cfg.hidden = 32;
@@ -392,6 +395,14 @@ TEST(Overfit, TinyModelMemorisesTwoClips) {
   std::printf("overfit: sampled actions mean |err| %.4f, max %.4f (actions in [-0.8, 0.8])\n", mean_err, max_err);
   EXPECT_LT(mean_err, 0.05);
   EXPECT_LT(max_err, 0.15);
+  set_gemm_precision(GemmPrecision::kFp32);
+}
+
+TEST(Overfit, TinyModelMemorisesTwoClips) { overfit_two_clips(GemmPrecision::kFp32); }
+
+TEST(Overfit, TinyModelMemorisesTwoClipsWithBf16Products) {
+  if (const std::string why = bf16_unavailable(); !why.empty()) GTEST_SKIP() << why;
+  overfit_two_clips(GemmPrecision::kBf16);
 }
 
 }  // namespace

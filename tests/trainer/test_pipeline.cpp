@@ -18,6 +18,7 @@
 #include <sstream>
 #include <thread>
 
+#include "model/gemm.h"
 #include "data/embeddings.h"
 #include "data/sim.h"
 #include "comm/children.h"
@@ -277,6 +278,23 @@ TEST_F(Pipeline, WeightsBitwiseEqualForZeroOneTwoThreeWorkers) {
     hashes.insert(h);
   }
   EXPECT_EQ(hashes.size(), 1u);
+  fs::remove_all(dir);
+}
+
+// train.precision = "bf16" (model/gemm.h): in-process with 1 thread and 2 workers with 2
+// threads give the same weights bit for bit, and they are not fp32's (the products did change).
+TEST_F(Pipeline, Bf16WeightsBitwiseEqualForWorkersAndThreads) {
+  if (const std::string why = covar::bf16_unavailable(); !why.empty()) GTEST_SKIP() << why;
+  const fs::path dir = temp_dir("bf16");
+  ASSERT_EQ(run({"train", kTiny, "train.precision=bf16", "--workers", "0", "--threads", "1", "--run-dir",
+                 (dir / "w0").string(), "--no-eval"},
+                dir / "out.txt"), 0) << read(dir / "out.txt");
+  ASSERT_EQ(run({"train", kTiny, "train.precision=bf16", "--workers", "2", "--threads", "2", "--run-dir",
+                 (dir / "w2").string(), "--no-eval"},
+                dir / "out.txt"), 0) << read(dir / "out.txt");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "fp32").string(), "--no-eval"}, dir / "out.txt"), 0);
+  EXPECT_EQ(final_hashes(dir / "w0"), final_hashes(dir / "w2"));
+  EXPECT_NE(final_hashes(dir / "w0").first, final_hashes(dir / "fp32").first);
   fs::remove_all(dir);
 }
 
