@@ -107,6 +107,9 @@ def parse_args(argv):
     p.add_argument("--coretype", choices=["env", "native"], default="native",
                    help="OPENBLAS_CORETYPE with --settings fixed: env keeps this environment's, "
                         "native unsets it (default %(default)s)")
+    p.add_argument("--autocast", choices=["off", "bf16"], default="off",
+                   help="bf16: forward and loss under torch.autocast(\"cpu\", dtype=torch.bfloat16), "
+                        "PyTorch's mixed precision (the backward follows it); default off")
     p.add_argument("--probe-steps", type=int, default=4,
                    help="timed training steps of each combination's probe (default %(default)s)")
     p.add_argument("--check-names", metavar="SAFETENSORS",
@@ -610,7 +613,9 @@ def build_torch_model_code():
             self.norm = nn.GroupNorm(min(groups, cout), cout, eps=1e-5)
 
         def forward(self, x):
-            return F.mish(self.norm(self.conv(x)))
+            # Under torch.autocast (--autocast bf16) the convolution's output is bf16, which
+            # PyTorch 1.13's CPU GroupNorm (and mish) rejects: it gets float, as autocast's users do.
+            return F.mish(self.norm(self.conv(x).float()))
 
     class ResBlock1d(nn.Module):
         """Diffusion Policy's ConditionalResidualBlock1D with FiLM from Mish(cond)."""
@@ -624,7 +629,7 @@ def build_torch_model_code():
             self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else None
 
         def forward(self, x, cond):  # x (B, Cin, T), cond (B, cond_dim)
-            film = self.cond(F.mish(cond))
+            film = self.cond(F.mish(cond.float()))  # 1.13 has no bf16 mish on CPU (autocast)
             h = torch.addcmul(film[:, self.cout:, None], film[:, :self.cout, None], self.block1(x))
             return self.block2(h) + (self.residual(x) if self.residual is not None else x)
 
@@ -1094,6 +1099,7 @@ def main():
           f"flush_denormal={flush_denormal} load average {os.getloadavg()[0]:.2f}")
 
     result = {"threads": args.threads, "batch": args.batch, "params": n_params, "blas_dirs": sorted(dirs),
+              "autocast": args.autocast,
               "torch_version": torch.__version__, "blas": blas_name,
               "train_flops_per_sample": flops_per_sample, "forward_flops_per_sample": fwd_flops_port,
               "loadavg_start": os.getloadavg()[0],
@@ -1112,7 +1118,9 @@ def main():
                 ru0 = resource.getrusage(resource.RUSAGE_SELF)
             t0 = time.perf_counter()
             opt.zero_grad(set_to_none=True)
-            loss = flow_loss(torch, model, flow, ratio, x0, a0, ids, mask, gen)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.autocast == "bf16"):
+                loss = flow_loss(torch, model, flow, ratio, x0, a0, ids, mask, gen)
+            loss = loss.float()
             t1 = time.perf_counter()
             loss.backward()
             t2 = time.perf_counter()
@@ -1143,7 +1151,7 @@ def main():
         cfg_a = sample_cfg["cfg_action"] if args.cfg_action is None else args.cfg_action
         x0, a0, ids, mask = make_inputs(torch, m, 1)
         runs = []
-        with torch.no_grad():
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.autocast == "bf16"):
             for i in range(1 + args.sample_runs):
                 t0 = time.perf_counter()
                 euler_sample(torch, model, flow, ratio, args.sample_steps, cfg_v, cfg_a, x0[:, 0], a0[:, 0],
@@ -1154,6 +1162,7 @@ def main():
         result["sample_steps"] = args.sample_steps
         result["cfg"] = [cfg_v, cfg_a]
     result["loadavg_end"] = os.getloadavg()[0]
+    result["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
     # ---- report ----
     print()
@@ -1179,6 +1188,7 @@ def main():
               f"(what bench_model's BM_TrainStep times) {fb:.1f} ms = {flops_per_sample * args.batch / fb / 1e6:.1f} GFLOP/s;"
               f" {result['train_page_faults_per_step']:.0f} page faults per step, system time "
               f"{result['train_sys_share']:.0%} of the CPU time")
+    print(f"peak resident memory {result['peak_rss_mib']:.1f} MiB")
     print(f"load average {result['loadavg_start']:.2f} -> {result['loadavg_end']:.2f}")
     if args.json:
         with open(args.json, "w") as f:
