@@ -35,15 +35,18 @@ TEST(Crypto, AesGcmIsTheStandardConstructionBothWays) {
     // ours (OpenSSL EVP) vs libsodium on the same inputs: same ciphertext and tag
     std::vector<uint8_t> ours = plain, theirs(n), tag(16), their_tag(16);
     crypto::aead_seal(crypto::Cipher::aes256gcm, ours.data(), n, tag.data(), ad, nonce.data(), key);
-    crypto_aead_aes256gcm_encrypt_detached(theirs.data(), their_tag.data(), nullptr, plain.data(),
-                                           n, ad.data(), ad.size(), nullptr, nonce.data(),
-                                           key.data());
+    // libsodium's buffers are declared non-null, also when empty (UBSan): a byte stands in.
+    uint8_t none[1] = {0};
+    auto buf = [&](std::vector<uint8_t>& v) { return v.empty() ? none : v.data(); };
+    crypto_aead_aes256gcm_encrypt_detached(buf(theirs), their_tag.data(), nullptr,
+                                           n ? plain.data() : none, n, ad.data(), ad.size(), nullptr,
+                                           nonce.data(), key.data());
     EXPECT_EQ(ours, theirs) << n;
     EXPECT_EQ(tag, their_tag) << n;
     // libsodium opens ours; we open libsodium's
     std::vector<uint8_t> back(n);
     EXPECT_EQ(
-        crypto_aead_aes256gcm_decrypt_detached(back.data(), nullptr, ours.data(), n, tag.data(),
+        crypto_aead_aes256gcm_decrypt_detached(buf(back), nullptr, buf(ours), n, tag.data(),
                                                ad.data(), ad.size(), nonce.data(), key.data()),
         0);
     EXPECT_EQ(back, plain);
