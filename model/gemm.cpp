@@ -289,6 +289,23 @@ void untranspose_b(bool& tb, int64_t N, int64_t K, const T*& B, int64_t& ldb, Bu
 #endif
 }
 
+// C (M×N, ldc) = (or +=) the sum of kchunks partial products (kchunks, M, N), in chunk order:
+// the split-K products' result, the same for any thread count.
+template <class T>
+void sum_k_chunks(const T* partial, int64_t kchunks, int64_t M, int64_t N, T* C, int64_t ldc, bool acc) {
+  parallel_for_chunks(M, 32, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      T* c = C + r * ldc;
+      const T* p0 = partial + r * N;
+      for (int64_t x = 0; x < N; ++x) {
+        T sum = p0[x];
+        for (int64_t kc = 1; kc < kchunks; ++kc) sum += p0[kc * M * N + x];
+        c[x] = acc ? c[x] + sum : sum;
+      }
+    }
+  });
+}
+
 #if COVAR_HAVE_LIBXSMM
 // The bf16 form of gemm (parallel: the same tiles and K chunks as the float one) and of
 // product_serial (serial: one thread, whole product).
@@ -330,17 +347,7 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
       bf16_tile(mt_of(i), nt_of(j), Kp, k0, k1, a + i * kTileRows * Kp, panel(j),
                 partial + kc * M * N + i * kTileRows * N + j * kTileCols, N, false);
     });
-    parallel_for_chunks(M, 32, [&](int64_t r0, int64_t r1) {
-      for (int64_t r = r0; r < r1; ++r) {
-        float* c = C + r * ldc;
-        const float* p0 = partial + r * N;
-        for (int64_t x = 0; x < N; ++x) {
-          float sum = p0[x];
-          for (int64_t kc = 1; kc < kchunks; ++kc) sum += p0[kc * M * N + x];
-          c[x] = acc ? c[x] + sum : sum;
-        }
-      }
-    });
+    sum_k_chunks(partial, kchunks, M, N, C, ldc, acc);
     return;
   }
   parallel_for(static_cast<int>(tiles), [&](int tile) {
@@ -452,17 +459,7 @@ void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t
         product(ta, tb, m0, m, n0, n, kn, a, lda, b, ldb, partial + kc * M * N, N, false);
       });
     });
-    parallel_for_chunks(M, 32, [&](int64_t r0, int64_t r1) {
-      for (int64_t r = r0; r < r1; ++r) {
-        T* c = C + r * ldc;
-        const T* p0 = partial + r * N;
-        for (int64_t x = 0; x < N; ++x) {
-          T sum = p0[x];
-          for (int64_t kc = 1; kc < kchunks; ++kc) sum += p0[kc * M * N + x];
-          c[x] = acc ? c[x] + sum : sum;
-        }
-      }
-    });
+    sum_k_chunks(partial, kchunks, M, N, C, ldc, acc);
     return;
   }
   if (tiles == 1) {
