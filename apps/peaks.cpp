@@ -32,9 +32,12 @@ using Clock = std::chrono::steady_clock;
 // `iters` rounds each; returns the FLOPs done. The result is folded into `sink` so that the
 // loop cannot be dropped.
 constexpr int kChains = 12;
+// Not instrumented: under ASan the accumulators would live in memory and the loop would measure
+// loads and stores (the sanitizer suite saw 23 GFLOP/s), not the FMA units.
+#define COVAR_REGISTERS_ONLY __attribute__((no_sanitize("address", "undefined")))
 #if defined(__AVX512F__)
 constexpr int kLanes = 16;
-double fma_loop(long iters, float* sink) {
+COVAR_REGISTERS_ONLY double fma_loop(long iters, float* sink) {
   __m512 acc[kChains];
   for (int c = 0; c < kChains; ++c) acc[c] = _mm512_set1_ps(0.001f * float(c));
   const __m512 m = _mm512_set1_ps(0.999999f), a = _mm512_set1_ps(1e-7f);
@@ -49,7 +52,7 @@ double fma_loop(long iters, float* sink) {
 }
 #elif defined(__AVX2__) && defined(__FMA__)
 constexpr int kLanes = 8;
-double fma_loop(long iters, float* sink) {
+COVAR_REGISTERS_ONLY double fma_loop(long iters, float* sink) {
   __m256 acc[kChains];
   for (int c = 0; c < kChains; ++c) acc[c] = _mm256_set1_ps(0.001f * float(c));
   const __m256 m = _mm256_set1_ps(0.999999f), a = _mm256_set1_ps(1e-7f);
@@ -64,7 +67,7 @@ double fma_loop(long iters, float* sink) {
 }
 #else
 constexpr int kLanes = 1;
-double fma_loop(long iters, float* sink) {
+COVAR_REGISTERS_ONLY double fma_loop(long iters, float* sink) {
   std::array<float, kChains> acc;
   for (int c = 0; c < kChains; ++c) acc[c] = 0.001f * float(c);
   for (long i = 0; i < iters; ++i)
