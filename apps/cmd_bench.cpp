@@ -88,11 +88,12 @@ Stats gemm_peak(int n, int runs) {
   std::vector<float> a(size_t(n) * n), b(a.size()), c(a.size());
   const CounterRng r(1, RngStream::kTest, 0, 0, 0);
   for (size_t i = 0; i < a.size(); ++i) a[i] = float(r.uniform(i) - 0.5), b[i] = float(r.uniform(i + a.size()) - 0.5);
-  gemm(false, false, n, n, n, a.data(), b.data(), c.data(), false);  // warm-up
+  Workspace ws;
+  gemm(false, false, n, n, n, a.data(), b.data(), c.data(), false, ws);  // warm-up
   std::vector<double> gf;
   for (int i = 0; i < runs; ++i) {
     const auto t0 = Clock::now();
-    gemm(false, false, n, n, n, a.data(), b.data(), c.data(), false);
+    gemm(false, false, n, n, n, a.data(), b.data(), c.data(), false, ws);
     gf.push_back(2.0 * n * n * double(n) / seconds_since(t0) / 1e9);
   }
   return stats_of(gf);

@@ -49,8 +49,9 @@ void BM_GemmCovar(benchmark::State& state) {
   set_num_threads(int(state.range(0)));
   const auto A = randf(size_t(n) * n, 1), B = randf(size_t(n) * n, 2);
   std::vector<float> C(size_t(n) * n);
+  Workspace ws;
   for (auto _ : state) {
-    gemm(false, false, n, n, n, A.data(), B.data(), C.data(), false);
+    gemm(false, false, n, n, n, A.data(), B.data(), C.data(), false, ws);
     benchmark::DoNotOptimize(C.data());
   }
   report_flops(state, 2.0 * n * n * n);
@@ -113,10 +114,11 @@ void BM_AttentionBench(benchmark::State& state) {
              dout = randf(rows * C, 8);
   std::vector<float> o(rows * C), dq(rows * C), dk(rows * C), dv(rows * C);
   Buf<float> probs;
+  Workspace ws;
   for (auto _ : state) {
-    sdpa_forward(s, q.data(), k.data(), v.data(), nullptr, o.data(), probs);
+    sdpa_forward(s, q.data(), k.data(), v.data(), nullptr, o.data(), probs, ws);
     sdpa_backward(s, q.data(), k.data(), v.data(), probs, dout.data(), dq.data(), dk.data(),
-                  dv.data());
+                  dv.data(), ws);
     benchmark::DoNotOptimize(dq.data());
   }
   const double per_group_head = double(s.q.len) * s.kv.len * D;

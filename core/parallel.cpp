@@ -37,10 +37,16 @@ bool spin_until(F&& done) {
   }
 }
 
+thread_local int t_index = 0;  // thread_index(): set once by each helper
+
 class Pool {
  public:
   explicit Pool(int helpers) : helpers_(helpers) {
-    for (int i = 0; i < helpers; ++i) threads_.emplace_back([this] { loop(); });
+    for (int i = 0; i < helpers; ++i)
+      threads_.emplace_back([this, i] {
+        t_index = i + 1;
+        loop();
+      });
   }
   ~Pool() {
     {
@@ -119,6 +125,8 @@ void set_num_threads(int n) {
 }
 
 int num_threads() { return g_threads; }
+
+int thread_index() { return t_index; }
 
 void parallel_for(int n, TaskRef fn) {
   if (n <= 0) return;

@@ -13,6 +13,10 @@ namespace covar {
 // Sets the threads used by parallel_for (the calling thread counts as one). 1 = no pool.
 void set_num_threads(int n);
 int num_threads();
+// The calling thread's place in the pool: 0 for any thread that is not one of its helpers (the
+// caller of parallel_for among them), 1 .. num_threads() - 1 for the helpers. Workspaces keep one
+// scratch stack per place (model/workspace.h).
+int thread_index();
 
 // A non-owning reference to a callable `void(int)`: no allocation, one indirect call per task.
 class TaskRef {

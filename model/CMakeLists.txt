@@ -1,4 +1,4 @@
-add_library(covar_model arena.cpp gemm.cpp layers.cpp conv1d.cpp attention.cpp blocks.cpp heads.cpp keypoints.cpp text.cpp covar.cpp flow.cpp refine.cpp plan.cpp)
+add_library(covar_model arena.cpp workspace.cpp gemm.cpp layers.cpp conv1d.cpp attention.cpp blocks.cpp heads.cpp keypoints.cpp text.cpp covar.cpp flow.cpp refine.cpp plan.cpp)
 target_link_libraries(covar_model PUBLIC covar_core Eigen3::Eigen)
 
 # libxsmm (Debian's libxsmm-dev: static, PIC) for the float GEMM tiles (model/gemm.cpp,

@@ -1,6 +1,7 @@
 // The parameter arena: an ordered table of named tensors {name, shape, offset} and flat,
 // parallel buffers for parameters and gradients. Names are PyTorch-style
-// (`video.blocks.3.attn_spatial.qkv.weight`) and are the checkpoint keys.
+// (`video.blocks.3.attn_spatial.qkv.weight`) and are the checkpoint keys. It also holds the
+// model's scratch (model/workspace.h), which the modules built on it borrow from.
 #pragma once
 
 #include <cstdint>
@@ -9,6 +10,8 @@
 #include <string_view>
 #include <unordered_map>
 #include <vector>
+
+#include "model/workspace.h"
 
 namespace covar {
 
@@ -43,6 +46,8 @@ class ParamArena {
   const TensorEntry& entry(int id) const { return entries_[id]; }
   int find(std::string_view name) const;  // -1 when absent
   size_t size() const { return total_; }
+  // The scratch of every module built on this arena (model/workspace.h).
+  Workspace& workspace() const { return workspace_; }
 
  private:
   std::vector<TensorEntry> entries_;
@@ -50,6 +55,7 @@ class ParamArena {
   std::vector<T> params_, grads_;
   size_t total_ = 0;
   bool allocated_ = false;
+  mutable Workspace workspace_;  // scratch, not state: borrowing it changes no result
 };
 
 extern template class ParamArena<float>;

@@ -131,7 +131,7 @@ void small_backward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<cons
 
 template <class T>
 void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask,
-                  T* o, Buf<T>& probs) {
+                  T* o, Buf<T>& probs, Workspace& ws) {
   const int64_t G = s.q.groups(), nq = s.q.len, nk = s.kv.len;
   const int NH = s.heads, D = s.head_dim;
   COVAR_ASSERT(s.kv.groups() == G, "query and key groups differ");
@@ -154,23 +154,23 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
     }
     const int64_t ldk = ks * s.ldk, ldv = ks * s.ldv, ldq = qs * s.ldq, ldo = qs * s.ldo;
     // Kᵀ (D × nk) once for all query blocks: the products are then untransposed (the form the
-    // float kernels take, model/gemm.cpp). Grows only; this task's until it returns.
-    thread_local Buf<T> kt;
-    if (kt.size() < size_t(D * nk)) kt.resize(size_t(D * nk));
-    mat(kt.data(), D, nk, nk) = cmat(kg, nk, D, ldk).transpose();
+    // float kernels take, model/gemm.cpp). On the stack of the thread that runs this task.
+    Workspace::Frame f(ws);
+    T* const kt = f.take<T>(D * nk);
+    mat(kt, D, nk, nk) = cmat(kg, nk, D, ldk).transpose();
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
       T* P = pg + i0 * nk;
-      product_serial(false, false, r, nk, D, qg + i0 * ldq, ldq, kt.data(), nk, P, nk, false);  // Q·Kᵀ
+      product_serial(false, false, r, nk, D, qg + i0 * ldq, ldq, kt, nk, P, nk, false, ws);  // Q·Kᵀ
       for (int64_t i = 0; i < r; ++i) softmax_row(P + i * nk, nk, scale, m);
-      product_serial(false, false, r, D, nk, P, nk, vg, ldv, og + i0 * ldo, ldo, false);  // P·V
+      product_serial(false, false, r, D, nk, P, nk, vg, ldv, og + i0 * ldo, ldo, false, ws);  // P·V
     }
   });
 }
 
 template <class T>
 void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const Buf<T>& probs,
-                   const T* dout, T* dq, T* dk, T* dv) {
+                   const T* dout, T* dq, T* dk, T* dv, Workspace& ws) {
   const int64_t G = s.q.groups(), nq = s.q.len, nk = s.kv.len;
   const int NH = s.heads, D = s.head_dim;
   const T scale = T(1) / std::sqrt(T(D));
@@ -191,22 +191,21 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
                         {dqg, qs * s.ldq}, {dkg, ks * s.ldk}, {dvg, ks * s.ldv}, nq, nk, D, scale);
       return;
     }
-    thread_local Buf<T> scratch, vt;  // dP of a query block; Vᵀ (D × nk), as Kᵀ in the forward
-    if (scratch.size() < size_t(kQueryBlock * nk)) scratch.resize(size_t(kQueryBlock * nk));
-    if (vt.size() < size_t(D * nk)) vt.resize(size_t(D * nk));
+    Workspace::Frame f(ws);
+    T* const dS = f.take<T>(kQueryBlock * nk);  // dP of a query block
+    T* const vt = f.take<T>(D * nk);            // Vᵀ (D × nk), as Kᵀ in the forward
     const int64_t ldk = ks * s.ldk, ldv = ks * s.ldv, ldq = qs * s.ldq, ldo = qs * s.ldo;
-    T* dS = scratch.data();
-    mat(vt.data(), D, nk, nk) = cmat(vg, nk, D, ldv).transpose();
+    mat(vt, D, nk, nk) = cmat(vg, nk, D, ldv).transpose();
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
       const T* P = pg + i0 * nk;
       const T* Q = qg + i0 * ldq;
       const T* dO = dog + i0 * ldo;
-      product_serial(true, false, nk, D, r, P, nk, dO, ldo, dvg, ldv, true);       // dV += Pᵀ·dO
-      product_serial(false, false, r, nk, D, dO, ldo, vt.data(), nk, dS, nk, false);  // dP = dO·Vᵀ
+      product_serial(true, false, nk, D, r, P, nk, dO, ldo, dvg, ldv, true, ws);       // dV += Pᵀ·dO
+      product_serial(false, false, r, nk, D, dO, ldo, vt, nk, dS, nk, false, ws);      // dP = dO·Vᵀ
       softmax_backward_rows(P, dS, r, nk, scale);
-      product_serial(false, false, r, D, nk, dS, nk, kg, ldk, dqg + i0 * ldq, ldq, true);  // dQ += dS·K
-      product_serial(true, false, nk, D, r, dS, nk, Q, ldq, dkg, ldk, true);       // dK += dSᵀ·Q
+      product_serial(false, false, r, D, nk, dS, nk, kg, ldk, dqg + i0 * ldq, ldq, true, ws);  // dQ += dS·K
+      product_serial(true, false, nk, D, r, dS, nk, Q, ldq, dkg, ldk, true, ws);       // dK += dSᵀ·Q
     }
   });
 }
@@ -215,7 +214,7 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
 
 template <class T>
 void rope_apply(T* x, int64_t rows, int64_t ld, int heads, int head_dim, const int32_t* pos,
-                bool inverse, double theta) {
+                bool inverse, Workspace& ws, double theta) {
   const int half = head_dim / 2;
   // cos/sin per (position value, pair), computed once per call: positions are few (frames).
   int32_t max_pos = 0;
@@ -223,10 +222,9 @@ void rope_apply(T* x, int64_t rows, int64_t ld, int heads, int head_dim, const i
     COVAR_ASSERT(pos[r] >= 0, "rotary position {} is negative", pos[r]);
     max_pos = std::max(max_pos, pos[r]);
   }
-  thread_local std::vector<T> table;  // (max_pos + 1, half, 2)
-  table.resize(size_t(max_pos + 1) * half * 2);
-  thread_local std::vector<uint8_t> used;
-  used.assign(size_t(max_pos) + 1, 0);
+  Workspace::Frame f(ws);
+  T* const table = f.take<T>(int64_t(max_pos + 1) * half * 2);  // (max_pos + 1, half, 2)
+  uint8_t* const used = f.zeros<uint8_t>(int64_t(max_pos) + 1);
   for (int64_t r = 0; r < rows; ++r) used[size_t(pos[r])] = 1;
   for (int32_t p = 0; p <= max_pos; ++p) {
     if (!used[size_t(p)]) continue;
@@ -237,7 +235,7 @@ void rope_apply(T* x, int64_t rows, int64_t ld, int heads, int head_dim, const i
     }
   }
   for (int64_t r = 0; r < rows; ++r) {
-    const T* cs = table.data() + size_t(pos[r]) * half * 2;
+    const T* cs = table + size_t(pos[r]) * half * 2;
     for (int h = 0; h < heads; ++h) {
       T* p = x + r * ld + int64_t(h) * head_dim;
       for (int i = 0; i < half; ++i) {
@@ -266,15 +264,6 @@ void SelfAttention<T>::init(ParamArena<T>& a, const std::string& name, int d, in
   proj.init(a, name + ".proj", d, d);
 }
 
-namespace {
-template <class T>
-void zero(Buf<T>& b, size_t n) {
-  b.resize(n);
-  std::fill(b.begin(), b.end(), T(0));
-}
-
-}  // namespace
-
 template <class T>
 void SelfAttention<T>::forward(const T* x, T* y, int64_t rows, const TokenGroups& groups,
                                const int32_t* pos, const uint8_t* key_mask) {
@@ -297,13 +286,14 @@ void SelfAttention<T>::forward(const T* x, T* y, int64_t rows, const TokenGroups
     std::copy(qraw, qraw + rows * C, qn.begin());
     std::copy(kraw, kraw + rows * C, kn.begin());
   }
+  Workspace& ws = qkv.arena->workspace();
   if (pos) {
-    rope_apply(qn.data(), rows, C, heads, D, pos, false);
-    rope_apply(kn.data(), rows, C, heads, D, pos, false);
+    rope_apply(qn.data(), rows, C, heads, D, pos, false, ws);
+    rope_apply(kn.data(), rows, C, heads, D, pos, false, ws);
   }
   att.resize(rows * C);
   const SdpaShape s{groups, groups, heads, D, C, C, C, C};
-  sdpa_forward(s, qn.data(), kn.data(), vraw, key_mask, att.data(), probs);
+  sdpa_forward(s, qn.data(), kn.data(), vraw, key_mask, att.data(), probs, ws);
   proj.forward(att.data(), y, rows);
 }
 
@@ -311,24 +301,23 @@ template <class T>
 void SelfAttention<T>::backward(const T* x, const T* dy, T* dx, int64_t rows,
                                 const TokenGroups& groups, const int32_t* pos) {
   const int C = dim, D = dim / heads;
-  thread_local Buf<T> datt, dqkv, dqn;
-  zero(datt, rows * C);
-  proj.backward(att.data(), dy, datt.data(), rows);
-  zero(dqkv, rows * 3 * C);
-  T* dq = dqkv.data();
+  Workspace& ws = qkv.arena->workspace();
+  Workspace::Frame f(ws);
+  T* const datt = f.zeros<T>(rows * C);
+  proj.backward(att.data(), dy, datt, rows);
+  T* const dq = f.zeros<T>(rows * 3 * C);
   T* dk = dq + rows * C;
   T* dv = dk + rows * C;
   const T* qraw = qkv_out.data();
   const T* kraw = qraw + rows * C;
   const T* vraw = kraw + rows * C;
   const SdpaShape s{groups, groups, heads, D, C, C, C, C};
-  zero(dqn, rows * 2 * C);
-  T* dqn_ = dqn.data();
-  T* dkn_ = dqn_ + rows * C;
-  sdpa_backward(s, qn.data(), kn.data(), vraw, probs, datt.data(), dqn_, dkn_, dv);
+  T* const dqn_ = f.zeros<T>(rows * 2 * C);
+  T* const dkn_ = dqn_ + rows * C;
+  sdpa_backward(s, qn.data(), kn.data(), vraw, probs, datt, dqn_, dkn_, dv, ws);
   if (pos) {
-    rope_apply(dqn_, rows, C, heads, D, pos, true);
-    rope_apply(dkn_, rows, C, heads, D, pos, true);
+    rope_apply(dqn_, rows, C, heads, D, pos, true, ws);
+    rope_apply(dkn_, rows, C, heads, D, pos, true, ws);
   }
   if (qk_norm) {
     q_norm.backward(qraw, q_rrms.data(), dqn_, dq, rows * heads);
@@ -365,7 +354,7 @@ void CrossAttention<T>::forward(const T* x, int64_t rows_q, const T* ctx, int64_
   kv.forward(ctx, kvo.data(), rows_c);  // [k | v] per row, ld 2C
   att.resize(rows_q * C);
   const SdpaShape s{qg, cg, heads, D, C, 2 * C, 2 * C, C};
-  sdpa_forward(s, qo.data(), kvo.data(), kvo.data() + C, key_mask, att.data(), probs);
+  sdpa_forward(s, qo.data(), kvo.data(), kvo.data() + C, key_mask, att.data(), probs, q.arena->workspace());
   proj.forward(att.data(), y, rows_q);
 }
 
@@ -374,16 +363,16 @@ void CrossAttention<T>::backward(const T* x, int64_t rows_q, const T* ctx, int64
                                  const TokenGroups& qg, const TokenGroups& cg, const T* dy, T* dx,
                                  T* dctx) {
   const int C = dim, D = dim / heads;
-  thread_local Buf<T> datt, dq, dkv;
-  zero(datt, rows_q * C);
-  proj.backward(att.data(), dy, datt.data(), rows_q);
-  zero(dq, rows_q * C);
-  zero(dkv, rows_c * 2 * C);
+  Workspace& ws = q.arena->workspace();
+  Workspace::Frame f(ws);
+  T* const datt = f.zeros<T>(rows_q * C);
+  proj.backward(att.data(), dy, datt, rows_q);
+  T* const dq = f.zeros<T>(rows_q * C);
+  T* const dkv = f.zeros<T>(rows_c * 2 * C);
   const SdpaShape s{qg, cg, heads, D, C, 2 * C, 2 * C, C};
-  sdpa_backward(s, qo.data(), kvo.data(), kvo.data() + C, probs, datt.data(), dq.data(), dkv.data(),
-                dkv.data() + C);
-  q.backward(x, dq.data(), dx, rows_q);
-  kv.backward(ctx, dkv.data(), dctx, rows_c);
+  sdpa_backward(s, qo.data(), kvo.data(), kvo.data() + C, probs, datt, dq, dkv, dkv + C, ws);
+  q.backward(x, dq, dx, rows_q);
+  kv.backward(ctx, dkv, dctx, rows_c);
 }
 
 // ---- joint (bridge) attention -----------------------------------------------------------------
@@ -456,7 +445,7 @@ void JointAttention<T>::forward(const T* xa, const T* xb, int batch, int na, int
   att.resize(batch * n * C);
   const TokenGroups g = TokenGroups::contiguous(batch, n);
   const SdpaShape s{g, g, heads, D, C, C, C, C};
-  sdpa_forward(s, qcat.data(), kcat.data(), vcat.data(), nullptr, att.data(), probs);
+  sdpa_forward(s, qcat.data(), kcat.data(), vcat.data(), nullptr, att.data(), probs, qkv_a.arena->workspace());
   for (int b = 0; b < batch; ++b) {
     const int64_t oc = int64_t(b) * n;
     proj_a.forward(att.data() + oc * C, ya + int64_t(b) * na * C, na);
@@ -469,27 +458,26 @@ void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, in
                                  const T* dyb, T* dxa, T* dxb) {
   const int C = dim, D = dim / heads;
   const int64_t ra = int64_t(batch) * na, rb = int64_t(batch) * nb, n = na + nb;
-  thread_local Buf<T> datt, dcat, dqkv_a, dqkv_b;
-  zero(datt, batch * n * C);
+  Workspace& ws = qkv_a.arena->workspace();
+  Workspace::Frame f(ws);
+  T* const datt = f.zeros<T>(batch * n * C);
   for (int b = 0; b < batch; ++b) {
     const int64_t oc = int64_t(b) * n;
-    proj_a.backward(att.data() + oc * C, dya + int64_t(b) * na * C, datt.data() + oc * C, na);
-    proj_b.backward(att.data() + (oc + na) * C, dyb + int64_t(b) * nb * dim_b,
-                    datt.data() + (oc + na) * C, nb);
+    proj_a.backward(att.data() + oc * C, dya + int64_t(b) * na * C, datt + oc * C, na);
+    proj_b.backward(att.data() + (oc + na) * C, dyb + int64_t(b) * nb * dim_b, datt + (oc + na) * C, nb);
   }
-  zero(dcat, 3 * batch * n * C);
-  T* dq = dcat.data();
+  T* const dq = f.zeros<T>(3 * batch * n * C);
   T* dk = dq + batch * n * C;
   T* dv = dk + batch * n * C;
   const TokenGroups g = TokenGroups::contiguous(batch, n);
   const SdpaShape s{g, g, heads, D, C, C, C, C};
-  sdpa_backward(s, qcat.data(), kcat.data(), vcat.data(), probs, datt.data(), dq, dk, dv);
-  zero(dqkv_a, ra * 3 * C);
-  zero(dqkv_b, rb * 3 * C);
-  T* dqa = dqkv_a.data();
+  sdpa_backward(s, qcat.data(), kcat.data(), vcat.data(), probs, datt, dq, dk, dv, ws);
+  T* const dqkv_a = f.zeros<T>(ra * 3 * C);
+  T* const dqkv_b = f.zeros<T>(rb * 3 * C);
+  T* dqa = dqkv_a;
   T* dka = dqa + ra * C;
   T* dva = dka + ra * C;
-  T* dqb = dqkv_b.data();
+  T* dqb = dqkv_b;
   T* dkb = dqb + rb * C;
   T* dvb = dkb + rb * C;
   const T* qa = qkv_ao.data();
@@ -517,17 +505,18 @@ void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, in
     std::copy(dv + (oc + na) * C, dv + (oc + n) * C, dvb + ob * C);
   }
   for (int part = 0; part < 3; ++part) {
-    qkv_a.backward_slice(part * C, C, xa, dqkv_a.data() + part * ra * C, dxa, ra, C, C);
-    qkv_b.backward_slice(part * C, C, xb, dqkv_b.data() + part * rb * C, dxb, rb, dim_b, C);
+    qkv_a.backward_slice(part * C, C, xa, dqkv_a + part * ra * C, dxa, ra, C, C);
+    qkv_b.backward_slice(part * C, C, xb, dqkv_b + part * rb * C, dxb, rb, dim_b, C);
   }
 }
 
 #define COVAR_INSTANTIATE(T)                                                                     \
   template void sdpa_forward<T>(const SdpaShape&, const T*, const T*, const T*, const uint8_t*, \
-                                T*, Buf<T>&);                                                   \
+                                T*, Buf<T>&, Workspace&);                                       \
   template void sdpa_backward<T>(const SdpaShape&, const T*, const T*, const T*, const Buf<T>&, \
-                                 const T*, T*, T*, T*);                                         \
-  template void rope_apply<T>(T*, int64_t, int64_t, int, int, const int32_t*, bool, double);    \
+                                 const T*, T*, T*, T*, Workspace&);                             \
+  template void rope_apply<T>(T*, int64_t, int64_t, int, int, const int32_t*, bool, Workspace&, \
+                              double);                                                          \
   template struct SelfAttention<T>;                                                             \
   template struct CrossAttention<T>;                                                            \
   template struct JointAttention<T>;

@@ -40,17 +40,17 @@ struct SdpaShape {
 };
 template <class T>
 void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask,
-                  T* o, Buf<T>& probs);
+                  T* o, Buf<T>& probs, Workspace& ws);
 // Accumulates dq, dk, dv (same strides as q, k, v).
 template <class T>
 void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const Buf<T>& probs,
-                   const T* dout, T* dq, T* dk, T* dv);
+                   const T* dout, T* dq, T* dk, T* dv, Workspace& ws);
 
 // Rotary position embedding on interleaved pairs (x[2i], x[2i+1]) of each head, angle
 // pos[r]·θ^(−2i/D). In place; inverse = true applies the transpose (the backward pass).
 template <class T>
 void rope_apply(T* x, int64_t rows, int64_t ld, int heads, int head_dim, const int32_t* pos,
-                bool inverse, double theta = 10000.0);
+                bool inverse, Workspace& ws, double theta = 10000.0);
 
 // Self-attention: qkv Linear(C, 3C), RMS qk-norm per head (optional), rotary (optional), proj.
 template <class T>

@@ -21,12 +21,12 @@ void Mlp<T>::forward(const T* x, T* y, int64_t rows) {
 
 template <class T>
 void Mlp<T>::backward(const T* x, const T* dy, T* dx, int64_t rows) {
-  thread_local Buf<T> dact, dpre;
-  dact.assign(rows * fc1.out, T(0));
-  fc2.backward(act.data(), dy, dact.data(), rows);
-  dpre.assign(rows * fc1.out, T(0));
-  gelu_tanh_backward(pre.data(), dact.data(), dpre.data(), rows * fc1.out);
-  fc1.backward(x, dpre.data(), dx, rows);
+  Workspace::Frame f(fc1.arena->workspace());
+  T* dact = f.zeros<T>(rows * fc1.out);
+  fc2.backward(act.data(), dy, dact, rows);
+  T* dpre = f.zeros<T>(rows * fc1.out);
+  gelu_tanh_backward(pre.data(), dact, dpre, rows * fc1.out);
+  fc1.backward(x, dpre, dx, rows);
 }
 
 template <class T>
@@ -39,10 +39,10 @@ void TimestepEmbedder<T>::init(ParamArena<T>& a, const std::string& name, int di
 template <class T>
 void TimestepEmbedder<T>::forward(const T* t, T* y, int64_t n) {
   freq.resize(n * freq_dim);
-  thread_local Buf<T> scaled;  // per-thread scratch: no allocation per step
-  scaled.assign(t, t + n);
-  for (auto& v : scaled) v *= T(1000);
-  timestep_embedding_forward(scaled.data(), freq.data(), n, freq_dim);
+  Workspace::Frame f(fc1.arena->workspace());
+  T* scaled = f.take<T>(n);
+  for (int64_t i = 0; i < n; ++i) scaled[i] = t[i] * T(1000);
+  timestep_embedding_forward(scaled, freq.data(), n, freq_dim);
   pre.resize(n * fc1.out);
   act.resize(n * fc1.out);
   fc1.forward(freq.data(), pre.data(), n);
@@ -52,11 +52,12 @@ void TimestepEmbedder<T>::forward(const T* t, T* y, int64_t n) {
 
 template <class T>
 void TimestepEmbedder<T>::backward(const T* dy, int64_t n) {
-  thread_local Buf<T> dact, dpre;  // per-thread scratch (calls do not nest)
-  dact.assign(n * fc1.out, T(0)), dpre.assign(n * fc1.out, T(0));
-  fc2.backward(act.data(), dy, dact.data(), n);
-  silu_backward(pre.data(), dact.data(), dpre.data(), n * fc1.out);
-  fc1.backward(freq.data(), dpre.data(), nullptr, n);
+  Workspace::Frame f(fc1.arena->workspace());
+  T* dact = f.zeros<T>(n * fc1.out);
+  T* dpre = f.zeros<T>(n * fc1.out);
+  fc2.backward(act.data(), dy, dact, n);
+  silu_backward(pre.data(), dact, dpre, n * fc1.out);
+  fc1.backward(freq.data(), dpre, nullptr, n);
 }
 
 template <class T>
@@ -79,11 +80,11 @@ void ModulatedNorm<T>::forward(const T* x_in, int64_t rows, const T* shift, cons
 
 template <class T>
 void ModulatedNorm<T>::backward(const T* dh, T* dx, const T* scale, T* dshift, T* dscale,
-                                int64_t ld, const int32_t* mod_row, int64_t rows) {
-  thread_local Buf<T> dn;
-  dn.assign(rows * dim, T(0));
-  modulate_backward(n.data(), scale, ld, mod_row, dh, dn.data(), dshift, dscale, rows, dim);
-  norm.backward(x.data(), mean.data(), rstd.data(), dn.data(), dx, rows);
+                                int64_t ld, const int32_t* mod_row, int64_t rows, Workspace& ws) {
+  Workspace::Frame f(ws);
+  T* dn = f.zeros<T>(rows * dim);
+  modulate_backward(n.data(), scale, ld, mod_row, dh, dn, dshift, dscale, rows, dim, ws);
+  norm.backward(x.data(), mean.data(), rstd.data(), dn, dx, rows);
 }
 
 template <class T>

@@ -57,7 +57,7 @@ void Conv1d<T>::forward(const T* x, T* y, int B, int tin, Buf<T>& cols) const {
   for (int b = 0; b < B; ++b) {
     im2col(x + int64_t(b) * cin * tin, cols.data(), cin, tin, kernel, stride, pad, tout);
     T* yb = y + int64_t(b) * cout * tout;
-    gemm<T>(false, false, cout, tout, ck, w, cols.data(), yb, false);  // (Cout, Tout)
+    gemm<T>(false, false, cout, tout, ck, w, cols.data(), yb, false, arena->workspace());  // (Cout, Tout)
     if (bias >= 0) {
       const T* bv = arena->param(bias);
       for (int o = 0; o < cout; ++o)
@@ -70,23 +70,24 @@ template <class T>
 void Conv1d<T>::backward(const T* x, const T* dy, T* dx, int B, int tin, Buf<T>& cols) const {
   const int tout = out_len(tin);
   const int64_t ck = int64_t(cin) * kernel;
-  thread_local Buf<T> dcols;  // per-thread scratch (calls do not nest)
-  dcols.resize(dx ? ck * tout : 0);
+  Workspace& ws = arena->workspace();
+  Workspace::Frame f(ws);
+  T* const dcols = dx ? f.take<T>(ck * tout) : nullptr;
   cols.resize(ck * tout);
   const T* w = arena->param(weight);
   T* dw = arena->grad(weight);
   for (int b = 0; b < B; ++b) {
     const T* dyb = dy + int64_t(b) * cout * tout;
     im2col(x + int64_t(b) * cin * tin, cols.data(), cin, tin, kernel, stride, pad, tout);
-    gemm<T>(false, true, cout, ck, tout, dyb, cols.data(), dw, true);  // dW += dy · colsᵀ
+    gemm<T>(false, true, cout, ck, tout, dyb, cols.data(), dw, true, ws);  // dW += dy · colsᵀ
     if (bias >= 0) {
       T* db = arena->grad(bias);
       for (int o = 0; o < cout; ++o)
         for (int t = 0; t < tout; ++t) db[o] += dyb[int64_t(o) * tout + t];
     }
     if (dx) {
-      gemm<T>(true, false, ck, tout, cout, w, dyb, dcols.data(), false);  // dcols = Wᵀ · dy
-      col2im_add(dcols.data(), dx + int64_t(b) * cin * tin, cin, tin, kernel, stride, pad, tout);
+      gemm<T>(true, false, ck, tout, cout, w, dyb, dcols, false, ws);  // dcols = Wᵀ · dy
+      col2im_add(dcols, dx + int64_t(b) * cin * tin, cin, tin, kernel, stride, pad, tout);
     }
   }
 }
@@ -116,7 +117,7 @@ void ConvTranspose1d<T>::forward(const T* x, T* y, int B, int tin, Buf<T>& cols)
   const T* w = arena->param(weight);  // (Cin, Cout·K)
   for (int b = 0; b < B; ++b) {
     T* yb = y + int64_t(b) * cout * tout;
-    gemm<T>(true, false, ck, tin, cin, w, x + int64_t(b) * cin * tin, cols.data(), false);
+    gemm<T>(true, false, ck, tin, cin, w, x + int64_t(b) * cin * tin, cols.data(), false, arena->workspace());
     std::fill(yb, yb + int64_t(cout) * tout, T(0));
     col2im_add(cols.data(), yb, cout, tout, kernel, stride, pad, tin);
     if (bias >= 0) {
@@ -139,8 +140,8 @@ void ConvTranspose1d<T>::backward(const T* x, const T* dy, T* dx, int B, int tin
     const T* dyb = dy + int64_t(b) * cout * tout;
     im2col(dyb, cols.data(), cout, tout, kernel, stride, pad, tin);  // dcols (Cout·K, Tin)
     const T* xb = x + int64_t(b) * cin * tin;
-    gemm<T>(false, true, cin, ck, tin, xb, cols.data(), dw, true);  // dW += x · dcolsᵀ
-    if (dx) gemm<T>(false, false, cin, tin, ck, w, cols.data(), dx + int64_t(b) * cin * tin, true);
+    gemm<T>(false, true, cin, ck, tin, xb, cols.data(), dw, true, arena->workspace());  // dW += x · dcolsᵀ
+    if (dx) gemm<T>(false, false, cin, tin, ck, w, cols.data(), dx + int64_t(b) * cin * tin, true, arena->workspace());
     if (bias >= 0) {
       T* db = arena->grad(bias);
       for (int o = 0; o < cout; ++o)

@@ -101,8 +101,8 @@ std::string component_of(const std::string& name) {
 
 namespace {
 
-template <class T>
-void add_into(Buf<T>& dst, const T* src, int64_t n) {
+template <class Dst, class T>
+void add_into(Dst&& dst, const T* src, int64_t n) {
   for (int64_t i = 0; i < n; ++i) dst[i] += src[i];
 }
 
@@ -201,22 +201,9 @@ struct CovarModel<T>::Impl {
   Buf<T> image_pos_embed;      // (S, Ct) coupling none: fixed 2D sin-cos over the patch grid
   Buf<T> head_in, head_out;    // (B, C_a, T) / (B, L, T) for the UNet; (B·T, ·) for ResNet
 
-  // Backward scratch, one persistent buffer per use: zeroed at each use, allocated only when a
-  // batch size is first seen (no heap allocation in the step loop after warm-up).
-  enum Slot {
-    kDctx, kDxv, kDxa, kDctxA, kFinalDh, kFinalDhA, kHeadDy, kHeadDh, kActDact, kActDpre,
-    kImgD, kImgFirst, kPieceDy, kPieceDh, kCrossDx, kDya, kDha, kDyv, kDhv, kCatOut, kCatIn,
-    kTembTt, kTembDact, kKpEmbD, kKpOutD, kHeadCondD, kPooledD, kPoolSum, kSlots
-  };
-  std::array<Buf<T>, kSlots> scratch;
-  Buf<T>& zeroed(Slot s, int64_t n) {
-    scratch[s].assign(size_t(n), T(0));
-    return scratch[s];
-  }
-  Buf<T>& sized(Slot s, int64_t n) {
-    scratch[s].resize(size_t(n));
-    return scratch[s];
-  }
+  // Scratch comes from the arena's workspace (model/workspace.h): each function below opens a
+  // frame and takes what it needs; the frame gives it back when the function returns.
+  Workspace& ws() { return arena.workspace(); }
 
   Impl(const ModelConfig& c, ParamArena<T>& a) : cfg(c), arena(a) {}
 
@@ -311,7 +298,8 @@ struct CovarModel<T>::Impl {
   void timestep_forward(TimestepEmbedder<T>& emb, Linear<T>& blk, const T* t, Buf<T>& temb,
                         Buf<T>& temb_act, Buf<T>& tmod, const T* extra = nullptr) {
     const int C = emb.fc2.out;
-    Buf<T>& tt = zeroed(kTembTt, 2 * B);
+    Workspace::Frame f(ws());
+    const std::span<T> tt = f.zero_buffer<T>(2 * B);
     std::copy(t, t + B, tt.begin());
     temb.resize(int64_t(2) * B * C);
     emb.forward(tt.data(), temb.data(), 2 * B);
@@ -325,16 +313,18 @@ struct CovarModel<T>::Impl {
   }
   void timestep_backward(TimestepEmbedder<T>& emb, Linear<T>& blk, Buf<T>& temb, Buf<T>& temb_act,
                          const Buf<T>& dtmod, Buf<T>& dtemb) {
-    Buf<T>& dact = zeroed(kTembDact, int64_t(temb.size()));
+    Workspace::Frame f(ws());
+    const std::span<T> dact = f.zero_buffer<T>(int64_t(temb.size()));
     blk.backward(temb_act.data(), dtmod.data(), dact.data(), 2 * B);
     silu_backward(temb.data(), dact.data(), dtemb.data(), int64_t(temb.size()));
     emb.backward(dtemb.data(), 2 * B);
   }
   // The backward of timestep_forward's `extra` through `proj` (pooled instruction -> C):
   // dtemb (2B, C) complete; both rows of each sample feed the one projection.
-  void pooled_backward(const Linear<T>& proj, const Buf<T>& dtemb, Buf<T>& dpooled) {
+  void pooled_backward(const Linear<T>& proj, const Buf<T>& dtemb, std::span<T> dpooled) {
     const int C = proj.out;
-    Buf<T>& sum = sized(kPoolSum, int64_t(B) * C);
+    Workspace::Frame f(ws());
+    const std::span<T> sum = f.buffer<T>(int64_t(B) * C);
     for (int64_t r = 0; r < B; ++r)
       for (int k = 0; k < C; ++k) sum[r * C + k] = dtemb[r * C + k] + dtemb[(r + B) * C + k];
     proj.backward(pooled.data(), sum.data(), dpooled.data(), B);
@@ -354,86 +344,69 @@ struct CovarModel<T>::Impl {
     gated_residual_forward(b.y_temporal.data(), b.table.part(2), ld, mod_row, xv.data(), R,
                            cfg.hidden);
   }
-  void video_self_backward(VideoBlock& b, Buf<T>& dx, const int32_t* mod_row) {
+  void video_self_backward(VideoBlock& b, std::span<T> dx, const int32_t* mod_row) {
     const int64_t R = video_rows(), ld = b.table.ld(), C = cfg.hidden;
-    Buf<T>& dy = zeroed(kPieceDy, R * C);
-    Buf<T>& dh = zeroed(kPieceDh, R * C);
+    Workspace::Frame f(ws());
+    const std::span<T> dy = f.zero_buffer<T>(R * C);
+    const std::span<T> dh = f.zero_buffer<T>(R * C);
     gated_residual_backward(b.y_temporal.data(), b.table.part(2), ld, mod_row, dx.data(), dy.data(),
-                            b.table.dpart(2), R, C);
+                            b.table.dpart(2), R, C, ws());
     b.attn_temporal.backward(b.n_temporal.h.data(), dy.data(), dh.data(), R, temporal(),
                              frame_pos.data());
     b.n_temporal.backward(dh.data(), dx.data(), b.table.part(1), b.table.dpart(0), b.table.dpart(1),
-                          ld, mod_row, R);
+                          ld, mod_row, R, ws());
     std::fill(dy.begin(), dy.end(), T(0));
     std::fill(dh.begin(), dh.end(), T(0));
     gated_residual_backward(b.y_spatial.data(), b.table.part(2), ld, mod_row, dx.data(), dy.data(),
-                            b.table.dpart(2), R, C);
+                            b.table.dpart(2), R, C, ws());
     b.attn_spatial.backward(b.n_spatial.h.data(), dy.data(), dh.data(), R, spatial(), nullptr);
     b.n_spatial.backward(dh.data(), dx.data(), b.table.part(1), b.table.dpart(0), b.table.dpart(1),
-                         ld, mod_row, R);
+                         ld, mod_row, R, ws());
   }
-  void video_rest_forward(VideoBlock& b, const int32_t* mod_row) {
-    const int64_t R = video_rows(), ld = b.table.ld(), C = cfg.hidden, Lt = cfg.text.tokens;
-    b.x_cross = xv;
+  // ---- the second half of a block, the same in both streams: cross-attention to a context,
+  // then the MLP, on the stream x (R, C). The context is the text, or for the action stream
+  // without coupling the text and the first frame's tokens (ctx_a).
+  struct Context {
+    const T* tokens;
+    const uint8_t* mask;
+    int per_sample;  // context tokens per sample
+  };
+  Context video_context() const { return {text.out.data(), text.mask.data(), cfg.text.tokens}; }
+  Context action_context() const {
+    if (cfg.coupling == Coupling::kNone) return {ctx_a.data(), mask_a.data(), cfg.text.tokens + S()};
+    return video_context();
+  }
+  template <class Block>
+  void rest_forward(Block& b, Buf<T>& x, int per_sample, const Context& ctx, const int32_t* mod_row) {
+    const int64_t R = int64_t(B) * per_sample, ld = b.table.ld(), C = b.table.dim;
+    b.x_cross = x;
     b.y_cross.resize(R * C);
-    b.cross_attn.forward(b.x_cross.data(), R, text.out.data(), B * Lt,
-                         TokenGroups::contiguous(B, cfg.video_tokens()),
-                         TokenGroups::contiguous(B, Lt), text.mask.data(), b.y_cross.data());
-    add_into(xv, b.y_cross.data(), R * C);
-    b.n_mlp.forward(xv.data(), R, b.table.part(3), b.table.part(4), ld, mod_row);
+    b.cross_attn.forward(b.x_cross.data(), R, ctx.tokens, int64_t(B) * ctx.per_sample,
+                         TokenGroups::contiguous(B, per_sample), TokenGroups::contiguous(B, ctx.per_sample),
+                         ctx.mask, b.y_cross.data());
+    add_into(x, b.y_cross.data(), R * C);
+    b.n_mlp.forward(x.data(), R, b.table.part(3), b.table.part(4), ld, mod_row);
     b.y_mlp.resize(R * C);
     b.mlp.forward(b.n_mlp.h.data(), b.y_mlp.data(), R);
-    gated_residual_forward(b.y_mlp.data(), b.table.part(5), ld, mod_row, xv.data(), R, C);
+    gated_residual_forward(b.y_mlp.data(), b.table.part(5), ld, mod_row, x.data(), R, C);
   }
-  void video_rest_backward(VideoBlock& b, Buf<T>& dx, Buf<T>& dctx, const int32_t* mod_row) {
-    const int64_t R = video_rows(), ld = b.table.ld(), C = cfg.hidden, Lt = cfg.text.tokens;
-    Buf<T>& dy = zeroed(kPieceDy, R * C);
-    Buf<T>& dh = zeroed(kPieceDh, R * C);
+  template <class Block>
+  void rest_backward(Block& b, std::span<T> dx, std::span<T> dctx, int per_sample, const Context& ctx,
+                     const int32_t* mod_row) {
+    const int64_t R = int64_t(B) * per_sample, ld = b.table.ld(), C = b.table.dim;
+    Workspace::Frame f(ws());
+    const std::span<T> dy = f.zero_buffer<T>(R * C);
+    const std::span<T> dh = f.zero_buffer<T>(R * C);
     gated_residual_backward(b.y_mlp.data(), b.table.part(5), ld, mod_row, dx.data(), dy.data(),
-                            b.table.dpart(5), R, C);
+                            b.table.dpart(5), R, C, ws());
     b.mlp.backward(b.n_mlp.h.data(), dy.data(), dh.data(), R);
     b.n_mlp.backward(dh.data(), dx.data(), b.table.part(4), b.table.dpart(3), b.table.dpart(4), ld,
-                     mod_row, R);
-    Buf<T>& dcross = sized(kCrossDx, int64_t(dx.size()));
+                     mod_row, R, ws());
+    const std::span<T> dcross = f.buffer<T>(int64_t(dx.size()));
     std::copy(dx.begin(), dx.end(), dcross.begin());
-    b.cross_attn.backward(b.x_cross.data(), R, text.out.data(), B * Lt,
-                          TokenGroups::contiguous(B, cfg.video_tokens()),
-                          TokenGroups::contiguous(B, Lt), dcross.data(), dx.data(), dctx.data());
-  }
-
-  // ---- action block pieces ----
-  void action_rest_forward(ActionBlock& b, const int32_t* mod_row) {
-    const int64_t R = action_rows(), ld = b.table.ld(), C = cfg.action_hidden;
-    b.x_cross = xa;
-    b.y_cross.resize(R * C);
-    const int64_t nctx = cfg.coupling == Coupling::kNone ? cfg.text.tokens + S() : cfg.text.tokens;
-    const T* ctx = cfg.coupling == Coupling::kNone ? ctx_a.data() : text.out.data();
-    const uint8_t* mask = cfg.coupling == Coupling::kNone ? mask_a.data() : text.mask.data();
-    b.cross_attn.forward(b.x_cross.data(), R, ctx, B * nctx,
-                         TokenGroups::contiguous(B, cfg.action_steps), TokenGroups::contiguous(B, nctx),
-                         mask, b.y_cross.data());
-    add_into(xa, b.y_cross.data(), R * C);
-    b.n_mlp.forward(xa.data(), R, b.table.part(3), b.table.part(4), ld, mod_row);
-    b.y_mlp.resize(R * C);
-    b.mlp.forward(b.n_mlp.h.data(), b.y_mlp.data(), R);
-    gated_residual_forward(b.y_mlp.data(), b.table.part(5), ld, mod_row, xa.data(), R, C);
-  }
-  void action_rest_backward(ActionBlock& b, Buf<T>& dx, Buf<T>& dctx, const int32_t* mod_row) {
-    const int64_t R = action_rows(), ld = b.table.ld(), C = cfg.action_hidden;
-    Buf<T>& dy = zeroed(kPieceDy, R * C);
-    Buf<T>& dh = zeroed(kPieceDh, R * C);
-    gated_residual_backward(b.y_mlp.data(), b.table.part(5), ld, mod_row, dx.data(), dy.data(),
-                            b.table.dpart(5), R, C);
-    b.mlp.backward(b.n_mlp.h.data(), dy.data(), dh.data(), R);
-    b.n_mlp.backward(dh.data(), dx.data(), b.table.part(4), b.table.dpart(3), b.table.dpart(4), ld,
-                     mod_row, R);
-    const int64_t nctx = cfg.coupling == Coupling::kNone ? cfg.text.tokens + S() : cfg.text.tokens;
-    const T* ctx = cfg.coupling == Coupling::kNone ? ctx_a.data() : text.out.data();
-    Buf<T>& dcross = sized(kCrossDx, int64_t(dx.size()));
-    std::copy(dx.begin(), dx.end(), dcross.begin());
-    b.cross_attn.backward(b.x_cross.data(), R, ctx, B * nctx,
-                          TokenGroups::contiguous(B, cfg.action_steps),
-                          TokenGroups::contiguous(B, nctx), dcross.data(), dx.data(), dctx.data());
+    b.cross_attn.backward(b.x_cross.data(), R, ctx.tokens, int64_t(B) * ctx.per_sample,
+                          TokenGroups::contiguous(B, per_sample), TokenGroups::contiguous(B, ctx.per_sample),
+                          dcross.data(), dx.data(), dctx.data());
   }
 
   // ---- coupling: video block i ↔ action block i ----
@@ -488,31 +461,32 @@ struct CovarModel<T>::Impl {
                            xa.data(), Ra, Ca);
   }
 
-  void couple_backward(int i, Buf<T>& dxv, Buf<T>& dxa) {
+  void couple_backward(int i, std::span<T> dxv, std::span<T> dxa) {
     auto& vb = vblocks[i];
     auto& ab = ablocks[i];
     const int64_t Rv = video_rows(), Ra = action_rows(), C = cfg.hidden, Ca = cfg.action_hidden;
-    Buf<T>& dya = zeroed(kDya, Ra * Ca);
-    Buf<T>& dha = zeroed(kDha, Ra * Ca);
+    Workspace::Frame f(ws());
+    const std::span<T> dya = f.zero_buffer<T>(Ra * Ca);
+    const std::span<T> dha = f.zero_buffer<T>(Ra * Ca);
     gated_residual_backward(ab.y_attn.data(), ab.table.part(2), ab.table.ld(), a_mod_row.data(),
-                            dxa.data(), dya.data(), ab.table.dpart(2), Ra, Ca);
+                            dxa.data(), dya.data(), ab.table.dpart(2), Ra, Ca, ws());
     if (cfg.coupling == Coupling::kNone) {
       ab.attn.backward(ab.n_attn.h.data(), dya.data(), dha.data(), Ra,
                        TokenGroups::contiguous(B, cfg.action_steps), nullptr);
     } else {
       auto& c = couplings[i];
-      Buf<T>& dyv = zeroed(kDyv, Rv * C);
-      Buf<T>& dhv = zeroed(kDhv, Rv * C);
+      const std::span<T> dyv = f.zero_buffer<T>(Rv * C);
+      const std::span<T> dhv = f.zero_buffer<T>(Rv * C);
       gated_residual_backward(c.yv.data(), arena.param(c.gate_video), 0, zero_row.data(), dxv.data(),
-                              dyv.data(), arena.grad(c.gate_video), Rv, C);
+                              dyv.data(), arena.grad(c.gate_video), Rv, C, ws());
       const int nv = cfg.video_tokens(), na = cfg.action_steps;
       if (cfg.coupling == Coupling::kBridge) {
         c.joint.backward(c.n_video.h.data(), ab.n_attn.h.data(), B, nv, na, dyv.data(), dya.data(),
                          dhv.data(), dha.data());
       } else if (cfg.coupling == Coupling::kSelf) {
         const int64_t n = nv + na;
-        Buf<T>& dout = sized(kCatOut, int64_t(B) * n * C);
-        Buf<T>& din = zeroed(kCatIn, int64_t(B) * n * C);
+        const std::span<T> dout = f.buffer<T>(int64_t(B) * n * C);
+        const std::span<T> din = f.zero_buffer<T>(int64_t(B) * n * C);
         for (int b = 0; b < B; ++b) {
           std::copy_n(dyv.data() + int64_t(b) * nv * C, int64_t(nv) * C, dout.data() + int64_t(b) * n * C);
           std::copy_n(dya.data() + int64_t(b) * na * C, int64_t(na) * C,
@@ -535,10 +509,10 @@ struct CovarModel<T>::Impl {
                                      dya.data(), dha.data(), dhv.data());
       }
       c.n_video.backward(dhv.data(), dxv.data(), vb.table.part(1), vb.table.dpart(0),
-                         vb.table.dpart(1), vb.table.ld(), v_mod_row.data(), Rv);
+                         vb.table.dpart(1), vb.table.ld(), v_mod_row.data(), Rv, ws());
     }
     ab.n_attn.backward(dha.data(), dxa.data(), ab.table.part(1), ab.table.dpart(0),
-                       ab.table.dpart(1), ab.table.ld(), a_mod_row.data(), Ra);
+                       ab.table.dpart(1), ab.table.ld(), a_mod_row.data(), Ra, ws());
   }
 
   // Final adaLN: shift/scale = table (2, C) + temb (Open-Sora's T2IFinalLayer adds the timestep
@@ -703,7 +677,8 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
     if (c.coupling == Coupling::kNone) {
       // The action stream alone sees the initial image as extra context tokens.
       const int Ct = c.text.width;
-      Buf<T>& first = m.sized(Impl::kImgFirst, int64_t(B) * S * P);
+      Workspace::Frame f(m.ws());
+      const std::span<T> first = f.buffer<T>(int64_t(B) * S * P);
       for (int b = 0; b < B; ++b)
         std::copy_n(m.tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P,
                     first.data() + int64_t(b) * S * P);
@@ -728,8 +703,9 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
   for (int i = 0; i < c.depth; ++i) {
     m.video_self_forward(m.vblocks[i], m.v_mod_row.data());
     if (c.with_action) m.couple_forward(i);
-    m.video_rest_forward(m.vblocks[i], m.v_mod_row.data());
-    if (c.with_action) m.action_rest_forward(m.ablocks[i], m.a_mod_row.data());
+    m.rest_forward(m.vblocks[i], m.xv, c.video_tokens(), m.video_context(), m.v_mod_row.data());
+    if (c.with_action)
+      m.rest_forward(m.ablocks[i], m.xa, c.action_steps, m.action_context(), m.a_mod_row.data());
   }
 
   // video final layer
@@ -784,40 +760,42 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
 
   m.dtmod2.assign(m.tmod2.size(), T(0));
   m.dtemb2.assign(m.temb2.size(), T(0));
-  Buf<T>& dctx = m.zeroed(Impl::kDctx, int64_t(B) * Lt * Ct);
-  Buf<T>& dpooled = m.zeroed(Impl::kPooledD, (c.keypoint_film || c.pooled_text) ? int64_t(B) * Ct : 0);
+  // Every gradient buffer of this pass, from the workspace; given back when backward returns.
+  Workspace::Frame f(m.ws());
+  const std::span<T> dctx = f.zero_buffer<T>(int64_t(B) * Lt * Ct);
+  const std::span<T> dpooled = f.zero_buffer<T>((c.keypoint_film || c.pooled_text) ? int64_t(B) * Ct : 0);
 
   // video final layer
-  Buf<T>& dxv = m.zeroed(Impl::kDxv, Rv * C);
+  const std::span<T> dxv = f.zero_buffer<T>(Rv * C);
   {
-    Buf<T>& dh = m.zeroed(Impl::kFinalDh, Rv * C);
+    const std::span<T> dh = f.zero_buffer<T>(Rv * C);
     m.v_final_linear.backward(m.v_final_norm.h.data(), dvideo, dh.data(), Rv);
     m.v_final_norm.backward(dh.data(), dxv.data(), m.v_final_table.part(1), m.v_final_table.dpart(0),
-                            m.v_final_table.dpart(1), m.v_final_table.ld(), m.v_mod_row.data(), Rv);
+                            m.v_final_table.dpart(1), m.v_final_table.ld(), m.v_mod_row.data(), Rv, m.ws());
     m.dtt_final.assign(m.tt_final.size(), T(0));
     m.v_final_table.backward(m.dtt_final.data(), 2 * B);
     Impl::fold(m.dtt_final, 2 * B, C, m.dtemb2);
   }
 
-  Buf<T>& dxa = m.sized(Impl::kDxa, 0);
-  Buf<T>& dctx_a = m.sized(Impl::kDctxA, 0);
+  std::span<T> dxa, dctx_a;
+  std::span<T> dcond;  // the UNet's FiLM condition gradient (B, C_a), when it ran
   if (c.with_action) {
     const int T_ = c.action_steps, L = c.action_dim, Ca = c.action_hidden;
     const int64_t Ra = m.action_rows();
     m.datmod2.assign(m.atmod2.size(), T(0));
     m.datemb2.assign(m.atemb2.size(), T(0));
-    dxa.assign(Ra * Ca, T(0));
-    Buf<T>& dh = m.zeroed(Impl::kFinalDhA, Ra * Ca);
+    dxa = f.zero_buffer<T>(Ra * Ca);
+    const std::span<T> dh = f.zero_buffer<T>(Ra * Ca);
     if (dactions) {
       if (c.action_head == ActionHead::kUnet) {
-        Buf<T>& dy = m.sized(Impl::kHeadDy, Ra * L);
-        Buf<T>& dhead = m.zeroed(Impl::kHeadDh, Ra * Ca);
+        const std::span<T> dy = f.buffer<T>(Ra * L);
+        const std::span<T> dhead = f.zero_buffer<T>(Ra * Ca);
         for (int b = 0; b < B; ++b)
           for (int t = 0; t < T_; ++t)
             for (int l = 0; l < L; ++l)
               dy[(int64_t(b) * L + l) * T_ + t] = dactions[(int64_t(b) * T_ + t) * L + l];
         // FiLM conditions on rows 0..B-1 of the timestep embedding
-        Buf<T>& dcond = m.zeroed(Impl::kHeadCondD, int64_t(B) * Ca);
+        dcond = f.zero_buffer<T>(int64_t(B) * Ca);
         m.unet.backward(dy.data(), dhead.data(), dcond.data(), B, T_);
         add_into(m.datemb2, dcond.data(), int64_t(B) * Ca);
         for (int b = 0; b < B; ++b)
@@ -829,18 +807,18 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
       }
     }
     m.a_final_norm.backward(dh.data(), dxa.data(), m.a_final_table.part(1), m.a_final_table.dpart(0),
-                            m.a_final_table.dpart(1), m.a_final_table.ld(), m.a_mod_row.data(), Ra);
+                            m.a_final_table.dpart(1), m.a_final_table.ld(), m.a_mod_row.data(), Ra, m.ws());
     m.datt_final.assign(m.att_final.size(), T(0));
     m.a_final_table.backward(m.datt_final.data(), 2 * B);
     Impl::fold(m.datt_final, 2 * B, Ca, m.datemb2);
-    if (c.coupling == Coupling::kNone) dctx_a.assign(m.ctx_a.size(), T(0));
+    if (c.coupling == Coupling::kNone) dctx_a = f.zero_buffer<T>(int64_t(m.ctx_a.size()));
   }
 
   for (int i = c.depth - 1; i >= 0; --i) {
     if (c.with_action)
-      m.action_rest_backward(m.ablocks[i], dxa, c.coupling == Coupling::kNone ? dctx_a : dctx,
-                             m.a_mod_row.data());
-    m.video_rest_backward(m.vblocks[i], dxv, dctx, m.v_mod_row.data());
+      m.rest_backward(m.ablocks[i], dxa, c.coupling == Coupling::kNone ? dctx_a : dctx, c.action_steps,
+                      m.action_context(), m.a_mod_row.data());
+    m.rest_backward(m.vblocks[i], dxv, dctx, c.video_tokens(), m.video_context(), m.v_mod_row.data());
     if (c.with_action) m.couple_backward(i, dxv, dxa);
     m.video_self_backward(m.vblocks[i], dxv, m.v_mod_row.data());
   }
@@ -855,25 +833,25 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
     for (int64_t r = 0; r < Ra; ++r)
       for (int k = 0; k < Ca; ++k) dpos[(r % T_) * Ca + k] += dxa[r * Ca + k];
     if (c.keypoints > 0) {
-      Buf<T>& demb = m.zeroed(Impl::kKpEmbD, int64_t(B) * Ca);
-      if (c.action_head == ActionHead::kUnet) add_into(demb, m.scratch[Impl::kHeadCondD].data(), int64_t(B) * Ca);
+      const std::span<T> demb = f.zero_buffer<T>(int64_t(B) * Ca);
+      if (!dcond.empty()) add_into(demb, dcond.data(), int64_t(B) * Ca);
       for (int64_t r = 0; r < Ra; ++r)
         for (int k = 0; k < Ca; ++k) demb[(r / T_) * Ca + k] += dxa[r * Ca + k];
-      Buf<T>& dkp = m.zeroed(Impl::kKpOutD, int64_t(B) * m.keypoints.out_dim());
+      const std::span<T> dkp = f.zero_buffer<T>(int64_t(B) * m.keypoints.out_dim());
       m.kp_proj.backward(m.keypoints.out.data(), demb.data(), dkp.data(), B);
       m.keypoints.backward(dkp.data(), B);
       if (c.keypoint_film) add_into(dpooled, m.keypoints.dtext.data(), int64_t(B) * Ct);
     }
-    Buf<T>& dact = m.zeroed(Impl::kActDact, Ra * Ca);
-    Buf<T>& dpre = m.zeroed(Impl::kActDpre, Ra * Ca);
+    const std::span<T> dact = f.zero_buffer<T>(Ra * Ca);
+    const std::span<T> dpre = f.zero_buffer<T>(Ra * Ca);
     m.a_fc2.backward(m.a_act.data(), dxa.data(), dact.data(), Ra);
     silu_backward(m.a_pre.data(), dact.data(), dpre.data(), Ra * Ca);
     m.a_fc1.backward(m.actions_in.data(), dpre.data(), nullptr, Ra);
     if (c.coupling == Coupling::kNone) {
       const int S = c.tokens_per_frame(), F = c.frames;
       const int64_t n = Lt + S;
-      Buf<T>& dimg = m.sized(Impl::kImgD, int64_t(B) * S * Ct);
-      Buf<T>& first = m.sized(Impl::kImgFirst, int64_t(B) * S * P);
+      const std::span<T> dimg = f.buffer<T>(int64_t(B) * S * Ct);
+      const std::span<T> first = f.buffer<T>(int64_t(B) * S * P);
       for (int b = 0; b < B; ++b) {
         for (int64_t k = 0; k < int64_t(Lt) * Ct; ++k)
           dctx[int64_t(b) * Lt * Ct + k] += dctx_a[int64_t(b) * n * Ct + k];

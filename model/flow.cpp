@@ -70,25 +70,22 @@ ShardLoss train_shard(CovarModel<T>& model, const FlowConfig& flow,
   // video stream still runs and its loss is reported, but it is not trained, so the text encoder
   // the action stream reads learns from the action loss alone (docs/training.md, "Ablations").
   const double video_weight = act && m.coupling == Coupling::kNone ? 0.0 : flow.video_weight;
-  // Inputs and targets, kept across calls (no allocation per step once the shard size is seen).
-  // (References, not the thread_locals themselves, are what the parallel tasks below must see.)
-  struct Work {
-    Buf<T> xt, target, at, atarget, t, ta, vmask, amask, pre, dv, da;
-    std::vector<int32_t> ids;
-    std::vector<uint8_t> mask, drop;
-  };
-  thread_local Work work;
-  Buf<T> &xt = work.xt, &target = work.target, &at = work.at, &atarget = work.atarget, &t = work.t;
-  Buf<T>& ta = work.ta;
+  // Inputs and targets, from the model's workspace (no allocation per step once the shard size
+  // is seen); the parallel tasks below write through these pointers.
+  Workspace::Frame f(model.arena().workspace());
   const bool own_action_time = act && flow.action_timestep == ActionTimestep::kIndependent;
-  Buf<T> &vmask = work.vmask, &amask = work.amask, &pre = work.pre, &dv = work.dv, &da = work.da;
-  std::vector<int32_t>& ids = work.ids;
-  std::vector<uint8_t> &mask = work.mask, &drop = work.drop;
-  xt.resize(B * nv), target.resize(B * nv), t.resize(B), ta.resize(own_action_time ? B : 0);
-  at.resize(act ? B * na : 0), atarget.resize(act ? B * na : 0);
-  vmask.resize(int64_t(B) * F * S), amask.resize(act ? int64_t(B) * Tn : 0);
-  ids.resize(int64_t(B) * Lt), mask.resize(int64_t(B) * Lt), drop.resize(B);
-  pre.resize(m.text.encoder == TextSource::kPrecomputed ? int64_t(B) * Lt * Ct : 0);
+  T* const xt = f.take<T>(B * nv);
+  T* const target = f.take<T>(B * nv);
+  T* const t = f.take<T>(B);
+  T* const ta = own_action_time ? f.take<T>(B) : nullptr;
+  T* const at = act ? f.take<T>(B * na) : nullptr;
+  T* const atarget = act ? f.take<T>(B * na) : nullptr;
+  T* const vmask = f.take<T>(int64_t(B) * F * S);
+  T* const amask = act ? f.take<T>(int64_t(B) * Tn) : nullptr;
+  int32_t* const ids = f.take<int32_t>(int64_t(B) * Lt);
+  uint8_t* const mask = f.take<uint8_t>(int64_t(B) * Lt);
+  uint8_t* const drop = f.take<uint8_t>(B);
+  T* const pre = m.text.encoder == TextSource::kPrecomputed ? f.take<T>(int64_t(B) * Lt * Ct) : nullptr;
   // Samples in parallel: each writes only its own rows, from draws keyed by its index.
   parallel_for(B, [&](int b) {
     const FlowSample& s = samples[b];
@@ -113,28 +110,27 @@ ShardLoss train_shard(CovarModel<T>& model, const FlowConfig& flow,
       }
       for (int r = 0; r < Tn; ++r) amask[int64_t(b) * Tn + r] = T(r >= 1 ? 1 : 0);
     }
-    std::copy_n(s.text_ids, Lt, ids.data() + int64_t(b) * Lt);
-    std::copy_n(s.text_mask, Lt, mask.data() + int64_t(b) * Lt);
+    std::copy_n(s.text_ids, Lt, ids + int64_t(b) * Lt);
+    std::copy_n(s.text_mask, Lt, mask + int64_t(b) * Lt);
     drop[b] = CounterRng(seed, RngStream::kTextDrop, stage, step, s.index).uniform(0) <
               flow.text_dropout;
-    if (!pre.empty())
+    if (pre)
       for (int64_t i = 0; i < int64_t(Lt) * Ct; ++i) pre[int64_t(b) * Lt * Ct + i] = T(s.text_precomputed[i]);
   });
-  ModelInput<T> in{B, xt.data(), act ? at.data() : nullptr, t.data(), ids.data(), mask.data(),
-                   drop.data(), pre.empty() ? nullptr : pre.data()};
-  if (own_action_time) in.t_action = ta.data();
+  ModelInput<T> in{B, xt, at, t, ids, mask, drop, pre};
+  if (own_action_time) in.t_action = ta;
   model.forward(in);
 
   // Per-sample losses, summed; the shard's mean over samples equals masked MSE over all its
   // rows because every sample has the same mask count.
   ShardLoss st;
   st.count[ShardLoss::kVideo] = st.count[ShardLoss::kTotal] = double(B);
-  const double lv = masked_mse_forward(model.video_pred().data(), target.data(), vmask.data(),
+  const double lv = masked_mse_forward(model.video_pred().data(), target, vmask,
                                        int64_t(B) * F * S, P);
   st.sum[ShardLoss::kVideo] = lv * B;
   double la = 0;
   if (act) {
-    la = masked_mse_forward(model.action_pred().data(), atarget.data(), amask.data(),
+    la = masked_mse_forward(model.action_pred().data(), atarget, amask,
                             int64_t(B) * Tn, L);
     st.sum[ShardLoss::kAction] = la * B;
     st.count[ShardLoss::kAction] = double(B);
@@ -143,13 +139,14 @@ ShardLoss train_shard(CovarModel<T>& model, const FlowConfig& flow,
   if (!do_backward) return st;
   // d(global mean loss)/d(shard mean) = B / global_batch
   const double scale = double(B) / double(global_batch);
-  dv.assign(B * nv, T(0)), da.assign(act ? B * na : 0, T(0));
-  masked_mse_backward(model.video_pred().data(), target.data(), vmask.data(), int64_t(B) * F * S, P,
-                      video_weight * scale, dv.data());
+  T* const dv = f.zeros<T>(B * nv);
+  T* const da = act ? f.zeros<T>(B * na) : nullptr;
+  masked_mse_backward(model.video_pred().data(), target, vmask, int64_t(B) * F * S, P,
+                      video_weight * scale, dv);
   if (act)
-    masked_mse_backward(model.action_pred().data(), atarget.data(), amask.data(), int64_t(B) * Tn, L,
-                        flow.action_weight * scale, da.data());
-  model.backward(dv.data(), act ? da.data() : nullptr);
+    masked_mse_backward(model.action_pred().data(), atarget, amask, int64_t(B) * Tn, L,
+                        flow.action_weight * scale, da);
+  model.backward(dv, da);
   return st;
 }
 

@@ -154,10 +154,6 @@ inline void load_transposed(const float* src, int64_t r, int64_t c, int64_t lds,
 }
 #endif
 
-struct Bf16Operands {
-  Buf<uint16_t> a, b, bt;  // op(A) rounded, op(B)'s panels, a transposed B's rows rounded
-};
-
 // op(A) rows [r0, r1) into a (row-major, ld Kp, the pad column zero). A transposed A (stored
 // K×M) is read in 16×16 blocks transposed in registers.
 void round_a(bool ta, int64_t r0, int64_t r1, int64_t K, int64_t Kp, const float* A, int64_t lda, uint16_t* a) {
@@ -273,19 +269,19 @@ void product(bool ta, bool tb, int64_t m0, int64_t m, int64_t n0, int64_t n, int
 // libxsmm has no kernel for a transposed B (its transposed A): B (N×K) is transposed into
 // `into` (K×N) once per product, which costs N·K copies against 2·M·N·K FLOPs.
 template <class T>
-void untranspose_b(bool& tb, int64_t N, int64_t K, const T*& B, int64_t& ldb, Buf<T>& into) {
+void untranspose_b(bool& tb, int64_t N, int64_t K, const T*& B, int64_t& ldb, Workspace::Frame& f) {
 #if COVAR_HAVE_LIBXSMM
   if constexpr (std::is_same_v<T, float>) {
     if (!tb) return;
     init_libxsmm();
-    if (into.size() < size_t(N * K)) into.resize(size_t(N * K));  // grows only: no refill per call
-    mat(into.data(), K, N, N) = cmat(B, N, K, ldb).transpose();
-    B = into.data();
+    T* into = f.take<T>(N * K);
+    mat(into, K, N, N) = cmat(B, N, K, ldb).transpose();
+    B = into;
     ldb = N;
     tb = false;
   }
 #else
-  (void)tb, (void)N, (void)K, (void)B, (void)ldb, (void)into;
+  (void)tb, (void)N, (void)K, (void)B, (void)ldb, (void)f;
 #endif
 }
 
@@ -310,16 +306,14 @@ void sum_k_chunks(const T* partial, int64_t kchunks, int64_t M, int64_t N, T* C,
 // The bf16 form of gemm (parallel: the same tiles and K chunks as the float one) and of
 // product_serial (serial: one thread, whole product).
 void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A, int64_t lda, const float* B,
-               int64_t ldb, float* C, int64_t ldc, bool acc, bool serial) {
+               int64_t ldb, float* C, int64_t ldc, bool acc, bool serial, Workspace& ws) {
   const int64_t Kp = K + (K & 1);
   const int64_t tm = (M + kTileRows - 1) / kTileRows, tn = (N + kTileCols - 1) / kTileCols;
-  thread_local Bf16Operands ops;  // read by this call's tasks until it returns; calls do not nest
-  if (ops.a.size() < size_t(M * Kp)) ops.a.resize(size_t(M * Kp));
-  if (ops.b.size() < size_t(N * Kp)) ops.b.resize(size_t(N * Kp));
-  if (tb && ops.bt.size() < size_t(N * Kp)) ops.bt.resize(size_t(N * Kp));
-  uint16_t* const a = ops.a.data();
-  uint16_t* const b = ops.b.data();
-  uint16_t* const bt = ops.bt.data();
+  // op(A) rounded, op(B)'s panels, a transposed B's rows rounded: read by this call's tasks
+  Workspace::Frame f(ws);
+  uint16_t* const a = f.take<uint16_t>(M * Kp);
+  uint16_t* const b = f.take<uint16_t>(N * Kp);
+  uint16_t* const bt = tb ? f.take<uint16_t>(N * Kp) : nullptr;
   auto panel = [&](int64_t j) { return b + j * kTileCols * Kp; };
   auto nt_of = [&](int64_t j) { return std::min(kTileCols, N - j * kTileCols); };
   auto mt_of = [&](int64_t i) { return std::min(kTileRows, M - i * kTileRows); };
@@ -338,9 +332,7 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
   });
   const int64_t tiles = tm * tn, kchunks = (Kp + kSplitK - 1) / kSplitK;
   if (tiles <= kSplitMaxTiles && kchunks >= 2) {  // as the float gemm: K chunks summed in order
-    thread_local Buf<float> scratch;
-    if (scratch.size() < size_t(kchunks * M * N)) scratch.resize(size_t(kchunks * M * N));
-    float* const partial = scratch.data();
+    float* const partial = f.take<float>(kchunks * M * N);
     parallel_for(static_cast<int>(tiles * kchunks), [&](int task) {
       const int64_t kc = task % kchunks, tile = task / kchunks, i = tile / tn, j = tile % tn;
       const int64_t k0 = kc * kSplitK, k1 = std::min(Kp, k0 + kSplitK);
@@ -401,7 +393,7 @@ void add_flops(uint64_t n) { g_flops.fetch_add(n, std::memory_order_relaxed); }
 
 template <class T>
 void product_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda,
-                    const T* B, int64_t ldb, T* C, int64_t ldc, bool acc) {
+                    const T* B, int64_t ldb, T* C, int64_t ldc, bool acc, Workspace& ws) {
   if (M == 0 || N == 0) return;
   if (K == 0) {
     if (!acc) mat(C, M, N, ldc).setZero();
@@ -409,23 +401,23 @@ void product_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* 
   }
 #if COVAR_HAVE_LIBXSMM
   if constexpr (std::is_same_v<T, float>)
-    if (bf16_now()) return gemm_bf16(ta, tb, M, N, K, A, lda, B, ldb, C, ldc, acc, /*serial=*/true);
+    if (bf16_now()) return gemm_bf16(ta, tb, M, N, K, A, lda, B, ldb, C, ldc, acc, /*serial=*/true, ws);
 #endif
-  thread_local Buf<T> bt;  // this call's B transposed (untranspose_b); calls do not nest
-  untranspose_b(tb, N, K, B, ldb, bt);
+  Workspace::Frame f(ws);
+  untranspose_b(tb, N, K, B, ldb, f);
   product(ta, tb, 0, M, 0, N, K, A, lda, B, ldb, C, ldc, acc);
 }
 
 template <class T>
 void gemm_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda,
-                 const T* B, int64_t ldb, T* C, int64_t ldc, bool acc) {
+                 const T* B, int64_t ldb, T* C, int64_t ldc, bool acc, Workspace& ws) {
   if (M > 0 && N > 0) add_flops(uint64_t(2 * M * N * K));
-  product_serial(ta, tb, M, N, K, A, lda, B, ldb, C, ldc, acc);
+  product_serial(ta, tb, M, N, K, A, lda, B, ldb, C, ldc, acc, ws);
 }
 
 template <class T>
 void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B,
-          int64_t ldb, T* C, int64_t ldc, bool acc) {
+          int64_t ldb, T* C, int64_t ldc, bool acc, Workspace& ws) {
   if (M == 0 || N == 0) return;
   if (K == 0) {
     if (!acc) mat(C, M, N, ldc).setZero();
@@ -434,11 +426,11 @@ void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t
   add_flops(uint64_t(2 * M * N * K));
 #if COVAR_HAVE_LIBXSMM
   if constexpr (std::is_same_v<T, float>)
-    if (bf16_now()) return gemm_bf16(ta, tb, M, N, K, A, lda, B, ldb, C, ldc, acc, /*serial=*/false);
+    if (bf16_now()) return gemm_bf16(ta, tb, M, N, K, A, lda, B, ldb, C, ldc, acc, /*serial=*/false, ws);
 #endif
-  // Read by the tasks on other threads through B until parallel_for returns; calls do not nest.
-  thread_local Buf<T> bt;
-  untranspose_b(tb, N, K, B, ldb, bt);
+  // A transposed B and the split-K partials: read by the tasks on other threads until they end.
+  Workspace::Frame f(ws);
+  untranspose_b(tb, N, K, B, ldb, f);
   const int64_t tm = (M + kTileRows - 1) / kTileRows, tn = (N + kTileCols - 1) / kTileCols;
   const int64_t tiles = tm * tn, kchunks = (K + kSplitK - 1) / kSplitK;
   auto tile_of = [&](int64_t tile, auto&& run) {
@@ -447,9 +439,7 @@ void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t
     run(m0, std::min(kTileRows, M - m0), n0, std::min(kTileCols, N - n0));
   };
   if (tiles <= kSplitMaxTiles && kchunks >= 2) {
-    thread_local Buf<T> scratch;  // (kchunks, M, N); tasks on other threads see it through `partial`
-    scratch.resize(size_t(kchunks * M * N));
-    T* const partial = scratch.data();
+    T* const partial = f.take<T>(kchunks * M * N);  // (kchunks, M, N)
     parallel_for(static_cast<int>(tiles * kchunks), [&](int task) {
       const int64_t kc = task % kchunks, k0 = kc * kSplitK, kn = std::min(kSplitK, K - k0);
       // op(A) columns k0.. and op(B) rows k0..
@@ -474,16 +464,16 @@ void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t
 }
 
 template void gemm<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t, const float*,
-                          int64_t, float*, int64_t, bool);
+                          int64_t, float*, int64_t, bool, Workspace&);
 template void gemm<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t,
-                           const double*, int64_t, double*, int64_t, bool);
+                           const double*, int64_t, double*, int64_t, bool, Workspace&);
 template void gemm_serial<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t,
-                                 const float*, int64_t, float*, int64_t, bool);
+                                 const float*, int64_t, float*, int64_t, bool, Workspace&);
 template void product_serial<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t,
-                                    const float*, int64_t, float*, int64_t, bool);
+                                    const float*, int64_t, float*, int64_t, bool, Workspace&);
 template void product_serial<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t,
-                                     const double*, int64_t, double*, int64_t, bool);
+                                     const double*, int64_t, double*, int64_t, bool, Workspace&);
 template void gemm_serial<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t,
-                                  const double*, int64_t, double*, int64_t, bool);
+                                  const double*, int64_t, double*, int64_t, bool, Workspace&);
 
 }  // namespace covar

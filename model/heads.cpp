@@ -30,12 +30,12 @@ void Conv1dBlock<T>::forward(const T* x_in, int B, int len) {
 template <class T>
 void Conv1dBlock<T>::backward(const T* dy, T* dx, int B, int len) {
   const int64_t n = int64_t(B) * conv.cout * len;
-  // Scratch kept per thread across calls (calls do not nest): no allocation per step.
-  thread_local Buf<T> dg, dc;
-  dg.assign(n, T(0)), dc.assign(n, T(0));
-  mish_backward(g.data(), dy, dg.data(), n);
-  norm.backward(c.data(), mean.data(), rstd.data(), dg.data(), dc.data(), B, len);
-  conv.backward(x.data(), dc.data(), dx, B, len, cols);
+  Workspace::Frame f(conv.arena->workspace());
+  T* dg = f.zeros<T>(n);
+  T* dc = f.zeros<T>(n);
+  mish_backward(g.data(), dy, dg, n);
+  norm.backward(c.data(), mean.data(), rstd.data(), dg, dc, B, len);
+  conv.backward(x.data(), dc, dx, B, len, cols);
 }
 
 template <class T>
@@ -88,9 +88,11 @@ void ResBlock1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
   if (residual) residual->backward(x.data(), dy, dx, B, len, cols);
   else
     for (int64_t i = 0; i < n; ++i) dx[i] += dy[i];
-  thread_local Buf<T> dh, dy1, dfilm, dact;  // per-thread scratch (calls do not nest)
-  dh.assign(n, T(0)), dy1.assign(n, T(0)), dfilm.assign(int64_t(B) * 2 * cout, T(0));
-  block2.backward(dy, dh.data(), B, len);
+  Workspace::Frame f(cond.arena->workspace());
+  T* dh = f.zeros<T>(n);
+  T* dy1 = f.zeros<T>(n);
+  T* dfilm = f.zeros<T>(int64_t(B) * 2 * cout);
+  block2.backward(dy, dh, B, len);
   for (int b = 0; b < B; ++b)
     for (int c = 0; c < cout; ++c) {
       const T scale = film[int64_t(b) * 2 * cout + c];
@@ -104,10 +106,10 @@ void ResBlock1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
       dfilm[int64_t(b) * 2 * cout + c] += ds;
       dfilm[int64_t(b) * 2 * cout + cout + c] += db;
     }
-  block1.backward(dy1.data(), dx, B, len);
-  dact.assign(int64_t(B) * cond.in, T(0));
-  cond.backward(cond_act.data(), dfilm.data(), dact.data(), B);
-  mish_backward(cond_x.data(), dact.data(), dcond, int64_t(B) * cond.in);
+  block1.backward(dy1, dx, B, len);
+  T* dact = f.zeros<T>(int64_t(B) * cond.in);
+  cond.backward(cond_act.data(), dfilm, dact, B);
+  mish_backward(cond_x.data(), dact, dcond, int64_t(B) * cond.in);
 }
 
 // ---- UNet1d -----------------------------------------------------------------------------------
@@ -201,30 +203,33 @@ void UNet1d<T>::forward(const T* x, const T* cond, int B, int len) {
 template <class T>
 void UNet1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
   const int levels = int(cfg.dims.size());
-  thread_local std::vector<int> lens;  // per-thread scratch, as every buffer below
-  lens.assign(levels, 0);
+  // Every gradient buffer is taken from the workspace in the order the levels need it; the
+  // frame gives them all back when backward returns.
+  Workspace::Frame f(final_conv.arena->workspace());
+  int* lens = f.take<int>(levels);
   lens[0] = len;
   for (int i = 1; i < levels; ++i) lens[i] = downsample[i - 1].out_len(lens[i - 1]);
-  thread_local Buf<T> g, gin, d1, d0, dcat, dm, dlevel, dprev;
-  thread_local std::vector<Buf<T>> dskip;
-  g.assign(int64_t(B) * cfg.dims[0] * len, T(0));
-  final_conv.backward(final_block.y.data(), dy, g.data(), B, len, cols);
-  gin.assign(int64_t(B) * cfg.dims[0] * len, T(0));
-  final_block.backward(g.data(), gin.data(), B, len);
-  dskip.resize(levels);
-  for (int i = 0; i < levels; ++i) dskip[i].assign(int64_t(B) * cfg.dims[i] * lens[i], T(0));
+  const int64_t top = int64_t(B) * cfg.dims[0] * len;
+  T* g = f.zeros<T>(top);
+  final_conv.backward(final_block.y.data(), dy, g, B, len, cols);
+  T* gin = f.zeros<T>(top);
+  int64_t gin_n = top;
+  final_block.backward(g, gin, B, len);
+  T** dskip = f.take<T*>(levels);
+  for (int i = 0; i < levels; ++i) dskip[i] = f.zeros<T>(int64_t(B) * cfg.dims[i] * lens[i]);
   // up path, reversed
   for (int j = levels - 2; j >= 0; --j) {
     const int dim_out = cfg.dims[levels - 1 - j], dim_in = cfg.dims[levels - 2 - j];
     const int L = lens[levels - 1 - j];
-    d1.assign(int64_t(B) * dim_in * L, T(0));
-    upsample[j].backward(up[2 * j + 1].y.data(), gin.data(), d1.data(), B, L, cols);
-    d0.assign(int64_t(B) * dim_in * L, T(0));
-    up[2 * j + 1].backward(d1.data(), d0.data(), dcond, B, L);
-    dcat.assign(int64_t(B) * 2 * dim_out * L, T(0));
-    up[2 * j].backward(d0.data(), dcat.data(), dcond, B, L);
-    gin.assign(int64_t(B) * dim_out * L, T(0));
-    Buf<T>& ds = dskip[levels - 1 - j];
+    T* d1 = f.zeros<T>(int64_t(B) * dim_in * L);
+    upsample[j].backward(up[2 * j + 1].y.data(), gin, d1, B, L, cols);
+    T* d0 = f.zeros<T>(int64_t(B) * dim_in * L);
+    up[2 * j + 1].backward(d1, d0, dcond, B, L);
+    T* dcat = f.zeros<T>(int64_t(B) * 2 * dim_out * L);
+    up[2 * j].backward(d0, dcat, dcond, B, L);
+    gin_n = int64_t(B) * dim_out * L;
+    gin = f.zeros<T>(gin_n);
+    T* ds = dskip[levels - 1 - j];
     const int64_t blk = int64_t(dim_out) * L;
     for (int b = 0; b < B; ++b)
       for (int64_t i = 0; i < blk; ++i) {
@@ -235,30 +240,33 @@ void UNet1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
   // mid
   {
     const int L = lens[levels - 1], d = cfg.dims[levels - 1];
-    d0.assign(int64_t(B) * d * L, T(0)), dm.assign(int64_t(B) * d * L, T(0));
-    mid[1].backward(gin.data(), d0.data(), dcond, B, L);
-    mid[0].backward(d0.data(), dm.data(), dcond, B, L);
-    std::swap(gin, dm);  // (swap, not move: both keep their capacity)
+    T* d0 = f.zeros<T>(int64_t(B) * d * L);
+    T* dm = f.zeros<T>(int64_t(B) * d * L);
+    mid[1].backward(gin, d0, dcond, B, L);
+    mid[0].backward(d0, dm, dcond, B, L);
+    gin = dm;
+    gin_n = int64_t(B) * d * L;
   }
   // down path, reversed
   for (int i = levels - 1; i >= 0; --i) {
     const int L = lens[i], d = cfg.dims[i];
-    dlevel.assign(int64_t(B) * d * L, T(0));
-    if (i + 1 < levels) downsample[i].backward(skip[i].data(), gin.data(), dlevel.data(), B, L, cols);
+    const int64_t nlevel = int64_t(B) * d * L;
+    T* dlevel = f.zeros<T>(nlevel);
+    if (i + 1 < levels) downsample[i].backward(skip[i].data(), gin, dlevel, B, L, cols);
     else {
-      COVAR_ASSERT(gin.size() == dlevel.size(), "UNet backward: level sizes disagree");
-      std::copy(gin.begin(), gin.end(), dlevel.begin());
+      COVAR_ASSERT(gin_n == nlevel, "UNet backward: level sizes disagree");
+      std::copy(gin, gin + gin_n, dlevel);
     }
-    for (size_t k = 0; k < dlevel.size(); ++k) dlevel[k] += dskip[i][k];
-    d0.assign(int64_t(B) * d * L, T(0));
-    down[2 * i + 1].backward(dlevel.data(), d0.data(), dcond, B, L);
+    for (int64_t k = 0; k < nlevel; ++k) dlevel[k] += dskip[i][k];
+    T* d0 = f.zeros<T>(nlevel);
+    down[2 * i + 1].backward(dlevel, d0, dcond, B, L);
     const int cprev = i == 0 ? cin : cfg.dims[i - 1];
-    dprev.assign(int64_t(B) * cprev * L, T(0));
-    down[2 * i].backward(d0.data(), dprev.data(), dcond, B, L);
-    std::swap(gin, dprev);
+    gin_n = int64_t(B) * cprev * L;
+    gin = f.zeros<T>(gin_n);
+    down[2 * i].backward(d0, gin, dcond, B, L);
   }
   if (dx)
-    for (size_t k = 0; k < gin.size(); ++k) dx[k] += gin[k];
+    for (int64_t k = 0; k < gin_n; ++k) dx[k] += gin[k];
 }
 
 // ---- ResNet head ------------------------------------------------------------------------------
@@ -280,8 +288,8 @@ template <class T>
 void ResNetHead<T>::forward(const T* x, T* y, int64_t rows) {
   const int C = out.in;
   h.assign(x, x + rows * C);
-  thread_local Buf<T> d;  // per-thread scratch: no allocation per step
-  d.resize(rows * C);
+  Workspace::Frame f(out.arena->workspace());
+  T* d = f.take<T>(rows * C);
   for (auto& b : blocks) {
     b.x = h;
     b.mean.resize(rows);
@@ -292,7 +300,7 @@ void ResNetHead<T>::forward(const T* x, T* y, int64_t rows) {
     b.norm.forward(b.x.data(), b.n.data(), b.mean.data(), b.rstd.data(), rows);
     b.fc1.forward(b.n.data(), b.pre.data(), rows);
     silu_forward(b.pre.data(), b.act.data(), rows * C);
-    b.fc2.forward(b.act.data(), d.data(), rows);
+    b.fc2.forward(b.act.data(), d, rows);
     for (int64_t i = 0; i < rows * C; ++i) h[i] += d[i];
   }
   out.forward(h.data(), y, rows);
@@ -301,16 +309,19 @@ void ResNetHead<T>::forward(const T* x, T* y, int64_t rows) {
 template <class T>
 void ResNetHead<T>::backward(const T* dy, T* dx, int64_t rows) {
   const int C = out.in;
-  thread_local Buf<T> g, dact, dpre, dn;  // per-thread scratch (calls do not nest)
-  g.assign(rows * C, T(0));
-  out.backward(h.data(), dy, g.data(), rows);
+  Workspace::Frame f(out.arena->workspace());
+  T* g = f.zeros<T>(rows * C);
+  out.backward(h.data(), dy, g, rows);
+  T* dact = f.take<T>(rows * C);
+  T* dpre = f.take<T>(rows * C);
+  T* dn = f.take<T>(rows * C);
   for (int i = int(blocks.size()) - 1; i >= 0; --i) {
     auto& b = blocks[i];
-    dact.assign(rows * C, T(0)), dpre.assign(rows * C, T(0)), dn.assign(rows * C, T(0));
-    b.fc2.backward(b.act.data(), g.data(), dact.data(), rows);
-    silu_backward(b.pre.data(), dact.data(), dpre.data(), rows * C);
-    b.fc1.backward(b.n.data(), dpre.data(), dn.data(), rows);
-    b.norm.backward(b.x.data(), b.mean.data(), b.rstd.data(), dn.data(), g.data(), rows);
+    std::fill_n(dact, rows * C, T(0)), std::fill_n(dpre, rows * C, T(0)), std::fill_n(dn, rows * C, T(0));
+    b.fc2.backward(b.act.data(), g, dact, rows);
+    silu_backward(b.pre.data(), dact, dpre, rows * C);
+    b.fc1.backward(b.n.data(), dpre, dn, rows);
+    b.norm.backward(b.x.data(), b.mean.data(), b.rstd.data(), dn, g, rows);
   }
   for (int64_t i = 0; i < rows * C; ++i) dx[i] += g[i];
 }

@@ -22,14 +22,12 @@ void for_row_chunks(int64_t rows, F&& body) {
 // Sums over rows (parameter gradients), deterministic and parallel: rows are cut into fixed
 // chunks of kSumRows; body(r0, r1, part) adds its rows, in order, into its own zeroed partial of
 // `width` values; the partials are then added up in chunk order. Returns the totals (width
-// values, valid until the next call on this thread). The order depends on the shape only.
+// values, in memory of the caller's frame f). The order depends on the shape only.
 constexpr int64_t kSumRows = 256;
 template <class T, class F>
-const T* chunked_row_sum(int64_t rows, int64_t width, F&& body) {
+const T* chunked_row_sum(Workspace::Frame& f, int64_t rows, int64_t width, F&& body) {
   const int64_t chunks = std::max<int64_t>(1, (rows + kSumRows - 1) / kSumRows);
-  thread_local Buf<T> scratch;  // (chunks + 1, width): partials, then the totals
-  scratch.assign(size_t((chunks + 1) * width), T(0));
-  T* const part = scratch.data();  // tasks on other threads must use this, not `scratch`
+  T* const part = f.zeros<T>((chunks + 1) * width);  // (chunks + 1, width): partials, then the totals
   parallel_for_chunks(rows, kSumRows, [&](int64_t r0, int64_t r1) { body(r0, r1, part + r0 / kSumRows * width); });
   T* total = part + chunks * width;
   for (int64_t c = 0; c < chunks; ++c)
@@ -179,7 +177,7 @@ void Linear<T>::forward_slice(int o0, int n, const T* x, T* y, int64_t rows, int
                               int64_t ldy) const {
   // y (R, n) = x (R, in) · W[o0:o0+n]ᵀ
   gemm<T>(false, true, rows, n, in, x, ldx, arena->param(weight) + int64_t(o0) * in, in, y, ldy,
-          false);
+          false, arena->workspace());
   if (bias >= 0) {
     const T* b = arena->param(bias) + o0;
     for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
@@ -193,11 +191,13 @@ template <class T>
 void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, int64_t rows,
                                int64_t ldx, int64_t ldy) const {
   // dW[o0:o0+n] (n, in) += dyᵀ (n, R) · x (R, in)
+  Workspace& ws = arena->workspace();
   gemm<T>(true, false, n, in, rows, dy, ldy, x, ldx, arena->grad(weight) + int64_t(o0) * in, in,
-          true);
+          true, ws);
   if (bias >= 0) {
     T* db = arena->grad(bias) + o0;
-    const T* sum = chunked_row_sum<T>(rows, n, [&](int64_t r0, int64_t r1, T* part) {
+    Workspace::Frame f(ws);
+    const T* sum = chunked_row_sum<T>(f, rows, n, [&](int64_t r0, int64_t r1, T* part) {
       for (int64_t r = r0; r < r1; ++r)
         for (int o = 0; o < n; ++o) part[o] += dy[r * ldy + o];
     });
@@ -206,7 +206,7 @@ void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, in
   // dx (R, in) += dy (R, n) · W[o0:o0+n] (n, in)
   if (dx)
     gemm<T>(false, false, rows, in, n, dy, ldy, arena->param(weight) + int64_t(o0) * in, in, dx,
-            ldx, true);
+            ldx, true, ws);
 }
 
 // ---- LayerNorm --------------------------------------------------------------------------------
@@ -254,7 +254,8 @@ void LayerNorm<T>::backward(const T* x, const T* mean, const T* rstd, const T* d
   if (w) {
     T* dw = arena->grad(weight);
     T* db = arena->grad(bias);
-    const T* sum = chunked_row_sum<T>(rows, 2 * dim, [&](int64_t r0, int64_t r1, T* part) {
+    Workspace::Frame f(arena->workspace());
+    const T* sum = chunked_row_sum<T>(f, rows, 2 * dim, [&](int64_t r0, int64_t r1, T* part) {
       for (int64_t r = r0; r < r1; ++r)
         for (int c = 0; c < dim; ++c) {
           const T n = (x[r * dim + c] - mean[r]) * rstd[r];
@@ -317,7 +318,8 @@ template <class T>
 void RMSNorm<T>::backward(const T* x, const T* rrms, const T* dy, T* dx, int64_t rows) const {
   const T* w = arena->param(weight);
   T* dw = arena->grad(weight);
-  const T* sum = chunked_row_sum<T>(rows, dim, [&](int64_t r0, int64_t r1, T* part) {
+  Workspace::Frame f(arena->workspace());
+  const T* sum = chunked_row_sum<T>(f, rows, dim, [&](int64_t r0, int64_t r1, T* part) {
     for (int64_t r = r0; r < r1; ++r)
       for (int c = 0; c < dim; ++c) part[c] += dy[r * dim + c] * x[r * dim + c] * rrms[r];
   });
@@ -379,10 +381,11 @@ void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, co
 
 template <class T>
 void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mod_row, const T* dy,
-                       T* dx, T* dshift, T* dscale, int64_t rows, int64_t C) {
+                       T* dx, T* dshift, T* dscale, int64_t rows, int64_t C, Workspace& ws) {
   // partial (table row m, [dshift | dscale]) per chunk; dx is elementwise.
   const int64_t M = table_rows(mod_row, rows);
-  const T* sum = chunked_row_sum<T>(rows, M * 2 * C, [&](int64_t r0, int64_t r1, T* part) {
+  Workspace::Frame f(ws);
+  const T* sum = chunked_row_sum<T>(f, rows, M * 2 * C, [&](int64_t r0, int64_t r1, T* part) {
     for (int64_t r = r0; r < r1; ++r) {
       const int64_t m = mod_row[r];
       const T* sc = scale + m * ld;
@@ -415,9 +418,10 @@ void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t
 
 template <class T>
 void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row,
-                             const T* dout, T* dy, T* dgate, int64_t rows, int64_t C) {
+                             const T* dout, T* dy, T* dgate, int64_t rows, int64_t C, Workspace& ws) {
   const int64_t M = table_rows(mod_row, rows);
-  const T* sum = chunked_row_sum<T>(rows, M * C, [&](int64_t r0, int64_t r1, T* part) {
+  Workspace::Frame f(ws);
+  const T* sum = chunked_row_sum<T>(f, rows, M * C, [&](int64_t r0, int64_t r1, T* part) {
     for (int64_t r = r0; r < r1; ++r) {
       const int64_t m = mod_row[r];
       const T* g = gate + m * ld;
@@ -553,11 +557,11 @@ void masked_mse_backward(const T* pred, const T* target, const T* mask, int64_t 
   template void modulate_forward<T>(const T*, const T*, const T*, int64_t, const int32_t*, T*,  \
                                     int64_t, int64_t);                                           \
   template void modulate_backward<T>(const T*, const T*, int64_t, const int32_t*, const T*, T*, \
-                                     T*, T*, int64_t, int64_t);                                  \
+                                     T*, T*, int64_t, int64_t, Workspace&);                      \
   template void gated_residual_forward<T>(const T*, const T*, int64_t, const int32_t*, T*,      \
                                           int64_t, int64_t);                                     \
   template void gated_residual_backward<T>(const T*, const T*, int64_t, const int32_t*,         \
-                                           const T*, T*, T*, int64_t, int64_t);                  \
+                                           const T*, T*, T*, int64_t, int64_t, Workspace&);      \
   template void timestep_embedding_forward<T>(const T*, T*, int64_t, int, double);              \
   template void timestep_embedding_backward<T>(const T*, const T*, T*, int64_t, int, double);   \
   template void patchify<T>(const PatchGrid&, const T*, T*);                                     \

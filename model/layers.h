@@ -88,7 +88,7 @@ void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, co
 // dx += dy·(1+scale); dshift[m] += Σ_r dy; dscale[m] += Σ_r dy·x (tables with the same ld).
 template <class T>
 void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mod_row, const T* dy,
-                       T* dx, T* dshift, T* dscale, int64_t rows, int64_t C);
+                       T* dx, T* dshift, T* dscale, int64_t rows, int64_t C, Workspace& ws);
 // out += gate[mod_row[r]] · y (in place on the residual stream).
 template <class T>
 void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row, T* out,
@@ -96,7 +96,7 @@ void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t
 // dy += gate·dout; dgate[m] += Σ_r dout·y. (The residual's own dx += dout is the caller's.)
 template <class T>
 void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row,
-                             const T* dout, T* dy, T* dgate, int64_t rows, int64_t C);
+                             const T* dout, T* dy, T* dgate, int64_t rows, int64_t C, Workspace& ws);
 
 // ---- sinusoidal timestep embedding (DiT / Open-Sora): y (n, dim) = [cos(t·f), sin(t·f)] ------
 template <class T>

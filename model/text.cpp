@@ -85,18 +85,18 @@ void TextEncoder<T>::forward(const int32_t* ids_in, const uint8_t* mask_in, cons
     for (int64_t r = 0; r < rows; ++r)
       for (int c = 0; c < C; ++c) x[r * C + c] += p[(r % Lt) * C + c];
     const auto groups = TokenGroups::contiguous(B, Lt);
-    thread_local Buf<T> tmp;  // per-thread scratch: no allocation per step
-    tmp.resize(rows * C);
+    Workspace::Frame f(arena->workspace());
+    T* tmp = f.take<T>(rows * C);
     for (auto& L : layers) {
       L.x1 = x;
       L.m1.resize(rows), L.r1.resize(rows), L.n1.resize(rows * C);
       L.norm1.forward(L.x1.data(), L.n1.data(), L.m1.data(), L.r1.data(), rows);
-      L.attn.forward(L.n1.data(), tmp.data(), rows, groups, nullptr, mask.data());
+      L.attn.forward(L.n1.data(), tmp, rows, groups, nullptr, mask.data());
       for (int64_t i = 0; i < rows * C; ++i) x[i] += tmp[i];
       L.x2 = x;
       L.m2.resize(rows), L.r2.resize(rows), L.n2.resize(rows * C);
       L.norm2.forward(L.x2.data(), L.n2.data(), L.m2.data(), L.r2.data(), rows);
-      L.mlp.forward(L.n2.data(), tmp.data(), rows);
+      L.mlp.forward(L.n2.data(), tmp, rows);
       for (int64_t i = 0; i < rows * C; ++i) x[i] += tmp[i];
     }
     mean.resize(rows), rstd.resize(rows);
@@ -122,8 +122,8 @@ template <class T>
 void TextEncoder<T>::backward(const T* dout, int B) {
   const int Lt = cfg.tokens, C = cfg.width;
   const int64_t rows = int64_t(B) * Lt;
-  thread_local Buf<T> g, dx, dn;  // per-thread scratch (calls do not nest)
-  g.assign(dout, dout + rows * C);
+  Workspace::Frame f(arena->workspace());
+  T* g = f.copy(dout, rows * C);
   T* dnull = arena->grad(null_embedding);
   for (int b = 0; b < B; ++b)
     if (dropped[b]) {
@@ -133,25 +133,26 @@ void TextEncoder<T>::backward(const T* dout, int B) {
       }
     }
   if (cfg.encoder != TextSource::kLearned) {
-    if (cfg.input_width > 0) y_proj.backward(pre_in.data(), g.data(), nullptr, rows);
+    if (cfg.input_width > 0) y_proj.backward(pre_in.data(), g, nullptr, rows);
     return;
   }
-  dx.assign(rows * C, T(0));
-  norm_final.backward(x.data(), mean.data(), rstd.data(), g.data(), dx.data(), rows);
+  T* dx = f.zeros<T>(rows * C);
+  norm_final.backward(x.data(), mean.data(), rstd.data(), g, dx, rows);
+  T* dn = f.take<T>(rows * C);
   const auto groups = TokenGroups::contiguous(B, Lt);
   for (int i = int(layers.size()) - 1; i >= 0; --i) {
     auto& L = layers[i];
-    dn.assign(rows * C, T(0));
-    L.mlp.backward(L.n2.data(), dx.data(), dn.data(), rows);
-    L.norm2.backward(L.x2.data(), L.m2.data(), L.r2.data(), dn.data(), dx.data(), rows);
-    std::fill(dn.begin(), dn.end(), T(0));
-    L.attn.backward(L.n1.data(), dx.data(), dn.data(), rows, groups, nullptr);
-    L.norm1.backward(L.x1.data(), L.m1.data(), L.r1.data(), dn.data(), dx.data(), rows);
+    std::fill_n(dn, rows * C, T(0));
+    L.mlp.backward(L.n2.data(), dx, dn, rows);
+    L.norm2.backward(L.x2.data(), L.m2.data(), L.r2.data(), dn, dx, rows);
+    std::fill_n(dn, rows * C, T(0));
+    L.attn.backward(L.n1.data(), dx, dn, rows, groups, nullptr);
+    L.norm1.backward(L.x1.data(), L.m1.data(), L.r1.data(), dn, dx, rows);
   }
   T* dp = arena->grad(pos);
   for (int64_t r = 0; r < rows; ++r)
     for (int c = 0; c < C; ++c) dp[(r % Lt) * C + c] += dx[r * C + c];
-  tokens.backward(ids.data(), dx.data(), rows);
+  tokens.backward(ids.data(), dx, rows);
 }
 
 template struct TextEncoder<float>;

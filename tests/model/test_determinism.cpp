@@ -65,15 +65,16 @@ TEST(Determinism, OneThreadEqualsTwoThreads) {
 }
 
 TEST(Determinism, TiledGemmIndependentOfThreads) {
+  Workspace ws;
   const int M = 700, N = 530, K = 300;
   const auto A = randf(size_t(M) * K, 6), B = randf(size_t(K) * N, 7);
   std::vector<float> c1(size_t(M) * N), c2(c1.size()), c3(c1.size());
   set_num_threads(1);
-  gemm(false, false, M, N, K, A.data(), B.data(), c1.data(), false);
+  gemm(false, false, M, N, K, A.data(), B.data(), c1.data(), false, ws);
   set_num_threads(2);
-  gemm(false, false, M, N, K, A.data(), B.data(), c2.data(), false);
+  gemm(false, false, M, N, K, A.data(), B.data(), c2.data(), false, ws);
   set_num_threads(3);
-  gemm(false, false, M, N, K, A.data(), B.data(), c3.data(), false);
+  gemm(false, false, M, N, K, A.data(), B.data(), c3.data(), false, ws);
   set_num_threads(1);
   EXPECT_TRUE(bitwise_equal(c1, c2));
   EXPECT_TRUE(bitwise_equal(c1, c3));
@@ -89,6 +90,7 @@ TEST(Determinism, TiledGemmIndependentOfThreads) {
 // A weight-gradient shape: small output, long inner dimension, so the product is split along K
 // into chunks summed in chunk order. Every transpose combination, with and without accumulate.
 TEST(Determinism, SplitKGemmIndependentOfThreadsAndCorrect) {
+  Workspace ws;
   const int M = 96, N = 130, K = 3000;  // 1 tile, 3 K-chunks
   const auto A = randf(size_t(M) * K, 8), B = randf(size_t(K) * N, 9), C0 = randf(size_t(M) * N, 10);
   for (int ta = 0; ta < 2; ++ta)
@@ -104,7 +106,7 @@ TEST(Determinism, SplitKGemmIndependentOfThreadsAndCorrect) {
         std::vector<std::vector<float>> c(3, C0);
         for (int t = 1; t <= 3; ++t) {
           set_num_threads(t);
-          gemm(ta, tb, M, N, K, As.data(), Bs.data(), c[t - 1].data(), acc);
+          gemm(ta, tb, M, N, K, As.data(), Bs.data(), c[t - 1].data(), acc, ws);
         }
         set_num_threads(1);
         EXPECT_TRUE(bitwise_equal(c[0], c[1]));
@@ -132,6 +134,7 @@ float round_bf16(float x) {
 }
 
 TEST(Determinism, Bf16GemmIndependentOfThreadsAndCorrect) {
+  Workspace ws;
   if (const std::string why = bf16_unavailable(); !why.empty()) GTEST_SKIP() << why;
   struct Shape {
     int M, N, K;
@@ -152,10 +155,10 @@ TEST(Determinism, Bf16GemmIndependentOfThreadsAndCorrect) {
           set_gemm_precision(GemmPrecision::kBf16);
           for (int t = 1; t <= 3; ++t) {
             set_num_threads(t);
-            gemm(ta, tb, M, N, K, As.data(), Bs.data(), c[t - 1].data(), acc);
+            gemm(ta, tb, M, N, K, As.data(), Bs.data(), c[t - 1].data(), acc, ws);
           }
           set_num_threads(1);
-          gemm_serial(ta, tb, M, N, K, As.data(), ta ? M : K, Bs.data(), tb ? K : N, c[3].data(), N, acc);
+          gemm_serial(ta, tb, M, N, K, As.data(), ta ? M : K, Bs.data(), tb ? K : N, c[3].data(), N, acc, ws);
           set_gemm_precision(GemmPrecision::kFp32);
           EXPECT_TRUE(bitwise_equal(c[0], c[1]));
           EXPECT_TRUE(bitwise_equal(c[0], c[2]));

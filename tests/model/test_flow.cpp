@@ -93,27 +93,7 @@ TEST(Flow, ActionTimeSamplingBetaWeightsTowardsNoise) {
   EXPECT_EQ(shared.action_timestep_sampling, ActionTimestepSampling::kBeta);
 }
 
-// Inputs for a tiny model: B samples of clean tokens, actions and text.
-struct TinyBatch {
-  std::vector<std::vector<float>> video, actions;
-  std::vector<std::vector<int32_t>> ids;
-  std::vector<std::vector<uint8_t>> mask;
-  std::vector<FlowSample> samples;
-
-  TinyBatch(const ModelConfig& m, int B, uint64_t seed) {
-    const int Lt = m.text.tokens;
-    for (int b = 0; b < B; ++b) {
-      video.push_back(randf(size_t(m.video_tokens()) * m.patch_dim(), seed + 10 * b, 0.8));
-      actions.push_back(randf(size_t(m.action_steps) * m.action_dim, seed + 10 * b + 1, 0.8));
-      ids.push_back(std::vector<int32_t>(Lt, 0));
-      mask.push_back(std::vector<uint8_t>(Lt, 0));
-      for (int k = 0; k < 2; ++k) ids[b][k] = 2 + (b * 3 + k) % 7, mask[b][k] = 1;
-    }
-    for (int b = 0; b < B; ++b)
-      samples.push_back({video[b].data(), actions[b].data(), ids[b].data(), mask[b].data(), nullptr,
-                         uint64_t(b)});
-  }
-};
+using testing::TinyBatch;
 
 class FlowGrad : public ::testing::TestWithParam<std::string> {};
 

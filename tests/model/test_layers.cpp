@@ -301,6 +301,7 @@ TEST(GradCheck, Embedding) {
 }
 
 TEST(GradCheck, ModulateAndGatedResidual) {
+  Workspace ws;
   const int rows = 6, C = 5, M = 3, ld = 3 * C;  // table rows hold [shift | scale | gate]
   const std::vector<int32_t> mod_row = {0, 0, 1, 2, 2, 1};
   V x = random_values(rows * C, 23), dx(x.size()), table = random_values(M * ld, 24),
@@ -323,9 +324,9 @@ TEST(GradCheck, ModulateAndGatedResidual) {
       },
       [&] {
         gated_residual_backward(ybr.data(), table.data() + 2 * C, ld, mod_row.data(), w.data(),
-                                dybr.data(), dtable.data() + 2 * C, rows, C);
+                                dybr.data(), dtable.data() + 2 * C, rows, C, ws);
         modulate_backward(x.data(), table.data() + C, ld, mod_row.data(), w.data(), dx.data(),
-                          dtable.data(), dtable.data() + C, rows, C);
+                          dtable.data(), dtable.data() + C, rows, C, ws);
       });
   EXPECT_GRADIENTS_OK(r);
 }
@@ -382,6 +383,7 @@ TEST(GradCheck, MaskedMse) {
 }
 
 TEST(GradCheck, Rope) {
+  Workspace ws;
   const int rows = 4, heads = 2, D = 4, ld = heads * D;
   const std::vector<int32_t> pos = {0, 1, 2, 5};
   V x = random_values(rows * ld, 33), dx(x.size()), y(x.size());
@@ -390,12 +392,12 @@ TEST(GradCheck, Rope) {
       "rope", {{"x", x.data(), dx.data(), x.size()}},
       [&] {
         y = x;
-        rope_apply(y.data(), rows, ld, heads, D, pos.data(), false);
+        rope_apply(y.data(), rows, ld, heads, D, pos.data(), false, ws);
         return testing::dot(y, w);
       },
       [&] {
         V g = w;
-        rope_apply(g.data(), rows, ld, heads, D, pos.data(), true);
+        rope_apply(g.data(), rows, ld, heads, D, pos.data(), true, ws);
         for (size_t i = 0; i < g.size(); ++i) dx[i] += g[i];
       });
   EXPECT_GRADIENTS_OK(r);
@@ -403,6 +405,7 @@ TEST(GradCheck, Rope) {
 
 // Bare SDPA with a key-padding mask, strided (temporal-style) groups and different q/kv lengths.
 TEST(GradCheck, SdpaMaskedStrided) {
+  Workspace ws;
   const int heads = 2, D = 3, C = heads * D;
   // q: 2 groups of 3 tokens interleaved (token stride 2); kv: 2 contiguous groups of 4 tokens.
   SdpaShape s;
@@ -422,10 +425,10 @@ TEST(GradCheck, SdpaMaskedStrided) {
        {"k", k.data(), dk.data(), k.size()},
        {"v", v.data(), dv.data(), v.size()}},
       [&] {
-        sdpa_forward(s, q.data(), k.data(), v.data(), mask.data(), o.data(), probs);
+        sdpa_forward(s, q.data(), k.data(), v.data(), mask.data(), o.data(), probs, ws);
         return testing::dot(o, w);
       },
-      [&] { sdpa_backward(s, q.data(), k.data(), v.data(), probs, w.data(), dq.data(), dk.data(), dv.data()); });
+      [&] { sdpa_backward(s, q.data(), k.data(), v.data(), probs, w.data(), dq.data(), dk.data(), dv.data(), ws); });
   EXPECT_GRADIENTS_OK(r);
   // A masked key receives no gradient.
   for (int c = 0; c < C; ++c) EXPECT_EQ(dk[2 * C + c], 0.0);
@@ -525,7 +528,8 @@ TEST(Forward, AttentionMatchesHandSoftmax) {
   const std::vector<uint8_t> mask = {1, 1, 0};
   V o(2);
   Buf<double> probs;
-  sdpa_forward(s, q.data(), k.data(), v.data(), mask.data(), o.data(), probs);
+  Workspace ws;
+  sdpa_forward(s, q.data(), k.data(), v.data(), mask.data(), o.data(), probs, ws);
   // scores 1/√2, 2/√2: softmax weights p0 = 1/(1+e^{1/√2}), p1 = 1 − p0.
   const double p0 = 1.0 / (1.0 + std::exp(1.0 / std::sqrt(2.0))), p1 = 1.0 - p0;
   EXPECT_NEAR(o[0], p0 * 1.0 + p1 * 2.0, 1e-12);
@@ -619,7 +623,8 @@ TEST(Forward, PatchifyRoundTripAndLayout) {
 TEST(Forward, RopePreservesNormAndRotatesByPosition) {
   V x = {1, 0, 0, 1};
   const std::vector<int32_t> pos = {1};
-  rope_apply(x.data(), 1, 4, 1, 4, pos.data(), false);
+  Workspace ws;
+  rope_apply(x.data(), 1, 4, 1, 4, pos.data(), false, ws);
   // Pair 0 rotates by 1 radian, pair 1 by 1/100 (θ^(−2/4) with θ = 10⁴).
   EXPECT_NEAR(x[0], std::cos(1.0), 1e-12);
   EXPECT_NEAR(x[1], std::sin(1.0), 1e-12);

@@ -2,7 +2,12 @@
 // precision finite differences over every parameter tensor take a second.
 #pragma once
 
+#include <cstdint>
+#include <vector>
+
+#include "core/rng.h"
 #include "model/covar.h"
+#include "model/flow.h"
 
 namespace covar::testing {
 
@@ -35,5 +40,35 @@ inline ModelConfig tiny_model(const std::string& coupling, const std::string& he
   c.freq_dim = 8;
   return c;
 }
+
+// n values uniform in [-scale, scale), keyed by seed.
+inline std::vector<float> tiny_values(size_t n, uint64_t seed, double scale) {
+  const CounterRng rng(seed, RngStream::kTest, 0, 0, 0);
+  std::vector<float> v(n);
+  for (size_t i = 0; i < n; ++i) v[i] = float(scale * (2 * rng.uniform(i) - 1));
+  return v;
+}
+
+// Inputs for a tiny model: B samples of clean tokens, actions and text.
+struct TinyBatch {
+  std::vector<std::vector<float>> video, actions;
+  std::vector<std::vector<int32_t>> ids;
+  std::vector<std::vector<uint8_t>> mask;
+  std::vector<FlowSample> samples;
+
+  TinyBatch(const ModelConfig& m, int B, uint64_t seed) {
+    const int Lt = m.text.tokens;
+    for (int b = 0; b < B; ++b) {
+      video.push_back(tiny_values(size_t(m.video_tokens()) * m.patch_dim(), seed + 10 * b, 0.8));
+      actions.push_back(tiny_values(size_t(m.action_steps) * m.action_dim, seed + 10 * b + 1, 0.8));
+      ids.push_back(std::vector<int32_t>(Lt, 0));
+      mask.push_back(std::vector<uint8_t>(Lt, 0));
+      for (int k = 0; k < 2; ++k) ids[b][k] = 2 + (b * 3 + k) % 7, mask[b][k] = 1;
+    }
+    for (int b = 0; b < B; ++b)
+      samples.push_back({video[b].data(), actions[b].data(), ids[b].data(), mask[b].data(), nullptr,
+                         uint64_t(b)});
+  }
+};
 
 }  // namespace covar::testing
