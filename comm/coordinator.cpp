@@ -28,6 +28,20 @@ void count_sealed_drop(uint64_t& counter, std::string_view run_id, const char* w
   if (p == counter) spdlog::warn("run {}: {} message(s) dropped so far: {}", run_id, counter, what);
 }
 
+bool open_fresh(crypto::Opener& o, std::span<uint8_t> sealed, std::span<const uint8_t> ad, const dds::Guid& from,
+                uint64_t instance, Counters& counters, std::string_view run_id, std::span<const uint8_t>& plain) {
+  uint64_t seq = 0;
+  if (!o.open(sealed, ad, from, plain, seq)) {
+    count_sealed_drop(counters.bad_seal, run_id, "does not open (bad_seal)");
+    return false;
+  }
+  if (!o.fresh(from, instance, seq)) {
+    count_sealed_drop(counters.replayed, run_id, "replayed");
+    return false;
+  }
+  return true;
+}
+
 std::string describe(const Counters& c) {
   return fmt::format(
       "foreign_run {} unknown_sender {} stale {} future {} duplicate {} unassigned {} malformed {} "
@@ -291,16 +305,9 @@ void CoordinatorLink::Impl::on_ready(const covar_wire_Ready& r, const dds::Guid&
   }
   auto ad = crypto::Ad(crypto::Topic::ready).str(s.cfg.run_id).u32(r.worker_id);
   std::span<const uint8_t> plain;
-  uint64_t seq = 0;
-  if (!ready_o.open(detail::sealed_bytes(const_cast<covar_wire_Ready&>(r).sealed), ad.bytes(), from,
-                    plain, seq)) {
-    detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
+  if (!detail::open_fresh(ready_o, detail::sealed_bytes(const_cast<covar_wire_Ready&>(r).sealed), ad.bytes(), from,
+                          r.worker_id, counters, s.cfg.run_id, plain))
     return;
-  }
-  if (!ready_o.fresh(from, r.worker_id, seq)) {
-    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
-    return;
-  }
   crypto::BodyReader b(plain);
   const auto nonce = b.get<uint64_t>();
   const auto challenge = b.get<uint64_t>();
@@ -362,16 +369,9 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
   }
   auto ad = crypto::Ad(crypto::Topic::grad).str(s.cfg.run_id).u32(g.shard).u32(g.chunk);
   std::span<const uint8_t> plain;
-  uint64_t seq = 0;
-  if (!grad_o.open(detail::sealed_bytes(const_cast<covar_wire_GradChunk&>(g).sealed), ad.bytes(),
-                   from, plain, seq)) {
-    detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
+  if (!detail::open_fresh(grad_o, detail::sealed_bytes(const_cast<covar_wire_GradChunk&>(g).sealed), ad.bytes(),
+                          from, (uint64_t{g.shard} << 32) | g.chunk, counters, s.cfg.run_id, plain))
     return;
-  }
-  if (!grad_o.fresh(from, (uint64_t{g.shard} << 32) | g.chunk, seq)) {
-    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
-    return;
-  }
   crypto::BodyReader r(plain);
   const auto step_of = r.get<uint64_t>();
   const auto worker_id = r.get<uint32_t>();

@@ -87,6 +87,11 @@ void clear_status(dds_entity_t e);
 // Counts a dropped message that fails its seal or the replay rule, and logs the 1st, 10th,
 // 100th, ... of each kind (a hostile peer must not fill the log).
 void count_sealed_drop(uint64_t& counter, std::string_view run_id, const char* what);
+// Opens a sealed message of one topic from `from` and applies the replay rule for its DDS
+// instance; a message that fails either is counted (bad_seal, replayed) and false is returned.
+// On success `plain` is the body.
+bool open_fresh(crypto::Opener& o, std::span<uint8_t> sealed, std::span<const uint8_t> ad, const dds::Guid& from,
+                uint64_t instance, Counters& counters, std::string_view run_id, std::span<const uint8_t>& plain);
 // One line with every counter (logged when a link closes).
 std::string describe(const Counters& c);
 

@@ -105,17 +105,10 @@ void WorkerLink::Impl::on_control(covar_wire_Control& c, const dds::Guid& from) 
     return;
   }
   std::span<const uint8_t> plain;
-  uint64_t seq = 0;
-  if (!control_o.open(detail::sealed_bytes(c.sealed),
-                      crypto::Ad(crypto::Topic::control).str(s.cfg.run_id).bytes(), coord, plain,
-                      seq)) {
-    detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
+  if (!detail::open_fresh(control_o, detail::sealed_bytes(c.sealed),
+                          crypto::Ad(crypto::Topic::control).str(s.cfg.run_id).bytes(), coord, 0, counters,
+                          s.cfg.run_id, plain))
     return;
-  }
-  if (!control_o.fresh(coord, 0, seq)) {
-    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
-    return;
-  }
   crypto::BodyReader r(plain);
   const auto cseq = r.get<uint64_t>();
   const auto kind = r.get<uint32_t>();
@@ -147,17 +140,10 @@ void WorkerLink::Impl::on_assignment(covar_wire_Assignment& a, const dds::Guid& 
     return;
   }
   std::span<const uint8_t> plain;
-  uint64_t seq = 0;
-  if (!assign_o.open(detail::sealed_bytes(a.sealed),
-                     crypto::Ad(crypto::Topic::assign).str(s.cfg.run_id).u32(a.worker_id).bytes(),
-                     coord, plain, seq)) {
-    detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
+  if (!detail::open_fresh(assign_o, detail::sealed_bytes(a.sealed),
+                          crypto::Ad(crypto::Topic::assign).str(s.cfg.run_id).u32(a.worker_id).bytes(), coord,
+                          a.worker_id, counters, s.cfg.run_id, plain))
     return;
-  }
-  if (!assign_o.fresh(coord, a.worker_id, seq)) {
-    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
-    return;
-  }
   crypto::BodyReader r(plain);
   WorkerEvent e;
   e.kind = WorkerEvent::Kind::assignment;
@@ -237,17 +223,10 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
     return false;
   }
   std::span<const uint8_t> plain;
-  uint64_t seq = 0;
-  if (!params_o.open(detail::sealed_bytes(c.sealed),
-                     crypto::Ad(crypto::Topic::params).str(s.cfg.run_id).u32(c.chunk).bytes(),
-                     coord, plain, seq)) {
-    detail::count_sealed_drop(counters.bad_seal, s.cfg.run_id, "does not open (bad_seal)");
+  if (!detail::open_fresh(params_o, detail::sealed_bytes(c.sealed),
+                          crypto::Ad(crypto::Topic::params).str(s.cfg.run_id).u32(c.chunk).bytes(), coord, c.chunk,
+                          counters, s.cfg.run_id, plain))
     return false;
-  }
-  if (!params_o.fresh(coord, c.chunk, seq)) {
-    detail::count_sealed_drop(counters.replayed, s.cfg.run_id, "replayed");
-    return false;
-  }
   crypto::BodyReader r(plain);
   const auto version = r.get<uint64_t>();
   const auto chunk_count = r.get<uint32_t>();

@@ -6,6 +6,7 @@
 
 #include "core/error.h"
 #include "core/rng.h"
+#include "model/init.h"
 #include "model/keypoints.h"
 
 namespace covar {
@@ -555,36 +556,28 @@ void CovarModel<T>::init_parameters(uint64_t seed) {
     T* p = arena_.param(id);
     const CounterRng rng(seed, RngStream::kInit, 0, 0, fnv1a64(e.name));
     const std::string& n = e.name;
-    auto fill = [&](auto f) {
-      for (size_t i = 0; i < e.numel; ++i) p[i] = T(f(i));
-    };
+    InitRule rule = init_xavier();
     const bool zero_cross = cfg_.cross_attn_init == CrossAttnInit::kZero && ends_with(n, "cross_attn.proj.weight");
     if (ends_with(n, ".bias") || ends_with(n, "gate_video") || zero_cross ||
         ends_with(n, "final_layer.linear.weight") || ends_with(n, "keypoints.film.weight") ||
         ends_with(n, "text_pool.weight")) {
       // Open-Sora zero-inits cross-attn outputs and the final layer; a FiLM starts as the identity.
-      fill([](size_t) { return 0.0; });
+      rule = init_constant(0.0);
     } else if (n.find("norm") != std::string::npos && ends_with(n, ".weight")) {
-      fill([](size_t) { return 1.0; });
+      rule = init_constant(1.0);
     } else if (ends_with(n, "keypoints.log_scale")) {
       // A sharp softmax from the start: each random feature map already picks out the pixels
       // it responds to most (saturated block colours), so its keypoint moves with them.
-      fill([](size_t) { return std::log(10.0); });
+      rule = init_constant(std::log(10.0));
     } else if (ends_with(n, "scale_shift_table")) {
-      const double s = 1.0 / std::sqrt(double(e.shape.back()));
-      fill([&](size_t i) { return rng.normal(i) * s; });
+      rule = init_normal(1.0 / std::sqrt(double(e.shape.back())));
     } else if (n == "text.token_embedding.weight") {
-      fill([&](size_t i) { return rng.normal(i) * cfg_.text.embedding_std; });
+      rule = init_normal(cfg_.text.embedding_std);
     } else if (n.find("embedding") != std::string::npos || n.find("pos_embed") != std::string::npos ||
                n.find("t_embedder") != std::string::npos || n.find("t_block") != std::string::npos) {
-      fill([&](size_t i) { return rng.normal(i) * 0.02; });
-    } else {
-      // Xavier-uniform over (fan_out, fan_in·kernel), as nn.init.xavier_uniform_.
-      int64_t fan_out = e.shape[0], fan_in = e.shape.size() > 1 ? e.shape[1] : 1;
-      for (size_t d = 2; d < e.shape.size(); ++d) fan_in *= e.shape[d], fan_out *= e.shape[d];
-      const double bound = std::sqrt(6.0 / double(fan_in + fan_out));
-      fill([&](size_t i) { return (2 * rng.uniform(i) - 1) * bound; });
+      rule = init_normal(0.02);
     }
+    init_tensor(p, e, rng, rule);
   }
 }
 

@@ -4,6 +4,7 @@
 
 #include "core/error.h"
 #include "core/rng.h"
+#include "model/init.h"
 
 namespace covar {
 
@@ -84,17 +85,13 @@ void RefineModel<T>::init_parameters(uint64_t seed) {
     const CounterRng rng(seed, RngStream::kInit, 1, 0, fnv1a64(e.name));
     const bool bias = e.name.size() > 5 && e.name.compare(e.name.size() - 5, 5, ".bias") == 0;
     const bool norm = e.name.find("norm") != std::string::npos;
-    for (size_t i = 0; i < e.numel; ++i) {
-      if (bias || e.name == "refine.out.weight") p[i] = T(0);  // starts as the identity on coarse
-      else if (norm) p[i] = T(1);
-      else if (e.shape.size() < 2 || e.name.find("embedding") != std::string::npos ||
-               e.name.find("pos_embed") != std::string::npos)
-        p[i] = T(rng.normal(i) * 0.02);
-      else {
-        const double bound = std::sqrt(6.0 / double(e.shape[0] + e.shape[1]));
-        p[i] = T((2 * rng.uniform(i) - 1) * bound);
-      }
-    }
+    InitRule rule = init_xavier();
+    if (bias || e.name == "refine.out.weight") rule = init_constant(0.0);  // starts as the identity on coarse
+    else if (norm) rule = init_constant(1.0);
+    else if (e.shape.size() < 2 || e.name.find("embedding") != std::string::npos ||
+             e.name.find("pos_embed") != std::string::npos)
+      rule = init_normal(0.02);
+    init_tensor(p, e, rng, rule);
   }
 }
 

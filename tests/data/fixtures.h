@@ -10,6 +10,7 @@
 
 #include "data/dataset.h"
 #include "data/generate.h"
+#include "testing/libero_fixtures.h"
 
 namespace covar::data::testing_util {
 
@@ -26,18 +27,7 @@ inline Episode tiny_calvin_episode() {
   return ep;
 }
 
-// LIBERO's `problem_info` attribute (a JSON string) on an HDF5 group, as hand-made fixtures need.
-inline void write_problem_info(hid_t group,
-                               const std::string& json = R"({"language_instruction": "open the drawer"})") {
-  hid_t t = H5Tcopy(H5T_C_S1);
-  H5Tset_size(t, json.size());
-  hid_t sp = H5Screate(H5S_SCALAR);
-  hid_t a = H5Acreate2(group, "problem_info", t, sp, H5P_DEFAULT, H5P_DEFAULT);
-  H5Awrite(a, t, json.c_str());
-  H5Aclose(a);
-  H5Sclose(sp);
-  H5Tclose(t);
-}
+using data::write_problem_info;  // testing/libero_fixtures.h
 
 // A fresh directory under the gtest temp dir, removed by the destructor.
 class TempDir {

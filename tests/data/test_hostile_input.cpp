@@ -34,46 +34,11 @@ using covar::testing::error_of;
     for (const char* s_ : {__VA_ARGS__}) EXPECT_NE(m_.find(s_), std::string::npos) << s_ << " in: " << m_; \
   } while (0)
 
-// A LIBERO file with one demo of 5 frames whose agentview_rgb has the given dims. The image
-// dataset is chunked and never written, so the file stays small whatever dims claim.
-void write_libero_with_image_dims(const std::string& path, const std::vector<hsize_t>& dims) {
-  silence_hdf5_errors();
-  hid_t f = H5Fcreate(path.c_str(), H5F_ACC_TRUNC, H5P_DEFAULT, H5P_DEFAULT);
-  hid_t data = H5Gcreate2(f, "data", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
-  testing_util::write_problem_info(data);
-  hid_t g = H5Gcreate2(data, "demo_0", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
-  hid_t obs = H5Gcreate2(g, "obs", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
-  {
-    hsize_t d[2] = {dims[0], 4};
-    hid_t sp = H5Screate_simple(2, d, nullptr);
-    std::vector<double> a(dims[0] * 4, 0.5);
-    hid_t ds = H5Dcreate2(g, "actions", H5T_IEEE_F64LE, sp, H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
-    H5Dwrite(ds, H5T_NATIVE_DOUBLE, H5S_ALL, H5S_ALL, H5P_DEFAULT, a.data());
-    H5Dclose(ds);
-    H5Sclose(sp);
-  }
-  {
-    hid_t sp = H5Screate_simple(static_cast<int>(dims.size()), dims.data(), nullptr);
-    hid_t dcpl = H5Pcreate(H5P_DATASET_CREATE);
-    const hsize_t chunk[4] = {1, 16, 16, 3};
-    H5Pset_chunk(dcpl, 4, chunk);
-    hid_t ds = H5Dcreate2(obs, "agentview_rgb", H5T_STD_U8LE, sp, H5P_DEFAULT, dcpl, H5P_DEFAULT);
-    EXPECT_GE(ds, 0) << "could not create the crafted dataset";
-    H5Dclose(ds);
-    H5Pclose(dcpl);
-    H5Sclose(sp);
-  }
-  H5Gclose(obs);
-  H5Gclose(g);
-  H5Gclose(data);
-  H5Fclose(f);
-}
-
 TEST(HostileInput, LiberoImageDimensionPast32BitsIsRefused) {
   TempDir dir("hostile_libero_tall");
   const std::string f = dir / "tall.hdf5";
   const hsize_t tall = (hsize_t{1} << 32) + 16;  // was read as 16: inspect said 16x16, preview crashed
-  write_libero_with_image_dims(f, {5, tall, 16, 3});
+  ASSERT_TRUE(write_libero_with_image_dims(f, {5, tall, 16, 3}));
   for (const bool images : {false, true}) {  // `data inspect` and `data preview`
     EXPECT_ONE_LINE_WITH(error_of([&] { read_libero_file(f, images); }), "tall.hdf5",
                          "key 'data/demo_0/obs/agentview_rgb'", "image size 4294967312x16 outside 1..16384");
@@ -83,7 +48,7 @@ TEST(HostileInput, LiberoImageDimensionPast32BitsIsRefused) {
 TEST(HostileInput, LiberoImageWidthOf2To31IsRefused) {
   TempDir dir("hostile_libero_wide");
   const std::string f = dir / "wide.hdf5";
-  write_libero_with_image_dims(f, {5, 16, hsize_t{1} << 31, 3});  // was int -2147483648
+  ASSERT_TRUE(write_libero_with_image_dims(f, {5, 16, hsize_t{1} << 31, 3}));  // was int -2147483648
   for (const bool images : {false, true}) {
     DatasetOptions opt;
     opt.load_images = images;
@@ -97,7 +62,7 @@ TEST(HostileInput, LiberoDatasetPastTheByteLimitIsRefusedBeforeReading) {
   const std::string f = dir / "big.hdf5";
   // Every side within its limit, but 100 frames of 16384 x 16384 x 3 (75 GiB) are not: the claim
   // is refused, not allocated.
-  write_libero_with_image_dims(f, {100, 16384, 16384, 3});
+  ASSERT_TRUE(write_libero_with_image_dims(f, {100, 16384, 16384, 3}));
   EXPECT_ONE_LINE_WITH(error_of([&] { read_libero_file(f, true); }), "big.hdf5",
                        "key 'data/demo_0/obs/agentview_rgb'", "exceeds the limit of 4294967296 bytes");
 }
