@@ -1,7 +1,7 @@
 #include "apps/build_info.h"
 
-#include <Eigen/Core>
 #include <fmt/format.h>
+#include <Eigen/Core>
 
 #include "build_commit.h"  // generated at every build (cmake/build_commit.cmake)
 
@@ -69,8 +69,8 @@ std::string build_fingerprint() {
 
 std::string build_summary() {
   return fmt::format("covar {} (commit {}; {}; {}; {}; Eigen {}.{}.{}; GEMM kernels {})", COVAR_VERSION, COVAR_COMMIT,
-                     compiler(), COVAR_BUILD_FLAGS, isa(), EIGEN_WORLD_VERSION, EIGEN_MAJOR_VERSION, EIGEN_MINOR_VERSION,
-                     COVAR_GEMM_KERNELS);
+                     compiler(), COVAR_BUILD_FLAGS, isa(), EIGEN_WORLD_VERSION, EIGEN_MAJOR_VERSION,
+                     EIGEN_MINOR_VERSION, COVAR_GEMM_KERNELS);
 }
 
 }  // namespace covar::cli

@@ -129,8 +129,7 @@ TrainResult bench_train(const RunConfig& rc, int B, int steps, int warmup) {
     t.push_back(seconds_since(t0));
   }
   TrainResult r;
-  r.allocs_per_step = counted ? double(cxx_allocations() - news0) / steps
-                              : std::numeric_limits<double>::quiet_NaN();
+  r.allocs_per_step = counted ? double(cxx_allocations() - news0) / steps : std::numeric_limits<double>::quiet_NaN();
   r.faults_per_step = double(minor_faults() - f0) / steps;
   r.step_s = stats_of(t);
   return r;
@@ -161,15 +160,21 @@ struct DistResult {
   int steps = 0;
 };
 
-DistResult bench_distributed(const std::string& config, const std::vector<std::string>& overrides,
-                             int workers, int threads, int skip) {
+DistResult bench_distributed(const std::string& config, const std::vector<std::string>& overrides, int workers,
+                             int threads, int skip) {
   std::string tmpl = (fs::temp_directory_path() / "covar-bench-XXXXXX").string();  // $TMPDIR or /tmp
   if (!::mkdtemp(tmpl.data())) fail("covar bench: cannot create a temporary directory {}", tmpl);
   const fs::path dir = fs::path(tmpl);
   const fs::path run = dir / "run", log = dir / "train.log";
-  std::vector<std::string> args = {fs::read_symlink("/proc/self/exe").string(), "train", config,
-                                   "--workers", std::to_string(workers), "--threads",
-                                   std::to_string(threads), "--run-dir", run.string()};
+  std::vector<std::string> args = {fs::read_symlink("/proc/self/exe").string(),
+                                   "train",
+                                   config,
+                                   "--workers",
+                                   std::to_string(workers),
+                                   "--threads",
+                                   std::to_string(threads),
+                                   "--run-dir",
+                                   run.string()};
   for (const auto& o : overrides) args.push_back(o);
   std::string err;
   const pid_t pid = spawn_logged(args, log, false, &err);
@@ -198,8 +203,8 @@ DistResult bench_distributed(const std::string& config, const std::vector<std::s
     if (j.is_discarded() || !j.contains("step_seconds") || !j.contains("step")) continue;
     if (j["step"].get<int64_t>() <= skip) continue;
     step.push_back(j["step_seconds"].get<double>());
-    if (j.contains("time_compute_s") && j.contains("time_transfer_s") &&
-        j.contains("time_aggregate_s") && j.contains("time_optimizer_s")) {
+    if (j.contains("time_compute_s") && j.contains("time_transfer_s") && j.contains("time_aggregate_s") &&
+        j.contains("time_optimizer_s")) {
       comp.push_back(j["time_compute_s"].get<double>());
       xfer.push_back(j["time_transfer_s"].get<double>());
       agg.push_back(j["time_aggregate_s"].get<double>());
@@ -258,15 +263,20 @@ void add_bench_command(CLI::App& app) {
   cmd->add_option("--threads", o->threads, "Threads for every measurement")->capture_default_str();
   cmd->add_option("--batch", o->batch, "Training batch")->capture_default_str()->check(CLI::Range(1, 4096));
   cmd->add_option("--steps", o->steps, "Timed training steps (at least 10)")
-      ->capture_default_str()->check(CLI::Range(10, 100000));
+      ->capture_default_str()
+      ->check(CLI::Range(10, 100000));
   cmd->add_option("--warmup", o->warmup, "Untimed steps first")->capture_default_str()->check(CLI::Range(1, 1000));
   cmd->add_option("--sample-steps", o->sample_steps, "Euler steps of the sampling measurement")
-      ->capture_default_str()->check(CLI::Range(1, 10000));
-  cmd->add_option("--sample-runs", o->sample_runs, "Timed sampling runs")->capture_default_str()->check(CLI::Range(1, 1000));
+      ->capture_default_str()
+      ->check(CLI::Range(1, 10000));
+  cmd->add_option("--sample-runs", o->sample_runs, "Timed sampling runs")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1000));
   cmd->add_flag("--skip-sample", o->skip_sample, "Do not measure sampling");
-  cmd->add_option("--gemm-size", o->gemm_n, "n of the n×n×n GEMM peak")->capture_default_str()->check(CLI::Range(64, 8192));
-  cmd->add_option("--workers", o->workers,
-                  "Also time a distributed `covar train` of CONFIG with N local workers")
+  cmd->add_option("--gemm-size", o->gemm_n, "n of the n×n×n GEMM peak")
+      ->capture_default_str()
+      ->check(CLI::Range(64, 8192));
+  cmd->add_option("--workers", o->workers, "Also time a distributed `covar train` of CONFIG with N local workers")
       ->check(CLI::Range(0, 64));
   cmd->add_option("--json", o->json, "Write the figures as JSON to this file ('-' = stdout)");
   cmd->add_option("--sgemm-probe", o->sgemm_probe, "(internal: the library SGEMM measurement's child)")
@@ -306,8 +316,8 @@ void add_bench_command(CLI::App& app) {
       dist = bench_distributed(o->config, ov, o->workers, o->threads, 2);
     }
 
-    fmt::print("covar bench: {} (B={}, {} thread{}, {} products)\n", o->config, B, o->threads, o->threads > 1 ? "s" : "",
-               kind_name(rc.train.precision, kGemmPrecisionNames));
+    fmt::print("covar bench: {} (B={}, {} thread{}, {} products)\n", o->config, B, o->threads,
+               o->threads > 1 ? "s" : "", kind_name(rc.train.precision, kGemmPrecisionNames));
     fmt::print("  {:<34} {:>10} {:>10} {:>10}\n", "", "min", "median", "max");
     auto row = [](const char* what, const Stats& s, double k, const char* unit) {
       fmt::print("  {:<34} {:>10.4g} {:>10.4g} {:>10.4g}  {}\n", what, s.min * k, s.median * k, s.max * k, unit);
@@ -325,14 +335,14 @@ void add_bench_command(CLI::App& app) {
                "  share", 100.0 * gflops / peak.median,
                libs.n > 0 ? fmt::format("{:.0f}%", 100.0 * gflops / libs.median) : std::string("-"),
                100.0 * gflops / fma.max);
-    fmt::print("  {:<34} {:>10.4g} GFLOP (plan), {:.3g} C++ allocations, {:.3g} page faults\n",
-               "  per step", flops_step / 1e9, tr.allocs_per_step, tr.faults_per_step);
+    fmt::print("  {:<34} {:>10.4g} GFLOP (plan), {:.3g} C++ allocations, {:.3g} page faults\n", "  per step",
+               flops_step / 1e9, tr.allocs_per_step, tr.faults_per_step);
     if (!o->skip_sample)
       row(fmt::format("sampling {} steps, B=1 ({} runs)", o->sample_steps, sample.n).c_str(), sample, 1e3, "ms");
     fmt::print("  {:<34} {:>10.1f} MiB\n", "peak resident memory", rss);
     if (o->workers > 0) {
-      fmt::print("  distributed: {} workers x {} thread{}, {} steps of `covar train` (after step 2)\n",
-                 o->workers, o->threads, o->threads > 1 ? "s" : "", dist.steps);
+      fmt::print("  distributed: {} workers x {} thread{}, {} steps of `covar train` (after step 2)\n", o->workers,
+                 o->threads, o->threads > 1 ? "s" : "", dist.steps);
       row("  step", dist.step_s, 1e3, "ms");
       fmt::print("  {:<34} {:>10.4g} samples/s\n", "  at the median", B / dist.step_s.median);
       if (dist.split) {
@@ -366,16 +376,19 @@ void add_bench_command(CLI::App& app) {
           {"library_sgemm_gflops", libs.n > 0 ? to_json(libs) : nlohmann::json()},
           {"library_sgemm", lib.library},
           {"library_sgemm_note", lib.note},
-          {"shares", {{"gemm", gflops / peak.median},
-                      {"library_sgemm", libs.n > 0 ? nlohmann::json(gflops / libs.median) : nlohmann::json()},
-                      {"fma", gflops / fma.max}}},
+          {"shares",
+           {{"gemm", gflops / peak.median},
+            {"library_sgemm", libs.n > 0 ? nlohmann::json(gflops / libs.median) : nlohmann::json()},
+            {"fma", gflops / fma.max}}},
           {"allocations_per_step", tr.allocs_per_step},
           {"page_faults_per_step", tr.faults_per_step},
           {"peak_rss_mib", rss},
       };
       if (!o->skip_sample) j["sample_s"] = to_json(sample), j["sample_steps"] = o->sample_steps;
       if (o->workers > 0) {
-        nlohmann::json d = {{"workers", o->workers}, {"steps", dist.steps}, {"step_s", to_json(dist.step_s)},
+        nlohmann::json d = {{"workers", o->workers},
+                            {"steps", dist.steps},
+                            {"step_s", to_json(dist.step_s)},
                             {"samples_per_s", B / dist.step_s.median}};
         if (dist.split) {
           d["compute_s"] = to_json(dist.compute_s);

@@ -12,10 +12,10 @@
 
 #include "apps/commands.h"
 #include "checkpoints/checkpoint.h"
-#include "core/file_io.h"
 #include "checkpoints/safetensors.h"
 #include "checkpoints/weights_hash.h"
 #include "core/error.h"
+#include "core/file_io.h"
 
 namespace covar::cli {
 namespace {
@@ -26,8 +26,7 @@ void print_tensors(const SafetensorsFile& f) {
   size_t numel = 0;
   for (const auto& t : f.tensors()) numel += t.numel;
   fmt::print("tensors: {} ({} elements) in {}\n", f.tensors().size(), numel, f.name());
-  for (const auto& t : f.tensors())
-    fmt::print("  {}  {}  {}\n", t.name, shape_str(t.shape), dtype_name(t.dtype));
+  for (const auto& t : f.tensors()) fmt::print("  {}  {}  {}\n", t.name, shape_str(t.shape), dtype_name(t.dtype));
 }
 
 void inspect(const fs::path& path) {
@@ -46,11 +45,10 @@ void inspect(const fs::path& path) {
   const fs::path dir = resolve_checkpoint(path);
   const TrainState s = read_checkpoint_state(dir);
   fmt::print("checkpoint: {} (verified)\n", dir.string());
-  fmt::print("step: {}\nstage: {}\nstage_step: {}\nseed: {}\nskipped_steps: {}\nconfig_hash: {}\n",
-             s.step, s.stage, s.stage_step, s.seed, s.skipped_steps, s.config_hash);
+  fmt::print("step: {}\nstage: {}\nstage_step: {}\nseed: {}\nskipped_steps: {}\nconfig_hash: {}\n", s.step, s.stage,
+             s.stage_step, s.seed, s.skipped_steps, s.config_hash);
   fmt::print("metrics:");
-  for (auto it = s.metrics.begin(); it != s.metrics.end(); ++it)
-    fmt::print(" {}={}", it.key(), it.value().dump());
+  for (auto it = s.metrics.begin(); it != s.metrics.end(); ++it) fmt::print(" {}={}", it.key(), it.value().dump());
   fmt::print("\n");
   const auto model = SafetensorsFile::read(dir / "model.safetensors");
   print_tensors(model);
@@ -58,8 +56,7 @@ void inspect(const fs::path& path) {
     if (fs::exists(dir / other, ec))
       fmt::print("{}: {} tensors\n", other, SafetensorsFile::read(dir / other).tensors().size());
   if (fs::exists(dir / "ema.safetensors", ec))
-    fmt::print("ema_weights_hash: {}\n",
-               hex64(weights_hash(SafetensorsFile::read(dir / "ema.safetensors"))));
+    fmt::print("ema_weights_hash: {}\n", hex64(weights_hash(SafetensorsFile::read(dir / "ema.safetensors"))));
   fmt::print("weights_hash: {}\n", hex64(weights_hash(model)));
   // A run's (or checkpoints/) timelines: the head's step directories, then each abandoned one's.
   const fs::path ckpts = fs::is_directory(path / "checkpoints", ec) ? path / "checkpoints" : path;
@@ -88,11 +85,9 @@ void add_ckpt_command(CLI::App& app) {
   auto* ckpt = app.add_subcommand("ckpt", "Inspect checkpoints");
   ckpt->require_subcommand(1);
   auto* ins = ckpt->add_subcommand(
-      "inspect",
-      "Step, stage, metrics, tensors and weights_hash of a checkpoint or .safetensors file");
+      "inspect", "Step, stage, metrics, tensors and weights_hash of a checkpoint or .safetensors file");
   auto path = std::make_shared<std::string>();
-  ins->add_option("PATH", *path, "checkpoint dir, run dir, checkpoints/ dir or .safetensors file")
-      ->required();
+  ins->add_option("PATH", *path, "checkpoint dir, run dir, checkpoints/ dir or .safetensors file")->required();
   ins->callback([path] { inspect(*path); });
 }
 

@@ -2,8 +2,8 @@
 // --defaults every key a reader takes, with its value, type, range and where the value came from.
 #include <fmt/format.h>
 
-#include <cstdio>
 #include <algorithm>
+#include <cstdio>
 #include <filesystem>
 #include <string>
 #include <vector>
@@ -25,7 +25,7 @@ std::string key_listing(const ConfigLog& keys) {
     value = value.substr(value.find('=') + 2);
     while (!value.empty() && value.back() == '\n') value.pop_back();
     left.push_back(k.unset.empty() || k.source != "default" ? fmt::format("{} = {}", key, value)
-                                                                : fmt::format("{} (unset)", key));
+                                                            : fmt::format("{} (unset)", key));
     width = std::max(width, left.back().size());
   }
   std::string out;
@@ -34,8 +34,7 @@ std::string key_listing(const ConfigLog& keys) {
     std::string from = k.source;
     if (!k.origin.empty()) from += " " + k.origin;
     if (k.source == "default" && !k.unset.empty()) from = "unset: " + k.unset;
-    out += fmt::format("{:<{}}  # {}{}, {}\n", left[i++], width, k.type,
-                       k.range.empty() ? "" : " " + k.range, from);
+    out += fmt::format("{:<{}}  # {}{}, {}\n", left[i++], width, k.type, k.range.empty() ? "" : " " + k.range, from);
   }
   return out;
 }

@@ -13,9 +13,9 @@
 #include <optional>
 #include <sstream>
 
+#include <unistd.h>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#include <unistd.h>
 
 #include "apps/commands.h"
 #include "core/error.h"
@@ -67,10 +67,13 @@ void add_eval_command(CLI::App& app) {
     std::vector<std::string> overrides;
   };
   auto o = std::make_shared<Opts>();
-  cmd->add_option("run", o->path, "Run directory or checkpoint directory (with --oracle: or a config file)")->required();
-  cmd->add_option("--episodes", o->episodes, "Fresh simulator scenes per task (default: the run's train.eval_episodes)");
+  cmd->add_option("run", o->path, "Run directory or checkpoint directory (with --oracle: or a config file)")
+      ->required();
+  cmd->add_option("--episodes", o->episodes,
+                  "Fresh simulator scenes per task (default: the run's train.eval_episodes)");
   cmd->add_option("--clips", o->clips, "Validation clips for video and action metrics")->capture_default_str();
-  cmd->add_option("--replan-every", o->replan_every, "Closed loop: control frames per plan, 0 = open loop (default: eval.replan_every)");
+  cmd->add_option("--replan-every", o->replan_every,
+                  "Closed loop: control frames per plan, 0 = open loop (default: eval.replan_every)");
   cmd->add_option("--phrasings", o->phrasings, "both | train | held_out (default: eval.phrasings)")
       ->check(CLI::IsMember({"both", "train", "held_out"}));
   overrides_arg(cmd->add_option("overrides", o->overrides, "With --oracle CONFIG: key=value overrides of the config"));
@@ -98,8 +101,8 @@ void add_eval_command(CLI::App& app) {
         std::fputs(evaluate_oracle(rc, all.normalizer(), ds, settings(rc)).markdown().c_str(), stdout);
       } else {
         const auto policy = Policy::open(o->path);  // a run, a checkpoint or a bundle
-        const EvalResult r = evaluate_oracle(policy->config(), policy->normalizer(), policy->layout(),
-                                             settings(policy->config()));
+        const EvalResult r =
+            evaluate_oracle(policy->config(), policy->normalizer(), policy->layout(), settings(policy->config()));
         std::fputs(r.markdown().c_str(), stdout);
       }
       return;
@@ -108,8 +111,10 @@ void add_eval_command(CLI::App& app) {
       // No dataset: rollout success on the bundle's simulator and scenes, printed, not written.
       const auto policy = Policy::open(o->path);
       if (!policy->sim())
-        fail("{}: the policy was not trained on simulator data: a bundle is evaluated by rollouts only (video "
-             "and action metrics need the dataset: evaluate the run)", o->path);
+        fail(
+            "{}: the policy was not trained on simulator data: a bundle is evaluated by rollouts only (video "
+            "and action metrics need the dataset: evaluate the run)",
+            o->path);
       EvalResult r;
       evaluate_rollouts(policy->context(), policy->model(), policy->refine(), *policy->sim(),
                         settings(policy->config()), r);
@@ -146,7 +151,8 @@ std::vector<float> parse_state(const std::string& text) {
       used = 0;
     }
     while (used < item.size() && std::isspace(static_cast<unsigned char>(item[used]))) ++used;
-    if (item.empty() || used != item.size()) fail("--state: '{}' is not a number (want V,V,... : the joint state)", item);
+    if (item.empty() || used != item.size())
+      fail("--state: '{}' is not a number (want V,V,... : the joint state)", item);
     out.push_back(v);
   }
   return out;
@@ -194,8 +200,10 @@ void add_sample_command(CLI::App& app) {
     const auto policy = Policy::open(o->path);
     const ModelConfig& m = policy->config().model;
     const int H = m.height, W = m.width, T = m.action_steps, L = m.action_dim;
-    if (policy->is_bundle() && o->out.empty()) fail("--out DIR is needed with a bundle (nothing is written into a bundle)");
-    const fs::path out = o->out.empty() ? policy->run()->dir.samples() / fmt::format("manual-{}", o->seed) : fs::path(o->out);
+    if (policy->is_bundle() && o->out.empty())
+      fail("--out DIR is needed with a bundle (nothing is written into a bundle)");
+    const fs::path out =
+        o->out.empty() ? policy->run()->dir.samples() / fmt::format("manual-{}", o->seed) : fs::path(o->out);
     // The start: a clip (a validation episode's, with ground truth), or a one-frame start without.
     data::Clip start;
     std::optional<data::SimState> init;

@@ -3,8 +3,8 @@
 #include <fmt/format.h>
 
 #include "apps/commands.h"
-#include "trainer/run_config.h"
 #include "model/plan.h"
+#include "trainer/run_config.h"
 
 namespace covar::cli {
 
@@ -21,10 +21,8 @@ void add_plan_command(CLI::App& app) {
   config_arg(cmd->add_option("config", o->config, "Run or model config (TOML)"))->required();
   overrides_arg(cmd->add_option("overrides", o->overrides, "key=value overrides"));
   cmd->add_option("--workers", o->workers, "Workers, for traffic and projected step time");
-  cmd->add_option("--gflops", o->gflops, "Sustained GFLOP/s per worker for the projection")
-      ->capture_default_str();
-  cmd->add_option("--bandwidth", o->bandwidth_gbs, "Coordinator link, GB/s, for the projection")
-      ->capture_default_str();
+  cmd->add_option("--gflops", o->gflops, "Sustained GFLOP/s per worker for the projection")->capture_default_str();
+  cmd->add_option("--bandwidth", o->bandwidth_gbs, "Coordinator link, GB/s, for the projection")->capture_default_str();
   cmd->callback([o] {
     const RunConfig rc = load_run_config(o->config, o->overrides, false);
     const ModelConfig& m = rc.model;
@@ -36,12 +34,13 @@ void add_plan_command(CLI::App& app) {
       return fmt::format("{:.3g} {}{}", v, pre[i], unit);
     };
     fmt::print("config: {}\n", o->config);
-    fmt::print("model: F={} {}x{}x{} p={} tokens/frame={} C={} depth={} heads={} | T={} L={} "
-               "C_a={} coupling={} head={} | text {} x {} ({})\n",
-               m.frames, m.channels, m.height, m.width, m.patch, m.tokens_per_frame(), m.hidden,
-               m.depth, m.heads, m.action_steps, m.action_dim, m.action_hidden,
-               kind_name(m.coupling, kCouplingNames), kind_name(m.action_head, kActionHeadNames),
-               m.text.tokens, m.text.width, kind_name(m.text.encoder, kTextSourceNames));
+    fmt::print(
+        "model: F={} {}x{}x{} p={} tokens/frame={} C={} depth={} heads={} | T={} L={} "
+        "C_a={} coupling={} head={} | text {} x {} ({})\n",
+        m.frames, m.channels, m.height, m.width, m.patch, m.tokens_per_frame(), m.hidden, m.depth, m.heads,
+        m.action_steps, m.action_dim, m.action_hidden, kind_name(m.coupling, kCouplingNames),
+        kind_name(m.action_head, kActionHeadNames), m.text.tokens, m.text.width,
+        kind_name(m.text.encoder, kTextSourceNames));
     fmt::print("\nparameters\n");
     for (const auto& [k, v] : p.params) fmt::print("  {:<10} {:>15L}  ({})\n", k, v, human(double(v), ""));
     fmt::print("  {:<10} {:>15L}  ({})\n", "total", p.total_params, human(double(p.total_params), ""));
@@ -56,8 +55,7 @@ void add_plan_command(CLI::App& app) {
     fmt::print("  activations (est.)   {}\n", human(p.activation_bytes_per_sample, "B"));
     fmt::print("\nstate: params + grads + AdamW moments + EMA = {}\n", human(p.state_bytes, "B"));
     const int B = rc.train.global_batch, S = rc.train.shards;
-    fmt::print("step: global batch {} in {} shards: {} per step\n", B, S,
-               human(p.train_flops_per_sample * B, "FLOP"));
+    fmt::print("step: global batch {} in {} shards: {} per step\n", B, S, human(p.train_flops_per_sample * B, "FLOP"));
     if (o->workers > 0) {
       const int N = o->workers;
       // co-training moves the co-generation model (the refinement model is far smaller)
@@ -69,9 +67,10 @@ void add_plan_command(CLI::App& app) {
       fmt::print("  coordinator: {} total\n", human(coord, "B"));
       const double compute = p.train_flops_per_sample * B / (N * o->gflops * 1e9);
       const double transfer = coord / (o->bandwidth_gbs * 1e9);
-      fmt::print("  projected step: compute {:.3f} s at {} GFLOP/s per worker + transfer {:.3f} s at "
-                 "{} GB/s = {:.3f} s\n",
-                 compute, o->gflops, transfer, o->bandwidth_gbs, compute + transfer);
+      fmt::print(
+          "  projected step: compute {:.3f} s at {} GFLOP/s per worker + transfer {:.3f} s at "
+          "{} GB/s = {:.3f} s\n",
+          compute, o->gflops, transfer, o->bandwidth_gbs, compute + transfer);
     }
   });
 }

@@ -50,17 +50,19 @@ void add_train_command(CLI::App& app) {
       ->capture_default_str();
   cmd->add_option("--threads", o->threads, "Threads per worker")->capture_default_str();
   cmd->add_option("--run-dir", o->run_dir, "Run directory (default runs/<name>)");
-  auto* r = cmd->add_option("--resume", *resume, "Resume from the latest valid checkpoint, or from PATH")
-                ->expected(0, 1);
+  auto* r =
+      cmd->add_option("--resume", *resume, "Resume from the latest valid checkpoint, or from PATH")->expected(0, 1);
   cmd->add_option("--stop-at-step", o->stop_at_step, "Stop (checkpointed) once N steps are done");
   cmd->add_flag("--no-eval", o->skip_eval, "Skip sampling and evaluation hooks");
   auto listen = std::make_shared<std::string>();
   cmd->add_option("--listen", *listen,
                   "Also accept workers from other hosts on this interface (name or IPv4 address; sets dds.listen)");
-  cmd->add_flag("--accept-build-mismatch", o->accept_build_mismatch,
-                "Admit workers built differently (logged, recorded in build-mismatches.jsonl; results no longer bit for bit)");
-  cmd->add_flag("--accept-config-change", o->accept_config_change,
-                "With --resume: continue although keys that change the training differ (recorded in config-changes.jsonl)");
+  cmd->add_flag(
+      "--accept-build-mismatch", o->accept_build_mismatch,
+      "Admit workers built differently (logged, recorded in build-mismatches.jsonl; results no longer bit for bit)");
+  cmd->add_flag(
+      "--accept-config-change", o->accept_config_change,
+      "With --resume: continue although keys that change the training differ (recorded in config-changes.jsonl)");
   cmd->callback([o, resume, r, listen] {
     if (!listen->empty()) o->overrides.push_back("dds.listen=" + *listen);
     o->build_fingerprint = fingerprint();

@@ -8,20 +8,19 @@
 #include <algorithm>
 #include <array>
 #include <chrono>
-#include <cstdlib>
-#include <cstdio>
-#include <cstring>
-#include <string_view>
-#include <filesystem>
-#include <thread>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <filesystem>
+#include <string_view>
+#include <thread>
 
 #if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
 #endif
 
 #include <fmt/format.h>
-
 
 namespace covar::cli {
 namespace {
@@ -101,8 +100,8 @@ std::vector<double> measure(const std::string& dir, int n, int threads, int runs
   env.push_back("LD_LIBRARY_PATH=" + dir + (ld && *ld ? std::string(":") + ld : std::string()));
   env.push_back("OPENBLAS_NUM_THREADS=" + std::to_string(threads));
   env.push_back("OMP_NUM_THREADS=" + std::to_string(threads));
-  const std::vector<std::string> args = {"covar", "bench", "--sgemm-probe", std::to_string(n), std::to_string(threads),
-                                         std::to_string(runs)};
+  const std::vector<std::string> args = {
+      "covar", "bench", "--sgemm-probe", std::to_string(n), std::to_string(threads), std::to_string(runs)};
   std::vector<char*> argv, envp;
   for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
   argv.push_back(nullptr);
@@ -131,8 +130,10 @@ std::vector<double> measure(const std::string& dir, int n, int threads, int runs
     const size_t nl = out.find('\n', at);
     const std::string line = out.substr(at, nl == std::string::npos ? std::string::npos : nl - at);
     at = nl == std::string::npos ? out.size() : nl + 1;
-    if (line.starts_with("library ")) loaded = line.substr(8);
-    else if (!line.empty()) g.push_back(std::strtod(line.c_str(), nullptr));
+    if (line.starts_with("library "))
+      loaded = line.substr(8);
+    else if (!line.empty())
+      g.push_back(std::strtod(line.c_str(), nullptr));
   }
   return int(g.size()) == runs ? g : std::vector<double>{};
 }
@@ -152,7 +153,7 @@ std::vector<double> fma_peak_gflops(int threads, int runs) {
   constexpr long kIters = 2'000'000;  // ≈ 4 ms per thread at AVX-512 rates: short enough to run undisturbed
   std::vector<double> out;
   std::vector<float> sink(size_t(threads) * 16, 0.0f);  // a cache line per thread
-  for (int r = 0; r <= runs; ++r) {  // run 0 warms the clocks up
+  for (int r = 0; r <= runs; ++r) {                     // run 0 warms the clocks up
     std::vector<double> flops(size_t(threads), 0.0);
     const auto t0 = Clock::now();
     // One std::thread per share (not the pool, which might give one thread two shares).
@@ -174,8 +175,9 @@ std::vector<double> fma_peak_gflops(int threads, int runs) {
 LibrarySgemm library_sgemm_peak(int n, int threads, int runs) {
   LibrarySgemm best;
   std::vector<std::string> tried;
-  for (const char* dir : {"/usr/lib/x86_64-linux-gnu/openblas-pthread", "/usr/lib/x86_64-linux-gnu/openblas-openmp",
-                          "/usr/lib/aarch64-linux-gnu/openblas-pthread", "/usr/lib/aarch64-linux-gnu/openblas-openmp"}) {
+  for (const char* dir :
+       {"/usr/lib/x86_64-linux-gnu/openblas-pthread", "/usr/lib/x86_64-linux-gnu/openblas-openmp",
+        "/usr/lib/aarch64-linux-gnu/openblas-pthread", "/usr/lib/aarch64-linux-gnu/openblas-openmp"}) {
     if (!std::filesystem::exists(std::string(dir) + "/libopenblas.so.0")) continue;
     std::string loaded;
     std::vector<double> g = measure(dir, n, threads, runs, loaded);
@@ -184,7 +186,8 @@ LibrarySgemm library_sgemm_peak(int n, int threads, int runs) {
       tried.push_back(fmt::format("{}: {} was loaded instead", name, loaded));
       continue;
     }
-    tried.push_back(fmt::format("{} {}", name, g.empty() ? std::string("failed") : fmt::format("{:.4g} GFLOP/s", median(g))));
+    tried.push_back(
+        fmt::format("{} {}", name, g.empty() ? std::string("failed") : fmt::format("{:.4g} GFLOP/s", median(g))));
     if (!g.empty() && (best.gflops.empty() || median(g) > median(best.gflops))) {
       best.gflops = std::move(g);
       best.library = loaded;

@@ -16,9 +16,9 @@ std::vector<double> fma_peak_gflops(int threads, int runs);
 const char* fma_isa();
 
 struct LibrarySgemm {
-  std::string library;        // the .so that won, e.g. /usr/lib/x86_64-linux-gnu/openblas-pthread/libopenblas.so.0
+  std::string library;         // the .so that won, e.g. /usr/lib/x86_64-linux-gnu/openblas-pthread/libopenblas.so.0
   std::vector<double> gflops;  // n×n×n SGEMM runs of that library; empty when none could be loaded
-  std::string note;           // why there is no figure, or what else was tried
+  std::string note;            // why there is no figure, or what else was tried
 };
 // The fastest of the OpenBLAS builds found, each measured in a child process of its own (the
 // library reads OPENBLAS_CORETYPE and its thread settings when it loads), with `threads`

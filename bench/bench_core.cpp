@@ -25,8 +25,7 @@ std::vector<float> randf(size_t n, uint64_t seed) {
 
 void report_flops(benchmark::State& state, double flops_per_iter) {
   state.counters["GFLOP/s"] =
-      benchmark::Counter(flops_per_iter, benchmark::Counter::kIsIterationInvariantRate,
-                         benchmark::Counter::kIs1000);
+      benchmark::Counter(flops_per_iter, benchmark::Counter::kIsIterationInvariantRate, benchmark::Counter::kIs1000);
 }
 
 // The peak: one large square SGEMM through Eigen directly (single product, Eigen's own
@@ -80,10 +79,14 @@ void BM_LinearBench(benchmark::State& state) {
   set_num_threads(1);
 }
 BENCHMARK(BM_LinearBench)
-    ->Args({1, 128, 384})->Args({2, 128, 384})
-    ->Args({1, 128, 512})->Args({2, 128, 512})
-    ->Args({1, 512, 128})->Args({2, 512, 128})
-    ->Unit(benchmark::kMillisecond)->UseRealTime();
+    ->Args({1, 128, 384})
+    ->Args({2, 128, 384})
+    ->Args({1, 128, 512})
+    ->Args({2, 128, 512})
+    ->Args({1, 512, 128})
+    ->Args({2, 512, 128})
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
 
 // SDPA forward + backward at bench sizes, heads 4 × D 32. Arg {threads, kind}:
 // kind 0 spatial (64 groups of 64 tokens), 1 temporal (512 groups of 8 strided tokens),
@@ -110,15 +113,13 @@ void BM_AttentionBench(benchmark::State& state) {
   s.heads = heads;
   s.head_dim = D;
   s.ldq = s.ldk = s.ldv = s.ldo = C;
-  const auto q = randf(rows * C, 5), k = randf(rows * C, 6), v = randf(rows * C, 7),
-             dout = randf(rows * C, 8);
+  const auto q = randf(rows * C, 5), k = randf(rows * C, 6), v = randf(rows * C, 7), dout = randf(rows * C, 8);
   std::vector<float> o(rows * C), dq(rows * C), dk(rows * C), dv(rows * C);
   Buf<float> probs;
   Workspace ws;
   for (auto _ : state) {
     sdpa_forward(s, q.data(), k.data(), v.data(), nullptr, o.data(), probs, ws);
-    sdpa_backward(s, q.data(), k.data(), v.data(), probs, dout.data(), dq.data(), dk.data(),
-                  dv.data(), ws);
+    sdpa_backward(s, q.data(), k.data(), v.data(), probs, dout.data(), dq.data(), dk.data(), dv.data(), ws);
     benchmark::DoNotOptimize(dq.data());
   }
   const double per_group_head = double(s.q.len) * s.kv.len * D;
@@ -126,8 +127,14 @@ void BM_AttentionBench(benchmark::State& state) {
   set_num_threads(1);
 }
 BENCHMARK(BM_AttentionBench)
-    ->Args({1, 0})->Args({2, 0})->Args({1, 1})->Args({2, 1})->Args({1, 2})->Args({2, 2})
-    ->Unit(benchmark::kMillisecond)->UseRealTime();
+    ->Args({1, 0})
+    ->Args({2, 0})
+    ->Args({1, 1})
+    ->Args({2, 1})
+    ->Args({1, 2})
+    ->Args({2, 2})
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
 
 }  // namespace
 }  // namespace covar

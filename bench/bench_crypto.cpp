@@ -63,12 +63,11 @@ void BM_Sodium(benchmark::State& st) {
   std::vector<uint8_t> m(n, 7), tag(16), key(32, 1), nonce(24, 2);
   for (auto _ : st) {
     if (kAes)
-      crypto_aead_aes256gcm_encrypt_detached(m.data(), tag.data(), nullptr, m.data(), n, nullptr, 0,
-                                             nullptr, nonce.data(), key.data());
+      crypto_aead_aes256gcm_encrypt_detached(m.data(), tag.data(), nullptr, m.data(), n, nullptr, 0, nullptr,
+                                             nonce.data(), key.data());
     else
-      crypto_aead_xchacha20poly1305_ietf_encrypt_detached(m.data(), tag.data(), nullptr, m.data(),
-                                                          n, nullptr, 0, nullptr, nonce.data(),
-                                                          key.data());
+      crypto_aead_xchacha20poly1305_ietf_encrypt_detached(m.data(), tag.data(), nullptr, m.data(), n, nullptr, 0,
+                                                          nullptr, nonce.data(), key.data());
     benchmark::ClobberMemory();
   }
   st.SetBytesProcessed(int64_t(st.iterations()) * int64_t(n));

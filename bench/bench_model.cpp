@@ -26,8 +26,7 @@ long minor_faults() {
 }
 
 const ModelConfig& bench_config() {
-  static const ModelConfig cfg =
-      load_run_config(COVAR_SOURCE_DIR "/configs/model/bench.toml", {}, false).model;
+  static const ModelConfig cfg = load_run_config(COVAR_SOURCE_DIR "/configs/model/bench.toml", {}, false).model;
   return cfg;
 }
 

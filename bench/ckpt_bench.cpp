@@ -43,8 +43,7 @@ int main(int argc, char** argv) {
     arena.add(fmt::format("blocks.{}.b", i), {128});
   }
   arena.allocate();
-  for (size_t i = 0; i < arena.size(); ++i)
-    arena.params()[i] = static_cast<float>(i % 1000) * 1e-3f;
+  for (size_t i = 0; i < arena.size(); ++i) arena.params()[i] = static_cast<float>(i % 1000) * 1e-3f;
   AdamW opt(OptimConfig{}, arena);
   Ema ema(EmaConfig{}, arena.params());
   size_t numel = 0;
@@ -61,8 +60,7 @@ int main(int argc, char** argv) {
     const fs::path p = mgr.save(arena, &ema, &opt, st);
     save_s.push_back(now() - t0);
     bytes = 0, file_sizes.clear();
-    for (const auto& e : fs::directory_iterator(p))
-      bytes += e.file_size(), file_sizes.push_back(e.file_size());
+    for (const auto& e : fs::directory_iterator(p)) bytes += e.file_size(), file_sizes.push_back(e.file_size());
 
     t0 = now();
     load_checkpoint(p, {&arena, &ema, &opt});
@@ -85,8 +83,7 @@ int main(int argc, char** argv) {
     for (size_t i = 0; i < file_sizes.size(); ++i) {
       const int fd = ::open((raw / std::to_string(i)).c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
       size_t off = 0;
-      while (off < file_sizes[i])
-        off += static_cast<size_t>(::write(fd, buf.data() + off, file_sizes[i] - off));
+      while (off < file_sizes[i]) off += static_cast<size_t>(::write(fd, buf.data() + off, file_sizes[i] - off));
       ::fsync(fd);
       ::close(fd);
     }
@@ -95,8 +92,7 @@ int main(int argc, char** argv) {
     ::close(dfd);
     disk_s.push_back(now() - t0);
     fs::remove_all(raw);
-    fs::remove_all(
-        p);  // outside the timings: retention's deletes are not part of a save's cost here
+    fs::remove_all(p);  // outside the timings: retention's deletes are not part of a save's cost here
   }
   fs::remove_all(dir);
   // One AdamW step (clip on) over the same arena, for scale.
@@ -113,14 +109,11 @@ int main(int argc, char** argv) {
       "arena: %zu tensors, %zu params (%.1f MB F32); checkpoint: %.1f MB in %zu files; %d runs, "
       "medians\n",
       arena.entries().size(), numel, numel * 4 / 1e6, mb, file_sizes.size(), runs);
-  std::printf("save (write+hash+fsync+rename):  %7.1f MB/s  (%.3f s)\n", mb / median(save_s),
-              median(save_s));
-  std::printf("load (read+verify+parse+copy):   %7.1f MB/s  (%.3f s, page cache warm)\n",
-              mb / median(load_s), median(load_s));
-  std::printf("load, files dropped from cache:    %7.1f MB/s  (%.3f s)\n", mb / median(cold_s),
-              median(cold_s));
-  std::printf("disk (write()+fsync same bytes): %7.1f MB/s  (%.3f s)\n", mb / median(disk_s),
-              median(disk_s));
+  std::printf("save (write+hash+fsync+rename):  %7.1f MB/s  (%.3f s)\n", mb / median(save_s), median(save_s));
+  std::printf("load (read+verify+parse+copy):   %7.1f MB/s  (%.3f s, page cache warm)\n", mb / median(load_s),
+              median(load_s));
+  std::printf("load, files dropped from cache:    %7.1f MB/s  (%.3f s)\n", mb / median(cold_s), median(cold_s));
+  std::printf("disk (write()+fsync same bytes): %7.1f MB/s  (%.3f s)\n", mb / median(disk_s), median(disk_s));
   std::printf("AdamW step (norm + clip + update, 1 thread): %.1f ms\n", 1e3 * median(step_s));
   return 0;
 }

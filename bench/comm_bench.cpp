@@ -53,8 +53,7 @@ struct Run {
   }
 };
 
-void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const std::string& xml,
-           bool tune) {
+void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const std::string& xml, bool tune) {
   const size_t P = bytes / 4;
   CommConfig cfg;
   cfg.run_id = "bench-" + std::to_string(getpid()) + "-" + std::to_string(bytes);
@@ -64,9 +63,9 @@ void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const 
   cfg.tune_malloc = tune;
   CoordinatorLink c(cfg, CoordinatorOptions{P, 2, ""});
   covar::testing::Children kids;
-  auto* w = kids.spawn(COMM_PEER_EXE, {"worker", cfg.run_id, cfg.join_token, "bench=1",
-                                       "chunk_bytes=" + std::to_string(chunk_bytes), "dds=" + xml,
-                                       std::string("tune_malloc=") + (tune ? "1" : "0")});
+  auto* w = kids.spawn(COMM_PEER_EXE,
+                       {"worker", cfg.run_id, cfg.join_token, "bench=1", "chunk_bytes=" + std::to_string(chunk_bytes),
+                        "dds=" + xml, std::string("tune_malloc=") + (tune ? "1" : "0")});
   auto ws = c.wait_for_workers(1, Millis(20000));
   if (ws.empty()) std::exit(2);
   Run r{c, ws[0].worker_id};
@@ -85,12 +84,11 @@ void bench(size_t bytes, int reps, size_t chunk_bytes, const char* label, const 
   double mb = bytes / 1e6;
   if (bytes >= (1 << 20)) {
     std::printf("%s: %.1f MB, chunks %zu KiB, %d reps\n", label, mb, chunk_bytes >> 10, reps);
-    std::printf("  gradient one-way  median %.1f ms  -> %.0f MB/s\n", median(one_way) * 1e3,
-                mb / median(one_way));
+    std::printf("  gradient one-way  median %.1f ms  -> %.0f MB/s\n", median(one_way) * 1e3, mb / median(one_way));
     std::printf("  params one-way    median %.1f ms  -> %.0f MB/s\n", median(params_way) * 1e3,
                 mb / median(params_way));
-    std::printf("  params+grad round median %.1f ms  -> %.0f MB/s (2 x %.1f MB moved)\n",
-                median(round) * 1e3, 2 * mb / median(round), mb);
+    std::printf("  params+grad round median %.1f ms  -> %.0f MB/s (2 x %.1f MB moved)\n", median(round) * 1e3,
+                2 * mb / median(round), mb);
     std::printf("  of which publish_parameters returned after median %.1f ms\n", median(pub) * 1e3);
   } else {
     std::printf("%s: %zu B round trip median %.3f ms, one-way ~%.3f ms (%d reps)\n", label, bytes,

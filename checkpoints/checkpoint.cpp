@@ -11,10 +11,10 @@
 
 #include <spdlog/spdlog.h>
 
-#include "core/file_io.h"
 #include "checkpoints/safetensors.h"
 #include "core/config.h"
 #include "core/error.h"
+#include "core/file_io.h"
 #include "optim/adamw.h"
 #include "optim/ema.h"
 
@@ -35,8 +35,7 @@ struct Written {
   uint64_t size = 0, xxh3 = 0;
 };
 
-Written write_file(FileSystem& fsys, const fs::path& path,
-                   const std::function<void(FileSink&)>& body) {
+Written write_file(FileSystem& fsys, const fs::path& path, const std::function<void(FileSink&)>& body) {
   HashingSink s(fsys.create(path));
   body(s);
   s.sync();
@@ -48,14 +47,13 @@ Written write_text(FileSystem& fsys, const fs::path& path, const std::string& te
   return write_file(fsys, path, [&](FileSink& s) { s.write(text.data(), text.size()); });
 }
 
-std::vector<TensorData> arena_tensors(const std::vector<TensorEntry>& entries,
-                                      std::span<const float> buf, const std::string& prefix = "") {
+std::vector<TensorData> arena_tensors(const std::vector<TensorEntry>& entries, std::span<const float> buf,
+                                      const std::string& prefix = "") {
   std::vector<TensorData> out;
   out.reserve(entries.size());
   for (const auto& e : entries) {
     COVAR_ASSERT(e.offset + e.numel <= buf.size());
-    out.push_back(
-        {prefix + e.name, DType::F32, e.shape, buf.data() + e.offset, e.numel * sizeof(float)});
+    out.push_back({prefix + e.name, DType::F32, e.shape, buf.data() + e.offset, e.numel * sizeof(float)});
   }
   return out;
 }
@@ -65,10 +63,9 @@ json file_entry(const Written& w) {
 }
 
 // Checks `dir/name` against {"size", "xxh3"}; returns the problem or "".
-std::string check_digest(const fs::path& path, const json& want, const uint8_t* data = nullptr,
-                         size_t size = 0) {
-  if (!want.is_object() || !want.contains("size") || !want.contains("xxh3") ||
-      !want["size"].is_number_unsigned() || !want["xxh3"].is_string())
+std::string check_digest(const fs::path& path, const json& want, const uint8_t* data = nullptr, size_t size = 0) {
+  if (!want.is_object() || !want.contains("size") || !want.contains("xxh3") || !want["size"].is_number_unsigned() ||
+      !want["xxh3"].is_string())
     return fmt::format("{}: malformed checksum entry", path.filename().string());
   FileDigest d;
   if (data) {
@@ -83,11 +80,11 @@ std::string check_digest(const fs::path& path, const json& want, const uint8_t* 
     }
   }
   if (d.size != want["size"].get<uint64_t>())
-    return fmt::format("{} has {} bytes, expected {} (truncated?)", path.filename().string(),
-                       d.size, want["size"].get<uint64_t>());
+    return fmt::format("{} has {} bytes, expected {} (truncated?)", path.filename().string(), d.size,
+                       want["size"].get<uint64_t>());
   if (hex64(d.xxh3) != want["xxh3"].get<std::string>())
-    return fmt::format("{} checksum {} does not match {} (corrupt)", path.filename().string(),
-                       hex64(d.xxh3), want["xxh3"].get<std::string>());
+    return fmt::format("{} checksum {} does not match {} (corrupt)", path.filename().string(), hex64(d.xxh3),
+                       want["xxh3"].get<std::string>());
   return "";
 }
 
@@ -132,23 +129,20 @@ std::optional<json> read_verified_state(const fs::path& dir, std::string& proble
   }
   if (!state.is_object() || state.value("format", "") != kFormat || !state.contains("files") ||
       !state["files"].is_object() || !state["files"].contains(kModel)) {
-    problem =
-        fmt::format("state.json is not a {} state (format, files, model.safetensors)", kFormat);
+    problem = fmt::format("state.json is not a {} state (format, files, model.safetensors)", kFormat);
     return std::nullopt;
   }
   return state;
 }
 
-void load_strict(const SafetensorsFile& f, const std::vector<TensorEntry>& entries,
-                 std::span<float> dst, const std::string& prefix) {
+void load_strict(const SafetensorsFile& f, const std::vector<TensorEntry>& entries, std::span<float> dst,
+                 const std::string& prefix) {
   for (const auto& e : entries) {
     const std::string name = prefix + e.name;
     const auto* t = f.find(name);
-    if (!t)
-      fail("{}: tensor '{}' is missing (expected shape {})", f.name(), name, shape_str(e.shape));
+    if (!t) fail("{}: tensor '{}' is missing (expected shape {})", f.name(), name, shape_str(e.shape));
     if (t->shape != e.shape)
-      fail("{}: tensor '{}' has shape {}, expected {}", f.name(), name, shape_str(t->shape),
-           shape_str(e.shape));
+      fail("{}: tensor '{}' has shape {}, expected {}", f.name(), name, shape_str(t->shape), shape_str(e.shape));
     f.to_float(*t, dst.subspan(e.offset, e.numel));
   }
 }
@@ -156,8 +150,8 @@ void load_strict(const SafetensorsFile& f, const std::vector<TensorEntry>& entri
 void reject_unexpected(const SafetensorsFile& f, const std::set<std::string>& expected) {
   for (const auto& t : f.tensors())
     if (!expected.contains(t.name))
-      fail("{}: unexpected tensor '{}' (shape {}): the model has no such parameter", f.name(),
-           t.name, shape_str(t.shape));
+      fail("{}: unexpected tensor '{}' (shape {}): the model has no such parameter", f.name(), t.name,
+           shape_str(t.shape));
 }
 
 }  // namespace
@@ -190,8 +184,7 @@ TrainState state_from_json(const json& j, const std::string& where) {
   TrainState s;
   auto get = [&](const char* key, auto& out, bool (json::*is)() const noexcept) {
     if (!j.contains(key)) fail("{}: state field '{}' is missing", where, key);
-    if (!(j[key].*is)())
-      fail("{}: state field '{}' has the wrong type ({})", where, key, j[key].type_name());
+    if (!(j[key].*is)()) fail("{}: state field '{}' has the wrong type ({})", where, key, j[key].type_name());
     out = j[key].get<std::remove_reference_t<decltype(out)>>();
   };
   get("step", s.step, &json::is_number_integer);
@@ -243,14 +236,11 @@ CheckpointStatus verify_checkpoint(const fs::path& dir) {
   return st;
 }
 
-CheckpointManager::CheckpointManager(fs::path checkpoints_dir, CheckpointConfig config,
-                                     FileSystem* fs)
-    : dir_(std::move(checkpoints_dir)),
-      config_(std::move(config)),
-      fs_(fs ? fs : &default_file_system()) {}
+CheckpointManager::CheckpointManager(fs::path checkpoints_dir, CheckpointConfig config, FileSystem* fs)
+    : dir_(std::move(checkpoints_dir)), config_(std::move(config)), fs_(fs ? fs : &default_file_system()) {}
 
-fs::path CheckpointManager::save(const ParamArena<float>& model, const Ema* ema,
-                                 const AdamW* optimizer, const TrainState& state) {
+fs::path CheckpointManager::save(const ParamArena<float>& model, const Ema* ema, const AdamW* optimizer,
+                                 const TrainState& state) {
   COVAR_ASSERT(state.step >= 0);
   const std::string name = step_dir_name(state.step);
   const fs::path final_dir = dir_ / name;
@@ -270,15 +260,12 @@ fs::path CheckpointManager::save(const ParamArena<float>& model, const Ema* ema,
     }
     fs_->make_dir(tmp);
 
-    const std::map<std::string, std::string> meta = {{"format", "pt"},
-                                                     {"covar.step", std::to_string(state.step)}};
+    const std::map<std::string, std::string> meta = {{"format", "pt"}, {"covar.step", std::to_string(state.step)}};
     json files = json::object();
-    auto write_st = [&](const char* file, const std::vector<TensorData>& tensors,
-                        const char* kind) {
+    auto write_st = [&](const char* file, const std::vector<TensorData>& tensors, const char* kind) {
       auto m = meta;
       m["covar.content"] = kind;
-      files[file] = file_entry(
-          write_file(*fs_, tmp / file, [&](FileSink& s) { write_safetensors(s, tensors, m); }));
+      files[file] = file_entry(write_file(*fs_, tmp / file, [&](FileSink& s) { write_safetensors(s, tensors, m); }));
     };
     write_st(kModel, arena_tensors(model.entries(), model.params()), "model");
     if (ema) write_st(kEma, arena_tensors(model.entries(), ema->weights()), "ema");
@@ -289,11 +276,7 @@ fs::path CheckpointManager::save(const ParamArena<float>& model, const Ema* ema,
       auto t2 = arena_tensors(ents, optimizer->exp_avg_sq(), "exp_avg_sq.");
       t.insert(t.end(), t2.begin(), t2.end());
       for (size_t i = 0; i < ents.size(); ++i)
-        t.push_back({"step." + ents[i].name,
-                     DType::I64,
-                     {},
-                     &optimizer->tensor_steps()[i],
-                     sizeof(int64_t)});
+        t.push_back({"step." + ents[i].name, DType::I64, {}, &optimizer->tensor_steps()[i], sizeof(int64_t)});
       write_st(kOptim, t, "optimizer");
     }
     json sj = state_to_json(state);
@@ -319,12 +302,10 @@ fs::path CheckpointManager::save(const ParamArena<float>& model, const Ema* ema,
     if (!old.empty()) fs::remove_all(old, ec);
   } catch (const Error& e) {
     fs::remove_all(tmp, ec);
-    fail("checkpoint {}: save failed: {} (previous checkpoints are intact)", final_dir.string(),
-         e.what());
+    fail("checkpoint {}: save failed: {} (previous checkpoints are intact)", final_dir.string(), e.what());
   } catch (const std::filesystem::filesystem_error& e) {
     fs::remove_all(tmp, ec);
-    fail("checkpoint {}: save failed: {} (previous checkpoints are intact)", final_dir.string(),
-         e.what());
+    fail("checkpoint {}: save failed: {} (previous checkpoints are intact)", final_dir.string(), e.what());
   }
 
   // `latest` symlink: a convenience for people; readers scan and verify instead.
@@ -335,17 +316,15 @@ fs::path CheckpointManager::save(const ParamArena<float>& model, const Ema* ema,
     fs_->rename(link_tmp, dir_ / "latest");
     fs_->sync_dir(dir_);
   } catch (const std::exception& e) {
-    spdlog::warn("checkpoint {}: could not update the 'latest' link: {}", final_dir.string(),
-                 e.what());
+    spdlog::warn("checkpoint {}: could not update the 'latest' link: {}", final_dir.string(), e.what());
   }
   spdlog::info("checkpoint saved: {}", final_dir.string());
   apply_retention(state.step);
   return final_dir;
 }
 
-std::optional<fs::path> CheckpointManager::save_or_report(const ParamArena<float>& model,
-                                                          const Ema* ema, const AdamW* optimizer,
-                                                          const TrainState& state) {
+std::optional<fs::path> CheckpointManager::save_or_report(const ParamArena<float>& model, const Ema* ema,
+                                                          const AdamW* optimizer, const TrainState& state) {
   try {
     return save(model, ema, optimizer, state);
   } catch (const Error& e) {
@@ -380,8 +359,7 @@ std::optional<fs::path> CheckpointManager::find_latest_valid() const {
   for (auto it = all.rbegin(); it != all.rend(); ++it) {
     const CheckpointStatus st = verify_checkpoint(it->dir);
     if (st.valid) return st.dir;
-    spdlog::warn("checkpoint {} is not usable: {}; trying the previous one", st.dir.string(),
-                 st.problem);
+    spdlog::warn("checkpoint {} is not usable: {}; trying the previous one", st.dir.string(), st.problem);
   }
   return std::nullopt;
 }
@@ -409,13 +387,11 @@ void CheckpointManager::apply_retention(std::optional<int64_t> protect) {
     for (const auto& s : done) {
       std::string problem;
       const auto st = read_verified_state(s.dir, problem);
-      if (!st || !(*st).contains("metrics") || !(*st)["metrics"].contains(config_.best_metric))
-        continue;
+      if (!st || !(*st).contains("metrics") || !(*st)["metrics"].contains(config_.best_metric)) continue;
       const json& v = (*st)["metrics"][config_.best_metric];
       if (!v.is_number() || !std::isfinite(v.get<double>())) continue;
       const double x = v.get<double>();
-      if (!best || (config_.best_mode == "min" ? x < best_v : x > best_v))
-        best = s.step, best_v = x;
+      if (!best || (config_.best_mode == "min" ? x < best_v : x > best_v)) best = s.step, best_v = x;
     }
     if (best) keep.insert(*best);
   }
@@ -476,8 +452,7 @@ TrainState load_checkpoint(const fs::path& dir, const LoadTargets& targets) {
   // Each file is read once: checksum of the bytes in memory, then parsed.
   auto open = [&](const char* name) {
     std::error_code ec;
-    if (!fs::exists(dir / name, ec))
-      fail("{}: not a valid checkpoint: {} is missing", dir.string(), name);
+    if (!fs::exists(dir / name, ec)) fail("{}: not a valid checkpoint: {} is missing", dir.string(), name);
     auto bytes = read_file_bytes(dir / name);
     const std::string p = check_digest(dir / name, files[name], bytes.data(), bytes.size());
     if (!p.empty()) fail("{}: not a valid checkpoint: {}", dir.string(), p);
@@ -504,8 +479,7 @@ TrainState load_checkpoint(const fs::path& dir, const LoadTargets& targets) {
     }
   }
   if (targets.optimizer) {
-    if (!files.contains(kOptim))
-      fail("{}: no optimizer.safetensors to resume the optimizer from", dir.string());
+    if (!files.contains(kOptim)) fail("{}: no optimizer.safetensors to resume the optimizer from", dir.string());
     const auto f = open(kOptim);
     AdamW& o = *targets.optimizer;
     std::set<std::string> names;
@@ -518,8 +492,7 @@ TrainState load_checkpoint(const fs::path& dir, const LoadTargets& targets) {
       const std::string n = "step." + o.entries()[i].name;
       const auto* t = f.find(n);
       if (!t) fail("{}: tensor '{}' is missing", f.name(), n);
-      if (t->numel != 1 || t->dtype != DType::I64)
-        fail("{}: tensor '{}' must be an I64 scalar", f.name(), n);
+      if (t->numel != 1 || t->dtype != DType::I64) fail("{}: tensor '{}' must be an I64 scalar", f.name(), n);
       o.tensor_steps()[i] = f.to_int64(*t)[0];
     }
     o.set_skipped_steps(s.skipped_steps);
@@ -530,20 +503,17 @@ TrainState load_checkpoint(const fs::path& dir, const LoadTargets& targets) {
 
 fs::path resolve_checkpoint(const fs::path& path_in) {
   std::error_code ec;
-  if (!fs::exists(path_in, ec))
-    fail("{}: no such checkpoint, checkpoints or run directory", path_in.string());
+  if (!fs::exists(path_in, ec)) fail("{}: no such checkpoint, checkpoints or run directory", path_in.string());
   // `checkpoints/latest` (a symlink to step-N) is the step directory it names.
   const fs::path path = fs::is_symlink(path_in, ec) ? path_in.parent_path() / fs::read_symlink(path_in, ec) : path_in;
-  if (parse_step_dir_name(path.filename().string()) || fs::exists(path / kDone, ec) ||
-      fs::exists(path / kState, ec)) {
+  if (parse_step_dir_name(path.filename().string()) || fs::exists(path / kDone, ec) || fs::exists(path / kState, ec)) {
     const CheckpointStatus st = verify_checkpoint(path);
     if (!st.valid) fail("{}: not a valid checkpoint: {}", path.string(), st.problem);
     return path;
   }
   const fs::path ckdir = fs::is_directory(path / "checkpoints", ec) ? path / "checkpoints" : path;
   if (const auto latest = CheckpointManager(ckdir).find_latest_valid()) return *latest;
-  fail("{}: no valid checkpoint (looked for step-* directories with DONE in {})", path.string(),
-       ckdir.string());
+  fail("{}: no valid checkpoint (looked for step-* directories with DONE in {})", path.string(), ckdir.string());
 }
 
 void ensure_fresh_start(const fs::path& run_dir) {

@@ -105,9 +105,8 @@ class CheckpointManager {
                              const TrainState& state);
   // save(), honouring config.on_failure: "continue" logs one line and returns nullopt, "stop"
   // rethrows.
-  std::optional<std::filesystem::path> save_or_report(const ParamArena<float>& model,
-                                                      const Ema* ema, const AdamW* optimizer,
-                                                      const TrainState& state);
+  std::optional<std::filesystem::path> save_or_report(const ParamArena<float>& model, const Ema* ema,
+                                                      const AdamW* optimizer, const TrainState& state);
 
   // Every step-* directory, ascending by step. verify = full checksum check of each.
   std::vector<CheckpointStatus> scan(bool verify) const;

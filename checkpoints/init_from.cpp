@@ -48,8 +48,7 @@ InitReport init_from(const InitFromConfig& c, ParamArena<float>& model) {
   fs::path file = c.from;
   std::error_code ec;
   if (fs::is_directory(file, ec))
-    file =
-        resolve_checkpoint(file) / (c.weights == "ema" ? "ema.safetensors" : "model.safetensors");
+    file = resolve_checkpoint(file) / (c.weights == "ema" ? "ema.safetensors" : "model.safetensors");
   else if (!fs::exists(file, ec))
     fail("init.from: {} does not exist", c.from);
   const SafetensorsFile f = SafetensorsFile::read(file);
@@ -60,24 +59,20 @@ InitReport init_from(const InitFromConfig& c, ParamArena<float>& model) {
   for (const auto& t : f.tensors()) {
     const std::string to = apply_rename(c.rename, t.name);
     auto [it, fresh] = mapped.emplace(to, &t);
-    if (!fresh)
-      fail("init.from {}: tensors '{}' and '{}' both map to '{}'", rep.source, it->second->name,
-           t.name, to);
+    if (!fresh) fail("init.from {}: tensors '{}' and '{}' both map to '{}'", rep.source, it->second->name, t.name, to);
   }
   std::vector<std::string> problems;
   for (const auto& e : model.entries()) {
     auto it = mapped.find(e.name);
     const bool allowed = glob_match_any(c.allow_missing, e.name);
     if (it == mapped.end() || it->second->shape != e.shape) {
-      const std::string what =
-          it == mapped.end()
-              ? fmt::format("tensor '{}' (shape {}) is missing", e.name, shape_str(e.shape))
-              : fmt::format("tensor '{}' (from '{}') has shape {}, expected {}", e.name,
-                            it->second->name, shape_str(it->second->shape), shape_str(e.shape));
+      const std::string what = it == mapped.end()
+                                   ? fmt::format("tensor '{}' (shape {}) is missing", e.name, shape_str(e.shape))
+                                   : fmt::format("tensor '{}' (from '{}') has shape {}, expected {}", e.name,
+                                                 it->second->name, shape_str(it->second->shape), shape_str(e.shape));
       if (allowed || !c.strict) {
         rep.kept.push_back(e.name);
-        if (!allowed)
-          spdlog::warn("init.from {}: {}; kept as initialised (strict = false)", rep.source, what);
+        if (!allowed) spdlog::warn("init.from {}: {}; kept as initialised (strict = false)", rep.source, what);
       } else {
         problems.push_back(what);
       }
@@ -89,19 +84,16 @@ InitReport init_from(const InitFromConfig& c, ParamArena<float>& model) {
     mapped.erase(it);
   }
   if (!problems.empty())
-    fail("init.from {}: {}{}; add new tensors to init.allow_missing or fix init.rename", rep.source,
-         problems.front(),
+    fail("init.from {}: {}{}; add new tensors to init.allow_missing or fix init.rename", rep.source, problems.front(),
          problems.size() > 1 ? fmt::format(" (and {} more)", problems.size() - 1) : "");
   for (const auto& [to, t] : mapped) rep.unexpected.push_back(to);
   if (!rep.unexpected.empty()) {
     std::string list;
-    for (size_t i = 0; i < rep.unexpected.size() && i < 8; ++i)
-      list += (i ? ", " : "") + rep.unexpected[i];
-    spdlog::warn("init.from {}: {} source tensors not in the model (ignored): {}{}", rep.source,
-                 rep.unexpected.size(), list, rep.unexpected.size() > 8 ? ", ..." : "");
+    for (size_t i = 0; i < rep.unexpected.size() && i < 8; ++i) list += (i ? ", " : "") + rep.unexpected[i];
+    spdlog::warn("init.from {}: {} source tensors not in the model (ignored): {}{}", rep.source, rep.unexpected.size(),
+                 list, rep.unexpected.size() > 8 ? ", ..." : "");
   }
-  spdlog::info("init.from {}: loaded {} tensors, {} kept as initialised", rep.source, rep.loaded,
-               rep.kept.size());
+  spdlog::info("init.from {}: loaded {} tensors, {} kept as initialised", rep.source, rep.loaded, rep.kept.size());
   return rep;
 }
 

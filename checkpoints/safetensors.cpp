@@ -7,8 +7,8 @@
 #include <cstring>
 #include <set>
 
-#include "core/file_io.h"
 #include "core/error.h"
+#include "core/file_io.h"
 
 namespace covar {
 
@@ -22,10 +22,9 @@ struct DTypeInfo {
   size_t size;
 };
 constexpr DTypeInfo kDTypes[] = {
-    {DType::F64, "F64", 8},   {DType::F32, "F32", 4}, {DType::F16, "F16", 2},
-    {DType::BF16, "BF16", 2}, {DType::I64, "I64", 8}, {DType::I32, "I32", 4},
-    {DType::I16, "I16", 2},   {DType::I8, "I8", 1},   {DType::U64, "U64", 8},
-    {DType::U32, "U32", 4},   {DType::U16, "U16", 2}, {DType::U8, "U8", 1},
+    {DType::F64, "F64", 8},   {DType::F32, "F32", 4}, {DType::F16, "F16", 2}, {DType::BF16, "BF16", 2},
+    {DType::I64, "I64", 8},   {DType::I32, "I32", 4}, {DType::I16, "I16", 2}, {DType::I8, "I8", 1},
+    {DType::U64, "U64", 8},   {DType::U32, "U32", 4}, {DType::U16, "U16", 2}, {DType::U8, "U8", 1},
     {DType::BOOL, "BOOL", 1},
 };
 
@@ -95,11 +94,9 @@ std::string safetensors_header(const std::vector<TensorData>& tensors,
       COVAR_ASSERT(d >= 0);
       numel *= static_cast<size_t>(d);
     }
-    COVAR_ASSERT(numel * dtype_size(t.dtype) == t.nbytes, "tensor '{}': {} bytes for shape {} {}",
-                 t.name, t.nbytes, shape_str(t.shape), dtype_name(t.dtype));
-    j[t.name] = {{"dtype", dtype_name(t.dtype)},
-                 {"shape", t.shape},
-                 {"data_offsets", {offset, offset + t.nbytes}}};
+    COVAR_ASSERT(numel * dtype_size(t.dtype) == t.nbytes, "tensor '{}': {} bytes for shape {} {}", t.name, t.nbytes,
+                 shape_str(t.shape), dtype_name(t.dtype));
+    j[t.name] = {{"dtype", dtype_name(t.dtype)}, {"shape", t.shape}, {"data_offsets", {offset, offset + t.nbytes}}};
     offset += t.nbytes;
   }
   std::string h = j.dump();
@@ -129,13 +126,11 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
   f.bytes_ = std::move(bytes);
   const std::string& file = f.name_;
   const size_t size = f.bytes_.size();
-  if (size < 8)
-    fail("{}: not a safetensors file: {} bytes, shorter than the 8-byte header length", file, size);
+  if (size < 8) fail("{}: not a safetensors file: {} bytes, shorter than the 8-byte header length", file, size);
   uint64_t n = 0;
   for (int i = 0; i < 8; ++i) n |= static_cast<uint64_t>(f.bytes_[i]) << (8 * i);
   if (n > kMaxSafetensorsHeader)
-    fail("{}: safetensors header length {} exceeds the {} byte limit", file, n,
-         kMaxSafetensorsHeader);
+    fail("{}: safetensors header length {} exceeds the {} byte limit", file, n, kMaxSafetensorsHeader);
   if (n > size - 8)
     fail(
         "{}: safetensors header length {} is larger than the file ({} bytes after the length; "
@@ -155,8 +150,7 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
       keys.emplace_back();
     else if (ev == E::object_end)
       keys.pop_back();
-    else if (ev == E::key && !keys.back().insert(parsed.get<std::string>()).second &&
-             duplicate.empty())
+    else if (ev == E::key && !keys.back().insert(parsed.get<std::string>()).second && duplicate.empty())
       duplicate = parsed.get<std::string>();
     return true;
   };
@@ -177,8 +171,7 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
       if (!v.is_object()) fail("{}: __metadata__ is not an object", file);
       for (auto m = v.begin(); m != v.end(); ++m) {
         if (!m.value().is_string())
-          fail("{}: __metadata__ value of '{}' is not a string (safetensors allows strings only)",
-               file, m.key());
+          fail("{}: __metadata__ value of '{}' is not a string (safetensors allows strings only)", file, m.key());
         f.metadata_[m.key()] = m.value().get<std::string>();
       }
       continue;
@@ -193,8 +186,7 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
       fail("{}: tensor '{}': missing or non-string dtype", file, key);
     const std::string ds = v["dtype"].get<std::string>();
     if (!parse_dtype(ds, t.dtype)) fail("{}: tensor '{}': unknown dtype '{}'", file, key, ds);
-    if (!v.contains("shape") || !v["shape"].is_array())
-      fail("{}: tensor '{}': missing or non-array shape", file, key);
+    if (!v.contains("shape") || !v["shape"].is_array()) fail("{}: tensor '{}': missing or non-array shape", file, key);
     size_t numel = 1;
     for (const auto& d : v["shape"]) {
       if (!d.is_number_unsigned())
@@ -206,12 +198,10 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
     }
     t.numel = numel;
     const auto& off = v.contains("data_offsets") ? v["data_offsets"] : nlohmann::json();
-    if (!off.is_array() || off.size() != 2 || !off[0].is_number_unsigned() ||
-        !off[1].is_number_unsigned())
+    if (!off.is_array() || off.size() != 2 || !off[0].is_number_unsigned() || !off[1].is_number_unsigned())
       fail("{}: tensor '{}': data_offsets must be two non-negative integers", file, key);
     const uint64_t b = off[0].get<uint64_t>(), e = off[1].get<uint64_t>();
-    if (b > e)
-      fail("{}: tensor '{}': data_offsets [{}, {}] end before they begin", file, key, b, e);
+    if (b > e) fail("{}: tensor '{}': data_offsets [{}, {}] end before they begin", file, key, b, e);
     if (e > data_size)
       fail(
           "{}: tensor '{}': data_offsets [{}, {}] run past the end of the data ({} bytes; "
@@ -219,8 +209,8 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
           file, key, b, e, data_size);
     size_t want = 0;
     if (__builtin_mul_overflow(numel, dtype_size(t.dtype), &want) || want != e - b)
-      fail("{}: tensor '{}': shape {} of {} needs {} bytes, data_offsets [{}, {}] hold {}", file,
-           key, shape_str(t.shape), ds, numel * dtype_size(t.dtype), b, e, e - b);
+      fail("{}: tensor '{}': shape {} of {} needs {} bytes, data_offsets [{}, {}] hold {}", file, key,
+           shape_str(t.shape), ds, numel * dtype_size(t.dtype), b, e, e - b);
     t.begin = b, t.end = e;
     f.tensors_.push_back(std::move(t));
   }
@@ -234,18 +224,17 @@ SafetensorsFile SafetensorsFile::parse(std::vector<uint8_t> bytes, std::string n
   size_t pos = 0;
   for (const Tensor* t : by_offset) {
     if (t->begin > pos)
-      fail("{}: tensor '{}': gap of {} bytes before its data_offsets [{}, {}]", file, t->name,
-           t->begin - pos, t->begin, t->end);
+      fail("{}: tensor '{}': gap of {} bytes before its data_offsets [{}, {}]", file, t->name, t->begin - pos, t->begin,
+           t->end);
     if (t->begin < pos)
-      fail("{}: tensor '{}': data_offsets [{}, {}] overlap the previous tensor (which ends at {})",
-           file, t->name, t->begin, t->end, pos);
+      fail("{}: tensor '{}': data_offsets [{}, {}] overlap the previous tensor (which ends at {})", file, t->name,
+           t->begin, t->end, pos);
     pos = t->end;
   }
   if (pos != data_size)
-    fail("{}: {} bytes of trailing data after the last tensor (data ends at {}, file has {})", file,
-         data_size - pos, pos, data_size);
-  std::sort(f.tensors_.begin(), f.tensors_.end(),
-            [](const Tensor& a, const Tensor& b) { return a.name < b.name; });
+    fail("{}: {} bytes of trailing data after the last tensor (data ends at {}, file has {})", file, data_size - pos,
+         pos, data_size);
+  std::sort(f.tensors_.begin(), f.tensors_.end(), [](const Tensor& a, const Tensor& b) { return a.name < b.name; });
   return f;
 }
 
@@ -269,8 +258,7 @@ S load_le(const uint8_t* p) {
 }  // namespace
 
 void SafetensorsFile::to_float(const Tensor& t, std::span<float> out) const {
-  COVAR_ASSERT(out.size() == t.numel, "tensor '{}': {} floats for {} elements", t.name, out.size(),
-               t.numel);
+  COVAR_ASSERT(out.size() == t.numel, "tensor '{}': {} floats for {} elements", t.name, out.size(), t.numel);
   const uint8_t* p = bytes_.data() + data_start_ + t.begin;
   const size_t n = t.numel;
   switch (t.dtype) {
@@ -335,8 +323,7 @@ std::vector<int64_t> SafetensorsFile::to_int64(const Tensor& t) const {
         out[i] = p[i];
         break;
       default:
-        fail("{}: tensor '{}': expected an integer dtype, got {}", name_, t.name,
-             dtype_name(t.dtype));
+        fail("{}: tensor '{}': expected an integer dtype, got {}", name_, t.name, dtype_name(t.dtype));
     }
   }
   return out;

@@ -17,8 +17,8 @@ class Hasher {
   void u64(uint64_t v) { bytes(&v, 8); }  // little-endian host (static_assert in safetensors.cpp)
   void bytes(const void* p, size_t n) { XXH3_64bits_update(s_, p, n); }
   void str(std::string_view s) { u64(s.size()), bytes(s.data(), s.size()); }
-  void tensor(std::string_view name, std::string_view dtype, const std::vector<int64_t>& shape,
-              const void* data, size_t nbytes) {
+  void tensor(std::string_view name, std::string_view dtype, const std::vector<int64_t>& shape, const void* data,
+              size_t nbytes) {
     str(name), str(dtype), u64(shape.size());
     for (int64_t d : shape) u64(static_cast<uint64_t>(d));
     u64(nbytes), bytes(data, nbytes);

@@ -15,10 +15,10 @@
 #pragma once
 
 #include <array>
-#include <cstring>
 #include <chrono>
 #include <cstddef>
 #include <cstdint>
+#include <cstring>
 #include <memory>
 #include <span>
 #include <string>
@@ -38,19 +38,19 @@ inline constexpr uint32_t kProtocolVersion = 4;  // docs/protocol.md, "Versionin
 using Millis = std::chrono::milliseconds;
 
 struct CommConfig {
-  std::string run_id;      // [A-Za-z0-9_.-], 1..48 chars; names the partition, selects the domain
-  std::string join_token;  // the run secret: never sent; every message is sealed with keys derived
-                           // from it and the run id, and a worker proves it to join (comm/crypto.h)
-  std::string dds_config;  // Cyclone XML file; empty: the built-in copy of configs/dds/loopback.xml
-  int lease_ms = 0;        // participant lease (failure detection); 0: as the XML says (1 s)
+  std::string run_id;                    // [A-Za-z0-9_.-], 1..48 chars; names the partition, selects the domain
+  std::string join_token;                // the run secret: never sent; every message is sealed with keys derived
+                                         // from it and the run id, and a worker proves it to join (comm/crypto.h)
+  std::string dds_config;                // Cyclone XML file; empty: the built-in copy of configs/dds/loopback.xml
+  int lease_ms = 0;                      // participant lease (failure detection); 0: as the XML says (1 s)
   size_t chunk_bytes = size_t{1} << 20;  // bulk chunk size, 64 KiB..4 MiB, a multiple of 4
   int max_blocking_ms = 10000;           // longest a write may block on a full reliable history
   int domain_id = -1;                    // -1: derived from run_id (domain_for_run)
-  bool tune_malloc = true;  // process-wide mallopt so freed DDS buffers are reused, not re-faulted
+  bool tune_malloc = true;               // process-wide mallopt so freed DDS buffers are reused, not re-faulted
   // Across hosts (docs/multihost.md; comm/netplan.h makes the XML). Both empty: loopback.
-  std::string listen;       // coordinator: dds.listen, the interface (name or IPv4 address) to use
-  std::string coordinator;  // worker: the coordinator's address (the join file's); the interface
-                            // is the one this host routes to it by
+  std::string listen;                   // coordinator: dds.listen, the interface (name or IPv4 address) to use
+  std::string coordinator;              // worker: the coordinator's address (the join file's); the interface
+                                        // is the one this host routes to it by
   std::vector<std::string> interfaces;  // dds.interfaces: what a dds.config XML may send on besides lo
 };
 // Reads the [dds] table: config, lease_ms, chunk_bytes, max_blocking_ms, domain_id, tune_malloc,
@@ -92,8 +92,8 @@ struct Counters {
                                 // from that sender on that DDS instance
   uint64_t joins_refused = 0;   // a Join that does not open (wrong secret) or another version
   uint64_t total() const {
-    return foreign_run + unknown_sender + stale + future + duplicate + unassigned + malformed +
-           bad_checksum + bad_seal + replayed;
+    return foreign_run + unknown_sender + stale + future + duplicate + unassigned + malformed + bad_checksum +
+           bad_seal + replayed;
   }
 };
 
@@ -132,9 +132,9 @@ struct BuildMismatch {
 };
 
 struct CoordinatorEvents {
-  std::vector<WorkerInfo> ready;      // workers that completed the ready handshake
-  std::vector<uint32_t> gone;         // workers lost (liveliness or clean exit)
-  std::vector<ShardGradient> shards;  // shards completed for the current step
+  std::vector<WorkerInfo> ready;          // workers that completed the ready handshake
+  std::vector<uint32_t> gone;             // workers lost (liveliness or clean exit)
+  std::vector<ShardGradient> shards;      // shards completed for the current step
   std::vector<BuildMismatch> mismatched;  // admitted with another build (once per worker)
   bool empty() const { return ready.empty() && gone.empty() && shards.empty() && mismatched.empty(); }
 };
@@ -180,8 +180,7 @@ class CoordinatorLink {
   // those shards are accepted. Assigning a shard again (to another worker, after one was lost)
   // replaces the earlier assignment and discards its partial chunks (a complete shard stays).
   // Returns false (and sends nothing) when the worker is not, or no longer, ready.
-  bool assign(uint32_t worker_id, uint32_t stage, uint64_t param_version,
-              std::span<const uint32_t> shards);
+  bool assign(uint32_t worker_id, uint32_t stage, uint64_t param_version, std::span<const uint32_t> shards);
 
   // Waits up to timeout for something to happen, handles everything that arrived, returns the
   // events (possibly empty on timeout). Returns as soon as there is at least one event.
@@ -204,14 +203,13 @@ class CoordinatorLink {
 
 struct WorkerOptions {
   uint32_t threads = 1;
-  int32_t requested_id = -1;  // preferred id (covar train --workers N); taken: the lowest free one
+  int32_t requested_id = -1;      // preferred id (covar train --workers N); taken: the lowest free one
   std::string build_fingerprint;  // sent in Join (core/fingerprint.h)
 };
 
 struct Admission {
   uint32_t worker_id = 0;
-  size_t param_count =
-      0;  // capacity: the largest vector of the run (CoordinatorOptions::param_count)
+  size_t param_count = 0;  // capacity: the largest vector of the run (CoordinatorOptions::param_count)
   size_t chunk_floats = 0;
   std::string config_text;
   std::string data_spec;  // CoordinatorOptions::data_spec
@@ -276,15 +274,14 @@ class WorkerLink {
 
   // Sends the gradient of one shard (grad.size() = the step's size, see begin_step), chunked
   // (blocks until handed to DDS; grad may be reused when it returns).
-  void send_gradient(uint64_t step, uint32_t shard, uint64_t param_version,
-                     std::span<const float> grad, const ShardLoss& loss);
+  void send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
+                     const ShardLoss& loss);
   // Sends only chunks [chunk_begin, chunk_end) of the shard's gradient (grad is still the whole
   // vector), so a backward pass can ship ranges of the arena as soon as they are final, overlapping
   // transfer with compute. loss must be final (it is known after the forward pass) and the same for
   // every call of a shard. Chunk i covers floats [i*chunk_floats, min(P, (i+1)*chunk_floats)).
-  void send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version,
-                            std::span<const float> grad, const ShardLoss& loss, size_t chunk_begin,
-                            size_t chunk_end);
+  void send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
+                            const ShardLoss& loss, size_t chunk_begin, size_t chunk_end);
   size_t chunk_count(size_t floats) const;  // chunks of a vector of that many floats
   size_t chunk_floats() const;
 

@@ -46,8 +46,8 @@ std::string describe(const Counters& c) {
   return fmt::format(
       "foreign_run {} unknown_sender {} stale {} future {} duplicate {} unassigned {} malformed {} "
       "bad_checksum {} bad_seal {} replayed {} joins_refused {}",
-      c.foreign_run, c.unknown_sender, c.stale, c.future, c.duplicate, c.unassigned, c.malformed,
-      c.bad_checksum, c.bad_seal, c.replayed, c.joins_refused);
+      c.foreign_run, c.unknown_sender, c.stale, c.future, c.duplicate, c.unassigned, c.malformed, c.bad_checksum,
+      c.bad_seal, c.replayed, c.joins_refused);
 }
 
 void clear_status(dds_entity_t e) {
@@ -80,21 +80,18 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
       params_s(keys[crypto::Topic::params], s.domain.guid()),
       control_s(keys[crypto::Topic::control], s.domain.guid()),
       gscratch(detail::kMaxSealedChunk) {
-  if (cfg.join_token.empty())
-    fail("run {}: the coordinator needs a run secret (join token)", cfg.run_id);
-  spdlog::info("run {}: traffic sealed with {}", cfg.run_id,
-               crypto::cipher_name(crypto::preferred_cipher()));
+  if (cfg.join_token.empty()) fail("run {}: the coordinator needs a run secret (join token)", cfg.run_id);
+  spdlog::info("run {}: traffic sealed with {}", cfg.run_id, crypto::cipher_name(crypto::preferred_cipher()));
   COVAR_ASSERT(o.shard_count > 0, "shard_count must be positive");
   if (chunks > 65535)
-    fail("run {}: {} floats need {} chunks of {} bytes; raise dds.chunk_bytes", cfg.run_id,
-         o.param_count, chunks, cfg.chunk_bytes);
+    fail("run {}: {} floats need {} chunks of {} bytes; raise dds.chunk_bytes", cfg.run_id, o.param_count, chunks,
+         cfg.chunk_bytes);
   step_floats = o.param_count;
   step_chunks = chunks;
   ws.attach(join_r.read_condition(), kJoinData);
   ws.attach(ready_r.read_condition(), kReadyData);
   ws.attach(grad_r.read_condition(), kGradData);
-  for (dds_entity_t e :
-       {join_r.get(), reply_w.get(), assign_w.get(), params_w.get(), control_w.get()})
+  for (dds_entity_t e : {join_r.get(), reply_w.get(), assign_w.get(), params_w.get(), control_w.get()})
     ws.attach(e, kStatus);
   // Allocated and pre-faulted once: no per-step heap growth on the receive path.
   grads.assign(o.param_count * o.shard_count, 0.0f);
@@ -104,14 +101,12 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
 }
 
 void CoordinatorLink::Impl::process(Clock::time_point now) {
-  for (dds_entity_t e :
-       {join_r.get(), reply_w.get(), assign_w.get(), params_w.get(), control_w.get()})
+  for (dds_entity_t e : {join_r.get(), reply_w.get(), assign_w.get(), params_w.get(), control_w.get()})
     detail::clear_status(e);
   dds_sample_info_t info;
   {
     detail::Scratch<covar_wire_Join> j;
-    while (join_r.take(j.s, info))
-      on_join(j.s, join_r.sender(info.publication_handle), info.publication_handle, now);
+    while (join_r.take(j.s, info)) on_join(j.s, join_r.sender(info.publication_handle), info.publication_handle, now);
   }
   {
     detail::Scratch<covar_wire_Ready> r;
@@ -136,8 +131,7 @@ void CoordinatorLink::Impl::write(dds::Writer<T>& w, const T& m, const char* top
       if (!member) {
         std::string hex;
         for (uint8_t b : g.v) hex += fmt::format("{:02x}", b);
-        if (std::find(strangers.begin(), strangers.end(), hex) == strangers.end())
-          strangers.push_back(hex);
+        if (std::find(strangers.begin(), strangers.end(), hex) == strangers.end()) strangers.push_back(hex);
       }
     }
     if (strangers.empty()) throw;
@@ -170,8 +164,8 @@ void CoordinatorLink::Impl::refuse(uint64_t nonce, const dds::Guid& to, const st
   replies.push_back(std::move(pr));
 }
 
-void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds::Guid& from,
-                                    dds_instance_handle_t join_pub, Clock::time_point now) {
+void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds::Guid& from, dds_instance_handle_t join_pub,
+                                    Clock::time_point now) {
   if (dds::get_str(j.run_id) != s.cfg.run_id) {
     ++counters.foreign_run;
     return;
@@ -179,9 +173,7 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds::Guid& f
   if (from.empty()) return;  // its writer is already gone
   if (j.protocol_version != kProtocolVersion) {
     refuse(j.nonce, from,
-           fmt::format("protocol version {} is not the coordinator's {}", j.protocol_version,
-                       kProtocolVersion),
-           now);
+           fmt::format("protocol version {} is not the coordinator's {}", j.protocol_version, kProtocolVersion), now);
     return;
   }
   auto ad = crypto::Ad(crypto::Topic::join).str(s.cfg.run_id).u64(j.nonce).u32(j.protocol_version);
@@ -212,7 +204,8 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds::Guid& f
   if (!build_diff.empty() && !opt.accept_build_mismatch) {
     refuse(j.nonce, from,
            "another build (the bitwise guarantee needs the same one; covar train "
-           "--accept-build-mismatch admits it): " + build_diff,
+           "--accept-build-mismatch admits it): " +
+               build_diff,
            now, /*authenticated=*/true);
     return;
   }
@@ -241,11 +234,11 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds::Guid& f
     w.challenge = crypto::random_u64();
     workers.emplace(id, w);
     by_nonce.emplace(j.nonce, id);
-    spdlog::info("run {}: admitted worker {} ({} pid {}, {} threads)", s.cfg.run_id, id,
-                 w.info.host, w.info.pid, w.info.threads);
+    spdlog::info("run {}: admitted worker {} ({} pid {}, {} threads)", s.cfg.run_id, id, w.info.host, w.info.pid,
+                 w.info.threads);
     if (!build_diff.empty()) {
-      spdlog::warn("run {}: worker {} runs another build, admitted (--accept-build-mismatch): {}",
-                   s.cfg.run_id, id, build_diff);
+      spdlog::warn("run {}: worker {} runs another build, admitted (--accept-build-mismatch): {}", s.cfg.run_id, id,
+                   build_diff);
       events.mismatched.push_back({w.info, build_diff});
     }
   }
@@ -273,11 +266,8 @@ void CoordinatorLink::Impl::flush_replies(Clock::time_point now) {
       std::vector<uint8_t> sealed;
       if (pr.refusal.empty() || pr.authenticated) {
         // The AEAD tag over the worker's nonce is the coordinator's proof of the secret.
-        auto ad = crypto::Ad(crypto::Topic::reply)
-                      .str(s.cfg.run_id)
-                      .u64(pr.nonce)
-                      .u32(kProtocolVersion)
-                      .str(pr.refusal);
+        auto ad =
+            crypto::Ad(crypto::Topic::reply).str(s.cfg.run_id).u64(pr.nonce).u32(kProtocolVersion).str(pr.refusal);
         reply_s.seal(pr.body, ad.bytes(), sealed);
       }
       detail::set_sealed(m.sealed, sealed);
@@ -343,8 +333,8 @@ void CoordinatorLink::Impl::check_liveliness() {
       ++it;
       continue;
     }
-    spdlog::warn("run {}: worker {} ({} pid {}) is gone", s.cfg.run_id, it->first,
-                 it->second.info.host, it->second.info.pid);
+    spdlog::warn("run {}: worker {} ({} pid {}) is gone", s.cfg.run_id, it->first, it->second.info.host,
+                 it->second.info.pid);
     if (it->second.state == State::ready) events.gone.push_back(it->first);
     join_r.forget(it->second.join_pub);
     for (auto& st : shards)
@@ -369,8 +359,8 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
   }
   auto ad = crypto::Ad(crypto::Topic::grad).str(s.cfg.run_id).u32(g.shard).u32(g.chunk);
   std::span<const uint8_t> plain;
-  if (!detail::open_fresh(grad_o, detail::sealed_bytes(const_cast<covar_wire_GradChunk&>(g).sealed), ad.bytes(),
-                          from, (uint64_t{g.shard} << 32) | g.chunk, counters, s.cfg.run_id, plain))
+  if (!detail::open_fresh(grad_o, detail::sealed_bytes(const_cast<covar_wire_GradChunk&>(g).sealed), ad.bytes(), from,
+                          (uint64_t{g.shard} << 32) | g.chunk, counters, s.cfg.run_id, plain))
     return;
   crypto::BodyReader r(plain);
   const auto step_of = r.get<uint64_t>();
@@ -402,8 +392,8 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
     return;
   }
   const size_t P = step_floats;
-  if (g.shard >= opt.shard_count || chunk_count != step_chunks || g.chunk >= chunk_count ||
-      total_floats != P || n_floats != chunk_len(g.chunk, P, s.chunk_floats)) {
+  if (g.shard >= opt.shard_count || chunk_count != step_chunks || g.chunk >= chunk_count || total_floats != P ||
+      n_floats != chunk_len(g.chunk, P, s.chunk_floats)) {
     ++counters.malformed;
     return;
   }
@@ -435,22 +425,20 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
     return;
   }
   const size_t cap = opt.param_count;
-  float* dst = grads.data() + static_cast<size_t>(g.shard) * cap +
-               static_cast<size_t>(g.chunk) * s.chunk_floats;
+  float* dst = grads.data() + static_cast<size_t>(g.shard) * cap + static_cast<size_t>(g.chunk) * s.chunk_floats;
   std::memcpy(dst, payload.data(), payload.size());
   traffic.grad_bytes_in += payload.size();
   st.have[g.chunk] = 1;
   if (++st.received == step_chunks) {
     st.complete = true;
-    events.shards.push_back(ShardGradient{
-        step, g.shard, worker_id, st.version,
-        std::span<const float>(grads.data() + static_cast<size_t>(g.shard) * cap, P), st.loss});
+    events.shards.push_back(ShardGradient{step, g.shard, worker_id, st.version,
+                                          std::span<const float>(grads.data() + static_cast<size_t>(g.shard) * cap, P),
+                                          st.loss});
   }
 }
 
-void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t version,
-                                              uint32_t chunk, uint32_t count, uint64_t total,
-                                              const float* p, size_t n, uint64_t sum) {
+void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count,
+                                              uint64_t total, const float* p, size_t n, uint64_t sum) {
   covar_wire_ParamChunk m{};
   m.chunk = chunk;
   dds::set_str(m.run_id, run_id);
@@ -465,10 +453,8 @@ void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t 
   write(params_w, m, "covar_params");
 }
 
-void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t worker_id,
-                                             uint64_t step_of, uint32_t stage,
-                                             uint64_t param_version,
-                                             std::span<const uint32_t> list) {
+void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t worker_id, uint64_t step_of,
+                                             uint32_t stage, uint64_t param_version, std::span<const uint32_t> list) {
   covar_wire_Assignment a{};
   a.worker_id = worker_id;
   dds::set_str(a.run_id, run_id);
@@ -481,8 +467,8 @@ void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t w
   write(assign_w, a, "covar_assignment");
 }
 
-void CoordinatorLink::Impl::write_control(std::string_view run_id, uint64_t seq, uint32_t kind,
-                                          uint64_t step_of, std::string_view reason) {
+void CoordinatorLink::Impl::write_control(std::string_view run_id, uint64_t seq, uint32_t kind, uint64_t step_of,
+                                          std::string_view reason) {
   covar_wire_Control c{};
   dds::set_str(c.run_id, run_id);
   std::vector<uint8_t> body, sealed;
@@ -521,16 +507,15 @@ std::vector<WorkerInfo> CoordinatorLink::workers() const {
 
 void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float> params) {
   Impl& m = *impl_;
-  COVAR_ASSERT(params.size() <= m.opt.param_count, "publish_parameters: {} floats, capacity {}",
-               params.size(), m.opt.param_count);
+  COVAR_ASSERT(params.size() <= m.opt.param_count, "publish_parameters: {} floats, capacity {}", params.size(),
+               m.opt.param_count);
   const size_t cf = m.s.chunk_floats;
   const size_t n_chunks = detail::chunk_count_for(params.size(), cf);
   for (size_t i = 0; i < n_chunks; ++i) {
     size_t n = chunk_len(i, params.size(), cf);
     const float* p = params.data() + i * cf;
-    m.write_param_chunk(m.s.cfg.run_id, version, static_cast<uint32_t>(i),
-                        static_cast<uint32_t>(n_chunks), params.size(), p, n,
-                        detail::checksum(p, n));
+    m.write_param_chunk(m.s.cfg.run_id, version, static_cast<uint32_t>(i), static_cast<uint32_t>(n_chunks),
+                        params.size(), p, n, detail::checksum(p, n));
     m.traffic.param_bytes_out += n * sizeof(float);
   }
 }
@@ -539,8 +524,7 @@ void CoordinatorLink::begin_step(uint64_t step, size_t grad_floats) {
   Impl& m = *impl_;
   COVAR_ASSERT(!m.step_started || step > m.step, "begin_step({}) after step {}", step, m.step);
   if (grad_floats == 0) grad_floats = m.opt.param_count;
-  COVAR_ASSERT(grad_floats <= m.opt.param_count, "begin_step: {} floats, capacity {}", grad_floats,
-               m.opt.param_count);
+  COVAR_ASSERT(grad_floats <= m.opt.param_count, "begin_step: {} floats, capacity {}", grad_floats, m.opt.param_count);
   m.step_floats = grad_floats;
   m.step_chunks = detail::chunk_count_for(grad_floats, m.s.chunk_floats);
   m.step = step;

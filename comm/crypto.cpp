@@ -12,8 +12,8 @@ namespace {
 constexpr char kKdfContext[crypto_kdf_CONTEXTBYTES + 1] = "covarrun";
 
 void nonce_for(Cipher c, uint64_t seq, uint8_t* nonce) {
-  const size_t n = c == Cipher::aes256gcm ? crypto_aead_aes256gcm_NPUBBYTES
-                                          : crypto_aead_xchacha20poly1305_ietf_NPUBBYTES;
+  const size_t n =
+      c == Cipher::aes256gcm ? crypto_aead_aes256gcm_NPUBBYTES : crypto_aead_xchacha20poly1305_ietf_NPUBBYTES;
   std::memset(nonce, 0, n);
   std::memcpy(nonce, &seq, 8);
 }
@@ -32,20 +32,19 @@ EVP_CIPHER_CTX* evp() {
   return ctx.c;
 }
 
-void aes_gcm_seal(uint8_t* m, size_t n, uint8_t* tag, std::span<const uint8_t> ad,
-                  const uint8_t* nonce, const Key& key) {
+void aes_gcm_seal(uint8_t* m, size_t n, uint8_t* tag, std::span<const uint8_t> ad, const uint8_t* nonce,
+                  const Key& key) {
   EVP_CIPHER_CTX* c = evp();
   int len = 0;
   bool ok = EVP_EncryptInit_ex(c, EVP_aes_256_gcm(), nullptr, key.data(), nonce) == 1 &&
             EVP_EncryptUpdate(c, nullptr, &len, ad.data(), static_cast<int>(ad.size())) == 1 &&
             (n == 0 || EVP_EncryptUpdate(c, m, &len, m, static_cast<int>(n)) == 1) &&
-            EVP_EncryptFinal_ex(c, m + n, &len) == 1 &&
-            EVP_CIPHER_CTX_ctrl(c, EVP_CTRL_GCM_GET_TAG, 16, tag) == 1;
+            EVP_EncryptFinal_ex(c, m + n, &len) == 1 && EVP_CIPHER_CTX_ctrl(c, EVP_CTRL_GCM_GET_TAG, 16, tag) == 1;
   COVAR_ASSERT(ok, "AES-256-GCM encryption failed (OpenSSL)");
 }
 
-bool aes_gcm_open(uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad,
-                  const uint8_t* nonce, const Key& key) {
+bool aes_gcm_open(uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad, const uint8_t* nonce,
+                  const Key& key) {
   EVP_CIPHER_CTX* c = evp();
   int len = 0;
   return EVP_DecryptInit_ex(c, EVP_aes_256_gcm(), nullptr, key.data(), nonce) == 1 &&
@@ -88,8 +87,7 @@ RunKeys derive_run_keys(std::string_view run_id, std::string_view secret) {
   uint8_t master[crypto_kdf_KEYBYTES];
   crypto_generichash(master, sizeof master, m.data(), m.size(), nullptr, 0);
   RunKeys k;
-  for (uint8_t t = static_cast<uint8_t>(Topic::join); t <= static_cast<uint8_t>(Topic::control);
-       ++t)
+  for (uint8_t t = static_cast<uint8_t>(Topic::join); t <= static_cast<uint8_t>(Topic::control); ++t)
     crypto_kdf_derive_from_key(k.topic[t].data(), k.topic[t].size(), t, kKdfContext, master);
   sodium_memzero(master, sizeof master);
   sodium_memzero(m.data(), m.size());
@@ -101,8 +99,7 @@ Sealer::Sealer(const Key& topic_key, const dds::Guid& self) : cipher_(preferred_
   key_ = session_key(topic_key, cipher_, self.v.data(), salt_.data());
 }
 
-void Sealer::seal(std::span<const uint8_t> plain, std::span<const uint8_t> ad,
-                  std::vector<uint8_t>& out) {
+void Sealer::seal(std::span<const uint8_t> plain, std::span<const uint8_t> ad, std::vector<uint8_t>& out) {
   out.resize(plain.size() + kOverhead);
   if (!plain.empty()) std::memcpy(out.data() + kHeaderBytes, plain.data(), plain.size());
   seal_in_place(out.data(), plain.size(), ad);
@@ -135,8 +132,7 @@ bool Opener::open(std::span<uint8_t> sealed, std::span<const uint8_t> ad, const 
   if (c != Cipher::aes256gcm && c != Cipher::xchacha20poly1305) return false;
   if (c == Cipher::aes256gcm && !crypto_aead_aes256gcm_is_available()) {
     static bool logged = false;
-    if (!logged)
-      spdlog::error("a peer seals with AES-256-GCM, which this CPU cannot open (no AES-NI)");
+    if (!logged) spdlog::error("a peer seals with AES-256-GCM, which this CPU cannot open (no AES-NI)");
     logged = true;
     return false;
   }
@@ -145,8 +141,7 @@ bool Opener::open(std::span<uint8_t> sealed, std::span<const uint8_t> ad, const 
   std::memcpy(id.data() + 1, sender.v.data(), 16);
   std::memcpy(id.data() + 17, h + 1, kSaltBytes);
   auto known = keys_.find(id);
-  const Key k =
-      known != keys_.end() ? known->second : session_key(topic_key_, c, sender.v.data(), h + 1);
+  const Key k = known != keys_.end() ? known->second : session_key(topic_key_, c, sender.v.data(), h + 1);
   std::memcpy(&seq, h + 1 + kSaltBytes, 8);
   thread_local std::vector<uint8_t> full;
   full.assign(h, h + kHeaderBytes);
@@ -172,20 +167,20 @@ bool Opener::fresh(const dds::Guid& sender, uint64_t instance, uint64_t seq) {
   return true;
 }
 
-void aead_seal(Cipher c, uint8_t* m, size_t n, uint8_t* tag, std::span<const uint8_t> ad,
-               const uint8_t* nonce, const Key& key) {
+void aead_seal(Cipher c, uint8_t* m, size_t n, uint8_t* tag, std::span<const uint8_t> ad, const uint8_t* nonce,
+               const Key& key) {
   if (c == Cipher::aes256gcm)
     aes_gcm_seal(m, n, tag, ad, nonce, key);
   else
-    crypto_aead_xchacha20poly1305_ietf_encrypt_detached(m, tag, nullptr, m, n, ad.data(), ad.size(),
-                                                        nullptr, nonce, key.data());
+    crypto_aead_xchacha20poly1305_ietf_encrypt_detached(m, tag, nullptr, m, n, ad.data(), ad.size(), nullptr, nonce,
+                                                        key.data());
 }
 
-bool aead_open(Cipher c, uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad,
-               const uint8_t* nonce, const Key& key) {
+bool aead_open(Cipher c, uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad, const uint8_t* nonce,
+               const Key& key) {
   if (c == Cipher::aes256gcm) return aes_gcm_open(m, n, tag, ad, nonce, key);
-  return crypto_aead_xchacha20poly1305_ietf_decrypt_detached(m, nullptr, m, n, tag, ad.data(),
-                                                             ad.size(), nonce, key.data()) == 0;
+  return crypto_aead_xchacha20poly1305_ietf_decrypt_detached(m, nullptr, m, n, tag, ad.data(), ad.size(), nonce,
+                                                             key.data()) == 0;
 }
 
 uint64_t random_u64() {

@@ -193,10 +193,10 @@ class Opener {
 // The AEAD itself, in place (m: n bytes of plaintext/ciphertext, then its 16-byte tag written or
 // checked). nonce: 12 bytes (AES-256-GCM) or 24 (XChaCha20-Poly1305). Exposed for the tests that
 // pin it to the standard construction.
-void aead_seal(Cipher c, uint8_t* m, size_t n, uint8_t* tag, std::span<const uint8_t> ad,
-               const uint8_t* nonce, const Key& key);
-bool aead_open(Cipher c, uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad,
-               const uint8_t* nonce, const Key& key);
+void aead_seal(Cipher c, uint8_t* m, size_t n, uint8_t* tag, std::span<const uint8_t> ad, const uint8_t* nonce,
+               const Key& key);
+bool aead_open(Cipher c, uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad, const uint8_t* nonce,
+               const Key& key);
 
 // 8 random bytes (a nonce or challenge), never 0.
 uint64_t random_u64();

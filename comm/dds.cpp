@@ -69,14 +69,12 @@ Domain::Domain(uint32_t domain_id, const std::string& xml) : id_(domain_id) {
       d.domain = Entity(check(dds_create_domain(domain_id, xml.c_str()), "create_domain"));
       d.xml = xml;
     } else if (d.xml != xml) {
-      fail("DDS domain {} is already in use in this process with a different configuration",
-           domain_id);
+      fail("DDS domain {} is already in use in this process with a different configuration", domain_id);
     }
     ++d.refs;
   }
   try {
-    participant_ =
-        Entity(check(dds_create_participant(domain_id, nullptr, nullptr), "create_participant"));
+    participant_ = Entity(check(dds_create_participant(domain_id, nullptr, nullptr), "create_participant"));
     dds_guid_t g;
     check(dds_get_guid(participant_.get(), &g), "get_guid");
     guid_ = to_guid(g);
@@ -116,12 +114,10 @@ bool WriterBase::matches_participant(const Guid& p) const {
 
 std::vector<Guid> WriterBase::matched_participants() const {
   std::vector<dds_instance_handle_t> hs(64);
-  dds_return_t n = check(dds_get_matched_subscriptions(w_.get(), hs.data(), hs.size()),
-                         "get_matched_subscriptions");
+  dds_return_t n = check(dds_get_matched_subscriptions(w_.get(), hs.data(), hs.size()), "get_matched_subscriptions");
   if (static_cast<size_t>(n) > hs.size()) {
     hs.resize(static_cast<size_t>(n));
-    n = check(dds_get_matched_subscriptions(w_.get(), hs.data(), hs.size()),
-              "get_matched_subscriptions");
+    n = check(dds_get_matched_subscriptions(w_.get(), hs.data(), hs.size()), "get_matched_subscriptions");
     n = std::min<dds_return_t>(n, static_cast<dds_return_t>(hs.size()));
   }
   std::vector<Guid> r;
@@ -150,8 +146,7 @@ void WriterBase::write_raw(const void* sample, const char* what) {
 ReaderBase::ReaderBase(dds_entity_t subscriber, dds_entity_t topic, const dds_qos_t* qos) {
   r_ = Entity(check(dds_create_reader(subscriber, topic, qos, nullptr), "create_reader"));
   // Status changes we wait for; data is waited for through the read condition (level-triggered).
-  check(dds_set_status_mask(r_.get(),
-                            DDS_SUBSCRIPTION_MATCHED_STATUS | DDS_LIVELINESS_CHANGED_STATUS),
+  check(dds_set_status_mask(r_.get(), DDS_SUBSCRIPTION_MATCHED_STATUS | DDS_LIVELINESS_CHANGED_STATUS),
         "set_status_mask");
   cond_ = Entity(check(dds_create_readcondition(r_.get(), DDS_ANY_STATE), "create_readcondition"));
 }
@@ -176,8 +171,7 @@ Guid ReaderBase::sender(dds_instance_handle_t publication) {
 std::vector<dds_instance_handle_t> ReaderBase::matched_publications() const {
   std::vector<dds_instance_handle_t> hs(64);
   for (;;) {
-    dds_return_t n = check(dds_get_matched_publications(r_.get(), hs.data(), hs.size()),
-                           "get_matched_publications");
+    dds_return_t n = check(dds_get_matched_publications(r_.get(), hs.data(), hs.size()), "get_matched_publications");
     if (static_cast<size_t>(n) <= hs.size()) {
       hs.resize(static_cast<size_t>(n));
       return hs;
@@ -216,9 +210,7 @@ std::vector<dds_attach_t> WaitSet::wait_until(Clock::time_point deadline) {
   std::vector<dds_attach_t> xs(n_ + 1);
   auto now = Clock::now();
   dds_duration_t rel =
-      deadline <= now
-          ? 0
-          : std::chrono::duration_cast<std::chrono::nanoseconds>(deadline - now).count();
+      deadline <= now ? 0 : std::chrono::duration_cast<std::chrono::nanoseconds>(deadline - now).count();
   dds_return_t n = check(dds_waitset_wait(ws_.get(), xs.data(), xs.size(), rel), "waitset_wait");
   xs.resize(static_cast<size_t>(std::min<dds_return_t>(n, static_cast<dds_return_t>(xs.size()))));
   return xs;

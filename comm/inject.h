@@ -39,14 +39,14 @@ struct ParamChunkFields {
 void send_param_chunk(CoordinatorLink& c, const ParamChunkFields& f);
 
 // An Assignment or a Control with the given fields from c's participant.
-void send_assignment(CoordinatorLink& c, const std::string& run_id, uint32_t worker_id,
-                     uint64_t step, uint64_t param_version, const std::vector<uint32_t>& shards);
+void send_assignment(CoordinatorLink& c, const std::string& run_id, uint32_t worker_id, uint64_t step,
+                     uint64_t param_version, const std::vector<uint32_t>& shards);
 void send_control(CoordinatorLink& c, const std::string& run_id, uint64_t seq, ControlKind kind);
 
 // A Join with the given fields from w's participant (w need not have joined), sealed under the
 // keys of (run_id, token).
-void send_join(WorkerLink& w, const std::string& run_id, const std::string& token,
-               uint32_t protocol_version, uint64_t nonce);
+void send_join(WorkerLink& w, const std::string& run_id, const std::string& token, uint32_t protocol_version,
+               uint64_t nonce);
 
 // Writes the last gradient chunk w sent again, byte for byte, from w's own participant (what a
 // peer that spoofs w's RTPS identity could do): the coordinator counts it as replayed.

@@ -113,9 +113,9 @@ struct CoordinatorLink::Impl {
   };
   struct PendingReply {
     uint64_t nonce = 0;
-    std::string refusal;        // non-empty: a refusal (clear, or sealed when `authenticated`)
+    std::string refusal;         // non-empty: a refusal (clear, or sealed when `authenticated`)
     bool authenticated = false;  // the Join opened: seal the refusal, so the worker trusts it
-    std::vector<uint8_t> body;  // admitted: the body to seal when it is written
+    std::vector<uint8_t> body;   // admitted: the body to seal when it is written
     dds::Guid to;
     dds::Clock::time_point deadline;
   };
@@ -138,12 +138,11 @@ struct CoordinatorLink::Impl {
   void check_liveliness();
   void flush_replies(dds::Clock::time_point now);
   void check_ready();
-  void write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count,
-                         uint64_t total, const float* p, size_t n, uint64_t sum);
+  void write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count, uint64_t total,
+                         const float* p, size_t n, uint64_t sum);
   void write_assignment(std::string_view run_id, uint32_t worker_id, uint64_t step, uint32_t stage,
                         uint64_t param_version, std::span<const uint32_t> shards);
-  void write_control(std::string_view run_id, uint64_t seq, uint32_t kind, uint64_t step,
-                     std::string_view reason);
+  void write_control(std::string_view run_id, uint64_t seq, uint32_t kind, uint64_t step, std::string_view reason);
   // Writes; a write that fails (it cannot hand the sample to DDS within max_blocking_ms) says which
   // matched readers belong to no worker of the run. Writers are KEEP_LAST, so a reader that never
   // acknowledges does not hold one up (comm/session.h).
@@ -151,8 +150,8 @@ struct CoordinatorLink::Impl {
   void write(dds::Writer<T>& w, const T& m, const char* topic);
   // authenticated: the Join opened (a holder of the secret with another build); the refusal is
   // sealed, so the worker can trust it and stop at once.
-  void refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason,
-              dds::Clock::time_point now, bool authenticated = false);
+  void refuse(uint64_t nonce, const dds::Guid& to, const std::string& reason, dds::Clock::time_point now,
+              bool authenticated = false);
 
   detail::Session s;
   CoordinatorOptions opt;
@@ -218,8 +217,8 @@ struct WorkerLink::Impl {
     uint64_t checksum;
     ShardLoss loss;
   };
-  void write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p,
-                        size_t n, std::string_view run_id);
+  void write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p, size_t n,
+                        std::string_view run_id);
 
   detail::Session s;
   WorkerOptions opt;
@@ -239,14 +238,13 @@ struct WorkerLink::Impl {
   dds::WaitSet ws_params;  // parameter chunks, parameter reader status
   crypto::Opener reply_o, assign_o, params_o, control_o;
   crypto::Sealer join_s, ready_s, grad_s;
-  std::vector<uint8_t> send_buf;  // a sealed gradient chunk, allocated and pre-faulted once
-  uint64_t challenge = 0;         // the coordinator's, from the JoinReply; echoed in Ready
+  std::vector<uint8_t> send_buf;                      // a sealed gradient chunk, allocated and pre-faulted once
+  uint64_t challenge = 0;                             // the coordinator's, from the JoinReply; echoed in Ready
   uint32_t last_grad_shard = 0, last_grad_chunk = 0;  // of send_buf (comm/inject.h replays it)
   size_t last_grad_sealed = 0;                        // its sealed length
 
   bool admitted = false;
-  bool params_in_next =
-      false;  // ws_next also wakes on parameter chunks (once a buffer is attached)
+  bool params_in_next = false;  // ws_next also wakes on parameter chunks (once a buffer is attached)
   Admission adm;
   dds::Guid coord;
   bool coord_alive = false;

@@ -175,8 +175,10 @@ void on_end(void* u, const XML_Char* el) {
   std::string t = st.text;
   t.erase(0, t.find_first_not_of(" \t\r\n"));
   t.erase(t.find_last_not_of(" \t\r\n") + 1);
-  if (iequal(el, "AllowMulticast")) st.net.allow_multicast = t;
-  else if (iequal(el, "NetworkInterfaceAddress")) st.net.interfaces.push_back({"", t, "", ""});
+  if (iequal(el, "AllowMulticast"))
+    st.net.allow_multicast = t;
+  else if (iequal(el, "NetworkInterfaceAddress"))
+    st.net.interfaces.push_back({"", t, "", ""});
   st.text.clear();
   if (!st.path.empty()) st.path.pop_back();
 }
@@ -210,9 +212,10 @@ void check_user_xml(const std::string& xml, const std::string& where, uint32_t d
     return iequal(id, "any") || id == std::to_string(domain);
   });
   if (!covered)
-    fail("{}: no <Domain Id=\"any\"> (nor Id=\"{}\") element; covar picks the domain from the run id, and Cyclone "
-         "would use its defaults (all interfaces, multicast) for it",
-         where, domain);
+    fail(
+        "{}: no <Domain Id=\"any\"> (nor Id=\"{}\") element; covar picks the domain from the run id, and Cyclone "
+        "would use its defaults (all interfaces, multicast) for it",
+        where, domain);
   if (!iequal(n.allow_multicast, "false"))
     fail("{}: multicast is {} (<General><AllowMulticast> must be false: covar discovers peers by unicast only)", where,
          n.allow_multicast.empty() ? "Cyclone's default, on" : "'" + n.allow_multicast + "'");
@@ -229,9 +232,10 @@ void check_user_xml(const std::string& xml, const std::string& where, uint32_t d
     const bool listed = std::any_of(allowed.begin(), allowed.end(),
                                     [&](const std::string& a) { return a == i.name || a == i.address; });
     if (!listed)
-      fail("{}: sends on interface '{}', which dds.interfaces does not name (a run across hosts names its interfaces "
-           "explicitly: dds.interfaces = [\"{}\"])",
-           where, id, id);
+      fail(
+          "{}: sends on interface '{}', which dds.interfaces does not name (a run across hosts names its interfaces "
+          "explicitly: dds.interfaces = [\"{}\"])",
+          where, id, id);
   }
 }
 

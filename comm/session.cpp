@@ -31,8 +31,7 @@ uint32_t pick_domain(const CommConfig& c) {
   return domain_for_run(c.run_id);
 }
 
-dds::Entity topic(dds_entity_t pp, const dds_topic_descriptor_t* desc, const char* name,
-                  const dds_qos_t* q) {
+dds::Entity topic(dds_entity_t pp, const dds_topic_descriptor_t* desc, const char* name, const dds_qos_t* q) {
   return dds::Entity(dds::check(dds_create_topic(pp, desc, name, q, nullptr), "create_topic"));
 }
 
@@ -53,10 +52,8 @@ Session::Session(const CommConfig& c)
   std::string p = partition_for_run(cfg.run_id);
   dds_qset_partition1(part.get(), p.c_str());
   dds_entity_t pp = domain.participant();
-  publisher =
-      dds::Entity(dds::check(dds_create_publisher(pp, part.get(), nullptr), "create_publisher"));
-  subscriber =
-      dds::Entity(dds::check(dds_create_subscriber(pp, part.get(), nullptr), "create_subscriber"));
+  publisher = dds::Entity(dds::check(dds_create_publisher(pp, part.get(), nullptr), "create_publisher"));
+  subscriber = dds::Entity(dds::check(dds_create_subscriber(pp, part.get(), nullptr), "create_subscriber"));
   t_join = topic(pp, &covar_wire_Join_desc, "covar_join", qos.get());
   t_reply = topic(pp, &covar_wire_JoinReply_desc, "covar_join_reply", qos.get());
   t_ready = topic(pp, &covar_wire_Ready_desc, "covar_ready", qos.get());

@@ -37,11 +37,10 @@ void read_config(const ConfigNode& n, CommConfig& c) {
 }
 
 void validate_run_id(std::string_view run_id) {
-  if (run_id.empty() || run_id.size() > 48)
-    fail("run id '{}' must have 1 to 48 characters", run_id);
+  if (run_id.empty() || run_id.size() > 48) fail("run id '{}' must have 1 to 48 characters", run_id);
   for (char ch : run_id) {
-    bool ok = (ch >= 'a' && ch <= 'z') || (ch >= 'A' && ch <= 'Z') || (ch >= '0' && ch <= '9') ||
-              ch == '_' || ch == '-' || ch == '.';
+    bool ok = (ch >= 'a' && ch <= 'z') || (ch >= 'A' && ch <= 'Z') || (ch >= '0' && ch <= '9') || ch == '_' ||
+              ch == '-' || ch == '.';
     if (!ok) fail("run id '{}' may only contain letters, digits, '_', '-' and '.'", run_id);
   }
 }
@@ -90,15 +89,13 @@ void substitute_lease(std::string& xml, int lease_ms, const std::string& where) 
   const std::string open = "<LeaseDuration>", close = "</LeaseDuration>";
   auto a = xml.find(open);
   auto b = a == std::string::npos ? a : xml.find(close, a);
-  if (b == std::string::npos)
-    fail("{}: dds.lease_ms is set but the DDS config has no <LeaseDuration> element", where);
+  if (b == std::string::npos) fail("{}: dds.lease_ms is set but the DDS config has no <LeaseDuration> element", where);
   xml.replace(a + open.size(), b - a - open.size(), fmt::format("{}ms", lease_ms));
 }
 }  // namespace
 
 std::string resolve_dds_xml(const CommConfig& c) {
-  const uint32_t domain =
-      c.domain_id >= 0 ? static_cast<uint32_t>(c.domain_id) : domain_for_run(c.run_id);
+  const uint32_t domain = c.domain_id >= 0 ? static_cast<uint32_t>(c.domain_id) : domain_for_run(c.run_id);
   if (!c.dds_config.empty()) {
     std::ifstream in(c.dds_config);
     if (!in) fail("{}: cannot open DDS config (dds.config)", c.dds_config);

@@ -52,8 +52,8 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
       send_buf(detail::kMaxSealedChunk, 0),
       pscratch(detail::kMaxSealedChunk) {
   ws_join.attach(reply_r.read_condition(), kReplyData);
-  for (dds_entity_t e : {join_w.get(), reply_r.get(), ready_w.get(), assign_r.get(), params_r.get(),
-                         grad_w.get(), control_r.get()})
+  for (dds_entity_t e :
+       {join_w.get(), reply_r.get(), ready_w.get(), assign_r.get(), params_r.get(), grad_w.get(), control_r.get()})
     ws_join.attach(e, kStatus);  // an entity may be attached to several waitsets
   ws_next.attach(assign_r.read_condition(), kAssignData);
   ws_next.attach(control_r.read_condition(), kControlData);
@@ -64,8 +64,8 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
 
 namespace {
 void clear_all(WorkerLink::Impl& m) {
-  for (dds_entity_t e : {m.join_w.get(), m.reply_r.get(), m.ready_w.get(), m.assign_r.get(),
-                         m.params_r.get(), m.grad_w.get(), m.control_r.get()})
+  for (dds_entity_t e : {m.join_w.get(), m.reply_r.get(), m.ready_w.get(), m.assign_r.get(), m.params_r.get(),
+                         m.grad_w.get(), m.control_r.get()})
     detail::clear_status(e);
 }
 }  // namespace
@@ -196,8 +196,7 @@ void WorkerLink::Impl::process_control_and_assignments() {
 void WorkerLink::Impl::drain_params() {
   if (!dest) return;
   dds_sample_info_t info;
-  while (params_r.take(pscratch.s, info))
-    on_param_chunk(pscratch.s, params_r.sender(info.publication_handle));
+  while (params_r.take(pscratch.s, info)) on_param_chunk(pscratch.s, params_r.sender(info.publication_handle));
 }
 
 void WorkerLink::Impl::attach(float* d) {
@@ -275,8 +274,7 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
   return true;
 }
 
-WorkerLink::Impl::ReplyOutcome WorkerLink::Impl::on_reply(covar_wire_JoinReply& r,
-                                                          const dds::Guid& from) {
+WorkerLink::Impl::ReplyOutcome WorkerLink::Impl::on_reply(covar_wire_JoinReply& r, const dds::Guid& from) {
   const std::string& run = s.cfg.run_id;
   if (r.nonce != nonce) return {};  // another worker's reply
   if (dds::get_str(r.run_id) != run) {
@@ -315,8 +313,8 @@ WorkerLink::Impl::ReplyOutcome WorkerLink::Impl::on_reply(covar_wire_JoinReply& 
     return {};
   }
   if (chunk_floats != s.chunk_floats)
-    fail("run {}: the coordinator uses dds.chunk_bytes = {}, this worker {}; use the same DDS settings",
-         run, uint64_t{chunk_floats} * 4, s.chunk_floats * 4);
+    fail("run {}: the coordinator uses dds.chunk_bytes = {}, this worker {}; use the same DDS settings", run,
+         uint64_t{chunk_floats} * 4, s.chunk_floats * 4);
   coord = from;
   challenge = their_challenge;
   adm.worker_id = id;
@@ -329,8 +327,7 @@ WorkerLink::Impl::ReplyOutcome WorkerLink::Impl::on_reply(covar_wire_JoinReply& 
 
 // ---------------------------------------------------------------------------------------------
 
-WorkerLink::WorkerLink(const CommConfig& cfg, const WorkerOptions& opt)
-    : impl_(std::make_unique<Impl>(cfg, opt)) {}
+WorkerLink::WorkerLink(const CommConfig& cfg, const WorkerOptions& opt) : impl_(std::make_unique<Impl>(cfg, opt)) {}
 WorkerLink::~WorkerLink() {
   spdlog::info("run {}: worker link closed; dropped messages: {}", impl_->s.cfg.run_id,
                detail::describe(impl_->counters));
@@ -374,9 +371,7 @@ Admission WorkerLink::join(Millis timeout) {
     if (answered) break;
     auto now = Clock::now();
     if (!refusal.empty() && now >= refused_at + kRefusalGrace)
-      fail(
-          "run {}: the coordinator refused this worker: {} (a clear refusal; no sealed reply came)",
-          run, refusal);
+      fail("run {}: the coordinator refused this worker: {} (a clear refusal; no sealed reply came)", run, refusal);
     if (now >= deadline) {
       if (!refusal.empty()) fail("run {}: the coordinator refused this worker: {}", run, refusal);
       timed_out("no answer to Join");
@@ -409,8 +404,7 @@ Admission WorkerLink::join(Millis timeout) {
     // Our proof: the coordinator's challenge, which only a holder of the secret could read.
     std::vector<uint8_t> body, sealed;
     crypto::BodyWriter(body).put(m.nonce).put(m.challenge);
-    m.ready_s.seal(body, crypto::Ad(crypto::Topic::ready).str(run).u32(rd.worker_id).bytes(),
-                   sealed);
+    m.ready_s.seal(body, crypto::Ad(crypto::Topic::ready).str(run).u32(rd.worker_id).bytes(), sealed);
     detail::set_sealed(rd.sealed, sealed);
     m.ready_w.write(rd);
   }
@@ -438,20 +432,17 @@ WorkerEvent WorkerLink::next(Millis timeout) {
   }
 }
 
-ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> dest,
-                                           Millis timeout) {
+ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> dest, Millis timeout) {
   Impl& m = *impl_;
   COVAR_ASSERT(m.admitted, "receive_parameters() before join()");
-  COVAR_ASSERT(dest.size() == m.adm.param_count,
-               "receive_parameters: a buffer of {} floats, expected {}", dest.size(),
+  COVAR_ASSERT(dest.size() == m.adm.param_count, "receive_parameters: a buffer of {} floats, expected {}", dest.size(),
                m.adm.param_count);
   m.attach(dest.data());
   const auto want = static_cast<int64_t>(version);
   const auto deadline = Clock::now() + timeout;
   dds_sample_info_t info;
   for (;;) {
-    while (m.complete_version != want && m.asm_version <= want &&
-           m.params_r.take(m.pscratch.s, info))
+    while (m.complete_version != want && m.asm_version <= want && m.params_r.take(m.pscratch.s, info))
       m.on_param_chunk(m.pscratch.s, m.params_r.sender(info.publication_handle));
     if (m.complete_version == want) return ParamStatus::complete;
     if (m.complete_version > want || m.asm_version > want) return ParamStatus::superseded;
@@ -466,8 +457,8 @@ ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> de
 void WorkerLink::attach_parameters(std::span<float> dest) {
   Impl& m = *impl_;
   COVAR_ASSERT(m.admitted, "attach_parameters() before join()");
-  COVAR_ASSERT(dest.size() == m.adm.param_count, "attach_parameters: {} floats, expected {}",
-               dest.size(), m.adm.param_count);
+  COVAR_ASSERT(dest.size() == m.adm.param_count, "attach_parameters: {} floats, expected {}", dest.size(),
+               m.adm.param_count);
   m.attach(dest.data());
 }
 
@@ -478,8 +469,8 @@ size_t WorkerLink::parameters_floats() const {
   return impl_->complete_version < 0 ? 0 : impl_->complete_floats;
 }
 
-void WorkerLink::send_gradient(uint64_t step, uint32_t shard, uint64_t param_version,
-                               std::span<const float> grad, const ShardLoss& loss) {
+void WorkerLink::send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
+                               const ShardLoss& loss) {
   send_gradient_chunks(step, shard, param_version, grad, loss, 0, chunk_count(grad.size()));
 }
 
@@ -491,28 +482,27 @@ size_t WorkerLink::chunk_floats() const {
 }
 
 void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version,
-                                      std::span<const float> grad, const ShardLoss& loss,
-                                      size_t chunk_begin, size_t chunk_end) {
+                                      std::span<const float> grad, const ShardLoss& loss, size_t chunk_begin,
+                                      size_t chunk_end) {
   Impl& m = *impl_;
   const size_t n_chunks = chunk_count(grad.size());
-  COVAR_ASSERT(chunk_begin <= chunk_end && chunk_end <= n_chunks, "chunks [{}, {}) of {}",
-               chunk_begin, chunk_end, n_chunks);
+  COVAR_ASSERT(chunk_begin <= chunk_end && chunk_end <= n_chunks, "chunks [{}, {}) of {}", chunk_begin, chunk_end,
+               n_chunks);
   COVAR_ASSERT(m.admitted, "send_gradient() before join()");
-  COVAR_ASSERT(grad.size() <= m.adm.param_count, "send_gradient: {} floats, capacity {}",
-               grad.size(), m.adm.param_count);
+  COVAR_ASSERT(grad.size() <= m.adm.param_count, "send_gradient: {} floats, capacity {}", grad.size(),
+               m.adm.param_count);
   const size_t cf = m.s.chunk_floats;
   for (size_t i = chunk_begin; i < chunk_end; ++i) {
     size_t n = chunk_len(i, grad.size(), cf);
     const float* p = grad.data() + i * cf;
-    m.write_grad_chunk(
-        Impl::GradHeader{step, m.adm.worker_id, param_version, static_cast<uint32_t>(n_chunks),
-                         grad.size(), detail::checksum(p, n), loss},
-        shard, static_cast<uint32_t>(i), p, n, m.s.cfg.run_id);
+    m.write_grad_chunk(Impl::GradHeader{step, m.adm.worker_id, param_version, static_cast<uint32_t>(n_chunks),
+                                        grad.size(), detail::checksum(p, n), loss},
+                       shard, static_cast<uint32_t>(i), p, n, m.s.cfg.run_id);
   }
 }
 
-void WorkerLink::Impl::write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk,
-                                        const float* p, size_t n, std::string_view run_id) {
+void WorkerLink::Impl::write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p, size_t n,
+                                        std::string_view run_id) {
   covar_wire_GradChunk g{};
   g.shard = shard;
   g.chunk = chunk;

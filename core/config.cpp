@@ -17,7 +17,9 @@ namespace covar {
 ConfigNode::ConfigNode(const toml::table* table, std::string path, std::string file)
     : table_(table), path_(std::move(path)), file_(std::move(file)) {}
 
-bool ConfigNode::has(std::string_view key) const { return node(key) != nullptr; }
+bool ConfigNode::has(std::string_view key) const {
+  return node(key) != nullptr;
+}
 
 const toml::node* ConfigNode::node(std::string_view key) const {
   return table_ ? table_->get(key) : nullptr;
@@ -47,13 +49,20 @@ namespace {
 
 const char* type_name(const toml::node& n) {
   switch (n.type()) {
-    case toml::node_type::string: return "a string";
-    case toml::node_type::integer: return "an integer";
-    case toml::node_type::floating_point: return "a float";
-    case toml::node_type::boolean: return "a boolean";
-    case toml::node_type::array: return "an array";
-    case toml::node_type::table: return "a table";
-    default: return "a date or time";
+    case toml::node_type::string:
+      return "a string";
+    case toml::node_type::integer:
+      return "an integer";
+    case toml::node_type::floating_point:
+      return "a float";
+    case toml::node_type::boolean:
+      return "a boolean";
+    case toml::node_type::array:
+      return "an array";
+    case toml::node_type::table:
+      return "a table";
+    default:
+      return "a date or time";
   }
 }
 
@@ -89,9 +98,12 @@ struct IntReader {
     return true;
   }
 };
-template <> struct Reader<int> : IntReader<int> {};
-template <> struct Reader<int64_t> : IntReader<int64_t> {};
-template <> struct Reader<uint64_t> : IntReader<uint64_t> {};
+template <>
+struct Reader<int> : IntReader<int> {};
+template <>
+struct Reader<int64_t> : IntReader<int64_t> {};
+template <>
+struct Reader<uint64_t> : IntReader<uint64_t> {};
 template <class F>
 struct FloatReader {
   static constexpr const char* kWant = "a number";
@@ -101,8 +113,10 @@ struct FloatReader {
     return false;
   }
 };
-template <> struct Reader<double> : FloatReader<double> {};
-template <> struct Reader<float> : FloatReader<float> {};
+template <>
+struct Reader<double> : FloatReader<double> {};
+template <>
+struct Reader<float> : FloatReader<float> {};
 template <class E>
 struct Reader<std::vector<E>> {
   static constexpr const char* kWant = "an array";
@@ -133,10 +147,14 @@ struct ToToml {
     }
   }
   static std::string type() {
-    if constexpr (std::is_same_v<T, bool>) return "boolean";
-    else if constexpr (std::is_same_v<T, std::string>) return "string";
-    else if constexpr (std::is_floating_point_v<T>) return "float";
-    else return "integer";
+    if constexpr (std::is_same_v<T, bool>)
+      return "boolean";
+    else if constexpr (std::is_same_v<T, std::string>)
+      return "string";
+    else if constexpr (std::is_floating_point_v<T>)
+      return "float";
+    else
+      return "integer";
   }
 };
 template <class E>
@@ -160,9 +178,12 @@ void ConfigNode::record(std::string_view key, const T& value, std::string range)
   k.source = "default", k.origin.clear();
   if (const toml::node* n = node(key)) {
     const auto& src = n->source().path;
-    if (src && *src == "override") k.source = "command line";
-    else if (!src || *src == file_) k.source = "file", k.origin = file_;
-    else k.source = "base", k.origin = *src;
+    if (src && *src == "override")
+      k.source = "command line";
+    else if (!src || *src == file_)
+      k.source = "file", k.origin = file_;
+    else
+      k.source = "base", k.origin = *src;
   }
 }
 
@@ -170,8 +191,7 @@ template <class T>
 bool ConfigNode::read(std::string_view key, T& out) const {
   used_->insert(std::string(key));  // known, present or not: "did you mean" draws on these
   const toml::node* n = node(key);
-  if (n && !Reader<T>::get(*n, out))
-    fail(key, fmt::format("expected {}, got {}", Reader<T>::kWant, type_name(*n)));
+  if (n && !Reader<T>::get(*n, out)) fail(key, fmt::format("expected {}, got {}", Reader<T>::kWant, type_name(*n)));
   record(key, out);
   return n != nullptr;
 }
@@ -183,21 +203,18 @@ bool ConfigNode::read_in_range(std::string_view key, T& out, T lo, T hi) const {
   (*log_)[full(key)].range = fmt::format("in [{}, {}]", lo, hi);
   if (!present) return false;
   if constexpr (std::is_floating_point_v<T>)
-    if (!std::isfinite(v))
-      fail(key, fmt::format("{} is not a finite number (range [{}, {}])", v, lo, hi));
+    if (!std::isfinite(v)) fail(key, fmt::format("{} is not a finite number (range [{}, {}])", v, lo, hi));
   if (!(v >= lo && v <= hi)) fail(key, fmt::format("{} is out of range [{}, {}]", v, lo, hi));
   out = v;
   return true;
 }
-
 
 template <class T>
 void ConfigNode::require(std::string_view key, T& out) const {
   if (!read(key, out)) throw Error(fmt::format("{}: missing required key '{}'", file_, full(key)));
 }
 
-bool ConfigNode::read_choice(std::string_view key, std::string& out,
-                             const std::vector<std::string>& choices) const {
+bool ConfigNode::read_choice(std::string_view key, std::string& out, const std::vector<std::string>& choices) const {
   std::string v = out;
   const bool present = read(key, v);
   (*log_)[full(key)].range = fmt::format("one of {{{}}}", fmt::join(choices, ", "));
@@ -223,8 +240,7 @@ std::string path_component_problem(std::string_view name) {
   if (name.size() > 255) return "longer than 255 characters";
   for (const char c : name)
     if (!std::isalnum(static_cast<unsigned char>(c)) && c != '.' && c != '_' && c != '-')
-      return fmt::format("'{}' must be one path component of letters, digits, '.', '_' and '-'",
-                         name);
+      return fmt::format("'{}' must be one path component of letters, digits, '.', '_' and '-'", name);
   return "";
 }
 
@@ -267,7 +283,9 @@ std::vector<ConfigNode> ConfigNode::children(std::string_view key) const {
   return out;
 }
 
-void ConfigNode::allow(std::string_view key) const { used_->insert(std::string(key)); }
+void ConfigNode::allow(std::string_view key) const {
+  used_->insert(std::string(key));
+}
 
 void ConfigNode::check_unknown() const {
   if (!table_) return;
@@ -277,8 +295,7 @@ void ConfigNode::check_unknown() const {
     if (used_->contains(key)) continue;
     const std::string near = nearest(key, known);
     std::string loc = k.source().path ? *k.source().path : file_;
-    if (k.source().begin.line > 0)
-      loc += fmt::format(":{}:{}", k.source().begin.line, k.source().begin.column);
+    if (k.source().begin.line > 0) loc += fmt::format(":{}:{}", k.source().begin.line, k.source().begin.column);
     throw Error(fmt::format("{}: unknown key '{}'{}", loc, full(key),
                             near.empty() ? "" : fmt::format(" (did you mean '{}'?)", full(near))));
   }
@@ -328,9 +345,9 @@ void fill_defaults(toml::table& t, const ConfigLog& log) {
   }
 }
 
-#define COVAR_INSTANTIATE(T)                                                      \
-  template bool ConfigNode::read<T>(std::string_view, T&) const;                  \
-  template bool ConfigNode::read_in_range<T>(std::string_view, T&, T, T) const;   \
+#define COVAR_INSTANTIATE(T)                                                    \
+  template bool ConfigNode::read<T>(std::string_view, T&) const;                \
+  template bool ConfigNode::read_in_range<T>(std::string_view, T&, T, T) const; \
   template void ConfigNode::require<T>(std::string_view, T&) const;
 COVAR_INSTANTIATE(int)
 COVAR_INSTANTIATE(int64_t)
@@ -344,7 +361,6 @@ template void ConfigNode::require<std::string>(std::string_view, std::string&) c
 template bool ConfigNode::read<std::vector<double>>(std::string_view, std::vector<double>&) const;
 template bool ConfigNode::read<std::vector<int>>(std::string_view, std::vector<int>&) const;
 template bool ConfigNode::read<std::vector<int64_t>>(std::string_view, std::vector<int64_t>&) const;
-template bool ConfigNode::read<std::vector<std::string>>(std::string_view,
-                                                         std::vector<std::string>&) const;
+template bool ConfigNode::read<std::vector<std::string>>(std::string_view, std::vector<std::string>&) const;
 
 }  // namespace covar

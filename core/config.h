@@ -28,12 +28,12 @@ namespace covar {
 // what `covar config show --defaults` lists, and what fills a run's config.toml with its
 // defaults (fill_defaults), so a changed default cannot silently change a resumed run.
 struct ConfigKey {
-  std::string type;     // boolean, integer, float, string, array
-  std::string range;    // "in [lo, hi]", "one of {a, b, c}", or ""
-  std::string source;   // default | file | base | command line
-  std::string origin;   // the file (file, base), or "" (default, command line)
+  std::string type;    // boolean, integer, float, string, array
+  std::string range;   // "in [lo, hi]", "one of {a, b, c}", or ""
+  std::string source;  // default | file | base | command line
+  std::string origin;  // the file (file, base), or "" (default, command line)
   std::string unset;   // non-empty: the key has no default of its own; what leaving it out means
-  toml::table value;    // {"v": value}
+  toml::table value;   // {"v": value}
 };
 // Dotted key (`model.hidden`, `stages[1].optim.lr`) -> what was read.
 using ConfigLog = std::map<std::string, ConfigKey>;
@@ -58,8 +58,7 @@ class ConfigNode {
   template <class T>
   bool read_in_range(std::string_view key, T& out, T lo, T hi) const;
   // One of the given strings.
-  bool read_choice(std::string_view key, std::string& out,
-                   const std::vector<std::string>& choices) const;
+  bool read_choice(std::string_view key, std::string& out, const std::vector<std::string>& choices) const;
   // A kind: one of a fixed set of names, kept as an enum whose values are 0..N-1 in the order of
   // `names`, so it is read once and no step compares strings (kinds.h of each component lists
   // the names). Same errors and log entry as read_choice.

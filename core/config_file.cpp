@@ -22,8 +22,10 @@ namespace {
 void merge_into(toml::table& dst, toml::table& src) {
   for (auto&& [k, v] : src) {
     toml::node* d = dst.get(k.str());
-    if (d && d->is_table() && v.is_table()) merge_into(*d->as_table(), *v.as_table());
-    else dst.insert_or_assign(k, std::move(v));
+    if (d && d->is_table() && v.is_table())
+      merge_into(*d->as_table(), *v.as_table());
+    else
+      dst.insert_or_assign(k, std::move(v));
   }
 }
 
@@ -34,9 +36,10 @@ void check_keys(const toml::node& n, const fs::path& path) {
   if (const toml::table* t = n.as_table()) {
     for (auto&& [k, v] : *t) {
       if (k.str().find_first_of("\t\n'") != std::string_view::npos)
-        throw Error(fmt::format("{}:{}:{}: a key holding a tab, a line break or a single quote is "
-                                "not supported",
-                                path.string(), k.source().begin.line, k.source().begin.column));
+        throw Error(
+            fmt::format("{}:{}:{}: a key holding a tab, a line break or a single quote is "
+                        "not supported",
+                        path.string(), k.source().begin.line, k.source().begin.column));
       check_keys(v, path);
     }
   } else if (const toml::array* a = n.as_array()) {
@@ -50,23 +53,23 @@ toml::table load_chain(const fs::path& path, std::set<std::string>& seen) {
   // The error_code form: a name too long for the file system is an answer, not an exception
   // (std::filesystem_error escaped main(); found by fuzz/config).
   if (!fs::exists(path, ec))
-    throw Error(fmt::format("{}: config file not found{}", path.string(),
-                            ec ? " (" + ec.message() + ")" : std::string()));
+    throw Error(
+        fmt::format("{}: config file not found{}", path.string(), ec ? " (" + ec.message() + ")" : std::string()));
   if (!seen.insert(canon.string()).second)
     throw Error(fmt::format("{}: 'base' chain includes this file twice (a cycle)", path.string()));
   toml::table t;
   try {
     t = toml::parse_file(path.string());
   } catch (const toml::parse_error& e) {
-    throw Error(fmt::format("{}:{}:{}: {}", path.string(), e.source().begin.line,
-                            e.source().begin.column, e.description()));
+    throw Error(
+        fmt::format("{}:{}:{}: {}", path.string(), e.source().begin.line, e.source().begin.column, e.description()));
   }
   check_keys(t, path);
   if (const toml::node* b = t.get("base")) {
     const auto base = b->value<std::string>();
     if (!base)
-      throw Error(fmt::format("{}:{}:{}: key 'base': expected a string (a path)", path.string(),
-                              b->source().begin.line, b->source().begin.column));
+      throw Error(fmt::format("{}:{}:{}: key 'base': expected a string (a path)", path.string(), b->source().begin.line,
+                              b->source().begin.column));
     toml::table merged = load_chain(path.parent_path() / *base, seen);
     t.erase("base");
     merge_into(merged, t);
@@ -91,23 +94,20 @@ std::string toml_quoted(const std::string& text) {
 
 bool is_bare_key(std::string_view k) {
   return !k.empty() && std::all_of(k.begin(), k.end(), [](char c) {
-    return (c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9') || c == '_' ||
-           c == '-';
+    return (c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9') || c == '_' || c == '-';
   });
 }
 
 // put(table, key) sets the value at the leaf (once per selected [[stages]] entry).
 using Put = std::function<void(toml::table&, const std::string&)>;
 
-void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, const Put& put,
-            const std::string& what) {
+void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, const Put& put, const std::string& what) {
   const std::string& part = parts[i];
   if (part.empty()) throw Error(fmt::format("{}: empty key part", what));
   // A key this creates must be a bare key: toml++ 3.3 prints some others (a tab) unquoted,
   // which makes config.toml unreadable (found by fuzz/config). Every covar key is bare.
   if (!is_bare_key(part) && !t.contains(part))
-    throw Error(fmt::format("{}: key '{}' is not a bare TOML key (letters, digits, '_', '-')", what,
-                            part));
+    throw Error(fmt::format("{}: key '{}' is not a bare TOML key (letters, digits, '_', '-')", what, part));
   if (i + 1 == parts.size()) {
     put(t, part);
     return;
@@ -116,7 +116,8 @@ void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, con
   if (n && n->is_array_of_tables()) {  // [[stages]]: the next part selects entries
     toml::array& arr = *n->as_array();
     const std::string& sel = parts[i + 1];
-    if (i + 2 == parts.size()) throw Error(fmt::format("{}: '{}' names an entry of [[{}]], not a key", what, sel, part));
+    if (i + 2 == parts.size())
+      throw Error(fmt::format("{}: '{}' names an entry of [[{}]], not a key", what, sel, part));
     bool any = false;
     for (size_t k = 0; k < arr.size(); ++k) {
       toml::table& e = *arr.get(k)->as_table();
@@ -126,7 +127,8 @@ void set_in(toml::table& t, const std::vector<std::string>& parts, size_t i, con
         any = true;
       }
     }
-    if (!any) throw Error(fmt::format("{}: no entry '{}' in [[{}]] (use a stage name, an index or *)", what, sel, part));
+    if (!any)
+      throw Error(fmt::format("{}: no entry '{}' in [[{}]] (use a stage name, an index or *)", what, sel, part));
     return;
   }
   if (!n) {
@@ -149,8 +151,9 @@ std::vector<std::string> split_dotted_key(const std::string& key) {
 }
 
 void set_dotted_key(toml::table& root, const std::string& key, const toml::node& value, const std::string& what) {
-  set_in(root, split_dotted_key(key), 0, [&](toml::table& t, const std::string& k) { t.insert_or_assign(k, value); },
-         what);
+  set_in(
+      root, split_dotted_key(key), 0, [&](toml::table& t, const std::string& k) { t.insert_or_assign(k, value); },
+      what);
 }
 
 namespace {
@@ -220,7 +223,8 @@ toml::table load_config_file(const std::string& path, const std::vector<std::str
 namespace {
 void flatten(const toml::node& n, const std::string& key, std::map<std::string, std::string>& out) {
   if (const toml::table* t = n.as_table()) {
-    for (const auto& [k, v] : *t) flatten(v, key.empty() ? std::string(k.str()) : key + "." + std::string(k.str()), out);
+    for (const auto& [k, v] : *t)
+      flatten(v, key.empty() ? std::string(k.str()) : key + "." + std::string(k.str()), out);
   } else if (const toml::array* a = n.as_array(); a && !a->empty() && a->is_array_of_tables()) {
     for (size_t i = 0; i < a->size(); ++i) flatten(*a->get(i), fmt::format("{}[{}]", key, i), out);
   } else {
@@ -250,8 +254,10 @@ std::vector<std::string> differing_keys(const std::vector<std::map<std::string, 
     for (size_t i = 0; i < configs.size() && !differs; ++i) {
       const auto it = configs[i].find(k);
       const std::string* v = it == configs[i].end() ? nullptr : &it->second;
-      if (i == 0) first = v;
-      else differs = (v == nullptr) != (first == nullptr) || (v && *v != *first);
+      if (i == 0)
+        first = v;
+      else
+        differs = (v == nullptr) != (first == nullptr) || (v && *v != *first);
     }
     if (differs) out.push_back(k);
   }

@@ -51,8 +51,7 @@ DirLock DirLock::acquire(const fs::path& dir, const std::string& what) {
   ::gethostname(host, sizeof host - 1);
   const std::string text = "pid " + std::to_string(::getpid()) + " on host " + host + "\n";
   // The holder's line, for the message above; the lock itself is the flock, not the content.
-  if (::ftruncate(l.fd_, 0) != 0 ||
-      ::pwrite(l.fd_, text.data(), text.size(), 0) != ssize_t(text.size()))
+  if (::ftruncate(l.fd_, 0) != 0 || ::pwrite(l.fd_, text.data(), text.size(), 0) != ssize_t(text.size()))
     fail("{}: cannot write the lock file ({})", l.path_.string(), std::strerror(errno));
   return l;
 }

@@ -23,7 +23,7 @@ template <typename... Args>
 
 }  // namespace covar
 
-#define COVAR_ASSERT(cond, ...)                                                              \
-  do {                                                                                       \
+#define COVAR_ASSERT(cond, ...)                                                                    \
+  do {                                                                                             \
     if (!(cond)) ::covar::assert_failed(#cond, __FILE__, __LINE__, ::fmt::format("" __VA_ARGS__)); \
   } while (0)

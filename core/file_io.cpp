@@ -37,8 +37,7 @@ class PosixSink : public FileSink {
     while (n > 0) {
       const ssize_t w = ::write(fd_, p, std::min<size_t>(n, size_t(1) << 30));
       if (w < 0 && errno == EINTR) continue;
-      if (w <= 0)
-        fail("{}: write failed: {}", path_.string(), w < 0 ? errno_text() : "no progress");
+      if (w <= 0) fail("{}: write failed: {}", path_.string(), w < 0 ? errno_text() : "no progress");
       p += w, n -= static_cast<size_t>(w);
     }
   }
@@ -63,8 +62,7 @@ std::unique_ptr<FileSink> FileSystem::create(const fs::path& path, OpenMode mode
 }
 
 void FileSystem::make_dir(const fs::path& path) {
-  if (::mkdir(path.c_str(), 0755) != 0)
-    fail("{}: cannot create directory: {}", path.string(), errno_text());
+  if (::mkdir(path.c_str(), 0755) != 0) fail("{}: cannot create directory: {}", path.string(), errno_text());
 }
 
 void FileSystem::sync_dir(const fs::path& path) {
@@ -104,7 +102,8 @@ void write_file_atomic(const fs::path& path, std::string_view bytes, unsigned pe
     fsys.remove(tmp);
     // The temporary's name in the message is replaced by the file the user knows.
     std::string what = e.what();
-    if (const auto at = what.find(tmp.string()); at != std::string::npos) what.replace(at, tmp.string().size(), path.string());
+    if (const auto at = what.find(tmp.string()); at != std::string::npos)
+      what.replace(at, tmp.string().size(), path.string());
     fail("{}", what);
   }
   fsys.sync_dir(dir);
@@ -150,8 +149,7 @@ std::vector<uint8_t> read_file_bytes(const fs::path& path) {
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
   if (fd < 0) fail("{}: cannot open: {}", path.string(), errno_text());
   struct stat sb {};
-  const size_t expect =
-      ::fstat(fd, &sb) == 0 && sb.st_size > 0 ? static_cast<size_t>(sb.st_size) : 0;
+  const size_t expect = ::fstat(fd, &sb) == 0 && sb.st_size > 0 ? static_cast<size_t>(sb.st_size) : 0;
   // Sized from fstat plus one spare byte, so a file that grew is still read to its end.
   std::vector<uint8_t> out(expect + 1);
   size_t have = 0;

@@ -49,8 +49,8 @@ FileSystem& default_file_system();
 // `path`, fsync of the directory. Every step is checked. On failure (a full disk, a read-only
 // directory) the temporary file is removed, `path` keeps its previous contents, and the error
 // names `path`.
-void write_file_atomic(const std::filesystem::path& path, std::string_view bytes,
-                       unsigned permissions = 0644, FileSystem& fs = default_file_system());
+void write_file_atomic(const std::filesystem::path& path, std::string_view bytes, unsigned permissions = 0644,
+                       FileSystem& fs = default_file_system());
 
 // Appends whole lines to a file (created if missing), one checked write(2) per line, so each
 // line is in the file when line() returns; a line that does not fit fails naming the file (a

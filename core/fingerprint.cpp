@@ -16,8 +16,10 @@ std::vector<std::pair<std::string, std::string>> fields(std::string_view s) {
     s = nl == std::string_view::npos ? std::string_view{} : s.substr(nl + 1);
     if (line.empty()) continue;
     const size_t eq = line.find('=');
-    if (eq == std::string_view::npos) out.emplace_back(std::string(line), "");
-    else out.emplace_back(std::string(line.substr(0, eq)), std::string(line.substr(eq + 1)));
+    if (eq == std::string_view::npos)
+      out.emplace_back(std::string(line), "");
+    else
+      out.emplace_back(std::string(line.substr(0, eq)), std::string(line.substr(eq + 1)));
   }
   return out;
 }

@@ -124,9 +124,13 @@ void set_num_threads(int n) {
   if (n > 1) g_pool = std::make_unique<Pool>(n - 1);
 }
 
-int num_threads() { return g_threads; }
+int num_threads() {
+  return g_threads;
+}
 
-int thread_index() { return t_index; }
+int thread_index() {
+  return t_index;
+}
 
 void parallel_for(int n, TaskRef fn) {
   if (n <= 0) return;

@@ -22,8 +22,9 @@ int thread_index();
 class TaskRef {
  public:
   template <class F, class = std::enable_if_t<!std::is_same_v<std::decay_t<F>, TaskRef>>>
-  TaskRef(F&& f) : obj_(const_cast<void*>(static_cast<const void*>(&f))),  // NOLINT: implicit
-                   call_([](void* o, int i) { (*static_cast<std::remove_reference_t<F>*>(o))(i); }) {}
+  TaskRef(F&& f)
+      : obj_(const_cast<void*>(static_cast<const void*>(&f))),  // NOLINT: implicit
+        call_([](void* o, int i) { (*static_cast<std::remove_reference_t<F>*>(o))(i); }) {}
   void operator()(int i) const { call_(obj_, i); }
 
  private:

@@ -27,10 +27,8 @@ uint64_t splitmix64(uint64_t x) {
 }
 }  // namespace
 
-CounterRng::CounterRng(uint64_t seed, RngStream stream, uint32_t stage, uint64_t step,
-                       uint64_t sample) {
-  const uint64_t k =
-      splitmix64(seed ^ splitmix64((static_cast<uint64_t>(stream) << 32) | stage));
+CounterRng::CounterRng(uint64_t seed, RngStream stream, uint32_t stage, uint64_t step, uint64_t sample) {
+  const uint64_t k = splitmix64(seed ^ splitmix64((static_cast<uint64_t>(stream) << 32) | stage));
   key_ = {static_cast<uint32_t>(k), static_cast<uint32_t>(k >> 32)};
   step_ = static_cast<uint32_t>(step);
   sample_ = static_cast<uint32_t>(sample);
@@ -40,8 +38,8 @@ CounterRng::CounterRng(uint64_t seed, RngStream stream, uint32_t stage, uint64_t
 uint32_t CounterRng::draw(uint64_t i) const {
   // Counter = (block, high words, step, sample); the word index picks a block and a lane.
   const uint64_t block = i >> 2;
-  const std::array<uint32_t, 4> c = {static_cast<uint32_t>(block),
-                                     static_cast<uint32_t>(block >> 32) ^ high_, step_, sample_};
+  const std::array<uint32_t, 4> c = {static_cast<uint32_t>(block), static_cast<uint32_t>(block >> 32) ^ high_, step_,
+                                     sample_};
   return philox4x32(c, key_)[i & 3];
 }
 

@@ -15,14 +15,14 @@ std::array<uint32_t, 4> philox4x32(std::array<uint32_t, 4> counter, std::array<u
 
 // Streams keep the draws of different purposes apart.
 enum class RngStream : uint32_t {
-  kClip = 1,       // which clip and frame offset a sample gets
-  kTimestep = 2,   // rectified-flow timesteps
-  kNoise = 3,      // rectified-flow noise x1
-  kTextDrop = 4,   // CFG text dropout
-  kInit = 5,       // parameter initialisation
-  kSampler = 6,    // sampling noise
-  kSim = 7,        // simulator scenes
-  kSplit = 8,      // dataset splits and other bookkeeping
+  kClip = 1,      // which clip and frame offset a sample gets
+  kTimestep = 2,  // rectified-flow timesteps
+  kNoise = 3,     // rectified-flow noise x1
+  kTextDrop = 4,  // CFG text dropout
+  kInit = 5,      // parameter initialisation
+  kSampler = 6,   // sampling noise
+  kSim = 7,       // simulator scenes
+  kSplit = 8,     // dataset splits and other bookkeeping
   kTest = 99,
 };
 
@@ -43,7 +43,7 @@ class CounterRng {
   }
 
  private:
-  std::array<uint32_t, 2> key_;  // from (seed, stream, stage)
+  std::array<uint32_t, 2> key_;    // from (seed, stream, stage)
   uint32_t step_, sample_, high_;  // counter words besides the block index
 };
 

@@ -15,7 +15,6 @@
 
 namespace covar::data {
 
-std::vector<Episode> read_calvin_dir(const std::string& dir, const std::string& action_key,
-                                     bool load_images);
+std::vector<Episode> read_calvin_dir(const std::string& dir, const std::string& action_key, bool load_images);
 
 }  // namespace covar::data

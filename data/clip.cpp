@@ -128,8 +128,7 @@ std::vector<bool> validation_mask(const Dataset& ds, const ClipConfig& cfg) {
 ClipSampler::ClipSampler(const Dataset& ds, const ClipConfig& cfg, Split split)
     : ds_(ds), cfg_(cfg), split_(split), norm_(ds.stats, cfg.normalize) {
   const std::vector<bool> val = validation_mask(ds, cfg);
-  const std::vector<std::string> tasks =
-      cfg.tasks.empty() ? std::vector<std::string>{} : expand_tasks(cfg.tasks);
+  const std::vector<std::string> tasks = cfg.tasks.empty() ? std::vector<std::string>{} : expand_tasks(cfg.tasks);
   for (size_t i = 0; i < ds.episodes.size(); ++i) {
     if (split == Split::kTrain && val[i]) continue;
     if (split == Split::kVal && !val[i]) continue;
@@ -143,14 +142,11 @@ ClipSampler::ClipSampler(const Dataset& ds, const ClipConfig& cfg, Split split)
   }
   if (cfg.actions == ClipActions::kDelta && ds.action_dim >= 2) delta_stats(ds, cfg, norm_);
   if (norm_.dims() != ds.action_dim)
-    fail("{}: key 'action_stats': {} dims, the episodes have {}", ds.path, norm_.dims(),
-         ds.action_dim);
+    fail("{}: key 'action_stats': {} dims, the episodes have {}", ds.path, norm_.dims(), ds.action_dim);
 }
 
 int ClipSampler::span() const {
-  return std::max((cfg_.frames - 1) * cfg_.frame_stride,
-                  (cfg_.action_steps - 1) * cfg_.action_stride) +
-         1;
+  return std::max((cfg_.frames - 1) * cfg_.frame_stride, (cfg_.action_steps - 1) * cfg_.action_stride) + 1;
 }
 
 Clip ClipSampler::sample(uint64_t seed, uint32_t stage, uint64_t step, uint64_t index) const {
@@ -169,8 +165,7 @@ Clip ClipSampler::sample(uint64_t seed, uint32_t stage, uint64_t step, uint64_t 
   return clip_at(e, t0);
 }
 
-ClipBatch ClipSampler::batch(uint64_t seed, uint32_t stage, uint64_t step,
-                             const ShardRange& r) const {
+ClipBatch ClipSampler::batch(uint64_t seed, uint32_t stage, uint64_t step, const ShardRange& r) const {
   ClipBatch b;
   b.size = r.size();
   b.frames = cfg_.frames;
@@ -194,8 +189,7 @@ ClipBatch ClipSampler::batch(uint64_t seed, uint32_t stage, uint64_t step,
 
 Clip ClipSampler::clip_at(int e, int t0) const {
   const Episode& ep = ds_.episodes.at(e);
-  COVAR_ASSERT(t0 >= 0 && t0 < ep.frames, "clip start {} outside episode of {} frames", t0,
-               ep.frames);
+  COVAR_ASSERT(t0 >= 0 && t0 < ep.frames, "clip start {} outside episode of {} frames", t0, ep.frames);
   if (ep.rgb.empty()) fail("{}: episode '{}' was opened without images", ep.file, ep.id);
   Clip c;
   c.frames = cfg_.frames;
@@ -255,8 +249,8 @@ void frame_to_tensor(const uint8_t* rgb, int src_h, int src_w, int h, int w, flo
   }
 }
 
-Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage,
-                 uint64_t step, uint64_t index, Split split) {
+Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage, uint64_t step, uint64_t index,
+                 Split split) {
   return ClipSampler(ds, cfg, split).sample(seed, stage, step, index);
 }
 

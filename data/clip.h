@@ -42,17 +42,17 @@ enum class ClipActions { kAbsolute, kDelta };
 inline constexpr std::array<const char*, 2> kClipActionsNames{"absolute", "delta"};
 
 struct ClipConfig {
-  int frames = 8;                    // F
-  int frame_stride = 2;              // episode frames between video frames
-  int action_steps = 16;             // T
-  int action_stride = 1;             // episode frames between action rows
-  int height = 32, width = 32;       // model resolution (`resolution = R` sets both)
-  ActionNorm normalize = ActionNorm::kMinmax;  // minmax -> [-1, 1] | meanstd -> z-score | none
-  double val_fraction = 0.1;         // episodes held out for validation
-  uint64_t split_seed = 0;           // which episodes are validation (independent of the run seed)
-  ClipStart start = ClipStart::kRandom;             // random | episode_start
+  int frames = 8;                                // F
+  int frame_stride = 2;                          // episode frames between video frames
+  int action_steps = 16;                         // T
+  int action_stride = 1;                         // episode frames between action rows
+  int height = 32, width = 32;                   // model resolution (`resolution = R` sets both)
+  ActionNorm normalize = ActionNorm::kMinmax;    // minmax -> [-1, 1] | meanstd -> z-score | none
+  double val_fraction = 0.1;                     // episodes held out for validation
+  uint64_t split_seed = 0;                       // which episodes are validation (independent of the run seed)
+  ClipStart start = ClipStart::kRandom;          // random | episode_start
   ClipActions actions = ClipActions::kAbsolute;  // absolute | delta: rows k >= 1 relative to row 0 (below)
-  std::vector<std::string> tasks;    // only these tasks or task groups (empty = all)
+  std::vector<std::string> tasks;                // only these tasks or task groups (empty = all)
 };
 void read_config(const ConfigNode& n, ClipConfig& c);
 
@@ -67,8 +67,8 @@ enum class Split { kTrain, kVal, kAll };
 //    resolved as finely as the whole plan (a joint error of 0.1 normalised units is then a tenth
 //    of the motion at that row, not a tenth of the joint's range).
 struct ActionNormalizer {
-  std::string mode = "minmax";  // kActionNormNames: as the bundle names it
-  std::vector<double> offset, scale;  // normalised = (raw - offset) / scale
+  std::string mode = "minmax";                    // kActionNormNames: as the bundle names it
+  std::vector<double> offset, scale;              // normalised = (raw - offset) / scale
   std::vector<double> delta_offset, delta_scale;  // (delta_rows, L) for delta actions; empty: absolute
   int delta_rows = 0;
 
@@ -141,8 +141,8 @@ class ClipSampler {
 std::vector<bool> validation_mask(const Dataset& ds, const ClipConfig& cfg);
 
 // One-call form of ClipSampler::sample (builds the episode list each call).
-Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage,
-                 uint64_t step, uint64_t index, Split split = Split::kTrain);
+Clip sample_clip(const Dataset& ds, const ClipConfig& cfg, uint64_t seed, uint32_t stage, uint64_t step, uint64_t index,
+                 Split split = Split::kTrain);
 
 // One RGB frame (src_h, src_w, 3) uint8 -> (3, h, w) float in [-1, 1], resized exactly as clips
 // are (INTER_AREA when shrinking, INTER_LINEAR when growing). Use it for observations rendered

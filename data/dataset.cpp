@@ -30,8 +30,7 @@ ActionStats ActionStats::from_json(const nlohmann::json& j, const std::string& f
     const auto& a = j[key];
     if (!a.is_array()) fail("{}: key 'action_stats.{}': expected an array of numbers", file, key);
     if (dims > 0 && static_cast<int>(a.size()) != dims)
-      fail("{}: key 'action_stats.{}': expected {} values (action dims), got {}", file, key, dims,
-           a.size());
+      fail("{}: key 'action_stats.{}': expected {} values (action dims), got {}", file, key, dims, a.size());
     for (const auto& v : a) {
       if (!v.is_number()) fail("{}: key 'action_stats.{}': expected numbers", file, key);
       out.push_back(v.get<double>());
@@ -79,13 +78,11 @@ nlohmann::json read_manifest(const fs::path& file) {
   if (j.is_discarded()) fail("{}: key '/': not valid JSON", file.string());
   if (!j.is_object()) fail("{}: key '/': expected a JSON object", file.string());
   if (!j.contains("format_version")) fail("{}: key 'format_version': missing", file.string());
-  if (!j["format_version"].is_number_integer())
-    fail("{}: key 'format_version': expected an integer", file.string());
+  if (!j["format_version"].is_number_integer()) fail("{}: key 'format_version': expected an integer", file.string());
   if (j["format_version"].get<int>() != kManifestVersion)
-    fail("{}: key 'format_version': version {} is not supported (this build reads {})",
-         file.string(), j["format_version"].get<int>(), kManifestVersion);
-  if (!j.contains("tasks") || !j["tasks"].is_array())
-    fail("{}: key 'tasks': missing or not an array", file.string());
+    fail("{}: key 'format_version': version {} is not supported (this build reads {})", file.string(),
+         j["format_version"].get<int>(), kManifestVersion);
+  if (!j.contains("tasks") || !j["tasks"].is_array()) fail("{}: key 'tasks': missing or not an array", file.string());
   return j;
 }
 
@@ -94,13 +91,12 @@ void check_consistent(Dataset& ds) {
   ds.action_dim = ds.episodes[0].action_dim;
   for (const Episode& e : ds.episodes) {
     if (e.action_dim != ds.action_dim)
-      fail("{}: key '{}/actions': {} action dims, other episodes have {}", e.file, e.id,
-           e.action_dim, ds.action_dim);
+      fail("{}: key '{}/actions': {} action dims, other episodes have {}", e.file, e.id, e.action_dim, ds.action_dim);
     if (e.frames < 1) fail("{}: key '{}': no frames", e.file, e.id);
   }
   if (ds.sim_joints > 0 && ds.action_dim != 3 && ds.action_dim != ds.sim_joints + 1)
-    fail("{}: key 'actions': {} action dims fit neither {} joints + gripper nor x, y + gripper",
-         ds.episodes[0].file, ds.action_dim, ds.sim_joints);
+    fail("{}: key 'actions': {} action dims fit neither {} joints + gripper nor x, y + gripper", ds.episodes[0].file,
+         ds.action_dim, ds.sim_joints);
 }
 
 }  // namespace
@@ -124,8 +120,7 @@ Dataset open_dataset(const std::string& path, const DatasetOptions& opt) {
     const std::string mfs = mf.string();
     ds.manifest = read_manifest(mf);
     ds.format = "libero";
-    if (ds.manifest.contains("sim") && ds.manifest["sim"].is_object() &&
-        ds.manifest["sim"].contains("joints"))
+    if (ds.manifest.contains("sim") && ds.manifest["sim"].is_object() && ds.manifest["sim"].contains("joints"))
       ds.sim_joints = ds.manifest["sim"]["joints"].get<int>();
     if (ds.manifest.contains("sim") && ds.manifest["sim"].is_object() && ds.manifest["sim"].contains("scenes")) {
       const auto& sc = ds.manifest["sim"]["scenes"];
@@ -140,8 +135,7 @@ Dataset open_dataset(const std::string& path, const DatasetOptions& opt) {
       const std::string key = fmt::format("tasks[{}]", i);
       if (!t.is_object()) fail("{}: key '{}': expected an object", mfs, key);
       for (const char* k : {"name", "file"})
-        if (!t.contains(k) || !t[k].is_string())
-          fail("{}: key '{}.{}': missing or not a string", mfs, key, k);
+        if (!t.contains(k) || !t[k].is_string()) fail("{}: key '{}.{}': missing or not a string", mfs, key, k);
       const std::string name = t["name"];
       if (ds.sim_joints > 0) {
         try {
@@ -152,8 +146,7 @@ Dataset open_dataset(const std::string& path, const DatasetOptions& opt) {
       }
       // Confined to the dataset: a relative path that never climbs out of it.
       const fs::path rel = fs::path(t["file"].get<std::string>()).lexically_normal();
-      if (rel.empty() || rel.is_absolute() || rel.has_root_name() || *rel.begin() == ".." ||
-          rel == ".")
+      if (rel.empty() || rel.is_absolute() || rel.has_root_name() || *rel.begin() == ".." || rel == ".")
         fail("{}: key '{}.file': '{}' is not a file inside the dataset directory", mfs, key,
              t["file"].get<std::string>());
       const fs::path file = p / rel;
@@ -181,13 +174,10 @@ Dataset open_dataset(const std::string& path, const DatasetOptions& opt) {
   std::vector<fs::path> files;
   if (fs::is_directory(p)) {
     for (const auto& e : fs::directory_iterator(p))
-      if (e.path().extension() == ".hdf5" || e.path().extension() == ".h5")
-        files.push_back(e.path());
+      if (e.path().extension() == ".hdf5" || e.path().extension() == ".h5") files.push_back(e.path());
     std::sort(files.begin(), files.end());
     if (files.empty())
-      fail(
-          "{}: key '/': empty dataset (no manifest.json, no *.hdf5 files, no ep_start_end_ids.npy)",
-          path);
+      fail("{}: key '/': empty dataset (no manifest.json, no *.hdf5 files, no ep_start_end_ids.npy)", path);
   } else {
     files.push_back(p);
   }
@@ -207,10 +197,10 @@ std::string describe(const Dataset& ds) {
   std::string s;
   s += fmt::format("path:        {}\n", ds.path);
   s += fmt::format("format:      {}{}\n", ds.format,
-                   ds.manifest.is_null() ? ""
-                                         : fmt::format(" (manifest v{}, seed {})",
-                                                       ds.manifest.value("format_version", 0),
-                                                       ds.manifest.value("seed", uint64_t{0})));
+                   ds.manifest.is_null()
+                       ? ""
+                       : fmt::format(" (manifest v{}, seed {})", ds.manifest.value("format_version", 0),
+                                     ds.manifest.value("seed", uint64_t{0})));
   s += fmt::format("episodes:    {}\n", ds.episodes.size());
   s += fmt::format("frames:      {}\n", ds.total_frames());
   if (!ds.episodes.empty()) {
@@ -222,12 +212,11 @@ std::string describe(const Dataset& ds) {
     s += fmt::format("episode len: {}..{}\n", lo, hi);
     s += fmt::format("resolution:  {}x{}\n", ds.episodes[0].height, ds.episodes[0].width);
   }
-  s += fmt::format(
-      "action dims: {}{}\n", ds.action_dim,
-      ds.sim_joints <= 0 ? std::string()
-      : ds.sim_config().action_space == "ee"
-          ? fmt::format(" (end effector x, y + gripper, absolute; {} joints)", ds.sim_joints)
-          : fmt::format(" ({} joints + gripper, absolute)", ds.sim_joints));
+  s += fmt::format("action dims: {}{}\n", ds.action_dim,
+                   ds.sim_joints <= 0 ? std::string()
+                   : ds.sim_config().action_space == "ee"
+                       ? fmt::format(" (end effector x, y + gripper, absolute; {} joints)", ds.sim_joints)
+                       : fmt::format(" ({} joints + gripper, absolute)", ds.sim_joints));
   std::map<std::string, std::pair<int, int64_t>> tasks;
   std::map<std::string, std::string> groups;
   for (const Episode& e : ds.episodes) {
@@ -238,13 +227,13 @@ std::string describe(const Dataset& ds) {
   }
   s += fmt::format("tasks:       {}\n", tasks.size());
   for (const auto& [name, c] : tasks)
-    s += fmt::format("  {:<28} {:<8} {:>5} episodes {:>7} frames\n", name.empty() ? "(none)" : name,
-                     groups[name], c.first, c.second);
+    s += fmt::format("  {:<28} {:<8} {:>5} episodes {:>7} frames\n", name.empty() ? "(none)" : name, groups[name],
+                     c.first, c.second);
   s += "action statistics:\n";
   s += fmt::format("  {:>4} {:>10} {:>10} {:>10} {:>10}\n", "dim", "mean", "std", "min", "max");
   for (size_t d = 0; d < ds.stats.mean.size(); ++d)
-    s += fmt::format("  {:>4} {:>10.4f} {:>10.4f} {:>10.4f} {:>10.4f}\n", d, ds.stats.mean[d],
-                     ds.stats.std[d], ds.stats.min[d], ds.stats.max[d]);
+    s += fmt::format("  {:>4} {:>10.4f} {:>10.4f} {:>10.4f} {:>10.4f}\n", d, ds.stats.mean[d], ds.stats.std[d],
+                     ds.stats.min[d], ds.stats.max[d]);
   return s;
 }
 

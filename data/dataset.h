@@ -60,9 +60,9 @@ class ActionStatsAccumulator {
 
 // Limits on untrusted input (docs/datasets.md): dimensions past these are refused before
 // anything is allocated.
-inline constexpr int64_t kMaxImageSide = 16384;                // H and W
-inline constexpr int64_t kMaxActionDims = 4096;                // L (and D)
-inline constexpr int64_t kMaxEpisodeFrames = 1 << 24;          // N of one episode or window
+inline constexpr int64_t kMaxImageSide = 16384;                  // H and W
+inline constexpr int64_t kMaxActionDims = 4096;                  // L (and D)
+inline constexpr int64_t kMaxEpisodeFrames = 1 << 24;            // N of one episode or window
 inline constexpr uint64_t kMaxDatasetBytes = uint64_t{1} << 32;  // one HDF5 dataset read
 
 struct Episode {
@@ -76,9 +76,7 @@ struct Episode {
   std::vector<float> actions;  // (N, L) raw (unnormalised); actions[0] is the initial state a0
   std::vector<double> states;  // (N, D) simulator states, empty for non-simulator data
 
-  const uint8_t* frame(int t) const {
-    return rgb.data() + static_cast<size_t>(t) * height * width * 3;
-  }
+  const uint8_t* frame(int t) const { return rgb.data() + static_cast<size_t>(t) * height * width * 3; }
   const float* action(int t) const { return actions.data() + static_cast<size_t>(t) * action_dim; }
 };
 
@@ -88,9 +86,9 @@ struct Dataset {
   std::vector<Episode> episodes;
   ActionStats stats;  // from manifest.json when present, else computed on load
   int action_dim = 0;
-  int sim_joints = 0;       // > 0 when the episodes come from the embedded simulator
+  int sim_joints = 0;                   // > 0 when the episodes come from the embedded simulator
   std::string sim_scenes = "per_task";  // manifest sim.scenes; older datasets have none
-  nlohmann::json manifest;  // null when the data has none
+  nlohmann::json manifest;              // null when the data has none
 
   // The simulator that made the episodes (sim_joints > 0): its joints, and its action space,
   // "ee" when an action is (x, y, gripper) (action_dim 3; joint actions have J + 1 >= 4), and

@@ -36,21 +36,19 @@ std::map<std::string, FloatTensor> parse_safetensors(const Bytes& b, const std::
   uint64_t hlen = 0;
   std::memcpy(&hlen, b.data(), 8);
   if (hlen > b.size() - 8) fail("{}: key '/': header length {} exceeds the file", path, hlen);
-  const nlohmann::json h = nlohmann::json::parse(
-      b.begin() + 8, b.begin() + 8 + static_cast<std::ptrdiff_t>(hlen), nullptr, false);
+  const nlohmann::json h =
+      nlohmann::json::parse(b.begin() + 8, b.begin() + 8 + static_cast<std::ptrdiff_t>(hlen), nullptr, false);
   if (h.is_discarded() || !h.is_object()) fail("{}: key '/': header is not a JSON object", path);
   const size_t base = 8 + hlen;
   std::map<std::string, FloatTensor> out;
   for (const auto& [name, info] : h.items()) {
     if (name == "__metadata__") continue;
-    if (!info.is_object() || !info.contains("dtype") || !info.contains("shape") ||
-        !info.contains("data_offsets"))
+    if (!info.is_object() || !info.contains("dtype") || !info.contains("shape") || !info.contains("data_offsets"))
       fail("{}: key '{}': needs dtype, shape and data_offsets", path, name);
     const auto& offsets = info["data_offsets"];
-    if (!info["dtype"].is_string() || !info["shape"].is_array() || !offsets.is_array() ||
-        offsets.size() != 2 || !offsets[0].is_number_unsigned() || !offsets[1].is_number_unsigned())
-      fail("{}: key '{}': expected a string dtype, an array shape and two data_offsets", path,
-           name);
+    if (!info["dtype"].is_string() || !info["shape"].is_array() || !offsets.is_array() || offsets.size() != 2 ||
+        !offsets[0].is_number_unsigned() || !offsets[1].is_number_unsigned())
+      fail("{}: key '{}': expected a string dtype, an array shape and two data_offsets", path, name);
     const std::string dtype = info["dtype"].get<std::string>();
     FloatTensor t;
     for (const auto& d : info["shape"]) {
@@ -60,16 +58,11 @@ std::map<std::string, FloatTensor> parse_safetensors(const Bytes& b, const std::
     const std::string where = fmt::format("{}: key '{}'", path, name);
     const int64_t numel = checked_numel(t.shape, where);
     const uint64_t begin = offsets[0].get<uint64_t>(), end = offsets[1].get<uint64_t>();
-    const int size = dtype == "F32"                        ? 4
-                     : dtype == "F64"                      ? 8
-                     : (dtype == "F16" || dtype == "BF16") ? 2
-                                                           : 0;
-    if (size == 0)
-      fail("{}: key '{}': expected a float dtype (F32, F16, BF16, F64), got {}", path, name, dtype);
+    const int size = dtype == "F32" ? 4 : dtype == "F64" ? 8 : (dtype == "F16" || dtype == "BF16") ? 2 : 0;
+    if (size == 0) fail("{}: key '{}': expected a float dtype (F32, F16, BF16, F64), got {}", path, name, dtype);
     if (end < begin || end > b.size() - base)
       fail("{}: key '{}': data_offsets outside the file (truncated?)", path, name);
-    if (checked_mul(static_cast<uint64_t>(numel), size, UINT64_MAX, where, "data size") !=
-        end - begin)
+    if (checked_mul(static_cast<uint64_t>(numel), size, UINT64_MAX, where, "data size") != end - begin)
       fail("{}: key '{}': {} bytes for shape of {} elements", path, name, end - begin, numel);
     t.data.resize(t.numel());
     const uint8_t* p = b.data() + base + begin;
@@ -83,8 +76,7 @@ std::map<std::string, FloatTensor> parse_safetensors(const Bytes& b, const std::
       } else {
         uint16_t v;
         std::memcpy(&v, p + 2 * i, 2);
-        t.data[i] = dtype == "F16" ? half_to_float(v)
-                                   : std::bit_cast<float>(static_cast<uint32_t>(v) << 16);
+        t.data[i] = dtype == "F16" ? half_to_float(v) : std::bit_cast<float>(static_cast<uint32_t>(v) << 16);
       }
     }
     out[name] = std::move(t);
@@ -136,8 +128,7 @@ FloatTensor VideoLatents::for_clip(const Clip& clip) const {
   out.shape[0] = static_cast<int64_t>(clip.frame_index.size());
   for (int t : clip.frame_index) {
     if (t >= src.shape[0])
-      fail("{}: key '{}': {} latent frames, the clip needs frame {}", path_, clip.episode_id,
-           src.shape[0], t);
+      fail("{}: key '{}': {} latent frames, the clip needs frame {}", path_, clip.episode_id, src.shape[0], t);
     out.data.insert(out.data.end(), src.data.begin() + t * per, src.data.begin() + (t + 1) * per);
   }
   return out;

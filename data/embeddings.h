@@ -23,8 +23,7 @@ struct FloatTensor {
 
 std::map<std::string, FloatTensor> read_safetensors(const std::string& path);
 // The same on a file's bytes already in memory; messages name `path`.
-std::map<std::string, FloatTensor> parse_safetensors(const std::vector<uint8_t>& bytes,
-                                                     const std::string& path);
+std::map<std::string, FloatTensor> parse_safetensors(const std::vector<uint8_t>& bytes, const std::string& path);
 void write_safetensors(const std::string& path, const std::map<std::string, FloatTensor>& tensors,
                        const std::map<std::string, std::string>& metadata = {});
 

@@ -45,16 +45,13 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
   const fs::path out(opt.out);
   if (fs::exists(out)) fail("{}: already exists; remove it or choose another --out", opt.out);
   const std::vector<std::string> names = expand_tasks(
-      opt.tasks.empty() ? std::vector<std::string>{"drawer", "cabinet", "light", "pick", "push"}
-                        : opt.tasks);
+      opt.tasks.empty() ? std::vector<std::string>{"drawer", "cabinet", "light", "pick", "push"} : opt.tasks);
   const Sim sim(opt.sim);
   const fs::path tmp = out.string() + fmt::format(".tmp-{}-{}", ::getpid(), opt.seed);
   std::error_code ec;
   fs::remove_all(tmp, ec);
-  if (out.has_parent_path() && !out.parent_path().empty())
-    fs::create_directories(out.parent_path(), ec);
-  if (!fs::create_directories(tmp, ec) || ec)
-    fail("{}: cannot create directory: {}", tmp.string(), ec.message());
+  if (out.has_parent_path() && !out.parent_path().empty()) fs::create_directories(out.parent_path(), ec);
+  if (!fs::create_directories(tmp, ec) || ec) fail("{}: cannot create directory: {}", tmp.string(), ec.message());
 
   GenerateReport report;
   try {
@@ -63,8 +60,8 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
     for (size_t ti = 0; ti < names.size(); ++ti) {
       const TaskSpec& task = find_task(names[ti]);
       const std::string file = task.name + "_demo.hdf5";
-      LiberoWriter writer((tmp / file).string(), {task.name, task.train_instructions[0],
-                                                  group_name(task.group), sim.joints()});
+      LiberoWriter writer((tmp / file).string(),
+                          {task.name, task.train_instructions[0], group_name(task.group), sim.joints()});
       int64_t task_frames = 0;
       for (int e = 0; e < opt.episodes; ++e) {
         Demo demo;
@@ -74,8 +71,8 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
           ++report.expert_failures;
         }
         if (!demo.success)
-          fail("data generate: the expert failed {} scenes in a row for task {} episode {}",
-               opt.max_attempts, task.name, e);
+          fail("data generate: the expert failed {} scenes in a row for task {} episode {}", opt.max_attempts,
+               task.name, e);
         Episode ep;
         ep.frames = static_cast<int>(demo.states.size());
         ep.height = opt.height;
@@ -99,9 +96,7 @@ GenerateReport generate_dataset(const GenerateOptions& opt, const GenerateProgre
         task_frames += ep.frames;
         report.frames += ep.frames;
         ++report.episodes;
-        if (progress)
-          progress(static_cast<int>(ti), static_cast<int>(names.size()), e + 1, opt.episodes,
-                   task.name);
+        if (progress) progress(static_cast<int>(ti), static_cast<int>(names.size()), e + 1, opt.episodes, task.name);
       }
       writer.close();
       tasks.push_back({{"name", task.name},

@@ -46,8 +46,7 @@ class H5 {
   herr_t (*close_)(hid_t) = nullptr;
 };
 
-[[noreturn]] void fail_key(const std::string& file, const std::string& key,
-                           const std::string& msg) {
+[[noreturn]] void fail_key(const std::string& file, const std::string& key, const std::string& msg) {
   fail("{}: key '{}': {}", file, key, msg);
 }
 
@@ -60,20 +59,17 @@ void write_string_attr(hid_t obj, const char* name, const std::string& value) {
   H5 space(H5Screate(H5S_SCALAR), H5Sclose);
   H5 attr(H5Acreate2(obj, name, type.get(), space.get(), H5P_DEFAULT, H5P_DEFAULT), H5Aclose);
   const char* p = value.c_str();
-  if (!attr.ok() || H5Awrite(attr.get(), type.get(), &p) < 0)
-    fail("cannot write attribute {}", name);
+  if (!attr.ok() || H5Awrite(attr.get(), type.get(), &p) < 0) fail("cannot write attribute {}", name);
 }
 
 void write_int_attr(hid_t obj, const char* name, int64_t value) {
   H5 space(H5Screate(H5S_SCALAR), H5Sclose);
   H5 attr(H5Acreate2(obj, name, H5T_STD_I64LE, space.get(), H5P_DEFAULT, H5P_DEFAULT), H5Aclose);
-  if (!attr.ok() || H5Awrite(attr.get(), H5T_NATIVE_INT64, &value) < 0)
-    fail("cannot write attribute {}", name);
+  if (!attr.ok() || H5Awrite(attr.get(), H5T_NATIVE_INT64, &value) < 0) fail("cannot write attribute {}", name);
 }
 
-void write_dataset(const std::string& file, hid_t parent, const char* name, hid_t file_type,
-                   hid_t mem_type, const std::vector<hsize_t>& dims, const void* data,
-                   bool compress = false) {
+void write_dataset(const std::string& file, hid_t parent, const char* name, hid_t file_type, hid_t mem_type,
+                   const std::vector<hsize_t>& dims, const void* data, bool compress = false) {
   H5 space(H5Screate_simple(static_cast<int>(dims.size()), dims.data(), nullptr), H5Sclose);
   H5 dcpl(H5Pcreate(H5P_DATASET_CREATE), H5Pclose);
   if (compress && dims[0] > 0 && H5Zfilter_avail(H5Z_FILTER_DEFLATE) > 0) {
@@ -82,23 +78,20 @@ void write_dataset(const std::string& file, hid_t parent, const char* name, hid_
     H5Pset_chunk(dcpl.get(), static_cast<int>(chunk.size()), chunk.data());
     H5Pset_deflate(dcpl.get(), 1);
   }
-  H5 ds(H5Dcreate2(parent, name, file_type, space.get(), H5P_DEFAULT, dcpl.get(), H5P_DEFAULT),
-        H5Dclose);
+  H5 ds(H5Dcreate2(parent, name, file_type, space.get(), H5P_DEFAULT, dcpl.get(), H5P_DEFAULT), H5Dclose);
   if (!ds.ok() || H5Dwrite(ds.get(), mem_type, H5S_ALL, H5S_ALL, H5P_DEFAULT, data) < 0)
     fail("{}: cannot write dataset '{}'", file, name);
 }
 
 // ---- reading
 
-std::string read_string_attr(const std::string& file, hid_t obj, const char* name,
-                             const std::string& key) {
+std::string read_string_attr(const std::string& file, hid_t obj, const char* name, const std::string& key) {
   if (H5Aexists(obj, name) <= 0) fail_key(file, key, "missing attribute");
   H5 attr(H5Aopen(obj, name, H5P_DEFAULT), H5Aclose);
   H5 type(H5Aget_type(attr.get()), H5Tclose);
   if (H5Tget_class(type.get()) != H5T_STRING) fail_key(file, key, "expected a string attribute");
   H5 space(H5Aget_space(attr.get()), H5Sclose);
-  if (H5Sget_simple_extent_npoints(space.get()) != 1)
-    fail_key(file, key, "expected a scalar string");
+  if (H5Sget_simple_extent_npoints(space.get()) != 1) fail_key(file, key, "expected a scalar string");
   if (H5Tis_variable_str(type.get()) > 0) {
     H5 mem(H5Tcopy(H5T_C_S1), H5Tclose);
     H5Tset_size(mem.get(), H5T_VARIABLE);
@@ -178,37 +171,32 @@ std::string shape_str(const std::vector<hsize_t>& dims) {
 
 // The element count of dims when elements of elem_bytes fit in kMaxDatasetBytes; fails naming
 // the key otherwise (a file's dims are untrusted: checked before anything is allocated).
-size_t checked_elements(const std::string& file, const std::string& key,
-                        const std::vector<hsize_t>& dims, size_t elem_bytes) {
+size_t checked_elements(const std::string& file, const std::string& key, const std::vector<hsize_t>& dims,
+                        size_t elem_bytes) {
   uint64_t bytes = elem_bytes;
   for (hsize_t d : dims)
     if (__builtin_mul_overflow(bytes, d, &bytes) || bytes > kMaxDatasetBytes)
       fail_key(file, key,
-               fmt::format("shape {} exceeds the limit of {} bytes per dataset", shape_str(dims),
-                           kMaxDatasetBytes));
+               fmt::format("shape {} exceeds the limit of {} bytes per dataset", shape_str(dims), kMaxDatasetBytes));
   return static_cast<size_t>(bytes / elem_bytes);
 }
 
 // Reads the whole dataset into buf, through a memory dataspace of exactly dims (the dims the
 // buffer was sized from), so HDF5 never writes past it.
-void read_exact(const std::string& file, const std::string& key, const DsInfo& d, hid_t mem_type,
-                void* buf) {
+void read_exact(const std::string& file, const std::string& key, const DsInfo& d, hid_t mem_type, void* buf) {
   H5 mem(H5Screate_simple(static_cast<int>(d.dims.size()), d.dims.data(), nullptr), H5Sclose);
   if (!mem.ok() || H5Dread(d.ds.get(), mem_type, mem.get(), H5S_ALL, H5P_DEFAULT, buf) < 0)
     fail_key(file, key, "read failed (truncated or corrupt file)");
 }
 
-std::vector<double> read_float_matrix(const std::string& file, hid_t root, const std::string& key,
-                                      int64_t rows, int64_t* cols_out) {
+std::vector<double> read_float_matrix(const std::string& file, hid_t root, const std::string& key, int64_t rows,
+                                      int64_t* cols_out) {
   DsInfo d = open_ds(file, root, key);
   if (d.cls != H5T_FLOAT)
-    fail_key(file, key,
-             fmt::format("expected a float dataset, got {}{}", class_name(d.cls), d.size * 8));
-  if (d.dims.size() != 2)
-    fail_key(file, key, fmt::format("expected shape (N, L), got {}", shape_str(d.dims)));
+    fail_key(file, key, fmt::format("expected a float dataset, got {}{}", class_name(d.cls), d.size * 8));
+  if (d.dims.size() != 2) fail_key(file, key, fmt::format("expected shape (N, L), got {}", shape_str(d.dims)));
   if (rows >= 0 && static_cast<int64_t>(d.dims[0]) != rows)
-    fail_key(file, key,
-             fmt::format("frame/action count mismatch: {} rows, expected {}", d.dims[0], rows));
+    fail_key(file, key, fmt::format("frame/action count mismatch: {} rows, expected {}", d.dims[0], rows));
   if (d.dims[1] > static_cast<hsize_t>(kMaxActionDims))
     fail_key(file, key, fmt::format("{} columns (at most {} are read)", d.dims[1], kMaxActionDims));
   if (d.dims[0] > static_cast<hsize_t>(kMaxEpisodeFrames))
@@ -246,22 +234,19 @@ struct LiberoWriter::Impl {
   int64_t frames = 0;
 };
 
-LiberoWriter::LiberoWriter(const std::string& path, const LiberoTaskInfo& info)
-    : impl_(std::make_unique<Impl>()) {
+LiberoWriter::LiberoWriter(const std::string& path, const LiberoTaskInfo& info) : impl_(std::make_unique<Impl>()) {
   silence_hdf5_errors();
   impl_->path = path;
   impl_->file = H5(H5Fcreate(path.c_str(), H5F_ACC_TRUNC, H5P_DEFAULT, H5P_DEFAULT), H5Fclose);
   if (!impl_->file.ok()) fail("{}: cannot create HDF5 file", path);
-  impl_->data =
-      H5(H5Gcreate2(impl_->file.get(), "data", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT), H5Gclose);
+  impl_->data = H5(H5Gcreate2(impl_->file.get(), "data", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT), H5Gclose);
   const nlohmann::json problem = {{"problem_name", info.problem_name},
                                   {"domain_name", "covar_tabletop"},
                                   {"language_instruction", info.instruction}};
   write_string_attr(impl_->data.get(), "problem_info", problem.dump());
-  const nlohmann::json env = {
-      {"env_name", "covar_tabletop"},
-      {"type", 1},
-      {"env_kwargs", {{"joints", info.joints}, {"task_group", info.task_group}}}};
+  const nlohmann::json env = {{"env_name", "covar_tabletop"},
+                              {"type", 1},
+                              {"env_kwargs", {{"joints", info.joints}, {"task_group", info.task_group}}}};
   write_string_attr(impl_->data.get(), "env_args", env.dump());
 }
 
@@ -277,27 +262,23 @@ void LiberoWriter::add_demo(const Episode& ep, int joints) {
   write_string_attr(g.get(), "language_instruction", ep.instruction);
 
   std::vector<double> actions(ep.actions.begin(), ep.actions.end());
-  write_dataset(m.path, g.get(), "actions", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE, {n, l},
-                actions.data());
+  write_dataset(m.path, g.get(), "actions", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE, {n, l}, actions.data());
   // Upside down, like LIBERO's agentview images.
   std::vector<uint8_t> flipped(ep.rgb.size());
   const size_t row = w * 3;
   for (hsize_t t = 0; t < n; ++t)
-    for (hsize_t r = 0; r < h; ++r)
-      std::memcpy(&flipped[(t * h + r) * row], &ep.rgb[(t * h + (h - 1 - r)) * row], row);
-  write_dataset(m.path, obs.get(), "agentview_rgb", H5T_STD_U8LE, H5T_NATIVE_UINT8, {n, h, w, 3},
-                flipped.data(), true);
+    for (hsize_t r = 0; r < h; ++r) std::memcpy(&flipped[(t * h + r) * row], &ep.rgb[(t * h + (h - 1 - r)) * row], row);
+  write_dataset(m.path, obs.get(), "agentview_rgb", H5T_STD_U8LE, H5T_NATIVE_UINT8, {n, h, w, 3}, flipped.data(), true);
   std::vector<double> q(n * joints), grip(n);
   for (hsize_t t = 0; t < n; ++t) {
     for (int j = 0; j < joints; ++j) q[t * joints + j] = ep.states[t * ep.state_dim + j];
     grip[t] = ep.states[t * ep.state_dim + joints];
   }
-  write_dataset(m.path, obs.get(), "joint_states", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE,
-                {n, static_cast<hsize_t>(joints)}, q.data());
-  write_dataset(m.path, obs.get(), "gripper_states", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE, {n, 1},
-                grip.data());
-  write_dataset(m.path, g.get(), "states", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE,
-                {n, static_cast<hsize_t>(ep.state_dim)}, ep.states.data());
+  write_dataset(m.path, obs.get(), "joint_states", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE, {n, static_cast<hsize_t>(joints)},
+                q.data());
+  write_dataset(m.path, obs.get(), "gripper_states", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE, {n, 1}, grip.data());
+  write_dataset(m.path, g.get(), "states", H5T_IEEE_F64LE, H5T_NATIVE_DOUBLE, {n, static_cast<hsize_t>(ep.state_dim)},
+                ep.states.data());
   std::vector<uint8_t> rewards(n, 0), dones(n, 0);
   if (n) rewards[n - 1] = dones[n - 1] = 1;
   write_dataset(m.path, g.get(), "rewards", H5T_STD_U8LE, H5T_NATIVE_UINT8, {n}, rewards.data());
@@ -319,18 +300,15 @@ void LiberoWriter::close() {
 namespace {
 
 // Everything after opening: the file's path names it in messages and gives the task name.
-std::vector<Episode> read_libero(const H5& file, const std::string& path, bool load_images,
-                                 LiberoTaskInfo* info_out) {
+std::vector<Episode> read_libero(const H5& file, const std::string& path, bool load_images, LiberoTaskInfo* info_out) {
   if (H5Lexists(file.get(), "data", H5P_DEFAULT) <= 0) fail_key(path, "data", "missing group");
   H5 data(H5Gopen2(file.get(), "data", H5P_DEFAULT), H5Gclose);
   if (!data.ok()) fail_key(path, "data", "not a group");
 
   LiberoTaskInfo info;
-  const std::string pi =
-      read_string_attr(path, data.get(), "problem_info", "data.attrs[problem_info]");
+  const std::string pi = read_string_attr(path, data.get(), "problem_info", "data.attrs[problem_info]");
   nlohmann::json pj = nlohmann::json::parse(pi, nullptr, false);
-  if (pj.is_discarded() || !pj.is_object())
-    fail_key(path, "data.attrs[problem_info]", "not a JSON object");
+  if (pj.is_discarded() || !pj.is_object()) fail_key(path, "data.attrs[problem_info]", "not a JSON object");
   if (!pj.contains("language_instruction") || !pj["language_instruction"].is_string())
     fail_key(path, "data.attrs[problem_info].language_instruction", "missing or not a string");
   info.instruction = pj["language_instruction"].get<std::string>();
@@ -340,14 +318,12 @@ std::vector<Episode> read_libero(const H5& file, const std::string& path, bool l
   if (info.problem_name.size() > 5 && info.problem_name.ends_with("_demo"))
     info.problem_name.resize(info.problem_name.size() - 5);
   if (H5Aexists(data.get(), "env_args") > 0) {
-    nlohmann::json env = nlohmann::json::parse(
-        read_string_attr(path, data.get(), "env_args", "data.attrs[env_args]"), nullptr, false);
+    nlohmann::json env =
+        nlohmann::json::parse(read_string_attr(path, data.get(), "env_args", "data.attrs[env_args]"), nullptr, false);
     if (env.is_object() && env.contains("env_kwargs") && env["env_kwargs"].is_object()) {
       const auto& kw = env["env_kwargs"];
-      if (kw.contains("joints") && kw["joints"].is_number_integer())
-        info.joints = kw["joints"].get<int>();
-      if (kw.contains("task_group") && kw["task_group"].is_string())
-        info.task_group = kw["task_group"];
+      if (kw.contains("joints") && kw["joints"].is_number_integer()) info.joints = kw["joints"].get<int>();
+      if (kw.contains("task_group") && kw["task_group"].is_string()) info.task_group = kw["task_group"];
     }
   }
   if (info.task_group.empty()) info.task_group = group_of_task_name(info.problem_name);
@@ -371,8 +347,8 @@ std::vector<Episode> read_libero(const H5& file, const std::string& path, bool l
     H5 g(H5Gopen2(data.get(), name.c_str(), H5P_DEFAULT), H5Gclose);
     if (!g.ok()) fail_key(path, "data/" + name, "not a group");
     if (H5Aexists(g.get(), "language_instruction") > 0)
-      ep.instruction = read_string_attr(path, g.get(), "language_instruction",
-                                        "data/" + name + ".attrs[language_instruction]");
+      ep.instruction =
+          read_string_attr(path, g.get(), "language_instruction", "data/" + name + ".attrs[language_instruction]");
 
     const std::string akey = "data/" + name + "/actions";
     int64_t l = 0;
@@ -386,19 +362,15 @@ std::vector<Episode> read_libero(const H5& file, const std::string& path, bool l
     const std::string ikey = "data/" + name + "/obs/agentview_rgb";
     DsInfo img = open_ds(path, file.get(), ikey);
     if (img.cls != H5T_INTEGER || img.size != 1 || img.sign != H5T_SGN_NONE)
-      fail_key(path, ikey,
-               fmt::format("expected uint8 images, got {}{}", class_name(img.cls), img.size * 8));
+      fail_key(path, ikey, fmt::format("expected uint8 images, got {}{}", class_name(img.cls), img.size * 8));
     if (img.dims.size() != 4 || img.dims[3] != 3)
       fail_key(path, ikey, fmt::format("expected shape (N, H, W, 3), got {}", shape_str(img.dims)));
     if (static_cast<int64_t>(img.dims[0]) != n)
       fail_key(path, ikey,
-               fmt::format("frame/action count mismatch: {} frames, {} actions in '{}'",
-                           img.dims[0], n, akey));
+               fmt::format("frame/action count mismatch: {} frames, {} actions in '{}'", img.dims[0], n, akey));
     if (img.dims[1] < 1 || img.dims[2] < 1 || img.dims[1] > static_cast<hsize_t>(kMaxImageSide) ||
         img.dims[2] > static_cast<hsize_t>(kMaxImageSide))
-      fail_key(path, ikey,
-               fmt::format("image size {}x{} outside 1..{}", img.dims[1], img.dims[2],
-                           kMaxImageSide));
+      fail_key(path, ikey, fmt::format("image size {}x{} outside 1..{}", img.dims[1], img.dims[2], kMaxImageSide));
     const size_t img_bytes = checked_elements(path, ikey, img.dims, 1);
     ep.height = static_cast<int>(img.dims[1]);
     ep.width = static_cast<int>(img.dims[2]);
@@ -409,8 +381,7 @@ std::vector<Episode> read_libero(const H5& file, const std::string& path, bool l
       const size_t row = static_cast<size_t>(ep.width) * 3;
       for (int64_t t = 0; t < n; ++t)
         for (int r = 0; r < ep.height; ++r)
-          std::memcpy(&ep.rgb[(t * ep.height + r) * row],
-                      &raw[(t * ep.height + (ep.height - 1 - r)) * row], row);
+          std::memcpy(&ep.rgb[(t * ep.height + r) * row], &raw[(t * ep.height + (ep.height - 1 - r)) * row], row);
     }
     const std::string skey = "data/" + name + "/states";
     if (info.joints > 0 && exists(file.get(), skey)) {
@@ -426,19 +397,17 @@ std::vector<Episode> read_libero(const H5& file, const std::string& path, bool l
 
 }  // namespace
 
-std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
-                                      LiberoTaskInfo* info_out) {
+std::vector<Episode> read_libero_file(const std::string& path, bool load_images, LiberoTaskInfo* info_out) {
   silence_hdf5_errors();
   if (!std::filesystem::exists(path)) fail("{}: no such file", path);
-  if (H5Fis_hdf5(path.c_str()) <= 0)
-    fail_key(path, "/", "not a readable HDF5 file (truncated or corrupt)");
+  if (H5Fis_hdf5(path.c_str()) <= 0) fail_key(path, "/", "not a readable HDF5 file (truncated or corrupt)");
   H5 file(H5Fopen(path.c_str(), H5F_ACC_RDONLY, H5P_DEFAULT), H5Fclose);
   if (!file.ok()) fail_key(path, "/", "cannot open HDF5 file (truncated or corrupt)");
   return read_libero(file, path, load_images, info_out);
 }
 
-std::vector<Episode> read_libero_image(std::span<const uint8_t> image, const std::string& name,
-                                       bool load_images, LiberoTaskInfo* info_out) {
+std::vector<Episode> read_libero_image(std::span<const uint8_t> image, const std::string& name, bool load_images,
+                                       LiberoTaskInfo* info_out) {
   silence_hdf5_errors();
   // The core driver without a backing store opens a copy of the image, never a file.
   H5 fapl(H5Pcreate(H5P_FILE_ACCESS), H5Pclose);

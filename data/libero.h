@@ -47,10 +47,9 @@ class LiberoWriter {
 };
 
 // Reads every demo of one file (demos ordered by N). Images are flipped back upright.
-std::vector<Episode> read_libero_file(const std::string& path, bool load_images,
-                                      LiberoTaskInfo* info = nullptr);
+std::vector<Episode> read_libero_file(const std::string& path, bool load_images, LiberoTaskInfo* info = nullptr);
 // The same on a file image in memory (HDF5's core driver); `name` stands for the path.
-std::vector<Episode> read_libero_image(std::span<const uint8_t> image, const std::string& name,
-                                       bool load_images, LiberoTaskInfo* info = nullptr);
+std::vector<Episode> read_libero_image(std::span<const uint8_t> image, const std::string& name, bool load_images,
+                                       LiberoTaskInfo* info = nullptr);
 
 }  // namespace covar::data

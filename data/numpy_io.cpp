@@ -56,22 +56,18 @@ int64_t NpyArray::numel() const {
 }
 
 int64_t checked_numel(const std::vector<int64_t>& shape, const std::string& where) {
-  if (shape.size() > kMaxNpyDims)
-    fail("{}: {} dimensions (at most {} are read)", where, shape.size(), kMaxNpyDims);
+  if (shape.size() > kMaxNpyDims) fail("{}: {} dimensions (at most {} are read)", where, shape.size(), kMaxNpyDims);
   int64_t n = 1;
   for (int64_t d : shape) {
     if (d < 0) fail("{}: negative dimension {}", where, d);
-    if (__builtin_mul_overflow(n, d, &n))
-      fail("{}: shape has more elements than fit in 64 bits", where);
+    if (__builtin_mul_overflow(n, d, &n)) fail("{}: shape has more elements than fit in 64 bits", where);
   }
   return n;
 }
 
-uint64_t checked_mul(uint64_t a, uint64_t b, uint64_t limit, const std::string& where,
-                     const char* what) {
+uint64_t checked_mul(uint64_t a, uint64_t b, uint64_t limit, const std::string& where, const char* what) {
   uint64_t r = 0;
-  if (__builtin_mul_overflow(a, b, &r))
-    fail("{}: {} of {} x {} does not fit in 64 bits", where, what, a, b);
+  if (__builtin_mul_overflow(a, b, &r)) fail("{}: {} of {} x {} does not fit in 64 bits", where, what, a, b);
   if (r > limit) fail("{}: {} of {} x {} exceeds the limit of {}", where, what, a, b, limit);
   return r;
 }
@@ -98,9 +94,7 @@ struct HeaderParser {
   void ws() {
     while (i < h.size() && (h[i] == ' ' || h[i] == '\n' || h[i] == '\t')) ++i;
   }
-  [[noreturn]] void bad(const std::string& what) {
-    fail("{}: malformed npy header ({}): {}", where, what, h);
-  }
+  [[noreturn]] void bad(const std::string& what) { fail("{}: malformed npy header ({}): {}", where, what, h); }
   void expect(char c) {
     ws();
     if (i >= h.size() || h[i] != c) bad(fmt::format("expected '{}'", c));
@@ -122,8 +116,7 @@ struct HeaderParser {
 
 NpyArray parse_npy(const Bytes& b, const std::string& where) {
   static const uint8_t magic[6] = {0x93, 'N', 'U', 'M', 'P', 'Y'};
-  if (b.size() < 10 || std::memcmp(b.data(), magic, 6) != 0)
-    fail("{}: not an npy array (bad magic)", where);
+  if (b.size() < 10 || std::memcmp(b.data(), magic, 6) != 0) fail("{}: not an npy array (bad magic)", where);
   const int major = b[6];
   size_t hlen = 0, off = 0;
   if (major == 1) {
@@ -190,22 +183,19 @@ NpyArray parse_npy(const Bytes& b, const std::string& where) {
     if (p.i < h.size() && h[p.i] == ',') ++p.i;
   }
   if (!have_descr || !have_shape) p.bad("missing descr or shape");
-  if (a.fortran_order && a.shape.size() > 1)
-    fail("{}: fortran-order arrays are not supported", where);
+  if (a.fortran_order && a.shape.size() > 1) fail("{}: fortran-order arrays are not supported", where);
   const int64_t numel = checked_numel(a.shape, where);
   const size_t data_off = off + hlen;
   const size_t have = b.size() - data_off;
   size_t need = have;
   if (!a.is_object()) {
     if (a.descr.size() < 3 || (a.descr[0] != '<' && a.descr[0] != '|' && a.descr[0] != '='))
-      fail("{}: unsupported dtype '{}' (little-endian numeric or object arrays only)", where,
-           a.descr);
+      fail("{}: unsupported dtype '{}' (little-endian numeric or object arrays only)", where, a.descr);
     if (a.item_size() == 0) fail("{}: unsupported dtype '{}'", where, a.descr);
     // Checked before copying: the data must be in the file.
-    need = checked_mul(static_cast<uint64_t>(numel), static_cast<uint64_t>(a.item_size()),
-                       UINT64_MAX, where, "data size");
-    if (have < need)
-      fail("{}: truncated npy data: {} bytes, shape needs {}", where, have, need);
+    need =
+        checked_mul(static_cast<uint64_t>(numel), static_cast<uint64_t>(a.item_size()), UINT64_MAX, where, "data size");
+    if (have < need) fail("{}: truncated npy data: {} bytes, shape needs {}", where, have, need);
   }
   a.data.assign(b.begin() + static_cast<std::ptrdiff_t>(data_off),
                 b.begin() + static_cast<std::ptrdiff_t>(data_off + need));
@@ -219,11 +209,9 @@ NpyArray read_npy_file(const std::string& path) {
 Bytes make_npy(const NpyArray& a) {
   // numpy separates with ", ": "(3, 4)" and "(3,)".
   std::string pretty = "(";
-  for (size_t i = 0; i < a.shape.size(); ++i)
-    pretty += (i ? ", " : "") + std::to_string(a.shape[i]);
+  for (size_t i = 0; i < a.shape.size(); ++i) pretty += (i ? ", " : "") + std::to_string(a.shape[i]);
   pretty += a.shape.size() == 1 ? ",)" : ")";
-  std::string h =
-      fmt::format("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", a.descr, pretty);
+  std::string h = fmt::format("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", a.descr, pretty);
   // Pad with spaces so the data starts at a multiple of 64, newline-terminated (numpy >= 1.x).
   const size_t total = 10 + h.size() + 1;
   h += std::string((64 - total % 64) % 64, ' ') + "\n";
@@ -240,8 +228,7 @@ std::vector<double> npy_to_double(const NpyArray& a, const std::string& where) {
   const int size = a.item_size();
   if (size == 0) fail("{}: expected a numeric array, got dtype '{}'", where, a.descr);
   if (a.data.size() / static_cast<size_t>(size) < static_cast<uint64_t>(n))
-    fail("{}: {} bytes of data, shape needs {} elements of {} bytes", where, a.data.size(), n,
-         size);
+    fail("{}: {} bytes of data, shape needs {} elements of {} bytes", where, a.data.size(), n, size);
   std::vector<double> out(n);
   const uint8_t* p = a.data.data();
   for (int64_t k = 0; k < n; ++k, p += size) {
@@ -310,8 +297,7 @@ Bytes inflate_raw(const uint8_t* src, size_t n, size_t out_size, const std::stri
     if (rc == Z_BUF_ERROR && in_used == n) break;  // input exhausted before the end
     if (rc != Z_OK && rc != Z_STREAM_END && rc != Z_BUF_ERROR) break;
   }
-  if (rc != Z_STREAM_END)
-    fail("{}: corrupt deflate data (or more than the declared {} bytes)", where, out_size);
+  if (rc != Z_STREAM_END) fail("{}: corrupt deflate data (or more than the declared {} bytes)", where, out_size);
   if (produced != out_size)
     fail("{}: corrupt deflate data: {} bytes, the archive declares {}", where, produced, out_size);
   out.resize(produced);
@@ -322,15 +308,15 @@ uint32_t crc32_of(const Bytes& b) {
   return static_cast<uint32_t>(crc32_z(0, b.data(), b.size()));
 }
 
-
 }  // namespace
 
-std::map<std::string, Bytes> read_zip(const std::string& path) { return parse_zip(read_file(path), path); }
+std::map<std::string, Bytes> read_zip(const std::string& path) {
+  return parse_zip(read_file(path), path);
+}
 
 std::map<std::string, Bytes> parse_zip(const Bytes& b, const std::string& path) {
   auto need = [&](size_t off, size_t n) {
-    if (off + n > b.size() || off + n < off)
-      fail("{}: key '/': truncated or corrupt zip archive", path);
+    if (off + n > b.size() || off + n < off) fail("{}: key '/': truncated or corrupt zip archive", path);
   };
   // End of central directory: the last signature within the final 64 KiB + 22 bytes.
   if (b.size() < 22) fail("{}: key '/': not a zip archive (too short)", path);
@@ -341,16 +327,13 @@ std::map<std::string, Bytes> parse_zip(const Bytes& b, const std::string& path) 
       break;
     }
   }
-  if (eocd == std::string::npos)
-    fail("{}: key '/': not a zip archive (no end of central directory)", path);
+  if (eocd == std::string::npos) fail("{}: key '/': not a zip archive (no end of central directory)", path);
   uint64_t entries = load_le<uint16_t>(&b[eocd + 10]);
   uint64_t cd_off = load_le<uint32_t>(&b[eocd + 16]);
-  if ((entries == 0xFFFF || cd_off == 0xFFFFFFFF) && eocd >= 20 &&
-      load_le<uint32_t>(&b[eocd - 20]) == 0x07064b50) {
+  if ((entries == 0xFFFF || cd_off == 0xFFFFFFFF) && eocd >= 20 && load_le<uint32_t>(&b[eocd - 20]) == 0x07064b50) {
     const uint64_t z64 = load_le<uint64_t>(&b[eocd - 20 + 8]);
     need(z64, 56);
-    if (load_le<uint32_t>(&b[z64]) != 0x06064b50)
-      fail("{}: key '/': corrupt zip64 directory", path);
+    if (load_le<uint32_t>(&b[z64]) != 0x06064b50) fail("{}: key '/': corrupt zip64 directory", path);
     entries = load_le<uint64_t>(&b[z64 + 32]);
     cd_off = load_le<uint64_t>(&b[z64 + 48]);
   }
@@ -359,8 +342,7 @@ std::map<std::string, Bytes> parse_zip(const Bytes& b, const std::string& path) 
   size_t p = cd_off;
   for (uint64_t e = 0; e < entries; ++e) {
     need(p, 46);
-    if (load_le<uint32_t>(&b[p]) != 0x02014b50)
-      fail("{}: key '/': corrupt zip central directory", path);
+    if (load_le<uint32_t>(&b[p]) != 0x02014b50) fail("{}: key '/': corrupt zip central directory", path);
     const uint16_t method = load_le<uint16_t>(&b[p + 10]);
     const uint32_t crc = load_le<uint32_t>(&b[p + 16]);
     uint64_t csize = load_le<uint32_t>(&b[p + 20]);
@@ -391,18 +373,15 @@ std::map<std::string, Bytes> parse_zip(const Bytes& b, const std::string& path) 
       x += 4 + sz;
     }
     need(loff, 30);
-    if (load_le<uint32_t>(&b[loff]) != 0x04034b50)
-      fail("{}: key '{}': corrupt zip local header", path, name);
-    const size_t data =
-        loff + 30 + load_le<uint16_t>(&b[loff + 26]) + load_le<uint16_t>(&b[loff + 28]);
+    if (load_le<uint32_t>(&b[loff]) != 0x04034b50) fail("{}: key '{}': corrupt zip local header", path, name);
+    const size_t data = loff + 30 + load_le<uint16_t>(&b[loff + 26]) + load_le<uint16_t>(&b[loff + 28]);
     need(data, csize);
     const std::string where = fmt::format("{}: key '{}'", path, name);
     if (usize > kMaxZipMemberBytes)
       fail("{}: declared size {} bytes exceeds the limit of {}", where, usize, kMaxZipMemberBytes);
     total += usize;
     if (total > kMaxZipTotalBytes)
-      fail("{}: the archive's members exceed the limit of {} bytes in all", where,
-           kMaxZipTotalBytes);
+      fail("{}: the archive's members exceed the limit of {} bytes in all", where, kMaxZipTotalBytes);
     Bytes content;
     if (method == 0) {
       if (csize != usize) fail("{}: stored size mismatch", where);
@@ -420,7 +399,6 @@ std::map<std::string, Bytes> parse_zip(const Bytes& b, const std::string& path) 
   return out;
 }
 
-
 std::map<std::string, NpyArray> read_npz(const std::string& path) {
   return parse_npz(read_file(path), path);
 }
@@ -434,7 +412,6 @@ std::map<std::string, NpyArray> parse_npz(const Bytes& zip, const std::string& p
   }
   return out;
 }
-
 
 // ---------------------------------------------------------------------------------------------
 // pickle
@@ -731,8 +708,7 @@ class Unpickler {
         }
         case 0x93: {
           auto name = pop(), mod = pop();
-          if (name->kind != PyObj::Kind::kStr || mod->kind != PyObj::Kind::kStr)
-            bad("STACK_GLOBAL args");
+          if (name->kind != PyObj::Kind::kStr || mod->kind != PyObj::Kind::kStr) bad("STACK_GLOBAL args");
           push_global(mod->s, name->s);
           break;
         }
@@ -844,8 +820,7 @@ class Unpickler {
     push(p);
   }
   PyRef pop() {
-    if (stack_.empty() || (!marks_.empty() && stack_.size() <= marks_.back()))
-      bad("stack underflow");
+    if (stack_.empty() || (!marks_.empty() && stack_.size() <= marks_.back())) bad("stack underflow");
     PyRef o = stack_.back();
     stack_.pop_back();
     return o;
@@ -879,8 +854,7 @@ class Unpickler {
     if (kid.get() == &parent) bad("a container holds itself (recursive structures are not supported)");
     kid->contained = true;
     parent.height = std::max(parent.height, kid->height + 1);
-    if (parent.height > kMaxPickleDepth)
-      bad(fmt::format("containers nested deeper than {} levels", kMaxPickleDepth));
+    if (parent.height > kMaxPickleDepth) bad(fmt::format("containers nested deeper than {} levels", kMaxPickleDepth));
   }
   PyRef holding(PyRef c, std::vector<PyRef> items) {
     for (const PyRef& i : items) adopt(*c, i);
@@ -890,15 +864,13 @@ class Unpickler {
 
   PyRef container(const PyRef& o, PyObj::Kind k) {
     if (o->kind != k && !(k == PyObj::Kind::kList && o->kind == PyObj::Kind::kObject))
-      bad(fmt::format("expected a {} on the stack, got {}",
-                      k == PyObj::Kind::kList ? "list" : "dict", o->kind_name()));
+      bad(fmt::format("expected a {} on the stack, got {}", k == PyObj::Kind::kList ? "list" : "dict", o->kind_name()));
     return o;
   }
 
   PyRef reduce(const PyRef& fn, const PyRef& args) {
     const auto& a = args->items;
-    if (is_global(fn, "numpy.core.multiarray._reconstruct",
-                  "numpy._core.multiarray._reconstruct")) {
+    if (is_global(fn, "numpy.core.multiarray._reconstruct", "numpy._core.multiarray._reconstruct")) {
       return make(PyObj::Kind::kNdArray);
     }
     if (is_global(fn, "numpy.dtype")) {
@@ -927,15 +899,13 @@ class Unpickler {
       return p;
     }
     if (is_global(fn, "numpy.core.multiarray.scalar", "numpy._core.multiarray.scalar")) {
-      if (a.size() < 2 || a[0]->kind != PyObj::Kind::kDtype || a[0]->s.empty() ||
-          a[1]->kind != PyObj::Kind::kBytes)
+      if (a.size() < 2 || a[0]->kind != PyObj::Kind::kDtype || a[0]->s.empty() || a[1]->kind != PyObj::Kind::kBytes)
         bad("numpy scalar args");
       NpyArray arr;
       arr.descr = "<" + a[0]->s;
       const std::string& raw = a[1]->s;
       arr.data.assign(raw.begin(), raw.end());
-      if (arr.item_size() == 0 || static_cast<size_t>(arr.item_size()) != arr.data.size())
-        bad("numpy scalar size");
+      if (arr.item_size() == 0 || static_cast<size_t>(arr.item_size()) != arr.data.size()) bad("numpy scalar size");
       const double v = npy_to_double(arr, where_)[0];
       if (a[0]->s[0] == 'f') return py_float(v);
       return py_int(static_cast<int64_t>(v));
@@ -947,8 +917,7 @@ class Unpickler {
 
   void build(const PyRef& obj, const PyRef& state) {
     if (obj->kind == PyObj::Kind::kDtype) {
-      if (state->kind == PyObj::Kind::kTuple && state->items.size() > 1 &&
-          state->items[1]->kind == PyObj::Kind::kStr)
+      if (state->kind == PyObj::Kind::kTuple && state->items.size() > 1 && state->items[1]->kind == PyObj::Kind::kStr)
         obj->array.descr = state->items[1]->s;
       return;
     }
@@ -956,11 +925,9 @@ class Unpickler {
       // (version, shape, dtype, is_fortran, data)
       const auto& st = state->items;
       if (state->kind != PyObj::Kind::kTuple || st.size() < 5) bad("ndarray state");
-      if (obj->contained || !obj->array.shape.empty() || !obj->items.empty() ||
-          !obj->array.data.empty())
+      if (obj->contained || !obj->array.shape.empty() || !obj->items.empty() || !obj->array.data.empty())
         bad("ndarray state set twice");
-      if (st[1]->kind != PyObj::Kind::kTuple && st[1]->kind != PyObj::Kind::kList)
-        bad("ndarray shape");
+      if (st[1]->kind != PyObj::Kind::kTuple && st[1]->kind != PyObj::Kind::kList) bad("ndarray shape");
       for (const PyRef& d : st[1]->items) {
         if (d->kind != PyObj::Kind::kInt) bad("ndarray shape");
         obj->array.shape.push_back(d->i);
@@ -971,14 +938,12 @@ class Unpickler {
       const std::string& name = st[2]->s;  // "f4", "O8", "i8", "U5", ...
       std::string order = st[2]->array.descr;
       if (order == "=") order = "<";
-      if (st[3]->kind == PyObj::Kind::kBool && st[3]->b && obj->array.shape.size() > 1)
-        bad("fortran-order ndarray");
+      if (st[3]->kind == PyObj::Kind::kBool && st[3]->b && obj->array.shape.size() > 1) bad("fortran-order ndarray");
       if (!name.empty() && name[0] == 'O') {
         obj->array.descr = "|O";
         if (st[4]->kind != PyObj::Kind::kList) bad("object ndarray without a list");
         if (st[4]->items.size() != static_cast<uint64_t>(numel))
-          bad(fmt::format("object ndarray of {} elements holds {} items", numel,
-                          st[4]->items.size()));
+          bad(fmt::format("object ndarray of {} elements holds {} items", numel, st[4]->items.size()));
         holding(obj, st[4]->items);
       } else {
         obj->array.descr = (order == "|" ? "|" : order) + name;
@@ -986,12 +951,10 @@ class Unpickler {
         if (order == ">") bad("big-endian ndarray");
         const int size = obj->array.item_size();
         if (size == 0) bad(fmt::format("ndarray of unsupported dtype '{}'", name));
-        const uint64_t need = checked_mul(static_cast<uint64_t>(numel),
-                                          static_cast<uint64_t>(size), UINT64_MAX, what,
-                                          "data size");
+        const uint64_t need =
+            checked_mul(static_cast<uint64_t>(numel), static_cast<uint64_t>(size), UINT64_MAX, what, "data size");
         if (st[4]->s.size() != need)
-          bad(fmt::format("ndarray data is {} bytes, its shape and dtype '{}' need {}",
-                          st[4]->s.size(), name, need));
+          bad(fmt::format("ndarray data is {} bytes, its shape and dtype '{}' need {}", st[4]->s.size(), name, need));
         obj->array.data.assign(st[4]->s.begin(), st[4]->s.end());
       }
       return;
@@ -1011,27 +974,22 @@ class Unpickler {
   std::map<uint64_t, PyRef> memo_;
 };
 
-
 }  // namespace
 
 PyRef unpickle(const Bytes& stream, const std::string& where) {
   return Unpickler(stream, where).run();
 }
 
-
 PyRef read_npy_object(const std::string& path) {
   const NpyArray a = read_npy_file(path);
   if (!a.is_object()) fail("{}: expected a pickled object array, got dtype '{}'", path, a.descr);
-  if (a.numel() != 1)
-    fail("{}: expected a single pickled object (shape ()), got {} elements", path, a.numel());
+  if (a.numel() != 1) fail("{}: expected a single pickled object (shape ()), got {} elements", path, a.numel());
   const PyRef o = unpickle(a.data, path);
   if (o->kind == PyObj::Kind::kNdArray && o->array.is_object()) {
-    if (o->items.size() != 1)
-      fail("{}: bad pickle: object array holds {} items, expected 1", path, o->items.size());
+    if (o->items.size() != 1) fail("{}: bad pickle: object array holds {} items, expected 1", path, o->items.size());
     return o->items[0];
   }
   return o;
 }
-
 
 }  // namespace covar::data

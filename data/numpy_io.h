@@ -29,8 +29,7 @@ inline constexpr int kMaxPickleDepth = 1000;                       // nested con
 // or a product that does not fit in 63 bits.
 int64_t checked_numel(const std::vector<int64_t>& shape, const std::string& where);
 // a * b, failing naming where when it exceeds limit (or 64 bits).
-uint64_t checked_mul(uint64_t a, uint64_t b, uint64_t limit, const std::string& where,
-                     const char* what);
+uint64_t checked_mul(uint64_t a, uint64_t b, uint64_t limit, const std::string& where, const char* what);
 
 struct NpyArray {
   std::string descr;           // numpy dtype string: "<f4", "<f8", "|u1", "<i8", "|O", ...

@@ -13,8 +13,7 @@
 
 namespace covar::data {
 
-std::vector<cv::Point2f> action_path(const float* actions, int rows, int l, const Dataset& ds,
-                                     int height, int width) {
+std::vector<cv::Point2f> action_path(const float* actions, int rows, int l, const Dataset& ds, int height, int width) {
   std::vector<cv::Point2f> out;
   if (ds.sim_joints > 0) {
     const Sim sim(ds.sim_config());
@@ -42,11 +41,9 @@ std::vector<cv::Point2f> action_path(const float* actions, int rows, int l, cons
   return out;
 }
 
-void draw_path(cv::Mat& img, const std::vector<cv::Point2f>& path, const cv::Scalar& colour,
-               int current) {
+void draw_path(cv::Mat& img, const std::vector<cv::Point2f>& path, const cv::Scalar& colour, int current) {
   const int thick = std::max(1, img.rows / 160);
-  for (size_t i = 0; i + 1 < path.size(); ++i)
-    cv::line(img, path[i], path[i + 1], colour, thick, cv::LINE_AA);
+  for (size_t i = 0; i + 1 < path.size(); ++i) cv::line(img, path[i], path[i + 1], colour, thick, cv::LINE_AA);
   for (const cv::Point2f& p : path) cv::circle(img, p, thick, colour, cv::FILLED, cv::LINE_AA);
   if (current >= 0 && current < static_cast<int>(path.size()))
     cv::circle(img, path[current], 3 * thick + 1, {255, 255, 255}, thick, cv::LINE_AA);
@@ -59,16 +56,14 @@ cv::Mat frame_with_path(const Dataset& ds, const Episode& ep, int t, int tile) {
   const int w = std::max(1, tile * ep.width / ep.height);
   cv::Mat big;
   cv::resize(src, big, cv::Size(w, tile), 0, 0, cv::INTER_NEAREST);
-  const auto path =
-      action_path(ep.actions.data(), ep.frames, ep.action_dim, ds, tile, w);
+  const auto path = action_path(ep.actions.data(), ep.frames, ep.action_dim, ds, tile, w);
   draw_path(big, path, {255, 0, 255}, t);
   return big;
 }
 
 const Episode& episode_or_fail(const Dataset& ds, int k) {
   if (k < 0 || k >= static_cast<int>(ds.episodes.size()))
-    fail("{}: --episode {} out of range (the dataset has {} episodes)", ds.path, k,
-         ds.episodes.size());
+    fail("{}: --episode {} out of range (the dataset has {} episodes)", ds.path, k, ds.episodes.size());
   const Episode& ep = ds.episodes[k];
   if (ep.rgb.empty()) fail("{}: episode {} has no images loaded", ds.path, k);
   return ep;
@@ -81,8 +76,7 @@ cv::Mat preview_sheet(const Dataset& ds, int k, int tiles, int tile) {
   const int n = std::min(tiles, ep.frames);
   std::vector<cv::Mat> row;
   for (int i = 0; i < n; ++i) {
-    const int t =
-        n == 1 ? 0 : static_cast<int>(static_cast<int64_t>(i) * (ep.frames - 1) / (n - 1));
+    const int t = n == 1 ? 0 : static_cast<int>(static_cast<int64_t>(i) * (ep.frames - 1) / (n - 1));
     row.push_back(frame_with_path(ds, ep, t, tile));
   }
   cv::Mat sheet;

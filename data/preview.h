@@ -18,12 +18,11 @@ namespace covar::data {
 // (rows, L). Simulator data (ds.sim_joints > 0): the (x, y) columns of end-effector actions, or
 // forward kinematics of joint ones. Other data: action dims 0 and 1 mapped by the dataset's
 // min/max onto the image.
-std::vector<cv::Point2f> action_path(const float* actions, int rows, int action_dim,
-                                     const Dataset& ds, int height, int width);
+std::vector<cv::Point2f> action_path(const float* actions, int rows, int action_dim, const Dataset& ds, int height,
+                                     int width);
 
 // Draws a polyline with a dot at each point; the current frame's point ringed.
-void draw_path(cv::Mat& rgb, const std::vector<cv::Point2f>& path, const cv::Scalar& colour,
-               int current = -1);
+void draw_path(cv::Mat& rgb, const std::vector<cv::Point2f>& path, const cv::Scalar& colour, int current = -1);
 
 // A contact sheet of up to `tiles` frames of episode k (RGB), each scaled to `tile` pixels high,
 // with the whole episode's action path drawn.

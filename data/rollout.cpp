@@ -33,8 +33,8 @@ namespace {
 
 // Executes control rows [from, to) of `controls` (row 0 = the state's own command), recording
 // them and the first success.
-void execute(const Sim& sim, const TaskSpec& task, SimState& s, const std::vector<double>& controls,
-             int from, int to, RolloutResult& r, bool stop_at_success) {
+void execute(const Sim& sim, const TaskSpec& task, SimState& s, const std::vector<double>& controls, int from, int to,
+             RolloutResult& r, bool stop_at_success) {
   const int l = sim.action_dim();
   std::vector<double> a(l);
   for (int t = from; t < to; ++t) {
@@ -52,8 +52,8 @@ void execute(const Sim& sim, const TaskSpec& task, SimState& s, const std::vecto
 
 }  // namespace
 
-std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEpisode>& episodes,
-                                        int rows, const ExecConfig& exec, const Planner& plan) {
+std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEpisode>& episodes, int rows,
+                                        const ExecConfig& exec, const Planner& plan) {
   const int l = sim.action_dim();
   COVAR_ASSERT(exec.replan_every <= 0 || (rows >= 2 && exec.max_frames >= 1), "closed loop needs plans of 2+ rows");
   const size_t n = episodes.size();
@@ -68,8 +68,7 @@ std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEp
   for (int round = 0;; ++round) {
     std::vector<int> live;
     for (size_t i = 0; i < n; ++i) {
-      const bool done = exec.replan_every <= 0 ? round > 0
-                                               : out[i].success || out[i].frames >= exec.max_frames;
+      const bool done = exec.replan_every <= 0 ? round > 0 : out[i].success || out[i].frames >= exec.max_frames;
       if (!done) live.push_back(static_cast<int>(i));
     }
     if (live.empty()) break;
@@ -79,8 +78,8 @@ std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEp
     plan(round, live, at, plans);
     for (size_t j = 0; j < live.size(); ++j) {
       const int i = live[j];
-      COVAR_ASSERT(plans[j].size() == static_cast<size_t>(rows) * l, "plan of {} values, want {}x{}",
-                   plans[j].size(), rows, l);
+      COVAR_ASSERT(plans[j].size() == static_cast<size_t>(rows) * l, "plan of {} values, want {}x{}", plans[j].size(),
+                   rows, l);
       const EvalEpisode& ep = episodes[i];
       RolloutResult& r = out[i];
       ++r.plans;
@@ -100,8 +99,8 @@ std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEp
   return out;
 }
 
-RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init, const float* plan,
-                      int rows, const ExecConfig& exec) {
+RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init, const float* plan, int rows,
+                      const ExecConfig& exec) {
   ExecConfig open = exec;
   open.replan_every = 0;
   const Planner fixed = [&](int, const std::vector<int>&, const std::vector<SimState>&,
@@ -119,22 +118,19 @@ void clip_action_rows(const float* frames, int n, int l, int t0, int rows, int s
   }
 }
 
-std::vector<EvalEpisode> make_eval_episodes(const Sim& sim, const std::vector<std::string>& tasks,
-                                            uint64_t seed, int per_task, bool held_out) {
+std::vector<EvalEpisode> make_eval_episodes(const Sim& sim, const std::vector<std::string>& tasks, uint64_t seed,
+                                            int per_task, bool held_out) {
   std::vector<EvalEpisode> out;
   for (const std::string& name : expand_tasks(tasks)) {
     const TaskSpec& task = find_task(name);
-    const auto& pool = held_out && !task.eval_instructions.empty() ? task.eval_instructions
-                                                                   : task.train_instructions;
+    const auto& pool = held_out && !task.eval_instructions.empty() ? task.eval_instructions : task.train_instructions;
     for (int e = 0; e < per_task; ++e)
-      out.push_back({&task, sim.reset(task, seed, 1'000'000 + static_cast<uint64_t>(e), 0),
-                     pool[e % pool.size()]});
+      out.push_back({&task, sim.reset(task, seed, 1'000'000 + static_cast<uint64_t>(e), 0), pool[e % pool.size()]});
   }
   return out;
 }
 
-std::vector<float> observation(const Sim& sim, const SimState& s, int render_h, int render_w, int h,
-                               int w) {
+std::vector<float> observation(const Sim& sim, const SimState& s, int render_h, int render_w, int h, int w) {
   cv::Mat img;
   sim.render(s, render_h, render_w, img);
   std::vector<float> out(static_cast<size_t>(3) * h * w);

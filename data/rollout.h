@@ -27,10 +27,10 @@ class ConfigNode;
 namespace covar::data {
 
 struct ExecConfig {
-  int action_stride = 1;  // control frames between plan rows (the clip's action_stride)
-  int replan_every = 0;   // K control frames per plan; 0 = open loop
-  int hold_frames = 0;    // open loop: frames the last row is held after the plan
-  int max_frames = 160;   // closed loop: control frames per episode
+  int action_stride = 1;       // control frames between plan rows (the clip's action_stride)
+  int replan_every = 0;        // K control frames per plan; 0 = open loop
+  int hold_frames = 0;         // open loop: frames the last row is held after the plan
+  int max_frames = 160;        // closed loop: control frames per episode
   bool binary_gripper = true;  // gripper as a 0/1 command (threshold 0.5, switched at the row)
 };
 
@@ -47,7 +47,6 @@ struct RolloutResult {
   SimState final_state;
 };
 
-
 // Evaluation scenes: per task, `per_task` initial states that never coincide with generated
 // training scenes (episode numbers from 1'000'000 on), each with an instruction: the held-out
 // paraphrases in turn (held_out) or the training ones.
@@ -56,24 +55,23 @@ struct EvalEpisode {
   SimState init;
   std::string instruction;
 };
-std::vector<EvalEpisode> make_eval_episodes(const Sim& sim, const std::vector<std::string>& tasks,
-                                            uint64_t seed, int per_task, bool held_out = true);
+std::vector<EvalEpisode> make_eval_episodes(const Sim& sim, const std::vector<std::string>& tasks, uint64_t seed,
+                                            int per_task, bool held_out = true);
 
 // A policy for many episodes at once (one batched generation per round): for each i, a plan of
 // `rows` rows (raw, row 0 = a0) for episode episodes[i] from states[i]; `round` counts the plans
 // already made for those episodes (0 for the first), so sampling seeds can depend on it.
-using Planner = std::function<void(int round, const std::vector<int>& episodes,
-                                   const std::vector<SimState>& states,
+using Planner = std::function<void(int round, const std::vector<int>& episodes, const std::vector<SimState>& states,
                                    std::vector<std::vector<float>>& plans)>;
 
 // Runs every episode open or closed loop as `exec` says; episodes that are still running plan
 // together, in episode order. Deterministic given a deterministic planner.
-std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEpisode>& episodes,
-                                        int rows, const ExecConfig& exec, const Planner& plan);
+std::vector<RolloutResult> run_episodes(const Sim& sim, const std::vector<EvalEpisode>& episodes, int rows,
+                                        const ExecConfig& exec, const Planner& plan);
 
 // One given plan executed open loop from init (run_episodes with that plan).
-RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init,
-                      const float* plan, int rows, const ExecConfig& exec);
+RolloutResult rollout(const Sim& sim, const TaskSpec& task, const SimState& init, const float* plan, int rows,
+                      const ExecConfig& exec);
 
 // The rows a clip takes from a per-frame action sequence (N, L): rows k = 0..T-1 at frames
 // t0 + k·stride, past the end the last frame (the arm holds still). The one subsampling used by
@@ -84,7 +82,6 @@ void clip_action_rows(const float* frames, int n, int l, int t0, int rows, int s
 
 // The observation the policy sees: the state rendered at the dataset's resolution, then brought
 // to the model's (3, h, w) in [-1, 1] exactly as clips are.
-std::vector<float> observation(const Sim& sim, const SimState& s, int render_h, int render_w, int h,
-                               int w);
+std::vector<float> observation(const Sim& sim, const SimState& s, int render_h, int render_w, int h, int w);
 
 }  // namespace covar::data

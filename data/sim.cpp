@@ -101,8 +101,7 @@ std::vector<double> SimState::to_vector() const {
 }
 
 SimState SimState::from_vector(const std::vector<double>& v, int joints) {
-  COVAR_ASSERT(static_cast<int>(v.size()) == state_dim(joints), "state size {} for {} joints",
-               v.size(), joints);
+  COVAR_ASSERT(static_cast<int>(v.size()) == state_dim(joints), "state size {} for {} joints", v.size(), joints);
   SimState s;
   s.q.assign(v.begin(), v.begin() + joints);
   size_t i = joints;
@@ -156,30 +155,26 @@ const std::vector<TaskSpec>& all_tasks() {
                  TaskGroup::kCabinet,
                  -1,
                  -1,
-                 {"slide the door to the left", "move the cabinet door left",
-                  "push the sliding door leftwards"},
+                 {"slide the door to the left", "move the cabinet door left", "push the sliding door leftwards"},
                  {"slide the cabinet door left"}});
     t.push_back({"slide_door_right",
                  TaskGroup::kCabinet,
                  -1,
                  +1,
-                 {"slide the door to the right", "move the cabinet door right",
-                  "push the sliding door rightwards"},
+                 {"slide the door to the right", "move the cabinet door right", "push the sliding door rightwards"},
                  {"slide the cabinet door right"}});
-    t.push_back(
-        {"turn_on_light",
-         TaskGroup::kLight,
-         -1,
-         +1,
-         {"turn on the light", "switch the light on", "press the button to turn on the light"},
-         {"switch on the light"}});
-    t.push_back(
-        {"turn_off_light",
-         TaskGroup::kLight,
-         -1,
-         -1,
-         {"turn off the light", "switch the light off", "press the button to turn off the light"},
-         {"switch off the light"}});
+    t.push_back({"turn_on_light",
+                 TaskGroup::kLight,
+                 -1,
+                 +1,
+                 {"turn on the light", "switch the light on", "press the button to turn on the light"},
+                 {"switch on the light"}});
+    t.push_back({"turn_off_light",
+                 TaskGroup::kLight,
+                 -1,
+                 -1,
+                 {"turn off the light", "switch the light off", "press the button to turn off the light"},
+                 {"switch off the light"}});
     const char* colours[3] = {"red", "green", "blue"};
     for (int b = 0; b < 3; ++b) {
       const std::string c = colours[b];
@@ -187,22 +182,21 @@ const std::vector<TaskSpec>& all_tasks() {
                    TaskGroup::kPick,
                    b,
                    0,
-                   {"pick up the " + c + " block and place it on the pad",
-                    "put the " + c + " block on the pad", "move the " + c + " block onto the pad"},
+                   {"pick up the " + c + " block and place it on the pad", "put the " + c + " block on the pad",
+                    "move the " + c + " block onto the pad"},
                    {"place the " + c + " block on the pad"}});
     }
     for (int b = 0; b < 3; ++b) {
       const std::string c = colours[b];
       for (int dir : {-1, +1}) {
         const std::string side = dir < 0 ? "left" : "right";
-        t.push_back(
-            {"push_" + c + "_block_" + side,
-             TaskGroup::kPush,
-             b,
-             dir,
-             {"push the " + c + " block to the " + side, "slide the " + c + " block " + side,
-              "shove the " + c + " block towards the " + side + " side"},
-             {"shove the " + c + " block to the " + side}});
+        t.push_back({"push_" + c + "_block_" + side,
+                     TaskGroup::kPush,
+                     b,
+                     dir,
+                     {"push the " + c + " block to the " + side, "slide the " + c + " block " + side,
+                      "shove the " + c + " block towards the " + side + " side"},
+                     {"shove the " + c + " block to the " + side}});
       }
     }
     return t;
@@ -235,8 +229,7 @@ std::vector<std::string> expand_tasks(const std::vector<std::string>& items) {
       std::vector<std::string> names{"drawer", "cabinet", "light", "pick", "push"};
       for (const TaskSpec& t : all_tasks()) names.push_back(t.name);
       const std::string near = nearest(item, names);
-      fail("unknown task or task group '{}'{}", item,
-           near.empty() ? "" : fmt::format(" (did you mean '{}'?)", near));
+      fail("unknown task or task group '{}'{}", item, near.empty() ? "" : fmt::format(" (did you mean '{}'?)", near));
     }
   }
   std::vector<std::string> out;
@@ -283,8 +276,7 @@ std::vector<Vec2> Sim::fk_points(const std::vector<double>& q) const {
   double angle = 0;
   for (int j = 0; j < cfg_.joints; ++j) {
     angle += q[j];
-    p.push_back(
-        {p.back().x + links_[j] * std::cos(angle), p.back().y + links_[j] * std::sin(angle)});
+    p.push_back({p.back().x + links_[j] * std::cos(angle), p.back().y + links_[j] * std::sin(angle)});
   }
   return p;
 }
@@ -309,8 +301,7 @@ std::vector<double> Sim::ik(Vec2 target, const std::vector<double>& q_start) con
     Eigen::VectorXd dq;
     for (int pass = 0; pass < 2; ++pass) {
       const double damping = 0.02;
-      const Eigen::Matrix2d jjt =
-          jac * jac.transpose() + damping * damping * Eigen::Matrix2d::Identity();
+      const Eigen::Matrix2d jjt = jac * jac.transpose() + damping * damping * Eigen::Matrix2d::Identity();
       const Eigen::MatrixXd pinv = jac.transpose() * jjt.inverse();  // (n, 2)
       Eigen::VectorXd toward_rest(n);
       for (int j = 0; j < n; ++j) toward_rest(j) = jac.col(j).isZero() ? 0.0 : 0.05 * (rest[j] - q[j]);
@@ -345,9 +336,7 @@ SimState Sim::reset(const TaskSpec& task, uint64_t seed, uint64_t episode, uint3
   // A task's own precondition comes from draws past the shared ones (shared scenes), so that
   // it does not shift the blocks' draws of the tasks that keep them.
   uint64_t k_own = 1u << 20;
-  auto own = [&](double lo, double hi) {
-    return shared ? lo + (hi - lo) * rng.uniform(k_own++) : u(lo, hi);
-  };
+  auto own = [&](double lo, double hi) { return shared ? lo + (hi - lo) * rng.uniform(k_own++) : u(lo, hi); };
 
   SimState s;
   s.q = rest_pose();
@@ -357,10 +346,8 @@ SimState Sim::reset(const TaskSpec& task, uint64_t seed, uint64_t episode, uint3
   s.drawer = u(0, kDrawerMax);
   s.door = u(0, kDoorMax);
   s.light = u(0, 1) < 0.5;
-  if (task.group == TaskGroup::kDrawer)
-    s.drawer = task.direction > 0 ? own(0, 0.03) : own(0.12, kDrawerMax);
-  if (task.group == TaskGroup::kCabinet)
-    s.door = task.direction < 0 ? own(0.12, kDoorMax) : own(0, 0.04);
+  if (task.group == TaskGroup::kDrawer) s.drawer = task.direction > 0 ? own(0, 0.03) : own(0.12, kDrawerMax);
+  if (task.group == TaskGroup::kCabinet) s.door = task.direction < 0 ? own(0.12, kDoorMax) : own(0, 0.04);
   if (task.group == TaskGroup::kLight) s.light = task.direction < 0;
 
   // Blocks: well apart, in the middle of the table; for a push, nothing in the target's path.
@@ -402,8 +389,7 @@ std::vector<double> Sim::action_of(const SimState& s) const {
 }
 
 void Sim::step(SimState& s, const std::vector<double>& action) const {
-  COVAR_ASSERT(static_cast<int>(action.size()) == action_dim(), "action size {} != {}",
-               action.size(), action_dim());
+  COVAR_ASSERT(static_cast<int>(action.size()) == action_dim(), "action size {} != {}", action.size(), action_dim());
   const double g = action.back();
   if (ee_actions()) {
     const bool finite = std::isfinite(action[0]) && std::isfinite(action[1]);
@@ -414,8 +400,8 @@ void Sim::step(SimState& s, const std::vector<double>& action) const {
 }
 
 void Sim::step_joints(SimState& s, const std::vector<double>& q_target, double gripper) const {
-  COVAR_ASSERT(static_cast<int>(q_target.size()) == cfg_.joints, "joint targets {} != {}",
-               q_target.size(), cfg_.joints);
+  COVAR_ASSERT(static_cast<int>(q_target.size()) == cfg_.joints, "joint targets {} != {}", q_target.size(),
+               cfg_.joints);
   std::vector<double> target(cfg_.joints);
   for (int j = 0; j < cfg_.joints; ++j) target[j] = clampd(q_target[j], lo_[j], hi_[j]);
   const double g_target = clampd(std::isfinite(gripper) ? gripper : 0.0, 0.0, 1.0);
@@ -462,8 +448,7 @@ void Sim::substep(SimState& s, const std::vector<double>& q, double g_prev, doub
 
   const int held = static_cast<int>(s.held);
   if (held >= 0 && held < 3) {
-    s.blocks[held] = {clampd(ee.x, kBlockHalf, 1 - kBlockHalf),
-                      clampd(ee.y, kBlockHalf, 1 - kBlockHalf)};
+    s.blocks[held] = {clampd(ee.x, kBlockHalf, 1 - kBlockHalf), clampd(ee.y, kBlockHalf, 1 - kBlockHalf)};
   } else if (s.held == Held::kDrawer) {
     s.drawer = clampd(kDrawerFront - 0.015 - ee.y, 0, kDrawerMax);
     if (dist(ee, drawer_handle(s.drawer)) > 0.06) s.held = Held::kNone;  // slipped off
@@ -480,8 +465,7 @@ void Sim::substep(SimState& s, const std::vector<double>& q, double g_prev, doub
       for (Vec2& b : s.blocks) push_square_by_disc(ee, kFistRadius, b);
       for (int i = 0; i < 3; ++i)
         for (int j = i + 1; j < 3; ++j) separate_squares(s.blocks[i], s.blocks[j]);
-      for (Vec2& b : s.blocks)
-        b = {clampd(b.x, kBlockHalf, 1 - kBlockHalf), clampd(b.y, kBlockHalf, 1 - kBlockHalf)};
+      for (Vec2& b : s.blocks) b = {clampd(b.x, kBlockHalf, 1 - kBlockHalf), clampd(b.y, kBlockHalf, 1 - kBlockHalf)};
     }
   }
 }
@@ -501,8 +485,7 @@ bool Sim::success(const TaskSpec& task, const SimState& s) {
     }
     case TaskGroup::kPush: {
       const Vec2 b = s.blocks[task.block];
-      return static_cast<int>(s.held) != task.block &&
-             (task.direction < 0 ? b.x < 0.25 : b.x > 0.75);
+      return static_cast<int>(s.held) != task.block && (task.direction < 0 ? b.x < 0.25 : b.x > 0.75);
     }
   }
   return false;
@@ -534,8 +517,7 @@ void Sim::render(const SimState& s, int height, int width, cv::Mat& out) const {
   rect(kPad.x - kPadHalf, kPad.y - kPadHalf, kPad.x + kPadHalf, kPad.y + kPadHalf, {245, 245, 240});
   // Drawer: housing at the far edge, the drawer box sliding towards the arm.
   rect(kDrawerX0 - 0.01, kDrawerFront, kDrawerX1 + 0.01, 0.99, {110, 70, 40});
-  rect(kDrawerX0, kDrawerFront - s.drawer, kDrawerX1, kDrawerFront - s.drawer + 0.18,
-       {165, 115, 70});
+  rect(kDrawerX0, kDrawerFront - s.drawer, kDrawerX1, kDrawerFront - s.drawer + 0.18, {165, 115, 70});
   rect(kDrawerX0 + 0.02, kDrawerFront - s.drawer + 0.02, kDrawerX1 - 0.02,
        std::min(kDrawerFront - 0.0, kDrawerFront - s.drawer + 0.16), {130, 90, 55});
   circle(drawer_handle(s.drawer), 0.018, {50, 35, 20});
@@ -566,8 +548,8 @@ void Sim::render(const SimState& s, int height, int width, cv::Mat& out) const {
     circle(p.back(), kFistRadius, {240, 140, 30});
   } else {
     const double r = kFistRadius + (0.5 - s.gripper) * 0.02;
-    cv::circle(canvas, px(p.back()), static_cast<int>(std::lround(r * scale * (1 << kShift))),
-               {240, 140, 30}, std::max(1, static_cast<int>(0.008 * scale)), cv::LINE_8, kShift);
+    cv::circle(canvas, px(p.back()), static_cast<int>(std::lround(r * scale * (1 << kShift))), {240, 140, 30},
+               std::max(1, static_cast<int>(0.008 * scale)), cv::LINE_8, kShift);
   }
   if (ss == 1) {
     out = canvas;
@@ -585,14 +567,11 @@ constexpr int kSettleFrames = 4;
 
 class ExpertRun {
  public:
-  ExpertRun(const Sim& sim, const TaskSpec& task, const SimState& start)
-      : sim_(sim), task_(task), s_(start) {
+  ExpertRun(const Sim& sim, const TaskSpec& task, const SimState& start) : sim_(sim), task_(task), s_(start) {
     record();
   }
 
-  bool out_of_time() const {
-    return static_cast<int>(demo_.states.size()) >= sim_.config().max_frames;
-  }
+  bool out_of_time() const { return static_cast<int>(demo_.states.size()) >= sim_.config().max_frames; }
   const SimState& state() const { return s_; }
   Vec2 ee() const { return sim_.fk(s_.q); }
 

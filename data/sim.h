@@ -62,8 +62,8 @@ struct Vec2 {
 // Fixed layout (table units).
 namespace layout {
 inline constexpr double kBaseX = 0.5, kBaseY = 0.0;
-inline constexpr double kBlockHalf = 0.03;    // blocks are squares, contact as discs of this radius
-inline constexpr double kFistRadius = 0.025;  // closed gripper disc
+inline constexpr double kBlockHalf = 0.03;                   // blocks are squares, contact as discs of this radius
+inline constexpr double kFistRadius = 0.025;                 // closed gripper disc
 inline constexpr double kGraspRadius = 0.035;                // block / handle capture distance
 inline constexpr double kDrawerX0 = 0.16, kDrawerX1 = 0.40;  // drawer body x range
 inline constexpr double kDrawerFront = 0.78;                 // front face y when closed

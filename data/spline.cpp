@@ -29,16 +29,14 @@ SmoothingSpline::~SmoothingSpline() {
 }
 
 std::vector<double> SmoothingSpline::resample(const double* y, int n, int dims, int factor) {
-  COVAR_ASSERT(n >= 1 && dims >= 1 && factor >= 1, "spline sizes n={} dims={} factor={}", n, dims,
-               factor);
+  COVAR_ASSERT(n >= 1 && dims >= 1 && factor >= 1, "spline sizes n={} dims={} factor={}", n, dims, factor);
   const int m = (n - 1) * factor + 1;
   std::vector<double> z(static_cast<size_t>(m) * dims);
   if (n < 4 || m < 5) {  // too few samples for the cubic null space: linear interpolation
     for (int t = 0; t < m; ++t) {
       const int i = std::min(t / factor, n - 1), i1 = std::min(i + 1, n - 1);
       const double a = static_cast<double>(t - i * factor) / factor;
-      for (int d = 0; d < dims; ++d)
-        z[t * dims + d] = (1 - a) * y[i * dims + d] + a * y[i1 * dims + d];
+      for (int d = 0; d < dims; ++d) z[t * dims + d] = (1 - a) * y[i * dims + d] + a * y[i1 * dims + d];
     }
     return z;
   }
@@ -50,8 +48,7 @@ std::vector<double> SmoothingSpline::resample(const double* y, int n, int dims, 
   std::vector<double> band(static_cast<size_t>(m) * 5, 0.0);  // band[j*5 + (j - i)], i <= j
   for (int r = 0; r + 4 < m; ++r)
     for (int a = 0; a < 5; ++a)
-      for (int b = a; b < 5; ++b)
-        band[static_cast<size_t>(r + b) * 5 + (b - a)] += lam * k4[a] * k4[b];
+      for (int b = a; b < 5; ++b) band[static_cast<size_t>(r + b) * 5 + (b - a)] += lam * k4[a] * k4[b];
   for (int i = 0; i < n; ++i) band[static_cast<size_t>(i) * factor * 5] += 1.0;
 
   size_t nnz = 0;
@@ -88,8 +85,7 @@ std::vector<double> SmoothingSpline::resample(const double* y, int n, int dims, 
   cholmod_dense* X = cholmod_solve(CHOLMOD_A, L, B, c);
   const auto* Xx = static_cast<const double*>(X->x);
   for (int t = 0; t < m; ++t)
-    for (int d = 0; d < dims; ++d)
-      z[static_cast<size_t>(t) * dims + d] = Xx[static_cast<size_t>(d) * m + t];
+    for (int d = 0; d < dims; ++d) z[static_cast<size_t>(t) * dims + d] = Xx[static_cast<size_t>(d) * m + t];
   cholmod_free_dense(&X, c);
   cholmod_free_dense(&B, c);
   cholmod_free_sparse(&A, c);

@@ -1,8 +1,8 @@
 #include "data/video.h"
 
-#include <opencv2/core/utils/logger.hpp>
 #include <fmt/ranges.h>
 #include <spdlog/spdlog.h>
+#include <opencv2/core/utils/logger.hpp>
 
 #include "core/error.h"
 
@@ -24,13 +24,15 @@ cv::VideoWriter open_mp4(const std::filesystem::path& path, double fps, cv::Size
   cv::utils::logging::setLogLevel(level);
   if (used) *used = i < fourccs.size() ? fourccs[i] : "";
   if (i == fourccs.size())
-    spdlog::warn("{}: not written: this OpenCV build's FFmpeg backend opens none of the codecs {} (is OpenCV built with "
-                 "FFmpeg?)",
-                 path.string(), fmt::join(fourccs, ", "));
+    spdlog::warn(
+        "{}: not written: this OpenCV build's FFmpeg backend opens none of the codecs {} (is OpenCV built with "
+        "FFmpeg?)",
+        path.string(), fmt::join(fourccs, ", "));
   else if (i > 0)
-    spdlog::warn("{}: written as '{}': this OpenCV build's FFmpeg backend cannot encode '{}'{} (browsers play only "
-                 "H.264, so the run report links this clip instead of showing it)",
-                 path.string(), fourccs[i], fourccs[0], fourccs[0] == "avc1" ? " (H.264; libavcodec without libx264?)" : "");
+    spdlog::warn(
+        "{}: written as '{}': this OpenCV build's FFmpeg backend cannot encode '{}'{} (browsers play only "
+        "H.264, so the run report links this clip instead of showing it)",
+        path.string(), fourccs[i], fourccs[0], fourccs[0] == "avc1" ? " (H.264; libavcodec without libx264?)" : "");
   return vw;
 }
 

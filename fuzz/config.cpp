@@ -23,8 +23,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
       __builtin_trap();  // what covar wrote, covar cannot read
     }
     if (const auto diff = config_differences(t, again); !diff.empty()) {
-      std::fprintf(stderr, "shown config loads differently at '%s':\n%s\n", diff[0].c_str(),
-                   shown.c_str());
+      std::fprintf(stderr, "shown config loads differently at '%s':\n%s\n", diff[0].c_str(), shown.c_str());
       __builtin_trap();
     }
   });

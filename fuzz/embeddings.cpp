@@ -6,8 +6,8 @@
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   using namespace covar;
   fuzz::expect_covar_error_or_success([&] {
-    for (const auto& [name, t] : data::parse_safetensors(std::vector<uint8_t>(data, data + size),
-                                                         "fuzz_embeddings.safetensors"))
+    for (const auto& [name, t] :
+         data::parse_safetensors(std::vector<uint8_t>(data, data + size), "fuzz_embeddings.safetensors"))
       if (static_cast<int64_t>(t.data.size()) != t.numel()) __builtin_trap();
   });
   return 0;

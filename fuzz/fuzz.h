@@ -34,8 +34,10 @@ void expect_covar_error_or_success(F&& f) {
 inline std::vector<std::string> split_at_nul(const uint8_t* data, size_t size, size_t max_rest) {
   std::vector<std::string> parts(1);
   for (size_t i = 0; i < size; ++i) {
-    if (data[i] == 0 && parts.size() <= max_rest) parts.emplace_back();
-    else parts.back().push_back(static_cast<char>(data[i]));
+    if (data[i] == 0 && parts.size() <= max_rest)
+      parts.emplace_back();
+    else
+      parts.back().push_back(static_cast<char>(data[i]));
   }
   return parts;
 }
@@ -45,8 +47,7 @@ inline std::vector<std::string> split_at_nul(const uint8_t* data, size_t size, s
 // does not always run atexit handlers, so scripts/fuzz.sh removes it.
 inline const std::filesystem::path& scratch_dir() {
   static const std::filesystem::path dir = [] {
-    std::filesystem::path d = std::filesystem::path("/dev/shm") /
-                              ("covar-fuzz-" + std::to_string(::getpid()));
+    std::filesystem::path d = std::filesystem::path("/dev/shm") / ("covar-fuzz-" + std::to_string(::getpid()));
     std::filesystem::create_directories(d);
     return d;
   }();

@@ -13,17 +13,21 @@ namespace {
 
 hsize_t pick_dim(FuzzedDataProvider& in) {
   switch (in.ConsumeIntegralInRange(0, 3)) {
-    case 0: return in.ConsumeIntegralInRange<hsize_t>(0, 4);
-    case 1: return in.ConsumeIntegralInRange<hsize_t>(0, 64);
-    case 2: return in.PickValueInArray<hsize_t>({16383, 16384, 16385, hsize_t{1} << 24, hsize_t{1} << 31,
-                                                  (hsize_t{1} << 32) + 16});
-    default: return in.ConsumeIntegral<uint32_t>();
+    case 0:
+      return in.ConsumeIntegralInRange<hsize_t>(0, 4);
+    case 1:
+      return in.ConsumeIntegralInRange<hsize_t>(0, 64);
+    case 2:
+      return in.PickValueInArray<hsize_t>(
+          {16383, 16384, 16385, hsize_t{1} << 24, hsize_t{1} << 31, (hsize_t{1} << 32) + 16});
+    default:
+      return in.ConsumeIntegral<uint32_t>();
   }
 }
 
 hid_t pick_type(FuzzedDataProvider& in) {
-  return in.PickValueInArray<hid_t>({H5T_STD_U8LE, H5T_STD_I8LE, H5T_STD_U16LE, H5T_STD_I32LE,
-                                     H5T_IEEE_F32LE, H5T_IEEE_F64LE, H5T_IEEE_F64BE, H5T_STD_I64BE});
+  return in.PickValueInArray<hid_t>({H5T_STD_U8LE, H5T_STD_I8LE, H5T_STD_U16LE, H5T_STD_I32LE, H5T_IEEE_F32LE,
+                                     H5T_IEEE_F64LE, H5T_IEEE_F64BE, H5T_STD_I64BE});
 }
 
 void put_string_attr(FuzzedDataProvider& in, hid_t obj, const char* name, const std::string& v) {
@@ -82,17 +86,16 @@ std::vector<uint8_t> make_image(FuzzedDataProvider& in) {
   if (in.ConsumeIntegralInRange(0, 15) != 0) {
     hid_t data = H5Gcreate2(f, "data", H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
     if (in.ConsumeIntegralInRange(0, 7) != 0)
-      put_string_attr(in, data, "problem_info",
-                      in.ConsumeBool() ? R"({"language_instruction": "open the drawer"})"
-                                       : in.ConsumeRandomLengthString(64));
+      put_string_attr(
+          in, data, "problem_info",
+          in.ConsumeBool() ? R"({"language_instruction": "open the drawer"})" : in.ConsumeRandomLengthString(64));
     if (in.ConsumeBool())
       put_string_attr(in, data, "env_args",
                       in.ConsumeBool() ? R"({"env_kwargs": {"joints": 3, "task_group": "drawer"}})"
                                        : in.ConsumeRandomLengthString(64));
     const int demos = in.ConsumeIntegralInRange(0, 3);
     for (int k = 0; k < demos; ++k) {
-      const std::string name = in.ConsumeBool() ? "demo_" + std::to_string(k)
-                                                : in.ConsumeRandomLengthString(12);
+      const std::string name = in.ConsumeBool() ? "demo_" + std::to_string(k) : in.ConsumeRandomLengthString(12);
       hid_t g = H5Gcreate2(data, name.c_str(), H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
       if (g < 0) continue;
       if (in.ConsumeBool()) put_string_attr(in, g, "language_instruction", in.ConsumeRandomLengthString(16));
@@ -126,9 +129,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   const bool images = in.ConsumeBool();
   const std::vector<uint8_t> image = make_image(in);
   if (image.empty()) return 0;
-  fuzz::expect_covar_error_or_success([&] {
-    data::read_libero_image(image, "fuzz_layout_demo.hdf5", images);
-  });
+  fuzz::expect_covar_error_or_success([&] { data::read_libero_image(image, "fuzz_layout_demo.hdf5", images); });
   if (H5Fget_obj_count(H5F_OBJ_ALL, H5F_OBJ_ALL) != 0) __builtin_trap();  // a handle left open
   return 0;
 }

@@ -70,13 +70,14 @@ void safetensors_corpus() {
   const int64_t i[2] = {7, -9};
   const uint16_t h[3] = {0x3c00, 0x8001, 0x7c00};  // F16 1, tiny negative subnormal, inf
   const uint8_t u[4] = {0, 1, 254, 255};
-  put("safetensors", "valid_mixed", safetensors({{"w", DType::F32, {2, 3}, f, 24},
-                                                 {"step", DType::I64, {2}, i, 16},
-                                                 {"h", DType::F16, {3}, h, 6},
-                                                 {"b", DType::BF16, {1, 3}, h, 6},
-                                                 {"u", DType::U8, {4}, u, 4},
-                                                 {"m", DType::BOOL, {2, 2}, u, 4}},
-                                                {{"format", "pt"}, {"step", "10"}}));
+  put("safetensors", "valid_mixed",
+      safetensors({{"w", DType::F32, {2, 3}, f, 24},
+                   {"step", DType::I64, {2}, i, 16},
+                   {"h", DType::F16, {3}, h, 6},
+                   {"b", DType::BF16, {1, 3}, h, 6},
+                   {"u", DType::U8, {4}, u, 4},
+                   {"m", DType::BOOL, {2, 2}, u, 4}},
+                  {{"format", "pt"}, {"step", "10"}}));
   put("safetensors", "valid_scalar_and_empty",
       safetensors({{"s", DType::F64, {}, f, 8}, {"e", DType::F32, {0, 4}, f, 0}}, {}));
   // issue 16: shape (2^62, 4) with no data (numel wrapped to 0); a non-integer dimension.
@@ -104,16 +105,17 @@ void config_corpus(const fs::path& src) {
       "name = \"fuzz\"\nseed = 3\n\n[model]\nwidth = 32\ncoupling = \"bridge\"\n\n[train]\n"
       "steps = 4\nshards = 2\nbatch = [1, 2]\nlr = 1e-3\n\n[[stages]]\nname = \"cotrain\"\n"
       "steps = 2\n[stages.optim]\nlr = 3e-4\n\n[[stages]]\nname = \"refine\"\nsteps = 1\n" +
-          nul + "train.steps=8" + nul + "stages.cotrain.optim.lr=1e-2" + nul + "stages.*.steps=3" +
-          nul + "model.coupling=self");
+          nul + "train.steps=8" + nul + "stages.cotrain.optim.lr=1e-2" + nul + "stages.*.steps=3" + nul +
+          "model.coupling=self");
   put("config", "inline_and_dates",
       "a = { b = 1, c = [1.5, -inf, nan] }\nd = 1979-05-27T07:32:00Z\ne = '''\nraw\n'''\n"
-      "f.g.h = true\n" + nul + "f.g.h=false" + nul + "a.b=\"x\"");
+      "f.g.h = true\n" +
+          nul + "f.g.h=false" + nul + "a.b=\"x\"");
   put("config", "base_cycle", "base = \"run.toml\"\nx = 1\n");
   put("config", "bad_override", "x = 1\n" + nul + "=1" + nul + "x.y=2" + nul + "stages.9.lr=1");
   // Shipped configs, their `base` lines dropped (the base is not beside the fuzzed file).
-  for (const auto& [rel, name] : {std::pair{"configs/model/tiny.toml", "shipped_model_tiny"},
-                                  std::pair{"configs/tiny.toml", "shipped_tiny"}}) {
+  for (const auto& [rel, name] :
+       {std::pair{"configs/model/tiny.toml", "shipped_model_tiny"}, std::pair{"configs/tiny.toml", "shipped_tiny"}}) {
     std::ifstream in(src / rel);
     std::string text, line;
     while (std::getline(in, line))
@@ -127,14 +129,12 @@ void config_corpus(const fs::path& src) {
 PyRef lang_annotations() {
   NpyArray emb = array("<f4", {2, 1, 4}, 32);
   return py_dict(
-      {{py_str("language"),
-        py_dict({{py_str("ann"), py_list({py_str("open the drawer"), py_str("push the block")})},
-                 {py_str("task"), py_list({py_str("open_drawer"), py_str("push_red_block_left")})},
-                 {py_str("emb"), py_ndarray(emb)}})},
+      {{py_str("language"), py_dict({{py_str("ann"), py_list({py_str("open the drawer"), py_str("push the block")})},
+                                     {py_str("task"), py_list({py_str("open_drawer"), py_str("push_red_block_left")})},
+                                     {py_str("emb"), py_ndarray(emb)}})},
        {py_str("info"),
         py_dict({{py_str("episodes"), py_list({})},
-                 {py_str("indx"), py_list({py_tuple({py_int(0), py_int(2)}),
-                                           py_tuple({py_int(3), py_int(5)})})}})}});
+                 {py_str("indx"), py_list({py_tuple({py_int(0), py_int(2)}), py_tuple({py_int(3), py_int(5)})})}})}});
 }
 
 Bytes nested_lists(int n) {  // MARK x n, LIST x n: a list n deep
@@ -175,9 +175,9 @@ void numpy_corpus() {
 
   put("pickle", "lang_ann", pickle(lang_annotations()));
   put("pickle", "object_array", pickle(py_object_array0(lang_annotations())));
-  put("pickle", "scalars", pickle(py_list({py_none(), py_int(-5), py_int(int64_t{1} << 40),
-                                           py_float(2.5), py_str("é"),
-                                           py_tuple({py_int(1)}), py_dict({})})));
+  put("pickle", "scalars",
+      pickle(py_list({py_none(), py_int(-5), py_int(int64_t{1} << 40), py_float(2.5), py_str("é"),
+                      py_tuple({py_int(1)}), py_dict({})})));
   // issue 16: nesting past the bound (1100 deep here; the crash needed two million), appends
   // building depth, cycles through the memo, ndarray data shorter than its shape.
   put("pickle", "crafted_nested_1100", nested_lists(1100));
@@ -187,8 +187,7 @@ void numpy_corpus() {
   appends.push_back('.');
   put("pickle", "crafted_appends_1100", appends);
   put("pickle", "crafted_self_cycle", Bytes{0x80, 0x03, ']', 'q', 0, 'h', 0, 'a', '.'});
-  put("pickle", "crafted_two_cycle",
-      Bytes{0x80, 0x03, ']', 'q', 0, ']', 'q', 1, 'h', 0, 'a', '0', 'h', 1, 'a', '.'});
+  put("pickle", "crafted_two_cycle", Bytes{0x80, 0x03, ']', 'q', 0, ']', 'q', 1, 'h', 0, 'a', '0', 'h', 1, 'a', '.'});
   NpyArray shortarr = array("<f8", {1000}, 8);
   put("pickle", "crafted_short_ndarray", pickle(py_ndarray(shortarr)));
 }

@@ -77,7 +77,9 @@ struct World {
   }
 };
 
-std::vector<uint8_t> bytes_of(const crypto::Ad& ad) { return {ad.bytes().begin(), ad.bytes().end()}; }
+std::vector<uint8_t> bytes_of(const crypto::Ad& ad) {
+  return {ad.bytes().begin(), ad.bytes().end()};
+}
 
 // How often an input reached the deepest states (COVAR_FUZZ_STATS=1 prints them at exit): a
 // shard's gradient complete, a parameter version assembled, a JoinReply admitting, an
@@ -126,9 +128,14 @@ class Fields {
  public:
   explicit Fields(FuzzedDataProvider& f) : f_(f) {
     switch (f.ConsumeIntegralInRange(0, 2)) {
-      case 0: fuzzed_ = 0; break;
-      case 1: fuzzed_ = uint32_t{1} << f.ConsumeIntegralInRange(0, 31); break;
-      default: fuzzed_ = f.ConsumeIntegral<uint32_t>();
+      case 0:
+        fuzzed_ = 0;
+        break;
+      case 1:
+        fuzzed_ = uint32_t{1} << f.ConsumeIntegralInRange(0, 31);
+        break;
+      default:
+        fuzzed_ = f.ConsumeIntegral<uint32_t>();
     }
   }
   template <class T>
@@ -160,9 +167,8 @@ struct SealState {
   std::map<Topic, std::vector<uint8_t>> last;
 };
 
-std::vector<uint8_t> sealed_bytes(FuzzedDataProvider& f, SealState& st, const Sender& who, int who_i,
-                                  Topic t, const std::vector<uint8_t>& body,
-                                  const std::vector<uint8_t>& ad) {
+std::vector<uint8_t> sealed_bytes(FuzzedDataProvider& f, SealState& st, const Sender& who, int who_i, Topic t,
+                                  const std::vector<uint8_t>& body, const std::vector<uint8_t>& ad) {
   std::vector<uint8_t> out;
   switch (f.ConsumeIntegralInRange(0, 3)) {
     case 0:
@@ -193,8 +199,8 @@ std::vector<uint8_t> payload(FuzzedDataProvider& f, size_t n_floats) {
 
 // Valid samples for the prologues: chunk `chunk` of shard `shard`'s gradient (step 1, version
 // 1) from worker `id`, and chunk `chunk` of parameter version 1.
-void deliver_valid_grad(CoordinatorLink::Impl& m, const Run& w, crypto::Sealer& s, const dds::Guid& from,
-                        uint32_t id, uint32_t shard, uint32_t chunk) {
+void deliver_valid_grad(CoordinatorLink::Impl& m, const Run& w, crypto::Sealer& s, const dds::Guid& from, uint32_t id,
+                        uint32_t shard, uint32_t chunk) {
   const std::vector<float> pl(detail::chunk_len(chunk, kParams, kChunkFloats), 0.25f);
   std::vector<uint8_t> b, sealed;
   crypto::BodyWriter bw(b);
@@ -211,8 +217,7 @@ void deliver_valid_grad(CoordinatorLink::Impl& m, const Run& w, crypto::Sealer& 
   m.on_grad(g, from);
 }
 
-void deliver_valid_params(WorkerLink::Impl& m, const Run& w, crypto::Sealer& s, const dds::Guid& from,
-                          uint32_t chunk) {
+void deliver_valid_params(WorkerLink::Impl& m, const Run& w, crypto::Sealer& s, const dds::Guid& from, uint32_t chunk) {
   const std::vector<float> pl(detail::chunk_len(chunk, kParams, kChunkFloats), 0.5f);
   std::vector<uint8_t> b, sealed;
   crypto::BodyWriter bw(b);
@@ -248,7 +253,8 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
   CoordinatorLink::Impl& m = link.impl();
   reset(m);
   const auto now = dds::Clock::now();
-  const Sender senders[4] = {{guid_of(1), &w.keys}, {guid_of(2), &w.keys}, {guid_of(3), &w.wrong}, {dds::Guid{}, &w.keys}};
+  const Sender senders[4] = {
+      {guid_of(1), &w.keys}, {guid_of(2), &w.keys}, {guid_of(3), &w.wrong}, {dds::Guid{}, &w.keys}};
   const uint64_t nonce = 0x1234;
   SealState st;
   // W joins (sealed by the member) and is made ready: its participant cannot match ours here.
@@ -299,9 +305,9 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
       j.nonce = fl.pick<uint64_t>(nonce);
       dds::set_str(j.run_id, fl.pick_str(w.id, 80));
       j.protocol_version = fl.pick<uint32_t>(kProtocolVersion);
-      const auto sealed = sealed_bytes(
-          f, st, who, who_i, Topic::join, join_body(fl),
-          bytes_of(crypto::Ad(Topic::join).str(w.id).u64(j.nonce).u32(j.protocol_version)));
+      const auto sealed =
+          sealed_bytes(f, st, who, who_i, Topic::join, join_body(fl),
+                       bytes_of(crypto::Ad(Topic::join).str(w.id).u64(j.nonce).u32(j.protocol_version)));
       std::vector<uint8_t> buf = sealed;
       detail::set_sealed(j.sealed, buf);
       m.on_join(j, who.guid, 8 + uint64_t(who_i), now);
@@ -312,8 +318,7 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
       std::vector<uint8_t> b;
       crypto::BodyWriter(b).put(fl.pick<uint64_t>(nonce)).put(fl.pick<uint64_t>(challenge));
       const auto ad = crypto::Ad(Topic::ready).str(w.id).u32(r.worker_id);
-      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::ready, b,
-                                              bytes_of(ad));
+      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::ready, b, bytes_of(ad));
       detail::set_sealed(r.sealed, buf);
       m.on_ready(r, who.guid);
     } else {
@@ -322,7 +327,8 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
       g.chunk = fl.pick<uint32_t>(f.ConsumeIntegralInRange<uint32_t>(0, 2));
       dds::set_str(g.run_id, fl.pick_str(w.id, 80));
       const size_t len = detail::chunk_len(std::min<uint32_t>(g.chunk, 2), kParams, kChunkFloats);
-      const auto pl = f.ConsumeBool() ? payload(f, len) : f.ConsumeBytes<uint8_t>(f.ConsumeIntegralInRange<size_t>(0, 64));
+      const auto pl =
+          f.ConsumeBool() ? payload(f, len) : f.ConsumeBytes<uint8_t>(f.ConsumeIntegralInRange<size_t>(0, 64));
       std::vector<uint8_t> b;
       crypto::BodyWriter bw(b);
       bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(id)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(3));
@@ -330,8 +336,7 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
       for (int i = 0; i < 2 * int(ShardLoss::kSlots) + 1; ++i) bw.put(fl.pick_double(0.5));
       bw.bytes(pl.data(), pl.size());
       const auto ad = crypto::Ad(Topic::grad).str(w.id).u32(g.shard).u32(g.chunk);
-      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::grad, b,
-                                              bytes_of(ad));
+      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::grad, b, bytes_of(ad));
       detail::set_sealed(g.sealed, buf);
       m.on_grad(g, who.guid);
     }
@@ -377,7 +382,8 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
   World& wd = world();
   const Run& w = wd.w;
   WorkerLink::Impl& m = wd.worker->impl();
-  const Sender senders[4] = {{guid_of(9), &w.keys}, {guid_of(10), &w.keys}, {guid_of(11), &w.wrong}, {dds::Guid{}, &w.keys}};
+  const Sender senders[4] = {
+      {guid_of(9), &w.keys}, {guid_of(10), &w.keys}, {guid_of(11), &w.wrong}, {dds::Guid{}, &w.keys}};
   reset(m, admitted, senders[0].guid);
   if (admitted) m.attach(wd.dest.data());
   SealState st;
@@ -406,9 +412,9 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
           .put(fl.pick<uint64_t>(77))
           .str(fl.pick_str("{}", 40))
           .str(fl.pick_str("[model]\n", 40));
-      const auto ad = crypto::Ad(Topic::reply).str(w.id).u64(r.nonce).u32(r.protocol_version).str(dds::get_str(r.refusal));
-      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::reply, b,
-                                              bytes_of(ad));
+      const auto ad =
+          crypto::Ad(Topic::reply).str(w.id).u64(r.nonce).u32(r.protocol_version).str(dds::get_str(r.refusal));
+      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::reply, b, bytes_of(ad));
       r.sealed._buffer = buf.data();
       r.sealed._length = r.sealed._maximum = uint32_t(buf.size());
       r.sealed._release = false;
@@ -431,8 +437,7 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
       bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(0)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(k));
       for (uint32_t i = 0; i < k; ++i) bw.put(f.ConsumeIntegral<uint32_t>());
       const auto ad = crypto::Ad(Topic::assign).str(w.id).u32(a.worker_id);
-      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::assign, b,
-                                              bytes_of(ad));
+      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::assign, b, bytes_of(ad));
       detail::set_sealed(a.sealed, buf);
       m.on_assignment(a, who.guid);
     } else if (topic == 1) {
@@ -440,15 +445,15 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
       c.chunk = fl.pick<uint32_t>(f.ConsumeIntegralInRange<uint32_t>(0, 2));
       dds::set_str(c.run_id, fl.pick_str(w.id, 80));
       const size_t len = detail::chunk_len(std::min<uint32_t>(c.chunk, 2), kParams, kChunkFloats);
-      const auto pl = f.ConsumeBool() ? payload(f, len) : f.ConsumeBytes<uint8_t>(f.ConsumeIntegralInRange<size_t>(0, 64));
+      const auto pl =
+          f.ConsumeBool() ? payload(f, len) : f.ConsumeBytes<uint8_t>(f.ConsumeIntegralInRange<size_t>(0, 64));
       std::vector<uint8_t> b;
       crypto::BodyWriter bw(b);
       bw.put(fl.pick<uint64_t>(f.ConsumeIntegralInRange<uint64_t>(1, 3))).put(fl.pick<uint32_t>(3));
       bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(detail::checksum_bytes(pl.data(), pl.size())));
       bw.bytes(pl.data(), pl.size());
       const auto ad = crypto::Ad(Topic::params).str(w.id).u32(c.chunk);
-      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::params, b,
-                                              bytes_of(ad));
+      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::params, b, bytes_of(ad));
       detail::set_sealed(c.sealed, buf);
       m.on_param_chunk(c, who.guid);
     } else {
@@ -461,8 +466,7 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
           .put(fl.pick<uint64_t>(1))
           .str(fl.pick_str("", 300));
       const auto ad = crypto::Ad(Topic::control).str(w.id);
-      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::control, b,
-                                              bytes_of(ad));
+      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::control, b, bytes_of(ad));
       detail::set_sealed(c.sealed, buf);
       m.on_control(c, who.guid);
     }
@@ -487,8 +491,10 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   const uint8_t mode = f.ConsumeIntegral<uint8_t>();
   covar::fuzz::expect_covar_error_or_success([&] {
     const bool two_chunks_in = (mode / 3) % 2 == 1;
-    if (mode % 3 == 0) fuzz_coordinator(f, two_chunks_in);
-    else fuzz_worker(f, mode % 3 == 2, two_chunks_in);
+    if (mode % 3 == 0)
+      fuzz_coordinator(f, two_chunks_in);
+    else
+      fuzz_worker(f, mode % 3 == 2, two_chunks_in);
   });
   return 0;
 }

@@ -25,7 +25,6 @@ size_t walk(const covar::data::PyRef& root) {
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   using namespace covar;
-  fuzz::expect_covar_error_or_success(
-      [&] { walk(data::unpickle(data::Bytes(data, data + size), "fuzz.pkl")); });
+  fuzz::expect_covar_error_or_success([&] { walk(data::unpickle(data::Bytes(data, data + size), "fuzz.pkl")); });
   return 0;
 }

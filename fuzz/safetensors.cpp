@@ -7,8 +7,7 @@
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   using namespace covar;
   fuzz::expect_covar_error_or_success([&] {
-    const SafetensorsFile f =
-        SafetensorsFile::parse(std::vector<uint8_t>(data, data + size), "fuzz.safetensors");
+    const SafetensorsFile f = SafetensorsFile::parse(std::vector<uint8_t>(data, data + size), "fuzz.safetensors");
     for (const auto& t : f.tensors()) {
       if (f.find(t.name) != &t) __builtin_trap();
       if (f.bytes(t).size() != t.numel * dtype_size(t.dtype)) __builtin_trap();

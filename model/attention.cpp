@@ -81,8 +81,8 @@ struct Rows {
 };
 
 template <class T>
-void small_forward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<T> O, T* P, int64_t nq,
-                   int64_t nk, int D, T scale, const uint8_t* m) {
+void small_forward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<T> O, T* P, int64_t nq, int64_t nk, int D,
+                   T scale, const uint8_t* m) {
   for (int64_t i = 0; i < nq; ++i) {
     T* p = P + i * nk;
     for (int64_t j = 0; j < nk; ++j) p[j] = dot(Q[i], K[j], D);
@@ -98,8 +98,8 @@ void small_forward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<T> O,
 }
 
 template <class T>
-void small_backward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<const T> dO, const T* P,
-                    Rows<T> dQ, Rows<T> dK, Rows<T> dV, int64_t nq, int64_t nk, int D, T scale) {
+void small_backward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<const T> dO, const T* P, Rows<T> dQ,
+                    Rows<T> dK, Rows<T> dV, int64_t nq, int64_t nk, int D, T scale) {
   T dS[kSmallLen * kSmallLen];
   for (int64_t i = 0; i < nq; ++i)
     for (int64_t j = 0; j < nk; ++j) dS[i * nk + j] = dot(dO[i], V[j], D);
@@ -130,8 +130,8 @@ void small_backward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<cons
 }  // namespace
 
 template <class T>
-void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask,
-                  T* o, Buf<T>& probs, Workspace& ws) {
+void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask, T* o, Buf<T>& probs,
+                  Workspace& ws) {
   const int64_t G = s.q.groups(), nq = s.q.len, nk = s.kv.len;
   const int NH = s.heads, D = s.head_dim;
   COVAR_ASSERT(s.kv.groups() == G, "query and key groups differ");
@@ -148,8 +148,7 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
     T* pg = probs.data() + task * nq * nk;
     const uint8_t* m = key_mask ? key_mask + g * nk : nullptr;
     if (nq <= kSmallLen && nk <= kSmallLen) {
-      small_forward<T>({qg, qs * s.ldq}, {kg, ks * s.ldk}, {vg, ks * s.ldv}, {og, qs * s.ldo}, pg,
-                       nq, nk, D, scale, m);
+      small_forward<T>({qg, qs * s.ldq}, {kg, ks * s.ldk}, {vg, ks * s.ldv}, {og, qs * s.ldo}, pg, nq, nk, D, scale, m);
       return;
     }
     const int64_t ldk = ks * s.ldk, ldv = ks * s.ldv, ldq = qs * s.ldq, ldo = qs * s.ldo;
@@ -169,8 +168,8 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
 }
 
 template <class T>
-void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const Buf<T>& probs,
-                   const T* dout, T* dq, T* dk, T* dv, Workspace& ws) {
+void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const Buf<T>& probs, const T* dout, T* dq,
+                   T* dk, T* dv, Workspace& ws) {
   const int64_t G = s.q.groups(), nq = s.q.len, nk = s.kv.len;
   const int NH = s.heads, D = s.head_dim;
   const T scale = T(1) / std::sqrt(T(D));
@@ -187,8 +186,8 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
     T* dvg = dv + s.kv.row(g, 0) * s.ldv + h * D;
     const T* pg = probs.data() + task * nq * nk;
     if (nq <= kSmallLen && nk <= kSmallLen) {
-      small_backward<T>({qg, qs * s.ldq}, {kg, ks * s.ldk}, {vg, ks * s.ldv}, {dog, qs * s.ldo}, pg,
-                        {dqg, qs * s.ldq}, {dkg, ks * s.ldk}, {dvg, ks * s.ldv}, nq, nk, D, scale);
+      small_backward<T>({qg, qs * s.ldq}, {kg, ks * s.ldk}, {vg, ks * s.ldv}, {dog, qs * s.ldo}, pg, {dqg, qs * s.ldq},
+                        {dkg, ks * s.ldk}, {dvg, ks * s.ldv}, nq, nk, D, scale);
       return;
     }
     Workspace::Frame f(ws);
@@ -201,11 +200,11 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
       const T* P = pg + i0 * nk;
       const T* Q = qg + i0 * ldq;
       const T* dO = dog + i0 * ldo;
-      product_serial(true, false, nk, D, r, P, nk, dO, ldo, dvg, ldv, true, ws);       // dV += Pᵀ·dO
-      product_serial(false, false, r, nk, D, dO, ldo, vt, nk, dS, nk, false, ws);      // dP = dO·Vᵀ
+      product_serial(true, false, nk, D, r, P, nk, dO, ldo, dvg, ldv, true, ws);   // dV += Pᵀ·dO
+      product_serial(false, false, r, nk, D, dO, ldo, vt, nk, dS, nk, false, ws);  // dP = dO·Vᵀ
       softmax_backward_rows(P, dS, r, nk, scale);
       product_serial(false, false, r, D, nk, dS, nk, kg, ldk, dqg + i0 * ldq, ldq, true, ws);  // dQ += dS·K
-      product_serial(true, false, nk, D, r, dS, nk, Q, ldq, dkg, ldk, true, ws);       // dK += dSᵀ·Q
+      product_serial(true, false, nk, D, r, dS, nk, Q, ldq, dkg, ldk, true, ws);               // dK += dSᵀ·Q
     }
   });
 }
@@ -213,8 +212,8 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
 // ---- rotary -----------------------------------------------------------------------------------
 
 template <class T>
-void rope_apply(T* x, int64_t rows, int64_t ld, int heads, int head_dim, const int32_t* pos,
-                bool inverse, Workspace& ws, double theta) {
+void rope_apply(T* x, int64_t rows, int64_t ld, int heads, int head_dim, const int32_t* pos, bool inverse,
+                Workspace& ws, double theta) {
   const int half = head_dim / 2;
   // cos/sin per (position value, pair), computed once per call: positions are few (frames).
   int32_t max_pos = 0;
@@ -265,8 +264,8 @@ void SelfAttention<T>::init(ParamArena<T>& a, const std::string& name, int d, in
 }
 
 template <class T>
-void SelfAttention<T>::forward(const T* x, T* y, int64_t rows, const TokenGroups& groups,
-                               const int32_t* pos, const uint8_t* key_mask) {
+void SelfAttention<T>::forward(const T* x, T* y, int64_t rows, const TokenGroups& groups, const int32_t* pos,
+                               const uint8_t* key_mask) {
   const int C = dim, D = dim / heads;
   qkv_out.resize(rows * 3 * C);
   T* qraw = qkv_out.data();
@@ -298,8 +297,8 @@ void SelfAttention<T>::forward(const T* x, T* y, int64_t rows, const TokenGroups
 }
 
 template <class T>
-void SelfAttention<T>::backward(const T* x, const T* dy, T* dx, int64_t rows,
-                                const TokenGroups& groups, const int32_t* pos) {
+void SelfAttention<T>::backward(const T* x, const T* dy, T* dx, int64_t rows, const TokenGroups& groups,
+                                const int32_t* pos) {
   const int C = dim, D = dim / heads;
   Workspace& ws = qkv.arena->workspace();
   Workspace::Frame f(ws);
@@ -344,9 +343,8 @@ void CrossAttention<T>::init(ParamArena<T>& a, const std::string& name, int d, i
 }
 
 template <class T>
-void CrossAttention<T>::forward(const T* x, int64_t rows_q, const T* ctx, int64_t rows_c,
-                                const TokenGroups& qg, const TokenGroups& cg,
-                                const uint8_t* key_mask, T* y) {
+void CrossAttention<T>::forward(const T* x, int64_t rows_q, const T* ctx, int64_t rows_c, const TokenGroups& qg,
+                                const TokenGroups& cg, const uint8_t* key_mask, T* y) {
   const int C = dim, D = dim / heads;
   qo.resize(rows_q * C);
   q.forward(x, qo.data(), rows_q);
@@ -359,9 +357,8 @@ void CrossAttention<T>::forward(const T* x, int64_t rows_q, const T* ctx, int64_
 }
 
 template <class T>
-void CrossAttention<T>::backward(const T* x, int64_t rows_q, const T* ctx, int64_t rows_c,
-                                 const TokenGroups& qg, const TokenGroups& cg, const T* dy, T* dx,
-                                 T* dctx) {
+void CrossAttention<T>::backward(const T* x, int64_t rows_q, const T* ctx, int64_t rows_c, const TokenGroups& qg,
+                                 const TokenGroups& cg, const T* dy, T* dx, T* dctx) {
   const int C = dim, D = dim / heads;
   Workspace& ws = q.arena->workspace();
   Workspace::Frame f(ws);
@@ -378,8 +375,8 @@ void CrossAttention<T>::backward(const T* x, int64_t rows_q, const T* ctx, int64
 // ---- joint (bridge) attention -----------------------------------------------------------------
 
 template <class T>
-void JointAttention<T>::init(ParamArena<T>& a, const std::string& name, const std::string& sa,
-                             const std::string& sb, int d, int db, int h, bool norm) {
+void JointAttention<T>::init(ParamArena<T>& a, const std::string& name, const std::string& sa, const std::string& sb,
+                             int d, int db, int h, bool norm) {
   COVAR_ASSERT(d % h == 0, "attention '{}': width {} not divisible by {} heads", name, d, h);
   dim = d;
   dim_b = db;
@@ -429,10 +426,8 @@ void JointAttention<T>::forward(const T* xa, const T* xb, int batch, int na, int
     if (qk_norm) {
       q_norm_a.forward(qa + oa * C, qcat.data() + oc * C, q_rrms_a.data() + oa * heads, na * heads);
       k_norm_a.forward(ka + oa * C, kcat.data() + oc * C, k_rrms_a.data() + oa * heads, na * heads);
-      q_norm_b.forward(qb + ob * C, qcat.data() + (oc + na) * C, q_rrms_b.data() + ob * heads,
-                       nb * heads);
-      k_norm_b.forward(kb + ob * C, kcat.data() + (oc + na) * C, k_rrms_b.data() + ob * heads,
-                       nb * heads);
+      q_norm_b.forward(qb + ob * C, qcat.data() + (oc + na) * C, q_rrms_b.data() + ob * heads, nb * heads);
+      k_norm_b.forward(kb + ob * C, kcat.data() + (oc + na) * C, k_rrms_b.data() + ob * heads, nb * heads);
     } else {
       std::copy(qa + oa * C, qa + (oa + na) * C, qcat.begin() + oc * C);
       std::copy(ka + oa * C, ka + (oa + na) * C, kcat.begin() + oc * C);
@@ -454,8 +449,8 @@ void JointAttention<T>::forward(const T* xa, const T* xb, int batch, int na, int
 }
 
 template <class T>
-void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, int nb, const T* dya,
-                                 const T* dyb, T* dxa, T* dxb) {
+void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, int nb, const T* dya, const T* dyb,
+                                 T* dxa, T* dxb) {
   const int C = dim, D = dim / heads;
   const int64_t ra = int64_t(batch) * na, rb = int64_t(batch) * nb, n = na + nb;
   Workspace& ws = qkv_a.arena->workspace();
@@ -487,14 +482,10 @@ void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, in
   for (int b = 0; b < batch; ++b) {
     const int64_t oa = int64_t(b) * na, ob = int64_t(b) * nb, oc = int64_t(b) * n;
     if (qk_norm) {
-      q_norm_a.backward(qa + oa * C, q_rrms_a.data() + oa * heads, dq + oc * C, dqa + oa * C,
-                        na * heads);
-      k_norm_a.backward(ka + oa * C, k_rrms_a.data() + oa * heads, dk + oc * C, dka + oa * C,
-                        na * heads);
-      q_norm_b.backward(qb + ob * C, q_rrms_b.data() + ob * heads, dq + (oc + na) * C,
-                        dqb + ob * C, nb * heads);
-      k_norm_b.backward(kb + ob * C, k_rrms_b.data() + ob * heads, dk + (oc + na) * C,
-                        dkb + ob * C, nb * heads);
+      q_norm_a.backward(qa + oa * C, q_rrms_a.data() + oa * heads, dq + oc * C, dqa + oa * C, na * heads);
+      k_norm_a.backward(ka + oa * C, k_rrms_a.data() + oa * heads, dk + oc * C, dka + oa * C, na * heads);
+      q_norm_b.backward(qb + ob * C, q_rrms_b.data() + ob * heads, dq + (oc + na) * C, dqb + ob * C, nb * heads);
+      k_norm_b.backward(kb + ob * C, k_rrms_b.data() + ob * heads, dk + (oc + na) * C, dkb + ob * C, nb * heads);
     } else {
       std::copy(dq + oc * C, dq + (oc + na) * C, dqa + oa * C);
       std::copy(dk + oc * C, dk + (oc + na) * C, dka + oa * C);
@@ -510,15 +501,14 @@ void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, in
   }
 }
 
-#define COVAR_INSTANTIATE(T)                                                                     \
-  template void sdpa_forward<T>(const SdpaShape&, const T*, const T*, const T*, const uint8_t*, \
-                                T*, Buf<T>&, Workspace&);                                       \
-  template void sdpa_backward<T>(const SdpaShape&, const T*, const T*, const T*, const Buf<T>&, \
-                                 const T*, T*, T*, T*, Workspace&);                             \
-  template void rope_apply<T>(T*, int64_t, int64_t, int, int, const int32_t*, bool, Workspace&, \
-                              double);                                                          \
-  template struct SelfAttention<T>;                                                             \
-  template struct CrossAttention<T>;                                                            \
+#define COVAR_INSTANTIATE(T)                                                                                          \
+  template void sdpa_forward<T>(const SdpaShape&, const T*, const T*, const T*, const uint8_t*, T*, Buf<T>&,          \
+                                Workspace&);                                                                          \
+  template void sdpa_backward<T>(const SdpaShape&, const T*, const T*, const T*, const Buf<T>&, const T*, T*, T*, T*, \
+                                 Workspace&);                                                                         \
+  template void rope_apply<T>(T*, int64_t, int64_t, int, int, const int32_t*, bool, Workspace&, double);              \
+  template struct SelfAttention<T>;                                                                                   \
+  template struct CrossAttention<T>;                                                                                  \
   template struct JointAttention<T>;
 COVAR_INSTANTIATE(float)
 COVAR_INSTANTIATE(double)

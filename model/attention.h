@@ -24,9 +24,7 @@ struct TokenGroups {
   int64_t row(int64_t g, int64_t j) const {
     return (g / inner) * outer_stride + (g % inner) * inner_stride + j * token_stride;
   }
-  static TokenGroups contiguous(int64_t groups, int64_t len) {
-    return {groups, 1, len, 0, 1, len};
-  }
+  static TokenGroups contiguous(int64_t groups, int64_t len) { return {groups, 1, len, 0, 1, len}; }
 };
 
 // The core: per group g and head h, O = softmax(scale · Q Kᵀ + mask) V with D = head_dim.
@@ -39,18 +37,18 @@ struct SdpaShape {
   int64_t ldq = 0, ldk = 0, ldv = 0, ldo = 0;
 };
 template <class T>
-void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask,
-                  T* o, Buf<T>& probs, Workspace& ws);
+void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask, T* o, Buf<T>& probs,
+                  Workspace& ws);
 // Accumulates dq, dk, dv (same strides as q, k, v).
 template <class T>
-void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const Buf<T>& probs,
-                   const T* dout, T* dq, T* dk, T* dv, Workspace& ws);
+void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const Buf<T>& probs, const T* dout, T* dq,
+                   T* dk, T* dv, Workspace& ws);
 
 // Rotary position embedding on interleaved pairs (x[2i], x[2i+1]) of each head, angle
 // pos[r]·θ^(−2i/D). In place; inverse = true applies the transpose (the backward pass).
 template <class T>
-void rope_apply(T* x, int64_t rows, int64_t ld, int heads, int head_dim, const int32_t* pos,
-                bool inverse, Workspace& ws, double theta = 10000.0);
+void rope_apply(T* x, int64_t rows, int64_t ld, int heads, int head_dim, const int32_t* pos, bool inverse,
+                Workspace& ws, double theta = 10000.0);
 
 // Self-attention: qkv Linear(C, 3C), RMS qk-norm per head (optional), rotary (optional), proj.
 template <class T>
@@ -65,8 +63,7 @@ struct SelfAttention {
   // overwritten.
   void forward(const T* x, T* y, int64_t rows, const TokenGroups& groups, const int32_t* pos,
                const uint8_t* key_mask = nullptr);
-  void backward(const T* x, const T* dy, T* dx, int64_t rows, const TokenGroups& groups,
-                const int32_t* pos);
+  void backward(const T* x, const T* dy, T* dx, int64_t rows, const TokenGroups& groups, const int32_t* pos);
 
   // cache
   Buf<T> qkv_out, qn, kn, q_rrms, k_rrms, att, probs;
@@ -80,11 +77,11 @@ struct CrossAttention {
   int dim = 0, heads = 1;
 
   void init(ParamArena<T>& a, const std::string& name, int dim, int context_dim, int heads);
-  void forward(const T* x, int64_t rows_q, const T* ctx, int64_t rows_c, const TokenGroups& qg,
-               const TokenGroups& cg, const uint8_t* key_mask, T* y);
+  void forward(const T* x, int64_t rows_q, const T* ctx, int64_t rows_c, const TokenGroups& qg, const TokenGroups& cg,
+               const uint8_t* key_mask, T* y);
   // dctx may be null.
-  void backward(const T* x, int64_t rows_q, const T* ctx, int64_t rows_c, const TokenGroups& qg,
-                const TokenGroups& cg, const T* dy, T* dx, T* dctx);
+  void backward(const T* x, int64_t rows_q, const T* ctx, int64_t rows_c, const TokenGroups& qg, const TokenGroups& cg,
+                const T* dy, T* dx, T* dctx);
 
   Buf<T> qo, kvo, att, probs;
 };
@@ -100,11 +97,10 @@ struct JointAttention {
   int dim = 0, dim_b = 0, heads = 1;
   bool qk_norm = true;
 
-  void init(ParamArena<T>& a, const std::string& name, const std::string& suffix_a,
-            const std::string& suffix_b, int dim, int dim_b, int heads, bool qk_norm);
+  void init(ParamArena<T>& a, const std::string& name, const std::string& suffix_a, const std::string& suffix_b,
+            int dim, int dim_b, int heads, bool qk_norm);
   void forward(const T* xa, const T* xb, int batch, int na, int nb, T* ya, T* yb);
-  void backward(const T* xa, const T* xb, int batch, int na, int nb, const T* dya, const T* dyb,
-                T* dxa, T* dxb);
+  void backward(const T* xa, const T* xb, int batch, int na, int nb, const T* dya, const T* dyb, T* dxa, T* dxb);
 
   Buf<T> qkv_ao, qkv_bo, q_rrms_a, k_rrms_a, q_rrms_b, k_rrms_b;
   Buf<T> qcat, kcat, vcat, att, probs;  // (B·(na+nb), C)

@@ -67,8 +67,8 @@ void ModulatedNorm<T>::init(int d) {
 }
 
 template <class T>
-void ModulatedNorm<T>::forward(const T* x_in, int64_t rows, const T* shift, const T* scale,
-                               int64_t ld, const int32_t* mod_row) {
+void ModulatedNorm<T>::forward(const T* x_in, int64_t rows, const T* shift, const T* scale, int64_t ld,
+                               const int32_t* mod_row) {
   x.assign(x_in, x_in + rows * dim);
   mean.resize(rows);
   rstd.resize(rows);
@@ -79,8 +79,8 @@ void ModulatedNorm<T>::forward(const T* x_in, int64_t rows, const T* shift, cons
 }
 
 template <class T>
-void ModulatedNorm<T>::backward(const T* dh, T* dx, const T* scale, T* dshift, T* dscale,
-                                int64_t ld, const int32_t* mod_row, int64_t rows, Workspace& ws) {
+void ModulatedNorm<T>::backward(const T* dh, T* dx, const T* scale, T* dshift, T* dscale, int64_t ld,
+                                const int32_t* mod_row, int64_t rows, Workspace& ws) {
   Workspace::Frame f(ws);
   T* dn = f.zeros<T>(rows * dim);
   modulate_backward(n.data(), scale, ld, mod_row, dh, dn, dshift, dscale, rows, dim, ws);

@@ -41,11 +41,10 @@ struct ModulatedNorm {
   int dim = 0;
 
   void init(int dim);
-  void forward(const T* x_in, int64_t rows, const T* shift, const T* scale, int64_t ld,
-               const int32_t* mod_row);
+  void forward(const T* x_in, int64_t rows, const T* shift, const T* scale, int64_t ld, const int32_t* mod_row);
   // dx += ∂/∂x; dshift, dscale accumulate into the modulation gradient table (same ld).
-  void backward(const T* dh, T* dx, const T* scale, T* dshift, T* dscale, int64_t ld,
-                const int32_t* mod_row, int64_t rows, Workspace& ws);
+  void backward(const T* dh, T* dx, const T* scale, T* dshift, T* dscale, int64_t ld, const int32_t* mod_row,
+                int64_t rows, Workspace& ws);
 };
 
 // The per-block adaLN-single table: mod (2B, K·C) = table (K, C) + tmod (2B, K·C), rows 0..B-1

@@ -10,8 +10,7 @@ namespace covar {
 // ---- Conv1d -----------------------------------------------------------------------------------
 
 template <class T>
-void Conv1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, int k, int s, int p,
-                     bool with_bias) {
+void Conv1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, int k, int s, int p, bool with_bias) {
   arena = &a;
   cin = ci;
   cout = co;
@@ -95,8 +94,8 @@ void Conv1d<T>::backward(const T* x, const T* dy, T* dx, int B, int tin, Buf<T>&
 // ---- ConvTranspose1d --------------------------------------------------------------------------
 
 template <class T>
-void ConvTranspose1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, int k,
-                              int s, int p, bool with_bias) {
+void ConvTranspose1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, int k, int s, int p,
+                              bool with_bias) {
   arena = &a;
   cin = ci;
   cout = co;
@@ -129,8 +128,7 @@ void ConvTranspose1d<T>::forward(const T* x, T* y, int B, int tin, Buf<T>& cols)
 }
 
 template <class T>
-void ConvTranspose1d<T>::backward(const T* x, const T* dy, T* dx, int B, int tin,
-                                  Buf<T>& cols) const {
+void ConvTranspose1d<T>::backward(const T* x, const T* dy, T* dx, int B, int tin, Buf<T>& cols) const {
   const int tout = out_len(tin);
   const int64_t ck = int64_t(cout) * kernel;
   cols.resize(ck * tin);
@@ -192,8 +190,7 @@ void GroupNorm<T>::forward(const T* x, T* y, T* mean, T* rstd, int B, int len) c
 }
 
 template <class T>
-void GroupNorm<T>::backward(const T* x, const T* mean, const T* rstd, const T* dy, T* dx, int B,
-                            int len) const {
+void GroupNorm<T>::backward(const T* x, const T* mean, const T* rstd, const T* dy, T* dx, int B, int len) const {
   const int cg = channels / groups;
   const int64_t n = int64_t(cg) * len;
   const T* w = arena->param(weight);

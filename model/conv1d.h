@@ -16,8 +16,8 @@ struct Conv1d {
   int weight = -1, bias = -1;
   int cin = 0, cout = 0, kernel = 1, stride = 1, pad = 0;
 
-  void init(ParamArena<T>& a, const std::string& name, int cin, int cout, int kernel, int stride = 1,
-            int pad = 0, bool with_bias = true);
+  void init(ParamArena<T>& a, const std::string& name, int cin, int cout, int kernel, int stride = 1, int pad = 0,
+            bool with_bias = true);
   int out_len(int tin) const { return (tin + 2 * pad - kernel) / stride + 1; }
   // cols: scratch of (Cin·K, Tout) per call, reused.
   void forward(const T* x, T* y, int B, int tin, Buf<T>& cols) const;
@@ -33,8 +33,8 @@ struct ConvTranspose1d {
   int weight = -1, bias = -1;
   int cin = 0, cout = 0, kernel = 4, stride = 2, pad = 1;
 
-  void init(ParamArena<T>& a, const std::string& name, int cin, int cout, int kernel, int stride,
-            int pad, bool with_bias = true);
+  void init(ParamArena<T>& a, const std::string& name, int cin, int cout, int kernel, int stride, int pad,
+            bool with_bias = true);
   int out_len(int tin) const { return (tin - 1) * stride - 2 * pad + kernel; }
   void forward(const T* x, T* y, int B, int tin, Buf<T>& cols) const;
   void backward(const T* x, const T* dy, T* dx, int B, int tin, Buf<T>& cols) const;

@@ -149,11 +149,11 @@ struct CovarModel<T>::Impl {
     Buf<T> y_attn, x_cross, y_cross, y_mlp;
   };
   struct CouplingBlock {
-    ModulatedNorm<T> n_video;  // video-side input, modulated by the video block's msa
-    JointAttention<T> joint;   // bridge
-    SelfAttention<T> shared;   // self
+    ModulatedNorm<T> n_video;                                // video-side input, modulated by the video block's msa
+    JointAttention<T> joint;                                 // bridge
+    SelfAttention<T> shared;                                 // self
     CrossAttention<T> video_from_action, action_from_video;  // cross
-    int gate_video = -1;       // (C), zero at init: the pretrained video path is unchanged
+    int gate_video = -1;  // (C), zero at init: the pretrained video path is unchanged
     Buf<T> yv, ya, cat_in, cat_out;
   };
 
@@ -171,14 +171,14 @@ struct CovarModel<T>::Impl {
   Linear<T> v_final_linear;
   // action
   Linear<T> a_fc1, a_fc2, image_embedder;
-  Keypoints<T> keypoints;  // cfg.keypoints > 0
-  Linear<T> kp_proj;       // (2K) -> C_a, added to every action token of the sample
-  Buf<T> kp_frame, kp_emb; // (B, C, H, W) frame 0; (B, C_a)
-  Buf<T> head_cond;        // (B, C_a) the UNet's FiLM condition with keypoints
+  Keypoints<T> keypoints;   // cfg.keypoints > 0
+  Linear<T> kp_proj;        // (2K) -> C_a, added to every action token of the sample
+  Buf<T> kp_frame, kp_emb;  // (B, C, H, W) frame 0; (B, C_a)
+  Buf<T> head_cond;         // (B, C_a) the UNet's FiLM condition with keypoints
   // keypoint_film or pooled_text: the instruction, the mean of the context's valid tokens
-  Buf<T> pooled;               // (B, Ct)
-  std::vector<int> pooled_n;   // (B) how many valid tokens each mean is over (at least 1)
-  Linear<T> pool_v, pool_a;    // pooled_text: Ct -> C, Ct -> C_a into the timestep embeddings
+  Buf<T> pooled;                  // (B, Ct)
+  std::vector<int> pooled_n;      // (B) how many valid tokens each mean is over (at least 1)
+  Linear<T> pool_v, pool_a;       // pooled_text: Ct -> C, Ct -> C_a into the timestep embeddings
   Buf<T> pool_v_out, pool_a_out;  // (B, C), (B, C_a)
   int a_pos = -1;
   TimestepEmbedder<T> a_t_embedder;
@@ -194,13 +194,12 @@ struct CovarModel<T>::Impl {
   int B = 0;
   std::vector<int32_t> v_mod_row, a_mod_row, zero_row, frame_pos;
   Buf<T> tokens_in, xv, t2, temb2, temb2_act, tmod2, tt_final, dtmod2, dtemb2, dtt_final;
-  Buf<T> actions_in, a_pre, a_act, xa, atemb2, atemb2_act, atmod2, att_final, datmod2, datemb2,
-      datt_final;
-  Buf<T> ctx_a;                // coupling none: [text; image tokens] per sample
+  Buf<T> actions_in, a_pre, a_act, xa, atemb2, atemb2_act, atmod2, att_final, datmod2, datemb2, datt_final;
+  Buf<T> ctx_a;  // coupling none: [text; image tokens] per sample
   std::vector<uint8_t> mask_a;
-  Buf<T> image_tokens;         // (B, S, Ct)
-  Buf<T> image_pos_embed;      // (S, Ct) coupling none: fixed 2D sin-cos over the patch grid
-  Buf<T> head_in, head_out;    // (B, C_a, T) / (B, L, T) for the UNet; (B·T, ·) for ResNet
+  Buf<T> image_tokens;       // (B, S, Ct)
+  Buf<T> image_pos_embed;    // (S, Ct) coupling none: fixed 2D sin-cos over the patch grid
+  Buf<T> head_in, head_out;  // (B, C_a, T) / (B, L, T) for the UNet; (B·T, ·) for ResNet
 
   // Scratch comes from the arena's workspace (model/workspace.h): each function below opens a
   // frame and takes what it needs; the frame gives it back when the function returns.
@@ -212,9 +211,7 @@ struct CovarModel<T>::Impl {
   int64_t video_rows() const { return int64_t(B) * cfg.frames * S(); }
   int64_t action_rows() const { return int64_t(B) * cfg.action_steps; }
   TokenGroups spatial() const { return {int64_t(B) * cfg.frames, 1, S(), 0, 1, S()}; }
-  TokenGroups temporal() const {
-    return {B, S(), int64_t(cfg.frames) * S(), 1, S(), cfg.frames};
-  }
+  TokenGroups temporal() const { return {B, S(), int64_t(cfg.frames) * S(), 1, S(), cfg.frames}; }
 
   void build() {
     const int C = cfg.hidden, Ca = cfg.action_hidden, Ct = cfg.text.width, P = cfg.patch_dim();
@@ -246,8 +243,8 @@ struct CovarModel<T>::Impl {
     a_fc2.init(arena, "action.encoder.fc2", Ca, Ca);
     a_pos = arena.add("action.pos_embed", {cfg.action_steps, Ca});
     if (cfg.keypoints > 0) {
-      keypoints.init(arena, "action.keypoints", cfg.channels, cfg.height, cfg.width, cfg.keypoint_hidden,
-                     cfg.keypoints, cfg.keypoint_film ? Ct : 0);
+      keypoints.init(arena, "action.keypoints", cfg.channels, cfg.height, cfg.width, cfg.keypoint_hidden, cfg.keypoints,
+                     cfg.keypoint_film ? Ct : 0);
       kp_proj.init(arena, "action.keypoints.proj", keypoints.out_dim(), Ca);
     }
     a_t_embedder.init(arena, "action.t_embedder", Ca, cfg.freq_dim);
@@ -296,8 +293,8 @@ struct CovarModel<T>::Impl {
 
   // The timestep path: temb2 (2B, C) for [t; 0], tmod2 (2B, 6C) = Linear(SiLU(temb2)).
   // extra (B, C), when given, is added to both rows of each sample (the pooled instruction).
-  void timestep_forward(TimestepEmbedder<T>& emb, Linear<T>& blk, const T* t, Buf<T>& temb,
-                        Buf<T>& temb_act, Buf<T>& tmod, const T* extra = nullptr) {
+  void timestep_forward(TimestepEmbedder<T>& emb, Linear<T>& blk, const T* t, Buf<T>& temb, Buf<T>& temb_act,
+                        Buf<T>& tmod, const T* extra = nullptr) {
     const int C = emb.fc2.out;
     Workspace::Frame f(ws());
     const std::span<T> tt = f.zero_buffer<T>(2 * B);
@@ -312,8 +309,8 @@ struct CovarModel<T>::Impl {
     tmod.resize(int64_t(2) * B * 6 * C);
     blk.forward(temb_act.data(), tmod.data(), 2 * B);
   }
-  void timestep_backward(TimestepEmbedder<T>& emb, Linear<T>& blk, Buf<T>& temb, Buf<T>& temb_act,
-                         const Buf<T>& dtmod, Buf<T>& dtemb) {
+  void timestep_backward(TimestepEmbedder<T>& emb, Linear<T>& blk, Buf<T>& temb, Buf<T>& temb_act, const Buf<T>& dtmod,
+                         Buf<T>& dtemb) {
     Workspace::Frame f(ws());
     const std::span<T> dact = f.zero_buffer<T>(int64_t(temb.size()));
     blk.backward(temb_act.data(), dtmod.data(), dact.data(), 2 * B);
@@ -340,29 +337,26 @@ struct CovarModel<T>::Impl {
     gated_residual_forward(b.y_spatial.data(), b.table.part(2), ld, mod_row, xv.data(), R, cfg.hidden);
     b.n_temporal.forward(xv.data(), R, b.table.part(0), b.table.part(1), ld, mod_row);
     b.y_temporal.resize(R * cfg.hidden);
-    b.attn_temporal.forward(b.n_temporal.h.data(), b.y_temporal.data(), R, temporal(),
-                            frame_pos.data());
-    gated_residual_forward(b.y_temporal.data(), b.table.part(2), ld, mod_row, xv.data(), R,
-                           cfg.hidden);
+    b.attn_temporal.forward(b.n_temporal.h.data(), b.y_temporal.data(), R, temporal(), frame_pos.data());
+    gated_residual_forward(b.y_temporal.data(), b.table.part(2), ld, mod_row, xv.data(), R, cfg.hidden);
   }
   void video_self_backward(VideoBlock& b, std::span<T> dx, const int32_t* mod_row) {
     const int64_t R = video_rows(), ld = b.table.ld(), C = cfg.hidden;
     Workspace::Frame f(ws());
     const std::span<T> dy = f.zero_buffer<T>(R * C);
     const std::span<T> dh = f.zero_buffer<T>(R * C);
-    gated_residual_backward(b.y_temporal.data(), b.table.part(2), ld, mod_row, dx.data(), dy.data(),
-                            b.table.dpart(2), R, C, ws());
-    b.attn_temporal.backward(b.n_temporal.h.data(), dy.data(), dh.data(), R, temporal(),
-                             frame_pos.data());
-    b.n_temporal.backward(dh.data(), dx.data(), b.table.part(1), b.table.dpart(0), b.table.dpart(1),
-                          ld, mod_row, R, ws());
+    gated_residual_backward(b.y_temporal.data(), b.table.part(2), ld, mod_row, dx.data(), dy.data(), b.table.dpart(2),
+                            R, C, ws());
+    b.attn_temporal.backward(b.n_temporal.h.data(), dy.data(), dh.data(), R, temporal(), frame_pos.data());
+    b.n_temporal.backward(dh.data(), dx.data(), b.table.part(1), b.table.dpart(0), b.table.dpart(1), ld, mod_row, R,
+                          ws());
     std::fill(dy.begin(), dy.end(), T(0));
     std::fill(dh.begin(), dh.end(), T(0));
-    gated_residual_backward(b.y_spatial.data(), b.table.part(2), ld, mod_row, dx.data(), dy.data(),
-                            b.table.dpart(2), R, C, ws());
+    gated_residual_backward(b.y_spatial.data(), b.table.part(2), ld, mod_row, dx.data(), dy.data(), b.table.dpart(2), R,
+                            C, ws());
     b.attn_spatial.backward(b.n_spatial.h.data(), dy.data(), dh.data(), R, spatial(), nullptr);
-    b.n_spatial.backward(dh.data(), dx.data(), b.table.part(1), b.table.dpart(0), b.table.dpart(1),
-                         ld, mod_row, R, ws());
+    b.n_spatial.backward(dh.data(), dx.data(), b.table.part(1), b.table.dpart(0), b.table.dpart(1), ld, mod_row, R,
+                         ws());
   }
   // ---- the second half of a block, the same in both streams: cross-attention to a context,
   // then the MLP, on the stream x (R, C). The context is the text, or for the action stream
@@ -383,8 +377,8 @@ struct CovarModel<T>::Impl {
     b.x_cross = x;
     b.y_cross.resize(R * C);
     b.cross_attn.forward(b.x_cross.data(), R, ctx.tokens, int64_t(B) * ctx.per_sample,
-                         TokenGroups::contiguous(B, per_sample), TokenGroups::contiguous(B, ctx.per_sample),
-                         ctx.mask, b.y_cross.data());
+                         TokenGroups::contiguous(B, per_sample), TokenGroups::contiguous(B, ctx.per_sample), ctx.mask,
+                         b.y_cross.data());
     add_into(x, b.y_cross.data(), R * C);
     b.n_mlp.forward(x.data(), R, b.table.part(3), b.table.part(4), ld, mod_row);
     b.y_mlp.resize(R * C);
@@ -398,11 +392,10 @@ struct CovarModel<T>::Impl {
     Workspace::Frame f(ws());
     const std::span<T> dy = f.zero_buffer<T>(R * C);
     const std::span<T> dh = f.zero_buffer<T>(R * C);
-    gated_residual_backward(b.y_mlp.data(), b.table.part(5), ld, mod_row, dx.data(), dy.data(),
-                            b.table.dpart(5), R, C, ws());
+    gated_residual_backward(b.y_mlp.data(), b.table.part(5), ld, mod_row, dx.data(), dy.data(), b.table.dpart(5), R, C,
+                            ws());
     b.mlp.backward(b.n_mlp.h.data(), dy.data(), dh.data(), R);
-    b.n_mlp.backward(dh.data(), dx.data(), b.table.part(4), b.table.dpart(3), b.table.dpart(4), ld,
-                     mod_row, R, ws());
+    b.n_mlp.backward(dh.data(), dx.data(), b.table.part(4), b.table.dpart(3), b.table.dpart(4), ld, mod_row, R, ws());
     const std::span<T> dcross = f.buffer<T>(int64_t(dx.size()));
     std::copy(dx.begin(), dx.end(), dcross.begin());
     b.cross_attn.backward(b.x_cross.data(), R, ctx.tokens, int64_t(B) * ctx.per_sample,
@@ -418,48 +411,38 @@ struct CovarModel<T>::Impl {
     ab.n_attn.forward(xa.data(), Ra, ab.table.part(0), ab.table.part(1), ab.table.ld(), a_mod_row.data());
     ab.y_attn.resize(Ra * Ca);
     if (cfg.coupling == Coupling::kNone) {
-      ab.attn.forward(ab.n_attn.h.data(), ab.y_attn.data(), Ra,
-                      TokenGroups::contiguous(B, cfg.action_steps), nullptr);
+      ab.attn.forward(ab.n_attn.h.data(), ab.y_attn.data(), Ra, TokenGroups::contiguous(B, cfg.action_steps), nullptr);
     } else {
       auto& c = couplings[i];
-      c.n_video.forward(xv.data(), Rv, vb.table.part(0), vb.table.part(1), vb.table.ld(),
-                        v_mod_row.data());
+      c.n_video.forward(xv.data(), Rv, vb.table.part(0), vb.table.part(1), vb.table.ld(), v_mod_row.data());
       c.yv.resize(Rv * C);
       const int nv = cfg.video_tokens(), na = cfg.action_steps;
       if (cfg.coupling == Coupling::kBridge) {
-        c.joint.forward(c.n_video.h.data(), ab.n_attn.h.data(), B, nv, na, c.yv.data(),
-                        ab.y_attn.data());
+        c.joint.forward(c.n_video.h.data(), ab.n_attn.h.data(), B, nv, na, c.yv.data(), ab.y_attn.data());
       } else if (cfg.coupling == Coupling::kSelf) {
         const int64_t n = nv + na;
         c.cat_in.resize(int64_t(B) * n * C);
         c.cat_out.resize(int64_t(B) * n * C);
         for (int b = 0; b < B; ++b) {
-          std::copy_n(c.n_video.h.data() + int64_t(b) * nv * C, int64_t(nv) * C,
-                      c.cat_in.data() + int64_t(b) * n * C);
+          std::copy_n(c.n_video.h.data() + int64_t(b) * nv * C, int64_t(nv) * C, c.cat_in.data() + int64_t(b) * n * C);
           std::copy_n(ab.n_attn.h.data() + int64_t(b) * na * C, int64_t(na) * C,
                       c.cat_in.data() + (int64_t(b) * n + nv) * C);
         }
-        c.shared.forward(c.cat_in.data(), c.cat_out.data(), int64_t(B) * n,
-                         TokenGroups::contiguous(B, n), nullptr);
+        c.shared.forward(c.cat_in.data(), c.cat_out.data(), int64_t(B) * n, TokenGroups::contiguous(B, n), nullptr);
         for (int b = 0; b < B; ++b) {
-          std::copy_n(c.cat_out.data() + int64_t(b) * n * C, int64_t(nv) * C,
-                      c.yv.data() + int64_t(b) * nv * C);
+          std::copy_n(c.cat_out.data() + int64_t(b) * n * C, int64_t(nv) * C, c.yv.data() + int64_t(b) * nv * C);
           std::copy_n(c.cat_out.data() + (int64_t(b) * n + nv) * C, int64_t(na) * C,
                       ab.y_attn.data() + int64_t(b) * na * C);
         }
       } else {
-        c.video_from_action.forward(c.n_video.h.data(), Rv, ab.n_attn.h.data(), Ra,
-                                    TokenGroups::contiguous(B, nv), TokenGroups::contiguous(B, na),
-                                    nullptr, c.yv.data());
-        c.action_from_video.forward(ab.n_attn.h.data(), Ra, c.n_video.h.data(), Rv,
-                                    TokenGroups::contiguous(B, na), TokenGroups::contiguous(B, nv),
-                                    nullptr, ab.y_attn.data());
+        c.video_from_action.forward(c.n_video.h.data(), Rv, ab.n_attn.h.data(), Ra, TokenGroups::contiguous(B, nv),
+                                    TokenGroups::contiguous(B, na), nullptr, c.yv.data());
+        c.action_from_video.forward(ab.n_attn.h.data(), Ra, c.n_video.h.data(), Rv, TokenGroups::contiguous(B, na),
+                                    TokenGroups::contiguous(B, nv), nullptr, ab.y_attn.data());
       }
-      gated_residual_forward(c.yv.data(), arena.param(c.gate_video), 0, zero_row.data(), xv.data(),
-                             Rv, C);
+      gated_residual_forward(c.yv.data(), arena.param(c.gate_video), 0, zero_row.data(), xv.data(), Rv, C);
     }
-    gated_residual_forward(ab.y_attn.data(), ab.table.part(2), ab.table.ld(), a_mod_row.data(),
-                           xa.data(), Ra, Ca);
+    gated_residual_forward(ab.y_attn.data(), ab.table.part(2), ab.table.ld(), a_mod_row.data(), xa.data(), Ra, Ca);
   }
 
   void couple_backward(int i, std::span<T> dxv, std::span<T> dxa) {
@@ -469,51 +452,47 @@ struct CovarModel<T>::Impl {
     Workspace::Frame f(ws());
     const std::span<T> dya = f.zero_buffer<T>(Ra * Ca);
     const std::span<T> dha = f.zero_buffer<T>(Ra * Ca);
-    gated_residual_backward(ab.y_attn.data(), ab.table.part(2), ab.table.ld(), a_mod_row.data(),
-                            dxa.data(), dya.data(), ab.table.dpart(2), Ra, Ca, ws());
+    gated_residual_backward(ab.y_attn.data(), ab.table.part(2), ab.table.ld(), a_mod_row.data(), dxa.data(), dya.data(),
+                            ab.table.dpart(2), Ra, Ca, ws());
     if (cfg.coupling == Coupling::kNone) {
-      ab.attn.backward(ab.n_attn.h.data(), dya.data(), dha.data(), Ra,
-                       TokenGroups::contiguous(B, cfg.action_steps), nullptr);
+      ab.attn.backward(ab.n_attn.h.data(), dya.data(), dha.data(), Ra, TokenGroups::contiguous(B, cfg.action_steps),
+                       nullptr);
     } else {
       auto& c = couplings[i];
       const std::span<T> dyv = f.zero_buffer<T>(Rv * C);
       const std::span<T> dhv = f.zero_buffer<T>(Rv * C);
-      gated_residual_backward(c.yv.data(), arena.param(c.gate_video), 0, zero_row.data(), dxv.data(),
-                              dyv.data(), arena.grad(c.gate_video), Rv, C, ws());
+      gated_residual_backward(c.yv.data(), arena.param(c.gate_video), 0, zero_row.data(), dxv.data(), dyv.data(),
+                              arena.grad(c.gate_video), Rv, C, ws());
       const int nv = cfg.video_tokens(), na = cfg.action_steps;
       if (cfg.coupling == Coupling::kBridge) {
-        c.joint.backward(c.n_video.h.data(), ab.n_attn.h.data(), B, nv, na, dyv.data(), dya.data(),
-                         dhv.data(), dha.data());
+        c.joint.backward(c.n_video.h.data(), ab.n_attn.h.data(), B, nv, na, dyv.data(), dya.data(), dhv.data(),
+                         dha.data());
       } else if (cfg.coupling == Coupling::kSelf) {
         const int64_t n = nv + na;
         const std::span<T> dout = f.buffer<T>(int64_t(B) * n * C);
         const std::span<T> din = f.zero_buffer<T>(int64_t(B) * n * C);
         for (int b = 0; b < B; ++b) {
           std::copy_n(dyv.data() + int64_t(b) * nv * C, int64_t(nv) * C, dout.data() + int64_t(b) * n * C);
-          std::copy_n(dya.data() + int64_t(b) * na * C, int64_t(na) * C,
-                      dout.data() + (int64_t(b) * n + nv) * C);
+          std::copy_n(dya.data() + int64_t(b) * na * C, int64_t(na) * C, dout.data() + (int64_t(b) * n + nv) * C);
         }
-        c.shared.backward(c.cat_in.data(), dout.data(), din.data(), int64_t(B) * n,
-                          TokenGroups::contiguous(B, n), nullptr);
+        c.shared.backward(c.cat_in.data(), dout.data(), din.data(), int64_t(B) * n, TokenGroups::contiguous(B, n),
+                          nullptr);
         for (int b = 0; b < B; ++b) {
-          for (int64_t k = 0; k < int64_t(nv) * C; ++k)
-            dhv[int64_t(b) * nv * C + k] += din[int64_t(b) * n * C + k];
+          for (int64_t k = 0; k < int64_t(nv) * C; ++k) dhv[int64_t(b) * nv * C + k] += din[int64_t(b) * n * C + k];
           for (int64_t k = 0; k < int64_t(na) * C; ++k)
             dha[int64_t(b) * na * C + k] += din[(int64_t(b) * n + nv) * C + k];
         }
       } else {
-        c.video_from_action.backward(c.n_video.h.data(), Rv, ab.n_attn.h.data(), Ra,
-                                     TokenGroups::contiguous(B, nv), TokenGroups::contiguous(B, na),
-                                     dyv.data(), dhv.data(), dha.data());
-        c.action_from_video.backward(ab.n_attn.h.data(), Ra, c.n_video.h.data(), Rv,
-                                     TokenGroups::contiguous(B, na), TokenGroups::contiguous(B, nv),
-                                     dya.data(), dha.data(), dhv.data());
+        c.video_from_action.backward(c.n_video.h.data(), Rv, ab.n_attn.h.data(), Ra, TokenGroups::contiguous(B, nv),
+                                     TokenGroups::contiguous(B, na), dyv.data(), dhv.data(), dha.data());
+        c.action_from_video.backward(ab.n_attn.h.data(), Ra, c.n_video.h.data(), Rv, TokenGroups::contiguous(B, na),
+                                     TokenGroups::contiguous(B, nv), dya.data(), dha.data(), dhv.data());
       }
-      c.n_video.backward(dhv.data(), dxv.data(), vb.table.part(1), vb.table.dpart(0),
-                         vb.table.dpart(1), vb.table.ld(), v_mod_row.data(), Rv, ws());
+      c.n_video.backward(dhv.data(), dxv.data(), vb.table.part(1), vb.table.dpart(0), vb.table.dpart(1), vb.table.ld(),
+                         v_mod_row.data(), Rv, ws());
     }
-    ab.n_attn.backward(dha.data(), dxa.data(), ab.table.part(1), ab.table.dpart(0),
-                       ab.table.dpart(1), ab.table.ld(), a_mod_row.data(), Ra, ws());
+    ab.n_attn.backward(dha.data(), dxa.data(), ab.table.part(1), ab.table.dpart(0), ab.table.dpart(1), ab.table.ld(),
+                       a_mod_row.data(), Ra, ws());
   }
 
   // Final adaLN: shift/scale = table (2, C) + temb (Open-Sora's T2IFinalLayer adds the timestep
@@ -664,8 +643,8 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
       m.pool_a.forward(m.pooled.data(), m.pool_a_out.data(), B);
       extra_a = m.pool_a_out.data();
     }
-    m.timestep_forward(m.a_t_embedder, m.a_t_block, in.t_action ? in.t_action : in.t, m.atemb2,
-                       m.atemb2_act, m.atmod2, extra_a);
+    m.timestep_forward(m.a_t_embedder, m.a_t_block, in.t_action ? in.t_action : in.t, m.atemb2, m.atemb2_act, m.atmod2,
+                       extra_a);
     for (auto& b : m.ablocks) b.table.forward(m.atmod2.data(), 2 * B);
     if (c.coupling == Coupling::kNone) {
       // The action stream alone sees the initial image as extra context tokens.
@@ -673,19 +652,16 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
       Workspace::Frame f(m.ws());
       const std::span<T> first = f.buffer<T>(int64_t(B) * S * P);
       for (int b = 0; b < B; ++b)
-        std::copy_n(m.tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P,
-                    first.data() + int64_t(b) * S * P);
+        std::copy_n(m.tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P, first.data() + int64_t(b) * S * P);
       m.image_tokens.resize(int64_t(B) * S * Ct);
       m.image_embedder.forward(first.data(), m.image_tokens.data(), int64_t(B) * S);
       for (int64_t r = 0; r < int64_t(B) * S; ++r)  // a constant: nothing to add in backward
-        for (int k = 0; k < Ct; ++k)
-          m.image_tokens[r * Ct + k] += m.image_pos_embed[(r % S) * Ct + k];
+        for (int k = 0; k < Ct; ++k) m.image_tokens[r * Ct + k] += m.image_pos_embed[(r % S) * Ct + k];
       const int64_t n = Lt + S;
       m.ctx_a.resize(int64_t(B) * n * Ct);
       m.mask_a.assign(int64_t(B) * n, 1);
       for (int b = 0; b < B; ++b) {
-        std::copy_n(m.text.out.data() + int64_t(b) * Lt * Ct, int64_t(Lt) * Ct,
-                    m.ctx_a.data() + int64_t(b) * n * Ct);
+        std::copy_n(m.text.out.data() + int64_t(b) * Lt * Ct, int64_t(Lt) * Ct, m.ctx_a.data() + int64_t(b) * n * Ct);
         std::copy_n(m.image_tokens.data() + int64_t(b) * S * Ct, int64_t(S) * Ct,
                     m.ctx_a.data() + (int64_t(b) * n + Lt) * Ct);
         std::copy_n(m.text.mask.data() + int64_t(b) * Lt, Lt, m.mask_a.data() + int64_t(b) * n);
@@ -697,15 +673,14 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
     m.video_self_forward(m.vblocks[i], m.v_mod_row.data());
     if (c.with_action) m.couple_forward(i);
     m.rest_forward(m.vblocks[i], m.xv, c.video_tokens(), m.video_context(), m.v_mod_row.data());
-    if (c.with_action)
-      m.rest_forward(m.ablocks[i], m.xa, c.action_steps, m.action_context(), m.a_mod_row.data());
+    if (c.with_action) m.rest_forward(m.ablocks[i], m.xa, c.action_steps, m.action_context(), m.a_mod_row.data());
   }
 
   // video final layer
   Impl::duplicate(m.temb2, 2 * B, C, m.tt_final);
   m.v_final_table.forward(m.tt_final.data(), 2 * B);
-  m.v_final_norm.forward(m.xv.data(), Rv, m.v_final_table.part(0), m.v_final_table.part(1),
-                         m.v_final_table.ld(), m.v_mod_row.data());
+  m.v_final_norm.forward(m.xv.data(), Rv, m.v_final_table.part(0), m.v_final_table.part(1), m.v_final_table.ld(),
+                         m.v_mod_row.data());
   video_pred_.resize(Rv * P);
   m.v_final_linear.forward(m.v_final_norm.h.data(), video_pred_.data(), Rv);
 
@@ -714,8 +689,8 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
     const int64_t Ra = m.action_rows();
     Impl::duplicate(m.atemb2, 2 * B, Ca, m.att_final);
     m.a_final_table.forward(m.att_final.data(), 2 * B);
-    m.a_final_norm.forward(m.xa.data(), Ra, m.a_final_table.part(0), m.a_final_table.part(1),
-                           m.a_final_table.ld(), m.a_mod_row.data());
+    m.a_final_norm.forward(m.xa.data(), Ra, m.a_final_table.part(0), m.a_final_table.part(1), m.a_final_table.ld(),
+                           m.a_mod_row.data());
     action_pred_.resize(Ra * L);
     const T* h = m.a_final_norm.h.data();
     if (c.action_head == ActionHead::kUnet) {
@@ -723,8 +698,7 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
       m.head_in.resize(Ra * Ca);
       for (int b = 0; b < B; ++b)
         for (int t = 0; t < T_; ++t)
-          for (int k = 0; k < Ca; ++k)
-            m.head_in[(int64_t(b) * Ca + k) * T_ + t] = h[(int64_t(b) * T_ + t) * Ca + k];
+          for (int k = 0; k < Ca; ++k) m.head_in[(int64_t(b) * Ca + k) * T_ + t] = h[(int64_t(b) * T_ + t) * Ca + k];
       const T* cond = m.atemb2.data();
       if (c.keypoints > 0) {  // Diffusion Policy's global condition: timestep and observation
         m.head_cond.assign(m.atemb2.begin(), m.atemb2.begin() + int64_t(B) * Ca);
@@ -785,16 +759,14 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
         const std::span<T> dhead = f.zero_buffer<T>(Ra * Ca);
         for (int b = 0; b < B; ++b)
           for (int t = 0; t < T_; ++t)
-            for (int l = 0; l < L; ++l)
-              dy[(int64_t(b) * L + l) * T_ + t] = dactions[(int64_t(b) * T_ + t) * L + l];
+            for (int l = 0; l < L; ++l) dy[(int64_t(b) * L + l) * T_ + t] = dactions[(int64_t(b) * T_ + t) * L + l];
         // FiLM conditions on rows 0..B-1 of the timestep embedding
         dcond = f.zero_buffer<T>(int64_t(B) * Ca);
         m.unet.backward(dy.data(), dhead.data(), dcond.data(), B, T_);
         add_into(m.datemb2, dcond.data(), int64_t(B) * Ca);
         for (int b = 0; b < B; ++b)
           for (int t = 0; t < T_; ++t)
-            for (int k = 0; k < Ca; ++k)
-              dh[(int64_t(b) * T_ + t) * Ca + k] += dhead[(int64_t(b) * Ca + k) * T_ + t];
+            for (int k = 0; k < Ca; ++k) dh[(int64_t(b) * T_ + t) * Ca + k] += dhead[(int64_t(b) * Ca + k) * T_ + t];
       } else {
         m.resnet.backward(dactions, dh.data(), Ra);
       }
@@ -848,10 +820,8 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
       for (int b = 0; b < B; ++b) {
         for (int64_t k = 0; k < int64_t(Lt) * Ct; ++k)
           dctx[int64_t(b) * Lt * Ct + k] += dctx_a[int64_t(b) * n * Ct + k];
-        std::copy_n(dctx_a.data() + (int64_t(b) * n + Lt) * Ct, int64_t(S) * Ct,
-                    dimg.data() + int64_t(b) * S * Ct);
-        std::copy_n(m.tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P,
-                    first.data() + int64_t(b) * S * P);
+        std::copy_n(dctx_a.data() + (int64_t(b) * n + Lt) * Ct, int64_t(S) * Ct, dimg.data() + int64_t(b) * S * Ct);
+        std::copy_n(m.tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P, first.data() + int64_t(b) * S * P);
       }
       m.image_embedder.backward(first.data(), dimg.data(), nullptr, int64_t(B) * S);
     }

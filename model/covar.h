@@ -33,14 +33,14 @@ inline constexpr std::array<const char*, 2> kCrossAttnInitNames{"zero", "xavier"
 
 struct ModelConfig {
   // video stream
-  int frames = 8;        // F
-  int channels = 3;      // pixel channels, or latent channels with latent_input
-  int height = 32;       // H (pixels or latent grid)
-  int width = 32;        // W
-  int patch = 4;         // p
+  int frames = 8;    // F
+  int channels = 3;  // pixel channels, or latent channels with latent_input
+  int height = 32;   // H (pixels or latent grid)
+  int width = 32;    // W
+  int patch = 4;     // p
   bool latent_input = false;
-  int hidden = 128;      // C
-  int depth = 4;         // block pairs
+  int hidden = 128;  // C
+  int depth = 4;     // block pairs
   int heads = 4;
   double mlp_ratio = 4.0;
   bool qk_norm = true;
@@ -86,14 +86,14 @@ void read_config(const ConfigNode& node, ModelConfig& cfg);
 template <class T>
 struct ModelInput {
   int batch = 0;
-  const T* video = nullptr;        // (B, F, S, P): frame 0 clean, others noised
-  const T* actions = nullptr;      // (B, T, L): row 0 clean (ignored when !with_action)
-  const T* t = nullptr;            // (B) rectified-flow time in [0, 1]
-  const int32_t* text_ids = nullptr;   // (B, Lt)
-  const uint8_t* text_mask = nullptr;  // (B, Lt)
-  const uint8_t* text_drop = nullptr;  // (B): 1 = null text (CFG)
-  const T* text_precomputed = nullptr; // (B, Lt, Ct) with text.encoder = "precomputed"
-  const T* t_action = nullptr;         // (B) the actions' own time; null = t
+  const T* video = nullptr;             // (B, F, S, P): frame 0 clean, others noised
+  const T* actions = nullptr;           // (B, T, L): row 0 clean (ignored when !with_action)
+  const T* t = nullptr;                 // (B) rectified-flow time in [0, 1]
+  const int32_t* text_ids = nullptr;    // (B, Lt)
+  const uint8_t* text_mask = nullptr;   // (B, Lt)
+  const uint8_t* text_drop = nullptr;   // (B): 1 = null text (CFG)
+  const T* text_precomputed = nullptr;  // (B, Lt, Ct) with text.encoder = "precomputed"
+  const T* t_action = nullptr;          // (B) the actions' own time; null = t
 };
 
 template <class T>

@@ -36,17 +36,20 @@ void read_config(const ConfigNode& n, SampleConfig& c) {
 
 double shift_ratio(const FlowConfig& f, const ModelConfig& m) {
   if (!f.shift) return 1.0;
-  return std::sqrt(m.tokens_per_frame() / f.shift_base_tokens) *
-         std::sqrt(m.frames / f.shift_base_frames) * f.shift_scale;
+  return std::sqrt(m.tokens_per_frame() / f.shift_base_tokens) * std::sqrt(m.frames / f.shift_base_frames) *
+         f.shift_scale;
 }
 
-double shift_timestep(double t, double r) { return r * t / (1.0 + (r - 1.0) * t); }
+double shift_timestep(double t, double r) {
+  return r * t / (1.0 + (r - 1.0) * t);
+}
 
-double sample_timestep(const FlowConfig& f, const ModelConfig& m, uint64_t seed, uint32_t stage,
-                       uint64_t step, uint64_t sample, int draw) {
+double sample_timestep(const FlowConfig& f, const ModelConfig& m, uint64_t seed, uint32_t stage, uint64_t step,
+                       uint64_t sample, int draw) {
   const CounterRng rng(seed, RngStream::kTimestep, stage, step, sample);
   if (draw == 1 && f.action_timestep_sampling == ActionTimestepSampling::kUniform) return rng.uniform(draw);
-  if (draw == 1 && f.action_timestep_sampling == ActionTimestepSampling::kBeta) return std::pow(rng.uniform(draw), 2.0 / 3.0);  // CDF t^1.5
+  if (draw == 1 && f.action_timestep_sampling == ActionTimestepSampling::kBeta)
+    return std::pow(rng.uniform(draw), 2.0 / 3.0);  // CDF t^1.5
   double t = f.timestep_sampling == TimestepSampling::kUniform
                  ? rng.uniform(draw)
                  : 1.0 / (1.0 + std::exp(-(f.logit_mean + f.logit_std * rng.normal(draw))));
@@ -56,9 +59,8 @@ double sample_timestep(const FlowConfig& f, const ModelConfig& m, uint64_t seed,
 namespace {
 
 template <class T>
-ShardLoss train_shard(CovarModel<T>& model, const FlowConfig& flow,
-                      const std::vector<FlowSample>& samples, int global_batch, uint64_t seed,
-                      uint32_t stage, uint64_t step, bool do_backward) {
+ShardLoss train_shard(CovarModel<T>& model, const FlowConfig& flow, const std::vector<FlowSample>& samples,
+                      int global_batch, uint64_t seed, uint32_t stage, uint64_t step, bool do_backward) {
   const ModelConfig& m = model.config();
   const int B = int(samples.size());
   const int S = m.tokens_per_frame(), P = m.patch_dim(), F = m.frames;
@@ -112,8 +114,7 @@ ShardLoss train_shard(CovarModel<T>& model, const FlowConfig& flow,
     }
     std::copy_n(s.text_ids, Lt, ids + int64_t(b) * Lt);
     std::copy_n(s.text_mask, Lt, mask + int64_t(b) * Lt);
-    drop[b] = CounterRng(seed, RngStream::kTextDrop, stage, step, s.index).uniform(0) <
-              flow.text_dropout;
+    drop[b] = CounterRng(seed, RngStream::kTextDrop, stage, step, s.index).uniform(0) < flow.text_dropout;
     if (pre)
       for (int64_t i = 0; i < int64_t(Lt) * Ct; ++i) pre[int64_t(b) * Lt * Ct + i] = T(s.text_precomputed[i]);
   });
@@ -125,13 +126,11 @@ ShardLoss train_shard(CovarModel<T>& model, const FlowConfig& flow,
   // rows because every sample has the same mask count.
   ShardLoss st;
   st.count[ShardLoss::kVideo] = st.count[ShardLoss::kTotal] = double(B);
-  const double lv = masked_mse_forward(model.video_pred().data(), target, vmask,
-                                       int64_t(B) * F * S, P);
+  const double lv = masked_mse_forward(model.video_pred().data(), target, vmask, int64_t(B) * F * S, P);
   st.sum[ShardLoss::kVideo] = lv * B;
   double la = 0;
   if (act) {
-    la = masked_mse_forward(model.action_pred().data(), atarget, amask,
-                            int64_t(B) * Tn, L);
+    la = masked_mse_forward(model.action_pred().data(), atarget, amask, int64_t(B) * Tn, L);
     st.sum[ShardLoss::kAction] = la * B;
     st.count[ShardLoss::kAction] = double(B);
   }
@@ -141,30 +140,26 @@ ShardLoss train_shard(CovarModel<T>& model, const FlowConfig& flow,
   const double scale = double(B) / double(global_batch);
   T* const dv = f.zeros<T>(B * nv);
   T* const da = act ? f.zeros<T>(B * na) : nullptr;
-  masked_mse_backward(model.video_pred().data(), target, vmask, int64_t(B) * F * S, P,
-                      video_weight * scale, dv);
+  masked_mse_backward(model.video_pred().data(), target, vmask, int64_t(B) * F * S, P, video_weight * scale, dv);
   if (act)
-    masked_mse_backward(model.action_pred().data(), atarget, amask, int64_t(B) * Tn, L,
-                        flow.action_weight * scale, da);
+    masked_mse_backward(model.action_pred().data(), atarget, amask, int64_t(B) * Tn, L, flow.action_weight * scale, da);
   model.backward(dv, da);
   return st;
 }
 
 }  // namespace
 
-ShardLoss flow_train_shard(CovarModel<float>& model, const FlowConfig& flow,
-                           const std::vector<FlowSample>& samples, int global_batch, uint64_t seed,
-                           uint32_t stage, uint64_t step, bool backward) {
+ShardLoss flow_train_shard(CovarModel<float>& model, const FlowConfig& flow, const std::vector<FlowSample>& samples,
+                           int global_batch, uint64_t seed, uint32_t stage, uint64_t step, bool backward) {
   return train_shard(model, flow, samples, global_batch, seed, stage, step, backward);
 }
-ShardLoss flow_train_shard(CovarModel<double>& model, const FlowConfig& flow,
-                           const std::vector<FlowSample>& samples, int global_batch, uint64_t seed,
-                           uint32_t stage, uint64_t step, bool backward) {
+ShardLoss flow_train_shard(CovarModel<double>& model, const FlowConfig& flow, const std::vector<FlowSample>& samples,
+                           int global_batch, uint64_t seed, uint32_t stage, uint64_t step, bool backward) {
   return train_shard(model, flow, samples, global_batch, seed, stage, step, backward);
 }
 
-std::vector<SampleResult> flow_sample(CovarModel<float>& model, const FlowConfig& flow,
-                                      const SampleConfig& sc, const std::vector<SampleRequest>& reqs) {
+std::vector<SampleResult> flow_sample(CovarModel<float>& model, const FlowConfig& flow, const SampleConfig& sc,
+                                      const std::vector<SampleRequest>& reqs) {
   const ModelConfig& m = model.config();
   const int B = int(reqs.size());
   const int S = m.tokens_per_frame(), P = m.patch_dim(), F = m.frames;
@@ -179,8 +174,7 @@ std::vector<SampleResult> flow_sample(CovarModel<float>& model, const FlowConfig
   for (int b = 0; b < B; ++b) {
     const auto& r = reqs[b];
     const CounterRng noise(r.seed, RngStream::kSampler, 0, 0, 0);
-    for (int64_t i = 0; i < nv; ++i)
-      x[b * nv + i] = i < int64_t(S) * P ? r.first_frame[i] : float(noise.normal(i));
+    for (int64_t i = 0; i < nv; ++i) x[b * nv + i] = i < int64_t(S) * P ? r.first_frame[i] : float(noise.normal(i));
     if (act)
       for (int64_t i = 0; i < na; ++i) a[b * na + i] = i < L ? r.a0[i] : float(noise.normal(nv + i));
     std::copy_n(r.text_ids, Lt, ids.data() + int64_t(b) * Lt);
@@ -194,8 +188,8 @@ std::vector<SampleResult> flow_sample(CovarModel<float>& model, const FlowConfig
     const double t0 = shift_timestep(1.0 - double(k) / sc.steps, ratio);
     const double t1 = shift_timestep(1.0 - double(k + 1) / sc.steps, ratio);
     std::fill(t.begin(), t.end(), float(t0));
-    ModelInput<float> in{B, x.data(), act ? a.data() : nullptr, t.data(), ids.data(), mask.data(),
-                         cond.data(), pre.empty() ? nullptr : pre.data()};
+    ModelInput<float> in{B,           x.data(),    act ? a.data() : nullptr,          t.data(), ids.data(),
+                         mask.data(), cond.data(), pre.empty() ? nullptr : pre.data()};
     model.forward(in);
     vc = model.video_pred();
     if (act) ac = model.action_pred();

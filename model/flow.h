@@ -53,32 +53,29 @@ double shift_ratio(const FlowConfig& f, const ModelConfig& m);
 double shift_timestep(double t, double ratio);
 // The training timestep of one sample.
 // draw 0 is the sample's (video) time; draw 1 its action time with action_timestep = "independent".
-double sample_timestep(const FlowConfig& f, const ModelConfig& m, uint64_t seed, uint32_t stage,
-                       uint64_t step, uint64_t sample, int draw = 0);
+double sample_timestep(const FlowConfig& f, const ModelConfig& m, uint64_t seed, uint32_t stage, uint64_t step,
+                       uint64_t sample, int draw = 0);
 
 // One clean training sample, already tokenised.
 struct FlowSample {
-  const float* video = nullptr;    // (F, S, P) patchified, in [-1, 1]
-  const float* actions = nullptr;  // (T, L) normalised; null for a video-only model
-  const int32_t* text_ids = nullptr;   // (Lt)
-  const uint8_t* text_mask = nullptr;  // (Lt)
+  const float* video = nullptr;             // (F, S, P) patchified, in [-1, 1]
+  const float* actions = nullptr;           // (T, L) normalised; null for a video-only model
+  const int32_t* text_ids = nullptr;        // (Lt)
+  const uint8_t* text_mask = nullptr;       // (Lt)
   const float* text_precomputed = nullptr;  // (Lt, Ct) when the encoder is precomputed
-  uint64_t index = 0;              // global sample index within the step (the RNG key)
+  uint64_t index = 0;                       // global sample index within the step (the RNG key)
 };
-
 
 // Forward and backward for a shard of samples of one step. Gradients ACCUMULATE into the
 // model's arena, scaled so that summing the shards of a step gives the gradient of the global
 // mean loss (divide by global_batch). Returns the shard's loss sums: kVideo, kTotal, and kAction
 // for a model with actions, each over the shard's samples.
-ShardLoss flow_train_shard(CovarModel<float>& model, const FlowConfig& flow,
-                           const std::vector<FlowSample>& samples, int global_batch, uint64_t seed,
-                           uint32_t stage, uint64_t step, bool backward = true);
+ShardLoss flow_train_shard(CovarModel<float>& model, const FlowConfig& flow, const std::vector<FlowSample>& samples,
+                           int global_batch, uint64_t seed, uint32_t stage, uint64_t step, bool backward = true);
 
 // The same in double for gradient checks.
-ShardLoss flow_train_shard(CovarModel<double>& model, const FlowConfig& flow,
-                           const std::vector<FlowSample>& samples, int global_batch, uint64_t seed,
-                           uint32_t stage, uint64_t step, bool backward = true);
+ShardLoss flow_train_shard(CovarModel<double>& model, const FlowConfig& flow, const std::vector<FlowSample>& samples,
+                           int global_batch, uint64_t seed, uint32_t stage, uint64_t step, bool backward = true);
 
 // Euler sampling from t = 1 to 0 over `steps` with CFG per modality.
 struct SampleConfig {
@@ -100,7 +97,7 @@ struct SampleResult {
   std::vector<float> actions;  // (T, L) with row 0 = a0
 };
 // Samples a batch of requests at once (one forward per step for the batch).
-std::vector<SampleResult> flow_sample(CovarModel<float>& model, const FlowConfig& flow,
-                                      const SampleConfig& cfg, const std::vector<SampleRequest>& reqs);
+std::vector<SampleResult> flow_sample(CovarModel<float>& model, const FlowConfig& flow, const SampleConfig& cfg,
+                                      const std::vector<SampleRequest>& reqs);
 
 }  // namespace covar

@@ -49,16 +49,16 @@ void init_libxsmm() {
 // first): in libxsmm's column-major terms C^T (n×m) = B^T · op(A)^T, where B's row-major storage
 // is B^T (n×K, ld ldb) and op(A)^T is A's storage (K×m, ld lda) or, for a transposed A, its
 // transpose (libxsmm's TRANS_B). False when libxsmm has no kernel for the shape (Eigen does it).
-bool xsmm_tile(bool ta, int64_t m, int64_t n, int64_t K, const float* A, int64_t lda, const float* B,
-               int64_t ldb, float* C, int64_t ldc, bool acc) {
+bool xsmm_tile(bool ta, int64_t m, int64_t n, int64_t K, const float* A, int64_t lda, const float* B, int64_t ldb,
+               float* C, int64_t ldc, bool acc) {
   const float alpha = 1.0f, beta = acc ? 1.0f : 0.0f;
   const libxsmm_blasint xlda = libxsmm_blasint(ldb), xldb = libxsmm_blasint(lda), xldc = libxsmm_blasint(ldc);
   const int flags = ta ? LIBXSMM_GEMM_FLAG_TRANS_B : LIBXSMM_GEMM_FLAG_NONE;
   // A long inner dimension is done in blocks of 256 (the tile's panels stay in L2), accumulated
   // in block order: the blocks depend on K only.
   const int64_t kb = K > 512 ? 256 : K;
-  const libxsmm_smmfunction f = libxsmm_smmdispatch(libxsmm_blasint(n), libxsmm_blasint(m), libxsmm_blasint(kb),
-                                                    &xlda, &xldb, &xldc, &alpha, &beta, &flags, nullptr);
+  const libxsmm_smmfunction f = libxsmm_smmdispatch(libxsmm_blasint(n), libxsmm_blasint(m), libxsmm_blasint(kb), &xlda,
+                                                    &xldb, &xldc, &alpha, &beta, &flags, nullptr);
   if (!f) return false;
   libxsmm_smmfunction f_acc = f, f_last = f;
   const int64_t last = K - (K - 1) / kb * kb;  // the last block's length
@@ -126,8 +126,12 @@ inline void transpose16(__m512 r[16]) {
     t[i] = _mm512_unpacklo_ps(r[i], r[i + 1]);
     t[i + 1] = _mm512_unpackhi_ps(r[i], r[i + 1]);
   }
-  auto lo = [](__m512 a, __m512 b) { return _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(a), _mm512_castps_pd(b))); };
-  auto hi = [](__m512 a, __m512 b) { return _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(a), _mm512_castps_pd(b))); };
+  auto lo = [](__m512 a, __m512 b) {
+    return _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(a), _mm512_castps_pd(b)));
+  };
+  auto hi = [](__m512 a, __m512 b) {
+    return _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(a), _mm512_castps_pd(b)));
+  };
   for (int i = 0; i < 16; i += 4) {
     r[i] = lo(t[i], t[i + 2]);
     r[i + 1] = hi(t[i], t[i + 2]);
@@ -200,7 +204,7 @@ void pack_b(bool tb, int64_t n0, int64_t nt, int64_t K, int64_t Kp, const float*
     if (Kp > K) row[K] = 0;
   }
   const float* pairs = reinterpret_cast<const float*>(tmp);  // (nt × P) 32-bit pairs, moved as bits
-  float* out = reinterpret_cast<float*>(panel);                // (P × nt)
+  float* out = reinterpret_cast<float*>(panel);              // (P × nt)
   for (int64_t j0 = 0; j0 < nt; j0 += 16)
     for (int64_t p0 = 0; p0 < P; p0 += 16) {
       const int64_t nj = std::min<int64_t>(16, nt - j0), np = std::min<int64_t>(16, P - p0);
@@ -245,8 +249,8 @@ constexpr int64_t kSplitMaxTiles = 3;
 constexpr int64_t kSplitK = 1024;
 
 template <class T>
-void product(bool ta, bool tb, int64_t m0, int64_t m, int64_t n0, int64_t n, int64_t K, const T* A,
-             int64_t lda, const T* B, int64_t ldb, T* C, int64_t ldc, bool acc) {
+void product(bool ta, bool tb, int64_t m0, int64_t m, int64_t n0, int64_t n, int64_t K, const T* A, int64_t lda,
+             const T* B, int64_t ldb, T* C, int64_t ldc, bool acc) {
 #if COVAR_HAVE_LIBXSMM
   if constexpr (std::is_same_v<T, float>) {
     if (!tb && xsmm_tile(ta, m, n, K, ta ? A + m0 : A + m0 * lda, lda, B + n0, ldb, C + m0 * ldc + n0, ldc, acc))
@@ -256,15 +260,20 @@ void product(bool ta, bool tb, int64_t m0, int64_t m, int64_t n0, int64_t n, int
   auto c = mat(C + m0 * ldc + n0, m, n, ldc);
   // op(A) rows m0.. and op(B) columns n0.., taken as views of the stored matrices.
   auto run = [&](const auto& a, const auto& b) {
-    if (acc) c.noalias() += a * b;
-    else c.noalias() = a * b;
+    if (acc)
+      c.noalias() += a * b;
+    else
+      c.noalias() = a * b;
   };
-  if (!ta && !tb) run(cmat(A + m0 * lda, m, K, lda), cmat(B + n0, K, n, ldb));
-  else if (!ta && tb) run(cmat(A + m0 * lda, m, K, lda), cmat(B + n0 * ldb, n, K, ldb).transpose());
-  else if (ta && !tb) run(cmat(A + m0, K, m, lda).transpose(), cmat(B + n0, K, n, ldb));
-  else run(cmat(A + m0, K, m, lda).transpose(), cmat(B + n0 * ldb, n, K, ldb).transpose());
+  if (!ta && !tb)
+    run(cmat(A + m0 * lda, m, K, lda), cmat(B + n0, K, n, ldb));
+  else if (!ta && tb)
+    run(cmat(A + m0 * lda, m, K, lda), cmat(B + n0 * ldb, n, K, ldb).transpose());
+  else if (ta && !tb)
+    run(cmat(A + m0, K, m, lda).transpose(), cmat(B + n0, K, n, ldb));
+  else
+    run(cmat(A + m0, K, m, lda).transpose(), cmat(B + n0 * ldb, n, K, ldb).transpose());
 }
-
 
 // libxsmm has no kernel for a transposed B (its transposed A): B (N×K) is transposed into
 // `into` (K×N) once per product, which costs N·K copies against 2·M·N·K FLOPs.
@@ -319,7 +328,8 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
   auto mt_of = [&](int64_t i) { return std::min(kTileRows, M - i * kTileRows); };
   if (serial) {
     round_a(ta, 0, M, K, Kp, A, lda, a);
-    for (int64_t j = 0; j < tn; ++j) pack_b(tb, j * kTileCols, nt_of(j), K, Kp, B, ldb, bt + j * kTileCols * Kp, panel(j));
+    for (int64_t j = 0; j < tn; ++j)
+      pack_b(tb, j * kTileCols, nt_of(j), K, Kp, B, ldb, bt + j * kTileCols * Kp, panel(j));
     for (int64_t i = 0; i < tm; ++i)
       for (int64_t j = 0; j < tn; ++j)
         bf16_tile(mt_of(i), nt_of(j), Kp, 0, Kp, a + i * kTileRows * Kp, panel(j),
@@ -327,8 +337,10 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
     return;
   }
   parallel_for(static_cast<int>(tm + tn), [&](int t) {
-    if (t < tm) round_a(ta, t * kTileRows, t * kTileRows + mt_of(t), K, Kp, A, lda, a);
-    else pack_b(tb, (t - tm) * kTileCols, nt_of(t - tm), K, Kp, B, ldb, bt + (t - tm) * kTileCols * Kp, panel(t - tm));
+    if (t < tm)
+      round_a(ta, t * kTileRows, t * kTileRows + mt_of(t), K, Kp, A, lda, a);
+    else
+      pack_b(tb, (t - tm) * kTileCols, nt_of(t - tm), K, Kp, B, ldb, bt + (t - tm) * kTileCols * Kp, panel(t - tm));
   });
   const int64_t tiles = tm * tn, kchunks = (Kp + kSplitK - 1) / kSplitK;
   if (tiles <= kSplitMaxTiles && kchunks >= 2) {  // as the float gemm: K chunks summed in order
@@ -344,8 +356,8 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
   }
   parallel_for(static_cast<int>(tiles), [&](int tile) {
     const int64_t i = tile / tn, j = tile % tn;
-    bf16_tile(mt_of(i), nt_of(j), Kp, 0, Kp, a + i * kTileRows * Kp, panel(j),
-              C + i * kTileRows * ldc + j * kTileCols, ldc, acc);
+    bf16_tile(mt_of(i), nt_of(j), Kp, 0, Kp, a + i * kTileRows * Kp, panel(j), C + i * kTileRows * ldc + j * kTileCols,
+              ldc, acc);
   });
 }
 #endif
@@ -385,15 +397,23 @@ void set_gemm_precision(GemmPrecision p) {
 #endif
 }
 
-GemmPrecision gemm_precision() { return GemmPrecision(g_precision.load()); }
+GemmPrecision gemm_precision() {
+  return GemmPrecision(g_precision.load());
+}
 
-void reset_flop_count() { g_flops.store(0, std::memory_order_relaxed); }
-uint64_t flop_count() { return g_flops.load(std::memory_order_relaxed); }
-void add_flops(uint64_t n) { g_flops.fetch_add(n, std::memory_order_relaxed); }
+void reset_flop_count() {
+  g_flops.store(0, std::memory_order_relaxed);
+}
+uint64_t flop_count() {
+  return g_flops.load(std::memory_order_relaxed);
+}
+void add_flops(uint64_t n) {
+  g_flops.fetch_add(n, std::memory_order_relaxed);
+}
 
 template <class T>
-void product_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda,
-                    const T* B, int64_t ldb, T* C, int64_t ldc, bool acc, Workspace& ws) {
+void product_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B, int64_t ldb,
+                    T* C, int64_t ldc, bool acc, Workspace& ws) {
   if (M == 0 || N == 0) return;
   if (K == 0) {
     if (!acc) mat(C, M, N, ldc).setZero();
@@ -409,15 +429,15 @@ void product_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* 
 }
 
 template <class T>
-void gemm_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda,
-                 const T* B, int64_t ldb, T* C, int64_t ldc, bool acc, Workspace& ws) {
+void gemm_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B, int64_t ldb,
+                 T* C, int64_t ldc, bool acc, Workspace& ws) {
   if (M > 0 && N > 0) add_flops(uint64_t(2 * M * N * K));
   product_serial(ta, tb, M, N, K, A, lda, B, ldb, C, ldc, acc, ws);
 }
 
 template <class T>
-void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B,
-          int64_t ldb, T* C, int64_t ldc, bool acc, Workspace& ws) {
+void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B, int64_t ldb, T* C,
+          int64_t ldc, bool acc, Workspace& ws) {
   if (M == 0 || N == 0) return;
   if (K == 0) {
     if (!acc) mat(C, M, N, ldc).setZero();
@@ -463,17 +483,17 @@ void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t
   });
 }
 
-template void gemm<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t, const float*,
-                          int64_t, float*, int64_t, bool, Workspace&);
-template void gemm<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t,
-                           const double*, int64_t, double*, int64_t, bool, Workspace&);
-template void gemm_serial<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t,
-                                 const float*, int64_t, float*, int64_t, bool, Workspace&);
-template void product_serial<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t,
-                                    const float*, int64_t, float*, int64_t, bool, Workspace&);
-template void product_serial<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t,
-                                     const double*, int64_t, double*, int64_t, bool, Workspace&);
-template void gemm_serial<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t,
-                                  const double*, int64_t, double*, int64_t, bool, Workspace&);
+template void gemm<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t, const float*, int64_t, float*,
+                          int64_t, bool, Workspace&);
+template void gemm<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t, const double*, int64_t,
+                           double*, int64_t, bool, Workspace&);
+template void gemm_serial<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t, const float*, int64_t,
+                                 float*, int64_t, bool, Workspace&);
+template void product_serial<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t, const float*, int64_t,
+                                    float*, int64_t, bool, Workspace&);
+template void product_serial<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t, const double*,
+                                     int64_t, double*, int64_t, bool, Workspace&);
+template void gemm_serial<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t, const double*, int64_t,
+                                  double*, int64_t, bool, Workspace&);
 
 }  // namespace covar

@@ -29,26 +29,26 @@ std::string bf16_unavailable();
 // A is M×K (lda) or, transposed, K×M (lda); B is K×N (ldb) or, transposed, N×K (ldb). The
 // product's scratch (a transposed B, bf16 operands, split-K partials) is borrowed from ws.
 template <class T>
-void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda,
-          const T* B, int64_t ldb, T* C, int64_t ldc, bool accumulate, Workspace& ws);
+void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B, int64_t ldb,
+          T* C, int64_t ldc, bool accumulate, Workspace& ws);
 
 // Contiguous shorthand: lda/ldb/ldc are the natural row lengths.
 template <class T>
-void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, const T* B, T* C,
-          bool accumulate, Workspace& ws) {
+void gemm(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, const T* B, T* C, bool accumulate,
+          Workspace& ws) {
   gemm(trans_a, trans_b, M, N, K, A, trans_a ? M : K, B, trans_b ? K : N, C, N, accumulate, ws);
 }
 
 // The same product on the calling thread only (for callers that already run in parallel).
 template <class T>
-void gemm_serial(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A,
-                 int64_t lda, const T* B, int64_t ldb, T* C, int64_t ldc, bool accumulate, Workspace& ws);
+void gemm_serial(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B,
+                 int64_t ldb, T* C, int64_t ldc, bool accumulate, Workspace& ws);
 
 // gemm_serial without adding to the FLOP count (for callers that count their products
 // themselves, as attention does).
 template <class T>
-void product_serial(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A,
-                    int64_t lda, const T* B, int64_t ldb, T* C, int64_t ldc, bool accumulate, Workspace& ws);
+void product_serial(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B,
+                    int64_t ldb, T* C, int64_t ldc, bool accumulate, Workspace& ws);
 
 // Multiply-add FLOPs (2·M·N·K per product) of every gemm and attention product since the last
 // reset, for checking `covar plan`'s analytic counts. Counting costs one relaxed atomic add.

@@ -7,8 +7,7 @@
 namespace covar {
 
 template <class T>
-void Conv1dBlock<T>::init(ParamArena<T>& a, const std::string& name, int cin, int cout, int k,
-                          int groups) {
+void Conv1dBlock<T>::init(ParamArena<T>& a, const std::string& name, int cin, int cout, int k, int groups) {
   conv.init(a, name + ".conv", cin, cout, k, 1, k / 2);
   norm.init(a, name + ".norm", std::min(groups, cout), cout);
 }
@@ -39,8 +38,8 @@ void Conv1dBlock<T>::backward(const T* dy, T* dx, int B, int len) {
 }
 
 template <class T>
-void ResBlock1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, int cond_dim,
-                         int kernel, int groups) {
+void ResBlock1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, int cond_dim, int kernel,
+                         int groups) {
   cin = ci;
   cout = co;
   block1.init(a, name + ".block1", ci, co, kernel, groups);
@@ -85,7 +84,8 @@ void ResBlock1d<T>::forward(const T* x_in, const T* cond_in, int B, int len) {
 template <class T>
 void ResBlock1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
   const int64_t n = int64_t(B) * cout * len;
-  if (residual) residual->backward(x.data(), dy, dx, B, len, cols);
+  if (residual)
+    residual->backward(x.data(), dy, dx, B, len, cols);
   else
     for (int64_t i = 0; i < n; ++i) dx[i] += dy[i];
   Workspace::Frame f(cond.arena->workspace());
@@ -115,8 +115,7 @@ void ResBlock1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
 // ---- UNet1d -----------------------------------------------------------------------------------
 
 template <class T>
-void UNet1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, int cond_dim,
-                     const UNetConfig& c) {
+void UNet1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, int cond_dim, const UNetConfig& c) {
   cfg = c;
   cin = ci;
   cout = co;
@@ -152,8 +151,7 @@ void UNet1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, 
 template <class T>
 void UNet1d<T>::forward(const T* x, const T* cond, int B, int len) {
   const int levels = int(cfg.dims.size());
-  COVAR_ASSERT(len % (1 << (levels - 1)) == 0, "UNet: {} action steps do not halve {} times", len,
-               levels - 1);
+  COVAR_ASSERT(len % (1 << (levels - 1)) == 0, "UNet: {} action steps do not halve {} times", len, levels - 1);
   skip.resize(levels);
   down_out.resize(levels);
   cat.resize(levels);
@@ -252,7 +250,8 @@ void UNet1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
     const int L = lens[i], d = cfg.dims[i];
     const int64_t nlevel = int64_t(B) * d * L;
     T* dlevel = f.zeros<T>(nlevel);
-    if (i + 1 < levels) downsample[i].backward(skip[i].data(), gin, dlevel, B, L, cols);
+    if (i + 1 < levels)
+      downsample[i].backward(skip[i].data(), gin, dlevel, B, L, cols);
     else {
       COVAR_ASSERT(gin_n == nlevel, "UNet backward: level sizes disagree");
       std::copy(gin, gin + gin_n, dlevel);
@@ -272,8 +271,7 @@ void UNet1d<T>::backward(const T* dy, T* dx, T* dcond, int B, int len) {
 // ---- ResNet head ------------------------------------------------------------------------------
 
 template <class T>
-void ResNetHead<T>::init(ParamArena<T>& a, const std::string& name, int dim, int out_dim,
-                         int num_blocks) {
+void ResNetHead<T>::init(ParamArena<T>& a, const std::string& name, int dim, int out_dim, int num_blocks) {
   blocks.resize(num_blocks);
   for (int i = 0; i < num_blocks; ++i) {
     const std::string p = name + ".blocks." + std::to_string(i);
@@ -326,10 +324,10 @@ void ResNetHead<T>::backward(const T* dy, T* dx, int64_t rows) {
   for (int64_t i = 0; i < rows * C; ++i) dx[i] += g[i];
 }
 
-#define COVAR_INSTANTIATE(T)         \
-  template struct Conv1dBlock<T>;    \
-  template struct ResBlock1d<T>;     \
-  template struct UNet1d<T>;         \
+#define COVAR_INSTANTIATE(T)      \
+  template struct Conv1dBlock<T>; \
+  template struct ResBlock1d<T>;  \
+  template struct UNet1d<T>;      \
   template struct ResNetHead<T>;
 COVAR_INSTANTIATE(float)
 COVAR_INSTANTIATE(double)

@@ -35,8 +35,7 @@ struct ResBlock1d {
   int cin = 0, cout = 0;
   Buf<T> x, cond_x, cond_act, film, h, y, res, cols;
 
-  void init(ParamArena<T>& a, const std::string& name, int cin, int cout, int cond_dim, int kernel,
-            int groups);
+  void init(ParamArena<T>& a, const std::string& name, int cin, int cout, int cond_dim, int kernel, int groups);
   void forward(const T* x_in, const T* cond_in, int B, int len);  // cond (B, cond_dim)
   void backward(const T* dy, T* dx, T* dcond, int B, int len);
 };
@@ -60,8 +59,7 @@ struct UNet1d {
   std::vector<Buf<T>> skip, down_out, cat, up_out;
   Buf<T> x0, mid_in, y, cols;
 
-  void init(ParamArena<T>& a, const std::string& name, int cin, int cout, int cond_dim,
-            const UNetConfig& cfg);
+  void init(ParamArena<T>& a, const std::string& name, int cin, int cout, int cond_dim, const UNetConfig& cfg);
   void forward(const T* x, const T* cond, int B, int len);  // x (B, Cin, len) -> y (B, Cout, len)
   void backward(const T* dy, T* dx, T* dcond, int B, int len);
 };

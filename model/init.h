@@ -16,9 +16,15 @@ struct InitRule {
   InitKind kind = InitKind::kXavierUniform;
   double value = 0;  // kConstant: the value; kNormal: the standard deviation
 };
-inline InitRule init_constant(double v) { return {InitKind::kConstant, v}; }
-inline InitRule init_normal(double std) { return {InitKind::kNormal, std}; }
-inline InitRule init_xavier() { return {InitKind::kXavierUniform, 0}; }
+inline InitRule init_constant(double v) {
+  return {InitKind::kConstant, v};
+}
+inline InitRule init_normal(double std) {
+  return {InitKind::kNormal, std};
+}
+inline InitRule init_xavier() {
+  return {InitKind::kXavierUniform, 0};
+}
 
 // Fills the tensor e at p. Xavier-uniform over (fan_out, fan_in·kernel), as
 // nn.init.xavier_uniform_.

@@ -14,8 +14,7 @@ T coord(int i, int n) {
 }  // namespace
 
 template <class T>
-void Keypoints<T>::init(ParamArena<T>& a, const std::string& name, int c, int h, int w, int hid,
-                        int kk, int tw) {
+void Keypoints<T>::init(ParamArena<T>& a, const std::string& name, int c, int h, int w, int hid, int kk, int tw) {
   channels = c, height = h, width = w, hidden = hid, k = kk, text_width = tw;
   conv.init(a, name + ".conv", c * 9, hid);
   features.init(a, name + ".features", hid, kk);

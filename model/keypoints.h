@@ -29,20 +29,20 @@ struct Keypoints {
   int channels = 0, height = 0, width = 0, hidden = 0, k = 0, text_width = 0;
 
   // Workspace of the last forward (sized from the batch on first use).
-  Buf<T> cols;    // (B·H·W, C·9)
-  Buf<T> pre;     // (B·H·W, hidden)
-  Buf<T> act;     // (B·H·W, hidden)
-  Buf<T> raw;     // (B·H·W, K) logits before the temperature
-  Buf<T> prob;    // (B·H·W, K) softmax over the H·W pixels of each sample, per map
-  Buf<T> out;     // (B, 2K): (x_k, y_k) in [-1, 1], x along the width, y along the height
-  Buf<T> text_in;  // (B, text_width) the instruction of the last forward (FiLM only)
-  Buf<T> gb;       // (B, 2·hidden) γ then β per sample
-  Buf<T> gelu;     // (B·H·W, hidden) GELU(pre) before the FiLM (act is after it)
+  Buf<T> cols;                   // (B·H·W, C·9)
+  Buf<T> pre;                    // (B·H·W, hidden)
+  Buf<T> act;                    // (B·H·W, hidden)
+  Buf<T> raw;                    // (B·H·W, K) logits before the temperature
+  Buf<T> prob;                   // (B·H·W, K) softmax over the H·W pixels of each sample, per map
+  Buf<T> out;                    // (B, 2K): (x_k, y_k) in [-1, 1], x along the width, y along the height
+  Buf<T> text_in;                // (B, text_width) the instruction of the last forward (FiLM only)
+  Buf<T> gb;                     // (B, 2·hidden) γ then β per sample
+  Buf<T> gelu;                   // (B·H·W, hidden) GELU(pre) before the FiLM (act is after it)
   Buf<T> draw, dact, dpre, dgb;  // backward
-  Buf<T> dtext;    // (B, text_width) after backward: d loss / d instruction (FiLM only)
+  Buf<T> dtext;                  // (B, text_width) after backward: d loss / d instruction (FiLM only)
 
-  void init(ParamArena<T>& a, const std::string& name, int channels, int height, int width,
-            int hidden, int k, int text_width = 0);
+  void init(ParamArena<T>& a, const std::string& name, int channels, int height, int width, int hidden, int k,
+            int text_width = 0);
   int out_dim() const { return 2 * k; }
   // frame: (B, C, H, W) pixels; text: (B, text_width) when text_width > 0. Fills `out`.
   void forward(const T* frame, int B, const T* text = nullptr);

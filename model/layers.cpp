@@ -152,8 +152,7 @@ void mish_backward(const T* x, const T* dy, T* dx, int64_t n) {
 // ---- Linear -----------------------------------------------------------------------------------
 
 template <class T>
-void Linear<T>::init(ParamArena<T>& a, const std::string& name, int in_features, int out_features,
-                     bool with_bias) {
+void Linear<T>::init(ParamArena<T>& a, const std::string& name, int in_features, int out_features, bool with_bias) {
   arena = &a;
   in = in_features;
   out = out_features;
@@ -167,17 +166,15 @@ void Linear<T>::forward(const T* x, T* y, int64_t rows, int64_t ldx, int64_t ldy
 }
 
 template <class T>
-void Linear<T>::backward(const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx,
-                         int64_t ldy) const {
+void Linear<T>::backward(const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx, int64_t ldy) const {
   backward_slice(0, out, x, dy, dx, rows, ldx < 0 ? in : ldx, ldy < 0 ? out : ldy);
 }
 
 template <class T>
-void Linear<T>::forward_slice(int o0, int n, const T* x, T* y, int64_t rows, int64_t ldx,
-                              int64_t ldy) const {
+void Linear<T>::forward_slice(int o0, int n, const T* x, T* y, int64_t rows, int64_t ldx, int64_t ldy) const {
   // y (R, n) = x (R, in) · W[o0:o0+n]ᵀ
-  gemm<T>(false, true, rows, n, in, x, ldx, arena->param(weight) + int64_t(o0) * in, in, y, ldy,
-          false, arena->workspace());
+  gemm<T>(false, true, rows, n, in, x, ldx, arena->param(weight) + int64_t(o0) * in, in, y, ldy, false,
+          arena->workspace());
   if (bias >= 0) {
     const T* b = arena->param(bias) + o0;
     for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
@@ -188,12 +185,11 @@ void Linear<T>::forward_slice(int o0, int n, const T* x, T* y, int64_t rows, int
 }
 
 template <class T>
-void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, int64_t rows,
-                               int64_t ldx, int64_t ldy) const {
+void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx,
+                               int64_t ldy) const {
   // dW[o0:o0+n] (n, in) += dyᵀ (n, R) · x (R, in)
   Workspace& ws = arena->workspace();
-  gemm<T>(true, false, n, in, rows, dy, ldy, x, ldx, arena->grad(weight) + int64_t(o0) * in, in,
-          true, ws);
+  gemm<T>(true, false, n, in, rows, dy, ldy, x, ldx, arena->grad(weight) + int64_t(o0) * in, in, true, ws);
   if (bias >= 0) {
     T* db = arena->grad(bias) + o0;
     Workspace::Frame f(ws);
@@ -204,9 +200,7 @@ void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, in
     for (int o = 0; o < n; ++o) db[o] += sum[o];
   }
   // dx (R, in) += dy (R, n) · W[o0:o0+n] (n, in)
-  if (dx)
-    gemm<T>(false, false, rows, in, n, dy, ldy, arena->param(weight) + int64_t(o0) * in, in, dx,
-            ldx, true, ws);
+  if (dx) gemm<T>(false, false, rows, in, n, dy, ldy, arena->param(weight) + int64_t(o0) * in, in, dx, ldx, true, ws);
 }
 
 // ---- LayerNorm --------------------------------------------------------------------------------
@@ -248,8 +242,7 @@ void LayerNorm<T>::forward(const T* x, T* y, T* mean, T* rstd, int64_t rows) con
 }
 
 template <class T>
-void LayerNorm<T>::backward(const T* x, const T* mean, const T* rstd, const T* dy, T* dx,
-                            int64_t rows) const {
+void LayerNorm<T>::backward(const T* x, const T* mean, const T* rstd, const T* dy, T* dx, int64_t rows) const {
   const T* w = weight >= 0 ? arena->param(weight) : nullptr;
   if (w) {
     T* dw = arena->grad(weight);
@@ -367,8 +360,8 @@ void Embedding<T>::backward(const int32_t* ids, const T* dy, int64_t n) const {
 // ---- modulation -------------------------------------------------------------------------------
 
 template <class T>
-void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, const int32_t* mod_row,
-                      T* y, int64_t rows, int64_t C) {
+void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, const int32_t* mod_row, T* y,
+                      int64_t rows, int64_t C) {
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
     for (int64_t r = r0; r < r1; ++r) {
       const int64_t m = mod_row[r];
@@ -380,8 +373,8 @@ void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, co
 }
 
 template <class T>
-void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mod_row, const T* dy,
-                       T* dx, T* dshift, T* dscale, int64_t rows, int64_t C, Workspace& ws) {
+void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mod_row, const T* dy, T* dx, T* dshift,
+                       T* dscale, int64_t rows, int64_t C, Workspace& ws) {
   // partial (table row m, [dshift | dscale]) per chunk; dx is elementwise.
   const int64_t M = table_rows(mod_row, rows);
   Workspace::Frame f(ws);
@@ -406,8 +399,8 @@ void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mo
 }
 
 template <class T>
-void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row, T* out,
-                            int64_t rows, int64_t C) {
+void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row, T* out, int64_t rows,
+                            int64_t C) {
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
     for (int64_t r = r0; r < r1; ++r) {
       const T* g = gate + int64_t(mod_row[r]) * ld;
@@ -417,8 +410,8 @@ void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t
 }
 
 template <class T>
-void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row,
-                             const T* dout, T* dy, T* dgate, int64_t rows, int64_t C, Workspace& ws) {
+void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row, const T* dout, T* dy,
+                             T* dgate, int64_t rows, int64_t C, Workspace& ws) {
   const int64_t M = table_rows(mod_row, rows);
   Workspace::Frame f(ws);
   const T* sum = chunked_row_sum<T>(f, rows, M * C, [&](int64_t r0, int64_t r1, T* part) {
@@ -454,8 +447,7 @@ void timestep_embedding_forward(const T* t, T* y, int64_t n, int dim, double max
 }
 
 template <class T>
-void timestep_embedding_backward(const T* t, const T* dy, T* dt, int64_t n, int dim,
-                                 double max_period) {
+void timestep_embedding_backward(const T* t, const T* dy, T* dt, int64_t n, int dim, double max_period) {
   const int half = dim / 2;
   for (int64_t i = 0; i < n; ++i) {
     double g = 0;
@@ -482,8 +474,7 @@ void for_each_patch_element(const PatchGrid& g, F&& fn) {
         for (int c = 0; c < g.channels; ++c)
           for (int py = 0; py < p; ++py)
             for (int px = 0; px < p; ++px) {
-              const int64_t v =
-                  ((bf * g.channels + c) * g.height + ty * p + py) * g.width + tx * p + px;
+              const int64_t v = ((bf * g.channels + c) * g.height + ty * p + py) * g.width + tx * p + px;
               fn(v, tok + (c * p + py) * p + px);
             }
       }
@@ -527,8 +518,8 @@ double masked_mse_forward(const T* pred, const T* target, const T* mask, int64_t
 }
 
 template <class T>
-void masked_mse_backward(const T* pred, const T* target, const T* mask, int64_t rows, int64_t D,
-                         double dloss, T* dpred) {
+void masked_mse_backward(const T* pred, const T* target, const T* mask, int64_t rows, int64_t D, double dloss,
+                         T* dpred) {
   double count = 0;
   for (int64_t r = 0; r < rows; ++r) count += mask ? double(mask[r]) : 1.0;
   if (count <= 0) return;
@@ -543,34 +534,31 @@ void masked_mse_backward(const T* pred, const T* target, const T* mask, int64_t 
 
 // ---- instantiations ---------------------------------------------------------------------------
 
-#define COVAR_INSTANTIATE(T)                                                                      \
-  template void gelu_tanh_forward<T>(const T*, T*, int64_t);                                     \
-  template void gelu_tanh_backward<T>(const T*, const T*, T*, int64_t);                          \
-  template void silu_forward<T>(const T*, T*, int64_t);                                          \
-  template void silu_backward<T>(const T*, const T*, T*, int64_t);                               \
-  template void mish_forward<T>(const T*, T*, int64_t);                                          \
-  template void mish_backward<T>(const T*, const T*, T*, int64_t);                               \
-  template struct Linear<T>;                                                                     \
-  template struct LayerNorm<T>;                                                                  \
-  template struct RMSNorm<T>;                                                                    \
-  template struct Embedding<T>;                                                                  \
-  template void modulate_forward<T>(const T*, const T*, const T*, int64_t, const int32_t*, T*,  \
-                                    int64_t, int64_t);                                           \
-  template void modulate_backward<T>(const T*, const T*, int64_t, const int32_t*, const T*, T*, \
-                                     T*, T*, int64_t, int64_t, Workspace&);                      \
-  template void gated_residual_forward<T>(const T*, const T*, int64_t, const int32_t*, T*,      \
-                                          int64_t, int64_t);                                     \
-  template void gated_residual_backward<T>(const T*, const T*, int64_t, const int32_t*,         \
-                                           const T*, T*, T*, int64_t, int64_t, Workspace&);      \
-  template void timestep_embedding_forward<T>(const T*, T*, int64_t, int, double);              \
-  template void timestep_embedding_backward<T>(const T*, const T*, T*, int64_t, int, double);   \
-  template void patchify<T>(const PatchGrid&, const T*, T*);                                     \
-  template void unpatchify<T>(const PatchGrid&, const T*, T*);                                   \
-  template void patchify_backward<T>(const PatchGrid&, const T*, T*);                            \
-  template void unpatchify_backward<T>(const PatchGrid&, const T*, T*);                          \
-  template double masked_mse_forward<T>(const T*, const T*, const T*, int64_t, int64_t);        \
-  template void masked_mse_backward<T>(const T*, const T*, const T*, int64_t, int64_t, double,  \
-                                       T*);
+#define COVAR_INSTANTIATE(T)                                                                                       \
+  template void gelu_tanh_forward<T>(const T*, T*, int64_t);                                                       \
+  template void gelu_tanh_backward<T>(const T*, const T*, T*, int64_t);                                            \
+  template void silu_forward<T>(const T*, T*, int64_t);                                                            \
+  template void silu_backward<T>(const T*, const T*, T*, int64_t);                                                 \
+  template void mish_forward<T>(const T*, T*, int64_t);                                                            \
+  template void mish_backward<T>(const T*, const T*, T*, int64_t);                                                 \
+  template struct Linear<T>;                                                                                       \
+  template struct LayerNorm<T>;                                                                                    \
+  template struct RMSNorm<T>;                                                                                      \
+  template struct Embedding<T>;                                                                                    \
+  template void modulate_forward<T>(const T*, const T*, const T*, int64_t, const int32_t*, T*, int64_t, int64_t);  \
+  template void modulate_backward<T>(const T*, const T*, int64_t, const int32_t*, const T*, T*, T*, T*, int64_t,   \
+                                     int64_t, Workspace&);                                                         \
+  template void gated_residual_forward<T>(const T*, const T*, int64_t, const int32_t*, T*, int64_t, int64_t);      \
+  template void gated_residual_backward<T>(const T*, const T*, int64_t, const int32_t*, const T*, T*, T*, int64_t, \
+                                           int64_t, Workspace&);                                                   \
+  template void timestep_embedding_forward<T>(const T*, T*, int64_t, int, double);                                 \
+  template void timestep_embedding_backward<T>(const T*, const T*, T*, int64_t, int, double);                      \
+  template void patchify<T>(const PatchGrid&, const T*, T*);                                                       \
+  template void unpatchify<T>(const PatchGrid&, const T*, T*);                                                     \
+  template void patchify_backward<T>(const PatchGrid&, const T*, T*);                                              \
+  template void unpatchify_backward<T>(const PatchGrid&, const T*, T*);                                            \
+  template double masked_mse_forward<T>(const T*, const T*, const T*, int64_t, int64_t);                           \
+  template void masked_mse_backward<T>(const T*, const T*, const T*, int64_t, int64_t, double, T*);
 
 COVAR_INSTANTIATE(float)
 COVAR_INSTANTIATE(double)

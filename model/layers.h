@@ -13,12 +13,18 @@
 namespace covar {
 
 // ---- elementwise activations: y = f(x), n elements; dx += f'(x) · dy -------------------------
-template <class T> void gelu_tanh_forward(const T* x, T* y, int64_t n);
-template <class T> void gelu_tanh_backward(const T* x, const T* dy, T* dx, int64_t n);
-template <class T> void silu_forward(const T* x, T* y, int64_t n);
-template <class T> void silu_backward(const T* x, const T* dy, T* dx, int64_t n);
-template <class T> void mish_forward(const T* x, T* y, int64_t n);
-template <class T> void mish_backward(const T* x, const T* dy, T* dx, int64_t n);
+template <class T>
+void gelu_tanh_forward(const T* x, T* y, int64_t n);
+template <class T>
+void gelu_tanh_backward(const T* x, const T* dy, T* dx, int64_t n);
+template <class T>
+void silu_forward(const T* x, T* y, int64_t n);
+template <class T>
+void silu_backward(const T* x, const T* dy, T* dx, int64_t n);
+template <class T>
+void mish_forward(const T* x, T* y, int64_t n);
+template <class T>
+void mish_backward(const T* x, const T* dy, T* dx, int64_t n);
 
 // ---- Linear: y (R, out) = x (R, in) · Wᵀ + b; weight (out, in) as in PyTorch ------------------
 template <class T>
@@ -27,18 +33,15 @@ struct Linear {
   int weight = -1, bias = -1;  // bias -1 when built without one
   int in = 0, out = 0;
 
-  void init(ParamArena<T>& a, const std::string& name, int in_features, int out_features,
-            bool with_bias = true);
+  void init(ParamArena<T>& a, const std::string& name, int in_features, int out_features, bool with_bias = true);
   // y has row stride ldy (>= out); x row stride ldx (>= in).
   void forward(const T* x, T* y, int64_t rows, int64_t ldx = -1, int64_t ldy = -1) const;
   // dx may be null (input needs no gradient).
-  void backward(const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx = -1,
-                int64_t ldy = -1) const;
+  void backward(const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx = -1, int64_t ldy = -1) const;
   // The same for output features [o0, o0 + n) only (e.g. the q, k or v part of a fused qkv):
   // y (R, n) holds just those features.
   void forward_slice(int o0, int n, const T* x, T* y, int64_t rows, int64_t ldx, int64_t ldy) const;
-  void backward_slice(int o0, int n, const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx,
-                      int64_t ldy) const;
+  void backward_slice(int o0, int n, const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx, int64_t ldy) const;
 };
 
 // ---- LayerNorm over the last dim C (optionally affine); caches mean and 1/std per row --------
@@ -83,27 +86,26 @@ struct Embedding {
 // Row r of x (R, C) uses modulation row mod_row[r] of the tables shift/scale (M, C; row stride
 // ld). y = x·(1 + scale) + shift.
 template <class T>
-void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, const int32_t* mod_row,
-                      T* y, int64_t rows, int64_t C);
+void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, const int32_t* mod_row, T* y,
+                      int64_t rows, int64_t C);
 // dx += dy·(1+scale); dshift[m] += Σ_r dy; dscale[m] += Σ_r dy·x (tables with the same ld).
 template <class T>
-void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mod_row, const T* dy,
-                       T* dx, T* dshift, T* dscale, int64_t rows, int64_t C, Workspace& ws);
+void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mod_row, const T* dy, T* dx, T* dshift,
+                       T* dscale, int64_t rows, int64_t C, Workspace& ws);
 // out += gate[mod_row[r]] · y (in place on the residual stream).
 template <class T>
-void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row, T* out,
-                            int64_t rows, int64_t C);
+void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row, T* out, int64_t rows,
+                            int64_t C);
 // dy += gate·dout; dgate[m] += Σ_r dout·y. (The residual's own dx += dout is the caller's.)
 template <class T>
-void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row,
-                             const T* dout, T* dy, T* dgate, int64_t rows, int64_t C, Workspace& ws);
+void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row, const T* dout, T* dy,
+                             T* dgate, int64_t rows, int64_t C, Workspace& ws);
 
 // ---- sinusoidal timestep embedding (DiT / Open-Sora): y (n, dim) = [cos(t·f), sin(t·f)] ------
 template <class T>
 void timestep_embedding_forward(const T* t, T* y, int64_t n, int dim, double max_period = 10000.0);
 template <class T>
-void timestep_embedding_backward(const T* t, const T* dy, T* dt, int64_t n, int dim,
-                                 double max_period = 10000.0);
+void timestep_embedding_backward(const T* t, const T* dy, T* dt, int64_t n, int dim, double max_period = 10000.0);
 
 // ---- video patchify: (B, F, 3, H, W) -> (B, F, (H/p)(W/p), 3·p·p), patch vector (c, py, px) --
 struct PatchGrid {
@@ -113,11 +115,15 @@ struct PatchGrid {
   int tokens_per_frame() const { return gh() * gw(); }
   int patch_dim() const { return channels * patch * patch; }
 };
-template <class T> void patchify(const PatchGrid& g, const T* video, T* tokens);
-template <class T> void unpatchify(const PatchGrid& g, const T* tokens, T* video);
+template <class T>
+void patchify(const PatchGrid& g, const T* video, T* tokens);
+template <class T>
+void unpatchify(const PatchGrid& g, const T* tokens, T* video);
 // Gradients: patchify's backward is unpatchify of the token gradient, accumulated.
-template <class T> void patchify_backward(const PatchGrid& g, const T* dtokens, T* dvideo);
-template <class T> void unpatchify_backward(const PatchGrid& g, const T* dvideo, T* dtokens);
+template <class T>
+void patchify_backward(const PatchGrid& g, const T* dtokens, T* dvideo);
+template <class T>
+void unpatchify_backward(const PatchGrid& g, const T* dvideo, T* dtokens);
 
 // ---- masked mean squared error over rows of width D -----------------------------------------
 // loss = Σ_r m_r Σ_d (p - t)² / (D · Σ_r m_r); m_r = 1 when mask is null. 0 when no row counts.
@@ -125,7 +131,7 @@ template <class T>
 double masked_mse_forward(const T* pred, const T* target, const T* mask, int64_t rows, int64_t D);
 // dpred += dloss · ∂loss/∂pred
 template <class T>
-void masked_mse_backward(const T* pred, const T* target, const T* mask, int64_t rows, int64_t D,
-                         double dloss, T* dpred);
+void masked_mse_backward(const T* pred, const T* target, const T* mask, int64_t rows, int64_t D, double dloss,
+                         T* dpred);
 
 }  // namespace covar

@@ -22,8 +22,7 @@ struct Count {
     att(groups, len, len, C);
     lin(rows, C, C);
   }
-  void cross_attn(double rows_q, double C, double rows_c, double Cc, double nq, double nk,
-                  double groups) {
+  void cross_attn(double rows_q, double C, double rows_c, double Cc, double nq, double nk, double groups) {
     lin(rows_q, C, C);
     lin(rows_c, Cc, 2 * C);
     att(groups, nq, nk, C);
@@ -71,8 +70,8 @@ Count count_model(const ModelConfig& m) {
   c.lin(N, P, C, false);
   c.timestep(C, m.freq_dim);
   for (int i = 0; i < m.depth; ++i) {
-    c.self_attn(N, C, F, S);   // spatial: F groups of S
-    c.self_attn(N, C, S, F);   // temporal: S groups of F
+    c.self_attn(N, C, F, S);  // spatial: F groups of S
+    c.self_attn(N, C, S, F);  // temporal: S groups of F
     c.cross_attn(N, C, Lt, Ct, N, Lt, 1);
     c.mlp(N, C, hid);
   }
@@ -166,8 +165,8 @@ double activation_floats(const ModelConfig& m) {
   // per attention: input norm (x, n, h) 3NC, qkv 3NC, q/k normed 2NC, output NC, branch NC
   const double attn = 10 * N * C;
   double per_block = 2 * attn + H * (F * S * S + S * F * F);  // + spatial/temporal probs
-  per_block += 5 * N * C + H * N * Lt;                         // cross-attention
-  per_block += 4 * N * C + 2 * N * hid;                        // MLP and its norm
+  per_block += 5 * N * C + H * N * Lt;                        // cross-attention
+  per_block += 4 * N * C + 2 * N * hid;                       // MLP and its norm
   double total = m.depth * per_block + 4 * N * C;
   if (m.with_action) {
     const double Ta = m.action_steps, Ca = m.action_hidden, ahid = Ca * m.mlp_ratio;

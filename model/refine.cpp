@@ -67,8 +67,7 @@ struct RefineModel<T>::Impl {
 };
 
 template <class T>
-RefineModel<T>::RefineModel(const RefineConfig& cfg, const ModelConfig& model)
-    : cfg_(cfg), mcfg_(model) {
+RefineModel<T>::RefineModel(const RefineConfig& cfg, const ModelConfig& model) : cfg_(cfg), mcfg_(model) {
   impl_ = std::make_unique<Impl>(cfg_, mcfg_, arena_);
   impl_->build();
   arena_.allocate();
@@ -86,8 +85,10 @@ void RefineModel<T>::init_parameters(uint64_t seed) {
     const bool bias = e.name.size() > 5 && e.name.compare(e.name.size() - 5, 5, ".bias") == 0;
     const bool norm = e.name.find("norm") != std::string::npos;
     InitRule rule = init_xavier();
-    if (bias || e.name == "refine.out.weight") rule = init_constant(0.0);  // starts as the identity on coarse
-    else if (norm) rule = init_constant(1.0);
+    if (bias || e.name == "refine.out.weight")
+      rule = init_constant(0.0);  // starts as the identity on coarse
+    else if (norm)
+      rule = init_constant(1.0);
     else if (e.shape.size() < 2 || e.name.find("embedding") != std::string::npos ||
              e.name.find("pos_embed") != std::string::npos)
       rule = init_normal(0.02);
@@ -96,8 +97,7 @@ void RefineModel<T>::init_parameters(uint64_t seed) {
 }
 
 template <class T>
-void RefineModel<T>::forward(int B, const T* coarse, const T* first_frame, const int32_t* ids,
-                             const uint8_t* mask) {
+void RefineModel<T>::forward(int B, const T* coarse, const T* first_frame, const int32_t* ids, const uint8_t* mask) {
   Impl& im = *impl_;
   im.B = B;
   const int C = cfg_.hidden, Tn = mcfg_.action_steps, L = mcfg_.action_dim, S = mcfg_.tokens_per_frame();
@@ -130,8 +130,8 @@ void RefineModel<T>::forward(int B, const T* coarse, const T* first_frame, const
     b.attn.forward(b.n1.data(), tmp.data(), rows, groups, nullptr);
     for (int64_t i = 0; i < rows * C; ++i) im.x[i] += tmp[i];
     norm_in(b.norm2, b.x2, b.m2, b.r2, b.n2);
-    b.cross_attn.forward(b.n2.data(), rows, im.text.out.data(), int64_t(B) * Lt, groups,
-                         TokenGroups::contiguous(B, Lt), im.text.mask.data(), tmp.data());
+    b.cross_attn.forward(b.n2.data(), rows, im.text.out.data(), int64_t(B) * Lt, groups, TokenGroups::contiguous(B, Lt),
+                         im.text.mask.data(), tmp.data());
     for (int64_t i = 0; i < rows * C; ++i) im.x[i] += tmp[i];
     norm_in(b.norm3, b.x3, b.m3, b.r3, b.n3);
     b.mlp.forward(b.n3.data(), tmp.data(), rows);
@@ -181,8 +181,10 @@ void RefineModel<T>::backward(const T* dref) {
       for (int c = 0; c < C; ++c) {
         const T g = dx[(int64_t(b) * n + j) * C + c];
         dpe[int64_t(j) * C + c] += g;
-        if (j < Tn) dea[(int64_t(b) * Tn + j) * C + c] = g;
-        else dei[(int64_t(b) * S + j - Tn) * C + c] = g;
+        if (j < Tn)
+          dea[(int64_t(b) * Tn + j) * C + c] = g;
+        else
+          dei[(int64_t(b) * S + j - Tn) * C + c] = g;
       }
   im.action_embed.backward(im.coarse_in.data(), dea.data(), nullptr, int64_t(B) * Tn);
   im.image_embed.backward(im.image_in.data(), dei.data(), nullptr, int64_t(B) * S);
@@ -214,8 +216,7 @@ double train_shard(RefineModel<T>& model, const std::vector<RefineSample>& sampl
     std::copy_n(s.text_mask, Lt, tmask.data() + int64_t(b) * Lt);
   }
   model.forward(B, coarse.data(), img.data(), ids.data(), tmask.data());
-  const double loss =
-      masked_mse_forward(model.refined().data(), target.data(), mask.data(), int64_t(B) * Tn, L);
+  const double loss = masked_mse_forward(model.refined().data(), target.data(), mask.data(), int64_t(B) * Tn, L);
   if (do_backward) {
     Buf<T> d(coarse.size(), T(0));
     masked_mse_backward(model.refined().data(), target.data(), mask.data(), int64_t(B) * Tn, L,
@@ -226,12 +227,12 @@ double train_shard(RefineModel<T>& model, const std::vector<RefineSample>& sampl
 }
 }  // namespace
 
-double refine_train_shard(RefineModel<float>& model, const std::vector<RefineSample>& samples,
-                          int global_batch, bool backward) {
+double refine_train_shard(RefineModel<float>& model, const std::vector<RefineSample>& samples, int global_batch,
+                          bool backward) {
   return train_shard(model, samples, global_batch, backward);
 }
-double refine_train_shard(RefineModel<double>& model, const std::vector<RefineSample>& samples,
-                          int global_batch, bool backward) {
+double refine_train_shard(RefineModel<double>& model, const std::vector<RefineSample>& samples, int global_batch,
+                          bool backward) {
   return train_shard(model, samples, global_batch, backward);
 }
 

@@ -37,8 +37,7 @@ class RefineModel {
   void init_parameters(uint64_t seed);
 
   // coarse (B, T, L); first_frame (B, S, P) patchified v0; text ids/mask (B, Lt).
-  void forward(int B, const T* coarse, const T* first_frame, const int32_t* text_ids,
-               const uint8_t* text_mask);
+  void forward(int B, const T* coarse, const T* first_frame, const int32_t* text_ids, const uint8_t* text_mask);
   const Buf<T>& refined() const { return refined_; }  // (B, T, L)
   void backward(const T* drefined);
 
@@ -64,9 +63,9 @@ struct RefineSample {
 };
 // Forward + backward of a shard; gradients accumulate scaled by B / global_batch. Returns the
 // sum over samples of each sample's MSE (rows 1..T-1).
-double refine_train_shard(RefineModel<float>& model, const std::vector<RefineSample>& samples,
-                          int global_batch, bool backward = true);
-double refine_train_shard(RefineModel<double>& model, const std::vector<RefineSample>& samples,
-                          int global_batch, bool backward = true);
+double refine_train_shard(RefineModel<float>& model, const std::vector<RefineSample>& samples, int global_batch,
+                          bool backward = true);
+double refine_train_shard(RefineModel<double>& model, const std::vector<RefineSample>& samples, int global_batch,
+                          bool backward = true);
 
 }  // namespace covar

@@ -25,16 +25,16 @@ struct SyntheticBatch {
       actions.emplace_back(size_t(m.action_steps) * m.action_dim, 0.1f);
       ids.emplace_back(m.text.tokens, 2);
       mask.emplace_back(m.text.tokens, 1);
-      text.emplace_back(m.text.encoder == TextSource::kPrecomputed ? size_t(m.text.tokens) * m.text.precomputed_width() : 0, 0.f);
+      text.emplace_back(
+          m.text.encoder == TextSource::kPrecomputed ? size_t(m.text.tokens) * m.text.precomputed_width() : 0, 0.f);
     }
     for (int b = 0; b < B; ++b)
-      samples.push_back({video[b].data(), m.with_action ? actions[b].data() : nullptr, ids[b].data(),
-                         mask[b].data(), text[b].empty() ? nullptr : text[b].data(), uint64_t(b)});
+      samples.push_back({video[b].data(), m.with_action ? actions[b].data() : nullptr, ids[b].data(), mask[b].data(),
+                         text[b].empty() ? nullptr : text[b].data(), uint64_t(b)});
   }
   // The first sample as a sampling request (its first frame, a0, text).
   SampleRequest request(uint64_t seed) const {
-    return {video[0].data(), samples[0].actions, ids[0].data(), mask[0].data(), samples[0].text_precomputed,
-            seed};
+    return {video[0].data(), samples[0].actions, ids[0].data(), mask[0].data(), samples[0].text_precomputed, seed};
   }
 };
 

@@ -13,8 +13,10 @@ std::vector<std::string> Tokenizer::split(const std::string& text) {
   std::string cur;
   for (char ch : text) {
     const unsigned char c = static_cast<unsigned char>(ch);
-    if (std::isalnum(c)) cur += char(std::tolower(c));
-    else if (!cur.empty()) out.push_back(std::move(cur)), cur.clear();
+    if (std::isalnum(c))
+      cur += char(std::tolower(c));
+    else if (!cur.empty())
+      out.push_back(std::move(cur)), cur.clear();
   }
   if (!cur.empty()) out.push_back(cur);
   return out;
@@ -70,8 +72,8 @@ void TextEncoder<T>::init(ParamArena<T>& a, const std::string& name, const TextC
 }
 
 template <class T>
-void TextEncoder<T>::forward(const int32_t* ids_in, const uint8_t* mask_in, const uint8_t* drop,
-                             int B, const T* precomputed) {
+void TextEncoder<T>::forward(const int32_t* ids_in, const uint8_t* mask_in, const uint8_t* drop, int B,
+                             const T* precomputed) {
   const int Lt = cfg.tokens, C = cfg.width;
   const int64_t rows = int64_t(B) * Lt;
   mask.assign(mask_in, mask_in + rows);

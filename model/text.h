@@ -38,11 +38,11 @@ inline constexpr std::array<const char*, 2> kTextSourceNames{"learned", "precomp
 
 struct TextConfig {
   TextSource encoder = TextSource::kLearned;
-  int tokens = 16;                  // max instruction length (context tokens)
-  int width = 64;                   // context width Ct
+  int tokens = 16;  // max instruction length (context tokens)
+  int width = 64;   // context width Ct
   int depth = 2;
   int heads = 4;
-  int vocab_size = 512;             // embedding rows (tokenizer capacity)
+  int vocab_size = 512;  // embedding rows (tokenizer capacity)
   // Standard deviation of the token embedding's initialisation: 0.02 as GPT-2's, or 1 as
   // PyTorch's nn.Embedding, whose words then stand out against the position embedding (0.02)
   // from the first step (docs/benchmark.md, "Which block").
@@ -80,8 +80,7 @@ struct TextEncoder {
   // ids, mask (B, Lt); drop (B): 1 = use the null embedding (all tokens valid).
   // precomputed (B, Lt, input_width or Ct) replaces the learned encoder when
   // cfg.encoder == "precomputed".
-  void forward(const int32_t* ids, const uint8_t* mask, const uint8_t* drop, int B,
-               const T* precomputed = nullptr);
+  void forward(const int32_t* ids, const uint8_t* mask, const uint8_t* drop, int B, const T* precomputed = nullptr);
   void backward(const T* dout, int B);
 };
 

@@ -22,18 +22,22 @@ namespace covar::vm {
 using Pf = Eigen::internal::packet_traits<float>::type;
 inline constexpr int kLanes = Eigen::internal::unpacket_traits<Pf>::size;
 
-inline Pf load(const float* p) { return Eigen::internal::ploadu<Pf>(p); }
-inline void store(float* p, Pf v) { Eigen::internal::pstoreu(p, v); }
-inline Pf set1(float v) { return Eigen::internal::pset1<Pf>(v); }
+inline Pf load(const float* p) {
+  return Eigen::internal::ploadu<Pf>(p);
+}
+inline void store(float* p, Pf v) {
+  Eigen::internal::pstoreu(p, v);
+}
+inline Pf set1(float v) {
+  return Eigen::internal::pset1<Pf>(v);
+}
 
 // out[i] = f(a[i], b[i], c[i]) for i < n, each input optional (null reads as `fill`).
 template <class F>
-inline void map3(int64_t n, const float* a, const float* b, const float* c, float* out, F&& f,
-                 float fill = 0.f) {
+inline void map3(int64_t n, const float* a, const float* b, const float* c, float* out, F&& f, float fill = 0.f) {
   int64_t i = 0;
   const Pf z = set1(fill);
-  for (; i + kLanes <= n; i += kLanes)
-    store(out + i, f(a ? load(a + i) : z, b ? load(b + i) : z, c ? load(c + i) : z));
+  for (; i + kLanes <= n; i += kLanes) store(out + i, f(a ? load(a + i) : z, b ? load(b + i) : z, c ? load(c + i) : z));
   if (i == n) return;
   alignas(64) float ta[kLanes], tb[kLanes], tc[kLanes], to[kLanes];
   const int64_t k = n - i;
@@ -45,15 +49,33 @@ inline void map3(int64_t n, const float* a, const float* b, const float* c, floa
   std::copy(to, to + k, out + i);
 }
 
-inline Pf exp(Pf x) { return Eigen::internal::pexp(x); }
-inline Pf tanh(Pf x) { return Eigen::internal::ptanh(x); }
-inline Pf add(Pf a, Pf b) { return Eigen::internal::padd(a, b); }
-inline Pf sub(Pf a, Pf b) { return Eigen::internal::psub(a, b); }
-inline Pf mul(Pf a, Pf b) { return Eigen::internal::pmul(a, b); }
-inline Pf div(Pf a, Pf b) { return Eigen::internal::pdiv(a, b); }
-inline Pf madd(Pf a, Pf b, Pf c) { return Eigen::internal::pmadd(a, b, c); }  // a·b + c
-inline Pf min(Pf a, Pf b) { return Eigen::internal::pmin(a, b); }
-inline Pf max(Pf a, Pf b) { return Eigen::internal::pmax(a, b); }
+inline Pf exp(Pf x) {
+  return Eigen::internal::pexp(x);
+}
+inline Pf tanh(Pf x) {
+  return Eigen::internal::ptanh(x);
+}
+inline Pf add(Pf a, Pf b) {
+  return Eigen::internal::padd(a, b);
+}
+inline Pf sub(Pf a, Pf b) {
+  return Eigen::internal::psub(a, b);
+}
+inline Pf mul(Pf a, Pf b) {
+  return Eigen::internal::pmul(a, b);
+}
+inline Pf div(Pf a, Pf b) {
+  return Eigen::internal::pdiv(a, b);
+}
+inline Pf madd(Pf a, Pf b, Pf c) {
+  return Eigen::internal::pmadd(a, b, c);
+}  // a·b + c
+inline Pf min(Pf a, Pf b) {
+  return Eigen::internal::pmin(a, b);
+}
+inline Pf max(Pf a, Pf b) {
+  return Eigen::internal::pmax(a, b);
+}
 
 // GELU, tanh approximation: 0.5·x·(1 + tanh(k·(x + c·x³))).
 inline constexpr float kGeluK = 0.7978845608028654f, kGeluC = 0.044715f;
@@ -74,7 +96,9 @@ inline Pf gelu_grad(Pf x, Pf dy) {
 inline Pf sigmoid(Pf x) {
   return div(set1(1.f), add(set1(1.f), exp(sub(set1(0.f), x))));
 }
-inline Pf silu(Pf x) { return mul(x, sigmoid(x)); }
+inline Pf silu(Pf x) {
+  return mul(x, sigmoid(x));
+}
 inline Pf silu_grad(Pf x, Pf dy) {
   const Pf s = sigmoid(x);
   return mul(dy, mul(s, madd(x, sub(set1(1.f), s), set1(1.f))));
@@ -87,7 +111,9 @@ inline Pf tanh_softplus(Pf x, Pf* e_out) {
   if (e_out) *e_out = e;
   return div(n, add(n, set1(2.f)));
 }
-inline Pf mish(Pf x) { return mul(x, tanh_softplus(x, nullptr)); }
+inline Pf mish(Pf x) {
+  return mul(x, tanh_softplus(x, nullptr));
+}
 inline Pf mish_grad(Pf x, Pf dy) {
   Pf e;
   const Pf th = tanh_softplus(x, &e);
@@ -129,11 +155,14 @@ inline bool softmax_row(float* row, int64_t n, float scale, const uint8_t* mask)
   Pf acc = set1(0.f);
   // Masked keys and padding lanes hold −inf, whose exp is clamped to ≈3e-39: it cannot change a
   // sum that holds exp(0) = 1, and masked probabilities are set to exactly 0 below.
-  map3(n, row, nullptr, nullptr, row, [&](Pf x, Pf, Pf) {
-    const Pf e = exp(madd(x, sc, off));
-    acc = add(acc, e);
-    return e;
-  }, ninf);
+  map3(
+      n, row, nullptr, nullptr, row,
+      [&](Pf x, Pf, Pf) {
+        const Pf e = exp(madd(x, sc, off));
+        acc = add(acc, e);
+        return e;
+      },
+      ninf);
   const Pf inv = set1(1.f / Eigen::internal::predux(acc));
   map3(n, row, nullptr, nullptr, row, [&](Pf x, Pf, Pf) { return mul(x, inv); });
   if (mask)

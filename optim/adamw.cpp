@@ -86,17 +86,16 @@ std::vector<std::string> AdamW::describe() const {
     for (size_t i = 0; i < entries_.size(); ++i)
       if (group_[i] == g) ++tensors, params += entries_[i].numel;
     if (g < 0) {
-      out.push_back(fmt::format("default: lr_mult 1 weight_decay {} ({} tensors, {} params)",
-                                config_.weight_decay, tensors, params));
+      out.push_back(fmt::format("default: lr_mult 1 weight_decay {} ({} tensors, {} params)", config_.weight_decay,
+                                tensors, params));
       continue;
     }
     const ParamGroupConfig& pg = config_.groups[g];
     out.push_back(fmt::format(
         "'{}': lr_mult {} weight_decay {}{}{} ({} tensors, {} params)", pg.pattern, pg.lr_mult,
         pg.weight_decay.value_or(config_.weight_decay), pg.frozen ? " frozen" : "",
-        pg.frozen_until_step > 0 ? fmt::format(" frozen_until_step {}", pg.frozen_until_step)
-                                 : std::string(),
-        tensors, params));
+        pg.frozen_until_step > 0 ? fmt::format(" frozen_until_step {}", pg.frozen_until_step) : std::string(), tensors,
+        params));
   }
   return out;
 }
@@ -112,11 +111,9 @@ double global_grad_norm(const std::vector<TensorEntry>& entries, std::span<const
   return std::sqrt(sum);
 }
 
-StepReport AdamW::step(std::span<float> params, std::span<const float> grads, double lr,
-                       int64_t step) {
+StepReport AdamW::step(std::span<float> params, std::span<const float> grads, double lr, int64_t step) {
   COVAR_ASSERT(params.size() == m_.size() && grads.size() == m_.size(),
-               "AdamW: buffers of {} / {} elements for an optimizer of {}", params.size(),
-               grads.size(), m_.size());
+               "AdamW: buffers of {} / {} elements for an optimizer of {}", params.size(), grads.size(), m_.size());
   StepReport r;
   r.lr = lr;
   std::vector<bool>& train = train_;  // kept: no allocation per step
@@ -127,8 +124,8 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   r.grad_norm = global_grad_norm(entries_, grads, &train);
   if (!std::isfinite(r.grad_norm)) {
     ++skipped_;
-    spdlog::warn("step {}: non-finite gradient (norm {}), update skipped ({} skipped so far)", step,
-                 r.grad_norm, skipped_);
+    spdlog::warn("step {}: non-finite gradient (norm {}), update skipped ({} skipped so far)", step, r.grad_norm,
+                 skipped_);
     return r;
   }
   if (config_.grad_clip > 0.0 && r.grad_norm > config_.grad_clip)
@@ -140,8 +137,7 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
     for (size_t i = 0; i < entries_.size(); ++i) {
       if (!train[i]) continue;
       const size_t o = entries_[i].offset, n = entries_[i].numel;
-      for (auto [live, kept] : {std::pair{params.data(), undo_p_.data()},
-                                std::pair{m_.data(), undo_m_.data()},
+      for (auto [live, kept] : {std::pair{params.data(), undo_p_.data()}, std::pair{m_.data(), undo_m_.data()},
                                 std::pair{v_.data(), undo_v_.data()}})
         restore ? std::copy_n(kept + o, n, live + o) : std::copy_n(live + o, n, kept + o);
     }
@@ -154,8 +150,7 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
     if (!train[i]) continue;
     const int gi = group_[i];
     const double lr_t = lr * (gi < 0 ? 1.0 : config_.groups[gi].lr_mult);
-    const double wd = gi < 0 ? config_.weight_decay
-                             : config_.groups[gi].weight_decay.value_or(config_.weight_decay);
+    const double wd = gi < 0 ? config_.weight_decay : config_.groups[gi].weight_decay.value_or(config_.weight_decay);
     const int64_t t = ++tensor_steps_[i];
     const double bc1 = 1.0 - std::pow(b1, static_cast<double>(t));
     const double bc2 = 1.0 - std::pow(b2, static_cast<double>(t));
@@ -182,9 +177,10 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
     tensor_steps_.swap(undo_steps_);
     ++skipped_;
     r.nonfinite_update = true;
-    spdlog::warn("step {}: the update made a weight or moment non-finite (lr {}), update skipped "
-                 "({} skipped so far)",
-                 step, lr, skipped_);
+    spdlog::warn(
+        "step {}: the update made a weight or moment non-finite (lr {}), update skipped "
+        "({} skipped so far)",
+        step, lr, skipped_);
     return r;
   }
   r.applied = true;

@@ -52,19 +52,18 @@ void read_config(const ConfigNode& n, OptimConfig& c);
 
 // What one step did.
 struct StepReport {
-  bool applied = false;     // false: skipped (non-finite gradient or update), nothing changed
+  bool applied = false;           // false: skipped (non-finite gradient or update), nothing changed
   bool nonfinite_update = false;  // skipped because an updated weight or moment was not finite
-  double grad_norm = 0.0;   // global L2 norm of the trainable gradients before clipping
-  double clip_scale = 1.0;  // factor applied to the gradients (1 = not clipped)
-  double lr = 0.0;          // the base LR used (before group multipliers)
+  double grad_norm = 0.0;         // global L2 norm of the trainable gradients before clipping
+  double clip_scale = 1.0;        // factor applied to the gradients (1 = not clipped)
+  double lr = 0.0;                // the base LR used (before group multipliers)
 };
 
 class AdamW {
  public:
   // entries: the arena's tensor table; size: the arena's flat size (with padding).
   AdamW(OptimConfig config, const std::vector<TensorEntry>& entries, size_t size);
-  AdamW(OptimConfig config, const ParamArena<float>& arena)
-      : AdamW(std::move(config), arena.entries(), arena.size()) {}
+  AdamW(OptimConfig config, const ParamArena<float>& arena) : AdamW(std::move(config), arena.entries(), arena.size()) {}
 
   // One update at step `step` (updates already applied, 0-based, on the same counter the
   // schedule uses: the trainer passes the step within the stage, so frozen_until_step counts

@@ -40,8 +40,7 @@ void read_config(const ConfigNode& n, EmaConfig& c);
 
 class Ema {
  public:
-  Ema(EmaConfig config, std::span<const float> params)
-      : config_(config), weights_(params.begin(), params.end()) {}
+  Ema(EmaConfig config, std::span<const float> params) : config_(config), weights_(params.begin(), params.end()) {}
 
   void update(std::span<const float> params, int64_t step, int64_t stage_updates);
 

@@ -20,20 +20,18 @@ void read_config(const ConfigNode& n, ScheduleConfig& c) {
   n.read_in_range("gamma", c.gamma, 0.0, 1e9);
   n.check_unknown();
   if ((c.kind == ScheduleKind::kCosine || c.kind == ScheduleKind::kWarmupCosine) && c.total_steps <= c.warmup_steps)
-    n.fail("total_steps", fmt::format("must be greater than warmup_steps ({}) for a {} schedule",
-                                      c.warmup_steps, kind_name(c.kind, kScheduleKindNames)));
+    n.fail("total_steps", fmt::format("must be greater than warmup_steps ({}) for a {} schedule", c.warmup_steps,
+                                      kind_name(c.kind, kScheduleKindNames)));
   if (c.kind == ScheduleKind::kLinearWarmup && c.warmup_steps == 0)
     n.fail("warmup_steps", "must be positive for a linear_warmup schedule");
   if (c.kind == ScheduleKind::kStep && c.step_size <= 0) n.fail("step_size", "must be set for a step schedule");
-  if (!std::is_sorted(c.milestones.begin(), c.milestones.end()))
-    n.fail("milestones", "must be in increasing order");
+  if (!std::is_sorted(c.milestones.begin(), c.milestones.end())) n.fail("milestones", "must be in increasing order");
 }
 
 double lr_factor(const ScheduleConfig& c, int64_t step) {
   COVAR_ASSERT(step >= 0);
   const bool has_warmup = c.kind != ScheduleKind::kConstant && c.kind != ScheduleKind::kCosine;
-  if (has_warmup && step < c.warmup_steps)
-    return static_cast<double>(step + 1) / static_cast<double>(c.warmup_steps);
+  if (has_warmup && step < c.warmup_steps) return static_cast<double>(step + 1) / static_cast<double>(c.warmup_steps);
   if (c.kind == ScheduleKind::kConstant || c.kind == ScheduleKind::kLinearWarmup) return 1.0;
   if (c.kind == ScheduleKind::kCosine || c.kind == ScheduleKind::kWarmupCosine) {
     const int64_t w = c.kind == ScheduleKind::kCosine ? 0 : c.warmup_steps;
@@ -46,8 +44,7 @@ double lr_factor(const ScheduleConfig& c, int64_t step) {
     return std::pow(c.gamma, static_cast<double>((step - c.warmup_steps) / c.step_size));
   }
   if (c.kind == ScheduleKind::kMultistep) {
-    const auto n =
-        std::upper_bound(c.milestones.begin(), c.milestones.end(), step) - c.milestones.begin();
+    const auto n = std::upper_bound(c.milestones.begin(), c.milestones.end(), step) - c.milestones.begin();
     return std::pow(c.gamma, static_cast<double>(n));
   }
   COVAR_ASSERT(false, "unknown schedule kind {}", static_cast<int>(c.kind));

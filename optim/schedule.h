@@ -24,7 +24,7 @@ class ConfigNode;
 
 enum class ScheduleKind { kConstant, kLinearWarmup, kCosine, kStep, kMultistep, kWarmupCosine };
 inline constexpr std::array<const char*, 6> kScheduleKindNames{"constant", "linear_warmup", "cosine",
-                                                                 "step",     "multistep",     "warmup_cosine"};
+                                                               "step",     "multistep",     "warmup_cosine"};
 
 struct ScheduleConfig {
   ScheduleKind kind = ScheduleKind::kConstant;

@@ -41,8 +41,8 @@ std::string shape_text(const py::array& a) {
 // An RGB image as a contiguous uint8 (h, w, 3) array; anything else is a covar.Error.
 py::array_t<uint8_t, py::array::c_style> rgb_image(const py::array& image) {
   if (!image.dtype().is(py::dtype::of<uint8_t>()) || image.ndim() != 3 || image.shape(2) != 3)
-    fail("image: expected a uint8 RGB array (height, width, 3), got {} {}",
-         std::string(py::str(image.dtype())), shape_text(image));
+    fail("image: expected a uint8 RGB array (height, width, 3), got {} {}", std::string(py::str(image.dtype())),
+         shape_text(image));
   if (image.shape(0) < 1 || image.shape(1) < 1 || image.shape(0) > data::kMaxImageSide ||
       image.shape(1) > data::kMaxImageSide)
     fail("image: {} is not an image size", shape_text(image));
@@ -61,13 +61,11 @@ class PyPolicy {
   explicit PyPolicy(const std::string& path) : p_(Policy::open(path)) {}
   Policy& policy() { return *p_; }
 
-  py::object act(const py::array& image, const std::vector<float>& joint_state,
-                 const std::string& instruction, uint64_t seed, int control_stride,
-                 bool return_frames, bool refined) {
+  py::object act(const py::array& image, const std::vector<float>& joint_state, const std::string& instruction,
+                 uint64_t seed, int control_stride, bool return_frames, bool refined) {
     const auto img = rgb_image(image);
     if (control_stride < 0)
-      fail("control_stride: {} (0 = the model's rate, K >= 1 = K control frames per row)",
-           control_stride);
+      fail("control_stride: {} (0 = the model's rate, K >= 1 = K control frames per row)", control_stride);
     const ModelConfig& m = p_->config().model;
     const int T = m.action_steps, L = m.action_dim, H = m.height, W = m.width;
     SampledClip s;
@@ -78,8 +76,7 @@ class PyPolicy {
       std::vector<float> frame(size_t(3) * H * W);
       data::frame_to_tensor(img.data(), int(img.shape(0)), int(img.shape(1)), H, W, frame.data());
       const std::vector<float> a0 = p_->normalised_state(joint_state);
-      s = sample_actions(p_->context(), p_->model(), refined ? p_->refine() : nullptr, frame, a0,
-                         instruction, seed);
+      s = sample_actions(p_->context(), p_->model(), refined ? p_->refine() : nullptr, frame, a0, instruction, seed);
       if (control_stride > 0) {
         data::ExecConfig exec;
         exec.action_stride = control_stride;
@@ -89,21 +86,19 @@ class PyPolicy {
         controls = data::plan_to_controls(plan.data(), T, L, exec, spline);
       }
     }
-    py::object actions =
-        control_stride > 0
-            ? py::object(matrix(controls, controls.size() / size_t(L), size_t(L)))
-            : py::object(matrix(s.refined_raw.empty() ? s.raw_actions : s.refined_raw, T, L));
+    py::object actions = control_stride > 0
+                             ? py::object(matrix(controls, controls.size() / size_t(L), size_t(L)))
+                             : py::object(matrix(s.refined_raw.empty() ? s.raw_actions : s.refined_raw, T, L));
     if (!return_frames) return actions;
     const int F = m.frames;
     py::array_t<uint8_t> frames({size_t(F), size_t(H), size_t(W), size_t(3)});
     uint8_t* out = frames.mutable_data();
-    for (int f = 0; f < F;
-         ++f)  // (F, 3, H, W) in [-1, 1] -> (F, H, W, 3) uint8, as clip.png shows them
+    for (int f = 0; f < F; ++f)  // (F, 3, H, W) in [-1, 1] -> (F, H, W, 3) uint8, as clip.png shows them
       for (int y = 0; y < H; ++y)
         for (int x = 0; x < W; ++x)
           for (int c = 0; c < 3; ++c)
-            out[((size_t(f) * H + y) * W + x) * 3 + c] = cv::saturate_cast<uint8_t>(
-                (s.video[((size_t(f) * 3 + c) * H + y) * W + x] + 1.0f) * 127.5f);
+            out[((size_t(f) * H + y) * W + x) * 3 + c] =
+                cv::saturate_cast<uint8_t>((s.video[((size_t(f) * 3 + c) * H + y) * W + x] + 1.0f) * 127.5f);
     return py::make_tuple(actions, frames);
   }
 
@@ -152,8 +147,7 @@ class PySim {
   void step(const std::vector<double>& command) {
     need_reset();
     if (int(command.size()) != sim_->action_dim())
-      fail("step: a command of {} values, the simulator takes {}", command.size(),
-           sim_->action_dim());
+      fail("step: a command of {} values, the simulator takes {}", command.size(), sim_->action_dim());
     sim_->step(state_, command);
   }
   bool success() const {
@@ -187,9 +181,8 @@ PYBIND11_MODULE(covar, m) {
   py::class_<PyPolicy>(m, "Policy")
       .def(py::init<const std::string&>(), py::arg("path"),
            "Opens a policy bundle (covar export), a run directory or a checkpoint directory.")
-      .def("act", &PyPolicy::act, py::arg("image"), py::arg("joint_state"), py::arg("instruction"),
-           py::arg("seed") = 0, py::arg("control_stride") = 0, py::arg("return_frames") = false,
-           py::arg("refined") = true,
+      .def("act", &PyPolicy::act, py::arg("image"), py::arg("joint_state"), py::arg("instruction"), py::arg("seed") = 0,
+           py::arg("control_stride") = 0, py::arg("return_frames") = false, py::arg("refined") = true,
            "Actions (T, L) float32, raw, row 0 = the plan's a0, at the model's rate (rows "
            "action_stride "
            "control frames apart); control_stride=K: ((T-1)K+1, L) float64 brought to K control "
@@ -198,27 +191,20 @@ PYBIND11_MODULE(covar, m) {
            "refined "
            "actions when the policy has a refinement model and refined=True. return_frames=True: "
            "(actions, frames (F, H, W, 3) uint8).")
-      .def_property_readonly("action_steps",
-                             [](PyPolicy& p) { return p.policy().config().model.action_steps; })
-      .def_property_readonly("action_dim",
-                             [](PyPolicy& p) { return p.policy().config().model.action_dim; })
-      .def_property_readonly("action_stride",
-                             [](PyPolicy& p) { return p.policy().config().job.clip.action_stride; })
+      .def_property_readonly("action_steps", [](PyPolicy& p) { return p.policy().config().model.action_steps; })
+      .def_property_readonly("action_dim", [](PyPolicy& p) { return p.policy().config().model.action_dim; })
+      .def_property_readonly("action_stride", [](PyPolicy& p) { return p.policy().config().job.clip.action_stride; })
       .def_property_readonly("frames", [](PyPolicy& p) { return p.policy().config().model.frames; })
-      .def_property_readonly("image_size",
-                             [](PyPolicy& p) {
-                               return py::make_tuple(p.policy().config().model.height,
-                                                     p.policy().config().model.width);
-                             })
-      .def_property_readonly("has_refine",
-                             [](PyPolicy& p) { return p.policy().refine() != nullptr; })
+      .def_property_readonly(
+          "image_size",
+          [](PyPolicy& p) { return py::make_tuple(p.policy().config().model.height, p.policy().config().model.width); })
+      .def_property_readonly("has_refine", [](PyPolicy& p) { return p.policy().refine() != nullptr; })
       .def_property_readonly("is_bundle", [](PyPolicy& p) { return p.policy().is_bundle(); })
       .def_property_readonly("step", [](PyPolicy& p) { return p.policy().step(); })
       .def_property_readonly("stage", [](PyPolicy& p) { return p.policy().stage(); })
       .def_property_readonly("weights", [](PyPolicy& p) { return p.policy().weights().weights; })
-      .def_property_readonly(
-          "weights_hash",
-          [](PyPolicy& p) { return fmt::format("{:016x}", p.policy().weights().hash); })
+      .def_property_readonly("weights_hash",
+                             [](PyPolicy& p) { return fmt::format("{:016x}", p.policy().weights().hash); })
       .def_property_readonly("scene_count", [](PyPolicy& p) { return p.policy().scene_count(); })
       .def_property_readonly("hold_frames", [](PyPolicy& p) {
         const auto& c = p.policy().config();
@@ -231,12 +217,9 @@ PYBIND11_MODULE(covar, m) {
       .def("reset", &PySim::reset, py::arg("scene"),
            "Starts evaluation scene k (covar sample --scene k); returns its task, group, "
            "instruction, phrasing.")
-      .def("render", &PySim::render,
-           "The observation (h, w, 3) uint8 RGB at the training data's resolution.")
-      .def("joint_state", &PySim::joint_state,
-           "The arm's state as an action row (L,) float32: the policy's a0.")
-      .def("step", &PySim::step, py::arg("command"),
-           "Executes one control frame: a command (L,) as act() rows.")
+      .def("render", &PySim::render, "The observation (h, w, 3) uint8 RGB at the training data's resolution.")
+      .def("joint_state", &PySim::joint_state, "The arm's state as an action row (L,) float32: the policy's a0.")
+      .def("step", &PySim::step, py::arg("command"), "Executes one control frame: a command (L,) as act() rows.")
       .def("success", &PySim::success, "Whether the scene's task is done.")
       .def("state", &PySim::state, "The whole simulator state as a list of floats.");
 }

@@ -15,7 +15,8 @@ namespace {
 // config.toml spells reals with 17 significant digits (0.00050000000000000001); people read the
 // shortest text that is the same double (0.0005).
 std::string shortest(const std::string& v) {
-  if (v.find_first_of(".eE") == std::string::npos || v.find_first_not_of("0123456789+-.eE") != std::string::npos) return v;
+  if (v.find_first_of(".eE") == std::string::npos || v.find_first_not_of("0123456789+-.eE") != std::string::npos)
+    return v;
   double d = 0;
   const auto r = std::from_chars(v.data(), v.data() + v.size(), d);
   if (r.ec != std::errc() || r.ptr != v.data() + v.size()) return v;
@@ -23,7 +24,8 @@ std::string shortest(const std::string& v) {
 }
 }  // namespace
 
-ConfigDiff diff_run_configs(std::vector<std::map<std::string, std::string>> configs, const std::vector<fs::path>& roots) {
+ConfigDiff diff_run_configs(std::vector<std::map<std::string, std::string>> configs,
+                            const std::vector<fs::path>& roots) {
   COVAR_ASSERT(configs.size() == roots.size());
   for (size_t r = 0; r < configs.size(); ++r) {
     configs[r].erase("name");
@@ -33,8 +35,10 @@ ConfigDiff diff_run_configs(std::vector<std::map<std::string, std::string>> conf
       // TOML text of a string: 'PATH' or "PATH"; the run's own directory becomes RUN.
       if (v.size() < 2 || (v[0] != '\'' && v[0] != '"')) continue;
       const std::string body = v.substr(1, v.size() - 2);
-      if (body.rfind(dir, 0) == 0) v = v[0] + ("RUN/" + body.substr(dir.size())) + v[0];
-      else if (body + "/" == dir) v = v[0] + std::string("RUN") + v[0];
+      if (body.rfind(dir, 0) == 0)
+        v = v[0] + ("RUN/" + body.substr(dir.size())) + v[0];
+      else if (body + "/" == dir)
+        v = v[0] + std::string("RUN") + v[0];
     }
   }
   ConfigDiff d;
@@ -52,8 +56,7 @@ ConfigDiff diff_run_configs(std::vector<std::map<std::string, std::string>> conf
 
 std::string run_label(const std::string& name, const ConfigDiff& diff, size_t run) {
   std::string o = name;
-  for (size_t i = 0; i < diff.keys.size(); ++i)
-    o += (i == 0 ? ": " : ", ") + diff.keys[i] + "=" + diff.values[run][i];
+  for (size_t i = 0; i < diff.keys.size(); ++i) o += (i == 0 ? ": " : ", ") + diff.keys[i] + "=" + diff.values[run][i];
   return o;
 }
 

@@ -10,8 +10,8 @@
 namespace covar::report {
 
 struct ConfigDiff {
-  std::vector<std::string> keys;                  // sorted dotted keys (core/config_file.h flatten_config)
-  std::vector<std::vector<std::string>> values;   // [run][key]: TOML text (reals shortest), "unset" when absent
+  std::vector<std::string> keys;                 // sorted dotted keys (core/config_file.h flatten_config)
+  std::vector<std::vector<std::string>> values;  // [run][key]: TOML text (reals shortest), "unset" when absent
 };
 
 // The keys in which the runs' configs differ (core differing_keys) and each run's values. configs

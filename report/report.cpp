@@ -2,19 +2,19 @@
 
 #include <fmt/format.h>
 #include <fmt/ranges.h>
-#include <nlohmann/json.hpp>
 #include <toml++/toml.h>
 #include <unistd.h>
+#include <nlohmann/json.hpp>
 
 #include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <ctime>
 #include <fstream>
+#include <iterator>
 #include <limits>
 #include <optional>
 #include <set>
-#include <iterator>
 
 #include "core/config_file.h"
 #include "core/error.h"
@@ -92,7 +92,9 @@ double number_or_nan(const json& r, const std::string& key) {
   return kNaN;
 }
 
-std::string repr(const json& v) { return v.is_null() ? "" : v.dump(); }
+std::string repr(const json& v) {
+  return v.is_null() ? "" : v.dump();
+}
 
 Series series_of(const std::vector<MetricsRow>& rows, const std::string& key, const std::string& label, int color) {
   Series s{key, label, kColors[color % 6], {}, {}, ""};
@@ -144,7 +146,8 @@ std::vector<std::string> success_charts(const RunData& d, const std::vector<Mark
         groups.push_back(k.substr(prefix.size()));
   std::sort(groups.begin(), groups.end());
   std::vector<Series> by_group;
-  for (size_t i = 0; i < groups.size(); ++i) by_group.push_back(series_of(d.eval_lines, prefix + groups[i], groups[i], int(i)));
+  for (size_t i = 0; i < groups.size(); ++i)
+    by_group.push_back(series_of(d.eval_lines, prefix + groups[i], groups[i], int(i)));
   return {chart("chart-success", "Rollout success (fresh scenes)", std::move(overall)),
           chart("chart-success-groups", fmt::format("Success by task group ({})", set_label), std::move(by_group))};
 }
@@ -214,7 +217,8 @@ std::string eval_tables(const RunData& d) {
   if (d.evals.empty()) return "<p id=\"eval-none\">No evaluation yet.</p>\n";
   std::string o =
       "<table id=\"eval-table\"><thead><tr><th>step</th><th class=\"text\">stage</th><th class=\"text\">execution</th>"
-      "<th>PSNR (dB)</th><th>SSIM</th><th>action MSE</th><th>action L1</th><th>action MSE raw</th><th>action L1 raw</th>"
+      "<th>PSNR (dB)</th><th>SSIM</th><th>action MSE</th><th>action L1</th><th>action MSE raw</th><th>action L1 "
+      "raw</th>"
       "<th>video clips</th>";
   for (const auto& [kind, kind_label] : kSuccessKinds)
     for (const auto& [set, set_label] : kPhrasingSets)
@@ -222,9 +226,10 @@ std::string eval_tables(const RunData& d) {
                        std::string(kind) == "success" ? "success, " : "refined, ", set_label);
   o += "</tr></thead><tbody>\n";
   for (const auto& e : d.evals) {
-    o += fmt::format("<tr class=\"eval-row\" data-step=\"{}\"><td>{}</td><td class=\"text\">{}</td><td class=\"text\">{}</td>",
-                     e.value("step", 0), e.value("step", 0), escape_html(e.value("stage", std::string())),
-                     escape_html(e.value("mode", std::string("–"))));
+    o += fmt::format(
+        "<tr class=\"eval-row\" data-step=\"{}\"><td>{}</td><td class=\"text\">{}</td><td class=\"text\">{}</td>",
+        e.value("step", 0), e.value("step", 0), escape_html(e.value("stage", std::string())),
+        escape_html(e.value("mode", std::string("–"))));
     for (const char* k : {"psnr", "ssim", "action_mse", "action_l1", "action_mse_raw", "action_l1_raw", "video_clips"})
       o += cell(e, k);
     for (const auto& [kind, kind_label] : kSuccessKinds)
@@ -237,7 +242,8 @@ std::string eval_tables(const RunData& d) {
   o += "</tbody></table>\n";
 
   const std::vector<std::string> groups = success_groups(d.evals);
-  o += "<table id=\"success-table\"><thead><tr><th>step</th><th class=\"text\">policy</th><th class=\"text\">phrasings</th>";
+  o += "<table id=\"success-table\"><thead><tr><th>step</th><th class=\"text\">policy</th><th "
+       "class=\"text\">phrasings</th>";
   for (const auto& g : groups) o += fmt::format("<th>{}</th>", escape_html(g));
   o += "</tr></thead><tbody>\n";
   for (const auto& e : d.evals)
@@ -245,9 +251,10 @@ std::string eval_tables(const RunData& d) {
       for (const auto& [set, set_label] : kPhrasingSets) {
         const json* t = success_table(e, kind, set);
         if (!t) continue;
-        o += fmt::format("<tr class=\"success-row\" data-kind=\"{}\" data-set=\"{}\" data-step=\"{}\"><td>{}</td>"
-                         "<td class=\"text\">{}</td><td class=\"text\">{}</td>",
-                         kind, set, e.value("step", 0), e.value("step", 0), kind_label, set_label);
+        o += fmt::format(
+            "<tr class=\"success-row\" data-kind=\"{}\" data-set=\"{}\" data-step=\"{}\"><td>{}</td>"
+            "<td class=\"text\">{}</td><td class=\"text\">{}</td>",
+            kind, set, e.value("step", 0), e.value("step", 0), kind_label, set_label);
         for (const auto& g : groups) o += rate_cell(*t, g);
         o += "</tr>\n";
       }
@@ -269,18 +276,22 @@ std::string samples_section(const RunData& d, const fs::path& out_dir) {
   for (const auto& s : d.samples) {
     std::string instr = s.instruction;
     while (!instr.empty() && (instr.back() == '\n' || instr.back() == '\r')) instr.pop_back();
-    o += fmt::format("<figure class=\"sample\" data-file=\"{}\"><div class=\"media\"><img alt=\"{}\" src=\"data:image/png;base64,{}\">",
-                     escape_html(s.png.filename().string()), escape_html(instr), base64(read_text(s.png)));
+    o += fmt::format(
+        "<figure class=\"sample\" data-file=\"{}\"><div class=\"media\"><img alt=\"{}\" "
+        "src=\"data:image/png;base64,{}\">",
+        escape_html(s.png.filename().string()), escape_html(instr), base64(read_text(s.png)));
     // Browsers play H.264 only; an mp4v clip (a build without libx264, or an older run) is linked.
     std::string clip_note;
     if (!s.mp4.empty() && s.mp4_codec == "avc1" && fs::file_size(s.mp4) <= kMaxEmbeddedVideo)
-      o += fmt::format("<video class=\"clip\" data-file=\"{}\" data-codec=\"{}\" controls loop muted playsinline "
-                       "preload=\"auto\" src=\"data:video/mp4;base64,{}\"></video>",
-                       escape_html(s.mp4.filename().string()), s.mp4_codec, base64(read_text(s.mp4)));
+      o += fmt::format(
+          "<video class=\"clip\" data-file=\"{}\" data-codec=\"{}\" controls loop muted playsinline "
+          "preload=\"auto\" src=\"data:video/mp4;base64,{}\"></video>",
+          escape_html(s.mp4.filename().string()), s.mp4_codec, base64(read_text(s.mp4)));
     else if (!s.mp4.empty())
-      clip_note = s.mp4_codec == "avc1" ? " (too large to embed)"
-                                        : fmt::format(" ({}, which browsers do not play)",
-                                                      escape_html(s.mp4_codec.empty() ? "not a complete MP4" : s.mp4_codec));
+      clip_note = s.mp4_codec == "avc1"
+                      ? " (too large to embed)"
+                      : fmt::format(" ({}, which browsers do not play)",
+                                    escape_html(s.mp4_codec.empty() ? "not a complete MP4" : s.mp4_codec));
     o += fmt::format("</div><figcaption>{}", escape_html(instr.empty() ? s.png.filename().string() : instr));
     if (!s.mp4.empty())
       o += fmt::format(" · <a class=\"clip\" href=\"{}\">clip</a>{}",
@@ -316,7 +327,8 @@ std::string render_run_page(const RunData& d, const fs::path& out_dir) {
   const std::string stage = d.metrics.empty() ? "" : d.metrics.back().record.value("stage", std::string());
   std::string o = head("covar report: " + d.name);
   o += "<body class=\"run-report\">\n<input type=\"checkbox\" id=\"smooth-toggle\">"
-       "<label class=\"toggle\" for=\"smooth-toggle\">smooth the curves (EMA, weight 0.8; raw curves stay, faded)</label>\n<main>\n";
+       "<label class=\"toggle\" for=\"smooth-toggle\">smooth the curves (EMA, weight 0.8; raw curves stay, "
+       "faded)</label>\n<main>\n";
   o += fmt::format("<h1 id=\"run-name\">{}</h1>\n", escape_html(d.name));
   o += fmt::format(
       "<p class=\"summary\" id=\"run-summary\" data-last-step=\"{}\" data-planned-steps=\"{}\" data-finished=\"{}\">"
@@ -348,8 +360,11 @@ std::string render_run_page(const RunData& d, const fs::path& out_dir) {
     o += "</tr></thead><tbody><tr>";
     for (const auto& [k, v] : last.items()) {
       const std::string exact = v.is_string() ? v.get<std::string>() : v.dump();
-      const std::string shown = v.is_number_float() ? num4(v.get<double>()) : v.is_boolean() ? (v.get<bool>() ? "yes" : "no") : exact;
-      o += fmt::format("<td data-key=\"{}\" title=\"{}\">{}</td>", escape_html(k), escape_html(exact), escape_html(shown));
+      const std::string shown = v.is_number_float() ? num4(v.get<double>())
+                                : v.is_boolean()    ? (v.get<bool>() ? "yes" : "no")
+                                                    : exact;
+      o += fmt::format("<td data-key=\"{}\" title=\"{}\">{}</td>", escape_html(k), escape_html(exact),
+                       escape_html(shown));
     }
     o += "</tr></tbody></table>\n";
   }
@@ -373,7 +388,8 @@ std::string render_run_page(const RunData& d, const fs::path& out_dir) {
   o += chart("chart-loss-refine", "Refinement loss", "loss", {series_of(d, "loss_refine", "refinement", 3)}, false);
   o += "</div>\n<h2>Optimisation</h2>\n<div class=\"charts\">\n";
   o += chart("chart-lr", "Learning rate", "lr", {series_of(d, "lr", "lr", 1)}, false);
-  o += chart("chart-grad-norm", "Gradient norm (before clipping)", "grad norm", {series_of(d, "grad_norm", "grad norm", 4)}, true);
+  o += chart("chart-grad-norm", "Gradient norm (before clipping)", "grad norm",
+             {series_of(d, "grad_norm", "grad norm", 4)}, true);
   // A count, not the per-step boolean (a 0/1 curve says less than the count's steps do).
   o += chart("chart-skipped", "Skipped steps (non-finite gradients)", "count",
              {series_of(d, "skipped_steps", "skipped so far", 2)}, false);
@@ -400,19 +416,22 @@ std::string render_compare_page(const std::vector<RunData>& runs, const std::vec
   auto color = [](size_t r) { return kRunColors[r % std::size(kRunColors)]; };
   std::string o = head(fmt::format("covar report: {} runs compared", runs.size()));
   o += "<body class=\"compare-report\">\n<input type=\"checkbox\" id=\"smooth-toggle\">"
-       "<label class=\"toggle\" for=\"smooth-toggle\">smooth the curves (EMA, weight 0.8; raw curves stay, faded)</label>\n<main>\n";
+       "<label class=\"toggle\" for=\"smooth-toggle\">smooth the curves (EMA, weight 0.8; raw curves stay, "
+       "faded)</label>\n<main>\n";
   o += fmt::format("<h1 id=\"compare-name\">{} runs compared</h1>\n", runs.size());
-  o += fmt::format("<p class=\"summary\" id=\"compare-summary\" data-runs=\"{}\" data-differing-keys=\"{}\">"
-                   "Config keys in which the runs differ: {} · page written {}</p>\n",
-                   runs.size(), diff.keys.size(),
-                   diff.keys.empty() ? std::string("none") : escape_html(fmt::format("{}", fmt::join(diff.keys, ", "))),
-                   generated_at());
+  o += fmt::format(
+      "<p class=\"summary\" id=\"compare-summary\" data-runs=\"{}\" data-differing-keys=\"{}\">"
+      "Config keys in which the runs differ: {} · page written {}</p>\n",
+      runs.size(), diff.keys.size(),
+      diff.keys.empty() ? std::string("none") : escape_html(fmt::format("{}", fmt::join(diff.keys, ", "))),
+      generated_at());
 
   // The runs: name, colour, where, how far, and their values of the differing keys.
   o += "<table id=\"runs-table\"><thead><tr><th class=\"text\">run</th><th class=\"text\">directory</th>"
        "<th>last step</th><th>planned</th><th class=\"text\">finished</th><th>last loss</th><th>evaluated at</th>"
        "<th>PSNR (dB)</th><th>action MSE</th>";
-  for (const auto& k : diff.keys) o += fmt::format("<th class=\"config-key\" data-key=\"{}\">{}</th>", escape_html(k), escape_html(k));
+  for (const auto& k : diff.keys)
+    o += fmt::format("<th class=\"config-key\" data-key=\"{}\">{}</th>", escape_html(k), escape_html(k));
   o += "</tr></thead><tbody>\n";
   for (size_t r = 0; r < runs.size(); ++r) {
     const RunData& d = runs[r];
@@ -423,11 +442,12 @@ std::string render_compare_page(const std::vector<RunData>& runs, const std::vec
                                               escape_html(d.root.generic_string()))
                                 : escape_html(d.root.generic_string());
     const json* last = d.metrics.empty() ? nullptr : &d.metrics.back().record;
-    o += fmt::format("<tr class=\"run\" data-run=\"{}\"><td class=\"text\"><i class=\"swatch\" style=\"background:{}\"></i>{}</td>"
-                     "<td class=\"text\">{}</td><td>{}</td><td>{}</td><td class=\"text\">{}</td>{}",
-                     escape_html(names[r]), color(r), escape_html(names[r]), dir, d.metrics.empty() ? 0 : d.metrics.back().step,
-                     d.planned_steps > 0 ? std::to_string(d.planned_steps) : "–", d.finished ? "yes" : "no",
-                     last ? cell(*last, "loss") : "<td>–</td>");
+    o += fmt::format(
+        "<tr class=\"run\" data-run=\"{}\"><td class=\"text\"><i class=\"swatch\" style=\"background:{}\"></i>{}</td>"
+        "<td class=\"text\">{}</td><td>{}</td><td>{}</td><td class=\"text\">{}</td>{}",
+        escape_html(names[r]), color(r), escape_html(names[r]), dir, d.metrics.empty() ? 0 : d.metrics.back().step,
+        d.planned_steps > 0 ? std::to_string(d.planned_steps) : "–", d.finished ? "yes" : "no",
+        last ? cell(*last, "loss") : "<td>–</td>");
     o += latest[r].is_object() ? fmt::format("<td>{}</td>", latest[r].value("step", 0)) + cell(latest[r], "psnr") +
                                      cell(latest[r], "action_mse")
                                : "<td>–</td><td>–</td><td>–</td>";
@@ -474,12 +494,13 @@ std::string render_compare_page(const std::vector<RunData>& runs, const std::vec
     for (const auto& [set, set_label] : kPhrasingSets) {
       const std::string key = fmt::format("{}_{}", kind, set);
       const bool any = std::any_of(runs.begin(), runs.end(), [&](const RunData& d) {
-        return std::any_of(d.eval_lines.begin(), d.eval_lines.end(), [&](const MetricsRow& m) { return m.record.contains(key); });
+        return std::any_of(d.eval_lines.begin(), d.eval_lines.end(),
+                           [&](const MetricsRow& m) { return m.record.contains(key); });
       });
       if (!any && std::string(kind) == "success_refined") continue;  // no run has refinement
-      o += success_chart(fmt::format("chart-{}", key), fmt::format("Rollout success, {}{}",
-                                                                   std::string(kind) == "success" ? "" : "refined, ", set_label),
-                         key);
+      o += success_chart(
+          fmt::format("chart-{}", key),
+          fmt::format("Rollout success, {}{}", std::string(kind) == "success" ? "" : "refined, ", set_label), key);
     }
   o += chart("chart-loss-video", "Video loss", "loss", "loss_video", false);
   o += chart("chart-loss-action", "Action loss", "loss", "loss_action", false);
@@ -495,9 +516,10 @@ std::string render_compare_page(const std::vector<RunData>& runs, const std::vec
   for (size_t r = 0; r < runs.size(); ++r) {
     const json& e = latest[r];
     if (!e.is_object()) {
-      o += fmt::format("<tr class=\"final-eval-none\" data-run=\"{}\"><td class=\"text\">{}</td><td colspan=\"{}\" "
-                       "class=\"text\">no evaluation yet</td></tr>\n",
-                       escape_html(names[r]), escape_html(names[r]), groups.size() + 3);
+      o += fmt::format(
+          "<tr class=\"final-eval-none\" data-run=\"{}\"><td class=\"text\">{}</td><td colspan=\"{}\" "
+          "class=\"text\">no evaluation yet</td></tr>\n",
+          escape_html(names[r]), escape_html(names[r]), groups.size() + 3);
       continue;
     }
     bool any = false;
@@ -506,18 +528,20 @@ std::string render_compare_page(const std::vector<RunData>& runs, const std::vec
         const json* t = success_table(e, kind, set);
         if (!t) continue;
         any = true;
-        o += fmt::format("<tr class=\"final-eval\" data-run=\"{}\" data-kind=\"{}\" data-set=\"{}\"><td class=\"text\">"
-                         "<i class=\"swatch\" style=\"background:{}\"></i>{}</td><td>{}</td><td class=\"text\">{}</td>"
-                         "<td class=\"text\">{}</td>",
-                         escape_html(names[r]), kind, set, color(r), escape_html(names[r]), e.value("step", 0), kind_label,
-                         set_label);
+        o += fmt::format(
+            "<tr class=\"final-eval\" data-run=\"{}\" data-kind=\"{}\" data-set=\"{}\"><td class=\"text\">"
+            "<i class=\"swatch\" style=\"background:{}\"></i>{}</td><td>{}</td><td class=\"text\">{}</td>"
+            "<td class=\"text\">{}</td>",
+            escape_html(names[r]), kind, set, color(r), escape_html(names[r]), e.value("step", 0), kind_label,
+            set_label);
         for (const auto& g : groups) o += rate_cell(*t, g);
         o += "</tr>\n";
       }
     if (!any)
-      o += fmt::format("<tr class=\"final-eval\" data-run=\"{}\"><td class=\"text\">{}</td><td>{}</td><td colspan=\"{}\" "
-                       "class=\"text\">no success rates (no rollouts in this evaluation)</td></tr>\n",
-                       escape_html(names[r]), escape_html(names[r]), e.value("step", 0), groups.size() + 2);
+      o += fmt::format(
+          "<tr class=\"final-eval\" data-run=\"{}\"><td class=\"text\">{}</td><td>{}</td><td colspan=\"{}\" "
+          "class=\"text\">no success rates (no rollouts in this evaluation)</td></tr>\n",
+          escape_html(names[r]), escape_html(names[r]), e.value("step", 0), groups.size() + 2);
   }
   o += "</tbody></table>\n</main></body></html>\n";
   return o;
@@ -538,39 +562,47 @@ void write_atomic(const fs::path& out, const std::string& text) {
 // "62.5 ± 4.1%" with the exact numbers as data attributes; "–" when not measured.
 std::string stat_cell(const report::MeanSd& m, const std::string& column, const std::string& group) {
   using report::num;
-  if (m.n == 0) return fmt::format("<td class=\"stat\" data-column=\"{}\" data-group=\"{}\" data-n=\"0\">–</td>", column, group);
+  if (m.n == 0)
+    return fmt::format("<td class=\"stat\" data-column=\"{}\" data-group=\"{}\" data-n=\"0\">–</td>", column, group);
   const std::string sd = std::isfinite(m.sd) ? fmt::format("{:.1f}", 100 * m.sd) : "–";
-  return fmt::format("<td class=\"stat\" data-column=\"{}\" data-group=\"{}\" data-n=\"{}\" data-mean=\"{}\" data-sd=\"{}\" "
-                     "title=\"n = {}\">{:.1f} ± {}%</td>",
-                     column, group, m.n, num(m.mean), std::isfinite(m.sd) ? num(m.sd) : "", m.n, 100 * m.mean, sd);
+  return fmt::format(
+      "<td class=\"stat\" data-column=\"{}\" data-group=\"{}\" data-n=\"{}\" data-mean=\"{}\" data-sd=\"{}\" "
+      "title=\"n = {}\">{:.1f} ± {}%</td>",
+      column, group, m.n, num(m.mean), std::isfinite(m.sd) ? num(m.sd) : "", m.n, 100 * m.mean, sd);
 }
 
 // Success by variant (report/variants.h): the overall table, then one table per column by group.
 std::string variants_section(const report::VariantSummary& vs) {
   using report::escape_html;
-  std::string o = fmt::format("<h2>Success by variant: mean ± sd over <code>{}</code></h2>\n", escape_html(vs.replicate_key));
-  if (!vs.has_success()) return o + "<p id=\"variants-none\">No finished trial has success rates (eval/latest.json) yet.</p>\n";
-  o += fmt::format("<p class=\"summary\">Trials grouped by every swept key except <code>{}</code>; each cell is the mean ± "
-                   "sample standard deviation (n − 1) over the group's finished trials of the success rate in their final "
-                   "<code>eval/latest.json</code>.</p>\n",
-                   escape_html(vs.replicate_key));
+  std::string o =
+      fmt::format("<h2>Success by variant: mean ± sd over <code>{}</code></h2>\n", escape_html(vs.replicate_key));
+  if (!vs.has_success())
+    return o + "<p id=\"variants-none\">No finished trial has success rates (eval/latest.json) yet.</p>\n";
+  o += fmt::format(
+      "<p class=\"summary\">Trials grouped by every swept key except <code>{}</code>; each cell is the mean ± "
+      "sample standard deviation (n − 1) over the group's finished trials of the success rate in their final "
+      "<code>eval/latest.json</code>.</p>\n",
+      escape_html(vs.replicate_key));
   auto stat = [](const report::VariantStats& v, const std::string& col, const std::string& g) {
     const auto c = v.success.find(col);
     if (c == v.success.end()) return report::MeanSd{};
     const auto s = c->second.find(g);
     return s == c->second.end() ? report::MeanSd{} : s->second;
   };
-  o += fmt::format("<table id=\"variants-table\"><thead><tr><th class=\"text\">variant</th><th class=\"text\">{}</th>"
-                   "<th>n</th><th>{}</th>",
-                   escape_html(vs.replicate_key), escape_html(vs.objective));
+  o += fmt::format(
+      "<table id=\"variants-table\"><thead><tr><th class=\"text\">variant</th><th class=\"text\">{}</th>"
+      "<th>n</th><th>{}</th>",
+      escape_html(vs.replicate_key), escape_html(vs.objective));
   for (const auto& col : vs.columns)
     o += fmt::format("<th data-column=\"{}\">{}</th>", col, escape_html(report::column_label(col)));
   o += "</tr></thead><tbody>\n";
   for (const auto& v : vs.variants) {
     std::string reps;
-    for (const auto& r : v.replicates) reps += (reps.empty() ? "" : ", ") + (r.is_string() ? r.get<std::string>() : r.dump());
-    o += fmt::format("<tr class=\"variant\" data-variant=\"{}\"><td class=\"text\">{}</td><td class=\"text\">{}</td><td>{}</td>",
-                     escape_html(v.label), escape_html(v.label), escape_html(reps), int(v.trials.size()) - v.without_eval);
+    for (const auto& r : v.replicates)
+      reps += (reps.empty() ? "" : ", ") + (r.is_string() ? r.get<std::string>() : r.dump());
+    o += fmt::format(
+        "<tr class=\"variant\" data-variant=\"{}\"><td class=\"text\">{}</td><td class=\"text\">{}</td><td>{}</td>",
+        escape_html(v.label), escape_html(v.label), escape_html(reps), int(v.trials.size()) - v.without_eval);
     const auto& ob = v.objective;
     o += ob.n == 0 ? std::string("<td class=\"objective\">–</td>")
                    : fmt::format("<td class=\"objective\" data-mean=\"{}\">{} ± {}</td>", report::num(ob.mean),
@@ -580,9 +612,10 @@ std::string variants_section(const report::VariantSummary& vs) {
   }
   o += "</tbody></table>\n";
   for (const auto& col : vs.columns) {
-    o += fmt::format("<h3>{}, by task group</h3>\n<table class=\"variant-groups\" data-column=\"{}\"><thead><tr>"
-                     "<th class=\"text\">variant</th>",
-                     escape_html(report::column_label(col)), col);
+    o += fmt::format(
+        "<h3>{}, by task group</h3>\n<table class=\"variant-groups\" data-column=\"{}\"><thead><tr>"
+        "<th class=\"text\">variant</th>",
+        escape_html(report::column_label(col)), col);
     for (const auto& g : vs.groups) o += fmt::format("<th>{}</th>", escape_html(g));
     o += "</tr></thead><tbody>\n";
     for (const auto& v : vs.variants) {
@@ -608,7 +641,9 @@ struct Trial {
 
 }  // namespace
 
-bool is_sweep_dir(const fs::path& dir) { return fs::is_regular_file(dir / "trials.jsonl"); }
+bool is_sweep_dir(const fs::path& dir) {
+  return fs::is_regular_file(dir / "trials.jsonl");
+}
 
 void write_run_report(const fs::path& run_dir, const fs::path& out) {
   const report::RunData d = report::load_run(run_dir);
@@ -620,7 +655,8 @@ void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
   if (!fs::is_directory(sweep_dir)) fail("{}: no such sweep directory", sweep_dir.string());
   const fs::path jsonl = sweep_dir / "trials.jsonl";
   if (!fs::is_regular_file(jsonl)) fail("{}: not found (is {} a sweep directory?)", jsonl.string(), sweep_dir.string());
-  std::string mode = "minimize", objective = "objective", name = fs::absolute(sweep_dir).lexically_normal().filename().string();
+  std::string mode = "minimize", objective = "objective",
+              name = fs::absolute(sweep_dir).lexically_normal().filename().string();
   std::string replicate_key = "seed";
   if (fs::is_regular_file(sweep_dir / "sweep.toml")) {
     try {
@@ -695,27 +731,33 @@ void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
   o += fmt::format("<h1 id=\"sweep-name\">{}</h1>\n", escape_html(name));
   size_t done = 0;
   for (const auto& t : trials) done += t.objective ? 1 : 0;
-  o += fmt::format("<p class=\"summary\" id=\"sweep-summary\" data-trials=\"{}\">{} trials, {} with an objective · {} ({}) · page written {}</p>\n",
-                   trials.size(), trials.size(), done, escape_html(objective), maximize ? "maximize" : "minimize",
-                   report::generated_at());
+  o += fmt::format(
+      "<p class=\"summary\" id=\"sweep-summary\" data-trials=\"{}\">{} trials, {} with an objective · {} ({}) · page "
+      "written {}</p>\n",
+      trials.size(), trials.size(), done, escape_html(objective), maximize ? "maximize" : "minimize",
+      report::generated_at());
   std::vector<report::TrialRef> refs;
   for (const auto& t : trials)
     if (!t.run_path.empty()) refs.push_back({t.index, t.params, t.status, t.objective, t.run_path});
   o += variants_section(report::summarize_variants(refs, replicate_key, objective));
-  o += "<h2>Trials, best first</h2>\n<table id=\"trials-table\"><thead><tr><th>rank</th><th>trial</th><th class=\"text\">status</th>";
+  o += "<h2>Trials, best first</h2>\n<table id=\"trials-table\"><thead><tr><th>rank</th><th>trial</th><th "
+       "class=\"text\">status</th>";
   o += fmt::format("<th>{}</th>", escape_html(objective));
   for (const auto& k : keys) o += fmt::format("<th class=\"param\">{}</th>", escape_html(k));
   o += "<th>seconds</th><th class=\"text\">report</th></tr></thead><tbody>\n";
   int rank = 0;
   for (const auto& t : trials) {
     ++rank;
-    o += fmt::format("<tr class=\"trial\" data-trial=\"{}\" data-rank=\"{}\"><td>{}</td><td>{}</td><td class=\"text\">{}</td>",
-                     t.index, rank, rank, t.index, escape_html(t.status));
+    o += fmt::format(
+        "<tr class=\"trial\" data-trial=\"{}\" data-rank=\"{}\"><td>{}</td><td>{}</td><td class=\"text\">{}</td>",
+        t.index, rank, rank, t.index, escape_html(t.status));
     o += t.objective ? fmt::format("<td class=\"objective\" title=\"{}\">{}</td>", num(*t.objective), num(*t.objective))
                      : "<td class=\"objective\">–</td>";
     for (const auto& k : keys)
-      o += t.params.contains(k) ? fmt::format("<td>{}</td>", escape_html(t.params[k].is_string() ? t.params[k].get<std::string>() : t.params[k].dump()))
-                                : "<td>–</td>";
+      o += t.params.contains(k)
+               ? fmt::format("<td>{}</td>",
+                             escape_html(t.params[k].is_string() ? t.params[k].get<std::string>() : t.params[k].dump()))
+               : "<td>–</td>";
     o += std::isfinite(t.seconds) ? fmt::format("<td>{:.1f}</td>", t.seconds) : "<td>–</td>";
     if (!t.link.empty())
       o += fmt::format("<td class=\"text\"><a class=\"trial-report\" href=\"{}\">{}</a></td>", escape_html(t.link),
@@ -737,8 +779,10 @@ void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
     for (const auto& t : trials)
       if (t.params.contains(keys[i])) {
         const auto& v = t.params[keys[i]];
-        if (!v.is_number()) numeric = false;
-        else lo = std::min(lo, v.get<double>()), hi = std::max(hi, v.get<double>());
+        if (!v.is_number())
+          numeric = false;
+        else
+          lo = std::min(lo, v.get<double>()), hi = std::max(hi, v.get<double>());
       }
     if (!numeric)
       for (const auto& t : trials)
@@ -754,7 +798,9 @@ void write_sweep_report(const fs::path& sweep_dir, const fs::path& out) {
       const std::string vs = v.is_string() ? v.get<std::string>() : v.dump();
       const double x = numeric ? v.get<double>()
                                : double(std::find(c.categories.begin(), c.categories.end(), vs) - c.categories.begin());
-      c.points.push_back({x, *t.objective, fmt::format("trial {}: {} = {}, {} = {}", t.index, keys[i], vs, objective, num(*t.objective)), t.link});
+      c.points.push_back({x, *t.objective,
+                          fmt::format("trial {}: {} = {}, {} = {}", t.index, keys[i], vs, objective, num(*t.objective)),
+                          t.link});
     }
     std::string svg = render(c);
     // data-param names the swept key for tests and readers.
@@ -777,8 +823,9 @@ void write_compare_report(const std::vector<fs::path>& run_dirs, const fs::path&
     runs.push_back(load_run(dir));
     const fs::path config = dir / "config.toml";
     // load_run has parsed it already (and named the line of a syntax error).
-    configs.push_back(runs.back().config_text.empty() ? std::map<std::string, std::string>{}
-                                                      : flatten_config(toml::parse(runs.back().config_text, config.string())));
+    configs.push_back(runs.back().config_text.empty()
+                          ? std::map<std::string, std::string>{}
+                          : flatten_config(toml::parse(runs.back().config_text, config.string())));
     const fs::path l = dir / "eval" / "latest.json";
     json e = nullptr;
     if (fs::is_regular_file(l)) {

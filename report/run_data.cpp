@@ -99,8 +99,7 @@ std::vector<Resume> parse_resumes(const std::string& log_text) {
 RunData load_run(const fs::path& run_dir) {
   if (!fs::is_directory(run_dir)) fail("{}: no such run directory", run_dir.string());
   const fs::path metrics = run_dir / "metrics.jsonl";
-  if (!fs::is_regular_file(metrics))
-    fail("{}: not found (is {} a run directory?)", metrics.string(), run_dir.string());
+  if (!fs::is_regular_file(metrics)) fail("{}: not found (is {} a run directory?)", metrics.string(), run_dir.string());
   RunData d;
   d.root = run_dir;
   d.name = fs::absolute(run_dir).lexically_normal().filename().string();

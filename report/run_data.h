@@ -19,8 +19,8 @@ struct MetricsRow {
 };
 
 struct Resume {
-  int64_t step = 0;       // the checkpoint's step the run continued from
-  std::string line;       // the coordinator log line
+  int64_t step = 0;  // the checkpoint's step the run continued from
+  std::string line;  // the coordinator log line
 };
 
 struct Sample {
@@ -31,12 +31,12 @@ struct Sample {
 
 struct RunData {
   std::filesystem::path root;
-  std::string name;                  // config `name`, else the directory name
-  std::string config_text;           // config.toml as written (empty if absent)
-  int64_t planned_steps = 0;         // sum of [[stages]] steps (0 if unknown)
+  std::string name;                                     // config `name`, else the directory name
+  std::string config_text;                              // config.toml as written (empty if absent)
+  int64_t planned_steps = 0;                            // sum of [[stages]] steps (0 if unknown)
   std::vector<std::pair<std::string, int64_t>> stages;  // planned: name, steps
-  std::vector<MetricsRow> metrics;   // sorted by step, one row per step (training steps)
-  std::vector<MetricsRow> eval_lines;  // metrics.jsonl lines with "eval": true (success), by step
+  std::vector<MetricsRow> metrics;                      // sorted by step, one row per step (training steps)
+  std::vector<MetricsRow> eval_lines;                   // metrics.jsonl lines with "eval": true (success), by step
   std::vector<Resume> resumes;
   std::vector<nlohmann::json> evals;  // eval/step-*.json sorted by step
   int64_t samples_step = -1;          // the latest step with sample pictures

@@ -11,9 +11,9 @@ namespace covar::report {
 
 namespace {
 
-constexpr double kW = 760, kH = 280;                    // viewBox
+constexpr double kW = 760, kH = 280;  // viewBox
 constexpr double kLeft = 64, kRight = 30, kTop = 30, kBottom = 40;
-constexpr size_t kMaxDrawn = 4000;                      // points per drawn path (docs/report.md)
+constexpr size_t kMaxDrawn = 4000;  // points per drawn path (docs/report.md)
 
 struct Axis {
   double lo = 0, hi = 1;
@@ -102,8 +102,9 @@ void frame(std::string& o, const Axis& x, const Axis& y, const std::string& x_la
   }
   o += fmt::format(R"(<text class="axis-label" x="{}" y="{}" text-anchor="middle">{}</text>)",
                    (kLeft + kW - kRight) / 2, kH - 6, escape_html(x_label));
-  o += fmt::format(R"x(<text class="axis-label" x="12" y="{}" text-anchor="middle" transform="rotate(-90 12 {})">{}</text>)x",
-                   (kTop + kH - kBottom) / 2, (kTop + kH - kBottom) / 2, escape_html(y_label));
+  o += fmt::format(
+      R"x(<text class="axis-label" x="12" y="{}" text-anchor="middle" transform="rotate(-90 12 {})">{}</text>)x",
+      (kTop + kH - kBottom) / 2, (kTop + kH - kBottom) / 2, escape_html(y_label));
 }
 
 // "M x y L x y ..." with a new M after every NaN; returns the number of drawn points.
@@ -136,12 +137,23 @@ std::string escape_html(const std::string& s) {
   o.reserve(s.size());
   for (char c : s) {
     switch (c) {
-      case '&': o += "&amp;"; break;
-      case '<': o += "&lt;"; break;
-      case '>': o += "&gt;"; break;
-      case '"': o += "&quot;"; break;
-      case '\'': o += "&#39;"; break;
-      default: o += c;
+      case '&':
+        o += "&amp;";
+        break;
+      case '<':
+        o += "&lt;";
+        break;
+      case '>':
+        o += "&gt;";
+        break;
+      case '"':
+        o += "&quot;";
+        break;
+      case '\'':
+        o += "&#39;";
+        break;
+      default:
+        o += c;
     }
   }
   return o;
@@ -194,19 +206,21 @@ std::string render(const LineChart& c) {
   const Axis y = fixed_y ? make_axis(c.y_min, c.y_max, false, kH - kBottom, kTop, true)
                          : make_axis(y_lo, y_hi, c.log_y && !empty, kH - kBottom, kTop, true);
 
-  std::string o = fmt::format(R"(<figure class="chart" id="{}"><figcaption>{}</figcaption>)", c.id,
-                              escape_html(c.title));
-  o += fmt::format(R"(<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {} {}" role="img" aria-label="{}">)", kW,
-                   kH, escape_html(c.title));
+  std::string o =
+      fmt::format(R"(<figure class="chart" id="{}"><figcaption>{}</figcaption>)", c.id, escape_html(c.title));
+  o += fmt::format(R"(<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {} {}" role="img" aria-label="{}">)", kW, kH,
+                   escape_html(c.title));
   frame(o, x, y, "step", c.y_label, true);
-  if (empty) o += fmt::format(R"(<text class="empty" x="{}" y="{}" text-anchor="middle">no data yet</text>)", kW / 2, kH / 2);
+  if (empty)
+    o += fmt::format(R"(<text class="empty" x="{}" y="{}" text-anchor="middle">no data yet</text>)", kW / 2, kH / 2);
   for (const auto& m : c.markers) {
     if (m.x < x.lo || m.x > x.hi) continue;
     const double px = x.map(m.x);
-    o += fmt::format(R"(<g class="{}" data-step="{}"><line x1="{:.1f}" x2="{:.1f}" y1="{}" y2="{}"/>)", m.cls,
-                     m.step, px, px, kTop, kH - kBottom);
+    o += fmt::format(R"(<g class="{}" data-step="{}"><line x1="{:.1f}" x2="{:.1f}" y1="{}" y2="{}"/>)", m.cls, m.step,
+                     px, px, kTop, kH - kBottom);
     o += fmt::format(R"(<text x="{:.1f}" y="{}">{}</text><title>{}</title></g>)", px + 3,
-                     m.cls == "resume-marker" ? kH - kBottom - 6 : kTop + 12, escape_html(m.label), escape_html(m.label));
+                     m.cls == "resume-marker" ? kH - kBottom - 6 : kTop + 12, escape_html(m.label),
+                     escape_html(m.label));
   }
   for (const auto& s : c.series) {
     const std::string run_attr = s.run.empty() ? "" : fmt::format(" data-run=\"{}\"", escape_html(s.run));
@@ -217,19 +231,22 @@ std::string render(const LineChart& c) {
     const size_t drawn = path_of(s.x, s.y, x, y, d);
     o += fmt::format(
         R"(<path class="curve raw" data-series="{}"{} data-points="{}" data-drawn="{}" data-last="{}" stroke="{}" d="{}"><title>{} (last {})</title></path>)",
-        s.key, run_attr, n, drawn, escape_html(s.last_repr), s.color, d, escape_html(s.label), escape_html(s.last_repr));
+        s.key, run_attr, n, drawn, escape_html(s.last_repr), s.color, d, escape_html(s.label),
+        escape_html(s.last_repr));
     if (c.smoothed && n > 2) {
       std::string ds;
       const auto sm = ema(s.y, 0.8);
       const size_t drawn_s = path_of(s.x, sm, x, y, ds);
-      o += fmt::format(R"(<path class="curve smooth" data-series="{}"{} data-points="{}" data-drawn="{}" stroke="{}" d="{}"/>)",
-                       s.key, run_attr, n, drawn_s, s.color, ds);
+      o += fmt::format(
+          R"(<path class="curve smooth" data-series="{}"{} data-points="{}" data-drawn="{}" stroke="{}" d="{}"/>)",
+          s.key, run_attr, n, drawn_s, s.color, ds);
     }
     if (c.dots)
       for (size_t i = 0; i < s.x.size(); ++i)
         if (std::isfinite(s.y[i]) && !(y.log && s.y[i] <= 0))
-          o += fmt::format(R"(<circle class="dot" data-series="{}"{} cx="{:.1f}" cy="{:.1f}" r="3" fill="{}"><title>{} at step {}: {}</title></circle>)",
-                           s.key, run_attr, x.map(s.x[i]), y.map(s.y[i]), s.color, escape_html(s.label), num(s.x[i]), num4(s.y[i]));
+          o += fmt::format(
+              R"(<circle class="dot" data-series="{}"{} cx="{:.1f}" cy="{:.1f}" r="3" fill="{}"><title>{} at step {}: {}</title></circle>)",
+              s.key, run_attr, x.map(s.x[i]), y.map(s.y[i]), s.color, escape_html(s.label), num(s.x[i]), num4(s.y[i]));
   }
   o += "</svg><div class=\"legend\">";
   for (const auto& s : c.series) {
@@ -257,10 +274,10 @@ std::string render(const ScatterChart& c) {
   const bool log_x = c.log_x && !cat && x_lo > 0;
   const Axis x = make_axis(x_lo, x_hi, log_x, kLeft, kW - kRight, !cat);
   const Axis y = make_axis(y_lo, y_hi, false, kH - kBottom, kTop, true);
-  std::string o = fmt::format(R"(<figure class="chart scatter" id="{}"><figcaption>{}</figcaption>)", c.id,
-                              escape_html(c.title));
-  o += fmt::format(R"(<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {} {}" role="img" aria-label="{}">)", kW,
-                   kH, escape_html(c.title));
+  std::string o =
+      fmt::format(R"(<figure class="chart scatter" id="{}"><figcaption>{}</figcaption>)", c.id, escape_html(c.title));
+  o += fmt::format(R"(<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {} {}" role="img" aria-label="{}">)", kW, kH,
+                   escape_html(c.title));
   if (cat) {
     const Axis yy = y;
     o += fmt::format(R"(<rect class="plot-area" x="{}" y="{}" width="{}" height="{}"/>)", kLeft, kTop,
@@ -280,8 +297,9 @@ std::string render(const ScatterChart& c) {
   for (const auto& p : c.points) {
     if (!std::isfinite(p.y) || (log_x && p.x <= 0)) continue;
     ++n;
-    const std::string dot = fmt::format(R"(<circle class="point" cx="{:.1f}" cy="{:.1f}" r="5"><title>{}</title></circle>)",
-                                        x.map(p.x), y.map(p.y), escape_html(p.label));
+    const std::string dot =
+        fmt::format(R"(<circle class="point" cx="{:.1f}" cy="{:.1f}" r="5"><title>{}</title></circle>)", x.map(p.x),
+                    y.map(p.y), escape_html(p.label));
     o += p.link.empty() ? dot : fmt::format(R"(<a href="{}">{}</a>)", escape_html(p.link), dot);
   }
   o += fmt::format(R"(</svg><div class="legend" data-points="{}">{} against {}{}</div></figure>)", n,

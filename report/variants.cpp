@@ -19,7 +19,9 @@ namespace {
 constexpr const char* kColumns[] = {"success.train", "success.held_out", "success_refined.train",
                                     "success_refined.held_out"};
 
-std::string value_text(const ordered_json& v) { return v.is_string() ? v.get<std::string>() : v.dump(); }
+std::string value_text(const ordered_json& v) {
+  return v.is_string() ? v.get<std::string>() : v.dump();
+}
 
 // eval/latest.json of a run, or null when it is missing or unreadable.
 json read_eval(const fs::path& run_dir) {
@@ -84,7 +86,8 @@ VariantSummary summarize_variants(const std::vector<TrialRef>& trials_in, const 
   std::vector<const TrialRef*> trials;
   for (const auto& t : trials_in)
     if (t.status == "done") trials.push_back(&t);
-  std::stable_sort(trials.begin(), trials.end(), [](const TrialRef* a, const TrialRef* b) { return a->trial < b->trial; });
+  std::stable_sort(trials.begin(), trials.end(),
+                   [](const TrialRef* a, const TrialRef* b) { return a->trial < b->trial; });
 
   struct Acc {
     std::vector<double> objective;
@@ -149,11 +152,18 @@ VariantSummary summarize_variants(const std::vector<TrialRef>& trials_in, const 
 }
 
 ordered_json VariantSummary::to_json() const {
-  ordered_json j = {{"replicate_key", replicate_key}, {"objective", objective}, {"columns", columns},
-                    {"groups", groups}, {"variants", ordered_json::array()}};
+  ordered_json j = {{"replicate_key", replicate_key},
+                    {"objective", objective},
+                    {"columns", columns},
+                    {"groups", groups},
+                    {"variants", ordered_json::array()}};
   for (const auto& v : variants) {
-    ordered_json x = {{"label", v.label}, {"params", v.params}, {"trials", v.trials}, {"replicates", v.replicates},
-                      {"without_eval", v.without_eval}, {"objective", stat_json(v.objective)}};
+    ordered_json x = {{"label", v.label},
+                      {"params", v.params},
+                      {"trials", v.trials},
+                      {"replicates", v.replicates},
+                      {"without_eval", v.without_eval},
+                      {"objective", stat_json(v.objective)}};
     ordered_json s = ordered_json::object();
     for (const auto& col : columns) {
       ordered_json c = ordered_json::object();
@@ -190,9 +200,12 @@ std::string VariantSummary::markdown() const {
     std::string reps;
     for (const auto& r : v.replicates) reps += (reps.empty() ? "" : ", ") + value_text(r);
     const int n = int(v.trials.size()) - v.without_eval;
-    o += fmt::format("| {} | {} | {}{} | ", v.label, reps, n, v.without_eval ? fmt::format(" (+{} without eval)", v.without_eval) : "");
+    o += fmt::format("| {} | {} | {}{} | ", v.label, reps, n,
+                     v.without_eval ? fmt::format(" (+{} without eval)", v.without_eval) : "");
     const MeanSd& ob = v.objective;
-    o += ob.n == 0 ? "–" : std::isfinite(ob.sd) ? fmt::format("{:.4g} ± {:.2g}", ob.mean, ob.sd) : fmt::format("{:.4g} ± –", ob.mean);
+    o += ob.n == 0              ? "–"
+         : std::isfinite(ob.sd) ? fmt::format("{:.4g} ± {:.2g}", ob.mean, ob.sd)
+                                : fmt::format("{:.4g} ± –", ob.mean);
     o += " |";
     for (const auto& col : columns) o += fmt::format(" {} |", percent_cell(stat(v, col, "all")));
     o += "\n";

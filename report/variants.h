@@ -21,9 +21,9 @@ namespace covar::report {
 struct TrialRef {
   int64_t trial = 0;
   nlohmann::ordered_json params = nlohmann::ordered_json::object();  // swept key -> value, sweep order
-  std::string status;                 // only "done" trials count
+  std::string status;                                                // only "done" trials count
   std::optional<double> objective;
-  std::filesystem::path run_dir;      // its eval/latest.json is read
+  std::filesystem::path run_dir;  // its eval/latest.json is read
 };
 
 // The one order of a sweep's trials (summary.csv, best.toml, the sweep page): done trials with
@@ -40,16 +40,16 @@ struct MeanSd {
   int n = 0;
   double mean = std::numeric_limits<double>::quiet_NaN();
   double sd = std::numeric_limits<double>::quiet_NaN();  // sample (n - 1); NaN when n < 2
-  std::vector<double> values;  // in trial order
+  std::vector<double> values;                            // in trial order
 };
 MeanSd mean_sd(const std::vector<double>& values);
 
 struct VariantStats {
   std::string label;  // the swept values without the replicate key: "bridge", "a=1, b=x"
   nlohmann::ordered_json params = nlohmann::ordered_json::object();
-  std::vector<int64_t> trials;                // done trials, in trial order
+  std::vector<int64_t> trials;                     // done trials, in trial order
   std::vector<nlohmann::ordered_json> replicates;  // their replicate key's values ("–" when unswept)
-  int without_eval = 0;                       // done trials without a readable eval/latest.json
+  int without_eval = 0;                            // done trials without a readable eval/latest.json
   MeanSd objective;
   // column ("success.train", "success.held_out", "success_refined.train", ...) -> task group
   // ("drawer", ..., "all") -> rate statistics over the trials that have it
@@ -58,10 +58,10 @@ struct VariantStats {
 
 struct VariantSummary {
   std::string replicate_key;
-  std::string objective;              // the sweep's objective, e.g. eval:success.train.all.rate
-  std::vector<std::string> columns;   // the success columns present, in report order
-  std::vector<std::string> groups;    // task groups (sorted), then "all"
-  std::vector<VariantStats> variants; // in order of their first trial
+  std::string objective;               // the sweep's objective, e.g. eval:success.train.all.rate
+  std::vector<std::string> columns;    // the success columns present, in report order
+  std::vector<std::string> groups;     // task groups (sorted), then "all"
+  std::vector<VariantStats> variants;  // in order of their first trial
   bool has_success() const { return !columns.empty(); }
   nlohmann::ordered_json to_json() const;
   std::string markdown() const;

@@ -47,10 +47,9 @@ std::vector<nlohmann::json> axis(const Param& p) {
 
 const std::map<std::string, nlopt::algorithm>& algorithms() {
   static const std::map<std::string, nlopt::algorithm> m = {
-      {"LN_SBPLX", nlopt::LN_SBPLX},         {"LN_BOBYQA", nlopt::LN_BOBYQA},
-      {"LN_COBYLA", nlopt::LN_COBYLA},       {"LN_NELDERMEAD", nlopt::LN_NELDERMEAD},
-      {"GN_DIRECT_L", nlopt::GN_DIRECT_L},   {"GN_DIRECT", nlopt::GN_DIRECT},
-      {"GN_CRS2_LM", nlopt::GN_CRS2_LM},     {"GN_ISRES", nlopt::GN_ISRES},
+      {"LN_SBPLX", nlopt::LN_SBPLX},           {"LN_BOBYQA", nlopt::LN_BOBYQA},     {"LN_COBYLA", nlopt::LN_COBYLA},
+      {"LN_NELDERMEAD", nlopt::LN_NELDERMEAD}, {"GN_DIRECT_L", nlopt::GN_DIRECT_L}, {"GN_DIRECT", nlopt::GN_DIRECT},
+      {"GN_CRS2_LM", nlopt::GN_CRS2_LM},       {"GN_ISRES", nlopt::GN_ISRES},
   };
   return m;
 }
@@ -164,7 +163,9 @@ std::vector<double> Space::to_x(const Point& pt) const {
   return x;
 }
 
-bool nlopt_algorithm_known(const std::string& name) { return algorithms().count(name) > 0; }
+bool nlopt_algorithm_known(const std::string& name) {
+  return algorithms().count(name) > 0;
+}
 
 std::vector<std::string> nlopt_algorithm_names() {
   std::vector<std::string> v;

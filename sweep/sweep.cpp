@@ -281,7 +281,8 @@ Driver::Prepared Driver::prepare(int trial, const Point& params) {
   const toml::table t = trial_config(c_, base_, trial, params);
   fs::create_directories(dir_ / "configs");
   p.config = dir_ / "configs" / (p.name + ".toml");
-  write_file_atomic(p.config, fmt::format("# {} of sweep '{}': {}\n{}", p.name, c_.name, params.dump(), to_toml_string(t)));
+  write_file_atomic(p.config,
+                    fmt::format("# {} of sweep '{}': {}\n{}", p.name, c_.name, params.dump(), to_toml_string(t)));
   try {
     (void)load_run_config(p.config.string());
   } catch (const Error& e) {
@@ -322,8 +323,8 @@ TrialRecord Driver::run_trial(const Prepared& p) {
   if (c_.prune.enabled) stops = c_.prune.at_steps;
   stops.push_back(-1);  // the end of the run
   for (const int64_t stop : stops) {
-    std::vector<std::string> args = {o_.covar_binary, "train", p.config.string(), "--run-dir", run_dir.string(),
-                                     "--workers", std::to_string(c_.workers), "--threads",
+    std::vector<std::string> args = {o_.covar_binary,           "train",     p.config.string(),          "--run-dir",
+                                     run_dir.string(),          "--workers", std::to_string(c_.workers), "--threads",
                                      std::to_string(c_.threads)};
     if (!c_.eval) args.push_back("--no-eval");
     if (stop >= 0) args.insert(args.end(), {"--stop-at-step", std::to_string(stop)});
@@ -431,9 +432,10 @@ int Driver::run_nlopt() {
       std::lock_guard<std::mutex> lock(mu_);
       if (auto it = records_.find(trial); it != records_.end()) {
         if (it->second.params.dump() != key)
-          throw Error(fmt::format("{}: trial {} was recorded with params {} but the search now asks for {}; "
-                                  "use a new --run-dir", (dir_ / "trials.jsonl").string(), trial,
-                                  it->second.params.dump(), key));
+          throw Error(
+              fmt::format("{}: trial {} was recorded with params {} but the search now asks for {}; "
+                          "use a new --run-dir",
+                          (dir_ / "trials.jsonl").string(), trial, it->second.params.dump(), key));
         r = it->second;
         have = true;
       }
@@ -540,7 +542,7 @@ void Driver::write_outputs() {
     std::stringstream text;
     text << in.rdbuf();
     write_file_atomic(dir_ / "best.toml", fmt::format("# best of sweep '{}': {}, {} = {}\n{}", c_.name, rs[0]->run_dir,
-                                                     c_.objective, *rs[0]->objective, text.str()));
+                                                      c_.objective, *rs[0]->objective, text.str()));
     fmt::print("best: {} ({} = {}), config {}\n", rs[0]->run_dir, c_.objective, *rs[0]->objective,
                (dir_ / "best.toml").string());
   }
@@ -555,8 +557,7 @@ int Driver::run() {
     std::stringstream old;
     old << std::ifstream(state).rdbuf();
     if (old.str() != text.str())
-      fail("{}: the sweep file differs from {} that started this sweep; use a new --run-dir", c_.file,
-           state.string());
+      fail("{}: the sweep file differs from {} that started this sweep; use a new --run-dir", c_.file, state.string());
   } else if (o_.resume) {
     fail("--resume: no sweep to resume in {} (run without --resume to start it)", dir_.string());
   }
@@ -618,8 +619,9 @@ int Driver::run() {
   }
   jsonl_ = AppendFile();
   write_outputs();
-  if (rc == 130) fmt::print(stderr, "sweep interrupted; run `covar sweep {} --resume{}` to continue\n", c_.file,
-                            o_.run_dir.empty() ? "" : " --run-dir " + o_.run_dir);
+  if (rc == 130)
+    fmt::print(stderr, "sweep interrupted; run `covar sweep {} --resume{}` to continue\n", c_.file,
+               o_.run_dir.empty() ? "" : " --run-dir " + o_.run_dir);
   if (rc == 0 && no_best_)
     fail("no trial finished in {}; the errors are in {}", dir_.string(), (dir_ / "trials.jsonl").string());
   return rc;

@@ -3,8 +3,8 @@
 // trials.jsonl, summary.csv and best.toml (format and layout: docs/sweeps.md).
 #pragma once
 
-#include <nlohmann/json.hpp>
 #include <toml++/toml.h>
+#include <nlohmann/json.hpp>
 
 #include <cstdint>
 #include <filesystem>
@@ -32,9 +32,9 @@ struct Variant {
 inline constexpr const char* kVariantKey = "variant";
 
 struct SweepConfig {
-  std::string file;         // the sweep file as given
-  std::string name;         // default: the file's stem
-  std::string base_config;  // resolved against the sweep file's folder
+  std::string file;                    // the sweep file as given
+  std::string name;                    // default: the file's stem
+  std::string base_config;             // resolved against the sweep file's folder
   std::vector<std::string> overrides;  // fixed key=value for every trial
   std::vector<Param> params;
   std::vector<Variant> variants;  // grid only
@@ -43,14 +43,14 @@ struct SweepConfig {
   std::string replicate_key = "seed";
   std::string method = "grid";  // grid | random | nlopt
   std::string algorithm = "LN_SBPLX";
-  int trials = 0;                // budget; 0 with grid = every combination
-  std::string objective;         // eval:FIELD.PATH | metric:FIELD
+  int trials = 0;                 // budget; 0 with grid = every combination
+  std::string objective;          // eval:FIELD.PATH | metric:FIELD
   std::string mode = "minimize";  // minimize | maximize
-  int metric_window = 1;         // metric: the mean of the last this many logged values
-  std::string metric_stage;      // metric: only lines of this stage ("" = any)
-  int workers = 0;               // `covar train --workers`
-  int threads = 1;               // `covar train --threads`
-  bool eval = true;              // false passes --no-eval (objective must be a metric:)
+  int metric_window = 1;          // metric: the mean of the last this many logged values
+  std::string metric_stage;       // metric: only lines of this stage ("" = any)
+  int workers = 0;                // `covar train --workers`
+  int threads = 1;                // `covar train --threads`
+  bool eval = true;               // false passes --no-eval (objective must be a metric:)
   uint64_t seed = 1;
   std::optional<double> failure_penalty;  // nlopt: the value a failed trial reports
   PruneConfig prune;
@@ -82,7 +82,7 @@ struct SweepOptions {
   std::string run_dir;  // "" = runs/NAME
   int parallel = 1;
   bool resume = false;
-  bool dry_run = false;  // list the trials (configs checked), run nothing, write nothing
+  bool dry_run = false;      // list the trials (configs checked), run nothing, write nothing
   std::string covar_binary;  // the binary that runs `covar train` (this one)
 };
 

@@ -41,8 +41,8 @@ Param read_param(const ConfigNode& n, const std::string& method) {
   std::string type;
   if (!n.has("type")) n.fail("type", "missing; one of choice, uniform, log_uniform, int");
   n.read_choice("type", type, {"choice", "uniform", "log_uniform", "int"});
-  p.type = type == "choice" ? ParamType::kChoice
-           : type == "uniform" ? ParamType::kUniform
+  p.type = type == "choice"        ? ParamType::kChoice
+           : type == "uniform"     ? ParamType::kUniform
            : type == "log_uniform" ? ParamType::kLogUniform
                                    : ParamType::kInt;
   p.values = read_values(n);
@@ -54,8 +54,7 @@ Param read_param(const ConfigNode& n, const std::string& method) {
     if (p.values.empty()) n.fail("values", "a choice param needs values = [...]");
     if (has_low || has_high) n.fail(has_low ? "low" : "high", "a choice param takes values, not low/high");
   } else {
-    if (!has_low || !has_high)
-      n.fail(has_low ? "high" : "low", fmt::format("a {} param needs low and high", type));
+    if (!has_low || !has_high) n.fail(has_low ? "high" : "low", fmt::format("a {} param needs low and high", type));
     if (!(p.low <= p.high)) n.fail("high", fmt::format("high ({}) is below low ({})", p.high, p.low));
     if (p.type == ParamType::kLogUniform && !(p.low > 0))
       n.fail("low", fmt::format("a log_uniform param needs low > 0, got {}", p.low));
@@ -65,11 +64,12 @@ Param read_param(const ConfigNode& n, const std::string& method) {
       if (!v.is_number()) n.fail("values", fmt::format("a {} param's values must be numbers", type));
       const double d = v.get<double>();
       if (d < p.low || d > p.high) n.fail("values", fmt::format("value {} is outside [{}, {}]", d, p.low, p.high));
-      if (p.type == ParamType::kInt && !v.is_number_integer()) n.fail("values", "an int param's values must be integers");
+      if (p.type == ParamType::kInt && !v.is_number_integer())
+        n.fail("values", "an int param's values must be integers");
     }
     if (method == "grid" && p.values.empty() && p.type != ParamType::kInt && p.grid_points == 0)
-      n.fail("grid_points", fmt::format("method 'grid' needs values = [...] or grid_points = N for the {} param '{}'",
-                                        type, p.key));
+      n.fail("grid_points",
+             fmt::format("method 'grid' needs values = [...] or grid_points = N for the {} param '{}'", type, p.key));
   }
   n.check_unknown();
   return p;
@@ -139,19 +139,22 @@ SweepConfig load_sweep_config(const std::string& path) {
     n.fail("algorithm", fmt::format("unknown NLopt algorithm '{}' (one of {})", c.algorithm, names));
   }
   n.read_in_range("trials", c.trials, 0, 100000);
-  if (c.method != "grid" && c.trials == 0) n.fail("trials", fmt::format("method '{}' needs trials = N (the budget)", c.method));
+  if (c.method != "grid" && c.trials == 0)
+    n.fail("trials", fmt::format("method '{}' needs trials = N (the budget)", c.method));
   n.require("objective", c.objective);
   const bool is_eval = c.objective.rfind("eval:", 0) == 0, is_metric = c.objective.rfind("metric:", 0) == 0;
   if ((!is_eval && !is_metric) || c.objective.find(':') + 1 == c.objective.size())
     n.fail("objective", fmt::format("'{}': expected eval:FIELD (e.g. eval:success.train.all.rate) or metric:FIELD "
-                                    "(e.g. metric:loss)", c.objective));
+                                    "(e.g. metric:loss)",
+                                    c.objective));
   n.read_choice("mode", c.mode, {"minimize", "maximize"});
   n.read_in_range("metric_window", c.metric_window, 1, 1000000);
   n.read_choice("metric_stage", c.metric_stage, {"", "video_pretrain", "cotrain", "refine"});
   n.read_in_range("workers", c.workers, 0, 256);
   n.read_in_range("threads", c.threads, 1, 1024);
   n.read("eval", c.eval);
-  if (!c.eval && is_eval) n.fail("eval", fmt::format("eval = false, but the objective '{}' needs the evaluation", c.objective));
+  if (!c.eval && is_eval)
+    n.fail("eval", fmt::format("eval = false, but the objective '{}' needs the evaluation", c.objective));
   n.read("seed", c.seed);
   double penalty = 0;
   if (n.read("failure_penalty", penalty)) {
@@ -164,7 +167,8 @@ SweepConfig load_sweep_config(const std::string& path) {
     if (c.method == "nlopt" && c.params.back().type == ParamType::kChoice)
       p.fail("type", "method 'nlopt' searches uniform, log_uniform and int params, not choice");
     for (size_t i = 0; i + 1 < c.params.size(); ++i)
-      if (c.params[i].key == c.params.back().key) p.fail("key", fmt::format("'{}' is swept twice", c.params.back().key));
+      if (c.params[i].key == c.params.back().key)
+        p.fail("key", fmt::format("'{}' is swept twice", c.params.back().key));
   }
   for (const auto& v : n.children("variants")) {
     if (c.method != "grid") v.fail("name", fmt::format("[[variants]] need method = \"grid\" (got '{}')", c.method));
@@ -173,11 +177,13 @@ SweepConfig load_sweep_config(const std::string& path) {
       if (c.variants[i].name == c.variants.back().name)
         v.fail("name", fmt::format("variant '{}' is given twice", c.variants.back().name));
   }
-  if (c.params.empty() && c.variants.empty()) n.fail("params", "a sweep needs at least one [[params]] table (or [[variants]])");
+  if (c.params.empty() && c.variants.empty())
+    n.fail("params", "a sweep needs at least one [[params]] table (or [[variants]])");
   if (!c.variants.empty())
     for (size_t i = 0; i < c.params.size(); ++i)
       if (c.params[i].key == kVariantKey)
-        ps[i].fail("key", fmt::format("'{}' names the [[variants]] of this sweep; it cannot be a [[params]] key", kVariantKey));
+        ps[i].fail("key", fmt::format("'{}' names the [[variants]] of this sweep; it cannot be a [[params]] key",
+                                      kVariantKey));
   if (n.read("replicate_key", c.replicate_key)) {
     bool swept = false;
     for (const auto& p : c.params) swept |= p.key == c.replicate_key;
@@ -197,7 +203,8 @@ SweepConfig load_sweep_config(const std::string& path) {
       for (size_t i = 0; i < c.prune.at_steps.size(); ++i)
         if (c.prune.at_steps[i] <= 0 || (i > 0 && c.prune.at_steps[i] <= c.prune.at_steps[i - 1]))
           pr.fail("at_steps", "expected increasing positive steps");
-      if (!is_metric) pr.fail("enabled", "pruning compares a metric: objective at its steps; eval: runs only at the end");
+      if (!is_metric)
+        pr.fail("enabled", "pruning compares a metric: objective at its steps; eval: runs only at the end");
     }
   }
   n.check_unknown();

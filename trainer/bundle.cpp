@@ -31,9 +31,7 @@ constexpr const char* kTextEmbeddings = "text_embeddings.safetensors";
 class StringSink : public FileSink {
  public:
   std::string bytes;
-  void write(const void* data, size_t n) override {
-    bytes.append(static_cast<const char*>(data), n);
-  }
+  void write(const void* data, size_t n) override { bytes.append(static_cast<const char*>(data), n); }
   void sync() override {}
   void close() override {}
 };
@@ -41,8 +39,7 @@ class StringSink : public FileSink {
 std::string arena_safetensors(const ParamArena<float>& a, const std::string& content) {
   std::vector<TensorData> t;
   for (const auto& e : a.entries())
-    t.push_back(
-        {e.name, DType::F32, e.shape, a.params().data() + e.offset, e.numel * sizeof(float)});
+    t.push_back({e.name, DType::F32, e.shape, a.params().data() + e.offset, e.numel * sizeof(float)});
   StringSink s;
   write_safetensors(s, t, {{"format", "pt"}, {"covar.content", content}});
   return std::move(s.bytes);
@@ -55,8 +52,7 @@ toml::table inference_config(const RunConfig& rc) {
   auto copy = [](toml::table& to, const char* key, const toml::node* n) {
     if (n) n->visit([&](const auto& v) { to.insert(key, v); });
   };
-  for (const char* key : {"name", "seed", "model", "flow", "sample", "refine", "eval"})
-    copy(t, key, r.get(key));
+  for (const char* key : {"name", "seed", "model", "flow", "sample", "refine", "eval"}) copy(t, key, r.get(key));
   toml::table data;
   if (const toml::table* d = r["data"].as_table()) copy(data, "clip", d->get("clip"));
   if (rc.model.text.encoder == TextSource::kPrecomputed) data.insert("text_embeddings", kTextEmbeddings);
@@ -92,9 +88,7 @@ json policy_json(OpenedRun& run) {
   const data::Dataset& ds = *run.dataset;
   const data::ClipConfig& clip = rc.job.clip;
   json j;
-  j["tokenizer"] = {{"pad", Tokenizer::kPad},
-                    {"unk", Tokenizer::kUnk},
-                    {"words", run.runner->tokenizer().words()}};
+  j["tokenizer"] = {{"pad", Tokenizer::kPad}, {"unk", Tokenizer::kUnk}, {"words", run.runner->tokenizer().words()}};
   j["normalizer"] = normalizer_json(run.runner->train_sampler().normalizer());
   j["action_stats"] = ds.stats.to_json();
   const int rh = ds.episodes.empty() ? m.height : ds.episodes[0].height;
@@ -107,17 +101,15 @@ json policy_json(OpenedRun& run) {
                 {"input",
                  "RGB uint8 (height, width, 3), upright; resized as training clips were to the "
                  "model's (3, height, width) in [-1, 1]"}};
-  j["actions"] = {
-      {"steps", m.action_steps},
-      {"dims", m.action_dim},
-      {"action_stride", clip.action_stride},
-      {"frame_stride", clip.frame_stride},
-      {"frames", m.frames},
-      {"mode", kind_name(clip.actions, data::kClipActionsNames)},
-      {"space", ds.sim_joints > 0 ? ds.sim_config().action_space : std::string("dataset")},
-      {"row0", "the joint state a0 the plan starts from"}};
-  j["dataset"] = {
-      {"format", ds.format}, {"sim_joints", ds.sim_joints}, {"sim_scenes", ds.sim_scenes}};
+  j["actions"] = {{"steps", m.action_steps},
+                  {"dims", m.action_dim},
+                  {"action_stride", clip.action_stride},
+                  {"frame_stride", clip.frame_stride},
+                  {"frames", m.frames},
+                  {"mode", kind_name(clip.actions, data::kClipActionsNames)},
+                  {"space", ds.sim_joints > 0 ? ds.sim_config().action_space : std::string("dataset")},
+                  {"row0", "the joint state a0 the plan starts from"}};
+  j["dataset"] = {{"format", ds.format}, {"sim_joints", ds.sim_joints}, {"sim_scenes", ds.sim_scenes}};
   if (ds.sim_joints > 0) {
     const SimSetup s = sim_setup(ds, clip);
     j["sim"] = sim_json(s.sim);
@@ -169,8 +161,7 @@ json verify_manifest(const fs::path& dir) {
     fail("{}: key 'format': not \"{}\"", mf.string(), kBundleFormat);
   const int version = r.get<int>(m, "version", "version");
   if (version != kBundleVersion)
-    fail("{}: key 'version': {} (this covar reads version {})", mf.string(), version,
-         kBundleVersion);
+    fail("{}: key 'version': {} (this covar reads version {})", mf.string(), version, kBundleVersion);
   const json& files = r.at(m, "files", "files");
   if (!files.is_object()) fail("{}: key 'files': expected an object", mf.string());
   for (const char* need : {kConfig, kPolicy, kModel})
@@ -192,8 +183,8 @@ json verify_manifest(const fs::path& dir) {
   return m;
 }
 
-std::vector<double> doubles(const JsonReader& r, const json& obj, const std::string& key,
-                            const std::string& path, size_t want) {
+std::vector<double> doubles(const JsonReader& r, const json& obj, const std::string& key, const std::string& path,
+                            size_t want) {
   const auto v = r.get<std::vector<double>>(obj, key, path);
   if (v.size() != want) fail("{}: key '{}': {} values, expected {}", r.file, path, v.size(), want);
   return v;
@@ -216,30 +207,25 @@ ExportSummary export_bundle(const std::string& src, const fs::path& out_in, File
   const fs::path out = fs::absolute(out_in).lexically_normal();
   std::error_code ec;
   if (fs::exists(fs::symlink_status(out, ec)))
-    fail("{}: already exists (export writes a new directory: remove it or choose another --out)",
-         out.string());
+    fail("{}: already exists (export writes a new directory: remove it or choose another --out)", out.string());
   const fs::path parent = out.parent_path();
-  if (!fs::is_directory(parent, ec))
-    fail("{}: no such directory (the parent of --out)", parent.string());
+  if (!fs::is_directory(parent, ec)) fail("{}: no such directory (the parent of --out)", parent.string());
 
   OpenedRun run = open_run(src);
   std::vector<std::pair<std::string, std::string>> files;  // written in this order, manifest last
   const toml::table cfg = inference_config(run.config);
   files.emplace_back(
-      kConfig, "# covar policy bundle: the inference sections of the run's resolved config\n" +
-                   to_toml_string(cfg));
+      kConfig, "# covar policy bundle: the inference sections of the run's resolved config\n" + to_toml_string(cfg));
   files.emplace_back(kPolicy, policy_json(run).dump(2) + "\n");
   files.emplace_back(kModel, arena_safetensors(run.cotrain->arena(), run.weights.weights));
-  if (run.refine)
-    files.emplace_back(kRefine, arena_safetensors(run.refine->arena(), run.weights.refine_weights));
+  if (run.refine) files.emplace_back(kRefine, arena_safetensors(run.refine->arena(), run.weights.refine_weights));
   if (run.config.model.text.encoder == TextSource::kPrecomputed) {
     const std::vector<uint8_t> b = read_file_bytes(run.config.job.text_embeddings);
     files.emplace_back(kTextEmbeddings, std::string(b.begin(), b.end()));
   }
-  json manifest = {
-      {"format", kBundleFormat}, {"version", kBundleVersion},
-      {"name", run.config.name}, {"step", run.step},
-      {"stage", run.stage},      {"source", fs::absolute(src).lexically_normal().string()}};
+  json manifest = {{"format", kBundleFormat}, {"version", kBundleVersion},
+                   {"name", run.config.name}, {"step", run.step},
+                   {"stage", run.stage},      {"source", fs::absolute(src).lexically_normal().string()}};
   manifest.update(run.weights.to_json());
   json listed = json::object();
   ExportSummary summary{{}, run.step, run.stage, run.weights};
@@ -256,8 +242,7 @@ ExportSummary export_bundle(const std::string& src, const fs::path& out_in, File
     fsys.make_dir(tmp);
     for (const auto& [name, bytes] : files) write_file_atomic(tmp / name, bytes, 0644, fsys);
     fsys.sync_dir(tmp);
-    if (fs::exists(fs::symlink_status(out, ec)))
-      fail("{}: appeared during the export", out.string());
+    if (fs::exists(fs::symlink_status(out, ec))) fail("{}: appeared during the export", out.string());
     fsys.rename(tmp, out);
     fsys.sync_dir(parent);
   } catch (const Error& e) {
@@ -318,13 +303,11 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
 
   const json& tok = r.at(j, "tokenizer", "tokenizer");
   auto words = r.get<std::vector<std::string>>(tok, "words", "tokenizer.words");
-  if (!std::is_sorted(words.begin(), words.end()) ||
-      std::adjacent_find(words.begin(), words.end()) != words.end())
-    fail("{}: key 'tokenizer.words': not sorted and unique (ids follow the sorted words)",
-         pj.string());
+  if (!std::is_sorted(words.begin(), words.end()) || std::adjacent_find(words.begin(), words.end()) != words.end())
+    fail("{}: key 'tokenizer.words': not sorted and unique (ids follow the sorted words)", pj.string());
   if (int(words.size()) + 2 > m.text.vocab_size)
-    fail("{}: key 'tokenizer.words': {} words do not fit model.text.vocab_size {}", pj.string(),
-         words.size(), m.text.vocab_size);
+    fail("{}: key 'tokenizer.words': {} words do not fit model.text.vocab_size {}", pj.string(), words.size(),
+         m.text.vocab_size);
   p->tokenizer_ = Tokenizer(std::move(words));
 
   const json& nj = r.at(j, "normalizer", "normalizer");
@@ -335,8 +318,7 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
   n.delta_rows = r.get<int>(nj, "delta_rows", "normalizer.delta_rows");
   if (n.delta_rows < 0 || n.delta_rows > m.action_steps)
     fail("{}: key 'normalizer.delta_rows': {} (0..{})", pj.string(), n.delta_rows, m.action_steps);
-  n.delta_offset =
-      doubles(r, nj, "delta_offset", "normalizer.delta_offset", size_t(n.delta_rows) * L);
+  n.delta_offset = doubles(r, nj, "delta_offset", "normalizer.delta_offset", size_t(n.delta_rows) * L);
   n.delta_scale = doubles(r, nj, "delta_scale", "normalizer.delta_scale", size_t(n.delta_rows) * L);
   p->norm_ = &p->bundle_norm_;
 
@@ -350,10 +332,9 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
   lay.sim_scenes = r.get<std::string>(dj, "sim_scenes", "dataset.sim_scenes");
   p->layout_ = &lay;
   const json& img = r.at(j, "image", "image");
-  if (r.get<int>(img, "height", "image.height") != m.height ||
-      r.get<int>(img, "width", "image.width") != m.width)
-    fail("{}: key 'image': {}x{} differs from config.toml's model {}x{}", pj.string(),
-         img.value("height", 0), img.value("width", 0), m.height, m.width);
+  if (r.get<int>(img, "height", "image.height") != m.height || r.get<int>(img, "width", "image.width") != m.width)
+    fail("{}: key 'image': {}x{} differs from config.toml's model {}x{}", pj.string(), img.value("height", 0),
+         img.value("width", 0), m.height, m.width);
 
   const json& sj = r.at(j, "sim", "sim");
   if (!sj.is_null()) {
@@ -371,14 +352,11 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
     s.render_width = r.get<int>(ej, "render_width", "eval.render_width");
     if (s.render_height < 1 || s.render_width < 1 || s.render_height > data::kMaxImageSide ||
         s.render_width > data::kMaxImageSide)
-      fail("{}: key 'eval.render_height': {}x{} is not an image size", pj.string(), s.render_height,
-           s.render_width);
-    if (s.sim.joints < 3 || s.sim.joints > 8)
-      fail("{}: key 'sim.joints': {} (3..8)", pj.string(), s.sim.joints);
+      fail("{}: key 'eval.render_height': {}x{} is not an image size", pj.string(), s.render_height, s.render_width);
+    if (s.sim.joints < 3 || s.sim.joints > 8) fail("{}: key 'sim.joints': {} (3..8)", pj.string(), s.sim.joints);
     const int sim_l = s.sim.action_space == "ee" ? 3 : s.sim.joints + 1;
     if (sim_l != L)
-      fail("{}: key 'sim': the simulator's actions have {} dims, model.action_dim is {}",
-           pj.string(), sim_l, L);
+      fail("{}: key 'sim': the simulator's actions have {} dims, model.action_dim is {}", pj.string(), sim_l, L);
     p->sim_ = std::move(s);
   }
 
@@ -393,8 +371,8 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
   init_from(ic, p->bundle_cotrain_->arena());
   p->cotrain_ = p->bundle_cotrain_.get();
   if (weights_hash(p->cotrain_->arena()) != p->weights_.hash)
-    fail("{}: weights_hash {} differs from manifest.json's {}", ic.from,
-         hex64(weights_hash(p->cotrain_->arena())), hex64(p->weights_.hash));
+    fail("{}: weights_hash {} differs from manifest.json's {}", ic.from, hex64(weights_hash(p->cotrain_->arena())),
+         hex64(p->weights_.hash));
   if (fs::exists(dir / kRefine)) {
     p->bundle_refine_ = std::make_unique<RefineModel<float>>(rc.refine, rc.model);
     ic.from = (dir / kRefine).string();
@@ -417,9 +395,7 @@ int Policy::scene_count() const {
 }
 
 data::EvalEpisode Policy::scene(int k) const {
-  if (!sim_)
-    fail("{}: no simulator (the policy was not trained on simulator data): no scenes",
-         path_.string());
+  if (!sim_) fail("{}: no simulator (the policy was not trained on simulator data): no scenes", path_.string());
   const data::Sim sim(sim_->sim);
   EvalScenes sc = eval_scenes(sim, sim_->tasks, config_.seed, config_.train.eval_episodes, "both");
   if (k < 0 || k >= int(sc.episodes.size()))
@@ -431,8 +407,7 @@ data::EvalEpisode Policy::scene(int k) const {
 std::vector<float> Policy::normalised_state(const std::vector<float>& raw) const {
   const int L = config_.model.action_dim;
   if (int(raw.size()) != L)
-    fail("joint state of {} values: the policy's actions have {} dims (model.action_dim)",
-         raw.size(), L);
+    fail("joint state of {} values: the policy's actions have {} dims (model.action_dim)", raw.size(), L);
   std::vector<float> out(static_cast<size_t>(L), 0.0f);
   norm_->normalize(raw.data(), out.data(), 1);
   return out;

@@ -6,10 +6,10 @@
 #include <ctime>
 
 #include <cmath>
-#include <set>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <opencv2/videoio.hpp>
+#include <set>
 
 #include "checkpoints/checkpoint.h"
 #include "checkpoints/init_from.h"
@@ -32,15 +32,24 @@ SuccessCount total(const SuccessTable& t) {
 }
 
 nlohmann::json EvalResult::to_json() const {
-  nlohmann::json j = {{"step", step}, {"stage", stage}, {"video_clips", video_clips},
-                      {"psnr", psnr}, {"ssim", ssim}, {"action_mse", action_mse}, {"action_l1", action_l1},
-                      {"action_mse_raw", action_mse_raw}, {"action_l1_raw", action_l1_raw}, {"mode", mode}};
+  nlohmann::json j = {{"step", step},
+                      {"stage", stage},
+                      {"video_clips", video_clips},
+                      {"psnr", psnr},
+                      {"ssim", ssim},
+                      {"action_mse", action_mse},
+                      {"action_l1", action_l1},
+                      {"action_mse_raw", action_mse_raw},
+                      {"action_l1_raw", action_l1_raw},
+                      {"mode", mode}};
   if (oracle) j["oracle"] = true;
   if (image_sensitivity) j["image_sensitivity"] = *image_sensitivity;
   if (instruction_sensitivity) j["instruction_sensitivity"] = *instruction_sensitivity;
   if (refined_error)
-    j["action_error_refined"] = {{"mse", refined_error->mse}, {"l1", refined_error->l1},
-                                 {"mse_raw", refined_error->mse_raw}, {"l1_raw", refined_error->l1_raw}};
+    j["action_error_refined"] = {{"mse", refined_error->mse},
+                                 {"l1", refined_error->l1},
+                                 {"mse_raw", refined_error->mse_raw},
+                                 {"l1_raw", refined_error->l1_raw}};
   auto table = [](const SuccessTable& m) {
     nlohmann::json t = nlohmann::json::object();
     for (const auto& [g, c] : m) t[g] = {{"successes", c.successes}, {"trials", c.trials}, {"rate", c.rate()}};
@@ -78,7 +87,9 @@ std::string EvalResult::markdown() const {
                          : fmt::format("## Evaluation at step {} ({}, {})\n\n", step, stage, mode);
   // Columns: each phrasing set, then each again with refinement.
   std::vector<std::pair<std::string, const SuccessTable*>> cols;
-  auto label = [](const std::string& set) { return set == kPhrasingTrain ? std::string("training phrasings") : std::string("held-out phrasings"); };
+  auto label = [](const std::string& set) {
+    return set == kPhrasingTrain ? std::string("training phrasings") : std::string("held-out phrasings");
+  };
   for (const char* set : {kPhrasingTrain, kPhrasingHeldOut})
     if (success.count(set)) cols.emplace_back(label(set), &success.at(set));
   for (const char* set : {kPhrasingTrain, kPhrasingHeldOut})
@@ -104,16 +115,21 @@ std::string EvalResult::markdown() const {
   }
   s += "\n\n";
   if (!oracle && video_clips > 0)
-    s += fmt::format("| video PSNR | video SSIM | action MSE | action L1 | action MSE (raw) | action L1 (raw) |\n"
-                     "|---|---|---|---|---|---|\n| {:.2f} dB | {:.3f} | {:.4f} | {:.4f} | {:.5f} | {:.4f} |\n"
-                     "\n({} validation clips; success over fresh scenes, each with a training and a held-out phrasing)\n",
-                     psnr, ssim, action_mse, action_l1, action_mse_raw, action_l1_raw, video_clips);
+    s += fmt::format(
+        "| video PSNR | video SSIM | action MSE | action L1 | action MSE (raw) | action L1 (raw) |\n"
+        "|---|---|---|---|---|---|\n| {:.2f} dB | {:.3f} | {:.4f} | {:.4f} | {:.5f} | {:.4f} |\n"
+        "\n({} validation clips; success over fresh scenes, each with a training and a held-out phrasing)\n",
+        psnr, ssim, action_mse, action_l1, action_mse_raw, action_l1_raw, video_clips);
   if (!oracle && image_sensitivity)
-    s += fmt::format("\nImage sensitivity {:.2f} (action change when the condition frame is another clip's, over the "
-                     "demonstrations' own difference; 0 = the image is ignored)\n", *image_sensitivity);
+    s += fmt::format(
+        "\nImage sensitivity {:.2f} (action change when the condition frame is another clip's, over the "
+        "demonstrations' own difference; 0 = the image is ignored)\n",
+        *image_sensitivity);
   if (!oracle && instruction_sensitivity)
-    s += fmt::format("\nInstruction sensitivity {:.2f} (the same with another clip's instruction; 0 = the instruction "
-                     "is ignored)\n", *instruction_sensitivity);
+    s += fmt::format(
+        "\nInstruction sensitivity {:.2f} (the same with another clip's instruction; 0 = the instruction "
+        "is ignored)\n",
+        *instruction_sensitivity);
   if (!oracle && refined_error)
     s += fmt::format("\nRefined actions on the same clips: MSE {:.4f}, L1 {:.4f}, MSE (raw) {:.5f}, L1 (raw) {:.4f}\n",
                      refined_error->mse, refined_error->l1, refined_error->mse_raw, refined_error->l1_raw);
@@ -152,7 +168,8 @@ double ssim_channel(const cv::Mat& a, const cv::Mat& b) {
 }
 
 // Frames 1..F-1 of two clips: PSNR (dB, data range 1) and mean SSIM over frames and channels.
-std::pair<double, double> video_metrics(const std::vector<float>& gen, const std::vector<float>& gt, int F, int H, int W) {
+std::pair<double, double> video_metrics(const std::vector<float>& gen, const std::vector<float>& gt, int F, int H,
+                                        int W) {
   double se = 0, ssim = 0;
   int64_t n = 0;
   for (int f = 1; f < F; ++f)
@@ -245,8 +262,8 @@ std::vector<Generated> generate(const SamplingContext& ctx, CovarModel<float>& m
     pre.push_back(ctx.encode(texts[i], ids.back().data(), masks.back().data()));
   }
   for (size_t i = 0; i < first_frames.size(); ++i)
-    reqs.push_back({tok[i].data(), a0[i].data(), ids[i].data(), masks[i].data(), pre[i].empty() ? nullptr : pre[i].data(),
-                    seeds[i]});
+    reqs.push_back({tok[i].data(), a0[i].data(), ids[i].data(), masks[i].data(),
+                    pre[i].empty() ? nullptr : pre[i].data(), seeds[i]});
   const auto res = flow_sample(model, ctx.job.flow, ctx.job.sample, reqs);
   std::vector<Generated> out;
   for (const auto& r : res) {
@@ -415,7 +432,8 @@ void evaluate_rollouts(const SamplingContext& ctx, CovarModel<float>& model, Ref
         const auto gen = generate(ctx, model, ff, a0, texts, seeds);
         for (size_t j = c0; j < c1; ++j) {
           const std::vector<float> acts =
-              refined ? refine_actions(ctx, *refine, ff[j - c0], gen[j - c0].actions, texts[j - c0]) : gen[j - c0].actions;
+              refined ? refine_actions(ctx, *refine, ff[j - c0], gen[j - c0].actions, texts[j - c0])
+                      : gen[j - c0].actions;
           plans[j].resize(size_t(T) * L);
           norm.denormalize(acts.data(), plans[j].data(), T);
         }
@@ -427,7 +445,8 @@ void evaluate_rollouts(const SamplingContext& ctx, CovarModel<float>& model, Ref
   if (refine) tally(sc, data::run_episodes(sim, sc.episodes, T, exec, planner(true)), true, r);
 }
 
-EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, const data::Dataset& ds, const EvalSettings& st) {
+EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, const data::Dataset& ds,
+                           const EvalSettings& st) {
   if (ds.sim_joints <= 0) fail("the oracle needs simulator data (the dataset has no simulator states)");
   const data::ClipConfig& clip = rc.job.clip;
   const data::Sim sim(ds.sim_config());
@@ -506,16 +525,16 @@ SampledClip sample_clip(const SamplingContext& ctx, CovarModel<float>& model, Re
   return sample_actions(ctx, model, refine, ff, a0, instruction, seed);
 }
 
-void write_sampled_clip(const fs::path& base_path, const ModelConfig& m, const data::Dataset& ds,
-                        const data::Clip& gt, const SampledClip& s) {
+void write_sampled_clip(const fs::path& base_path, const ModelConfig& m, const data::Dataset& ds, const data::Clip& gt,
+                        const SampledClip& s) {
   const int F = m.frames, H = m.height, W = m.width, T = m.action_steps, L = m.action_dim;
   const int tile = std::max(96, H * 2);
   const auto gen_path = data::action_path(s.raw_actions.data(), T, L, ds, tile, tile);
   // A start without ground truth (a scene or an image) has one frame and no raw actions.
   const bool has_gt = gt.raw_actions.size() == size_t(T) * L;
   const int gt_frames = int(gt.video.size() / (size_t(3) * H * W));
-  const auto gt_path = has_gt ? data::action_path(gt.raw_actions.data(), T, L, ds, tile, tile)
-                              : std::vector<cv::Point2f>{};
+  const auto gt_path =
+      has_gt ? data::action_path(gt.raw_actions.data(), T, L, ds, tile, tile) : std::vector<cv::Point2f>{};
   // Row 0: ground-truth frames; row 1: generated frames; both with both trajectories
   // (generated blue, ground truth red; the images here are RGB).
   cv::Mat sheet(2 * tile, F * tile, CV_8UC3, cv::Scalar(255, 255, 255));
@@ -564,9 +583,10 @@ void write_samples(const RunDir& dir, JobRunner& runner, CovarModel<float>& mode
   const int n = std::min<int>(episodes, int(src.episodes().size()));
   for (int i = 0; i < n; ++i) {
     const data::Clip clip = src.clip_at(src.episodes()[size_t(i)], 0);
-    const SampledClip s = sample_clip(sampling_context(runner), model, nullptr, clip, clip.instruction, 7 + uint64_t(i));
-    write_sampled_clip(dir.samples() / fmt::format("step-{:08d}-{}", step, i), runner.config().model,
-                       runner.dataset(), clip, s);
+    const SampledClip s =
+        sample_clip(sampling_context(runner), model, nullptr, clip, clip.instruction, 7 + uint64_t(i));
+    write_sampled_clip(dir.samples() / fmt::format("step-{:08d}-{}", step, i), runner.config().model, runner.dataset(),
+                       clip, s);
   }
 }
 
@@ -581,12 +601,12 @@ nlohmann::json EvaluatedWeights::to_json() const {
 
 namespace {
 // base.json, base.md and base-episodes.jsonl in `into`; returns the JSON and Markdown texts.
-std::pair<std::string, std::string> write_eval_files(const fs::path& into, const std::string& base,
-                                                     const EvalResult& r, const EvaluatedWeights& w) {
+std::pair<std::string, std::string> write_eval_files(const fs::path& into, const std::string& base, const EvalResult& r,
+                                                     const EvaluatedWeights& w) {
   nlohmann::json j = r.to_json();
   j.update(w.to_json());
-  const std::string md = r.markdown() + fmt::format("Weights: {} (weights_hash {})\n", w.weights,
-                                                    j["weights_hash"].get<std::string>());
+  const std::string md =
+      r.markdown() + fmt::format("Weights: {} (weights_hash {})\n", w.weights, j["weights_hash"].get<std::string>());
   write_file_atomic(into / (base + ".json"), j.dump(2) + "\n");
   write_file_atomic(into / (base + ".md"), md);
   if (!r.episodes.empty()) {
@@ -637,9 +657,9 @@ CovarModel<float>& load_cotrain_weights(const RunConfig& rc, const RunDir& dir, 
 }
 
 namespace {
-EvalResult eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
-                          CovarModel<float>& model, RefineModel<float>* refine, const EvaluatedWeights& w,
-                          int64_t step, const std::string& stage) {
+EvalResult eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& runner, CovarModel<float>& model,
+                          RefineModel<float>* refine, const EvaluatedWeights& w, int64_t step,
+                          const std::string& stage) {
   EvalSettings es;
   es.clips = rc.train.sample_episodes > 0 ? std::max(2, rc.train.sample_episodes) : 2;
   es.episodes_per_task = rc.train.eval_episodes;
@@ -655,17 +675,16 @@ EvalResult eval_and_write(const RunConfig& rc, const RunDir& dir, JobRunner& run
 
 // The stage's weights an evaluation takes: the EMA shadow when there is one and
 // ema.use_for_inference says so, else the raw weights.
-std::span<const float> inference_params(const RunConfig& rc, const ParamArena<float>& trained,
-                                        const Ema* ema, std::string& which) {
+std::span<const float> inference_params(const RunConfig& rc, const ParamArena<float>& trained, const Ema* ema,
+                                        std::string& which) {
   const bool use_ema = ema && rc.ema.use_for_inference;
   which = use_ema ? "ema" : "model";
   return use_ema ? ema->weights() : trained.params();
 }
 
 // The runner's co-generation model holding the co-training stage's inference weights.
-CovarModel<float>& cotrain_eval_model(const RunConfig& rc, JobRunner& runner,
-                                      const CovarModel<float>& trained, const Ema* ema,
-                                      EvaluatedWeights& w) {
+CovarModel<float>& cotrain_eval_model(const RunConfig& rc, JobRunner& runner, const CovarModel<float>& trained,
+                                      const Ema* ema, EvaluatedWeights& w) {
   CovarModel<float>& eval_model = runner.model(StageKind::kCotrain);
   const auto p = inference_params(rc, trained.arena(), ema, w.weights);
   COVAR_ASSERT(p.size() == eval_model.arena().size());
@@ -676,9 +695,9 @@ CovarModel<float>& cotrain_eval_model(const RunConfig& rc, JobRunner& runner,
 }  // namespace
 
 std::optional<EvalResult> EvalHooks::during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
-                                CovarModel<float>* model, RefineModel<float>* refine,
-                                const Ema* ema, const std::vector<float>&, int64_t step,
-                                const std::string& stage) {
+                                                     CovarModel<float>* model, RefineModel<float>* refine,
+                                                     const Ema* ema, const std::vector<float>&, int64_t step,
+                                                     const std::string& stage) {
   EvaluatedWeights w;
   if (model) {
     CovarModel<float>& eval_model = cotrain_eval_model(rc, runner, *model, ema, w);
@@ -699,14 +718,13 @@ std::optional<EvalResult> EvalHooks::during_training(const RunConfig& rc, const 
 }
 
 std::optional<EvalResult> EvalHooks::after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
-                            CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
-                            const std::vector<float>& coarse, int64_t step,
-                            const std::string& stage) {
+                                                 CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
+                                                 const std::vector<float>& coarse, int64_t step,
+                                                 const std::string& stage) {
   if (stage == "video_pretrain") return std::nullopt;
   if (model && rc.train.sample_episodes > 0) {
     EvaluatedWeights w;
-    write_samples(dir, runner, cotrain_eval_model(rc, runner, *model, ema, w), step,
-                  rc.train.sample_episodes);
+    write_samples(dir, runner, cotrain_eval_model(rc, runner, *model, ema, w), step, rc.train.sample_episodes);
   }
   return during_training(rc, dir, runner, model, refine, ema, coarse, step, stage);
 }

@@ -60,8 +60,8 @@ struct EvalResult {
   // The same with the instruction of the next clip whose instruction differs (frame, state and
   // seed kept): 0 = the policy ignores what it is told (docs/training.md, "Evaluation").
   std::optional<double> instruction_sensitivity;
-  std::string mode;    // "open loop" | "closed loop, replanning every K frames"
-  bool oracle = false; // the expert's actions, not a model's
+  std::string mode;     // "open loop" | "closed loop, replanning every K frames"
+  bool oracle = false;  // the expert's actions, not a model's
   // By phrasing set ("train", "held_out"): generated actions, and with the refinement model.
   std::map<std::string, SuccessTable> success, success_refined;
   // One record per scored rollout (RUN/eval/step-XXXXXXXX-episodes.jsonl, docs/training.md):
@@ -78,10 +78,10 @@ struct EvalResult {
 };
 
 struct EvalSettings {
-  int clips = 4;             // validation clips for video and action metrics
-  int episodes_per_task = 2; // simulator scenes per task for success
+  int clips = 4;              // validation clips for video and action metrics
+  int episodes_per_task = 2;  // simulator scenes per task for success
   uint64_t seed = 1;
-  EvalConfig eval;           // phrasings and execution
+  EvalConfig eval;  // phrasings and execution
 };
 
 // Evaluates the co-generation model (weights already in `model`), and the refinement model
@@ -114,9 +114,9 @@ SamplingContext sampling_context(const JobRunner& runner);
 
 // One generated clip from a first frame and joint state with any instruction.
 struct SampledClip {
-  std::vector<float> video;                   // (F, 3, H, W) in [-1, 1]
-  std::vector<float> actions, raw_actions;    // (T, L) normalised / raw
-  std::vector<float> refined, refined_raw;    // with the refinement model (when given)
+  std::vector<float> video;                 // (F, 3, H, W) in [-1, 1]
+  std::vector<float> actions, raw_actions;  // (T, L) normalised / raw
+  std::vector<float> refined, refined_raw;  // with the refinement model (when given)
   std::string instruction;
 };
 // first_frame (3, H, W) in [-1, 1] at the model's resolution; a0 (L) the joint state,
@@ -192,12 +192,13 @@ std::filesystem::path write_manual_eval(const RunDir& dir, const EvalResult& r, 
 // when there was none); the trainer logs it in metrics.jsonl, then refreshes report.html.
 struct EvalHooks {
   static std::optional<EvalResult> during_training(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
-                              CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
-                              const std::vector<float>& coarse, int64_t step,
-                              const std::string& stage);
+                                                   CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
+                                                   const std::vector<float>& coarse, int64_t step,
+                                                   const std::string& stage);
   static std::optional<EvalResult> after_stage(const RunConfig& rc, const RunDir& dir, JobRunner& runner,
-                          CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
-                          const std::vector<float>& coarse, int64_t step, const std::string& stage);
+                                               CovarModel<float>* model, RefineModel<float>* refine, const Ema* ema,
+                                               const std::vector<float>& coarse, int64_t step,
+                                               const std::string& stage);
 };
 
 // Loads RUN/stages/cotrain (its ema.safetensors when ema.for_inference() and the checkpoint has
@@ -219,8 +220,8 @@ struct OpenedRun {
   RunDir dir;
   std::unique_ptr<data::Dataset> dataset;
   std::unique_ptr<JobRunner> runner;
-  CovarModel<float>* cotrain = nullptr;         // the co-generation weights (runner's model)
-  std::unique_ptr<RefineModel<float>> refine;   // when the run has a refinement stage done
+  CovarModel<float>* cotrain = nullptr;        // the co-generation weights (runner's model)
+  std::unique_ptr<RefineModel<float>> refine;  // when the run has a refinement stage done
   int64_t step = 0;
   std::string stage;
   EvaluatedWeights weights;  // what was loaded, for write_eval

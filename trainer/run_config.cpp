@@ -80,11 +80,11 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
     // or the coordinator's write times out first and the run aborts.
     const int lease_ms = rc.dds.lease_ms > 0 ? rc.dds.lease_ms : int(std::lround(rc.train.lease_seconds * 1000));
     if (rc.dds.max_blocking_ms < 2 * lease_ms)
-      root.child("dds").fail("max_blocking_ms",
-                             fmt::format("{} ms is less than twice the worker lease ({} ms, from {}): a write to a "
-                                         "stopped worker would time out before its lease expires",
-                                         rc.dds.max_blocking_ms, lease_ms,
-                                         rc.dds.lease_ms > 0 ? "dds.lease_ms" : "train.lease_seconds"));
+      root.child("dds").fail(
+          "max_blocking_ms",
+          fmt::format("{} ms is less than twice the worker lease ({} ms, from {}): a write to a "
+                      "stopped worker would time out before its lease expires",
+                      rc.dds.max_blocking_ms, lease_ms, rc.dds.lease_ms > 0 ? "dds.lease_ms" : "train.lease_seconds"));
   }
   {
     const ConfigNode d = root.child("data");
@@ -102,12 +102,15 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
     s.check_unknown();
     // Stages run in the paper's order; any may be left out (start later with init.from).
     size_t k = std::find(kinds.begin(), kinds.end(), st.name) - kinds.begin();
-    if (k < order) s.fail("name", fmt::format("stage '{}' must come before the stages above it "
-                                              "(order: video_pretrain, cotrain, refine)", st.name));
+    if (k < order)
+      s.fail("name", fmt::format("stage '{}' must come before the stages above it "
+                                 "(order: video_pretrain, cotrain, refine)",
+                                 st.name));
     order = k + 1;
     rc.stages.push_back(std::move(st));
   }
-  if (rc.stages.empty() && require_stages) throw Error(fmt::format("{}: no [[stages]]: a run needs at least one", source));
+  if (rc.stages.empty() && require_stages)
+    throw Error(fmt::format("{}: no [[stages]]: a run needs at least one", source));
   root.check_unknown();
   rc.job = read_job_config(t, source);
   rc.keys = root.log();
@@ -115,8 +118,7 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
   return rc;
 }
 
-RunConfig load_run_config(const std::string& path, const std::vector<std::string>& overrides,
-                          bool require_stages) {
+RunConfig load_run_config(const std::string& path, const std::vector<std::string>& overrides, bool require_stages) {
   return parse_run_config(load_config_file(path, overrides), path, require_stages);
 }
 

@@ -19,16 +19,16 @@
 #include "core/config.h"
 #include "model/gemm.h"
 
+#include "checkpoints/checkpoint.h"
+#include "checkpoints/init_from.h"
 #include "data/generate.h"
 #include "model/covar.h"
 #include "model/flow.h"
-#include "checkpoints/checkpoint.h"
-#include "checkpoints/init_from.h"
 #include "model/refine.h"
-#include "worker/job.h"
 #include "optim/adamw.h"
 #include "optim/ema.h"
 #include "optim/schedule.h"
+#include "worker/job.h"
 
 namespace covar {
 
@@ -45,12 +45,12 @@ struct DataConfig {
 void read_config(const ConfigNode& n, DataConfig& c);
 
 struct TrainConfig {
-  int global_batch = 8;     // samples per optimizer step
-  int shards = 4;           // micro-shards per step (fixed by config, never by the worker count)
-  int min_workers = 1;      // the coordinator waits for this many before step 0
+  int global_batch = 8;  // samples per optimizer step
+  int shards = 4;        // micro-shards per step (fixed by config, never by the worker count)
+  int min_workers = 1;   // the coordinator waits for this many before step 0
   int log_every = 1;
-  int eval_every = 0;          // 0 = at the end only
-  int eval_episodes = 4;       // per task group
+  int eval_every = 0;     // 0 = at the end only
+  int eval_episodes = 4;  // per task group
   int sample_episodes = 2;
   int refine_clips = 16;       // (coarse, ground truth) pairs the refine stage samples and trains on
   double lease_seconds = 1.0;  // worker liveliness lease
@@ -81,7 +81,7 @@ struct EvalConfig {
 void read_config(const ConfigNode& n, EvalConfig& c);
 
 struct StageConfig {
-  std::string name;   // video_pretrain | cotrain | refine
+  std::string name;  // video_pretrain | cotrain | refine
   int64_t steps = 0;
   OptimConfig optim;
   ScheduleConfig schedule;
@@ -118,7 +118,6 @@ struct RunConfig {
 RunConfig load_run_config(const std::string& path, const std::vector<std::string>& overrides = {},
                           bool require_stages = true);
 // From an already merged table (a worker receives the coordinator's resolved config).
-RunConfig parse_run_config(const toml::table& t, const std::string& source,
-                           bool require_stages = true);
+RunConfig parse_run_config(const toml::table& t, const std::string& source, bool require_stages = true);
 
 }  // namespace covar

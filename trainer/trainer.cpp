@@ -27,6 +27,7 @@
 
 #include "checkpoints/checkpoint.h"
 #include "checkpoints/weights_hash.h"
+#include "comm/netplan.h"
 #include "core/config_file.h"
 #include "core/dir_lock.h"
 #include "core/error.h"
@@ -39,7 +40,6 @@
 #include "trainer/evaluate.h"
 #include "trainer/run_config.h"
 #include "trainer/run_dir.h"
-#include "comm/netplan.h"
 #include "worker/worker.h"
 
 extern char** environ;
@@ -51,14 +51,20 @@ using Clock = std::chrono::steady_clock;
 namespace {
 
 std::atomic<int> g_signal{0};
-void on_signal(int sig) { g_signal.store(sig); }
+void on_signal(int sig) {
+  g_signal.store(sig);
+}
 
 // ---- progress -----------------------------------------------------------------------------------
 
 class Progress {
  public:
   Progress(bool enabled, int64_t total, int64_t from)
-      : enabled_(enabled), tty_(::isatty(STDERR_FILENO)), total_(total), from_(from), start_(Clock::now()),
+      : enabled_(enabled),
+        tty_(::isatty(STDERR_FILENO)),
+        total_(total),
+        from_(from),
+        start_(Clock::now()),
         last_(start_) {}
   void update(const std::string& stage, int64_t step, double loss, double lv, double la, double sps) {
     if (!enabled_) return;
@@ -67,8 +73,8 @@ class Progress {
     const int64_t done = step - from_;
     const double eta = done > 0 ? elapsed / done * double(total_ - step) : 0;
     const std::string line =
-        fmt::format("[{}] step {}/{}  loss {:.4f} (video {:.4f} action {:.4f})  {:.2f} samples/s  ETA {}",
-                    stage, step, total_, loss, lv, la, sps, format_eta(eta));
+        fmt::format("[{}] step {}/{}  loss {:.4f} (video {:.4f} action {:.4f})  {:.2f} samples/s  ETA {}", stage, step,
+                    total_, loss, lv, la, sps, format_eta(eta));
     if (tty_) {
       std::fprintf(stderr, "\r%s\x1b[K", line.c_str());
     } else if (std::chrono::duration<double>(now - last_).count() >= 5.0 || step == total_) {
@@ -131,8 +137,9 @@ class LocalWorkers {
   static constexpr int kRestartBudget = 8;
   pid_t spawn(int i) {
     const std::string out = (dir_.logs() / fmt::format("worker-{}.out", i)).string();
-    const std::vector<std::string> args = {exe_, "worker", "--join", dir_.root.string(), "--threads",
-                                           std::to_string(threads_), "--worker-id", std::to_string(i)};
+    const std::vector<std::string> args = {
+        exe_,          "worker",         "--join", dir_.root.string(), "--threads", std::to_string(threads_),
+        "--worker-id", std::to_string(i)};
     std::string err;
     const pid_t pid = spawn_logged(args, out, true, &err);
     if (pid < 0) fail("cannot start worker {} ({}): {}", i, exe_, err);
@@ -224,10 +231,10 @@ class Coordinator {
   std::vector<float> coarse_;  // refine stage: coarse actions of the refine episodes
   std::vector<float> shard_buf_, pub_;
   size_t p_max_ = 0;
-  int64_t step_ = 0;  // optimizer updates applied in the run
+  int64_t step_ = 0;                        // optimizer updates applied in the run
   double compute_s_ = 0, aggregate_s_ = 0;  // of the last run_shards (docs/training.md, "Step timing")
-  std::set<uint32_t> stalled_;        // workers evicted for missing a shard deadline (until they rejoin)
-  DataSpec data_spec_;                // how workers find and verify the dataset (worker/worker.h)
+  std::set<uint32_t> stalled_;              // workers evicted for missing a shard deadline (until they rejoin)
+  DataSpec data_spec_;                      // how workers find and verify the dataset (worker/worker.h)
   // Workers admitted with another build (--accept-build-mismatch): appended to
   // RUN/build-mismatches.jsonl, which the report shows (the bitwise guarantee is void).
   void record_build_mismatches(const std::vector<comm::BuildMismatch>& m);
@@ -264,8 +271,8 @@ void Coordinator::prepare_run_dir() {
     // Nothing was ever saved (the run stopped before its first checkpoint): --resume starts
     // from step 0, as PyTorch trainers' "resume from the last checkpoint if there is one" does.
     if (opt_.resume) {
-      progress_->message(fmt::format("--resume: no checkpoint was saved in {}: starting from step 0",
-                                     dir_.checkpoints().string()));
+      progress_->message(
+          fmt::format("--resume: no checkpoint was saved in {}: starting from step 0", dir_.checkpoints().string()));
       opt_.resume = false;
     }
     ensure_fresh_start(dir_.root);
@@ -279,12 +286,22 @@ void Coordinator::prepare_run_dir() {
 // Keys a resume may change freely: they decide what is logged, evaluated, sampled and kept,
 // never a weight (every random draw is a function of seed, stage, step and sample); and the
 // fault-injection keys, whose removal is how a run stopped by an injected fault is resumed.
-const std::vector<std::string> kResumeSafeKeys = {
-    "name", "train.log_every", "train.eval_every", "train.eval_episodes",
-    "train.sample_episodes", "train.lease_seconds", "train.shard_deadline_seconds", "train.min_workers",
-    "train.checkpoint_on_interrupt",
-    "train.max_nonfinite_steps", "train.inject_nonfinite_steps", "train.inject_nonfinite_shard", "eval", "sample",
-    "checkpoint", "dds"};
+const std::vector<std::string> kResumeSafeKeys = {"name",
+                                                  "train.log_every",
+                                                  "train.eval_every",
+                                                  "train.eval_episodes",
+                                                  "train.sample_episodes",
+                                                  "train.lease_seconds",
+                                                  "train.shard_deadline_seconds",
+                                                  "train.min_workers",
+                                                  "train.checkpoint_on_interrupt",
+                                                  "train.max_nonfinite_steps",
+                                                  "train.inject_nonfinite_steps",
+                                                  "train.inject_nonfinite_shard",
+                                                  "eval",
+                                                  "sample",
+                                                  "checkpoint",
+                                                  "dds"};
 
 void Coordinator::check_config_change() {
   // The config the checkpoint was trained under: the run directory's config.toml (rewritten at
@@ -293,8 +310,8 @@ void Coordinator::check_config_change() {
   if (!fs::exists(prev)) prev = resume_from_->parent_path().parent_path() / "config.toml";
   std::vector<std::string> changed;
   if (!fs::exists(prev)) {
-    changed.push_back(fmt::format("(unknown: no config.toml beside {}; config hash {} vs {})",
-                                  resume_from_->string(), resumed_.config_hash, config_hash_));
+    changed.push_back(fmt::format("(unknown: no config.toml beside {}; config hash {} vs {})", resume_from_->string(),
+                                  resumed_.config_hash, config_hash_));
   } else {
     toml::table before;
     try {
@@ -324,11 +341,14 @@ void Coordinator::check_config_change() {
   }
   if (changed.empty()) return;
   if (!opt_.accept_config_change)
-    fail("{}: --resume: the config differs from the run's in {} (changes the training); resume with "
-         "the run's config, or pass --accept-config-change",
-         prev.string(), fmt::join(changed, ", "));
-  spdlog::warn("resuming with a changed config (--accept-config-change): {}; the run no longer matches "
-               "a run from scratch with either config", fmt::join(changed, ", "));
+    fail(
+        "{}: --resume: the config differs from the run's in {} (changes the training); resume with "
+        "the run's config, or pass --accept-config-change",
+        prev.string(), fmt::join(changed, ", "));
+  spdlog::warn(
+      "resuming with a changed config (--accept-config-change): {}; the run no longer matches "
+      "a run from scratch with either config",
+      fmt::join(changed, ", "));
   accepted_changes_ = changed;
 }
 
@@ -363,8 +383,10 @@ void Coordinator::prepare_data() {
 
 StageModel Coordinator::make_model(StageKind k) const {
   StageModel m{k, nullptr, nullptr};
-  if (k == StageKind::kRefine) m.refine = std::make_unique<RefineModel<float>>(rc_.refine, rc_.model);
-  else m.covar = std::make_unique<CovarModel<float>>(rc_.job.model_for(k));
+  if (k == StageKind::kRefine)
+    m.refine = std::make_unique<RefineModel<float>>(rc_.refine, rc_.model);
+  else
+    m.covar = std::make_unique<CovarModel<float>>(rc_.job.model_for(k));
   return m;
 }
 
@@ -383,8 +405,10 @@ void Coordinator::load_weights_by_name(const fs::path& ckpt, ParamArena<float>& 
 
 void Coordinator::init_stage(size_t si, StageModel& m) {
   const StageKind k = m.kind;
-  if (m.covar) m.covar->init_parameters(rc_.seed + 1000 * uint64_t(k));
-  else m.refine->init_parameters(rc_.seed + 1000 * uint64_t(k));
+  if (m.covar)
+    m.covar->init_parameters(rc_.seed + 1000 * uint64_t(k));
+  else
+    m.refine->init_parameters(rc_.seed + 1000 * uint64_t(k));
   const bool first = si == 0;
   if (k == StageKind::kCotrain && !first && rc_.stages[si - 1].name == "video_pretrain") {
     // The video DiT (and text encoder) start from the pretrain stage's final weights (its EMA
@@ -406,8 +430,10 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     for (uint32_t s = 0; s < S; ++s) {
       ShardLoss loss;
       const auto tc = Clock::now();
-      if (is_prep(ls)) runner_->sample_coarse(s, pub, shard_buf_);
-      else loss = runner_->train_shard(k, global_step_of(ls), s, pub, shard_buf_);
+      if (is_prep(ls))
+        runner_->sample_coarse(s, pub, shard_buf_);
+      else
+        loss = runner_->train_shard(k, global_step_of(ls), s, pub, shard_buf_);
       compute_s_ += seconds_since(tc);
       const auto ta = Clock::now();
       on_shard(s, shard_buf_, loss);
@@ -419,7 +445,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   const std::span<const float> out = pub.first(runner_->published_floats(k, is_prep(ls)));
   link_->publish_parameters(ls, out);
   link_->begin_step(ls, runner_->result_floats(k, is_prep(ls)));
-  std::map<uint32_t, uint32_t> owner;  // shard -> worker
+  std::map<uint32_t, uint32_t> owner;                 // shard -> worker
   std::map<uint32_t, Clock::time_point> assigned_at;  // shard -> when it was last assigned
   std::vector<std::optional<comm::ShardGradient>> done(S);
   auto usable = [&] {
@@ -460,7 +486,8 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   assign_all(all);
   // Fault injection for the tests: COVAR_FAULT_KILL_COORDINATOR=STEP kills the coordinator in
   // the middle of global step STEP (parameters published, shards assigned).
-  if (const char* f = std::getenv("COVAR_FAULT_KILL_COORDINATOR"); f && !is_prep(ls) && global_step_of(ls) == std::atoll(f))
+  if (const char* f = std::getenv("COVAR_FAULT_KILL_COORDINATOR");
+      f && !is_prep(ls) && global_step_of(ls) == std::atoll(f))
     ::raise(SIGKILL);
   size_t remaining = S;
   while (remaining > 0) {
@@ -472,14 +499,15 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
         --remaining;
       }
     record_build_mismatches(ev.mismatched);
-    if (!ev.ready.empty()) link_->publish_parameters(ls, out);  // a late joiner gets this version too
+    if (!ev.ready.empty()) link_->publish_parameters(ls, out);   // a late joiner gets this version too
     for (const auto& w : ev.ready) stalled_.erase(w.worker_id);  // rejoined (a restarted local worker, say)
     std::vector<uint32_t> lost;
     if (!ev.gone.empty())
       if (const int n = children_.restart_dead())
         progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
     for (uint32_t w : ev.gone) {
-      progress_->message(fmt::format("worker {} is gone: its shards of step {} are redone elsewhere", w, global_step_of(ls)));
+      progress_->message(
+          fmt::format("worker {} is gone: its shards of step {} are redone elsewhere", w, global_step_of(ls)));
       for (auto& [s, o] : owner)
         if (o == w && !done[s]) lost.push_back(s);
     }
@@ -491,8 +519,10 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     for (const auto& [s, o] : owner)
       if (!done[s] && !stalled_.contains(o) && seconds_since(assigned_at[s]) > deadline) late.insert(o);
     for (uint32_t w : late) {
-      progress_->message(fmt::format("worker {} has not returned a shard of step {} within {:.0f} s: stalled, its "
-                                     "shards are redone elsewhere", w, global_step_of(ls), deadline));
+      progress_->message(
+          fmt::format("worker {} has not returned a shard of step {} within {:.0f} s: stalled, its "
+                      "shards are redone elsewhere",
+                      w, global_step_of(ls), deadline));
       stalled_.insert(w);
       for (const auto& info : link_->workers())
         if (info.worker_id == w && children_.kill_if_ours(pid_t(info.pid)))
@@ -537,7 +567,7 @@ void Coordinator::make_coarse_table(int64_t s) {
   const size_t per = size_t(rc_.model.action_steps) * rc_.model.action_dim;
   coarse_.assign(runner_->coarse_table_floats(), 0.0f);
   StageModel cot = make_model(StageKind::kCotrain);
-  InitFromConfig ic = rc_.init;  // a run that starts at refine: init.from names the co-trained model
+  InitFromConfig ic = rc_.init;               // a run that starts at refine: init.from names the co-trained model
   if (fs::exists(dir_.stages() / "cotrain"))  // the co-training stage's EMA with ema.use_for_inference
     ic = inference_weights(dir_.stages() / "cotrain", rc_.ema.for_inference());
   if (ic.from.empty())
@@ -547,19 +577,22 @@ void Coordinator::make_coarse_table(int64_t s) {
                                  runner_->refine_pairs(), rc_.sample.steps, ic.weights));
   pub_.assign(p_max_, 0.0f);
   std::copy(cot.arena().params().begin(), cot.arena().params().end(), pub_.begin());
-  run_shards(link_step_prep(s), StageKind::kCotrain, pub_, [&](uint32_t shard, std::span<const float> out, const ShardLoss&) {
-    const auto [b, e] = runner_->coarse_chunk(shard);
-    std::copy_n(out.begin(), size_t(e - b) * per, coarse_.begin() + size_t(b) * per);
-  });
+  run_shards(link_step_prep(s), StageKind::kCotrain, pub_,
+             [&](uint32_t shard, std::span<const float> out, const ShardLoss&) {
+               const auto [b, e] = runner_->coarse_chunk(shard);
+               std::copy_n(out.begin(), size_t(e - b) * per, coarse_.begin() + size_t(b) * per);
+             });
 }
 
-TrainState Coordinator::state_for(const StageModel& m, size_t si, int64_t stage_step, const nlohmann::json& metrics) const {
+TrainState Coordinator::state_for(const StageModel& m, size_t si, int64_t stage_step,
+                                  const nlohmann::json& metrics) const {
   TrainState st;
   st.step = step_;
   st.stage = rc_.stages[si].name;
   st.stage_step = stage_step;
   st.seed = rc_.seed;
-  st.data_cursor = {{"step", step_}, {"note", "clips, noise and timesteps are functions of (seed, stage, step, sample)"}};
+  st.data_cursor = {{"step", step_},
+                    {"note", "clips, noise and timesteps are functions of (seed, stage, step, sample)"}};
   st.schedule = {{"stage_step", stage_step}, {"kind", kind_name(rc_.stages[si].schedule.kind, kScheduleKindNames)}};
   st.config_hash = config_hash_;
   st.metrics = metrics;
@@ -579,10 +612,11 @@ void Coordinator::save_checkpoint(StageModel& m, AdamW& opt, Ema* ema, size_t si
 void Coordinator::shutdown_workers() {
   if (link_) {
     const comm::Counters& c = link_->counters();
-    spdlog::info("dropped messages: foreign_run {} unknown_sender {} stale {} future {} duplicate {} unassigned {} "
-                 "malformed {} bad_checksum {} joins_refused {}",
-                 c.foreign_run, c.unknown_sender, c.stale, c.future, c.duplicate, c.unassigned, c.malformed,
-                 c.bad_checksum, c.joins_refused);
+    spdlog::info(
+        "dropped messages: foreign_run {} unknown_sender {} stale {} future {} duplicate {} unassigned {} "
+        "malformed {} bad_checksum {} joins_refused {}",
+        c.foreign_run, c.unknown_sender, c.stale, c.future, c.duplicate, c.unassigned, c.malformed, c.bad_checksum,
+        c.joins_refused);
     link_->send_control(comm::ControlKind::shutdown, uint64_t(step_), "training finished");
   }
   std::set<int64_t> admitted;
@@ -624,9 +658,10 @@ void Coordinator::record_build_mismatches(const std::vector<comm::BuildMismatch>
                             {"pid", b.worker.pid},
                             {"difference", b.difference}}
                  .dump());
-    progress_->message(fmt::format("worker {} ({}) runs another build, admitted by --accept-build-mismatch: {}; "
-                                   "results are no longer guaranteed bit for bit",
-                                   b.worker.worker_id, b.worker.host, b.difference));
+    progress_->message(
+        fmt::format("worker {} ({}) runs another build, admitted by --accept-build-mismatch: {}; "
+                    "results are no longer guaranteed bit for bit",
+                    b.worker.worker_id, b.worker.host, b.difference));
   }
   log.sync();
 }
@@ -651,7 +686,8 @@ int Coordinator::run() {
   std::optional<Resumed> loaded;
   if (resume_from_) {
     step_ = resumed_.step;
-    const auto it = std::find_if(rc_.stages.begin(), rc_.stages.end(), [&](const auto& s) { return s.name == resumed_.stage; });
+    const auto it =
+        std::find_if(rc_.stages.begin(), rc_.stages.end(), [&](const auto& s) { return s.name == resumed_.stage; });
     if (it == rc_.stages.end()) fail("{}: stage '{}' is not in this config", resume_from_->string(), resumed_.stage);
     si = size_t(it - rc_.stages.begin());
     stage_step = resumed_.stage_step;
@@ -667,7 +703,8 @@ int Coordinator::run() {
   if (!accepted_changes_.empty()) {
     // The run's record of it (the report and `ckpt inspect` readers need nothing else).
     AppendFile log(dir_.root / "config-changes.jsonl");
-    log.line(nlohmann::json{{"step", step_}, {"checkpoint", resume_from_->string()}, {"keys", accepted_changes_}}.dump());
+    log.line(
+        nlohmann::json{{"step", step_}, {"checkpoint", resume_from_->string()}, {"keys", accepted_changes_}}.dump());
     log.sync();
   }
   set_num_threads(opt_.threads);
@@ -677,8 +714,8 @@ int Coordinator::run() {
   // timeline) are moved aside, out of retention's and a later plain --resume's sight.
   if (resume_from_ && !opt_.resume_path.empty())
     if (const auto aside = ckpt_->abandon_after(step_))
-      progress_->message(fmt::format("resuming at step {}: the later checkpoints (an abandoned timeline) are kept in {}",
-                                     step_, aside->string()));
+      progress_->message(fmt::format(
+          "resuming at step {}: the later checkpoints (an abandoned timeline) are kept in {}", step_, aside->string()));
   p_max_ = runner_->max_param_count();
   metrics_ = std::make_unique<MetricsLog>(dir_.metrics(), step_);
   progress_ = std::make_unique<Progress>(opt_.progress, rc_.total_steps(), step_);
@@ -723,7 +760,8 @@ int Coordinator::run() {
     const size_t want = size_t(std::max({1, rc_.train.min_workers, opt_.workers}));
     progress_->message(fmt::format("waiting for {} worker(s) ...", want));
     const auto ws = link_->wait_for_workers(want, comm::Millis(120000));
-    if (ws.size() < want) fail("only {} of {} workers joined within 120 s (see {})", ws.size(), want, dir_.logs().string());
+    if (ws.size() < want)
+      fail("only {} of {} workers joined within 120 s (see {})", ws.size(), want, dir_.logs().string());
     spdlog::info("{} workers ready", ws.size());
     // The joins so far come back from the next poll as events; the first publication reaches these
     // workers anyway, so take them now rather than publish step 1's parameters twice.
@@ -814,12 +852,15 @@ int Coordinator::run() {
           const data::ShardRange r = data::shard_range(rc_.train.global_batch, rc_.train.shards, int(b.shard));
           what += fmt::format("{}shard {} (samples {}..{} of the batch): {}", what.empty() ? "" : "; ", b.shard,
                               r.begin, r.end - 1,
-                              b.loss && b.grad ? "loss and gradient" : b.loss ? "loss" : "gradient");
+                              b.loss && b.grad ? "loss and gradient"
+                              : b.loss         ? "loss"
+                                               : "gradient");
         }
         if (what.empty())
           what = rep.nonfinite_update ? "the update (a weight or moment overflowed)" : "the summed gradient (overflow)";
-        const std::string msg = fmt::format("step {}: non-finite {}: update not applied ({} in a row, {} skipped in all)",
-                                            step_ + 1, what, nonfinite_run, opt.skipped_steps());
+        const std::string msg =
+            fmt::format("step {}: non-finite {}: update not applied ({} in a row, {} skipped in all)", step_ + 1, what,
+                        nonfinite_run, opt.skipped_steps());
         spdlog::info("{}", msg);  // the log file; the terminal gets it once, below
         progress_->message(msg);
       }
@@ -840,11 +881,19 @@ int Coordinator::run() {
       if (k == StageKind::kCotrain) last_metrics["loss_action"] = loss.mean(ShardLoss::kAction);
       if (k == StageKind::kRefine) last_metrics["loss_refine"] = loss.mean(ShardLoss::kRefine);
       if (step_ % rc_.train.log_every == 0 || stage_step == sc.steps || !rep.applied) {
-        nlohmann::json rec = {{"step", step_}, {"stage", sc.name}, {"stage_step", stage_step},
-                              {"lr", lr}, {"grad_norm", rep.grad_norm}, {"skipped", !rep.applied},
-                              {"skipped_steps", opt.skipped_steps()}, {"samples_per_s", sps}, {"step_seconds", dt},
-                              {"time_compute_s", t_compute}, {"time_transfer_s", t_transfer},
-                              {"time_aggregate_s", t_aggregate}, {"time_optimizer_s", t_optimizer}};
+        nlohmann::json rec = {{"step", step_},
+                              {"stage", sc.name},
+                              {"stage_step", stage_step},
+                              {"lr", lr},
+                              {"grad_norm", rep.grad_norm},
+                              {"skipped", !rep.applied},
+                              {"skipped_steps", opt.skipped_steps()},
+                              {"samples_per_s", sps},
+                              {"step_seconds", dt},
+                              {"time_compute_s", t_compute},
+                              {"time_transfer_s", t_transfer},
+                              {"time_aggregate_s", t_aggregate},
+                              {"time_optimizer_s", t_optimizer}};
         if (link_) {  // this step's bulk bytes (docs/training.md, "Step timing")
           const comm::Traffic& tr = link_->traffic();
           rec["bytes_params_out"] = tr.param_bytes_out - tr0.param_bytes_out;
@@ -867,17 +916,20 @@ int Coordinator::run() {
         if (!fs::exists(dir_.checkpoints() / step_dir_name(good) / "DONE"))  // e.g. the stage's start
           save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
         shutdown_workers();
-        fail("{} consecutive non-finite steps (train.max_nonfinite_steps = {}): stopped; the last good step {} is "
-             "checkpointed in {}",
-             nonfinite_run, rc_.train.max_nonfinite_steps, good, dir_.checkpoints().string());
+        fail(
+            "{} consecutive non-finite steps (train.max_nonfinite_steps = {}): stopped; the last good step {} is "
+            "checkpointed in {}",
+            nonfinite_run, rc_.train.max_nonfinite_steps, good, dir_.checkpoints().string());
       }
-      progress_->update(sc.name, step_, loss.mean(ShardLoss::kTotal), loss.mean(ShardLoss::kVideo), loss.mean(ShardLoss::kAction), sps);
+      progress_->update(sc.name, step_, loss.mean(ShardLoss::kTotal), loss.mean(ShardLoss::kVideo),
+                        loss.mean(ShardLoss::kAction), sps);
       const bool end = stage_step == sc.steps;
       // A scheduled evaluation inside a stage (trainer/evaluate.h), before the step's checkpoint:
       // a run resumed from that checkpoint has the evaluation's metrics line and never repeats it.
       if (!opt_.skip_eval && k != StageKind::kVideoPretrain && rc_.train.eval_every > 0 &&
           stage_step % rc_.train.eval_every == 0 && !end)
-        log_eval(EvalHooks::during_training(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_, step_, sc.name));
+        log_eval(EvalHooks::during_training(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_,
+                                            step_, sc.name));
       // No periodic checkpoint inside a run of skipped steps: "latest" stays the last good one.
       if ((rc_.checkpoint.every > 0 && step_ % rc_.checkpoint.every == 0 && nonfinite_run == 0) || end ||
           (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step))
@@ -885,12 +937,14 @@ int Coordinator::run() {
     }
     if (g_signal.load()) {
       if (!rc_.train.checkpoint_on_interrupt) {
-        progress_->message(fmt::format("interrupted at step {} (train.checkpoint_on_interrupt = false: no checkpoint written)", step_));
+        progress_->message(fmt::format(
+            "interrupted at step {} (train.checkpoint_on_interrupt = false: no checkpoint written)", step_));
       } else if (!state_complete) {
         // Nothing of this stage to keep; the previous stage's end (same step) was checkpointed.
-        progress_->message(fmt::format("interrupted at step {} during the {} stage's sampling job: not checkpointed "
-                                       "(the latest checkpoint is the previous stage's end); continue with --resume",
-                                       step_, sc.name));
+        progress_->message(
+            fmt::format("interrupted at step {} during the {} stage's sampling job: not checkpointed "
+                        "(the latest checkpoint is the previous stage's end); continue with --resume",
+                        step_, sc.name));
       } else {
         save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
         progress_->message(fmt::format("interrupted at step {} (checkpointed); continue with --resume", step_));
@@ -917,8 +971,10 @@ int Coordinator::run() {
     }
     // Re-run when resuming from this stage's last checkpoint; its metrics line is then kept once.
     if (!opt_.skip_eval)
-      log_eval(EvalHooks::after_stage(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_, step_, sc.name));
-    progress_->message(fmt::format("stage {} done at step {}: weights_hash {}", sc.name, step_, hex64(weights_hash(m.arena()))));
+      log_eval(EvalHooks::after_stage(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_, step_,
+                                      sc.name));
+    progress_->message(
+        fmt::format("stage {} done at step {}: weights_hash {}", sc.name, step_, hex64(weights_hash(m.arena()))));
   }
   shutdown_workers();
   return exit_code;

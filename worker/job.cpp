@@ -18,9 +18,12 @@ StageKind stage_kind(const std::string& name) {
 
 const char* stage_name(StageKind k) {
   switch (k) {
-    case StageKind::kVideoPretrain: return "video_pretrain";
-    case StageKind::kCotrain: return "cotrain";
-    case StageKind::kRefine: return "refine";
+    case StageKind::kVideoPretrain:
+      return "video_pretrain";
+    case StageKind::kCotrain:
+      return "cotrain";
+    case StageKind::kRefine:
+      return "refine";
   }
   return "?";
 }
@@ -82,14 +85,13 @@ namespace {
 
 // A precomputed text embedding is (rows, width) floats with rows >= 1 (more than
 // model.text.tokens rows are cut, fewer are masked); anything else is one line, never a short read.
-void check_embedding(const data::FloatTensor& e, const std::string& file, const std::string& text,
-                     int width) {
+void check_embedding(const data::FloatTensor& e, const std::string& file, const std::string& text, int width) {
   if (e.shape.size() != 2 || e.shape[0] < 1 || e.shape[1] != width ||
       e.data.size() != size_t(e.shape[0]) * size_t(width)) {
     std::string shape;
     for (int64_t d : e.shape) shape += (shape.empty() ? "" : ", ") + std::to_string(d);
-    fail("{}: key '{}': embedding of shape ({}) with {} floats, model.text expects (rows >= 1, {})",
-         file, text, shape, e.data.size(), width);
+    fail("{}: key '{}': embedding of shape ({}) with {} floats, model.text expects (rows >= 1, {})", file, text, shape,
+         e.data.size(), width);
   }
 }
 
@@ -101,8 +103,7 @@ JobRunner::JobRunner(JobConfig cfg, const data::Dataset& ds) : cfg_(std::move(cf
   for (const auto& e : ds_.episodes) instructions.push_back(e.instruction);
   tokenizer_ = Tokenizer(instructions, cfg_.model.text.vocab_size);
   if (ds_.action_dim != cfg_.model.action_dim)
-    fail("{}: actions have {} dims but model.action_dim is {}", ds_.path, ds_.action_dim,
-         cfg_.model.action_dim);
+    fail("{}: actions have {} dims but model.action_dim is {}", ds_.path, ds_.action_dim, cfg_.model.action_dim);
   train_ = std::make_unique<data::ClipSampler>(ds_, cfg_.clip, data::Split::kTrain);
   if (train_->episodes().empty()) fail("{}: no training episodes (after the validation split)", ds_.path);
   // The refinement stage's (coarse, ground truth) pairs: refine_clips training clips drawn as
@@ -122,8 +123,8 @@ JobRunner::JobRunner(JobConfig cfg, const data::Dataset& ds) : cfg_(std::move(cf
   }
 }
 
-std::vector<float> precomputed_text(const data::TextEmbeddings& emb, const std::string& file,
-                                    const TextConfig& t, const std::string& text, uint8_t* mask) {
+std::vector<float> precomputed_text(const data::TextEmbeddings& emb, const std::string& file, const TextConfig& t,
+                                    const std::string& text, uint8_t* mask) {
   const int width = t.precomputed_width(), Lt = t.tokens;
   const data::FloatTensor& e = emb.get(text);
   check_embedding(e, file, text, width);
@@ -143,7 +144,8 @@ JobRunner::~JobRunner() = default;
 
 CovarModel<float>& JobRunner::model(StageKind k) {
   auto& slot = k == StageKind::kVideoPretrain ? video_model_ : cotrain_model_;
-  if (!slot) slot = std::make_unique<CovarModel<float>>(cfg_.model_for(k == StageKind::kRefine ? StageKind::kCotrain : k));
+  if (!slot)
+    slot = std::make_unique<CovarModel<float>>(cfg_.model_for(k == StageKind::kRefine ? StageKind::kCotrain : k));
   return *slot;
 }
 
@@ -201,22 +203,24 @@ void load_params(ParamArena<float>& a, std::span<const float> params) {
 }
 }  // namespace
 
-ShardLoss JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard,
-                                       std::span<const float> params, std::span<float> grad) {
+ShardLoss JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
+                                 std::span<float> grad) {
   ShardLoss st = compute_shard(k, step, shard, params, grad);
   const auto& inj = cfg_.inject_nonfinite_steps;
   if (int(shard) == cfg_.inject_nonfinite_shard && std::find(inj.begin(), inj.end(), step + 1) != inj.end()) {
     const double nan = std::numeric_limits<double>::quiet_NaN();
     st.sum[ShardLoss::kTotal] = nan;
-    if (k == StageKind::kRefine) st.sum[ShardLoss::kRefine] = nan;
-    else st.sum[ShardLoss::kVideo] = nan;
+    if (k == StageKind::kRefine)
+      st.sum[ShardLoss::kRefine] = nan;
+    else
+      st.sum[ShardLoss::kVideo] = nan;
     if (!grad.empty()) grad[0] = std::numeric_limits<float>::quiet_NaN();
   }
   return st;
 }
 
-ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard,
-                                         std::span<const float> params, std::span<float> grad) {
+ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
+                                   std::span<float> grad) {
   const data::ShardRange r = data::shard_range(cfg_.global_batch, cfg_.shards, int(shard));
   const uint32_t stage = uint32_t(k);
   const int Lt = cfg_.model.text.tokens;
@@ -232,15 +236,15 @@ ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard,
     std::vector<std::vector<uint8_t>> masks;
     std::vector<RefineSample> samples;
     for (int64_t i = r.begin; i < r.end; ++i) {
-      const int pair = int(CounterRng(cfg_.seed, RngStream::kClip, stage, uint64_t(step), uint64_t(i))
-                               .below(0, refine_clips_.size()));
+      const int pair = int(
+          CounterRng(cfg_.seed, RngStream::kClip, stage, uint64_t(step), uint64_t(i)).below(0, refine_clips_.size()));
       const data::Clip& c = refine_clips_[pair];
       frames.push_back(first_frame_tokens(c));
       ids.emplace_back(Lt);
       masks.emplace_back(Lt);
       encode(c.instruction, ids.back().data(), masks.back().data());
-      samples.push_back({table + pair * per, c.actions.data(), frames.back().data(), ids.back().data(),
-                         masks.back().data()});
+      samples.push_back(
+          {table + pair * per, c.actions.data(), frames.back().data(), ids.back().data(), masks.back().data()});
     }
     const double sum = refine_train_shard(rm, samples, cfg_.global_batch);
     std::copy(rm.arena().grads().begin(), rm.arena().grads().end(), grad.begin());
@@ -265,9 +269,8 @@ ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard,
   }
   std::vector<FlowSample> samples;
   for (size_t b = 0; b < clips.size(); ++b)
-    samples.push_back({tokens[b].data(), k == StageKind::kCotrain ? clips[b].actions.data() : nullptr,
-                       ids[b].data(), masks[b].data(), pre[b].empty() ? nullptr : pre[b].data(),
-                       uint64_t(r.begin) + b});
+    samples.push_back({tokens[b].data(), k == StageKind::kCotrain ? clips[b].actions.data() : nullptr, ids[b].data(),
+                       masks[b].data(), pre[b].empty() ? nullptr : pre[b].data(), uint64_t(r.begin) + b});
   st = flow_train_shard(m, cfg_.flow, samples, cfg_.global_batch, cfg_.seed, stage, uint64_t(step));
   std::copy(m.arena().grads().begin(), m.arena().grads().end(), grad.begin());
   return st;
@@ -313,14 +316,16 @@ int JobRunner::sample_coarse(uint32_t shard, std::span<const float> cotrain_para
   }
   for (int i = b; i < e; ++i) {
     const size_t k = size_t(i - b);
-    const uint64_t seed = CounterRng(cfg_.seed, RngStream::kSampler, uint32_t(StageKind::kRefine), 0, uint64_t(i)).draw(0);
+    const uint64_t seed =
+        CounterRng(cfg_.seed, RngStream::kSampler, uint32_t(StageKind::kRefine), 0, uint64_t(i)).draw(0);
     reqs.push_back({frames[k].data(), refine_clips_[i].actions.data(), ids[k].data(), masks[k].data(),
                     pre[k].empty() ? nullptr : pre[k].data(), seed});
   }
   std::fill(out.begin(), out.end(), 0.0f);
   if (reqs.empty()) return 0;
   const auto res = flow_sample(m, cfg_.flow, cfg_.sample, reqs);
-  for (size_t i = 0; i < res.size(); ++i) std::copy(res[i].actions.begin(), res[i].actions.end(), out.begin() + i * per);
+  for (size_t i = 0; i < res.size(); ++i)
+    std::copy(res[i].actions.begin(), res[i].actions.end(), out.begin() + i * per);
   return int(res.size());
 }
 

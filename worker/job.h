@@ -60,16 +60,23 @@ void read_clip_config(const ConfigNode& data_node, const ModelConfig& model, dat
 // An instruction's precomputed embedding rows (Lt = t.tokens, t.precomputed_width(); zero
 // padded, more rows cut) and its mask (Lt). Fails naming `file` and the instruction when the
 // embedding is absent or of the wrong shape.
-std::vector<float> precomputed_text(const data::TextEmbeddings& emb, const std::string& file,
-                                    const TextConfig& t, const std::string& text, uint8_t* mask);
+std::vector<float> precomputed_text(const data::TextEmbeddings& emb, const std::string& file, const TextConfig& t,
+                                    const std::string& text, uint8_t* mask);
 
 // The link's step ids: a training step of global step s is 2s+1; the refinement stage's
 // coarse-action sampling job that precedes global step s is 2s. Both strictly increase.
-inline uint64_t link_step_train(int64_t s) { return 2 * uint64_t(s) + 1; }
-inline uint64_t link_step_prep(int64_t s) { return 2 * uint64_t(s); }
-inline bool is_prep(uint64_t link_step) { return link_step % 2 == 0; }
-inline int64_t global_step_of(uint64_t link_step) { return int64_t(link_step / 2); }
-
+inline uint64_t link_step_train(int64_t s) {
+  return 2 * uint64_t(s) + 1;
+}
+inline uint64_t link_step_prep(int64_t s) {
+  return 2 * uint64_t(s);
+}
+inline bool is_prep(uint64_t link_step) {
+  return link_step % 2 == 0;
+}
+inline int64_t global_step_of(uint64_t link_step) {
+  return int64_t(link_step / 2);
+}
 
 class JobRunner {
  public:
@@ -96,7 +103,7 @@ class JobRunner {
 
   // The gradient of one shard of a training step at `params`, written to grad (param_count).
   ShardLoss train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
-                              std::span<float> grad);
+                        std::span<float> grad);
   // The refinement stage's sampling job: coarse actions (T × L each, normalised) of the refine
   // episodes in chunk `shard` of `shards`, sampled from the co-trained model at cotrain_params.
   // Written to out[0 .. n·T·L). Returns the number of episodes.
@@ -130,7 +137,7 @@ class JobRunner {
   std::vector<data::Clip> refine_clips_;
 
   ShardLoss compute_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
-                                std::span<float> grad);
+                          std::span<float> grad);
 };
 
 }  // namespace covar

@@ -1,13 +1,13 @@
 #include "worker/worker.h"
 
-#include <nlohmann/json.hpp>
 #include <fmt/format.h>
-#include <spdlog/spdlog.h>
 #include <signal.h>
 #include <spawn.h>
+#include <spdlog/spdlog.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
+#include <nlohmann/json.hpp>
 
 #include <array>
 #include <atomic>
@@ -21,12 +21,12 @@
 #include <mutex>
 #include <thread>
 
+#include "comm/inject.h"
 #include "core/config.h"
 #include "core/error.h"
 #include "core/file_io.h"
 #include "core/log.h"
 #include "core/parallel.h"
-#include "comm/inject.h"
 #include "data/dataset.h"
 #include "data/generate.h"
 #include "worker/job.h"
@@ -137,8 +137,8 @@ WorkerData prepare_data(const JoinInfo& info, const std::string& data_opt, const
   std::string how;
   if (!fs::exists(at)) {
     if (spec.source != "generated")
-      fail("run {}: dataset not found at {} ({}); copy it to this host and give --data PATH", info.run_id,
-           at.string(), data_opt.empty() ? "the coordinator's path" : "--data");
+      fail("run {}: dataset not found at {} ({}); copy it to this host and give --data PATH", info.run_id, at.string(),
+           data_opt.empty() ? "the coordinator's path" : "--data");
     if (data_opt.empty()) at = join_dir / "data";
     if (!fs::exists(at / "manifest.json")) {
       data::GenerateOptions g;
@@ -166,8 +166,8 @@ WorkerData prepare_data(const JoinInfo& info, const std::string& data_opt, const
 }  // namespace
 
 namespace {
-void send_bad_messages(comm::WorkerLink& link, const std::string& run_id, const comm::Assignment& a,
-                       uint32_t shard, const comm::Admission& adm, size_t floats, bool after) {
+void send_bad_messages(comm::WorkerLink& link, const std::string& run_id, const comm::Assignment& a, uint32_t shard,
+                       const comm::Admission& adm, size_t floats, bool after) {
   comm::inject::GradChunkFields f;
   f.run_id = run_id;
   f.step = a.step;
@@ -350,8 +350,8 @@ int run_worker(const WorkerProcessOptions& opt) {
   JoinInfo info = read_join_file(opt.join);
   if (!opt.dds_config.empty()) info.dds_config = opt.dds_config;
   const fs::path run_dir = fs::is_directory(opt.join) ? fs::path(opt.join) : fs::path(opt.join).parent_path();
-  const std::string tag = opt.worker_id >= 0 ? fmt::format("worker-{}", opt.worker_id)
-                                             : fmt::format("worker-pid{}", ::getpid());
+  const std::string tag =
+      opt.worker_id >= 0 ? fmt::format("worker-{}", opt.worker_id) : fmt::format("worker-pid{}", ::getpid());
   std::error_code ec;
   fs::create_directories(run_dir / "logs", ec);
   init_logging(tag, ec ? "" : (run_dir / "logs" / (tag + ".log")).string());
@@ -473,8 +473,10 @@ int run_worker(const WorkerProcessOptions& opt) {
         }
       }
       const auto t0 = std::chrono::steady_clock::now();
-      if (is_prep(a.step)) runner.sample_coarse(shard, params, grad);
-      else loss = runner.train_shard(StageKind(a.stage), global_step_of(a.step), shard, params, grad);
+      if (is_prep(a.step))
+        runner.sample_coarse(shard, params, grad);
+      else
+        loss = runner.train_shard(StageKind(a.stage), global_step_of(a.step), shard, params, grad);
       loss.compute_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
       if (!is_prep(a.step) && global_step_of(a.step) == die_at) {
         // Once per run: a restarted worker inherits the environment but finds the marker.

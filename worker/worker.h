@@ -10,12 +10,12 @@
 namespace covar {
 
 struct WorkerProcessOptions {
-  std::string join;     // run directory, or the path of its join.json
+  std::string join;  // run directory, or the path of its join.json
   int threads = 1;
-  int worker_id = -1;   // preferred id (local workers started by `covar train`)
+  int worker_id = -1;  // preferred id (local workers started by `covar train`)
   int join_timeout_s = 60;
-  std::string dds_config;  // overrides the one in join.json (a run with dds.config, across hosts)
-  std::string data;        // --data: this host's copy of the dataset (or where to generate it)
+  std::string dds_config;         // overrides the one in join.json (a run with dds.config, across hosts)
+  std::string data;               // --data: this host's copy of the dataset (or where to generate it)
   std::string build_fingerprint;  // sent in Join; the coordinator refuses another build
 };
 
@@ -33,15 +33,15 @@ struct DataSpec {
 // else (docs/multihost.md).
 struct JoinInfo {
   std::string run_id, join_token;
-  int domain_id = -1;        // the run's DDS domain
-  std::string coordinator;   // the coordinator's IPv4 address; "" = this host, loopback
-  std::string dds_config;    // the coordinator's dds.config (a path on its host), if any
+  int domain_id = -1;       // the run's DDS domain
+  std::string coordinator;  // the coordinator's IPv4 address; "" = this host, loopback
+  std::string dds_config;   // the coordinator's dds.config (a path on its host), if any
   int lease_ms = 1000;
   size_t chunk_bytes = size_t{1} << 20;
   int max_blocking_ms = 10000;
   DataSpec data;
-  std::string config_text;   // the resolved run config ([data.generate] for regenerating)
-  std::string build;         // the coordinator's build fingerprint (for messages)
+  std::string config_text;  // the resolved run config ([data.generate] for regenerating)
+  std::string build;        // the coordinator's build fingerprint (for messages)
 };
 void write_join_file(const std::string& path, const JoinInfo& info);
 JoinInfo read_join_file(const std::string& path);

@@ -16,13 +16,15 @@
 namespace {
 
 namespace fs = std::filesystem;
-using nlohmann::json;
 using covar::testing::read_file;
+using nlohmann::json;
 
 const std::string kCovar = COVAR_BINARY;
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
-std::string read(const fs::path& p) { return read_file(p); }
+std::string read(const fs::path& p) {
+  return read_file(p);
+}
 
 // Runs covar with args (stdout and stderr to out) and waits for it by PID.
 int covar(const std::vector<std::string>& args, const fs::path& out) {
@@ -62,8 +64,8 @@ TEST_F(Bench, TinyFiguresAreConsistentWithEachOtherAndWithThePlan) {
             0)
       << read(dir_ / "log.txt");
   const std::string log = read(dir_ / "log.txt");
-  for (const char* line : {"GEMM peak 256³", "train step (10 steps)", "sampling 3 steps, B=1 (2 runs)",
-                           "peak resident memory"})
+  for (const char* line :
+       {"GEMM peak 256³", "train step (10 steps)", "sampling 3 steps, B=1 (2 runs)", "peak resident memory"})
     EXPECT_NE(log.find(line), std::string::npos) << line << "\n" << log;
   const json j = json::parse(read(out));
   EXPECT_EQ(j["batch"].get<int>(), 4);
@@ -118,8 +120,8 @@ TEST_F(Bench, WorkersAddTheSplitOfARealDistributedRun) {
   const fs::path out = dir_ / "bench.json", tmp = dir_ / "tmp";
   fs::create_directories(tmp);
   ::setenv("TMPDIR", tmp.c_str(), 1);  // where the bench puts its temporary run
-  ASSERT_EQ(covar({"bench", kTiny, "--batch", "4", "--steps", "10", "--skip-sample", "--gemm-size", "128",
-                   "--workers", "2", "--json", out.string()},
+  ASSERT_EQ(covar({"bench", kTiny, "--batch", "4", "--steps", "10", "--skip-sample", "--gemm-size", "128", "--workers",
+                   "2", "--json", out.string()},
                   dir_ / "log.txt"),
             0)
       << read(dir_ / "log.txt");
@@ -138,7 +140,8 @@ TEST_F(Bench, WorkersAddTheSplitOfARealDistributedRun) {
     EXPECT_LE(d[k]["median"].get<double>(), d["step_s"]["max"].get<double>()) << k;
   }
   EXPECT_GT(d["compute_s"]["median"].get<double>(), 0.0);
-  EXPECT_NEAR(d["samples_per_s"].get<double>(), 4 / d["step_s"]["median"].get<double>(), 1e-9 * d["samples_per_s"].get<double>());
+  EXPECT_NEAR(d["samples_per_s"].get<double>(), 4 / d["step_s"]["median"].get<double>(),
+              1e-9 * d["samples_per_s"].get<double>());
   // The temporary run directory is gone.
   ::unsetenv("TMPDIR");
   EXPECT_TRUE(fs::is_empty(tmp));

@@ -8,8 +8,8 @@
 
 #include <cmath>
 #include <filesystem>
-#include <map>
 #include <fstream>
+#include <map>
 #include <set>
 #include <sstream>
 #include <string>
@@ -31,8 +31,7 @@ const std::string kCovar = COVAR_BINARY;
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
 int run(const std::vector<std::string>& args, const fs::path& out) {
-  return covar::testing::wait_process(covar::testing::spawn_process(kCovar, args, out, {}), 180,
-                                      "covar");
+  return covar::testing::wait_process(covar::testing::spawn_process(kCovar, args, out, {}), 180, "covar");
 }
 std::string read(const fs::path& p) {
   return covar::testing::read_file(p);
@@ -58,8 +57,7 @@ std::string table(const std::string& md) {
 std::vector<std::string> leftovers(const fs::path& dir) {
   std::vector<std::string> out;
   for (const auto& e : fs::directory_iterator(dir))
-    if (e.path().filename().string().find(".tmp-") != std::string::npos)
-      out.push_back(e.path().string());
+    if (e.path().filename().string().find(".tmp-") != std::string::npos) out.push_back(e.path().string());
   return out;
 }
 
@@ -68,9 +66,7 @@ class Export : public ::testing::Test {
   static void SetUpTestSuite() {
     covar::testing::become_subreaper();
     dir_ = covar::testing::temp_dir("export");
-    ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir_ / "run").string()},
-                  dir_ / "train.txt"),
-              0)
+    ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir_ / "run").string()}, dir_ / "train.txt"), 0)
         << read(dir_ / "train.txt");
   }
   static void TearDownTestSuite() { fs::remove_all(dir_); }
@@ -81,10 +77,8 @@ fs::path Export::dir_;
 
 TEST_F(Export, BundleSamplesAndEvaluatesAsTheRunWithoutTheDataset) {
   const fs::path d = dir_, rund = d / "run", b = d / "bundle";
-  ASSERT_EQ(run({"export", rund.string(), "--out", b.string()}, d / "x.txt"), 0)
-      << read(d / "x.txt");
-  EXPECT_NE(read(d / "x.txt").find("exported step 10 (refine, ema weights"), std::string::npos)
-      << read(d / "x.txt");
+  ASSERT_EQ(run({"export", rund.string(), "--out", b.string()}, d / "x.txt"), 0) << read(d / "x.txt");
+  EXPECT_NE(read(d / "x.txt").find("exported step 10 (refine, ema weights"), std::string::npos) << read(d / "x.txt");
   // The manifest lists every file with its size and XXH3-64; nothing else is in the bundle.
   const auto m = nlohmann::json::parse(read(b / "manifest.json"));
   EXPECT_EQ(m["format"], "covar-bundle");
@@ -97,20 +91,17 @@ TEST_F(Export, BundleSamplesAndEvaluatesAsTheRunWithoutTheDataset) {
     EXPECT_EQ(want["xxh3"].get<std::string>(), covar::hex64(dg.xxh3)) << name;
     listed.insert(name);
   }
-  EXPECT_EQ(listed, (std::set<std::string>{"config.toml", "policy.json", "model.safetensors",
-                                           "refine.safetensors"}));
+  EXPECT_EQ(listed, (std::set<std::string>{"config.toml", "policy.json", "model.safetensors", "refine.safetensors"}));
   size_t files = 0;
   for (const auto& e : fs::directory_iterator(b)) files += e.is_regular_file();
   EXPECT_EQ(files, listed.size() + 1);  // + manifest.json
   // The weights are those `covar eval` uses: the EMA of the final co-training and refine stages.
   ASSERT_EQ(run({"ckpt", "inspect", (rund / "stages" / "cotrain").string()}, d / "ci.txt"), 0);
-  EXPECT_NE(read(d / "ci.txt").find("ema_weights_hash: " + m["weights_hash"].get<std::string>()),
-            std::string::npos)
+  EXPECT_NE(read(d / "ci.txt").find("ema_weights_hash: " + m["weights_hash"].get<std::string>()), std::string::npos)
       << read(d / "ci.txt") << m.dump();
   ASSERT_EQ(run({"ckpt", "inspect", (rund / "stages" / "refine").string()}, d / "cr.txt"), 0);
-  EXPECT_NE(
-      read(d / "cr.txt").find("ema_weights_hash: " + m["refine_weights_hash"].get<std::string>()),
-      std::string::npos)
+  EXPECT_NE(read(d / "cr.txt").find("ema_weights_hash: " + m["refine_weights_hash"].get<std::string>()),
+            std::string::npos)
       << read(d / "cr.txt");
   // The run's sample and evaluation, with its dataset.
   const std::vector<std::string> args = {"--scene", "3", "--seed", "5", "--control-rate", "10"};
@@ -125,11 +116,9 @@ TEST_F(Export, BundleSamplesAndEvaluatesAsTheRunWithoutTheDataset) {
   // Without the dataset: the run cannot sample, the bundle can, and gives the same bits.
   fs::rename(rund / "data", d / "data.moved");
   EXPECT_NE(sample(rund, "s_run2", args), 0);
-  EXPECT_NE(last_line(d / "s_run2.txt").find("no such file or directory"), std::string::npos)
-      << read(d / "s_run2.txt");
+  EXPECT_NE(last_line(d / "s_run2.txt").find("no such file or directory"), std::string::npos) << read(d / "s_run2.txt");
   ASSERT_EQ(sample(b, "s_b", args), 0) << read(d / "s_b.txt");
-  for (const char* f :
-       {"actions.npy", "actions_refined.npy", "actions_control.csv", "state.csv", "clip.txt"}) {
+  for (const char* f : {"actions.npy", "actions_refined.npy", "actions_control.csv", "state.csv", "clip.txt"}) {
     ASSERT_TRUE(fs::exists(d / "s_b" / f)) << f;
     EXPECT_EQ(read(d / "s_run" / f), read(d / "s_b" / f)) << f;
   }
@@ -137,9 +126,8 @@ TEST_F(Export, BundleSamplesAndEvaluatesAsTheRunWithoutTheDataset) {
             "slide the door to the right\n");  // scene 3's own instruction
   // The same frame and state given as an image file and a joint state: the same bits again.
   ASSERT_EQ(sample(b, "s_img",
-                   {"--image", (d / "s_b" / "observation.png").string(), "--state",
-                    last_line(d / "s_b" / "state.csv"), "--instruction",
-                    "slide the door to the right", "--seed", "5"}),
+                   {"--image", (d / "s_b" / "observation.png").string(), "--state", last_line(d / "s_b" / "state.csv"),
+                    "--instruction", "slide the door to the right", "--seed", "5"}),
             0)
       << read(d / "s_img.txt");
   EXPECT_EQ(read(d / "s_img" / "actions.npy"), read(d / "s_b" / "actions.npy"));
@@ -152,8 +140,7 @@ TEST_F(Export, BundleSamplesAndEvaluatesAsTheRunWithoutTheDataset) {
   const std::string tb = table(read(d / "e_b.txt"));
   EXPECT_NE(tb.find("| **all** |"), std::string::npos) << read(d / "e_b.txt");
   EXPECT_EQ(tb, table(read(d / "e_run.txt")));
-  EXPECT_NE(read(d / "e_b.txt")
-                .find("Weights: ema (weights_hash " + m["weights_hash"].get<std::string>() + ")"),
+  EXPECT_NE(read(d / "e_b.txt").find("Weights: ema (weights_hash " + m["weights_hash"].get<std::string>() + ")"),
             std::string::npos)
       << read(d / "e_b.txt");
   fs::rename(d / "data.moved", rund / "data");
@@ -162,8 +149,7 @@ TEST_F(Export, BundleSamplesAndEvaluatesAsTheRunWithoutTheDataset) {
 TEST_F(Export, BadInputIsOneLine) {
   const fs::path d = dir_ / "bad", rund = dir_ / "run", b = d / "bundle";
   fs::create_directories(d);
-  ASSERT_EQ(run({"export", rund.string(), "--out", b.string()}, d / "x.txt"), 0)
-      << read(d / "x.txt");
+  ASSERT_EQ(run({"export", rund.string(), "--out", b.string()}, d / "x.txt"), 0) << read(d / "x.txt");
   struct Case {
     std::vector<std::string> args;
     std::string want;  // in the last line
@@ -175,15 +161,12 @@ TEST_F(Export, BadInputIsOneLine) {
       {{"sample", b.string(), "--instruction", "open the drawer", "--out", (d / "o1").string()},
        "a bundle has no dataset"},
       {{"sample", b.string(), "--scene", "3"}, "--out DIR is needed with a bundle"},
-      {{"sample", b.string(), "--scene", "30", "--out", (d / "o2").string()},
-       "has 30 evaluation scenes (0..29)"},
-      {{"sample", b.string(), "--image", (d / "missing.png").string(), "--state", "0,0,0,0",
-        "--instruction", "x", "--out", (d / "o3").string()},
+      {{"sample", b.string(), "--scene", "30", "--out", (d / "o2").string()}, "has 30 evaluation scenes (0..29)"},
+      {{"sample", b.string(), "--image", (d / "missing.png").string(), "--state", "0,0,0,0", "--instruction", "x",
+        "--out", (d / "o3").string()},
        "missing.png: cannot read the image"},
-      {{"sample", b.string(), "--scene", "1", "--episode", "0", "--out", (d / "o4").string()},
-       "alternatives"},
-      {{"sample", b.string(), "--image", (d / "x.png").string(), "--out", (d / "o5").string()},
-       "go together"},
+      {{"sample", b.string(), "--scene", "1", "--episode", "0", "--out", (d / "o4").string()}, "alternatives"},
+      {{"sample", b.string(), "--image", (d / "x.png").string(), "--out", (d / "o5").string()}, "go together"},
   };
   for (size_t i = 0; i < cases.size(); ++i) {
     const fs::path out = d / ("c" + std::to_string(i) + ".txt");
@@ -192,23 +175,20 @@ TEST_F(Export, BadInputIsOneLine) {
     EXPECT_TRUE(last_line(out).starts_with("covar: ")) << read(out);
   }
   // A state of the wrong length, and a word for a number, name the option.
-  ASSERT_EQ(run({"sample", b.string(), "--scene", "0", "--out", (d / "s0").string()}, d / "s0.txt"),
-            0);
+  ASSERT_EQ(run({"sample", b.string(), "--scene", "0", "--out", (d / "s0").string()}, d / "s0.txt"), 0);
   const std::string png = (d / "s0" / "observation.png").string();
-  EXPECT_NE(run({"sample", b.string(), "--image", png, "--state", "1,2", "--instruction", "x",
-                 "--out", (d / "o6").string()},
-                d / "c6.txt"),
-            0);
   EXPECT_NE(
-      last_line(d / "c6.txt").find("joint state of 2 values: the policy's actions have 4 dims"),
-      std::string::npos)
+      run({"sample", b.string(), "--image", png, "--state", "1,2", "--instruction", "x", "--out", (d / "o6").string()},
+          d / "c6.txt"),
+      0);
+  EXPECT_NE(last_line(d / "c6.txt").find("joint state of 2 values: the policy's actions have 4 dims"),
+            std::string::npos)
       << read(d / "c6.txt");
-  EXPECT_NE(run({"sample", b.string(), "--image", png, "--state", "1,2,x,4", "--instruction", "x",
-                 "--out", (d / "o7").string()},
+  EXPECT_NE(run({"sample", b.string(), "--image", png, "--state", "1,2,x,4", "--instruction", "x", "--out",
+                 (d / "o7").string()},
                 d / "c7.txt"),
             0);
-  EXPECT_NE(last_line(d / "c7.txt").find("--state: 'x' is not a number"), std::string::npos)
-      << read(d / "c7.txt");
+  EXPECT_NE(last_line(d / "c7.txt").find("--state: 'x' is not a number"), std::string::npos) << read(d / "c7.txt");
   // A damaged file is found by its hash, before anything is loaded from it.
   const fs::path damaged = d / "damaged";
   fs::copy(b, damaged);
@@ -217,18 +197,13 @@ TEST_F(Export, BadInputIsOneLine) {
     f.seekp(-5, std::ios::end);
     f.put('\x7f');
   }
-  EXPECT_NE(
-      run({"sample", damaged.string(), "--scene", "0", "--out", (d / "o8").string()}, d / "c8.txt"),
-      0);
-  EXPECT_NE(last_line(d / "c8.txt").find("refine.safetensors: "), std::string::npos)
-      << read(d / "c8.txt");
-  EXPECT_NE(last_line(d / "c8.txt").find("(the bundle is damaged)"), std::string::npos)
-      << read(d / "c8.txt");
+  EXPECT_NE(run({"sample", damaged.string(), "--scene", "0", "--out", (d / "o8").string()}, d / "c8.txt"), 0);
+  EXPECT_NE(last_line(d / "c8.txt").find("refine.safetensors: "), std::string::npos) << read(d / "c8.txt");
+  EXPECT_NE(last_line(d / "c8.txt").find("(the bundle is damaged)"), std::string::npos) << read(d / "c8.txt");
   // A file the manifest lists but the bundle lacks.
   fs::remove(damaged / "refine.safetensors");
   EXPECT_NE(run({"eval", damaged.string()}, d / "c9.txt"), 0);
-  EXPECT_NE(last_line(d / "c9.txt").find("refine.safetensors: missing (listed in manifest.json)"),
-            std::string::npos)
+  EXPECT_NE(last_line(d / "c9.txt").find("refine.safetensors: missing (listed in manifest.json)"), std::string::npos)
       << read(d / "c9.txt");
   // A policy.json key of the wrong type names the file and the key.
   const fs::path edited = d / "edited";
@@ -243,11 +218,8 @@ TEST_F(Export, BadInputIsOneLine) {
                                   {"xxh3", covar::hex64(covar::xxh3_64(text.data(), text.size()))}};
     covar::write_file_atomic(edited / "manifest.json", mf.dump(2) + "\n");
   }
-  EXPECT_NE(run({"sample", edited.string(), "--scene", "0", "--out", (d / "o10").string()},
-                d / "c10.txt"),
-            0);
-  EXPECT_NE(last_line(d / "c10.txt").find("policy.json: key 'normalizer.offset': wrong type"),
-            std::string::npos)
+  EXPECT_NE(run({"sample", edited.string(), "--scene", "0", "--out", (d / "o10").string()}, d / "c10.txt"), 0);
+  EXPECT_NE(last_line(d / "c10.txt").find("policy.json: key 'normalizer.offset': wrong type"), std::string::npos)
       << read(d / "c10.txt");
   // The manifest's weights_hash: not hex, and not the weights' (the file then loads but is not
   // the one exported).
@@ -276,9 +248,8 @@ TEST_F(Export, PrecomputedTextEmbeddingsTravelWithTheBundle) {
   fs::create_directories(d);
   // One (3..6, 24) embedding per instruction the simulator uses, training and held-out.
   covar::testing::write_sim_text_embeddings((d / "text.safetensors").string(), 24);
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (d / "run").string(),
-                 "model.text.encoder=precomputed", "model.text.input_width=24",
-                 "data.text_embeddings=" + (d / "text.safetensors").string()},
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (d / "run").string(), "model.text.encoder=precomputed",
+                 "model.text.input_width=24", "data.text_embeddings=" + (d / "text.safetensors").string()},
                 d / "train.txt"),
             0)
       << read(d / "train.txt");
@@ -298,12 +269,11 @@ TEST_F(Export, PrecomputedTextEmbeddingsTravelWithTheBundle) {
   EXPECT_EQ(read(d / "s_b" / "actions.npy"), read(d / "s_run" / "actions.npy"));
   EXPECT_EQ(read(d / "s_b" / "actions_refined.npy"), read(d / "s_run" / "actions_refined.npy"));
   // An instruction the file has no embedding for is one line naming the bundle's file.
-  EXPECT_NE(run({"sample", (d / "bundle").string(), "--scene", "0", "--instruction", "dance", "--out",
-                 (d / "o").string()},
-                d / "o.txt"),
-            0);
-  EXPECT_NE(last_line(d / "o.txt").find("text_embeddings.safetensors"), std::string::npos)
-      << read(d / "o.txt");
+  EXPECT_NE(
+      run({"sample", (d / "bundle").string(), "--scene", "0", "--instruction", "dance", "--out", (d / "o").string()},
+          d / "o.txt"),
+      0);
+  EXPECT_NE(last_line(d / "o.txt").find("text_embeddings.safetensors"), std::string::npos) << read(d / "o.txt");
 }
 
 // A write that fails part-way (a full disk) leaves neither the bundle nor its temporary.

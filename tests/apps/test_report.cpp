@@ -5,9 +5,9 @@
 // Every child is reaped by its PID (Chromium's helpers too: this process is their subreaper).
 #include <fmt/format.h>
 #include <gtest/gtest.h>
-#include <nlohmann/json.hpp>
 #include <signal.h>
 #include <unistd.h>
+#include <nlohmann/json.hpp>
 
 #include <chrono>
 #include <filesystem>
@@ -32,9 +32,13 @@ const std::string kCovar = COVAR_BINARY;
 const std::string kChromium = COVAR_CHROMIUM;
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
-fs::path temp_dir(const std::string& name) { return covar::testing::temp_dir("report-" + name); }
+fs::path temp_dir(const std::string& name) {
+  return covar::testing::temp_dir("report-" + name);
+}
 
-std::string read(const fs::path& p) { return covar::testing::read_file(p); }
+std::string read(const fs::path& p) {
+  return covar::testing::read_file(p);
+}
 
 // Runs exe with args, stdout and stderr to out; waits by PID (kill after the timeout).
 int run_exe(const std::string& exe, const std::vector<std::string>& args, const fs::path& out, double timeout_s = 120) {
@@ -42,7 +46,9 @@ int run_exe(const std::string& exe, const std::vector<std::string>& args, const 
   return pid < 0 ? -1 : covar::testing::wait_process(pid, timeout_s, exe);
 }
 
-int covar(const std::vector<std::string>& args, const fs::path& out) { return run_exe(kCovar, args, out); }
+int covar(const std::vector<std::string>& args, const fs::path& out) {
+  return run_exe(kCovar, args, out);
+}
 
 // The training-step lines of metrics.jsonl, or (evals) its evaluation lines ("eval": true).
 std::vector<json> metrics_lines(const fs::path& run, bool evals = false) {
@@ -80,7 +86,8 @@ std::vector<Curve> curves(const std::string& html, const std::string& chart_id =
     scope = html.substr(a, html.find("</figure>", a) - a);
   }
   std::vector<Curve> out;
-  for (size_t p = scope.find("<path class=\"curve "); p != std::string::npos; p = scope.find("<path class=\"curve ", p + 1)) {
+  for (size_t p = scope.find("<path class=\"curve "); p != std::string::npos;
+       p = scope.find("<path class=\"curve ", p + 1)) {
     const std::string tag = scope.substr(p, scope.find('>', p) - p);
     Curve c{attr(tag, "class"), attr(tag, "data-series"), std::stoi(attr(tag, "data-points")), {}};
     std::istringstream d(attr(tag, "d"));
@@ -103,7 +110,8 @@ void expect_self_contained(const std::string& html) {
   EXPECT_EQ(html.find("<script"), std::string::npos);
   EXPECT_EQ(html.find("@import"), std::string::npos);
   for (size_t p = html.find(" src=\""); p != std::string::npos; p = html.find(" src=\"", p + 1))
-    EXPECT_TRUE(html.compare(p + 6, 22, "data:image/png;base64,") == 0 || html.compare(p + 6, 22, "data:video/mp4;base64,") == 0)
+    EXPECT_TRUE(html.compare(p + 6, 22, "data:image/png;base64,") == 0 ||
+                html.compare(p + 6, 22, "data:video/mp4;base64,") == 0)
         << html.substr(p, 60);
 }
 
@@ -136,8 +144,14 @@ class Report : public ::testing::Test {
 };
 
 std::vector<std::string> chromium_args(const fs::path& profile) {
-  return {"--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-          "--disable-background-networking", "--disable-component-update", "--disable-sync",
+  return {"--headless",
+          "--no-sandbox",
+          "--disable-gpu",
+          "--disable-quic",
+          "--no-first-run",
+          "--disable-background-networking",
+          "--disable-component-update",
+          "--disable-sync",
           "--user-data-dir=" + profile.string()};
 }
 
@@ -170,9 +184,9 @@ TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
                         (lines.back()["skipped"].get<bool>() ? "yes" : "no") + "</td>"),
               std::string::npos);
   for (const auto& c : curves(html, "chart-skipped")) EXPECT_EQ(c.series, "skipped_steps");
-  for (const char* id : {"chart-loss", "chart-success", "chart-success-groups", "chart-loss-video", "chart-loss-action", "chart-loss-refine", "chart-lr",
-                         "chart-grad-norm", "chart-skipped", "chart-throughput", "eval-table", "success-table",
-                         "samples-latest", "config"})
+  for (const char* id : {"chart-loss", "chart-success", "chart-success-groups", "chart-loss-video", "chart-loss-action",
+                         "chart-loss-refine", "chart-lr", "chart-grad-norm", "chart-skipped", "chart-throughput",
+                         "eval-table", "success-table", "samples-latest", "config"})
     EXPECT_NE(html.find(std::string("id=\"") + id + "\""), std::string::npos) << id;
   for (const auto& e : fs::directory_iterator(run / "eval")) {
     if (e.path().extension() != ".json" || e.path().filename() == "latest.json") continue;
@@ -188,8 +202,10 @@ TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
   std::map<std::string, Curve> by_series;
   for (const auto& c : success) by_series[c.series] = c;
   EXPECT_EQ(success.size(), 4u);  // raw curves only: a handful of points is not smoothed
-  for (const auto& [key, points] : std::vector<std::pair<std::string, int>>{
-           {"success_train", 2}, {"success_held_out", 2}, {"success_refined_train", 1}, {"success_refined_held_out", 1}}) {
+  for (const auto& [key, points] : std::vector<std::pair<std::string, int>>{{"success_train", 2},
+                                                                            {"success_held_out", 2},
+                                                                            {"success_refined_train", 1},
+                                                                            {"success_refined_held_out", 1}}) {
     ASSERT_TRUE(by_series.count(key)) << key;
     EXPECT_EQ(by_series[key].points, points) << key;
     EXPECT_EQ(by_series[key].cls, "curve raw") << key;
@@ -205,7 +221,9 @@ TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
     const size_t a = html.find("id=\"chart-success\"");
     const std::string chart = html.substr(a, html.find("</figure>", a) - a);
     size_t dots = 0;
-    for (size_t p = chart.find("<circle class=\"dot\""); p != std::string::npos; p = chart.find("<circle class=\"dot\"", p + 1)) ++dots;
+    for (size_t p = chart.find("<circle class=\"dot\""); p != std::string::npos;
+         p = chart.find("<circle class=\"dot\"", p + 1))
+      ++dots;
     EXPECT_EQ(dots, 6u);
   }
   std::set<std::string> group_series;
@@ -214,17 +232,22 @@ TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
                                                  "success_train/pick", "success_train/push"}));
   // The eval tables: both phrasing sets, coarse and refined.
   for (const char* set : {"train", "held_out"}) {
-    EXPECT_NE(html.find(fmt::format("class=\"success-row\" data-kind=\"success\" data-set=\"{}\" data-step=\"7\"", set)),
-              std::string::npos) << set;
-    EXPECT_NE(html.find(fmt::format("class=\"success-row\" data-kind=\"success_refined\" data-set=\"{}\" data-step=\"10\"", set)),
-              std::string::npos) << set;
+    EXPECT_NE(
+        html.find(fmt::format("class=\"success-row\" data-kind=\"success\" data-set=\"{}\" data-step=\"7\"", set)),
+        std::string::npos)
+        << set;
+    EXPECT_NE(html.find(fmt::format(
+                  "class=\"success-row\" data-kind=\"success_refined\" data-set=\"{}\" data-step=\"10\"", set)),
+              std::string::npos)
+        << set;
     EXPECT_NE(html.find(fmt::format("<th data-kind=\"success\" data-set=\"{}\">", set)), std::string::npos) << set;
   }
   const json ev10 = json::parse(read(run / "eval" / "step-00000010.json"));
-  EXPECT_NE(html.find(fmt::format("<td data-rate=\"{}\">", covar::report::num(ev10["success"]["held_out"]["all"]["rate"].get<double>()))),
+  EXPECT_NE(html.find(fmt::format("<td data-rate=\"{}\">",
+                                  covar::report::num(ev10["success"]["held_out"]["all"]["rate"].get<double>()))),
             std::string::npos);
-  EXPECT_NE(html.find("class=\"stage-boundary\" data-step=\"4\""), std::string::npos);   // cotrain starts
-  EXPECT_NE(html.find("class=\"stage-boundary\" data-step=\"8\""), std::string::npos);   // refine starts
+  EXPECT_NE(html.find("class=\"stage-boundary\" data-step=\"4\""), std::string::npos);  // cotrain starts
+  EXPECT_NE(html.find("class=\"stage-boundary\" data-step=\"8\""), std::string::npos);  // refine starts
   EXPECT_EQ(html.find("class=\"resume-marker\""), std::string::npos);
 
   // Headless Chromium: the screenshot and the DOM after loading.
@@ -278,7 +301,8 @@ show();
   std::ofstream(dir_ / "harness.html") << harness;
   fs::remove_all(profile);
   args = chromium_args(profile);
-  for (const char* a : {"--autoplay-policy=no-user-gesture-required", "--virtual-time-budget=10000", "--dump-dom"}) args.push_back(a);
+  for (const char* a : {"--autoplay-policy=no-user-gesture-required", "--virtual-time-budget=10000", "--dump-dom"})
+    args.push_back(a);
   args.push_back("file://" + (dir_ / "harness.html").string());
   ASSERT_EQ(run_exe(kChromium, args, dir_ / "harness-dom.html", 60), 0) << read(dir_ / "harness-dom.html");
   const std::string probe = element_text(read(dir_ / "harness-dom.html"), "video-probe");
@@ -301,7 +325,8 @@ show();
 TEST_F(Report, ResumedRunHasOnePointPerStepAndAResumeMarker) {
   dir_ = temp_dir("resume");
   const fs::path run = dir_ / "run";
-  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", run.string(), "--stop-at-step", "5"}, dir_ / "a.txt"), 0)
+  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", run.string(), "--stop-at-step", "5"}, dir_ / "a.txt"),
+            0)
       << read(dir_ / "a.txt");
   ASSERT_EQ(covar({"report", run.string(), "--out", (dir_ / "partial.html").string()}, dir_ / "r1.txt"), 0)
       << read(dir_ / "r1.txt");
@@ -357,11 +382,13 @@ TEST_F(Report, BadInputFailsWithOneLineAndLeavesTheOldPage) {
   EXPECT_NE(msg.find((run / "metrics.jsonl").string() + ":2: malformed JSON line"), std::string::npos) << msg;
   EXPECT_EQ(std::count(msg.begin(), msg.end(), '\n'), 1) << msg;
   EXPECT_EQ(read(run / "report.html"), "old page");
-  for (const auto& e : fs::directory_iterator(run)) EXPECT_EQ(e.path().filename().string().find(".tmp"), std::string::npos);
+  for (const auto& e : fs::directory_iterator(run))
+    EXPECT_EQ(e.path().filename().string().find(".tmp"), std::string::npos);
 
   std::ofstream(run / "metrics.jsonl") << ok.dump() << "\n" << json{{"loss", 2}}.dump() << "\n";
   EXPECT_EQ(covar({"report", run.string()}, out), 1);
-  EXPECT_NE(read(out).find("metrics.jsonl:2: a metrics line needs an integer \"step\""), std::string::npos) << read(out);
+  EXPECT_NE(read(out).find("metrics.jsonl:2: a metrics line needs an integer \"step\""), std::string::npos)
+      << read(out);
 
   // A run in progress: a last line still being written (no newline) is left for the next refresh.
   std::ofstream(run / "metrics.jsonl") << ok.dump() << "\n{\"step\": 2, \"lo";
@@ -376,20 +403,37 @@ TEST_F(Report, SweepPageRanksTrialsAndLinksTheirPages) {
   dir_ = temp_dir("sweep");
   const fs::path sweep = dir_ / "sweep";
   fs::create_directories(sweep);
-  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", (sweep / "trial-000-aaaaaaaa").string()}, dir_ / "t.txt"), 0)
+  ASSERT_EQ(
+      covar({"train", kTiny, "--workers", "0", "--run-dir", (sweep / "trial-000-aaaaaaaa").string()}, dir_ / "t.txt"),
+      0)
       << read(dir_ / "t.txt");
   fs::copy(sweep / "trial-000-aaaaaaaa", sweep / "trial-002-cccccccc", fs::copy_options::recursive);
-  std::ofstream(sweep / "sweep.toml") << "base_config = \"../tiny.toml\"\nobjective = \"eval:action_mse\"\nmode = \"minimize\"\n";
+  std::ofstream(sweep / "sweep.toml")
+      << "base_config = \"../tiny.toml\"\nobjective = \"eval:action_mse\"\nmode = \"minimize\"\n";
   const std::string k = "stages.cotrain.optim.lr";
   std::ofstream f(sweep / "trials.jsonl");
-  f << json{{"trial", 0}, {"params", {{k, 3e-4}, {"train.optim", "adamw"}}}, {"objective", 1.75}, {"status", "done"},
-            {"error", ""}, {"run_dir", "trial-000-aaaaaaaa"}, {"seconds", 2.1}}.dump() << "\n"
-    << json{{"trial", 1}, {"params", {{k, 1e-3}, {"train.optim", "sgd"}}}, {"objective", nullptr}, {"status", "failed"},
-            {"error", "diverged"}, {"run_dir", "trial-001-bbbbbbbb"}}.dump() << "\n"
-    << json{{"trial", 2}, {"params", {{k, 3e-3}, {"train.optim", "adamw"}}}, {"objective", 1.25}, {"status", "done"},
-            {"error", ""}, {"run_dir", (sweep / "trial-002-cccccccc").string()}, {"seconds", 2.0}}.dump() << "\n"
-    << json{{"trial", 3}, {"params", {{k, 2e-3}, {"train.optim", "sgd"}}}, {"objective", nullptr}, {"status", "pruned"},
-            {"error", ""}, {"run_dir", "trial-003-dddddddd"}}.dump() << "\n";
+  f << json{{"trial", 0},        {"params", {{k, 3e-4}, {"train.optim", "adamw"}}},
+            {"objective", 1.75}, {"status", "done"},
+            {"error", ""},       {"run_dir", "trial-000-aaaaaaaa"},
+            {"seconds", 2.1}}
+           .dump()
+    << "\n"
+    << json{{"trial", 1},           {"params", {{k, 1e-3}, {"train.optim", "sgd"}}},
+            {"objective", nullptr}, {"status", "failed"},
+            {"error", "diverged"},  {"run_dir", "trial-001-bbbbbbbb"}}
+           .dump()
+    << "\n"
+    << json{{"trial", 2},        {"params", {{k, 3e-3}, {"train.optim", "adamw"}}},
+            {"objective", 1.25}, {"status", "done"},
+            {"error", ""},       {"run_dir", (sweep / "trial-002-cccccccc").string()},
+            {"seconds", 2.0}}
+           .dump()
+    << "\n"
+    << json{{"trial", 3},           {"params", {{k, 2e-3}, {"train.optim", "sgd"}}},
+            {"objective", nullptr}, {"status", "pruned"},
+            {"error", ""},          {"run_dir", "trial-003-dddddddd"}}
+           .dump()
+    << "\n";
   f.close();
   std::ofstream(sweep / "summary.csv") << "rank,trial,status,objective\n";
 
@@ -413,12 +457,16 @@ TEST_F(Report, SweepPageRanksTrialsAndLinksTheirPages) {
   ASSERT_NE(vt, std::string::npos);
   const std::string vtable = html.substr(vt, html.find("</table>", vt) - vt);
   size_t rows = 0;
-  for (size_t p = vtable.find("<tr class=\"variant\""); p != std::string::npos; p = vtable.find("<tr class=\"variant\"", p + 1)) ++rows;
+  for (size_t p = vtable.find("<tr class=\"variant\""); p != std::string::npos;
+       p = vtable.find("<tr class=\"variant\"", p + 1))
+    ++rows;
   EXPECT_EQ(rows, 2u) << vtable;
   const json ev = json::parse(read(sweep / "trial-000-aaaaaaaa" / "eval" / "latest.json"));
-  EXPECT_NE(vtable.find(fmt::format("data-column=\"success.held_out\" data-group=\"all\" data-n=\"1\" data-mean=\"{}\" data-sd=\"\"",
-                                    covar::report::num(ev["success"]["held_out"]["all"]["rate"].get<double>()))),
-            std::string::npos) << vtable;
+  EXPECT_NE(vtable.find(fmt::format(
+                "data-column=\"success.held_out\" data-group=\"all\" data-n=\"1\" data-mean=\"{}\" data-sd=\"\"",
+                covar::report::num(ev["success"]["held_out"]["all"]["rate"].get<double>()))),
+            std::string::npos)
+      << vtable;
   EXPECT_NE(html.find("class=\"variant-groups\" data-column=\"success_refined.train\""), std::string::npos);
   for (const char* t : {"trial-000-aaaaaaaa", "trial-002-cccccccc"}) {
     EXPECT_NE(html.find(std::string("class=\"trial-report\" href=\"") + t + "/report.html\""), std::string::npos) << t;
@@ -442,12 +490,15 @@ size_t count_run(const std::string& html, const std::string& start, const std::s
 TEST_F(Report, TwoRunsSideBySideLoadInChromium) {
   dir_ = temp_dir("compare");
   const fs::path a = dir_ / "a", b = dir_ / "b", page = dir_ / "cmp.html";
-  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", a.string()}, dir_ / "a.txt"), 0) << read(dir_ / "a.txt");
-  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", b.string(), "seed=2", "stages.cotrain.optim.lr=0.0005"},
-                  dir_ / "b.txt"),
-            0)
+  ASSERT_EQ(covar({"train", kTiny, "--workers", "0", "--run-dir", a.string()}, dir_ / "a.txt"), 0)
+      << read(dir_ / "a.txt");
+  ASSERT_EQ(
+      covar({"train", kTiny, "--workers", "0", "--run-dir", b.string(), "seed=2", "stages.cotrain.optim.lr=0.0005"},
+            dir_ / "b.txt"),
+      0)
       << read(dir_ / "b.txt");
-  ASSERT_EQ(covar({"report", a.string(), b.string(), "--out", page.string()}, dir_ / "r.txt"), 0) << read(dir_ / "r.txt");
+  ASSERT_EQ(covar({"report", a.string(), b.string(), "--out", page.string()}, dir_ / "r.txt"), 0)
+      << read(dir_ / "r.txt");
   EXPECT_EQ(read(dir_ / "r.txt"), page.string() + "\n");
   const std::string html = read(page);
   expect_self_contained(html);
@@ -464,34 +515,42 @@ TEST_F(Report, TwoRunsSideBySideLoadInChromium) {
   for (const auto& [run, dir] : std::vector<std::pair<std::string, fs::path>>{{"a", a}, {"b", b}}) {
     const auto lines = metrics_lines(dir);
     const auto evals = metrics_lines(dir, true);
-    for (const char* chart : {"chart-loss", "chart-lr", "chart-success_train", "chart-success_held_out",
-                              "chart-success_refined_train", "chart-success_refined_held_out", "chart-loss-video",
-                              "chart-loss-action"}) {
+    for (const char* chart :
+         {"chart-loss", "chart-lr", "chart-success_train", "chart-success_held_out", "chart-success_refined_train",
+          "chart-success_refined_held_out", "chart-loss-video", "chart-loss-action"}) {
       const size_t at = html.find(std::string("id=\"") + chart + "\"");
       ASSERT_NE(at, std::string::npos) << chart;
       const std::string fig = html.substr(at, html.find("</figure>", at) - at);
       EXPECT_EQ(count_run(fig, "<span class=\"key\"", run), 1u) << chart << " " << run;  // one legend entry
       EXPECT_NE(fig.find("data-run=\"" + run + "\" data-points="), std::string::npos) << chart << " " << run;
     }
-    EXPECT_NE(html.find(fmt::format("data-series=\"loss\" data-run=\"{}\" data-points=\"{}\" data-drawn=\"{}\" data-last=\"{}\"",
-                                    run, lines.size(), lines.size(), lines.back()["loss"].dump())),
-              std::string::npos) << run;
+    EXPECT_NE(html.find(fmt::format(
+                  "data-series=\"loss\" data-run=\"{}\" data-points=\"{}\" data-drawn=\"{}\" data-last=\"{}\"", run,
+                  lines.size(), lines.size(), lines.back()["loss"].dump())),
+              std::string::npos)
+        << run;
     EXPECT_NE(html.find(fmt::format("data-series=\"lr\" data-run=\"{}\" data-points=\"{}\"", run, lines.size())),
-              std::string::npos) << run;
-    EXPECT_NE(html.find(fmt::format("data-series=\"success_train\" data-run=\"{}\" data-points=\"{}\" data-drawn=\"{}\" data-last=\"{}\"",
-                                    run, evals.size(), evals.size(), evals.back()["success_train"].dump())),
-              std::string::npos) << run;
+              std::string::npos)
+        << run;
+    EXPECT_NE(html.find(fmt::format(
+                  "data-series=\"success_train\" data-run=\"{}\" data-points=\"{}\" data-drawn=\"{}\" data-last=\"{}\"",
+                  run, evals.size(), evals.size(), evals.back()["success_train"].dump())),
+              std::string::npos)
+        << run;
     // Final evaluations: each policy and phrasing set of eval/latest.json, with its overall rate.
     const json ev = json::parse(read(dir / "eval" / "latest.json"));
     EXPECT_EQ(count_run(html, "<tr class=\"run\"", run), 1u);
     for (const char* kind : {"success", "success_refined"})
       for (const char* set : {"train", "held_out"}) {
-        const std::string row = fmt::format("<tr class=\"final-eval\" data-run=\"{}\" data-kind=\"{}\" data-set=\"{}\">", run, kind, set);
+        const std::string row =
+            fmt::format("<tr class=\"final-eval\" data-run=\"{}\" data-kind=\"{}\" data-set=\"{}\">", run, kind, set);
         const size_t at = html.find(row);
         ASSERT_NE(at, std::string::npos) << row;
         const std::string tr = html.substr(at, html.find("</tr>", at) - at);
-        EXPECT_NE(tr.find(fmt::format("<td data-rate=\"{}\">", covar::report::num(ev[kind][set]["all"]["rate"].get<double>()))),
-                  std::string::npos) << tr;
+        EXPECT_NE(tr.find(fmt::format("<td data-rate=\"{}\">",
+                                      covar::report::num(ev[kind][set]["all"]["rate"].get<double>()))),
+                  std::string::npos)
+            << tr;
         EXPECT_NE(tr.find(fmt::format("<td>{}</td>", ev["step"].get<int>())), std::string::npos) << tr;
       }
   }
@@ -550,7 +609,8 @@ TEST_F(Report, ComparingBadRunsWritesNothing) {
   EXPECT_EQ(covar({"report", good, (dir_ / "sweep").string(), "--out", page.string()}, out), 1);
   one_line((dir_ / "sweep").string() + ": a sweep directory");
   EXPECT_EQ(read(page), "old page");
-  for (const auto& e : fs::directory_iterator(dir_)) EXPECT_EQ(e.path().filename().string().find(".tmp"), std::string::npos);
+  for (const auto& e : fs::directory_iterator(dir_))
+    EXPECT_EQ(e.path().filename().string().find(".tmp"), std::string::npos);
 
   // Runs without evaluations compare too; the legend is each name and its seed.
   fs::remove(dir_ / "other" / "eval" / "latest.json");
@@ -567,7 +627,8 @@ TEST_F(Report, ComparingBadRunsWritesNothing) {
 TEST(ReportUnits, RunConfigDiffAndLabels) {
   using covar::report::diff_run_configs;
   using M = std::map<std::string, std::string>;
-  const M a = {{"name", "'x'"}, {"seed", "1"}, {"model.patch", "8"}, {"data.path", "'/r/a/data'"}, {"data.cache", "'/shared'"}};
+  const M a = {
+      {"name", "'x'"}, {"seed", "1"}, {"model.patch", "8"}, {"data.path", "'/r/a/data'"}, {"data.cache", "'/shared'"}};
   M b = a;
   b["name"] = "'y'", b["seed"] = "2", b["data.path"] = "'/r/b/data'", b["train.extra"] = "true";
   b["lr"] = "0.00050000000000000001";  // as config.toml spells 5e-4
@@ -597,10 +658,13 @@ TEST(ReportUnits, VariantSummaryIsMeanAndSdOverReplicates) {
     const fs::path r = d / name;
     fs::create_directories(r / "eval");
     json e = {{"step", 10},
-              {"success", {{"train", {{"pick", {{"successes", int(pick * 4)}, {"trials", 4}, {"rate", pick}}},
-                                       {"all", {{"successes", 0}, {"trials", 8}, {"rate", train}}}}},
-                           {"held_out", {{"all", {{"successes", 0}, {"trials", 8}, {"rate", held}}}}}}}};
-    if (refined >= 0) e["success_refined"] = {{"train", {{"all", {{"successes", 0}, {"trials", 8}, {"rate", refined}}}}}};
+              {"success",
+               {{"train",
+                 {{"pick", {{"successes", int(pick * 4)}, {"trials", 4}, {"rate", pick}}},
+                  {"all", {{"successes", 0}, {"trials", 8}, {"rate", train}}}}},
+                {"held_out", {{"all", {{"successes", 0}, {"trials", 8}, {"rate", held}}}}}}}};
+    if (refined >= 0)
+      e["success_refined"] = {{"train", {{"all", {{"successes", 0}, {"trials", 8}, {"rate", refined}}}}}};
     std::ofstream(r / "eval" / "latest.json") << e.dump(2);
     return r;
   };
@@ -643,7 +707,8 @@ TEST(ReportUnits, VariantSummaryIsMeanAndSdOverReplicates) {
   EXPECT_EQ(b.success.count("success_refined.train"), 0u);
   const std::string md = vs.markdown();
   EXPECT_NE(md.find("| a | 1, 2 | 2 | 0.375 ± 0.18 | 37.5 ± 17.7 | 20.0 ± 14.1 | 90.0 ± – |"), std::string::npos) << md;
-  EXPECT_NE(md.find("| b | 1, 2 | 1 (+1 without eval) | 0.75 ± – | 75.0 ± – | 50.0 ± – | – |"), std::string::npos) << md;
+  EXPECT_NE(md.find("| b | 1, 2 | 1 (+1 without eval) | 0.75 ± – | 75.0 ± – | 50.0 ± – | – |"), std::string::npos)
+      << md;
   EXPECT_NE(md.find("| a | 2 | 50.0 ± 70.7 | 37.5 ± 17.7 |"), std::string::npos) << md;  // training, by group
   const auto j = vs.to_json();
   EXPECT_EQ(j["replicate_key"], "seed");

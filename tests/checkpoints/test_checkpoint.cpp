@@ -9,15 +9,15 @@
 #include <algorithm>
 
 #include "checkpoints/checkpoint.h"
-#include "core/file_io.h"
-#include "testing/faulty_fs.h"
 #include "checkpoints/init_from.h"
 #include "checkpoints/safetensors.h"
 #include "checkpoints/weights_hash.h"
 #include "core/config.h"
 #include "core/error.h"
+#include "core/file_io.h"
 #include "optim/adamw.h"
 #include "optim/ema.h"
+#include "testing/faulty_fs.h"
 #include "tests/checkpoints/test_util.h"
 
 namespace covar {
@@ -59,15 +59,13 @@ struct Model {
     arena.add("video.blocks.0.attn.qkv.bias", {6});
     arena.add("action.head.weight", {3, 5});
     arena.allocate();
-    for (size_t i = 0; i < arena.size(); ++i)
-      arena.params()[i] = 0.01f * static_cast<float>(i % 37) - 0.1f;
+    for (size_t i = 0; i < arena.size(); ++i) arena.params()[i] = 0.01f * static_cast<float>(i % 37) - 0.1f;
     opt = std::make_unique<AdamW>(OptimConfig{}, arena);
     ema = std::make_unique<Ema>(EmaConfig{.decay = 0.9}, arena.params());
   }
   void train(int64_t from, int64_t to) {
     for (int64_t s = from; s < to; ++s) {
-      for (size_t i = 0; i < arena.size(); ++i)
-        arena.grads()[i] = std::sin(0.1f * static_cast<float>(i + s));
+      for (size_t i = 0; i < arena.size(); ++i) arena.grads()[i] = std::sin(0.1f * static_cast<float>(i + s));
       opt->step(arena, 1e-2, s);
       ema->update(arena.params(), s + 1, s + 1);
     }
@@ -101,8 +99,7 @@ TEST(Checkpoint, SaveLoadRestoresEverything) {
   CheckpointManager mgr(d / "checkpoints");
   const fs::path dir = mgr.save(a.arena, a.ema.get(), a.opt.get(), a.state(5, 0.25));
   EXPECT_EQ(dir, d / "checkpoints" / "step-00000005");
-  for (const char* f :
-       {"model.safetensors", "ema.safetensors", "optimizer.safetensors", "state.json", "DONE"})
+  for (const char* f : {"model.safetensors", "ema.safetensors", "optimizer.safetensors", "state.json", "DONE"})
     EXPECT_TRUE(fs::exists(dir / f)) << f;
   EXPECT_EQ(fs::read_symlink(d / "checkpoints" / "latest"), "step-00000005");
   EXPECT_TRUE(verify_checkpoint(dir).valid);
@@ -138,21 +135,20 @@ TEST(Checkpoint, WritesEveryFileSyncedThenDoneThenRenames) {
   CheckpointManager mgr(d / "checkpoints", {}, &f);
   mgr.save(a.arena, a.ema.get(), a.opt.get(), a.state(3));
   const std::string tmp = ".tmp-step-00000003." + std::to_string(::getpid());
-  const std::vector<std::string> want = {
-      "sync_dir " + d.path().filename().string(),  // checkpoints/ was created
-      "create model.safetensors",
-      "fsync model.safetensors",
-      "create ema.safetensors",
-      "fsync ema.safetensors",
-      "create optimizer.safetensors",
-      "fsync optimizer.safetensors",
-      "create state.json",
-      "fsync state.json",
-      "create DONE",
-      "fsync DONE",
-      "sync_dir " + tmp,
-      "rename " + tmp + " step-00000003",
-      "sync_dir checkpoints"};
+  const std::vector<std::string> want = {"sync_dir " + d.path().filename().string(),  // checkpoints/ was created
+                                         "create model.safetensors",
+                                         "fsync model.safetensors",
+                                         "create ema.safetensors",
+                                         "fsync ema.safetensors",
+                                         "create optimizer.safetensors",
+                                         "fsync optimizer.safetensors",
+                                         "create state.json",
+                                         "fsync state.json",
+                                         "create DONE",
+                                         "fsync DONE",
+                                         "sync_dir " + tmp,
+                                         "rename " + tmp + " step-00000003",
+                                         "sync_dir checkpoints"};
   ASSERT_GE(f.log.size(), want.size());
   EXPECT_EQ(std::vector<std::string>(f.log.begin(), f.log.begin() + want.size()), want);
 }
@@ -171,8 +167,7 @@ struct ThreeCheckpoints {
   CheckpointManager mgr;
 };
 
-void expect_fallback(const std::function<void(const fs::path&)>& damage,
-                     const std::string& reason) {
+void expect_fallback(const std::function<void(const fs::path&)>& damage, const std::string& reason) {
   ThreeCheckpoints c;
   damage(c.step(30));
   LogCapture logs;
@@ -195,9 +190,7 @@ void expect_fallback(const std::function<void(const fs::path&)>& damage,
 
 TEST(CheckpointFaults, TruncatedFile) {
   expect_fallback(
-      [](const fs::path& d) {
-        fs::resize_file(d / "model.safetensors", fs::file_size(d / "model.safetensors") / 2);
-      },
+      [](const fs::path& d) { fs::resize_file(d / "model.safetensors", fs::file_size(d / "model.safetensors") / 2); },
       "truncated");
 }
 TEST(CheckpointFaults, FlippedByte) {
@@ -222,8 +215,7 @@ TEST(CheckpointFaults, MissingDone) {
   expect_fallback([](const fs::path& d) { fs::remove(d / "DONE"); }, "no DONE marker");
 }
 TEST(CheckpointFaults, MissingFile) {
-  expect_fallback([](const fs::path& d) { fs::remove(d / "ema.safetensors"); },
-                  "ema.safetensors is missing");
+  expect_fallback([](const fs::path& d) { fs::remove(d / "ema.safetensors"); }, "ema.safetensors is missing");
 }
 
 TEST(CheckpointFaults, FailedWriteLeavesThePreviousIntact) {
@@ -231,12 +223,11 @@ TEST(CheckpointFaults, FailedWriteLeavesThePreviousIntact) {
   const size_t model_bytes = [] {
     TempDir d;
     Model m;
-    return fs::file_size(
-        CheckpointManager(d / "c").save(m.arena, m.ema.get(), m.opt.get(), m.state(1)) /
-        "model.safetensors");
+    return fs::file_size(CheckpointManager(d / "c").save(m.arena, m.ema.get(), m.opt.get(), m.state(1)) /
+                         "model.safetensors");
   }();
-  for (size_t budget : {size_t(0), size_t(100), 2 * model_bytes + 500,
-                        3 * model_bytes + 2 * model_bytes + 100, SIZE_MAX}) {
+  for (size_t budget :
+       {size_t(0), size_t(100), 2 * model_bytes + 500, 3 * model_bytes + 2 * model_bytes + 100, SIZE_MAX}) {
     SCOPED_TRACE(budget);
     TempDir d;
     Model m;
@@ -252,8 +243,7 @@ TEST(CheckpointFaults, FailedWriteLeavesThePreviousIntact) {
       bad.save(m.arena, m.ema.get(), m.opt.get(), m.state(20));
       ADD_FAILURE() << "save did not fail";
     } catch (const Error& e) {
-      EXPECT_NE(std::string(e.what()).find("previous checkpoints are intact"), std::string::npos)
-          << e.what();
+      EXPECT_NE(std::string(e.what()).find("previous checkpoints are intact"), std::string::npos) << e.what();
     }
     EXPECT_FALSE(fs::exists(d / "checkpoints/step-00000020"));
     for (const auto& e : fs::directory_iterator(d / "checkpoints"))
@@ -285,10 +275,8 @@ TEST(Checkpoint, ResavingOverABrokenStepDirectory) {
 TEST(Checkpoint, RetentionKeepsLastEveryAndBest) {
   TempDir d;
   Model m;
-  CheckpointManager mgr(d / "checkpoints",
-                        CheckpointConfig{.keep_last = 2, .keep_every = 30, .best_metric = "loss"});
-  for (int64_t s = 10; s <= 80; s += 10)
-    mgr.save(m.arena, nullptr, nullptr, m.state(s, s == 20 ? 0.1 : 1.0 + s));
+  CheckpointManager mgr(d / "checkpoints", CheckpointConfig{.keep_last = 2, .keep_every = 30, .best_metric = "loss"});
+  for (int64_t s = 10; s <= 80; s += 10) mgr.save(m.arena, nullptr, nullptr, m.state(s, s == 20 ? 0.1 : 1.0 + s));
   std::vector<int64_t> left;
   for (const auto& st : mgr.scan(true)) {
     EXPECT_TRUE(st.valid) << st.problem;
@@ -296,9 +284,7 @@ TEST(Checkpoint, RetentionKeepsLastEveryAndBest) {
   }
   EXPECT_EQ(left, (std::vector<int64_t>{20, 30, 60, 70, 80}));
   // max mode keeps the highest instead; the latest valid survives even if newer ones are broken.
-  CheckpointManager max(
-      d / "checkpoints",
-      CheckpointConfig{.keep_last = 1, .best_metric = "loss", .best_mode = "max"});
+  CheckpointManager max(d / "checkpoints", CheckpointConfig{.keep_last = 1, .best_metric = "loss", .best_mode = "max"});
   std::string b = testing::slurp(d / "checkpoints/step-00000080/model.safetensors");
   b[b.size() - 3] ^= 0x40;  // 80 is complete but corrupt: 70 is the latest valid
   testing::spit(d / "checkpoints/step-00000080/model.safetensors", b);
@@ -412,16 +398,14 @@ TEST(InitFrom, StrictErrorsNameTensorAndShapes) {
     }
   };
   const std::string file = write_pretrained(d.path()).string();
-  expect({.from = file, .rename = {{"blocks.", "video.blocks."}}},
-         "tensor 'action.w' (shape [3]) is missing");
+  expect({.from = file, .rename = {{"blocks.", "video.blocks."}}}, "tensor 'action.w' (shape [3]) is missing");
   TempDir d2;
   const std::string wrong = write_pretrained(d2.path(), {3, 2}).string();
   expect({.from = wrong, .allow_missing = {"action.*"}, .rename = {{"blocks.", "video.blocks."}}},
          "tensor 'video.blocks.0.w' (from 'blocks.0.w') has shape [3, 2], expected [2, 2]");
   // strict = false keeps what does not fit.
   auto a = cotrain_model();
-  const auto r =
-      init_from({.from = wrong, .strict = false, .rename = {{"blocks.", "video.blocks."}}}, a);
+  const auto r = init_from({.from = wrong, .strict = false, .rename = {{"blocks.", "video.blocks."}}}, a);
   EXPECT_EQ(r.loaded, 1u);
   EXPECT_EQ(r.kept.size(), 2u);
 }

@@ -2,8 +2,8 @@
 #include <gtest/gtest.h>
 
 #include "checkpoints/checkpoint.h"
-#include "core/file_io.h"
 #include "checkpoints/weights_hash.h"
+#include "core/file_io.h"
 #include "tests/checkpoints/test_util.h"
 
 namespace covar {
@@ -24,12 +24,10 @@ TEST(CkptInspect, PrintsStateTensorsAndWeightsHash) {
   CheckpointManager(d / "run/checkpoints").save(a, nullptr, nullptr, st);
   const std::string hash = "weights_hash: " + hex64(weights_hash(a)) + "\n";
 
-  for (const std::string& path :
-       {(d / "run/checkpoints/step-00001000").string(), (d / "run").string(),
-        (d / "run/checkpoints/step-00001000/model.safetensors").string()}) {
+  for (const std::string& path : {(d / "run/checkpoints/step-00001000").string(), (d / "run").string(),
+                                  (d / "run/checkpoints/step-00001000/model.safetensors").string()}) {
     SCOPED_TRACE(path);
-    ASSERT_EQ(testing::run_process({COVAR_PATH, "ckpt", "inspect", path}, (d / "out").string(),
-                                   (d / "err").string()),
+    ASSERT_EQ(testing::run_process({COVAR_PATH, "ckpt", "inspect", path}, (d / "out").string(), (d / "err").string()),
               0)
         << slurp(d / "err");
     const std::string out = slurp(d / "out");
@@ -43,8 +41,8 @@ TEST(CkptInspect, PrintsStateTensorsAndWeightsHash) {
     }
   }
   std::filesystem::remove(d / "run/checkpoints/step-00001000/DONE");
-  EXPECT_EQ(testing::run_process({COVAR_PATH, "ckpt", "inspect", (d / "run").string()},
-                                 (d / "out").string(), (d / "err").string()),
+  EXPECT_EQ(testing::run_process({COVAR_PATH, "ckpt", "inspect", (d / "run").string()}, (d / "out").string(),
+                                 (d / "err").string()),
             1);
   const std::string err = slurp(d / "err");
   EXPECT_NE(err.find("no valid checkpoint"), std::string::npos) << err;

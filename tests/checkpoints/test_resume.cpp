@@ -4,9 +4,9 @@
 
 #include <cstdlib>
 
-#include "core/file_io.h"
 #include "checkpoints/safetensors.h"
 #include "checkpoints/weights_hash.h"
+#include "core/file_io.h"
 #include "tests/checkpoints/test_util.h"
 
 namespace covar {
@@ -18,10 +18,9 @@ using testing::TempDir;
 
 constexpr int kK = 20;
 
-int toy(const TempDir& run, int stop, const char* mode, const std::string& losses,
-        const std::string& out, const std::string& err = "") {
-  return run_process({TOY_TRAIN_PATH, run.path().string(), std::to_string(2 * kK),
-                      std::to_string(stop), mode, losses},
+int toy(const TempDir& run, int stop, const char* mode, const std::string& losses, const std::string& out,
+        const std::string& err = "") {
+  return run_process({TOY_TRAIN_PATH, run.path().string(), std::to_string(2 * kK), std::to_string(stop), mode, losses},
                      out, err);
 }
 
@@ -61,8 +60,7 @@ TEST(Resume, NewProcessContinuesBitForBit) {
 TEST(Resume, FreshStartInARunWithCheckpointsIsRefused) {
   TempDir a, logs;
   ASSERT_EQ(toy(a, 10, "fresh", (logs / "l").string(), (logs / "o").string()), 0);
-  EXPECT_EQ(
-      toy(a, 20, "fresh", (logs / "l").string(), (logs / "o").string(), (logs / "e").string()), 1);
+  EXPECT_EQ(toy(a, 20, "fresh", (logs / "l").string(), (logs / "o").string(), (logs / "e").string()), 1);
   const std::string err = slurp(logs / "e");
   EXPECT_NE(err.find("--resume"), std::string::npos) << err;
   EXPECT_EQ(std::count(err.begin(), err.end(), '\n'), 1) << err;

@@ -3,10 +3,10 @@
 
 #include <cstring>
 
-#include "core/file_io.h"
 #include "checkpoints/safetensors.h"
 #include "checkpoints/weights_hash.h"
 #include "core/error.h"
+#include "core/file_io.h"
 #include "tests/checkpoints/test_util.h"
 
 namespace covar {
@@ -15,8 +15,7 @@ namespace {
 using testing::TempDir;
 
 // A raw file from a header string and data bytes (header padded unless told otherwise).
-std::vector<uint8_t> raw(std::string header, const std::string& data, bool pad = true,
-                         uint64_t force_len = 0) {
+std::vector<uint8_t> raw(std::string header, const std::string& data, bool pad = true, uint64_t force_len = 0) {
   if (pad) header.append((8 - header.size() % 8) % 8, ' ');
   const uint64_t n = force_len ? force_len : header.size();
   std::vector<uint8_t> out(8 + header.size() + data.size());
@@ -65,9 +64,8 @@ TEST(Safetensors, RoundTripAndExactLayout) {
   EXPECT_EQ((8 + n) % 8, 0u);
   const std::string header(reinterpret_cast<const char*>(s.bytes.data() + 8), n);
   EXPECT_EQ(header.front(), '{');
-  EXPECT_EQ(
-      header.find("\"layer.weight\":{\"dtype\":\"F32\",\"shape\":[2,3],\"data_offsets\":[0,24]}"),
-      header.find("\"layer.weight\""));
+  EXPECT_EQ(header.find("\"layer.weight\":{\"dtype\":\"F32\",\"shape\":[2,3],\"data_offsets\":[0,24]}"),
+            header.find("\"layer.weight\""));
   EXPECT_EQ(s.bytes.size(), 8 + n + 24 + 24 + 3 + 8);
   // First tensor's bytes sit right after the header, little-endian.
   EXPECT_EQ(std::memcmp(s.bytes.data() + 8 + n, w.data(), 24), 0);
@@ -94,8 +92,7 @@ TEST(Safetensors, ConvertsHalfAndBFloat16) {
       raw(R"({"h":{"dtype":"F16","shape":[4],"data_offsets":[0,8]},"b":{"dtype":"BF16","shape":[3],"data_offsets":[8,14]}})",
           data),
       "mem");
-  EXPECT_EQ(f.to_float(*f.find("h")),
-            (std::vector<float>{1.0f, -2.0f, 65504.0f, std::ldexp(1.0f, -24)}));
+  EXPECT_EQ(f.to_float(*f.find("h")), (std::vector<float>{1.0f, -2.0f, 65504.0f, std::ldexp(1.0f, -24)}));
   EXPECT_EQ(f.to_float(*f.find("b")), (std::vector<float>{1.0f, -0.5f, 3.140625f}));
 }
 
@@ -107,8 +104,7 @@ TEST(Safetensors, ReadsFromDiskAndHashesLikeTheArena) {
   a.allocate();
   for (size_t i = 0; i < a.size(); ++i) a.params()[i] = 0.25f * static_cast<float>(i);
   std::vector<TensorData> t;
-  for (const auto& e : a.entries())
-    t.push_back({e.name, DType::F32, e.shape, a.param(a.find(e.name)), e.numel * 4});
+  for (const auto& e : a.entries()) t.push_back({e.name, DType::F32, e.shape, a.param(a.find(e.name)), e.numel * 4});
   {
     auto sink = default_file_system().create(d / "w.safetensors");
     write_safetensors(*sink, t);
@@ -129,8 +125,7 @@ TEST(Safetensors, PythonReadsTheBytes) {
   const uint16_t hb[] = {0x3c00};
   {
     auto sink = default_file_system().create(d / "x.safetensors");
-    write_safetensors(*sink,
-                      {{"w", DType::F32, {2, 2}, w.data(), 16}, {"h", DType::F16, {1}, hb, 2}},
+    write_safetensors(*sink, {{"w", DType::F32, {2, 2}, w.data(), 16}, {"h", DType::F16, {1}, hb, 2}},
                       {{"format", "pt"}});
     sink->close();
   }
@@ -154,18 +149,16 @@ for name, t in sorted(h.items(), key=lambda kv: kv[1]['data_offsets']):
 assert 8 + n + pos == len(b)
 assert struct.unpack('<4f', b[8 + n + h['w']['data_offsets'][0]:][:16]) == (1.0, 2.0, 3.0, 4.0)
 )");
-  EXPECT_EQ(testing::run_process(
-                {"/usr/bin/python3", (d / "check.py").string(), (d / "x.safetensors").string()}),
-            0);
+  EXPECT_EQ(testing::run_process({"/usr/bin/python3", (d / "check.py").string(), (d / "x.safetensors").string()}), 0);
 }
 
 // An empty F32 tensor converts to an empty vector (fuzz/regressions/safetensors/: its copy was a
 // memcpy from a null pointer, undefined behaviour even for 0 bytes).
 TEST(Safetensors, EmptyTensorsConvert) {
-  const SafetensorsFile f = SafetensorsFile::parse(
-      raw(R"({"e":{"dtype":"F32","shape":[0,4],"data_offsets":[0,0]},)"
-          R"("i":{"dtype":"I64","shape":[0],"data_offsets":[0,0]}})", ""),
-      "empty.safetensors");
+  const SafetensorsFile f = SafetensorsFile::parse(raw(R"({"e":{"dtype":"F32","shape":[0,4],"data_offsets":[0,0]},)"
+                                                       R"("i":{"dtype":"I64","shape":[0],"data_offsets":[0,0]}})",
+                                                       ""),
+                                                   "empty.safetensors");
   EXPECT_TRUE(f.to_float(*f.find("e")).empty());
   EXPECT_TRUE(f.to_int64(*f.find("i")).empty());
 }
@@ -183,8 +176,7 @@ TEST(SafetensorsViolations, HeaderLargerThanCap) {
   expect_rejected(raw(kOne, kEight, true, 200'000'000), "exceeds the 100000000 byte limit");
 }
 TEST(SafetensorsViolations, InvalidJson) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]})", kEight),
-                  "not valid JSON");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]})", kEight), "not valid JSON");
 }
 TEST(SafetensorsViolations, NotAnObject) {
   expect_rejected(raw("[1,2]", ""), "does not start with");
@@ -196,9 +188,8 @@ TEST(SafetensorsViolations, DuplicateTensor) {
       "key 'a' twice");
 }
 TEST(SafetensorsViolations, DuplicateField) {
-  expect_rejected(
-      raw(R"({"a":{"dtype":"F32","dtype":"F16","shape":[2],"data_offsets":[0,8]}})", kEight),
-      "key 'dtype' twice");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","dtype":"F16","shape":[2],"data_offsets":[0,8]}})", kEight),
+                  "key 'dtype' twice");
 }
 TEST(SafetensorsViolations, Gap) {
   expect_rejected(
@@ -207,8 +198,7 @@ TEST(SafetensorsViolations, Gap) {
       "tensor 'b': gap of 4 bytes");
 }
 TEST(SafetensorsViolations, GapAtStart) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})", kEight),
-                  "tensor 'a': gap");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})", kEight), "tensor 'a': gap");
 }
 TEST(SafetensorsViolations, Overlap) {
   expect_rejected(
@@ -225,10 +215,8 @@ TEST(SafetensorsViolations, UnknownDtype) {
                   "tensor 'a': unknown dtype 'F8_E9'");
 }
 TEST(SafetensorsViolations, NonStringMetadata) {
-  expect_rejected(
-      raw(R"({"__metadata__":{"epoch":3},"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})",
-          kEight),
-      "__metadata__ value of 'epoch' is not a string");
+  expect_rejected(raw(R"({"__metadata__":{"epoch":3},"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})", kEight),
+                  "__metadata__ value of 'epoch' is not a string");
 }
 TEST(SafetensorsViolations, TrailingGarbage) {
   expect_rejected(raw(kOne, kEight + "xx"), "2 bytes of trailing data");
@@ -243,14 +231,12 @@ TEST(SafetensorsViolations, NegativeOrFractionalShape) {
                   "not a non-negative integer");
 }
 TEST(SafetensorsViolations, ReversedOffsets) {
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[0],"data_offsets":[8,0]}})", kEight),
-                  "end before they begin");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[0],"data_offsets":[8,0]}})", kEight), "end before they begin");
 }
 TEST(SafetensorsViolations, MissingOrUnknownField) {
   expect_rejected(raw(R"({"a":{"dtype":"F32","data_offsets":[0,8]}})", kEight),
                   "tensor 'a': missing or non-array shape");
-  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8],"x":1}})", kEight),
-                  "unknown field 'x'");
+  expect_rejected(raw(R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8],"x":1}})", kEight), "unknown field 'x'");
 }
 
 }  // namespace

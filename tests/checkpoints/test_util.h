@@ -39,14 +39,11 @@ class TempDir {
 
 // Runs argv[0] with its stdout and stderr to files (empty: inherited); returns the exit status
 // (128 + signal when killed). The child is waited for by its PID.
-inline int run_process(const std::vector<std::string>& argv, const std::string& out = "",
-                       const std::string& err = "") {
+inline int run_process(const std::vector<std::string>& argv, const std::string& out = "", const std::string& err = "") {
   posix_spawn_file_actions_t fa;
   posix_spawn_file_actions_init(&fa);
-  if (!out.empty())
-    posix_spawn_file_actions_addopen(&fa, 1, out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  if (!err.empty())
-    posix_spawn_file_actions_addopen(&fa, 2, err.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  if (!out.empty()) posix_spawn_file_actions_addopen(&fa, 1, out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  if (!err.empty()) posix_spawn_file_actions_addopen(&fa, 2, err.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
   std::vector<char*> args;
   for (const auto& a : argv) args.push_back(const_cast<char*>(a.c_str()));
   args.push_back(nullptr);

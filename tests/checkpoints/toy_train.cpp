@@ -36,8 +36,7 @@ struct Toy {
     b2 = arena.add("net.2.bias", {1});
     arena.allocate();
     const CounterRng init(kSeed, RngStream::kInit, 0, 0, 0);
-    for (size_t i = 0; i < arena.size(); ++i)
-      arena.params()[i] = static_cast<float>(0.5 * init.normal(i));
+    for (size_t i = 0; i < arena.size(); ++i) arena.params()[i] = static_cast<float>(0.5 * init.normal(i));
   }
   // Mean squared error over one batch; accumulates gradients.
   double forward_backward(int64_t step) {
@@ -51,8 +50,7 @@ struct Toy {
     float* gW2 = arena.grad(w2);
     float* gB2 = arena.grad(b2);
     for (int s = 0; s < kBatch; ++s) {
-      const CounterRng r(kSeed, RngStream::kTest, 0, static_cast<uint64_t>(step),
-                         static_cast<uint64_t>(s));
+      const CounterRng r(kSeed, RngStream::kTest, 0, static_cast<uint64_t>(step), static_cast<uint64_t>(s));
       float x[kIn], h[kHidden];
       for (int i = 0; i < kIn; ++i) x[i] = static_cast<float>(r.normal(i));
       const float y = std::sin(x[0]) + 0.5f * x[1] * x[2] - x[3];
@@ -89,8 +87,7 @@ int run(int argc, char** argv) {
   Toy toy;
   OptimConfig oc;
   oc.lr = 3e-2, oc.weight_decay = 0.01, oc.grad_clip = 1.0;
-  oc.groups = {{.pattern = "net.0.*", .lr_mult = 0.5},
-               {.pattern = "net.2.bias", .frozen_until_step = 5}};
+  oc.groups = {{.pattern = "net.0.*", .lr_mult = 0.5}, {.pattern = "net.2.bias", .frozen_until_step = 5}};
   AdamW opt(oc, toy.arena);
   Ema ema(EmaConfig{.decay = 0.9, .start_step = 3}, toy.arena.params());
   const ScheduleConfig sched{

@@ -29,8 +29,7 @@ class Children {
 
   // Starts `exe args...`; the child dies with us (PR_SET_PDEATHSIG) should the test crash.
   // With stdout_fd, the child's stdout goes to a pipe whose read end is stored there.
-  Child* spawn(const std::string& exe, const std::vector<std::string>& args,
-               int* stdout_fd = nullptr) {
+  Child* spawn(const std::string& exe, const std::vector<std::string>& args, int* stdout_fd = nullptr) {
     int pfd[2] = {-1, -1};
     if (stdout_fd && pipe(pfd) != 0) ADD_FAILURE() << "pipe failed";
     std::vector<std::string> all{exe};
@@ -88,8 +87,7 @@ class Children {
     for (;;) {
       for (size_t at = 0, nl; (nl = buf.find('\n', at)) != std::string::npos; at = nl + 1)
         if (buf.compare(at, prefix.size(), prefix) == 0) return true;
-      auto left = std::chrono::duration_cast<std::chrono::milliseconds>(
-          deadline - std::chrono::steady_clock::now());
+      auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
       if (left.count() <= 0) return false;
       pollfd p{fd, POLLIN, 0};
       if (poll(&p, 1, static_cast<int>(left.count())) <= 0) return false;

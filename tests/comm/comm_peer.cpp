@@ -61,20 +61,18 @@ void fill_grad(std::span<const float> params, uint32_t shard, std::vector<float>
 }
 
 // Every kind of bad gradient chunk, once, around the real gradient of `shard` at `step`.
-void inject_bad(WorkerLink& w, const CommConfig& cfg, const Admission& adm, uint64_t step,
-                uint32_t shard, uint64_t version, const std::vector<float>& g) {
+void inject_bad(WorkerLink& w, const CommConfig& cfg, const Admission& adm, uint64_t step, uint32_t shard,
+                uint64_t version, const std::vector<float>& g) {
   inject::GradChunkFields f;
   f.run_id = cfg.run_id;
   f.step = step;
   f.shard = shard;
   f.chunk = 0;
-  f.chunk_count =
-      static_cast<uint32_t>((adm.param_count + adm.chunk_floats - 1) / adm.chunk_floats);
+  f.chunk_count = static_cast<uint32_t>((adm.param_count + adm.chunk_floats - 1) / adm.chunk_floats);
   f.worker_id = adm.worker_id;
   f.param_version = version;
   f.total_floats = adm.param_count;
-  f.payload.assign(g.begin(),
-                   g.begin() + static_cast<ptrdiff_t>(std::min(adm.chunk_floats, g.size())));
+  f.payload.assign(g.begin(), g.begin() + static_cast<ptrdiff_t>(std::min(adm.chunk_floats, g.size())));
   f.loss = loss_for(shard);
   auto send = [&](auto mutate) {
     inject::GradChunkFields b = f;
@@ -159,8 +157,7 @@ int run_coordinator(const CommConfig& cfg) {
   if (ws.empty()) return 5;
   std::vector<float> params(P), expect(P);
   for (uint64_t step = 1; step <= 3; ++step) {
-    for (size_t i = 0; i < P; ++i)
-      params[i] = static_cast<float>((i * 7 + step * 13) % 1000) * 0.001f;
+    for (size_t i = 0; i < P; ++i) params[i] = static_cast<float>((i * 7 + step * 13) % 1000) * 0.001f;
     c.publish_parameters(step, params);
     c.begin_step(step);
     std::vector<uint32_t> all(S);
@@ -182,8 +179,7 @@ int run_coordinator(const CommConfig& cfg) {
   }
   c.send_control(ControlKind::stop, 3);
   if (c.counters().total() != 0 || c.counters().joins_refused != 0) {
-    std::fprintf(stderr, "comm_peer coordinator: %lu messages dropped\n",
-                 (unsigned long)c.counters().total());
+    std::fprintf(stderr, "comm_peer coordinator: %lu messages dropped\n", (unsigned long)c.counters().total());
     return 6;
   }
   // Stay until the worker has left, so it sees the stop, not the coordinator going away.
@@ -204,8 +200,7 @@ int run_hostile(const CommConfig& cfg) {
   if (opt("forge", 1)) say(fmt::format("forged {}", h.forge_join_replies(kWait, 1)));
   // 2. Join with a guessed secret.
   auto deadline = std::chrono::steady_clock::now() + kWait;
-  while (!h.sees_coordinator() && std::chrono::steady_clock::now() < deadline)
-    h.capture_param_chunk(Millis(50));
+  while (!h.sees_coordinator() && std::chrono::steady_clock::now() < deadline) h.capture_param_chunk(Millis(50));
   say("join: " + h.join(Millis(5000)));
   // 3. Eavesdrop on the parameters.
   bool opened = true;

@@ -68,10 +68,8 @@ std::vector<uint8_t> Peer::capture_param_chunk(Millis timeout, bool* opened) {
         std::vector<uint8_t> copy = bytes;
         std::span<const uint8_t> plain;
         uint64_t seq = 0;
-        *opened = o.open(
-            copy,
-            crypto::Ad(crypto::Topic::params).str(m.s.cfg.run_id).u32(m.pscratch.s.chunk).bytes(),
-            m.params_r.sender(info.publication_handle), plain, seq);
+        *opened = o.open(copy, crypto::Ad(crypto::Topic::params).str(m.s.cfg.run_id).u32(m.pscratch.s.chunk).bytes(),
+                         m.params_r.sender(info.publication_handle), plain, seq);
       }
       return bytes;
     }
@@ -118,9 +116,7 @@ void Peer::inject_grad_chunk(uint32_t shard, uint32_t chunk, size_t floats) {
   for (int i = 0; i < 9; ++i) b.put(0.0);
   std::vector<float> evil(floats, 1e30f);
   b.bytes(evil.data(), evil.size() * sizeof(float));
-  sealer.seal(body,
-              crypto::Ad(crypto::Topic::grad).str(m.s.cfg.run_id).u32(shard).u32(chunk).bytes(),
-              sealed);
+  sealer.seal(body, crypto::Ad(crypto::Topic::grad).str(m.s.cfg.run_id).u32(shard).u32(chunk).bytes(), sealed);
   covar_wire_GradChunk g{};
   g.shard = shard;
   g.chunk = chunk;
@@ -146,18 +142,15 @@ std::string Peer::join(Millis timeout) {
   crypto::BodyWriter b(body);
   b.str("hostile");
   b.put(int64_t{1}).put(uint32_t{1}).put(int32_t{-1});
-  sealer.seal(
-      body,
-      crypto::Ad(crypto::Topic::join).str(m.s.cfg.run_id).u64(nonce).u32(kProtocolVersion).bytes(),
-      sealed);
+  sealer.seal(body, crypto::Ad(crypto::Topic::join).str(m.s.cfg.run_id).u64(nonce).u32(kProtocolVersion).bytes(),
+              sealed);
   detail::set_sealed(j.sealed, sealed);
   m.join_w.write(j);
   dds_sample_info_t info;
   for (;;) {
     detail::Scratch<covar_wire_JoinReply> r;
     while (m.reply_r.take(r.s, info))
-      if (r.s.nonce == nonce)
-        return std::string(dds::get_str(r.s.refusal)) + (r.s.sealed._length ? " [sealed]" : "");
+      if (r.s.nonce == nonce) return std::string(dds::get_str(r.s.refusal)) + (r.s.sealed._length ? " [sealed]" : "");
     if (Clock::now() >= deadline) return {};
     m.ws_reply.wait_until(deadline);
   }
@@ -183,13 +176,7 @@ int Peer::forge_join_replies(Millis timeout, int max) {
       crypto::BodyWriter b(body);
       b.put(uint32_t{0}).put(uint64_t{16}).put(static_cast<uint32_t>(m.s.chunk_floats));
       b.put(uint64_t{42}).str("model = \"attacker's\"\n");
-      sealer.seal(body,
-                  crypto::Ad(crypto::Topic::reply)
-                      .str(run)
-                      .u64(j.s.nonce)
-                      .u32(kProtocolVersion)
-                      .str("")
-                      .bytes(),
+      sealer.seal(body, crypto::Ad(crypto::Topic::reply).str(run).u64(j.s.nonce).u32(kProtocolVersion).str("").bytes(),
                   sealed);
       covar_wire_JoinReply r{};
       r.nonce = j.s.nonce;
@@ -218,8 +205,8 @@ void Peer::stall_readers() {
   dds::Qos::reliable_keep_all(q.get(), std::chrono::milliseconds(m.s.cfg.max_blocking_ms));
   dds_qset_resource_limits(q.get(), 1, DDS_LENGTH_UNLIMITED, 1);
   for (const dds::Entity* t : {&m.s.t_params, &m.s.t_assign, &m.s.t_control, &m.s.t_reply})
-    m.stalled.emplace_back(dds::check(
-        dds_create_reader(m.s.subscriber.get(), t->get(), q.get(), nullptr), "create_reader"));
+    m.stalled.emplace_back(
+        dds::check(dds_create_reader(m.s.subscriber.get(), t->get(), q.get(), nullptr), "create_reader"));
 }
 
 }  // namespace covar::comm::hostile

@@ -11,9 +11,9 @@
 #include <thread>
 
 #include "children.h"
-#include "comm_testing.h"
 #include "comm/comm.h"
 #include "comm/inject.h"
+#include "comm_testing.h"
 #include "core/config.h"
 #include "core/error.h"
 
@@ -27,7 +27,9 @@ namespace {
 
 using covar::testing::kPeer;
 using covar::testing::kWait;
-std::string run_name(const char* tag) { return covar::testing::run_name("t", tag); }
+std::string run_name(const char* tag) {
+  return covar::testing::run_name("t", tag);
+}
 
 CommConfig config(const std::string& run) {
   CommConfig c;
@@ -54,8 +56,7 @@ std::vector<float> random_params(size_t n, uint32_t seed) {
 }
 
 // Polls until `n` shards of the current step completed; returns them by shard index.
-std::vector<ShardGradient> collect(CoordinatorLink& c, uint32_t n,
-                                   std::vector<uint32_t>* gone = nullptr) {
+std::vector<ShardGradient> collect(CoordinatorLink& c, uint32_t n, std::vector<uint32_t>* gone = nullptr) {
   std::vector<ShardGradient> got;
   auto deadline = Clock::now() + kWait;
   while (got.size() < n && Clock::now() < deadline) {
@@ -161,13 +162,10 @@ TEST_F(Comm, JoinWithOtherProtocolVersionOrRunRefused) {
   inject::send_join(w, run, cfg.join_token, kProtocolVersion + 1, 42);        // refused: version
   inject::send_join(w, "another-run", cfg.join_token, kProtocolVersion, 43);  // dropped: foreign
   auto deadline = Clock::now() + kWait;
-  while ((c.counters().joins_refused < 1 || c.counters().foreign_run < 1) &&
-         Clock::now() < deadline) {
+  while ((c.counters().joins_refused < 1 || c.counters().foreign_run < 1) && Clock::now() < deadline) {
     c.poll(Millis(200));
-    if (c.counters().joins_refused == 0)
-      inject::send_join(w, run, cfg.join_token, kProtocolVersion + 1, 42);
-    if (c.counters().foreign_run == 0)
-      inject::send_join(w, "another-run", cfg.join_token, kProtocolVersion, 43);
+    if (c.counters().joins_refused == 0) inject::send_join(w, run, cfg.join_token, kProtocolVersion + 1, 42);
+    if (c.counters().foreign_run == 0) inject::send_join(w, "another-run", cfg.join_token, kProtocolVersion, 43);
   }
   EXPECT_EQ(c.counters().joins_refused, 1u);
   EXPECT_GE(c.counters().foreign_run, 1u);
@@ -200,8 +198,7 @@ TEST_F(Comm, ParametersAndGradientsRoundTripBitwise) {
       ASSERT_EQ(got[s].grad.size(), P);
       std::vector<float> expect(P);
       for (size_t i = 0; i < P; ++i) expect[i] = params[i] + static_cast<float>(s);
-      EXPECT_EQ(std::memcmp(expect.data(), got[s].grad.data(), P * sizeof(float)), 0)
-          << "shard " << s;
+      EXPECT_EQ(std::memcmp(expect.data(), got[s].grad.data(), P * sizeof(float)), 0) << "shard " << s;
     }
   }
   c.send_control(ControlKind::stop, 2);
@@ -222,8 +219,7 @@ TEST_F(Comm, BadGradientChunksAreDroppedAndCounted) {
   std::vector<float> params = random_params(P, 7);
   c.publish_parameters(5, params);
   c.begin_step(5);
-  std::vector<uint32_t> shards{
-      0, 2};  // shard 1 is nobody's: the injected "shard+1" chunk is unassigned
+  std::vector<uint32_t> shards{0, 2};  // shard 1 is nobody's: the injected "shard+1" chunk is unassigned
   ASSERT_TRUE(c.assign(ws[0].worker_id, 0, 5, shards));
   auto got = collect(c, 2);
   ASSERT_EQ(got.size(), 2u);
@@ -439,9 +435,7 @@ double cpu_seconds(pid_t pid) {
   buf[n] = 0;
   const char* p = std::strrchr(buf, ')');  // fields after the command name
   unsigned long utime = 0, stime = 0;
-  if (!p || std::sscanf(p + 2, "%*c %*d %*d %*d %*d %*d %*u %*u %*u %*u %*u %lu %lu", &utime,
-                        &stime) != 2)
-    return -1;
+  if (!p || std::sscanf(p + 2, "%*c %*d %*d %*d %*d %*d %*u %*u %*u %*u %*u %lu %lu", &utime, &stime) != 2) return -1;
   return double(utime + stime) / double(sysconf(_SC_CLK_TCK));
 }
 }  // namespace
@@ -630,9 +624,9 @@ TEST_F(Comm, WorkerDropsBadAssignmentsAndControls) {
   c.begin_step(5);
   std::vector<uint32_t> sh{0};
   ASSERT_TRUE(c.assign(id, 0, 5, sh));
-  inject::send_assignment(c, "other-run", id, 6, 6, {1});  // foreign_run
-  inject::send_assignment(c, run, id + 1, 6, 6, {1});      // another worker's: skipped silently
-  inject::send_assignment(c, run, id, 4, 4, {1});          // stale (step 4 < 5)
+  inject::send_assignment(c, "other-run", id, 6, 6, {1});        // foreign_run
+  inject::send_assignment(c, run, id + 1, 6, 6, {1});            // another worker's: skipped silently
+  inject::send_assignment(c, run, id, 4, 4, {1});                // stale (step 4 < 5)
   inject::send_control(c, "other-run", 100, ControlKind::stop);  // foreign_run
   c.send_control(ControlKind::checkpoint, 5, "ckpt");            // seq 1
   inject::send_control(c, run, 1, ControlKind::stop);            // duplicate seq
@@ -678,8 +672,8 @@ TEST_F(Comm, ReassignedShardDiscardsPartialChunksOfTheFirstWorker) {
   std::vector<uint32_t> sh{0};
   ASSERT_TRUE(c.assign(0, 0, 1, sh));
   a.send_gradient_chunks(1, 0, 1, ga, loss_for(0), 0, 1);  // A gets one chunk in, then stalls
-  c.poll(Millis(200));  // most likely takes A's chunk in as partial (no event: incomplete)
-  ASSERT_TRUE(c.assign(1, 0, 1, sh));                      // the trainer gives the shard to B
+  c.poll(Millis(200));                 // most likely takes A's chunk in as partial (no event: incomplete)
+  ASSERT_TRUE(c.assign(1, 0, 1, sh));  // the trainer gives the shard to B
   a.send_gradient_chunks(1, 0, 1, ga, loss_for(0), 1, 3);  // A's late rest: not A's any more
   b.send_gradient(1, 0, 1, gb, loss_for(0));
   auto got = collect(c, 1);

@@ -38,20 +38,18 @@ TEST(Crypto, AesGcmIsTheStandardConstructionBothWays) {
     // libsodium's buffers are declared non-null, also when empty (UBSan): a byte stands in.
     uint8_t none[1] = {0};
     auto buf = [&](std::vector<uint8_t>& v) { return v.empty() ? none : v.data(); };
-    crypto_aead_aes256gcm_encrypt_detached(buf(theirs), their_tag.data(), nullptr,
-                                           n ? plain.data() : none, n, ad.data(), ad.size(), nullptr,
-                                           nonce.data(), key.data());
+    crypto_aead_aes256gcm_encrypt_detached(buf(theirs), their_tag.data(), nullptr, n ? plain.data() : none, n,
+                                           ad.data(), ad.size(), nullptr, nonce.data(), key.data());
     EXPECT_EQ(ours, theirs) << n;
     EXPECT_EQ(tag, their_tag) << n;
     // libsodium opens ours; we open libsodium's
     std::vector<uint8_t> back(n);
-    EXPECT_EQ(
-        crypto_aead_aes256gcm_decrypt_detached(buf(back), nullptr, buf(ours), n, tag.data(),
-                                               ad.data(), ad.size(), nonce.data(), key.data()),
-        0);
+    EXPECT_EQ(crypto_aead_aes256gcm_decrypt_detached(buf(back), nullptr, buf(ours), n, tag.data(), ad.data(), ad.size(),
+                                                     nonce.data(), key.data()),
+              0);
     EXPECT_EQ(back, plain);
-    EXPECT_TRUE(crypto::aead_open(crypto::Cipher::aes256gcm, theirs.data(), n, their_tag.data(), ad,
-                                  nonce.data(), key));
+    EXPECT_TRUE(
+        crypto::aead_open(crypto::Cipher::aes256gcm, theirs.data(), n, their_tag.data(), ad, nonce.data(), key));
     EXPECT_EQ(theirs, plain);
     // a flipped bit anywhere fails
     std::vector<uint8_t> bad = ours;
@@ -59,8 +57,7 @@ TEST(Crypto, AesGcmIsTheStandardConstructionBothWays) {
       bad[n / 2] ^= 1;
     else
       tag[0] ^= 1;
-    EXPECT_FALSE(crypto::aead_open(crypto::Cipher::aes256gcm, bad.data(), n, tag.data(), ad,
-                                   nonce.data(), key));
+    EXPECT_FALSE(crypto::aead_open(crypto::Cipher::aes256gcm, bad.data(), n, tag.data(), ad, nonce.data(), key));
   }
 }
 
@@ -73,10 +70,8 @@ TEST(Crypto, OpensOnlyForTheRightSecretRunAssociatedDataAndSender) {
   sealer.seal(plain, ad.bytes(), sealed);
   ASSERT_EQ(sealed.size(), plain.size() + crypto::kOverhead);
   // The plaintext is nowhere in the sealed bytes.
-  EXPECT_EQ(std::search(sealed.begin(), sealed.end(), plain.begin(), plain.begin() + 16),
-            sealed.end());
-  auto try_open = [&](const crypto::RunKeys& k, crypto::Topic t, const crypto::Ad& a,
-                      const dds::Guid& from) {
+  EXPECT_EQ(std::search(sealed.begin(), sealed.end(), plain.begin(), plain.begin() + 16), sealed.end());
+  auto try_open = [&](const crypto::RunKeys& k, crypto::Topic t, const crypto::Ad& a, const dds::Guid& from) {
     crypto::Opener o(k[t]);
     std::vector<uint8_t> copy = sealed;
     std::span<const uint8_t> out;
@@ -85,13 +80,11 @@ TEST(Crypto, OpensOnlyForTheRightSecretRunAssociatedDataAndSender) {
     return ok && std::equal(out.begin(), out.end(), plain.begin(), plain.end()) && seq == 1;
   };
   EXPECT_TRUE(try_open(keys, crypto::Topic::grad, ad, guid(7)));
-  EXPECT_FALSE(
-      try_open(crypto::derive_run_keys("run-a", "secret-2"), crypto::Topic::grad, ad, guid(7)));
-  EXPECT_FALSE(
-      try_open(crypto::derive_run_keys("run-b", "secret-1"), crypto::Topic::grad, ad, guid(7)));
+  EXPECT_FALSE(try_open(crypto::derive_run_keys("run-a", "secret-2"), crypto::Topic::grad, ad, guid(7)));
+  EXPECT_FALSE(try_open(crypto::derive_run_keys("run-b", "secret-1"), crypto::Topic::grad, ad, guid(7)));
   EXPECT_FALSE(try_open(keys, crypto::Topic::params, ad, guid(7)));  // another topic's key
-  EXPECT_FALSE(try_open(keys, crypto::Topic::grad,
-                        crypto::Ad(crypto::Topic::grad).str("run-a").u32(3).u32(2), guid(7)));
+  EXPECT_FALSE(
+      try_open(keys, crypto::Topic::grad, crypto::Ad(crypto::Topic::grad).str("run-a").u32(3).u32(2), guid(7)));
   EXPECT_FALSE(try_open(keys, crypto::Topic::grad, ad, guid(8)));  // written again by another
   // Two sealers of one sender never share a key (fresh salt): same seq, different bytes.
   crypto::Sealer again(keys[crypto::Topic::grad], guid(7));

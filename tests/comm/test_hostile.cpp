@@ -15,9 +15,9 @@
 #include <thread>
 
 #include "children.h"
-#include "comm_testing.h"
 #include "comm/comm.h"
 #include "comm/inject.h"
+#include "comm_testing.h"
 #include "core/error.h"
 #include "core/rng.h"
 
@@ -31,7 +31,9 @@ namespace {
 
 using covar::testing::kPeer;
 using covar::testing::kWait;
-std::string run_name(const char* tag) { return covar::testing::run_name("h", tag); }
+std::string run_name(const char* tag) {
+  return covar::testing::run_name("h", tag);
+}
 
 // The lines a child prints, read without blocking the caller for longer than asked.
 class Lines {
@@ -94,8 +96,7 @@ std::vector<float> peer_gradient(const std::vector<float>& params, uint32_t shar
 }
 
 uint64_t weights_hash(const std::vector<float>& p) {
-  return fnv1a64(
-      std::string_view(reinterpret_cast<const char*>(p.data()), p.size() * sizeof(float)));
+  return fnv1a64(std::string_view(reinterpret_cast<const char*>(p.data()), p.size() * sizeof(float)));
 }
 
 class Hostile : public ::testing::Test {
@@ -116,8 +117,7 @@ TEST_F(Hostile, OutsiderCannotForgeJoinReadInjectOrReplay) {
   cfg.chunk_bytes = 64 << 10;
   const size_t P = 40000;  // 3 chunks of 16384 floats
   const uint32_t S = 4;
-  const std::vector<std::string> common = {"lease_ms=1000", "chunk_bytes=65536",
-                                           "max_blocking_ms=3000"};
+  const std::vector<std::string> common = {"lease_ms=1000", "chunk_bytes=65536", "max_blocking_ms=3000"};
   auto args = [&](std::vector<std::string> a) {
     a.insert(a.end(), common.begin(), common.end());
     return a;
@@ -127,8 +127,7 @@ TEST_F(Hostile, OutsiderCannotForgeJoinReadInjectOrReplay) {
   // The outsider is there first; worker 0 starts before the coordinator, so its first Join
   // reaches only the outsider, which answers with a forged welcome and a forged refusal.
   int hfd = -1, afd = -1;
-  Child* h = kids.spawn(
-      kPeer, args({"hostile", run, "a-guess-at-the-secret", "capture=" + capture}), &hfd);
+  Child* h = kids.spawn(kPeer, args({"hostile", run, "a-guess-at-the-secret", "capture=" + capture}), &hfd);
   Lines hl(hfd);
   ASSERT_TRUE(hl.wait("hostile up", kWait)) << hl.text();
   Child* a = kids.spawn(kPeer, args({"worker", run, cfg.join_token, "id=0", "forged=1"}), &afd);
@@ -153,8 +152,7 @@ TEST_F(Hostile, OutsiderCannotForgeJoinReadInjectOrReplay) {
       ASSERT_TRUE(c.assign(ws[s % 2].worker_id, 0, step, one));
     }
     c.publish_parameters(step, params);
-    slowest_call_s =
-        std::max(slowest_call_s, std::chrono::duration<double>(Clock::now() - t0).count());
+    slowest_call_s = std::max(slowest_call_s, std::chrono::duration<double>(Clock::now() - t0).count());
     published.push_back(params);
     std::vector<std::vector<float>> grads(S);
     uint32_t done = 0;
@@ -188,13 +186,12 @@ TEST_F(Hostile, OutsiderCannotForgeJoinReadInjectOrReplay) {
   EXPECT_EQ(weights_hash(params), weights_hash(ref));
   EXPECT_EQ(std::memcmp(params.data(), ref.data(), P * sizeof(float)), 0);
   EXPECT_LT(slowest_call_s, cfg.max_blocking_ms / 1000.0);
-  std::printf("%llu steps, slowest assign+publish %.3f s (bound %d ms)\n",
-              static_cast<unsigned long long>(step), slowest_call_s, cfg.max_blocking_ms);
+  std::printf("%llu steps, slowest assign+publish %.3f s (bound %d ms)\n", static_cast<unsigned long long>(step),
+              slowest_call_s, cfg.max_blocking_ms);
 
   // Join: refused (a Join sealed under a wrong secret does not open); the forged welcome was
   // ignored by worker 0 (al: its bad_seal count) and the coordinator admitted it.
-  EXPECT_EQ(hl.find("join: ").value_or(""),
-            "join: the Join does not open: wrong run secret (join token)");
+  EXPECT_EQ(hl.find("join: ").value_or(""), "join: the Join does not open: wrong run secret (join token)");
   EXPECT_EQ(c.counters().joins_refused, 1u);
   EXPECT_EQ(al.wait("worker counters", kWait).value_or(""), "worker counters: bad_seal 1, total 1");
   // Parameters: ciphertext that does not open under a guess and holds none of the floats.
@@ -263,12 +260,10 @@ TEST_F(Hostile, StalledOutsiderReaderHoldsNoWriteUpAndTheWorkerGetsEveryVersion)
   const size_t P = 200000;  // 13 chunks: more than a throttled writer may keep unacknowledged
   CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
   int hfd = -1;
-  Child* h =
-      kids.spawn(kPeer, {"stall", run, "a-guess", "lease_ms=1000", "chunk_bytes=65536"}, &hfd);
+  Child* h = kids.spawn(kPeer, {"stall", run, "a-guess", "lease_ms=1000", "chunk_bytes=65536"}, &hfd);
   Lines hl(hfd);
   ASSERT_TRUE(hl.wait("stalling", kWait)) << hl.text();
-  Child* w =
-      kids.spawn(kPeer, {"worker", run, cfg.join_token, "lease_ms=1000", "chunk_bytes=65536"});
+  Child* w = kids.spawn(kPeer, {"worker", run, cfg.join_token, "lease_ms=1000", "chunk_bytes=65536"});
   const auto ws = c.wait_for_workers(1, kWait);
   ASSERT_EQ(ws.size(), 1u);
   std::vector<float> params = start_params(P);

@@ -50,8 +50,7 @@ std::optional<std::vector<Locator>> spdp_locators(const uint8_t* m, size_t n) {
     size_t body = off + 4;
     size_t end = len == 0 ? n : std::min(n, body + len);
     static const uint8_t kSpdpWriter[4] = {0x00, 0x01, 0x00, 0xc2};
-    if (id == 0x15 && end >= body + 20 && std::memcmp(m + body + 8, kSpdpWriter, 4) == 0 &&
-        (flags & 0x04)) {
+    if (id == 0x15 && end >= body + 20 && std::memcmp(m + body + 8, kSpdpWriter, 4) == 0 && (flags & 0x04)) {
       size_t p = body + 4 + rd16(m + body + 2, le);  // octetsToInlineQos counts from after itself
       if (flags & 0x02) {                            // skip inline QoS up to its sentinel
         while (p + 4 <= end && rd16(m + p, le) != 1) p += 4 + rd16(m + p + 2, le);
@@ -64,8 +63,7 @@ std::optional<std::vector<Locator>> spdp_locators(const uint8_t* m, size_t n) {
       while (p + 4 <= end) {
         uint16_t pid = rd16(m + p, ple) & 0x3fff, plen = rd16(m + p + 2, ple);
         if (pid == 1) break;  // sentinel
-        if ((pid == 0x31 || pid == 0x32 || pid == 0x33 || pid == 0x48) && plen >= 24 &&
-            p + 4 + 24 <= end) {
+        if ((pid == 0x31 || pid == 0x32 || pid == 0x33 || pid == 0x48) && plen >= 24 && p + 4 + 24 <= end) {
           Locator l;
           l.pid = pid;
           l.kind = static_cast<int32_t>(rd32(m + p + 4, ple));
@@ -101,8 +99,7 @@ TEST(CommLoopback, ParticipantAdvertisesAndSendsOnlyLoopback) {
   setenv("CYCLONEDDS_URI", "file:///nonexistent/covar-must-not-read-this.xml", 1);
   CommConfig cfg;
   cfg.run_id = run;
-  cfg.join_token =
-      std::string(8, 't');  // (a literal here trips a GCC 12 -Wrestrict false positive)
+  cfg.join_token = std::string(8, 't');  // (a literal here trips a GCC 12 -Wrestrict false positive)
   CoordinatorLink link(cfg, CoordinatorOptions{10, 1, ""});
   unsetenv("CYCLONEDDS_URI");
   ASSERT_EQ(link.domain_id(), domain);
@@ -118,8 +115,7 @@ TEST(CommLoopback, ParticipantAdvertisesAndSendsOnlyLoopback) {
     socklen_t fl = sizeof from;
     ssize_t n = recvfrom(fd, buf, sizeof buf, 0, reinterpret_cast<sockaddr*>(&from), &fl);
     if (n <= 0) continue;
-    EXPECT_EQ(ntohl(from.sin_addr.s_addr), INADDR_LOOPBACK)
-        << "datagram from a non-loopback address";
+    EXPECT_EQ(ntohl(from.sin_addr.s_addr), INADDR_LOOPBACK) << "datagram from a non-loopback address";
     if (auto l = spdp_locators(buf, static_cast<size_t>(n))) {
       locs = *l;
       got = true;
@@ -129,13 +125,11 @@ TEST(CommLoopback, ParticipantAdvertisesAndSendsOnlyLoopback) {
   ASSERT_TRUE(got) << "no SPDP message arrived on 127.0.0.1:" << port;
   int unicast = 0;
   for (const Locator& l : locs) {
-    EXPECT_TRUE(l.pid == 0x31 || l.pid == 0x32)
-        << "a multicast locator is advertised (pid " << l.pid << ")";
+    EXPECT_TRUE(l.pid == 0x31 || l.pid == 0x32) << "a multicast locator is advertised (pid " << l.pid << ")";
     EXPECT_EQ(l.kind, 1) << "not a UDPv4 locator";
     static const uint8_t lo[16] = {0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 127, 0, 0, 1};
-    EXPECT_EQ(std::memcmp(l.addr, lo, 16), 0)
-        << "advertised address " << int(l.addr[12]) << "." << int(l.addr[13]) << "."
-        << int(l.addr[14]) << "." << int(l.addr[15]);
+    EXPECT_EQ(std::memcmp(l.addr, lo, 16), 0) << "advertised address " << int(l.addr[12]) << "." << int(l.addr[13])
+                                              << "." << int(l.addr[14]) << "." << int(l.addr[15]);
     unicast += l.pid == 0x31 || l.pid == 0x32;
   }
   EXPECT_GE(unicast, 2) << "expected default and metatraffic unicast locators";

@@ -102,8 +102,7 @@ TEST(NetPlan, ShippedConfigsPassTheirOwnChecks) {
   // The multi-host example sends on eth0: accepted only where the run names it.
   const std::string multi = read(dir + "multihost.example.xml");
   EXPECT_NO_THROW(check_user_xml(multi, "multihost.example.xml", 1, {"eth0"}));
-  EXPECT_NE(error_of([&] { check_user_xml(multi, "multihost.example.xml", 1, {}); }).find("'eth0'"),
-            std::string::npos);
+  EXPECT_NE(error_of([&] { check_user_xml(multi, "multihost.example.xml", 1, {}); }).find("'eth0'"), std::string::npos);
 }
 
 TEST(NetPlan, ResolvedXmlForAListenAddressOnLoopbackIsTheBuiltIn) {

@@ -34,8 +34,7 @@ TEST(Rng, PhiloxKnownAnswer) {
   EXPECT_EQ(zero[1], 0xe169c58du);
   EXPECT_EQ(zero[2], 0xbc57ac4cu);
   EXPECT_EQ(zero[3], 0x9b00dbd8u);
-  const auto pi =
-      philox4x32({0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344}, {0xa4093822, 0x299f31d0});
+  const auto pi = philox4x32({0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344}, {0xa4093822, 0x299f31d0});
   EXPECT_EQ(pi[0], 0xd16cfe09u);
   EXPECT_EQ(pi[1], 0x94fdccebu);
   EXPECT_EQ(pi[2], 0x5001e420u);
@@ -52,8 +51,10 @@ TEST(Rng, PureFunctionOfKey) {
   const CounterRng a(7, RngStream::kNoise, 1, 100, 3), b(7, RngStream::kNoise, 1, 100, 3);
   for (uint64_t i = 0; i < 100; ++i) EXPECT_EQ(a.draw(i), b.draw(i));
   // Any change of seed, stream, stage, step or sample changes the sequence.
-  const CounterRng others[] = {{8, RngStream::kNoise, 1, 100, 3}, {7, RngStream::kTimestep, 1, 100, 3},
-                               {7, RngStream::kNoise, 2, 100, 3}, {7, RngStream::kNoise, 1, 101, 3},
+  const CounterRng others[] = {{8, RngStream::kNoise, 1, 100, 3},
+                               {7, RngStream::kTimestep, 1, 100, 3},
+                               {7, RngStream::kNoise, 2, 100, 3},
+                               {7, RngStream::kNoise, 1, 101, 3},
                                {7, RngStream::kNoise, 1, 100, 4}};
   for (const auto& o : others) {
     int same = 0;
@@ -95,7 +96,9 @@ TEST(Parallel, EveryIndexOnceForAnyThreadCount) {
   EXPECT_THROW(set_num_threads(0), Error);
 }
 
-toml::table parse(std::string_view text) { return toml::parse(text, std::string("test.toml")); }
+toml::table parse(std::string_view text) {
+  return toml::parse(text, std::string("test.toml"));
+}
 
 struct OptimConfig {
   double lr = 1e-3;
@@ -194,8 +197,8 @@ TEST(DirLock, OneHolderNamedInTheErrorAndTakenOverOnceReleased) {
 TEST(Spawn, ChildrenInheritOnlyTheStandardDescriptors) {
   const int fd = ::open("/dev/null", O_RDONLY);  // deliberately without O_CLOEXEC
   ASSERT_GE(fd, 3);
-  const std::filesystem::path log = std::filesystem::temp_directory_path() /
-                                    ("covar-spawn-" + std::to_string(::getpid()) + ".txt");
+  const std::filesystem::path log =
+      std::filesystem::temp_directory_path() / ("covar-spawn-" + std::to_string(::getpid()) + ".txt");
   const std::string script = "for n in 1 " + std::to_string(fd) +
                              "; do if [ -e /proc/$$/fd/$n ]; then echo $n open; else echo $n closed; fi; done";
   std::string error;
@@ -255,7 +258,8 @@ TEST(FileIo, AFullDiskKeepsThePreviousFileAndNamesIt) {
     write_file_atomic(d.path / "m.json", "new contents that do not fit\n", 0644, f);
     FAIL() << "no error";
   } catch (const Error& e) {
-    EXPECT_EQ(std::string(e.what()), (d.path / "m.json").string() + ": write failed: No space left on device (injected)");
+    EXPECT_EQ(std::string(e.what()),
+              (d.path / "m.json").string() + ": write failed: No space left on device (injected)");
   }
   EXPECT_EQ(slurp(d.path / "m.json"), "old contents\n");
   EXPECT_EQ(dir_names(d.path), std::vector<std::string>{"m.json"});  // the temporary is removed
@@ -284,9 +288,7 @@ TEST(FileIo, AtomicWriteCreatesWithTheModeAndReplacesALinkNotItsTarget) {
 TEST(FileIo, LogsAreCreatedPrivateAndNeverThroughALink) {
   ScratchDir d;
   ::umask(022);
-  const auto mode = [](const fsn::path& p) {
-    return fsn::status(p).permissions() & fsn::perms::all;
-  };
+  const auto mode = [](const fsn::path& p) { return fsn::status(p).permissions() & fsn::perms::all; };
   const auto private_mode = fsn::perms::owner_read | fsn::perms::owner_write;
   init_logging("test", (d.path / "a.log").string());
   spdlog::info("the run's domain and partition");
@@ -301,8 +303,8 @@ TEST(FileIo, LogsAreCreatedPrivateAndNeverThroughALink) {
   fsn::create_symlink(d.path / "victim", d.path / "c.log");
   EXPECT_THROW(init_logging("test", (d.path / "c.log").string()), Error);
   EXPECT_EQ(slurp(d.path / "victim"), "keep\n");
-  EXPECT_EQ(mode(d.path / "victim"), fsn::perms::owner_read | fsn::perms::owner_write |
-                                         fsn::perms::group_read | fsn::perms::others_read);
+  EXPECT_EQ(mode(d.path / "victim"),
+            fsn::perms::owner_read | fsn::perms::owner_write | fsn::perms::group_read | fsn::perms::others_read);
   init_logging("test_core", "");
 }
 
@@ -321,7 +323,8 @@ TEST(FileIo, AppendFileWritesWholeLinesAndNamesTheFileWhenFull) {
     a.line("{\"step\": 3}");
     FAIL() << "no error";
   } catch (const Error& e) {
-    EXPECT_EQ(std::string(e.what()), (d.path / "metrics.jsonl").string() + ": write failed: No space left on device (injected)");
+    EXPECT_EQ(std::string(e.what()),
+              (d.path / "metrics.jsonl").string() + ": write failed: No space left on device (injected)");
   }
   EXPECT_EQ(slurp(d.path / "metrics.jsonl"), "{\"step\": 1}\n{\"step\": 2}\n{\"st");  // a torn last line
 }
@@ -342,8 +345,10 @@ TEST(FileIo, ReadOnlyDirectoryIsAOneLineErrorNamingTheFile) {
   } catch (const Error& e) {
     what = e.what();
   }
-  if (mounted) ::umount(ro.c_str());
-  else fsn::permissions(ro, fsn::perms::owner_all);
+  if (mounted)
+    ::umount(ro.c_str());
+  else
+    fsn::permissions(ro, fsn::perms::owner_all);
   const std::string reason = mounted ? "Read-only file system" : "Permission denied";
   EXPECT_EQ(what, (ro / "config.toml").string() + ": cannot create: " + reason);
   EXPECT_FALSE(fsn::exists(ro / "config.toml"));
@@ -353,9 +358,8 @@ TEST(FileIo, ReadOnlyDirectoryIsAOneLineErrorNamingTheFile) {
 // values, whatever the strings hold (fuzz/regressions/config/: a line break was written as a
 // one-line literal string that no parser reads).
 TEST(ConfigFile, ShownConfigLoadsAgainToTheSameValues) {
-  const toml::table t{{"a", "line\nbreak"},       {"b", "it's \"quoted\"\t\\"},
-                      {"c", "\nleading break"},   {"d", "'''"},
-                      {"e", "\x01\x7f\r"},         {"f", toml::table{{"g", "\u00e9\n"}}}};
+  const toml::table t{{"a", "line\nbreak"}, {"b", "it's \"quoted\"\t\\"}, {"c", "\nleading break"},
+                      {"d", "'''"},         {"e", "\x01\x7f\r"},          {"f", toml::table{{"g", "\u00e9\n"}}}};
   const std::string shown = to_toml_string(t);
   toml::table again;
   ASSERT_NO_THROW(again = toml::parse(shown)) << shown;
@@ -420,7 +424,8 @@ TEST(ConfigFile, KeysTheWrittenConfigCannotHoldAreRefused) {
     }
   }
   std::ofstream(dir / "k.toml") << "[init.name_map]\n\"video.blocks.0\" = \"a b\"\n";
-  EXPECT_EQ(load_config_file((dir / "k.toml").string())["init"]["name_map"]["video.blocks.0"].value<std::string>(), "a b");
+  EXPECT_EQ(load_config_file((dir / "k.toml").string())["init"]["name_map"]["video.blocks.0"].value<std::string>(),
+            "a b");
   std::filesystem::remove_all(dir);
 }
 
@@ -442,7 +447,8 @@ TEST(ConfigFile, BaseNameTooLongIsAnError) {
 // One differing-keys helper for the resume check and the run comparison page: a key whose value
 // is not the same everywhere, or that some configs lack; arrays of tables by index.
 TEST(ConfigFile, FlattenAndDifferingKeysOverSeveralConfigs) {
-  const toml::table a = toml::parse("seed = 1\nname = 'a'\n[model]\npatch = 8\nkind = 'x'\n[[stages]]\nname = 's'\nsteps = 3\n");
+  const toml::table a =
+      toml::parse("seed = 1\nname = 'a'\n[model]\npatch = 8\nkind = 'x'\n[[stages]]\nname = 's'\nsteps = 3\n");
   const auto fa = flatten_config(a);
   EXPECT_EQ(fa.at("seed"), "1");
   EXPECT_EQ(fa.at("model.kind"), "\"x\"");  // basic strings, as config.toml has them

@@ -33,8 +33,7 @@ using data::write_problem_info;  // testing/libero_fixtures.h
 class TempDir {
  public:
   explicit TempDir(const std::string& name) {
-    path_ = std::filesystem::path(::testing::TempDir()) /
-            ("covar_data_" + name + "_" + std::to_string(::getpid()));
+    path_ = std::filesystem::path(::testing::TempDir()) / ("covar_data_" + name + "_" + std::to_string(::getpid()));
     std::filesystem::remove_all(path_);
     std::filesystem::create_directories(path_);
   }

@@ -24,8 +24,7 @@ namespace fs = std::filesystem;
 using testing_util::TempDir;
 
 struct H5Spec {
-  bool actions = true, actions_int = false, rgb_rank3 = false, extra_frame = false, demos = true,
-       problem_info = true;
+  bool actions = true, actions_int = false, rgb_rank3 = false, extra_frame = false, demos = true, problem_info = true;
 };
 
 // A LIBERO-layout file with one demo of 5 frames (8×8), malformed as asked.
@@ -42,8 +41,8 @@ void write_h5(const std::string& path, const H5Spec& s) {
       hid_t sp = H5Screate_simple(2, d, nullptr);
       std::vector<double> a(20, 0.5);
       std::vector<int32_t> ai(20, 1);
-      hid_t ds = H5Dcreate2(g, "actions", s.actions_int ? H5T_STD_I32LE : H5T_IEEE_F64LE, sp,
-                            H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
+      hid_t ds = H5Dcreate2(g, "actions", s.actions_int ? H5T_STD_I32LE : H5T_IEEE_F64LE, sp, H5P_DEFAULT, H5P_DEFAULT,
+                            H5P_DEFAULT);
       if (s.actions_int)
         H5Dwrite(ds, H5T_NATIVE_INT32, H5S_ALL, H5S_ALL, H5P_DEFAULT, ai.data());
       else
@@ -54,8 +53,7 @@ void write_h5(const std::string& path, const H5Spec& s) {
     hsize_t d[4] = {s.extra_frame ? 6u : 5u, 8, 8, 3};
     hid_t sp = H5Screate_simple(s.rgb_rank3 ? 3 : 4, d, nullptr);
     std::vector<uint8_t> img(6 * 8 * 8 * 3, 100);
-    hid_t ds =
-        H5Dcreate2(obs, "agentview_rgb", H5T_STD_U8LE, sp, H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
+    hid_t ds = H5Dcreate2(obs, "agentview_rgb", H5T_STD_U8LE, sp, H5P_DEFAULT, H5P_DEFAULT, H5P_DEFAULT);
     H5Dwrite(ds, H5T_NATIVE_UINT8, H5S_ALL, H5S_ALL, H5P_DEFAULT, img.data());
     H5Dclose(ds);
     H5Sclose(sp);
@@ -96,9 +94,7 @@ std::vector<Case> cases() {
     return d / name;
   };
   return {
-      {"missing file",
-       [](const TempDir& d) { return d / "nope.hdf5"; },
-       {"nope.hdf5", "no such file"}},
+      {"missing file", [](const TempDir& d) { return d / "nope.hdf5"; }, {"nope.hdf5", "no such file"}},
       {"missing key",
        [](const TempDir& d) {
          H5Spec s;
@@ -122,8 +118,7 @@ std::vector<Case> cases() {
          write_h5(d / "f.hdf5", s);
          return d / "f.hdf5";
        },
-       {"f.hdf5", "key 'data/demo_0/obs/agentview_rgb'",
-        "expected shape (N, H, W, 3), got (5, 8, 8)"}},
+       {"f.hdf5", "key 'data/demo_0/obs/agentview_rgb'", "expected shape (N, H, W, 3), got (5, 8, 8)"}},
       {"truncated HDF5",
        [](const TempDir& d) {
          GenerateOptions o = testing_util::small_options(d / "g");
@@ -150,8 +145,7 @@ std::vector<Case> cases() {
          write_h5(d / "f.hdf5", s);
          return d / "f.hdf5";
        },
-       {"f.hdf5", "key 'data/demo_0/obs/agentview_rgb'",
-        "frame/action count mismatch: 6 frames, 5 actions"}},
+       {"f.hdf5", "key 'data/demo_0/obs/agentview_rgb'", "frame/action count mismatch: 6 frames, 5 actions"}},
       {"missing problem_info",
        [](const TempDir& d) {
          H5Spec s;
@@ -197,9 +191,9 @@ std::vector<Case> cases() {
       {"pickle missing key",
        [&](const TempDir& d) {
          const std::string dir = calvin(d, "c");
-         write_npy_object(dir + "/lang_annotations/auto_lang_ann.npy",
-                          py_dict({{py_str("language"), py_dict({{py_str("ann"), py_list({})}})},
-                                   {py_str("info"), py_dict({})}}));
+         write_npy_object(
+             dir + "/lang_annotations/auto_lang_ann.npy",
+             py_dict({{py_str("language"), py_dict({{py_str("ann"), py_list({})}})}, {py_str("info"), py_dict({})}}));
          return dir;
        },
        {"auto_lang_ann.npy", "key 'language.task'", "missing"}},
@@ -272,8 +266,7 @@ TEST(BadInput, EveryCaseIsOneLineNamingFileAndKey) {
       const std::string msg = e.what();
       std::printf("  %-30s %s\n", c.name.c_str(), msg.c_str());
       EXPECT_EQ(msg.find('\n'), std::string::npos) << c.name << ": " << msg;
-      for (const std::string& s : c.expect)
-        EXPECT_NE(msg.find(s), std::string::npos) << c.name << ": " << msg;
+      for (const std::string& s : c.expect) EXPECT_NE(msg.find(s), std::string::npos) << c.name << ": " << msg;
     }
   }
 }
@@ -282,8 +275,7 @@ TEST(BadInput, EveryCaseIsOneLineNamingFileAndKey) {
 // Runs `covar data inspect PATH`, returns (exit code, stderr).
 std::pair<int, std::string> run_inspect(const std::string& path, const TempDir& dir) {
   const std::string err = dir / "stderr.txt";
-  const std::string cmd =
-      std::string(COVAR_BINARY) + " data inspect '" + path + "' >/dev/null 2>'" + err + "'";
+  const std::string cmd = std::string(COVAR_BINARY) + " data inspect '" + path + "' >/dev/null 2>'" + err + "'";
   const int status = std::system(cmd.c_str());
   std::ifstream in(err);
   std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
@@ -293,8 +285,7 @@ std::pair<int, std::string> run_inspect(const std::string& path, const TempDir& 
 TEST(BadInput, BinaryExitsNonZeroWithOneLine) {
   if (!fs::exists(COVAR_BINARY)) GTEST_SKIP() << "covar binary not built";
   const auto table = cases();
-  for (size_t k :
-       {size_t{2}, size_t{4}, size_t{9}, size_t{11}}) {  // dtype, truncated, manifest, pickle
+  for (size_t k : {size_t{2}, size_t{4}, size_t{9}, size_t{11}}) {  // dtype, truncated, manifest, pickle
     TempDir dir("bin_" + std::to_string(k));
     const auto [code, err] = run_inspect(table[k].make(dir), dir);
     EXPECT_NE(code, 0) << table[k].name;

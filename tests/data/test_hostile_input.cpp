@@ -16,8 +16,8 @@
 #include "data/libero.h"
 #include "data/numpy_io.h"
 #include "fixtures.h"
-#include "testing/fixture_writers.h"
 #include "testing/error_of.h"
+#include "testing/fixture_writers.h"
 
 namespace covar::data {
 namespace {
@@ -27,10 +27,10 @@ using testing_util::TempDir;
 
 using covar::testing::error_of;
 
-#define EXPECT_ONE_LINE_WITH(msg, ...)                                       \
-  do {                                                                       \
-    const std::string m_ = (msg);                                            \
-    EXPECT_EQ(m_.find('\n'), std::string::npos) << m_;                       \
+#define EXPECT_ONE_LINE_WITH(msg, ...)                                                                     \
+  do {                                                                                                     \
+    const std::string m_ = (msg);                                                                          \
+    EXPECT_EQ(m_.find('\n'), std::string::npos) << m_;                                                     \
     for (const char* s_ : {__VA_ARGS__}) EXPECT_NE(m_.find(s_), std::string::npos) << s_ << " in: " << m_; \
   } while (0)
 
@@ -52,8 +52,8 @@ TEST(HostileInput, LiberoImageWidthOf2To31IsRefused) {
   for (const bool images : {false, true}) {
     DatasetOptions opt;
     opt.load_images = images;
-    EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(f, opt); }), "wide.hdf5",
-                         "key 'data/demo_0/obs/agentview_rgb'", "image size 16x2147483648");
+    EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(f, opt); }), "wide.hdf5", "key 'data/demo_0/obs/agentview_rgb'",
+                         "image size 16x2147483648");
   }
 }
 
@@ -63,8 +63,8 @@ TEST(HostileInput, LiberoDatasetPastTheByteLimitIsRefusedBeforeReading) {
   // Every side within its limit, but 100 frames of 16384 x 16384 x 3 (75 GiB) are not: the claim
   // is refused, not allocated.
   ASSERT_TRUE(write_libero_with_image_dims(f, {100, 16384, 16384, 3}));
-  EXPECT_ONE_LINE_WITH(error_of([&] { read_libero_file(f, true); }), "big.hdf5",
-                       "key 'data/demo_0/obs/agentview_rgb'", "exceeds the limit of 4294967296 bytes");
+  EXPECT_ONE_LINE_WITH(error_of([&] { read_libero_file(f, true); }), "big.hdf5", "key 'data/demo_0/obs/agentview_rgb'",
+                       "exceeds the limit of 4294967296 bytes");
 }
 
 // A CALVIN split like the simulator's, one 3-frame episode of 4×4 images at ids 10..12.
@@ -83,8 +83,7 @@ TEST(HostileInput, CalvinEpisodeIdsOfShape2To62By2AreRefused) {
   a.shape = {int64_t{1} << 62, 2};  // 2^63 elements: numel() overflowed
   a.data.assign(32, 0);
   write_file(c + "/ep_start_end_ids.npy", make_npy(a));
-  EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "ep_start_end_ids.npy",
-                       "more elements than fit in 64 bits");
+  EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "ep_start_end_ids.npy", "more elements than fit in 64 bits");
   a.shape = {int64_t{1} << 61, 2};  // 2^62 elements of 8 bytes: the byte count overflowed
   write_file(c + "/ep_start_end_ids.npy", make_npy(a));
   EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "ep_start_end_ids.npy", "data size");
@@ -105,16 +104,16 @@ TEST(HostileInput, CalvinFrameWhoseRgbShapeOverflows64BitsIsRefused) {
   for (const bool images : {false, true}) {
     DatasetOptions opt;
     opt.load_images = images;
-    EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c, opt); }), "episode_0000011.npz",
-                         "key 'rgb_static'", "more elements than fit in 64 bits");
+    EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c, opt); }), "episode_0000011.npz", "key 'rgb_static'",
+                         "more elements than fit in 64 bits");
   }
   // Within 64 bits but past the image-side limit (the data is all there: 2 × 20000 × 3).
   m["rgb_static"].shape = {2, 20000, 3};
   m["rgb_static"].data.assign(2 * 20000 * 3, 1);
   v.assign(m.begin(), m.end());
   write_npz(f, v, true);
-  EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "episode_0000011.npz",
-                       "key 'rgb_static'", "image size 2x20000 outside 1..16384");
+  EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "episode_0000011.npz", "key 'rgb_static'",
+                       "image size 2x20000 outside 1..16384");
 }
 
 TEST(HostileInput, CalvinWindowsOutsideTheFrameRangeAreRefused) {
@@ -128,13 +127,13 @@ TEST(HostileInput, CalvinWindowsOutsideTheFrameRangeAreRefused) {
   a.data.resize(16);
   std::memcpy(a.data.data(), ids, 16);
   write_file(c + "/ep_start_end_ids.npy", make_npy(a));
-  EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "ep_start_end_ids.npy",
-                       "key 'ep_start_end_ids'", "window 0 spans 1099511627776 frames");
+  EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "ep_start_end_ids.npy", "key 'ep_start_end_ids'",
+                       "window 0 spans 1099511627776 frames");
   const int64_t negative[2] = {-5, 2};
   std::memcpy(a.data.data(), negative, 16);
   write_file(c + "/ep_start_end_ids.npy", make_npy(a));
-  EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "ep_start_end_ids.npy",
-                       "key 'ep_start_end_ids'", "window 0 has frame id -5 outside 0..1e15");
+  EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(c); }), "ep_start_end_ids.npy", "key 'ep_start_end_ids'",
+                       "window 0 has frame id -5 outside 0..1e15");
 }
 
 // A pickle stream of MARK × n then LIST × n: a list nested n deep (2 bytes per level).
@@ -161,8 +160,7 @@ TEST(HostileInput, PickleNestedTwoMillionDeepIsRefusedWithoutStackOverflow) {
   b.insert(b.end(), 5000, ']');
   b.insert(b.end(), 4999, 'a');
   b.push_back('.');
-  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(b, "appends.pkl"); }), "appends.pkl",
-                       "nested deeper than 1000");
+  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(b, "appends.pkl"); }), "appends.pkl", "nested deeper than 1000");
   // Within the bound: read, and the result is as deep as written.
   PyRef o = unpickle(nested_lists(1000), "ok.pkl");
   int depth = 0;
@@ -173,11 +171,10 @@ TEST(HostileInput, PickleNestedTwoMillionDeepIsRefusedWithoutStackOverflow) {
 TEST(HostileInput, PickleCyclesAreRefused) {
   // A list that holds itself: EMPTY_LIST, BINPUT 0, BINGET 0, APPEND.
   const Bytes self = {0x80, 0x03, ']', 'q', 0, 'h', 0, 'a', '.'};
-  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(self, "self.pkl"); }), "self.pkl", "bad pickle",
-                       "holds itself");
+  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(self, "self.pkl"); }), "self.pkl", "bad pickle", "holds itself");
   // A two-list cycle: L1.append(L0), then L0.append(L1) through the memo.
-  const Bytes two = {0x80, 0x03, ']', 'q', 0, ']', 'q', 1, 'h', 0, 'a',  // L0 L1 <- L0
-                     '0', 'h', 1, 'a', '.'};                            // L0 <- L1
+  const Bytes two = {0x80, 0x03, ']', 'q', 0,  ']', 'q', 1, 'h', 0, 'a',  // L0 L1 <- L0
+                     '0',  'h',  1,   'a', '.'};                          // L0 <- L1
   EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(two, "two.pkl"); }), "two.pkl",
                        "modified after it was put into another");
   // Sharing without a cycle is fine (CPython memoizes and reuses strings and lists).
@@ -192,11 +189,11 @@ TEST(HostileInput, PickledNdarrayDataMustMatchItsShape) {
   a.descr = "<f8";
   a.shape = {1000};
   a.data.assign(8, 0);  // one element's bytes for a 1000-element shape
-  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(pickle(py_ndarray(a)), "short.pkl"); }),
-                       "short.pkl", "ndarray data is 8 bytes, its shape and dtype 'f8' need 8000");
+  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(pickle(py_ndarray(a)), "short.pkl"); }), "short.pkl",
+                       "ndarray data is 8 bytes, its shape and dtype 'f8' need 8000");
   a.shape = {int64_t{1} << 40, int64_t{1} << 40};
-  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(pickle(py_ndarray(a)), "huge.pkl"); }),
-                       "huge.pkl", "more elements than fit in 64 bits");
+  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(pickle(py_ndarray(a)), "huge.pkl"); }), "huge.pkl",
+                       "more elements than fit in 64 bits");
   a.shape = {1};  // matching: read
   EXPECT_EQ(unpickle(pickle(py_ndarray(a)), "ok.pkl")->array.data.size(), 8u);
 }
@@ -208,8 +205,7 @@ TEST(HostileInput, PickleLengthThatWrapsThePositionIsRefused) {
   Bytes b = {0x80, 0x04, 0x8e};
   b.insert(b.end(), 8, 0xFF);
   b.push_back('.');
-  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(b, "wrap.pkl"); }), "wrap.pkl", "bad pickle",
-                       "truncated stream");
+  EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(b, "wrap.pkl"); }), "wrap.pkl", "bad pickle", "truncated stream");
   b[2] = 'B';  // BINBYTES with 2^32 - 1: truncated too
   EXPECT_ONE_LINE_WITH(error_of([&] { unpickle(b, "wrap4.pkl"); }), "wrap4.pkl", "truncated stream");
 }
@@ -279,12 +275,11 @@ TEST(HostileInput, ZipDeclaringGigabytesAllocatesOnlyWhatItInflates) {
   ASSERT_FALSE(payload.payload.empty());
   // 4 GiB - 1 declared for a stream of 1000 bytes: no 4 GiB buffer, an error.
   write_file(dir / "claims.npz", crafted_zip(payload, 0xFFFFFFFE, {}));
-  EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "claims.npz"); }), "claims.npz",
-                       "key 'm.npy'", "corrupt deflate data: 1000 bytes, the archive declares 4294967294");
+  EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "claims.npz"); }), "claims.npz", "key 'm.npy'",
+                       "corrupt deflate data: 1000 bytes, the archive declares 4294967294");
   // Declared smaller than the stream: stops at the declared size.
   write_file(dir / "short.npz", crafted_zip(payload, 10, {}));
-  EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "short.npz"); }), "short.npz",
-                       "more than the declared 10 bytes");
+  EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "short.npz"); }), "short.npz", "more than the declared 10 bytes");
   // Past the per-member limit through a zip64 extra: refused before inflating.
   Bytes extra;
   put16(extra, 0x0001), put16(extra, 8), put64(extra, uint64_t{1} << 40);
@@ -304,8 +299,7 @@ TEST(HostileInput, ZipTruncatedZip64ExtraFieldIsRefused) {
   Bytes overlong;
   put16(overlong, 0x0001), put16(overlong, 64), put64(overlong, 16);  // claims 64, holds 8
   write_file(dir / "z64b.npz", crafted_zip(payload, 0xFFFFFFFF, overlong));
-  EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "z64b.npz"); }), "z64b.npz",
-                       "corrupt zip extra field");
+  EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "z64b.npz"); }), "z64b.npz", "corrupt zip extra field");
   // The well-formed variant reads.
   Bytes good;
   put16(good, 0x0001), put16(good, 8), put64(good, 16);
@@ -316,21 +310,20 @@ TEST(HostileInput, ZipTruncatedZip64ExtraFieldIsRefused) {
 TEST(HostileInput, SafetensorsShapeOverflowIsRefused) {
   TempDir dir("hostile_safetensors");
   // shape (2^62, 4) F32 with no data: numel() wrapped to 0, so 0 bytes "matched".
-  const std::string h =
-      R"({"a": {"dtype": "F32", "shape": [4611686018427387904, 4], "data_offsets": [0, 0]}})";
+  const std::string h = R"({"a": {"dtype": "F32", "shape": [4611686018427387904, 4], "data_offsets": [0, 0]}})";
   Bytes b;
   put64(b, h.size());
   b.insert(b.end(), h.begin(), h.end());
   write_file(dir / "t.safetensors", b);
-  EXPECT_ONE_LINE_WITH(error_of([&] { read_safetensors(dir / "t.safetensors"); }),
-                       "t.safetensors", "key 'a'", "more elements than fit in 64 bits");
+  EXPECT_ONE_LINE_WITH(error_of([&] { read_safetensors(dir / "t.safetensors"); }), "t.safetensors", "key 'a'",
+                       "more elements than fit in 64 bits");
   const std::string h2 = R"({"a": {"dtype": "F32", "shape": ["x"], "data_offsets": [0, 0]}})";
   Bytes b2;
   put64(b2, h2.size());
   b2.insert(b2.end(), h2.begin(), h2.end());
   write_file(dir / "t2.safetensors", b2);
-  EXPECT_ONE_LINE_WITH(error_of([&] { read_safetensors(dir / "t2.safetensors"); }),
-                       "t2.safetensors", "key 'a'", "non-integer");
+  EXPECT_ONE_LINE_WITH(error_of([&] { read_safetensors(dir / "t2.safetensors"); }), "t2.safetensors", "key 'a'",
+                       "non-integer");
 }
 
 TEST(HostileInput, ManifestFileEntriesStayInsideTheDataset) {
@@ -344,13 +337,12 @@ TEST(HostileInput, ManifestFileEntriesStayInsideTheDataset) {
   std::ifstream in(dir / "g/manifest.json");
   nlohmann::json m = nlohmann::json::parse(in);
   in.close();
-  for (const std::string& entry :
-       {std::string("../outside.hdf5"), dir / "outside.hdf5", std::string("a/../../outside.hdf5"),
-        std::string("."), std::string("")}) {
+  for (const std::string& entry : {std::string("../outside.hdf5"), dir / "outside.hdf5",
+                                   std::string("a/../../outside.hdf5"), std::string("."), std::string("")}) {
     m["tasks"][0]["file"] = entry;
     std::ofstream(dir / "g/manifest.json") << m.dump();
-    EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(dir / "g"); }), "manifest.json",
-                         "key 'tasks[0].file'", "is not a file inside the dataset directory");
+    EXPECT_ONE_LINE_WITH(error_of([&] { open_dataset(dir / "g"); }), "manifest.json", "key 'tasks[0].file'",
+                         "is not a file inside the dataset directory");
   }
   m["tasks"][0]["file"] = "./sub/../open_drawer_demo.hdf5";  // stays inside: read
   std::ofstream(dir / "g/manifest.json") << m.dump();

@@ -1,13 +1,13 @@
 #include <gtest/gtest.h>
+#include <hdf5.h>
 #include <spdlog/sinks/ostream_sink.h>
 #include <spdlog/spdlog.h>
-#include <hdf5.h>
 #include <opencv2/core.hpp>
 
 #include <algorithm>
 #include <filesystem>
-#include <iterator>
 #include <fstream>
+#include <iterator>
 #include <set>
 #include <sstream>
 
@@ -228,8 +228,7 @@ TEST_F(Generated, ClipLayoutAlignmentAndNormalisation) {
     ASSERT_EQ(c.video.size(), 4u * 3 * 16 * 16);
     ASSERT_EQ(c.actions.size(), 10u * 4);
     for (float v : c.video) ASSERT_TRUE(v >= -1.0f && v <= 1.0f);
-    for (int f = 0; f < 4; ++f)
-      EXPECT_EQ(c.frame_index[f], std::min(c.start + 3 * f, ep.frames - 1));
+    for (int f = 0; f < 4; ++f) EXPECT_EQ(c.frame_index[f], std::min(c.start + 3 * f, ep.frames - 1));
     for (int k = 0; k < 10; ++k) EXPECT_EQ(c.action_index[k], std::min(c.start + k, ep.frames - 1));
     // Row 0 is the joint state a0 at the first video frame; the init state is that frame's state.
     for (int j = 0; j < 3; ++j) {
@@ -270,7 +269,7 @@ TEST_F(Generated, DeltaActionsAreRelativeToTheFirstRowAndRoundTrip) {
   for (uint64_t i = 0; i < 50; ++i) {
     const Clip c = s.sample(3, 1, 2, i), a = abs.sample(3, 1, 2, i);
     ASSERT_EQ(c.raw_actions, a.raw_actions);
-    for (int d = 0; d < l; ++d) EXPECT_EQ(c.actions[d], a.actions[d]);           // row 0 absolute
+    for (int d = 0; d < l; ++d) EXPECT_EQ(c.actions[d], a.actions[d]);                          // row 0 absolute
     for (int k = 1; k < 8; ++k) EXPECT_EQ(c.actions[k * l + l - 1], a.actions[k * l + l - 1]);  // gripper
     for (float v : c.actions) ASSERT_TRUE(v >= -1.0001f && v <= 1.0001f);
     std::vector<float> back(c.actions.size());
@@ -328,8 +327,7 @@ TEST_F(Generated, SamplingIsPureAndSplitsAreDisjoint) {
   ClipConfig cfg;
   cfg.val_fraction = 0.3;
   const ClipSampler train(ds, cfg, Split::kTrain), val(ds, cfg, Split::kVal);
-  std::set<int> tr(train.episodes().begin(), train.episodes().end()),
-      va(val.episodes().begin(), val.episodes().end());
+  std::set<int> tr(train.episodes().begin(), train.episodes().end()), va(val.episodes().begin(), val.episodes().end());
   EXPECT_EQ(va.size(), 3u);  // ceil(0.3 * 9)
   EXPECT_EQ(tr.size() + va.size(), ds.episodes.size());
   for (int e : va) EXPECT_EQ(tr.count(e), 0u);
@@ -456,8 +454,7 @@ TEST_F(Generated, PreviewWritesPngAndMp4) {
   const Episode& ep = ds.episodes[1];
   const auto path = action_path(ep.actions.data(), ep.frames, 4, ds, 40, 40);
   const Sim sim;
-  const Vec2 p0 =
-      world_to_pixel(sim.fk({ep.action(0)[0], ep.action(0)[1], ep.action(0)[2]}), 40, 40);
+  const Vec2 p0 = world_to_pixel(sim.fk({ep.action(0)[0], ep.action(0)[1], ep.action(0)[2]}), 40, 40);
   EXPECT_NEAR(path[0].x, p0.x, 1e-3);
   EXPECT_NEAR(path[0].y, p0.y, 1e-3);
 }
@@ -475,10 +472,10 @@ TEST(Numpy, NpyAndPickleRoundTrip) {
   const NpyArray r = parse_npy(b, "x");
   EXPECT_EQ(r.shape, a.shape);
   EXPECT_EQ(npy_to_double(r, "x")[5], 6.5);
-  const PyRef obj = py_dict({{py_str("ann"), py_list({py_str("open"), py_str("close")})},
-                             {py_str("indx"), py_list({py_tuple({py_int(5), py_int(70000)}),
-                                                       py_tuple({py_int(-3), py_int(1LL << 40)})})},
-                             {py_str("x"), py_float(0.25)}});
+  const PyRef obj = py_dict(
+      {{py_str("ann"), py_list({py_str("open"), py_str("close")})},
+       {py_str("indx"), py_list({py_tuple({py_int(5), py_int(70000)}), py_tuple({py_int(-3), py_int(1LL << 40)})})},
+       {py_str("x"), py_float(0.25)}});
   write_npy_object(dir / "o.npy", obj);
   const PyRef back = read_npy_object(dir / "o.npy");
   ASSERT_EQ(back->kind, PyObj::Kind::kDict);
@@ -536,7 +533,8 @@ std::string write_clip(const std::filesystem::path& path, const std::vector<std:
                        std::string& log) {
   std::ostringstream sink_text;
   auto previous = spdlog::default_logger();
-  auto logger = std::make_shared<spdlog::logger>("video-test", std::make_shared<spdlog::sinks::ostream_sink_mt>(sink_text));
+  auto logger =
+      std::make_shared<spdlog::logger>("video-test", std::make_shared<spdlog::sinks::ostream_sink_mt>(sink_text));
   logger->set_pattern("%l %v");
   spdlog::set_default_logger(logger);
   cv::VideoWriter vw = open_mp4(path, 4.0, cv::Size(96, 96), fourccs, &used);

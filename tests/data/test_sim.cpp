@@ -137,7 +137,8 @@ TEST(Sim, TasksHaveParaphrasesAndUnknownTaskFails) {
   for (const TaskSpec& t : all_tasks())
     for (const auto& s : t.eval_instructions) {
       EXPECT_EQ(std::count(t.train_instructions.begin(), t.train_instructions.end(), s), 0) << s;
-      for (const auto& w : words(s)) EXPECT_TRUE(vocab.count(w)) << "'" << w << "' of '" << s << "' never occurs in training";
+      for (const auto& w : words(s))
+        EXPECT_TRUE(vocab.count(w)) << "'" << w << "' of '" << s << "' never occurs in training";
     }
   EXPECT_EQ(expand_tasks({"drawer"}).size(), 2u);
   EXPECT_EQ(expand_tasks({"push"}).size(), 6u);

@@ -46,7 +46,7 @@ TEST(Spline, ReusedFactorisationEqualsFresh) {
   EXPECT_EQ(reused.symbolic_analyses(), 1);
   SmoothingSpline fresh(0.05);
   const std::vector<double> b = fresh.resample(y2.data(), n, 3, factor);
-  EXPECT_EQ(a, b);                               // bitwise
+  EXPECT_EQ(a, b);  // bitwise
   y2.resize((n + 1) * 3, 0.5);
   reused.resample(y2.data(), n + 1, 3, factor);  // another size: one more analysis
   EXPECT_EQ(reused.symbolic_analyses(), 2);
@@ -57,8 +57,7 @@ TEST(Spline, SmallWeightInterpolatesLargeWeightSmooths) {
   std::vector<double> y(n);
   for (int i = 0; i < n; ++i) y[i] = (i % 2 ? 1.0 : -1.0) + 0.1 * i;
   SmoothingSpline tight(1e-9), loose(10.0);
-  const auto zt = tight.resample(y.data(), n, 1, factor),
-             zl = loose.resample(y.data(), n, 1, factor);
+  const auto zt = tight.resample(y.data(), n, 1, factor), zl = loose.resample(y.data(), n, 1, factor);
   for (int i = 0; i < n; ++i) EXPECT_NEAR(zt[i * factor], y[i], 1e-3);
   auto rough = [](const std::vector<double>& z) {
     double s = 0;
@@ -109,8 +108,7 @@ TEST(Rollout, EvalEpisodesUseHeldOutInstructionsAndFreshScenes) {
   for (const EvalEpisode& e : eval) {
     EXPECT_EQ(e.instruction, e.task->eval_instructions[0]);
     EXPECT_FALSE(Sim::success(*e.task, e.init));
-    for (int k = 0; k < 4; ++k)
-      EXPECT_NE(e.init.to_vector(), sim.reset(*e.task, 3, k, 0).to_vector());
+    for (int k = 0; k < 4; ++k) EXPECT_NE(e.init.to_vector(), sim.reset(*e.task, 3, k, 0).to_vector());
     EXPECT_TRUE(run_expert(sim, *e.task, e.init).success);
   }
   const std::vector<float> obs = observation(sim, eval[0].init, 64, 64, 32, 32);

@@ -20,7 +20,7 @@ using testing::random_values;
 struct Case {
   std::string coupling, head;
   int keypoints = 0;
-  bool film = false;  // model.keypoint_film
+  bool film = false;    // model.keypoint_film
   bool pooled = false;  // model.pooled_text
 };
 
@@ -88,12 +88,10 @@ TEST_P(WholeModelGrad, EveryParameterTensor) {
 }
 
 INSTANTIATE_TEST_SUITE_P(AllVariants, WholeModelGrad,
-                         ::testing::Values(Case{"bridge", "unet"}, Case{"bridge", "resnet"},
-                                           Case{"self", "unet"}, Case{"self", "resnet"},
-                                           Case{"cross", "unet"}, Case{"cross", "resnet"},
-                                           Case{"none", "unet"}, Case{"none", "resnet"},
-                                           Case{"bridge", "unet", 3}, Case{"bridge", "unet", 3, true},
-                                           Case{"bridge", "unet", 0, false, true},
+                         ::testing::Values(Case{"bridge", "unet"}, Case{"bridge", "resnet"}, Case{"self", "unet"},
+                                           Case{"self", "resnet"}, Case{"cross", "unet"}, Case{"cross", "resnet"},
+                                           Case{"none", "unet"}, Case{"none", "resnet"}, Case{"bridge", "unet", 3},
+                                           Case{"bridge", "unet", 3, true}, Case{"bridge", "unet", 0, false, true},
                                            Case{"none", "resnet", 3, true, true}),
                          [](const auto& info) {
                            return info.param.coupling + "_" + info.param.head +
@@ -119,8 +117,7 @@ TEST(ActionOnlyVariant, ActionsChangeWhenTwoImagePatchesSwap) {
     const std::vector<int32_t> ids = {2, 5, 7, 0};
     const std::vector<uint8_t> mask = {1, 1, 1, 0}, drop = {0};
     auto act = [&](const std::vector<double>& v) {
-      ModelInput<double> in{B,          v.data(),    actions.data(), t.data(),
-                            ids.data(), mask.data(), drop.data()};
+      ModelInput<double> in{B, v.data(), actions.data(), t.data(), ids.data(), mask.data(), drop.data()};
       model.forward(in);
       return std::vector<double>(model.action_pred().begin(), model.action_pred().end());
     };
@@ -168,7 +165,8 @@ TEST(WholeModelGradVideoOnly, EveryParameterTensor) {
       },
       [&] { model.backward(wv.data(), nullptr); }, opts);
   EXPECT_GRADIENTS_OK(r);
-  for (const auto& e : a.entries()) EXPECT_TRUE(e.name.rfind("video.", 0) == 0 || e.name.rfind("text.", 0) == 0) << e.name;
+  for (const auto& e : a.entries())
+    EXPECT_TRUE(e.name.rfind("video.", 0) == 0 || e.name.rfind("text.", 0) == 0) << e.name;
 }
 
 }  // namespace
@@ -244,7 +242,8 @@ TEST(RefineModel, StartsAsTheIdentityOnCoarseActions) {
   RefineModel<float> model(RefineConfig{}, mcfg);
   model.init_parameters(5);
   const int B = 1;
-  std::vector<float> coarse(size_t(mcfg.action_steps) * mcfg.action_dim), image(size_t(mcfg.tokens_per_frame()) * mcfg.patch_dim(), 0.3f);
+  std::vector<float> coarse(size_t(mcfg.action_steps) * mcfg.action_dim),
+      image(size_t(mcfg.tokens_per_frame()) * mcfg.patch_dim(), 0.3f);
   for (size_t i = 0; i < coarse.size(); ++i) coarse[i] = 0.1f * float(i);
   const std::vector<int32_t> ids = {2, 3, 0, 0};
   const std::vector<uint8_t> mask = {1, 1, 0, 0};

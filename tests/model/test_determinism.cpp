@@ -145,7 +145,8 @@ TEST(Determinism, Bf16GemmIndependentOfThreadsAndCorrect) {
     for (int ta = 0; ta < 2; ++ta)
       for (int tb = 0; tb < 2; ++tb)
         for (int acc = 0; acc < 2; ++acc) {
-          SCOPED_TRACE(testing::Message() << M << "x" << N << "x" << K << " ta=" << ta << " tb=" << tb << " acc=" << acc);
+          SCOPED_TRACE(testing::Message()
+                       << M << "x" << N << "x" << K << " ta=" << ta << " tb=" << tb << " acc=" << acc);
           std::vector<float> As(A.size()), Bs(B.size());
           for (int i = 0; i < M; ++i)
             for (int k = 0; k < K; ++k) As[ta ? size_t(k) * M + i : size_t(i) * K + k] = A[size_t(i) * K + k];

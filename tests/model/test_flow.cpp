@@ -272,8 +272,8 @@ INSTANTIATE_TEST_SUITE_P(Couplings, StepZero, ::testing::Values("bridge", "self"
 std::vector<SampleRequest> requests(const TinyBatch& batch, const ModelConfig& m, uint64_t seed) {
   std::vector<SampleRequest> r;
   for (size_t b = 0; b < batch.video.size(); ++b)
-    r.push_back({batch.video[b].data(), batch.actions[b].data(), batch.ids[b].data(),
-                 batch.mask[b].data(), nullptr, seed + b});
+    r.push_back(
+        {batch.video[b].data(), batch.actions[b].data(), batch.ids[b].data(), batch.mask[b].data(), nullptr, seed + b});
   return r;
 }
 
@@ -297,8 +297,7 @@ TEST(Sampling, BitwiseRepeatablePerSeedAndCfgScaleOneIsConditional) {
   // Conditions are kept: frame 0 and a0 are the given ones.
   const int sp = cfg.tokens_per_frame() * cfg.patch_dim();
   EXPECT_TRUE(std::equal(r1[0].video.begin(), r1[0].video.begin() + sp, batch.video[0].begin()));
-  EXPECT_TRUE(std::equal(r1[0].actions.begin(), r1[0].actions.begin() + cfg.action_dim,
-                         batch.actions[0].begin()));
+  EXPECT_TRUE(std::equal(r1[0].actions.begin(), r1[0].actions.begin() + cfg.action_dim, batch.actions[0].begin()));
   // Scale 1 is the conditional prediction (no unconditional pass); another scale differs.
   SampleConfig guided = sc;
   guided.cfg_video = guided.cfg_action = 3.0;
@@ -328,8 +327,7 @@ void overfit_two_clips(GemmPrecision precision) {
               0.6f * std::sin(0.7f * float(s + p % 4) + (b ? 0.3f : -0.4f) * f + float(p / 4));
     for (int t = 0; t < cfg.action_steps; ++t)
       for (int l = 0; l < cfg.action_dim; ++l)
-        batch.actions[b][size_t(t) * cfg.action_dim + l] =
-            0.7f * std::sin((b ? 0.5f : -0.4f) * t + 1.3f * l);
+        batch.actions[b][size_t(t) * cfg.action_dim + l] = 0.7f * std::sin((b ? 0.5f : -0.4f) * t + 1.3f * l);
   }
   FlowConfig flow;
   flow.text_dropout = 0.0;
@@ -378,7 +376,9 @@ void overfit_two_clips(GemmPrecision precision) {
   set_gemm_precision(GemmPrecision::kFp32);
 }
 
-TEST(Overfit, TinyModelMemorisesTwoClips) { overfit_two_clips(GemmPrecision::kFp32); }
+TEST(Overfit, TinyModelMemorisesTwoClips) {
+  overfit_two_clips(GemmPrecision::kFp32);
+}
 
 TEST(Overfit, TinyModelMemorisesTwoClipsWithBf16Products) {
   if (const std::string why = bf16_unavailable(); !why.empty()) GTEST_SKIP() << why;

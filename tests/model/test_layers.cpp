@@ -49,8 +49,12 @@ void check_activation(const char* name, Fwd fwd, Bwd bwd) {
 TEST(GradCheck, GeluTanh) {
   check_activation("gelu_tanh", gelu_tanh_forward<double>, gelu_tanh_backward<double>);
 }
-TEST(GradCheck, SiLU) { check_activation("silu", silu_forward<double>, silu_backward<double>); }
-TEST(GradCheck, Mish) { check_activation("mish", mish_forward<double>, mish_backward<double>); }
+TEST(GradCheck, SiLU) {
+  check_activation("silu", silu_forward<double>, silu_backward<double>);
+}
+TEST(GradCheck, Mish) {
+  check_activation("mish", mish_forward<double>, mish_backward<double>);
+}
 
 void check_linear(bool bias) {
   ParamArena<double> a;
@@ -71,8 +75,12 @@ void check_linear(bool bias) {
       [&] { lin.backward(x.data(), w.data(), dx.data(), rows); });
   EXPECT_GRADIENTS_OK(r);
 }
-TEST(GradCheck, Linear) { check_linear(true); }
-TEST(GradCheck, LinearNoBias) { check_linear(false); }
+TEST(GradCheck, Linear) {
+  check_linear(true);
+}
+TEST(GradCheck, LinearNoBias) {
+  check_linear(false);
+}
 
 // Large enough that the product is cut into several tiles (rows > 256).
 TEST(GradCheck, LinearTiled) {
@@ -114,8 +122,12 @@ void check_layernorm(bool affine) {
       [&] { ln.backward(x.data(), mean.data(), rstd.data(), w.data(), dx.data(), rows); });
   EXPECT_GRADIENTS_OK(r);
 }
-TEST(GradCheck, LayerNorm) { check_layernorm(true); }
-TEST(GradCheck, LayerNormNoAffine) { check_layernorm(false); }
+TEST(GradCheck, LayerNorm) {
+  check_layernorm(true);
+}
+TEST(GradCheck, LayerNormNoAffine) {
+  check_layernorm(false);
+}
 
 TEST(GradCheck, RMSNorm) {
   ParamArena<double> a;
@@ -175,9 +187,7 @@ TEST_P(Conv1dGrad, InputAndParameters) {
   Buf<double> cols;
   tensors.push_back({"x", x.data(), dx.data(), x.size()});
   auto r = check_gradients(
-      "conv1d_k" + std::to_string(c.kernel) + "_s" + std::to_string(c.stride) + "_p" +
-          std::to_string(c.pad),
-      tensors,
+      "conv1d_k" + std::to_string(c.kernel) + "_s" + std::to_string(c.stride) + "_p" + std::to_string(c.pad), tensors,
       [&] {
         conv.forward(x.data(), y.data(), B, tin, cols);
         return testing::dot(y, w);
@@ -186,8 +196,7 @@ TEST_P(Conv1dGrad, InputAndParameters) {
   EXPECT_GRADIENTS_OK(r);
 }
 INSTANTIATE_TEST_SUITE_P(Shapes, Conv1dGrad,
-                         ::testing::Values(ConvCase{3, 1, 1}, ConvCase{5, 1, 2}, ConvCase{3, 2, 1},
-                                           ConvCase{1, 1, 0}));
+                         ::testing::Values(ConvCase{3, 1, 1}, ConvCase{5, 1, 2}, ConvCase{3, 2, 1}, ConvCase{1, 1, 0}));
 
 TEST(GradCheck, ConvTranspose1dUpsample) {
   ParamArena<double> a;
@@ -304,8 +313,8 @@ TEST(GradCheck, ModulateAndGatedResidual) {
   Workspace ws;
   const int rows = 6, C = 5, M = 3, ld = 3 * C;  // table rows hold [shift | scale | gate]
   const std::vector<int32_t> mod_row = {0, 0, 1, 2, 2, 1};
-  V x = random_values(rows * C, 23), dx(x.size()), table = random_values(M * ld, 24),
-    dtable(table.size()), ybr = random_values(rows * C, 25), dybr(ybr.size());
+  V x = random_values(rows * C, 23), dx(x.size()), table = random_values(M * ld, 24), dtable(table.size()),
+    ybr = random_values(rows * C, 25), dybr(ybr.size());
   V h(rows * C), out(rows * C);
   const V w = random_values(out.size(), 26);
   auto r = check_gradients(
@@ -315,18 +324,16 @@ TEST(GradCheck, ModulateAndGatedResidual) {
        {"branch", ybr.data(), dybr.data(), ybr.size()}},
       [&] {
         // out = h + gate·branch with h = x·(1+scale)+shift
-        modulate_forward(x.data(), table.data(), table.data() + C, ld, mod_row.data(), h.data(),
-                         rows, C);
+        modulate_forward(x.data(), table.data(), table.data() + C, ld, mod_row.data(), h.data(), rows, C);
         out = h;
-        gated_residual_forward(ybr.data(), table.data() + 2 * C, ld, mod_row.data(), out.data(),
-                               rows, C);
+        gated_residual_forward(ybr.data(), table.data() + 2 * C, ld, mod_row.data(), out.data(), rows, C);
         return testing::dot(out, w);
       },
       [&] {
-        gated_residual_backward(ybr.data(), table.data() + 2 * C, ld, mod_row.data(), w.data(),
-                                dybr.data(), dtable.data() + 2 * C, rows, C, ws);
-        modulate_backward(x.data(), table.data() + C, ld, mod_row.data(), w.data(), dx.data(),
-                          dtable.data(), dtable.data() + C, rows, C, ws);
+        gated_residual_backward(ybr.data(), table.data() + 2 * C, ld, mod_row.data(), w.data(), dybr.data(),
+                                dtable.data() + 2 * C, rows, C, ws);
+        modulate_backward(x.data(), table.data() + C, ld, mod_row.data(), w.data(), dx.data(), dtable.data(),
+                          dtable.data() + C, rows, C, ws);
       });
   EXPECT_GRADIENTS_OK(r);
 }
@@ -349,8 +356,7 @@ TEST(GradCheck, TimestepEmbedding) {
 TEST(GradCheck, PatchifyUnpatchify) {
   const PatchGrid g{2, 2, 3, 4, 6, 2};
   const size_t n = 2 * 2 * 3 * 4 * 6;
-  V video = random_values(n, 28), dvideo(n), tok(n), back(n), dtok(n), tok_in = random_values(n, 30),
-    dtok_in(n);
+  V video = random_values(n, 28), dvideo(n), tok(n), back(n), dtok(n), tok_in = random_values(n, 30), dtok_in(n);
   const V w = random_values(n, 29);
   auto r = check_gradients(
       "patchify", {{"video", video.data(), dvideo.data(), n}},
@@ -441,15 +447,14 @@ void check_self_attention(bool qk_norm, bool rope, bool temporal) {
   att.init(a, "attn", C, heads, qk_norm);
   a.allocate();
   auto tensors = arena_tensors(a, 39);
-  const TokenGroups g = temporal ? TokenGroups{B, S, F * S, 1, S, F}
-                                 : TokenGroups{B * F, 1, S, 0, 1, S};
+  const TokenGroups g = temporal ? TokenGroups{B, S, F * S, 1, S, F} : TokenGroups{B * F, 1, S, 0, 1, S};
   std::vector<int32_t> pos(rows);
   for (int r = 0; r < rows; ++r) pos[r] = (r / S) % F;  // frame index
   V x = random_values(rows * C, 40), dx(x.size()), y(x.size());
   const V w = random_values(y.size(), 41);
   tensors.push_back({"x", x.data(), dx.data(), x.size()});
-  std::string name = std::string("self_attention_") + (temporal ? "temporal" : "spatial") +
-                     (qk_norm ? "_qknorm" : "") + (rope ? "_rope" : "");
+  std::string name = std::string("self_attention_") + (temporal ? "temporal" : "spatial") + (qk_norm ? "_qknorm" : "") +
+                     (rope ? "_rope" : "");
   auto r = check_gradients(
       name, tensors,
       [&] {
@@ -459,9 +464,15 @@ void check_self_attention(bool qk_norm, bool rope, bool temporal) {
       [&] { att.backward(x.data(), w.data(), dx.data(), rows, g, rope ? pos.data() : nullptr); });
   EXPECT_GRADIENTS_OK(r);
 }
-TEST(GradCheck, SelfAttentionSpatial) { check_self_attention(true, false, false); }
-TEST(GradCheck, SelfAttentionTemporalRope) { check_self_attention(true, true, true); }
-TEST(GradCheck, SelfAttentionNoQkNorm) { check_self_attention(false, false, false); }
+TEST(GradCheck, SelfAttentionSpatial) {
+  check_self_attention(true, false, false);
+}
+TEST(GradCheck, SelfAttentionTemporalRope) {
+  check_self_attention(true, true, true);
+}
+TEST(GradCheck, SelfAttentionNoQkNorm) {
+  check_self_attention(false, false, false);
+}
 
 TEST(GradCheck, CrossAttentionMasked) {
   ParamArena<double> a;
@@ -471,8 +482,8 @@ TEST(GradCheck, CrossAttentionMasked) {
   a.allocate();
   auto tensors = arena_tensors(a, 42);
   const std::vector<uint8_t> mask = {1, 1, 1, 0, 1, 1, 0, 0};  // text padding
-  V x = random_values(B * nq * C, 43), dx(x.size()), ctx = random_values(B * nc * Cc, 44),
-    dctx(ctx.size()), y(x.size());
+  V x = random_values(B * nq * C, 43), dx(x.size()), ctx = random_values(B * nc * Cc, 44), dctx(ctx.size()),
+    y(x.size());
   const V w = random_values(y.size(), 45);
   tensors.push_back({"x", x.data(), dx.data(), x.size()});
   tensors.push_back({"context", ctx.data(), dctx.data(), ctx.size()});
@@ -483,10 +494,7 @@ TEST(GradCheck, CrossAttentionMasked) {
         att.forward(x.data(), B * nq, ctx.data(), B * nc, qg, cg, mask.data(), y.data());
         return testing::dot(y, w);
       },
-      [&] {
-        att.backward(x.data(), B * nq, ctx.data(), B * nc, qg, cg, w.data(), dx.data(),
-                     dctx.data());
-      });
+      [&] { att.backward(x.data(), B * nq, ctx.data(), B * nc, qg, cg, w.data(), dx.data(), dctx.data()); });
   EXPECT_GRADIENTS_OK(r);
 }
 
@@ -497,8 +505,8 @@ TEST(GradCheck, JointAttention) {
   att.init(a, "bridge", "video", "action", C, Cb, heads, true);
   a.allocate();
   auto tensors = arena_tensors(a, 46);
-  V xa = random_values(B * na * C, 47), dxa(xa.size()), xb = random_values(B * nb * Cb, 48),
-    dxb(xb.size()), ya(xa.size()), yb(xb.size());
+  V xa = random_values(B * na * C, 47), dxa(xa.size()), xb = random_values(B * nb * Cb, 48), dxb(xb.size()),
+    ya(xa.size()), yb(xb.size());
   const V wa = random_values(ya.size(), 49), wb = random_values(yb.size(), 50);
   tensors.push_back({"x_video", xa.data(), dxa.data(), xa.size()});
   tensors.push_back({"x_action", xb.data(), dxb.data(), xb.size()});
@@ -508,9 +516,7 @@ TEST(GradCheck, JointAttention) {
         att.forward(xa.data(), xb.data(), B, na, nb, ya.data(), yb.data());
         return testing::dot(ya, wa) + testing::dot(yb, wb);
       },
-      [&] {
-        att.backward(xa.data(), xb.data(), B, na, nb, wa.data(), wb.data(), dxa.data(), dxb.data());
-      });
+      [&] { att.backward(xa.data(), xb.data(), B, na, nb, wa.data(), wb.data(), dxa.data(), dxb.data()); });
   EXPECT_GRADIENTS_OK(r);
 }
 

@@ -47,9 +47,8 @@ TEST_P(PlanFlops, AnalyticEqualsPerformed) {
   }());
 }
 INSTANTIATE_TEST_SUITE_P(AllVariants, PlanFlops,
-                         ::testing::Values(Case{"bridge", "unet"}, Case{"self", "resnet"},
-                                           Case{"cross", "unet"}, Case{"none", "unet"},
-                                           Case{"none", "resnet"}),
+                         ::testing::Values(Case{"bridge", "unet"}, Case{"self", "resnet"}, Case{"cross", "unet"},
+                                           Case{"none", "unet"}, Case{"none", "resnet"}),
                          [](const auto& info) { return info.param.coupling + "_" + info.param.head; });
 
 TEST(PlanFlops, VideoOnlyAndRefinement) {

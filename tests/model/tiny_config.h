@@ -66,8 +66,7 @@ struct TinyBatch {
       for (int k = 0; k < 2; ++k) ids[b][k] = 2 + (b * 3 + k) % 7, mask[b][k] = 1;
     }
     for (int b = 0; b < B; ++b)
-      samples.push_back({video[b].data(), actions[b].data(), ids[b].data(), mask[b].data(), nullptr,
-                         uint64_t(b)});
+      samples.push_back({video[b].data(), actions[b].data(), ids[b].data(), mask[b].data(), nullptr, uint64_t(b)});
   }
 };
 

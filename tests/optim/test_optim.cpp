@@ -130,8 +130,7 @@ TEST(AdamW, GlobalNormClippingByDefinition) {
   ParamArena<float> b;
   b.add("x", {2});
   b.allocate();
-  b.grads()[0] = static_cast<float>(3.0 * r.clip_scale),
-  b.grads()[1] = static_cast<float>(4.0 * r.clip_scale);
+  b.grads()[0] = static_cast<float>(3.0 * r.clip_scale), b.grads()[1] = static_cast<float>(4.0 * r.clip_scale);
   OptimConfig d = c;
   d.grad_clip = 0, d.groups.clear();
   AdamW ob(d, b);
@@ -151,8 +150,7 @@ TEST(AdamW, NonFiniteGradientSkipsTheStep) {
   opt.step(a, c.lr, 0);
   const std::vector<float> p(a.params().begin(), a.params().end());
   const std::vector<float> m(opt.exp_avg().begin(), opt.exp_avg().end());
-  for (float bad :
-       {std::numeric_limits<float>::quiet_NaN(), std::numeric_limits<float>::infinity()}) {
+  for (float bad : {std::numeric_limits<float>::quiet_NaN(), std::numeric_limits<float>::infinity()}) {
     a.grad(1)[1] = bad;
     const StepReport r = opt.step(a, c.lr, 1);
     EXPECT_FALSE(r.applied);

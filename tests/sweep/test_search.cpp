@@ -58,8 +58,8 @@ TEST(Grid, ContinuousRangesUseGridPointsLinearOrGeometric) {
 
 TEST(Random, SameSeedSameTrialsWithinBounds) {
   const std::vector<Param> ps = {range("lr", ParamType::kLogUniform, 1e-5, 1e-1),
-                                 range("w", ParamType::kUniform, -1.0, 2.0),
-                                 range("n", ParamType::kInt, 2, 5), choice("c", {"x", "y", "z"})};
+                                 range("w", ParamType::kUniform, -1.0, 2.0), range("n", ParamType::kInt, 2, 5),
+                                 choice("c", {"x", "y", "z"})};
   std::set<int64_t> ints;
   std::set<std::string> choices;
   int below_1e3 = 0;
@@ -112,7 +112,9 @@ struct Case {
   double tol;
 };
 
-void PrintTo(const Case& c, std::ostream* os) { *os << c.algorithm; }
+void PrintTo(const Case& c, std::ostream* os) {
+  *os << c.algorithm;
+}
 
 class NloptFinds : public ::testing::TestWithParam<Case> {};
 
@@ -132,12 +134,12 @@ TEST_P(NloptFinds, ShiftedQuadraticMinimumWithinBudget) {
 TEST_P(NloptFinds, RosenbrockMinimumWithinBudget) {
   const Case c = GetParam();
   int calls = 0;
-  const auto r = nlopt_minimize(c.algorithm, {-1.5, -0.5}, {1.5, 2.0}, 10 * c.budget, 1,
-                                [&](const std::vector<double>& x) {
-                                  ++calls;
-                                  const double a = 1 - x[0], b = x[1] - x[0] * x[0];
-                                  return a * a + 100 * b * b;
-                                });
+  const auto r =
+      nlopt_minimize(c.algorithm, {-1.5, -0.5}, {1.5, 2.0}, 10 * c.budget, 1, [&](const std::vector<double>& x) {
+        ++calls;
+        const double a = 1 - x[0], b = x[1] - x[0] * x[0];
+        return a * a + 100 * b * b;
+      });
   EXPECT_LE(calls, 10 * c.budget);
   EXPECT_NEAR(r.x[0], 1.0, 10 * c.tol) << c.algorithm;
   EXPECT_NEAR(r.x[1], 1.0, 20 * c.tol) << c.algorithm;
@@ -145,8 +147,7 @@ TEST_P(NloptFinds, RosenbrockMinimumWithinBudget) {
 
 INSTANTIATE_TEST_SUITE_P(Algorithms, NloptFinds,
                          ::testing::Values(Case{"LN_SBPLX", 150, 1e-3}, Case{"LN_BOBYQA", 60, 1e-3},
-                                           Case{"GN_DIRECT_L", 300, 1e-2},
-                                           Case{"LN_NELDERMEAD", 200, 1e-3}),
+                                           Case{"GN_DIRECT_L", 300, 1e-2}, Case{"LN_NELDERMEAD", 200, 1e-3}),
                          [](const auto& info) { return info.param.algorithm; });
 
 TEST(Nlopt, StopSearchEndsEarlyAndUnknownAlgorithmFails) {
@@ -211,14 +212,17 @@ TEST(SweepFile, BadFilesFailWithOneLine) {
       {head + "method = \"nlopt\"\nalgorithm = \"LN_BOBYQA\"\ntrials = 3\n" + lr, "at least 2"},
       {head + "method = \"nlopt\"\ntrials = 3\n[[params]]\nkey = \"a\"\ntype = \"choice\"\nvalues = [1, 2]\n",
        "not choice"},
-      {head + "method = \"random\"\ntrials = 2\n[[params]]\nkey = \"a\"\ntype = \"log_uniform\"\nlow = 0.0\nhigh = 1.0\n",
+      {head +
+           "method = \"random\"\ntrials = 2\n[[params]]\nkey = \"a\"\ntype = \"log_uniform\"\nlow = 0.0\nhigh = 1.0\n",
        "low > 0"},
       {head + "method = \"random\"\ntrials = 2\n[[params]]\nkey = \"a\"\ntype = \"uniform\"\nlow = 2.0\nhigh = 1.0\n",
        "below low"},
-      {head + "method = \"random\"\ntrials = 2\n[[params]]\nkey = \"a\"\ntype = \"int\"\nlow = 1\nhigh = 3\nvalues = [7]\n",
+      {head + "method = \"random\"\ntrials = 2\n[[params]]\nkey = \"a\"\ntype = \"int\"\nlow = 1\nhigh = 3\nvalues = "
+              "[7]\n",
        "outside"},
       {head + "method = \"random\"\ntrials = 2\ntrails = 3\n" + lr, "did you mean 'trials'"},
-      {head + "method = \"random\"\ntrials = 2\n[[params]]\nkey = \"a\"\ntype = \"uniform\"\nlow = 0.0\nhigh = 1.0\nhihg = 2.0\n",
+      {head + "method = \"random\"\ntrials = 2\n[[params]]\nkey = \"a\"\ntype = \"uniform\"\nlow = 0.0\nhigh = "
+              "1.0\nhihg = 2.0\n",
        "unknown key"},
       {"base_config = \"nope.toml\"\nobjective = \"eval:psnr\"\n" + lr, "does not exist"},
       {"base_config = \"base.toml\"\nobjective = \"psnr\"\n" + lr, "expected eval:FIELD"},

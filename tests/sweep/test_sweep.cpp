@@ -4,10 +4,10 @@
 // then resumed from its checkpoint; NLopt resumed by replaying its recorded trials; median
 // pruning. Every process is reaped by its PID; orphans come to this process (child subreaper).
 #include <gtest/gtest.h>
-#include <nlohmann/json.hpp>
 #include <signal.h>
 #include <sys/wait.h>
 #include <unistd.h>
+#include <nlohmann/json.hpp>
 
 #include <algorithm>
 #include <chrono>
@@ -28,14 +28,18 @@ const std::string kCovar = COVAR_BINARY;
 const std::string kSource = COVAR_SOURCE_DIR;
 const std::string kTinySweep = kSource + "/configs/sweeps/tiny.toml";
 
-std::string read(const fs::path& p) { return covar::testing::read_file(p); }
+std::string read(const fs::path& p) {
+  return covar::testing::read_file(p);
+}
 
 pid_t spawn(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env_add = {}) {
   return covar::testing::spawn_process(kCovar, args, out, env_add);
 }
 
 // Waits for pid (a child or an adopted orphan); kills it after the timeout. Exit code or 128+signal.
-int wait_pid(pid_t pid, double timeout_s = 150) { return covar::testing::wait_process(pid, timeout_s); }
+int wait_pid(pid_t pid, double timeout_s = 150) {
+  return covar::testing::wait_process(pid, timeout_s);
+}
 
 int run(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env = {}) {
   return wait_pid(spawn(args, out, env));
@@ -111,9 +115,9 @@ TEST_F(Sweep, TinyKilledInTheMiddleOfATrialAndResumedEndsWithTheSameSummary) {
 
   // SIGKILL the sweep right after it launches trial 1; the trial carries on as an orphan of
   // this process and runs to its end, unrecorded.
-  EXPECT_EQ(run({"sweep", kTinySweep, "--run-dir", b.string()}, dir_ / "b1.txt",
-                {"COVAR_SWEEP_FAULT_KILL_AFTER_TRIALS=1"}),
-            128 + SIGKILL)
+  EXPECT_EQ(
+      run({"sweep", kTinySweep, "--run-dir", b.string()}, dir_ / "b1.txt", {"COVAR_SWEEP_FAULT_KILL_AFTER_TRIALS=1"}),
+      128 + SIGKILL)
       << read(dir_ / "b1.txt");
   EXPECT_EQ(jsonl(b / "trials.jsonl").size(), 1u);
   const pid_t orphan = orphan_pid(b);
@@ -133,7 +137,8 @@ TEST_F(Sweep, MultiProcessTrialStoppedMidRunResumesFromItsCheckpoint) {
   // the weights are bitwise the same for any worker count.
   const std::string head =
       "method = \"random\"\ntrials = 2\nseed = 5\nobjective = \"metric:loss\"\nmetric_window = 2\neval = false\n";
-  const std::string params = "[[params]]\nkey = \"stages.*.optim.lr\"\ntype = \"log_uniform\"\nlow = 3e-4\nhigh = 3e-3\n";
+  const std::string params =
+      "[[params]]\nkey = \"stages.*.optim.lr\"\ntype = \"log_uniform\"\nlow = 3e-4\nhigh = 3e-3\n";
   const std::string s0 = sweep_file("w0", head + "workers = 0\n" + params),
                     s1 = sweep_file("w1", head + "workers = 1\n" + params);
   ASSERT_EQ(run({"sweep", s0, "--run-dir", (dir_ / "w0").string()}, dir_ / "w0.txt"), 0) << read(dir_ / "w0.txt");
@@ -175,16 +180,16 @@ TEST_F(Sweep, MultiProcessTrialStoppedMidRunResumesFromItsCheckpoint) {
 }
 
 TEST_F(Sweep, NloptKilledAndResumedReplaysItsRecordedTrials) {
-  const std::string s = sweep_file(
-      "nl",
-      "method = \"nlopt\"\nalgorithm = \"LN_SBPLX\"\ntrials = 4\nobjective = \"metric:loss\"\neval = false\n"
-      "workers = 0\n"
-      "[[params]]\nkey = \"stages.cotrain.optim.lr\"\ntype = \"log_uniform\"\nlow = 1e-4\nhigh = 1e-2\n"
-      "[[params]]\nkey = \"stages.cotrain.schedule.warmup_steps\"\ntype = \"int\"\nlow = 0\nhigh = 2\n");
+  const std::string s =
+      sweep_file("nl",
+                 "method = \"nlopt\"\nalgorithm = \"LN_SBPLX\"\ntrials = 4\nobjective = \"metric:loss\"\neval = false\n"
+                 "workers = 0\n"
+                 "[[params]]\nkey = \"stages.cotrain.optim.lr\"\ntype = \"log_uniform\"\nlow = 1e-4\nhigh = 1e-2\n"
+                 "[[params]]\nkey = \"stages.cotrain.schedule.warmup_steps\"\ntype = \"int\"\nlow = 0\nhigh = 2\n");
   ASSERT_EQ(run({"sweep", s, "--run-dir", (dir_ / "a").string()}, dir_ / "a.txt"), 0) << read(dir_ / "a.txt");
-  EXPECT_EQ(run({"sweep", s, "--run-dir", (dir_ / "b").string()}, dir_ / "b1.txt",
-                {"COVAR_SWEEP_FAULT_KILL_AFTER_TRIALS=2"}),
-            128 + SIGKILL)
+  EXPECT_EQ(
+      run({"sweep", s, "--run-dir", (dir_ / "b").string()}, dir_ / "b1.txt", {"COVAR_SWEEP_FAULT_KILL_AFTER_TRIALS=2"}),
+      128 + SIGKILL)
       << read(dir_ / "b1.txt");
   const pid_t orphan = orphan_pid(dir_ / "b");
   ASSERT_GT(orphan, 0);
@@ -211,11 +216,11 @@ TEST_F(Sweep, NloptKilledAndResumedReplaysItsRecordedTrials) {
 
 TEST_F(Sweep, MedianPruningStopsTrialsWorseThanTheMedianAndFailuresAreRecorded) {
   // Four learning rates, pruned at step 4 against the median of the finished trials.
-  const std::string s = sweep_file(
-      "pr",
-      "method = \"grid\"\nobjective = \"metric:loss\"\neval = false\nworkers = 0\n"
-      "[[params]]\nkey = \"stages.*.optim.lr\"\ntype = \"choice\"\nvalues = [1e-3, 3e-3, 1e-5, 1e-6]\n"
-      "[prune]\nat_steps = [4]\nmin_trials = 2\n");
+  const std::string s =
+      sweep_file("pr",
+                 "method = \"grid\"\nobjective = \"metric:loss\"\neval = false\nworkers = 0\n"
+                 "[[params]]\nkey = \"stages.*.optim.lr\"\ntype = \"choice\"\nvalues = [1e-3, 3e-3, 1e-5, 1e-6]\n"
+                 "[prune]\nat_steps = [4]\nmin_trials = 2\n");
   ASSERT_EQ(run({"sweep", s, "--run-dir", (dir_ / "p").string()}, dir_ / "p.txt"), 0) << read(dir_ / "p.txt");
   const auto t = jsonl(dir_ / "p" / "trials.jsonl");
   ASSERT_EQ(t.size(), 4u) << read(dir_ / "p.txt");
@@ -226,7 +231,8 @@ TEST_F(Sweep, MedianPruningStopsTrialsWorseThanTheMedianAndFailuresAreRecorded) 
     const double v = t[i]["intermediate"]["4"].get<double>();
     std::vector<double> d = done_at4;
     std::sort(d.begin(), d.end());
-    const bool prune = d.size() >= 2 && v > (d.size() % 2 ? d[d.size() / 2] : 0.5 * (d[d.size() / 2 - 1] + d[d.size() / 2]));
+    const bool prune =
+        d.size() >= 2 && v > (d.size() % 2 ? d[d.size() / 2] : 0.5 * (d[d.size() / 2 - 1] + d[d.size() / 2]));
     EXPECT_EQ(t[i]["status"], prune ? "pruned" : "done") << t[i].dump();
     if (prune) {
       EXPECT_TRUE(t[i]["objective"].is_null());
@@ -239,21 +245,23 @@ TEST_F(Sweep, MedianPruningStopsTrialsWorseThanTheMedianAndFailuresAreRecorded) 
 }
 
 TEST_F(Sweep, BadSweepFileAndBadTrialConfigFailWithOneLine) {
-  const std::string bad = sweep_file("bad", "method = \"random\"\ntrials = 2\nobjective = \"metric:loss\"\n"
-                                            "[[params]]\nkey = \"train.global_bach\"\ntype = \"int\"\nlow = 2\nhigh = 4\n");
+  const std::string bad = sweep_file("bad",
+                                     "method = \"random\"\ntrials = 2\nobjective = \"metric:loss\"\n"
+                                     "[[params]]\nkey = \"train.global_bach\"\ntype = \"int\"\nlow = 2\nhigh = 4\n");
   EXPECT_EQ(run({"sweep", bad, "--run-dir", (dir_ / "bad").string()}, dir_ / "bad.txt"), 1);
   const std::string out = read(dir_ / "bad.txt");
   const size_t at = out.find("covar: ");
   ASSERT_NE(at, std::string::npos) << out;
-  const std::string error = out.substr(at, out.find('\n', at) - at);  // the one-line error
+  const std::string error = out.substr(at, out.find('\n', at) - at);                     // the one-line error
   EXPECT_NE(error.find("did you mean 'train.global_batch'"), std::string::npos) << out;  // the run config check
   EXPECT_EQ(out.find_first_not_of('\n', out.find('\n', at)), std::string::npos) << out;
   EXPECT_EQ(run({"sweep", kTinySweep, "--resume", "--run-dir", (dir_ / "none").string()}, dir_ / "none.txt"), 1);
   EXPECT_NE(read(dir_ / "none.txt").find("no sweep to resume"), std::string::npos) << read(dir_ / "none.txt");
   // A trial that fails at run time (its dataset does not exist) is recorded with its error.
-  const std::string f = sweep_file("fail", "method = \"grid\"\nobjective = \"metric:loss\"\neval = false\n"
-                                           "[[params]]\nkey = \"data.path\"\ntype = \"choice\"\n"
-                                           "values = [\"/nonexistent/covar-data\"]\n");
+  const std::string f = sweep_file("fail",
+                                   "method = \"grid\"\nobjective = \"metric:loss\"\neval = false\n"
+                                   "[[params]]\nkey = \"data.path\"\ntype = \"choice\"\n"
+                                   "values = [\"/nonexistent/covar-data\"]\n");
   EXPECT_EQ(run({"sweep", f, "--run-dir", (dir_ / "fail").string()}, dir_ / "fail.txt"), 1) << read(dir_ / "fail.txt");
   const auto t = jsonl(dir_ / "fail" / "trials.jsonl");
   ASSERT_EQ(t.size(), 1u) << read(dir_ / "fail.txt");
@@ -272,7 +280,8 @@ TEST_F(Sweep, ASweepDirectoryInUseIsRefused) {
   const std::string out = read(dir_ / "held.txt");
   EXPECT_NE(out.find("covar: sweep directory " + d.string() + " is in use by another covar process (pid " +
                      std::to_string(::getpid()) + " on host "),
-            std::string::npos) << out;
+            std::string::npos)
+      << out;
   EXPECT_FALSE(fs::exists(d / "sweep.toml"));
   EXPECT_FALSE(fs::exists(d / "trials.jsonl"));
 }
@@ -280,15 +289,16 @@ TEST_F(Sweep, ASweepDirectoryInUseIsRefused) {
 TEST_F(Sweep, VariantsTimesSeedsGiveMeanAndSdPerVariant) {
   // 2 variants x 2 seeds of tiny, two at a time; variants.json must hold, per variant, the mean
   // and sample sd over its two seeds of every success rate in the trials' eval/latest.json.
-  const std::string s = sweep_file(
-      "vs",
-      "method = \"grid\"\nobjective = \"eval:success.train.all.rate\"\nmode = \"maximize\"\nworkers = 0\n"
-      "replicate_key = \"seed\"\n"
-      "[[variants]]\nname = \"bridge\"\nset = { model.coupling = \"bridge\" }\n"
-      "[[variants]]\nname = \"cross\"\n[variants.set]\n\"model.coupling\" = \"cross\"\n"
-      "[[params]]\nkey = \"seed\"\ntype = \"choice\"\nvalues = [1, 2]\n");
+  const std::string s =
+      sweep_file("vs",
+                 "method = \"grid\"\nobjective = \"eval:success.train.all.rate\"\nmode = \"maximize\"\nworkers = 0\n"
+                 "replicate_key = \"seed\"\n"
+                 "[[variants]]\nname = \"bridge\"\nset = { model.coupling = \"bridge\" }\n"
+                 "[[variants]]\nname = \"cross\"\n[variants.set]\n\"model.coupling\" = \"cross\"\n"
+                 "[[params]]\nkey = \"seed\"\ntype = \"choice\"\nvalues = [1, 2]\n");
   const fs::path sd = dir_ / "vs";
-  ASSERT_EQ(run({"sweep", s, "--run-dir", sd.string(), "--parallel", "2"}, dir_ / "vs.txt"), 0) << read(dir_ / "vs.txt");
+  ASSERT_EQ(run({"sweep", s, "--run-dir", sd.string(), "--parallel", "2"}, dir_ / "vs.txt"), 0)
+      << read(dir_ / "vs.txt");
   const auto trials = jsonl(sd / "trials.jsonl");
   ASSERT_EQ(trials.size(), 4u);
   std::map<int, nlohmann::json> by_trial;
@@ -346,12 +356,14 @@ TEST_F(Sweep, VariantsTimesSeedsGiveMeanAndSdPerVariant) {
         EXPECT_EQ(st["n"], 2);
         EXPECT_EQ(st["values"], (std::vector<double>{a, b})) << col << " " << g;
         EXPECT_DOUBLE_EQ(st["mean"].get<double>(), (a + b) / 2) << col << " " << g;
-        EXPECT_NEAR(st["sd"].get<double>(), std::abs(a - b) / std::sqrt(2.0), 1e-12) << col << " " << g;  // sample sd of two
+        EXPECT_NEAR(st["sd"].get<double>(), std::abs(a - b) / std::sqrt(2.0), 1e-12)
+            << col << " " << g;  // sample sd of two
         spread += a != b;
       }
     }
-    EXPECT_DOUBLE_EQ(row["objective"]["mean"].get<double>(),
-                     (by_trial.at(2 * v)["objective"].get<double>() + by_trial.at(2 * v + 1)["objective"].get<double>()) / 2);
+    EXPECT_DOUBLE_EQ(
+        row["objective"]["mean"].get<double>(),
+        (by_trial.at(2 * v)["objective"].get<double>() + by_trial.at(2 * v + 1)["objective"].get<double>()) / 2);
   }
   EXPECT_GT(spread, 20);
   const std::string md = read(sd / "variants.md");
@@ -386,17 +398,21 @@ TEST_F(Sweep, AblationsSweepListsFifteenTrialsOnADryRun) {
   EXPECT_NE(text.find("15 trials (5 variants), configs checked"), std::string::npos) << text;
   EXPECT_FALSE(fs::exists(rd));  // a dry run writes nothing
   // Misuse of variants and of the replicate key: one line naming file and key.
-  const std::string bad = sweep_file("badv", "method = \"random\"\ntrials = 2\nobjective = \"metric:loss\"\n"
-                                             "[[variants]]\nname = \"a\"\nset = { model.coupling = \"self\" }\n"
-                                             "[[params]]\nkey = \"seed\"\ntype = \"int\"\nlow = 1\nhigh = 3\n");
+  const std::string bad = sweep_file("badv",
+                                     "method = \"random\"\ntrials = 2\nobjective = \"metric:loss\"\n"
+                                     "[[variants]]\nname = \"a\"\nset = { model.coupling = \"self\" }\n"
+                                     "[[params]]\nkey = \"seed\"\ntype = \"int\"\nlow = 1\nhigh = 3\n");
   EXPECT_EQ(run({"sweep", bad, "--dry-run"}, dir_ / "badv.txt"), 1);
-  EXPECT_NE(read(dir_ / "badv.txt").find("[[variants]] need method = \"grid\""), std::string::npos) << read(dir_ / "badv.txt");
-  const std::string rep = sweep_file("badr", "method = \"grid\"\nobjective = \"metric:loss\"\nreplicate_key = \"sed\"\n"
-                                             "[[params]]\nkey = \"seed\"\ntype = \"choice\"\nvalues = [1, 2]\n");
+  EXPECT_NE(read(dir_ / "badv.txt").find("[[variants]] need method = \"grid\""), std::string::npos)
+      << read(dir_ / "badv.txt");
+  const std::string rep = sweep_file("badr",
+                                     "method = \"grid\"\nobjective = \"metric:loss\"\nreplicate_key = \"sed\"\n"
+                                     "[[params]]\nkey = \"seed\"\ntype = \"choice\"\nvalues = [1, 2]\n");
   EXPECT_EQ(run({"sweep", rep, "--dry-run"}, dir_ / "badr.txt"), 1);
   EXPECT_NE(read(dir_ / "badr.txt").find("replicate_key"), std::string::npos) << read(dir_ / "badr.txt");
-  const std::string key = sweep_file("badk", "method = \"grid\"\nobjective = \"metric:loss\"\n"
-                                             "[[variants]]\nname = \"a\"\nset = { model.coupling = \"sideways\" }\n");
+  const std::string key = sweep_file("badk",
+                                     "method = \"grid\"\nobjective = \"metric:loss\"\n"
+                                     "[[variants]]\nname = \"a\"\nset = { model.coupling = \"sideways\" }\n");
   EXPECT_EQ(run({"sweep", key, "--dry-run"}, dir_ / "badk.txt"), 1);
   EXPECT_NE(read(dir_ / "badk.txt").find("coupling"), std::string::npos) << read(dir_ / "badk.txt");
 }

@@ -279,8 +279,7 @@ Bytes make_zip(const std::vector<std::pair<std::string, Bytes>>& members, bool d
   return out;
 }
 
-void write_npz(const std::string& path, const std::vector<std::pair<std::string, NpyArray>>& arrays,
-               bool deflate) {
+void write_npz(const std::string& path, const std::vector<std::pair<std::string, NpyArray>>& arrays, bool deflate) {
   std::vector<std::pair<std::string, Bytes>> members;
   for (const auto& [name, a] : arrays) members.emplace_back(name + ".npy", make_npy(a));
   write_file(path, make_zip(members, deflate));
@@ -303,8 +302,8 @@ void write_npy_object(const std::string& path, const PyRef& item) {
   write_file(path, make_npy(a));
 }
 
-void write_calvin_fixture(const std::string& dir_s, const std::vector<Episode>& episodes,
-                          int first_id, bool annotate, bool deflate) {
+void write_calvin_fixture(const std::string& dir_s, const std::vector<Episode>& episodes, int first_id, bool annotate,
+                          bool deflate) {
   const fs::path dir(dir_s);
   fs::create_directories(dir);
   std::vector<int64_t> ids;
@@ -361,12 +360,10 @@ void write_calvin_fixture(const std::string& dir_s, const std::vector<Episode>& 
     for (size_t k = 0; k < ev.size(); ++k) ev[k] = 0.25f * static_cast<float>(k);
     emb.data.resize(ev.size() * 4);
     std::memcpy(emb.data.data(), ev.data(), emb.data.size());
-    const PyRef root =
-        py_dict({{py_str("language"), py_dict({{py_str("ann"), py_list(ann)},
-                                               {py_str("task"), py_list(task)},
-                                               {py_str("emb"), py_ndarray(emb)}})},
-                 {py_str("info"),
-                  py_dict({{py_str("episodes"), py_list({})}, {py_str("indx"), py_list(indx)}})}});
+    const PyRef root = py_dict(
+        {{py_str("language"),
+          py_dict({{py_str("ann"), py_list(ann)}, {py_str("task"), py_list(task)}, {py_str("emb"), py_ndarray(emb)}})},
+         {py_str("info"), py_dict({{py_str("episodes"), py_list({})}, {py_str("indx"), py_list(indx)}})}});
     write_npy_object((dir / "lang_annotations" / "auto_lang_ann.npy").string(), root);
   }
 }

@@ -30,14 +30,12 @@ double dot(const std::vector<double>& y, const std::vector<double>& w) {
 std::string GradCheckResult::summary() const {
   std::string s;
   for (const auto& t : tensors)
-    s += fmt::format("  {:<40} max_rel_err {:.3e} over {} coords\n", t.name, t.max_rel_error,
-                     t.checked);
+    s += fmt::format("  {:<40} max_rel_err {:.3e} over {} coords\n", t.name, t.max_rel_error, t.checked);
   return s;
 }
 
 GradCheckResult check_gradients(const std::string& case_name, const std::vector<GradTensor>& tensors,
-                                const std::function<double()>& loss,
-                                const std::function<void()>& backward,
+                                const std::function<double()>& loss, const std::function<void()>& backward,
                                 const GradCheckOptions& opts) {
   for (const auto& t : tensors) std::fill(t.grad, t.grad + t.size, 0.0);
   loss();
@@ -68,17 +66,18 @@ GradCheckResult check_gradients(const std::string& case_name, const std::vector<
       t.value[c] = saved;
       const double numeric = (up - down) / (2 * opts.eps);
       const double a = analytic[ti][c];
-      const double rel =
-          std::abs(a - numeric) / std::max({std::abs(a), std::abs(numeric), opts.floor});
-      if (!std::isfinite(rel) || !std::isfinite(a)) err.max_rel_error = INFINITY;
-      else err.max_rel_error = std::max(err.max_rel_error, rel);
+      const double rel = std::abs(a - numeric) / std::max({std::abs(a), std::abs(numeric), opts.floor});
+      if (!std::isfinite(rel) || !std::isfinite(a))
+        err.max_rel_error = INFINITY;
+      else
+        err.max_rel_error = std::max(err.max_rel_error, rel);
     }
     result.worst = std::max(result.worst, err.max_rel_error);
     if (!(err.max_rel_error <= opts.tolerance)) result.ok = false;
     result.tensors.push_back(err);
   }
-  std::printf("gradcheck %-28s worst_rel_err %.3e %s\n%s", case_name.c_str(), result.worst,
-              result.ok ? "ok" : "FAILED", result.summary().c_str());
+  std::printf("gradcheck %-28s worst_rel_err %.3e %s\n%s", case_name.c_str(), result.worst, result.ok ? "ok" : "FAILED",
+              result.summary().c_str());
   std::fflush(stdout);
   return result;
 }

@@ -21,13 +21,13 @@ struct GradTensor {
 };
 
 struct GradCheckOptions {
-  double eps = 1e-5;         // central-difference step
-  double tolerance = 1e-5;   // worst relative error allowed
+  double eps = 1e-5;        // central-difference step
+  double tolerance = 1e-5;  // worst relative error allowed
   // |a−n| / max(|a|, |n|, floor): gradients below the floor compare absolutely, because a
   // gradient that is zero in exact arithmetic (a key bias under softmax) is finite-difference
   // noise of ~1e-10 there.
   double floor = 1e-4;
-  size_t max_coords = 48;    // per tensor; larger tensors are sampled
+  size_t max_coords = 48;  // per tensor; larger tensors are sampled
   uint64_t seed = 1;
 };
 
@@ -45,8 +45,7 @@ struct GradCheckResult {
 };
 
 GradCheckResult check_gradients(const std::string& case_name, const std::vector<GradTensor>& tensors,
-                                const std::function<double()>& loss,
-                                const std::function<void()>& backward,
+                                const std::function<double()>& loss, const std::function<void()>& backward,
                                 const GradCheckOptions& opts = {});
 
 // Seeded values in [-scale, scale] (uniform), for inputs, parameters and loss projections.

@@ -57,7 +57,9 @@ inline pid_t spawn_process(const std::string& exe, const std::vector<std::string
 }
 
 // Exit code of a wait status, or 128 + the signal that killed it.
-inline int exit_code(int status) { return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status); }
+inline int exit_code(int status) {
+  return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+}
 
 // Waits for pid (a child, or an orphan this subreaper adopted) and reaps it; SIGKILLs it after the
 // timeout (a test failure). Returns exit_code(), or -1 when pid is not ours to wait for.
@@ -107,7 +109,9 @@ inline std::vector<pid_t> child_pids(pid_t parent = ::getpid()) {
 }
 
 // Orphans (e.g. the workers of a killed coordinator) come to this process.
-inline void become_subreaper() { ::prctl(PR_SET_CHILD_SUBREAPER, 1); }
+inline void become_subreaper() {
+  ::prctl(PR_SET_CHILD_SUBREAPER, 1);
+}
 
 // For TearDown: waits up to `grace` for every remaining child to exit by itself (orphaned workers
 // do when their coordinator's lease expires) and reaps it by PID, again and again while new

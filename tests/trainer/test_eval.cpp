@@ -3,11 +3,11 @@
 // any worker count. Every process is reaped by its PID (tests/testing/process.h).
 #include <gtest/gtest.h>
 
+#include <unistd.h>
 #include <cmath>
 #include <fstream>
 #include <map>
 #include <nlohmann/json.hpp>
-#include <unistd.h>
 
 #include <filesystem>
 #include <regex>
@@ -27,7 +27,9 @@ using covar::testing::temp_dir;
 int run(const std::vector<std::string>& args, const fs::path& out) {
   return covar::testing::wait_process(covar::testing::spawn_process(kCovar, args, out, {}), 180, "covar");
 }
-std::string read(const fs::path& p) { return covar::testing::read_file(p); }
+std::string read(const fs::path& p) {
+  return covar::testing::read_file(p);
+}
 
 int count(const std::string& text, const std::string& what) {
   int n = 0;
@@ -45,18 +47,23 @@ TEST_F(Eval, OracleTableOnTheTinyConfig) {
   const fs::path dir = temp_dir("oracle");
   // Closed loop at stride 2: the action path loses nothing, every scene succeeds.
   ASSERT_EQ(run({"eval", "--oracle", kTiny, "--episodes", "1", "data.clip.action_stride=2", "eval.replan_every=4"},
-                dir / "o.txt"), 0) << read(dir / "o.txt");
+                dir / "o.txt"),
+            0)
+      << read(dir / "o.txt");
   const std::string t = read(dir / "o.txt");
   EXPECT_NE(t.find("Oracle"), std::string::npos) << t;
   EXPECT_NE(t.find("closed loop, replanning every 4 frames"), std::string::npos) << t;
   EXPECT_EQ(count(t, "| task group | training phrasings | held-out phrasings |"), 1) << t;
-  for (const char* g : {"| drawer |", "| cabinet |", "| light |", "| pick |", "| push |"}) EXPECT_EQ(count(t, g), 1) << g;
+  for (const char* g : {"| drawer |", "| cabinet |", "| light |", "| pick |", "| push |"})
+    EXPECT_EQ(count(t, g), 1) << g;
   EXPECT_EQ(count(t, "| 1.00 (2/2) | 1.00 (2/2) |"), 3) << t;  // drawer, cabinet, light: 2 tasks each
   EXPECT_NE(t.find("| **all** | **1.00** (15/15) | **1.00** (15/15) |"), std::string::npos) << t;
   // End-effector actions through the same path: every scene too.
   ASSERT_EQ(run({"eval", "--oracle", kTiny, "--episodes", "1", "data.clip.action_stride=2", "eval.replan_every=4",
                  "data.generate.action_space=ee", "model.action_dim=3"},
-                dir / "oe.txt"), 0) << read(dir / "oe.txt");
+                dir / "oe.txt"),
+            0)
+      << read(dir / "oe.txt");
   EXPECT_NE(read(dir / "oe.txt").find("| **all** | **1.00** (15/15) | **1.00** (15/15) |"), std::string::npos)
       << read(dir / "oe.txt");
   // The tiny config's own path (stride 6, open loop) is coarser: the oracle shows what it costs,
@@ -82,7 +89,8 @@ TEST_F(Eval, ClosedLoopEvaluationIsTheSameForAnyWorkerCount) {
   const fs::path dir = temp_dir("closed-loop");
   auto train = [&](const std::string& w) {
     return run({"train", kTiny, "--workers", w, "--run-dir", (dir / ("w" + w)).string(), "eval.replan_every=4",
-                "eval.max_frames=24"}, dir / ("w" + w + ".txt"));
+                "eval.max_frames=24"},
+               dir / ("w" + w + ".txt"));
   };
   ASSERT_EQ(train("0"), 0) << read(dir / "w0.txt");
   ASSERT_EQ(train("2"), 0) << read(dir / "w2.txt");
@@ -105,8 +113,11 @@ TEST_F(Eval, ClosedLoopEvaluationIsTheSameForAnyWorkerCount) {
   EXPECT_GE(a["instruction_sensitivity"].get<double>(), 0.0);
   EXPECT_TRUE(std::isfinite(a["instruction_sensitivity"].get<double>()));
   const std::string md = read(dir / "w0" / "eval" / "latest.md");
-  EXPECT_EQ(count(md, "| task group | training phrasings | held-out phrasings | training phrasings, refined | "
-                      "held-out phrasings, refined |"), 1) << md;
+  EXPECT_EQ(count(md,
+                  "| task group | training phrasings | held-out phrasings | training phrasings, refined | "
+                  "held-out phrasings, refined |"),
+            1)
+      << md;
   // Per-rollout records beside the table: one per scene, phrasing set and model, adding up to it;
   // each executed closed loop from its scene's initial state, at most max_frames frames.
   const int64_t step = a["step"].get<int64_t>();

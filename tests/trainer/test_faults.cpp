@@ -5,10 +5,10 @@
 // lock is taken over), timelines (a resume to an older checkpoint moves the later ones
 // aside), and a full disk (a small tmpfs). Every process started is reaped by its PID (tests/testing/process.h).
 #include <gtest/gtest.h>
-#include <nlohmann/json.hpp>
 #include <signal.h>
 #include <sys/mount.h>
 #include <unistd.h>
+#include <nlohmann/json.hpp>
 
 #include <cerrno>
 #include <chrono>
@@ -35,8 +35,12 @@ const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 pid_t spawn(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env = {}) {
   return covar::testing::spawn_process(kCovar, args, out, env);
 }
-int wait_for(pid_t pid, double timeout_s = 180) { return covar::testing::wait_process(pid, timeout_s, "covar"); }
-int run(const std::vector<std::string>& args, const fs::path& out) { return wait_for(spawn(args, out)); }
+int wait_for(pid_t pid, double timeout_s = 180) {
+  return covar::testing::wait_process(pid, timeout_s, "covar");
+}
+int run(const std::vector<std::string>& args, const fs::path& out) {
+  return wait_for(spawn(args, out));
+}
 
 std::string weights_hash(const fs::path& ckpt, const fs::path& scratch) {
   const fs::path out = scratch / "inspect.txt";
@@ -97,7 +101,9 @@ TEST_F(Faults, NonFiniteStepsAreSkippedTheSameWithZeroOneAndTwoWorkers) {
     const fs::path run_dir = dir / ("w" + std::to_string(w));
     const fs::path out = dir / ("out" + std::to_string(w) + ".txt");
     ASSERT_EQ(run({"train", kTiny, "--workers", std::to_string(w), "--run-dir", run_dir.string(), "--no-eval",
-                   "train.inject_nonfinite_steps=[2, 5]", "train.inject_nonfinite_shard=1"}, out), 0)
+                   "train.inject_nonfinite_steps=[2, 5]", "train.inject_nonfinite_shard=1"},
+                  out),
+              0)
         << read_file(out);
     EXPECT_EQ(skipped_steps(run_dir), (std::set<int64_t>{2, 5})) << "workers " << w;
     for (const auto& j : metrics_lines(run_dir))
@@ -106,8 +112,10 @@ TEST_F(Faults, NonFiniteStepsAreSkippedTheSameWithZeroOneAndTwoWorkers) {
         EXPECT_EQ(j["skipped_steps"], 1) << j.dump();  // one per stage (each stage has its optimizer)
       }
     const std::string text = read_file(out);
-    EXPECT_NE(text.find("step 2: non-finite shard 1 (samples 1..1 of the batch): loss and gradient: update not applied"),
-              std::string::npos) << text;
+    EXPECT_NE(
+        text.find("step 2: non-finite shard 1 (samples 1..1 of the batch): loss and gradient: update not applied"),
+        std::string::npos)
+        << text;
     EXPECT_NE(text.find("stage refine done at step 10"), std::string::npos) << text;
     hashes.insert(final_hashes(run_dir));
   }
@@ -121,19 +129,25 @@ TEST_F(Faults, NonFiniteStepsAreSkippedTheSameWithZeroOneAndTwoWorkers) {
 // the reference weights.
 TEST_F(Faults, ConsecutiveNonFiniteStepsStopWithTheLastGoodStepCheckpointed) {
   const fs::path dir = temp_dir("nonfinite-stop");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"), 0);
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref4").string(), "--no-eval", "--stop-at-step", "4"},
-                dir / "ref4.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"),
+            0);
+  ASSERT_EQ(
+      run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref4").string(), "--no-eval", "--stop-at-step", "4"},
+          dir / "ref4.txt"),
+      0);
   const std::string ref4 = weights_hash(dir / "ref4" / "checkpoints" / "step-00000004", dir);
   for (int w : {0, 2}) {
     const fs::path run_dir = dir / ("w" + std::to_string(w));
     const fs::path out = dir / ("out" + std::to_string(w) + ".txt");
     EXPECT_EQ(run({"train", kTiny, "--workers", std::to_string(w), "--run-dir", run_dir.string(), "--no-eval",
-                   "train.inject_nonfinite_steps=[5, 6, 7]", "train.max_nonfinite_steps=3"}, out), 1)
+                   "train.inject_nonfinite_steps=[5, 6, 7]", "train.max_nonfinite_steps=3"},
+                  out),
+              1)
         << read_file(out);
     EXPECT_EQ(last_line(out),
               "covar: 3 consecutive non-finite steps (train.max_nonfinite_steps = 3): stopped; the last good step 4 is "
-              "checkpointed in " + (run_dir / "checkpoints").string());
+              "checkpointed in " +
+                  (run_dir / "checkpoints").string());
     EXPECT_EQ(skipped_steps(run_dir), (std::set<int64_t>{5, 6, 7}));
     // No periodic checkpoint (every 3: step 6) inside the run of skipped steps; never "done".
     EXPECT_EQ(checkpoint_names(run_dir), (std::set<std::string>{"step-00000003", "step-00000004"}));
@@ -141,7 +155,8 @@ TEST_F(Faults, ConsecutiveNonFiniteStepsStopWithTheLastGoodStepCheckpointed) {
     EXPECT_EQ(weights_hash(run_dir / "checkpoints" / "step-00000004", dir), ref4) << "workers " << w;
   }
   const fs::path out = dir / "resume.txt";
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "w0").string(), "--resume", "--no-eval"}, out), 0)
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "w0").string(), "--resume", "--no-eval"}, out),
+            0)
       << read_file(out);
   EXPECT_EQ(final_hashes(dir / "w0"), final_hashes(dir / "ref"));
   fs::remove_all(dir);
@@ -149,19 +164,22 @@ TEST_F(Faults, ConsecutiveNonFiniteStepsStopWithTheLastGoodStepCheckpointed) {
 
 // The tiny run's final weights without a fault (--workers 0, in DIR/ref): what a faulted run must end with.
 std::pair<std::string, std::string> reference_hashes(const fs::path& dir) {
-  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"), 0)
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"),
+            0)
       << read_file(dir / "ref.txt");
   return final_hashes(dir / "ref");
 }
 // The tiny run with 2 local workers, one key=value override and one fault hook (KEY=VALUE in its
 // environment) in DIR/f, checked to exit 0 with the weights of a run without the fault (DIR/ref);
 // returns its output.
-std::string faulted_run_ends_as_reference(const fs::path& dir, const std::string& override_kv, const std::string& fault) {
+std::string faulted_run_ends_as_reference(const fs::path& dir, const std::string& override_kv,
+                                          const std::string& fault) {
   const auto ref = reference_hashes(dir);
   const fs::path out = dir / "faulted.txt";
-  EXPECT_EQ(wait_for(spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "f").string(), "--no-eval", override_kv},
-                           out, {fault})),
-            0)
+  EXPECT_EQ(
+      wait_for(spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "f").string(), "--no-eval", override_kv},
+                     out, {fault})),
+      0)
       << read_file(out);
   EXPECT_EQ(final_hashes(dir / "f"), ref);
   return read_file(out);
@@ -173,7 +191,8 @@ std::string faulted_run_ends_as_reference(const fs::path& dir, const std::string
 // a run without the fault.
 TEST_F(Faults, StalledWorkerIsEvictedByTheShardDeadline) {
   const fs::path dir = temp_dir("stall");
-  const std::string out = faulted_run_ends_as_reference(dir, "train.shard_deadline_seconds=2", "COVAR_FAULT_STALL_WORKER=0:5");
+  const std::string out =
+      faulted_run_ends_as_reference(dir, "train.shard_deadline_seconds=2", "COVAR_FAULT_STALL_WORKER=0:5");
   EXPECT_TRUE(fs::exists(dir / "f" / "logs" / "fault-stall-worker.fired"));  // the fault happened
   EXPECT_NE(out.find("worker 0 has not returned a shard of step 5 within 2 s: stalled"), std::string::npos) << out;
   EXPECT_NE(out.find("killed stalled local worker 0"), std::string::npos) << out;
@@ -213,7 +232,10 @@ struct StoppedRun {
 StoppedRun stopped_tiny_run(const fs::path& dir, int step) {
   StoppedRun r{dir / "run", "", ""};
   EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", r.dir.string(), "--no-eval", "--stop-at-step",
-                 std::to_string(step)}, dir / "o1.txt"), 0) << read_file(dir / "o1.txt");
+                 std::to_string(step)},
+                dir / "o1.txt"),
+            0)
+      << read_file(dir / "o1.txt");
   r.metrics = read_file(r.dir / "metrics.jsonl");
   r.config = read_file(r.dir / "config.toml");
   return r;
@@ -230,17 +252,24 @@ TEST_F(Faults, FailedResumeChangesNothingAndResumeDoesNotSwallowAnOverride) {
   ASSERT_NE(metrics.find("\"step\":8"), std::string::npos);
   const fs::path out = dir / "o2.txt";
   EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--resume",
-                 (run_dir / "stages" / "cotrain").string(), "train.log_every=2"}, out), 1) << read_file(out);
+                 (run_dir / "stages" / "cotrain").string(), "train.log_every=2"},
+                out),
+            1)
+      << read_file(out);
   EXPECT_NE(last_line(out).find("optimizer"), std::string::npos) << read_file(out);
   EXPECT_EQ(read_file(run_dir / "metrics.jsonl"), metrics);
   EXPECT_EQ(read_file(run_dir / "config.toml"), config);
 
   // The override after --resume is read as one: a bad value is its error, a good one applies.
-  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--resume", "model.hidden=abc"}, out), 1);
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--resume", "model.hidden=abc"}, out),
+            1);
   EXPECT_NE(last_line(out).find("key 'model.hidden': expected an integer"), std::string::npos) << read_file(out);
   EXPECT_EQ(read_file(run_dir / "metrics.jsonl"), metrics);
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--resume",
-                 "train.log_every=2"}, out), 0) << read_file(out);
+                 "train.log_every=2"},
+                out),
+            0)
+      << read_file(out);
   EXPECT_NE(read_file(run_dir / "config.toml").find("log_every = 2"), std::string::npos);
   EXPECT_NE(read_file(out).find("resumed " + (run_dir / "checkpoints" / "step-00000008").string()), std::string::npos)
       << read_file(out);
@@ -256,10 +285,14 @@ TEST_F(Faults, ResumeWithAChangedConfigIsRefusedUnlessAccepted) {
   const std::string &metrics = stopped.metrics, &config = stopped.config;
   const fs::path out = dir / "o2.txt";
   EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "7",
-                 "--resume", "seed=99", "train.shards=1", "train.log_every=3"}, out), 1) << read_file(out);
+                 "--resume", "seed=99", "train.shards=1", "train.log_every=3"},
+                out),
+            1)
+      << read_file(out);
   const std::string refused = last_line(out);
   EXPECT_NE(refused.find("config.toml: --resume: the config differs from the run's in seed, train.shards"),
-            std::string::npos) << read_file(out);
+            std::string::npos)
+      << read_file(out);
   EXPECT_EQ(refused.find("log_every"), std::string::npos) << refused;  // a safe key is not listed
   EXPECT_NE(refused.find("--accept-config-change"), std::string::npos) << refused;
   EXPECT_EQ(read_file(run_dir / "metrics.jsonl"), metrics);
@@ -267,11 +300,17 @@ TEST_F(Faults, ResumeWithAChangedConfigIsRefusedUnlessAccepted) {
   EXPECT_FALSE(fs::exists(run_dir / "config-changes.jsonl"));
   // Safe keys alone resume.
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "7",
-                 "--resume", "train.log_every=3", "checkpoint.every=100"}, out), 0) << read_file(out);
+                 "--resume", "train.log_every=3", "checkpoint.every=100"},
+                out),
+            0)
+      << read_file(out);
   EXPECT_FALSE(fs::exists(run_dir / "config-changes.jsonl"));
   // Accepted: resumes, and the run records which keys changed.
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "8",
-                 "--resume", "--accept-config-change", "train.log_every=3", "seed=99"}, out), 0) << read_file(out);
+                 "--resume", "--accept-config-change", "train.log_every=3", "seed=99"},
+                out),
+            0)
+      << read_file(out);
   const std::string record = read_file(run_dir / "config-changes.jsonl");
   EXPECT_NE(record.find("\"keys\":[\"seed\"]"), std::string::npos) << record;
   fs::remove_all(dir);
@@ -292,7 +331,10 @@ TEST_F(Faults, ResumeUnderADifferentDefaultIsRefused) {
   { std::ofstream(stopped.dir / "config.toml") << edited; }
   const fs::path out = dir / "o2.txt";
   EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", stopped.dir.string(), "--no-eval", "--stop-at-step",
-                 "7", "--resume", "train.log_every=3"}, out), 1) << read_file(out);
+                 "7", "--resume", "train.log_every=3"},
+                out),
+            1)
+      << read_file(out);
   EXPECT_NE(last_line(out).find("differs from the run's in flow.logit_std"), std::string::npos) << read_file(out);
   EXPECT_EQ(read_file(stopped.dir / "metrics.jsonl"), stopped.metrics);
   fs::remove_all(dir);
@@ -305,8 +347,9 @@ TEST_F(Faults, SecondCoordinatorOnARunDirectoryIsRefused) {
   const fs::path dir = temp_dir("lock");
   const fs::path run_dir = dir / "run";
   // Held alive deterministically: one local worker, two required (train.min_workers).
-  const pid_t first = spawn({"train", kTiny, "--workers", "1", "--run-dir", run_dir.string(), "--no-eval",
-                             "train.min_workers=2"}, dir / "first.txt");
+  const pid_t first =
+      spawn({"train", kTiny, "--workers", "1", "--run-dir", run_dir.string(), "--no-eval", "train.min_workers=2"},
+            dir / "first.txt");
   ASSERT_GT(first, 0);
   const auto deadline = Clock::now() + std::chrono::seconds(120);
   while (read_file(dir / "first.txt").find("waiting for 2 worker(s)") == std::string::npos) {
@@ -323,10 +366,10 @@ TEST_F(Faults, SecondCoordinatorOnARunDirectoryIsRefused) {
     std::vector<std::string> args = {"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval"};
     args.insert(args.end(), extra.begin(), extra.end());
     EXPECT_EQ(run(args, dir / "second.txt"), 1) << read_file(dir / "second.txt");
-    EXPECT_EQ(read_file(dir / "second.txt"),
-              "covar: run directory " + run_dir.string() + " is in use by another covar process (pid " +
-                  std::to_string(first) + " on host " + host +
-                  "): wait for it to finish or stop it, or choose another directory\n");
+    EXPECT_EQ(read_file(dir / "second.txt"), "covar: run directory " + run_dir.string() +
+                                                 " is in use by another covar process (pid " + std::to_string(first) +
+                                                 " on host " + host +
+                                                 "): wait for it to finish or stop it, or choose another directory\n");
     EXPECT_EQ(read_file(run_dir / "lock"), lock);
     EXPECT_EQ(read_file(run_dir / "config.toml"), config);
   }
@@ -340,7 +383,8 @@ TEST_F(Faults, SecondCoordinatorOnARunDirectoryIsRefused) {
     covar::testing::wait_process(w, 30, "worker");
   }
   const fs::path out = dir / "third.txt";
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval"}, out), 0) << read_file(out);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval"}, out), 0)
+      << read_file(out);
   EXPECT_NE(read_file(out).find("stage refine done at step 10"), std::string::npos);
   EXPECT_EQ(read_file(run_dir / "lock").rfind("pid ", 0), 0u);
   EXPECT_NE(read_file(run_dir / "lock"), lock);
@@ -354,14 +398,20 @@ TEST_F(Faults, SecondCoordinatorOnARunDirectoryIsRefused) {
 TEST_F(Faults, ResumeToAnOlderCheckpointMovesTheAbandonedTimelineAside) {
   const fs::path dir = temp_dir("timeline");
   const fs::path run_dir = dir / "run", ckpts = run_dir / "checkpoints";
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "ref.txt"),
+            0);
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--stop-at-step", "9"},
-                dir / "o1.txt"), 0) << read_file(dir / "o1.txt");
+                dir / "o1.txt"),
+            0)
+      << read_file(dir / "o1.txt");
   ASSERT_EQ(checkpoint_names(run_dir), (std::set<std::string>{"step-00000007", "step-00000009"}));
   const std::string old9 = weights_hash(ckpts / "step-00000009", dir);
   const fs::path out = dir / "o2.txt";
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--resume",
-                 (ckpts / "step-00000007").string(), "--stop-at-step", "8"}, out), 0) << read_file(out);
+                 (ckpts / "step-00000007").string(), "--stop-at-step", "8"},
+                out),
+            0)
+      << read_file(out);
   std::set<std::string> names = checkpoint_names(run_dir);
   ASSERT_EQ(names.size(), 3u) << read_file(out);
   const std::string aside = *names.begin();  // "abandoned-..." sorts before "step-..."
@@ -372,9 +422,10 @@ TEST_F(Faults, ResumeToAnOlderCheckpointMovesTheAbandonedTimelineAside) {
   EXPECT_EQ(fs::read_symlink(ckpts / "latest"), "step-00000008");
   EXPECT_EQ(weights_hash(ckpts / aside / "step-00000009", dir), old9);  // moved, intact, still loadable
   ASSERT_EQ(run({"ckpt", "inspect", run_dir.string()}, dir / "inspect.txt"), 0);
-  EXPECT_NE(read_file(dir / "inspect.txt").find("\ntimeline head: step-00000007 step-00000008\ntimeline " + aside +
-                                                ": step-00000009\n"),
-            std::string::npos) << read_file(dir / "inspect.txt");
+  EXPECT_NE(read_file(dir / "inspect.txt")
+                .find("\ntimeline head: step-00000007 step-00000008\ntimeline " + aside + ": step-00000009\n"),
+            std::string::npos)
+      << read_file(dir / "inspect.txt");
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval", "--resume"}, out), 0)
       << read_file(out);
   EXPECT_NE(read_file(out).find("resumed " + (ckpts / "step-00000008").string()), std::string::npos) << read_file(out);
@@ -416,9 +467,11 @@ TEST_F(Faults, DiskFullStopsCleanlyAndResumesToTheReferenceWeights) {
     EXPECT_EQ(saved, std::string(size) != "300k");
     // Room again: the same command continues from the last good checkpoint.
     ASSERT_EQ(::mount("tmpfs", mnt.c_str(), "tmpfs", MS_REMOUNT, "size=64m"), 0) << std::strerror(errno);
-    ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval", data, "--resume"}, out), 0)
+    ASSERT_EQ(
+        run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval", data, "--resume"}, out), 0)
         << read_file(out);
-    EXPECT_EQ(read_file(out).find("--resume: no checkpoint was saved in") != std::string::npos, !saved) << read_file(out);
+    EXPECT_EQ(read_file(out).find("--resume: no checkpoint was saved in") != std::string::npos, !saved)
+        << read_file(out);
     EXPECT_EQ(final_hashes(run_dir), ref);
   }
   fs::remove_all(dir);

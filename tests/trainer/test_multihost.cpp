@@ -3,16 +3,16 @@
 // issue 16 item 7). The coordinator listens in one (`covar train --listen`), workers join from two
 // others with nothing but a copy of the join file (one finds the data at the coordinator's path,
 // one regenerates it with --data), one worker is SIGKILLed mid-run and started again on its host,
-// and the weights are bit for bit those of `--workers 0`. A second run shapes every link (tc: netem where the kernel has it,
-// else a 1 Gbit/s token bucket) and has an outsider in a fourth namespace, which knows the domain
-// and partition but not the secret, try to join, read and inject: it gets nothing.
+// and the weights are bit for bit those of `--workers 0`. A second run shapes every link (tc: netem where the kernel
+// has it, else a 1 Gbit/s token bucket) and has an outsider in a fourth namespace, which knows the domain and partition
+// but not the secret, try to join, read and inject: it gets nothing.
 //
 // Needs root and iproute2 (CI runs as root); skipped with the reason otherwise. Every namespace
 // is this test process's own (named after its PID) and removed in TearDown, so concurrent runs
 // cannot see each other's traffic and nothing leaves the machine.
 #include <gtest/gtest.h>
-#include <nlohmann/json.hpp>
 #include <unistd.h>
+#include <nlohmann/json.hpp>
 
 #include <chrono>
 #include <csignal>
@@ -31,7 +31,9 @@ const std::string kCovar = COVAR_BINARY;
 const std::string kPeer = COMM_PEER_EXE;
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
-std::string read(const fs::path& p) { return covar::testing::read_file(p); }
+std::string read(const fs::path& p) {
+  return covar::testing::read_file(p);
+}
 
 std::string find_ip() {
   for (const char* p : {"/usr/sbin/ip", "/sbin/ip", "/usr/bin/ip", "/bin/ip"})
@@ -249,8 +251,8 @@ class JoinChecks : public ::testing::Test {
   int wait(pid_t p) { return covar::testing::wait_process(p, 240, "covar"); }
   // A coordinator that takes workers from "elsewhere" (dds.listen on loopback, no local workers).
   pid_t coordinator(const fs::path& run, const std::vector<std::string>& extra = {}) {
-    std::vector<std::string> a = {"train", kTiny, "--workers", "0", "--listen", "lo", "--run-dir", run.string(),
-                                  "--no-eval"};
+    std::vector<std::string> a = {"train", kTiny,       "--workers",  "0",        "--listen",
+                                  "lo",    "--run-dir", run.string(), "--no-eval"};
     a.insert(a.end(), extra.begin(), extra.end());
     const pid_t c = covar(a, "c.txt");
     const auto deadline = Clock::now() + std::chrono::seconds(60);
@@ -267,7 +269,8 @@ TEST_F(JoinChecks, AnotherBuildOrOtherDataIsRefusedWithOneLineAndTheRunGoesOn) {
   const pid_t c = coordinator(run);
   // Another build: the coordinator's sealed refusal names the field that differs; at once, not
   // after the grace a clear refusal gets.
-  const std::string other = "version=0.0.9\ncommit=0123456789ab\ncompiler=gcc 1.0.0\nflags=x\nisa=x86-64\neigen=3.3.0\n";
+  const std::string other =
+      "version=0.0.9\ncommit=0123456789ab\ncompiler=gcc 1.0.0\nflags=x\nisa=x86-64\neigen=3.3.0\n";
   const auto t0 = Clock::now();
   EXPECT_EQ(wait(covar({"worker", "--join", run.string()}, "fake.txt", {"COVAR_FAULT_BUILD_FINGERPRINT=" + other})), 1);
   EXPECT_LT(Clock::now() - t0, std::chrono::seconds(20));

@@ -6,8 +6,8 @@
 // being the ones evaluated. Every process started is reaped by its PID; orphans of a killed
 // coordinator come to this process (child subreaper; tests/testing/process.h).
 #include <gtest/gtest.h>
-#include <nlohmann/json.hpp>
 #include <signal.h>
+#include <nlohmann/json.hpp>
 
 #include <chrono>
 #include <filesystem>
@@ -18,10 +18,10 @@
 #include <sstream>
 #include <thread>
 
-#include "model/gemm.h"
+#include "comm/children.h"
 #include "data/embeddings.h"
 #include "data/sim.h"
-#include "comm/children.h"
+#include "model/gemm.h"
 #include "testing/process.h"
 #include "testing/text_embeddings.h"
 
@@ -45,7 +45,9 @@ Proc spawn(const std::vector<std::string>& args, const fs::path& out, const std:
 
 // Waits for the process by its PID; kills it after the timeout. Returns the exit code, or
 // 128 + signal.
-int wait_for(const Proc& p, double timeout_s = 180) { return covar::testing::wait_process(p.pid, timeout_s, "covar"); }
+int wait_for(const Proc& p, double timeout_s = 180) {
+  return covar::testing::wait_process(p.pid, timeout_s, "covar");
+}
 
 std::string fmt_step(int64_t step) {  // a checkpoint directory name: step-00000007
   char buf[32];
@@ -53,7 +55,9 @@ std::string fmt_step(int64_t step) {  // a checkpoint directory name: step-00000
   return buf;
 }
 
-std::string read(const fs::path& p) { return covar::testing::read_file(p); }
+std::string read(const fs::path& p) {
+  return covar::testing::read_file(p);
+}
 
 int run(const std::vector<std::string>& args, const fs::path& out, const std::vector<std::string>& env = {}) {
   return wait_for(spawn(args, out, env));
@@ -87,7 +91,9 @@ std::pair<std::string, std::string> final_hashes(const fs::path& run_dir) {
 
 // The children of `parent` (default: this process, i.e. every process this test started or
 // inherited as subreaper).
-std::vector<pid_t> children(pid_t parent = ::getpid()) { return covar::testing::child_pids(parent); }
+std::vector<pid_t> children(pid_t parent = ::getpid()) {
+  return covar::testing::child_pids(parent);
+}
 
 // The highest step in RUN/metrics.jsonl (0: none yet). A last line without its newline is still
 // being written and does not count.
@@ -128,7 +134,9 @@ std::set<int64_t> checkpoint_steps(const fs::path& run_dir) {
 }
 
 // An evaluation's line in metrics.jsonl ("eval": true), written after its step's line.
-bool is_eval_line(const nlohmann::json& j) { return j.value("eval", false); }
+bool is_eval_line(const nlohmann::json& j) {
+  return j.value("eval", false);
+}
 
 // The lines of RUN/metrics.jsonl in file order.
 std::vector<nlohmann::json> metrics_lines(const fs::path& run_dir) {
@@ -185,8 +193,10 @@ TEST(ConfigShow, ResolvesTheDataAndInitPaths) {
             0)
       << read(out);
   const std::string text = read(out);
-  EXPECT_NE(text.find("# data.path resolves to " + (dir / "ds").string() + " (a directory)"), std::string::npos) << text;
-  EXPECT_NE(text.find("# init.from resolves to " + (dir / "nothing").string() + " (missing)"), std::string::npos) << text;
+  EXPECT_NE(text.find("# data.path resolves to " + (dir / "ds").string() + " (a directory)"), std::string::npos)
+      << text;
+  EXPECT_NE(text.find("# init.from resolves to " + (dir / "nothing").string() + " (missing)"), std::string::npos)
+      << text;
   fs::remove_all(dir);
 }
 
@@ -271,7 +281,9 @@ TEST_F(Pipeline, WeightsBitwiseEqualForZeroOneTwoThreeWorkers) {
   for (int w : {0, 1, 2, 3}) {
     const fs::path run_dir = dir / (std::string("w") + char('0' + w));
     ASSERT_EQ(run({"train", kTiny, "--workers", std::to_string(w), "--run-dir", run_dir.string(), "--no-eval"},
-                  dir / "out.txt"), 0) << read(dir / "out.txt");
+                  dir / "out.txt"),
+              0)
+        << read(dir / "out.txt");
     const auto h = final_hashes(run_dir);
     EXPECT_EQ(h.first.size(), 16u);
     expect_step_timing(run_dir, w == 0);
@@ -288,11 +300,16 @@ TEST_F(Pipeline, Bf16WeightsBitwiseEqualForWorkersAndThreads) {
   const fs::path dir = temp_dir("bf16");
   ASSERT_EQ(run({"train", kTiny, "train.precision=bf16", "--workers", "0", "--threads", "1", "--run-dir",
                  (dir / "w0").string(), "--no-eval"},
-                dir / "out.txt"), 0) << read(dir / "out.txt");
+                dir / "out.txt"),
+            0)
+      << read(dir / "out.txt");
   ASSERT_EQ(run({"train", kTiny, "train.precision=bf16", "--workers", "2", "--threads", "2", "--run-dir",
                  (dir / "w2").string(), "--no-eval"},
-                dir / "out.txt"), 0) << read(dir / "out.txt");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "fp32").string(), "--no-eval"}, dir / "out.txt"), 0);
+                dir / "out.txt"),
+            0)
+      << read(dir / "out.txt");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "fp32").string(), "--no-eval"}, dir / "out.txt"),
+            0);
   EXPECT_EQ(final_hashes(dir / "w0"), final_hashes(dir / "w2"));
   EXPECT_NE(final_hashes(dir / "w0").first, final_hashes(dir / "fp32").first);
   fs::remove_all(dir);
@@ -301,18 +318,24 @@ TEST_F(Pipeline, Bf16WeightsBitwiseEqualForWorkersAndThreads) {
 TEST_F(Pipeline, ThreadsPerWorkerDoNotChangeTheWeights) {
   const fs::path dir = temp_dir("threads");
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--threads", "1", "--run-dir", (dir / "t1").string(), "--no-eval"},
-                dir / "out.txt"), 0);
+                dir / "out.txt"),
+            0);
   ASSERT_EQ(run({"train", kTiny, "--workers", "1", "--threads", "2", "--run-dir", (dir / "t2").string(), "--no-eval"},
-                dir / "out.txt"), 0) << read(dir / "out.txt");
+                dir / "out.txt"),
+            0)
+      << read(dir / "out.txt");
   EXPECT_EQ(final_hashes(dir / "t1"), final_hashes(dir / "t2"));
   fs::remove_all(dir);
 }
 
 TEST_F(Pipeline, SigkilledWorkerChangesNothing) {
   const fs::path dir = temp_dir("kill-worker");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "out.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "out.txt"),
+            0);
   ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", (dir / "killed").string(), "--no-eval"},
-                dir / "out2.txt", {"COVAR_FAULT_KILL_WORKER=0:5"}), 0) << read(dir / "out2.txt");
+                dir / "out2.txt", {"COVAR_FAULT_KILL_WORKER=0:5"}),
+            0)
+      << read(dir / "out2.txt");
   EXPECT_NE(read(dir / "out2.txt").find("worker 0 is gone"), std::string::npos) << read(dir / "out2.txt");
   EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(dir / "killed"));
   fs::remove_all(dir);
@@ -320,7 +343,8 @@ TEST_F(Pipeline, SigkilledWorkerChangesNothing) {
 
 TEST_F(Pipeline, KilledCoordinatorResumesToTheSameWeights) {
   const fs::path dir = temp_dir("kill-coordinator");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "out.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "out.txt"),
+            0);
   const fs::path run_dir = dir / "killed";
   // Killed in the middle of step 8 (after the step-6 checkpoint of `every = 3`... and 7, the stage end).
   EXPECT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval"}, dir / "out2.txt",
@@ -340,8 +364,10 @@ TEST_F(Pipeline, KilledCoordinatorResumesToTheSameWeights) {
   for (const char* log : {"worker-0.out", "worker-1.out"})
     EXPECT_NE(read(run_dir / "logs" / log).find("the coordinator is gone without a shutdown"), std::string::npos)
         << read(run_dir / "logs" / log);
-  ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--resume", "--no-eval"},
-                dir / "out3.txt"), 0) << read(dir / "out3.txt");
+  ASSERT_EQ(
+      run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--resume", "--no-eval"}, dir / "out3.txt"),
+      0)
+      << read(dir / "out3.txt");
   EXPECT_NE(read(dir / "out3.txt").find("resumed"), std::string::npos);
   EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(run_dir));
   // metrics.jsonl has each step once
@@ -385,7 +411,8 @@ int64_t interrupt_tiny(const fs::path& run_dir, const fs::path& out, int64_t at,
 
 TEST_F(Pipeline, SigintCheckpointsStopsTheWorkersAndResumesToTheSameWeights) {
   const fs::path dir = temp_dir("sigint");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"),
+            0);
   const fs::path run_dir = dir / "run";
   const int64_t at = interrupt_tiny(run_dir, dir / "o1.txt", 2);
   ASSERT_GE(at, 2) << read(dir / "o1.txt");
@@ -398,8 +425,10 @@ TEST_F(Pipeline, SigintCheckpointsStopsTheWorkersAndResumesToTheSameWeights) {
   EXPECT_EQ(run({"ckpt", "inspect", ckpt.string()}, inspect), 0) << read(inspect);
   EXPECT_NE(read(inspect).find("step: " + std::to_string(at) + "\n"), std::string::npos) << read(inspect);
   // --resume (new workers) runs to the end with the weights of an uninterrupted run.
-  ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--resume", "--no-eval"},
-                dir / "o2.txt"), 0) << read(dir / "o2.txt");
+  ASSERT_EQ(
+      run({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--resume", "--no-eval"}, dir / "o2.txt"),
+      0)
+      << read(dir / "o2.txt");
   EXPECT_NE(read(dir / "o2.txt").find("resumed"), std::string::npos);
   EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(run_dir)) << "interrupted at step " << at;
   std::set<int64_t> seen;
@@ -416,7 +445,8 @@ TEST_F(Pipeline, SigintWithoutCheckpointOnInterruptWritesNoCheckpoint) {
   const fs::path dir = temp_dir("sigint-nockpt");
   const fs::path run_dir = dir / "run";
   // Periodic checkpoints off: the only ones are the stage ends (steps 3, 7, 10).
-  const int64_t at = interrupt_tiny(run_dir, dir / "o.txt", 2, {"train.checkpoint_on_interrupt=false", "checkpoint.every=0"});
+  const int64_t at =
+      interrupt_tiny(run_dir, dir / "o.txt", 2, {"train.checkpoint_on_interrupt=false", "checkpoint.every=0"});
   ASSERT_GE(at, 2) << read(dir / "o.txt");
   ASSERT_LT(at, 10) << "the run ended before the interrupt";
   EXPECT_NE(read(dir / "o.txt").find("no checkpoint written"), std::string::npos) << read(dir / "o.txt");
@@ -429,14 +459,18 @@ TEST_F(Pipeline, SigintWithoutCheckpointOnInterruptWritesNoCheckpoint) {
 
 TEST_F(Pipeline, InjectedStaleDuplicateForeignCorruptMessagesChangeNothing) {
   const fs::path dir = temp_dir("inject");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "out.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "out.txt"),
+            0);
   ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", (dir / "inj").string(), "--no-eval"}, dir / "out2.txt",
-                {"COVAR_FAULT_INJECT=1"}), 0) << read(dir / "out2.txt");
+                {"COVAR_FAULT_INJECT=1"}),
+            0)
+      << read(dir / "out2.txt");
   EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(dir / "inj"));
   // The coordinator dropped and counted them.
   const std::string log = read(dir / "inj" / "logs" / "coordinator.log");
   std::smatch mm;
-  ASSERT_TRUE(std::regex_search(log, mm, std::regex("foreign_run (\\d+) .* stale (\\d+) .* duplicate (\\d+) .* bad_checksum (\\d+)")))
+  ASSERT_TRUE(std::regex_search(
+      log, mm, std::regex("foreign_run (\\d+) .* stale (\\d+) .* duplicate (\\d+) .* bad_checksum (\\d+)")))
       << log;
   for (int i = 1; i <= 4; ++i) EXPECT_GT(std::stoi(mm[i].str()), 0) << i;
   fs::remove_all(dir);
@@ -444,12 +478,14 @@ TEST_F(Pipeline, InjectedStaleDuplicateForeignCorruptMessagesChangeNothing) {
 
 TEST_F(Pipeline, TwoConcurrentRunsDoNotSeeEachOther) {
   const fs::path dir = temp_dir("concurrent");
-  const Proc a = spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "a").string(), "--no-eval"}, dir / "a.txt");
-  const Proc b = spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "b").string(), "--no-eval",
-                        "seed=2"}, dir / "b.txt");
+  const Proc a =
+      spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "a").string(), "--no-eval"}, dir / "a.txt");
+  const Proc b = spawn({"train", kTiny, "--workers", "2", "--run-dir", (dir / "b").string(), "--no-eval", "seed=2"},
+                       dir / "b.txt");
   ASSERT_EQ(wait_for(a), 0) << read(dir / "a.txt");
   ASSERT_EQ(wait_for(b), 0) << read(dir / "b.txt");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "r.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "r.txt"),
+            0);
   EXPECT_EQ(final_hashes(dir / "a"), final_hashes(dir / "ref"));
   EXPECT_NE(final_hashes(dir / "b"), final_hashes(dir / "ref"));  // a different seed: a different run
   for (const char* r : {"a", "b"}) {
@@ -461,16 +497,22 @@ TEST_F(Pipeline, TwoConcurrentRunsDoNotSeeEachOther) {
 
 TEST_F(Pipeline, ResumeInTheMiddleOfAStageAndAtAStageBoundary) {
   const fs::path dir = temp_dir("resume");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"),
+            0);
   for (const char* stop : {"5", "7"}) {  // 5: inside cotrain; 7: cotrain's last step
     const fs::path run_dir = dir / (std::string("stop") + stop);
-    ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--stop-at-step", stop, "--no-eval"},
-                  dir / "o1.txt"), 0) << read(dir / "o1.txt");
+    ASSERT_EQ(
+        run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--stop-at-step", stop, "--no-eval"},
+            dir / "o1.txt"),
+        0)
+        << read(dir / "o1.txt");
     EXPECT_NE(read(dir / "o1.txt").find("stopped at step"), std::string::npos);
     // A fresh start in a run directory with checkpoints is refused, naming --resume.
     EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval"}, dir / "o2.txt"), 1);
     EXPECT_NE(read(dir / "o2.txt").find("--resume"), std::string::npos) << read(dir / "o2.txt");
-    ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--resume", "--no-eval"}, dir / "o3.txt"), 0)
+    ASSERT_EQ(
+        run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--resume", "--no-eval"}, dir / "o3.txt"),
+        0)
         << read(dir / "o3.txt");
     EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(run_dir)) << "stopped at " << stop;
   }
@@ -481,8 +523,9 @@ TEST_F(Pipeline, WorkerWithTheWrongTokenIsRefused) {
   const fs::path dir = temp_dir("token");
   // A coordinator that starts one worker and waits for a second one from elsewhere.
   const fs::path run_dir = dir / "run";
-  const Proc coord = spawn({"train", kTiny, "--workers", "1", "--run-dir", run_dir.string(), "--no-eval",
-                            "train.min_workers=2"}, dir / "c.txt");
+  const Proc coord =
+      spawn({"train", kTiny, "--workers", "1", "--run-dir", run_dir.string(), "--no-eval", "train.min_workers=2"},
+            dir / "c.txt");
   // Wait for its join file, then present a forged token.
   const auto deadline = Clock::now() + std::chrono::seconds(60);
   while (!fs::exists(run_dir / "join.json") && Clock::now() < deadline)
@@ -507,15 +550,17 @@ TEST_F(Pipeline, WorkerWithTheWrongTokenIsRefused) {
 TEST_F(Pipeline, OutsiderOnTheHostChangesNothing) {
   // Issue 16: while a real run trains, a process that knows the run id (so its domain and
   // partition) but not the secret tries to join, reads a parameter chunk, injects a gradient and
-  // replays a captured one (tests/comm/comm_peer.cpp, mode hostile), and another stalls as a reader. The weights are the clean
-  // run's; the coordinator's counters show the refused join and the two dropped gradients.
+  // replays a captured one (tests/comm/comm_peer.cpp, mode hostile), and another stalls as a reader. The weights are
+  // the clean run's; the coordinator's counters show the refused join and the two dropped gradients.
   const fs::path dir = temp_dir("outsider");
-  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"), 0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"),
+            0);
   const fs::path run_dir = dir / "run";
   // Two local workers and a third from "another terminal": the run waits for it, so the outsider
   // is in place before the first step.
-  const Proc coord = spawn({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval",
-                            "train.min_workers=3"}, dir / "c.txt");
+  const Proc coord =
+      spawn({"train", kTiny, "--workers", "2", "--run-dir", run_dir.string(), "--no-eval", "train.min_workers=3"},
+            dir / "c.txt");
   const auto deadline = Clock::now() + std::chrono::seconds(60);
   while (!fs::exists(run_dir / "join.json") && Clock::now() < deadline)
     std::this_thread::sleep_for(std::chrono::milliseconds(20));  // polling for a file
@@ -525,19 +570,20 @@ TEST_F(Pipeline, OutsiderOnTheHostChangesNothing) {
   const auto j = nlohmann::json::parse(read(run_dir / "join.json"));
   covar::testing::Children kids;
   int hfd = -1;
-  covar::testing::Child* h = kids.spawn(COMM_PEER_EXE,
-                                        {"hostile", j.at("run_id").get<std::string>(), "0123456789abcdef0123456789abcdef",
-                                         "lease_ms=" + std::to_string(j.at("lease_ms").get<int>()), "forge=0", "exit=1"},
-                                        &hfd);
+  covar::testing::Child* h =
+      kids.spawn(COMM_PEER_EXE,
+                 {"hostile", j.at("run_id").get<std::string>(), "0123456789abcdef0123456789abcdef",
+                  "lease_ms=" + std::to_string(j.at("lease_ms").get<int>()), "forge=0", "exit=1"},
+                 &hfd);
   ASSERT_TRUE(covar::testing::Children::wait_line(hfd, "join: ", std::chrono::seconds(60)));
   // A second outsider whose readers of every coordinator topic never acknowledge: it holds no
   // write up (KEEP_LAST writers), so the run still finishes with the clean weights.
   int sfd = -1;
-  covar::testing::Child* stall = kids.spawn(
-      COMM_PEER_EXE,
-      {"stall", j.at("run_id").get<std::string>(), "0123456789abcdef0123456789abcdef",
-       "lease_ms=" + std::to_string(j.at("lease_ms").get<int>())},
-      &sfd);
+  covar::testing::Child* stall =
+      kids.spawn(COMM_PEER_EXE,
+                 {"stall", j.at("run_id").get<std::string>(), "0123456789abcdef0123456789abcdef",
+                  "lease_ms=" + std::to_string(j.at("lease_ms").get<int>())},
+                 &sfd);
   ASSERT_TRUE(covar::testing::Children::wait_line(sfd, "stalling", std::chrono::seconds(60)));
   const Proc third = spawn({"worker", "--join", run_dir.string()}, dir / "w.txt");
   ASSERT_TRUE(covar::testing::Children::wait_line(hfd, "grad replayed", std::chrono::seconds(120)));
@@ -555,7 +601,8 @@ TEST_F(Pipeline, OutsiderOnTheHostChangesNothing) {
       << log;
   for (const char* f : {"coordinator.log", "worker-0.log", "worker-1.log"})
     EXPECT_EQ(fs::status(run_dir / "logs" / f).permissions() & fs::perms::all,
-              fs::perms::owner_read | fs::perms::owner_write) << f;
+              fs::perms::owner_read | fs::perms::owner_write)
+        << f;
   fs::remove_all(dir);
 }
 
@@ -578,8 +625,9 @@ TEST_F(Pipeline, PrecomputedTextEmbeddingsKeyedByInstruction) {
   const auto ev = nlohmann::json::parse(read(dir / "w0" / "eval" / "latest.json"));
   EXPECT_GT(ev["success"]["train"]["all"]["trials"].get<int>(), 0);
   // Without the file: one line naming the key.
-  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "bad").string(), over[0], over[1]},
-                dir / "o3.txt"), 1);
+  EXPECT_EQ(
+      run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "bad").string(), over[0], over[1]}, dir / "o3.txt"),
+      1);
   EXPECT_NE(read(dir / "o3.txt").find("text_embeddings"), std::string::npos) << read(dir / "o3.txt");
   fs::remove_all(dir);
 }
@@ -599,15 +647,13 @@ TEST_F(Pipeline, PrecomputedTextEmbeddingOfTheWrongShapeIsOneLineAtLoad) {
       }
   const fs::path file = dir / "text.safetensors";
   covar::data::write_safetensors(file.string(), emb);
-  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "r").string(),
-                 "model.text.encoder=precomputed", "model.text.input_width=24",
-                 "data.text_embeddings=" + file.string()},
+  EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "r").string(), "model.text.encoder=precomputed",
+                 "model.text.input_width=24", "data.text_embeddings=" + file.string()},
                 dir / "o.txt"),
             1);
   const std::string out = read(dir / "o.txt");
   EXPECT_NE(out.find(file.string() + ": key '"), std::string::npos) << out;
-  EXPECT_NE(out.find("embedding of shape (3, 8) with 24 floats, model.text expects (rows >= 1, 24)"),
-            std::string::npos)
+  EXPECT_NE(out.find("embedding of shape (3, 8) with 24 floats, model.text expects (rows >= 1, 24)"), std::string::npos)
       << out;
   EXPECT_TRUE(!fs::exists(dir / "r" / "checkpoints") || fs::is_empty(dir / "r" / "checkpoints"))
       << "a run that failed at load left a checkpoint";
@@ -626,8 +672,15 @@ TEST_F(Pipeline, EvaluationSamplingAndInitialisationUseTheEmaWeights) {
     const fs::path run_dir = dir / (use_ema ? "ema" : "raw");
     // Scheduled evaluations at stage step 2 of cotrain (step 5) and of refine (step 9); every step
     // checkpointed and kept, so each evaluated step has its checkpoint to compare with.
-    std::vector<std::string> args = {"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(),
-                                     "train.eval_every=2", "checkpoint.every=1", "checkpoint.keep_last=0"};
+    std::vector<std::string> args = {"train",
+                                     kTiny,
+                                     "--workers",
+                                     "0",
+                                     "--run-dir",
+                                     run_dir.string(),
+                                     "train.eval_every=2",
+                                     "checkpoint.every=1",
+                                     "checkpoint.keep_last=0"};
     if (!use_ema) args.push_back("ema.use_for_inference=false");
     ASSERT_EQ(run(args, dir / "train.txt"), 0) << read(dir / "train.txt");
     const std::string out = read(dir / "train.txt");
@@ -640,8 +693,7 @@ TEST_F(Pipeline, EvaluationSamplingAndInitialisationUseTheEmaWeights) {
     };
     // `got` (an eval JSON's hash) is the checkpoint's EMA hash (use_ema) or its raw one, not
     // the other.
-    auto expect_evaluated = [&](const nlohmann::json& got_json, const fs::path& ckpt,
-                                const std::string& what) {
+    auto expect_evaluated = [&](const nlohmann::json& got_json, const fs::path& ckpt, const std::string& what) {
       ASSERT_TRUE(got_json.is_string()) << what << ": no hash in the eval JSON";
       const std::string got = got_json.get<std::string>();
       const auto [raw, ema] = inspect_hashes(ckpt, dir);
@@ -662,8 +714,7 @@ TEST_F(Pipeline, EvaluationSamplingAndInitialisationUseTheEmaWeights) {
     const auto e9 = eval_json(9);
     EXPECT_EQ(e9["refine_weights"], which);
     expect_evaluated(e9["weights_hash"], cotrain_final, "eval step 9");
-    expect_evaluated(e9["refine_weights_hash"], run_dir / "checkpoints" / fmt_step(9),
-                     "eval step 9 (refine)");
+    expect_evaluated(e9["refine_weights_hash"], run_dir / "checkpoints" / fmt_step(9), "eval step 9 (refine)");
     // refine's end (step 10).
     const auto e10 = eval_json(10);
     expect_evaluated(e10["weights_hash"], cotrain_final, "eval step 10");
@@ -682,7 +733,9 @@ TEST_F(Pipeline, EvaluationSamplingAndInitialisationUseTheEmaWeights) {
     const std::string own5 = read(run_dir / "eval" / (fmt_step(5) + ".json"));
     const std::string own_latest = read(run_dir / "eval" / "latest.json");
     ASSERT_EQ(run({"eval", (run_dir / "checkpoints" / fmt_step(5)).string(), "--episodes", "0", "--clips", "1"},
-                  dir / "eval.txt"), 0) << read(dir / "eval.txt");
+                  dir / "eval.txt"),
+              0)
+        << read(dir / "eval.txt");
     expect_evaluated(written(dir / "eval.txt")["weights_hash"], run_dir / "checkpoints" / fmt_step(5),
                      "covar eval step-5");
     // `covar eval RUN`: both final models.

@@ -37,8 +37,8 @@ std::string error_of(const fs::path& p, const std::vector<std::string>& override
 TEST(RunConfig, BaseInheritanceAndOverrides) {
   const RunConfig rc = load_run_config(
       kTiny, {"model.hidden=64", "model.action_hidden=64", "train.global_batch=8", "model.coupling=self"});
-  EXPECT_EQ(rc.model.hidden, 64);          // override
-  EXPECT_EQ(rc.model.depth, 2);            // from configs/model/tiny.toml through base
+  EXPECT_EQ(rc.model.hidden, 64);                 // override
+  EXPECT_EQ(rc.model.depth, 2);                   // from configs/model/tiny.toml through base
   EXPECT_EQ(rc.model.coupling, Coupling::kSelf);  // a bare word is a string
   EXPECT_EQ(rc.train.global_batch, 8);
   EXPECT_EQ(rc.stages.size(), 3u);
@@ -68,17 +68,22 @@ INSTANTIATE_TEST_SUITE_P(
     Table, BadConfig,
     ::testing::Values(
         BadCase{"unknown_top", "bogus = 1\n", ".toml:2:1: unknown key 'bogus'"},
-        BadCase{"unknown_nested", "[model]\nhiden = 3\n", ":3:1: unknown key 'model.hiden' (did you mean 'model.hidden'?)"},
-        BadCase{"wrong_type", "[model]\nhidden = \"big\"\n", ":3:10: key 'model.hidden': expected an integer, got a string"},
+        BadCase{"unknown_nested", "[model]\nhiden = 3\n",
+                ":3:1: unknown key 'model.hiden' (did you mean 'model.hidden'?)"},
+        BadCase{"wrong_type", "[model]\nhidden = \"big\"\n",
+                ":3:10: key 'model.hidden': expected an integer, got a string"},
         BadCase{"out_of_range", "[model]\nheads = 0\n", ":3:9: key 'model.heads': 0 is out of range [1, 256]"},
-        BadCase{"bad_choice", "[model]\ncoupling = \"brige\"\n",
-                ":3:12: key 'model.coupling': 'brige' is not one of bridge, self, cross, none (did you mean 'bridge'?)"},
-        BadCase{"duplicate_key", "[train]\nshards = 2\nshards = 4\n", ".toml:4:10: Error while parsing key-value pair: cannot redefine existing integer 'shards'"},
+        BadCase{
+            "bad_choice", "[model]\ncoupling = \"brige\"\n",
+            ":3:12: key 'model.coupling': 'brige' is not one of bridge, self, cross, none (did you mean 'bridge'?)"},
+        BadCase{"duplicate_key", "[train]\nshards = 2\nshards = 4\n",
+                ".toml:4:10: Error while parsing key-value pair: cannot redefine existing integer 'shards'"},
         BadCase{"shards_split", "[train]\nglobal_batch = 6\nshards = 4\n",
                 "key 'train.shards': 4 shards do not split global_batch 6 evenly"},
         BadCase{"stage_name", "[[stages]]\nname = \"pretrain\"\nsteps = 1\n",
                 "'pretrain' is not one of video_pretrain, cotrain, refine"},
-        BadCase{"stage_order", "[[stages]]\nname = \"cotrain\"\nsteps = 1\n[[stages]]\nname = \"video_pretrain\"\nsteps = 1\n",
+        BadCase{"stage_order",
+                "[[stages]]\nname = \"cotrain\"\nsteps = 1\n[[stages]]\nname = \"video_pretrain\"\nsteps = 1\n",
                 "stage 'video_pretrain' must come before the stages above it"},
         BadCase{"patch", "[model]\npatch = 5\n", "key 'model.patch': 5 does not divide the 16x16 grid"},
         BadCase{"clip_frames", "[data.clip]\nframes = 9\n", "key 'data.clip.frames': 9 differs from the model's 4"},
@@ -89,7 +94,8 @@ INSTANTIATE_TEST_SUITE_P(
         BadCase{"lr_nan", "[[stages]]\nname = \"refine\"\nsteps = 1\n[stages.optim]\nlr = nan\n",
                 "key 'stages[0].optim.lr': nan is not a finite number"},
         BadCase{"ema_decay_nan", "[ema]\ndecay = nan\n", "key 'ema.decay': nan is not a finite number"},
-        BadCase{"text_dropout_nan", "[flow]\ntext_dropout = nan\n", "key 'flow.text_dropout': nan is not a finite number"},
+        BadCase{"text_dropout_nan", "[flow]\ntext_dropout = nan\n",
+                "key 'flow.text_dropout': nan is not a finite number"},
         BadCase{"val_fraction_nan", "[data.clip]\nval_fraction = nan\n",
                 "key 'data.clip.val_fraction': nan is not a finite number"},
         BadCase{"lease_inf", "[train]\nlease_seconds = inf\n", "key 'train.lease_seconds': inf is not a finite number"},
@@ -98,7 +104,8 @@ INSTANTIATE_TEST_SUITE_P(
                 "key 'dds.max_blocking_ms': 10000 ms is less than twice the worker lease (6000 ms, from "
                 "train.lease_seconds): a write to a stopped worker would time out before its lease expires"},
         BadCase{"dds_lease_vs_blocking", "[dds]\nlease_ms = 4000\nmax_blocking_ms = 5000\n",
-                ":4:19: key 'dds.max_blocking_ms': 5000 ms is less than twice the worker lease (4000 ms, from dds.lease_ms)"},
+                ":4:19: key 'dds.max_blocking_ms': 5000 ms is less than twice the worker lease (4000 ms, from "
+                "dds.lease_ms)"},
         // Issue 16: the run directory is runs/NAME, so the name is one safe path component.
         BadCase{"run_name_escapes", "name = \"../..\"\n",
                 ":2:8: key 'name': '../..' must be one path component of letters, digits, '.', '_' and '-'"},
@@ -119,7 +126,8 @@ TEST(RunConfig, OverridesReachStagesByNameIndexOrAll) {
   const RunConfig all = load_run_config(kTiny, {"stages.*.steps=2"});
   for (const auto& st : all.stages) EXPECT_EQ(st.steps, 2) << st.name;
   EXPECT_NE(error_of(kTiny, {"stages.pretrain.steps=1"})
-                .find("override 'stages.pretrain.steps=1': no entry 'pretrain' in [[stages]] (use a stage name, an index or *)"),
+                .find("override 'stages.pretrain.steps=1': no entry 'pretrain' in [[stages]] (use a stage name, an "
+                      "index or *)"),
             std::string::npos);
   EXPECT_NE(error_of(kTiny, {"stages.cotrain=1"}).find("'cotrain' names an entry of [[stages]], not a key"),
             std::string::npos);
@@ -141,7 +149,6 @@ TEST(RunConfig, MissingBaseCycleAndOverrideErrors) {
   EXPECT_NE(error_of(write("no_stages.toml", "[model]\nhidden = 8\n")).find("no [[stages]]"), std::string::npos);
 }
 
-
 // Every shipped run config (what a user starts from).
 std::vector<std::string> shipped_run_configs() {
   std::vector<std::string> out;
@@ -154,7 +161,9 @@ std::vector<std::string> shipped_run_configs() {
   return out;
 }
 
-std::string value_text(const ConfigKey& k) { return to_toml_string(k.value); }
+std::string value_text(const ConfigKey& k) {
+  return to_toml_string(k.value);
+}
 
 // Whether a dotted key of the log (`stages[1].optim.lr`) is in a table.
 bool has_key(const toml::table& t, const std::string& key) {

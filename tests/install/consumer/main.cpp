@@ -27,7 +27,6 @@ int main() {
     std::fprintf(stderr, "consumer: %s failed\n", cmd.c_str());
     return 1;
   }
-  std::printf("consumer: %s has %lld parameters (library), %lld (covar plan)\n", config.c_str(),
-              library, binary);
+  std::printf("consumer: %s has %lld parameters (library), %lld (covar plan)\n", config.c_str(), library, binary);
   return library == binary && library > 0 ? 0 : 1;
 }
