@@ -6,6 +6,7 @@
 #                                        Benchmark, headless Chromium, the Python module, PyTorch
 #                                        for bench/torch_baseline.py (scripts/test.sh uses this)
 #   scripts/install-deps.sh --fuzz     + clang and its libFuzzer runtime (scripts/fuzz.sh)
+#   scripts/install-deps.sh --format   + clang-format (scripts/check-format.sh)
 #   scripts/install-deps.sh --all      all of the above
 # Flags combine. Idempotent: when all asked-for packages are present it runs no apt-get.
 set -euo pipefail
@@ -41,6 +42,10 @@ testing=(
   # turn (and `covar bench` measures as the library SGEMM); covar's own products do not use them
   python3-torch libopenblas0-openmp libopenblas0-pthread
 )
+formatting=(
+  # the formatting check of CI (scripts/check-format.sh, .clang-format)
+  clang-format
+)
 fuzzing=(
   # clang and its runtimes for the libFuzzer targets (scripts/fuzz.sh, docs/fuzzing.md)
   clang libclang-rt-14-dev
@@ -52,8 +57,9 @@ for arg in "$@"; do
     --python) packages+=("${python[@]}") ;;
     --test) packages+=("${python[@]}" "${testing[@]}") ;;
     --fuzz) packages+=("${fuzzing[@]}") ;;
-    --all) packages+=("${python[@]}" "${testing[@]}" "${fuzzing[@]}") ;;
-    *) echo "install-deps: unknown flag $arg (--python, --test, --fuzz, --all)" >&2; exit 2 ;;
+    --format) packages+=("${formatting[@]}") ;;
+    --all) packages+=("${python[@]}" "${testing[@]}" "${fuzzing[@]}" "${formatting[@]}") ;;
+    *) echo "install-deps: unknown flag $arg (--python, --test, --fuzz, --format, --all)" >&2; exit 2 ;;
   esac
 done
 mapfile -t packages < <(printf '%s\n' "${packages[@]}" | sort -u)
