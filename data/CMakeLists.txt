@@ -1,7 +1,6 @@
 # covar_data: the embedded simulator, dataset readers/writers, clip sampling (DESIGN §3).
 find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs videoio)
 find_package(HDF5 REQUIRED COMPONENTS C)
-find_package(ZLIB REQUIRED)
 find_path(CHOLMOD_INCLUDE_DIR cholmod.h PATH_SUFFIXES suitesparse REQUIRED)
 find_library(CHOLMOD_LIBRARY cholmod REQUIRED)
 
@@ -26,4 +25,4 @@ target_include_directories(covar_data SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_compile_definitions(covar_data PRIVATE ${HDF5_C_DEFINITIONS} ${HDF5_DEFINITIONS})
 target_link_libraries(covar_data
   PUBLIC covar_core Eigen3::Eigen nlohmann_json::nlohmann_json ${OpenCV_LIBS}
-  PRIVATE ${HDF5_C_LIBRARIES} ${HDF5_LIBRARIES} ZLIB::ZLIB ${CHOLMOD_LIBRARY} PkgConfig::XXHASH)
+  PRIVATE ${HDF5_C_LIBRARIES} ${HDF5_LIBRARIES} PkgConfig::LIBZIP ${CHOLMOD_LIBRARY} PkgConfig::XXHASH)

@@ -1,6 +1,6 @@
 #include "data/numpy_io.h"
 
-#include <zlib.h>
+#include <zip.h>
 
 #include <algorithm>
 #include <bit>
@@ -261,53 +261,26 @@ std::vector<double> npy_to_double(const NpyArray& a, const std::string& where) {
 }
 
 // ---------------------------------------------------------------------------------------------
-// zip
+// zip, on libzip (docs/datasets.md, "Reading .npz"): libzip parses the directories, zip64
+// and the local headers (ZIP_CHECKCONS: each must agree with the central directory), inflates
+// and checks each member's CRC. covar adds its limits on top: only numpy's methods (stored,
+// deflate), a member's declared size and the archive's total bounded before anything is read,
+// and a member read into a buffer that grows with what actually comes out, never past its
+// declared size, so a small file that claims gigabytes costs only what it decompresses to.
 
 namespace {
-
-// Inflates into a buffer that grows with what the stream actually produces, never past the
-// declared size (already bounded by kMaxZipMemberBytes): a small file that claims gigabytes costs
-// only what it decompresses to. zlib counts in 32 bits, so input and output go in pieces.
-Bytes inflate_raw(const uint8_t* src, size_t n, size_t out_size, const std::string& where) {
-  const size_t cap = out_size + 1;  // one byte of slack to see a stream that runs past the size
-  Bytes out(std::min<size_t>(cap, size_t{1} << 20));
-  z_stream zs{};
-  if (inflateInit2(&zs, -MAX_WBITS) != Z_OK) fail("{}: zlib init failed", where);
-  struct End {
-    z_stream* zs;
-    ~End() { inflateEnd(zs); }
-  } end{&zs};
-  constexpr size_t kPiece = size_t{1} << 30;
-  size_t in_used = 0, produced = 0;
-  int rc = Z_OK;
-  while (rc != Z_STREAM_END) {
-    if (produced == out.size()) {
-      if (out.size() == cap) break;  // more than declared
-      out.resize(std::min(cap, 2 * out.size()));
-    }
-    const size_t in_piece = std::min(n - in_used, kPiece);
-    const size_t out_piece = std::min(out.size() - produced, kPiece);
-    zs.next_in = const_cast<uint8_t*>(src + in_used);
-    zs.avail_in = static_cast<uInt>(in_piece);
-    zs.next_out = out.data() + produced;
-    zs.avail_out = static_cast<uInt>(out_piece);
-    rc = inflate(&zs, Z_NO_FLUSH);
-    in_used += in_piece - zs.avail_in;
-    produced += out_piece - zs.avail_out;
-    if (rc == Z_BUF_ERROR && in_used == n) break;  // input exhausted before the end
-    if (rc != Z_OK && rc != Z_STREAM_END && rc != Z_BUF_ERROR) break;
+struct ZipArchive {
+  zip_t* za = nullptr;
+  ~ZipArchive() {
+    if (za) zip_discard(za);
   }
-  if (rc != Z_STREAM_END) fail("{}: corrupt deflate data (or more than the declared {} bytes)", where, out_size);
-  if (produced != out_size)
-    fail("{}: corrupt deflate data: {} bytes, the archive declares {}", where, produced, out_size);
-  out.resize(produced);
-  return out;
-}
-
-uint32_t crc32_of(const Bytes& b) {
-  return static_cast<uint32_t>(crc32_z(0, b.data(), b.size()));
-}
-
+};
+struct ZipMember {
+  zip_file_t* zf = nullptr;
+  ~ZipMember() {
+    if (zf) zip_fclose(zf);
+  }
+};
 }  // namespace
 
 std::map<std::string, Bytes> read_zip(const std::string& path) {
@@ -315,86 +288,55 @@ std::map<std::string, Bytes> read_zip(const std::string& path) {
 }
 
 std::map<std::string, Bytes> parse_zip(const Bytes& b, const std::string& path) {
-  auto need = [&](size_t off, size_t n) {
-    if (off + n > b.size() || off + n < off) fail("{}: key '/': truncated or corrupt zip archive", path);
-  };
-  // End of central directory: the last signature within the final 64 KiB + 22 bytes.
-  if (b.size() < 22) fail("{}: key '/': not a zip archive (too short)", path);
-  size_t eocd = std::string::npos;
-  for (size_t i = b.size() - 22 + 1; i-- > 0 && b.size() - i <= 65557;) {
-    if (load_le<uint32_t>(&b[i]) == 0x06054b50) {
-      eocd = i;
-      break;
-    }
-  }
-  if (eocd == std::string::npos) fail("{}: key '/': not a zip archive (no end of central directory)", path);
-  uint64_t entries = load_le<uint16_t>(&b[eocd + 10]);
-  uint64_t cd_off = load_le<uint32_t>(&b[eocd + 16]);
-  if ((entries == 0xFFFF || cd_off == 0xFFFFFFFF) && eocd >= 20 && load_le<uint32_t>(&b[eocd - 20]) == 0x07064b50) {
-    const uint64_t z64 = load_le<uint64_t>(&b[eocd - 20 + 8]);
-    need(z64, 56);
-    if (load_le<uint32_t>(&b[z64]) != 0x06064b50) fail("{}: key '/': corrupt zip64 directory", path);
-    entries = load_le<uint64_t>(&b[z64 + 32]);
-    cd_off = load_le<uint64_t>(&b[z64 + 48]);
+  zip_error_t err;
+  zip_error_init(&err);
+  zip_source_t* src = zip_source_buffer_create(b.data(), b.size(), 0, &err);
+  ZipArchive a;
+  if (src) a.za = zip_open_from_source(src, ZIP_RDONLY | ZIP_CHECKCONS, &err);
+  if (!a.za) {
+    if (src) zip_source_free(src);
+    const std::string why = zip_error_strerror(&err);
+    zip_error_fini(&err);
+    fail("{}: key '/': not a zip archive, or a corrupt one ({})", path, why);
   }
   std::map<std::string, Bytes> out;
   uint64_t total = 0;
-  size_t p = cd_off;
-  for (uint64_t e = 0; e < entries; ++e) {
-    need(p, 46);
-    if (load_le<uint32_t>(&b[p]) != 0x02014b50) fail("{}: key '/': corrupt zip central directory", path);
-    const uint16_t method = load_le<uint16_t>(&b[p + 10]);
-    const uint32_t crc = load_le<uint32_t>(&b[p + 16]);
-    uint64_t csize = load_le<uint32_t>(&b[p + 20]);
-    uint64_t usize = load_le<uint32_t>(&b[p + 24]);
-    const uint16_t nlen = load_le<uint16_t>(&b[p + 28]), xlen = load_le<uint16_t>(&b[p + 30]),
-                   clen = load_le<uint16_t>(&b[p + 32]);
-    uint64_t loff = load_le<uint32_t>(&b[p + 42]);
-    need(p + 46, nlen + xlen);
-    const std::string name(reinterpret_cast<const char*>(&b[p + 46]), nlen);
-    // zip64 extra: the 0xFFFFFFFF fields, in order usize, csize, offset, each only if the
-    // field's declared size holds it.
-    const size_t xend = p + 46 + nlen + xlen;
-    for (size_t x = p + 46 + nlen; x + 4 <= xend;) {
-      const uint16_t id = load_le<uint16_t>(&b[x]), sz = load_le<uint16_t>(&b[x + 2]);
-      if (x + 4 + sz > xend) fail("{}: key '{}': corrupt zip extra field", path, name);
-      if (id == 0x0001) {
-        size_t q = x + 4;
-        auto take64 = [&](uint64_t& v) {
-          if (v != 0xFFFFFFFF) return;
-          if (q + 8 > x + 4 + sz) fail("{}: key '{}': truncated zip64 extra field", path, name);
-          v = load_le<uint64_t>(&b[q]);
-          q += 8;
-        };
-        take64(usize);
-        take64(csize);
-        take64(loff);
-      }
-      x += 4 + sz;
-    }
-    need(loff, 30);
-    if (load_le<uint32_t>(&b[loff]) != 0x04034b50) fail("{}: key '{}': corrupt zip local header", path, name);
-    const size_t data = loff + 30 + load_le<uint16_t>(&b[loff + 26]) + load_le<uint16_t>(&b[loff + 28]);
-    need(data, csize);
+  const zip_int64_t entries = zip_get_num_entries(a.za, 0);
+  for (zip_int64_t i = 0; i < entries; ++i) {
+    zip_stat_t st;
+    zip_stat_init(&st);
+    if (zip_stat_index(a.za, zip_uint64_t(i), 0, &st) != 0 || !(st.valid & ZIP_STAT_NAME) ||
+        !(st.valid & ZIP_STAT_SIZE) || !(st.valid & ZIP_STAT_COMP_METHOD))
+      fail("{}: key '/': corrupt zip central directory (entry {})", path, i);
+    const std::string name = st.name;
     const std::string where = fmt::format("{}: key '{}'", path, name);
-    if (usize > kMaxZipMemberBytes)
-      fail("{}: declared size {} bytes exceeds the limit of {}", where, usize, kMaxZipMemberBytes);
-    total += usize;
+    if (st.comp_method != ZIP_CM_STORE && st.comp_method != ZIP_CM_DEFLATE)
+      fail("{}: unsupported zip compression method {}", where, st.comp_method);
+    if (st.size > kMaxZipMemberBytes)
+      fail("{}: declared size {} bytes exceeds the limit of {}", where, st.size, kMaxZipMemberBytes);
+    total += st.size;
     if (total > kMaxZipTotalBytes)
       fail("{}: the archive's members exceed the limit of {} bytes in all", where, kMaxZipTotalBytes);
-    Bytes content;
-    if (method == 0) {
-      if (csize != usize) fail("{}: stored size mismatch", where);
-      content.assign(b.begin() + static_cast<std::ptrdiff_t>(data),
-                     b.begin() + static_cast<std::ptrdiff_t>(data + csize));
-    } else if (method == 8) {
-      content = inflate_raw(&b[data], csize, usize, where);
-    } else {
-      fail("{}: unsupported zip compression method {}", where, method);
+    ZipMember m;
+    m.zf = zip_fopen_index(a.za, zip_uint64_t(i), 0);
+    if (!m.zf) fail("{}: {}", where, zip_strerror(a.za));
+    const size_t cap = size_t(st.size) + 1;  // one byte of slack to see data that runs past the size
+    Bytes content(std::min<size_t>(cap, size_t{1} << 20));
+    size_t produced = 0;
+    for (;;) {
+      if (produced == content.size()) {
+        if (content.size() == cap) break;
+        content.resize(std::min(cap, 2 * content.size()));
+      }
+      const zip_int64_t got = zip_fread(m.zf, content.data() + produced, content.size() - produced);
+      if (got < 0) fail("{}: corrupt member: {}", where, zip_file_strerror(m.zf));
+      if (got == 0) break;
+      produced += size_t(got);
     }
-    if (crc32_of(content) != crc) fail("{}: CRC mismatch (corrupt)", where);
+    if (produced > st.size) fail("{}: corrupt data: more than the declared {} bytes", where, st.size);
+    if (produced != st.size) fail("{}: corrupt data: {} bytes, the archive declares {}", where, produced, st.size);
+    content.resize(produced);
     out[name] = std::move(content);
-    p += 46 + nlen + xlen + clen;
   }
   return out;
 }

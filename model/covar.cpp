@@ -495,6 +495,213 @@ struct CovarModel<T>::Impl {
                        a_mod_row.data(), Ra, ws());
   }
 
+  // ---- forward, in the order CovarModel::forward runs it ----
+  // The instruction: the text encoder, and (keypoint_film or pooled_text) its mean over the
+  // valid tokens.
+  void embed_text(const ModelInput<T>& in) {
+    const int Lt = cfg.text.tokens;
+    text.forward(in.text_ids, in.text_mask, in.text_drop, B, in.text_precomputed);
+    if (cfg.keypoint_film || cfg.pooled_text) {
+      const int Ct = cfg.text.width;
+      pooled.assign(size_t(B) * Ct, T(0));
+      pooled_n.assign(B, 0);
+      for (int b = 0; b < B; ++b) {
+        for (int t = 0; t < Lt; ++t) {
+          if (!text.mask[size_t(b) * Lt + t]) continue;
+          ++pooled_n[b];
+          for (int k = 0; k < Ct; ++k) pooled[size_t(b) * Ct + k] += text.out[(size_t(b) * Lt + t) * Ct + k];
+        }
+        pooled_n[b] = std::max(pooled_n[b], 1);
+        for (int k = 0; k < Ct; ++k) pooled[size_t(b) * Ct + k] /= T(pooled_n[b]);
+      }
+    }
+  }
+  // Video tokens: patches embedded plus positions, the timestep path and the blocks' tables.
+  void embed_video(const ModelInput<T>& in) {
+    const int S = this->S(), P = cfg.patch_dim(), C = cfg.hidden;
+    const int64_t Rv = video_rows();
+    const T* extra_v = nullptr;
+    if (cfg.pooled_text) {
+      pool_v_out.resize(size_t(B) * C);
+      pool_v.forward(pooled.data(), pool_v_out.data(), B);
+      extra_v = pool_v_out.data();
+    }
+
+    // video embedding
+    tokens_in.assign(in.video, in.video + Rv * P);
+    xv.resize(Rv * C);
+    x_embedder.forward(tokens_in.data(), xv.data(), Rv);
+    for (int64_t r = 0; r < Rv; ++r)
+      for (int k = 0; k < C; ++k) xv[r * C + k] += pos_embed[(r % S) * C + k];
+    timestep_forward(t_embedder, t_block, in.t, temb2, temb2_act, tmod2, extra_v);
+    for (auto& b : vblocks) b.table.forward(tmod2.data(), 2 * B);
+  }
+  // Action tokens: the action MLP plus positions (and keypoints), their timestep path and
+  // tables, and for coupling none the first frame's tokens as extra context.
+  void embed_actions(const ModelInput<T>& in) {
+    const int F = cfg.frames, S = this->S(), P = cfg.patch_dim(), Lt = cfg.text.tokens;
+    const int T_ = cfg.action_steps, L = cfg.action_dim, Ca = cfg.action_hidden;
+    const int64_t Ra = action_rows();
+    a_mod_row.resize(Ra);
+    for (int64_t r = 0; r < Ra; ++r) a_mod_row[r] = (r % T_) == 0 ? B + int(r / T_) : int(r / T_);
+    actions_in.assign(in.actions, in.actions + Ra * L);
+    a_pre.resize(Ra * Ca);
+    a_act.resize(Ra * Ca);
+    xa.resize(Ra * Ca);
+    a_fc1.forward(actions_in.data(), a_pre.data(), Ra);
+    silu_forward(a_pre.data(), a_act.data(), Ra * Ca);
+    a_fc2.forward(a_act.data(), xa.data(), Ra);
+    const T* pos = arena.param(a_pos);
+    for (int64_t r = 0; r < Ra; ++r)
+      for (int k = 0; k < Ca; ++k) xa[r * Ca + k] += pos[(r % T_) * Ca + k];
+    if (cfg.keypoints > 0) {
+      const PatchGrid one{1, 1, cfg.channels, cfg.height, cfg.width, cfg.patch};
+      const int64_t frame = int64_t(cfg.channels) * cfg.height * cfg.width;
+      kp_frame.resize(size_t(B * frame));
+      for (int b = 0; b < B; ++b)
+        unpatchify(one, tokens_in.data() + int64_t(b) * F * S * P, kp_frame.data() + b * frame);
+      keypoints.forward(kp_frame.data(), B, cfg.keypoint_film ? pooled.data() : nullptr);
+      kp_emb.resize(size_t(B) * Ca);
+      kp_proj.forward(keypoints.out.data(), kp_emb.data(), B);
+      for (int64_t r = 0; r < Ra; ++r)
+        for (int k = 0; k < Ca; ++k) xa[r * Ca + k] += kp_emb[(r / T_) * Ca + k];
+    }
+    const T* extra_a = nullptr;
+    if (cfg.pooled_text) {
+      pool_a_out.resize(size_t(B) * Ca);
+      pool_a.forward(pooled.data(), pool_a_out.data(), B);
+      extra_a = pool_a_out.data();
+    }
+    timestep_forward(a_t_embedder, a_t_block, in.t_action ? in.t_action : in.t, atemb2, atemb2_act, atmod2, extra_a);
+    for (auto& b : ablocks) b.table.forward(atmod2.data(), 2 * B);
+    if (cfg.coupling == Coupling::kNone) {
+      // The action stream alone sees the initial image as extra context tokens.
+      const int Ct = cfg.text.width;
+      Workspace::Frame f(ws());
+      const std::span<T> first = f.buffer<T>(int64_t(B) * S * P);
+      for (int b = 0; b < B; ++b)
+        std::copy_n(tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P, first.data() + int64_t(b) * S * P);
+      image_tokens.resize(int64_t(B) * S * Ct);
+      image_embedder.forward(first.data(), image_tokens.data(), int64_t(B) * S);
+      for (int64_t r = 0; r < int64_t(B) * S; ++r)  // a constant: nothing to add in backward
+        for (int k = 0; k < Ct; ++k) image_tokens[r * Ct + k] += image_pos_embed[(r % S) * Ct + k];
+      const int64_t n = Lt + S;
+      ctx_a.resize(int64_t(B) * n * Ct);
+      mask_a.assign(int64_t(B) * n, 1);
+      for (int b = 0; b < B; ++b) {
+        std::copy_n(text.out.data() + int64_t(b) * Lt * Ct, int64_t(Lt) * Ct, ctx_a.data() + int64_t(b) * n * Ct);
+        std::copy_n(image_tokens.data() + int64_t(b) * S * Ct, int64_t(S) * Ct,
+                    ctx_a.data() + (int64_t(b) * n + Lt) * Ct);
+        std::copy_n(text.mask.data() + int64_t(b) * Lt, Lt, mask_a.data() + int64_t(b) * n);
+      }
+    }
+  }
+  // The action final layer and head: pred (B, T, L).
+  void action_head_forward(Buf<T>& pred) {
+    const int T_ = cfg.action_steps, L = cfg.action_dim, Ca = cfg.action_hidden;
+    const int64_t Ra = action_rows();
+    duplicate(atemb2, 2 * B, Ca, att_final);
+    a_final_table.forward(att_final.data(), 2 * B);
+    a_final_norm.forward(xa.data(), Ra, a_final_table.part(0), a_final_table.part(1), a_final_table.ld(),
+                         a_mod_row.data());
+    pred.resize(Ra * L);
+    const T* h = a_final_norm.h.data();
+    if (cfg.action_head == ActionHead::kUnet) {
+      // (B, T, C_a) -> (B, C_a, T); FiLM from the sample's timestep embedding (rows 0..B-1).
+      head_in.resize(Ra * Ca);
+      for (int b = 0; b < B; ++b)
+        for (int t = 0; t < T_; ++t)
+          for (int k = 0; k < Ca; ++k) head_in[(int64_t(b) * Ca + k) * T_ + t] = h[(int64_t(b) * T_ + t) * Ca + k];
+      const T* cond = atemb2.data();
+      if (cfg.keypoints > 0) {  // Diffusion Policy's global condition: timestep and observation
+        head_cond.assign(atemb2.begin(), atemb2.begin() + int64_t(B) * Ca);
+        add_into(head_cond, kp_emb.data(), int64_t(B) * Ca);
+        cond = head_cond.data();
+      }
+      unet.forward(head_in.data(), cond, B, T_);
+      for (int b = 0; b < B; ++b)
+        for (int t = 0; t < T_; ++t)
+          for (int l = 0; l < L; ++l) pred[(int64_t(b) * T_ + t) * L + l] = unet.y[(int64_t(b) * L + l) * T_ + t];
+    } else {
+      resnet.forward(h, pred.data(), Ra);
+    }
+  }
+
+  // ---- backward, the pieces CovarModel::backward calls ----
+  // The action head and final layer: dxa (Ra, C_a) += their input gradient. Returns the UNet's
+  // FiLM condition gradient (B, C_a) when it ran, else empty; memory from the caller's frame f.
+  std::span<T> action_head_backward(const T* dactions, std::span<T> dxa, Workspace::Frame& f) {
+    const int T_ = cfg.action_steps, L = cfg.action_dim, Ca = cfg.action_hidden;
+    const int64_t Ra = action_rows();
+    std::span<T> dcond;
+    const std::span<T> dh = f.zero_buffer<T>(Ra * Ca);
+    if (dactions) {
+      if (cfg.action_head == ActionHead::kUnet) {
+        const std::span<T> dy = f.buffer<T>(Ra * L);
+        const std::span<T> dhead = f.zero_buffer<T>(Ra * Ca);
+        for (int b = 0; b < B; ++b)
+          for (int t = 0; t < T_; ++t)
+            for (int l = 0; l < L; ++l) dy[(int64_t(b) * L + l) * T_ + t] = dactions[(int64_t(b) * T_ + t) * L + l];
+        // FiLM conditions on rows 0..B-1 of the timestep embedding
+        dcond = f.zero_buffer<T>(int64_t(B) * Ca);
+        unet.backward(dy.data(), dhead.data(), dcond.data(), B, T_);
+        add_into(datemb2, dcond.data(), int64_t(B) * Ca);
+        for (int b = 0; b < B; ++b)
+          for (int t = 0; t < T_; ++t)
+            for (int k = 0; k < Ca; ++k) dh[(int64_t(b) * T_ + t) * Ca + k] += dhead[(int64_t(b) * Ca + k) * T_ + t];
+      } else {
+        resnet.backward(dactions, dh.data(), Ra);
+      }
+    }
+    a_final_norm.backward(dh.data(), dxa.data(), a_final_table.part(1), a_final_table.dpart(0), a_final_table.dpart(1),
+                          a_final_table.ld(), a_mod_row.data(), Ra, ws());
+    datt_final.assign(att_final.size(), T(0));
+    a_final_table.backward(datt_final.data(), 2 * B);
+    fold(datt_final, 2 * B, Ca, datemb2);
+    return dcond;
+  }
+  // The action embedding (positions, keypoints, the action MLP, the first frame's tokens for
+  // coupling none) and the action timestep path, from dxa; into dctx and dpooled.
+  void embed_actions_backward(std::span<T> dxa, std::span<T> dctx, std::span<T> dctx_a, std::span<T> dpooled,
+                              std::span<const T> dcond, Workspace::Frame& f) {
+    const int F = cfg.frames, S = this->S(), P = cfg.patch_dim(), Lt = cfg.text.tokens, Ct = cfg.text.width;
+    const int T_ = cfg.action_steps, Ca = cfg.action_hidden;
+    const int64_t Ra = action_rows();
+    for (auto& b : ablocks) b.table.backward(datmod2.data(), 2 * B);
+    timestep_backward(a_t_embedder, a_t_block, atemb2, atemb2_act, datmod2, datemb2);
+    if (cfg.pooled_text) pooled_backward(pool_a, datemb2, dpooled);
+    T* dpos = arena.grad(a_pos);
+    for (int64_t r = 0; r < Ra; ++r)
+      for (int k = 0; k < Ca; ++k) dpos[(r % T_) * Ca + k] += dxa[r * Ca + k];
+    if (cfg.keypoints > 0) {
+      const std::span<T> demb = f.zero_buffer<T>(int64_t(B) * Ca);
+      if (!dcond.empty()) add_into(demb, dcond.data(), int64_t(B) * Ca);
+      for (int64_t r = 0; r < Ra; ++r)
+        for (int k = 0; k < Ca; ++k) demb[(r / T_) * Ca + k] += dxa[r * Ca + k];
+      const std::span<T> dkp = f.zero_buffer<T>(int64_t(B) * keypoints.out_dim());
+      kp_proj.backward(keypoints.out.data(), demb.data(), dkp.data(), B);
+      keypoints.backward(dkp.data(), B);
+      if (cfg.keypoint_film) add_into(dpooled, keypoints.dtext.data(), int64_t(B) * Ct);
+    }
+    const std::span<T> dact = f.zero_buffer<T>(Ra * Ca);
+    const std::span<T> dpre = f.zero_buffer<T>(Ra * Ca);
+    a_fc2.backward(a_act.data(), dxa.data(), dact.data(), Ra);
+    silu_backward(a_pre.data(), dact.data(), dpre.data(), Ra * Ca);
+    a_fc1.backward(actions_in.data(), dpre.data(), nullptr, Ra);
+    if (cfg.coupling == Coupling::kNone) {
+      const int64_t n = Lt + S;
+      const std::span<T> dimg = f.buffer<T>(int64_t(B) * S * Ct);
+      const std::span<T> first = f.buffer<T>(int64_t(B) * S * P);
+      for (int b = 0; b < B; ++b) {
+        for (int64_t k = 0; k < int64_t(Lt) * Ct; ++k)
+          dctx[int64_t(b) * Lt * Ct + k] += dctx_a[int64_t(b) * n * Ct + k];
+        std::copy_n(dctx_a.data() + (int64_t(b) * n + Lt) * Ct, int64_t(S) * Ct, dimg.data() + int64_t(b) * S * Ct);
+        std::copy_n(tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P, first.data() + int64_t(b) * S * P);
+      }
+      image_embedder.backward(first.data(), dimg.data(), nullptr, int64_t(B) * S);
+    }
+  }
+
   // Final adaLN: shift/scale = table (2, C) + temb (Open-Sora's T2IFinalLayer adds the timestep
   // embedding itself, not the block modulation). tt (2B, 2C) = [temb | temb].
   static void duplicate(const Buf<T>& temb, int64_t rows2, int C, Buf<T>& tt) {
@@ -566,7 +773,7 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
   const ModelConfig& c = cfg_;
   m.B = in.batch;
   const int B = in.batch, F = c.frames, S = c.tokens_per_frame(), P = c.patch_dim();
-  const int C = c.hidden, Lt = c.text.tokens;
+  const int C = c.hidden;
   const int64_t Rv = m.video_rows();
 
   // modulation rows: condition tokens (frame 0, action row 0) use the timestep-0 rows B..2B-1
@@ -579,95 +786,9 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
     m.frame_pos[r] = f;
   }
 
-  m.text.forward(in.text_ids, in.text_mask, in.text_drop, B, in.text_precomputed);
-  if (c.keypoint_film || c.pooled_text) {
-    const int Ct = c.text.width;
-    m.pooled.assign(size_t(B) * Ct, T(0));
-    m.pooled_n.assign(B, 0);
-    for (int b = 0; b < B; ++b) {
-      for (int t = 0; t < Lt; ++t) {
-        if (!m.text.mask[size_t(b) * Lt + t]) continue;
-        ++m.pooled_n[b];
-        for (int k = 0; k < Ct; ++k) m.pooled[size_t(b) * Ct + k] += m.text.out[(size_t(b) * Lt + t) * Ct + k];
-      }
-      m.pooled_n[b] = std::max(m.pooled_n[b], 1);
-      for (int k = 0; k < Ct; ++k) m.pooled[size_t(b) * Ct + k] /= T(m.pooled_n[b]);
-    }
-  }
-  const T* extra_v = nullptr;
-  if (c.pooled_text) {
-    m.pool_v_out.resize(size_t(B) * C);
-    m.pool_v.forward(m.pooled.data(), m.pool_v_out.data(), B);
-    extra_v = m.pool_v_out.data();
-  }
-
-  // video embedding
-  m.tokens_in.assign(in.video, in.video + Rv * P);
-  m.xv.resize(Rv * C);
-  m.x_embedder.forward(m.tokens_in.data(), m.xv.data(), Rv);
-  for (int64_t r = 0; r < Rv; ++r)
-    for (int k = 0; k < C; ++k) m.xv[r * C + k] += m.pos_embed[(r % S) * C + k];
-  m.timestep_forward(m.t_embedder, m.t_block, in.t, m.temb2, m.temb2_act, m.tmod2, extra_v);
-  for (auto& b : m.vblocks) b.table.forward(m.tmod2.data(), 2 * B);
-
-  if (c.with_action) {
-    const int T_ = c.action_steps, L = c.action_dim, Ca = c.action_hidden;
-    const int64_t Ra = m.action_rows();
-    m.a_mod_row.resize(Ra);
-    for (int64_t r = 0; r < Ra; ++r) m.a_mod_row[r] = (r % T_) == 0 ? B + int(r / T_) : int(r / T_);
-    m.actions_in.assign(in.actions, in.actions + Ra * L);
-    m.a_pre.resize(Ra * Ca);
-    m.a_act.resize(Ra * Ca);
-    m.xa.resize(Ra * Ca);
-    m.a_fc1.forward(m.actions_in.data(), m.a_pre.data(), Ra);
-    silu_forward(m.a_pre.data(), m.a_act.data(), Ra * Ca);
-    m.a_fc2.forward(m.a_act.data(), m.xa.data(), Ra);
-    const T* pos = m.arena.param(m.a_pos);
-    for (int64_t r = 0; r < Ra; ++r)
-      for (int k = 0; k < Ca; ++k) m.xa[r * Ca + k] += pos[(r % T_) * Ca + k];
-    if (c.keypoints > 0) {
-      const PatchGrid one{1, 1, c.channels, c.height, c.width, c.patch};
-      const int64_t frame = int64_t(c.channels) * c.height * c.width;
-      m.kp_frame.resize(size_t(B * frame));
-      for (int b = 0; b < B; ++b)
-        unpatchify(one, m.tokens_in.data() + int64_t(b) * F * S * P, m.kp_frame.data() + b * frame);
-      m.keypoints.forward(m.kp_frame.data(), B, c.keypoint_film ? m.pooled.data() : nullptr);
-      m.kp_emb.resize(size_t(B) * Ca);
-      m.kp_proj.forward(m.keypoints.out.data(), m.kp_emb.data(), B);
-      for (int64_t r = 0; r < Ra; ++r)
-        for (int k = 0; k < Ca; ++k) m.xa[r * Ca + k] += m.kp_emb[(r / T_) * Ca + k];
-    }
-    const T* extra_a = nullptr;
-    if (c.pooled_text) {
-      m.pool_a_out.resize(size_t(B) * Ca);
-      m.pool_a.forward(m.pooled.data(), m.pool_a_out.data(), B);
-      extra_a = m.pool_a_out.data();
-    }
-    m.timestep_forward(m.a_t_embedder, m.a_t_block, in.t_action ? in.t_action : in.t, m.atemb2, m.atemb2_act, m.atmod2,
-                       extra_a);
-    for (auto& b : m.ablocks) b.table.forward(m.atmod2.data(), 2 * B);
-    if (c.coupling == Coupling::kNone) {
-      // The action stream alone sees the initial image as extra context tokens.
-      const int Ct = c.text.width;
-      Workspace::Frame f(m.ws());
-      const std::span<T> first = f.buffer<T>(int64_t(B) * S * P);
-      for (int b = 0; b < B; ++b)
-        std::copy_n(m.tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P, first.data() + int64_t(b) * S * P);
-      m.image_tokens.resize(int64_t(B) * S * Ct);
-      m.image_embedder.forward(first.data(), m.image_tokens.data(), int64_t(B) * S);
-      for (int64_t r = 0; r < int64_t(B) * S; ++r)  // a constant: nothing to add in backward
-        for (int k = 0; k < Ct; ++k) m.image_tokens[r * Ct + k] += m.image_pos_embed[(r % S) * Ct + k];
-      const int64_t n = Lt + S;
-      m.ctx_a.resize(int64_t(B) * n * Ct);
-      m.mask_a.assign(int64_t(B) * n, 1);
-      for (int b = 0; b < B; ++b) {
-        std::copy_n(m.text.out.data() + int64_t(b) * Lt * Ct, int64_t(Lt) * Ct, m.ctx_a.data() + int64_t(b) * n * Ct);
-        std::copy_n(m.image_tokens.data() + int64_t(b) * S * Ct, int64_t(S) * Ct,
-                    m.ctx_a.data() + (int64_t(b) * n + Lt) * Ct);
-        std::copy_n(m.text.mask.data() + int64_t(b) * Lt, Lt, m.mask_a.data() + int64_t(b) * n);
-      }
-    }
-  }
+  m.embed_text(in);
+  m.embed_video(in);
+  if (c.with_action) m.embed_actions(in);
 
   for (int i = 0; i < c.depth; ++i) {
     m.video_self_forward(m.vblocks[i], m.v_mod_row.data());
@@ -684,45 +805,17 @@ void CovarModel<T>::forward(const ModelInput<T>& in) {
   video_pred_.resize(Rv * P);
   m.v_final_linear.forward(m.v_final_norm.h.data(), video_pred_.data(), Rv);
 
-  if (c.with_action) {
-    const int T_ = c.action_steps, L = c.action_dim, Ca = c.action_hidden;
-    const int64_t Ra = m.action_rows();
-    Impl::duplicate(m.atemb2, 2 * B, Ca, m.att_final);
-    m.a_final_table.forward(m.att_final.data(), 2 * B);
-    m.a_final_norm.forward(m.xa.data(), Ra, m.a_final_table.part(0), m.a_final_table.part(1), m.a_final_table.ld(),
-                           m.a_mod_row.data());
-    action_pred_.resize(Ra * L);
-    const T* h = m.a_final_norm.h.data();
-    if (c.action_head == ActionHead::kUnet) {
-      // (B, T, C_a) -> (B, C_a, T); FiLM from the sample's timestep embedding (rows 0..B-1).
-      m.head_in.resize(Ra * Ca);
-      for (int b = 0; b < B; ++b)
-        for (int t = 0; t < T_; ++t)
-          for (int k = 0; k < Ca; ++k) m.head_in[(int64_t(b) * Ca + k) * T_ + t] = h[(int64_t(b) * T_ + t) * Ca + k];
-      const T* cond = m.atemb2.data();
-      if (c.keypoints > 0) {  // Diffusion Policy's global condition: timestep and observation
-        m.head_cond.assign(m.atemb2.begin(), m.atemb2.begin() + int64_t(B) * Ca);
-        add_into(m.head_cond, m.kp_emb.data(), int64_t(B) * Ca);
-        cond = m.head_cond.data();
-      }
-      m.unet.forward(m.head_in.data(), cond, B, T_);
-      for (int b = 0; b < B; ++b)
-        for (int t = 0; t < T_; ++t)
-          for (int l = 0; l < L; ++l)
-            action_pred_[(int64_t(b) * T_ + t) * L + l] = m.unet.y[(int64_t(b) * L + l) * T_ + t];
-    } else {
-      m.resnet.forward(h, action_pred_.data(), Ra);
-    }
-  } else {
+  if (c.with_action)
+    m.action_head_forward(action_pred_);
+  else
     action_pred_.clear();
-  }
 }
 
 template <class T>
 void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
   Impl& m = *impl_;
   const ModelConfig& c = cfg_;
-  const int B = m.B, P = c.patch_dim(), C = c.hidden, Lt = c.text.tokens, Ct = c.text.width;
+  const int B = m.B, C = c.hidden, Lt = c.text.tokens, Ct = c.text.width;
   const int64_t Rv = m.video_rows();
 
   m.dtmod2.assign(m.tmod2.size(), T(0));
@@ -747,35 +840,11 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
   std::span<T> dxa, dctx_a;
   std::span<T> dcond;  // the UNet's FiLM condition gradient (B, C_a), when it ran
   if (c.with_action) {
-    const int T_ = c.action_steps, L = c.action_dim, Ca = c.action_hidden;
-    const int64_t Ra = m.action_rows();
+    const int64_t Ra = m.action_rows(), Ca = c.action_hidden;
     m.datmod2.assign(m.atmod2.size(), T(0));
     m.datemb2.assign(m.atemb2.size(), T(0));
     dxa = f.zero_buffer<T>(Ra * Ca);
-    const std::span<T> dh = f.zero_buffer<T>(Ra * Ca);
-    if (dactions) {
-      if (c.action_head == ActionHead::kUnet) {
-        const std::span<T> dy = f.buffer<T>(Ra * L);
-        const std::span<T> dhead = f.zero_buffer<T>(Ra * Ca);
-        for (int b = 0; b < B; ++b)
-          for (int t = 0; t < T_; ++t)
-            for (int l = 0; l < L; ++l) dy[(int64_t(b) * L + l) * T_ + t] = dactions[(int64_t(b) * T_ + t) * L + l];
-        // FiLM conditions on rows 0..B-1 of the timestep embedding
-        dcond = f.zero_buffer<T>(int64_t(B) * Ca);
-        m.unet.backward(dy.data(), dhead.data(), dcond.data(), B, T_);
-        add_into(m.datemb2, dcond.data(), int64_t(B) * Ca);
-        for (int b = 0; b < B; ++b)
-          for (int t = 0; t < T_; ++t)
-            for (int k = 0; k < Ca; ++k) dh[(int64_t(b) * T_ + t) * Ca + k] += dhead[(int64_t(b) * Ca + k) * T_ + t];
-      } else {
-        m.resnet.backward(dactions, dh.data(), Ra);
-      }
-    }
-    m.a_final_norm.backward(dh.data(), dxa.data(), m.a_final_table.part(1), m.a_final_table.dpart(0),
-                            m.a_final_table.dpart(1), m.a_final_table.ld(), m.a_mod_row.data(), Ra, m.ws());
-    m.datt_final.assign(m.att_final.size(), T(0));
-    m.a_final_table.backward(m.datt_final.data(), 2 * B);
-    Impl::fold(m.datt_final, 2 * B, Ca, m.datemb2);
+    dcond = m.action_head_backward(dactions, dxa, f);
     if (c.coupling == Coupling::kNone) dctx_a = f.zero_buffer<T>(int64_t(m.ctx_a.size()));
   }
 
@@ -788,44 +857,7 @@ void CovarModel<T>::backward(const T* dvideo, const T* dactions) {
     m.video_self_backward(m.vblocks[i], dxv, m.v_mod_row.data());
   }
 
-  if (c.with_action) {
-    const int T_ = c.action_steps, Ca = c.action_hidden;
-    const int64_t Ra = m.action_rows();
-    for (auto& b : m.ablocks) b.table.backward(m.datmod2.data(), 2 * B);
-    m.timestep_backward(m.a_t_embedder, m.a_t_block, m.atemb2, m.atemb2_act, m.datmod2, m.datemb2);
-    if (c.pooled_text) m.pooled_backward(m.pool_a, m.datemb2, dpooled);
-    T* dpos = m.arena.grad(m.a_pos);
-    for (int64_t r = 0; r < Ra; ++r)
-      for (int k = 0; k < Ca; ++k) dpos[(r % T_) * Ca + k] += dxa[r * Ca + k];
-    if (c.keypoints > 0) {
-      const std::span<T> demb = f.zero_buffer<T>(int64_t(B) * Ca);
-      if (!dcond.empty()) add_into(demb, dcond.data(), int64_t(B) * Ca);
-      for (int64_t r = 0; r < Ra; ++r)
-        for (int k = 0; k < Ca; ++k) demb[(r / T_) * Ca + k] += dxa[r * Ca + k];
-      const std::span<T> dkp = f.zero_buffer<T>(int64_t(B) * m.keypoints.out_dim());
-      m.kp_proj.backward(m.keypoints.out.data(), demb.data(), dkp.data(), B);
-      m.keypoints.backward(dkp.data(), B);
-      if (c.keypoint_film) add_into(dpooled, m.keypoints.dtext.data(), int64_t(B) * Ct);
-    }
-    const std::span<T> dact = f.zero_buffer<T>(Ra * Ca);
-    const std::span<T> dpre = f.zero_buffer<T>(Ra * Ca);
-    m.a_fc2.backward(m.a_act.data(), dxa.data(), dact.data(), Ra);
-    silu_backward(m.a_pre.data(), dact.data(), dpre.data(), Ra * Ca);
-    m.a_fc1.backward(m.actions_in.data(), dpre.data(), nullptr, Ra);
-    if (c.coupling == Coupling::kNone) {
-      const int S = c.tokens_per_frame(), F = c.frames;
-      const int64_t n = Lt + S;
-      const std::span<T> dimg = f.buffer<T>(int64_t(B) * S * Ct);
-      const std::span<T> first = f.buffer<T>(int64_t(B) * S * P);
-      for (int b = 0; b < B; ++b) {
-        for (int64_t k = 0; k < int64_t(Lt) * Ct; ++k)
-          dctx[int64_t(b) * Lt * Ct + k] += dctx_a[int64_t(b) * n * Ct + k];
-        std::copy_n(dctx_a.data() + (int64_t(b) * n + Lt) * Ct, int64_t(S) * Ct, dimg.data() + int64_t(b) * S * Ct);
-        std::copy_n(m.tokens_in.data() + int64_t(b) * F * S * P, int64_t(S) * P, first.data() + int64_t(b) * S * P);
-      }
-      m.image_embedder.backward(first.data(), dimg.data(), nullptr, int64_t(B) * S);
-    }
-  }
+  if (c.with_action) m.embed_actions_backward(dxa, dctx, dctx_a, dpooled, dcond, f);
 
   for (auto& b : m.vblocks) b.table.backward(m.dtmod2.data(), 2 * B);
   m.timestep_backward(m.t_embedder, m.t_block, m.temb2, m.temb2_act, m.dtmod2, m.dtemb2);

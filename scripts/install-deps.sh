@@ -16,6 +16,8 @@ training=(
   build-essential cmake ninja-build pkg-config git
   # numerics and formats
   libeigen3-dev libsuitesparse-dev libnlopt-cxx-dev libnlopt-dev libhdf5-dev zlib1g-dev libxxhash-dev
+  # .npz archives (data/numpy_io.cpp; docs/datasets.md, "Reading .npz")
+  libzip-dev
   # JIT kernels for the float GEMM tiles (model/gemm.cpp; docs/performance.md, "GEMM kernels")
   libxsmm-dev
   # run traffic encryption and authentication (comm/crypto.h): libsodium, and OpenSSL's

@@ -190,12 +190,74 @@ struct StageModel {
   ParamArena<float>& arena() { return covar ? covar->arena() : refine->arena(); }
 };
 
+// A shard whose loss or gradient was not finite (the step is then skipped).
+struct BadShard {
+  uint32_t shard;
+  bool loss, grad;
+};
+
+// The step's reduction: the shards' gradients added in shard order straight into the model's
+// gradient buffer, so the sum is bitwise the same for any worker count; the NaN/Inf test rides
+// along in the same pass.
+class ShardReduction {
+ public:
+  explicit ShardReduction(std::span<float> grads) : grads_(grads) { std::fill(grads_.begin(), grads_.end(), 0.0f); }
+  void add(uint32_t shard, std::span<const float> g, const ShardLoss& l) {
+    uint32_t nonfinite = 0;
+    for (size_t i = 0; i < grads_.size(); ++i) {
+      grads_[i] += g[i];
+      nonfinite |= uint32_t((std::bit_cast<uint32_t>(g[i]) & 0x7f800000u) == 0x7f800000u);
+    }
+    loss_.add(l);
+    const bool loss_ok = std::all_of(l.sum.begin(), l.sum.end(), [](double v) { return std::isfinite(v); });
+    if (!loss_ok || nonfinite != 0) bad_.push_back({shard, !loss_ok, nonfinite != 0});
+  }
+  const ShardLoss& loss() const { return loss_; }
+  const std::vector<BadShard>& bad() const { return bad_; }
+
+ private:
+  std::span<float> grads_;
+  ShardLoss loss_;
+  std::vector<BadShard> bad_;
+};
+
+// One training step as the run records it: what the optimizer did, the shards' loss, and the
+// wall time split four ways (docs/training.md, "Step timing"; they add up to seconds).
+struct StepResult {
+  bool interrupted = false;  // a signal arrived during the shards: nothing was applied
+  StepReport rep;
+  ShardLoss loss;
+  std::vector<BadShard> bad;
+  double lr = 0, seconds = 0, compute = 0, transfer = 0, aggregate = 0, optimizer = 0;
+  uint64_t bytes_params_out = 0, bytes_grads_in = 0;
+};
+
+// How a stage's loop ended.
+enum class StageEnd { kDone, kInterrupted, kStopped };
+
 class Coordinator {
  public:
   Coordinator(const TrainOptions& opt, RunConfig rc) : opt_(opt), rc_(std::move(rc)) {}
   int run();
 
  private:
+  // A stage's model, EMA and optimizer loaded from the checkpoint being resumed.
+  struct Resumed {
+    StageModel m;
+    std::unique_ptr<AdamW> opt;
+    std::unique_ptr<Ema> ema;
+  };
+  // The resumed checkpoint's stage state, loaded before the run directory changes (a resume that
+  // fails changes nothing); sets step_, si and stage_step. Empty for a fresh run.
+  std::optional<Resumed> load_resumed(size_t& si, int64_t& stage_step);
+  // The transport and the workers: local ones, and with dds.listen, workers from other hosts.
+  void start_workers();
+  StageEnd run_stage(size_t si, int64_t stage_step, std::optional<Resumed>& loaded);
+  // One optimizer step of stage si at stage_step: shards, reduction, update (or skip), EMA.
+  StepResult train_step(const StageConfig& sc, StageKind k, StageModel& m, AdamW& opt, Ema* ema, int64_t stage_step,
+                        int64_t nonfinite_run);
+  void log_step(const StageConfig& sc, StageKind k, int64_t stage_step, const StepResult& r, const AdamW& opt,
+                nlohmann::json& last_metrics);
   void prepare_run_dir();
   void prepare_data();
   StageModel make_model(StageKind k) const;
@@ -666,6 +728,71 @@ void Coordinator::record_build_mismatches(const std::vector<comm::BuildMismatch>
   log.sync();
 }
 
+std::optional<Coordinator::Resumed> Coordinator::load_resumed(size_t& si, int64_t& stage_step) {
+  si = 0;
+  stage_step = 0;
+  if (!resume_from_) return std::nullopt;
+  step_ = resumed_.step;
+  const auto it =
+      std::find_if(rc_.stages.begin(), rc_.stages.end(), [&](const auto& s) { return s.name == resumed_.stage; });
+  if (it == rc_.stages.end()) fail("{}: stage '{}' is not in this config", resume_from_->string(), resumed_.stage);
+  si = size_t(it - rc_.stages.begin());
+  stage_step = resumed_.stage_step;
+  if (resumed_.extra.contains("coarse_actions")) coarse_ = resumed_.extra["coarse_actions"].get<std::vector<float>>();
+  Resumed r{make_model(stage_kind(it->name)), nullptr, nullptr};
+  r.opt = std::make_unique<AdamW>(it->optim, r.m.arena());
+  r.ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, r.m.arena().params()) : nullptr;
+  load_checkpoint(*resume_from_, LoadTargets{&r.m.arena(), r.ema.get(), r.opt.get()});
+  return r;
+}
+
+void Coordinator::start_workers() {
+  comm::CommConfig cc = rc_.dds;
+  cc.run_id = fmt::format("{}-{}", rc_.name, comm::make_join_token().substr(0, 8));
+  for (char& c : cc.run_id)
+    if (!std::isalnum(static_cast<unsigned char>(c)) && c != '-' && c != '_' && c != '.') c = '_';
+  if (cc.run_id.size() > 48) cc.run_id = cc.run_id.substr(cc.run_id.size() - 48);
+  cc.join_token = comm::make_join_token();
+  if (cc.lease_ms == 0) cc.lease_ms = int(rc_.train.lease_seconds * 1000);
+  comm::CoordinatorOptions co{p_max_, uint32_t(rc_.train.shards), config_text_};
+  co.data_spec = data_spec_.to_json();
+  co.build_fingerprint = opt_.build_fingerprint;
+  co.accept_build_mismatch = opt_.accept_build_mismatch;
+  link_ = std::make_unique<comm::CoordinatorLink>(cc, co);
+  JoinInfo join;
+  join.run_id = cc.run_id;
+  join.join_token = cc.join_token;
+  join.domain_id = int(link_->domain_id());
+  if (!cc.listen.empty()) {
+    const comm::NetInterface at = comm::find_interface(cc.listen);
+    if (!at.loopback) join.coordinator = at.address;
+  }
+  join.dds_config = cc.dds_config.empty() ? "" : fs::absolute(cc.dds_config).string();
+  join.lease_ms = cc.lease_ms;
+  join.chunk_bytes = cc.chunk_bytes;
+  join.max_blocking_ms = cc.max_blocking_ms;
+  join.data = data_spec_;
+  join.config_text = config_text_;
+  join.build = opt_.build_fingerprint;
+  write_join_file(dir_.join().string(), join);
+  const std::string where = comm::describe_network(cc);
+  spdlog::info("run {}: DDS domain {}, {}; join file {}", cc.run_id, join.domain_id, where, dir_.join().string());
+  if (!join.coordinator.empty())
+    progress_->message(fmt::format("listening on {} for workers: `covar worker --join {}` (copy it to each host)",
+                                   where, dir_.join().string()));
+  children_.start(opt_.self_exe, dir_, opt_.workers, opt_.threads);
+  // The local workers, or more when [train] min_workers asks for workers joining from elsewhere.
+  const size_t want = size_t(std::max({1, rc_.train.min_workers, opt_.workers}));
+  progress_->message(fmt::format("waiting for {} worker(s) ...", want));
+  const auto ws = link_->wait_for_workers(want, comm::Millis(120000));
+  if (ws.size() < want)
+    fail("only {} of {} workers joined within 120 s (see {})", ws.size(), want, dir_.logs().string());
+  spdlog::info("{} workers ready", ws.size());
+  // The joins so far come back from the next poll as events; the first publication reaches these
+  // workers anyway, so take them now rather than publish step 1's parameters twice.
+  record_build_mismatches(link_->poll(comm::Millis(0)).mismatched);
+}
+
 int Coordinator::run() {
   config_text_ = to_toml_string(rc_.resolved);
   config_hash_ = hex64(XXH3_64bits(config_text_.data(), config_text_.size()));
@@ -674,30 +801,10 @@ int Coordinator::run() {
   init_logging("coordinator", (dir_.logs() / "coordinator.log").string());
   spdlog::info("run {} in {}", rc_.name, dir_.root.string());
 
-  // Where to start. A resumed stage's model, EMA and optimizer are loaded here, before the run
-  // directory changes (config, metrics): a resume that fails changes nothing.
+  // Where to start, then the run directory's config and record of accepted changes.
   size_t si = 0;
   int64_t stage_step = 0;
-  struct Resumed {
-    StageModel m;
-    std::unique_ptr<AdamW> opt;
-    std::unique_ptr<Ema> ema;
-  };
-  std::optional<Resumed> loaded;
-  if (resume_from_) {
-    step_ = resumed_.step;
-    const auto it =
-        std::find_if(rc_.stages.begin(), rc_.stages.end(), [&](const auto& s) { return s.name == resumed_.stage; });
-    if (it == rc_.stages.end()) fail("{}: stage '{}' is not in this config", resume_from_->string(), resumed_.stage);
-    si = size_t(it - rc_.stages.begin());
-    stage_step = resumed_.stage_step;
-    if (resumed_.extra.contains("coarse_actions")) coarse_ = resumed_.extra["coarse_actions"].get<std::vector<float>>();
-    Resumed r{make_model(stage_kind(it->name)), nullptr, nullptr};
-    r.opt = std::make_unique<AdamW>(it->optim, r.m.arena());
-    r.ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, r.m.arena().params()) : nullptr;
-    load_checkpoint(*resume_from_, LoadTargets{&r.m.arena(), r.ema.get(), r.opt.get()});
-    loaded = std::move(r);
-  }
+  std::optional<Resumed> loaded = load_resumed(si, stage_step);
   prepare_data();
   write_file_atomic(dir_.config(), config_text_);
   if (!accepted_changes_.empty()) {
@@ -719,54 +826,7 @@ int Coordinator::run() {
   p_max_ = runner_->max_param_count();
   metrics_ = std::make_unique<MetricsLog>(dir_.metrics(), step_);
   progress_ = std::make_unique<Progress>(opt_.progress, rc_.total_steps(), step_);
-
-  // Transport and workers: local ones, and with dds.listen, workers from other hosts.
-  if (opt_.workers > 0 || !rc_.dds.listen.empty()) {
-    comm::CommConfig cc = rc_.dds;
-    cc.run_id = fmt::format("{}-{}", rc_.name, comm::make_join_token().substr(0, 8));
-    for (char& c : cc.run_id)
-      if (!std::isalnum(static_cast<unsigned char>(c)) && c != '-' && c != '_' && c != '.') c = '_';
-    if (cc.run_id.size() > 48) cc.run_id = cc.run_id.substr(cc.run_id.size() - 48);
-    cc.join_token = comm::make_join_token();
-    if (cc.lease_ms == 0) cc.lease_ms = int(rc_.train.lease_seconds * 1000);
-    comm::CoordinatorOptions co{p_max_, uint32_t(rc_.train.shards), config_text_};
-    co.data_spec = data_spec_.to_json();
-    co.build_fingerprint = opt_.build_fingerprint;
-    co.accept_build_mismatch = opt_.accept_build_mismatch;
-    link_ = std::make_unique<comm::CoordinatorLink>(cc, co);
-    JoinInfo join;
-    join.run_id = cc.run_id;
-    join.join_token = cc.join_token;
-    join.domain_id = int(link_->domain_id());
-    if (!cc.listen.empty()) {
-      const comm::NetInterface at = comm::find_interface(cc.listen);
-      if (!at.loopback) join.coordinator = at.address;
-    }
-    join.dds_config = cc.dds_config.empty() ? "" : fs::absolute(cc.dds_config).string();
-    join.lease_ms = cc.lease_ms;
-    join.chunk_bytes = cc.chunk_bytes;
-    join.max_blocking_ms = cc.max_blocking_ms;
-    join.data = data_spec_;
-    join.config_text = config_text_;
-    join.build = opt_.build_fingerprint;
-    write_join_file(dir_.join().string(), join);
-    const std::string where = comm::describe_network(cc);
-    spdlog::info("run {}: DDS domain {}, {}; join file {}", cc.run_id, join.domain_id, where, dir_.join().string());
-    if (!join.coordinator.empty())
-      progress_->message(fmt::format("listening on {} for workers: `covar worker --join {}` (copy it to each host)",
-                                     where, dir_.join().string()));
-    children_.start(opt_.self_exe, dir_, opt_.workers, opt_.threads);
-    // The local workers, or more when [train] min_workers asks for workers joining from elsewhere.
-    const size_t want = size_t(std::max({1, rc_.train.min_workers, opt_.workers}));
-    progress_->message(fmt::format("waiting for {} worker(s) ...", want));
-    const auto ws = link_->wait_for_workers(want, comm::Millis(120000));
-    if (ws.size() < want)
-      fail("only {} of {} workers joined within 120 s (see {})", ws.size(), want, dir_.logs().string());
-    spdlog::info("{} workers ready", ws.size());
-    // The joins so far come back from the next poll as events; the first publication reaches these
-    // workers anyway, so take them now rather than publish step 1's parameters twice.
-    record_build_mismatches(link_->poll(comm::Millis(0)).mismatched);
-  }
+  if (opt_.workers > 0 || !rc_.dds.listen.empty()) start_workers();
 
   struct sigaction sa {};
   sa.sa_handler = on_signal;
@@ -775,209 +835,212 @@ int Coordinator::run() {
 
   int exit_code = 0;
   for (; si < rc_.stages.size(); ++si, stage_step = 0) {
-    const StageConfig& sc = rc_.stages[si];
-    const StageKind k = stage_kind(sc.name);
-    const bool resumed_here = resume_from_ && resumed_.stage == sc.name;
-    StageModel m = resumed_here ? std::move(loaded->m) : make_model(k);
-    AdamW opt = resumed_here ? std::move(*loaded->opt) : AdamW(sc.optim, m.arena());
-    std::unique_ptr<Ema> ema;
-    bool state_complete = true;  // false: interrupted before the stage's state was complete
-    if (resumed_here) {
-      ema = std::move(loaded->ema);
-      loaded.reset();
-      progress_->message(fmt::format("resumed {} at step {} ({} {}/{})", resume_from_->string(), step_, sc.name,
-                                     stage_step, sc.steps));
-      resume_from_.reset();
-    } else {
-      init_stage(si, m);
-      ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, m.arena().params()) : nullptr;
-      if (k == StageKind::kRefine) {
-        make_coarse_table(step_);
-        state_complete = !g_signal.load();  // interrupted: the coarse-action table is partial
-      }
-    }
-    progress_->message(fmt::format("stage {} ({}): {} steps, {} parameters", si, sc.name, sc.steps, m.arena().size()));
-    const size_t P = m.arena().size();
-    std::vector<float> total(P);
-    nlohmann::json last_metrics = nlohmann::json::object();
-    struct BadShard {
-      uint32_t shard;
-      bool loss, grad;
-    };
-    std::vector<BadShard> bad_shards;
-    int64_t nonfinite_run = 0;  // consecutive steps skipped as non-finite, up to this one
-    while (stage_step < sc.steps) {
-      if (g_signal.load()) break;
-      if (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step) break;
-      const auto t0 = Clock::now();
-      const comm::Traffic tr0 = link_ ? link_->traffic() : comm::Traffic{};
-      pub_.assign(p_max_, 0.0f);
-      std::copy(m.arena().params().begin(), m.arena().params().end(), pub_.begin());
-      if (k == StageKind::kRefine) std::copy(coarse_.begin(), coarse_.end(), pub_.begin() + P);
-      std::fill(total.begin(), total.end(), 0.0f);
-      ShardLoss loss;
-      bad_shards.clear();
-      run_shards(link_step_train(step_), k, pub_, [&](uint32_t s, std::span<const float> g, const ShardLoss& l) {
-        // Shard order: bitwise the same for any worker count. The exponent test (NaN/Inf) rides
-        // along in the same vectorized pass.
-        uint32_t nonfinite = 0;
-        for (size_t i = 0; i < P; ++i) {
-          total[i] += g[i];
-          nonfinite |= uint32_t((std::bit_cast<uint32_t>(g[i]) & 0x7f800000u) == 0x7f800000u);
-        }
-        loss.add(l);
-        const bool loss_ok = std::all_of(l.sum.begin(), l.sum.end(), [](double v) { return std::isfinite(v); });
-        const bool grad_ok = nonfinite == 0;
-        if (!loss_ok || !grad_ok) bad_shards.push_back({s, !loss_ok, !grad_ok});
-      });
-      if (g_signal.load()) break;
-      const auto t_copy = Clock::now();
-      std::copy(total.begin(), total.end(), m.arena().grads().begin());
-      const auto t_opt = Clock::now();
-      const double lr = sc.optim.lr * lr_factor(sc.schedule, stage_step);
-      // A non-finite loss, gradient or update skips the step the same way whatever computed it
-      // (in-process or any number of workers): the shards' results are identical bit for bit.
-      StepReport rep;
-      if (bad_shards.empty()) {
-        rep = opt.step(m.arena(), lr, stage_step);
-      } else {
-        opt.count_skipped();
-        rep.lr = lr;
-        rep.grad_norm = std::numeric_limits<double>::quiet_NaN();
-      }
-      nonfinite_run = rep.applied ? 0 : nonfinite_run + 1;
-      if (!rep.applied) {
-        std::string what;
-        for (const BadShard& b : bad_shards) {
-          const data::ShardRange r = data::shard_range(rc_.train.global_batch, rc_.train.shards, int(b.shard));
-          what += fmt::format("{}shard {} (samples {}..{} of the batch): {}", what.empty() ? "" : "; ", b.shard,
-                              r.begin, r.end - 1,
-                              b.loss && b.grad ? "loss and gradient"
-                              : b.loss         ? "loss"
-                                               : "gradient");
-        }
-        if (what.empty())
-          what = rep.nonfinite_update ? "the update (a weight or moment overflowed)" : "the summed gradient (overflow)";
-        const std::string msg =
-            fmt::format("step {}: non-finite {}: update not applied ({} in a row, {} skipped in all)", step_ + 1, what,
-                        nonfinite_run, opt.skipped_steps());
-        spdlog::info("{}", msg);  // the log file; the terminal gets it once, below
-        progress_->message(msg);
-      }
-      ++step_;
-      ++stage_step;
-      if (rep.applied && ema) ema->update(m.arena().params(), step_, stage_step);
-      const auto t1 = Clock::now();
-      const double dt = std::chrono::duration<double>(t1 - t0).count();
-      // The step's wall time split four ways (docs/training.md, "Step timing"); they add up to dt.
-      const double t_optimizer = std::chrono::duration<double>(t1 - t_opt).count();
-      double t_aggregate = aggregate_s_ + std::chrono::duration<double>(t_opt - t_copy).count();
-      const double t_compute = std::clamp(compute_s_, 0.0, std::max(0.0, dt - t_aggregate - t_optimizer));
-      double t_transfer = std::max(0.0, dt - t_compute - t_aggregate - t_optimizer);
-      if (!link_) t_aggregate += t_transfer, t_transfer = 0;  // in-process: nothing moves; the rest is bookkeeping
-      const double sps = rc_.train.global_batch / std::max(dt, 1e-9);
-      last_metrics = {{"loss", loss.mean(ShardLoss::kTotal)}};
-      if (k != StageKind::kRefine) last_metrics["loss_video"] = loss.mean(ShardLoss::kVideo);
-      if (k == StageKind::kCotrain) last_metrics["loss_action"] = loss.mean(ShardLoss::kAction);
-      if (k == StageKind::kRefine) last_metrics["loss_refine"] = loss.mean(ShardLoss::kRefine);
-      if (step_ % rc_.train.log_every == 0 || stage_step == sc.steps || !rep.applied) {
-        nlohmann::json rec = {{"step", step_},
-                              {"stage", sc.name},
-                              {"stage_step", stage_step},
-                              {"lr", lr},
-                              {"grad_norm", rep.grad_norm},
-                              {"skipped", !rep.applied},
-                              {"skipped_steps", opt.skipped_steps()},
-                              {"samples_per_s", sps},
-                              {"step_seconds", dt},
-                              {"time_compute_s", t_compute},
-                              {"time_transfer_s", t_transfer},
-                              {"time_aggregate_s", t_aggregate},
-                              {"time_optimizer_s", t_optimizer}};
-        if (link_) {  // this step's bulk bytes (docs/training.md, "Step timing")
-          const comm::Traffic& tr = link_->traffic();
-          rec["bytes_params_out"] = tr.param_bytes_out - tr0.param_bytes_out;
-          rec["bytes_grads_in"] = tr.grad_bytes_in - tr0.grad_bytes_in;
-        }
-        if (!bad_shards.empty()) {
-          rec["nonfinite_shards"] = nlohmann::json::array();
-          for (const BadShard& b : bad_shards) rec["nonfinite_shards"].push_back(b.shard);
-        }
-        rec.update(last_metrics);
-        metrics_->append(rec);
-      }
-      if (nonfinite_run >= rc_.train.max_nonfinite_steps) {
-        // Skipped steps change nothing, so the state now is the last good step's: saved under
-        // that step (and its skip count), as if it had been checkpointed then.
-        const int64_t good = step_ - nonfinite_run;
-        step_ = good;
-        stage_step -= nonfinite_run;
-        opt.set_skipped_steps(opt.skipped_steps() - nonfinite_run);
-        if (!fs::exists(dir_.checkpoints() / step_dir_name(good) / "DONE"))  // e.g. the stage's start
-          save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
-        shutdown_workers();
-        fail(
-            "{} consecutive non-finite steps (train.max_nonfinite_steps = {}): stopped; the last good step {} is "
-            "checkpointed in {}",
-            nonfinite_run, rc_.train.max_nonfinite_steps, good, dir_.checkpoints().string());
-      }
-      progress_->update(sc.name, step_, loss.mean(ShardLoss::kTotal), loss.mean(ShardLoss::kVideo),
-                        loss.mean(ShardLoss::kAction), sps);
-      const bool end = stage_step == sc.steps;
-      // A scheduled evaluation inside a stage (trainer/evaluate.h), before the step's checkpoint:
-      // a run resumed from that checkpoint has the evaluation's metrics line and never repeats it.
-      if (!opt_.skip_eval && k != StageKind::kVideoPretrain && rc_.train.eval_every > 0 &&
-          stage_step % rc_.train.eval_every == 0 && !end)
-        log_eval(EvalHooks::during_training(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_,
-                                            step_, sc.name));
-      // No periodic checkpoint inside a run of skipped steps: "latest" stays the last good one.
-      if ((rc_.checkpoint.every > 0 && step_ % rc_.checkpoint.every == 0 && nonfinite_run == 0) || end ||
-          (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step))
-        save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
-    }
-    if (g_signal.load()) {
-      if (!rc_.train.checkpoint_on_interrupt) {
-        progress_->message(fmt::format(
-            "interrupted at step {} (train.checkpoint_on_interrupt = false: no checkpoint written)", step_));
-      } else if (!state_complete) {
-        // Nothing of this stage to keep; the previous stage's end (same step) was checkpointed.
-        progress_->message(
-            fmt::format("interrupted at step {} during the {} stage's sampling job: not checkpointed "
-                        "(the latest checkpoint is the previous stage's end); continue with --resume",
-                        step_, sc.name));
-      } else {
-        save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
-        progress_->message(fmt::format("interrupted at step {} (checkpointed); continue with --resume", step_));
-      }
-      exit_code = 130;
-      break;
-    }
-    if (stage_step < sc.steps) {  // --stop-at-step
-      progress_->message(fmt::format("stopped at step {} (checkpointed); continue with --resume", step_));
-      break;
-    }
-    // Never "done" with non-finite weights (skipped updates keep them finite; this guards the
-    // weights a stage starts from, e.g. init.from).
-    if (!all_finite(m.arena().params()) || (ema && !all_finite(ema->weights())))
-      fail("stage {} ended at step {} with non-finite weights{}: not saved as the stage's result", sc.name, step_,
-           ema && !all_finite(ema->weights()) ? " (EMA)" : "");
-    // The stage's final weights (EMA when enabled), kept apart from retention.
-    {
-      CheckpointConfig keep;
-      keep.keep_last = 1;
-      CheckpointManager final_ckpt(dir_.stages() / sc.name, keep);
-      TrainState st = state_for(m, si, stage_step, last_metrics);
-      final_ckpt.save(m.arena(), ema.get(), nullptr, st);
-    }
-    // Re-run when resuming from this stage's last checkpoint; its metrics line is then kept once.
-    if (!opt_.skip_eval)
-      log_eval(EvalHooks::after_stage(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_, step_,
-                                      sc.name));
-    progress_->message(
-        fmt::format("stage {} done at step {}: weights_hash {}", sc.name, step_, hex64(weights_hash(m.arena()))));
+    const StageEnd end = run_stage(si, stage_step, loaded);
+    if (end == StageEnd::kInterrupted) exit_code = 130;
+    if (end != StageEnd::kDone) break;
   }
   shutdown_workers();
   return exit_code;
+}
+
+StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageModel& m, AdamW& opt, Ema* ema,
+                                   int64_t stage_step, int64_t nonfinite_run) {
+  StepResult r;
+  const auto t0 = Clock::now();
+  const comm::Traffic tr0 = link_ ? link_->traffic() : comm::Traffic{};
+  const size_t P = m.arena().size();
+  pub_.assign(p_max_, 0.0f);
+  std::copy(m.arena().params().begin(), m.arena().params().end(), pub_.begin());
+  if (k == StageKind::kRefine) std::copy(coarse_.begin(), coarse_.end(), pub_.begin() + P);
+  ShardReduction reduce(m.arena().grads());
+  run_shards(link_step_train(step_), k, pub_,
+             [&](uint32_t s, std::span<const float> g, const ShardLoss& l) { reduce.add(s, g.first(P), l); });
+  if (g_signal.load()) {
+    r.interrupted = true;
+    return r;
+  }
+  r.loss = reduce.loss();
+  r.bad = reduce.bad();
+  const auto t_opt = Clock::now();
+  r.lr = sc.optim.lr * lr_factor(sc.schedule, stage_step);
+  // A non-finite loss, gradient or update skips the step the same way whatever computed it
+  // (in-process or any number of workers): the shards' results are identical bit for bit.
+  if (r.bad.empty()) {
+    r.rep = opt.step(m.arena(), r.lr, stage_step);
+  } else {
+    opt.count_skipped();
+    r.rep.lr = r.lr;
+    r.rep.grad_norm = std::numeric_limits<double>::quiet_NaN();
+  }
+  if (!r.rep.applied) {
+    std::string what;
+    for (const BadShard& b : r.bad) {
+      const data::ShardRange sr = data::shard_range(rc_.train.global_batch, rc_.train.shards, int(b.shard));
+      what += fmt::format("{}shard {} (samples {}..{} of the batch): {}", what.empty() ? "" : "; ", b.shard, sr.begin,
+                          sr.end - 1,
+                          b.loss && b.grad ? "loss and gradient"
+                          : b.loss         ? "loss"
+                                           : "gradient");
+    }
+    if (what.empty())
+      what = r.rep.nonfinite_update ? "the update (a weight or moment overflowed)" : "the summed gradient (overflow)";
+    const std::string msg = fmt::format("step {}: non-finite {}: update not applied ({} in a row, {} skipped in all)",
+                                        step_ + 1, what, nonfinite_run + 1, opt.skipped_steps());
+    spdlog::info("{}", msg);  // the log file; the terminal gets it once, below
+    progress_->message(msg);
+  }
+  ++step_;
+  if (r.rep.applied && ema) ema->update(m.arena().params(), step_, stage_step + 1);
+  const auto t1 = Clock::now();
+  r.seconds = std::chrono::duration<double>(t1 - t0).count();
+  // The wall time split four ways (docs/training.md, "Step timing"); they add up to seconds.
+  r.optimizer = std::chrono::duration<double>(t1 - t_opt).count();
+  r.aggregate = aggregate_s_;
+  r.compute = std::clamp(compute_s_, 0.0, std::max(0.0, r.seconds - r.aggregate - r.optimizer));
+  r.transfer = std::max(0.0, r.seconds - r.compute - r.aggregate - r.optimizer);
+  if (!link_) r.aggregate += r.transfer, r.transfer = 0;  // in-process: nothing moves; the rest is bookkeeping
+  if (link_) {                                            // this step's bulk bytes (docs/training.md, "Step timing")
+    const comm::Traffic& tr = link_->traffic();
+    r.bytes_params_out = tr.param_bytes_out - tr0.param_bytes_out;
+    r.bytes_grads_in = tr.grad_bytes_in - tr0.grad_bytes_in;
+  }
+  return r;
+}
+
+void Coordinator::log_step(const StageConfig& sc, StageKind k, int64_t stage_step, const StepResult& r,
+                           const AdamW& opt, nlohmann::json& last_metrics) {
+  last_metrics = {{"loss", r.loss.mean(ShardLoss::kTotal)}};
+  if (k != StageKind::kRefine) last_metrics["loss_video"] = r.loss.mean(ShardLoss::kVideo);
+  if (k == StageKind::kCotrain) last_metrics["loss_action"] = r.loss.mean(ShardLoss::kAction);
+  if (k == StageKind::kRefine) last_metrics["loss_refine"] = r.loss.mean(ShardLoss::kRefine);
+  if (step_ % rc_.train.log_every != 0 && stage_step != sc.steps && r.rep.applied) return;
+  nlohmann::json rec = {{"step", step_},
+                        {"stage", sc.name},
+                        {"stage_step", stage_step},
+                        {"lr", r.lr},
+                        {"grad_norm", r.rep.grad_norm},
+                        {"skipped", !r.rep.applied},
+                        {"skipped_steps", opt.skipped_steps()},
+                        {"samples_per_s", rc_.train.global_batch / std::max(r.seconds, 1e-9)},
+                        {"step_seconds", r.seconds},
+                        {"time_compute_s", r.compute},
+                        {"time_transfer_s", r.transfer},
+                        {"time_aggregate_s", r.aggregate},
+                        {"time_optimizer_s", r.optimizer}};
+  if (link_) {
+    rec["bytes_params_out"] = r.bytes_params_out;
+    rec["bytes_grads_in"] = r.bytes_grads_in;
+  }
+  if (!r.bad.empty()) {
+    rec["nonfinite_shards"] = nlohmann::json::array();
+    for (const BadShard& b : r.bad) rec["nonfinite_shards"].push_back(b.shard);
+  }
+  rec.update(last_metrics);
+  metrics_->append(rec);
+}
+
+StageEnd Coordinator::run_stage(size_t si, int64_t stage_step, std::optional<Resumed>& loaded) {
+  const StageConfig& sc = rc_.stages[si];
+  const StageKind k = stage_kind(sc.name);
+  const bool resumed_here = resume_from_ && resumed_.stage == sc.name;
+  StageModel m = resumed_here ? std::move(loaded->m) : make_model(k);
+  AdamW opt = resumed_here ? std::move(*loaded->opt) : AdamW(sc.optim, m.arena());
+  std::unique_ptr<Ema> ema;
+  bool state_complete = true;  // false: interrupted before the stage's state was complete
+  if (resumed_here) {
+    ema = std::move(loaded->ema);
+    loaded.reset();
+    progress_->message(
+        fmt::format("resumed {} at step {} ({} {}/{})", resume_from_->string(), step_, sc.name, stage_step, sc.steps));
+    resume_from_.reset();
+  } else {
+    init_stage(si, m);
+    ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, m.arena().params()) : nullptr;
+    if (k == StageKind::kRefine) {
+      make_coarse_table(step_);
+      state_complete = !g_signal.load();  // interrupted: the coarse-action table is partial
+    }
+  }
+  progress_->message(fmt::format("stage {} ({}): {} steps, {} parameters", si, sc.name, sc.steps, m.arena().size()));
+  nlohmann::json last_metrics = nlohmann::json::object();
+  int64_t nonfinite_run = 0;  // consecutive steps skipped as non-finite, up to this one
+  while (stage_step < sc.steps) {
+    if (g_signal.load()) break;
+    if (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step) break;
+    const StepResult r = train_step(sc, k, m, opt, ema.get(), stage_step, nonfinite_run);
+    if (r.interrupted) break;
+    ++stage_step;
+    nonfinite_run = r.rep.applied ? 0 : nonfinite_run + 1;
+    log_step(sc, k, stage_step, r, opt, last_metrics);
+    if (nonfinite_run >= rc_.train.max_nonfinite_steps) {
+      // Skipped steps change nothing, so the state now is the last good step's: saved under
+      // that step (and its skip count), as if it had been checkpointed then.
+      const int64_t good = step_ - nonfinite_run;
+      step_ = good;
+      stage_step -= nonfinite_run;
+      opt.set_skipped_steps(opt.skipped_steps() - nonfinite_run);
+      if (!fs::exists(dir_.checkpoints() / step_dir_name(good) / "DONE"))  // e.g. the stage's start
+        save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
+      shutdown_workers();
+      fail(
+          "{} consecutive non-finite steps (train.max_nonfinite_steps = {}): stopped; the last good step {} is "
+          "checkpointed in {}",
+          nonfinite_run, rc_.train.max_nonfinite_steps, good, dir_.checkpoints().string());
+    }
+    progress_->update(sc.name, step_, r.loss.mean(ShardLoss::kTotal), r.loss.mean(ShardLoss::kVideo),
+                      r.loss.mean(ShardLoss::kAction), rc_.train.global_batch / std::max(r.seconds, 1e-9));
+    const bool end = stage_step == sc.steps;
+    // A scheduled evaluation inside a stage (trainer/evaluate.h), before the step's checkpoint:
+    // a run resumed from that checkpoint has the evaluation's metrics line and never repeats it.
+    if (!opt_.skip_eval && k != StageKind::kVideoPretrain && rc_.train.eval_every > 0 &&
+        stage_step % rc_.train.eval_every == 0 && !end)
+      log_eval(EvalHooks::during_training(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_, step_,
+                                          sc.name));
+    // No periodic checkpoint inside a run of skipped steps: "latest" stays the last good one.
+    if ((rc_.checkpoint.every > 0 && step_ % rc_.checkpoint.every == 0 && nonfinite_run == 0) || end ||
+        (opt_.stop_at_step >= 0 && step_ >= opt_.stop_at_step))
+      save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
+  }
+  if (g_signal.load()) {
+    if (!rc_.train.checkpoint_on_interrupt) {
+      progress_->message(
+          fmt::format("interrupted at step {} (train.checkpoint_on_interrupt = false: no checkpoint written)", step_));
+    } else if (!state_complete) {
+      // Nothing of this stage to keep; the previous stage's end (same step) was checkpointed.
+      progress_->message(
+          fmt::format("interrupted at step {} during the {} stage's sampling job: not checkpointed "
+                      "(the latest checkpoint is the previous stage's end); continue with --resume",
+                      step_, sc.name));
+    } else {
+      save_checkpoint(m, opt, ema.get(), si, stage_step, last_metrics);
+      progress_->message(fmt::format("interrupted at step {} (checkpointed); continue with --resume", step_));
+    }
+    return StageEnd::kInterrupted;
+  }
+  if (stage_step < sc.steps) {  // --stop-at-step
+    progress_->message(fmt::format("stopped at step {} (checkpointed); continue with --resume", step_));
+    return StageEnd::kStopped;
+  }
+  // Never "done" with non-finite weights (skipped updates keep them finite; this guards the
+  // weights a stage starts from, e.g. init.from).
+  if (!all_finite(m.arena().params()) || (ema && !all_finite(ema->weights())))
+    fail("stage {} ended at step {} with non-finite weights{}: not saved as the stage's result", sc.name, step_,
+         ema && !all_finite(ema->weights()) ? " (EMA)" : "");
+  // The stage's final weights (EMA when enabled), kept apart from retention.
+  {
+    CheckpointConfig keep;
+    keep.keep_last = 1;
+    CheckpointManager final_ckpt(dir_.stages() / sc.name, keep);
+    TrainState st = state_for(m, si, stage_step, last_metrics);
+    final_ckpt.save(m.arena(), ema.get(), nullptr, st);
+  }
+  // Re-run when resuming from this stage's last checkpoint; its metrics line is then kept once.
+  if (!opt_.skip_eval)
+    log_eval(
+        EvalHooks::after_stage(rc_, dir_, *runner_, m.covar.get(), m.refine.get(), ema.get(), coarse_, step_, sc.name));
+  progress_->message(
+      fmt::format("stage {} done at step {}: weights_hash {}", sc.name, step_, hex64(weights_hash(m.arena()))));
+  return StageEnd::kDone;
 }
 
 }  // namespace

@@ -228,26 +228,28 @@ struct Deflated {
   uint32_t crc = 0;
 };
 
-// One member "m.npy" of method 8 with the given deflate payload, whose central directory
-// declares usize (0xFFFFFFFF with cd_extra: the zip64 extra that follows).
-Bytes crafted_zip(const Deflated& d, uint32_t usize, const Bytes& cd_extra) {
+// One member "m.npy" of method 8 with the given deflate payload, whose headers declare usize
+// (0xFFFFFFFF with extra: the zip64 extra that follows, in the local header and the central
+// directory alike, as numpy's force_zip64 writes it).
+Bytes crafted_zip(const Deflated& d, uint32_t usize, const Bytes& extra) {
   const Bytes& payload = d.payload;
   Bytes z;
   const std::string name = "m.npy";
   put32(z, 0x04034b50);
   put16(z, 45), put16(z, 0), put16(z, 8), put16(z, 0), put16(z, 0x21);
   put32(z, d.crc), put32(z, static_cast<uint32_t>(payload.size())), put32(z, usize);
-  put16(z, static_cast<uint16_t>(name.size())), put16(z, 0);
+  put16(z, static_cast<uint16_t>(name.size())), put16(z, static_cast<uint16_t>(extra.size()));
   z.insert(z.end(), name.begin(), name.end());
+  z.insert(z.end(), extra.begin(), extra.end());
   z.insert(z.end(), payload.begin(), payload.end());
   const uint32_t cd_off = static_cast<uint32_t>(z.size());
   put32(z, 0x02014b50);
   put16(z, 45), put16(z, 45), put16(z, 0), put16(z, 8), put16(z, 0), put16(z, 0x21);
   put32(z, d.crc), put32(z, static_cast<uint32_t>(payload.size())), put32(z, usize);
-  put16(z, static_cast<uint16_t>(name.size())), put16(z, static_cast<uint16_t>(cd_extra.size()));
+  put16(z, static_cast<uint16_t>(name.size())), put16(z, static_cast<uint16_t>(extra.size()));
   put16(z, 0), put16(z, 0), put16(z, 0), put32(z, 0), put32(z, 0);
   z.insert(z.end(), name.begin(), name.end());
-  z.insert(z.end(), cd_extra.begin(), cd_extra.end());
+  z.insert(z.end(), extra.begin(), extra.end());
   const uint32_t cd_size = static_cast<uint32_t>(z.size()) - cd_off;
   put32(z, 0x06054b50);
   put16(z, 0), put16(z, 0), put16(z, 1), put16(z, 1);
@@ -276,7 +278,7 @@ TEST(HostileInput, ZipDeclaringGigabytesAllocatesOnlyWhatItInflates) {
   // 4 GiB - 1 declared for a stream of 1000 bytes: no 4 GiB buffer, an error.
   write_file(dir / "claims.npz", crafted_zip(payload, 0xFFFFFFFE, {}));
   EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "claims.npz"); }), "claims.npz", "key 'm.npy'",
-                       "corrupt deflate data: 1000 bytes, the archive declares 4294967294");
+                       "corrupt data: 1000 bytes, the archive declares 4294967294");
   // Declared smaller than the stream: stops at the declared size.
   write_file(dir / "short.npz", crafted_zip(payload, 10, {}));
   EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "short.npz"); }), "short.npz", "more than the declared 10 bytes");
@@ -294,12 +296,13 @@ TEST(HostileInput, ZipTruncatedZip64ExtraFieldIsRefused) {
   Bytes extra;
   put16(extra, 0x0001), put16(extra, 0);  // says usize follows, holds nothing
   write_file(dir / "z64.npz", crafted_zip(payload, 0xFFFFFFFF, extra));
-  EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "z64.npz"); }), "z64.npz", "key 'm.npy'",
-                       "truncated zip64 extra field");
+  // libzip refuses both before any member is read (its directory parser, ZIP_CHECKCONS).
+  EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "z64.npz"); }), "z64.npz", "key '/'", "Zip archive inconsistent");
   Bytes overlong;
   put16(overlong, 0x0001), put16(overlong, 64), put64(overlong, 16);  // claims 64, holds 8
   write_file(dir / "z64b.npz", crafted_zip(payload, 0xFFFFFFFF, overlong));
-  EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "z64b.npz"); }), "z64b.npz", "corrupt zip extra field");
+  EXPECT_ONE_LINE_WITH(error_of([&] { read_zip(dir / "z64b.npz"); }), "z64b.npz", "key '/'",
+                       "Zip archive inconsistent");
   // The well-formed variant reads.
   Bytes good;
   put16(good, 0x0001), put16(good, 8), put64(good, 16);
