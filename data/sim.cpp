@@ -121,19 +121,8 @@ SimState SimState::from_vector(const std::vector<double>& v, int joints) {
 // Tasks
 
 const char* group_name(TaskGroup g) {
-  switch (g) {
-    case TaskGroup::kDrawer:
-      return "drawer";
-    case TaskGroup::kCabinet:
-      return "cabinet";
-    case TaskGroup::kLight:
-      return "light";
-    case TaskGroup::kPick:
-      return "pick";
-    case TaskGroup::kPush:
-      return "push";
-  }
-  return "?";
+  static constexpr const char* kNames[] = {"drawer", "cabinet", "light", "pick", "push"};  // TaskGroup's order
+  return kNames[static_cast<int>(g)];
 }
 
 const std::vector<TaskSpec>& all_tasks() {

@@ -7,6 +7,15 @@
 
 namespace covar {
 
+namespace {
+// y (C, T) += bias (C), each channel's value along its row.
+template <class T>
+void add_channel_bias(T* y, const T* bias, int channels, int len) {
+  for (int o = 0; o < channels; ++o)
+    for (int t = 0; t < len; ++t) y[int64_t(o) * len + t] += bias[o];
+}
+}  // namespace
+
 // ---- Conv1d -----------------------------------------------------------------------------------
 
 template <class T>
@@ -57,11 +66,7 @@ void Conv1d<T>::forward(const T* x, T* y, int B, int tin, Buf<T>& cols) const {
     im2col(x + int64_t(b) * cin * tin, cols.data(), cin, tin, kernel, stride, pad, tout);
     T* yb = y + int64_t(b) * cout * tout;
     gemm<T>(false, false, cout, tout, ck, w, cols.data(), yb, false, arena->workspace());  // (Cout, Tout)
-    if (bias >= 0) {
-      const T* bv = arena->param(bias);
-      for (int o = 0; o < cout; ++o)
-        for (int t = 0; t < tout; ++t) yb[int64_t(o) * tout + t] += bv[o];
-    }
+    if (bias >= 0) add_channel_bias(yb, arena->param(bias), cout, tout);
   }
 }
 
@@ -119,11 +124,7 @@ void ConvTranspose1d<T>::forward(const T* x, T* y, int B, int tin, Buf<T>& cols)
     gemm<T>(true, false, ck, tin, cin, w, x + int64_t(b) * cin * tin, cols.data(), false, arena->workspace());
     std::fill(yb, yb + int64_t(cout) * tout, T(0));
     col2im_add(cols.data(), yb, cout, tout, kernel, stride, pad, tin);
-    if (bias >= 0) {
-      const T* bv = arena->param(bias);
-      for (int o = 0; o < cout; ++o)
-        for (int t = 0; t < tout; ++t) yb[int64_t(o) * tout + t] += bv[o];
-    }
+    if (bias >= 0) add_channel_bias(yb, arena->param(bias), cout, tout);
   }
 }
 

@@ -10,22 +10,13 @@
 namespace covar {
 
 StageKind stage_kind(const std::string& name) {
-  if (name == "video_pretrain") return StageKind::kVideoPretrain;
-  if (name == "cotrain") return StageKind::kCotrain;
-  if (name == "refine") return StageKind::kRefine;
+  for (size_t i = 0; i < kStageKindNames.size(); ++i)
+    if (name == kStageKindNames[i]) return StageKind(i);
   fail("unknown stage '{}' (video_pretrain, cotrain or refine)", name);
 }
 
 const char* stage_name(StageKind k) {
-  switch (k) {
-    case StageKind::kVideoPretrain:
-      return "video_pretrain";
-    case StageKind::kCotrain:
-      return "cotrain";
-    case StageKind::kRefine:
-      return "refine";
-  }
-  return "?";
+  return kStageKindNames[size_t(k)];
 }
 
 ModelConfig JobConfig::model_for(StageKind k) const {

@@ -4,6 +4,7 @@
 // same code, so a shard's result does not depend on where it was computed.
 #pragma once
 
+#include <array>
 #include <cstdint>
 #include <memory>
 #include <span>
@@ -25,6 +26,7 @@
 namespace covar {
 
 enum class StageKind : uint32_t { kVideoPretrain = 0, kCotrain = 1, kRefine = 2 };
+inline constexpr std::array<const char*, 3> kStageKindNames{"video_pretrain", "cotrain", "refine"};
 StageKind stage_kind(const std::string& name);
 const char* stage_name(StageKind k);
 
