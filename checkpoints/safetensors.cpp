@@ -7,6 +7,7 @@
 #include <cstring>
 #include <set>
 
+#include "core/bytes.h"
 #include "core/error.h"
 #include "core/file_io.h"
 
@@ -247,15 +248,6 @@ const SafetensorsFile::Tensor* SafetensorsFile::find(std::string_view name) cons
 std::span<const uint8_t> SafetensorsFile::bytes(const Tensor& t) const {
   return {bytes_.data() + data_start_ + t.begin, t.end - t.begin};
 }
-
-namespace {
-template <class S>
-S load_le(const uint8_t* p) {
-  S v;
-  std::memcpy(&v, p, sizeof(S));
-  return v;
-}
-}  // namespace
 
 void SafetensorsFile::to_float(const Tensor& t, std::span<float> out) const {
   COVAR_ASSERT(out.size() == t.numel, "tensor '{}': {} floats for {} elements", t.name, out.size(), t.numel);

@@ -8,6 +8,7 @@
 #include <filesystem>
 #include <fstream>
 
+#include "core/bytes.h"
 #include "core/error.h"
 #include "core/file_io.h"
 
@@ -26,23 +27,6 @@ Bytes read_file(const std::string& path) {
 void write_file(const std::string& path, const Bytes& bytes) {
   write_file_atomic(path, std::string_view(reinterpret_cast<const char*>(bytes.data()), bytes.size()));
 }
-
-namespace {
-
-template <class T>
-T load_le(const uint8_t* p) {
-  T v;
-  std::memcpy(&v, p, sizeof(T));
-  return v;
-}
-template <class T>
-void put_le(Bytes& b, T v) {
-  const size_t n = b.size();
-  b.resize(n + sizeof(T));
-  std::memcpy(b.data() + n, &v, sizeof(T));
-}
-
-}  // namespace
 
 // ---------------------------------------------------------------------------------------------
 // npy
@@ -216,7 +200,7 @@ Bytes make_npy(const NpyArray& a) {
   const size_t total = 10 + h.size() + 1;
   h += std::string((64 - total % 64) % 64, ' ') + "\n";
   Bytes out = {0x93, 'N', 'U', 'M', 'P', 'Y', 1, 0};
-  put_le<uint16_t>(out, static_cast<uint16_t>(h.size()));
+  append_le<uint16_t>(out, static_cast<uint16_t>(h.size()));
   out.insert(out.end(), h.begin(), h.end());
   out.insert(out.end(), a.data.begin(), a.data.end());
   return out;

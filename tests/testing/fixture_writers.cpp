@@ -8,6 +8,7 @@
 
 #include <fmt/format.h>
 
+#include "core/bytes.h"
 #include "core/error.h"
 
 namespace covar::data {
@@ -15,13 +16,6 @@ namespace covar::data {
 namespace fs = std::filesystem;
 
 namespace {
-
-template <class T>
-void put_le(Bytes& b, T v) {
-  const size_t n = b.size();
-  b.resize(n + sizeof(T));
-  std::memcpy(b.data() + n, &v, sizeof(T));
-}
 
 Bytes deflate_raw(const Bytes& in) {
   z_stream zs{};
@@ -43,13 +37,13 @@ class Pickler {
   void op(uint8_t c) { out.push_back(c); }
   void str(const std::string& s) {
     op('X');
-    put_le<uint32_t>(out, static_cast<uint32_t>(s.size()));
+    append_le<uint32_t>(out, static_cast<uint32_t>(s.size()));
     out.insert(out.end(), s.begin(), s.end());
     memoize();
   }
   void bytes(const std::string& s) {
     op('B');
-    put_le<uint32_t>(out, static_cast<uint32_t>(s.size()));
+    append_le<uint32_t>(out, static_cast<uint32_t>(s.size()));
     out.insert(out.end(), s.begin(), s.end());
     memoize();
   }
@@ -67,11 +61,11 @@ class Pickler {
       op(static_cast<uint8_t>(v));
     } else if (v >= INT32_MIN && v <= INT32_MAX) {
       op('J');
-      put_le<int32_t>(out, static_cast<int32_t>(v));
+      append_le<int32_t>(out, static_cast<int32_t>(v));
     } else {
       op(0x8a);
       op(8);
-      put_le<int64_t>(out, v);
+      append_le<int64_t>(out, v);
     }
   }
   void memoize() {
@@ -81,7 +75,7 @@ class Pickler {
       op(static_cast<uint8_t>(next_memo_));
     } else {
       op('r');
-      put_le<uint32_t>(out, next_memo_);
+      append_le<uint32_t>(out, next_memo_);
     }
     ++next_memo_;
   }
@@ -229,53 +223,53 @@ Bytes make_zip(const std::vector<std::pair<std::string, Bytes>>& members, bool d
     const uint32_t offset = static_cast<uint32_t>(out.size());
     const uint16_t method = deflate ? 8 : 0;
     // Local header with zip64 sizes (numpy opens members with force_zip64=True).
-    put_le<uint32_t>(out, 0x04034b50);
-    put_le<uint16_t>(out, 45);
-    put_le<uint16_t>(out, 0);
-    put_le<uint16_t>(out, method);
-    put_le<uint16_t>(out, 0);     // time
-    put_le<uint16_t>(out, 0x21);  // date 1980-01-01
-    put_le<uint32_t>(out, crc);
-    put_le<uint32_t>(out, 0xFFFFFFFF);
-    put_le<uint32_t>(out, 0xFFFFFFFF);
-    put_le<uint16_t>(out, static_cast<uint16_t>(name.size()));
-    put_le<uint16_t>(out, 20);
+    append_le<uint32_t>(out, 0x04034b50);
+    append_le<uint16_t>(out, 45);
+    append_le<uint16_t>(out, 0);
+    append_le<uint16_t>(out, method);
+    append_le<uint16_t>(out, 0);     // time
+    append_le<uint16_t>(out, 0x21);  // date 1980-01-01
+    append_le<uint32_t>(out, crc);
+    append_le<uint32_t>(out, 0xFFFFFFFF);
+    append_le<uint32_t>(out, 0xFFFFFFFF);
+    append_le<uint16_t>(out, static_cast<uint16_t>(name.size()));
+    append_le<uint16_t>(out, 20);
     out.insert(out.end(), name.begin(), name.end());
-    put_le<uint16_t>(out, 0x0001);
-    put_le<uint16_t>(out, 16);
-    put_le<uint64_t>(out, content.size());
-    put_le<uint64_t>(out, comp.size());
+    append_le<uint16_t>(out, 0x0001);
+    append_le<uint16_t>(out, 16);
+    append_le<uint64_t>(out, content.size());
+    append_le<uint64_t>(out, comp.size());
     out.insert(out.end(), comp.begin(), comp.end());
     // Central directory entry (plain 32-bit sizes).
-    put_le<uint32_t>(cd, 0x02014b50);
-    put_le<uint16_t>(cd, 45);
-    put_le<uint16_t>(cd, 45);
-    put_le<uint16_t>(cd, 0);
-    put_le<uint16_t>(cd, method);
-    put_le<uint16_t>(cd, 0);
-    put_le<uint16_t>(cd, 0x21);
-    put_le<uint32_t>(cd, crc);
-    put_le<uint32_t>(cd, static_cast<uint32_t>(comp.size()));
-    put_le<uint32_t>(cd, static_cast<uint32_t>(content.size()));
-    put_le<uint16_t>(cd, static_cast<uint16_t>(name.size()));
-    put_le<uint16_t>(cd, 0);
-    put_le<uint16_t>(cd, 0);
-    put_le<uint16_t>(cd, 0);
-    put_le<uint16_t>(cd, 0);
-    put_le<uint32_t>(cd, 0x01800000);  // external attributes: -rw-------
-    put_le<uint32_t>(cd, offset);
+    append_le<uint32_t>(cd, 0x02014b50);
+    append_le<uint16_t>(cd, 45);
+    append_le<uint16_t>(cd, 45);
+    append_le<uint16_t>(cd, 0);
+    append_le<uint16_t>(cd, method);
+    append_le<uint16_t>(cd, 0);
+    append_le<uint16_t>(cd, 0x21);
+    append_le<uint32_t>(cd, crc);
+    append_le<uint32_t>(cd, static_cast<uint32_t>(comp.size()));
+    append_le<uint32_t>(cd, static_cast<uint32_t>(content.size()));
+    append_le<uint16_t>(cd, static_cast<uint16_t>(name.size()));
+    append_le<uint16_t>(cd, 0);
+    append_le<uint16_t>(cd, 0);
+    append_le<uint16_t>(cd, 0);
+    append_le<uint16_t>(cd, 0);
+    append_le<uint32_t>(cd, 0x01800000);  // external attributes: -rw-------
+    append_le<uint32_t>(cd, offset);
     cd.insert(cd.end(), name.begin(), name.end());
   }
   const uint32_t cd_off = static_cast<uint32_t>(out.size());
   out.insert(out.end(), cd.begin(), cd.end());
-  put_le<uint32_t>(out, 0x06054b50);
-  put_le<uint16_t>(out, 0);
-  put_le<uint16_t>(out, 0);
-  put_le<uint16_t>(out, static_cast<uint16_t>(members.size()));
-  put_le<uint16_t>(out, static_cast<uint16_t>(members.size()));
-  put_le<uint32_t>(out, static_cast<uint32_t>(cd.size()));
-  put_le<uint32_t>(out, cd_off);
-  put_le<uint16_t>(out, 0);
+  append_le<uint32_t>(out, 0x06054b50);
+  append_le<uint16_t>(out, 0);
+  append_le<uint16_t>(out, 0);
+  append_le<uint16_t>(out, static_cast<uint16_t>(members.size()));
+  append_le<uint16_t>(out, static_cast<uint16_t>(members.size()));
+  append_le<uint32_t>(out, static_cast<uint32_t>(cd.size()));
+  append_le<uint32_t>(out, cd_off);
+  append_le<uint16_t>(out, 0);
   return out;
 }
 
