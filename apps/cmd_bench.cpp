@@ -244,20 +244,150 @@ std::string default_config() {
   return "configs/bench.toml";
 }
 
+struct BenchOpts {
+  std::string config;
+  std::vector<std::string> overrides;
+  int threads = 1, batch = 8, steps = 10, warmup = 3, sample_steps = 30, sample_runs = 5;
+  int workers = 0, gemm_n = 1024;
+  std::string json;
+  bool skip_sample = false;
+  std::vector<int> sgemm_probe;  // N THREADS RUNS
+};
+
+// Every figure `covar bench` prints and writes.
+struct BenchFigures {
+  GemmPrecision precision = GemmPrecision::kFp32;
+  int batch = 0;
+  ModelPlan plan;
+  Stats peak, sample, fma, libs;
+  TrainResult tr;
+  double flops_step = 0, gflops = 0, rss = 0;
+  LibrarySgemm lib;
+  DistResult dist;
+};
+
+BenchFigures measure(const BenchOpts& o) {
+  BenchFigures f;
+  const RunConfig rc = load_run_config(o.config, o.overrides, false);
+  set_gemm_precision(rc.train.precision);  // train.precision=bf16 measures the bf16 products
+  f.precision = rc.train.precision;
+  f.plan = plan_model(rc.model, nullptr);
+  f.batch = o.batch;
+  f.peak = gemm_peak(o.gemm_n, 7);
+  f.tr = bench_train(rc, f.batch, o.steps, o.warmup);
+  f.flops_step = f.plan.train_flops_per_sample * f.batch;
+  f.gflops = f.flops_step / f.tr.step_s.median / 1e9;
+  if (!o.skip_sample) f.sample = bench_sample(rc, o.sample_steps, o.sample_runs);
+  f.rss = peak_rss_mib();
+  // The limits, after the model's measurements (the library runs in child processes).
+  f.fma = stats_of(fma_peak_gflops(o.threads, 21));
+  f.lib = library_sgemm_peak(o.gemm_n, o.threads, 7);
+  f.libs = stats_of(f.lib.gflops);
+  if (o.workers > 0) {
+    std::vector<std::string> ov = o.overrides;
+    ov.push_back(fmt::format("train.global_batch={}", f.batch));
+    // The simulator's actions have 4 dims (configs/bench.toml).
+    if (rc.model.with_action && rc.model.action_dim != 4) ov.push_back("model.action_dim=4");
+    f.dist = bench_distributed(o.config, ov, o.workers, o.threads, 2);
+  }
+  return f;
+}
+
+void print_figures(const BenchOpts& o, const BenchFigures& f) {
+  const int B = f.batch;
+  fmt::print("covar bench: {} (B={}, {} thread{}, {} products)\n", o.config, B, o.threads, o.threads > 1 ? "s" : "",
+             kind_name(f.precision, kGemmPrecisionNames));
+  fmt::print("  {:<34} {:>10} {:>10} {:>10}\n", "", "min", "median", "max");
+  auto row = [](const std::string& what, const Stats& s, double k, const std::string& unit) {
+    fmt::print("  {:<34} {:>10.4g} {:>10.4g} {:>10.4g}  {}\n", what, s.min * k, s.median * k, s.max * k, unit);
+  };
+  row(fmt::format("GEMM peak {}³ (covar)", o.gemm_n), f.peak, 1.0, "GFLOP/s");
+  if (f.libs.n > 0)
+    row(fmt::format("library SGEMM {}³", o.gemm_n), f.libs, 1.0,
+        fmt::format("GFLOP/s {}", fs::path(f.lib.library).parent_path().filename().string()));
+  else
+    fmt::print("  {:<34} {:>10}  {}\n", fmt::format("library SGEMM {}³", o.gemm_n), "-", f.lib.note);
+  row(fmt::format("FMA peak ({})", fma_isa()), f.fma, 1.0, "GFLOP/s (the max is the peak)");
+  row(fmt::format("train step ({} steps)", f.tr.step_s.n), f.tr.step_s, 1e3, "ms");
+  fmt::print("  {:<34} {:>10.4g} samples/s, {:.4g} GFLOP/s\n", "  at the median", B / f.tr.step_s.median, f.gflops);
+  fmt::print("  {:<34} {:>10.0f}% of covar's GEMM peak, {} of the library SGEMM, {:.0f}% of the FMA peak\n", "  share",
+             100.0 * f.gflops / f.peak.median,
+             f.libs.n > 0 ? fmt::format("{:.0f}%", 100.0 * f.gflops / f.libs.median) : std::string("-"),
+             100.0 * f.gflops / f.fma.max);
+  fmt::print("  {:<34} {:>10.4g} GFLOP (plan), {:.3g} C++ allocations, {:.3g} page faults\n", "  per step",
+             f.flops_step / 1e9, f.tr.allocs_per_step, f.tr.faults_per_step);
+  if (!o.skip_sample)
+    row(fmt::format("sampling {} steps, B=1 ({} runs)", o.sample_steps, f.sample.n), f.sample, 1e3, "ms");
+  fmt::print("  {:<34} {:>10.1f} MiB\n", "peak resident memory", f.rss);
+  if (o.workers == 0) return;
+  const DistResult& d = f.dist;
+  fmt::print("  distributed: {} workers x {} thread{}, {} steps of `covar train` (after step 2)\n", o.workers,
+             o.threads, o.threads > 1 ? "s" : "", d.steps);
+  row("  step", d.step_s, 1e3, "ms");
+  fmt::print("  {:<34} {:>10.4g} samples/s\n", "  at the median", B / d.step_s.median);
+  if (!d.split) {
+    fmt::print("  (this covar train does not record the compute/transfer split)\n");
+    return;
+  }
+  row("  compute", d.compute_s, 1e3, "ms");
+  row("  transfer", d.transfer_s, 1e3, "ms");
+  row("  aggregation", d.aggregate_s, 1e3, "ms");
+  row("  optimizer", d.optimizer_s, 1e3, "ms");
+  fmt::print("  {:<34} {:>10.1f} %\n", "  transfer + aggregation share",
+             100.0 * (d.transfer_s.median + d.aggregate_s.median) / d.step_s.median);
+}
+
+nlohmann::json figures_json(const BenchOpts& o, const BenchFigures& f) {
+  const int B = f.batch;
+  nlohmann::json j = {
+      {"config", o.config},
+      {"threads", o.threads},
+      {"precision", kind_name(f.precision, kGemmPrecisionNames)},
+      {"batch", B},
+      {"params", f.plan.total_params},
+      {"gemm_peak_gflops", to_json(f.peak)},
+      {"gemm_size", o.gemm_n},
+      {"train_step_s", to_json(f.tr.step_s)},
+      {"samples_per_s", B / f.tr.step_s.median},
+      {"train_flops_per_step", f.flops_step},
+      {"gflops", f.gflops},
+      {"peak_share", f.gflops / f.peak.median},
+      {"fma_peak_gflops", to_json(f.fma)},
+      {"fma_isa", fma_isa()},
+      {"library_sgemm_gflops", f.libs.n > 0 ? to_json(f.libs) : nlohmann::json()},
+      {"library_sgemm", f.lib.library},
+      {"library_sgemm_note", f.lib.note},
+      {"shares",
+       {{"gemm", f.gflops / f.peak.median},
+        {"library_sgemm", f.libs.n > 0 ? nlohmann::json(f.gflops / f.libs.median) : nlohmann::json()},
+        {"fma", f.gflops / f.fma.max}}},
+      {"allocations_per_step", f.tr.allocs_per_step},
+      {"page_faults_per_step", f.tr.faults_per_step},
+      {"peak_rss_mib", f.rss},
+  };
+  if (!o.skip_sample) j["sample_s"] = to_json(f.sample), j["sample_steps"] = o.sample_steps;
+  if (o.workers > 0) {
+    const DistResult& d = f.dist;
+    nlohmann::json dj = {{"workers", o.workers},
+                         {"steps", d.steps},
+                         {"step_s", to_json(d.step_s)},
+                         {"samples_per_s", B / d.step_s.median}};
+    if (d.split) {
+      dj["compute_s"] = to_json(d.compute_s);
+      dj["transfer_s"] = to_json(d.transfer_s);
+      dj["aggregate_s"] = to_json(d.aggregate_s);
+      dj["optimizer_s"] = to_json(d.optimizer_s);
+    }
+    j["distributed"] = dj;
+  }
+  return j;
+}
+
 }  // namespace
 
 void add_bench_command(CLI::App& app) {
   auto* cmd = app.add_subcommand("bench", "Measure GEMM peak, training step and sampling speed");
-  struct Opts {
-    std::string config;
-    std::vector<std::string> overrides;
-    int threads = 1, batch = 8, steps = 10, warmup = 3, sample_steps = 30, sample_runs = 5;
-    int workers = 0, gemm_n = 1024;
-    std::string json;
-    bool skip_sample = false;
-    std::vector<int> sgemm_probe;  // N THREADS RUNS
-  };
-  auto o = std::make_shared<Opts>();
+  auto o = std::make_shared<BenchOpts>();
   config_arg(cmd->add_option("config", o->config, "Run or model config (default configs/bench.toml)"));
   overrides_arg(cmd->add_option("overrides", o->overrides, "key=value overrides"));
   cmd->add_option("--threads", o->threads, "Threads for every measurement")->capture_default_str();
@@ -291,119 +421,14 @@ void add_bench_command(CLI::App& app) {
     if (o->config.empty()) o->config = default_config();
     tune_allocator();
     set_num_threads(o->threads);
-    const RunConfig rc = load_run_config(o->config, o->overrides, false);
-    set_gemm_precision(rc.train.precision);  // train.precision=bf16 measures the bf16 products
-    const ModelPlan plan = plan_model(rc.model, nullptr);
-    const int B = o->batch;
-
-    const Stats peak = gemm_peak(o->gemm_n, 7);
-    const TrainResult tr = bench_train(rc, B, o->steps, o->warmup);
-    const double flops_step = plan.train_flops_per_sample * B;
-    const double gflops = flops_step / tr.step_s.median / 1e9;
-    Stats sample;
-    if (!o->skip_sample) sample = bench_sample(rc, o->sample_steps, o->sample_runs);
-    const double rss = peak_rss_mib();
-    // The limits, after the model's measurements (the library runs in child processes).
-    const Stats fma = stats_of(fma_peak_gflops(o->threads, 21));
-    const LibrarySgemm lib = library_sgemm_peak(o->gemm_n, o->threads, 7);
-    const Stats libs = stats_of(lib.gflops);
-    DistResult dist;
-    if (o->workers > 0) {
-      std::vector<std::string> ov = o->overrides;
-      ov.push_back(fmt::format("train.global_batch={}", B));
-      // The simulator's actions have 4 dims (configs/bench.toml).
-      if (rc.model.with_action && rc.model.action_dim != 4) ov.push_back("model.action_dim=4");
-      dist = bench_distributed(o->config, ov, o->workers, o->threads, 2);
-    }
-
-    fmt::print("covar bench: {} (B={}, {} thread{}, {} products)\n", o->config, B, o->threads,
-               o->threads > 1 ? "s" : "", kind_name(rc.train.precision, kGemmPrecisionNames));
-    fmt::print("  {:<34} {:>10} {:>10} {:>10}\n", "", "min", "median", "max");
-    auto row = [](const char* what, const Stats& s, double k, const char* unit) {
-      fmt::print("  {:<34} {:>10.4g} {:>10.4g} {:>10.4g}  {}\n", what, s.min * k, s.median * k, s.max * k, unit);
-    };
-    row(fmt::format("GEMM peak {}³ (covar)", o->gemm_n).c_str(), peak, 1.0, "GFLOP/s");
-    if (libs.n > 0)
-      row(fmt::format("library SGEMM {}³", o->gemm_n).c_str(), libs, 1.0,
-          fmt::format("GFLOP/s {}", fs::path(lib.library).parent_path().filename().string()).c_str());
+    const BenchFigures f = measure(*o);
+    print_figures(*o, f);
+    if (o->json.empty()) return;
+    const nlohmann::json j = figures_json(*o, f);
+    if (o->json == "-")
+      fmt::print("{}\n", j.dump(2));
     else
-      fmt::print("  {:<34} {:>10}  {}\n", fmt::format("library SGEMM {}³", o->gemm_n), "-", lib.note);
-    row(fmt::format("FMA peak ({})", fma_isa()).c_str(), fma, 1.0, "GFLOP/s (the max is the peak)");
-    row(fmt::format("train step ({} steps)", tr.step_s.n).c_str(), tr.step_s, 1e3, "ms");
-    fmt::print("  {:<34} {:>10.4g} samples/s, {:.4g} GFLOP/s\n", "  at the median", B / tr.step_s.median, gflops);
-    fmt::print("  {:<34} {:>10.0f}% of covar's GEMM peak, {} of the library SGEMM, {:.0f}% of the FMA peak\n",
-               "  share", 100.0 * gflops / peak.median,
-               libs.n > 0 ? fmt::format("{:.0f}%", 100.0 * gflops / libs.median) : std::string("-"),
-               100.0 * gflops / fma.max);
-    fmt::print("  {:<34} {:>10.4g} GFLOP (plan), {:.3g} C++ allocations, {:.3g} page faults\n", "  per step",
-               flops_step / 1e9, tr.allocs_per_step, tr.faults_per_step);
-    if (!o->skip_sample)
-      row(fmt::format("sampling {} steps, B=1 ({} runs)", o->sample_steps, sample.n).c_str(), sample, 1e3, "ms");
-    fmt::print("  {:<34} {:>10.1f} MiB\n", "peak resident memory", rss);
-    if (o->workers > 0) {
-      fmt::print("  distributed: {} workers x {} thread{}, {} steps of `covar train` (after step 2)\n", o->workers,
-                 o->threads, o->threads > 1 ? "s" : "", dist.steps);
-      row("  step", dist.step_s, 1e3, "ms");
-      fmt::print("  {:<34} {:>10.4g} samples/s\n", "  at the median", B / dist.step_s.median);
-      if (dist.split) {
-        row("  compute", dist.compute_s, 1e3, "ms");
-        row("  transfer", dist.transfer_s, 1e3, "ms");
-        row("  aggregation", dist.aggregate_s, 1e3, "ms");
-        row("  optimizer", dist.optimizer_s, 1e3, "ms");
-        fmt::print("  {:<34} {:>10.1f} %\n", "  transfer + aggregation share",
-                   100.0 * (dist.transfer_s.median + dist.aggregate_s.median) / dist.step_s.median);
-      } else {
-        fmt::print("  (this covar train does not record the compute/transfer split)\n");
-      }
-    }
-
-    if (!o->json.empty()) {
-      nlohmann::json j = {
-          {"config", o->config},
-          {"threads", o->threads},
-          {"precision", kind_name(rc.train.precision, kGemmPrecisionNames)},
-          {"batch", B},
-          {"params", plan.total_params},
-          {"gemm_peak_gflops", to_json(peak)},
-          {"gemm_size", o->gemm_n},
-          {"train_step_s", to_json(tr.step_s)},
-          {"samples_per_s", B / tr.step_s.median},
-          {"train_flops_per_step", flops_step},
-          {"gflops", gflops},
-          {"peak_share", gflops / peak.median},
-          {"fma_peak_gflops", to_json(fma)},
-          {"fma_isa", fma_isa()},
-          {"library_sgemm_gflops", libs.n > 0 ? to_json(libs) : nlohmann::json()},
-          {"library_sgemm", lib.library},
-          {"library_sgemm_note", lib.note},
-          {"shares",
-           {{"gemm", gflops / peak.median},
-            {"library_sgemm", libs.n > 0 ? nlohmann::json(gflops / libs.median) : nlohmann::json()},
-            {"fma", gflops / fma.max}}},
-          {"allocations_per_step", tr.allocs_per_step},
-          {"page_faults_per_step", tr.faults_per_step},
-          {"peak_rss_mib", rss},
-      };
-      if (!o->skip_sample) j["sample_s"] = to_json(sample), j["sample_steps"] = o->sample_steps;
-      if (o->workers > 0) {
-        nlohmann::json d = {{"workers", o->workers},
-                            {"steps", dist.steps},
-                            {"step_s", to_json(dist.step_s)},
-                            {"samples_per_s", B / dist.step_s.median}};
-        if (dist.split) {
-          d["compute_s"] = to_json(dist.compute_s);
-          d["transfer_s"] = to_json(dist.transfer_s);
-          d["aggregate_s"] = to_json(dist.aggregate_s);
-          d["optimizer_s"] = to_json(dist.optimizer_s);
-        }
-        j["distributed"] = d;
-      }
-      if (o->json == "-") {
-        fmt::print("{}\n", j.dump(2));
-      } else {
-        write_file_atomic(o->json, j.dump(2) + "\n");
-      }
-    }
+      write_file_atomic(o->json, j.dump(2) + "\n");
   });
 }
 
