@@ -179,10 +179,11 @@ TEST_F(Report, TinyRunPageLoadsInChromiumWithTheRunsNumbers) {
             std::string::npos)
       << last_loss;
   EXPECT_GT(last_loss.size(), 6u);  // so the rounding above shows fewer digits than the file has
-  if (lines.back().contains("skipped"))
+  if (lines.back().contains("skipped")) {
     EXPECT_NE(html.find(std::string("<td data-key=\"skipped\" title=\"") + lines.back()["skipped"].dump() + "\">" +
                         (lines.back()["skipped"].get<bool>() ? "yes" : "no") + "</td>"),
               std::string::npos);
+  }
   for (const auto& c : curves(html, "chart-skipped")) EXPECT_EQ(c.series, "skipped_steps");
   for (const char* id : {"chart-loss", "chart-success", "chart-success-groups", "chart-loss-video", "chart-loss-action",
                          "chart-loss-refine", "chart-lr", "chart-grad-norm", "chart-skipped", "chart-throughput",

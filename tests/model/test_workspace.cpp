@@ -101,7 +101,9 @@ TEST(Workspace, ParallelTasksBorrowFromTheirOwnThreadsStack) {
   }
   // Each thread's tasks reuse that thread's one place; the two threads' places differ.
   for (int t = 0; t < 2; ++t) EXPECT_LE(by_thread[t].size(), 1u);
-  if (!by_thread[0].empty() && !by_thread[1].empty()) EXPECT_NE(*by_thread[0].begin(), *by_thread[1].begin());
+  if (!by_thread[0].empty() && !by_thread[1].empty()) {
+    EXPECT_NE(*by_thread[0].begin(), *by_thread[1].begin());
+  }
 }
 
 // A model step borrows all its scratch from the arena's workspace; once warm, a step neither

@@ -354,13 +354,7 @@ TEST_F(Pipeline, KilledCoordinatorResumesToTheSameWeights) {
   // without a shutdown, say so and exit 3, each reaped here by PID.
   const std::vector<pid_t> orphans = covar::testing::child_pids();
   EXPECT_EQ(orphans.size(), 2u);
-  for (pid_t pid : orphans) {
-    int status = 0;
-    const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(30);
-    while (::waitpid(pid, &status, WNOHANG) == 0 && std::chrono::steady_clock::now() < deadline)
-      std::this_thread::sleep_for(std::chrono::milliseconds(10));  // polling a child's exit
-    EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 3) << "worker " << pid << " status " << status;
-  }
+  for (pid_t pid : orphans) EXPECT_EQ(covar::testing::wait_process(pid, 30, "orphaned worker"), 3) << "worker " << pid;
   for (const char* log : {"worker-0.out", "worker-1.out"})
     EXPECT_NE(read(run_dir / "logs" / log).find("the coordinator is gone without a shutdown"), std::string::npos)
         << read(run_dir / "logs" / log);
