@@ -127,6 +127,16 @@ void small_backward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<cons
   }
 }
 
+// Where group g's head h starts in each buffer: the offset in the query layout (q, o, their
+// gradients) and in the key/value layout (k, v, theirs).
+struct HeadAt {
+  int64_t q, k, v, o;
+};
+HeadAt head_at(const SdpaShape& s, int64_t g, int64_t h) {
+  const int64_t qr = s.q.row(g, 0), kr = s.kv.row(g, 0), col = h * s.head_dim;
+  return {qr * s.ldq + col, kr * s.ldk + col, kr * s.ldv + col, qr * s.ldo + col};
+}
+
 }  // namespace
 
 template <class T>
@@ -140,11 +150,12 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
   const T scale = T(1) / std::sqrt(T(D));
   const int64_t qs = s.q.token_stride, ks = s.kv.token_stride;
   parallel_for(static_cast<int>(G * NH), [&](int task) {
-    const int64_t g = task / NH, h = task % NH;
-    const T* qg = q + s.q.row(g, 0) * s.ldq + h * D;
-    const T* kg = k + s.kv.row(g, 0) * s.ldk + h * D;
-    const T* vg = v + s.kv.row(g, 0) * s.ldv + h * D;
-    T* og = o + s.q.row(g, 0) * s.ldo + h * D;
+    const int64_t g = task / NH;
+    const HeadAt at = head_at(s, g, task % NH);
+    const T* qg = q + at.q;
+    const T* kg = k + at.k;
+    const T* vg = v + at.v;
+    T* og = o + at.o;
     T* pg = probs.data() + task * nq * nk;
     const uint8_t* m = key_mask ? key_mask + g * nk : nullptr;
     if (nq <= kSmallLen && nk <= kSmallLen) {
@@ -176,14 +187,9 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
   add_flops(uint64_t(8 * G * NH * nq * nk * D));  // dV, dP, dQ, dK
   const int64_t qs = s.q.token_stride, ks = s.kv.token_stride;
   parallel_for(static_cast<int>(G * NH), [&](int task) {
-    const int64_t g = task / NH, h = task % NH;
-    const T* qg = q + s.q.row(g, 0) * s.ldq + h * D;
-    const T* kg = k + s.kv.row(g, 0) * s.ldk + h * D;
-    const T* vg = v + s.kv.row(g, 0) * s.ldv + h * D;
-    const T* dog = dout + s.q.row(g, 0) * s.ldo + h * D;
-    T* dqg = dq + s.q.row(g, 0) * s.ldq + h * D;
-    T* dkg = dk + s.kv.row(g, 0) * s.ldk + h * D;
-    T* dvg = dv + s.kv.row(g, 0) * s.ldv + h * D;
+    const HeadAt at = head_at(s, task / NH, task % NH);
+    const T *qg = q + at.q, *kg = k + at.k, *vg = v + at.v, *dog = dout + at.o;
+    T *dqg = dq + at.q, *dkg = dk + at.k, *dvg = dv + at.v;
     const T* pg = probs.data() + task * nq * nk;
     if (nq <= kSmallLen && nk <= kSmallLen) {
       small_backward<T>({qg, qs * s.ldq}, {kg, ks * s.ldk}, {vg, ks * s.ldv}, {dog, qs * s.ldo}, pg, {dqg, qs * s.ldq},

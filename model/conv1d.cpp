@@ -1,6 +1,8 @@
 #include "model/conv1d.h"
 
 #include <cmath>
+#include <utility>
+#include <vector>
 
 #include "core/error.h"
 #include "model/gemm.h"
@@ -14,20 +16,28 @@ void add_channel_bias(T* y, const T* bias, int channels, int len) {
   for (int o = 0; o < channels; ++o)
     for (int t = 0; t < len; ++t) y[int64_t(o) * len + t] += bias[o];
 }
+
+// The fields both convolutions share, and their parameters: the weight of weight_shape (PyTorch's
+// layout of each), a bias (co) when asked.
+template <class Conv, class T>
+void init_conv(Conv& c, ParamArena<T>& a, const std::string& name, int ci, int co, int k, int s, int p, bool with_bias,
+               std::vector<int64_t> weight_shape) {
+  c.arena = &a;
+  c.cin = ci;
+  c.cout = co;
+  c.kernel = k;
+  c.stride = s;
+  c.pad = p;
+  c.weight = a.add(name + ".weight", std::move(weight_shape));
+  c.bias = with_bias ? a.add(name + ".bias", {co}) : -1;
+}
 }  // namespace
 
 // ---- Conv1d -----------------------------------------------------------------------------------
 
 template <class T>
 void Conv1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, int k, int s, int p, bool with_bias) {
-  arena = &a;
-  cin = ci;
-  cout = co;
-  kernel = k;
-  stride = s;
-  pad = p;
-  weight = a.add(name + ".weight", {co, ci, k});
-  bias = with_bias ? a.add(name + ".bias", {co}) : -1;
+  init_conv(*this, a, name, ci, co, k, s, p, with_bias, {co, ci, k});
 }
 
 namespace {
@@ -101,14 +111,7 @@ void Conv1d<T>::backward(const T* x, const T* dy, T* dx, int B, int tin, Buf<T>&
 template <class T>
 void ConvTranspose1d<T>::init(ParamArena<T>& a, const std::string& name, int ci, int co, int k, int s, int p,
                               bool with_bias) {
-  arena = &a;
-  cin = ci;
-  cout = co;
-  kernel = k;
-  stride = s;
-  pad = p;
-  weight = a.add(name + ".weight", {ci, co, k});
-  bias = with_bias ? a.add(name + ".bias", {co}) : -1;
+  init_conv(*this, a, name, ci, co, k, s, p, with_bias, {ci, co, k});
 }
 
 // y[co, t·stride − pad + k] += Σ_ci x[ci, t] · w[ci, co, k]: the adjoint of Conv1d's im2col with
