@@ -2,7 +2,9 @@
 
 #include <algorithm>
 #include <atomic>
+#include <cstdlib>
 #include <cstring>
+#include <iterator>
 #include <mutex>
 
 #if defined(__AVX512BF16__)
@@ -37,10 +39,21 @@ const char* xsmm_target(GemmPrecision p) {
 #endif
 }
 
+// libxsmm_init() puts OMP_PROC_BIND=TRUE and I_MPI_SHM_HEAP=1 into the process environment
+// when they are unset (libxsmm 1.17, src/libxsmm_main.c). covar uses no OpenMP of its own, but
+// every process it starts inherits the environment, and libgomp (loaded with OpenBLAS) then binds
+// each child's main thread to the first CPU when it starts: all local workers of a run shared one
+// core while the others idled (the distributed bench step was 2x slower than its shards). So
+// what libxsmm added is taken out again; a value the user set is left alone.
 void init_libxsmm() {
   static std::once_flag once;
   std::call_once(once, [] {
+    constexpr const char* kAdded[] = {"OMP_PROC_BIND", "I_MPI_SHM_HEAP"};
+    bool had[std::size(kAdded)];
+    for (size_t i = 0; i < std::size(kAdded); ++i) had[i] = std::getenv(kAdded[i]) != nullptr;
     libxsmm_init();
+    for (size_t i = 0; i < std::size(kAdded); ++i)
+      if (!had[i]) ::unsetenv(kAdded[i]);
     libxsmm_set_target_arch(xsmm_target(GemmPrecision(g_precision.load())));
   });
 }

@@ -1,6 +1,7 @@
 #include "worker/worker.h"
 
 #include <fmt/format.h>
+#include <sched.h>
 #include <signal.h>
 #include <spawn.h>
 #include <spdlog/spdlog.h>
@@ -368,6 +369,13 @@ int run_worker(const WorkerProcessOptions& opt) {
   auto link = std::make_unique<comm::WorkerLink>(cc, wo);
   const comm::Admission adm = link->join(comm::Millis(int64_t(opt.join_timeout_s) * 1000));
   spdlog::info("admitted as worker {} ({} parameters, {} threads)", adm.worker_id, adm.param_count, opt.threads);
+  // A worker confined to fewer CPUs than it has threads runs them in turn (an OMP_PROC_BIND or
+  // taskset inherited from the environment, say: model/gemm.cpp's init_libxsmm).
+  if (cpu_set_t cpus; ::sched_getaffinity(0, sizeof cpus, &cpus) == 0 && CPU_COUNT(&cpus) < int(opt.threads))
+    spdlog::warn(
+        "this process may run on {} CPU(s) but has {} threads: they take turns (check taskset, "
+        "OMP_PROC_BIND, GOMP_CPU_AFFINITY)",
+        CPU_COUNT(&cpus), opt.threads);
   if (DataSpec::from_json(adm.data_spec, "the coordinator's admission").hash != info.data.hash)
     fail("run {}: the coordinator's dataset is not the one its join file names (a stale join file?)", info.run_id);
   fmt::print(stderr, "covar worker: joined run {} as worker {} (DDS domain {}, {}); data {}\n", info.run_id,
