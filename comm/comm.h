@@ -19,6 +19,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <cstring>
+#include <functional>
 #include <memory>
 #include <span>
 #include <string>
@@ -33,7 +34,7 @@ class ConfigNode;
 
 namespace covar::comm {
 
-inline constexpr uint32_t kProtocolVersion = 4;  // docs/protocol.md, "Versioning"
+inline constexpr uint32_t kProtocolVersion = 5;  // docs/protocol.md, "Versioning"
 
 using Millis = std::chrono::milliseconds;
 
@@ -125,6 +126,27 @@ struct ShardGradient {
   ShardLoss loss;
 };
 
+// What a worker says of one shard when the workers reduce (train.reduce = "workers"): its loss,
+// its compute time and whether its gradient held a NaN or Inf; the gradient itself only goes into
+// the chain's sum.
+struct ShardReport {
+  uint64_t step = 0;
+  uint32_t shard = 0;
+  uint32_t worker_id = 0;
+  uint64_t param_version = 0;
+  ShardLoss loss;
+  bool nonfinite = false;
+};
+
+// The chain's total: the sum of every shard's gradient in shard order, from the last worker of the
+// chain. grad points into the link's buffers and stays valid until the next begin_step().
+struct ReducedGradient {
+  uint64_t step = 0;
+  uint32_t worker_id = 0;
+  uint64_t param_version = 0;
+  std::span<const float> grad;
+};
+
 // A worker admitted although its build fingerprint differs (CoordinatorOptions::accept_build_mismatch).
 struct BuildMismatch {
   WorkerInfo worker;
@@ -136,7 +158,11 @@ struct CoordinatorEvents {
   std::vector<uint32_t> gone;             // workers lost (liveliness or clean exit)
   std::vector<ShardGradient> shards;      // shards completed for the current step
   std::vector<BuildMismatch> mismatched;  // admitted with another build (once per worker)
-  bool empty() const { return ready.empty() && gone.empty() && shards.empty() && mismatched.empty(); }
+  std::vector<ShardReport> reports;       // shard reports of the current step's chain
+  std::vector<ReducedGradient> reduced;   // the chain's total (at most one per step)
+  bool empty() const {
+    return ready.empty() && gone.empty() && shards.empty() && mismatched.empty() && reports.empty() && reduced.empty();
+  }
 };
 
 struct CoordinatorOptions {
@@ -181,6 +207,21 @@ class CoordinatorLink {
   // replaces the earlier assignment and discards its partial chunks (a complete shard stays).
   // Returns false (and sends nothing) when the worker is not, or no longer, ready.
   bool assign(uint32_t worker_id, uint32_t stage, uint64_t param_version, std::span<const uint32_t> shards);
+  // The workers reduce (docs/protocol.md, "Reduction among the workers"): `chain` lists workers
+  // and their contiguous shard ranges in shard order, ranges[i] = [first, end), covering
+  // [0, shard_count). Each worker gets its range and its neighbours: it adds its shards to the sum
+  // of the shards before them, which its predecessor sends it, and passes the result on; the last
+  // one sends the total here (events.reduced), every worker a report per shard (events.reports).
+  // Returns false (and sends nothing) when a worker of the chain is not, or no longer, ready.
+  struct ChainPart {
+    uint32_t worker_id = 0;
+    uint32_t first = 0, end = 0;
+  };
+  bool assign_chain(uint32_t stage, uint64_t param_version, std::span<const ChainPart> chain);
+  // Gives up the current step's chain (a worker of it was lost or stalled): its reports and
+  // partial total are forgotten, and the step's shards are collected one by one again, through
+  // assign().
+  void abandon_chain();
 
   // Waits up to timeout for something to happen, handles everything that arrived, returns the
   // events (possibly empty on timeout). Returns as soon as there is at least one event.
@@ -220,6 +261,18 @@ struct Assignment {
   uint32_t stage = 0;
   uint64_t param_version = 0;
   std::vector<uint32_t> shards;
+  // A place in a reduction chain (CoordinatorLink::assign_chain); shards is then a contiguous
+  // range. prev: the worker whose sum of the shards before ours we add to (-1: we are first, the
+  // sum starts at zero); next: the worker we pass our sum to (-1: the coordinator).
+  bool chain = false;
+  int64_t prev = -1, next = -1;
+};
+
+enum class FoldStatus {
+  complete,    // every chunk of the predecessor's sum arrived (and was handed to on_chunk)
+  superseded,  // an assignment or control came meanwhile (next() returns it): the chain is given up
+  timeout,
+  coordinator_gone,
 };
 
 struct Control {
@@ -282,6 +335,16 @@ class WorkerLink {
   // every call of a shard. Chunk i covers floats [i*chunk_floats, min(P, (i+1)*chunk_floats)).
   void send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,
                             const ShardLoss& loss, size_t chunk_begin, size_t chunk_end);
+  // Chain reduction (Assignment::chain). A shard's report to the coordinator.
+  void send_report(uint64_t step, uint32_t shard, uint64_t param_version, const ShardLoss& loss, bool nonfinite);
+  // Sends chunks [chunk_begin, chunk_end) of this worker's sum (the sum of shards [0, our end)) to
+  // the assignment's next worker, or to the coordinator when it has none. The first call of a step
+  // waits (up to timeout) until the next worker's reader is matched, and fails when it is not.
+  void send_fold(const Assignment& a, std::span<const float> sum, size_t chunk_begin, size_t chunk_end, Millis timeout);
+  // Receives the predecessor's sum of assignment `a` into dest (dest.size() floats: the step's
+  // gradient size), calling on_chunk(i) as chunk i arrives, in arrival order.
+  FoldStatus receive_fold(const Assignment& a, std::span<float> dest, const std::function<void(size_t)>& on_chunk,
+                          Millis timeout);
   size_t chunk_count(size_t floats) const;  // chunks of a vector of that many floats
   size_t chunk_floats() const;
 

@@ -98,6 +98,7 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
   send_buf.assign(detail::kMaxSealedChunk, 0);
   shards.resize(o.shard_count);
   for (auto& st : shards) st.have.assign(chunks, 0);
+  total.have.assign(chunks, 0);
 }
 
 void CoordinatorLink::Impl::process(Clock::time_point now) {
@@ -363,6 +364,7 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
                           (uint64_t{g.shard} << 32) | g.chunk, counters, s.cfg.run_id, plain))
     return;
   crypto::BodyReader r(plain);
+  if (g.chunk == detail::kReportChunk) return on_report(g.shard, w->second, r);
   const auto step_of = r.get<uint64_t>();
   const auto worker_id = r.get<uint32_t>();
   const auto param_version = r.get<uint64_t>();
@@ -392,8 +394,9 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
     return;
   }
   const size_t P = step_floats;
-  if (g.shard >= opt.shard_count || chunk_count != step_chunks || g.chunk >= chunk_count || total_floats != P ||
-      n_floats != chunk_len(g.chunk, P, s.chunk_floats)) {
+  const bool is_total = g.shard == detail::kReducedShard;
+  if ((!is_total && g.shard >= opt.shard_count) || chunk_count != step_chunks || g.chunk >= chunk_count ||
+      total_floats != P || n_floats != chunk_len(g.chunk, P, s.chunk_floats)) {
     ++counters.malformed;
     return;
   }
@@ -401,7 +404,13 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
     ++counters.bad_checksum;
     return;
   }
-  ShardState& st = shards[g.shard];
+  if (is_total != chain) {  // a chain's total without a chain, or a shard's gradient within one
+    ++counters.unassigned;
+    return;
+  }
+  // The chain's total goes where shard 0's gradient would: one of them is collected per step.
+  ShardState& st = is_total ? total : shards[g.shard];
+  const size_t slot = is_total ? 0 : g.shard;
   if (st.complete) {
     ++counters.duplicate;
     return;
@@ -425,16 +434,64 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
     return;
   }
   const size_t cap = opt.param_count;
-  float* dst = grads.data() + static_cast<size_t>(g.shard) * cap + static_cast<size_t>(g.chunk) * s.chunk_floats;
+  float* dst = grads.data() + slot * cap + static_cast<size_t>(g.chunk) * s.chunk_floats;
   std::memcpy(dst, payload.data(), payload.size());
   traffic.grad_bytes_in += payload.size();
   st.have[g.chunk] = 1;
   if (++st.received == step_chunks) {
     st.complete = true;
-    events.shards.push_back(ShardGradient{step, g.shard, worker_id, st.version,
-                                          std::span<const float>(grads.data() + static_cast<size_t>(g.shard) * cap, P),
-                                          st.loss});
+    const std::span<const float> all(grads.data() + slot * cap, P);
+    if (is_total)
+      events.reduced.push_back(ReducedGradient{step, worker_id, st.version, all});
+    else
+      events.shards.push_back(ShardGradient{step, g.shard, worker_id, st.version, all, st.loss});
   }
+}
+
+// A shard's report in a chain: step, worker id, parameter version, loss, non-finite flag.
+void CoordinatorLink::Impl::on_report(uint32_t shard, const WorkerRec& w, crypto::BodyReader& r) {
+  ShardReport rep;
+  rep.step = r.get<uint64_t>();
+  rep.shard = shard;
+  rep.worker_id = r.get<uint32_t>();
+  rep.param_version = r.get<uint64_t>();
+  for (double& x : rep.loss.sum) x = r.get<double>();
+  for (double& x : rep.loss.count) x = r.get<double>();
+  rep.loss.compute_seconds = r.get<double>();
+  const auto flag = r.get<uint8_t>();
+  if (!r.done() || flag > 1 || shard >= opt.shard_count) {
+    ++counters.malformed;
+    return;
+  }
+  rep.nonfinite = flag == 1;
+  if (rep.worker_id != w.info.worker_id) {
+    ++counters.unknown_sender;
+    return;
+  }
+  if (!step_started || rep.step > step) {
+    ++counters.future;
+    return;
+  }
+  if (rep.step < step) {
+    ++counters.stale;
+    return;
+  }
+  ShardState& st = shards[shard];
+  if (st.complete) {
+    ++counters.duplicate;
+    return;
+  }
+  if (!chain || st.worker != static_cast<int64_t>(rep.worker_id)) {
+    ++counters.unassigned;
+    return;
+  }
+  if (rep.param_version != st.version) {
+    ++(rep.param_version < st.version ? counters.stale : counters.malformed);
+    return;
+  }
+  st.complete = true;
+  st.loss = rep.loss;
+  events.reports.push_back(rep);
 }
 
 void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count,
@@ -454,7 +511,8 @@ void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t 
 }
 
 void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t worker_id, uint64_t step_of,
-                                             uint32_t stage, uint64_t param_version, std::span<const uint32_t> list) {
+                                             uint32_t stage, uint64_t param_version, std::span<const uint32_t> list,
+                                             const ChainTail* chain_tail) {
   covar_wire_Assignment a{};
   a.worker_id = worker_id;
   dds::set_str(a.run_id, run_id);
@@ -462,6 +520,10 @@ void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t w
   crypto::BodyWriter b(body);
   b.put(step_of).put(stage).put(param_version).put(static_cast<uint32_t>(list.size()));
   b.bytes(list.data(), list.size() * sizeof(uint32_t));
+  if (chain_tail) {
+    b.put(chain_tail->prev).put(chain_tail->next);
+    b.bytes(chain_tail->prev_guid.v.data(), 16).bytes(chain_tail->next_guid.v.data(), 16);
+  }
   assign_s.seal(body, crypto::Ad(crypto::Topic::assign).str(run_id).u32(worker_id).bytes(), sealed);
   detail::set_sealed(a.sealed, sealed);
   write(assign_w, a, "covar_assignment");
@@ -529,15 +591,71 @@ void CoordinatorLink::begin_step(uint64_t step, size_t grad_floats) {
   m.step_chunks = detail::chunk_count_for(grad_floats, m.s.chunk_floats);
   m.step = step;
   m.step_started = true;
-  for (auto& st : m.shards) {
+  auto reset = [](Impl::ShardState& st) {
     st.worker = -1;
     st.version = 0;
     std::fill(st.have.begin(), st.have.end(), 0);
     st.received = 0;
     st.complete = false;
     st.loss = {};
-  }
+  };
+  for (auto& st : m.shards) reset(st);
+  reset(m.total);
+  m.chain = false;
+  m.tail = -1;
   m.events.shards.clear();  // their spans point into buffers that are about to be reused
+  m.events.reports.clear();
+  m.events.reduced.clear();
+}
+
+bool CoordinatorLink::assign_chain(uint32_t stage, uint64_t param_version, std::span<const ChainPart> parts) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(m.step_started, "assign_chain() before begin_step()");
+  COVAR_ASSERT(!parts.empty() && parts.front().first == 0 && parts.back().end == m.opt.shard_count,
+               "a chain must cover the step's shards");
+  for (size_t i = 0; i < parts.size(); ++i) {
+    COVAR_ASSERT(parts[i].first < parts[i].end && (i == 0 || parts[i].first == parts[i - 1].end),
+                 "chain ranges must be contiguous and non-empty");
+    auto w = m.workers.find(parts[i].worker_id);
+    if (w == m.workers.end() || w->second.state != Impl::State::ready) return false;
+  }
+  m.chain = true;
+  m.tail = parts.back().worker_id;
+  m.total.worker = m.tail;
+  m.total.version = param_version;
+  for (size_t i = 0; i < parts.size(); ++i) {
+    std::vector<uint32_t> list;
+    for (uint32_t sh = parts[i].first; sh < parts[i].end; ++sh) {
+      Impl::ShardState& st = m.shards[sh];
+      st.worker = parts[i].worker_id;
+      st.version = param_version;
+      list.push_back(sh);
+    }
+    Impl::ChainTail t;
+    if (i > 0) t.prev = parts[i - 1].worker_id, t.prev_guid = m.workers.at(parts[i - 1].worker_id).guid;
+    if (i + 1 < parts.size()) t.next = parts[i + 1].worker_id, t.next_guid = m.workers.at(parts[i + 1].worker_id).guid;
+    m.write_assignment(m.s.cfg.run_id, parts[i].worker_id, m.step, stage, param_version, list, &t);
+  }
+  return true;
+}
+
+void CoordinatorLink::abandon_chain() {
+  Impl& m = *impl_;
+  if (!m.chain) return;
+  m.chain = false;
+  m.tail = -1;
+  for (auto& st : m.shards) {
+    st.worker = -1;
+    std::fill(st.have.begin(), st.have.end(), 0);
+    st.received = 0;
+    st.complete = false;
+    st.loss = {};
+  }
+  m.total.complete = false;
+  m.total.received = 0;
+  std::fill(m.total.have.begin(), m.total.have.end(), 0);
+  m.events.reports.clear();
+  m.events.reduced.clear();
 }
 
 bool CoordinatorLink::assign(uint32_t worker_id, uint32_t stage, uint64_t param_version,

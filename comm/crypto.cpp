@@ -87,7 +87,7 @@ RunKeys derive_run_keys(std::string_view run_id, std::string_view secret) {
   uint8_t master[crypto_kdf_KEYBYTES];
   crypto_generichash(master, sizeof master, m.data(), m.size(), nullptr, 0);
   RunKeys k;
-  for (uint8_t t = static_cast<uint8_t>(Topic::join); t <= static_cast<uint8_t>(Topic::control); ++t)
+  for (uint8_t t = static_cast<uint8_t>(Topic::join); t <= static_cast<uint8_t>(Topic::fold); ++t)
     crypto_kdf_derive_from_key(k.topic[t].data(), k.topic[t].size(), t, kKdfContext, master);
   sodium_memzero(master, sizeof master);
   sodium_memzero(m.data(), m.size());

@@ -34,7 +34,7 @@
 
 namespace covar::comm::crypto {
 
-enum class Topic : uint8_t { join = 1, reply, ready, assign, params, grad, control };
+enum class Topic : uint8_t { join = 1, reply, ready, assign, params, grad, control, fold };
 enum class Cipher : uint8_t { aes256gcm = 1, xchacha20poly1305 = 2 };
 
 using Key = std::array<uint8_t, 32>;
@@ -51,7 +51,7 @@ const char* cipher_name(Cipher c);
 
 // The per-topic keys of a run, derived from its id and secret.
 struct RunKeys {
-  std::array<Key, 8> topic{};  // index = Topic
+  std::array<Key, 9> topic{};  // index = Topic
   const Key& operator[](Topic t) const { return topic[static_cast<size_t>(t)]; }
 };
 RunKeys derive_run_keys(std::string_view run_id, std::string_view secret);

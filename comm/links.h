@@ -38,6 +38,12 @@ inline constexpr size_t kMaxSealedChunk = 4194560;
 // chunk's are fewer.
 inline constexpr size_t kGradHeaderBytes = 8 + 4 + 8 + 4 + 8 + 8 + 8 * 4 + 8 * 4 + 8;
 static_assert(kMaxSealedChunk >= kMaxChunkFloats * 4 + kGradHeaderBytes + crypto::kOverhead);
+// On covar_grad: the shard key of the chain's total, and the chunk key of a shard's report.
+inline constexpr uint32_t kReducedShard = 0xFFFFFFFFu;
+inline constexpr uint32_t kReportChunk = 0xFFFFFFFFu;
+// A chain assignment's tail after the shard list: prev, next (worker ids, -1: none / the
+// coordinator) and their participants.
+inline constexpr size_t kChainTailBytes = 8 + 8 + 16 + 16;
 
 // The sealed bytes of a sample, as a span the Opener decrypts in place.
 template <class Seq>
@@ -135,13 +141,18 @@ struct CoordinatorLink::Impl {
                dds::Clock::time_point now);
   void on_ready(const covar_wire_Ready& r, const dds::Guid& from);
   void on_grad(const covar_wire_GradChunk& g, const dds::Guid& from);
+  void on_report(uint32_t shard, const WorkerRec& w, crypto::BodyReader& r);
   void check_liveliness();
   void flush_replies(dds::Clock::time_point now);
   void check_ready();
   void write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count, uint64_t total,
                          const float* p, size_t n, uint64_t sum);
+  struct ChainTail {
+    int64_t prev = -1, next = -1;
+    dds::Guid prev_guid, next_guid;
+  };
   void write_assignment(std::string_view run_id, uint32_t worker_id, uint64_t step, uint32_t stage,
-                        uint64_t param_version, std::span<const uint32_t> shards);
+                        uint64_t param_version, std::span<const uint32_t> shards, const ChainTail* chain = nullptr);
   void write_control(std::string_view run_id, uint64_t seq, uint32_t kind, uint64_t step, std::string_view reason);
   // Writes; a write that fails (it cannot hand the sample to DDS within max_blocking_ms) says which
   // matched readers belong to no worker of the run. Writers are KEEP_LAST, so a reader that never
@@ -169,8 +180,13 @@ struct CoordinatorLink::Impl {
   crypto::Sealer reply_s, assign_s, params_s, control_s;
   std::vector<uint8_t> send_buf;  // a sealed parameter chunk, allocated and pre-faulted once
 
-  std::vector<float> grads;  // (S, P): shard s at [s*P, (s+1)*P)
+  std::vector<float> grads;  // (S, P): shard s at [s*P, (s+1)*P); the chain's total in shard 0's place
   std::vector<ShardState> shards;
+  // The current step's chain, when the workers reduce: reports arrive per shard (ShardState's
+  // complete), the total from `tail` into grads[0, P).
+  bool chain = false;
+  int64_t tail = -1;
+  ShardState total;
   uint64_t step = 0;
   bool step_started = false;
   size_t step_floats = 0;  // gradient floats expected at this step (<= opt.param_count)
@@ -198,6 +214,9 @@ struct WorkerLink::Impl {
   bool on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid& from);  // whether it was used
   void on_control(covar_wire_Control& c, const dds::Guid& from);
   void on_assignment(covar_wire_Assignment& a, const dds::Guid& from);
+  // A chunk of the predecessor's sum for assignment `a`: checked, copied into dest; its index,
+  // or -1 when it was dropped.
+  int64_t on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid& from, const Assignment& a, std::span<float> dest);
   // A JoinReply while joining: ignored (another worker's, forged, malformed), a clear refusal
   // (believed only if no admission follows), or the admission (coord, challenge, adm set). A
   // sealed refusal, or a coordinator with other chunk settings, fails (covar::Error).
@@ -218,7 +237,12 @@ struct WorkerLink::Impl {
     ShardLoss loss;
   };
   void write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p, size_t n,
-                        std::string_view run_id);
+                        std::string_view run_id, bool fold = false);
+  // The participants of the chain neighbours of the assignment of `step` (on_assignment).
+  uint64_t chain_step = 0;
+  dds::Guid chain_prev, chain_next;
+  std::vector<uint8_t> fold_have;
+  detail::Scratch<covar_wire_GradChunk> fscratch;
 
   detail::Session s;
   WorkerOptions opt;
@@ -231,13 +255,16 @@ struct WorkerLink::Impl {
   dds::Reader<covar_wire_ParamChunk> params_r;
   dds::Writer<covar_wire_GradChunk> grad_w;
   dds::Reader<covar_wire_Control> control_r;
+  dds::Writer<covar_wire_GradChunk> fold_w;  // to the next worker of a chain
+  dds::Reader<covar_wire_GradChunk> fold_r;  // from the previous one
   // Separate waitsets, so that data one call does not take (parameters while waiting for an
   // assignment) cannot keep another call's wait triggered.
   dds::WaitSet ws_join;    // replies, and every endpoint's matched status
   dds::WaitSet ws_next;    // assignments, control, control reader status
   dds::WaitSet ws_params;  // parameter chunks, parameter reader status
-  crypto::Opener reply_o, assign_o, params_o, control_o;
-  crypto::Sealer join_s, ready_s, grad_s;
+  dds::WaitSet ws_fold;    // a chain's fold chunks, and what supersedes waiting for them
+  crypto::Opener reply_o, assign_o, params_o, control_o, fold_o;
+  crypto::Sealer join_s, ready_s, grad_s, fold_s;
   std::vector<uint8_t> send_buf;                      // a sealed gradient chunk, allocated and pre-faulted once
   uint64_t challenge = 0;                             // the coordinator's, from the JoinReply; echoed in Ready
   uint32_t last_grad_shard = 0, last_grad_chunk = 0;  // of send_buf (comm/inject.h replays it)

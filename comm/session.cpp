@@ -61,6 +61,7 @@ Session::Session(const CommConfig& c)
   t_params = topic(pp, &covar_wire_ParamChunk_desc, "covar_params", qos.get());
   t_grad = topic(pp, &covar_wire_GradChunk_desc, "covar_grad", qos.get());
   t_control = topic(pp, &covar_wire_Control_desc, "covar_control", qos.get());
+  t_fold = topic(pp, &covar_wire_GradChunk_desc, "covar_fold", qos.get());
   spdlog::debug("comm: run {} on DDS domain {} partition {}", cfg.run_id, domain_id, p);
 }
 

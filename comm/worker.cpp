@@ -4,6 +4,7 @@
 #include <cstring>
 
 #include "comm/links.h"
+#include "core/bytes.h"
 #include "core/error.h"
 #include "core/log.h"
 
@@ -13,7 +14,7 @@ using detail::chunk_len;
 using Clock = dds::Clock;
 
 namespace {
-enum Attach : dds_attach_t { kReplyData = 1, kAssignData, kParamsData, kControlData, kStatus };
+enum Attach : dds_attach_t { kReplyData = 1, kAssignData, kParamsData, kControlData, kStatus, kFoldData };
 
 // A clear refusal cannot be authenticated (the coordinator could not open our Join, so it has no
 // key in common with us); anyone could send one. Give up on it only when no sealed reply came
@@ -39,17 +40,23 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
       params_r(s.reader<covar_wire_ParamChunk>(s.t_params)),
       grad_w(s.writer<covar_wire_GradChunk>(s.t_grad)),
       control_r(s.reader<covar_wire_Control>(s.t_control)),
+      fold_w(s.writer<covar_wire_GradChunk>(s.t_fold)),
+      fold_r(s.reader<covar_wire_GradChunk>(s.t_fold)),
       ws_join(s.domain.participant()),
       ws_next(s.domain.participant()),
       ws_params(s.domain.participant()),
+      ws_fold(s.domain.participant()),
       reply_o(keys[crypto::Topic::reply]),
       assign_o(keys[crypto::Topic::assign]),
       params_o(keys[crypto::Topic::params]),
       control_o(keys[crypto::Topic::control]),
+      fold_o(keys[crypto::Topic::fold]),
       join_s(keys[crypto::Topic::join], s.domain.guid()),
       ready_s(keys[crypto::Topic::ready], s.domain.guid()),
       grad_s(keys[crypto::Topic::grad], s.domain.guid()),
+      fold_s(keys[crypto::Topic::fold], s.domain.guid()),
       send_buf(detail::kMaxSealedChunk, 0),
+      fscratch(detail::kMaxSealedChunk),
       pscratch(detail::kMaxSealedChunk) {
   ws_join.attach(reply_r.read_condition(), kReplyData);
   for (dds_entity_t e :
@@ -60,12 +67,17 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
   ws_next.attach(control_r.get(), kStatus);
   ws_params.attach(params_r.read_condition(), kParamsData);
   ws_params.attach(params_r.get(), kStatus);
+  ws_fold.attach(fold_r.read_condition(), kFoldData);
+  ws_fold.attach(assign_r.read_condition(), kAssignData);
+  ws_fold.attach(control_r.read_condition(), kControlData);
+  ws_fold.attach(control_r.get(), kStatus);
+  ws_fold.attach(fold_w.get(), kStatus);
 }
 
 namespace {
 void clear_all(WorkerLink::Impl& m) {
   for (dds_entity_t e : {m.join_w.get(), m.reply_r.get(), m.ready_w.get(), m.assign_r.get(), m.params_r.get(),
-                         m.grad_w.get(), m.control_r.get()})
+                         m.grad_w.get(), m.control_r.get(), m.fold_w.get(), m.fold_r.get()})
     detail::clear_status(e);
 }
 }  // namespace
@@ -151,10 +163,32 @@ void WorkerLink::Impl::on_assignment(covar_wire_Assignment& a, const dds::Guid& 
   e.assignment.stage = r.get<uint32_t>();
   e.assignment.param_version = r.get<uint64_t>();
   const auto n = r.get<uint32_t>();
-  const std::span<const uint8_t> list = r.rest();
-  if (!r.ok() || list.size() != size_t{n} * sizeof(uint32_t)) {
+  const std::span<const uint8_t> rest = r.rest();
+  const size_t list_bytes = size_t{n} * sizeof(uint32_t);
+  // The shard list, then (a chain assignment) the neighbours.
+  if (!r.ok() || (rest.size() != list_bytes && rest.size() != list_bytes + detail::kChainTailBytes)) {
     ++counters.malformed;
     return;
+  }
+  const std::span<const uint8_t> list = rest.first(list_bytes);
+  dds::Guid prev_guid, next_guid;
+  if (rest.size() > list_bytes) {
+    crypto::BodyReader t(rest.subspan(list_bytes));
+    e.assignment.chain = true;
+    e.assignment.prev = t.get<int64_t>();
+    e.assignment.next = t.get<int64_t>();
+    const std::span<const uint8_t> g = t.rest();
+    std::memcpy(prev_guid.v.data(), g.data(), 16);
+    std::memcpy(next_guid.v.data(), g.data() + 16, 16);
+    bool contiguous = n > 0;
+    for (uint32_t i = 1; contiguous && i < n; ++i)
+      contiguous = load_le<uint32_t>(list.data() + 4 * i) == load_le<uint32_t>(list.data() + 4 * (i - 1)) + 1;
+    if (!contiguous || e.assignment.prev < -1 || e.assignment.next < -1 || e.assignment.prev > UINT32_MAX ||
+        e.assignment.next > UINT32_MAX || (e.assignment.prev >= 0) == prev_guid.empty() ||
+        (e.assignment.next >= 0) == next_guid.empty()) {
+      ++counters.malformed;
+      return;
+    }
   }
   if (any_step && e.assignment.step < last_step) {
     ++counters.stale;
@@ -162,6 +196,11 @@ void WorkerLink::Impl::on_assignment(covar_wire_Assignment& a, const dds::Guid& 
   }
   last_step = e.assignment.step;
   any_step = true;
+  if (e.assignment.chain) {
+    chain_step = e.assignment.step;
+    chain_prev = prev_guid;
+    chain_next = next_guid;
+  }
   e.assignment.shards.resize(n);
   if (n > 0) std::memcpy(e.assignment.shards.data(), list.data(), list.size());
   pending.push_back(std::move(e));
@@ -502,7 +541,7 @@ void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t pa
 }
 
 void WorkerLink::Impl::write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p, size_t n,
-                                        std::string_view run_id) {
+                                        std::string_view run_id, bool fold) {
   covar_wire_GradChunk g{};
   g.shard = shard;
   g.chunk = chunk;
@@ -516,13 +555,152 @@ void WorkerLink::Impl::write_grad_chunk(const GradHeader& h, uint32_t shard, uin
   for (double x : h.loss.sum) b.put(x);
   for (double x : h.loss.count) b.put(x);
   b.put(h.loss.compute_seconds).bytes(p, n * sizeof(float));
-  auto ad = crypto::Ad(crypto::Topic::grad).str(run_id).u32(shard).u32(chunk);
-  const size_t len = grad_s.seal_in_place(send_buf.data(), size_t(b.end() - body), ad.bytes());
+  auto ad = crypto::Ad(fold ? crypto::Topic::fold : crypto::Topic::grad).str(run_id).u32(shard).u32(chunk);
+  const size_t len = (fold ? fold_s : grad_s).seal_in_place(send_buf.data(), size_t(b.end() - body), ad.bytes());
   detail::set_sealed(g.sealed, send_buf.data(), len);
+  if (fold) {
+    fold_w.write(g);
+    return;
+  }
   last_grad_shard = shard;
   last_grad_chunk = chunk;
   last_grad_sealed = len;
   grad_w.write(g);
+}
+
+void WorkerLink::send_report(uint64_t step, uint32_t shard, uint64_t param_version, const ShardLoss& loss,
+                             bool nonfinite) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(m.admitted, "send_report() before join()");
+  covar_wire_GradChunk g{};
+  g.shard = shard;
+  g.chunk = detail::kReportChunk;
+  dds::set_str(g.run_id, m.s.cfg.run_id);
+  std::vector<uint8_t> body, sealed;
+  crypto::BodyWriter b(body);
+  b.put(step).put(m.adm.worker_id).put(param_version);
+  for (double x : loss.sum) b.put(x);
+  for (double x : loss.count) b.put(x);
+  b.put(loss.compute_seconds).put(uint8_t{nonfinite});
+  m.grad_s.seal(body, crypto::Ad(crypto::Topic::grad).str(m.s.cfg.run_id).u32(shard).u32(g.chunk).bytes(), sealed);
+  detail::set_sealed(g.sealed, sealed);
+  m.grad_w.write(g);
+}
+
+void WorkerLink::send_fold(const Assignment& a, std::span<const float> sum, size_t chunk_begin, size_t chunk_end,
+                           Millis timeout) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(a.chain && a.step == m.chain_step, "send_fold() without the chain assignment of step {}", a.step);
+  const size_t n_chunks = chunk_count(sum.size());
+  COVAR_ASSERT(chunk_begin <= chunk_end && chunk_end <= n_chunks, "chunks [{}, {}) of {}", chunk_begin, chunk_end,
+               n_chunks);
+  const bool to_worker = a.next >= 0;
+  if (to_worker) {
+    // The next worker's fold reader must be matched, or DDS would deliver it nothing.
+    const auto deadline = Clock::now() + timeout;
+    while (!m.fold_w.matches_participant(m.chain_next)) {
+      if (Clock::now() >= deadline)
+        fail("run {}: worker {}'s fold reader did not match within {} ms", m.s.cfg.run_id, a.next, timeout.count());
+      m.ws_fold.wait_until(deadline);
+      clear_all(m);
+    }
+  }
+  const uint32_t key = to_worker ? static_cast<uint32_t>(a.next) : detail::kReducedShard;
+  const size_t cf = m.s.chunk_floats;
+  for (size_t i = chunk_begin; i < chunk_end; ++i) {
+    const size_t n = chunk_len(i, sum.size(), cf);
+    const float* p = sum.data() + i * cf;
+    m.write_grad_chunk(Impl::GradHeader{a.step, m.adm.worker_id, a.param_version, static_cast<uint32_t>(n_chunks),
+                                        sum.size(), detail::checksum(p, n), ShardLoss{}},
+                       key, static_cast<uint32_t>(i), p, n, m.s.cfg.run_id, to_worker);
+  }
+}
+
+int64_t WorkerLink::Impl::on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid& from, const Assignment& a,
+                                        std::span<float> dest) {
+  if (dds::get_str(g.run_id) != s.cfg.run_id) {
+    ++counters.foreign_run;
+    return -1;
+  }
+  if (g.shard != adm.worker_id) return -1;  // another worker's (not opened)
+  if (from.empty() || from != chain_prev) {
+    ++counters.unknown_sender;
+    return -1;
+  }
+  std::span<const uint8_t> plain;
+  if (!detail::open_fresh(fold_o, detail::sealed_bytes(g.sealed),
+                          crypto::Ad(crypto::Topic::fold).str(s.cfg.run_id).u32(g.shard).u32(g.chunk).bytes(), from,
+                          (uint64_t{g.shard} << 32) | g.chunk, counters, s.cfg.run_id, plain))
+    return -1;
+  crypto::BodyReader r(plain);
+  const auto step_of = r.get<uint64_t>();
+  const auto worker_id = r.get<uint32_t>();
+  const auto param_version = r.get<uint64_t>();
+  const auto chunk_count = r.get<uint32_t>();
+  const auto total_floats = r.get<uint64_t>();
+  const auto sum = r.get<uint64_t>();
+  for (int i = 0; i < 2 * int(ShardLoss{}.sum.size()) + 1; ++i) r.get<double>();  // a fold's loss: unused
+  const std::span<const uint8_t> payload = r.rest();
+  if (!r.ok() || payload.size() % sizeof(float) != 0) {
+    ++counters.malformed;
+    return -1;
+  }
+  if (step_of < a.step) {
+    ++counters.stale;
+    return -1;
+  }
+  if (step_of > a.step) {
+    ++counters.future;
+    return -1;
+  }
+  const size_t P = dest.size();
+  if (int64_t{worker_id} != a.prev || param_version != a.param_version ||
+      chunk_count != detail::chunk_count_for(P, s.chunk_floats) || g.chunk >= chunk_count || total_floats != P ||
+      payload.size() != chunk_len(g.chunk, P, s.chunk_floats) * sizeof(float)) {
+    ++counters.malformed;
+    return -1;
+  }
+  if (detail::checksum_bytes(payload.data(), payload.size()) != sum) {
+    ++counters.bad_checksum;
+    return -1;
+  }
+  if (fold_have[g.chunk]) {
+    ++counters.duplicate;
+    return -1;
+  }
+  fold_have[g.chunk] = 1;
+  std::memcpy(dest.data() + size_t{g.chunk} * s.chunk_floats, payload.data(), payload.size());
+  return g.chunk;
+}
+
+FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest,
+                                    const std::function<void(size_t)>& on_chunk, Millis timeout) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(a.chain && a.prev >= 0 && a.step == m.chain_step, "receive_fold() without a predecessor at step {}",
+               a.step);
+  const size_t n = chunk_count(dest.size());
+  m.fold_have.assign(n, 0);
+  size_t got = 0;
+  const auto deadline = Clock::now() + timeout;
+  dds_sample_info_t info;
+  for (;;) {
+    while (got < n && m.fold_r.take(m.fscratch.s, info)) {
+      const int64_t c = m.on_fold_chunk(m.fscratch.s, m.fold_r.sender(info.publication_handle), a, dest);
+      if (c >= 0) {
+        ++got;
+        on_chunk(size_t(c));
+      }
+    }
+    if (got == n) return FoldStatus::complete;
+    m.process_control_and_assignments();
+    if (!m.pending.empty()) {
+      return m.pending.front().kind == WorkerEvent::Kind::coordinator_gone ? FoldStatus::coordinator_gone
+                                                                           : FoldStatus::superseded;
+    }
+    if (Clock::now() >= deadline) return FoldStatus::timeout;
+    m.ws_fold.wait_until(deadline);
+    clear_all(m);
+  }
 }
 
 bool WorkerLink::coordinator_alive() const {

@@ -28,6 +28,8 @@ void read_config(const ConfigNode& n, TrainConfig& c) {
   n.read_in_range("max_nonfinite_steps", c.max_nonfinite_steps, 1, 1 << 30);
   if (n.read_kind("precision", c.precision, kGemmPrecisionNames) && c.precision == GemmPrecision::kBf16)
     if (const std::string why = bf16_unavailable(); !why.empty()) n.fail("precision", why);
+  n.read_kind("reduce", c.reduce, kReduceKindNames);
+  n.read_in_range("reduce_buffer_mib", c.reduce_buffer_mib, 0, 1 << 24);
   n.read("inject_nonfinite_steps", c.inject_nonfinite_steps);
   for (int64_t s : c.inject_nonfinite_steps)
     if (s < 1) n.fail("inject_nonfinite_steps", fmt::format("{} is not a step (steps count from 1)", s));

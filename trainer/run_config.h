@@ -10,6 +10,7 @@
 //               [stages.optim] (optim/adamw.h), [stages.schedule] (optim/schedule.h)
 #pragma once
 
+#include <array>
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -44,6 +45,12 @@ struct DataConfig {
 };
 void read_config(const ConfigNode& n, DataConfig& c);
 
+// Who adds the shards' gradients up (docs/training.md, "Reduction"): the workers, along a chain in
+// shard order, so the coordinator receives one gradient per step whatever the shard and worker
+// counts; or the coordinator, which receives every shard's gradient. Bitwise the same result.
+enum class ReduceKind { kWorkers, kCoordinator };
+inline constexpr std::array<const char*, 2> kReduceKindNames = {"workers", "coordinator"};
+
 struct TrainConfig {
   int global_batch = 8;  // samples per optimizer step
   int shards = 4;        // micro-shards per step (fixed by config, never by the worker count)
@@ -65,6 +72,11 @@ struct TrainConfig {
   // Float products in "fp32" or "bf16" (model/gemm.h: bfloat16 operands, float accumulation;
   // AVX512-BF16 CPUs). Weights, gradients, optimizer and loss stay float.
   GemmPrecision precision = GemmPrecision::kFp32;
+  ReduceKind reduce = ReduceKind::kWorkers;
+  // A worker after the first of a chain keeps its shards' gradients until the sum of the shards
+  // before them arrives: (shards per worker) × (gradient bytes). A step that would need more than
+  // this per worker is reduced by the coordinator instead.
+  int reduce_buffer_mib = 2048;
   std::vector<int64_t> inject_nonfinite_steps;  // fault injection for the tests (worker/job.h)
   int inject_nonfinite_shard = 0;
 };

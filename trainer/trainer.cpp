@@ -212,6 +212,16 @@ class ShardReduction {
     const bool loss_ok = std::all_of(l.sum.begin(), l.sum.end(), [](double v) { return std::isfinite(v); });
     if (!loss_ok || nonfinite != 0) bad_.push_back({shard, !loss_ok, nonfinite != 0});
   }
+  // The workers' chain did the adding: its total is the gradient; the reports (in shard order)
+  // give the loss and which shards were not finite.
+  void take_total(std::span<const float> sum, std::span<const comm::ShardReport> reports) {
+    std::copy(sum.begin(), sum.end(), grads_.begin());
+    for (const comm::ShardReport& r : reports) {
+      loss_.add(r.loss);
+      const bool loss_ok = std::all_of(r.loss.sum.begin(), r.loss.sum.end(), [](double v) { return std::isfinite(v); });
+      if (!loss_ok || r.nonfinite) bad_.push_back({r.shard, !loss_ok, r.nonfinite});
+    }
+  }
   const ShardLoss& loss() const { return loss_; }
   const std::vector<BadShard>& bad() const { return bad_; }
 
@@ -269,8 +279,15 @@ class Coordinator {
   // on_shard(shard, span) in shard order once all are in. Sets compute_s_ (shard computation on
   // the critical path: the largest per-worker sum of reported shard compute times; in-process,
   // the shards' computation) and aggregate_s_ (the time spent in on_shard).
-  void run_shards(uint64_t ls, StageKind k, std::span<const float> pub,
-                  const std::function<void(uint32_t, std::span<const float>, const ShardLoss&)>& on_shard);
+  // With on_total and train.reduce = "workers", the workers reduce along a chain and on_total(sum,
+  // reports in shard order) is called instead (on_shard is then used only if the chain is given up).
+  using OnShard = std::function<void(uint32_t, std::span<const float>, const ShardLoss&)>;
+  using OnTotal = std::function<void(std::span<const float>, std::span<const comm::ShardReport>)>;
+  void run_shards(uint64_t ls, StageKind k, std::span<const float> pub, const OnShard& on_shard,
+                  const OnTotal& on_total = {});
+  // The chain of a step (CoordinatorLink::assign_chain): the usable workers by id, each with a
+  // contiguous, balanced range of shards; empty when the coordinator reduces this step.
+  std::vector<comm::CoordinatorLink::ChainPart> plan_chain(const std::vector<comm::WorkerInfo>& ws, size_t floats);
   void make_coarse_table(int64_t s);
   TrainState state_for(const StageModel& m, size_t si, int64_t stage_step, const nlohmann::json& metrics) const;
   void save_checkpoint(StageModel& m, AdamW& opt, Ema* ema, size_t si, int64_t stage_step,
@@ -295,8 +312,9 @@ class Coordinator {
   size_t p_max_ = 0;
   int64_t step_ = 0;                        // optimizer updates applied in the run
   double compute_s_ = 0, aggregate_s_ = 0;  // of the last run_shards (docs/training.md, "Step timing")
-  std::set<uint32_t> stalled_;              // workers evicted for missing a shard deadline (until they rejoin)
-  DataSpec data_spec_;                      // how workers find and verify the dataset (worker/worker.h)
+  bool warned_reduce_buffer_ = false;
+  std::set<uint32_t> stalled_;  // workers evicted for missing a shard deadline (until they rejoin)
+  DataSpec data_spec_;          // how workers find and verify the dataset (worker/worker.h)
   // Workers admitted with another build (--accept-build-mismatch): appended to
   // RUN/build-mismatches.jsonl, which the report shows (the bitwise guarantee is void).
   void record_build_mismatches(const std::vector<comm::BuildMismatch>& m);
@@ -482,8 +500,8 @@ void Coordinator::init_stage(size_t si, StageModel& m) {
   }
 }
 
-void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pub,
-                             const std::function<void(uint32_t, std::span<const float>, const ShardLoss&)>& on_shard) {
+void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pub, const OnShard& on_shard,
+                             const OnTotal& on_total) {
   const uint32_t S = uint32_t(rc_.train.shards);
   auto seconds_since = [](Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); };
   compute_s_ = aggregate_s_ = 0;
@@ -545,21 +563,55 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   };
   std::vector<uint32_t> all(S);
   for (uint32_t s = 0; s < S; ++s) all[s] = s;
-  assign_all(all);
+  // The workers reduce when they can (train.reduce = "workers"): one chain per step; a worker of
+  // it lost or stalled gives the chain up, and the step's shards are then collected one by one.
+  const size_t floats = runner_->result_floats(k, is_prep(ls));
+  std::vector<std::optional<comm::ShardReport>> reports(S);
+  std::optional<comm::ReducedGradient> total;
+  size_t reported = 0;
+  Clock::time_point last_report = Clock::now();
+  bool chain = false;
+  if (on_total && rc_.train.reduce == ReduceKind::kWorkers) {
+    const auto parts = plan_chain(usable(), floats);
+    if (!parts.empty() && parts.size() >= std::min<size_t>(floor, S) && link_->assign_chain(uint32_t(k), ls, parts)) {
+      chain = true;
+      for (const auto& p : parts)
+        for (uint32_t s = p.first; s < p.end; ++s) owner[s] = p.worker_id, assigned_at[s] = Clock::now();
+    }
+  }
+  if (!chain) assign_all(all);
+  auto is_done = [&](uint32_t s) { return chain ? reports[s].has_value() : done[s].has_value(); };
+  auto give_up_chain = [&](const std::string& why) {
+    progress_->message(
+        fmt::format("step {}: {}: the workers' reduction is given up for this step, its shards are "
+                    "collected one by one",
+                    global_step_of(ls), why));
+    link_->abandon_chain();
+    chain = false;
+    std::fill(reports.begin(), reports.end(), std::nullopt);
+    reported = 0;
+    total.reset();
+    owner.clear();
+  };
   // Fault injection for the tests: COVAR_FAULT_KILL_COORDINATOR=STEP kills the coordinator in
   // the middle of global step STEP (parameters published, shards assigned).
   if (const char* f = std::getenv("COVAR_FAULT_KILL_COORDINATOR");
       f && !is_prep(ls) && global_step_of(ls) == std::atoll(f))
     ::raise(SIGKILL);
   size_t remaining = S;
-  while (remaining > 0) {
+  while (chain ? (reported < S || !total) : remaining > 0) {
     if (g_signal.load()) return;
     const comm::CoordinatorEvents ev = link_->poll(comm::Millis(500));
     for (const auto& g : ev.shards)
-      if (g.shard < S && !done[g.shard]) {
+      if (!chain && g.shard < S && !done[g.shard]) {
         done[g.shard] = g;
         --remaining;
       }
+    if (chain) {
+      for (const auto& r : ev.reports)
+        if (r.shard < S && !reports[r.shard]) reports[r.shard] = r, ++reported, last_report = Clock::now();
+      for (const auto& t : ev.reduced) total = t;
+    }
     record_build_mismatches(ev.mismatched);
     if (!ev.ready.empty()) link_->publish_parameters(ls, out);   // a late joiner gets this version too
     for (const auto& w : ev.ready) stalled_.erase(w.worker_id);  // rejoined (a restarted local worker, say)
@@ -567,11 +619,14 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     if (!ev.gone.empty())
       if (const int n = children_.restart_dead())
         progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
+    bool chain_broken = false;
     for (uint32_t w : ev.gone) {
       progress_->message(
           fmt::format("worker {} is gone: its shards of step {} are redone elsewhere", w, global_step_of(ls)));
-      for (auto& [s, o] : owner)
-        if (o == w && !done[s]) lost.push_back(s);
+      for (auto& [s, o] : owner) {
+        if (o == w) chain_broken = chain_broken || chain;  // even its reported shards: their sum is lost
+        if (o == w && !is_done(s)) lost.push_back(s);
+      }
     }
     // A worker alive to DDS but past a shard's deadline is stalled: evicted, its shards redone
     // elsewhere; a local one is killed (and restarted by restart_dead()). Whichever copy of a
@@ -579,7 +634,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     const double deadline = shard_deadline(is_prep(ls));
     std::set<uint32_t> late;
     for (const auto& [s, o] : owner)
-      if (!done[s] && !stalled_.contains(o) && seconds_since(assigned_at[s]) > deadline) late.insert(o);
+      if (!is_done(s) && !stalled_.contains(o) && seconds_since(assigned_at[s]) > deadline) late.insert(o);
     for (uint32_t w : late) {
       progress_->message(
           fmt::format("worker {} has not returned a shard of step {} within {:.0f} s: stalled, its "
@@ -590,11 +645,21 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
         if (info.worker_id == w && children_.kill_if_ours(pid_t(info.pid)))
           progress_->message(fmt::format("killed stalled local worker {} (pid {}); it is restarted", w, info.pid));
       for (auto& [s, o] : owner)
-        if (o == w && !done[s]) lost.push_back(s);
+        if (o == w && !is_done(s)) lost.push_back(s);
     }
     if (!late.empty())
       if (const int n = children_.restart_dead())
         progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
+    if (chain) {
+      const bool total_late = reported == S && !total && seconds_since(last_report) > deadline;
+      if (chain_broken || !lost.empty() || total_late) {
+        give_up_chain(total_late ? fmt::format("the chain's total did not come within {:.0f} s", deadline)
+                                 : std::string("a worker of the chain was lost"));
+        lost = all;
+      } else {
+        continue;
+      }
+    }
     // Shards whose worker was never able to take them are reassigned too.
     for (uint32_t s = 0; s < S; ++s)
       if (!done[s] && !owner.contains(s) && std::find(lost.begin(), lost.end(), s) == lost.end()) lost.push_back(s);
@@ -606,14 +671,47 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   // Compute on the critical path: each worker computes its shards one after another, the
   // workers in parallel; only the accepted copy of a shard counts.
   std::map<uint32_t, double> per_worker;
-  for (uint32_t s = 0; s < S; ++s) per_worker[done[s]->worker_id] += done[s]->loss.compute_seconds;
   auto& times = shard_times_[is_prep(ls) ? 1 : 0];
-  for (uint32_t s = 0; s < S; ++s) times.push_back(done[s]->loss.compute_seconds);
+  for (uint32_t s = 0; s < S; ++s) {
+    const auto w = chain ? reports[s]->worker_id : done[s]->worker_id;
+    const double t = chain ? reports[s]->loss.compute_seconds : done[s]->loss.compute_seconds;
+    per_worker[w] += t;
+    times.push_back(t);
+  }
   if (times.size() > 256) times.erase(times.begin(), times.end() - 256);
   for (const auto& [w, t] : per_worker) compute_s_ = std::max(compute_s_, t);
   const auto ta = Clock::now();
-  for (uint32_t s = 0; s < S; ++s) on_shard(s, done[s]->grad, done[s]->loss);
+  if (chain) {
+    std::vector<comm::ShardReport> in_order(S);
+    for (uint32_t s = 0; s < S; ++s) in_order[s] = *reports[s];
+    on_total(total->grad, in_order);
+  } else {
+    for (uint32_t s = 0; s < S; ++s) on_shard(s, done[s]->grad, done[s]->loss);
+  }
   aggregate_s_ = seconds_since(ta);
+}
+
+std::vector<comm::CoordinatorLink::ChainPart> Coordinator::plan_chain(const std::vector<comm::WorkerInfo>& ws,
+                                                                      size_t floats) {
+  const uint32_t S = uint32_t(rc_.train.shards);
+  const uint32_t W = uint32_t(std::min<size_t>(ws.size(), S));
+  if (W == 0) return {};
+  // A worker after the first keeps its shards' gradients until its predecessor's sum comes.
+  const double keep_mib = double((S + W - 1) / W) * double(floats) * sizeof(float) / double(1 << 20);
+  if (W > 1 && keep_mib > rc_.train.reduce_buffer_mib) {
+    if (!warned_reduce_buffer_) {
+      warned_reduce_buffer_ = true;
+      progress_->message(
+          fmt::format("the workers' reduction would keep {:.0f} MiB per worker, over "
+                      "train.reduce_buffer_mib = {}: the coordinator reduces instead",
+                      keep_mib, rc_.train.reduce_buffer_mib));
+    }
+    return {};
+  }
+  std::vector<comm::CoordinatorLink::ChainPart> parts(W);
+  for (uint32_t i = 0; i < W; ++i)
+    parts[i] = {ws[i].worker_id, uint32_t(uint64_t(i) * S / W), uint32_t(uint64_t(i + 1) * S / W)};
+  return parts;
 }
 
 double Coordinator::shard_deadline(bool prep) const {
@@ -853,8 +951,12 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   std::copy(m.arena().params().begin(), m.arena().params().end(), pub_.begin());
   if (k == StageKind::kRefine) std::copy(coarse_.begin(), coarse_.end(), pub_.begin() + P);
   ShardReduction reduce(m.arena().grads());
-  run_shards(link_step_train(step_), k, pub_,
-             [&](uint32_t s, std::span<const float> g, const ShardLoss& l) { reduce.add(s, g.first(P), l); });
+  run_shards(
+      link_step_train(step_), k, pub_,
+      [&](uint32_t s, std::span<const float> g, const ShardLoss& l) { reduce.add(s, g.first(P), l); },
+      [&](std::span<const float> sum, std::span<const comm::ShardReport> reps) {
+        reduce.take_total(sum.first(P), reps);
+      });
   if (g_signal.load()) {
     r.interrupted = true;
     return r;

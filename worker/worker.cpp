@@ -12,6 +12,7 @@
 
 #include <array>
 #include <atomic>
+#include <bit>
 #include <chrono>
 #include <condition_variable>
 #include <deque>
@@ -190,6 +191,59 @@ void send_bad_messages(comm::WorkerLink& link, const std::string& run_id, const 
   comm::inject::send_grad_chunk(link, foreign);
   comm::inject::send_grad_chunk(link, corrupt);
 }
+
+// This worker's place in a reduction chain (docs/protocol.md, "Reduction among the workers"):
+// it adds its shards' gradients, in shard order, to the sum of the shards before them and passes
+// the result on, so the sum is bitwise the one the coordinator would make (zero, then every
+// shard in order). The first worker of the chain adds as it computes; any other keeps its shards'
+// gradients until its predecessor's sum arrives, then adds them chunk by chunk as the chunks
+// come and sends each one on at once. Buffers grow to the largest step and are reused.
+class ChainReducer {
+ public:
+  using Compute = std::function<ShardLoss(uint32_t, std::span<float>)>;
+  comm::FoldStatus run(comm::WorkerLink& link, const comm::Assignment& a, size_t floats, const Compute& compute) {
+    const bool first = a.prev < 0;
+    const size_t k = a.shards.size();
+    ensure(sum_, floats);
+    if (keep_.size() < (first ? 1 : k)) keep_.resize(first ? 1 : k);
+    if (first) std::fill_n(sum_.begin(), floats, 0.0f);
+    for (size_t i = 0; i < k; ++i) {
+      std::vector<float>& g = keep_[first ? 0 : i];
+      ensure(g, floats);
+      const std::span<float> grad(g.data(), floats);
+      const ShardLoss loss = compute(a.shards[i], grad);
+      uint32_t nonfinite = 0;  // the test ShardReduction makes on the coordinator's side
+      for (float x : grad) nonfinite |= uint32_t((std::bit_cast<uint32_t>(x) & 0x7f800000u) == 0x7f800000u);
+      if (first) add(sum_.data(), g.data(), floats);
+      link.send_report(a.step, a.shards[i], a.param_version, loss, nonfinite != 0);
+    }
+    const std::span<float> sum(sum_.data(), floats);
+    const size_t chunks = link.chunk_count(floats), cf = link.chunk_floats();
+    if (first) {
+      link.send_fold(a, sum, 0, chunks, kMatchTimeout);
+      return comm::FoldStatus::complete;
+    }
+    return link.receive_fold(
+        a, sum,
+        [&](size_t c) {
+          const size_t b = c * cf, n = std::min(floats, b + cf) - b;
+          for (size_t i = 0; i < k; ++i) add(sum_.data() + b, keep_[i].data() + b, n);
+          link.send_fold(a, sum, c, c + 1, kMatchTimeout);
+        },
+        comm::Millis(120000));
+  }
+
+ private:
+  static constexpr comm::Millis kMatchTimeout{10000};
+  static void ensure(std::vector<float>& v, size_t n) {
+    if (v.size() < n) v.resize(n);
+  }
+  static void add(float* __restrict acc, const float* __restrict g, size_t n) {
+    for (size_t i = 0; i < n; ++i) acc[i] += g[i];
+  }
+  std::vector<float> sum_;
+  std::vector<std::vector<float>> keep_;
+};
 
 // Sends shard gradients from its own thread, so that a worker with several shards in one
 // assignment computes shard k+1 while shard k's gradient goes out (docs/protocol.md, "Overlap").
@@ -436,6 +490,7 @@ int run_worker(const WorkerProcessOptions& opt) {
     return true;
   };
 
+  ChainReducer chain;
   FreezeWatch freeze{std::chrono::milliseconds(lease_ms)};
   for (;;) {
     const comm::WorkerEvent ev = link->next(comm::Millis(1000));
@@ -463,8 +518,8 @@ int run_worker(const WorkerProcessOptions& opt) {
                    ps == comm::ParamStatus::superseded ? "superseded" : "timeout", a.step);
       continue;
     }
-    for (uint32_t shard : a.shards) {
-      const std::span<float> grad = sender.acquire();  // free once its previous send is done
+    // One shard into `grad`, with the fault hooks of the tests around it.
+    auto compute = [&](uint32_t shard, std::span<float> grad) {
       ShardLoss loss;
       if (!is_prep(a.step) && global_step_of(a.step) == stall_at) {
         const fs::path marker = run_dir / "logs" / "fault-stall-worker.fired";
@@ -494,6 +549,18 @@ int run_worker(const WorkerProcessOptions& opt) {
           ::raise(SIGKILL);
         }
       }
+      return loss;
+    };
+    if (a.chain) {
+      const comm::FoldStatus fs = chain.run(*link, a, runner.result_floats(StageKind(a.stage), false), compute);
+      if (fs == comm::FoldStatus::coordinator_gone && !rejoin("while reducing")) return kExitCoordinatorGone;
+      if (fs == comm::FoldStatus::timeout)
+        spdlog::warn("step {}: the previous worker's sum did not come: giving up the chain", a.step);
+      continue;
+    }
+    for (uint32_t shard : a.shards) {
+      const std::span<float> grad = sender.acquire();  // free once its previous send is done
+      const ShardLoss loss = compute(shard, grad);
       // sent while the next shard computes
       sender.submit({a.step, shard, a.param_version, loss, runner.result_floats(StageKind(a.stage), is_prep(a.step))});
     }
