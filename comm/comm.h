@@ -160,8 +160,12 @@ struct CoordinatorEvents {
   std::vector<BuildMismatch> mismatched;  // admitted with another build (once per worker)
   std::vector<ShardReport> reports;       // shard reports of the current step's chain
   std::vector<ReducedGradient> reduced;   // the chain's total (at most one per step)
+  // Workers of the chain that cannot reach the next one (DDS discovery does not connect them:
+  // workers on other hosts that only know the coordinator's address): the chain cannot work.
+  std::vector<uint32_t> unreachable;
   bool empty() const {
-    return ready.empty() && gone.empty() && shards.empty() && mismatched.empty() && reports.empty() && reduced.empty();
+    return ready.empty() && gone.empty() && shards.empty() && mismatched.empty() && reports.empty() &&
+           reduced.empty() && unreachable.empty();
   }
 };
 
@@ -337,6 +341,9 @@ class WorkerLink {
                             const ShardLoss& loss, size_t chunk_begin, size_t chunk_end);
   // Chain reduction (Assignment::chain). A shard's report to the coordinator.
   void send_report(uint64_t step, uint32_t shard, uint64_t param_version, const ShardLoss& loss, bool nonfinite);
+  // Whether the next worker of chain assignment `a` can be reached (its fold reader matched, waiting
+  // up to timeout); when it cannot, tells the coordinator so, which then gives the chain up.
+  bool reach_next(const Assignment& a, Millis timeout);
   // Sends chunks [chunk_begin, chunk_end) of this worker's sum (the sum of shards [0, our end)) to
   // the assignment's next worker, or to the coordinator when it has none. The first call of a step
   // waits (up to timeout) until the next worker's reader is matched, and fails when it is not.

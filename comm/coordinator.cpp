@@ -364,6 +364,7 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
                           (uint64_t{g.shard} << 32) | g.chunk, counters, s.cfg.run_id, plain))
     return;
   crypto::BodyReader r(plain);
+  if (g.chunk == detail::kReportChunk && g.shard == detail::kReducedShard) return on_unreachable(w->second, r);
   if (g.chunk == detail::kReportChunk) return on_report(g.shard, w->second, r);
   const auto step_of = r.get<uint64_t>();
   const auto worker_id = r.get<uint32_t>();
@@ -446,6 +447,27 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
     else
       events.shards.push_back(ShardGradient{step, g.shard, worker_id, st.version, all, st.loss});
   }
+}
+
+// A chain worker that cannot reach its next: step, worker id, parameter version, the next's id.
+void CoordinatorLink::Impl::on_unreachable(const WorkerRec& w, crypto::BodyReader& r) {
+  const auto step_of = r.get<uint64_t>();
+  const auto worker_id = r.get<uint32_t>();
+  r.get<uint64_t>();  // parameter version
+  r.get<uint32_t>();  // the next worker
+  if (!r.done()) {
+    ++counters.malformed;
+    return;
+  }
+  if (worker_id != w.info.worker_id) {
+    ++counters.unknown_sender;
+    return;
+  }
+  if (!step_started || step_of != step || !chain) {
+    ++(step_of < step ? counters.stale : counters.unassigned);
+    return;
+  }
+  events.unreachable.push_back(worker_id);
 }
 
 // A shard's report in a chain: step, worker id, parameter version, loss, non-finite flag.

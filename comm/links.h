@@ -142,6 +142,7 @@ struct CoordinatorLink::Impl {
   void on_ready(const covar_wire_Ready& r, const dds::Guid& from);
   void on_grad(const covar_wire_GradChunk& g, const dds::Guid& from);
   void on_report(uint32_t shard, const WorkerRec& w, crypto::BodyReader& r);
+  void on_unreachable(const WorkerRec& w, crypto::BodyReader& r);
   void check_liveliness();
   void flush_replies(dds::Clock::time_point now);
   void check_ready();

@@ -587,6 +587,33 @@ void WorkerLink::send_report(uint64_t step, uint32_t shard, uint64_t param_versi
   m.grad_w.write(g);
 }
 
+bool WorkerLink::reach_next(const Assignment& a, Millis timeout) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(a.chain && a.step == m.chain_step, "reach_next() without the chain assignment of step {}", a.step);
+  if (a.next < 0) return true;  // the coordinator: matched since join()
+  const auto deadline = Clock::now() + timeout;
+  while (!m.fold_w.matches_participant(m.chain_next)) {
+    if (Clock::now() >= deadline) {
+      spdlog::warn("run {}: step {}: worker {} cannot be reached directly (its fold reader did not match within {} ms)",
+                   m.s.cfg.run_id, a.step, a.next, timeout.count());
+      covar_wire_GradChunk g{};
+      g.shard = detail::kReducedShard;
+      g.chunk = detail::kReportChunk;
+      dds::set_str(g.run_id, m.s.cfg.run_id);
+      std::vector<uint8_t> body, sealed;
+      crypto::BodyWriter(body).put(a.step).put(m.adm.worker_id).put(a.param_version).put(static_cast<uint32_t>(a.next));
+      m.grad_s.seal(body, crypto::Ad(crypto::Topic::grad).str(m.s.cfg.run_id).u32(g.shard).u32(g.chunk).bytes(),
+                    sealed);
+      detail::set_sealed(g.sealed, sealed);
+      m.grad_w.write(g);
+      return false;
+    }
+    m.ws_fold.wait_until(deadline);
+    clear_all(m);
+  }
+  return true;
+}
+
 void WorkerLink::send_fold(const Assignment& a, std::span<const float> sum, size_t chunk_begin, size_t chunk_end,
                            Millis timeout) {
   Impl& m = *impl_;

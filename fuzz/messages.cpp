@@ -1,5 +1,6 @@
 // The coordinator's and the worker's message handlers (comm/links.h: on_join, on_ready, on_grad;
-// on_reply, on_assignment, on_param_chunk, on_control) on arbitrary samples of every topic.
+// on_reply, on_assignment, on_param_chunk, on_control, on_fold_chunk; the chain's reports and totals) on
+// arbitrary samples of every topic.
 //
 // One CoordinatorLink and one WorkerLink live for the whole process, each with its DDS
 // participant in a partition of its own (a run id of its own), so nothing reaches them but the
@@ -62,6 +63,7 @@ struct World {
   std::unique_ptr<CoordinatorLink> coord;
   std::unique_ptr<WorkerLink> worker;
   std::vector<float> dest = std::vector<float>(kParams);
+  std::vector<float> fold_dest = std::vector<float>(kParams);
   World() {
     spdlog::set_level(spdlog::level::off);  // a log line per admitted or dropped sample otherwise
     crypto::init();
@@ -287,8 +289,15 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
   const uint64_t challenge = m.workers.begin()->second.challenge;
   link.begin_step(1, kParams);
   const uint32_t all[kShards] = {0, 1, 2};
-  link.assign(id, 0, 1, all);
-  if (two_chunks_in) {  // W has sent two of shard 0's three chunks: one more completes it
+  // Shard by shard, or a chain of one worker (reports and the total: train.reduce = "workers").
+  const bool chain = f.ConsumeBool();
+  if (chain) {
+    const CoordinatorLink::ChainPart part{id, 0, kShards};
+    if (!link.assign_chain(0, 1, std::span(&part, 1))) __builtin_trap();
+  } else {
+    link.assign(id, 0, 1, all);
+  }
+  if (two_chunks_in && !chain) {  // W has sent two of shard 0's three chunks: one more completes it
     auto& sealer = st.sealers[{0, Topic::grad}];
     sealer = std::make_unique<crypto::Sealer>(w.keys[Topic::grad], senders[0].guid);
     for (uint32_t c : {0u, 1u}) deliver_valid_grad(m, w, *sealer, senders[0].guid, id, 0, c);
@@ -323,9 +332,26 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
       m.on_ready(r, who.guid);
     } else {
       covar_wire_GradChunk g{};
-      g.shard = fl.pick<uint32_t>(f.ConsumeIntegralInRange<uint32_t>(0, kShards - 1));
-      g.chunk = fl.pick<uint32_t>(f.ConsumeIntegralInRange<uint32_t>(0, 2));
+      g.shard = fl.pick<uint32_t>(f.ConsumeBool() ? detail::kReducedShard
+                                                  : f.ConsumeIntegralInRange<uint32_t>(0, kShards - 1));
+      g.chunk = fl.pick<uint32_t>(f.ConsumeBool() ? detail::kReportChunk : f.ConsumeIntegralInRange<uint32_t>(0, 2));
       dds::set_str(g.run_id, fl.pick_str(w.id, 80));
+      if (g.chunk == detail::kReportChunk) {  // a shard's report, or (the total's key) "cannot reach the next"
+        std::vector<uint8_t> b;
+        crypto::BodyWriter bw(b);
+        bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(id)).put(fl.pick<uint64_t>(1));
+        if (g.shard == detail::kReducedShard) {
+          bw.put(fl.pick<uint32_t>(1));
+        } else {
+          for (int i = 0; i < 2 * int(ShardLoss::kSlots) + 1; ++i) bw.put(fl.pick_double(0.5));
+          bw.put(fl.pick<uint8_t>(0));
+        }
+        const auto ad = crypto::Ad(Topic::grad).str(w.id).u32(g.shard).u32(g.chunk);
+        std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::grad, b, bytes_of(ad));
+        detail::set_sealed(g.sealed, buf);
+        m.on_grad(g, who.guid);
+        continue;
+      }
       const size_t len = detail::chunk_len(std::min<uint32_t>(g.chunk, 2), kParams, kChunkFloats);
       const auto pl =
           f.ConsumeBool() ? payload(f, len) : f.ConsumeBytes<uint8_t>(f.ConsumeIntegralInRange<size_t>(0, 64));
@@ -345,6 +371,13 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
   // What the handlers accepted is consistent.
   reached.shards += m.events.shards.size();
   Reached::add(reached.coordinator, m.counters);
+  if (!chain && (!m.events.reports.empty() || !m.events.reduced.empty() || !m.events.unreachable.empty()))
+    __builtin_trap();                                       // chain messages outside a chain
+  if (chain && !m.events.shards.empty()) __builtin_trap();  // a shard's gradient inside one
+  if (m.events.reduced.size() > 1 || (!m.events.reduced.empty() && m.events.reduced[0].grad.size() != kParams))
+    __builtin_trap();
+  for (const ShardReport& r : m.events.reports)
+    if (r.shard >= kShards || !m.shards[r.shard].complete) __builtin_trap();
   for (const ShardGradient& s : m.events.shards) {
     if (s.shard >= kShards || s.grad.size() != kParams) __builtin_trap();
     const auto& sh = m.shards[s.shard];
@@ -386,6 +419,13 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
       {guid_of(9), &w.keys}, {guid_of(10), &w.keys}, {guid_of(11), &w.wrong}, {dds::Guid{}, &w.keys}};
   reset(m, admitted, senders[0].guid);
   if (admitted) m.attach(wd.dest.data());
+  // Our place in a chain at step 1: after worker 1 (sender 1), before the coordinator.
+  comm::Assignment fold_a;
+  fold_a.step = 1, fold_a.param_version = 1, fold_a.shards = {1}, fold_a.chain = true, fold_a.prev = 1;
+  m.chain_step = 1;
+  m.chain_prev = senders[1].guid;
+  m.fold_o = crypto::Opener(m.keys[Topic::fold]);
+  m.fold_have.assign(detail::chunk_count_for(kParams, kChunkFloats), 0);
   SealState st;
   if (admitted && two_chunks_in) {  // two of version 1's three chunks are in: one more completes it
     auto& sealer = st.sealers[{0, Topic::params}];
@@ -426,7 +466,28 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
       }
       continue;
     }
-    const int topic = f.ConsumeIntegralInRange(0, 2);
+    const int topic = f.ConsumeIntegralInRange(0, admitted ? 3 : 2);
+    if (topic == 3) {  // a chunk of the previous chain worker's sum (sender 1 is that worker)
+      covar_wire_GradChunk g{};
+      g.shard = fl.pick<uint32_t>(0);
+      g.chunk = fl.pick<uint32_t>(f.ConsumeIntegralInRange<uint32_t>(0, 2));
+      dds::set_str(g.run_id, fl.pick_str(w.id, 80));
+      const size_t len = detail::chunk_len(std::min<uint32_t>(g.chunk, 2), kParams, kChunkFloats);
+      const auto pl =
+          f.ConsumeBool() ? payload(f, len) : f.ConsumeBytes<uint8_t>(f.ConsumeIntegralInRange<size_t>(0, 64));
+      std::vector<uint8_t> b;
+      crypto::BodyWriter bw(b);
+      bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(1)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(3));
+      bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(detail::checksum_bytes(pl.data(), pl.size())));
+      for (int i = 0; i < 2 * int(ShardLoss::kSlots) + 1; ++i) bw.put(fl.pick_double(0.5));
+      bw.bytes(pl.data(), pl.size());
+      const auto ad = crypto::Ad(Topic::fold).str(w.id).u32(g.shard).u32(g.chunk);
+      std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::fold, b, bytes_of(ad));
+      detail::set_sealed(g.sealed, buf);
+      const int64_t c = m.on_fold_chunk(g, who.guid, fold_a, wd.fold_dest);
+      if (c >= 0 && (c > 2 || who_i != 1 || !m.fold_have[size_t(c)])) __builtin_trap();
+      continue;
+    }
     if (topic == 0) {
       covar_wire_Assignment a{};
       a.worker_id = fl.pick<uint32_t>(0);
@@ -435,7 +496,15 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
       std::vector<uint8_t> b;
       crypto::BodyWriter bw(b);
       bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(0)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(k));
-      for (uint32_t i = 0; i < k; ++i) bw.put(f.ConsumeIntegral<uint32_t>());
+      const uint32_t first_shard = f.ConsumeIntegral<uint32_t>();
+      const bool contiguous = f.ConsumeBool();
+      for (uint32_t i = 0; i < k; ++i) bw.put(contiguous ? first_shard + i : f.ConsumeIntegral<uint32_t>());
+      if (f.ConsumeBool()) {  // a chain's neighbours (prev, next, their participants)
+        bw.put(fl.pick<int64_t>(-1)).put(fl.pick<int64_t>(1));
+        const dds::Guid pg = f.ConsumeBool() ? dds::Guid{} : guid_of(12),
+                        ng = f.ConsumeBool() ? dds::Guid{} : guid_of(13);
+        bw.bytes(pg.v.data(), 16).bytes(ng.v.data(), 16);
+      }
       const auto ad = crypto::Ad(Topic::assign).str(w.id).u32(a.worker_id);
       std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::assign, b, bytes_of(ad));
       detail::set_sealed(a.sealed, buf);

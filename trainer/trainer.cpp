@@ -313,6 +313,7 @@ class Coordinator {
   int64_t step_ = 0;                        // optimizer updates applied in the run
   double compute_s_ = 0, aggregate_s_ = 0;  // of the last run_shards (docs/training.md, "Step timing")
   bool warned_reduce_buffer_ = false;
+  bool chain_off_ = false;      // the workers could not reach each other: the coordinator reduces
   std::set<uint32_t> stalled_;  // workers evicted for missing a shard deadline (until they rejoin)
   DataSpec data_spec_;          // how workers find and verify the dataset (worker/worker.h)
   // Workers admitted with another build (--accept-build-mismatch): appended to
@@ -571,7 +572,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   size_t reported = 0;
   Clock::time_point last_report = Clock::now();
   bool chain = false;
-  if (on_total && rc_.train.reduce == ReduceKind::kWorkers) {
+  if (on_total && rc_.train.reduce == ReduceKind::kWorkers && !chain_off_) {
     const auto parts = plan_chain(usable(), floats);
     if (!parts.empty() && parts.size() >= std::min<size_t>(floor, S) && link_->assign_chain(uint32_t(k), ls, parts)) {
       chain = true;
@@ -652,7 +653,15 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
         progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
     if (chain) {
       const bool total_late = reported == S && !total && seconds_since(last_report) > deadline;
-      if (chain_broken || !lost.empty() || total_late) {
+      if (!ev.unreachable.empty()) {
+        chain_off_ = true;
+        give_up_chain(
+            fmt::format("worker {} cannot reach the next worker of the chain directly (workers on other "
+                        "hosts must discover each other: docs/multihost.md); the coordinator reduces from "
+                        "now on",
+                        ev.unreachable.front()));
+        lost = all;
+      } else if (chain_broken || !lost.empty() || total_late) {
         give_up_chain(total_late ? fmt::format("the chain's total did not come within {:.0f} s", deadline)
                                  : std::string("a worker of the chain was lost"));
         lost = all;

@@ -202,6 +202,8 @@ class ChainReducer {
  public:
   using Compute = std::function<ShardLoss(uint32_t, std::span<float>)>;
   comm::FoldStatus run(comm::WorkerLink& link, const comm::Assignment& a, size_t floats, const Compute& compute) {
+    // Multi-host workers may not discover each other (each knows only the coordinator's address).
+    if (!link.reach_next(a, kMatchTimeout)) return comm::FoldStatus::superseded;
     const bool first = a.prev < 0;
     const size_t k = a.shards.size();
     ensure(sum_, floats);
@@ -234,7 +236,7 @@ class ChainReducer {
   }
 
  private:
-  static constexpr comm::Millis kMatchTimeout{10000};
+  static constexpr comm::Millis kMatchTimeout{3000};
   static void ensure(std::vector<float>& v, size_t n) {
     if (v.size() < n) v.resize(n);
   }

@@ -229,8 +229,9 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
   expect_step_timing(run_dir, false);
   EXPECT_EQ(stages, (std::vector<std::string>{"video_pretrain", "cotrain", "refine"}));
   // Traffic follows the stage (issue 18 item 5): a step publishes its stage's parameters (refine:
-  // and the coarse-action table) and takes back one gradient of its stage's model per shard (4),
-  // never the largest stage's vector.
+  // and the coarse-action table) and takes back one gradient of its stage's model, never the
+  // largest stage's vector; the workers reduce (train.reduce = "workers", issue 18 item 6), so it
+  // is one gradient whatever the number of shards (4).
   std::map<std::string, int64_t> P;  // "stage 1 (cotrain): 4 steps, 190836 parameters"
   const std::string out = read(dir / "out.txt");
   const std::regex stage_line(R"(\((\w+)\): \d+ steps, (\d+) parameters)");
@@ -242,7 +243,7 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
     if (is_eval_line(j)) continue;
     const std::string st = j["stage"];
     const int64_t out_b = j["bytes_params_out"], in_b = j["bytes_grads_in"];
-    EXPECT_EQ(in_b, 4 * 4 * P[st]) << st;
+    EXPECT_EQ(in_b, 4 * P[st]) << st;
     if (st == "refine") {
       EXPECT_GT(out_b, 4 * P[st]);  // the coarse-action table rides along
       EXPECT_LT(out_b, 4 * P["cotrain"]);
@@ -290,6 +291,35 @@ TEST_F(Pipeline, WeightsBitwiseEqualForZeroOneTwoThreeWorkers) {
     hashes.insert(h);
   }
   EXPECT_EQ(hashes.size(), 1u);
+  fs::remove_all(dir);
+}
+
+// train.reduce (issue 18 item 6): the workers' chain and the coordinator's reduction give the
+// in-process weights bit for bit; the coordinator takes one gradient per step from the chain and
+// one per shard (4) when it reduces itself.
+TEST_F(Pipeline, WorkersAndCoordinatorReductionsGiveTheSameWeights) {
+  const fs::path dir = temp_dir("reduce");
+  std::map<std::string, std::pair<std::string, std::string>> h;
+  for (const char* mode : {"in-process", "workers", "coordinator"}) {
+    const bool local = std::string(mode) == "in-process";
+    const fs::path run_dir = dir / mode;
+    std::vector<std::string> args = {"train",          kTiny,      "--workers", local ? "0" : "3", "--run-dir",
+                                     run_dir.string(), "--no-eval"};
+    if (!local) args.push_back(std::string("train.reduce=") + mode);
+    ASSERT_EQ(run(args, dir / "out.txt"), 0) << read(dir / "out.txt");
+    h[mode] = final_hashes(run_dir);
+    if (local) continue;
+    const std::string out = read(dir / "out.txt");
+    EXPECT_EQ(out.find("reduction is given up"), std::string::npos) << out;
+    const int64_t shards_in = std::string(mode) == "workers" ? 1 : 4;
+    for (const auto& j : metrics_lines(run_dir)) {
+      if (is_eval_line(j) || j["stage"] == "refine") continue;  // refine publishes the coarse table too
+      EXPECT_EQ(j["bytes_grads_in"].get<int64_t>(), shards_in * j["bytes_params_out"].get<int64_t>())
+          << mode << " " << j.dump();
+    }
+  }
+  EXPECT_EQ(h["workers"], h["in-process"]);
+  EXPECT_EQ(h["coordinator"], h["in-process"]);
   fs::remove_all(dir);
 }
 
