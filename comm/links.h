@@ -238,7 +238,7 @@ struct WorkerLink::Impl {
     ShardLoss loss;
   };
   void write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p, size_t n,
-                        std::string_view run_id, bool fold = false);
+                        std::string_view run_id, dds::Writer<covar_wire_GradChunk>* fold = nullptr);
   // The participants of the chain neighbours of the assignment of `step` (on_assignment).
   uint64_t chain_step = 0;
   dds::Guid chain_prev, chain_next;
@@ -256,8 +256,16 @@ struct WorkerLink::Impl {
   dds::Reader<covar_wire_ParamChunk> params_r;
   dds::Writer<covar_wire_GradChunk> grad_w;
   dds::Reader<covar_wire_Control> control_r;
-  dds::Writer<covar_wire_GradChunk> fold_w;  // to the next worker of a chain
-  dds::Reader<covar_wire_GradChunk> fold_r;  // from the previous one
+  // A chain's sums, on the recipient's own topic (Session::fold_topic): a writer per next worker,
+  // made when first needed, and our reader, made once our id is known (join()).
+  struct FoldOut {
+    dds::Entity topic;
+    std::unique_ptr<dds::Writer<covar_wire_GradChunk>> w;
+  };
+  std::map<uint32_t, FoldOut> fold_out;
+  dds::Writer<covar_wire_GradChunk>& fold_writer(uint32_t to);
+  dds::Entity fold_in;
+  std::unique_ptr<dds::Reader<covar_wire_GradChunk>> fold_r;
   // Separate waitsets, so that data one call does not take (parameters while waiting for an
   // assignment) cannot keep another call's wait triggered.
   dds::WaitSet ws_join;    // replies, and every endpoint's matched status

@@ -37,6 +37,11 @@ dds::Entity topic(dds_entity_t pp, const dds_topic_descriptor_t* desc, const cha
 
 }  // namespace
 
+dds::Entity Session::fold_topic(uint32_t id) const {
+  const std::string name = "covar_fold_" + std::to_string(id);
+  return topic(domain.participant(), &covar_wire_GradChunk_desc, name.c_str(), qos.get());
+}
+
 Session::Session(const CommConfig& c)
     : cfg(c),
       domain_id(pick_domain(c)),
@@ -61,7 +66,6 @@ Session::Session(const CommConfig& c)
   t_params = topic(pp, &covar_wire_ParamChunk_desc, "covar_params", qos.get());
   t_grad = topic(pp, &covar_wire_GradChunk_desc, "covar_grad", qos.get());
   t_control = topic(pp, &covar_wire_Control_desc, "covar_control", qos.get());
-  t_fold = topic(pp, &covar_wire_GradChunk_desc, "covar_fold", qos.get());
   spdlog::debug("comm: run {} on DDS domain {} partition {}", cfg.run_id, domain_id, p);
 }
 

@@ -26,7 +26,9 @@ struct Session {
   size_t chunk_floats;
   dds::Domain domain;
   dds::Entity publisher, subscriber;  // both in partition "covar.<run id>"
-  dds::Entity t_join, t_reply, t_ready, t_assign, t_params, t_grad, t_control, t_fold;
+  dds::Entity t_join, t_reply, t_ready, t_assign, t_params, t_grad, t_control;
+  // Worker `id`'s own fold topic, "covar_fold_<id>": a chain's sums go only to the worker they are for.
+  dds::Entity fold_topic(uint32_t id) const;
   dds::Qos qos;  // reliable, KEEP_ALL, max_blocking_time = cfg.max_blocking_ms: readers, topics
   // Writers: KEEP_LAST, so that no reader can hold a write up by not acknowledging (docs/protocol.md,
   // "Topics"). Depth: every protocol instance is written at most a few times before its reader has

@@ -40,8 +40,6 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
       params_r(s.reader<covar_wire_ParamChunk>(s.t_params)),
       grad_w(s.writer<covar_wire_GradChunk>(s.t_grad)),
       control_r(s.reader<covar_wire_Control>(s.t_control)),
-      fold_w(s.writer<covar_wire_GradChunk>(s.t_fold)),
-      fold_r(s.reader<covar_wire_GradChunk>(s.t_fold)),
       ws_join(s.domain.participant()),
       ws_next(s.domain.participant()),
       ws_params(s.domain.participant()),
@@ -67,18 +65,30 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
   ws_next.attach(control_r.get(), kStatus);
   ws_params.attach(params_r.read_condition(), kParamsData);
   ws_params.attach(params_r.get(), kStatus);
-  ws_fold.attach(fold_r.read_condition(), kFoldData);
   ws_fold.attach(assign_r.read_condition(), kAssignData);
   ws_fold.attach(control_r.read_condition(), kControlData);
   ws_fold.attach(control_r.get(), kStatus);
-  ws_fold.attach(fold_w.get(), kStatus);
+}
+
+dds::Writer<covar_wire_GradChunk>& WorkerLink::Impl::fold_writer(uint32_t to) {
+  auto it = fold_out.find(to);
+  if (it == fold_out.end()) {
+    FoldOut o;
+    o.topic = s.fold_topic(to);
+    o.w = std::make_unique<dds::Writer<covar_wire_GradChunk>>(s.writer<covar_wire_GradChunk>(o.topic));
+    ws_fold.attach(o.w->get(), kStatus);
+    it = fold_out.emplace(to, std::move(o)).first;
+  }
+  return *it->second.w;
 }
 
 namespace {
 void clear_all(WorkerLink::Impl& m) {
   for (dds_entity_t e : {m.join_w.get(), m.reply_r.get(), m.ready_w.get(), m.assign_r.get(), m.params_r.get(),
-                         m.grad_w.get(), m.control_r.get(), m.fold_w.get(), m.fold_r.get()})
+                         m.grad_w.get(), m.control_r.get()})
     detail::clear_status(e);
+  for (auto& [id, o] : m.fold_out) detail::clear_status(o.w->get());
+  if (m.fold_r) detail::clear_status(m.fold_r->get());
 }
 }  // namespace
 
@@ -447,6 +457,10 @@ Admission WorkerLink::join(Millis timeout) {
     detail::set_sealed(rd.sealed, sealed);
     m.ready_w.write(rd);
   }
+  // Our fold topic's reader, before the coordinator can put us in a chain.
+  m.fold_in = m.s.fold_topic(m.adm.worker_id);
+  m.fold_r = std::make_unique<dds::Reader<covar_wire_GradChunk>>(m.s.reader<covar_wire_GradChunk>(m.fold_in));
+  m.ws_fold.attach(m.fold_r->read_condition(), kFoldData);
   m.admitted = true;
   m.coord_alive = true;
   m.chunks = detail::chunk_count_for(m.adm.param_count, m.s.chunk_floats);
@@ -541,7 +555,7 @@ void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t pa
 }
 
 void WorkerLink::Impl::write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p, size_t n,
-                                        std::string_view run_id, bool fold) {
+                                        std::string_view run_id, dds::Writer<covar_wire_GradChunk>* fold) {
   covar_wire_GradChunk g{};
   g.shard = shard;
   g.chunk = chunk;
@@ -555,11 +569,11 @@ void WorkerLink::Impl::write_grad_chunk(const GradHeader& h, uint32_t shard, uin
   for (double x : h.loss.sum) b.put(x);
   for (double x : h.loss.count) b.put(x);
   b.put(h.loss.compute_seconds).bytes(p, n * sizeof(float));
-  auto ad = crypto::Ad(fold ? crypto::Topic::fold : crypto::Topic::grad).str(run_id).u32(shard).u32(chunk);
-  const size_t len = (fold ? fold_s : grad_s).seal_in_place(send_buf.data(), size_t(b.end() - body), ad.bytes());
+  auto ad = crypto::Ad(fold != nullptr ? crypto::Topic::fold : crypto::Topic::grad).str(run_id).u32(shard).u32(chunk);
+  const size_t len = (fold != nullptr ? fold_s : grad_s).seal_in_place(send_buf.data(), size_t(b.end() - body), ad.bytes());
   detail::set_sealed(g.sealed, send_buf.data(), len);
   if (fold) {
-    fold_w.write(g);
+    fold->write(g);
     return;
   }
   last_grad_shard = shard;
@@ -592,7 +606,7 @@ bool WorkerLink::reach_next(const Assignment& a, Millis timeout) {
   COVAR_ASSERT(a.chain && a.step == m.chain_step, "reach_next() without the chain assignment of step {}", a.step);
   if (a.next < 0) return true;  // the coordinator: matched since join()
   const auto deadline = Clock::now() + timeout;
-  while (!m.fold_w.matches_participant(m.chain_next)) {
+  while (!m.fold_writer(uint32_t(a.next)).matches_participant(m.chain_next)) {
     if (Clock::now() >= deadline) {
       spdlog::warn("run {}: step {}: worker {} cannot be reached directly (its fold reader did not match within {} ms)",
                    m.s.cfg.run_id, a.step, a.next, timeout.count());
@@ -625,7 +639,7 @@ void WorkerLink::send_fold(const Assignment& a, std::span<const float> sum, size
   if (to_worker) {
     // The next worker's fold reader must be matched, or DDS would deliver it nothing.
     const auto deadline = Clock::now() + timeout;
-    while (!m.fold_w.matches_participant(m.chain_next)) {
+    while (!m.fold_writer(uint32_t(a.next)).matches_participant(m.chain_next)) {
       if (Clock::now() >= deadline)
         fail("run {}: worker {}'s fold reader did not match within {} ms", m.s.cfg.run_id, a.next, timeout.count());
       m.ws_fold.wait_until(deadline);
@@ -639,7 +653,8 @@ void WorkerLink::send_fold(const Assignment& a, std::span<const float> sum, size
     const float* p = sum.data() + i * cf;
     m.write_grad_chunk(Impl::GradHeader{a.step, m.adm.worker_id, a.param_version, static_cast<uint32_t>(n_chunks),
                                         sum.size(), detail::checksum(p, n), ShardLoss{}},
-                       key, static_cast<uint32_t>(i), p, n, m.s.cfg.run_id, to_worker);
+                       key, static_cast<uint32_t>(i), p, n, m.s.cfg.run_id,
+                       to_worker ? &m.fold_writer(uint32_t(a.next)) : nullptr);
   }
 }
 
@@ -711,8 +726,8 @@ FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest,
   const auto deadline = Clock::now() + timeout;
   dds_sample_info_t info;
   for (;;) {
-    while (got < n && m.fold_r.take(m.fscratch.s, info)) {
-      const int64_t c = m.on_fold_chunk(m.fscratch.s, m.fold_r.sender(info.publication_handle), a, dest);
+    while (got < n && m.fold_r->take(m.fscratch.s, info)) {
+      const int64_t c = m.on_fold_chunk(m.fscratch.s, m.fold_r->sender(info.publication_handle), a, dest);
       if (c >= 0) {
         ++got;
         on_chunk(size_t(c));
