@@ -60,17 +60,37 @@ void add_plan_command(CLI::App& app) {
       const int N = o->workers;
       // co-training moves the co-generation model (the refinement model is far smaller)
       const double pbytes = 4.0 * double(p.total_params - (p.params.contains("refine") ? p.params.at("refine") : 0));
-      const double per_worker_down = pbytes, per_worker_up = pbytes * double(S) / N;
-      const double coord = pbytes * (N + S);
-      fmt::print("\ntraffic per step with {} workers (parameters out, one gradient per shard back)\n", N);
-      fmt::print("  per worker: {} in, {} out\n", human(per_worker_down, "B"), human(per_worker_up, "B"));
-      fmt::print("  coordinator: {} total\n", human(coord, "B"));
-      const double compute = p.train_flops_per_sample * B / (N * o->gflops * 1e9);
-      const double transfer = coord / (o->bandwidth_gbs * 1e9);
-      fmt::print(
-          "  projected step: compute {:.3f} s at {} GFLOP/s per worker + transfer {:.3f} s at "
-          "{} GB/s = {:.3f} s\n",
-          compute, o->gflops, transfer, o->bandwidth_gbs, compute + transfer);
+      // Both reductions (docs/training.md, "Reduction"): the workers' chain, where each worker
+      // but the first receives its predecessor's sum and each sends one sum on (the last to the
+      // coordinator); and the coordinator's, where every shard's gradient comes in. Workers with
+      // no shard (N > S) are not counted.
+      const int W = std::min(N, S);
+      const double compute = p.train_flops_per_sample * B / (W * o->gflops * 1e9);
+      const double coord_out = pbytes * W;
+      fmt::print("\ntraffic per step with {} workers (the parameters out to each, gradients back)\n", N);
+      const bool chain_default = rc.train.reduce == ReduceKind::kWorkers;
+      for (const bool chain : {true, false}) {
+        const double coord_in = chain ? pbytes : pbytes * S;
+        const double first_in = pbytes, other_in = chain ? 2 * pbytes : pbytes;
+        const double worker_out = chain ? pbytes : pbytes * double(S) / W;
+        fmt::print("  train.reduce = \"{}\"{}\n", chain ? "workers" : "coordinator",
+                   chain == chain_default ? " (this config)" : "");
+        fmt::print("    coordinator: {} out, {} in\n", human(coord_out, "B"), human(coord_in, "B"));
+        if (chain && W > 1)
+          fmt::print("    per worker: {} in ({} the first), {} out\n", human(other_in, "B"), human(first_in, "B"),
+                     human(worker_out, "B"));
+        else
+          fmt::print("    per worker: {} in, {} out{}\n", human(first_in, "B"), human(worker_out, "B"),
+                     chain ? "" : " (averaged over the workers)");
+        // The coordinator's link carries the most; the chain adds one worker-to-worker hop per
+        // worker after the first on the critical path (its sum cannot leave before it arrives).
+        const double transfer =
+            (coord_out + coord_in + (chain ? pbytes * double(W - 1) : 0.0)) / (o->bandwidth_gbs * 1e9);
+        fmt::print(
+            "    projected step: compute {:.3f} s at {} GFLOP/s per worker + transfer {:.3f} s at "
+            "{} GB/s = {:.3f} s\n",
+            compute, o->gflops, transfer, o->bandwidth_gbs, compute + transfer);
+      }
     }
   });
 }

@@ -3,6 +3,7 @@
 // bad input is one clear line and a non-zero exit. Speed itself is not asserted here.
 #include <cstdio>
 #include <filesystem>
+#include <map>
 #include <nlohmann/json.hpp>
 #include <string>
 #include <vector>
@@ -180,3 +181,33 @@ TEST(BenchBinary, OnlyCovarBenchCarriesTheAllocationCounter) {
   EXPECT_FALSE(defines_counter(covar_bin));
   EXPECT_TRUE(defines_counter(bench_bin));
 }
+
+namespace {
+// "    coordinator: 36.7 MB out, 18.4 MB in" of `covar plan`'s block for one reduction.
+std::string coordinator_in(const std::string& out, const std::string& mode) {
+  const size_t at = out.find("train.reduce = \"" + mode + "\"");
+  if (at == std::string::npos) return {};
+  const size_t c = out.find("coordinator: ", at), in = out.find(" in\n", c);
+  const size_t comma = out.rfind(", ", in);
+  return out.substr(comma + 2, in - comma - 2);
+}
+
+// issue 18 item 6: `covar plan --workers N` gives bytes per node for both reductions; with the
+// workers' chain the coordinator takes one gradient whatever N, otherwise one per shard.
+TEST_F(Bench, PlanTrafficPerNodeForBothReductions) {
+  std::map<int, std::pair<std::string, std::string>> in;
+  for (int n : {1, 2, 3}) {
+    const fs::path out = dir_ / ("plan" + std::to_string(n) + ".txt");
+    ASSERT_EQ(covar({"plan", kTiny, "--workers", std::to_string(n)}, out), 0) << read(out);
+    const std::string text = read(out);
+    in[n] = {coordinator_in(text, "workers"), coordinator_in(text, "coordinator")};
+    EXPECT_FALSE(in[n].first.empty()) << text;
+    EXPECT_FALSE(in[n].second.empty()) << text;
+    EXPECT_NE(text.find("\"workers\" (this config)"), std::string::npos) << text;  // the default
+  }
+  EXPECT_EQ(in[1].first, in[3].first);    // one gradient, whatever the worker count
+  EXPECT_EQ(in[1].second, in[3].second);  // one per shard, whatever the worker count
+  EXPECT_NE(in[1].first, in[1].second);   // tiny.toml has 4 shards
+}
+
+}  // namespace
