@@ -570,7 +570,8 @@ void WorkerLink::Impl::write_grad_chunk(const GradHeader& h, uint32_t shard, uin
   for (double x : h.loss.count) b.put(x);
   b.put(h.loss.compute_seconds).bytes(p, n * sizeof(float));
   auto ad = crypto::Ad(fold != nullptr ? crypto::Topic::fold : crypto::Topic::grad).str(run_id).u32(shard).u32(chunk);
-  const size_t len = (fold != nullptr ? fold_s : grad_s).seal_in_place(send_buf.data(), size_t(b.end() - body), ad.bytes());
+  const size_t len =
+      (fold != nullptr ? fold_s : grad_s).seal_in_place(send_buf.data(), size_t(b.end() - body), ad.bytes());
   detail::set_sealed(g.sealed, send_buf.data(), len);
   if (fold) {
     fold->write(g);
