@@ -208,6 +208,17 @@ struct WorkerLink::Impl {
 
   void process_control_and_assignments();
   void drain_params();  // into dest, if attached
+  // Fold chunks that arrive while no chain waits for them are taken out of the reader (so it
+  // never piles them up) and kept, at most 2 × chunks of them (the oldest are dropped as stale):
+  // the predecessor's sum may come before this worker has seen its assignment. receive_fold()
+  // handles them first.
+  void drain_folds();
+  struct StashedFold {
+    dds::Guid from;
+    uint32_t shard = 0, chunk = 0;
+    std::vector<uint8_t> sealed;
+  };
+  std::deque<StashedFold> fold_stash;
   void attach(float* d);
   void check_coordinator();
   // The handlers of received samples: `from` is the participant DDS says wrote it (empty: its

@@ -62,7 +62,7 @@ WorkerLink::Impl::Impl(const CommConfig& cfg, const WorkerOptions& o)
     ws_join.attach(e, kStatus);  // an entity may be attached to several waitsets
   ws_next.attach(assign_r.read_condition(), kAssignData);
   ws_next.attach(control_r.read_condition(), kControlData);
-  ws_next.attach(control_r.get(), kStatus);
+  ws_next.attach(control_r.get(), kStatus);  // (and the fold reader's data, once it exists: join())
   ws_params.attach(params_r.read_condition(), kParamsData);
   ws_params.attach(params_r.get(), kStatus);
   ws_fold.attach(assign_r.read_condition(), kAssignData);
@@ -461,6 +461,7 @@ Admission WorkerLink::join(Millis timeout) {
   m.fold_in = m.s.fold_topic(m.adm.worker_id);
   m.fold_r = std::make_unique<dds::Reader<covar_wire_GradChunk>>(m.s.reader<covar_wire_GradChunk>(m.fold_in));
   m.ws_fold.attach(m.fold_r->read_condition(), kFoldData);
+  m.ws_next.attach(m.fold_r->read_condition(), kFoldData);  // next() drains what comes outside a chain
   m.admitted = true;
   m.coord_alive = true;
   m.chunks = detail::chunk_count_for(m.adm.param_count, m.s.chunk_floats);
@@ -469,12 +470,36 @@ Admission WorkerLink::join(Millis timeout) {
   return m.adm;
 }
 
+void WorkerLink::Impl::drain_folds() {
+  if (!fold_r) return;
+  dds_sample_info_t info;
+  const size_t max_kept = 2 * std::max<size_t>(chunks, 4);
+  while (fold_r->take(fscratch.s, info)) {
+    const dds::Guid from = fold_r->sender(info.publication_handle);
+    if (dds::get_str(fscratch.s.run_id) != s.cfg.run_id) {
+      ++counters.foreign_run;
+      continue;
+    }
+    if (from.empty()) {
+      ++counters.unknown_sender;
+      continue;
+    }
+    const auto b = detail::sealed_bytes(fscratch.s.sealed);
+    fold_stash.push_back({from, fscratch.s.shard, fscratch.s.chunk, std::vector<uint8_t>(b.begin(), b.end())});
+    if (fold_stash.size() > max_kept) {
+      fold_stash.pop_front();
+      ++counters.stale;
+    }
+  }
+}
+
 WorkerEvent WorkerLink::next(Millis timeout) {
   Impl& m = *impl_;
   COVAR_ASSERT(m.admitted, "next() before join()");
   const auto deadline = Clock::now() + timeout;
   for (;;) {
     m.process_control_and_assignments();
+    m.drain_folds();
     if (!m.pending.empty()) {
       WorkerEvent e = std::move(m.pending.front());
       m.pending.pop_front();
@@ -726,6 +751,22 @@ FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest,
   size_t got = 0;
   const auto deadline = Clock::now() + timeout;
   dds_sample_info_t info;
+  // What came while we were not waiting for it (drain_folds), oldest first.
+  for (Impl::StashedFold& k : m.fold_stash) {
+    covar_wire_GradChunk g{};
+    g.shard = k.shard;
+    g.chunk = k.chunk;
+    dds::set_str(g.run_id, m.s.cfg.run_id);
+    detail::set_sealed(g.sealed, k.sealed);
+    const int64_t c = got < n ? m.on_fold_chunk(g, k.from, a, dest) : -1;
+    if (c >= 0) {
+      ++got;
+      on_chunk(size_t(c));
+    } else if (got >= n) {
+      ++m.counters.duplicate;
+    }
+  }
+  m.fold_stash.clear();
   for (;;) {
     while (got < n && m.fold_r->take(m.fscratch.s, info)) {
       const int64_t c = m.on_fold_chunk(m.fscratch.s, m.fold_r->sender(info.publication_handle), a, dest);

@@ -19,7 +19,8 @@
 //          max_blocking_ms=N
 //          forged=1 (worker: expects forged replies to its Join, counted as bad_seal, and
 //          nothing else dropped) forge=0 (hostile: skip the forged replies) exit=1 (hostile:
-//          exit 0 after the replay instead of idling) grad_wait_ms=N (hostile: how long to wait
+//          exit 0 after the replay instead of idling) fold=1 (hostile: also capture, replay and
+//          forge chunks of the workers' chain on covar_fold_1 and _2) grad_wait_ms=N (hostile: how long to wait
 //          for a worker's gradient to capture)
 // Exit codes: 0 ok, 2 usage, 3 refused, 4 coordinator gone, 5 timeout, 6 wrong data/counters.
 #include <cstdio>
@@ -219,6 +220,16 @@ int run_hostile(const CommConfig& cfg) {
   h.inject_grad_chunk(0, 0, 16);
   say("grad injected");
   if (got) h.replay_grad_chunk();
+  // 5. The workers' chain: capture a chunk of a sum on its way to worker 1, write it again to
+  //    worker 1 and to worker 2, and write forged ones to both.
+  //    Only with fold=1 (a run whose workers reduce).
+  if (opt("fold", 0)) {
+    const bool fold = h.capture_fold_chunk(1, Millis(opt("grad_wait_ms", kWait.count())));
+    say(fmt::format("fold captured {}", fold ? 1 : 0));
+    for (uint32_t to : {1u, 2u}) h.inject_fold_chunk(to, 0, 16);
+    if (fold) h.replay_fold_chunk();
+    say("fold replayed");
+  }
   say("grad replayed");
   if (opt("exit", 0)) return 0;
   for (;;) h.capture_param_chunk(Millis(60000));  // keeps its readers drained until killed

@@ -1,5 +1,6 @@
 #include "comm/hostile.h"
 
+#include <map>
 #include <optional>
 
 #include "comm/links.h"
@@ -44,6 +45,24 @@ struct Peer::Impl {
   detail::Scratch<covar_wire_ParamChunk> pscratch;
   detail::Scratch<covar_wire_GradChunk> gscratch;
   std::optional<std::vector<uint8_t>> captured;  // sealed bytes of a gradient chunk
+  // A fold topic's endpoints, made for the worker they are for.
+  struct Fold {
+    dds::Entity topic;
+    std::unique_ptr<dds::Reader<covar_wire_GradChunk>> r;
+    std::unique_ptr<dds::Writer<covar_wire_GradChunk>> w;
+  };
+  std::map<uint32_t, Fold> folds;
+  Fold& fold(uint32_t to) {
+    auto it = folds.find(to);
+    if (it != folds.end()) return it->second;
+    Fold f;
+    f.topic = s.fold_topic(to);
+    f.r = std::make_unique<dds::Reader<covar_wire_GradChunk>>(s.reader<covar_wire_GradChunk>(f.topic));
+    f.w = std::make_unique<dds::Writer<covar_wire_GradChunk>>(s.writer<covar_wire_GradChunk>(f.topic));
+    return folds.emplace(to, std::move(f)).first->second;
+  }
+  std::optional<std::vector<uint8_t>> fold_captured;
+  uint32_t fold_to = 0, fold_shard = 0, fold_chunk = 0;
   uint32_t captured_shard = 0, captured_chunk = 0;
   std::vector<dds::Entity> stalled;  // readers that never take (and their QoS-ed topics' readers)
 };
@@ -123,6 +142,57 @@ void Peer::inject_grad_chunk(uint32_t shard, uint32_t chunk, size_t floats) {
   dds::set_str(g.run_id, m.s.cfg.run_id);
   detail::set_sealed(g.sealed, sealed);
   m.grad_w.write(g);
+}
+
+bool Peer::capture_fold_chunk(uint32_t to, Millis timeout) {
+  Impl& m = *impl_;
+  Impl::Fold& f = m.fold(to);
+  dds::WaitSet ws(m.s.domain.participant());
+  ws.attach(f.r->read_condition(), 1);
+  const auto deadline = Clock::now() + timeout;
+  dds_sample_info_t info;
+  for (;;) {
+    if (f.r->take(m.gscratch.s, info)) {
+      auto b = detail::sealed_bytes(m.gscratch.s.sealed);
+      m.fold_captured.emplace(b.begin(), b.end());
+      m.fold_to = to;
+      m.fold_shard = m.gscratch.s.shard;
+      m.fold_chunk = m.gscratch.s.chunk;
+      return true;
+    }
+    if (Clock::now() >= deadline) return false;
+    ws.wait_until(deadline);
+  }
+}
+
+void Peer::replay_fold_chunk() {
+  Impl& m = *impl_;
+  COVAR_ASSERT(m.fold_captured, "no fold chunk captured");
+  covar_wire_GradChunk g{};
+  g.shard = m.fold_shard;
+  g.chunk = m.fold_chunk;
+  dds::set_str(g.run_id, m.s.cfg.run_id);
+  detail::set_sealed(g.sealed, *m.fold_captured);
+  m.fold(m.fold_to).w->write(g);
+}
+
+void Peer::inject_fold_chunk(uint32_t to, uint32_t chunk, size_t floats) {
+  Impl& m = *impl_;
+  crypto::Sealer sealer(m.guess[crypto::Topic::fold], m.s.domain.guid());
+  std::vector<uint8_t> body, sealed;
+  crypto::BodyWriter b(body);
+  b.put(uint64_t{1}).put(uint32_t{0}).put(uint64_t{1}).put(uint32_t{1}).put(uint64_t{floats});
+  b.put(uint64_t{0});
+  for (int i = 0; i < 9; ++i) b.put(0.0);
+  std::vector<float> evil(floats, 1e30f);
+  b.bytes(evil.data(), evil.size() * sizeof(float));
+  sealer.seal(body, crypto::Ad(crypto::Topic::fold).str(m.s.cfg.run_id).u32(to).u32(chunk).bytes(), sealed);
+  covar_wire_GradChunk g{};
+  g.shard = to;
+  g.chunk = chunk;
+  dds::set_str(g.run_id, m.s.cfg.run_id);
+  detail::set_sealed(g.sealed, sealed);
+  m.fold(to).w->write(g);
 }
 
 std::string Peer::join(Millis timeout) {

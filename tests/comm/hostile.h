@@ -31,6 +31,11 @@ class Peer {
   void replay_grad_chunk();
   // A gradient chunk of its own, sealed under its guess at the secret.
   void inject_grad_chunk(uint32_t shard, uint32_t chunk, size_t floats);
+  // The workers' chain (train.reduce = "workers"): captures the next chunk of a sum sent to
+  // worker `to` on its fold topic; writes it again to that worker; writes one of its own there.
+  bool capture_fold_chunk(uint32_t to, Millis timeout);
+  void replay_fold_chunk();
+  void inject_fold_chunk(uint32_t to, uint32_t chunk, size_t floats);
   // Sends a Join sealed under its guess and waits for an answer: the coordinator's clear
   // refusal, or "" when nothing came within the timeout.
   std::string join(Millis timeout);

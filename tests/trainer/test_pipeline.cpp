@@ -597,7 +597,7 @@ TEST_F(Pipeline, OutsiderOnTheHostChangesNothing) {
   covar::testing::Child* h =
       kids.spawn(COMM_PEER_EXE,
                  {"hostile", j.at("run_id").get<std::string>(), "0123456789abcdef0123456789abcdef",
-                  "lease_ms=" + std::to_string(j.at("lease_ms").get<int>()), "forge=0", "exit=1"},
+                  "lease_ms=" + std::to_string(j.at("lease_ms").get<int>()), "forge=0", "exit=1", "fold=1"},
                  &hfd);
   ASSERT_TRUE(covar::testing::Children::wait_line(hfd, "join: ", std::chrono::seconds(60)));
   // A second outsider whose readers of every coordinator topic never acknowledge: it holds no
@@ -610,6 +610,7 @@ TEST_F(Pipeline, OutsiderOnTheHostChangesNothing) {
                  &sfd);
   ASSERT_TRUE(covar::testing::Children::wait_line(sfd, "stalling", std::chrono::seconds(60)));
   const Proc third = spawn({"worker", "--join", run_dir.string()}, dir / "w.txt");
+  ASSERT_TRUE(covar::testing::Children::wait_line(hfd, "fold captured 1", std::chrono::seconds(120)));
   ASSERT_TRUE(covar::testing::Children::wait_line(hfd, "grad replayed", std::chrono::seconds(120)));
   EXPECT_EQ(covar::testing::Children::wait(h, std::chrono::seconds(30)), 0);
   ::close(hfd);
@@ -627,6 +628,16 @@ TEST_F(Pipeline, OutsiderOnTheHostChangesNothing) {
     EXPECT_EQ(fs::status(run_dir / "logs" / f).permissions() & fs::perms::all,
               fs::perms::owner_read | fs::perms::owner_write)
         << f;
+  // The chain's fold chunks it forged and replayed to workers 1 and 2 were dropped as not from
+  // their predecessor (issue 18 item 6 under issue 16's outsider): 3 in all, whichever worker took them.
+  int64_t fold_drops = 0;
+  for (const auto& e : fs::directory_iterator(run_dir / "logs")) {
+    const std::string text = read(e.path());
+    static const std::regex closed(R"(worker link closed; dropped messages: foreign_run \d+ unknown_sender (\d+))");
+    for (std::sregex_iterator it(text.begin(), text.end(), closed), end; it != end; ++it)
+      fold_drops += std::stoll((*it)[1].str());
+  }
+  EXPECT_EQ(fold_drops, 3);
   fs::remove_all(dir);
 }
 
