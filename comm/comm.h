@@ -53,9 +53,13 @@ struct CommConfig {
   std::string coordinator;              // worker: the coordinator's address (the join file's); the interface
                                         // is the one this host routes to it by
   std::vector<std::string> interfaces;  // dds.interfaces: what a dds.config XML may send on besides lo
+  // dds.peers: the other hosts of the run (IPv4), added to the discovery peers of the XML made for
+  // `listen` / `coordinator`, so that workers on different hosts find each other (the workers'
+  // reduction passes sums from worker to worker). The join file carries them to the workers.
+  std::vector<std::string> peers;
 };
 // Reads the [dds] table: config, lease_ms, chunk_bytes, max_blocking_ms, domain_id, tune_malloc,
-// listen, interfaces.
+// listen, interfaces, peers.
 void read_config(const ConfigNode& n, CommConfig& c);
 
 // Fails (covar::Error) with a one-line reason when run_id is not usable.

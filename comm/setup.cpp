@@ -1,5 +1,8 @@
 // Run isolation and configuration: run id rules, domain and partition of a run, the DDS XML.
+#include <arpa/inet.h>
+
 #include <malloc.h>
+#include <algorithm>
 
 #include <cstdio>
 #include <fstream>
@@ -31,6 +34,12 @@ void read_config(const ConfigNode& n, CommConfig& c) {
   n.read("tune_malloc", c.tune_malloc);
   n.read("listen", c.listen);
   n.read("interfaces", c.interfaces);
+  n.read("peers", c.peers);
+  for (const std::string& p : c.peers)
+    if (in_addr a{}; ::inet_pton(AF_INET, p.c_str(), &a) != 1)
+      n.fail("peers", fmt::format("'{}' is not an IPv4 address (the other hosts of the run)", p));
+  if (!c.peers.empty() && c.listen.empty())
+    n.fail("peers", "needs dds.listen: the peers are added to the DDS configuration covar makes for it");
   if (!c.listen.empty() && !c.dds_config.empty())
     n.fail("listen", "give either dds.listen (covar makes the DDS XML) or dds.config (your own), not both");
   n.check_unknown();
@@ -109,8 +118,10 @@ std::string resolve_dds_xml(const CommConfig& c) {
   if (const auto iface = chosen_interface(c)) {
     // The coordinator lists itself (its local workers find it the same way as remote ones);
     // a worker lists the coordinator. Each learns the others from their discovery messages.
-    const std::string peer = c.coordinator.empty() ? iface->address : c.coordinator;
-    return network_xml(*iface, {peer}, c.lease_ms);
+    std::vector<std::string> peers = {c.coordinator.empty() ? iface->address : c.coordinator};
+    for (const std::string& p : c.peers)  // the other hosts (dds.peers): workers find each other
+      if (p != iface->address && std::find(peers.begin(), peers.end(), p) == peers.end()) peers.push_back(p);
+    return network_xml(*iface, peers, c.lease_ms);
   }
   std::string xml = kLoopbackXml;
   check_user_xml(xml, "built-in loopback.xml", domain, {});

@@ -873,6 +873,7 @@ void Coordinator::start_workers() {
   if (!cc.listen.empty()) {
     const comm::NetInterface at = comm::find_interface(cc.listen);
     if (!at.loopback) join.coordinator = at.address;
+    join.peers = cc.peers;
   }
   join.dds_config = cc.dds_config.empty() ? "" : fs::absolute(cc.dds_config).string();
   join.lease_ms = cc.lease_ms;

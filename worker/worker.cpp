@@ -61,6 +61,7 @@ void write_join_file(const std::string& path, const JoinInfo& j) {
                             {"join_token", j.join_token},
                             {"domain_id", j.domain_id},
                             {"coordinator", j.coordinator},
+                            {"peers", j.peers},
                             {"dds_config", j.dds_config},
                             {"lease_ms", j.lease_ms},
                             {"chunk_bytes", j.chunk_bytes},
@@ -96,6 +97,8 @@ JoinInfo read_join_file(const std::string& path_in) {
     get("join_token", j.join_token);
     get("domain_id", j.domain_id);
     get("coordinator", j.coordinator);
+    key = "peers";
+    if (o.contains("peers")) j.peers = o.at("peers").get<std::vector<std::string>>();  // absent before 2026-12-17
     get("dds_config", j.dds_config);
     get("lease_ms", j.lease_ms);
     get("chunk_bytes", j.chunk_bytes);
@@ -118,6 +121,7 @@ comm::CommConfig comm_config(const JoinInfo& j) {
   c.join_token = j.join_token;
   c.domain_id = j.domain_id;
   c.coordinator = j.coordinator;
+  c.peers = j.peers;
   c.dds_config = j.dds_config;
   c.lease_ms = j.lease_ms;
   c.chunk_bytes = j.chunk_bytes;

@@ -33,9 +33,10 @@ struct DataSpec {
 // else (docs/multihost.md).
 struct JoinInfo {
   std::string run_id, join_token;
-  int domain_id = -1;       // the run's DDS domain
-  std::string coordinator;  // the coordinator's IPv4 address; "" = this host, loopback
-  std::string dds_config;   // the coordinator's dds.config (a path on its host), if any
+  int domain_id = -1;              // the run's DDS domain
+  std::string coordinator;         // the coordinator's IPv4 address; "" = this host, loopback
+  std::vector<std::string> peers;  // the run's other hosts (dds.peers): discovery between workers
+  std::string dds_config;          // the coordinator's dds.config (a path on its host), if any
   int lease_ms = 1000;
   size_t chunk_bytes = size_t{1} << 20;
   int max_blocking_ms = 10000;

@@ -17,6 +17,7 @@
 #include <chrono>
 #include <csignal>
 #include <filesystem>
+#include <fstream>
 #include <map>
 #include <regex>
 #include <thread>
@@ -155,12 +156,15 @@ TEST_F(MultiHost, WorkersOnOtherHostsMatchTheInProcessRunThroughAKill) {
   const fs::path ref = reference();
   const std::string c = host("c", 1), w1 = host("w1", 2), w2 = host("w2", 3);
   const fs::path run = dir_ / "run";
+  // dds.peers: the workers' hosts, so that the workers find each other and reduce along their
+  // chain across the links (the join file carries the list).
   const pid_t coord = in(c, kCovar,
                          {"train", kTiny, "--workers", "0", "--listen", "10.250.0.1", "--run-dir", run.string(),
-                          "--no-eval", "train.min_workers=2"},
+                          "--no-eval", "train.min_workers=2", R"(dds.peers=["10.250.0.2","10.250.0.3"])"},
                          dir_ / "c.txt");
   const auto j = join_file(run, coord);
   EXPECT_EQ(j.at("coordinator").get<std::string>(), "10.250.0.1");
+  EXPECT_EQ(j.at("peers"), nlohmann::json::parse(R"(["10.250.0.2","10.250.0.3"])"));
   // Worker 0 reads the data at the coordinator's path and is killed in the middle of step 5;
   // worker 1 regenerates the dataset on its host and checks it against the coordinator's hash.
   const pid_t a = in(w1, kCovar, {"worker", "--join", copy_join(run, "w1").string(), "--worker-id", "0"},
@@ -187,6 +191,19 @@ TEST_F(MultiHost, WorkersOnOtherHostsMatchTheInProcessRunThroughAKill) {
       << w2out;
   const std::string cout = read(dir_ / "c.txt");
   EXPECT_NE(cout.find("worker 0 is gone"), std::string::npos) << cout;
+  // The chain worked across hosts: no "cannot reach", and steps that took one gradient in (the
+  // step of the kill was collected shard by shard).
+  EXPECT_EQ(cout.find("cannot reach"), std::string::npos) << cout;
+  int chained = 0, steps = 0;
+  std::ifstream m(run / "metrics.jsonl");
+  for (std::string line; std::getline(m, line);) {
+    const auto l = nlohmann::json::parse(line);
+    if (!l.contains("bytes_grads_in") || l.value("stage", "") == "refine") continue;
+    ++steps;
+    chained += l["bytes_grads_in"].get<int64_t>() == l["bytes_params_out"].get<int64_t>();
+  }
+  EXPECT_GE(chained, steps - 2) << steps;
+  EXPECT_GT(steps, 0);
 }
 
 TEST_F(MultiHost, ShapedLinksStillMatchAndAnOutsiderOnTheNetworkGetsNothing) {

@@ -113,7 +113,12 @@ INSTANTIATE_TEST_SUITE_P(
         BadCase{"run_name_empty", "name = \"\"\n", "key 'name': expected a non-empty name"},
         BadCase{"run_name_absolute", "name = \"/etc\"\n", "key 'name': '/etc' must be one path component"},
         BadCase{"schedule_kind", "[[stages]]\nname = \"refine\"\nsteps = 1\n[stages.schedule]\nkind = \"cosin\"\n",
-                "(did you mean 'cosine'?)"}),
+                "(did you mean 'cosine'?)"},
+        BadCase{"reduce_kind", "[train]\nreduce = \"worker\"\n",
+                "key 'train.reduce': 'worker' is not one of workers, coordinator (did you mean 'workers'?)"},
+        BadCase{"dds_peer_not_ipv4", "[dds]\nlisten = \"lo\"\npeers = [\"10.0.0.300\"]\n",
+                "key 'dds.peers': '10.0.0.300' is not an IPv4 address"},
+        BadCase{"dds_peers_without_listen", "[dds]\npeers = [\"10.0.0.2\"]\n", "key 'dds.peers': needs dds.listen"}),
     [](const auto& info) { return std::string(info.param.name); });
 
 // An override reaches a stage by name, index or `*` (the same setter as a sweep's params).
