@@ -366,16 +366,8 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
   crypto::BodyReader r(plain);
   if (g.chunk == detail::kReportChunk && g.shard == detail::kReducedShard) return on_unreachable(w->second, r);
   if (g.chunk == detail::kReportChunk) return on_report(g.shard, w->second, r);
-  const auto step_of = r.get<uint64_t>();
-  const auto worker_id = r.get<uint32_t>();
-  const auto param_version = r.get<uint64_t>();
-  const auto chunk_count = r.get<uint32_t>();
-  const auto total_floats = r.get<uint64_t>();
-  const auto sum = r.get<uint64_t>();
-  ShardLoss loss;
-  for (double& x : loss.sum) x = r.get<double>();
-  for (double& x : loss.count) x = r.get<double>();
-  loss.compute_seconds = r.get<double>();
+  const detail::ChunkHeader h = detail::read_chunk_header(r);
+  const auto [step_of, worker_id, param_version, chunk_count, total_floats, sum, loss] = h;
   const std::span<const uint8_t> payload = r.rest();
   if (!r.ok() || payload.size() % sizeof(float) != 0) {
     ++counters.malformed;

@@ -38,6 +38,29 @@ inline constexpr size_t kMaxSealedChunk = 4194560;
 // chunk's are fewer.
 inline constexpr size_t kGradHeaderBytes = 8 + 4 + 8 + 4 + 8 + 8 + 8 * 4 + 8 * 4 + 8;
 static_assert(kMaxSealedChunk >= kMaxChunkFloats * 4 + kGradHeaderBytes + crypto::kOverhead);
+// The sealed fields of a gradient or fold chunk before its floats (docs/protocol.md, "Topics").
+struct ChunkHeader {
+  uint64_t step = 0;
+  uint32_t worker_id = 0;
+  uint64_t param_version = 0;
+  uint32_t chunk_count = 0;
+  uint64_t total_floats = 0;
+  uint64_t checksum = 0;
+  ShardLoss loss;
+};
+inline ChunkHeader read_chunk_header(crypto::BodyReader& r) {
+  ChunkHeader h;
+  h.step = r.get<uint64_t>();
+  h.worker_id = r.get<uint32_t>();
+  h.param_version = r.get<uint64_t>();
+  h.chunk_count = r.get<uint32_t>();
+  h.total_floats = r.get<uint64_t>();
+  h.checksum = r.get<uint64_t>();
+  for (double& x : h.loss.sum) x = r.get<double>();
+  for (double& x : h.loss.count) x = r.get<double>();
+  h.loss.compute_seconds = r.get<double>();
+  return h;
+}
 // On covar_grad: the shard key of the chain's total, and the chunk key of a shard's report.
 inline constexpr uint32_t kReducedShard = 0xFFFFFFFFu;
 inline constexpr uint32_t kReportChunk = 0xFFFFFFFFu;
@@ -239,15 +262,7 @@ struct WorkerLink::Impl {
   };
   ReplyOutcome on_reply(covar_wire_JoinReply& r, const dds::Guid& from);
   void write_join();
-  struct GradHeader {  // the sealed fields of a gradient chunk before its floats
-    uint64_t step;
-    uint32_t worker_id;
-    uint64_t param_version;
-    uint32_t chunk_count;
-    uint64_t total_floats;
-    uint64_t checksum;
-    ShardLoss loss;
-  };
+  using GradHeader = detail::ChunkHeader;  // the sealed fields of a gradient chunk before its floats
   void write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p, size_t n,
                         std::string_view run_id, dds::Writer<covar_wire_GradChunk>* fold = nullptr);
   // The participants of the chain neighbours of the assignment of `step` (on_assignment).

@@ -701,13 +701,8 @@ int64_t WorkerLink::Impl::on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid
                           (uint64_t{g.shard} << 32) | g.chunk, counters, s.cfg.run_id, plain))
     return -1;
   crypto::BodyReader r(plain);
-  const auto step_of = r.get<uint64_t>();
-  const auto worker_id = r.get<uint32_t>();
-  const auto param_version = r.get<uint64_t>();
-  const auto chunk_count = r.get<uint32_t>();
-  const auto total_floats = r.get<uint64_t>();
-  const auto sum = r.get<uint64_t>();
-  for (int i = 0; i < 2 * int(ShardLoss{}.sum.size()) + 1; ++i) r.get<double>();  // a fold's loss: unused
+  const auto [step_of, worker_id, param_version, chunk_count, total_floats, sum, unused_loss] =
+      detail::read_chunk_header(r);  // a fold's loss is zero: the reports carry the shards'
   const std::span<const uint8_t> payload = r.rest();
   if (!r.ok() || payload.size() % sizeof(float) != 0) {
     ++counters.malformed;

@@ -125,9 +125,11 @@ void Peer::replay_grad_chunk() {
   m.grad_w.write(g);
 }
 
-void Peer::inject_grad_chunk(uint32_t shard, uint32_t chunk, size_t floats) {
-  Impl& m = *impl_;
-  crypto::Sealer sealer(m.guess[crypto::Topic::grad], m.s.domain.guid());
+namespace {
+// A chunk of 1e30s with a plausible header, sealed under `key` (the outsider's guess).
+void write_forged_chunk(const detail::Session& s, const crypto::Key& key, crypto::Topic topic, uint32_t shard,
+                        uint32_t chunk, size_t floats, dds::Writer<covar_wire_GradChunk>& w) {
+  crypto::Sealer sealer(key, s.domain.guid());
   std::vector<uint8_t> body, sealed;
   crypto::BodyWriter b(body);
   b.put(uint64_t{1}).put(uint32_t{0}).put(uint64_t{1}).put(uint32_t{1}).put(uint64_t{floats});
@@ -135,13 +137,19 @@ void Peer::inject_grad_chunk(uint32_t shard, uint32_t chunk, size_t floats) {
   for (int i = 0; i < 9; ++i) b.put(0.0);
   std::vector<float> evil(floats, 1e30f);
   b.bytes(evil.data(), evil.size() * sizeof(float));
-  sealer.seal(body, crypto::Ad(crypto::Topic::grad).str(m.s.cfg.run_id).u32(shard).u32(chunk).bytes(), sealed);
+  sealer.seal(body, crypto::Ad(topic).str(s.cfg.run_id).u32(shard).u32(chunk).bytes(), sealed);
   covar_wire_GradChunk g{};
   g.shard = shard;
   g.chunk = chunk;
-  dds::set_str(g.run_id, m.s.cfg.run_id);
+  dds::set_str(g.run_id, s.cfg.run_id);
   detail::set_sealed(g.sealed, sealed);
-  m.grad_w.write(g);
+  w.write(g);
+}
+}  // namespace
+
+void Peer::inject_grad_chunk(uint32_t shard, uint32_t chunk, size_t floats) {
+  Impl& m = *impl_;
+  write_forged_chunk(m.s, m.guess[crypto::Topic::grad], crypto::Topic::grad, shard, chunk, floats, m.grad_w);
 }
 
 bool Peer::capture_fold_chunk(uint32_t to, Millis timeout) {
@@ -178,21 +186,7 @@ void Peer::replay_fold_chunk() {
 
 void Peer::inject_fold_chunk(uint32_t to, uint32_t chunk, size_t floats) {
   Impl& m = *impl_;
-  crypto::Sealer sealer(m.guess[crypto::Topic::fold], m.s.domain.guid());
-  std::vector<uint8_t> body, sealed;
-  crypto::BodyWriter b(body);
-  b.put(uint64_t{1}).put(uint32_t{0}).put(uint64_t{1}).put(uint32_t{1}).put(uint64_t{floats});
-  b.put(uint64_t{0});
-  for (int i = 0; i < 9; ++i) b.put(0.0);
-  std::vector<float> evil(floats, 1e30f);
-  b.bytes(evil.data(), evil.size() * sizeof(float));
-  sealer.seal(body, crypto::Ad(crypto::Topic::fold).str(m.s.cfg.run_id).u32(to).u32(chunk).bytes(), sealed);
-  covar_wire_GradChunk g{};
-  g.shard = to;
-  g.chunk = chunk;
-  dds::set_str(g.run_id, m.s.cfg.run_id);
-  detail::set_sealed(g.sealed, sealed);
-  m.fold(to).w->write(g);
+  write_forged_chunk(m.s, m.guess[crypto::Topic::fold], crypto::Topic::fold, to, chunk, floats, *m.fold(to).w);
 }
 
 std::string Peer::join(Millis timeout) {
