@@ -323,6 +323,30 @@ TEST_F(Pipeline, WorkersAndCoordinatorReductionsGiveTheSameWeights) {
   fs::remove_all(dir);
 }
 
+// A chain worker after the first keeps its shards' gradients; past train.reduce_buffer_mib the
+// coordinator reduces instead, says so once, and the weights are the same.
+TEST_F(Pipeline, ChainOverItsBufferBoundIsReducedByTheCoordinator) {
+  const fs::path dir = temp_dir("reduce-bound");
+  ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"),
+            0);
+  ASSERT_EQ(run({"train", kTiny, "--workers", "2", "--run-dir", (dir / "run").string(), "--no-eval",
+                 "train.reduce_buffer_mib=0"},
+                dir / "out.txt"),
+            0)
+      << read(dir / "out.txt");
+  const std::string out = read(dir / "out.txt");
+  const std::string line = "over train.reduce_buffer_mib = 0: the coordinator reduces instead";
+  const size_t said = out.find(line);
+  EXPECT_NE(said, std::string::npos) << out;
+  EXPECT_EQ(out.find(line, said + line.size()), std::string::npos) << out;  // once
+  for (const auto& j : metrics_lines(dir / "run")) {
+    if (is_eval_line(j) || j["stage"] == "refine") continue;
+    EXPECT_EQ(j["bytes_grads_in"].get<int64_t>(), 4 * j["bytes_params_out"].get<int64_t>()) << j.dump();
+  }
+  EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(dir / "run"));
+  fs::remove_all(dir);
+}
+
 // train.precision = "bf16" (model/gemm.h): in-process with 1 thread and 2 workers with 2
 // threads give the same weights bit for bit, and they are not fp32's (the products did change).
 TEST_F(Pipeline, Bf16WeightsBitwiseEqualForWorkersAndThreads) {
