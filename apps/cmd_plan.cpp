@@ -1,8 +1,12 @@
-// covar plan CONFIG [--workers N]: parameters per component, FLOPs per training sample,
+// covar plan CONFIG [--workers N] [--link GBIT/S,MS]: parameters per component, FLOPs per training sample,
 // activation and state memory, and with workers the traffic per step and a projected step time.
 #include <fmt/format.h>
 
+#include <cmath>
+#include <cstdio>
+
 #include "apps/commands.h"
+#include "core/error.h"
 #include "model/plan.h"
 #include "trainer/run_config.h"
 
@@ -16,6 +20,7 @@ void add_plan_command(CLI::App& app) {
     int workers = 0;
     double gflops = 100.0;
     double bandwidth_gbs = 1.0;
+    std::string link;  // "GBIT/S,MS": a link's rate and one-way delay (overrides --bandwidth)
   };
   auto o = std::make_shared<Opts>();
   config_arg(cmd->add_option("config", o->config, "Run or model config (TOML)"))->required();
@@ -23,7 +28,21 @@ void add_plan_command(CLI::App& app) {
   cmd->add_option("--workers", o->workers, "Workers, for traffic and projected step time");
   cmd->add_option("--gflops", o->gflops, "Sustained GFLOP/s per worker for the projection")->capture_default_str();
   cmd->add_option("--bandwidth", o->bandwidth_gbs, "Coordinator link, GB/s, for the projection")->capture_default_str();
+  cmd->add_option("--link", o->link,
+                  "GBIT/S,MS: every link's rate (Gbit/s) and one-way delay (ms), for the projection (instead of "
+                  "--bandwidth)");
   cmd->callback([o] {
+    // --link "1,0.5": the rate in Gbit/s and the one-way delay in ms of every link.
+    double delay_s = 0.0;
+    if (!o->link.empty()) {
+      double gbit = 0, ms = 0;
+      char extra = 0;
+      if (std::sscanf(o->link.c_str(), "%lf,%lf%c", &gbit, &ms, &extra) != 2 || !(gbit > 0) || !(ms >= 0) ||
+          !std::isfinite(gbit) || !std::isfinite(ms))
+        fail("--link '{}' must be GBIT/S,MS (e.g. 1,0.5): a positive rate and a delay >= 0", o->link);
+      o->bandwidth_gbs = gbit / 8.0;
+      delay_s = ms / 1000.0;
+    }
     const RunConfig rc = load_run_config(o->config, o->overrides, false);
     const ModelConfig& m = rc.model;
     const ModelPlan p = plan_model(m, &rc.refine);
@@ -84,12 +103,16 @@ void add_plan_command(CLI::App& app) {
                      chain ? "" : " (averaged over the workers)");
         // The coordinator's link carries the most; the chain adds one worker-to-worker hop per
         // worker after the first on the critical path (its sum cannot leave before it arrives).
+        // Delays on the critical path: the parameters out and the gradient(s) back, plus one per
+        // worker-to-worker hop of the chain.
         const double transfer =
-            (coord_out + coord_in + (chain ? pbytes * double(W - 1) : 0.0)) / (o->bandwidth_gbs * 1e9);
+            (coord_out + coord_in + (chain ? pbytes * double(W - 1) : 0.0)) / (o->bandwidth_gbs * 1e9) +
+            delay_s * (2.0 + (chain ? double(W - 1) : 0.0));
         fmt::print(
             "    projected step: compute {:.3f} s at {} GFLOP/s per worker + transfer {:.3f} s at "
-            "{} GB/s = {:.3f} s\n",
-            compute, o->gflops, transfer, o->bandwidth_gbs, compute + transfer);
+            "{} GB/s{} = {:.3f} s\n",
+            compute, o->gflops, transfer, o->bandwidth_gbs,
+            delay_s > 0 ? fmt::format(", {} ms delay", delay_s * 1000) : std::string(), compute + transfer);
       }
     }
   });

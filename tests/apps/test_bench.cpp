@@ -211,3 +211,30 @@ TEST_F(Bench, PlanTrafficPerNodeForBothReductions) {
 }
 
 }  // namespace
+
+namespace {
+// The chain's "projected step: ... = 0.340 s" of `covar plan`.
+double projected_chain_step(const std::string& out) {
+  const size_t at = out.find("projected step:", out.find("train.reduce = \"workers\""));
+  const size_t eq = out.find("= ", out.find(" s at ", at));
+  return at == std::string::npos || eq == std::string::npos ? -1.0 : std::stod(out.substr(eq + 2));
+}
+
+// issue 18 item 7: `covar plan --link GBIT/S,MS` projects the step from a link's rate and delay.
+TEST_F(Bench, PlanLinkProjectsFromRateAndDelay) {
+  std::map<std::string, double> step;
+  for (const char* link : {"10,0", "1,0", "1,5"}) {
+    const fs::path out = dir_ / "plan.txt";
+    ASSERT_EQ(covar({"plan", kTiny, "--workers", "2", "--link", link}, out), 0) << read(out);
+    step[link] = projected_chain_step(read(out));
+    EXPECT_GT(step[link], 0.0) << read(out);
+  }
+  EXPECT_LT(step["10,0"], step["1,0"]);                 // a slower link
+  EXPECT_NEAR(step["1,5"] - step["1,0"], 0.015, 1e-3);  // 3 delays of 5 ms: out, one hop, back
+  const fs::path bad = dir_ / "bad.txt";
+  EXPECT_NE(covar({"plan", kTiny, "--workers", "2", "--link", "1x"}, bad), 0);
+  const std::string err = read(bad);
+  EXPECT_NE(err.find("--link '1x' must be GBIT/S,MS"), std::string::npos) << err;
+  EXPECT_EQ(std::count(err.begin(), err.end(), '\n'), 1) << err;
+}
+}  // namespace
