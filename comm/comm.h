@@ -349,9 +349,9 @@ class WorkerLink {
   // up to timeout); when it cannot, tells the coordinator so, which then gives the chain up.
   bool reach_next(const Assignment& a, Millis timeout);
   // Sends chunks [chunk_begin, chunk_end) of this worker's sum (the sum of shards [0, our end)) to
-  // the assignment's next worker, or to the coordinator when it has none. The first call of a step
-  // waits (up to timeout) until the next worker's reader is matched, and fails when it is not.
-  void send_fold(const Assignment& a, std::span<const float> sum, size_t chunk_begin, size_t chunk_end, Millis timeout);
+  // the assignment's next worker (after reach_next() said it is reached), or to the coordinator
+  // when it has none.
+  void send_fold(const Assignment& a, std::span<const float> sum, size_t chunk_begin, size_t chunk_end);
   // Receives the predecessor's sum of assignment `a` into dest (dest.size() floats: the step's
   // gradient size), calling on_chunk(i) as chunk i arrives, in arrival order.
   FoldStatus receive_fold(const Assignment& a, std::span<float> dest, const std::function<void(size_t)>& on_chunk,

@@ -469,9 +469,7 @@ void CoordinatorLink::Impl::on_report(uint32_t shard, const WorkerRec& w, crypto
   rep.shard = shard;
   rep.worker_id = r.get<uint32_t>();
   rep.param_version = r.get<uint64_t>();
-  for (double& x : rep.loss.sum) x = r.get<double>();
-  for (double& x : rep.loss.count) x = r.get<double>();
-  rep.loss.compute_seconds = r.get<double>();
+  rep.loss = detail::read_loss(r);
   const auto flag = r.get<uint8_t>();
   if (!r.done() || flag > 1 || shard >= opt.shard_count) {
     ++counters.malformed;
@@ -605,18 +603,9 @@ void CoordinatorLink::begin_step(uint64_t step, size_t grad_floats) {
   m.step_chunks = detail::chunk_count_for(grad_floats, m.s.chunk_floats);
   m.step = step;
   m.step_started = true;
-  auto reset = [](Impl::ShardState& st) {
-    st.worker = -1;
-    st.version = 0;
-    std::fill(st.have.begin(), st.have.end(), 0);
-    st.received = 0;
-    st.complete = false;
-    st.loss = {};
-  };
-  for (auto& st : m.shards) reset(st);
-  reset(m.total);
+  for (auto& st : m.shards) st.reset();
+  m.total.reset();
   m.chain = false;
-  m.tail = -1;
   m.events.shards.clear();  // their spans point into buffers that are about to be reused
   m.events.reports.clear();
   m.events.reduced.clear();
@@ -634,8 +623,7 @@ bool CoordinatorLink::assign_chain(uint32_t stage, uint64_t param_version, std::
     if (w == m.workers.end() || w->second.state != Impl::State::ready) return false;
   }
   m.chain = true;
-  m.tail = parts.back().worker_id;
-  m.total.worker = m.tail;
+  m.total.worker = parts.back().worker_id;
   m.total.version = param_version;
   for (size_t i = 0; i < parts.size(); ++i) {
     std::vector<uint32_t> list;
@@ -657,17 +645,8 @@ void CoordinatorLink::abandon_chain() {
   Impl& m = *impl_;
   if (!m.chain) return;
   m.chain = false;
-  m.tail = -1;
-  for (auto& st : m.shards) {
-    st.worker = -1;
-    std::fill(st.have.begin(), st.have.end(), 0);
-    st.received = 0;
-    st.complete = false;
-    st.loss = {};
-  }
-  m.total.complete = false;
-  m.total.received = 0;
-  std::fill(m.total.have.begin(), m.total.have.end(), 0);
+  for (auto& st : m.shards) st.reset();
+  m.total.reset();
   m.events.reports.clear();
   m.events.reduced.clear();
 }

@@ -48,6 +48,20 @@ struct ChunkHeader {
   uint64_t checksum = 0;
   ShardLoss loss;
 };
+// A shard's loss as it travels (in a chunk's header and in a report): sums, counts, compute time.
+inline ShardLoss read_loss(crypto::BodyReader& r) {
+  ShardLoss l;
+  for (double& x : l.sum) x = r.get<double>();
+  for (double& x : l.count) x = r.get<double>();
+  l.compute_seconds = r.get<double>();
+  return l;
+}
+template <class Writer>  // crypto::BodyWriter or Packer
+void write_loss(Writer& w, const ShardLoss& l) {
+  for (double x : l.sum) w.put(x);
+  for (double x : l.count) w.put(x);
+  w.put(l.compute_seconds);
+}
 inline ChunkHeader read_chunk_header(crypto::BodyReader& r) {
   ChunkHeader h;
   h.step = r.get<uint64_t>();
@@ -56,9 +70,7 @@ inline ChunkHeader read_chunk_header(crypto::BodyReader& r) {
   h.chunk_count = r.get<uint32_t>();
   h.total_floats = r.get<uint64_t>();
   h.checksum = r.get<uint64_t>();
-  for (double& x : h.loss.sum) x = r.get<double>();
-  for (double& x : h.loss.count) x = r.get<double>();
-  h.loss.compute_seconds = r.get<double>();
+  h.loss = read_loss(r);
   return h;
 }
 // On covar_grad: the shard key of the chain's total, and the chunk key of a shard's report.
@@ -155,6 +167,14 @@ struct CoordinatorLink::Impl {
     size_t received = 0;
     bool complete = false;
     ShardLoss loss;
+    void reset() {  // unassigned, nothing received
+      worker = -1;
+      version = 0;
+      std::fill(have.begin(), have.end(), 0);
+      received = 0;
+      complete = false;
+      loss = {};
+    }
   };
 
   void process(dds::Clock::time_point now);
@@ -207,9 +227,8 @@ struct CoordinatorLink::Impl {
   std::vector<float> grads;  // (S, P): shard s at [s*P, (s+1)*P); the chain's total in shard 0's place
   std::vector<ShardState> shards;
   // The current step's chain, when the workers reduce: reports arrive per shard (ShardState's
-  // complete), the total from `tail` into grads[0, P).
+  // complete), the total from the chain's last worker (total.worker) into grads[0, P).
   bool chain = false;
-  int64_t tail = -1;
   ShardState total;
   uint64_t step = 0;
   bool step_started = false;
@@ -265,11 +284,15 @@ struct WorkerLink::Impl {
   using GradHeader = detail::ChunkHeader;  // the sealed fields of a gradient chunk before its floats
   void write_grad_chunk(const GradHeader& h, uint32_t shard, uint32_t chunk, const float* p, size_t n,
                         std::string_view run_id, dds::Writer<covar_wire_GradChunk>* fold = nullptr);
+  // Chunks [chunk_begin, chunk_end) of vector v under DDS key `key`: a shard's gradient on
+  // covar_grad (fold null), or a chain's sum on the next worker's fold topic / the total.
+  void write_chunks(uint64_t step, uint64_t param_version, uint32_t key, std::span<const float> v,
+                    const ShardLoss& loss, size_t chunk_begin, size_t chunk_end,
+                    dds::Writer<covar_wire_GradChunk>* fold);
   // The participants of the chain neighbours of the assignment of `step` (on_assignment).
   uint64_t chain_step = 0;
   dds::Guid chain_prev, chain_next;
   std::vector<uint8_t> fold_have;
-  detail::Scratch<covar_wire_GradChunk> fscratch;
 
   detail::Session s;
   WorkerOptions opt;
@@ -322,9 +345,10 @@ struct WorkerLink::Impl {
   int64_t complete_version = -1;  // version complete in dest, -1: none
   std::vector<uint8_t> have;
   size_t received = 0;
-  size_t chunks = 0;             // of a full-capacity vector
-  uint64_t asm_floats = 0;       // floats of the version being assembled
-  uint64_t complete_floats = 0;  // floats of the complete version
+  size_t chunks = 0;                               // of a full-capacity vector
+  uint64_t asm_floats = 0;                         // floats of the version being assembled
+  uint64_t complete_floats = 0;                    // floats of the complete version
+  detail::Scratch<covar_wire_GradChunk> fscratch;  // a fold chunk being taken
   detail::Scratch<covar_wire_ParamChunk> pscratch;
   Counters counters;
 };

@@ -569,13 +569,19 @@ void WorkerLink::send_gradient_chunks(uint64_t step, uint32_t shard, uint64_t pa
   COVAR_ASSERT(m.admitted, "send_gradient() before join()");
   COVAR_ASSERT(grad.size() <= m.adm.param_count, "send_gradient: {} floats, capacity {}", grad.size(),
                m.adm.param_count);
-  const size_t cf = m.s.chunk_floats;
+  m.write_chunks(step, param_version, shard, grad, loss, chunk_begin, chunk_end, nullptr);
+}
+
+void WorkerLink::Impl::write_chunks(uint64_t step, uint64_t param_version, uint32_t key, std::span<const float> v,
+                                    const ShardLoss& loss, size_t chunk_begin, size_t chunk_end,
+                                    dds::Writer<covar_wire_GradChunk>* fold) {
+  const size_t n_chunks = detail::chunk_count_for(v.size(), s.chunk_floats), cf = s.chunk_floats;
   for (size_t i = chunk_begin; i < chunk_end; ++i) {
-    size_t n = chunk_len(i, grad.size(), cf);
-    const float* p = grad.data() + i * cf;
-    m.write_grad_chunk(Impl::GradHeader{step, m.adm.worker_id, param_version, static_cast<uint32_t>(n_chunks),
-                                        grad.size(), detail::checksum(p, n), loss},
-                       shard, static_cast<uint32_t>(i), p, n, m.s.cfg.run_id);
+    const size_t n = chunk_len(i, v.size(), cf);
+    const float* p = v.data() + i * cf;
+    write_grad_chunk(GradHeader{step, adm.worker_id, param_version, static_cast<uint32_t>(n_chunks), v.size(),
+                                detail::checksum(p, n), loss},
+                     key, static_cast<uint32_t>(i), p, n, s.cfg.run_id, fold);
   }
 }
 
@@ -591,9 +597,8 @@ void WorkerLink::Impl::write_grad_chunk(const GradHeader& h, uint32_t shard, uin
   detail::Packer b(body);
   b.put(h.step).put(h.worker_id).put(h.param_version).put(h.chunk_count).put(h.total_floats);
   b.put(h.checksum);
-  for (double x : h.loss.sum) b.put(x);
-  for (double x : h.loss.count) b.put(x);
-  b.put(h.loss.compute_seconds).bytes(p, n * sizeof(float));
+  detail::write_loss(b, h.loss);
+  b.bytes(p, n * sizeof(float));
   auto ad = crypto::Ad(fold != nullptr ? crypto::Topic::fold : crypto::Topic::grad).str(run_id).u32(shard).u32(chunk);
   const size_t len =
       (fold != nullptr ? fold_s : grad_s).seal_in_place(send_buf.data(), size_t(b.end() - body), ad.bytes());
@@ -619,9 +624,8 @@ void WorkerLink::send_report(uint64_t step, uint32_t shard, uint64_t param_versi
   std::vector<uint8_t> body, sealed;
   crypto::BodyWriter b(body);
   b.put(step).put(m.adm.worker_id).put(param_version);
-  for (double x : loss.sum) b.put(x);
-  for (double x : loss.count) b.put(x);
-  b.put(loss.compute_seconds).put(uint8_t{nonfinite});
+  detail::write_loss(b, loss);
+  b.put(uint8_t{nonfinite});
   m.grad_s.seal(body, crypto::Ad(crypto::Topic::grad).str(m.s.cfg.run_id).u32(shard).u32(g.chunk).bytes(), sealed);
   detail::set_sealed(g.sealed, sealed);
   m.grad_w.write(g);
@@ -654,34 +658,16 @@ bool WorkerLink::reach_next(const Assignment& a, Millis timeout) {
   return true;
 }
 
-void WorkerLink::send_fold(const Assignment& a, std::span<const float> sum, size_t chunk_begin, size_t chunk_end,
-                           Millis timeout) {
+void WorkerLink::send_fold(const Assignment& a, std::span<const float> sum, size_t chunk_begin, size_t chunk_end) {
   Impl& m = *impl_;
   COVAR_ASSERT(a.chain && a.step == m.chain_step, "send_fold() without the chain assignment of step {}", a.step);
   const size_t n_chunks = chunk_count(sum.size());
   COVAR_ASSERT(chunk_begin <= chunk_end && chunk_end <= n_chunks, "chunks [{}, {}) of {}", chunk_begin, chunk_end,
                n_chunks);
+  // The next worker's reader was matched before the shards were computed (reach_next).
   const bool to_worker = a.next >= 0;
-  if (to_worker) {
-    // The next worker's fold reader must be matched, or DDS would deliver it nothing.
-    const auto deadline = Clock::now() + timeout;
-    while (!m.fold_writer(uint32_t(a.next)).matches_participant(m.chain_next)) {
-      if (Clock::now() >= deadline)
-        fail("run {}: worker {}'s fold reader did not match within {} ms", m.s.cfg.run_id, a.next, timeout.count());
-      m.ws_fold.wait_until(deadline);
-      clear_all(m);
-    }
-  }
-  const uint32_t key = to_worker ? static_cast<uint32_t>(a.next) : detail::kReducedShard;
-  const size_t cf = m.s.chunk_floats;
-  for (size_t i = chunk_begin; i < chunk_end; ++i) {
-    const size_t n = chunk_len(i, sum.size(), cf);
-    const float* p = sum.data() + i * cf;
-    m.write_grad_chunk(Impl::GradHeader{a.step, m.adm.worker_id, a.param_version, static_cast<uint32_t>(n_chunks),
-                                        sum.size(), detail::checksum(p, n), ShardLoss{}},
-                       key, static_cast<uint32_t>(i), p, n, m.s.cfg.run_id,
-                       to_worker ? &m.fold_writer(uint32_t(a.next)) : nullptr);
-  }
+  m.write_chunks(a.step, a.param_version, to_worker ? static_cast<uint32_t>(a.next) : detail::kReducedShard, sum,
+                 ShardLoss{}, chunk_begin, chunk_end, to_worker ? &m.fold_writer(uint32_t(a.next)) : nullptr);
 }
 
 int64_t WorkerLink::Impl::on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid& from, const Assignment& a,

@@ -4,7 +4,9 @@
 #pragma once
 
 #include <array>
+#include <bit>
 #include <cstddef>
+#include <cstdint>
 #include <cstring>
 
 namespace covar {
@@ -29,5 +31,12 @@ struct ShardLoss {
            std::memcmp(&compute_seconds, &o.compute_seconds, sizeof compute_seconds) == 0;
   }
 };
+
+// 1 when x is a NaN or an infinity (all exponent bits set), else 0: the test a step's gradient
+// gets, whether the coordinator adds the shards (trainer) or the workers do (worker), so a
+// non-finite shard is found the same way in both. Branch-free, to ride along in a summing loop.
+inline uint32_t nonfinite_bit(float x) {
+  return uint32_t((std::bit_cast<uint32_t>(x) & 0x7f800000u) == 0x7f800000u);
+}
 
 }  // namespace covar

@@ -206,7 +206,7 @@ class ShardReduction {
     uint32_t nonfinite = 0;
     for (size_t i = 0; i < grads_.size(); ++i) {
       grads_[i] += g[i];
-      nonfinite |= uint32_t((std::bit_cast<uint32_t>(g[i]) & 0x7f800000u) == 0x7f800000u);
+      nonfinite |= nonfinite_bit(g[i]);
     }
     loss_.add(l);
     const bool loss_ok = std::all_of(l.sum.begin(), l.sum.end(), [](double v) { return std::isfinite(v); });

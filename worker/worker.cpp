@@ -12,7 +12,6 @@
 
 #include <array>
 #include <atomic>
-#include <bit>
 #include <chrono>
 #include <condition_variable>
 #include <deque>
@@ -219,14 +218,14 @@ class ChainReducer {
       const std::span<float> grad(g.data(), floats);
       const ShardLoss loss = compute(a.shards[i], grad);
       uint32_t nonfinite = 0;  // the test ShardReduction makes on the coordinator's side
-      for (float x : grad) nonfinite |= uint32_t((std::bit_cast<uint32_t>(x) & 0x7f800000u) == 0x7f800000u);
+      for (float x : grad) nonfinite |= nonfinite_bit(x);
       if (first) add(sum_.data(), g.data(), floats);
       link.send_report(a.step, a.shards[i], a.param_version, loss, nonfinite != 0);
     }
     const std::span<float> sum(sum_.data(), floats);
     const size_t chunks = link.chunk_count(floats), cf = link.chunk_floats();
     if (first) {
-      link.send_fold(a, sum, 0, chunks, kMatchTimeout);
+      link.send_fold(a, sum, 0, chunks);
       return comm::FoldStatus::complete;
     }
     return link.receive_fold(
@@ -234,7 +233,7 @@ class ChainReducer {
         [&](size_t c) {
           const size_t b = c * cf, n = std::min(floats, b + cf) - b;
           for (size_t i = 0; i < k; ++i) add(sum_.data() + b, keep_[i].data() + b, n);
-          link.send_fold(a, sum, c, c + 1, kMatchTimeout);
+          link.send_fold(a, sum, c, c + 1);
         },
         comm::Millis(120000));
   }
