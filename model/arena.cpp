@@ -1,8 +1,11 @@
 #include "model/arena.h"
 
 #include <algorithm>
+#include <type_traits>
 
 #include "core/error.h"
+#include "core/parallel.h"
+#include "model/gemm.h"
 
 namespace covar {
 
@@ -41,6 +44,53 @@ template <class T>
 int ParamArena<T>::find(std::string_view name) const {
   auto it = by_name_.find(std::string(name));
   return it == by_name_.end() ? -1 : it->second;
+}
+
+template <class T>
+void ParamArena<T>::mark_transposed(int id) {
+  COVAR_ASSERT(!allocated_ && entries_.at(id).shape.size() == 2);
+  marked_.push_back(id);
+}
+
+template <class T>
+const T* ParamArena<T>::transposed(int id) const {
+  if (t_offset_.empty() || t_offset_[id] == kNone) return nullptr;
+  return transposed_.data() + t_offset_[id];
+}
+
+template <class T>
+void ParamArena<T>::cache_transposes() {
+  COVAR_ASSERT(allocated_);
+  if (transposed_users_++ > 0) return;
+  if constexpr (!std::is_same_v<T, float>) return;  // double products never transpose B first
+  if (!gemm_transposes_b()) return;
+  t_offset_.assign(entries_.size(), kNone);
+  size_t total = 0;
+  for (int id : marked_) {
+    t_offset_[id] = total;
+    total += (entries_[id].numel + 15) / 16 * 16;
+  }
+  transposed_.resize(total);
+  for (int id : marked_) {
+    const int64_t rows = entries_[id].shape[0], cols = entries_[id].shape[1];
+    const T* w = param(id);
+    T* wt = transposed_.data() + t_offset_[id];
+    // wt (cols × rows) = wᵀ, in blocks of 64 source columns (a pure copy: any split is the same)
+    parallel_for_chunks(cols, 64, [&](int64_t c0, int64_t c1) {
+      for (int64_t r0 = 0; r0 < rows; r0 += 64)
+        for (int64_t c = c0; c < c1; ++c)
+          for (int64_t r = r0; r < std::min(rows, r0 + 64); ++r) wt[c * rows + r] = w[r * cols + c];
+    });
+  }
+}
+
+template <class T>
+void ParamArena<T>::drop_transposes() {
+  COVAR_ASSERT(transposed_users_ > 0);
+  if (--transposed_users_ > 0) return;
+  t_offset_.clear();
+  transposed_.clear();
+  transposed_.shrink_to_fit();
 }
 
 template class ParamArena<float>;

@@ -49,13 +49,45 @@ class ParamArena {
   // The scratch of every module built on this arena (model/workspace.h).
   Workspace& workspace() const { return workspace_; }
 
+  // Weights that are multiplied transposed (Linear's W, out × in) are marked when registered.
+  // While a TransposedWeights lives, transposed(id) is Wᵀ (in × out), made once from the
+  // parameters as they were when it was made; the parameters must not change meanwhile (one
+  // sampling call: 30 forwards with the same weights). nullptr otherwise, and always where the
+  // product would not transpose W itself (gemm_transposes_b()), so a caller that passes Wᵀ
+  // untransposed computes the same bits as one that passes W transposed.
+  void mark_transposed(int id);
+  const T* transposed(int id) const;
+
  private:
+  template <class>
+  friend class TransposedWeights;
+  void cache_transposes();
+  void drop_transposes();
+
   std::vector<TensorEntry> entries_;
   std::unordered_map<std::string, int> by_name_;
   std::vector<T> params_, grads_;
   size_t total_ = 0;
   bool allocated_ = false;
   mutable Workspace workspace_;  // scratch, not state: borrowing it changes no result
+  std::vector<int> marked_;       // ids of weights multiplied transposed
+  std::vector<T> transposed_;     // their transposes, while cached
+  std::vector<size_t> t_offset_;  // per entry: its offset in transposed_, or kNone
+  int transposed_users_ = 0;
+  static constexpr size_t kNone = ~size_t(0);
+};
+
+// Keeps the transposes of an arena's marked weights for its lifetime (nested ones share them).
+template <class T>
+class TransposedWeights {
+ public:
+  explicit TransposedWeights(ParamArena<T>& a) : a_(a) { a_.cache_transposes(); }
+  ~TransposedWeights() { a_.drop_transposes(); }
+  TransposedWeights(const TransposedWeights&) = delete;
+  TransposedWeights& operator=(const TransposedWeights&) = delete;
+
+ private:
+  ParamArena<T>& a_;
 };
 
 extern template class ParamArena<float>;

@@ -410,6 +410,14 @@ void set_gemm_precision(GemmPrecision p) {
 #endif
 }
 
+bool gemm_transposes_b() {
+#if COVAR_HAVE_LIBXSMM
+  return !bf16_now();
+#else
+  return false;
+#endif
+}
+
 GemmPrecision gemm_precision() {
   return GemmPrecision(g_precision.load());
 }

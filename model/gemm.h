@@ -21,6 +21,10 @@ inline constexpr std::array<const char*, 2> kGemmPrecisionNames = {"fp32", "bf16
 // Process-wide, set before the first product of a run (trainer, worker, bench). Throws
 // covar::Error with one line when bf16 cannot run here (bf16_unavailable()).
 void set_gemm_precision(GemmPrecision p);
+// True when a float product with a transposed B copies B into its transpose before it multiplies
+// (libxsmm's kernels, fp32 products): passing that transpose untransposed gives the same bits,
+// so a caller that multiplies by the same Bᵀ many times may keep it (TransposedWeights).
+bool gemm_transposes_b();
 GemmPrecision gemm_precision();
 // Empty when bf16 products can run in this process, else why not (one line).
 std::string bf16_unavailable();

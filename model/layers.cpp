@@ -157,6 +157,7 @@ void Linear<T>::init(ParamArena<T>& a, const std::string& name, int in_features,
   in = in_features;
   out = out_features;
   weight = a.add(name + ".weight", {out, in});
+  a.mark_transposed(weight);
   bias = with_bias ? a.add(name + ".bias", {out}) : -1;
 }
 
@@ -173,8 +174,11 @@ void Linear<T>::backward(const T* x, const T* dy, T* dx, int64_t rows, int64_t l
 template <class T>
 void Linear<T>::forward_slice(int o0, int n, const T* x, T* y, int64_t rows, int64_t ldx, int64_t ldy) const {
   // y (R, n) = x (R, in) · W[o0:o0+n]ᵀ
-  gemm<T>(false, true, rows, n, in, x, ldx, arena->param(weight) + int64_t(o0) * in, in, y, ldy, false,
-          arena->workspace());
+  if (const T* wt = arena->transposed(weight))  // Wᵀ (in × out), kept while sampling
+    gemm<T>(false, false, rows, n, in, x, ldx, wt + o0, out, y, ldy, false, arena->workspace());
+  else
+    gemm<T>(false, true, rows, n, in, x, ldx, arena->param(weight) + int64_t(o0) * in, in, y, ldy, false,
+            arena->workspace());
   if (bias >= 0) {
     const T* b = arena->param(bias) + o0;
     for_row_chunks(rows, [&](int64_t r0, int64_t r1) {

@@ -178,5 +178,39 @@ TEST(Determinism, Bf16GemmIndependentOfThreadsAndCorrect) {
   }
 }
 
+// Sampling keeps the transposes of the linear weights (TransposedWeights): a linear layer's
+// forward gives the same bits with them as without, whole or sliced (qkv), and once they are
+// dropped it reads the parameters again.
+TEST(Determinism, KeptTransposedWeightsGiveTheSameBits) {
+  ParamArena<float> a;
+  Linear<float> fc;
+  const int in = 300, out = 3 * 270, rows = 37;  // several tiles, split K, ragged edges
+  fc.init(a, "fc", in, out);
+  a.allocate();
+  const auto p = randf(a.size(), 21), x = randf(size_t(rows) * in, 22);
+  std::copy(p.begin(), p.end(), a.params().begin());
+  auto forward = [&](int o0, int n) {
+    std::vector<float> y(size_t(rows) * n);
+    fc.forward_slice(o0, n, x.data(), y.data(), rows, in, n);
+    return y;
+  };
+  for (int threads : {1, 2}) {
+    set_num_threads(threads);
+    const auto whole = forward(0, out), slice = forward(270, 270);
+    {
+      const TransposedWeights<float> kept(a);
+      EXPECT_EQ(a.transposed(fc.weight) != nullptr, gemm_transposes_b());
+      EXPECT_EQ(a.transposed(fc.bias), nullptr);  // only marked weights
+      EXPECT_TRUE(bitwise_equal(forward(0, out), whole));
+      EXPECT_TRUE(bitwise_equal(forward(270, 270), slice));
+    }
+    EXPECT_EQ(a.transposed(fc.weight), nullptr);
+    a.param(fc.weight)[5] += 1.0f;  // after the guard: the new weight is read
+    EXPECT_NE(forward(0, out)[0], whole[0]);  // y[0][0] reads W[0][5] (x[0][5] != 0)
+    a.param(fc.weight)[5] -= 1.0f;
+  }
+  set_num_threads(1);
+}
+
 }  // namespace
 }  // namespace covar
