@@ -69,7 +69,7 @@ class ParamArena {
   std::vector<T> params_, grads_;
   size_t total_ = 0;
   bool allocated_ = false;
-  mutable Workspace workspace_;  // scratch, not state: borrowing it changes no result
+  mutable Workspace workspace_;   // scratch, not state: borrowing it changes no result
   std::vector<int> marked_;       // ids of weights multiplied transposed
   std::vector<T> transposed_;     // their transposes, while cached
   std::vector<size_t> t_offset_;  // per entry: its offset in transposed_, or kNone

@@ -228,18 +228,39 @@ void LayerNorm<T>::forward(const T* x, T* y, T* mean, T* rstd, int64_t rows) con
     for (int64_t r = r0; r < r1; ++r) {
       const T* xr = x + r * dim;
       T* yr = y + r * dim;
-      T m = 0;
-      for (int c = 0; c < dim; ++c) m += xr[c];
-      m /= T(dim);
-      T v = 0;
-      for (int c = 0; c < dim; ++c) v += (xr[c] - m) * (xr[c] - m);
-      v /= T(dim);
-      const T s = T(1) / std::sqrt(v + eps);
-      mean[r] = m;
-      rstd[r] = s;
-      for (int c = 0; c < dim; ++c) {
-        const T n = (xr[c] - m) * s;
-        yr[c] = w ? n * w[c] + b[c] : n;
+      if constexpr (std::is_same_v<T, float>) {  // packets, in the fixed order of vm::reducen
+        using vm::Pf;
+        const float m = vm::reducen<1>(dim, {xr}, [](const auto& v) { return v[0]; }) / float(dim);
+        const Pf pm = vm::set1(m);
+        const float var = vm::reducen<1>(dim, {xr},
+                                         [&](const auto& v) {
+                                           const Pf d = vm::sub(v[0], pm);
+                                           return vm::mul(d, d);
+                                         }) /
+                          float(dim);
+        const float s = 1.0f / std::sqrt(var + eps);
+        mean[r] = m;
+        rstd[r] = s;
+        const Pf ps = vm::set1(s);
+        if (w)
+          vm::mapn<3>(dim, {xr, w, b}, yr,
+                      [&](const auto& v) { return vm::madd(vm::mul(vm::sub(v[0], pm), ps), v[1], v[2]); });
+        else
+          vm::mapn<1>(dim, {xr}, yr, [&](const auto& v) { return vm::mul(vm::sub(v[0], pm), ps); });
+      } else {
+        T m = 0;
+        for (int c = 0; c < dim; ++c) m += xr[c];
+        m /= T(dim);
+        T v = 0;
+        for (int c = 0; c < dim; ++c) v += (xr[c] - m) * (xr[c] - m);
+        v /= T(dim);
+        const T s = T(1) / std::sqrt(v + eps);
+        mean[r] = m;
+        rstd[r] = s;
+        for (int c = 0; c < dim; ++c) {
+          const T n = (xr[c] - m) * s;
+          yr[c] = w ? n * w[c] + b[c] : n;
+        }
       }
     }
   });
@@ -268,6 +289,20 @@ void LayerNorm<T>::backward(const T* x, const T* mean, const T* rstd, const T* d
       const T* xr = x + r * dim;
       const T* dyr = dy + r * dim;
       // dn = dy·w; dx = rstd · (dn − mean(dn) − n·mean(dn·n))
+      if constexpr (std::is_same_v<T, float>) {  // packets, in the fixed order of vm::reducen
+        using vm::Pf;
+        const Pf pm = vm::set1(mean[r]), ps = vm::set1(rstd[r]);
+        const auto dn = [&](const auto& v) { return w ? vm::mul(v[1], v[2]) : v[1]; };  // v: x, dy, w[, dx]
+        const auto nrm = [&](const auto& v) { return vm::mul(vm::sub(v[0], pm), ps); };
+        const float sum_dn = vm::reducen<3>(dim, {xr, dyr, w}, dn) / float(dim);
+        const float sum_dn_n =
+            vm::reducen<3>(dim, {xr, dyr, w}, [&](const auto& v) { return vm::mul(dn(v), nrm(v)); }) / float(dim);
+        const Pf a = vm::set1(sum_dn), c = vm::set1(sum_dn_n);
+        float* dxr = dx + r * dim;
+        vm::mapn<4>(dim, {xr, dyr, w, dxr}, dxr,
+                    [&](const auto& v) { return vm::madd(ps, vm::sub(vm::sub(dn(v), a), vm::mul(nrm(v), c)), v[3]); });
+        continue;
+      }
       T sum_dn = 0, sum_dn_n = 0;
       for (int c = 0; c < dim; ++c) {
         const T dn = w ? dyr[c] * w[c] : dyr[c];
@@ -302,6 +337,14 @@ void RMSNorm<T>::forward(const T* x, T* y, T* rrms, int64_t rows) const {
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
     for (int64_t r = r0; r < r1; ++r) {
       const T* xr = x + r * dim;
+      if constexpr (std::is_same_v<T, float>) {  // packets, in the fixed order of vm::reducen
+        const float ms = vm::reducen<1>(dim, {xr}, [](const auto& v) { return vm::mul(v[0], v[0]); });
+        const float s = 1.0f / std::sqrt(ms / float(dim) + eps);
+        rrms[r] = s;
+        const vm::Pf ps = vm::set1(s);
+        vm::mapn<2>(dim, {xr, w}, y + r * dim, [&](const auto& v) { return vm::mul(vm::mul(v[0], ps), v[1]); });
+        continue;
+      }
       T ms = 0;
       for (int c = 0; c < dim; ++c) ms += xr[c] * xr[c];
       const T s = T(1) / std::sqrt(ms / T(dim) + eps);
@@ -327,6 +370,15 @@ void RMSNorm<T>::backward(const T* x, const T* rrms, const T* dy, T* dx, int64_t
       const T* xr = x + r * dim;
       const T* dyr = dy + r * dim;
       const T s = rrms[r];
+      if constexpr (std::is_same_v<T, float>) {  // packets, in the fixed order of vm::reducen
+        const float d =
+            vm::reducen<3>(dim, {dyr, w, xr}, [](const auto& v) { return vm::mul(vm::mul(v[0], v[1]), v[2]); });
+        const vm::Pf ps = vm::set1(s), pk = vm::set1(s * s * s * d / float(dim));
+        float* dxr = dx + r * dim;
+        vm::mapn<4>(dim, {dyr, w, xr, dxr}, dxr,
+                    [&](const auto& v) { return vm::sub(vm::madd(vm::mul(v[0], v[1]), ps, v[3]), vm::mul(v[2], pk)); });
+        continue;
+      }
       T dot = 0;  // Σ dn·x with dn = dy·w
       for (int c = 0; c < dim; ++c) dot += dyr[c] * w[c] * xr[c];
       const T k = s * s * s * dot / T(dim);

@@ -8,6 +8,7 @@
 #include <Eigen/Core>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -119,6 +120,50 @@ inline Pf mish_grad(Pf x, Pf dy) {
   const Pf th = tanh_softplus(x, &e);
   const Pf sig = div(e, add(e, set1(1.f)));
   return mul(dy, madd(mul(x, sub(set1(1.f), mul(th, th))), sig, th));
+}
+
+// out[i] = f(v) for i < n, where v[j] is the packet of in[j] at i (a null input reads as 0); out
+// may be one of the inputs. A tail is computed in a padded packet, as in map3.
+template <int N, class F>
+inline void mapn(int64_t n, const std::array<const float*, N>& in, float* out, F&& f) {
+  std::array<Pf, N> v;
+  int64_t i = 0;
+  for (; i + kLanes <= n; i += kLanes) {
+    for (int j = 0; j < N; ++j) v[j] = in[j] ? load(in[j] + i) : set1(0.f);
+    store(out + i, f(v));
+  }
+  if (i == n) return;
+  alignas(64) float t[N][kLanes] = {}, to[kLanes];
+  for (int j = 0; j < N; ++j) {
+    if (in[j]) std::copy(in[j] + i, in[j] + n, t[j]);
+    v[j] = load(t[j]);
+  }
+  store(to, f(v));
+  std::copy(to, to + (n - i), out + i);
+}
+
+// Σ f(v) over i < n in a fixed order (packet lanes, then the lanes summed), v as in mapn; the
+// padding lanes of a tail count 0 whatever f gives them.
+template <int N, class F>
+inline float reducen(int64_t n, const std::array<const float*, N>& in, F&& f) {
+  std::array<Pf, N> v;
+  Pf acc = set1(0.f);
+  int64_t i = 0;
+  for (; i + kLanes <= n; i += kLanes) {
+    for (int j = 0; j < N; ++j) v[j] = in[j] ? load(in[j] + i) : set1(0.f);
+    acc = add(acc, f(v));
+  }
+  if (i < n) {
+    alignas(64) float t[N][kLanes] = {}, to[kLanes];
+    for (int j = 0; j < N; ++j) {
+      if (in[j]) std::copy(in[j] + i, in[j] + n, t[j]);
+      v[j] = load(t[j]);
+    }
+    store(to, f(v));
+    std::fill(to + (n - i), to + kLanes, 0.f);
+    acc = add(acc, load(to));
+  }
+  return Eigen::internal::predux(acc);
 }
 
 // Σ a[i]·b[i] in a fixed order: packet lanes, then the lanes summed.

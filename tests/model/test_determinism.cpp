@@ -205,7 +205,7 @@ TEST(Determinism, KeptTransposedWeightsGiveTheSameBits) {
       EXPECT_TRUE(bitwise_equal(forward(270, 270), slice));
     }
     EXPECT_EQ(a.transposed(fc.weight), nullptr);
-    a.param(fc.weight)[5] += 1.0f;  // after the guard: the new weight is read
+    a.param(fc.weight)[5] += 1.0f;            // after the guard: the new weight is read
     EXPECT_NE(forward(0, out)[0], whole[0]);  // y[0][0] reads W[0][5] (x[0][5] != 0)
     a.param(fc.weight)[5] -= 1.0f;
   }

@@ -562,6 +562,59 @@ TEST(Forward, LayerNormStatistics) {
   }
 }
 
+// The float norms run on packets (model/vecmath.h) and the double ones (checked above by finite
+// differences) on scalars: the two agree to float rounding, for rows that are whole packets
+// (128, the bench model's width; 32, a head) and rows with a tail (37, 5), with and without the
+// affine part, forward and backward (dx accumulated onto what it held).
+TEST(Forward, FloatNormsOnPacketsMatchTheDoubleNorms) {
+  for (const int dim : {128, 32, 37, 5})
+    for (const int affine : {1, 0}) {
+      SCOPED_TRACE(::testing::Message() << "dim " << dim << " affine " << affine);
+      const int rows = 9;
+      ParamArena<double> ad;
+      ParamArena<float> af;
+      LayerNorm<double> lnd;
+      LayerNorm<float> lnf;
+      RMSNorm<double> rmd;
+      RMSNorm<float> rmf;
+      lnd.init(ad, "ln", dim, affine != 0);
+      lnf.init(af, "ln", dim, affine != 0);
+      rmd.init(ad, "rms", dim);
+      rmf.init(af, "rms", dim);
+      ad.allocate();
+      af.allocate();
+      fill_random(ad.params().data(), ad.size(), 5, 0.5);
+      for (auto& p : ad.params()) p += 1.0;
+      for (size_t i = 0; i < ad.size(); ++i) af.params()[i] = float(ad.params()[i]);
+      const V x = random_values(size_t(rows) * dim, 6, 2.0), dy = random_values(size_t(rows) * dim, 7);
+      const V dx0 = random_values(size_t(rows) * dim, 8);
+      const std::vector<float> xf(x.begin(), x.end()), dyf(dy.begin(), dy.end()), dx0f(dx0.begin(), dx0.end());
+      auto near = [&](const V& d, const std::vector<float>& f, const char* what) {
+        double worst = 0;
+        for (size_t i = 0; i < d.size(); ++i) worst = std::max(worst, std::abs(d[i] - double(f[i])));
+        EXPECT_LT(worst, 2e-5) << what;
+      };
+      V yd(x.size()), md(rows), sd(rows), dxd = dx0;
+      std::vector<float> yf(x.size()), mf(rows), sf(rows), dxf = dx0f;
+      lnd.forward(x.data(), yd.data(), md.data(), sd.data(), rows);
+      lnf.forward(xf.data(), yf.data(), mf.data(), sf.data(), rows);
+      near(yd, yf, "layernorm y");
+      near(md, mf, "layernorm mean");
+      lnd.backward(x.data(), md.data(), sd.data(), dy.data(), dxd.data(), rows);
+      lnf.backward(xf.data(), mf.data(), sf.data(), dyf.data(), dxf.data(), rows);
+      near(dxd, dxf, "layernorm dx");
+      dxd = dx0, dxf = dx0f;
+      rmd.forward(x.data(), yd.data(), sd.data(), rows);
+      rmf.forward(xf.data(), yf.data(), sf.data(), rows);
+      near(yd, yf, "rmsnorm y");
+      rmd.backward(x.data(), sd.data(), dy.data(), dxd.data(), rows);
+      rmf.backward(xf.data(), sf.data(), dyf.data(), dxf.data(), rows);
+      near(dxd, dxf, "rmsnorm dx");
+      near(V(ad.grads().begin(), ad.grads().end()), std::vector<float>(af.grads().begin(), af.grads().end()),
+           "weight gradients");
+    }
+}
+
 TEST(Forward, Conv1dMatchesDirectSum) {
   ParamArena<double> a;
   Conv1d<double> conv;
