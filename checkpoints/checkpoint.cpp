@@ -28,6 +28,7 @@ constexpr const char* kFormat = "covar-checkpoint-1";
 constexpr const char* kModel = "model.safetensors";
 constexpr const char* kEma = "ema.safetensors";
 constexpr const char* kOptim = "optimizer.safetensors";
+constexpr const char* kTables = "tables.safetensors";
 constexpr const char* kState = "state.json";
 constexpr const char* kDone = "DONE";
 
@@ -279,6 +280,16 @@ fs::path CheckpointManager::save(const ParamArena<float>& model, const Ema* ema,
         t.push_back({"step." + ents[i].name, DType::I64, {}, &optimizer->tensor_steps()[i], sizeof(int64_t)});
       write_st(kOptim, t, "optimizer");
     }
+    if (!state.tables.empty()) {
+      std::vector<TensorData> t;
+      for (const auto& tab : state.tables) {
+        size_t n = 1;
+        for (int64_t d : tab.shape) n *= size_t(d);
+        COVAR_ASSERT(n == tab.data.size(), "table '{}' does not match its shape", tab.name);
+        t.push_back({tab.name, DType::F32, tab.shape, tab.data.data(), tab.data.size() * sizeof(float)});
+      }
+      write_st(kTables, t, "tables");
+    }
     json sj = state_to_json(state);
     if (optimizer) sj["skipped_steps"] = optimizer->skipped_steps();  // the optimizer counts them
     sj["format"] = kFormat;
@@ -497,6 +508,13 @@ TrainState load_checkpoint(const fs::path& dir, const LoadTargets& targets) {
     }
     o.set_skipped_steps(s.skipped_steps);
   }
+  if (files.contains(kTables)) {
+    const auto f = open(kTables);
+    for (const auto& t : f.tensors()) {
+      if (t.dtype != DType::F32) fail("{}: tensor '{}' must be F32", f.name(), t.name);
+      s.tables.push_back({t.name, t.shape, f.to_float(t)});
+    }
+  }
   spdlog::info("resumed from {} (step {})", dir.string(), s.step);
   return s;
 }
@@ -524,6 +542,12 @@ void ensure_fresh_start(const fs::path& run_dir) {
       "latest "
       "valid one (or --resume PATH), or choose a new --run-dir",
       run_dir.string(), all.back().dir.filename().string());
+}
+
+const TrainState::Table* TrainState::table(std::string_view name) const {
+  for (const auto& t : tables)
+    if (t.name == name) return &t;
+  return nullptr;
 }
 
 }  // namespace covar

@@ -4,6 +4,7 @@
 //     model.safetensors      the weights, arena names (F32)
 //     ema.safetensors        EMA weights, same names (when EMA is on)
 //     optimizer.safetensors  exp_avg.NAME, exp_avg_sq.NAME (F32), step.NAME (I64 scalar)
+//     tables.safetensors     float tables that are not weights (refine: coarse_actions), if any
 //     state.json             step, stage, data cursor, seed/RNG, schedule, skipped steps,
 //                            config hash, metrics, extra, and size + XXH3-64 of every file above
 //     DONE                   written last; size + XXH3-64 of state.json
@@ -18,6 +19,7 @@
 #include <filesystem>
 #include <optional>
 #include <string>
+#include <string_view>
 #include <vector>
 
 #include <nlohmann/json.hpp>
@@ -63,6 +65,15 @@ struct TrainState {
   std::string config_hash;
   nlohmann::json metrics = nlohmann::json::object();  // name -> number
   nlohmann::json extra = nlohmann::json::object();    // e.g. action normalisation stats
+  // Float tables of the run that are not weights (the refine stage's coarse actions, clips ×
+  // action_steps × action_dim), saved in tables.safetensors; load_checkpoint fills them.
+  struct Table {
+    std::string name;
+    std::vector<int64_t> shape;
+    std::vector<float> data;
+  };
+  std::vector<Table> tables;
+  const Table* table(std::string_view name) const;
 };
 
 nlohmann::json state_to_json(const TrainState& s);

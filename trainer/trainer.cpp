@@ -767,7 +767,9 @@ TrainState Coordinator::state_for(const StageModel& m, size_t si, int64_t stage_
   st.metrics = metrics;
   st.extra["action_stats"] = ds_->stats.to_json();
   st.extra["vocabulary"] = runner_->tokenizer().words();
-  if (m.kind == StageKind::kRefine) st.extra["coarse_actions"] = coarse_;
+  if (m.kind == StageKind::kRefine)
+    st.tables.push_back(
+        {"coarse_actions", {int64_t(runner_->refine_pairs()), rc_.model.action_steps, rc_.model.action_dim}, coarse_});
   return st;
 }
 
@@ -845,11 +847,14 @@ std::optional<Coordinator::Resumed> Coordinator::load_resumed(size_t& si, int64_
   if (it == rc_.stages.end()) fail("{}: stage '{}' is not in this config", resume_from_->string(), resumed_.stage);
   si = size_t(it - rc_.stages.begin());
   stage_step = resumed_.stage_step;
-  if (resumed_.extra.contains("coarse_actions")) coarse_ = resumed_.extra["coarse_actions"].get<std::vector<float>>();
   Resumed r{make_model(stage_kind(it->name)), nullptr, nullptr};
   r.opt = std::make_unique<AdamW>(it->optim, r.m.arena());
   r.ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, r.m.arena().params()) : nullptr;
-  load_checkpoint(*resume_from_, LoadTargets{&r.m.arena(), r.ema.get(), r.opt.get()});
+  const TrainState loaded = load_checkpoint(*resume_from_, LoadTargets{&r.m.arena(), r.ema.get(), r.opt.get()});
+  if (const auto* t = loaded.table("coarse_actions"))
+    coarse_ = t->data;
+  else if (resumed_.extra.contains("coarse_actions"))  // checkpoints before tables.safetensors
+    coarse_ = resumed_.extra["coarse_actions"].get<std::vector<float>>();
   return r;
 }
 
@@ -1062,6 +1067,9 @@ StageEnd Coordinator::run_stage(size_t si, int64_t stage_step, std::optional<Res
   if (resumed_here) {
     ema = std::move(loaded->ema);
     loaded.reset();
+    if (k == StageKind::kRefine && coarse_.size() != runner_->coarse_table_floats())
+      fail("{}: coarse_actions holds {} floats; this config's refine stage needs {} ({} clips)", resume_from_->string(),
+           coarse_.size(), runner_->coarse_table_floats(), runner_->refine_pairs());
     progress_->message(
         fmt::format("resumed {} at step {} ({} {}/{})", resume_from_->string(), step_, sc.name, stage_step, sc.steps));
     resume_from_.reset();

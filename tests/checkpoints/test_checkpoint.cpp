@@ -126,6 +126,39 @@ TEST(Checkpoint, SaveLoadRestoresEverything) {
   EXPECT_EQ(weights_hash(b.arena), weights_hash(a.arena));
 }
 
+// The refine stage's coarse-action table is a tensor in tables.safetensors (not a JSON array in
+// state.json), checksummed and verified like the weights.
+TEST(Checkpoint, TablesRoundTripAndAreVerifiedLikeTheWeights) {
+  TempDir d;
+  Model a;
+  a.train(0, 2);
+  CheckpointManager mgr(d / "checkpoints");
+  TrainState st = a.state(2);
+  std::vector<float> table(2 * 3 * 2);
+  for (size_t i = 0; i < table.size(); ++i) table[i] = 0.25f * float(i) - 1.0f;
+  st.tables.push_back({"coarse_actions", {2, 3, 2}, table});
+  const fs::path dir = mgr.save(a.arena, a.ema.get(), a.opt.get(), st);
+  ASSERT_TRUE(fs::exists(dir / "tables.safetensors"));
+  EXPECT_TRUE(testing::slurp(dir / "state.json").find("tables.safetensors") != std::string::npos);
+  Model b;
+  const TrainState s = load_checkpoint(dir, {&b.arena, b.ema.get(), b.opt.get()});
+  const auto* t = s.table("coarse_actions");
+  ASSERT_NE(t, nullptr);
+  EXPECT_EQ(t->shape, (std::vector<int64_t>{2, 3, 2}));
+  EXPECT_EQ(t->data, table);
+  EXPECT_EQ(s.table("other"), nullptr);
+  // A checkpoint without tables has no file for them.
+  const fs::path plain = mgr.save(a.arena, a.ema.get(), a.opt.get(), a.state(3));
+  EXPECT_FALSE(fs::exists(plain / "tables.safetensors"));
+  EXPECT_TRUE(load_checkpoint(plain, {&b.arena, b.ema.get(), b.opt.get()}).tables.empty());
+  std::string bytes = testing::slurp(dir / "tables.safetensors");
+  bytes[bytes.size() - 3] ^= 0x01;
+  testing::spit(dir / "tables.safetensors", bytes);
+  const CheckpointStatus v = verify_checkpoint(dir);
+  EXPECT_FALSE(v.valid);
+  EXPECT_NE(v.problem.find("tables.safetensors"), std::string::npos) << v.problem;
+}
+
 using covar::testing::FaultyFileSystem;
 
 TEST(Checkpoint, WritesEveryFileSyncedThenDoneThenRenames) {

@@ -1,5 +1,5 @@
 covar_test(test_pipeline test_pipeline.cpp)
-target_link_libraries(test_pipeline PRIVATE nlohmann_json::nlohmann_json covar_data)
+target_link_libraries(test_pipeline PRIVATE nlohmann_json::nlohmann_json covar_data covar_checkpoints)
 target_compile_definitions(test_pipeline PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
                                                  COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
                                                  COMM_PEER_EXE="$<TARGET_FILE:comm_peer>")

@@ -18,6 +18,7 @@
 #include <sstream>
 #include <thread>
 
+#include "checkpoints/safetensors.h"
 #include "comm/children.h"
 #include "data/embeddings.h"
 #include "data/sim.h"
@@ -547,7 +548,9 @@ TEST_F(Pipeline, ResumeInTheMiddleOfAStageAndAtAStageBoundary) {
   const fs::path dir = temp_dir("resume");
   ASSERT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", (dir / "ref").string(), "--no-eval"}, dir / "o.txt"),
             0);
-  for (const char* stop : {"5", "7"}) {  // 5: inside cotrain; 7: cotrain's last step
+  // 5: inside cotrain; 7: cotrain's last step; 9: inside refine (the coarse-action table comes back
+  // from the checkpoint's tables.safetensors)
+  for (const char* stop : {"5", "7", "9"}) {
     const fs::path run_dir = dir / (std::string("stop") + stop);
     ASSERT_EQ(
         run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--stop-at-step", stop, "--no-eval"},
@@ -555,6 +558,16 @@ TEST_F(Pipeline, ResumeInTheMiddleOfAStageAndAtAStageBoundary) {
         0)
         << read(dir / "o1.txt");
     EXPECT_NE(read(dir / "o1.txt").find("stopped at step"), std::string::npos);
+    const fs::path ckpt = run_dir / "checkpoints" / (std::string("step-0000000") + stop);
+    if (std::string(stop) == "9") {
+      const auto tables = covar::SafetensorsFile::read(ckpt / "tables.safetensors");
+      const auto* t = tables.find("coarse_actions");
+      ASSERT_NE(t, nullptr);
+      EXPECT_EQ(t->shape.size(), 3u);
+      EXPECT_FALSE(nlohmann::json::parse(read(ckpt / "state.json"))["extra"].contains("coarse_actions"));
+    } else {
+      EXPECT_FALSE(fs::exists(ckpt / "tables.safetensors")) << stop;
+    }
     // A fresh start in a run directory with checkpoints is refused, naming --resume.
     EXPECT_EQ(run({"train", kTiny, "--workers", "0", "--run-dir", run_dir.string(), "--no-eval"}, dir / "o2.txt"), 1);
     EXPECT_NE(read(dir / "o2.txt").find("--resume"), std::string::npos) << read(dir / "o2.txt");
