@@ -34,7 +34,7 @@ class ConfigNode;
 
 namespace covar::comm {
 
-inline constexpr uint32_t kProtocolVersion = 5;  // docs/protocol.md, "Versioning"
+inline constexpr uint32_t kProtocolVersion = 6;  // docs/protocol.md, "Versioning"
 
 using Millis = std::chrono::milliseconds;
 
@@ -185,6 +185,12 @@ struct CoordinatorOptions {
   bool accept_build_mismatch = false;
 };
 
+// What an assignment's work is (Assignment::job and job_step), carried to the worker as it is.
+struct JobTag {
+  uint32_t job = 0;
+  uint64_t step = 0;
+};
+
 // The coordinator's end. Owns its DDS participant; gradient buffers (S × param_count floats)
 // are allocated and pre-faulted once, here.
 class CoordinatorLink {
@@ -214,7 +220,8 @@ class CoordinatorLink {
   // those shards are accepted. Assigning a shard again (to another worker, after one was lost)
   // replaces the earlier assignment and discards its partial chunks (a complete shard stays).
   // Returns false (and sends nothing) when the worker is not, or no longer, ready.
-  bool assign(uint32_t worker_id, uint32_t stage, uint64_t param_version, std::span<const uint32_t> shards);
+  bool assign(uint32_t worker_id, uint32_t stage, uint64_t param_version, std::span<const uint32_t> shards,
+              JobTag job = {});
   // The workers reduce (docs/protocol.md, "Reduction among the workers"): `chain` lists workers
   // and their contiguous shard ranges in shard order, ranges[i] = [first, end), covering
   // [0, shard_count). Each worker gets its range and its neighbours: it adds its shards to the sum
@@ -225,7 +232,7 @@ class CoordinatorLink {
     uint32_t worker_id = 0;
     uint32_t first = 0, end = 0;
   };
-  bool assign_chain(uint32_t stage, uint64_t param_version, std::span<const ChainPart> chain);
+  bool assign_chain(uint32_t stage, uint64_t param_version, std::span<const ChainPart> chain, JobTag job = {});
   // Gives up the current step's chain (a worker of it was lost or stalled): its reports and
   // partial total are forgotten, and the step's shards are collected one by one again, through
   // assign().
@@ -268,6 +275,10 @@ struct Assignment {
   uint64_t step = 0;
   uint32_t stage = 0;
   uint64_t param_version = 0;
+  // What the work is, for the trainer (opaque to the link, as stage is): its job kind and the
+  // global step it belongs to (trainer: JobKind; a step's coarse-action sampling or its training).
+  uint32_t job = 0;
+  uint64_t job_step = 0;
   std::vector<uint32_t> shards;
   // A place in a reduction chain (CoordinatorLink::assign_chain); shards is then a contiguous
   // range. prev: the worker whose sum of the shards before ours we add to (-1: we are first, the

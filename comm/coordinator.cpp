@@ -524,13 +524,13 @@ void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t 
 
 void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t worker_id, uint64_t step_of,
                                              uint32_t stage, uint64_t param_version, std::span<const uint32_t> list,
-                                             const ChainTail* chain_tail) {
+                                             const ChainTail* chain_tail, JobTag job) {
   covar_wire_Assignment a{};
   a.worker_id = worker_id;
   dds::set_str(a.run_id, run_id);
   std::vector<uint8_t> body, sealed;
   crypto::BodyWriter b(body);
-  b.put(step_of).put(stage).put(param_version).put(static_cast<uint32_t>(list.size()));
+  b.put(step_of).put(stage).put(param_version).put(job.job).put(job.step).put(static_cast<uint32_t>(list.size()));
   b.bytes(list.data(), list.size() * sizeof(uint32_t));
   if (chain_tail) {
     b.put(chain_tail->prev).put(chain_tail->next);
@@ -611,7 +611,8 @@ void CoordinatorLink::begin_step(uint64_t step, size_t grad_floats) {
   m.events.reduced.clear();
 }
 
-bool CoordinatorLink::assign_chain(uint32_t stage, uint64_t param_version, std::span<const ChainPart> parts) {
+bool CoordinatorLink::assign_chain(uint32_t stage, uint64_t param_version, std::span<const ChainPart> parts,
+                                   JobTag job) {
   Impl& m = *impl_;
   COVAR_ASSERT(m.step_started, "assign_chain() before begin_step()");
   COVAR_ASSERT(!parts.empty() && parts.front().first == 0 && parts.back().end == m.opt.shard_count,
@@ -636,7 +637,7 @@ bool CoordinatorLink::assign_chain(uint32_t stage, uint64_t param_version, std::
     Impl::ChainTail t;
     if (i > 0) t.prev = parts[i - 1].worker_id, t.prev_guid = m.workers.at(parts[i - 1].worker_id).guid;
     if (i + 1 < parts.size()) t.next = parts[i + 1].worker_id, t.next_guid = m.workers.at(parts[i + 1].worker_id).guid;
-    m.write_assignment(m.s.cfg.run_id, parts[i].worker_id, m.step, stage, param_version, list, &t);
+    m.write_assignment(m.s.cfg.run_id, parts[i].worker_id, m.step, stage, param_version, list, &t, job);
   }
   return true;
 }
@@ -652,7 +653,7 @@ void CoordinatorLink::abandon_chain() {
 }
 
 bool CoordinatorLink::assign(uint32_t worker_id, uint32_t stage, uint64_t param_version,
-                             std::span<const uint32_t> shard_list) {
+                             std::span<const uint32_t> shard_list, JobTag job) {
   Impl& m = *impl_;
   COVAR_ASSERT(m.step_started, "assign() before begin_step()");
   auto w = m.workers.find(worker_id);
@@ -668,7 +669,7 @@ bool CoordinatorLink::assign(uint32_t worker_id, uint32_t stage, uint64_t param_
     st.received = 0;
     list.push_back(sh);
   }
-  m.write_assignment(m.s.cfg.run_id, worker_id, m.step, stage, param_version, list);
+  m.write_assignment(m.s.cfg.run_id, worker_id, m.step, stage, param_version, list, nullptr, job);
   return true;
 }
 

@@ -196,7 +196,8 @@ struct CoordinatorLink::Impl {
     dds::Guid prev_guid, next_guid;
   };
   void write_assignment(std::string_view run_id, uint32_t worker_id, uint64_t step, uint32_t stage,
-                        uint64_t param_version, std::span<const uint32_t> shards, const ChainTail* chain = nullptr);
+                        uint64_t param_version, std::span<const uint32_t> shards, const ChainTail* chain = nullptr,
+                        JobTag job = {});
   void write_control(std::string_view run_id, uint64_t seq, uint32_t kind, uint64_t step, std::string_view reason);
   // Writes; a write that fails (it cannot hand the sample to DDS within max_blocking_ms) says which
   // matched readers belong to no worker of the run. Writers are KEEP_LAST, so a reader that never

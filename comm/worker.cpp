@@ -172,6 +172,8 @@ void WorkerLink::Impl::on_assignment(covar_wire_Assignment& a, const dds::Guid& 
   e.assignment.step = r.get<uint64_t>();
   e.assignment.stage = r.get<uint32_t>();
   e.assignment.param_version = r.get<uint64_t>();
+  e.assignment.job = r.get<uint32_t>();
+  e.assignment.job_step = r.get<uint64_t>();
   const auto n = r.get<uint32_t>();
   const std::span<const uint8_t> rest = r.rest();
   const size_t list_bytes = size_t{n} * sizeof(uint32_t);

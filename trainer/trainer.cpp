@@ -283,7 +283,7 @@ class Coordinator {
   // reports in shard order) is called instead (on_shard is then used only if the chain is given up).
   using OnShard = std::function<void(uint32_t, std::span<const float>, const ShardLoss&)>;
   using OnTotal = std::function<void(std::span<const float>, std::span<const comm::ShardReport>)>;
-  void run_shards(uint64_t ls, StageKind k, std::span<const float> pub, const OnShard& on_shard,
+  void run_shards(const Job& job, StageKind k, std::span<const float> pub, const OnShard& on_shard,
                   const OnTotal& on_total = {});
   // The chain of a step (CoordinatorLink::assign_chain): the usable workers by id, each with a
   // contiguous, balanced range of shards; empty when the coordinator reduces this step.
@@ -501,8 +501,9 @@ void Coordinator::init_stage(size_t si, StageModel& m) {
   }
 }
 
-void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pub, const OnShard& on_shard,
+void Coordinator::run_shards(const Job& job, StageKind k, std::span<const float> pub, const OnShard& on_shard,
                              const OnTotal& on_total) {
+  const uint64_t ls = job.link_step();
   const uint32_t S = uint32_t(rc_.train.shards);
   auto seconds_since = [](Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); };
   compute_s_ = aggregate_s_ = 0;
@@ -511,10 +512,10 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     for (uint32_t s = 0; s < S; ++s) {
       ShardLoss loss;
       const auto tc = Clock::now();
-      if (is_prep(ls))
+      if (job.coarse())
         runner_->sample_coarse(s, pub, shard_buf_);
       else
-        loss = runner_->train_shard(k, global_step_of(ls), s, pub, shard_buf_);
+        loss = runner_->train_shard(k, job.step, s, pub, shard_buf_);
       compute_s_ += seconds_since(tc);
       const auto ta = Clock::now();
       on_shard(s, shard_buf_, loss);
@@ -523,9 +524,9 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     return;
   }
   // Only what this job needs goes out, and only its result comes back (issue 18 item 5).
-  const std::span<const float> out = pub.first(runner_->published_floats(k, is_prep(ls)));
+  const std::span<const float> out = pub.first(runner_->published_floats(k, job.coarse()));
   link_->publish_parameters(ls, out);
-  link_->begin_step(ls, runner_->result_floats(k, is_prep(ls)));
+  link_->begin_step(ls, runner_->result_floats(k, job.coarse()));
   std::map<uint32_t, uint32_t> owner;                 // shard -> worker
   std::map<uint32_t, Clock::time_point> assigned_at;  // shard -> when it was last assigned
   std::vector<std::optional<comm::ShardGradient>> done(S);
@@ -549,16 +550,15 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
       link_->wait_for_workers(stalled_.size() + floor, comm::Millis(60000));
       ws = usable();
       if (g_signal.load()) return;
-      if (ws.empty()) fail("no worker joined within 60 s: giving up at step {}", global_step_of(ls));
+      if (ws.empty()) fail("no worker joined within 60 s: giving up at step {}", job.step);
       if (ws.size() < floor)
-        fail("only {} of train.min_workers = {} workers for 60 s: giving up at step {}", ws.size(), floor,
-             global_step_of(ls));
+        fail("only {} of train.min_workers = {} workers for 60 s: giving up at step {}", ws.size(), floor, job.step);
       link_->publish_parameters(ls, out);
     }
     std::map<uint32_t, std::vector<uint32_t>> per;
     for (size_t i = 0; i < shards.size(); ++i) per[ws[i % ws.size()].worker_id].push_back(shards[i]);
     for (auto& [w, list] : per) {
-      if (!link_->assign(w, uint32_t(k), ls, list)) continue;  // gone meanwhile: picked up by the gone event
+      if (!link_->assign(w, uint32_t(k), ls, list, job.tag())) continue;  // gone meanwhile: picked up by the gone event
       for (uint32_t s : list) owner[s] = w, assigned_at[s] = Clock::now();
     }
   };
@@ -566,7 +566,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   for (uint32_t s = 0; s < S; ++s) all[s] = s;
   // The workers reduce when they can (train.reduce = "workers"): one chain per step; a worker of
   // it lost or stalled gives the chain up, and the step's shards are then collected one by one.
-  const size_t floats = runner_->result_floats(k, is_prep(ls));
+  const size_t floats = runner_->result_floats(k, job.coarse());
   std::vector<std::optional<comm::ShardReport>> reports(S);
   std::optional<comm::ReducedGradient> total;
   size_t reported = 0;
@@ -574,7 +574,8 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   bool chain = false;
   if (on_total && rc_.train.reduce == ReduceKind::kWorkers && !chain_off_) {
     const auto parts = plan_chain(usable(), floats);
-    if (!parts.empty() && parts.size() >= std::min<size_t>(floor, S) && link_->assign_chain(uint32_t(k), ls, parts)) {
+    if (!parts.empty() && parts.size() >= std::min<size_t>(floor, S) &&
+        link_->assign_chain(uint32_t(k), ls, parts, job.tag())) {
       chain = true;
       for (const auto& p : parts)
         for (uint32_t s = p.first; s < p.end; ++s) owner[s] = p.worker_id, assigned_at[s] = Clock::now();
@@ -586,7 +587,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     progress_->message(
         fmt::format("step {}: {}: the workers' reduction is given up for this step, its shards are "
                     "collected one by one",
-                    global_step_of(ls), why));
+                    job.step, why));
     link_->abandon_chain();
     chain = false;
     std::fill(reports.begin(), reports.end(), std::nullopt);
@@ -596,8 +597,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   };
   // Fault injection for the tests: COVAR_FAULT_KILL_COORDINATOR=STEP kills the coordinator in
   // the middle of global step STEP (parameters published, shards assigned).
-  if (const char* f = std::getenv("COVAR_FAULT_KILL_COORDINATOR");
-      f && !is_prep(ls) && global_step_of(ls) == std::atoll(f))
+  if (const char* f = std::getenv("COVAR_FAULT_KILL_COORDINATOR"); f && !job.coarse() && job.step == std::atoll(f))
     ::raise(SIGKILL);
   size_t remaining = S;
   while (chain ? (reported < S || !total) : remaining > 0) {
@@ -622,8 +622,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
         progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
     bool chain_broken = false;
     for (uint32_t w : ev.gone) {
-      progress_->message(
-          fmt::format("worker {} is gone: its shards of step {} are redone elsewhere", w, global_step_of(ls)));
+      progress_->message(fmt::format("worker {} is gone: its shards of step {} are redone elsewhere", w, job.step));
       for (auto& [s, o] : owner) {
         if (o == w) chain_broken = chain_broken || chain;  // even its reported shards: their sum is lost
         if (o == w && !is_done(s)) lost.push_back(s);
@@ -632,7 +631,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
     // A worker alive to DDS but past a shard's deadline is stalled: evicted, its shards redone
     // elsewhere; a local one is killed (and restarted by restart_dead()). Whichever copy of a
     // shard arrives first is taken: both are bitwise the same.
-    const double deadline = shard_deadline(is_prep(ls));
+    const double deadline = shard_deadline(job.coarse());
     std::set<uint32_t> late;
     for (const auto& [s, o] : owner)
       if (!is_done(s) && !stalled_.contains(o) && seconds_since(assigned_at[s]) > deadline) late.insert(o);
@@ -640,7 +639,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
       progress_->message(
           fmt::format("worker {} has not returned a shard of step {} within {:.0f} s: stalled, its "
                       "shards are redone elsewhere",
-                      w, global_step_of(ls), deadline));
+                      w, job.step, deadline));
       stalled_.insert(w);
       for (const auto& info : link_->workers())
         if (info.worker_id == w && children_.kill_if_ours(pid_t(info.pid)))
@@ -680,7 +679,7 @@ void Coordinator::run_shards(uint64_t ls, StageKind k, std::span<const float> pu
   // Compute on the critical path: each worker computes its shards one after another, the
   // workers in parallel; only the accepted copy of a shard counts.
   std::map<uint32_t, double> per_worker;
-  auto& times = shard_times_[is_prep(ls) ? 1 : 0];
+  auto& times = shard_times_[job.coarse() ? 1 : 0];
   for (uint32_t s = 0; s < S; ++s) {
     const auto w = chain ? reports[s]->worker_id : done[s]->worker_id;
     const double t = chain ? reports[s]->loss.compute_seconds : done[s]->loss.compute_seconds;
@@ -746,7 +745,7 @@ void Coordinator::make_coarse_table(int64_t s) {
                                  runner_->refine_pairs(), rc_.sample.steps, ic.weights));
   pub_.assign(p_max_, 0.0f);
   std::copy(cot.arena().params().begin(), cot.arena().params().end(), pub_.begin());
-  run_shards(link_step_prep(s), StageKind::kCotrain, pub_,
+  run_shards(Job{JobKind::kCoarse, s}, StageKind::kCotrain, pub_,
              [&](uint32_t shard, std::span<const float> out, const ShardLoss&) {
                const auto [b, e] = runner_->coarse_chunk(shard);
                std::copy_n(out.begin(), size_t(e - b) * per, coarse_.begin() + size_t(b) * per);
@@ -967,7 +966,7 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   if (k == StageKind::kRefine) std::copy(coarse_.begin(), coarse_.end(), pub_.begin() + P);
   ShardReduction reduce(m.arena().grads());
   run_shards(
-      link_step_train(step_), k, pub_,
+      Job{JobKind::kTrain, step_}, k, pub_,
       [&](uint32_t s, std::span<const float> g, const ShardLoss& l) { reduce.add(s, g.first(P), l); },
       [&](std::span<const float> sum, std::span<const comm::ShardReport> reps) {
         reduce.take_total(sum.first(P), reps);

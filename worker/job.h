@@ -65,20 +65,20 @@ void read_clip_config(const ConfigNode& data_node, const ModelConfig& model, dat
 std::vector<float> precomputed_text(const data::TextEmbeddings& emb, const std::string& file, const TextConfig& t,
                                     const std::string& text, uint8_t* mask);
 
-// The link's step ids: a training step of global step s is 2s+1; the refinement stage's
-// coarse-action sampling job that precedes global step s is 2s. Both strictly increase.
-inline uint64_t link_step_train(int64_t s) {
-  return 2 * uint64_t(s) + 1;
-}
-inline uint64_t link_step_prep(int64_t s) {
-  return 2 * uint64_t(s);
-}
-inline bool is_prep(uint64_t link_step) {
-  return link_step % 2 == 0;
-}
-inline int64_t global_step_of(uint64_t link_step) {
-  return int64_t(link_step / 2);
-}
+// What the workers are asked for: the training shards of a global step, or the refinement
+// stage's coarse-action sampling job that precedes one. The kind and the step travel in the
+// assignment (comm::Assignment::job, job_step); nothing decodes them from the link's step id.
+enum class JobKind : uint32_t { kTrain = 0, kCoarse = 1 };
+struct Job {
+  JobKind kind = JobKind::kTrain;
+  int64_t step = 0;  // the global step
+  bool coarse() const { return kind == JobKind::kCoarse; }
+  // The link's step id, which must strictly increase over a run: 2s for the coarse job before
+  // global step s, 2s + 1 for step s's training.
+  uint64_t link_step() const { return 2 * uint64_t(step) + (coarse() ? 0 : 1); }
+  comm::JobTag tag() const { return {uint32_t(kind), uint64_t(step)}; }
+  static Job of(const comm::Assignment& a) { return {JobKind(a.job), int64_t(a.job_step)}; }
+};
 
 class JobRunner {
  public:

@@ -523,17 +523,18 @@ int run_worker(const WorkerProcessOptions& opt) {
                    ps == comm::ParamStatus::superseded ? "superseded" : "timeout", a.step);
       continue;
     }
+    const Job job = Job::of(a);
     // One shard into `grad`, with the fault hooks of the tests around it.
     auto compute = [&](uint32_t shard, std::span<float> grad) {
       ShardLoss loss;
-      if (!is_prep(a.step) && global_step_of(a.step) == stall_at) {
+      if (!job.coarse() && job.step == stall_at) {
         const fs::path marker = run_dir / "logs" / "fault-stall-worker.fired";
         if (!fs::exists(marker)) {
           write_file_atomic(marker, fmt::format("{}\n", ::getpid()));
           for (;;) ::pause();  // until a signal ends the process
         }
       }
-      if (!is_prep(a.step) && global_step_of(a.step) == stop_hook.step) {
+      if (!job.coarse() && job.step == stop_hook.step) {
         const fs::path marker = run_dir / "logs" / "fault-stop-worker.fired";
         if (!fs::exists(marker)) {
           write_file_atomic(marker, fmt::format("{}\n", ::getpid()));
@@ -541,12 +542,12 @@ int run_worker(const WorkerProcessOptions& opt) {
         }
       }
       const auto t0 = std::chrono::steady_clock::now();
-      if (is_prep(a.step))
+      if (job.coarse())
         runner.sample_coarse(shard, params, grad);
       else
-        loss = runner.train_shard(StageKind(a.stage), global_step_of(a.step), shard, params, grad);
+        loss = runner.train_shard(StageKind(a.stage), job.step, shard, params, grad);
       loss.compute_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-      if (!is_prep(a.step) && global_step_of(a.step) == die_at) {
+      if (!job.coarse() && job.step == die_at) {
         // Once per run: a restarted worker inherits the environment but finds the marker.
         const fs::path marker = run_dir / "logs" / "fault-kill-worker.fired";
         if (!fs::exists(marker)) {
@@ -557,7 +558,7 @@ int run_worker(const WorkerProcessOptions& opt) {
       return loss;
     };
     if (a.chain) {
-      const comm::FoldStatus fs = chain.run(*link, a, runner.result_floats(StageKind(a.stage), false), compute);
+      const comm::FoldStatus fs = chain.run(*link, a, runner.result_floats(StageKind(a.stage), job.coarse()), compute);
       if (fs == comm::FoldStatus::coordinator_gone && !rejoin("while reducing")) return kExitCoordinatorGone;
       if (fs == comm::FoldStatus::timeout)
         spdlog::warn("step {}: the previous worker's sum did not come: giving up the chain", a.step);
@@ -567,7 +568,7 @@ int run_worker(const WorkerProcessOptions& opt) {
       const std::span<float> grad = sender.acquire();  // free once its previous send is done
       const ShardLoss loss = compute(shard, grad);
       // sent while the next shard computes
-      sender.submit({a.step, shard, a.param_version, loss, runner.result_floats(StageKind(a.stage), is_prep(a.step))});
+      sender.submit({a.step, shard, a.param_version, loss, runner.result_floats(StageKind(a.stage), job.coarse())});
     }
     sender.drain();  // the link is the main thread's again
   }
