@@ -88,9 +88,7 @@ template <class T>
 void ParamArena<T>::drop_transposes() {
   COVAR_ASSERT(transposed_users_ > 0);
   if (--transposed_users_ > 0) return;
-  t_offset_.clear();
-  transposed_.clear();
-  transposed_.shrink_to_fit();
+  t_offset_.clear();  // the buffer's memory is kept: evaluation samples again and again
 }
 
 template class ParamArena<float>;
