@@ -523,6 +523,10 @@ int run_worker(const WorkerProcessOptions& opt) {
                    ps == comm::ParamStatus::superseded ? "superseded" : "timeout", a.step);
       continue;
     }
+    if (a.job > uint32_t(JobKind::kCoarse)) {  // sealed by the coordinator, so another build's
+      spdlog::warn("step {}: an assignment of unknown job kind {}: skipped", a.step, a.job);
+      continue;
+    }
     const Job job = Job::of(a);
     // One shard into `grad`, with the fault hooks of the tests around it.
     auto compute = [&](uint32_t shard, std::span<float> grad) {
