@@ -33,23 +33,6 @@ inline Pf set1(float v) {
   return Eigen::internal::pset1<Pf>(v);
 }
 
-// out[i] = f(a[i], b[i], c[i]) for i < n, each input optional (null reads as `fill`).
-template <class F>
-inline void map3(int64_t n, const float* a, const float* b, const float* c, float* out, F&& f, float fill = 0.f) {
-  int64_t i = 0;
-  const Pf z = set1(fill);
-  for (; i + kLanes <= n; i += kLanes) store(out + i, f(a ? load(a + i) : z, b ? load(b + i) : z, c ? load(c + i) : z));
-  if (i == n) return;
-  alignas(64) float ta[kLanes], tb[kLanes], tc[kLanes], to[kLanes];
-  const int64_t k = n - i;
-  std::fill(ta, ta + kLanes, fill), std::fill(tb, tb + kLanes, fill), std::fill(tc, tc + kLanes, fill);
-  if (a) std::copy(a + i, a + n, ta);
-  if (b) std::copy(b + i, b + n, tb);
-  if (c) std::copy(c + i, c + n, tc);
-  store(to, f(load(ta), load(tb), load(tc)));
-  std::copy(to, to + k, out + i);
-}
-
 inline Pf exp(Pf x) {
   return Eigen::internal::pexp(x);
 }
@@ -122,24 +105,33 @@ inline Pf mish_grad(Pf x, Pf dy) {
   return mul(dy, madd(mul(x, sub(set1(1.f), mul(th, th))), sig, th));
 }
 
-// out[i] = f(v) for i < n, where v[j] is the packet of in[j] at i (a null input reads as 0); out
-// may be one of the inputs. A tail is computed in a padded packet, as in map3.
+// out[i] = f(v) for i < n, where v[j] is the packet of in[j] at i (a null input reads as
+// `fill`); out may be one of the inputs. A tail is computed in a packet padded with `fill`.
 template <int N, class F>
-inline void mapn(int64_t n, const std::array<const float*, N>& in, float* out, F&& f) {
+inline void mapn(int64_t n, const std::array<const float*, N>& in, float* out, F&& f, float fill = 0.f) {
   std::array<Pf, N> v;
+  const Pf z = set1(fill);
   int64_t i = 0;
   for (; i + kLanes <= n; i += kLanes) {
-    for (int j = 0; j < N; ++j) v[j] = in[j] ? load(in[j] + i) : set1(0.f);
+    for (int j = 0; j < N; ++j) v[j] = in[j] ? load(in[j] + i) : z;
     store(out + i, f(v));
   }
   if (i == n) return;
-  alignas(64) float t[N][kLanes] = {}, to[kLanes];
+  alignas(64) float t[N][kLanes], to[kLanes];
   for (int j = 0; j < N; ++j) {
+    std::fill(t[j], t[j] + kLanes, fill);
     if (in[j]) std::copy(in[j] + i, in[j] + n, t[j]);
     v[j] = load(t[j]);
   }
   store(to, f(v));
   std::copy(to, to + (n - i), out + i);
+}
+
+// out[i] = f(a[i], b[i], c[i]) for i < n, each input optional (null reads as `fill`).
+template <class F>
+inline void map3(int64_t n, const float* a, const float* b, const float* c, float* out, F&& f, float fill = 0.f) {
+  mapn<3>(
+      n, {a, b, c}, out, [&](const std::array<Pf, 3>& v) { return f(v[0], v[1], v[2]); }, fill);
 }
 
 // Σ f(v) over i < n in a fixed order (packet lanes, then the lanes summed), v as in mapn; the

@@ -523,7 +523,8 @@ int run_worker(const WorkerProcessOptions& opt) {
                    ps == comm::ParamStatus::superseded ? "superseded" : "timeout", a.step);
       continue;
     }
-    if (a.job > uint32_t(JobKind::kCoarse)) {  // sealed by the coordinator, so another build's
+    // Sealed by the coordinator, so only another build's coordinator could send one.
+    if (a.job > uint32_t(JobKind::kCoarse)) {
       spdlog::warn("step {}: an assignment of unknown job kind {}: skipped", a.step, a.job);
       continue;
     }

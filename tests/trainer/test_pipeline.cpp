@@ -18,6 +18,7 @@
 #include <sstream>
 #include <thread>
 
+#include "checkpoints/checkpoint.h"
 #include "checkpoints/safetensors.h"
 #include "comm/children.h"
 #include "data/embeddings.h"
@@ -558,7 +559,7 @@ TEST_F(Pipeline, ResumeInTheMiddleOfAStageAndAtAStageBoundary) {
         0)
         << read(dir / "o1.txt");
     EXPECT_NE(read(dir / "o1.txt").find("stopped at step"), std::string::npos);
-    const fs::path ckpt = run_dir / "checkpoints" / (std::string("step-0000000") + stop);
+    const fs::path ckpt = run_dir / "checkpoints" / covar::step_dir_name(std::stoll(stop));
     if (std::string(stop) == "9") {
       const auto tables = covar::SafetensorsFile::read(ckpt / "tables.safetensors");
       const auto* t = tables.find("coarse_actions");
