@@ -34,7 +34,7 @@ class ConfigNode;
 
 namespace covar::comm {
 
-inline constexpr uint32_t kProtocolVersion = 6;  // docs/protocol.md, "Versioning"
+inline constexpr uint32_t kProtocolVersion = 7;  // docs/protocol.md, "Versioning"
 
 using Millis = std::chrono::milliseconds;
 
@@ -107,6 +107,7 @@ struct Counters {
 // the number of readers) and what accepted gradient chunks carried.
 struct Traffic {
   uint64_t param_bytes_out = 0;
+  uint64_t table_bytes_out = 0;  // publish_table()
   uint64_t grad_bytes_in = 0;
 };
 
@@ -189,6 +190,7 @@ struct CoordinatorOptions {
 struct JobTag {
   uint32_t job = 0;
   uint64_t step = 0;
+  uint64_t table_version = 0;  // the stage table the work needs (publish_table), 0: none
 };
 
 // The coordinator's end. Owns its DDS participant; gradient buffers (S × param_count floats)
@@ -211,6 +213,11 @@ class CoordinatorLink {
   // (chunked; blocks until handed to DDS). Publishing a version again is allowed (to bring a
   // late worker up to date).
   void publish_parameters(uint64_t version, std::span<const float> params);
+  // Sends version `version` of the stage table (constant for a stage: the refine stage's coarse
+  // actions) to every worker, on the parameters' topic under keys of their own, so that a
+  // parameter publication never replaces it. An assignment names the table version it needs
+  // (assign's `table_version`); publish it again when a worker joins late.
+  void publish_table(uint64_t version, std::span<const float> table);
 
   // Starts collecting gradients for `step` (> every earlier step), each of `grad_floats` floats
   // (0: param_count; at most param_count): forgets earlier partial and complete shards and all
@@ -279,6 +286,7 @@ struct Assignment {
   // global step it belongs to (trainer: JobKind; a step's coarse-action sampling or its training).
   uint32_t job = 0;
   uint64_t job_step = 0;
+  uint64_t table_version = 0;  // the stage table it needs (receive_table), 0: none
   std::vector<uint32_t> shards;
   // A place in a reduction chain (CoordinatorLink::assign_chain); shards is then a contiguous
   // range. prev: the worker whose sum of the shards before ours we add to (-1: we are first, the
@@ -343,6 +351,13 @@ class WorkerLink {
   // The newest version that is complete in the attached buffer (-1: none), and its floats.
   int64_t parameters_version() const;
   size_t parameters_floats() const;
+  // The stage table (CoordinatorLink::publish_table), assembled into a buffer of the worker's own
+  // (its size bounds what is accepted) the same way: attach it once, receive the version an
+  // assignment names.
+  void attach_table(std::span<float> dest);
+  ParamStatus receive_table(uint64_t version, std::span<float> dest, Millis timeout);
+  int64_t table_version() const;
+  size_t table_floats() const;
 
   // Sends the gradient of one shard (grad.size() = the step's size, see begin_step), chunked
   // (blocks until handed to DDS; grad may be reused when it returns).

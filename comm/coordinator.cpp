@@ -530,7 +530,8 @@ void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t w
   dds::set_str(a.run_id, run_id);
   std::vector<uint8_t> body, sealed;
   crypto::BodyWriter b(body);
-  b.put(step_of).put(stage).put(param_version).put(job.job).put(job.step).put(static_cast<uint32_t>(list.size()));
+  b.put(step_of).put(stage).put(param_version).put(job.job).put(job.step).put(job.table_version);
+  b.put(static_cast<uint32_t>(list.size()));
   b.bytes(list.data(), list.size() * sizeof(uint32_t));
   if (chain_tail) {
     b.put(chain_tail->prev).put(chain_tail->next);
@@ -583,15 +584,26 @@ void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float
   Impl& m = *impl_;
   COVAR_ASSERT(params.size() <= m.opt.param_count, "publish_parameters: {} floats, capacity {}", params.size(),
                m.opt.param_count);
-  const size_t cf = m.s.chunk_floats;
-  const size_t n_chunks = detail::chunk_count_for(params.size(), cf);
+  m.traffic.param_bytes_out += m.publish(version, params, 0);
+}
+
+void CoordinatorLink::publish_table(uint64_t version, std::span<const float> table) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(detail::chunk_count_for(table.size(), m.s.chunk_floats) < detail::kTableKey, "publish_table: {} floats",
+               table.size());
+  m.traffic.table_bytes_out += m.publish(version, table, detail::kTableKey);
+}
+
+uint64_t CoordinatorLink::Impl::publish(uint64_t version, std::span<const float> v, uint32_t key_bits) {
+  const size_t cf = s.chunk_floats;
+  const size_t n_chunks = detail::chunk_count_for(v.size(), cf);
   for (size_t i = 0; i < n_chunks; ++i) {
-    size_t n = chunk_len(i, params.size(), cf);
-    const float* p = params.data() + i * cf;
-    m.write_param_chunk(m.s.cfg.run_id, version, static_cast<uint32_t>(i), static_cast<uint32_t>(n_chunks),
-                        params.size(), p, n, detail::checksum(p, n));
-    m.traffic.param_bytes_out += n * sizeof(float);
+    const size_t n = chunk_len(i, v.size(), cf);
+    const float* p = v.data() + i * cf;
+    write_param_chunk(s.cfg.run_id, version, static_cast<uint32_t>(i) | key_bits, static_cast<uint32_t>(n_chunks),
+                      v.size(), p, n, detail::checksum(p, n));
   }
+  return v.size() * sizeof(float);
 }
 
 void CoordinatorLink::begin_step(uint64_t step, size_t grad_floats) {

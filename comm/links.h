@@ -3,6 +3,7 @@
 
 #include <deque>
 #include <map>
+#include <optional>
 #include <set>
 #include <vector>
 
@@ -76,6 +77,9 @@ inline ChunkHeader read_chunk_header(crypto::BodyReader& r) {
 // On covar_grad: the shard key of the chain's total, and the chunk key of a shard's report.
 inline constexpr uint32_t kReducedShard = 0xFFFFFFFFu;
 inline constexpr uint32_t kReportChunk = 0xFFFFFFFFu;
+// On covar_params: chunk keys with this bit set carry the stage's constant table (the refine
+// stage's coarse actions; CoordinatorLink::publish_table), the others the parameters.
+inline constexpr uint32_t kTableKey = 0x80000000u;
 // A chain assignment's tail after the shard list: prev, next (worker ids, -1: none / the
 // coordinator) and their participants.
 inline constexpr size_t kChainTailBytes = 8 + 8 + 16 + 16;
@@ -124,6 +128,37 @@ inline size_t chunk_len(size_t i, size_t total, size_t cf) {
 }
 
 void clear_status(dds_entity_t e);
+
+// A vector assembled chunk by chunk, one version at a time, into the caller's buffer (a worker's
+// parameters, and its stage table). A newer version restarts the assembly; dest then no longer
+// holds the older one.
+struct Assembly {
+  float* dest = nullptr;
+  size_t capacity = 0;            // floats of dest (0: nothing attached, every chunk is dropped)
+  int64_t asm_version = -1;       // version being assembled, -1: none
+  int64_t complete_version = -1;  // version complete in dest, -1: none
+  std::vector<uint8_t> have;      // per chunk of a vector of `capacity` floats
+  size_t received = 0;
+  uint64_t asm_floats = 0;       // floats of the version being assembled
+  uint64_t complete_floats = 0;  // floats of the complete version
+  // A different buffer: nothing of it is known.
+  void attach(float* d, size_t floats, size_t chunk_floats) {
+    if (d == dest && floats == capacity) return;
+    dest = d;
+    capacity = floats;
+    have.assign(chunk_count_for(floats, chunk_floats), 0);
+    asm_version = complete_version = -1;
+    received = 0;
+  }
+  void detach() { attach(nullptr, 0, 1); }
+  // Whether version `want` is complete (true), or superseded by a newer one being assembled or
+  // complete (false); nullopt while it may still come.
+  std::optional<bool> settled(int64_t want) const {
+    if (complete_version == want) return true;
+    if (complete_version > want || asm_version > want) return false;
+    return std::nullopt;
+  }
+};
 
 // Counts a dropped message that fails its seal or the replay rule, and logs the 1st, 10th,
 // 100th, ... of each kind (a hostile peer must not fill the log).
@@ -191,6 +226,8 @@ struct CoordinatorLink::Impl {
   void check_ready();
   void write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count, uint64_t total,
                          const float* p, size_t n, uint64_t sum);
+  // Every chunk of version `version` of v, under chunk keys i | key_bits; returns the floats' bytes.
+  uint64_t publish(uint64_t version, std::span<const float> v, uint32_t key_bits);
   struct ChainTail {
     int64_t prev = -1, next = -1;
     dds::Guid prev_guid, next_guid;
@@ -250,7 +287,7 @@ struct WorkerLink::Impl {
   Impl(const CommConfig& cfg, const WorkerOptions& opt);
 
   void process_control_and_assignments();
-  void drain_params();  // into dest, if attached
+  void drain_params();  // into the attached buffers
   // Fold chunks that arrive while no chain waits for them are taken out of the reader (so it
   // never piles them up) and kept, at most 2 × chunks of them (the oldest are dropped as stale):
   // the predecessor's sum may come before this worker has seen its assignment. receive_fold()
@@ -262,11 +299,14 @@ struct WorkerLink::Impl {
     std::vector<uint8_t> sealed;
   };
   std::deque<StashedFold> fold_stash;
-  void attach(float* d);
+  void attach(detail::Assembly& a, std::span<float> d);
+  // Waits for version `version` of one assembly (parameters or table) as receive_parameters says.
+  ParamStatus receive(detail::Assembly& a, int64_t version, Millis timeout);
   void check_coordinator();
   // The handlers of received samples: `from` is the participant DDS says wrote it (empty: its
   // writer is gone). They touch no DDS entity, so fuzz/messages.cpp calls them directly.
-  bool on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid& from);  // whether it was used
+  // A parameter or table chunk (detail::kTableKey): whether it was used.
+  bool on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid& from);
   void on_control(covar_wire_Control& c, const dds::Guid& from);
   void on_assignment(covar_wire_Assignment& a, const dds::Guid& from);
   // A chunk of the predecessor's sum for assignment `a`: checked, copied into dest; its index,
@@ -340,15 +380,9 @@ struct WorkerLink::Impl {
   bool any_step = false;
   uint64_t last_control_seq = 0;
 
-  // Parameter assembly into the caller's buffer.
-  float* dest = nullptr;
-  int64_t asm_version = -1;       // version being assembled, -1: none
-  int64_t complete_version = -1;  // version complete in dest, -1: none
-  std::vector<uint8_t> have;
-  size_t received = 0;
-  size_t chunks = 0;                               // of a full-capacity vector
-  uint64_t asm_floats = 0;                         // floats of the version being assembled
-  uint64_t complete_floats = 0;                    // floats of the complete version
+  // The parameters and the stage table, assembled into the caller's buffers.
+  detail::Assembly params, table;
+  size_t chunks = 0;                               // of a full-capacity parameter vector
   detail::Scratch<covar_wire_GradChunk> fscratch;  // a fold chunk being taken
   detail::Scratch<covar_wire_ParamChunk> pscratch;
   Counters counters;

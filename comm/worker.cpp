@@ -174,6 +174,7 @@ void WorkerLink::Impl::on_assignment(covar_wire_Assignment& a, const dds::Guid& 
   e.assignment.param_version = r.get<uint64_t>();
   e.assignment.job = r.get<uint32_t>();
   e.assignment.job_step = r.get<uint64_t>();
+  e.assignment.table_version = r.get<uint64_t>();
   const auto n = r.get<uint32_t>();
   const std::span<const uint8_t> rest = r.rest();
   const size_t list_bytes = size_t{n} * sizeof(uint32_t);
@@ -245,21 +246,32 @@ void WorkerLink::Impl::process_control_and_assignments() {
 }
 
 void WorkerLink::Impl::drain_params() {
-  if (!dest) return;
+  if (!params.dest) return;
   dds_sample_info_t info;
   while (params_r.take(pscratch.s, info)) on_param_chunk(pscratch.s, params_r.sender(info.publication_handle));
 }
 
-void WorkerLink::Impl::attach(float* d) {
+void WorkerLink::Impl::attach(detail::Assembly& a, std::span<float> d) {
   if (!params_in_next) {
     ws_next.attach(params_r.read_condition(), kParamsData);
     params_in_next = true;
   }
-  if (d == dest) return;
-  dest = d;  // a different buffer: nothing of it is known
-  asm_version = complete_version = -1;
-  std::fill(have.begin(), have.end(), 0);
-  received = 0;
+  a.attach(d.data(), d.size(), s.chunk_floats);
+}
+
+ParamStatus WorkerLink::Impl::receive(detail::Assembly& a, int64_t want, Millis timeout) {
+  const auto deadline = Clock::now() + timeout;
+  dds_sample_info_t info;
+  for (;;) {
+    while (!a.settled(want) && params_r.take(pscratch.s, info))
+      on_param_chunk(pscratch.s, params_r.sender(info.publication_handle));
+    if (const auto done = a.settled(want)) return *done ? ParamStatus::complete : ParamStatus::superseded;
+    check_coordinator();
+    if (!coord_alive) return ParamStatus::coordinator_gone;
+    if (Clock::now() >= deadline) return ParamStatus::timeout;
+    ws_params.wait_until(deadline);
+    clear_all(*this);
+  }
 }
 
 // Returns whether the chunk was used.
@@ -283,8 +295,10 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
   const auto P = r.get<uint64_t>();
   const auto sum = r.get<uint64_t>();
   const std::span<const uint8_t> payload = r.rest();
-  if (!r.ok() || P > adm.param_count || chunk_count != detail::chunk_count_for(P, s.chunk_floats) ||
-      c.chunk >= chunk_count || payload.size() != chunk_len(c.chunk, P, s.chunk_floats) * 4) {
+  detail::Assembly& a = (c.chunk & detail::kTableKey) ? table : params;
+  const uint32_t chunk = c.chunk & ~detail::kTableKey;
+  if (!r.ok() || P > a.capacity || chunk_count != detail::chunk_count_for(P, s.chunk_floats) || chunk >= chunk_count ||
+      payload.size() != chunk_len(chunk, P, s.chunk_floats) * 4) {
     ++counters.malformed;
     return false;
   }
@@ -293,34 +307,34 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
     return false;
   }
   const auto v = static_cast<int64_t>(version);
-  if (v == complete_version) {
+  if (v == a.complete_version) {
     ++counters.duplicate;  // published again for a late worker; we have it
     return false;
   }
-  if (v < complete_version || v < asm_version) {
+  if (v < a.complete_version || v < a.asm_version) {
     ++counters.stale;
     return false;
   }
-  if (v > asm_version) {  // a newer version: (re)start assembling it; dest no longer holds the old
-    asm_version = v;
-    asm_floats = P;
-    complete_version = -1;
-    std::fill(have.begin(), have.end(), 0);
-    received = 0;
-  } else if (P != asm_floats) {  // chunks of one version disagree on its size
+  if (v > a.asm_version) {  // a newer version: (re)start assembling it; dest no longer holds the old
+    a.asm_version = v;
+    a.asm_floats = P;
+    a.complete_version = -1;
+    std::fill(a.have.begin(), a.have.end(), 0);
+    a.received = 0;
+  } else if (P != a.asm_floats) {  // chunks of one version disagree on its size
     ++counters.malformed;
     return false;
   }
-  if (have[c.chunk]) {
+  if (a.have[chunk]) {
     ++counters.duplicate;
     return false;
   }
-  std::memcpy(dest + static_cast<size_t>(c.chunk) * s.chunk_floats, payload.data(), payload.size());
-  have[c.chunk] = 1;
-  if (++received == chunk_count) {
-    complete_version = asm_version;
-    complete_floats = asm_floats;
-    asm_version = -1;
+  std::memcpy(a.dest + static_cast<size_t>(chunk) * s.chunk_floats, payload.data(), payload.size());
+  a.have[chunk] = 1;
+  if (++a.received == chunk_count) {
+    a.complete_version = a.asm_version;
+    a.complete_floats = a.asm_floats;
+    a.asm_version = -1;
   }
   return true;
 }
@@ -467,7 +481,6 @@ Admission WorkerLink::join(Millis timeout) {
   m.admitted = true;
   m.coord_alive = true;
   m.chunks = detail::chunk_count_for(m.adm.param_count, m.s.chunk_floats);
-  m.have.assign(m.chunks, 0);
   spdlog::info("run {}: joined as worker {} (domain {})", run, m.adm.worker_id, m.s.domain_id);
   return m.adm;
 }
@@ -517,21 +530,8 @@ ParamStatus WorkerLink::receive_parameters(uint64_t version, std::span<float> de
   COVAR_ASSERT(m.admitted, "receive_parameters() before join()");
   COVAR_ASSERT(dest.size() == m.adm.param_count, "receive_parameters: a buffer of {} floats, expected {}", dest.size(),
                m.adm.param_count);
-  m.attach(dest.data());
-  const auto want = static_cast<int64_t>(version);
-  const auto deadline = Clock::now() + timeout;
-  dds_sample_info_t info;
-  for (;;) {
-    while (m.complete_version != want && m.asm_version <= want && m.params_r.take(m.pscratch.s, info))
-      m.on_param_chunk(m.pscratch.s, m.params_r.sender(info.publication_handle));
-    if (m.complete_version == want) return ParamStatus::complete;
-    if (m.complete_version > want || m.asm_version > want) return ParamStatus::superseded;
-    m.check_coordinator();
-    if (!m.coord_alive) return ParamStatus::coordinator_gone;
-    if (Clock::now() >= deadline) return ParamStatus::timeout;
-    m.ws_params.wait_until(deadline);
-    clear_all(m);
-  }
+  m.attach(m.params, dest);
+  return m.receive(m.params, static_cast<int64_t>(version), timeout);
 }
 
 void WorkerLink::attach_parameters(std::span<float> dest) {
@@ -539,14 +539,34 @@ void WorkerLink::attach_parameters(std::span<float> dest) {
   COVAR_ASSERT(m.admitted, "attach_parameters() before join()");
   COVAR_ASSERT(dest.size() == m.adm.param_count, "attach_parameters: {} floats, expected {}", dest.size(),
                m.adm.param_count);
-  m.attach(dest.data());
+  m.attach(m.params, dest);
 }
 
 int64_t WorkerLink::parameters_version() const {
-  return impl_->complete_version;
+  return impl_->params.complete_version;
 }
 size_t WorkerLink::parameters_floats() const {
-  return impl_->complete_version < 0 ? 0 : impl_->complete_floats;
+  return impl_->params.complete_version < 0 ? 0 : impl_->params.complete_floats;
+}
+
+void WorkerLink::attach_table(std::span<float> dest) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(m.admitted, "attach_table() before join()");
+  m.attach(m.table, dest);
+}
+
+ParamStatus WorkerLink::receive_table(uint64_t version, std::span<float> dest, Millis timeout) {
+  Impl& m = *impl_;
+  COVAR_ASSERT(m.admitted, "receive_table() before join()");
+  m.attach(m.table, dest);
+  return m.receive(m.table, static_cast<int64_t>(version), timeout);
+}
+
+int64_t WorkerLink::table_version() const {
+  return impl_->table.complete_version;
+}
+size_t WorkerLink::table_floats() const {
+  return impl_->table.complete_version < 0 ? 0 : impl_->table.complete_floats;
 }
 
 void WorkerLink::send_gradient(uint64_t step, uint32_t shard, uint64_t param_version, std::span<const float> grad,

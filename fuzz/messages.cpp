@@ -7,7 +7,7 @@
 // samples this target hands to their handlers. Input byte 0 picks the end; every input starts
 // from the same state: the coordinator has admitted and readied one worker W and assigned it
 // every shard of step 1; the worker is either still joining or admitted by coordinator C with a
-// parameter buffer attached. Then up to 24 samples, each from one of four senders: the
+// parameter buffer and a stage-table buffer attached. Then up to 24 samples, each from one of four senders: the
 // member (W to the coordinator, C to the worker) sealing with the run's keys, another member of
 // the run (right keys, other participant), an outsider (another secret), or a writer already
 // gone (empty participant). Each field of a sample is either the value that gets it past the
@@ -16,7 +16,7 @@
 //
 // A covar::Error is an accepted answer (a sealed refusal, another chunk size). Checked after
 // each input: a shard is complete only with all its chunks, its gradient span inside the
-// buffer; an assembled parameter version has every chunk.
+// buffer; an assembled parameter or table version had every chunk and fits its buffer.
 #include <fuzzer/FuzzedDataProvider.h>
 
 #include <cstdlib>
@@ -38,6 +38,7 @@ using crypto::Topic;
 constexpr size_t kChunkBytes = 64u << 10;  // the smallest dds.chunk_bytes
 constexpr size_t kChunkFloats = kChunkBytes / 4;
 constexpr size_t kParams = 2 * kChunkFloats + 100;  // three chunks, the last one short
+constexpr size_t kTable = kChunkFloats + 50;        // the stage table: two chunks
 constexpr uint32_t kShards = 3;
 const std::string kSecret = "fuzz-secret-0123456789abcdef0123";
 
@@ -63,6 +64,7 @@ struct World {
   std::unique_ptr<CoordinatorLink> coord;
   std::unique_ptr<WorkerLink> worker;
   std::vector<float> dest = std::vector<float>(kParams);
+  std::vector<float> table = std::vector<float>(kTable);
   std::vector<float> fold_dest = std::vector<float>(kParams);
   World() {
     spdlog::set_level(spdlog::level::off);  // a log line per admitted or dropped sample otherwise
@@ -88,7 +90,7 @@ std::vector<uint8_t> bytes_of(const crypto::Ad& ad) {
 // assignment and a control message taken.
 // Also the drop counters of both ends, summed over the inputs.
 struct Reached {
-  uint64_t shards = 0, versions = 0, admissions = 0, assignments = 0, controls = 0;
+  uint64_t shards = 0, versions = 0, tables = 0, admissions = 0, assignments = 0, controls = 0;
   Counters coordinator, worker;
   static void add(Counters& to, const Counters& c) {
     to.foreign_run += c.foreign_run, to.unknown_sender += c.unknown_sender, to.stale += c.stale;
@@ -98,9 +100,10 @@ struct Reached {
   }
   ~Reached() {
     if (!std::getenv("COVAR_FUZZ_STATS")) return;
-    std::fprintf(stderr, "reached: shards %llu versions %llu admissions %llu assignments %llu controls %llu\n",
-                 (unsigned long long)shards, (unsigned long long)versions, (unsigned long long)admissions,
-                 (unsigned long long)assignments, (unsigned long long)controls);
+    std::fprintf(stderr,
+                 "reached: shards %llu versions %llu tables %llu admissions %llu assignments %llu controls %llu\n",
+                 (unsigned long long)shards, (unsigned long long)versions, (unsigned long long)tables,
+                 (unsigned long long)admissions, (unsigned long long)assignments, (unsigned long long)controls);
     std::fprintf(stderr, "coordinator drops: %s\nworker drops: %s\n", detail::describe(coordinator).c_str(),
                  detail::describe(worker).c_str());
   }
@@ -406,9 +409,9 @@ void reset(WorkerLink::Impl& m, bool admitted, const dds::Guid& coord) {
     m.adm.param_count = kParams;
     m.adm.chunk_floats = kChunkFloats;
     m.chunks = detail::chunk_count_for(kParams, m.s.chunk_floats);
-    m.have.assign(m.chunks, 0);
   }
-  m.dest = nullptr;
+  m.params.detach();
+  m.table.detach();
 }
 
 void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
@@ -418,7 +421,7 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
   const Sender senders[4] = {
       {guid_of(9), &w.keys}, {guid_of(10), &w.keys}, {guid_of(11), &w.wrong}, {dds::Guid{}, &w.keys}};
   reset(m, admitted, senders[0].guid);
-  if (admitted) m.attach(wd.dest.data());
+  if (admitted) m.attach(m.params, wd.dest), m.attach(m.table, wd.table);
   // Our place in a chain at step 1: after worker 1 (sender 1), before the coordinator.
   comm::Assignment fold_a;
   fold_a.step = 1, fold_a.param_version = 1, fold_a.shards = {1}, fold_a.chain = true, fold_a.prev = 1;
@@ -431,7 +434,7 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
     auto& sealer = st.sealers[{0, Topic::params}];
     sealer = std::make_unique<crypto::Sealer>(w.keys[Topic::params], senders[0].guid);
     for (uint32_t c : {0u, 1u}) deliver_valid_params(m, w, *sealer, senders[0].guid, c);
-    if (m.received != 2) __builtin_trap();
+    if (m.params.received != 2) __builtin_trap();
   }
   for (int n = 0; n < 24 && f.remaining_bytes() > 0; ++n) {
     const int who_i = f.ConsumeIntegralInRange(0, 3);
@@ -495,7 +498,9 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
       const uint32_t k = f.ConsumeIntegralInRange<uint32_t>(0, 8);
       std::vector<uint8_t> b;
       crypto::BodyWriter bw(b);
-      bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(0)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(k));
+      bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(0)).put(fl.pick<uint64_t>(1));
+      bw.put(fl.pick<uint32_t>(0)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint64_t>(0));  // job, job step, table
+      bw.put(fl.pick<uint32_t>(k));
       const uint32_t first_shard = f.ConsumeIntegral<uint32_t>();
       const bool contiguous = f.ConsumeBool();
       for (uint32_t i = 0; i < k; ++i) bw.put(contiguous ? first_shard + i : f.ConsumeIntegral<uint32_t>());
@@ -510,16 +515,19 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
       detail::set_sealed(a.sealed, buf);
       m.on_assignment(a, who.guid);
     } else if (topic == 1) {
-      covar_wire_ParamChunk c{};
-      c.chunk = fl.pick<uint32_t>(f.ConsumeIntegralInRange<uint32_t>(0, 2));
+      covar_wire_ParamChunk c{};  // of the parameters (three chunks) or the stage table (two)
+      const bool of_table = f.ConsumeBool();
+      const size_t floats = of_table ? kTable : kParams;
+      const uint32_t index = f.ConsumeIntegralInRange<uint32_t>(0, of_table ? 1 : 2);
+      c.chunk = fl.pick<uint32_t>(of_table ? index | detail::kTableKey : index);
       dds::set_str(c.run_id, fl.pick_str(w.id, 80));
-      const size_t len = detail::chunk_len(std::min<uint32_t>(c.chunk, 2), kParams, kChunkFloats);
+      const size_t len = detail::chunk_len(index, floats, kChunkFloats);
       const auto pl =
           f.ConsumeBool() ? payload(f, len) : f.ConsumeBytes<uint8_t>(f.ConsumeIntegralInRange<size_t>(0, 64));
       std::vector<uint8_t> b;
       crypto::BodyWriter bw(b);
-      bw.put(fl.pick<uint64_t>(f.ConsumeIntegralInRange<uint64_t>(1, 3))).put(fl.pick<uint32_t>(3));
-      bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(detail::checksum_bytes(pl.data(), pl.size())));
+      bw.put(fl.pick<uint64_t>(f.ConsumeIntegralInRange<uint64_t>(1, 3))).put(fl.pick<uint32_t>(of_table ? 2 : 3));
+      bw.put(fl.pick<uint64_t>(floats)).put(fl.pick<uint64_t>(detail::checksum_bytes(pl.data(), pl.size())));
       bw.bytes(pl.data(), pl.size());
       const auto ad = crypto::Ad(Topic::params).str(w.id).u32(c.chunk);
       std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::params, b, bytes_of(ad));
@@ -542,15 +550,19 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
   }
   Reached::add(reached.worker, m.counters);
   if (admitted) {
-    size_t have = 0;
-    for (uint8_t h : m.have) have += h;
-    if (have != m.received) __builtin_trap();
-    if (m.complete_version >= 0 && m.complete_floats != kParams) __builtin_trap();
-    reached.versions += m.complete_version >= 0;
+    for (const detail::Assembly* a : {&m.params, &m.table}) {
+      size_t have = 0;
+      for (uint8_t h : a->have) have += h;
+      if (have != a->received) __builtin_trap();
+      if (a->complete_version >= 0 && a->complete_floats > a->capacity) __builtin_trap();
+    }
+    reached.versions += m.params.complete_version >= 0;
+    reached.tables += m.table.complete_version >= 0;
     for (const WorkerEvent& e : m.pending)
       ++(e.kind == WorkerEvent::Kind::assignment ? reached.assignments : reached.controls);
   }
-  m.dest = nullptr;
+  m.params.detach();
+  m.table.detach();
 }
 
 }  // namespace

@@ -239,7 +239,7 @@ struct StepResult {
   ShardLoss loss;
   std::vector<BadShard> bad;
   double lr = 0, seconds = 0, compute = 0, transfer = 0, aggregate = 0, optimizer = 0;
-  uint64_t bytes_params_out = 0, bytes_grads_in = 0;
+  uint64_t bytes_params_out = 0, bytes_table_out = 0, bytes_grads_in = 0;
 };
 
 // How a stage's loop ended.
@@ -308,6 +308,12 @@ class Coordinator {
   std::unique_ptr<MetricsLog> metrics_;
   std::unique_ptr<CheckpointManager> ckpt_;
   std::vector<float> coarse_;  // refine stage: coarse actions of the refine episodes
+  // The stage table of a training job of stage k (the refine stage's coarse_; else empty), its
+  // version (a new one whenever coarse_ is made or loaded) and the version last published.
+  std::span<const float> table_for(StageKind k, const Job& job) const {
+    return k == StageKind::kRefine && !job.coarse() ? std::span<const float>(coarse_) : std::span<const float>();
+  }
+  uint64_t table_version_ = 0, table_sent_ = 0;
   std::vector<float> shard_buf_, pub_;
   size_t p_max_ = 0;
   int64_t step_ = 0;                        // optimizer updates applied in the run
@@ -515,7 +521,7 @@ void Coordinator::run_shards(const Job& job, StageKind k, std::span<const float>
       if (job.coarse())
         runner_->sample_coarse(s, pub, shard_buf_);
       else
-        loss = runner_->train_shard(k, job.step, s, pub, shard_buf_);
+        loss = runner_->train_shard(k, job.step, s, pub, table_for(k, job), shard_buf_);
       compute_s_ += seconds_since(tc);
       const auto ta = Clock::now();
       on_shard(s, shard_buf_, loss);
@@ -525,7 +531,17 @@ void Coordinator::run_shards(const Job& job, StageKind k, std::span<const float>
   }
   // Only what this job needs goes out, and only its result comes back (issue 18 item 5).
   const std::span<const float> out = pub.first(runner_->published_floats(k, job.coarse()));
-  link_->publish_parameters(ls, out);
+  // The stage table goes out once (table_sent_), and again with the parameters for late joiners.
+  const std::span<const float> table = table_for(k, job);
+  const uint64_t table_version = table.empty() ? 0 : table_version_;
+  auto publish = [&](bool again) {
+    if (table_version != 0 && (again || table_sent_ != table_version)) {
+      link_->publish_table(table_version, table);
+      table_sent_ = table_version;
+    }
+    link_->publish_parameters(ls, out);
+  };
+  publish(false);
   link_->begin_step(ls, runner_->result_floats(k, job.coarse()));
   std::map<uint32_t, uint32_t> owner;                 // shard -> worker
   std::map<uint32_t, Clock::time_point> assigned_at;  // shard -> when it was last assigned
@@ -553,12 +569,13 @@ void Coordinator::run_shards(const Job& job, StageKind k, std::span<const float>
       if (ws.empty()) fail("no worker joined within 60 s: giving up at step {}", job.step);
       if (ws.size() < floor)
         fail("only {} of train.min_workers = {} workers for 60 s: giving up at step {}", ws.size(), floor, job.step);
-      link_->publish_parameters(ls, out);
+      publish(true);
     }
     std::map<uint32_t, std::vector<uint32_t>> per;
     for (size_t i = 0; i < shards.size(); ++i) per[ws[i % ws.size()].worker_id].push_back(shards[i]);
     for (auto& [w, list] : per) {
-      if (!link_->assign(w, uint32_t(k), ls, list, job.tag())) continue;  // gone meanwhile: picked up by the gone event
+      if (!link_->assign(w, uint32_t(k), ls, list, job.tag(table_version)))
+        continue;  // gone meanwhile: picked up by the gone event
       for (uint32_t s : list) owner[s] = w, assigned_at[s] = Clock::now();
     }
   };
@@ -575,7 +592,7 @@ void Coordinator::run_shards(const Job& job, StageKind k, std::span<const float>
   if (on_total && rc_.train.reduce == ReduceKind::kWorkers && !chain_off_) {
     const auto parts = plan_chain(usable(), floats);
     if (!parts.empty() && parts.size() >= std::min<size_t>(floor, S) &&
-        link_->assign_chain(uint32_t(k), ls, parts, job.tag())) {
+        link_->assign_chain(uint32_t(k), ls, parts, job.tag(table_version))) {
       chain = true;
       for (const auto& p : parts)
         for (uint32_t s = p.first; s < p.end; ++s) owner[s] = p.worker_id, assigned_at[s] = Clock::now();
@@ -614,7 +631,7 @@ void Coordinator::run_shards(const Job& job, StageKind k, std::span<const float>
       for (const auto& t : ev.reduced) total = t;
     }
     record_build_mismatches(ev.mismatched);
-    if (!ev.ready.empty()) link_->publish_parameters(ls, out);   // a late joiner gets this version too
+    if (!ev.ready.empty()) publish(true);                        // a late joiner gets this version too
     for (const auto& w : ev.ready) stalled_.erase(w.worker_id);  // rejoined (a restarted local worker, say)
     std::vector<uint32_t> lost;
     if (!ev.gone.empty())
@@ -750,6 +767,7 @@ void Coordinator::make_coarse_table(int64_t s) {
                const auto [b, e] = runner_->coarse_chunk(shard);
                std::copy_n(out.begin(), size_t(e - b) * per, coarse_.begin() + size_t(b) * per);
              });
+  ++table_version_;
 }
 
 TrainState Coordinator::state_for(const StageModel& m, size_t si, int64_t stage_step,
@@ -854,6 +872,7 @@ std::optional<Coordinator::Resumed> Coordinator::load_resumed(size_t& si, int64_
     coarse_ = t->data;
   else if (resumed_.extra.contains("coarse_actions"))  // checkpoints before tables.safetensors
     coarse_ = resumed_.extra["coarse_actions"].get<std::vector<float>>();
+  ++table_version_;
   return r;
 }
 
@@ -963,7 +982,6 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   const size_t P = m.arena().size();
   pub_.assign(p_max_, 0.0f);
   std::copy(m.arena().params().begin(), m.arena().params().end(), pub_.begin());
-  if (k == StageKind::kRefine) std::copy(coarse_.begin(), coarse_.end(), pub_.begin() + P);
   ShardReduction reduce(m.arena().grads());
   run_shards(
       Job{JobKind::kTrain, step_}, k, pub_,
@@ -1018,6 +1036,7 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   if (link_) {                                            // this step's bulk bytes (docs/training.md, "Step timing")
     const comm::Traffic& tr = link_->traffic();
     r.bytes_params_out = tr.param_bytes_out - tr0.param_bytes_out;
+    r.bytes_table_out = tr.table_bytes_out - tr0.table_bytes_out;
     r.bytes_grads_in = tr.grad_bytes_in - tr0.grad_bytes_in;
   }
   return r;
@@ -1045,6 +1064,7 @@ void Coordinator::log_step(const StageConfig& sc, StageKind k, int64_t stage_ste
                         {"time_optimizer_s", r.optimizer}};
   if (link_) {
     rec["bytes_params_out"] = r.bytes_params_out;
+    if (k == StageKind::kRefine) rec["bytes_table_out"] = r.bytes_table_out;
     rec["bytes_grads_in"] = r.bytes_grads_in;
   }
   if (!r.bad.empty()) {

@@ -154,15 +154,11 @@ size_t JobRunner::model_param_count(StageKind k) const {
   return k == StageKind::kRefine ? self.refine_model().arena().size() : self.model(k).arena().size();
 }
 
-size_t JobRunner::param_count(StageKind k) const {
-  return model_param_count(k) + (k == StageKind::kRefine ? coarse_table_floats() : 0);
-}
-
 size_t JobRunner::max_param_count() const {
   size_t p = 0;
   for (StageKind k : cfg_.stages) {
-    p = std::max(p, param_count(k));
-    if (k == StageKind::kRefine) p = std::max(p, param_count(StageKind::kCotrain));  // prep job
+    p = std::max(p, model_param_count(k));
+    if (k == StageKind::kRefine) p = std::max(p, model_param_count(StageKind::kCotrain));  // prep job
   }
   return p;
 }
@@ -195,8 +191,8 @@ void load_params(ParamArena<float>& a, std::span<const float> params) {
 }  // namespace
 
 ShardLoss JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
-                                 std::span<float> grad) {
-  ShardLoss st = compute_shard(k, step, shard, params, grad);
+                                 std::span<const float> table, std::span<float> grad) {
+  ShardLoss st = compute_shard(k, step, shard, params, table, grad);
   const auto& inj = cfg_.inject_nonfinite_steps;
   if (int(shard) == cfg_.inject_nonfinite_shard && std::find(inj.begin(), inj.end(), step + 1) != inj.end()) {
     const double nan = std::numeric_limits<double>::quiet_NaN();
@@ -211,7 +207,7 @@ ShardLoss JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard, std:
 }
 
 ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
-                                   std::span<float> grad) {
+                                   std::span<const float> table, std::span<float> grad) {
   const data::ShardRange r = data::shard_range(cfg_.global_batch, cfg_.shards, int(shard));
   const uint32_t stage = uint32_t(k);
   const int Lt = cfg_.model.text.tokens;
@@ -220,7 +216,8 @@ ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard, st
   if (k == StageKind::kRefine) {
     RefineModel<float>& rm = refine_model();
     load_params(rm.arena(), params);
-    const float* table = params.data() + rm.arena().size();
+    COVAR_ASSERT(table.size() >= coarse_table_floats(), "refine shard: a coarse-action table of {} floats, need {}",
+                 table.size(), coarse_table_floats());
     const size_t per = size_t(cfg_.model.action_steps) * cfg_.model.action_dim;
     std::vector<std::vector<float>> frames;
     std::vector<std::vector<int32_t>> ids;
@@ -235,7 +232,7 @@ ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard, st
       masks.emplace_back(Lt);
       encode(c.instruction, ids.back().data(), masks.back().data());
       samples.push_back(
-          {table + pair * per, c.actions.data(), frames.back().data(), ids.back().data(), masks.back().data()});
+          {table.data() + pair * per, c.actions.data(), frames.back().data(), ids.back().data(), masks.back().data()});
     }
     const double sum = refine_train_shard(rm, samples, cfg_.global_batch);
     std::copy(rm.arena().grads().begin(), rm.arena().grads().end(), grad.begin());
@@ -268,7 +265,7 @@ ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard, st
 }
 
 size_t JobRunner::published_floats(StageKind k, bool prep) const {
-  return prep ? model_param_count(StageKind::kCotrain) : param_count(k);
+  return model_param_count(prep ? StageKind::kCotrain : k);
 }
 
 size_t JobRunner::result_floats(StageKind k, bool prep) const {

@@ -76,7 +76,8 @@ struct Job {
   // The link's step id, which must strictly increase over a run: 2s for the coarse job before
   // global step s, 2s + 1 for step s's training.
   uint64_t link_step() const { return 2 * uint64_t(step) + (coarse() ? 0 : 1); }
-  comm::JobTag tag() const { return {uint32_t(kind), uint64_t(step)}; }
+  // table: the version of the stage table the job needs (comm::CoordinatorLink::publish_table).
+  comm::JobTag tag(uint64_t table = 0) const { return {uint32_t(kind), uint64_t(step), table}; }
   static Job of(const comm::Assignment& a) { return {JobKind(a.job), int64_t(a.job_step)}; }
 };
 
@@ -90,22 +91,25 @@ class JobRunner {
   const Tokenizer& tokenizer() const { return tokenizer_; }
   const data::ClipSampler& train_sampler() const { return *train_; }
 
-  // Floats in the parameter vector of a stage (refine: the refinement model, then the table of
-  // coarse actions it trains on).
-  size_t param_count(StageKind k) const;
+  // Floats in the parameter vector of a stage's model; the largest a run publishes (the refine
+  // stage's sampling job publishes the co-trained model).
   size_t model_param_count(StageKind k) const;
   size_t max_param_count() const;
-  size_t coarse_table_floats() const;  // refine_clips × T × L
+  // The refine stage's table of coarse actions it trains on (refine_clips × T × L), sent to the
+  // workers once per stage (comm::CoordinatorLink::publish_table), not with every step's parameters.
+  size_t coarse_table_floats() const;
   // What one job of a step moves, so that traffic follows the stage (docs/protocol.md, "Vector
   // sizes"): the floats published to the workers, and the floats each shard returns. A training
-  // step of stage k: param_count(k) out, model_param_count(k) back. The refine stage's sampling
-  // job (prep): the co-trained model out, the largest shard's coarse actions back.
+  // step of stage k: model_param_count(k) out and back. The refine stage's sampling job (prep):
+  // the co-trained model out, the largest shard's coarse actions back.
   size_t published_floats(StageKind k, bool prep) const;
   size_t result_floats(StageKind k, bool prep) const;
 
-  // The gradient of one shard of a training step at `params`, written to grad (param_count).
+  // The gradient of one shard of a training step at `params`, written to grad
+  // (model_param_count). The refine stage trains on `table` (coarse_table_floats); the others
+  // take an empty one.
   ShardLoss train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
-                        std::span<float> grad);
+                        std::span<const float> table, std::span<float> grad);
   // The refinement stage's sampling job: coarse actions (T × L each, normalised) of the refine
   // episodes in chunk `shard` of `shards`, sampled from the co-trained model at cotrain_params.
   // Written to out[0 .. n·T·L). Returns the number of episodes.
@@ -139,7 +143,7 @@ class JobRunner {
   std::vector<data::Clip> refine_clips_;
 
   ShardLoss compute_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
-                          std::span<float> grad);
+                          std::span<const float> table, std::span<float> grad);
 };
 
 }  // namespace covar

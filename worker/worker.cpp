@@ -447,6 +447,8 @@ int run_worker(const WorkerProcessOptions& opt) {
     fail("worker builds {} parameters but the coordinator sends {}: different covar versions?",
          runner.max_param_count(), adm.param_count);
   std::vector<float> params(adm.param_count);
+  std::vector<float> table(runner.coarse_table_floats());  // the refine stage's, sent once per stage
+  link->attach_table(table);
   link->attach_parameters(params);
   // Fault injection for the tests: COVAR_FAULT_KILL_WORKER=ID:STEP makes worker ID SIGKILL
   // itself in the middle of global step STEP (after computing, before sending).
@@ -491,6 +493,7 @@ int run_worker(const WorkerProcessOptions& opt) {
       fmt::print(stderr, "covar worker: run {}: the coordinator is gone without a shutdown\n", info.run_id);
       return false;
     }
+    link->attach_table(table);
     link->attach_parameters(params);
     return true;
   };
@@ -523,6 +526,21 @@ int run_worker(const WorkerProcessOptions& opt) {
                    ps == comm::ParamStatus::superseded ? "superseded" : "timeout", a.step);
       continue;
     }
+    if (a.table_version != 0 && link->table_version() != int64_t(a.table_version)) {
+      const comm::ParamStatus ts = link->receive_table(a.table_version, table, comm::Millis(120000));
+      if (ts == comm::ParamStatus::coordinator_gone) {
+        if (!rejoin("while sending the stage table")) return kExitCoordinatorGone;
+        continue;
+      }
+      if (ts != comm::ParamStatus::complete || link->table_floats() != table.size()) {
+        spdlog::warn("stage table v{} not complete ({}): skipping assignment of step {}", a.table_version,
+                     ts == comm::ParamStatus::complete     ? "another size"
+                     : ts == comm::ParamStatus::superseded ? "superseded"
+                                                           : "timeout",
+                     a.step);
+        continue;
+      }
+    }
     // Sealed by the coordinator, so only another build's coordinator could send one.
     if (a.job > uint32_t(JobKind::kCoarse)) {
       spdlog::warn("step {}: an assignment of unknown job kind {}: skipped", a.step, a.job);
@@ -550,7 +568,7 @@ int run_worker(const WorkerProcessOptions& opt) {
       if (job.coarse())
         runner.sample_coarse(shard, params, grad);
       else
-        loss = runner.train_shard(StageKind(a.stage), job.step, shard, params, grad);
+        loss = runner.train_shard(StageKind(a.stage), job.step, shard, params, table, grad);
       loss.compute_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
       if (!job.coarse() && job.step == die_at) {
         // Once per run: a restarted worker inherits the environment but finds the marker.

@@ -102,6 +102,10 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
   std::printf("admitted %u\n", adm.worker_id);
   std::fflush(stdout);
   std::vector<float> params(adm.param_count), grad(adm.param_count);
+  // table=N: a stage-table buffer of N floats; an assignment that names a table version gets
+  // params[i] + shard + table[i % N] back.
+  std::vector<float> table(static_cast<size_t>(opt("table", 0)));
+  w.attach_table(table);
   w.attach_parameters(params);
   bool injected = false;
   for (;;) {
@@ -118,7 +122,8 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
                       (unsigned long)k.total());
           return k.bad_seal >= 1 && k.total() == k.bad_seal ? 0 : 6;
         }
-        if (w.counters().total() != 0) return 6;
+        // allow_duplicates=1: a vector published again for a late worker is dropped as a duplicate.
+        if (w.counters().total() != (opt("allow_duplicates", 0) ? w.counters().duplicate : 0)) return 6;
         return 0;
       case WorkerEvent::Kind::assignment: {
         const Assignment& a = e.assignment;
@@ -129,6 +134,11 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
         const size_t n = w.parameters_floats();
         std::span<const float> p(params.data(), n);
         std::span<float> g(grad.data(), n);
+        if (a.table_version != 0 && w.table_version() != int64_t(a.table_version)) {
+          st = w.receive_table(a.table_version, table, kWait);
+          if (st == ParamStatus::coordinator_gone) return 4;
+          if (st != ParamStatus::complete || w.table_floats() != table.size() || table.empty()) return 5;
+        }
         for (uint32_t sh : a.shards) {
           if (opt("bench", 0)) {  // transfer benchmark: the parameters go back untouched
             // shard 1: only the first float (measures the parameter direction alone)
@@ -136,6 +146,8 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
             continue;
           }
           fill_grad(p, sh, grad);
+          if (a.table_version != 0)
+            for (size_t i = 0; i < n; ++i) grad[i] += table[i % table.size()];
           bool inj = opt("inject", 0) && !injected;
           if (inj) inject_bad(w, cfg, adm, a.step, sh, a.param_version, grad);
           w.send_gradient(a.step, sh, a.param_version, g, loss_for(sh));

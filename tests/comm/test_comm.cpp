@@ -565,6 +565,59 @@ TEST_F(Comm, NoPerStepMemoryGrowth) {
   EXPECT_EQ(Children::wait(w, kWait), 0);
 }
 
+// The stage table (the refine stage's coarse actions, issue 18 item 5) goes out once per version,
+// not with every parameter publication: a worker keeps it across steps, a late joiner gets it when
+// it is published again, and a new version replaces it at every worker.
+TEST_F(Comm, StageTableIsSentOnceAndKeptAcrossSteps) {
+  std::string run = run_name("table");
+  CommConfig cfg = config(run);
+  cfg.chunk_bytes = 64 << 10;
+  const size_t P = 40000, T = 20000;  // the table: two chunks, the last one short
+  const uint32_t S = 2;
+  CoordinatorLink c(cfg, CoordinatorOptions{P, S, ""});
+  const std::vector<std::string> args = {"worker", run, cfg.join_token, "chunk_bytes=65536", "table=20000"};
+  std::vector<std::string> first_args = args;
+  first_args.push_back("allow_duplicates=1");  // it has version 1 when it is published again
+  Child* first = kids.spawn(kPeer, first_args);
+  auto ws = c.wait_for_workers(1, kWait);
+  ASSERT_EQ(ws.size(), 1u);
+  std::vector<float> table = random_params(T, 99);
+  auto step = [&](uint64_t s, uint32_t worker, uint64_t table_version) {
+    const std::vector<float> params = random_params(P, uint32_t(s));
+    c.publish_parameters(s, params);
+    c.begin_step(s);
+    const std::vector<uint32_t> all{0, 1};
+    ASSERT_TRUE(c.assign(worker, 0, s, all, JobTag{0, s, table_version}));
+    auto got = collect(c, S);
+    ASSERT_EQ(got.size(), S) << "step " << s;
+    for (const auto& g : got) {
+      std::vector<float> expect(P);
+      for (size_t i = 0; i < P; ++i) expect[i] = params[i] + float(g.shard) + table[i % T];
+      EXPECT_EQ(std::memcmp(expect.data(), g.grad.data(), P * 4), 0) << "step " << s << " shard " << g.shard;
+    }
+  };
+  c.publish_table(1, table);
+  step(1, ws[0].worker_id, 1);
+  step(2, ws[0].worker_id, 1);  // the worker still holds version 1
+  EXPECT_EQ(c.traffic().table_bytes_out, T * 4);
+  EXPECT_EQ(c.traffic().param_bytes_out, 2 * P * 4);
+  // A worker joining now has no table until it is published again (as the trainer does on ready).
+  Child* late = kids.spawn(kPeer, args);
+  ws = c.wait_for_workers(2, kWait);
+  ASSERT_EQ(ws.size(), 2u);
+  c.publish_table(1, table);
+  step(3, ws[1].worker_id, 1);
+  // A new version reaches the worker that held the old one.
+  table = random_params(T, 100);
+  c.publish_table(2, table);
+  step(4, ws[0].worker_id, 2);
+  EXPECT_EQ(c.traffic().table_bytes_out, 3 * T * 4);
+  c.send_control(ControlKind::stop, 4);
+  EXPECT_EQ(Children::wait(first, kWait), 0);  // 0: nothing dropped but the duplicates
+  EXPECT_EQ(Children::wait(late, kWait), 0);   // 0: nothing dropped
+  EXPECT_EQ(c.counters().total(), 0u);
+}
+
 TEST_F(Comm, VectorSizeChangesBetweenSteps) {
   // Stages train different parameter vectors: the capacity is the largest, each step its own.
   std::string run = run_name("sizes");

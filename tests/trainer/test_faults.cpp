@@ -209,6 +209,30 @@ TEST_F(Faults, MinWorkersIsAFloorForTheWholeRun) {
   fs::remove_all(dir);
 }
 
+// The refine stage's coarse-action table goes out once (issue 18 item 5): a worker killed in
+// step 9 (refine) and restarted has none, so the coordinator publishes it again when the worker
+// is ready; with min_workers = 2 the run needs that worker, and ends with the reference weights.
+TEST_F(Faults, WorkerRestartedInTheRefineStageGetsTheStageTableAgain) {
+  const fs::path dir = temp_dir("refine-kill");
+  const std::string out = faulted_run_ends_as_reference(dir, "train.min_workers=2", "COVAR_FAULT_KILL_WORKER=0:9");
+  EXPECT_TRUE(fs::exists(dir / "f" / "logs" / "fault-kill-worker.fired"));  // the fault happened
+  EXPECT_NE(out.find("worker 0 is gone: its shards of step 9"), std::string::npos) << out;
+  int64_t table_bytes = 0, refine_steps = 0;
+  for (const auto& j : metrics_lines(dir / "f")) {
+    if (!j.contains("bytes_table_out")) continue;
+    table_bytes += j["bytes_table_out"].get<int64_t>();
+    ++refine_steps;
+  }
+  EXPECT_EQ(refine_steps, 3);
+  // Once at the stage's start, once more (at least) for the restarted worker.
+  int64_t first = 0;
+  for (const auto& j : metrics_lines(dir / "f"))
+    if (j.contains("bytes_table_out") && j["stage_step"] == 1) first = j["bytes_table_out"];
+  EXPECT_GT(first, 0);
+  EXPECT_GE(table_bytes, 2 * first);
+  fs::remove_all(dir);
+}
+
 // A worker stopped past its lease (COVAR_FAULT_STOP_WORKER: SIGSTOP of every thread, DDS's too,
 // for 3 s in step 5) is dropped by the coordinator; once continued it knows it was frozen past
 // its lease (or finds the coordinator gone from its side), joins again as a new worker, and the

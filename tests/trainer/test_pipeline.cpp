@@ -13,6 +13,8 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <numeric>
+#include <optional>
 #include <regex>
 #include <set>
 #include <sstream>
@@ -230,10 +232,10 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
   EXPECT_EQ(eval_steps, (std::vector<int64_t>{7, 10}));
   expect_step_timing(run_dir, false);
   EXPECT_EQ(stages, (std::vector<std::string>{"video_pretrain", "cotrain", "refine"}));
-  // Traffic follows the stage (issue 18 item 5): a step publishes its stage's parameters (refine:
-  // and the coarse-action table) and takes back one gradient of its stage's model, never the
-  // largest stage's vector; the workers reduce (train.reduce = "workers", issue 18 item 6), so it
-  // is one gradient whatever the number of shards (4).
+  // Traffic follows the stage (issue 18 item 5): a step publishes its stage's parameters and takes
+  // back one gradient of its stage's model, never the largest stage's vector; the workers reduce
+  // (train.reduce = "workers", issue 18 item 6), so it is one gradient whatever the number of
+  // shards (4). The refine stage's coarse-action table goes out once, with its first step.
   std::map<std::string, int64_t> P;  // "stage 1 (cotrain): 4 steps, 190836 parameters"
   const std::string out = read(dir / "out.txt");
   const std::regex stage_line(R"(\((\w+)\): \d+ steps, (\d+) parameters)");
@@ -241,18 +243,24 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
     P[(*it)[1].str()] = std::stoll((*it)[2].str());
   ASSERT_EQ(P.size(), 3u) << out;
   ASSERT_LT(P["video_pretrain"], P["cotrain"]);
+  std::optional<int64_t> table_floats;
+  for (const auto& e : fs::directory_iterator(run_dir / "checkpoints"))
+    if (fs::exists(e.path() / "tables.safetensors"))
+      if (const auto f = covar::SafetensorsFile::read(e.path() / "tables.safetensors"); f.find("coarse_actions"))
+        table_floats = int64_t(f.find("coarse_actions")->numel);
+  ASSERT_TRUE(table_floats.has_value()) << "no checkpoint of the refine stage holds its coarse-action table";
+  std::vector<int64_t> table_out;  // per refine step
   for (const auto& j : metrics_lines(run_dir)) {
     if (is_eval_line(j)) continue;
     const std::string st = j["stage"];
-    const int64_t out_b = j["bytes_params_out"], in_b = j["bytes_grads_in"];
-    EXPECT_EQ(in_b, 4 * P[st]) << st;
-    if (st == "refine") {
-      EXPECT_GT(out_b, 4 * P[st]);  // the coarse-action table rides along
-      EXPECT_LT(out_b, 4 * P["cotrain"]);
-    } else {
-      EXPECT_EQ(out_b, 4 * P[st]) << st;
-    }
+    EXPECT_EQ(j["bytes_grads_in"].get<int64_t>(), 4 * P[st]) << st;
+    EXPECT_EQ(j["bytes_params_out"].get<int64_t>(), 4 * P[st]) << st;
+    EXPECT_EQ(j.contains("bytes_table_out"), st == "refine") << j.dump();
+    if (st == "refine") table_out.push_back(j["bytes_table_out"]);
   }
+  ASSERT_GE(table_out.size(), 2u);
+  EXPECT_EQ(table_out.front(), 4 * *table_floats);
+  EXPECT_EQ(std::accumulate(table_out.begin(), table_out.end(), int64_t{0}), 4 * *table_floats);
   // eval produced numbers: video metrics and a success table over every task group, with refinement
   const auto ev = nlohmann::json::parse(read(run_dir / "eval" / "latest.json"));
   EXPECT_EQ(ev["stage"], "refine");
@@ -315,7 +323,7 @@ TEST_F(Pipeline, WorkersAndCoordinatorReductionsGiveTheSameWeights) {
     EXPECT_EQ(out.find("reduction is given up"), std::string::npos) << out;
     const int64_t shards_in = std::string(mode) == "workers" ? 1 : 4;
     for (const auto& j : metrics_lines(run_dir)) {
-      if (is_eval_line(j) || j["stage"] == "refine") continue;  // refine publishes the coarse table too
+      if (is_eval_line(j)) continue;
       EXPECT_EQ(j["bytes_grads_in"].get<int64_t>(), shards_in * j["bytes_params_out"].get<int64_t>())
           << mode << " " << j.dump();
     }
@@ -342,7 +350,7 @@ TEST_F(Pipeline, ChainOverItsBufferBoundIsReducedByTheCoordinator) {
   EXPECT_NE(said, std::string::npos) << out;
   EXPECT_EQ(out.find(line, said + line.size()), std::string::npos) << out;  // once
   for (const auto& j : metrics_lines(dir / "run")) {
-    if (is_eval_line(j) || j["stage"] == "refine") continue;
+    if (is_eval_line(j)) continue;
     EXPECT_EQ(j["bytes_grads_in"].get<int64_t>(), 4 * j["bytes_params_out"].get<int64_t>()) << j.dump();
   }
   EXPECT_EQ(final_hashes(dir / "ref"), final_hashes(dir / "run"));
