@@ -1,6 +1,6 @@
 add_executable(bench_core bench_core.cpp)
 target_include_directories(bench_core PRIVATE ${PROJECT_SOURCE_DIR})
-target_link_libraries(bench_core PRIVATE covar_model benchmark::benchmark)
+target_link_libraries(bench_core PRIVATE covar_model covar_optim benchmark::benchmark)
 
 add_executable(bench_model bench_model.cpp)
 target_include_directories(bench_model PRIVATE ${PROJECT_SOURCE_DIR})

@@ -5,6 +5,7 @@
 //   ./build/bench/bench_core --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
 #include <benchmark/benchmark.h>
 
+#include <string>
 #include <vector>
 
 #include "core/parallel.h"
@@ -12,6 +13,7 @@
 #include "model/attention.h"
 #include "model/gemm.h"
 #include "model/layers.h"
+#include "optim/adamw.h"
 
 namespace covar {
 namespace {
@@ -57,6 +59,33 @@ void BM_GemmCovar(benchmark::State& state) {
   set_num_threads(1);
 }
 BENCHMARK(BM_GemmCovar)->Args({1, 1024})->Args({2, 1024})->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// One AdamW step (clipping on) over the bench model's co-training parameters: 4.6 M floats in 64
+// tensors. Arg = threads.
+void BM_AdamWStep(benchmark::State& state) {
+  set_num_threads(int(state.range(0)));
+  std::vector<TensorEntry> entries;
+  size_t size = 0;
+  for (int t = 0; t < 64; ++t) {
+    const size_t n = 71000 + 97 * size_t(t);
+    entries.push_back({"t" + std::to_string(t), {int64_t(n)}, size, n});
+    size += n;
+  }
+  OptimConfig c;
+  c.grad_clip = 1.0;
+  AdamW opt(c, entries, size);
+  auto params = randf(size, 3);
+  const auto grads = randf(size, 4);
+  int64_t step = 0;
+  for (auto _ : state) {
+    const StepReport r = opt.step(params, grads, 1e-4, step++);
+    benchmark::DoNotOptimize(r.grad_norm);
+  }
+  state.counters["GB/s"] = benchmark::Counter(double(size) * 4 * 7, benchmark::Counter::kIsIterationInvariantRate,
+                                              benchmark::Counter::kIs1000);
+  set_num_threads(1);
+}
+BENCHMARK(BM_AdamWStep)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 // Linear layers of a bench block: rows = B·F·S = 8·8·64 = 4096 tokens.
 // {threads, in, out}: qkv 128→384, MLP up 128→512, MLP down 512→128. Forward + backward.

@@ -10,6 +10,7 @@
 
 #include "core/config.h"
 #include "core/error.h"
+#include "core/parallel.h"
 #include "optim/glob.h"
 
 namespace covar {
@@ -18,6 +19,28 @@ namespace {
 // 1 for NaN and +-Inf (all-ones exponent), else 0: branch-free, so loops using it vectorize.
 inline uint32_t exponent_all_ones(float x) {
   return uint32_t((std::bit_cast<uint32_t>(x) & 0x7f800000u) == 0x7f800000u);
+}
+struct AdamConstants {
+  double b1, b2, eps, scale;
+};
+// The update of n elements into np, nm, nv (none aliases another); 1 when an updated value is
+// NaN or Inf. Restrict pointers and float temporaries let GCC vectorize it (docs/performance.md).
+uint32_t adam_update(const float* __restrict p, const float* __restrict g, const float* __restrict m,
+                     const float* __restrict v, float* __restrict np, float* __restrict nm, float* __restrict nv,
+                     size_t n, AdamConstants c, double step_size, double inv_sqrt_bc2, double decay) {
+  uint32_t nonfinite = 0;
+  for (size_t j = 0; j < n; ++j) {
+    const double gj = static_cast<double>(g[j]) * c.scale;
+    const double mj = c.b1 * m[j] + (1.0 - c.b1) * gj;
+    const double vj = c.b2 * v[j] + (1.0 - c.b2) * gj * gj;
+    const float fm = static_cast<float>(mj), fv = static_cast<float>(vj);
+    // PyTorch: p *= 1 - lr*wd; p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps)
+    const double pj = static_cast<double>(p[j]) * decay;
+    const float fp = static_cast<float>(pj - step_size * mj / (std::sqrt(vj) * inv_sqrt_bc2 + c.eps));
+    nm[j] = fm, nv[j] = fv, np[j] = fp;
+    nonfinite |= exponent_all_ones(fm) | exponent_all_ones(fv) | exponent_all_ones(fp);
+  }
+  return nonfinite;
 }
 }  // namespace
 
@@ -131,50 +154,45 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   if (config_.grad_clip > 0.0 && r.grad_norm > config_.grad_clip)
     r.clip_scale = config_.grad_clip / (r.grad_norm + 1e-6);  // as torch.nn.utils.clip_grad_norm_
 
-  // What the update may change (trainable tensors), kept to undo a non-finite update.
-  undo_p_.resize(m_.size()), undo_m_.resize(m_.size()), undo_v_.resize(m_.size());
-  auto save_or_restore = [&](bool restore) {
-    for (size_t i = 0; i < entries_.size(); ++i) {
-      if (!train[i]) continue;
-      const size_t o = entries_[i].offset, n = entries_[i].numel;
-      for (auto [live, kept] : {std::pair{params.data(), undo_p_.data()}, std::pair{m_.data(), undo_m_.data()},
-                                std::pair{v_.data(), undo_v_.data()}})
-        restore ? std::copy_n(kept + o, n, live + o) : std::copy_n(live + o, n, kept + o);
-    }
-  };
-  save_or_restore(false);
-  undo_steps_ = tensor_steps_;
-  const double b1 = config_.beta1, b2 = config_.beta2, eps = config_.eps;
-  uint32_t nonfinite = 0;  // an updated weight or moment is NaN/Inf
+  // The update is written to scratch buffers of the same layout (next_p_, next_m_, next_v_) and
+  // committed only when every updated weight and moment is finite, so a skipped step changes
+  // nothing and a step that is not skipped copies nothing beforehand. The elementwise pass runs
+  // in pieces that depend on the tensor sizes only (core/parallel.h): the same bits for any
+  // thread count.
+  next_p_.resize(m_.size()), next_m_.resize(m_.size()), next_v_.resize(m_.size());
+  constexpr size_t kPiece = size_t{1} << 16;
+  std::vector<Piece>& pieces = pieces_;
+  pieces.clear();
+  bool all_train = true;
+  for (size_t i = 0; i < entries_.size(); ++i) {
+    all_train = all_train && train[i];
+    if (!train[i]) continue;
+    const size_t o = entries_[i].offset, n = entries_[i].numel;
+    for (size_t b = 0; b < n; b += kPiece) pieces.push_back({i, o + b, o + std::min(n, b + kPiece)});
+  }
+  const double b1 = config_.beta1, b2 = config_.beta2, eps = config_.eps, scale = r.clip_scale;
+  std::vector<Scalars>& sc = scalars_;
+  sc.assign(entries_.size(), {});
   for (size_t i = 0; i < entries_.size(); ++i) {
     if (!train[i]) continue;
     const int gi = group_[i];
     const double lr_t = lr * (gi < 0 ? 1.0 : config_.groups[gi].lr_mult);
     const double wd = gi < 0 ? config_.weight_decay : config_.groups[gi].weight_decay.value_or(config_.weight_decay);
-    const int64_t t = ++tensor_steps_[i];
-    const double bc1 = 1.0 - std::pow(b1, static_cast<double>(t));
-    const double bc2 = 1.0 - std::pow(b2, static_cast<double>(t));
-    const double step_size = lr_t / bc1, inv_sqrt_bc2 = 1.0 / std::sqrt(bc2);
-    const double decay = 1.0 - lr_t * wd, scale = r.clip_scale;
-    float* p = params.data() + entries_[i].offset;
-    const float* g = grads.data() + entries_[i].offset;
-    float* m = m_.data() + entries_[i].offset;
-    float* v = v_.data() + entries_[i].offset;
-    for (size_t j = 0; j < entries_[i].numel; ++j) {
-      const double gj = static_cast<double>(g[j]) * scale;
-      const double mj = b1 * m[j] + (1.0 - b1) * gj;
-      const double vj = b2 * v[j] + (1.0 - b2) * gj * gj;
-      m[j] = static_cast<float>(mj);
-      v[j] = static_cast<float>(vj);
-      // PyTorch: p *= 1 - lr*wd; p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps)
-      const double pj = static_cast<double>(p[j]) * decay;
-      p[j] = static_cast<float>(pj - step_size * mj / (std::sqrt(vj) * inv_sqrt_bc2 + eps));
-      nonfinite |= exponent_all_ones(m[j]) | exponent_all_ones(v[j]) | exponent_all_ones(p[j]);
-    }
+    const double t = static_cast<double>(tensor_steps_[i] + 1);
+    const double bc1 = 1.0 - std::pow(b1, t), bc2 = 1.0 - std::pow(b2, t);
+    sc[i] = {lr_t / bc1, 1.0 / std::sqrt(bc2), 1.0 - lr_t * wd};
   }
-  if (nonfinite) {
-    save_or_restore(true);
-    tensor_steps_.swap(undo_steps_);
+  std::vector<uint32_t>& bad = piece_bad_;  // per piece: an updated weight or moment is NaN/Inf
+  bad.assign(pieces.size(), 0);
+  parallel_for(static_cast<int>(pieces.size()), [&](int k) {
+    const Piece& pc = pieces[size_t(k)];
+    const Scalars& s = sc[pc.tensor];
+    const size_t b = pc.begin, n = pc.end - pc.begin;
+    bad[size_t(k)] = adam_update(params.data() + b, grads.data() + b, m_.data() + b, v_.data() + b, next_p_.data() + b,
+                                 next_m_.data() + b, next_v_.data() + b, n, {b1, b2, eps, scale}, s.step_size,
+                                 s.inv_sqrt_bc2, s.decay);
+  });
+  if (std::any_of(bad.begin(), bad.end(), [](uint32_t b) { return b != 0; })) {
     ++skipped_;
     r.nonfinite_update = true;
     spdlog::warn(
@@ -183,6 +201,24 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
         step, lr, skipped_);
     return r;
   }
+  // Commit: the moments by swapping buffers when every tensor trained (the scratch then holds
+  // the old moments, whose untouched padding is zero like the new ones'), else range by range;
+  // the weights by copying (they live in the caller's arena).
+  if (all_train) {
+    m_.swap(next_m_);
+    v_.swap(next_v_);
+  }
+  parallel_for(static_cast<int>(pieces.size()), [&](int k) {
+    const Piece& pc = pieces[size_t(k)];
+    const size_t n = pc.end - pc.begin;
+    std::copy_n(next_p_.data() + pc.begin, n, params.data() + pc.begin);
+    if (!all_train) {
+      std::copy_n(next_m_.data() + pc.begin, n, m_.data() + pc.begin);
+      std::copy_n(next_v_.data() + pc.begin, n, v_.data() + pc.begin);
+    }
+  });
+  for (size_t i = 0; i < entries_.size(); ++i)
+    if (train[i]) ++tensor_steps_[i];
   r.applied = true;
   return r;
 }

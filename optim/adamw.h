@@ -109,9 +109,18 @@ class AdamW {
   std::vector<float> m_, v_;  // same layout as params
   std::vector<int64_t> tensor_steps_;
   int64_t skipped_ = 0;
-  // The state before the current step, restored when its update is not finite.
-  std::vector<float> undo_p_, undo_m_, undo_v_;
-  std::vector<int64_t> undo_steps_;
+  // step()'s scratch, kept between steps: the update before it is committed (same layout as
+  // params), the pieces of the elementwise pass, per-tensor scalars, per-piece non-finite flags.
+  struct Piece {
+    size_t tensor, begin, end;  // elements [begin, end) of the flat buffers
+  };
+  struct Scalars {
+    double step_size, inv_sqrt_bc2, decay;
+  };
+  std::vector<float> next_p_, next_m_, next_v_;
+  std::vector<Piece> pieces_;
+  std::vector<Scalars> scalars_;
+  std::vector<uint32_t> piece_bad_;
 };
 
 // Whether every value is finite (no NaN, no +-Inf): an exponent test on the bits, so it

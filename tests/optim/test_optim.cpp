@@ -3,10 +3,12 @@
 
 #include <toml++/toml.h>
 #include <cmath>
+#include <cstring>
 #include <limits>
 
 #include "core/config.h"
 #include "core/error.h"
+#include "core/parallel.h"
 #include "optim/adamw.h"
 #include "optim/ema.h"
 #include "optim/glob.h"
@@ -185,6 +187,60 @@ TEST(AdamW, NonFiniteUpdateIsRolledBack) {
   EXPECT_EQ(opt.tensor_steps(), std::vector<int64_t>({0, 0}));
   EXPECT_EQ(opt.skipped_steps(), 1);
   EXPECT_TRUE(opt.step(a, 1e-3, 0).applied);  // a sane LR afterwards updates as usual
+}
+
+// The update runs in pieces of 65536 elements on the thread pool and is committed from scratch
+// buffers (by swapping the moments when every tensor trains): the result is, bit for bit, PyTorch's
+// formula evaluated in double one element after another, for 1 and 2 threads, with and without a
+// frozen group, over steps with and without clipping.
+TEST(AdamW, PiecewiseParallelUpdateIsTheSerialFormulaBitForBit) {
+  for (const bool with_frozen : {false, true}) {
+    OptimConfig c;
+    c.grad_clip = 50.0;
+    c.weight_decay = 0.01;
+    if (with_frozen) c.groups = {{.pattern = "action.*", .frozen = true}};
+    std::vector<std::vector<float>> results;
+    for (const int threads : {1, 2}) {
+      set_num_threads(threads);
+      ParamArena<float> a;
+      a.add("video.w", {300001});  // several pieces, a ragged last one
+      a.add("action.w", {70000});
+      a.add("head.b", {3});
+      a.allocate();
+      for (size_t i = 0; i < a.size(); ++i) a.params()[i] = float(std::sin(0.001 * double(i)));
+      AdamW opt(c, a);
+      // The reference: the formula, serially, on copies.
+      std::vector<float> p(a.params().begin(), a.params().end()), m(a.size(), 0.0f), v(a.size(), 0.0f);
+      for (int64_t step = 0; step < 3; ++step) {
+        for (size_t i = 0; i < a.size(); ++i) a.grads()[i] = float(std::cos(0.37 * double(i) + double(step)) * 0.3);
+        const double lr = 1e-3 * double(step + 1);
+        const StepReport r = opt.step(a, lr, step);
+        ASSERT_TRUE(r.applied);
+        EXPECT_LT(r.clip_scale, 1.0);  // the norm (~130) is above grad_clip: clipping is exercised
+        for (size_t e = 0; e < a.entries().size(); ++e) {
+          if (with_frozen && e == 1) continue;
+          const double t = double(step + 1), b1 = c.beta1, b2 = c.beta2;
+          const double step_size = lr / (1.0 - std::pow(b1, t)), inv = 1.0 / std::sqrt(1.0 - std::pow(b2, t));
+          const double decay = 1.0 - lr * c.weight_decay;
+          for (size_t j = a.entries()[e].offset; j < a.entries()[e].offset + a.entries()[e].numel; ++j) {
+            const double gj = double(a.grads()[j]) * r.clip_scale;
+            const double mj = b1 * m[j] + (1.0 - b1) * gj, vj = b2 * v[j] + (1.0 - b2) * gj * gj;
+            m[j] = float(mj), v[j] = float(vj);
+            p[j] = float(double(p[j]) * decay - step_size * mj / (std::sqrt(vj) * inv + c.eps));
+          }
+        }
+        ASSERT_EQ(std::memcmp(p.data(), a.params().data(), p.size() * 4), 0) << threads << " threads, step " << step;
+        ASSERT_EQ(std::memcmp(m.data(), opt.exp_avg().data(), m.size() * 4), 0) << threads << " threads";
+        ASSERT_EQ(std::memcmp(v.data(), opt.exp_avg_sq().data(), v.size() * 4), 0) << threads << " threads";
+      }
+      if (with_frozen) {
+        EXPECT_EQ(opt.tensor_steps(), std::vector<int64_t>({3, 0, 3}));
+      }
+      results.emplace_back(a.params().begin(), a.params().end());
+    }
+    set_num_threads(1);
+    EXPECT_EQ(results[0], results[1]);
+  }
 }
 
 TEST(AdamW, AllFinite) {
