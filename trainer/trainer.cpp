@@ -40,6 +40,7 @@
 #include "trainer/evaluate.h"
 #include "trainer/run_config.h"
 #include "trainer/run_dir.h"
+#include "trainer/shards.h"
 #include "worker/worker.h"
 
 extern char** environ;
@@ -55,132 +56,6 @@ void on_signal(int sig) {
   g_signal.store(sig);
 }
 
-// ---- progress -----------------------------------------------------------------------------------
-
-class Progress {
- public:
-  Progress(bool enabled, int64_t total, int64_t from)
-      : enabled_(enabled),
-        tty_(::isatty(STDERR_FILENO)),
-        total_(total),
-        from_(from),
-        start_(Clock::now()),
-        last_(start_) {}
-  void update(const std::string& stage, int64_t step, double loss, double lv, double la, double sps) {
-    if (!enabled_) return;
-    const auto now = Clock::now();
-    const double elapsed = std::chrono::duration<double>(now - start_).count();
-    const int64_t done = step - from_;
-    const double eta = done > 0 ? elapsed / done * double(total_ - step) : 0;
-    const std::string line =
-        fmt::format("[{}] step {}/{}  loss {:.4f} (video {:.4f} action {:.4f})  {:.2f} samples/s  ETA {}", stage, step,
-                    total_, loss, lv, la, sps, format_eta(eta));
-    if (tty_) {
-      std::fprintf(stderr, "\r%s\x1b[K", line.c_str());
-    } else if (std::chrono::duration<double>(now - last_).count() >= 5.0 || step == total_) {
-      std::fprintf(stderr, "%s\n", line.c_str());
-      last_ = now;
-    }
-    std::fflush(stderr);
-  }
-  void message(const std::string& text) {
-    if (tty_ && enabled_) std::fprintf(stderr, "\r\x1b[K");
-    std::fprintf(stderr, "%s\n", text.c_str());
-    std::fflush(stderr);
-  }
-  static std::string format_eta(double s) {
-    if (!std::isfinite(s) || s < 0) return "?";
-    const int64_t t = int64_t(s + 0.5);
-    return t >= 3600 ? fmt::format("{}h{:02}m", t / 3600, t / 60 % 60) : fmt::format("{}m{:02}s", t / 60, t % 60);
-  }
-
- private:
-  bool enabled_, tty_;
-  int64_t total_, from_;
-  Clock::time_point start_, last_;
-};
-
-// ---- local worker processes ---------------------------------------------------------------------
-
-class LocalWorkers {
- public:
-  void start(const std::string& exe, const RunDir& dir, int n, int threads) {
-    exe_ = exe;
-    dir_ = dir;
-    threads_ = threads;
-    for (int i = 0; i < n; ++i) pids_.push_back(spawn(i));
-  }
-  bool ours(int64_t pid) const { return std::find(pids_.begin(), pids_.end(), pid_t(pid)) != pids_.end(); }
-  // SIGKILLs pid if it is one of these workers (a stalled one); restart_dead() reaps it.
-  bool kill_if_ours(pid_t pid) {
-    for (pid_t p : pids_)
-      if (p > 0 && p == pid) return ::kill(p, SIGKILL) == 0;
-    return false;
-  }
-  // Local workers that exited (crashed, killed) are started again, at most `budget` times in
-  // all; returns how many were restarted.
-  int restart_dead() {
-    int n = 0;
-    for (size_t i = 0; i < pids_.size(); ++i) {
-      int status = 0;
-      if (pids_[i] <= 0 || ::waitpid(pids_[i], &status, WNOHANG) != pids_[i]) continue;
-      pids_[i] = -1;  // reaped
-      if (restarts_ < kRestartBudget) {
-        pids_[i] = spawn(int(i));
-        ++restarts_, ++n;
-      }
-    }
-    return n;
-  }
-
- private:
-  static constexpr int kRestartBudget = 8;
-  pid_t spawn(int i) {
-    const std::string out = (dir_.logs() / fmt::format("worker-{}.out", i)).string();
-    const std::vector<std::string> args = {
-        exe_,          "worker",         "--join", dir_.root.string(), "--threads", std::to_string(threads_),
-        "--worker-id", std::to_string(i)};
-    std::string err;
-    const pid_t pid = spawn_logged(args, out, true, &err);
-    if (pid < 0) fail("cannot start worker {} ({}): {}", i, exe_, err);
-    return pid;
-  }
-
- public:
-  // Waits for every child (they exit on the shutdown control or when the coordinator is gone);
-  // a child still running after the grace period is killed. Every child is reaped by its PID.
-  // admitted: the PIDs the coordinator knows as ready workers; any other child (one still
-  // joining, e.g. just restarted) cannot hear the shutdown control and gets SIGTERM at once.
-  void stop(double grace_seconds, const std::set<int64_t>& admitted = {}) {
-    const auto deadline = Clock::now() + std::chrono::duration<double>(grace_seconds);
-    for (pid_t pid : pids_)
-      if (pid > 0 && !admitted.contains(pid)) ::kill(pid, SIGTERM);
-    for (pid_t pid : pids_) {
-      if (pid <= 0) continue;
-      int status = 0;
-      for (;;) {
-        const pid_t r = ::waitpid(pid, &status, WNOHANG);
-        if (r == pid || r < 0) break;
-        if (Clock::now() >= deadline) {
-          ::kill(pid, SIGKILL);
-          ::waitpid(pid, &status, 0);
-          break;
-        }
-        std::this_thread::sleep_for(std::chrono::milliseconds(20));  // bounded wait for exit, not synchronisation
-      }
-    }
-    pids_.clear();
-  }
-  ~LocalWorkers() { stop(0.0); }
-
- private:
-  std::vector<pid_t> pids_;
-  std::string exe_;
-  RunDir dir_;
-  int threads_ = 1;
-  int restarts_ = 0;
-};
-
 // ---- the coordinator ----------------------------------------------------------------------------
 
 struct StageModel {
@@ -188,47 +63,6 @@ struct StageModel {
   std::unique_ptr<CovarModel<float>> covar;
   std::unique_ptr<RefineModel<float>> refine;
   ParamArena<float>& arena() { return covar ? covar->arena() : refine->arena(); }
-};
-
-// A shard whose loss or gradient was not finite (the step is then skipped).
-struct BadShard {
-  uint32_t shard;
-  bool loss, grad;
-};
-
-// The step's reduction: the shards' gradients added in shard order straight into the model's
-// gradient buffer, so the sum is bitwise the same for any worker count; the NaN/Inf test rides
-// along in the same pass.
-class ShardReduction {
- public:
-  explicit ShardReduction(std::span<float> grads) : grads_(grads) { std::fill(grads_.begin(), grads_.end(), 0.0f); }
-  void add(uint32_t shard, std::span<const float> g, const ShardLoss& l) {
-    uint32_t nonfinite = 0;
-    for (size_t i = 0; i < grads_.size(); ++i) {
-      grads_[i] += g[i];
-      nonfinite |= nonfinite_bit(g[i]);
-    }
-    loss_.add(l);
-    const bool loss_ok = std::all_of(l.sum.begin(), l.sum.end(), [](double v) { return std::isfinite(v); });
-    if (!loss_ok || nonfinite != 0) bad_.push_back({shard, !loss_ok, nonfinite != 0});
-  }
-  // The workers' chain did the adding: its total is the gradient; the reports (in shard order)
-  // give the loss and which shards were not finite.
-  void take_total(std::span<const float> sum, std::span<const comm::ShardReport> reports) {
-    std::copy(sum.begin(), sum.end(), grads_.begin());
-    for (const comm::ShardReport& r : reports) {
-      loss_.add(r.loss);
-      const bool loss_ok = std::all_of(r.loss.sum.begin(), r.loss.sum.end(), [](double v) { return std::isfinite(v); });
-      if (!loss_ok || r.nonfinite) bad_.push_back({r.shard, !loss_ok, r.nonfinite});
-    }
-  }
-  const ShardLoss& loss() const { return loss_; }
-  const std::vector<BadShard>& bad() const { return bad_; }
-
- private:
-  std::span<float> grads_;
-  ShardLoss loss_;
-  std::vector<BadShard> bad_;
 };
 
 // One training step as the run records it: what the optimizer did, the shards' loss, and the
@@ -275,19 +109,10 @@ class Coordinator {
   // The inference weights (EMA per ema.use_for_inference) of checkpoint `ckpt`, tensors whose
   // names start with one of `prefixes`.
   void load_weights_by_name(const fs::path& ckpt, ParamArena<float>& into, const std::vector<std::string>& prefixes);
-  // One distributed or in-process round: every shard of link step `ls` at `pub`. Calls
-  // on_shard(shard, span) in shard order once all are in. Sets compute_s_ (shard computation on
-  // the critical path: the largest per-worker sum of reported shard compute times; in-process,
-  // the shards' computation) and aggregate_s_ (the time spent in on_shard).
-  // With on_total and train.reduce = "workers", the workers reduce along a chain and on_total(sum,
-  // reports in shard order) is called instead (on_shard is then used only if the chain is given up).
-  using OnShard = std::function<void(uint32_t, std::span<const float>, const ShardLoss&)>;
-  using OnTotal = std::function<void(std::span<const float>, std::span<const comm::ShardReport>)>;
-  void run_shards(const Job& job, StageKind k, std::span<const float> pub, const OnShard& on_shard,
-                  const OnTotal& on_total = {});
-  // The chain of a step (CoordinatorLink::assign_chain): the usable workers by id, each with a
-  // contiguous, balanced range of shards; empty when the coordinator reduces this step.
-  std::vector<comm::CoordinatorLink::ChainPart> plan_chain(const std::vector<comm::WorkerInfo>& ws, size_t floats);
+  // Every shard of `job` through shards_ (in-process or the workers), with the stage table the
+  // job needs; the round's timing goes into the step's split.
+  ShardTiming run_shards(const Job& job, StageKind k, std::span<const float> pub,
+                         const ShardExecutor::OnShard& on_shard, const ShardExecutor::OnTotal& on_total = {});
   void make_coarse_table(int64_t s);
   TrainState state_for(const StageModel& m, size_t si, int64_t stage_step, const nlohmann::json& metrics) const;
   void save_checkpoint(StageModel& m, AdamW& opt, Ema* ema, size_t si, int64_t stage_step,
@@ -313,21 +138,15 @@ class Coordinator {
   std::span<const float> table_for(StageKind k, const Job& job) const {
     return k == StageKind::kRefine && !job.coarse() ? std::span<const float>(coarse_) : std::span<const float>();
   }
-  uint64_t table_version_ = 0, table_sent_ = 0;
-  std::vector<float> shard_buf_, pub_;
+  uint64_t table_version_ = 0;
+  std::vector<float> pub_;
   size_t p_max_ = 0;
-  int64_t step_ = 0;                        // optimizer updates applied in the run
-  double compute_s_ = 0, aggregate_s_ = 0;  // of the last run_shards (docs/training.md, "Step timing")
-  bool warned_reduce_buffer_ = false;
-  bool chain_off_ = false;      // the workers could not reach each other: the coordinator reduces
-  std::set<uint32_t> stalled_;  // workers evicted for missing a shard deadline (until they rejoin)
-  DataSpec data_spec_;          // how workers find and verify the dataset (worker/worker.h)
+  int64_t step_ = 0;                       // optimizer updates applied in the run
+  std::unique_ptr<ShardExecutor> shards_;  // in-process, or the workers (start_workers)
+  DataSpec data_spec_;                     // how workers find and verify the dataset (worker/worker.h)
   // Workers admitted with another build (--accept-build-mismatch): appended to
   // RUN/build-mismatches.jsonl, which the report shows (the bitwise guarantee is void).
   void record_build_mismatches(const std::vector<comm::BuildMismatch>& m);
-  // Recent shard compute times (s) for the automatic deadline: [0] training, [1] sampling shards.
-  std::array<std::vector<double>, 2> shard_times_;
-  double shard_deadline(bool prep) const;
   std::optional<fs::path> resume_from_;
   TrainState resumed_;
   std::vector<std::string> accepted_changes_;  // --accept-config-change: recorded once loaded
@@ -507,247 +326,6 @@ void Coordinator::init_stage(size_t si, StageModel& m) {
   }
 }
 
-void Coordinator::run_shards(const Job& job, StageKind k, std::span<const float> pub, const OnShard& on_shard,
-                             const OnTotal& on_total) {
-  const uint64_t ls = job.link_step();
-  const uint32_t S = uint32_t(rc_.train.shards);
-  auto seconds_since = [](Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); };
-  compute_s_ = aggregate_s_ = 0;
-  if (!link_) {
-    shard_buf_.resize(p_max_);
-    for (uint32_t s = 0; s < S; ++s) {
-      ShardLoss loss;
-      const auto tc = Clock::now();
-      if (job.coarse())
-        runner_->sample_coarse(s, pub, shard_buf_);
-      else
-        loss = runner_->train_shard(k, job.step, s, pub, table_for(k, job), shard_buf_);
-      compute_s_ += seconds_since(tc);
-      const auto ta = Clock::now();
-      on_shard(s, shard_buf_, loss);
-      aggregate_s_ += seconds_since(ta);
-    }
-    return;
-  }
-  // Only what this job needs goes out, and only its result comes back (issue 18 item 5).
-  const std::span<const float> out = pub.first(runner_->published_floats(k, job.coarse()));
-  // The stage table goes out once (table_sent_), and again with the parameters for late joiners.
-  const std::span<const float> table = table_for(k, job);
-  const uint64_t table_version = table.empty() ? 0 : table_version_;
-  auto publish = [&](bool again) {
-    if (table_version != 0 && (again || table_sent_ != table_version)) {
-      link_->publish_table(table_version, table);
-      table_sent_ = table_version;
-    }
-    link_->publish_parameters(ls, out);
-  };
-  publish(false);
-  link_->begin_step(ls, runner_->result_floats(k, job.coarse()));
-  std::map<uint32_t, uint32_t> owner;                 // shard -> worker
-  std::map<uint32_t, Clock::time_point> assigned_at;  // shard -> when it was last assigned
-  std::vector<std::optional<comm::ShardGradient>> done(S);
-  auto usable = [&] {
-    auto ws = link_->workers();
-    std::erase_if(ws, [&](const comm::WorkerInfo& w) { return stalled_.contains(w.worker_id); });
-    return ws;
-  };
-  // train.min_workers is a floor for the whole run: below it, no shard is assigned and the run
-  // waits (60 s at a time) for workers to join or restart.
-  const size_t floor = size_t(std::max(1, rc_.train.min_workers));
-  auto assign_all = [&](const std::vector<uint32_t>& shards) {
-    auto ws = usable();
-    while (ws.size() < floor) {
-      if (const int n = children_.restart_dead())
-        progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
-      const std::string join = "`covar worker --join " + dir_.root.string() + "`";
-      progress_->message(ws.empty() ? "no live workers: waiting for one to join (" + join + ")"
-                                    : fmt::format("{} of train.min_workers = {} workers: waiting for more to join ({})",
-                                                  ws.size(), floor, join));
-      link_->wait_for_workers(stalled_.size() + floor, comm::Millis(60000));
-      ws = usable();
-      if (g_signal.load()) return;
-      if (ws.empty()) fail("no worker joined within 60 s: giving up at step {}", job.step);
-      if (ws.size() < floor)
-        fail("only {} of train.min_workers = {} workers for 60 s: giving up at step {}", ws.size(), floor, job.step);
-      publish(true);
-    }
-    std::map<uint32_t, std::vector<uint32_t>> per;
-    for (size_t i = 0; i < shards.size(); ++i) per[ws[i % ws.size()].worker_id].push_back(shards[i]);
-    for (auto& [w, list] : per) {
-      if (!link_->assign(w, uint32_t(k), ls, list, job.tag(table_version)))
-        continue;  // gone meanwhile: picked up by the gone event
-      for (uint32_t s : list) owner[s] = w, assigned_at[s] = Clock::now();
-    }
-  };
-  std::vector<uint32_t> all(S);
-  for (uint32_t s = 0; s < S; ++s) all[s] = s;
-  // The workers reduce when they can (train.reduce = "workers"): one chain per step; a worker of
-  // it lost or stalled gives the chain up, and the step's shards are then collected one by one.
-  const size_t floats = runner_->result_floats(k, job.coarse());
-  std::vector<std::optional<comm::ShardReport>> reports(S);
-  std::optional<comm::ReducedGradient> total;
-  size_t reported = 0;
-  Clock::time_point last_report = Clock::now();
-  bool chain = false;
-  if (on_total && rc_.train.reduce == ReduceKind::kWorkers && !chain_off_) {
-    const auto parts = plan_chain(usable(), floats);
-    if (!parts.empty() && parts.size() >= std::min<size_t>(floor, S) &&
-        link_->assign_chain(uint32_t(k), ls, parts, job.tag(table_version))) {
-      chain = true;
-      for (const auto& p : parts)
-        for (uint32_t s = p.first; s < p.end; ++s) owner[s] = p.worker_id, assigned_at[s] = Clock::now();
-    }
-  }
-  if (!chain) assign_all(all);
-  auto is_done = [&](uint32_t s) { return chain ? reports[s].has_value() : done[s].has_value(); };
-  auto give_up_chain = [&](const std::string& why) {
-    progress_->message(
-        fmt::format("step {}: {}: the workers' reduction is given up for this step, its shards are "
-                    "collected one by one",
-                    job.step, why));
-    link_->abandon_chain();
-    chain = false;
-    std::fill(reports.begin(), reports.end(), std::nullopt);
-    reported = 0;
-    total.reset();
-    owner.clear();
-  };
-  // Fault injection for the tests: COVAR_FAULT_KILL_COORDINATOR=STEP kills the coordinator in
-  // the middle of global step STEP (parameters published, shards assigned).
-  if (const char* f = std::getenv("COVAR_FAULT_KILL_COORDINATOR"); f && !job.coarse() && job.step == std::atoll(f))
-    ::raise(SIGKILL);
-  size_t remaining = S;
-  while (chain ? (reported < S || !total) : remaining > 0) {
-    if (g_signal.load()) return;
-    const comm::CoordinatorEvents ev = link_->poll(comm::Millis(500));
-    for (const auto& g : ev.shards)
-      if (!chain && g.shard < S && !done[g.shard]) {
-        done[g.shard] = g;
-        --remaining;
-      }
-    if (chain) {
-      for (const auto& r : ev.reports)
-        if (r.shard < S && !reports[r.shard]) reports[r.shard] = r, ++reported, last_report = Clock::now();
-      for (const auto& t : ev.reduced) total = t;
-    }
-    record_build_mismatches(ev.mismatched);
-    if (!ev.ready.empty()) publish(true);                        // a late joiner gets this version too
-    for (const auto& w : ev.ready) stalled_.erase(w.worker_id);  // rejoined (a restarted local worker, say)
-    std::vector<uint32_t> lost;
-    if (!ev.gone.empty())
-      if (const int n = children_.restart_dead())
-        progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
-    bool chain_broken = false;
-    for (uint32_t w : ev.gone) {
-      progress_->message(fmt::format("worker {} is gone: its shards of step {} are redone elsewhere", w, job.step));
-      for (auto& [s, o] : owner) {
-        if (o == w) chain_broken = chain_broken || chain;  // even its reported shards: their sum is lost
-        if (o == w && !is_done(s)) lost.push_back(s);
-      }
-    }
-    // A worker alive to DDS but past a shard's deadline is stalled: evicted, its shards redone
-    // elsewhere; a local one is killed (and restarted by restart_dead()). Whichever copy of a
-    // shard arrives first is taken: both are bitwise the same.
-    const double deadline = shard_deadline(job.coarse());
-    std::set<uint32_t> late;
-    for (const auto& [s, o] : owner)
-      if (!is_done(s) && !stalled_.contains(o) && seconds_since(assigned_at[s]) > deadline) late.insert(o);
-    for (uint32_t w : late) {
-      progress_->message(
-          fmt::format("worker {} has not returned a shard of step {} within {:.0f} s: stalled, its "
-                      "shards are redone elsewhere",
-                      w, job.step, deadline));
-      stalled_.insert(w);
-      for (const auto& info : link_->workers())
-        if (info.worker_id == w && children_.kill_if_ours(pid_t(info.pid)))
-          progress_->message(fmt::format("killed stalled local worker {} (pid {}); it is restarted", w, info.pid));
-      for (auto& [s, o] : owner)
-        if (o == w && !is_done(s)) lost.push_back(s);
-    }
-    if (!late.empty())
-      if (const int n = children_.restart_dead())
-        progress_->message(fmt::format("restarted {} local worker(s) that had exited", n));
-    if (chain) {
-      const bool total_late = reported == S && !total && seconds_since(last_report) > deadline;
-      if (!ev.unreachable.empty()) {
-        chain_off_ = true;
-        give_up_chain(
-            fmt::format("worker {} cannot reach the next worker of the chain directly (workers on other "
-                        "hosts must discover each other: docs/multihost.md); the coordinator reduces from "
-                        "now on",
-                        ev.unreachable.front()));
-        lost = all;
-      } else if (chain_broken || !lost.empty() || total_late) {
-        give_up_chain(total_late ? fmt::format("the chain's total did not come within {:.0f} s", deadline)
-                                 : std::string("a worker of the chain was lost"));
-        lost = all;
-      } else {
-        continue;
-      }
-    }
-    // Shards whose worker was never able to take them are reassigned too.
-    for (uint32_t s = 0; s < S; ++s)
-      if (!done[s] && !owner.contains(s) && std::find(lost.begin(), lost.end(), s) == lost.end()) lost.push_back(s);
-    if (!lost.empty()) {
-      for (uint32_t s : lost) owner.erase(s);
-      assign_all(lost);
-    }
-  }
-  // Compute on the critical path: each worker computes its shards one after another, the
-  // workers in parallel; only the accepted copy of a shard counts.
-  std::map<uint32_t, double> per_worker;
-  auto& times = shard_times_[job.coarse() ? 1 : 0];
-  for (uint32_t s = 0; s < S; ++s) {
-    const auto w = chain ? reports[s]->worker_id : done[s]->worker_id;
-    const double t = chain ? reports[s]->loss.compute_seconds : done[s]->loss.compute_seconds;
-    per_worker[w] += t;
-    times.push_back(t);
-  }
-  if (times.size() > 256) times.erase(times.begin(), times.end() - 256);
-  for (const auto& [w, t] : per_worker) compute_s_ = std::max(compute_s_, t);
-  const auto ta = Clock::now();
-  if (chain) {
-    std::vector<comm::ShardReport> in_order(S);
-    for (uint32_t s = 0; s < S; ++s) in_order[s] = *reports[s];
-    on_total(total->grad, in_order);
-  } else {
-    for (uint32_t s = 0; s < S; ++s) on_shard(s, done[s]->grad, done[s]->loss);
-  }
-  aggregate_s_ = seconds_since(ta);
-}
-
-std::vector<comm::CoordinatorLink::ChainPart> Coordinator::plan_chain(const std::vector<comm::WorkerInfo>& ws,
-                                                                      size_t floats) {
-  const uint32_t S = uint32_t(rc_.train.shards);
-  const uint32_t W = uint32_t(std::min<size_t>(ws.size(), S));
-  if (W == 0) return {};
-  // A worker after the first keeps its shards' gradients until its predecessor's sum comes.
-  const double keep_mib = double((S + W - 1) / W) * double(floats) * sizeof(float) / double(1 << 20);
-  if (W > 1 && keep_mib > rc_.train.reduce_buffer_mib) {
-    if (!warned_reduce_buffer_) {
-      warned_reduce_buffer_ = true;
-      progress_->message(
-          fmt::format("the workers' reduction would keep {:.0f} MiB per worker, over "
-                      "train.reduce_buffer_mib = {}: the coordinator reduces instead",
-                      keep_mib, rc_.train.reduce_buffer_mib));
-    }
-    return {};
-  }
-  std::vector<comm::CoordinatorLink::ChainPart> parts(W);
-  for (uint32_t i = 0; i < W; ++i)
-    parts[i] = {ws[i].worker_id, uint32_t(uint64_t(i) * S / W), uint32_t(uint64_t(i + 1) * S / W)};
-  return parts;
-}
-
-double Coordinator::shard_deadline(bool prep) const {
-  if (rc_.train.shard_deadline_seconds > 0) return rc_.train.shard_deadline_seconds;
-  const auto& times = shard_times_[prep ? 1 : 0];
-  if (times.empty()) return 600.0;  // nothing measured yet of this kind (the first step warms up)
-  std::vector<double> t = times;
-  std::nth_element(t.begin(), t.begin() + t.size() / 2, t.end());
-  return std::max(30.0, 20.0 * t[t.size() / 2]);
-}
-
 void Coordinator::make_coarse_table(int64_t s) {
   const size_t per = size_t(rc_.model.action_steps) * rc_.model.action_dim;
   coarse_.assign(runner_->coarse_table_floats(), 0.0f);
@@ -922,6 +500,15 @@ void Coordinator::start_workers() {
   // The joins so far come back from the next poll as events; the first publication reaches these
   // workers anyway, so take them now rather than publish step 1's parameters twice.
   record_build_mismatches(link_->poll(comm::Millis(0)).mismatched);
+  shards_ = std::make_unique<DdsShards>(
+      DdsShards::Context{rc_, *runner_, *link_, children_, *progress_, dir_.root, g_signal,
+                         [this](const std::vector<comm::BuildMismatch>& m) { record_build_mismatches(m); }});
+}
+
+ShardTiming Coordinator::run_shards(const Job& job, StageKind k, std::span<const float> pub,
+                                    const ShardExecutor::OnShard& on_shard, const ShardExecutor::OnTotal& on_total) {
+  const std::span<const float> table = table_for(k, job);
+  return shards_->run(job, k, {pub, table, table.empty() ? 0 : table_version_}, on_shard, on_total);
 }
 
 int Coordinator::run() {
@@ -957,7 +544,10 @@ int Coordinator::run() {
   p_max_ = runner_->max_param_count();
   metrics_ = std::make_unique<MetricsLog>(dir_.metrics(), step_);
   progress_ = std::make_unique<Progress>(opt_.progress, rc_.total_steps(), step_);
-  if (opt_.workers > 0 || !rc_.dds.listen.empty()) start_workers();
+  if (opt_.workers > 0 || !rc_.dds.listen.empty())
+    start_workers();
+  else
+    shards_ = std::make_unique<InProcessShards>(*runner_, p_max_);
 
   struct sigaction sa {};
   sa.sa_handler = on_signal;
@@ -983,7 +573,7 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   pub_.assign(p_max_, 0.0f);
   std::copy(m.arena().params().begin(), m.arena().params().end(), pub_.begin());
   ShardReduction reduce(m.arena().grads());
-  run_shards(
+  const ShardTiming timing = run_shards(
       Job{JobKind::kTrain, step_}, k, pub_,
       [&](uint32_t s, std::span<const float> g, const ShardLoss& l) { reduce.add(s, g.first(P), l); },
       [&](std::span<const float> sum, std::span<const comm::ShardReport> reps) {
@@ -1029,8 +619,8 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   r.seconds = std::chrono::duration<double>(t1 - t0).count();
   // The wall time split four ways (docs/training.md, "Step timing"); they add up to seconds.
   r.optimizer = std::chrono::duration<double>(t1 - t_opt).count();
-  r.aggregate = aggregate_s_;
-  r.compute = std::clamp(compute_s_, 0.0, std::max(0.0, r.seconds - r.aggregate - r.optimizer));
+  r.aggregate = timing.aggregate_s;
+  r.compute = std::clamp(timing.compute_s, 0.0, std::max(0.0, r.seconds - r.aggregate - r.optimizer));
   r.transfer = std::max(0.0, r.seconds - r.compute - r.aggregate - r.optimizer);
   if (!link_) r.aggregate += r.transfer, r.transfer = 0;  // in-process: nothing moves; the rest is bookkeeping
   if (link_) {                                            // this step's bulk bytes (docs/training.md, "Step timing")

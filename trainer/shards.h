@@ -1,0 +1,129 @@
+// Where a step's shards are computed (docs/architecture.md, "One step"): a ShardExecutor runs every
+// shard of a job and hands the results, in shard order, to the step's reduction. InProcessShards
+// computes them one after another in the coordinator (--workers 0); DdsShards sends them to the
+// workers over DDS (comm/comm.h) and survives their loss, stalls and late joins. Either way the
+// reduction sees the same bits.
+#pragma once
+
+#include <array>
+#include <atomic>
+#include <cstdint>
+#include <filesystem>
+#include <functional>
+#include <set>
+#include <span>
+#include <vector>
+
+#include "comm/comm.h"
+#include "core/loss.h"
+#include "trainer/local_workers.h"
+#include "trainer/progress.h"
+#include "trainer/run_config.h"
+#include "worker/job.h"
+
+namespace covar {
+
+// A shard whose loss or gradient was not finite (the step is then skipped).
+struct BadShard {
+  uint32_t shard;
+  bool loss, grad;
+};
+
+// The step's reduction: the shards' gradients added in shard order straight into the model's
+// gradient buffer, so the sum is bitwise the same for any worker count; the NaN/Inf test rides
+// along in the same pass.
+class ShardReduction {
+ public:
+  explicit ShardReduction(std::span<float> grads);
+  void add(uint32_t shard, std::span<const float> g, const ShardLoss& l);
+  // The workers' chain did the adding: its total is the gradient; the reports (in shard order)
+  // give the loss and which shards were not finite.
+  void take_total(std::span<const float> sum, std::span<const comm::ShardReport> reports);
+  const ShardLoss& loss() const { return loss_; }
+  const std::vector<BadShard>& bad() const { return bad_; }
+
+ private:
+  std::span<float> grads_;
+  ShardLoss loss_;
+  std::vector<BadShard> bad_;
+};
+
+// What a job's shards work on: the published vector (the stage's parameters, or the co-trained
+// model for the coarse-action job) and the stage table (the refine stage's coarse actions) with
+// its version, empty and 0 when the job has none.
+struct ShardInputs {
+  std::span<const float> pub;
+  std::span<const float> table;
+  uint64_t table_version = 0;
+};
+
+// The time a round took, split as docs/training.md "Step timing" says: compute on the critical
+// path (the largest per-worker sum of reported shard compute times; in-process, the shards'
+// computation) and the time spent in on_shard / on_total.
+struct ShardTiming {
+  double compute_s = 0, aggregate_s = 0;
+};
+
+class ShardExecutor {
+ public:
+  using OnShard = std::function<void(uint32_t, std::span<const float>, const ShardLoss&)>;
+  using OnTotal = std::function<void(std::span<const float>, std::span<const comm::ShardReport>)>;
+  virtual ~ShardExecutor() = default;
+  // Every shard of `job` of stage k: on_shard(shard, result, loss) in shard order once all are in;
+  // or, when the workers reduce (on_total given, train.reduce = "workers"), on_total(sum, reports
+  // in shard order). Returns early, with nothing handed over, when *interrupted becomes non-zero.
+  virtual ShardTiming run(const Job& job, StageKind k, const ShardInputs& in, const OnShard& on_shard,
+                          const OnTotal& on_total) = 0;
+};
+
+// --workers 0: the coordinator computes each shard itself.
+class InProcessShards final : public ShardExecutor {
+ public:
+  InProcessShards(JobRunner& runner, size_t capacity) : runner_(runner), buf_(capacity) {}
+  ShardTiming run(const Job& job, StageKind k, const ShardInputs& in, const OnShard& on_shard,
+                  const OnTotal& on_total) override;
+
+ private:
+  JobRunner& runner_;
+  std::vector<float> buf_;
+};
+
+// The workers over DDS: publishes what the job needs (the stage table once, docs/protocol.md "The
+// stage table"), assigns the shards (a reduction chain when the workers reduce), redoes the shards
+// of a worker that is lost or misses its deadline elsewhere, restarts local workers that exited,
+// and waits for workers while fewer than train.min_workers are there.
+class DdsShards final : public ShardExecutor {
+ public:
+  struct Context {
+    const RunConfig& rc;
+    JobRunner& runner;
+    comm::CoordinatorLink& link;
+    LocalWorkers& children;
+    Progress& progress;
+    std::filesystem::path run_dir;  // for the `covar worker --join` hint
+    const std::atomic<int>& interrupted;
+    // Workers admitted with another build (--accept-build-mismatch), as they become ready.
+    std::function<void(const std::vector<comm::BuildMismatch>&)> record_mismatches;
+  };
+  explicit DdsShards(Context c) : c_(std::move(c)) {}
+  ShardTiming run(const Job& job, StageKind k, const ShardInputs& in, const OnShard& on_shard,
+                  const OnTotal& on_total) override;
+
+ private:
+  // The chain of a step (CoordinatorLink::assign_chain): the usable workers by id, each with a
+  // contiguous, balanced range of shards; empty when the coordinator reduces this step.
+  std::vector<comm::CoordinatorLink::ChainPart> plan_chain(const std::vector<comm::WorkerInfo>& ws, size_t floats);
+  // Seconds a shard may take before its worker counts as stalled: train.shard_deadline_seconds,
+  // or max(30 s, 20 × the median of recent shards of the kind).
+  double shard_deadline(bool prep) const;
+
+  Context c_;
+  uint64_t table_sent_ = 0;  // the stage table version last published
+  bool warned_reduce_buffer_ = false;
+  bool chain_off_ = false;      // the workers could not reach each other: the coordinator reduces
+  std::set<uint32_t> stalled_;  // workers evicted for missing a shard deadline (until they rejoin)
+  // Recent shard compute times (s) for the automatic deadline: [0] training, [1] sampling shards.
+  std::array<std::vector<double>, 2> shard_times_;
+};
+
+}  // namespace covar
