@@ -64,196 +64,260 @@ ShardTiming InProcessShards::run(const Job& job, StageKind k, const ShardInputs&
   return timing;
 }
 
-ShardTiming DdsShards::run(const Job& job, StageKind k, const ShardInputs& in, const OnShard& on_shard,
-                           const OnTotal& on_total) {
-  const uint64_t ls = job.link_step();
-  const uint32_t S = uint32_t(c_.rc.train.shards);
-  ShardTiming timing;
-  // Only what this job needs goes out, and only its result comes back (issue 18 item 5).
-  const std::span<const float> out = in.pub.first(c_.runner.published_floats(k, job.coarse()));
-  // The stage table goes out once (table_sent_), and again with the parameters for late joiners.
-  const std::span<const float> table = in.table;
-  const uint64_t table_version = table.empty() ? 0 : in.table_version;
-  auto publish = [&](bool again) {
-    if (table_version != 0 && (again || table_sent_ != table_version)) {
-      c_.link.publish_table(table_version, table);
-      table_sent_ = table_version;
+// One job's shards while they are out: who has which, what came back, the chain if there is one.
+class DdsShards::Round {
+ public:
+  Round(DdsShards& d, const Job& job, StageKind k, const ShardInputs& in)
+      : d_(d),
+        c_(d.c_),
+        job_(job),
+        k_(k),
+        ls_(job.link_step()),
+        S_(uint32_t(c_.rc.train.shards)),
+        // train.min_workers is a floor for the whole run: below it, no shard is assigned and the
+        // run waits (60 s at a time) for workers to join or restart.
+        floor_(size_t(std::max(1, c_.rc.train.min_workers))),
+        // Only what this job needs goes out, and only its result comes back (issue 18 item 5).
+        out_(in.pub.first(c_.runner.published_floats(k, job.coarse()))),
+        table_(in.table),
+        table_version_(in.table.empty() ? 0 : in.table_version),
+        done_(S_),
+        reports_(S_) {
+    for (uint32_t s = 0; s < S_; ++s) all_.push_back(s);
+    remaining_ = S_;
+  }
+
+  // The parameters, and the stage table the first time (table_sent_) or `again` (a late joiner).
+  void publish(bool again) {
+    if (table_version_ != 0 && (again || d_.table_sent_ != table_version_)) {
+      c_.link.publish_table(table_version_, table_);
+      d_.table_sent_ = table_version_;
     }
-    c_.link.publish_parameters(ls, out);
-  };
-  publish(false);
-  c_.link.begin_step(ls, c_.runner.result_floats(k, job.coarse()));
-  std::map<uint32_t, uint32_t> owner;                 // shard -> worker
-  std::map<uint32_t, Clock::time_point> assigned_at;  // shard -> when it was last assigned
-  std::vector<std::optional<comm::ShardGradient>> done(S);
-  auto usable = [&] {
-    auto ws = c_.link.workers();
-    std::erase_if(ws, [&](const comm::WorkerInfo& w) { return stalled_.contains(w.worker_id); });
-    return ws;
-  };
-  // train.min_workers is a floor for the whole run: below it, no shard is assigned and the run
-  // waits (60 s at a time) for workers to join or restart.
-  const size_t floor = size_t(std::max(1, c_.rc.train.min_workers));
-  auto assign_all = [&](const std::vector<uint32_t>& shards) {
+    c_.link.publish_parameters(ls_, out_);
+  }
+  void begin() { c_.link.begin_step(ls_, c_.runner.result_floats(k_, job_.coarse())); }
+
+  // The workers reduce when they can (train.reduce = "workers"): one chain per step, over the
+  // usable workers; false when there is none (the shards are then assigned one by one).
+  bool start_chain() {
+    const auto parts = d_.plan_chain(usable(), c_.runner.result_floats(k_, job_.coarse()));
+    if (parts.empty() || parts.size() < std::min<size_t>(floor_, S_) ||
+        !c_.link.assign_chain(uint32_t(k_), ls_, parts, job_.tag(table_version_)))
+      return false;
+    chain_ = true;
+    for (const auto& p : parts)
+      for (uint32_t s = p.first; s < p.end; ++s) owner_[s] = p.worker_id, assigned_at_[s] = Clock::now();
+    return true;
+  }
+
+  // Shards round-robin over the usable workers, once there are train.min_workers of them.
+  void assign(const std::vector<uint32_t>& shards) {
     auto ws = usable();
-    while (ws.size() < floor) {
+    while (ws.size() < floor_) {
       if (const int n = c_.children.restart_dead())
         c_.progress.message(fmt::format("restarted {} local worker(s) that had exited", n));
       const std::string join = "`covar worker --join " + c_.run_dir.string() + "`";
       c_.progress.message(ws.empty()
                               ? "no live workers: waiting for one to join (" + join + ")"
                               : fmt::format("{} of train.min_workers = {} workers: waiting for more to join ({})",
-                                            ws.size(), floor, join));
-      c_.link.wait_for_workers(stalled_.size() + floor, comm::Millis(60000));
+                                            ws.size(), floor_, join));
+      c_.link.wait_for_workers(d_.stalled_.size() + floor_, comm::Millis(60000));
       ws = usable();
       if (c_.interrupted.load()) return;
-      if (ws.empty()) fail("no worker joined within 60 s: giving up at step {}", job.step);
-      if (ws.size() < floor)
-        fail("only {} of train.min_workers = {} workers for 60 s: giving up at step {}", ws.size(), floor, job.step);
+      if (ws.empty()) fail("no worker joined within 60 s: giving up at step {}", job_.step);
+      if (ws.size() < floor_)
+        fail("only {} of train.min_workers = {} workers for 60 s: giving up at step {}", ws.size(), floor_, job_.step);
       publish(true);
     }
     std::map<uint32_t, std::vector<uint32_t>> per;
     for (size_t i = 0; i < shards.size(); ++i) per[ws[i % ws.size()].worker_id].push_back(shards[i]);
     for (auto& [w, list] : per) {
-      if (!c_.link.assign(w, uint32_t(k), ls, list, job.tag(table_version)))
+      if (!c_.link.assign(w, uint32_t(k_), ls_, list, job_.tag(table_version_)))
         continue;  // gone meanwhile: picked up by the gone event
-      for (uint32_t s : list) owner[s] = w, assigned_at[s] = Clock::now();
-    }
-  };
-  std::vector<uint32_t> all(S);
-  for (uint32_t s = 0; s < S; ++s) all[s] = s;
-  // The workers reduce when they can (train.reduce = "workers"): one chain per step; a worker of
-  // it lost or stalled gives the chain up, and the step's shards are then collected one by one.
-  const size_t floats = c_.runner.result_floats(k, job.coarse());
-  std::vector<std::optional<comm::ShardReport>> reports(S);
-  std::optional<comm::ReducedGradient> total;
-  size_t reported = 0;
-  Clock::time_point last_report = Clock::now();
-  bool chain = false;
-  if (on_total && c_.rc.train.reduce == ReduceKind::kWorkers && !chain_off_) {
-    const auto parts = plan_chain(usable(), floats);
-    if (!parts.empty() && parts.size() >= std::min<size_t>(floor, S) &&
-        c_.link.assign_chain(uint32_t(k), ls, parts, job.tag(table_version))) {
-      chain = true;
-      for (const auto& p : parts)
-        for (uint32_t s = p.first; s < p.end; ++s) owner[s] = p.worker_id, assigned_at[s] = Clock::now();
+      for (uint32_t s : list) owner_[s] = w, assigned_at_[s] = Clock::now();
     }
   }
-  if (!chain) assign_all(all);
-  auto is_done = [&](uint32_t s) { return chain ? reports[s].has_value() : done[s].has_value(); };
-  auto give_up_chain = [&](const std::string& why) {
-    c_.progress.message(
-        fmt::format("step {}: {}: the workers' reduction is given up for this step, its shards are "
-                    "collected one by one",
-                    job.step, why));
-    c_.link.abandon_chain();
-    chain = false;
-    std::fill(reports.begin(), reports.end(), std::nullopt);
-    reported = 0;
-    total.reset();
-    owner.clear();
-  };
-  // Fault injection for the tests: COVAR_FAULT_KILL_COORDINATOR=STEP kills the coordinator in
-  // the middle of global step STEP (parameters published, shards assigned).
-  if (const char* f = std::getenv("COVAR_FAULT_KILL_COORDINATOR"); f && !job.coarse() && job.step == std::atoll(f))
-    ::raise(SIGKILL);
-  size_t remaining = S;
-  while (chain ? (reported < S || !total) : remaining > 0) {
-    if (c_.interrupted.load()) return timing;
-    const comm::CoordinatorEvents ev = c_.link.poll(comm::Millis(500));
+  const std::vector<uint32_t>& all() const { return all_; }
+  bool chain() const { return chain_; }
+  bool complete() const { return chain_ ? reported_ == S_ && total_ : remaining_ == 0; }
+
+  // What came back, and the workers that became ready meanwhile.
+  void take(const comm::CoordinatorEvents& ev) {
     for (const auto& g : ev.shards)
-      if (!chain && g.shard < S && !done[g.shard]) {
-        done[g.shard] = g;
-        --remaining;
-      }
-    if (chain) {
+      if (!chain_ && g.shard < S_ && !done_[g.shard]) done_[g.shard] = g, --remaining_;
+    if (chain_) {
       for (const auto& r : ev.reports)
-        if (r.shard < S && !reports[r.shard]) reports[r.shard] = r, ++reported, last_report = Clock::now();
-      for (const auto& t : ev.reduced) total = t;
+        if (r.shard < S_ && !reports_[r.shard]) reports_[r.shard] = r, ++reported_, last_report_ = Clock::now();
+      for (const auto& t : ev.reduced) total_ = t;
     }
     c_.record_mismatches(ev.mismatched);
-    if (!ev.ready.empty()) publish(true);                        // a late joiner gets this version too
-    for (const auto& w : ev.ready) stalled_.erase(w.worker_id);  // rejoined (a restarted local worker, say)
+    if (!ev.ready.empty()) publish(true);                           // a late joiner gets this version too
+    for (const auto& w : ev.ready) d_.stalled_.erase(w.worker_id);  // rejoined (a restarted local worker, say)
+  }
+
+  // The shards to redo: those of workers gone, and of workers past a shard's deadline (stalled:
+  // evicted, a local one killed and restarted). Whichever copy of a shard arrives first is taken:
+  // both are bitwise the same. Sets chain_broken_ when a worker of the chain was among them.
+  std::vector<uint32_t> lost(const comm::CoordinatorEvents& ev) {
     std::vector<uint32_t> lost;
     if (!ev.gone.empty())
       if (const int n = c_.children.restart_dead())
         c_.progress.message(fmt::format("restarted {} local worker(s) that had exited", n));
-    bool chain_broken = false;
     for (uint32_t w : ev.gone) {
-      c_.progress.message(fmt::format("worker {} is gone: its shards of step {} are redone elsewhere", w, job.step));
-      for (auto& [s, o] : owner) {
-        if (o == w) chain_broken = chain_broken || chain;  // even its reported shards: their sum is lost
+      c_.progress.message(fmt::format("worker {} is gone: its shards of step {} are redone elsewhere", w, job_.step));
+      for (auto& [s, o] : owner_) {
+        if (o == w) chain_broken_ = chain_broken_ || chain_;  // even its reported shards: their sum is lost
         if (o == w && !is_done(s)) lost.push_back(s);
       }
     }
-    // A worker alive to DDS but past a shard's deadline is stalled: evicted, its shards redone
-    // elsewhere; a local one is killed (and restarted by restart_dead()). Whichever copy of a
-    // shard arrives first is taken: both are bitwise the same.
-    const double deadline = shard_deadline(job.coarse());
+    const double deadline = d_.shard_deadline(job_.coarse());
     std::set<uint32_t> late;
-    for (const auto& [s, o] : owner)
-      if (!is_done(s) && !stalled_.contains(o) && seconds_since(assigned_at[s]) > deadline) late.insert(o);
+    for (const auto& [s, o] : owner_)
+      if (!is_done(s) && !d_.stalled_.contains(o) && seconds_since(assigned_at_[s]) > deadline) late.insert(o);
     for (uint32_t w : late) {
       c_.progress.message(
           fmt::format("worker {} has not returned a shard of step {} within {:.0f} s: stalled, its "
                       "shards are redone elsewhere",
-                      w, job.step, deadline));
-      stalled_.insert(w);
+                      w, job_.step, deadline));
+      d_.stalled_.insert(w);
       for (const auto& info : c_.link.workers())
         if (info.worker_id == w && c_.children.kill_if_ours(pid_t(info.pid)))
           c_.progress.message(fmt::format("killed stalled local worker {} (pid {}); it is restarted", w, info.pid));
-      for (auto& [s, o] : owner)
+      for (auto& [s, o] : owner_)
         if (o == w && !is_done(s)) lost.push_back(s);
     }
     if (!late.empty())
       if (const int n = c_.children.restart_dead())
         c_.progress.message(fmt::format("restarted {} local worker(s) that had exited", n));
-    if (chain) {
-      const bool total_late = reported == S && !total && seconds_since(last_report) > deadline;
-      if (!ev.unreachable.empty()) {
-        chain_off_ = true;
-        give_up_chain(
-            fmt::format("worker {} cannot reach the next worker of the chain directly (workers on other "
-                        "hosts must discover each other: docs/multihost.md); the coordinator reduces from "
-                        "now on",
-                        ev.unreachable.front()));
-        lost = all;
-      } else if (chain_broken || !lost.empty() || total_late) {
-        give_up_chain(total_late ? fmt::format("the chain's total did not come within {:.0f} s", deadline)
-                                 : std::string("a worker of the chain was lost"));
-        lost = all;
-      } else {
-        continue;
-      }
+    return lost;
+  }
+
+  // With a chain: whether it can go on (nothing lost, its total not overdue, every worker reaches
+  // the next); else it is given up, and every shard is to be collected one by one.
+  bool keep_chain(const comm::CoordinatorEvents& ev, const std::vector<uint32_t>& lost) {
+    const double deadline = d_.shard_deadline(job_.coarse());
+    const bool total_late = reported_ == S_ && !total_ && seconds_since(last_report_) > deadline;
+    if (!ev.unreachable.empty()) {
+      d_.chain_off_ = true;
+      give_up_chain(
+          fmt::format("worker {} cannot reach the next worker of the chain directly (workers on other "
+                      "hosts must discover each other: docs/multihost.md); the coordinator reduces from "
+                      "now on",
+                      ev.unreachable.front()));
+      return false;
     }
-    // Shards whose worker was never able to take them are reassigned too.
-    for (uint32_t s = 0; s < S; ++s)
-      if (!done[s] && !owner.contains(s) && std::find(lost.begin(), lost.end(), s) == lost.end()) lost.push_back(s);
-    if (!lost.empty()) {
-      for (uint32_t s : lost) owner.erase(s);
-      assign_all(lost);
+    if (chain_broken_ || !lost.empty() || total_late) {
+      give_up_chain(total_late ? fmt::format("the chain's total did not come within {:.0f} s", deadline)
+                               : std::string("a worker of the chain was lost"));
+      return false;
+    }
+    return true;
+  }
+
+  // Assigns the lost shards again, with those whose worker was never able to take them.
+  void reassign(std::vector<uint32_t> lost) {
+    for (uint32_t s = 0; s < S_; ++s)
+      if (!done_[s] && !owner_.contains(s) && std::find(lost.begin(), lost.end(), s) == lost.end()) lost.push_back(s);
+    if (lost.empty()) return;
+    for (uint32_t s : lost) owner_.erase(s);
+    assign(lost);
+  }
+
+  // Compute on the critical path: each worker computes its shards one after another, the workers
+  // in parallel; only the accepted copy of a shard counts. The shard times feed the deadline.
+  double critical_path() {
+    std::map<uint32_t, double> per_worker;
+    auto& times = d_.shard_times_[job_.coarse() ? 1 : 0];
+    for (uint32_t s = 0; s < S_; ++s) {
+      const auto w = chain_ ? reports_[s]->worker_id : done_[s]->worker_id;
+      const double t = chain_ ? reports_[s]->loss.compute_seconds : done_[s]->loss.compute_seconds;
+      per_worker[w] += t;
+      times.push_back(t);
+    }
+    if (times.size() > 256) times.erase(times.begin(), times.end() - 256);
+    double most = 0;
+    for (const auto& [w, t] : per_worker) most = std::max(most, t);
+    return most;
+  }
+
+  // The results to the step's reduction, in shard order.
+  void hand_over(const OnShard& on_shard, const OnTotal& on_total) {
+    if (chain_) {
+      std::vector<comm::ShardReport> in_order(S_);
+      for (uint32_t s = 0; s < S_; ++s) in_order[s] = *reports_[s];
+      on_total(total_->grad, in_order);
+    } else {
+      for (uint32_t s = 0; s < S_; ++s) on_shard(s, done_[s]->grad, done_[s]->loss);
     }
   }
-  // Compute on the critical path: each worker computes its shards one after another, the
-  // workers in parallel; only the accepted copy of a shard counts.
-  std::map<uint32_t, double> per_worker;
-  auto& times = shard_times_[job.coarse() ? 1 : 0];
-  for (uint32_t s = 0; s < S; ++s) {
-    const auto w = chain ? reports[s]->worker_id : done[s]->worker_id;
-    const double t = chain ? reports[s]->loss.compute_seconds : done[s]->loss.compute_seconds;
-    per_worker[w] += t;
-    times.push_back(t);
+
+ private:
+  std::vector<comm::WorkerInfo> usable() const {
+    auto ws = c_.link.workers();
+    std::erase_if(ws, [&](const comm::WorkerInfo& w) { return d_.stalled_.contains(w.worker_id); });
+    return ws;
   }
-  if (times.size() > 256) times.erase(times.begin(), times.end() - 256);
-  for (const auto& [w, t] : per_worker) timing.compute_s = std::max(timing.compute_s, t);
+  bool is_done(uint32_t s) const { return chain_ ? reports_[s].has_value() : done_[s].has_value(); }
+  void give_up_chain(const std::string& why) {
+    c_.progress.message(
+        fmt::format("step {}: {}: the workers' reduction is given up for this step, its shards are "
+                    "collected one by one",
+                    job_.step, why));
+    c_.link.abandon_chain();
+    chain_ = chain_broken_ = false;
+    std::fill(reports_.begin(), reports_.end(), std::nullopt);
+    reported_ = 0;
+    total_.reset();
+    owner_.clear();
+  }
+
+  DdsShards& d_;
+  const Context& c_;
+  const Job job_;
+  const StageKind k_;
+  const uint64_t ls_;
+  const uint32_t S_;
+  const size_t floor_;
+  const std::span<const float> out_, table_;
+  const uint64_t table_version_;
+  std::vector<uint32_t> all_;
+  std::map<uint32_t, uint32_t> owner_;                 // shard -> worker
+  std::map<uint32_t, Clock::time_point> assigned_at_;  // shard -> when it was last assigned
+  std::vector<std::optional<comm::ShardGradient>> done_;
+  size_t remaining_ = 0;
+  bool chain_ = false, chain_broken_ = false;
+  std::vector<std::optional<comm::ShardReport>> reports_;
+  std::optional<comm::ReducedGradient> total_;
+  size_t reported_ = 0;
+  Clock::time_point last_report_ = Clock::now();
+};
+
+ShardTiming DdsShards::run(const Job& job, StageKind k, const ShardInputs& in, const OnShard& on_shard,
+                           const OnTotal& on_total) {
+  Round r(*this, job, k, in);
+  r.publish(false);
+  r.begin();
+  const bool chained = on_total && c_.rc.train.reduce == ReduceKind::kWorkers && !chain_off_ && r.start_chain();
+  if (!chained) r.assign(r.all());
+  // Fault injection for the tests: COVAR_FAULT_KILL_COORDINATOR=STEP kills the coordinator in
+  // the middle of global step STEP (parameters published, shards assigned).
+  if (const char* f = std::getenv("COVAR_FAULT_KILL_COORDINATOR"); f && !job.coarse() && job.step == std::atoll(f))
+    ::raise(SIGKILL);
+  while (!r.complete()) {
+    if (c_.interrupted.load()) return {};
+    const comm::CoordinatorEvents ev = c_.link.poll(comm::Millis(500));
+    r.take(ev);
+    std::vector<uint32_t> lost = r.lost(ev);
+    if (r.chain()) {
+      if (r.keep_chain(ev, lost)) continue;
+      lost = r.all();
+    }
+    r.reassign(std::move(lost));
+  }
+  ShardTiming timing;
+  timing.compute_s = r.critical_path();
   const auto ta = Clock::now();
-  if (chain) {
-    std::vector<comm::ShardReport> in_order(S);
-    for (uint32_t s = 0; s < S; ++s) in_order[s] = *reports[s];
-    on_total(total->grad, in_order);
-  } else {
-    for (uint32_t s = 0; s < S; ++s) on_shard(s, done[s]->grad, done[s]->loss);
-  }
+  r.hand_over(on_shard, on_total);
   timing.aggregate_s = seconds_since(ta);
   return timing;
 }

@@ -117,6 +117,7 @@ class DdsShards final : public ShardExecutor {
   // or max(30 s, 20 × the median of recent shards of the kind).
   double shard_deadline(bool prep) const;
 
+  class Round;  // one job's shards while they are out (shards.cpp)
   Context c_;
   uint64_t table_sent_ = 0;  // the stage table version last published
   bool warned_reduce_buffer_ = false;
