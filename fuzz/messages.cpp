@@ -222,15 +222,21 @@ void deliver_valid_grad(CoordinatorLink::Impl& m, const Run& w, crypto::Sealer& 
   m.on_grad(g, from);
 }
 
-void deliver_valid_params(WorkerLink::Impl& m, const Run& w, crypto::Sealer& s, const dds::Guid& from, uint32_t chunk) {
-  const std::vector<float> pl(detail::chunk_len(chunk, kParams, kChunkFloats), 0.5f);
+// Chunk `chunk` of version 1 of the parameters (kParams floats) or, with of_table, of the stage
+// table (kTable floats, under its key bit).
+void deliver_valid_params(WorkerLink::Impl& m, const Run& w, crypto::Sealer& s, const dds::Guid& from, uint32_t chunk,
+                          bool of_table = false) {
+  const size_t floats = of_table ? kTable : kParams;
+  const std::vector<float> pl(detail::chunk_len(chunk, floats, kChunkFloats), 0.5f);
   std::vector<uint8_t> b, sealed;
   crypto::BodyWriter bw(b);
-  bw.put(uint64_t{1}).put(uint32_t{3}).put(uint64_t{kParams}).put(detail::checksum(pl.data(), pl.size()));
+  bw.put(uint64_t{1}).put(uint32_t(detail::chunk_count_for(floats, kChunkFloats))).put(uint64_t{floats});
+  bw.put(detail::checksum(pl.data(), pl.size()));
   bw.bytes(pl.data(), pl.size() * 4);
-  s.seal(b, crypto::Ad(Topic::params).str(w.id).u32(chunk).bytes(), sealed);
+  const uint32_t key = of_table ? chunk | detail::kTableKey : chunk;
+  s.seal(b, crypto::Ad(Topic::params).str(w.id).u32(key).bytes(), sealed);
   covar_wire_ParamChunk c{};
-  c.chunk = chunk;
+  c.chunk = key;
   dds::set_str(c.run_id, w.id);
   detail::set_sealed(c.sealed, sealed);
   m.on_param_chunk(c, from);
@@ -434,7 +440,8 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
     auto& sealer = st.sealers[{0, Topic::params}];
     sealer = std::make_unique<crypto::Sealer>(w.keys[Topic::params], senders[0].guid);
     for (uint32_t c : {0u, 1u}) deliver_valid_params(m, w, *sealer, senders[0].guid, c);
-    if (m.params.received != 2) __builtin_trap();
+    deliver_valid_params(m, w, *sealer, senders[0].guid, 0, true);  // and one of the table's two
+    if (m.params.received != 2 || m.table.received != 1) __builtin_trap();
   }
   for (int n = 0; n < 24 && f.remaining_bytes() > 0; ++n) {
     const int who_i = f.ConsumeIntegralInRange(0, 3);
