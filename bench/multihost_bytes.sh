@@ -8,13 +8,13 @@
 # its own figures beside them. With
 # --shape, every host's link is shaped (netem 1 Gbit/s, 0.5 ms, 0.1% loss where the kernel has
 # netem, else a 1 Gbit/s token bucket) and the step's median is set against
-# `covar plan --link 1,0.5`.
+# `covar plan --link 1,0.5` (or 1,0: the token bucket adds no delay).
 #   sudo bench/multihost_bytes.sh [--build DIR] [--steps N] [--workers "1 2 3"] [--modes "workers coordinator"]
 #                                 [--shape] [--gflops G]
 # Needs root and iproute2; removes every namespace it made, and reaps every process, on exit.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-build=build steps=12 counts="1 2 3" modes="workers coordinator" shape=0 gflops=100
+build=build steps=12 counts="1 2 3" modes="workers coordinator" shape=0 gflops=100 link=""
 while [[ $# -gt 0 ]]; do
   case $1 in
     --build) build=$2; shift 2 ;;
@@ -53,8 +53,12 @@ host() {  # host NAME N: namespace TAGNAME with veth TAGNAME at 10.250.0.N on th
   ip -n "$ns" link set "$ns" up
   ip -n "$ns" link set lo up
   if [[ $shape == 1 ]]; then
-    ip netns exec "$ns" tc qdisc add dev "$ns" root netem rate 1gbit delay 0.5ms loss 0.1% 2>/dev/null ||
+    if ip netns exec "$ns" tc qdisc add dev "$ns" root netem rate 1gbit delay 0.5ms loss 0.1% 2>/dev/null; then
+      link=1,0.5
+    else  # a kernel without sch_netem: rate only
       ip netns exec "$ns" tc qdisc add dev "$ns" root tbf rate 1gbit burst 256kb latency 50ms
+      link=1,0
+    fi
   fi
 }
 host c 1
@@ -99,13 +103,14 @@ one_run() {
   done
   median=$(python3 -c "
 import json, statistics
-s = [json.loads(l)['step_seconds'] for l in open('$run/metrics.jsonl') if 'step_seconds' in l]
-print(f'{statistics.median(s[2:]):.3f}')")
+m = [json.loads(l) for l in open('$run/metrics.jsonl') if 'step_seconds' in l][2:]
+f = lambda k: statistics.median(x[k] for x in m)
+print(f'{f(\"step_seconds\"):.3f} (compute {f(\"time_compute_s\"):.3f}, transfer {f(\"time_transfer_s\"):.3f})')")
 }
 mb() { awk -v b="$1" -v n="$2" 'BEGIN { printf "%.1f", b / n / 1e6 }'; }
 short=4
 echo "lscpu: $(lscpu | sed -n 's/^Model name: *//p'), $(nproc) CPUs; bytes per step: (a ${steps}-step run − a ${short}-step run) / $((steps - short))"
-printf '%-3s %-12s %-28s %-28s %s\n' N reduce "coordinator out / in (MB)" "worker out / in (MB, each)" "step median (s)"
+printf '%-3s %-12s %-28s %-28s %s\n' N reduce "coordinator out / in (MB)" "worker out / in (MB, each)" "step median after step 2 (s)"
 for n in $counts; do
   for mode in $modes; do
     one_run "$n" "$mode" "$short"
@@ -121,7 +126,7 @@ for n in $counts; do
     printf '%-3s %-12s %-28s %-28s %s\n' "$n" "$mode" "$(mb $((tx[c] - tx0[c])) $k) / $(mb $((rx[c] - rx0[c])) $k)" \
       "${wout%/} / ${win%/}" "$median"
     plan_args=(plan configs/bench.toml --workers "$n" model.action_dim=4 train.global_batch=8 --gflops "$gflops")
-    [[ $shape == 1 ]] && plan_args+=(--link 1,0.5)
+    [[ $shape == 1 ]] && plan_args+=(--link "$link")
     plan=$("$covar" "${plan_args[@]}" 2>&1 |
       awk -v m="$mode" '/train.reduce = /{on = index($0, "\"" m "\"") > 0; next} on {sub(/^ +/, ""); printf "%s; ", $0}')
     echo "    plan: ${plan%; }"
