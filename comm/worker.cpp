@@ -297,8 +297,8 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
   const std::span<const uint8_t> payload = r.rest();
   detail::Assembly& a = (c.chunk & detail::kTableKey) ? table : params;
   const uint32_t chunk = c.chunk & ~detail::kTableKey;
-  if (!r.ok() || !a.dest || P > a.capacity || chunk_count != detail::chunk_count_for(P, s.chunk_floats) || chunk >= chunk_count ||
-      payload.size() != chunk_len(chunk, P, s.chunk_floats) * 4) {
+  if (!r.ok() || !a.dest || P > a.capacity || chunk_count != detail::chunk_count_for(P, s.chunk_floats) ||
+      chunk >= chunk_count || payload.size() != chunk_len(chunk, P, s.chunk_floats) * 4) {
     ++counters.malformed;
     return false;
   }
