@@ -213,10 +213,34 @@ void apply_override(toml::table& root, const std::string& a) {
   set_in(root, split_dotted_key(key), 0, put, fmt::format("override '{}'", a));
 }
 
+namespace {
+// Tables and arrays nested deeper than this are refused: covar's own configs nest 4 deep, and what
+// loads must print (`config show`, runs/NAME/config.toml) as TOML that loads again, which toml++
+// bounds at 256 nested inline values (fuzz/regressions/config/).
+constexpr int kMaxConfigDepth = 64;
+void check_depth(const toml::node& n, int depth, std::string& key, const std::string& source) {
+  if (depth > kMaxConfigDepth)
+    throw Error(fmt::format("{}: '{}' nests tables or arrays more than {} deep", source,
+                            key.size() > 80 ? key.substr(0, 80) + "..." : key, kMaxConfigDepth));
+  if (const toml::table* t = n.as_table()) {
+    for (const auto& [k, v] : *t) {
+      const size_t len = key.size();
+      key += (len ? "." : "") + std::string(k.str());
+      check_depth(v, depth + 1, key, source);
+      key.resize(len);
+    }
+  } else if (const toml::array* a = n.as_array()) {
+    for (const toml::node& v : *a) check_depth(v, depth + 1, key, source);
+  }
+}
+}  // namespace
+
 toml::table load_config_file(const std::string& path, const std::vector<std::string>& overrides) {
   std::set<std::string> seen;
   toml::table t = load_chain(path, seen);
   for (const auto& o : overrides) apply_override(t, o);
+  std::string key;
+  check_depth(t, 0, key, path);
   return t;
 }
 

@@ -368,6 +368,32 @@ TEST(ConfigFile, ShownConfigLoadsAgainToTheSameValues) {
   EXPECT_EQ(again["c"].value<std::string>(), "\nleading break");
 }
 
+// A config nesting tables past 64 levels is refused at load with one line naming the file and the
+// key: printed back, its inline tables went past toml++'s 256 nested values and config.toml did
+// not load again (fuzz/regressions/config/nesting_deeper_than_it_prints). 64 levels still load.
+TEST(ConfigFile, NestingDeeperThanItCanBeWrittenBackIsRefused) {
+  const std::string path = ::testing::TempDir() + "/covar-deep.toml";
+  auto nested = [](int depth) {
+    std::string s = "a = ";
+    for (int i = 1; i < depth; ++i) s += "{ a = ";
+    s += "1";
+    for (int i = 1; i < depth; ++i) s += " }";
+    return s + "\n";
+  };
+  std::ofstream(path) << nested(64);
+  const toml::table ok = load_config_file(path, {});
+  EXPECT_NO_THROW((void)toml::parse(to_toml_string(ok)));
+  std::ofstream(path, std::ios::trunc) << nested(65);
+  try {
+    load_config_file(path, {});
+    ADD_FAILURE() << "65 levels accepted";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find(path + ": 'a.a.a."), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("more than 64 deep"), std::string::npos) << e.what();
+  }
+  std::remove(path.c_str());
+}
+
 // An override that is not UTF-8 is refused: its key (taken as it is, not parsed) was written to
 // config.toml as other characters (fuzz/regressions/config/override_key_invalid_utf8).
 TEST(ConfigFile, OverrideThatIsNotUtf8IsRefused) {
