@@ -81,6 +81,9 @@ class DdsShards::Round {
         out_(in.pub.first(c_.runner.published_floats(k, job.coarse()))),
         table_(in.table),
         table_version_(in.table.empty() ? 0 : in.table_version),
+        floats_(c_.runner.result_floats(k, job.coarse())),
+        // Shard times change only once the round is over (critical_path): one deadline per round.
+        deadline_(d.shard_deadline(job.coarse())),
         done_(S_),
         reports_(S_) {
     for (uint32_t s = 0; s < S_; ++s) all_.push_back(s);
@@ -95,12 +98,12 @@ class DdsShards::Round {
     }
     c_.link.publish_parameters(ls_, out_);
   }
-  void begin() { c_.link.begin_step(ls_, c_.runner.result_floats(k_, job_.coarse())); }
+  void begin() { c_.link.begin_step(ls_, floats_); }
 
   // The workers reduce when they can (train.reduce = "workers"): one chain per step, over the
   // usable workers; false when there is none (the shards are then assigned one by one).
   bool start_chain() {
-    const auto parts = d_.plan_chain(usable(), c_.runner.result_floats(k_, job_.coarse()));
+    const auto parts = d_.plan_chain(usable(), floats_);
     if (parts.empty() || parts.size() < std::min<size_t>(floor_, S_) ||
         !c_.link.assign_chain(uint32_t(k_), ls_, parts, job_.tag(table_version_)))
       return false;
@@ -170,15 +173,14 @@ class DdsShards::Round {
         if (o == w && !is_done(s)) lost.push_back(s);
       }
     }
-    const double deadline = d_.shard_deadline(job_.coarse());
     std::set<uint32_t> late;
     for (const auto& [s, o] : owner_)
-      if (!is_done(s) && !d_.stalled_.contains(o) && seconds_since(assigned_at_[s]) > deadline) late.insert(o);
+      if (!is_done(s) && !d_.stalled_.contains(o) && seconds_since(assigned_at_[s]) > deadline_) late.insert(o);
     for (uint32_t w : late) {
       c_.progress.message(
           fmt::format("worker {} has not returned a shard of step {} within {:.0f} s: stalled, its "
                       "shards are redone elsewhere",
-                      w, job_.step, deadline));
+                      w, job_.step, deadline_));
       d_.stalled_.insert(w);
       for (const auto& info : c_.link.workers())
         if (info.worker_id == w && c_.children.kill_if_ours(pid_t(info.pid)))
@@ -195,8 +197,7 @@ class DdsShards::Round {
   // With a chain: whether it can go on (nothing lost, its total not overdue, every worker reaches
   // the next); else it is given up, and every shard is to be collected one by one.
   bool keep_chain(const comm::CoordinatorEvents& ev, const std::vector<uint32_t>& lost) {
-    const double deadline = d_.shard_deadline(job_.coarse());
-    const bool total_late = reported_ == S_ && !total_ && seconds_since(last_report_) > deadline;
+    const bool total_late = reported_ == S_ && !total_ && seconds_since(last_report_) > deadline_;
     if (!ev.unreachable.empty()) {
       d_.chain_off_ = true;
       give_up_chain(
@@ -207,7 +208,7 @@ class DdsShards::Round {
       return false;
     }
     if (chain_broken_ || !lost.empty() || total_late) {
-      give_up_chain(total_late ? fmt::format("the chain's total did not come within {:.0f} s", deadline)
+      give_up_chain(total_late ? fmt::format("the chain's total did not come within {:.0f} s", deadline_)
                                : std::string("a worker of the chain was lost"));
       return false;
     }
@@ -280,6 +281,8 @@ class DdsShards::Round {
   const size_t floor_;
   const std::span<const float> out_, table_;
   const uint64_t table_version_;
+  const size_t floats_;    // of the job's result (JobRunner::result_floats)
+  const double deadline_;  // seconds a shard may take (DdsShards::shard_deadline)
   std::vector<uint32_t> all_;
   std::map<uint32_t, uint32_t> owner_;                 // shard -> worker
   std::map<uint32_t, Clock::time_point> assigned_at_;  // shard -> when it was last assigned

@@ -11,7 +11,6 @@
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
-#include <array>
 #include <atomic>
 #include <bit>
 #include <chrono>
@@ -20,10 +19,8 @@
 #include <filesystem>
 #include <fstream>
 #include <limits>
-#include <map>
 #include <optional>
 #include <set>
-#include <thread>
 
 #include "checkpoints/checkpoint.h"
 #include "checkpoints/weights_hash.h"
