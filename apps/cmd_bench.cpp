@@ -308,6 +308,9 @@ void print_figures(const BenchOpts& o, const BenchFigures& f) {
   else
     fmt::print("  {:<34} {:>10}  {}\n", fmt::format("library SGEMM {}³", o.gemm_n), "-", f.lib.note);
   row(fmt::format("FMA peak ({})", fma_isa()), f.fma, 1.0, "GFLOP/s (the max is the peak)");
+  if (f.peak.median > 1.05 * f.fma.max)  // no product beats the FMA units: something else ran on the core
+    fmt::print(
+        "  (the FMA peak reads below the GEMM: the machine was busy while it ran, so the shares of it are low)\n");
   row(fmt::format("train step ({} steps)", f.tr.step_s.n), f.tr.step_s, 1e3, "ms");
   fmt::print("  {:<34} {:>10.4g} samples/s, {:.4g} GFLOP/s\n", "  at the median", B / f.tr.step_s.median, f.gflops);
   fmt::print("  {:<34} {:>10.0f}% of covar's GEMM peak, {} of the library SGEMM, {:.0f}% of the FMA peak\n", "  share",

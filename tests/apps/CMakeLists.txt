@@ -8,7 +8,15 @@ target_compile_definitions(test_report PRIVATE COVAR_BINARY="$<TARGET_FILE:covar
 add_dependencies(test_report covar)
 
 # covar bench (issue 9): figures consistent with each other and the plan, the --workers split.
-covar_test(test_bench test_bench.cpp)
+# The test that compares measured speeds (covar's GEMM below the FMA peak) runs alone: with
+# another test on the other core (on a host whose vCPUs are hyperthread siblings) the FMA loop
+# shares its units and read 18% under the GEMM in one CI run.
+add_executable(test_bench test_bench.cpp)
+target_link_libraries(test_bench PRIVATE covar_testing GTest::gtest_main)
+gtest_discover_tests(test_bench TEST_FILTER "-Bench.TinyFiguresAreConsistentWithEachOtherAndWithThePlan"
+                     DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+gtest_discover_tests(test_bench TEST_FILTER "Bench.TinyFiguresAreConsistentWithEachOtherAndWithThePlan"
+                     DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300 RUN_SERIAL TRUE)
 target_link_libraries(test_bench PRIVATE covar_trainer covar_model nlohmann_json::nlohmann_json)
 target_compile_definitions(test_bench PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
                                               COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
