@@ -269,8 +269,8 @@ struct BenchFigures {
 BenchFigures measure(const BenchOpts& o) {
   BenchFigures f;
   const RunConfig rc = load_run_config(o.config, o.overrides, false);
-  set_gemm_precision(rc.train.precision);  // train.precision=bf16 measures the bf16 products
-  f.precision = rc.train.precision;
+  set_gemm_precision(rc.precision);  // train.precision=bf16 measures the bf16 products
+  f.precision = rc.precision;
   f.plan = plan_model(rc.model, nullptr);
   f.batch = o.batch;
   f.peak = gemm_peak(o.gemm_n, 7);

@@ -70,8 +70,8 @@ void add_config_command(CLI::App& app) {
       const char* what = fs::is_directory(st) ? "a directory" : fs::exists(st) ? "a file" : "missing";
       std::fputs(fmt::format("# {} resolves to {} ({})\n", key, abs.string(), what).c_str(), stdout);
     };
-    show_path("data.path", rc.data.path);
-    show_path("data.text_embeddings", rc.data.text_embeddings);
+    show_path("data.path", rc.data_path);
+    show_path("data.text_embeddings", rc.text_embeddings);
     show_path("init.from", rc.init.from);
   });
 }

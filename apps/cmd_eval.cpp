@@ -37,7 +37,7 @@ namespace {
 data::Dataset dataset_of_config(const RunConfig& rc) {
   data::DatasetOptions o;
   o.load_images = false;
-  if (!rc.data.path.empty()) return data::open_dataset(rc.data.path, o);
+  if (!rc.data_path.empty()) return data::open_dataset(rc.data_path, o);
   const fs::path tmp = fs::temp_directory_path() / fmt::format("covar-oracle-{}", ::getpid());
   struct Cleanup {
     fs::path p;
@@ -97,7 +97,7 @@ void add_eval_command(CLI::App& app) {
       if (is_config) {
         const RunConfig rc = load_run_config(o->path, o->overrides);
         const data::Dataset ds = dataset_of_config(rc);
-        const data::ClipSampler all(ds, rc.job.clip, data::Split::kAll);
+        const data::ClipSampler all(ds, rc.clip, data::Split::kAll);
         std::fputs(evaluate_oracle(rc, all.normalizer(), ds, settings(rc)).markdown().c_str(), stdout);
       } else {
         const auto policy = Policy::open(o->path);  // a run, a checkpoint or a bundle
@@ -245,7 +245,7 @@ void add_sample_command(CLI::App& app) {
       if (!run)
         fail("{}: a bundle has no dataset: start from --scene K (simulator policies) or --image FILE --state V,V,...",
              o->path);
-      const data::ClipSampler val(*run->dataset, run->config.job.clip, data::Split::kVal);
+      const data::ClipSampler val(*run->dataset, run->config.clip, data::Split::kVal);
       const data::ClipSampler& src = val.episodes().empty() ? run->runner->train_sampler() : val;
       const int k = std::max(0, o->episode);
       if (k >= int(src.episodes().size()))
@@ -267,7 +267,7 @@ void add_sample_command(CLI::App& app) {
     if (o->control_rate > 0) {
       const auto& acts = s.refined.empty() ? s.raw_actions : s.refined_raw;
       data::ExecConfig exec;
-      exec.action_stride = policy->config().job.clip.action_stride;
+      exec.action_stride = policy->config().clip.action_stride;
       exec.binary_gripper = policy->config().eval.binary_gripper;
       // Executed in the simulator from the start's state when there is one (the commands sent,
       // hold frames included); else the plan brought to the control rate.

@@ -73,7 +73,7 @@ void add_plan_command(CLI::App& app) {
     fmt::print("  refinement model     {}\n", human(p.refine_train_flops_per_sample, "FLOP"));
     fmt::print("  activations (est.)   {}\n", human(p.activation_bytes_per_sample, "B"));
     fmt::print("\nstate: params + grads + AdamW moments + EMA = {}\n", human(p.state_bytes, "B"));
-    const int B = rc.train.global_batch, S = rc.train.shards;
+    const int B = rc.global_batch, S = rc.shards;
     fmt::print("step: global batch {} in {} shards: {} per step\n", B, S, human(p.train_flops_per_sample * B, "FLOP"));
     if (o->workers > 0) {
       const int N = o->workers;

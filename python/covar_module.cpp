@@ -193,7 +193,7 @@ PYBIND11_MODULE(covar, m) {
            "(actions, frames (F, H, W, 3) uint8).")
       .def_property_readonly("action_steps", [](PyPolicy& p) { return p.policy().config().model.action_steps; })
       .def_property_readonly("action_dim", [](PyPolicy& p) { return p.policy().config().model.action_dim; })
-      .def_property_readonly("action_stride", [](PyPolicy& p) { return p.policy().config().job.clip.action_stride; })
+      .def_property_readonly("action_stride", [](PyPolicy& p) { return p.policy().config().clip.action_stride; })
       .def_property_readonly("frames", [](PyPolicy& p) { return p.policy().config().model.frames; })
       .def_property_readonly(
           "image_size",
@@ -208,7 +208,7 @@ PYBIND11_MODULE(covar, m) {
       .def_property_readonly("scene_count", [](PyPolicy& p) { return p.policy().scene_count(); })
       .def_property_readonly("hold_frames", [](PyPolicy& p) {
         const auto& c = p.policy().config();
-        return c.eval.hold_frames >= 0 ? c.eval.hold_frames : c.job.clip.action_stride * 4;
+        return c.eval.hold_frames >= 0 ? c.eval.hold_frames : c.clip.action_stride * 4;
       });
 
   py::class_<PySim>(m, "Sim")

@@ -86,7 +86,7 @@ json policy_json(OpenedRun& run) {
   const RunConfig& rc = run.config;
   const ModelConfig& m = rc.model;
   const data::Dataset& ds = *run.dataset;
-  const data::ClipConfig& clip = rc.job.clip;
+  const data::ClipConfig& clip = rc.clip;
   json j;
   j["tokenizer"] = {{"pad", Tokenizer::kPad}, {"unk", Tokenizer::kUnk}, {"words", run.runner->tokenizer().words()}};
   j["normalizer"] = normalizer_json(run.runner->train_sampler().normalizer());
@@ -220,7 +220,7 @@ ExportSummary export_bundle(const std::string& src, const fs::path& out_in, File
   files.emplace_back(kModel, arena_safetensors(run.cotrain->arena(), run.weights.weights));
   if (run.refine) files.emplace_back(kRefine, arena_safetensors(run.refine->arena(), run.weights.refine_weights));
   if (run.config.model.text.encoder == TextSource::kPrecomputed) {
-    const std::vector<uint8_t> b = read_file_bytes(run.config.job.text_embeddings);
+    const std::vector<uint8_t> b = read_file_bytes(run.config.text_embeddings);
     files.emplace_back(kTextEmbeddings, std::string(b.begin(), b.end()));
   }
   json manifest = {{"format", kBundleFormat}, {"version", kBundleVersion},
@@ -270,7 +270,7 @@ std::unique_ptr<Policy> Policy::open(const std::string& path) {
   p->layout_ = r.dataset.get();
   p->cotrain_ = r.cotrain;
   p->refine_ = r.refine.get();
-  if (r.dataset->sim_joints > 0) p->sim_ = sim_setup(*r.dataset, r.config.job.clip);
+  if (r.dataset->sim_joints > 0) p->sim_ = sim_setup(*r.dataset, r.config.clip);
   p->step_ = r.step;
   p->stage_ = r.stage;
   p->weights_ = r.weights;
@@ -361,11 +361,11 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
   }
 
   if (m.text.encoder == TextSource::kPrecomputed) {
-    rc.job.text_embeddings = (dir / kTextEmbeddings).string();
-    p->text_ = std::make_unique<data::TextEmbeddings>(rc.job.text_embeddings);
+    rc.text_embeddings = (dir / kTextEmbeddings).string();
+    p->text_ = std::make_unique<data::TextEmbeddings>(rc.text_embeddings);
   }
 
-  p->bundle_cotrain_ = std::make_unique<CovarModel<float>>(rc.job.model_for(StageKind::kCotrain));
+  p->bundle_cotrain_ = std::make_unique<CovarModel<float>>(rc.model_for(StageKind::kCotrain));
   InitFromConfig ic;
   ic.from = (dir / kModel).string();
   init_from(ic, p->bundle_cotrain_->arena());
@@ -386,7 +386,7 @@ std::unique_ptr<Policy> Policy::open_bundle(const fs::path& dir) {
 
 SamplingContext Policy::context() const {
   if (run_) return sampling_context(*run_->runner);
-  return {config_.job, tokenizer_, bundle_norm_, text_.get(), config_.job.text_embeddings};
+  return {config_.job(), tokenizer_, bundle_norm_, text_.get(), config_.text_embeddings};
 }
 
 int Policy::scene_count() const {

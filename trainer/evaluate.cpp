@@ -448,7 +448,7 @@ void evaluate_rollouts(const SamplingContext& ctx, CovarModel<float>& model, Ref
 EvalResult evaluate_oracle(const RunConfig& rc, const data::ActionNormalizer& norm, const data::Dataset& ds,
                            const EvalSettings& st) {
   if (ds.sim_joints <= 0) fail("the oracle needs simulator data (the dataset has no simulator states)");
-  const data::ClipConfig& clip = rc.job.clip;
+  const data::ClipConfig& clip = rc.clip;
   const data::Sim sim(ds.sim_config());
   const int T = clip.action_steps, L = sim.action_dim();
   if (norm.dims() != L) fail("the oracle: {} action dims in the normaliser, the simulator has {}", norm.dims(), L);
@@ -745,8 +745,8 @@ OpenedRun open_run(const std::string& path_in) {
   r.dir.root = p;
   if (!fs::exists(r.dir.config())) fail("{}: not a run directory (no config.toml)", p.string());
   r.config = load_run_config(r.dir.config().string());
-  r.dataset = std::make_unique<data::Dataset>(data::open_dataset(r.config.job.data_path));
-  r.runner = std::make_unique<JobRunner>(r.config.job, *r.dataset);
+  r.dataset = std::make_unique<data::Dataset>(data::open_dataset(r.config.data_path));
+  r.runner = std::make_unique<JobRunner>(r.config.job(), *r.dataset);
   CovarModel<float>& model = r.runner->model(StageKind::kCotrain);
   const bool ema = r.config.ema.for_inference();
   TrainState st;

@@ -6,37 +6,23 @@
 namespace covar {
 
 void read_config(const ConfigNode& n, DataConfig& c) {
-  n.read("path", c.path);
-  n.read("text_embeddings", c.text_embeddings);
   data::read_config(n.child("generate"), c.generate);
-  n.allow("clip");  // data/clip.h reads it (worker/job.cpp)
-  n.check_unknown();
+  n.check_unknown();  // after read_job_config has read path, text_embeddings and clip
 }
 
 void read_config(const ConfigNode& n, TrainConfig& c) {
-  n.read_in_range("global_batch", c.global_batch, 1, 1 << 20);
-  n.read_in_range("shards", c.shards, 1, 4096);
   n.read_in_range("min_workers", c.min_workers, 0, 1024);
   n.read_in_range("log_every", c.log_every, 1, 1 << 30);
   n.read_in_range("eval_every", c.eval_every, 0, 1 << 30);
   n.read_in_range("eval_episodes", c.eval_episodes, 0, 100000);
   n.read_in_range("sample_episodes", c.sample_episodes, 0, 1000);
-  n.read_in_range("refine_clips", c.refine_clips, 1, 1000000);
   n.read_in_range("lease_seconds", c.lease_seconds, 0.1, 600.0);
   n.read_in_range("shard_deadline_seconds", c.shard_deadline_seconds, 0.0, 1e6);
   n.read("checkpoint_on_interrupt", c.checkpoint_on_interrupt);
   n.read_in_range("max_nonfinite_steps", c.max_nonfinite_steps, 1, 1 << 30);
-  if (n.read_kind("precision", c.precision, kGemmPrecisionNames) && c.precision == GemmPrecision::kBf16)
-    if (const std::string why = bf16_unavailable(); !why.empty()) n.fail("precision", why);
   n.read_kind("reduce", c.reduce, kReduceKindNames);
   n.read_in_range("reduce_buffer_mib", c.reduce_buffer_mib, 0, 1 << 24);
-  n.read("inject_nonfinite_steps", c.inject_nonfinite_steps);
-  for (int64_t s : c.inject_nonfinite_steps)
-    if (s < 1) n.fail("inject_nonfinite_steps", fmt::format("{} is not a step (steps count from 1)", s));
-  n.read_in_range("inject_nonfinite_shard", c.inject_nonfinite_shard, 0, c.shards - 1);
-  n.check_unknown();
-  if (c.global_batch % c.shards != 0)
-    n.fail("shards", fmt::format("{} shards do not split global_batch {} evenly", c.shards, c.global_batch));
+  n.check_unknown();  // after read_job_config has read the job's keys
 }
 
 void read_config(const ConfigNode& n, EvalConfig& c) {
@@ -65,13 +51,11 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
   rc.resolved = t;  // a copy (toml++ copies drop source positions: messages read from t)
   const ConfigNode root(&t, "", source);
   root.read_path_component("name", rc.name);  // runs/NAME
-  root.read("seed", rc.seed);
-  read_config(root.child("model"), rc.model);
-  read_config(root.child("flow"), rc.flow);
-  read_config(root.child("sample"), rc.sample);
-  read_config(root.child("refine"), rc.refine);
-  read_config(root.child("data"), rc.data);
-  read_config(root.child("train"), rc.train);
+  const ConfigNode data = root.child("data"), train = root.child("train");
+  const std::vector<ConfigNode> stages = root.children("stages");
+  read_job_config(root, data, train, stages, rc.job());
+  read_config(data, rc.data);
+  read_config(train, rc.train);
   read_config(root.child("eval"), rc.eval);
   read_config(root.child("ema"), rc.ema);
   read_config(root.child("checkpoint"), rc.checkpoint);
@@ -88,22 +72,17 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
                       "stopped worker would time out before its lease expires",
                       rc.dds.max_blocking_ms, lease_ms, rc.dds.lease_ms > 0 ? "dds.lease_ms" : "train.lease_seconds"));
   }
-  {
-    const ConfigNode d = root.child("data");
-    read_clip_config(d, rc.model, rc.job.clip);  // validates [data.clip] strictly
-  }
-  const std::vector<std::string> kinds = {"video_pretrain", "cotrain", "refine"};
   size_t order = 0;
-  for (const ConfigNode& s : root.children("stages")) {
+  for (size_t i = 0; i < stages.size(); ++i) {
+    const ConfigNode& s = stages[i];
     StageConfig st;
-    s.require("name", st.name);
-    s.read_choice("name", st.name, kinds);
+    st.name = stage_name(rc.stage_kinds[i]);  // read by read_job_config
     s.read_in_range("steps", st.steps, int64_t(0), int64_t(1) << 40);
     read_config(s.child("optim"), st.optim);
     read_config(s.child("schedule"), st.schedule);
     s.check_unknown();
     // Stages run in the paper's order; any may be left out (start later with init.from).
-    size_t k = std::find(kinds.begin(), kinds.end(), st.name) - kinds.begin();
+    const size_t k = size_t(rc.stage_kinds[i]);
     if (k < order)
       s.fail("name", fmt::format("stage '{}' must come before the stages above it "
                                  "(order: video_pretrain, cotrain, refine)",
@@ -114,7 +93,6 @@ RunConfig parse_run_config(const toml::table& t, const std::string& source, bool
   if (rc.stages.empty() && require_stages)
     throw Error(fmt::format("{}: no [[stages]]: a run needs at least one", source));
   root.check_unknown();
-  rc.job = read_job_config(t, source);
   rc.keys = root.log();
   fill_defaults(rc.resolved, rc.keys);  // config.toml and the workers' config: defaults included
   return rc;

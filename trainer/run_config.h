@@ -34,11 +34,11 @@
 namespace covar {
 
 // [data]: path = a dataset (generated dir, LIBERO .hdf5 dir, CALVIN split); "" = the embedded
-// simulator's demos, generated into RUN/data on first use from [data.generate]. [data.clip] is
-// data/clip.h's ClipConfig (its shape follows [model]).
+// simulator's demos, generated into RUN/data on first use from [data.generate]. path,
+// text_embeddings (with model.text.encoder = "precomputed", data/embeddings.h) and [data.clip]
+// (data/clip.h's ClipConfig; its shape follows [model]) are the job's (JobConfig::data_path,
+// text_embeddings, clip); this is the rest.
 struct DataConfig {
-  std::string path;
-  std::string text_embeddings;  // with model.text.encoder = "precomputed" (data/embeddings.h)
   // [data.generate] (data/generate.h; `out` is set where it is generated): 10 episodes per task,
   // seed 1, every task, 64×64, joint actions, per-task scenes unless the config says otherwise.
   data::GenerateOptions generate{.out = "", .episodes = 10, .seed = 1};
@@ -51,15 +51,14 @@ void read_config(const ConfigNode& n, DataConfig& c);
 enum class ReduceKind { kWorkers, kCoordinator };
 inline constexpr std::array<const char*, 2> kReduceKindNames = {"workers", "coordinator"};
 
+// [train], beside the job's keys (JobConfig: global_batch, shards, refine_clips, precision,
+// inject_nonfinite_steps, inject_nonfinite_shard).
 struct TrainConfig {
-  int global_batch = 8;  // samples per optimizer step
-  int shards = 4;        // micro-shards per step (fixed by config, never by the worker count)
-  int min_workers = 1;   // the coordinator waits for this many before step 0
+  int min_workers = 1;  // the coordinator waits for this many before step 0
   int log_every = 1;
   int eval_every = 0;     // 0 = at the end only
   int eval_episodes = 4;  // per task group
   int sample_episodes = 2;
-  int refine_clips = 16;       // (coarse, ground truth) pairs the refine stage samples and trains on
   double lease_seconds = 1.0;  // worker liveliness lease
   // A shard not returned within this many seconds of its assignment marks its worker stalled
   // (alive to DDS, not computing): its shards are redone elsewhere and it gets no more work; a
@@ -69,16 +68,11 @@ struct TrainConfig {
   // This many consecutive steps skipped as non-finite (loss, gradient or updated weights) stop
   // the run with a checkpoint of the last good step and a non-zero exit.
   int max_nonfinite_steps = 10;
-  // Float products in "fp32" or "bf16" (model/gemm.h: bfloat16 operands, float accumulation;
-  // AVX512-BF16 CPUs). Weights, gradients, optimizer and loss stay float.
-  GemmPrecision precision = GemmPrecision::kFp32;
   ReduceKind reduce = ReduceKind::kWorkers;
   // A worker after the first of a chain keeps its shards' gradients until the sum of the shards
   // before them arrives: (shards per worker) × (gradient bytes). A step that would need more than
   // this per worker is reduced by the coordinator instead.
   int reduce_buffer_mib = 2048;
-  std::vector<int64_t> inject_nonfinite_steps;  // fault injection for the tests (worker/job.h)
-  int inject_nonfinite_shard = 0;
 };
 void read_config(const ConfigNode& n, TrainConfig& c);
 
@@ -99,22 +93,22 @@ struct StageConfig {
   ScheduleConfig schedule;
 };
 
-struct RunConfig {
+// One resolved config: the job's keys (JobConfig, what workers read too: seed, model, flow,
+// sample, refine, the data path and clip, the batch, shards and precision, the stage kinds) and
+// the coordinator's own.
+struct RunConfig : JobConfig {
   std::string name = "run";
-  uint64_t seed = 1;
-  ModelConfig model;
-  FlowConfig flow;
-  SampleConfig sample;
-  RefineConfig refine;
   DataConfig data;
   TrainConfig train;
   EvalConfig eval;
   EmaConfig ema;
   CheckpointConfig checkpoint;
   InitFromConfig init;
-  comm::CommConfig dds;  // [dds]: DDS XML, lease, chunk size (run id and token are the trainer's)
-  std::vector<StageConfig> stages;
-  JobConfig job;  // what workers need, read from the same table
+  comm::CommConfig dds;             // [dds]: DDS XML, lease, chunk size (run id and token are the trainer's)
+  std::vector<StageConfig> stages;  // stages[i].name is stage_kinds[i]'s
+  // What workers need: the same object, seen as the job's part.
+  const JobConfig& job() const { return *this; }
+  JobConfig& job() { return *this; }
   // The merged table with every default filled in (fill_defaults): written to
   // runs/NAME/config.toml and sent to the workers, so it means the same under another build.
   toml::table resolved;

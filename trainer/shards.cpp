@@ -73,7 +73,7 @@ class DdsShards::Round {
         job_(job),
         k_(k),
         ls_(job.link_step()),
-        S_(uint32_t(c_.rc.train.shards)),
+        S_(uint32_t(c_.rc.shards)),
         // train.min_workers is a floor for the whole run: below it, no shard is assigned and the
         // run waits (60 s at a time) for workers to join or restart.
         floor_(size_t(std::max(1, c_.rc.train.min_workers))),
@@ -327,7 +327,7 @@ ShardTiming DdsShards::run(const Job& job, StageKind k, const ShardInputs& in, c
 
 std::vector<comm::CoordinatorLink::ChainPart> DdsShards::plan_chain(const std::vector<comm::WorkerInfo>& ws,
                                                                     size_t floats) {
-  const uint32_t S = uint32_t(c_.rc.train.shards);
+  const uint32_t S = uint32_t(c_.rc.shards);
   const uint32_t W = uint32_t(std::min<size_t>(ws.size(), S));
   if (W == 0) return {};
   // A worker after the first keeps its shards' gradients until its predecessor's sum comes.

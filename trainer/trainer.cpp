@@ -232,9 +232,9 @@ void Coordinator::check_config_change() {
     toml::table now = rc_.resolved;
     if (!now.contains("data")) now.insert("data", toml::table{});
     now["data"].as_table()->insert_or_assign(
-        "path", fs::absolute(rc_.data.path.empty() ? dir_.data() : fs::path(rc_.data.path)).string());
-    if (!rc_.data.text_embeddings.empty())
-      now["data"].as_table()->insert_or_assign("text_embeddings", fs::absolute(rc_.data.text_embeddings).string());
+        "path", fs::absolute(rc_.data_path.empty() ? dir_.data() : fs::path(rc_.data_path)).string());
+    if (!rc_.text_embeddings.empty())
+      now["data"].as_table()->insert_or_assign("text_embeddings", fs::absolute(rc_.text_embeddings).string());
     const auto all = config_differences(before, now);
     const auto risky = config_differences(before, now, kResumeSafeKeys);
     if (all.size() > risky.size())
@@ -256,8 +256,9 @@ void Coordinator::check_config_change() {
 }
 
 void Coordinator::prepare_data() {
-  std::string path = rc_.data.path;
-  if (path.empty()) {
+  const bool generated = rc_.data_path.empty();
+  std::string path = rc_.data_path;
+  if (generated) {
     path = dir_.data().string();
     if (!fs::exists(dir_.data() / "manifest.json")) {
       data::GenerateOptions g = rc_.data.generate;
@@ -274,14 +275,14 @@ void Coordinator::prepare_data() {
   // Workers read the dataset from the same absolute path.
   if (!rc_.resolved.contains("data")) rc_.resolved.insert("data", toml::table{});
   rc_.resolved["data"].as_table()->insert_or_assign("path", path);
-  if (!rc_.data.text_embeddings.empty()) {
-    rc_.job.text_embeddings = fs::absolute(rc_.data.text_embeddings).string();
-    rc_.resolved["data"].as_table()->insert_or_assign("text_embeddings", rc_.job.text_embeddings);
+  if (!rc_.text_embeddings.empty()) {
+    rc_.text_embeddings = fs::absolute(rc_.text_embeddings).string();
+    rc_.resolved["data"].as_table()->insert_or_assign("text_embeddings", rc_.text_embeddings);
   }
-  rc_.job.data_path = path;
-  data_spec_ = DataSpec{rc_.data.path.empty() ? "generated" : "files", path, hex64(data::content_hash(*ds_))};
+  rc_.data_path = path;  // from here on the absolute path the workers are sent
+  data_spec_ = DataSpec{generated ? "generated" : "files", path, hex64(data::content_hash(*ds_))};
   config_text_ = to_toml_string(rc_.resolved);
-  runner_ = std::make_unique<JobRunner>(rc_.job, *ds_);
+  runner_ = std::make_unique<JobRunner>(rc_.job(), *ds_);
 }
 
 StageModel Coordinator::make_model(StageKind k) const {
@@ -289,7 +290,7 @@ StageModel Coordinator::make_model(StageKind k) const {
   if (k == StageKind::kRefine)
     m.refine = std::make_unique<RefineModel<float>>(rc_.refine, rc_.model);
   else
-    m.covar = std::make_unique<CovarModel<float>>(rc_.job.model_for(k));
+    m.covar = std::make_unique<CovarModel<float>>(rc_.model_for(k));
   return m;
 }
 
@@ -459,7 +460,7 @@ void Coordinator::start_workers() {
   if (cc.run_id.size() > 48) cc.run_id = cc.run_id.substr(cc.run_id.size() - 48);
   cc.join_token = comm::make_join_token();
   if (cc.lease_ms == 0) cc.lease_ms = int(rc_.train.lease_seconds * 1000);
-  comm::CoordinatorOptions co{p_max_, uint32_t(rc_.train.shards), config_text_};
+  comm::CoordinatorOptions co{p_max_, uint32_t(rc_.shards), config_text_};
   co.data_spec = data_spec_.to_json();
   co.build_fingerprint = opt_.build_fingerprint;
   co.accept_build_mismatch = opt_.accept_build_mismatch;
@@ -596,7 +597,7 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   if (!r.rep.applied) {
     std::string what;
     for (const BadShard& b : r.bad) {
-      const data::ShardRange sr = data::shard_range(rc_.train.global_batch, rc_.train.shards, int(b.shard));
+      const data::ShardRange sr = data::shard_range(rc_.global_batch, rc_.shards, int(b.shard));
       what += fmt::format("{}shard {} (samples {}..{} of the batch): {}", what.empty() ? "" : "; ", b.shard, sr.begin,
                           sr.end - 1,
                           b.loss && b.grad ? "loss and gradient"
@@ -643,7 +644,7 @@ void Coordinator::log_step(const StageConfig& sc, StageKind k, int64_t stage_ste
                         {"grad_norm", r.rep.grad_norm},
                         {"skipped", !r.rep.applied},
                         {"skipped_steps", opt.skipped_steps()},
-                        {"samples_per_s", rc_.train.global_batch / std::max(r.seconds, 1e-9)},
+                        {"samples_per_s", rc_.global_batch / std::max(r.seconds, 1e-9)},
                         {"step_seconds", r.seconds},
                         {"time_compute_s", r.compute},
                         {"time_transfer_s", r.transfer},
@@ -714,7 +715,7 @@ StageEnd Coordinator::run_stage(size_t si, int64_t stage_step, std::optional<Res
           nonfinite_run, rc_.train.max_nonfinite_steps, good, dir_.checkpoints().string());
     }
     progress_->update(sc.name, step_, r.loss.mean(ShardLoss::kTotal), r.loss.mean(ShardLoss::kVideo),
-                      r.loss.mean(ShardLoss::kAction), rc_.train.global_batch / std::max(r.seconds, 1e-9));
+                      r.loss.mean(ShardLoss::kAction), rc_.global_batch / std::max(r.seconds, 1e-9));
     const bool end = stage_step == sc.steps;
     // A scheduled evaluation inside a stage (trainer/evaluate.h), before the step's checkpoint:
     // a run resumed from that checkpoint has the evaluation's metrics line and never repeats it.

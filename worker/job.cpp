@@ -45,30 +45,39 @@ void read_clip_config(const ConfigNode& data_node, const ModelConfig& m, data::C
   clip.width = m.width;
 }
 
-JobConfig read_job_config(const toml::table& root_table, const std::string& source) {
-  JobConfig j;
-  const ConfigNode root(&root_table, "", source);
+void read_job_config(const ConfigNode& root, const ConfigNode& d, const ConfigNode& t,
+                     const std::vector<ConfigNode>& stages, JobConfig& j) {
   root.read("seed", j.seed);
   read_config(root.child("model"), j.model);
   read_config(root.child("flow"), j.flow);
   read_config(root.child("sample"), j.sample);
   read_config(root.child("refine"), j.refine);
-  const ConfigNode d = root.child("data");
   d.read("path", j.data_path);
   d.read("text_embeddings", j.text_embeddings);
-  read_clip_config(d, j.model, j.clip);
-  const ConfigNode t = root.child("train");
-  t.read("global_batch", j.global_batch);
-  t.read("shards", j.shards);
-  t.read("refine_clips", j.refine_clips);
+  read_clip_config(d, j.model, j.clip);  // validates [data.clip] strictly
+  t.read_in_range("global_batch", j.global_batch, 1, 1 << 20);
+  t.read_in_range("shards", j.shards, 1, 4096);
+  if (j.global_batch % j.shards != 0)
+    t.fail("shards", fmt::format("{} shards do not split global_batch {} evenly", j.shards, j.global_batch));
+  t.read_in_range("refine_clips", j.refine_clips, 1, 1000000);
+  if (t.read_kind("precision", j.precision, kGemmPrecisionNames) && j.precision == GemmPrecision::kBf16)
+    if (const std::string why = bf16_unavailable(); !why.empty()) t.fail("precision", why);
   t.read("inject_nonfinite_steps", j.inject_nonfinite_steps);
-  t.read("inject_nonfinite_shard", j.inject_nonfinite_shard);
-  t.read_kind("precision", j.precision, kGemmPrecisionNames);
-  for (const ConfigNode& s : root.children("stages")) {
-    std::string name;
-    s.require("name", name);
-    j.stages.push_back(stage_kind(name));
+  for (int64_t s : j.inject_nonfinite_steps)
+    if (s < 1) t.fail("inject_nonfinite_steps", fmt::format("{} is not a step (steps count from 1)", s));
+  t.read_in_range("inject_nonfinite_shard", j.inject_nonfinite_shard, 0, j.shards - 1);
+  for (const ConfigNode& s : stages) {
+    StageKind k = StageKind::kVideoPretrain;
+    if (!s.read_kind("name", k, kStageKindNames))
+      throw Error(fmt::format("{}: missing required key '{}.name'", s.file(), s.path()));
+    j.stage_kinds.push_back(k);
   }
+}
+
+JobConfig read_job_config(const toml::table& root_table, const std::string& source) {
+  JobConfig j;
+  const ConfigNode root(&root_table, "", source);
+  read_job_config(root, root.child("data"), root.child("train"), root.children("stages"), j);
   return j;
 }
 
@@ -156,7 +165,7 @@ size_t JobRunner::model_param_count(StageKind k) const {
 
 size_t JobRunner::max_param_count() const {
   size_t p = 0;
-  for (StageKind k : cfg_.stages) {
+  for (StageKind k : cfg_.stage_kinds) {
     p = std::max(p, model_param_count(k));
     if (k == StageKind::kRefine) p = std::max(p, model_param_count(StageKind::kCotrain));  // prep job
   }

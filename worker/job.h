@@ -30,32 +30,41 @@ inline constexpr std::array<const char*, 3> kStageKindNames{"video_pretrain", "c
 StageKind stage_kind(const std::string& name);
 const char* stage_name(StageKind k);
 
+// The keys of a run config that decide a shard's gradient, read once (read_job_config): the
+// coordinator's RunConfig (trainer/run_config.h) is a JobConfig with the rest of the run added,
+// and a worker reads just this part of the resolved config it is sent.
 struct JobConfig {
   uint64_t seed = 1;
   ModelConfig model;  // the co-generation model; video_pretrain trains it with with_action = false
   FlowConfig flow;
   SampleConfig sample;
   RefineConfig refine;
-  data::ClipConfig clip;  // frames, action steps and resolution follow the model
-  std::string data_path;
+  data::ClipConfig clip;        // [data.clip]: frames, action steps and resolution follow the model
+  std::string data_path;        // [data] path: "" = the embedded simulator's demos (trainer/run_config.h)
   std::string text_embeddings;  // [data] text_embeddings: safetensors keyed by instruction
-  int global_batch = 8;
-  int shards = 4;
-  int refine_clips = 16;
-  std::vector<StageKind> stages;
+  int global_batch = 8;         // [train] global_batch: samples per optimizer step
+  int shards = 4;               // [train] shards: micro-shards per step (fixed by config, never by the worker count)
+  int refine_clips = 16;        // [train] refine_clips: (coarse, ground truth) pairs the refine stage trains on
+  std::vector<StageKind> stage_kinds;  // [[stages]] name, in order
   // Fault injection for the tests (train.inject_nonfinite_steps, docs/training.md): the shard
   // train.inject_nonfinite_shard of these global steps (as metrics.jsonl numbers them: the
   // update that makes step S) returns a NaN loss and a NaN gradient.
   std::vector<int64_t> inject_nonfinite_steps;
   int inject_nonfinite_shard = 0;
-  // train.precision: of the float products (model/gemm.h); set process-wide by the JobRunner.
+  // train.precision: of the float products (model/gemm.h: bfloat16 operands, float accumulation;
+  // AVX512-BF16 CPUs); set process-wide by the JobRunner. Weights, gradients, optimizer and loss stay float.
   GemmPrecision precision = GemmPrecision::kFp32;
 
   ModelConfig model_for(StageKind k) const;
 };
 
-// Reads the job's sections of a resolved run config. The coordinator validates the whole file
-// strictly; a worker reads only these parts of what it receives.
+// Reads and validates the job's keys: seed, [model], [flow], [sample], [refine], [data] path,
+// text_embeddings and clip, [train] global_batch, shards, refine_clips, precision and inject_*,
+// and each stage's name. `data`, `train` and `stages` are root's nodes of those sections, the ones
+// the caller then reads the rest of (so that their check_unknown sees these keys as read).
+void read_job_config(const ConfigNode& root, const ConfigNode& data, const ConfigNode& train,
+                     const std::vector<ConfigNode>& stages, JobConfig& j);
+// A worker's: the job part of the coordinator's resolved config (the rest is not checked here).
 JobConfig read_job_config(const toml::table& root, const std::string& source);
 void read_clip_config(const ConfigNode& data_node, const ModelConfig& model, data::ClipConfig& clip);
 

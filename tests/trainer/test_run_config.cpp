@@ -9,6 +9,7 @@
 
 #include "core/config_file.h"
 #include "core/error.h"
+#include "model/plan.h"
 #include "trainer/run_config.h"
 
 namespace covar {
@@ -40,11 +41,11 @@ TEST(RunConfig, BaseInheritanceAndOverrides) {
   EXPECT_EQ(rc.model.hidden, 64);                 // override
   EXPECT_EQ(rc.model.depth, 2);                   // from configs/model/tiny.toml through base
   EXPECT_EQ(rc.model.coupling, Coupling::kSelf);  // a bare word is a string
-  EXPECT_EQ(rc.train.global_batch, 8);
+  EXPECT_EQ(rc.global_batch, 8);
   EXPECT_EQ(rc.stages.size(), 3u);
   EXPECT_EQ(rc.total_steps(), 10);
   EXPECT_EQ(rc.stage_start(2), 7);
-  EXPECT_EQ(rc.job.clip.frames, rc.model.frames);  // the clip follows the model
+  EXPECT_EQ(rc.clip.frames, rc.model.frames);  // the clip follows the model
 }
 
 struct BadCase {
@@ -241,6 +242,47 @@ TEST(RunConfig, ResolvedConfigHoldsEveryDefaultAndReadsBackTheSame) {
       ASSERT_TRUE(again.keys.contains(key)) << key;
       EXPECT_EQ(value_text(again.keys.at(key)), value_text(k)) << key;
     }
+  }
+}
+
+// One resolved config (issue 18 item 8): the coordinator's RunConfig is a JobConfig, and a worker
+// reading the resolved config it is sent gets the same job, from the same reader.
+TEST(RunConfig, WorkerReadsTheCoordinatorsJobFromTheResolvedConfig) {
+  for (const std::string& path : shipped_run_configs()) {
+    SCOPED_TRACE(path);
+    const RunConfig rc = load_run_config(path, {"train.inject_nonfinite_steps=[3]"});
+    const JobConfig w = read_job_config(toml::parse(to_toml_string(rc.resolved)), "coordinator config");
+    EXPECT_EQ(w.seed, rc.seed);
+    EXPECT_EQ(w.data_path, rc.data_path);
+    EXPECT_EQ(w.text_embeddings, rc.text_embeddings);
+    EXPECT_EQ(w.global_batch, rc.global_batch);
+    EXPECT_EQ(w.shards, rc.shards);
+    EXPECT_EQ(w.refine_clips, rc.refine_clips);
+    EXPECT_EQ(w.precision, rc.precision);
+    EXPECT_EQ(w.stage_kinds, rc.stage_kinds);
+    EXPECT_EQ(w.inject_nonfinite_steps, std::vector<int64_t>{3});
+    ASSERT_EQ(rc.stage_kinds.size(), rc.stages.size());
+    for (size_t i = 0; i < rc.stages.size(); ++i) EXPECT_EQ(stage_name(rc.stage_kinds[i]), rc.stages[i].name);
+    EXPECT_EQ(w.clip.frames, rc.clip.frames);
+    EXPECT_EQ(w.clip.action_stride, rc.clip.action_stride);
+    EXPECT_EQ(w.clip.height, rc.clip.height);
+    EXPECT_EQ(w.clip.start, rc.clip.start);
+    EXPECT_EQ(w.clip.tasks, rc.clip.tasks);
+    EXPECT_EQ(w.flow.shift_scale, rc.flow.shift_scale);
+    const ModelPlan a = plan_model(w.model, &w.refine), b = plan_model(rc.model, &rc.refine);
+    EXPECT_EQ(a.total_params, b.total_params);
+    EXPECT_EQ(a.train_flops_per_sample, b.train_flops_per_sample);
+  }
+  // The worker's read validates as the coordinator's does: one line naming the key.
+  toml::table bad = load_run_config(kTiny).resolved;
+  bad["train"].as_table()->insert_or_assign("shards", 3);
+  try {
+    read_job_config(bad, "coordinator config");
+    ADD_FAILURE() << "3 shards of a batch of 8 were accepted";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("coordinator config: key 'train.shards': 3 shards do not split"),
+              std::string::npos)
+        << e.what();
   }
 }
 
