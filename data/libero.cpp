@@ -169,16 +169,30 @@ std::string shape_str(const std::vector<hsize_t>& dims) {
   return s + (dims.size() == 1 ? ",)" : ")");
 }
 
-// The element count of dims when elements of elem_bytes fit in kMaxDatasetBytes; fails naming
-// the key otherwise (a file's dims are untrusted: checked before anything is allocated).
-size_t checked_elements(const std::string& file, const std::string& key, const std::vector<hsize_t>& dims,
-                        size_t elem_bytes) {
+// HDF5 lets a dataset claim any dims and store nothing for them (unwritten chunks read as the
+// fill value), so a 7 KB file could make a reader allocate and zero-fill gigabytes. Deflate
+// inflates at most 1032:1; a dataset whose logical bytes exceed this many times what the file
+// stores for it (plus a page, for tiny ones) is refused before anything is allocated.
+constexpr uint64_t kMaxStoredInflation = 1100;
+
+// The element count of d's dims when elements of elem_bytes fit in kMaxDatasetBytes and the
+// file stores enough for them; fails naming the key otherwise (a file's dims are untrusted:
+// checked before anything is allocated).
+size_t checked_elements(const std::string& file, const std::string& key, const DsInfo& d, size_t elem_bytes) {
   uint64_t bytes = elem_bytes;
-  for (hsize_t d : dims)
-    if (__builtin_mul_overflow(bytes, d, &bytes) || bytes > kMaxDatasetBytes)
+  for (hsize_t n : d.dims)
+    if (__builtin_mul_overflow(bytes, n, &bytes) || bytes > kMaxDatasetBytes)
       fail_key(file, key,
-               fmt::format("shape {} exceeds the limit of {} bytes per dataset", shape_str(dims), kMaxDatasetBytes));
-  return static_cast<size_t>(bytes / elem_bytes);
+               fmt::format("shape {} exceeds the limit of {} bytes per dataset", shape_str(d.dims), kMaxDatasetBytes));
+  const uint64_t elements = bytes / elem_bytes, stored = H5Dget_storage_size(d.ds.get());
+  uint64_t logical = 0, allowed = 0;
+  if (__builtin_mul_overflow(elements, uint64_t(d.size), &logical) ||
+      (!__builtin_mul_overflow(stored, kMaxStoredInflation, &allowed) && logical > allowed + 4096))
+    fail_key(file, key,
+             fmt::format("shape {} claims {} bytes but the file stores {} for it (more than {}:1: unwritten "
+                         "data or a decompression bomb)",
+                         shape_str(d.dims), logical, stored, kMaxStoredInflation));
+  return static_cast<size_t>(elements);
 }
 
 // Reads the whole dataset into buf, through a memory dataspace of exactly dims (the dims the
@@ -201,7 +215,7 @@ std::vector<double> read_float_matrix(const std::string& file, hid_t root, const
     fail_key(file, key, fmt::format("{} columns (at most {} are read)", d.dims[1], kMaxActionDims));
   if (d.dims[0] > static_cast<hsize_t>(kMaxEpisodeFrames))
     fail_key(file, key, fmt::format("{} rows (at most {} are read)", d.dims[0], kMaxEpisodeFrames));
-  std::vector<double> out(checked_elements(file, key, d.dims, sizeof(double)));
+  std::vector<double> out(checked_elements(file, key, d, sizeof(double)));
   if (!out.empty()) read_exact(file, key, d, H5T_NATIVE_DOUBLE, out.data());
   *cols_out = static_cast<int64_t>(d.dims[1]);
   return out;
@@ -371,7 +385,7 @@ std::vector<Episode> read_libero(const H5& file, const std::string& path, bool l
     if (img.dims[1] < 1 || img.dims[2] < 1 || img.dims[1] > static_cast<hsize_t>(kMaxImageSide) ||
         img.dims[2] > static_cast<hsize_t>(kMaxImageSide))
       fail_key(path, ikey, fmt::format("image size {}x{} outside 1..{}", img.dims[1], img.dims[2], kMaxImageSide));
-    const size_t img_bytes = checked_elements(path, ikey, img.dims, 1);
+    const size_t img_bytes = checked_elements(path, ikey, img, 1);
     ep.height = static_cast<int>(img.dims[1]);
     ep.width = static_cast<int>(img.dims[2]);
     if (load_images) {

@@ -67,6 +67,21 @@ TEST(HostileInput, LiberoDatasetPastTheByteLimitIsRefusedBeforeReading) {
                        "exceeds the limit of 4294967296 bytes");
 }
 
+TEST(HostileInput, LiberoDatasetThatStoresNothingForItsShapeIsRefusedBeforeAllocating) {
+  TempDir dir("hostile_libero_unwritten");
+  const std::string f = dir / "unwritten.hdf5";
+  // 200 frames of 512 x 512 x 3 (157 MB) under the byte limit, but no chunk of it written: HDF5
+  // would read it as zeros, and the reader allocated and zero-filled it (the libero_layout
+  // fuzzer's slow inputs: a 7 KB file costing seconds and gigabytes). Now one line, for
+  // `data inspect` and `data preview` alike.
+  ASSERT_TRUE(write_libero_with_image_dims(f, {200, 512, 512, 3}));
+  EXPECT_LT(fs::file_size(f), 64u * 1024);
+  for (const bool images : {false, true})
+    EXPECT_ONE_LINE_WITH(error_of([&] { read_libero_file(f, images); }), "unwritten.hdf5",
+                         "key 'data/demo_0/obs/agentview_rgb'", "claims 157286400 bytes but the file stores 0",
+                         "more than 1100:1");
+}
+
 // A CALVIN split like the simulator's, one 3-frame episode of 4×4 images at ids 10..12.
 std::string calvin_dir(const TempDir& d) {
   const Episode ep = testing_util::tiny_calvin_episode();
