@@ -273,14 +273,18 @@ BenchFigures measure(const BenchOpts& o) {
   f.precision = rc.precision;
   f.plan = plan_model(rc.model, nullptr);
   f.batch = o.batch;
+  // The FMA peak on either side of covar's GEMM peak, so that both see the machine as it was
+  // (one CI run measured the FMA loop 18% under the GEMM while another test ran beside it).
+  std::vector<double> fma = fma_peak_gflops(o.threads, 11);
   f.peak = gemm_peak(o.gemm_n, 7);
+  for (double g : fma_peak_gflops(o.threads, 10)) fma.push_back(g);
+  f.fma = stats_of(fma);
   f.tr = bench_train(rc, f.batch, o.steps, o.warmup);
   f.flops_step = f.plan.train_flops_per_sample * f.batch;
   f.gflops = f.flops_step / f.tr.step_s.median / 1e9;
   if (!o.skip_sample) f.sample = bench_sample(rc, o.sample_steps, o.sample_runs);
   f.rss = peak_rss_mib();
-  // The limits, after the model's measurements (the library runs in child processes).
-  f.fma = stats_of(fma_peak_gflops(o.threads, 21));
+  // The library's limit, after the model's measurements (it runs in child processes).
   f.lib = library_sgemm_peak(o.gemm_n, o.threads, 7);
   f.libs = stats_of(f.lib.gflops);
   if (o.workers > 0) {
