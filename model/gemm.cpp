@@ -107,10 +107,17 @@ void round_row(const float* src, int64_t n, uint16_t* dst) {
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(dst + j), (__m256i)_mm512_cvtneps_pbh(_mm512_loadu_ps(src + j)));
   if (j < n) {
     const __mmask16 m = __mmask16((1u << (n - j)) - 1);
-    alignas(32) uint16_t t[16];
-    _mm256_store_si256(reinterpret_cast<__m256i*>(t), (__m256i)_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(m, src + j)));
-    std::memcpy(dst + j, t, size_t(n - j) * 2);
+    _mm256_mask_storeu_epi16(dst + j, m, (__m256i)_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(m, src + j)));
   }
+}
+
+// The first c (<= 16) bfloat16 of v to dst: one store, masked when short (a memcpy of a variable
+// length compiled to `rep movs`, which took a third of round_a's time).
+inline void store_bf16(uint16_t* dst, __m256i v, int64_t c) {
+  if (c >= 16)
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(dst), v);
+  else
+    _mm256_mask_storeu_epi16(dst, __mmask16((1u << c) - 1), v);
 }
 
 // Rows r0 and r1 (null: zeros) of n floats into n bfloat16 pairs (r0[j], r1[j]).
@@ -123,10 +130,8 @@ void pack_pair(const float* r0, const float* r1, int64_t n, uint16_t* dst) {
     const __mmask16 m = __mmask16(c == 16 ? 0xffffu : (1u << c) - 1);
     const __m256i a = cvt(r0 + j, m), b = cvt(r1 ? r1 + j : nullptr, m);
     const __m256i lo = _mm256_unpacklo_epi16(a, b), hi = _mm256_unpackhi_epi16(a, b);
-    alignas(32) uint16_t t[32];
-    _mm256_store_si256(reinterpret_cast<__m256i*>(t), _mm256_permute2x128_si256(lo, hi, 0x20));
-    _mm256_store_si256(reinterpret_cast<__m256i*>(t + 16), _mm256_permute2x128_si256(lo, hi, 0x31));
-    std::memcpy(dst + 2 * j, t, size_t(2 * c) * 2);
+    store_bf16(dst + 2 * j, _mm256_permute2x128_si256(lo, hi, 0x20), std::min<int64_t>(16, 2 * c));
+    if (2 * c > 16) store_bf16(dst + 2 * j + 16, _mm256_permute2x128_si256(lo, hi, 0x31), 2 * c - 16);
   }
 }
 #endif
@@ -188,11 +193,7 @@ void round_a(bool ta, int64_t r0, int64_t r1, int64_t K, int64_t Kp, const float
       const int64_t ni = std::min<int64_t>(16, r1 - i0), nk = std::min<int64_t>(16, Kp - k0);
       __m512 v[16];
       load_transposed(A + k0 * lda + i0, std::max<int64_t>(0, std::min<int64_t>(16, K - k0)), ni, lda, v);
-      for (int64_t i = 0; i < ni; ++i) {
-        alignas(32) uint16_t t[16];
-        _mm256_store_si256(reinterpret_cast<__m256i*>(t), (__m256i)_mm512_cvtneps_pbh(v[i]));
-        std::memcpy(a + (i0 + i) * Kp + k0, t, size_t(nk) * 2);
-      }
+      for (int64_t i = 0; i < ni; ++i) store_bf16(a + (i0 + i) * Kp + k0, (__m256i)_mm512_cvtneps_pbh(v[i]), nk);
     }
 #else
   (void)ta, (void)r0, (void)r1, (void)K, (void)Kp, (void)A, (void)lda, (void)a;
