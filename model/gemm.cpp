@@ -343,7 +343,7 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
   if (serial) {
     round_a(ta, 0, M, K, Kp, A, lda, a);
     for (int64_t j = 0; j < tn; ++j)
-      pack_b(tb, j * kTileCols, nt_of(j), K, Kp, B, ldb, bt + j * kTileCols * Kp, panel(j));
+      pack_b(tb, j * kTileCols, nt_of(j), K, Kp, B, ldb, tb ? bt + j * kTileCols * Kp : nullptr, panel(j));
     for (int64_t i = 0; i < tm; ++i)
       for (int64_t j = 0; j < tn; ++j)
         bf16_tile(mt_of(i), nt_of(j), Kp, 0, Kp, a + i * kTileRows * Kp, panel(j),
@@ -354,7 +354,8 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
     if (t < tm)
       round_a(ta, t * kTileRows, t * kTileRows + mt_of(t), K, Kp, A, lda, a);
     else
-      pack_b(tb, (t - tm) * kTileCols, nt_of(t - tm), K, Kp, B, ldb, bt + (t - tm) * kTileCols * Kp, panel(t - tm));
+      pack_b(tb, (t - tm) * kTileCols, nt_of(t - tm), K, Kp, B, ldb, tb ? bt + (t - tm) * kTileCols * Kp : nullptr,
+             panel(t - tm));
   });
   const int64_t tiles = tm * tn, kchunks = (Kp + kSplitK - 1) / kSplitK;
   if (tiles <= kSplitMaxTiles && kchunks >= 2) {  // as the float gemm: K chunks summed in order
