@@ -440,7 +440,7 @@ std::optional<Coordinator::Resumed> Coordinator::load_resumed(size_t& si, int64_
   if (it == rc_.stages.end()) fail("{}: stage '{}' is not in this config", resume_from_->string(), resumed_.stage);
   si = size_t(it - rc_.stages.begin());
   stage_step = resumed_.stage_step;
-  Resumed r{make_model(stage_kind(it->name)), nullptr, nullptr};
+  Resumed r{make_model(rc_.stage_kinds[si]), nullptr, nullptr};
   r.opt = std::make_unique<AdamW>(it->optim, r.m.arena());
   r.ema = rc_.ema.enabled ? std::make_unique<Ema>(rc_.ema, r.m.arena().params()) : nullptr;
   const TrainState loaded = load_checkpoint(*resume_from_, LoadTargets{&r.m.arena(), r.ema.get(), r.opt.get()});
@@ -665,7 +665,7 @@ void Coordinator::log_step(const StageConfig& sc, StageKind k, int64_t stage_ste
 
 StageEnd Coordinator::run_stage(size_t si, int64_t stage_step, std::optional<Resumed>& loaded) {
   const StageConfig& sc = rc_.stages[si];
-  const StageKind k = stage_kind(sc.name);
+  const StageKind k = rc_.stage_kinds[si];
   const bool resumed_here = resume_from_ && resumed_.stage == sc.name;
   StageModel m = resumed_here ? std::move(loaded->m) : make_model(k);
   AdamW opt = resumed_here ? std::move(*loaded->opt) : AdamW(sc.optim, m.arena());

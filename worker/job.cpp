@@ -9,12 +9,6 @@
 
 namespace covar {
 
-StageKind stage_kind(const std::string& name) {
-  for (size_t i = 0; i < kStageKindNames.size(); ++i)
-    if (name == kStageKindNames[i]) return StageKind(i);
-  fail("unknown stage '{}' (video_pretrain, cotrain or refine)", name);
-}
-
 const char* stage_name(StageKind k) {
   return kStageKindNames[size_t(k)];
 }

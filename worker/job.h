@@ -27,7 +27,6 @@ namespace covar {
 
 enum class StageKind : uint32_t { kVideoPretrain = 0, kCotrain = 1, kRefine = 2 };
 inline constexpr std::array<const char*, 3> kStageKindNames{"video_pretrain", "cotrain", "refine"};
-StageKind stage_kind(const std::string& name);
 const char* stage_name(StageKind k);
 
 // The keys of a run config that decide a shard's gradient, read once (read_job_config): the

@@ -13,10 +13,9 @@ add_dependencies(test_report covar)
 # shares its units and read 18% under the GEMM in one CI run.
 add_executable(test_bench test_bench.cpp)
 target_link_libraries(test_bench PRIVATE covar_testing GTest::gtest_main)
-gtest_discover_tests(test_bench TEST_FILTER "-Bench.TinyFiguresAreConsistentWithEachOtherAndWithThePlan"
-                     DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
-gtest_discover_tests(test_bench TEST_FILTER "Bench.TinyFiguresAreConsistentWithEachOtherAndWithThePlan"
-                     DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300 RUN_SERIAL TRUE)
+set(speed_test "Bench.TinyFiguresAreConsistentWithEachOtherAndWithThePlan")
+gtest_discover_tests(test_bench TEST_FILTER "-${speed_test}" DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+gtest_discover_tests(test_bench TEST_FILTER "${speed_test}" DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300 RUN_SERIAL TRUE)
 target_link_libraries(test_bench PRIVATE covar_trainer covar_model nlohmann_json::nlohmann_json)
 target_compile_definitions(test_bench PRIVATE COVAR_BINARY="$<TARGET_FILE:covar>"
                                               COVAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
