@@ -1,7 +1,9 @@
 #include "comm/crypto.h"
 
-#include <openssl/evp.h>
 #include <sodium.h>
+#if COVAR_HAVE_IPSEC_MB
+#include <intel-ipsec-mb.h>
+#endif
 
 #include "core/error.h"
 #include "core/log.h"
@@ -18,41 +20,78 @@ void nonce_for(Cipher c, uint64_t seq, uint8_t* nonce) {
   std::memcpy(nonce, &seq, 8);
 }
 
-// AES-256-GCM through OpenSSL's EVP: the same construction as libsodium's
-// crypto_aead_aes256gcm (96-bit nonce, 128-bit tag), but with the VAES/VPCLMULQDQ code paths
-// libsodium 1.0.18 lacks: 2-3x the throughput on this machine (docs/protocol.md, "Cost"). Used only
-// where libsodium also reports AES-NI, so AES never runs in software (table lookups).
-struct EvpCtx {
-  EVP_CIPHER_CTX* c = EVP_CIPHER_CTX_new();
-  ~EvpCtx() { EVP_CIPHER_CTX_free(c); }
+// AES-256-GCM through Intel's Multi-Buffer Crypto for IPsec (libipsec-mb, Debian's
+// libipsec-mb-dev): the same construction as libsodium's crypto_aead_aes256gcm (96-bit nonce,
+// 128-bit tag), computed by the widest code path the CPU has (VAES + VPCLMULQDQ on AVX-512:
+// 17 GB/s on this machine against 4 GB/s through OpenSSL 3.0 and 1.7 through libsodium 1.0.18;
+// docs/protocol.md, "Cost of sealing"). Used only where libsodium also reports AES-NI, so AES never
+// runs in software (table lookups). One manager and one expanded key per thread: a Sealer seals
+// every chunk of a topic under one key, so the key schedule is computed once per key.
+#if COVAR_HAVE_IPSEC_MB
+struct Gcm {
+  IMB_MGR* mgr = alloc_mb_mgr(0);
+  IMB_ARCH arch = IMB_ARCH_NONE;
+  Key key{};
+  bool keyed = false;
+  alignas(64) gcm_key_data expanded{};
+  gcm_context_data ctx{};
+  Gcm() {
+    COVAR_ASSERT(mgr != nullptr, "libipsec-mb: alloc_mb_mgr failed");
+    init_mb_mgr_auto(mgr, &arch);
+    COVAR_ASSERT(imb_get_errno(mgr) == 0, "libipsec-mb: init_mb_mgr_auto failed: {}",
+                 imb_get_strerror(imb_get_errno(mgr)));
+  }
+  ~Gcm() {
+    sodium_memzero(&expanded, sizeof expanded);
+    sodium_memzero(key.data(), key.size());
+    free_mb_mgr(mgr);
+  }
+  Gcm(const Gcm&) = delete;
+  Gcm& operator=(const Gcm&) = delete;
+  // The manager with `k` expanded (recomputed only when the key changes).
+  IMB_MGR* with(const Key& k) {
+    if (!keyed || sodium_memcmp(key.data(), k.data(), k.size()) != 0) {
+      IMB_AES256_GCM_PRE(mgr, k.data(), &expanded);
+      key = k;
+      keyed = true;
+    }
+    return mgr;
+  }
 };
-EVP_CIPHER_CTX* evp() {
-  thread_local EvpCtx ctx;
-  COVAR_ASSERT(ctx.c, "EVP_CIPHER_CTX_new failed");
-  return ctx.c;
+Gcm& gcm() {
+  thread_local Gcm g;
+  return g;
 }
 
 void aes_gcm_seal(uint8_t* m, size_t n, uint8_t* tag, std::span<const uint8_t> ad, const uint8_t* nonce,
                   const Key& key) {
-  EVP_CIPHER_CTX* c = evp();
-  int len = 0;
-  bool ok = EVP_EncryptInit_ex(c, EVP_aes_256_gcm(), nullptr, key.data(), nonce) == 1 &&
-            EVP_EncryptUpdate(c, nullptr, &len, ad.data(), static_cast<int>(ad.size())) == 1 &&
-            (n == 0 || EVP_EncryptUpdate(c, m, &len, m, static_cast<int>(n)) == 1) &&
-            EVP_EncryptFinal_ex(c, m + n, &len) == 1 && EVP_CIPHER_CTX_ctrl(c, EVP_CTRL_GCM_GET_TAG, 16, tag) == 1;
-  COVAR_ASSERT(ok, "AES-256-GCM encryption failed (OpenSSL)");
+  Gcm& g = gcm();
+  IMB_MGR* mgr = g.with(key);
+  IMB_AES256_GCM_ENC(mgr, &g.expanded, &g.ctx, m, m, n, nonce, ad.data(), ad.size(), tag, kTagBytes);
+  COVAR_ASSERT(imb_get_errno(mgr) == 0, "AES-256-GCM encryption failed (libipsec-mb): {}",
+               imb_get_strerror(imb_get_errno(mgr)));
 }
 
 bool aes_gcm_open(uint8_t* m, size_t n, const uint8_t* tag, std::span<const uint8_t> ad, const uint8_t* nonce,
                   const Key& key) {
-  EVP_CIPHER_CTX* c = evp();
-  int len = 0;
-  return EVP_DecryptInit_ex(c, EVP_aes_256_gcm(), nullptr, key.data(), nonce) == 1 &&
-         EVP_DecryptUpdate(c, nullptr, &len, ad.data(), static_cast<int>(ad.size())) == 1 &&
-         (n == 0 || EVP_DecryptUpdate(c, m, &len, m, static_cast<int>(n)) == 1) &&
-         EVP_CIPHER_CTX_ctrl(c, EVP_CTRL_GCM_SET_TAG, 16, const_cast<uint8_t*>(tag)) == 1 &&
-         EVP_DecryptFinal_ex(c, m + n, &len) == 1;
+  Gcm& g = gcm();
+  IMB_MGR* mgr = g.with(key);
+  uint8_t computed[kTagBytes];
+  IMB_AES256_GCM_DEC(mgr, &g.expanded, &g.ctx, m, m, n, nonce, ad.data(), ad.size(), computed, kTagBytes);
+  if (imb_get_errno(mgr) == 0 && sodium_memcmp(computed, tag, kTagBytes) == 0) return true;
+  sodium_memzero(m, n);  // what a forged message decrypts to is never seen
+  return false;
 }
+#else
+// Built where libipsec-mb does not exist (it is x86-64 only), where libsodium 1.0.18 reports no
+// AES either: every message is sealed with XChaCha20-Poly1305.
+void aes_gcm_seal(uint8_t*, size_t, uint8_t*, std::span<const uint8_t>, const uint8_t*, const Key&) {
+  fail("AES-256-GCM needs covar built with libipsec-mb (x86-64; bash scripts/install-deps.sh)");
+}
+bool aes_gcm_open(uint8_t*, size_t, const uint8_t*, std::span<const uint8_t>, const uint8_t*, const Key&) {
+  return false;
+}
+#endif
 
 Key session_key(const Key& topic_key, Cipher c, const uint8_t* guid, const uint8_t* salt) {
   uint8_t msg[1 + 16 + kSaltBytes];
@@ -70,9 +109,13 @@ void init() {
   if (!ok) fail("libsodium could not be initialised (sodium_init)");
 }
 
-Cipher preferred_cipher() {
+bool aes_gcm_available() {
   init();
-  return crypto_aead_aes256gcm_is_available() ? Cipher::aes256gcm : Cipher::xchacha20poly1305;
+  return COVAR_HAVE_IPSEC_MB && crypto_aead_aes256gcm_is_available();
+}
+
+Cipher preferred_cipher() {
+  return aes_gcm_available() ? Cipher::aes256gcm : Cipher::xchacha20poly1305;
 }
 
 const char* cipher_name(Cipher c) {
@@ -130,9 +173,11 @@ bool Opener::open(std::span<uint8_t> sealed, std::span<const uint8_t> ad, const 
   uint8_t* h = sealed.data();
   const auto c = static_cast<Cipher>(h[0]);
   if (c != Cipher::aes256gcm && c != Cipher::xchacha20poly1305) return false;
-  if (c == Cipher::aes256gcm && !crypto_aead_aes256gcm_is_available()) {
+  if (c == Cipher::aes256gcm && !aes_gcm_available()) {
     static bool logged = false;
-    if (!logged) spdlog::error("a peer seals with AES-256-GCM, which this CPU cannot open (no AES-NI)");
+    if (!logged)
+      spdlog::error(
+          "a peer seals with AES-256-GCM, which this process cannot open (no AES-NI, or built without libipsec-mb)");
     logged = true;
     return false;
   }

@@ -1,4 +1,4 @@
-// Run traffic encryption and authentication (libsodium; AES-256-GCM through OpenSSL). INTERNAL.
+// Run traffic encryption and authentication (libsodium; AES-256-GCM through libipsec-mb). INTERNAL.
 //
 // Keys. master = BLAKE2b-256("covar-run-secret-v3" ‖ len ‖ run_id ‖ len ‖ secret); one key per
 // topic, K_topic = crypto_kdf_derive_from_key(master, topic id, "covarrun"); one key per sender and
@@ -11,7 +11,7 @@
 // AEAD nonce is seq (zero-padded to 12 or 24 bytes): the sender's counter, never reused under
 // one key, since every key is fresh (salt) and seq only grows. The AEAD's associated data is the
 // blob's header and the message's clear fields. Cipher: AES-256-GCM where the CPU has AES-NI
-// (crypto_aead_aes256gcm_is_available; computed by OpenSSL's EVP, which uses VAES where the CPU
+// (crypto_aead_aes256gcm_is_available; computed by libipsec-mb, which uses VAES where the CPU
 // has it), else XChaCha20-Poly1305 (libsodium); a receiver opens either (AES-GCM only where its
 // own CPU has AES-NI).
 //
@@ -45,7 +45,10 @@ inline constexpr size_t kOverhead = kHeaderBytes + kTagBytes;
 
 // Initialises libsodium (once, thread-safe); throws covar::Error if it cannot.
 void init();
-// What this process seals with: AES-256-GCM if the CPU supports it, else XChaCha20-Poly1305.
+// True when this process seals and opens AES-256-GCM: the CPU has AES-NI and PCLMULQDQ, and covar
+// was built with libipsec-mb (x86-64).
+bool aes_gcm_available();
+// What this process seals with: AES-256-GCM if aes_gcm_available(), else XChaCha20-Poly1305.
 Cipher preferred_cipher();
 const char* cipher_name(Cipher c);
 

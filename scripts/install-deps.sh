@@ -20,9 +20,8 @@ training=(
   libzip-dev
   # JIT kernels for the float GEMM tiles (model/gemm.cpp; docs/performance.md, "GEMM kernels")
   libxsmm-dev
-  # run traffic encryption and authentication (comm/crypto.h): libsodium, and OpenSSL's
-  # libcrypto for AES-256-GCM with VAES
-  libsodium-dev libssl-dev
+  # run traffic encryption and authentication (comm/crypto.h): libsodium (keys, XChaCha20-Poly1305)
+  libsodium-dev
   # images and video (imgproc, imgcodecs, videoio with the FFmpeg backend)
   libopencv-dev
   # transport: Cyclone DDS C API and idlc; expat reads a user's DDS XML to check it (comm/netplan.h)
@@ -52,6 +51,9 @@ fuzzing=(
   # clang and its runtimes for the libFuzzer targets (scripts/fuzz.sh, docs/fuzzing.md)
   clang libclang-rt-14-dev
 )
+
+# AES-256-GCM with VAES (comm/crypto.cpp): Intel's libipsec-mb, packaged for x86-64 only
+[[ $(dpkg --print-architecture) == amd64 ]] && training+=(libipsec-mb-dev)
 
 packages=("${training[@]}")
 for arg in "$@"; do

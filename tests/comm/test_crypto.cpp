@@ -1,4 +1,4 @@
-// The sealing of run traffic (comm/crypto.h): AES-256-GCM as computed through OpenSSL is the
+// The sealing of run traffic (comm/crypto.h): AES-256-GCM as computed through libipsec-mb is the
 // standard construction (libsodium's crypto_aead_aes256gcm opens it and vice versa); a sealed
 // message opens only with the right secret, run, associated data and sender; the replay rule.
 #include <gtest/gtest.h>
@@ -26,13 +26,17 @@ dds::Guid guid(uint8_t x) {
 
 TEST(Crypto, AesGcmIsTheStandardConstructionBothWays) {
   crypto::init();
-  if (!crypto_aead_aes256gcm_is_available()) GTEST_SKIP() << "no AES-NI: XChaCha20-Poly1305 only";
-  for (size_t n : {size_t{0}, size_t{1}, size_t{15}, size_t{16}, size_t{1000}, size_t{1} << 20}) {
+  if (!crypto::aes_gcm_available()) GTEST_SKIP() << "no AES-NI or no libipsec-mb: XChaCha20-Poly1305 only";
+  // Lengths around the 16-byte block and the 64- and 256-byte strides of the VAES code paths, and
+  // associated data of 25 + 12 bytes (the header and a message's clear fields) and longer.
+  const std::vector<size_t> lengths = {0, 1, 15, 16, 17, 63, 64, 65, 255, 256, 257, 1000, 4099, (1u << 20) + 5};
+  for (size_t i = 0; i < lengths.size(); ++i) {
+    const size_t n = lengths[i];
     crypto::Key key;
-    auto kb = random_bytes(32, 1);
+    auto kb = random_bytes(32, 1 + i % 3);  // the key changes, or stays, from one length to the next
     std::copy(kb.begin(), kb.end(), key.begin());
-    const auto nonce = random_bytes(12, 2), ad = random_bytes(37, 3), plain = random_bytes(n, 4);
-    // ours (OpenSSL EVP) vs libsodium on the same inputs: same ciphertext and tag
+    const auto nonce = random_bytes(12, 2), ad = random_bytes(i % 2 ? 37 : 300, 3), plain = random_bytes(n, 4);
+    // ours (libipsec-mb) vs libsodium on the same inputs: same ciphertext and tag
     std::vector<uint8_t> ours = plain, theirs(n), tag(16), their_tag(16);
     crypto::aead_seal(crypto::Cipher::aes256gcm, ours.data(), n, tag.data(), ad, nonce.data(), key);
     // libsodium's buffers are declared non-null, also when empty (UBSan): a byte stands in.
@@ -58,6 +62,8 @@ TEST(Crypto, AesGcmIsTheStandardConstructionBothWays) {
     else
       tag[0] ^= 1;
     EXPECT_FALSE(crypto::aead_open(crypto::Cipher::aes256gcm, bad.data(), n, tag.data(), ad, nonce.data(), key));
+    // and what it decrypted to is not left behind
+    EXPECT_EQ(std::count(bad.begin(), bad.end(), uint8_t{0}), static_cast<std::ptrdiff_t>(n)) << n;
   }
 }
 
