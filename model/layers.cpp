@@ -197,9 +197,11 @@ void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, in
   if (bias >= 0) {
     T* db = arena->grad(bias) + o0;
     Workspace::Frame f(ws);
-    const T* sum = chunked_row_sum<T>(f, rows, n, [&](int64_t r0, int64_t r1, T* part) {
-      for (int64_t r = r0; r < r1; ++r)
-        for (int o = 0; o < n; ++o) part[o] += dy[r * ldy + o];
+    const T* sum = chunked_row_sum<T>(f, rows, n, [&](int64_t r0, int64_t r1, T* __restrict part) {
+      for (int64_t r = r0; r < r1; ++r) {
+        const T* __restrict d = dy + r * ldy;
+        for (int o = 0; o < n; ++o) part[o] += d[o];
+      }
     });
     for (int o = 0; o < n; ++o) db[o] += sum[o];
   }
@@ -273,13 +275,18 @@ void LayerNorm<T>::backward(const T* x, const T* mean, const T* rstd, const T* d
     T* dw = arena->grad(weight);
     T* db = arena->grad(bias);
     Workspace::Frame f(arena->workspace());
-    const T* sum = chunked_row_sum<T>(f, rows, 2 * dim, [&](int64_t r0, int64_t r1, T* part) {
-      for (int64_t r = r0; r < r1; ++r)
+    const T* sum = chunked_row_sum<T>(f, rows, 2 * dim, [&](int64_t r0, int64_t r1, T* __restrict part) {
+      T* __restrict pb = part + dim;
+      for (int64_t r = r0; r < r1; ++r) {
+        const T* __restrict xr = x + r * dim;
+        const T* __restrict d = dy + r * dim;
+        const T mu = mean[r], rs = rstd[r];
         for (int c = 0; c < dim; ++c) {
-          const T n = (x[r * dim + c] - mean[r]) * rstd[r];
-          part[c] += dy[r * dim + c] * n;
-          part[dim + c] += dy[r * dim + c];
+          const T n = (xr[c] - mu) * rs;
+          part[c] += d[c] * n;
+          pb[c] += d[c];
         }
+      }
     });
     for (int c = 0; c < dim; ++c) dw[c] += sum[c], db[c] += sum[dim + c];
   }
@@ -359,9 +366,13 @@ void RMSNorm<T>::backward(const T* x, const T* rrms, const T* dy, T* dx, int64_t
   const T* w = arena->param(weight);
   T* dw = arena->grad(weight);
   Workspace::Frame f(arena->workspace());
-  const T* sum = chunked_row_sum<T>(f, rows, dim, [&](int64_t r0, int64_t r1, T* part) {
-    for (int64_t r = r0; r < r1; ++r)
-      for (int c = 0; c < dim; ++c) part[c] += dy[r * dim + c] * x[r * dim + c] * rrms[r];
+  const T* sum = chunked_row_sum<T>(f, rows, dim, [&](int64_t r0, int64_t r1, T* __restrict part) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const T* __restrict d = dy + r * dim;
+      const T* __restrict xr = x + r * dim;
+      const T s = rrms[r];
+      for (int c = 0; c < dim; ++c) part[c] += d[c] * xr[c] * s;
+    }
   });
   for (int c = 0; c < dim; ++c) dw[c] += sum[c];
   if (!dx) return;
@@ -421,9 +432,11 @@ void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, co
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
     for (int64_t r = r0; r < r1; ++r) {
       const int64_t m = mod_row[r];
-      const T* sh = shift + m * ld;
-      const T* sc = scale + m * ld;
-      for (int64_t c = 0; c < C; ++c) y[r * C + c] = x[r * C + c] * (T(1) + sc[c]) + sh[c];
+      const T* __restrict sh = shift + m * ld;
+      const T* __restrict sc = scale + m * ld;
+      const T* __restrict xr = x + r * C;
+      T* __restrict yr = y + r * C;
+      for (int64_t c = 0; c < C; ++c) yr[c] = xr[c] * (T(1) + sc[c]) + sh[c];
     }
   });
 }
@@ -434,16 +447,23 @@ void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mo
   // partial (table row m, [dshift | dscale]) per chunk; dx is elementwise.
   const int64_t M = table_rows(mod_row, rows);
   Workspace::Frame f(ws);
+  // Each row's loops through restrict pointers, so that they vectorise (the same operations per
+  // element, so the same bits).
   const T* sum = chunked_row_sum<T>(f, rows, M * 2 * C, [&](int64_t r0, int64_t r1, T* part) {
     for (int64_t r = r0; r < r1; ++r) {
       const int64_t m = mod_row[r];
-      const T* sc = scale + m * ld;
-      T* ps = part + m * 2 * C;
+      const T* __restrict sc = scale + m * ld;
+      const T* __restrict g = dy + r * C;
+      const T* __restrict xr = x + r * C;
+      T* __restrict ps = part + m * 2 * C;
+      T* __restrict pc = ps + C;
+      if (dx) {
+        T* __restrict d = dx + r * C;
+        for (int64_t c = 0; c < C; ++c) d[c] += g[c] * (T(1) + sc[c]);
+      }
       for (int64_t c = 0; c < C; ++c) {
-        const T g = dy[r * C + c];
-        if (dx) dx[r * C + c] += g * (T(1) + sc[c]);
-        ps[c] += g;
-        ps[C + c] += g * x[r * C + c];
+        ps[c] += g[c];
+        pc[c] += g[c] * xr[c];
       }
     }
   });
@@ -459,8 +479,10 @@ void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t
                             int64_t C) {
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
     for (int64_t r = r0; r < r1; ++r) {
-      const T* g = gate + int64_t(mod_row[r]) * ld;
-      for (int64_t c = 0; c < C; ++c) out[r * C + c] += g[c] * y[r * C + c];
+      const T* __restrict g = gate + int64_t(mod_row[r]) * ld;
+      const T* __restrict yr = y + r * C;
+      T* __restrict o = out + r * C;
+      for (int64_t c = 0; c < C; ++c) o[c] += g[c] * yr[c];
     }
   });
 }
@@ -473,12 +495,15 @@ void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_
   const T* sum = chunked_row_sum<T>(f, rows, M * C, [&](int64_t r0, int64_t r1, T* part) {
     for (int64_t r = r0; r < r1; ++r) {
       const int64_t m = mod_row[r];
-      const T* g = gate + m * ld;
-      T* pg = part + m * C;
-      for (int64_t c = 0; c < C; ++c) {
-        if (dy) dy[r * C + c] += g[c] * dout[r * C + c];
-        pg[c] += dout[r * C + c] * y[r * C + c];
+      const T* __restrict g = gate + m * ld;
+      const T* __restrict d = dout + r * C;
+      const T* __restrict yr = y + r * C;
+      T* __restrict pg = part + m * C;
+      if (dy) {
+        T* __restrict dyr = dy + r * C;
+        for (int64_t c = 0; c < C; ++c) dyr[c] += g[c] * d[c];
       }
+      for (int64_t c = 0; c < C; ++c) pg[c] += d[c] * yr[c];
     }
   });
   if (dgate)

@@ -84,19 +84,21 @@ struct Embedding {
 
 // ---- adaLN modulation and gated residuals -----------------------------------------------------
 // Row r of x (R, C) uses modulation row mod_row[r] of the tables shift/scale (M, C; row stride
-// ld). y = x·(1 + scale) + shift.
+// ld). y = x·(1 + scale) + shift; y overlaps none of the inputs.
 template <class T>
 void modulate_forward(const T* x, const T* shift, const T* scale, int64_t ld, const int32_t* mod_row, T* y,
                       int64_t rows, int64_t C);
-// dx += dy·(1+scale); dshift[m] += Σ_r dy; dscale[m] += Σ_r dy·x (tables with the same ld).
+// dx += dy·(1+scale); dshift[m] += Σ_r dy; dscale[m] += Σ_r dy·x (tables with the same ld). dx
+// overlaps none of the inputs.
 template <class T>
 void modulate_backward(const T* x, const T* scale, int64_t ld, const int32_t* mod_row, const T* dy, T* dx, T* dshift,
                        T* dscale, int64_t rows, int64_t C, Workspace& ws);
-// out += gate[mod_row[r]] · y (in place on the residual stream).
+// out += gate[mod_row[r]] · y (in place on the residual stream; out overlaps neither input).
 template <class T>
 void gated_residual_forward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row, T* out, int64_t rows,
                             int64_t C);
-// dy += gate·dout; dgate[m] += Σ_r dout·y. (The residual's own dx += dout is the caller's.)
+// dy += gate·dout; dgate[m] += Σ_r dout·y. (The residual's own dx += dout is the caller's.) dy
+// overlaps none of the inputs.
 template <class T>
 void gated_residual_backward(const T* y, const T* gate, int64_t ld, const int32_t* mod_row, const T* dout, T* dy,
                              T* dgate, int64_t rows, int64_t C, Workspace& ws);
