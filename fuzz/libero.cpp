@@ -8,9 +8,11 @@
 
 #include "data/libero.h"
 #include "fuzz.h"
+#include "hdf5_free_lists.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   using namespace covar;
+  fuzz::keep_hdf5_free_lists();
   fuzz::expect_covar_error_or_success([&] {
     data::LiberoTaskInfo info;
     data::read_libero_image(std::span<const uint8_t>(data, size), "fuzz_demo.hdf5", true, &info);

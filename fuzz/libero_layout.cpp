@@ -8,6 +8,7 @@
 
 #include "data/libero.h"
 #include "fuzz.h"
+#include "hdf5_free_lists.h"
 
 namespace {
 
@@ -125,6 +126,7 @@ std::vector<uint8_t> make_image(FuzzedDataProvider& in) {
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   using namespace covar;
   data::silence_hdf5_errors();
+  fuzz::keep_hdf5_free_lists();
   FuzzedDataProvider in(data, size);
   const bool images = in.ConsumeBool();
   const std::vector<uint8_t> image = make_image(in);

@@ -21,7 +21,11 @@ CC=clang CXX=clang++ cmake -S . -B build-fuzz -G Ninja -DCMAKE_BUILD_TYPE=RelWit
   -DCOVAR_FUZZ=ON "${launcher[@]}" >/dev/null
 cmake --build build-fuzz -j "$(nproc)"
 
-export ASAN_OPTIONS=detect_leaks=1:abort_on_error=0:symbolize=1
+# allocator_may_return_null: a C library's malloc of an absurd size (HDF5's metadata cache on a
+# corrupt file asks for 128 TiB) returns NULL to it, as in a normal process, and the library's error
+# path is what gets tested; covar's own `new` of such a size is still reported (ASan's throwing
+# operator new reports out-of-memory whatever this flag says).
+export ASAN_OPTIONS=detect_leaks=1:abort_on_error=0:symbolize=1:allocator_may_return_null=1
 export UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1
 export LSAN_OPTIONS=suppressions=$PWD/fuzz/lsan.supp:print_suppressions=0  # HDF5's own leaks
 failed=0
