@@ -101,6 +101,9 @@ class Coordinator {
                 nlohmann::json& last_metrics);
   void prepare_run_dir();
   void prepare_data();
+  // The resolved table with the data keys as workers are sent them: data.path (the run's
+  // generated dataset when the config names none) and data.text_embeddings, absolute.
+  toml::table with_absolute_data_paths(toml::table resolved) const;
   StageModel make_model(StageKind k) const;
   void init_stage(size_t si, StageModel& m);
   // The inference weights (EMA per ema.use_for_inference) of checkpoint `ckpt`, tensors whose
@@ -228,13 +231,7 @@ void Coordinator::check_config_change() {
     } catch (const Error&) {
       // Not a valid run config for this build: compared as written, so the difference shows.
     }
-    // The data paths as prepare_data() writes them (absolute).
-    toml::table now = rc_.resolved;
-    if (!now.contains("data")) now.insert("data", toml::table{});
-    now["data"].as_table()->insert_or_assign(
-        "path", fs::absolute(rc_.data_path.empty() ? dir_.data() : fs::path(rc_.data_path)).string());
-    if (!rc_.text_embeddings.empty())
-      now["data"].as_table()->insert_or_assign("text_embeddings", fs::absolute(rc_.text_embeddings).string());
+    const toml::table now = with_absolute_data_paths(rc_.resolved);  // as prepare_data() will write it
     const auto all = config_differences(before, now);
     const auto risky = config_differences(before, now, kResumeSafeKeys);
     if (all.size() > risky.size())
@@ -270,19 +267,24 @@ void Coordinator::prepare_data() {
       progress_->message(fmt::format("generated {} episodes, {} frames", rep.episodes, rep.frames));
     }
   }
-  path = fs::absolute(path).string();
+  // Workers read the dataset from the same absolute path (from here on rc_ holds it too).
+  rc_.resolved = with_absolute_data_paths(std::move(rc_.resolved));
+  path = rc_.resolved["data"]["path"].value_or(std::string());
+  if (const auto emb = rc_.resolved["data"]["text_embeddings"].value<std::string>()) rc_.text_embeddings = *emb;
+  rc_.data_path = path;
   ds_ = std::make_unique<data::Dataset>(data::open_dataset(path));
-  // Workers read the dataset from the same absolute path.
-  if (!rc_.resolved.contains("data")) rc_.resolved.insert("data", toml::table{});
-  rc_.resolved["data"].as_table()->insert_or_assign("path", path);
-  if (!rc_.text_embeddings.empty()) {
-    rc_.text_embeddings = fs::absolute(rc_.text_embeddings).string();
-    rc_.resolved["data"].as_table()->insert_or_assign("text_embeddings", rc_.text_embeddings);
-  }
-  rc_.data_path = path;  // from here on the absolute path the workers are sent
   data_spec_ = DataSpec{generated ? "generated" : "files", path, hex64(data::content_hash(*ds_))};
   config_text_ = to_toml_string(rc_.resolved);
   runner_ = std::make_unique<JobRunner>(rc_.job(), *ds_);
+}
+
+toml::table Coordinator::with_absolute_data_paths(toml::table resolved) const {
+  if (!resolved.contains("data")) resolved.insert("data", toml::table{});
+  toml::table& data = *resolved["data"].as_table();
+  data.insert_or_assign("path", fs::absolute(rc_.data_path.empty() ? dir_.data() : fs::path(rc_.data_path)).string());
+  if (!rc_.text_embeddings.empty())
+    data.insert_or_assign("text_embeddings", fs::absolute(rc_.text_embeddings).string());
+  return resolved;
 }
 
 StageModel Coordinator::make_model(StageKind k) const {
@@ -314,7 +316,7 @@ void Coordinator::init_stage(size_t si, StageModel& m) {
   else
     m.refine->init_parameters(rc_.seed + 1000 * uint64_t(k));
   const bool first = si == 0;
-  if (k == StageKind::kCotrain && !first && rc_.stages[si - 1].name == "video_pretrain") {
+  if (k == StageKind::kCotrain && !first && rc_.stage_kinds[si - 1] == StageKind::kVideoPretrain) {
     // The video DiT (and text encoder) start from the pretrain stage's final weights (its EMA
     // with ema.use_for_inference).
     load_weights_by_name(dir_.stages() / "video_pretrain", m.arena(), {"video.", "text."});
