@@ -4,8 +4,9 @@
 // others with nothing but a copy of the join file (one finds the data at the coordinator's path,
 // one regenerates it with --data), one worker is SIGKILLed mid-run and started again on its host,
 // and the weights are bit for bit those of `--workers 0`. A second run shapes every link (tc: netem where the kernel
-// has it, else a 1 Gbit/s token bucket) and has an outsider in a fourth namespace, which knows the domain and partition
-// but not the secret, try to join, read and inject: it gets nothing.
+// has it, else a 1 Gbit/s token bucket and, where nftables is installed, loss: each host drops one
+// UDP datagram in kLossOneIn it receives) and has an outsider in a fourth namespace, which knows
+// the domain and partition but not the secret, try to join, read and inject: it gets nothing.
 //
 // Needs root and iproute2 (CI runs as root); skipped with the reason otherwise. Every namespace
 // is this test process's own (named after its PID) and removed in TearDown, so concurrent runs
@@ -36,11 +37,22 @@ std::string read(const fs::path& p) {
   return covar::testing::read_file(p);
 }
 
-std::string find_ip() {
-  for (const char* p : {"/usr/sbin/ip", "/sbin/ip", "/usr/bin/ip", "/bin/ip"})
+std::string find_tool(std::initializer_list<const char*> paths) {
+  for (const char* p : paths)
     if (::access(p, X_OK) == 0) return p;
   return "";
 }
+std::string find_ip() {
+  return find_tool({"/usr/sbin/ip", "/sbin/ip", "/usr/bin/ip", "/bin/ip"});
+}
+std::string find_nft() {
+  return find_tool({"/usr/sbin/nft", "/sbin/nft", "/usr/bin/nft"});
+}
+
+// The loss of the shaped links without netem: one UDP datagram in this many, drawn at random by
+// nftables (numgen random) at each host's input hook, so the sender sees no error, as on a wire.
+// Ten times the 0.1%, so that a tiny run of ~10⁴ datagrams loses dozens of them.
+constexpr int kLossOneIn = 100;
 
 class MultiHost : public ::testing::Test {
  protected:
@@ -87,7 +99,9 @@ class MultiHost : public ::testing::Test {
   }
 
   // Shapes the host's link: netem (1 Gbit/s, 0.5 ms, 0.1% loss) when the kernel has it, else a
-  // token bucket at 1 Gbit/s. Returns what was applied.
+  // token bucket at 1 Gbit/s and, with nftables, random loss of 1/kLossOneIn of the UDP datagrams
+  // the host receives (lossy_ records the hosts, whose drop counters dropped() reads). Returns
+  // what was applied.
   std::string shape(const std::string& ns) {
     const std::string dev = ifname_.at(ns);
     if (ip({"netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "netem", "rate", "1gbit", "delay", "0.5ms",
@@ -97,7 +111,31 @@ class MultiHost : public ::testing::Test {
                   "256kb", "latency", "50ms"}),
               0)
         << read(log());
-    return "tbf 1gbit (this kernel has no netem: no delay or loss)";
+    const std::string nft = find_nft();
+    if (nft.empty()) return "tbf 1gbit (this kernel has no netem and nftables is not installed: no delay or loss)";
+    EXPECT_EQ(ip({"netns", "exec", ns, nft, "add", "table", "inet", "covarloss"}), 0) << read(log());
+    EXPECT_EQ(ip({"netns", "exec", ns, nft, "add", "chain", "inet", "covarloss", "in", "{", "type", "filter", "hook",
+                  "input", "priority", "0", ";", "}"}),
+              0)
+        << read(log());
+    EXPECT_EQ(ip({"netns", "exec", ns, nft, "add", "rule", "inet", "covarloss", "in", "meta", "l4proto", "udp",
+                  "numgen", "random", "mod", std::to_string(kLossOneIn), "0", "counter", "drop"}),
+              0)
+        << read(log());
+    lossy_.push_back(ns);
+    return "tbf 1gbit, nftables loss 1/" + std::to_string(kLossOneIn) + " (this kernel has no netem: no delay)";
+  }
+  // UDP datagrams the loss rule of every lossy host dropped.
+  int64_t dropped() {
+    int64_t n = 0;
+    for (const auto& ns : lossy_) {
+      const fs::path out = dir_ / ("nft-" + ns + ".txt");
+      EXPECT_EQ(wait(in(ns, find_nft(), {"list", "table", "inet", "covarloss"}, out), 30), 0) << read(out);
+      std::smatch m;
+      const std::string text = read(out);
+      if (std::regex_search(text, m, std::regex("counter packets ([0-9]+)"))) n += std::stoll(m[1].str());
+    }
+    return n;
   }
 
   pid_t in(const std::string& ns, const std::string& exe, const std::vector<std::string>& args, const fs::path& out,
@@ -150,6 +188,7 @@ class MultiHost : public ::testing::Test {
   fs::path dir_;
   std::vector<std::string> made_;
   std::map<std::string, std::string> ifname_;
+  std::vector<std::string> lossy_;  // hosts with the nftables loss rule
 };
 
 TEST_F(MultiHost, WorkersOnOtherHostsMatchTheInProcessRunThroughAKill) {
@@ -236,6 +275,11 @@ TEST_F(MultiHost, ShapedLinksStillMatchAndAnOutsiderOnTheNetworkGetsNothing) {
   EXPECT_EQ(wait(coord), 0) << read(dir_ / "c.txt");
   EXPECT_EQ(wait(a), 0) << read(dir_ / "w1.txt");
   EXPECT_EQ(final_hashes(ref), final_hashes(run)) << shaping;
+  if (!lossy_.empty()) {  // the loss happened: the run matched through DDS's retransmissions
+    const int64_t lost = dropped();
+    RecordProperty("datagrams_dropped", std::to_string(lost));
+    EXPECT_GT(lost, 0) << shaping;
+  }
   const std::string said = read(hout);
   // It was refused, could not open what it captured, and what it sent was dropped.
   EXPECT_NE(said.find("join: the Join does not open: wrong run secret"), std::string::npos) << said;
