@@ -109,6 +109,8 @@ std::string network_xml(const NetInterface& iface, const std::vector<std::string
   const int mtu = iface.mtu > 0 ? iface.mtu : 1500;
   const int frag = std::clamp((mtu - 156) & ~15, 512, 60000);
   const int msg = std::clamp(std::max(frag, 14720), frag, 65500);
+  // Loss recovery in milliseconds, not Cyclone's 100 ms before a NACK and 3 s before another: a
+  // step waits for every one of thousands of fragments (docs/multihost.md, "Loss").
   std::string peer_xml;
   for (const auto& p : peers) peer_xml += fmt::format("        <Peer Address=\"{}\"/>\n", p);
   return fmt::format(R"(<?xml version="1.0" encoding="UTF-8"?>
@@ -132,6 +134,9 @@ std::string network_xml(const NetInterface& iface, const std::vector<std::string
     </Discovery>
     <Internal>
       <SocketReceiveBufferSize min="default" max="32MiB"/>
+      <HeartbeatInterval min="2ms" minsched="5ms" max="100ms">10ms</HeartbeatInterval>
+      <NackDelay>2ms</NackDelay>
+      <AutoReschedNackDelay>50ms</AutoReschedNackDelay>
     </Internal>
   </Domain>
 </CycloneDDS>

@@ -42,8 +42,6 @@ testing=(
   # reference BLAS runs ~3 GFLOP/s: both OpenBLAS builds, which bench/torch_baseline.py tries in
   # turn (and `covar bench` measures as the library SGEMM); covar's own products do not use them
   python3-torch libopenblas0-openmp libopenblas0-pthread
-  # the multi-host test's lossy links where the kernel has no netem (tests/trainer/test_multihost.cpp)
-  nftables
 )
 formatting=(
   # the formatting check of CI (scripts/check-format.sh, .clang-format)

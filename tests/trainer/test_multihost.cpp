@@ -3,10 +3,11 @@
 // issue 16 item 7). The coordinator listens in one (`covar train --listen`), workers join from two
 // others with nothing but a copy of the join file (one finds the data at the coordinator's path,
 // one regenerates it with --data), one worker is SIGKILLed mid-run and started again on its host,
-// and the weights are bit for bit those of `--workers 0`. A second run shapes every link (tc: netem where the kernel
-// has it, else a 1 Gbit/s token bucket and, where nftables is installed, loss: each host drops one
-// UDP datagram in kLossOneIn it receives) and has an outsider in a fourth namespace, which knows
-// the domain and partition but not the secret, try to join, read and inject: it gets nothing.
+// and the weights are bit for bit those of `--workers 0`. A second run shapes every link (1 Gbit/s,
+// 0.5 ms, 0.1% loss: tc netem where the kernel has it, else a tc token bucket for the rate and
+// link_hub, netem in user space, for the delay and the loss) and has an outsider in a fourth
+// namespace, which knows the domain and partition but not the secret, try to join, read and
+// inject: it gets nothing.
 //
 // Needs root and iproute2 (CI runs as root); skipped with the reason otherwise. Every namespace
 // is this test process's own (named after its PID) and removed in TearDown, so concurrent runs
@@ -31,28 +32,18 @@ using Clock = std::chrono::steady_clock;
 
 const std::string kCovar = COVAR_BINARY;
 const std::string kPeer = COMM_PEER_EXE;
+const std::string kLinkHub = LINK_HUB_EXE;
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
 std::string read(const fs::path& p) {
   return covar::testing::read_file(p);
 }
 
-std::string find_tool(std::initializer_list<const char*> paths) {
-  for (const char* p : paths)
+std::string find_ip() {
+  for (const char* p : {"/usr/sbin/ip", "/sbin/ip", "/usr/bin/ip", "/bin/ip"})
     if (::access(p, X_OK) == 0) return p;
   return "";
 }
-std::string find_ip() {
-  return find_tool({"/usr/sbin/ip", "/sbin/ip", "/usr/bin/ip", "/bin/ip"});
-}
-std::string find_nft() {
-  return find_tool({"/usr/sbin/nft", "/sbin/nft", "/usr/bin/nft"});
-}
-
-// The loss of the shaped links without netem: one UDP datagram in this many, drawn at random by
-// nftables (numgen random) at each host's input hook, so the sender sees no error, as on a wire.
-// Ten times the issue's 0.1%, so that a tiny run of ~10⁴ datagrams loses dozens of them.
-constexpr int kLossOneIn = 100;
 
 class MultiHost : public ::testing::Test {
  protected:
@@ -90,7 +81,11 @@ class MultiHost : public ::testing::Test {
     EXPECT_EQ(ip({"link", "add", here, "type", "veth", "peer", "name", there}), 0) << read(log());
     EXPECT_EQ(ip({"link", "set", here, "netns", ns}), 0) << read(log());
     EXPECT_EQ(ip({"link", "set", there, "netns", hub_}), 0) << read(log());
-    EXPECT_EQ(ip({"-n", hub_, "link", "set", there, "master", "br0", "up"}), 0) << read(log());
+    if (bridged_)
+      EXPECT_EQ(ip({"-n", hub_, "link", "set", there, "master", "br0", "up"}), 0) << read(log());
+    else
+      EXPECT_EQ(ip({"-n", hub_, "link", "set", there, "up"}), 0) << read(log());
+    ports_.push_back(there);
     EXPECT_EQ(ip({"-n", ns, "addr", "add", "10.250.0." + std::to_string(n) + "/24", "dev", here}), 0) << read(log());
     EXPECT_EQ(ip({"-n", ns, "link", "set", here, "up"}), 0) << read(log());
     EXPECT_EQ(ip({"-n", ns, "link", "set", "lo", "up"}), 0) << read(log());
@@ -98,44 +93,41 @@ class MultiHost : public ::testing::Test {
     return ns;
   }
 
-  // Shapes the host's link: netem (1 Gbit/s, 0.5 ms, 0.1% loss) when the kernel has it, else a
-  // token bucket at 1 Gbit/s and, with nftables, random loss of 1/kLossOneIn of the UDP datagrams
-  // the host receives (lossy_ records the hosts, whose drop counters dropped() reads). Returns
-  // what was applied.
-  std::string shape(const std::string& ns) {
-    const std::string dev = ifname_.at(ns);
-    if (ip({"netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "netem", "rate", "1gbit", "delay", "0.5ms",
-            "loss", "0.1%"}) == 0)
-      return "netem 1gbit 0.5ms 0.1%";
-    EXPECT_EQ(ip({"netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "tbf", "rate", "1gbit", "burst",
-                  "256kb", "latency", "50ms"}),
-              0)
-        << read(log());
-    const std::string nft = find_nft();
-    if (nft.empty()) return "tbf 1gbit (this kernel has no netem and nftables is not installed: no delay or loss)";
-    EXPECT_EQ(ip({"netns", "exec", ns, nft, "add", "table", "inet", "covarloss"}), 0) << read(log());
-    EXPECT_EQ(ip({"netns", "exec", ns, nft, "add", "chain", "inet", "covarloss", "in", "{", "type", "filter", "hook",
-                  "input", "priority", "0", ";", "}"}),
-              0)
-        << read(log());
-    EXPECT_EQ(ip({"netns", "exec", ns, nft, "add", "rule", "inet", "covarloss", "in", "meta", "l4proto", "udp",
-                  "numgen", "random", "mod", std::to_string(kLossOneIn), "0", "counter", "drop"}),
-              0)
-        << read(log());
-    lossy_.push_back(ns);
-    return "tbf 1gbit, nftables loss 1/" + std::to_string(kLossOneIn) + " (this kernel has no netem: no delay)";
+  // True when this kernel has netem (tried on the hub's bridge, then removed).
+  bool have_netem() {
+    if (ip({"netns", "exec", hub_, "tc", "qdisc", "add", "dev", "br0", "root", "netem", "delay", "1ms"}) != 0)
+      return false;
+    ip({"netns", "exec", hub_, "tc", "qdisc", "del", "dev", "br0", "root"});
+    return true;
   }
-  // UDP datagrams the loss rule of every lossy host dropped.
-  int64_t dropped() {
-    int64_t n = 0;
-    for (const auto& ns : lossy_) {
-      const fs::path out = dir_ / ("nft-" + ns + ".txt");
-      EXPECT_EQ(wait(in(ns, find_nft(), {"list", "table", "inet", "covarloss"}, out), 30), 0) << read(out);
-      std::smatch m;
-      const std::string text = read(out);
-      if (std::regex_search(text, m, std::regex("counter packets ([0-9]+)"))) n += std::stoll(m[1].str());
-    }
-    return n;
+  // Shapes the host's link: netem, 1 Gbit/s with 0.5 ms and 0.1% loss, or (netem = false) a token
+  // bucket at 1 Gbit/s, the delay and the loss being link_hub's (start_hub).
+  void shape(const std::string& ns, bool netem) {
+    const std::string dev = ifname_.at(ns);
+    if (netem)
+      EXPECT_EQ(ip({"netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "netem", "rate", "1gbit", "delay",
+                    "0.5ms", "loss", "0.1%"}),
+                0)
+          << read(log());
+    else
+      EXPECT_EQ(ip({"netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "tbf", "rate", "1gbit", "burst",
+                    "256kb", "latency", "50ms"}),
+                0)
+          << read(log());
+  }
+  // link_hub in the hub namespace over the hosts' unbridged ends: every frame delayed by 0.5 ms,
+  // one in 1000 dropped. Returns its PID once it has opened every port.
+  pid_t start_hub() {
+    std::vector<std::string> args = {"--delay-us", "500", "--loss-one-in", "1000",
+                                     "--seed",     "1",   "--stats",       (dir_ / "hub-stats.txt").string()};
+    args.insert(args.end(), ports_.begin(), ports_.end());
+    const pid_t h = in(hub_, kLinkHub, args, dir_ / "hub.txt");
+    const auto deadline = Clock::now() + std::chrono::seconds(30);
+    while (read(dir_ / "hub.txt").find("ready") == std::string::npos && Clock::now() < deadline &&
+           !covar::testing::has_exited(h))
+      std::this_thread::sleep_for(std::chrono::milliseconds(10));  // polling the hub's output file
+    EXPECT_NE(read(dir_ / "hub.txt").find("ready"), std::string::npos) << read(dir_ / "hub.txt");
+    return h;
   }
 
   pid_t in(const std::string& ns, const std::string& exe, const std::vector<std::string>& args, const fs::path& out,
@@ -188,7 +180,8 @@ class MultiHost : public ::testing::Test {
   fs::path dir_;
   std::vector<std::string> made_;
   std::map<std::string, std::string> ifname_;
-  std::vector<std::string> lossy_;  // hosts with the nftables loss rule
+  bool bridged_ = true;             // host() puts the hub's end on br0; else link_hub joins them
+  std::vector<std::string> ports_;  // the hub's ends of the hosts' links
 };
 
 TEST_F(MultiHost, WorkersOnOtherHostsMatchTheInProcessRunThroughAKill) {
@@ -249,9 +242,13 @@ TEST_F(MultiHost, ShapedLinksStillMatchAndAnOutsiderOnTheNetworkGetsNothing) {
   // 150 co-training steps: the run is still on when the outsider injects.
   const std::string longer = "stages.cotrain.steps=150";
   const fs::path ref = reference({longer});
+  const bool netem = have_netem();
+  bridged_ = netem;
   const std::string c = host("c", 1), w1 = host("w1", 2), x = host("x", 4);
-  std::string shaping;
-  for (const auto& ns : {c, w1, x}) shaping = shape(ns);
+  for (const auto& ns : {c, w1, x}) shape(ns, netem);
+  const pid_t hub = netem ? -1 : start_hub();
+  const std::string shaping =
+      netem ? "netem 1gbit 0.5ms 0.1%" : "tbf 1gbit, link_hub 0.5 ms 0.1% (this kernel has no netem)";
   RecordProperty("shaping", shaping);
   const fs::path run = dir_ / "run";
   const pid_t coord = in(c, kCovar,
@@ -275,10 +272,19 @@ TEST_F(MultiHost, ShapedLinksStillMatchAndAnOutsiderOnTheNetworkGetsNothing) {
   EXPECT_EQ(wait(coord), 0) << read(dir_ / "c.txt");
   EXPECT_EQ(wait(a), 0) << read(dir_ / "w1.txt");
   EXPECT_EQ(final_hashes(ref), final_hashes(run)) << shaping;
-  if (!lossy_.empty()) {  // the loss happened: the run matched through DDS's retransmissions
-    const int64_t lost = dropped();
-    RecordProperty("datagrams_dropped", std::to_string(lost));
-    EXPECT_GT(lost, 0) << shaping;
+  if (hub > 0) {  // the delay and the loss happened: the run matched through DDS's retransmissions
+    ASSERT_EQ(::kill(hub, SIGTERM), 0);
+    EXPECT_EQ(wait(hub, 30), 0) << read(dir_ / "hub.txt");
+    const std::string stats = read(dir_ / "hub-stats.txt");
+    RecordProperty("hub", stats);
+    std::smatch m;
+    ASSERT_TRUE(std::regex_search(
+        stats, m, std::regex("frames ([0-9]+) dropped ([0-9]+) delayed_us_max ([0-9]+) send_errors ([0-9]+)")))
+        << stats;
+    EXPECT_GT(std::stoll(m[1].str()), 10000) << stats;  // the run's traffic went through the hub
+    EXPECT_GT(std::stoll(m[2].str()), 0) << stats;      // and lost some of it
+    EXPECT_GE(std::stoll(m[3].str()), 500) << stats;    // late by at least the delay
+    EXPECT_EQ(m[4].str(), "0") << stats;
   }
   const std::string said = read(hout);
   // It was refused, could not open what it captured, and what it sent was dropped.
