@@ -23,8 +23,8 @@ void nonce_for(Cipher c, uint64_t seq, uint8_t* nonce) {
 // AES-256-GCM through Intel's Multi-Buffer Crypto for IPsec (libipsec-mb, Debian's
 // libipsec-mb-dev): the same construction as libsodium's crypto_aead_aes256gcm (96-bit nonce,
 // 128-bit tag), computed by the widest code path the CPU has (VAES + VPCLMULQDQ on AVX-512:
-// 17 GB/s on this machine against 4 GB/s through OpenSSL 3.0 and 1.7 through libsodium 1.0.18;
-// docs/protocol.md, "Cost of sealing"). Used only where libsodium also reports AES-NI, so AES never
+// 11-12 GiB/s on this machine, 4-5x OpenSSL 3.0's EVP and 7x libsodium 1.0.18; docs/protocol.md,
+// "Cost of sealing"). Used only where libsodium also reports AES-NI, so AES never
 // runs in software (table lookups). One manager and one expanded key per thread: a Sealer seals
 // every chunk of a topic under one key, so the key schedule is computed once per key.
 #if COVAR_HAVE_IPSEC_MB

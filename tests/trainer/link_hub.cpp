@@ -5,8 +5,10 @@
 // for a few hosts). Run it in the namespace that holds the hub ends of the hosts' veth pairs,
 // instead of a bridge:
 //   link_hub --delay-us 500 --loss-one-in 1000 --seed 1 --stats FILE IFACE...
-// It prints "ready" once every port is open. On SIGTERM it writes
-// "frames N dropped M delayed_us_max D send_errors E" to FILE and exits 0.
+// It prints "ready" once every port is open. On SIGTERM it writes "frames N dropped M
+// held_us_min A held_us_max B send_errors E" to FILE and exits 0: the frames it received, those it
+// dropped, the shortest and longest time a frame it sent on was held (measured from its arrival to
+// its sending), and the sends that failed.
 //
 // A veth hands a packet socket frames whose UDP checksum the sender left to "hardware"
 // (TP_STATUS_CSUMNOTREADY); sent on as they are, the receiver would drop them, so the hub
@@ -47,7 +49,7 @@ void on_term(int) {
 }
 
 struct Frame {
-  Clock::time_point due;
+  Clock::time_point arrived, due;
   size_t from;
   std::vector<uint8_t> bytes;
 };
@@ -141,7 +143,7 @@ int main(int argc, char** argv) {
   std::deque<Frame> queue;  // due times only grow: the delay is fixed
   const auto delay = std::chrono::microseconds(delay_us);
   uint64_t frames = 0, dropped = 0, send_errors = 0;
-  int64_t late_max_us = 0;
+  int64_t held_min_us = -1, held_max_us = 0;
   std::vector<uint8_t> buf(1 << 17);
   alignas(cmsghdr) char control[CMSG_SPACE(sizeof(tpacket_auxdata))];
   while (!g_stop) {
@@ -149,15 +151,17 @@ int main(int argc, char** argv) {
     const auto now = Clock::now();
     while (!queue.empty() && queue.front().due <= now) {
       const Frame& f = queue.front();
-      late_max_us = std::max<int64_t>(
-          late_max_us, std::chrono::duration_cast<std::chrono::microseconds>(now - f.due).count() + delay_us);
       for (size_t p = 0; p < ports.size(); ++p)
         if (p != f.from && ::send(ports[p].fd, f.bytes.data(), f.bytes.size(), 0) < 0) ++send_errors;
+      const int64_t held = std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - f.arrived).count();
+      held_min_us = held_min_us < 0 ? held : std::min(held_min_us, held);
+      held_max_us = std::max(held_max_us, held);
       queue.pop_front();
     }
     timespec wait{0, 50'000'000};  // at most 50 ms, so that a stop is seen
     if (!queue.empty()) {
-      const auto ns = std::chrono::duration_cast<std::chrono::nanoseconds>(queue.front().due - now).count();
+      const int64_t ns = std::max<int64_t>(
+          0, std::chrono::duration_cast<std::chrono::nanoseconds>(queue.front().due - Clock::now()).count());
       wait = {time_t(ns / 1'000'000'000), long(ns % 1'000'000'000)};
     }
     if (::ppoll(ports.data(), ports.size(), &wait, nullptr) < 0) {
@@ -183,7 +187,8 @@ int main(int argc, char** argv) {
           ++dropped;
           continue;
         }
-        Frame f{Clock::now() + delay, p, std::vector<uint8_t>(buf.begin(), buf.begin() + n)};
+        const auto arrived = Clock::now();
+        Frame f{arrived, arrived + delay, p, std::vector<uint8_t>(buf.begin(), buf.begin() + n)};
         for (cmsghdr* c = CMSG_FIRSTHDR(&m); c; c = CMSG_NXTHDR(&m, c)) {
           if (c->cmsg_level != SOL_PACKET || c->cmsg_type != PACKET_AUXDATA) continue;
           tpacket_auxdata aux;
@@ -196,9 +201,10 @@ int main(int argc, char** argv) {
   }
   if (!stats.empty()) {
     if (FILE* s = std::fopen(stats.c_str(), "w")) {
-      std::fprintf(s, "frames %llu dropped %llu delayed_us_max %lld send_errors %llu\n",
+      std::fprintf(s, "frames %llu dropped %llu held_us_min %lld held_us_max %lld send_errors %llu\n",
                    static_cast<unsigned long long>(frames), static_cast<unsigned long long>(dropped),
-                   static_cast<long long>(late_max_us), static_cast<unsigned long long>(send_errors));
+                   static_cast<long long>(std::max<int64_t>(0, held_min_us)), static_cast<long long>(held_max_us),
+                   static_cast<unsigned long long>(send_errors));
       std::fclose(s);
     }
   }

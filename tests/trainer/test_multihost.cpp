@@ -63,6 +63,7 @@ class MultiHost : public ::testing::Test {
   }
 
   void TearDown() override {
+    if (hub_pid_ > 0 && !covar::testing::has_exited(hub_pid_)) ::kill(hub_pid_, SIGTERM);  // a test that stopped early
     covar::testing::reap_children();
     for (const auto& ns : made_) ip({"netns", "del", ns});  // its veth ends go with it
     if (!dir_.empty() && !HasFailure()) fs::remove_all(dir_);
@@ -127,7 +128,7 @@ class MultiHost : public ::testing::Test {
            !covar::testing::has_exited(h))
       std::this_thread::sleep_for(std::chrono::milliseconds(10));  // polling the hub's output file
     EXPECT_NE(read(dir_ / "hub.txt").find("ready"), std::string::npos) << read(dir_ / "hub.txt");
-    return h;
+    return hub_pid_ = h;
   }
 
   pid_t in(const std::string& ns, const std::string& exe, const std::vector<std::string>& args, const fs::path& out,
@@ -182,6 +183,7 @@ class MultiHost : public ::testing::Test {
   std::map<std::string, std::string> ifname_;
   bool bridged_ = true;             // host() puts the hub's end on br0; else link_hub joins them
   std::vector<std::string> ports_;  // the hub's ends of the hosts' links
+  pid_t hub_pid_ = -1;              // link_hub, while it runs
 };
 
 TEST_F(MultiHost, WorkersOnOtherHostsMatchTheInProcessRunThroughAKill) {
@@ -279,12 +281,13 @@ TEST_F(MultiHost, ShapedLinksStillMatchAndAnOutsiderOnTheNetworkGetsNothing) {
     RecordProperty("hub", stats);
     std::smatch m;
     ASSERT_TRUE(std::regex_search(
-        stats, m, std::regex("frames ([0-9]+) dropped ([0-9]+) delayed_us_max ([0-9]+) send_errors ([0-9]+)")))
+        stats, m,
+        std::regex("frames ([0-9]+) dropped ([0-9]+) held_us_min ([0-9]+) held_us_max ([0-9]+) send_errors ([0-9]+)")))
         << stats;
     EXPECT_GT(std::stoll(m[1].str()), 10000) << stats;  // the run's traffic went through the hub
     EXPECT_GT(std::stoll(m[2].str()), 0) << stats;      // and lost some of it
-    EXPECT_GE(std::stoll(m[3].str()), 500) << stats;    // late by at least the delay
-    EXPECT_EQ(m[4].str(), "0") << stats;
+    EXPECT_GE(std::stoll(m[3].str()), 500) << stats;    // every frame it sent on was held the delay
+    EXPECT_EQ(m[5].str(), "0") << stats;
   }
   const std::string said = read(hout);
   // It was refused, could not open what it captured, and what it sent was dropped.
