@@ -7,6 +7,7 @@
 #include <filesystem>
 #include <mutex>
 
+#include "core/deadline.h"
 #include "core/error.h"
 #include "data/dataset.h"
 #include "data/sim.h"
@@ -86,6 +87,13 @@ void write_dataset(const std::string& file, hid_t parent, const char* name, hid_
 // ---- reading
 
 std::string read_string_attr(const std::string& file, hid_t obj, const char* name, const std::string& key) {
+  // HDF5 1.10.8 never returns from H5Aread of some corrupt variable-length strings (it loops in
+  // its global-heap code): past the deadline the process ends with this line instead of hanging.
+  const auto limit = hdf5_deadline();
+  const Deadline deadline(fmt::format("{}: {}: HDF5 did not return from reading the attribute in {} s (a corrupt "
+                                      "file?); gave up",
+                                      file, key, limit.count() / 1000.0),
+                          limit);
   if (H5Aexists(obj, name) <= 0) fail_key(file, key, "missing attribute");
   H5 attr(H5Aopen(obj, name, H5P_DEFAULT), H5Aclose);
   H5 type(H5Aget_type(attr.get()), H5Tclose);

@@ -18,6 +18,7 @@
 #include "fixtures.h"
 #include "testing/error_of.h"
 #include "testing/fixture_writers.h"
+#include "testing/process.h"
 
 namespace covar::data {
 namespace {
@@ -65,6 +66,27 @@ TEST(HostileInput, LiberoDatasetPastTheByteLimitIsRefusedBeforeReading) {
   ASSERT_TRUE(write_libero_with_image_dims(f, {100, 16384, 16384, 3}));
   EXPECT_ONE_LINE_WITH(error_of([&] { read_libero_file(f, true); }), "big.hdf5", "key 'data/demo_0/obs/agentview_rgb'",
                        "exceeds the limit of 4294967296 bytes");
+}
+
+// HDF5 1.10.8 never returns from H5Aread of this file's problem_info (a corrupt variable-length
+// string: it loops in its global-heap code; fuzz/known/libero/). Past the deadline (1 s here,
+// COVAR_HDF5_DEADLINE_S; 60 s by default) `covar data inspect` ends with one line naming the file
+// and the key, status 1, instead of hanging.
+TEST(HostileInput, LiberoAttributeThatHdf5NeverFinishesReadingEndsInOneLine) {
+#ifndef COVAR_BINARY
+  GTEST_SKIP() << "covar binary not built";
+#else
+  TempDir dir("hostile_libero_hang");
+  const fs::path file = dir / "demo.hdf5";
+  fs::copy_file(fs::path(COVAR_SOURCE_DIR) / "fuzz/known/libero/hdf5_vlen_attribute_hang", file);
+  const fs::path out = dir / "out.txt";
+  const pid_t pid =
+      covar::testing::spawn_process(COVAR_BINARY, {"data", "inspect", file.string()}, out, {"COVAR_HDF5_DEADLINE_S=1"});
+  EXPECT_EQ(covar::testing::wait_process(pid, 60, "covar data inspect"), 1);
+  std::string said = covar::testing::read_file(out);
+  while (!said.empty() && said.back() == '\n') said.pop_back();
+  EXPECT_ONE_LINE_WITH(said, "demo.hdf5", "data.attrs[problem_info]", "HDF5 did not return", "in 1 s");
+#endif
 }
 
 TEST(HostileInput, LiberoDatasetThatStoresNothingForItsShapeIsRefusedBeforeAllocating) {
