@@ -36,7 +36,8 @@ struct Watchdog {
         std::fflush(stderr);
         std::_Exit(1);  // the call that overran still holds its library's state: no unwinding
       }
-      cv.wait_until(lock, first->second.first);
+      const Clock::time_point when = first->second.first;  // a copy: the entry may go while we wait
+      cv.wait_until(lock, when);
     }
   }
 };
