@@ -123,12 +123,16 @@ class MultiHost : public ::testing::Test {
                                      "--seed",     "1",   "--stats",       (dir_ / "hub-stats.txt").string()};
     args.insert(args.end(), ports_.begin(), ports_.end());
     const pid_t h = in(hub_, kLinkHub, args, dir_ / "hub.txt");
-    const auto deadline = Clock::now() + std::chrono::seconds(30);
-    while (read(dir_ / "hub.txt").find("ready") == std::string::npos && Clock::now() < deadline &&
-           !covar::testing::has_exited(h))
-      std::this_thread::sleep_for(std::chrono::milliseconds(10));  // polling the hub's output file
-    EXPECT_NE(read(dir_ / "hub.txt").find("ready"), std::string::npos) << read(dir_ / "hub.txt");
+    EXPECT_TRUE(wait_for_text(dir_ / "hub.txt", "ready", h, 30)) << read(dir_ / "hub.txt");
     return hub_pid_ = h;
+  }
+
+  // Polls process pid's output file until it holds `text`; false if pid exits or s seconds pass.
+  bool wait_for_text(const fs::path& out, const std::string& text, pid_t pid, int s) {
+    const auto deadline = Clock::now() + std::chrono::seconds(s);
+    while (read(out).find(text) == std::string::npos && Clock::now() < deadline && !covar::testing::has_exited(pid))
+      std::this_thread::sleep_for(std::chrono::milliseconds(10));  // polling a file the process writes
+    return read(out).find(text) != std::string::npos;
   }
 
   pid_t in(const std::string& ns, const std::string& exe, const std::vector<std::string>& args, const fs::path& out,
@@ -266,9 +270,7 @@ TEST_F(MultiHost, ShapedLinksStillMatchAndAnOutsiderOnTheNetworkGetsNothing) {
                       "lease_ms=" + std::to_string(j.at("lease_ms").get<int>()), "coordinator=10.250.0.1", "forge=0",
                       "exit=1", "grad_wait_ms=300"},
                      hout);
-  const auto deadline = Clock::now() + std::chrono::seconds(60);
-  while (read(hout).find("join: ") == std::string::npos && Clock::now() < deadline && !covar::testing::has_exited(h))
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));  // polling the outsider's output file
+  wait_for_text(hout, "join: ", h, 60);  // the outsider has tried to join (its output says what it got, below)
   const pid_t a = in(w1, kCovar, {"worker", "--join", copy_join(run, "w1").string()}, dir_ / "w1.txt");
   EXPECT_EQ(wait(h, 180), 0) << read(hout);
   EXPECT_EQ(wait(coord), 0) << read(dir_ / "c.txt");
