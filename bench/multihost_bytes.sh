@@ -82,6 +82,7 @@ one_run() {
   for h in c $(seq -f 'w%g' 1 "$n"); do read -r t0[$h] r0[$h] < <(counters "$h"); done
   ip netns exec "${tag}c" "$covar" train configs/bench.toml --workers 0 --listen 10.250.0.1 --run-dir "$run" \
     "train.reduce=$mode" "train.min_workers=$n" "dds.peers=[${peers%,}]" "stages.0.steps=$s" "${common[@]}" \
+    dds.shared_memory=false \
     >"$work/c.txt" 2>&1 &
   coord=$!
   pids=("$coord")

@@ -14,7 +14,7 @@ add_custom_command(
 
 # The generated protocol code is compiled into covar_comm (BUILD_INTERFACE: the idlc target is not
 # exported; its header is installed beside comm/'s, cmake/install.cmake).
-add_library(covar_comm crypto.cpp dds.cpp session.cpp setup.cpp netplan.cpp coordinator.cpp worker.cpp inject.cpp ${loopback_cpp})
+add_library(covar_comm crypto.cpp dds.cpp session.cpp setup.cpp netplan.cpp shm.cpp coordinator.cpp worker.cpp inject.cpp ${loopback_cpp})
 target_link_libraries(covar_comm
   PUBLIC covar_core
   PRIVATE $<BUILD_INTERFACE:covar_protocol> CycloneDDS::ddsc PkgConfig::XXHASH PkgConfig::SODIUM PkgConfig::EXPAT)

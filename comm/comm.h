@@ -48,6 +48,10 @@ struct CommConfig {
   int max_blocking_ms = 10000;           // longest a write may block on a full reliable history
   int domain_id = -1;                    // -1: derived from run_id (domain_for_run)
   bool tune_malloc = true;               // process-wide mallopt so freed DDS buffers are reused, not re-faulted
+  // Workers on the coordinator's host (and user) take the parameters and pass gradient sums
+  // through shared memory, with only sealed notices over DDS (docs/protocol.md, "Same-host bulk
+  // path"). false: every byte over DDS, as to another host.
+  bool shared_memory = true;
   // Across hosts (docs/multihost.md; comm/netplan.h makes the XML). Both empty: loopback.
   std::string listen;                   // coordinator: dds.listen, the interface (name or IPv4 address) to use
   std::string coordinator;              // worker: the coordinator's address (the join file's); the interface
@@ -59,7 +63,7 @@ struct CommConfig {
   std::vector<std::string> peers;
 };
 // Reads the [dds] table: config, lease_ms, chunk_bytes, max_blocking_ms, domain_id, tune_malloc,
-// listen, interfaces, peers.
+// shared_memory, listen, interfaces, peers.
 void read_config(const ConfigNode& n, CommConfig& c);
 
 // Fails (covar::Error) with a one-line reason when run_id is not usable.
@@ -109,6 +113,8 @@ struct Traffic {
   uint64_t param_bytes_out = 0;
   uint64_t table_bytes_out = 0;  // publish_table()
   uint64_t grad_bytes_in = 0;
+  // Of the above, what went through shared memory (the same-host bulk path) instead of DDS.
+  uint64_t shared_bytes = 0;
 };
 
 enum class ControlKind : uint32_t { stop, shutdown, checkpoint };
@@ -293,6 +299,7 @@ struct Assignment {
   // sum starts at zero); next: the worker we pass our sum to (-1: the coordinator).
   bool chain = false;
   int64_t prev = -1, next = -1;
+  bool next_shared = false;  // the next worker (or the coordinator) maps our segment
 };
 
 enum class FoldStatus {
@@ -344,12 +351,16 @@ class WorkerLink {
   // only written into it while the worker is inside next() or receive_parameters().
   void attach_parameters(std::span<float> dest);
   // Assembles parameter version `version` into dest (size = Admission::param_count; attaches
-  // it); the version's own size, parameters_floats(), may be smaller (stages differ). Pass the
-  // same buffer every time: a newer version that arrives while waiting is assembled into it and
-  // reported as superseded; asking again for that version then returns at once.
+  // it), or finds it in the coordinator's shared memory: parameters() says where it is. The
+  // version's own size, parameters_floats(), may be smaller (stages differ). Pass the same buffer
+  // every time: a newer version that arrives while waiting is assembled into it and reported as
+  // superseded; asking again for that version then returns at once.
   ParamStatus receive_parameters(uint64_t version, std::span<float> dest, Millis timeout);
-  // The newest version that is complete in the attached buffer (-1: none), and its floats.
+  // The newest complete version (-1: none), its floats, and where it is: in the attached buffer,
+  // or, for a worker on the coordinator's host, in the coordinator's shared memory (valid until
+  // the next call of receive_parameters or next()).
   int64_t parameters_version() const;
+  std::span<const float> parameters() const;
   size_t parameters_floats() const;
   // The stage table (CoordinatorLink::publish_table), assembled into a buffer of the worker's own
   // (its size bounds what is accepted) the same way: attach it once, receive the version an
@@ -382,6 +393,10 @@ class WorkerLink {
   // gradient size), calling on_chunk(i) as chunk i arrives, in arrival order.
   FoldStatus receive_fold(const Assignment& a, std::span<float> dest, const std::function<void(size_t)>& on_chunk,
                           Millis timeout);
+  // Where a chain's sum should be added up (Assignment::chain): this worker's shared-memory segment
+  // when it is on the coordinator's host (then send_fold passes only a notice through DDS), else
+  // empty (keep the sum anywhere; it goes over DDS). Its size is Admission::param_count.
+  std::span<float> shared_sum_buffer();
   size_t chunk_count(size_t floats) const;  // chunks of a vector of that many floats
   size_t chunk_floats() const;
 

@@ -93,6 +93,13 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
   ws.attach(grad_r.read_condition(), kGradData);
   for (dds_entity_t e : {join_r.get(), reply_w.get(), assign_w.get(), params_w.get(), control_w.get()})
     ws.attach(e, kStatus);
+  if (cfg.shared_memory && o.param_count > 0) {
+    try {
+      params_seg = detail::Segment::create("covar-params", 2 * o.param_count);
+    } catch (const Error& e) {  // the kernel refused: everything goes over DDS
+      spdlog::warn("run {}: {}: workers on this host get everything over DDS", cfg.run_id, e.what());
+    }
+  }
   // Allocated and pre-faulted once: no per-step heap growth on the receive path.
   grads.assign(o.param_count * o.shard_count, 0.0f);
   send_buf.assign(detail::kMaxSealedChunk, 0);
@@ -227,13 +234,12 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds::Guid& f
     } else {
       while (workers.count(id)) ++id;
     }
-    WorkerRec w;
+    WorkerRec& w = workers[id];
     w.info = WorkerInfo{id, host, pid, threads};
     w.nonce = j.nonce;
     w.guid = from;
     w.join_pub = join_pub;
     w.challenge = crypto::random_u64();
-    workers.emplace(id, w);
     by_nonce.emplace(j.nonce, id);
     spdlog::info("run {}: admitted worker {} ({} pid {}, {} threads)", s.cfg.run_id, id, w.info.host, w.info.pid,
                  w.info.threads);
@@ -250,6 +256,7 @@ void CoordinatorLink::Impl::on_join(const covar_wire_Join& j, const dds::Guid& f
   crypto::BodyWriter b(pr.body);
   b.put(id).put(uint64_t{opt.param_count}).put(static_cast<uint32_t>(s.chunk_floats));
   b.put(workers.at(id).challenge).str(opt.data_spec).str(opt.config_text);
+  detail::write_ref(b, params_seg.ref());  // pid 0: no same-host bulk path
   replies.push_back(std::move(pr));
 }
 
@@ -302,12 +309,30 @@ void CoordinatorLink::Impl::on_ready(const covar_wire_Ready& r, const dds::Guid&
   crypto::BodyReader b(plain);
   const auto nonce = b.get<uint64_t>();
   const auto challenge = b.get<uint64_t>();
+  const auto mapped = b.get<uint8_t>();  // it mapped our parameter segment
+  const detail::SegmentRef out = detail::read_ref(b);
   // The echo of our challenge is the worker's proof: fresh, and only readable with the secret.
   if (!b.done() || nonce != it->second.nonce || challenge != it->second.challenge) {
     ++counters.unknown_sender;
     return;
   }
-  if (it->second.state == State::admitted) it->second.state = State::ready_pending;
+  WorkerRec& w = it->second;
+  if (w.state != State::admitted) return;
+  w.state = State::ready_pending;
+  // The same-host bulk path needs both directions: it mapped ours, we map its own.
+  if (mapped == 1 && params_seg && !out.empty() && out.floats >= opt.param_count) {
+    std::string why;
+    if (auto seg = detail::Segment::open(out, &why)) {
+      w.out = std::move(*seg);
+      w.shared = true;
+    } else {
+      spdlog::warn(
+          "run {}: worker {} ({} pid {}): its shared memory cannot be mapped ({}): it gets everything over DDS",
+          s.cfg.run_id, r.worker_id, w.info.host, w.info.pid, why);
+    }
+  }
+  spdlog::info("run {}: worker {}: bulk data {}", s.cfg.run_id, r.worker_id,
+               w.shared ? "through shared memory (same host)" : "over DDS");
 }
 
 void CoordinatorLink::Impl::check_ready() {
@@ -338,6 +363,8 @@ void CoordinatorLink::Impl::check_liveliness() {
                  it->second.info.pid);
     if (it->second.state == State::ready) events.gone.push_back(it->first);
     join_r.forget(it->second.join_pub);
+    // Events of this poll may point into its segment (its total): kept mapped until the next step.
+    if (it->second.out) retired.push_back(std::move(it->second.out));
     for (auto& st : shards)
       if (st.worker == static_cast<int64_t>(it->first) && !st.complete) st.worker = -1;
     by_nonce.erase(it->second.nonce);
@@ -367,6 +394,14 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
   if (g.chunk == detail::kReportChunk && g.shard == detail::kReducedShard) return on_unreachable(w->second, r);
   if (g.chunk == detail::kReportChunk) return on_report(g.shard, w->second, r);
   const detail::ChunkHeader h = detail::read_chunk_header(r);
+  if (g.chunk == detail::kSharedChunk) {
+    const detail::SegmentRef ref = detail::read_ref(r);
+    if (!r.done() || g.shard != detail::kReducedShard) {
+      ++counters.malformed;
+      return;
+    }
+    return on_shared_total(w->second, h, ref);
+  }
   const auto [step_of, worker_id, param_version, chunk_count, total_floats, sum, loss] = h;
   const std::span<const uint8_t> payload = r.rest();
   if (!r.ok() || payload.size() % sizeof(float) != 0) {
@@ -439,6 +474,58 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
     else
       events.shards.push_back(ShardGradient{step, g.shard, worker_id, st.version, all, st.loss});
   }
+}
+
+// The chain's total in the last worker's segment: the same checks as a chunk of it over DDS, then
+// the sum is read where it lies (it stays there until the worker's next assignment, which comes
+// after the next begin_step()) and checked against the sealed checksum.
+void CoordinatorLink::Impl::on_shared_total(WorkerRec& w, const detail::ChunkHeader& h, const detail::SegmentRef& ref) {
+  const size_t P = step_floats;
+  if (h.worker_id != w.info.worker_id) {
+    ++counters.unknown_sender;
+    return;
+  }
+  if (!step_started || h.step > step) {
+    ++counters.future;
+    return;
+  }
+  if (h.step < step) {
+    ++counters.stale;
+    return;
+  }
+  if (!w.shared || ref != w.out.ref() || h.total_floats != P || h.chunk_count != step_chunks) {
+    ++counters.malformed;
+    return;
+  }
+  if (!chain) {
+    ++counters.unassigned;
+    return;
+  }
+  if (total.complete) {
+    ++counters.duplicate;
+    return;
+  }
+  if (total.worker != static_cast<int64_t>(h.worker_id)) {
+    ++counters.unassigned;
+    return;
+  }
+  if (h.param_version != total.version) {
+    ++(h.param_version < total.version ? counters.stale : counters.malformed);
+    return;
+  }
+  if (total.received != 0) {  // some of it came over DDS: one way or the other
+    ++counters.malformed;
+    return;
+  }
+  const std::span<const float> all(w.out.data(), P);
+  if (detail::checksum(all.data(), P) != h.checksum) {
+    ++counters.bad_checksum;
+    return;
+  }
+  traffic.grad_bytes_in += P * sizeof(float);
+  traffic.shared_bytes += P * sizeof(float);
+  total.complete = true;
+  events.reduced.push_back(ReducedGradient{step, h.worker_id, total.version, all});
 }
 
 // A chain worker that cannot reach its next: step, worker id, parameter version, the next's id.
@@ -522,6 +609,17 @@ void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t 
   write(params_w, m, "covar_params");
 }
 
+void CoordinatorLink::Impl::write_param_notice(uint64_t version, uint32_t slot, uint64_t floats, uint64_t sum) {
+  covar_wire_ParamChunk m{};
+  m.chunk = detail::kSharedChunk;
+  dds::set_str(m.run_id, s.cfg.run_id);
+  std::vector<uint8_t> body, sealed;
+  crypto::BodyWriter(body).put(version).put(slot).put(floats).put(sum);
+  params_s.seal(body, crypto::Ad(crypto::Topic::params).str(s.cfg.run_id).u32(m.chunk).bytes(), sealed);
+  detail::set_sealed(m.sealed, sealed);
+  write(params_w, m, "covar_params");
+}
+
 void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t worker_id, uint64_t step_of,
                                              uint32_t stage, uint64_t param_version, std::span<const uint32_t> list,
                                              const ChainTail* chain_tail, JobTag job) {
@@ -536,6 +634,7 @@ void CoordinatorLink::Impl::write_assignment(std::string_view run_id, uint32_t w
   if (chain_tail) {
     b.put(chain_tail->prev).put(chain_tail->next);
     b.bytes(chain_tail->prev_guid.v.data(), 16).bytes(chain_tail->next_guid.v.data(), 16);
+    b.put(uint8_t{chain_tail->next_shared ? detail::kChainNextShared : uint8_t{0}});
   }
   assign_s.seal(body, crypto::Ad(crypto::Topic::assign).str(run_id).u32(worker_id).bytes(), sealed);
   detail::set_sealed(a.sealed, sealed);
@@ -584,7 +683,23 @@ void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float
   Impl& m = *impl_;
   COVAR_ASSERT(params.size() <= m.opt.param_count, "publish_parameters: {} floats, capacity {}", params.size(),
                m.opt.param_count);
-  m.traffic.param_bytes_out += m.publish(version, params, 0);
+  // Workers on this host read the version from shared memory after a sealed notice; the others
+  // (and every worker while none is ready) get the chunks over DDS.
+  size_t shared = 0, other = 0;
+  for (const auto& [id, w] : m.workers)
+    if (w.state == Impl::State::ready) ++(w.shared ? shared : other);
+  if (shared > 0) {
+    const uint32_t slot = m.params_slot;
+    m.params_slot ^= 1;
+    float* dst = m.params_seg.data() + size_t(slot) * m.opt.param_count;
+    const uint64_t sum = detail::copy_and_checksum(dst, params.data(), params.size());
+    m.write_param_notice(version, slot, params.size(), sum);
+    m.traffic.shared_bytes += params.size() * sizeof(float);
+  }
+  if (shared == 0 || other > 0) {
+    m.publish(version, params, 0);
+  }
+  m.traffic.param_bytes_out += params.size() * sizeof(float);
 }
 
 void CoordinatorLink::publish_table(uint64_t version, std::span<const float> table) {
@@ -615,6 +730,7 @@ void CoordinatorLink::begin_step(uint64_t step, size_t grad_floats) {
   m.step_chunks = detail::chunk_count_for(grad_floats, m.s.chunk_floats);
   m.step = step;
   m.step_started = true;
+  m.retired.clear();
   for (auto& st : m.shards) st.reset();
   m.total.reset();
   m.chain = false;
@@ -647,8 +763,15 @@ bool CoordinatorLink::assign_chain(uint32_t stage, uint64_t param_version, std::
       list.push_back(sh);
     }
     Impl::ChainTail t;
+    const Impl::WorkerRec& self = m.workers.at(parts[i].worker_id);
     if (i > 0) t.prev = parts[i - 1].worker_id, t.prev_guid = m.workers.at(parts[i - 1].worker_id).guid;
-    if (i + 1 < parts.size()) t.next = parts[i + 1].worker_id, t.next_guid = m.workers.at(parts[i + 1].worker_id).guid;
+    if (i + 1 < parts.size()) {
+      const Impl::WorkerRec& nx = m.workers.at(parts[i + 1].worker_id);
+      t.next = parts[i + 1].worker_id, t.next_guid = nx.guid;
+      t.next_shared = self.shared && nx.shared;  // both on this host: they can map each other's
+    } else {
+      t.next_shared = self.shared;  // the total, to us
+    }
     m.write_assignment(m.s.cfg.run_id, parts[i].worker_id, m.step, stage, param_version, list, &t, job);
   }
   return true;

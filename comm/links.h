@@ -10,6 +10,7 @@
 #include "comm/comm.h"
 #include "comm/crypto.h"
 #include "comm/session.h"
+#include "comm/shm.h"
 
 namespace covar::comm::detail {
 
@@ -81,8 +82,26 @@ inline constexpr uint32_t kReportChunk = 0xFFFFFFFFu;
 // stage's coarse actions; CoordinatorLink::publish_table), the others the parameters.
 inline constexpr uint32_t kTableKey = 0x80000000u;
 // A chain assignment's tail after the shard list: prev, next (worker ids, -1: none / the
-// coordinator) and their participants.
-inline constexpr size_t kChainTailBytes = 8 + 8 + 16 + 16;
+// coordinator), their participants, and whether our sum goes to the next (or the coordinator)
+// through shared memory (kChainNextShared).
+inline constexpr size_t kChainTailBytes = 8 + 8 + 16 + 16 + 1;
+inline constexpr uint8_t kChainNextShared = 1;
+// The same-host bulk path (docs/protocol.md, "Same-host bulk path"): on covar_params, the chunk key
+// of a notice that a parameter version is in the coordinator's segment; on covar_grad and the fold
+// topics, the chunk key of a notice that a sum is in the sender's segment.
+inline constexpr uint32_t kSharedChunk = 0x40000000u;
+template <class Writer>  // crypto::BodyWriter or Packer
+void write_ref(Writer& w, const SegmentRef& r) {
+  w.put(r.pid).put(r.fd).put(r.floats).bytes(r.tag.data(), r.tag.size());
+}
+inline SegmentRef read_ref(crypto::BodyReader& r) {
+  SegmentRef ref;
+  ref.pid = r.get<int64_t>();
+  ref.fd = r.get<int32_t>();
+  ref.floats = r.get<uint64_t>();
+  for (uint8_t& b : ref.tag) b = r.get<uint8_t>();
+  return ref;
+}
 
 // The sealed bytes of a sample, as a span the Opener decrypts in place.
 template <class Seq>
@@ -141,6 +160,10 @@ struct Assembly {
   size_t received = 0;
   uint64_t asm_floats = 0;       // floats of the version being assembled
   uint64_t complete_floats = 0;  // floats of the complete version
+  // Where the complete version is when it is not in dest: a slot of the coordinator's segment
+  // (the same-host bulk path), left alone until two publications later.
+  const float* view = nullptr;
+  const float* complete_data() const { return view ? view : dest; }
   // A different buffer: nothing of it is known.
   void attach(float* d, size_t floats, size_t chunk_floats) {
     if (d == dest && floats == capacity) return;
@@ -148,6 +171,7 @@ struct Assembly {
     capacity = floats;
     have.assign(chunk_count_for(floats, chunk_floats), 0);
     asm_version = complete_version = -1;
+    view = nullptr;
     received = 0;
   }
   void detach() { attach(nullptr, 0, 1); }
@@ -186,6 +210,10 @@ struct CoordinatorLink::Impl {
     dds_instance_handle_t join_pub = 0;  // its Join writer: matched while the worker lives
     uint64_t challenge = 0;              // ours, in its JoinReply; its Ready must echo it
     State state = State::admitted;
+    // The same-host bulk path: it mapped our parameter segment, and we mapped its own (where
+    // its chain sums are); both, or it is sent everything over DDS.
+    bool shared = false;
+    detail::Segment out;
   };
   struct PendingReply {
     uint64_t nonce = 0;
@@ -231,7 +259,12 @@ struct CoordinatorLink::Impl {
   struct ChainTail {
     int64_t prev = -1, next = -1;
     dds::Guid prev_guid, next_guid;
+    bool next_shared = false;  // the sum goes on through shared memory
   };
+  // A notice that version `version` of the parameters is in slot `slot` of params_seg.
+  void write_param_notice(uint64_t version, uint32_t slot, uint64_t floats, uint64_t sum);
+  // The chain's total in a worker's segment (a kSharedChunk notice on covar_grad).
+  void on_shared_total(WorkerRec& w, const detail::ChunkHeader& h, const detail::SegmentRef& ref);
   void write_assignment(std::string_view run_id, uint32_t worker_id, uint64_t step, uint32_t stage,
                         uint64_t param_version, std::span<const uint32_t> shards, const ChainTail* chain = nullptr,
                         JobTag job = {});
@@ -261,6 +294,11 @@ struct CoordinatorLink::Impl {
   crypto::Opener join_o, ready_o, grad_o;
   crypto::Sealer reply_s, assign_s, params_s, control_s;
   std::vector<uint8_t> send_buf;  // a sealed parameter chunk, allocated and pre-faulted once
+  // The same-host bulk path (dds.shared_memory): two slots of opt.param_count floats, written in
+  // turn, so that a worker still copying the last publication is not overwritten by this one.
+  detail::Segment params_seg;
+  uint32_t params_slot = 0;
+  std::vector<detail::Segment> retired;  // segments of workers gone during this step
 
   std::vector<float> grads;  // (S, P): shard s at [s*P, (s+1)*P); the chain's total in shard 0's place
   std::vector<ShardState> shards;
@@ -310,7 +348,9 @@ struct WorkerLink::Impl {
   void on_control(covar_wire_Control& c, const dds::Guid& from);
   void on_assignment(covar_wire_Assignment& a, const dds::Guid& from);
   // A chunk of the predecessor's sum for assignment `a`: checked, copied into dest; its index,
-  // or -1 when it was dropped.
+  // kWholeFold for a notice of the whole sum in the predecessor's segment (copied into dest), or -1
+  // when it was dropped.
+  static constexpr int64_t kWholeFold = -2;
   int64_t on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid& from, const Assignment& a, std::span<float> dest);
   // A JoinReply while joining: ignored (another worker's, forged, malformed), a clear refusal
   // (believed only if no admission follows), or the admission (coord, challenge, adm set). A
@@ -330,10 +370,33 @@ struct WorkerLink::Impl {
   void write_chunks(uint64_t step, uint64_t param_version, uint32_t key, std::span<const float> v,
                     const ShardLoss& loss, size_t chunk_begin, size_t chunk_end,
                     dds::Writer<covar_wire_GradChunk>* fold);
-  // The participants of the chain neighbours of the assignment of `step` (on_assignment).
+  // The participants of the chain neighbours of the assignment of `step` (on_assignment), and
+  // whether our sum goes on through shared memory.
   uint64_t chain_step = 0;
   dds::Guid chain_prev, chain_next;
+  bool chain_next_shared = false;
   std::vector<uint8_t> fold_have;
+  // The same-host bulk path (docs/protocol.md): the coordinator's parameter segment as its
+  // JoinReply offered it, mapped in join() when it can be; our own segment, for our chain sums;
+  // the predecessor's, mapped when its first notice comes.
+  detail::SegmentRef offered;
+  detail::Segment coord_seg, out_seg, prev_seg;
+  // A notice of the parameters in the coordinator's segment: whether it was used.
+  bool on_param_notice(crypto::BodyReader& r);
+  // A notice of the predecessor's sum in its segment, for assignment `a`: checked; then
+  // take_whole_fold copies it into dest a chunk at a time, calling on_chunk after each.
+  bool on_fold_notice(const detail::ChunkHeader& h, const detail::SegmentRef& ref, const Assignment& a,
+                      std::span<float> dest);
+  bool take_whole_fold(const Assignment& a, std::span<float> dest, const std::function<void(size_t)>& on_chunk);
+  uint64_t fold_in_expect = 0;      // the checksum the predecessor's notice gave
+  detail::Checksummer fold_in_sum;  // of what take_whole_fold copied
+  // Of our sum as send_fold passes it on, chunk by chunk in order (fold_out_next: the chunk it
+  // expects next; SIZE_MAX: out of order, hash the whole vector at the end instead).
+  detail::Checksummer fold_out_sum;
+  size_t fold_out_next = 0;
+  // Tells the coordinator that the next worker of assignment `a` cannot be reached (it then
+  // reduces itself).
+  void report_unreachable(const Assignment& a);
 
   detail::Session s;
   WorkerOptions opt;

@@ -32,6 +32,7 @@ void read_config(const ConfigNode& n, CommConfig& c) {
   n.read_in_range("max_blocking_ms", c.max_blocking_ms, 100, 600000);
   n.read_in_range("domain_id", c.domain_id, -1, 230);
   n.read("tune_malloc", c.tune_malloc);
+  n.read("shared_memory", c.shared_memory);
   n.read("listen", c.listen);
   n.read("interfaces", c.interfaces);
   n.read("peers", c.peers);

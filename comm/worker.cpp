@@ -193,12 +193,15 @@ void WorkerLink::Impl::on_assignment(covar_wire_Assignment& a, const dds::Guid& 
     const std::span<const uint8_t> g = t.rest();
     std::memcpy(prev_guid.v.data(), g.data(), 16);
     std::memcpy(next_guid.v.data(), g.data() + 16, 16);
+    const uint8_t flags = g[32];
+    e.assignment.next_shared = (flags & detail::kChainNextShared) != 0;
     bool contiguous = n > 0;
     for (uint32_t i = 1; contiguous && i < n; ++i)
       contiguous = load_le<uint32_t>(list.data() + 4 * i) == load_le<uint32_t>(list.data() + 4 * (i - 1)) + 1;
     if (!contiguous || e.assignment.prev < -1 || e.assignment.next < -1 || e.assignment.prev > UINT32_MAX ||
         e.assignment.next > UINT32_MAX || (e.assignment.prev >= 0) == prev_guid.empty() ||
-        (e.assignment.next >= 0) == next_guid.empty()) {
+        (e.assignment.next >= 0) == next_guid.empty() || (flags & ~detail::kChainNextShared) != 0 ||
+        (e.assignment.next_shared && !out_seg)) {
       ++counters.malformed;
       return;
     }
@@ -213,6 +216,7 @@ void WorkerLink::Impl::on_assignment(covar_wire_Assignment& a, const dds::Guid& 
     chain_step = e.assignment.step;
     chain_prev = prev_guid;
     chain_next = next_guid;
+    chain_next_shared = e.assignment.next_shared;
   }
   e.assignment.shards.resize(n);
   if (n > 0) std::memcpy(e.assignment.shards.data(), list.data(), list.size());
@@ -290,6 +294,7 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
                           counters, s.cfg.run_id, plain))
     return false;
   crypto::BodyReader r(plain);
+  if (c.chunk == detail::kSharedChunk) return on_param_notice(r);
   const auto version = r.get<uint64_t>();
   const auto chunk_count = r.get<uint32_t>();
   const auto P = r.get<uint64_t>();
@@ -319,6 +324,7 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
     a.asm_version = v;
     a.asm_floats = P;
     a.complete_version = -1;
+    a.view = nullptr;
     std::fill(a.have.begin(), a.have.end(), 0);
     a.received = 0;
   } else if (P != a.asm_floats) {  // chunks of one version disagree on its size
@@ -336,6 +342,44 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
     a.complete_floats = a.asm_floats;
     a.asm_version = -1;
   }
+  return true;
+}
+
+// Version, slot, floats, checksum: the version is copied out of the coordinator's segment (it
+// writes the two slots in turn, so a publication does not overwrite one being read) and the copy
+// checked against the checksum, which the seal vouches for.
+bool WorkerLink::Impl::on_param_notice(crypto::BodyReader& r) {
+  const auto version = r.get<uint64_t>();
+  const auto slot = r.get<uint32_t>();
+  const auto P = r.get<uint64_t>();
+  const auto sum = r.get<uint64_t>();
+  detail::Assembly& a = params;
+  if (!r.done() || !a.dest || !coord_seg || slot > 1 || P > a.capacity || P > adm.param_count) {
+    ++counters.malformed;
+    return false;
+  }
+  const auto v = static_cast<int64_t>(version);
+  if (v == a.complete_version) {
+    ++counters.duplicate;  // published again for a late worker; we have it
+    return false;
+  }
+  if (v < a.complete_version || v < a.asm_version) {
+    ++counters.stale;
+    return false;
+  }
+  const float* src = coord_seg.data() + size_t(slot) * adm.param_count;
+  if (detail::checksum(src, P) != sum) {  // already overwritten by a later publication
+    ++counters.bad_checksum;
+    return false;
+  }
+  // Used where it lies: the coordinator writes this slot again only two publications later, when
+  // this version's round is over and whatever is still computed from it is dropped as stale.
+  a.view = src;
+  a.asm_version = -1;
+  std::fill(a.have.begin(), a.have.end(), 0);
+  a.received = 0;
+  a.complete_version = v;
+  a.complete_floats = P;
   return true;
 }
 
@@ -372,6 +416,7 @@ WorkerLink::Impl::ReplyOutcome WorkerLink::Impl::on_reply(covar_wire_JoinReply& 
   const auto their_challenge = b.get<uint64_t>();
   std::string data_spec = b.str(plain.size());
   std::string config_text = b.str(plain.size());
+  const detail::SegmentRef seg = detail::read_ref(b);
   // 2^34 floats (64 GiB) bounds what the chunk bookkeeping allocates for any reply.
   if (!b.done() || r.protocol_version != kProtocolVersion || param_count > (uint64_t{1} << 34)) {
     ++counters.malformed;
@@ -387,6 +432,7 @@ WorkerLink::Impl::ReplyOutcome WorkerLink::Impl::on_reply(covar_wire_JoinReply& 
   adm.chunk_floats = chunk_floats;
   adm.config_text = std::move(config_text);
   adm.data_spec = std::move(data_spec);
+  offered = seg;
   return {Reply::admitted, {}};
 }
 
@@ -462,13 +508,31 @@ Admission WorkerLink::join(Millis timeout) {
     m.ws_join.wait_until(deadline);
     clear_all(m);
   }
+  // The same-host bulk path: the coordinator's segment maps only on its host, for its user.
+  if (!m.offered.empty() && m.offered.floats >= 2 * m.adm.param_count && m.adm.param_count > 0) {
+    std::string why;
+    if (auto seg = detail::Segment::open(m.offered, &why)) {
+      m.coord_seg = std::move(*seg);
+      try {
+        m.out_seg = detail::Segment::create("covar-sum", m.adm.param_count);
+      } catch (const Error& e) {
+        spdlog::warn("run {}: {}: everything goes over DDS", run, e.what());
+        m.coord_seg = {};
+      }
+    } else {
+      spdlog::info("run {}: the coordinator's shared memory does not map here ({}): everything goes over DDS", run,
+                   why);
+    }
+  }
   covar_wire_Ready rd{};
   rd.worker_id = m.adm.worker_id;
   dds::set_str(rd.run_id, run);
   {
     // Our proof: the coordinator's challenge, which only a holder of the secret could read.
     std::vector<uint8_t> body, sealed;
-    crypto::BodyWriter(body).put(m.nonce).put(m.challenge);
+    crypto::BodyWriter w(body);
+    w.put(m.nonce).put(m.challenge).put(uint8_t{m.coord_seg ? uint8_t{1} : uint8_t{0}});
+    detail::write_ref(w, m.out_seg.ref());
     m.ready_s.seal(body, crypto::Ad(crypto::Topic::ready).str(run).u32(rd.worker_id).bytes(), sealed);
     detail::set_sealed(rd.sealed, sealed);
     m.ready_w.write(rd);
@@ -540,6 +604,12 @@ void WorkerLink::attach_parameters(std::span<float> dest) {
   COVAR_ASSERT(dest.size() == m.adm.param_count, "attach_parameters: {} floats, expected {}", dest.size(),
                m.adm.param_count);
   m.attach(m.params, dest);
+}
+
+std::span<const float> WorkerLink::parameters() const {
+  const detail::Assembly& a = impl_->params;
+  if (a.complete_version < 0) return {};
+  return {a.complete_data(), size_t(a.complete_floats)};
 }
 
 int64_t WorkerLink::parameters_version() const {
@@ -662,22 +732,31 @@ bool WorkerLink::reach_next(const Assignment& a, Millis timeout) {
     if (Clock::now() >= deadline) {
       spdlog::warn("run {}: step {}: worker {} cannot be reached directly (its fold reader did not match within {} ms)",
                    m.s.cfg.run_id, a.step, a.next, timeout.count());
-      covar_wire_GradChunk g{};
-      g.shard = detail::kReducedShard;
-      g.chunk = detail::kReportChunk;
-      dds::set_str(g.run_id, m.s.cfg.run_id);
-      std::vector<uint8_t> body, sealed;
-      crypto::BodyWriter(body).put(a.step).put(m.adm.worker_id).put(a.param_version).put(static_cast<uint32_t>(a.next));
-      m.grad_s.seal(body, crypto::Ad(crypto::Topic::grad).str(m.s.cfg.run_id).u32(g.shard).u32(g.chunk).bytes(),
-                    sealed);
-      detail::set_sealed(g.sealed, sealed);
-      m.grad_w.write(g);
+      m.report_unreachable(a);
       return false;
     }
     m.ws_fold.wait_until(deadline);
     clear_all(m);
   }
   return true;
+}
+
+void WorkerLink::Impl::report_unreachable(const Assignment& a) {
+  covar_wire_GradChunk g{};
+  g.shard = detail::kReducedShard;
+  g.chunk = detail::kReportChunk;
+  dds::set_str(g.run_id, s.cfg.run_id);
+  std::vector<uint8_t> body, sealed;
+  crypto::BodyWriter(body).put(a.step).put(adm.worker_id).put(a.param_version).put(static_cast<uint32_t>(a.next));
+  grad_s.seal(body, crypto::Ad(crypto::Topic::grad).str(s.cfg.run_id).u32(g.shard).u32(g.chunk).bytes(), sealed);
+  detail::set_sealed(g.sealed, sealed);
+  grad_w.write(g);
+}
+
+std::span<float> WorkerLink::shared_sum_buffer() {
+  Impl& m = *impl_;
+  if (!m.out_seg) return {};
+  return {m.out_seg.data(), m.out_seg.floats()};
 }
 
 void WorkerLink::send_fold(const Assignment& a, std::span<const float> sum, size_t chunk_begin, size_t chunk_end) {
@@ -688,6 +767,41 @@ void WorkerLink::send_fold(const Assignment& a, std::span<const float> sum, size
                n_chunks);
   // The next worker's reader was matched before the shards were computed (reach_next).
   const bool to_worker = a.next >= 0;
+  if (a.next_shared && m.out_seg && sum.data() == m.out_seg.data()) {
+    // The sum is where the next one maps it: once it is complete, a sealed notice of it goes,
+    // with its checksum, instead of its chunks.
+    if (chunk_begin == 0) m.fold_out_sum.reset(), m.fold_out_next = 0;
+    if (chunk_begin == m.fold_out_next && chunk_begin < chunk_end) {
+      const size_t b = chunk_begin * m.s.chunk_floats;
+      const size_t e = std::min(sum.size(), chunk_end * m.s.chunk_floats);
+      m.fold_out_sum.update(sum.data() + b, e - b);
+      m.fold_out_next = chunk_end;
+    } else if (chunk_begin < chunk_end) {
+      m.fold_out_next = SIZE_MAX;
+    }
+    if (chunk_end < n_chunks) return;
+    const uint64_t checksum =
+        m.fold_out_next == n_chunks ? m.fold_out_sum.digest() : detail::checksum(sum.data(), sum.size());
+    covar_wire_GradChunk g{};
+    g.shard = to_worker ? static_cast<uint32_t>(a.next) : detail::kReducedShard;
+    g.chunk = detail::kSharedChunk;
+    dds::set_str(g.run_id, m.s.cfg.run_id);
+    std::vector<uint8_t> body, sealed;
+    crypto::BodyWriter b(body);
+    b.put(a.step).put(m.adm.worker_id).put(a.param_version).put(static_cast<uint32_t>(n_chunks));
+    b.put(uint64_t{sum.size()}).put(checksum);
+    detail::write_loss(b, ShardLoss{});
+    detail::write_ref(b, m.out_seg.ref());
+    const auto ad =
+        crypto::Ad(to_worker ? crypto::Topic::fold : crypto::Topic::grad).str(m.s.cfg.run_id).u32(g.shard).u32(g.chunk);
+    (to_worker ? m.fold_s : m.grad_s).seal(body, ad.bytes(), sealed);
+    detail::set_sealed(g.sealed, sealed);
+    if (to_worker)
+      m.fold_writer(uint32_t(a.next)).write(g);
+    else
+      m.grad_w.write(g);
+    return;
+  }
   m.write_chunks(a.step, a.param_version, to_worker ? static_cast<uint32_t>(a.next) : detail::kReducedShard, sum,
                  ShardLoss{}, chunk_begin, chunk_end, to_worker ? &m.fold_writer(uint32_t(a.next)) : nullptr);
 }
@@ -709,10 +823,13 @@ int64_t WorkerLink::Impl::on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid
                           (uint64_t{g.shard} << 32) | g.chunk, counters, s.cfg.run_id, plain))
     return -1;
   crypto::BodyReader r(plain);
+  const detail::ChunkHeader h = detail::read_chunk_header(r);
   const auto [step_of, worker_id, param_version, chunk_count, total_floats, sum, unused_loss] =
-      detail::read_chunk_header(r);  // a fold's loss is zero: the reports carry the shards'
+      h;  // a fold's loss is zero: the reports carry the shards'
+  const bool notice = g.chunk == detail::kSharedChunk;
+  const detail::SegmentRef ref = notice ? detail::read_ref(r) : detail::SegmentRef{};
   const std::span<const uint8_t> payload = r.rest();
-  if (!r.ok() || payload.size() % sizeof(float) != 0) {
+  if (!r.ok() || payload.size() % sizeof(float) != 0 || (notice && !payload.empty())) {
     ++counters.malformed;
     return -1;
   }
@@ -726,8 +843,12 @@ int64_t WorkerLink::Impl::on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid
   }
   const size_t P = dest.size();
   if (int64_t{worker_id} != a.prev || param_version != a.param_version ||
-      chunk_count != detail::chunk_count_for(P, s.chunk_floats) || g.chunk >= chunk_count || total_floats != P ||
-      payload.size() != chunk_len(g.chunk, P, s.chunk_floats) * sizeof(float)) {
+      chunk_count != detail::chunk_count_for(P, s.chunk_floats) || total_floats != P) {
+    ++counters.malformed;
+    return -1;
+  }
+  if (notice) return on_fold_notice(h, ref, a, dest) ? kWholeFold : -1;
+  if (g.chunk >= chunk_count || payload.size() != chunk_len(g.chunk, P, s.chunk_floats) * sizeof(float)) {
     ++counters.malformed;
     return -1;
   }
@@ -742,6 +863,61 @@ int64_t WorkerLink::Impl::on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid
   fold_have[g.chunk] = 1;
   std::memcpy(dest.data() + size_t{g.chunk} * s.chunk_floats, payload.data(), payload.size());
   return g.chunk;
+}
+
+// The predecessor's whole sum, in its segment: mapped (once per predecessor) and checked against
+// the sealed checksum; receive_fold copies it into dest chunk by chunk. A segment that does not map
+// (the two workers cannot share memory after all) is reported like a worker that cannot be
+// reached: the coordinator reduces.
+bool WorkerLink::Impl::on_fold_notice(const detail::ChunkHeader& h, const detail::SegmentRef& ref, const Assignment& a,
+                                      std::span<float> dest) {
+  const size_t P = dest.size();
+  if (ref.floats < P || std::find(fold_have.begin(), fold_have.end(), 1) != fold_have.end()) {
+    ++counters.malformed;  // too small, or some of the sum already came over DDS
+    return false;
+  }
+  if (!prev_seg || prev_seg.ref() != ref) {
+    std::string why;
+    auto seg = detail::Segment::open(ref, &why);
+    if (!seg) {
+      spdlog::warn("run {}: step {}: worker {}'s shared memory does not map here ({})", s.cfg.run_id, a.step, a.prev,
+                   why);
+      Assignment us = a;
+      us.next = a.prev;
+      report_unreachable(us);
+      return false;
+    }
+    prev_seg = std::move(*seg);
+  }
+  fold_in_expect = h.checksum;  // checked by take_whole_fold as it copies
+  std::fill(fold_have.begin(), fold_have.end(), 1);
+  return true;
+}
+
+// After on_fold_notice: chunk by chunk, each copied and hashed just before on_chunk adds to it
+// (in cache); the hash is compared with the notice's before the last chunk is handed on, so a sum
+// that does not match is never passed on. It is reported like an unreachable predecessor: the
+// coordinator then reduces.
+bool WorkerLink::Impl::take_whole_fold(const Assignment& a, std::span<float> dest,
+                                       const std::function<void(size_t)>& on_chunk) {
+  const size_t n = detail::chunk_count_for(dest.size(), s.chunk_floats);
+  fold_in_sum.reset();
+  for (size_t c = 0; c < n; ++c) {
+    const size_t b = c * s.chunk_floats, len = chunk_len(c, dest.size(), s.chunk_floats);
+    std::copy_n(prev_seg.data() + b, len, dest.data() + b);
+    fold_in_sum.update(dest.data() + b, len);
+    if (c + 1 == n && fold_in_sum.digest() != fold_in_expect) {
+      ++counters.bad_checksum;
+      spdlog::error("run {}: step {}: worker {}'s sum does not match its checksum: the chain is given up", s.cfg.run_id,
+                    a.step, a.prev);
+      Assignment us = a;
+      us.next = a.prev;
+      report_unreachable(us);
+      return false;
+    }
+    on_chunk(c);
+  }
+  return true;
 }
 
 FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest,
@@ -762,7 +938,10 @@ FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest,
     dds::set_str(g.run_id, m.s.cfg.run_id);
     detail::set_sealed(g.sealed, k.sealed);
     const int64_t c = got < n ? m.on_fold_chunk(g, k.from, a, dest) : -1;
-    if (c >= 0) {
+    if (c == Impl::kWholeFold) {
+      if (!m.take_whole_fold(a, dest, on_chunk)) return FoldStatus::superseded;
+      got = n;
+    } else if (c >= 0) {
       ++got;
       on_chunk(size_t(c));
     } else if (got >= n) {
@@ -773,7 +952,10 @@ FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest,
   for (;;) {
     while (got < n && m.fold_r->take(m.fscratch.s, info)) {
       const int64_t c = m.on_fold_chunk(m.fscratch.s, m.fold_r->sender(info.publication_handle), a, dest);
-      if (c >= 0) {
+      if (c == Impl::kWholeFold) {
+        if (!m.take_whole_fold(a, dest, on_chunk)) return FoldStatus::superseded;
+        got = n;
+      } else if (c >= 0) {
         ++got;
         on_chunk(size_t(c));
       }

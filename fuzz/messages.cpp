@@ -66,6 +66,10 @@ struct World {
   std::vector<float> dest = std::vector<float>(kParams);
   std::vector<float> table = std::vector<float>(kTable);
   std::vector<float> fold_dest = std::vector<float>(kParams);
+  // The same-host bulk path's memory: the worker's segment for the coordinator, the coordinator's
+  // (and a chain predecessor's) for the worker. Filled with a pattern; notices give its checksum.
+  detail::Segment seg;
+  uint64_t seg_sum = 0;  // of its first kParams floats
   World() {
     spdlog::set_level(spdlog::level::off);  // a log line per admitted or dropped sample otherwise
     crypto::init();
@@ -78,8 +82,29 @@ struct World {
     WorkerOptions wo;
     wo.build_fingerprint = "fuzz-build";
     worker = std::make_unique<WorkerLink>(w.cfg, wo);
+    seg = detail::Segment::create("covar-fuzz", 2 * kParams);
+    for (size_t i = 0; i < 2 * kParams; ++i) seg.data()[i] = float(i % 1000) * 0.125f;
+    seg_sum = detail::checksum(seg.data(), kParams);
   }
 };
+
+// A segment reference as a sample carries it: the real one, none, or the fuzzer's.
+detail::SegmentRef pick_ref(FuzzedDataProvider& f, const detail::Segment& seg) {
+  switch (f.ConsumeIntegralInRange(0, 2)) {
+    case 0:
+      return seg.ref();
+    case 1:
+      return {};
+    default: {
+      detail::SegmentRef r = seg.ref();
+      r.pid = f.ConsumeIntegral<int64_t>();
+      r.fd = f.ConsumeIntegral<int32_t>();
+      r.floats = f.ConsumeIntegral<uint64_t>();
+      r.tag[0] ^= f.ConsumeIntegral<uint8_t>();
+      return r;
+    }
+  }
+}
 
 std::vector<uint8_t> bytes_of(const crypto::Ad& ad) {
   return {ad.bytes().begin(), ad.bytes().end()};
@@ -292,7 +317,14 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
     detail::set_sealed(j.sealed, sealed);
     m.on_join(j, senders[0].guid, 7, now);
     if (m.workers.size() != 1) __builtin_trap();
-    m.workers.begin()->second.state = CoordinatorLink::Impl::State::ready;
+    auto& rec = m.workers.begin()->second;
+    rec.state = CoordinatorLink::Impl::State::ready;
+    if (f.ConsumeBool()) {  // on this host: its sums come through its segment
+      auto out = detail::Segment::open(wd.seg.ref(), nullptr);
+      if (!out) __builtin_trap();
+      rec.out = std::move(*out);
+      rec.shared = true;
+    }
   }
   const uint32_t id = m.workers.begin()->first;
   const uint64_t challenge = m.workers.begin()->second.challenge;
@@ -334,7 +366,9 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
       r.worker_id = fl.pick<uint32_t>(id);
       dds::set_str(r.run_id, fl.pick_str(w.id, 80));
       std::vector<uint8_t> b;
-      crypto::BodyWriter(b).put(fl.pick<uint64_t>(nonce)).put(fl.pick<uint64_t>(challenge));
+      crypto::BodyWriter rb(b);
+      rb.put(fl.pick<uint64_t>(nonce)).put(fl.pick<uint64_t>(challenge)).put(fl.pick<uint8_t>(1));
+      detail::write_ref(rb, pick_ref(f, wd.seg));
       const auto ad = crypto::Ad(Topic::ready).str(w.id).u32(r.worker_id);
       std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::ready, b, bytes_of(ad));
       detail::set_sealed(r.sealed, buf);
@@ -343,8 +377,23 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
       covar_wire_GradChunk g{};
       g.shard = fl.pick<uint32_t>(f.ConsumeBool() ? detail::kReducedShard
                                                   : f.ConsumeIntegralInRange<uint32_t>(0, kShards - 1));
-      g.chunk = fl.pick<uint32_t>(f.ConsumeBool() ? detail::kReportChunk : f.ConsumeIntegralInRange<uint32_t>(0, 2));
+      g.chunk = fl.pick<uint32_t>(f.ConsumeBool()   ? detail::kReportChunk
+                                  : f.ConsumeBool() ? detail::kSharedChunk
+                                                    : f.ConsumeIntegralInRange<uint32_t>(0, 2));
       dds::set_str(g.run_id, fl.pick_str(w.id, 80));
+      if (g.chunk == detail::kSharedChunk) {  // the chain's total is in the worker's segment
+        std::vector<uint8_t> b;
+        crypto::BodyWriter bw(b);
+        bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(id)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(3));
+        bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(wd.seg_sum));
+        for (int i = 0; i < 2 * int(ShardLoss::kSlots) + 1; ++i) bw.put(fl.pick_double(0.0));
+        detail::write_ref(bw, pick_ref(f, wd.seg));
+        const auto ad = crypto::Ad(Topic::grad).str(w.id).u32(g.shard).u32(g.chunk);
+        std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::grad, b, bytes_of(ad));
+        detail::set_sealed(g.sealed, buf);
+        m.on_grad(g, who.guid);
+        continue;
+      }
       if (g.chunk == detail::kReportChunk) {  // a shard's report, or (the total's key) "cannot reach the next"
         std::vector<uint8_t> b;
         crypto::BodyWriter bw(b);
@@ -418,6 +467,8 @@ void reset(WorkerLink::Impl& m, bool admitted, const dds::Guid& coord) {
   }
   m.params.detach();
   m.table.detach();
+  m.coord_seg = {};
+  m.prev_seg = {};
 }
 
 void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
@@ -428,6 +479,11 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
       {guid_of(9), &w.keys}, {guid_of(10), &w.keys}, {guid_of(11), &w.wrong}, {dds::Guid{}, &w.keys}};
   reset(m, admitted, senders[0].guid);
   if (admitted) m.attach(m.params, wd.dest), m.attach(m.table, wd.table);
+  if (admitted && f.ConsumeBool()) {  // on the coordinator's host: parameters come through its segment
+    auto seg = detail::Segment::open(wd.seg.ref(), nullptr);
+    if (!seg) __builtin_trap();
+    m.coord_seg = std::move(*seg);
+  }
   // Our place in a chain at step 1: after worker 1 (sender 1), before the coordinator.
   comm::Assignment fold_a;
   fold_a.step = 1, fold_a.param_version = 1, fold_a.shards = {1}, fold_a.chain = true, fold_a.prev = 1;
@@ -462,6 +518,10 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
           .put(fl.pick<uint64_t>(77))
           .str(fl.pick_str("{}", 40))
           .str(fl.pick_str("[model]\n", 40));
+      {
+        crypto::BodyWriter rb(b);
+        detail::write_ref(rb, pick_ref(f, wd.seg));
+      }
       const auto ad =
           crypto::Ad(Topic::reply).str(w.id).u64(r.nonce).u32(r.protocol_version).str(dds::get_str(r.refusal));
       std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::reply, b, bytes_of(ad));
@@ -480,8 +540,22 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
     if (topic == 3) {  // a chunk of the previous chain worker's sum (sender 1 is that worker)
       covar_wire_GradChunk g{};
       g.shard = fl.pick<uint32_t>(0);
-      g.chunk = fl.pick<uint32_t>(f.ConsumeIntegralInRange<uint32_t>(0, 2));
+      g.chunk = fl.pick<uint32_t>(f.ConsumeBool() ? detail::kSharedChunk : f.ConsumeIntegralInRange<uint32_t>(0, 2));
       dds::set_str(g.run_id, fl.pick_str(w.id, 80));
+      if (g.chunk == detail::kSharedChunk) {  // the whole sum, in the predecessor's segment
+        std::vector<uint8_t> b;
+        crypto::BodyWriter bw(b);
+        bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(1)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(3));
+        bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(wd.seg_sum));
+        for (int i = 0; i < 2 * int(ShardLoss::kSlots) + 1; ++i) bw.put(fl.pick_double(0.0));
+        detail::write_ref(bw, pick_ref(f, wd.seg));
+        const auto ad = crypto::Ad(Topic::fold).str(w.id).u32(g.shard).u32(g.chunk);
+        std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::fold, b, bytes_of(ad));
+        detail::set_sealed(g.sealed, buf);
+        const int64_t c = m.on_fold_chunk(g, who.guid, fold_a, wd.fold_dest);
+        if (c == WorkerLink::Impl::kWholeFold && who_i != 1) __builtin_trap();  // only the predecessor's
+        continue;
+      }
       const size_t len = detail::chunk_len(std::min<uint32_t>(g.chunk, 2), kParams, kChunkFloats);
       const auto pl =
           f.ConsumeBool() ? payload(f, len) : f.ConsumeBytes<uint8_t>(f.ConsumeIntegralInRange<size_t>(0, 64));
@@ -516,12 +590,29 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
         const dds::Guid pg = f.ConsumeBool() ? dds::Guid{} : guid_of(12),
                         ng = f.ConsumeBool() ? dds::Guid{} : guid_of(13);
         bw.bytes(pg.v.data(), 16).bytes(ng.v.data(), 16);
+        bw.put(fl.pick<uint8_t>(0));  // kChainNextShared, or not
       }
       const auto ad = crypto::Ad(Topic::assign).str(w.id).u32(a.worker_id);
       std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::assign, b, bytes_of(ad));
       detail::set_sealed(a.sealed, buf);
       m.on_assignment(a, who.guid);
     } else if (topic == 1) {
+      if (f.ConsumeBool()) {  // a notice: version v is in slot s of the coordinator's segment
+        covar_wire_ParamChunk c{};
+        c.chunk = fl.pick<uint32_t>(detail::kSharedChunk);
+        dds::set_str(c.run_id, fl.pick_str(w.id, 80));
+        std::vector<uint8_t> b;
+        crypto::BodyWriter bw(b);
+        const uint32_t slot = f.ConsumeIntegralInRange<uint32_t>(0, 1);
+        bw.put(fl.pick<uint64_t>(f.ConsumeIntegralInRange<uint64_t>(1, 3))).put(fl.pick<uint32_t>(slot));
+        bw.put(fl.pick<uint64_t>(kParams))
+            .put(fl.pick<uint64_t>(detail::checksum(wd.seg.data() + slot * kParams, kParams)));
+        const auto ad = crypto::Ad(Topic::params).str(w.id).u32(c.chunk);
+        std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::params, b, bytes_of(ad));
+        detail::set_sealed(c.sealed, buf);
+        m.on_param_chunk(c, who.guid);
+        continue;
+      }
       covar_wire_ParamChunk c{};  // of the parameters (three chunks) or the stage table (two)
       const bool of_table = f.ConsumeBool();
       const size_t floats = of_table ? kTable : kParams;
@@ -562,6 +653,9 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
       for (uint8_t h : a->have) have += h;
       if (have != a->received) __builtin_trap();
       if (a->complete_version >= 0 && a->complete_floats > a->capacity) __builtin_trap();
+      if (a->view && (a != &m.params || !m.coord_seg || a->view < m.coord_seg.data() ||
+                      a->view + a->complete_floats > m.coord_seg.data() + m.coord_seg.floats()))
+        __builtin_trap();  // a version "in the segment" lies inside it
     }
     reached.versions += m.params.complete_version >= 0;
     reached.tables += m.table.complete_version >= 0;

@@ -70,7 +70,7 @@ struct StepResult {
   ShardLoss loss;
   std::vector<BadShard> bad;
   double lr = 0, seconds = 0, compute = 0, transfer = 0, aggregate = 0, optimizer = 0;
-  uint64_t bytes_params_out = 0, bytes_table_out = 0, bytes_grads_in = 0;
+  uint64_t bytes_params_out = 0, bytes_table_out = 0, bytes_grads_in = 0, bytes_shared = 0;
 };
 
 // How a stage's loop ended.
@@ -139,7 +139,6 @@ class Coordinator {
     return k == StageKind::kRefine && !job.coarse() ? std::span<const float>(coarse_) : std::span<const float>();
   }
   uint64_t table_version_ = 0;
-  std::vector<float> pub_;
   size_t p_max_ = 0;
   int64_t step_ = 0;                       // optimizer updates applied in the run
   std::unique_ptr<ShardExecutor> shards_;  // in-process, or the workers (start_workers)
@@ -338,9 +337,7 @@ void Coordinator::make_coarse_table(int64_t s) {
   init_from(ic, cot.arena());
   progress_->message(fmt::format("refine: sampling coarse actions of {} training clips ({} steps each, {} weights) ...",
                                  runner_->refine_pairs(), rc_.sample.steps, ic.weights));
-  pub_.assign(p_max_, 0.0f);
-  std::copy(cot.arena().params().begin(), cot.arena().params().end(), pub_.begin());
-  run_shards(Job{JobKind::kCoarse, s}, StageKind::kCotrain, pub_,
+  run_shards(Job{JobKind::kCoarse, s}, StageKind::kCotrain, cot.arena().params(),
              [&](uint32_t shard, std::span<const float> out, const ShardLoss&) {
                const auto [b, e] = runner_->coarse_chunk(shard);
                std::copy_n(out.begin(), size_t(e - b) * per, coarse_.begin() + size_t(b) * per);
@@ -570,11 +567,9 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   const auto t0 = Clock::now();
   const comm::Traffic tr0 = link_ ? link_->traffic() : comm::Traffic{};
   const size_t P = m.arena().size();
-  pub_.assign(p_max_, 0.0f);
-  std::copy(m.arena().params().begin(), m.arena().params().end(), pub_.begin());
   ShardReduction reduce(m.arena().grads());
   const ShardTiming timing = run_shards(
-      Job{JobKind::kTrain, step_}, k, pub_,
+      Job{JobKind::kTrain, step_}, k, m.arena().params(),  // unchanged until the round is over
       [&](uint32_t s, std::span<const float> g, const ShardLoss& l) { reduce.add(s, g.first(P), l); },
       [&](std::span<const float> sum, std::span<const comm::ShardReport> reps) {
         reduce.take_total(sum.first(P), reps);
@@ -628,6 +623,7 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
     r.bytes_params_out = tr.param_bytes_out - tr0.param_bytes_out;
     r.bytes_table_out = tr.table_bytes_out - tr0.table_bytes_out;
     r.bytes_grads_in = tr.grad_bytes_in - tr0.grad_bytes_in;
+    r.bytes_shared = tr.shared_bytes - tr0.shared_bytes;
   }
   return r;
 }
@@ -656,6 +652,7 @@ void Coordinator::log_step(const StageConfig& sc, StageKind k, int64_t stage_ste
     rec["bytes_params_out"] = r.bytes_params_out;
     if (k == StageKind::kRefine) rec["bytes_table_out"] = r.bytes_table_out;
     rec["bytes_grads_in"] = r.bytes_grads_in;
+    rec["bytes_shared"] = r.bytes_shared;  // of those, through shared memory (workers on this host)
   }
   if (!r.bad.empty()) {
     rec["nonfinite_shards"] = nlohmann::json::array();

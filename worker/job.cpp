@@ -137,13 +137,23 @@ std::vector<float> JobRunner::precomputed_text(const std::string& text, uint8_t*
 JobRunner::~JobRunner() = default;
 
 CovarModel<float>& JobRunner::model(StageKind k) {
+  loaded_ = {};  // the caller may change its weights
+  return built_model(k);
+}
+
+RefineModel<float>& JobRunner::refine_model() {
+  loaded_ = {};
+  return built_refine_model();
+}
+
+CovarModel<float>& JobRunner::built_model(StageKind k) {
   auto& slot = k == StageKind::kVideoPretrain ? video_model_ : cotrain_model_;
   if (!slot)
     slot = std::make_unique<CovarModel<float>>(cfg_.model_for(k == StageKind::kRefine ? StageKind::kCotrain : k));
   return *slot;
 }
 
-RefineModel<float>& JobRunner::refine_model() {
+RefineModel<float>& JobRunner::built_refine_model() {
   if (!refine_model_) refine_model_ = std::make_unique<RefineModel<float>>(cfg_.refine, cfg_.model);
   return *refine_model_;
 }
@@ -154,7 +164,7 @@ size_t JobRunner::coarse_table_floats() const {
 
 size_t JobRunner::model_param_count(StageKind k) const {
   auto& self = const_cast<JobRunner&>(*this);
-  return k == StageKind::kRefine ? self.refine_model().arena().size() : self.model(k).arena().size();
+  return k == StageKind::kRefine ? self.built_refine_model().arena().size() : self.built_model(k).arena().size();
 }
 
 size_t JobRunner::max_param_count() const {
@@ -191,11 +201,51 @@ void load_params(ParamArena<float>& a, std::span<const float> params) {
   std::copy_n(params.begin(), a.size(), a.params().begin());
   a.zero_grad();
 }
+
+// The arena's gradient into grad (what grad has beyond it is zeroed), or, accumulating, added to
+// grad (grad[i] += g[i]: the same bits as copying it out and adding the copy). Returns whether it
+// holds a NaN or Inf (nonfinite_bit, the test the step's reduction makes), found in the same pass.
+bool copy_gradient(const ParamArena<float>& a, std::span<float> grad, bool accumulate) {
+  COVAR_ASSERT(grad.size() >= a.size(), "gradient buffer of {} floats for {} parameters", grad.size(), a.size());
+  const float* __restrict src = a.grads().data();
+  float* __restrict dst = grad.data();
+  const size_t n = a.size();
+  uint32_t bad = 0;
+  if (accumulate) {
+    for (size_t i = 0; i < n; ++i) {
+      bad |= nonfinite_bit(src[i]);
+      dst[i] += src[i];
+    }
+    return bad != 0;
+  }
+  for (size_t i = 0; i < n; ++i) {
+    bad |= nonfinite_bit(src[i]);
+    dst[i] = src[i];
+  }
+  std::fill(grad.begin() + ptrdiff_t(n), grad.end(), 0.0f);
+  return bad != 0;
+}
 }  // namespace
 
+void JobRunner::load_for_step(ParamArena<float>& a, StageKind k, int64_t step, std::span<const float> params) {
+  // Every shard of a step trains at the same parameters (one published version per step): the
+  // first loads them, the others only clear the gradients. Anyone who could change the weights
+  // (model(), refine_model(), the sampling job) forgets what was loaded.
+  const Loaded want{int(k), step, params.data(), params.size()};
+  if (loaded_ == want) {
+    a.zero_grad();
+    return;
+  }
+  load_params(a, params);
+  loaded_ = want;
+}
+
 ShardLoss JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
-                                 std::span<const float> table, std::span<float> grad) {
-  ShardLoss st = compute_shard(k, step, shard, params, table, grad);
+                                 std::span<const float> table, std::span<float> grad, bool* grad_nonfinite,
+                                 bool accumulate) {
+  bool bad = false;
+  ShardLoss st = compute_shard(k, step, shard, params, table, grad, bad, accumulate);
+  if (grad_nonfinite) *grad_nonfinite = bad;
   const auto& inj = cfg_.inject_nonfinite_steps;
   if (int(shard) == cfg_.inject_nonfinite_shard && std::find(inj.begin(), inj.end(), step + 1) != inj.end()) {
     const double nan = std::numeric_limits<double>::quiet_NaN();
@@ -204,21 +254,22 @@ ShardLoss JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard, std:
       st.sum[ShardLoss::kRefine] = nan;
     else
       st.sum[ShardLoss::kVideo] = nan;
-    if (!grad.empty()) grad[0] = std::numeric_limits<float>::quiet_NaN();
+    if (!grad.empty()) grad[0] = std::numeric_limits<float>::quiet_NaN();  // accumulating too: NaN + x is NaN
+    if (grad_nonfinite && !grad.empty()) *grad_nonfinite = true;
   }
   return st;
 }
 
 ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
-                                   std::span<const float> table, std::span<float> grad) {
+                                   std::span<const float> table, std::span<float> grad, bool& grad_nonfinite,
+                                   bool accumulate) {
   const data::ShardRange r = data::shard_range(cfg_.global_batch, cfg_.shards, int(shard));
   const uint32_t stage = uint32_t(k);
   const int Lt = cfg_.model.text.tokens;
   ShardLoss st;
-  std::fill(grad.begin(), grad.end(), 0.0f);
   if (k == StageKind::kRefine) {
-    RefineModel<float>& rm = refine_model();
-    load_params(rm.arena(), params);
+    RefineModel<float>& rm = built_refine_model();
+    load_for_step(rm.arena(), k, step, params);
     COVAR_ASSERT(table.size() >= coarse_table_floats(), "refine shard: a coarse-action table of {} floats, need {}",
                  table.size(), coarse_table_floats());
     const size_t per = size_t(cfg_.model.action_steps) * cfg_.model.action_dim;
@@ -238,14 +289,14 @@ ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard, st
           {table.data() + pair * per, c.actions.data(), frames.back().data(), ids.back().data(), masks.back().data()});
     }
     const double sum = refine_train_shard(rm, samples, cfg_.global_batch);
-    std::copy(rm.arena().grads().begin(), rm.arena().grads().end(), grad.begin());
+    grad_nonfinite = copy_gradient(rm.arena(), grad, accumulate);
     st.sum[ShardLoss::kRefine] = sum;
     st.sum[ShardLoss::kTotal] = sum;
     st.count[ShardLoss::kRefine] = st.count[ShardLoss::kTotal] = double(r.size());
     return st;
   }
-  CovarModel<float>& m = model(k);
-  load_params(m.arena(), params);
+  CovarModel<float>& m = built_model(k);
+  load_for_step(m.arena(), k, step, params);
   std::vector<data::Clip> clips;
   std::vector<std::vector<float>> tokens, pre;
   std::vector<std::vector<int32_t>> ids;
@@ -263,7 +314,7 @@ ShardLoss JobRunner::compute_shard(StageKind k, int64_t step, uint32_t shard, st
     samples.push_back({tokens[b].data(), k == StageKind::kCotrain ? clips[b].actions.data() : nullptr, ids[b].data(),
                        masks[b].data(), pre[b].empty() ? nullptr : pre[b].data(), uint64_t(r.begin) + b});
   st = flow_train_shard(m, cfg_.flow, samples, cfg_.global_batch, cfg_.seed, stage, uint64_t(step));
-  std::copy(m.arena().grads().begin(), m.arena().grads().end(), grad.begin());
+  grad_nonfinite = copy_gradient(m.arena(), grad, accumulate);
   return st;
 }
 
@@ -288,7 +339,7 @@ std::pair<int, int> JobRunner::coarse_chunk(uint32_t shard) const {
 }
 
 int JobRunner::sample_coarse(uint32_t shard, std::span<const float> cotrain_params, std::span<float> out) {
-  CovarModel<float>& m = model(StageKind::kCotrain);
+  CovarModel<float>& m = model(StageKind::kCotrain);  // forgets what training loaded
   load_params(m.arena(), cotrain_params);
   const auto [b, e] = coarse_chunk(shard);
   const int Lt = cfg_.model.text.tokens;

@@ -115,9 +115,11 @@ class JobRunner {
 
   // The gradient of one shard of a training step at `params`, written to grad
   // (model_param_count). The refine stage trains on `table` (coarse_table_floats); the others
-  // take an empty one.
+  // take an empty one. *grad_nonfinite (when given): whether the gradient holds a NaN or Inf.
+  // accumulate: grad += the gradient (a running sum of shards, in their order) instead.
   ShardLoss train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
-                        std::span<const float> table, std::span<float> grad);
+                        std::span<const float> table, std::span<float> grad, bool* grad_nonfinite = nullptr,
+                        bool accumulate = false);
   // The refinement stage's sampling job: coarse actions (T × L each, normalised) of the refine
   // episodes in chunk `shard` of `shards`, sampled from the co-trained model at cotrain_params.
   // Written to out[0 .. n·T·L). Returns the number of episodes.
@@ -127,6 +129,7 @@ class JobRunner {
   size_t refine_pairs() const { return refine_clips_.size(); }
 
   // Model instances (built on first use), e.g. for evaluation with the coordinator's weights.
+  // The caller may change their weights: the next shard loads its parameters again.
   CovarModel<float>& model(StageKind k);
   RefineModel<float>& refine_model();
 
@@ -151,7 +154,19 @@ class JobRunner {
   std::vector<data::Clip> refine_clips_;
 
   ShardLoss compute_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
-                          std::span<const float> table, std::span<float> grad);
+                          std::span<const float> table, std::span<float> grad, bool& grad_nonfinite, bool accumulate);
+  CovarModel<float>& built_model(StageKind k);
+  RefineModel<float>& built_refine_model();
+  // Loads params into the arena unless this step's shards already did (load_for_step).
+  void load_for_step(ParamArena<float>& a, StageKind k, int64_t step, std::span<const float> params);
+  struct Loaded {  // the parameters last loaded by a training shard: stage kind, step, where
+    int k = -1;
+    int64_t step = -1;
+    const float* at = nullptr;
+    size_t n = 0;
+    bool operator==(const Loaded&) const = default;
+  };
+  Loaded loaded_;
 };
 
 }  // namespace covar

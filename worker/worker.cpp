@@ -203,26 +203,31 @@ void send_bad_messages(comm::WorkerLink& link, const std::string& run_id, const 
 // come and sends each one on at once. Buffers grow to the largest step and are reused.
 class ChainReducer {
  public:
-  using Compute = std::function<ShardLoss(uint32_t, std::span<float>)>;
+  // One shard into the span (accumulate: added to it); sets the flag when its gradient holds a NaN
+  // or Inf.
+  using Compute = std::function<ShardLoss(uint32_t, std::span<float>, bool*, bool)>;
   comm::FoldStatus run(comm::WorkerLink& link, const comm::Assignment& a, size_t floats, const Compute& compute) {
     // Multi-host workers may not discover each other (each knows only the coordinator's address).
     if (!link.reach_next(a, kMatchTimeout)) return comm::FoldStatus::superseded;
     const bool first = a.prev < 0;
     const size_t k = a.shards.size();
-    ensure(sum_, floats);
-    if (keep_.size() < (first ? 1 : k)) keep_.resize(first ? 1 : k);
-    if (first) std::fill_n(sum_.begin(), floats, 0.0f);
+    // Added up where the next one (or the coordinator) maps it, when it can (the same-host bulk
+    // path: then only a notice goes over DDS); else in a buffer of our own, sent in chunks.
+    const std::span<float> shared = a.next_shared ? link.shared_sum_buffer() : std::span<float>{};
+    if (shared.size() < floats) ensure(sum_, floats);
+    float* const acc = shared.size() >= floats ? shared.data() : sum_.data();
+    if (!first && keep_.size() < k) keep_.resize(k);
+    if (first) std::fill_n(acc, floats, 0.0f);
     for (size_t i = 0; i < k; ++i) {
-      std::vector<float>& g = keep_[first ? 0 : i];
-      ensure(g, floats);
-      const std::span<float> grad(g.data(), floats);
-      const ShardLoss loss = compute(a.shards[i], grad);
-      uint32_t nonfinite = 0;  // the test ShardReduction makes on the coordinator's side
-      for (float x : grad) nonfinite |= nonfinite_bit(x);
-      if (first) add(sum_.data(), g.data(), floats);
-      link.send_report(a.step, a.shards[i], a.param_version, loss, nonfinite != 0);
+      // The first worker adds each shard's gradient to the sum as it comes out of the model;
+      // the others keep theirs until the predecessor's sum is there.
+      if (!first) ensure(keep_[i], floats);
+      const std::span<float> grad(first ? acc : keep_[i].data(), floats);
+      bool nonfinite = false;  // the test ShardReduction makes on the coordinator's side
+      const ShardLoss loss = compute(a.shards[i], grad, &nonfinite, first);
+      link.send_report(a.step, a.shards[i], a.param_version, loss, nonfinite);
     }
-    const std::span<float> sum(sum_.data(), floats);
+    const std::span<float> sum(acc, floats);
     const size_t chunks = link.chunk_count(floats), cf = link.chunk_floats();
     if (first) {
       link.send_fold(a, sum, 0, chunks);
@@ -232,7 +237,7 @@ class ChainReducer {
         a, sum,
         [&](size_t c) {
           const size_t b = c * cf, n = std::min(floats, b + cf) - b;
-          for (size_t i = 0; i < k; ++i) add(sum_.data() + b, keep_[i].data() + b, n);
+          add_all(acc + b, b, n, k);
           link.send_fold(a, sum, c, c + 1);
         },
         comm::Millis(120000));
@@ -243,8 +248,19 @@ class ChainReducer {
   static void ensure(std::vector<float>& v, size_t n) {
     if (v.size() < n) v.resize(n);
   }
-  static void add(float* __restrict acc, const float* __restrict g, size_t n) {
-    for (size_t i = 0; i < n; ++i) acc[i] += g[i];
+  // acc[0, n) += keep_[0][at + ...], then keep_[1], ... in shard order, a block at a time so that
+  // the block of the sum stays in L1 while each kept gradient is added: per element the same
+  // additions in the same order as one pass per gradient, at one pass over the sum.
+  void add_all(float* acc, size_t at, size_t n, size_t k) {
+    constexpr size_t kBlock = 2048;
+    for (size_t b = 0; b < n; b += kBlock) {
+      const size_t m = std::min(kBlock, n - b);
+      float* __restrict s = acc + b;
+      for (size_t i = 0; i < k; ++i) {
+        const float* __restrict g = keep_[i].data() + at + b;
+        for (size_t j = 0; j < m; ++j) s[j] += g[j];
+      }
+    }
   }
   std::vector<float> sum_;
   std::vector<std::vector<float>> keep_;
@@ -547,8 +563,11 @@ int run_worker(const WorkerProcessOptions& opt) {
       continue;
     }
     const Job job = Job::of(a);
+    // Where the version is: in `params`, or in the coordinator's shared memory (the same-host bulk
+    // path). Taken now: the link is not touched while a shard computes (GradientSender).
+    const std::span<const float> pv = link->parameters();
     // One shard into `grad`, with the fault hooks of the tests around it.
-    auto compute = [&](uint32_t shard, std::span<float> grad) {
+    auto compute = [&](uint32_t shard, std::span<float> grad, bool* nonfinite, bool accumulate) {
       ShardLoss loss;
       if (!job.coarse() && job.step == stall_at) {
         const fs::path marker = run_dir / "logs" / "fault-stall-worker.fired";
@@ -566,9 +585,9 @@ int run_worker(const WorkerProcessOptions& opt) {
       }
       const auto t0 = std::chrono::steady_clock::now();
       if (job.coarse())
-        runner.sample_coarse(shard, params, grad);
+        runner.sample_coarse(shard, pv, grad);
       else
-        loss = runner.train_shard(StageKind(a.stage), job.step, shard, params, table, grad);
+        loss = runner.train_shard(StageKind(a.stage), job.step, shard, pv, table, grad, nonfinite, accumulate);
       loss.compute_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
       if (!job.coarse() && job.step == die_at) {
         // Once per run: a restarted worker inherits the environment but finds the marker.
@@ -589,7 +608,7 @@ int run_worker(const WorkerProcessOptions& opt) {
     }
     for (uint32_t shard : a.shards) {
       const std::span<float> grad = sender.acquire();  // free once its previous send is done
-      const ShardLoss loss = compute(shard, grad);
+      const ShardLoss loss = compute(shard, grad, nullptr, false);
       // sent while the next shard computes
       sender.submit({a.step, shard, a.param_version, loss, runner.result_floats(StageKind(a.stage), job.coarse())});
     }

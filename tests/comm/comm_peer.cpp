@@ -132,7 +132,7 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
         if (st != ParamStatus::complete) return 5;
         // this version's size (stages differ); the gradient has the same size here
         const size_t n = w.parameters_floats();
-        std::span<const float> p(params.data(), n);
+        const std::span<const float> p = w.parameters();  // in `params`, or the coordinator's shared memory
         std::span<float> g(grad.data(), n);
         if (a.table_version != 0 && w.table_version() != int64_t(a.table_version)) {
           st = w.receive_table(a.table_version, table, kWait);

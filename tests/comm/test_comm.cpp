@@ -4,15 +4,18 @@
 #include <gtest/gtest.h>
 #include <netinet/in.h>
 #include <sys/socket.h>
+#include <unistd.h>
 
 #include <cstdlib>
 #include <cstring>
+#include <optional>
 #include <random>
 #include <thread>
 
 #include "children.h"
 #include "comm/comm.h"
 #include "comm/inject.h"
+#include "comm/shm.h"
 #include "comm_testing.h"
 #include "core/config.h"
 #include "core/error.h"
@@ -71,6 +74,7 @@ std::vector<ShardGradient> collect(CoordinatorLink& c, uint32_t n, std::vector<u
 class Comm : public ::testing::Test {
  protected:
   void TearDown() override { kids.kill_all(); }
+  void round_trip(bool shared);  // ParametersAndGradientsRoundTripBitwise, one bulk path
   Children kids;
 };
 
@@ -173,9 +177,18 @@ TEST_F(Comm, JoinWithOtherProtocolVersionOrRunRefused) {
 }
 
 TEST_F(Comm, ParametersAndGradientsRoundTripBitwise) {
-  // 8 MB of parameters in 1 MiB chunks, out to a worker process and back as two shard gradients.
-  std::string run = run_name("bits");
+  // 8 MB of parameters out to a worker process (in 1 MiB chunks over DDS, or through the same-host
+  // shared memory) and back as two shard gradients.
+  for (const bool shared : {true, false}) {
+    SCOPED_TRACE(shared ? "shared memory" : "DDS");
+    round_trip(shared);
+  }
+}
+
+void Comm::round_trip(bool shared) {
+  std::string run = run_name(shared ? "bits-shm" : "bits");
   CommConfig cfg = config(run);
+  cfg.shared_memory = shared;
   const size_t P = 2 * 1024 * 1024 + 123;  // not a multiple of the chunk: a short last chunk
   const uint32_t S = 2;
   CoordinatorLink c(cfg, CoordinatorOptions{P, S, ""});
@@ -204,6 +217,9 @@ TEST_F(Comm, ParametersAndGradientsRoundTripBitwise) {
   c.send_control(ControlKind::stop, 2);
   EXPECT_EQ(Children::wait(w, kWait), 0);  // 0: the worker also dropped nothing
   EXPECT_EQ(c.counters().total(), 0u);
+  EXPECT_EQ(c.traffic().param_bytes_out, 2 * P * sizeof(float));
+  // Shard gradients always come over DDS; only the parameters (and a chain's total) are shared.
+  EXPECT_EQ(c.traffic().shared_bytes, shared ? 2 * P * sizeof(float) : 0u);
 }
 
 TEST_F(Comm, BadGradientChunksAreDroppedAndCounted) {
@@ -251,7 +267,8 @@ TEST_F(Comm, WorkerDropsBadParameterChunks) {
   std::string run = run_name("pbad");
   CommConfig cfg = config(run);
   cfg.chunk_bytes = 64 << 10;
-  const size_t P = 20000;  // 2 chunks
+  cfg.shared_memory = false;  // the chunks over DDS (SharedMemory.* test the same-host path)
+  const size_t P = 20000;     // 2 chunks
   CoordinatorLink c(cfg, CoordinatorOptions{P, 1, "cfg"});
   WorkerLink w(cfg, WorkerOptions{});
   Admission adm;
@@ -739,4 +756,47 @@ TEST_F(Comm, ReassignedShardDiscardsPartialChunksOfTheFirstWorker) {
   EXPECT_GE(c.counters().unassigned, 2u);
   EXPECT_LE(c.counters().unassigned, 3u);
   EXPECT_EQ(c.counters().total(), c.counters().unassigned);
+}
+
+// The same-host bulk path's segments (comm/shm.h): what one process writes, another that may open
+// /proc/PID/fd/FD reads, and only a reference whose size and tag match maps.
+TEST(SharedMemory, SegmentMapsOnlyWhereItsSizeAndTagMatch) {
+  using covar::comm::detail::Segment;
+  using covar::comm::detail::SegmentRef;
+  std::optional<Segment> opened;
+  SegmentRef ref;
+  {
+    Segment own = Segment::create("covar-test", 1000);
+    ref = own.ref();
+    EXPECT_EQ(ref.pid, ::getpid());
+    EXPECT_EQ(ref.floats, 1000u);
+    for (size_t i = 0; i < 1000; ++i) own.data()[i] = float(i) * 0.5f;
+    std::string why;
+    opened = Segment::open(ref, &why);
+    ASSERT_TRUE(opened) << why;
+    EXPECT_NE(opened->data(), own.data());  // a second mapping of the same memory
+    EXPECT_EQ(std::memcmp(opened->data(), own.data(), 1000 * sizeof(float)), 0);
+    opened->data()[7] = -1.0f;
+    EXPECT_EQ(own.data()[7], -1.0f);
+
+    SegmentRef other = ref;
+    other.tag[3] ^= 1;
+    EXPECT_FALSE(Segment::open(other, &why));
+    EXPECT_NE(why.find("tag differs"), std::string::npos) << why;
+    other = ref;
+    other.floats = 1001;
+    EXPECT_FALSE(Segment::open(other, &why));
+    EXPECT_NE(why.find("size differs"), std::string::npos) << why;
+    other = ref;
+    other.fd = 1 << 20;  // no such descriptor in the owner: another host's pid, say
+    EXPECT_FALSE(Segment::open(other, &why));
+    EXPECT_NE(why.find("/proc/"), std::string::npos) << why;
+    EXPECT_FALSE(Segment::open(SegmentRef{}, &why));
+  }
+  // The owner's end is gone (as when it exits): the memory lives while it is mapped, and nothing
+  // can open it any more.
+  EXPECT_EQ(opened->data()[2], 1.0f);
+  EXPECT_EQ(opened->data()[7], -1.0f);
+  std::string why;
+  EXPECT_FALSE(Segment::open(ref, &why));
 }

@@ -115,7 +115,8 @@ TEST_F(Hostile, OutsiderCannotForgeJoinReadInjectOrReplay) {
   cfg.lease_ms = 1000;
   cfg.max_blocking_ms = 3000;
   cfg.chunk_bytes = 64 << 10;
-  const size_t P = 40000;  // 3 chunks of 16384 floats
+  cfg.shared_memory = false;  // everything over DDS, where the outsider listens
+  const size_t P = 40000;     // 3 chunks of 16384 floats
   const uint32_t S = 4;
   const std::vector<std::string> common = {"lease_ms=1000", "chunk_bytes=65536", "max_blocking_ms=3000"};
   auto args = [&](std::vector<std::string> a) {

@@ -198,7 +198,10 @@ TEST_F(MultiHost, WorkersOnOtherHostsMatchTheInProcessRunThroughAKill) {
   // chain across the links (the join file carries the list).
   const pid_t coord = in(c, kCovar,
                          {"train", kTiny, "--workers", "0", "--listen", "10.250.0.1", "--run-dir", run.string(),
-                          "--no-eval", "train.min_workers=2", R"(dds.peers=["10.250.0.2","10.250.0.3"])"},
+                          "--no-eval", "train.min_workers=2", R"(dds.peers=["10.250.0.2","10.250.0.3"])",
+                          // The namespaces share this kernel: without this the workers would map the
+                          // coordinator's memory (the same-host bulk path) instead of using the links.
+                          "dds.shared_memory=false"},
                          dir_ / "c.txt");
   const auto j = join_file(run, coord);
   EXPECT_EQ(j.at("coordinator").get<std::string>(), "10.250.0.1");
@@ -259,7 +262,7 @@ TEST_F(MultiHost, ShapedLinksStillMatchAndAnOutsiderOnTheNetworkGetsNothing) {
   const fs::path run = dir_ / "run";
   const pid_t coord = in(c, kCovar,
                          {"train", kTiny, "--workers", "0", "--listen", "10.250.0.1", "--run-dir", run.string(),
-                          "--no-eval", "train.min_workers=1", longer},
+                          "--no-eval", "train.min_workers=1", longer, "dds.shared_memory=false"},
                          dir_ / "c.txt");
   const auto j = join_file(run, coord);
   // The outsider is in place before the worker joins: the coordinator waits for one worker.

@@ -306,30 +306,38 @@ TEST_F(Pipeline, WeightsBitwiseEqualForZeroOneTwoThreeWorkers) {
 
 // train.reduce (issue 18 item 6): the workers' chain and the coordinator's reduction give the
 // in-process weights bit for bit; the coordinator takes one gradient per step from the chain and
-// one per shard (4) when it reduces itself.
+// one per shard (4) when it reduces itself. Local workers pass the parameters and the chain's sums
+// through shared memory (docs/protocol.md, "Same-host bulk path"); with dds.shared_memory = false
+// every byte goes over DDS, and the weights are the same again.
 TEST_F(Pipeline, WorkersAndCoordinatorReductionsGiveTheSameWeights) {
   const fs::path dir = temp_dir("reduce");
   std::map<std::string, std::pair<std::string, std::string>> h;
-  for (const char* mode : {"in-process", "workers", "coordinator"}) {
-    const bool local = std::string(mode) == "in-process";
+  for (const std::string mode : {"in-process", "workers", "coordinator", "workers-over-dds"}) {
+    const bool local = mode == "in-process", over_dds = mode == "workers-over-dds";
+    const bool chain = mode != "coordinator";
     const fs::path run_dir = dir / mode;
     std::vector<std::string> args = {"train",          kTiny,      "--workers", local ? "0" : "3", "--run-dir",
                                      run_dir.string(), "--no-eval"};
-    if (!local) args.push_back(std::string("train.reduce=") + mode);
+    if (!local) args.push_back(std::string("train.reduce=") + (chain ? "workers" : "coordinator"));
+    if (over_dds) args.push_back("dds.shared_memory=false");
     ASSERT_EQ(run(args, dir / "out.txt"), 0) << read(dir / "out.txt");
     h[mode] = final_hashes(run_dir);
     if (local) continue;
     const std::string out = read(dir / "out.txt");
     EXPECT_EQ(out.find("reduction is given up"), std::string::npos) << out;
-    const int64_t shards_in = std::string(mode) == "workers" ? 1 : 4;
+    const int64_t shards_in = chain ? 1 : 4;
     for (const auto& j : metrics_lines(run_dir)) {
       if (is_eval_line(j)) continue;
-      EXPECT_EQ(j["bytes_grads_in"].get<int64_t>(), shards_in * j["bytes_params_out"].get<int64_t>())
-          << mode << " " << j.dump();
+      const int64_t params_out = j["bytes_params_out"].get<int64_t>(), grads_in = j["bytes_grads_in"].get<int64_t>();
+      EXPECT_EQ(grads_in, shards_in * params_out) << mode << " " << j.dump();
+      // Shard gradients always come over DDS; the parameters and a chain's total are shared.
+      const int64_t shared = over_dds ? 0 : chain ? params_out + grads_in : params_out;
+      EXPECT_EQ(j["bytes_shared"].get<int64_t>(), shared) << mode << " " << j.dump();
     }
   }
   EXPECT_EQ(h["workers"], h["in-process"]);
   EXPECT_EQ(h["coordinator"], h["in-process"]);
+  EXPECT_EQ(h["workers-over-dds"], h["in-process"]);
   fs::remove_all(dir);
 }
 

@@ -1,0 +1,63 @@
+// Shared memory between the processes of one run on one host: the same-host bulk path
+// (docs/protocol.md, "Same-host bulk path"). INTERNAL to comm/.
+//
+// A segment is an anonymous memory file (memfd_create) that its owner maps; another process of
+// the same user opens it as /proc/OWNER_PID/fd/FD, which the kernel allows only to processes that
+// may ptrace the owner (the same user, or root). Its first page holds a random tag that the owner
+// announces sealed (JoinReply, Ready), so a process that opens some other file under that name
+// (another host's pid, a pid reused after the owner died) finds out and does not use it. The file
+// goes away with the last process that has it open or mapped: nothing is left behind, even after
+// SIGKILL.
+#pragma once
+
+#include <array>
+#include <cstddef>
+#include <cstdint>
+#include <optional>
+#include <string>
+
+namespace covar::comm::detail {
+
+// What another process needs to open a segment (sealed in JoinReply and Ready; pid 0: none).
+struct SegmentRef {
+  int64_t pid = 0;
+  int32_t fd = -1;
+  uint64_t floats = 0;  // of the payload, after the header page
+  std::array<uint8_t, 16> tag{};
+  bool empty() const { return pid == 0; }
+  bool operator==(const SegmentRef&) const = default;
+};
+inline constexpr size_t kSegmentRefBytes = 8 + 4 + 8 + 16;
+
+class Segment {
+ public:
+  Segment() = default;
+  ~Segment();
+  Segment(Segment&& o) noexcept;
+  Segment& operator=(Segment&& o) noexcept;
+  Segment(const Segment&) = delete;
+  Segment& operator=(const Segment&) = delete;
+
+  // A new segment of `floats` floats after the header page, mapped and pre-faulted (this VM
+  // spends ~3 ms per fresh MiB on page faults: docs/performance.md). Fails (covar::Error) with
+  // one line when the kernel refuses.
+  static Segment create(const char* name, size_t floats);
+  // Maps the segment `ref` names, read-write and pre-faulted; nullopt, with the reason in *why,
+  // when it is not this host's, not this user's, or not the segment (size or tag).
+  static std::optional<Segment> open(const SegmentRef& ref, std::string* why);
+
+  float* data() const { return data_; }
+  size_t floats() const { return ref_.floats; }
+  const SegmentRef& ref() const { return ref_; }
+  explicit operator bool() const { return data_ != nullptr; }
+
+ private:
+  void release();
+  int fd_ = -1;  // ours (create); closed after mapping for an opened one
+  void* map_ = nullptr;
+  size_t map_bytes_ = 0;
+  float* data_ = nullptr;
+  SegmentRef ref_;
+};
+
+}  // namespace covar::comm::detail
