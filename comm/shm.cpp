@@ -83,7 +83,7 @@ std::optional<Segment> Segment::open(const SegmentRef& ref, std::string* why) {
   };
   if (ref.empty() || ref.fd < 0 || ref.floats == 0 || ref.floats > kMaxFloats) return no("no segment offered");
   const std::string path = "/proc/" + std::to_string(ref.pid) + "/fd/" + std::to_string(ref.fd);
-  const int fd = ::open(path.c_str(), O_RDWR | O_CLOEXEC);
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
   if (fd < 0) return no(path + ": " + std::strerror(errno) + " (another host, another user, or gone)");
   struct stat st {};
   const size_t bytes = mapped_bytes(ref.floats);
@@ -91,7 +91,7 @@ std::optional<Segment> Segment::open(const SegmentRef& ref, std::string* why) {
     ::close(fd);
     return no(path + ": not the segment (its size differs)");
   }
-  void* p = ::mmap(nullptr, bytes, PROT_READ | PROT_WRITE, MAP_SHARED | MAP_POPULATE, fd, 0);
+  void* p = ::mmap(nullptr, bytes, PROT_READ, MAP_SHARED | MAP_POPULATE, fd, 0);
   ::close(fd);  // the mapping keeps the file
   if (p == MAP_FAILED) return no(path + ": mapping: " + std::strerror(errno));
   Segment s;

@@ -42,11 +42,12 @@ class Segment {
   // spends ~3 ms per fresh MiB on page faults: docs/performance.md). Fails (covar::Error) with
   // one line when the kernel refuses.
   static Segment create(const char* name, size_t floats);
-  // Maps the segment `ref` names, read-write and pre-faulted; nullopt, with the reason in *why,
-  // when it is not this host's, not this user's, or not the segment (size or tag).
+  // Maps the segment `ref` names, read-only (only its owner writes it) and pre-faulted; nullopt,
+  // with the reason in *why, when it is not this host's, not this user's, or not the segment (size
+  // or tag).
   static std::optional<Segment> open(const SegmentRef& ref, std::string* why);
 
-  float* data() const { return data_; }
+  float* data() const { return data_; }  // writable only in the owner's mapping (create)
   size_t floats() const { return ref_.floats; }
   const SegmentRef& ref() const { return ref_; }
   explicit operator bool() const { return data_ != nullptr; }

@@ -776,8 +776,8 @@ TEST(SharedMemory, SegmentMapsOnlyWhereItsSizeAndTagMatch) {
     ASSERT_TRUE(opened) << why;
     EXPECT_NE(opened->data(), own.data());  // a second mapping of the same memory
     EXPECT_EQ(std::memcmp(opened->data(), own.data(), 1000 * sizeof(float)), 0);
-    opened->data()[7] = -1.0f;
-    EXPECT_EQ(own.data()[7], -1.0f);
+    own.data()[7] = -1.0f;  // the owner writes, the other mapping sees it
+    EXPECT_EQ(opened->data()[7], -1.0f);
 
     SegmentRef other = ref;
     other.tag[3] ^= 1;
