@@ -345,9 +345,9 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
   return true;
 }
 
-// Version, slot, floats, checksum: the version is copied out of the coordinator's segment (it
-// writes the two slots in turn, so a publication does not overwrite one being read) and the copy
-// checked against the checksum, which the seal vouches for.
+// Version, slot, floats, checksum: the version is checked where it lies in the coordinator's
+// segment against the checksum, which the seal vouches for, and used from there (the coordinator
+// writes the two slots in turn).
 bool WorkerLink::Impl::on_param_notice(crypto::BodyReader& r) {
   const auto version = r.get<uint64_t>();
   const auto slot = r.get<uint32_t>();

@@ -4,6 +4,7 @@
 #include <gtest/gtest.h>
 #include <netinet/in.h>
 #include <sys/socket.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <cstdlib>
@@ -799,4 +800,27 @@ TEST(SharedMemory, SegmentMapsOnlyWhereItsSizeAndTagMatch) {
   EXPECT_EQ(opened->data()[7], -1.0f);
   std::string why;
   EXPECT_FALSE(Segment::open(ref, &why));
+}
+
+// Another user on the host cannot open a run's segments: the kernel lets /proc/PID/fd/FD be opened
+// only by processes that may ptrace its owner (docs/protocol.md, "Same-host bulk path"). Needs root,
+// to become another user (CI runs as root).
+TEST(SharedMemory, AnotherUserCannotOpenTheSegments) {
+  if (::geteuid() != 0) GTEST_SKIP() << "needs root, to run a child as another user (CI runs as root)";
+  using covar::comm::detail::Segment;
+  Segment own = Segment::create("covar-test", 1000);
+  std::string why;
+  ASSERT_TRUE(Segment::open(own.ref(), &why)) << why;  // this user (root) can
+  const pid_t child = ::fork();
+  ASSERT_GE(child, 0);
+  if (child == 0) {
+    // nobody: exit 0 when it cannot open the segment, 1 when it can, 2 when it cannot drop root.
+    if (::setgid(65534) != 0 || ::setuid(65534) != 0) ::_exit(2);
+    std::string reason;
+    ::_exit(Segment::open(own.ref(), &reason) ? 1 : 0);
+  }
+  int status = 0;
+  ASSERT_EQ(::waitpid(child, &status, 0), child);
+  ASSERT_TRUE(WIFEXITED(status));
+  EXPECT_EQ(WEXITSTATUS(status), 0) << "another user opened the segment (1) or could not become one (2)";
 }
