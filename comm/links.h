@@ -175,6 +175,19 @@ struct Assembly {
     received = 0;
   }
   void detach() { attach(nullptr, 0, 1); }
+  // Whether version v is news; false, counted, when it is the complete one (a duplicate: published
+  // again for a late worker) or older than what is complete or being assembled (stale).
+  bool is_new(int64_t v, Counters& c) const {
+    if (v == complete_version) {
+      ++c.duplicate;
+      return false;
+    }
+    if (v < complete_version || v < asm_version) {
+      ++c.stale;
+      return false;
+    }
+    return true;
+  }
   // Whether version `want` is complete (true), or superseded by a newer one being assembled or
   // complete (false); nullopt while it may still come.
   std::optional<bool> settled(int64_t want) const {

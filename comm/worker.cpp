@@ -312,14 +312,7 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
     return false;
   }
   const auto v = static_cast<int64_t>(version);
-  if (v == a.complete_version) {
-    ++counters.duplicate;  // published again for a late worker; we have it
-    return false;
-  }
-  if (v < a.complete_version || v < a.asm_version) {
-    ++counters.stale;
-    return false;
-  }
+  if (!a.is_new(v, counters)) return false;
   if (v > a.asm_version) {  // a newer version: (re)start assembling it; dest no longer holds the old
     a.asm_version = v;
     a.asm_floats = P;
@@ -359,14 +352,7 @@ bool WorkerLink::Impl::on_param_notice(crypto::BodyReader& r) {
     return false;
   }
   const auto v = static_cast<int64_t>(version);
-  if (v == a.complete_version) {
-    ++counters.duplicate;  // published again for a late worker; we have it
-    return false;
-  }
-  if (v < a.complete_version || v < a.asm_version) {
-    ++counters.stale;
-    return false;
-  }
+  if (!a.is_new(v, counters)) return false;
   const float* src = coord_seg.data() + size_t(slot) * adm.param_count;
   if (detail::checksum(src, P) != sum) {  // already overwritten by a later publication
     ++counters.bad_checksum;

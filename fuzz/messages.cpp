@@ -190,6 +190,18 @@ class Fields {
   unsigned bit_ = 0;
 };
 
+// The body of a notice that a sum (a fold's, or the chain's total) is in a segment: step 1, worker
+// `from`, version 1, kParams floats in three chunks, the world segment's checksum and reference.
+std::vector<uint8_t> sum_notice(FuzzedDataProvider& f, Fields& fl, uint32_t from, const World& wd) {
+  std::vector<uint8_t> b;
+  crypto::BodyWriter bw(b);
+  bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(from)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(3));
+  bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(wd.seg_sum));
+  for (int i = 0; i < 2 * int(ShardLoss::kSlots) + 1; ++i) bw.put(fl.pick_double(0.0));
+  detail::write_ref(bw, pick_ref(f, wd.seg));
+  return b;
+}
+
 // The sealed bytes of a sample: the sender's seal of `body`, raw bytes, a seal with a byte
 // changed, or the last seal of this topic again.
 struct SealState {
@@ -382,12 +394,7 @@ void fuzz_coordinator(FuzzedDataProvider& f, bool two_chunks_in) {
                                                     : f.ConsumeIntegralInRange<uint32_t>(0, 2));
       dds::set_str(g.run_id, fl.pick_str(w.id, 80));
       if (g.chunk == detail::kSharedChunk) {  // the chain's total is in the worker's segment
-        std::vector<uint8_t> b;
-        crypto::BodyWriter bw(b);
-        bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(id)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(3));
-        bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(wd.seg_sum));
-        for (int i = 0; i < 2 * int(ShardLoss::kSlots) + 1; ++i) bw.put(fl.pick_double(0.0));
-        detail::write_ref(bw, pick_ref(f, wd.seg));
+        const std::vector<uint8_t> b = sum_notice(f, fl, id, wd);
         const auto ad = crypto::Ad(Topic::grad).str(w.id).u32(g.shard).u32(g.chunk);
         std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::grad, b, bytes_of(ad));
         detail::set_sealed(g.sealed, buf);
@@ -543,12 +550,7 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
       g.chunk = fl.pick<uint32_t>(f.ConsumeBool() ? detail::kSharedChunk : f.ConsumeIntegralInRange<uint32_t>(0, 2));
       dds::set_str(g.run_id, fl.pick_str(w.id, 80));
       if (g.chunk == detail::kSharedChunk) {  // the whole sum, in the predecessor's segment
-        std::vector<uint8_t> b;
-        crypto::BodyWriter bw(b);
-        bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(1)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(3));
-        bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(wd.seg_sum));
-        for (int i = 0; i < 2 * int(ShardLoss::kSlots) + 1; ++i) bw.put(fl.pick_double(0.0));
-        detail::write_ref(bw, pick_ref(f, wd.seg));
+        const std::vector<uint8_t> b = sum_notice(f, fl, 1, wd);
         const auto ad = crypto::Ad(Topic::fold).str(w.id).u32(g.shard).u32(g.chunk);
         std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::fold, b, bytes_of(ad));
         detail::set_sealed(g.sealed, buf);
