@@ -47,9 +47,30 @@ void ShardReduction::take_total(std::span<const float> sum, std::span<const comm
 }
 
 ShardTiming InProcessShards::run(const Job& job, StageKind k, const ShardInputs& in, const OnShard& on_shard,
-                                 const OnTotal&) {
+                                 const OnTotal& on_total) {
   ShardTiming timing;
-  for (uint32_t s = 0; s < uint32_t(runner_.config().shards); ++s) {
+  const uint32_t S = uint32_t(runner_.config().shards);
+  if (on_total && !job.coarse()) {
+    // The reduction's left fold, made as the shards come out of the model: each is added straight
+    // into the sum (the same additions in the same order as ShardReduction::add), with the
+    // non-finite test in the same pass; the total and the reports then go to on_total.
+    std::fill(buf_.begin(), buf_.end(), 0.0f);
+    std::vector<comm::ShardReport> reports(S);
+    for (uint32_t s = 0; s < S; ++s) {
+      const auto tc = Clock::now();
+      bool nonfinite = false;
+      reports[s].shard = s;
+      reports[s].step = uint64_t(job.step);
+      reports[s].loss = runner_.train_shard(k, job.step, s, in.pub, in.table, buf_, &nonfinite, /*accumulate=*/true);
+      reports[s].nonfinite = nonfinite;
+      timing.compute_s += seconds_since(tc);
+    }
+    const auto ta = Clock::now();
+    on_total(buf_, reports);
+    timing.aggregate_s += seconds_since(ta);
+    return timing;
+  }
+  for (uint32_t s = 0; s < S; ++s) {
     ShardLoss loss;
     const auto tc = Clock::now();
     if (job.coarse())
@@ -202,8 +223,8 @@ class DdsShards::Round {
       d_.chain_off_ = true;
       give_up_chain(
           fmt::format("worker {} cannot reach the next worker of the chain directly (workers on other "
-                      "hosts must discover each other: docs/multihost.md); the coordinator reduces from "
-                      "now on",
+                      "hosts must discover each other: docs/multihost.md; workers on one host must map "
+                      "each other's memory: its log says why not); the coordinator reduces from now on",
                       ev.unreachable.front()));
       return false;
     }

@@ -70,13 +70,15 @@ class ShardExecutor {
   using OnTotal = std::function<void(std::span<const float>, std::span<const comm::ShardReport>)>;
   virtual ~ShardExecutor() = default;
   // Every shard of `job` of stage k: on_shard(shard, result, loss) in shard order once all are in;
-  // or, when the workers reduce (on_total given, train.reduce = "workers"), on_total(sum, reports
-  // in shard order). Returns early, with nothing handed over, when *interrupted becomes non-zero.
+  // or, when on_total is given and the executor made the sum itself (in-process; over DDS when the
+  // workers reduce, train.reduce = "workers"), on_total(sum, reports in shard order). Returns
+  // early, with nothing handed over, when *interrupted becomes non-zero.
   virtual ShardTiming run(const Job& job, StageKind k, const ShardInputs& in, const OnShard& on_shard,
                           const OnTotal& on_total) = 0;
 };
 
-// --workers 0: the coordinator computes each shard itself.
+// --workers 0: the coordinator computes each shard itself. Given on_total (a training job), it
+// adds each shard's gradient straight into one sum as it computes, and hands over the total.
 class InProcessShards final : public ShardExecutor {
  public:
   InProcessShards(JobRunner& runner, size_t capacity) : runner_(runner), buf_(capacity) {}
