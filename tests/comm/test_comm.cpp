@@ -554,7 +554,7 @@ double rss_mb(pid_t pid) {
 }  // namespace
 
 TEST_F(Comm, NoPerStepMemoryGrowth) {
-  // 40 steps of 8 MB out and 8 MB back: after warm-up neither end's RSS may grow by more than
+  // 30 steps of 8 MB out and 8 MB back: after warm-up neither end's RSS may grow by more than
   // 24 MB, i.e. less than 1 MB per step (a per-step leak of a buffer would be >= 8 MB per step;
   // Cyclone's receive-buffer pool may still grow to a plateau under a burst, hence no tighter).
   std::string run = run_name("rss");
@@ -566,20 +566,30 @@ TEST_F(Comm, NoPerStepMemoryGrowth) {
   ASSERT_EQ(ws.size(), 1u);
   std::vector<float> params = random_params(P, 1);
   std::vector<uint32_t> sh{0};
+  // Under AddressSanitizer freed memory sits in a 256 MB quarantine before it is reused, so RSS
+  // grows by what each step frees until the quarantine is full: with the parameters in shared
+  // memory a step frees ~8 MB (Cyclone's buffers of the gradient), which takes ~32 steps. Measure
+  // after that there.
+#if defined(__SANITIZE_ADDRESS__)
+  const uint64_t warm = 50, last = 80;
+#else
+  const uint64_t warm = 10, last = 40;
+#endif
   double c0 = 0, w0 = 0;
-  for (uint64_t step = 1; step <= 40; ++step) {
+  for (uint64_t step = 1; step <= last; ++step) {
     params[step] += 1.0f;
     c.begin_step(step);
     ASSERT_TRUE(c.assign(ws[0].worker_id, 0, step, sh));
     c.publish_parameters(step, params);
     ASSERT_EQ(collect(c, 1).size(), 1u);
-    if (step == 10) c0 = rss_mb(getpid()), w0 = rss_mb(w->pid);
+    if (step == warm) c0 = rss_mb(getpid()), w0 = rss_mb(w->pid);
   }
   double dc = rss_mb(getpid()) - c0, dw = rss_mb(w->pid) - w0;
-  std::printf("RSS growth over steps 10..40: coordinator %.1f MB, worker %.1f MB\n", dc, dw);
+  std::printf("RSS growth over steps %lu..%lu: coordinator %.1f MB, worker %.1f MB\n", (unsigned long)warm,
+              (unsigned long)last, dc, dw);
   EXPECT_LT(dc, 24.0);
   EXPECT_LT(dw, 24.0);
-  c.send_control(ControlKind::stop, 40);
+  c.send_control(ControlKind::stop, last);
   EXPECT_EQ(Children::wait(w, kWait), 0);
 }
 
