@@ -925,13 +925,16 @@ FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest,
     detail::set_sealed(g.sealed, k.sealed);
     const int64_t c = got < n ? m.on_fold_chunk(g, k.from, a, dest) : -1;
     if (c == Impl::kWholeFold) {
-      if (!m.take_whole_fold(a, dest, on_chunk)) return FoldStatus::superseded;
+      if (!m.take_whole_fold(a, dest, on_chunk)) {
+        m.fold_stash.clear();
+        return FoldStatus::superseded;
+      }
       got = n;
     } else if (c >= 0) {
       ++got;
       on_chunk(size_t(c));
-    } else if (got >= n) {
-      ++m.counters.duplicate;
+    } else if (got >= n) {  // the sum is complete: what else was kept is a repeat, or a stranger's
+      ++(k.from == m.chain_prev ? m.counters.duplicate : m.counters.unknown_sender);
     }
   }
   m.fold_stash.clear();
