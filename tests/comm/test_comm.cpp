@@ -555,8 +555,8 @@ double rss_mb(pid_t pid) {
 
 TEST_F(Comm, NoPerStepMemoryGrowth) {
   // 30 steps of 8 MB out and 8 MB back: after warm-up neither end's RSS may grow by more than
-  // 24 MB, i.e. less than 1 MB per step (a per-step leak of a buffer would be >= 8 MB per step;
-  // Cyclone's receive-buffer pool may still grow to a plateau under a burst, hence no tighter).
+  // 24 MB (96 under ASan, below), i.e. less than 1 (3) MB per step (a per-step leak of a buffer would be >= 8 MB per
+  // step; Cyclone's receive-buffer pool may still grow to a plateau under a burst, hence no tighter).
   std::string run = run_name("rss");
   CommConfig cfg = config(run);
   const size_t P = 2 * 1024 * 1024;
@@ -569,11 +569,14 @@ TEST_F(Comm, NoPerStepMemoryGrowth) {
   // Under AddressSanitizer freed memory sits in a 256 MB quarantine before it is reused, so RSS
   // grows by what each step frees until the quarantine is full: with the parameters in shared
   // memory a step frees ~8 MB (Cyclone's buffers of the gradient), which takes ~32 steps. Measure
-  // after that there.
+  // after that there, with a bound that still catches a buffer leaked per step (>= 240 MB over
+  // the 30 steps) but not the allocator's own drift (6–36 MB measured).
 #if defined(__SANITIZE_ADDRESS__)
   const uint64_t warm = 50, last = 80;
+  const double bound_mb = 96.0;
 #else
   const uint64_t warm = 10, last = 40;
+  const double bound_mb = 24.0;
 #endif
   double c0 = 0, w0 = 0;
   for (uint64_t step = 1; step <= last; ++step) {
@@ -587,8 +590,8 @@ TEST_F(Comm, NoPerStepMemoryGrowth) {
   double dc = rss_mb(getpid()) - c0, dw = rss_mb(w->pid) - w0;
   std::printf("RSS growth over steps %lu..%lu: coordinator %.1f MB, worker %.1f MB\n", (unsigned long)warm,
               (unsigned long)last, dc, dw);
-  EXPECT_LT(dc, 24.0);
-  EXPECT_LT(dw, 24.0);
+  EXPECT_LT(dc, bound_mb);
+  EXPECT_LT(dw, bound_mb);
   c.send_control(ControlKind::stop, last);
   EXPECT_EQ(Children::wait(w, kWait), 0);
 }
