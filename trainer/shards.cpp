@@ -22,11 +22,8 @@ double seconds_since(Clock::time_point t) {
 }
 }  // namespace
 
-ShardReduction::ShardReduction(std::span<float> grads) : grads_(grads) {
-  std::fill(grads_.begin(), grads_.end(), 0.0f);
-}
-
 void ShardReduction::add(uint32_t shard, std::span<const float> g, const ShardLoss& l) {
+  if (!zeroed_) std::fill(grads_.begin(), grads_.end(), 0.0f), zeroed_ = true;
   uint32_t nonfinite = 0;
   for (size_t i = 0; i < grads_.size(); ++i) {
     grads_[i] += g[i];
@@ -38,7 +35,8 @@ void ShardReduction::add(uint32_t shard, std::span<const float> g, const ShardLo
 }
 
 void ShardReduction::take_total(std::span<const float> sum, std::span<const comm::ShardReport> reports) {
-  std::copy(sum.begin(), sum.end(), grads_.begin());
+  COVAR_ASSERT(sum.size() == grads_.size(), "a total of {} floats for {} parameters", sum.size(), grads_.size());
+  total_ = sum;
   for (const comm::ShardReport& r : reports) {
     loss_.add(r.loss);
     const bool loss_ok = std::all_of(r.loss.sum.begin(), r.loss.sum.end(), [](double v) { return std::isfinite(v); });
@@ -54,14 +52,14 @@ ShardTiming InProcessShards::run(const Job& job, StageKind k, const ShardInputs&
     // The reduction's left fold, made as the shards come out of the model: each is added straight
     // into the sum (the same additions in the same order as ShardReduction::add), with the
     // non-finite test in the same pass; the total and the reports then go to on_total.
-    std::fill(buf_.begin(), buf_.end(), 0.0f);
     std::vector<comm::ShardReport> reports(S);
     for (uint32_t s = 0; s < S; ++s) {
       const auto tc = Clock::now();
       bool nonfinite = false;
       reports[s].shard = s;
       reports[s].step = uint64_t(job.step);
-      reports[s].loss = runner_.train_shard(k, job.step, s, in.pub, in.table, buf_, &nonfinite, /*accumulate=*/true);
+      // The first shard is written (the bits of 0 + its gradient), the others added.
+      reports[s].loss = runner_.train_shard(k, job.step, s, in.pub, in.table, buf_, &nonfinite, /*accumulate=*/s > 0);
       reports[s].nonfinite = nonfinite;
       timing.compute_s += seconds_since(tc);
     }

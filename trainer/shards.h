@@ -34,16 +34,22 @@ struct BadShard {
 // along in the same pass.
 class ShardReduction {
  public:
-  explicit ShardReduction(std::span<float> grads);
+  // Sums into `grads` (zeroed by the first add()).
+  explicit ShardReduction(std::span<float> grads) : grads_(grads) {}
   void add(uint32_t shard, std::span<const float> g, const ShardLoss& l);
-  // The workers' chain did the adding: its total is the gradient; the reports (in shard order)
-  // give the loss and which shards were not finite.
+  // The adding was done elsewhere (the workers' chain, or InProcessShards as the shards came out):
+  // `sum` is the gradient, read where it lies, and must stay there until the step's update is
+  // made; the reports (in shard order) give the loss and which shards were not finite.
   void take_total(std::span<const float> sum, std::span<const comm::ShardReport> reports);
+  // The step's gradient: the buffer add() summed into, or take_total()'s sum.
+  std::span<const float> gradient() const { return total_.data() ? total_ : std::span<const float>(grads_); }
   const ShardLoss& loss() const { return loss_; }
   const std::vector<BadShard>& bad() const { return bad_; }
 
  private:
   std::span<float> grads_;
+  std::span<const float> total_;
+  bool zeroed_ = false;
   ShardLoss loss_;
   std::vector<BadShard> bad_;
 };

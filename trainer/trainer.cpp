@@ -585,7 +585,7 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   // A non-finite loss, gradient or update skips the step the same way whatever computed it
   // (in-process or any number of workers): the shards' results are identical bit for bit.
   if (r.bad.empty()) {
-    r.rep = opt.step(m.arena(), r.lr, stage_step);
+    r.rep = opt.step(m.arena().params(), reduce.gradient(), r.lr, stage_step);
   } else {
     opt.count_skipped();
     r.rep.lr = r.lr;

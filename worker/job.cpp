@@ -218,9 +218,11 @@ bool copy_gradient(const ParamArena<float>& a, std::span<float> grad, bool accum
     }
     return bad != 0;
   }
+  // src + 0: the bits of 0 + src (a -0 becomes +0), so that a sum whose first shard is written
+  // rather than added to zeros is bitwise the same as one that is.
   for (size_t i = 0; i < n; ++i) {
     bad |= nonfinite_bit(src[i]);
-    dst[i] = src[i];
+    dst[i] = src[i] + 0.0f;
   }
   std::fill(grad.begin() + ptrdiff_t(n), grad.end(), 0.0f);
   return bad != 0;

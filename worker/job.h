@@ -116,7 +116,9 @@ class JobRunner {
   // The gradient of one shard of a training step at `params`, written to grad
   // (model_param_count). The refine stage trains on `table` (coarse_table_floats); the others
   // take an empty one. *grad_nonfinite (when given): whether the gradient holds a NaN or Inf.
-  // accumulate: grad += the gradient (a running sum of shards, in their order) instead.
+  // accumulate: grad += the gradient (a running sum of shards, in their order) instead. Without
+  // it the bits written are those of 0 + the gradient, so a running sum may start with its first
+  // shard written instead of a zeroed buffer.
   ShardLoss train_shard(StageKind k, int64_t step, uint32_t shard, std::span<const float> params,
                         std::span<const float> table, std::span<float> grad, bool* grad_nonfinite = nullptr,
                         bool accumulate = false);

@@ -217,14 +217,14 @@ class ChainReducer {
     if (shared.size() < floats) ensure(sum_, floats);
     float* const acc = shared.size() >= floats ? shared.data() : sum_.data();
     if (!first && keep_.size() < k) keep_.resize(k);
-    if (first) std::fill_n(acc, floats, 0.0f);
     for (size_t i = 0; i < k; ++i) {
-      // The first worker adds each shard's gradient to the sum as it comes out of the model;
-      // the others keep theirs until the predecessor's sum is there.
+      // The first worker adds each shard's gradient to the sum as it comes out of the model (the
+      // first one written: the bits of 0 + it); the others keep theirs until the predecessor's
+      // sum is there.
       if (!first) ensure(keep_[i], floats);
       const std::span<float> grad(first ? acc : keep_[i].data(), floats);
       bool nonfinite = false;  // the test ShardReduction makes on the coordinator's side
-      const ShardLoss loss = compute(a.shards[i], grad, &nonfinite, first);
+      const ShardLoss loss = compute(a.shards[i], grad, &nonfinite, first && i > 0);
       link.send_report(a.step, a.shards[i], a.param_version, loss, nonfinite);
     }
     const std::span<float> sum(acc, floats);
