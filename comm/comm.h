@@ -34,7 +34,7 @@ class ConfigNode;
 
 namespace covar::comm {
 
-inline constexpr uint32_t kProtocolVersion = 8;  // docs/protocol.md, "Versioning"
+inline constexpr uint32_t kProtocolVersion = 9;  // docs/protocol.md, "Versioning"
 
 using Millis = std::chrono::milliseconds;
 

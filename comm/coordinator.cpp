@@ -476,9 +476,9 @@ void CoordinatorLink::Impl::on_grad(const covar_wire_GradChunk& g, const dds::Gu
   }
 }
 
-// The chain's total in the last worker's segment: the same checks as a chunk of it over DDS, then
-// the sum is read where it lies (it stays there until the worker's next assignment, which comes
-// after the next begin_step()) and checked against the sealed checksum.
+// The chain's total in the last worker's segment: the same checks as a chunk of it over DDS, and
+// the segment's stamp must be the one the sealed notice names; the sum is then read where it lies
+// (it stays there until the worker's next assignment, which comes after the next begin_step()).
 void CoordinatorLink::Impl::on_shared_total(WorkerRec& w, const detail::ChunkHeader& h, const detail::SegmentRef& ref) {
   const size_t P = step_floats;
   if (h.worker_id != w.info.worker_id) {
@@ -517,11 +517,12 @@ void CoordinatorLink::Impl::on_shared_total(WorkerRec& w, const detail::ChunkHea
     ++counters.malformed;
     return;
   }
-  const std::span<const float> all(w.out.data(), P);
-  if (detail::checksum(all.data(), P) != h.checksum) {
+  if (h.checksum == 0 ||
+      w.out.stamp(0) != h.checksum) {  // not the sum announced (it cannot have changed since: a member's mistake)
     ++counters.bad_checksum;
     return;
   }
+  const std::span<const float> all(w.out.data(), P);
   traffic.grad_bytes_in += P * sizeof(float);
   traffic.shared_bytes += P * sizeof(float);
   total.complete = true;
@@ -609,12 +610,12 @@ void CoordinatorLink::Impl::write_param_chunk(std::string_view run_id, uint64_t 
   write(params_w, m, "covar_params");
 }
 
-void CoordinatorLink::Impl::write_param_notice(uint64_t version, uint32_t slot, uint64_t floats, uint64_t sum) {
+void CoordinatorLink::Impl::write_param_notice(uint64_t version, uint32_t slot, uint64_t floats, uint64_t stamp) {
   covar_wire_ParamChunk m{};
   m.chunk = detail::kSharedChunk;
   dds::set_str(m.run_id, s.cfg.run_id);
   std::vector<uint8_t> body, sealed;
-  crypto::BodyWriter(body).put(version).put(slot).put(floats).put(sum);
+  crypto::BodyWriter(body).put(version).put(slot).put(floats).put(stamp);
   params_s.seal(body, crypto::Ad(crypto::Topic::params).str(s.cfg.run_id).u32(m.chunk).bytes(), sealed);
   detail::set_sealed(m.sealed, sealed);
   write(params_w, m, "covar_params");
@@ -692,8 +693,9 @@ void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float
     const uint32_t slot = m.params_slot;
     m.params_slot ^= 1;
     float* dst = m.params_seg.data() + size_t(slot) * m.opt.param_count;
-    const uint64_t sum = detail::copy_and_checksum(dst, params.data(), params.size());
-    m.write_param_notice(version, slot, params.size(), sum);
+    m.params_seg.begin_write(int(slot));
+    std::memcpy(dst, params.data(), params.size() * sizeof(float));
+    m.write_param_notice(version, slot, params.size(), m.params_seg.end_write(int(slot)));
     m.traffic.shared_bytes += params.size() * sizeof(float);
   }
   if (shared == 0 || other > 0) {

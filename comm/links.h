@@ -47,7 +47,7 @@ struct ChunkHeader {
   uint64_t param_version = 0;
   uint32_t chunk_count = 0;
   uint64_t total_floats = 0;
-  uint64_t checksum = 0;
+  uint64_t checksum = 0;  // of the floats; in a notice (kSharedChunk), the segment's stamp instead
   ShardLoss loss;
 };
 // A shard's loss as it travels (in a chunk's header and in a report): sums, counts, compute time.
@@ -275,7 +275,7 @@ struct CoordinatorLink::Impl {
     bool next_shared = false;  // the sum goes on through shared memory
   };
   // A notice that version `version` of the parameters is in slot `slot` of params_seg.
-  void write_param_notice(uint64_t version, uint32_t slot, uint64_t floats, uint64_t sum);
+  void write_param_notice(uint64_t version, uint32_t slot, uint64_t floats, uint64_t stamp);
   // The chain's total in a worker's segment (a kSharedChunk notice on covar_grad).
   void on_shared_total(WorkerRec& w, const detail::ChunkHeader& h, const detail::SegmentRef& ref);
   void write_assignment(std::string_view run_id, uint32_t worker_id, uint64_t step, uint32_t stage,
@@ -401,12 +401,7 @@ struct WorkerLink::Impl {
   bool on_fold_notice(const detail::ChunkHeader& h, const detail::SegmentRef& ref, const Assignment& a,
                       std::span<float> dest);
   bool take_whole_fold(const Assignment& a, std::span<float> dest, const std::function<void(size_t)>& on_chunk);
-  uint64_t fold_in_expect = 0;      // the checksum the predecessor's notice gave
-  detail::Checksummer fold_in_sum;  // of what take_whole_fold copied
-  // Of our sum as send_fold passes it on, chunk by chunk in order (fold_out_next: the chunk it
-  // expects next; SIZE_MAX: out of order, hash the whole vector at the end instead).
-  detail::Checksummer fold_out_sum;
-  size_t fold_out_next = 0;
+  uint64_t fold_in_expect = 0;  // the stamp the predecessor's notice gave
   // Tells the coordinator that the next worker of assignment `a` cannot be reached (it then
   // reduces itself).
   void report_unreachable(const Assignment& a);

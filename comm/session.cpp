@@ -25,36 +25,6 @@ uint64_t checksum_bytes(const void* p, size_t bytes) {
   return XXH3_64bits(p, bytes);
 }
 
-Checksummer::Checksummer() : st_(XXH3_createState()) {
-  if (!st_) throw std::bad_alloc();
-  reset();
-}
-Checksummer::~Checksummer() {
-  XXH3_freeState(static_cast<XXH3_state_t*>(st_));
-}
-void Checksummer::reset() {
-  XXH3_64bits_reset(static_cast<XXH3_state_t*>(st_));
-}
-void Checksummer::update(const float* p, size_t n) {
-  XXH3_64bits_update(static_cast<XXH3_state_t*>(st_), p, n * sizeof(float));
-}
-uint64_t Checksummer::digest() const {
-  return XXH3_64bits_digest(static_cast<const XXH3_state_t*>(st_));
-}
-
-uint64_t copy_and_checksum(float* dst, const float* src, size_t n) {
-  // A block at a time, hashed while it is still in L1: one pass over memory instead of two.
-  constexpr size_t kBlock = 16384;  // floats (64 KiB)
-  XXH3_state_t st;
-  XXH3_64bits_reset(&st);
-  for (size_t b = 0; b < n; b += kBlock) {
-    const size_t m = std::min(kBlock, n - b);
-    std::memcpy(dst + b, src + b, m * sizeof(float));
-    XXH3_64bits_update(&st, dst + b, m * sizeof(float));
-  }
-  return XXH3_64bits_digest(&st);
-}
-
 namespace {
 
 uint32_t pick_domain(const CommConfig& c) {

@@ -14,22 +14,6 @@ namespace covar::comm::detail {
 void tune_malloc_once();
 uint64_t checksum(const float* p, size_t n);
 uint64_t checksum_bytes(const void* p, size_t bytes);  // the same hash, of bytes (may be unaligned)
-// dst[0, n) = src[0, n); returns checksum(dst, n), computed in the same pass.
-uint64_t copy_and_checksum(float* dst, const float* src, size_t n);
-// checksum() of a vector fed in consecutive pieces (each hashed while it is still in cache).
-class Checksummer {
- public:
-  Checksummer();
-  ~Checksummer();
-  Checksummer(const Checksummer&) = delete;
-  Checksummer& operator=(const Checksummer&) = delete;
-  void reset();
-  void update(const float* p, size_t n);
-  uint64_t digest() const;
-
- private:
-  void* st_;  // XXH3_state_t
-};
 inline size_t chunk_count_for(size_t total, size_t chunk_floats) {
   return total == 0 ? 1 : (total + chunk_floats - 1) / chunk_floats;
 }

@@ -15,7 +15,8 @@
 namespace covar::comm::detail {
 
 namespace {
-constexpr size_t kHeaderBytes = 4096;  // the tag, then nothing: the floats start page-aligned
+constexpr size_t kHeaderBytes = 4096;  // the tag, the stamps, then nothing: the floats start page-aligned
+constexpr size_t kStampOffset = 64;    // bytes: the stamps, a cache line after the tag
 constexpr uint64_t kMaxFloats = uint64_t{1} << 34;
 
 size_t mapped_bytes(uint64_t floats) {
@@ -38,6 +39,7 @@ Segment& Segment::operator=(Segment&& o) noexcept {
     map_ = std::exchange(o.map_, nullptr);
     map_bytes_ = std::exchange(o.map_bytes_, 0);
     data_ = std::exchange(o.data_, nullptr);
+    last_stamp_ = std::exchange(o.last_stamp_, 0);
     ref_ = std::exchange(o.ref_, SegmentRef{});
   }
   return *this;
@@ -74,6 +76,34 @@ Segment Segment::create(const char* name, size_t floats) {
   std::memcpy(s.ref_.tag.data() + 8, &b, 8);
   std::memcpy(p, s.ref_.tag.data(), s.ref_.tag.size());
   return s;
+}
+
+namespace {
+std::atomic_ref<uint64_t> stamp_at(void* map, int i) {
+  COVAR_ASSERT(map && i >= 0 && i < Segment::kStamps, "stamp {} of a segment", i);
+  return std::atomic_ref<uint64_t>(*reinterpret_cast<uint64_t*>(static_cast<uint8_t*>(map) + kStampOffset + 8 * i));
+}
+}  // namespace
+
+// A seqlock's writer: the zero is visible before any write to the part, the new value only after
+// all of them (release).
+void Segment::begin_write(int i) {
+  COVAR_ASSERT(fd_ >= 0, "begin_write on a segment this process does not own");
+  stamp_at(map_, i).store(0, std::memory_order_relaxed);
+  std::atomic_thread_fence(std::memory_order_release);
+}
+
+uint64_t Segment::end_write(int i) {
+  COVAR_ASSERT(fd_ >= 0, "end_write on a segment this process does not own");
+  stamp_at(map_, i).store(++last_stamp_, std::memory_order_release);
+  return last_stamp_;
+}
+
+// Acquire, with a fence before it: a reader's loads of the part neither move before its first look
+// nor after its second.
+uint64_t Segment::stamp(int i) const {
+  std::atomic_thread_fence(std::memory_order_acquire);
+  return stamp_at(map_, i).load(std::memory_order_acquire);
 }
 
 std::optional<Segment> Segment::open(const SegmentRef& ref, std::string* why) {

@@ -8,9 +8,18 @@
 // (another host's pid, a pid reused after the owner died) finds out and does not use it. The file
 // goes away with the last process that has it open or mapped: nothing is left behind, even after
 // SIGKILL.
+//
+// The same page holds the stamps: one per part of the payload that the owner writes as a whole
+// and announces (the coordinator's two parameter slots; a worker's sum is part 0). The owner
+// zeroes a part's stamp before it changes the part and gives it a value never used before in
+// this segment once the part is complete; the sealed notice names that value. A reader that
+// finds it (before it reads, and again after a bounded read) knows that the part is the one
+// announced and was not being rewritten: what a checksum of the part would tell, without reading
+// the part once more.
 #pragma once
 
 #include <array>
+#include <atomic>
 #include <cstddef>
 #include <cstdint>
 #include <optional>
@@ -47,6 +56,13 @@ class Segment {
   // or tag).
   static std::optional<Segment> open(const SegmentRef& ref, std::string* why);
 
+  static constexpr int kStamps = 2;
+  // The owner's side: before part i changes, and once it is complete (the part's new stamp).
+  void begin_write(int i);
+  uint64_t end_write(int i);
+  // Part i's stamp as it is now (0: being written, or never).
+  uint64_t stamp(int i) const;
+
   float* data() const { return data_; }  // writable only in the owner's mapping (create)
   size_t floats() const { return ref_.floats; }
   const SegmentRef& ref() const { return ref_; }
@@ -58,6 +74,7 @@ class Segment {
   void* map_ = nullptr;
   size_t map_bytes_ = 0;
   float* data_ = nullptr;
+  uint64_t last_stamp_ = 0;  // the owner's: the stamps it gave, 1, 2, ...
   SegmentRef ref_;
 };
 

@@ -338,14 +338,14 @@ bool WorkerLink::Impl::on_param_chunk(covar_wire_ParamChunk& c, const dds::Guid&
   return true;
 }
 
-// Version, slot, floats, checksum: the version is checked where it lies in the coordinator's
-// segment against the checksum, which the seal vouches for, and used from there (the coordinator
-// writes the two slots in turn).
+// Version, slot, floats, stamp: the slot's stamp in the coordinator's segment must be the one the
+// seal vouches for (0 is never one: a slot being written), and the version is then used where it
+// lies (the coordinator writes the two slots in turn).
 bool WorkerLink::Impl::on_param_notice(crypto::BodyReader& r) {
   const auto version = r.get<uint64_t>();
   const auto slot = r.get<uint32_t>();
   const auto P = r.get<uint64_t>();
-  const auto sum = r.get<uint64_t>();
+  const auto stamp = r.get<uint64_t>();
   detail::Assembly& a = params;
   if (!r.done() || !a.dest || !coord_seg || slot > 1 || P > a.capacity || P > adm.param_count) {
     ++counters.malformed;
@@ -354,7 +354,7 @@ bool WorkerLink::Impl::on_param_notice(crypto::BodyReader& r) {
   const auto v = static_cast<int64_t>(version);
   if (!a.is_new(v, counters)) return false;
   const float* src = coord_seg.data() + size_t(slot) * adm.param_count;
-  if (detail::checksum(src, P) != sum) {  // already overwritten by a later publication
+  if (stamp == 0 || coord_seg.stamp(int(slot)) != stamp) {  // already overwritten by a later publication (or being so)
     ++counters.bad_checksum;
     return false;
   }
@@ -742,6 +742,7 @@ void WorkerLink::Impl::report_unreachable(const Assignment& a) {
 std::span<float> WorkerLink::shared_sum_buffer() {
   Impl& m = *impl_;
   if (!m.out_seg) return {};
+  m.out_seg.begin_write(0);  // until send_fold's notice
   return {m.out_seg.data(), m.out_seg.floats()};
 }
 
@@ -755,19 +756,9 @@ void WorkerLink::send_fold(const Assignment& a, std::span<const float> sum, size
   const bool to_worker = a.next >= 0;
   if (a.next_shared && m.out_seg && sum.data() == m.out_seg.data()) {
     // The sum is where the next one maps it: once it is complete, a sealed notice of it goes,
-    // with its checksum, instead of its chunks.
-    if (chunk_begin == 0) m.fold_out_sum.reset(), m.fold_out_next = 0;
-    if (chunk_begin == m.fold_out_next && chunk_begin < chunk_end) {
-      const size_t b = chunk_begin * m.s.chunk_floats;
-      const size_t e = std::min(sum.size(), chunk_end * m.s.chunk_floats);
-      m.fold_out_sum.update(sum.data() + b, e - b);
-      m.fold_out_next = chunk_end;
-    } else if (chunk_begin < chunk_end) {
-      m.fold_out_next = SIZE_MAX;
-    }
+    // with the segment's new stamp, instead of its chunks.
     if (chunk_end < n_chunks) return;
-    const uint64_t checksum =
-        m.fold_out_next == n_chunks ? m.fold_out_sum.digest() : detail::checksum(sum.data(), sum.size());
+    const uint64_t stamp = m.out_seg.end_write(0);
     covar_wire_GradChunk g{};
     g.shard = to_worker ? static_cast<uint32_t>(a.next) : detail::kReducedShard;
     g.chunk = detail::kSharedChunk;
@@ -775,7 +766,7 @@ void WorkerLink::send_fold(const Assignment& a, std::span<const float> sum, size
     std::vector<uint8_t> body, sealed;
     crypto::BodyWriter b(body);
     b.put(a.step).put(m.adm.worker_id).put(a.param_version).put(static_cast<uint32_t>(n_chunks));
-    b.put(uint64_t{sum.size()}).put(checksum);
+    b.put(uint64_t{sum.size()}).put(stamp);
     detail::write_loss(b, ShardLoss{});
     detail::write_ref(b, m.out_seg.ref());
     const auto ad =
@@ -851,8 +842,8 @@ int64_t WorkerLink::Impl::on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid
   return g.chunk;
 }
 
-// The predecessor's whole sum, in its segment: mapped (once per predecessor) and checked against
-// the sealed checksum; receive_fold copies it into dest chunk by chunk. A segment that does not map
+// The predecessor's whole sum, in its segment: mapped (once per predecessor); take_whole_fold checks
+// the segment's stamp against the sealed one and copies the sum into dest chunk by chunk. A segment that does not map
 // (the two workers cannot share memory after all) is reported like a worker that cannot be
 // reached: the coordinator reduces.
 bool WorkerLink::Impl::on_fold_notice(const detail::ChunkHeader& h, const detail::SegmentRef& ref, const Assignment& a,
@@ -875,32 +866,34 @@ bool WorkerLink::Impl::on_fold_notice(const detail::ChunkHeader& h, const detail
     }
     prev_seg = std::move(*seg);
   }
-  fold_in_expect = h.checksum;  // checked by take_whole_fold as it copies
+  fold_in_expect = h.checksum;  // the stamp: checked by take_whole_fold before and after it copies
   std::fill(fold_have.begin(), fold_have.end(), 1);
   return true;
 }
 
-// After on_fold_notice: chunk by chunk, each copied and hashed just before on_chunk adds to it
-// (in cache); the hash is compared with the notice's before the last chunk is handed on, so a sum
-// that does not match is never passed on. It is reported like an unreachable predecessor: the
-// coordinator then reduces.
+// After on_fold_notice: chunk by chunk, each copied just before on_chunk adds to it (in cache),
+// between two looks at the predecessor's stamp (a seqlock's reader): the value its notice named
+// before the first chunk and again before the last chunk is handed on, else the sum was not the one
+// announced or changed while it was read, and is not passed on. That is reported like an
+// unreachable predecessor: the coordinator then reduces.
 bool WorkerLink::Impl::take_whole_fold(const Assignment& a, std::span<float> dest,
                                        const std::function<void(size_t)>& on_chunk) {
   const size_t n = detail::chunk_count_for(dest.size(), s.chunk_floats);
-  fold_in_sum.reset();
+  const auto intact = [&] {
+    if (fold_in_expect != 0 && prev_seg.stamp(0) == fold_in_expect) return true;
+    ++counters.bad_checksum;
+    spdlog::error("run {}: step {}: worker {}'s sum is not the one its notice announced: the chain is given up",
+                  s.cfg.run_id, a.step, a.prev);
+    Assignment us = a;
+    us.next = a.prev;
+    report_unreachable(us);
+    return false;
+  };
+  if (!intact()) return false;
   for (size_t c = 0; c < n; ++c) {
     const size_t b = c * s.chunk_floats, len = chunk_len(c, dest.size(), s.chunk_floats);
     std::copy_n(prev_seg.data() + b, len, dest.data() + b);
-    fold_in_sum.update(dest.data() + b, len);
-    if (c + 1 == n && fold_in_sum.digest() != fold_in_expect) {
-      ++counters.bad_checksum;
-      spdlog::error("run {}: step {}: worker {}'s sum does not match its checksum: the chain is given up", s.cfg.run_id,
-                    a.step, a.prev);
-      Assignment us = a;
-      us.next = a.prev;
-      report_unreachable(us);
-      return false;
-    }
+    if (c + 1 == n && !intact()) return false;
     on_chunk(c);
   }
   return true;

@@ -67,9 +67,10 @@ struct World {
   std::vector<float> table = std::vector<float>(kTable);
   std::vector<float> fold_dest = std::vector<float>(kParams);
   // The same-host bulk path's memory: the worker's segment for the coordinator, the coordinator's
-  // (and a chain predecessor's) for the worker. Filled with a pattern; notices give its checksum.
+  // (and a chain predecessor's) for the worker. Filled with a pattern; notices give its stamps
+  // (part 0: slot 0 and the sum; part 1: slot 1).
   detail::Segment seg;
-  uint64_t seg_sum = 0;  // of its first kParams floats
+  std::array<uint64_t, 2> stamps{};
   World() {
     spdlog::set_level(spdlog::level::off);  // a log line per admitted or dropped sample otherwise
     crypto::init();
@@ -83,8 +84,9 @@ struct World {
     wo.build_fingerprint = "fuzz-build";
     worker = std::make_unique<WorkerLink>(w.cfg, wo);
     seg = detail::Segment::create("covar-fuzz", 2 * kParams);
+    for (int i = 0; i < 2; ++i) seg.begin_write(i);
     for (size_t i = 0; i < 2 * kParams; ++i) seg.data()[i] = float(i % 1000) * 0.125f;
-    seg_sum = detail::checksum(seg.data(), kParams);
+    for (int i = 0; i < 2; ++i) stamps[size_t(i)] = seg.end_write(i);
   }
 };
 
@@ -191,12 +193,12 @@ class Fields {
 };
 
 // The body of a notice that a sum (a fold's, or the chain's total) is in a segment: step 1, worker
-// `from`, version 1, kParams floats in three chunks, the world segment's checksum and reference.
+// `from`, version 1, kParams floats in three chunks, the world segment's stamp and reference.
 std::vector<uint8_t> sum_notice(FuzzedDataProvider& f, Fields& fl, uint32_t from, const World& wd) {
   std::vector<uint8_t> b;
   crypto::BodyWriter bw(b);
   bw.put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(from)).put(fl.pick<uint64_t>(1)).put(fl.pick<uint32_t>(3));
-  bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(wd.seg_sum));
+  bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(wd.stamps[0]));
   for (int i = 0; i < 2 * int(ShardLoss::kSlots) + 1; ++i) bw.put(fl.pick_double(0.0));
   detail::write_ref(bw, pick_ref(f, wd.seg));
   return b;
@@ -607,8 +609,7 @@ void fuzz_worker(FuzzedDataProvider& f, bool admitted, bool two_chunks_in) {
         crypto::BodyWriter bw(b);
         const uint32_t slot = f.ConsumeIntegralInRange<uint32_t>(0, 1);
         bw.put(fl.pick<uint64_t>(f.ConsumeIntegralInRange<uint64_t>(1, 3))).put(fl.pick<uint32_t>(slot));
-        bw.put(fl.pick<uint64_t>(kParams))
-            .put(fl.pick<uint64_t>(detail::checksum(wd.seg.data() + slot * kParams, kParams)));
+        bw.put(fl.pick<uint64_t>(kParams)).put(fl.pick<uint64_t>(wd.stamps[slot]));
         const auto ad = crypto::Ad(Topic::params).str(w.id).u32(c.chunk);
         std::vector<uint8_t> buf = sealed_bytes(f, st, who, who_i, Topic::params, b, bytes_of(ad));
         detail::set_sealed(c.sealed, buf);

@@ -815,6 +815,36 @@ TEST(SharedMemory, SegmentMapsOnlyWhereItsSizeAndTagMatch) {
   EXPECT_FALSE(Segment::open(ref, &why));
 }
 
+// The stamps (comm/shm.h): zero while a part is being written, then a value the part never had
+// before, seen the same through another mapping; each part has its own.
+TEST(SharedMemory, StampsNameOneCompleteWriteOfEachPart) {
+  using covar::comm::detail::Segment;
+  Segment own = Segment::create("covar-test", 64);
+  std::string why;
+  const std::optional<Segment> seen = Segment::open(own.ref(), &why);
+  ASSERT_TRUE(seen) << why;
+  EXPECT_EQ(seen->stamp(0), 0u);  // never written
+  EXPECT_EQ(seen->stamp(1), 0u);
+  own.begin_write(0);
+  own.data()[0] = 1.0f;
+  const uint64_t a = own.end_write(0);
+  EXPECT_NE(a, 0u);
+  EXPECT_EQ(seen->stamp(0), a);
+  EXPECT_EQ(seen->stamp(1), 0u);
+  own.begin_write(1);
+  const uint64_t b = own.end_write(1);
+  EXPECT_EQ(seen->stamp(0), a);  // part 0 untouched
+  EXPECT_EQ(seen->stamp(1), b);
+  own.begin_write(0);  // part 0 rewritten: a reader holding stamp a no longer finds it
+  EXPECT_EQ(seen->stamp(0), 0u);
+  own.data()[0] = 2.0f;
+  const uint64_t c = own.end_write(0);
+  EXPECT_EQ(seen->stamp(0), c);
+  EXPECT_NE(c, a);
+  EXPECT_NE(c, b);
+  EXPECT_EQ(seen->data()[0], 2.0f);
+}
+
 // Another user on the host cannot open a run's segments: the kernel lets /proc/PID/fd/FD be opened
 // only by processes that may ptrace its owner (docs/protocol.md, "Same-host bulk path"). Needs root,
 // to become another user (CI runs as root).
