@@ -517,8 +517,8 @@ void CoordinatorLink::Impl::on_shared_total(WorkerRec& w, const detail::ChunkHea
     ++counters.malformed;
     return;
   }
-  if (h.checksum == 0 ||
-      w.out.stamp(0) != h.checksum) {  // not the sum announced (it cannot have changed since: a member's mistake)
+  // Not the sum announced (it cannot have changed since the notice: a member's mistake).
+  if (h.checksum == 0 || w.out.stamp(0) != h.checksum) {
     ++counters.bad_checksum;
     return;
   }
