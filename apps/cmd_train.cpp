@@ -49,6 +49,11 @@ void add_train_command(CLI::App& app) {
   cmd->add_option("--workers", o->workers, "Local worker processes (0 = compute in this process)")
       ->capture_default_str();
   cmd->add_option("--threads", o->threads, "Threads per worker")->capture_default_str();
+  cmd->add_option("--coordinator-threads", o->coordinator_threads,
+                  "The coordinator's threads while workers wait for it (optimizer, EMA, evaluation); 0 = "
+                  "every CPU it may run on (with --workers 0 it computes with --threads)")
+      ->check(CLI::NonNegativeNumber)
+      ->capture_default_str();
   cmd->add_option("--run-dir", o->run_dir, "Run directory (default runs/<name>)");
   auto* r =
       cmd->add_option("--resume", *resume, "Resume from the latest valid checkpoint, or from PATH")->expected(0, 1);

@@ -1,6 +1,7 @@
 #include "trainer/trainer.h"
 
 #include <fcntl.h>
+#include <sched.h>
 #include <signal.h>
 #include <spawn.h>
 #include <sys/wait.h>
@@ -93,6 +94,16 @@ class Coordinator {
   std::optional<Resumed> load_resumed(size_t& si, int64_t& stage_step);
   // The transport and the workers: local ones, and with dds.listen, workers from other hosts.
   void start_workers();
+  bool has_workers() const { return opt_.workers > 0 || !rc_.dds.listen.empty(); }
+  // Its own threads: --threads when it computes the shards itself; with workers, whose compute
+  // waits for its update, --coordinator-threads (0: every CPU it may run on). Results do not
+  // depend on it (core/parallel.h).
+  int coordinator_threads() const {
+    if (!has_workers()) return opt_.threads;
+    if (opt_.coordinator_threads > 0) return opt_.coordinator_threads;
+    cpu_set_t cpus;
+    return ::sched_getaffinity(0, sizeof cpus, &cpus) == 0 ? std::max(1, CPU_COUNT(&cpus)) : 1;
+  }
   StageEnd run_stage(size_t si, int64_t stage_step, std::optional<Resumed>& loaded);
   // One optimizer step of stage si at stage_step: shards, reduction, update (or skip), EMA.
   StepResult train_step(const StageConfig& sc, StageKind k, StageModel& m, AdamW& opt, Ema* ema, int64_t stage_step,
@@ -529,7 +540,8 @@ int Coordinator::run() {
         nlohmann::json{{"step", step_}, {"checkpoint", resume_from_->string()}, {"keys", accepted_changes_}}.dump());
     log.sync();
   }
-  set_num_threads(opt_.threads);
+  set_num_threads(coordinator_threads());
+  spdlog::info("coordinator: {} thread(s) of its own", num_threads());
   tune_allocator();
   ckpt_ = std::make_unique<CheckpointManager>(dir_.checkpoints(), rc_.checkpoint);
   // --resume PATH to an older checkpoint makes it the head: the later ones (the abandoned
@@ -541,7 +553,7 @@ int Coordinator::run() {
   p_max_ = runner_->max_param_count();
   metrics_ = std::make_unique<MetricsLog>(dir_.metrics(), step_);
   progress_ = std::make_unique<Progress>(opt_.progress, rc_.total_steps(), step_);
-  if (opt_.workers > 0 || !rc_.dds.listen.empty())
+  if (has_workers())
     start_workers();
   else
     shards_ = std::make_unique<InProcessShards>(*runner_, p_max_);

@@ -14,8 +14,11 @@ namespace covar {
 struct TrainOptions {
   std::string config;
   std::vector<std::string> overrides;
-  int workers = 2;      // local worker processes; 0 = compute in this process (no DDS)
-  int threads = 1;      // per worker (and the coordinator's own compute with --workers 0)
+  int workers = 2;  // local worker processes; 0 = compute in this process (no DDS)
+  int threads = 1;  // per worker (and the coordinator's own compute with --workers 0)
+  // The coordinator's own threads when workers compute (its optimizer, EMA, evaluation run while
+  // they wait for the next parameters); 0: as many as the CPUs this process may run on.
+  int coordinator_threads = 0;
   std::string run_dir;  // default runs/<name>
   bool resume = false;
   std::string resume_path;    // a checkpoint; empty = the latest valid one
