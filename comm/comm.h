@@ -389,10 +389,18 @@ class WorkerLink {
   // the assignment's next worker (after reach_next() said it is reached), or to the coordinator
   // when it has none.
   void send_fold(const Assignment& a, std::span<const float> sum, size_t chunk_begin, size_t chunk_end);
-  // Receives the predecessor's sum of assignment `a` into dest (dest.size() floats: the step's
-  // gradient size), calling on_chunk(i) as chunk i arrives, in arrival order.
-  FoldStatus receive_fold(const Assignment& a, std::span<float> dest, const std::function<void(size_t)>& on_chunk,
-                          Millis timeout);
+  // What receive_fold does with each chunk i of the predecessor's sum, in arrival order: take(i,
+  // src), src being the chunk's floats (already copied into dest's chunk i when they came over DDS;
+  // where they lie in the predecessor's shared memory otherwise, and take then writes dest's chunk
+  // from them), then pass_on(i), once chunk i may go on (over shared memory, only after the
+  // predecessor's stamp was found unchanged by what take read).
+  struct FoldSink {
+    std::function<void(size_t, const float*)> take;
+    std::function<void(size_t)> pass_on;
+  };
+  // Receives the predecessor's sum of assignment `a` for dest (dest.size() floats: the step's
+  // gradient size).
+  FoldStatus receive_fold(const Assignment& a, std::span<float> dest, const FoldSink& sink, Millis timeout);
   // Where a chain's sum should be added up (Assignment::chain): this worker's shared-memory segment
   // when it is on the coordinator's host (then send_fold passes only a notice through DDS), else
   // empty (keep the sum anywhere; it goes over DDS). Its size is Admission::param_count.

@@ -866,19 +866,18 @@ bool WorkerLink::Impl::on_fold_notice(const detail::ChunkHeader& h, const detail
     }
     prev_seg = std::move(*seg);
   }
-  fold_in_expect = h.checksum;  // the stamp: checked by take_whole_fold before and after it copies
+  fold_in_expect = h.checksum;  // the stamp: checked by take_whole_fold before and after it reads
   std::fill(fold_have.begin(), fold_have.end(), 1);
   return true;
 }
 
-// After on_fold_notice: chunk by chunk, each copied just before on_chunk adds to it (in cache),
-// between two looks at the predecessor's stamp (a seqlock's reader): the value its notice named
-// before the first chunk and again before the last chunk is handed on, else the sum was not the one
-// announced or changed while it was read, and is not passed on. That is reported like an
-// unreachable predecessor: the coordinator then reduces.
-bool WorkerLink::Impl::take_whole_fold(const Assignment& a, std::span<float> dest,
-                                       const std::function<void(size_t)>& on_chunk) {
-  const size_t n = detail::chunk_count_for(dest.size(), s.chunk_floats);
+// After on_fold_notice: chunk by chunk, each read where it lies by the sink's take, between two
+// looks at the predecessor's stamp (a seqlock's reader): the value its notice named before the
+// first chunk and again before the last chunk is passed on, else the sum was not the one announced
+// or changed while it was read, and is not passed on. That is reported like an unreachable
+// predecessor: the coordinator then reduces.
+bool WorkerLink::Impl::take_whole_fold(const Assignment& a, size_t floats, const WorkerLink::FoldSink& sink) {
+  const size_t n = detail::chunk_count_for(floats, s.chunk_floats);
   const auto intact = [&] {
     if (fold_in_expect != 0 && prev_seg.stamp(0) == fold_in_expect) return true;
     ++counters.bad_checksum;
@@ -891,16 +890,14 @@ bool WorkerLink::Impl::take_whole_fold(const Assignment& a, std::span<float> des
   };
   if (!intact()) return false;
   for (size_t c = 0; c < n; ++c) {
-    const size_t b = c * s.chunk_floats, len = chunk_len(c, dest.size(), s.chunk_floats);
-    std::copy_n(prev_seg.data() + b, len, dest.data() + b);
+    sink.take(c, prev_seg.data() + c * s.chunk_floats);
     if (c + 1 == n && !intact()) return false;
-    on_chunk(c);
+    sink.pass_on(c);
   }
   return true;
 }
 
-FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest,
-                                    const std::function<void(size_t)>& on_chunk, Millis timeout) {
+FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest, const FoldSink& sink, Millis timeout) {
   Impl& m = *impl_;
   COVAR_ASSERT(a.chain && a.prev >= 0 && a.step == m.chain_step, "receive_fold() without a predecessor at step {}",
                a.step);
@@ -918,14 +915,15 @@ FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest,
     detail::set_sealed(g.sealed, k.sealed);
     const int64_t c = got < n ? m.on_fold_chunk(g, k.from, a, dest) : -1;
     if (c == Impl::kWholeFold) {
-      if (!m.take_whole_fold(a, dest, on_chunk)) {
+      if (!m.take_whole_fold(a, dest.size(), sink)) {
         m.fold_stash.clear();
         return FoldStatus::superseded;
       }
       got = n;
     } else if (c >= 0) {
       ++got;
-      on_chunk(size_t(c));
+      sink.take(size_t(c), dest.data() + size_t(c) * m.s.chunk_floats);
+      sink.pass_on(size_t(c));
     } else if (got >= n) {  // the sum is complete: what else was kept is a repeat, or a stranger's
       ++(k.from == m.chain_prev ? m.counters.duplicate : m.counters.unknown_sender);
     }
@@ -935,11 +933,12 @@ FoldStatus WorkerLink::receive_fold(const Assignment& a, std::span<float> dest,
     while (got < n && m.fold_r->take(m.fscratch.s, info)) {
       const int64_t c = m.on_fold_chunk(m.fscratch.s, m.fold_r->sender(info.publication_handle), a, dest);
       if (c == Impl::kWholeFold) {
-        if (!m.take_whole_fold(a, dest, on_chunk)) return FoldStatus::superseded;
+        if (!m.take_whole_fold(a, dest.size(), sink)) return FoldStatus::superseded;
         got = n;
       } else if (c >= 0) {
         ++got;
-        on_chunk(size_t(c));
+        sink.take(size_t(c), dest.data() + size_t(c) * m.s.chunk_floats);
+        sink.pass_on(size_t(c));
       }
     }
     if (got == n) return FoldStatus::complete;
