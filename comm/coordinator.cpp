@@ -8,6 +8,7 @@
 #include "core/error.h"
 #include "core/fingerprint.h"
 #include "core/log.h"
+#include "core/parallel.h"
 
 namespace covar::comm {
 
@@ -694,7 +695,10 @@ void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float
     m.params_slot ^= 1;
     float* dst = m.params_seg.data() + size_t(slot) * m.opt.param_count;
     m.params_seg.begin_write(int(slot));
-    std::memcpy(dst, params.data(), params.size() * sizeof(float));
+    // On the coordinator's threads (the workers wait for it): 1 MiB pieces.
+    parallel_for_chunks(int64_t(params.size()), int64_t{1} << 18, [&](int64_t b, int64_t e) {
+      std::memcpy(dst + b, params.data() + b, size_t(e - b) * sizeof(float));
+    });
     m.write_param_notice(version, slot, params.size(), m.params_seg.end_write(int(slot)));
     m.traffic.shared_bytes += params.size() * sizeof(float);
   }
