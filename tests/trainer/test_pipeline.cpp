@@ -341,6 +341,28 @@ TEST_F(Pipeline, WorkersAndCoordinatorReductionsGiveTheSameWeights) {
   fs::remove_all(dir);
 }
 
+// The second of two chain workers with six shards adds its predecessor's sum and its six kept
+// gradients in two passes (four, then two: worker/worker.cpp ChainReducer::add_all), reading the
+// sum where it lies in shared memory or from its DDS chunks: the same bits as in-process.
+TEST_F(Pipeline, ChainWorkerWithMoreThanFourShardsAddsThemInOrder) {
+  const fs::path dir = temp_dir("reduce-six");
+  std::map<std::string, std::pair<std::string, std::string>> h;
+  for (const std::string mode : {"in-process", "shared", "over-dds"}) {
+    std::vector<std::string> args = {"train",          kTiny,
+                                     "--workers",      mode == "in-process" ? "0" : "2",
+                                     "--run-dir",      (dir / mode).string(),
+                                     "--no-eval",      "train.global_batch=12",
+                                     "train.shards=12"};
+    if (mode == "over-dds") args.push_back("dds.shared_memory=false");
+    ASSERT_EQ(run(args, dir / "out.txt"), 0) << read(dir / "out.txt");
+    EXPECT_EQ(read(dir / "out.txt").find("reduction is given up"), std::string::npos) << read(dir / "out.txt");
+    h[mode] = final_hashes(dir / mode);
+  }
+  EXPECT_EQ(h["shared"], h["in-process"]);
+  EXPECT_EQ(h["over-dds"], h["in-process"]);
+  fs::remove_all(dir);
+}
+
 // A chain worker after the first keeps its shards' gradients; past train.reduce_buffer_mib the
 // coordinator reduces instead, says so once, and the weights are the same.
 TEST_F(Pipeline, ChainOverItsBufferBoundIsReducedByTheCoordinator) {
