@@ -426,8 +426,13 @@ WorkerLink::Impl::ReplyOutcome WorkerLink::Impl::on_reply(covar_wire_JoinReply& 
 
 WorkerLink::WorkerLink(const CommConfig& cfg, const WorkerOptions& opt) : impl_(std::make_unique<Impl>(cfg, opt)) {}
 WorkerLink::~WorkerLink() {
-  spdlog::info("run {}: worker link closed; dropped messages: {}", impl_->s.cfg.run_id,
-               detail::describe(impl_->counters));
+  // Fold messages kept for a chain wait that never came are dropped too: counted as a later wait
+  // would have counted them (a stranger's as unknown_sender, the predecessor's as stale).
+  Impl& m = *impl_;
+  if (m.admitted) m.drain_folds();
+  for (const Impl::StashedFold& k : m.fold_stash)
+    ++(k.from == m.chain_prev ? m.counters.stale : m.counters.unknown_sender);
+  spdlog::info("run {}: worker link closed; dropped messages: {}", m.s.cfg.run_id, detail::describe(m.counters));
 }
 
 Admission WorkerLink::join(Millis timeout) {
