@@ -398,8 +398,7 @@ struct WorkerLink::Impl {
   bool on_param_notice(crypto::BodyReader& r);
   // A notice of the predecessor's sum in its segment, for assignment `a`: checked; then
   // take_whole_fold hands it to the sink a chunk at a time.
-  bool on_fold_notice(const detail::ChunkHeader& h, const detail::SegmentRef& ref, const Assignment& a,
-                      std::span<float> dest);
+  bool on_fold_notice(const detail::ChunkHeader& h, const detail::SegmentRef& ref, const Assignment& a, size_t floats);
   bool take_whole_fold(const Assignment& a, size_t floats, const WorkerLink::FoldSink& sink);
   uint64_t fold_in_expect = 0;  // the stamp the predecessor's notice gave
   // Tells the coordinator that the next worker of assignment `a` cannot be reached (it then

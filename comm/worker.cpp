@@ -829,7 +829,7 @@ int64_t WorkerLink::Impl::on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid
     ++counters.malformed;
     return -1;
   }
-  if (notice) return on_fold_notice(h, ref, a, dest) ? kWholeFold : -1;
+  if (notice) return on_fold_notice(h, ref, a, dest.size()) ? kWholeFold : -1;
   if (g.chunk >= chunk_count || payload.size() != chunk_len(g.chunk, P, s.chunk_floats) * sizeof(float)) {
     ++counters.malformed;
     return -1;
@@ -852,9 +852,8 @@ int64_t WorkerLink::Impl::on_fold_chunk(covar_wire_GradChunk& g, const dds::Guid
 // (the two workers cannot share memory after all) is reported like a worker that cannot be
 // reached: the coordinator reduces.
 bool WorkerLink::Impl::on_fold_notice(const detail::ChunkHeader& h, const detail::SegmentRef& ref, const Assignment& a,
-                                      std::span<float> dest) {
-  const size_t P = dest.size();
-  if (ref.floats < P || std::find(fold_have.begin(), fold_have.end(), 1) != fold_have.end()) {
+                                      size_t floats) {
+  if (ref.floats < floats || std::find(fold_have.begin(), fold_have.end(), 1) != fold_have.end()) {
     ++counters.malformed;  // too small, or some of the sum already came over DDS
     return false;
   }
