@@ -96,7 +96,7 @@ CoordinatorLink::Impl::Impl(const CommConfig& cfg, const CoordinatorOptions& o)
     ws.attach(e, kStatus);
   if (cfg.shared_memory && o.param_count > 0) {
     try {
-      params_seg = detail::Segment::create("covar-params", 2 * o.param_count);
+      params_seg = detail::Segment::create("covar-params", 2 * detail::params_slot_stride(o.param_count));
     } catch (const Error& e) {  // the kernel refused: everything goes over DDS
       spdlog::warn("run {}: {}: workers on this host get everything over DDS", cfg.run_id, e.what());
     }
@@ -693,7 +693,7 @@ void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float
   if (shared > 0) {
     const uint32_t slot = m.params_slot;
     m.params_slot ^= 1;
-    float* dst = m.params_seg.data() + size_t(slot) * m.opt.param_count;
+    float* dst = m.params_seg.data() + size_t(slot) * detail::params_slot_stride(m.opt.param_count);
     m.params_seg.begin_write(int(slot));
     // On the coordinator's threads (the workers wait for it): 1 MiB pieces.
     parallel_for_chunks(int64_t(params.size()), int64_t{1} << 18, [&](int64_t b, int64_t e) {

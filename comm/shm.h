@@ -27,6 +27,12 @@
 
 namespace covar::comm::detail {
 
+// The coordinator's segment holds two parameter slots, each starting on a 64-byte boundary (the
+// payload starts page-aligned): slot i at i · params_slot_stride(param_count) floats.
+inline size_t params_slot_stride(size_t param_count) {
+  return (param_count + 15) / 16 * 16;
+}
+
 // What another process needs to open a segment (sealed in JoinReply and Ready; pid 0: none).
 struct SegmentRef {
   int64_t pid = 0;

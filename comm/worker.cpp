@@ -353,7 +353,7 @@ bool WorkerLink::Impl::on_param_notice(crypto::BodyReader& r) {
   }
   const auto v = static_cast<int64_t>(version);
   if (!a.is_new(v, counters)) return false;
-  const float* src = coord_seg.data() + size_t(slot) * adm.param_count;
+  const float* src = coord_seg.data() + size_t(slot) * detail::params_slot_stride(adm.param_count);
   if (stamp == 0 || coord_seg.stamp(int(slot)) != stamp) {  // already overwritten by a later publication (or being so)
     ++counters.bad_checksum;
     return false;
@@ -500,7 +500,8 @@ Admission WorkerLink::join(Millis timeout) {
     clear_all(m);
   }
   // The same-host bulk path: the coordinator's segment maps only on its host, for its user.
-  if (!m.offered.empty() && m.offered.floats >= 2 * m.adm.param_count && m.adm.param_count > 0) {
+  if (!m.offered.empty() && m.offered.floats >= 2 * detail::params_slot_stride(m.adm.param_count) &&
+      m.adm.param_count > 0) {
     std::string why;
     if (auto seg = detail::Segment::open(m.offered, &why)) {
       m.coord_seg = std::move(*seg);

@@ -83,9 +83,9 @@ struct World {
     WorkerOptions wo;
     wo.build_fingerprint = "fuzz-build";
     worker = std::make_unique<WorkerLink>(w.cfg, wo);
-    seg = detail::Segment::create("covar-fuzz", 2 * kParams);
+    seg = detail::Segment::create("covar-fuzz", 2 * detail::params_slot_stride(kParams));
     for (int i = 0; i < 2; ++i) seg.begin_write(i);
-    for (size_t i = 0; i < 2 * kParams; ++i) seg.data()[i] = float(i % 1000) * 0.125f;
+    for (size_t i = 0; i < seg.floats(); ++i) seg.data()[i] = float(i % 1000) * 0.125f;
     for (int i = 0; i < 2; ++i) stamps[size_t(i)] = seg.end_write(i);
   }
 };

@@ -1,6 +1,8 @@
 #include "model/arena.h"
 
 #include <algorithm>
+#include <cstddef>
+#include <cstdint>
 #include <type_traits>
 
 #include "core/error.h"
@@ -33,6 +35,14 @@ void ParamArena<T>::allocate() {
   params_.assign(total_, T(0));
   grads_.assign(total_, T(0));
   allocated_ = true;
+}
+
+template <class T>
+void ParamArena<T>::borrow_params(const T* p) {
+  COVAR_ASSERT(allocated_ && p && reinterpret_cast<uintptr_t>(p) % alignof(std::max_align_t) == 0,
+               "borrow_params: {} floats at {}", total_, static_cast<const void*>(p));
+  COVAR_ASSERT(transposed_users_ == 0, "borrow_params while transposes are cached");
+  borrowed_ = p;
 }
 
 template <class T>

@@ -31,13 +31,28 @@ class ParamArena {
   void allocate();
   bool allocated() const { return allocated_; }
 
-  T* param(int id) { return params_.data() + entries_[id].offset; }
-  const T* param(int id) const { return params_.data() + entries_[id].offset; }
+  // While the parameters are borrowed (borrow_params), param() points into the lender's memory,
+  // which may be read-only: only for reading then.
+  T* param(int id) { return base() + entries_[id].offset; }
+  const T* param(int id) const { return base() + entries_[id].offset; }
   T* grad(int id) { return grads_.data() + entries_[id].offset; }
   const T* grad(int id) const { return grads_.data() + entries_[id].offset; }
 
-  std::span<T> params() { return params_; }
-  std::span<const T> params() const { return params_; }
+  // The arena's own parameters, to write: ends a borrow first (own_params).
+  std::span<T> params() {
+    own_params();
+    return params_;
+  }
+  std::span<const T> params() const { return borrowed_ ? std::span<const T>(borrowed_, total_) : params_; }
+  // Reads the parameters from p[0, size()) instead of a copy of them: a worker trains from the
+  // published version where it lies (worker/job.cpp: load_for_step). p must stay unchanged and
+  // alive until the borrow ends, and be aligned as the arena's own buffer is (malloc's 16 bytes;
+  // the tensors' offsets are multiples of 16 elements). own_params() ends
+  // it; the arena's own values are then those from before the borrow (p is not read again: it may
+  // be gone).
+  void borrow_params(const T* p);
+  void own_params() { borrowed_ = nullptr; }
+  bool borrowed() const { return borrowed_ != nullptr; }
   std::span<T> grads() { return grads_; }
   std::span<const T> grads() const { return grads_; }
   void zero_grad();
@@ -63,10 +78,13 @@ class ParamArena {
   friend class TransposedWeights;
   void cache_transposes();
   void drop_transposes();
+  T* base() { return borrowed_ ? const_cast<T*>(borrowed_) : params_.data(); }
+  const T* base() const { return borrowed_ ? borrowed_ : params_.data(); }
 
   std::vector<TensorEntry> entries_;
   std::unordered_map<std::string, int> by_name_;
   std::vector<T> params_, grads_;
+  const T* borrowed_ = nullptr;  // the lender's parameters while borrowed
   size_t total_ = 0;
   bool allocated_ = false;
   mutable Workspace workspace_;   // scratch, not state: borrowing it changes no result

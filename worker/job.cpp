@@ -1,6 +1,8 @@
 #include "worker/job.h"
 
 #include <algorithm>
+#include <cstddef>
+#include <cstdint>
 #include <limits>
 
 #include "core/error.h"
@@ -232,13 +234,22 @@ bool copy_gradient(const ParamArena<float>& a, std::span<float> grad, bool accum
 void JobRunner::load_for_step(ParamArena<float>& a, StageKind k, int64_t step, std::span<const float> params) {
   // Every shard of a step trains at the same parameters (one published version per step): the
   // first loads them, the others only clear the gradients. Anyone who could change the weights
-  // (model(), refine_model(), the sampling job) forgets what was loaded.
+  // (model(), refine_model(), the sampling job) forgets what was loaded. Loading is borrowing: the
+  // model reads the version where it lies (the worker's buffer or the coordinator's shared slot;
+  // in-process, the coordinator's arena), unchanged while the round lasts; a vector not aligned
+  // as the arena's own buffer is copied instead.
   const Loaded want{int(k), step, params.data(), params.size()};
   if (loaded_ == want) {
     a.zero_grad();
     return;
   }
-  load_params(a, params);
+  COVAR_ASSERT(params.size() >= a.size(), "parameter vector shorter than the model");
+  if (reinterpret_cast<uintptr_t>(params.data()) % alignof(std::max_align_t) == 0) {
+    a.borrow_params(params.data());
+    a.zero_grad();
+  } else {
+    load_params(a, params);
+  }
   loaded_ = want;
 }
 
