@@ -429,7 +429,11 @@ WorkerLink::~WorkerLink() {
   // Fold messages kept for a chain wait that never came are dropped too: counted as a later wait
   // would have counted them (a stranger's as unknown_sender, the predecessor's as stale).
   Impl& m = *impl_;
-  if (m.admitted) m.drain_folds();
+  try {
+    if (m.admitted) m.drain_folds();
+  } catch (const std::exception& e) {  // a destructor: the counts are only for the log line
+    spdlog::warn("run {}: reading the last fold messages at close: {}", m.s.cfg.run_id, e.what());
+  }
   for (const Impl::StashedFold& k : m.fold_stash)
     ++(k.from == m.chain_prev ? m.counters.stale : m.counters.unknown_sender);
   spdlog::info("run {}: worker link closed; dropped messages: {}", m.s.cfg.run_id, detail::describe(m.counters));
