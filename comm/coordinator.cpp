@@ -519,7 +519,7 @@ void CoordinatorLink::Impl::on_shared_total(WorkerRec& w, const detail::ChunkHea
     return;
   }
   // Not the sum announced (it cannot have changed since the notice: a member's mistake).
-  if (h.checksum == 0 || w.out.stamp(0) != h.checksum) {
+  if (!w.out.holds(0, h.checksum)) {
     ++counters.bad_checksum;
     return;
   }

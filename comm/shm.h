@@ -68,6 +68,8 @@ class Segment {
   uint64_t end_write(int i);
   // Part i's stamp as it is now (0: being written, or never).
   uint64_t stamp(int i) const;
+  // Whether part i is the complete write a notice named by `stamp` (0 never is one).
+  bool holds(int i, uint64_t stamp) const { return stamp != 0 && this->stamp(i) == stamp; }
 
   float* data() const { return data_; }  // writable only in the owner's mapping (create)
   size_t floats() const { return ref_.floats; }

@@ -354,7 +354,7 @@ bool WorkerLink::Impl::on_param_notice(crypto::BodyReader& r) {
   const auto v = static_cast<int64_t>(version);
   if (!a.is_new(v, counters)) return false;
   const float* src = coord_seg.data() + size_t(slot) * detail::params_slot_stride(adm.param_count);
-  if (stamp == 0 || coord_seg.stamp(int(slot)) != stamp) {  // already overwritten by a later publication (or being so)
+  if (!coord_seg.holds(int(slot), stamp)) {  // already overwritten by a later publication (or being so)
     ++counters.bad_checksum;
     return false;
   }
@@ -888,7 +888,7 @@ bool WorkerLink::Impl::on_fold_notice(const detail::ChunkHeader& h, const detail
 bool WorkerLink::Impl::take_whole_fold(const Assignment& a, size_t floats, const WorkerLink::FoldSink& sink) {
   const size_t n = detail::chunk_count_for(floats, s.chunk_floats);
   const auto intact = [&] {
-    if (fold_in_expect != 0 && prev_seg.stamp(0) == fold_in_expect) return true;
+    if (prev_seg.holds(0, fold_in_expect)) return true;
     ++counters.bad_checksum;
     spdlog::error("run {}: step {}: worker {}'s sum is not the one its notice announced: the chain is given up",
                   s.cfg.run_id, a.step, a.prev);

@@ -1,8 +1,6 @@
 #include "model/arena.h"
 
 #include <algorithm>
-#include <cstddef>
-#include <cstdint>
 #include <type_traits>
 
 #include "core/error.h"
@@ -39,8 +37,7 @@ void ParamArena<T>::allocate() {
 
 template <class T>
 void ParamArena<T>::borrow_params(const T* p) {
-  COVAR_ASSERT(allocated_ && p && reinterpret_cast<uintptr_t>(p) % alignof(std::max_align_t) == 0,
-               "borrow_params: {} floats at {}", total_, static_cast<const void*>(p));
+  COVAR_ASSERT(allocated_ && can_lend(p), "borrow_params: {} floats at {}", total_, static_cast<const void*>(p));
   COVAR_ASSERT(transposed_users_ == 0, "borrow_params while transposes are cached");
   borrowed_ = p;
 }

@@ -4,6 +4,7 @@
 // model's scratch (model/workspace.h), which the modules built on it borrow from.
 #pragma once
 
+#include <cstddef>
 #include <cstdint>
 #include <span>
 #include <string>
@@ -51,6 +52,7 @@ class ParamArena {
   // it; the arena's own values are then those from before the borrow (p is not read again: it may
   // be gone).
   void borrow_params(const T* p);
+  static bool can_lend(const T* p) { return p && reinterpret_cast<uintptr_t>(p) % alignof(std::max_align_t) == 0; }
   void own_params() { borrowed_ = nullptr; }
   bool borrowed() const { return borrowed_ != nullptr; }
   std::span<T> grads() { return grads_; }

@@ -1,8 +1,6 @@
 #include "worker/job.h"
 
 #include <algorithm>
-#include <cstddef>
-#include <cstdint>
 #include <limits>
 
 #include "core/error.h"
@@ -244,7 +242,7 @@ void JobRunner::load_for_step(ParamArena<float>& a, StageKind k, int64_t step, s
     return;
   }
   COVAR_ASSERT(params.size() >= a.size(), "parameter vector shorter than the model");
-  if (reinterpret_cast<uintptr_t>(params.data()) % alignof(std::max_align_t) == 0) {
+  if (ParamArena<float>::can_lend(params.data())) {
     a.borrow_params(params.data());
     a.zero_grad();
   } else {
