@@ -219,6 +219,21 @@ class CoordinatorLink {
   // (chunked; blocks until handed to DDS). Publishing a version again is allowed (to bring a
   // late worker up to date).
   void publish_parameters(uint64_t version, std::span<const float> params);
+  // The same publication made while its values are still being written (the optimizer's update,
+  // issue 18 item 5): stage_parameters() returns where to write version `version` (`floats` <=
+  // param_count): a slot of the same-host segment when workers on this host are ready, else empty
+  // (the caller writes into a buffer of its own). send_staged(v, end) sends the DDS chunks that lie
+  // wholly in [0, end) and were not sent yet, from v (the staged slot or the caller's buffer);
+  // end = floats sends the rest. Then seal_staged() announces the version (the same-host notice),
+  // or drop_staged() forgets it: a version dropped is never assigned, and never published again
+  // (its chunks may have reached workers: the next publication takes a newer version).
+  std::span<float> stage_parameters(uint64_t version, size_t floats);
+  void send_staged(std::span<const float> v, size_t end);
+  // Floats worth writing between two send_staged() calls: a chunk when chunks go over DDS, else
+  // the whole version (nothing is sent before the seal).
+  size_t staged_band() const;
+  void seal_staged();
+  void drop_staged();
   // Sends version `version` of the stage table (constant for a stage: the refine stage's coarse
   // actions) to every worker, on the parameters' topic under keys of their own, so that a
   // parameter publication never replaces it. An assignment names the table version it needs

@@ -682,30 +682,78 @@ std::vector<WorkerInfo> CoordinatorLink::workers() const {
 }
 
 void CoordinatorLink::publish_parameters(uint64_t version, std::span<const float> params) {
+  const std::span<float> slot = stage_parameters(version, params.size());
+  if (!slot.empty()) {
+    // On the coordinator's threads (the workers wait for it): 1 MiB pieces.
+    parallel_for_chunks(int64_t(params.size()), int64_t{1} << 18, [&](int64_t b, int64_t e) {
+      std::memcpy(slot.data() + b, params.data() + b, size_t(e - b) * sizeof(float));
+    });
+  }
+  send_staged(params, params.size());
+  seal_staged();
+}
+
+std::span<float> CoordinatorLink::stage_parameters(uint64_t version, size_t floats) {
   Impl& m = *impl_;
-  COVAR_ASSERT(params.size() <= m.opt.param_count, "publish_parameters: {} floats, capacity {}", params.size(),
-               m.opt.param_count);
+  COVAR_ASSERT(!m.staged.open, "stage_parameters() while version {} is staged", m.staged.version);
+  COVAR_ASSERT(floats <= m.opt.param_count, "stage_parameters: {} floats, capacity {}", floats, m.opt.param_count);
   // Workers on this host read the version from shared memory after a sealed notice; the others
   // (and every worker while none is ready) get the chunks over DDS.
   size_t shared = 0, other = 0;
   for (const auto& [id, w] : m.workers)
     if (w.state == Impl::State::ready) ++(w.shared ? shared : other);
-  if (shared > 0) {
-    const uint32_t slot = m.params_slot;
-    m.params_slot ^= 1;
-    float* dst = m.params_seg.data() + size_t(slot) * detail::params_slot_stride(m.opt.param_count);
-    m.params_seg.begin_write(int(slot));
-    // On the coordinator's threads (the workers wait for it): 1 MiB pieces.
-    parallel_for_chunks(int64_t(params.size()), int64_t{1} << 18, [&](int64_t b, int64_t e) {
-      std::memcpy(dst + b, params.data() + b, size_t(e - b) * sizeof(float));
-    });
-    m.write_param_notice(version, slot, params.size(), m.params_seg.end_write(int(slot)));
-    m.traffic.shared_bytes += params.size() * sizeof(float);
+  m.staged = {true, version, floats, -1, shared == 0 || other > 0, 0};
+  if (shared == 0) return {};
+  m.staged.slot = int(m.params_slot);
+  m.params_slot ^= 1;
+  m.params_seg.begin_write(m.staged.slot);
+  return {m.params_seg.data() + size_t(m.staged.slot) * detail::params_slot_stride(m.opt.param_count), floats};
+}
+
+void CoordinatorLink::send_staged(std::span<const float> v, size_t end) {
+  Impl& m = *impl_;
+  Impl::Staged& st = m.staged;
+  COVAR_ASSERT(st.open && v.size() >= st.floats && end <= st.floats, "send_staged: [0, {}) of {} staged floats", end,
+               st.floats);
+  if (!st.dds) return;
+  const size_t cf = m.s.chunk_floats;
+  const size_t upto = end == st.floats ? detail::chunk_count_for(st.floats, cf) : end / cf;  // wholly in [0, end)
+  if (upto > st.chunks_sent) m.publish(st.version, v.first(st.floats), 0, st.chunks_sent, upto);
+  st.chunks_sent = std::max(st.chunks_sent, upto);
+}
+
+size_t CoordinatorLink::staged_band() const {
+  const Impl& m = *impl_;
+  COVAR_ASSERT(m.staged.open, "staged_band() with nothing staged");
+  return m.staged.dds ? m.s.chunk_floats : std::max<size_t>(m.staged.floats, 1);
+}
+
+void CoordinatorLink::seal_staged() {
+  Impl& m = *impl_;
+  Impl::Staged& st = m.staged;
+  COVAR_ASSERT(st.open, "seal_staged() with nothing staged");
+  if (st.dds)
+    COVAR_ASSERT(st.chunks_sent == detail::chunk_count_for(st.floats, m.s.chunk_floats),
+                 "seal_staged: {} chunks of version {} not sent",
+                 detail::chunk_count_for(st.floats, m.s.chunk_floats) - st.chunks_sent, st.version);
+  if (st.slot >= 0) {
+    m.write_param_notice(st.version, uint32_t(st.slot), st.floats, m.params_seg.end_write(st.slot));
+    m.traffic.shared_bytes += st.floats * sizeof(float);
   }
-  if (shared == 0 || other > 0) {
-    m.publish(version, params, 0);
-  }
-  m.traffic.param_bytes_out += params.size() * sizeof(float);
+  m.traffic.param_bytes_out += st.floats * sizeof(float);
+  st.open = false;
+}
+
+void CoordinatorLink::drop_staged() {
+  Impl& m = *impl_;
+  Impl::Staged& st = m.staged;
+  if (!st.open) return;
+  // What went over DDS went (the next publication counts its own bytes again).
+  m.traffic.param_bytes_out += std::min(st.chunks_sent * m.s.chunk_floats, st.floats) * sizeof(float);
+  // The slot keeps a zero stamp (begin_write) and no notice names it; the next publication
+  // writes it again, leaving the other slot, which workers may still read, alone.
+  if (st.slot >= 0) m.params_slot = uint32_t(st.slot);
+  st.open = false;
 }
 
 void CoordinatorLink::publish_table(uint64_t version, std::span<const float> table) {
@@ -715,10 +763,12 @@ void CoordinatorLink::publish_table(uint64_t version, std::span<const float> tab
   m.traffic.table_bytes_out += m.publish(version, table, detail::kTableKey);
 }
 
-uint64_t CoordinatorLink::Impl::publish(uint64_t version, std::span<const float> v, uint32_t key_bits) {
+uint64_t CoordinatorLink::Impl::publish(uint64_t version, std::span<const float> v, uint32_t key_bits, size_t first,
+                                        size_t last) {
   const size_t cf = s.chunk_floats;
   const size_t n_chunks = detail::chunk_count_for(v.size(), cf);
-  for (size_t i = 0; i < n_chunks; ++i) {
+  last = std::min(last, n_chunks);
+  for (size_t i = first; i < last; ++i) {
     const size_t n = chunk_len(i, v.size(), cf);
     const float* p = v.data() + i * cf;
     write_param_chunk(s.cfg.run_id, version, static_cast<uint32_t>(i) | key_bits, static_cast<uint32_t>(n_chunks),

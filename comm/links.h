@@ -267,8 +267,10 @@ struct CoordinatorLink::Impl {
   void check_ready();
   void write_param_chunk(std::string_view run_id, uint64_t version, uint32_t chunk, uint32_t count, uint64_t total,
                          const float* p, size_t n, uint64_t sum);
-  // Every chunk of version `version` of v, under chunk keys i | key_bits; returns the floats' bytes.
-  uint64_t publish(uint64_t version, std::span<const float> v, uint32_t key_bits);
+  // Chunks [first, last) (default: every one) of version `version` of v, under chunk keys
+  // i | key_bits; returns the floats' bytes.
+  uint64_t publish(uint64_t version, std::span<const float> v, uint32_t key_bits, size_t first = 0,
+                   size_t last = SIZE_MAX);
   struct ChainTail {
     int64_t prev = -1, next = -1;
     dds::Guid prev_guid, next_guid;
@@ -311,6 +313,15 @@ struct CoordinatorLink::Impl {
   // turn, so that a worker still copying the last publication is not overwritten by this one.
   detail::Segment params_seg;
   uint32_t params_slot = 0;
+  // The publication being staged (stage_parameters .. seal_staged / drop_staged).
+  struct Staged {
+    bool open = false;
+    uint64_t version = 0;
+    size_t floats = 0;
+    int slot = -1;     // the same-host slot written, -1: none
+    bool dds = false;  // chunks go over DDS too
+    size_t chunks_sent = 0;
+  } staged;
   std::vector<detail::Segment> retired;  // segments of workers gone during this step
 
   std::vector<float> grads;  // (S, P): shard s at [s*P, (s+1)*P); the chain's total in shard 0's place

@@ -134,7 +134,8 @@ double global_grad_norm(const std::vector<TensorEntry>& entries, std::span<const
   return std::sqrt(sum);
 }
 
-StepReport AdamW::step(std::span<float> params, std::span<const float> grads, double lr, int64_t step) {
+StepReport AdamW::step(std::span<float> params, std::span<const float> grads, double lr, int64_t step,
+                       UpdateSink* sink) {
   COVAR_ASSERT(params.size() == m_.size() && grads.size() == m_.size(),
                "AdamW: buffers of {} / {} elements for an optimizer of {}", params.size(), grads.size(), m_.size());
   StepReport r;
@@ -154,22 +155,42 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   if (config_.grad_clip > 0.0 && r.grad_norm > config_.grad_clip)
     r.clip_scale = config_.grad_clip / (r.grad_norm + 1e-6);  // as torch.nn.utils.clip_grad_norm_
 
-  // The update is written to scratch buffers of the same layout (next_p_, next_m_, next_v_) and
-  // committed only when every updated weight and moment is finite, so a skipped step changes
-  // nothing and a step that is not skipped copies nothing beforehand. The elementwise pass runs
-  // in pieces that depend on the tensor sizes only (core/parallel.h): the same bits for any
-  // thread count.
-  next_p_.resize(m_.size()), next_m_.resize(m_.size()), next_v_.resize(m_.size());
+  // The update is written to scratch buffers of the same layout (next_p_, next_m_, next_v_; the
+  // weights to the sink's buffer when it has one) and committed only when every updated weight
+  // and moment is finite, so a skipped step changes nothing and a step that is not skipped copies
+  // nothing beforehand. The elementwise pass runs in pieces that depend on the tensor sizes only
+  // (core/parallel.h): the same bits for any thread count. With a sink the pieces cover the whole
+  // vector in order, in bands of sink->band() floats (each band a parallel pass, then ready()).
+  next_m_.resize(m_.size()), next_v_.resize(m_.size());
+  std::span<float> dest = sink ? sink->destination() : std::span<float>();
+  if (dest.empty()) {
+    next_p_.resize(m_.size());
+    dest = next_p_;
+  }
+  COVAR_ASSERT(dest.size() == m_.size(), "AdamW: a sink buffer of {} floats for {}", dest.size(), m_.size());
   constexpr size_t kPiece = size_t{1} << 16;
   std::vector<Piece>& pieces = pieces_;
   pieces.clear();
+  const size_t band = sink ? std::max<size_t>(sink->band(), 1) : m_.size();
+  auto add = [&](size_t tensor, size_t o, size_t n, bool update) {  // [o, o + n), split at pieces and bands
+    for (size_t b = o, e; b < o + n; b = e) {
+      e = std::min({o + n, b + kPiece, (b / band + 1) * band});
+      pieces.push_back({tensor, b, e, update});
+    }
+  };
   bool all_train = true;
+  size_t covered = 0;  // with a sink: the vector is covered up to here
   for (size_t i = 0; i < entries_.size(); ++i) {
     all_train = all_train && train[i];
-    if (!train[i]) continue;
     const size_t o = entries_[i].offset, n = entries_[i].numel;
-    for (size_t b = 0; b < n; b += kPiece) pieces.push_back({i, o + b, o + std::min(n, b + kPiece)});
+    if (sink) {
+      COVAR_ASSERT(o >= covered, "AdamW: tensor {} at {} overlaps the one before (up to {})", i, o, covered);
+      add(i, covered, o - covered, false);  // padding
+      covered = o + n;
+    }
+    if (train[i] || sink) add(i, o, n, train[i]);
   }
+  if (sink) add(0, covered, m_.size() - covered, false);
   const double b1 = config_.beta1, b2 = config_.beta2, eps = config_.eps, scale = r.clip_scale;
   std::vector<Scalars>& sc = scalars_;
   sc.assign(entries_.size(), {});
@@ -184,14 +205,25 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   }
   std::vector<uint32_t>& bad = piece_bad_;  // per piece: an updated weight or moment is NaN/Inf
   bad.assign(pieces.size(), 0);
-  parallel_for(static_cast<int>(pieces.size()), [&](int k) {
+  auto run = [&](int k) {
     const Piece& pc = pieces[size_t(k)];
-    const Scalars& s = sc[pc.tensor];
     const size_t b = pc.begin, n = pc.end - pc.begin;
-    bad[size_t(k)] = adam_update(params.data() + b, grads.data() + b, m_.data() + b, v_.data() + b, next_p_.data() + b,
+    if (!pc.update) {
+      std::copy_n(params.data() + b, n, dest.data() + b);
+      return;
+    }
+    const Scalars& s = sc[pc.tensor];
+    bad[size_t(k)] = adam_update(params.data() + b, grads.data() + b, m_.data() + b, v_.data() + b, dest.data() + b,
                                  next_m_.data() + b, next_v_.data() + b, n, {b1, b2, eps, scale}, s.step_size,
                                  s.inv_sqrt_bc2, s.decay);
-  });
+  };
+  for (size_t first = 0; first < pieces.size();) {  // one band at a time
+    size_t last = first + 1;
+    while (last < pieces.size() && pieces[last].begin / band == pieces[first].begin / band) ++last;
+    parallel_for(static_cast<int>(last - first), [&](int k) { run(int(first) + k); });
+    if (sink) sink->ready(dest, last == pieces.size() ? dest.size() : pieces[last].begin);
+    first = last;
+  }
   if (std::any_of(bad.begin(), bad.end(), [](uint32_t b) { return b != 0; })) {
     ++skipped_;
     r.nonfinite_update = true;
@@ -210,8 +242,9 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   }
   parallel_for(static_cast<int>(pieces.size()), [&](int k) {
     const Piece& pc = pieces[size_t(k)];
+    if (!pc.update) return;
     const size_t n = pc.end - pc.begin;
-    std::copy_n(next_p_.data() + pc.begin, n, params.data() + pc.begin);
+    std::copy_n(dest.data() + pc.begin, n, params.data() + pc.begin);
     if (!all_train) {
       std::copy_n(next_m_.data() + pc.begin, n, m_.data() + pc.begin);
       std::copy_n(next_v_.data() + pc.begin, n, v_.data() + pc.begin);

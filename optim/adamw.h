@@ -59,6 +59,21 @@ struct StepReport {
   double lr = 0.0;                // the base LR used (before group multipliers)
 };
 
+// Where AdamW::step writes the updated weights, and who hears of them range by range as they are
+// made (the next parameter publication: issue 18 item 5, docs/training.md "Publishing while the
+// optimizer runs"). Nothing a sink is given is committed: the step may still be skipped
+// (StepReport::applied false), and the sink's owner must then forget it.
+class UpdateSink {
+ public:
+  virtual ~UpdateSink() = default;
+  // A buffer of the optimizer's size to write the updated weights to; empty: its own scratch.
+  virtual std::span<float> destination() = 0;
+  // ready() comes every band() floats at least (then at the end).
+  virtual size_t band() const = 0;
+  // The updated weights [0, end) are final in `updated` (frozen tensors and padding copied over).
+  virtual void ready(std::span<const float> updated, size_t end) = 0;
+};
+
 class AdamW {
  public:
   // entries: the arena's tensor table; size: the arena's flat size (with padding).
@@ -72,7 +87,10 @@ class AdamW {
   // them inside the update. A NaN/Inf in any trainable gradient, or an update that would make
   // a weight or a moment NaN/Inf (overflow), skips the whole step: params, moments and update
   // counts stay as they were (bitwise), skipped_steps() grows and a warning is logged.
-  StepReport step(std::span<float> params, std::span<const float> grads, double lr, int64_t step);
+  // With a sink, the whole updated vector is handed to it range by range, in order, before the
+  // verdict; the bits of params and moments are the same with or without one.
+  StepReport step(std::span<float> params, std::span<const float> grads, double lr, int64_t step,
+                  UpdateSink* sink = nullptr);
   StepReport step(ParamArena<float>& arena, double lr, int64_t step) {
     return this->step(arena.params(), arena.grads(), lr, step);
   }
@@ -113,6 +131,7 @@ class AdamW {
   // params), the pieces of the elementwise pass, per-tensor scalars, per-piece non-finite flags.
   struct Piece {
     size_t tensor, begin, end;  // elements [begin, end) of the flat buffers
+    bool update;                // false: weights copied to a sink's buffer (a frozen tensor, padding)
   };
   struct Scalars {
     double step_size, inv_sqrt_bc2, decay;

@@ -7,9 +7,14 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <condition_variable>
 #include <cstdlib>
+#include <exception>
 #include <map>
+#include <mutex>
 #include <optional>
+#include <thread>
+#include <utility>
 
 #include "core/error.h"
 
@@ -107,6 +112,10 @@ class DdsShards::Round {
         reports_(S_) {
     for (uint32_t s = 0; s < S_; ++s) all_.push_back(s);
     remaining_ = S_;
+    // Published ahead, while the optimizer made it (DdsShards::stage_next), or a new version.
+    published_ahead_ = d.ahead_.version != 0 && d.ahead_.link_step == ls_;
+    version_ = published_ahead_ ? d.ahead_.version : d.new_version(ls_);
+    d.ahead_ = {};
   }
 
   // The parameters, and the stage table the first time (table_sent_) or `again` (a late joiner).
@@ -115,7 +124,7 @@ class DdsShards::Round {
       c_.link.publish_table(table_version_, table_);
       d_.table_sent_ = table_version_;
     }
-    c_.link.publish_parameters(ls_, out_);
+    if (again || !published_ahead_) c_.link.publish_parameters(version_, out_);
   }
   void begin() { c_.link.begin_step(ls_, floats_); }
 
@@ -124,7 +133,7 @@ class DdsShards::Round {
   bool start_chain() {
     const auto parts = d_.plan_chain(usable(), floats_);
     if (parts.empty() || parts.size() < std::min<size_t>(floor_, S_) ||
-        !c_.link.assign_chain(uint32_t(k_), ls_, parts, job_.tag(table_version_)))
+        !c_.link.assign_chain(uint32_t(k_), version_, parts, job_.tag(table_version_)))
       return false;
     chain_ = true;
     for (const auto& p : parts)
@@ -154,7 +163,7 @@ class DdsShards::Round {
     std::map<uint32_t, std::vector<uint32_t>> per;
     for (size_t i = 0; i < shards.size(); ++i) per[ws[i % ws.size()].worker_id].push_back(shards[i]);
     for (auto& [w, list] : per) {
-      if (!c_.link.assign(w, uint32_t(k_), ls_, list, job_.tag(table_version_)))
+      if (!c_.link.assign(w, uint32_t(k_), version_, list, job_.tag(table_version_)))
         continue;  // gone meanwhile: picked up by the gone event
       for (uint32_t s : list) owner_[s] = w, assigned_at_[s] = Clock::now();
     }
@@ -296,6 +305,8 @@ class DdsShards::Round {
   const Job job_;
   const StageKind k_;
   const uint64_t ls_;
+  uint64_t version_ = 0;  // of the parameters the shards are computed with
+  bool published_ahead_ = false;
   const uint32_t S_;
   const size_t floor_;
   const std::span<const float> out_, table_;
@@ -313,6 +324,110 @@ class DdsShards::Round {
   size_t reported_ = 0;
   Clock::time_point last_report_ = Clock::now();
 };
+
+// The next job's parameters, sent while AdamW::step writes them: into the same-host slot when
+// workers on this host read one (else the optimizer's scratch), and over DDS for the others, band
+// by band from a thread of its own, so that sending overlaps the update of the bands after it and
+// the EMA. The link is not touched by anything else until finish().
+class DdsShards::Publication final : public UpdateSink {
+ public:
+  Publication(comm::CoordinatorLink& link, uint64_t link_step, uint64_t version, size_t floats)
+      : link_(link), link_step_(link_step), version_(version), dest_(link.stage_parameters(version, floats)) {
+    sender_ = std::thread([this] { send_loop(); });
+  }
+  ~Publication() override { finish(); }
+  std::span<float> destination() override { return dest_; }
+  size_t band() const override { return link_.staged_band(); }
+  void ready(std::span<const float> updated, size_t end) override {
+    {
+      std::lock_guard<std::mutex> l(mu_);
+      updated_ = updated, end_ = end;
+    }
+    cv_.notify_one();
+  }
+  // Waits for the sender; rethrows what it threw.
+  void finish() {
+    {
+      std::lock_guard<std::mutex> l(mu_);
+      done_ = true;
+    }
+    cv_.notify_one();
+    if (sender_.joinable()) sender_.join();
+    if (error_) std::rethrow_exception(std::exchange(error_, nullptr));
+  }
+  uint64_t link_step() const { return link_step_; }
+  uint64_t version() const { return version_; }
+
+ private:
+  void send_loop() {
+    std::unique_lock<std::mutex> l(mu_);
+    for (size_t sent = 0;;) {
+      cv_.wait(l, [&] { return end_ > sent || done_; });
+      if (end_ == sent) return;  // done, and nothing more came
+      const std::span<const float> v = updated_;
+      const size_t e = end_;
+      l.unlock();
+      try {
+        link_.send_staged(v, e);
+      } catch (...) {
+        error_ = std::current_exception();
+        return;
+      }
+      sent = e;
+      l.lock();
+    }
+  }
+
+  comm::CoordinatorLink& link_;
+  const uint64_t link_step_, version_;
+  const std::span<float> dest_;
+  std::mutex mu_;
+  std::condition_variable cv_;
+  std::span<const float> updated_;
+  size_t end_ = 0;
+  bool done_ = false;
+  std::exception_ptr error_;
+  std::thread sender_;
+};
+
+DdsShards::DdsShards(Context c) : c_(std::move(c)) {}
+DdsShards::~DdsShards() {
+  if (!staging_) return;
+  try {
+    staging_->finish();
+  } catch (...) {  // the run is failing already
+  }
+  c_.link.drop_staged();
+}
+
+uint64_t DdsShards::new_version(uint64_t link_step) {
+  last_version_ = std::max(2 * link_step, last_version_ + 1);
+  return last_version_;
+}
+
+UpdateSink* DdsShards::stage_next(const Job& next, StageKind k) {
+  COVAR_ASSERT(!staging_, "stage_next() while version {} is staged", staging_->version());
+  const uint64_t ls = next.link_step();
+  staging_ = std::make_unique<Publication>(c_.link, ls, new_version(ls), c_.runner.published_floats(k, next.coarse()));
+  return staging_.get();
+}
+
+void DdsShards::settle_next(bool applied) {
+  if (!staging_) return;
+  const std::unique_ptr<Publication> p = std::move(staging_);
+  try {
+    p->finish();
+  } catch (...) {
+    c_.link.drop_staged();
+    throw;
+  }
+  if (!applied) {
+    c_.link.drop_staged();
+    return;
+  }
+  c_.link.seal_staged();
+  ahead_ = {p->link_step(), p->version()};
+}
 
 ShardTiming DdsShards::run(const Job& job, StageKind k, const ShardInputs& in, const OnShard& on_shard,
                            const OnTotal& on_total) {

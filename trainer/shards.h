@@ -10,12 +10,14 @@
 #include <cstdint>
 #include <filesystem>
 #include <functional>
+#include <memory>
 #include <set>
 #include <span>
 #include <vector>
 
 #include "comm/comm.h"
 #include "core/loss.h"
+#include "optim/adamw.h"
 #include "trainer/local_workers.h"
 #include "trainer/progress.h"
 #include "trainer/run_config.h"
@@ -81,6 +83,12 @@ class ShardExecutor {
   // early, with nothing handed over, when *interrupted becomes non-zero.
   virtual ShardTiming run(const Job& job, StageKind k, const ShardInputs& in, const OnShard& on_shard,
                           const OnTotal& on_total) = 0;
+  // The next job's parameters published while the optimizer makes them (docs/training.md,
+  // "Publishing while the optimizer runs"): a sink for AdamW::step that sends them as they come,
+  // or nullptr (nothing to send: in-process). settle_next(applied) ends it: the version is
+  // announced, and used by the next run() if that is `next`; or, the step skipped, forgotten.
+  virtual UpdateSink* stage_next(const Job& next, StageKind k) { return nullptr; }
+  virtual void settle_next(bool applied) {}
 };
 
 // --workers 0: the coordinator computes each shard itself. Given on_total (a training job), it
@@ -113,9 +121,12 @@ class DdsShards final : public ShardExecutor {
     // Workers admitted with another build (--accept-build-mismatch), as they become ready.
     std::function<void(const std::vector<comm::BuildMismatch>&)> record_mismatches;
   };
-  explicit DdsShards(Context c) : c_(std::move(c)) {}
+  explicit DdsShards(Context c);
+  ~DdsShards() override;
   ShardTiming run(const Job& job, StageKind k, const ShardInputs& in, const OnShard& on_shard,
                   const OnTotal& on_total) override;
+  UpdateSink* stage_next(const Job& next, StageKind k) override;
+  void settle_next(bool applied) override;
 
  private:
   // The chain of a step (CoordinatorLink::assign_chain): the usable workers by id, each with a
@@ -125,9 +136,20 @@ class DdsShards final : public ShardExecutor {
   // or max(30 s, 20 × the median of recent shards of the kind).
   double shard_deadline(bool prep) const;
 
-  class Round;  // one job's shards while they are out (shards.cpp)
+  // The parameter version a job's round publishes: 2 × its link step, or one more when a version
+  // was staged and dropped there (never assigned, and workers may hold part of it).
+  uint64_t new_version(uint64_t link_step);
+
+  class Round;        // one job's shards while they are out (shards.cpp)
+  class Publication;  // the next job's parameters while the optimizer makes them (shards.cpp)
   Context c_;
-  uint64_t table_sent_ = 0;  // the stage table version last published
+  uint64_t table_sent_ = 0;    // the stage table version last published
+  uint64_t last_version_ = 0;  // the parameter version last published or staged
+  std::unique_ptr<Publication> staging_;
+  // A version published ahead (settle_next(true)) for the round of link step `link_step`.
+  struct Ahead {
+    uint64_t link_step = 0, version = 0;  // version 0: none
+  } ahead_;
   bool warned_reduce_buffer_ = false;
   bool chain_off_ = false;      // the workers could not reach each other: the coordinator reduces
   std::set<uint32_t> stalled_;  // workers evicted for missing a shard deadline (until they rejoin)

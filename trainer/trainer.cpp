@@ -153,7 +153,9 @@ class Coordinator {
   size_t p_max_ = 0;
   int64_t step_ = 0;                       // optimizer updates applied in the run
   std::unique_ptr<ShardExecutor> shards_;  // in-process, or the workers (start_workers)
-  DataSpec data_spec_;                     // how workers find and verify the dataset (worker/worker.h)
+  // Bytes of the next step's parameters, published during this step's update: that step's.
+  uint64_t ahead_params_bytes_ = 0, ahead_shared_bytes_ = 0;
+  DataSpec data_spec_;  // how workers find and verify the dataset (worker/worker.h)
   // Workers admitted with another build (--accept-build-mismatch): appended to
   // RUN/build-mismatches.jsonl, which the report shows (the bitwise guarantee is void).
   void record_build_mismatches(const std::vector<comm::BuildMismatch>& m);
@@ -214,6 +216,7 @@ const std::vector<std::string> kResumeSafeKeys = {"name",
                                                   "train.max_nonfinite_steps",
                                                   "train.inject_nonfinite_steps",
                                                   "train.inject_nonfinite_shard",
+                                                  "train.inject_overflow_steps",
                                                   "eval",
                                                   "sample",
                                                   "checkpoint",
@@ -597,7 +600,9 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   // A non-finite loss, gradient or update skips the step the same way whatever computed it
   // (in-process or any number of workers): the shards' results are identical bit for bit.
   if (r.bad.empty()) {
-    r.rep = opt.step(m.arena().params(), reduce.gradient(), r.lr, stage_step);
+    // The next step's parameters go out as the update makes them, unless the stage ends here.
+    UpdateSink* ahead = stage_step + 1 < sc.steps ? shards_->stage_next(Job{JobKind::kTrain, step_ + 1}, k) : nullptr;
+    r.rep = opt.step(m.arena().params(), reduce.gradient(), r.lr, stage_step, ahead);
   } else {
     opt.count_skipped();
     r.rep.lr = r.lr;
@@ -622,6 +627,8 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   }
   ++step_;
   if (r.rep.applied && ema) ema->update(m.arena().params(), step_, stage_step + 1);
+  const comm::Traffic tr1 = link_ ? link_->traffic() : comm::Traffic{};
+  shards_->settle_next(r.rep.applied);  // announced, or forgotten with the skipped update
   const auto t1 = Clock::now();
   r.seconds = std::chrono::duration<double>(t1 - t0).count();
   // The wall time split four ways (docs/training.md, "Step timing"); they add up to seconds.
@@ -632,10 +639,12 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   if (!link_) r.aggregate += r.transfer, r.transfer = 0;  // in-process: nothing moves; the rest is bookkeeping
   if (link_) {                                            // this step's bulk bytes (docs/training.md, "Step timing")
     const comm::Traffic& tr = link_->traffic();
-    r.bytes_params_out = tr.param_bytes_out - tr0.param_bytes_out;
+    r.bytes_params_out = tr1.param_bytes_out - tr0.param_bytes_out + ahead_params_bytes_;
     r.bytes_table_out = tr.table_bytes_out - tr0.table_bytes_out;
     r.bytes_grads_in = tr.grad_bytes_in - tr0.grad_bytes_in;
-    r.bytes_shared = tr.shared_bytes - tr0.shared_bytes;
+    r.bytes_shared = tr1.shared_bytes - tr0.shared_bytes + ahead_shared_bytes_;
+    ahead_params_bytes_ = tr.param_bytes_out - tr1.param_bytes_out;
+    ahead_shared_bytes_ = tr.shared_bytes - tr1.shared_bytes;
   }
   return r;
 }

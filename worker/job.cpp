@@ -60,6 +60,9 @@ void read_job_config(const ConfigNode& root, const ConfigNode& d, const ConfigNo
   for (int64_t s : j.inject_nonfinite_steps)
     if (s < 1) t.fail("inject_nonfinite_steps", fmt::format("{} is not a step (steps count from 1)", s));
   t.read_in_range("inject_nonfinite_shard", j.inject_nonfinite_shard, 0, j.shards - 1);
+  t.read("inject_overflow_steps", j.inject_overflow_steps);
+  for (int64_t s : j.inject_overflow_steps)
+    if (s < 1) t.fail("inject_overflow_steps", fmt::format("{} is not a step (steps count from 1)", s));
   for (const ConfigNode& s : stages) {
     StageKind k = StageKind::kVideoPretrain;
     if (!s.read_kind("name", k, kStageKindNames))
@@ -268,6 +271,10 @@ ShardLoss JobRunner::train_shard(StageKind k, int64_t step, uint32_t shard, std:
     if (!grad.empty()) grad[0] = std::numeric_limits<float>::quiet_NaN();  // accumulating too: NaN + x is NaN
     if (grad_nonfinite && !grad.empty()) *grad_nonfinite = true;
   }
+  const auto& over = cfg_.inject_overflow_steps;
+  if (int(shard) == cfg_.inject_nonfinite_shard && !grad.empty() &&
+      std::find(over.begin(), over.end(), step + 1) != over.end())
+    grad[0] = 3e38f;  // finite, but its square is not: without clipping the update overflows
   return st;
 }
 

@@ -50,6 +50,9 @@ struct JobConfig {
   // update that makes step S) returns a NaN loss and a NaN gradient.
   std::vector<int64_t> inject_nonfinite_steps;
   int inject_nonfinite_shard = 0;
+  // train.inject_overflow_steps: that shard's gradient has a finite element of 3e38 instead, so an
+  // unclipped update overflows (a weight's second moment is +Inf) and the step is skipped.
+  std::vector<int64_t> inject_overflow_steps;
   // train.precision: of the float products (model/gemm.h: bfloat16 operands, float accumulation;
   // AVX512-BF16 CPUs); set process-wide by the JobRunner. Weights, gradients, optimizer and loss stay float.
   GemmPrecision precision = GemmPrecision::kFp32;

@@ -76,6 +76,7 @@ class Comm : public ::testing::Test {
  protected:
   void TearDown() override { kids.kill_all(); }
   void round_trip(bool shared);  // ParametersAndGradientsRoundTripBitwise, one bulk path
+  void staged(bool shared);      // StagedParametersGoOutAsWrittenAndADroppedVersionIsNeverUsed
   Children kids;
 };
 
@@ -220,6 +221,65 @@ void Comm::round_trip(bool shared) {
   EXPECT_EQ(c.counters().total(), 0u);
   EXPECT_EQ(c.traffic().param_bytes_out, 2 * P * sizeof(float));
   // Shard gradients always come over DDS; only the parameters (and a chain's total) are shared.
+  EXPECT_EQ(c.traffic().shared_bytes, shared ? 2 * P * sizeof(float) : 0u);
+}
+
+// The optimizer's way of publishing (CoordinatorLink::stage_parameters): the version is written
+// band by band into the slot (or the caller's buffer) and sent as it goes, then sealed; a version
+// dropped after half of it went out is never seen by the worker, which computes with the next one.
+TEST_F(Comm, StagedParametersGoOutAsWrittenAndADroppedVersionIsNeverUsed) {
+  for (const bool shared : {true, false}) {
+    SCOPED_TRACE(shared ? "shared memory" : "DDS");
+    staged(shared);
+  }
+}
+
+void Comm::staged(bool shared) {
+  std::string run = run_name(shared ? "staged-shm" : "staged");
+  CommConfig cfg = config(run);
+  cfg.shared_memory = shared;
+  cfg.chunk_bytes = 64 << 10;
+  const size_t P = 300000 + 7, cf = 16384;  // 19 chunks, a short last one
+  CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
+  ASSERT_EQ(c.chunk_floats(), cf);
+  Child* w = kids.spawn(kPeer, {"worker", run, cfg.join_token, "chunk_bytes=65536"});
+  auto ws = c.wait_for_workers(1, kWait);
+  ASSERT_EQ(ws.size(), 1u);
+  auto compute = [&](uint64_t step, uint64_t version, const std::vector<float>& want) {
+    c.begin_step(step);
+    const std::vector<uint32_t> shards{0};
+    ASSERT_TRUE(c.assign(ws[0].worker_id, 0, version, shards));
+    auto got = collect(c, 1);
+    ASSERT_EQ(got.size(), 1u);
+    ASSERT_EQ(got[0].grad.size(), P);
+    EXPECT_EQ(std::memcmp(want.data(), got[0].grad.data(), P * sizeof(float)), 0) << "step " << step;
+  };
+  // Written 3 chunks at a time, each band sent as soon as it is there.
+  auto write = [&](uint64_t version, const std::vector<float>& v, size_t upto) {
+    std::span<float> dest = c.stage_parameters(version, P);
+    EXPECT_EQ(dest.size(), shared ? P : 0u);
+    std::vector<float> own;
+    if (dest.empty()) own.resize(P), dest = own;
+    for (size_t b = 0; b < upto; b += 3 * cf) {
+      const size_t e = std::min(upto, b + 3 * cf);
+      std::copy(v.begin() + ptrdiff_t(b), v.begin() + ptrdiff_t(e), dest.begin() + ptrdiff_t(b));
+      c.send_staged(dest, e);
+    }
+  };
+  const std::vector<float> v1 = random_params(P, 1), dropped = random_params(P, 99), v2 = random_params(P, 2);
+  write(2, v1, P);
+  c.seal_staged();
+  compute(1, 2, v1);
+  write(4, dropped, P / 2);
+  c.drop_staged();
+  c.publish_parameters(5, v2);
+  compute(2, 5, v2);
+  c.send_control(ControlKind::stop, 2);
+  EXPECT_EQ(Children::wait(w, kWait), 0);  // 0: the worker dropped nothing either
+  EXPECT_EQ(c.counters().total(), 0u);
+  // The dropped version's chunks that went over DDS count; through shared memory none went.
+  const size_t half = shared ? 0 : (P / 2) / cf * cf;
+  EXPECT_EQ(c.traffic().param_bytes_out, (2 * P + half) * sizeof(float));
   EXPECT_EQ(c.traffic().shared_bytes, shared ? 2 * P * sizeof(float) : 0u);
 }
 

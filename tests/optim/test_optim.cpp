@@ -243,6 +243,76 @@ TEST(AdamW, PiecewiseParallelUpdateIsTheSerialFormulaBitForBit) {
   }
 }
 
+// A sink of its own buffer (or none: the optimizer's scratch) that records what ready() said.
+struct RecordingSink final : UpdateSink {
+  std::vector<float> buf;
+  size_t band_floats = 0;
+  std::vector<size_t> ends;
+  std::vector<float> seen;  // what updated[0, end) held at each ready(), range by range
+  std::span<float> destination() override { return buf; }
+  size_t band() const override { return band_floats; }
+  void ready(std::span<const float> updated, size_t end) override {
+    const size_t from = ends.empty() ? 0 : ends.back();
+    seen.insert(seen.end(), updated.begin() + ptrdiff_t(from), updated.begin() + ptrdiff_t(end));
+    ends.push_back(end);
+  }
+};
+
+// With a sink (the next parameter publication, docs/training.md "Publishing while the optimizer
+// runs"), the update is the same bits; the sink hears of the whole vector in order, in bands, each
+// range final when it hears of it, frozen tensors and padding included; a skipped step leaves the
+// weights and moments as they were whatever the sink was given.
+TEST(AdamW, SinkHearsTheUpdatedVectorBandByBandAndChangesNoBit) {
+  for (const bool own_buffer : {false, true}) {
+    OptimConfig c;
+    c.grad_clip = 50.0;
+    c.groups = {{.pattern = "action.*", .frozen = true}};
+    auto make = [] {
+      ParamArena<float> a;
+      a.add("video.w", {300001});
+      a.add("action.w", {70001});  // frozen; the padding after it is copied too
+      a.add("head.b", {3});
+      a.allocate();
+      for (size_t i = 0; i < a.size(); ++i) a.params()[i] = float(std::sin(0.001 * double(i)));
+      return a;
+    };
+    ParamArena<float> a = make(), b = make();
+    AdamW with(c, a), without(c, b);
+    set_num_threads(2);
+    for (int64_t step = 0; step < 3; ++step) {
+      for (size_t i = 0; i < a.size(); ++i) a.grads()[i] = b.grads()[i] = float(std::cos(0.37 * double(i)) * 0.3);
+      RecordingSink sink;
+      sink.band_floats = 100000;
+      if (own_buffer) sink.buf.assign(a.size(), -7.0f);
+      ASSERT_TRUE(with.step(a.params(), a.grads(), 1e-3, step, &sink).applied);
+      ASSERT_TRUE(without.step(b, 1e-3, step).applied);
+      ASSERT_EQ(std::memcmp(a.params().data(), b.params().data(), a.size() * 4), 0) << step;
+      ASSERT_EQ(std::memcmp(with.exp_avg().data(), without.exp_avg().data(), a.size() * 4), 0);
+      ASSERT_EQ(std::memcmp(with.exp_avg_sq().data(), without.exp_avg_sq().data(), a.size() * 4), 0);
+      ASSERT_EQ(sink.ends.size(), (a.size() + 99999) / 100000) << step;
+      for (size_t i = 0; i + 1 < sink.ends.size(); ++i) EXPECT_EQ(sink.ends[i], (i + 1) * 100000);
+      EXPECT_EQ(sink.ends.back(), a.size());
+      ASSERT_EQ(sink.seen.size(), a.size());
+      EXPECT_EQ(std::memcmp(sink.seen.data(), a.params().data(), a.size() * 4), 0) << "own buffer " << own_buffer;
+    }
+    // Overflow in the last tensor: the sink was given the whole vector, nothing is committed.
+    a.params()[a.entries()[2].offset] = 3.4e38f;
+    const std::vector<float> p(a.params().begin(), a.params().end());
+    const std::vector<float> m(with.exp_avg().begin(), with.exp_avg().end());
+    RecordingSink sink;
+    sink.band_floats = 1 << 18;
+    if (own_buffer) sink.buf.assign(a.size(), 0.0f);
+    std::fill(a.grads().begin(), a.grads().end(), -1.0f);
+    const StepReport r = with.step(a.params(), a.grads(), 1e37, 3, &sink);
+    EXPECT_FALSE(r.applied);
+    EXPECT_TRUE(r.nonfinite_update);
+    EXPECT_EQ(sink.ends.back(), a.size());
+    EXPECT_EQ(std::vector<float>(a.params().begin(), a.params().end()), p);
+    EXPECT_EQ(std::vector<float>(with.exp_avg().begin(), with.exp_avg().end()), m);
+    set_num_threads(1);
+  }
+}
+
 TEST(AdamW, AllFinite) {
   std::vector<float> x = {0.0f, -0.0f, 1e-45f, 3.4e38f, -3.4e38f};
   EXPECT_TRUE(all_finite(x));

@@ -15,6 +15,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <regex>
 #include <set>
 #include <string>
@@ -117,6 +118,52 @@ TEST_F(Faults, NonFiniteStepsAreSkippedTheSameWithZeroOneAndTwoWorkers) {
         std::string::npos)
         << text;
     EXPECT_NE(text.find("stage refine done at step 10"), std::string::npos) << text;
+    hashes.insert(final_hashes(run_dir));
+  }
+  EXPECT_EQ(hashes.size(), 1u);
+  fs::remove_all(dir);
+}
+
+// Shard 1 of steps 3 (video_pretrain) and 5 (cotrain) returns a finite gradient of 3e38, whose
+// unclipped update overflows: the optimizer has written the whole update, and with workers has
+// sent it as the next version while writing (docs/training.md, "Publishing while the optimizer
+// runs"), before it finds the overflow. The step is skipped, that version is never used, and the
+// run ends with the same weights for 0, 1 and 2 workers (and 2 over DDS), each step's parameters
+// counted once.
+TEST_F(Faults, OverflowingUpdatesAreSkippedTheSameWithZeroOneAndTwoWorkers) {
+  const fs::path dir = temp_dir("overflow-skip");
+  std::set<std::pair<std::string, std::string>> hashes;
+  // Workers through shared memory, and 2 over DDS, where all of the dropped version went out.
+  for (const auto& [w, extra] : std::vector<std::pair<int, std::string>>{{0, "train.log_every=1"},
+                                                                         {1, "train.log_every=1"},
+                                                                         {2, "train.log_every=1"},
+                                                                         {2, "dds.shared_memory=false"}}) {
+    const std::string tag = std::to_string(w) + (extra.starts_with("dds") ? "-dds" : "");
+    const fs::path run_dir = dir / ("w" + tag);
+    const fs::path out = dir / ("out" + tag + ".txt");
+    ASSERT_EQ(run({"train", kTiny, "--workers", std::to_string(w), "--run-dir", run_dir.string(), "--no-eval",
+                   "train.inject_overflow_steps=[2, 5]", "train.inject_nonfinite_shard=1", extra},
+                  out),
+              0)
+        << read_file(out);
+    EXPECT_EQ(skipped_steps(run_dir), (std::set<int64_t>{2, 5})) << tag;
+    const std::string text = read_file(out);
+    EXPECT_NE(text.find("step 5: non-finite the update (a weight or moment overflowed): update not applied"),
+              std::string::npos)
+        << text;
+    if (w > 0) {
+      std::map<std::string, int64_t> per_stage;  // the first step's bytes_params_out, by stage
+      for (const auto& j : metrics_lines(run_dir)) {
+        if (!j.contains("bytes_params_out")) continue;
+        const int64_t bytes = j["bytes_params_out"].get<int64_t>();
+        const auto [it, fresh] = per_stage.emplace(j["stage"].get<std::string>(), bytes);
+        if (j["step"] == 3 || j["step"] == 6) {  // after a skip: the dropped version's DDS chunks too
+          EXPECT_EQ(bytes, extra.starts_with("dds") ? 2 * it->second : it->second) << tag << " " << j.dump();
+        } else {
+          EXPECT_EQ(bytes, it->second) << tag << " " << j.dump();
+        }
+      }
+    }
     hashes.insert(final_hashes(run_dir));
   }
   EXPECT_EQ(hashes.size(), 1u);
