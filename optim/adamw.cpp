@@ -76,7 +76,12 @@ AdamW::AdamW(OptimConfig config, const std::vector<TensorEntry>& entries, size_t
       group_(entries.size(), -1),
       m_(size, 0.0f),
       v_(size, 0.0f),
-      tensor_steps_(entries.size(), 0) {
+      tensor_steps_(entries.size(), 0),
+      // Touched now, so that the first step that writes one (with workers, the weights' scratch
+      // only in a stage's last step) does not pay its page faults.
+      next_p_(size, 0.0f),
+      next_m_(size, 0.0f),
+      next_v_(size, 0.0f) {
   std::vector<size_t> hits(config_.groups.size(), 0);
   for (size_t i = 0; i < entries_.size(); ++i) {
     COVAR_ASSERT(entries_[i].offset + entries_[i].numel <= size);
@@ -161,17 +166,13 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   // nothing beforehand. The elementwise pass runs in pieces that depend on the tensor sizes only
   // (core/parallel.h): the same bits for any thread count. With a sink the pieces cover the whole
   // vector in order, in bands of sink->band() floats (each band a parallel pass, then ready()).
-  next_m_.resize(m_.size()), next_v_.resize(m_.size());
   std::span<float> dest = sink ? sink->destination() : std::span<float>();
-  if (dest.empty()) {
-    next_p_.resize(m_.size());
-    dest = next_p_;
-  }
+  if (dest.empty()) dest = next_p_;
   COVAR_ASSERT(dest.size() == m_.size(), "AdamW: a sink buffer of {} floats for {}", dest.size(), m_.size());
   constexpr size_t kPiece = size_t{1} << 16;
   std::vector<Piece>& pieces = pieces_;
   pieces.clear();
-  const size_t band = sink ? std::max<size_t>(sink->band(), 1) : m_.size();
+  const size_t band = std::max<size_t>(sink ? sink->band() : m_.size(), 1);
   auto add = [&](size_t tensor, size_t o, size_t n, bool update) {  // [o, o + n), split at pieces and bands
     for (size_t b = o, e; b < o + n; b = e) {
       e = std::min({o + n, b + kPiece, (b / band + 1) * band});

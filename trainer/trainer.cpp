@@ -628,11 +628,13 @@ StepResult Coordinator::train_step(const StageConfig& sc, StageKind k, StageMode
   ++step_;
   if (r.rep.applied && ema) ema->update(m.arena().params(), step_, stage_step + 1);
   const comm::Traffic tr1 = link_ ? link_->traffic() : comm::Traffic{};
+  const auto t_settle = Clock::now();
   shards_->settle_next(r.rep.applied);  // announced, or forgotten with the skipped update
   const auto t1 = Clock::now();
   r.seconds = std::chrono::duration<double>(t1 - t0).count();
-  // The wall time split four ways (docs/training.md, "Step timing"); they add up to seconds.
-  r.optimizer = std::chrono::duration<double>(t1 - t_opt).count();
+  // The wall time split four ways (docs/training.md, "Step timing"); they add up to seconds. The
+  // wait for the next parameters' sending to end is transfer.
+  r.optimizer = std::chrono::duration<double>(t_settle - t_opt).count();
   r.aggregate = timing.aggregate_s;
   r.compute = std::clamp(timing.compute_s, 0.0, std::max(0.0, r.seconds - r.aggregate - r.optimizer));
   r.transfer = std::max(0.0, r.seconds - r.compute - r.aggregate - r.optimizer);
