@@ -15,6 +15,7 @@
 //   stall        an outsider whose readers of the coordinator's topics never acknowledge
 // Options: lease_ms=N chunk_bytes=N domain=N inject=1 (worker: also sends bad chunks) params=N
 //          shards=N bench=1 (worker: returns the parameters as the gradient, for comm_bench)
+//          allow_duplicates=1 allow_stale=1 (worker: those drops are not a failure)
 //          dds=FILE (DDS XML) coordinator=ADDR (its address on another host) tune_malloc=0
 //          max_blocking_ms=N
 //          forged=1 (worker: expects forged replies to its Join, counted as bad_seal, and
@@ -122,8 +123,16 @@ int run_worker(const std::string& mode, const CommConfig& cfg) {
                       (unsigned long)k.total());
           return k.bad_seal >= 1 && k.total() == k.bad_seal ? 0 : 6;
         }
-        // allow_duplicates=1: a vector published again for a late worker is dropped as a duplicate.
-        if (w.counters().total() != (opt("allow_duplicates", 0) ? w.counters().duplicate : 0)) return 6;
+        // allow_duplicates=1: a vector published again for a late worker is dropped as a duplicate;
+        // allow_stale=1: chunks of a version dropped unfinished (CoordinatorLink::drop_staged) that
+        // are read after the next version's are dropped as stale.
+        if (const Counters& k = w.counters();
+            k.total() != (opt("allow_duplicates", 0) ? k.duplicate : 0) + (opt("allow_stale", 0) ? k.stale : 0)) {
+          std::printf("worker counters: stale %lu, duplicate %lu, total %lu\n", (unsigned long)k.stale,
+                      (unsigned long)k.duplicate, (unsigned long)k.total());
+          std::fflush(stdout);
+          return 6;
+        }
         return 0;
       case WorkerEvent::Kind::assignment: {
         const Assignment& a = e.assignment;

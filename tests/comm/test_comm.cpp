@@ -242,7 +242,10 @@ void Comm::staged(bool shared) {
   const size_t P = 300000 + 7, cf = 16384;  // 19 chunks, a short last one
   CoordinatorLink c(cfg, CoordinatorOptions{P, 1, ""});
   ASSERT_EQ(c.chunk_floats(), cf);
-  Child* w = kids.spawn(kPeer, {"worker", run, cfg.join_token, "chunk_bytes=65536"});
+  // Over DDS, chunks of the dropped version the worker reads after the next one's are stale (a
+  // reader takes DDS instances in key order); nothing else may be dropped.
+  Child* w = kids.spawn(
+      kPeer, {"worker", run, cfg.join_token, "chunk_bytes=65536", shared ? "allow_stale=0" : "allow_stale=1"});
   auto ws = c.wait_for_workers(1, kWait);
   ASSERT_EQ(ws.size(), 1u);
   auto compute = [&](uint64_t step, uint64_t version, const std::vector<float>& want) {
@@ -275,7 +278,7 @@ void Comm::staged(bool shared) {
   c.publish_parameters(5, v2);
   compute(2, 5, v2);
   c.send_control(ControlKind::stop, 2);
-  EXPECT_EQ(Children::wait(w, kWait), 0);  // 0: the worker dropped nothing either
+  EXPECT_EQ(Children::wait(w, kWait), 0);  // 0: the worker dropped nothing else either
   EXPECT_EQ(c.counters().total(), 0u);
   // The dropped version's chunks that went over DDS count; through shared memory none went.
   const size_t half = shared ? 0 : (P / 2) / cf * cf;
