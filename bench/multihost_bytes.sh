@@ -91,7 +91,9 @@ one_run() {
   for i in $(seq 1 "$n"); do
     mkdir -p "$work/w$i"
     cp "$run/join.json" "$work/w$i/join.json"
-    ip netns exec "${tag}w$i" "$covar" worker --join "$work/w$i/join.json" >"$work/w$i.txt" 2>&1 &
+    # A fixed id: the chain is in id order, so host i has the same place in both runs.
+    ip netns exec "${tag}w$i" "$covar" worker --join "$work/w$i/join.json" --worker-id $((i - 1)) \
+      >"$work/w$i.txt" 2>&1 &
     pids+=("$!")
   done
   wait "$coord" || { echo "coordinator failed: $(tail -3 "$work/c.txt")" >&2; exit 1; }
