@@ -332,12 +332,21 @@ class DdsShards::Round {
 class DdsShards::Publication final : public UpdateSink {
  public:
   Publication(comm::CoordinatorLink& link, uint64_t link_step, uint64_t version, size_t floats)
-      : link_(link), link_step_(link_step), version_(version), dest_(link.stage_parameters(version, floats)) {
+      : link_(link),
+        link_step_(link_step),
+        version_(version),
+        dest_(link.stage_parameters(version, floats)),
+        band_(link.staged_band()) {
     sender_ = std::thread([this] { send_loop(); });
   }
-  ~Publication() override { finish(); }
+  ~Publication() override {
+    try {
+      finish();
+    } catch (...) {  // settle_next() or ~DdsShards() took the error already, or the run is failing
+    }
+  }
   std::span<float> destination() override { return dest_; }
-  size_t band() const override { return link_.staged_band(); }
+  size_t band() const override { return band_; }
   void ready(std::span<const float> updated, size_t end) override {
     {
       std::lock_guard<std::mutex> l(mu_);
@@ -381,6 +390,7 @@ class DdsShards::Publication final : public UpdateSink {
   comm::CoordinatorLink& link_;
   const uint64_t link_step_, version_;
   const std::span<float> dest_;
+  const size_t band_;
   std::mutex mu_;
   std::condition_variable cv_;
   std::span<const float> updated_;
