@@ -732,10 +732,9 @@ void CoordinatorLink::seal_staged() {
   Impl& m = *impl_;
   Impl::Staged& st = m.staged;
   COVAR_ASSERT(st.open, "seal_staged() with nothing staged");
-  if (st.dds)
-    COVAR_ASSERT(st.chunks_sent == detail::chunk_count_for(st.floats, m.s.chunk_floats),
-                 "seal_staged: {} chunks of version {} not sent",
-                 detail::chunk_count_for(st.floats, m.s.chunk_floats) - st.chunks_sent, st.version);
+  const size_t chunks = detail::chunk_count_for(st.floats, m.s.chunk_floats);
+  COVAR_ASSERT(!st.dds || st.chunks_sent == chunks, "seal_staged: {} chunks of version {} not sent",
+               chunks - st.chunks_sent, st.version);
   if (st.slot >= 0) {
     m.write_param_notice(st.version, uint32_t(st.slot), st.floats, m.params_seg.end_write(st.slot));
     m.traffic.shared_bytes += st.floats * sizeof(float);

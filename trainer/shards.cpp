@@ -402,12 +402,10 @@ class DdsShards::Publication final : public UpdateSink {
 
 DdsShards::DdsShards(Context c) : c_(std::move(c)) {}
 DdsShards::~DdsShards() {
-  if (!staging_) return;
   try {
-    staging_->finish();
-  } catch (...) {  // the run is failing already
+    settle_next(false);  // a version still staged is forgotten
+  } catch (...) {        // the run is failing already
   }
-  c_.link.drop_staged();
 }
 
 uint64_t DdsShards::new_version(uint64_t link_step) {
