@@ -167,7 +167,7 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
     // float kernels take, model/gemm.cpp). On the stack of the thread that runs this task.
     Workspace::Frame f(ws);
     T* const kt = f.take<T>(D * nk);
-    mat(kt, D, nk, nk) = cmat(kg, nk, D, ldk).transpose();
+    transpose_into(kg, nk, D, ldk, kt, nk, false);
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
       T* P = pg + i0 * nk;
@@ -199,19 +199,27 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
     Workspace::Frame f(ws);
     T* const dS = f.take<T>(kQueryBlock * nk);  // dP of a query block
     T* const vt = f.take<T>(D * nk);            // Vᵀ (D × nk), as Kᵀ in the forward
+    // dVᵀ and dKᵀ (D × nk), summed over the query blocks and added into dV and dK at the end. As
+    // dV += Pᵀ·dO the transposed operand would be the block's P (r × nk), which a bf16 product
+    // rounds and transposes at about three times the cost of rounding it untransposed; as
+    // dVᵀ += dOᵀ·P it is the block's dO (r × D).
+    T* const dvt = f.zeros<T>(D * nk);
+    T* const dkt = f.zeros<T>(D * nk);
     const int64_t ldk = ks * s.ldk, ldv = ks * s.ldv, ldq = qs * s.ldq, ldo = qs * s.ldo;
-    mat(vt, D, nk, nk) = cmat(vg, nk, D, ldv).transpose();
+    transpose_into(vg, nk, D, ldv, vt, nk, false);
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
       const T* P = pg + i0 * nk;
       const T* Q = qg + i0 * ldq;
       const T* dO = dog + i0 * ldo;
-      product_serial(true, false, nk, D, r, P, nk, dO, ldo, dvg, ldv, true, ws);   // dV += Pᵀ·dO
+      product_serial(true, false, D, nk, r, dO, ldo, P, nk, dvt, nk, true, ws);    // dVᵀ += dOᵀ·P
       product_serial(false, false, r, nk, D, dO, ldo, vt, nk, dS, nk, false, ws);  // dP = dO·Vᵀ
       softmax_backward_rows(P, dS, r, nk, scale);
       product_serial(false, false, r, D, nk, dS, nk, kg, ldk, dqg + i0 * ldq, ldq, true, ws);  // dQ += dS·K
-      product_serial(true, false, nk, D, r, dS, nk, Q, ldq, dkg, ldk, true, ws);               // dK += dSᵀ·Q
+      product_serial(true, false, D, nk, r, Q, ldq, dS, nk, dkt, nk, true, ws);                // dKᵀ += Qᵀ·dS
     }
+    transpose_into(dvt, D, nk, nk, dvg, ldv, true);
+    transpose_into(dkt, D, nk, nk, dkg, ldk, true);
   });
 }
 

@@ -7,7 +7,7 @@
 #include <iterator>
 #include <mutex>
 
-#if defined(__AVX512BF16__)
+#if defined(__AVX512F__)
 #include <immintrin.h>
 #endif
 
@@ -120,23 +120,28 @@ inline void store_bf16(uint16_t* dst, __m256i v, int64_t c) {
     _mm256_mask_storeu_epi16(dst, __mmask16((1u << c) - 1), v);
 }
 
+// (row k | row k+1) of 16 columns, as _mm512_cvtne2ps_pbh gives them, to 16 pairs (row k, row k+1): the
+// VNNI order, one 32-bit lane per column.
+inline __m512i interleave_pairs(__m512i both) {
+  const __m512i order = _mm512_set_epi16(31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21,
+                                         5, 20, 4, 19, 3, 18, 2, 17, 1, 16, 0);
+  return _mm512_permutexvar_epi16(order, both);
+}
+
 // Rows r0 and r1 (null: zeros) of n floats into n bfloat16 pairs (r0[j], r1[j]).
 void pack_pair(const float* r0, const float* r1, int64_t n, uint16_t* dst) {
-  auto cvt = [](const float* p, __mmask16 m) {
-    return p ? (__m256i)_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(m, p)) : _mm256_setzero_si256();
-  };
   for (int64_t j = 0; j < n; j += 16) {
     const int64_t c = std::min<int64_t>(16, n - j);
     const __mmask16 m = __mmask16(c == 16 ? 0xffffu : (1u << c) - 1);
-    const __m256i a = cvt(r0 + j, m), b = cvt(r1 ? r1 + j : nullptr, m);
-    const __m256i lo = _mm256_unpacklo_epi16(a, b), hi = _mm256_unpackhi_epi16(a, b);
-    store_bf16(dst + 2 * j, _mm256_permute2x128_si256(lo, hi, 0x20), std::min<int64_t>(16, 2 * c));
-    if (2 * c > 16) store_bf16(dst + 2 * j + 16, _mm256_permute2x128_si256(lo, hi, 0x31), 2 * c - 16);
+    const __m512 lo = _mm512_maskz_loadu_ps(m, r0 + j),
+                 hi = r1 ? _mm512_maskz_loadu_ps(m, r1 + j) : _mm512_setzero_ps();
+    const __m512i pairs = interleave_pairs((__m512i)_mm512_cvtne2ps_pbh(hi, lo));
+    _mm512_mask_storeu_epi16(dst + 2 * j, c == 16 ? ~__mmask32(0) : __mmask32((1u << (2 * c)) - 1), pairs);
   }
 }
 #endif
 
-#if defined(__AVX512BF16__)
+#if defined(__AVX512F__)
 // r[0..15] (16 rows of 16 lanes) transposed in registers: r[i] becomes column i. Only moves bits.
 inline void transpose16(__m512 r[16]) {
   __m512 t[16];
@@ -188,13 +193,27 @@ void round_a(bool ta, int64_t r0, int64_t r1, int64_t K, int64_t Kp, const float
     }
     return;
   }
-  for (int64_t i0 = r0; i0 < r1; i0 += 16)
-    for (int64_t k0 = 0; k0 < Kp; k0 += 16) {
-      const int64_t ni = std::min<int64_t>(16, r1 - i0), nk = std::min<int64_t>(16, Kp - k0);
+  // 32 stored rows (16 pairs along K) at a time, read along the rows in blocks of 16 columns: each
+  // pair of rows rounded into one vector whose 32-bit lane j is (row k, row k+1) of column j, and
+  // 16 such vectors transposed in registers, so that each output row gets 32 bfloat16 of K in one
+  // store (going down the stored columns instead took a third of the bf16 step).
+  for (int64_t k0 = 0; k0 < Kp; k0 += 32) {
+    const int64_t nk = std::min<int64_t>(32, Kp - k0);
+    const __mmask32 store_mask = nk >= 32 ? ~__mmask32(0) : __mmask32((1u << nk) - 1);
+    for (int64_t i0 = r0; i0 < r1; i0 += 16) {
+      const int64_t ni = std::min<int64_t>(16, r1 - i0);
+      const __mmask16 m = __mmask16(ni >= 16 ? 0xffffu : (1u << ni) - 1);
+      auto row = [&](int64_t k) { return k < K ? _mm512_maskz_loadu_ps(m, A + k * lda + i0) : _mm512_setzero_ps(); };
       __m512 v[16];
-      load_transposed(A + k0 * lda + i0, std::max<int64_t>(0, std::min<int64_t>(16, K - k0)), ni, lda, v);
-      for (int64_t i = 0; i < ni; ++i) store_bf16(a + (i0 + i) * Kp + k0, (__m256i)_mm512_cvtneps_pbh(v[i]), nk);
+      for (int p = 0; p < 16; ++p) {
+        const int64_t k = k0 + 2 * p;
+        v[p] = _mm512_castsi512_ps(interleave_pairs((__m512i)_mm512_cvtne2ps_pbh(row(k + 1), row(k))));
+      }
+      transpose16(v);
+      for (int64_t i = 0; i < ni; ++i)
+        _mm512_mask_storeu_epi16(a + (i0 + i) * Kp + k0, store_mask, _mm512_castps_si512(v[i]));
     }
+  }
 #else
   (void)ta, (void)r0, (void)r1, (void)K, (void)Kp, (void)A, (void)lda, (void)a;
 #endif
@@ -326,10 +345,30 @@ void sum_k_chunks(const T* partial, int64_t kchunks, int64_t M, int64_t N, T* C,
 }
 
 #if COVAR_HAVE_LIBXSMM
+// C (M×N, ldc) = (or +=) ctᵀ, ct (N×M) contiguous, in parallel over blocks of C's rows unless serial.
+void add_transposed(const float* ct, int64_t M, int64_t N, float* C, int64_t ldc, bool acc, bool serial) {
+  auto rows = [&](int64_t r0, int64_t r1) { transpose_into(ct + r0, N, r1 - r0, M, C + r0 * ldc, ldc, acc); };
+  if (serial)
+    rows(0, M);
+  else
+    parallel_for_chunks(M, 64, rows);
+}
+
 // The bf16 form of gemm (parallel: the same tiles and K chunks as the float one) and of
 // product_serial (serial: one thread, whole product).
 void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A, int64_t lda, const float* B,
                int64_t ldb, float* C, int64_t ldc, bool acc, bool serial, Workspace& ws) {
+  // Aᵀ·B (both stored with K as rows: weight gradients, attention's dV and dK): op(A) has to be
+  // transposed as it is rounded, which costs about three times the rounding of op(B) per element.
+  // With more rows than columns the product is computed as Cᵀ = Bᵀ·A, so that the smaller operand
+  // is the transposed one, and Cᵀ is added into C. Depends on the shape only.
+  if (ta && !tb && M > N) {
+    Workspace::Frame f(ws);
+    float* const ct = f.take<float>(N * M);
+    gemm_bf16(true, false, N, M, K, B, ldb, A, lda, ct, M, false, serial, ws);
+    add_transposed(ct, M, N, C, ldc, acc, serial);
+    return;
+  }
   const int64_t Kp = K + (K & 1);
   const int64_t tm = (M + kTileRows - 1) / kTileRows, tn = (N + kTileCols - 1) / kTileCols;
   // op(A) rounded, op(B)'s panels, a transposed B's rows rounded: read by this call's tasks
@@ -435,6 +474,30 @@ void add_flops(uint64_t n) {
 }
 
 template <class T>
+void transpose_into(const T* src, int64_t rows, int64_t cols, int64_t lds, T* dst, int64_t ldd, bool acc) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    for (int64_t i0 = 0; i0 < cols; i0 += 16)
+      for (int64_t j0 = 0; j0 < rows; j0 += 16) {
+        const int64_t ni = std::min<int64_t>(16, cols - i0), nj = std::min<int64_t>(16, rows - j0);
+        const __mmask16 m = __mmask16(nj >= 16 ? 0xffffu : (1u << nj) - 1);
+        __m512 v[16];
+        load_transposed(src + j0 * lds + i0, nj, ni, lds, v);  // v[i]: row i0 + i of dst, columns j0..
+        for (int64_t i = 0; i < ni; ++i) {
+          T* d = dst + (i0 + i) * ldd + j0;
+          _mm512_mask_storeu_ps(d, m, acc ? _mm512_add_ps(_mm512_maskz_loadu_ps(m, d), v[i]) : v[i]);
+        }
+      }
+    return;
+  }
+#endif
+  if (acc)
+    mat(dst, cols, rows, ldd) += cmat(src, rows, cols, lds).transpose();
+  else
+    mat(dst, cols, rows, ldd) = cmat(src, rows, cols, lds).transpose();
+}
+
+template <class T>
 void product_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B, int64_t ldb,
                     T* C, int64_t ldc, bool acc, Workspace& ws) {
   if (M == 0 || N == 0) return;
@@ -506,6 +569,8 @@ void gemm(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t
   });
 }
 
+template void transpose_into<float>(const float*, int64_t, int64_t, int64_t, float*, int64_t, bool);
+template void transpose_into<double>(const double*, int64_t, int64_t, int64_t, double*, int64_t, bool);
 template void gemm<float>(bool, bool, int64_t, int64_t, int64_t, const float*, int64_t, const float*, int64_t, float*,
                           int64_t, bool, Workspace&);
 template void gemm<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t, const double*, int64_t,

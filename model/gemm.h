@@ -54,6 +54,11 @@ template <class T>
 void product_serial(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B,
                     int64_t ldb, T* C, int64_t ldc, bool accumulate, Workspace& ws);
 
+// dst (cols × rows, ldd) = srcᵀ, or += when acc; src is rows × cols (lds). On the calling thread;
+// float goes through 16×16 blocks transposed in registers where the build has AVX-512.
+template <class T>
+void transpose_into(const T* src, int64_t rows, int64_t cols, int64_t lds, T* dst, int64_t ldd, bool acc);
+
 // Multiply-add FLOPs (2·M·N·K per product) of every gemm and attention product since the last
 // reset, for checking `covar plan`'s analytic counts. Counting costs one relaxed atomic add.
 void reset_flop_count();
