@@ -18,8 +18,20 @@ namespace fs = std::filesystem;
 
 const std::string kTiny = std::string(COVAR_SOURCE_DIR) + "/configs/tiny.toml";
 
+// This process's scratch folder, removed when the process exits (each test runs in its own).
+const fs::path& scratch() {
+  static const struct Scratch {
+    fs::path dir = fs::temp_directory_path() / ("covar-cfg-" + std::to_string(::getpid()));
+    ~Scratch() {
+      std::error_code ec;
+      fs::remove_all(dir, ec);
+    }
+  } s;
+  return s.dir;
+}
+
 fs::path write(const std::string& name, const std::string& text) {
-  const fs::path dir = fs::temp_directory_path() / ("covar-cfg-" + std::to_string(::getpid()));
+  const fs::path dir = scratch();
   fs::create_directories(dir);
   const fs::path p = dir / name;
   std::ofstream(p) << text;
