@@ -371,14 +371,34 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
   }
   const int64_t Kp = K + (K & 1);
   const int64_t tm = (M + kTileRows - 1) / kTileRows, tn = (N + kTileCols - 1) / kTileCols;
-  // op(A) rounded, op(B)'s panels, a transposed B's rows rounded: read by this call's tasks
+  auto nt_of = [&](int64_t j) { return std::min(kTileCols, N - j * kTileCols); };
+  auto mt_of = [&](int64_t i) { return std::min(kTileRows, M - i * kTileRows); };
   Workspace::Frame f(ws);
+  const int64_t tiles = tm * tn, kchunks = (Kp + kSplitK - 1) / kSplitK;
+  if (!serial && tiles <= kSplitMaxTiles && kchunks >= 2) {
+    // As the float gemm: K chunks summed in order. Each task rounds its own chunk of its tile's
+    // rows of op(A) and columns of op(B) and multiplies them while they are in its cache (rounding
+    // both whole first sent them through memory twice); the same bits.
+    float* const partial = f.take<float>(kchunks * M * N);
+    parallel_for(static_cast<int>(tiles * kchunks), [&](int task) {
+      const int64_t kc = task % kchunks, tile = task / kchunks, i = tile / tn, j = tile % tn;
+      const int64_t m0 = i * kTileRows, n0 = j * kTileCols, mt = mt_of(i), nt = nt_of(j);
+      const int64_t k0 = kc * kSplitK, kn = std::min(K, k0 + kSplitK) - k0, kp = std::min(Kp, k0 + kSplitK) - k0;
+      Workspace::Frame g(ws);  // on this task's thread
+      uint16_t* const ac = g.take<uint16_t>(mt * kp);
+      uint16_t* const pc = g.take<uint16_t>(nt * kp);
+      round_a(ta, 0, mt, kn, kp, ta ? A + k0 * lda + m0 : A + m0 * lda + k0, lda, ac);
+      pack_b(tb, n0, nt, kn, kp, tb ? B + k0 : B + k0 * ldb, ldb, tb ? g.take<uint16_t>(nt * kp) : nullptr, pc);
+      bf16_tile(mt, nt, kp, 0, kp, ac, pc, partial + kc * M * N + m0 * N + n0, N, false);
+    });
+    sum_k_chunks(partial, kchunks, M, N, C, ldc, acc);
+    return;
+  }
+  // op(A) rounded, op(B)'s panels, a transposed B's rows rounded: read by this call's tasks
   uint16_t* const a = f.take<uint16_t>(M * Kp);
   uint16_t* const b = f.take<uint16_t>(N * Kp);
   uint16_t* const bt = tb ? f.take<uint16_t>(N * Kp) : nullptr;
   auto panel = [&](int64_t j) { return b + j * kTileCols * Kp; };
-  auto nt_of = [&](int64_t j) { return std::min(kTileCols, N - j * kTileCols); };
-  auto mt_of = [&](int64_t i) { return std::min(kTileRows, M - i * kTileRows); };
   if (serial) {
     round_a(ta, 0, M, K, Kp, A, lda, a);
     for (int64_t j = 0; j < tn; ++j)
@@ -396,18 +416,6 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
       pack_b(tb, (t - tm) * kTileCols, nt_of(t - tm), K, Kp, B, ldb, tb ? bt + (t - tm) * kTileCols * Kp : nullptr,
              panel(t - tm));
   });
-  const int64_t tiles = tm * tn, kchunks = (Kp + kSplitK - 1) / kSplitK;
-  if (tiles <= kSplitMaxTiles && kchunks >= 2) {  // as the float gemm: K chunks summed in order
-    float* const partial = f.take<float>(kchunks * M * N);
-    parallel_for(static_cast<int>(tiles * kchunks), [&](int task) {
-      const int64_t kc = task % kchunks, tile = task / kchunks, i = tile / tn, j = tile % tn;
-      const int64_t k0 = kc * kSplitK, k1 = std::min(Kp, k0 + kSplitK);
-      bf16_tile(mt_of(i), nt_of(j), Kp, k0, k1, a + i * kTileRows * Kp, panel(j),
-                partial + kc * M * N + i * kTileRows * N + j * kTileCols, N, false);
-    });
-    sum_k_chunks(partial, kchunks, M, N, C, ldc, acc);
-    return;
-  }
   parallel_for(static_cast<int>(tiles), [&](int tile) {
     const int64_t i = tile / tn, j = tile % tn;
     bf16_tile(mt_of(i), nt_of(j), Kp, 0, Kp, a + i * kTileRows * Kp, panel(j), C + i * kTileRows * ldc + j * kTileCols,
