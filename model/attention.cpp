@@ -316,8 +316,8 @@ void SelfAttention<T>::backward(const T* x, const T* dy, T* dx, int64_t rows, co
   const int C = dim, D = dim / heads;
   Workspace& ws = qkv.arena->workspace();
   Workspace::Frame f(ws);
-  T* const datt = f.zeros<T>(rows * C);
-  proj.backward(att.data(), dy, datt, rows);
+  T* const datt = f.take<T>(rows * C);
+  proj.backward(att.data(), dy, datt, rows, -1, -1, /*add_dx=*/false);
   T* const dq = f.zeros<T>(rows * 3 * C);
   T* dk = dq + rows * C;
   T* dv = dk + rows * C;
@@ -376,8 +376,8 @@ void CrossAttention<T>::backward(const T* x, int64_t rows_q, const T* ctx, int64
   const int C = dim, D = dim / heads;
   Workspace& ws = q.arena->workspace();
   Workspace::Frame f(ws);
-  T* const datt = f.zeros<T>(rows_q * C);
-  proj.backward(att.data(), dy, datt, rows_q);
+  T* const datt = f.take<T>(rows_q * C);
+  proj.backward(att.data(), dy, datt, rows_q, -1, -1, /*add_dx=*/false);
   T* const dq = f.zeros<T>(rows_q * C);
   T* const dkv = f.zeros<T>(rows_c * 2 * C);
   const SdpaShape s{qg, cg, heads, D, C, 2 * C, 2 * C, C};
@@ -469,11 +469,11 @@ void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, in
   const int64_t ra = int64_t(batch) * na, rb = int64_t(batch) * nb, n = na + nb;
   Workspace& ws = qkv_a.arena->workspace();
   Workspace::Frame f(ws);
-  T* const datt = f.zeros<T>(batch * n * C);
+  T* const datt = f.take<T>(batch * n * C);  // every row written once by proj_a or proj_b
   for (int b = 0; b < batch; ++b) {
     const int64_t oc = int64_t(b) * n;
-    proj_a.backward(att.data() + oc * C, dya + int64_t(b) * na * C, datt + oc * C, na);
-    proj_b.backward(att.data() + (oc + na) * C, dyb + int64_t(b) * nb * dim_b, datt + (oc + na) * C, nb);
+    proj_a.backward(att.data() + oc * C, dya + int64_t(b) * na * C, datt + oc * C, na, -1, -1, false);
+    proj_b.backward(att.data() + (oc + na) * C, dyb + int64_t(b) * nb * dim_b, datt + (oc + na) * C, nb, -1, -1, false);
   }
   T* const dq = f.zeros<T>(3 * batch * n * C);
   T* dk = dq + batch * n * C;

@@ -22,8 +22,8 @@ void Mlp<T>::forward(const T* x, T* y, int64_t rows) {
 template <class T>
 void Mlp<T>::backward(const T* x, const T* dy, T* dx, int64_t rows) {
   Workspace::Frame f(fc1.arena->workspace());
-  T* dact = f.zeros<T>(rows * fc1.out);
-  fc2.backward(act.data(), dy, dact, rows);
+  T* dact = f.take<T>(rows * fc1.out);
+  fc2.backward(act.data(), dy, dact, rows, -1, -1, /*add_dx=*/false);
   T* dpre = f.zeros<T>(rows * fc1.out);
   gelu_tanh_backward(pre.data(), dact, dpre, rows * fc1.out);
   fc1.backward(x, dpre, dx, rows);

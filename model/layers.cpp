@@ -167,8 +167,8 @@ void Linear<T>::forward(const T* x, T* y, int64_t rows, int64_t ldx, int64_t ldy
 }
 
 template <class T>
-void Linear<T>::backward(const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx, int64_t ldy) const {
-  backward_slice(0, out, x, dy, dx, rows, ldx < 0 ? in : ldx, ldy < 0 ? out : ldy);
+void Linear<T>::backward(const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx, int64_t ldy, bool add_dx) const {
+  backward_slice(0, out, x, dy, dx, rows, ldx < 0 ? in : ldx, ldy < 0 ? out : ldy, add_dx);
 }
 
 template <class T>
@@ -189,8 +189,8 @@ void Linear<T>::forward_slice(int o0, int n, const T* x, T* y, int64_t rows, int
 }
 
 template <class T>
-void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx,
-                               int64_t ldy) const {
+void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx, int64_t ldy,
+                               bool add_dx) const {
   // dW[o0:o0+n] (n, in) += dyᵀ (n, R) · x (R, in)
   Workspace& ws = arena->workspace();
   gemm<T>(true, false, n, in, rows, dy, ldy, x, ldx, arena->grad(weight) + int64_t(o0) * in, in, true, ws);
@@ -205,8 +205,8 @@ void Linear<T>::backward_slice(int o0, int n, const T* x, const T* dy, T* dx, in
     });
     for (int o = 0; o < n; ++o) db[o] += sum[o];
   }
-  // dx (R, in) += dy (R, n) · W[o0:o0+n] (n, in)
-  if (dx) gemm<T>(false, false, rows, in, n, dy, ldy, arena->param(weight) + int64_t(o0) * in, in, dx, ldx, true, ws);
+  // dx (R, in) += (or =) dy (R, n) · W[o0:o0+n] (n, in)
+  if (dx) gemm<T>(false, false, rows, in, n, dy, ldy, arena->param(weight) + int64_t(o0) * in, in, dx, ldx, add_dx, ws);
 }
 
 // ---- LayerNorm --------------------------------------------------------------------------------

@@ -36,12 +36,15 @@ struct Linear {
   void init(ParamArena<T>& a, const std::string& name, int in_features, int out_features, bool with_bias = true);
   // y has row stride ldy (>= out); x row stride ldx (>= in).
   void forward(const T* x, T* y, int64_t rows, int64_t ldx = -1, int64_t ldy = -1) const;
-  // dx may be null (input needs no gradient).
-  void backward(const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx = -1, int64_t ldy = -1) const;
+  // dx may be null (input needs no gradient). The input gradient is added into dx, or written
+  // over it when add_dx is false (a buffer that holds nothing else yet: no zeroing, no read).
+  void backward(const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx = -1, int64_t ldy = -1,
+                bool add_dx = true) const;
   // The same for output features [o0, o0 + n) only (e.g. the q, k or v part of a fused qkv):
   // y (R, n) holds just those features.
   void forward_slice(int o0, int n, const T* x, T* y, int64_t rows, int64_t ldx, int64_t ldy) const;
-  void backward_slice(int o0, int n, const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx, int64_t ldy) const;
+  void backward_slice(int o0, int n, const T* x, const T* dy, T* dx, int64_t rows, int64_t ldx, int64_t ldy,
+                      bool add_dx = true) const;
 };
 
 // ---- LayerNorm over the last dim C (optionally affine); caches mean and 1/std per row --------
