@@ -111,15 +111,6 @@ void round_row(const float* src, int64_t n, uint16_t* dst) {
   }
 }
 
-// The first c (<= 16) bfloat16 of v to dst: one store, masked when short (a memcpy of a variable
-// length compiled to `rep movs`, which took a third of round_a's time).
-inline void store_bf16(uint16_t* dst, __m256i v, int64_t c) {
-  if (c >= 16)
-    _mm256_storeu_si256(reinterpret_cast<__m256i*>(dst), v);
-  else
-    _mm256_mask_storeu_epi16(dst, __mmask16((1u << c) - 1), v);
-}
-
 // (row k | row k+1) of 16 columns, as _mm512_cvtne2ps_pbh gives them, to 16 pairs (row k, row k+1): the
 // VNNI order, one 32-bit lane per column.
 inline __m512i interleave_pairs(__m512i both) {
@@ -196,7 +187,7 @@ void round_a(bool ta, int64_t r0, int64_t r1, int64_t K, int64_t Kp, const float
   // 32 stored rows (16 pairs along K) at a time, read along the rows in blocks of 16 columns: each
   // pair of rows rounded into one vector whose 32-bit lane j is (row k, row k+1) of column j, and
   // 16 such vectors transposed in registers, so that each output row gets 32 bfloat16 of K in one
-  // store (going down the stored columns instead took a third of the bf16 step).
+  // store (going down the stored columns instead took a fifth of the bf16 step).
   for (int64_t k0 = 0; k0 < Kp; k0 += 32) {
     const int64_t nk = std::min<int64_t>(32, Kp - k0);
     const __mmask32 store_mask = nk >= 32 ? ~__mmask32(0) : __mmask32((1u << nk) - 1);
