@@ -178,6 +178,35 @@ TEST(Determinism, Bf16GemmIndependentOfThreadsAndCorrect) {
   }
 }
 
+// Linear::backward with add_dx = false writes dx over whatever it held (here NaN) and gives the
+// bits of adding into zeros, in both precisions; the weight and bias gradients are the same too.
+TEST(Determinism, LinearBackwardWritingDxGivesTheBitsOfAddingIntoZeros) {
+  std::vector<GemmPrecision> precisions = {GemmPrecision::kFp32};
+  if (bf16_unavailable().empty()) precisions.push_back(GemmPrecision::kBf16);
+  const int in = 300, out = 270, rows = 520;  // several tiles and ragged edges
+  const auto x = randf(size_t(rows) * in, 31), dy = randf(size_t(rows) * out, 32);
+  for (const GemmPrecision p : precisions) {
+    SCOPED_TRACE(kGemmPrecisionNames[int(p)]);
+    set_gemm_precision(p);
+    auto run = [&](bool add_dx, float fill) {
+      ParamArena<float> a;
+      Linear<float> fc;
+      fc.init(a, "fc", in, out);
+      a.allocate();
+      const auto w = randf(a.size(), 33);
+      std::copy(w.begin(), w.end(), a.params().begin());
+      std::vector<float> dx(size_t(rows) * in, fill);
+      fc.backward(x.data(), dy.data(), dx.data(), rows, -1, -1, add_dx);
+      dx.insert(dx.end(), a.grads().begin(), a.grads().end());
+      return dx;
+    };
+    const auto added = run(true, 0.0f), written = run(false, std::nanf(""));
+    EXPECT_TRUE(bitwise_equal(added, written));
+    EXPECT_FALSE(std::isnan(written[0]));
+  }
+  set_gemm_precision(GemmPrecision::kFp32);
+}
+
 // Sampling keeps the transposes of the linear weights (TransposedWeights): a linear layer's
 // forward gives the same bits with them as without, whole or sliced (qkv), and once they are
 // dropped it reads the parameters again.
