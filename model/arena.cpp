@@ -84,9 +84,7 @@ void ParamArena<T>::cache_transposes() {
     T* wt = transposed_.data() + t_offset_[id];
     // wt (cols × rows) = wᵀ, in blocks of 64 source columns (a pure copy: any split is the same)
     parallel_for_chunks(cols, 64, [&](int64_t c0, int64_t c1) {
-      for (int64_t r0 = 0; r0 < rows; r0 += 64)
-        for (int64_t c = c0; c < c1; ++c)
-          for (int64_t r = r0; r < std::min(rows, r0 + 64); ++r) wt[c * rows + r] = w[r * cols + c];
+      transpose_into(w + c0, rows, c1 - c0, cols, wt + c0 * rows, rows, false);
     });
   }
 }

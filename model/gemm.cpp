@@ -308,7 +308,7 @@ void untranspose_b(bool& tb, int64_t N, int64_t K, const T*& B, int64_t& ldb, Wo
     if (!tb) return;
     init_libxsmm();
     T* into = f.take<T>(N * K);
-    mat(into, K, N, N) = cmat(B, N, K, ldb).transpose();
+    transpose_into(B, N, K, ldb, into, N, false);
     B = into;
     ldb = N;
     tb = false;
