@@ -147,7 +147,7 @@ void BM_AttentionBench(benchmark::State& state) {
   Buf<float> probs;
   Workspace ws;
   for (auto _ : state) {
-    sdpa_forward(s, q.data(), k.data(), v.data(), nullptr, o.data(), probs, ws);
+    sdpa_forward(s, q.data(), k.data(), v.data(), nullptr, o.data(), &probs, ws);
     sdpa_backward(s, q.data(), k.data(), v.data(), probs, dout.data(), dq.data(), dk.data(), dv.data(), ws);
     benchmark::DoNotOptimize(dq.data());
   }

@@ -75,9 +75,15 @@ class ParamArena {
   void mark_transposed(int id);
   const T* transposed(int id) const;
 
+  // While a ForwardOnly lives, no backward pass follows the forwards (sampling): the modules built
+  // on the arena keep nothing that only a backward pass reads (attention's probabilities).
+  bool forward_only() const { return forward_only_ > 0; }
+
  private:
   template <class>
   friend class TransposedWeights;
+  template <class>
+  friend class ForwardOnly;
   void cache_transposes();
   void drop_transposes();
   T* base() { return borrowed_ ? const_cast<T*>(borrowed_) : params_.data(); }
@@ -94,6 +100,7 @@ class ParamArena {
   std::vector<T> transposed_;     // their transposes, while cached
   std::vector<size_t> t_offset_;  // per entry: its offset in transposed_, or kNone
   int transposed_users_ = 0;
+  int forward_only_ = 0;
   static constexpr size_t kNone = ~size_t(0);
 };
 
@@ -105,6 +112,19 @@ class TransposedWeights {
   ~TransposedWeights() { a_.drop_transposes(); }
   TransposedWeights(const TransposedWeights&) = delete;
   TransposedWeights& operator=(const TransposedWeights&) = delete;
+
+ private:
+  ParamArena<T>& a_;
+};
+
+// Marks the arena's forwards as forward-only (forward_only()) for its lifetime; nests.
+template <class T>
+class ForwardOnly {
+ public:
+  explicit ForwardOnly(ParamArena<T>& a) : a_(a) { ++a_.forward_only_; }
+  ~ForwardOnly() { --a_.forward_only_; }
+  ForwardOnly(const ForwardOnly&) = delete;
+  ForwardOnly& operator=(const ForwardOnly&) = delete;
 
  private:
   ParamArena<T>& a_;

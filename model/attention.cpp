@@ -80,13 +80,20 @@ struct Rows {
   T* operator[](int64_t i) const { return base + i * ld; }
 };
 
+// Direct loops for a small group; P (nq × nk) receives the probabilities, or is null.
 template <class T>
 void small_forward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<T> O, T* P, int64_t nq, int64_t nk, int D,
                    T scale, const uint8_t* m) {
+  // The scores go to rows of kSmallLen (64 bytes in float), all of them before the first softmax:
+  // a packet load right after scalar stores to the same bytes, or after a store to the other half
+  // of its cache line, waits for those stores to retire (measured: 47 ns against 9 ns a row of 8).
+  alignas(64) T S[kSmallLen * kSmallLen];
+  for (int64_t i = 0; i < nq; ++i)
+    for (int64_t j = 0; j < nk; ++j) S[i * kSmallLen + j] = dot(Q[i], K[j], D);
+  for (int64_t i = 0; i < nq; ++i) softmax_row(S + i * kSmallLen, nk, scale, m);
   for (int64_t i = 0; i < nq; ++i) {
-    T* p = P + i * nk;
-    for (int64_t j = 0; j < nk; ++j) p[j] = dot(Q[i], K[j], D);
-    softmax_row(p, nk, scale, m);
+    const T* p = S + i * kSmallLen;
+    if (P) std::copy(p, p + nk, P + i * nk);
     T* o = O[i];
     std::fill(o, o + D, T(0));
     for (int64_t j = 0; j < nk; ++j) {
@@ -137,15 +144,24 @@ HeadAt head_at(const SdpaShape& s, int64_t g, int64_t h) {
   return {qr * s.ldq + col, kr * s.ldk + col, kr * s.ldv + col, qr * s.ldo + col};
 }
 
+// What sdpa_forward keeps for the backward pass: the probabilities, or nothing (and none kept from
+// before, so that a backward would stop) in a forward-only pass.
+template <class T>
+Buf<T>* kept_probs(const ParamArena<T>& a, Buf<T>& probs) {
+  if (!a.forward_only()) return &probs;
+  probs.clear();
+  return nullptr;
+}
+
 }  // namespace
 
 template <class T>
-void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask, T* o, Buf<T>& probs,
+void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask, T* o, Buf<T>* probs,
                   Workspace& ws) {
   const int64_t G = s.q.groups(), nq = s.q.len, nk = s.kv.len;
   const int NH = s.heads, D = s.head_dim;
   COVAR_ASSERT(s.kv.groups() == G, "query and key groups differ");
-  probs.resize(G * NH * nq * nk);
+  if (probs) probs->resize(G * NH * nq * nk);
   add_flops(uint64_t(4 * G * NH * nq * nk * D));  // Q·Kᵀ and P·V
   const T scale = T(1) / std::sqrt(T(D));
   const int64_t qs = s.q.token_stride, ks = s.kv.token_stride;
@@ -156,7 +172,7 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
     const T* kg = k + at.k;
     const T* vg = v + at.v;
     T* og = o + at.o;
-    T* pg = probs.data() + task * nq * nk;
+    T* pg = probs ? probs->data() + task * nq * nk : nullptr;
     const uint8_t* m = key_mask ? key_mask + g * nk : nullptr;
     if (nq <= kSmallLen && nk <= kSmallLen) {
       small_forward<T>({qg, qs * s.ldq}, {kg, ks * s.ldk}, {vg, ks * s.ldv}, {og, qs * s.ldo}, pg, nq, nk, D, scale, m);
@@ -167,10 +183,11 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
     // float kernels take, model/gemm.cpp). On the stack of the thread that runs this task.
     Workspace::Frame f(ws);
     T* const kt = f.take<T>(D * nk);
+    T* const scores = pg ? nullptr : f.take<T>(kQueryBlock * nk);
     transpose_into(kg, nk, D, ldk, kt, nk, false);
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
-      T* P = pg + i0 * nk;
+      T* P = pg ? pg + i0 * nk : scores;
       product_serial(false, false, r, nk, D, qg + i0 * ldq, ldq, kt, nk, P, nk, false, ws);  // Q·Kᵀ
       for (int64_t i = 0; i < r; ++i) softmax_row(P + i * nk, nk, scale, m);
       product_serial(false, false, r, D, nk, P, nk, vg, ldv, og + i0 * ldo, ldo, false, ws);  // P·V
@@ -184,6 +201,7 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
   const int64_t G = s.q.groups(), nq = s.q.len, nk = s.kv.len;
   const int NH = s.heads, D = s.head_dim;
   const T scale = T(1) / std::sqrt(T(D));
+  COVAR_ASSERT(probs.size() == size_t(G * NH * nq * nk), "attention backward without its forward's probabilities");
   add_flops(uint64_t(8 * G * NH * nq * nk * D));  // dV, dP, dQ, dK
   const int64_t qs = s.q.token_stride, ks = s.kv.token_stride;
   parallel_for(static_cast<int>(G * NH), [&](int task) {
@@ -306,7 +324,7 @@ void SelfAttention<T>::forward(const T* x, T* y, int64_t rows, const TokenGroups
   }
   att.resize(rows * C);
   const SdpaShape s{groups, groups, heads, D, C, C, C, C};
-  sdpa_forward(s, qn.data(), kn.data(), vraw, key_mask, att.data(), probs, ws);
+  sdpa_forward(s, qn.data(), kn.data(), vraw, key_mask, att.data(), kept_probs(*qkv.arena, probs), ws);
   proj.forward(att.data(), y, rows);
 }
 
@@ -366,7 +384,8 @@ void CrossAttention<T>::forward(const T* x, int64_t rows_q, const T* ctx, int64_
   kv.forward(ctx, kvo.data(), rows_c);  // [k | v] per row, ld 2C
   att.resize(rows_q * C);
   const SdpaShape s{qg, cg, heads, D, C, 2 * C, 2 * C, C};
-  sdpa_forward(s, qo.data(), kvo.data(), kvo.data() + C, key_mask, att.data(), probs, q.arena->workspace());
+  sdpa_forward(s, qo.data(), kvo.data(), kvo.data() + C, key_mask, att.data(), kept_probs(*q.arena, probs),
+               q.arena->workspace());
   proj.forward(att.data(), y, rows_q);
 }
 
@@ -454,7 +473,8 @@ void JointAttention<T>::forward(const T* xa, const T* xb, int batch, int na, int
   att.resize(batch * n * C);
   const TokenGroups g = TokenGroups::contiguous(batch, n);
   const SdpaShape s{g, g, heads, D, C, C, C, C};
-  sdpa_forward(s, qcat.data(), kcat.data(), vcat.data(), nullptr, att.data(), probs, qkv_a.arena->workspace());
+  sdpa_forward(s, qcat.data(), kcat.data(), vcat.data(), nullptr, att.data(), kept_probs(*qkv_a.arena, probs),
+               qkv_a.arena->workspace());
   for (int b = 0; b < batch; ++b) {
     const int64_t oc = int64_t(b) * n;
     proj_a.forward(att.data() + oc * C, ya + int64_t(b) * na * C, na);
@@ -516,7 +536,7 @@ void JointAttention<T>::backward(const T* xa, const T* xb, int batch, int na, in
 }
 
 #define COVAR_INSTANTIATE(T)                                                                                          \
-  template void sdpa_forward<T>(const SdpaShape&, const T*, const T*, const T*, const uint8_t*, T*, Buf<T>&,          \
+  template void sdpa_forward<T>(const SdpaShape&, const T*, const T*, const T*, const uint8_t*, T*, Buf<T>*,          \
                                 Workspace&);                                                                          \
   template void sdpa_backward<T>(const SdpaShape&, const T*, const T*, const T*, const Buf<T>&, const T*, T*, T*, T*, \
                                  Workspace&);                                                                         \

@@ -30,14 +30,15 @@ struct TokenGroups {
 // The core: per group g and head h, O = softmax(scale · Q Kᵀ + mask) V with D = head_dim.
 // Buffers q (rows, NH·D; ldq), k, v (ldk, ldv), o (ldo). Query and key groups pair by index;
 // key groups must not share rows. key_mask (groups, nk) of 0/1 or null; a row with no valid key
-// gives zeros. probs (groups, NH, nq, nk) is the cache backward reads.
+// gives zeros. probs (groups, NH, nq, nk) is the cache backward reads; null keeps none (a
+// forward-only pass: each query block's scores then live in the workspace).
 struct SdpaShape {
   TokenGroups q, kv;
   int heads = 1, head_dim = 1;
   int64_t ldq = 0, ldk = 0, ldv = 0, ldo = 0;
 };
 template <class T>
-void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask, T* o, Buf<T>& probs,
+void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const uint8_t* key_mask, T* o, Buf<T>* probs,
                   Workspace& ws);
 // Accumulates dq, dk, dv (same strides as q, k, v).
 template <class T>

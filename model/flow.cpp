@@ -182,7 +182,8 @@ std::vector<SampleResult> flow_sample(CovarModel<float>& model, const FlowConfig
     if (!pre.empty()) std::copy_n(r.text_precomputed, int64_t(Lt) * Ct, pre.data() + int64_t(b) * Lt * Ct);
   }
   const double ratio = shift_ratio(flow, m);
-  const TransposedWeights<float> kept(model.arena());  // every forward below has the same weights
+  const TransposedWeights<float> kept(model.arena());   // every forward below has the same weights
+  const ForwardOnly<float> no_backward(model.arena());  // and none is followed by a backward pass
   const bool need_uncond = sc.cfg_video != 1.0 || (act && sc.cfg_action != 1.0);
   Buf<float> vc, ac;
   for (int k = 0; k < sc.steps; ++k) {

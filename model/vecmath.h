@@ -6,6 +6,9 @@
 #pragma once
 
 #include <Eigen/Core>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 #include <algorithm>
 #include <array>
@@ -32,10 +35,29 @@ inline void store(float* p, Pf v) {
 inline Pf set1(float v) {
   return Eigen::internal::pset1<Pf>(v);
 }
-
-inline Pf exp(Pf x) {
-  return Eigen::internal::pexp(x);
+// The first k < kLanes values at p, the other lanes `fill`; and storing a packet's first k lanes.
+// With AVX-512 these are masked loads and stores: a padded copy would be read back as a packet
+// from narrower stores, which the CPU cannot forward (a stall of tens of cycles per row).
+inline Pf load_first(const float* p, int64_t k, float fill) {
+#if defined(__AVX512F__)
+  return _mm512_mask_loadu_ps(_mm512_set1_ps(fill), static_cast<__mmask16>((1u << k) - 1), p);
+#else
+  alignas(64) float t[kLanes];
+  std::fill(t, t + kLanes, fill);
+  std::copy(p, p + k, t);
+  return load(t);
+#endif
 }
+inline void store_first(float* p, Pf v, int64_t k) {
+#if defined(__AVX512F__)
+  _mm512_mask_storeu_ps(p, static_cast<__mmask16>((1u << k) - 1), v);
+#else
+  alignas(64) float t[kLanes];
+  store(t, v);
+  std::copy(t, t + k, p);
+#endif
+}
+
 inline Pf tanh(Pf x) {
   return Eigen::internal::ptanh(x);
 }
@@ -59,6 +81,27 @@ inline Pf min(Pf a, Pf b) {
 }
 inline Pf max(Pf a, Pf b) {
   return Eigen::internal::pmax(a, b);
+}
+
+// e^x as 2ⁿ·e^r, n = round(x·log₂e), r = x − n·ln 2 (ln 2 in two parts), e^r by Cephes' degree-7
+// polynomial: within 1 ulp of e^x wherever that is a normal float (tests/model/test_layers.cpp),
+// 0 far below, ∞ above 88.72, NaN kept. 2ⁿ is applied by VSCALEFPS where there is AVX-512, else
+// by Eigen's exact pldexp. The clamp to ±104 keeps n finite for ±∞. (Eigen's own pexp scales by
+// one power of 2: it gives ∞ for x in [88.38, 88.72] and is 4.5 ulp off near −87.)
+inline Pf exp(Pf x) {
+  namespace ei = Eigen::internal;
+  x = ei::pmax<Eigen::PropagateNaN>(set1(-104.f), ei::pmin<Eigen::PropagateNaN>(set1(104.f), x));
+  const Pf n = ei::print(mul(x, set1(1.44269504088896341f)));
+  const Pf r = madd(n, set1(2.12194440e-4f), madd(n, set1(-0.693359375f), x));
+  Pf y = set1(1.9875691500e-4f);
+  for (const float c :
+       {1.3981999507e-3f, 8.3334519073e-3f, 4.1665795894e-2f, 1.6666665459e-1f, 5.0000001201e-1f, 1.f, 1.f})
+    y = madd(y, r, set1(c));
+#if defined(__AVX512F__)
+  return _mm512_scalef_ps(y, n);
+#else
+  return ei::pldexp(y, n);
+#endif
 }
 
 // GELU, tanh approximation: 0.5·x·(1 + tanh(k·(x + c·x³))).
@@ -173,35 +216,53 @@ inline float dot(const float* a, const float* b, int64_t n) {
 }
 
 // In-place softmax of row[0..n) scaled by `scale`, keys with mask[j] == 0 excluded (probability 0);
-// a row with no valid key becomes zeros. Returns false for that case.
+// a row with no valid key becomes zeros. Returns false for that case. Masked keys, and the
+// padding lanes of a row shorter than a packet, hold −inf: their exp is 0 or a denormal, which
+// cannot change a sum that holds exp(0) = 1, and masked probabilities are set to exactly 0 below.
+// A row's tail past its last whole packet is taken as the row's last kLanes values (for the max,
+// which is idempotent) or in a packet padded with −inf (for the sums), so every value goes through
+// the same packet code. Two accumulators per pass keep the dependency chains short.
 inline bool softmax_row(float* row, int64_t n, float scale, const uint8_t* mask) {
   constexpr float ninf = -std::numeric_limits<float>::infinity();
   if (mask)
     for (int64_t j = 0; j < n; ++j)
       if (!mask[j]) row[j] = ninf;
-  Pf m = set1(ninf);
+  const int64_t whole = n / kLanes * kLanes;
+  const Pf tail = whole < n ? load_first(row + whole, n - whole, ninf) : set1(ninf);
+  Pf m0 = tail, m1 = m0;
   int64_t i = 0;
-  for (; i + kLanes <= n; i += kLanes) m = max(m, load(row + i));
-  float mx = Eigen::internal::predux_max(m);
-  for (; i < n; ++i) mx = std::max(mx, row[i]);
+  for (; i + 2 * kLanes <= whole; i += 2 * kLanes) {
+    m0 = max(m0, load(row + i));
+    m1 = max(m1, load(row + i + kLanes));
+  }
+  if (i < whole) m0 = max(m0, load(row + i));
+  const float mx = Eigen::internal::predux_max(max(m0, m1));
   if (mx == ninf) {
     std::fill(row, row + n, 0.f);
     return false;
   }
   const Pf off = set1(-mx * scale), sc = set1(scale);
-  Pf acc = set1(0.f);
-  // Masked keys and padding lanes hold −inf, whose exp is clamped to ≈3e-39: it cannot change a
-  // sum that holds exp(0) = 1, and masked probabilities are set to exactly 0 below.
-  map3(
-      n, row, nullptr, nullptr, row,
-      [&](Pf x, Pf, Pf) {
-        const Pf e = exp(madd(x, sc, off));
-        acc = add(acc, e);
-        return e;
-      },
-      ninf);
-  const Pf inv = set1(1.f / Eigen::internal::predux(acc));
-  map3(n, row, nullptr, nullptr, row, [&](Pf x, Pf, Pf) { return mul(x, inv); });
+  Pf s0 = set1(0.f), s1 = s0;
+  for (i = 0; i + 2 * kLanes <= whole; i += 2 * kLanes) {
+    const Pf e0 = exp(madd(load(row + i), sc, off)), e1 = exp(madd(load(row + i + kLanes), sc, off));
+    store(row + i, e0);
+    store(row + i + kLanes, e1);
+    s0 = add(s0, e0);
+    s1 = add(s1, e1);
+  }
+  if (i < whole) {
+    const Pf e = exp(madd(load(row + i), sc, off));
+    store(row + i, e);
+    s0 = add(s0, e);
+  }
+  Pf et = set1(0.f);
+  if (whole < n) {
+    et = exp(madd(tail, sc, off));
+    s1 = add(s1, et);
+  }
+  const Pf inv = set1(1.f / Eigen::internal::predux(add(s0, s1)));
+  for (i = 0; i < whole; i += kLanes) store(row + i, mul(load(row + i), inv));
+  if (whole < n) store_first(row + whole, mul(et, inv), n - whole);
   if (mask)
     for (int64_t j = 0; j < n; ++j)
       if (!mask[j]) row[j] = 0.f;

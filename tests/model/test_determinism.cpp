@@ -241,5 +241,55 @@ TEST(Determinism, KeptTransposedWeightsGiveTheSameBits) {
   set_num_threads(1);
 }
 
+// Sampling's forwards run forward-only (ForwardOnly): attention keeps no probabilities, each
+// query block's scores live in the workspace instead, and the outputs are the same bits, for the
+// blocked path (joint attention over 146 tokens, a masked cross-attention) and the direct one
+// (temporal self-attention over 5 frames), in fp32 and bf16. A backward after a forward-only
+// forward stops with an internal error instead of reading stale probabilities.
+TEST(Determinism, ForwardOnlyAttentionGivesTheSameBitsAndKeepsNoProbabilities) {
+  for (const auto prec : {GemmPrecision::kFp32, GemmPrecision::kBf16}) {
+    if (prec == GemmPrecision::kBf16 && !bf16_unavailable().empty()) continue;
+    set_gemm_precision(prec);
+    ParamArena<float> a;
+    JointAttention<float> joint;
+    SelfAttention<float> temporal;
+    CrossAttention<float> cross;
+    const int C = 64, heads = 4, B = 2, na = 130, nb = 16, F = 5, S = 26, L = 7;
+    joint.init(a, "bridge", "video", "action", C, C, heads, true);
+    temporal.init(a, "temporal", C, heads, true);
+    cross.init(a, "cross", C, C, heads);
+    a.allocate();
+    const auto p = randf(a.size(), 31);
+    std::copy(p.begin(), p.end(), a.params().begin());
+    const auto xa = randf(size_t(B) * na * C, 32), xb = randf(size_t(B) * nb * C, 33),
+               ctx = randf(size_t(B) * L * C, 34);
+    const TokenGroups tg{B, S, F * S, 1, S, F};  // per sample, S groups of F frames
+    const std::vector<uint8_t> mask = {1, 1, 1, 0, 1, 0, 0, 1, 1, 1, 1, 1, 1, 1};
+    auto forward = [&] {
+      std::vector<float> ya(xa.size()), yb(xb.size()), yt(xa.size()), yc(xa.size());
+      joint.forward(xa.data(), xb.data(), B, na, nb, ya.data(), yb.data());
+      temporal.forward(xa.data(), yt.data(), int64_t(B) * na, tg, nullptr);
+      cross.forward(xa.data(), int64_t(B) * na, ctx.data(), int64_t(B) * L, TokenGroups::contiguous(B, na),
+                    TokenGroups::contiguous(B, L), mask.data(), yc.data());
+      std::vector<float> out;
+      for (const auto* v : {&ya, &yb, &yt, &yc}) out.insert(out.end(), v->begin(), v->end());
+      return out;
+    };
+    const auto kept = forward();
+    EXPECT_FALSE(joint.probs.empty());
+    std::vector<float> only;
+    {
+      const ForwardOnly<float> fo(a);
+      only = forward();
+      EXPECT_TRUE(joint.probs.empty() && temporal.probs.empty() && cross.probs.empty());
+    }
+    EXPECT_TRUE(bitwise_equal(kept, only));
+    std::vector<float> dy(xa.size(), 1.f), dx(xa.size());
+    EXPECT_DEATH(temporal.backward(xa.data(), dy.data(), dx.data(), int64_t(B) * na, tg, nullptr),
+                 "without its forward's probabilities");
+  }
+  set_gemm_precision(GemmPrecision::kFp32);
+}
+
 }  // namespace
 }  // namespace covar

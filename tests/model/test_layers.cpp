@@ -10,6 +10,7 @@
 #include "model/conv1d.h"
 #include "model/keypoints.h"
 #include "model/layers.h"
+#include "model/vecmath.h"
 #include "testing/gradcheck.h"
 
 namespace covar {
@@ -431,7 +432,7 @@ TEST(GradCheck, SdpaMaskedStrided) {
        {"k", k.data(), dk.data(), k.size()},
        {"v", v.data(), dv.data(), v.size()}},
       [&] {
-        sdpa_forward(s, q.data(), k.data(), v.data(), mask.data(), o.data(), probs, ws);
+        sdpa_forward(s, q.data(), k.data(), v.data(), mask.data(), o.data(), &probs, ws);
         return testing::dot(o, w);
       },
       [&] { sdpa_backward(s, q.data(), k.data(), v.data(), probs, w.data(), dq.data(), dk.data(), dv.data(), ws); });
@@ -535,12 +536,90 @@ TEST(Forward, AttentionMatchesHandSoftmax) {
   V o(2);
   Buf<double> probs;
   Workspace ws;
-  sdpa_forward(s, q.data(), k.data(), v.data(), mask.data(), o.data(), probs, ws);
+  sdpa_forward(s, q.data(), k.data(), v.data(), mask.data(), o.data(), &probs, ws);
   // scores 1/√2, 2/√2: softmax weights p0 = 1/(1+e^{1/√2}), p1 = 1 − p0.
   const double p0 = 1.0 / (1.0 + std::exp(1.0 / std::sqrt(2.0))), p1 = 1.0 - p0;
   EXPECT_NEAR(o[0], p0 * 1.0 + p1 * 2.0, 1e-12);
   EXPECT_NEAR(o[1], p0 * 10.0 + p1 * 20.0, 1e-12);
   EXPECT_EQ(probs[2], 0.0);
+}
+
+// The float exp of model/vecmath.h, against the double one: within 1 ulp (with FMA) wherever e^x is
+// a normal float (2²¹ points evenly over [−87.34, 88.72], plus [−1, 1] in steps of 2⁻²⁰), 0 far
+// below, ∞ above, NaN kept.
+TEST(Forward, FloatExpWithinOneUlp) {
+  double worst = 0;
+  float at = 0;
+  alignas(64) float in[vm::kLanes], out[vm::kLanes];
+  int64_t counted = 0;
+  const int64_t wide = int64_t(1) << 21, narrow = int64_t(1) << 21;
+  for (int64_t i = 0; i < wide + narrow; i += vm::kLanes) {
+    for (int l = 0; l < vm::kLanes; ++l) {
+      const int64_t k = i + l;
+      in[l] = k < wide ? float(-87.34 + 176.06 * double(k) / double(wide)) : float(-1.0 + double(k - wide) / 1048576.0);
+    }
+    vm::store(out, vm::exp(vm::load(in)));
+    for (int l = 0; l < vm::kLanes; ++l) {
+      const double ref = std::exp(double(in[l]));
+      if (ref < 1.17549435e-38 || ref > 3.40282347e38) continue;
+      int e;
+      std::frexp(ref, &e);
+      const double ulps = std::abs(double(out[l]) - ref) / std::ldexp(1.0, e - 24);
+      ++counted;
+      if (ulps > worst) worst = ulps, at = in[l];
+    }
+  }
+  EXPECT_GT(counted, 4000000);
+#if defined(__FMA__)
+  EXPECT_LE(worst, 1.0) << "at x = " << at;
+#else
+  EXPECT_LE(worst, 1.5) << "at x = " << at;  // without FMA each polynomial step rounds twice
+#endif
+  const float inf = std::numeric_limits<float>::infinity();
+  const float special[] = {-inf, -200.f, 89.f, inf, std::nanf("")};
+  float got[5];
+  for (int i = 0; i < 5; ++i) {
+    std::fill(in, in + vm::kLanes, special[i]);
+    vm::store(out, vm::exp(vm::load(in)));
+    got[i] = out[0];
+  }
+  EXPECT_EQ(got[0], 0.f);
+  EXPECT_EQ(got[1], 0.f);
+  EXPECT_EQ(got[2], inf);
+  EXPECT_EQ(got[3], inf);
+  EXPECT_TRUE(std::isnan(got[4]));
+}
+
+// The float softmax of a row against the double one, for rows shorter than a packet, whole
+// packets and ragged tails, with and without masked keys, and a row whose keys are all masked.
+TEST(Forward, FloatSoftmaxRowMatchesDouble) {
+  for (const int n : {1, 5, 8, 16, 17, 64, 100, 528})
+    for (const int masked : {0, 1}) {
+      SCOPED_TRACE(::testing::Message() << "n " << n << " masked " << masked);
+      const V x = random_values(n, 61 + n, 6.0);
+      std::vector<uint8_t> mask(n, 1);
+      if (masked)
+        for (int j = 0; j < n; j += 3) mask[j] = 0;
+      if (masked && n == 1) mask[0] = 1;
+      std::vector<float> row(x.begin(), x.end());
+      const float scale = 0.7f;
+      ASSERT_TRUE(vm::softmax_row(row.data(), n, scale, masked ? mask.data() : nullptr));
+      double mx = -1e300, sum = 0;
+      for (int j = 0; j < n; ++j)
+        if (mask[j]) mx = std::max(mx, double(float(x[j])) * scale);
+      for (int j = 0; j < n; ++j) sum += mask[j] ? std::exp(double(float(x[j])) * scale - mx) : 0.0;
+      for (int j = 0; j < n; ++j) {
+        const double want = mask[j] ? std::exp(double(float(x[j])) * scale - mx) / sum : 0.0;
+        if (!mask[j])
+          EXPECT_EQ(row[j], 0.f);
+        else
+          EXPECT_NEAR(row[j], want, 1e-6 * want + 1e-9) << "j " << j;
+      }
+    }
+  std::vector<float> row(20, 1.f);
+  const std::vector<uint8_t> none(20, 0);
+  EXPECT_FALSE(vm::softmax_row(row.data(), 20, 1.f, none.data()));
+  for (const float r : row) EXPECT_EQ(r, 0.f);
 }
 
 TEST(Forward, LayerNormStatistics) {
