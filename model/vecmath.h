@@ -90,7 +90,11 @@ inline Pf max(Pf a, Pf b) {
 // one power of 2: it gives ∞ for x in [88.38, 88.72] and is 4.5 ulp off near −87.)
 inline Pf exp(Pf x) {
   namespace ei = Eigen::internal;
+#if defined(__AVX512F__)
+  x = _mm512_max_ps(set1(-104.f), _mm512_min_ps(set1(104.f), x));  // each returns x when x is NaN
+#else
   x = ei::pmax<Eigen::PropagateNaN>(set1(-104.f), ei::pmin<Eigen::PropagateNaN>(set1(104.f), x));
+#endif
   const Pf n = ei::print(mul(x, set1(1.44269504088896341f)));
   const Pf r = madd(n, set1(2.12194440e-4f), madd(n, set1(-0.693359375f), x));
   Pf y = set1(1.9875691500e-4f);
