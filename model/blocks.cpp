@@ -2,6 +2,8 @@
 
 #include <algorithm>
 
+#include "core/error.h"
+
 namespace covar {
 
 template <class T>
@@ -61,26 +63,34 @@ void TimestepEmbedder<T>::backward(const T* dy, int64_t n) {
 }
 
 template <class T>
-void ModulatedNorm<T>::init(int d) {
+void ModulatedNorm<T>::init(ParamArena<T>& a, int d) {
   dim = d;
+  norm.arena = &a;
   norm.dim = d;
 }
 
 template <class T>
 void ModulatedNorm<T>::forward(const T* x_in, int64_t rows, const T* shift, const T* scale, int64_t ld,
                                const int32_t* mod_row) {
-  x.assign(x_in, x_in + rows * dim);
+  const T* src = x_in;
+  if (norm.arena->forward_only()) {
+    x.clear();
+  } else {
+    x.assign(x_in, x_in + rows * dim);
+    src = x.data();
+  }
   mean.resize(rows);
   rstd.resize(rows);
   n.resize(rows * dim);
   h.resize(rows * dim);
-  norm.forward(x.data(), n.data(), mean.data(), rstd.data(), rows);
+  norm.forward(src, n.data(), mean.data(), rstd.data(), rows);
   modulate_forward(n.data(), shift, scale, ld, mod_row, h.data(), rows, dim);
 }
 
 template <class T>
 void ModulatedNorm<T>::backward(const T* dh, T* dx, const T* scale, T* dshift, T* dscale, int64_t ld,
                                 const int32_t* mod_row, int64_t rows, Workspace& ws) {
+  COVAR_ASSERT(x.size() == size_t(rows * dim), "modulated norm backward without its forward's input");
   Workspace::Frame f(ws);
   T* dn = f.zeros<T>(rows * dim);
   modulate_backward(n.data(), scale, ld, mod_row, dh, dn, dshift, dscale, rows, dim, ws);

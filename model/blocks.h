@@ -40,7 +40,9 @@ struct ModulatedNorm {
   Buf<T> x, mean, rstd, n, h;  // x, n, h (R, C); mean, rstd (R)
   int dim = 0;
 
-  void init(int dim);
+  void init(ParamArena<T>& a, int dim);
+  // Keeps a copy of x_in for the backward pass (the caller's stream changes next), except in a
+  // forward-only pass (ParamArena::forward_only), which reads x_in where it is.
   void forward(const T* x_in, int64_t rows, const T* shift, const T* scale, int64_t ld, const int32_t* mod_row);
   // dx += ∂/∂x; dshift, dscale accumulate into the modulation gradient table (same ld).
   void backward(const T* dh, T* dx, const T* scale, T* dshift, T* dscale, int64_t ld, const int32_t* mod_row,

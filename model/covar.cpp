@@ -226,16 +226,16 @@ struct CovarModel<T>::Impl {
       auto& b = vblocks[i];
       const std::string p = "video.blocks." + std::to_string(i);
       b.table.init(arena, p + ".scale_shift_table", 6, C);
-      b.n_spatial.init(C);
-      b.n_temporal.init(C);
-      b.n_mlp.init(C);
+      b.n_spatial.init(arena, C);
+      b.n_temporal.init(arena, C);
+      b.n_mlp.init(arena, C);
       b.attn_spatial.init(arena, p + ".attn_spatial", C, cfg.heads, cfg.qk_norm);
       b.attn_temporal.init(arena, p + ".attn_temporal", C, cfg.heads, cfg.qk_norm);
       b.cross_attn.init(arena, p + ".cross_attn", C, Ct, cfg.heads);
       b.mlp.init(arena, p + ".mlp", C, int(C * cfg.mlp_ratio), C);
     }
     v_final_table.init(arena, "video.final_layer.scale_shift_table", 2, C);
-    v_final_norm.init(C);
+    v_final_norm.init(arena, C);
     v_final_linear.init(arena, "video.final_layer.linear", C, P);
     if (!cfg.with_action) return;
 
@@ -264,15 +264,15 @@ struct CovarModel<T>::Impl {
       auto& b = ablocks[i];
       const std::string p = "action.blocks." + std::to_string(i);
       b.table.init(arena, p + ".scale_shift_table", 6, Ca);
-      b.n_attn.init(Ca);
-      b.n_mlp.init(Ca);
+      b.n_attn.init(arena, Ca);
+      b.n_mlp.init(arena, Ca);
       if (cfg.coupling == Coupling::kNone) b.attn.init(arena, p + ".attn", Ca, cfg.action_heads, cfg.qk_norm);
       b.cross_attn.init(arena, p + ".cross_attn", Ca, Ct, cfg.action_heads);
       b.mlp.init(arena, p + ".mlp", Ca, int(Ca * cfg.mlp_ratio), Ca);
       if (cfg.coupling == Coupling::kNone) continue;
       auto& c = couplings[i];
       const std::string q = "bridge." + std::to_string(i);
-      c.n_video.init(C);
+      c.n_video.init(arena, C);
       if (cfg.coupling == Coupling::kBridge)
         c.joint.init(arena, q, "video", "action", C, Ca, cfg.heads, cfg.qk_norm);
       else if (cfg.coupling == Coupling::kSelf)
@@ -284,7 +284,7 @@ struct CovarModel<T>::Impl {
       c.gate_video = arena.add(q + ".gate_video", {C});
     }
     a_final_table.init(arena, "action.final_layer.scale_shift_table", 2, Ca);
-    a_final_norm.init(Ca);
+    a_final_norm.init(arena, Ca);
     if (cfg.action_head == ActionHead::kUnet)
       unet.init(arena, "head.unet", Ca, cfg.action_dim, Ca, cfg.unet);
     else
@@ -374,11 +374,18 @@ struct CovarModel<T>::Impl {
   template <class Block>
   void rest_forward(Block& b, Buf<T>& x, int per_sample, const Context& ctx, const int32_t* mod_row) {
     const int64_t R = int64_t(B) * per_sample, ld = b.table.ld(), C = b.table.dim;
-    b.x_cross = x;
+    // The cross-attention's input, kept for the backward pass (x changes next); a forward-only
+    // pass reads it where it is.
+    const T* xc = x.data();
+    if (arena.forward_only()) {
+      b.x_cross.clear();
+    } else {
+      b.x_cross = x;
+      xc = b.x_cross.data();
+    }
     b.y_cross.resize(R * C);
-    b.cross_attn.forward(b.x_cross.data(), R, ctx.tokens, int64_t(B) * ctx.per_sample,
-                         TokenGroups::contiguous(B, per_sample), TokenGroups::contiguous(B, ctx.per_sample), ctx.mask,
-                         b.y_cross.data());
+    b.cross_attn.forward(xc, R, ctx.tokens, int64_t(B) * ctx.per_sample, TokenGroups::contiguous(B, per_sample),
+                         TokenGroups::contiguous(B, ctx.per_sample), ctx.mask, b.y_cross.data());
     add_into(x, b.y_cross.data(), R * C);
     b.n_mlp.forward(x.data(), R, b.table.part(3), b.table.part(4), ld, mod_row);
     b.y_mlp.resize(R * C);

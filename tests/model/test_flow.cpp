@@ -306,6 +306,43 @@ TEST(Sampling, BitwiseRepeatablePerSeedAndCfgScaleOneIsConditional) {
   EXPECT_NE(r1[0].actions, r4[0].actions);
 }
 
+// Sampling runs its forwards forward-only (ForwardOnly: no attention probabilities, no copies of
+// the inputs of norms and cross-attentions): every coupling gives the same bits as a forward that
+// keeps them for a backward pass, and a backward after a forward-only forward stops.
+TEST(Sampling, ForwardOnlyForwardsGiveTheBitsOfTrainingForwards) {
+  for (const char* coupling : {"bridge", "self", "cross", "none"}) {
+    SCOPED_TRACE(coupling);
+    const ModelConfig cfg = testing::tiny_model(coupling, "unet");
+    CovarModel<float> model(cfg);
+    model.init_parameters(23);
+    auto& a = model.arena();
+    const auto noise = randf(a.size(), 24, 0.1);
+    for (size_t i = 0; i < a.size(); ++i) a.params()[i] += noise[i];  // open the zero-initialised outputs
+    const int B = 2;
+    const auto video = randf(size_t(B) * cfg.video_tokens() * cfg.patch_dim(), 25, 1.0);
+    const auto actions = randf(size_t(B) * cfg.action_steps * cfg.action_dim, 26, 1.0);
+    const std::vector<float> t = {0.3f, 0.8f};
+    const std::vector<int32_t> ids = {2, 5, 7, 0, 1, 3, 0, 0};
+    const std::vector<uint8_t> mask = {1, 1, 1, 0, 1, 1, 0, 0}, drop = {0, 0};
+    const ModelInput<float> in{B, video.data(), actions.data(), t.data(), ids.data(), mask.data(), drop.data()};
+    auto run = [&] {
+      model.forward(in);
+      std::vector<float> out(model.video_pred().begin(), model.video_pred().end());
+      out.insert(out.end(), model.action_pred().begin(), model.action_pred().end());
+      return out;
+    };
+    const auto kept = run();
+    std::vector<float> only;
+    {
+      const ForwardOnly<float> fo(a);
+      only = run();
+    }
+    EXPECT_EQ(kept, only);
+    const std::vector<float> dv(model.video_pred().size(), 1.f), da(model.action_pred().size(), 1.f);
+    EXPECT_DEATH(model.backward(dv.data(), da.data()), "without its forward's");
+  }
+}
+
 // Overfit two clips: the loss falls 10×, and sampling gives back their actions. The clips are
 // smooth like real ones (a moving blob, a joint trajectory), not white noise. With bf16 products
 // (train.precision = "bf16") the same bounds hold.
