@@ -165,6 +165,37 @@ BENCHMARK(BM_AttentionBench)
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 
+// SDPA forward-only (sampling: no probabilities kept) at B = 1, one thread. Arg {kind} as above.
+void BM_AttentionSampling(benchmark::State& state) {
+  const int kind = int(state.range(0));
+  const int F = 8, S = 64, heads = 4, D = 32, C = heads * D;
+  SdpaShape s;
+  int64_t rows = int64_t(F) * S;
+  if (kind == 0) {
+    s.q = s.kv = TokenGroups{F, 1, S, 0, 1, S};
+    state.SetLabel("spatial");
+  } else if (kind == 1) {
+    s.q = s.kv = TokenGroups{1, S, F * S, 1, S, F};
+    state.SetLabel("temporal");
+  } else {
+    s.q = s.kv = TokenGroups::contiguous(1, F * S + 16);
+    rows = F * S + 16;
+    state.SetLabel("joint");
+  }
+  s.heads = heads;
+  s.head_dim = D;
+  s.ldq = s.ldk = s.ldv = s.ldo = C;
+  const auto q = randf(rows * C, 5), k = randf(rows * C, 6), v = randf(rows * C, 7);
+  std::vector<float> o(rows * C);
+  Workspace ws;
+  for (auto _ : state) {
+    sdpa_forward<float>(s, q.data(), k.data(), v.data(), nullptr, o.data(), nullptr, ws);
+    benchmark::DoNotOptimize(o.data());
+  }
+  report_flops(state, 4.0 * double(s.q.len) * s.kv.len * D * heads * s.q.groups());
+}
+BENCHMARK(BM_AttentionSampling)->Arg(0)->Arg(1)->Arg(2)->Unit(benchmark::kMicrosecond)->UseRealTime();
+
 }  // namespace
 }  // namespace covar
 

@@ -80,6 +80,52 @@ struct Rows {
   T* operator[](int64_t i) const { return base + i * ld; }
 };
 
+// small_forward in float packets, for D a multiple of the packet width: with Kᵀ in rows of
+// kSmallLen, a query's scores are D broadcast multiply-adds (in place of nk dot products, each
+// ending in a horizontal sum), and its output row D/kLanes packet sums over the keys. Queries go
+// kRowsAtOnce at a time, so that as many multiply-add chains run side by side.
+constexpr int kSmallMaxDim = 128;
+constexpr int kRowsAtOnce = 4;
+inline void small_forward_packets(Rows<const float> Q, Rows<const float> K, Rows<const float> V, Rows<float> O,
+                                  float* P, int64_t nq, int64_t nk, int D, float scale, const uint8_t* m, float* S) {
+  constexpr int kPer = kSmallLen / vm::kLanes;  // packets per score row
+  alignas(64) float kt[kSmallMaxDim * kSmallLen];
+  for (int64_t i = 0; i < D * kSmallLen; i += vm::kLanes) vm::store(kt + i, vm::set1(0.f));
+  for (int64_t j = 0; j < nk; ++j) {
+    const float* kj = K[j];
+    for (int d = 0; d < D; ++d) kt[d * kSmallLen + j] = kj[d];
+  }
+  for (int64_t i0 = 0; i0 < nq; i0 += kRowsAtOnce) {
+    const int r = int(std::min<int64_t>(kRowsAtOnce, nq - i0));
+    vm::Pf acc[kRowsAtOnce][kPer];
+    for (auto& row : acc)
+      for (auto& a : row) a = vm::set1(0.f);
+    for (int d = 0; d < D; ++d)
+      for (int c = 0; c < kPer; ++c) {
+        const vm::Pf k = vm::load(kt + d * kSmallLen + c * vm::kLanes);
+        for (int u = 0; u < r; ++u) acc[u][c] = vm::madd(vm::set1(Q[i0 + u][d]), k, acc[u][c]);
+      }
+    for (int u = 0; u < r; ++u)
+      for (int c = 0; c < kPer; ++c) vm::store(S + (i0 + u) * kSmallLen + c * vm::kLanes, acc[u][c]);
+  }
+  for (int64_t i = 0; i < nq; ++i) vm::softmax_row(S + i * kSmallLen, nk, scale, m);
+  if (P)
+    for (int64_t i = 0; i < nq; ++i) std::copy(S + i * kSmallLen, S + i * kSmallLen + nk, P + i * nk);
+  const int np = D / vm::kLanes;
+  for (int64_t i0 = 0; i0 < nq; i0 += kRowsAtOnce) {
+    const int r = int(std::min<int64_t>(kRowsAtOnce, nq - i0));
+    for (int c = 0; c < np; ++c) {
+      vm::Pf acc[kRowsAtOnce];
+      for (auto& a : acc) a = vm::set1(0.f);
+      for (int64_t j = 0; j < nk; ++j) {
+        const vm::Pf v = vm::load(V[j] + c * vm::kLanes);
+        for (int u = 0; u < r; ++u) acc[u] = vm::madd(vm::set1(S[(i0 + u) * kSmallLen + j]), v, acc[u]);
+      }
+      for (int u = 0; u < r; ++u) vm::store(O[i0 + u] + c * vm::kLanes, acc[u]);
+    }
+  }
+}
+
 // Direct loops for a small group; P (nq × nk) receives the probabilities, or is null.
 template <class T>
 void small_forward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<T> O, T* P, int64_t nq, int64_t nk, int D,
@@ -88,6 +134,12 @@ void small_forward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<T> O,
   // a packet load right after scalar stores to the same bytes, or after a store to the other half
   // of its cache line, waits for those stores to retire (measured: 47 ns against 9 ns a row of 8).
   alignas(64) T S[kSmallLen * kSmallLen];
+  if constexpr (std::is_same_v<T, float>) {
+    if (D % vm::kLanes == 0 && D <= kSmallMaxDim) {
+      small_forward_packets(Q, K, V, O, P, nq, nk, D, scale, m, S);
+      return;
+    }
+  }
   for (int64_t i = 0; i < nq; ++i)
     for (int64_t j = 0; j < nk; ++j) S[i * kSmallLen + j] = dot(Q[i], K[j], D);
   for (int64_t i = 0; i < nq; ++i) softmax_row(S + i * kSmallLen, nk, scale, m);

@@ -622,6 +622,49 @@ TEST(Forward, FloatSoftmaxRowMatchesDouble) {
   for (const float r : row) EXPECT_EQ(r, 0.f);
 }
 
+// Float attention against double: the direct path of small groups (packets when the head width
+// is a multiple of the packet's, loops otherwise) and the blocked path, with a key mask, keeping
+// the probabilities or not (a forward-only pass), agree to float rounding.
+TEST(Forward, FloatSdpaMatchesDouble) {
+  struct Case {
+    int64_t groups, nq, nk;
+    int D;
+  };
+  for (const Case c :
+       {Case{3, 5, 5, 16}, Case{3, 8, 8, 32}, Case{2, 7, 6, 12}, Case{2, 70, 70, 32}, Case{2, 9, 40, 16}})
+    for (const int keep : {1, 0}) {
+      SCOPED_TRACE(::testing::Message() << "nq " << c.nq << " nk " << c.nk << " D " << c.D << " keep " << keep);
+      const int heads = 2, C = heads * c.D;
+      SdpaShape s;
+      s.q = TokenGroups::contiguous(c.groups, c.nq);
+      s.kv = TokenGroups::contiguous(c.groups, c.nk);
+      s.heads = heads;
+      s.head_dim = c.D;
+      s.ldq = s.ldk = s.ldv = s.ldo = C;
+      const V q = random_values(c.groups * c.nq * C, 71, 2.0), k = random_values(c.groups * c.nk * C, 72, 2.0),
+              v = random_values(c.groups * c.nk * C, 73);
+      std::vector<uint8_t> mask(c.groups * c.nk, 1);
+      for (size_t j = 1; j < mask.size(); j += 4) mask[j] = 0;
+      V od(c.groups * c.nq * C);
+      Buf<double> pd;
+      Workspace ws;
+      sdpa_forward(s, q.data(), k.data(), v.data(), mask.data(), od.data(), &pd, ws);
+      const std::vector<float> qf(q.begin(), q.end()), kf(k.begin(), k.end()), vf(v.begin(), v.end());
+      std::vector<float> of(od.size(), std::nanf(""));
+      Buf<float> pf;
+      sdpa_forward<float>(s, qf.data(), kf.data(), vf.data(), mask.data(), of.data(), keep ? &pf : nullptr, ws);
+      double worst = 0;
+      for (size_t i = 0; i < od.size(); ++i) worst = std::max(worst, std::abs(od[i] - double(of[i])));
+      EXPECT_LT(worst, 2e-5);
+      if (keep) {
+        ASSERT_EQ(pf.size(), pd.size());
+        double wp = 0;
+        for (size_t i = 0; i < pd.size(); ++i) wp = std::max(wp, std::abs(pd[i] - double(pf[i])));
+        EXPECT_LT(wp, 2e-6);
+      }
+    }
+}
+
 TEST(Forward, LayerNormStatistics) {
   ParamArena<double> a;
   LayerNorm<double> ln;
