@@ -196,6 +196,32 @@ void BM_AttentionSampling(benchmark::State& state) {
 }
 BENCHMARK(BM_AttentionSampling)->Arg(0)->Arg(1)->Arg(2)->Unit(benchmark::kMicrosecond)->UseRealTime();
 
+// The norms' forward at sampling's shapes, one thread: the qk RMSNorm over rows of a head (joint
+// attention, 528 tokens × 4 heads × D 32) and the LayerNorm over the hidden width (528 × 128).
+void BM_NormSampling(benchmark::State& state) {
+  const bool rms = state.range(0) == 0;
+  const int64_t rows = rms ? 528 * 4 : 528;
+  const int dim = rms ? 32 : 128;
+  ParamArena<float> a;
+  RMSNorm<float> rn;
+  LayerNorm<float> ln;
+  rn.init(a, "rms", dim);
+  ln.init(a, "ln", dim, false);
+  a.allocate();
+  std::fill(a.params().begin(), a.params().end(), 1.0f);
+  const auto x = randf(rows * dim, 9);
+  std::vector<float> y(x.size()), m(rows), s(rows);
+  for (auto _ : state) {
+    if (rms)
+      rn.forward(x.data(), y.data(), s.data(), rows);
+    else
+      ln.forward(x.data(), y.data(), m.data(), s.data(), rows);
+    benchmark::DoNotOptimize(y.data());
+  }
+  state.SetLabel(rms ? "rmsnorm 2112x32" : "layernorm 528x128");
+}
+BENCHMARK(BM_NormSampling)->Arg(0)->Arg(1)->Unit(benchmark::kMicrosecond)->UseRealTime();
+
 }  // namespace
 }  // namespace covar
 

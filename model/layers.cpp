@@ -227,42 +227,51 @@ void LayerNorm<T>::forward(const T* x, T* y, T* mean, T* rstd, int64_t rows) con
   const T* w = weight >= 0 ? arena->param(weight) : nullptr;
   const T* b = bias >= 0 ? arena->param(bias) : nullptr;
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
+    if constexpr (std::is_same_v<T, float>) {  // packets, in the fixed order of vm::reducen
+      // Statistics, square roots, then the rows scaled: passes as in RMSNorm::forward.
+      using vm::Pf;
+      for (int64_t r = r0; r < r1; ++r) {
+        const float* xr = x + r * dim;
+        const float m = vm::reducen<1>(dim, {xr}, [](const auto& v) { return v[0]; }) / float(dim);
+        const Pf pm = vm::set1(m);
+        mean[r] = m;
+        rstd[r] = vm::reducen<1>(dim, {xr},
+                                 [&](const auto& v) {
+                                   const Pf d = vm::sub(v[0], pm);
+                                   return vm::mul(d, d);
+                                 }) /
+                  float(dim);
+      }
+      const Pf peps = vm::set1(eps), one = vm::set1(1.f);
+      vm::mapn<1>(
+          r1 - r0, {rstd + r0}, rstd + r0, [&](const auto& v) { return vm::div(one, vm::sqrt(vm::add(v[0], peps))); },
+          1.f);
+      for (int64_t r = r0; r < r1; ++r) {
+        const float* xr = x + r * dim;
+        const Pf pm = vm::set1(mean[r]), ps = vm::set1(rstd[r]);
+        if (w)
+          vm::mapn<3>(dim, {xr, w, b}, y + r * dim,
+                      [&](const auto& v) { return vm::madd(vm::mul(vm::sub(v[0], pm), ps), v[1], v[2]); });
+        else
+          vm::mapn<1>(dim, {xr}, y + r * dim, [&](const auto& v) { return vm::mul(vm::sub(v[0], pm), ps); });
+      }
+      return;
+    }
     for (int64_t r = r0; r < r1; ++r) {
       const T* xr = x + r * dim;
       T* yr = y + r * dim;
-      if constexpr (std::is_same_v<T, float>) {  // packets, in the fixed order of vm::reducen
-        using vm::Pf;
-        const float m = vm::reducen<1>(dim, {xr}, [](const auto& v) { return v[0]; }) / float(dim);
-        const Pf pm = vm::set1(m);
-        const float var = vm::reducen<1>(dim, {xr},
-                                         [&](const auto& v) {
-                                           const Pf d = vm::sub(v[0], pm);
-                                           return vm::mul(d, d);
-                                         }) /
-                          float(dim);
-        const float s = 1.0f / std::sqrt(var + eps);
-        mean[r] = m;
-        rstd[r] = s;
-        const Pf ps = vm::set1(s);
-        if (w)
-          vm::mapn<3>(dim, {xr, w, b}, yr,
-                      [&](const auto& v) { return vm::madd(vm::mul(vm::sub(v[0], pm), ps), v[1], v[2]); });
-        else
-          vm::mapn<1>(dim, {xr}, yr, [&](const auto& v) { return vm::mul(vm::sub(v[0], pm), ps); });
-      } else {
-        T m = 0;
-        for (int c = 0; c < dim; ++c) m += xr[c];
-        m /= T(dim);
-        T v = 0;
-        for (int c = 0; c < dim; ++c) v += (xr[c] - m) * (xr[c] - m);
-        v /= T(dim);
-        const T s = T(1) / std::sqrt(v + eps);
-        mean[r] = m;
-        rstd[r] = s;
-        for (int c = 0; c < dim; ++c) {
-          const T n = (xr[c] - m) * s;
-          yr[c] = w ? n * w[c] + b[c] : n;
-        }
+      T m = 0;
+      for (int c = 0; c < dim; ++c) m += xr[c];
+      m /= T(dim);
+      T v = 0;
+      for (int c = 0; c < dim; ++c) v += (xr[c] - m) * (xr[c] - m);
+      v /= T(dim);
+      const T s = T(1) / std::sqrt(v + eps);
+      mean[r] = m;
+      rstd[r] = s;
+      for (int c = 0; c < dim; ++c) {
+        const T n = (xr[c] - m) * s;
+        yr[c] = w ? n * w[c] + b[c] : n;
       }
     }
   });
@@ -342,16 +351,26 @@ template <class T>
 void RMSNorm<T>::forward(const T* x, T* y, T* rrms, int64_t rows) const {
   const T* w = arena->param(weight);
   for_row_chunks(rows, [&](int64_t r0, int64_t r1) {
+    if constexpr (std::is_same_v<T, float>) {  // packets, in the fixed order of vm::reducen
+      // Three passes over the chunk's rows, so that each row's square root and division do not
+      // hold up its own scaling (rows of a head are short: 32 values, two packets).
+      for (int64_t r = r0; r < r1; ++r) {
+        const float* xr = x + r * dim;
+        rrms[r] = vm::reducen<1>(dim, {xr}, [](const auto& v) { return vm::mul(v[0], v[0]); });
+      }
+      const vm::Pf pdim = vm::set1(float(dim)), peps = vm::set1(eps), one = vm::set1(1.f);
+      vm::mapn<1>(
+          r1 - r0, {rrms + r0}, rrms + r0,
+          [&](const auto& v) { return vm::div(one, vm::sqrt(vm::add(vm::div(v[0], pdim), peps))); }, 1.f);
+      for (int64_t r = r0; r < r1; ++r) {
+        const vm::Pf ps = vm::set1(rrms[r]);
+        vm::mapn<2>(dim, {x + r * dim, w}, y + r * dim,
+                    [&](const auto& v) { return vm::mul(vm::mul(v[0], ps), v[1]); });
+      }
+      return;
+    }
     for (int64_t r = r0; r < r1; ++r) {
       const T* xr = x + r * dim;
-      if constexpr (std::is_same_v<T, float>) {  // packets, in the fixed order of vm::reducen
-        const float ms = vm::reducen<1>(dim, {xr}, [](const auto& v) { return vm::mul(v[0], v[0]); });
-        const float s = 1.0f / std::sqrt(ms / float(dim) + eps);
-        rrms[r] = s;
-        const vm::Pf ps = vm::set1(s);
-        vm::mapn<2>(dim, {xr, w}, y + r * dim, [&](const auto& v) { return vm::mul(vm::mul(v[0], ps), v[1]); });
-        continue;
-      }
       T ms = 0;
       for (int c = 0; c < dim; ++c) ms += xr[c] * xr[c];
       const T s = T(1) / std::sqrt(ms / T(dim) + eps);

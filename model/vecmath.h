@@ -5,10 +5,8 @@
 // alignment or on how a loop is split between threads. Doubles (gradient checks) keep libm.
 #pragma once
 
-#include <Eigen/Core>
-#if defined(__AVX512F__)
 #include <immintrin.h>
-#endif
+#include <Eigen/Core>
 
 #include <algorithm>
 #include <array>
@@ -76,6 +74,16 @@ inline Pf div(Pf a, Pf b) {
 inline Pf madd(Pf a, Pf b, Pf c) {
   return Eigen::internal::pmadd(a, b, c);
 }  // a·b + c
+// Correctly rounded, as std::sqrt (Eigen's psqrt may be an approximation under EIGEN_FAST_MATH).
+inline Pf sqrt(Pf x) {
+#if defined(__AVX512F__)
+  return _mm512_sqrt_ps(x);
+#elif defined(__AVX__)
+  return _mm256_sqrt_ps(x);
+#else
+  return _mm_sqrt_ps(x);
+#endif
+}
 inline Pf min(Pf a, Pf b) {
   return Eigen::internal::pmin(a, b);
 }
