@@ -1,12 +1,14 @@
-// Vectorised elementwise math for float: exp, tanh and the activation chains built on them,
-// through Eigen's packet functions (AVX-512 / AVX2 as compiled). Every element goes through the
-// same packet code whatever its address or position: a tail shorter than a packet is copied
-// into a padded packet, never computed by a scalar path. So a result does not depend on buffer
+// Vectorised elementwise math for float: exp, tanh and the activation chains built on them, on
+// Eigen's packets (AVX-512 / AVX2 as compiled; exp and sqrt are covar's, below). Every element
+// goes through the same packet code whatever its address or position: a tail shorter than a
+// packet is loaded into a padded packet, never computed by a scalar path. So a result does not depend on buffer
 // alignment or on how a loop is split between threads. Doubles (gradient checks) keep libm.
 #pragma once
 
-#include <immintrin.h>
 #include <Eigen/Core>
+#if defined(__SSE__)
+#include <immintrin.h>
+#endif
 
 #include <algorithm>
 #include <array>
@@ -80,8 +82,13 @@ inline Pf sqrt(Pf x) {
   return _mm512_sqrt_ps(x);
 #elif defined(__AVX__)
   return _mm256_sqrt_ps(x);
-#else
+#elif defined(__SSE__)
   return _mm_sqrt_ps(x);
+#else
+  alignas(64) float t[kLanes];
+  store(t, x);
+  for (float& v : t) v = std::sqrt(v);
+  return load(t);
 #endif
 }
 inline Pf min(Pf a, Pf b) {
@@ -231,9 +238,9 @@ inline float dot(const float* a, const float* b, int64_t n) {
 // a row with no valid key becomes zeros. Returns false for that case. Masked keys, and the
 // padding lanes of a row shorter than a packet, hold −inf: their exp is 0 or a denormal, which
 // cannot change a sum that holds exp(0) = 1, and masked probabilities are set to exactly 0 below.
-// A row's tail past its last whole packet is taken as the row's last kLanes values (for the max,
-// which is idempotent) or in a packet padded with −inf (for the sums), so every value goes through
-// the same packet code. Two accumulators per pass keep the dependency chains short.
+// A row's tail past its last whole packet is one packet padded with −inf (load_first), so every
+// value goes through the same packet code. Two accumulators per pass keep the dependency chains
+// short.
 inline bool softmax_row(float* row, int64_t n, float scale, const uint8_t* mask) {
   constexpr float ninf = -std::numeric_limits<float>::infinity();
   if (mask)
