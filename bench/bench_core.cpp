@@ -117,31 +117,37 @@ BENCHMARK(BM_LinearBench)
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 
-// SDPA forward + backward at bench sizes, heads 4 × D 32. Arg {threads, kind}:
-// kind 0 spatial (64 groups of 64 tokens), 1 temporal (512 groups of 8 strided tokens),
-// 2 joint bridge attention (8 groups of 512 video + 16 action tokens).
-void BM_AttentionBench(benchmark::State& state) {
-  set_num_threads(int(state.range(0)));
-  const int kind = int(state.range(1));
-  const int B = 8, F = 8, S = 64, heads = 4, D = 32, C = heads * D;
+// The bench model's attention shapes for B samples, heads 4 × D 32 (C 128): kind 0 spatial (B·8
+// groups of 64 tokens), 1 temporal (B·64 groups of 8 strided tokens), 2 joint bridge attention
+// (B groups of 512 video + 16 action tokens). Sets rows (the tokens) and the benchmark's label.
+constexpr int kBenchHeads = 4, kBenchHeadDim = 32, kBenchWidth = kBenchHeads * kBenchHeadDim;
+SdpaShape bench_attention(int kind, int B, int64_t& rows, benchmark::State& state) {
+  const int F = 8, S = 64;
   SdpaShape s;
-  int64_t rows = 0;
+  rows = int64_t(B) * F * S;
   if (kind == 0) {
     s.q = s.kv = TokenGroups{B * F, 1, S, 0, 1, S};
-    rows = int64_t(B) * F * S;
     state.SetLabel("spatial");
   } else if (kind == 1) {
     s.q = s.kv = TokenGroups{B, S, F * S, 1, S, F};
-    rows = int64_t(B) * F * S;
     state.SetLabel("temporal");
   } else {
     s.q = s.kv = TokenGroups::contiguous(B, F * S + 16);
     rows = int64_t(B) * (F * S + 16);
     state.SetLabel("joint");
   }
-  s.heads = heads;
-  s.head_dim = D;
-  s.ldq = s.ldk = s.ldv = s.ldo = C;
+  s.heads = kBenchHeads;
+  s.head_dim = kBenchHeadDim;
+  s.ldq = s.ldk = s.ldv = s.ldo = kBenchWidth;
+  return s;
+}
+
+// SDPA forward + backward at bench sizes (B = 8). Arg {threads, kind}.
+void BM_AttentionBench(benchmark::State& state) {
+  set_num_threads(int(state.range(0)));
+  int64_t rows = 0;
+  const SdpaShape s = bench_attention(int(state.range(1)), 8, rows, state);
+  const int D = kBenchHeadDim, heads = kBenchHeads, C = kBenchWidth;
   const auto q = randf(rows * C, 5), k = randf(rows * C, 6), v = randf(rows * C, 7), dout = randf(rows * C, 8);
   std::vector<float> o(rows * C), dq(rows * C), dk(rows * C), dv(rows * C);
   Buf<float> probs;
@@ -165,26 +171,11 @@ BENCHMARK(BM_AttentionBench)
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 
-// SDPA forward-only (sampling: no probabilities kept) at B = 1, one thread. Arg {kind} as above.
+// SDPA forward-only (sampling: no probabilities kept) at B = 1, one thread. Arg {kind}.
 void BM_AttentionSampling(benchmark::State& state) {
-  const int kind = int(state.range(0));
-  const int F = 8, S = 64, heads = 4, D = 32, C = heads * D;
-  SdpaShape s;
-  int64_t rows = int64_t(F) * S;
-  if (kind == 0) {
-    s.q = s.kv = TokenGroups{F, 1, S, 0, 1, S};
-    state.SetLabel("spatial");
-  } else if (kind == 1) {
-    s.q = s.kv = TokenGroups{1, S, F * S, 1, S, F};
-    state.SetLabel("temporal");
-  } else {
-    s.q = s.kv = TokenGroups::contiguous(1, F * S + 16);
-    rows = F * S + 16;
-    state.SetLabel("joint");
-  }
-  s.heads = heads;
-  s.head_dim = D;
-  s.ldq = s.ldk = s.ldv = s.ldo = C;
+  int64_t rows = 0;
+  const SdpaShape s = bench_attention(int(state.range(0)), 1, rows, state);
+  const int D = kBenchHeadDim, heads = kBenchHeads, C = kBenchWidth;
   const auto q = randf(rows * C, 5), k = randf(rows * C, 6), v = randf(rows * C, 7);
   std::vector<float> o(rows * C);
   Workspace ws;

@@ -72,13 +72,7 @@ void ModulatedNorm<T>::init(ParamArena<T>& a, int d) {
 template <class T>
 void ModulatedNorm<T>::forward(const T* x_in, int64_t rows, const T* shift, const T* scale, int64_t ld,
                                const int32_t* mod_row) {
-  const T* src = x_in;
-  if (norm.arena->forward_only()) {
-    x.clear();
-  } else {
-    x.assign(x_in, x_in + rows * dim);
-    src = x.data();
-  }
+  const T* src = keep_for_backward(*norm.arena, x_in, rows * dim, x);
   mean.resize(rows);
   rstd.resize(rows);
   n.resize(rows * dim);

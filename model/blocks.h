@@ -32,6 +32,19 @@ struct TimestepEmbedder {
   void backward(const T* dy, int64_t n);  // no gradient flows to t
 };
 
+// The input src[0, n) of a forward whose backward reads it again after the caller has changed it:
+// copied into `kept`, whose data is returned; in a forward-only pass (ParamArena::forward_only)
+// src itself, with `kept` emptied so that a backward would stop.
+template <class T>
+const T* keep_for_backward(const ParamArena<T>& a, const T* src, int64_t n, Buf<T>& kept) {
+  if (a.forward_only()) {
+    kept.clear();
+    return src;
+  }
+  kept.assign(src, src + n);
+  return kept.data();
+}
+
 // adaLN input: h = LayerNorm(x) (no affine) · (1 + scale) + shift, modulation row per token.
 // Keeps what backward needs: the input, its statistics, and h.
 template <class T>
@@ -41,8 +54,7 @@ struct ModulatedNorm {
   int dim = 0;
 
   void init(ParamArena<T>& a, int dim);
-  // Keeps a copy of x_in for the backward pass (the caller's stream changes next), except in a
-  // forward-only pass (ParamArena::forward_only), which reads x_in where it is.
+  // Keeps x_in for the backward pass (keep_for_backward: the caller's stream changes next).
   void forward(const T* x_in, int64_t rows, const T* shift, const T* scale, int64_t ld, const int32_t* mod_row);
   // dx += ∂/∂x; dshift, dscale accumulate into the modulation gradient table (same ld).
   void backward(const T* dh, T* dx, const T* scale, T* dshift, T* dscale, int64_t ld, const int32_t* mod_row,

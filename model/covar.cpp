@@ -374,15 +374,7 @@ struct CovarModel<T>::Impl {
   template <class Block>
   void rest_forward(Block& b, Buf<T>& x, int per_sample, const Context& ctx, const int32_t* mod_row) {
     const int64_t R = int64_t(B) * per_sample, ld = b.table.ld(), C = b.table.dim;
-    // The cross-attention's input, kept for the backward pass (x changes next); a forward-only
-    // pass reads it where it is.
-    const T* xc = x.data();
-    if (arena.forward_only()) {
-      b.x_cross.clear();
-    } else {
-      b.x_cross = x;
-      xc = b.x_cross.data();
-    }
+    const T* xc = keep_for_backward(arena, x.data(), R * C, b.x_cross);  // x changes next
     b.y_cross.resize(R * C);
     b.cross_attn.forward(xc, R, ctx.tokens, int64_t(B) * ctx.per_sample, TokenGroups::contiguous(B, per_sample),
                          TokenGroups::contiguous(B, ctx.per_sample), ctx.mask, b.y_cross.data());
