@@ -35,17 +35,35 @@ CounterRng::CounterRng(uint64_t seed, RngStream stream, uint32_t stage, uint64_t
   high_ = static_cast<uint32_t>(splitmix64(((step >> 32) << 32) | (sample >> 32)));
 }
 
+std::array<uint32_t, 4> CounterRng::block(uint64_t b) const {
+  // Counter = (block, high words, step, sample).
+  return philox4x32({static_cast<uint32_t>(b), static_cast<uint32_t>(b >> 32) ^ high_, step_, sample_}, key_);
+}
+
 uint32_t CounterRng::draw(uint64_t i) const {
-  // Counter = (block, high words, step, sample); the word index picks a block and a lane.
-  const uint64_t block = i >> 2;
-  const std::array<uint32_t, 4> c = {static_cast<uint32_t>(block), static_cast<uint32_t>(block >> 32) ^ high_, step_,
-                                     sample_};
-  return philox4x32(c, key_)[i & 3];
+  return block(i >> 2)[i & 3];  // the word index picks a block and a lane
+}
+
+double CounterRng::box_muller(uint32_t w1, uint32_t w2) {
+  return std::sqrt(-2.0 * std::log(unit(w1))) * std::cos(2.0 * std::numbers::pi * unit(w2));
 }
 
 double CounterRng::normal(uint64_t i) const {
-  const double u1 = uniform(2 * i), u2 = uniform(2 * i + 1);
-  return std::sqrt(-2.0 * std::log(u1)) * std::cos(2.0 * std::numbers::pi * u2);
+  // Draws 2i and 2i+1 are lanes 2(i & 1) and 2(i & 1) + 1 of block i / 2.
+  const std::array<uint32_t, 4> w = block(i >> 1);
+  const int lane = int(i & 1) * 2;
+  return box_muller(w[lane], w[lane + 1]);
+}
+
+void CounterRng::normals(uint64_t first, int64_t n, double* out) const {
+  int64_t j = 0;
+  if (n > 0 && (first & 1)) out[j++] = normal(first);
+  for (; j + 2 <= n; j += 2) {
+    const std::array<uint32_t, 4> w = block((first + j) >> 1);
+    out[j] = box_muller(w[0], w[1]);
+    out[j + 1] = box_muller(w[2], w[3]);
+  }
+  if (j < n) out[j] = normal(first + j);
 }
 
 }  // namespace covar

@@ -34,15 +34,31 @@ class CounterRng {
 
   uint32_t draw(uint64_t i) const;
   // Uniform in (0, 1), never exactly 0 or 1.
-  double uniform(uint64_t i) const { return (static_cast<double>(draw(i)) + 0.5) * (1.0 / 4294967296.0); }
-  // Standard normal by Box–Muller on draws 2i and 2i+1.
+  double uniform(uint64_t i) const { return unit(draw(i)); }
+  // Standard normal by Box–Muller on draws 2i and 2i+1 (one Philox block holds both).
   double normal(uint64_t i) const;
+  // out[j] = normal(first + j) for j < n: the same values, one Philox block per two of them.
+  void normals(uint64_t first, int64_t n, double* out) const;
+  // f(j, normal(first + j)) for j = 0 .. n-1 in order, the values drawn by normals() in chunks.
+  template <class F>
+  void for_each_normal(uint64_t first, int64_t n, F&& f) const {
+    double z[256];
+    for (int64_t j0 = 0; j0 < n; j0 += 256) {
+      const int64_t c = n - j0 < 256 ? n - j0 : 256;
+      normals(first + uint64_t(j0), c, z);
+      for (int64_t j = 0; j < c; ++j) f(j0 + j, z[j]);
+    }
+  }
   // Uniform integer in [0, n).
   uint64_t below(uint64_t i, uint64_t n) const {
     return static_cast<uint64_t>(uniform(i) * static_cast<double>(n)) % n;
   }
 
  private:
+  std::array<uint32_t, 4> block(uint64_t b) const;  // words 4b .. 4b+3
+  static double unit(uint32_t w) { return (static_cast<double>(w) + 0.5) * (1.0 / 4294967296.0); }
+  static double box_muller(uint32_t w1, uint32_t w2);
+
   std::array<uint32_t, 2> key_;    // from (seed, stream, stage)
   uint32_t step_, sample_, high_;  // counter words besides the block index
 };

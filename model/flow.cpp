@@ -94,22 +94,22 @@ ShardLoss train_shard(CovarModel<T>& model, const FlowConfig& flow, const std::v
     const double tb = sample_timestep(flow, m, seed, stage, step, s.index);
     t[b] = T(tb);
     const CounterRng noise(seed, RngStream::kNoise, stage, step, s.index);
-    for (int64_t i = 0; i < nv; ++i) {
-      const double x0 = s.video[i], x1 = noise.normal(i);
+    noise.for_each_normal(0, nv, [&](int64_t i, double x1) {
+      const double x0 = s.video[i];
       const bool cond = i < int64_t(S) * P;  // frame 0
       xt[b * nv + i] = T(cond ? x0 : tb * x1 + (1 - tb) * x0);
       target[b * nv + i] = T(x1 - x0);
-    }
+    });
     for (int64_t r = 0; r < int64_t(F) * S; ++r) vmask[int64_t(b) * F * S + r] = T(r >= S ? 1 : 0);
     if (act) {
       const double tab = own_action_time ? sample_timestep(flow, m, seed, stage, step, s.index, 1) : tb;
       if (own_action_time) ta[b] = T(tab);
-      for (int64_t i = 0; i < na; ++i) {
-        const double x0 = s.actions[i], x1 = noise.normal(nv + i);
+      noise.for_each_normal(nv, na, [&](int64_t i, double x1) {
+        const double x0 = s.actions[i];
         const bool cond = i < L;  // a0
         at[b * na + i] = T(cond ? x0 : tab * x1 + (1 - tab) * x0);
         atarget[b * na + i] = T(x1 - x0);
-      }
+      });
       for (int r = 0; r < Tn; ++r) amask[int64_t(b) * Tn + r] = T(r >= 1 ? 1 : 0);
     }
     std::copy_n(s.text_ids, Lt, ids + int64_t(b) * Lt);
@@ -174,9 +174,9 @@ std::vector<SampleResult> flow_sample(CovarModel<float>& model, const FlowConfig
   for (int b = 0; b < B; ++b) {
     const auto& r = reqs[b];
     const CounterRng noise(r.seed, RngStream::kSampler, 0, 0, 0);
-    for (int64_t i = 0; i < nv; ++i) x[b * nv + i] = i < int64_t(S) * P ? r.first_frame[i] : float(noise.normal(i));
-    if (act)
-      for (int64_t i = 0; i < na; ++i) a[b * na + i] = i < L ? r.a0[i] : float(noise.normal(nv + i));
+    noise.for_each_normal(
+        0, nv, [&](int64_t i, double z) { x[b * nv + i] = i < int64_t(S) * P ? r.first_frame[i] : float(z); });
+    if (act) noise.for_each_normal(nv, na, [&](int64_t i, double z) { a[b * na + i] = i < L ? r.a0[i] : float(z); });
     std::copy_n(r.text_ids, Lt, ids.data() + int64_t(b) * Lt);
     std::copy_n(r.text_mask, Lt, mask.data() + int64_t(b) * Lt);
     if (!pre.empty()) std::copy_n(r.text_precomputed, int64_t(Lt) * Ct, pre.data() + int64_t(b) * Lt * Ct);

@@ -35,7 +35,7 @@ void init_tensor(T* p, const TensorEntry& e, const CounterRng& rng, const InitRu
       for (size_t i = 0; i < e.numel; ++i) p[i] = T(r.value);
       return;
     case InitKind::kNormal:
-      for (size_t i = 0; i < e.numel; ++i) p[i] = T(rng.normal(i) * r.value);
+      rng.for_each_normal(0, int64_t(e.numel), [&](int64_t i, double z) { p[i] = T(z * r.value); });
       return;
     case InitKind::kXavierUniform: {
       int64_t fan_out = e.shape[0], fan_in = e.shape.size() > 1 ? e.shape[1] : 1;

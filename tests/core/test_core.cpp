@@ -10,6 +10,7 @@
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <numbers>
 #include <set>
 #include <vector>
 
@@ -79,6 +80,30 @@ TEST(Rng, UniformAndNormalMoments) {
   EXPECT_NEAR(su / n, 0.5, 0.005);
   EXPECT_NEAR(sn / n, 0.0, 0.01);
   EXPECT_NEAR(sn2 / n, 1.0, 0.015);
+}
+
+// normal(i) is Box–Muller on draws 2i and 2i+1, whichever path computes it: one value, the
+// batched normals() from any first index (odd ones start mid-block) and for_each_normal's chunks.
+TEST(Rng, NormalsAreBoxMullerOnTheirTwoDraws) {
+  const CounterRng r(3, RngStream::kNoise, 2, 17, 5);
+  auto reference = [&](uint64_t i) {
+    return std::sqrt(-2.0 * std::log(r.uniform(2 * i))) * std::cos(2.0 * std::numbers::pi * r.uniform(2 * i + 1));
+  };
+  for (uint64_t i = 0; i < 64; ++i) EXPECT_EQ(r.normal(i), reference(i)) << i;
+  for (uint64_t first : {0ull, 1ull, 6ull, 11ull})
+    for (int64_t n : {0, 1, 2, 5, 8}) {
+      std::vector<double> out(size_t(n) + 1, -99.0);
+      r.normals(first, n, out.data());
+      for (int64_t j = 0; j < n; ++j) EXPECT_EQ(out[size_t(j)], reference(first + uint64_t(j))) << first << "+" << j;
+      EXPECT_EQ(out[size_t(n)], -99.0) << "normals wrote past n";
+    }
+  std::vector<double> seen;
+  r.for_each_normal(7, 600, [&](int64_t j, double z) {
+    EXPECT_EQ(j, int64_t(seen.size()));
+    seen.push_back(z);
+  });
+  ASSERT_EQ(seen.size(), 600u);
+  for (uint64_t j = 0; j < 600; ++j) EXPECT_EQ(seen[j], reference(7 + j)) << j;
 }
 
 TEST(Parallel, EveryIndexOnceForAnyThreadCount) {
