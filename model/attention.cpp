@@ -237,12 +237,13 @@ void sdpa_forward(const SdpaShape& s, const T* q, const T* k, const T* v, const 
     T* const kt = f.take<T>(D * nk);
     T* const scores = pg ? nullptr : f.take<T>(kQueryBlock * nk);
     transpose_into(kg, nk, D, ldk, kt, nk, false);
+    const PreparedB<T> kt_b(D, nk, kt, nk, f), v_b(nk, D, vg, ldv, f);  // the same for every query block
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
       T* P = pg ? pg + i0 * nk : scores;
-      product_serial(false, false, r, nk, D, qg + i0 * ldq, ldq, kt, nk, P, nk, false, ws);  // Q·Kᵀ
+      product_serial(r, qg + i0 * ldq, ldq, kt_b, P, nk, false, ws);  // Q·Kᵀ
       for (int64_t i = 0; i < r; ++i) softmax_row(P + i * nk, nk, scale, m);
-      product_serial(false, false, r, D, nk, P, nk, vg, ldv, og + i0 * ldo, ldo, false, ws);  // P·V
+      product_serial(r, P, nk, v_b, og + i0 * ldo, ldo, false, ws);  // P·V
     }
   });
 }
@@ -277,16 +278,17 @@ void sdpa_backward(const SdpaShape& s, const T* q, const T* k, const T* v, const
     T* const dkt = f.zeros<T>(D * nk);
     const int64_t ldk = ks * s.ldk, ldv = ks * s.ldv, ldq = qs * s.ldq, ldo = qs * s.ldo;
     transpose_into(vg, nk, D, ldv, vt, nk, false);
+    const PreparedB<T> vt_b(D, nk, vt, nk, f), k_b(nk, D, kg, ldk, f);  // the same for every query block
     for (int64_t i0 = 0; i0 < nq; i0 += kQueryBlock) {
       const int64_t r = std::min(kQueryBlock, nq - i0);
       const T* P = pg + i0 * nk;
       const T* Q = qg + i0 * ldq;
       const T* dO = dog + i0 * ldo;
-      product_serial(true, false, D, nk, r, dO, ldo, P, nk, dvt, nk, true, ws);    // dVᵀ += dOᵀ·P
-      product_serial(false, false, r, nk, D, dO, ldo, vt, nk, dS, nk, false, ws);  // dP = dO·Vᵀ
+      product_serial(true, false, D, nk, r, dO, ldo, P, nk, dvt, nk, true, ws);  // dVᵀ += dOᵀ·P
+      product_serial(r, dO, ldo, vt_b, dS, nk, false, ws);                       // dP = dO·Vᵀ
       softmax_backward_rows(P, dS, r, nk, scale);
-      product_serial(false, false, r, D, nk, dS, nk, kg, ldk, dqg + i0 * ldq, ldq, true, ws);  // dQ += dS·K
-      product_serial(true, false, D, nk, r, Q, ldq, dS, nk, dkt, nk, true, ws);                // dKᵀ += Qᵀ·dS
+      product_serial(r, dS, nk, k_b, dqg + i0 * ldq, ldq, true, ws);             // dQ += dS·K
+      product_serial(true, false, D, nk, r, Q, ldq, dS, nk, dkt, nk, true, ws);  // dKᵀ += Qᵀ·dS
     }
     transpose_into(dvt, D, nk, nk, dvg, ldv, true);
     transpose_into(dkt, D, nk, nk, dkg, ldk, true);

@@ -345,6 +345,15 @@ void add_transposed(const float* ct, int64_t M, int64_t N, float* C, int64_t ldc
     parallel_for_chunks(M, 64, rows);
 }
 
+// Every tile of C (M×N) from op(A) rounded (M×Kp) and op(B)'s panels, one after another.
+void bf16_tiles_serial(int64_t M, int64_t N, int64_t Kp, const uint16_t* a, const uint16_t* panels, float* C,
+                       int64_t ldc, bool acc) {
+  for (int64_t m0 = 0; m0 < M; m0 += kTileRows)
+    for (int64_t n0 = 0; n0 < N; n0 += kTileCols)
+      bf16_tile(std::min(kTileRows, M - m0), std::min(kTileCols, N - n0), Kp, 0, Kp, a + m0 * Kp, panels + n0 * Kp,
+                C + m0 * ldc + n0, ldc, acc);
+}
+
 // The bf16 form of gemm (parallel: the same tiles and K chunks as the float one) and of
 // product_serial (serial: one thread, whole product).
 void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A, int64_t lda, const float* B,
@@ -394,10 +403,7 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
     round_a(ta, 0, M, K, Kp, A, lda, a);
     for (int64_t j = 0; j < tn; ++j)
       pack_b(tb, j * kTileCols, nt_of(j), K, Kp, B, ldb, tb ? bt + j * kTileCols * Kp : nullptr, panel(j));
-    for (int64_t i = 0; i < tm; ++i)
-      for (int64_t j = 0; j < tn; ++j)
-        bf16_tile(mt_of(i), nt_of(j), Kp, 0, Kp, a + i * kTileRows * Kp, panel(j),
-                  C + i * kTileRows * ldc + j * kTileCols, ldc, acc);
+    bf16_tiles_serial(M, N, Kp, a, b, C, ldc, acc);
     return;
   }
   parallel_for(static_cast<int>(tm + tn), [&](int t) {
@@ -514,6 +520,40 @@ void product_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* 
 }
 
 template <class T>
+PreparedB<T>::PreparedB(int64_t k, int64_t n, const T* B, int64_t ld, Workspace::Frame& f) : K(k), N(n), b(B), ldb(ld) {
+#if COVAR_HAVE_LIBXSMM
+  if constexpr (std::is_same_v<T, float>) {
+    if (!bf16_now() || K == 0 || N == 0) return;
+    const int64_t Kp = K + (K & 1);
+    uint16_t* const p = f.take<uint16_t>(N * Kp);
+    for (int64_t n0 = 0; n0 < N; n0 += kTileCols)  // as gemm_bf16's panels
+      pack_b(false, n0, std::min(kTileCols, N - n0), K, Kp, B, ldb, nullptr, p + n0 * Kp);
+    panels = p;
+  }
+#else
+  (void)f;
+#endif
+}
+
+template <class T>
+void product_serial(int64_t M, const T* A, int64_t lda, const PreparedB<T>& B, T* C, int64_t ldc, bool acc,
+                    Workspace& ws) {
+#if COVAR_HAVE_LIBXSMM
+  if constexpr (std::is_same_v<T, float>) {
+    if (B.panels && M > 0) {  // gemm_bf16's serial path for an untransposed A, B already in panels
+      const int64_t Kp = B.K + (B.K & 1);
+      Workspace::Frame f(ws);
+      uint16_t* const a = f.take<uint16_t>(M * Kp);
+      round_a(false, 0, M, B.K, Kp, A, lda, a);
+      bf16_tiles_serial(M, B.N, Kp, a, B.panels, C, ldc, acc);
+      return;
+    }
+  }
+#endif
+  product_serial(false, false, M, B.N, B.K, A, lda, B.b, B.ldb, C, ldc, acc, ws);
+}
+
+template <class T>
 void gemm_serial(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B, int64_t ldb,
                  T* C, int64_t ldc, bool acc, Workspace& ws) {
   if (M > 0 && N > 0) add_flops(uint64_t(2 * M * N * K));
@@ -580,6 +620,12 @@ template void product_serial<float>(bool, bool, int64_t, int64_t, int64_t, const
                                     float*, int64_t, bool, Workspace&);
 template void product_serial<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t, const double*,
                                      int64_t, double*, int64_t, bool, Workspace&);
+template struct PreparedB<float>;
+template struct PreparedB<double>;
+template void product_serial<float>(int64_t, const float*, int64_t, const PreparedB<float>&, float*, int64_t, bool,
+                                    Workspace&);
+template void product_serial<double>(int64_t, const double*, int64_t, const PreparedB<double>&, double*, int64_t, bool,
+                                     Workspace&);
 template void gemm_serial<double>(bool, bool, int64_t, int64_t, int64_t, const double*, int64_t, const double*, int64_t,
                                   double*, int64_t, bool, Workspace&);
 

@@ -54,6 +54,25 @@ template <class T>
 void product_serial(bool trans_a, bool trans_b, int64_t M, int64_t N, int64_t K, const T* A, int64_t lda, const T* B,
                     int64_t ldb, T* C, int64_t ldc, bool accumulate, Workspace& ws);
 
+// B (K×N, ldb, not transposed) made ready once for several serial products by it (attention's Kᵀ
+// and V, the same for every query block of a head): bf16 products round it into their VNNI
+// panels here instead of in each product; float products read B as it is. The storage is taken
+// from f, which must outlive the PreparedB.
+template <class T>
+struct PreparedB {
+  PreparedB(int64_t K, int64_t N, const T* B, int64_t ldb, Workspace::Frame& f);
+  int64_t K, N;
+  const T* b;
+  int64_t ldb;
+  const uint16_t* panels = nullptr;  // bf16: one [Kp/2][nt][2] panel per 256 columns, else null
+};
+
+// product_serial(false, false, M, B.N, B.K, A, lda, B.b, B.ldb, C, ldc, accumulate, ws), the same
+// bits, without preparing B again.
+template <class T>
+void product_serial(int64_t M, const T* A, int64_t lda, const PreparedB<T>& B, T* C, int64_t ldc, bool accumulate,
+                    Workspace& ws);
+
 // dst (cols × rows, ldd) = srcᵀ, or += when acc; src is rows × cols (lds). On the calling thread;
 // float goes through 16×16 blocks transposed in registers where the build has AVX-512.
 template <class T>

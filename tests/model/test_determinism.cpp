@@ -178,6 +178,43 @@ TEST(Determinism, Bf16GemmIndependentOfThreadsAndCorrect) {
   }
 }
 
+// A PreparedB (B rounded into its panels once, for attention's query blocks) gives the bits of
+// the product by B itself, in both precisions: panels of 256 columns and a partial one, odd and
+// even K, a strided B, written and accumulated.
+TEST(Determinism, PreparedBGivesTheBitsOfTheProductByB) {
+  std::vector<GemmPrecision> precisions{GemmPrecision::kFp32};
+  if (bf16_unavailable().empty()) precisions.push_back(GemmPrecision::kBf16);
+  Workspace ws;
+  struct Shape {
+    int M, N, K, ldb;
+  };
+  for (const GemmPrecision prec : precisions)
+    for (const Shape sh : {Shape{64, 528, 32, 528}, Shape{37, 32, 531, 40}, Shape{5, 300, 7, 301}}) {
+      const int M = sh.M, N = sh.N, K = sh.K;
+      const auto A = randf(size_t(M) * K, 21), B = randf(size_t(K) * sh.ldb, 22), C0 = randf(size_t(M) * N, 23);
+      for (int acc = 0; acc < 2; ++acc) {
+        SCOPED_TRACE(testing::Message() << kGemmPrecisionNames[int(prec)] << " " << M << "x" << N << "x" << K
+                                        << " acc=" << acc);
+        set_gemm_precision(prec);
+        std::vector<float> plain = C0, prepared = C0;
+        product_serial(false, false, M, N, K, A.data(), K, B.data(), sh.ldb, plain.data(), N, acc, ws);
+        {
+          Workspace::Frame f(ws);
+          const PreparedB<float> pb(K, N, B.data(), sh.ldb, f);
+          EXPECT_EQ(pb.panels != nullptr, prec == GemmPrecision::kBf16);
+          product_serial(M, A.data(), K, pb, prepared.data(), N, acc, ws);
+          // a second product by the same panels: they are not consumed
+          std::vector<float> again = C0;
+          product_serial(M, A.data(), K, pb, again.data(), N, acc, ws);
+          EXPECT_TRUE(bitwise_equal(prepared, again));
+        }
+        set_gemm_precision(GemmPrecision::kFp32);
+        EXPECT_TRUE(bitwise_equal(plain, prepared));
+        EXPECT_FALSE(bitwise_equal(plain, C0));
+      }
+    }
+}
+
 // Linear::backward with add_dx = false writes dx over whatever it held (here NaN) and gives the
 // bits of adding into zeros, in both precisions; the weight and bias gradients are the same too.
 TEST(Determinism, LinearBackwardWritingDxGivesTheBitsOfAddingIntoZeros) {
