@@ -156,6 +156,30 @@ void small_forward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<T> O,
   }
 }
 
+// small_backward's sums in float packets (D a multiple of the packet width): each packet of a
+// gradient row is held in a register while its terms are added, one multiply-add each in the
+// order of the loops below, so that the bits are theirs (a += b·c there is one multiply-add).
+inline void small_backward_packets(Rows<const float> Q, Rows<const float> K, Rows<const float> dO, const float* P,
+                                   const float* dS, Rows<float> dQ, Rows<float> dK, Rows<float> dV, int64_t nq,
+                                   int64_t nk, int D) {
+  for (int64_t j = 0; j < nk; ++j)
+    for (int c = 0; c < D; c += vm::kLanes) {
+      vm::Pf dv = vm::load(dV[j] + c), dk = vm::load(dK[j] + c);
+      for (int64_t i = 0; i < nq; ++i) {
+        dv = vm::madd(vm::set1(P[i * nk + j]), vm::load(dO[i] + c), dv);
+        dk = vm::madd(vm::set1(dS[i * nk + j]), vm::load(Q[i] + c), dk);
+      }
+      vm::store(dV[j] + c, dv);
+      vm::store(dK[j] + c, dk);
+    }
+  for (int64_t i = 0; i < nq; ++i)
+    for (int c = 0; c < D; c += vm::kLanes) {
+      vm::Pf dq = vm::load(dQ[i] + c);
+      for (int64_t j = 0; j < nk; ++j) dq = vm::madd(vm::set1(dS[i * nk + j]), vm::load(K[j] + c), dq);
+      vm::store(dQ[i] + c, dq);
+    }
+}
+
 template <class T>
 void small_backward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<const T> dO, const T* P, Rows<T> dQ,
                     Rows<T> dK, Rows<T> dV, int64_t nq, int64_t nk, int D, T scale) {
@@ -163,6 +187,12 @@ void small_backward(Rows<const T> Q, Rows<const T> K, Rows<const T> V, Rows<cons
   for (int64_t i = 0; i < nq; ++i)
     for (int64_t j = 0; j < nk; ++j) dS[i * nk + j] = dot(dO[i], V[j], D);
   softmax_backward_rows(P, dS, nq, nk, scale);
+  if constexpr (std::is_same_v<T, float>) {
+    if (D % vm::kLanes == 0) {
+      small_backward_packets(Q, K, dO, P, dS, dQ, dK, dV, nq, nk, D);
+      return;
+    }
+  }
   for (int64_t j = 0; j < nk; ++j) {
     T* dv = dV[j];
     T* dk = dK[j];

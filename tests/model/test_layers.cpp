@@ -624,7 +624,8 @@ TEST(Forward, FloatSoftmaxRowMatchesDouble) {
 
 // Float attention against double: the direct path of small groups (packets when the head width
 // is a multiple of the packet's, loops otherwise) and the blocked path, with a key mask, keeping
-// the probabilities or not (a forward-only pass), agree to float rounding.
+// the probabilities or not (a forward-only pass), agree to float rounding; so do their backward
+// passes (small groups' sums in packets or in loops, and the blocked path).
 TEST(Forward, FloatSdpaMatchesDouble) {
   struct Case {
     int64_t groups, nq, nk;
@@ -661,6 +662,20 @@ TEST(Forward, FloatSdpaMatchesDouble) {
         double wp = 0;
         for (size_t i = 0; i < pd.size(); ++i) wp = std::max(wp, std::abs(pd[i] - double(pf[i])));
         EXPECT_LT(wp, 2e-6);
+        // Backward, adding into gradients that already hold values (as a layer's do).
+        const V dout = random_values(od.size(), 74), dq0 = random_values(q.size(), 75),
+                dk0 = random_values(k.size(), 76), dv0 = random_values(v.size(), 77);
+        V dqd = dq0, dkd = dk0, dvd = dv0;
+        sdpa_backward(s, q.data(), k.data(), v.data(), pd, dout.data(), dqd.data(), dkd.data(), dvd.data(), ws);
+        const std::vector<float> doutf(dout.begin(), dout.end());
+        std::vector<float> dqf(dq0.begin(), dq0.end()), dkf(dk0.begin(), dk0.end()), dvf(dv0.begin(), dv0.end());
+        sdpa_backward<float>(s, qf.data(), kf.data(), vf.data(), pf, doutf.data(), dqf.data(), dkf.data(), dvf.data(),
+                             ws);
+        for (const auto& [d, f] : {std::pair{&dqd, &dqf}, std::pair{&dkd, &dkf}, std::pair{&dvd, &dvf}}) {
+          double wg = 0;
+          for (size_t i = 0; i < d->size(); ++i) wg = std::max(wg, std::abs((*d)[i] - double((*f)[i])));
+          EXPECT_LT(wg, 1e-4);
+        }
       }
     }
 }
