@@ -58,6 +58,18 @@ inline void store_first(float* p, Pf v, int64_t k) {
 #endif
 }
 
+// v with the lanes from k on set to 0.
+inline Pf keep_first(Pf v, int64_t k) {
+#if defined(__AVX512F__)
+  return _mm512_maskz_mov_ps(static_cast<__mmask16>((1u << k) - 1), v);
+#else
+  alignas(64) float t[kLanes];
+  store(t, v);
+  std::fill(t + k, t + kLanes, 0.f);
+  return load(t);
+#endif
+}
+
 inline Pf tanh(Pf x) {
   return Eigen::internal::ptanh(x);
 }
@@ -179,14 +191,8 @@ inline void mapn(int64_t n, const std::array<const float*, N>& in, float* out, F
     store(out + i, f(v));
   }
   if (i == n) return;
-  alignas(64) float t[N][kLanes], to[kLanes];
-  for (int j = 0; j < N; ++j) {
-    std::fill(t[j], t[j] + kLanes, fill);
-    if (in[j]) std::copy(in[j] + i, in[j] + n, t[j]);
-    v[j] = load(t[j]);
-  }
-  store(to, f(v));
-  std::copy(to, to + (n - i), out + i);
+  for (int j = 0; j < N; ++j) v[j] = in[j] ? load_first(in[j] + i, n - i, fill) : z;
+  store_first(out + i, f(v), n - i);
 }
 
 // out[i] = f(a[i], b[i], c[i]) for i < n, each input optional (null reads as `fill`).
@@ -208,14 +214,8 @@ inline float reducen(int64_t n, const std::array<const float*, N>& in, F&& f) {
     acc = add(acc, f(v));
   }
   if (i < n) {
-    alignas(64) float t[N][kLanes] = {}, to[kLanes];
-    for (int j = 0; j < N; ++j) {
-      if (in[j]) std::copy(in[j] + i, in[j] + n, t[j]);
-      v[j] = load(t[j]);
-    }
-    store(to, f(v));
-    std::fill(to + (n - i), to + kLanes, 0.f);
-    acc = add(acc, load(to));
+    for (int j = 0; j < N; ++j) v[j] = in[j] ? load_first(in[j] + i, n - i, 0.f) : set1(0.f);
+    acc = add(acc, keep_first(f(v), n - i));
   }
   return Eigen::internal::predux(acc);
 }
@@ -225,12 +225,7 @@ inline float dot(const float* a, const float* b, int64_t n) {
   Pf acc = set1(0.f);
   int64_t i = 0;
   for (; i + kLanes <= n; i += kLanes) acc = madd(load(a + i), load(b + i), acc);
-  if (i < n) {
-    alignas(64) float ta[kLanes] = {}, tb[kLanes] = {};
-    std::copy(a + i, a + n, ta);
-    std::copy(b + i, b + n, tb);
-    acc = madd(load(ta), load(tb), acc);
-  }
+  if (i < n) acc = madd(load_first(a + i, n - i, 0.f), load_first(b + i, n - i, 0.f), acc);
   return Eigen::internal::predux(acc);
 }
 
