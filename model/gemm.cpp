@@ -406,12 +406,31 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
     bf16_tiles_serial(M, N, Kp, a, b, C, ldc, acc);
     return;
   }
+  auto pack = [&](int64_t j) {
+    pack_b(tb, j * kTileCols, nt_of(j), K, Kp, B, ldb, tb ? bt + j * kTileCols * Kp : nullptr, panel(j));
+  };
+  if (tn == 1 || tm >= 4) {
+    // op(B)'s panels first, then a task per row tile that rounds its rows of op(A) and multiplies
+    // them by every panel while they are in its cache: one wait fewer than rounding all of op(A)
+    // first, and op(A) goes through memory once. Only with enough row tiles to keep the threads
+    // busy (or a single column tile, where the tiles are the row tiles anyway).
+    if (tn == 1)
+      pack(0);
+    else
+      parallel_for(static_cast<int>(tn), [&](int j) { pack(j); });
+    parallel_for(static_cast<int>(tm), [&](int i) {
+      const int64_t m0 = i * kTileRows, mt = mt_of(i);
+      round_a(ta, m0, m0 + mt, K, Kp, A, lda, a);
+      for (int64_t j = 0; j < tn; ++j)
+        bf16_tile(mt, nt_of(j), Kp, 0, Kp, a + m0 * Kp, panel(j), C + m0 * ldc + j * kTileCols, ldc, acc);
+    });
+    return;
+  }
   parallel_for(static_cast<int>(tm + tn), [&](int t) {
     if (t < tm)
       round_a(ta, t * kTileRows, t * kTileRows + mt_of(t), K, Kp, A, lda, a);
     else
-      pack_b(tb, (t - tm) * kTileCols, nt_of(t - tm), K, Kp, B, ldb, tb ? bt + (t - tm) * kTileCols * Kp : nullptr,
-             panel(t - tm));
+      pack(t - tm);
   });
   parallel_for(static_cast<int>(tiles), [&](int tile) {
     const int64_t i = tile / tn, j = tile % tn;

@@ -139,7 +139,7 @@ TEST(Determinism, Bf16GemmIndependentOfThreadsAndCorrect) {
   struct Shape {
     int M, N, K;
   };
-  for (const Shape sh : {Shape{300, 270, 67}, Shape{96, 130, 3001}, Shape{17, 5, 3}}) {
+  for (const Shape sh : {Shape{300, 270, 67}, Shape{96, 130, 3001}, Shape{17, 5, 3}, Shape{1100, 300, 40}}) {
     const int M = sh.M, N = sh.N, K = sh.K;
     const auto A = randf(size_t(M) * K, 11), B = randf(size_t(K) * N, 12), C0 = randf(size_t(M) * N, 13);
     for (int ta = 0; ta < 2; ++ta)
