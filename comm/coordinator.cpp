@@ -360,8 +360,12 @@ void CoordinatorLink::Impl::check_liveliness() {
       ++it;
       continue;
     }
-    spdlog::warn("run {}: worker {} ({} pid {}) is gone", s.cfg.run_id, it->first, it->second.info.host,
-                 it->second.info.pid);
+    if (shutdown_sent)
+      spdlog::info("run {}: worker {} ({} pid {}) left after the shutdown", s.cfg.run_id, it->first,
+                   it->second.info.host, it->second.info.pid);
+    else
+      spdlog::warn("run {}: worker {} ({} pid {}) is gone", s.cfg.run_id, it->first, it->second.info.host,
+                   it->second.info.pid);
     if (it->second.state == State::ready) events.gone.push_back(it->first);
     join_r.forget(it->second.join_pub);
     // Events of this poll may point into its segment (its total): kept mapped until the next step.
@@ -879,6 +883,7 @@ CoordinatorEvents CoordinatorLink::poll(Millis timeout) {
 
 void CoordinatorLink::send_control(ControlKind kind, uint64_t step, std::string_view reason) {
   Impl& m = *impl_;
+  if (kind == ControlKind::shutdown) m.shutdown_sent = true;
   m.write_control(m.s.cfg.run_id, ++m.control_seq, static_cast<uint32_t>(kind), step, reason);
 }
 

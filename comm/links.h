@@ -342,6 +342,7 @@ struct CoordinatorLink::Impl {
   Counters counters;
   Traffic traffic;
   uint64_t control_seq = 0;
+  bool shutdown_sent = false;  // after it, a worker's exit is its answer, not a loss
   detail::Scratch<covar_wire_GradChunk> gscratch;
 };
 

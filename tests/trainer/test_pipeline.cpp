@@ -212,6 +212,11 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
       << read(dir / "out.txt");
   const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
   EXPECT_LT(seconds, 120.0);
+  // A clean run ends without warnings about its workers: they leave when told to.
+  const std::string out = read(dir / "out.txt"), clog = read(run_dir / "logs" / "coordinator.log");
+  EXPECT_EQ(out.find(") is gone"), std::string::npos) << out;
+  EXPECT_EQ(clog.find(") is gone"), std::string::npos) << clog;
+  EXPECT_NE(clog.find("left after the shutdown"), std::string::npos) << clog;
   for (const char* p : {"config.toml", "metrics.jsonl", "checkpoints", "samples", "eval/latest.json", "eval/latest.md",
                         "logs/coordinator.log", "logs/worker-0.log", "logs/worker-1.log", "stages/video_pretrain",
                         "stages/cotrain", "stages/refine", "data/manifest.json"})
@@ -237,7 +242,6 @@ TEST_F(Pipeline, TinyThreeStagesTwoWorkersWritesTheRunDirectory) {
   // (train.reduce = "workers", issue 18 item 6), so it is one gradient whatever the number of
   // shards (4). The refine stage's coarse-action table goes out once, with its first step.
   std::map<std::string, int64_t> P;  // "stage 1 (cotrain): 4 steps, 190836 parameters"
-  const std::string out = read(dir / "out.txt");
   const std::regex stage_line(R"(\((\w+)\): \d+ steps, (\d+) parameters)");
   for (std::sregex_iterator it(out.begin(), out.end(), stage_line), end; it != end; ++it)
     P[(*it)[1].str()] = std::stoll((*it)[2].str());
