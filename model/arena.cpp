@@ -44,7 +44,8 @@ void ParamArena<T>::borrow_params(const T* p) {
 
 template <class T>
 void ParamArena<T>::zero_grad() {
-  std::fill(grads_.begin(), grads_.end(), T(0));
+  parallel_for_chunks(int64_t(grads_.size()), int64_t(1) << 18,
+                      [&](int64_t b, int64_t e) { std::fill(grads_.begin() + b, grads_.begin() + e, T(0)); });
 }
 
 template <class T>

@@ -128,14 +128,28 @@ std::vector<std::string> AdamW::describe() const {
   return out;
 }
 
+double sum_of_squares(const float* g, size_t n) {
+  // Lane j sums the elements j, j + 8, j + 16, ...; a square of a float is exact in double, so a
+  // fused multiply-add gives the same sums as a multiply and an add.
+  double lane[kGradNormLanes] = {};
+  size_t i = 0;
+  for (; i + kGradNormLanes <= n; i += kGradNormLanes)
+    for (size_t j = 0; j < kGradNormLanes; ++j) lane[j] += static_cast<double>(g[i + j]) * g[i + j];
+  for (size_t j = 0; i + j < n; ++j) lane[j] += static_cast<double>(g[i + j]) * g[i + j];
+  return ((lane[0] + lane[1]) + (lane[2] + lane[3])) + ((lane[4] + lane[5]) + (lane[6] + lane[7]));
+}
+
 double global_grad_norm(const std::vector<TensorEntry>& entries, std::span<const float> grads,
                         const std::vector<bool>* include) {
+  thread_local std::vector<double> per_tensor;  // kept: no allocation per step
+  per_tensor.assign(entries.size(), 0.0);
+  double* const sums = per_tensor.data();
+  parallel_for(static_cast<int>(entries.size()), [&](int i) {
+    if (!include || (*include)[size_t(i)])
+      sums[i] = sum_of_squares(grads.data() + entries[size_t(i)].offset, entries[size_t(i)].numel);
+  });
   double sum = 0.0;
-  for (size_t i = 0; i < entries.size(); ++i) {
-    if (include && !(*include)[i]) continue;
-    const float* g = grads.data() + entries[i].offset;
-    for (size_t j = 0; j < entries[i].numel; ++j) sum += static_cast<double>(g[j]) * g[j];
-  }
+  for (size_t i = 0; i < entries.size(); ++i) sum += sums[i];
   return std::sqrt(sum);
 }
 

@@ -146,8 +146,12 @@ class AdamW {
 // vectorizes and does not depend on floating-point flags.
 bool all_finite(std::span<const float> x);
 
-// Global L2 norm of grads over the given entries, as a serial sum of squares in double in entry
-// order (fixed order: bitwise reproducible). Non-finite when any element is NaN or Inf.
+// Global L2 norm of grads over the given entries, from sums of squares in double: each tensor's
+// in kGradNormLanes interleaved lanes added pairwise (sum_of_squares), the tensors' sums added in
+// entry order. The order depends on the shapes only (bitwise the same for any thread count); the
+// tensors are summed in parallel. Non-finite when any element is NaN or Inf.
+inline constexpr size_t kGradNormLanes = 8;
+double sum_of_squares(const float* g, size_t n);
 double global_grad_norm(const std::vector<TensorEntry>& entries, std::span<const float> grads,
                         const std::vector<bool>* include = nullptr);
 

@@ -323,16 +323,36 @@ TEST(AdamW, AllFinite) {
   }
 }
 
-TEST(AdamW, GradNormIsSerialDoubleSum) {
+// The norm's sum has one order, from the shapes: each tensor in 8 interleaved lanes added
+// pairwise (a 1003-element tensor has a tail in lanes 0..2), the tensors in entry order, excluded
+// ones left out; the same bits for 1, 2 and 3 threads.
+TEST(AdamW, GradNormSumsInAFixedOrderForAnyThreadCount) {
   ParamArena<float> a;
-  a.add("x", {1000});
+  a.add("x", {1003});
+  a.add("frozen", {5});
+  a.add("y", {7, 3});
   a.allocate();
-  double want = 0;
-  for (int i = 0; i < 1000; ++i) {
-    a.grads()[i] = 1.0f / static_cast<float>(i + 1);
-    want += static_cast<double>(a.grads()[i]) * a.grads()[i];
+  for (size_t i = 0; i < a.grads().size(); ++i) a.grads()[i] = 1.0f / static_cast<float>(i + 1);
+  auto tensor = [&](int e) {
+    const float* g = a.grads().data() + a.entries()[e].offset;
+    double lane[8] = {};
+    for (size_t i = 0; i < a.entries()[e].numel; ++i) lane[i % 8] += static_cast<double>(g[i]) * g[i];
+    return ((lane[0] + lane[1]) + (lane[2] + lane[3])) + ((lane[4] + lane[5]) + (lane[6] + lane[7]));
+  };
+  const double want = std::sqrt(tensor(0) + tensor(2));
+  const std::vector<bool> include = {true, false, true};
+  for (int threads : {1, 2, 3}) {
+    set_num_threads(threads);
+    EXPECT_EQ(global_grad_norm(a.entries(), a.grads(), &include), want) << threads;
   }
-  EXPECT_EQ(global_grad_norm(a.entries(), a.grads()), std::sqrt(want));
+  set_num_threads(1);
+  double serial = 0;  // the old serial order: within rounding, not the same sum
+  for (int e : {0, 2})
+    for (size_t i = 0; i < a.entries()[e].numel; ++i) {
+      const float g = a.grads()[a.entries()[e].offset + i];
+      serial += static_cast<double>(g) * g;
+    }
+  EXPECT_NEAR(want, std::sqrt(serial), 1e-14 * want);
 }
 
 TEST(Ema, CopiesUntilStartThenAverages) {
