@@ -131,6 +131,7 @@ std::vector<std::string> AdamW::describe() const {
 double sum_of_squares(const float* g, size_t n) {
   // Lane j sums the elements j, j + 8, j + 16, ...; a square of a float is exact in double, so a
   // fused multiply-add gives the same sums as a multiply and an add.
+  static_assert(kGradNormLanes == 8, "the lanes are added pairwise below");
   double lane[kGradNormLanes] = {};
   size_t i = 0;
   for (; i + kGradNormLanes <= n; i += kGradNormLanes)
