@@ -141,8 +141,9 @@ double sum_of_squares(const float* g, size_t n) {
 }
 
 double global_grad_norm(const std::vector<TensorEntry>& entries, std::span<const float> grads,
-                        const std::vector<bool>* include) {
-  thread_local std::vector<double> per_tensor;  // kept: no allocation per step
+                        const std::vector<bool>* include, std::vector<double>* scratch) {
+  std::vector<double> own;
+  std::vector<double>& per_tensor = scratch ? *scratch : own;
   per_tensor.assign(entries.size(), 0.0);
   double* const sums = per_tensor.data();
   parallel_for(static_cast<int>(entries.size()), [&](int i) {
@@ -165,7 +166,7 @@ StepReport AdamW::step(std::span<float> params, std::span<const float> grads, do
   for (size_t i = 0; i < entries_.size(); ++i) train[i] = trainable(i, step);
 
   // A sum of float squares in double cannot overflow, so it is non-finite iff a grad is.
-  r.grad_norm = global_grad_norm(entries_, grads, &train);
+  r.grad_norm = global_grad_norm(entries_, grads, &train, &norm_sums_);
   if (!std::isfinite(r.grad_norm)) {
     ++skipped_;
     spdlog::warn("step {}: non-finite gradient (norm {}), update skipped ({} skipped so far)", step, r.grad_norm,

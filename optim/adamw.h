@@ -122,9 +122,10 @@ class AdamW {
  private:
   OptimConfig config_;
   std::vector<TensorEntry> entries_;
-  std::vector<int> group_;    // per tensor
-  std::vector<bool> train_;   // per tensor: trains at the current step (step()'s scratch)
-  std::vector<float> m_, v_;  // same layout as params
+  std::vector<int> group_;         // per tensor
+  std::vector<bool> train_;        // per tensor: trains at the current step (step()'s scratch)
+  std::vector<double> norm_sums_;  // per tensor: its sum of squares (step()'s scratch)
+  std::vector<float> m_, v_;       // same layout as params
   std::vector<int64_t> tensor_steps_;
   int64_t skipped_ = 0;
   // step()'s scratch, kept between steps: the update before it is committed (same layout as
@@ -149,10 +150,11 @@ bool all_finite(std::span<const float> x);
 // Global L2 norm of grads over the given entries, from sums of squares in double: each tensor's
 // in kGradNormLanes interleaved lanes added pairwise (sum_of_squares), the tensors' sums added in
 // entry order. The order depends on the shapes only (bitwise the same for any thread count); the
-// tensors are summed in parallel. Non-finite when any element is NaN or Inf.
+// tensors are summed in parallel. Non-finite when any element is NaN or Inf. `scratch` holds the
+// tensors' sums (a caller that keeps it allocates nothing per call).
 inline constexpr size_t kGradNormLanes = 8;
 double sum_of_squares(const float* g, size_t n);
 double global_grad_norm(const std::vector<TensorEntry>& entries, std::span<const float> grads,
-                        const std::vector<bool>* include = nullptr);
+                        const std::vector<bool>* include = nullptr, std::vector<double>* scratch = nullptr);
 
 }  // namespace covar
