@@ -345,6 +345,17 @@ void add_transposed(const float* ct, int64_t M, int64_t N, float* C, int64_t ldc
     parallel_for_chunks(M, 64, rows);
 }
 
+// op(B)'s panel of the 256 columns from n0 (of N) into panels + n0·Kp; a transposed B's rows are
+// rounded through bt + n0·Kp. pack_panels: all of them, one after another.
+void pack_panel(bool tb, int64_t n0, int64_t N, int64_t K, int64_t Kp, const float* B, int64_t ldb, uint16_t* bt,
+                uint16_t* panels) {
+  pack_b(tb, n0, std::min(kTileCols, N - n0), K, Kp, B, ldb, tb ? bt + n0 * Kp : nullptr, panels + n0 * Kp);
+}
+void pack_panels(bool tb, int64_t N, int64_t K, int64_t Kp, const float* B, int64_t ldb, uint16_t* bt,
+                 uint16_t* panels) {
+  for (int64_t n0 = 0; n0 < N; n0 += kTileCols) pack_panel(tb, n0, N, K, Kp, B, ldb, bt, panels);
+}
+
 // Every tile of C (M×N) from op(A) rounded (M×Kp) and op(B)'s panels, one after another.
 void bf16_tiles_serial(int64_t M, int64_t N, int64_t Kp, const uint16_t* a, const uint16_t* panels, float* C,
                        int64_t ldc, bool acc) {
@@ -401,23 +412,17 @@ void gemm_bf16(bool ta, bool tb, int64_t M, int64_t N, int64_t K, const float* A
   auto panel = [&](int64_t j) { return b + j * kTileCols * Kp; };
   if (serial) {
     round_a(ta, 0, M, K, Kp, A, lda, a);
-    for (int64_t j = 0; j < tn; ++j)
-      pack_b(tb, j * kTileCols, nt_of(j), K, Kp, B, ldb, tb ? bt + j * kTileCols * Kp : nullptr, panel(j));
+    pack_panels(tb, N, K, Kp, B, ldb, bt, b);
     bf16_tiles_serial(M, N, Kp, a, b, C, ldc, acc);
     return;
   }
-  auto pack = [&](int64_t j) {
-    pack_b(tb, j * kTileCols, nt_of(j), K, Kp, B, ldb, tb ? bt + j * kTileCols * Kp : nullptr, panel(j));
-  };
+  auto pack = [&](int64_t j) { pack_panel(tb, j * kTileCols, N, K, Kp, B, ldb, bt, b); };
   if (tn == 1 || tm >= 4) {
     // op(B)'s panels first, then a task per row tile that rounds its rows of op(A) and multiplies
     // them by every panel while they are in its cache: one wait fewer than rounding all of op(A)
     // first, and op(A) goes through memory once. Only with enough row tiles to keep the threads
     // busy (or a single column tile, where the tiles are the row tiles anyway).
-    if (tn == 1)
-      pack(0);
-    else
-      parallel_for(static_cast<int>(tn), [&](int j) { pack(j); });
+    parallel_for(static_cast<int>(tn), [&](int j) { pack(j); });  // one panel: on this thread
     parallel_for(static_cast<int>(tm), [&](int i) {
       const int64_t m0 = i * kTileRows, mt = mt_of(i);
       round_a(ta, m0, m0 + mt, K, Kp, A, lda, a);
@@ -545,8 +550,7 @@ PreparedB<T>::PreparedB(int64_t k, int64_t n, const T* B, int64_t ld, Workspace:
     if (!bf16_now() || K == 0 || N == 0) return;
     const int64_t Kp = K + (K & 1);
     uint16_t* const p = f.take<uint16_t>(N * Kp);
-    for (int64_t n0 = 0; n0 < N; n0 += kTileCols)  // as gemm_bf16's panels
-      pack_b(false, n0, std::min(kTileCols, N - n0), K, Kp, B, ldb, nullptr, p + n0 * Kp);
+    pack_panels(false, N, K, Kp, B, ldb, nullptr, p);  // as gemm_bf16's
     panels = p;
   }
 #else
